@@ -1,0 +1,1 @@
+//! The Driver's Risk Field (in progress).

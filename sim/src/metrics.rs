@@ -1,0 +1,1 @@
+//! l5kit closed-loop metrics (in progress).
