@@ -1,1 +1,42 @@
-fn main() {}
+//! `drfsearch`: the one binary for everything a person types.
+//!
+//! Each subcommand lives in its own module under `cmd/` and only wires library calls together;
+//! the work itself is in `drfsearch-sim` (and, later, the worker and coordinator crates).
+
+mod cmd;
+mod common;
+
+use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+/// Finds the traffic that breaks a driving policy.
+#[derive(Debug, Parser)]
+#[command(name = "drfsearch", version, about, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Counts, scenes, frames and agent classes of a Lyft-format dataset.
+    Inspect(cmd::inspect::Args),
+    /// Unroll one scenario in closed loop and print its metrics and validator verdicts.
+    Simulate(cmd::simulate::Args),
+    /// Render an unroll as a PNG frame or an animated GIF.
+    Render(cmd::render::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            EnvFilter::try_from_env("DRFSEARCH_LOG").unwrap_or_else(|_| EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Inspect(a) => cmd::inspect::run(a),
+        Command::Simulate(a) => cmd::simulate::run(a),
+        Command::Render(a) => cmd::render::run(a),
+    }
+}

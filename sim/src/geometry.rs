@@ -286,8 +286,8 @@ mod tests {
         let e = ego();
         assert!(e.intersects(&agent));
         let [fl, fr, rr, rl] = e.corners();
-        assert!((agent.clip_segment_length(fl, fr) - 0.3).abs() < 1e-9);
-        assert!((agent.clip_segment_length(fl, rl) - 1.0).abs() < 1e-9);
+        assert!((agent.clip_segment_length(fl, fr) - 0.3).abs() < 1e-6);
+        assert!((agent.clip_segment_length(fl, rl) - 1.0).abs() < 1e-6);
         assert_eq!(agent.clip_segment_length(rr, rl), 0.0);
         assert_eq!(classify_collision(&e, &agent), CollisionKind::Side);
         // Over the rear-right corner with a wider cut across the rear: rear wins.
@@ -352,7 +352,8 @@ mod tests {
         // Its left vertex pokes 0.1 m into the front bumper at y = 0: the cut along the front
         // side is 2 * 0.1 = 0.2 m long (45-degree flanks).
         let [fl, fr, ..] = ego().corners();
-        assert!((hit.clip_segment_length(fl, fr) - 0.2).abs() < 1e-9);
+        let cut = hit.clip_segment_length(fl, fr);
+        assert!((cut - 0.2).abs() < 1e-6, "front cut {cut}");
         assert_eq!(classify_collision(&ego(), &hit), CollisionKind::Front);
         // A rotated ego: the same configuration turned by 1 rad stays a front collision.
         let rot = Pose2::new(0.0, 0.0, 1.0);

@@ -1,0 +1,1 @@
+//! `drfsearch demo`.

@@ -1,0 +1,1 @@
+//! `drfsearch synth`: a seeded synthetic dataset in the Lyft format.

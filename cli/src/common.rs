@@ -1,0 +1,74 @@
+//! Arguments and helpers shared by several subcommands: choosing a dataset and a scenario,
+//! progress bars, tables.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
+use drfsearch_sim::zarr::ZarrDataset;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Which scenario to unroll.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ScenarioArgs {
+    /// Lyft-format zarr dataset (default: the real sample beside the checkout).
+    #[arg(long, env = "DRFSEARCH_DATA")]
+    pub data: Option<PathBuf>,
+    /// Scene index in the dataset.
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_SCENE")]
+    pub scene: usize,
+    /// Scene-local frame index of the first step.
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_START")]
+    pub start: usize,
+    /// Number of 0.1 s steps to unroll.
+    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
+    pub steps: usize,
+}
+
+impl ScenarioArgs {
+    pub fn dataset_path(&self) -> PathBuf {
+        self.data
+            .clone()
+            .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path)
+    }
+
+    /// Opens the dataset and cuts the scenario window.
+    pub fn load(&self) -> anyhow::Result<Scenario> {
+        let path = self.dataset_path();
+        let ds = ZarrDataset::open(&path)
+            .with_context(|| format!("opening dataset {}", path.display()))?;
+        let scene = ds
+            .load_scene(self.scene)
+            .with_context(|| format!("loading scene {}", self.scene))?;
+        let cfg = ScenarioConfig {
+            start_frame: self.start,
+            steps: self.steps,
+            ..ScenarioConfig::default()
+        };
+        Ok(Scenario::from_scene(&scene, &cfg)?)
+    }
+}
+
+/// A progress bar on stderr with the house style; hidden when stderr is not a terminal.
+pub fn progress(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg:<12} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb.enable_steady_tick(Duration::from_millis(200));
+    pb
+}
+
+/// A table with the house style.
+pub fn table(header: &[&str]) -> comfy_table::Table {
+    let mut t = comfy_table::Table::new();
+    t.load_preset(comfy_table::presets::UTF8_FULL_CONDENSED);
+    t.set_header(header.iter().copied());
+    t
+}

@@ -1,0 +1,329 @@
+//! Closed-loop metrics with the semantics of Lyft's l5kit closed-loop evaluator.
+//!
+//! [`evaluate`] reads one [`Rollout`] against its [`Scenario`] and produces per-frame series
+//! (displacement, distance to the reference trajectory, speed difference, collisions), the
+//! verdict of every validator with the frame where it first fails, and the l5kit
+//! "intervention" view in which only the earliest failure counts. Keeping the raw series lets
+//! callers re-threshold without re-running; [`Summary`] aggregates many scenarios into the seed
+//! paper's Table 1 counts.
+
+mod collision;
+mod summary;
+
+pub use collision::{CollisionEvent, detect_collision};
+pub use summary::Summary;
+
+use serde::{Deserialize, Serialize};
+
+use crate::DT;
+use crate::rollout::Rollout;
+use crate::scenario::Scenario;
+use crate::scene::ego_box;
+
+/// Thresholds of the validators (l5kit's defaults).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MetricsConfig {
+    /// Displacement from the logged ego position above which imitation fails (m).
+    pub max_displacement: f64,
+    /// Distance to the logged trajectory above which the ego is "off-road" (m).
+    pub max_distance_to_reference: f64,
+    /// Fraction of the simulated frames, from the start, checked against the reference.
+    pub reference_fraction: f64,
+    /// Simulated minus logged speed beyond which the ego is passive / aggressive (m/s).
+    pub speed_margin: f64,
+    /// How long the speed difference must stay beyond the margin to fail (s).
+    pub speed_violation_s: f64,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        Self {
+            max_displacement: 30.0,
+            max_distance_to_reference: 4.0,
+            reference_fraction: 0.8,
+            speed_margin: 5.0,
+            speed_violation_s: 2.3,
+        }
+    }
+}
+
+/// The validators. The first five can be interventions; the speed validators only report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Validator {
+    Displacement,
+    DistanceToReference,
+    CollisionFront,
+    CollisionRear,
+    CollisionSide,
+    PassiveEgo,
+    AggressiveEgo,
+}
+
+impl Validator {
+    pub const ALL: [Validator; 7] = [
+        Validator::Displacement,
+        Validator::DistanceToReference,
+        Validator::CollisionFront,
+        Validator::CollisionRear,
+        Validator::CollisionSide,
+        Validator::PassiveEgo,
+        Validator::AggressiveEgo,
+    ];
+
+    /// Whether l5kit's intervention processing considers this validator.
+    pub fn is_intervention(&self) -> bool {
+        !matches!(self, Validator::PassiveEgo | Validator::AggressiveEgo)
+    }
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Validator::Displacement => "displacement_error_l2",
+            Validator::DistanceToReference => "distance_to_reference_trajectory",
+            Validator::CollisionFront => "collision_front",
+            Validator::CollisionRear => "collision_rear",
+            Validator::CollisionSide => "collision_side",
+            Validator::PassiveEgo => "passive_ego",
+            Validator::AggressiveEgo => "aggressive_ego",
+        }
+    }
+}
+
+/// A validator failing at a frame (step index, 0 = start).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Failure {
+    pub validator: Validator,
+    pub frame: usize,
+}
+
+/// Everything measured about one unroll.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub steps: usize,
+    /// Per frame `0..=steps`: the first agent (dataset order) hitting the ego, if any.
+    pub collisions: Vec<Option<CollisionEvent>>,
+    /// Per frame `0..=steps`: distance between simulated and logged ego positions (m).
+    pub displacement_error: Vec<f64>,
+    /// For the first `reference_fraction` of the frames: minimum distance from the simulated
+    /// ego to any logged ego position of the window (m).
+    pub distance_to_reference: Vec<f64>,
+    /// Per frame `0..=steps`: simulated minus logged ego speed (m/s); 0 at frame 0.
+    pub speed_difference: Vec<f64>,
+    /// Every validator that fails, with the frame where it first does, in [`Validator`] order.
+    pub failures: Vec<Failure>,
+    /// The l5kit intervention: the earliest failing intervention validator (ties in
+    /// [`Validator`] order); the other failures are reset.
+    pub intervention: Option<Failure>,
+    /// Distance the ego drove over the whole unroll (m).
+    pub driven_distance: f64,
+    /// Distance driven before the intervention, or the whole distance without one (m).
+    pub driven_distance_before_intervention: f64,
+    /// Per frame `0..=steps`: the ego's DRF perceived risk, when computed (empty otherwise).
+    pub ego_risk: Vec<f64>,
+    /// Whether the ego's risk marks this unroll as aggressive driving (false when not computed).
+    pub aggressive_driving: bool,
+}
+
+impl Metrics {
+    /// The first collision of each kind, in frame order.
+    pub fn first_collision(&self, kind: crate::geometry::CollisionKind) -> Option<&CollisionEvent> {
+        self.collisions.iter().flatten().find(|c| c.kind == kind)
+    }
+
+    /// The first collision of any kind.
+    pub fn first_any_collision(&self) -> Option<&CollisionEvent> {
+        self.collisions.iter().flatten().next()
+    }
+
+    /// Whether a validator fails in the raw (not intervention-processed) view.
+    pub fn fails(&self, v: Validator) -> bool {
+        self.failures.iter().any(|f| f.validator == v)
+    }
+
+    /// The failures that remain after intervention processing: the intervention itself plus
+    /// the speed validators, which l5kit does not reset.
+    pub fn processed_failures(&self) -> Vec<Failure> {
+        let mut out: Vec<Failure> = self.intervention.into_iter().collect();
+        out.extend(
+            self.failures
+                .iter()
+                .filter(|f| !f.validator.is_intervention())
+                .copied(),
+        );
+        out
+    }
+
+    /// Number of accidents for the search cost: one per distinct agent the ego collided with
+    /// (a replayed agent that drives through the ego sweeps several collision kinds but is one
+    /// accident), plus one if the ego went off-road.
+    pub fn accidents(&self) -> usize {
+        let mut hit: Vec<crate::ids::TrackId> = self
+            .collisions
+            .iter()
+            .flatten()
+            .map(|c| c.track_id)
+            .collect();
+        hit.sort_unstable();
+        hit.dedup();
+        hit.len() + usize::from(self.fails(Validator::DistanceToReference))
+    }
+
+    pub fn max_displacement(&self) -> f64 {
+        self.displacement_error.iter().copied().fold(0.0, f64::max)
+    }
+
+    pub fn mean_displacement(&self) -> f64 {
+        if self.displacement_error.is_empty() {
+            0.0
+        } else {
+            self.displacement_error.iter().sum::<f64>() / self.displacement_error.len() as f64
+        }
+    }
+
+    pub fn max_distance_to_reference(&self) -> f64 {
+        self.distance_to_reference
+            .iter()
+            .copied()
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Frames needed for a speed violation of `seconds` (2.3 s -> 23 frames at 10 Hz).
+fn violation_frames(seconds: f64) -> usize {
+    ((seconds / DT).round() as usize).max(1)
+}
+
+/// First frame at which `bad` has held for `need` consecutive frames.
+fn first_sustained(series: &[f64], need: usize, bad: impl Fn(f64) -> bool) -> Option<usize> {
+    let mut run = 0;
+    for (i, &v) in series.iter().enumerate() {
+        run = if bad(v) { run + 1 } else { 0 };
+        if run >= need {
+            return Some(i);
+        }
+    }
+    None
+}
+
+/// Measures one unroll against its scenario.
+pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> Metrics {
+    let steps = rollout.steps.min(rollout.ego.len().saturating_sub(1));
+    let n = steps + 1;
+    let logged: Vec<_> = (0..n).map(|t| scenario.frame(t).ego).collect();
+
+    let mut collisions = Vec::with_capacity(n);
+    for t in 0..n {
+        let ego = ego_box(&rollout.ego[t]);
+        let mut hit = None;
+        rollout.for_each_agent(scenario, t, |a, _| {
+            if hit.is_none() {
+                hit = collision::check_agent(&ego, a, t);
+            }
+        });
+        collisions.push(hit);
+    }
+
+    let displacement_error: Vec<f64> = (0..n)
+        .map(|t| (rollout.ego[t].position() - logged[t].position()).norm())
+        .collect();
+
+    let ref_frames = ((n as f64) * cfg.reference_fraction) as usize;
+    let distance_to_reference: Vec<f64> = (0..ref_frames.min(n))
+        .map(|t| {
+            let p = rollout.ego[t].position();
+            logged
+                .iter()
+                .map(|l| (l.position() - p).norm_squared())
+                .fold(f64::INFINITY, f64::min)
+                .sqrt()
+        })
+        .collect();
+
+    let mut speed_difference = vec![0.0; n];
+    for t in 1..n {
+        let sim = (rollout.ego[t].position() - rollout.ego[t - 1].position()).norm() / DT;
+        let log = (logged[t].position() - logged[t - 1].position()).norm() / DT;
+        speed_difference[t] = sim - log;
+    }
+
+    let mut failures = Vec::new();
+    let mut push = |validator, frame: Option<usize>| {
+        if let Some(frame) = frame {
+            failures.push(Failure { validator, frame });
+        }
+    };
+    push(
+        Validator::Displacement,
+        displacement_error
+            .iter()
+            .position(|&d| d > cfg.max_displacement),
+    );
+    push(
+        Validator::DistanceToReference,
+        distance_to_reference
+            .iter()
+            .position(|&d| d > cfg.max_distance_to_reference),
+    );
+    for (v, kind) in [
+        (
+            Validator::CollisionFront,
+            crate::geometry::CollisionKind::Front,
+        ),
+        (
+            Validator::CollisionRear,
+            crate::geometry::CollisionKind::Rear,
+        ),
+        (
+            Validator::CollisionSide,
+            crate::geometry::CollisionKind::Side,
+        ),
+    ] {
+        push(
+            v,
+            collisions
+                .iter()
+                .position(|c| c.is_some_and(|c| c.kind == kind)),
+        );
+    }
+    let need = violation_frames(cfg.speed_violation_s);
+    push(
+        Validator::PassiveEgo,
+        first_sustained(&speed_difference, need, |d| d < -cfg.speed_margin),
+    );
+    push(
+        Validator::AggressiveEgo,
+        first_sustained(&speed_difference, need, |d| d > cfg.speed_margin),
+    );
+
+    // Earliest frame wins; `min_by_key` keeps the first of equal keys, i.e. Validator order.
+    let intervention = failures
+        .iter()
+        .filter(|f| f.validator.is_intervention())
+        .min_by_key(|f| f.frame)
+        .copied();
+
+    let step_len = |t: usize| (rollout.ego[t].position() - rollout.ego[t - 1].position()).norm();
+    let driven_distance: f64 = (1..n).map(step_len).sum();
+    let driven_distance_before_intervention = match intervention {
+        Some(f) => (1..=f.frame.min(steps)).map(step_len).sum(),
+        None => driven_distance,
+    };
+
+    Metrics {
+        steps,
+        collisions,
+        displacement_error,
+        distance_to_reference,
+        speed_difference,
+        failures,
+        intervention,
+        driven_distance,
+        driven_distance_before_intervention,
+        ego_risk: Vec::new(),
+        aggressive_driving: false,
+    }
+}
+
+#[cfg(test)]
+mod tests;
