@@ -1,0 +1,244 @@
+//! A whole Lyft zarr group: the four arrays opened together, scene loading and whole reads.
+//!
+//! Opening reads only metadata. [`ZarrDataset::load_scene`] reads one scene record, checks its
+//! intervals, and decodes just the frame and agent chunks that scene covers, which is what lets
+//! workers draw scenes from the full dataset without reading it all.
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use tracing::debug;
+
+use super::DatasetContents;
+use super::array::ZarrArray;
+use super::error::ZarrError;
+use super::meta::check_group;
+use super::records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLightFaceRecord};
+use super::validate::{IntervalSpec, check_intervals};
+use crate::scene::Scene;
+
+/// An opened dataset; cheap to open, `Send + Sync`, reads chunks on demand.
+#[derive(Debug)]
+pub struct ZarrDataset {
+    root: PathBuf,
+    scenes: ZarrArray<SceneRecord>,
+    frames: ZarrArray<FrameRecord>,
+    agents: ZarrArray<AgentRecord>,
+    traffic_light_faces: ZarrArray<TrafficLightFaceRecord>,
+}
+
+impl ZarrDataset {
+    /// Opens the zarr group at `path`: checks `.zgroup` and the four arrays' `.zarray`s.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, ZarrError> {
+        let root = path.as_ref().to_path_buf();
+        check_group(&root.join(".zgroup"))?;
+        let ds = Self {
+            scenes: ZarrArray::open(root.join(SceneRecord::ARRAY))?,
+            frames: ZarrArray::open(root.join(FrameRecord::ARRAY))?,
+            agents: ZarrArray::open(root.join(AgentRecord::ARRAY))?,
+            traffic_light_faces: ZarrArray::open(root.join(TrafficLightFaceRecord::ARRAY))?,
+            root,
+        };
+        debug!(
+            path = %ds.root.display(),
+            scenes = ds.num_scenes(),
+            frames = ds.num_frames(),
+            agents = ds.num_agents(),
+            traffic_light_faces = ds.num_traffic_light_faces(),
+            "opened zarr dataset"
+        );
+        Ok(ds)
+    }
+
+    /// The group's folder.
+    pub fn path(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn num_scenes(&self) -> usize {
+        self.scenes.len()
+    }
+
+    pub fn num_frames(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn num_agents(&self) -> usize {
+        self.agents.len()
+    }
+
+    pub fn num_traffic_light_faces(&self) -> usize {
+        self.traffic_light_faces.len()
+    }
+
+    /// The scenes array (chunking, codec, raw chunk access).
+    pub fn scenes_array(&self) -> &ZarrArray<SceneRecord> {
+        &self.scenes
+    }
+
+    pub fn frames_array(&self) -> &ZarrArray<FrameRecord> {
+        &self.frames
+    }
+
+    pub fn agents_array(&self) -> &ZarrArray<AgentRecord> {
+        &self.agents
+    }
+
+    pub fn traffic_light_faces_array(&self) -> &ZarrArray<TrafficLightFaceRecord> {
+        &self.traffic_light_faces
+    }
+
+    /// Every scene record.
+    pub fn scenes(&self) -> Result<Vec<SceneRecord>, ZarrError> {
+        self.scenes.read_all()
+    }
+
+    /// One scene record.
+    pub fn scene(&self, index: usize) -> Result<SceneRecord, ZarrError> {
+        if index >= self.scenes.len() {
+            return Err(ZarrError::SceneIndex {
+                path: self.scenes.dir().to_path_buf(),
+                index,
+                count: self.scenes.len(),
+            });
+        }
+        self.scenes
+            .read(index..index + 1)
+            .map(|mut v| v.swap_remove(0))
+    }
+
+    /// Frame records `range` (global indices).
+    pub fn frames(&self, range: Range<usize>) -> Result<Vec<FrameRecord>, ZarrError> {
+        self.frames.read(range)
+    }
+
+    /// Agent records `range` (global indices).
+    pub fn agents(&self, range: Range<usize>) -> Result<Vec<AgentRecord>, ZarrError> {
+        self.agents.read(range)
+    }
+
+    /// Traffic-light-face records `range` (global indices).
+    pub fn traffic_light_faces(
+        &self,
+        range: Range<usize>,
+    ) -> Result<Vec<TrafficLightFaceRecord>, ZarrError> {
+        self.traffic_light_faces.read(range)
+    }
+
+    fn scene_interval_spec(&self) -> IntervalSpec<'_> {
+        IntervalSpec {
+            path: self.scenes.dir(),
+            field: "frame_index_interval",
+            target: FrameRecord::ARRAY,
+            target_len: self.frames.len(),
+        }
+    }
+
+    fn frame_interval_specs(&self) -> [IntervalSpec<'_>; 2] {
+        [
+            IntervalSpec {
+                path: self.frames.dir(),
+                field: "agent_index_interval",
+                target: AgentRecord::ARRAY,
+                target_len: self.agents.len(),
+            },
+            IntervalSpec {
+                path: self.frames.dir(),
+                field: "traffic_light_faces_index_interval",
+                target: TrafficLightFaceRecord::ARRAY,
+                target_len: self.traffic_light_faces.len(),
+            },
+        ]
+    }
+
+    /// Loads scene `index`: checks its frame interval and its frames' agent and traffic-light
+    /// intervals, reads only the frames and agents it covers, and builds the [`Scene`].
+    pub fn load_scene(&self, index: usize) -> Result<Scene, ZarrError> {
+        let record = self.scene(index)?;
+        let frame_range = check_intervals(
+            self.scene_interval_spec(),
+            index,
+            [record.frame_index_interval],
+        )?
+        .map_or(0..0, |[s, e]| s..e);
+        let frames = self.frames.read(frame_range.clone())?;
+        let [agent_spec, tl_spec] = self.frame_interval_specs();
+        let agents_range = check_intervals(
+            agent_spec,
+            frame_range.start,
+            frames.iter().map(|f| f.agent_index_interval),
+        )?
+        .map_or(0..0, |[s, e]| s..e);
+        check_intervals(
+            tl_spec,
+            frame_range.start,
+            frames.iter().map(|f| f.traffic_light_faces_index_interval),
+        )?;
+        let agents = self.agents.read(agents_range.clone())?;
+        debug!(
+            scene = index,
+            frames = frames.len(),
+            agents = agents.len(),
+            "loaded scene"
+        );
+        Scene::from_records(index, &record, &frames, &agents, agents_range.start as i64).map_err(
+            |source| ZarrError::Scene {
+                path: self.root.clone(),
+                source,
+            },
+        )
+    }
+
+    /// Reads the whole dataset and checks every interval (see [`check_contents`]).
+    pub fn read_all(&self) -> Result<DatasetContents, ZarrError> {
+        let contents = DatasetContents {
+            scenes: self.scenes.read_all()?,
+            frames: self.frames.read_all()?,
+            agents: self.agents.read_all()?,
+            traffic_light_faces: self.traffic_light_faces.read_all()?,
+        };
+        check_contents(&self.root, &contents)?;
+        Ok(contents)
+    }
+}
+
+/// Checks that the scenes' frame intervals and the frames' agent and traffic-light intervals
+/// of `contents` are ordered, in range and contiguous; errors name `root`'s array folders.
+pub fn check_contents(root: &Path, contents: &DatasetContents) -> Result<(), ZarrError> {
+    let scenes_dir = root.join(SceneRecord::ARRAY);
+    let frames_dir = root.join(FrameRecord::ARRAY);
+    check_intervals(
+        IntervalSpec {
+            path: &scenes_dir,
+            field: "frame_index_interval",
+            target: FrameRecord::ARRAY,
+            target_len: contents.frames.len(),
+        },
+        0,
+        contents.scenes.iter().map(|s| s.frame_index_interval),
+    )?;
+    check_intervals(
+        IntervalSpec {
+            path: &frames_dir,
+            field: "agent_index_interval",
+            target: AgentRecord::ARRAY,
+            target_len: contents.agents.len(),
+        },
+        0,
+        contents.frames.iter().map(|f| f.agent_index_interval),
+    )?;
+    check_intervals(
+        IntervalSpec {
+            path: &frames_dir,
+            field: "traffic_light_faces_index_interval",
+            target: TrafficLightFaceRecord::ARRAY,
+            target_len: contents.traffic_light_faces.len(),
+        },
+        0,
+        contents
+            .frames
+            .iter()
+            .map(|f| f.traffic_light_faces_index_interval),
+    )?;
+    Ok(())
+}
