@@ -1,1 +1,0 @@
-//! Rendering (in progress).

@@ -1,0 +1,33 @@
+//! Why a rendering failed: bad options, a rollout that does not fit its scenario, or output.
+
+use std::path::PathBuf;
+
+/// A boxed encoder error (the PNG and GIF encoders have their own error types).
+pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Everything that can go wrong while rendering.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("render option `{field}`: {reason}")]
+    BadOption { field: &'static str, reason: String },
+    #[error("step {t} is beyond the rollout's last step {steps}")]
+    StepOutOfRange { t: usize, steps: usize },
+    #[error("rollout does not fit its scenario: `{field}` is {got}, expected {expected}")]
+    Mismatch {
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("encoding {format} failed: {source}")]
+    Encode {
+        format: &'static str,
+        #[source]
+        source: BoxError,
+    },
+    #[error("writing {}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}

@@ -1,0 +1,271 @@
+//! Top-down pictures of an unroll: PNG frames and animated GIFs.
+//!
+//! This module owns how a rollout looks; it reads a [`Scenario`] and its [`Rollout`] and never
+//! changes them. World +x points right and +y up. The ego is red, controlled (DRF) agents blue
+//! (dark blue aggressive, light blue cautious, plain blue unlabelled), log-replayed vehicles
+//! grey, other road users lighter grey (pedestrians as discs). Thin lines show the ego's logged
+//! path (green), its simulated path so far (dark red) and, where given, its planned trajectory
+//! (orange). A scalar field such as a DRF risk field can be drawn underneath as a heat map.
+//!
+//! Drawing uses tiny-skia (anti-aliased paths); GIF frames are mapped onto one fixed palette
+//! ([`palette`]) rather than quantised one by one, which is fast and deterministic, and are
+//! rendered and LZW-compressed in parallel.
+//!
+//! ```no_run
+//! # use drfsearch_sim::{render, scenario::Scenario, rollout::Rollout};
+//! # fn f(scenario: &Scenario, rollout: &Rollout) -> Result<(), render::RenderError> {
+//! let opts = render::RenderOptions::default();
+//! render::save_png(scenario, rollout, 0, &opts, "/tmp/frame0.png")?;
+//! render::Renderer::new(scenario, rollout, &opts)?
+//!     .with_heat(|p| (-p.norm_squared() / 200.0).exp() * 1e4)
+//!     .save_gif("/tmp/unroll.gif")?;
+//! # Ok(()) }
+//! ```
+
+mod canvas;
+mod error;
+mod frame;
+mod heat;
+mod options;
+mod palette;
+mod style;
+mod view;
+
+#[cfg(test)]
+mod tests;
+
+use std::path::Path;
+
+use rayon::prelude::*;
+use tiny_skia::Pixmap;
+
+use crate::geometry::{Pose2, Vec2};
+use crate::rollout::Rollout;
+use crate::scenario::Scenario;
+
+pub use error::{BoxError, RenderError};
+pub use options::{
+    BehaviourLabel, HeatOptions, MAX_SIDE_PX, ParseLabelError, ParseRgbError, RenderOptions, Rgb,
+    ViewMode,
+};
+pub use view::scale_bar_metres;
+
+use palette::Palette;
+use view::View;
+
+/// A scalar field over the world at a step: `(t, point) -> value`.
+type StepField<'a> = dyn Fn(usize, Vec2) -> f64 + Send + Sync + 'a;
+
+/// Renders frames of one rollout with checked options and optional overlays.
+pub struct Renderer<'a> {
+    scenario: &'a Scenario,
+    rollout: &'a Rollout,
+    opts: &'a RenderOptions,
+    fixed: Option<View>,
+    planned: Option<&'a [Vec<Pose2>]>,
+    heat: Option<Box<StepField<'a>>>,
+}
+
+impl std::fmt::Debug for Renderer<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("scene", &self.scenario.scene_index)
+            .field("start_frame", &self.scenario.start_frame)
+            .field("steps", &self.rollout.steps)
+            .field("opts", self.opts)
+            .field("planned", &self.planned.map(|p| p.len()))
+            .field("heat", &self.heat.is_some())
+            .finish()
+    }
+}
+
+/// Checks that the rollout was produced from this scenario's window.
+fn check_shapes(scenario: &Scenario, rollout: &Rollout) -> Result<(), RenderError> {
+    let mismatch = |field, expected, got| {
+        Err(RenderError::Mismatch {
+            field,
+            expected,
+            got,
+        })
+    };
+    if rollout.steps != scenario.steps {
+        return mismatch("steps", scenario.steps, rollout.steps);
+    }
+    if rollout.ego.len() != rollout.steps + 1 {
+        return mismatch("ego", rollout.steps + 1, rollout.ego.len());
+    }
+    let states = rollout.controlled.len() * (rollout.steps + 1);
+    if rollout.controlled_states.len() != states {
+        return mismatch("controlled_states", states, rollout.controlled_states.len());
+    }
+    Ok(())
+}
+
+impl<'a> Renderer<'a> {
+    /// Checks the options and that the rollout fits the scenario.
+    pub fn new(
+        scenario: &'a Scenario,
+        rollout: &'a Rollout,
+        opts: &'a RenderOptions,
+    ) -> Result<Self, RenderError> {
+        opts.validate()?;
+        check_shapes(scenario, rollout)?;
+        Ok(Self {
+            scenario,
+            rollout,
+            opts,
+            fixed: view::fixed_view(opts, scenario, rollout),
+            planned: None,
+            heat: None,
+        })
+    }
+
+    /// The ego's planned trajectory at each step, world-frame poses: `planned[t]` is drawn in
+    /// frame `t` (when `draw_planned` is set); steps without an entry show none.
+    pub fn with_planned(mut self, planned: &'a [Vec<Pose2>]) -> Self {
+        self.planned = Some(planned);
+        self
+    }
+
+    /// A heat map drawn the same in every frame (see [`HeatOptions`] for the colour scale).
+    pub fn with_heat(self, field: impl Fn(Vec2) -> f64 + Send + Sync + 'a) -> Self {
+        self.with_heat_per_step(move |_, p| field(p))
+    }
+
+    /// A heat map that depends on the step, e.g. a risk field of the agents at step `t`.
+    pub fn with_heat_per_step(
+        mut self,
+        field: impl Fn(usize, Vec2) -> f64 + Send + Sync + 'a,
+    ) -> Self {
+        self.heat = Some(Box::new(field));
+        self
+    }
+
+    /// The last step; frames are `0..=steps`.
+    pub fn steps(&self) -> usize {
+        self.rollout.steps
+    }
+
+    /// Renders step `t`.
+    pub fn frame(&self, t: usize) -> Result<Pixmap, RenderError> {
+        if t > self.rollout.steps {
+            return Err(RenderError::StepOutOfRange {
+                t,
+                steps: self.rollout.steps,
+            });
+        }
+        let field = self.heat.as_deref().map(|h| move |p: Vec2| h(t, p));
+        let input = frame::FrameInput {
+            scenario: self.scenario,
+            rollout: self.rollout,
+            opts: self.opts,
+            view: view::frame_view(self.opts, self.rollout, self.fixed, t),
+            t,
+            planned: self.planned.and_then(|p| p.get(t)).map(|v| v.as_slice()),
+            heat: field.as_ref().map(|f| f as &dyn Fn(Vec2) -> f64),
+        };
+        frame::draw(&input).ok_or(RenderError::BadOption {
+            field: "width",
+            reason: format!(
+                "cannot allocate a {}x{} frame",
+                self.opts.width, self.opts.height
+            ),
+        })
+    }
+
+    /// Step `t` as PNG bytes.
+    pub fn png_bytes(&self, t: usize) -> Result<Vec<u8>, RenderError> {
+        self.frame(t)?
+            .encode_png()
+            .map_err(|e| RenderError::Encode {
+                format: "PNG",
+                source: Box::new(e),
+            })
+    }
+
+    /// Writes step `t` as a PNG file.
+    pub fn save_png(&self, t: usize, path: impl AsRef<Path>) -> Result<(), RenderError> {
+        write_file(path.as_ref(), &self.png_bytes(t)?)
+    }
+
+    /// Every step `0..=steps` as an endlessly looping GIF, `frame_delay_ms` per frame.
+    pub fn gif_bytes(&self) -> Result<Vec<u8>, RenderError> {
+        let palette = Palette::new(self.opts.background, &self.opts.heat);
+        let (w, h) = (self.opts.width as u16, self.opts.height as u16);
+        let delay = (self.opts.frame_delay_ms / 10) as u16;
+        let frames: Vec<gif::Frame<'static>> = (0..=self.rollout.steps)
+            .into_par_iter()
+            .map(|t| {
+                let indices = palette.index(&self.frame(t)?);
+                let mut f = gif::Frame::from_indexed_pixels(w, h, indices, None);
+                f.delay = delay;
+                f.make_lzw_pre_encoded();
+                Ok(f)
+            })
+            .collect::<Result<_, RenderError>>()?;
+        let gif_err = |e: gif::EncodingError| RenderError::Encode {
+            format: "GIF",
+            source: Box::new(e),
+        };
+        let mut enc = gif::Encoder::new(Vec::new(), w, h, &palette.rgb_table()).map_err(gif_err)?;
+        enc.set_repeat(gif::Repeat::Infinite).map_err(gif_err)?;
+        for f in &frames {
+            enc.write_lzw_pre_encoded_frame(f).map_err(gif_err)?;
+        }
+        enc.into_inner().map_err(gif_err)
+    }
+
+    /// Writes the GIF of every step.
+    pub fn save_gif(&self, path: impl AsRef<Path>) -> Result<(), RenderError> {
+        write_file(path.as_ref(), &self.gif_bytes()?)
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), RenderError> {
+    std::fs::write(path, bytes).map_err(|source| RenderError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    tracing::debug!(path = %path.display(), bytes = bytes.len(), "wrote rendering");
+    Ok(())
+}
+
+/// Renders step `t` of a rollout.
+pub fn render_frame(
+    scenario: &Scenario,
+    rollout: &Rollout,
+    t: usize,
+    opts: &RenderOptions,
+) -> Result<Pixmap, RenderError> {
+    Renderer::new(scenario, rollout, opts)?.frame(t)
+}
+
+/// Writes step `t` of a rollout as a PNG file.
+pub fn save_png(
+    scenario: &Scenario,
+    rollout: &Rollout,
+    t: usize,
+    opts: &RenderOptions,
+    path: impl AsRef<Path>,
+) -> Result<(), RenderError> {
+    Renderer::new(scenario, rollout, opts)?.save_png(t, path)
+}
+
+/// The whole rollout (steps `0..=steps`) as GIF bytes.
+pub fn render_gif_bytes(
+    scenario: &Scenario,
+    rollout: &Rollout,
+    opts: &RenderOptions,
+) -> Result<Vec<u8>, RenderError> {
+    Renderer::new(scenario, rollout, opts)?.gif_bytes()
+}
+
+/// Writes the whole rollout as a GIF file.
+pub fn save_gif(
+    scenario: &Scenario,
+    rollout: &Rollout,
+    opts: &RenderOptions,
+    path: impl AsRef<Path>,
+) -> Result<(), RenderError> {
+    Renderer::new(scenario, rollout, opts)?.save_gif(path)
+}
