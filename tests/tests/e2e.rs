@@ -1,1 +1,5 @@
-//! End-to-end tests.
+//! End-to-end tests, all in one binary so the workspace links a single test executable.
+
+mod e2e {
+    mod reference_behaviours;
+}
