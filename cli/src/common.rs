@@ -72,3 +72,15 @@ pub fn table(header: &[&str]) -> comfy_table::Table {
     t.set_header(header.iter().copied());
     t
 }
+
+/// A spinner for work without a known length.
+pub fn spinner(what: &str) -> ProgressBar {
+    let pb = ProgressBar::new_spinner();
+    pb.set_style(
+        ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+    );
+    pb.set_message(what.to_string());
+    pb.enable_steady_tick(Duration::from_millis(120));
+    pb
+}

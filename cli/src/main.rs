@@ -25,6 +25,8 @@ enum Command {
     Simulate(cmd::simulate::Args),
     /// Render an unroll as a PNG frame or an animated GIF.
     Render(cmd::render::Args),
+    /// Write a seeded synthetic dataset in the Lyft format.
+    Synth(cmd::synth::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -38,5 +40,6 @@ fn main() -> anyhow::Result<()> {
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Simulate(a) => cmd::simulate::run(a),
         Command::Render(a) => cmd::render::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
     }
 }

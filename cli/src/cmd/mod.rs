@@ -3,3 +3,4 @@
 pub mod inspect;
 pub mod render;
 pub mod simulate;
+pub mod synth;
