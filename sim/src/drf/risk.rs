@@ -1,0 +1,420 @@
+//! Perceived risk (DRF.md section 2): the integral of the field over other vehicles' boxes,
+//! weighted by their cost, by Gauss-Legendre quadrature on each box's own axes.
+//!
+//! The field's width (sigma ~ 0.4 m) is much smaller than a car, so rasters and midpoint grids
+//! miss badly; 4-point Gauss-Legendre rules in both box axes are accurate to about 1 % as long as
+//! each quadrature cell spans at most [`SIGMAS_PER_CELL`] widths across the field. Boxes that
+//! lie across the path (a crossing car) therefore get more cells along the axis that crosses it.
+//!
+//! A node's weight times the lateral Gaussian does not depend on the speed, so the quadrature
+//! can be kept as [`RiskSamples`] (arc length s, weight g) and the risk re-evaluated for any
+//! look-ahead d_la and height p as `p * sum g (d_la - s)^2 over s <= d_la` (see
+//! [`super::speed`] for the closed-form inverse).
+
+use std::f64::consts::FRAC_PI_2;
+
+use crate::geometry::{OrientedBox, Pose2};
+
+use super::field::{Field, FieldPoint, Local, gauss};
+use super::params::FieldParams;
+
+/// Gauss-Legendre abscissae on [-1, 1] (4 points).
+const GL_X: [f64; 4] = [
+    -0.861_136_311_594_052_6,
+    -0.339_981_043_584_856_3,
+    0.339_981_043_584_856_3,
+    0.861_136_311_594_052_6,
+];
+/// Their weights (sum 2).
+const GL_W: [f64; 4] = [
+    0.347_854_845_137_453_9,
+    0.652_145_154_862_546_1,
+    0.652_145_154_862_546_1,
+    0.347_854_845_137_453_9,
+];
+
+/// Widest span across the field, in field widths sigma, of one 4-point cell.
+pub const SIGMAS_PER_CELL: f64 = 3.0;
+/// Most cells along one box axis (a 12 m bus across the path needs about 10).
+pub const MAX_CELLS: usize = 16;
+/// Boxes farther aside than this many field widths are culled (exp(-32) ~ 1e-14).
+pub const CULL_SIGMAS: f64 = 8.0;
+
+/// Visits the quadrature nodes of box `b` that lie on the field with `0 <= s <= s_max`, as
+/// `(s, weight * exp(-n^2 / (2 sigma^2)))`, the weight including the area element. Boxes that
+/// cannot reach that part of the field are skipped without visiting anything.
+#[inline]
+pub(crate) fn for_each_node(
+    field: &Field,
+    b: &OrientedBox,
+    s_max: f64,
+    visit: impl FnMut(f64, f64),
+) {
+    for_each_node_at(field, b, &BoxInField::new(field, b), s_max, visit)
+}
+
+/// A box's centre in a field's coordinates, computed once per box and field.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BoxInField {
+    pub centre: Local,
+    pub point: FieldPoint,
+}
+
+impl BoxInField {
+    #[inline]
+    pub fn new(field: &Field, b: &OrientedBox) -> Self {
+        let centre = field.local(b.center);
+        BoxInField {
+            centre,
+            point: field.point_local(centre),
+        }
+    }
+}
+
+/// [`for_each_node`] with the box's centre already located.
+#[inline]
+pub(crate) fn for_each_node_at(
+    field: &Field,
+    b: &OrientedBox,
+    at: &BoxInField,
+    s_max: f64,
+    mut visit: impl FnMut(f64, f64),
+) {
+    if !(s_max >= 0.0) {
+        return;
+    }
+    let (centre, fc) = (at.centre, at.point);
+    let h = b.half_diagonal();
+    // Range of s the box can cover.
+    let ds = match field.radius() {
+        None => h,
+        Some(radius) => {
+            let rc = radius + fc.lateral;
+            if rc > h {
+                // The box subtends at most asin(h / rc) on either side of its centre; asin(x) <=
+                // x pi / 2 on [0, 1] keeps this cheap and conservative.
+                radius * (h / rc) * FRAC_PI_2
+            } else {
+                f64::INFINITY
+            }
+        }
+    };
+    let circ = field.circumference();
+    let (lo, hi) = (fc.s - ds, fc.s + ds);
+    let reaches = (lo <= s_max && hi >= 0.0) || hi >= circ || (lo < 0.0 && lo + circ <= s_max);
+    if !reaches {
+        return;
+    }
+    // Lateral culling with the widest sigma the reachable part of the field has.
+    let s_far = s_max.min(circ);
+    let sigma_max = field.max_slope() * s_far + field.c();
+    if fc.lateral.abs() - h > CULL_SIGMAS * sigma_max {
+        return;
+    }
+    // Cells: at most SIGMAS_PER_CELL narrowest widths across the field per cell.
+    let (uf, ul) = b.axes();
+    let (uf, ul) = (field.local_dir(uf), field.local_dir(ul));
+    let lat = field.lateral_dir_local(centre);
+    // The narrowest width on the box: at its nearest s (or at the car if it may wrap round).
+    let s_near = if hi >= circ || lo < 0.0 { 0.0 } else { lo };
+    let sigma_min = field.min_slope() * s_near + field.c();
+    let (hl, hw) = (0.5 * b.length, 0.5 * b.width);
+    let cells = |half: f64, u: Local| -> usize {
+        let span = 2.0 * half * (u.x * lat.x + u.y * lat.y).abs();
+        let n = (span / (SIGMAS_PER_CELL * sigma_min)).ceil();
+        if n.is_finite() {
+            (n as usize).clamp(1, MAX_CELLS)
+        } else {
+            MAX_CELLS
+        }
+    };
+    let (nf, nl) = (cells(hl, uf), cells(hw, ul));
+    let (cf, cl) = (hl / nf as f64, hw / nl as f64);
+    let area = cf * cl;
+    for i in 0..nf {
+        let mid_f = -hl + cf * (2 * i + 1) as f64;
+        for (&xa, &wa) in GL_X.iter().zip(&GL_W) {
+            let a = mid_f + cf * xa;
+            let row = Local {
+                x: centre.x + uf.x * a,
+                y: centre.y + uf.y * a,
+            };
+            for j in 0..nl {
+                let mid_l = -hw + cl * (2 * j + 1) as f64;
+                for (&xb, &wb) in GL_X.iter().zip(&GL_W) {
+                    let bb = mid_l + cl * xb;
+                    let q = Local {
+                        x: row.x + ul.x * bb,
+                        y: row.y + ul.y * bb,
+                    };
+                    let p = field.point_local(q);
+                    if p.s >= 0.0 && p.s <= s_max {
+                        visit(p.s, area * wa * wb * gauss(p.lateral, p.sigma));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The risk a box adds for look-ahead `d_la`, height `p` and cost per square metre `cost`.
+pub fn box_risk(field: &Field, b: &OrientedBox, d_la: f64, p: f64, cost: f64) -> f64 {
+    let mut acc = 0.0;
+    for_each_node(field, b, d_la, |s, g| {
+        let t = d_la - s;
+        acc += g * t * t;
+    });
+    p * cost * acc
+}
+
+/// The risk a vehicle at `pose` with `speed` and `steering` perceives from `others` (each a
+/// vehicle footprint at the field's vehicle cost).
+pub fn perceived_risk(
+    pose: Pose2,
+    speed: f64,
+    steering: f64,
+    others: impl IntoIterator<Item = OrientedBox>,
+    params: &FieldParams,
+) -> f64 {
+    let field = Field::new(pose, steering, params);
+    let d_la = params.d_la(speed);
+    others
+        .into_iter()
+        .map(|b| box_risk(&field, &b, d_la, params.p, params.vehicle_cost))
+        .sum()
+}
+
+/// The quadrature nodes of a set of boxes, kept so that the risk can be re-evaluated for any
+/// look-ahead and height without recomputing the field. Reuse one value to avoid allocating.
+#[derive(Debug, Clone, Default)]
+pub struct RiskSamples {
+    /// Arc lengths s of the nodes.
+    pub(crate) s: Vec<f64>,
+    /// Cost x weight x lateral Gaussian of the nodes.
+    pub(crate) g: Vec<f64>,
+    /// Scratch for the closed-form inverse.
+    pub(crate) scratch: Vec<(f64, f64)>,
+}
+
+impl RiskSamples {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Forgets all samples, keeping the buffers.
+    pub fn clear(&mut self) {
+        self.s.clear();
+        self.g.clear();
+    }
+
+    /// Number of nodes kept.
+    pub fn len(&self) -> usize {
+        self.s.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.s.is_empty()
+    }
+
+    /// Adds the nodes of box `b` that can carry field for any look-ahead up to `d_max`.
+    pub fn add_box(&mut self, field: &Field, b: &OrientedBox, d_max: f64, cost: f64) {
+        for_each_node(field, b, d_max, |s, g| {
+            self.s.push(s);
+            self.g.push(cost * g);
+        });
+    }
+
+    /// [`RiskSamples::add_box`] with the box's centre already located.
+    pub(crate) fn add_box_at(
+        &mut self,
+        field: &Field,
+        b: &OrientedBox,
+        at: &BoxInField,
+        d_max: f64,
+        cost: f64,
+    ) {
+        for_each_node_at(field, b, at, d_max, |s, g| {
+            self.s.push(s);
+            self.g.push(cost * g);
+        });
+    }
+
+    /// Risk for look-ahead `d_la` and height `p` (exact for these samples; valid for `d_la` up
+    /// to the `d_max` the samples were gathered with).
+    pub fn risk(&self, d_la: f64, p: f64) -> f64 {
+        let mut acc = 0.0;
+        for (&s, &g) in self.s.iter().zip(&self.g) {
+            let t = (d_la - s).max(0.0);
+            acc += g * t * t;
+        }
+        p * acc
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Vec2;
+
+    fn params() -> FieldParams {
+        FieldParams::ego_default()
+    }
+
+    /// Risk of a 4.5 x 1.6 car centred at (d, shift) with yaw `yaw` for the DRF.md setting.
+    fn risk_at(v: f64, d: f64, shift: f64, yaw: f64) -> f64 {
+        let b = OrientedBox::new(Vec2::new(d, shift), yaw, 4.5, 1.6);
+        perceived_risk(Pose2::default(), v, 0.0, [b], &params())
+    }
+
+    /// The exact integral by brute force: a fine grid of 2-point Gauss cells (n x n) over the
+    /// box, which resolves the field's width and its cut-offs to far below 0.1 %.
+    fn reference(field: &Field, b: &OrientedBox, d_la: f64, p: f64, cost: f64, n: usize) -> f64 {
+        let (uf, ul) = b.axes();
+        let g2 = 1.0 / 3f64.sqrt();
+        let (cf, cl) = (0.5 * b.length / n as f64, 0.5 * b.width / n as f64);
+        let mut acc = 0.0;
+        for i in 0..n {
+            for j in 0..n {
+                let (mf, ml) = (
+                    -0.5 * b.length + cf * (2 * i + 1) as f64,
+                    -0.5 * b.width + cl * (2 * j + 1) as f64,
+                );
+                for a in [-g2, g2] {
+                    for bb in [-g2, g2] {
+                        let q = b.center + uf * (mf + cf * a) + ul * (ml + cl * bb);
+                        acc += field.z(q, d_la, p);
+                    }
+                }
+            }
+        }
+        acc * cf * cl * cost
+    }
+
+    #[test]
+    fn reproduces_the_documented_magnitudes() {
+        let cases = [
+            (5.0, 6.0, 0.0, 2.08e4),
+            (5.0, 10.0, 0.0, 1.58e4),
+            (5.0, 20.0, 0.0, 6.3e3),
+            (10.0, 10.0, 0.0, 5.84e4),
+            (13.5, 10.0, 0.0, 1.04e5),
+            (10.0, 10.0, 0.8, 3.06e4),
+            (10.0, 10.0, 1.5, 2.47e3),
+            (10.0, 10.0, 2.0, 84.0),
+        ];
+        for (v, d, shift, want) in cases {
+            let got = risk_at(v, d, shift, 0.0);
+            assert!(
+                (got / want - 1.0).abs() < 0.02,
+                "v {v} d {d} shift {shift}: {got} vs {want}"
+            );
+        }
+        assert!(risk_at(10.0, 10.0, 3.5, 0.0) < 1.0);
+    }
+
+    #[test]
+    fn quadrature_is_within_one_percent_of_the_exact_integral() {
+        let pr = params();
+        let cost = pr.vehicle_cost;
+        // (steering, speed, box centre, yaw, length, width)
+        let cases = [
+            (0.0, 10.0, (10.0, 0.0), 0.0, 4.5, 1.6),
+            (0.0, 10.0, (10.0, 0.8), 0.0, 4.5, 1.6),
+            (0.0, 10.0, (10.0, 1.5), 0.0, 4.5, 1.6),
+            (0.0, 10.0, (10.0, 2.0), 0.0, 4.5, 1.6),
+            (0.0, 10.0, (10.0, -1.2), 0.0, 4.87, 1.85),
+            (0.0, 5.0, (15.0, 0.3), 0.5, 4.5, 1.6),
+            (0.0, 5.0, (15.0, 0.0), FRAC_PI_2, 4.5, 1.6),
+            (0.0, 5.0, (15.0, 1.0), 1.0, 4.5, 1.6),
+            (0.0, 8.0, (20.0, 0.0), 0.3, 12.0, 2.5),
+            (0.0, 8.0, (25.0, 0.5), FRAC_PI_2, 12.0, 2.5),
+            // Straddling the end of the field (d_la = 37).
+            (0.0, 5.0, (36.0, 0.0), 0.0, 4.5, 1.6),
+            (0.0, 5.0, (34.0, 0.2), 0.2, 4.5, 1.6),
+            // Curved fields, left and right, on and off the arc.
+            (0.1, 10.0, (12.0, 0.9), 0.1, 4.5, 1.6),
+            (0.1, 10.0, (12.0, 1.7), 0.1, 4.5, 1.6),
+            (-0.2, 8.0, (10.0, -3.0), -0.6, 4.5, 1.6),
+            (0.4, 8.0, (2.0, 6.0), 2.0, 4.5, 1.8),
+            (0.4, 8.0, (0.5, 7.5), 2.5, 4.5, 1.8),
+            (-0.01, 13.5, (30.0, -2.3), -0.19, 4.5, 1.6),
+        ];
+        for (k, &(delta, v, (x, y), yaw, l, w)) in cases.iter().enumerate() {
+            let field = Field::new(Pose2::new(0.0, 0.0, 0.0), delta, &pr);
+            let b = OrientedBox::new(Vec2::new(x, y), yaw, l, w);
+            let d_la = pr.d_la(v);
+            let got = box_risk(&field, &b, d_la, pr.p, cost);
+            let want = reference(&field, &b, d_la, pr.p, cost, 300);
+            assert!(want > 1.0, "case {k}: reference {want} too small to test");
+            assert!(
+                (got / want - 1.0).abs() < 0.01,
+                "case {k}: quadrature {got} vs reference {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn zero_behind_and_far_aside() {
+        assert_eq!(risk_at(10.0, -6.0, 0.0, 0.0), 0.0);
+        assert_eq!(risk_at(10.0, 10.0, 10.0, 0.0), 0.0);
+        assert_eq!(risk_at(10.0, 80.0, 0.0, 0.0), 0.0);
+        // Behind a turning car too (its s wraps to almost a full circle, beyond d_la).
+        let pr = params();
+        let b = OrientedBox::new(Vec2::new(-6.0, 0.0), 0.0, 4.5, 1.6);
+        assert_eq!(perceived_risk(Pose2::default(), 10.0, 0.05, [b], &pr), 0.0);
+        assert_eq!(perceived_risk(Pose2::default(), 10.0, -0.05, [b], &pr), 0.0);
+    }
+
+    #[test]
+    fn monotone_in_speed_and_symmetric() {
+        for (d, shift, yaw) in [(10.0, 0.0, 0.0), (8.0, 1.1, 0.4), (25.0, -0.5, 1.2)] {
+            let mut last = 0.0;
+            for k in 0..60 {
+                let v = 0.25 * k as f64;
+                let r = risk_at(v, d, shift, yaw);
+                assert!(r >= last, "d {d} v {v}: {r} < {last}");
+                last = r;
+                // Mirror image (y -> -y, yaw -> -yaw) on a straight path: same risk.
+                let m = risk_at(v, d, -shift, -yaw);
+                assert!((r - m).abs() <= 1e-9 * r.max(1.0), "{r} vs {m}");
+            }
+            assert!(last > 0.0);
+        }
+        // A left turn and the mirrored right turn see mirrored worlds identically.
+        let pr = params();
+        let b = OrientedBox::new(Vec2::new(12.0, 2.0), 0.3, 4.5, 1.6);
+        let bm = OrientedBox::new(Vec2::new(12.0, -2.0), -0.3, 4.5, 1.6);
+        let l = perceived_risk(Pose2::default(), 9.0, 0.15, [b], &pr);
+        let r = perceived_risk(Pose2::default(), 9.0, -0.15, [bm], &pr);
+        assert!(l > 100.0 && (l - r).abs() <= 1e-9 * l, "{l} vs {r}");
+    }
+
+    #[test]
+    fn samples_reproduce_the_direct_risk() {
+        let pr = params();
+        let field = Field::new(Pose2::new(1.0, -2.0, 0.4), 0.07, &pr);
+        let boxes = [
+            OrientedBox::new(Vec2::new(12.0, 3.5), 0.5, 4.5, 1.8),
+            OrientedBox::new(Vec2::new(20.0, 8.0), 0.45, 4.8, 2.0),
+            OrientedBox::new(Vec2::new(-5.0, -4.0), 0.4, 4.5, 1.8),
+        ];
+        let mut samples = RiskSamples::new();
+        let d_max = pr.d_la(15.0);
+        for b in &boxes {
+            samples.add_box(&field, b, d_max, pr.vehicle_cost);
+        }
+        assert!(!samples.is_empty());
+        for v in [0.0, 3.0, 7.5, 15.0] {
+            let d = pr.d_la(v);
+            let direct: f64 = boxes
+                .iter()
+                .map(|b| box_risk(&field, b, d, pr.p, pr.vehicle_cost))
+                .sum();
+            let s = samples.risk(d, pr.p);
+            assert!(
+                (direct - s).abs() <= 1e-9 * direct.max(1.0),
+                "{direct} vs {s}"
+            );
+        }
+    }
+}
