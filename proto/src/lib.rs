@@ -1,5 +1,94 @@
 //! The wire contract of drfsearch (package `drfsearch.v1`).
 //!
-//! This crate will own the `.proto` files and the tonic/prost code generated from them with a
-//! pure-Rust protobuf compiler. It is deliberately independent of the domain crate (`sim`): the
-//! services convert between wire and domain types at their edges.
+//! This crate owns the `.proto` files under `proto/drfsearch/v1/` and the tonic/prost code
+//! generated from them at build time with protox (a pure-Rust protobuf compiler, so no system
+//! `protoc` is needed). It is deliberately independent of the domain crate (`sim`): the
+//! coordinator and the workers convert between wire and domain types at their edges.
+//!
+//! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
+//! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
+//! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration.
+
+/// The generated code of package `drfsearch.v1`.
+#[allow(missing_debug_implementations, clippy::all, clippy::unwrap_used)]
+pub mod v1 {
+    tonic::include_proto!("drfsearch.v1");
+}
+
+/// The encoded `FileDescriptorSet` of every drfsearch `.proto` file (with imports), for
+/// `tonic-reflection`.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/drfsearch_descriptor.bin"));
+
+/// The worker protocol version this contract defines. A worker registering with another version
+/// is refused with `FailedPrecondition`; bump it on any incompatible change to `WorkService`.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    #[test]
+    fn descriptor_set_names_both_services() {
+        let fds = prost_types_lite::decode(FILE_DESCRIPTOR_SET);
+        assert!(
+            fds.contains(&"drfsearch.v1.SearchService".to_string()),
+            "{fds:?}"
+        );
+        assert!(
+            fds.contains(&"drfsearch.v1.WorkService".to_string()),
+            "{fds:?}"
+        );
+    }
+
+    #[test]
+    fn messages_round_trip() {
+        let lease = v1::ShardLease {
+            shard_id: "s".into(),
+            combination_start: 4,
+            combination_end: 8,
+            agent_track_ids: vec![3, 1],
+            ..Default::default()
+        };
+        let back = v1::ShardLease::decode(lease.encode_to_vec().as_slice()).expect("decode");
+        assert_eq!(back, lease);
+    }
+
+    /// Just enough of `google.protobuf.FileDescriptorSet` to list service names, so the test needs
+    /// no `prost-types` dependency.
+    mod prost_types_lite {
+        use prost::Message;
+
+        #[derive(Clone, PartialEq, Message)]
+        struct Set {
+            #[prost(message, repeated, tag = "1")]
+            file: Vec<File>,
+        }
+        #[derive(Clone, PartialEq, Message)]
+        struct File {
+            #[prost(string, optional, tag = "2")]
+            package: Option<String>,
+            #[prost(message, repeated, tag = "6")]
+            service: Vec<Service>,
+        }
+        #[derive(Clone, PartialEq, Message)]
+        struct Service {
+            #[prost(string, optional, tag = "1")]
+            name: Option<String>,
+        }
+
+        pub fn decode(bytes: &[u8]) -> Vec<String> {
+            let set = Set::decode(bytes).unwrap_or_default();
+            set.file
+                .iter()
+                .flat_map(|f| {
+                    let pkg = f.package.clone().unwrap_or_default();
+                    f.service
+                        .iter()
+                        .map(move |s| format!("{pkg}.{}", s.name.clone().unwrap_or_default()))
+                })
+                .collect()
+        }
+    }
+}
