@@ -1,9 +1,12 @@
 //! One zarr v2 array of packed records, read lazily chunk by chunk.
 //!
 //! The full Lyft training set has hundreds of millions of agent records, so nothing is read at
-//! open time except the `.zarray`; a range read decodes only the chunks it touches. The last
-//! few decoded chunks are kept in a small cache behind a mutex (the array is `Send + Sync`, and
-//! the lock is not held while a chunk is read or decoded).
+//! open time except the `.zarray`; a range read reads only the chunk files it touches and, in a
+//! blosc chunk, decodes only the blosc blocks (~128 KiB each) holding the requested records.
+//! The last few chunks used are kept in a small cache (file bytes plus the blocks decoded so
+//! far). The array is `Send + Sync`: the cache list has its own mutex, held only for lookups,
+//! and each cached chunk has a mutex held while its blocks are decoded and its records copied
+//! out, so threads reading different chunks do not wait for each other.
 
 use std::collections::VecDeque;
 use std::marker::PhantomData;
@@ -22,14 +25,33 @@ const CACHE_CHUNKS: usize = 4;
 /// Largest decoded chunk accepted from a `.zarray` (guards against absurd allocations).
 const MAX_CHUNK_BYTES: usize = 1 << 30;
 
+/// One chunk as far as it has been decoded.
+#[derive(Debug)]
+struct ChunkState {
+    /// The chunk file's bytes while blocks remain to be decoded (blosc), else empty.
+    file: Vec<u8>,
+    /// Uncompressed chunk, valid where `done` says so.
+    data: Vec<u8>,
+    /// Per blosc block: decoded yet? Empty for raw chunks (all valid).
+    done: Vec<bool>,
+}
+
+type CachedChunk = Arc<Mutex<ChunkState>>;
+
 /// A lazily read one-dimensional array of records of type `R`.
 #[derive(Debug)]
 pub struct ZarrArray<R: Record> {
     dir: PathBuf,
     meta: ArrayMeta,
     /// Most recently used last.
-    cache: Mutex<VecDeque<(usize, Arc<Vec<u8>>)>>,
+    cache: Mutex<VecDeque<(usize, CachedChunk)>>,
     _record: PhantomData<fn() -> R>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A poisoned lock only means another reader panicked; the state stays consistent because
+    // `done` flags are set only after a block is fully decoded.
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 impl<R: Record> ZarrArray<R> {
@@ -90,64 +112,101 @@ impl<R: Record> ZarrArray<R> {
         self.dir.join(index.to_string())
     }
 
-    /// Reads and decodes chunk `index` without the cache: `chunk_len() * R::SIZE` bytes (the
-    /// last chunk is stored full size; records past `len()` are padding).
-    pub fn decode_chunk(&self, index: usize) -> Result<Vec<u8>, ZarrError> {
+    fn chunk_bytes(&self) -> usize {
+        self.meta.chunk_len * R::SIZE
+    }
+
+    fn read_file(&self, index: usize) -> Result<Vec<u8>, ZarrError> {
         let path = self.chunk_path(index);
-        let expected = self.meta.chunk_len * R::SIZE;
-        let bytes = match std::fs::read(&path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Err(ZarrError::Missing {
-                    path,
-                    what: "chunk file",
-                });
-            }
-            Err(e) => return Err(ZarrError::io(path, e)),
-        };
+        match std::fs::read(&path) {
+            Ok(b) => Ok(b),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
+                path,
+                what: "chunk file",
+            }),
+            Err(e) => Err(ZarrError::io(path, e)),
+        }
+    }
+
+    /// Reads and decodes all of chunk `index`, bypassing the cache: `chunk_len() * R::SIZE`
+    /// bytes (the last chunk is stored full size; records past `len()` are padding).
+    pub fn decode_chunk(&self, index: usize) -> Result<Vec<u8>, ZarrError> {
+        let bytes = self.read_file(index)?;
+        let path = || self.chunk_path(index);
+        let expected = self.chunk_bytes();
         match self.meta.codec {
-            ChunkCodec::Raw => {
-                if bytes.len() != expected {
-                    return Err(ZarrError::ChunkSize {
-                        path,
-                        expected,
-                        actual: bytes.len(),
-                    });
-                }
-                Ok(bytes)
+            ChunkCodec::Raw if bytes.len() == expected => Ok(bytes),
+            ChunkCodec::Raw => Err(ZarrError::ChunkSize {
+                path: path(),
+                expected,
+                actual: bytes.len(),
+            }),
+            ChunkCodec::BloscLz4 { .. } => {
+                blosc::decode(&bytes, expected).map_err(|source| ZarrError::CorruptChunk {
+                    path: path(),
+                    source,
+                })
             }
-            ChunkCodec::BloscLz4 { .. } => blosc::decode(&bytes, expected)
-                .map_err(|source| ZarrError::CorruptChunk { path, source }),
         }
     }
 
-    /// Chunk `index`, decoded, from the cache or from disk.
-    pub fn chunk(&self, index: usize) -> Result<Arc<Vec<u8>>, ZarrError> {
-        if let Some(hit) = self.cache_get(index) {
-            return Ok(hit);
-        }
-        let data = Arc::new(self.decode_chunk(index)?);
-        let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
-        if !cache.iter().any(|(i, _)| *i == index) {
-            if cache.len() >= CACHE_CHUNKS {
-                cache.pop_front();
+    /// Loads chunk `index` (file read and header checked, nothing decoded yet).
+    fn load_chunk(&self, index: usize) -> Result<ChunkState, ZarrError> {
+        let file = self.read_file(index)?;
+        let expected = self.chunk_bytes();
+        match self.meta.codec {
+            ChunkCodec::Raw if file.len() == expected => Ok(ChunkState {
+                file: Vec::new(),
+                data: file,
+                done: Vec::new(),
+            }),
+            ChunkCodec::Raw => Err(ZarrError::ChunkSize {
+                path: self.chunk_path(index),
+                expected,
+                actual: file.len(),
+            }),
+            ChunkCodec::BloscLz4 { .. } => {
+                let nblocks = blosc::Frame::parse(&file, expected)
+                    .map_err(|source| ZarrError::CorruptChunk {
+                        path: self.chunk_path(index),
+                        source,
+                    })?
+                    .nblocks();
+                Ok(ChunkState {
+                    file,
+                    data: vec![0u8; expected],
+                    done: vec![false; nblocks],
+                })
             }
-            cache.push_back((index, Arc::clone(&data)));
         }
-        Ok(data)
     }
 
-    fn cache_get(&self, index: usize) -> Option<Arc<Vec<u8>>> {
-        // A poisoned lock only means another reader panicked mid-update of a plain list.
-        let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
-        let pos = cache.iter().position(|(i, _)| *i == index)?;
-        let entry = cache.remove(pos)?;
-        let data = Arc::clone(&entry.1);
-        cache.push_back(entry);
-        Some(data)
+    /// Chunk `index` from the cache, or loaded and inserted.
+    fn chunk(&self, index: usize) -> Result<CachedChunk, ZarrError> {
+        {
+            let mut cache = lock(&self.cache);
+            if let Some(pos) = cache.iter().position(|(i, _)| *i == index)
+                && let Some(entry) = cache.remove(pos)
+            {
+                let chunk = Arc::clone(&entry.1);
+                cache.push_back(entry);
+                return Ok(chunk);
+            }
+        }
+        let chunk = Arc::new(Mutex::new(self.load_chunk(index)?));
+        let mut cache = lock(&self.cache);
+        if let Some((_, existing)) = cache.iter().find(|(i, _)| *i == index) {
+            return Ok(Arc::clone(existing));
+        }
+        if cache.len() >= CACHE_CHUNKS {
+            cache.pop_front();
+        }
+        cache.push_back((index, Arc::clone(&chunk)));
+        Ok(chunk)
     }
 
-    /// Records `range` (global indices), decoding only the chunks the range touches.
+    /// Records `range` (global indices), decoding only the chunks, and within blosc chunks
+    /// only the blocks, that the range touches.
     pub fn read(&self, range: Range<usize>) -> Result<Vec<R>, ZarrError> {
         if range.start > range.end || range.end > self.meta.len {
             return Err(ZarrError::RangeOutOfBounds {
@@ -164,15 +223,11 @@ impl<R: Record> ZarrArray<R> {
             let c = next / chunk_len;
             let chunk_start = c * chunk_len;
             let hi = range.end.min(chunk_start + chunk_len);
-            let data = self.chunk(c)?;
-            let bytes = data
-                .get((next - chunk_start) * R::SIZE..(hi - chunk_start) * R::SIZE)
-                .ok_or_else(|| ZarrError::ChunkSize {
-                    path: self.chunk_path(c),
-                    expected: chunk_len * R::SIZE,
-                    actual: data.len(),
-                })?;
-            for (k, rec) in bytes.chunks_exact(R::SIZE).enumerate() {
+            let bytes = (next - chunk_start) * R::SIZE..(hi - chunk_start) * R::SIZE;
+            let chunk = self.chunk(c)?;
+            let mut state = lock(&chunk);
+            self.decode_blocks(c, &mut state, bytes.clone())?;
+            for (k, rec) in state.data[bytes].chunks_exact(R::SIZE).enumerate() {
                 let r = R::decode(rec).map_err(|e| ZarrError::CorruptRecord {
                     path: self.chunk_path(c),
                     index: next + k,
@@ -184,6 +239,39 @@ impl<R: Record> ZarrArray<R> {
             next = hi;
         }
         Ok(out)
+    }
+
+    /// Makes sure the blosc blocks holding uncompressed `bytes` of chunk `c` are decoded.
+    fn decode_blocks(
+        &self,
+        c: usize,
+        state: &mut ChunkState,
+        bytes: Range<usize>,
+    ) -> Result<(), ZarrError> {
+        if state.done.is_empty() {
+            return Ok(());
+        }
+        let ChunkState { file, data, done } = state;
+        let corrupt = |source| ZarrError::CorruptChunk {
+            path: self.chunk_path(c),
+            source,
+        };
+        let frame = blosc::Frame::parse(file, data.len()).map_err(corrupt)?;
+        let mut tmp = Vec::new();
+        for block in frame.blocks_for(bytes) {
+            if !done[block] {
+                frame
+                    .decode_block(block, &mut data[frame.block_range(block)], &mut tmp)
+                    .map_err(corrupt)?;
+                done[block] = true;
+            }
+        }
+        if done.iter().all(|d| *d) {
+            // Fully decoded: the compressed bytes are no longer needed.
+            *file = Vec::new();
+            done.clear();
+        }
+        Ok(())
     }
 
     /// Every record of the array.

@@ -138,78 +138,175 @@ fn read_u32(
 
 /// Decodes a whole blosc-1 frame that must hold exactly `expected_nbytes` bytes.
 pub fn decode(frame: &[u8], expected_nbytes: usize) -> Result<Vec<u8>, BloscError> {
-    let h = FrameHeader::parse(frame)?;
-    if !(1..=2).contains(&h.version) {
-        return Err(BloscError::UnsupportedVersion { version: h.version });
+    let f = Frame::parse(frame, expected_nbytes)?;
+    let mut out = vec![0u8; f.nbytes()];
+    let mut tmp = Vec::new();
+    for block in 0..f.nblocks() {
+        let range = f.block_range(block);
+        f.decode_block(block, &mut out[range], &mut tmp)?;
     }
-    if h.cbytes != frame.len() {
-        return Err(BloscError::LengthMismatch {
-            header: h.cbytes,
-            actual: frame.len(),
-        });
-    }
-    if h.nbytes != expected_nbytes {
-        return Err(BloscError::UnexpectedSize {
-            header: h.nbytes,
-            expected: expected_nbytes,
-        });
-    }
-    if h.flags & FLAG_RESERVED != 0 {
-        return Err(BloscError::Unsupported {
-            feature: "reserved flag bit 3".into(),
-        });
-    }
-    let mut out = vec![0u8; h.nbytes];
-    if h.flags & FLAG_MEMCPY != 0 {
-        let data = &frame[HEADER_LEN..];
-        if data.len() != h.nbytes {
+    Ok(out)
+}
+
+/// A blosc-1 frame whose header has been checked, decodable block by block (blocks are
+/// independent, so a reader that needs a few records decodes only the blocks holding them).
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    data: &'a [u8],
+    header: FrameHeader,
+    typesize: usize,
+    nblocks: usize,
+}
+
+impl<'a> Frame<'a> {
+    /// Checks the header of `data`, which must decode to exactly `expected_nbytes` bytes.
+    pub fn parse(data: &'a [u8], expected_nbytes: usize) -> Result<Self, BloscError> {
+        let h = FrameHeader::parse(data)?;
+        if !(1..=2).contains(&h.version) {
+            return Err(BloscError::UnsupportedVersion { version: h.version });
+        }
+        if h.cbytes != data.len() {
             return Err(BloscError::LengthMismatch {
-                header: HEADER_LEN + h.nbytes,
-                actual: frame.len(),
+                header: h.cbytes,
+                actual: data.len(),
             });
         }
-        out.copy_from_slice(data);
-        return Ok(out);
-    }
-    if h.flags & FLAG_BITSHUFFLE != 0 {
-        return Err(BloscError::Unsupported {
-            feature: "bit shuffle".into(),
-        });
-    }
-    let format = h.flags >> 5;
-    if format != FORMAT_LZ4 {
-        return Err(BloscError::Unsupported {
-            feature: format!("compressor {} (format {format})", compressor_name(format)),
-        });
-    }
-    if h.nbytes == 0 {
-        return Ok(out);
-    }
-    if h.blocksize == 0 || h.blocksize > h.nbytes {
-        return Err(BloscError::BadHeader {
-            problem: format!("block size {} for {} bytes", h.blocksize, h.nbytes),
-        });
-    }
-    let typesize = usize::from(h.typesize).max(1);
-    let shuffled = h.flags & FLAG_SHUFFLE != 0 && typesize > 1;
-    let dont_split = h.flags & FLAG_NOSPLIT != 0;
-    let nblocks = h.nbytes.div_ceil(h.blocksize);
-    let leftover = h.nbytes % h.blocksize;
-    let bstarts_end = HEADER_LEN + 4 * nblocks;
-    if bstarts_end > frame.len() {
-        return Err(BloscError::Truncated {
-            block: 0,
-            what: "block offset table",
-            offset: HEADER_LEN,
-            len: frame.len(),
-        });
+        if h.nbytes != expected_nbytes {
+            return Err(BloscError::UnexpectedSize {
+                header: h.nbytes,
+                expected: expected_nbytes,
+            });
+        }
+        if h.flags & FLAG_RESERVED != 0 {
+            return Err(BloscError::Unsupported {
+                feature: "reserved flag bit 3".into(),
+            });
+        }
+        let typesize = usize::from(h.typesize).max(1);
+        if h.flags & FLAG_MEMCPY != 0 {
+            if data.len() != HEADER_LEN + h.nbytes {
+                return Err(BloscError::LengthMismatch {
+                    header: HEADER_LEN + h.nbytes,
+                    actual: data.len(),
+                });
+            }
+            // Stored as it is: treat it as blocks of the header's block size (or one block).
+            let blocksize = if h.blocksize == 0 {
+                h.nbytes.max(1)
+            } else {
+                h.blocksize
+            };
+            let header = FrameHeader { blocksize, ..h };
+            return Ok(Self {
+                data,
+                header,
+                typesize,
+                nblocks: h.nbytes.div_ceil(blocksize),
+            });
+        }
+        if h.flags & FLAG_BITSHUFFLE != 0 {
+            return Err(BloscError::Unsupported {
+                feature: "bit shuffle".into(),
+            });
+        }
+        let format = h.flags >> 5;
+        if format != FORMAT_LZ4 {
+            return Err(BloscError::Unsupported {
+                feature: format!("compressor {} (format {format})", compressor_name(format)),
+            });
+        }
+        if h.nbytes == 0 {
+            return Ok(Self {
+                data,
+                header: h,
+                typesize,
+                nblocks: 0,
+            });
+        }
+        if h.blocksize == 0 || h.blocksize > h.nbytes {
+            return Err(BloscError::BadHeader {
+                problem: format!("block size {} for {} bytes", h.blocksize, h.nbytes),
+            });
+        }
+        let nblocks = h.nbytes.div_ceil(h.blocksize);
+        if HEADER_LEN + 4 * nblocks > data.len() {
+            return Err(BloscError::Truncated {
+                block: 0,
+                what: "block offset table",
+                offset: HEADER_LEN,
+                len: data.len(),
+            });
+        }
+        Ok(Self {
+            data,
+            header: h,
+            typesize,
+            nblocks,
+        })
     }
 
-    let mut tmp = vec![0u8; if shuffled { h.blocksize } else { 0 }];
-    for (block, dest) in out.chunks_mut(h.blocksize).enumerate() {
+    pub fn header(&self) -> FrameHeader {
+        self.header
+    }
+
+    /// Uncompressed size.
+    pub fn nbytes(&self) -> usize {
+        self.header.nbytes
+    }
+
+    pub fn nblocks(&self) -> usize {
+        self.nblocks
+    }
+
+    /// Byte range of block `block` in the uncompressed data (empty past the last block).
+    pub fn block_range(&self, block: usize) -> std::ops::Range<usize> {
+        let start = block
+            .saturating_mul(self.header.blocksize)
+            .min(self.header.nbytes);
+        let end = start
+            .saturating_add(self.header.blocksize)
+            .min(self.header.nbytes);
+        start..end
+    }
+
+    /// Blocks holding any of the uncompressed bytes `bytes`.
+    pub fn blocks_for(&self, bytes: std::ops::Range<usize>) -> std::ops::Range<usize> {
+        if bytes.start >= bytes.end || self.nblocks == 0 {
+            return 0..0;
+        }
+        let bs = self.header.blocksize;
+        (bytes.start / bs).min(self.nblocks)..bytes.end.div_ceil(bs).min(self.nblocks)
+    }
+
+    /// Decodes block `block` into `dest`, which must be `block_range(block)` long; `tmp` is
+    /// scratch space reused between calls.
+    pub fn decode_block(
+        &self,
+        block: usize,
+        dest: &mut [u8],
+        tmp: &mut Vec<u8>,
+    ) -> Result<(), BloscError> {
+        let range = self.block_range(block);
+        if block >= self.nblocks || dest.len() != range.len() {
+            return Err(BloscError::BadHeader {
+                problem: format!(
+                    "block {block} of {} requested into {} bytes",
+                    self.nblocks,
+                    dest.len()
+                ),
+            });
+        }
+        let h = &self.header;
+        let frame = self.data;
+        if h.flags & FLAG_MEMCPY != 0 {
+            dest.copy_from_slice(&frame[HEADER_LEN + range.start..HEADER_LEN + range.end]);
+            return Ok(());
+        }
+        let typesize = self.typesize;
         let bsize = dest.len();
-        let is_leftover = leftover > 0 && block + 1 == nblocks;
-        let nsplits = if !dont_split
+        let shuffled = h.flags & FLAG_SHUFFLE != 0 && typesize > 1;
+        let is_leftover = bsize < h.blocksize;
+        let nsplits = if h.flags & FLAG_NOSPLIT == 0
             && typesize <= MAX_SPLITS
             && h.blocksize / typesize >= MIN_BUFFERSIZE
             && !is_leftover
@@ -218,17 +315,21 @@ pub fn decode(frame: &[u8], expected_nbytes: usize) -> Result<Vec<u8>, BloscErro
         } else {
             1
         };
-        if bsize % nsplits != 0 {
+        if !bsize.is_multiple_of(nsplits) {
             return Err(BloscError::BadHeader {
                 problem: format!("block size {bsize} is not a multiple of {nsplits} splits"),
             });
         }
         let neblock = bsize / nsplits;
+        let bstarts_end = HEADER_LEN + 4 * self.nblocks;
         let mut pos = read_u32(frame, HEADER_LEN + 4 * block, block, "block offset")?;
         if pos < bstarts_end {
             return Err(BloscError::BadHeader {
                 problem: format!("block {block} starts at {pos}, inside the offset table"),
             });
+        }
+        if shuffled {
+            tmp.resize(bsize, 0);
         }
         let target: &mut [u8] = if shuffled {
             &mut tmp[..bsize]
@@ -267,8 +368,8 @@ pub fn decode(frame: &[u8], expected_nbytes: usize) -> Result<Vec<u8>, BloscErro
         if shuffled {
             unshuffle(typesize, &tmp[..bsize], dest);
         }
+        Ok(())
     }
-    Ok(out)
 }
 
 /// Byte shuffle of one block: byte `j` of element `i` goes to `j * n + i` (`n` whole elements);
@@ -284,21 +385,28 @@ fn shuffle(typesize: usize, src: &[u8], dest: &mut [u8]) {
     dest[body..].copy_from_slice(&src[body..]);
 }
 
-/// Inverse of [`shuffle`].
+/// Inverse of [`shuffle`]. Works in tiles of [`TILE`] elements so that the `typesize` strided
+/// writes of a tile stay in L1 cache (a plain double loop is ~3x slower for 116-byte records).
 fn unshuffle(typesize: usize, src: &[u8], dest: &mut [u8]) {
     let n = src.len() / typesize;
     let body = n * typesize;
-    for (j, plane) in src[..body]
-        .chunks_exact(n.max(1))
-        .enumerate()
-        .take(typesize)
-    {
-        for (elem, &b) in dest[..body].chunks_exact_mut(typesize).zip(plane) {
-            elem[j] = b;
+    let mut i0 = 0;
+    while i0 < n {
+        let m = TILE.min(n - i0);
+        let out = &mut dest[i0 * typesize..(i0 + m) * typesize];
+        for j in 0..typesize {
+            let plane = &src[j * n + i0..j * n + i0 + m];
+            for (elem, &b) in out.chunks_exact_mut(typesize).zip(plane) {
+                elem[j] = b;
+            }
         }
+        i0 += m;
     }
     dest[body..].copy_from_slice(&src[body..]);
 }
+
+/// Elements per unshuffle tile.
+const TILE: usize = 32;
 
 /// Encodes `data` as one blosc-1 LZ4 frame with elements of `typesize` bytes, byte-shuffled when
 /// `shuffle` is set (as numcodecs does with `shuffle = 1`).
@@ -486,6 +594,30 @@ mod tests {
         let len = frame.len() as u32;
         frame[12..16].copy_from_slice(&len.to_le_bytes());
         assert_eq!(decode(&frame, 1024).expect("decode"), data);
+    }
+
+    #[test]
+    fn single_blocks_decode_alone() {
+        let data = records(5000, 116);
+        let frame = encode(&data, 116, true).expect("encode");
+        let f = Frame::parse(&frame, data.len()).expect("parse");
+        assert!(f.nblocks() >= 4);
+        assert_eq!(f.blocks_for(0..1), 0..1);
+        assert_eq!(
+            f.blocks_for(f.block_range(1).start..f.block_range(2).start + 1),
+            1..3
+        );
+        let last = f.nblocks() - 1;
+        let range = f.block_range(last);
+        let mut out = vec![0u8; range.len()];
+        f.decode_block(last, &mut out, &mut Vec::new())
+            .expect("last block");
+        assert_eq!(out, data[range]);
+        assert!(f.decode_block(last + 1, &mut [], &mut Vec::new()).is_err());
+        assert!(
+            f.decode_block(0, &mut out, &mut Vec::new()).is_err(),
+            "wrong length"
+        );
     }
 
     #[test]

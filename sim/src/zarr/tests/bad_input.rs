@@ -167,6 +167,25 @@ fn truncated_blosc_chunk() {
 }
 
 #[test]
+fn damage_outside_the_needed_blocks_is_not_read() {
+    // Agents 20 000..20 802 all sit in block 0 of `agents/1`; the other blocks are padding.
+    let (_tmp, dir) = copy_sample();
+    let chunk = dir.join("agents/1");
+    let data = std::fs::read(&chunk).expect("read");
+    let block5 = u32::from_le_bytes([data[36], data[37], data[38], data[39]]) as usize;
+    patch(&chunk, block5, &0x00ff_ffffu32.to_le_bytes());
+    let ds = ZarrDataset::open(&dir).expect("open");
+    assert_eq!(ds.load_scene(0).expect("scene").frames.len(), 248);
+    assert!(matches!(
+        ds.agents_array().decode_chunk(1),
+        Err(ZarrError::CorruptChunk {
+            source: BloscError::Truncated { block: 5, .. },
+            ..
+        })
+    ));
+}
+
+#[test]
 fn truncated_raw_chunk() {
     let (_tmp, dir) = write_tiny(Compression::Raw);
     let chunk = dir.join("frames/1");
