@@ -19,10 +19,15 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Synthesise a dataset, search one scenario and render the critical unroll: the main job
+    /// on a fresh machine, with nothing to start or download.
+    Demo(cmd::demo::Args),
     /// Counts, scenes, frames and agent classes of a Lyft-format dataset.
     Inspect(cmd::inspect::Args),
     /// Unroll one scenario in closed loop and print its metrics and validator verdicts.
     Simulate(cmd::simulate::Args),
+    /// The exhaustive 2^M DRF search of one scenario, in process.
+    Search(cmd::search::Args),
     /// Render an unroll as a PNG frame or an animated GIF.
     Render(cmd::render::Args),
     /// Write a seeded synthetic dataset in the Lyft format.
@@ -37,6 +42,8 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Demo(a) => cmd::demo::run(a),
+        Command::Search(a) => cmd::search::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),
         Command::Simulate(a) => cmd::simulate::run(a),
         Command::Render(a) => cmd::render::run(a),

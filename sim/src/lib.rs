@@ -10,6 +10,7 @@
 //! - [`rollout`]: the batched closed-loop engine, the [`rollout::EgoPolicy`] and
 //!   [`rollout::TrafficModel`] interfaces, scripted egos and log replay;
 //! - [`metrics`]: the l5kit closed-loop metrics, validators and interventions;
+//! - [`search`]: DRF agent selection, the cost J and the exhaustive 2^M search;
 //! - [`synth`]: a seeded generator of synthetic urban scenes written in the Lyft format;
 //! - [`drf`]: the Driver's Risk Field, perceived risk and DRF-controlled traffic agents;
 //! - [`render`]: top-down PNG frames and animated GIFs of an unroll.
@@ -22,6 +23,7 @@ pub mod render;
 pub mod rollout;
 pub mod scenario;
 pub mod scene;
+pub mod search;
 pub mod synth;
 pub mod testdata;
 pub mod zarr;

@@ -16,6 +16,7 @@ pub use summary::Summary;
 use serde::{Deserialize, Serialize};
 
 use crate::DT;
+use crate::drf::{AggressiveDrivingConfig, FieldParams, ego_risk, steering_between};
 use crate::rollout::Rollout;
 use crate::scenario::Scenario;
 use crate::scene::ego_box;
@@ -34,6 +35,12 @@ pub struct MetricsConfig {
     pub speed_margin: f64,
     /// How long the speed difference must stay beyond the margin to fail (s).
     pub speed_violation_s: f64,
+    /// Compute the ego's DRF perceived risk per frame and the aggressive-driving flag.
+    pub ego_risk: bool,
+    /// The ego's risk field (DRF.md section 5).
+    pub risk_field: FieldParams,
+    /// When an unroll counts as aggressive driving.
+    pub aggressive_driving: AggressiveDrivingConfig,
 }
 
 impl Default for MetricsConfig {
@@ -44,6 +51,9 @@ impl Default for MetricsConfig {
             reference_fraction: 0.8,
             speed_margin: 5.0,
             speed_violation_s: 2.3,
+            ego_risk: true,
+            risk_field: FieldParams::ego_default(),
+            aggressive_driving: AggressiveDrivingConfig::default(),
         }
     }
 }
@@ -310,6 +320,17 @@ pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> 
         None => driven_distance,
     };
 
+    let (ego_risk, aggressive_driving) = if cfg.ego_risk {
+        let risks = ego_risk_series(scenario, rollout, steps, &cfg.risk_field);
+        // Frame 0 is the logged start state: only simulated frames vote.
+        let flag = cfg
+            .aggressive_driving
+            .is_aggressive(risks.iter().skip(1).copied());
+        (risks, flag)
+    } else {
+        (Vec::new(), false)
+    };
+
     Metrics {
         steps,
         collisions,
@@ -320,9 +341,41 @@ pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> 
         intervention,
         driven_distance,
         driven_distance_before_intervention,
-        ego_risk: Vec::new(),
-        aggressive_driving: false,
+        ego_risk,
+        aggressive_driving,
     }
+}
+
+/// The ego's perceived risk at every frame `0..=steps`: speed from the last displacement (the
+/// logged speed at frame 0), steering from the arc to the next pose (the previous one at the
+/// last frame).
+fn ego_risk_series(
+    scenario: &Scenario,
+    rollout: &Rollout,
+    steps: usize,
+    field: &FieldParams,
+) -> Vec<f64> {
+    let ego = &rollout.ego;
+    let mut out = Vec::with_capacity(steps + 1);
+    let mut others = Vec::new();
+    for t in 0..=steps {
+        let speed = if t == 0 {
+            scenario.frame(0).ego_speed
+        } else {
+            (ego[t].position() - ego[t - 1].position()).norm() / DT
+        };
+        let steering = if t < steps {
+            steering_between(&ego[t], &ego[t + 1], field.wheelbase)
+        } else if t > 0 {
+            steering_between(&ego[t - 1], &ego[t], field.wheelbase)
+        } else {
+            0.0
+        };
+        others.clear();
+        rollout.for_each_agent(scenario, t, |a, _| others.push(*a));
+        out.push(ego_risk(ego[t], speed, steering, others.iter(), field));
+    }
+    out
 }
 
 #[cfg(test)]

@@ -1,0 +1,248 @@
+//! `drfsearch search`: the exhaustive 2^M DRF search of one scenario, in process.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use drfsearch_sim::metrics::{Metrics, evaluate};
+use drfsearch_sim::render::{BehaviourLabel, RenderOptions, Renderer};
+use drfsearch_sim::rollout::{EgoPolicy, Instance, ScriptedEgo, unroll};
+use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::search::{
+    SearchConfig, SearchOutcome, SelectionConfig, exhaustive, unroll_combination,
+};
+use serde::Serialize;
+
+use crate::cmd::simulate::print_metrics;
+use crate::common::{ScenarioArgs, spinner, table};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct SearchArgs {
+    /// M: agents given a DRF behaviour (2^M combinations).
+    #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
+    pub agents: usize,
+    /// Only vehicles within this distance of the ego at the first frame (m).
+    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_RADIUS")]
+    pub radius: f64,
+    /// Largest M accepted.
+    #[arg(long, default_value_t = 12, env = "DRFSEARCH_MAX_AGENTS")]
+    pub max_agents: usize,
+    /// Weight of the distance term of J.
+    #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_W_DISTANCE")]
+    pub w_distance: f64,
+    /// Weight of the accident term of J.
+    #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_W_ACCIDENTS")]
+    pub w_accidents: f64,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_THREADS")]
+    pub threads: usize,
+    /// Combinations per batched unroll.
+    #[arg(long, default_value_t = 64, env = "DRFSEARCH_BATCH")]
+    pub batch: usize,
+}
+
+impl SearchArgs {
+    pub fn config(&self) -> SearchConfig {
+        SearchConfig {
+            selection: SelectionConfig {
+                agents: self.agents,
+                radius: self.radius,
+                max_agents: self.max_agents,
+                allow_fewer: false,
+            },
+            weights: drfsearch_sim::search::CostWeights {
+                distance: self.w_distance,
+                accidents: self.w_accidents,
+            },
+            batch: self.batch,
+            ..SearchConfig::default()
+        }
+    }
+}
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    #[command(flatten)]
+    pub search: SearchArgs,
+    /// Scripted ego: `replay`, `stop` or `advance:<metres per step>`.
+    #[arg(long, default_value = "replay", env = "DRFSEARCH_EGO")]
+    pub ego: ScriptedEgo,
+    /// Also render the critical unroll (`.gif` or `.png`).
+    #[arg(long)]
+    pub render: Option<PathBuf>,
+    /// Print JSON instead of tables.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let sc = args.scenario.load()?;
+    let report = search_and_report(
+        &sc,
+        &args.ego,
+        &args.search.config(),
+        args.search.threads,
+        args.json,
+    )?;
+    if let Some(out) = &args.render {
+        render_critical(&sc, &args.ego, &args.search.config(), &report.outcome, out)?;
+    }
+    Ok(())
+}
+
+/// Statistics of the costs of all combinations.
+#[derive(Debug, Serialize)]
+pub struct CostDistribution {
+    pub min: f64,
+    pub p25: f64,
+    pub median: f64,
+    pub p75: f64,
+    pub max: f64,
+    pub mean: f64,
+    pub std: f64,
+    pub distinct: usize,
+}
+
+impl CostDistribution {
+    pub fn of(costs: &[f64]) -> CostDistribution {
+        let mut v = costs.to_vec();
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let std = (v.iter().map(|c| (c - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+        let mut distinct = v.clone();
+        distinct.dedup();
+        CostDistribution {
+            min: v[0],
+            p25: q(0.25),
+            median: q(0.5),
+            p75: q(0.75),
+            max: v[v.len() - 1],
+            mean,
+            std,
+            distinct: distinct.len(),
+        }
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct Report {
+    pub scene: usize,
+    pub start_frame: usize,
+    pub steps: usize,
+    pub ego: String,
+    pub seconds: f64,
+    pub log_replay: Metrics,
+    pub distribution: CostDistribution,
+    pub outcome: SearchOutcome,
+}
+
+/// Runs the search, prints tables (or JSON) and returns the report.
+pub fn search_and_report(
+    sc: &Scenario,
+    policy: &dyn EgoPolicy,
+    cfg: &SearchConfig,
+    threads: usize,
+    json: bool,
+) -> anyhow::Result<Report> {
+    let mut base = [Instance::log_replay(sc)];
+    let log_replay = evaluate(sc, &unroll(&mut base, policy)?[0], &cfg.metrics);
+    let pb = spinner(&format!(
+        "unrolling 2^{} combinations",
+        cfg.selection.agents
+    ));
+    let t0 = Instant::now();
+    let outcome = exhaustive(sc, policy, cfg, threads)?;
+    let seconds = t0.elapsed().as_secs_f64();
+    pb.finish_and_clear();
+    let costs: Vec<f64> = outcome.results.iter().map(|r| r.cost).collect();
+    let report = Report {
+        scene: sc.scene_index,
+        start_frame: sc.start_frame,
+        steps: sc.steps,
+        ego: policy.name(),
+        seconds,
+        log_replay,
+        distribution: CostDistribution::of(&costs),
+        outcome,
+    };
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_report(&report);
+    }
+    Ok(report)
+}
+
+fn print_report(r: &Report) {
+    let o = &r.outcome;
+    println!(
+        "scene {} from frame {}, {} steps, ego {}: {} combinations of {} agents in {:.2} s",
+        r.scene,
+        r.start_frame,
+        r.steps,
+        r.ego,
+        o.results.len(),
+        o.agents.len(),
+        r.seconds
+    );
+    println!("\nlog replay (every agent follows its log):");
+    print_metrics(&r.log_replay);
+    let c = o.critical_result();
+    println!(
+        "\ncritical combination {} (J = {:.2}, distance term {:.2}, accidents {}):",
+        c.index, c.cost, c.terms.distance, c.terms.accidents
+    );
+    let mut t = table(&["bit", "track", "behaviour"]);
+    for (i, id) in o.agents.iter().enumerate() {
+        let aggressive = c.index >> i & 1 == 1;
+        t.add_row(vec![
+            i.to_string(),
+            id.to_string(),
+            if aggressive { "aggressive" } else { "cautious" }.to_string(),
+        ]);
+    }
+    println!("{t}");
+    print_metrics(&c.metrics);
+    let d = &r.distribution;
+    println!(
+        "\ncost distribution over {} combinations ({} distinct values):",
+        o.results.len(),
+        d.distinct
+    );
+    let mut t = table(&["min", "p25", "median", "p75", "max", "mean", "std"]);
+    t.add_row(
+        [d.min, d.p25, d.median, d.p75, d.max, d.mean, d.std]
+            .map(|v| format!("{v:.2}"))
+            .to_vec(),
+    );
+    println!("{t}");
+    let accidents = o.results.iter().filter(|r| r.terms.accidents > 0).count();
+    println!(
+        "combinations with an accident: {accidents} of {}",
+        o.results.len()
+    );
+}
+
+/// Re-unrolls the critical combination and renders it, DRF agents shaded by behaviour.
+pub fn render_critical(
+    sc: &Scenario,
+    policy: &dyn EgoPolicy,
+    cfg: &SearchConfig,
+    outcome: &SearchOutcome,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let rollout = unroll_combination(sc, &outcome.agents, cfg, policy, outcome.critical)?;
+    let mut opts = RenderOptions::default();
+    for (i, id) in outcome.agents.iter().enumerate() {
+        let label = if outcome.critical >> i & 1 == 1 {
+            BehaviourLabel::Aggressive
+        } else {
+            BehaviourLabel::Cautious
+        };
+        opts.track_styles.insert(*id, label);
+    }
+    let renderer = Renderer::new(sc, &rollout, &opts)?;
+    crate::cmd::render::write(&renderer, out, None)
+}
