@@ -2,4 +2,5 @@
 
 mod e2e {
     mod reference_behaviours;
+    mod search;
 }

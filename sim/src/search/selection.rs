@@ -28,7 +28,7 @@ impl Default for SelectionConfig {
     fn default() -> Self {
         Self {
             agents: 6,
-            radius: 50.0,
+            radius: 60.0,
             max_agents: 12,
             allow_fewer: false,
         }
