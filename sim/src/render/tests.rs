@@ -574,6 +574,9 @@ fn options_round_trip_through_toml_and_json_with_defaults() {
     assert!(json.contains("\"#0102ff\""), "{json}");
     let back: RenderOptions = serde_json::from_str(&json).expect("json back");
     assert_eq!(back, opts);
+    let text = toml::to_string(&opts).expect("toml");
+    let back: RenderOptions = toml::from_str(&text).expect("toml back");
+    assert_eq!(back, opts, "{text}");
     let partial: RenderOptions =
         toml::from_str("width = 400\nview = \"fixed\"\n[heat]\nmax = 2e4\n").expect("toml");
     assert_eq!(partial.width, 400);
@@ -678,4 +681,83 @@ fn renders_a_frame_of_the_real_lyft_sample() {
         .save_png("/tmp/drfsearch_render_sample_gif20.png")
         .expect("write /tmp/drfsearch_render_sample_gif20.png");
     std::fs::write("/tmp/drfsearch_render_sample.gif", gif).expect("write the sample gif");
+}
+
+/// Timings on the real sample (run in release: `cargo test --release -p drfsearch-sim --lib
+/// render::tests::timing -- --ignored --nocapture`). The bounds are generous so that a loaded
+/// machine does not fail it; the printed numbers are the report.
+#[test]
+#[ignore = "timing report; run in release"]
+fn timing_on_the_real_sample() {
+    use std::time::Instant;
+    let path = crate::testdata::require_lyft_sample();
+    let scene = crate::zarr::ZarrDataset::open(&path)
+        .expect("open sample")
+        .load_scene(0)
+        .expect("load scene 0");
+    let scenario =
+        Scenario::from_scene(&scene, &crate::scenario::ScenarioConfig::default()).expect("window");
+    let rollout = unroll(
+        &mut [Instance::new(&scenario, LogReplay)],
+        &ScriptedEgo::Replay,
+    )
+    .expect("unroll")
+    .remove(0);
+    let opts = RenderOptions::default();
+    let renderer = Renderer::new(&scenario, &rollout, &opts).expect("renderer");
+    let best = |f: &dyn Fn()| {
+        let mut v: Vec<f64> = (0..15)
+            .map(|_| {
+                let t0 = Instant::now();
+                f();
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        // The minimum: the machine is shared, and interference only ever adds time.
+        v.into_iter().fold(f64::INFINITY, f64::min)
+    };
+    let frame_ms = best(&|| {
+        renderer.frame(20).expect("frame");
+    });
+    let heat = Renderer::new(&scenario, &rollout, &opts)
+        .expect("renderer")
+        .with_heat(|p| 1e4 * (-(p.x.sin() + p.y.cos()).powi(2)).exp());
+    let heat_ms = best(&|| {
+        heat.frame(20).expect("frame");
+    });
+    let flat = Renderer::new(&scenario, &rollout, &opts)
+        .expect("renderer")
+        .with_heat(|_| 10.0);
+    let flat_ms = best(&|| {
+        flat.frame(20).expect("frame");
+    });
+    println!("flat heat {flat_ms:.2} ms");
+    let png_ms = best(&|| {
+        renderer.png_bytes(20).expect("png");
+    });
+    let palette_ms = best(&|| {
+        Palette::new(opts.background, &opts.heat);
+    });
+    let t0 = Instant::now();
+    let gif = renderer.gif_bytes().expect("gif");
+    let gif_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = Instant::now();
+    let gif_single = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool")
+        .install(|| renderer.gif_bytes().expect("gif"));
+    let gif1_ms = t0.elapsed().as_secs_f64() * 1e3;
+    assert_eq!(
+        gif, gif_single,
+        "the GIF must not depend on the thread count"
+    );
+    println!(
+        "800x800 frame {frame_ms:.2} ms, with heat map {heat_ms:.2} ms, PNG bytes {png_ms:.2} ms, \
+         palette {palette_ms:.2} ms; 41-frame GIF {gif_ms:.0} ms ({} threads), \
+         {gif1_ms:.0} ms (1 thread), {} KiB",
+        rayon::current_num_threads(),
+        gif.len() / 1024
+    );
+    assert!(frame_ms < 100.0 && gif1_ms < 10_000.0);
 }
