@@ -38,6 +38,9 @@ struct ChunkState {
 
 type CachedChunk = Arc<Mutex<ChunkState>>;
 
+/// Most records reserved up front by one range read.
+const MAX_PREALLOC: usize = 1 << 20;
+
 /// A lazily read one-dimensional array of records of type `R`.
 #[derive(Debug)]
 pub struct ZarrArray<R: Record> {
@@ -216,7 +219,8 @@ impl<R: Record> ZarrArray<R> {
                 len: self.meta.len,
             });
         }
-        let mut out = Vec::with_capacity(range.len());
+        // Capped: `len` comes from the `.zarray` and must not size an allocation by itself.
+        let mut out = Vec::with_capacity(range.len().min(MAX_PREALLOC));
         let chunk_len = self.meta.chunk_len;
         let mut next = range.start;
         while next < range.end {

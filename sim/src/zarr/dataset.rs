@@ -103,8 +103,13 @@ impl ZarrDataset {
             });
         }
         self.scenes
-            .read(index..index + 1)
-            .map(|mut v| v.swap_remove(0))
+            .read(index..index + 1)?
+            .pop()
+            .ok_or_else(|| ZarrError::SceneIndex {
+                path: self.scenes.dir().to_path_buf(),
+                index,
+                count: self.scenes.len(),
+            })
     }
 
     /// Frame records `range` (global indices).

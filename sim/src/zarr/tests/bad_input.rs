@@ -342,6 +342,22 @@ fn broken_or_invalid_zarray() {
     }
     std::fs::write(&meta, "[1, 2]").expect("write");
     assert!(matches!(read_err(&dir), ZarrError::InvalidMetadata { .. }));
+
+    // Absurd sizes give errors, not huge allocations.
+    std::fs::write(&meta, &text).expect("restore");
+    set_json(&meta, "chunks", serde_json::json!([1_000_000_000_000u64]));
+    assert!(matches!(read_err(&dir), ZarrError::InvalidMetadata { path, .. } if path == meta));
+    std::fs::write(&meta, &text).expect("restore");
+    set_json(
+        &meta,
+        "shape",
+        serde_json::json!([1_000_000_000_000_000u64]),
+    );
+    let err = read_err(&dir);
+    assert!(
+        matches!(&err, ZarrError::Missing { path, what: "chunk file" } if path.ends_with("frames/2")),
+        "{err}"
+    );
 }
 
 #[test]
