@@ -1,1 +1,0 @@
-//! l5kit closed-loop metrics (in progress).
