@@ -706,7 +706,7 @@ fn timing_on_the_real_sample() {
     let opts = RenderOptions::default();
     let renderer = Renderer::new(&scenario, &rollout, &opts).expect("renderer");
     let best = |f: &dyn Fn()| {
-        let mut v: Vec<f64> = (0..15)
+        let v: Vec<f64> = (0..15)
             .map(|_| {
                 let t0 = Instant::now();
                 f();
