@@ -1,1 +1,0 @@
-//! Synthetic scenes (in progress).
