@@ -1,0 +1,175 @@
+//! The coordinator's configuration: limits on what a batch may ask for, how work is cut into
+//! shards, and the lease and reaper timings. `Default` gives a working single-machine setup;
+//! [`Config::validate`] rejects values and cross-field combinations that cannot work.
+
+use std::time::Duration;
+
+/// Why a configuration was rejected.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("config `{field}`: {reason}")]
+pub struct ConfigError {
+    pub field: &'static str,
+    pub reason: String,
+}
+
+/// Coordinator settings (the CLI's `drfsearch coordinator` flags map onto these).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Largest M a batch may ask for (2^M unrolls per scene). At most 20.
+    pub max_agents: u32,
+    /// M used when a request leaves `settings.agents` at 0.
+    pub default_agents: u32,
+    /// Largest number of simulated steps per scenario window.
+    pub max_steps: u32,
+    /// Largest number of scenes in one batch.
+    pub max_scenes_per_batch: usize,
+    /// Combinations per shard (the unit of a lease).
+    pub shard_size: u64,
+    /// How long a lease lasts without a heartbeat.
+    pub lease_duration: Duration,
+    /// Leases a shard may get before it fails with its last error.
+    pub max_attempts: u32,
+    /// How often the reaper returns expired leases to the queue.
+    pub reaper_interval: Duration,
+    /// Most leases handed out by one poll, whatever the worker's free slots.
+    pub max_leases_per_poll: u32,
+    /// Wait suggested to a worker that got no work.
+    pub idle_poll_interval: Duration,
+    /// A worker not seen for this long no longer counts as live (the worker gauge).
+    pub worker_timeout: Duration,
+    /// How often a WatchBatch stream re-reads progress when nothing signals a change.
+    pub watch_interval: Duration,
+    /// Largest gRPC message accepted or sent (bytes): shard results and policies are big.
+    pub max_message_bytes: usize,
+    /// Size of one FetchPolicy chunk (bytes).
+    pub policy_chunk_bytes: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            max_agents: 12,
+            default_agents: 6,
+            max_steps: 300,
+            max_scenes_per_batch: 10_000,
+            shard_size: 64,
+            lease_duration: Duration::from_secs(60),
+            max_attempts: 3,
+            reaper_interval: Duration::from_secs(1),
+            max_leases_per_poll: 16,
+            idle_poll_interval: Duration::from_millis(500),
+            worker_timeout: Duration::from_secs(30),
+            watch_interval: Duration::from_millis(500),
+            max_message_bytes: 64 << 20,
+            policy_chunk_bytes: 1 << 20,
+        }
+    }
+}
+
+impl Config {
+    /// Checks every field and the relations between them.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field, reason: String| Err(ConfigError { field, reason });
+        if self.max_agents == 0 || self.max_agents > 20 {
+            return bad(
+                "max_agents",
+                format!("{} is not in 1..=20", self.max_agents),
+            );
+        }
+        if self.default_agents == 0 || self.default_agents > self.max_agents {
+            return bad(
+                "default_agents",
+                format!(
+                    "{} must be in 1..=max_agents ({})",
+                    self.default_agents, self.max_agents
+                ),
+            );
+        }
+        if self.max_steps == 0 {
+            return bad("max_steps", "must be at least 1".into());
+        }
+        if self.max_scenes_per_batch == 0 {
+            return bad("max_scenes_per_batch", "must be at least 1".into());
+        }
+        if self.shard_size == 0 {
+            return bad("shard_size", "must be at least 1".into());
+        }
+        if self.max_attempts == 0 {
+            return bad("max_attempts", "must be at least 1".into());
+        }
+        if self.max_leases_per_poll == 0 {
+            return bad("max_leases_per_poll", "must be at least 1".into());
+        }
+        if self.lease_duration < Duration::from_millis(10) {
+            return bad("lease_duration", "must be at least 10 ms".into());
+        }
+        if self.reaper_interval.is_zero() || self.reaper_interval > self.lease_duration {
+            return bad(
+                "reaper_interval",
+                format!(
+                    "{:?} must be positive and at most lease_duration ({:?}), or leases outlive \
+                     their deadline by more than a lease",
+                    self.reaper_interval, self.lease_duration
+                ),
+            );
+        }
+        if self.idle_poll_interval >= self.lease_duration {
+            return bad(
+                "idle_poll_interval",
+                format!(
+                    "{:?} must be shorter than lease_duration ({:?}), or heartbeats arrive after \
+                     leases expire",
+                    self.idle_poll_interval, self.lease_duration
+                ),
+            );
+        }
+        if self.watch_interval.is_zero() {
+            return bad("watch_interval", "must be positive".into());
+        }
+        if self.max_message_bytes < (1 << 20) {
+            return bad("max_message_bytes", "must be at least 1 MiB".into());
+        }
+        if self.policy_chunk_bytes == 0 || self.policy_chunk_bytes > self.max_message_bytes / 2 {
+            return bad(
+                "policy_chunk_bytes",
+                "must be positive and at most half of max_message_bytes".into(),
+            );
+        }
+        Ok(())
+    }
+
+    /// The lease duration in milliseconds, as stored in the database.
+    pub fn lease_ms(&self) -> i64 {
+        self.lease_duration.as_millis().min(i64::MAX as u128) as i64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_mistakes_name_the_field() {
+        Config::default().validate().expect("default config");
+        let c = Config {
+            default_agents: 13,
+            ..Config::default()
+        };
+        assert_eq!(c.validate().map_err(|e| e.field), Err("default_agents"));
+        let c = Config {
+            reaper_interval: Duration::from_secs(120),
+            ..Config::default()
+        };
+        assert_eq!(c.validate().map_err(|e| e.field), Err("reaper_interval"));
+        let c = Config {
+            shard_size: 0,
+            ..Config::default()
+        };
+        assert_eq!(c.validate().map_err(|e| e.field), Err("shard_size"));
+        let c = Config {
+            max_agents: 21,
+            ..Config::default()
+        };
+        assert_eq!(c.validate().map_err(|e| e.field), Err("max_agents"));
+    }
+}

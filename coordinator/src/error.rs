@@ -1,0 +1,178 @@
+//! The coordinator's one error type and its one mapping to gRPC status codes.
+//!
+//! Every service method returns [`Error`]; `From<Error> for tonic::Status` is the only place
+//! codes are chosen (as quickwit-proto does). Bad input becomes `InvalidArgument` with
+//! field-level details (`google.rpc.BadRequest` through tonic-types); database and other
+//! internal failures are logged with their cause and reach clients only as a bare `Internal`.
+
+use tonic::{Code, Status};
+use tonic_types::{ErrorDetails, StatusExt};
+
+/// One bad field of a request.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldViolation {
+    /// Dotted path of the field in the request (`scenes[2].inline.frames[0].ego.x`).
+    pub field: String,
+    /// What is wrong with it, for a person.
+    pub description: String,
+}
+
+impl FieldViolation {
+    pub fn new(field: impl Into<String>, description: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            description: description.into(),
+        }
+    }
+}
+
+/// Everything that can go wrong in the coordinator.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("invalid request: {}", summarise(.0))]
+    InvalidArgument(Vec<FieldViolation>),
+    #[error("{kind} `{id}` not found")]
+    NotFound { kind: &'static str, id: String },
+    #[error("{kind} `{id}` already exists: {reason}")]
+    AlreadyExists {
+        kind: &'static str,
+        id: String,
+        reason: String,
+    },
+    #[error("{0}")]
+    FailedPrecondition(String),
+    #[error("database error while {operation}: {source}")]
+    Database {
+        operation: &'static str,
+        #[source]
+        source: sqlx::Error,
+    },
+    #[error("database migration failed: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("stored {kind} `{id}` is unreadable: {reason}")]
+    Corrupt {
+        kind: &'static str,
+        id: String,
+        reason: String,
+    },
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+/// The coordinator's result type.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+fn summarise(v: &[FieldViolation]) -> String {
+    v.iter()
+        .map(|f| format!("{}: {}", f.field, f.description))
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
+impl Error {
+    /// A single-field `InvalidArgument`.
+    pub fn invalid(field: impl Into<String>, description: impl Into<String>) -> Self {
+        Error::InvalidArgument(vec![FieldViolation::new(field, description)])
+    }
+
+    /// Wraps a sqlx error with what the store was doing.
+    pub fn db(operation: &'static str) -> impl FnOnce(sqlx::Error) -> Error {
+        move |source| Error::Database { operation, source }
+    }
+
+    /// The gRPC code this error maps to.
+    pub fn code(&self) -> Code {
+        match self {
+            Error::InvalidArgument(_) => Code::InvalidArgument,
+            Error::NotFound { .. } => Code::NotFound,
+            Error::AlreadyExists { .. } => Code::AlreadyExists,
+            Error::FailedPrecondition(_) => Code::FailedPrecondition,
+            Error::Database { source, .. } if is_busy(source) => Code::Unavailable,
+            Error::Database { .. }
+            | Error::Migrate(_)
+            | Error::Corrupt { .. }
+            | Error::Internal(_) => Code::Internal,
+        }
+    }
+}
+
+/// SQLite's "database is locked/busy" after busy_timeout: a retryable overload, not a bug.
+fn is_busy(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(d) => matches!(d.code().as_deref(), Some("5" | "6")),
+        sqlx::Error::PoolTimedOut => true,
+        _ => false,
+    }
+}
+
+impl From<Error> for Status {
+    fn from(e: Error) -> Status {
+        match e.code() {
+            Code::InvalidArgument => {
+                let Error::InvalidArgument(violations) = &e else {
+                    return Status::invalid_argument(e.to_string());
+                };
+                let mut details = ErrorDetails::new();
+                for v in violations {
+                    details.add_bad_request_violation(v.field.clone(), v.description.clone());
+                }
+                Status::with_error_details(Code::InvalidArgument, e.to_string(), details)
+            }
+            Code::Internal | Code::Unavailable => {
+                tracing::error!(cause = %e, "request failed");
+                let msg = if e.code() == Code::Unavailable {
+                    "the coordinator is overloaded, retry later"
+                } else {
+                    "internal error"
+                };
+                Status::new(e.code(), msg)
+            }
+            code => Status::new(code, e.to_string()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn invalid_argument_carries_field_violations() {
+        let e = Error::InvalidArgument(vec![
+            FieldViolation::new("settings.agents", "13 is above the limit of 12"),
+            FieldViolation::new("scenes", "at least one scene is required"),
+        ]);
+        let s = Status::from(e);
+        assert_eq!(s.code(), Code::InvalidArgument);
+        let br = s.get_details_bad_request().expect("bad request details");
+        let fields: Vec<_> = br
+            .field_violations
+            .iter()
+            .map(|f| f.field.as_str())
+            .collect();
+        assert_eq!(fields, ["settings.agents", "scenes"]);
+    }
+
+    #[test]
+    fn database_errors_do_not_leak() {
+        let e = Error::Database {
+            operation: "leasing shards",
+            source: sqlx::Error::Protocol("secret table name shards_xyz".into()),
+        };
+        let s = Status::from(e);
+        assert_eq!(s.code(), Code::Internal);
+        assert!(!s.message().contains("shards_xyz"), "{}", s.message());
+        let s = Status::from(Error::NotFound {
+            kind: "batch",
+            id: "b1".into(),
+        });
+        assert_eq!(
+            (s.code(), s.message()),
+            (Code::NotFound, "batch `b1` not found")
+        );
+        assert_eq!(
+            Status::from(Error::FailedPrecondition("protocol 2".into())).code(),
+            Code::FailedPrecondition
+        );
+    }
+}
