@@ -7,13 +7,13 @@
 //! buffer has grown to the scene's size.
 
 use crate::DT;
-use crate::geometry::OrientedBox;
+use crate::geometry::{OrientedBox, Pose2};
 use crate::ids::TrackId;
 use crate::rollout::{StepView, TrafficModel};
 use crate::scenario::Scenario;
 use crate::scene::{AgentState, ego_box};
 
-use super::controller::{Decision, next_speed, sample_range};
+use super::controller::{Decision, next_speed, sample_window};
 use super::field::Field;
 use super::params::{DrfParams, ParamsError};
 use super::path::{LoggedPath, MIN_SPACING, PathCursor};
@@ -180,12 +180,29 @@ impl TrafficModel for DrfTraffic {
     }
 
     fn step(&mut self, view: &StepView<'_>, current: &[AgentState], next: &mut [AgentState]) {
-        let ego = ego_box(&view.ego_pose());
+        self.advance(view.step, &view.ego_pose(), view.agents, current, next);
+    }
+}
+
+impl DrfTraffic {
+    /// One step of every controlled agent: what [`TrafficModel::step`] does with its view.
+    /// `agents` are all agents of the step (controlled ones at their current states), `current`
+    /// and `next` are indexed like [`TrafficModel::controlled`]. Step 0 restarts every agent at
+    /// the beginning of its path.
+    pub fn advance(
+        &mut self,
+        step: usize,
+        ego_pose: &Pose2,
+        agents: &[AgentState],
+        current: &[AgentState],
+        next: &mut [AgentState],
+    ) {
+        let ego = ego_box(ego_pose);
         for (i, agent) in self.agents.iter_mut().enumerate() {
             let (Some(cur), Some(out)) = (current.get(i), next.get_mut(i)) else {
                 continue;
             };
-            if view.step == 0 {
+            if step == 0 {
                 agent.s = 0.0;
                 agent.cursor = PathCursor::default();
             }
@@ -205,16 +222,16 @@ impl TrafficModel for DrfTraffic {
             let steering = (params.wheelbase * kappa).atan();
             // The field's shape does not depend on p; the controller picks p afterwards.
             let field = Field::new(pose, steering, &params.field(1.0));
-            let d_max = sample_range(params, v);
+            let window = sample_window(params, v);
             let lead_range = params.lead_range_factor * params.safe_distance;
-            let reach = d_max.max(lead_range);
+            let reach = window.1.max(lead_range);
             let samples = &mut self.samples;
             samples.clear();
             let mut lead_close = false;
             let mut perceive = |b: &OrientedBox| {
                 // No point of a box farther than `reach` (straight-line distance bounds arc
                 // length) can matter.
-                let r = reach + b.half_diagonal();
+                let r = reach + 0.5 * (b.length * b.length + b.width * b.width).sqrt();
                 if (b.center - cur.position).norm_squared() > r * r {
                     return;
                 }
@@ -222,10 +239,10 @@ impl TrafficModel for DrfTraffic {
                 if !lead_close {
                     lead_close = lead_gap(&field, b, &at).is_some_and(|g| g <= lead_range);
                 }
-                samples.add_box_at(&field, b, &at, d_max, params.vehicle_cost);
+                samples.add_box_at(&field, b, &at, window, params.vehicle_cost);
             };
             perceive(&ego);
-            for a in view.agents {
+            for a in agents {
                 if a.track_id != agent.track && a.class.is_vehicle() {
                     perceive(&a.bbox());
                 }
@@ -241,5 +258,179 @@ impl TrafficModel for DrfTraffic {
                 ..*cur
             };
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Vec2;
+    use crate::rollout::{Instance, ScriptedEgo, unroll};
+    use crate::scene::{AgentClass, LoggedFrame};
+
+    fn state(id: u64, x: f64, y: f64, speed: f64, class: AgentClass) -> AgentState {
+        AgentState {
+            track_id: TrackId(id),
+            position: Vec2::new(x, y),
+            yaw: 0.0,
+            speed,
+            length: 4.5,
+            width: 1.8,
+            class,
+            p_car: 1.0,
+        }
+    }
+
+    /// Frames `0..n` with the ego at `ego(t)` and agents `agents(t)`; step 0 is frame `origin`.
+    fn scenario(
+        n: usize,
+        origin: usize,
+        steps: usize,
+        ego: impl Fn(usize) -> Pose2,
+        agents: impl Fn(usize) -> Vec<AgentState>,
+    ) -> Scenario {
+        let frames = (0..n)
+            .map(|t| LoggedFrame {
+                frame_index: t,
+                timestamp_ns: t as i64 * 100_000_000,
+                ego: ego(t),
+                ego_speed: 0.0,
+                agents: agents(t),
+            })
+            .collect();
+        Scenario::from_frames(0, frames, origin, steps).expect("scenario")
+    }
+
+    #[test]
+    fn constructor_rejects_bad_input() {
+        let sc = scenario(
+            6,
+            0,
+            5,
+            |_| Pose2::default(),
+            |t| {
+                let mut v = vec![state(1, 10.0, 0.0, 1.0, AgentClass::Car)];
+                if t > 2 {
+                    v.push(state(2, 20.0, 0.0, 1.0, AgentClass::Car));
+                }
+                v
+            },
+        );
+        let p = DrfParams::default();
+        assert_eq!(
+            DrfTraffic::new(&sc, &[TrackId(2)], std::slice::from_ref(&p)).expect_err("late"),
+            DrfTrafficError::MissingTrack {
+                scene: 0,
+                frame: 0,
+                track: TrackId(2)
+            }
+        );
+        assert!(matches!(
+            DrfTraffic::new(&sc, &[TrackId(1)], &[]),
+            Err(DrfTrafficError::CountMismatch {
+                tracks: 1,
+                params: 0
+            })
+        ));
+        assert!(matches!(
+            DrfTraffic::new(&sc, &[TrackId(1), TrackId(1)], &[p.clone(), p.clone()]),
+            Err(DrfTrafficError::DuplicateTrack { .. })
+        ));
+        let bad = DrfParams {
+            t_la: f64::INFINITY,
+            ..p
+        };
+        let err = DrfTraffic::new(&sc, &[TrackId(1)], &[bad]).expect_err("invalid");
+        assert!(err.to_string().contains("t_la"), "{err}");
+    }
+
+    #[test]
+    fn path_uses_future_frames_and_desired_speed_the_logged_max() {
+        // The agent drives 1 m per frame east for 10 frames, then turns north; the window is 4
+        // steps from frame 2 with the rest kept as future. History frames are not on the path.
+        let pos = |t: usize| {
+            if t <= 10 {
+                (t as f64, 0.0)
+            } else {
+                (10.0, (t - 10) as f64)
+            }
+        };
+        let sc = scenario(
+            16,
+            2,
+            4,
+            |_| Pose2::new(0.0, -500.0, 0.0),
+            |t| {
+                let (x, y) = pos(t);
+                let speed = if t == 0 { 11.9 } else { 10.0 };
+                vec![state(7, x, y, speed, AgentClass::Car)]
+            },
+        );
+        let traffic =
+            DrfTraffic::new(&sc, &[TrackId(7)], &[DrfParams::default()]).expect("traffic");
+        let path = traffic.path(0).expect("path");
+        // From (2, 0) to (10, 0) to (10, 5): 13 m.
+        assert!((path.length() - 13.0).abs() < 1e-12, "{}", path.length());
+        let end = path.pose_at(15.0, &mut PathCursor::default());
+        assert!((end.x - 10.0).abs() < 1e-12 && (end.y - 7.0).abs() < 1e-12);
+        // Logged maximum 11.9 m/s (in a history frame): nearest choice 11.1.
+        assert_eq!(traffic.desired_speed(0), Some(11.1));
+    }
+
+    #[test]
+    fn follows_a_curved_path_and_brakes_for_the_ego() {
+        // A quarter circle of radius 30 m, logged at 8 m/s, then straight north.
+        let r = 30.0;
+        let logged = |t: usize| {
+            let a = (t as f64 * 0.8 / r).min(std::f64::consts::FRAC_PI_2);
+            let extra = (t as f64 * 0.8 - r * a).max(0.0);
+            Vec2::new(r * a.sin(), r - r * a.cos() + extra)
+        };
+        let agents = |t: usize| {
+            let p = logged(t);
+            vec![AgentState {
+                position: p,
+                yaw: if t == 0 { 0.0 } else { 0.5 },
+                ..state(3, p.x, p.y, 8.0, AgentClass::Car)
+            }]
+        };
+        let far = scenario(80, 0, 60, |_| Pose2::new(-300.0, 0.0, 0.0), agents);
+        let traffic =
+            DrfTraffic::new(&far, &[TrackId(3)], &[DrfParams::default()]).expect("traffic");
+        let mut inst = [Instance::new(&far, traffic)];
+        let out = unroll(&mut inst, &ScriptedEgo::Stop).expect("unroll");
+        for t in 0..=60 {
+            let a = out[0].controlled_at(t)[0];
+            let off = (a.position - Vec2::new(0.0, r)).norm() - r;
+            // On the arc part: on the polyline of the logged points (chords of 0.8 m sag by
+            // under 3 mm).
+            if a.position.y < r - 0.5 {
+                assert!(off.abs() < 0.01, "step {t}: {off} m off the arc");
+            }
+        }
+        let free = out[0].controlled_at(60)[0].speed;
+        // Free road: it speeds up from 8 toward 8.7 m/s.
+        assert!(free > 8.0 && free < 8.7, "{free}");
+        // Now the ego stands on the path 25 m ahead along the straight part: the agent slows.
+        let straight = |t: usize| {
+            vec![state(4, t as f64 * 0.8, 0.0, 8.0, AgentClass::Car), {
+                let mut ped = state(5, 12.0, 0.0, 0.0, AgentClass::Pedestrian);
+                ped.length = 0.5;
+                ped
+            }]
+        };
+        let blocked = scenario(40, 0, 30, |_| Pose2::new(25.0, 0.0, 0.0), straight);
+        let clear = scenario(40, 0, 30, |_| Pose2::new(25.0, 50.0, 0.0), straight);
+        let speeds = |sc: &Scenario| {
+            let traffic =
+                DrfTraffic::new(sc, &[TrackId(4)], &[DrfParams::default()]).expect("traffic");
+            let mut inst = [Instance::new(sc, traffic)];
+            let out = unroll(&mut inst, &ScriptedEgo::Stop).expect("unroll");
+            out[0].controlled_at(30)[0].speed
+        };
+        let (b, c) = (speeds(&blocked), speeds(&clear));
+        // The pedestrian on the path is not a vehicle and changes nothing; the ego does.
+        assert!(c > 8.0, "clear road: {c}");
+        assert!(b < 6.0, "ego ahead: {b}");
     }
 }

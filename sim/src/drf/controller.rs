@@ -36,15 +36,20 @@ pub struct Decision {
     pub p: f64,
 }
 
-/// The look-ahead the samples for [`next_speed`] must cover at speed `v`.
+/// The look-aheads `(d_min, d_max)` the samples for [`next_speed`] must serve at speed `v`:
+/// those of the speed window `[max(v - w, 0), v + w]`.
 #[inline]
-pub fn sample_range(params: &DrfParams, v: f64) -> f64 {
-    params.safe_distance + (v.max(0.0) + params.search_window) * params.t_la
+pub fn sample_window(params: &DrfParams, v: f64) -> (f64, f64) {
+    let v = v.max(0.0);
+    (
+        params.safe_distance + (v - params.search_window).max(0.0) * params.t_la,
+        params.safe_distance + (v + params.search_window) * params.t_la,
+    )
 }
 
 /// One step of the controller at speed `v` (m/s) with desired speed `v_des`; `lead_close` says
 /// whether a lead vehicle is within `lead_range_factor * safe_distance` on the path. The
-/// samples must cover [`sample_range`]`(params, v)`.
+/// samples must have been gathered for [`sample_window`]`(params, v)`.
 pub fn next_speed(
     samples: &mut RiskSamples,
     v: f64,
@@ -111,7 +116,8 @@ mod tests {
         let field = Field::new(Pose2::default(), 0.0, &params.field(1.0));
         let mut s = RiskSamples::new();
         let b = OrientedBox::new(Vec2::new(d, 0.0), 0.0, 4.5, 1.8);
-        s.add_box(&field, &b, sample_range(params, v), params.vehicle_cost);
+        let (d_min, d_max) = sample_window(params, v);
+        s.add_box(&field, &b, d_min, d_max, params.vehicle_cost);
         s
     }
 

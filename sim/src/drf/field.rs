@@ -179,7 +179,7 @@ impl Field {
                 let theta = if theta < 0.0 { theta + TAU } else { theta };
                 // theta + TAU can round up to TAU for a tiny negative angle: keep s in [0, 2piR).
                 let s = if theta >= TAU { 0.0 } else { radius * theta };
-                let r = p.x.hypot(ry);
+                let r = (p.x * p.x + ry * ry).sqrt();
                 let lateral = (p.x * p.x + p.y * p.y - 2.0 * radius * p.y) / (r + radius);
                 let slope = if lateral < 0.0 {
                     slope_inner
@@ -192,6 +192,73 @@ impl Field {
                     sigma: slope * s + self.c,
                 }
             }
+        }
+    }
+
+    /// Prepares [`Field::point_near`] for points within `h` of local point `c`.
+    #[inline]
+    pub(crate) fn near(&self, c: Local, at: &FieldPoint, h: f64) -> Near {
+        match self.shape {
+            Shape::Straight { .. } => Near::Exact,
+            Shape::Arc { radius, .. } => {
+                let w = Local {
+                    x: c.x,
+                    y: c.y - radius,
+                };
+                let r2 = w.x * w.x + w.y * w.y;
+                // Points within h of c are seen from the turn centre within atan(t) of c with
+                // |t| <= h / (r - h): use the series below |t| = 1/4.
+                if r2 > 25.0 * h * h {
+                    Near::Series {
+                        w,
+                        theta: at.s / radius,
+                    }
+                } else {
+                    Near::Exact
+                }
+            }
+        }
+    }
+
+    /// [`Field::point_local`] for a point near the one `near` was prepared for. On an arc its
+    /// angle about the turn centre is the reference angle plus `atan(cross / dot)` of the two
+    /// radius vectors, by a series accurate to 1e-10 rad, instead of a full `atan2` per point.
+    #[inline]
+    pub(crate) fn point_near(&self, p: Local, near: &Near) -> FieldPoint {
+        match (self.shape, near) {
+            (
+                Shape::Arc {
+                    radius,
+                    slope_inner,
+                    slope_outer,
+                },
+                Near::Series { w, theta },
+            ) => {
+                let ry = radius - p.y;
+                let (qx, qy) = (p.x, -ry);
+                let cross = w.x * qy - w.y * qx;
+                let dot = w.x * qx + w.y * qy;
+                let mut th = theta + atan_series(cross / dot);
+                if th < 0.0 {
+                    th += TAU;
+                } else if th >= TAU {
+                    th -= TAU;
+                }
+                let s = if th >= TAU { 0.0 } else { radius * th };
+                let r = (p.x * p.x + ry * ry).sqrt();
+                let lateral = (p.x * p.x + p.y * p.y - 2.0 * radius * p.y) / (r + radius);
+                let slope = if lateral < 0.0 {
+                    slope_inner
+                } else {
+                    slope_outer
+                };
+                FieldPoint {
+                    s,
+                    lateral,
+                    sigma: slope * s + self.c,
+                }
+            }
+            _ => self.point_local(p),
         }
     }
 
@@ -209,7 +276,7 @@ impl Field {
             Shape::Straight { .. } => Local { x: 0.0, y: 1.0 },
             Shape::Arc { radius, .. } => {
                 let (dx, dy) = (p.x, p.y - radius);
-                let r = dx.hypot(dy);
+                let r = (dx * dx + dy * dy).sqrt();
                 if r > 0.0 {
                     Local {
                         x: dx / r,
@@ -227,6 +294,37 @@ impl Field {
         let f = self.point(q);
         height(f.s, d_la, p) * gauss(f.lateral, f.sigma)
     }
+}
+
+/// How to locate points near a reference point: see [`Field::near`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Near {
+    /// Use [`Field::point_local`].
+    Exact,
+    /// Radius vector `w` (from the turn centre, mirrored local frame) and angle `theta` of the
+    /// reference point.
+    Series { w: Local, theta: f64 },
+}
+
+/// atan(t) for |t| <= 1/4 by its Taylor series to t^17 (truncation below 1e-11).
+#[inline]
+fn atan_series(t: f64) -> f64 {
+    const C: [f64; 8] = [
+        1.0 / 17.0,
+        -1.0 / 15.0,
+        1.0 / 13.0,
+        -1.0 / 11.0,
+        1.0 / 9.0,
+        -1.0 / 7.0,
+        1.0 / 5.0,
+        -1.0 / 3.0,
+    ];
+    let t2 = t * t;
+    let mut acc = 0.0;
+    for c in C {
+        acc = acc * t2 + c;
+    }
+    t * (acc * t2 + 1.0)
 }
 
 /// a(s) = p (s - d_la)^2 on [0, d_la], else 0.
@@ -314,6 +412,40 @@ mod tests {
         let rot = Pose2::new(3.0, 4.0, 2.0);
         let q = f.point(rot.compose(&Pose2::new(-r, r, 0.0)).position());
         assert!((q.s - 1.5 * PI * r).abs() < 1e-9, "{q:?}");
+    }
+
+    #[test]
+    fn nearby_points_match_the_exact_coordinates() {
+        let pr = params();
+        // A tight turn (R = 5 m) is too close to the centre for the series.
+        let tight = Field::new(Pose2::default(), 0.3, &pr);
+        let c = Local { x: 6.0, y: 2.0 };
+        assert_eq!(tight.near(c, &tight.point_local(c), 2.5), Near::Exact);
+        for (delta, c) in [
+            (0.05, (6.0, 2.0)),
+            (-0.02, (30.0, -4.0)),
+            (2e-6, (20.0, 1.0)),
+        ] {
+            let f = Field::new(Pose2::new(1.0, 2.0, 0.7), delta, &pr);
+            let centre = f.local(
+                Pose2::new(1.0, 2.0, 0.7)
+                    .compose(&Pose2::new(c.0, c.1, 0.0))
+                    .position(),
+            );
+            let near = f.near(centre, &f.point_local(centre), 2.5);
+            assert!(matches!(near, Near::Series { .. }));
+            for (dx, dy) in [(2.0, 1.0), (-1.5, 1.9), (0.3, -2.4), (0.0, 0.0)] {
+                let p = Local {
+                    x: centre.x + dx,
+                    y: centre.y + dy,
+                };
+                let (a, b) = (f.point_near(p, &near), f.point_local(p));
+                assert!((a.s - b.s).abs() <= 1e-9 * b.s.max(1.0), "{a:?} {b:?}");
+                assert!((a.lateral - b.lateral).abs() < 1e-9 && (a.sigma - b.sigma).abs() < 1e-9);
+            }
+        }
+        assert!((atan_series(0.25) - 0.25f64.atan()).abs() < 1e-12);
+        assert!((atan_series(-0.1) - (-0.1f64).atan()).abs() < 1e-15);
     }
 
     #[test]

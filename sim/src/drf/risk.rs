@@ -11,46 +11,137 @@
 //! look-ahead d_la and height p as `p * sum g (d_la - s)^2 over s <= d_la` (see
 //! [`super::speed`] for the closed-form inverse).
 
-use std::f64::consts::FRAC_PI_2;
-
 use crate::geometry::{OrientedBox, Pose2};
 
 use super::field::{Field, FieldPoint, Local, gauss};
 use super::params::FieldParams;
 
-/// Gauss-Legendre abscissae on [-1, 1] (4 points).
-const GL_X: [f64; 4] = [
-    -0.861_136_311_594_052_6,
-    -0.339_981_043_584_856_3,
-    0.339_981_043_584_856_3,
-    0.861_136_311_594_052_6,
-];
-/// Their weights (sum 2).
-const GL_W: [f64; 4] = [
-    0.347_854_845_137_453_9,
-    0.652_145_154_862_546_1,
-    0.652_145_154_862_546_1,
-    0.347_854_845_137_453_9,
-];
+/// Gauss-Legendre rules on [-1, 1]: (abscissae, weights) for 2, 3, 4, 5 and 6 points.
+const GL2: ([f64; 2], [f64; 2]) = (
+    [-0.577_350_269_189_625_8, 0.577_350_269_189_625_8],
+    [1.0, 1.0],
+);
+const GL3: ([f64; 3], [f64; 3]) = (
+    [-0.774_596_669_241_483_4, 0.0, 0.774_596_669_241_483_4],
+    [
+        0.555_555_555_555_555_6,
+        0.888_888_888_888_889,
+        0.555_555_555_555_555_6,
+    ],
+);
+const GL4: ([f64; 4], [f64; 4]) = (
+    [
+        -0.861_136_311_594_052_6,
+        -0.339_981_043_584_856_3,
+        0.339_981_043_584_856_3,
+        0.861_136_311_594_052_6,
+    ],
+    [
+        0.347_854_845_137_453_9,
+        0.652_145_154_862_546_1,
+        0.652_145_154_862_546_1,
+        0.347_854_845_137_453_9,
+    ],
+);
+const GL5: ([f64; 5], [f64; 5]) = (
+    [
+        -0.906_179_845_938_664,
+        -0.538_469_310_105_683_1,
+        0.0,
+        0.538_469_310_105_683_1,
+        0.906_179_845_938_664,
+    ],
+    [
+        0.236_926_885_056_189_1,
+        0.478_628_670_499_366_5,
+        0.568_888_888_888_888_9,
+        0.478_628_670_499_366_5,
+        0.236_926_885_056_189_1,
+    ],
+);
+const GL6: ([f64; 6], [f64; 6]) = (
+    [
+        -0.932_469_514_203_152,
+        -0.661_209_386_466_264_5,
+        -0.238_619_186_083_196_9,
+        0.238_619_186_083_196_9,
+        0.661_209_386_466_264_5,
+        0.932_469_514_203_152,
+    ],
+    [
+        0.171_324_492_379_170_4,
+        0.360_761_573_048_138_6,
+        0.467_913_934_572_691,
+        0.467_913_934_572_691,
+        0.360_761_573_048_138_6,
+        0.171_324_492_379_170_4,
+    ],
+);
 
-/// Widest span across the field, in field widths sigma, of one 4-point cell.
-pub const SIGMAS_PER_CELL: f64 = 3.0;
-/// Most cells along one box axis (a 12 m bus across the path needs about 10).
+/// The rule with `n` points (2..=6).
+fn rule(n: usize) -> (&'static [f64], &'static [f64]) {
+    match n {
+        0..=2 => (&GL2.0, &GL2.1),
+        3 => (&GL3.0, &GL3.1),
+        4 => (&GL4.0, &GL4.1),
+        5 => (&GL5.0, &GL5.1),
+        _ => (&GL6.0, &GL6.1),
+    }
+}
+
+/// Widest span of the field's Gaussian, in widths sigma, that a rule of 2, 3, 4, 5 and 6
+/// points integrates to within 0.5 % for any offset (worst case over offsets, among integrals
+/// above 1e-3 of the full Gaussian).
+const SPAN_LIMITS: [f64; 5] = [0.8, 1.8, 3.4, 5.4, 6.8];
+/// Beyond the 6-point limit an axis is split into cells of 5 points, each spanning at most this
+/// many widths.
+pub const SIGMAS_PER_CELL: f64 = 5.4;
+/// Most cells along one box axis (a 12 m bus across a narrow field needs about 6).
 pub const MAX_CELLS: usize = 16;
 /// Boxes farther aside than this many field widths are culled (exp(-32) ~ 1e-14).
 pub const CULL_SIGMAS: f64 = 8.0;
 
-/// Visits the quadrature nodes of box `b` that lie on the field with `0 <= s <= s_max`, as
-/// `(s, weight * exp(-n^2 / (2 sigma^2)))`, the weight including the area element. Boxes that
-/// cannot reach that part of the field are skipped without visiting anything.
+/// Points and cells of the rule for one box axis: the Gaussian across the field needs more
+/// points the more field widths the axis spans; the height along the path is quadratic in s
+/// (exact with 2 points) except where a cut-off (s = 0, or d_la anywhere in the look-ahead
+/// window) lies inside the box, which takes 4.
+fn axis_rule(span_sigmas: f64, s_span: f64, cut_inside: bool) -> (usize, usize) {
+    let gauss = SPAN_LIMITS
+        .iter()
+        .position(|&lim| span_sigmas <= lim)
+        .map(|k| (k + 2, 1));
+    let (n, cells) = gauss.unwrap_or_else(|| {
+        let c = (span_sigmas / SIGMAS_PER_CELL).ceil();
+        (
+            5,
+            if c.is_finite() {
+                (c as usize).clamp(1, MAX_CELLS)
+            } else {
+                MAX_CELLS
+            },
+        )
+    });
+    let n = if cut_inside && s_span > 0.2 {
+        n.max(4)
+    } else {
+        n
+    };
+    (n, cells)
+}
+
+/// Visits the quadrature nodes of box `b` that lie on the field with `0 <= s <= d_max`, as
+/// `(s, weight * exp(-n^2 / (2 sigma^2)))`, the weight including the area element. The rule is
+/// chosen for look-aheads in `[d_min, d_max]`. Boxes that cannot reach that part of the field
+/// are skipped without visiting anything.
 #[inline]
 pub(crate) fn for_each_node(
     field: &Field,
     b: &OrientedBox,
-    s_max: f64,
+    d_min: f64,
+    d_max: f64,
     visit: impl FnMut(f64, f64),
 ) {
-    for_each_node_at(field, b, &BoxInField::new(field, b), s_max, visit)
+    for_each_node_at(field, b, &BoxInField::new(field, b), d_min, d_max, visit)
 }
 
 /// A box's centre in a field's coordinates, computed once per box and field.
@@ -77,23 +168,24 @@ pub(crate) fn for_each_node_at(
     field: &Field,
     b: &OrientedBox,
     at: &BoxInField,
+    d_min: f64,
     s_max: f64,
     mut visit: impl FnMut(f64, f64),
 ) {
-    if !(s_max >= 0.0) {
+    if s_max.is_nan() || s_max < 0.0 {
         return;
     }
     let (centre, fc) = (at.centre, at.point);
-    let h = b.half_diagonal();
+    // Half the diagonal (sqrt rather than the slower, overflow-safe hypot).
+    let h = 0.5 * (b.length * b.length + b.width * b.width).sqrt();
     // Range of s the box can cover.
     let ds = match field.radius() {
         None => h,
         Some(radius) => {
             let rc = radius + fc.lateral;
             if rc > h {
-                // The box subtends at most asin(h / rc) on either side of its centre; asin(x) <=
-                // x pi / 2 on [0, 1] keeps this cheap and conservative.
-                radius * (h / rc) * FRAC_PI_2
+                // The box subtends at most asin(h / rc) on either side of its centre.
+                radius * (h / rc).asin()
             } else {
                 f64::INFINITY
             }
@@ -101,55 +193,94 @@ pub(crate) fn for_each_node_at(
     };
     let circ = field.circumference();
     let (lo, hi) = (fc.s - ds, fc.s + ds);
+    let wraps = hi >= circ || lo < 0.0;
     let reaches = (lo <= s_max && hi >= 0.0) || hi >= circ || (lo < 0.0 && lo + circ <= s_max);
     if !reaches {
         return;
     }
-    // Lateral culling with the widest sigma the reachable part of the field has.
-    let s_far = s_max.min(circ);
-    let sigma_max = field.max_slope() * s_far + field.c();
-    if fc.lateral.abs() - h > CULL_SIGMAS * sigma_max {
-        return;
-    }
-    // Cells: at most SIGMAS_PER_CELL narrowest widths across the field per cell.
+    // Lateral culling with the widest sigma the box can meet: its offset from the path is at
+    // least the centre's minus its extent across the path (plus, on an arc, the sagitta
+    // h^2 / 2r of the box as seen from the turn centre).
     let (uf, ul) = b.axes();
     let (uf, ul) = (field.local_dir(uf), field.local_dir(ul));
     let lat = field.lateral_dir_local(centre);
-    // The narrowest width on the box: at its nearest s (or at the car if it may wrap round).
-    let s_near = if hi >= circ || lo < 0.0 { 0.0 } else { lo };
-    let sigma_min = field.min_slope() * s_near + field.c();
     let (hl, hw) = (0.5 * b.length, 0.5 * b.width);
-    let cells = |half: f64, u: Local| -> usize {
-        let span = 2.0 * half * (u.x * lat.x + u.y * lat.y).abs();
-        let n = (span / (SIGMAS_PER_CELL * sigma_min)).ceil();
-        if n.is_finite() {
-            (n as usize).clamp(1, MAX_CELLS)
-        } else {
-            MAX_CELLS
+    let (f_lat, l_lat) = (
+        (uf.x * lat.x + uf.y * lat.y).abs(),
+        (ul.x * lat.x + ul.y * lat.y).abs(),
+    );
+    let (f_tan, l_tan) = (
+        (uf.x * lat.y - uf.y * lat.x).abs(),
+        (ul.x * lat.y - ul.y * lat.x).abs(),
+    );
+    let sagitta = match field.radius() {
+        None => 0.0,
+        Some(radius) => {
+            let rc = radius + fc.lateral;
+            if rc > 2.0 * h {
+                h * h / (rc - h)
+            } else {
+                f64::INFINITY
+            }
         }
     };
-    let (nf, nl) = (cells(hl, uf), cells(hw, ul));
-    let (cf, cl) = (hl / nf as f64, hw / nl as f64);
+    let s_far = s_max.min(circ).min(hi.max(0.0));
+    let sigma_max = field.max_slope() * s_far + field.c();
+    if fc.lateral.abs() - (hl * f_lat + hw * l_lat) - sagitta > CULL_SIGMAS * sigma_max {
+        return;
+    }
+    // The narrowest width on the box: at its nearest s (or at the car if it may wrap round).
+    let s_near = if wraps { 0.0 } else { lo };
+    let sigma_min = field.min_slope() * s_near + field.c();
+    // Cut-offs of the height inside the box: the car (s = 0) or any d_la of the window.
+    let cut_inside = wraps || (lo <= s_max && hi >= d_min);
+    // How far the normalised offset n / sigma moves along each box axis, in widths: its
+    // extent across the path (plus the arc's bend), and the change of sigma along the path
+    // felt at the largest offset on the box.
+    let bend = if sagitta.is_finite() {
+        sagitta
+    } else {
+        2.0 * h
+    };
+    let x_far =
+        ((fc.lateral.abs() + hl * f_lat + hw * l_lat + bend) / sigma_min).min(CULL_SIGMAS + 4.0);
+    let slope = field.max_slope();
+    let span = |across: f64, along: f64| (across + bend + x_far * slope * along) / sigma_min;
+    let (nf, cf_count) = axis_rule(
+        span(2.0 * hl * f_lat, 2.0 * hl * f_tan),
+        2.0 * hl * f_tan,
+        cut_inside,
+    );
+    let (nl, cl_count) = axis_rule(
+        span(2.0 * hw * l_lat, 2.0 * hw * l_tan),
+        2.0 * hw * l_tan,
+        cut_inside,
+    );
+    let (xf, wf) = rule(nf);
+    let (xl, wl) = rule(nl);
+    let (cf, cl) = (hl / cf_count as f64, hw / cl_count as f64);
     let area = cf * cl;
-    for i in 0..nf {
+    let near = field.near(centre, &fc, h);
+    for i in 0..cf_count {
         let mid_f = -hl + cf * (2 * i + 1) as f64;
-        for (&xa, &wa) in GL_X.iter().zip(&GL_W) {
+        for (&xa, &wa) in xf.iter().zip(wf) {
             let a = mid_f + cf * xa;
             let row = Local {
                 x: centre.x + uf.x * a,
                 y: centre.y + uf.y * a,
             };
-            for j in 0..nl {
+            let wa = area * wa;
+            for j in 0..cl_count {
                 let mid_l = -hw + cl * (2 * j + 1) as f64;
-                for (&xb, &wb) in GL_X.iter().zip(&GL_W) {
+                for (&xb, &wb) in xl.iter().zip(wl) {
                     let bb = mid_l + cl * xb;
                     let q = Local {
                         x: row.x + ul.x * bb,
                         y: row.y + ul.y * bb,
                     };
-                    let p = field.point_local(q);
+                    let p = field.point_near(q, &near);
                     if p.s >= 0.0 && p.s <= s_max {
-                        visit(p.s, area * wa * wb * gauss(p.lateral, p.sigma));
+                        visit(p.s, wa * wb * gauss(p.lateral, p.sigma));
                     }
                 }
             }
@@ -160,7 +291,7 @@ pub(crate) fn for_each_node_at(
 /// The risk a box adds for look-ahead `d_la`, height `p` and cost per square metre `cost`.
 pub fn box_risk(field: &Field, b: &OrientedBox, d_la: f64, p: f64, cost: f64) -> f64 {
     let mut acc = 0.0;
-    for_each_node(field, b, d_la, |s, g| {
+    for_each_node(field, b, d_la, d_la, |s, g| {
         let t = d_la - s;
         acc += g * t * t;
     });
@@ -216,9 +347,10 @@ impl RiskSamples {
         self.s.is_empty()
     }
 
-    /// Adds the nodes of box `b` that can carry field for any look-ahead up to `d_max`.
-    pub fn add_box(&mut self, field: &Field, b: &OrientedBox, d_max: f64, cost: f64) {
-        for_each_node(field, b, d_max, |s, g| {
+    /// Adds the nodes of box `b` for look-aheads in `[d_min, d_max]` (the rule is chosen for
+    /// that window; nodes beyond `d_max` are dropped).
+    pub fn add_box(&mut self, field: &Field, b: &OrientedBox, d_min: f64, d_max: f64, cost: f64) {
+        for_each_node(field, b, d_min, d_max, |s, g| {
             self.s.push(s);
             self.g.push(cost * g);
         });
@@ -230,10 +362,10 @@ impl RiskSamples {
         field: &Field,
         b: &OrientedBox,
         at: &BoxInField,
-        d_max: f64,
+        (d_min, d_max): (f64, f64),
         cost: f64,
     ) {
-        for_each_node_at(field, b, at, d_max, |s, g| {
+        for_each_node_at(field, b, at, d_min, d_max, |s, g| {
             self.s.push(s);
             self.g.push(cost * g);
         });
@@ -255,6 +387,7 @@ impl RiskSamples {
 mod tests {
     use super::*;
     use crate::geometry::Vec2;
+    use std::f64::consts::FRAC_PI_2;
 
     fn params() -> FieldParams {
         FieldParams::ego_default()
@@ -350,6 +483,17 @@ mod tests {
                 (got / want - 1.0).abs() < 0.01,
                 "case {k}: quadrature {got} vs reference {want}"
             );
+            // Samples chosen for a window of look-aheads around or below d_la are as accurate
+            // at d_la.
+            for (d_min, d_max) in [(d_la - 8.0, d_la + 8.0), ((d_la - 20.0).max(0.0), d_la)] {
+                let mut samples = RiskSamples::new();
+                samples.add_box(&field, &b, d_min, d_max, cost);
+                let got = samples.risk(d_la, pr.p);
+                assert!(
+                    (got / want - 1.0).abs() < 0.01,
+                    "case {k}, window [{d_min}, {d_max}]: {got} vs reference {want}"
+                );
+            }
         }
     }
 
@@ -401,7 +545,7 @@ mod tests {
         let mut samples = RiskSamples::new();
         let d_max = pr.d_la(15.0);
         for b in &boxes {
-            samples.add_box(&field, b, d_max, pr.vehicle_cost);
+            samples.add_box(&field, b, 0.0, d_max, pr.vehicle_cost);
         }
         assert!(!samples.is_empty());
         for v in [0.0, 3.0, 7.5, 15.0] {

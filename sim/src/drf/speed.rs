@@ -13,10 +13,10 @@ impl RiskSamples {
     /// the risk there already reaches the target, `d_hi` when even `d_hi` stays below it.
     /// Exact up to rounding. The samples must have been gathered with `d_max >= d_hi`.
     pub fn d_la_for_risk(&mut self, target: f64, p: f64, d_lo: f64, d_hi: f64) -> f64 {
-        if !(d_hi > d_lo) || !(target > 0.0) {
+        if d_lo.is_nan() || d_hi.is_nan() || d_hi <= d_lo || target.is_nan() || target <= 0.0 {
             return d_lo;
         }
-        if !(p > 0.0) {
+        if p.is_nan() || p <= 0.0 {
             return d_hi;
         }
         let t = target / p;
@@ -72,7 +72,7 @@ pub fn speed_for_risk(
     v_lo: f64,
     v_hi: f64,
 ) -> f64 {
-    if !(params.t_la > 0.0) {
+    if params.t_la.is_nan() || params.t_la <= 0.0 {
         // Risk does not depend on speed: every speed or none reaches the target.
         return if samples.risk(params.d_la(v_lo), params.p) >= target {
             v_lo
@@ -98,7 +98,7 @@ mod tests {
             OrientedBox::new(Vec2::new(27.0, -1.9), 0.0, 4.8, 1.9),
             OrientedBox::new(Vec2::new(40.0, 1.0), 0.8, 4.5, 1.8),
         ] {
-            samples.add_box(&field, &b, d_max, params.vehicle_cost);
+            samples.add_box(&field, &b, 0.0, d_max, params.vehicle_cost);
         }
         samples
     }
