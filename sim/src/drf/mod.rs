@@ -26,7 +26,7 @@ pub mod speed;
 mod behaviour_tests;
 
 pub use agent::{DrfTraffic, DrfTrafficError};
-pub use controller::{ControlCase, Decision, next_speed};
+pub use controller::{ControlCase, Decision, next_speed, sample_window};
 pub use ego::{AggressiveDrivingConfig, ego_risk, steering_between};
 pub use field::{Field, FieldPoint};
 pub use palette::{BehaviourPalette, BinaryNames, BinaryPalette, PaletteError};

@@ -2,9 +2,12 @@
 //! weighted by their cost, by Gauss-Legendre quadrature on each box's own axes.
 //!
 //! The field's width (sigma ~ 0.4 m) is much smaller than a car, so rasters and midpoint grids
-//! miss badly; 4-point Gauss-Legendre rules in both box axes are accurate to about 1 % as long as
-//! each quadrature cell spans at most [`SIGMAS_PER_CELL`] widths across the field. Boxes that
-//! lie across the path (a crossing car) therefore get more cells along the axis that crosses it.
+//! miss badly. Each box axis gets its own Gauss-Legendre order (2 to 6 points, then cells of 5)
+//! from how many field widths the normalised offset n / sigma sweeps along it, so a car aligned
+//! with the path typically gets 2 x 5 nodes and a crossing car more along its length; 4 points
+//! along the path are used wherever a cut-off of the height (s = 0, or any d_la of the
+//! look-ahead window) lies inside the box. Tests hold every case within 1 % of a fine
+//! reference integral (the worst seen is 0.3 %).
 //!
 //! A node's weight times the lateral Gaussian does not depend on the speed, so the quadrature
 //! can be kept as [`RiskSamples`] (arc length s, weight g) and the risk re-evaluated for any
