@@ -117,7 +117,8 @@ pub(crate) fn heat_colour(u: f32) -> [f32; 3] {
     out
 }
 
-/// The heat ramp's opacity at `u` in `[0, 1]` for a layer of maximum opacity `opacity`.
+/// The heat ramp's opacity at `u` in `[0, 1]` for a layer of maximum opacity `opacity`: it
+/// fades in from nothing at `u = 0`, so the field's support has no hard edge.
 pub(crate) fn heat_alpha(opacity: f32, u: f32) -> f32 {
-    opacity * (0.35 + 0.65 * u.clamp(0.0, 1.0))
+    opacity * u.clamp(0.0, 1.0).sqrt()
 }
