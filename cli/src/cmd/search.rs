@@ -26,6 +26,12 @@ pub struct SearchArgs {
     /// Largest M accepted.
     #[arg(long, default_value_t = 12, env = "DRFSEARCH_MAX_AGENTS")]
     pub max_agents: usize,
+    /// Search with fewer agents when the scenario has fewer candidates, instead of failing.
+    #[arg(long, env = "DRFSEARCH_ALLOW_FEWER")]
+    pub allow_fewer: bool,
+    /// Skip vehicles whose logged speed stays below this (m/s): parked cars stay parked.
+    #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_MIN_SPEED")]
+    pub min_speed: f64,
     /// Weight of the distance term of J.
     #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_W_DISTANCE")]
     pub w_distance: f64,
@@ -47,7 +53,8 @@ impl SearchArgs {
                 agents: self.agents,
                 radius: self.radius,
                 max_agents: self.max_agents,
-                allow_fewer: false,
+                allow_fewer: self.allow_fewer,
+                min_logged_speed: self.min_speed,
             },
             weights: drfsearch_sim::search::CostWeights {
                 distance: self.w_distance,

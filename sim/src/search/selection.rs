@@ -22,6 +22,9 @@ pub struct SelectionConfig {
     /// Search with fewer agents than asked for when the scenario has fewer candidates,
     /// instead of failing.
     pub allow_fewer: bool,
+    /// Skip vehicles whose logged speed never exceeds this over the window (m/s): a DRF agent
+    /// sets its own speed, so a parked car would otherwise pull out into traffic.
+    pub min_logged_speed: f64,
 }
 
 impl Default for SelectionConfig {
@@ -31,6 +34,7 @@ impl Default for SelectionConfig {
             radius: 60.0,
             max_agents: 12,
             allow_fewer: false,
+            min_logged_speed: 1.0,
         }
     }
 }
@@ -42,8 +46,10 @@ pub enum SelectionError {
     TooManyAgents { agents: usize, max: usize },
     #[error("radius: {0} m must be positive and finite")]
     BadRadius(f64),
+    #[error("min_logged_speed: {0} m/s must be non-negative and finite")]
+    BadMinSpeed(f64),
     #[error(
-        "scene {scene}, frame {frame}: only {found} vehicles within {radius} m are present for the whole \
+        "scene {scene}, frame {frame}: only {found} moving vehicles within {radius} m are present for the whole \
          {steps}-step window, {wanted} were asked for (lower --agents, raise --radius, or allow fewer)"
     )]
     NotEnoughAgents {
@@ -66,6 +72,9 @@ impl SelectionConfig {
         }
         if !(self.radius.is_finite() && self.radius > 0.0) {
             return Err(SelectionError::BadRadius(self.radius));
+        }
+        if !(self.min_logged_speed.is_finite() && self.min_logged_speed >= 0.0) {
+            return Err(SelectionError::BadMinSpeed(self.min_logged_speed));
         }
         Ok(())
     }
