@@ -1,0 +1,305 @@
+//! Policy checkpoints: a folder with `weights.safetensors`, an optional
+//! `optimizer.safetensors` (AdamW moments, for exact resume) and `manifest.json`, which records
+//! the architecture, head, normalisation constants, training configuration, dataset
+//! fingerprints, parent version and the SHA-256 of every binary file.
+//!
+//! Loading checks the manifest's format version, both hashes, the normalisation constants
+//! against this build's, an optional expected architecture, and that the weights are exactly
+//! the tensors the architecture needs; any mismatch is an error that says which.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::policy::error::Error;
+use crate::policy::features::{EGO_NORM, OTHER_NORM};
+use crate::policy::model::ModelConfig;
+use crate::policy::train::TrainConfig;
+
+/// Version of the manifest layout.
+pub const MANIFEST_VERSION: u32 = 1;
+pub const MANIFEST_FILE: &str = "manifest.json";
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+
+/// The feature normalisation the weights were trained with.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    pub ego: [f64; 3],
+    pub other: [f64; 3],
+}
+
+impl Normalisation {
+    /// The constants this build's feature code uses.
+    pub fn current() -> Self {
+        Self {
+            ego: EGO_NORM,
+            other: OTHER_NORM,
+        }
+    }
+}
+
+/// Identifies a training dataset without storing it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DatasetFingerprint {
+    /// A human-readable name (the path it was read from, or `memory`).
+    pub name: String,
+    /// SHA-256 over the dataset's metadata and scene index (see [`fingerprint_zarr`]).
+    pub sha256: String,
+    pub scenes: usize,
+}
+
+/// What `manifest.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format_version: u32,
+    /// This checkpoint's version: the first 16 hex digits of the weights' SHA-256.
+    pub version: String,
+    /// The version this one was trained from, if any.
+    pub parent: Option<String>,
+    pub model: ModelConfig,
+    pub normalisation: Normalisation,
+    /// Absent for checkpoints not produced by the trainer.
+    pub training: Option<TrainConfig>,
+    /// Training iterations done so far.
+    pub iteration: u64,
+    pub datasets: Vec<DatasetFingerprint>,
+    pub parameters: usize,
+    pub weights_sha256: String,
+    /// Present when the optimizer state was saved (exact resume).
+    pub optimizer_sha256: Option<String>,
+}
+
+/// What [`save`] is given besides the tensors.
+#[derive(Debug, Clone)]
+pub struct SaveInfo<'a> {
+    pub model: &'a ModelConfig,
+    pub training: Option<&'a TrainConfig>,
+    pub iteration: u64,
+    pub datasets: &'a [DatasetFingerprint],
+    pub parent: Option<&'a str>,
+}
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    let digest = Sha256::digest(bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+fn serialize(tensors: &BTreeMap<String, Tensor>) -> Result<Vec<u8>, Error> {
+    let views: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
+    safetensors::serialize(views, None).map_err(|e| Error::Candle(candle_core::Error::wrap(e)))
+}
+
+/// Writes a checkpoint into `dir` (created if needed); the manifest is written last, so a
+/// folder with a manifest is complete.
+pub fn save(
+    dir: &Path,
+    weights: &BTreeMap<String, Tensor>,
+    optimizer: Option<&BTreeMap<String, Tensor>>,
+    info: &SaveInfo<'_>,
+) -> Result<Manifest, Error> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let bytes = serialize(weights)?;
+    let weights_sha256 = sha256_hex(&bytes);
+    write_atomic(&dir.join(WEIGHTS_FILE), &bytes)?;
+    let optimizer_sha256 = match optimizer {
+        Some(o) => {
+            let bytes = serialize(o)?;
+            write_atomic(&dir.join(OPTIMIZER_FILE), &bytes)?;
+            Some(sha256_hex(&bytes))
+        }
+        None => None,
+    };
+    let manifest = Manifest {
+        format_version: MANIFEST_VERSION,
+        version: weights_sha256[..16].to_string(),
+        parent: info.parent.map(str::to_string),
+        model: *info.model,
+        normalisation: Normalisation::current(),
+        training: info.training.cloned(),
+        iteration: info.iteration,
+        datasets: info.datasets.to_vec(),
+        parameters: weights.values().map(|t| t.elem_count()).sum(),
+        weights_sha256,
+        optimizer_sha256,
+    };
+    let path = dir.join(MANIFEST_FILE);
+    let json = serde_json::to_vec_pretty(&manifest).map_err(|source| Error::Manifest {
+        path: path.clone(),
+        source,
+    })?;
+    write_atomic(&path, &json)?;
+    Ok(manifest)
+}
+
+/// A verified checkpoint in memory.
+#[derive(Debug)]
+pub struct Loaded {
+    pub manifest: Manifest,
+    pub weights: HashMap<String, Tensor>,
+    /// The AdamW moments, when saved.
+    pub optimizer: Option<HashMap<String, Tensor>>,
+}
+
+/// Reads the manifest of `dir` (no verification beyond parsing).
+pub fn read_manifest(dir: &Path) -> Result<Manifest, Error> {
+    let path = dir.join(MANIFEST_FILE);
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|source| Error::Manifest {
+        path: path.clone(),
+        source,
+    })?;
+    if manifest.format_version != MANIFEST_VERSION {
+        return Err(Error::ManifestVersion {
+            path,
+            found: manifest.format_version,
+            expected: MANIFEST_VERSION,
+        });
+    }
+    Ok(manifest)
+}
+
+fn read_verified(path: PathBuf, expected: &str) -> Result<Vec<u8>, Error> {
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let actual = sha256_hex(&bytes);
+    if actual != expected {
+        return Err(Error::HashMismatch {
+            path,
+            expected: expected.to_string(),
+            actual,
+        });
+    }
+    Ok(bytes)
+}
+
+/// Loads and verifies the checkpoint in `dir`; `expected`, when given, must equal the
+/// manifest's architecture.
+pub fn load(dir: &Path, expected: Option<&ModelConfig>, device: &Device) -> Result<Loaded, Error> {
+    let manifest = read_manifest(dir)?;
+    let mpath = dir.join(MANIFEST_FILE);
+    let mismatch = |reason: String| Error::Mismatch {
+        path: mpath.clone(),
+        reason,
+    };
+    if let Some(exp) = expected
+        && exp != &manifest.model
+    {
+        return Err(mismatch(format!(
+            "architecture {:?} was expected, the manifest has {:?}",
+            exp, manifest.model
+        )));
+    }
+    manifest.model.validate()?;
+    if manifest.normalisation != Normalisation::current() {
+        return Err(mismatch(format!(
+            "normalisation {:?} differs from this build's {:?}",
+            manifest.normalisation,
+            Normalisation::current()
+        )));
+    }
+    if manifest.parameters != manifest.model.num_parameters() {
+        return Err(mismatch(format!(
+            "{} parameters recorded, the architecture has {}",
+            manifest.parameters,
+            manifest.model.num_parameters()
+        )));
+    }
+    let wpath = dir.join(WEIGHTS_FILE);
+    let bytes = read_verified(wpath.clone(), &manifest.weights_sha256)?;
+    let weights =
+        candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| Error::Weights {
+            path: wpath.clone(),
+            reason: e.to_string(),
+        })?;
+    let total: usize = weights.values().map(|t| t.elem_count()).sum();
+    if total != manifest.parameters {
+        return Err(Error::Weights {
+            path: wpath,
+            reason: format!(
+                "{} values stored, the architecture has {} parameters",
+                total, manifest.parameters
+            ),
+        });
+    }
+    let optimizer = match &manifest.optimizer_sha256 {
+        Some(h) => {
+            let opath = dir.join(OPTIMIZER_FILE);
+            let bytes = read_verified(opath.clone(), h)?;
+            Some(
+                candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+                    Error::Weights {
+                        path: opath,
+                        reason: e.to_string(),
+                    }
+                })?,
+            )
+        }
+        None => None,
+    };
+    Ok(Loaded {
+        manifest,
+        weights,
+        optimizer,
+    })
+}
+
+/// A fingerprint of a zarr dataset folder: SHA-256 over its metadata files (`.zgroup`,
+/// `.zattrs`, every array's `.zarray`) and the scenes array's chunks, which index every frame.
+/// Cheap even for the full dataset, and it changes whenever the scenes change.
+pub fn fingerprint_zarr(path: &Path, scenes: usize) -> Result<DatasetFingerprint, Error> {
+    let mut h = Sha256::new();
+    let mut files: Vec<PathBuf> = vec![path.join(".zgroup"), path.join(".zattrs")];
+    for array in ["scenes", "frames", "agents", "traffic_light_faces"] {
+        files.push(path.join(array).join(".zarray"));
+    }
+    let scenes_dir = path.join("scenes");
+    let mut chunks: Vec<PathBuf> = std::fs::read_dir(&scenes_dir)
+        .map_err(|e| Error::io(&scenes_dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| !n.to_string_lossy().starts_with('.'))
+        })
+        .collect();
+    chunks.sort();
+    files.extend(chunks);
+    for f in files {
+        if let Ok(bytes) = std::fs::read(&f) {
+            let rel = f.strip_prefix(path).unwrap_or(&f);
+            h.update(rel.to_string_lossy().as_bytes());
+            h.update((bytes.len() as u64).to_le_bytes());
+            h.update(&bytes);
+        }
+    }
+    let digest = h.finalize();
+    Ok(DatasetFingerprint {
+        name: path.display().to_string(),
+        sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+        scenes,
+    })
+}
+
+/// A fingerprint of scenes held in memory (synthetic data): SHA-256 of their JSON.
+pub fn fingerprint_scenes(scenes: &[drfsearch_sim::scene::Scene]) -> DatasetFingerprint {
+    let mut h = Sha256::new();
+    for s in scenes {
+        if let Ok(j) = serde_json::to_vec(s) {
+            h.update(&j);
+        }
+    }
+    let digest = h.finalize();
+    DatasetFingerprint {
+        name: "memory".to_string(),
+        sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+        scenes: scenes.len(),
+    }
+}

@@ -1,0 +1,22 @@
+//! The imitation-learning ego policy (POLICY.md): vectorised features, the Urban Driver network
+//! with a spline (seed paper) or waypoint (baseline) head, closed-loop training with offline
+//! expert queries, checkpoints with verified manifests, and frozen batched inference behind
+//! [`drfsearch_sim::rollout::EgoPolicy`].
+
+pub mod error;
+pub mod features;
+pub mod model;
+pub mod spline;
+
+pub use error::Error;
+pub use features::{FeatureBatch, FeatureConfig, ModelInputs};
+pub use model::{HeadKind, Mode, ModelConfig, Preset, UrbanDriver};
+pub mod checkpoint;
+pub mod params;
+pub mod planner;
+pub mod probe;
+pub mod train;
+
+pub use checkpoint::{DatasetFingerprint, Manifest};
+pub use planner::{ConstantSpeed, IlPolicy, InferenceOptions};
+pub use train::{TrainConfig, Trainer};

@@ -1,0 +1,181 @@
+//! Frozen batched inference: [`IlPolicy`] plans a whole batch of rollout instances with one
+//! forward pass, on a rayon pool of its own (the thread-count setting; candle's CPU kernels run
+//! on the pool they are called from).
+
+use std::path::Path;
+use std::sync::Mutex;
+
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+use drfsearch_sim::geometry::Pose2;
+use drfsearch_sim::rollout::{EgoAction, EgoPolicy, PolicyError, StepView};
+
+use crate::policy::checkpoint::{self, Manifest};
+use crate::policy::error::Error;
+use crate::policy::features::FeatureBatch;
+use crate::policy::model::{HeadKind, Mode, ModelConfig, UrbanDriver};
+use crate::policy::spline::{self, NUM_COEFFS};
+
+/// Turns one instance's network outputs into the next pose in its ego frame: the spline at
+/// u = 0.1 (one step), or the first waypoint.
+pub fn next_pose(head: HeadKind, out: &[f32]) -> Pose2 {
+    match head {
+        HeadKind::Spline => {
+            let mut c = [0f64; NUM_COEFFS];
+            for (c, &o) in c.iter_mut().zip(out) {
+                *c = o as f64;
+            }
+            spline::eval(&c, 0.1)
+        }
+        HeadKind::Waypoints => Pose2::new(out[0] as f64, out[1] as f64, out[2] as f64),
+    }
+}
+
+/// Runs `model` on `views` and writes one action per view. `batch` is scratch space.
+pub(crate) fn plan_with(
+    model: &UrbanDriver,
+    device: &Device,
+    batch: &mut FeatureBatch,
+    views: &[StepView<'_>],
+    actions: &mut [EgoAction],
+) -> Result<(), Error> {
+    if views.is_empty() {
+        return Ok(());
+    }
+    batch.clear();
+    for v in views {
+        batch.push(v);
+    }
+    let inputs = batch.pack(device)?;
+    let out = model.forward(&inputs, Mode::Infer)?.detach();
+    let out: Vec<f32> = out.flatten_all()?.to_vec1()?;
+    let k = model.config().head.outputs();
+    for (i, a) in actions.iter_mut().enumerate() {
+        *a = EgoAction::Relative(next_pose(model.config().head, &out[i * k..(i + 1) * k]));
+    }
+    Ok(())
+}
+
+/// Options for a frozen policy.
+#[derive(Debug, Clone)]
+pub struct InferenceOptions {
+    /// CPU threads for the forward pass (1 = single-threaded). 0 = rayon's default.
+    pub threads: usize,
+    pub device: Device,
+}
+
+impl Default for InferenceOptions {
+    fn default() -> Self {
+        Self {
+            threads: 1,
+            device: Device::Cpu,
+        }
+    }
+}
+
+/// A frozen imitation-learning policy.
+#[derive(Debug)]
+pub struct IlPolicy {
+    name: String,
+    model: UrbanDriver,
+    device: Device,
+    pool: rayon::ThreadPool,
+    batch: Mutex<FeatureBatch>,
+    manifest: Option<Manifest>,
+}
+
+impl IlPolicy {
+    /// Loads and verifies a checkpoint folder.
+    pub fn load(dir: &Path, opts: &InferenceOptions) -> Result<Self, Error> {
+        let loaded = checkpoint::load(dir, None, &opts.device)?;
+        let cfg = loaded.manifest.model;
+        let vb = VarBuilder::from_tensors(loaded.weights, DType::F32, &opts.device);
+        let model = UrbanDriver::new(&cfg, vb).map_err(|e| Error::Weights {
+            path: dir.join(checkpoint::WEIGHTS_FILE),
+            reason: e.to_string(),
+        })?;
+        let mut p = Self::from_model(model, opts)?;
+        p.name = format!("il-{}:{}", cfg.head.as_str(), loaded.manifest.version);
+        p.manifest = Some(loaded.manifest);
+        Ok(p)
+    }
+
+    /// Wraps a model built elsewhere.
+    pub fn from_model(model: UrbanDriver, opts: &InferenceOptions) -> Result<Self, Error> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(opts.threads)
+            .thread_name(|i| format!("il-policy-{i}"))
+            .build()
+            .map_err(|e| Error::InvalidConfig {
+                field: "threads",
+                reason: e.to_string(),
+            })?;
+        let cfg: ModelConfig = *model.config();
+        Ok(Self {
+            name: format!("il-{}", cfg.head.as_str()),
+            batch: Mutex::new(FeatureBatch::new(cfg.features)),
+            model,
+            device: opts.device.clone(),
+            pool,
+            manifest: None,
+        })
+    }
+
+    pub fn model(&self) -> &UrbanDriver {
+        &self.model
+    }
+
+    /// The verified manifest, for loaded checkpoints.
+    pub fn manifest(&self) -> Option<&Manifest> {
+        self.manifest.as_ref()
+    }
+
+    /// Raw network outputs for `views`, `(views.len(), outputs)` row-major.
+    pub fn predict(&self, views: &[StepView<'_>]) -> Result<Vec<f32>, Error> {
+        self.pool.install(|| {
+            let mut batch = self.batch.lock().unwrap_or_else(|e| e.into_inner());
+            batch.clear();
+            for v in views {
+                batch.push(v);
+            }
+            let inputs = batch.pack(&self.device)?;
+            let out = self.model.forward(&inputs, Mode::Infer)?;
+            Ok(out.flatten_all()?.to_vec1()?)
+        })
+    }
+}
+
+impl EgoPolicy for IlPolicy {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn plan(&self, views: &[StepView<'_>], actions: &mut [EgoAction]) -> Result<(), PolicyError> {
+        self.pool
+            .install(|| {
+                let mut batch = self.batch.lock().unwrap_or_else(|e| e.into_inner());
+                plan_with(&self.model, &self.device, &mut batch, views, actions)
+            })
+            .map_err(|e| PolicyError {
+                policy: self.name.clone(),
+                source: Box::new(e),
+            })
+    }
+}
+
+/// The constant-speed baseline: keeps the heading and the current speed (logged at step 0).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ConstantSpeed;
+
+impl EgoPolicy for ConstantSpeed {
+    fn name(&self) -> String {
+        "constant-speed".to_string()
+    }
+
+    fn plan(&self, views: &[StepView<'_>], actions: &mut [EgoAction]) -> Result<(), PolicyError> {
+        for (v, a) in views.iter().zip(actions.iter_mut()) {
+            *a = EgoAction::Relative(Pose2::new(v.ego_speed() * drfsearch_sim::DT, 0.0, 0.0));
+        }
+        Ok(())
+    }
+}
