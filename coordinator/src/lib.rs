@@ -2,6 +2,8 @@
 //! the reaper, aggregation of critical picks, the augmentation-job queue, the policy registry
 //! and the SQLite store (DESIGN.md).
 //!
+//! Use: `Coordinator::open(db, Config)` then `serve(listener, coordinator, shutdown)`. The
+//! database is the only state: reopening the same file after a restart resumes every batch.
 //! It never links candle (the `worker` crate), so it stays quick to build.
 
 pub mod clock;
@@ -9,8 +11,18 @@ pub mod config;
 pub mod convert;
 pub mod error;
 pub mod ids;
+pub mod reaper;
+pub mod server;
+pub mod service;
 pub mod settings;
+pub mod state;
+pub mod store;
+pub mod submit;
+pub mod telemetry;
 
 pub use config::{Config, ConfigError};
 pub use error::{Error, FieldViolation, Result};
 pub use ids::{BatchId, JobId, PolicyVersion, SceneId, ShardId, WorkerId};
+pub use server::{ServeError, serve};
+pub use settings::BatchSettings;
+pub use state::Coordinator;

@@ -273,6 +273,7 @@ pub fn settings_from_pb(
             radius,
             max_agents: cfg.max_agents as usize,
             allow_fewer: s.allow_fewer,
+            ..SelectionConfig::default()
         },
         aggressive,
         cautious,

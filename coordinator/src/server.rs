@@ -1,0 +1,72 @@
+//! `serve`: the coordinator's gRPC server on a caller-owned listener, with health, reflection
+//! (v1 and v1alpha) and the reaper, until the caller's token is cancelled (mini-redis style).
+
+use std::sync::Arc;
+
+use drfsearch_proto::FILE_DESCRIPTOR_SET;
+use drfsearch_proto::v1::search_service_server::SearchServiceServer;
+use drfsearch_proto::v1::work_service_server::WorkServiceServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tracing::info;
+
+use crate::reaper;
+use crate::service::search::SearchApi;
+use crate::service::work::WorkApi;
+use crate::state::Coordinator;
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("building the reflection service: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    #[error("gRPC transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Serves SearchService, WorkService, grpc.health.v1 and reflection on `listener` until
+/// `shutdown` is cancelled, running the reaper alongside; returns once in-flight requests and
+/// background tasks have stopped.
+pub async fn serve(
+    listener: TcpListener,
+    coordinator: Arc<Coordinator>,
+    shutdown: CancellationToken,
+) -> Result<(), ServeError> {
+    let addr = listener.local_addr().ok();
+    let tracker = TaskTracker::new();
+    tracker.spawn(reaper::run(coordinator.clone(), shutdown.child_token()));
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<SearchServiceServer<SearchApi>>().await;
+    health.set_serving::<WorkServiceServer<WorkApi>>().await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+
+    let max = coordinator.config.max_message_bytes;
+    let search = SearchServiceServer::new(SearchApi::new(coordinator.clone(), shutdown.clone()))
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    let work = WorkServiceServer::new(WorkApi::new(coordinator.clone()))
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max);
+    info!(addr = ?addr, "coordinator serving");
+    let result = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(search)
+        .add_service(work)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown.cancelled())
+        .await;
+    shutdown.cancel();
+    tracker.close();
+    tracker.wait().await;
+    info!("coordinator stopped");
+    result.map_err(ServeError::from)
+}

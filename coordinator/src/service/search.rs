@@ -1,0 +1,202 @@
+//! `drfsearch.v1.SearchService`: submit, watch, read and cancel batches.
+
+use std::sync::Arc;
+
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_server::SearchService;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status};
+use tracing::{info, instrument};
+
+use super::views::{batch_summary, policy_info, scene_summary};
+use crate::convert::results::result_to_pb;
+use crate::convert::settings::settings_to_pb;
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, SceneId};
+use crate::state::Coordinator;
+use crate::submit;
+
+/// The client-facing service.
+#[derive(Debug, Clone)]
+pub struct SearchApi {
+    pub(crate) c: Arc<Coordinator>,
+    pub(crate) shutdown: CancellationToken,
+}
+
+impl SearchApi {
+    pub fn new(c: Arc<Coordinator>, shutdown: CancellationToken) -> Self {
+        Self { c, shutdown }
+    }
+
+    /// SubmitBatch without the transport (also used by in-process callers).
+    #[instrument(skip_all, fields(scenes = req.scenes.len()))]
+    pub async fn submit(&self, req: pb::SubmitBatchRequest) -> Result<pb::SubmitBatchResponse> {
+        // A retry with a known key answers without re-reading datasets.
+        if let Some(key) = submit::idempotency_key(&req)?
+            && let Some(found) = self
+                .c
+                .store
+                .find_idempotent(&key, &submit::request_hash(&req))
+                .await?
+        {
+            return Ok(submitted(found));
+        }
+        let cfg = self.c.config.clone();
+        let new = tokio::task::spawn_blocking(move || submit::prepare(&req, &cfg))
+            .await
+            .map_err(|e| Error::Internal(format!("validation task: {e}")))??;
+        let inserted = self.c.store.insert_batch(&new, self.c.now()).await?;
+        if !inserted.deduplicated {
+            info!(batch = %inserted.batch_id, scenes = inserted.scene_ids.len(),
+                  combinations = inserted.total_combinations, "batch accepted");
+            metrics::counter!("drfsearch_batches_submitted_total").increment(1);
+        }
+        self.c.notify();
+        Ok(submitted(inserted))
+    }
+}
+
+fn submitted(b: crate::store::batches::InsertedBatch) -> pb::SubmitBatchResponse {
+    pb::SubmitBatchResponse {
+        batch_id: b.batch_id.0,
+        deduplicated: b.deduplicated,
+        scene_ids: b.scene_ids.iter().map(|s| s.to_string()).collect(),
+        total_combinations: b.total_combinations,
+    }
+}
+
+fn batch_id(s: &str) -> Result<BatchId> {
+    BatchId::parse(s).map_err(|e| Error::invalid("batch_id", e.to_string()))
+}
+
+#[tonic::async_trait]
+impl SearchService for SearchApi {
+    async fn submit_batch(
+        &self,
+        request: Request<pb::SubmitBatchRequest>,
+    ) -> Result<Response<pb::SubmitBatchResponse>, Status> {
+        Ok(Response::new(self.submit(request.into_inner()).await?))
+    }
+
+    type WatchBatchStream = ReceiverStream<Result<pb::BatchEvent, Status>>;
+
+    #[instrument(skip_all, fields(batch = %request.get_ref().batch_id))]
+    async fn watch_batch(
+        &self,
+        request: Request<pb::WatchBatchRequest>,
+    ) -> Result<Response<Self::WatchBatchStream>, Status> {
+        let id = batch_id(&request.get_ref().batch_id)?;
+        self.c.store.batch(&id).await?;
+        let (tx, rx) = mpsc::channel(16);
+        tokio::spawn(super::watch::run(
+            self.c.clone(),
+            id,
+            tx,
+            self.shutdown.child_token(),
+        ));
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn get_batch(
+        &self,
+        request: Request<pb::GetBatchRequest>,
+    ) -> Result<Response<pb::GetBatchResponse>, Status> {
+        let id = batch_id(&request.get_ref().batch_id)?;
+        let b = self.c.store.batch(&id).await?;
+        let scenes = self.c.store.scenes(&id).await?;
+        let settings = self.c.store.batch_settings(&id).await?;
+        Ok(Response::new(pb::GetBatchResponse {
+            batch: Some(batch_summary(&b)),
+            scenes: scenes.iter().map(scene_summary).collect(),
+            settings: Some(settings_to_pb(&settings)),
+        }))
+    }
+
+    async fn list_batches(
+        &self,
+        request: Request<pb::ListBatchesRequest>,
+    ) -> Result<Response<pb::ListBatchesResponse>, Status> {
+        let r = request.into_inner();
+        let size = match r.page_size {
+            0 => 50,
+            n => n.min(500),
+        };
+        let after = if r.page_token.is_empty() {
+            None
+        } else {
+            let (ms, id) = r
+                .page_token
+                .split_once(':')
+                .and_then(|(ms, id)| Some((ms.parse::<i64>().ok()?, id.to_string())))
+                .ok_or_else(|| Error::invalid("page_token", "not a token from ListBatches"))?;
+            Some((ms, id))
+        };
+        let rows = self.c.store.list_batches(size, after).await?;
+        let next = if rows.len() == size as usize {
+            rows.last()
+                .map(|b| format!("{}:{}", b.created_ms, b.id))
+                .unwrap_or_default()
+        } else {
+            String::new()
+        };
+        Ok(Response::new(pb::ListBatchesResponse {
+            batches: rows.iter().map(batch_summary).collect(),
+            next_page_token: next,
+        }))
+    }
+
+    #[instrument(skip_all, fields(batch = %request.get_ref().batch_id))]
+    async fn cancel_batch(
+        &self,
+        request: Request<pb::CancelBatchRequest>,
+    ) -> Result<Response<pb::CancelBatchResponse>, Status> {
+        let id = batch_id(&request.get_ref().batch_id)?;
+        self.c.store.cancel_batch(&id, self.c.now()).await?;
+        self.c.notify();
+        info!("batch cancelled");
+        let b = self.c.store.batch(&id).await?;
+        Ok(Response::new(pb::CancelBatchResponse {
+            batch: Some(batch_summary(&b)),
+        }))
+    }
+
+    async fn get_scene_results(
+        &self,
+        request: Request<pb::GetSceneResultsRequest>,
+    ) -> Result<Response<pb::GetSceneResultsResponse>, Status> {
+        let r = request.into_inner();
+        let id =
+            SceneId::parse(&r.scene_id).map_err(|e| Error::invalid("scene_id", e.to_string()))?;
+        let limit = match r.limit {
+            0 => 256,
+            n => n.min(4096),
+        };
+        let scene = self.c.store.scene(id).await?;
+        let results = self.c.store.scene_results(id, r.start_index, limit).await?;
+        let next = if results.len() == limit as usize {
+            results.last().map(|x| x.index + 1)
+        } else {
+            None
+        };
+        Ok(Response::new(pb::GetSceneResultsResponse {
+            scene: Some(scene_summary(&scene)),
+            results: results
+                .iter()
+                .map(|x| result_to_pb(x, r.omit_series))
+                .collect(),
+            next_start_index: next,
+        }))
+    }
+
+    async fn list_policies(
+        &self,
+        _request: Request<pb::ListPoliciesRequest>,
+    ) -> Result<Response<pb::ListPoliciesResponse>, Status> {
+        let rows = self.c.store.policies().await?;
+        Ok(Response::new(pb::ListPoliciesResponse {
+            policies: rows.iter().map(policy_info).collect(),
+        }))
+    }
+}

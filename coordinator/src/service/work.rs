@@ -1,0 +1,336 @@
+//! `drfsearch.v1.WorkService`: registration, polls (heartbeat + leases), shard completion and
+//! failure, policy download, and the trainer's job queue and policy publishing.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use drfsearch_proto::PROTOCOL_VERSION;
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::work_service_server::WorkService;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+use tracing::{debug, info, instrument, warn};
+
+use super::lease::lease_to_pb;
+use crate::convert::Violations;
+use crate::convert::results::result_from_pb;
+use crate::error::{Error, Result};
+use crate::ids::{JobId, PolicyVersion, ShardId, WorkerId};
+use crate::state::Coordinator;
+use crate::store::leases::FailureOutcome;
+use crate::store::workers::Role;
+
+/// The worker-facing service.
+#[derive(Debug, Clone)]
+pub struct WorkApi {
+    pub(crate) c: Arc<Coordinator>,
+}
+
+impl WorkApi {
+    pub fn new(c: Arc<Coordinator>) -> Self {
+        Self { c }
+    }
+}
+
+fn worker_id(s: &str) -> Result<WorkerId> {
+    WorkerId::parse(s).map_err(|e| Error::invalid("worker_id", e.to_string()))
+}
+
+fn shard_id(field: &str, s: &str) -> Result<ShardId> {
+    ShardId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
+}
+
+impl WorkApi {
+    /// PollWork without the transport.
+    pub async fn poll(&self, r: pb::PollWorkRequest) -> Result<pb::PollWorkResponse> {
+        let started = Instant::now();
+        let worker = worker_id(&r.worker_id)?;
+        let active = r
+            .active_shard_ids
+            .iter()
+            .enumerate()
+            .map(|(i, s)| shard_id(&format!("active_shard_ids[{i}]"), s))
+            .collect::<Result<Vec<_>>>()?;
+        let now = self.c.now();
+        self.c.store.touch_worker(&worker, now).await?;
+        let lease_ms = self.c.config.lease_ms();
+        let revoked = self
+            .c
+            .store
+            .extend_leases(&worker, &active, now, lease_ms)
+            .await?;
+        let n = r.free_slots.min(self.c.config.max_leases_per_poll);
+        let granted = self.c.store.lease_shards(&worker, n, now, lease_ms).await?;
+        let mut leases = Vec::with_capacity(granted.len());
+        for l in &granted {
+            debug!(worker = %worker, batch = %l.batch, scene = %l.scene, shard = %l.shard,
+                   attempt = l.attempt, "shard leased");
+            leases.push(lease_to_pb(&self.c, l).await?);
+        }
+        if !granted.is_empty() {
+            metrics::counter!("drfsearch_leases_granted_total").increment(granted.len() as u64);
+            self.c.notify();
+        }
+        metrics::histogram!("drfsearch_poll_seconds").record(started.elapsed().as_secs_f64());
+        Ok(pb::PollWorkResponse {
+            leases,
+            revoked_shard_ids: revoked.iter().map(|s| s.to_string()).collect(),
+            poll_after_ms: if granted.is_empty() {
+                self.c.config.idle_poll_interval.as_millis() as u64
+            } else {
+                0
+            },
+        })
+    }
+
+    /// CompleteShard without the transport.
+    pub async fn complete(&self, r: pb::CompleteShardRequest) -> Result<pb::CompleteShardResponse> {
+        let worker = worker_id(&r.worker_id)?;
+        let shard = shard_id("shard_id", &r.shard_id)?;
+        let now = self.c.now();
+        self.c.store.touch_worker(&worker, now).await?;
+        let span = tracing::info_span!("complete_shard", worker = %worker, shard = %shard);
+        let _enter = span.enter();
+        match r.outcome {
+            None => Err(Error::invalid("outcome", "set `results` or `failure`")),
+            Some(pb::complete_shard_request::Outcome::Failure(f)) => {
+                let reason: String = f.reason.chars().take(2000).collect();
+                let outcome = self
+                    .c
+                    .store
+                    .fail_shard(shard, f.retryable, &reason, self.c.config.max_attempts, now)
+                    .await?;
+                warn!(retryable = f.retryable, reason = %reason, outcome = ?outcome, "shard failed");
+                if outcome == FailureOutcome::Failed {
+                    metrics::counter!("drfsearch_shards_failed_total").increment(1);
+                }
+                self.c.notify();
+                Ok(pb::CompleteShardResponse {
+                    duplicate: false,
+                    discarded: outcome == FailureOutcome::Ignored,
+                })
+            }
+            Some(pb::complete_shard_request::Outcome::Results(res)) => {
+                let (start, end) = self.c.store.shard_range(shard).await?;
+                let mut v = Violations::default();
+                let mut decoded = Vec::with_capacity(res.results.len());
+                for (i, x) in res.results.iter().enumerate() {
+                    if let Some(d) = result_from_pb(x, &format!("results.results[{i}]"), &mut v) {
+                        decoded.push(d);
+                    }
+                }
+                let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
+                idx.sort_unstable();
+                if v.is_empty() && !idx.iter().copied().eq(start..end) {
+                    v.push(
+                        "results.results",
+                        format!(
+                            "the indices must be exactly {start}..{end}, each once ({} given)",
+                            idx.len()
+                        ),
+                    );
+                }
+                if !v.is_empty() {
+                    return Err(Error::InvalidArgument(v.0));
+                }
+                let done = self.c.store.complete_shard(shard, &decoded, now).await?;
+                metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
+                if let Some((scene, critical)) = done.scene_completed {
+                    info!(scene = %scene, critical, "scene complete");
+                    metrics::counter!("drfsearch_scenes_completed_total").increment(1);
+                }
+                if let Some(b) = &done.batch_finished {
+                    info!(batch = %b, "batch finished");
+                }
+                self.c.notify();
+                Ok(pb::CompleteShardResponse {
+                    duplicate: done.duplicate,
+                    discarded: done.discarded,
+                })
+            }
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl WorkService for WorkApi {
+    #[instrument(skip_all, fields(role = request.get_ref().role, capacity = request.get_ref().capacity))]
+    async fn register_worker(
+        &self,
+        request: Request<pb::RegisterWorkerRequest>,
+    ) -> Result<Response<pb::RegisterWorkerResponse>, Status> {
+        let r = request.into_inner();
+        if r.protocol_version != PROTOCOL_VERSION {
+            return Err(Error::FailedPrecondition(format!(
+                "worker protocol version {} is not supported: this coordinator speaks {PROTOCOL_VERSION}",
+                r.protocol_version
+            ))
+            .into());
+        }
+        let role = match pb::WorkerRole::try_from(r.role) {
+            Ok(pb::WorkerRole::Search) => Role::Search,
+            Ok(pb::WorkerRole::Trainer) => Role::Trainer,
+            _ => return Err(Error::invalid("role", "must be SEARCH or TRAINER").into()),
+        };
+        if r.capacity == 0 {
+            return Err(Error::invalid("capacity", "must be at least 1").into());
+        }
+        let name: String = r.name.chars().take(200).collect();
+        let id = self
+            .c
+            .store
+            .register_worker(role, r.capacity, &name, r.protocol_version, self.c.now())
+            .await?;
+        info!(worker = %id, name = %name, "worker registered");
+        let lease_ms = self.c.config.lease_ms() as u64;
+        Ok(Response::new(pb::RegisterWorkerResponse {
+            worker_id: id.0,
+            protocol_version: PROTOCOL_VERSION,
+            lease_duration_ms: lease_ms,
+            heartbeat_interval_ms: (lease_ms / 3).max(1),
+        }))
+    }
+
+    async fn poll_work(
+        &self,
+        request: Request<pb::PollWorkRequest>,
+    ) -> Result<Response<pb::PollWorkResponse>, Status> {
+        Ok(Response::new(self.poll(request.into_inner()).await?))
+    }
+
+    async fn complete_shard(
+        &self,
+        request: Request<pb::CompleteShardRequest>,
+    ) -> Result<Response<pb::CompleteShardResponse>, Status> {
+        Ok(Response::new(self.complete(request.into_inner()).await?))
+    }
+
+    type FetchPolicyStream = ReceiverStream<Result<pb::PolicyChunk, Status>>;
+
+    #[instrument(skip_all, fields(version = %request.get_ref().version))]
+    async fn fetch_policy(
+        &self,
+        request: Request<pb::FetchPolicyRequest>,
+    ) -> Result<Response<Self::FetchPolicyStream>, Status> {
+        let version = PolicyVersion::parse(&request.get_ref().version)
+            .map_err(|e| Error::invalid("version", e.to_string()))?;
+        let (row, weights) = self.c.store.policy_weights(&version).await?;
+        let chunk = self.c.config.policy_chunk_bytes;
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(async move {
+            let total = weights.len() as u64;
+            let mut offset = 0usize;
+            loop {
+                let end = (offset + chunk).min(weights.len());
+                let first = offset == 0;
+                let msg = pb::PolicyChunk {
+                    version: row.version.0.clone(),
+                    manifest_json: if first {
+                        row.manifest_json.clone()
+                    } else {
+                        String::new()
+                    },
+                    weights_sha256: if first {
+                        row.weights_sha256.clone()
+                    } else {
+                        String::new()
+                    },
+                    total_bytes: if first { total } else { 0 },
+                    offset: offset as u64,
+                    data: weights[offset..end].to_vec(),
+                };
+                if tx.send(Ok(msg)).await.is_err() || end >= weights.len() {
+                    break;
+                }
+                offset = end;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn poll_training_job(
+        &self,
+        request: Request<pb::PollTrainingJobRequest>,
+    ) -> Result<Response<pb::PollTrainingJobResponse>, Status> {
+        let worker = worker_id(&request.get_ref().worker_id)?;
+        let now = self.c.now();
+        self.c.store.touch_worker(&worker, now).await?;
+        let Some(job) = self
+            .c
+            .store
+            .lease_job(&worker, now, self.c.config.lease_ms())
+            .await?
+        else {
+            return Ok(Response::new(pb::PollTrainingJobResponse { job: None }));
+        };
+        let lease = crate::store::leases::Lease {
+            shard: ShardId(0),
+            scene: job.scene,
+            batch: crate::ids::BatchId(String::new()),
+            start: job.combination,
+            end: job.combination + 1,
+            attempt: 1,
+            deadline_ms: job.deadline_ms,
+        };
+        let l = lease_to_pb(&self.c, &lease).await?;
+        Ok(Response::new(pb::PollTrainingJobResponse {
+            job: Some(pb::TrainingJob {
+                job_id: job.id.0,
+                scene_id: job.scene.to_string(),
+                scenario: l.scenario,
+                agent_track_ids: l.agent_track_ids,
+                combination_index: job.combination,
+                aggressive: l.aggressive,
+                cautious: l.cautious,
+                policy_version: job.policy_version,
+                deadline_unix_ms: job.deadline_ms,
+            }),
+        }))
+    }
+
+    async fn complete_training_job(
+        &self,
+        request: Request<pb::CompleteTrainingJobRequest>,
+    ) -> Result<Response<pb::CompleteTrainingJobResponse>, Status> {
+        let r = request.into_inner();
+        worker_id(&r.worker_id)?;
+        let id = JobId::parse(&r.job_id).map_err(|e| Error::invalid("job_id", e.to_string()))?;
+        let error = (!r.error.is_empty()).then_some(r.error.as_str());
+        self.c.store.complete_job(&id, error, self.c.now()).await?;
+        Ok(Response::new(pb::CompleteTrainingJobResponse {}))
+    }
+
+    #[instrument(skip_all, fields(version = %request.get_ref().version))]
+    async fn publish_policy(
+        &self,
+        request: Request<pb::PublishPolicyRequest>,
+    ) -> Result<Response<pb::PublishPolicyResponse>, Status> {
+        let r = request.into_inner();
+        let version = PolicyVersion::parse(&r.version)
+            .map_err(|e| Error::invalid("version", e.to_string()))?;
+        let parent = if r.parent_version.is_empty() {
+            None
+        } else {
+            Some(
+                PolicyVersion::parse(&r.parent_version)
+                    .map_err(|e| Error::invalid("parent_version", e.to_string()))?,
+            )
+        };
+        self.c
+            .store
+            .register_policy(
+                &version,
+                &r.manifest_json,
+                &r.weights,
+                &r.weights_sha256,
+                parent.as_ref(),
+                self.c.now(),
+            )
+            .await?;
+        info!("policy published");
+        Ok(Response::new(pb::PublishPolicyResponse {
+            version: version.0,
+        }))
+    }
+}

@@ -1,0 +1,330 @@
+//! Shard leases: granting them in one write transaction (so no shard is leased twice at once),
+//! extending them on heartbeats, failures reported by workers, and the reaper that returns
+//! expired leases to the queue or fails a shard after its last attempt.
+
+use sqlx::{Row, SqliteConnection};
+
+use super::Store;
+use super::batches::finish_batch_if_done;
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, SceneId, ShardId, WorkerId};
+
+/// A shard just leased.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Lease {
+    pub shard: ShardId,
+    pub scene: SceneId,
+    pub batch: BatchId,
+    pub start: u64,
+    pub end: u64,
+    pub attempt: u32,
+    pub deadline_ms: i64,
+}
+
+/// What a lease carries besides the range: the scene's window and the batch's settings.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ScenePayload {
+    pub batch: BatchId,
+    pub scenario_json: String,
+    pub agents_json: String,
+    pub settings_json: String,
+    pub policy_version: String,
+    pub weights_sha256: String,
+}
+
+/// What one reaper pass did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Reaped {
+    /// Expired leases returned to the queue.
+    pub requeued: Vec<ShardId>,
+    /// Expired leases that were the shard's last attempt.
+    pub failed: Vec<ShardId>,
+}
+
+/// How a reported failure was handled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FailureOutcome {
+    Requeued,
+    Failed,
+    /// The shard was no longer leased (done, cancelled, failed): nothing changed.
+    Ignored,
+}
+
+impl Store {
+    /// Leases up to `n` pending shards (oldest first) to `worker` until `now + lease_ms`.
+    pub async fn lease_shards(
+        &self,
+        worker: &WorkerId,
+        n: u32,
+        now: i64,
+        lease_ms: i64,
+    ) -> Result<Vec<Lease>> {
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let deadline = now + lease_ms;
+        let mut tx = self.write().await?;
+        let rows = sqlx::query(
+            "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
+                 attempts = attempts + 1, updated_ms = ?3
+             WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id LIMIT ?4)
+             RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts",
+        )
+        .bind(&worker.0)
+        .bind(deadline)
+        .bind(now)
+        .bind(n as i64)
+        .fetch_all(&mut *tx)
+        .await
+        .map_err(Error::db("leasing shards"))?;
+        let mut leases: Vec<Lease> = rows
+            .iter()
+            .map(|r| Lease {
+                shard: ShardId(r.get("id")),
+                scene: SceneId(r.get("scene_id")),
+                batch: BatchId(r.get("batch_id")),
+                start: r.get::<i64, _>("combination_start") as u64,
+                end: r.get::<i64, _>("combination_end") as u64,
+                attempt: r.get::<i64, _>("attempts") as u32,
+                deadline_ms: deadline,
+            })
+            .collect();
+        leases.sort_by_key(|l| l.shard);
+        let mut scenes: Vec<i64> = leases.iter().map(|l| l.scene.0).collect();
+        scenes.dedup();
+        for s in &scenes {
+            sqlx::query(
+                "UPDATE scenes SET status = 'running', updated_ms = ?2
+                 WHERE id = ?1 AND status = 'pending'",
+            )
+            .bind(s)
+            .bind(now)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db("starting a scene"))?;
+        }
+        let mut batches: Vec<&str> = leases.iter().map(|l| l.batch.0.as_str()).collect();
+        batches.sort_unstable();
+        batches.dedup();
+        for b in batches {
+            sqlx::query(
+                "UPDATE batches SET status = 'running', updated_ms = ?2
+                 WHERE id = ?1 AND status = 'pending'",
+            )
+            .bind(b)
+            .bind(now)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db("starting a batch"))?;
+        }
+        tx.commit().await.map_err(Error::db("leasing shards"))?;
+        Ok(leases)
+    }
+
+    /// The payload of a scene's leases.
+    pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
+        let row = sqlx::query(
+            "SELECT s.batch_id, s.scenario_json, s.agent_track_ids, b.settings_json,
+                    b.policy_version, p.weights_sha256
+             FROM scenes s JOIN batches b ON b.id = s.batch_id
+             JOIN policies p ON p.version = b.policy_version
+             WHERE s.id = ?",
+        )
+        .bind(scene.0)
+        .fetch_optional(&self.pool)
+        .await
+        .map_err(Error::db("reading a lease payload"))?
+        .ok_or_else(|| Error::NotFound {
+            kind: "scene",
+            id: scene.to_string(),
+        })?;
+        Ok(ScenePayload {
+            batch: BatchId(row.get("batch_id")),
+            scenario_json: row.get("scenario_json"),
+            agents_json: row.get("agent_track_ids"),
+            settings_json: row.get("settings_json"),
+            policy_version: row.get("policy_version"),
+            weights_sha256: row.get("weights_sha256"),
+        })
+    }
+
+    /// Extends the leases `worker` still holds among `active`; returns the ones it does not
+    /// hold any more (cancelled, failed, done or leased to another worker).
+    pub async fn extend_leases(
+        &self,
+        worker: &WorkerId,
+        active: &[ShardId],
+        now: i64,
+        lease_ms: i64,
+    ) -> Result<Vec<ShardId>> {
+        if active.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut tx = self.write().await?;
+        let mut revoked = Vec::new();
+        for s in active {
+            let done = sqlx::query(
+                "UPDATE shards SET lease_deadline_ms = ?3, updated_ms = ?4
+                 WHERE id = ?1 AND status = 'leased' AND lease_owner = ?2",
+            )
+            .bind(s.0)
+            .bind(&worker.0)
+            .bind(now + lease_ms)
+            .bind(now)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db("extending a lease"))?;
+            if done.rows_affected() == 0 {
+                revoked.push(*s);
+            }
+        }
+        tx.commit().await.map_err(Error::db("extending leases"))?;
+        Ok(revoked)
+    }
+
+    /// Records a failure a worker reported for a shard.
+    pub async fn fail_shard(
+        &self,
+        shard: ShardId,
+        retryable: bool,
+        reason: &str,
+        max_attempts: u32,
+        now: i64,
+    ) -> Result<FailureOutcome> {
+        let mut tx = self.write().await?;
+        let row = sqlx::query("SELECT status, attempts FROM shards WHERE id = ?")
+            .bind(shard.0)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(Error::db("reading a shard"))?
+            .ok_or_else(|| Error::NotFound {
+                kind: "shard",
+                id: shard.to_string(),
+            })?;
+        let status: String = row.get("status");
+        let attempts: i64 = row.get("attempts");
+        if status != "leased" {
+            return Ok(FailureOutcome::Ignored);
+        }
+        let outcome = if retryable && attempts < max_attempts as i64 {
+            sqlx::query(
+                "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
+                     last_error = ?2, updated_ms = ?3 WHERE id = ?1",
+            )
+            .bind(shard.0)
+            .bind(reason)
+            .bind(now)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db("requeueing a shard"))?;
+            FailureOutcome::Requeued
+        } else {
+            let why = if retryable {
+                format!("{reason} (attempt {attempts} of {max_attempts})")
+            } else {
+                reason.to_string()
+            };
+            fail_shards(&mut tx, &[shard], &why, now).await?;
+            FailureOutcome::Failed
+        };
+        tx.commit().await.map_err(Error::db("failing a shard"))?;
+        Ok(outcome)
+    }
+
+    /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
+    /// they were its last attempt.
+    pub async fn reap_expired(&self, now: i64, max_attempts: u32) -> Result<Reaped> {
+        let mut tx = self.write().await?;
+        let rows = sqlx::query(
+            "SELECT id, attempts, lease_owner FROM shards
+             WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await
+        .map_err(Error::db("finding expired leases"))?;
+        let mut out = Reaped::default();
+        for r in &rows {
+            let id = ShardId(r.get("id"));
+            let attempts: i64 = r.get("attempts");
+            let owner: Option<String> = r.get("lease_owner");
+            let why = format!(
+                "lease expired on worker {} (attempt {attempts} of {max_attempts})",
+                owner.unwrap_or_default()
+            );
+            if attempts >= max_attempts as i64 {
+                fail_shards(&mut tx, &[id], &why, now).await?;
+                out.failed.push(id);
+            } else {
+                sqlx::query(
+                    "UPDATE shards SET status = 'pending', lease_owner = NULL,
+                         lease_deadline_ms = NULL, last_error = ?2, updated_ms = ?3 WHERE id = ?1",
+                )
+                .bind(id.0)
+                .bind(&why)
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("requeueing an expired lease"))?;
+                out.requeued.push(id);
+            }
+        }
+        tx.commit().await.map_err(Error::db("reaping leases"))?;
+        Ok(out)
+    }
+
+    /// Pending shards over all batches (the queue-depth gauge).
+    pub async fn queue_depth(&self) -> Result<u64> {
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards WHERE status = 'pending'")
+            .fetch_one(&self.pool)
+            .await
+            .map_err(Error::db("counting pending shards"))?;
+        Ok(n as u64)
+    }
+}
+
+/// Fails shards with `why`: their scene fails (its other pending shards are cancelled) and the
+/// batch finishes when it has no open scene left.
+async fn fail_shards(
+    c: &mut SqliteConnection,
+    shards: &[ShardId],
+    why: &str,
+    now: i64,
+) -> Result<()> {
+    for s in shards {
+        let row = sqlx::query(
+            "UPDATE shards SET status = 'failed', lease_owner = NULL, lease_deadline_ms = NULL,
+                 last_error = ?2, updated_ms = ?3 WHERE id = ?1
+             RETURNING scene_id, batch_id",
+        )
+        .bind(s.0)
+        .bind(why)
+        .bind(now)
+        .fetch_one(&mut *c)
+        .await
+        .map_err(Error::db("failing a shard"))?;
+        let scene: i64 = row.get("scene_id");
+        let batch: String = row.get("batch_id");
+        sqlx::query(
+            "UPDATE scenes SET status = 'failed', error = ?2, updated_ms = ?3
+             WHERE id = ?1 AND status IN ('pending', 'running')",
+        )
+        .bind(scene)
+        .bind(format!("shard {s}: {why}"))
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("failing a scene"))?;
+        sqlx::query(
+            "UPDATE shards SET status = 'cancelled', updated_ms = ?2
+             WHERE scene_id = ?1 AND status = 'pending'",
+        )
+        .bind(scene)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("cancelling a failed scene's shards"))?;
+        finish_batch_if_done(c, &batch, now).await?;
+    }
+    Ok(())
+}

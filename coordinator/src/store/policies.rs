@@ -1,0 +1,169 @@
+//! The policy registry: versions with a manifest and weights, verified by SHA-256 before the
+//! row is written, so a visible version always has the weights its hash names.
+
+use sha2::{Digest, Sha256};
+use sqlx::Row;
+
+use super::Store;
+use crate::error::{Error, Result};
+use crate::ids::PolicyVersion;
+
+/// A registered policy version (without its weights).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PolicyRow {
+    pub version: PolicyVersion,
+    pub manifest_json: String,
+    pub weights_sha256: String,
+    pub weights_bytes: u64,
+    pub parent_version: Option<String>,
+    pub created_ms: i64,
+}
+
+/// Lower-case hex SHA-256.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+impl Store {
+    /// Registers a version. `sha256` must match the weights; the manifest must be a JSON object;
+    /// an existing version is `AlreadyExists`.
+    pub async fn register_policy(
+        &self,
+        version: &PolicyVersion,
+        manifest_json: &str,
+        weights: &[u8],
+        sha256: &str,
+        parent: Option<&PolicyVersion>,
+        now: i64,
+    ) -> Result<PolicyRow> {
+        let actual = sha256_hex(weights);
+        if !actual.eq_ignore_ascii_case(sha256) {
+            return Err(Error::invalid(
+                "weights_sha256",
+                format!("the weights hash to {actual}, not {sha256}"),
+            ));
+        }
+        match serde_json::from_str::<serde_json::Value>(manifest_json) {
+            Ok(serde_json::Value::Object(_)) => {}
+            _ => return Err(Error::invalid("manifest_json", "must be a JSON object")),
+        }
+        let mut tx = self.write().await?;
+        let exists = sqlx::query("SELECT 1 FROM policies WHERE version = ?")
+            .bind(&version.0)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(Error::db("checking a policy version"))?;
+        if exists.is_some() {
+            return Err(Error::AlreadyExists {
+                kind: "policy version",
+                id: version.0.clone(),
+                reason: "versions are immutable; publish a new one".into(),
+            });
+        }
+        if let Some(p) = parent {
+            let found = sqlx::query("SELECT 1 FROM policies WHERE version = ?")
+                .bind(&p.0)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(Error::db("checking a parent policy"))?;
+            if found.is_none() {
+                return Err(Error::NotFound {
+                    kind: "parent policy version",
+                    id: p.0.clone(),
+                });
+            }
+        }
+        sqlx::query(
+            "INSERT INTO policies (version, manifest_json, weights_sha256, weights, weights_bytes,
+                 parent_version, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&version.0)
+        .bind(manifest_json)
+        .bind(&actual)
+        .bind(weights)
+        .bind(weights.len() as i64)
+        .bind(parent.map(|p| p.0.as_str()))
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("registering a policy"))?;
+        tx.commit()
+            .await
+            .map_err(Error::db("registering a policy"))?;
+        Ok(PolicyRow {
+            version: version.clone(),
+            manifest_json: manifest_json.to_string(),
+            weights_sha256: actual,
+            weights_bytes: weights.len() as u64,
+            parent_version: parent.map(|p| p.0.clone()),
+            created_ms: now,
+        })
+    }
+
+    /// Every version, oldest first.
+    pub async fn policies(&self) -> Result<Vec<PolicyRow>> {
+        let rows = sqlx::query(
+            "SELECT version, manifest_json, weights_sha256, weights_bytes, parent_version,
+                    created_ms FROM policies ORDER BY created_ms, version",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(Error::db("listing policies"))?;
+        Ok(rows
+            .iter()
+            .map(|r| PolicyRow {
+                version: PolicyVersion(r.get("version")),
+                manifest_json: r.get("manifest_json"),
+                weights_sha256: r.get("weights_sha256"),
+                weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
+                parent_version: r.get("parent_version"),
+                created_ms: r.get("created_ms"),
+            })
+            .collect())
+    }
+
+    /// A version's manifest, hash and weights (read from the path when stored by path).
+    pub async fn policy_weights(&self, version: &PolicyVersion) -> Result<(PolicyRow, Vec<u8>)> {
+        let r = sqlx::query(
+            "SELECT version, manifest_json, weights_sha256, weights_bytes, parent_version,
+                    created_ms, weights, weights_path FROM policies WHERE version = ?",
+        )
+        .bind(&version.0)
+        .fetch_optional(&self.pool)
+        .await
+        .map_err(Error::db("reading a policy"))?
+        .ok_or_else(|| Error::NotFound {
+            kind: "policy version",
+            id: version.0.clone(),
+        })?;
+        let row = PolicyRow {
+            version: PolicyVersion(r.get("version")),
+            manifest_json: r.get("manifest_json"),
+            weights_sha256: r.get("weights_sha256"),
+            weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
+            parent_version: r.get("parent_version"),
+            created_ms: r.get("created_ms"),
+        };
+        let inline: Option<Vec<u8>> = r.get("weights");
+        let weights = match inline {
+            Some(w) => w,
+            None => {
+                let path: Option<String> = r.get("weights_path");
+                let path = path.unwrap_or_default();
+                tokio::fs::read(&path).await.map_err(|e| Error::Corrupt {
+                    kind: "policy weights",
+                    id: version.0.clone(),
+                    reason: format!("{path}: {e}"),
+                })?
+            }
+        };
+        if sha256_hex(&weights) != row.weights_sha256 {
+            return Err(Error::Corrupt {
+                kind: "policy weights",
+                id: version.0.clone(),
+                reason: "the stored weights no longer match their SHA-256".into(),
+            });
+        }
+        Ok((row, weights))
+    }
+}

@@ -1,0 +1,278 @@
+//! Per-combination results: idempotent writes (one row per scene and combination, `INSERT OR
+//! IGNORE`, all of a shard in one transaction), and what happens when a scene's last result
+//! lands: its critical pick (argmin cost, ties to the lowest index), an augmentation job
+//! `pending`, the scene `complete` and possibly the batch finished.
+
+use drfsearch_sim::metrics::{Metrics, Validator};
+use drfsearch_sim::search::{CombinationResult, CostTerms};
+use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
+
+use super::batches::finish_batch_if_done;
+use super::{Store, corrupt};
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, JobId, SceneId, ShardId};
+
+/// Rows per multi-row INSERT (24 columns each; SQLite allows 32766 bound values).
+const ROWS_PER_INSERT: usize = 400;
+
+/// What storing a shard's results did.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Completion {
+    /// The shard was already done: nothing changed.
+    pub duplicate: bool,
+    /// The shard was cancelled or failed meanwhile: nothing was stored.
+    pub discarded: bool,
+    /// Result rows actually inserted.
+    pub inserted: u64,
+    /// Set when this shard completed its scene: (scene, critical combination).
+    pub scene_completed: Option<(SceneId, u64)>,
+    /// Set when the batch finished with this shard.
+    pub batch_finished: Option<BatchId>,
+}
+
+fn b(v: bool) -> i64 {
+    i64::from(v)
+}
+
+async fn insert_rows(
+    c: &mut SqliteConnection,
+    scene: i64,
+    shard: i64,
+    rows: &[(&CombinationResult, String)],
+    now: i64,
+) -> Result<u64> {
+    let mut inserted = 0;
+    for chunk in rows.chunks(ROWS_PER_INSERT) {
+        let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
+            "INSERT OR IGNORE INTO combination_results (scene_id, combination, distance, accidents,
+                 cost, collision_front, collision_rear, collision_side, off_road,
+                 displacement_failed, passive_ego, aggressive_ego, aggressive_driving,
+                 intervention, intervention_frame, first_collision_frame, first_collision_track,
+                 driven_distance, driven_distance_before_intervention, max_displacement,
+                 max_distance_to_reference, metrics_json, shard_id, created_ms) ",
+        );
+        q.push_values(chunk, |mut row, (r, json)| {
+            let m: &Metrics = &r.metrics;
+            let first = m.first_any_collision();
+            row.push_bind(scene)
+                .push_bind(r.index as i64)
+                .push_bind(r.terms.distance)
+                .push_bind(r.terms.accidents as i64)
+                .push_bind(r.cost)
+                .push_bind(b(m.fails(Validator::CollisionFront)))
+                .push_bind(b(m.fails(Validator::CollisionRear)))
+                .push_bind(b(m.fails(Validator::CollisionSide)))
+                .push_bind(b(m.fails(Validator::DistanceToReference)))
+                .push_bind(b(m.fails(Validator::Displacement)))
+                .push_bind(b(m.fails(Validator::PassiveEgo)))
+                .push_bind(b(m.fails(Validator::AggressiveEgo)))
+                .push_bind(b(m.aggressive_driving))
+                .push_bind(m.intervention.map(|f| f.validator.as_str()))
+                .push_bind(m.intervention.map(|f| f.frame as i64))
+                .push_bind(first.map(|c| c.frame as i64))
+                .push_bind(first.map(|c| c.track_id.0 as i64))
+                .push_bind(m.driven_distance)
+                .push_bind(m.driven_distance_before_intervention)
+                .push_bind(m.max_displacement())
+                .push_bind(m.max_distance_to_reference())
+                .push_bind(json.as_str())
+                .push_bind(shard)
+                .push_bind(now);
+        });
+        let done = q
+            .build()
+            .execute(&mut *c)
+            .await
+            .map_err(Error::db("inserting results"))?;
+        inserted += done.rows_affected();
+    }
+    Ok(inserted)
+}
+
+impl Store {
+    /// Stores every result of a shard. `results` must cover the shard's range exactly (the
+    /// caller checks with [`Store::shard_range`]).
+    pub async fn complete_shard(
+        &self,
+        shard: ShardId,
+        results: &[CombinationResult],
+        now: i64,
+    ) -> Result<Completion> {
+        // Serialise outside the write lock: it is the expensive part.
+        let rows: Vec<(&CombinationResult, String)> = results
+            .iter()
+            .map(|r| {
+                serde_json::to_string(&r.metrics)
+                    .map(|j| (r, j))
+                    .map_err(|e| Error::Internal(e.to_string()))
+            })
+            .collect::<Result<_>>()?;
+        let mut tx = self.write().await?;
+        let row = sqlx::query("SELECT status, scene_id, batch_id FROM shards WHERE id = ?")
+            .bind(shard.0)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(Error::db("reading a shard"))?
+            .ok_or_else(|| Error::NotFound {
+                kind: "shard",
+                id: shard.to_string(),
+            })?;
+        let status: String = row.get("status");
+        let scene: i64 = row.get("scene_id");
+        let batch: String = row.get("batch_id");
+        match status.as_str() {
+            "done" => {
+                return Ok(Completion {
+                    duplicate: true,
+                    ..Completion::default()
+                });
+            }
+            "cancelled" | "failed" => {
+                return Ok(Completion {
+                    discarded: true,
+                    ..Completion::default()
+                });
+            }
+            _ => {}
+        }
+        let inserted = insert_rows(&mut tx, scene, shard.0, &rows, now).await?;
+        sqlx::query(
+            "UPDATE shards SET status = 'done', lease_owner = NULL, lease_deadline_ms = NULL,
+                 updated_ms = ?2 WHERE id = ?1",
+        )
+        .bind(shard.0)
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("finishing a shard"))?;
+        let left: i64 = sqlx::query_scalar(
+            "UPDATE scenes SET done_combinations = done_combinations + ?2, updated_ms = ?3
+             WHERE id = ?1 RETURNING total_combinations - done_combinations",
+        )
+        .bind(scene)
+        .bind(inserted as i64)
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(Error::db("counting a scene's results"))?;
+        let mut out = Completion {
+            inserted,
+            ..Completion::default()
+        };
+        if left <= 0 {
+            let critical = complete_scene(&mut tx, scene, now).await?;
+            out.scene_completed = critical.map(|c| (SceneId(scene), c));
+            if finish_batch_if_done(&mut tx, &batch, now).await? {
+                out.batch_finished = Some(BatchId(batch));
+            }
+        }
+        tx.commit().await.map_err(Error::db("storing results"))?;
+        Ok(out)
+    }
+
+    /// The combination range of a shard.
+    pub async fn shard_range(&self, shard: ShardId) -> Result<(u64, u64)> {
+        let row = sqlx::query("SELECT combination_start, combination_end FROM shards WHERE id = ?")
+            .bind(shard.0)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(Error::db("reading a shard"))?
+            .ok_or_else(|| Error::NotFound {
+                kind: "shard",
+                id: shard.to_string(),
+            })?;
+        Ok((
+            row.get::<i64, _>("combination_start") as u64,
+            row.get::<i64, _>("combination_end") as u64,
+        ))
+    }
+
+    /// A scene's results with index in `start..`, at most `limit`, in index order.
+    pub async fn scene_results(
+        &self,
+        scene: SceneId,
+        start: u64,
+        limit: u32,
+    ) -> Result<Vec<CombinationResult>> {
+        let rows = sqlx::query(
+            "SELECT combination, distance, accidents, cost, metrics_json FROM combination_results
+             WHERE scene_id = ? AND combination >= ? ORDER BY combination LIMIT ?",
+        )
+        .bind(scene.0)
+        .bind(start as i64)
+        .bind(limit as i64)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(Error::db("reading results"))?;
+        rows.iter()
+            .map(|r| {
+                let index = r.get::<i64, _>("combination") as u64;
+                let json: String = r.get("metrics_json");
+                let metrics: Metrics = serde_json::from_str(&json)
+                    .map_err(|e| corrupt("result", format!("{scene}/{index}"), e))?;
+                Ok(CombinationResult {
+                    index,
+                    terms: CostTerms {
+                        distance: r.get("distance"),
+                        accidents: r.get::<i64, _>("accidents") as u32,
+                    },
+                    cost: r.get("cost"),
+                    metrics,
+                })
+            })
+            .collect()
+    }
+}
+
+/// Records the critical pick of a scene whose results are complete, enqueues its augmentation
+/// job and marks it complete. Returns the critical combination.
+async fn complete_scene(c: &mut SqliteConnection, scene: i64, now: i64) -> Result<Option<u64>> {
+    let pick = sqlx::query(
+        "SELECT combination, cost, distance, accidents FROM combination_results
+         WHERE scene_id = ? ORDER BY cost ASC, combination ASC LIMIT 1",
+    )
+    .bind(scene)
+    .fetch_optional(&mut *c)
+    .await
+    .map_err(Error::db("picking the critical combination"))?;
+    let Some(pick) = pick else {
+        return Ok(None);
+    };
+    let combination: i64 = pick.get("combination");
+    sqlx::query(
+        "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost, distance, accidents,
+             created_ms) VALUES (?, ?, ?, ?, ?, ?)",
+    )
+    .bind(scene)
+    .bind(combination)
+    .bind(pick.get::<f64, _>("cost"))
+    .bind(pick.get::<f64, _>("distance"))
+    .bind(pick.get::<i64, _>("accidents"))
+    .bind(now)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db("recording a critical pick"))?;
+    sqlx::query(
+        "INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version,
+             status, created_ms, updated_ms)
+         SELECT ?1, s.id, ?2, b.policy_version, 'pending', ?3, ?3
+         FROM scenes s JOIN batches b ON b.id = s.batch_id WHERE s.id = ?4",
+    )
+    .bind(JobId::random().0)
+    .bind(combination)
+    .bind(now)
+    .bind(scene)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db("enqueueing an augmentation job"))?;
+    sqlx::query(
+        "UPDATE scenes SET status = 'complete', updated_ms = ?2
+         WHERE id = ?1 AND status IN ('pending', 'running')",
+    )
+    .bind(scene)
+    .bind(now)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db("completing a scene"))?;
+    Ok(Some(combination as u64))
+}

@@ -1,0 +1,77 @@
+//! Registered workers and their heartbeats (`last_seen_ms`, refreshed by every poll).
+
+use super::Store;
+use crate::error::{Error, Result};
+use crate::ids::WorkerId;
+
+/// What a worker does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Search,
+    Trainer,
+}
+
+impl Role {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Role::Search => "search",
+            Role::Trainer => "trainer",
+        }
+    }
+}
+
+impl Store {
+    pub async fn register_worker(
+        &self,
+        role: Role,
+        capacity: u32,
+        name: &str,
+        protocol: u32,
+        now: i64,
+    ) -> Result<WorkerId> {
+        let id = WorkerId::random();
+        sqlx::query(
+            "INSERT INTO workers (id, role, capacity, name, protocol_version, registered_ms,
+                 last_seen_ms) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&id.0)
+        .bind(role.as_str())
+        .bind(capacity as i64)
+        .bind(name)
+        .bind(protocol as i64)
+        .bind(now)
+        .bind(now)
+        .execute(&self.pool)
+        .await
+        .map_err(Error::db("registering a worker"))?;
+        Ok(id)
+    }
+
+    /// Records a heartbeat; `NotFound` for an unknown worker (it must register again, e.g.
+    /// after the database was replaced).
+    pub async fn touch_worker(&self, id: &WorkerId, now: i64) -> Result<()> {
+        let done = sqlx::query("UPDATE workers SET last_seen_ms = ? WHERE id = ?")
+            .bind(now)
+            .bind(&id.0)
+            .execute(&self.pool)
+            .await
+            .map_err(Error::db("recording a heartbeat"))?;
+        if done.rows_affected() == 0 {
+            return Err(Error::NotFound {
+                kind: "worker",
+                id: id.0.clone(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Workers seen since `since_ms`.
+    pub async fn live_workers(&self, since_ms: i64) -> Result<u64> {
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM workers WHERE last_seen_ms >= ?")
+            .bind(since_ms)
+            .fetch_one(&self.pool)
+            .await
+            .map_err(Error::db("counting workers"))?;
+        Ok(n as u64)
+    }
+}

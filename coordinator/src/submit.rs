@@ -1,0 +1,221 @@
+//! Validation of SubmitBatch: from a request to a [`NewBatch`] ready to store, or every field
+//! violation at once. Nothing here writes: a rejected batch leaves the database unchanged.
+//!
+//! Scenes come from dataset references (read with the zarr reader; this blocks, so it runs on
+//! the blocking pool) or inline windows; the DRF agents of each scene are chosen here with
+//! `drfsearch_sim::search::select_agents` and stored, so every shard uses the same agents.
+
+use std::collections::HashMap;
+
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
+use drfsearch_sim::search::select_agents;
+use drfsearch_sim::zarr::ZarrDataset;
+use prost::Message;
+
+use crate::config::Config;
+use crate::convert::Violations;
+use crate::convert::scenario::scenario_from_pb;
+use crate::convert::settings::settings_from_pb;
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, PolicyVersion};
+use crate::store::batches::{NewBatch, NewScene};
+use crate::store::policies::sha256_hex;
+
+/// The SHA-256 of a request body without its idempotency key: equal bodies hash equally
+/// (prost encodes fields in tag order).
+pub fn request_hash(req: &pb::SubmitBatchRequest) -> String {
+    let mut body = req.clone();
+    body.idempotency_key.clear();
+    sha256_hex(&body.encode_to_vec())
+}
+
+/// Checks the idempotency key's shape (empty = none).
+pub fn idempotency_key(req: &pb::SubmitBatchRequest) -> Result<Option<String>> {
+    let k = &req.idempotency_key;
+    if k.is_empty() {
+        return Ok(None);
+    }
+    if k.len() > 128 || !k.bytes().all(|b| (0x21..0x7f).contains(&b)) {
+        return Err(Error::invalid(
+            "idempotency_key",
+            "must be 1-128 printable ASCII characters without spaces",
+        ));
+    }
+    Ok(Some(k.clone()))
+}
+
+/// Validates a request into a batch (blocking: dataset scenes are read from disk).
+pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
+    let mut v = Violations::default();
+    let key = match idempotency_key(req) {
+        Ok(k) => k,
+        Err(Error::InvalidArgument(mut e)) => {
+            v.0.append(&mut e);
+            None
+        }
+        Err(e) => return Err(e),
+    };
+    let policy = match PolicyVersion::parse(&req.policy_version) {
+        Ok(p) => Some(p),
+        Err(e) => {
+            v.push("policy_version", e.to_string());
+            None
+        }
+    };
+    if req.label.chars().count() > 200 {
+        v.push("label", "at most 200 characters");
+    }
+    let settings = settings_from_pb(req.settings.as_ref(), cfg, &mut v);
+    if req.scenes.is_empty() {
+        v.push("scenes", "at least one scene is required");
+    }
+    if req.scenes.len() > cfg.max_scenes_per_batch {
+        v.push(
+            "scenes",
+            format!(
+                "{} scenes is above the limit of {} per batch",
+                req.scenes.len(),
+                cfg.max_scenes_per_batch
+            ),
+        );
+    }
+    // Settings errors make every scene's agent selection meaningless: stop here.
+    if !v.is_empty() {
+        return Err(Error::InvalidArgument(v.0));
+    }
+    let window = ScenarioConfig {
+        start_frame: 0,
+        steps: settings.steps,
+        history: settings.history,
+        future: settings.future,
+    };
+    let mut datasets: HashMap<String, std::result::Result<ZarrDataset, String>> = HashMap::new();
+    let mut scenes = Vec::with_capacity(req.scenes.len());
+    for (i, s) in req.scenes.iter().enumerate() {
+        let path = format!("scenes[{i}]");
+        let (scenario, dataset_path) = match &s.source {
+            None => {
+                v.push(path.clone(), "set `dataset` or `inline`");
+                continue;
+            }
+            Some(pb::scene_input::Source::Inline(sc)) => {
+                let mut sc = sc.clone();
+                if sc.steps == 0 {
+                    sc.steps = settings.steps as u32;
+                } else if sc.steps as usize != settings.steps {
+                    v.push(
+                        format!("{path}.inline.steps"),
+                        format!(
+                            "{} differs from the batch's {} steps",
+                            sc.steps, settings.steps
+                        ),
+                    );
+                    continue;
+                }
+                match scenario_from_pb(&sc, &format!("{path}.inline"), &mut v) {
+                    Some(x) => (x, None),
+                    None => continue,
+                }
+            }
+            Some(pb::scene_input::Source::Dataset(d)) => {
+                match dataset_scene(d, &window, &path, &mut datasets, &mut v) {
+                    Some(x) => (x, Some(d.dataset_path.clone())),
+                    None => continue,
+                }
+            }
+        };
+        let agents = match select_agents(&scenario, &settings.selection) {
+            Ok(a) => a,
+            Err(e) => {
+                v.push(path.clone(), e.to_string());
+                continue;
+            }
+        };
+        let scenario_json = match serde_json::to_string(&scenario) {
+            Ok(j) => j,
+            Err(e) => return Err(Error::Internal(e.to_string())),
+        };
+        scenes.push(NewScene {
+            dataset_path,
+            scene_index: scenario.scene_index as u64,
+            start_frame: scenario.start_frame as u64,
+            scenario_json,
+            agents,
+        });
+    }
+    if !v.is_empty() {
+        return Err(Error::InvalidArgument(v.0));
+    }
+    let Some(policy_version) = policy else {
+        return Err(Error::Internal("policy version unchecked".into()));
+    };
+    Ok(NewBatch {
+        id: BatchId::random(),
+        label: req.label.clone(),
+        policy_version,
+        idempotency_key: key,
+        request_sha256: request_hash(req),
+        settings,
+        scenes,
+        shard_size: cfg.shard_size,
+    })
+}
+
+fn dataset_scene(
+    d: &pb::DatasetSceneRef,
+    window: &ScenarioConfig,
+    path: &str,
+    datasets: &mut HashMap<String, std::result::Result<ZarrDataset, String>>,
+    v: &mut Violations,
+) -> Option<Scenario> {
+    if d.dataset_path.is_empty() {
+        v.push(format!("{path}.dataset.dataset_path"), "required");
+        return None;
+    }
+    let ds = datasets
+        .entry(d.dataset_path.clone())
+        .or_insert_with(|| ZarrDataset::open(&d.dataset_path).map_err(|e| e.to_string()));
+    let ds = match ds {
+        Ok(ds) => ds,
+        Err(e) => {
+            v.push(
+                format!("{path}.dataset.dataset_path"),
+                format!("cannot read the dataset: {e}"),
+            );
+            return None;
+        }
+    };
+    if d.scene_index as usize >= ds.num_scenes() {
+        v.push(
+            format!("{path}.dataset.scene_index"),
+            format!(
+                "{} is past the dataset's {} scenes",
+                d.scene_index,
+                ds.num_scenes()
+            ),
+        );
+        return None;
+    }
+    let scene = match ds.load_scene(d.scene_index as usize) {
+        Ok(s) => s,
+        Err(e) => {
+            v.push(
+                format!("{path}.dataset.scene_index"),
+                format!("cannot load the scene: {e}"),
+            );
+            return None;
+        }
+    };
+    let cfg = ScenarioConfig {
+        start_frame: d.start_frame as usize,
+        ..*window
+    };
+    match Scenario::from_scene(&scene, &cfg) {
+        Ok(s) => Some(s),
+        Err(e) => {
+            v.push(format!("{path}.dataset.start_frame"), e.to_string());
+            None
+        }
+    }
+}
