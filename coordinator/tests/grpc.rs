@@ -1,0 +1,524 @@
+//! The coordinator over real gRPC on loopback with a real SQLite file: submission and
+//! validation, idempotency, lease exclusivity, expiry and re-lease, idempotent results,
+//! critical picks, restart recovery, health, policies.
+
+mod support;
+
+use std::collections::HashSet;
+use std::time::Duration;
+
+use drfsearch_coordinator::clock::ManualClock;
+use drfsearch_coordinator::reaper::reap_once;
+use drfsearch_proto::v1 as pb;
+use support::*;
+use tonic::Code;
+use tonic_types::StatusExt;
+
+#[tokio::test]
+async fn submit_is_idempotent_per_key_and_body() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let first = h
+        .search
+        .submit_batch(request(2, 3, "key-1"))
+        .await
+        .expect("submit")
+        .into_inner();
+    assert!(!first.deduplicated);
+    assert_eq!(first.scene_ids.len(), 2);
+    assert_eq!(first.total_combinations, 16);
+    let again = h
+        .search
+        .submit_batch(request(2, 3, "key-1"))
+        .await
+        .expect("resubmit")
+        .into_inner();
+    assert!(again.deduplicated);
+    assert_eq!(again.batch_id, first.batch_id);
+    assert_eq!(again.scene_ids, first.scene_ids);
+    let err = h
+        .search
+        .submit_batch(request(1, 3, "key-1"))
+        .await
+        .expect_err("same key, other body");
+    assert_eq!(err.code(), Code::AlreadyExists, "{err:?}");
+    assert_eq!(h.count("batches").await, 1);
+    // 2 scenes x 2^3 combinations in shards of 2.
+    assert_eq!(h.count("shards").await, 8);
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: first.batch_id.clone(),
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    let b = got.batch.expect("summary");
+    assert_eq!(b.status, pb::BatchStatus::Pending as i32);
+    assert_eq!(got.scenes[0].agent_track_ids, vec![100, 101, 102]);
+    assert_eq!(got.settings.expect("settings").agents, 3);
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn bad_batches_are_rejected_with_field_details_and_write_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let mut cases: Vec<(&str, pb::SubmitBatchRequest, Code, &str)> = Vec::new();
+    cases.push((
+        "M above the limit",
+        request(1, 7, ""),
+        Code::InvalidArgument,
+        "settings.agents",
+    ));
+    let mut r = request(1, 3, "");
+    r.scenes.clear();
+    cases.push(("no scenes", r, Code::InvalidArgument, "scenes"));
+    let mut r = request(1, 3, "");
+    if let Some(pb::scene_input::Source::Inline(s)) = &mut r.scenes[0].source {
+        s.frames.clear();
+    }
+    cases.push((
+        "empty scene",
+        r,
+        Code::InvalidArgument,
+        "scenes[0].inline.frames",
+    ));
+    let mut r = request(2, 3, "");
+    if let Some(pb::scene_input::Source::Inline(s)) = &mut r.scenes[1].source {
+        s.frames[1].agents[0].x = f64::NAN;
+    }
+    cases.push((
+        "NaN coordinate",
+        r,
+        Code::InvalidArgument,
+        "scenes[1].inline.frames[1].agents[0].x",
+    ));
+    let mut r = request(1, 3, "");
+    if let Some(pb::scene_input::Source::Inline(s)) = &mut r.scenes[0].source {
+        s.frames[2].ego = Some(pb::Pose2 {
+            x: f64::INFINITY,
+            y: 0.0,
+            yaw: 0.0,
+        });
+    }
+    cases.push((
+        "infinite ego",
+        r,
+        Code::InvalidArgument,
+        "scenes[0].inline.frames[2].ego.x",
+    ));
+    let mut r = request(1, 3, "");
+    r.policy_version = "il-v9".into();
+    cases.push(("unknown policy", r, Code::NotFound, ""));
+    let mut r = request(1, 3, "");
+    r.policy_version = "bad version!".into();
+    cases.push((
+        "malformed policy",
+        r,
+        Code::InvalidArgument,
+        "policy_version",
+    ));
+    let mut r = request(1, 3, "");
+    r.scenes[0] = pb::SceneInput {
+        source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+            dataset_path: dir.path().join("missing.zarr").display().to_string(),
+            scene_index: 0,
+            start_frame: 0,
+        })),
+    };
+    cases.push((
+        "unreadable dataset",
+        r,
+        Code::InvalidArgument,
+        "scenes[0].dataset.dataset_path",
+    ));
+    cases.push((
+        "too few agents",
+        request(1, 6, "").tap_cars(2),
+        Code::InvalidArgument,
+        "scenes[0]",
+    ));
+    for (what, req, code, field) in cases {
+        let err = h.search.submit_batch(req).await.expect_err(what);
+        assert_eq!(err.code(), code, "{what}: {err:?}");
+        if !field.is_empty() {
+            let br = err
+                .get_details_bad_request()
+                .unwrap_or_else(|| panic!("{what}: no details"));
+            let fields: Vec<_> = br
+                .field_violations
+                .iter()
+                .map(|f| f.field.as_str())
+                .collect();
+            assert!(fields.contains(&field), "{what}: {fields:?}");
+        }
+    }
+    for table in ["batches", "scenes", "shards", "combination_results"] {
+        assert_eq!(h.count(table).await, 0, "{table} was written");
+    }
+    h.stop().await;
+}
+
+trait TapCars {
+    fn tap_cars(self, cars: usize) -> Self;
+}
+impl TapCars for pb::SubmitBatchRequest {
+    /// Keeps only `cars` agents in every frame.
+    fn tap_cars(mut self, cars: usize) -> Self {
+        for s in &mut self.scenes {
+            if let Some(pb::scene_input::Source::Inline(sc)) = &mut s.source {
+                for f in &mut sc.frames {
+                    f.agents.truncate(cars);
+                }
+            }
+        }
+        self
+    }
+}
+
+#[tokio::test]
+async fn concurrent_polls_never_lease_a_shard_twice() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    // 3 scenes x 2^5 combinations / 2 per shard = 48 shards.
+    h.search
+        .submit_batch(request(3, 5, ""))
+        .await
+        .expect("submit");
+    let mut tasks = Vec::new();
+    for _ in 0..8 {
+        let mut work = h.work.clone();
+        let worker = h.register().await;
+        tasks.push(tokio::spawn(async move {
+            let mut got = Vec::new();
+            loop {
+                let leases = poll(&mut work, &worker, 3).await;
+                if leases.is_empty() {
+                    return got;
+                }
+                got.extend(leases.into_iter().map(|l| l.shard_id));
+            }
+        }));
+    }
+    let mut all = Vec::new();
+    for t in tasks {
+        all.extend(t.await.expect("poller"));
+    }
+    let unique: HashSet<_> = all.iter().collect();
+    assert_eq!(all.len(), 48, "every shard leased");
+    assert_eq!(unique.len(), 48, "no shard leased twice");
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn expired_leases_are_requeued_then_fail_after_max_attempts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let clock = ManualClock::new(1_000_000);
+    let cfg = drfsearch_coordinator::Config {
+        lease_duration: Duration::from_secs(10),
+        ..test_config()
+    };
+    let mut h = start(&dir.path().join("r.db"), cfg, Some(clock.clone())).await;
+    let mut req = request(1, 1, "");
+    req.scenes.truncate(1);
+    let b = h
+        .search
+        .submit_batch(req)
+        .await
+        .expect("submit")
+        .into_inner();
+    let w = h.register().await;
+    let first = poll(&mut h.work, &w, 5).await;
+    assert_eq!(first.len(), 1);
+    assert_eq!(first[0].attempt, 1);
+    assert_eq!(first[0].deadline_unix_ms, 1_010_000);
+    // A heartbeat listing the shard extends its lease past the first deadline.
+    clock.advance(Duration::from_secs(8));
+    let hb = h
+        .work
+        .poll_work(pb::PollWorkRequest {
+            worker_id: w.clone(),
+            free_slots: 0,
+            active_shard_ids: vec![first[0].shard_id.clone()],
+        })
+        .await
+        .expect("heartbeat")
+        .into_inner();
+    assert!(hb.revoked_shard_ids.is_empty());
+    clock.advance(Duration::from_secs(8));
+    let r = reap_once(&h.coordinator).await.expect("reap");
+    assert!(r.requeued.is_empty(), "the heartbeat extended the lease");
+    clock.advance(Duration::from_secs(11));
+    let r = reap_once(&h.coordinator).await.expect("reap");
+    assert_eq!(r.requeued.len(), 1);
+    let second = poll(&mut h.work, &w, 5).await;
+    assert_eq!(second.len(), 1);
+    assert_eq!(
+        (second[0].shard_id.as_str(), second[0].attempt),
+        (first[0].shard_id.as_str(), 2)
+    );
+    clock.advance(Duration::from_secs(11));
+    let r = reap_once(&h.coordinator).await.expect("reap");
+    assert_eq!(r.failed.len(), 1, "second attempt was the last");
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: b.batch_id,
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    let summary = got.batch.expect("summary");
+    assert_eq!(summary.status, pb::BatchStatus::Failed as i32);
+    assert!(summary.error.contains("lease expired"), "{}", summary.error);
+    assert_eq!(got.scenes[0].status, pb::SceneStatus::Failed as i32);
+    // A late report of the failed shard is discarded, not stored.
+    let late = complete(&mut h.work, &w, &second[0]).await;
+    assert!(late.discarded);
+    assert_eq!(h.count("combination_results").await, 0);
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn results_are_idempotent_and_complete_scenes_pick_the_critical_combination() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let b = h
+        .search
+        .submit_batch(request(2, 4, ""))
+        .await
+        .expect("submit")
+        .into_inner();
+    let mut watch = h
+        .search
+        .watch_batch(pb::WatchBatchRequest {
+            batch_id: b.batch_id.clone(),
+        })
+        .await
+        .expect("watch")
+        .into_inner();
+    let w = h.register().await;
+    let mut first_lease = None;
+    loop {
+        let leases = poll(&mut h.work, &w, 4).await;
+        if leases.is_empty() {
+            break;
+        }
+        for l in &leases {
+            let r = complete(&mut h.work, &w, l).await;
+            assert!(!r.duplicate && !r.discarded);
+            first_lease.get_or_insert_with(|| l.clone());
+        }
+    }
+    let again = complete(&mut h.work, &w, &first_lease.expect("a lease")).await;
+    assert!(again.duplicate, "a second report changes nothing");
+    assert_eq!(h.count("combination_results").await, 32);
+    assert_eq!(h.count("augmentation_jobs").await, 2);
+    let status: Vec<String> = sqlx::query_scalar("SELECT status FROM augmentation_jobs")
+        .fetch_all(h.coordinator.store.pool())
+        .await
+        .expect("jobs");
+    assert_eq!(status, ["pending", "pending"]);
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: b.batch_id.clone(),
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    assert_eq!(
+        got.batch.as_ref().map(|b| b.status),
+        Some(pb::BatchStatus::Succeeded as i32)
+    );
+    for s in &got.scenes {
+        assert_eq!(s.status, pb::SceneStatus::Complete as i32);
+        let c = s.critical.as_ref().expect("critical pick");
+        assert_eq!(
+            (c.index, c.cost),
+            (4, 96.0),
+            "argmin cost, ties to the lowest index"
+        );
+        assert!(!c.augmentation_job_id.is_empty());
+    }
+    let page = h
+        .search
+        .get_scene_results(pb::GetSceneResultsRequest {
+            scene_id: b.scene_ids[0].clone(),
+            start_index: 0,
+            limit: 10,
+            omit_series: false,
+        })
+        .await
+        .expect("results")
+        .into_inner();
+    assert_eq!(page.results.len(), 10);
+    assert_eq!(page.next_start_index, Some(10));
+    assert_eq!(
+        page.results[3].metrics.as_ref().map(|m| m.collisions.len()),
+        Some(1)
+    );
+    let rest = h
+        .search
+        .get_scene_results(pb::GetSceneResultsRequest {
+            scene_id: b.scene_ids[0].clone(),
+            start_index: 10,
+            limit: 10,
+            omit_series: true,
+        })
+        .await
+        .expect("results")
+        .into_inner();
+    assert_eq!(rest.results.len(), 6);
+    assert_eq!(rest.next_start_index, None);
+    let table2: (i64, i64, i64) = sqlx::query_as(
+        "SELECT critical_scenes, collisions_rear, collisions_front FROM policy_metrics
+         WHERE policy_version = ?",
+    )
+    .bind(POLICY)
+    .fetch_one(h.coordinator.store.pool())
+    .await
+    .expect("policy_metrics view");
+    assert_eq!(table2, (2, 0, 0), "critical index 4 is even: no collision");
+    let mut last = None;
+    while let Some(ev) = watch.message().await.expect("event") {
+        last = Some(ev);
+    }
+    let last = last.expect("at least one event");
+    assert!(last.finished);
+    assert_eq!(
+        last.batch
+            .and_then(|b| b.progress)
+            .map(|p| p.done_combinations),
+        Some(32)
+    );
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn a_restarted_coordinator_resumes_from_the_database() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let db = dir.path().join("r.db");
+    let mut h = start(&db, test_config(), None).await;
+    let b = h
+        .search
+        .submit_batch(request(1, 3, "k"))
+        .await
+        .expect("submit")
+        .into_inner();
+    let w = h.register().await;
+    let leases = poll(&mut h.work, &w, 2).await;
+    complete(&mut h.work, &w, &leases[0]).await;
+    h.stop().await;
+
+    let mut h = start(&db, test_config(), None).await;
+    let again = h
+        .search
+        .submit_batch(request(1, 3, "k"))
+        .await
+        .expect("resubmit")
+        .into_inner();
+    assert_eq!(
+        again.batch_id, b.batch_id,
+        "the idempotency key survives a restart"
+    );
+    let w = h.register().await;
+    // The shard leased before the restart is still leased to the old worker; finish it late.
+    complete(&mut h.work, &w, &leases[1]).await;
+    loop {
+        let more = poll(&mut h.work, &w, 4).await;
+        if more.is_empty() {
+            break;
+        }
+        for l in &more {
+            complete(&mut h.work, &w, l).await;
+        }
+    }
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: b.batch_id,
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    assert_eq!(
+        got.batch.map(|b| b.status),
+        Some(pb::BatchStatus::Succeeded as i32)
+    );
+    assert_eq!(h.count("combination_results").await, 8);
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn health_policies_and_protocol_checks() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let mut health = tonic_health::pb::health_client::HealthClient::new(h.channel.clone());
+    let s = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "drfsearch.v1.SearchService".into(),
+        })
+        .await
+        .expect("health")
+        .into_inner();
+    assert_eq!(
+        s.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+
+    let err = h
+        .work
+        .register_worker(pb::RegisterWorkerRequest {
+            protocol_version: 99,
+            role: pb::WorkerRole::Search as i32,
+            capacity: 1,
+            name: String::new(),
+        })
+        .await
+        .expect_err("wrong protocol");
+    assert_eq!(err.code(), Code::FailedPrecondition);
+
+    let list = h
+        .search
+        .list_policies(pb::ListPoliciesRequest {})
+        .await
+        .expect("list")
+        .into_inner();
+    assert_eq!(list.policies.len(), 1);
+    let mut stream = h
+        .work
+        .fetch_policy(pb::FetchPolicyRequest {
+            version: POLICY.into(),
+        })
+        .await
+        .expect("fetch")
+        .into_inner();
+    let mut bytes = Vec::new();
+    let mut sha = String::new();
+    while let Some(c) = stream.message().await.expect("chunk") {
+        if c.offset == 0 {
+            sha = c.weights_sha256.clone();
+        }
+        assert_eq!(c.offset as usize, bytes.len());
+        bytes.extend_from_slice(&c.data);
+    }
+    assert_eq!(bytes, WEIGHTS);
+    assert_eq!(sha, list.policies[0].weights_sha256);
+
+    let bad = h
+        .work
+        .publish_policy(pb::PublishPolicyRequest {
+            version: "il-v2".into(),
+            manifest_json: "{}".into(),
+            weights_sha256: "00".repeat(32),
+            weights: b"other".to_vec(),
+            parent_version: POLICY.into(),
+        })
+        .await
+        .expect_err("hash mismatch");
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    assert_eq!(h.count("policies").await, 1);
+    h.stop().await;
+}
