@@ -8,10 +8,13 @@ pub mod features;
 pub mod model;
 pub mod spline;
 
+pub use candle_core::Device;
 pub use error::Error;
 pub use features::{FeatureBatch, FeatureConfig, ModelInputs};
 pub use model::{HeadKind, Mode, ModelConfig, Preset, UrbanDriver};
+pub mod bench;
 pub mod checkpoint;
+pub mod eval;
 pub mod params;
 pub mod planner;
 pub mod probe;

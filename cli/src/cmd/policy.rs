@@ -1,0 +1,285 @@
+//! `drfsearch train` and `drfsearch eval`: closed-loop training of the imitation-learning policy
+//! with offline expert queries, and closed-loop evaluation on log-replay scenarios printed in
+//! the seed paper's Table 1 layout.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use drfsearch_sim::metrics::{MetricsConfig, Summary};
+use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::scene::Scene;
+use drfsearch_sim::zarr::ZarrDataset;
+use drfsearch_worker::policy::checkpoint::{DatasetFingerprint, fingerprint_zarr};
+use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy};
+use drfsearch_worker::policy::train::windows_from_scene;
+use drfsearch_worker::policy::{
+    Device, HeadKind, IlPolicy, InferenceOptions, ModelConfig, Preset, TrainConfig, Trainer,
+};
+
+use crate::common::{progress, table};
+
+/// `drfsearch train`.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Lyft-format zarr datasets to sample windows from (repeatable; default: the sample).
+    #[arg(long = "data", env = "DRFSEARCH_DATA", value_delimiter = ',')]
+    pub data: Vec<PathBuf>,
+    /// Output folder; checkpoints go to `<out>/iter-<n>` and `<out>/final`.
+    #[arg(long, env = "DRFSEARCH_TRAIN_OUT")]
+    pub out: PathBuf,
+    /// Architecture: `urban-driver` or `small`.
+    #[arg(long, default_value = "urban-driver", env = "DRFSEARCH_PRESET")]
+    pub preset: String,
+    /// Output head: `spline` (seed paper) or `waypoints` (Urban Driver baseline).
+    #[arg(long, default_value = "spline", env = "DRFSEARCH_HEAD")]
+    pub head: String,
+    /// Continue the run saved in this checkpoint folder (exact: weights, AdamW moments,
+    /// iteration).
+    #[arg(long, env = "DRFSEARCH_RESUME")]
+    pub resume: Option<PathBuf>,
+    /// Start a new run from this checkpoint's weights (recorded as the parent version).
+    #[arg(long, env = "DRFSEARCH_FINE_TUNE", conflicts_with = "resume")]
+    pub fine_tune: Option<PathBuf>,
+    /// K: steps unrolled with the current policy before the loss starts.
+    #[arg(long, default_value_t = 12, env = "DRFSEARCH_UNROLL_STEPS")]
+    pub unroll_steps: usize,
+    /// T: last step in the loss.
+    #[arg(long, default_value_t = 20, env = "DRFSEARCH_HORIZON")]
+    pub horizon: usize,
+    #[arg(long, default_value_t = 0.8, env = "DRFSEARCH_GAMMA")]
+    pub gamma: f64,
+    #[arg(long, default_value_t = 6, env = "DRFSEARCH_BATCH_SIZE")]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 1e-4, env = "DRFSEARCH_LR")]
+    pub lr: f64,
+    /// Learning rate at the last iteration (linear decay).
+    #[arg(long, default_value_t = 1e-5, env = "DRFSEARCH_LR_MIN")]
+    pub lr_min: f64,
+    #[arg(long, default_value_t = 0.01, env = "DRFSEARCH_WEIGHT_DECAY")]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_SEED")]
+    pub seed: u64,
+    /// Total iterations of the run (a resumed run continues to this count).
+    #[arg(long, default_value_t = 1000, env = "DRFSEARCH_ITERATIONS")]
+    pub iterations: u64,
+    /// Checkpoint every this many iterations (0 = only at the end).
+    #[arg(long, default_value_t = 500, env = "DRFSEARCH_CHECKPOINT_EVERY")]
+    pub checkpoint_every: u64,
+    /// Frames between the starts of consecutive training windows.
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_WINDOW_STRIDE")]
+    pub stride: usize,
+}
+
+/// `drfsearch eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Checkpoint folder of the policy to evaluate.
+    #[arg(long, env = "DRFSEARCH_POLICY")]
+    pub policy: PathBuf,
+    /// A second checkpoint, shown side by side.
+    #[arg(long, env = "DRFSEARCH_COMPARE")]
+    pub compare: Option<PathBuf>,
+    /// Lyft-format zarr dataset (default: the sample).
+    #[arg(long, env = "DRFSEARCH_DATA")]
+    pub data: Option<PathBuf>,
+    /// Steps per log-replay scenario.
+    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
+    pub steps: usize,
+    /// Frames between scenario starts (default: the scenario length, no overlap).
+    #[arg(long, env = "DRFSEARCH_EVAL_STRIDE")]
+    pub stride: Option<usize>,
+    /// At most this many scenarios (0 = all).
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_MAX_SCENARIOS")]
+    pub max_scenarios: usize,
+    /// Instances per batched forward pass.
+    #[arg(long, default_value_t = 64, env = "DRFSEARCH_EVAL_BATCH")]
+    pub batch: usize,
+    /// CPU threads for inference.
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_THREADS")]
+    pub threads: usize,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn load_scenes(paths: &[PathBuf]) -> anyhow::Result<(Vec<Scene>, Vec<DatasetFingerprint>)> {
+    let mut scenes = Vec::new();
+    let mut prints = Vec::new();
+    for p in paths {
+        let ds =
+            ZarrDataset::open(p).with_context(|| format!("opening dataset {}", p.display()))?;
+        let n = ds.num_scenes();
+        for i in 0..n {
+            scenes.push(
+                ds.load_scene(i)
+                    .with_context(|| format!("{}: loading scene {i}", p.display()))?,
+            );
+        }
+        prints.push(fingerprint_zarr(p, n)?);
+    }
+    Ok((scenes, prints))
+}
+
+fn data_paths(given: &[PathBuf]) -> Vec<PathBuf> {
+    if given.is_empty() {
+        vec![drfsearch_sim::testdata::lyft_sample_path()]
+    } else {
+        given.to_vec()
+    }
+}
+
+pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
+    let preset: Preset = args.preset.parse()?;
+    let head: HeadKind = args.head.parse()?;
+    let cfg = TrainConfig {
+        unroll_steps: args.unroll_steps,
+        horizon: args.horizon,
+        gamma: args.gamma,
+        batch_size: args.batch_size,
+        lr: args.lr,
+        lr_min: args.lr_min,
+        weight_decay: args.weight_decay,
+        seed: args.seed,
+        iterations: args.iterations,
+        checkpoint_every: args.checkpoint_every,
+    };
+    cfg.validate()?;
+    let (scenes, prints) = load_scenes(&data_paths(&args.data))?;
+    let windows: Vec<Scenario> = scenes
+        .iter()
+        .flat_map(|s| windows_from_scene(s, &cfg, args.stride))
+        .collect();
+    let device = candle_device();
+    let mut trainer = if let Some(dir) = &args.resume {
+        Trainer::resume(dir, Some(&cfg), windows, prints, &device)?
+    } else if let Some(dir) = &args.fine_tune {
+        Trainer::fine_tune(dir, &cfg, windows, prints, &device)?
+    } else {
+        Trainer::new(
+            &ModelConfig::preset(preset, head),
+            &cfg,
+            windows,
+            prints,
+            &device,
+        )?
+    };
+    let mcfg = trainer.model().config();
+    eprintln!(
+        "training {} ({} parameters, head {}) on {} windows: K {}, T {}, batch {}",
+        args.preset,
+        mcfg.num_parameters(),
+        mcfg.head.as_str(),
+        trainer.windows().len(),
+        cfg.unroll_steps,
+        cfg.horizon,
+        cfg.batch_size
+    );
+    let start = trainer.iteration();
+    let pb = progress(cfg.iterations.saturating_sub(start), "training");
+    let mut recent = 0.0;
+    while trainer.iteration() < cfg.iterations {
+        let s = trainer.step()?;
+        recent = if s.iteration == start + 1 {
+            s.loss
+        } else {
+            0.95 * recent + 0.05 * s.loss
+        };
+        pb.set_message(format!("loss {recent:.4}"));
+        pb.inc(1);
+        if cfg.checkpoint_every > 0 && s.iteration % cfg.checkpoint_every == 0 {
+            let dir = args.out.join(format!("iter-{:06}", s.iteration));
+            let m = trainer.save(&dir)?;
+            pb.println(format!(
+                "checkpoint {} (version {})",
+                dir.display(),
+                m.version
+            ));
+        }
+    }
+    pb.finish_and_clear();
+    let dir = args.out.join("final");
+    let m = trainer.save(&dir)?;
+    println!(
+        "saved {} after {} iterations: version {}, smoothed loss {recent:.4}",
+        dir.display(),
+        m.iteration,
+        m.version
+    );
+    Ok(())
+}
+
+fn candle_device() -> Device {
+    Device::Cpu
+}
+
+fn summary_of(
+    dir: &Path,
+    scenarios: &[Scenario],
+    args: &EvalArgs,
+) -> anyhow::Result<(String, Summary)> {
+    let opts = InferenceOptions {
+        threads: args.threads,
+        device: candle_device(),
+    };
+    let policy = IlPolicy::load(dir, &opts)?;
+    let name = drfsearch_sim::rollout::EgoPolicy::name(&policy);
+    let s = evaluate_policy(&policy, scenarios, &MetricsConfig::default(), args.batch)?;
+    Ok((name, s))
+}
+
+pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    let path = args
+        .data
+        .clone()
+        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    let (scenes, _) = load_scenes(std::slice::from_ref(&path))?;
+    let stride = args.stride.unwrap_or(args.steps);
+    let mut scenarios: Vec<Scenario> = scenes
+        .iter()
+        .flat_map(|s| eval_windows(s, args.steps, stride))
+        .collect();
+    if args.max_scenarios > 0 {
+        scenarios.truncate(args.max_scenarios);
+    }
+    anyhow::ensure!(
+        !scenarios.is_empty(),
+        "{}: no scenario of {} steps",
+        path.display(),
+        args.steps
+    );
+    let mut columns = vec![summary_of(&args.policy, &scenarios, &args)?];
+    if let Some(c) = &args.compare {
+        columns.push(summary_of(c, &scenarios, &args)?);
+    }
+    if args.json {
+        let out: Vec<_> = columns
+            .iter()
+            .map(|(n, s)| serde_json::json!({ "policy": n, "summary": s }))
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!(
+        "{} log-replay scenarios of {} steps from {}",
+        scenarios.len(),
+        args.steps,
+        path.display()
+    );
+    let mut header = vec!["metric"];
+    header.extend(columns.iter().map(|(n, _)| n.as_str()));
+    let mut t = table(&header);
+    let rows: [(&str, fn(&Summary) -> usize); 5] = [
+        ("collisions front", |s| s.collision_front),
+        ("collisions rear", |s| s.collision_rear),
+        ("collisions side", |s| s.collision_side),
+        ("off-road", |s| s.off_road),
+        ("aggressive driving", |s| s.aggressive_driving),
+    ];
+    for (label, get) in rows {
+        let mut row = vec![label.to_string()];
+        row.extend(columns.iter().map(|(_, s)| get(s).to_string()));
+        t.add_row(row);
+    }
+    println!("{t}");
+    Ok(())
+}
