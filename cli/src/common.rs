@@ -84,3 +84,29 @@ pub fn spinner(what: &str) -> ProgressBar {
     pb.enable_steady_tick(Duration::from_millis(120));
     pb
 }
+
+/// Which ego policy drives: a scripted one, or a trained checkpoint.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EgoArgs {
+    /// Scripted ego: `replay`, `stop` or `advance:<metres per step>` (ignored with --policy).
+    #[arg(long, default_value = "replay", env = "DRFSEARCH_EGO")]
+    pub ego: drfsearch_sim::rollout::ScriptedEgo,
+    /// A trained policy checkpoint folder (from `drfsearch train`) to drive the ego instead.
+    #[arg(long, env = "DRFSEARCH_POLICY")]
+    pub policy: Option<PathBuf>,
+}
+
+impl EgoArgs {
+    /// The selected policy, loaded (a checkpoint is verified against its manifest's SHA-256).
+    pub fn load(&self) -> anyhow::Result<Box<dyn drfsearch_sim::rollout::EgoPolicy>> {
+        match &self.policy {
+            None => Ok(Box::new(self.ego)),
+            Some(dir) => {
+                let opts = drfsearch_worker::policy::InferenceOptions::default();
+                let p = drfsearch_worker::policy::IlPolicy::load(dir, &opts)
+                    .with_context(|| format!("loading policy checkpoint {}", dir.display()))?;
+                Ok(Box::new(p))
+            }
+        }
+    }
+}

@@ -30,6 +30,10 @@ enum Command {
     Search(cmd::search::Args),
     /// Render an unroll as a PNG frame or an animated GIF.
     Render(cmd::render::Args),
+    /// Train an imitation-learning ego policy in closed loop (offline expert queries).
+    Train(cmd::policy::TrainArgs),
+    /// Closed-loop evaluation of one or two policies (the seed paper's Table 1).
+    Eval(cmd::policy::EvalArgs),
     /// Write a seeded synthetic dataset in the Lyft format.
     Synth(cmd::synth::Args),
 }
@@ -48,5 +52,7 @@ fn main() -> anyhow::Result<()> {
         Command::Simulate(a) => cmd::simulate::run(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Synth(a) => cmd::synth::run(a),
+        Command::Train(a) => cmd::policy::run_train(a),
+        Command::Eval(a) => cmd::policy::run_eval(a),
     }
 }

@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use drfsearch_sim::rollout::ScriptedEgo;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::zarr::ZarrDataset;
 
@@ -33,9 +32,8 @@ pub struct Args {
     pub steps: usize,
     #[command(flatten)]
     pub search: SearchArgs,
-    /// Scripted ego: `replay`, `stop` or `advance:<metres per step>`.
-    #[arg(long, default_value = "replay")]
-    pub ego: ScriptedEgo,
+    #[command(flatten)]
+    pub ego: crate::common::EgoArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -68,15 +66,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ..Default::default()
         },
     )?;
+    let policy = args.ego.load()?;
     println!(
         "2. searching scene {} from frame {}: 2^{} DRF combinations against ego `{}`\n",
-        args.scene, args.start, args.search.agents, args.ego
+        args.scene,
+        args.start,
+        args.search.agents,
+        policy.name()
     );
     let cfg = args.search.config();
-    let report = search_and_report(&sc, &args.ego, &cfg, args.search.threads, false)?;
+    let report = search_and_report(&sc, policy.as_ref(), &cfg, args.search.threads, false)?;
 
     let gif = args.out.join("critical.gif");
-    render_critical(&sc, &args.ego, &cfg, &report.outcome, &gif)?;
+    render_critical(&sc, policy.as_ref(), &cfg, &report.outcome, &gif)?;
     println!(
         "\n3. the critical unroll is drawn in {} (ego red, DRF agents blue: dark = aggressive, light = cautious)",
         gif.display()

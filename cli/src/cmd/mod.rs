@@ -2,6 +2,7 @@
 
 pub mod demo;
 pub mod inspect;
+pub mod policy;
 pub mod render;
 pub mod search;
 pub mod simulate;

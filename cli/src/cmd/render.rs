@@ -4,17 +4,16 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use drfsearch_sim::render::{RenderOptions, Renderer};
-use drfsearch_sim::rollout::{Instance, ScriptedEgo, unroll};
+use drfsearch_sim::rollout::{Instance, unroll};
 
-use crate::common::{ScenarioArgs, progress};
+use crate::common::{EgoArgs, ScenarioArgs, progress};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
-    /// Scripted ego: `replay`, `stop` or `advance:<metres per step>`.
-    #[arg(long, default_value = "replay", env = "DRFSEARCH_EGO")]
-    pub ego: ScriptedEgo,
+    #[command(flatten)]
+    pub ego: EgoArgs,
     /// Output file: `.png` writes one frame, `.gif` the whole unroll.
     #[arg(long, short)]
     pub out: PathBuf,
@@ -31,8 +30,9 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
+    let policy = args.ego.load()?;
     let mut inst = [Instance::log_replay(&sc)];
-    let rollout = unroll(&mut inst, &args.ego)?.remove(0);
+    let rollout = unroll(&mut inst, policy.as_ref())?.remove(0);
     let opts = RenderOptions {
         width: args.size,
         height: args.size,

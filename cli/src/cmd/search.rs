@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use drfsearch_sim::metrics::{Metrics, evaluate};
 use drfsearch_sim::render::{BehaviourLabel, RenderOptions, Renderer};
-use drfsearch_sim::rollout::{EgoPolicy, Instance, ScriptedEgo, unroll};
+use drfsearch_sim::rollout::{EgoPolicy, Instance, unroll};
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{
     SearchConfig, SearchOutcome, SelectionConfig, exhaustive, unroll_combination,
@@ -13,7 +13,7 @@ use drfsearch_sim::search::{
 use serde::Serialize;
 
 use crate::cmd::simulate::print_metrics;
-use crate::common::{ScenarioArgs, spinner, table};
+use crate::common::{EgoArgs, ScenarioArgs, spinner, table};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct SearchArgs {
@@ -72,9 +72,8 @@ pub struct Args {
     pub scenario: ScenarioArgs,
     #[command(flatten)]
     pub search: SearchArgs,
-    /// Scripted ego: `replay`, `stop` or `advance:<metres per step>`.
-    #[arg(long, default_value = "replay", env = "DRFSEARCH_EGO")]
-    pub ego: ScriptedEgo,
+    #[command(flatten)]
+    pub ego: EgoArgs,
     /// Also render the critical unroll (`.gif` or `.png`).
     #[arg(long)]
     pub render: Option<PathBuf>,
@@ -85,15 +84,22 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
+    let policy = args.ego.load()?;
     let report = search_and_report(
         &sc,
-        &args.ego,
+        policy.as_ref(),
         &args.search.config(),
         args.search.threads,
         args.json,
     )?;
     if let Some(out) = &args.render {
-        render_critical(&sc, &args.ego, &args.search.config(), &report.outcome, out)?;
+        render_critical(
+            &sc,
+            policy.as_ref(),
+            &args.search.config(),
+            &report.outcome,
+            out,
+        )?;
     }
     Ok(())
 }

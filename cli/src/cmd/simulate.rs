@@ -1,18 +1,17 @@
 //! `drfsearch simulate`: one closed-loop unroll with a scripted ego and log-replay agents.
 
 use drfsearch_sim::metrics::{Metrics, MetricsConfig, Validator, evaluate};
-use drfsearch_sim::rollout::{Instance, ScriptedEgo, unroll};
+use drfsearch_sim::rollout::{Instance, unroll};
 use serde::Serialize;
 
-use crate::common::{ScenarioArgs, table};
+use crate::common::{EgoArgs, ScenarioArgs, table};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
-    /// Scripted ego: `replay`, `stop` or `advance:<metres per step>`.
-    #[arg(long, default_value = "replay", env = "DRFSEARCH_EGO")]
-    pub ego: ScriptedEgo,
+    #[command(flatten)]
+    pub ego: EgoArgs,
     /// Print JSON instead of tables.
     #[arg(long)]
     pub json: bool,
@@ -29,15 +28,16 @@ struct Report<'a> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let sc = args.scenario.load()?;
+    let policy = args.ego.load()?;
     let mut inst = [Instance::log_replay(&sc)];
-    let rollouts = unroll(&mut inst, &args.ego)?;
+    let rollouts = unroll(&mut inst, policy.as_ref())?;
     let m = evaluate(&sc, &rollouts[0], &MetricsConfig::default());
     if args.json {
         let r = Report {
             scene: sc.scene_index,
             start_frame: sc.start_frame,
             steps: sc.steps,
-            ego: args.ego.to_string(),
+            ego: policy.name(),
             metrics: &m,
         };
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -45,7 +45,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!(
         "scene {} from frame {}, {} steps, ego {}",
-        sc.scene_index, sc.start_frame, sc.steps, args.ego
+        sc.scene_index,
+        sc.start_frame,
+        sc.steps,
+        policy.name()
     );
     print_metrics(&m);
     Ok(())
