@@ -8,3 +8,6 @@
 //! the CLI share one implementation.
 
 pub mod policy;
+/// The search worker process: registration, the poll/heartbeat loop, shard execution, the
+/// policy cache and the drain.
+pub mod service;

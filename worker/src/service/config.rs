@@ -1,0 +1,145 @@
+//! The worker process's configuration (`drfsearch worker` flags map onto it): where the
+//! coordinator is, how many shards run at once, how often to poll, where policies are cached and
+//! how long a drain may take. `Default` is a working single-machine setup; [`WorkerConfig::validate`]
+//! rejects values that cannot work, naming the field.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Why a worker configuration was rejected.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("worker config `{field}`: {reason}")]
+pub struct WorkerConfigError {
+    pub field: &'static str,
+    pub reason: String,
+}
+
+/// Settings of one search worker process.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkerConfig {
+    /// The coordinator's gRPC endpoint (`http://host:port`).
+    pub coordinator: String,
+    /// Free-form name for the coordinator's logs and dashboards (host or pod name).
+    pub name: String,
+    /// Shards run at once (each on its own blocking thread).
+    pub capacity: u32,
+    /// Longest wait between polls while shards run: the poll is the heartbeat, so this is
+    /// clamped below a third of the coordinator's lease duration.
+    pub poll_interval: Duration,
+    /// Longest wait between polls while idle, whatever the coordinator suggests.
+    pub max_poll_wait: Duration,
+    /// Where fetched policy weights are cached, one folder per version and hash.
+    pub policy_cache_dir: PathBuf,
+    /// CPU threads of a neural policy's forward pass (1 = single-threaded, 0 = all cores).
+    pub threads: usize,
+    /// Combinations unrolled together in one batched call of the policy.
+    pub batch: usize,
+    /// How long in-flight shards may run after shutdown is requested before they are handed
+    /// back to the coordinator as retryable failures.
+    pub drain_timeout: Duration,
+    /// Timeout of one RPC (polls, completions, connection attempts).
+    pub rpc_timeout: Duration,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        Self {
+            coordinator: "http://127.0.0.1:50051".into(),
+            name: default_name(),
+            capacity: 1,
+            poll_interval: Duration::from_secs(2),
+            max_poll_wait: Duration::from_secs(2),
+            policy_cache_dir: std::env::temp_dir().join("drfsearch-policy-cache"),
+            threads: 1,
+            batch: 64,
+            drain_timeout: Duration::from_secs(30),
+            rpc_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// `$HOSTNAME` (pods set it) or `worker`, plus the process id.
+fn default_name() -> String {
+    let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
+    format!("{host}-{}", std::process::id())
+}
+
+impl WorkerConfig {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), WorkerConfigError> {
+        let bad = |field, reason: String| Err(WorkerConfigError { field, reason });
+        if !(self.coordinator.starts_with("http://") || self.coordinator.starts_with("https://")) {
+            return bad(
+                "coordinator",
+                format!("`{}` must start with http:// or https://", self.coordinator),
+            );
+        }
+        if tonic::transport::Endpoint::from_shared(self.coordinator.clone()).is_err() {
+            return bad(
+                "coordinator",
+                format!("`{}` is not a valid URI", self.coordinator),
+            );
+        }
+        if self.capacity == 0 || self.capacity > 1024 {
+            return bad("capacity", format!("{} is not in 1..=1024", self.capacity));
+        }
+        if self.poll_interval < Duration::from_millis(1) {
+            return bad("poll_interval", "must be at least 1 ms".into());
+        }
+        if self.max_poll_wait < Duration::from_millis(1) {
+            return bad("max_poll_wait", "must be at least 1 ms".into());
+        }
+        if self.batch == 0 {
+            return bad("batch", "must be at least 1".into());
+        }
+        if self.rpc_timeout < Duration::from_millis(10) {
+            return bad("rpc_timeout", "must be at least 10 ms".into());
+        }
+        if self.name.chars().count() > 200 {
+            return bad("name", "at most 200 characters".into());
+        }
+        if self.policy_cache_dir.as_os_str().is_empty() {
+            return bad("policy_cache_dir", "must not be empty".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_mistakes_name_the_field() {
+        WorkerConfig::default().validate().expect("default");
+        let field = |c: WorkerConfig| c.validate().map_err(|e| e.field);
+        assert_eq!(
+            field(WorkerConfig {
+                coordinator: "127.0.0.1:5".into(),
+                ..Default::default()
+            }),
+            Err("coordinator")
+        );
+        assert_eq!(
+            field(WorkerConfig {
+                capacity: 0,
+                ..Default::default()
+            }),
+            Err("capacity")
+        );
+        assert_eq!(
+            field(WorkerConfig {
+                batch: 0,
+                ..Default::default()
+            }),
+            Err("batch")
+        );
+        assert_eq!(
+            field(WorkerConfig {
+                poll_interval: Duration::ZERO,
+                ..Default::default()
+            }),
+            Err("poll_interval")
+        );
+    }
+}

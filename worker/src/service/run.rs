@@ -1,0 +1,296 @@
+//! The worker's main loop (Ballista's `execution_loop`): register, then poll. A poll is also the
+//! heartbeat: it lists the shards still running (so their leases are extended) and asks for as
+//! many new ones as there are free slots. While shards run, the loop polls at least every
+//! heartbeat interval (a third of the lease), so a busy worker is never taken for dead; when a
+//! shard finishes it polls at once for more.
+//!
+//! Shutdown (the token, e.g. SIGTERM) starts a drain: no new leases, heartbeats continue, and
+//! in-flight shards get `drain_timeout` to finish and report; whatever is left is handed back
+//! as a retryable failure so another worker takes it at once instead of after the lease expires.
+//! Dropping the future (a crash, in tests an aborted task) aborts every shard task: the
+//! coordinator's reaper re-leases them when their leases expire.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use drfsearch_proto::PROTOCOL_VERSION;
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use tokio::task::JoinSet;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+use tonic::Code;
+use tonic::transport::Endpoint;
+use tracing::{Instrument, debug, info, info_span, warn};
+
+use super::config::WorkerConfig;
+use super::context::Context;
+use super::error::{ShardError, WorkerError};
+use super::shard::{ShardEnd, run_lease};
+
+/// Largest gRPC message sent or received (shard results with every series).
+const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Timings agreed at registration.
+#[derive(Debug, Clone, Copy)]
+struct Agreed {
+    /// Longest gap between polls while shards run.
+    heartbeat: Duration,
+}
+
+/// Runs a search worker until `shutdown` is cancelled and the drain is over.
+pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<(), WorkerError> {
+    config.validate()?;
+    std::fs::create_dir_all(&config.policy_cache_dir).map_err(|source| WorkerError::Cache {
+        path: config.policy_cache_dir.clone(),
+        source,
+    })?;
+    let endpoint = Endpoint::from_shared(config.coordinator.clone())
+        .map_err(|source| WorkerError::Endpoint {
+            endpoint: config.coordinator.clone(),
+            source,
+        })?
+        .connect_timeout(config.rpc_timeout)
+        .timeout(config.rpc_timeout)
+        .tcp_nodelay(true);
+    let channel = endpoint.connect_lazy();
+    let client = WorkServiceClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let ctx = Arc::new(Context::new(config, client));
+    let span = info_span!("worker", name = %ctx.config.name);
+    async move {
+        let Some(agreed) = register(&ctx, &shutdown).await? else {
+            return Ok(());
+        };
+        Loop::new(ctx, agreed).run(shutdown).await;
+        Ok(())
+    }
+    .instrument(span)
+    .await
+}
+
+/// Registers (retrying while the coordinator is unreachable); `None` when shut down first.
+async fn register(
+    ctx: &Context,
+    shutdown: &CancellationToken,
+) -> Result<Option<Agreed>, WorkerError> {
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        let mut client = ctx.client.clone();
+        let req = pb::RegisterWorkerRequest {
+            protocol_version: PROTOCOL_VERSION,
+            role: pb::WorkerRole::Search as i32,
+            capacity: ctx.config.capacity,
+            name: ctx.config.name.clone(),
+        };
+        let res = tokio::select! {
+            _ = shutdown.cancelled() => return Ok(None),
+            r = client.register_worker(req) => r,
+        };
+        match res {
+            Ok(r) => {
+                let r = r.into_inner();
+                if r.protocol_version != PROTOCOL_VERSION {
+                    return Err(WorkerError::Protocol {
+                        coordinator: r.protocol_version,
+                        worker: PROTOCOL_VERSION,
+                    });
+                }
+                let hb = Duration::from_millis(r.heartbeat_interval_ms.max(1));
+                let heartbeat = ctx.config.poll_interval.min(hb);
+                info!(worker = %r.worker_id, lease_ms = r.lease_duration_ms,
+                      heartbeat_ms = heartbeat.as_millis() as u64, "registered");
+                ctx.set_worker_id(r.worker_id);
+                return Ok(Some(Agreed { heartbeat }));
+            }
+            Err(s)
+                if matches!(
+                    s.code(),
+                    Code::Unavailable | Code::Unknown | Code::DeadlineExceeded
+                ) =>
+            {
+                warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
+                tokio::select! {
+                    _ = shutdown.cancelled() => return Ok(None),
+                    _ = tokio::time::sleep(backoff) => {}
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+            }
+            Err(s) => return Err(WorkerError::Register(s)),
+        }
+    }
+}
+
+/// A shard being worked on.
+#[derive(Debug)]
+struct Active {
+    revoke: CancellationToken,
+}
+
+struct Loop {
+    ctx: Arc<Context>,
+    agreed: Agreed,
+    active: HashMap<String, Active>,
+    tasks: JoinSet<(String, ShardEnd)>,
+    /// Cancelled when the drain times out: shard tasks stop reporting.
+    stop: CancellationToken,
+}
+
+impl Loop {
+    fn new(ctx: Arc<Context>, agreed: Agreed) -> Self {
+        Self {
+            ctx,
+            agreed,
+            active: HashMap::new(),
+            tasks: JoinSet::new(),
+            stop: CancellationToken::new(),
+        }
+    }
+
+    fn finished(&mut self, joined: Result<(String, ShardEnd), tokio::task::JoinError>) {
+        match joined {
+            Ok((id, end)) => {
+                debug!(shard = %id, end = ?end, "shard task ended");
+                self.active.remove(&id);
+            }
+            Err(e) => warn!(cause = %e, "a shard task failed"),
+        }
+        metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
+    }
+
+    async fn run(mut self, shutdown: CancellationToken) {
+        let capacity = self.ctx.config.capacity as usize;
+        let mut drain_deadline: Option<Instant> = None;
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            while let Some(j) = self.tasks.try_join_next() {
+                self.finished(j);
+            }
+            if shutdown.is_cancelled() && drain_deadline.is_none() {
+                info!(in_flight = self.active.len(), "draining");
+                drain_deadline = Some(Instant::now() + self.ctx.config.drain_timeout);
+            }
+            if let Some(deadline) = drain_deadline {
+                if self.active.is_empty() {
+                    break;
+                }
+                if Instant::now() >= deadline {
+                    self.hand_back().await;
+                    break;
+                }
+            }
+            let free = if drain_deadline.is_some() {
+                0
+            } else {
+                capacity.saturating_sub(self.active.len()) as u32
+            };
+            let mut wait = self.agreed.heartbeat;
+            match self.poll(free).await {
+                Ok(r) => {
+                    backoff = Duration::from_millis(100);
+                    for id in &r.revoked_shard_ids {
+                        if let Some(a) = self.active.get(id) {
+                            info!(shard = %id, "lease revoked");
+                            a.revoke.cancel();
+                        }
+                    }
+                    let got = r.leases.len();
+                    for lease in r.leases {
+                        self.start(lease);
+                    }
+                    if got == 0 && free > 0 {
+                        let hint = Duration::from_millis(r.poll_after_ms.max(1));
+                        wait = wait.min(hint).min(self.ctx.config.max_poll_wait);
+                    } else if got > 0 && self.active.len() < capacity {
+                        wait = Duration::ZERO;
+                    }
+                }
+                Err(s) if s.code() == Code::NotFound => {
+                    warn!(cause = %s.message(), "the coordinator does not know this worker; registering again");
+                    match register(&self.ctx, &CancellationToken::new()).await {
+                        Ok(Some(a)) => self.agreed = a,
+                        Ok(None) => {}
+                        Err(e) => warn!(cause = %e, "registering again failed"),
+                    }
+                }
+                Err(s) => {
+                    warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
+                    wait = backoff.min(self.agreed.heartbeat);
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
+            }
+            if let Some(deadline) = drain_deadline {
+                wait = wait.min(deadline.saturating_duration_since(Instant::now()));
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(wait) => {}
+                Some(j) = self.tasks.join_next(), if !self.tasks.is_empty() => self.finished(j),
+                _ = shutdown.cancelled(), if drain_deadline.is_none() => {}
+            }
+        }
+        self.stop.cancel();
+        self.tasks.abort_all();
+        while self.tasks.join_next().await.is_some() {}
+        info!("worker stopped");
+    }
+
+    async fn poll(&self, free: u32) -> Result<pb::PollWorkResponse, tonic::Status> {
+        let mut client = self.ctx.client.clone();
+        client
+            .poll_work(pb::PollWorkRequest {
+                worker_id: self.ctx.worker_id(),
+                free_slots: free,
+                active_shard_ids: self.active.keys().cloned().collect(),
+            })
+            .await
+            .map(|r| r.into_inner())
+    }
+
+    fn start(&mut self, lease: pb::ShardLease) {
+        if self.active.contains_key(&lease.shard_id) {
+            return;
+        }
+        let revoke = CancellationToken::new();
+        self.active.insert(
+            lease.shard_id.clone(),
+            Active {
+                revoke: revoke.clone(),
+            },
+        );
+        metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
+        self.tasks.spawn(run_lease(
+            self.ctx.clone(),
+            lease,
+            revoke,
+            self.stop.clone(),
+        ));
+    }
+
+    /// Drain timed out: report every unfinished shard as a retryable failure.
+    async fn hand_back(&mut self) {
+        warn!(
+            shards = self.active.len(),
+            "drain timed out; handing shards back"
+        );
+        self.stop.cancel();
+        self.tasks.abort_all();
+        let failure = pb::ShardFailure::from(&ShardError::Shutdown);
+        for id in self.active.keys() {
+            let mut client = self.ctx.client.clone();
+            let req = pb::CompleteShardRequest {
+                worker_id: self.ctx.worker_id(),
+                shard_id: id.clone(),
+                attempt: 0,
+                outcome: Some(pb::complete_shard_request::Outcome::Failure(
+                    failure.clone(),
+                )),
+            };
+            if let Err(s) = client.complete_shard(req).await {
+                warn!(shard = %id, cause = %s.message(), "handing the shard back failed");
+            }
+        }
+        self.active.clear();
+    }
+}

@@ -1,0 +1,155 @@
+//! One leased shard, from lease to CompleteShard: decode at the edge, get the policy from the
+//! cache, unroll with `drfsearch_sim::search::run_shard` on the blocking pool (never on the
+//! runtime that sends heartbeats), then report results or a failure, retrying the report while
+//! the coordinator is unreachable (its lease stays alive: the poll loop keeps listing the shard).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::search::{CombinationResult, run_shard};
+use tokio_util::sync::CancellationToken;
+use tonic::Code;
+use tracing::{Instrument, debug, info, info_span, warn};
+
+use super::context::Context;
+use super::error::ShardError;
+use super::task::{ShardKey, ShardTask, results_to_pb};
+
+/// How a shard task ended (for the poll loop's bookkeeping and tests).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ShardEnd {
+    /// Results (or a failure) were delivered.
+    Reported,
+    /// The coordinator revoked the lease; nothing was sent.
+    Revoked,
+    /// The worker stopped before the report could be delivered.
+    Abandoned,
+}
+
+/// Runs one lease to the end. `revoked` is cancelled when the coordinator takes the shard back;
+/// `stop` when the worker gives up on in-flight work (drain timeout).
+pub async fn run_lease(
+    ctx: Arc<Context>,
+    lease: pb::ShardLease,
+    revoked: CancellationToken,
+    stop: CancellationToken,
+) -> (String, ShardEnd) {
+    let key = ShardKey::of(&lease);
+    let span = info_span!("shard", batch = %key.batch_id, scene = %key.scene_id,
+                          shard = %key.shard_id, attempt = key.attempt);
+    let id = key.shard_id.clone();
+    let end = async move {
+        let work = execute(&ctx, &lease);
+        let outcome = tokio::select! {
+            _ = revoked.cancelled() => return ShardEnd::Revoked,
+            _ = stop.cancelled() => Err(ShardError::Shutdown),
+            r = work => r,
+        };
+        report(&ctx, &key, outcome, &revoked, &stop).await
+    }
+    .instrument(span)
+    .await;
+    (id, end)
+}
+
+async fn execute(
+    ctx: &Context,
+    lease: &pb::ShardLease,
+) -> Result<Vec<CombinationResult>, ShardError> {
+    let task = ShardTask::from_lease(lease, ctx.config.batch)?;
+    let mut client = ctx.client.clone();
+    let policy = ctx.cache.get(&task.policy, &mut client).await?;
+    let started = Instant::now();
+    let span = tracing::Span::current();
+    let n = task.range.end.saturating_sub(task.range.start);
+    let results = tokio::task::spawn_blocking(move || {
+        let _enter = span.enter();
+        run_shard(
+            &task.scenario,
+            &task.agents,
+            &task.config,
+            policy.as_ref(),
+            task.range.clone(),
+        )
+    })
+    .await
+    .map_err(|e| ShardError::Crashed(e.to_string()))??;
+    let secs = started.elapsed().as_secs_f64();
+    metrics::histogram!("drfsearch_worker_shard_seconds").record(secs);
+    metrics::counter!("drfsearch_worker_rollouts_total").increment(n);
+    debug!(
+        combinations = n,
+        seconds = secs,
+        rollouts_per_s = n as f64 / secs.max(1e-9),
+        "shard unrolled"
+    );
+    Ok(results)
+}
+
+/// Codes after which resending the same report can succeed.
+fn transient(code: Code) -> bool {
+    matches!(
+        code,
+        Code::Unavailable | Code::Unknown | Code::DeadlineExceeded | Code::Aborted | Code::Internal
+    )
+}
+
+async fn report(
+    ctx: &Context,
+    key: &ShardKey,
+    outcome: Result<Vec<CombinationResult>, ShardError>,
+    revoked: &CancellationToken,
+    stop: &CancellationToken,
+) -> ShardEnd {
+    let outcome = match &outcome {
+        Ok(results) => pb::complete_shard_request::Outcome::Results(results_to_pb(results)),
+        Err(e) => {
+            warn!(cause = %e, retryable = e.retryable(), "shard failed");
+            metrics::counter!("drfsearch_worker_shards_failed_total").increment(1);
+            pb::complete_shard_request::Outcome::Failure(pb::ShardFailure::from(e))
+        }
+    };
+    let mut backoff = Duration::from_millis(50);
+    loop {
+        let req = pb::CompleteShardRequest {
+            worker_id: ctx.worker_id(),
+            shard_id: key.shard_id.clone(),
+            attempt: key.attempt,
+            outcome: Some(outcome.clone()),
+        };
+        let mut client = ctx.client.clone();
+        let sent = tokio::select! {
+            _ = revoked.cancelled() => return ShardEnd::Revoked,
+            _ = stop.cancelled() => return ShardEnd::Abandoned,
+            r = client.complete_shard(req) => r,
+        };
+        match sent {
+            Ok(r) => {
+                let r = r.into_inner();
+                info!(
+                    duplicate = r.duplicate,
+                    discarded = r.discarded,
+                    "shard reported"
+                );
+                metrics::counter!("drfsearch_worker_shards_reported_total").increment(1);
+                return ShardEnd::Reported;
+            }
+            Err(s) if transient(s.code()) || s.code() == Code::NotFound => {
+                // NotFound: the coordinator forgot this worker; the poll loop re-registers
+                // and the next try carries the new id.
+                warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
+                tokio::select! {
+                    _ = revoked.cancelled() => return ShardEnd::Revoked,
+                    _ = stop.cancelled() => return ShardEnd::Abandoned,
+                    _ = tokio::time::sleep(backoff) => {}
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(2));
+            }
+            Err(s) => {
+                warn!(code = ?s.code(), cause = %s.message(), "the coordinator refused the report");
+                return ShardEnd::Reported;
+            }
+        }
+    }
+}

@@ -1,0 +1,150 @@
+//! A leased shard in domain terms: the wire `ShardLease` decoded at the edge (scenario window,
+//! DRF agents, palette, cost weights, validator thresholds, policy version and hash, range),
+//! and results encoded back. The decoding is the coordinator's own (`convert`), so both ends
+//! read the wire identically and a distributed search equals the in-process one bit for bit.
+
+use std::ops::Range;
+
+use drfsearch_coordinator::convert::Violations;
+use drfsearch_coordinator::convert::results::result_to_pb;
+use drfsearch_coordinator::convert::scenario::scenario_from_pb;
+use drfsearch_coordinator::convert::settings::{metrics_config_from_pb, params_from_pb};
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::TrackId;
+use drfsearch_sim::drf::BinaryPalette;
+use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig};
+
+use super::error::ShardError;
+
+/// Identifies a shard in logs and spans.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShardKey {
+    pub shard_id: String,
+    pub batch_id: String,
+    pub scene_id: String,
+    pub attempt: u32,
+}
+
+/// Which policy a shard is unrolled against.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PolicyRef {
+    pub version: String,
+    /// Lower-case hex SHA-256 of the weights.
+    pub sha256: String,
+}
+
+/// Everything `run_shard` needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShardTask {
+    pub key: ShardKey,
+    pub scenario: Scenario,
+    pub agents: Vec<TrackId>,
+    pub config: SearchConfig,
+    pub policy: PolicyRef,
+    pub range: Range<u64>,
+}
+
+fn lease_err(field: &str, reason: impl Into<String>) -> ShardError {
+    ShardError::Lease {
+        field: field.to_string(),
+        reason: reason.into(),
+    }
+}
+
+fn violations(v: Violations) -> ShardError {
+    let field = v.0.first().map(|f| f.field.clone()).unwrap_or_default();
+    let reason =
+        v.0.iter()
+            .map(|f| format!("{}: {}", f.field, f.description))
+            .collect::<Vec<_>>()
+            .join("; ");
+    ShardError::Lease { field, reason }
+}
+
+impl ShardKey {
+    pub fn of(l: &pb::ShardLease) -> Self {
+        Self {
+            shard_id: l.shard_id.clone(),
+            batch_id: l.batch_id.clone(),
+            scene_id: l.scene_id.clone(),
+            attempt: l.attempt,
+        }
+    }
+}
+
+impl ShardTask {
+    /// Decodes a lease; `batch` is the worker's batched-unroll size (it does not change any
+    /// result, only how many combinations share a policy call).
+    pub fn from_lease(l: &pb::ShardLease, batch: usize) -> Result<Self, ShardError> {
+        let mut v = Violations::default();
+        let scenario = l
+            .scenario
+            .as_ref()
+            .ok_or_else(|| lease_err("scenario", "required"))?;
+        let scenario = scenario_from_pb(scenario, "scenario", &mut v);
+        let aggressive = l
+            .aggressive
+            .as_ref()
+            .ok_or_else(|| lease_err("aggressive", "required"))?;
+        let cautious = l
+            .cautious
+            .as_ref()
+            .ok_or_else(|| lease_err("cautious", "required"))?;
+        let palette = BinaryPalette {
+            clear: params_from_pb(cautious, "cautious", &mut v),
+            set: params_from_pb(aggressive, "aggressive", &mut v),
+        };
+        let w = l
+            .cost_weights
+            .as_ref()
+            .ok_or_else(|| lease_err("cost_weights", "required"))?;
+        let (Some(distance), Some(accidents)) = (w.distance, w.accidents) else {
+            return Err(lease_err("cost_weights", "both weights must be set"));
+        };
+        if !(distance.is_finite() && accidents.is_finite()) {
+            return Err(lease_err("cost_weights", "must be finite"));
+        }
+        let metrics = metrics_config_from_pb(l.metrics.as_ref(), "metrics", &mut v);
+        if l.agent_track_ids.len() > 63 {
+            return Err(lease_err(
+                "agent_track_ids",
+                format!("{} agents (at most 63)", l.agent_track_ids.len()),
+            ));
+        }
+        if l.policy_version.is_empty() {
+            return Err(lease_err("policy_version", "required"));
+        }
+        if !v.is_empty() {
+            return Err(violations(v));
+        }
+        let scenario = scenario.ok_or_else(|| lease_err("scenario", "undecodable"))?;
+        Ok(Self {
+            key: ShardKey::of(l),
+            scenario,
+            agents: l.agent_track_ids.iter().map(|t| TrackId(*t)).collect(),
+            config: SearchConfig {
+                palette,
+                weights: CostWeights {
+                    distance,
+                    accidents,
+                },
+                metrics,
+                batch,
+                ..SearchConfig::default()
+            },
+            policy: PolicyRef {
+                version: l.policy_version.clone(),
+                sha256: l.policy_sha256.to_ascii_lowercase(),
+            },
+            range: l.combination_start..l.combination_end,
+        })
+    }
+}
+
+/// Encodes a shard's results for CompleteShard (with every per-frame series).
+pub fn results_to_pb(results: &[CombinationResult]) -> pb::ShardResults {
+    pb::ShardResults {
+        results: results.iter().map(|r| result_to_pb(r, false)).collect(),
+    }
+}
