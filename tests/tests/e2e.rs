@@ -1,6 +1,7 @@
 //! End-to-end tests, all in one binary so the workspace links a single test executable.
 
 mod e2e {
+    mod distributed;
     mod reference_behaviours;
     mod search;
 }
