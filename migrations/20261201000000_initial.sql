@@ -127,7 +127,7 @@ CREATE TABLE combination_results (
     shard_id                INTEGER NOT NULL,
     created_ms              INTEGER NOT NULL,
     PRIMARY KEY (scene_id, combination)
-) WITHOUT ROWID;
+);
 
 -- The critical combination of each complete scene: argmin cost, ties to the lowest index.
 CREATE TABLE critical_picks (

@@ -1,1 +1,242 @@
-fn main() {}
+//! Coordinator overhead benchmark: a real server on loopback with a temp-file SQLite database
+//! and N fake workers that return precomputed results instantly. Reports the sustained rate of
+//! combination results persisted per second and the PollWork latency percentiles.
+//!
+//! `coordinator-bench [scenes=16] [agents=10] [shard_size=256] [workers=8]`
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use drfsearch_coordinator::store::policies::sha256_hex;
+use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, serve};
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
+
+fn arg(i: usize, default: u64) -> u64 {
+    std::env::args()
+        .nth(i)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(default)
+}
+
+fn scene(cars: usize, frames: usize, steps: u32) -> pb::SceneInput {
+    let frames = (0..frames)
+        .map(|i| pb::LoggedFrame {
+            frame_index: i as u64,
+            timestamp_ns: i as i64 * 100_000_000,
+            ego: Some(pb::Pose2 {
+                x: i as f64,
+                y: 0.0,
+                yaw: 0.0,
+            }),
+            ego_speed: 10.0,
+            agents: (0..cars)
+                .map(|k| pb::AgentState {
+                    track_id: 100 + k as u64,
+                    x: i as f64 + 3.5 * (k + 1) as f64,
+                    y: 3.5 * (k % 3) as f64,
+                    speed: 10.0,
+                    length: 4.5,
+                    width: 1.8,
+                    class: pb::AgentClass::Car as i32,
+                    p_car: 0.9,
+                    ..Default::default()
+                })
+                .collect(),
+        })
+        .collect();
+    pb::SceneInput {
+        source: Some(pb::scene_input::Source::Inline(pb::Scenario {
+            scene_index: 0,
+            origin: 0,
+            steps,
+            frames,
+        })),
+    }
+}
+
+/// A realistic 40-step result: full per-frame series, one collision, one failure.
+fn template(steps: u32) -> pb::CombinationResult {
+    let n = steps as usize + 1;
+    pb::CombinationResult {
+        index: 0,
+        terms: Some(pb::CostTerms {
+            distance: 1234.5,
+            accidents: 1,
+        }),
+        cost: 1233.5,
+        metrics: Some(pb::Metrics {
+            steps,
+            collisions: vec![pb::CollisionEvent {
+                kind: pb::CollisionKind::Rear as i32,
+                frame: 12,
+                track_id: 101,
+            }],
+            displacement_error: (0..n).map(|i| i as f64 * 0.013).collect(),
+            distance_to_reference: (0..n * 4 / 5).map(|i| i as f64 * 0.007).collect(),
+            speed_difference: (0..n).map(|i| -(i as f64) * 0.05).collect(),
+            failures: vec![pb::Failure {
+                validator: pb::Validator::CollisionRear as i32,
+                frame: 12,
+            }],
+            intervention: Some(pb::Failure {
+                validator: pb::Validator::CollisionRear as i32,
+                frame: 12,
+            }),
+            driven_distance: 38.2,
+            driven_distance_before_intervention: 11.9,
+            ego_risk: (0..n).map(|i| 1000.0 + i as f64 * 17.0).collect(),
+            aggressive_driving: false,
+        }),
+    }
+}
+
+#[tokio::main]
+async fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let scenes = arg(1, 16) as usize;
+    let agents = arg(2, 10) as u32;
+    let shard_size = arg(3, 256);
+    let workers = arg(4, 8) as usize;
+    let steps = 40;
+    let dir = std::env::temp_dir().join(format!("drfsearch-bench-{}", uuid::Uuid::new_v4()));
+    std::fs::create_dir_all(&dir)?;
+    let cfg = Config {
+        shard_size,
+        max_leases_per_poll: 1,
+        ..Config::default()
+    };
+    let c = Coordinator::open(&dir.join("bench.db"), cfg).await?;
+    let weights = b"bench weights";
+    c.store
+        .register_policy(
+            &PolicyVersion::parse("bench")?,
+            "{}",
+            weights,
+            &sha256_hex(weights),
+            None,
+            c.now(),
+        )
+        .await?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let shutdown = CancellationToken::new();
+    let server = tokio::spawn(serve(listener, c.clone(), shutdown.clone()));
+    let channel = Channel::from_shared(format!("http://{addr}"))?
+        .connect()
+        .await?;
+    let mut search = SearchServiceClient::new(channel.clone());
+    let t0 = Instant::now();
+    let batch = search
+        .submit_batch(pb::SubmitBatchRequest {
+            scenes: (0..scenes)
+                .map(|_| scene(agents as usize + 2, steps as usize + 14, steps))
+                .collect(),
+            settings: Some(pb::SearchSettings {
+                agents,
+                steps,
+                ..Default::default()
+            }),
+            policy_version: "bench".into(),
+            ..Default::default()
+        })
+        .await?
+        .into_inner();
+    let submit_s = t0.elapsed().as_secs_f64();
+    let total = batch.total_combinations;
+    let tpl = Arc::new(template(steps));
+    let start = Instant::now();
+    let mut tasks = Vec::new();
+    for i in 0..workers {
+        let mut work = WorkServiceClient::new(channel.clone())
+            .max_encoding_message_size(64 << 20)
+            .max_decoding_message_size(64 << 20);
+        let tpl = tpl.clone();
+        tasks.push(tokio::spawn(async move {
+            let id = work
+                .register_worker(pb::RegisterWorkerRequest {
+                    protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+                    role: pb::WorkerRole::Search as i32,
+                    capacity: 1,
+                    name: format!("bench-{i}"),
+                })
+                .await?
+                .into_inner()
+                .worker_id;
+            let mut polls = Vec::new();
+            loop {
+                let t = Instant::now();
+                let r = work
+                    .poll_work(pb::PollWorkRequest {
+                        worker_id: id.clone(),
+                        free_slots: 1,
+                        active_shard_ids: vec![],
+                    })
+                    .await?
+                    .into_inner();
+                polls.push(t.elapsed());
+                let Some(lease) = r.leases.into_iter().next() else {
+                    break;
+                };
+                let results = (lease.combination_start..lease.combination_end)
+                    .map(|j| {
+                        let mut r = (*tpl).clone();
+                        r.index = j;
+                        r.cost += j as f64 * 1e-3;
+                        r
+                    })
+                    .collect();
+                work.complete_shard(pb::CompleteShardRequest {
+                    worker_id: id.clone(),
+                    shard_id: lease.shard_id,
+                    attempt: lease.attempt,
+                    outcome: Some(pb::complete_shard_request::Outcome::Results(
+                        pb::ShardResults { results },
+                    )),
+                })
+                .await?;
+            }
+            Ok::<_, tonic::Status>(polls)
+        }));
+    }
+    let mut polls: Vec<Duration> = Vec::new();
+    let mut firsts: Vec<Duration> = Vec::new();
+    for t in tasks {
+        let p = t.await??;
+        firsts.extend(p.first().copied());
+        polls.extend(p.into_iter().skip(1));
+    }
+    firsts.sort();
+    let wall = start.elapsed().as_secs_f64();
+    let stored: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM combination_results")
+        .fetch_one(c.store.pool())
+        .await?;
+    polls.sort();
+    let pct = |p: f64| polls[((polls.len() as f64 - 1.0) * p) as usize].as_secs_f64() * 1e3;
+    println!(
+        "scenes {scenes}, M {agents} ({total} combinations), shard size {shard_size}, {workers} workers"
+    );
+    println!("submit: {submit_s:.3} s");
+    println!(
+        "results persisted: {stored} in {wall:.2} s = {:.0} results/s",
+        stored as f64 / wall
+    );
+    println!(
+        "first poll of each worker (connection set-up): max {:.2} ms",
+        firsts.last().map_or(0.0, |d| d.as_secs_f64() * 1e3)
+    );
+    println!(
+        "PollWork latency over {} later polls: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        polls.len(),
+        pct(0.5),
+        pct(0.99),
+        pct(1.0)
+    );
+    shutdown.cancel();
+    server.await??;
+    c.store.close().await;
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}

@@ -53,15 +53,13 @@ impl WorkApi {
             .map(|(i, s)| shard_id(&format!("active_shard_ids[{i}]"), s))
             .collect::<Result<Vec<_>>>()?;
         let now = self.c.now();
-        self.c.store.touch_worker(&worker, now).await?;
         let lease_ms = self.c.config.lease_ms();
-        let revoked = self
+        let n = r.free_slots.min(self.c.config.max_leases_per_poll);
+        let (revoked, granted) = self
             .c
             .store
-            .extend_leases(&worker, &active, now, lease_ms)
+            .poll(&worker, &active, n, now, lease_ms)
             .await?;
-        let n = r.free_slots.min(self.c.config.max_leases_per_poll);
-        let granted = self.c.store.lease_shards(&worker, n, now, lease_ms).await?;
         let mut leases = Vec::with_capacity(granted.len());
         for l in &granted {
             debug!(worker = %worker, batch = %l.batch, scene = %l.scene, shard = %l.shard,
@@ -113,28 +111,11 @@ impl WorkApi {
             }
             Some(pb::complete_shard_request::Outcome::Results(res)) => {
                 let (start, end) = self.c.store.shard_range(shard).await?;
-                let mut v = Violations::default();
-                let mut decoded = Vec::with_capacity(res.results.len());
-                for (i, x) in res.results.iter().enumerate() {
-                    if let Some(d) = result_from_pb(x, &format!("results.results[{i}]"), &mut v) {
-                        decoded.push(d);
-                    }
-                }
-                let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
-                idx.sort_unstable();
-                if v.is_empty() && !idx.iter().copied().eq(start..end) {
-                    v.push(
-                        "results.results",
-                        format!(
-                            "the indices must be exactly {start}..{end}, each once ({} given)",
-                            idx.len()
-                        ),
-                    );
-                }
-                if !v.is_empty() {
-                    return Err(Error::InvalidArgument(v.0));
-                }
-                let done = self.c.store.complete_shard(shard, &decoded, now).await?;
+                // Decoding and checking thousands of metrics is CPU work: off the runtime.
+                let decoded = tokio::task::spawn_blocking(move || decode_results(&res, start, end))
+                    .await
+                    .map_err(|e| Error::Internal(format!("decoding results: {e}")))??;
+                let done = self.c.store.complete_shard(shard, decoded, now).await?;
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");
@@ -151,6 +132,36 @@ impl WorkApi {
             }
         }
     }
+}
+
+/// Decodes a shard's results and checks they cover `start..end` exactly, each index once.
+fn decode_results(
+    res: &pb::ShardResults,
+    start: u64,
+    end: u64,
+) -> Result<Vec<drfsearch_sim::search::CombinationResult>> {
+    let mut v = Violations::default();
+    let mut decoded = Vec::with_capacity(res.results.len());
+    for (i, x) in res.results.iter().enumerate() {
+        if let Some(d) = result_from_pb(x, &format!("results.results[{i}]"), &mut v) {
+            decoded.push(d);
+        }
+    }
+    let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
+    idx.sort_unstable();
+    if v.is_empty() && !idx.iter().copied().eq(start..end) {
+        v.push(
+            "results.results",
+            format!(
+                "the indices must be exactly {start}..{end}, each once ({} given)",
+                idx.len()
+            ),
+        );
+    }
+    if !v.is_empty() {
+        return Err(Error::InvalidArgument(v.0));
+    }
+    Ok(decoded)
 }
 
 #[tonic::async_trait]

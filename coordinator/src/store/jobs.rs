@@ -53,6 +53,7 @@ impl Store {
     /// Marks a leased job done (no error) or failed.
     pub async fn complete_job(&self, id: &JobId, error: Option<&str>, now: i64) -> Result<()> {
         let status = if error.is_some() { "failed" } else { "done" };
+        let mut tx = self.write().await?;
         let done = sqlx::query(
             "UPDATE augmentation_jobs SET status = ?2, last_error = ?3, lease_owner = NULL,
                  lease_deadline_ms = NULL, updated_ms = ?4 WHERE id = ?1 AND status = 'leased'",
@@ -61,9 +62,12 @@ impl Store {
         .bind(status)
         .bind(error)
         .bind(now)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await
         .map_err(Error::db("completing an augmentation job"))?;
+        tx.commit()
+            .await
+            .map_err(Error::db("completing an augmentation job"))?;
         if done.rows_affected() == 0 {
             return Err(Error::FailedPrecondition(format!(
                 "augmentation job {id} is not leased"
@@ -74,15 +78,19 @@ impl Store {
 
     /// Returns expired job leases to `pending`.
     pub async fn reap_jobs(&self, now: i64) -> Result<u64> {
+        let mut tx = self.write().await?;
         let done = sqlx::query(
             "UPDATE augmentation_jobs SET status = 'pending', lease_owner = NULL,
                  lease_deadline_ms = NULL, last_error = 'lease expired', updated_ms = ?1
              WHERE status = 'leased' AND lease_deadline_ms < ?1",
         )
         .bind(now)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await
         .map_err(Error::db("reaping augmentation jobs"))?;
+        tx.commit()
+            .await
+            .map_err(Error::db("reaping augmentation jobs"))?;
         Ok(done.rows_affected())
     }
 }

@@ -51,6 +51,24 @@ pub enum FailureOutcome {
 }
 
 impl Store {
+    /// A worker's poll in one write transaction: its heartbeat, the extension of the leases it
+    /// still runs (returning those it lost) and up to `n` new leases.
+    pub async fn poll(
+        &self,
+        worker: &WorkerId,
+        active: &[ShardId],
+        n: u32,
+        now: i64,
+        lease_ms: i64,
+    ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
+        let mut tx = self.write().await?;
+        super::workers::touch(&mut tx, worker, now).await?;
+        let revoked = extend(&mut tx, worker, active, now, lease_ms).await?;
+        let leases = lease(&mut tx, worker, n, now, lease_ms).await?;
+        tx.commit().await.map_err(Error::db("polling"))?;
+        Ok((revoked, leases))
+    }
+
     /// Leases up to `n` pending shards (oldest first) to `worker` until `now + lease_ms`.
     pub async fn lease_shards(
         &self,
@@ -59,64 +77,8 @@ impl Store {
         now: i64,
         lease_ms: i64,
     ) -> Result<Vec<Lease>> {
-        if n == 0 {
-            return Ok(Vec::new());
-        }
-        let deadline = now + lease_ms;
         let mut tx = self.write().await?;
-        let rows = sqlx::query(
-            "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
-                 attempts = attempts + 1, updated_ms = ?3
-             WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id LIMIT ?4)
-             RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts",
-        )
-        .bind(&worker.0)
-        .bind(deadline)
-        .bind(now)
-        .bind(n as i64)
-        .fetch_all(&mut *tx)
-        .await
-        .map_err(Error::db("leasing shards"))?;
-        let mut leases: Vec<Lease> = rows
-            .iter()
-            .map(|r| Lease {
-                shard: ShardId(r.get("id")),
-                scene: SceneId(r.get("scene_id")),
-                batch: BatchId(r.get("batch_id")),
-                start: r.get::<i64, _>("combination_start") as u64,
-                end: r.get::<i64, _>("combination_end") as u64,
-                attempt: r.get::<i64, _>("attempts") as u32,
-                deadline_ms: deadline,
-            })
-            .collect();
-        leases.sort_by_key(|l| l.shard);
-        let mut scenes: Vec<i64> = leases.iter().map(|l| l.scene.0).collect();
-        scenes.dedup();
-        for s in &scenes {
-            sqlx::query(
-                "UPDATE scenes SET status = 'running', updated_ms = ?2
-                 WHERE id = ?1 AND status = 'pending'",
-            )
-            .bind(s)
-            .bind(now)
-            .execute(&mut *tx)
-            .await
-            .map_err(Error::db("starting a scene"))?;
-        }
-        let mut batches: Vec<&str> = leases.iter().map(|l| l.batch.0.as_str()).collect();
-        batches.sort_unstable();
-        batches.dedup();
-        for b in batches {
-            sqlx::query(
-                "UPDATE batches SET status = 'running', updated_ms = ?2
-                 WHERE id = ?1 AND status = 'pending'",
-            )
-            .bind(b)
-            .bind(now)
-            .execute(&mut *tx)
-            .await
-            .map_err(Error::db("starting a batch"))?;
-        }
+        let leases = lease(&mut tx, worker, n, now, lease_ms).await?;
         tx.commit().await.map_err(Error::db("leasing shards"))?;
         Ok(leases)
     }
@@ -157,27 +119,8 @@ impl Store {
         now: i64,
         lease_ms: i64,
     ) -> Result<Vec<ShardId>> {
-        if active.is_empty() {
-            return Ok(Vec::new());
-        }
         let mut tx = self.write().await?;
-        let mut revoked = Vec::new();
-        for s in active {
-            let done = sqlx::query(
-                "UPDATE shards SET lease_deadline_ms = ?3, updated_ms = ?4
-                 WHERE id = ?1 AND status = 'leased' AND lease_owner = ?2",
-            )
-            .bind(s.0)
-            .bind(&worker.0)
-            .bind(now + lease_ms)
-            .bind(now)
-            .execute(&mut *tx)
-            .await
-            .map_err(Error::db("extending a lease"))?;
-            if done.rows_affected() == 0 {
-                revoked.push(*s);
-            }
-        }
+        let revoked = extend(&mut tx, worker, active, now, lease_ms).await?;
         tx.commit().await.map_err(Error::db("extending leases"))?;
         Ok(revoked)
     }
@@ -327,4 +270,103 @@ async fn fail_shards(
         finish_batch_if_done(c, &batch, now).await?;
     }
     Ok(())
+}
+
+/// Leases up to `n` pending shards inside a write transaction.
+async fn lease(
+    c: &mut SqliteConnection,
+    worker: &WorkerId,
+    n: u32,
+    now: i64,
+    lease_ms: i64,
+) -> Result<Vec<Lease>> {
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let deadline = now + lease_ms;
+    let rows = sqlx::query(
+        "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
+             attempts = attempts + 1, updated_ms = ?3
+         WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id LIMIT ?4)
+         RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts",
+    )
+    .bind(&worker.0)
+    .bind(deadline)
+    .bind(now)
+    .bind(n as i64)
+    .fetch_all(&mut *c)
+    .await
+    .map_err(Error::db("leasing shards"))?;
+    let mut leases: Vec<Lease> = rows
+        .iter()
+        .map(|r| Lease {
+            shard: ShardId(r.get("id")),
+            scene: SceneId(r.get("scene_id")),
+            batch: BatchId(r.get("batch_id")),
+            start: r.get::<i64, _>("combination_start") as u64,
+            end: r.get::<i64, _>("combination_end") as u64,
+            attempt: r.get::<i64, _>("attempts") as u32,
+            deadline_ms: deadline,
+        })
+        .collect();
+    leases.sort_by_key(|l| l.shard);
+    let mut scenes: Vec<i64> = leases.iter().map(|l| l.scene.0).collect();
+    scenes.dedup();
+    for s in &scenes {
+        sqlx::query(
+            "UPDATE scenes SET status = 'running', updated_ms = ?2
+             WHERE id = ?1 AND status = 'pending'",
+        )
+        .bind(s)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("starting a scene"))?;
+    }
+    let mut batches: Vec<&str> = leases.iter().map(|l| l.batch.0.as_str()).collect();
+    batches.sort_unstable();
+    batches.dedup();
+    for b in batches {
+        sqlx::query(
+            "UPDATE batches SET status = 'running', updated_ms = ?2
+             WHERE id = ?1 AND status = 'pending'",
+        )
+        .bind(b)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("starting a batch"))?;
+    }
+    Ok(leases)
+}
+
+/// Extends `worker`'s leases among `active` inside a write transaction; returns the lost ones.
+async fn extend(
+    c: &mut SqliteConnection,
+    worker: &WorkerId,
+    active: &[ShardId],
+    now: i64,
+    lease_ms: i64,
+) -> Result<Vec<ShardId>> {
+    if active.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut revoked = Vec::new();
+    for s in active {
+        let done = sqlx::query(
+            "UPDATE shards SET lease_deadline_ms = ?3, updated_ms = ?4
+             WHERE id = ?1 AND status = 'leased' AND lease_owner = ?2",
+        )
+        .bind(s.0)
+        .bind(&worker.0)
+        .bind(now + lease_ms)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("extending a lease"))?;
+        if done.rows_affected() == 0 {
+            revoked.push(*s);
+        }
+    }
+    Ok(revoked)
 }

@@ -24,7 +24,11 @@ use std::time::Duration;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{Sqlite, Transaction};
+use std::ops::{Deref, DerefMut};
+use std::sync::Arc;
+
+use sqlx::{Sqlite, SqliteConnection, Transaction};
+use tokio::sync::{Mutex, OwnedMutexGuard};
 
 use crate::error::{Error, Result};
 
@@ -32,6 +36,41 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
+    /// Serialises this process's write transactions (FIFO) before they ask SQLite for its
+    /// write lock: SQLite's busy handler sleeps with back-off, so writers contending inside
+    /// SQLite wait far longer than writers queued here. busy_timeout still covers other
+    /// processes (dashboards, a second coordinator by mistake).
+    writer: Arc<Mutex<()>>,
+    /// Bulk writers (result inserts) queue here first, so at most one of them waits for the
+    /// writer slot at a time: a poll waits behind at most one result transaction.
+    bulk: Arc<Mutex<()>>,
+}
+
+/// A `BEGIN IMMEDIATE` transaction holding this process's writer slot.
+#[derive(Debug)]
+pub(crate) struct WriteTx {
+    tx: Transaction<'static, Sqlite>,
+    _slot: OwnedMutexGuard<()>,
+    _bulk: Option<OwnedMutexGuard<()>>,
+}
+
+impl WriteTx {
+    pub(crate) async fn commit(self) -> Result<(), sqlx::Error> {
+        self.tx.commit().await
+    }
+}
+
+impl Deref for WriteTx {
+    type Target = SqliteConnection;
+    fn deref(&self) -> &SqliteConnection {
+        &self.tx
+    }
+}
+
+impl DerefMut for WriteTx {
+    fn deref_mut(&mut self) -> &mut SqliteConnection {
+        &mut self.tx
+    }
 }
 
 fn options(path: &Path) -> SqliteConnectOptions {
@@ -41,6 +80,9 @@ fn options(path: &Path) -> SqliteConnectOptions {
         .synchronous(SqliteSynchronous::Normal)
         .busy_timeout(Duration::from_secs(30))
         .foreign_keys(true)
+        // Checkpoint every ~40 MiB of WAL instead of 4 MiB: the commit that checkpoints holds
+        // the writer slot, and result writes fill 4 MiB every couple of shards.
+        .pragma("wal_autocheckpoint", "10000")
 }
 
 impl Store {
@@ -62,7 +104,11 @@ impl Store {
             .connect_with(options(path))
             .await
             .map_err(Error::db("opening the database"))?;
-        Ok(Store { pool })
+        Ok(Store {
+            pool,
+            writer: Arc::new(Mutex::new(())),
+            bulk: Arc::new(Mutex::new(())),
+        })
     }
 
     /// The underlying pool (read-only dashboards, tests).
@@ -71,11 +117,28 @@ impl Store {
     }
 
     /// A write transaction holding SQLite's write lock from its start.
-    pub(crate) async fn write(&self) -> Result<Transaction<'static, Sqlite>> {
-        self.pool
+    pub(crate) async fn write(&self) -> Result<WriteTx> {
+        self.begin(None).await
+    }
+
+    /// A write transaction for bulk work (results), queued behind other bulk writers first.
+    pub(crate) async fn write_bulk(&self) -> Result<WriteTx> {
+        let bulk = self.bulk.clone().lock_owned().await;
+        self.begin(Some(bulk)).await
+    }
+
+    async fn begin(&self, bulk: Option<OwnedMutexGuard<()>>) -> Result<WriteTx> {
+        let slot = self.writer.clone().lock_owned().await;
+        let tx = self
+            .pool
             .begin_with("BEGIN IMMEDIATE")
             .await
-            .map_err(Error::db("starting a write transaction"))
+            .map_err(Error::db("starting a write transaction"))?;
+        Ok(WriteTx {
+            tx,
+            _slot: slot,
+            _bulk: bulk,
+        })
     }
 
     /// Closes every connection (checkpointing the WAL).

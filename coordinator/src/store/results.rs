@@ -95,19 +95,26 @@ impl Store {
     pub async fn complete_shard(
         &self,
         shard: ShardId,
-        results: &[CombinationResult],
+        results: Vec<CombinationResult>,
         now: i64,
     ) -> Result<Completion> {
-        // Serialise outside the write lock: it is the expensive part.
-        let rows: Vec<(&CombinationResult, String)> = results
-            .iter()
-            .map(|r| {
-                serde_json::to_string(&r.metrics)
-                    .map(|j| (r, j))
-                    .map_err(|e| Error::Internal(e.to_string()))
-            })
-            .collect::<Result<_>>()?;
-        let mut tx = self.write().await?;
+        // Serialise on the blocking pool, outside the write lock: it is the expensive part and
+        // must not stall the runtime that answers polls.
+        let encoded: Vec<(CombinationResult, String)> = tokio::task::spawn_blocking(move || {
+            results
+                .into_iter()
+                .map(|r| {
+                    serde_json::to_string(&r.metrics)
+                        .map(|j| (r, j))
+                        .map_err(|e| Error::Internal(e.to_string()))
+                })
+                .collect::<Result<Vec<_>>>()
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("encoding results: {e}")))??;
+        let rows: Vec<(&CombinationResult, String)> =
+            encoded.iter().map(|(r, j)| (r, j.clone())).collect();
+        let mut tx = self.write_bulk().await?;
         let row = sqlx::query("SELECT status, scene_id, batch_id FROM shards WHERE id = ?")
             .bind(shard.0)
             .fetch_optional(&mut *tx)

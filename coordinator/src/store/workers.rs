@@ -1,5 +1,7 @@
 //! Registered workers and their heartbeats (`last_seen_ms`, refreshed by every poll).
 
+use sqlx::SqliteConnection;
+
 use super::Store;
 use crate::error::{Error, Result};
 use crate::ids::WorkerId;
@@ -30,6 +32,7 @@ impl Store {
         now: i64,
     ) -> Result<WorkerId> {
         let id = WorkerId::random();
+        let mut tx = self.write().await?;
         sqlx::query(
             "INSERT INTO workers (id, role, capacity, name, protocol_version, registered_ms,
                  last_seen_ms) VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -41,28 +44,23 @@ impl Store {
         .bind(protocol as i64)
         .bind(now)
         .bind(now)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await
         .map_err(Error::db("registering a worker"))?;
+        tx.commit()
+            .await
+            .map_err(Error::db("registering a worker"))?;
         Ok(id)
     }
 
     /// Records a heartbeat; `NotFound` for an unknown worker (it must register again, e.g.
     /// after the database was replaced).
     pub async fn touch_worker(&self, id: &WorkerId, now: i64) -> Result<()> {
-        let done = sqlx::query("UPDATE workers SET last_seen_ms = ? WHERE id = ?")
-            .bind(now)
-            .bind(&id.0)
-            .execute(&self.pool)
+        let mut tx = self.write().await?;
+        touch(&mut tx, id, now).await?;
+        tx.commit()
             .await
-            .map_err(Error::db("recording a heartbeat"))?;
-        if done.rows_affected() == 0 {
-            return Err(Error::NotFound {
-                kind: "worker",
-                id: id.0.clone(),
-            });
-        }
-        Ok(())
+            .map_err(Error::db("recording a heartbeat"))
     }
 
     /// Workers seen since `since_ms`.
@@ -74,4 +72,21 @@ impl Store {
             .map_err(Error::db("counting workers"))?;
         Ok(n as u64)
     }
+}
+
+/// Records a heartbeat inside a write transaction.
+pub(crate) async fn touch(c: &mut SqliteConnection, id: &WorkerId, now: i64) -> Result<()> {
+    let done = sqlx::query("UPDATE workers SET last_seen_ms = ? WHERE id = ?")
+        .bind(now)
+        .bind(&id.0)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("recording a heartbeat"))?;
+    if done.rows_affected() == 0 {
+        return Err(Error::NotFound {
+            kind: "worker",
+            id: id.0.clone(),
+        });
+    }
+    Ok(())
 }
