@@ -270,7 +270,7 @@ pub(crate) mod tests {
                 driven_distance: 38.5,
                 driven_distance_before_intervention: 11.0,
                 ego_risk: (0..n).map(|i| 1000.0 * i as f64).collect(),
-                aggressive_driving: index % 3 == 0,
+                aggressive_driving: index.is_multiple_of(3),
             },
         }
     }

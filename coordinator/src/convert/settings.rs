@@ -255,15 +255,15 @@ pub fn settings_from_pb(
     );
     let mut cost_weights = CostWeights::default();
     if let Some(w) = &s.cost_weights {
-        if let Some(x) = w.distance {
-            if v.finite(|| "settings.cost_weights.distance".into(), x) {
-                cost_weights.distance = x;
-            }
+        if let Some(x) = w.distance
+            && v.finite(|| "settings.cost_weights.distance".into(), x)
+        {
+            cost_weights.distance = x;
         }
-        if let Some(x) = w.accidents {
-            if v.finite(|| "settings.cost_weights.accidents".into(), x) {
-                cost_weights.accidents = x;
-            }
+        if let Some(x) = w.accidents
+            && v.finite(|| "settings.cost_weights.accidents".into(), x)
+        {
+            cost_weights.accidents = x;
         }
     }
     let metrics = metrics_config_from_pb(s.metrics.as_ref(), "settings.metrics", v);
