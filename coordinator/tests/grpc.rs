@@ -522,3 +522,60 @@ async fn health_policies_and_protocol_checks() {
     assert_eq!(h.count("policies").await, 1);
     h.stop().await;
 }
+
+#[tokio::test]
+async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
+    let sample = drfsearch_sim::testdata::require_lyft_sample();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let dataset = |start_frame| pb::SceneInput {
+        source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+            dataset_path: sample.display().to_string(),
+            scene_index: 0,
+            start_frame,
+        })),
+    };
+    let req = pb::SubmitBatchRequest {
+        scenes: vec![dataset(0)],
+        settings: Some(pb::SearchSettings {
+            agents: 2,
+            steps: 20,
+            allow_fewer: true,
+            ..Default::default()
+        }),
+        policy_version: POLICY.into(),
+        ..Default::default()
+    };
+    let b = h
+        .search
+        .submit_batch(req.clone())
+        .await
+        .expect("submit")
+        .into_inner();
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: b.batch_id,
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    let s = &got.scenes[0];
+    assert_eq!(s.dataset_path, sample.display().to_string());
+    assert_eq!(s.total_combinations, 1 << s.agent_track_ids.len());
+    let w = h.register().await;
+    let lease = poll(&mut h.work, &w, 1).await.remove(0);
+    let scenario = lease.scenario.expect("inline scenario in the lease");
+    assert_eq!(scenario.steps, 20);
+    assert!(scenario.frames.len() > 20);
+    // A window past the end of the scene is rejected on its start frame.
+    let mut bad = req;
+    bad.scenes = vec![dataset(1_000_000)];
+    let err = h.search.submit_batch(bad).await.expect_err("out of scene");
+    let fields: Vec<String> = err
+        .get_details_bad_request()
+        .map(|b| b.field_violations.into_iter().map(|f| f.field).collect())
+        .unwrap_or_default();
+    assert_eq!(fields, ["scenes[0].dataset.start_frame"]);
+    h.stop().await;
+}
