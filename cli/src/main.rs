@@ -36,6 +36,19 @@ enum Command {
     Eval(cmd::policy::EvalArgs),
     /// Write a seeded synthetic dataset in the Lyft format.
     Synth(cmd::synth::Args),
+    /// Run the coordinator: gRPC services on a port, SQLite database, reaper.
+    Coordinator(cmd::serve::Args),
+    /// Run a search worker that pulls shards from a coordinator.
+    Worker(cmd::worker::Args),
+    /// Submit a batch of dataset scenes to a coordinator (`--wait` follows it to the end).
+    Submit(cmd::submit::Args),
+    /// Follow a batch's progress until it ends.
+    Watch(cmd::submit::WatchArgs),
+    /// Print a batch's scenes and critical picks, or one scene's combinations.
+    Results(cmd::results::Args),
+    /// Coordinator and N workers in one process on loopback with a local SQLite file;
+    /// `--submit` searches a batch and prints its results.
+    Up(cmd::up::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -54,5 +67,11 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(a) => cmd::synth::run(a),
         Command::Train(a) => cmd::policy::run_train(a),
         Command::Eval(a) => cmd::policy::run_eval(a),
+        Command::Coordinator(a) => cmd::serve::run(a),
+        Command::Worker(a) => cmd::worker::run(a),
+        Command::Submit(a) => cmd::submit::run(a),
+        Command::Watch(a) => cmd::submit::run_watch(a),
+        Command::Results(a) => cmd::results::run(a),
+        Command::Up(a) => cmd::up::run(a),
     }
 }

@@ -1,9 +1,15 @@
 //! One module per subcommand.
 
+pub mod client;
 pub mod demo;
 pub mod inspect;
 pub mod policy;
 pub mod render;
+pub mod results;
 pub mod search;
+pub mod serve;
 pub mod simulate;
+pub mod submit;
 pub mod synth;
+pub mod up;
+pub mod worker;

@@ -1,0 +1,86 @@
+//! What the networked subcommands share: the `--coordinator` address, a tokio runtime, a
+//! SearchService client, and a shutdown token cancelled by Ctrl-C or SIGTERM.
+
+use std::time::Duration;
+
+use anyhow::Context;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::{Channel, Endpoint};
+
+/// Largest message the CLI sends or accepts (scene results with every series).
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Where the coordinator listens.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CoordinatorAddr {
+    /// The coordinator's gRPC endpoint.
+    #[arg(
+        long = "coordinator",
+        default_value = "http://127.0.0.1:50051",
+        env = "DRFSEARCH_COORDINATOR"
+    )]
+    pub url: String,
+}
+
+impl CoordinatorAddr {
+    pub async fn connect(&self) -> anyhow::Result<SearchServiceClient<Channel>> {
+        connect(&self.url).await
+    }
+}
+
+/// A SearchService client on `url`.
+pub async fn connect(url: &str) -> anyhow::Result<SearchServiceClient<Channel>> {
+    let channel = Endpoint::from_shared(url.to_string())
+        .with_context(|| format!("coordinator address `{url}`"))?
+        .connect_timeout(Duration::from_secs(10))
+        .connect()
+        .await
+        .with_context(|| format!("connecting to the coordinator at {url}"))?;
+    Ok(SearchServiceClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// A multi-threaded runtime for one subcommand.
+pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")
+}
+
+/// A token cancelled on the first Ctrl-C or SIGTERM (must be called inside the runtime).
+pub fn shutdown_on_signal() -> CancellationToken {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            match signal(SignalKind::terminate()) {
+                Ok(mut term) => {
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                }
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
+        }
+        #[cfg(not(unix))]
+        {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+        tracing::info!("shutdown requested");
+        t.cancel();
+    });
+    token
+}
+
+/// A status error with its message only (no transport internals).
+pub fn status(what: &str, s: tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())
+}

@@ -1,0 +1,146 @@
+//! `drfsearch coordinator`: the coordinator library (`drfsearch_coordinator::serve`) on a TCP
+//! port with a SQLite file, plus the built-in scripted policy versions (`replay`, `stop`,
+//! `constant-speed`) so a fresh database can be searched at once.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use drfsearch_coordinator::{Config, Coordinator, PolicyVersion};
+use drfsearch_worker::service::{PolicyPackage, builtin_policies};
+
+use crate::cmd::client::{runtime, shutdown_on_signal};
+
+/// Coordinator settings (mapped onto `drfsearch_coordinator::Config`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct CoordinatorConfigArgs {
+    /// SQLite database file (created and migrated when missing).
+    #[arg(long, default_value = "drfsearch.db", env = "DRFSEARCH_DB")]
+    pub db: PathBuf,
+    /// Combinations per shard (the unit of a lease).
+    #[arg(long, default_value_t = 64, env = "DRFSEARCH_SHARD_SIZE")]
+    pub shard_size: u64,
+    /// Largest M a batch may ask for.
+    #[arg(long, default_value_t = 12, env = "DRFSEARCH_MAX_AGENTS")]
+    pub max_agents: u32,
+    /// M when a request leaves it unset.
+    #[arg(long, default_value_t = 6, env = "DRFSEARCH_DEFAULT_AGENTS")]
+    pub default_agents: u32,
+    /// Lease duration without a heartbeat (seconds).
+    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_LEASE_S")]
+    pub lease_s: f64,
+    /// Leases a shard may get before it fails.
+    #[arg(long, default_value_t = 3, env = "DRFSEARCH_MAX_ATTEMPTS")]
+    pub max_attempts: u32,
+    /// Do not register the built-in scripted policy versions.
+    #[arg(long, env = "DRFSEARCH_NO_BUILTIN_POLICIES")]
+    pub no_builtin_policies: bool,
+    /// Also register this trained checkpoint folder as a policy version (named by its
+    /// manifest's version) when missing.
+    #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
+    pub register_checkpoint: Option<PathBuf>,
+}
+
+impl TryFrom<&CoordinatorConfigArgs> for Config {
+    type Error = anyhow::Error;
+
+    fn try_from(a: &CoordinatorConfigArgs) -> anyhow::Result<Config> {
+        anyhow::ensure!(
+            a.lease_s.is_finite() && a.lease_s > 0.0,
+            "--lease-s must be positive"
+        );
+        let lease = Duration::from_secs_f64(a.lease_s);
+        let cfg = Config {
+            shard_size: a.shard_size,
+            max_agents: a.max_agents,
+            default_agents: a.default_agents,
+            lease_duration: lease,
+            max_attempts: a.max_attempts,
+            reaper_interval: Config::default().reaper_interval.min(lease),
+            idle_poll_interval: Config::default().idle_poll_interval.min(lease / 2),
+            ..Config::default()
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// `drfsearch coordinator`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Address to listen on.
+    #[arg(long, default_value = "0.0.0.0:50051", env = "DRFSEARCH_LISTEN")]
+    pub listen: SocketAddr,
+    /// Serve Prometheus metrics on this address (e.g. 0.0.0.0:9090).
+    #[arg(long, env = "DRFSEARCH_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
+    #[command(flatten)]
+    pub config: CoordinatorConfigArgs,
+}
+
+/// Opens the database (the only process that creates and migrates it) and registers the
+/// policy versions asked for.
+pub async fn open(a: &CoordinatorConfigArgs) -> anyhow::Result<Arc<Coordinator>> {
+    let cfg = Config::try_from(a)?;
+    let c = Coordinator::open(&a.db, cfg)
+        .await
+        .with_context(|| format!("opening the database {}", a.db.display()))?;
+    let mut packages: Vec<(String, PolicyPackage)> = Vec::new();
+    if !a.no_builtin_policies {
+        packages.extend(
+            builtin_policies()
+                .into_iter()
+                .map(|(v, p)| (v.to_string(), p)),
+        );
+    }
+    if let Some(dir) = &a.register_checkpoint {
+        let m = drfsearch_worker::policy::checkpoint::read_manifest(dir)
+            .with_context(|| format!("reading checkpoint {}", dir.display()))?;
+        let pkg = PolicyPackage::checkpoint(dir)
+            .with_context(|| format!("reading checkpoint {}", dir.display()))?;
+        packages.push((format!("il-{}", m.version), pkg));
+    }
+    let known = c.store.policies().await?;
+    for (version, pkg) in packages {
+        let v = PolicyVersion::parse(&version)?;
+        if known.iter().any(|p| p.version == v) {
+            continue;
+        }
+        c.store
+            .register_policy(
+                &v,
+                &pkg.manifest_json,
+                &pkg.weights,
+                &pkg.sha256(),
+                None,
+                c.now(),
+            )
+            .await
+            .with_context(|| format!("registering policy {version}"))?;
+        tracing::info!(version = %version, "policy registered");
+    }
+    Ok(c)
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    runtime()?.block_on(async move {
+        if let Some(addr) = a.metrics_addr {
+            drfsearch_coordinator::telemetry::install_prometheus(addr)?;
+        }
+        let c = open(&a.config).await?;
+        let listener = tokio::net::TcpListener::bind(a.listen)
+            .await
+            .with_context(|| format!("binding {}", a.listen))?;
+        eprintln!(
+            "coordinator listening on {} (database {})",
+            listener.local_addr()?,
+            a.config.db.display()
+        );
+        let shutdown = shutdown_on_signal();
+        drfsearch_coordinator::serve(listener, c.clone(), shutdown).await?;
+        c.store.close().await;
+        Ok(())
+    })
+}

@@ -1,0 +1,265 @@
+//! `drfsearch submit` and `drfsearch watch`: send a batch of dataset scenes to the coordinator,
+//! and follow a batch's progress (an indicatif bar fed by the WatchBatch stream).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use tonic::transport::Channel;
+
+use crate::cmd::client::{CoordinatorAddr, runtime, status};
+use crate::common::progress;
+
+/// A list of indices given as `0,2,5-7`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IndexList(pub Vec<u32>);
+
+/// Parses `0,2,5-7` into `[0, 2, 5, 6, 7]`.
+pub fn parse_list(s: &str) -> Result<IndexList, String> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let a: u32 = a.trim().parse().map_err(|_| format!("bad number `{a}`"))?;
+                let b: u32 = b.trim().parse().map_err(|_| format!("bad number `{b}`"))?;
+                if b < a || b - a > 100_000 {
+                    return Err(format!("bad range `{part}`"));
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().map_err(|_| format!("bad number `{part}`"))?),
+        }
+    }
+    if out.is_empty() {
+        return Err("empty list".into());
+    }
+    Ok(IndexList(out))
+}
+
+/// What to search: scenes of a dataset and the search settings.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BatchArgs {
+    /// Lyft-format zarr dataset, as the coordinator sees it (default: the real sample).
+    #[arg(long, env = "DRFSEARCH_DATA")]
+    pub data: Option<PathBuf>,
+    /// Scene indices: a list and/or ranges, e.g. `0,2,5-7`.
+    #[arg(long, default_value = "0", value_parser = parse_list, env = "DRFSEARCH_SCENES")]
+    pub scenes: IndexList,
+    /// Start frames of the windows (every scene gets one window per start), e.g. `10,60`.
+    #[arg(long, default_value = "10", value_parser = parse_list, env = "DRFSEARCH_START")]
+    pub start: IndexList,
+    /// Simulated 0.1 s steps per window.
+    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
+    pub steps: u32,
+    /// M: agents given a DRF behaviour (2^M combinations per scene).
+    #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
+    pub agents: u32,
+    /// Only vehicles within this distance of the ego at the first step (m).
+    #[arg(long, default_value_t = 50.0, env = "DRFSEARCH_RADIUS")]
+    pub radius: f64,
+    /// Search with fewer agents when a scene has fewer candidates.
+    #[arg(long, env = "DRFSEARCH_ALLOW_FEWER")]
+    pub allow_fewer: bool,
+    /// Policy version to search against (see the coordinator's registered versions).
+    #[arg(
+        long = "policy",
+        default_value = "replay",
+        env = "DRFSEARCH_POLICY_VERSION"
+    )]
+    pub policy_version: String,
+    /// Idempotency key: resubmitting with the same key and body returns the same batch.
+    #[arg(long = "key", env = "DRFSEARCH_IDEMPOTENCY_KEY")]
+    pub idempotency_key: Option<String>,
+    /// A label for the batch.
+    #[arg(long, default_value = "", env = "DRFSEARCH_LABEL")]
+    pub label: String,
+}
+
+impl BatchArgs {
+    pub fn request(&self) -> pb::SubmitBatchRequest {
+        let data = self
+            .data
+            .clone()
+            .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+        let data = std::path::absolute(&data).unwrap_or(data);
+        let mut scenes = Vec::new();
+        for scene in &self.scenes.0 {
+            for start in &self.start.0 {
+                scenes.push(pb::SceneInput {
+                    source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+                        dataset_path: data.to_string_lossy().into_owned(),
+                        scene_index: *scene,
+                        start_frame: *start,
+                    })),
+                });
+            }
+        }
+        pb::SubmitBatchRequest {
+            scenes,
+            settings: Some(pb::SearchSettings {
+                agents: self.agents,
+                radius_m: self.radius,
+                allow_fewer: self.allow_fewer,
+                steps: self.steps,
+                ..Default::default()
+            }),
+            policy_version: self.policy_version.clone(),
+            idempotency_key: self.idempotency_key.clone().unwrap_or_default(),
+            label: self.label.clone(),
+        }
+    }
+}
+
+/// `drfsearch submit`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub coordinator: CoordinatorAddr,
+    #[command(flatten)]
+    pub batch: BatchArgs,
+    /// Follow the batch until it ends and print its scenes.
+    #[arg(long, env = "DRFSEARCH_WAIT")]
+    pub wait: bool,
+}
+
+/// Submits and prints the batch id; returns the response.
+pub async fn submit(
+    c: &mut SearchServiceClient<Channel>,
+    req: pb::SubmitBatchRequest,
+) -> anyhow::Result<pb::SubmitBatchResponse> {
+    let r = c
+        .submit_batch(req)
+        .await
+        .map_err(|s| status("submitting the batch", s))?
+        .into_inner();
+    eprintln!(
+        "batch {} ({} scenes, {} combinations){}",
+        r.batch_id,
+        r.scene_ids.len(),
+        r.total_combinations,
+        if r.deduplicated {
+            ", already submitted with this key"
+        } else {
+            ""
+        }
+    );
+    Ok(r)
+}
+
+/// Follows a batch with a progress bar until it ends; returns the last summary.
+pub async fn watch(
+    c: &mut SearchServiceClient<Channel>,
+    batch: &str,
+) -> anyhow::Result<pb::BatchSummary> {
+    let mut stream = c
+        .watch_batch(pb::WatchBatchRequest {
+            batch_id: batch.to_string(),
+        })
+        .await
+        .map_err(|s| status("watching the batch", s))?
+        .into_inner();
+    let bar = progress(0, "unrolls");
+    let mut last = None;
+    while let Some(ev) = stream
+        .message()
+        .await
+        .map_err(|s| status("watching the batch", s))?
+    {
+        if let Some(b) = &ev.batch {
+            let p = b.progress.unwrap_or_default();
+            bar.set_length(p.total_combinations);
+            bar.set_position(p.done_combinations);
+            bar.set_message(format!(
+                "{:?} {}/{} scenes",
+                b.status(),
+                p.complete_scenes,
+                p.total_scenes
+            ));
+        }
+        for s in &ev.scenes_finished {
+            let line = format!(
+                "scene {} (position {}): {:?}{}",
+                s.scene_id,
+                s.position,
+                s.status(),
+                s.critical
+                    .as_ref()
+                    .map(|c| format!(", critical combination {} (J = {:.2})", c.index, c.cost))
+                    .unwrap_or_default()
+            );
+            if bar.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
+        }
+        last = ev.batch.clone();
+        if ev.finished {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let b = last.context("the watch stream ended without an event")?;
+    eprintln!(
+        "batch {} {:?}{}",
+        b.batch_id,
+        b.status(),
+        if b.error.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", b.error)
+        }
+    );
+    Ok(b)
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    runtime()?.block_on(async move {
+        let mut c = a.coordinator.connect().await?;
+        let r = submit(&mut c, a.batch.request()).await?;
+        println!("{}", r.batch_id);
+        if a.wait {
+            watch(&mut c, &r.batch_id).await?;
+            crate::cmd::results::print_batch(&mut c, &r.batch_id, false).await?;
+        }
+        Ok(())
+    })
+}
+
+/// `drfsearch watch`.
+#[derive(Debug, clap::Args)]
+pub struct WatchArgs {
+    #[command(flatten)]
+    pub coordinator: CoordinatorAddr,
+    /// The batch id.
+    pub batch: String,
+}
+
+pub fn run_watch(a: WatchArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async move {
+        let mut c = a.coordinator.connect().await?;
+        let b = watch(&mut c, &a.batch).await?;
+        anyhow::ensure!(
+            b.status() == pb::BatchStatus::Succeeded,
+            "batch {} ended {:?}",
+            b.batch_id,
+            b.status()
+        );
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lists_and_ranges_parse() {
+        assert_eq!(parse_list("0,2,5-7"), Ok(IndexList(vec![0, 2, 5, 6, 7])));
+        assert_eq!(parse_list(" 3 "), Ok(IndexList(vec![3])));
+        assert!(parse_list("7-5").is_err());
+        assert!(parse_list("x").is_err());
+        assert!(parse_list("").is_err());
+    }
+}

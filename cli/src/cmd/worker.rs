@@ -1,0 +1,87 @@
+//! `drfsearch worker`: one search worker process (`drfsearch_worker::service::run`) pulling
+//! shards from a coordinator until Ctrl-C / SIGTERM, then draining.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use drfsearch_worker::service::WorkerConfig;
+
+use crate::cmd::client::{CoordinatorAddr, runtime, shutdown_on_signal};
+
+/// Worker settings (mapped onto `WorkerConfig`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerOptions {
+    /// Shards run at once.
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_WORKER_CAPACITY")]
+    pub capacity: u32,
+    /// Longest gap between polls (heartbeats) while busy (milliseconds).
+    #[arg(long, default_value_t = 2000, env = "DRFSEARCH_POLL_INTERVAL_MS")]
+    pub poll_interval_ms: u64,
+    /// Longest wait between polls while idle (milliseconds).
+    #[arg(long, default_value_t = 2000, env = "DRFSEARCH_MAX_POLL_WAIT_MS")]
+    pub max_poll_wait_ms: u64,
+    /// Policy cache folder (default: a folder in the system temp dir).
+    #[arg(long, env = "DRFSEARCH_POLICY_CACHE")]
+    pub policy_cache: Option<PathBuf>,
+    /// CPU threads of a neural policy's forward pass (0 = all cores).
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_WORKER_THREADS")]
+    pub threads: usize,
+    /// Combinations per batched policy call.
+    #[arg(long, default_value_t = 64, env = "DRFSEARCH_BATCH")]
+    pub batch: usize,
+    /// Seconds in-flight shards may take to finish after shutdown is requested.
+    #[arg(long, default_value_t = 30.0, env = "DRFSEARCH_DRAIN_TIMEOUT_S")]
+    pub drain_timeout_s: f64,
+}
+
+impl WorkerOptions {
+    pub fn config(&self, coordinator: &str, name: Option<String>) -> anyhow::Result<WorkerConfig> {
+        anyhow::ensure!(
+            self.drain_timeout_s.is_finite() && self.drain_timeout_s >= 0.0,
+            "--drain-timeout-s must be non-negative"
+        );
+        let d = WorkerConfig::default();
+        let cfg = WorkerConfig {
+            coordinator: coordinator.to_string(),
+            name: name.unwrap_or(d.name),
+            capacity: self.capacity,
+            poll_interval: Duration::from_millis(self.poll_interval_ms),
+            max_poll_wait: Duration::from_millis(self.max_poll_wait_ms),
+            policy_cache_dir: self.policy_cache.clone().unwrap_or(d.policy_cache_dir),
+            threads: self.threads,
+            batch: self.batch,
+            drain_timeout: Duration::from_secs_f64(self.drain_timeout_s),
+            rpc_timeout: d.rpc_timeout,
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// `drfsearch worker`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub coordinator: CoordinatorAddr,
+    /// Name shown in the coordinator's logs (default: host name and process id).
+    #[arg(long, env = "DRFSEARCH_WORKER_NAME")]
+    pub name: Option<String>,
+    /// Serve Prometheus metrics on this address.
+    #[arg(long, env = "DRFSEARCH_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
+    #[command(flatten)]
+    pub options: WorkerOptions,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
+    runtime()?.block_on(async move {
+        if let Some(addr) = a.metrics_addr {
+            drfsearch_coordinator::telemetry::install_prometheus(addr)?;
+        }
+        let shutdown = shutdown_on_signal();
+        drfsearch_worker::service::run(cfg, shutdown).await?;
+        Ok(())
+    })
+}
