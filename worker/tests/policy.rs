@@ -6,14 +6,14 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use drfsearch_sim::rollout::{self, EgoPolicy, Instance, Rollout};
 use drfsearch_sim::scenario::Scenario;
-use drfsearch_sim::scene::Scene;
+use drfsearch_sim::scene::{AgentClass, Scene};
 use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::checkpoint::{self, SaveInfo};
 use drfsearch_worker::policy::features::{EGO_NORM, FeatureBatch, OTHER_NORM};
 use drfsearch_worker::policy::train::windows_from_scene;
 use drfsearch_worker::policy::{
-    ConstantSpeed, Error, HeadKind, IlPolicy, InferenceOptions, ModelConfig, Preset, TrainConfig,
-    Trainer, UrbanDriver, params, probe,
+    ConstantSpeed, Error, FoldedWeights, HeadKind, IlPolicy, InferenceOptions, Mode, ModelConfig,
+    Preset, TrainConfig, Trainer, UrbanDriver, params, probe,
 };
 
 fn sample_scene() -> &'static Scene {
@@ -100,9 +100,11 @@ fn features_of_the_sample_scene_are_in_the_ego_frame_and_normalised() {
                 );
                 last = d;
             }
+            // Only labelled agents (l5kit's label filter); UNKNOWN clutter is dropped.
             let within = v
                 .agents
                 .iter()
+                .filter(|a| a.class != AgentClass::Unknown)
                 .filter(|a| (a.position - v.ego_pose().position()).norm() <= 35.0)
                 .count();
             assert_eq!(agents, within.min(30));
@@ -132,6 +134,84 @@ fn features_of_the_sample_scene_are_in_the_ego_frame_and_normalised() {
         assert_eq!(inputs.rows.dims(), &[inputs.num_points(), 3]);
     })
     .expect("probe");
+}
+
+#[test]
+fn the_label_filter_drops_unknown_agents_and_leaves_about_a_dozen_elements() {
+    let ws = windows(&TrainConfig::default(), 20);
+    let on = small(HeadKind::Spline).features;
+    assert!(on.filter_unknown_agents, "on by default");
+    let off = drfsearch_worker::policy::FeatureConfig {
+        filter_unknown_agents: false,
+        ..on
+    };
+    probe::with_views(&ws, 0, |views| {
+        let mut counts = Vec::new();
+        for fc in [on, off] {
+            let mut fb = FeatureBatch::new(fc);
+            for v in views {
+                fb.push(v);
+            }
+            let inputs = fb.pack(&Device::Cpu).expect("pack");
+            let types: Vec<u32> = inputs.elem_type.to_vec1().expect("types");
+            let unknown = types.iter().filter(|&&t| t == 1).count();
+            let (n, e, b) = (inputs.num_points(), inputs.num_elements(), views.len());
+            eprintln!(
+                "filter {}: {b} instances, {:.1} elements and {:.1} valid points per instance, \
+                 {unknown} unknown agents",
+                fc.filter_unknown_agents,
+                e as f64 / b as f64,
+                n as f64 / b as f64
+            );
+            if fc.filter_unknown_agents {
+                assert_eq!(unknown, 0);
+            } else {
+                assert!(unknown > 0, "the sample has unknown clutter");
+            }
+            counts.push((n, e));
+        }
+        let per = |x: usize| x as f64 / views.len() as f64;
+        assert!(counts[0].0 < counts[1].0 && counts[0].1 < counts[1].1);
+        // Ego + route + the labelled agents: about a dozen elements, as in the reference.
+        assert!(
+            (4.0..=20.0).contains(&per(counts[0].1)),
+            "{}",
+            per(counts[0].1)
+        );
+    })
+    .expect("probe");
+}
+
+#[test]
+fn folded_inference_matches_the_training_forward() {
+    for preset in [Preset::Small, Preset::UrbanDriver] {
+        let cfg = ModelConfig::preset(preset, HeadKind::Spline);
+        let (_, model) = fresh_model(&cfg, 7);
+        let folded = FoldedWeights::new(&model).expect("fold");
+        let ws = windows(&TrainConfig::default(), 40);
+        probe::with_views(&ws, 1, |views| {
+            let mut fb = FeatureBatch::new(cfg.features);
+            for v in views {
+                fb.push(v);
+            }
+            let inputs = fb.pack(&Device::Cpu).expect("pack");
+            let plain: Vec<f32> = model
+                .forward(&inputs, Mode::Infer)
+                .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))
+                .expect("plain");
+            let fast: Vec<f32> = model
+                .forward_folded(&inputs, &folded)
+                .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))
+                .expect("folded");
+            assert_eq!(plain.len(), fast.len());
+            let scale = plain.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0);
+            for (a, b) in plain.iter().zip(&fast) {
+                assert!((a - b).abs() <= 1e-4 * scale, "{preset:?}: {a} vs {b}");
+            }
+        })
+        .expect("probe");
+    }
 }
 
 #[test]

@@ -13,7 +13,7 @@ use drfsearch_sim::scenario::Scenario;
 
 use crate::policy::error::Error;
 use crate::policy::features::FeatureBatch;
-use crate::policy::model::{HeadKind, Mode, ModelConfig, Preset, UrbanDriver};
+use crate::policy::model::{HeadKind, ModelConfig, Preset, UrbanDriver};
 use crate::policy::planner::{IlPolicy, InferenceOptions};
 use crate::policy::train::{TrainConfig, Trainer};
 use crate::policy::{params, probe};
@@ -123,7 +123,7 @@ pub fn bench_inference(
             let inputs = fb.pack(&Device::Cpu)?;
             let fwd = pool.install(|| {
                 time_it(min, || {
-                    policy.model().forward(&inputs, Mode::Infer)?;
+                    policy.forward(&inputs)?;
                     Ok(())
                 })
             })?;

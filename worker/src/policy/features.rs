@@ -70,6 +70,20 @@ pub struct FeatureConfig {
     pub route_points: usize,
     /// Metres of route ahead of the ego, default 35.
     pub route_length: f64,
+    /// Drop agents whose label is UNKNOWN (l5kit's `filter_agents_threshold = 0.5`), in every
+    /// frame. Default true; false when absent from a stored config (checkpoints written before
+    /// the option existed were trained on every agent).
+    ///
+    /// l5kit keeps an agent in a frame when its probability for some real class (CAR ... ANIMAL)
+    /// exceeds 0.5. We test `class != AgentClass::Unknown` instead, where `class` is the argmax
+    /// label: the two agree whenever the winning probability exceeds 0.5 (always for confident
+    /// perception labels); they differ only for an agent whose best real class is the argmax
+    /// with probability <= 0.5 (kept here, dropped by l5kit) or one whose argmax is UNKNOWN while
+    /// a real class still exceeds 0.5 (impossible: probabilities sum to 1). One more
+    /// difference: `AgentClass::from_label` maps TRAM, EMERGENCY_VEHICLE and ANIMAL to
+    /// `Unknown`, so those rare agents are dropped here while l5kit keeps them.
+    #[serde(default)]
+    pub filter_unknown_agents: bool,
 }
 
 impl Default for FeatureConfig {
@@ -81,6 +95,7 @@ impl Default for FeatureConfig {
             agent_radius: 35.0,
             route_points: 20,
             route_length: 35.0,
+            filter_unknown_agents: true,
         }
     }
 }
@@ -136,6 +151,8 @@ pub struct ModelInputs {
     pub rows: Tensor,
     /// `(N,)` u32: each row's original point index (for the sinusoidal embedding).
     pub row_point: Tensor,
+    /// `(N,)` u32: each row's element (row `i` of level `p` belongs to element `i - offset_p`).
+    pub row_elem: Tensor,
     /// `levels[p]` = number of elements with more than `p` valid points; `levels[0]` is the
     /// number of valid elements `E`. Rows of level `p` are elements `0..levels[p]`.
     pub levels: Vec<usize>,
@@ -185,6 +202,7 @@ pub struct FeatureBatch {
     order: Vec<u32>,
     rows: Vec<f32>,
     row_point: Vec<u32>,
+    row_elem: Vec<u32>,
     elem_type: Vec<u32>,
     slot_row: Vec<u32>,
     ego_row: Vec<u32>,
@@ -207,6 +225,7 @@ impl FeatureBatch {
             order: Vec::new(),
             rows: Vec::new(),
             row_point: Vec::new(),
+            row_elem: Vec::new(),
             elem_type: Vec::new(),
             slot_row: Vec::new(),
             ego_row: Vec::new(),
@@ -268,7 +287,11 @@ impl FeatureBatch {
         // Nearest agents now.
         let r2 = self.cfg.agent_radius * self.cfg.agent_radius;
         self.near.clear();
+        let filter = self.cfg.filter_unknown_agents;
         for (i, a) in view.agents.iter().enumerate() {
+            if filter && a.class == AgentClass::Unknown {
+                continue;
+            }
             let d2 = (a.position - here.position()).norm_squared();
             if d2 <= r2 {
                 self.near.push((d2, i));
@@ -289,6 +312,9 @@ impl FeatureBatch {
         let mut selected = std::mem::take(&mut self.selected);
         for k in 1..self.cfg.agent_frames {
             view.for_each_agent_past(k, |a| {
+                if filter && a.class == AgentClass::Unknown {
+                    return;
+                }
                 let Ok(i) = selected.binary_search_by_key(&a.track_id, |s| s.0) else {
                     return;
                 };
@@ -446,7 +472,10 @@ impl FeatureBatch {
         self.rows.reserve(n_rows * 3);
         self.row_point.clear();
         self.row_point.reserve(n_rows);
+        self.row_elem.clear();
+        self.row_elem.reserve(n_rows);
         for (p, &c) in levels.iter().enumerate() {
+            self.row_elem.extend(0..c as u32);
             for &slot in &self.order[..c] {
                 let o = (slot as usize * points + p) * 3;
                 self.rows.extend_from_slice(&self.feats[o..o + 3]);
@@ -469,6 +498,7 @@ impl FeatureBatch {
             slots,
             rows: Tensor::from_slice(&self.rows, (n_rows, 3), device)?,
             row_point: Tensor::from_slice(&self.row_point, n_rows, device)?,
+            row_elem: Tensor::from_slice(&self.row_elem, n_rows, device)?,
             levels,
             elem_type: Tensor::from_slice(&self.elem_type, e_count, device)?,
             slot_row: Tensor::from_slice(&self.slot_row, total, device)?,

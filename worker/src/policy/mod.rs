@@ -5,12 +5,14 @@
 
 pub mod error;
 pub mod features;
+pub mod folded;
 pub mod model;
 pub mod spline;
 
 pub use candle_core::Device;
 pub use error::Error;
 pub use features::{FeatureBatch, FeatureConfig, ModelInputs};
+pub use folded::FoldedWeights;
 pub use model::{HeadKind, Mode, ModelConfig, Preset, UrbanDriver};
 pub mod bench;
 pub mod checkpoint;

@@ -165,8 +165,9 @@ impl ModelConfig {
         input + self.subgraph_layers * layer + types + attention + mlp
     }
 
-    /// FLOPs (multiply-adds count 2) of one forward pass as this implementation runs it, for
-    /// `points` valid points, `elements` valid elements and `batch` instances.
+    /// FLOPs (multiply-adds count 2) of one frozen forward pass as the folded inference path
+    /// runs it ([`crate::policy::folded`]), for `points` valid points, `elements` valid elements
+    /// and `batch` instances.
     pub fn forward_flops(&self, points: usize, elements: usize, batch: usize) -> f64 {
         let (d, h, n, e, b) = (
             self.d_model as f64,
@@ -176,10 +177,9 @@ impl ModelConfig {
             batch as f64,
         );
         let layers = self.subgraph_layers as f64;
-        // Folded first layer (k = 3), then per layer: remap-x (N d^2), remap-max (E d^2), and for
-        // layers after the first the Linear without bias (N d^2).
-        let subgraph =
-            2.0 * n * 3.0 * d + layers * 2.0 * (n + e) * d * d + (layers - 1.0) * 2.0 * n * d * d;
+        // Folded first layer (k = 3), then per layer one per-point GEMM (N d^2: the next layer's
+        // Linear folded into this layer's remap, or the last remap) and one per-element GEMM.
+        let subgraph = 2.0 * n * 3.0 * d + layers * 2.0 * (n + e) * d * d;
         let slots = self.features.slots() as f64;
         let attention = 2.0 * 2.0 * e * d * d + 2.0 * 2.0 * b * d * d + 2.0 * 2.0 * b * slots * d;
         let mlp = 2.0 * b * (d * h + h * h + h * self.head.outputs() as f64);
@@ -195,32 +195,32 @@ pub enum Mode {
 }
 
 #[derive(Debug)]
-struct SubgraphLayer {
-    linear: Linear,
-    norm_w: Tensor,
-    norm_b: Tensor,
-    remap: Linear,
+pub(crate) struct SubgraphLayer {
+    pub(crate) linear: Linear,
+    pub(crate) norm_w: Tensor,
+    pub(crate) norm_b: Tensor,
+    pub(crate) remap: Linear,
 }
 
 /// The network. Build it with [`UrbanDriver::new`] from a `VarBuilder` (a `VarMap` to train,
 /// loaded tensors to infer).
 #[derive(Debug)]
 pub struct UrbanDriver {
-    cfg: ModelConfig,
-    input_embed: Linear,
-    layers: Vec<SubgraphLayer>,
-    type_embedding: Tensor,
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
-    mlp1: Linear,
-    mlp2: Linear,
-    head: Linear,
+    pub(crate) cfg: ModelConfig,
+    pub(crate) input_embed: Linear,
+    pub(crate) layers: Vec<SubgraphLayer>,
+    pub(crate) type_embedding: Tensor,
+    pub(crate) q: Linear,
+    pub(crate) k: Linear,
+    pub(crate) v: Linear,
+    pub(crate) o: Linear,
+    pub(crate) mlp1: Linear,
+    pub(crate) mlp2: Linear,
+    pub(crate) head: Linear,
     /// `(max_points, d)` sinusoidal embedding of the point index (constant).
-    pos: Tensor,
+    pub(crate) pos: Tensor,
     /// `(1, outputs)` fixed output scale (constant).
-    scale: Tensor,
+    pub(crate) scale: Tensor,
 }
 
 /// l5kit's sinusoidal positional embedding: `[sin(p w_i), cos(p w_i)]`, `w_i = 10000^(-2i/d)`.
@@ -290,25 +290,30 @@ impl UrbanDriver {
 
     /// `(batch, outputs)`: spline coefficients or waypoints per instance.
     pub fn forward(&self, x: &ModelInputs, mode: Mode) -> Result<Tensor, Error> {
-        Ok(self.forward_inner(x, mode)?)
+        let seg = Segments::new(&x.levels);
+        let e = self.subgraph(x, &seg, mode)?;
+        Ok(self.tail(&e, x, mode)?)
     }
 
-    fn forward_inner(&self, x: &ModelInputs, mode: Mode) -> candle_core::Result<Tensor> {
-        let d = self.cfg.d_model;
-        let levels = &x.levels;
-        let mut offsets = Vec::with_capacity(levels.len());
-        let mut acc = 0;
-        for &c in levels {
-            offsets.push(acc);
-            acc += c;
+    pub(crate) fn layer_norm(
+        &self,
+        t: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        mode: Mode,
+    ) -> candle_core::Result<Tensor> {
+        let eps = self.cfg.layer_norm_eps as f32;
+        match mode {
+            Mode::Train => candle_nn::ops::layer_norm_slow(t, w, b, eps),
+            Mode::Infer => candle_nn::ops::layer_norm(t, w, b, eps),
         }
-        let layer_norm = |t: &Tensor, w: &Tensor, b: &Tensor| match mode {
-            Mode::Train => candle_nn::ops::layer_norm_slow(t, w, b, self.cfg.layer_norm_eps as f32),
-            Mode::Infer => candle_nn::ops::layer_norm(t, w, b, self.cfg.layer_norm_eps as f32),
-        };
+    }
+
+    /// `(E, d)`: the local subgraph, one vector per valid element (before normalisation).
+    fn subgraph(&self, x: &ModelInputs, seg: &Segments, mode: Mode) -> candle_core::Result<Tensor> {
+        let d = self.cfg.d_model;
         let mut h_prev: Option<Tensor> = None;
         let n_layers = self.layers.len();
-        let mut elements: Option<Tensor> = None;
         for (li, layer) in self.layers.iter().enumerate() {
             let w1 = layer.linear.weight();
             let pre = match &h_prev {
@@ -324,8 +329,10 @@ impl UrbanDriver {
                 }
                 Some(prev) => prev.matmul(&w1.t()?)?,
             };
-            let h = layer_norm(&pre, &layer.norm_w, &layer.norm_b)?.relu()?;
-            let agg = segment_max(&h, levels, &offsets)?; // (E, d)
+            let h = self
+                .layer_norm(&pre, &layer.norm_w, &layer.norm_b, mode)?
+                .relu()?;
+            let agg = seg.max(&h)?; // (E, d)
             let wr = layer.remap.weight();
             let wa = wr.narrow(1, 0, d)?.contiguous()?;
             let wb = wr.narrow(1, d, d)?.contiguous()?;
@@ -333,18 +340,21 @@ impl UrbanDriver {
             let per_elem = agg.matmul(&wb.t()?)?.broadcast_add(br)?; // (E, d)
             let xa = h.matmul(&wa.t()?)?; // (N, d)
             if li + 1 == n_layers {
-                elements = Some(segment_max(&xa, levels, &offsets)?.add(&per_elem)?);
-            } else {
-                let spread: Vec<Tensor> = levels
-                    .iter()
-                    .map(|&c| per_elem.narrow(0, 0, c))
-                    .collect::<candle_core::Result<_>>()?;
-                h_prev = Some(xa.add(&Tensor::cat(&spread, 0)?)?);
+                return seg.max(&xa)?.add(&per_elem);
             }
+            h_prev = Some(xa.add(&per_elem.index_select(&x.row_elem, 0)?)?);
         }
-        let Some(e) = elements else {
-            candle_core::bail!("the model has no subgraph layer")
-        };
+        candle_core::bail!("the model has no subgraph layer")
+    }
+
+    /// From the elements `(E, d)` to the outputs: L2 normalisation, attention, MLP, head.
+    pub(crate) fn tail(
+        &self,
+        e: &Tensor,
+        x: &ModelInputs,
+        mode: Mode,
+    ) -> candle_core::Result<Tensor> {
+        let d = self.cfg.d_model;
         // L2 normalise, scale by sqrt(d).
         let norm = e.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
         let e = (e.broadcast_div(&norm)? * (d as f64).sqrt())?;
@@ -384,26 +394,69 @@ impl UrbanDriver {
     }
 }
 
-fn bias_of(l: &Linear) -> candle_core::Result<&Tensor> {
+pub(crate) fn bias_of(l: &Linear) -> candle_core::Result<&Tensor> {
     match l.bias() {
         Some(b) => Ok(b),
         None => candle_core::bail!("linear layer without the expected bias"),
     }
 }
 
-/// Max over each element's points: `x` holds the points level by level (see [`ModelInputs`]).
-fn segment_max(x: &Tensor, levels: &[usize], offsets: &[usize]) -> candle_core::Result<Tensor> {
-    let last = levels.len() - 1;
-    let mut m = x.narrow(0, offsets[last], levels[last])?;
-    for p in (0..last).rev() {
-        let lvl = x.narrow(0, offsets[p], levels[p])?;
-        let cn = levels[p + 1];
-        let head = lvl.narrow(0, 0, cn)?.maximum(&m)?;
-        m = if levels[p] > cn {
-            Tensor::cat(&[&head, &lvl.narrow(0, cn, levels[p] - cn)?], 0)?
-        } else {
-            head
-        };
+/// The level structure of packed points (see [`ModelInputs`]) grouped for segment maxima:
+/// consecutive levels with the same element count form a run whose rows are one contiguous
+/// `(levels, count, d)` block, so the max over points costs O(log levels) tensor ops per run and
+/// O(runs) overall (a handful: ego, agents and route lengths), independent of the batch size.
+#[derive(Debug, Clone)]
+pub(crate) struct Segments {
+    /// `(first row, levels in the run, elements per level)`, longest elements first.
+    runs: Vec<(usize, usize, usize)>,
+}
+
+impl Segments {
+    pub(crate) fn new(levels: &[usize]) -> Self {
+        let mut runs: Vec<(usize, usize, usize)> = Vec::new();
+        let mut row = 0;
+        for &c in levels {
+            match runs.last_mut() {
+                Some(r) if r.2 == c => r.1 += 1,
+                _ => runs.push((row, 1, c)),
+            }
+            row += c;
+        }
+        Self { runs }
     }
-    Ok(m)
+
+    /// `(E, d)`: max over each element's points of `x` `(N, d)`. Bit-exact whatever the
+    /// grouping (max is exact, associative and idempotent).
+    pub(crate) fn max(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mut m: Option<Tensor> = None;
+        for &(row, len, c) in self.runs.iter().rev() {
+            // Halve the run: max of the first ceil(r/2) levels with the last ceil(r/2) (they
+            // overlap by one level when r is odd, which max(x, x) = x makes harmless).
+            let mut blk = x.narrow(0, row, len * c)?;
+            let mut r = len;
+            while r > 1 {
+                let h = r.div_ceil(2);
+                blk = blk
+                    .narrow(0, 0, h * c)?
+                    .maximum(&blk.narrow(0, (r - h) * c, h * c)?)?;
+                r = h;
+            }
+            m = Some(match m {
+                None => blk,
+                Some(short) => {
+                    let cn = short.dim(0)?;
+                    let head = blk.narrow(0, 0, cn)?.maximum(&short)?;
+                    if c > cn {
+                        Tensor::cat(&[&head, &blk.narrow(0, cn, c - cn)?], 0)?
+                    } else {
+                        head
+                    }
+                }
+            });
+        }
+        match m {
+            Some(m) => Ok(m),
+            None => candle_core::bail!("no valid element in the batch"),
+        }
+    }
 }

@@ -5,14 +5,15 @@
 use std::path::Path;
 use std::sync::Mutex;
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use drfsearch_sim::geometry::Pose2;
 use drfsearch_sim::rollout::{EgoAction, EgoPolicy, PolicyError, StepView};
 
 use crate::policy::checkpoint::{self, Manifest};
 use crate::policy::error::Error;
-use crate::policy::features::FeatureBatch;
+use crate::policy::features::{FeatureBatch, ModelInputs};
+use crate::policy::folded::FoldedWeights;
 use crate::policy::model::{HeadKind, Mode, ModelConfig, UrbanDriver};
 use crate::policy::spline::{self, NUM_COEFFS};
 
@@ -31,9 +32,11 @@ pub fn next_pose(head: HeadKind, out: &[f32]) -> Pose2 {
     }
 }
 
-/// Runs `model` on `views` and writes one action per view. `batch` is scratch space.
+/// Runs `model` on `views` and writes one action per view. `batch` is scratch space; `folded`
+/// (frozen weights of `model`) selects the folded inference path.
 pub(crate) fn plan_with(
     model: &UrbanDriver,
+    folded: Option<&FoldedWeights>,
     device: &Device,
     batch: &mut FeatureBatch,
     views: &[StepView<'_>],
@@ -47,7 +50,11 @@ pub(crate) fn plan_with(
         batch.push(v);
     }
     let inputs = batch.pack(device)?;
-    let out = model.forward(&inputs, Mode::Infer)?.detach();
+    let out = match folded {
+        Some(f) => model.forward_folded(&inputs, f)?,
+        None => model.forward(&inputs, Mode::Infer)?,
+    }
+    .detach();
     let out: Vec<f32> = out.flatten_all()?.to_vec1()?;
     let k = model.config().head.outputs();
     for (i, a) in actions.iter_mut().enumerate() {
@@ -78,6 +85,8 @@ impl Default for InferenceOptions {
 pub struct IlPolicy {
     name: String,
     model: UrbanDriver,
+    /// The model's weights folded for inference (they never change: the policy is frozen).
+    folded: FoldedWeights,
     device: Device,
     pool: rayon::ThreadPool,
     batch: Mutex<FeatureBatch>,
@@ -111,7 +120,9 @@ impl IlPolicy {
                 reason: e.to_string(),
             })?;
         let cfg: ModelConfig = *model.config();
+        let folded = FoldedWeights::new(&model)?;
         Ok(Self {
+            folded,
             name: format!("il-{}", cfg.head.as_str()),
             batch: Mutex::new(FeatureBatch::new(cfg.features)),
             model,
@@ -123,6 +134,11 @@ impl IlPolicy {
 
     pub fn model(&self) -> &UrbanDriver {
         &self.model
+    }
+
+    /// The forward pass on packed inputs (the folded path), on the caller's thread pool.
+    pub fn forward(&self, inputs: &ModelInputs) -> Result<Tensor, Error> {
+        self.model.forward_folded(inputs, &self.folded)
     }
 
     /// The verified manifest, for loaded checkpoints.
@@ -139,7 +155,7 @@ impl IlPolicy {
                 batch.push(v);
             }
             let inputs = batch.pack(&self.device)?;
-            let out = self.model.forward(&inputs, Mode::Infer)?;
+            let out = self.model.forward_folded(&inputs, &self.folded)?;
             Ok(out.flatten_all()?.to_vec1()?)
         })
     }
@@ -154,7 +170,14 @@ impl EgoPolicy for IlPolicy {
         self.pool
             .install(|| {
                 let mut batch = self.batch.lock().unwrap_or_else(|e| e.into_inner());
-                plan_with(&self.model, &self.device, &mut batch, views, actions)
+                plan_with(
+                    &self.model,
+                    Some(&self.folded),
+                    &self.device,
+                    &mut batch,
+                    views,
+                    actions,
+                )
             })
             .map_err(|e| PolicyError {
                 policy: self.name.clone(),

@@ -270,7 +270,7 @@ impl EgoPolicy for Recorder<'_> {
 
     fn plan(&self, views: &[StepView<'_>], actions: &mut [EgoAction]) -> Result<(), PolicyError> {
         let mut scratch = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
-        plan_with(self.model, self.device, &mut scratch, views, actions).map_err(|e| {
+        plan_with(self.model, None, self.device, &mut scratch, views, actions).map_err(|e| {
             PolicyError {
                 policy: self.name(),
                 source: Box::new(e),
