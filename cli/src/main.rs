@@ -37,7 +37,7 @@ enum Command {
     /// Write a seeded synthetic dataset in the Lyft format.
     Synth(cmd::synth::Args),
     /// Run the coordinator: gRPC services on a port, SQLite database, reaper.
-    Coordinator(cmd::serve::Args),
+    Coordinator(cmd::coordinator::Args),
     /// Run a search worker that pulls shards from a coordinator.
     Worker(cmd::worker::Args),
     /// Submit a batch of dataset scenes to a coordinator (`--wait` follows it to the end).
@@ -67,7 +67,7 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(a) => cmd::synth::run(a),
         Command::Train(a) => cmd::policy::run_train(a),
         Command::Eval(a) => cmd::policy::run_eval(a),
-        Command::Coordinator(a) => cmd::serve::run(a),
+        Command::Coordinator(a) => cmd::coordinator::run(a),
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Watch(a) => cmd::submit::run_watch(a),

@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod client;
+pub mod coordinator;
 pub mod demo;
 pub mod inspect;
 pub mod policy;

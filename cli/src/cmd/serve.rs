@@ -1,8 +1,9 @@
-//! `drfsearch coordinator`: the coordinator library (`drfsearch_coordinator::serve`) on a TCP
-//! port with a SQLite file, plus the built-in scripted policy versions (`replay`, `stop`,
-//! `constant-speed`) so a fresh database can be searched at once.
+//! Opening the coordinator for `drfsearch up`: its flags mapped onto
+//! `drfsearch_coordinator::Config`, the SQLite file created and migrated (by this process
+//! only, before anything connects), and the built-in scripted policy versions (`replay`,
+//! `stop`, `constant-speed`) plus an optional trained checkpoint registered when missing, so a
+//! fresh database can be searched at once. (`drfsearch coordinator` is `cmd/coordinator.rs`.)
 
-use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -10,8 +11,6 @@ use std::time::Duration;
 use anyhow::Context;
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion};
 use drfsearch_worker::service::{PolicyPackage, builtin_policies};
-
-use crate::cmd::client::{runtime, shutdown_on_signal};
 
 /// Coordinator settings (mapped onto `drfsearch_coordinator::Config`).
 #[derive(Debug, Clone, clap::Args)]
@@ -67,19 +66,6 @@ impl TryFrom<&CoordinatorConfigArgs> for Config {
     }
 }
 
-/// `drfsearch coordinator`.
-#[derive(Debug, clap::Args)]
-pub struct Args {
-    /// Address to listen on.
-    #[arg(long, default_value = "0.0.0.0:50051", env = "DRFSEARCH_LISTEN")]
-    pub listen: SocketAddr,
-    /// Serve Prometheus metrics on this address (e.g. 0.0.0.0:9090).
-    #[arg(long, env = "DRFSEARCH_METRICS_ADDR")]
-    pub metrics_addr: Option<SocketAddr>,
-    #[command(flatten)]
-    pub config: CoordinatorConfigArgs,
-}
-
 /// Opens the database (the only process that creates and migrates it) and registers the
 /// policy versions asked for.
 pub async fn open(a: &CoordinatorConfigArgs) -> anyhow::Result<Arc<Coordinator>> {
@@ -122,25 +108,4 @@ pub async fn open(a: &CoordinatorConfigArgs) -> anyhow::Result<Arc<Coordinator>>
         tracing::info!(version = %version, "policy registered");
     }
     Ok(c)
-}
-
-pub fn run(a: Args) -> anyhow::Result<()> {
-    runtime()?.block_on(async move {
-        if let Some(addr) = a.metrics_addr {
-            drfsearch_coordinator::telemetry::install_prometheus(addr)?;
-        }
-        let c = open(&a.config).await?;
-        let listener = tokio::net::TcpListener::bind(a.listen)
-            .await
-            .with_context(|| format!("binding {}", a.listen))?;
-        eprintln!(
-            "coordinator listening on {} (database {})",
-            listener.local_addr()?,
-            a.config.db.display()
-        );
-        let shutdown = shutdown_on_signal();
-        drfsearch_coordinator::serve(listener, c.clone(), shutdown).await?;
-        c.store.close().await;
-        Ok(())
-    })
 }
