@@ -104,29 +104,26 @@ impl Field {
         self.radius().map(|r| self.origin + self.side * r)
     }
 
-    /// The largest width slope (m/m) of the field, inside or outside the turn.
+    /// The smallest and largest width slopes (m/m) met by points whose lateral offset lies in
+    /// `[n_lo, n_hi]`: on an arc, only the inner slope if the range is inside the turn circle
+    /// (`n_hi < 0`), only the outer one if it is outside (`n_lo >= 0`), both otherwise.
     #[inline]
-    pub(crate) fn max_slope(&self) -> f64 {
+    pub(crate) fn slopes_between(&self, n_lo: f64, n_hi: f64) -> (f64, f64) {
         match self.shape {
-            Shape::Straight { slope } => slope,
+            Shape::Straight { slope } => (slope, slope),
             Shape::Arc {
                 slope_inner,
                 slope_outer,
                 ..
-            } => slope_inner.max(slope_outer),
-        }
-    }
-
-    /// The smallest width slope (m/m).
-    #[inline]
-    pub(crate) fn min_slope(&self) -> f64 {
-        match self.shape {
-            Shape::Straight { slope } => slope,
-            Shape::Arc {
-                slope_inner,
-                slope_outer,
-                ..
-            } => slope_inner.min(slope_outer),
+            } => {
+                if n_lo >= 0.0 {
+                    (slope_outer, slope_outer)
+                } else if n_hi < 0.0 {
+                    (slope_inner, slope_inner)
+                } else {
+                    (slope_inner.min(slope_outer), slope_inner.max(slope_outer))
+                }
+            }
         }
     }
 

@@ -179,31 +179,8 @@ pub(crate) fn for_each_node_at(
         return;
     }
     let (centre, fc) = (at.centre, at.point);
-    // Half the diagonal (sqrt rather than the slower, overflow-safe hypot).
-    let h = 0.5 * (b.length * b.length + b.width * b.width).sqrt();
-    // Range of s the box can cover.
-    let ds = match field.radius() {
-        None => h,
-        Some(radius) => {
-            let rc = radius + fc.lateral;
-            if rc > h {
-                // The box subtends at most asin(h / rc) on either side of its centre.
-                radius * (h / rc).asin()
-            } else {
-                f64::INFINITY
-            }
-        }
-    };
-    let circ = field.circumference();
-    let (lo, hi) = (fc.s - ds, fc.s + ds);
-    let wraps = hi >= circ || lo < 0.0;
-    let reaches = (lo <= s_max && hi >= 0.0) || hi >= circ || (lo < 0.0 && lo + circ <= s_max);
-    if !reaches {
-        return;
-    }
-    // Lateral culling with the widest sigma the box can meet: its offset from the path is at
-    // least the centre's minus its extent across the path (plus, on an arc, the sagitta
-    // h^2 / 2r of the box as seen from the turn centre).
+    // The box's half-extents across the path (along the direction in which the lateral offset
+    // grows at its centre) and along it.
     let (uf, ul) = b.axes();
     let (uf, ul) = (field.local_dir(uf), field.local_dir(ul));
     let lat = field.lateral_dir_local(centre);
@@ -216,74 +193,192 @@ pub(crate) fn for_each_node_at(
         (uf.x * lat.y - uf.y * lat.x).abs(),
         (ul.x * lat.y - ul.y * lat.x).abs(),
     );
-    let sagitta = match field.radius() {
-        None => 0.0,
+    let across = hl * f_lat + hw * l_lat;
+    let along = hl * f_tan + hw * l_tan;
+    // Half the diagonal (sqrt rather than the slower, overflow-safe hypot).
+    let h = 0.5 * (b.length * b.length + b.width * b.width).sqrt();
+    // Ranges over the box of the lateral offset n = r - R and of s about the centre's: in the
+    // frame of the centre's radius vector (length rc), a box point is (rc + a, t) with
+    // |a| <= across and |t| <= along, so r lies in [rc - across, hypot(rc + across, along)]
+    // and its angle from the centre's is at most atan(along / (rc - across)) (and at most
+    // asin(h / rc)). On a straight path both are exact projections.
+    let (n_lo, n_hi, ds, r_min) = match field.radius() {
+        None => (
+            fc.lateral - across,
+            fc.lateral + across,
+            along,
+            f64::INFINITY,
+        ),
         Some(radius) => {
             let rc = radius + fc.lateral;
-            if rc > 2.0 * h {
-                h * h / (rc - h)
-            } else {
-                f64::INFINITY
+            let r_min = rc - across;
+            let r_far = rc + across;
+            let n_hi = (r_far * r_far + along * along).sqrt() - radius;
+            let mut angle = f64::INFINITY;
+            if rc > h {
+                angle = (h / rc).asin();
             }
+            if r_min > 0.0 {
+                angle = angle.min((along / r_min).atan());
+            }
+            (r_min.max(0.0) - radius, n_hi, radius * angle, r_min)
         }
     };
-    let s_far = s_max.min(circ).min(hi.max(0.0));
-    let sigma_max = field.max_slope() * s_far + field.c();
-    if fc.lateral.abs() - (hl * f_lat + hw * l_lat) - sagitta > CULL_SIGMAS * sigma_max {
+    let circ = field.circumference();
+    let (lo, hi) = (fc.s - ds, fc.s + ds);
+    let wraps = hi >= circ || lo < 0.0;
+    let reaches = (lo <= s_max && hi >= 0.0) || hi >= circ || (lo < 0.0 && lo + circ <= s_max);
+    if !reaches {
+        return;
+    }
+    // Lateral culling with the widest sigma the box can meet, using only the outer or the
+    // inner slope when the box lies on one side of the turn circle.
+    let (slope_lo, slope_hi) = field.slopes_between(n_lo, n_hi);
+    let n_near = if n_lo > 0.0 {
+        n_lo
+    } else if n_hi < 0.0 {
+        -n_hi
+    } else {
+        0.0
+    };
+    // The part of the path the box's nodes can count on: s in [s_a, s_b].
+    let (s_a, s_b) = match field.radius() {
+        None => (lo.max(0.0), s_max.min(hi)),
+        Some(_) if wraps => (0.0, s_max.min(circ)),
+        Some(_) => (lo, s_max.min(hi)),
+    };
+    let sigma_max = slope_hi * s_b + field.c();
+    if n_near > CULL_SIGMAS * sigma_max {
         return;
     }
     // The narrowest width on the box: at its nearest s (or at the car if it may wrap round).
-    let s_near = if wraps { 0.0 } else { lo };
-    let sigma_min = field.min_slope() * s_near + field.c();
+    let sigma_min = slope_lo * s_a + field.c();
     // Cut-offs of the height inside the box: the car (s = 0) or any d_la of the window.
     let cut_inside = wraps || (lo <= s_max && hi >= d_min);
-    // How far the normalised offset n / sigma moves along each box axis, in widths: its
-    // extent across the path (plus the arc's bend), and the change of sigma along the path
-    // felt at the largest offset on the box.
-    let bend = if sagitta.is_finite() {
-        sagitta
-    } else {
-        2.0 * h
+    // How far the normalised offset x = n / sigma moves along each box axis, in widths: the
+    // change of n (its extent across the path plus the arc's bend, at most the box's whole
+    // range of n) and the change of sigma with s felt at the largest offset, |dx| <= dn /
+    // sigma + x d(sigma) / sigma. Arc length along an axis grows by R / r per metre along the
+    // path, at most the box's usable range of s.
+    let n_range = n_hi - n_lo;
+    let bend = match field.radius() {
+        Some(_) if r_min > h => (h * h / r_min).min(n_range),
+        Some(_) => n_range,
+        None => 0.0,
     };
-    let x_far =
-        ((fc.lateral.abs() + hl * f_lat + hw * l_lat + bend) / sigma_min).min(CULL_SIGMAS + 4.0);
-    let slope = field.max_slope();
-    let span = |across: f64, along: f64| (across + bend + x_far * slope * along) / sigma_min;
-    let (nf, cf_count) = axis_rule(
-        span(2.0 * hl * f_lat, 2.0 * hl * f_tan),
-        2.0 * hl * f_tan,
-        cut_inside,
-    );
-    let (nl, cl_count) = axis_rule(
-        span(2.0 * hw * l_lat, 2.0 * hw * l_tan),
-        2.0 * hw * l_tan,
-        cut_inside,
-    );
-    let (xf, wf) = rule(nf);
-    let (xl, wl) = rule(nl);
-    let (cf, cl) = (hl / cf_count as f64, hw / cl_count as f64);
-    let area = cf * cl;
+    let stretch = match field.radius() {
+        Some(radius) if r_min > 0.0 => radius / r_min,
+        Some(_) => f64::INFINITY,
+        None => 1.0,
+    };
+    // A box that wraps round is split at the seam (below), so the range of s within one piece
+    // is at most the box's own.
+    let s_range = (s_b - s_a).min(hi - lo).max(0.0);
+    let x_far = (n_lo.abs().max(n_hi.abs()) / sigma_min).min(CULL_SIGMAS + 4.0);
+    let slope = slope_hi;
+    let span = |dn: f64, dt: f64| {
+        let dn = (dn + bend).min(n_range);
+        let ds = (dt * stretch).min(s_range);
+        ((dn + x_far * slope * ds) / sigma_min, ds)
+    };
+    let (span_f, s_span_f) = span(2.0 * hl * f_lat, 2.0 * hl * f_tan);
+    let (span_l, s_span_l) = span(2.0 * hw * l_lat, 2.0 * hw * l_tan);
+    let (nf, cf_count) = axis_rule(span_f, s_span_f, cut_inside);
+    let (nl, cl_count) = axis_rule(span_l, s_span_l, cut_inside);
     let near = field.near(centre, &fc, h);
-    for i in 0..cf_count {
-        let mid_f = -hl + cf * (2 * i + 1) as f64;
-        for (&xa, &wa) in xf.iter().zip(wf) {
-            let a = mid_f + cf * xa;
-            let row = Local {
-                x: centre.x + uf.x * a,
-                y: centre.y + uf.y * a,
-            };
-            let wa = area * wa;
-            for j in 0..cl_count {
-                let mid_l = -hw + cl * (2 * j + 1) as f64;
-                for (&xb, &wb) in xl.iter().zip(wl) {
-                    let bb = mid_l + cl * xb;
-                    let q = Local {
-                        x: row.x + ul.x * bb,
-                        y: row.y + ul.y * bb,
-                    };
-                    let p = field.point_near(q, &near);
-                    if p.s >= 0.0 && p.s <= s_max {
-                        visit(p.s, wa * wb * gauss(p.lateral, p.sigma));
+    // A box that may wrap round meets the seam of the field, the half-line x = 0 of the local
+    // frame on the car's side of the turn centre (the whole line on a straight path): s jumps
+    // there from ~0 to ~2 pi R (or below 0), and the height and width with it. No smooth rule
+    // integrates a jump well, so each inner row is split where it crosses the seam (the part
+    // behind a straight-path car is dropped); the inner axis is then the one that crosses it
+    // more steeply.
+    let split = wraps;
+    let f_axis = (uf, hl, nf, cf_count);
+    let l_axis = (ul, hw, nl, cl_count);
+    let ((uo, ho, no, co_count), (ui, hi_, ni, ci_count)) = if split && ul.x.abs() < uf.x.abs() {
+        (l_axis, f_axis)
+    } else {
+        (f_axis, l_axis)
+    };
+    let (xo, wo) = rule(if split { no.max(6) } else { no });
+    let (xi, wi) = rule(ni);
+    let radius = field.radius();
+    let mut visit_piece = |row: Local, wa: f64, t0: f64, t1: f64| {
+        // A piece of the row gets its share of the row's cells.
+        let cells = if t1 - t0 < 2.0 * hi_ {
+            ((ci_count as f64 * (t1 - t0) / (2.0 * hi_)).ceil() as usize).clamp(1, ci_count)
+        } else {
+            ci_count
+        };
+        let ci = 0.5 * (t1 - t0) / cells as f64;
+        let wa = wa * ci;
+        for j in 0..cells {
+            let mid = t0 + ci * (2 * j + 1) as f64;
+            for (&xb, &wb) in xi.iter().zip(wi) {
+                let bb = mid + ci * xb;
+                let q = Local {
+                    x: row.x + ui.x * bb,
+                    y: row.y + ui.y * bb,
+                };
+                let p = field.point_near(q, &near);
+                if p.s >= 0.0 && p.s <= s_max {
+                    visit(p.s, wa * wb * gauss(p.lateral, p.sigma));
+                }
+            }
+        }
+    };
+    // The inner integral, as a function of the outer coordinate u, has kinks where the seam
+    // meets the ends of the rows (rows start or stop crossing it there): split the outer
+    // interval at those u, each segment with its share of the cells.
+    let mut breaks = [-ho, ho, ho, ho];
+    let mut n_breaks = 1;
+    if split && uo.x != 0.0 {
+        for t in [-hi_, hi_] {
+            let u = -(centre.x + ui.x * t) / uo.x;
+            if u > -ho && u < ho {
+                breaks[n_breaks] = u;
+                n_breaks += 1;
+            }
+        }
+    }
+    breaks[n_breaks] = ho;
+    breaks[1..n_breaks].sort_unstable_by(f64::total_cmp);
+    for seg in breaks[..=n_breaks].windows(2) {
+        let (u0, u1) = (seg[0], seg[1]);
+        let cells = if u1 - u0 < 2.0 * ho {
+            ((co_count as f64 * (u1 - u0) / (2.0 * ho)).ceil() as usize).clamp(1, co_count)
+        } else {
+            co_count
+        };
+        let co = 0.5 * (u1 - u0) / cells as f64;
+        for i in 0..cells {
+            let mid = u0 + co * (2 * i + 1) as f64;
+            for (&xa, &wa) in xo.iter().zip(wo) {
+                let a = mid + co * xa;
+                let row = Local {
+                    x: centre.x + uo.x * a,
+                    y: centre.y + uo.y * a,
+                };
+                let wa = co * wa;
+                let cut = if split && ui.x != 0.0 {
+                    let t = -row.x / ui.x;
+                    let on_seam =
+                        t > -hi_ && t < hi_ && radius.is_none_or(|r| row.y + ui.y * t < r);
+                    on_seam.then_some(t)
+                } else {
+                    None
+                };
+                match cut {
+                    None => visit_piece(row, wa, -hi_, hi_),
+                    Some(t) => {
+                        // On a straight path only the part ahead of the car (x >= 0) counts.
+                        let behind_first = ui.x > 0.0;
+                        if radius.is_some() || !behind_first {
+                            visit_piece(row, wa, -hi_, t);
+                        }
+                        if radius.is_some() || behind_first {
+                            visit_piece(row, wa, t, hi_);
+                        }
                     }
                 }
             }
@@ -292,9 +387,12 @@ pub(crate) fn for_each_node_at(
 }
 
 /// The risk a box adds for look-ahead `d_la`, height `p` and cost per square metre `cost`.
+///
+/// The nodes are those of [`RiskSamples::add_box`] for the window `[0, d_la]`, so samples
+/// gathered from look-ahead 0 reproduce this value exactly for any `d_la` they serve.
 pub fn box_risk(field: &Field, b: &OrientedBox, d_la: f64, p: f64, cost: f64) -> f64 {
     let mut acc = 0.0;
-    for_each_node(field, b, d_la, d_la, |s, g| {
+    for_each_node(field, b, 0.0, d_la, |s, g| {
         let t = d_la - s;
         acc += g * t * t;
     });
@@ -497,6 +595,58 @@ mod tests {
                     "case {k}, window [{d_min}, {d_max}]: {got} vs reference {want}"
                 );
             }
+        }
+    }
+
+    /// Random boxes around fields from straight to very sharp turns (R down to 2 m, as a
+    /// slow agent's pure-pursuit steering gives on a kinked logged path), cars to buses, many
+    /// straddling the car or the arc's seam: the adaptive rule stays within 1 % of the fine
+    /// reference wherever the box's risk is not negligible (above 1e-4 of the risk of the same
+    /// box centred on the path at the car). (Before the seam split and the tighter bounds, 4 %
+    /// of such boxes missed by 1-100 %.)
+    #[test]
+    fn random_boxes_match_the_reference_on_sharp_and_gentle_turns() {
+        use rand::{Rng, SeedableRng};
+        let pr = params();
+        let cost = pr.vehicle_cost;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (mut tested, mut draws) = (0, 0);
+        while tested < 40 {
+            draws += 1;
+            assert!(
+                draws < 1000,
+                "only {tested} boxes with a non-negligible risk"
+            );
+            let delta: f64 = match draws % 4 {
+                0 => 0.0,
+                1 => rng.random_range(-0.05..0.05),
+                2 => rng.random_range(-0.3..0.3),
+                _ => rng.random_range(0.5..0.7) * if rng.random_bool(0.5) { 1.0 } else { -1.0 },
+            };
+            let v = rng.random_range(0.0..15.0);
+            let d_la = pr.d_la(v);
+            let field = Field::new(Pose2::default(), delta, &pr);
+            let (l, w) = if rng.random_bool(0.2) {
+                (rng.random_range(8.0..12.0), rng.random_range(2.4..2.8))
+            } else {
+                (rng.random_range(3.5..5.0), rng.random_range(1.6..2.0))
+            };
+            let centre = Vec2::new(rng.random_range(-5.0..d_la), rng.random_range(-8.0..8.0));
+            let b = OrientedBox::new(centre, rng.random_range(-3.2..3.2), l, w);
+            let scale = pr.p * cost * d_la * d_la * l * w;
+            if reference(&field, &b, d_la, pr.p, cost, 40) < 0.5e-4 * scale {
+                continue;
+            }
+            let want = reference(&field, &b, d_la, pr.p, cost, 240);
+            if want < 1e-4 * scale {
+                continue;
+            }
+            tested += 1;
+            let got = box_risk(&field, &b, d_la, pr.p, cost);
+            assert!(
+                (got / want - 1.0).abs() < 0.01,
+                "draw {draws}: delta {delta} v {v} box {b:?}: {got} vs reference {want}"
+            );
         }
     }
 
