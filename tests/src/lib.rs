@@ -14,6 +14,13 @@ pub fn sample_scene() -> Scene {
 
 /// A window of the sample scene.
 pub fn sample_scenario(start_frame: usize, steps: usize) -> Scenario {
-    Scenario::from_scene(&sample_scene(), &ScenarioConfig { start_frame, steps, ..Default::default() })
-        .unwrap_or_else(|e| panic!("sample window {start_frame}+{steps}: {e}"))
+    Scenario::from_scene(
+        &sample_scene(),
+        &ScenarioConfig {
+            start_frame,
+            steps,
+            ..Default::default()
+        },
+    )
+    .unwrap_or_else(|e| panic!("sample window {start_frame}+{steps}: {e}"))
 }

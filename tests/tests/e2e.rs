@@ -2,6 +2,7 @@
 
 mod e2e {
     mod distributed;
+    mod python_client;
     mod reference_behaviours;
     mod search;
 }

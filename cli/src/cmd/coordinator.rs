@@ -20,6 +20,12 @@ pub struct Args {
     /// The results database (SQLite; created and migrated when missing).
     #[arg(long, env = "DRFSEARCH_DB", default_value = "drfsearch.db")]
     pub db: PathBuf,
+    /// Do not register the built-in scripted policy versions (`replay`, `stop`, `constant-speed`).
+    #[arg(long, env = "DRFSEARCH_NO_BUILTIN_POLICIES")]
+    pub no_builtin_policies: bool,
+    /// Register this trained checkpoint folder as policy version `il-<version>`.
+    #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
+    pub register_checkpoint: Option<PathBuf>,
     /// Serve Prometheus metrics on this address (e.g. 0.0.0.0:9100); off when unset.
     #[arg(long, env = "DRFSEARCH_METRICS_LISTEN")]
     pub metrics_listen: Option<SocketAddr>,
@@ -87,6 +93,12 @@ pub async fn run_async(args: Args) -> anyhow::Result<()> {
     let coordinator = Coordinator::open(&args.db, cfg)
         .await
         .with_context(|| format!("opening {}", args.db.display()))?;
+    crate::cmd::serve::register_policies(
+        &coordinator,
+        !args.no_builtin_policies,
+        args.register_checkpoint.as_deref(),
+    )
+    .await?;
     let listener = tokio::net::TcpListener::bind(args.listen)
         .await
         .with_context(|| format!("binding {}", args.listen))?;

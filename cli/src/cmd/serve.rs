@@ -73,15 +73,26 @@ pub async fn open(a: &CoordinatorConfigArgs) -> anyhow::Result<Arc<Coordinator>>
     let c = Coordinator::open(&a.db, cfg)
         .await
         .with_context(|| format!("opening the database {}", a.db.display()))?;
+    register_policies(&c, !a.no_builtin_policies, a.register_checkpoint.as_deref()).await?;
+    Ok(c)
+}
+
+/// Registers the built-in scripted versions (`replay`, `stop`, `constant-speed`) and a trained
+/// checkpoint (as `il-<version>`), skipping versions the database already has.
+pub async fn register_policies(
+    c: &Coordinator,
+    builtin: bool,
+    checkpoint: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
     let mut packages: Vec<(String, PolicyPackage)> = Vec::new();
-    if !a.no_builtin_policies {
+    if builtin {
         packages.extend(
             builtin_policies()
                 .into_iter()
                 .map(|(v, p)| (v.to_string(), p)),
         );
     }
-    if let Some(dir) = &a.register_checkpoint {
+    if let Some(dir) = checkpoint {
         let m = drfsearch_worker::policy::checkpoint::read_manifest(dir)
             .with_context(|| format!("reading checkpoint {}", dir.display()))?;
         let pkg = PolicyPackage::checkpoint(dir)
@@ -107,5 +118,5 @@ pub async fn open(a: &CoordinatorConfigArgs) -> anyhow::Result<Arc<Coordinator>>
             .with_context(|| format!("registering policy {version}"))?;
         tracing::info!(version = %version, "policy registered");
     }
-    Ok(c)
+    Ok(())
 }

@@ -32,16 +32,16 @@ const POLICY: &str = "replay";
 const STEPS: usize = 20;
 
 /// A coordinator serving on loopback.
-struct RunningCoordinator {
+pub(super) struct RunningCoordinator {
     coordinator: Arc<Coordinator>,
-    addr: SocketAddr,
+    pub(super) addr: SocketAddr,
     shutdown: CancellationToken,
     server: JoinHandle<()>,
 }
 
 impl RunningCoordinator {
     /// Opens (creating and migrating) `db` and serves on `addr` (port 0: any free port).
-    async fn start(db: &Path, cfg: Config, addr: SocketAddr) -> Self {
+    pub(super) async fn start(db: &Path, cfg: Config, addr: SocketAddr) -> Self {
         let coordinator = Coordinator::open(db, cfg).await.expect("open coordinator");
         let version = PolicyVersion::parse(POLICY).expect("version");
         let known = coordinator.store.policies().await.expect("policies");
@@ -77,7 +77,7 @@ impl RunningCoordinator {
     }
 
     /// Graceful stop: in-flight requests finish, the database is closed.
-    async fn stop(self) {
+    pub(super) async fn stop(self) {
         self.shutdown.cancel();
         self.server.await.expect("server task");
         self.coordinator.store.close().await;
@@ -101,7 +101,7 @@ impl RunningCoordinator {
 }
 
 /// Short leases and a fast reaper so a dead worker's shards come back within a second.
-fn config(shard_size: u64) -> Config {
+pub(super) fn config(shard_size: u64) -> Config {
     Config {
         max_agents: 8,
         default_agents: 4,
@@ -116,7 +116,7 @@ fn config(shard_size: u64) -> Config {
 }
 
 /// A worker task (`drfsearch_worker::service::run`) with its own policy cache.
-fn start_worker(
+pub(super) fn start_worker(
     addr: SocketAddr,
     name: &str,
     capacity: u32,

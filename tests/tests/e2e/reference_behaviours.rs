@@ -15,7 +15,12 @@ fn run(ego: ScriptedEgo) -> Metrics {
 
 fn only_failure(m: &Metrics) -> Validator {
     let f = m.processed_failures();
-    assert_eq!(f.len(), 1, "expected exactly one failing validator, got {f:?} (raw {:?})", m.failures);
+    assert_eq!(
+        f.len(),
+        1,
+        "expected exactly one failing validator, got {f:?} (raw {:?})",
+        m.failures
+    );
     f[0].validator
 }
 
@@ -48,5 +53,9 @@ fn log_replay_fails_nothing() {
     assert!(m.intervention.is_none());
     assert_eq!(m.max_displacement(), 0.0);
     // The logged ego drives about 6-13 m/s: 20 steps cover 12-27 m.
-    assert!((12.0..27.0).contains(&m.driven_distance), "{}", m.driven_distance);
+    assert!(
+        (12.0..27.0).contains(&m.driven_distance),
+        "{}",
+        m.driven_distance
+    );
 }
