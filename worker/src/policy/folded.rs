@@ -17,10 +17,11 @@
 //! Training keeps the unfolded path ([`UrbanDriver::forward`]): its weights change every step
 //! and its batches are small, where folding (`d^3` per layer) would cost more than it saves.
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 
 use crate::policy::error::Error;
 use crate::policy::features::ModelInputs;
+use crate::policy::fused::{NormReluMax, SegmentMax};
 use crate::policy::model::{Mode, Segments, UrbanDriver, bias_of};
 
 /// One layer's folded weights (see the module doc).
@@ -28,6 +29,9 @@ use crate::policy::model::{Mode, Segments, UrbanDriver, bias_of};
 struct FoldedLayer {
     norm_w: Tensor,
     norm_b: Tensor,
+    /// Host copies of the LayerNorm weights for the fused CPU kernel.
+    norm_w_host: Vec<f32>,
+    norm_b_host: Vec<f32>,
     /// `(d, d)`: `G_i^T`, or `A_L^T` for the last layer.
     point: Tensor,
     /// `(d, d)`: `H_i^T`, or `B_L^T` for the last layer.
@@ -84,6 +88,8 @@ impl FoldedWeights {
                 None => (a.t()?, b.t()?, c.clone()),
             };
             layers.push(FoldedLayer {
+                norm_w_host: layer.norm_w.to_dtype(DType::F32)?.to_vec1()?,
+                norm_b_host: layer.norm_b.to_dtype(DType::F32)?.to_vec1()?,
                 norm_w: layer.norm_w.clone(),
                 norm_b: layer.norm_b.clone(),
                 point: point.contiguous()?,
@@ -103,8 +109,11 @@ impl UrbanDriver {
     /// `(batch, outputs)` like [`forward`](Self::forward) in [`Mode::Infer`], with `folded`
     /// (which must come from this model's current weights).
     pub fn forward_folded(&self, x: &ModelInputs, folded: &FoldedWeights) -> Result<Tensor, Error> {
-        let seg = Segments::new(&x.levels);
-        let e = subgraph_folded(self, x, &seg, folded)?;
+        let e = if x.rows.device().is_cpu() && x.rows.dtype() == DType::F32 {
+            subgraph_fused(self, x, folded)?
+        } else {
+            subgraph_folded(self, x, &Segments::new(&x.levels), folded)?
+        };
         Ok(self.tail(&e, x, Mode::Infer)?)
     }
 }
@@ -130,6 +139,42 @@ fn subgraph_folded(
             return seg.max(&xp)?.add(&per_elem);
         }
         pre = xp.add(&per_elem.index_select(&x.row_elem, 0)?)?;
+    }
+    candle_core::bail!("the model has no subgraph layer")
+}
+
+/// [`subgraph_folded`] with the memory-bound steps fused ([`crate::policy::fused`]): per layer
+/// one GEMM over the points, one pass for gather-add + LayerNorm + ReLU + segment max, and one
+/// small GEMM over the elements.
+fn subgraph_fused(
+    model: &UrbanDriver,
+    x: &ModelInputs,
+    f: &FoldedWeights,
+) -> candle_core::Result<Tensor> {
+    let (n, e) = (x.num_points(), x.num_elements());
+    let eps = model.cfg.layer_norm_eps as f32;
+    let mut pre = x.rows.matmul(&f.input)?;
+    let mut add = f.table.clone();
+    let mut index = &x.row_point;
+    let last = f.layers.len().saturating_sub(1);
+    for (i, l) in f.layers.iter().enumerate() {
+        let op = NormReluMax {
+            weight: &l.norm_w_host,
+            bias: &l.norm_b_host,
+            eps,
+            levels: &x.levels,
+        };
+        let hm = pre.apply_op3_no_bwd(&add, index, &op)?; // (N + E, d)
+        let (h, m) = (hm.narrow(0, 0, n)?, hm.narrow(0, n, e)?);
+        let per_elem = m.matmul(&l.elem)?.broadcast_add(&l.bias)?; // (E, d)
+        let xp = h.matmul(&l.point)?; // (N, d)
+        if i == last {
+            let op = SegmentMax { levels: &x.levels };
+            return xp.apply_op1_no_bwd(&op)?.add(&per_elem);
+        }
+        pre = xp;
+        add = per_elem;
+        index = &x.row_elem;
     }
     candle_core::bail!("the model has no subgraph layer")
 }

@@ -6,6 +6,7 @@
 pub mod error;
 pub mod features;
 pub mod folded;
+mod fused;
 pub mod model;
 pub mod spline;
 
