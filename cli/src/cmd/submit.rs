@@ -56,7 +56,7 @@ pub struct BatchArgs {
     #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
     pub agents: u32,
     /// Only vehicles within this distance of the ego at the first step (m).
-    #[arg(long, default_value_t = 50.0, env = "DRFSEARCH_RADIUS")]
+    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_RADIUS")]
     pub radius: f64,
     /// Search with fewer agents when a scene has fewer candidates.
     #[arg(long, env = "DRFSEARCH_ALLOW_FEWER")]

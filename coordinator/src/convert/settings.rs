@@ -10,8 +10,11 @@ use super::Violations;
 use crate::config::Config;
 use crate::settings::BatchSettings;
 
-/// Default radius for agent selection (m).
-const DEFAULT_RADIUS_M: f64 = 50.0;
+/// Default radius for agent selection (m): the domain's default, so a request that leaves it
+/// unset searches what the in-process search would.
+fn default_radius_m() -> f64 {
+    drfsearch_sim::search::SelectionConfig::default().radius
+}
 
 /// Resolves one behaviour: the preset (or the slot's default) with the overrides on top.
 fn behaviour(
@@ -218,7 +221,7 @@ pub fn settings_from_pb(
         );
     }
     let radius = if s.radius_m == 0.0 {
-        DEFAULT_RADIUS_M
+        default_radius_m()
     } else {
         s.radius_m
     };

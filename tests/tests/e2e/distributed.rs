@@ -178,7 +178,6 @@ fn in_process(start: u32, agents: usize) -> SearchOutcome {
     let cfg = SearchConfig {
         selection: SelectionConfig {
             agents,
-            radius: 50.0,
             max_agents: 8,
             ..SelectionConfig::default()
         },
