@@ -125,24 +125,44 @@ fn collisions(c: &mut Criterion) {
 fn search(c: &mut Criterion) {
     use drfsearch_sim::search::{SearchConfig, SelectionConfig, exhaustive};
     let path = drfsearch_sim::testdata::require_lyft_sample();
-    let scene = ZarrDataset::open(&path).and_then(|d| d.load_scene(0)).expect("load the sample scene");
-    let sc = Scenario::from_scene(&scene, &ScenarioConfig { start_frame: 100, steps: STEPS, ..Default::default() })
-        .expect("scenario window");
+    let scene = ZarrDataset::open(&path)
+        .and_then(|d| d.load_scene(0))
+        .expect("load the sample scene");
+    let sc = Scenario::from_scene(
+        &scene,
+        &ScenarioConfig {
+            start_frame: 100,
+            steps: STEPS,
+            ..Default::default()
+        },
+    )
+    .expect("scenario window");
     let cfg = SearchConfig {
-        selection: SelectionConfig { agents: 8, radius: 80.0, ..Default::default() },
+        selection: SelectionConfig {
+            agents: 8,
+            radius: 80.0,
+            ..Default::default()
+        },
         ..Default::default()
     };
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let mut g = c.benchmark_group("search_m8");
     g.throughput(Throughput::Elements((256 * STEPS * 8) as u64));
     g.sample_size(10);
     for threads in [1, cores] {
         g.bench_function(format!("exhaustive_{threads}_threads"), |b| {
-            b.iter(|| black_box(exhaustive(&sc, &ScriptedEgo::Replay, &cfg, threads).expect("search")))
+            b.iter(|| {
+                black_box(exhaustive(&sc, &ScriptedEgo::Replay, &cfg, threads).expect("search"))
+            })
         });
     }
     let no_risk = SearchConfig {
-        metrics: MetricsConfig { ego_risk: false, ..Default::default() },
+        metrics: MetricsConfig {
+            ego_risk: false,
+            ..Default::default()
+        },
         ..cfg.clone()
     };
     g.bench_function("exhaustive_1_thread_without_ego_risk", |b| {
