@@ -300,7 +300,7 @@ pub(crate) fn for_each_node_at(
     } else {
         (f_axis, l_axis)
     };
-    let (xo, wo) = rule(if split { no.max(6) } else { no });
+    let (xo, wo) = rule(no);
     let (xi, wi) = rule(ni);
     let radius = field.radius();
     let mut visit_piece = |row: Local, wa: f64, t0: f64, t1: f64| {
