@@ -19,6 +19,9 @@ use super::params::{DrfParams, ParamsError};
 use super::path::{LoggedPath, MIN_SPACING, PathCursor};
 use super::risk::{BoxInField, RiskSamples};
 
+/// The sharpest path curvature a DRF agent's field follows (1/m): a 5 m turning radius.
+pub const MAX_CURVATURE: f64 = 1.0 / 5.0;
+
 /// Why a DRF traffic model could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DrfTrafficError {
@@ -219,6 +222,9 @@ impl DrfTraffic {
                 params.steering_lookahead,
                 &agent.cursor,
             );
+            // A crawling agent on a jittery logged path reads curvatures no car can drive
+            // (radius ~2 m); cap them at a passenger car's tightest turn, 5 m.
+            let kappa = kappa.clamp(-MAX_CURVATURE, MAX_CURVATURE);
             let steering = (params.wheelbase * kappa).atan();
             // The field's shape does not depend on p; the controller picks p afterwards.
             let field = Field::new(pose, steering, &params.field(1.0));
