@@ -9,7 +9,6 @@ use std::time::Duration;
 
 use anyhow::Context;
 use drfsearch_coordinator::{Config, Coordinator, serve};
-use tokio_util::sync::CancellationToken;
 
 /// Runs the coordinator.
 #[derive(Debug, clap::Args)]
@@ -103,36 +102,7 @@ pub async fn run_async(args: Args) -> anyhow::Result<()> {
         .await
         .with_context(|| format!("binding {}", args.listen))?;
     eprintln!("coordinator listening on {}", listener.local_addr()?);
-    let shutdown = CancellationToken::new();
-    tokio::spawn({
-        let shutdown = shutdown.clone();
-        async move {
-            wait_for_signal().await;
-            shutdown.cancel();
-        }
-    });
+    let shutdown = crate::cmd::client::shutdown_on_signal();
     serve(listener, coordinator, shutdown).await?;
     Ok(())
-}
-
-async fn wait_for_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
 }
