@@ -75,3 +75,14 @@ fn main() -> anyhow::Result<()> {
         Command::Up(a) => cmd::up::run(a),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// clap checks flag names, short options and env vars of every subcommand for clashes.
+    #[test]
+    fn every_subcommand_is_well_formed() {
+        super::Cli::command().debug_assert();
+    }
+}
