@@ -268,7 +268,8 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut header = vec!["metric"];
     header.extend(columns.iter().map(|(n, _)| n.as_str()));
     let mut t = table(&header);
-    let rows: [(&str, fn(&Summary) -> usize); 5] = [
+    type Count = fn(&Summary) -> usize;
+    let rows: [(&str, Count); 5] = [
         ("collisions front", |s| s.collision_front),
         ("collisions rear", |s| s.collision_rear),
         ("collisions side", |s| s.collision_side),
