@@ -87,10 +87,38 @@ impl<'a> StepView<'a> {
         }
         let m = self.controlled.len();
         let sim = &self.controlled_history[t as usize * m..(t as usize + 1) * m];
-        for a in &frame.agents {
-            match self.controlled.iter().position(|id| *id == a.track_id) {
-                Some(i) => f(&sim[i]),
-                None => f(a),
+        for_each_merged(&frame.agents, self.controlled, sim, |a, _| f(a));
+    }
+}
+
+/// Visits the agents of a logged frame in dataset order with the controlled tracks at their
+/// simulated states (`sim[i]` is the state of `controlled[i]`), then any controlled track the
+/// frame lacks. The one place that decides what "every agent at this step" means.
+fn for_each_merged(
+    logged: &[AgentState],
+    controlled: &[TrackId],
+    sim: &[AgentState],
+    mut f: impl FnMut(&AgentState, bool),
+) {
+    if controlled.is_empty() {
+        logged.iter().for_each(|a| f(a, false));
+        return;
+    }
+    let mut found = 0;
+    for a in logged {
+        match controlled.iter().position(|id| *id == a.track_id) {
+            Some(i) => {
+                found += 1;
+                f(&sim[i], true)
+            }
+            None => f(a, false),
+        }
+    }
+    // Selection only controls tracks present in every frame, so this is the rare path.
+    if found < controlled.len() {
+        for (id, s) in controlled.iter().zip(sim) {
+            if !logged.iter().any(|a| a.track_id == *id) {
+                f(s, true);
             }
         }
     }
@@ -149,33 +177,13 @@ impl Rollout {
 
     /// Visits every agent at step `t` in dataset order, controlled tracks at their simulated
     /// states (tracks missing from the logged frame are visited last).
-    pub fn for_each_agent(
-        &self,
-        scenario: &Scenario,
-        t: usize,
-        mut f: impl FnMut(&AgentState, bool),
-    ) {
-        let frame = scenario.frame(t);
-        let sim = self.controlled_at(t);
-        if sim.is_empty() {
-            frame.agents.iter().for_each(|a| f(a, false));
-            return;
-        }
-        let mut seen = 0u64;
-        for a in &frame.agents {
-            match self.controlled.iter().position(|id| *id == a.track_id) {
-                Some(i) => {
-                    seen |= 1 << (i % 64);
-                    f(&sim[i], true)
-                }
-                None => f(a, false),
-            }
-        }
-        for (i, s) in sim.iter().enumerate() {
-            if seen & (1 << (i % 64)) == 0 {
-                f(s, true);
-            }
-        }
+    pub fn for_each_agent(&self, scenario: &Scenario, t: usize, f: impl FnMut(&AgentState, bool)) {
+        for_each_merged(
+            &scenario.frame(t).agents,
+            &self.controlled,
+            self.controlled_at(t),
+            f,
+        );
     }
 }
 
@@ -256,23 +264,19 @@ pub fn unroll(
                 continue;
             }
             let frame = instances[i].scenario.frame(t);
-            let cur = &l.history[t * m..(t + 1) * m];
-            l.merged.clear();
-            let mut seen = 0u64;
-            for a in &frame.agents {
-                match l.controlled.iter().position(|id| *id == a.track_id) {
-                    Some(k) => {
-                        seen |= 1 << (k % 64);
-                        l.merged.push(cur[k]);
-                    }
-                    None => l.merged.push(*a),
-                }
-            }
-            for (k, s) in cur.iter().enumerate() {
-                if seen & (1 << (k % 64)) == 0 {
-                    l.merged.push(*s);
-                }
-            }
+            let Live {
+                controlled,
+                history,
+                merged,
+                ..
+            } = l;
+            merged.clear();
+            for_each_merged(
+                &frame.agents,
+                controlled,
+                &history[t * m..(t + 1) * m],
+                |a, _| merged.push(*a),
+            );
         }
         let views: Vec<StepView<'_>> = active
             .iter()
