@@ -48,13 +48,10 @@ impl Canvas<'_> {
         pb.finish()
     }
 
-    /// A filled polygon with an outline `outline_px` wide (0: none).
-    pub fn polygon(&mut self, pts: &[Vec2], style: Style, outline_px: f32) {
-        let Some(path) = self.polygon_path(pts) else {
-            return;
-        };
+    /// Fills `path` and strokes its outline `outline_px` wide (0: none).
+    fn fill_and_outline(&mut self, path: &tiny_skia::Path, style: Style, outline_px: f32) {
         self.pixmap.fill_path(
-            &path,
+            path,
             &paint(style.fill),
             FillRule::Winding,
             Transform::identity(),
@@ -62,13 +59,21 @@ impl Canvas<'_> {
         );
         if outline_px > 0.0 {
             self.pixmap.stroke_path(
-                &path,
+                path,
                 &paint(style.outline),
                 &stroke(outline_px * self.lw),
                 Transform::identity(),
                 None,
             );
         }
+    }
+
+    /// A filled polygon with an outline `outline_px` wide (0: none).
+    pub fn polygon(&mut self, pts: &[Vec2], style: Style, outline_px: f32) {
+        let Some(path) = self.polygon_path(pts) else {
+            return;
+        };
+        self.fill_and_outline(&path, style, outline_px);
     }
 
     /// A box with a small triangle at its front (in the outline colour) showing the heading.
@@ -102,22 +107,7 @@ impl Canvas<'_> {
         let Some(path) = PathBuilder::from_circle(x, y, r) else {
             return;
         };
-        self.pixmap.fill_path(
-            &path,
-            &paint(style.fill),
-            FillRule::Winding,
-            Transform::identity(),
-            None,
-        );
-        if outline_px > 0.0 {
-            self.pixmap.stroke_path(
-                &path,
-                &paint(style.outline),
-                &stroke(outline_px * self.lw),
-                Transform::identity(),
-                None,
-            );
-        }
+        self.fill_and_outline(&path, style, outline_px);
     }
 
     /// An open polyline `width_px` wide (nothing for fewer than two points).
