@@ -176,18 +176,7 @@ impl Field {
                 let theta = if theta < 0.0 { theta + TAU } else { theta };
                 // theta + TAU can round up to TAU for a tiny negative angle: keep s in [0, 2piR).
                 let s = if theta >= TAU { 0.0 } else { radius * theta };
-                let r = (p.x * p.x + ry * ry).sqrt();
-                let lateral = (p.x * p.x + p.y * p.y - 2.0 * radius * p.y) / (r + radius);
-                let slope = if lateral < 0.0 {
-                    slope_inner
-                } else {
-                    slope_outer
-                };
-                FieldPoint {
-                    s,
-                    lateral,
-                    sigma: slope * s + self.c,
-                }
+                self.arc_point(p, radius, s, slope_inner, slope_outer)
             }
         }
     }
@@ -242,20 +231,35 @@ impl Field {
                     th -= TAU;
                 }
                 let s = if th >= TAU { 0.0 } else { radius * th };
-                let r = (p.x * p.x + ry * ry).sqrt();
-                let lateral = (p.x * p.x + p.y * p.y - 2.0 * radius * p.y) / (r + radius);
-                let slope = if lateral < 0.0 {
-                    slope_inner
-                } else {
-                    slope_outer
-                };
-                FieldPoint {
-                    s,
-                    lateral,
-                    sigma: slope * s + self.c,
-                }
+                self.arc_point(p, radius, s, slope_inner, slope_outer)
             }
             _ => self.point_local(p),
+        }
+    }
+
+    /// The lateral offset r - R of local point `p` on an arc of `radius` (in a form that stays
+    /// exact for huge radii) and the field width there, given the arc length `s`.
+    #[inline]
+    fn arc_point(
+        &self,
+        p: Local,
+        radius: f64,
+        s: f64,
+        slope_inner: f64,
+        slope_outer: f64,
+    ) -> FieldPoint {
+        let ry = radius - p.y;
+        let r = (p.x * p.x + ry * ry).sqrt();
+        let lateral = (p.x * p.x + p.y * p.y - 2.0 * radius * p.y) / (r + radius);
+        let slope = if lateral < 0.0 {
+            slope_inner
+        } else {
+            slope_outer
+        };
+        FieldPoint {
+            s,
+            lateral,
+            sigma: slope * s + self.c,
         }
     }
 
