@@ -235,13 +235,9 @@ impl DrfTraffic {
             samples.clear();
             let mut lead_close = false;
             let mut perceive = |b: &OrientedBox| {
-                // No point of a box farther than `reach` (straight-line distance bounds arc
-                // length) can matter.
-                let r = reach + 0.5 * (b.length * b.length + b.width * b.width).sqrt();
-                if (b.center - cur.position).norm_squared() > r * r {
+                let Some(at) = BoxInField::locate(&field, b, reach) else {
                     return;
-                }
-                let at = BoxInField::new(&field, b);
+                };
                 if !lead_close {
                     lead_close = lead_gap(&field, b, &at).is_some_and(|g| g <= lead_range);
                 }

@@ -14,6 +14,8 @@
 //! look-ahead d_la and height p as `p * sum g (d_la - s)^2 over s <= d_la` (see
 //! [`super::speed`] for the closed-form inverse).
 
+use std::f64::consts::PI;
+
 use crate::geometry::{OrientedBox, Pose2};
 
 use super::field::{Field, FieldPoint, Local, gauss};
@@ -144,7 +146,9 @@ pub(crate) fn for_each_node(
     d_max: f64,
     visit: impl FnMut(f64, f64),
 ) {
-    for_each_node_at(field, b, &BoxInField::new(field, b), d_min, d_max, visit)
+    if let Some(at) = BoxInField::locate(field, b, d_max) {
+        for_each_node_at(field, b, &at, d_min, d_max, visit)
+    }
 }
 
 /// A box's centre in a field's coordinates, computed once per box and field.
@@ -155,13 +159,32 @@ pub(crate) struct BoxInField {
 }
 
 impl BoxInField {
+    /// Locates box `b` in `field`, or returns `None`, before the costly arc coordinates, when
+    /// no point of the box can matter within arc length `reach` of the car:
+    /// - the box lies farther than `reach` in a straight line (a point at arc length `s <=
+    ///   reach` is within `s` of the car along the chord, so such a box meets the field only
+    ///   far aside of its path, or where its height has fallen to nothing);
+    /// - the box lies wholly behind the car (local x < 0), where a straight path has no field
+    ///   and an arc has only arc lengths above pi R.
+    ///
+    /// Most of a street's vehicles are rejected by these two tests, which cost a few
+    /// multiplications against an `atan2` and a full quadrature setup.
     #[inline]
-    pub fn new(field: &Field, b: &OrientedBox) -> Self {
+    pub fn locate(field: &Field, b: &OrientedBox, reach: f64) -> Option<Self> {
         let centre = field.local(b.center);
-        BoxInField {
+        // Half the diagonal (sqrt rather than the slower, overflow-safe hypot).
+        let h = 0.5 * (b.length * b.length + b.width * b.width).sqrt();
+        let r = reach + h;
+        if centre.x * centre.x + centre.y * centre.y > r * r {
+            return None;
+        }
+        if centre.x < -h && field.radius().is_none_or(|radius| PI * radius > reach) {
+            return None;
+        }
+        Some(BoxInField {
             centre,
             point: field.point_local(centre),
-        }
+        })
     }
 }
 
