@@ -18,7 +18,7 @@ use std::f64::consts::PI;
 
 use crate::geometry::{OrientedBox, Pose2};
 
-use super::field::{Field, FieldPoint, Local, gauss};
+use super::field::{Field, FieldPoint, Local};
 use super::params::FieldParams;
 
 /// Gauss-Legendre rules on [-1, 1]: (abscissae, weights) for 2, 3, 4, 5 and 6 points.
@@ -344,8 +344,11 @@ pub(crate) fn for_each_node_at(
                     y: row.y + ui.y * bb,
                 };
                 let p = field.point_near(q, &near);
-                if p.s >= 0.0 && p.s <= s_max {
-                    visit(p.s, wa * wb * gauss(p.lateral, p.sigma));
+                // A node farther aside than CULL_SIGMAS widths weighs below exp(-32): it is
+                // skipped, as whole boxes are, and its exp with it.
+                let (n2, sigma2) = (p.lateral * p.lateral, p.sigma * p.sigma);
+                if p.s >= 0.0 && p.s <= s_max && n2 <= CULL_SIGMAS * CULL_SIGMAS * sigma2 {
+                    visit(p.s, wa * wb * (-n2 / (2.0 * sigma2)).exp());
                 }
             }
         }
