@@ -192,11 +192,13 @@ impl Field {
                     y: c.y - radius,
                 };
                 let r2 = w.x * w.x + w.y * w.y;
-                // Points within h of c are seen from the turn centre within atan(t) of c with
-                // |t| <= h / (r - h): use the series below |t| = 1/4.
-                if r2 > 25.0 * h * h {
+                // Points within h of c are seen from the turn centre within asin(h / |w|) of c;
+                // the series takes the tangent of half that angle, at most 1/4 when |w| >=
+                // h / sin(2 atan(1/4)) = 2.125 h.
+                if r2 > (2.25 * h) * (2.25 * h) {
                     Near::Series {
                         w,
+                        w_norm: r2.sqrt(),
                         theta: at.s / radius,
                     }
                 } else {
@@ -207,8 +209,10 @@ impl Field {
     }
 
     /// [`Field::point_local`] for a point near the one `near` was prepared for. On an arc its
-    /// angle about the turn centre is the reference angle plus `atan(cross / dot)` of the two
-    /// radius vectors, by a series accurate to 1e-10 rad, instead of a full `atan2` per point.
+    /// angle about the turn centre is the reference angle plus the angle between the two
+    /// radius vectors w and q, `2 atan(cross / (|w| |q| + dot))` (the half-angle form, valid
+    /// up to a half turn), by a series accurate to 1e-12 rad, instead of a full `atan2` per
+    /// point; |q| is the radius the lateral offset needs anyway.
     #[inline]
     pub(crate) fn point_near(&self, p: Local, near: &Near) -> FieldPoint {
         match (self.shape, near) {
@@ -218,20 +222,21 @@ impl Field {
                     slope_inner,
                     slope_outer,
                 },
-                Near::Series { w, theta },
+                Near::Series { w, w_norm, theta },
             ) => {
                 let ry = radius - p.y;
                 let (qx, qy) = (p.x, -ry);
+                let r = (qx * qx + qy * qy).sqrt();
                 let cross = w.x * qy - w.y * qx;
                 let dot = w.x * qx + w.y * qy;
-                let mut th = theta + atan_series(cross / dot);
+                let mut th = theta + 2.0 * atan_series(cross / (w_norm * r + dot));
                 if th < 0.0 {
                     th += TAU;
                 } else if th >= TAU {
                     th -= TAU;
                 }
                 let s = if th >= TAU { 0.0 } else { radius * th };
-                self.arc_point(p, radius, s, slope_inner, slope_outer)
+                self.arc_point_at(p, radius, r, s, slope_inner, slope_outer)
             }
             _ => self.point_local(p),
         }
@@ -250,6 +255,20 @@ impl Field {
     ) -> FieldPoint {
         let ry = radius - p.y;
         let r = (p.x * p.x + ry * ry).sqrt();
+        self.arc_point_at(p, radius, r, s, slope_inner, slope_outer)
+    }
+
+    /// [`Field::arc_point`] given the point's distance `r` from the turn centre.
+    #[inline]
+    fn arc_point_at(
+        &self,
+        p: Local,
+        radius: f64,
+        r: f64,
+        s: f64,
+        slope_inner: f64,
+        slope_outer: f64,
+    ) -> FieldPoint {
         let lateral = (p.x * p.x + p.y * p.y - 2.0 * radius * p.y) / (r + radius);
         let slope = if lateral < 0.0 {
             slope_inner
@@ -302,9 +321,9 @@ impl Field {
 pub(crate) enum Near {
     /// Use [`Field::point_local`].
     Exact,
-    /// Radius vector `w` (from the turn centre, mirrored local frame) and angle `theta` of the
-    /// reference point.
-    Series { w: Local, theta: f64 },
+    /// Radius vector `w` (from the turn centre, mirrored local frame), its length and the
+    /// angle `theta` of the reference point.
+    Series { w: Local, w_norm: f64, theta: f64 },
 }
 
 /// atan(t) for |t| <= 1/4 by its Taylor series to t^17 (truncation below 1e-11).
@@ -418,11 +437,14 @@ mod tests {
     #[test]
     fn nearby_points_match_the_exact_coordinates() {
         let pr = params();
-        // A tight turn (R = 5 m) is too close to the centre for the series.
+        // A box this close to the centre of a tight turn (R ~ 5 m) takes the exact path.
         let tight = Field::new(Pose2::default(), 0.3, &pr);
-        let c = Local { x: 6.0, y: 2.0 };
+        let r = tight.radius().expect("arc");
+        let c = Local { x: 2.0, y: r - 3.0 };
         assert_eq!(tight.near(c, &tight.point_local(c), 2.5), Near::Exact);
         for (delta, c) in [
+            // 6.8 m from the turn centre: points 2.5 m from c are up to 0.38 rad away.
+            (0.3, (6.0, 2.0)),
             (0.05, (6.0, 2.0)),
             (-0.02, (30.0, -4.0)),
             (2e-6, (20.0, 1.0)),
@@ -435,7 +457,13 @@ mod tests {
             );
             let near = f.near(centre, &f.point_local(centre), 2.5);
             assert!(matches!(near, Near::Series { .. }));
-            for (dx, dy) in [(2.0, 1.0), (-1.5, 1.9), (0.3, -2.4), (0.0, 0.0)] {
+            for (dx, dy) in [
+                (2.0, 1.0),
+                (-1.5, 1.9),
+                (0.3, -2.4),
+                (1.16, 2.2),
+                (0.0, 0.0),
+            ] {
                 let p = Local {
                     x: centre.x + dx,
                     y: centre.y + dy,
