@@ -1,6 +1,9 @@
 //! `cargo bench -p drfsearch-worker --bench policy`: planner throughput, useful GFLOP/s against a
 //! plain matmul, and training iterations per second, on the real Lyft sample scene.
-//! `DRFSEARCH_BENCH_THREADS` sets the thread count (default 1).
+//! `DRFSEARCH_BENCH_THREADS` sets the thread count (default 1); `DRFSEARCH_BENCH_PRESETS`
+//! (`urban-driver,small`) and `DRFSEARCH_BENCH_HEADS` (`spline,waypoints`) pick what to run,
+//! `DRFSEARCH_BENCH_BATCHES` (`1,32,256`) the batch sizes, and `DRFSEARCH_BENCH_TRAIN=0` skips
+//! the training measurement.
 
 use std::time::Duration;
 
@@ -21,13 +24,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "preset        head     batch threads  calls/s  fwd ms  points elems  GFLOP/s matmul GFLOP/s  ratio"
     );
-    for preset in [Preset::UrbanDriver, Preset::Small] {
-        for head in [HeadKind::Spline, HeadKind::Waypoints] {
+    let presets: Vec<Preset> = list("DRFSEARCH_BENCH_PRESETS", "urban-driver,small")?;
+    let heads: Vec<HeadKind> = list("DRFSEARCH_BENCH_HEADS", "spline,waypoints")?;
+    let batches: Vec<usize> = list("DRFSEARCH_BENCH_BATCHES", "1,32,256")?;
+    for &preset in &presets {
+        for &head in &heads {
             let rs = bench_inference(
                 &windows,
                 preset,
                 head,
-                &[1, 32, 256],
+                &batches,
                 threads,
                 Duration::from_millis(700),
             )?;
@@ -47,9 +53,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     100.0 * r.gflops / r.matmul_gflops
                 );
             }
-            let speedup = rs[2].calls_per_s / rs[0].calls_per_s;
-            println!("  batch 256 vs batch 1 per-call throughput: {speedup:.1}x");
+            if let (Some(first), Some(last)) = (rs.first(), rs.last())
+                && rs.len() > 1
+            {
+                println!(
+                    "  batch {} vs batch {} per-call throughput: {:.1}x",
+                    last.batch,
+                    first.batch,
+                    last.calls_per_s / first.calls_per_s
+                );
+            }
         }
+    }
+    if std::env::var("DRFSEARCH_BENCH_TRAIN").is_ok_and(|v| v == "0") {
+        return Ok(());
     }
     let its = bench_training(
         windows_from_scene(&scene, &cfg, 5),
@@ -62,4 +79,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         cfg.batch_size, cfg.unroll_steps, cfg.horizon
     );
     Ok(())
+}
+
+/// The comma-separated values of environment variable `var`, or of `default` when unset.
+fn list<T>(var: &str, default: &str) -> Result<Vec<T>, Box<dyn std::error::Error>>
+where
+    T: std::str::FromStr,
+    T::Err: std::error::Error + 'static,
+{
+    let v = std::env::var(var).unwrap_or_else(|_| default.to_string());
+    v.split(',')
+        .map(|s| s.trim().parse::<T>().map_err(|e| e.into()))
+        .collect()
 }

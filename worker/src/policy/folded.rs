@@ -1,8 +1,9 @@
-//! Frozen-inference weights of the local subgraph with consecutive Linear layers folded.
+//! Frozen-inference weights of the network with consecutive Linear layers folded, and the fast
+//! CPU forward pass that uses them.
 //!
-//! Between two subgraph layers the network computes `x = h A_i^T + spread(m B_i^T + c_i)`
-//! (the `Linear(2d -> d)` on `[h, max]`, split as in [`crate::policy::model`]) and then the next
-//! layer's `pre = x W_{i+1}^T`. Both are linear, so with `G_i = W_{i+1} A_i`,
+//! **Folding.** Between two subgraph layers the network computes `x = h A_i^T + spread(m B_i^T +
+//! c_i)` (the `Linear(2d -> d)` on `[h, max]`, split as in [`crate::policy::model`]) and then the
+//! next layer's `pre = x W_{i+1}^T`. Both are linear, so with `G_i = W_{i+1} A_i`,
 //! `H_i = W_{i+1} B_i` and `g_i = W_{i+1} c_i` (computed once, when the policy is frozen):
 //!
 //! `pre_{i+1} = h G_i^T + spread(m H_i^T + g_i)`
@@ -10,26 +11,46 @@
 //! One `(N, d) x (d, d)` GEMM per point and layer instead of two: with 3 layers the per-point
 //! work drops from 5 to 3 GEMMs (the first layer's Linear is already folded into the `k = 3`
 //! input embedding, whose `(W_1 W_in)` and `(pos + b_in) W_1^T` are also precomputed here).
-//! The function is the same; only the floating-point rounding differs from the unfolded
-//! training path (about 1e-6 relative). Every matrix is stored transposed and contiguous, so
-//! each product is a plain row-major GEMM with no copy.
 //!
-//! Training keeps the unfolded path ([`UrbanDriver::forward`]): its weights change every step
-//! and its batches are small, where folding (`d^3` per layer) would cost more than it saves.
+//! **Chunks.** Every element's points only meet in that element's max, so the CPU path runs the
+//! subgraph on consecutive chunks of elements of at most [`CHUNK_ROWS`] points. At batch 256 one
+//! `(N, d)` intermediate is about 15 MB; a chunk's are 1 MB, so each GEMM's output is still in
+//! L2 when the fused kernel ([`crate::policy::fused`]) that follows reads it, and the batch-256
+//! pass runs at the speed of batch 32 instead of falling out of cache.
+//!
+//! **Attention.** The ego is the only query, so the key and value projections of every element
+//! (`2 E d^2` multiply-adds) move to the query side (`2 B d^2`): per head `h`,
+//! `q_h . (W_k,h k_s + b_k,h) = (W_k,h^T q_h) . k_s + const` (the constant cancels in the
+//! softmax) and `sum_s a_s (W_v,h e_s + b_v,h) = W_v,h (sum_s a_s e_s) + b_v,h` (the weights sum
+//! to 1). With about 12 elements per instance that is 12x fewer FLOPs in the projections.
+//!
+//! The function is the same as the training path's ([`UrbanDriver::forward`]); only the
+//! floating-point rounding differs (about 1e-6 relative). Every matrix is stored transposed and
+//! contiguous, so each product is a plain row-major GEMM with no copy. Other devices than the
+//! CPU run the folded subgraph with plain candle ops and the model's own tail.
+//!
+//! Training keeps the unfolded path: its weights change every step and its batches are small,
+//! where folding (`d^3` per layer) would cost more than it saves.
 
 use candle_core::{DType, Tensor};
 
 use crate::policy::error::Error;
 use crate::policy::features::ModelInputs;
-use crate::policy::fused::{NormReluMax, SegmentMax};
+use crate::policy::fused::{
+    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, MaxAddNormalize,
+};
 use crate::policy::model::{Mode, Segments, UrbanDriver, bias_of};
+
+/// Points per chunk of the CPU subgraph: `(1024, 256)` f32 is 1 MB, so a chunk's matrices and
+/// the layer's weights stay within a 2 MB L2 (see the module doc).
+pub const CHUNK_ROWS: usize = 1024;
 
 /// One layer's folded weights (see the module doc).
 #[derive(Debug)]
 struct FoldedLayer {
     norm_w: Tensor,
     norm_b: Tensor,
-    /// Host copies of the LayerNorm weights for the fused CPU kernel.
+    /// Host copies of the LayerNorm weights for the fused CPU kernels.
     norm_w_host: Vec<f32>,
     norm_b_host: Vec<f32>,
     /// `(d, d)`: `G_i^T`, or `A_L^T` for the last layer.
@@ -38,6 +59,34 @@ struct FoldedLayer {
     elem: Tensor,
     /// `(d,)`: `g_i`, or `c_L` for the last layer.
     bias: Tensor,
+    bias_host: Vec<f32>,
+}
+
+/// The tail's weights for the CPU path: the attention rewritten as in the module doc, every
+/// Linear transposed, biases on the host for the in-place epilogues.
+#[derive(Debug)]
+struct FoldedTail {
+    /// `(d, d)` and `(d,)`: the query projection; `q_scale` is `1 / sqrt(d_head)` per column.
+    wq: Tensor,
+    bq: Vec<f32>,
+    q_scale: Vec<f32>,
+    /// `(heads, d_head, d)`: each head's rows of the key projection.
+    wk: Tensor,
+    /// `(types, d)`: the type embedding added to the keys.
+    types: Vec<f32>,
+    /// `(heads, d, d_head)`: each head's rows of the value projection, transposed.
+    wv: Tensor,
+    bv: Vec<f32>,
+    wo: Tensor,
+    bo: Vec<f32>,
+    mlp1: Tensor,
+    b1: Vec<f32>,
+    mlp2: Tensor,
+    b2: Vec<f32>,
+    head: Tensor,
+    bh: Vec<f32>,
+    /// `(outputs,)`: the fixed output scale.
+    scale: Vec<f32>,
 }
 
 /// Precomputed inference weights of a frozen [`UrbanDriver`] (see the module doc).
@@ -47,7 +96,19 @@ pub struct FoldedWeights {
     input: Tensor,
     /// `(max_points, d)`: `(pos + b_in) W_1^T`.
     table: Tensor,
+    input_host: Vec<f32>,
+    table_host: Vec<f32>,
     layers: Vec<FoldedLayer>,
+    tail: FoldedTail,
+}
+
+fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
+}
+
+/// `l`'s weight transposed `(in, out)` and its bias on the host.
+fn linear_t(l: &candle_nn::Linear) -> candle_core::Result<(Tensor, Vec<f32>)> {
+    Ok((l.weight().t()?.contiguous()?, host(bias_of(l)?)?))
 }
 
 impl FoldedWeights {
@@ -88,19 +149,54 @@ impl FoldedWeights {
                 None => (a.t()?, b.t()?, c.clone()),
             };
             layers.push(FoldedLayer {
-                norm_w_host: layer.norm_w.to_dtype(DType::F32)?.to_vec1()?,
-                norm_b_host: layer.norm_b.to_dtype(DType::F32)?.to_vec1()?,
+                norm_w_host: host(&layer.norm_w)?,
+                norm_b_host: host(&layer.norm_b)?,
                 norm_w: layer.norm_w.clone(),
                 norm_b: layer.norm_b.clone(),
                 point: point.contiguous()?,
                 elem: elem.contiguous()?,
+                bias_host: host(&bias)?,
                 bias: bias.contiguous()?,
             });
         }
+        let heads = model.cfg.heads;
+        let dh = d / heads;
+        let (wq, bq) = linear_t(&model.q)?;
+        let (_, bv) = linear_t(&model.v)?;
+        let (wo, bo) = linear_t(&model.o)?;
+        let (mlp1, b1) = linear_t(&model.mlp1)?;
+        let (mlp2, b2) = linear_t(&model.mlp2)?;
+        let (head, bh) = linear_t(&model.head)?;
+        let tail = FoldedTail {
+            wq,
+            bq,
+            q_scale: vec![(1.0 / (dh as f64).sqrt()) as f32; d],
+            wk: model.k.weight().reshape((heads, dh, d))?.contiguous()?,
+            types: host(&model.type_embedding)?,
+            wv: model
+                .v
+                .weight()
+                .reshape((heads, dh, d))?
+                .transpose(1, 2)?
+                .contiguous()?,
+            bv,
+            wo,
+            bo,
+            mlp1,
+            b1,
+            mlp2,
+            b2,
+            head,
+            bh,
+            scale: host(&model.scale)?,
+        };
         Ok(Self {
+            input_host: host(&input)?,
+            table_host: host(&table)?,
             input,
             table,
             layers,
+            tail,
         })
     }
 }
@@ -109,11 +205,11 @@ impl UrbanDriver {
     /// `(batch, outputs)` like [`forward`](Self::forward) in [`Mode::Infer`], with `folded`
     /// (which must come from this model's current weights).
     pub fn forward_folded(&self, x: &ModelInputs, folded: &FoldedWeights) -> Result<Tensor, Error> {
-        let e = if x.rows.device().is_cpu() && x.rows.dtype() == DType::F32 {
-            subgraph_fused(self, x, folded)?
-        } else {
-            subgraph_folded(self, x, &Segments::new(&x.levels), folded)?
-        };
+        if x.rows.device().is_cpu() && x.rows.dtype() == DType::F32 {
+            let e = subgraph_chunked(self, x, folded)?;
+            return Ok(tail_fused(self, &e, x, &folded.tail)?);
+        }
+        let e = subgraph_folded(self, x, &Segments::new(&x.levels), folded)?;
         Ok(self.tail(&e, x, Mode::Infer)?)
     }
 }
@@ -143,38 +239,102 @@ fn subgraph_folded(
     candle_core::bail!("the model has no subgraph layer")
 }
 
-/// [`subgraph_folded`] with the memory-bound steps fused ([`crate::policy::fused`]): per layer
-/// one GEMM over the points, one pass for gather-add + LayerNorm + ReLU + segment max, and one
-/// small GEMM over the elements.
-fn subgraph_fused(
+/// `(E, d)`: the normalised elements (the subgraph plus the tail's L2 normalisation), on the
+/// CPU, one [`Chunk`] at a time: per chunk and layer one GEMM over the points, one over the
+/// elements and one fused pass ([`crate::policy::fused`]) for everything in between.
+fn subgraph_chunked(
     model: &UrbanDriver,
     x: &ModelInputs,
     f: &FoldedWeights,
 ) -> candle_core::Result<Tensor> {
-    let (n, e) = (x.num_points(), x.num_elements());
     let eps = model.cfg.layer_norm_eps as f32;
-    let mut pre = x.rows.matmul(&f.input)?;
-    let mut add = f.table.clone();
-    let mut index = &x.row_point;
-    let last = f.layers.len().saturating_sub(1);
-    for (i, l) in f.layers.iter().enumerate() {
-        let op = NormReluMax {
-            weight: &l.norm_w_host,
-            bias: &l.norm_b_host,
+    let Some(first) = f.layers.first() else {
+        candle_core::bail!("the model has no subgraph layer")
+    };
+    let chunks = Chunk::plan(&x.levels, CHUNK_ROWS);
+    let mut outs = Vec::with_capacity(chunks.len());
+    for c in &chunks {
+        let (rows, e) = (c.rows(), c.elements());
+        let embed = EmbedNormReluMax {
+            input: &f.input_host,
+            table: &f.table_host,
+            weight: &first.norm_w_host,
+            bias: &first.norm_b_host,
             eps,
-            levels: &x.levels,
+            batch_levels: &x.levels,
+            chunk: c,
         };
-        let hm = pre.apply_op3_no_bwd(&add, index, &op)?; // (N + E, d)
-        let (h, m) = (hm.narrow(0, 0, n)?, hm.narrow(0, n, e)?);
-        let per_elem = m.matmul(&l.elem)?.broadcast_add(&l.bias)?; // (E, d)
-        let xp = h.matmul(&l.point)?; // (N, d)
-        if i == last {
-            let op = SegmentMax { levels: &x.levels };
-            return xp.apply_op1_no_bwd(&op)?.add(&per_elem);
+        let mut hm = x.rows.apply_op2_no_bwd(&x.row_point, &embed)?; // (rows + e, d)
+        for (i, l) in f.layers.iter().enumerate() {
+            let per_elem = hm.narrow(0, rows, e)?.matmul(&l.elem)?; // (e, d), bias not added
+            let xp = hm.narrow(0, 0, rows)?.matmul(&l.point)?; // (rows, d)
+            match f.layers.get(i + 1) {
+                Some(next) => {
+                    let op = AddNormReluMax {
+                        elem_bias: &l.bias_host,
+                        weight: &next.norm_w_host,
+                        bias: &next.norm_b_host,
+                        eps,
+                        chunk: c,
+                    };
+                    hm = xp.apply_op2_no_bwd(&per_elem, &op)?;
+                }
+                None => {
+                    let op = MaxAddNormalize {
+                        elem_bias: &l.bias_host,
+                        chunk: c,
+                    };
+                    outs.push(xp.apply_op2_no_bwd(&per_elem, &op)?);
+                }
+            }
         }
-        pre = xp;
-        add = per_elem;
-        index = &x.row_elem;
     }
-    candle_core::bail!("the model has no subgraph layer")
+    match outs.len() {
+        0 => candle_core::bail!("no valid element in the batch"),
+        1 => Ok(outs.swap_remove(0)),
+        _ => Tensor::cat(&outs, 0),
+    }
+}
+
+/// `(batch, outputs)` from the normalised elements `e` `(E, d)`: the rewritten attention (see
+/// the module doc), then the MLP and the head, with in-place epilogues.
+fn tail_fused(
+    model: &UrbanDriver,
+    e: &Tensor,
+    x: &ModelInputs,
+    t: &FoldedTail,
+) -> candle_core::Result<Tensor> {
+    let (b, d, heads) = (x.batch, model.cfg.d_model, model.cfg.heads);
+    let dh = d / heads;
+    let epilogue = |m: &Tensor, bias: &[f32], scale: &[f32], relu: bool| {
+        m.inplace_op1(&BiasAct { bias, scale, relu })
+    };
+    let q = e.index_select(&x.ego_row, 0)?.matmul(&t.wq)?; // (b, d)
+    epilogue(&q, &t.bq, &t.q_scale, false)?;
+    let q = q.reshape((b, heads, dh))?.transpose(0, 1)?.contiguous()?; // (heads, b, dh)
+    let r = q.matmul(&t.wk)?; // (heads, b, d)
+    let slot_row: Vec<u32> = x.slot_row.to_vec1()?;
+    let elem_type: Vec<u32> = x.elem_type.to_vec1()?;
+    let att = EgoAttention {
+        slot_row: &slot_row,
+        elem_type: &elem_type,
+        types: &t.types,
+        slots: x.slots,
+    };
+    let u = e.apply_op2_no_bwd(&r, &att)?; // (heads, b, d)
+    let out = u
+        .matmul(&t.wv)? // (heads, b, dh)
+        .transpose(0, 1)?
+        .contiguous()?
+        .reshape((b, d))?;
+    epilogue(&out, &t.bv, &[], false)?;
+    let out = out.matmul(&t.wo)?;
+    epilogue(&out, &t.bo, &[], false)?;
+    let out = out.matmul(&t.mlp1)?;
+    epilogue(&out, &t.b1, &[], true)?;
+    let out = out.matmul(&t.mlp2)?;
+    epilogue(&out, &t.b2, &[], true)?;
+    let out = out.matmul(&t.head)?;
+    epilogue(&out, &t.bh, &t.scale, false)?;
+    Ok(out)
 }

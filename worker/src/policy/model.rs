@@ -165,7 +165,7 @@ impl ModelConfig {
         input + self.subgraph_layers * layer + types + attention + mlp
     }
 
-    /// FLOPs (multiply-adds count 2) of one frozen forward pass as the folded inference path
+    /// FLOPs (multiply-adds count 2) of one frozen forward pass as the folded CPU inference path
     /// runs it ([`crate::policy::folded`]), for `points` valid points, `elements` valid elements
     /// and `batch` instances.
     pub fn forward_flops(&self, points: usize, elements: usize, batch: usize) -> f64 {
@@ -180,8 +180,12 @@ impl ModelConfig {
         // Folded first layer (k = 3), then per layer one per-point GEMM (N d^2: the next layer's
         // Linear folded into this layer's remap, or the last remap) and one per-element GEMM.
         let subgraph = 2.0 * n * 3.0 * d + layers * 2.0 * (n + e) * d * d;
-        let slots = self.features.slots() as f64;
-        let attention = 2.0 * 2.0 * e * d * d + 2.0 * 2.0 * b * d * d + 2.0 * 2.0 * b * slots * d;
+        // The attention with the key and value projections moved to the query side (see
+        // `folded`): per instance the query, its pass through the key projection, the value
+        // projection of the weighted sum and the output projection (4 B d^2), plus per element
+        // and head one score and one weighted sum of length d.
+        let heads = self.heads as f64;
+        let attention = 4.0 * 2.0 * b * d * d + 2.0 * 2.0 * e * heads * d;
         let mlp = 2.0 * b * (d * h + h * h + h * self.head.outputs() as f64);
         subgraph + attention + mlp
     }
