@@ -6,6 +6,7 @@
 //! database is the only state: reopening the same file after a restart resumes every batch.
 //! It never links candle (the `worker` crate), so it stays quick to build.
 
+pub mod checkpointer;
 pub mod clock;
 pub mod config;
 pub mod convert;

@@ -1,5 +1,5 @@
 //! `serve`: the coordinator's gRPC server on a caller-owned listener, with health, reflection
-//! (v1 and v1alpha) and the reaper, until the caller's token is cancelled (mini-redis style).
+//! (v1 and v1alpha), the reaper and the WAL checkpointer, until the caller's token is cancelled (mini-redis style).
 
 use std::sync::Arc;
 
@@ -7,15 +7,15 @@ use drfsearch_proto::FILE_DESCRIPTOR_SET;
 use drfsearch_proto::v1::search_service_server::SearchServiceServer;
 use drfsearch_proto::v1::work_service_server::WorkServiceServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
+use tonic::transport::server::TcpIncoming;
 use tracing::info;
 
-use crate::reaper;
 use crate::service::search::SearchApi;
 use crate::service::work::WorkApi;
 use crate::state::Coordinator;
+use crate::{checkpointer, reaper};
 
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -26,8 +26,15 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
 }
 
+/// The accepted connections of `listener` with `TCP_NODELAY`. Without it Nagle's algorithm
+/// holds a response's trailing HTTP/2 frames until the client's delayed ACK, about 40 ms
+/// later: every small RPC (PollWork) took 40 ms on loopback.
+fn incoming(listener: TcpListener) -> TcpIncoming {
+    TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
 /// Serves SearchService, WorkService, grpc.health.v1 and reflection on `listener` until
-/// `shutdown` is cancelled, running the reaper alongside; returns once in-flight requests and
+/// `shutdown` is cancelled, running the reaper and the checkpointer alongside; returns once in-flight requests and
 /// background tasks have stopped.
 pub async fn serve(
     listener: TcpListener,
@@ -37,6 +44,10 @@ pub async fn serve(
     let addr = listener.local_addr().ok();
     let tracker = TaskTracker::new();
     tracker.spawn(reaper::run(coordinator.clone(), shutdown.child_token()));
+    tracker.spawn(checkpointer::run(
+        coordinator.clone(),
+        shutdown.child_token(),
+    ));
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SearchServiceServer<SearchApi>>().await;
@@ -62,7 +73,7 @@ pub async fn serve(
         .add_service(reflection_v1alpha)
         .add_service(search)
         .add_service(work)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown.cancelled())
+        .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled())
         .await;
     shutdown.cancel();
     tracker.close();

@@ -94,8 +94,109 @@ fn template(steps: u32) -> pb::CombinationResult {
     }
 }
 
-#[tokio::main]
-async fn main() -> Result<(), Box<dyn std::error::Error>> {
+/// What one fake worker saw.
+#[derive(Default)]
+struct Seen {
+    /// Latency of polls that returned a lease (the measured figure).
+    leased: Vec<Duration>,
+    /// Latency of polls that returned no lease (the queue was empty: the worker's last poll).
+    empty: Vec<Duration>,
+    /// The first poll (connection and HTTP/2 set-up).
+    first: Option<Duration>,
+}
+
+/// One fake worker on its own connection (a worker process has its own): poll one lease,
+/// report precomputed results at once, until a poll returns nothing.
+async fn fake_worker(
+    addr: std::net::SocketAddr,
+    i: usize,
+    tpl: Arc<pb::CombinationResult>,
+) -> Result<Seen, Box<dyn std::error::Error + Send + Sync>> {
+    let channel = Channel::from_shared(format!("http://{addr}"))?
+        .tcp_nodelay(true)
+        .http2_adaptive_window(true)
+        .connect()
+        .await?;
+    let mut work = WorkServiceClient::new(channel)
+        .max_encoding_message_size(64 << 20)
+        .max_decoding_message_size(64 << 20);
+    let id = work
+        .register_worker(pb::RegisterWorkerRequest {
+            protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+            role: pb::WorkerRole::Search as i32,
+            capacity: 1,
+            name: format!("bench-{i}"),
+        })
+        .await?
+        .into_inner()
+        .worker_id;
+    let mut seen = Seen::default();
+    loop {
+        let t = Instant::now();
+        let r = work
+            .poll_work(pb::PollWorkRequest {
+                worker_id: id.clone(),
+                free_slots: 1,
+                active_shard_ids: vec![],
+            })
+            .await?
+            .into_inner();
+        let took = t.elapsed();
+        let Some(lease) = r.leases.into_iter().next() else {
+            seen.empty.push(took);
+            break;
+        };
+        if seen.first.is_none() {
+            seen.first = Some(took);
+        } else {
+            seen.leased.push(took);
+        }
+        let results = (lease.combination_start..lease.combination_end)
+            .map(|j| {
+                let mut r = (*tpl).clone();
+                r.index = j;
+                r.cost += j as f64 * 1e-3;
+                r
+            })
+            .collect();
+        work.complete_shard(pb::CompleteShardRequest {
+            worker_id: id.clone(),
+            shard_id: lease.shard_id,
+            attempt: lease.attempt,
+            outcome: Some(pb::complete_shard_request::Outcome::Results(
+                pb::ShardResults { results },
+            )),
+        })
+        .await?;
+    }
+    Ok(seen)
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// `p`-quantile of sorted durations (nearest rank), in milliseconds.
+fn pct(v: &[Duration], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1;
+    ms(v[i])
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+    // The coordinator gets its own runtime (as its own process would): the fake workers'
+    // encoding work must not queue on the threads that answer polls. Both still share the
+    // machine's cores.
+    let server_rt = tokio::runtime::Builder::new_multi_thread()
+        .thread_name("coordinator")
+        .enable_all()
+        .build()?;
+    let client_rt = tokio::runtime::Builder::new_multi_thread()
+        .thread_name("fake-workers")
+        .enable_all()
+        .build()?;
     let scenes = arg(1, 16) as usize;
     let agents = arg(2, 10) as u32;
     let shard_size = arg(3, 256);
@@ -108,115 +209,79 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         max_leases_per_poll: 1,
         ..Config::default()
     };
-    let c = Coordinator::open(&dir.join("bench.db"), cfg).await?;
-    let weights = b"bench weights";
-    c.store
-        .register_policy(
-            &PolicyVersion::parse("bench")?,
-            "{}",
-            weights,
-            &sha256_hex(weights),
-            None,
-            c.now(),
-        )
-        .await?;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let addr = listener.local_addr()?;
-    let shutdown = CancellationToken::new();
-    let server = tokio::spawn(serve(listener, c.clone(), shutdown.clone()));
-    let channel = Channel::from_shared(format!("http://{addr}"))?
-        .connect()
-        .await?;
-    let mut search = SearchServiceClient::new(channel.clone());
-    let t0 = Instant::now();
-    let batch = search
-        .submit_batch(pb::SubmitBatchRequest {
-            scenes: (0..scenes)
-                .map(|_| scene(agents as usize + 2, steps as usize + 14, steps))
-                .collect(),
-            settings: Some(pb::SearchSettings {
-                agents,
-                steps,
+    let (c, addr, shutdown, server) = server_rt.block_on(async {
+        let c = Coordinator::open(&dir.join("bench.db"), cfg).await?;
+        let weights = b"bench weights";
+        c.store
+            .register_policy(
+                &PolicyVersion::parse("bench")?,
+                "{}",
+                weights,
+                &sha256_hex(weights),
+                None,
+                c.now(),
+            )
+            .await?;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let shutdown = CancellationToken::new();
+        let server = tokio::spawn(serve(listener, c.clone(), shutdown.clone()));
+        Ok::<_, Box<dyn std::error::Error + Send + Sync>>((c, addr, shutdown, server))
+    })?;
+    let report = client_rt.block_on(async move {
+        let channel = Channel::from_shared(format!("http://{addr}"))?
+            .connect()
+            .await?;
+        let mut search = SearchServiceClient::new(channel);
+        let t0 = Instant::now();
+        let batch = search
+            .submit_batch(pb::SubmitBatchRequest {
+                scenes: (0..scenes)
+                    .map(|_| scene(agents as usize + 2, steps as usize + 14, steps))
+                    .collect(),
+                settings: Some(pb::SearchSettings {
+                    agents,
+                    steps,
+                    ..Default::default()
+                }),
+                policy_version: "bench".into(),
                 ..Default::default()
-            }),
-            policy_version: "bench".into(),
-            ..Default::default()
-        })
-        .await?
-        .into_inner();
-    let submit_s = t0.elapsed().as_secs_f64();
-    let total = batch.total_combinations;
-    let tpl = Arc::new(template(steps));
-    let start = Instant::now();
-    let mut tasks = Vec::new();
-    for i in 0..workers {
-        let mut work = WorkServiceClient::new(channel.clone())
-            .max_encoding_message_size(64 << 20)
-            .max_decoding_message_size(64 << 20);
-        let tpl = tpl.clone();
-        tasks.push(tokio::spawn(async move {
-            let id = work
-                .register_worker(pb::RegisterWorkerRequest {
-                    protocol_version: drfsearch_proto::PROTOCOL_VERSION,
-                    role: pb::WorkerRole::Search as i32,
-                    capacity: 1,
-                    name: format!("bench-{i}"),
-                })
-                .await?
-                .into_inner()
-                .worker_id;
-            let mut polls = Vec::new();
-            loop {
-                let t = Instant::now();
-                let r = work
-                    .poll_work(pb::PollWorkRequest {
-                        worker_id: id.clone(),
-                        free_slots: 1,
-                        active_shard_ids: vec![],
-                    })
-                    .await?
-                    .into_inner();
-                polls.push(t.elapsed());
-                let Some(lease) = r.leases.into_iter().next() else {
-                    break;
-                };
-                let results = (lease.combination_start..lease.combination_end)
-                    .map(|j| {
-                        let mut r = (*tpl).clone();
-                        r.index = j;
-                        r.cost += j as f64 * 1e-3;
-                        r
-                    })
-                    .collect();
-                work.complete_shard(pb::CompleteShardRequest {
-                    worker_id: id.clone(),
-                    shard_id: lease.shard_id,
-                    attempt: lease.attempt,
-                    outcome: Some(pb::complete_shard_request::Outcome::Results(
-                        pb::ShardResults { results },
-                    )),
-                })
-                .await?;
-            }
-            Ok::<_, tonic::Status>(polls)
-        }));
-    }
-    let mut polls: Vec<Duration> = Vec::new();
-    let mut firsts: Vec<Duration> = Vec::new();
-    for t in tasks {
-        let p = t.await??;
-        firsts.extend(p.first().copied());
-        polls.extend(p.into_iter().skip(1));
-    }
+            })
+            .await?
+            .into_inner();
+        let submit_s = t0.elapsed().as_secs_f64();
+        let tpl = Arc::new(template(steps));
+        let start = Instant::now();
+        let tasks: Vec<_> = (0..workers)
+            .map(|i| tokio::spawn(fake_worker(addr, i, tpl.clone())))
+            .collect();
+        let mut all = Seen::default();
+        let mut firsts = Vec::new();
+        for t in tasks {
+            let s = t.await??;
+            firsts.extend(s.first);
+            all.leased.extend(s.leased);
+            all.empty.extend(s.empty);
+        }
+        let wall = start.elapsed().as_secs_f64();
+        Ok::<_, Box<dyn std::error::Error + Send + Sync>>((
+            batch.total_combinations,
+            submit_s,
+            wall,
+            all,
+            firsts,
+        ))
+    })?;
+    let (total, submit_s, wall, mut all, mut firsts) = report;
+    let stored: i64 = server_rt.block_on(
+        sqlx::query_scalar("SELECT COUNT(*) FROM combination_results").fetch_one(c.store.pool()),
+    )?;
+    all.leased.sort();
+    all.empty.sort();
     firsts.sort();
-    let wall = start.elapsed().as_secs_f64();
-    let stored: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM combination_results")
-        .fetch_one(c.store.pool())
-        .await?;
-    polls.sort();
-    let pct = |p: f64| polls[((polls.len() as f64 - 1.0) * p) as usize].as_secs_f64() * 1e3;
     println!(
-        "scenes {scenes}, M {agents} ({total} combinations), shard size {shard_size}, {workers} workers"
+        "scenes {scenes}, M {agents} ({total} combinations), shard size {shard_size}, {workers} \
+         workers (one connection each; coordinator on its own runtime)"
     );
     println!("submit: {submit_s:.3} s");
     println!(
@@ -225,18 +290,29 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     println!(
         "first poll of each worker (connection set-up): max {:.2} ms",
-        firsts.last().map_or(0.0, |d| d.as_secs_f64() * 1e3)
+        firsts.last().map_or(0.0, |d| ms(*d))
     );
     println!(
-        "PollWork latency over {} later polls: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
-        polls.len(),
-        pct(0.5),
-        pct(0.99),
-        pct(1.0)
+        "PollWork returning a lease, {} polls (each worker's first excluded): p50 {:.2} ms, \
+         p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        all.leased.len(),
+        pct(&all.leased, 0.5),
+        pct(&all.leased, 0.9),
+        pct(&all.leased, 0.99),
+        pct(&all.leased, 1.0)
     );
-    shutdown.cancel();
-    server.await??;
-    c.store.close().await;
+    println!(
+        "PollWork returning nothing (queue empty, no long-poll), {} polls: p50 {:.2} ms, max {:.2} ms",
+        all.empty.len(),
+        pct(&all.empty, 0.5),
+        pct(&all.empty, 1.0)
+    );
+    server_rt.block_on(async {
+        shutdown.cancel();
+        server.await??;
+        c.store.close().await;
+        Ok::<_, Box<dyn std::error::Error + Send + Sync>>(())
+    })?;
     std::fs::remove_dir_all(&dir)?;
     Ok(())
 }

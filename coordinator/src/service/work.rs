@@ -87,12 +87,12 @@ impl WorkApi {
         let worker = worker_id(&r.worker_id)?;
         let shard = shard_id("shard_id", &r.shard_id)?;
         let now = self.c.now();
-        self.c.store.touch_worker(&worker, now).await?;
         let span = tracing::info_span!("complete_shard", worker = %worker, shard = %shard);
         let _enter = span.enter();
         match r.outcome {
             None => Err(Error::invalid("outcome", "set `results` or `failure`")),
             Some(pb::complete_shard_request::Outcome::Failure(f)) => {
+                self.c.store.touch_worker(&worker, now).await?;
                 let reason: String = f.reason.chars().take(2000).collect();
                 let outcome = self
                     .c
@@ -115,7 +115,11 @@ impl WorkApi {
                 let decoded = tokio::task::spawn_blocking(move || decode_results(&res, start, end))
                     .await
                     .map_err(|e| Error::Internal(format!("decoding results: {e}")))??;
-                let done = self.c.store.complete_shard(shard, decoded, now).await?;
+                let done = self
+                    .c
+                    .store
+                    .complete_shard(&worker, shard, decoded, now)
+                    .await?;
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");

@@ -4,8 +4,8 @@
 
 use sqlx::{Row, SqliteConnection};
 
-use super::Store;
 use super::batches::finish_batch_if_done;
+use super::{Started, Store};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId, ShardId, WorkerId};
 
@@ -64,8 +64,9 @@ impl Store {
         let mut tx = self.write().await?;
         super::workers::touch(&mut tx, worker, now).await?;
         let revoked = extend(&mut tx, worker, active, now, lease_ms).await?;
-        let leases = lease(&mut tx, worker, n, now, lease_ms).await?;
+        let leases = lease(&mut tx, &self.started, worker, n, now, lease_ms).await?;
         tx.commit().await.map_err(Error::db("polling"))?;
+        self.started.remember(&leases);
         Ok((revoked, leases))
     }
 
@@ -78,8 +79,9 @@ impl Store {
         lease_ms: i64,
     ) -> Result<Vec<Lease>> {
         let mut tx = self.write().await?;
-        let leases = lease(&mut tx, worker, n, now, lease_ms).await?;
+        let leases = lease(&mut tx, &self.started, worker, n, now, lease_ms).await?;
         tx.commit().await.map_err(Error::db("leasing shards"))?;
+        self.started.remember(&leases);
         Ok(leases)
     }
 
@@ -275,6 +277,7 @@ async fn fail_shards(
 /// Leases up to `n` pending shards inside a write transaction.
 async fn lease(
     c: &mut SqliteConnection,
+    started: &Started,
     worker: &WorkerId,
     n: u32,
     now: i64,
@@ -310,7 +313,11 @@ async fn lease(
         })
         .collect();
     leases.sort_by_key(|l| l.shard);
-    let mut scenes: Vec<i64> = leases.iter().map(|l| l.scene.0).collect();
+    let mut scenes: Vec<i64> = leases
+        .iter()
+        .map(|l| l.scene.0)
+        .filter(|s| !started.scene(*s))
+        .collect();
     scenes.dedup();
     for s in &scenes {
         sqlx::query(
@@ -323,10 +330,14 @@ async fn lease(
         .await
         .map_err(Error::db("starting a scene"))?;
     }
-    let mut batches: Vec<&str> = leases.iter().map(|l| l.batch.0.as_str()).collect();
+    let mut batches: Vec<&str> = leases
+        .iter()
+        .map(|l| l.batch.0.as_str())
+        .filter(|b| !started.batch(b))
+        .collect();
     batches.sort_unstable();
     batches.dedup();
-    for b in batches {
+    for b in &batches {
         sqlx::query(
             "UPDATE batches SET status = 'running', updated_ms = ?2
              WHERE id = ?1 AND status = 'pending'",

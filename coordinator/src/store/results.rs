@@ -1,5 +1,6 @@
 //! Per-combination results: idempotent writes (one row per scene and combination, `INSERT OR
-//! IGNORE`, all of a shard in one transaction), and what happens when a scene's last result
+//! IGNORE`, a shard in a few short transactions whose rows and counts commit together), and
+//! what happens when a scene's last result
 //! lands: its critical pick (argmin cost, ties to the lowest index), an augmentation job
 //! `pending`, the scene `complete` and possibly the batch finished.
 
@@ -10,10 +11,12 @@ use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 use super::batches::finish_batch_if_done;
 use super::{Store, corrupt};
 use crate::error::{Error, Result};
-use crate::ids::{BatchId, JobId, SceneId, ShardId};
+use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 
-/// Rows per multi-row INSERT (24 columns each; SQLite allows 32766 bound values).
-const ROWS_PER_INSERT: usize = 400;
+/// Rows per result transaction (one multi-row INSERT of 24 columns each: SQLite allows 32766
+/// bound values). About half a millisecond of SQLite work with every per-frame series: the
+/// longest a poll waits for the write lock behind result writes (see `complete_shard`).
+pub const ROWS_PER_TX: usize = 64;
 
 /// What storing a shard's results did.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
@@ -34,66 +37,76 @@ fn b(v: bool) -> i64 {
     i64::from(v)
 }
 
-async fn insert_rows(
-    c: &mut SqliteConnection,
+/// The multi-row INSERTs of a shard's rows, with every value bound. Built before the writer
+/// turn is taken: binding thousands of values is CPU work that need not hold the write lock.
+fn insert_queries(
     scene: i64,
     shard: i64,
-    rows: &[(&CombinationResult, String)],
+    rows: &[(CombinationResult, String)],
     now: i64,
-) -> Result<u64> {
-    let mut inserted = 0;
-    for chunk in rows.chunks(ROWS_PER_INSERT) {
-        let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
-            "INSERT OR IGNORE INTO combination_results (scene_id, combination, distance, accidents,
-                 cost, collision_front, collision_rear, collision_side, off_road,
-                 displacement_failed, passive_ego, aggressive_ego, aggressive_driving,
-                 intervention, intervention_frame, first_collision_frame, first_collision_track,
-                 driven_distance, driven_distance_before_intervention, max_displacement,
-                 max_distance_to_reference, metrics_json, shard_id, created_ms) ",
-        );
-        q.push_values(chunk, |mut row, (r, json)| {
-            let m: &Metrics = &r.metrics;
-            let first = m.first_any_collision();
-            row.push_bind(scene)
-                .push_bind(r.index as i64)
-                .push_bind(r.terms.distance)
-                .push_bind(r.terms.accidents as i64)
-                .push_bind(r.cost)
-                .push_bind(b(m.fails(Validator::CollisionFront)))
-                .push_bind(b(m.fails(Validator::CollisionRear)))
-                .push_bind(b(m.fails(Validator::CollisionSide)))
-                .push_bind(b(m.fails(Validator::DistanceToReference)))
-                .push_bind(b(m.fails(Validator::Displacement)))
-                .push_bind(b(m.fails(Validator::PassiveEgo)))
-                .push_bind(b(m.fails(Validator::AggressiveEgo)))
-                .push_bind(b(m.aggressive_driving))
-                .push_bind(m.intervention.map(|f| f.validator.as_str()))
-                .push_bind(m.intervention.map(|f| f.frame as i64))
-                .push_bind(first.map(|c| c.frame as i64))
-                .push_bind(first.map(|c| c.track_id.0 as i64))
-                .push_bind(m.driven_distance)
-                .push_bind(m.driven_distance_before_intervention)
-                .push_bind(m.max_displacement())
-                .push_bind(m.max_distance_to_reference())
-                .push_bind(json.as_str())
-                .push_bind(shard)
-                .push_bind(now);
-        });
-        let done = q
-            .build()
-            .execute(&mut *c)
-            .await
-            .map_err(Error::db("inserting results"))?;
-        inserted += done.rows_affected();
-    }
-    Ok(inserted)
+) -> Vec<QueryBuilder<Sqlite>> {
+    rows.chunks(ROWS_PER_TX)
+        .map(|chunk| {
+            let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
+                "INSERT OR IGNORE INTO combination_results (scene_id, combination, distance,
+                     accidents, cost, collision_front, collision_rear, collision_side, off_road,
+                     displacement_failed, passive_ego, aggressive_ego, aggressive_driving,
+                     intervention, intervention_frame, first_collision_frame,
+                     first_collision_track, driven_distance, driven_distance_before_intervention,
+                     max_displacement, max_distance_to_reference, metrics_json, shard_id,
+                     created_ms) ",
+            );
+            q.push_values(chunk, |mut row, (r, json)| {
+                let m: &Metrics = &r.metrics;
+                let first = m.first_any_collision();
+                row.push_bind(scene)
+                    .push_bind(r.index as i64)
+                    .push_bind(r.terms.distance)
+                    .push_bind(r.terms.accidents as i64)
+                    .push_bind(r.cost)
+                    .push_bind(b(m.fails(Validator::CollisionFront)))
+                    .push_bind(b(m.fails(Validator::CollisionRear)))
+                    .push_bind(b(m.fails(Validator::CollisionSide)))
+                    .push_bind(b(m.fails(Validator::DistanceToReference)))
+                    .push_bind(b(m.fails(Validator::Displacement)))
+                    .push_bind(b(m.fails(Validator::PassiveEgo)))
+                    .push_bind(b(m.fails(Validator::AggressiveEgo)))
+                    .push_bind(b(m.aggressive_driving))
+                    .push_bind(m.intervention.map(|f| f.validator.as_str()))
+                    .push_bind(m.intervention.map(|f| f.frame as i64))
+                    .push_bind(first.map(|c| c.frame as i64))
+                    .push_bind(first.map(|c| c.track_id.0 as i64))
+                    .push_bind(m.driven_distance)
+                    .push_bind(m.driven_distance_before_intervention)
+                    .push_bind(m.max_displacement())
+                    .push_bind(m.max_distance_to_reference())
+                    .push_bind(json.as_str())
+                    .push_bind(shard)
+                    .push_bind(now);
+            });
+            q
+        })
+        .collect()
 }
 
 impl Store {
-    /// Stores every result of a shard. `results` must cover the shard's range exactly (the
-    /// caller checks with [`Store::shard_range`]).
+    /// Stores every result of a shard reported by `worker` (its heartbeat is recorded with the
+    /// first rows). `results` must cover the shard's range exactly (the caller checks with
+    /// [`Store::shard_range`]).
+    ///
+    /// The rows go in in transactions of at most [`ROWS_PER_TX`] rows, each adding the rows
+    /// it actually inserted to the scene's `done_combinations`; the last one also marks the
+    /// shard `done`. A poll waiting for the write lock so waits behind a fraction of a
+    /// millisecond of inserts instead of a whole shard's. Nothing is lost or counted twice by
+    /// the split: each transaction's rows and its count commit together, `INSERT OR IGNORE`
+    /// keeps rows unique, so a shard half-stored before a crash is re-leased (still `leased`)
+    /// and its second report fills in exactly the missing rows; two copies reporting at once
+    /// interleave harmlessly. The scene completes (critical pick, augmentation job) in the one
+    /// transaction whose rows brought its count to the total. What changes: a shard cancelled
+    /// or failed between two of its transactions keeps the rows already stored.
     pub async fn complete_shard(
         &self,
+        worker: &WorkerId,
         shard: ShardId,
         results: Vec<CombinationResult>,
         now: i64,
@@ -112,68 +125,82 @@ impl Store {
         })
         .await
         .map_err(|e| Error::Internal(format!("encoding results: {e}")))??;
-        let rows: Vec<(&CombinationResult, String)> =
-            encoded.iter().map(|(r, j)| (r, j.clone())).collect();
-        let mut tx = self.write_bulk().await?;
-        let row = sqlx::query("SELECT status, scene_id, batch_id FROM shards WHERE id = ?")
+        // A shard's scene never changes: read it outside the transactions.
+        let scene: i64 = sqlx::query_scalar("SELECT scene_id FROM shards WHERE id = ?")
             .bind(shard.0)
-            .fetch_optional(&mut *tx)
+            .fetch_optional(&self.pool)
             .await
             .map_err(Error::db("reading a shard"))?
             .ok_or_else(|| Error::NotFound {
                 kind: "shard",
                 id: shard.to_string(),
             })?;
-        let status: String = row.get("status");
-        let scene: i64 = row.get("scene_id");
-        let batch: String = row.get("batch_id");
-        match status.as_str() {
-            "done" => {
-                return Ok(Completion {
-                    duplicate: true,
-                    ..Completion::default()
-                });
+        let mut inserts = insert_queries(scene, shard.0, &encoded, now);
+        let last = inserts.len().saturating_sub(1);
+        let mut out = Completion::default();
+        for (i, insert) in inserts.iter_mut().enumerate() {
+            let mut tx = self.write_bulk().await?;
+            if i == 0 {
+                super::workers::touch(&mut tx, worker, now).await?;
             }
-            "cancelled" | "failed" => {
-                return Ok(Completion {
-                    discarded: true,
-                    ..Completion::default()
-                });
+            let row = sqlx::query("SELECT status, batch_id FROM shards WHERE id = ?")
+                .bind(shard.0)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(Error::db("reading a shard"))?;
+            let status: String = row.get("status");
+            let batch: String = row.get("batch_id");
+            match status.as_str() {
+                // Done meanwhile (another copy finished it): the rest is there already.
+                "done" => {
+                    out.duplicate = out.inserted == 0;
+                    tx.commit().await.map_err(Error::db("storing results"))?;
+                    return Ok(out);
+                }
+                "cancelled" | "failed" => {
+                    out.discarded = true;
+                    tx.commit().await.map_err(Error::db("storing results"))?;
+                    return Ok(out);
+                }
+                _ => {}
             }
-            _ => {}
+            let inserted = insert
+                .build()
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("inserting results"))?
+                .rows_affected();
+            out.inserted += inserted;
+            let left: i64 = sqlx::query_scalar(
+                "UPDATE scenes SET done_combinations = done_combinations + ?2, updated_ms = ?3
+                 WHERE id = ?1 RETURNING total_combinations - done_combinations",
+            )
+            .bind(scene)
+            .bind(inserted as i64)
+            .bind(now)
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(Error::db("counting a scene's results"))?;
+            if i == last {
+                sqlx::query(
+                    "UPDATE shards SET status = 'done', lease_owner = NULL,
+                         lease_deadline_ms = NULL, updated_ms = ?2 WHERE id = ?1",
+                )
+                .bind(shard.0)
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("finishing a shard"))?;
+            }
+            if inserted > 0 && left <= 0 {
+                let critical = complete_scene(&mut tx, scene, now).await?;
+                out.scene_completed = critical.map(|c| (SceneId(scene), c));
+                if finish_batch_if_done(&mut tx, &batch, now).await? {
+                    out.batch_finished = Some(BatchId(batch));
+                }
+            }
+            tx.commit().await.map_err(Error::db("storing results"))?;
         }
-        let inserted = insert_rows(&mut tx, scene, shard.0, &rows, now).await?;
-        sqlx::query(
-            "UPDATE shards SET status = 'done', lease_owner = NULL, lease_deadline_ms = NULL,
-                 updated_ms = ?2 WHERE id = ?1",
-        )
-        .bind(shard.0)
-        .bind(now)
-        .execute(&mut *tx)
-        .await
-        .map_err(Error::db("finishing a shard"))?;
-        let left: i64 = sqlx::query_scalar(
-            "UPDATE scenes SET done_combinations = done_combinations + ?2, updated_ms = ?3
-             WHERE id = ?1 RETURNING total_combinations - done_combinations",
-        )
-        .bind(scene)
-        .bind(inserted as i64)
-        .bind(now)
-        .fetch_one(&mut *tx)
-        .await
-        .map_err(Error::db("counting a scene's results"))?;
-        let mut out = Completion {
-            inserted,
-            ..Completion::default()
-        };
-        if left <= 0 {
-            let critical = complete_scene(&mut tx, scene, now).await?;
-            out.scene_completed = critical.map(|c| (SceneId(scene), c));
-            if finish_batch_if_done(&mut tx, &batch, now).await? {
-                out.batch_finished = Some(BatchId(batch));
-            }
-        }
-        tx.commit().await.map_err(Error::db("storing results"))?;
         Ok(out)
     }
 

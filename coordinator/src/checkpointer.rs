@@ -1,0 +1,32 @@
+//! The checkpointer: a loop that copies the WAL into the database file with `PASSIVE`
+//! checkpoints, which never take SQLite's write lock. Automatic checkpoints are off on the
+//! store's connections because SQLite runs them inside the commit that crosses the threshold,
+//! and every writer queued behind that commit (polls included) waited tens of milliseconds.
+//! It stops when its token is cancelled.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio_util::sync::CancellationToken;
+use tracing::{debug, error};
+
+use crate::state::Coordinator;
+
+/// How often the WAL is checkpointed: at the coordinator's peak write rate (about 100 MB/s of
+/// results) the WAL grows by some 25 MB between passes.
+pub const CHECKPOINT_INTERVAL: Duration = Duration::from_millis(250);
+
+/// Runs a passive checkpoint every [`CHECKPOINT_INTERVAL`] until `shutdown`.
+pub async fn run(c: Arc<Coordinator>, shutdown: CancellationToken) {
+    let mut tick = tokio::time::interval(CHECKPOINT_INTERVAL);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => return,
+            _ = tick.tick() => match c.store.checkpoint().await {
+                Ok((wal, done)) => debug!(wal_pages = wal, checkpointed = done, "WAL checkpoint"),
+                Err(e) => error!(cause = %e, "WAL checkpoint failed"),
+            },
+        }
+    }
+}

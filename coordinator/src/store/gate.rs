@@ -1,0 +1,158 @@
+//! The writer gate: this process's write transactions take turns here before they ask SQLite
+//! for its write lock, small ones first.
+//!
+//! Why: SQLite has one write lock per database, and its busy handler sleeps with back-off, so
+//! writers contending inside SQLite wait far longer than writers queued in process. And a
+//! poll (heartbeat + lease grant, well under a millisecond of SQL) must not queue behind
+//! several shards of results (a few milliseconds each): when the gate opens it goes to the
+//! oldest waiting *small* writer, and to a bulk writer (results) only when no small one
+//! waits. Bulk writers cannot starve: small writers are bounded by the number of workers and
+//! each holds the gate for well under a millisecond.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use tokio::sync::oneshot;
+
+/// Which queue a writer waits in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Priority {
+    /// Polls, heartbeats, failures, the reaper, submissions: short transactions.
+    Small,
+    /// Result writes: many rows, served when no small writer waits.
+    Bulk,
+}
+
+#[derive(Debug, Default)]
+struct State {
+    held: bool,
+    small: VecDeque<oneshot::Sender<Turn>>,
+    bulk: VecDeque<oneshot::Sender<Turn>>,
+}
+
+/// A FIFO-per-priority mutual exclusion for writers (cheap to clone).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Gate {
+    state: Arc<Mutex<State>>,
+}
+
+/// The right to write, until dropped (then it passes to the next waiter).
+#[derive(Debug)]
+pub(crate) struct Turn {
+    gate: Option<Gate>,
+}
+
+impl Gate {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // The state is a flag and two queues, consistent after every statement: a panic
+        // elsewhere cannot leave it half-updated.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Waits for this writer's turn.
+    pub(crate) async fn enter(&self, priority: Priority) -> Turn {
+        let rx = {
+            let mut s = self.lock();
+            if !s.held {
+                s.held = true;
+                return Turn {
+                    gate: Some(self.clone()),
+                };
+            }
+            let (tx, rx) = oneshot::channel();
+            match priority {
+                Priority::Small => s.small.push_back(tx),
+                Priority::Bulk => s.bulk.push_back(tx),
+            }
+            rx
+        };
+        match rx.await {
+            Ok(turn) => turn,
+            // The sender is only dropped by `pass` after a failed send, never while pending;
+            // a dropped gate means nothing else can write either: take an unchecked turn.
+            Err(_) => Turn { gate: None },
+        }
+    }
+
+    /// Hands the gate to the next live waiter, or opens it.
+    fn pass(&self) {
+        let mut s = self.lock();
+        loop {
+            let next = s.small.pop_front().or_else(|| s.bulk.pop_front());
+            let Some(tx) = next else {
+                s.held = false;
+                return;
+            };
+            // A waiter whose future was dropped (a cancelled request) refuses the turn: try
+            // the next one. If the receiver is dropped after accepting, the turn's Drop
+            // passes it on again.
+            match tx.send(Turn {
+                gate: Some(self.clone()),
+            }) {
+                Ok(()) => return,
+                Err(mut refused) => {
+                    // Do not let the refused turn's Drop re-enter `pass` (we hold the lock).
+                    refused.gate = None;
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Turn {
+    fn drop(&mut self) {
+        if let Some(g) = self.gate.take() {
+            g.pass();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+
+    #[tokio::test]
+    async fn small_writers_go_before_waiting_bulk_writers_and_cancelled_waiters_are_skipped() {
+        let gate = Gate::default();
+        let first = gate.enter(Priority::Bulk).await;
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let mut tasks = Vec::new();
+        for (name, p) in [
+            ("bulk-1", Priority::Bulk),
+            ("small-1", Priority::Small),
+            ("bulk-2", Priority::Bulk),
+            ("small-2", Priority::Small),
+        ] {
+            let (g, o) = (gate.clone(), order.clone());
+            tasks.push(tokio::spawn(async move {
+                let _t = g.enter(p).await;
+                o.lock().unwrap().push(name);
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }));
+            // Queue them in this order.
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        // A waiter that gives up before its turn must not block the others.
+        let g = gate.clone();
+        let cancelled = tokio::spawn(async move {
+            let _t = g.enter(Priority::Small).await;
+            unreachable!("aborted before its turn");
+        });
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        cancelled.abort();
+        let _ = cancelled.await;
+        drop(first);
+        for t in tasks {
+            t.await.unwrap();
+        }
+        assert_eq!(
+            *order.lock().unwrap(),
+            vec!["small-1", "small-2", "bulk-1", "bulk-2"]
+        );
+        // Open again: an uncontended writer enters at once.
+        let t = tokio::time::timeout(Duration::from_secs(1), gate.enter(Priority::Bulk)).await;
+        assert!(t.is_ok());
+    }
+}
