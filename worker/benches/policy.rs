@@ -22,7 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = TrainConfig::default();
     let windows = windows_from_scene(&scene, &cfg, 1);
     println!(
-        "preset        head     batch threads  calls/s  fwd ms  points elems  GFLOP/s matmul GFLOP/s  ratio"
+        "preset        head      batch threads  calls/s  feat ms   fwd ms points elems MFLOP/call GFLOP/s matmul GFLOP/s ratio"
     );
     let presets: Vec<Preset> = list("DRFSEARCH_BENCH_PRESETS", "urban-driver,small")?;
     let heads: Vec<HeadKind> = list("DRFSEARCH_BENCH_HEADS", "spline,waypoints")?;
@@ -35,19 +35,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 head,
                 &batches,
                 threads,
-                Duration::from_millis(700),
+                Duration::from_millis(1000),
             )?;
             for r in &rs {
                 println!(
-                    "{:<13} {:<9} {:>4} {:>7} {:>8.0} {:>7.2} {:>7} {:>5} {:>8.1} {:>14.1} {:>6.0}%",
+                    "{:<13} {:<9} {:>5} {:>7} {:>8.0} {:>8.2} {:>8.2} {:>6} {:>5} {:>10.1} {:>7.1} {:>14.1} {:>4.0}%",
                     format!("{:?}", r.preset),
                     r.head.as_str(),
                     r.batch,
                     r.threads,
                     r.calls_per_s,
+                    r.features_ms,
                     r.forward_ms,
                     r.points,
                     r.elements,
+                    r.flops_per_call / 1e6,
                     r.gflops,
                     r.matmul_gflops,
                     100.0 * r.gflops / r.matmul_gflops
@@ -57,10 +59,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 && rs.len() > 1
             {
                 println!(
-                    "  batch {} vs batch {} per-call throughput: {:.1}x",
+                    "  batch {} vs batch {} per-call throughput: {:.1}x (forward {:.1} vs {:.1} GFLOP/s)",
                     last.batch,
                     first.batch,
-                    last.calls_per_s / first.calls_per_s
+                    last.calls_per_s / first.calls_per_s,
+                    last.gflops,
+                    first.gflops
                 );
             }
         }

@@ -1,8 +1,11 @@
 //! Benchmarks of the policy on real inputs: planner calls per second (feature building +
 //! packing + forward pass, one call = one instance planned) at several batch sizes, useful
 //! GFLOP/s of the forward pass (FLOPs on valid points as [`ModelConfig::forward_flops`] counts
-//! them) against a plain candle matmul of similar size measured in the same run, and training
+//! them) against a plain candle matmul of similar size timed alternately with it, and training
 //! iterations per second. Used by `cargo bench -p drfsearch-worker` and callable from the CLI.
+//!
+//! Times are medians over repetitions: the machines this runs on are shared, and other jobs
+//! slow single repetitions down by up to 2x.
 
 use std::time::{Duration, Instant};
 
@@ -25,28 +28,79 @@ pub struct InferenceResult {
     pub head: HeadKind,
     pub batch: usize,
     pub threads: usize,
-    /// Instances planned per second (features + forward).
+    /// Instances planned per second (features + forward), from the median batch time.
     pub calls_per_s: f64,
-    /// Milliseconds per forward pass alone (inputs already packed).
+    /// Milliseconds per batch to build and pack the features alone.
+    pub features_ms: f64,
+    /// Milliseconds per forward pass alone (inputs already packed), median.
     pub forward_ms: f64,
     pub points: usize,
     pub elements: usize,
+    /// FLOPs of the forward pass per instance ([`ModelConfig::forward_flops`]).
+    pub flops_per_call: f64,
     /// Useful GFLOP/s of the forward pass alone.
     pub gflops: f64,
-    /// GFLOP/s of a plain `(points, d) x (d, d)` candle matmul, same threads, same run.
+    /// GFLOP/s of a plain `(points, d) x (d, d)` candle matmul, same threads, timed alternately
+    /// with the forward pass.
     pub matmul_gflops: f64,
 }
 
-/// Runs `f` repeatedly for at least `min` (after one warm-up call); returns seconds per call.
+/// Per-call durations of `f`, run repeatedly for at least `min` and at least 5 times.
+struct Samples(Vec<f64>);
+
+impl Samples {
+    fn push(&mut self, f: &mut impl FnMut() -> Result<(), Error>) -> Result<(), Error> {
+        let start = Instant::now();
+        f()?;
+        self.0.push(start.elapsed().as_secs_f64());
+        Ok(())
+    }
+
+    /// The median: other jobs on a shared machine slow some repetitions down by a lot, and
+    /// the median is what the code does when it gets the core.
+    fn median(mut self) -> f64 {
+        self.0.sort_by(f64::total_cmp);
+        self.0.get(self.0.len() / 2).copied().unwrap_or(f64::NAN)
+    }
+}
+
+/// Median seconds per call of `f` (after one warm-up call), over at least `min` and 5 calls.
 fn time_it(min: Duration, mut f: impl FnMut() -> Result<(), Error>) -> Result<f64, Error> {
     f()?;
+    let mut s = Samples(Vec::new());
     let start = Instant::now();
-    let mut n = 0u32;
-    while start.elapsed() < min || n < 3 {
-        f()?;
-        n += 1;
+    while start.elapsed() < min || s.0.len() < 5 {
+        s.push(&mut f)?;
     }
-    Ok(start.elapsed().as_secs_f64() / n as f64)
+    Ok(s.median())
+}
+
+/// Median seconds per call of `f` and of `g`, run alternately (so both see the same machine
+/// load) for at least `2 min` in all and 5 calls each.
+fn time_pair(
+    min: Duration,
+    mut f: impl FnMut() -> Result<(), Error>,
+    mut g: impl FnMut() -> Result<(), Error>,
+) -> Result<(f64, f64), Error> {
+    f()?;
+    g()?;
+    let (mut a, mut b) = (Samples(Vec::new()), Samples(Vec::new()));
+    let start = Instant::now();
+    while start.elapsed() < 2 * min || a.0.len() < 5 {
+        a.push(&mut f)?;
+        b.push(&mut g)?;
+    }
+    Ok((a.median(), b.median()))
+}
+
+fn pool(threads: usize) -> Result<rayon::ThreadPool, Error> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::InvalidConfig {
+            field: "threads",
+            reason: e.to_string(),
+        })
 }
 
 /// GFLOP/s of an `(m, k) x (k, n)` f32 matmul on `threads` threads.
@@ -57,22 +111,21 @@ pub fn matmul_gflops(
     threads: usize,
     min: Duration,
 ) -> Result<f64, Error> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| Error::InvalidConfig {
-            field: "threads",
-            reason: e.to_string(),
-        })?;
-    let a = Tensor::ones((m, k), DType::F32, &Device::Cpu)?;
-    let b = Tensor::ones((n, k), DType::F32, &Device::Cpu)?;
-    let secs = pool.install(|| {
-        time_it(min, || {
-            let _ = a.matmul(&b.t()?)?;
-            Ok(())
-        })
-    })?;
+    let (a, b) = matmul_operands(m, k, n)?;
+    let secs = pool(threads)?.install(|| time_it(min, || matmul_once(&a, &b)))?;
     Ok(2.0 * (m * k * n) as f64 / secs / 1e9)
+}
+
+fn matmul_operands(m: usize, k: usize, n: usize) -> Result<(Tensor, Tensor), Error> {
+    Ok((
+        Tensor::ones((m, k), DType::F32, &Device::Cpu)?,
+        Tensor::ones((n, k), DType::F32, &Device::Cpu)?,
+    ))
+}
+
+fn matmul_once(a: &Tensor, b: &Tensor) -> Result<(), Error> {
+    let _ = a.matmul(&b.t()?)?;
+    Ok(())
 }
 
 /// Planner throughput of a randomly initialised `preset` at each batch size, on the views of
@@ -99,13 +152,7 @@ pub fn bench_inference(
         device: Device::Cpu,
     };
     let policy = IlPolicy::from_model(model, &opts)?;
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| Error::InvalidConfig {
-            field: "threads",
-            reason: e.to_string(),
-        })?;
+    let pool = pool(threads)?;
     probe::with_views(&scen, 0, |views: &[StepView<'_>]| {
         let mut out = Vec::new();
         for &b in batches {
@@ -117,29 +164,41 @@ pub fn bench_inference(
                 })
             })?;
             let mut fb = FeatureBatch::new(cfg.features);
-            for v in vs {
-                fb.push(v);
-            }
-            let inputs = fb.pack(&Device::Cpu)?;
-            let fwd = pool.install(|| {
-                time_it(min, || {
-                    policy.forward(&inputs)?;
-                    Ok(())
-                })
+            let features = time_it(min, || {
+                fb.clear();
+                for v in vs {
+                    fb.push(v);
+                }
+                fb.pack(&Device::Cpu)?;
+                Ok(())
             })?;
-            let flops = cfg.forward_flops(inputs.num_points(), inputs.num_elements(), b);
-            let mm = matmul_gflops(inputs.num_points(), cfg.d_model, cfg.d_model, threads, min)?;
+            let inputs = fb.pack(&Device::Cpu)?;
+            let (n, d) = (inputs.num_points(), cfg.d_model);
+            let (a, w) = matmul_operands(n, d, d)?;
+            let (fwd, mm) = pool.install(|| {
+                time_pair(
+                    min,
+                    || {
+                        policy.forward(&inputs)?;
+                        Ok(())
+                    },
+                    || matmul_once(&a, &w),
+                )
+            })?;
+            let flops = cfg.forward_flops(n, inputs.num_elements(), b);
             out.push(InferenceResult {
                 preset,
                 head,
                 batch: b,
                 threads,
                 calls_per_s: b as f64 / per_call,
+                features_ms: features * 1e3,
                 forward_ms: fwd * 1e3,
-                points: inputs.num_points(),
+                points: n,
                 elements: inputs.num_elements(),
+                flops_per_call: flops / b as f64,
                 gflops: flops / fwd / 1e9,
-                matmul_gflops: mm,
+                matmul_gflops: 2.0 * (n * d * d) as f64 / mm / 1e9,
             });
         }
         Ok(out)

@@ -100,6 +100,8 @@ pub struct FoldedWeights {
     table_host: Vec<f32>,
     layers: Vec<FoldedLayer>,
     tail: FoldedTail,
+    /// Points per chunk of the CPU subgraph ([`CHUNK_ROWS`] unless set).
+    chunk_rows: usize,
 }
 
 fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
@@ -115,6 +117,13 @@ impl FoldedWeights {
     /// Folds `model`'s current weights; recompute after the weights change.
     pub fn new(model: &UrbanDriver) -> Result<Self, Error> {
         Ok(Self::fold(model)?)
+    }
+
+    /// Sets the points per chunk of the CPU subgraph (at least 1; [`CHUNK_ROWS`] by default).
+    /// The outputs do not depend on it, only the speed does.
+    pub fn with_chunk_rows(mut self, rows: usize) -> Self {
+        self.chunk_rows = rows.max(1);
+        self
     }
 
     fn fold(model: &UrbanDriver) -> candle_core::Result<Self> {
@@ -197,6 +206,7 @@ impl FoldedWeights {
             table,
             layers,
             tail,
+            chunk_rows: CHUNK_ROWS,
         })
     }
 }
@@ -251,7 +261,7 @@ fn subgraph_chunked(
     let Some(first) = f.layers.first() else {
         candle_core::bail!("the model has no subgraph layer")
     };
-    let chunks = Chunk::plan(&x.levels, CHUNK_ROWS);
+    let chunks = Chunk::plan(&x.levels, f.chunk_rows);
     let mut outs = Vec::with_capacity(chunks.len());
     for c in &chunks {
         let (rows, e) = (c.rows(), c.elements());
@@ -337,4 +347,66 @@ fn tail_fused(
     let out = out.matmul(&t.head)?;
     epilogue(&out, &t.bh, &t.scale, false)?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+    use candle_nn::{VarBuilder, VarMap};
+    use drfsearch_sim::zarr::ZarrDataset;
+
+    use super::*;
+    use crate::policy::features::FeatureBatch;
+    use crate::policy::model::{HeadKind, ModelConfig, Preset};
+    use crate::policy::train::{TrainConfig, windows_from_scene};
+    use crate::policy::{params, probe};
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).expect("to host");
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Many chunks, one chunk or one element per chunk: the same bits, and the training
+    /// forward's function.
+    #[test]
+    fn chunking_changes_nothing_but_the_speed() {
+        let path = drfsearch_sim::testdata::require_lyft_sample();
+        let scene = ZarrDataset::open(&path)
+            .and_then(|d| d.load_scene(0))
+            .expect("sample scene");
+        let windows = windows_from_scene(&scene, &TrainConfig::default(), 8);
+        for preset in [Preset::Small, Preset::UrbanDriver] {
+            let cfg = ModelConfig::preset(preset, HeadKind::Waypoints);
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+            let model = UrbanDriver::new(&cfg, vb).expect("model");
+            params::init_deterministic(&varmap, 5).expect("init");
+            let folded = FoldedWeights::new(&model).expect("fold");
+            probe::with_views(&windows, 0, |views| {
+                let mut fb = FeatureBatch::new(cfg.features);
+                for v in views {
+                    fb.push(v);
+                }
+                let x = fb.pack(&Device::Cpu).expect("pack");
+                let reference = bits(&model.forward(&x, Mode::Infer).expect("reference"));
+                let mut folded = folded.with_chunk_rows(usize::MAX);
+                assert_eq!(Chunk::plan(&x.levels, usize::MAX).len(), 1);
+                let one = bits(&model.forward_folded(&x, &folded).expect("one chunk"));
+                for rows in [1, 7, 64, 200, CHUNK_ROWS] {
+                    folded = folded.with_chunk_rows(rows);
+                    assert!(Chunk::plan(&x.levels, rows).len() > 1);
+                    let many = bits(&model.forward_folded(&x, &folded).expect("chunks"));
+                    assert_eq!(many, one, "{preset:?}, {rows} rows per chunk");
+                }
+                let scale = reference
+                    .iter()
+                    .fold(0f32, |m, &v| m.max(f32::from_bits(v).abs()));
+                for (a, b) in reference.iter().zip(&one) {
+                    let (a, b) = (f32::from_bits(*a), f32::from_bits(*b));
+                    assert!((a - b).abs() <= 1e-4 * scale, "{preset:?}: {a} vs {b}");
+                }
+            })
+            .expect("probe");
+        }
+    }
 }
