@@ -49,6 +49,9 @@ enum Command {
     /// Coordinator and N workers in one process on loopback with a local SQLite file;
     /// `--submit` searches a batch and prints its results.
     Up(cmd::up::Args),
+    /// Time the same batch with `up` and 1, 2, ... workers and in process (one thread), check
+    /// the results are bit-identical, and print the speed-up and overhead ratios.
+    BenchUp(cmd::bench_up::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -73,6 +76,7 @@ fn main() -> anyhow::Result<()> {
         Command::Watch(a) => cmd::submit::run_watch(a),
         Command::Results(a) => cmd::results::run(a),
         Command::Up(a) => cmd::up::run(a),
+        Command::BenchUp(a) => cmd::bench_up::run(a),
     }
 }
 

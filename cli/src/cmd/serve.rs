@@ -33,6 +33,11 @@ pub struct CoordinatorConfigArgs {
     /// Leases a shard may get before it fails.
     #[arg(long, default_value_t = 3, env = "DRFSEARCH_MAX_ATTEMPTS")]
     pub max_attempts: u32,
+    /// Wait suggested to a worker whose poll found no work (milliseconds). Short by default:
+    /// `up`'s workers are on loopback, and a worker that polled just before a submit would
+    /// otherwise sit idle that long before its first lease.
+    #[arg(long, default_value_t = 50, env = "DRFSEARCH_IDLE_POLL_MS")]
+    pub idle_poll_ms: u64,
     /// Do not register the built-in scripted policy versions.
     #[arg(long, env = "DRFSEARCH_NO_BUILTIN_POLICIES")]
     pub no_builtin_policies: bool,
@@ -58,7 +63,7 @@ impl TryFrom<&CoordinatorConfigArgs> for Config {
             lease_duration: lease,
             max_attempts: a.max_attempts,
             reaper_interval: Config::default().reaper_interval.min(lease),
-            idle_poll_interval: Config::default().idle_poll_interval.min(lease / 2),
+            idle_poll_interval: Duration::from_millis(a.idle_poll_ms.max(1)).min(lease / 2),
             ..Config::default()
         };
         cfg.validate()?;

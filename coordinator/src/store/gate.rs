@@ -128,7 +128,7 @@ mod tests {
             let (g, o) = (gate.clone(), order.clone());
             tasks.push(tokio::spawn(async move {
                 let _t = g.enter(p).await;
-                o.lock().unwrap().push(name);
+                o.lock().expect("order").push(name);
                 tokio::time::sleep(Duration::from_millis(1)).await;
             }));
             // Queue them in this order.
@@ -145,10 +145,10 @@ mod tests {
         let _ = cancelled.await;
         drop(first);
         for t in tasks {
-            t.await.unwrap();
+            t.await.expect("writer task");
         }
         assert_eq!(
-            *order.lock().unwrap(),
+            *order.lock().expect("order"),
             vec!["small-1", "small-2", "bulk-1", "bulk-2"]
         );
         // Open again: an uncontended writer enters at once.
