@@ -15,6 +15,9 @@ pub struct WorkerOptions {
     /// Shards run at once.
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_WORKER_CAPACITY")]
     pub capacity: u32,
+    /// Leases held ready beyond --capacity (the next shard is leased while one runs).
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_WORKER_PREFETCH")]
+    pub prefetch: u32,
     /// Longest gap between polls (heartbeats) while busy (milliseconds).
     #[arg(long, default_value_t = 2000, env = "DRFSEARCH_POLL_INTERVAL_MS")]
     pub poll_interval_ms: u64,
@@ -46,6 +49,7 @@ impl WorkerOptions {
             coordinator: coordinator.to_string(),
             name: name.unwrap_or(d.name),
             capacity: self.capacity,
+            prefetch: self.prefetch,
             poll_interval: Duration::from_millis(self.poll_interval_ms),
             max_poll_wait: Duration::from_millis(self.max_poll_wait_ms),
             policy_cache_dir: self.policy_cache.clone().unwrap_or(d.policy_cache_dir),

@@ -23,6 +23,10 @@ pub struct WorkerConfig {
     pub name: String,
     /// Shards run at once (each on its own blocking thread).
     pub capacity: u32,
+    /// Leases held ready beyond `capacity`: the next shard is leased while the current ones
+    /// run, so a worker never idles through the report and poll round trips between shards.
+    /// Their leases are heartbeated like running ones; a drain hands them back at once.
+    pub prefetch: u32,
     /// Longest wait between polls while shards run: the poll is the heartbeat, so this is
     /// clamped below a third of the coordinator's lease duration.
     pub poll_interval: Duration,
@@ -47,6 +51,7 @@ impl Default for WorkerConfig {
             coordinator: "http://127.0.0.1:50051".into(),
             name: default_name(),
             capacity: 1,
+            prefetch: 1,
             poll_interval: Duration::from_secs(2),
             max_poll_wait: Duration::from_secs(2),
             policy_cache_dir: std::env::temp_dir().join("drfsearch-policy-cache"),
@@ -82,6 +87,9 @@ impl WorkerConfig {
         }
         if self.capacity == 0 || self.capacity > 1024 {
             return bad("capacity", format!("{} is not in 1..=1024", self.capacity));
+        }
+        if self.prefetch > 1024 {
+            return bad("prefetch", format!("{} is above 1024", self.prefetch));
         }
         if self.poll_interval < Duration::from_millis(1) {
             return bad("poll_interval", "must be at least 1 ms".into());

@@ -1,8 +1,10 @@
 //! The worker's main loop (Ballista's `execution_loop`): register, then poll. A poll is also the
 //! heartbeat: it lists the shards still running (so their leases are extended) and asks for as
 //! many new ones as there are free slots. While shards run, the loop polls at least every
-//! heartbeat interval (a third of the lease), so a busy worker is never taken for dead; when a
-//! shard finishes it polls at once for more.
+//! heartbeat interval (a third of the lease), so a busy worker is never taken for dead. It
+//! holds `prefetch` leases beyond its `capacity` in a queue: when an unroll ends the next
+//! queued shard starts at once (its results are reported meanwhile) and a poll refills the
+//! queue, so the CPU never waits for the report and poll round trips between shards.
 //!
 //! Shutdown (the token, e.g. SIGTERM) starts a drain: no new leases, heartbeats continue, and
 //! in-flight shards get `drain_timeout` to finish and report; whatever is left is handed back
@@ -10,13 +12,14 @@
 //! Dropping the future (a crash, in tests an aborted task) aborts every shard task: the
 //! coordinator's reaper re-leases them when their leases expire.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::Duration;
 
 use drfsearch_proto::PROTOCOL_VERSION;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use tokio::sync::mpsc;
 use tokio::task::JoinSet;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
@@ -132,7 +135,14 @@ struct Active {
 struct Loop {
     ctx: Arc<Context>,
     agreed: Agreed,
+    /// Every lease held: unrolling, reporting, or queued (all listed in heartbeats).
     active: HashMap<String, Active>,
+    /// Leases waiting for a free slot (the prefetch), oldest first.
+    queued: VecDeque<pb::ShardLease>,
+    /// Shards whose unroll is still running (at most `capacity`).
+    computing: HashSet<String>,
+    computed_tx: mpsc::UnboundedSender<String>,
+    computed_rx: mpsc::UnboundedReceiver<String>,
     tasks: JoinSet<(String, ShardEnd)>,
     /// Cancelled when the drain times out: shard tasks stop reporting.
     stop: CancellationToken,
@@ -140,10 +150,15 @@ struct Loop {
 
 impl Loop {
     fn new(ctx: Arc<Context>, agreed: Agreed) -> Self {
+        let (computed_tx, computed_rx) = mpsc::unbounded_channel();
         Self {
             ctx,
             agreed,
             active: HashMap::new(),
+            queued: VecDeque::new(),
+            computing: HashSet::new(),
+            computed_tx,
+            computed_rx,
             tasks: JoinSet::new(),
             stop: CancellationToken::new(),
         }
@@ -154,6 +169,7 @@ impl Loop {
             Ok((id, end)) => {
                 debug!(shard = %id, end = ?end, "shard task ended");
                 self.active.remove(&id);
+                self.computing.remove(&id);
             }
             Err(e) => warn!(cause = %e, "a shard task failed"),
         }
@@ -171,6 +187,7 @@ impl Loop {
             if shutdown.is_cancelled() && drain_deadline.is_none() {
                 info!(in_flight = self.active.len(), "draining");
                 drain_deadline = Some(Instant::now() + self.ctx.config.drain_timeout);
+                self.hand_back_queued().await;
             }
             if let Some(deadline) = drain_deadline {
                 if self.active.is_empty() {
@@ -181,10 +198,11 @@ impl Loop {
                     break;
                 }
             }
+            let slots = capacity + self.ctx.config.prefetch as usize;
             let free = if drain_deadline.is_some() {
                 0
             } else {
-                capacity.saturating_sub(self.active.len()) as u32
+                slots.saturating_sub(self.computing.len() + self.queued.len()) as u32
             };
             let mut wait = self.agreed.heartbeat;
             match self.poll(free).await {
@@ -195,6 +213,10 @@ impl Loop {
                             info!(shard = %id, "lease revoked");
                             a.revoke.cancel();
                         }
+                        if let Some(i) = self.queued.iter().position(|l| &l.shard_id == id) {
+                            self.queued.remove(i);
+                            self.active.remove(id);
+                        }
                     }
                     let got = r.leases.len();
                     for lease in r.leases {
@@ -203,7 +225,7 @@ impl Loop {
                     if got == 0 && free > 0 {
                         let hint = Duration::from_millis(r.poll_after_ms.max(1));
                         wait = wait.min(hint).min(self.ctx.config.max_poll_wait);
-                    } else if got > 0 && self.active.len() < capacity {
+                    } else if got > 0 && self.computing.len() + self.queued.len() < slots {
                         wait = Duration::ZERO;
                     }
                 }
@@ -227,6 +249,11 @@ impl Loop {
             tokio::select! {
                 _ = tokio::time::sleep(wait) => {}
                 Some(j) = self.tasks.join_next(), if !self.tasks.is_empty() => self.finished(j),
+                // An unroll ended: start a queued shard, and poll at once to refill the queue.
+                Some(id) = self.computed_rx.recv() => {
+                    self.computing.remove(&id);
+                    self.start_queued();
+                }
                 _ = shutdown.cancelled(), if drain_deadline.is_none() => {}
             }
         }
@@ -248,24 +275,60 @@ impl Loop {
             .map(|r| r.into_inner())
     }
 
+    /// Takes a new lease: runs it if a slot is free, else queues it.
     fn start(&mut self, lease: pb::ShardLease) {
         if self.active.contains_key(&lease.shard_id) {
             return;
         }
-        let revoke = CancellationToken::new();
         self.active.insert(
             lease.shard_id.clone(),
             Active {
-                revoke: revoke.clone(),
+                revoke: CancellationToken::new(),
             },
         );
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
-        self.tasks.spawn(run_lease(
-            self.ctx.clone(),
-            lease,
-            revoke,
-            self.stop.clone(),
-        ));
+        self.queued.push_back(lease);
+        self.start_queued();
+    }
+
+    /// Starts queued leases while fewer than `capacity` shards unroll.
+    fn start_queued(&mut self) {
+        while self.computing.len() < self.ctx.config.capacity as usize {
+            let Some(lease) = self.queued.pop_front() else {
+                return;
+            };
+            let Some(revoke) = self.active.get(&lease.shard_id).map(|a| a.revoke.clone()) else {
+                continue;
+            };
+            self.computing.insert(lease.shard_id.clone());
+            self.tasks.spawn(run_lease(
+                self.ctx.clone(),
+                lease,
+                revoke,
+                self.stop.clone(),
+                self.computed_tx.clone(),
+            ));
+        }
+    }
+
+    /// Drain started: queued leases are handed back at once (retryable), not run.
+    async fn hand_back_queued(&mut self) {
+        let failure = pb::ShardFailure::from(&ShardError::Shutdown);
+        for lease in std::mem::take(&mut self.queued) {
+            self.active.remove(&lease.shard_id);
+            let mut client = self.ctx.client.clone();
+            let req = pb::CompleteShardRequest {
+                worker_id: self.ctx.worker_id(),
+                shard_id: lease.shard_id.clone(),
+                attempt: lease.attempt,
+                outcome: Some(pb::complete_shard_request::Outcome::Failure(
+                    failure.clone(),
+                )),
+            };
+            if let Err(s) = client.complete_shard(req).await {
+                warn!(shard = %lease.shard_id, cause = %s.message(), "handing a queued shard back failed");
+            }
+        }
     }
 
     /// Drain timed out: report every unfinished shard as a retryable failure.

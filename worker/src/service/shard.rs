@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::{CombinationResult, run_shard};
+use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
 use tracing::{Instrument, debug, info, info_span, warn};
@@ -28,12 +29,15 @@ pub enum ShardEnd {
 }
 
 /// Runs one lease to the end. `revoked` is cancelled when the coordinator takes the shard back;
-/// `stop` when the worker gives up on in-flight work (drain timeout).
+/// `stop` when the worker gives up on in-flight work (drain timeout). The shard's id is sent
+/// on `computed` once the unroll is over (before the report), so the poll loop can start the
+/// next shard while this one's results travel.
 pub async fn run_lease(
     ctx: Arc<Context>,
     lease: pb::ShardLease,
     revoked: CancellationToken,
     stop: CancellationToken,
+    computed: mpsc::UnboundedSender<String>,
 ) -> (String, ShardEnd) {
     let key = ShardKey::of(&lease);
     let span = info_span!("shard", batch = %key.batch_id, scene = %key.scene_id,
@@ -42,11 +46,16 @@ pub async fn run_lease(
     let end = async move {
         let work = execute(&ctx, &lease);
         let outcome = tokio::select! {
-            _ = revoked.cancelled() => return ShardEnd::Revoked,
-            _ = stop.cancelled() => Err(ShardError::Shutdown),
-            r = work => r,
+            _ = revoked.cancelled() => None,
+            _ = stop.cancelled() => Some(Err(ShardError::Shutdown)),
+            r = work => Some(r),
         };
-        report(&ctx, &key, outcome, &revoked, &stop).await
+        // The receiver lives as long as the poll loop; a send error means it is gone.
+        let _ = computed.send(key.shard_id.clone());
+        match outcome {
+            None => ShardEnd::Revoked,
+            Some(outcome) => report(&ctx, &key, outcome, &revoked, &stop).await,
+        }
     }
     .instrument(span)
     .await;
