@@ -49,7 +49,7 @@ pub struct InferenceResult {
 struct Samples(Vec<f64>);
 
 impl Samples {
-    fn push(&mut self, f: &mut impl FnMut() -> Result<(), Error>) -> Result<(), Error> {
+    fn push(&mut self, f: &mut dyn FnMut() -> Result<(), Error>) -> Result<(), Error> {
         let start = Instant::now();
         f()?;
         self.0.push(start.elapsed().as_secs_f64());
@@ -75,22 +75,26 @@ fn time_it(min: Duration, mut f: impl FnMut() -> Result<(), Error>) -> Result<f6
     Ok(s.median())
 }
 
-/// Median seconds per call of `f` and of `g`, run alternately (so both see the same machine
-/// load) for at least `2 min` in all and 5 calls each.
-fn time_pair(
+/// Median seconds per call of each of `fs`, run in turn (so all see the same machine load) for
+/// at least `min` per function in all and 5 rounds.
+fn time_alternating(
     min: Duration,
-    mut f: impl FnMut() -> Result<(), Error>,
-    mut g: impl FnMut() -> Result<(), Error>,
-) -> Result<(f64, f64), Error> {
-    f()?;
-    g()?;
-    let (mut a, mut b) = (Samples(Vec::new()), Samples(Vec::new()));
-    let start = Instant::now();
-    while start.elapsed() < 2 * min || a.0.len() < 5 {
-        a.push(&mut f)?;
-        b.push(&mut g)?;
+    fs: &mut [&mut dyn FnMut() -> Result<(), Error>],
+) -> Result<Vec<f64>, Error> {
+    let mut samples: Vec<Samples> = Vec::with_capacity(fs.len());
+    for f in fs.iter_mut() {
+        f()?;
+        samples.push(Samples(Vec::new()));
     }
-    Ok((a.median(), b.median()))
+    let start = Instant::now();
+    let mut rounds = 0;
+    while start.elapsed() < min * fs.len() as u32 || rounds < 5 {
+        for (f, s) in fs.iter_mut().zip(&mut samples) {
+            s.push(f)?;
+        }
+        rounds += 1;
+    }
+    Ok(samples.into_iter().map(Samples::median).collect())
 }
 
 fn pool(threads: usize) -> Result<rayon::ThreadPool, Error> {
@@ -158,33 +162,42 @@ pub fn bench_inference(
         for &b in batches {
             let vs = &views[..b];
             let mut actions = vec![EgoAction::Relative(Default::default()); b];
-            let per_call = time_it(min, || {
+            let mut fb = FeatureBatch::new(cfg.features);
+            for v in vs {
+                fb.push(v);
+            }
+            let inputs = fb.pack(&Device::Cpu)?;
+            let (n, d) = (inputs.num_points(), cfg.d_model);
+            let (a, w) = matmul_operands(n, d, d)?;
+            let mut plan = || {
                 policy.plan(vs, &mut actions).map_err(|e| Error::NoData {
                     reason: e.to_string(),
                 })
-            })?;
-            let mut fb = FeatureBatch::new(cfg.features);
-            let features = time_it(min, || {
+            };
+            let mut features = || {
                 fb.clear();
                 for v in vs {
                     fb.push(v);
                 }
                 fb.pack(&Device::Cpu)?;
                 Ok(())
-            })?;
-            let inputs = fb.pack(&Device::Cpu)?;
-            let (n, d) = (inputs.num_points(), cfg.d_model);
-            let (a, w) = matmul_operands(n, d, d)?;
-            let (fwd, mm) = pool.install(|| {
-                time_pair(
+            };
+            let mut forward = || {
+                policy.forward(&inputs)?;
+                Ok(())
+            };
+            let mut matmul = || matmul_once(&a, &w);
+            let t = pool.install(|| {
+                time_alternating(
                     min,
-                    || {
-                        policy.forward(&inputs)?;
-                        Ok(())
-                    },
-                    || matmul_once(&a, &w),
+                    &mut [&mut plan, &mut features, &mut forward, &mut matmul],
                 )
             })?;
+            let &[per_call, features, fwd, mm] = &t[..] else {
+                return Err(Error::NoData {
+                    reason: format!("{} timings for 4 functions", t.len()),
+                });
+            };
             let flops = cfg.forward_flops(n, inputs.num_elements(), b);
             out.push(InferenceResult {
                 preset,

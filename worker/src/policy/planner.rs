@@ -1,6 +1,8 @@
 //! Frozen batched inference: [`IlPolicy`] plans a whole batch of rollout instances with one
-//! forward pass, on a rayon pool of its own (the thread-count setting; candle's CPU kernels run
-//! on the pool they are called from).
+//! forward pass, on a rayon pool of its own (the thread-count setting). On the CPU the forward
+//! pass ([`crate::policy::folded`]) runs its fused kernels on that pool's thread and candle's
+//! GEMMs on that pool; it avoids candle's large element-wise ops, which would fan out to
+//! candle's own global pool (sized by `CANDLE_NUM_THREADS`, not by this setting).
 
 use std::path::Path;
 use std::sync::Mutex;
