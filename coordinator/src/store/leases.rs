@@ -4,8 +4,8 @@
 
 use sqlx::{Row, SqliteConnection};
 
+use super::Store;
 use super::batches::finish_batch_if_done;
-use super::{Started, Store};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId, ShardId, WorkerId};
 
@@ -51,8 +51,10 @@ pub enum FailureOutcome {
 }
 
 impl Store {
-    /// A worker's poll in one write transaction: its heartbeat, the extension of the leases it
-    /// still runs (returning those it lost) and up to `n` new leases.
+    /// A worker's poll: its heartbeat, the extension of the leases it still runs (returning
+    /// those it lost) and up to `n` new leases. Each is one statement, atomic on its own, run
+    /// in autocommit under one writer turn: the poll costs one or two round trips to SQLite
+    /// while it holds the write lock (the heartbeat is written at most once a second).
     pub async fn poll(
         &self,
         worker: &WorkerId,
@@ -61,12 +63,10 @@ impl Store {
         now: i64,
         lease_ms: i64,
     ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
-        let mut tx = self.write().await?;
-        super::workers::touch(&mut tx, worker, now).await?;
-        let revoked = extend(&mut tx, worker, active, now, lease_ms).await?;
-        let leases = lease(&mut tx, &self.started, worker, n, now, lease_ms).await?;
-        tx.commit().await.map_err(Error::db("polling"))?;
-        self.started.remember(&leases);
+        let mut c = self.write_statements().await?;
+        self.heartbeat(&mut c, worker, now).await?;
+        let revoked = extend(&mut c, worker, active, now, lease_ms).await?;
+        let leases = lease(&mut c, worker, n, now, lease_ms).await?;
         Ok((revoked, leases))
     }
 
@@ -78,11 +78,8 @@ impl Store {
         now: i64,
         lease_ms: i64,
     ) -> Result<Vec<Lease>> {
-        let mut tx = self.write().await?;
-        let leases = lease(&mut tx, &self.started, worker, n, now, lease_ms).await?;
-        tx.commit().await.map_err(Error::db("leasing shards"))?;
-        self.started.remember(&leases);
-        Ok(leases)
+        let mut c = self.write_statements().await?;
+        lease(&mut c, worker, n, now, lease_ms).await
     }
 
     /// The payload of a scene's leases.
@@ -121,10 +118,8 @@ impl Store {
         now: i64,
         lease_ms: i64,
     ) -> Result<Vec<ShardId>> {
-        let mut tx = self.write().await?;
-        let revoked = extend(&mut tx, worker, active, now, lease_ms).await?;
-        tx.commit().await.map_err(Error::db("extending leases"))?;
-        Ok(revoked)
+        let mut c = self.write_statements().await?;
+        extend(&mut c, worker, active, now, lease_ms).await
     }
 
     /// Records a failure a worker reported for a shard.
@@ -274,10 +269,11 @@ async fn fail_shards(
     Ok(())
 }
 
-/// Leases up to `n` pending shards inside a write transaction.
+/// Leases up to `n` pending shards, oldest first, in one statement (atomic on its own: no
+/// shard can be leased twice at once). The `shard_lease_starts_scene` trigger moves their
+/// scenes and batches to `running`.
 async fn lease(
     c: &mut SqliteConnection,
-    started: &Started,
     worker: &WorkerId,
     n: u32,
     now: i64,
@@ -313,45 +309,10 @@ async fn lease(
         })
         .collect();
     leases.sort_by_key(|l| l.shard);
-    let mut scenes: Vec<i64> = leases
-        .iter()
-        .map(|l| l.scene.0)
-        .filter(|s| !started.scene(*s))
-        .collect();
-    scenes.dedup();
-    for s in &scenes {
-        sqlx::query(
-            "UPDATE scenes SET status = 'running', updated_ms = ?2
-             WHERE id = ?1 AND status = 'pending'",
-        )
-        .bind(s)
-        .bind(now)
-        .execute(&mut *c)
-        .await
-        .map_err(Error::db("starting a scene"))?;
-    }
-    let mut batches: Vec<&str> = leases
-        .iter()
-        .map(|l| l.batch.0.as_str())
-        .filter(|b| !started.batch(b))
-        .collect();
-    batches.sort_unstable();
-    batches.dedup();
-    for b in &batches {
-        sqlx::query(
-            "UPDATE batches SET status = 'running', updated_ms = ?2
-             WHERE id = ?1 AND status = 'pending'",
-        )
-        .bind(b)
-        .bind(now)
-        .execute(&mut *c)
-        .await
-        .map_err(Error::db("starting a batch"))?;
-    }
     Ok(leases)
 }
 
-/// Extends `worker`'s leases among `active` inside a write transaction; returns the lost ones.
+/// Extends `worker`'s leases among `active` in one statement; returns the lost ones.
 async fn extend(
     c: &mut SqliteConnection,
     worker: &WorkerId,
@@ -362,22 +323,23 @@ async fn extend(
     if active.is_empty() {
         return Ok(Vec::new());
     }
-    let mut revoked = Vec::new();
-    for s in active {
-        let done = sqlx::query(
-            "UPDATE shards SET lease_deadline_ms = ?3, updated_ms = ?4
-             WHERE id = ?1 AND status = 'leased' AND lease_owner = ?2",
-        )
-        .bind(s.0)
-        .bind(&worker.0)
-        .bind(now + lease_ms)
-        .bind(now)
-        .execute(&mut *c)
-        .await
-        .map_err(Error::db("extending a lease"))?;
-        if done.rows_affected() == 0 {
-            revoked.push(*s);
-        }
-    }
-    Ok(revoked)
+    let ids = serde_json::to_string(active).map_err(|e| Error::Internal(e.to_string()))?;
+    let kept: Vec<i64> = sqlx::query_scalar(
+        "UPDATE shards SET lease_deadline_ms = ?3, updated_ms = ?4
+         WHERE id IN (SELECT value FROM json_each(?1)) AND status = 'leased'
+             AND lease_owner = ?2
+         RETURNING id",
+    )
+    .bind(ids)
+    .bind(&worker.0)
+    .bind(now + lease_ms)
+    .bind(now)
+    .fetch_all(&mut *c)
+    .await
+    .map_err(Error::db("extending leases"))?;
+    Ok(active
+        .iter()
+        .copied()
+        .filter(|s| !kept.contains(&s.0))
+        .collect())
 }

@@ -10,11 +10,18 @@ use sqlx::SqlSafeStr;
 use sqlx::migrate::{Migration, MigrationType, Migrator};
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 1] = [(
-    20261201000000,
-    "initial",
-    include_str!("../../../migrations/20261201000000_initial.sql"),
-)];
+const MIGRATIONS: [(i64, &str, &str); 2] = [
+    (
+        20261201000000,
+        "initial",
+        include_str!("../../../migrations/20261201000000_initial.sql"),
+    ),
+    (
+        20261214000000,
+        "lease_starts_scene",
+        include_str!("../../../migrations/20261214000000_lease_starts_scene.sql"),
+    ),
+];
 
 /// The migrator the store runs at start-up.
 pub fn migrator() -> Migrator {

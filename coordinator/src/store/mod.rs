@@ -36,6 +36,7 @@ use sqlx::sqlite::{
 };
 use std::ops::{Deref, DerefMut};
 
+use sqlx::pool::PoolConnection;
 use sqlx::{Sqlite, SqliteConnection, Transaction};
 
 use self::gate::{Gate, Priority, Turn};
@@ -49,57 +50,38 @@ pub struct Store {
     /// lock, small ones first (see [`gate`]). busy_timeout still covers other processes
     /// (dashboards, a second coordinator by mistake).
     gate: Gate,
-    /// Scenes and batches this process has seen leave `pending`.
-    started: std::sync::Arc<Started>,
+    /// When this process last wrote each worker's heartbeat.
+    heartbeats: std::sync::Arc<Heartbeats>,
 }
 
-/// Scenes and batches known to be past `pending` (statuses never go back), so a lease grant
-/// skips the two no-op `UPDATE ... WHERE status = 'pending'` statements for them: each
-/// statement is a round trip to the connection's thread while the write lock is held.
-/// Derived state only: after a restart it starts empty and the first lease of a scene runs
-/// the updates again (no-ops where the scene was already running).
+/// How often a worker's `last_seen_ms` is written (ms): a poll or report within this long of
+/// the last written heartbeat skips the UPDATE (one round trip to SQLite under the write lock).
+/// The column feeds dashboards and the live-worker gauge; leases carry their own deadlines.
+pub const HEARTBEAT_WRITE_MS: i64 = 1_000;
+
+/// The last heartbeat this process wrote per worker. Derived state only: after a restart it
+/// starts empty and the first poll of each worker writes (and so checks) its row again.
 #[derive(Debug, Default)]
-pub(crate) struct Started {
-    inner: std::sync::Mutex<StartedSets>,
+pub(crate) struct Heartbeats {
+    last: std::sync::Mutex<std::collections::HashMap<String, i64>>,
 }
 
-#[derive(Debug, Default)]
-struct StartedSets {
-    scenes: std::collections::HashSet<i64>,
-    batches: std::collections::HashSet<String>,
-}
-
-/// Entries kept at most; the sets are simply cleared beyond (only an optimisation).
-const STARTED_CAP: usize = 100_000;
-
-impl Started {
-    fn sets(&self) -> std::sync::MutexGuard<'_, StartedSets> {
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+impl Heartbeats {
+    fn map(&self) -> std::sync::MutexGuard<'_, std::collections::HashMap<String, i64>> {
+        // A map of plain numbers, consistent after every statement.
+        self.last.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub(crate) fn scene(&self, id: i64) -> bool {
-        self.sets().scenes.contains(&id)
+    /// Whether `worker`'s heartbeat at `now` must be written (and its row checked).
+    pub(crate) fn due(&self, worker: &str, now: i64) -> bool {
+        self.map()
+            .get(worker)
+            .is_none_or(|&last| now - last >= HEARTBEAT_WRITE_MS || now < last)
     }
 
-    pub(crate) fn batch(&self, id: &str) -> bool {
-        self.sets().batches.contains(id)
-    }
-
-    /// Records the scenes and batches of leases just committed (they are running now).
-    pub(crate) fn remember(&self, leases: &[leases::Lease]) {
-        let mut s = self.sets();
-        if s.scenes.len() + leases.len() > STARTED_CAP {
-            s.scenes.clear();
-        }
-        if s.batches.len() + leases.len() > STARTED_CAP {
-            s.batches.clear();
-        }
-        for l in leases {
-            s.scenes.insert(l.scene.0);
-            if !s.batches.contains(&l.batch.0) {
-                s.batches.insert(l.batch.0.clone());
-            }
-        }
+    /// Records a heartbeat written (committed) at `now`.
+    pub(crate) fn written(&self, worker: &str, now: i64) {
+        self.map().insert(worker.to_string(), now);
     }
 }
 
@@ -127,6 +109,28 @@ impl Deref for WriteTx {
 impl DerefMut for WriteTx {
     fn deref_mut(&mut self) -> &mut SqliteConnection {
         &mut self.tx
+    }
+}
+
+/// A pooled connection in autocommit mode holding this process's writer turn: for writes made
+/// of single statements, each atomic on its own, where `BEGIN` and `COMMIT` would double the
+/// round trips to SQLite's thread while the turn is held.
+#[derive(Debug)]
+pub(crate) struct WriteConn {
+    conn: PoolConnection<Sqlite>,
+    _turn: Turn,
+}
+
+impl Deref for WriteConn {
+    type Target = SqliteConnection;
+    fn deref(&self) -> &SqliteConnection {
+        &self.conn
+    }
+}
+
+impl DerefMut for WriteConn {
+    fn deref_mut(&mut self) -> &mut SqliteConnection {
+        &mut self.conn
     }
 }
 
@@ -165,7 +169,7 @@ impl Store {
         Ok(Store {
             pool,
             gate: Gate::default(),
-            started: Default::default(),
+            heartbeats: Default::default(),
         })
     }
 
@@ -182,6 +186,17 @@ impl Store {
     /// A write transaction for bulk work (results): it waits while small writers wait.
     pub(crate) async fn write_bulk(&self) -> Result<WriteTx> {
         self.begin(Priority::Bulk).await
+    }
+
+    /// An autocommit connection holding the writer turn (small priority).
+    pub(crate) async fn write_statements(&self) -> Result<WriteConn> {
+        let turn = self.gate.enter(Priority::Small).await;
+        let conn = self
+            .pool
+            .acquire()
+            .await
+            .map_err(Error::db("acquiring a connection"))?;
+        Ok(WriteConn { conn, _turn: turn })
     }
 
     async fn begin(&self, priority: Priority) -> Result<WriteTx> {

@@ -141,7 +141,7 @@ impl Store {
         for (i, insert) in inserts.iter_mut().enumerate() {
             let mut tx = self.write_bulk().await?;
             if i == 0 {
-                super::workers::touch(&mut tx, worker, now).await?;
+                self.heartbeat(&mut tx, worker, now).await?;
             }
             let row = sqlx::query("SELECT status, batch_id FROM shards WHERE id = ?")
                 .bind(shard.0)

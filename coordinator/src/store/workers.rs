@@ -56,11 +56,27 @@ impl Store {
     /// Records a heartbeat; `NotFound` for an unknown worker (it must register again, e.g.
     /// after the database was replaced).
     pub async fn touch_worker(&self, id: &WorkerId, now: i64) -> Result<()> {
-        let mut tx = self.write().await?;
-        touch(&mut tx, id, now).await?;
-        tx.commit()
-            .await
-            .map_err(Error::db("recording a heartbeat"))
+        if !self.heartbeats.due(&id.0, now) {
+            return Ok(());
+        }
+        let mut c = self.write_statements().await?;
+        self.heartbeat(&mut c, id, now).await
+    }
+
+    /// Writes `worker`'s heartbeat on `c` (checking that the worker is registered) unless this
+    /// process wrote one less than [`super::HEARTBEAT_WRITE_MS`] ago. Inside a transaction that
+    /// then rolls back, the next write is at most that much late.
+    pub(crate) async fn heartbeat(
+        &self,
+        c: &mut SqliteConnection,
+        worker: &WorkerId,
+        now: i64,
+    ) -> Result<()> {
+        if self.heartbeats.due(&worker.0, now) {
+            touch(c, worker, now).await?;
+            self.heartbeats.written(&worker.0, now);
+        }
+        Ok(())
     }
 
     /// Workers seen since `since_ms`.
