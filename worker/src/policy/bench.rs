@@ -45,7 +45,7 @@ pub struct InferenceResult {
     pub matmul_gflops: f64,
 }
 
-/// Per-call durations of `f`, run repeatedly for at least `min` and at least 5 times.
+/// Per-call durations of one function.
 struct Samples(Vec<f64>);
 
 impl Samples {

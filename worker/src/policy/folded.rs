@@ -37,7 +37,8 @@ use candle_core::{DType, Tensor};
 use crate::policy::error::Error;
 use crate::policy::features::ModelInputs;
 use crate::policy::fused::{
-    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, MaxAddNormalize,
+    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, MaxAddNormalize, SMALL_ROWS,
+    SmallMatmul,
 };
 use crate::policy::model::{Mode, Segments, UrbanDriver, bias_of};
 
@@ -306,6 +307,16 @@ fn subgraph_chunked(
     }
 }
 
+/// `x w` for the tail (contiguous operands): candle's GEMM, or [`SmallMatmul`] for a few rows.
+fn matmul(x: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
+    let rows = x.dims().iter().rev().nth(1).copied().unwrap_or(0);
+    if rows <= SMALL_ROWS {
+        x.apply_op2_no_bwd(w, &SmallMatmul)
+    } else {
+        x.matmul(w)
+    }
+}
+
 /// `(batch, outputs)` from the normalised elements `e` `(E, d)`: the rewritten attention (see
 /// the module doc), then the MLP and the head, with in-place epilogues.
 fn tail_fused(
@@ -319,10 +330,10 @@ fn tail_fused(
     let epilogue = |m: &Tensor, bias: &[f32], scale: &[f32], relu: bool| {
         m.inplace_op1(&BiasAct { bias, scale, relu })
     };
-    let q = e.index_select(&x.ego_row, 0)?.matmul(&t.wq)?; // (b, d)
+    let q = matmul(&e.index_select(&x.ego_row, 0)?, &t.wq)?; // (b, d)
     epilogue(&q, &t.bq, &t.q_scale, false)?;
     let q = q.reshape((b, heads, dh))?.transpose(0, 1)?.contiguous()?; // (heads, b, dh)
-    let r = q.matmul(&t.wk)?; // (heads, b, d)
+    let r = matmul(&q, &t.wk)?; // (heads, b, d)
     let slot_row: Vec<u32> = x.slot_row.to_vec1()?;
     let elem_type: Vec<u32> = x.elem_type.to_vec1()?;
     let att = EgoAttention {
@@ -332,19 +343,18 @@ fn tail_fused(
         slots: x.slots,
     };
     let u = e.apply_op2_no_bwd(&r, &att)?; // (heads, b, d)
-    let out = u
-        .matmul(&t.wv)? // (heads, b, dh)
+    let out = matmul(&u, &t.wv)? // (heads, b, dh)
         .transpose(0, 1)?
         .contiguous()?
         .reshape((b, d))?;
     epilogue(&out, &t.bv, &[], false)?;
-    let out = out.matmul(&t.wo)?;
+    let out = matmul(&out, &t.wo)?;
     epilogue(&out, &t.bo, &[], false)?;
-    let out = out.matmul(&t.mlp1)?;
+    let out = matmul(&out, &t.mlp1)?;
     epilogue(&out, &t.b1, &[], true)?;
-    let out = out.matmul(&t.mlp2)?;
+    let out = matmul(&out, &t.mlp2)?;
     epilogue(&out, &t.b2, &[], true)?;
-    let out = out.matmul(&t.head)?;
+    let out = matmul(&out, &t.head)?;
     epilogue(&out, &t.bh, &t.scale, false)?;
     Ok(out)
 }

@@ -13,7 +13,8 @@
 //!   L2 normalisation scaled by `sqrt(d)` that starts the tail;
 //! - [`EgoAttention`]: the single-query attention with the key and value projections moved to
 //!   the query side (see [`crate::policy::folded`]), over the valid slots only;
-//! - [`BiasAct`]: in place, `(x + bias) * scale`, optionally through a ReLU (a Linear's epilogue).
+//! - [`BiasAct`]: in place, `(x + bias) * scale`, optionally through a ReLU (a Linear's epilogue);
+//! - [`SmallMatmul`]: products with at most [`SMALL_ROWS`] rows (the tail at batch 1).
 //!
 //! They run on CPU f32 only (no backward) and single-threaded on the caller's thread: candle's
 //! own element-wise ops above 64 Ki elements fan out to a global pool sized by
@@ -480,6 +481,60 @@ impl CustomOp2 for EgoAttention<'_> {
     }
 }
 
+/// Rows up to which [`SmallMatmul`] replaces a GEMM call.
+pub(crate) const SMALL_ROWS: usize = 4;
+
+/// `x w` for `x` `(m, k)` and `w` `(k, n)`, or batched `(b, m, k) x (b, k, n)`, with few rows
+/// (the tail at batch 1): each output row is `sum_k x_k w_k`, accumulated over `k` in order.
+/// Nothing is packed, and a candle matmul's fixed cost (about 20 us: it looks up the thread
+/// count, reading `/proc/cpuinfo`, unless `RAYON_NUM_THREADS` is set) is avoided; at one row
+/// the product is bound by reading `w` either way.
+#[derive(Debug)]
+pub(crate) struct SmallMatmul;
+
+impl CustomOp2 for SmallMatmul {
+    fn name(&self) -> &'static str {
+        "small-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, "small-matmul x")?;
+        let w = contiguous(s2, l2, "small-matmul w")?;
+        let (batch, m, k, k2, n) = match (l1.shape().dims(), l2.shape().dims()) {
+            (&[m, k], &[k2, n]) => (1, m, k, k2, n),
+            (&[b, m, k], &[b2, k2, n]) if b == b2 => (b, m, k, k2, n),
+            (a, b) => candle_core::bail!("small-matmul: shapes {a:?} and {b:?} do not match"),
+        };
+        if k != k2 {
+            candle_core::bail!("small-matmul: inner sizes {k} and {k2} differ")
+        }
+        let mut out = vec![0f32; batch * m * n];
+        for (bi, ob) in out.chunks_exact_mut((m * n).max(1)).enumerate() {
+            let wb = &w[bi * k * n..(bi + 1) * k * n];
+            for (i, row) in ob.chunks_exact_mut(n.max(1)).enumerate() {
+                let xr = &x[(bi * m + i) * k..(bi * m + i + 1) * k];
+                for (&a, wr) in xr.iter().zip(wb.chunks_exact(n.max(1))) {
+                    for (o, &v) in row.iter_mut().zip(wr) {
+                        *o += a * v;
+                    }
+                }
+            }
+        }
+        let shape = if l1.shape().rank() == 2 {
+            Shape::from((m, n))
+        } else {
+            Shape::from((batch, m, n))
+        };
+        Ok((CpuStorage::F32(out), shape))
+    }
+}
+
 /// In place on a contiguous `(rows, n)` matrix: `x = (x + bias) * scale`, then a ReLU if `relu`
 /// (`bias` and `scale` `(n,)`; an empty `scale` means 1).
 #[derive(Debug)]
@@ -587,6 +642,26 @@ mod tests {
             });
             assert_eq!(m, whole[c.start * d..c.end * d]);
         }
+    }
+
+    #[test]
+    fn small_matmul_matches_candle_on_exact_values() {
+        use candle_core::{Device, Tensor};
+        let x = Tensor::arange(0f32, 24.0, &Device::Cpu)
+            .and_then(|t| t.reshape((2, 3, 4)))
+            .expect("x");
+        let w = Tensor::arange(-20f32, 20.0, &Device::Cpu)
+            .and_then(|t| t.reshape((2, 4, 5)))
+            .expect("w");
+        let small = x.apply_op2_no_bwd(&w, &SmallMatmul).expect("small");
+        let plain = x.matmul(&w).expect("plain");
+        let v = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("v");
+        assert_eq!(small.dims(), &[2, 3, 5]);
+        assert_eq!(v(&small), v(&plain));
+        let (x2, w2) = (x.get(1).expect("x2"), w.get(0).expect("w2"));
+        let small = x2.apply_op2_no_bwd(&w2, &SmallMatmul).expect("2d");
+        assert_eq!(v(&small), v(&x2.matmul(&w2).expect("plain 2d")));
+        assert!(x.apply_op2_no_bwd(&x, &SmallMatmul).is_err());
     }
 
     #[test]
