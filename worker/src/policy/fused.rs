@@ -27,6 +27,14 @@ use candle_core::{CpuStorage, CustomOp2, InplaceOp1, Layout, Shape};
 /// Lanes of the vectorisable reductions (a fixed order: results never depend on the data size).
 const LANES: usize = 16;
 
+/// Runs `f` compiled for the best instruction set of this CPU, detected at run time (AVX-512 or
+/// AVX2 where present): the kernels' plain loops, inlined into it, vectorise to its width. The
+/// results do not depend on it: nothing is reassociated, the lane sums keep their fixed order.
+#[inline(always)]
+fn simd<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         candle_core::bail!("{what}: expected f32")
@@ -48,7 +56,7 @@ fn contiguous_u32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core:
 }
 
 /// Sum of `x` in [`LANES`] interleaved partial sums, combined in a fixed order.
-#[inline]
+#[inline(always)]
 fn lane_sum(x: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let mut it = x.chunks_exact(LANES);
@@ -65,7 +73,7 @@ fn lane_sum(x: &[f32]) -> f32 {
 }
 
 /// Sum of squares of `x`, like [`lane_sum`].
-#[inline]
+#[inline(always)]
 fn lane_sum_sq(x: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let mut it = x.chunks_exact(LANES);
@@ -82,7 +90,7 @@ fn lane_sum_sq(x: &[f32]) -> f32 {
 }
 
 /// Dot product of `a` and `b`, like [`lane_sum`].
-#[inline]
+#[inline(always)]
 fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let mut ia = a.chunks_exact(LANES);
@@ -99,7 +107,7 @@ fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().fold(0f32, |t, &a| t + a) + s
 }
 
-#[inline]
+#[inline(always)]
 fn max_into(dst: &mut [f32], src: &[f32]) {
     for (m, &v) in dst.iter_mut().zip(src) {
         *m = if v > *m { v } else { *m };
@@ -107,7 +115,7 @@ fn max_into(dst: &mut [f32], src: &[f32]) {
 }
 
 /// In place: `relu(LayerNorm(row))` with weight `w` and bias `b`.
-#[inline]
+#[inline(always)]
 fn norm_relu(row: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
     let inv_d = 1.0 / row.len() as f32;
     let mean = lane_sum(row) * inv_d;
@@ -175,7 +183,7 @@ impl Chunk {
     /// Calls `f(row, level, element)` for the chunk's rows in order: `row` counts the chunk's
     /// rows, `level` is the point index within the element (after the packing's compaction) and
     /// `element` the chunk-local element index.
-    #[inline]
+    #[inline(always)]
     fn for_each_row(&self, mut f: impl FnMut(usize, usize, usize)) {
         let mut row = 0;
         for (p, &c) in self.levels.iter().enumerate() {
@@ -251,35 +259,49 @@ impl CustomOp2 for EmbedNormReluMax<'_> {
             offsets.push(acc);
             acc += l;
         }
-        let mut out = vec![0f32; (rows + e) * d];
-        let (h, m) = out.split_at_mut(rows * d);
-        let (w0, rest) = self.input.split_at(d);
-        let (w1, w2) = rest.split_at(d);
         let mut bad = None;
-        c.for_each_row(|r, p, j| {
-            let g = offsets[p] + c.start + j;
-            let (x0, x1, x2) = (f[3 * g], f[3 * g + 1], f[3 * g + 2]);
-            let k = pt[g] as usize;
-            if k >= points {
-                bad = Some(k);
-                return;
-            }
-            let t = &self.table[k * d..(k + 1) * d];
-            let hr = &mut h[r * d..(r + 1) * d];
-            for ((((o, &a), &b), &cc), &t) in hr.iter_mut().zip(w0).zip(w1).zip(w2).zip(t) {
-                *o = (x0 * a + x1 * b + x2 * cc) + t;
-            }
-            norm_relu(hr, self.weight, self.bias, self.eps);
-            let mr = &mut m[j * d..(j + 1) * d];
-            if p == 0 {
-                mr.copy_from_slice(hr);
-            } else {
-                max_into(mr, hr);
-            }
-        });
+        c.for_each_row(
+            #[inline(always)]
+            |_, p, j| {
+                let k = pt[offsets[p] + c.start + j] as usize;
+                if k >= points {
+                    bad = Some(k);
+                }
+            },
+        );
         if let Some(k) = bad {
             candle_core::bail!("embed: point index {k} out of {points}")
         }
+        // Built row by row (the maxima apart, then appended): nothing is zeroed first.
+        let mut out = Vec::with_capacity((rows + e) * d);
+        let mut m = Vec::with_capacity(e * d);
+        let (w0, rest) = self.input.split_at(d);
+        let (w1, w2) = rest.split_at(d);
+        simd(
+            #[inline(always)]
+            || {
+                c.for_each_row(
+                    #[inline(always)]
+                    |r, p, j| {
+                        let g = offsets[p] + c.start + j;
+                        let (x0, x1, x2) = (f[3 * g], f[3 * g + 1], f[3 * g + 2]);
+                        let k = pt[g] as usize;
+                        out.extend_from_slice(&self.table[k * d..(k + 1) * d]);
+                        let hr = &mut out[r * d..(r + 1) * d];
+                        for (((o, &a), &b), &cc) in hr.iter_mut().zip(w0).zip(w1).zip(w2) {
+                            *o += x0 * a + x1 * b + x2 * cc;
+                        }
+                        norm_relu(hr, self.weight, self.bias, self.eps);
+                        if p == 0 {
+                            m.extend_from_slice(hr);
+                        } else {
+                            max_into(&mut m[j * d..(j + 1) * d], hr);
+                        }
+                    },
+                );
+            },
+        );
+        out.extend_from_slice(&m);
         Ok((CpuStorage::F32(out), Shape::from((rows + e, d))))
     }
 }
@@ -321,23 +343,32 @@ impl CustomOp2 for AddNormReluMax<'_> {
         {
             candle_core::bail!("add-norm: widths do not match d = {d}")
         }
-        let mut out = vec![0f32; (rows + e) * d];
-        let (h, m) = out.split_at_mut(rows * d);
-        c.for_each_row(|r, p, j| {
-            let hr = &mut h[r * d..(r + 1) * d];
-            let xr = &x[r * d..(r + 1) * d];
-            let er = &el[j * d..(j + 1) * d];
-            for (((o, &u), &v), &b) in hr.iter_mut().zip(xr).zip(er).zip(self.elem_bias) {
-                *o = u + (v + b);
-            }
-            norm_relu(hr, self.weight, self.bias, self.eps);
-            let mr = &mut m[j * d..(j + 1) * d];
-            if p == 0 {
-                mr.copy_from_slice(hr);
-            } else {
-                max_into(mr, hr);
-            }
-        });
+        // Built row by row (the maxima apart, then appended): nothing is zeroed first.
+        let mut out = Vec::with_capacity((rows + e) * d);
+        let mut m = Vec::with_capacity(e * d);
+        simd(
+            #[inline(always)]
+            || {
+                c.for_each_row(
+                    #[inline(always)]
+                    |r, p, j| {
+                        out.extend_from_slice(&x[r * d..(r + 1) * d]);
+                        let hr = &mut out[r * d..(r + 1) * d];
+                        let er = &el[j * d..(j + 1) * d];
+                        for ((o, &v), &b) in hr.iter_mut().zip(er).zip(self.elem_bias) {
+                            *o += v + b;
+                        }
+                        norm_relu(hr, self.weight, self.bias, self.eps);
+                        if p == 0 {
+                            m.extend_from_slice(hr);
+                        } else {
+                            max_into(&mut m[j * d..(j + 1) * d], hr);
+                        }
+                    },
+                );
+            },
+        );
+        out.extend_from_slice(&m);
         Ok((CpuStorage::F32(out), Shape::from((rows + e, d))))
     }
 }
@@ -370,26 +401,33 @@ impl CustomOp2 for MaxAddNormalize<'_> {
         if check_rows(l2, e, "max-add elem")? != d || self.elem_bias.len() != d {
             candle_core::bail!("max-add: widths do not match d = {d}")
         }
-        let mut out = vec![0f32; e * d];
-        c.for_each_row(|r, p, j| {
-            let mr = &mut out[j * d..(j + 1) * d];
-            let xr = &x[r * d..(r + 1) * d];
-            if p == 0 {
-                mr.copy_from_slice(xr);
-            } else {
-                max_into(mr, xr);
-            }
-        });
+        let mut out = Vec::with_capacity(e * d);
         let scale = (d as f32).sqrt();
-        for (mr, er) in out.chunks_exact_mut(d).zip(el.chunks_exact(d)) {
-            for ((o, &v), &b) in mr.iter_mut().zip(er).zip(self.elem_bias) {
-                *o += v + b;
-            }
-            let norm = lane_sum_sq(mr).sqrt().max(1e-12);
-            for o in mr.iter_mut() {
-                *o = *o / norm * scale;
-            }
-        }
+        simd(
+            #[inline(always)]
+            || {
+                c.for_each_row(
+                    #[inline(always)]
+                    |r, p, j| {
+                        let xr = &x[r * d..(r + 1) * d];
+                        if p == 0 {
+                            out.extend_from_slice(xr);
+                        } else {
+                            max_into(&mut out[j * d..(j + 1) * d], xr);
+                        }
+                    },
+                );
+                for (mr, er) in out.chunks_exact_mut(d).zip(el.chunks_exact(d)) {
+                    for ((o, &v), &b) in mr.iter_mut().zip(er).zip(self.elem_bias) {
+                        *o += v + b;
+                    }
+                    let norm = lane_sum_sq(mr).sqrt().max(1e-12);
+                    for o in mr.iter_mut() {
+                        *o = *o / norm * scale;
+                    }
+                }
+            },
+        );
         Ok((CpuStorage::F32(out), Shape::from((e, d))))
     }
 }
@@ -429,54 +467,59 @@ impl CustomOp2 for EgoAttention<'_> {
             candle_core::bail!("attention: shapes do not match ({n_e}x{d}, {heads}x{b}x{d2})")
         }
         let n_types = self.types.len() / d.max(1);
+        if let Some(&t) = self.elem_type.iter().find(|&&t| t as usize >= n_types) {
+            candle_core::bail!("attention: element type {t} out of {n_types}")
+        }
         let mut out = vec![0f32; heads * b * d];
         let mut valid: Vec<usize> = Vec::with_capacity(s);
         let mut keys = vec![0f32; s * d];
         let mut scores = vec![0f32; s];
-        for i in 0..b {
-            valid.clear();
-            for &el in &self.slot_row[i * s..(i + 1) * s] {
-                let el = el as usize;
-                if el < n_e {
-                    valid.push(el);
-                }
-            }
-            // The keys' inputs: element + type embedding.
-            for (v, &el) in valid.iter().enumerate() {
-                let t = self.elem_type[el] as usize;
-                if t >= n_types {
-                    candle_core::bail!("attention: element type {t} out of {n_types}")
-                }
-                let kr = &mut keys[v * d..(v + 1) * d];
-                let er = &e[el * d..(el + 1) * d];
-                let tr = &self.types[t * d..(t + 1) * d];
-                for ((k, &x), &y) in kr.iter_mut().zip(er).zip(tr) {
-                    *k = x + y;
-                }
-            }
-            let nv = valid.len();
-            for h in 0..heads {
-                let q = &r[(h * b + i) * d..(h * b + i + 1) * d];
-                let sc = &mut scores[..nv];
-                let mut max = f32::NEG_INFINITY;
-                for (v, o) in sc.iter_mut().enumerate() {
-                    *o = lane_dot(q, &keys[v * d..(v + 1) * d]);
-                    max = max.max(*o);
-                }
-                let mut sum = 0f32;
-                for o in sc.iter_mut() {
-                    *o = (*o - max).exp();
-                    sum += *o;
-                }
-                let u = &mut out[(h * b + i) * d..(h * b + i + 1) * d];
-                for (&el, &a) in valid.iter().zip(sc.iter()) {
-                    let a = a / sum;
-                    for (o, &x) in u.iter_mut().zip(&e[el * d..(el + 1) * d]) {
-                        *o += a * x;
+        simd(
+            #[inline(always)]
+            || {
+                for i in 0..b {
+                    valid.clear();
+                    for &el in &self.slot_row[i * s..(i + 1) * s] {
+                        let el = el as usize;
+                        if el < n_e {
+                            valid.push(el);
+                        }
+                    }
+                    // The keys' inputs: element + type embedding.
+                    for (v, &el) in valid.iter().enumerate() {
+                        let t = self.elem_type[el] as usize;
+                        let kr = &mut keys[v * d..(v + 1) * d];
+                        let er = &e[el * d..(el + 1) * d];
+                        let tr = &self.types[t * d..(t + 1) * d];
+                        for ((k, &x), &y) in kr.iter_mut().zip(er).zip(tr) {
+                            *k = x + y;
+                        }
+                    }
+                    let nv = valid.len();
+                    for h in 0..heads {
+                        let q = &r[(h * b + i) * d..(h * b + i + 1) * d];
+                        let sc = &mut scores[..nv];
+                        let mut max = f32::NEG_INFINITY;
+                        for (v, o) in sc.iter_mut().enumerate() {
+                            *o = lane_dot(q, &keys[v * d..(v + 1) * d]);
+                            max = max.max(*o);
+                        }
+                        let mut sum = 0f32;
+                        for o in sc.iter_mut() {
+                            *o = (*o - max).exp();
+                            sum += *o;
+                        }
+                        let u = &mut out[(h * b + i) * d..(h * b + i + 1) * d];
+                        for (&el, &a) in valid.iter().zip(sc.iter()) {
+                            let a = a / sum;
+                            for (o, &x) in u.iter_mut().zip(&e[el * d..(el + 1) * d]) {
+                                *o += a * x;
+                            }
+                        }
                     }
                 }
-            }
-        }
+            },
+        );
         Ok((CpuStorage::F32(out), Shape::from((heads, b, d))))
     }
 }
@@ -515,17 +558,22 @@ impl CustomOp2 for SmallMatmul {
             candle_core::bail!("small-matmul: inner sizes {k} and {k2} differ")
         }
         let mut out = vec![0f32; batch * m * n];
-        for (bi, ob) in out.chunks_exact_mut((m * n).max(1)).enumerate() {
-            let wb = &w[bi * k * n..(bi + 1) * k * n];
-            for (i, row) in ob.chunks_exact_mut(n.max(1)).enumerate() {
-                let xr = &x[(bi * m + i) * k..(bi * m + i + 1) * k];
-                for (&a, wr) in xr.iter().zip(wb.chunks_exact(n.max(1))) {
-                    for (o, &v) in row.iter_mut().zip(wr) {
-                        *o += a * v;
+        simd(
+            #[inline(always)]
+            || {
+                for (bi, ob) in out.chunks_exact_mut((m * n).max(1)).enumerate() {
+                    let wb = &w[bi * k * n..(bi + 1) * k * n];
+                    for (i, row) in ob.chunks_exact_mut(n.max(1)).enumerate() {
+                        let xr = &x[(bi * m + i) * k..(bi * m + i + 1) * k];
+                        for (&a, wr) in xr.iter().zip(wb.chunks_exact(n.max(1))) {
+                            for (o, &v) in row.iter_mut().zip(wr) {
+                                *o += a * v;
+                            }
+                        }
                     }
                 }
-            }
-        }
+            },
+        );
         let shape = if l1.shape().rank() == 2 {
             Shape::from((m, n))
         } else {
@@ -560,21 +608,27 @@ impl InplaceOp1 for BiasAct<'_> {
         if self.bias.len() != n || !(self.scale.is_empty() || self.scale.len() == n) {
             candle_core::bail!("bias-act: {} biases for {n} columns", self.bias.len())
         }
-        for row in v[a..b].chunks_exact_mut(n.max(1)) {
-            for (o, &c) in row.iter_mut().zip(self.bias) {
-                *o += c;
-            }
-            if !self.scale.is_empty() {
-                for (o, &c) in row.iter_mut().zip(self.scale) {
-                    *o *= c;
+        let v = &mut v[a..b];
+        simd(
+            #[inline(always)]
+            || {
+                for row in v.chunks_exact_mut(n.max(1)) {
+                    for (o, &c) in row.iter_mut().zip(self.bias) {
+                        *o += c;
+                    }
+                    if !self.scale.is_empty() {
+                        for (o, &c) in row.iter_mut().zip(self.scale) {
+                            *o *= c;
+                        }
+                    }
+                    if self.relu {
+                        for o in row.iter_mut() {
+                            *o = if *o > 0.0 { *o } else { 0.0 };
+                        }
+                    }
                 }
-            }
-            if self.relu {
-                for o in row.iter_mut() {
-                    *o = if *o > 0.0 { *o } else { 0.0 };
-                }
-            }
-        }
+            },
+        );
         Ok(())
     }
 }
@@ -636,10 +690,13 @@ mod tests {
         }
         for c in Chunk::plan(&levels, 6) {
             let mut m = vec![f32::NEG_INFINITY; c.elements() * d];
-            c.for_each_row(|_, p, j| {
-                let g = offsets[p] + c.start + j;
-                max_into(&mut m[j * d..(j + 1) * d], &x[g * d..(g + 1) * d]);
-            });
+            c.for_each_row(
+                #[inline(always)]
+                |_, p, j| {
+                    let g = offsets[p] + c.start + j;
+                    max_into(&mut m[j * d..(j + 1) * d], &x[g * d..(g + 1) * d]);
+                },
+            );
             assert_eq!(m, whole[c.start * d..c.end * d]);
         }
     }
