@@ -19,8 +19,9 @@
 //! They run on CPU f32 only (no backward) and single-threaded on the caller's thread: candle's
 //! own element-wise ops above 64 Ki elements fan out to a global pool sized by
 //! `CANDLE_NUM_THREADS`, not by the policy's thread setting, which these kernels avoid.
-//! Reductions use a fixed number of lanes in a fixed order, so the results are deterministic and
-//! independent of how the batch is split into chunks.
+//! Their loops are compiled for AVX-512 and AVX2 as well and picked at run time ([`simd`]).
+//! Reductions use a fixed number of lanes in a fixed order, so the results are deterministic,
+//! the same whatever the instruction set, and independent of how the batch is split into chunks.
 
 use candle_core::{CpuStorage, CustomOp2, InplaceOp1, Layout, Shape};
 
