@@ -15,7 +15,7 @@
 //! **Chunks.** Every element's points only meet in that element's max, so the CPU path runs the
 //! subgraph on consecutive chunks of elements of at most [`CHUNK_ROWS`] points. At batch 256 one
 //! `(N, d)` intermediate is about 15 MB; a chunk's are 1 MB, so each GEMM's output is still in
-//! L2 when the fused kernel ([`crate::policy::fused`]) that follows reads it, and the batch-256
+//! L2 when the fused kernel (`policy::fused`) that follows reads it, and the batch-256
 //! pass runs at the speed of batch 32 instead of falling out of cache.
 //!
 //! **Attention.** The ego is the only query, so the key and value projections of every element
@@ -252,7 +252,7 @@ fn subgraph_folded(
 
 /// `(E, d)`: the normalised elements (the subgraph plus the tail's L2 normalisation), on the
 /// CPU, one [`Chunk`] at a time: per chunk and layer one GEMM over the points, one over the
-/// elements and one fused pass ([`crate::policy::fused`]) for everything in between.
+/// elements and one fused pass (`policy::fused`) for everything in between.
 fn subgraph_chunked(
     model: &UrbanDriver,
     x: &ModelInputs,
