@@ -9,7 +9,10 @@
 //! race to create it.
 //!
 //! Write transactions of this process first take turns at the writer [`gate`](gate) (polls and
-//! other short writes before result writes). Automatic WAL checkpoints are off: SQLite runs
+//! other short writes before result writes). Writes that are single statements, each atomic
+//! on its own (a poll's heartbeat, lease extension and lease grant; a chunk of results), run
+//! in autocommit under the turn instead: every statement is a round trip to the connection's
+//! thread, and `BEGIN`/`COMMIT` would double them while the write lock is held. Automatic WAL checkpoints are off: SQLite runs
 //! them inside the commit that crosses the threshold, holding the write lock for tens of
 //! milliseconds while it copies pages, and every poll queued behind it waited as long.
 //! Instead [`Store::checkpoint`] runs a `PASSIVE` checkpoint, which never takes the write lock,
@@ -183,14 +186,18 @@ impl Store {
         self.begin(Priority::Small).await
     }
 
-    /// A write transaction for bulk work (results): it waits while small writers wait.
-    pub(crate) async fn write_bulk(&self) -> Result<WriteTx> {
-        self.begin(Priority::Bulk).await
-    }
-
     /// An autocommit connection holding the writer turn (small priority).
     pub(crate) async fn write_statements(&self) -> Result<WriteConn> {
-        let turn = self.gate.enter(Priority::Small).await;
+        self.statements(Priority::Small).await
+    }
+
+    /// An autocommit connection holding the writer turn for bulk work (results).
+    pub(crate) async fn write_statements_bulk(&self) -> Result<WriteConn> {
+        self.statements(Priority::Bulk).await
+    }
+
+    async fn statements(&self, priority: Priority) -> Result<WriteConn> {
+        let turn = self.gate.enter(priority).await;
         let conn = self
             .pool
             .acquire()

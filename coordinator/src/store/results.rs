@@ -13,10 +13,12 @@ use super::{Store, corrupt};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 
-/// Rows per result transaction (one multi-row INSERT of 24 columns each: SQLite allows 32766
-/// bound values). About half a millisecond of SQLite work with every per-frame series: the
-/// longest a poll waits for the write lock behind result writes (see `complete_shard`).
-pub const ROWS_PER_TX: usize = 64;
+/// Rows per result statement (one guarded multi-row INSERT of 24 columns each: SQLite allows
+/// 32766 bound values). A poll waits for the write lock behind at most one such statement
+/// (see `complete_shard`): with 8 instant fake workers on 2 cores, 64 rows gave a PollWork p99
+/// of 7.6–9.7 ms at 27–34k results/s, 32 rows 6.0–6.3 ms at 28–30k/s, 16 rows 5.8–6.0 ms but
+/// only 19–21k/s.
+pub const ROWS_PER_TX: usize = 32;
 
 /// What storing a shard's results did.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
@@ -37,8 +39,10 @@ fn b(v: bool) -> i64 {
     i64::from(v)
 }
 
-/// The multi-row INSERTs of a shard's rows, with every value bound. Built before the writer
-/// turn is taken: binding thousands of values is CPU work that need not hold the write lock.
+/// The multi-row INSERTs of a shard's rows, with every value bound, each inserting only while
+/// the shard is still open (pending or leased: not done, cancelled or failed). Built before
+/// the writer turn is taken: binding thousands of values is CPU work that need not hold the
+/// write lock.
 fn insert_queries(
     scene: i64,
     shard: i64,
@@ -54,7 +58,7 @@ fn insert_queries(
                      intervention, intervention_frame, first_collision_frame,
                      first_collision_track, driven_distance, driven_distance_before_intervention,
                      max_displacement, max_distance_to_reference, metrics_json, shard_id,
-                     created_ms) ",
+                     created_ms) SELECT * FROM (",
             );
             q.push_values(chunk, |mut row, (r, json)| {
                 let m: &Metrics = &r.metrics;
@@ -84,6 +88,9 @@ fn insert_queries(
                     .push_bind(shard)
                     .push_bind(now);
             });
+            q.push(") WHERE EXISTS (SELECT 1 FROM shards WHERE id = ")
+                .push_bind(shard)
+                .push(" AND status IN ('pending', 'leased'))");
             q
         })
         .collect()
@@ -94,16 +101,16 @@ impl Store {
     /// first rows). `results` must cover the shard's range exactly (the caller checks with
     /// [`Store::shard_range`]).
     ///
-    /// The rows go in in transactions of at most [`ROWS_PER_TX`] rows, each adding the rows
-    /// it actually inserted to the scene's `done_combinations`; the last one also marks the
-    /// shard `done`. A poll waiting for the write lock so waits behind a fraction of a
-    /// millisecond of inserts instead of a whole shard's. Nothing is lost or counted twice by
-    /// the split: each transaction's rows and its count commit together, `INSERT OR IGNORE`
-    /// keeps rows unique, so a shard half-stored before a crash is re-leased (still `leased`)
-    /// and its second report fills in exactly the missing rows; two copies reporting at once
-    /// interleave harmlessly. The scene completes (critical pick, augmentation job) in the one
-    /// transaction whose rows brought its count to the total. What changes: a shard cancelled
-    /// or failed between two of its transactions keeps the rows already stored.
+    /// The rows go in as single guarded INSERT statements of at most [`ROWS_PER_TX`] rows, each
+    /// atomic on its own and one round trip to SQLite under the writer turn, so a poll waiting
+    /// for the write lock waits behind a fraction of a millisecond of inserts. Then one
+    /// transaction marks the shard `done`, recounts the scene's stored results and, when they
+    /// are all there, completes the scene (critical pick, augmentation job) and maybe the
+    /// batch. Nothing is lost or counted twice: rows are unique (`INSERT OR IGNORE`) and the
+    /// count is recounted, not incremented, so a shard half-stored before a crash is re-leased
+    /// (still open) and its second report fills in exactly the missing rows; a scene
+    /// completes exactly once (its status guards it). A shard cancelled or failed between two
+    /// statements keeps the rows already stored and counts as discarded.
     pub async fn complete_shard(
         &self,
         worker: &WorkerId,
@@ -125,7 +132,7 @@ impl Store {
         })
         .await
         .map_err(|e| Error::Internal(format!("encoding results: {e}")))??;
-        // A shard's scene never changes: read it outside the transactions.
+        // A shard's scene never changes: read it outside the write lock.
         let scene: i64 = sqlx::query_scalar("SELECT scene_id FROM shards WHERE id = ?")
             .bind(shard.0)
             .fetch_optional(&self.pool)
@@ -135,72 +142,68 @@ impl Store {
                 kind: "shard",
                 id: shard.to_string(),
             })?;
-        let mut inserts = insert_queries(scene, shard.0, &encoded, now);
-        let last = inserts.len().saturating_sub(1);
         let mut out = Completion::default();
-        for (i, insert) in inserts.iter_mut().enumerate() {
-            let mut tx = self.write_bulk().await?;
+        for (i, mut insert) in insert_queries(scene, shard.0, &encoded, now)
+            .into_iter()
+            .enumerate()
+        {
+            let mut c = self.write_statements_bulk().await?;
             if i == 0 {
-                self.heartbeat(&mut tx, worker, now).await?;
+                self.heartbeat(&mut c, worker, now).await?;
             }
-            let row = sqlx::query("SELECT status, batch_id FROM shards WHERE id = ?")
+            out.inserted += insert
+                .build()
+                .execute(&mut *c)
+                .await
+                .map_err(Error::db("inserting results"))?
+                .rows_affected();
+        }
+        let mut tx = self.write().await?;
+        let batch: Option<String> = sqlx::query_scalar(
+            "UPDATE shards SET status = 'done', lease_owner = NULL, lease_deadline_ms = NULL,
+                 updated_ms = ?2
+             WHERE id = ?1 AND status IN ('pending', 'leased') RETURNING batch_id",
+        )
+        .bind(shard.0)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("finishing a shard"))?;
+        let Some(batch) = batch else {
+            // Closed meanwhile: done by another copy (the rest is there already), or cancelled
+            // or failed.
+            let status: String = sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
                 .bind(shard.0)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(Error::db("reading a shard"))?;
-            let status: String = row.get("status");
-            let batch: String = row.get("batch_id");
-            match status.as_str() {
-                // Done meanwhile (another copy finished it): the rest is there already.
-                "done" => {
-                    out.duplicate = out.inserted == 0;
-                    tx.commit().await.map_err(Error::db("storing results"))?;
-                    return Ok(out);
-                }
-                "cancelled" | "failed" => {
-                    out.discarded = true;
-                    tx.commit().await.map_err(Error::db("storing results"))?;
-                    return Ok(out);
-                }
-                _ => {}
-            }
-            let inserted = insert
-                .build()
-                .execute(&mut *tx)
-                .await
-                .map_err(Error::db("inserting results"))?
-                .rows_affected();
-            out.inserted += inserted;
-            let left: i64 = sqlx::query_scalar(
-                "UPDATE scenes SET done_combinations = done_combinations + ?2, updated_ms = ?3
-                 WHERE id = ?1 RETURNING total_combinations - done_combinations",
-            )
-            .bind(scene)
-            .bind(inserted as i64)
-            .bind(now)
-            .fetch_one(&mut *tx)
-            .await
-            .map_err(Error::db("counting a scene's results"))?;
-            if i == last {
-                sqlx::query(
-                    "UPDATE shards SET status = 'done', lease_owner = NULL,
-                         lease_deadline_ms = NULL, updated_ms = ?2 WHERE id = ?1",
-                )
-                .bind(shard.0)
-                .bind(now)
-                .execute(&mut *tx)
-                .await
-                .map_err(Error::db("finishing a shard"))?;
-            }
-            if inserted > 0 && left <= 0 {
-                let critical = complete_scene(&mut tx, scene, now).await?;
-                out.scene_completed = critical.map(|c| (SceneId(scene), c));
-                if finish_batch_if_done(&mut tx, &batch, now).await? {
-                    out.batch_finished = Some(BatchId(batch));
-                }
-            }
             tx.commit().await.map_err(Error::db("storing results"))?;
+            if status == "done" {
+                out.duplicate = out.inserted == 0;
+            } else {
+                out.discarded = true;
+            }
+            return Ok(out);
+        };
+        let left: Option<i64> = sqlx::query_scalar(
+            "UPDATE scenes SET done_combinations =
+                 (SELECT COUNT(*) FROM combination_results WHERE scene_id = ?1), updated_ms = ?2
+             WHERE id = ?1 AND status IN ('pending', 'running')
+             RETURNING total_combinations - done_combinations",
+        )
+        .bind(scene)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("counting a scene's results"))?;
+        if left.is_some_and(|l| l <= 0) {
+            let critical = complete_scene(&mut tx, scene, now).await?;
+            out.scene_completed = critical.map(|c| (SceneId(scene), c));
+            if finish_batch_if_done(&mut tx, &batch, now).await? {
+                out.batch_finished = Some(BatchId(batch));
+            }
         }
+        tx.commit().await.map_err(Error::db("storing results"))?;
         Ok(out)
     }
 
