@@ -1,7 +1,12 @@
-//! End-to-end tests, all in one binary so the workspace links a single test executable.
+//! The workspace's integration tests, all in one binary so CI links a single test executable:
+//! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`) and
+//! the IL policy on the sample (`policy`). `drfsearch-coordinator` and `drfsearch-worker` set
+//! `autotests = false`; add new integration tests here as modules.
 
 mod e2e {
+    mod coordinator_grpc;
     mod distributed;
+    mod policy;
     mod python_client;
     mod reference_behaviours;
     mod search;
