@@ -115,6 +115,18 @@ fn max_into(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+/// Folds `row`, point `p` of element `j`, into the element maxima `m` (elements in order, `d`
+/// wide each): the first point of an element starts its maximum.
+#[inline(always)]
+fn pool_row(m: &mut Vec<f32>, row: &[f32], p: usize, j: usize) {
+    let d = row.len();
+    if p == 0 {
+        m.extend_from_slice(row);
+    } else {
+        max_into(&mut m[j * d..(j + 1) * d], row);
+    }
+}
+
 /// In place: `relu(LayerNorm(row))` with weight `w` and bias `b`.
 #[inline(always)]
 fn norm_relu(row: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
@@ -293,11 +305,7 @@ impl CustomOp2 for EmbedNormReluMax<'_> {
                             *o += x0 * a + x1 * b + x2 * cc;
                         }
                         norm_relu(hr, self.weight, self.bias, self.eps);
-                        if p == 0 {
-                            m.extend_from_slice(hr);
-                        } else {
-                            max_into(&mut m[j * d..(j + 1) * d], hr);
-                        }
+                        pool_row(&mut m, hr, p, j);
                     },
                 );
             },
@@ -360,11 +368,7 @@ impl CustomOp2 for AddNormReluMax<'_> {
                             *o += v + b;
                         }
                         norm_relu(hr, self.weight, self.bias, self.eps);
-                        if p == 0 {
-                            m.extend_from_slice(hr);
-                        } else {
-                            max_into(&mut m[j * d..(j + 1) * d], hr);
-                        }
+                        pool_row(&mut m, hr, p, j);
                     },
                 );
             },
