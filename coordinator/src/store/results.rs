@@ -18,7 +18,7 @@ use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 /// (see `complete_shard`): with 8 instant fake workers on 2 cores, 64 rows gave a PollWork p99
 /// of 7.6–9.7 ms at 27–34k results/s, 32 rows 6.0–6.3 ms at 28–30k/s, 16 rows 5.8–6.0 ms but
 /// only 19–21k/s.
-pub const ROWS_PER_TX: usize = 32;
+pub const ROWS_PER_STATEMENT: usize = 32;
 
 /// What storing a shard's results did.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
@@ -49,7 +49,7 @@ fn insert_queries(
     rows: &[(CombinationResult, String)],
     now: i64,
 ) -> Vec<QueryBuilder<Sqlite>> {
-    rows.chunks(ROWS_PER_TX)
+    rows.chunks(ROWS_PER_STATEMENT)
         .map(|chunk| {
             let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
                 "INSERT OR IGNORE INTO combination_results (scene_id, combination, distance,
@@ -101,7 +101,7 @@ impl Store {
     /// first rows). `results` must cover the shard's range exactly (the caller checks with
     /// [`Store::shard_range`]).
     ///
-    /// The rows go in as single guarded INSERT statements of at most [`ROWS_PER_TX`] rows, each
+    /// The rows go in as single guarded INSERT statements of at most [`ROWS_PER_STATEMENT`] rows, each
     /// atomic on its own and one round trip to SQLite under the writer turn, so a poll waiting
     /// for the write lock waits behind a fraction of a millisecond of inserts. Then one
     /// transaction marks the shard `done`, recounts the scene's stored results and, when they

@@ -579,3 +579,62 @@ async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
     assert_eq!(fields, ["scenes[0].dataset.start_frame"]);
     h.stop().await;
 }
+
+/// A shard of more rows than one INSERT statement takes is stored by several statements and
+/// one closing transaction: every row once, the scene's count recounted to the total, the
+/// scene completed exactly once, and a second report of it changes nothing.
+#[tokio::test]
+async fn a_shard_of_several_insert_statements_stores_every_row_once() {
+    use drfsearch_coordinator::store::results::ROWS_PER_STATEMENT;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = drfsearch_coordinator::Config {
+        shard_size: 64,
+        ..test_config()
+    };
+    assert!(
+        64 > ROWS_PER_STATEMENT,
+        "the shard must need several statements"
+    );
+    let mut h = start(&dir.path().join("r.db"), cfg, None).await;
+    // The inline scene's cars are 10 m apart: six of them need a radius beyond 60 m.
+    let mut req = request(1, 6, "");
+    if let Some(s) = req.settings.as_mut() {
+        s.radius_m = 80.0;
+    }
+    let b = h
+        .search
+        .submit_batch(req)
+        .await
+        .expect("submit")
+        .into_inner();
+    let w = h.register().await;
+    let leases = poll(&mut h.work, &w, 4).await;
+    assert_eq!(leases.len(), 1, "one shard of 64 combinations");
+    let l = &leases[0];
+    assert_eq!((l.combination_start, l.combination_end), (0, 64));
+    let r = complete(&mut h.work, &w, l).await;
+    assert!(!r.duplicate && !r.discarded);
+    assert_eq!(h.count("combination_results").await, 64);
+    let (status, done): (String, i64) =
+        sqlx::query_as("SELECT status, done_combinations FROM scenes")
+            .fetch_one(h.coordinator.store.pool())
+            .await
+            .expect("scene");
+    assert_eq!((status.as_str(), done), ("complete", 64));
+    let again = complete(&mut h.work, &w, l).await;
+    assert!(again.duplicate, "a second report changes nothing");
+    assert_eq!(h.count("combination_results").await, 64);
+    assert_eq!(h.count("critical_picks").await, 1);
+    assert_eq!(h.count("augmentation_jobs").await, 1);
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: b.batch_id.clone(),
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    let critical = got.scenes[0].critical.as_ref().expect("critical pick");
+    assert_eq!((critical.index, critical.cost), (4, 96.0));
+    h.stop().await;
+}
