@@ -591,10 +591,8 @@ async fn a_shard_of_several_insert_statements_stores_every_row_once() {
         shard_size: 64,
         ..test_config()
     };
-    assert!(
-        64 > ROWS_PER_STATEMENT,
-        "the shard must need several statements"
-    );
+    // The shard must need several statements.
+    const _: () = assert!(64 > ROWS_PER_STATEMENT);
     let mut h = start(&dir.path().join("r.db"), cfg, None).await;
     // The inline scene's cars are 10 m apart: six of them need a radius beyond 60 m.
     let mut req = request(1, 6, "");
