@@ -241,3 +241,20 @@ pub(crate) fn corrupt(kind: &'static str, id: impl ToString, e: impl ToString) -
         reason: e.to_string(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn heartbeats_are_written_at_most_once_per_interval_per_worker() {
+        let h = Heartbeats::default();
+        assert!(h.due("a", 5_000), "a worker never written is due");
+        h.written("a", 5_000);
+        assert!(!h.due("a", 5_000 + HEARTBEAT_WRITE_MS - 1));
+        assert!(h.due("a", 5_000 + HEARTBEAT_WRITE_MS));
+        assert!(h.due("b", 5_001), "workers are throttled separately");
+        // A clock stepped back (restart on another host) must not silence a worker.
+        assert!(h.due("a", 4_000));
+    }
+}
