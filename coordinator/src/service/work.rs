@@ -110,15 +110,16 @@ impl WorkApi {
                 })
             }
             Some(pb::complete_shard_request::Outcome::Results(res)) => {
-                let (start, end) = self.c.store.shard_range(shard).await?;
+                let span = self.c.store.shard_span(shard).await?;
                 // Decoding and checking thousands of metrics is CPU work: off the runtime.
+                let (start, end) = (span.start, span.end);
                 let decoded = tokio::task::spawn_blocking(move || decode_results(&res, start, end))
                     .await
                     .map_err(|e| Error::Internal(format!("decoding results: {e}")))??;
                 let done = self
                     .c
                     .store
-                    .complete_shard(&worker, shard, decoded, now)
+                    .complete_shard(&worker, shard, span, decoded, now)
                     .await?;
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
                 if let Some((scene, critical)) = done.scene_completed {

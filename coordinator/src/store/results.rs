@@ -20,6 +20,14 @@ use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 /// only 19–21k/s.
 pub const ROWS_PER_STATEMENT: usize = 32;
 
+/// A shard's scene and combination range `[start, end)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShardSpan {
+    pub scene: SceneId,
+    pub start: u64,
+    pub end: u64,
+}
+
 /// What storing a shard's results did.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct Completion {
@@ -98,8 +106,8 @@ fn insert_queries(
 
 impl Store {
     /// Stores every result of a shard reported by `worker` (its heartbeat is recorded with the
-    /// first rows). `results` must cover the shard's range exactly (the caller checks with
-    /// [`Store::shard_range`]).
+    /// first rows). `span` is the shard's, from [`Store::shard_span`]; `results` must cover
+    /// its range exactly (the caller checks).
     ///
     /// The rows go in as single guarded INSERT statements of at most [`ROWS_PER_STATEMENT`] rows, each
     /// atomic on its own and one round trip to SQLite under the writer turn, so a poll waiting
@@ -115,6 +123,7 @@ impl Store {
         &self,
         worker: &WorkerId,
         shard: ShardId,
+        span: ShardSpan,
         results: Vec<CombinationResult>,
         now: i64,
     ) -> Result<Completion> {
@@ -132,16 +141,7 @@ impl Store {
         })
         .await
         .map_err(|e| Error::Internal(format!("encoding results: {e}")))??;
-        // A shard's scene never changes: read it outside the write lock.
-        let scene: i64 = sqlx::query_scalar("SELECT scene_id FROM shards WHERE id = ?")
-            .bind(shard.0)
-            .fetch_optional(&self.pool)
-            .await
-            .map_err(Error::db("reading a shard"))?
-            .ok_or_else(|| Error::NotFound {
-                kind: "shard",
-                id: shard.to_string(),
-            })?;
+        let scene = span.scene.0;
         let mut out = Completion::default();
         for (i, mut insert) in insert_queries(scene, shard.0, &encoded, now)
             .into_iter()
@@ -207,21 +207,25 @@ impl Store {
         Ok(out)
     }
 
-    /// The combination range of a shard.
-    pub async fn shard_range(&self, shard: ShardId) -> Result<(u64, u64)> {
-        let row = sqlx::query("SELECT combination_start, combination_end FROM shards WHERE id = ?")
-            .bind(shard.0)
-            .fetch_optional(&self.pool)
-            .await
-            .map_err(Error::db("reading a shard"))?
-            .ok_or_else(|| Error::NotFound {
-                kind: "shard",
-                id: shard.to_string(),
-            })?;
-        Ok((
-            row.get::<i64, _>("combination_start") as u64,
-            row.get::<i64, _>("combination_end") as u64,
-        ))
+    /// A shard's scene and combination range (read once per report, outside the write lock:
+    /// neither ever changes).
+    pub async fn shard_span(&self, shard: ShardId) -> Result<ShardSpan> {
+        let row = sqlx::query(
+            "SELECT scene_id, combination_start, combination_end FROM shards WHERE id = ?",
+        )
+        .bind(shard.0)
+        .fetch_optional(&self.pool)
+        .await
+        .map_err(Error::db("reading a shard"))?
+        .ok_or_else(|| Error::NotFound {
+            kind: "shard",
+            id: shard.to_string(),
+        })?;
+        Ok(ShardSpan {
+            scene: SceneId(row.get("scene_id")),
+            start: row.get::<i64, _>("combination_start") as u64,
+            end: row.get::<i64, _>("combination_end") as u64,
+        })
     }
 
     /// A scene's results with index in `start..`, at most `limit`, in index order.

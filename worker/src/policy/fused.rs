@@ -217,6 +217,24 @@ fn check_rows(l: &Layout, rows: usize, what: &str) -> candle_core::Result<usize>
     Ok(d)
 }
 
+/// The two inputs of a per-chunk kernel over `(rows, d)` point rows and `(elements, d)`
+/// per-element terms with a `(d,)` bias: checked and returned with `d`.
+fn rows_and_elements<'a>(
+    (s1, l1): (&'a CpuStorage, &Layout),
+    (s2, l2): (&'a CpuStorage, &Layout),
+    chunk: &Chunk,
+    elem_bias: &[f32],
+    what: &str,
+) -> candle_core::Result<(&'a [f32], &'a [f32], usize)> {
+    let x = contiguous(s1, l1, what)?;
+    let el = contiguous(s2, l2, what)?;
+    let d = check_rows(l1, chunk.rows(), what)?;
+    if check_rows(l2, chunk.elements(), what)? != d || elem_bias.len() != d {
+        candle_core::bail!("{what}: widths do not match d = {d}")
+    }
+    Ok((x, el, d))
+}
+
 /// `(rows + elements, d)` for one [`Chunk`]: rows `0..rows` are
 /// `relu(LayerNorm(f input + table[point]))` for the chunk's points (features `f` `(N, 3)` f32
 /// and point indices `(N,)` u32 of the whole batch, `input` `(3, d)`, `table` `(P, d)`); the
@@ -340,17 +358,12 @@ impl CustomOp2 for AddNormReluMax<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "add-norm x")?;
-        let el = contiguous(s2, l2, "add-norm elem")?;
         let c = self.chunk;
+        let (x, el, d) =
+            rows_and_elements((s1, l1), (s2, l2), c, self.elem_bias, "add-norm-relu-max")?;
         let (rows, e) = (c.rows(), c.elements());
-        let d = check_rows(l1, rows, "add-norm x")?;
-        if check_rows(l2, e, "add-norm elem")? != d
-            || self.elem_bias.len() != d
-            || self.weight.len() != d
-            || self.bias.len() != d
-        {
-            candle_core::bail!("add-norm: widths do not match d = {d}")
+        if self.weight.len() != d || self.bias.len() != d {
+            candle_core::bail!("add-norm-relu-max: LayerNorm widths do not match d = {d}")
         }
         // Built row by row (the maxima apart, then appended): nothing is zeroed first.
         let mut out = Vec::with_capacity((rows + e) * d);
@@ -398,14 +411,10 @@ impl CustomOp2 for MaxAddNormalize<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "max-add x")?;
-        let el = contiguous(s2, l2, "max-add elem")?;
         let c = self.chunk;
-        let (rows, e) = (c.rows(), c.elements());
-        let d = check_rows(l1, rows, "max-add x")?;
-        if check_rows(l2, e, "max-add elem")? != d || self.elem_bias.len() != d {
-            candle_core::bail!("max-add: widths do not match d = {d}")
-        }
+        let (x, el, d) =
+            rows_and_elements((s1, l1), (s2, l2), c, self.elem_bias, "max-add-normalize")?;
+        let e = c.elements();
         let mut out = Vec::with_capacity(e * d);
         let scale = (d as f32).sqrt();
         simd(
