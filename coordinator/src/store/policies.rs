@@ -2,7 +2,7 @@
 //! row is written, so a visible version always has the weights its hash names.
 
 use sha2::{Digest, Sha256};
-use sqlx::Row;
+use sqlx::{Row, SqliteConnection};
 
 use super::Store;
 use crate::error::{Error, Result};
@@ -48,30 +48,20 @@ impl Store {
             _ => return Err(Error::invalid("manifest_json", "must be a JSON object")),
         }
         let mut tx = self.write().await?;
-        let exists = sqlx::query("SELECT 1 FROM policies WHERE version = ?")
-            .bind(&version.0)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(Error::db("checking a policy version"))?;
-        if exists.is_some() {
+        if policy_exists(&mut tx, version).await? {
             return Err(Error::AlreadyExists {
                 kind: "policy version",
                 id: version.0.clone(),
                 reason: "versions are immutable; publish a new one".into(),
             });
         }
-        if let Some(p) = parent {
-            let found = sqlx::query("SELECT 1 FROM policies WHERE version = ?")
-                .bind(&p.0)
-                .fetch_optional(&mut *tx)
-                .await
-                .map_err(Error::db("checking a parent policy"))?;
-            if found.is_none() {
-                return Err(Error::NotFound {
-                    kind: "parent policy version",
-                    id: p.0.clone(),
-                });
-            }
+        if let Some(p) = parent
+            && !policy_exists(&mut tx, p).await?
+        {
+            return Err(Error::NotFound {
+                kind: "parent policy version",
+                id: p.0.clone(),
+            });
         }
         sqlx::query(
             "INSERT INTO policies (version, manifest_json, weights_sha256, weights, weights_bytes,
@@ -166,4 +156,14 @@ impl Store {
         }
         Ok((row, weights))
     }
+}
+
+/// Whether `version` is registered.
+async fn policy_exists(c: &mut SqliteConnection, version: &PolicyVersion) -> Result<bool> {
+    Ok(sqlx::query("SELECT 1 FROM policies WHERE version = ?")
+        .bind(&version.0)
+        .fetch_optional(&mut *c)
+        .await
+        .map_err(Error::db("checking a policy version"))?
+        .is_some())
 }
