@@ -297,16 +297,14 @@ impl Store {
             let combos = 1u64 << agents.len();
             let id: i64 = sqlx::query_scalar(
                 "INSERT INTO scenes (batch_id, position, status, dataset_path, scene_index,
-                     start_frame, scenario_json, agent_track_ids, total_combinations, created_ms,
-                     updated_ms)
-                 VALUES (?, ?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                     start_frame, agent_track_ids, total_combinations, created_ms, updated_ms)
+                 VALUES (?, ?, 'pending', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
             )
             .bind(&b.id.0)
             .bind(pos as i64)
             .bind(&s.dataset_path)
             .bind(s.scene_index as i64)
             .bind(s.start_frame as i64)
-            .bind(&s.scenario_json)
             .bind(serde_json::to_string(&agents).map_err(|e| Error::Internal(e.to_string()))?)
             .bind(combos as i64)
             .bind(now)
@@ -314,6 +312,12 @@ impl Store {
             .fetch_one(&mut *tx)
             .await
             .map_err(Error::db("inserting a scene"))?;
+            sqlx::query("INSERT INTO scene_scenarios (scene_id, scenario_json) VALUES (?, ?)")
+                .bind(id)
+                .bind(&s.scenario_json)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("inserting a scene's scenario window"))?;
             let ranges: Vec<(u64, u64)> = (0..combos)
                 .step_by(b.shard_size as usize)
                 .map(|lo| (lo, (lo + b.shard_size).min(combos)))

@@ -85,9 +85,10 @@ impl Store {
     /// The payload of a scene's leases.
     pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
         let row = sqlx::query(
-            "SELECT s.batch_id, s.scenario_json, s.agent_track_ids, b.settings_json,
+            "SELECT s.batch_id, w.scenario_json, s.agent_track_ids, b.settings_json,
                     b.policy_version, p.weights_sha256
-             FROM scenes s JOIN batches b ON b.id = s.batch_id
+             FROM scenes s JOIN scene_scenarios w ON w.scene_id = s.id
+             JOIN batches b ON b.id = s.batch_id
              JOIN policies p ON p.version = b.policy_version
              WHERE s.id = ?",
         )
