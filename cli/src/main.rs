@@ -46,6 +46,11 @@ enum Command {
     Watch(cmd::submit::WatchArgs),
     /// Print a batch's scenes and critical picks, or one scene's combinations.
     Results(cmd::results::Args),
+    /// List the coordinator's registered policy versions.
+    Policies(cmd::policies::ListArgs),
+    /// Verify a trained checkpoint folder and register it with the coordinator as a policy
+    /// version (`il-<manifest version>`) that batches can be searched against.
+    Publish(cmd::policies::PublishArgs),
     /// Coordinator and N workers in one process on loopback with a local SQLite file;
     /// `--submit` searches a batch and prints its results.
     Up(cmd::up::Args),
@@ -75,6 +80,8 @@ fn main() -> anyhow::Result<()> {
         Command::Submit(a) => cmd::submit::run(a),
         Command::Watch(a) => cmd::submit::run_watch(a),
         Command::Results(a) => cmd::results::run(a),
+        Command::Policies(a) => cmd::policies::run_list(a),
+        Command::Publish(a) => cmd::policies::run_publish(a),
         Command::Up(a) => cmd::up::run(a),
         Command::BenchUp(a) => cmd::bench_up::run(a),
     }

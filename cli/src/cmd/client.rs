@@ -5,10 +5,13 @@ use std::time::Duration;
 
 use anyhow::Context;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
 
-/// Largest message the CLI sends or accepts (scene results with every series).
+/// Largest message the CLI sends or accepts (scene results with every series, a policy's
+/// weights in one PublishPolicy message); equal to the coordinator's default
+/// `Config::max_message_bytes`.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
 /// Where the coordinator listens.
@@ -27,17 +30,33 @@ impl CoordinatorAddr {
     pub async fn connect(&self) -> anyhow::Result<SearchServiceClient<Channel>> {
         connect(&self.url).await
     }
+
+    pub async fn connect_work(&self) -> anyhow::Result<WorkServiceClient<Channel>> {
+        connect_work(&self.url).await
+    }
 }
 
-/// A SearchService client on `url`.
-pub async fn connect(url: &str) -> anyhow::Result<SearchServiceClient<Channel>> {
-    let channel = Endpoint::from_shared(url.to_string())
+/// A connected channel to the coordinator at `url`.
+async fn channel(url: &str) -> anyhow::Result<Channel> {
+    Endpoint::from_shared(url.to_string())
         .with_context(|| format!("coordinator address `{url}`"))?
         .connect_timeout(Duration::from_secs(10))
         .connect()
         .await
-        .with_context(|| format!("connecting to the coordinator at {url}"))?;
-    Ok(SearchServiceClient::new(channel)
+        .with_context(|| format!("connecting to the coordinator at {url}"))
+}
+
+/// A SearchService client on `url`.
+pub async fn connect(url: &str) -> anyhow::Result<SearchServiceClient<Channel>> {
+    Ok(SearchServiceClient::new(channel(url).await?)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// A WorkService client on `url` (`publish` sends a policy's weights in one PublishPolicy
+/// message, so it needs the same limit as the server's `max_message_bytes`).
+pub async fn connect_work(url: &str) -> anyhow::Result<WorkServiceClient<Channel>> {
+    Ok(WorkServiceClient::new(channel(url).await?)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
 }

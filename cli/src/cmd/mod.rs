@@ -5,6 +5,7 @@ pub mod client;
 pub mod coordinator;
 pub mod demo;
 pub mod inspect;
+pub mod policies;
 pub mod policy;
 pub mod render;
 pub mod results;

@@ -1,0 +1,463 @@
+//! `drfsearch policies` and `drfsearch publish`: the operator's side of the coordinator's policy
+//! registry. `policies` lists the registered versions (ListPolicies); `publish` registers a
+//! checkpoint folder written by `drfsearch train` (PublishPolicy) so batches can be searched
+//! against it, after checking here that the workers will be able to load it: a corrupt
+//! checkpoint is refused before anything reaches the coordinator, where versions are immutable.
+//!
+//! PublishPolicy is one unary message carrying the whole weights file (an Urban Driver
+//! checkpoint is ~9 MB); the client and the coordinator both accept messages up to
+//! [`MAX_MESSAGE_BYTES`] (64 MiB, the coordinator's default `max_message_bytes`), so anything
+//! larger is refused here with that reason rather than by the transport.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use drfsearch_worker::policy::checkpoint::Manifest;
+use drfsearch_worker::policy::{ModelConfig, Preset};
+use drfsearch_worker::service::policy_cache::{KIND_CONSTANT_SPEED, KIND_SCRIPTED};
+use serde_json::json;
+use tonic::Code;
+use tonic::transport::Channel;
+
+use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
+use crate::cmd::serve::{CheckpointPolicy, checkpoint_version, read_checkpoint};
+use crate::common::table;
+
+/// Room left in a PublishPolicy message for everything but the weights (version names, the
+/// hash, the manifest is counted separately).
+const ENVELOPE_BYTES: usize = 4 << 10;
+
+/// `drfsearch policies`.
+#[derive(Debug, clap::Args)]
+pub struct ListArgs {
+    #[command(flatten)]
+    pub coordinator: CoordinatorAddr,
+    /// Print JSON (every field, the manifests parsed) instead of a table.
+    #[arg(long, env = "DRFSEARCH_POLICIES_JSON")]
+    pub json: bool,
+}
+
+/// `drfsearch publish`.
+#[derive(Debug, clap::Args)]
+pub struct PublishArgs {
+    #[command(flatten)]
+    pub coordinator: CoordinatorAddr,
+    /// Checkpoint folder written by `drfsearch train` (`manifest.json` and
+    /// `weights.safetensors`); published as version `il-<manifest version>`.
+    #[arg(long, env = "DRFSEARCH_PUBLISH_CHECKPOINT")]
+    pub checkpoint: PathBuf,
+    /// Registered version this one was trained from. Default: `il-<manifest parent>` when the
+    /// manifest names a parent and the coordinator has it, otherwise none.
+    #[arg(long, env = "DRFSEARCH_PUBLISH_PARENT")]
+    pub parent: Option<String>,
+}
+
+/// What [`publish`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Published {
+    /// The version is new and now registered.
+    Registered {
+        version: String,
+        parent: Option<String>,
+    },
+    /// The coordinator already had this version with these exact weights; nothing was sent.
+    AlreadyRegistered { version: String },
+}
+
+/// Every registered policy version, oldest first.
+pub async fn list(c: &mut SearchServiceClient<Channel>) -> anyhow::Result<Vec<pb::PolicyInfo>> {
+    Ok(c.list_policies(pb::ListPoliciesRequest {})
+        .await
+        .map_err(|s| status("listing policies", s))?
+        .into_inner()
+        .policies)
+}
+
+/// Publishes a verified checkpoint (see [`read_checkpoint`]) as `ck.version`. `parent`
+/// overrides the parent taken from the manifest. Publishing a version the coordinator already
+/// holds with the same weights is a no-op; with other weights it is an error carrying the
+/// coordinator's message (versions are immutable).
+pub async fn publish(
+    search: &mut SearchServiceClient<Channel>,
+    work: &mut WorkServiceClient<Channel>,
+    ck: &CheckpointPolicy,
+    parent: Option<&str>,
+) -> anyhow::Result<Published> {
+    let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
+    anyhow::ensure!(
+        size <= MAX_MESSAGE_BYTES,
+        "the checkpoint's weights and manifest take {size} bytes, above the {MAX_MESSAGE_BYTES}-byte \
+         gRPC message limit of PublishPolicy"
+    );
+    let known = list(search).await?;
+    let sha256 = ck.package.sha256();
+    // The same name with other weights is sent anyway: the coordinator refuses it, and the
+    // operator sees its reason.
+    if known
+        .iter()
+        .any(|p| p.version == ck.version && p.weights_sha256.eq_ignore_ascii_case(&sha256))
+    {
+        return Ok(Published::AlreadyRegistered {
+            version: ck.version.clone(),
+        });
+    }
+    let parent = match parent {
+        Some(p) => Some(p.to_string()),
+        None => ck.manifest.parent.as_deref().and_then(|p| {
+            let v = checkpoint_version(p);
+            if known.iter().any(|k| k.version == v) {
+                Some(v)
+            } else {
+                tracing::warn!(
+                    parent = %v,
+                    "the manifest's parent is not registered; publishing without a parent"
+                );
+                None
+            }
+        }),
+    };
+    let r = work
+        .publish_policy(pb::PublishPolicyRequest {
+            version: ck.version.clone(),
+            manifest_json: ck.package.manifest_json.clone(),
+            weights_sha256: sha256,
+            weights: ck.package.weights.clone(),
+            parent_version: parent.clone().unwrap_or_default(),
+        })
+        .await;
+    match r {
+        Ok(r) => Ok(Published::Registered {
+            version: r.into_inner().version,
+            parent,
+        }),
+        Err(s) if s.code() == Code::AlreadyExists => Err(anyhow::anyhow!(
+            "version {} is already registered with other weights: {}",
+            ck.version,
+            s.message()
+        )),
+        Err(s) => Err(status(&format!("publishing {}", ck.version), s)),
+    }
+}
+
+/// The preset `m` was built from, when it is one (feature settings aside).
+fn preset_name(m: &ModelConfig) -> Option<&'static str> {
+    [
+        (Preset::Small, "small"),
+        (Preset::UrbanDriver, "urban-driver"),
+    ]
+    .into_iter()
+    .find(|(p, _)| {
+        let p = ModelConfig::preset(*p, m.head);
+        (p.d_model, p.subgraph_layers, p.heads, p.mlp_hidden)
+            == (m.d_model, m.subgraph_layers, m.heads, m.mlp_hidden)
+    })
+    .map(|(_, name)| name)
+}
+
+/// A short description of a registered manifest: `scripted replay`, `constant-speed`,
+/// `il small/spline it 400`, or `unknown` when it is none of those.
+fn describe(manifest_json: &str) -> String {
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(manifest_json) else {
+        return "unknown".into();
+    };
+    match v.get("kind").and_then(|k| k.as_str()) {
+        Some(KIND_SCRIPTED) => format!(
+            "scripted {}",
+            v.get("ego").and_then(|e| e.as_str()).unwrap_or("?")
+        ),
+        Some(KIND_CONSTANT_SPEED) => KIND_CONSTANT_SPEED.into(),
+        Some(other) => format!("unknown kind `{other}`"),
+        None => match serde_json::from_value::<Manifest>(v) {
+            Ok(m) => format!(
+                "il {}/{} it {}",
+                preset_name(&m.model)
+                    .map(str::to_string)
+                    .unwrap_or_else(|| format!("d{}", m.model.d_model)),
+                m.model.head.as_str(),
+                m.iteration
+            ),
+            Err(_) => "unknown".into(),
+        },
+    }
+}
+
+/// `bytes` with a binary unit.
+fn size(bytes: u64) -> String {
+    match bytes {
+        b if b >= 1 << 20 => format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64),
+        b if b >= 1 << 10 => format!("{:.1} KiB", b as f64 / (1u64 << 10) as f64),
+        b => format!("{b} B"),
+    }
+}
+
+/// Milliseconds since the Unix epoch as `YYYY-MM-DD HH:MM:SS` UTC (proleptic Gregorian; the
+/// days-to-date step is Howard Hinnant's `civil_from_days`).
+fn utc(ms: i64) -> String {
+    let secs = ms.div_euclid(1000);
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+fn print_table(policies: &[pb::PolicyInfo]) {
+    let mut t = table(&[
+        "version",
+        "parent",
+        "kind",
+        "sha256",
+        "size",
+        "created (UTC)",
+    ]);
+    for p in policies {
+        t.add_row(vec![
+            p.version.clone(),
+            p.parent_version.clone(),
+            describe(&p.manifest_json),
+            p.weights_sha256.chars().take(12).collect(),
+            size(p.weights_bytes),
+            utc(p.created_unix_ms),
+        ]);
+    }
+    println!("{t}");
+}
+
+fn print_json(policies: &[pb::PolicyInfo]) -> anyhow::Result<()> {
+    let rows: Vec<_> = policies
+        .iter()
+        .map(|p| {
+            json!({
+                "version": p.version,
+                "parent": (!p.parent_version.is_empty()).then_some(&p.parent_version),
+                "kind": describe(&p.manifest_json),
+                "weights_sha256": p.weights_sha256,
+                "weights_bytes": p.weights_bytes,
+                "created_unix_ms": p.created_unix_ms,
+                "manifest": serde_json::from_str::<serde_json::Value>(&p.manifest_json)
+                    .unwrap_or(serde_json::Value::String(p.manifest_json.clone())),
+            })
+        })
+        .collect();
+    println!("{}", serde_json::to_string_pretty(&rows)?);
+    Ok(())
+}
+
+pub fn run_list(a: ListArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async move {
+        let mut c = a.coordinator.connect().await?;
+        let policies = list(&mut c).await?;
+        if a.json {
+            print_json(&policies)
+        } else {
+            print_table(&policies);
+            Ok(())
+        }
+    })
+}
+
+pub fn run_publish(a: PublishArgs) -> anyhow::Result<()> {
+    // Verified before connecting: a broken folder is reported without a coordinator.
+    let ck = read_checkpoint(&a.checkpoint)?;
+    runtime()?.block_on(async move {
+        let mut search = a.coordinator.connect().await?;
+        let mut work = a.coordinator.connect_work().await?;
+        let outcome = publish(&mut search, &mut work, &ck, a.parent.as_deref())
+            .await
+            .with_context(|| format!("publishing {}", a.checkpoint.display()))?;
+        match outcome {
+            Published::Registered { version, parent } => println!(
+                "published {version} ({}, {}{}); search it with `drfsearch submit --policy {version}`",
+                describe(&ck.package.manifest_json),
+                size(ck.package.weights.len() as u64),
+                parent.map(|p| format!(", parent {p}")).unwrap_or_default()
+            ),
+            Published::AlreadyRegistered { version } => {
+                println!("{version} is already registered with these weights")
+            }
+        }
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::net::SocketAddr;
+    use std::sync::Arc;
+
+    use drfsearch_coordinator::{Config, Coordinator, serve};
+    use drfsearch_sim::zarr::ZarrDataset;
+    use drfsearch_worker::policy::train::windows_from_scene;
+    use drfsearch_worker::policy::{Device, HeadKind, TrainConfig, Trainer};
+    use tokio_util::sync::CancellationToken;
+
+    use super::*;
+    use crate::cmd::client::{connect, connect_work};
+
+    #[test]
+    fn utc_formats_known_instants() {
+        assert_eq!(utc(0), "1970-01-01 00:00:00");
+        // 2024-02-29 12:34:56.789 UTC = 1 709 210 096 789 ms (a leap day).
+        assert_eq!(utc(1_709_210_096_789), "2024-02-29 12:34:56");
+        // One millisecond before the epoch.
+        assert_eq!(utc(-1), "1969-12-31 23:59:59");
+    }
+
+    #[test]
+    fn manifests_are_described_by_kind() {
+        assert_eq!(
+            describe(r#"{"kind":"scripted","ego":"replay"}"#),
+            "scripted replay"
+        );
+        assert_eq!(describe(r#"{"kind":"constant-speed"}"#), "constant-speed");
+        assert_eq!(describe("not json"), "unknown");
+        let m = ModelConfig::preset(Preset::UrbanDriver, HeadKind::Waypoints);
+        assert_eq!(preset_name(&m), Some("urban-driver"));
+    }
+
+    /// A fresh (untrained, seeded) small-preset checkpoint in `dir`, from the real sample.
+    fn fresh_checkpoint(dir: &std::path::Path, seed: u64) -> Manifest {
+        let path = drfsearch_sim::testdata::require_lyft_sample();
+        let scene = ZarrDataset::open(&path)
+            .and_then(|d| d.load_scene(0))
+            .expect("the Lyft sample");
+        let cfg = TrainConfig {
+            seed,
+            ..TrainConfig::default()
+        };
+        let windows = windows_from_scene(&scene, &cfg, 50);
+        let model = ModelConfig::preset(Preset::Small, HeadKind::Spline);
+        Trainer::new(&model, &cfg, windows, vec![], &Device::Cpu)
+            .expect("trainer")
+            .save(dir)
+            .expect("save")
+    }
+
+    async fn coordinator(db: &std::path::Path) -> (Arc<Coordinator>, String, CancellationToken) {
+        let c = Coordinator::open(db, Config::default())
+            .await
+            .expect("open");
+        crate::cmd::serve::register_policies(&c, true, None)
+            .await
+            .expect("builtins");
+        let listener = tokio::net::TcpListener::bind(SocketAddr::from(([127, 0, 0, 1], 0)))
+            .await
+            .expect("bind");
+        let url = format!("http://{}", listener.local_addr().expect("addr"));
+        let stop = CancellationToken::new();
+        tokio::spawn(serve(listener, c.clone(), stop.clone()));
+        (c, url, stop)
+    }
+
+    /// The `publish` path over real gRPC and SQLite: a checkpoint is listed after publishing,
+    /// publishing it again is a no-op, its child gets it as parent from the manifest, a
+    /// version taken by other weights shows the coordinator's refusal, and a damaged folder
+    /// is refused before anything is sent.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn publish_registers_verified_checkpoints_once() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (c, url, stop) = coordinator(&dir.path().join("p.db")).await;
+        let mut search = connect(&url).await.expect("search client");
+        let mut work = connect_work(&url).await.expect("work client");
+
+        let m = fresh_checkpoint(&dir.path().join("a"), 3);
+        let ck = read_checkpoint(&dir.path().join("a")).expect("verified");
+        assert_eq!(ck.version, format!("il-{}", m.version));
+        let first = publish(&mut search, &mut work, &ck, None)
+            .await
+            .expect("publish");
+        assert_eq!(
+            first,
+            Published::Registered {
+                version: ck.version.clone(),
+                parent: None
+            }
+        );
+        let listed = list(&mut search).await.expect("list");
+        let row = listed
+            .iter()
+            .find(|p| p.version == ck.version)
+            .expect("listed");
+        assert_eq!(row.weights_sha256, m.weights_sha256);
+        assert_eq!(row.weights_bytes, ck.package.weights.len() as u64);
+        assert_eq!(describe(&row.manifest_json), "il small/spline it 0");
+        let again = publish(&mut search, &mut work, &ck, None)
+            .await
+            .expect("idempotent");
+        assert_eq!(
+            again,
+            Published::AlreadyRegistered {
+                version: ck.version.clone()
+            }
+        );
+
+        // A child whose manifest names the first as parent.
+        let child_dir = dir.path().join("b");
+        fresh_checkpoint(&child_dir, 4);
+        let mpath = child_dir.join("manifest.json");
+        let mut child: Manifest =
+            serde_json::from_slice(&std::fs::read(&mpath).expect("read")).expect("json");
+        child.parent = Some(m.version.clone());
+        std::fs::write(&mpath, serde_json::to_vec(&child).expect("json")).expect("write");
+        let ck_child = read_checkpoint(&child_dir).expect("child verified");
+        let r = publish(&mut search, &mut work, &ck_child, None)
+            .await
+            .expect("child");
+        assert_eq!(
+            r,
+            Published::Registered {
+                version: ck_child.version.clone(),
+                parent: Some(ck.version.clone())
+            }
+        );
+
+        // The same version name with other weights: the coordinator's refusal is shown.
+        let mut impostor = read_checkpoint(&child_dir).expect("verified");
+        impostor.version = ck.version.clone();
+        let e = publish(&mut search, &mut work, &impostor, None)
+            .await
+            .expect_err("taken");
+        let msg = format!("{e:#}");
+        assert!(msg.contains("immutable"), "{msg}");
+        // An unknown parent given by flag: the coordinator says so.
+        let mut orphan = read_checkpoint(&child_dir).expect("verified");
+        orphan.version = "il-orphan".into();
+        let e = publish(&mut search, &mut work, &orphan, Some("il-missing"))
+            .await
+            .expect_err("unknown parent");
+        assert!(format!("{e:#}").contains("il-missing"), "{e:#}");
+
+        // A flipped weight byte, a missing folder: refused locally.
+        let wpath = child_dir.join("weights.safetensors");
+        let mut bytes = std::fs::read(&wpath).expect("read");
+        let at = bytes.len() - 5;
+        bytes[at] ^= 0x10;
+        std::fs::write(&wpath, &bytes).expect("write");
+        let e = read_checkpoint(&child_dir).expect_err("corrupt");
+        assert!(format!("{e:#}").contains("does not load"), "{e:#}");
+        let e = read_checkpoint(&dir.path().join("nowhere")).expect_err("missing");
+        assert!(format!("{e:#}").contains("does not exist"), "{e:#}");
+
+        assert_eq!(
+            list(&mut search).await.expect("list").len(),
+            3 + 2,
+            "builtins + a + b"
+        );
+        stop.cancel();
+        c.store.close().await;
+    }
+}
