@@ -6,6 +6,7 @@
 mod e2e {
     mod coordinator_grpc;
     mod distributed;
+    mod il_distributed;
     mod policy;
     mod python_client;
     mod reference_behaviours;

@@ -18,7 +18,7 @@ use drfsearch_coordinator::convert::results::result_from_pb;
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, serve};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use drfsearch_sim::rollout::ScriptedEgo;
+use drfsearch_sim::rollout::{EgoPolicy, ScriptedEgo};
 use drfsearch_sim::search::{SearchConfig, SearchOutcome, SelectionConfig, exhaustive};
 use drfsearch_tests::sample_scenario;
 use drfsearch_worker::service::{PolicyPackage, WorkerConfig};
@@ -83,7 +83,7 @@ impl RunningCoordinator {
         self.coordinator.store.close().await;
     }
 
-    async fn client(&self) -> SearchServiceClient<Channel> {
+    pub(super) async fn client(&self) -> SearchServiceClient<Channel> {
         let ch = Channel::from_shared(format!("http://{}", self.addr))
             .expect("uri")
             .connect()
@@ -92,7 +92,7 @@ impl RunningCoordinator {
         SearchServiceClient::new(ch).max_decoding_message_size(64 << 20)
     }
 
-    async fn scalar(&self, sql: &'static str) -> i64 {
+    pub(super) async fn scalar(&self, sql: &'static str) -> i64 {
         sqlx::query_scalar(sql)
             .fetch_one(self.coordinator.store.pool())
             .await
@@ -149,8 +149,14 @@ fn dataset() -> PathBuf {
     drfsearch_sim::testdata::require_lyft_sample()
 }
 
-/// A batch of windows of the real sample starting at `starts`, with M = `agents`.
-fn request(starts: &[u32], agents: u32, key: &str) -> pb::SubmitBatchRequest {
+/// A batch of windows of the real sample starting at `starts`, with M = `agents`, searched
+/// against the registered version `policy`.
+pub(super) fn request(
+    policy: &str,
+    starts: &[u32],
+    agents: u32,
+    key: &str,
+) -> pb::SubmitBatchRequest {
     pb::SubmitBatchRequest {
         scenes: starts
             .iter()
@@ -167,14 +173,14 @@ fn request(starts: &[u32], agents: u32, key: &str) -> pb::SubmitBatchRequest {
             steps: STEPS as u32,
             ..Default::default()
         }),
-        policy_version: POLICY.into(),
+        policy_version: policy.into(),
         idempotency_key: key.into(),
         label: "distributed e2e".into(),
     }
 }
 
-/// The in-process search with the settings the coordinator resolves for `request`.
-fn in_process(start: u32, agents: usize) -> SearchOutcome {
+/// The in-process search of `ego` with the settings the coordinator resolves for `request`.
+fn in_process(start: u32, agents: usize, ego: &dyn EgoPolicy) -> SearchOutcome {
     let cfg = SearchConfig {
         selection: SelectionConfig {
             agents,
@@ -183,17 +189,11 @@ fn in_process(start: u32, agents: usize) -> SearchOutcome {
         },
         ..SearchConfig::default()
     };
-    exhaustive(
-        &sample_scenario(start as usize, STEPS),
-        &ScriptedEgo::Replay,
-        &cfg,
-        1,
-    )
-    .expect("in-process search")
+    exhaustive(&sample_scenario(start as usize, STEPS), ego, &cfg, 1).expect("in-process search")
 }
 
 /// Polls GetBatch until the batch ends (or panics after `limit`).
-async fn wait_finished(
+pub(super) async fn wait_finished(
     c: &mut SearchServiceClient<Channel>,
     batch: &str,
     limit: Duration,
@@ -223,13 +223,14 @@ async fn wait_finished(
     }
 }
 
-/// Asserts that every scene of the finished batch equals the in-process search of its window:
-/// the same agents, every combination's result bit for bit, the same critical pick.
-async fn assert_matches_in_process(
+/// Asserts that every scene of the finished batch equals the in-process search of its window
+/// with `ego`: the same agents, every combination's result bit for bit, the same critical pick.
+pub(super) async fn assert_matches_in_process(
     c: &mut SearchServiceClient<Channel>,
     b: &pb::GetBatchResponse,
     starts: &[u32],
     agents: usize,
+    ego: &dyn EgoPolicy,
 ) {
     assert_eq!(
         b.batch.as_ref().map(|s| s.status()),
@@ -239,7 +240,7 @@ async fn assert_matches_in_process(
     );
     assert_eq!(b.scenes.len(), starts.len());
     for (scene, start) in b.scenes.iter().zip(starts) {
-        let expected = in_process(*start, agents);
+        let expected = in_process(*start, agents, ego);
         let tracks: Vec<u64> = expected.agents.iter().map(|t| t.0).collect();
         assert_eq!(scene.agent_track_ids, tracks, "start {start}: agents");
         let r = c
@@ -275,7 +276,10 @@ async fn assert_matches_in_process(
     }
 }
 
-async fn submit(c: &mut SearchServiceClient<Channel>, req: pb::SubmitBatchRequest) -> String {
+pub(super) async fn submit(
+    c: &mut SearchServiceClient<Channel>,
+    req: pb::SubmitBatchRequest,
+) -> String {
     c.submit_batch(req)
         .await
         .expect("submit")
@@ -284,7 +288,7 @@ async fn submit(c: &mut SearchServiceClient<Channel>, req: pb::SubmitBatchReques
 }
 
 /// Every combination of the batch has exactly one row, and none is missing.
-async fn assert_one_row_per_combination(c: &RunningCoordinator, total: i64) {
+pub(super) async fn assert_one_row_per_combination(c: &RunningCoordinator, total: i64) {
     let rows = c.scalar("SELECT COUNT(*) FROM combination_results").await;
     let distinct = c
         .scalar(
@@ -298,7 +302,7 @@ async fn assert_one_row_per_combination(c: &RunningCoordinator, total: i64) {
     assert_eq!(not_done, 0, "every shard is done");
 }
 
-fn loopback() -> SocketAddr {
+pub(super) fn loopback() -> SocketAddr {
     SocketAddr::from(([127, 0, 0, 1], 0))
 }
 
@@ -311,9 +315,9 @@ async fn three_workers_match_the_in_process_search() {
         .collect();
     let mut client = c.client().await;
     let starts = [10, 60, 110];
-    let batch = submit(&mut client, request(&starts, 4, "three-workers")).await;
+    let batch = submit(&mut client, request(POLICY, &starts, 4, "three-workers")).await;
     let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
-    assert_matches_in_process(&mut client, &b, &starts, 4).await;
+    assert_matches_in_process(&mut client, &b, &starts, 4, &ScriptedEgo::Replay).await;
     assert_one_row_per_combination(&c, 3 * 16).await;
     let shards = c
         .scalar("SELECT COUNT(DISTINCT shard_id) FROM combination_results")
@@ -336,7 +340,7 @@ async fn a_killed_worker_loses_nothing() {
     let c = RunningCoordinator::start(&dir.path().join("r.db"), config(8), loopback()).await;
     let mut client = c.client().await;
     let starts = [10, 80];
-    let batch = submit(&mut client, request(&starts, 5, "killed-worker")).await;
+    let batch = submit(&mut client, request(POLICY, &starts, 5, "killed-worker")).await;
     // The victim starts alone and is killed as soon as it holds leases.
     let (_token, victim) = start_worker(c.addr, "victim", 2, dir.path());
     let t0 = Instant::now();
@@ -371,7 +375,7 @@ async fn a_killed_worker_loses_nothing() {
         .map(|i| start_worker(c.addr, &format!("survivor{i}"), 2, dir.path()))
         .collect();
     let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
-    assert_matches_in_process(&mut client, &b, &starts, 5).await;
+    assert_matches_in_process(&mut client, &b, &starts, 5, &ScriptedEgo::Replay).await;
     assert_one_row_per_combination(&c, 2 * 32).await;
     for id in &orphans {
         let attempts: i64 = sqlx::query_scalar("SELECT attempts FROM shards WHERE id = ?")
@@ -402,7 +406,7 @@ async fn a_restarted_coordinator_resumes_the_batch() {
         .collect();
     let mut client = c.client().await;
     let starts = [10, 60, 110];
-    let batch = submit(&mut client, request(&starts, 5, "restart")).await;
+    let batch = submit(&mut client, request(POLICY, &starts, 5, "restart")).await;
     // Stop once some but not all results are stored.
     let t0 = Instant::now();
     loop {
@@ -421,7 +425,7 @@ async fn a_restarted_coordinator_resumes_the_batch() {
     let c = RunningCoordinator::start(&db, config(4), addr).await;
     let mut client = c.client().await;
     let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
-    assert_matches_in_process(&mut client, &b, &starts, 5).await;
+    assert_matches_in_process(&mut client, &b, &starts, 5, &ScriptedEgo::Replay).await;
     assert_one_row_per_combination(&c, 3 * 32).await;
     let batches = c.scalar("SELECT COUNT(*) FROM batches").await;
     assert_eq!(batches, 1);
