@@ -224,7 +224,7 @@ async fn in_process(
             attempt: 1,
             deadline_ms: 0,
         };
-        let wire = drfsearch_coordinator::service::lease::lease_to_pb(c, &lease).await?;
+        let wire = drfsearch_coordinator::service::lease::lease_to_pb(c, &lease, true).await?;
         tasks.push(ShardTask::from_lease(&wire, a.worker.batch)?);
     }
     let mut elapsed = Duration::ZERO;

@@ -138,6 +138,7 @@ async fn fake_worker(
                 worker_id: id.clone(),
                 free_slots: 1,
                 active_shard_ids: vec![],
+                ..Default::default()
             })
             .await?
             .into_inner();

@@ -55,8 +55,13 @@ async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>>
     Ok(t)
 }
 
-/// The wire lease for a granted shard.
-pub async fn lease_to_pb(c: &Coordinator, l: &Lease) -> Result<pb::ShardLease> {
+/// The wire lease for a granted shard; `with_scenario: false` leaves out the scenario window
+/// (the worker said it holds it).
+pub async fn lease_to_pb(
+    c: &Coordinator,
+    l: &Lease,
+    with_scenario: bool,
+) -> Result<pb::ShardLease> {
     let t = template(c, l.scene).await?;
     Ok(pb::ShardLease {
         shard_id: l.shard.to_string(),
@@ -64,7 +69,7 @@ pub async fn lease_to_pb(c: &Coordinator, l: &Lease) -> Result<pb::ShardLease> {
         deadline_unix_ms: l.deadline_ms,
         batch_id: t.batch_id.clone(),
         scene_id: l.scene.to_string(),
-        scenario: Some(t.scenario.clone()),
+        scenario: with_scenario.then(|| t.scenario.clone()),
         agent_track_ids: t.agents.clone(),
         aggressive: Some(t.aggressive.clone()),
         cautious: Some(t.cautious.clone()),

@@ -1,6 +1,7 @@
 //! `drfsearch.v1.WorkService`: registration, polls (heartbeat + leases), shard completion and
 //! failure, policy download, and the trainer's job queue and policy publishing.
 
+use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -16,7 +17,7 @@ use super::lease::lease_to_pb;
 use crate::convert::Violations;
 use crate::convert::results::result_from_pb;
 use crate::error::{Error, Result};
-use crate::ids::{JobId, PolicyVersion, ShardId, WorkerId};
+use crate::ids::{BatchId, JobId, PolicyVersion, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::FailureOutcome;
 use crate::store::workers::Role;
@@ -41,6 +42,31 @@ fn shard_id(field: &str, s: &str) -> Result<ShardId> {
     ShardId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
 }
 
+/// Most scenes one poll may list in `cached_scenes`.
+pub const MAX_CACHED_SCENES: usize = 256;
+
+/// The scenes a poll says the worker holds the window of.
+fn cached_scenes(refs: &[pb::SceneRef]) -> Result<HashSet<(BatchId, SceneId)>> {
+    if refs.len() > MAX_CACHED_SCENES {
+        return Err(Error::invalid(
+            "cached_scenes",
+            format!("{} scenes (at most {MAX_CACHED_SCENES})", refs.len()),
+        ));
+    }
+    refs.iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let batch = BatchId::parse(&r.batch_id).map_err(|e| {
+                Error::invalid(format!("cached_scenes[{i}].batch_id"), e.to_string())
+            })?;
+            let scene = SceneId::parse(&r.scene_id).map_err(|e| {
+                Error::invalid(format!("cached_scenes[{i}].scene_id"), e.to_string())
+            })?;
+            Ok((batch, scene))
+        })
+        .collect()
+}
+
 impl WorkApi {
     /// PollWork without the transport.
     pub async fn poll(&self, r: pb::PollWorkRequest) -> Result<pb::PollWorkResponse> {
@@ -52,6 +78,7 @@ impl WorkApi {
             .enumerate()
             .map(|(i, s)| shard_id(&format!("active_shard_ids[{i}]"), s))
             .collect::<Result<Vec<_>>>()?;
+        let cached = cached_scenes(&r.cached_scenes)?;
         let now = self.c.now();
         let lease_ms = self.c.config.lease_ms();
         let n = r.free_slots.min(self.c.config.max_leases_per_poll);
@@ -64,7 +91,8 @@ impl WorkApi {
         for l in &granted {
             debug!(worker = %worker, batch = %l.batch, scene = %l.scene, shard = %l.shard,
                    attempt = l.attempt, "shard leased");
-            leases.push(lease_to_pb(&self.c, l).await?);
+            let window = !cached.contains(&(l.batch.clone(), l.scene));
+            leases.push(lease_to_pb(&self.c, l, window).await?);
         }
         if !granted.is_empty() {
             metrics::counter!("drfsearch_leases_granted_total").increment(granted.len() as u64);
@@ -289,7 +317,7 @@ impl WorkService for WorkApi {
             attempt: 1,
             deadline_ms: job.deadline_ms,
         };
-        let l = lease_to_pb(&self.c, &lease).await?;
+        let l = lease_to_pb(&self.c, &lease, true).await?;
         Ok(Response::new(pb::PollTrainingJobResponse {
             job: Some(pb::TrainingJob {
                 job_id: job.id.0,

@@ -212,6 +212,82 @@ async fn concurrent_polls_never_lease_a_shard_twice() {
 }
 
 #[tokio::test]
+async fn leases_leave_out_the_scenario_windows_a_worker_holds() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    // 2 scenes x 2^3 combinations / 2 per shard = 8 shards, 4 per scene.
+    h.search
+        .submit_batch(request(2, 3, ""))
+        .await
+        .expect("submit");
+    let w = h.register().await;
+    let first = poll(&mut h.work, &w, 1).await;
+    assert!(
+        first[0].scenario.is_some(),
+        "a first lease carries its window"
+    );
+    let held = pb::SceneRef {
+        batch_id: first[0].batch_id.clone(),
+        scene_id: first[0].scene_id.clone(),
+    };
+    // The same scene id under another batch is another scene: its windows still come.
+    let elsewhere = pb::SceneRef {
+        batch_id: drfsearch_coordinator::BatchId::random().0,
+        scene_id: held.scene_id.clone(),
+    };
+    let r = h
+        .work
+        .poll_work(pb::PollWorkRequest {
+            worker_id: w.clone(),
+            free_slots: 7,
+            active_shard_ids: vec![first[0].shard_id.clone()],
+            cached_scenes: vec![held.clone(), elsewhere.clone()],
+        })
+        .await
+        .expect("poll listing a held scene")
+        .into_inner();
+    assert_eq!(r.leases.len(), 7);
+    let (same, other): (Vec<_>, Vec<_>) =
+        r.leases.iter().partition(|l| l.scene_id == held.scene_id);
+    assert_eq!((same.len(), other.len()), (3, 4));
+    assert!(
+        same.iter().all(|l| l.scenario.is_none()),
+        "held window resent"
+    );
+    assert!(
+        other.iter().all(|l| l.scenario.is_some()),
+        "a window not held"
+    );
+
+    let bad = h
+        .work
+        .poll_work(pb::PollWorkRequest {
+            worker_id: w.clone(),
+            free_slots: 0,
+            cached_scenes: vec![
+                held,
+                pb::SceneRef {
+                    batch_id: elsewhere.batch_id,
+                    scene_id: "scene seven".into(),
+                },
+            ],
+            ..Default::default()
+        })
+        .await
+        .expect_err("a malformed scene id");
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    let fields: Vec<String> = bad
+        .get_details_bad_request()
+        .expect("field details")
+        .field_violations
+        .into_iter()
+        .map(|v| v.field)
+        .collect();
+    assert_eq!(fields, ["cached_scenes[1].scene_id"]);
+    h.stop().await;
+}
+
+#[tokio::test]
 async fn expired_leases_are_requeued_then_fail_after_max_attempts() {
     let dir = tempfile::tempdir().expect("tempdir");
     let clock = ManualClock::new(1_000_000);
@@ -241,6 +317,7 @@ async fn expired_leases_are_requeued_then_fail_after_max_attempts() {
             worker_id: w.clone(),
             free_slots: 0,
             active_shard_ids: vec![first[0].shard_id.clone()],
+            ..Default::default()
         })
         .await
         .expect("heartbeat")

@@ -58,6 +58,10 @@ pub enum ShardError {
     },
     #[error("search: {0}")]
     Search(#[from] SearchError),
+    /// The lease left out the scenario window of a scene this worker does not hold (a
+    /// coordinator that ignored the poll's `cached_scenes`); a new lease carries it.
+    #[error("the lease has no scenario window and scene {scene} of batch {batch} is not cached")]
+    ScenarioNotHeld { batch: String, scene: String },
     /// The unroll panicked or its thread was lost.
     #[error("the shard's thread failed: {0}")]
     Crashed(String),
@@ -74,6 +78,7 @@ impl ShardError {
             ShardError::PolicyFetch { .. }
             | ShardError::PolicyHash { .. }
             | ShardError::CacheIo { .. }
+            | ShardError::ScenarioNotHeld { .. }
             | ShardError::Crashed(_)
             | ShardError::Shutdown => true,
             ShardError::Search(e) => matches!(e, SearchError::ThreadPool(_)),

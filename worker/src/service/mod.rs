@@ -3,12 +3,14 @@
 //! [`run`] registers, polls for shard leases (the poll is the heartbeat), unrolls each shard
 //! with `drfsearch_sim::search::run_shard` on the blocking pool against the lease's policy
 //! version (fetched once, checked by SHA-256 and cached, see [`policy_cache`]), reports results
-//! or failures, and drains on shutdown. The worker keeps no other state: killing it loses
-//! nothing but the work in flight, which the coordinator re-leases.
+//! or failures, and drains on shutdown. The worker keeps no state but caches (policies, recent
+//! scenario windows): killing it loses nothing but the work in flight, which the coordinator
+//! re-leases.
 //!
 //! - [`config`]: [`WorkerConfig`] (`Default`, `validate`);
 //! - [`run`] (module `run`): the poll loop and the drain;
 //! - [`shard`]: one lease from decode to report;
+//! - [`scenarios`]: the scenario windows held between leases (left out of later leases);
 //! - [`task`]: wire lease -> domain [`ShardTask`], results -> wire;
 //! - [`policy_cache`]: versions -> loaded policies, and the packages `up` registers;
 //! - [`error`]: [`WorkerError`], [`ShardError`] and its conversion to a `ShardFailure`.
@@ -23,6 +25,7 @@ mod context;
 pub mod error;
 pub mod policy_cache;
 mod run;
+pub mod scenarios;
 pub mod shard;
 pub mod task;
 

@@ -4,7 +4,9 @@
 //! heartbeat interval (a third of the lease), so a busy worker is never taken for dead. It
 //! holds `prefetch` leases beyond its `capacity` in a queue: when an unroll ends the next
 //! queued shard starts at once (its results are reported meanwhile) and a poll refills the
-//! queue, so the CPU never waits for the report and poll round trips between shards.
+//! queue, so the CPU never waits for the report and poll round trips between shards. Polls
+//! also list the scenes whose scenario window the worker holds ([`ScenarioCache`]), so a
+//! scene's window travels and is decoded once per worker, not once per shard.
 //!
 //! Shutdown (the token, e.g. SIGTERM) starts a drain: no new leases, heartbeats continue, and
 //! in-flight shards get `drain_timeout` to finish and report; whatever is left is handed back
@@ -19,6 +21,7 @@ use std::time::Duration;
 use drfsearch_proto::PROTOCOL_VERSION;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use drfsearch_sim::scenario::Scenario;
 use tokio::sync::mpsc;
 use tokio::task::JoinSet;
 use tokio::time::Instant;
@@ -30,6 +33,7 @@ use tracing::{Instrument, debug, info, info_span, warn};
 use super::config::WorkerConfig;
 use super::context::Context;
 use super::error::{ShardError, WorkerError};
+use super::scenarios::{self, ScenarioCache};
 use super::shard::{ShardEnd, run_lease};
 
 /// Largest gRPC message sent or received (shard results with every series).
@@ -132,13 +136,21 @@ struct Active {
     revoke: CancellationToken,
 }
 
+/// A lease waiting for a slot, with its scenario window resolved on arrival.
+struct Queued {
+    lease: pb::ShardLease,
+    scenario: Result<Arc<Scenario>, ShardError>,
+}
+
 struct Loop {
     ctx: Arc<Context>,
     agreed: Agreed,
     /// Every lease held: unrolling, reporting, or queued (all listed in heartbeats).
     active: HashMap<String, Active>,
     /// Leases waiting for a free slot (the prefetch), oldest first.
-    queued: VecDeque<pb::ShardLease>,
+    queued: VecDeque<Queued>,
+    /// Scenario windows of recent scenes, listed in every poll.
+    scenarios: ScenarioCache,
     /// Shards whose unroll is still running (at most `capacity`).
     computing: HashSet<String>,
     computed_tx: mpsc::UnboundedSender<String>,
@@ -156,6 +168,7 @@ impl Loop {
             agreed,
             active: HashMap::new(),
             queued: VecDeque::new(),
+            scenarios: ScenarioCache::new(scenarios::DEFAULT_SCENES),
             computing: HashSet::new(),
             computed_tx,
             computed_rx,
@@ -213,7 +226,7 @@ impl Loop {
                             info!(shard = %id, "lease revoked");
                             a.revoke.cancel();
                         }
-                        if let Some(i) = self.queued.iter().position(|l| &l.shard_id == id) {
+                        if let Some(i) = self.queued.iter().position(|q| &q.lease.shard_id == id) {
                             self.queued.remove(i);
                             self.active.remove(id);
                         }
@@ -263,23 +276,25 @@ impl Loop {
         info!("worker stopped");
     }
 
-    async fn poll(&self, free: u32) -> Result<pb::PollWorkResponse, tonic::Status> {
+    async fn poll(&mut self, free: u32) -> Result<pb::PollWorkResponse, tonic::Status> {
         let mut client = self.ctx.client.clone();
         client
             .poll_work(pb::PollWorkRequest {
                 worker_id: self.ctx.worker_id(),
                 free_slots: free,
                 active_shard_ids: self.active.keys().cloned().collect(),
+                cached_scenes: self.scenarios.advertise(),
             })
             .await
             .map(|r| r.into_inner())
     }
 
     /// Takes a new lease: runs it if a slot is free, else queues it.
-    fn start(&mut self, lease: pb::ShardLease) {
+    fn start(&mut self, mut lease: pb::ShardLease) {
         if self.active.contains_key(&lease.shard_id) {
             return;
         }
+        let scenario = self.scenarios.resolve(&mut lease);
         self.active.insert(
             lease.shard_id.clone(),
             Active {
@@ -287,14 +302,14 @@ impl Loop {
             },
         );
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
-        self.queued.push_back(lease);
+        self.queued.push_back(Queued { lease, scenario });
         self.start_queued();
     }
 
     /// Starts queued leases while fewer than `capacity` shards unroll.
     fn start_queued(&mut self) {
         while self.computing.len() < self.ctx.config.capacity as usize {
-            let Some(lease) = self.queued.pop_front() else {
+            let Some(Queued { lease, scenario }) = self.queued.pop_front() else {
                 return;
             };
             let Some(revoke) = self.active.get(&lease.shard_id).map(|a| a.revoke.clone()) else {
@@ -304,6 +319,7 @@ impl Loop {
             self.tasks.spawn(run_lease(
                 self.ctx.clone(),
                 lease,
+                scenario,
                 revoke,
                 self.stop.clone(),
                 self.computed_tx.clone(),
@@ -314,7 +330,7 @@ impl Loop {
     /// Drain started: queued leases are handed back at once (retryable), not run.
     async fn hand_back_queued(&mut self) {
         let failure = pb::ShardFailure::from(&ShardError::Shutdown);
-        for lease in std::mem::take(&mut self.queued) {
+        for Queued { lease, .. } in std::mem::take(&mut self.queued) {
             self.active.remove(&lease.shard_id);
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {

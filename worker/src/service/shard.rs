@@ -1,4 +1,5 @@
-//! One leased shard, from lease to CompleteShard: decode at the edge, get the policy from the
+//! One leased shard, from lease to CompleteShard: decode at the edge (the scenario window comes
+//! resolved from the poll loop's [`super::scenarios::ScenarioCache`]), get the policy from the
 //! cache, unroll with `drfsearch_sim::search::run_shard` on the blocking pool (never on the
 //! runtime that sends heartbeats), then report results or a failure, retrying the report while
 //! the coordinator is unreachable (its lease stays alive: the poll loop keeps listing the shard).
@@ -7,6 +8,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use drfsearch_proto::v1 as pb;
+use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{CombinationResult, run_shard};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
@@ -35,6 +37,7 @@ pub enum ShardEnd {
 pub async fn run_lease(
     ctx: Arc<Context>,
     lease: pb::ShardLease,
+    scenario: Result<Arc<Scenario>, ShardError>,
     revoked: CancellationToken,
     stop: CancellationToken,
     computed: mpsc::UnboundedSender<String>,
@@ -44,7 +47,7 @@ pub async fn run_lease(
                           shard = %key.shard_id, attempt = key.attempt);
     let id = key.shard_id.clone();
     let end = async move {
-        let work = execute(&ctx, &lease);
+        let work = async { execute(&ctx, &lease, scenario?).await };
         let outcome = tokio::select! {
             _ = revoked.cancelled() => None,
             _ = stop.cancelled() => Some(Err(ShardError::Shutdown)),
@@ -65,8 +68,9 @@ pub async fn run_lease(
 async fn execute(
     ctx: &Context,
     lease: &pb::ShardLease,
+    scenario: Arc<Scenario>,
 ) -> Result<Vec<CombinationResult>, ShardError> {
-    let task = ShardTask::from_lease(lease, ctx.config.batch)?;
+    let task = ShardTask::with_scenario(lease, ctx.config.batch, scenario)?;
     let mut client = ctx.client.clone();
     let policy = ctx.cache.get(&task.policy, &mut client).await?;
     let started = Instant::now();

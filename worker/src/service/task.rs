@@ -4,6 +4,7 @@
 //! read the wire identically and a distributed search equals the in-process one bit for bit.
 
 use std::ops::Range;
+use std::sync::Arc;
 
 use drfsearch_coordinator::convert::Violations;
 use drfsearch_coordinator::convert::results::result_to_pb;
@@ -38,7 +39,8 @@ pub struct PolicyRef {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ShardTask {
     pub key: ShardKey,
-    pub scenario: Scenario,
+    /// Shared with the worker's scenario cache and the scene's other shards.
+    pub scenario: Arc<Scenario>,
     pub agents: Vec<TrackId>,
     pub config: SearchConfig,
     pub policy: PolicyRef,
@@ -73,16 +75,35 @@ impl ShardKey {
     }
 }
 
+/// Decodes a lease's scenario window.
+pub fn decode_scenario(wire: &pb::Scenario) -> Result<Scenario, ShardError> {
+    let mut v = Violations::default();
+    let scenario = scenario_from_pb(wire, "scenario", &mut v);
+    if !v.is_empty() {
+        return Err(violations(v));
+    }
+    scenario.ok_or_else(|| lease_err("scenario", "undecodable"))
+}
+
 impl ShardTask {
-    /// Decodes a lease; `batch` is the worker's batched-unroll size (it does not change any
-    /// result, only how many combinations share a policy call).
+    /// Decodes a lease that carries its scenario window; `batch` is the worker's batched-unroll
+    /// size (it does not change any result, only how many combinations share a policy call).
     pub fn from_lease(l: &pb::ShardLease, batch: usize) -> Result<Self, ShardError> {
-        let mut v = Violations::default();
-        let scenario = l
+        let wire = l
             .scenario
             .as_ref()
             .ok_or_else(|| lease_err("scenario", "required"))?;
-        let scenario = scenario_from_pb(scenario, "scenario", &mut v);
+        Self::with_scenario(l, batch, Arc::new(decode_scenario(wire)?))
+    }
+
+    /// Decodes the rest of a lease whose window was resolved already (see
+    /// [`super::scenarios::ScenarioCache`]); the lease's own `scenario` field is not read.
+    pub fn with_scenario(
+        l: &pb::ShardLease,
+        batch: usize,
+        scenario: Arc<Scenario>,
+    ) -> Result<Self, ShardError> {
+        let mut v = Violations::default();
         let aggressive = l
             .aggressive
             .as_ref()
@@ -118,7 +139,6 @@ impl ShardTask {
         if !v.is_empty() {
             return Err(violations(v));
         }
-        let scenario = scenario.ok_or_else(|| lease_err("scenario", "undecodable"))?;
         Ok(Self {
             key: ShardKey::of(l),
             scenario,

@@ -250,6 +250,7 @@ pub async fn poll(
         worker_id: worker.into(),
         free_slots: slots,
         active_shard_ids: vec![],
+        ..Default::default()
     })
     .await
     .expect("poll")
