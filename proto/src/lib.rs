@@ -7,7 +7,8 @@
 //!
 //! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
-//! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration.
+//! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
+//! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send.
 
 /// The generated code of package `drfsearch.v1`.
 #[allow(missing_debug_implementations, clippy::all, clippy::unwrap_used)]
@@ -23,6 +24,9 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 /// The worker protocol version this contract defines. A worker registering with another version
 /// is refused with `FailedPrecondition`; bump it on any incompatible change to `WorkService`.
 pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Most scenes one `PollWorkRequest` may list in `cached_scenes`.
+pub const MAX_CACHED_SCENES: usize = 256;
 
 #[cfg(test)]
 mod tests {

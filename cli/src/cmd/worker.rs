@@ -33,6 +33,10 @@ pub struct WorkerOptions {
     /// Combinations per batched policy call.
     #[arg(long, default_value_t = 64, env = "DRFSEARCH_BATCH")]
     pub batch: usize,
+    /// Scenes whose scenario window is kept between leases, so later leases of the scene come
+    /// without it (0: every lease carries its window; at most 256).
+    #[arg(long, default_value_t = 16, env = "DRFSEARCH_WORKER_SCENARIO_CACHE")]
+    pub scenario_cache: usize,
     /// Seconds in-flight shards may take to finish after shutdown is requested.
     #[arg(long, default_value_t = 30.0, env = "DRFSEARCH_DRAIN_TIMEOUT_S")]
     pub drain_timeout_s: f64,
@@ -57,6 +61,7 @@ impl WorkerOptions {
             batch: self.batch,
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_s),
             rpc_timeout: d.rpc_timeout,
+            scenario_cache: self.scenario_cache,
         };
         cfg.validate()?;
         Ok(cfg)

@@ -5,9 +5,9 @@ use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Instant;
 
-use drfsearch_proto::PROTOCOL_VERSION;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_server::WorkService;
+use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
@@ -41,9 +41,6 @@ fn worker_id(s: &str) -> Result<WorkerId> {
 fn shard_id(field: &str, s: &str) -> Result<ShardId> {
     ShardId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
 }
-
-/// Most scenes one poll may list in `cached_scenes`.
-pub const MAX_CACHED_SCENES: usize = 256;
 
 /// The scenes a poll says the worker holds the window of.
 fn cached_scenes(refs: &[pb::SceneRef]) -> Result<HashSet<(BatchId, SceneId)>> {

@@ -43,6 +43,10 @@ pub struct WorkerConfig {
     pub drain_timeout: Duration,
     /// Timeout of one RPC (polls, completions, connection attempts).
     pub rpc_timeout: Duration,
+    /// Scenes whose decoded scenario window is kept between leases (listed in every poll, so
+    /// their later leases come without it); 0 keeps none. At most
+    /// [`drfsearch_proto::MAX_CACHED_SCENES`].
+    pub scenario_cache: usize,
 }
 
 impl Default for WorkerConfig {
@@ -59,6 +63,7 @@ impl Default for WorkerConfig {
             batch: 64,
             drain_timeout: Duration::from_secs(30),
             rpc_timeout: Duration::from_secs(30),
+            scenario_cache: 16,
         }
     }
 }
@@ -106,6 +111,16 @@ impl WorkerConfig {
         if self.name.chars().count() > 200 {
             return bad("name", "at most 200 characters".into());
         }
+        if self.scenario_cache > drfsearch_proto::MAX_CACHED_SCENES {
+            return bad(
+                "scenario_cache",
+                format!(
+                    "{} is above {}",
+                    self.scenario_cache,
+                    drfsearch_proto::MAX_CACHED_SCENES
+                ),
+            );
+        }
         if self.policy_cache_dir.as_os_str().is_empty() {
             return bad("policy_cache_dir", "must not be empty".into());
         }
@@ -148,6 +163,13 @@ mod tests {
                 ..Default::default()
             }),
             Err("poll_interval")
+        );
+        assert_eq!(
+            field(WorkerConfig {
+                scenario_cache: drfsearch_proto::MAX_CACHED_SCENES + 1,
+                ..Default::default()
+            }),
+            Err("scenario_cache")
         );
     }
 }

@@ -33,7 +33,7 @@ use tracing::{Instrument, debug, info, info_span, warn};
 use super::config::WorkerConfig;
 use super::context::Context;
 use super::error::{ShardError, WorkerError};
-use super::scenarios::{self, ScenarioCache};
+use super::scenarios::ScenarioCache;
 use super::shard::{ShardEnd, run_lease};
 
 /// Largest gRPC message sent or received (shard results with every series).
@@ -163,12 +163,13 @@ struct Loop {
 impl Loop {
     fn new(ctx: Arc<Context>, agreed: Agreed) -> Self {
         let (computed_tx, computed_rx) = mpsc::unbounded_channel();
+        let scenarios = ScenarioCache::new(ctx.config.scenario_cache);
         Self {
             ctx,
             agreed,
             active: HashMap::new(),
             queued: VecDeque::new(),
-            scenarios: ScenarioCache::new(scenarios::DEFAULT_SCENES),
+            scenarios,
             computing: HashSet::new(),
             computed_tx,
             computed_rx,

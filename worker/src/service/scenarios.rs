@@ -17,9 +17,6 @@ use drfsearch_sim::scenario::Scenario;
 use super::error::ShardError;
 use super::task::decode_scenario;
 
-/// Scenes kept by default: a few batches' worth of distinct scenes in flight at once.
-pub const DEFAULT_SCENES: usize = 16;
-
 /// (batch id, scene id) as on the wire.
 type SceneKey = (String, String);
 
