@@ -147,14 +147,11 @@ async fn a_published_il_policy_searched_by_two_workers_matches_the_in_process_se
     publish_and_search(1 << AGENTS, &[10, 60, 110, 160]).await;
 }
 
-/// Shards of 2 combinations: a worker unrolls 2 at a time, the in-process search 8. DESIGN.md
-/// requires every combination's result to be independent of what it is batched with, but
-/// the IL forward pass is not: its tail (`worker/src/policy/folded.rs::matmul`) multiplies
-/// batches of at most `SMALL_ROWS` (4) rows with `SmallMatmul` and larger ones with candle's
-/// GEMM, whose sums are ordered differently (the costs differ in the 8th digit). Un-ignore
-/// once the two paths agree.
+/// Shards of 2 combinations: a worker unrolls 2 at a time, the in-process search 8 (the tail's
+/// products go through `SmallMatmul` on the workers and candle's GEMM in process). Every
+/// combination's result must not depend on what it is batched with (DESIGN.md), so the two
+/// still agree bit for bit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "IL results depend on the unroll batch size (SmallMatmul below 5 rows vs GEMM)"]
 async fn il_results_do_not_depend_on_the_shard_size() {
     publish_and_search(2, &[10, 60]).await;
 }

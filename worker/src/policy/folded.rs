@@ -37,8 +37,8 @@ use candle_core::{DType, Tensor};
 use crate::policy::error::Error;
 use crate::policy::features::ModelInputs;
 use crate::policy::fused::{
-    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, MaxAddNormalize, SMALL_ROWS,
-    SmallMatmul,
+    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, K_BLOCK, MaxAddNormalize,
+    SMALL_ROWS, SmallMatmul,
 };
 use crate::policy::model::{Mode, Segments, UrbanDriver, bias_of};
 
@@ -307,14 +307,28 @@ fn subgraph_chunked(
     }
 }
 
-/// `x w` for the tail (contiguous operands): candle's GEMM, or [`SmallMatmul`] for a few rows.
+/// `x w` for the tail (contiguous operands): [`SmallMatmul`] for a few rows, else candle's
+/// GEMM, one call per [`K_BLOCK`] of the inner dimension with the partial products added in
+/// order. Both give each row the same bits, so an instance's outputs do not depend on the batch
+/// it is in (see [`K_BLOCK`]).
 fn matmul(x: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
     let rows = x.dims().iter().rev().nth(1).copied().unwrap_or(0);
+    let k = x.dims().last().copied().unwrap_or(0);
     if rows <= SMALL_ROWS {
-        x.apply_op2_no_bwd(w, &SmallMatmul)
-    } else {
-        x.matmul(w)
+        return x.apply_op2_no_bwd(w, &SmallMatmul);
     }
+    if k <= K_BLOCK {
+        return x.matmul(w);
+    }
+    let (xd, wd) = (x.rank() - 1, w.rank() - 2);
+    let mut sum = x
+        .narrow(xd, 0, K_BLOCK)?
+        .matmul(&w.narrow(wd, 0, K_BLOCK)?)?;
+    for lo in (K_BLOCK..k).step_by(K_BLOCK) {
+        let len = K_BLOCK.min(k - lo);
+        sum = sum.add(&x.narrow(xd, lo, len)?.matmul(&w.narrow(wd, lo, len)?)?)?;
+    }
+    Ok(sum)
 }
 
 /// `(batch, outputs)` from the normalised elements `e` `(E, d)`: the rewritten attention (see
@@ -414,6 +428,57 @@ mod tests {
                 for (a, b) in reference.iter().zip(&one) {
                     let (a, b) = (f32::from_bits(*a), f32::from_bits(*b));
                     assert!((a - b).abs() <= 1e-4 * scale, "{preset:?}: {a} vs {b}");
+                }
+            })
+            .expect("probe");
+        }
+    }
+
+    /// An instance's outputs do not depend on what else is in its batch: a batch of any size
+    /// gives every instance the bits it gets alone. Sizes cover `SmallMatmul` (up to
+    /// `SMALL_ROWS`), candle's GEMM, and both sides of GEMM's small-matrix blocking (64 rows).
+    /// This is what lets shards of any size, and workers with any `--batch`, agree bit for bit.
+    #[test]
+    fn outputs_do_not_depend_on_the_batch() {
+        let path = drfsearch_sim::testdata::require_lyft_sample();
+        let scene = ZarrDataset::open(&path)
+            .and_then(|d| d.load_scene(0))
+            .expect("sample scene");
+        let windows = windows_from_scene(&scene, &TrainConfig::default(), 2);
+        assert!(windows.len() >= 70, "{} windows", windows.len());
+        for (preset, head) in [
+            (Preset::Small, HeadKind::Spline),
+            (Preset::UrbanDriver, HeadKind::Spline),
+            (Preset::UrbanDriver, HeadKind::Waypoints),
+        ] {
+            let cfg = ModelConfig::preset(preset, head);
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+            let model = UrbanDriver::new(&cfg, vb).expect("model");
+            params::init_deterministic(&varmap, 11).expect("init");
+            let folded = FoldedWeights::new(&model).expect("fold");
+            probe::with_views(&windows[..70], 0, |views| {
+                let forward = |vs: &[_]| {
+                    let mut fb = FeatureBatch::new(cfg.features);
+                    for v in vs {
+                        fb.push(v);
+                    }
+                    let x = fb.pack(&Device::Cpu).expect("pack");
+                    bits(&model.forward_folded(&x, &folded).expect("forward"))
+                };
+                let alone: Vec<Vec<u32>> = views
+                    .iter()
+                    .map(|v| forward(std::slice::from_ref(v)))
+                    .collect();
+                for n in [2, 4, 5, 8, 64, 65, 70] {
+                    let together = forward(&views[..n]);
+                    let per = together.len() / n;
+                    for (i, a) in alone[..n].iter().enumerate() {
+                        assert!(
+                            together[i * per..(i + 1) * per] == a[..],
+                            "{preset:?} {head:?}: instance {i} in a batch of {n}"
+                        );
+                    }
                 }
             })
             .expect("probe");

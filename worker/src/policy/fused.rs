@@ -541,11 +541,21 @@ impl CustomOp2 for EgoAttention<'_> {
 /// Rows up to which [`SmallMatmul`] replaces a GEMM call.
 pub(crate) const SMALL_ROWS: usize = 4;
 
+/// Inner dimension of one GEMM call in the tail (see [`crate::policy::folded`]'s `matmul`):
+/// deeper products are split into blocks this deep and the partial products added in order.
+/// gemm blocks the inner dimension itself above 512, by a depth that depends on the output's
+/// shape; at most 512 deep, every output value is one fused multiply-add chain over `k` in
+/// order, whatever the number of rows, and [`SmallMatmul`] computes exactly that chain.
+pub(crate) const K_BLOCK: usize = 512;
+
 /// `x w` for `x` `(m, k)` and `w` `(k, n)`, or batched `(b, m, k) x (b, k, n)`, with few rows
-/// (the tail at batch 1): each output row is `sum_k x_k w_k`, accumulated over `k` in order.
-/// Nothing is packed, and a candle matmul's fixed cost (about 20 us: it looks up the thread
-/// count, reading `/proc/cpuinfo`, unless `RAYON_NUM_THREADS` is set) is avoided; at one row
-/// the product is bound by reading `w` either way.
+/// (the tail at batch 1). Bit for bit what candle's GEMM gives each row of a bigger matrix:
+/// per block of [`K_BLOCK`] inner indices, a fused multiply-add chain over `k` in order from
+/// zero (gemm's micro-kernels accumulate the same way), and the blocks' sums added in order.
+/// So an instance's outputs do not depend on how many others share its batch. Nothing is
+/// packed, and a candle matmul's fixed cost (about 20 us: it looks up the thread count,
+/// reading `/proc/cpuinfo`, unless `RAYON_NUM_THREADS` is set) is avoided; at one row the
+/// product is bound by reading `w` either way.
 #[derive(Debug)]
 pub(crate) struct SmallMatmul;
 
@@ -571,17 +581,29 @@ impl CustomOp2 for SmallMatmul {
         if k != k2 {
             candle_core::bail!("small-matmul: inner sizes {k} and {k2} differ")
         }
+        let n1 = n.max(1);
         let mut out = vec![0f32; batch * m * n];
+        let mut block = vec![0f32; if k > K_BLOCK { n } else { 0 }];
         simd(
             #[inline(always)]
             || {
                 for (bi, ob) in out.chunks_exact_mut((m * n).max(1)).enumerate() {
                     let wb = &w[bi * k * n..(bi + 1) * k * n];
-                    for (i, row) in ob.chunks_exact_mut(n.max(1)).enumerate() {
+                    for (i, row) in ob.chunks_exact_mut(n1).enumerate() {
                         let xr = &x[(bi * m + i) * k..(bi * m + i + 1) * k];
-                        for (&a, wr) in xr.iter().zip(wb.chunks_exact(n.max(1))) {
-                            for (o, &v) in row.iter_mut().zip(wr) {
-                                *o += a * v;
+                        let blocks = xr.chunks(K_BLOCK).zip(wb.chunks(K_BLOCK * n1));
+                        for (j, (xs, ws)) in blocks.enumerate() {
+                            let acc: &mut [f32] = if j == 0 { &mut *row } else { &mut block[..] };
+                            acc.fill(0.0);
+                            for (&a, wr) in xs.iter().zip(ws.chunks_exact(n1)) {
+                                for (o, &v) in acc.iter_mut().zip(wr) {
+                                    *o = a.mul_add(v, *o);
+                                }
+                            }
+                            if j > 0 {
+                                for (o, &p) in row.iter_mut().zip(&block) {
+                                    *o += p;
+                                }
                             }
                         }
                     }
