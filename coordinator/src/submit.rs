@@ -4,21 +4,28 @@
 //! Scenes come from dataset references (read with the zarr reader; this blocks, so it runs on
 //! the blocking pool) or inline windows; the DRF agents of each scene are chosen here with
 //! `drfsearch_sim::search::select_agents` and stored, so every shard uses the same agents.
+//!
+//! How a dataset reference becomes a window ([`window_config`], [`load_scene`], [`cut_window`])
+//! is public so that a client without a shared filesystem can cut the same windows itself and
+//! send them inline ([`inline_dataset_refs`], `drfsearch submit --inline`): both paths must give
+//! the same scenario, bit for bit, or the two submissions would search different scenes.
 
 use std::collections::HashMap;
 
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
+use drfsearch_sim::scenario::{Scenario, ScenarioConfig, ScenarioError};
+use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::select_agents;
-use drfsearch_sim::zarr::ZarrDataset;
+use drfsearch_sim::zarr::{ZarrDataset, ZarrError};
 use prost::Message;
 
 use crate::config::Config;
 use crate::convert::Violations;
-use crate::convert::scenario::scenario_from_pb;
+use crate::convert::scenario::{scenario_from_pb, scenario_to_pb};
 use crate::convert::settings::settings_from_pb;
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion};
+use crate::settings::BatchSettings;
 use crate::store::batches::{NewBatch, NewScene};
 use crate::store::policies::sha256_hex;
 
@@ -84,12 +91,7 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
     if !v.is_empty() {
         return Err(Error::InvalidArgument(v.0));
     }
-    let window = ScenarioConfig {
-        start_frame: 0,
-        steps: settings.steps,
-        history: settings.history,
-        future: settings.future,
-    };
+    let window = window_config(&settings);
     let mut datasets: HashMap<String, std::result::Result<ZarrDataset, String>> = HashMap::new();
     let mut scenes = Vec::with_capacity(req.scenes.len());
     for (i, s) in req.scenes.iter().enumerate() {
@@ -162,6 +164,126 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
     })
 }
 
+/// The window a batch cuts from each dataset scene (`start_frame` 0: each reference sets its
+/// own): the batch's steps, history and future.
+pub fn window_config(settings: &BatchSettings) -> ScenarioConfig {
+    ScenarioConfig {
+        start_frame: 0,
+        steps: settings.steps,
+        history: settings.history,
+        future: settings.future,
+    }
+}
+
+/// Why a dataset reference does not give a window.
+#[derive(Debug, thiserror::Error)]
+pub enum WindowError {
+    #[error("{scene} is past the dataset's {count} scenes")]
+    NoSuchScene { scene: usize, count: usize },
+    #[error("cannot load the scene: {0}")]
+    Load(Box<ZarrError>),
+    #[error("{0}")]
+    Cut(ScenarioError),
+}
+
+/// Loads scene `index` of an opened dataset, checking it exists first.
+pub fn load_scene(ds: &ZarrDataset, index: usize) -> std::result::Result<Scene, WindowError> {
+    if index >= ds.num_scenes() {
+        return Err(WindowError::NoSuchScene {
+            scene: index,
+            count: ds.num_scenes(),
+        });
+    }
+    ds.load_scene(index)
+        .map_err(|e| WindowError::Load(Box::new(e)))
+}
+
+/// Cuts the window starting at `start_frame` out of `scene` with `window`'s steps, history and
+/// future: the scenario SubmitBatch stores for a dataset reference.
+pub fn cut_window(
+    scene: &Scene,
+    start_frame: usize,
+    window: &ScenarioConfig,
+) -> std::result::Result<Scenario, WindowError> {
+    let cfg = ScenarioConfig {
+        start_frame,
+        ..*window
+    };
+    Scenario::from_scene(scene, &cfg).map_err(WindowError::Cut)
+}
+
+/// Why a request's dataset references cannot be turned into inline windows.
+#[derive(Debug, thiserror::Error)]
+pub enum InlineError {
+    #[error("cannot open the dataset {path}: {error}")]
+    Open { path: String, error: Box<ZarrError> },
+    #[error("scene {scene}, start frame {start} of {path}: {error}")]
+    Window {
+        path: String,
+        scene: u32,
+        start: u32,
+        error: WindowError,
+    },
+}
+
+/// Replaces every dataset reference of `req` with the inline window SubmitBatch would cut for
+/// it (the same settings resolution and [`cut_window`]), so a coordinator that cannot read the
+/// dataset searches the same scenarios. Inline scenes are left as they are. `on_window(done,
+/// total)` runs after each window. Blocking: reads the zarr dataset.
+///
+/// Steps, history and future are resolved from `req.settings` as the coordinator resolves
+/// them; the server's limits (`max_steps`, ...) are still checked by the server.
+pub fn inline_dataset_refs(
+    req: &mut pb::SubmitBatchRequest,
+    mut on_window: impl FnMut(usize, usize),
+) -> std::result::Result<(), InlineError> {
+    let mut ignored = Violations::default();
+    let settings = settings_from_pb(req.settings.as_ref(), &Config::default(), &mut ignored);
+    let window = window_config(&settings);
+    let total = req
+        .scenes
+        .iter()
+        .filter(|s| matches!(s.source, Some(pb::scene_input::Source::Dataset(_))))
+        .count();
+    let mut datasets: HashMap<String, ZarrDataset> = HashMap::new();
+    // References usually come scene by scene: keep the last scene loaded.
+    let mut last: Option<(String, u32, Scene)> = None;
+    let mut done = 0;
+    for input in &mut req.scenes {
+        let Some(pb::scene_input::Source::Dataset(d)) = &input.source else {
+            continue;
+        };
+        let path = d.dataset_path.clone();
+        let window_err = |error| InlineError::Window {
+            path: path.clone(),
+            scene: d.scene_index,
+            start: d.start_frame,
+            error,
+        };
+        if !matches!(&last, Some((p, i, _)) if *p == path && *i == d.scene_index) {
+            let ds = match datasets.entry(path.clone()) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert(ZarrDataset::open(&path).map_err(|error| InlineError::Open {
+                        path: path.clone(),
+                        error: Box::new(error),
+                    })?)
+                }
+            };
+            let scene = load_scene(ds, d.scene_index as usize).map_err(window_err)?;
+            last = Some((path.clone(), d.scene_index, scene));
+        }
+        let Some((_, _, scene)) = &last else {
+            continue;
+        };
+        let scenario = cut_window(scene, d.start_frame as usize, &window).map_err(window_err)?;
+        input.source = Some(pb::scene_input::Source::Inline(scenario_to_pb(&scenario)));
+        done += 1;
+        on_window(done, total);
+    }
+    Ok(())
+}
+
 fn dataset_scene(
     d: &pb::DatasetSceneRef,
     window: &ScenarioConfig,
@@ -186,32 +308,14 @@ fn dataset_scene(
             return None;
         }
     };
-    if d.scene_index as usize >= ds.num_scenes() {
-        v.push(
-            format!("{path}.dataset.scene_index"),
-            format!(
-                "{} is past the dataset's {} scenes",
-                d.scene_index,
-                ds.num_scenes()
-            ),
-        );
-        return None;
-    }
-    let scene = match ds.load_scene(d.scene_index as usize) {
+    let scene = match load_scene(ds, d.scene_index as usize) {
         Ok(s) => s,
         Err(e) => {
-            v.push(
-                format!("{path}.dataset.scene_index"),
-                format!("cannot load the scene: {e}"),
-            );
+            v.push(format!("{path}.dataset.scene_index"), e.to_string());
             return None;
         }
     };
-    let cfg = ScenarioConfig {
-        start_frame: d.start_frame as usize,
-        ..*window
-    };
-    match Scenario::from_scene(&scene, &cfg) {
+    match cut_window(&scene, d.start_frame as usize, window) {
         Ok(s) => Some(s),
         Err(e) => {
             v.push(format!("{path}.dataset.start_frame"), e.to_string());

@@ -7,6 +7,7 @@ mod e2e {
     mod coordinator_grpc;
     mod distributed;
     mod il_distributed;
+    mod inline_submit;
     mod policy;
     mod python_client;
     mod reference_behaviours;

@@ -1,14 +1,22 @@
 //! `drfsearch submit` and `drfsearch watch`: send a batch of dataset scenes to the coordinator,
 //! and follow a batch's progress (an indicatif bar fed by the WatchBatch stream).
+//!
+//! By default a batch names its scenes by dataset path, and the coordinator reads the dataset.
+//! `--inline` is for a coordinator that cannot (another machine, a container without the data):
+//! the CLI cuts the windows with the coordinator's own code
+//! (`drfsearch_coordinator::submit::inline_dataset_refs`) and sends them in the request, so
+//! both ways search the same scenarios and give the same results.
 
 use std::path::PathBuf;
+use std::time::Instant;
 
 use anyhow::Context;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use prost::Message;
 use tonic::transport::Channel;
 
-use crate::cmd::client::{CoordinatorAddr, runtime, status};
+use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
 use crate::common::progress;
 
 /// A list of indices given as `0,2,5-7`.
@@ -40,7 +48,8 @@ pub fn parse_list(s: &str) -> Result<IndexList, String> {
 /// What to search: scenes of a dataset and the search settings.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BatchArgs {
-    /// Lyft-format zarr dataset, as the coordinator sees it (default: the real sample).
+    /// Lyft-format zarr dataset, as the coordinator sees it (default: the real sample); with
+    /// `submit --inline`, as this machine sees it.
     #[arg(long, env = "DRFSEARCH_DATA")]
     pub data: Option<PathBuf>,
     /// Scene indices: a list and/or ranges, e.g. `0,2,5-7`.
@@ -121,6 +130,49 @@ pub struct Args {
     /// Follow the batch until it ends and print its scenes.
     #[arg(long, env = "DRFSEARCH_WAIT")]
     pub wait: bool,
+    /// Read `--data` here and send the scenario windows in the request instead of dataset
+    /// references, for a coordinator that cannot read the dataset. Results are the same as by
+    /// reference. The whole batch travels in one message of at most 64 MiB (the coordinator's
+    /// default `max_message_bytes`; a 40-step window of the sample is 0.23 MiB, so about 280
+    /// windows): a larger batch is refused before sending; split it into several batches.
+    #[arg(long, env = "DRFSEARCH_INLINE")]
+    pub inline: bool,
+}
+
+/// Replaces the request's dataset references with the windows cut here (a progress bar while
+/// cutting), and checks that the request fits in one message.
+pub fn inline_windows(req: &mut pb::SubmitBatchRequest) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let bar = progress(req.scenes.len() as u64, "windows");
+    let cut = drfsearch_coordinator::submit::inline_dataset_refs(req, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    cut.context("cutting the windows to send inline")?;
+    let bytes = req.encoded_len();
+    let mib = |b: usize| b as f64 / (1 << 20) as f64;
+    tracing::info!(
+        windows = req.scenes.len(),
+        bytes,
+        seconds = t0.elapsed().as_secs_f64(),
+        "cut the inline windows"
+    );
+    anyhow::ensure!(
+        bytes <= MAX_MESSAGE_BYTES,
+        "the batch with {} inline windows is {:.1} MiB, above the {:.0} MiB message limit: \
+         submit fewer scenes or start frames per batch",
+        req.scenes.len(),
+        mib(bytes),
+        mib(MAX_MESSAGE_BYTES)
+    );
+    eprintln!(
+        "cut {} windows ({:.1} MiB) in {:.2} s",
+        req.scenes.len(),
+        mib(bytes),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 /// Submits and prints the batch id; returns the response.
@@ -216,8 +268,15 @@ pub async fn watch(
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
+        let mut req = a.batch.request();
+        if a.inline {
+            // Blocking zarr reads: off the async workers.
+            req = tokio::task::spawn_blocking(move || inline_windows(&mut req).map(|()| req))
+                .await
+                .context("cutting the windows")??;
+        }
         let mut c = a.coordinator.connect().await?;
-        let r = submit(&mut c, a.batch.request()).await?;
+        let r = submit(&mut c, req).await?;
         println!("{}", r.batch_id);
         if a.wait {
             watch(&mut c, &r.batch_id).await?;
