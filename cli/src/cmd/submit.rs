@@ -321,4 +321,37 @@ mod tests {
         assert!(parse_list("x").is_err());
         assert!(parse_list("").is_err());
     }
+
+    #[derive(clap::Parser)]
+    struct Batch {
+        #[command(flatten)]
+        batch: BatchArgs,
+    }
+
+    fn inline_request(args: &[&str]) -> (pb::SubmitBatchRequest, anyhow::Result<()>) {
+        use clap::Parser;
+        let data = drfsearch_sim::testdata::require_lyft_sample();
+        let data = data.to_string_lossy();
+        let mut argv = vec!["batch", "--data", &data];
+        argv.extend_from_slice(args);
+        let mut req = Batch::try_parse_from(argv).expect("args").batch.request();
+        let r = inline_windows(&mut req);
+        (req, r)
+    }
+
+    #[test]
+    fn inline_batches_fit_in_one_message_or_are_refused_before_sending() {
+        let (req, r) = inline_request(&["--start", "10,60"]);
+        r.expect("two windows fit");
+        assert!(
+            req.scenes
+                .iter()
+                .all(|s| matches!(s.source, Some(pb::scene_input::Source::Inline(_))))
+        );
+        // 453 windows of 40 steps: about 106 MiB.
+        let (_, r) = inline_request(&["--scenes", "0,0,0", "--start", "0-150"]);
+        let msg = r.expect_err("over the limit").to_string();
+        assert!(msg.contains("453 inline windows"), "{msg}");
+        assert!(msg.contains("MiB, above the 64 MiB message limit"), "{msg}");
+    }
 }
