@@ -25,7 +25,7 @@ use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
 use crate::cmd::client::{MAX_MESSAGE_BYTES, connect, runtime, status};
-use crate::cmd::serve::{CoordinatorConfigArgs, open};
+use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL, open};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
 
@@ -112,18 +112,22 @@ async fn embedded(
     db: &Path,
     inproc: bool,
 ) -> anyhow::Result<(Run, Option<(f64, Vec<Vec<CombinationResult>>)>)> {
+    let d = drfsearch_coordinator::Config::default();
     let cfg = CoordinatorConfigArgs {
         db: db.to_path_buf(),
         shard_size: a.shard_size,
-        max_agents: 12,
-        default_agents: 6,
-        lease_s: 60.0,
-        max_attempts: 3,
-        idle_poll_ms: a.idle_poll_ms,
+        max_agents: d.max_agents,
+        default_agents: d.default_agents,
+        max_steps: d.max_steps,
+        max_scenes: d.max_scenes_per_batch,
+        lease_s: d.lease_duration.as_secs_f64(),
+        max_attempts: d.max_attempts,
+        reaper_ms: d.reaper_interval.as_millis() as u64,
+        idle_poll_ms: Some(a.idle_poll_ms),
         no_builtin_policies: false,
         register_checkpoint: None,
     };
-    let c = open(&cfg).await?;
+    let c = open(&cfg, LOOPBACK_IDLE_POLL).await?;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let url = format!("http://{}", listener.local_addr()?);
     let stop_coordinator = CancellationToken::new();

@@ -1,8 +1,8 @@
-//! Opening the coordinator for `drfsearch up`: its flags mapped onto
+//! Opening the coordinator for `drfsearch coordinator`, `up` and `bench-up`: its flags mapped onto
 //! `drfsearch_coordinator::Config`, the SQLite file created and migrated (by this process
 //! only, before anything connects), and the built-in scripted policy versions (`replay`,
 //! `stop`, `constant-speed`) plus an optional trained checkpoint registered when missing, so a
-//! fresh database can be searched at once. (`drfsearch coordinator` is `cmd/coordinator.rs`.)
+//! fresh database can be searched at once.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -14,58 +14,75 @@ use drfsearch_worker::policy::checkpoint::Manifest;
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
 use drfsearch_worker::service::{PolicyPackage, builtin_policies};
 
-/// Coordinator settings (mapped onto `drfsearch_coordinator::Config`).
+/// Coordinator settings (mapped onto `drfsearch_coordinator::Config`), shared by
+/// `drfsearch coordinator`, `up` and `bench-up` so the same flag means the same thing in each.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CoordinatorConfigArgs {
     /// SQLite database file (created and migrated when missing).
     #[arg(long, default_value = "drfsearch.db", env = "DRFSEARCH_DB")]
     pub db: PathBuf,
     /// Combinations per shard (the unit of a lease).
-    #[arg(long, default_value_t = 64, env = "DRFSEARCH_SHARD_SIZE")]
+    #[arg(long, default_value_t = Config::default().shard_size, env = "DRFSEARCH_SHARD_SIZE")]
     pub shard_size: u64,
-    /// Largest M a batch may ask for.
-    #[arg(long, default_value_t = 12, env = "DRFSEARCH_MAX_AGENTS")]
+    /// Largest M (agents per scene) a batch may ask for.
+    #[arg(long, default_value_t = Config::default().max_agents, env = "DRFSEARCH_MAX_AGENTS")]
     pub max_agents: u32,
     /// M when a request leaves it unset.
-    #[arg(long, default_value_t = 6, env = "DRFSEARCH_DEFAULT_AGENTS")]
+    #[arg(long, default_value_t = Config::default().default_agents, env = "DRFSEARCH_DEFAULT_AGENTS")]
     pub default_agents: u32,
+    /// Largest number of simulated steps per scenario window.
+    #[arg(long, default_value_t = Config::default().max_steps, env = "DRFSEARCH_MAX_STEPS")]
+    pub max_steps: u32,
+    /// Largest number of scenes per batch.
+    #[arg(long, default_value_t = Config::default().max_scenes_per_batch, env = "DRFSEARCH_MAX_SCENES")]
+    pub max_scenes: usize,
     /// Lease duration without a heartbeat (seconds).
-    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_LEASE_S")]
+    #[arg(long, default_value_t = Config::default().lease_duration.as_secs_f64(), env = "DRFSEARCH_LEASE_S")]
     pub lease_s: f64,
     /// Leases a shard may get before it fails.
-    #[arg(long, default_value_t = 3, env = "DRFSEARCH_MAX_ATTEMPTS")]
+    #[arg(long, default_value_t = Config::default().max_attempts, env = "DRFSEARCH_MAX_ATTEMPTS")]
     pub max_attempts: u32,
-    /// Wait suggested to a worker whose poll found no work (milliseconds). Short by default:
-    /// `up`'s workers are on loopback, and a worker that polled just before a submit would
-    /// otherwise sit idle that long before its first lease.
-    #[arg(long, default_value_t = 50, env = "DRFSEARCH_IDLE_POLL_MS")]
-    pub idle_poll_ms: u64,
-    /// Do not register the built-in scripted policy versions.
+    /// Interval of the reaper that requeues expired leases (milliseconds; at most the lease).
+    #[arg(long, default_value_t = Config::default().reaper_interval.as_millis() as u64, env = "DRFSEARCH_REAPER_MS")]
+    pub reaper_ms: u64,
+    /// Wait suggested to a worker whose poll found no work (milliseconds). Default: 50 for
+    /// `up` and `bench-up`, whose workers are on loopback (a worker that polled just before a
+    /// submit would otherwise sit idle that long before its first lease); 500 for
+    /// `coordinator`, where many remote workers may be idle at once.
+    #[arg(long, env = "DRFSEARCH_IDLE_POLL_MS")]
+    pub idle_poll_ms: Option<u64>,
+    /// Do not register the built-in scripted policy versions (`replay`, `stop`,
+    /// `constant-speed`).
     #[arg(long, env = "DRFSEARCH_NO_BUILTIN_POLICIES")]
     pub no_builtin_policies: bool,
-    /// Also register this trained checkpoint folder as a policy version (named by its
-    /// manifest's version) when missing.
+    /// Also register this trained checkpoint folder as policy version `il-<manifest version>`
+    /// when missing (it is loaded first, as a worker would).
     #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
     pub register_checkpoint: Option<PathBuf>,
 }
 
-impl TryFrom<&CoordinatorConfigArgs> for Config {
-    type Error = anyhow::Error;
+/// `--idle-poll-ms` of `up` and `bench-up` when unset (see [`CoordinatorConfigArgs`]).
+pub const LOOPBACK_IDLE_POLL: Duration = Duration::from_millis(50);
 
-    fn try_from(a: &CoordinatorConfigArgs) -> anyhow::Result<Config> {
+impl CoordinatorConfigArgs {
+    /// The coordinator configuration; `idle_poll` is the command's `--idle-poll-ms` default.
+    pub fn config(&self, idle_poll: Duration) -> anyhow::Result<Config> {
         anyhow::ensure!(
-            a.lease_s.is_finite() && a.lease_s > 0.0,
+            self.lease_s.is_finite() && self.lease_s > 0.0,
             "--lease-s must be positive"
         );
-        let lease = Duration::from_secs_f64(a.lease_s);
+        let lease = Duration::from_secs_f64(self.lease_s);
+        let idle = self.idle_poll_ms.map_or(idle_poll, Duration::from_millis);
         let cfg = Config {
-            shard_size: a.shard_size,
-            max_agents: a.max_agents,
-            default_agents: a.default_agents,
+            shard_size: self.shard_size,
+            max_agents: self.max_agents,
+            default_agents: self.default_agents,
+            max_steps: self.max_steps,
+            max_scenes_per_batch: self.max_scenes,
             lease_duration: lease,
-            max_attempts: a.max_attempts,
-            reaper_interval: Config::default().reaper_interval.min(lease),
-            idle_poll_interval: Duration::from_millis(a.idle_poll_ms.max(1)).min(lease / 2),
+            max_attempts: self.max_attempts,
+            reaper_interval: Duration::from_millis(self.reaper_ms).min(lease),
+            idle_poll_interval: idle.max(Duration::from_millis(1)).min(lease / 2),
             ..Config::default()
         };
         cfg.validate()?;
@@ -74,9 +91,12 @@ impl TryFrom<&CoordinatorConfigArgs> for Config {
 }
 
 /// Opens the database (the only process that creates and migrates it) and registers the
-/// policy versions asked for.
-pub async fn open(a: &CoordinatorConfigArgs) -> anyhow::Result<Arc<Coordinator>> {
-    let cfg = Config::try_from(a)?;
+/// policy versions asked for; `idle_poll` as in [`CoordinatorConfigArgs::config`].
+pub async fn open(
+    a: &CoordinatorConfigArgs,
+    idle_poll: Duration,
+) -> anyhow::Result<Arc<Coordinator>> {
+    let cfg = a.config(idle_poll)?;
     let c = Coordinator::open(&a.db, cfg)
         .await
         .with_context(|| format!("opening the database {}", a.db.display()))?;

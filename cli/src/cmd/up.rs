@@ -10,7 +10,7 @@ use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal};
-use crate::cmd::serve::{CoordinatorConfigArgs, open};
+use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL, open};
 use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
 
@@ -42,7 +42,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
         let signal = shutdown_on_signal();
         // The only process that touches the file: it creates and migrates it first.
-        let c = open(&a.config).await?;
+        let c = open(&a.config, LOOPBACK_IDLE_POLL).await?;
         let addr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), a.port);
         let listener = tokio::net::TcpListener::bind(addr)
             .await

@@ -76,9 +76,9 @@ pub struct Args {
     /// Name shown in the coordinator's logs (default: host name and process id).
     #[arg(long, env = "DRFSEARCH_WORKER_NAME")]
     pub name: Option<String>,
-    /// Serve Prometheus metrics on this address.
-    #[arg(long, env = "DRFSEARCH_METRICS_ADDR")]
-    pub metrics_addr: Option<SocketAddr>,
+    /// Serve Prometheus metrics on this address (e.g. 0.0.0.0:9101); off when unset.
+    #[arg(long, alias = "metrics-addr", env = "DRFSEARCH_METRICS_LISTEN")]
+    pub metrics_listen: Option<SocketAddr>,
     #[command(flatten)]
     pub options: WorkerOptions,
 }
@@ -86,7 +86,7 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
     runtime()?.block_on(async move {
-        if let Some(addr) = a.metrics_addr {
+        if let Some(addr) = a.metrics_listen {
             drfsearch_coordinator::telemetry::install_prometheus(addr)?;
         }
         let shutdown = shutdown_on_signal();

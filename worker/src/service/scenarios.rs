@@ -77,6 +77,7 @@ impl ScenarioCache {
         match lease.scenario.take() {
             Some(wire) => {
                 let scenario = Arc::new(decode_scenario(&wire)?);
+                metrics::counter!("drfsearch_worker_scenario_windows_decoded_total").increment(1);
                 if self.capacity > 0 {
                     let entry = Entry {
                         scenario: scenario.clone(),
@@ -95,6 +96,7 @@ impl ScenarioCache {
                             scene: lease.scene_id.clone(),
                         })?;
                 entry.used = self.uses;
+                metrics::counter!("drfsearch_worker_scenario_cache_hits_total").increment(1);
                 Ok(entry.scenario.clone())
             }
         }
