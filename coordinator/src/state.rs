@@ -15,8 +15,10 @@ use crate::ids::SceneId;
 use crate::service::lease::LeaseTemplate;
 use crate::store::Store;
 
-/// Lease payloads kept in memory at most (one per scene being worked on).
-const PAYLOAD_CACHE: usize = 4096;
+/// Lease payloads kept in memory at most: one per scene being worked on, each about a
+/// megabyte (its scenario window). A scene's entry goes when the scene completes; past this
+/// many the cache is emptied and rebuilt from the database as leases need it.
+const PAYLOAD_CACHE: usize = 256;
 
 /// Everything the services share.
 #[derive(Debug)]
@@ -69,6 +71,13 @@ impl Coordinator {
 
     pub(crate) fn cached_payload(&self, scene: SceneId) -> Option<Arc<LeaseTemplate>> {
         self.payloads.lock().ok()?.get(&scene).cloned()
+    }
+
+    /// Drops a scene's lease payload (the scene is complete: no lease will need it again).
+    pub(crate) fn forget_payload(&self, scene: SceneId) {
+        if let Ok(mut m) = self.payloads.lock() {
+            m.remove(&scene);
+        }
     }
 
     pub(crate) fn cache_payload(&self, scene: SceneId, t: Arc<LeaseTemplate>) {

@@ -8,12 +8,12 @@ use drfsearch_sim::scenario::Scenario;
 
 use crate::convert::scenario::scenario_to_pb;
 use crate::convert::settings::{metrics_config_to_pb, params_to_pb, weights_to_pb};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::ids::SceneId;
 use crate::settings::BatchSettings;
 use crate::state::Coordinator;
 use crate::store::corrupt;
-use crate::store::leases::Lease;
+use crate::store::leases::{Lease, ScenePayload};
 
 /// The scene-level part of every lease of one scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -34,13 +34,23 @@ async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>>
         return Ok(t);
     }
     let p = c.store.scene_payload(scene).await?;
+    // Parsing a ~1 MB window and converting it is CPU work: off the runtime that serves polls.
+    let t = tokio::task::spawn_blocking(move || build_template(p, scene))
+        .await
+        .map_err(|e| Error::Internal(format!("building a lease template: {e}")))??;
+    let t = Arc::new(t);
+    c.cache_payload(scene, t.clone());
+    Ok(t)
+}
+
+fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTemplate> {
     let scenario: Scenario =
         serde_json::from_str(&p.scenario_json).map_err(|e| corrupt("scenario", scene, e))?;
     let agents: Vec<u64> =
         serde_json::from_str(&p.agents_json).map_err(|e| corrupt("scene agents", scene, e))?;
     let settings: BatchSettings = serde_json::from_str(&p.settings_json)
         .map_err(|e| corrupt("batch settings", &p.batch, e))?;
-    let t = Arc::new(LeaseTemplate {
+    Ok(LeaseTemplate {
         batch_id: p.batch.0,
         scenario: scenario_to_pb(&scenario),
         agents,
@@ -50,9 +60,7 @@ async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>>
         metrics: metrics_config_to_pb(&settings.metrics),
         policy_version: p.policy_version,
         policy_sha256: p.weights_sha256,
-    });
-    c.cache_payload(scene, t.clone());
-    Ok(t)
+    })
 }
 
 /// The wire lease for a granted shard; `with_scenario: false` leaves out the scenario window

@@ -149,6 +149,7 @@ impl WorkApi {
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");
+                    self.c.forget_payload(scene);
                     metrics::counter!("drfsearch_scenes_completed_total").increment(1);
                 }
                 if let Some(b) = &done.batch_finished {
