@@ -15,8 +15,8 @@ use crate::ids::SceneId;
 use crate::service::lease::LeaseTemplate;
 use crate::store::Store;
 
-/// Lease payloads kept in memory at most: one per scene being worked on, each about a
-/// megabyte (its scenario window). A scene's entry goes when the scene completes; past this
+/// Lease payloads kept in memory at most: one per scene being worked on, each a few hundred kB
+/// (its decoded scenario window). A scene's entry goes when the scene completes; past this
 /// many the cache is emptied and rebuilt from the database as leases need it.
 const PAYLOAD_CACHE: usize = 256;
 

@@ -34,7 +34,8 @@ async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>>
         return Ok(t);
     }
     let p = c.store.scene_payload(scene).await?;
-    // Parsing a ~1 MB window and converting it is CPU work: off the runtime that serves polls.
+    // Parsing a window's JSON (about 1 MB) and converting it is CPU work: off the runtime that
+    // serves polls.
     let t = tokio::task::spawn_blocking(move || build_template(p, scene))
         .await
         .map_err(|e| Error::Internal(format!("building a lease template: {e}")))??;

@@ -1,5 +1,5 @@
 //! The scenario windows a worker holds between leases. Every shard of a scene unrolls the same
-//! window, about 1 MB on the wire, and a scene has several shards: so each poll lists the
+//! window, a few hundred kB on the wire, and a scene has several shards: so each poll lists the
 //! scenes held here (`cached_scenes`), the coordinator leaves the window out of their leases,
 //! and the window is decoded once per scene instead of once per shard.
 //!
