@@ -1,6 +1,6 @@
 //! The workspace's integration tests, all in one binary so CI links a single test executable:
-//! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`) and
-//! the IL policy on the sample (`policy`). `drfsearch-coordinator` and `drfsearch-worker` set
+//! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
+//! the Prometheus endpoint (`metrics`) and the IL policy on the sample (`policy`). `drfsearch-coordinator` and `drfsearch-worker` set
 //! `autotests = false`; add new integration tests here as modules.
 
 mod e2e {
@@ -8,6 +8,7 @@ mod e2e {
     mod distributed;
     mod il_distributed;
     mod inline_submit;
+    mod metrics;
     mod policy;
     mod python_client;
     mod reference_behaviours;
