@@ -1,7 +1,8 @@
 //! The workspace's integration tests, all in one binary so CI links a single test executable:
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
-//! the Prometheus endpoint (`metrics`) and the IL policy on the sample (`policy`). `drfsearch-coordinator` and `drfsearch-worker` set
-//! `autotests = false`; add new integration tests here as modules.
+//! the Prometheus endpoint (`metrics`) and the IL policy on the sample (`policy`).
+//! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
+//! tests here as modules.
 
 mod e2e {
     mod coordinator_grpc;
