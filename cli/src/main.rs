@@ -96,4 +96,34 @@ mod tests {
     fn every_subcommand_is_well_formed() {
         super::Cli::command().debug_assert();
     }
+
+    /// Every flag of every command can also be set from a `DRFSEARCH_*` environment variable
+    /// (positional arguments and `--help`/`--version` aside).
+    #[test]
+    fn every_flag_reads_an_environment_variable() {
+        fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            for arg in cmd.get_arguments() {
+                let id = arg.get_id().as_str();
+                if arg.is_positional() || matches!(id, "help" | "version") {
+                    continue;
+                }
+                let ok = arg
+                    .get_env()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| e.starts_with("DRFSEARCH_"));
+                if !ok {
+                    missing.push(format!("{path} --{}", arg.get_long().unwrap_or(id)));
+                }
+            }
+            for sub in cmd.get_subcommands() {
+                walk(sub, &format!("{path} {}", sub.get_name()), missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(&super::Cli::command(), "drfsearch", &mut missing);
+        assert!(
+            missing.is_empty(),
+            "flags without an environment variable: {missing:?}"
+        );
+    }
 }

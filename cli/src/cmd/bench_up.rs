@@ -33,7 +33,7 @@ use crate::cmd::worker::WorkerOptions;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Worker counts to time, e.g. `1,2`.
-    #[arg(long = "worker-counts", default_value = "1,2", value_parser = parse_list)]
+    #[arg(long = "worker-counts", default_value = "1,2", value_parser = parse_list, env = "DRFSEARCH_BENCH_WORKER_COUNTS")]
     pub worker_counts: IndexList,
     /// Combinations per shard.
     #[arg(long, default_value_t = 64, env = "DRFSEARCH_SHARD_SIZE")]
@@ -42,7 +42,7 @@ pub struct Args {
     #[arg(long, default_value_t = 50, env = "DRFSEARCH_IDLE_POLL_MS")]
     pub idle_poll_ms: u64,
     /// Times each configuration is run (the best time counts; the machine is noisy).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_BENCH_REPEAT")]
     pub repeat: u32,
     #[command(flatten)]
     pub worker: WorkerOptions,

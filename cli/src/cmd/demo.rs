@@ -16,19 +16,19 @@ pub struct Args {
     #[arg(long, default_value = "out/demo", env = "DRFSEARCH_DEMO_OUT")]
     pub out: PathBuf,
     /// Synthetic scenes to generate.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, env = "DRFSEARCH_DEMO_SCENES")]
     pub scenes: usize,
     /// Seed of the synthetic dataset.
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, default_value_t = 7, env = "DRFSEARCH_DEMO_SEED")]
     pub seed: u64,
     /// Scene to search.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_SCENE")]
     pub scene: usize,
     /// First frame of the searched window.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, env = "DRFSEARCH_START")]
     pub start: usize,
     /// Steps of the searched window.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
     pub steps: usize,
     #[command(flatten)]
     pub search: SearchArgs,

@@ -18,7 +18,7 @@ pub struct Args {
     #[arg(long, default_value_t = 10, env = "DRFSEARCH_INSPECT_SCENES")]
     pub scenes: usize,
     /// Print JSON instead of tables.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
 

@@ -36,7 +36,7 @@ pub struct ListArgs {
     #[command(flatten)]
     pub coordinator: CoordinatorAddr,
     /// Print JSON (every field, the manifests parsed) instead of a table.
-    #[arg(long, env = "DRFSEARCH_POLICIES_JSON")]
+    #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
 

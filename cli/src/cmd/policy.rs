@@ -98,7 +98,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_THREADS")]
     pub threads: usize,
     /// Print JSON instead of a table.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
 

@@ -15,16 +15,16 @@ pub struct Args {
     #[command(flatten)]
     pub ego: EgoArgs,
     /// Output file: `.png` writes one frame, `.gif` the whole unroll.
-    #[arg(long, short)]
+    #[arg(long, short, env = "DRFSEARCH_RENDER_OUT")]
     pub out: PathBuf,
     /// Step to draw for a PNG (default: the last).
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_RENDER_FRAME")]
     pub frame: Option<usize>,
     /// Image width and height in pixels.
-    #[arg(long, default_value_t = 800)]
+    #[arg(long, default_value_t = 800, env = "DRFSEARCH_RENDER_SIZE")]
     pub size: u32,
     /// Metres of world across the image.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = 80.0, env = "DRFSEARCH_RENDER_METRES")]
     pub metres: f64,
 }
 

@@ -20,7 +20,7 @@ pub struct Args {
     #[arg(long, env = "DRFSEARCH_RESULTS_SCENE")]
     pub scene: Option<u32>,
     /// Print JSON instead of tables.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
 

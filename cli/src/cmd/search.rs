@@ -75,10 +75,10 @@ pub struct Args {
     #[command(flatten)]
     pub ego: EgoArgs,
     /// Also render the critical unroll (`.gif` or `.png`).
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_RENDER")]
     pub render: Option<PathBuf>,
     /// Print JSON instead of tables.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
 

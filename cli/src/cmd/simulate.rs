@@ -13,7 +13,7 @@ pub struct Args {
     #[command(flatten)]
     pub ego: EgoArgs,
     /// Print JSON instead of tables.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
 

@@ -23,10 +23,10 @@ pub struct Args {
     #[arg(long, env = "DRFSEARCH_SYNTH_OUT")]
     pub out: PathBuf,
     /// Chunk compression: `blosc` (LZ4 + shuffle, like the Lyft files) or `raw`.
-    #[arg(long, default_value = "blosc", value_parser = ["blosc", "raw"])]
+    #[arg(long, default_value = "blosc", value_parser = ["blosc", "raw"], env = "DRFSEARCH_COMPRESSION")]
     pub compression: String,
     /// Replace an existing dataset at `--out`.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_OVERWRITE")]
     pub overwrite: bool,
 }
 
