@@ -484,4 +484,39 @@ mod tests {
             .expect("probe");
         }
     }
+
+    /// The thread count of a policy's forward pass changes nothing but the speed: GEMM splits
+    /// its output between threads, never an output value's sum.
+    #[test]
+    fn outputs_do_not_depend_on_the_thread_count() {
+        use crate::policy::{IlPolicy, InferenceOptions};
+        let path = drfsearch_sim::testdata::require_lyft_sample();
+        let scene = ZarrDataset::open(&path)
+            .and_then(|d| d.load_scene(0))
+            .expect("sample scene");
+        let windows = windows_from_scene(&scene, &TrainConfig::default(), 4);
+        let cfg = ModelConfig::preset(Preset::UrbanDriver, HeadKind::Spline);
+        let policy = |threads: usize| {
+            let varmap = VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+            let model = UrbanDriver::new(&cfg, vb).expect("model");
+            params::init_deterministic(&varmap, 3).expect("init");
+            let opts = InferenceOptions {
+                threads,
+                ..InferenceOptions::default()
+            };
+            IlPolicy::from_model(model, &opts).expect("policy")
+        };
+        let (one, two) = (policy(1), policy(2));
+        probe::with_views(&windows, 0, |views| {
+            let a = one.predict(views).expect("1 thread");
+            let b = two.predict(views).expect("2 threads");
+            assert_eq!(a.len(), b.len());
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "outputs differ between 1 and 2 threads"
+            );
+        })
+        .expect("probe");
+    }
 }
