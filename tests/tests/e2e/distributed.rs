@@ -243,20 +243,9 @@ pub(super) async fn assert_matches_in_process(
         let expected = in_process(*start, agents, ego);
         let tracks: Vec<u64> = expected.agents.iter().map(|t| t.0).collect();
         assert_eq!(scene.agent_track_ids, tracks, "start {start}: agents");
-        let r = c
-            .get_scene_results(pb::GetSceneResultsRequest {
-                scene_id: scene.scene_id.clone(),
-                start_index: 0,
-                limit: 4096,
-                omit_series: false,
-            })
-            .await
-            .expect("scene results")
-            .into_inner();
-        assert_eq!(r.next_start_index, None);
+        let results = scene_results(c, &scene.scene_id).await;
         let mut v = Violations::default();
-        let got: Vec<_> = r
-            .results
+        let got: Vec<_> = results
             .iter()
             .enumerate()
             .map(|(i, x)| result_from_pb(x, &format!("results[{i}]"), &mut v).expect("decodes"))
@@ -302,6 +291,36 @@ pub(super) async fn assert_one_row_per_combination(c: &RunningCoordinator, total
     assert_eq!(not_done, 0, "every shard is done");
 }
 
+/// Every result of a scene, in combination order, with its series.
+pub(super) async fn scene_results(
+    c: &mut SearchServiceClient<Channel>,
+    scene: &str,
+) -> Vec<pb::CombinationResult> {
+    let r = c
+        .get_scene_results(pb::GetSceneResultsRequest {
+            scene_id: scene.into(),
+            start_index: 0,
+            limit: 4096,
+            omit_series: false,
+        })
+        .await
+        .expect("scene results")
+        .into_inner();
+    assert_eq!(r.next_start_index, None);
+    r.results
+}
+
+/// Stops workers gracefully (their drain finds nothing in flight) and waits for each to return.
+pub(super) async fn stop_workers(workers: Vec<(CancellationToken, JoinHandle<()>)>) {
+    for (t, h) in workers {
+        t.cancel();
+        tokio::time::timeout(Duration::from_secs(5), h)
+            .await
+            .expect("worker stops")
+            .expect("worker task");
+    }
+}
+
 pub(super) fn loopback() -> SocketAddr {
     SocketAddr::from(([127, 0, 0, 1], 0))
 }
@@ -323,14 +342,7 @@ async fn three_workers_match_the_in_process_search() {
         .scalar("SELECT COUNT(DISTINCT shard_id) FROM combination_results")
         .await;
     assert_eq!(shards, 12, "16 combinations / 4 per shard x 3 scenes");
-    // Graceful stop: workers drain (nothing in flight) and return.
-    for (t, h) in workers {
-        t.cancel();
-        tokio::time::timeout(Duration::from_secs(5), h)
-            .await
-            .expect("worker stops")
-            .expect("worker task");
-    }
+    stop_workers(workers).await;
     c.stop().await;
 }
 

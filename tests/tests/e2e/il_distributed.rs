@@ -21,7 +21,7 @@ use tonic::transport::Channel;
 
 use super::distributed::{
     RunningCoordinator, assert_matches_in_process, assert_one_row_per_combination, config,
-    loopback, request, start_worker, submit, wait_finished,
+    loopback, request, start_worker, stop_workers, submit, wait_finished,
 };
 
 /// M: 2^3 = 8 combinations per window.
@@ -130,13 +130,7 @@ async fn publish_and_search(shard_size: u64, starts: &[u32]) {
         assert_eq!(weights, pkg.weights, "worker il{i}");
     }
 
-    for (t, h) in workers {
-        t.cancel();
-        tokio::time::timeout(Duration::from_secs(5), h)
-            .await
-            .expect("worker stops")
-            .expect("worker task");
-    }
+    stop_workers(workers).await;
     c.stop().await;
 }
 

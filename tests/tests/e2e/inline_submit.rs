@@ -11,36 +11,18 @@ use std::time::Duration;
 use drfsearch_coordinator::convert::scenario::scenario_to_pb;
 use drfsearch_coordinator::submit::{InlineError, WindowError, inline_dataset_refs};
 use drfsearch_proto::v1 as pb;
-use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_sim::rollout::ScriptedEgo;
 use drfsearch_tests::sample_scenario;
-use tonic::transport::Channel;
 
 use super::distributed::{
-    RunningCoordinator, assert_matches_in_process, config, loopback, request, start_worker, submit,
-    wait_finished,
+    RunningCoordinator, assert_matches_in_process, config, loopback, request, scene_results,
+    start_worker, submit, wait_finished,
 };
 
 /// Start frames of the sample's scene 0 searched both ways.
 const STARTS: [u32; 3] = [10, 60, 110];
 /// M: 2^3 = 8 combinations per window keeps the debug build quick.
 const AGENTS: u32 = 3;
-
-/// Every result of a scene, in combination order, with its series.
-async fn results(c: &mut SearchServiceClient<Channel>, scene: &str) -> Vec<pb::CombinationResult> {
-    let r = c
-        .get_scene_results(pb::GetSceneResultsRequest {
-            scene_id: scene.into(),
-            start_index: 0,
-            limit: 4096,
-            omit_series: false,
-        })
-        .await
-        .expect("scene results")
-        .into_inner();
-    assert_eq!(r.next_start_index, None);
-    r.results
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn inline_windows_search_like_dataset_references() {
@@ -95,8 +77,8 @@ async fn inline_windows_search_like_dataset_references() {
         assert_eq!(cx.index, cy.index, "start {start}: critical pick");
         assert_eq!(cx.cost.to_bits(), cy.cost.to_bits(), "start {start}");
         let (rx, ry) = (
-            results(&mut client, &x.scene_id).await,
-            results(&mut client, &y.scene_id).await,
+            scene_results(&mut client, &x.scene_id).await,
+            scene_results(&mut client, &y.scene_id).await,
         );
         assert_eq!(rx.len(), 1 << AGENTS);
         assert_eq!(rx, ry, "start {start}: per-combination results");

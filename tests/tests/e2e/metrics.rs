@@ -10,7 +10,8 @@ use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use super::distributed::{
-    RunningCoordinator, config, loopback, request, start_worker, submit, wait_finished,
+    RunningCoordinator, config, loopback, request, start_worker, stop_workers, submit,
+    wait_finished,
 };
 
 /// The body of `GET /metrics` (plain HTTP/1.0: the exporter's text format needs no client).
@@ -53,7 +54,7 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
     // M = 4: 16 combinations in 4 shards of one scene, so the worker (capacity 1, prefetch 1)
     // gets its first two leases with the window and a later one without it.
     let c = RunningCoordinator::start(&dir.path().join("r.db"), config(4), loopback()).await;
-    let (stop, worker) = start_worker(c.addr, "metrics", 1, dir.path());
+    let worker = start_worker(c.addr, "metrics", 1, dir.path());
     let mut client = c.client().await;
     let batch = submit(&mut client, request("replay", &[10], 4, "metrics")).await;
     let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
@@ -88,10 +89,6 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
         text.contains("drfsearch_queue_depth_shards"),
         "queue depth gauge missing\n{text}"
     );
-    stop.cancel();
-    tokio::time::timeout(Duration::from_secs(5), worker)
-        .await
-        .expect("worker stops")
-        .expect("worker task");
+    stop_workers(vec![worker]).await;
     c.stop().await;
 }

@@ -390,21 +390,32 @@ mod tests {
         v.iter().map(|x| x.to_bits()).collect()
     }
 
-    /// Many chunks, one chunk or one element per chunk: the same bits, and the training
-    /// forward's function.
-    #[test]
-    fn chunking_changes_nothing_but_the_speed() {
+    /// Training windows of the real sample scene, one every `stride` frames.
+    fn sample_windows(stride: usize) -> Vec<drfsearch_sim::scenario::Scenario> {
         let path = drfsearch_sim::testdata::require_lyft_sample();
         let scene = ZarrDataset::open(&path)
             .and_then(|d| d.load_scene(0))
             .expect("sample scene");
-        let windows = windows_from_scene(&scene, &TrainConfig::default(), 8);
+        windows_from_scene(&scene, &TrainConfig::default(), stride)
+    }
+
+    /// A model of `cfg` with seeded weights.
+    fn seeded_model(cfg: &ModelConfig, seed: u64) -> UrbanDriver {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let model = UrbanDriver::new(cfg, vb).expect("model");
+        params::init_deterministic(&varmap, seed).expect("init");
+        model
+    }
+
+    /// Many chunks, one chunk or one element per chunk: the same bits, and the training
+    /// forward's function.
+    #[test]
+    fn chunking_changes_nothing_but_the_speed() {
+        let windows = sample_windows(8);
         for preset in [Preset::Small, Preset::UrbanDriver] {
             let cfg = ModelConfig::preset(preset, HeadKind::Waypoints);
-            let varmap = VarMap::new();
-            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-            let model = UrbanDriver::new(&cfg, vb).expect("model");
-            params::init_deterministic(&varmap, 5).expect("init");
+            let model = seeded_model(&cfg, 5);
             let folded = FoldedWeights::new(&model).expect("fold");
             probe::with_views(&windows, 0, |views| {
                 let mut fb = FeatureBatch::new(cfg.features);
@@ -440,11 +451,7 @@ mod tests {
     /// This is what lets shards of any size, and workers with any `--batch`, agree bit for bit.
     #[test]
     fn outputs_do_not_depend_on_the_batch() {
-        let path = drfsearch_sim::testdata::require_lyft_sample();
-        let scene = ZarrDataset::open(&path)
-            .and_then(|d| d.load_scene(0))
-            .expect("sample scene");
-        let windows = windows_from_scene(&scene, &TrainConfig::default(), 2);
+        let windows = sample_windows(2);
         assert!(windows.len() >= 70, "{} windows", windows.len());
         for (preset, head) in [
             (Preset::Small, HeadKind::Spline),
@@ -452,10 +459,7 @@ mod tests {
             (Preset::UrbanDriver, HeadKind::Waypoints),
         ] {
             let cfg = ModelConfig::preset(preset, head);
-            let varmap = VarMap::new();
-            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-            let model = UrbanDriver::new(&cfg, vb).expect("model");
-            params::init_deterministic(&varmap, 11).expect("init");
+            let model = seeded_model(&cfg, 11);
             let folded = FoldedWeights::new(&model).expect("fold");
             probe::with_views(&windows[..70], 0, |views| {
                 let forward = |vs: &[_]| {
@@ -490,17 +494,10 @@ mod tests {
     #[test]
     fn outputs_do_not_depend_on_the_thread_count() {
         use crate::policy::{IlPolicy, InferenceOptions};
-        let path = drfsearch_sim::testdata::require_lyft_sample();
-        let scene = ZarrDataset::open(&path)
-            .and_then(|d| d.load_scene(0))
-            .expect("sample scene");
-        let windows = windows_from_scene(&scene, &TrainConfig::default(), 4);
+        let windows = sample_windows(4);
         let cfg = ModelConfig::preset(Preset::UrbanDriver, HeadKind::Spline);
         let policy = |threads: usize| {
-            let varmap = VarMap::new();
-            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-            let model = UrbanDriver::new(&cfg, vb).expect("model");
-            params::init_deterministic(&varmap, 3).expect("init");
+            let model = seeded_model(&cfg, 3);
             let opts = InferenceOptions {
                 threads,
                 ..InferenceOptions::default()
