@@ -93,6 +93,9 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
     }
     let window = window_config(&settings);
     let mut datasets: HashMap<String, std::result::Result<ZarrDataset, String>> = HashMap::new();
+    // The last scene loaded: batches list many windows of one scene in a row, and loading
+    // one (decoding its frames and agents) costs more than cutting a window from it.
+    let mut last: Option<LoadedScene> = None;
     let mut scenes = Vec::with_capacity(req.scenes.len());
     for (i, s) in req.scenes.iter().enumerate() {
         let path = format!("scenes[{i}]");
@@ -121,7 +124,7 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
                 }
             }
             Some(pb::scene_input::Source::Dataset(d)) => {
-                match dataset_scene(d, &window, &path, &mut datasets, &mut v) {
+                match dataset_scene(d, &window, &path, &mut datasets, &mut last, &mut v) {
                     Some(x) => (x, Some(d.dataset_path.clone())),
                     None => continue,
                 }
@@ -284,11 +287,15 @@ pub fn inline_dataset_refs(
     Ok(())
 }
 
+/// A scene loaded from a dataset: (dataset path, scene index, scene).
+type LoadedScene = (String, u32, Scene);
+
 fn dataset_scene(
     d: &pb::DatasetSceneRef,
     window: &ScenarioConfig,
     path: &str,
     datasets: &mut HashMap<String, std::result::Result<ZarrDataset, String>>,
+    last: &mut Option<LoadedScene>,
     v: &mut Violations,
 ) -> Option<Scenario> {
     if d.dataset_path.is_empty() {
@@ -308,14 +315,18 @@ fn dataset_scene(
             return None;
         }
     };
-    let scene = match load_scene(ds, d.scene_index as usize) {
-        Ok(s) => s,
-        Err(e) => {
-            v.push(format!("{path}.dataset.scene_index"), e.to_string());
-            return None;
+    let loaded = matches!(last, Some((p, i, _)) if *p == d.dataset_path && *i == d.scene_index);
+    if !loaded {
+        match load_scene(ds, d.scene_index as usize) {
+            Ok(s) => *last = Some((d.dataset_path.clone(), d.scene_index, s)),
+            Err(e) => {
+                v.push(format!("{path}.dataset.scene_index"), e.to_string());
+                return None;
+            }
         }
-    };
-    match cut_window(&scene, d.start_frame as usize, window) {
+    }
+    let (_, _, scene) = last.as_ref()?;
+    match cut_window(scene, d.start_frame as usize, window) {
         Ok(s) => Some(s),
         Err(e) => {
             v.push(format!("{path}.dataset.start_frame"), e.to_string());
