@@ -21,11 +21,9 @@ use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_sim::search::{CombinationResult, run_shard};
 use drfsearch_worker::service::ShardTask;
 use drfsearch_worker::service::policy_cache::PolicyCache;
-use tokio::task::JoinSet;
-use tokio_util::sync::CancellationToken;
 
 use crate::cmd::client::{MAX_MESSAGE_BYTES, connect, runtime, status};
-use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL, open};
+use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
 
@@ -127,21 +125,8 @@ async fn embedded(
         no_builtin_policies: false,
         register_checkpoint: None,
     };
-    let c = open(&cfg, LOOPBACK_IDLE_POLL).await?;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let url = format!("http://{}", listener.local_addr()?);
-    let stop_coordinator = CancellationToken::new();
-    let server = tokio::spawn(drfsearch_coordinator::serve(
-        listener,
-        c.clone(),
-        stop_coordinator.clone(),
-    ));
-    let stop_workers = CancellationToken::new();
-    let mut workers = JoinSet::new();
-    for i in 0..n {
-        let w = a.worker.config(&url, Some(format!("bench-worker-{i}")))?;
-        workers.spawn(drfsearch_worker::service::run(w, stop_workers.clone()));
-    }
+    let mut embedded = Embedded::start(&cfg, 0, &a.worker, n, "bench-worker").await?;
+    let (c, url) = (embedded.coordinator.clone(), embedded.url.clone());
     let mut client = connect(&url).await?;
     let started = Instant::now();
     let batch = client
@@ -174,8 +159,7 @@ async fn embedded(
         "the batch ended {:?}",
         pb::BatchStatus::try_from(summary.status)
     );
-    stop_workers.cancel();
-    while workers.join_next().await.is_some() {}
+    embedded.stop_workers().await;
     let id = BatchId(batch.batch_id);
     let results = stored_results(&c, &id).await?;
     let baseline = if inproc {
@@ -183,9 +167,8 @@ async fn embedded(
     } else {
         None
     };
-    stop_coordinator.cancel();
-    server.await.context("coordinator task")??;
-    c.store.close().await;
+    drop(c);
+    embedded.stop().await?;
     Ok((Run { secs, results }, baseline))
 }
 

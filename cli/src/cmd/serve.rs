@@ -4,15 +4,20 @@
 //! `stop`, `constant-speed`) plus an optional trained checkpoint registered when missing, so a
 //! fresh database can be searched at once.
 
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use drfsearch_coordinator::{Config, Coordinator, PolicyVersion};
+use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, ServeError};
 use drfsearch_worker::policy::checkpoint::Manifest;
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
-use drfsearch_worker::service::{PolicyPackage, builtin_policies};
+use drfsearch_worker::service::{PolicyPackage, WorkerError, builtin_policies};
+use tokio::task::{JoinHandle, JoinSet};
+use tokio_util::sync::CancellationToken;
+
+use crate::cmd::worker::WorkerOptions;
 
 /// Coordinator settings (mapped onto `drfsearch_coordinator::Config`), shared by
 /// `drfsearch coordinator`, `up` and `bench-up` so the same flag means the same thing in each.
@@ -102,6 +107,79 @@ pub async fn open(
         .with_context(|| format!("opening the database {}", a.db.display()))?;
     register_policies(&c, !a.no_builtin_policies, a.register_checkpoint.as_deref()).await?;
     Ok(c)
+}
+
+/// A coordinator and search workers in this process on loopback (`up`, `bench-up`): the
+/// database opened (and migrated) first, then the server, then the workers.
+pub struct Embedded {
+    pub coordinator: Arc<Coordinator>,
+    /// The coordinator's endpoint, `http://127.0.0.1:<port>`.
+    pub url: String,
+    server: JoinHandle<Result<(), ServeError>>,
+    server_stop: CancellationToken,
+    workers: JoinSet<Result<(), WorkerError>>,
+    workers_stop: CancellationToken,
+}
+
+impl Embedded {
+    /// Starts a coordinator on 127.0.0.1:`port` (0: any free port) with `config` and `workers`
+    /// search workers named `<name>-<i>`.
+    pub async fn start(
+        config: &CoordinatorConfigArgs,
+        port: u16,
+        worker: &WorkerOptions,
+        workers: u32,
+        name: &str,
+    ) -> anyhow::Result<Embedded> {
+        // The only process that touches the file: it creates and migrates it first.
+        let coordinator = open(config, LOOPBACK_IDLE_POLL).await?;
+        let addr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), port);
+        let listener = tokio::net::TcpListener::bind(addr)
+            .await
+            .with_context(|| format!("binding {addr}"))?;
+        let url = format!("http://{}", listener.local_addr()?);
+        let server_stop = CancellationToken::new();
+        let server = tokio::spawn(drfsearch_coordinator::serve(
+            listener,
+            coordinator.clone(),
+            server_stop.clone(),
+        ));
+        let workers_stop = CancellationToken::new();
+        let mut set = JoinSet::new();
+        for i in 0..workers {
+            let cfg = worker.config(&url, Some(format!("{name}-{i}")))?;
+            set.spawn(drfsearch_worker::service::run(cfg, workers_stop.clone()));
+        }
+        Ok(Embedded {
+            coordinator,
+            url,
+            server,
+            server_stop,
+            workers: set,
+            workers_stop,
+        })
+    }
+
+    /// Drains the workers and waits for each (a failed one is logged).
+    pub async fn stop_workers(&mut self) {
+        self.workers_stop.cancel();
+        while let Some(w) = self.workers.join_next().await {
+            match w {
+                Ok(Err(e)) => tracing::warn!(cause = %e, "worker stopped with an error"),
+                Err(e) => tracing::warn!(cause = %e, "worker task failed"),
+                Ok(Ok(())) => {}
+            }
+        }
+    }
+
+    /// Stops the workers, then the coordinator, and closes the database.
+    pub async fn stop(mut self) -> anyhow::Result<()> {
+        self.stop_workers().await;
+        self.server_stop.cancel();
+        self.server.await.context("coordinator task")??;
+        self.coordinator.store.close().await;
+        Ok(())
+    }
 }
 
 /// Registers the built-in scripted versions (`replay`, `stop`, `constant-speed`) and a trained

@@ -3,14 +3,8 @@
 //! optionally a batch submitted from a dataset, followed to the end and printed. Ctrl-C stops
 //! the workers (drain) and then the coordinator.
 
-use std::net::{IpAddr, Ipv4Addr, SocketAddr};
-
-use anyhow::Context;
-use tokio::task::JoinSet;
-use tokio_util::sync::CancellationToken;
-
 use crate::cmd::client::{connect, runtime, shutdown_on_signal};
-use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL, open};
+use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
 use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
 
@@ -41,26 +35,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.workers <= 256, "--workers {} is above 256", a.workers);
     runtime()?.block_on(async move {
         let signal = shutdown_on_signal();
-        // The only process that touches the file: it creates and migrates it first.
-        let c = open(&a.config, LOOPBACK_IDLE_POLL).await?;
-        let addr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), a.port);
-        let listener = tokio::net::TcpListener::bind(addr)
-            .await
-            .with_context(|| format!("binding {addr}"))?;
-        let addr = listener.local_addr()?;
-        let url = format!("http://{addr}");
-        let coordinator_stop = CancellationToken::new();
-        let server = tokio::spawn(drfsearch_coordinator::serve(
-            listener,
-            c.clone(),
-            coordinator_stop.clone(),
-        ));
-        let workers_stop = CancellationToken::new();
-        let mut workers = JoinSet::new();
-        for i in 0..a.workers {
-            let cfg = a.worker.config(&url, Some(format!("up-worker-{i}")))?;
-            workers.spawn(drfsearch_worker::service::run(cfg, workers_stop.clone()));
-        }
+        let embedded =
+            Embedded::start(&a.config, a.port, &a.worker, a.workers, "up-worker").await?;
+        let url = embedded.url.clone();
         eprintln!(
             "coordinator on {url} (database {}), {} workers; Ctrl-C to stop",
             a.config.db.display(),
@@ -85,17 +62,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         } else {
             signal.cancelled().await;
         }
-        workers_stop.cancel();
-        while let Some(w) = workers.join_next().await {
-            match w {
-                Ok(Err(e)) => tracing::warn!(cause = %e, "worker stopped with an error"),
-                Err(e) => tracing::warn!(cause = %e, "worker task failed"),
-                Ok(Ok(())) => {}
-            }
-        }
-        coordinator_stop.cancel();
-        server.await.context("coordinator task")??;
-        c.store.close().await;
+        embedded.stop().await?;
         outcome
     })
 }
