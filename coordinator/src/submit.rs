@@ -11,6 +11,7 @@
 //! the same scenario, bit for bit, or the two submissions would search different scenes.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig, ScenarioError};
@@ -92,10 +93,7 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
         return Err(Error::InvalidArgument(v.0));
     }
     let window = window_config(&settings);
-    let mut datasets: HashMap<String, std::result::Result<ZarrDataset, String>> = HashMap::new();
-    // The last scene loaded: batches list many windows of one scene in a row, and loading
-    // one (decoding its frames and agents) costs more than cutting a window from it.
-    let mut last: Option<LoadedScene> = None;
+    let mut source = SceneSource::default();
     let mut scenes = Vec::with_capacity(req.scenes.len());
     for (i, s) in req.scenes.iter().enumerate() {
         let path = format!("scenes[{i}]");
@@ -124,7 +122,7 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
                 }
             }
             Some(pb::scene_input::Source::Dataset(d)) => {
-                match dataset_scene(d, &window, &path, &mut datasets, &mut last, &mut v) {
+                match dataset_scene(d, &window, &path, &mut source, &mut v) {
                     Some(x) => (x, Some(d.dataset_path.clone())),
                     None => continue,
                 }
@@ -215,11 +213,48 @@ pub fn cut_window(
     Scenario::from_scene(scene, &cfg).map_err(WindowError::Cut)
 }
 
+/// Why [`SceneSource::scene`] has no scene.
+#[derive(Debug)]
+enum SourceError {
+    /// The dataset cannot be opened (the error is shared by every reference to it).
+    Open(Arc<ZarrError>),
+    Scene(WindowError),
+}
+
+/// The datasets opened and the last scene loaded while a request's dataset references are
+/// resolved. Batches list many windows of one scene in a row, and loading a scene (decoding
+/// its frames and agents, ~8 ms for the sample) costs more than cutting a window from it.
+#[derive(Default)]
+struct SceneSource {
+    datasets: HashMap<String, std::result::Result<ZarrDataset, Arc<ZarrError>>>,
+    /// (dataset path, scene index, scene).
+    last: Option<(String, u32, Scene)>,
+}
+
+impl SceneSource {
+    fn scene(&mut self, path: &str, index: u32) -> std::result::Result<&Scene, SourceError> {
+        let cached = match self.last.take() {
+            Some(l) if l.0 == path && l.1 == index => l,
+            _ => {
+                let ds = self
+                    .datasets
+                    .entry(path.to_string())
+                    .or_insert_with(|| ZarrDataset::open(path).map_err(Arc::new))
+                    .as_ref()
+                    .map_err(|e| SourceError::Open(e.clone()))?;
+                let scene = load_scene(ds, index as usize).map_err(SourceError::Scene)?;
+                (path.to_string(), index, scene)
+            }
+        };
+        Ok(&self.last.insert(cached).2)
+    }
+}
+
 /// Why a request's dataset references cannot be turned into inline windows.
 #[derive(Debug, thiserror::Error)]
 pub enum InlineError {
     #[error("cannot open the dataset {path}: {error}")]
-    Open { path: String, error: Box<ZarrError> },
+    Open { path: String, error: Arc<ZarrError> },
     #[error("scene {scene}, start frame {start} of {path}: {error}")]
     Window {
         path: String,
@@ -248,9 +283,7 @@ pub fn inline_dataset_refs(
         .iter()
         .filter(|s| matches!(s.source, Some(pb::scene_input::Source::Dataset(_))))
         .count();
-    let mut datasets: HashMap<String, ZarrDataset> = HashMap::new();
-    // References usually come scene by scene: keep the last scene loaded.
-    let mut last: Option<(String, u32, Scene)> = None;
+    let mut source = SceneSource::default();
     let mut done = 0;
     for input in &mut req.scenes {
         let Some(pb::scene_input::Source::Dataset(d)) = &input.source else {
@@ -263,21 +296,10 @@ pub fn inline_dataset_refs(
             start: d.start_frame,
             error,
         };
-        if !matches!(&last, Some((p, i, _)) if *p == path && *i == d.scene_index) {
-            let ds = match datasets.entry(path.clone()) {
-                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::hash_map::Entry::Vacant(e) => {
-                    e.insert(ZarrDataset::open(&path).map_err(|error| InlineError::Open {
-                        path: path.clone(),
-                        error: Box::new(error),
-                    })?)
-                }
-            };
-            let scene = load_scene(ds, d.scene_index as usize).map_err(window_err)?;
-            last = Some((path.clone(), d.scene_index, scene));
-        }
-        let Some((_, _, scene)) = &last else {
-            continue;
+        let scene = match source.scene(&path, d.scene_index) {
+            Ok(s) => s,
+            Err(SourceError::Open(error)) => return Err(InlineError::Open { path, error }),
+            Err(SourceError::Scene(e)) => return Err(window_err(e)),
         };
         let scenario = cut_window(scene, d.start_frame as usize, &window).map_err(window_err)?;
         input.source = Some(pb::scene_input::Source::Inline(scenario_to_pb(&scenario)));
@@ -287,45 +309,31 @@ pub fn inline_dataset_refs(
     Ok(())
 }
 
-/// A scene loaded from a dataset: (dataset path, scene index, scene).
-type LoadedScene = (String, u32, Scene);
-
 fn dataset_scene(
     d: &pb::DatasetSceneRef,
     window: &ScenarioConfig,
     path: &str,
-    datasets: &mut HashMap<String, std::result::Result<ZarrDataset, String>>,
-    last: &mut Option<LoadedScene>,
+    source: &mut SceneSource,
     v: &mut Violations,
 ) -> Option<Scenario> {
     if d.dataset_path.is_empty() {
         v.push(format!("{path}.dataset.dataset_path"), "required");
         return None;
     }
-    let ds = datasets
-        .entry(d.dataset_path.clone())
-        .or_insert_with(|| ZarrDataset::open(&d.dataset_path).map_err(|e| e.to_string()));
-    let ds = match ds {
-        Ok(ds) => ds,
-        Err(e) => {
+    let scene = match source.scene(&d.dataset_path, d.scene_index) {
+        Ok(s) => s,
+        Err(SourceError::Open(e)) => {
             v.push(
                 format!("{path}.dataset.dataset_path"),
                 format!("cannot read the dataset: {e}"),
             );
             return None;
         }
-    };
-    let loaded = matches!(last, Some((p, i, _)) if *p == d.dataset_path && *i == d.scene_index);
-    if !loaded {
-        match load_scene(ds, d.scene_index as usize) {
-            Ok(s) => *last = Some((d.dataset_path.clone(), d.scene_index, s)),
-            Err(e) => {
-                v.push(format!("{path}.dataset.scene_index"), e.to_string());
-                return None;
-            }
+        Err(SourceError::Scene(e)) => {
+            v.push(format!("{path}.dataset.scene_index"), e.to_string());
+            return None;
         }
-    }
-    let (_, _, scene) = last.as_ref()?;
+    };
     match cut_window(scene, d.start_frame as usize, window) {
         Ok(s) => Some(s),
         Err(e) => {
