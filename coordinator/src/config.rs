@@ -60,7 +60,7 @@ impl Default for Config {
             idle_poll_interval: Duration::from_millis(500),
             worker_timeout: Duration::from_secs(30),
             watch_interval: Duration::from_millis(500),
-            max_message_bytes: 64 << 20,
+            max_message_bytes: drfsearch_proto::MAX_MESSAGE_BYTES,
             policy_chunk_bytes: 1 << 20,
         }
     }

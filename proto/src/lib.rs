@@ -8,7 +8,8 @@
 //! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
 //! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
-//! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send.
+//! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send;
+//! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
 /// The generated code of package `drfsearch.v1`.
 #[allow(missing_debug_implementations, clippy::all, clippy::unwrap_used)]
@@ -24,6 +25,12 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 /// The worker protocol version this contract defines. A worker registering with another version
 /// is refused with `FailedPrecondition`; bump it on any incompatible change to `WorkService`.
 pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Largest gRPC message the drfsearch binaries send and accept by default (64 MiB): shard
+/// results with every per-frame series, inline windows, published policy weights. Both ends
+/// must agree, so it lives with the contract; the coordinator's `max_message_bytes` can change
+/// its side.
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
 /// Most scenes one `PollWorkRequest` may list in `cached_scenes`.
 pub const MAX_CACHED_SCENES: usize = 256;

@@ -10,9 +10,9 @@ use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
 
 /// Largest message the CLI sends or accepts (scene results with every series, a policy's
-/// weights in one PublishPolicy message); equal to the coordinator's default
-/// `Config::max_message_bytes`.
-pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// weights in one PublishPolicy message): the contract's default, which is also the
+/// coordinator's default `Config::max_message_bytes`.
+pub use drfsearch_proto::MAX_MESSAGE_BYTES;
 
 /// Where the coordinator listens.
 #[derive(Debug, Clone, clap::Args)]

@@ -118,8 +118,8 @@ async fn fake_worker(
         .connect()
         .await?;
     let mut work = WorkServiceClient::new(channel)
-        .max_encoding_message_size(64 << 20)
-        .max_decoding_message_size(64 << 20);
+        .max_encoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES);
     let id = work
         .register_worker(pb::RegisterWorkerRequest {
             protocol_version: drfsearch_proto::PROTOCOL_VERSION,

@@ -18,9 +18,9 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::Duration;
 
-use drfsearch_proto::PROTOCOL_VERSION;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use drfsearch_sim::scenario::Scenario;
 use tokio::sync::mpsc;
 use tokio::task::JoinSet;
@@ -35,9 +35,6 @@ use super::context::Context;
 use super::error::{ShardError, WorkerError};
 use super::scenarios::ScenarioCache;
 use super::shard::{ShardEnd, run_lease};
-
-/// Largest gRPC message sent or received (shard results with every series).
-const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
 /// Timings agreed at registration.
 #[derive(Debug, Clone, Copy)]
