@@ -13,8 +13,11 @@
 //! - [`search`]: DRF agent selection, the cost J and the exhaustive 2^M search;
 //! - [`synth`]: a seeded generator of synthetic urban scenes written in the Lyft format;
 //! - [`drf`]: the Driver's Risk Field, perceived risk and DRF-controlled traffic agents;
+//! - [`augment`]: the DRF-controlled ego with a desired behaviour, and augmented
+//!   demonstrations written as Lyft-format scenes;
 //! - [`render`]: top-down PNG frames and animated GIFs of an unroll.
 
+pub mod augment;
 pub mod drf;
 pub mod geometry;
 pub mod ids;

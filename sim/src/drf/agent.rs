@@ -43,16 +43,68 @@ pub enum DrfTrafficError {
     },
 }
 
+/// A vehicle that keeps its logged path and takes its speed from the DRF controller: the part
+/// of a DRF traffic agent that the DRF-controlled ego ([`crate::augment::DrfEgo`]) shares.
+#[derive(Debug, Clone)]
+pub(crate) struct PathDriver {
+    pub(crate) params: DrfParams,
+    pub(crate) path: LoggedPath,
+    pub(crate) v_des: f64,
+    /// Arc length along the path of the current state.
+    pub(crate) s: f64,
+    pub(crate) cursor: PathCursor,
+}
+
+impl PathDriver {
+    /// The controller's decision at `pose` and speed `v` among the vehicles `others` (boxes, in
+    /// perception order). `samples` is the reused quadrature buffer.
+    pub(crate) fn decide(
+        &self,
+        pose: &Pose2,
+        v: f64,
+        others: impl Iterator<Item = OrientedBox>,
+        samples: &mut RiskSamples,
+    ) -> Decision {
+        let params = &self.params;
+        let v = if v.is_finite() { v.max(0.0) } else { 0.0 };
+        let kappa = self
+            .path
+            .curvature_ahead(pose, self.s, params.steering_lookahead, &self.cursor);
+        // A crawling agent on a jittery logged path reads curvatures no car can drive
+        // (radius ~2 m); cap them at a passenger car's tightest turn, 5 m.
+        let kappa = kappa.clamp(-MAX_CURVATURE, MAX_CURVATURE);
+        let steering = (params.wheelbase * kappa).atan();
+        // The field's shape does not depend on p; the controller picks p afterwards.
+        let field = Field::new(*pose, steering, &params.field(1.0));
+        let window = sample_window(params, v);
+        let lead_range = params.lead_range_factor * params.safe_distance;
+        let reach = window.1.max(lead_range);
+        samples.clear();
+        let mut lead_close = false;
+        for b in others {
+            let Some(at) = BoxInField::locate(&field, &b, reach) else {
+                continue;
+            };
+            if !lead_close {
+                lead_close = lead_gap(&field, &b, &at).is_some_and(|g| g <= lead_range);
+            }
+            samples.add_box_at(&field, &b, &at, window, params.vehicle_cost);
+        }
+        next_speed(samples, v, self.v_des, lead_close, params, DT)
+    }
+
+    /// Moves `speed * DT` along the path and returns the new pose (on the path).
+    pub(crate) fn advance(&mut self, speed: f64) -> Pose2 {
+        self.s += speed * DT;
+        self.path.pose_at(self.s, &mut self.cursor)
+    }
+}
+
 /// One controlled agent's fixed setup and running state.
 #[derive(Debug, Clone)]
 struct Agent {
     track: TrackId,
-    params: DrfParams,
-    path: LoggedPath,
-    v_des: f64,
-    /// Arc length along the path of the current state.
-    s: f64,
-    cursor: PathCursor,
+    driver: PathDriver,
     last: Option<Decision>,
 }
 
@@ -114,11 +166,13 @@ impl DrfTraffic {
             );
             agents.push(Agent {
                 track,
-                v_des: p.desired_speed.resolve(logged_max),
-                params: p.clone(),
-                path,
-                s: 0.0,
-                cursor: PathCursor::default(),
+                driver: PathDriver {
+                    v_des: p.desired_speed.resolve(logged_max),
+                    params: p.clone(),
+                    path,
+                    s: 0.0,
+                    cursor: PathCursor::default(),
+                },
                 last: None,
             });
         }
@@ -137,17 +191,17 @@ impl DrfTraffic {
 
     /// The parameters of controlled track `i`.
     pub fn params(&self, i: usize) -> Option<&DrfParams> {
-        self.agents.get(i).map(|a| &a.params)
+        self.agents.get(i).map(|a| &a.driver.params)
     }
 
     /// The desired speed v_des of controlled track `i` (m/s).
     pub fn desired_speed(&self, i: usize) -> Option<f64> {
-        self.agents.get(i).map(|a| a.v_des)
+        self.agents.get(i).map(|a| a.driver.v_des)
     }
 
     /// The logged path of controlled track `i`.
     pub fn path(&self, i: usize) -> Option<&LoggedPath> {
-        self.agents.get(i).map(|a| &a.path)
+        self.agents.get(i).map(|a| &a.driver.path)
     }
 
     /// The controller's last decision for controlled track `i` (`None` before the first step).
@@ -206,52 +260,19 @@ impl DrfTraffic {
                 continue;
             };
             if step == 0 {
-                agent.s = 0.0;
-                agent.cursor = PathCursor::default();
+                agent.driver.s = 0.0;
+                agent.driver.cursor = PathCursor::default();
             }
-            let params = &agent.params;
-            let v = if cur.speed.is_finite() {
-                cur.speed.max(0.0)
-            } else {
-                0.0
-            };
-            let pose = cur.pose();
-            let kappa = agent.path.curvature_ahead(
-                &pose,
-                agent.s,
-                params.steering_lookahead,
-                &agent.cursor,
+            let others = std::iter::once(ego).chain(
+                agents
+                    .iter()
+                    .filter(|a| a.track_id != agent.track && a.class.is_vehicle())
+                    .map(AgentState::bbox),
             );
-            // A crawling agent on a jittery logged path reads curvatures no car can drive
-            // (radius ~2 m); cap them at a passenger car's tightest turn, 5 m.
-            let kappa = kappa.clamp(-MAX_CURVATURE, MAX_CURVATURE);
-            let steering = (params.wheelbase * kappa).atan();
-            // The field's shape does not depend on p; the controller picks p afterwards.
-            let field = Field::new(pose, steering, &params.field(1.0));
-            let window = sample_window(params, v);
-            let lead_range = params.lead_range_factor * params.safe_distance;
-            let reach = window.1.max(lead_range);
-            let samples = &mut self.samples;
-            samples.clear();
-            let mut lead_close = false;
-            let mut perceive = |b: &OrientedBox| {
-                let Some(at) = BoxInField::locate(&field, b, reach) else {
-                    return;
-                };
-                if !lead_close {
-                    lead_close = lead_gap(&field, b, &at).is_some_and(|g| g <= lead_range);
-                }
-                samples.add_box_at(&field, b, &at, window, params.vehicle_cost);
-            };
-            perceive(&ego);
-            for a in agents {
-                if a.track_id != agent.track && a.class.is_vehicle() {
-                    perceive(&a.bbox());
-                }
-            }
-            let decision = next_speed(samples, v, agent.v_des, lead_close, params, DT);
-            agent.s += decision.speed * DT;
-            let p = agent.path.pose_at(agent.s, &mut agent.cursor);
+            let decision = agent
+                .driver
+                .decide(&cur.pose(), cur.speed, others, &mut self.samples);
+            let p = agent.driver.advance(decision.speed);
             agent.last = Some(decision);
             *out = AgentState {
                 position: p.position(),

@@ -142,6 +142,42 @@ impl LoggedPath {
         Pose2::new(p.x, p.y, yaw)
     }
 
+    /// The arc length of `point`'s projection onto the path, searching forward from `cursor`
+    /// (which it advances) up to `reach` metres of arc past the cursor's segment: the inverse of
+    /// [`LoggedPath::pose_at`] for a point on the path, without ambiguity where the path comes
+    /// back near itself. Beyond the last point it projects onto the straight extrapolation.
+    pub fn locate(&self, point: Vec2, reach: f64, cursor: &mut PathCursor) -> f64 {
+        let last = self.points.len() - 1;
+        let first = cursor.segment.min(last);
+        let limit = self.cum[first] + reach.max(0.0);
+        let mut best: Option<(f64, f64, usize)> = None;
+        let mut i = first;
+        while i < last && self.cum[i] <= limit {
+            let (a, b) = (self.points[i], self.points[i + 1]);
+            let d = b - a;
+            let len = self.cum[i + 1] - self.cum[i];
+            let t = ((point - a).dot(&d) / (len * len)).clamp(0.0, 1.0);
+            let dist = (a + d * t - point).norm_squared();
+            if best.is_none_or(|(bd, _, _)| dist < bd) {
+                best = Some((dist, self.cum[i] + t * len, i));
+            }
+            i += 1;
+        }
+        // The straight continuation past the last point.
+        let (sn, cs) = self.end_yaw.sin_cos();
+        let along = (point - self.points[last]).dot(&Vec2::new(cs, sn));
+        if along > 0.0 || best.is_none() {
+            let foot = self.points[last] + Vec2::new(cs, sn) * along.max(0.0);
+            let dist = (foot - point).norm_squared();
+            if best.is_none_or(|(bd, _, _)| dist < bd) {
+                best = Some((dist, self.cum[last] + along.max(0.0), last));
+            }
+        }
+        let (_, s, seg) = best.unwrap_or((0.0, 0.0, first));
+        cursor.segment = seg;
+        s
+    }
+
     /// Curvature (1/m) of the arc that leaves `pose` along its heading and passes through the
     /// path point `lookahead` metres further along the path than `s` (pure pursuit).
     pub fn curvature_ahead(

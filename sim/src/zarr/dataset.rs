@@ -55,6 +55,28 @@ impl ZarrDataset {
         &self.root
     }
 
+    /// The group attributes of `.zattrs` (empty when the file is absent), where writers such
+    /// as `drfsearch augment` keep provenance.
+    pub fn attributes(&self) -> Result<serde_json::Map<String, serde_json::Value>, ZarrError> {
+        let file = self.root.join(".zattrs");
+        let text = match std::fs::read_to_string(&file) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Default::default()),
+            Err(e) => return Err(ZarrError::io(&file, e)),
+        };
+        match serde_json::from_str(&text) {
+            Ok(serde_json::Value::Object(m)) => Ok(m),
+            Ok(_) => Err(ZarrError::InvalidMetadata {
+                path: file,
+                problem: "attributes are not a JSON object".into(),
+            }),
+            Err(e) => Err(ZarrError::InvalidMetadata {
+                path: file,
+                problem: e.to_string(),
+            }),
+        }
+    }
+
     pub fn num_scenes(&self) -> usize {
         self.scenes.len()
     }

@@ -322,10 +322,19 @@ pub const LABELS: [&str; 17] = [
 
 /// The group's `.zattrs` document: format version 2 and the label list.
 pub fn attrs_json() -> String {
-    to_python_json(&sorted(vec![
-        ("format_version", json!(2)),
-        ("labels", json!(LABELS)),
-    ]))
+    attrs_json_with(&serde_json::Map::new())
+}
+
+/// The group's `.zattrs` with extra attributes beside `format_version` and `labels` (which
+/// they cannot replace), keys sorted as zarr-python writes them.
+pub fn attrs_json_with(extra: &serde_json::Map<String, Value>) -> String {
+    let mut pairs = vec![("format_version", json!(2)), ("labels", json!(LABELS))];
+    for (k, v) in extra {
+        if k != "format_version" && k != "labels" {
+            pairs.push((k.as_str(), v.clone()));
+        }
+    }
+    to_python_json(&sorted(pairs))
 }
 
 #[cfg(test)]

@@ -28,7 +28,7 @@ pub use array::ZarrArray;
 pub use dataset::{ZarrDataset, check_contents};
 pub use error::{IntervalProblem, ZarrError};
 pub use records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLightFaceRecord};
-pub use writer::{ChunkSizes, Compression, WriteOptions, write_dataset};
+pub use writer::{ChunkSizes, Compression, WriteOptions, write_dataset, write_dataset_with_attrs};
 
 /// A whole dataset in memory: what the writer takes and what `read_all` returns.
 #[derive(Debug, Clone, Default, PartialEq)]

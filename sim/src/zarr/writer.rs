@@ -14,7 +14,7 @@ use super::DatasetContents;
 use super::blosc;
 use super::dataset::check_contents;
 use super::error::ZarrError;
-use super::meta::{ChunkCodec, array_meta_json, attrs_json, group_json};
+use super::meta::{ChunkCodec, array_meta_json, attrs_json_with, group_json};
 use super::records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLightFaceRecord};
 
 /// How chunks are stored.
@@ -73,6 +73,17 @@ pub fn write_dataset(
     contents: &DatasetContents,
     options: &WriteOptions,
 ) -> Result<(), ZarrError> {
+    write_dataset_with_attrs(path, contents, options, &serde_json::Map::new())
+}
+
+/// [`write_dataset`] with extra group attributes in `.zattrs` (provenance, for example); l5kit
+/// and our reader ignore attributes they do not know.
+pub fn write_dataset_with_attrs(
+    path: impl AsRef<Path>,
+    contents: &DatasetContents,
+    options: &WriteOptions,
+    attributes: &serde_json::Map<String, serde_json::Value>,
+) -> Result<(), ZarrError> {
     let root = path.as_ref();
     check_contents(root, contents)?;
     let c = options.chunks;
@@ -84,7 +95,7 @@ pub fn write_dataset(
     ];
     prepare_dir(root, options.overwrite)?;
     write_file(&root.join(".zgroup"), group_json().as_bytes())?;
-    write_file(&root.join(".zattrs"), attrs_json().as_bytes())?;
+    write_file(&root.join(".zattrs"), attrs_json_with(attributes).as_bytes())?;
     let codec = match options.compression {
         Compression::Raw => ChunkCodec::Raw,
         Compression::BloscLz4 { shuffle } => ChunkCodec::BloscLz4 { shuffle, clevel: 5 },
