@@ -1,7 +1,7 @@
 //! `drfsearch`: the one binary for everything a person types.
 //!
 //! Each subcommand lives in its own module under `cmd/` and only wires library calls together;
-//! the work itself is in `drfsearch-sim` (and, later, the worker and coordinator crates).
+//! the work itself is in the `drfsearch-sim`, worker and coordinator libraries.
 
 mod cmd;
 mod common;
@@ -34,6 +34,11 @@ enum Command {
     Train(cmd::policy::TrainArgs),
     /// Closed-loop evaluation of one or two policies (the seed paper's Table 1).
     Eval(cmd::policy::EvalArgs),
+    /// Replay critical picks with the DRF-controlled ego showing a desired behaviour and write
+    /// the accepted unrolls as Lyft-format demonstrations (with provenance).
+    Augment(cmd::augment::Args),
+    /// List the desired behaviours the DRF-controlled ego can show (built-in and from TOML).
+    Behaviours(cmd::augment::BehavioursArgs),
     /// Write a seeded synthetic dataset in the Lyft format.
     Synth(cmd::synth::Args),
     /// Run the coordinator: gRPC services on a port, SQLite database, reaper.
@@ -73,6 +78,8 @@ fn main() -> anyhow::Result<()> {
         Command::Simulate(a) => cmd::simulate::run(a),
         Command::Render(a) => cmd::render::run(a),
         Command::Synth(a) => cmd::synth::run(a),
+        Command::Augment(a) => cmd::augment::run(a),
+        Command::Behaviours(a) => cmd::augment::run_behaviours(a),
         Command::Train(a) => cmd::policy::run_train(a),
         Command::Eval(a) => cmd::policy::run_eval(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),

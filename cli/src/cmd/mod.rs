@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
+pub mod augment;
 pub mod bench_up;
 pub mod client;
 pub mod coordinator;

@@ -26,3 +26,6 @@ pub use demo::{
 };
 pub use ego::{DrfEgo, EgoStep, is_followed};
 pub use pick::{CriticalPick, PickError, ResolvedPick};
+
+#[cfg(test)]
+mod tests;

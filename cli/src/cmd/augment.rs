@@ -1,0 +1,242 @@
+//! `drfsearch augment` and `drfsearch behaviours`: critical picks replayed with the
+//! DRF-controlled ego and written as Lyft-format demonstrations, and the desired behaviours
+//! that ego can show.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use drfsearch_sim::augment::{
+    AugmentConfig, AugmentSummary, BehaviourSet, CriticalPick, DrfEgo, demonstrate_all,
+    write_demonstrations,
+};
+use drfsearch_sim::ids::TrackId;
+use drfsearch_sim::search::SelectionConfig;
+use drfsearch_sim::zarr::ZarrDataset;
+use serde_json::json;
+
+use crate::common::{spinner, table};
+
+/// `drfsearch augment`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The dataset the picks come from (default: the real sample beside the checkout).
+    #[arg(long, env = "DRFSEARCH_DATA")]
+    pub data: Option<PathBuf>,
+    /// Critical picks as JSON: a list of picks, `{"picks": [...]}` or `drfsearch results
+    /// --json` output. Without it, one pick from --scene/--start/--agents/--combination.
+    #[arg(long, env = "DRFSEARCH_PICKS", conflicts_with_all = ["combination", "track"])]
+    pub picks: Option<PathBuf>,
+    /// One pick: scene index.
+    #[arg(long, default_value_t = 0, env = "DRFSEARCH_SCENE")]
+    pub scene: usize,
+    /// One pick: scene-local start frame.
+    #[arg(long, default_value_t = 10, env = "DRFSEARCH_START")]
+    pub start: usize,
+    /// One pick: steps of the window.
+    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
+    pub steps: usize,
+    /// One pick: M, the DRF agents (selected as the search does: nearest moving vehicles
+    /// within --radius).
+    #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
+    pub agents: usize,
+    /// One pick: the DRF agents' track ids, nearest first, instead of selecting M.
+    #[arg(long = "track", value_delimiter = ',', env = "DRFSEARCH_TRACKS")]
+    pub track: Vec<u64>,
+    /// One pick: the combination index (bit i set = agent i aggressive).
+    #[arg(long, env = "DRFSEARCH_COMBINATION")]
+    pub combination: Option<u64>,
+    /// The desired behaviour of the ego (see `drfsearch behaviours`).
+    #[arg(long, default_value = "assertive-when-followed", env = "DRFSEARCH_BEHAVIOUR")]
+    pub behaviour: String,
+    /// A TOML file of extra or overriding behaviours.
+    #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]
+    pub behaviours: Option<PathBuf>,
+    /// Logged frames written before each window (the start frame needs this many).
+    #[arg(long, default_value_t = 10, env = "DRFSEARCH_HISTORY")]
+    pub history: usize,
+    /// Agent selection for picks that give M: vehicles within this distance (m).
+    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_RADIUS")]
+    pub radius: f64,
+    /// Agent selection: skip vehicles whose logged speed stays below this (m/s).
+    #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_MIN_SPEED")]
+    pub min_speed: f64,
+    /// Output zarr (written to a temporary folder beside it, then renamed).
+    #[arg(long, env = "DRFSEARCH_AUGMENT_OUT")]
+    pub out: PathBuf,
+    /// Replace an existing output.
+    #[arg(long, env = "DRFSEARCH_OVERWRITE")]
+    pub overwrite: bool,
+    /// Print JSON instead of a table.
+    #[arg(long, env = "DRFSEARCH_JSON")]
+    pub json: bool,
+}
+
+/// `drfsearch behaviours`.
+#[derive(Debug, clap::Args)]
+pub struct BehavioursArgs {
+    /// A TOML file of extra or overriding behaviours to list with the built-in ones.
+    #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]
+    pub behaviours: Option<PathBuf>,
+    /// Print every behaviour in full as TOML (a starting point for a behaviour file).
+    #[arg(long, env = "DRFSEARCH_TOML")]
+    pub toml: bool,
+}
+
+fn behaviour_set(file: Option<&PathBuf>) -> anyhow::Result<BehaviourSet> {
+    let mut set = BehaviourSet::builtin();
+    if let Some(f) = file {
+        set.load(f)?;
+    }
+    Ok(set)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.overwrite || !args.out.exists(),
+        "{} exists (pass --overwrite to replace it)",
+        args.out.display()
+    );
+    let set = behaviour_set(args.behaviours.as_ref())?;
+    let behaviour = set.get(&args.behaviour)?;
+    let ego = DrfEgo::new(behaviour.clone())
+        .with_context(|| format!("behaviour `{}`", behaviour.name))?;
+    let picks = match &args.picks {
+        Some(p) => CriticalPick::load(p)?,
+        None => {
+            let combination = args.combination.context(
+                "give --picks FILE, or one pick with --scene, --start, --agents (or --track) \
+                 and --combination",
+            )?;
+            vec![CriticalPick {
+                scene: args.scene,
+                start_frame: args.start,
+                steps: args.steps,
+                agents: args.track.iter().copied().map(TrackId).collect(),
+                m: args.track.is_empty().then_some(args.agents),
+                combination,
+            }]
+        }
+    };
+    anyhow::ensure!(!picks.is_empty(), "no critical picks to replay");
+    let path = args
+        .data
+        .clone()
+        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    let dataset =
+        ZarrDataset::open(&path).with_context(|| format!("opening dataset {}", path.display()))?;
+    let cfg = AugmentConfig {
+        history: args.history,
+        selection: SelectionConfig {
+            radius: args.radius,
+            min_logged_speed: args.min_speed,
+            ..SelectionConfig::default()
+        },
+        ..AugmentConfig::default()
+    };
+    let started = Instant::now();
+    let sp = spinner(&format!("replaying {} picks", picks.len()));
+    let demos = demonstrate_all(&dataset, &picks, &ego, &cfg)?;
+    let summary = AugmentSummary::of(&demos);
+    let written = if summary.accepted > 0 {
+        Some(write_demonstrations(
+            &args.out,
+            &dataset,
+            &demos,
+            &behaviour,
+            &cfg.palette,
+            args.overwrite,
+        )?)
+    } else {
+        None
+    };
+    sp.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    if args.json {
+        let rejected: Vec<_> = demos
+            .iter()
+            .filter_map(|d| {
+                d.rejection.map(|r| {
+                    json!({"scene": d.pick.scene, "start_frame": d.pick.start_frame,
+                           "combination": d.pick.combination, "reason": r.as_str()})
+                })
+            })
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "out": written.as_ref().map(|_| args.out.display().to_string()),
+                "behaviour": behaviour.name,
+                "summary": summary,
+                "rejected": rejected,
+                "seconds": secs,
+            }))?
+        );
+    } else {
+        let mut t = table(&["picks", "accepted", "rejected", "behaviour", "seconds"]);
+        let reasons: Vec<String> = summary
+            .rejected
+            .iter()
+            .map(|(r, n)| format!("{r}: {n}"))
+            .collect();
+        t.add_row(vec![
+            summary.picks.to_string(),
+            summary.accepted.to_string(),
+            if reasons.is_empty() {
+                "0".into()
+            } else {
+                reasons.join(", ")
+            },
+            behaviour.name.clone(),
+            format!("{secs:.2}"),
+        ]);
+        println!("{t}");
+        for d in demos.iter().filter(|d| d.rejection.is_some()).take(20) {
+            if let Some(r) = d.rejection {
+                println!(
+                    "rejected: scene {} frame {} combination {}: {r}",
+                    d.pick.scene, d.pick.start_frame, d.pick.combination
+                );
+            }
+        }
+    }
+    match written {
+        Some(p) => eprintln!(
+            "wrote {} demonstrations to {} ({} rejected, not written)",
+            p.scenes.len(),
+            args.out.display(),
+            summary.picks - summary.accepted
+        ),
+        None => anyhow::bail!(
+            "no demonstration was accepted ({} picks rejected): nothing written to {}",
+            summary.picks,
+            args.out.display()
+        ),
+    }
+    Ok(())
+}
+
+pub fn run_behaviours(args: BehavioursArgs) -> anyhow::Result<()> {
+    let set = behaviour_set(args.behaviours.as_ref())?;
+    if args.toml {
+        print!("{}", set.to_toml_string()?);
+        return Ok(());
+    }
+    let mut t = table(&["behaviour", "when followed", "ego DRF", "description"]);
+    for (name, b) in set.iter() {
+        let rule = b.when_followed.as_ref().map_or("-".to_string(), |r| {
+            format!(
+                "gap < {} m, |lateral| <= {} m: toward {} m/s, gain {}/step, <= {} m/s^2",
+                r.gap, r.corridor_half_width, r.target_speed, r.gain, r.max_accel
+            )
+        });
+        let drf = format!(
+            "SD {} m, C_t {}, p {}/{}",
+            b.drf.safe_distance, b.drf.risk_threshold, b.drf.p_keep, b.drf.p_brake
+        );
+        t.add_row(vec![name.to_string(), rule, drf, b.description.clone()]);
+    }
+    println!("{t}");
+    println!("every parameter in full: drfsearch behaviours --toml");
+    Ok(())
+}
