@@ -173,7 +173,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }))?
         );
     } else {
-        let mut t = table(&["picks", "accepted", "rejected", "behaviour", "seconds"]);
+        let mut t = table(&[
+            "picks",
+            "accepted",
+            "rejected",
+            "behaviour",
+            "rule active (demos / steps)",
+            "seconds",
+        ]);
         let reasons: Vec<String> = summary
             .rejected
             .iter()
@@ -188,6 +195,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 reasons.join(", ")
             },
             behaviour.name.clone(),
+            format!(
+                "{} / {} of {}",
+                summary.followed_demonstrations, summary.followed_steps, summary.steps
+            ),
             format!("{secs:.2}"),
         ]);
         println!("{t}");

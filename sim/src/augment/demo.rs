@@ -36,7 +36,7 @@ use crate::zarr::{
 };
 
 use super::behaviour::NamedBehaviour;
-use super::ego::DrfEgo;
+use super::ego::{DrfEgo, is_followed};
 use super::pick::{CriticalPick, PickError, ResolvedPick};
 
 /// The `.zattrs` key holding an augmented dataset's [`Provenance`].
@@ -125,6 +125,8 @@ pub struct Demonstration {
     pub metrics: Metrics,
     /// `None`: accepted.
     pub rejection: Option<Rejection>,
+    /// Steps at which the behaviour's follower rule applied.
+    pub followed_steps: usize,
 }
 
 /// Why augmentation failed (bad input; a rejected demonstration is not an error).
@@ -178,8 +180,22 @@ pub fn demonstrate(
         .map_err(|source| AugmentError::Rollout { scene, start, source })?
         .remove(0);
     let metrics = evaluate(sc, &rollout, &cfg.metrics);
+    let followed_steps = match &ego.behaviour().when_followed {
+        None => 0,
+        Some(rule) => {
+            let mut agents = Vec::new();
+            (0..rollout.steps)
+                .filter(|&t| {
+                    agents.clear();
+                    rollout.for_each_agent(sc, t, |a, _| agents.push(*a));
+                    is_followed(rule, &rollout.ego[t], &agents)
+                })
+                .count()
+        }
+    };
     Ok(Demonstration {
         pick: pick.clone(),
+        followed_steps,
         rejection: Rejection::of(&metrics),
         resolved,
         rollout,
@@ -276,6 +292,11 @@ pub struct AugmentSummary {
     pub picks: usize,
     pub accepted: usize,
     pub rejected: BTreeMap<String, usize>,
+    /// Simulated steps of all demonstrations, and those where the follower rule applied.
+    pub steps: usize,
+    pub followed_steps: usize,
+    /// Demonstrations where the rule applied at least once.
+    pub followed_demonstrations: usize,
 }
 
 impl AugmentSummary {
@@ -285,6 +306,9 @@ impl AugmentSummary {
             ..Default::default()
         };
         for d in demos {
+            s.steps += d.rollout.steps;
+            s.followed_steps += d.followed_steps;
+            s.followed_demonstrations += usize::from(d.followed_steps > 0);
             match d.rejection {
                 None => s.accepted += 1,
                 Some(r) => *s.rejected.entry(r.as_str().to_string()).or_default() += 1,
