@@ -4,6 +4,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context;
+use drfsearch_sim::augment::Provenance;
 use drfsearch_sim::zarr::ZarrDataset;
 use serde::Serialize;
 
@@ -44,6 +45,9 @@ struct Report {
     scanned: Vec<SceneSummary>,
     /// Agent observations per class (argmax label) over the scanned scenes.
     classes: BTreeMap<String, usize>,
+    /// Where an augmented dataset's demonstrations come from (`drfsearch augment`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    augmentation: Option<Provenance>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -94,6 +98,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         traffic_light_faces: ds.num_traffic_light_faces(),
         scanned,
         classes,
+        augmentation: Provenance::read(&ds)?,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -135,5 +140,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         t.add_row(vec![c.clone(), n.to_string()]);
     }
     println!("{t}");
+    if let Some(p) = &report.augmentation {
+        println!(
+            "augmented demonstrations (drfsearch {}): behaviour `{}`, from {}; {} scenes written, \
+             rejected {:?}",
+            p.project_version,
+            p.behaviour.name,
+            p.source_dataset,
+            p.scenes.len(),
+            p.rejected
+        );
+        for sp in p.scenes.iter().take(n) {
+            println!(
+                "  scene {}: source scene {} frame {} ({} steps, {} history), combination {} of agents {:?}",
+                sp.scene,
+                sp.source_scene,
+                sp.start_frame,
+                sp.steps,
+                sp.history,
+                sp.combination,
+                sp.agents.iter().map(|a| a.0).collect::<Vec<_>>()
+            );
+        }
+    }
     Ok(())
 }

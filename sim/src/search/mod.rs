@@ -10,6 +10,7 @@
 
 pub mod cost;
 pub mod selection;
+pub mod windows;
 
 pub use cost::{CostTerms, CostWeights};
 pub use selection::{SelectionConfig, SelectionError, select_agents};

@@ -21,8 +21,10 @@ pub mod eval;
 pub mod params;
 pub mod planner;
 pub mod probe;
+pub mod table;
 pub mod train;
 
 pub use checkpoint::{DatasetFingerprint, Manifest};
 pub use planner::{ConstantSpeed, IlPolicy, InferenceOptions};
+pub use table::{Table2, TableConfig, TableWindow, evaluate_windows, mcnemar_exact};
 pub use train::{TrainConfig, Trainer};
