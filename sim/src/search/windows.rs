@@ -51,7 +51,10 @@ pub struct WindowOutcome {
 pub enum WindowResult {
     Searched(WindowSearch),
     /// Fewer candidate agents than M (without `allow_fewer`), or none at all.
-    Skipped { found: usize, wanted: usize },
+    Skipped {
+        found: usize,
+        wanted: usize,
+    },
 }
 
 /// The search of one window, reduced to its critical combination.
@@ -179,13 +182,12 @@ pub fn search_window(
         Err(e) => return Err(e.into()),
     };
     let total = 1u64 << agents.len();
-    let mut results = run_shard(&sc, &agents, cfg, policy, 0..total).map_err(|source| {
-        WindowsError::Search {
+    let mut results =
+        run_shard(&sc, &agents, cfg, policy, 0..total).map_err(|source| WindowsError::Search {
             scene,
             start,
             source,
-        }
-    })?;
+        })?;
     let critical = critical_pick(&results).unwrap_or(0);
     let with_accidents = results.iter().filter(|r| r.terms.accidents > 0).count() as u64;
     let critical = results.swap_remove(critical as usize);
@@ -233,7 +235,12 @@ mod tests {
         let scenes = [synth_scene(0), synth_scene(1)];
         let specs: Vec<WindowSpec<'_>> = scenes
             .iter()
-            .flat_map(|s| [3, 30, 55].map(|f| WindowSpec { scene: s, window: window(f) }))
+            .flat_map(|s| {
+                [3, 30, 55].map(|f| WindowSpec {
+                    scene: s,
+                    window: window(f),
+                })
+            })
             .collect();
         let cfg = SearchConfig {
             selection: SelectionConfig {
@@ -255,7 +262,10 @@ mod tests {
         assert_eq!(one, two);
         let mut searched = 0;
         for (w, out) in specs.iter().zip(&one) {
-            assert_eq!((out.scene, out.start_frame), (w.scene.index, w.window.start_frame));
+            assert_eq!(
+                (out.scene, out.start_frame),
+                (w.scene.index, w.window.start_frame)
+            );
             let sc = Scenario::from_scene(w.scene, &w.window).expect("window");
             let full = exhaustive(&sc, &ego, &cfg, 1).expect("exhaustive");
             if full.agents.is_empty() {
@@ -269,7 +279,10 @@ mod tests {
             assert_eq!(&s.critical, full.critical_result());
             assert_eq!(
                 s.with_accidents,
-                full.results.iter().filter(|r| r.terms.accidents > 0).count() as u64
+                full.results
+                    .iter()
+                    .filter(|r| r.terms.accidents > 0)
+                    .count() as u64
             );
             let pick = out.pick().expect("pick");
             assert_eq!(pick.combination, full.critical);
@@ -288,11 +301,23 @@ mod tests {
         let mut cfg = SearchConfig::default();
         cfg.selection.radius = 0.01;
         let out = search_windows(&specs, &cfg, &[&ScriptedEgo::Replay], &|_| ()).expect("search");
-        assert_eq!(out[0].result, WindowResult::Skipped { found: 0, wanted: 6 });
+        assert_eq!(
+            out[0].result,
+            WindowResult::Skipped {
+                found: 0,
+                wanted: 6
+            }
+        );
         assert!(out[0].pick().is_none());
         cfg.selection.allow_fewer = true;
         let out = search_windows(&specs, &cfg, &[&ScriptedEgo::Replay], &|_| ()).expect("search");
-        assert_eq!(out[0].result, WindowResult::Skipped { found: 0, wanted: 6 });
+        assert_eq!(
+            out[0].result,
+            WindowResult::Skipped {
+                found: 0,
+                wanted: 6
+            }
+        );
         let bad = [WindowSpec {
             scene: &scene,
             window: window(85),

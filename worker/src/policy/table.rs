@@ -529,14 +529,36 @@ mod tests {
                 let m = metrics::evaluate(sc, &r, &search.metrics);
                 assert_eq!(out.critical[i], Flags::of(&m), "window {i}");
             }
-            let scenarios: Vec<_> = windows.iter().map(|w| w.resolved.scenario.clone()).collect();
+            let scenarios: Vec<_> = windows
+                .iter()
+                .map(|w| w.resolved.scenario.clone())
+                .collect();
             let s = evaluate_policy(policy, &scenarios, &cfg.metrics, 2).expect("table 1");
             let c = out.counts(Setting::LogReplay);
             assert_eq!(
-                [c.collision_front, c.collision_rear, c.collision_side, c.off_road],
-                [s.collision_front, s.collision_rear, s.collision_side, s.off_road]
+                [
+                    c.collision_front,
+                    c.collision_rear,
+                    c.collision_side,
+                    c.off_road
+                ],
+                [
+                    s.collision_front,
+                    s.collision_rear,
+                    s.collision_side,
+                    s.off_road
+                ]
             );
             assert_eq!(c.aggressive_driving, s.aggressive_driving);
+            let i = &s.interventions;
+            assert_eq!(
+                c.interventions,
+                i.collision_front
+                    + i.collision_rear
+                    + i.collision_side
+                    + i.off_road
+                    + i.displacement
+            );
         }
         // The stopped ego is hit from behind somewhere, the fast one leaves its path.
         let (ca, cb) = (a.counts(Setting::Critical), b.counts(Setting::Critical));
