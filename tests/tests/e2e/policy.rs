@@ -329,6 +329,7 @@ fn quick_cfg(iterations: u64) -> TrainConfig {
         seed: 5,
         iterations,
         checkpoint_every: 0,
+        ..TrainConfig::default()
     }
 }
 
@@ -382,6 +383,7 @@ fn small_model_overfits_sample_windows_and_beats_constant_speed() {
         seed: 1,
         iterations: 300,
         checkpoint_every: 0,
+        ..TrainConfig::default()
     };
     // Four windows where the logged ego does something a constant-speed model cannot (the
     // largest constant-speed errors among windows every 10 frames): there is something to learn.
