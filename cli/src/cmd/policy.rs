@@ -68,7 +68,24 @@ pub struct TrainArgs {
     /// Frames between the starts of consecutive training windows.
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_WINDOW_STRIDE")]
     pub stride: usize,
+    /// Augmented demonstrations (Lyft-format zarr datasets written by `drfsearch augment`) to
+    /// mix into every batch (repeatable); their fingerprints and DRF behaviour go into the
+    /// manifest.
+    #[arg(long = "augmented", env = "DRFSEARCH_AUGMENTED", value_delimiter = ',')]
+    pub augmented: Vec<PathBuf>,
+    /// Share of every batch drawn from the --augmented windows, in [0, 1] (rounded to whole
+    /// windows: 0.4 of a batch of 6 is 2). Default 0.4 with --augmented; needs --augmented.
+    #[arg(
+        long,
+        env = "DRFSEARCH_AUGMENTED_FRACTION",
+        requires = "augmented",
+        value_name = "F"
+    )]
+    pub augmented_fraction: Option<f64>,
 }
+
+/// The share of a batch drawn from augmented windows when `--augmented` is given alone.
+const DEFAULT_AUGMENTED_FRACTION: f64 = 0.4;
 
 /// `drfsearch eval`.
 #[derive(Debug, clap::Args)]
@@ -142,23 +159,45 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
         iterations: args.iterations,
         checkpoint_every: args.checkpoint_every,
+        augmented_fraction: match (&args.augmented[..], args.augmented_fraction) {
+            ([], _) => 0.0,
+            (_, f) => f.unwrap_or(DEFAULT_AUGMENTED_FRACTION),
+        },
     };
     cfg.validate()?;
+    let cut = |scenes: &[Scene]| -> Vec<Scenario> {
+        scenes
+            .iter()
+            .flat_map(|s| windows_from_scene(s, &cfg, args.stride))
+            .collect()
+    };
     let (scenes, prints) = load_scenes(&data_paths(&args.data))?;
-    let windows: Vec<Scenario> = scenes
-        .iter()
-        .flat_map(|s| windows_from_scene(s, &cfg, args.stride))
-        .collect();
+    let augmented = if args.augmented.is_empty() {
+        None
+    } else {
+        let behaviour =
+            drfsearch_worker::policy::checkpoint::augmentation_behaviours(&args.augmented)?;
+        let (scenes, datasets) = load_scenes(&args.augmented)?;
+        Some(drfsearch_worker::policy::AugmentedData {
+            windows: cut(&scenes),
+            datasets,
+            behaviour,
+        })
+    };
+    let data = drfsearch_worker::policy::TrainingData {
+        windows: cut(&scenes),
+        augmented,
+    };
     let device = candle_device();
     let mut trainer = if let Some(dir) = &args.resume {
-        Trainer::resume(dir, Some(&cfg), windows, prints, &device)?
+        Trainer::resume(dir, Some(&cfg), data, prints, &device)?
     } else if let Some(dir) = &args.fine_tune {
-        Trainer::fine_tune(dir, &cfg, windows, prints, &device)?
+        Trainer::fine_tune(dir, &cfg, data, prints, &device)?
     } else {
         Trainer::new(
             &ModelConfig::preset(preset, head),
             &cfg,
-            windows,
+            data,
             prints,
             &device,
         )?
@@ -174,6 +213,15 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         cfg.horizon,
         cfg.batch_size
     );
+    if let Some(a) = trainer.augmented() {
+        eprintln!(
+            "mixing in {} augmented windows (behaviour {}): {} of every {} per batch",
+            a.windows.len(),
+            a.behaviour.as_deref().unwrap_or("unknown"),
+            cfg.augmented_per_batch(),
+            cfg.batch_size
+        );
+    }
     let start = trainer.iteration();
     let pb = progress(cfg.iterations.saturating_sub(start), "training");
     let mut recent = 0.0;

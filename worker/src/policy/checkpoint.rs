@@ -1,7 +1,8 @@
 //! Policy checkpoints: a folder with `weights.safetensors`, an optional
 //! `optimizer.safetensors` (AdamW moments, for exact resume) and `manifest.json`, which records
 //! the architecture, head, normalisation constants, training configuration, dataset
-//! fingerprints, parent version and the SHA-256 of every binary file.
+//! fingerprints, parent version, the augmented demonstrations mixed in (if any) and the
+//! SHA-256 of every binary file.
 //!
 //! Loading checks the manifest's format version, both hashes, the normalisation constants
 //! against this build's, an optional expected architecture, and that the weights are exactly
@@ -52,6 +53,20 @@ pub struct DatasetFingerprint {
     pub scenes: usize,
 }
 
+/// The augmented demonstrations (`drfsearch augment`'s datasets) a run mixed into its batches.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AugmentationInfo {
+    pub datasets: Vec<DatasetFingerprint>,
+    /// The desired DRF behaviour that produced them, from the datasets' `.zattrs`; several
+    /// different ones are joined by `,`.
+    pub behaviour: Option<String>,
+    /// Share of every batch drawn from them (`TrainConfig::augmented_fraction`).
+    pub fraction: f64,
+}
+
+/// The key of a dataset's `.zattrs` under which `drfsearch augment` describes the augmentation.
+pub const AUGMENTATION_ATTR: &str = "drfsearch_augmentation";
+
 /// What `manifest.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -67,6 +82,9 @@ pub struct Manifest {
     /// Training iterations done so far.
     pub iteration: u64,
     pub datasets: Vec<DatasetFingerprint>,
+    /// Augmented demonstrations mixed into training; absent in manifests from before.
+    #[serde(default)]
+    pub augmentation: Option<AugmentationInfo>,
     pub parameters: usize,
     pub weights_sha256: String,
     /// Present when the optimizer state was saved (exact resume).
@@ -107,6 +125,17 @@ pub fn save(
     optimizer: Option<&BTreeMap<String, Tensor>>,
     info: &SaveInfo<'_>,
 ) -> Result<Manifest, Error> {
+    save_with_augmentation(dir, weights, optimizer, info, None)
+}
+
+/// [`save`], recording the augmented demonstrations the weights were trained on.
+pub fn save_with_augmentation(
+    dir: &Path,
+    weights: &BTreeMap<String, Tensor>,
+    optimizer: Option<&BTreeMap<String, Tensor>>,
+    info: &SaveInfo<'_>,
+    augmentation: Option<&AugmentationInfo>,
+) -> Result<Manifest, Error> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let bytes = serialize(weights)?;
     let weights_sha256 = sha256_hex(&bytes);
@@ -128,6 +157,7 @@ pub fn save(
         training: info.training.cloned(),
         iteration: info.iteration,
         datasets: info.datasets.to_vec(),
+        augmentation: augmentation.cloned(),
         parameters: weights.values().map(|t| t.elem_count()).sum(),
         weights_sha256,
         optimizer_sha256,
@@ -301,5 +331,134 @@ pub fn fingerprint_scenes(scenes: &[drfsearch_sim::scene::Scene]) -> DatasetFing
         name: "memory".to_string(),
         sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
         scenes: scenes.len(),
+    }
+}
+
+/// The behaviour name `drfsearch augment` recorded in the zarr dataset at `path`:
+/// `.zattrs` -> `drfsearch_augmentation` -> `behaviour` -> `name`. `None` when the dataset has
+/// no `.zattrs` or it does not say; an error when `path` is not a folder or `.zattrs` is not
+/// JSON.
+pub fn augmentation_behaviour(path: &Path) -> Result<Option<String>, Error> {
+    if !path.is_dir() {
+        return Err(Error::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no dataset folder here"),
+        ));
+    }
+    let attrs = path.join(".zattrs");
+    let bytes = match std::fs::read(&attrs) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(&attrs, e)),
+    };
+    let json: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| {
+        Error::io(
+            &attrs,
+            std::io::Error::new(std::io::ErrorKind::InvalidData, format!("not JSON: {e}")),
+        )
+    })?;
+    Ok(json
+        .get(AUGMENTATION_ATTR)
+        .and_then(|a| a.get("behaviour"))
+        .and_then(|b| b.get("name"))
+        .and_then(|n| n.as_str())
+        .map(str::to_string))
+}
+
+/// The behaviour of several augmented datasets ([`augmentation_behaviour`]): the distinct names
+/// in the order first seen, joined by `,`; `None` when none says.
+pub fn augmentation_behaviours(paths: &[impl AsRef<Path>]) -> Result<Option<String>, Error> {
+    let mut names: Vec<String> = Vec::new();
+    for p in paths {
+        if let Some(n) = augmentation_behaviour(p.as_ref())?
+            && !names.contains(&n)
+        {
+            names.push(n);
+        }
+    }
+    Ok((!names.is_empty()).then(|| names.join(",")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dataset_with_attrs(root: &Path, name: &str, attrs: Option<&str>) -> PathBuf {
+        let p = root.join(name);
+        std::fs::create_dir_all(&p).expect("mkdir");
+        if let Some(a) = attrs {
+            std::fs::write(p.join(".zattrs"), a).expect("write .zattrs");
+        }
+        p
+    }
+
+    #[test]
+    fn augmentation_behaviour_reads_zattrs_and_joins_distinct_names() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let attrs = |name: &str| {
+            format!(
+                r#"{{"{AUGMENTATION_ATTR}": {{"behaviour": {{"name": "{name}", "gain": 0.025}}}}}}"#
+            )
+        };
+        let a = dataset_with_attrs(tmp.path(), "a.zarr", Some(&attrs("assertive-rear")));
+        let b = dataset_with_attrs(tmp.path(), "b.zarr", Some(&attrs("cautious")));
+        let c = dataset_with_attrs(tmp.path(), "c.zarr", Some(&attrs("assertive-rear")));
+        let plain = dataset_with_attrs(tmp.path(), "plain.zarr", Some("{}"));
+        let bare = dataset_with_attrs(tmp.path(), "bare.zarr", None);
+        assert_eq!(
+            augmentation_behaviour(&a).expect("a").as_deref(),
+            Some("assertive-rear")
+        );
+        assert_eq!(augmentation_behaviour(&plain).expect("plain"), None);
+        assert_eq!(augmentation_behaviour(&bare).expect("bare"), None);
+        assert_eq!(
+            augmentation_behaviours(&[&a, &plain, &b, &c])
+                .expect("joined")
+                .as_deref(),
+            Some("assertive-rear,cautious")
+        );
+        assert_eq!(
+            augmentation_behaviours(&[&plain, &bare]).expect("none"),
+            None
+        );
+
+        let missing = tmp.path().join("missing.zarr");
+        let err = augmentation_behaviour(&missing).expect_err("missing dataset");
+        assert!(err.to_string().contains("missing.zarr"), "{err}");
+        let broken = dataset_with_attrs(tmp.path(), "broken.zarr", Some("{not json"));
+        let err = augmentation_behaviour(&broken).expect_err("broken .zattrs");
+        assert!(err.to_string().contains(".zattrs"), "{err}");
+    }
+
+    #[test]
+    fn manifests_without_augmentation_still_parse() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let cfg = crate::policy::ModelConfig::preset(
+            crate::policy::Preset::Small,
+            crate::policy::HeadKind::Spline,
+        );
+        let info = SaveInfo {
+            model: &cfg,
+            training: Some(&TrainConfig::default()),
+            iteration: 0,
+            datasets: &[],
+            parent: None,
+        };
+        let saved = save(tmp.path(), &BTreeMap::new(), None, &info).expect("save");
+        assert_eq!(saved.augmentation, None);
+        // A manifest as written before augmentation existed: neither key present.
+        let path = tmp.path().join(MANIFEST_FILE);
+        let mut json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).expect("read")).expect("json");
+        let obj = json.as_object_mut().expect("object");
+        obj.remove("augmentation");
+        obj["training"]
+            .as_object_mut()
+            .expect("training")
+            .remove("augmented_fraction");
+        std::fs::write(&path, serde_json::to_vec(&json).expect("ser")).expect("write");
+        let old = read_manifest(tmp.path()).expect("old manifest parses");
+        assert_eq!(old.augmentation, None);
+        assert_eq!(old.training.map(|t| t.augmented_fraction), Some(0.0));
     }
 }

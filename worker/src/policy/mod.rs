@@ -24,7 +24,7 @@ pub mod probe;
 pub mod table;
 pub mod train;
 
-pub use checkpoint::{DatasetFingerprint, Manifest};
+pub use checkpoint::{AugmentationInfo, DatasetFingerprint, Manifest};
 pub use planner::{ConstantSpeed, IlPolicy, InferenceOptions};
 pub use table::{Table2, TableConfig, TableWindow, evaluate_windows, mcnemar_exact};
-pub use train::{TrainConfig, Trainer};
+pub use train::{AugmentedData, Pick, TrainConfig, Trainer, TrainingData};
