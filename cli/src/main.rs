@@ -32,8 +32,13 @@ enum Command {
     Render(cmd::render::Args),
     /// Train an imitation-learning ego policy in closed loop (offline expert queries).
     Train(cmd::policy::TrainArgs),
-    /// Closed-loop evaluation of one or two policies (the seed paper's Table 1).
-    Eval(cmd::policy::EvalArgs),
+    /// Closed-loop evaluation of one or two policies: the seed paper's Table 1 on log-replay
+    /// windows, or with `--critical PICKS.json` its Table 2 (critical and log-replay rows,
+    /// windows where two policies disagree, exact McNemar p-values).
+    Eval(cmd::eval::Args),
+    /// Search many windows of a dataset against a policy in process and write their critical
+    /// picks (for `eval --critical` and `augment`) and a per-window report.
+    Critical(cmd::critical::Args),
     /// Replay critical picks with the DRF-controlled ego showing a desired behaviour and write
     /// the accepted unrolls as Lyft-format demonstrations (with provenance).
     Augment(cmd::augment::Args),
@@ -81,7 +86,8 @@ fn main() -> anyhow::Result<()> {
         Command::Augment(a) => cmd::augment::run(a),
         Command::Behaviours(a) => cmd::augment::run_behaviours(a),
         Command::Train(a) => cmd::policy::run_train(a),
-        Command::Eval(a) => cmd::policy::run_eval(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Critical(a) => cmd::critical::run(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),

@@ -1,22 +1,17 @@
-//! `drfsearch train` and `drfsearch eval`: closed-loop training of the imitation-learning policy
-//! with offline expert queries, and closed-loop evaluation on log-replay scenarios printed in
-//! the seed paper's Table 1 layout.
+//! `drfsearch train`: closed-loop training of the imitation-learning policy with offline expert
+//! queries (`drfsearch eval` is in [`super::eval`]).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
-use drfsearch_sim::metrics::{MetricsConfig, Summary};
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::checkpoint::{DatasetFingerprint, fingerprint_zarr};
-use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy};
 use drfsearch_worker::policy::train::windows_from_scene;
-use drfsearch_worker::policy::{
-    Device, HeadKind, IlPolicy, InferenceOptions, ModelConfig, Preset, TrainConfig, Trainer,
-};
+use drfsearch_worker::policy::{Device, HeadKind, ModelConfig, Preset, TrainConfig, Trainer};
 
-use crate::common::{progress, table};
+use crate::common::progress;
 
 /// `drfsearch train`.
 #[derive(Debug, clap::Args)]
@@ -86,38 +81,6 @@ pub struct TrainArgs {
 
 /// The share of a batch drawn from augmented windows when `--augmented` is given alone.
 const DEFAULT_AUGMENTED_FRACTION: f64 = 0.4;
-
-/// `drfsearch eval`.
-#[derive(Debug, clap::Args)]
-pub struct EvalArgs {
-    /// Checkpoint folder of the policy to evaluate.
-    #[arg(long, env = "DRFSEARCH_POLICY")]
-    pub policy: PathBuf,
-    /// A second checkpoint, shown side by side.
-    #[arg(long, env = "DRFSEARCH_COMPARE")]
-    pub compare: Option<PathBuf>,
-    /// Lyft-format zarr dataset (default: the sample).
-    #[arg(long, env = "DRFSEARCH_DATA")]
-    pub data: Option<PathBuf>,
-    /// Steps per log-replay scenario.
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: usize,
-    /// Frames between scenario starts (default: the scenario length, no overlap).
-    #[arg(long, env = "DRFSEARCH_EVAL_STRIDE")]
-    pub stride: Option<usize>,
-    /// At most this many scenarios (0 = all).
-    #[arg(long, default_value_t = 0, env = "DRFSEARCH_MAX_SCENARIOS")]
-    pub max_scenarios: usize,
-    /// Instances per batched forward pass.
-    #[arg(long, default_value_t = 64, env = "DRFSEARCH_EVAL_BATCH")]
-    pub batch: usize,
-    /// CPU threads for inference.
-    #[arg(long, default_value_t = 1, env = "DRFSEARCH_THREADS")]
-    pub threads: usize,
-    /// Print JSON instead of a table.
-    #[arg(long, env = "DRFSEARCH_JSON")]
-    pub json: bool,
-}
 
 fn load_scenes(paths: &[PathBuf]) -> anyhow::Result<(Vec<Scene>, Vec<DatasetFingerprint>)> {
     let mut scenes = Vec::new();
@@ -258,77 +221,4 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
 
 fn candle_device() -> Device {
     Device::Cpu
-}
-
-fn summary_of(
-    dir: &Path,
-    scenarios: &[Scenario],
-    args: &EvalArgs,
-) -> anyhow::Result<(String, Summary)> {
-    let opts = InferenceOptions {
-        threads: args.threads,
-        device: candle_device(),
-    };
-    let policy = IlPolicy::load(dir, &opts)?;
-    let name = drfsearch_sim::rollout::EgoPolicy::name(&policy);
-    let s = evaluate_policy(&policy, scenarios, &MetricsConfig::default(), args.batch)?;
-    Ok((name, s))
-}
-
-pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
-    let path = args
-        .data
-        .clone()
-        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
-    let (scenes, _) = load_scenes(std::slice::from_ref(&path))?;
-    let stride = args.stride.unwrap_or(args.steps);
-    let mut scenarios: Vec<Scenario> = scenes
-        .iter()
-        .flat_map(|s| eval_windows(s, args.steps, stride))
-        .collect();
-    if args.max_scenarios > 0 {
-        scenarios.truncate(args.max_scenarios);
-    }
-    anyhow::ensure!(
-        !scenarios.is_empty(),
-        "{}: no scenario of {} steps",
-        path.display(),
-        args.steps
-    );
-    let mut columns = vec![summary_of(&args.policy, &scenarios, &args)?];
-    if let Some(c) = &args.compare {
-        columns.push(summary_of(c, &scenarios, &args)?);
-    }
-    if args.json {
-        let out: Vec<_> = columns
-            .iter()
-            .map(|(n, s)| serde_json::json!({ "policy": n, "summary": s }))
-            .collect();
-        println!("{}", serde_json::to_string_pretty(&out)?);
-        return Ok(());
-    }
-    println!(
-        "{} log-replay scenarios of {} steps from {}",
-        scenarios.len(),
-        args.steps,
-        path.display()
-    );
-    let mut header = vec!["metric"];
-    header.extend(columns.iter().map(|(n, _)| n.as_str()));
-    let mut t = table(&header);
-    type Count = fn(&Summary) -> usize;
-    let rows: [(&str, Count); 5] = [
-        ("collisions front", |s| s.collision_front),
-        ("collisions rear", |s| s.collision_rear),
-        ("collisions side", |s| s.collision_side),
-        ("off-road", |s| s.off_road),
-        ("aggressive driving", |s| s.aggressive_driving),
-    ];
-    for (label, get) in rows {
-        let mut row = vec![label.to_string()];
-        row.extend(columns.iter().map(|(_, s)| get(s).to_string()));
-        t.add_row(row);
-    }
-    println!("{t}");
-    Ok(())
 }
