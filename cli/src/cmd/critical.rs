@@ -373,3 +373,52 @@ fn print_summary(r: &Report, args: &Args) {
         println!("report written to {}", p.display());
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn args(flags: &[&str]) -> Args {
+        let mut argv = vec!["critical", "--out", "p.json"];
+        argv.extend_from_slice(flags);
+        Cli::parse_from(argv).args
+    }
+
+    fn scene(frames: usize) -> Scene {
+        Scene {
+            index: 0,
+            host: String::new(),
+            frames: (0..frames)
+                .map(|t| drfsearch_sim::scene::LoggedFrame {
+                    frame_index: t,
+                    timestamp_ns: t as i64 * 100_000_000,
+                    ego: Default::default(),
+                    ego_speed: 0.0,
+                    agents: Vec::new(),
+                })
+                .collect(),
+        }
+    }
+
+    /// Windows need `history` frames before the start and `steps + 10` after it.
+    #[test]
+    fn starts_fit_history_and_future() {
+        let s = scene(100);
+        let every = args(&["--steps", "40", "--start-every", "20"]);
+        assert_eq!(starts_in(&s, &every), (vec![3, 23, 43], 0));
+        assert_eq!(
+            starts_in(&s, &args(&["--steps", "20"])).0,
+            vec![3, 23, 43, 63]
+        );
+        let list = args(&["--steps", "40", "--starts", "0,2-4,49,50", "--history", "3"]);
+        assert_eq!(starts_in(&s, &list), (vec![3, 4, 49], 3));
+    }
+}

@@ -302,3 +302,57 @@ fn print_comparison(c: &Comparison, max: usize) {
         println!("{tab}");
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Bad picks name the picks file, the pick and what is wrong; good ones resolve with the
+    /// search's window shape.
+    #[test]
+    fn load_windows_names_the_file_and_field() {
+        let data = drfsearch_sim::testdata::require_lyft_sample();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let sel = SelectionConfig::default();
+        let try_picks = |name: &str, json: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, json).expect("write");
+            load_windows(&p, &data, 3, &sel, 0).map_err(|e| format!("{e:#}"))
+        };
+        let ok = try_picks(
+            "ok.json",
+            r#"[{"scene": 0, "start_frame": 1, "m": 2, "combination": 3},
+                {"scene": 0, "start_frame": 30, "steps": 20, "m": 3, "combination": 0}]"#,
+        )
+        .expect("good picks");
+        assert_eq!(ok[0].resolved.scenario.history_len(), 1);
+        assert_eq!(ok[1].resolved.scenario.history_len(), 3);
+        assert_eq!(ok[1].resolved.scenario.future_len(), 10);
+        assert_eq!(ok[1].resolved.agents.len(), 3);
+        let cases = [
+            (
+                "scene.json",
+                r#"[{"scene": 7, "start_frame": 10, "m": 2, "combination": 1}]"#,
+                "pick 0: scene 7 is not in",
+            ),
+            (
+                "comb.json",
+                r#"{"picks": [{"scene": 0, "start_frame": 10, "m": 2, "combination": 1},
+                              {"scene": 0, "start_frame": 10, "m": 2, "combination": 4}]}"#,
+                "pick 1: pick scene 0 frame 10: combination 4 is not below 2^2",
+            ),
+            ("empty.json", "[]", "no critical picks"),
+            ("field.json", r#"[{"scene": 0}]"#, "pick 0: missing field"),
+        ];
+        for (name, json, want) in cases {
+            let e = try_picks(name, json).expect_err(name);
+            assert!(e.contains(name) && e.contains(want), "{name}: {e}");
+        }
+        let missing = dir.path().join("missing.json");
+        let e = format!(
+            "{:#}",
+            load_windows(&missing, &data, 3, &sel, 0).expect_err("missing")
+        );
+        assert!(e.contains("missing.json"), "{e}");
+    }
+}

@@ -49,7 +49,7 @@ pub struct WindowOutcome {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum WindowResult {
-    Searched(WindowSearch),
+    Searched(Box<WindowSearch>),
     /// Fewer candidate agents than M (without `allow_fewer`), or none at all.
     Skipped {
         found: usize,
@@ -191,12 +191,12 @@ pub fn search_window(
     let critical = critical_pick(&results).unwrap_or(0);
     let with_accidents = results.iter().filter(|r| r.terms.accidents > 0).count() as u64;
     let critical = results.swap_remove(critical as usize);
-    Ok(outcome(WindowResult::Searched(WindowSearch {
+    Ok(outcome(WindowResult::Searched(Box::new(WindowSearch {
         agents,
         combinations: total,
         with_accidents,
         critical,
-    })))
+    }))))
 }
 
 #[cfg(test)]
