@@ -166,9 +166,14 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         )?
     };
     let mcfg = trainer.model().config();
+    // A resumed or fine-tuned run has its checkpoint's architecture, whatever --preset says.
+    let arch = if args.resume.is_some() || args.fine_tune.is_some() {
+        format!("d_model {}", mcfg.d_model)
+    } else {
+        args.preset.clone()
+    };
     eprintln!(
-        "training {} ({} parameters, head {}) on {} windows: K {}, T {}, batch {}",
-        args.preset,
+        "training {arch} ({} parameters, head {}) on {} windows: K {}, T {}, batch {}",
         mcfg.num_parameters(),
         mcfg.head.as_str(),
         trainer.windows().len(),
