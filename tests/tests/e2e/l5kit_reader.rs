@@ -1,6 +1,7 @@
-//! Augmented demonstrations are real Lyft-format data: l5kit's own `ChunkedDataset` (installed
-//! by `.ci/run` from PyPI, without its torch dependencies) opens what `augment` writes, with the
-//! sample's dtypes, and sees the unrolled ego and agents at the simulated positions, bit for bit.
+//! Augmented demonstrations are real Lyft-format data: l5kit's own `ChunkedDataset` (from PyPI,
+//! without its torch dependencies, in a virtualenv the test makes under `target/`) opens what
+//! `augment` writes, with the sample's dtypes, and sees the unrolled ego and agents at the
+//! simulated positions, bit for bit.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -14,15 +15,21 @@ use serde_json::Value;
 
 fn l5kit_read(path: &std::path::Path) -> Value {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python/l5kit_read.py");
-    let out = Command::new("python3")
+    let python = drfsearch_tests::python_env(
+        "l5kit",
+        &[
+            &["numpy<2.3", "zarr==2.18.7", "prettytable==3.16.0"],
+            &["--no-deps", "l5kit==1.5.0"],
+        ],
+    );
+    let out = Command::new(python)
         .arg(&script)
         .arg(path)
         .output()
         .expect("python3 must be on PATH");
     assert!(
         out.status.success(),
-        "l5kit could not read {} (run .ci/run, or `python3 -m pip install 'zarr<3' prettytable \
-         && python3 -m pip install --no-deps l5kit`):\n{}",
+        "l5kit could not read {}:\n{}",
         path.display(),
         String::from_utf8_lossy(&out.stderr)
     );

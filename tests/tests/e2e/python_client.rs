@@ -1,5 +1,5 @@
 //! The wire contract used from outside Rust: a Python client generated from `proto/` with
-//! grpcio-tools (installed by `.ci/run` from PyPI) submits a batch to a real coordinator with
+//! grpcio-tools (from PyPI, in a virtualenv the test makes under `target/`) submits a batch to a real coordinator with
 //! real workers, retries the submit with the same idempotency key, watches it to the end and
 //! reads every combination result; they must equal the in-process search.
 
@@ -17,15 +17,8 @@ async fn a_generated_python_client_submits_and_reads_results() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let script = root.join("tests/python/client.py");
     let proto = root.join("proto/proto");
-    let probe = Command::new("python3")
-        .args(["-c", "import grpc_tools, grpc"])
-        .output()
-        .expect("python3 must be on PATH");
-    assert!(
-        probe.status.success(),
-        "grpcio-tools is not installed (run .ci/run, or `python3 -m pip install grpcio-tools`): {}",
-        String::from_utf8_lossy(&probe.stderr)
-    );
+    // grpcio-tools (from PyPI) in a virtualenv of the test's own under target/.
+    let python = drfsearch_tests::python_env("grpc", &[&["grpcio-tools==1.86.0"]]);
 
     let dir = tempfile::tempdir().expect("tempdir");
     let coord = RunningCoordinator::start(
@@ -41,7 +34,7 @@ async fn a_generated_python_client_submits_and_reads_results() {
     let dataset = drfsearch_sim::testdata::require_lyft_sample();
     let addr = coord.addr.to_string();
     let output = tokio::task::spawn_blocking(move || {
-        Command::new("python3")
+        Command::new(&python)
             .arg(&script)
             .arg(&proto)
             .arg(&addr)
