@@ -17,14 +17,12 @@ use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::windows::{WindowOutcome, WindowResult, WindowSpec, search_windows};
 use drfsearch_sim::zarr::ZarrDataset;
+use drfsearch_worker::policy::table::{FUTURE, HISTORY};
 use serde::Serialize;
 
 use crate::cmd::search::SearchArgs;
 use crate::cmd::submit::{IndexList, parse_list};
 use crate::common::{EgoArgs, progress, table};
-
-/// Logged frames a window keeps after its last step (the ego's route looks 1 s ahead).
-const FUTURE: usize = 10;
 
 /// `drfsearch critical`.
 #[derive(Debug, clap::Args)]
@@ -46,7 +44,9 @@ pub struct Args {
     /// Simulated 0.1 s steps per window.
     #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
     pub steps: usize,
-    /// Logged frames a window needs before its start (its policy looks back 3).
+    /// Logged frames the scene must have before a window's start (10 lets `augment --history
+    /// 10` cut demonstrations from the picks). The searched window itself keeps 3, as `search`
+    /// and `eval --critical` do.
     #[arg(long, default_value_t = 3, env = "DRFSEARCH_HISTORY")]
     pub history: usize,
     #[command(flatten)]
@@ -235,7 +235,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             window: ScenarioConfig {
                 start_frame,
                 steps: args.steps,
-                history: args.history,
+                // What `search`, default batches and `eval --critical` keep, so a pick replays bit
+                // for bit there (a DRF agent's speed limit reads every kept frame).
+                history: HISTORY,
                 future: FUTURE,
             },
         }));

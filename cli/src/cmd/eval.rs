@@ -49,8 +49,10 @@ pub struct Args {
     /// At most this many scenarios, or picks with --critical (0 = all).
     #[arg(long, default_value_t = 0, env = "DRFSEARCH_MAX_SCENARIOS")]
     pub max_scenarios: usize,
-    /// Logged frames kept before a pick's window (fewer near the scene start); the search's
-    /// windows keep 3.
+    /// Logged frames kept before a pick's window (fewer near the scene start). Keep the
+    /// search's value (3 for `search` and `critical`, and batches by default): a DRF agent's
+    /// speed limit reads every kept frame, so another value replays a slightly different
+    /// scenario.
     #[arg(long, default_value_t = drfsearch_worker::policy::table::HISTORY, env = "DRFSEARCH_HISTORY")]
     pub history: usize,
     /// Picks that give `m` instead of track ids: only vehicles within this distance (m).

@@ -26,7 +26,9 @@ use drfsearch_sim::search::SelectionConfig;
 use serde::{Deserialize, Serialize};
 
 /// Logged frames kept before a pick's window: what the search's windows keep
-/// ([`drfsearch_sim::scenario::ScenarioConfig::default`]) and all the policy looks back.
+/// ([`drfsearch_sim::scenario::ScenarioConfig::default`]) and all the policy looks back. A
+/// DRF agent's speed limit reads every kept frame, so a window with more history is a slightly
+/// different scenario.
 pub const HISTORY: usize = 3;
 /// Logged frames kept after a pick's window (the ego's route looks ahead).
 pub const FUTURE: usize = 10;
