@@ -60,7 +60,7 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             let out = dir.path().join("aug.zarr");
             black_box(
-                write_demonstrations(&out, &source, &demos, &behaviour, &cfg.palette, true)
+                write_demonstrations(&out, &source, &demos, &behaviour, &cfg, true)
                     .expect("write"),
             );
         })

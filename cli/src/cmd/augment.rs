@@ -144,7 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &dataset,
             &demos,
             &behaviour,
-            &cfg.palette,
+            &cfg,
             args.overwrite,
         )?)
     } else {

@@ -28,6 +28,7 @@ use crate::geometry::CollisionKind;
 use crate::ids::TrackId;
 use crate::metrics::{Metrics, MetricsConfig, Validator, evaluate};
 use crate::rollout::{Instance, Rollout, RolloutError, unroll};
+use crate::scenario::ScenarioConfig;
 use crate::scene::AgentState;
 use crate::search::SelectionConfig;
 use crate::zarr::{
@@ -225,11 +226,22 @@ pub fn demonstrate_all(
             scenes.insert(p.scene, s);
         }
     }
-    // Each window carries the frames the demonstration keeps, and the future the ego's path
-    // and the agents' paths run on.
+    // The unroll uses the window exactly as the search cut it (its history, which a DRF
+    // agent's desired speed reads, and its future, which the paths run on); only the written
+    // scene keeps `cfg.history` logged frames before it.
+    let search = ScenarioConfig::default();
     let resolved = picks
         .iter()
-        .map(|p| p.resolve(&scenes[&p.scene], cfg.history, 10, &cfg.selection))
+        .map(|p| {
+            if p.start_frame < cfg.history {
+                return Err(PickError::History {
+                    scene: p.scene,
+                    start: p.start_frame,
+                    needed: cfg.history,
+                });
+            }
+            p.resolve(&scenes[&p.scene], search.history, search.future, &cfg.selection)
+        })
         .collect::<Result<Vec<_>, _>>()?;
     picks
         .par_iter()
@@ -340,10 +352,12 @@ pub fn representable_yaw(yaw: f64) -> f64 {
 }
 
 /// The records of the accepted demonstrations, one scene each, in order, built from the source
-/// dataset's records. Returns the contents and each scene's provenance.
+/// dataset's records with `history` logged frames before each window. Returns the contents and
+/// each scene's provenance.
 pub fn demonstration_contents(
     source: &ZarrDataset,
     demos: &[&Demonstration],
+    history: usize,
 ) -> Result<(DatasetContents, Vec<SceneProvenance>), AugmentError> {
     let path = source.path().to_path_buf();
     let ds_err = |source| AugmentError::Dataset {
@@ -353,8 +367,14 @@ pub fn demonstration_contents(
     let mut out = DatasetContents::default();
     let mut prov = Vec::with_capacity(demos.len());
     for (k, d) in demos.iter().enumerate() {
-        let sc = &d.resolved.scenario;
-        let history = sc.history_len();
+        if d.pick.start_frame < history {
+            return Err(PickError::History {
+                scene: d.pick.scene,
+                start: d.pick.start_frame,
+                needed: history,
+            }
+            .into());
+        }
         let scene_rec = source.scene(d.pick.scene).map_err(ds_err)?;
         let f0 = scene_rec.frame_index_interval[0] as usize;
         let first = f0 + d.pick.start_frame - history;
@@ -450,7 +470,7 @@ pub fn write_demonstrations(
     source: &ZarrDataset,
     demos: &[Demonstration],
     behaviour: &NamedBehaviour,
-    palette: &BinaryPalette,
+    cfg: &AugmentConfig,
     overwrite: bool,
 ) -> Result<Provenance, AugmentError> {
     if out.exists() && !overwrite {
@@ -469,12 +489,12 @@ pub fn write_demonstrations(
             ),
         });
     }
-    let (contents, scenes) = demonstration_contents(source, &accepted)?;
+    let (contents, scenes) = demonstration_contents(source, &accepted, cfg.history)?;
     let provenance = Provenance {
         project_version: env!("CARGO_PKG_VERSION").to_string(),
         source_dataset: source.path().display().to_string(),
         behaviour: behaviour.clone(),
-        palette: palette.clone(),
+        palette: cfg.palette.clone(),
         scenes,
         rejected: AugmentSummary::of(demos).rejected,
     };

@@ -46,7 +46,7 @@ fn assert_round_trip(out: &Path, source: &ZarrDataset, demos: &[Demonstration]) 
     for (k, d) in accepted.iter().enumerate() {
         let scene = written.load_scene(k).expect("scene");
         let src = source.load_scene(d.pick.scene).expect("source scene");
-        let h = d.resolved.scenario.history_len();
+        let h = cfg().history;
         assert_eq!(scene.frames.len(), h + d.rollout.steps + 1);
         for i in 0..h {
             let logged = &src.frames[d.pick.start_frame - h + i];
@@ -102,12 +102,27 @@ fn sample_demonstrations_read_back_bit_for_bit() {
     let ego = ego("assertive-when-followed");
     let demos = demonstrate_all(&source, &picks, &ego, &cfg()).expect("demos");
     assert!(demos.iter().any(|d| d.rejection.is_none()), "{demos:?}");
+    // The critical traffic is unrolled in the very window the search cut (its history and
+    // future included), whatever history the written scenes keep.
+    let scene = source.load_scene(0).expect("scene");
+    for d in &demos {
+        let searched = crate::scenario::Scenario::from_scene(
+            &scene,
+            &crate::scenario::ScenarioConfig {
+                start_frame: d.pick.start_frame,
+                steps: d.pick.steps,
+                ..Default::default()
+            },
+        )
+        .expect("window");
+        assert_eq!(d.resolved.scenario, searched);
+    }
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("aug.zarr");
     let behaviour = BehaviourSet::builtin()
         .get("assertive-when-followed")
         .expect("builtin");
-    let prov = write_demonstrations(&out, &source, &demos, &behaviour, &cfg().palette, false)
+    let prov = write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false)
         .expect("write");
     assert_round_trip(&out, &source, &demos);
     // Provenance reads back, and names the source, picks and behaviour.
@@ -121,7 +136,7 @@ fn sample_demonstrations_read_back_bit_for_bit() {
     assert_eq!(read.scenes[0].agents.len(), 4);
     assert!(read.source_dataset.contains("single_scene.zarr"));
     // Writing again without overwrite fails and leaves the first output alone.
-    let again = write_demonstrations(&out, &source, &demos, &behaviour, &cfg().palette, false);
+    let again = write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false);
     assert!(again.expect_err("exists").to_string().contains("exists"));
     assert_round_trip(&out, &source, &demos);
     // No temporary folder is left beside it.
@@ -155,7 +170,7 @@ fn synthetic_demonstrations_round_trip_and_rejections_are_counted_not_written() 
     let behaviour = BehaviourSet::builtin()
         .get("assertive-when-followed")
         .expect("builtin");
-    write_demonstrations(&out, &source, &demos, &behaviour, &cfg().palette, false)
+    write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false)
         .expect("write");
     assert_round_trip(&out, &source, &demos);
     // A reckless ego (it tolerates any risk and wants 25 m/s) runs into the traffic ahead or
@@ -190,13 +205,13 @@ fn synthetic_demonstrations_round_trip_and_rejections_are_counted_not_written() 
     }
     let out2 = dir.path().join("reckless.zarr");
     if summary.accepted > 0 {
-        let prov = write_demonstrations(&out2, &source, &demos, &reckless, &cfg().palette, false)
+        let prov = write_demonstrations(&out2, &source, &demos, &reckless, &cfg(), false)
             .expect("write");
         assert_eq!(prov.scenes.len(), summary.accepted);
         assert_eq!(prov.rejected, summary.rejected);
         assert_round_trip(&out2, &source, &demos);
     } else {
-        let e = write_demonstrations(&out2, &source, &demos, &reckless, &cfg().palette, false)
+        let e = write_demonstrations(&out2, &source, &demos, &reckless, &cfg(), false)
             .expect_err("nothing accepted");
         assert!(e.to_string().contains("no demonstration"), "{e}");
         assert!(!out2.exists());

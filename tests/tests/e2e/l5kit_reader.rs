@@ -70,7 +70,7 @@ fn l5kit_reads_augmented_demonstrations_as_written() {
     .expect("demonstrations");
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("aug.zarr");
-    write_demonstrations(&out, &source, &demos, &behaviour, &cfg.palette, false).expect("write");
+    write_demonstrations(&out, &source, &demos, &behaviour, &cfg, false).expect("write");
 
     let real = l5kit_read(&sample);
     let aug = l5kit_read(&out);
@@ -83,7 +83,7 @@ fn l5kit_reads_augmented_demonstrations_as_written() {
     let scenes = aug["scenes"].as_array().expect("scenes");
     assert_eq!(scenes.len(), accepted.len());
     for (s, d) in scenes.iter().zip(accepted) {
-        let h = d.resolved.scenario.history_len();
+        let h = cfg.history;
         assert_eq!(s["frames"], h + d.rollout.steps + 1);
         for t in 0..=d.rollout.steps {
             let e = &s["ego"][h + t];
