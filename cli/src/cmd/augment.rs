@@ -61,6 +61,10 @@ pub struct Args {
     /// Agent selection: skip vehicles whose logged speed stays below this (m/s).
     #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_MIN_SPEED")]
     pub min_speed: f64,
+    /// Keep only demonstrations in which the behaviour's follower rule applied (the others are
+    /// rejected as `rule_inactive`).
+    #[arg(long, env = "DRFSEARCH_REQUIRE_RULE")]
+    pub require_rule: bool,
     /// Output zarr (written to a temporary folder beside it, then renamed).
     #[arg(long, env = "DRFSEARCH_AUGMENT_OUT")]
     pub out: PathBuf,
@@ -127,6 +131,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ZarrDataset::open(&path).with_context(|| format!("opening dataset {}", path.display()))?;
     let cfg = AugmentConfig {
         history: args.history,
+        require_rule: args.require_rule,
         selection: SelectionConfig {
             radius: args.radius,
             min_logged_speed: args.min_speed,

@@ -54,6 +54,9 @@ pub struct AugmentConfig {
     pub selection: SelectionConfig,
     /// Validator thresholds (the off-road check is `max_distance_to_reference`).
     pub metrics: MetricsConfig,
+    /// Keep only demonstrations in which the behaviour's follower rule applied at least once
+    /// (the others show the ego's plain DRF driving, not the desired behaviour).
+    pub require_rule: bool,
 }
 
 impl Default for AugmentConfig {
@@ -63,6 +66,7 @@ impl Default for AugmentConfig {
             palette: BinaryPalette::default(),
             selection: SelectionConfig::default(),
             metrics: MetricsConfig::default(),
+            require_rule: false,
         }
     }
 }
@@ -76,6 +80,8 @@ pub enum Rejection {
     CollisionSide,
     /// The distance-to-reference validator failed.
     OffRoad,
+    /// The behaviour's follower rule never applied ([`AugmentConfig::require_rule`]).
+    RuleInactive,
 }
 
 impl Rejection {
@@ -85,6 +91,7 @@ impl Rejection {
             Rejection::CollisionRear => "collision_rear",
             Rejection::CollisionSide => "collision_side",
             Rejection::OffRoad => "off_road",
+            Rejection::RuleInactive => "rule_inactive",
         }
     }
 
@@ -197,7 +204,9 @@ pub fn demonstrate(
     Ok(Demonstration {
         pick: pick.clone(),
         followed_steps,
-        rejection: Rejection::of(&metrics),
+        rejection: Rejection::of(&metrics).or(
+            (cfg.require_rule && followed_steps == 0).then_some(Rejection::RuleInactive),
+        ),
         resolved,
         rollout,
         metrics,

@@ -173,6 +173,18 @@ fn synthetic_demonstrations_round_trip_and_rejections_are_counted_not_written() 
     write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false)
         .expect("write");
     assert_round_trip(&out, &source, &demos);
+    // With the rule required, exactly the demonstrations where it never applied are dropped.
+    let strict = AugmentConfig {
+        require_rule: true,
+        ..cfg()
+    };
+    let only_rule = demonstrate_all(&source, &picks, &ego("assertive-when-followed"), &strict)
+        .expect("demos");
+    for (a, b) in demos.iter().zip(&only_rule) {
+        let want = a.rejection.or((a.followed_steps == 0).then_some(Rejection::RuleInactive));
+        assert_eq!(b.rejection, want);
+        assert_eq!(a.rollout, b.rollout);
+    }
     // A reckless ego (it tolerates any risk and wants 25 m/s) runs into the traffic ahead or
     // past the end of its logged route: those demonstrations are rejected with their reason
     // and never written.
@@ -199,6 +211,7 @@ fn synthetic_demonstrations_round_trip_and_rejections_are_counted_not_written() 
             Some(Rejection::OffRoad) => assert!(
                 d.metrics.max_distance_to_reference() > cfg().metrics.max_distance_to_reference
             ),
+            Some(Rejection::RuleInactive) => unreachable!("require_rule is off"),
             Some(_) => assert!(d.metrics.first_any_collision().is_some()),
             None => {}
         }
