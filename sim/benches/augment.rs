@@ -38,7 +38,11 @@ fn bench(c: &mut Criterion) {
         .collect();
     let resolved: Vec<_> = picks
         .iter()
-        .map(|p| p.resolve(&scene, cfg.history, 10, &cfg.selection).expect("pick"))
+        .map(|p| {
+            let search = drfsearch_sim::scenario::ScenarioConfig::default();
+            p.resolve(&scene, search.history, search.future, &cfg.selection)
+                .expect("pick")
+        })
         .collect();
     let mut g = c.benchmark_group("augment");
     g.sample_size(10);
@@ -60,8 +64,7 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             let out = dir.path().join("aug.zarr");
             black_box(
-                write_demonstrations(&out, &source, &demos, &behaviour, &cfg, true)
-                    .expect("write"),
+                write_demonstrations(&out, &source, &demos, &behaviour, &cfg, true).expect("write"),
             );
         })
     });

@@ -59,7 +59,13 @@ pub fn python_env(name: &str, requirements: &[&[&str]]) -> std::path::PathBuf {
     );
     for args in requirements {
         let out = Command::new(python(&tmp))
-            .args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"])
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+            ])
             .args(*args)
             .output()
             .expect("run pip");

@@ -47,7 +47,11 @@ pub struct Args {
     #[arg(long, env = "DRFSEARCH_COMBINATION")]
     pub combination: Option<u64>,
     /// The desired behaviour of the ego (see `drfsearch behaviours`).
-    #[arg(long, default_value = "assertive-when-followed", env = "DRFSEARCH_BEHAVIOUR")]
+    #[arg(
+        long,
+        default_value = "assertive-when-followed",
+        env = "DRFSEARCH_BEHAVIOUR"
+    )]
     pub behaviour: String,
     /// A TOML file of extra or overriding behaviours.
     #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]

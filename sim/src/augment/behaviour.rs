@@ -249,17 +249,21 @@ struct RawFile {
 
 /// Names compare without case, with `_` and spaces read as `-`.
 fn normalise(name: &str) -> String {
-    name.trim()
-        .to_ascii_lowercase()
-        .replace(['_', ' '], "-")
+    name.trim().to_ascii_lowercase().replace(['_', ' '], "-")
 }
 
 impl BehaviourSet {
     /// The built-in behaviours ([`BUILTIN_BEHAVIOURS`]).
     pub fn builtin() -> Self {
         let behaviours = [
-            (BUILTIN_BEHAVIOURS[0], EgoBehaviour::assertive_when_followed()),
-            (BUILTIN_BEHAVIOURS[1], EgoBehaviour::cautious_when_followed()),
+            (
+                BUILTIN_BEHAVIOURS[0],
+                EgoBehaviour::assertive_when_followed(),
+            ),
+            (
+                BUILTIN_BEHAVIOURS[1],
+                EgoBehaviour::cautious_when_followed(),
+            ),
             (BUILTIN_BEHAVIOURS[2], EgoBehaviour::drf_only()),
         ]
         .into_iter()
@@ -469,7 +473,10 @@ mod tests {
             (15.0, 15.0, 0.025, 2.0)
         );
         let err = set.get("reckless").expect_err("unknown").to_string();
-        assert!(err.contains("reckless") && err.contains("cautious-when-followed"), "{err}");
+        assert!(
+            err.contains("reckless") && err.contains("cautious-when-followed"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -492,7 +499,9 @@ mod tests {
         assert_eq!(p.drf.risk_threshold, 12000.0);
         assert_eq!(p.drf.p_keep, DrfParams::follow_up_default().p_keep);
         let text = set.to_toml_string().expect("toml");
-        let mut back = BehaviourSet { behaviours: BTreeMap::new() };
+        let mut back = BehaviourSet {
+            behaviours: BTreeMap::new(),
+        };
         back.merge_toml(&text, "round trip").expect("reads back");
         assert_eq!(back, set);
     }
@@ -507,12 +516,16 @@ mod tests {
         };
         // No preset: the rule must be complete.
         let e = err("[behaviours.x.when_followed]\ngap = 10.0\n");
-        assert!(e.contains("`x`") && e.contains("corridor_half_width"), "{e}");
-        let e = err(
-            "[behaviours.x]\npreset = \"assertive-when-followed\"\n\
-             when_followed = { target_speed = nan }\n",
+        assert!(
+            e.contains("`x`") && e.contains("corridor_half_width"),
+            "{e}"
         );
-        assert!(e.contains("when_followed.target_speed") && e.contains("finite"), "{e}");
+        let e = err("[behaviours.x]\npreset = \"assertive-when-followed\"\n\
+             when_followed = { target_speed = nan }\n");
+        assert!(
+            e.contains("when_followed.target_speed") && e.contains("finite"),
+            "{e}"
+        );
         let e = err("[behaviours.x]\ndrf = { risk_threshold = inf }\n");
         assert!(e.contains("risk_threshold"), "{e}");
         let e = err("[behaviours.x]\npreset = \"nope\"\n");
@@ -520,7 +533,10 @@ mod tests {
         let e = err("[behaviours.x]\nspeed = 3.0\n");
         assert!(e.contains("unknown key `speed`"), "{e}");
         let e = err("[behaviours.x]\npreset = \"drf-only\"\nwhen_followed = { gap = -1.0 }\n");
-        assert!(e.contains("corridor_half_width"), "no base rule to override: {e}");
+        assert!(
+            e.contains("corridor_half_width"),
+            "no base rule to override: {e}"
+        );
         // A failed file adds nothing.
         let mut set = BehaviourSet::builtin();
         let before = set.clone();

@@ -182,10 +182,18 @@ pub fn demonstrate(
     let sc = &resolved.scenario;
     let (scene, start) = (pick.scene, pick.start_frame);
     let params = cfg.palette.assign(pick.combination, resolved.agents.len());
-    let traffic = DrfTraffic::new(sc, &resolved.agents, &params)
-        .map_err(|source| AugmentError::Traffic { scene, start, source })?;
+    let traffic =
+        DrfTraffic::new(sc, &resolved.agents, &params).map_err(|source| AugmentError::Traffic {
+            scene,
+            start,
+            source,
+        })?;
     let rollout = unroll(&mut [Instance::new(sc, traffic)], ego)
-        .map_err(|source| AugmentError::Rollout { scene, start, source })?
+        .map_err(|source| AugmentError::Rollout {
+            scene,
+            start,
+            source,
+        })?
         .remove(0);
     let metrics = evaluate(sc, &rollout, &cfg.metrics);
     let followed_steps = match &ego.behaviour().when_followed {
@@ -204,9 +212,8 @@ pub fn demonstrate(
     Ok(Demonstration {
         pick: pick.clone(),
         followed_steps,
-        rejection: Rejection::of(&metrics).or(
-            (cfg.require_rule && followed_steps == 0).then_some(Rejection::RuleInactive),
-        ),
+        rejection: Rejection::of(&metrics)
+            .or((cfg.require_rule && followed_steps == 0).then_some(Rejection::RuleInactive)),
         resolved,
         rollout,
         metrics,
@@ -225,14 +232,15 @@ pub fn demonstrate_all(
     let path = dataset.path().to_path_buf();
     let mut scenes = BTreeMap::new();
     for p in picks {
-        if !scenes.contains_key(&p.scene) {
-            let s = dataset
-                .load_scene(p.scene)
-                .map_err(|source| AugmentError::Dataset {
-                    path: path.clone(),
-                    source,
-                })?;
-            scenes.insert(p.scene, s);
+        if let std::collections::btree_map::Entry::Vacant(e) = scenes.entry(p.scene) {
+            e.insert(
+                dataset
+                    .load_scene(p.scene)
+                    .map_err(|source| AugmentError::Dataset {
+                        path: path.clone(),
+                        source,
+                    })?,
+            );
         }
     }
     // The unroll uses the window exactly as the search cut it (its history, which a DRF
@@ -249,7 +257,12 @@ pub fn demonstrate_all(
                     needed: cfg.history,
                 });
             }
-            p.resolve(&scenes[&p.scene], search.history, search.future, &cfg.selection)
+            p.resolve(
+                &scenes[&p.scene],
+                search.history,
+                search.future,
+                &cfg.selection,
+            )
         })
         .collect::<Result<Vec<_>, _>>()?;
     picks

@@ -215,9 +215,9 @@ impl CriticalPick {
                         continue;
                     };
                     let field = |name: &str| {
-                        s.get(name)
-                            .and_then(Value::as_u64)
-                            .ok_or_else(|| bad(format!("scenes[{i}].{name}: missing or not a number")))
+                        s.get(name).and_then(Value::as_u64).ok_or_else(|| {
+                            bad(format!("scenes[{i}].{name}: missing or not a number"))
+                        })
                     };
                     let agents = s
                         .get("agents")
@@ -268,7 +268,10 @@ mod tests {
         assert_eq!(picks[0].m, Some(3));
         assert_eq!(picks[1].agents, vec![TrackId(7), TrackId(9)]);
         let wrapped = CriticalPick::parse_json(
-            &format!("{{\"picks\": {}}}", serde_json::to_string(&picks).expect("json")),
+            &format!(
+                "{{\"picks\": {}}}",
+                serde_json::to_string(&picks).expect("json")
+            ),
             "t",
         )
         .expect("object");
@@ -292,6 +295,9 @@ mod tests {
         );
         let e = CriticalPick::parse_json(r#"[{"scene": 1, "start": 3}]"#, "bad.json")
             .expect_err("unknown field");
-        assert!(e.to_string().contains("bad.json") && e.to_string().contains("pick 0"), "{e}");
+        assert!(
+            e.to_string().contains("bad.json") && e.to_string().contains("pick 0"),
+            "{e}"
+        );
     }
 }

@@ -17,8 +17,12 @@ fn synth_dataset(dir: &Path, scenes: usize) -> ZarrDataset {
         ..SynthConfig::default()
     };
     let path = dir.join("synth.zarr");
-    write_dataset(&path, &generate(&cfg).expect("synth"), &WriteOptions::default())
-        .expect("write");
+    write_dataset(
+        &path,
+        &generate(&cfg).expect("synth"),
+        &WriteOptions::default(),
+    )
+    .expect("write");
     ZarrDataset::open(&path).expect("open")
 }
 
@@ -73,7 +77,11 @@ fn assert_round_trip(out: &Path, source: &ZarrDataset, demos: &[Demonstration]) 
             }
             // Log-replayed agents keep their logged positions.
             let logged = &src.frames[d.pick.start_frame + t];
-            for a in f.agents.iter().filter(|a| !d.rollout.controlled.contains(&a.track_id)) {
+            for a in f
+                .agents
+                .iter()
+                .filter(|a| !d.rollout.controlled.contains(&a.track_id))
+            {
                 let l = logged
                     .agents
                     .iter()
@@ -122,8 +130,8 @@ fn sample_demonstrations_read_back_bit_for_bit() {
     let behaviour = BehaviourSet::builtin()
         .get("assertive-when-followed")
         .expect("builtin");
-    let prov = write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false)
-        .expect("write");
+    let prov =
+        write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false).expect("write");
     assert_round_trip(&out, &source, &demos);
     // Provenance reads back, and names the source, picks and behaviour.
     let read = Provenance::read(&ZarrDataset::open(&out).expect("open"))
@@ -164,24 +172,25 @@ fn synthetic_demonstrations_round_trip_and_rejections_are_counted_not_written() 
             })
         })
         .collect();
-    let demos = demonstrate_all(&source, &picks, &ego("assertive-when-followed"), &cfg())
-        .expect("demos");
+    let demos =
+        demonstrate_all(&source, &picks, &ego("assertive-when-followed"), &cfg()).expect("demos");
     let out = dir.path().join("aug.zarr");
     let behaviour = BehaviourSet::builtin()
         .get("assertive-when-followed")
         .expect("builtin");
-    write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false)
-        .expect("write");
+    write_demonstrations(&out, &source, &demos, &behaviour, &cfg(), false).expect("write");
     assert_round_trip(&out, &source, &demos);
     // With the rule required, exactly the demonstrations where it never applied are dropped.
     let strict = AugmentConfig {
         require_rule: true,
         ..cfg()
     };
-    let only_rule = demonstrate_all(&source, &picks, &ego("assertive-when-followed"), &strict)
-        .expect("demos");
+    let only_rule =
+        demonstrate_all(&source, &picks, &ego("assertive-when-followed"), &strict).expect("demos");
     for (a, b) in demos.iter().zip(&only_rule) {
-        let want = a.rejection.or((a.followed_steps == 0).then_some(Rejection::RuleInactive));
+        let want = a
+            .rejection
+            .or((a.followed_steps == 0).then_some(Rejection::RuleInactive));
         assert_eq!(b.rejection, want);
         assert_eq!(a.rollout, b.rollout);
     }
@@ -218,8 +227,8 @@ fn synthetic_demonstrations_round_trip_and_rejections_are_counted_not_written() 
     }
     let out2 = dir.path().join("reckless.zarr");
     if summary.accepted > 0 {
-        let prov = write_demonstrations(&out2, &source, &demos, &reckless, &cfg(), false)
-            .expect("write");
+        let prov =
+            write_demonstrations(&out2, &source, &demos, &reckless, &cfg(), false).expect("write");
         assert_eq!(prov.scenes.len(), summary.accepted);
         assert_eq!(prov.rejected, summary.rejected);
         assert_round_trip(&out2, &source, &demos);
@@ -252,7 +261,10 @@ fn bad_picks_name_the_field_and_write_nothing() {
     let e = err(&[pick(12, 0), pick(12, 4)]);
     assert!(e.contains("combination 4") && e.contains("2^2"), "{e}");
     let e = err(&[pick(5, 0)]);
-    assert!(e.contains("start_frame 5") && e.contains("10 are needed"), "{e}");
+    assert!(
+        e.contains("start_frame 5") && e.contains("10 are needed"),
+        "{e}"
+    );
     let e = err(&[pick(70, 0)]);
     assert!(e.contains("frame"), "{e}");
     let e = err(&[CriticalPick {

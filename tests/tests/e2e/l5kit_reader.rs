@@ -74,7 +74,10 @@ fn l5kit_reads_augmented_demonstrations_as_written() {
 
     let real = l5kit_read(&sample);
     let aug = l5kit_read(&out);
-    assert_eq!(aug["dtypes"], real["dtypes"], "same record layout as the sample");
+    assert_eq!(
+        aug["dtypes"], real["dtypes"],
+        "same record layout as the sample"
+    );
     assert_eq!(
         aug["attrs"]["drfsearch_augmentation"]["behaviour"]["name"],
         "assertive-when-followed"
