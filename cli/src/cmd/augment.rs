@@ -188,6 +188,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "rejected",
             "behaviour",
             "rule active (demos / steps)",
+            "aggressive driving",
             "seconds",
         ]);
         let reasons: Vec<String> = summary
@@ -208,6 +209,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "{} / {} of {}",
                 summary.followed_demonstrations, summary.followed_steps, summary.steps
             ),
+            summary.aggressive_driving.to_string(),
             format!("{secs:.2}"),
         ]);
         println!("{t}");

@@ -331,6 +331,9 @@ pub struct AugmentSummary {
     pub followed_steps: usize,
     /// Demonstrations where the rule applied at least once.
     pub followed_demonstrations: usize,
+    /// Demonstrations that count as aggressive driving (the ego's perceived risk, as in
+    /// Table 2's column).
+    pub aggressive_driving: usize,
 }
 
 impl AugmentSummary {
@@ -343,6 +346,7 @@ impl AugmentSummary {
             s.steps += d.rollout.steps;
             s.followed_steps += d.followed_steps;
             s.followed_demonstrations += usize::from(d.followed_steps > 0);
+            s.aggressive_driving += usize::from(d.metrics.aggressive_driving);
             match d.rejection {
                 None => s.accepted += 1,
                 Some(r) => *s.rejected.entry(r.as_str().to_string()).or_default() += 1,
