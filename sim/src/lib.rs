@@ -6,6 +6,8 @@
 //! - [`zarr`]: the Lyft Prediction Dataset format (zarr v2, blosc-LZ4), read lazily and written;
 //! - [`scene`] and [`scenario`]: logged scenes as frames of agent observations, and the
 //!   fixed-length windows that a closed-loop unroll starts from;
+//! - [`source`]: scenario windows cut from dataset references, with the scene cache both the
+//!   coordinator and an inline-submitting client use;
 //! - [`geometry`]: poses and oriented boxes, with exact intersection and side-overlap lengths;
 //! - [`rollout`]: the batched closed-loop engine, the [`rollout::EgoPolicy`] and
 //!   [`rollout::TrafficModel`] interfaces, scripted egos and log replay;
@@ -27,6 +29,7 @@ pub mod rollout;
 pub mod scenario;
 pub mod scene;
 pub mod search;
+pub mod source;
 pub mod synth;
 pub mod testdata;
 pub mod zarr;
