@@ -8,23 +8,9 @@
 use tonic::{Code, Status};
 use tonic_types::{ErrorDetails, StatusExt};
 
-/// One bad field of a request.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FieldViolation {
-    /// Dotted path of the field in the request (`scenes[2].inline.frames[0].ego.x`).
-    pub field: String,
-    /// What is wrong with it, for a person.
-    pub description: String,
-}
-
-impl FieldViolation {
-    pub fn new(field: impl Into<String>, description: impl Into<String>) -> Self {
-        Self {
-            field: field.into(),
-            description: description.into(),
-        }
-    }
-}
+/// One bad field of a request (shared with the wire conversions, which report them).
+pub use drfsearch_proto::convert::FieldViolation;
+use drfsearch_proto::convert::Violations;
 
 /// Everything that can go wrong in the coordinator.
 #[derive(Debug, thiserror::Error)]
@@ -67,6 +53,13 @@ fn summarise(v: &[FieldViolation]) -> String {
         .map(|f| format!("{}: {}", f.field, f.description))
         .collect::<Vec<_>>()
         .join("; ")
+}
+
+/// Every bad field of a request: `InvalidArgument`.
+impl From<Violations> for Error {
+    fn from(v: Violations) -> Self {
+        Error::InvalidArgument(v.0)
+    }
 }
 
 impl Error {

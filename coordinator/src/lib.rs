@@ -4,12 +4,13 @@
 //!
 //! Use: `Coordinator::open(db, Config)` then `serve(listener, coordinator, shutdown)`. The
 //! database is the only state: reopening the same file after a restart resumes every batch.
-//! It never links candle (the `worker` crate), so it stays quick to build.
+//! It never links candle (the `worker` crate), so it stays quick to build, and the worker never
+//! links it: the wire <-> domain conversions both use are in `drfsearch_proto::convert`; only
+//! what needs this server's limits (resolving a request's settings, [`settings`]) is here.
 
 pub mod checkpointer;
 pub mod clock;
 pub mod config;
-pub mod convert;
 pub mod error;
 pub mod ids;
 pub mod reaper;

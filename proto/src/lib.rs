@@ -2,14 +2,19 @@
 //!
 //! This crate owns the `.proto` files under `proto/drfsearch/v1/` and the tonic/prost code
 //! generated from them at build time with protox (a pure-Rust protobuf compiler, so no system
-//! `protoc` is needed). It is deliberately independent of the domain crate (`sim`): the
-//! coordinator and the workers convert between wire and domain types at their edges.
+//! `protoc` is needed), and the one set of conversions between those messages and the domain
+//! types of `drfsearch-sim` ([`convert`]). It depends on `sim` and on nothing of the
+//! coordinator or the worker, so both ends decode and encode identically without linking each
+//! other; the domain crate knows nothing of the wire.
 //!
 //! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
+//! - [`convert`]: `From`/`TryFrom` between wire and domain types, field-level [`convert::Violations`];
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
 //! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
 //! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send;
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
+
+pub mod convert;
 
 /// The generated code of package `drfsearch.v1`.
 #[allow(missing_debug_implementations, clippy::all, clippy::unwrap_used)]

@@ -1,13 +1,17 @@
 //! The worker roles of drfsearch: the imitation-learning ego policy (candle), the search
-//! executor that unrolls shards of DRF combinations, and the trainer.
+//! executor that unrolls shards of DRF combinations, and what a trainer needs.
 //!
-//! Built so far: [`policy`] (features, the Urban Driver network with spline and waypoint heads,
-//! closed-loop training with offline expert queries, checkpoints, batched frozen inference and
-//! closed-loop evaluation). The search executor and the worker process follow in later issues;
-//! the in-process exhaustive search lives in `drfsearch-sim` so that this crate's executor and
-//! the CLI share one implementation.
+//! - [`policy`]: features, the Urban Driver network with spline and waypoint heads, closed-loop
+//!   training with offline expert queries and its checkpoint cadence, verified checkpoints and
+//!   the publish client, batched frozen inference and closed-loop evaluation;
+//! - [`service`]: the search worker process (registration, the poll/heartbeat loop, shard
+//!   execution, the policy cache, the drain), a gRPC client of the coordinator;
+//! - [`telemetry`]: the worker process's Prometheus endpoint.
+//!
+//! The in-process exhaustive search lives in `drfsearch-sim` so that this crate's executor and
+//! the CLI share one implementation. This crate never links the coordinator: the wire
+//! conversions it shares with it are in `drfsearch_proto::convert`.
 
 pub mod policy;
-/// The search worker process: registration, the poll/heartbeat loop, shard execution, the
-/// policy cache and the drain.
 pub mod service;
+pub mod telemetry;

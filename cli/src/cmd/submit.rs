@@ -3,9 +3,9 @@
 //!
 //! By default a batch names its scenes by dataset path, and the coordinator reads the dataset.
 //! `--inline` is for a coordinator that cannot (another machine, a container without the data):
-//! the CLI cuts the windows with the coordinator's own code
-//! (`drfsearch_coordinator::submit::inline_dataset_refs`) and sends them in the request, so
-//! both ways search the same scenarios and give the same results.
+//! the CLI cuts the windows with the code the coordinator runs for a reference
+//! (`drfsearch_proto::convert::inline::inline_dataset_refs`, over `drfsearch_sim::source`) and
+//! sends them in the request, so both ways search the same scenarios and give the same results.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -144,7 +144,7 @@ pub struct Args {
 pub fn inline_windows(req: &mut pb::SubmitBatchRequest) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let bar = progress(req.scenes.len() as u64, "windows");
-    let cut = drfsearch_coordinator::submit::inline_dataset_refs(req, |done, total| {
+    let cut = drfsearch_proto::convert::inline::inline_dataset_refs(req, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
     });

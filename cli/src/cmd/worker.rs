@@ -87,7 +87,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
     runtime()?.block_on(async move {
         if let Some(addr) = a.metrics_listen {
-            drfsearch_coordinator::telemetry::install_prometheus(addr)?;
+            drfsearch_worker::telemetry::install_prometheus(addr)?;
         }
         let shutdown = shutdown_on_signal();
         drfsearch_worker::service::run(cfg, shutdown).await?;

@@ -6,8 +6,6 @@ use std::sync::Arc;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::Scenario;
 
-use crate::convert::scenario::scenario_to_pb;
-use crate::convert::settings::{metrics_config_to_pb, params_to_pb, weights_to_pb};
 use crate::error::{Error, Result};
 use crate::ids::SceneId;
 use crate::settings::BatchSettings;
@@ -53,12 +51,12 @@ fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTemplate> {
         .map_err(|e| corrupt("batch settings", &p.batch, e))?;
     Ok(LeaseTemplate {
         batch_id: p.batch.0,
-        scenario: scenario_to_pb(&scenario),
+        scenario: pb::Scenario::from(&scenario),
         agents,
-        aggressive: params_to_pb(&settings.aggressive),
-        cautious: params_to_pb(&settings.cautious),
-        weights: weights_to_pb(&settings.cost_weights),
-        metrics: metrics_config_to_pb(&settings.metrics),
+        aggressive: pb::DrfParams::from(&settings.aggressive),
+        cautious: pb::DrfParams::from(&settings.cautious),
+        weights: pb::CostWeights::from(&settings.cost_weights),
+        metrics: pb::MetricsConfig::from(&settings.metrics),
         policy_version: p.policy_version,
         policy_sha256: p.weights_sha256,
     })

@@ -2,6 +2,7 @@
 
 use std::sync::Arc;
 
+use drfsearch_proto::convert::results::{Series, result_to_pb};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_server::SearchService;
 use tokio::sync::mpsc;
@@ -11,8 +12,6 @@ use tonic::{Request, Response, Status};
 use tracing::{info, instrument};
 
 use super::views::{batch_summary, policy_info, scene_summary};
-use crate::convert::results::result_to_pb;
-use crate::convert::settings::settings_to_pb;
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId};
 use crate::state::Coordinator;
@@ -110,7 +109,7 @@ impl SearchService for SearchApi {
         Ok(Response::new(pb::GetBatchResponse {
             batch: Some(batch_summary(&b)),
             scenes: scenes.iter().map(scene_summary).collect(),
-            settings: Some(settings_to_pb(&settings)),
+            settings: Some(pb::SearchSettings::from(&settings)),
         }))
     }
 
@@ -184,7 +183,7 @@ impl SearchService for SearchApi {
             scene: Some(scene_summary(&scene)),
             results: results
                 .iter()
-                .map(|x| result_to_pb(x, r.omit_series))
+                .map(|x| result_to_pb(x, Series::omit_if(r.omit_series)))
                 .collect(),
             next_start_index: next,
         }))

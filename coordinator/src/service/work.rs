@@ -5,17 +5,17 @@ use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Instant;
 
+use drfsearch_proto::convert::Violations;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_server::WorkService;
 use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
+use drfsearch_sim::search::CombinationResult;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{debug, info, instrument, warn};
 
 use super::lease::lease_to_pb;
-use crate::convert::Violations;
-use crate::convert::results::result_from_pb;
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, PolicyVersion, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
@@ -166,16 +166,13 @@ impl WorkApi {
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.
-fn decode_results(
-    res: &pb::ShardResults,
-    start: u64,
-    end: u64,
-) -> Result<Vec<drfsearch_sim::search::CombinationResult>> {
+fn decode_results(res: &pb::ShardResults, start: u64, end: u64) -> Result<Vec<CombinationResult>> {
     let mut v = Violations::default();
     let mut decoded = Vec::with_capacity(res.results.len());
     for (i, x) in res.results.iter().enumerate() {
-        if let Some(d) = result_from_pb(x, &format!("results.results[{i}]"), &mut v) {
-            decoded.push(d);
+        match CombinationResult::try_from(x) {
+            Ok(d) => decoded.push(d),
+            Err(e) => v.extend_under(&format!("results.results[{i}]"), e),
         }
     }
     let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
@@ -190,7 +187,7 @@ fn decode_results(
         );
     }
     if !v.is_empty() {
-        return Err(Error::InvalidArgument(v.0));
+        return Err(v.into());
     }
     Ok(decoded)
 }

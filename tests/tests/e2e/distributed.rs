@@ -13,13 +13,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use drfsearch_coordinator::convert::Violations;
-use drfsearch_coordinator::convert::results::result_from_pb;
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, serve};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_sim::rollout::{EgoPolicy, ScriptedEgo};
-use drfsearch_sim::search::{SearchConfig, SearchOutcome, SelectionConfig, exhaustive};
+use drfsearch_sim::search::{
+    CombinationResult, SearchConfig, SearchOutcome, SelectionConfig, exhaustive,
+};
 use drfsearch_tests::sample_scenario;
 use drfsearch_worker::service::{PolicyPackage, WorkerConfig};
 use tokio::task::JoinHandle;
@@ -244,13 +244,13 @@ pub(super) async fn assert_matches_in_process(
         let tracks: Vec<u64> = expected.agents.iter().map(|t| t.0).collect();
         assert_eq!(scene.agent_track_ids, tracks, "start {start}: agents");
         let results = scene_results(c, &scene.scene_id).await;
-        let mut v = Violations::default();
         let got: Vec<_> = results
             .iter()
             .enumerate()
-            .map(|(i, x)| result_from_pb(x, &format!("results[{i}]"), &mut v).expect("decodes"))
+            .map(|(i, x)| {
+                CombinationResult::try_from(x).unwrap_or_else(|v| panic!("results[{i}]: {v}"))
+            })
             .collect();
-        assert!(v.is_empty(), "{v:?}");
         assert_eq!(got.len(), expected.results.len(), "start {start}");
         for (g, e) in got.iter().zip(&expected.results) {
             assert_eq!(g, e, "start {start}, combination {}", e.index);

@@ -1,6 +1,6 @@
 //! `drfsearch submit --inline` end to end: the same windows of the real Lyft sample submitted
 //! as dataset references (the coordinator reads the zarr dataset) and as inline scenarios cut
-//! by the client (`drfsearch_coordinator::submit::inline_dataset_refs`, what `--inline` calls)
+//! by the client (`drfsearch_proto::convert::inline::inline_dataset_refs`, what `--inline` calls)
 //! give the same agents, every combination's result bit for bit and the same critical picks.
 //! A real coordinator (gRPC on loopback, SQLite file) and real search workers, no mocks.
 //!
@@ -8,8 +8,8 @@
 
 use std::time::Duration;
 
-use drfsearch_coordinator::convert::scenario::scenario_to_pb;
-use drfsearch_coordinator::submit::{InlineError, WindowError, inline_dataset_refs};
+use drfsearch_proto::convert::inline::{InlineError, inline_dataset_refs};
+use drfsearch_sim::source::WindowError;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::rollout::ScriptedEgo;
 use drfsearch_tests::sample_scenario;
@@ -38,7 +38,7 @@ async fn inline_windows_search_like_dataset_references() {
             panic!("start {start}: still a dataset reference");
         };
         assert_eq!(sc.steps, 20, "the request's steps");
-        let expected = scenario_to_pb(&sample_scenario(start as usize, 20));
+        let expected = pb::Scenario::from(&sample_scenario(start as usize, 20));
         assert_eq!(sc, &expected, "start {start}: window");
     }
 

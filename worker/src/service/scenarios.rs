@@ -114,7 +114,6 @@ impl ScenarioCache {
 
 #[cfg(test)]
 mod tests {
-    use drfsearch_coordinator::convert::scenario::scenario_to_pb;
     use drfsearch_sim::geometry::Pose2;
     use drfsearch_sim::scene::LoggedFrame;
 
@@ -124,7 +123,7 @@ mod tests {
         pb::ShardLease {
             batch_id: batch.into(),
             scene_id: scene.into(),
-            scenario: window.map(scenario_to_pb),
+            scenario: window.map(pb::Scenario::from),
             ..Default::default()
         }
     }

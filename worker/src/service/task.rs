@@ -1,18 +1,17 @@
 //! A leased shard in domain terms: the wire `ShardLease` decoded at the edge (scenario window,
 //! DRF agents, palette, cost weights, validator thresholds, policy version and hash, range),
-//! and results encoded back. The decoding is the coordinator's own (`convert`), so both ends
-//! read the wire identically and a distributed search equals the in-process one bit for bit.
+//! and results encoded back. The conversions are the ones the coordinator uses too
+//! (`drfsearch_proto::convert`), so both ends read the wire identically and a distributed search
+//! equals the in-process one bit for bit.
 
 use std::ops::Range;
 use std::sync::Arc;
 
-use drfsearch_coordinator::convert::Violations;
-use drfsearch_coordinator::convert::results::result_to_pb;
-use drfsearch_coordinator::convert::scenario::scenario_from_pb;
-use drfsearch_coordinator::convert::settings::{metrics_config_from_pb, params_from_pb};
+use drfsearch_proto::convert::Violations;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::TrackId;
-use drfsearch_sim::drf::BinaryPalette;
+use drfsearch_sim::drf::{BinaryPalette, DrfParams};
+use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig};
 
@@ -77,12 +76,19 @@ impl ShardKey {
 
 /// Decodes a lease's scenario window.
 pub fn decode_scenario(wire: &pb::Scenario) -> Result<Scenario, ShardError> {
-    let mut v = Violations::default();
-    let scenario = scenario_from_pb(wire, "scenario", &mut v);
-    if !v.is_empty() {
-        return Err(violations(v));
-    }
-    scenario.ok_or_else(|| lease_err("scenario", "undecodable"))
+    Scenario::try_from(wire).map_err(|e| violations(e.under("scenario")))
+}
+
+/// Decodes a message over its defaults, adding its violations to `v` under `path` (the
+/// lease is refused when any were found, see [`ShardTask::with_scenario`]).
+fn collect<'a, W, T>(wire: &'a W, path: &str, v: &mut Violations) -> T
+where
+    T: TryFrom<&'a W, Error = Violations> + Default,
+{
+    T::try_from(wire).unwrap_or_else(|e| {
+        v.extend_under(path, e);
+        T::default()
+    })
 }
 
 impl ShardTask {
@@ -113,8 +119,8 @@ impl ShardTask {
             .as_ref()
             .ok_or_else(|| lease_err("cautious", "required"))?;
         let palette = BinaryPalette {
-            clear: params_from_pb(cautious, "cautious", &mut v),
-            set: params_from_pb(aggressive, "aggressive", &mut v),
+            clear: collect::<_, DrfParams>(cautious, "cautious", &mut v),
+            set: collect::<_, DrfParams>(aggressive, "aggressive", &mut v),
         };
         let w = l
             .cost_weights
@@ -126,7 +132,10 @@ impl ShardTask {
         if !(distance.is_finite() && accidents.is_finite()) {
             return Err(lease_err("cost_weights", "must be finite"));
         }
-        let metrics = metrics_config_from_pb(l.metrics.as_ref(), "metrics", &mut v);
+        let metrics = match &l.metrics {
+            Some(m) => collect::<_, MetricsConfig>(m, "metrics", &mut v),
+            None => MetricsConfig::default(),
+        };
         if l.agent_track_ids.len() > 63 {
             return Err(lease_err(
                 "agent_track_ids",
@@ -165,6 +174,6 @@ impl ShardTask {
 /// Encodes a shard's results for CompleteShard (with every per-frame series).
 pub fn results_to_pb(results: &[CombinationResult]) -> pb::ShardResults {
     pb::ShardResults {
-        results: results.iter().map(|r| result_to_pb(r, false)).collect(),
+        results: results.iter().map(pb::CombinationResult::from).collect(),
     }
 }

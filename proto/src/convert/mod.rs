@@ -1,0 +1,147 @@
+//! Conversions between the wire types (prost, [`crate::v1`]) and the domain types of
+//! `drfsearch-sim`, once, for both ends of the wire.
+//!
+//! Why here: the coordinator decodes inline scenes and shard results and encodes leases; the
+//! worker decodes leases and encodes results. Had each its own copy, a distributed search could
+//! drift from the in-process one; had one end's crate hold them, the other would link it (the
+//! worker used to link the coordinator, SQLite included, for this alone). Ballista keeps its
+//! protobuf serde in the core crate that scheduler and executor share in the same way. The
+//! proto crate depends on `sim` (the domain has no wire types to depend back on), so these are
+//! trait impls on the generated types, `From` for encoding and `TryFrom` for decoding.
+//!
+//! Decoding checks what the domain needs (finite numbers, known enum values, consistent
+//! lengths) and reports every bad field at once as [`Violations`], with paths relative to the
+//! message decoded (`frames[3].agents[1].x`); callers put them under the message's own path
+//! with [`Violations::under`]. Limits that are a server's choice (most agents, steps, scenes)
+//! are not checked here: the coordinator resolves and checks requests against its own
+//! configuration. Encoding never fails.
+//!
+//! - [`scenario`]: scenario windows (leases, inline scenes);
+//! - [`results`]: metrics, cost terms and combination results (CompleteShard, GetSceneResults);
+//! - [`params`]: DRF parameters, cost weights, validator thresholds, and the window a request's
+//!   settings ask for;
+//! - [`inline`]: a request's dataset references replaced by the windows they name.
+
+pub mod inline;
+pub mod params;
+pub mod results;
+pub mod scenario;
+
+use std::fmt;
+
+/// One bad field of a message.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldViolation {
+    /// Dotted path of the field in the message (`scenes[2].inline.frames[0].ego.x`).
+    pub field: String,
+    /// What is wrong with it, for a person.
+    pub description: String,
+}
+
+impl FieldViolation {
+    pub fn new(field: impl Into<String>, description: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            description: description.into(),
+        }
+    }
+}
+
+/// Every bad field found while decoding a message (or validating a request), in the order
+/// found.
+#[derive(Debug, Clone, Default, PartialEq, Eq, thiserror::Error)]
+pub struct Violations(pub Vec<FieldViolation>);
+
+impl fmt::Display for Violations {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for (i, v) in self.0.iter().enumerate() {
+            if i > 0 {
+                f.write_str("; ")?;
+            }
+            write!(f, "{}: {}", v.field, v.description)?;
+        }
+        Ok(())
+    }
+}
+
+impl Violations {
+    pub fn push(&mut self, field: impl Into<String>, description: impl Into<String>) {
+        self.0.push(FieldViolation::new(field, description));
+    }
+
+    /// Adds a violation when `v` is not finite; returns whether it was.
+    pub fn finite(&mut self, field: impl FnOnce() -> String, v: f64) -> bool {
+        if v.is_finite() {
+            true
+        } else {
+            self.push(field(), format!("must be finite, got {v}"));
+            false
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// The same violations with `prefix` in front of each path: `frames[0].ego` under
+    /// `scenes[1].inline` is `scenes[1].inline.frames[0].ego`; an empty path becomes `prefix`.
+    #[must_use]
+    pub fn under(mut self, prefix: &str) -> Self {
+        for v in &mut self.0 {
+            v.field = join(prefix, &v.field);
+        }
+        self
+    }
+
+    /// Appends `other`'s violations, each under `prefix` (see [`Violations::under`]).
+    pub fn extend_under(&mut self, prefix: &str, other: Violations) {
+        self.0.extend(other.under(prefix).0);
+    }
+
+    /// `Ok(value)` when nothing was reported, otherwise the violations.
+    pub fn into_result<T>(self, value: T) -> Result<T, Violations> {
+        if self.is_empty() {
+            Ok(value)
+        } else {
+            Err(self)
+        }
+    }
+}
+
+/// `path.field`, or either alone when the other is empty (`field` may start with `[i]`).
+pub(crate) fn join(path: &str, field: &str) -> String {
+    match (path.is_empty(), field.is_empty()) {
+        (true, _) => field.to_string(),
+        (false, true) => path.to_string(),
+        (false, false) if field.starts_with('[') => format!("{path}{field}"),
+        (false, false) => format!("{path}.{field}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paths_join_under_a_prefix() {
+        let mut v = Violations::default();
+        v.push("frames[0].ego", "required");
+        v.push("", "bad");
+        v.push("[2].x", "must be finite");
+        let v = v.under("scenes[1].inline");
+        let fields: Vec<_> = v.0.iter().map(|f| f.field.as_str()).collect();
+        assert_eq!(
+            fields,
+            [
+                "scenes[1].inline.frames[0].ego",
+                "scenes[1].inline",
+                "scenes[1].inline[2].x"
+            ]
+        );
+        assert_eq!(
+            v.to_string(),
+            "scenes[1].inline.frames[0].ego: required; scenes[1].inline: bad; \
+             scenes[1].inline[2].x: must be finite"
+        );
+    }
+}
