@@ -67,6 +67,13 @@ pub struct Args {
     /// Instances per batched forward pass.
     #[arg(long, default_value_t = 64, env = "DRFSEARCH_EVAL_BATCH")]
     pub batch: usize,
+    /// Aggressive driving: the ego's perceived risk must exceed this...
+    #[arg(long, default_value_t = 1e5, env = "DRFSEARCH_AGGRESSIVE_RISK")]
+    pub aggressive_risk: f64,
+    /// ... in more than this fraction of the simulated frames (the follow-up's 0.5; 0 = in
+    /// any frame, the seed paper's wording).
+    #[arg(long, default_value_t = 0.5, env = "DRFSEARCH_AGGRESSIVE_FRACTION")]
+    pub aggressive_fraction: f64,
     /// CPU threads for inference.
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_THREADS")]
     pub threads: usize,
@@ -108,6 +115,17 @@ fn open(path: &Path) -> anyhow::Result<ZarrDataset> {
     ZarrDataset::open(path).with_context(|| format!("opening dataset {}", path.display()))
 }
 
+/// The validators' thresholds, with the aggressive-driving rule from the flags.
+fn metrics_config(args: &Args) -> MetricsConfig {
+    MetricsConfig {
+        aggressive_driving: drfsearch_sim::drf::AggressiveDrivingConfig {
+            threshold: args.aggressive_risk,
+            fraction: args.aggressive_fraction,
+        },
+        ..MetricsConfig::default()
+    }
+}
+
 fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     let ds = open(path)?;
     let scenes = (0..ds.num_scenes())
@@ -132,7 +150,7 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     );
     let mut columns = Vec::new();
     for p in policies(args)? {
-        let s = evaluate_policy(&p, &scenarios, &MetricsConfig::default(), args.batch)?;
+        let s = evaluate_policy(&p, &scenarios, &metrics_config(args), args.batch)?;
         columns.push((p.name(), s));
     }
     if args.json {
@@ -218,6 +236,7 @@ fn run_table2(args: &Args, data: &Path, picks: &Path) -> anyhow::Result<()> {
     let windows = load_windows(picks, data, args.history, &selection, args.max_scenarios)?;
     let cfg = TableConfig {
         batch: args.batch,
+        metrics: metrics_config(args),
         ..TableConfig::default()
     };
     let mut outcomes = Vec::new();
