@@ -1,34 +1,22 @@
 //! `drfsearch policies` and `drfsearch publish`: the operator's side of the coordinator's policy
-//! registry. `policies` lists the registered versions (ListPolicies); `publish` registers a
-//! checkpoint folder written by `drfsearch train` (PublishPolicy) so batches can be searched
-//! against it, after checking here that the workers will be able to load it: a corrupt
-//! checkpoint is refused before anything reaches the coordinator, where versions are immutable.
-//!
-//! PublishPolicy is one unary message carrying the whole weights file (an Urban Driver
-//! checkpoint is ~9 MB); the client and the coordinator both accept messages up to
-//! [`MAX_MESSAGE_BYTES`] (64 MiB, the coordinator's default `max_message_bytes`), so anything
-//! larger is refused here with that reason rather than by the transport.
+//! registry. `policies` lists the registered versions (ListPolicies) as a table or JSON;
+//! `publish` registers a checkpoint folder written by `drfsearch train` (PublishPolicy) so
+//! batches can be searched against it. Verifying the checkpoint, its version name and the
+//! publish client are `drfsearch_worker::policy::publish` (a trainer process publishes the same
+//! way); this module parses flags, calls it and prints.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use drfsearch_proto::v1 as pb;
-use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_worker::policy::checkpoint::Manifest;
+use drfsearch_worker::policy::publish::{Published, list_policies, publish, read_checkpoint};
 use drfsearch_worker::policy::{ModelConfig, Preset};
 use drfsearch_worker::service::policy_cache::{KIND_CONSTANT_SPEED, KIND_SCRIPTED};
 use serde_json::json;
-use tonic::Code;
-use tonic::transport::Channel;
 
-use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
-use crate::cmd::serve::{CheckpointPolicy, checkpoint_version, read_checkpoint};
+use crate::cmd::client::{CoordinatorAddr, runtime};
 use crate::common::table;
-
-/// Room left in a PublishPolicy message for everything but the weights (version names, the
-/// hash, the manifest is counted separately).
-const ENVELOPE_BYTES: usize = 4 << 10;
 
 /// `drfsearch policies`.
 #[derive(Debug, clap::Args)]
@@ -53,93 +41,6 @@ pub struct PublishArgs {
     /// manifest names a parent and the coordinator has it, otherwise none.
     #[arg(long, env = "DRFSEARCH_PUBLISH_PARENT")]
     pub parent: Option<String>,
-}
-
-/// What [`publish`] did.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Published {
-    /// The version is new and now registered.
-    Registered {
-        version: String,
-        parent: Option<String>,
-    },
-    /// The coordinator already had this version with these exact weights; nothing was sent.
-    AlreadyRegistered { version: String },
-}
-
-/// Every registered policy version, oldest first.
-pub async fn list(c: &mut SearchServiceClient<Channel>) -> anyhow::Result<Vec<pb::PolicyInfo>> {
-    Ok(c.list_policies(pb::ListPoliciesRequest {})
-        .await
-        .map_err(|s| status("listing policies", s))?
-        .into_inner()
-        .policies)
-}
-
-/// Publishes a verified checkpoint (see [`read_checkpoint`]) as `ck.version`. `parent`
-/// overrides the parent taken from the manifest. Publishing a version the coordinator already
-/// holds with the same weights is a no-op; with other weights it is an error carrying the
-/// coordinator's message (versions are immutable).
-pub async fn publish(
-    search: &mut SearchServiceClient<Channel>,
-    work: &mut WorkServiceClient<Channel>,
-    ck: &CheckpointPolicy,
-    parent: Option<&str>,
-) -> anyhow::Result<Published> {
-    let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
-    anyhow::ensure!(
-        size <= MAX_MESSAGE_BYTES,
-        "the checkpoint's weights and manifest take {size} bytes, above the {MAX_MESSAGE_BYTES}-byte \
-         gRPC message limit of PublishPolicy"
-    );
-    let known = list(search).await?;
-    let sha256 = ck.package.sha256();
-    // The same name with other weights is sent anyway: the coordinator refuses it, and the
-    // operator sees its reason.
-    if known
-        .iter()
-        .any(|p| p.version == ck.version && p.weights_sha256.eq_ignore_ascii_case(&sha256))
-    {
-        return Ok(Published::AlreadyRegistered {
-            version: ck.version.clone(),
-        });
-    }
-    let parent = match parent {
-        Some(p) => Some(p.to_string()),
-        None => ck.manifest.parent.as_deref().and_then(|p| {
-            let v = checkpoint_version(p);
-            if known.iter().any(|k| k.version == v) {
-                Some(v)
-            } else {
-                tracing::warn!(
-                    parent = %v,
-                    "the manifest's parent is not registered; publishing without a parent"
-                );
-                None
-            }
-        }),
-    };
-    let r = work
-        .publish_policy(pb::PublishPolicyRequest {
-            version: ck.version.clone(),
-            manifest_json: ck.package.manifest_json.clone(),
-            weights_sha256: sha256,
-            weights: ck.package.weights.clone(),
-            parent_version: parent.clone().unwrap_or_default(),
-        })
-        .await;
-    match r {
-        Ok(r) => Ok(Published::Registered {
-            version: r.into_inner().version,
-            parent,
-        }),
-        Err(s) if s.code() == Code::AlreadyExists => Err(anyhow::anyhow!(
-            "version {} is already registered with other weights: {}",
-            ck.version,
-            s.message()
-        )),
-        Err(s) => Err(status(&format!("publishing {}", ck.version), s)),
-    }
 }
 
 /// The preset `m` was built from, when it is one (feature settings aside).
@@ -260,7 +161,7 @@ fn print_json(policies: &[pb::PolicyInfo]) -> anyhow::Result<()> {
 pub fn run_list(a: ListArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
         let mut c = a.coordinator.connect().await?;
-        let policies = list(&mut c).await?;
+        let policies = list_policies(&mut c).await?;
         if a.json {
             print_json(&policies)
         } else {
@@ -387,7 +288,7 @@ mod tests {
                 parent: None
             }
         );
-        let listed = list(&mut search).await.expect("list");
+        let listed = list_policies(&mut search).await.expect("list");
         let row = listed
             .iter()
             .find(|p| p.version == ck.version)
@@ -453,7 +354,7 @@ mod tests {
         assert!(format!("{e:#}").contains("does not exist"), "{e:#}");
 
         assert_eq!(
-            list(&mut search).await.expect("list").len(),
+            list_policies(&mut search).await.expect("list").len(),
             3 + 2,
             "builtins + a + b"
         );

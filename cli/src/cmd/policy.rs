@@ -1,14 +1,11 @@
 //! `drfsearch train`: closed-loop training of the imitation-learning policy with offline expert
-//! queries (`drfsearch eval` is in [`super::eval`]).
+//! queries (`drfsearch eval` is in [`super::eval`]). Flags become a `TrainConfig`; loading the
+//! datasets, the loop and its checkpoint cadence are `drfsearch_worker::policy::run`, which a
+//! trainer process calls too; this module prints the progress.
 
 use std::path::PathBuf;
 
-use anyhow::Context;
-use drfsearch_sim::scenario::Scenario;
-use drfsearch_sim::scene::Scene;
-use drfsearch_sim::zarr::ZarrDataset;
-use drfsearch_worker::policy::checkpoint::{DatasetFingerprint, fingerprint_zarr};
-use drfsearch_worker::policy::train::windows_from_scene;
+use drfsearch_worker::policy::run::{self, RunEvent};
 use drfsearch_worker::policy::{Device, HeadKind, ModelConfig, Preset, TrainConfig, Trainer};
 
 use crate::common::progress;
@@ -82,24 +79,6 @@ pub struct TrainArgs {
 /// The share of a batch drawn from augmented windows when `--augmented` is given alone.
 const DEFAULT_AUGMENTED_FRACTION: f64 = 0.4;
 
-fn load_scenes(paths: &[PathBuf]) -> anyhow::Result<(Vec<Scene>, Vec<DatasetFingerprint>)> {
-    let mut scenes = Vec::new();
-    let mut prints = Vec::new();
-    for p in paths {
-        let ds =
-            ZarrDataset::open(p).with_context(|| format!("opening dataset {}", p.display()))?;
-        let n = ds.num_scenes();
-        for i in 0..n {
-            scenes.push(
-                ds.load_scene(i)
-                    .with_context(|| format!("{}: loading scene {i}", p.display()))?,
-            );
-        }
-        prints.push(fingerprint_zarr(p, n)?);
-    }
-    Ok((scenes, prints))
-}
-
 fn data_paths(given: &[PathBuf]) -> Vec<PathBuf> {
     if given.is_empty() {
         vec![drfsearch_sim::testdata::lyft_sample_path()]
@@ -128,29 +107,8 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         },
     };
     cfg.validate()?;
-    let cut = |scenes: &[Scene]| -> Vec<Scenario> {
-        scenes
-            .iter()
-            .flat_map(|s| windows_from_scene(s, &cfg, args.stride))
-            .collect()
-    };
-    let (scenes, prints) = load_scenes(&data_paths(&args.data))?;
-    let augmented = if args.augmented.is_empty() {
-        None
-    } else {
-        let behaviour =
-            drfsearch_worker::policy::checkpoint::augmentation_behaviours(&args.augmented)?;
-        let (scenes, datasets) = load_scenes(&args.augmented)?;
-        Some(drfsearch_worker::policy::AugmentedData {
-            windows: cut(&scenes),
-            datasets,
-            behaviour,
-        })
-    };
-    let data = drfsearch_worker::policy::TrainingData {
-        windows: cut(&scenes),
-        augmented,
-    };
+    let (data, prints) =
+        run::training_data(&data_paths(&args.data), &args.augmented, &cfg, args.stride)?;
     let device = candle_device();
     let mut trainer = if let Some(dir) = &args.resume {
         Trainer::resume(dir, Some(&cfg), data, prints, &device)?
@@ -190,36 +148,28 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
             cfg.batch_size
         );
     }
-    let start = trainer.iteration();
-    let pb = progress(cfg.iterations.saturating_sub(start), "training");
-    let mut recent = 0.0;
-    while trainer.iteration() < cfg.iterations {
-        let s = trainer.step()?;
-        recent = if s.iteration == start + 1 {
-            s.loss
-        } else {
-            0.95 * recent + 0.05 * s.loss
-        };
-        pb.set_message(format!("loss {recent:.4}"));
-        pb.inc(1);
-        if cfg.checkpoint_every > 0 && s.iteration % cfg.checkpoint_every == 0 {
-            let dir = args.out.join(format!("iter-{:06}", s.iteration));
-            let m = trainer.save(&dir)?;
-            pb.println(format!(
-                "checkpoint {} (version {})",
-                dir.display(),
-                m.version
-            ));
+    let pb = progress(
+        cfg.iterations.saturating_sub(trainer.iteration()),
+        "training",
+    );
+    let summary = run::run_to_end(&mut trainer, &args.out, |e| match e {
+        RunEvent::Step { smoothed_loss, .. } => {
+            pb.set_message(format!("loss {smoothed_loss:.4}"));
+            pb.inc(1);
         }
-    }
+        RunEvent::Checkpoint { dir, manifest } => pb.println(format!(
+            "checkpoint {} (version {})",
+            dir.display(),
+            manifest.version
+        )),
+    })?;
     pb.finish_and_clear();
-    let dir = args.out.join("final");
-    let m = trainer.save(&dir)?;
     println!(
-        "saved {} after {} iterations: version {}, smoothed loss {recent:.4}",
-        dir.display(),
-        m.iteration,
-        m.version
+        "saved {} after {} iterations: version {}, smoothed loss {:.4}",
+        summary.dir.display(),
+        summary.manifest.iteration,
+        summary.manifest.version,
+        summary.smoothed_loss
     );
     Ok(())
 }

@@ -2,7 +2,8 @@
 //! `drfsearch_coordinator::Config`, the SQLite file created and migrated (by this process
 //! only, before anything connects), and the built-in scripted policy versions (`replay`,
 //! `stop`, `constant-speed`) plus an optional trained checkpoint registered when missing, so a
-//! fresh database can be searched at once.
+//! fresh database can be searched at once (verified and named by
+//! `drfsearch_worker::policy::publish`, as `drfsearch publish` does).
 
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
@@ -11,8 +12,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, ServeError};
-use drfsearch_worker::policy::checkpoint::Manifest;
-use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
+use drfsearch_worker::policy::publish::read_checkpoint;
 use drfsearch_worker::service::{PolicyPackage, WorkerError, builtin_policies};
 use tokio::task::{JoinHandle, JoinSet};
 use tokio_util::sync::CancellationToken;
@@ -221,59 +221,4 @@ pub async fn register_policies(
         tracing::info!(version = %version, "policy registered");
     }
     Ok(())
-}
-
-/// A trained checkpoint folder, read and verified, ready to register with a coordinator.
-#[derive(Debug)]
-pub struct CheckpointPolicy {
-    /// The coordinator version it is registered under: `il-<manifest version>`.
-    pub version: String,
-    /// The parsed manifest (`manifest.json`).
-    pub manifest: Manifest,
-    /// The manifest text and weight bytes, exactly as the workers will download them.
-    pub package: PolicyPackage,
-}
-
-/// The coordinator version name of a checkpoint whose manifest version is `manifest_version`
-/// (the first 16 hex digits of its weights' SHA-256): `il-<manifest_version>`.
-pub fn checkpoint_version(manifest_version: &str) -> String {
-    format!("il-{manifest_version}")
-}
-
-/// Reads the checkpoint folder `dir` and checks that a worker will be able to load it: the
-/// manifest parses, the weights hash to the manifest's SHA-256, the architecture and the
-/// normalisation constants match this build, and the tensors build the network
-/// (`IlPolicy::load`, the loader the workers use). The bytes checked are the bytes returned,
-/// so a file rewritten meanwhile cannot slip through. Shared by `up`/`coordinator
-/// --register-checkpoint` and `publish`.
-pub fn read_checkpoint(dir: &Path) -> anyhow::Result<CheckpointPolicy> {
-    anyhow::ensure!(
-        dir.is_dir(),
-        "checkpoint folder {} does not exist (expected the output of `drfsearch train`)",
-        dir.display()
-    );
-    let package = PolicyPackage::checkpoint(dir)
-        .with_context(|| format!("reading checkpoint {}", dir.display()))?;
-    let opts = InferenceOptions {
-        threads: 1,
-        ..InferenceOptions::default()
-    };
-    let policy = IlPolicy::load(dir, &opts)
-        .with_context(|| format!("checkpoint {} does not load", dir.display()))?;
-    let manifest = policy
-        .manifest()
-        .cloned()
-        .context("a loaded checkpoint has a manifest")?;
-    let as_read: Manifest = serde_json::from_str(&package.manifest_json)
-        .with_context(|| format!("parsing the manifest of {}", dir.display()))?;
-    anyhow::ensure!(
-        as_read == manifest && package.sha256() == manifest.weights_sha256,
-        "checkpoint {} changed while it was read",
-        dir.display()
-    );
-    Ok(CheckpointPolicy {
-        version: checkpoint_version(&manifest.version),
-        manifest,
-        package,
-    })
 }

@@ -1,7 +1,9 @@
 //! The imitation-learning ego policy (POLICY.md): vectorised features, the Urban Driver network
 //! with a spline (seed paper) or waypoint (baseline) head, closed-loop training with offline
 //! expert queries, checkpoints with verified manifests, and frozen batched inference behind
-//! [`drfsearch_sim::rollout::EgoPolicy`].
+//! [`drfsearch_sim::rollout::EgoPolicy`]; also what a trainer process needs around them: the
+//! training run's loop and checkpoint cadence ([`run`]) and checkpoint verification, version
+//! naming and the publish client ([`publish`]).
 
 pub mod error;
 pub mod features;
@@ -21,6 +23,8 @@ pub mod eval;
 pub mod params;
 pub mod planner;
 pub mod probe;
+pub mod publish;
+pub mod run;
 pub mod table;
 pub mod train;
 
