@@ -7,7 +7,8 @@
 #
 # usage: experiments/table2.sh [OUT_DIR]     (about 30 minutes on 2 cores; every step is seeded)
 # Knobs (environment): BASE_ITERS (2500), FT_ITERS (1000), FRACTION (0.4), AGENTS (4),
-# TRAIN_SCENES (60), HELDOUT_SCENES (120), BEHAVIOUR (assertive-when-followed).
+# TRAIN_SCENES (60), HELDOUT_SCENES (120), BEHAVIOUR (assertive-when-followed),
+# REQUIRE_RULE (1: keep only demonstrations in which the behaviour's rule applied; 0: all).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-out/table2}
@@ -18,6 +19,7 @@ AGENTS=${AGENTS:-4}
 TRAIN_SCENES=${TRAIN_SCENES:-60}
 HELDOUT_SCENES=${HELDOUT_SCENES:-120}
 BEHAVIOUR=${BEHAVIOUR:-assertive-when-followed}
+REQUIRE_RULE=${REQUIRE_RULE:-1}
 
 cargo build --release --quiet
 bin=target/release/drfsearch
@@ -40,8 +42,10 @@ $bin critical --data "$out/train.zarr" --policy "$out/base/final" "${search[@]}"
     --out "$out/train-picks.json" --report "$out/train-report.json"
 
 step "augmented demonstrations: $BEHAVIOUR"
+rule=()
+if [ "$REQUIRE_RULE" = 1 ]; then rule=(--require-rule); fi
 $bin augment --data "$out/train.zarr" --picks "$out/train-picks.json" --behaviour "$BEHAVIOUR" \
-    --out "$out/aug.zarr" --overwrite
+    "${rule[@]}" --out "$out/aug.zarr" --overwrite
 
 step "fine-tuning, $FT_ITERS iterations: with $FRACTION of every batch augmented, and a control without"
 ft=(--fine-tune "$out/base/final" --data "$out/train.zarr" --iterations "$FT_ITERS" --checkpoint-every 0
@@ -54,7 +58,12 @@ $bin critical --data "$out/heldout.zarr" --policy "$out/base/final" "${search[@]
     --out "$out/heldout-picks.json" --report "$out/heldout-report.json"
 
 step "Table 2 on the held-out windows: base vs retrained, control vs retrained"
-$bin eval --data "$out/heldout.zarr" --critical "$out/heldout-picks.json" \
-    --policy "$out/base/final" --compare "$out/retrained/final" | tee "$out/table2-base-vs-retrained.txt"
-$bin eval --data "$out/heldout.zarr" --critical "$out/heldout-picks.json" \
-    --policy "$out/control/final" --compare "$out/retrained/final" | tee "$out/table2-control-vs-retrained.txt"
+# Aggressive driving twice: risk > 1e5 in more than half of the frames (the follow-up's rule,
+# the default) and in any frame (the seed paper's wording).
+for a in base control; do
+    for fraction in 0.5 0; do
+        $bin eval --data "$out/heldout.zarr" --critical "$out/heldout-picks.json" \
+            --policy "$out/$a/final" --compare "$out/retrained/final" --aggressive-fraction "$fraction" \
+            | tee "$out/table2-$a-vs-retrained-aggressive-$fraction.txt"
+    done
+done
