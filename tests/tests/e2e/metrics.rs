@@ -1,5 +1,6 @@
 //! The Prometheus endpoint (`drfsearch_coordinator::telemetry`, used by `drfsearch coordinator
-//! --metrics-listen` and `drfsearch worker --metrics-listen`): after a batch searched by a
+//! --metrics-listen`; `drfsearch worker --metrics-listen` installs the same exporter through
+//! `drfsearch_worker::telemetry`): after a batch searched by a
 //! coordinator and a worker in this process, `/metrics` serves both sides' series. The
 //! recorder is process-global, so tests running meanwhile can only add to the counters: the
 //! checks are lower bounds from this test's own batch. Only this test installs the recorder.

@@ -26,14 +26,14 @@ pub enum RunError {
     Open {
         path: PathBuf,
         #[source]
-        source: ZarrError,
+        source: Box<ZarrError>,
     },
     #[error("{path}: loading scene {scene}")]
     Scene {
         path: PathBuf,
         scene: usize,
         #[source]
-        source: ZarrError,
+        source: Box<ZarrError>,
     },
     #[error(transparent)]
     Policy(#[from] super::Error),
@@ -47,14 +47,14 @@ pub fn load_datasets(paths: &[PathBuf]) -> Result<(Vec<Scene>, Vec<DatasetFinger
     for p in paths {
         let ds = ZarrDataset::open(p).map_err(|source| RunError::Open {
             path: p.clone(),
-            source,
+            source: Box::new(source),
         })?;
         let n = ds.num_scenes();
         for i in 0..n {
             scenes.push(ds.load_scene(i).map_err(|source| RunError::Scene {
                 path: p.clone(),
                 scene: i,
-                source,
+                source: Box::new(source),
             })?);
         }
         prints.push(checkpoint::fingerprint_zarr(p, n)?);
