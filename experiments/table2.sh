@@ -22,7 +22,7 @@ BEHAVIOUR=${BEHAVIOUR:-assertive-when-followed}
 REQUIRE_RULE=${REQUIRE_RULE:-1}
 
 cargo build --release --quiet
-bin=target/release/drfsearch
+bin=${CARGO_TARGET_DIR:-target}/release/drfsearch
 mkdir -p "$out"
 step() { echo "== $*" >&2; }
 
