@@ -356,6 +356,37 @@ fn training_is_deterministic_and_resumes_exactly() {
     assert_eq!(end_c.parent.as_deref(), Some(m.version.as_str()));
 }
 
+#[test]
+fn a_checkpoint_without_optimizer_state_loads_for_inference_and_fine_tuning() {
+    let cfg = quick_cfg(1);
+    let ws = windows(&cfg, 20);
+    let mut t = Trainer::new(
+        &small(HeadKind::Spline),
+        &cfg,
+        ws.clone(),
+        vec![],
+        &Device::Cpu,
+    )
+    .expect("trainer");
+    t.step().expect("step");
+    let dir = tempfile::tempdir().expect("tmp");
+    t.save(dir.path()).expect("save");
+    std::fs::remove_file(dir.path().join(checkpoint::OPTIMIZER_FILE)).expect("rm optimizer");
+    // Inference and fine-tuning read the manifest and the weights only.
+    IlPolicy::load(dir.path(), &InferenceOptions::default()).expect("inference loads");
+    let weights = checkpoint::load_weights(dir.path(), None, &Device::Cpu).expect("weights");
+    assert!(weights.optimizer.is_none());
+    Trainer::fine_tune(dir.path(), &cfg, ws.clone(), vec![], &Device::Cpu).expect("fine-tune");
+    // An exact resume needs the moments and says which file is missing.
+    let err = checkpoint::load(dir.path(), None, &Device::Cpu)
+        .err()
+        .expect("the moments are missing");
+    assert!(
+        err.to_string().contains(checkpoint::OPTIMIZER_FILE),
+        "{err}"
+    );
+}
+
 fn ade(scenario: &Scenario, r: &Rollout) -> f64 {
     let n = r.ego.len() - 1;
     (1..=n)

@@ -211,9 +211,30 @@ fn read_verified(path: PathBuf, expected: &str) -> Result<Vec<u8>, Error> {
     Ok(bytes)
 }
 
-/// Loads and verifies the checkpoint in `dir`; `expected`, when given, must equal the
-/// manifest's architecture.
+/// Loads and verifies the checkpoint in `dir`, optimizer moments included (what an exact
+/// resume needs); `expected`, when given, must equal the manifest's architecture.
 pub fn load(dir: &Path, expected: Option<&ModelConfig>, device: &Device) -> Result<Loaded, Error> {
+    load_parts(dir, expected, device, true)
+}
+
+/// Loads and verifies the manifest and the weights only: what inference and fine-tuning (which
+/// starts a new optimizer) need. `optimizer.safetensors` is neither read nor required, so a
+/// frozen policy published without it loads, and an urban-driver checkpoint reads a third of
+/// the bytes.
+pub fn load_weights(
+    dir: &Path,
+    expected: Option<&ModelConfig>,
+    device: &Device,
+) -> Result<Loaded, Error> {
+    load_parts(dir, expected, device, false)
+}
+
+fn load_parts(
+    dir: &Path,
+    expected: Option<&ModelConfig>,
+    device: &Device,
+    with_optimizer: bool,
+) -> Result<Loaded, Error> {
     let manifest = read_manifest(dir)?;
     let mpath = dir.join(MANIFEST_FILE);
     let mismatch = |reason: String| Error::Mismatch {
@@ -260,7 +281,11 @@ pub fn load(dir: &Path, expected: Option<&ModelConfig>, device: &Device) -> Resu
             ),
         });
     }
-    let optimizer = match &manifest.optimizer_sha256 {
+    let optimizer = match manifest
+        .optimizer_sha256
+        .as_ref()
+        .filter(|_| with_optimizer)
+    {
         Some(h) => {
             let opath = dir.join(OPTIMIZER_FILE);
             let bytes = read_verified(opath.clone(), h)?;

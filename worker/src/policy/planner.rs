@@ -96,9 +96,10 @@ pub struct IlPolicy {
 }
 
 impl IlPolicy {
-    /// Loads and verifies a checkpoint folder.
+    /// Loads and verifies a checkpoint folder's manifest and weights (the optimizer state, if
+    /// any, is not read).
     pub fn load(dir: &Path, opts: &InferenceOptions) -> Result<Self, Error> {
-        let loaded = checkpoint::load(dir, None, &opts.device)?;
+        let loaded = checkpoint::load_weights(dir, None, &opts.device)?;
         let cfg = loaded.manifest.model;
         let vb = VarBuilder::from_tensors(loaded.weights, DType::F32, &opts.device);
         let model = UrbanDriver::new(&cfg, vb).map_err(|e| Error::Weights {

@@ -578,7 +578,8 @@ impl Trainer {
         datasets: Vec<DatasetFingerprint>,
         device: &Device,
     ) -> Result<Self, Error> {
-        let loaded = checkpoint::load(dir, None, device)?;
+        // A new optimizer: the parent's moments are not needed.
+        let loaded = checkpoint::load_weights(dir, None, device)?;
         let mut t = Trainer::new(&loaded.manifest.model, cfg, data, datasets, device)?;
         for (name, var) in params::sorted_vars(&t.varmap) {
             if let Some(w) = loaded.weights.get(&name) {
