@@ -244,7 +244,7 @@ pub fn run_behaviours(args: BehavioursArgs) -> anyhow::Result<()> {
         print!("{}", set.to_toml_string()?);
         return Ok(());
     }
-    let mut t = table(&["behaviour", "when followed", "ego DRF", "description"]);
+    let mut t = table(&["behaviour", "when followed", "ego DRF"]);
     for (name, b) in set.iter() {
         let rule = b.when_followed.as_ref().map_or("-".to_string(), |r| {
             format!(
@@ -256,9 +256,12 @@ pub fn run_behaviours(args: BehavioursArgs) -> anyhow::Result<()> {
             "SD {} m, C_t {}, p {}/{}",
             b.drf.safe_distance, b.drf.risk_threshold, b.drf.p_keep, b.drf.p_brake
         );
-        t.add_row(vec![name.to_string(), rule, drf, b.description.clone()]);
+        t.add_row(vec![name.to_string(), rule, drf]);
     }
     println!("{t}");
+    for (name, b) in set.iter() {
+        println!("{name}: {}", b.description);
+    }
     println!("every parameter in full: drfsearch behaviours --toml");
     Ok(())
 }
