@@ -53,14 +53,12 @@ fn lease_err(field: &str, reason: impl Into<String>) -> ShardError {
     }
 }
 
+/// A lease refused for its bad fields: the first names the field, all are in the reason.
 fn violations(v: Violations) -> ShardError {
-    let field = v.0.first().map(|f| f.field.clone()).unwrap_or_default();
-    let reason =
-        v.0.iter()
-            .map(|f| format!("{}: {}", f.field, f.description))
-            .collect::<Vec<_>>()
-            .join("; ");
-    ShardError::Lease { field, reason }
+    ShardError::Lease {
+        field: v.0.first().map(|f| f.field.clone()).unwrap_or_default(),
+        reason: v.to_string(),
+    }
 }
 
 impl ShardKey {
