@@ -13,7 +13,7 @@ use drfsearch_sim::search::CombinationResult;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
-use tracing::{debug, info, instrument, warn};
+use tracing::{Instrument, debug, info, instrument, warn};
 
 use super::lease::lease_to_pb;
 use crate::error::{Error, Result};
@@ -112,9 +112,24 @@ impl WorkApi {
         let worker = worker_id(&r.worker_id)?;
         let shard = shard_id("shard_id", &r.shard_id)?;
         let now = self.c.now();
+        // `instrument` rather than a held `span.enter()`: a guard held across an `.await` keeps
+        // the span entered on this thread while it polls other requests (their events would
+        // carry this shard) and exits it on whichever thread the task resumes on.
         let span = tracing::info_span!("complete_shard", worker = %worker, shard = %shard);
-        let _enter = span.enter();
-        match r.outcome {
+        self.apply_outcome(worker, shard, now, r.outcome)
+            .instrument(span)
+            .await
+    }
+
+    /// CompleteShard's outcome applied to the store, in the caller's `complete_shard` span.
+    async fn apply_outcome(
+        &self,
+        worker: WorkerId,
+        shard: ShardId,
+        now: i64,
+        outcome: Option<pb::complete_shard_request::Outcome>,
+    ) -> Result<pb::CompleteShardResponse> {
+        match outcome {
             None => Err(Error::invalid("outcome", "set `results` or `failure`")),
             Some(pb::complete_shard_request::Outcome::Failure(f)) => {
                 self.c.store.touch_worker(&worker, now).await?;
