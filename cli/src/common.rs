@@ -21,7 +21,9 @@ pub struct ScenarioArgs {
     /// Scene-local frame index of the first step.
     #[arg(long, default_value_t = 0, env = "DRFSEARCH_START")]
     pub start: usize,
-    /// Number of 0.1 s steps to unroll.
+    /// Number of 0.1 s steps to unroll after the logged start state: N steps give N + 1 frames
+    /// (frame 0 is the logged start), and every per-frame metric covers frames 0..=N. l5kit's
+    /// `num_simulation_steps = N` unrolls N frames in all, so it matches `--steps N-1` here.
     #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
     pub steps: usize,
 }
