@@ -63,11 +63,10 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
         b.batch.map(|s| s.status()),
         Some(drfsearch_proto::v1::BatchStatus::Succeeded)
     );
-    // The reaper sets the gauges on its next tick (every 100 ms here).
-    tokio::time::sleep(Duration::from_millis(300)).await;
-
-    let text = scrape(addr).await;
-    for (name, at_least) in [
+    // The reaper sets the gauges on its next tick (every 100 ms here), and a worker counts a
+    // shard as reported when the coordinator's reply reaches it, which can be after the batch
+    // is already complete: scrape until every series reaches its bound (at most 10 s).
+    let expected = [
         ("drfsearch_batches_submitted_total", 1.0),
         ("drfsearch_leases_granted_total", 4.0),
         ("drfsearch_results_persisted_total", 16.0),
@@ -79,7 +78,19 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
         ("drfsearch_worker_shard_seconds_count", 4.0),
         ("drfsearch_worker_scenario_windows_decoded_total", 1.0),
         ("drfsearch_worker_scenario_cache_hits_total", 1.0),
-    ] {
+    ];
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    let text = loop {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let text = scrape(addr).await;
+        let done = expected
+            .iter()
+            .all(|(name, at_least)| value(&text, name) >= *at_least);
+        if done || tokio::time::Instant::now() >= deadline {
+            break text;
+        }
+    };
+    for (name, at_least) in expected {
         let v = value(&text, name);
         assert!(
             v >= at_least,
