@@ -33,7 +33,7 @@ pub struct Args {
     /// One pick: scene-local start frame.
     #[arg(long, default_value_t = 10, env = "DRFSEARCH_START")]
     pub start: usize,
-    /// One pick: steps of the window.
+    /// One pick: simulated 0.1 s steps of the window (N steps give N + 1 frames).
     #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
     pub steps: usize,
     /// One pick: M, the DRF agents (selected as the search does: nearest moving vehicles

@@ -41,7 +41,8 @@ pub struct Args {
     /// for are skipped and counted).
     #[arg(long, value_parser = parse_list, env = "DRFSEARCH_STARTS")]
     pub starts: Option<IndexList>,
-    /// Simulated 0.1 s steps per window.
+    /// Simulated 0.1 s steps per window: N steps give N + 1 frames (0..=N; l5kit's
+    /// `num_simulation_steps = N` unrolls N frames in all).
     #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
     pub steps: usize,
     /// Logged frames the scene must have before a window's start (10 lets `augment --history

@@ -40,7 +40,8 @@ pub struct Args {
     /// Lyft-format zarr dataset (default: the sample).
     #[arg(long, env = "DRFSEARCH_DATA")]
     pub data: Option<PathBuf>,
-    /// Steps per log-replay scenario (Table 1; picks carry their own).
+    /// Simulated 0.1 s steps per log-replay scenario, N steps giving N + 1 frames (Table 1;
+    /// picks carry their own).
     #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
     pub steps: usize,
     /// Frames between scenario starts (Table 1; default: the scenario length, no overlap).
