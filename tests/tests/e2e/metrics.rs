@@ -54,7 +54,14 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
     let dir = tempfile::tempdir().expect("tempdir");
     // M = 4: 16 combinations in 4 shards of one scene, so the worker (capacity 1, prefetch 1)
     // gets its first two leases with the window and a later one without it.
-    let c = RunningCoordinator::start(&dir.path().join("r.db"), config(4), loopback()).await;
+    // Leases long enough that a loaded machine (the whole suite runs in this process) cannot
+    // let one expire: an expired lease's shard is revoked, not reported, and the counts below
+    // are exact for this batch.
+    let cfg = drfsearch_coordinator::Config {
+        lease_duration: Duration::from_secs(30),
+        ..config(4)
+    };
+    let c = RunningCoordinator::start(&dir.path().join("r.db"), cfg, loopback()).await;
     let worker = start_worker(c.addr, "metrics", 1, dir.path());
     let mut client = c.client().await;
     let batch = submit(&mut client, request("replay", &[10], 4, "metrics")).await;
