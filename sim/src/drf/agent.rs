@@ -67,9 +67,9 @@ impl PathDriver {
     ) -> Decision {
         let params = &self.params;
         let v = if v.is_finite() { v.max(0.0) } else { 0.0 };
-        let kappa = self
-            .path
-            .curvature_ahead(pose, self.s, params.steering_lookahead, &self.cursor);
+        let kappa =
+            self.path
+                .curvature_ahead(pose, self.s, params.steering_lookahead, &self.cursor);
         // A crawling agent on a jittery logged path reads curvatures no car can drive
         // (radius ~2 m); cap them at a passenger car's tightest turn, 5 m.
         let kappa = kappa.clamp(-MAX_CURVATURE, MAX_CURVATURE);

@@ -95,7 +95,10 @@ pub fn write_dataset_with_attrs(
     ];
     prepare_dir(root, options.overwrite)?;
     write_file(&root.join(".zgroup"), group_json().as_bytes())?;
-    write_file(&root.join(".zattrs"), attrs_json_with(attributes).as_bytes())?;
+    write_file(
+        &root.join(".zattrs"),
+        attrs_json_with(attributes).as_bytes(),
+    )?;
     let codec = match options.compression {
         Compression::Raw => ChunkCodec::Raw,
         Compression::BloscLz4 { shuffle } => ChunkCodec::BloscLz4 { shuffle, clevel: 5 },

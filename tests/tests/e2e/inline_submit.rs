@@ -9,9 +9,9 @@
 use std::time::Duration;
 
 use drfsearch_proto::convert::inline::{InlineError, inline_dataset_refs};
-use drfsearch_sim::source::WindowError;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::rollout::ScriptedEgo;
+use drfsearch_sim::source::WindowError;
 use drfsearch_tests::sample_scenario;
 
 use super::distributed::{
