@@ -4,6 +4,8 @@
 
 use std::time::Duration;
 
+pub use crate::store::rounds::RoundTrigger;
+
 /// Why a configuration was rejected.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("config `{field}`: {reason}")]
@@ -43,6 +45,14 @@ pub struct Config {
     pub max_message_bytes: usize,
     /// Size of one FetchPolicy chunk (bytes).
     pub policy_chunk_bytes: usize,
+    /// When pending augmentation jobs become a training round.
+    pub round_trigger: RoundTrigger,
+    /// How long a training round's lease lasts without a poll naming it (a round trains for
+    /// minutes, so it is longer than a shard's).
+    pub round_lease_duration: Duration,
+    /// Generations of retraining a cycle runs: the child's fresh search queues the next
+    /// round's jobs only while its generation is below this.
+    pub max_generations: u32,
 }
 
 impl Default for Config {
@@ -62,6 +72,9 @@ impl Default for Config {
             watch_interval: Duration::from_millis(500),
             max_message_bytes: drfsearch_proto::MAX_MESSAGE_BYTES,
             policy_chunk_bytes: 1 << 20,
+            round_trigger: RoundTrigger::default(),
+            round_lease_duration: Duration::from_secs(120),
+            max_generations: 1,
         }
     }
 }
@@ -126,6 +139,9 @@ impl Config {
         if self.watch_interval.is_zero() {
             return bad("watch_interval", "must be positive".into());
         }
+        if self.round_lease_duration < Duration::from_millis(10) {
+            return bad("round_lease_duration", "must be at least 10 ms".into());
+        }
         if self.max_message_bytes < (1 << 20) {
             return bad("max_message_bytes", "must be at least 1 MiB".into());
         }
@@ -136,6 +152,11 @@ impl Config {
             );
         }
         Ok(())
+    }
+
+    /// A training round's lease duration in milliseconds.
+    pub fn round_lease_ms(&self) -> i64 {
+        self.round_lease_duration.as_millis().min(i64::MAX as u128) as i64
     }
 
     /// The lease duration in milliseconds, as stored in the database.

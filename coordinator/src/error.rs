@@ -27,6 +27,9 @@ pub enum Error {
     },
     #[error("{0}")]
     FailedPrecondition(String),
+    /// The caller may not do this (for example a search worker polling training rounds).
+    #[error("{0}")]
+    PermissionDenied(String),
     #[error("database error while {operation}: {source}")]
     Database {
         operation: &'static str,
@@ -80,6 +83,7 @@ impl Error {
             Error::NotFound { .. } => Code::NotFound,
             Error::AlreadyExists { .. } => Code::AlreadyExists,
             Error::FailedPrecondition(_) => Code::FailedPrecondition,
+            Error::PermissionDenied(_) => Code::PermissionDenied,
             Error::Database { source, .. } if is_busy(source) => Code::Unavailable,
             Error::Database { .. }
             | Error::Migrate(_)

@@ -33,6 +33,11 @@ pub struct ShardId(pub i64);
 #[serde(transparent)]
 pub struct JobId(pub String);
 
+/// A training round: the augmentation jobs of one policy version leased as one unit (UUID).
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct RoundId(pub String);
+
 /// A policy version name: 1-64 characters of `[A-Za-z0-9._-]`.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(transparent)]
@@ -70,6 +75,15 @@ impl JobId {
     }
     pub fn parse(s: &str) -> Result<Self, BadId> {
         parse_uuid(s, "augmentation job").map(Self)
+    }
+}
+
+impl RoundId {
+    pub fn random() -> Self {
+        Self(uuid::Uuid::new_v4().to_string())
+    }
+    pub fn parse(s: &str) -> Result<Self, BadId> {
+        parse_uuid(s, "training round").map(Self)
     }
 }
 
@@ -130,7 +144,15 @@ macro_rules! display {
         }
     )*};
 }
-display!(BatchId, WorkerId, SceneId, ShardId, JobId, PolicyVersion);
+display!(
+    BatchId,
+    WorkerId,
+    SceneId,
+    ShardId,
+    JobId,
+    RoundId,
+    PolicyVersion
+);
 
 #[cfg(test)]
 mod tests {

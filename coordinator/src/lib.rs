@@ -1,6 +1,6 @@
 //! The drfsearch coordinator: gRPC services, batch validation and splitting, shard leases and
-//! the reaper, aggregation of critical picks, the augmentation-job queue, the policy registry
-//! and the SQLite store (DESIGN.md).
+//! the reaper, aggregation of critical picks, training rounds of augmentation jobs and their
+//! re-validation ([`cycle`]), the policy registry and the SQLite store (DESIGN.md).
 //!
 //! Use: `Coordinator::open(db, Config)` then `serve(listener, coordinator, shutdown)`. The
 //! database is the only state: reopening the same file after a restart resumes every batch.
@@ -11,6 +11,7 @@
 pub mod checkpointer;
 pub mod clock;
 pub mod config;
+pub mod cycle;
 pub mod error;
 pub mod ids;
 pub mod reaper;
@@ -24,7 +25,7 @@ pub mod telemetry;
 
 pub use config::{Config, ConfigError};
 pub use error::{Error, FieldViolation, Result};
-pub use ids::{BatchId, JobId, PolicyVersion, SceneId, ShardId, WorkerId};
+pub use ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 pub use server::{ServeError, serve};
 pub use settings::BatchSettings;
 pub use state::Coordinator;

@@ -1,5 +1,5 @@
-//! The reaper: a loop that returns expired shard and job leases to their queues (or fails a
-//! shard after its last attempt) and refreshes the queue-depth and worker gauges. It stops when
+//! The reaper: a loop that returns expired shard and training-round leases to their queues (or
+//! fails them after their last attempt) and refreshes the queue-depth and worker gauges. It stops when
 //! its token is cancelled.
 
 use std::sync::Arc;
@@ -14,8 +14,20 @@ use crate::state::Coordinator;
 pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> {
     let now = c.now();
     let reaped = c.store.reap_expired(now, c.config.max_attempts).await?;
-    let jobs = c.store.reap_jobs(now).await?;
-    if !reaped.requeued.is_empty() || !reaped.failed.is_empty() || jobs > 0 {
+    let rounds = c.store.reap_rounds(now, c.config.max_attempts).await?;
+    for r in &rounds.requeued {
+        warn!(round = %r, "round lease expired, round requeued");
+    }
+    for r in &rounds.failed {
+        warn!(round = %r, "round lease expired on the last attempt, round failed");
+    }
+    if !rounds.failed.is_empty() {
+        metrics::counter!("drfsearch_rounds_failed_total").increment(rounds.failed.len() as u64);
+    }
+    for (status, n) in c.store.job_counts().await? {
+        metrics::gauge!("drfsearch_augmentation_jobs", "status" => status).set(n as f64);
+    }
+    if !reaped.requeued.is_empty() || !reaped.failed.is_empty() {
         for s in &reaped.requeued {
             warn!(shard = %s, "lease expired, shard requeued");
         }

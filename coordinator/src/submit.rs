@@ -132,12 +132,19 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
                 }
             }
         };
-        let agents = match select_agents(&scenario, &settings.selection) {
-            Ok(a) => a,
-            Err(e) => {
-                v.push(path.clone(), e.to_string());
-                continue;
+        let agents = if s.log_replay {
+            Vec::new()
+        } else {
+            match select_agents(&scenario, &settings.selection) {
+                Ok(a) => a,
+                Err(e) => {
+                    v.push(path.clone(), e.to_string());
+                    continue;
+                }
             }
+        };
+        let Some(combinations) = combinations(s, agents.len(), &path, &mut v) else {
+            continue;
         };
         let scenario_json = match serde_json::to_string(&scenario) {
             Ok(j) => j,
@@ -149,6 +156,9 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
             start_frame: scenario.start_frame as u64,
             scenario_json,
             agents,
+            combinations,
+            log_replay: s.log_replay,
+            validates_job: None,
         });
     }
     if !v.is_empty() {
@@ -166,7 +176,45 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
         settings,
         scenes,
         shard_size: cfg.shard_size,
+        origin: None,
+        augment: true,
     })
+}
+
+/// A scene's listed combinations, checked against its `m` agents and sorted (None inside:
+/// all 2^m); the outer None when they are invalid (recorded in `v`).
+fn combinations(
+    s: &pb::SceneInput,
+    m: usize,
+    path: &str,
+    v: &mut Violations,
+) -> Option<Option<Vec<u64>>> {
+    if s.combinations.is_empty() {
+        return Some(None);
+    }
+    let field = format!("{path}.combinations");
+    if s.log_replay {
+        v.push(
+            field,
+            "must be empty for a log-replay scene (it has no DRF agents)",
+        );
+        return None;
+    }
+    let n = 1u64 << m;
+    let mut list = s.combinations.clone();
+    if let Some((i, c)) = list.iter().enumerate().find(|(_, c)| **c >= n) {
+        v.push(
+            format!("{field}[{i}]"),
+            format!("{c} is not below 2^{m} = {n} (the scene has {m} DRF agents)"),
+        );
+        return None;
+    }
+    list.sort_unstable();
+    if let Some(w) = list.windows(2).find(|w| w[0] == w[1]) {
+        v.push(field, format!("combination {} is listed twice", w[0]));
+        return None;
+    }
+    Some(Some(list))
 }
 
 fn dataset_scene(

@@ -101,6 +101,7 @@ impl BatchArgs {
                         scene_index: *scene,
                         start_frame: *start,
                     })),
+                    ..Default::default()
                 });
             }
         }

@@ -55,6 +55,7 @@ fn scene(cars: usize, frames: usize, steps: u32) -> pb::SceneInput {
             steps,
             frames,
         })),
+        ..Default::default()
     }
 }
 

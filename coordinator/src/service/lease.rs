@@ -27,7 +27,7 @@ pub struct LeaseTemplate {
     pub policy_sha256: String,
 }
 
-async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>> {
+pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>> {
     if let Some(t) = c.cached_payload(scene) {
         return Ok(t);
     }

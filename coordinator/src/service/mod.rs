@@ -2,6 +2,7 @@
 //! Handlers only convert, call the store and map errors through [`crate::Error`].
 
 pub mod lease;
+pub mod rounds;
 pub mod search;
 pub mod views;
 pub mod watch;

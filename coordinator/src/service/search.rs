@@ -1,4 +1,5 @@
-//! `drfsearch.v1.SearchService`: submit, watch, read and cancel batches.
+//! `drfsearch.v1.SearchService`: submit, watch, read and cancel batches; list policies and
+//! training rounds, ask for a round, read a retrained version's Table 2.
 
 use std::sync::Arc;
 
@@ -11,9 +12,9 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::{info, instrument};
 
-use super::views::{batch_summary, policy_info, scene_summary};
+use super::views::{batch_summary, cycle_row, policy_info, round_info, scene_summary};
 use crate::error::{Error, Result};
-use crate::ids::{BatchId, SceneId};
+use crate::ids::{BatchId, PolicyVersion, SceneId};
 use crate::state::Coordinator;
 use crate::submit;
 
@@ -196,6 +197,61 @@ impl SearchService for SearchApi {
         let rows = self.c.store.policies().await?;
         Ok(Response::new(pb::ListPoliciesResponse {
             policies: rows.iter().map(policy_info).collect(),
+        }))
+    }
+
+    async fn request_training_round(
+        &self,
+        request: Request<pb::RequestTrainingRoundRequest>,
+    ) -> Result<Response<pb::RequestTrainingRoundResponse>, Status> {
+        let v = PolicyVersion::parse(&request.get_ref().policy_version)
+            .map_err(|e| Error::invalid("policy_version", e.to_string()))?;
+        let pending = self.c.store.request_round(&v, self.c.now()).await?;
+        info!(policy = %v, pending, "training round requested");
+        Ok(Response::new(pb::RequestTrainingRoundResponse {
+            pending_jobs: pending,
+        }))
+    }
+
+    async fn list_training_rounds(
+        &self,
+        request: Request<pb::ListTrainingRoundsRequest>,
+    ) -> Result<Response<pb::ListTrainingRoundsResponse>, Status> {
+        let parent = match request.get_ref().parent_version.as_str() {
+            "" => None,
+            p => Some(
+                PolicyVersion::parse(p)
+                    .map_err(|e| Error::invalid("parent_version", e.to_string()))?,
+            ),
+        };
+        let rounds = self.c.store.list_rounds(parent.as_ref()).await?;
+        Ok(Response::new(pb::ListTrainingRoundsResponse {
+            rounds: rounds.iter().map(round_info).collect(),
+        }))
+    }
+
+    async fn get_cycle_table(
+        &self,
+        request: Request<pb::GetCycleTableRequest>,
+    ) -> Result<Response<pb::GetCycleTableResponse>, Status> {
+        let v = PolicyVersion::parse(&request.get_ref().policy_version)
+            .map_err(|e| Error::invalid("policy_version", e.to_string()))?;
+        let round = self
+            .c
+            .store
+            .round_of_child(&v)
+            .await?
+            .ok_or_else(|| Error::NotFound {
+                kind: "retrained policy version (no training round published it)",
+                id: v.0.clone(),
+            })?;
+        let rows = self.c.store.cycle_table(&round.id).await?;
+        let incomplete = self.c.store.round_validation_pending(&round.id).await? > 0
+            || round.validation_batches.is_empty();
+        Ok(Response::new(pb::GetCycleTableResponse {
+            round: Some(round_info(&round)),
+            rows: rows.iter().map(cycle_row).collect(),
+            incomplete,
         }))
     }
 }

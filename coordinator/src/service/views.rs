@@ -4,6 +4,7 @@ use drfsearch_proto::v1 as pb;
 
 use crate::store::batches::{BatchRow, BatchStatus, SceneRow};
 use crate::store::policies::PolicyRow;
+use crate::store::rounds::{CycleRow, RoundRow, RoundStatus};
 
 pub fn batch_status(s: BatchStatus) -> pb::BatchStatus {
     match s {
@@ -74,6 +75,8 @@ pub fn scene_summary(s: &SceneRow) -> pb::SceneSummary {
             augmentation_job_id: c.job_id.clone().unwrap_or_default(),
         }),
         error: s.error.clone().unwrap_or_default(),
+        combinations: s.combinations.clone().unwrap_or_default(),
+        log_replay: s.log_replay,
     }
 }
 
@@ -85,5 +88,53 @@ pub fn policy_info(p: &PolicyRow) -> pb::PolicyInfo {
         weights_bytes: p.weights_bytes,
         created_unix_ms: p.created_ms,
         parent_version: p.parent_version.clone().unwrap_or_default(),
+        round_id: p.round_id.clone().unwrap_or_default(),
+    }
+}
+
+pub fn round_status(s: RoundStatus) -> pb::RoundStatus {
+    match s {
+        RoundStatus::Pending => pb::RoundStatus::Pending,
+        RoundStatus::Leased => pb::RoundStatus::Leased,
+        RoundStatus::Done => pb::RoundStatus::Done,
+        RoundStatus::Failed => pb::RoundStatus::Failed,
+    }
+}
+
+pub fn round_info(r: &RoundRow) -> pb::TrainingRoundInfo {
+    pb::TrainingRoundInfo {
+        round_id: r.id.0.clone(),
+        status: round_status(r.status) as i32,
+        parent_version: r.parent.0.clone(),
+        child_version: r.child.as_ref().map(|c| c.0.clone()).unwrap_or_default(),
+        generation: r.generation,
+        jobs: r.jobs,
+        accepted: r.accepted,
+        rejected: r.rejected,
+        attempts: r.attempts,
+        last_error: r.last_error.clone().unwrap_or_default(),
+        validation_batch_ids: r.validation_batches.iter().map(|b| b.0.clone()).collect(),
+        search_batch_id: r
+            .search_batch
+            .as_ref()
+            .map(|b| b.0.clone())
+            .unwrap_or_default(),
+        created_unix_ms: r.created_ms,
+        updated_unix_ms: r.updated_ms,
+    }
+}
+
+pub fn cycle_row(r: &CycleRow) -> pb::CycleTableRow {
+    pb::CycleTableRow {
+        policy: r.policy.clone(),
+        policy_version: r.policy_version.clone(),
+        scenario: r.scenario.clone(),
+        scenarios: r.scenarios,
+        collision_front: r.collision_front,
+        collision_rear: r.collision_rear,
+        collision_side: r.collision_side,
+        off_road: r.off_road,
+        aggressive_driving: r.aggressive_driving,
+        interventions: r.interventions,
     }
 }

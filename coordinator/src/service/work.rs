@@ -1,5 +1,6 @@
 //! `drfsearch.v1.WorkService`: registration, polls (heartbeat + leases), shard completion and
-//! failure, policy download, and the trainer's job queue and policy publishing.
+//! failure, policy download, and the trainer's rounds ([`super::rounds`]) and policy
+//! publishing.
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -17,7 +18,7 @@ use tracing::{Instrument, debug, info, instrument, warn};
 
 use super::lease::lease_to_pb;
 use crate::error::{Error, Result};
-use crate::ids::{BatchId, JobId, PolicyVersion, SceneId, ShardId, WorkerId};
+use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::FailureOutcome;
 use crate::store::workers::Role;
@@ -303,56 +304,20 @@ impl WorkService for WorkApi {
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
-    async fn poll_training_job(
+    async fn poll_training_round(
         &self,
-        request: Request<pb::PollTrainingJobRequest>,
-    ) -> Result<Response<pb::PollTrainingJobResponse>, Status> {
-        let worker = worker_id(&request.get_ref().worker_id)?;
-        let now = self.c.now();
-        self.c.store.touch_worker(&worker, now).await?;
-        let Some(job) = self
-            .c
-            .store
-            .lease_job(&worker, now, self.c.config.lease_ms())
-            .await?
-        else {
-            return Ok(Response::new(pb::PollTrainingJobResponse { job: None }));
-        };
-        let lease = crate::store::leases::Lease {
-            shard: ShardId(0),
-            scene: job.scene,
-            batch: crate::ids::BatchId(String::new()),
-            start: job.combination,
-            end: job.combination + 1,
-            attempt: 1,
-            deadline_ms: job.deadline_ms,
-        };
-        let l = lease_to_pb(&self.c, &lease, true).await?;
-        Ok(Response::new(pb::PollTrainingJobResponse {
-            job: Some(pb::TrainingJob {
-                job_id: job.id.0,
-                scene_id: job.scene.to_string(),
-                scenario: l.scenario,
-                agent_track_ids: l.agent_track_ids,
-                combination_index: job.combination,
-                aggressive: l.aggressive,
-                cautious: l.cautious,
-                policy_version: job.policy_version,
-                deadline_unix_ms: job.deadline_ms,
-            }),
-        }))
+        request: Request<pb::PollTrainingRoundRequest>,
+    ) -> Result<Response<pb::PollTrainingRoundResponse>, Status> {
+        Ok(Response::new(self.poll_round(request.into_inner()).await?))
     }
 
-    async fn complete_training_job(
+    async fn complete_training_round(
         &self,
-        request: Request<pb::CompleteTrainingJobRequest>,
-    ) -> Result<Response<pb::CompleteTrainingJobResponse>, Status> {
-        let r = request.into_inner();
-        worker_id(&r.worker_id)?;
-        let id = JobId::parse(&r.job_id).map_err(|e| Error::invalid("job_id", e.to_string()))?;
-        let error = (!r.error.is_empty()).then_some(r.error.as_str());
-        self.c.store.complete_job(&id, error, self.c.now()).await?;
-        Ok(Response::new(pb::CompleteTrainingJobResponse {}))
+        request: Request<pb::CompleteTrainingRoundRequest>,
+    ) -> Result<Response<pb::CompleteTrainingRoundResponse>, Status> {
+        Ok(Response::new(
+            self.complete_round(request.into_inner()).await?,
+        ))
     }
 
     #[instrument(skip_all, fields(version = %request.get_ref().version))]
@@ -371,20 +336,47 @@ impl WorkService for WorkApi {
                     .map_err(|e| Error::invalid("parent_version", e.to_string()))?,
             )
         };
-        self.c
+        if r.round_id.is_empty() {
+            self.c
+                .store
+                .register_policy(
+                    &version,
+                    &r.manifest_json,
+                    &r.weights,
+                    &r.weights_sha256,
+                    parent.as_ref(),
+                    self.c.now(),
+                )
+                .await?;
+            info!("policy published");
+            return Ok(Response::new(pb::PublishPolicyResponse {
+                version: version.0,
+                already_published: false,
+            }));
+        }
+        let round =
+            RoundId::parse(&r.round_id).map_err(|e| Error::invalid("round_id", e.to_string()))?;
+        let (published, already) = self
+            .c
             .store
-            .register_policy(
+            .register_round_policy(
                 &version,
                 &r.manifest_json,
                 &r.weights,
                 &r.weights_sha256,
                 parent.as_ref(),
+                &round,
                 self.c.now(),
             )
             .await?;
-        info!("policy published");
+        if already {
+            info!(round = %round, published = %published, "the round had already published a version");
+        } else {
+            info!(round = %round, "round's policy published");
+        }
         Ok(Response::new(pb::PublishPolicyResponse {
-            version: version.0,
+            version: published.0,
+            already_published: already,
         }))
     }
 }

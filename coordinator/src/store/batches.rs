@@ -5,7 +5,7 @@ use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 
 use super::{Store, corrupt};
 use crate::error::{Error, Result};
-use crate::ids::{BatchId, PolicyVersion, SceneId};
+use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId};
 use crate::settings::BatchSettings;
 use drfsearch_sim::TrackId;
 
@@ -17,8 +17,80 @@ pub struct NewScene {
     pub start_frame: u64,
     /// `drfsearch_sim::scenario::Scenario` as JSON.
     pub scenario_json: String,
-    /// The DRF agents, nearest first.
+    /// The DRF agents, nearest first (none for a log-replay scene).
     pub agents: Vec<TrackId>,
+    /// The combinations to unroll, ascending and distinct, each below 2^agents; None: all.
+    pub combinations: Option<Vec<u64>>,
+    /// No DRF agents: the log alone, one unroll (combination 0).
+    pub log_replay: bool,
+    /// The augmentation job whose critical scenario this validation scene re-runs.
+    pub validates_job: Option<JobId>,
+}
+
+impl NewScene {
+    /// The combination indices this scene unrolls, as shard-sized ranges.
+    pub fn shard_ranges(&self, shard_size: u64) -> Vec<(u64, u64)> {
+        let all = [(
+            0,
+            if self.log_replay {
+                1
+            } else {
+                1u64 << self.agents.len()
+            },
+        )];
+        let runs: Vec<(u64, u64)> = match &self.combinations {
+            None => all.to_vec(),
+            // Consecutive indices make one run: a listed range is as cheap as a full one.
+            Some(list) => list.iter().fold(Vec::new(), |mut runs, &c| {
+                match runs.last_mut() {
+                    Some((_, hi)) if *hi == c => *hi = c + 1,
+                    _ => runs.push((c, c + 1)),
+                }
+                runs
+            }),
+        };
+        runs.into_iter()
+            .flat_map(|(lo, hi)| {
+                (lo..hi)
+                    .step_by(shard_size as usize)
+                    .map(move |a| (a, (a + shard_size).min(hi)))
+            })
+            .collect()
+    }
+
+    /// How many combinations this scene unrolls.
+    pub fn total_combinations(&self) -> u64 {
+        match (&self.combinations, self.log_replay) {
+            (_, true) => 1,
+            (Some(list), false) => list.len() as u64,
+            (None, false) => 1u64 << self.agents.len(),
+        }
+    }
+}
+
+/// Why the coordinator itself submitted a batch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BatchOrigin {
+    pub round: RoundId,
+    pub purpose: BatchPurpose,
+}
+
+/// What a round's batch is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchPurpose {
+    /// Critical and log-replay scenes of the round's jobs.
+    Validation,
+    /// The child's fresh exhaustive search.
+    Search,
+}
+
+impl BatchPurpose {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Validation => "validation",
+            Self::Search => "search",
+        }
+    }
 }
 
 /// A validated batch, ready to store.
@@ -34,6 +106,10 @@ pub struct NewBatch {
     pub scenes: Vec<NewScene>,
     /// Combinations per shard.
     pub shard_size: u64,
+    /// Set for the batches a training round submits.
+    pub origin: Option<BatchOrigin>,
+    /// Whether complete scenes queue an augmentation job for their critical pick.
+    pub augment: bool,
 }
 
 /// What `insert_batch` did.
@@ -113,6 +189,9 @@ pub struct SceneRow {
     pub error: Option<String>,
     pub updated_ms: i64,
     pub critical: Option<CriticalRow>,
+    /// The listed combinations (None: all 2^M).
+    pub combinations: Option<Vec<u64>>,
+    pub log_replay: bool,
 }
 
 /// A scene's critical pick and the augmentation job made from it.
@@ -143,7 +222,7 @@ FROM batches b";
 const SCENE_SELECT: &str = "
 SELECT s.id, s.batch_id, s.position, s.status, s.dataset_path, s.scene_index, s.start_frame,
        s.agent_track_ids, s.total_combinations, s.done_combinations, s.error, s.updated_ms,
-       p.combination, p.cost, p.distance, p.accidents, j.id AS job_id
+       s.combinations AS listed, s.log_replay, p.combination, p.cost, p.distance, p.accidents, j.id AS job_id
 FROM scenes s
 LEFT JOIN critical_picks p ON p.scene_id = s.id
 LEFT JOIN augmentation_jobs j ON j.scene_id = s.id";
@@ -200,6 +279,14 @@ fn scene_row(r: &sqlx::sqlite::SqliteRow) -> Result<SceneRow> {
         }),
         None => None,
     };
+    let listed: Option<String> = r.try_get("listed").map_err(get)?;
+    let combinations = match listed {
+        Some(l) => Some(
+            serde_json::from_str::<Vec<u64>>(&l)
+                .map_err(|e| corrupt("scene combinations", id, e))?,
+        ),
+        None => None,
+    };
     Ok(SceneRow {
         id: SceneId(id),
         batch_id: BatchId(r.try_get("batch_id").map_err(get)?),
@@ -212,6 +299,8 @@ fn scene_row(r: &sqlx::sqlite::SqliteRow) -> Result<SceneRow> {
         total_combinations: r.try_get::<i64, _>("total_combinations").map_err(get)? as u64,
         done_combinations: r.try_get::<i64, _>("done_combinations").map_err(get)? as u64,
         error: r.try_get("error").map_err(get)?,
+        combinations,
+        log_replay: r.try_get::<bool, _>("log_replay").map_err(get)?,
         updated_ms: r.try_get("updated_ms").map_err(get)?,
         critical,
     })
@@ -270,12 +359,12 @@ impl Store {
         }
         let settings =
             serde_json::to_string(&b.settings).map_err(|e| Error::Internal(e.to_string()))?;
-        let total: u64 = b.scenes.iter().map(|s| 1u64 << s.agents.len()).sum();
+        let total: u64 = b.scenes.iter().map(NewScene::total_combinations).sum();
         sqlx::query(
             "INSERT INTO batches (id, label, status, policy_version, idempotency_key,
                  request_sha256, settings_json, agents, steps, total_combinations, created_ms,
-                 updated_ms)
-             VALUES (?, ?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 updated_ms, round_id, purpose, augment)
+             VALUES (?, ?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&b.id.0)
         .bind(&b.label)
@@ -288,17 +377,27 @@ impl Store {
         .bind(total as i64)
         .bind(now)
         .bind(now)
+        .bind(b.origin.as_ref().map(|o| o.round.0.as_str()))
+        .bind(b.origin.as_ref().map_or("search", |o| o.purpose.as_str()))
+        .bind(b.augment)
         .execute(&mut *tx)
         .await
         .map_err(Error::db("inserting a batch"))?;
         let mut ids = Vec::with_capacity(b.scenes.len());
         for (pos, s) in b.scenes.iter().enumerate() {
             let agents: Vec<u64> = s.agents.iter().map(|a| a.0).collect();
-            let combos = 1u64 << agents.len();
+            let combos = s.total_combinations();
+            let listed = match &s.combinations {
+                Some(l) => {
+                    Some(serde_json::to_string(l).map_err(|e| Error::Internal(e.to_string()))?)
+                }
+                None => None,
+            };
             let id: i64 = sqlx::query_scalar(
                 "INSERT INTO scenes (batch_id, position, status, dataset_path, scene_index,
-                     start_frame, agent_track_ids, total_combinations, created_ms, updated_ms)
-                 VALUES (?, ?, 'pending', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                     start_frame, agent_track_ids, total_combinations, created_ms, updated_ms,
+                     combinations, log_replay, validates_job)
+                 VALUES (?, ?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
             )
             .bind(&b.id.0)
             .bind(pos as i64)
@@ -309,6 +408,9 @@ impl Store {
             .bind(combos as i64)
             .bind(now)
             .bind(now)
+            .bind(listed)
+            .bind(s.log_replay)
+            .bind(s.validates_job.as_ref().map(|j| j.0.as_str()))
             .fetch_one(&mut *tx)
             .await
             .map_err(Error::db("inserting a scene"))?;
@@ -318,10 +420,7 @@ impl Store {
                 .execute(&mut *tx)
                 .await
                 .map_err(Error::db("inserting a scene's scenario window"))?;
-            let ranges: Vec<(u64, u64)> = (0..combos)
-                .step_by(b.shard_size as usize)
-                .map(|lo| (lo, (lo + b.shard_size).min(combos)))
-                .collect();
+            let ranges = s.shard_ranges(b.shard_size);
             for chunk in ranges.chunks(500) {
                 let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
                     "INSERT INTO shards (scene_id, batch_id, combination_start, combination_end,

@@ -10,7 +10,7 @@ use sqlx::SqlSafeStr;
 use sqlx::migrate::{Migration, MigrationType, Migrator};
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 3] = [
+const MIGRATIONS: [(i64, &str, &str); 4] = [
     (
         20261201000000,
         "initial",
@@ -25,6 +25,11 @@ const MIGRATIONS: [(i64, &str, &str); 3] = [
         20261214010000,
         "scene_scenarios",
         include_str!("../../../migrations/20261214010000_scene_scenarios.sql"),
+    ),
+    (
+        20261218200000,
+        "training_rounds",
+        include_str!("../../../migrations/20261218200000_training_rounds.sql"),
     ),
 ];
 

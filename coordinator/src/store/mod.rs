@@ -20,15 +20,16 @@
 //!
 //! Submodules own one table family each: [`batches`] (batches, scenes, shards at submit time),
 //! [`leases`] (leasing, heartbeats, the reaper), [`results`] (results, critical picks,
-//! augmentation jobs), [`policies`] and [`workers`].
+//! augmentation jobs), [`rounds`] (training rounds of augmentation jobs), [`policies`] and
+//! [`workers`].
 
 pub mod batches;
 mod gate;
-pub mod jobs;
 pub mod leases;
 pub mod migrations;
 pub mod policies;
 pub mod results;
+pub mod rounds;
 pub mod workers;
 
 use std::path::Path;

@@ -6,7 +6,7 @@ use sqlx::{Row, SqliteConnection};
 
 use super::Store;
 use crate::error::{Error, Result};
-use crate::ids::PolicyVersion;
+use crate::ids::{PolicyVersion, RoundId};
 
 /// A registered policy version (without its weights).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -16,6 +16,8 @@ pub struct PolicyRow {
     pub weights_sha256: String,
     pub weights_bytes: u64,
     pub parent_version: Option<String>,
+    /// The training round that published it, if any.
+    pub round_id: Option<String>,
     pub created_ms: i64,
 }
 
@@ -36,65 +38,91 @@ impl Store {
         parent: Option<&PolicyVersion>,
         now: i64,
     ) -> Result<PolicyRow> {
-        let actual = sha256_hex(weights);
-        if !actual.eq_ignore_ascii_case(sha256) {
-            return Err(Error::invalid(
-                "weights_sha256",
-                format!("the weights hash to {actual}, not {sha256}"),
-            ));
-        }
-        match serde_json::from_str::<serde_json::Value>(manifest_json) {
-            Ok(serde_json::Value::Object(_)) => {}
-            _ => return Err(Error::invalid("manifest_json", "must be a JSON object")),
-        }
+        let actual = check_package(manifest_json, weights, sha256)?;
         let mut tx = self.write().await?;
-        if policy_exists(&mut tx, version).await? {
-            return Err(Error::AlreadyExists {
-                kind: "policy version",
-                id: version.0.clone(),
-                reason: "versions are immutable; publish a new one".into(),
-            });
-        }
-        if let Some(p) = parent
-            && !policy_exists(&mut tx, p).await?
-        {
-            return Err(Error::NotFound {
-                kind: "parent policy version",
-                id: p.0.clone(),
-            });
-        }
-        sqlx::query(
-            "INSERT INTO policies (version, manifest_json, weights_sha256, weights, weights_bytes,
-                 parent_version, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        let row = insert_policy(
+            &mut tx,
+            version,
+            manifest_json,
+            weights,
+            actual,
+            parent,
+            None,
+            now,
         )
-        .bind(&version.0)
-        .bind(manifest_json)
-        .bind(&actual)
-        .bind(weights)
-        .bind(weights.len() as i64)
-        .bind(parent.map(|p| p.0.as_str()))
-        .bind(now)
-        .execute(&mut *tx)
-        .await
-        .map_err(Error::db("registering a policy"))?;
+        .await?;
         tx.commit()
             .await
             .map_err(Error::db("registering a policy"))?;
-        Ok(PolicyRow {
-            version: version.clone(),
-            manifest_json: manifest_json.to_string(),
-            weights_sha256: actual,
-            weights_bytes: weights.len() as u64,
-            parent_version: parent.map(|p| p.0.clone()),
-            created_ms: now,
-        })
+        Ok(row)
+    }
+
+    /// Registers the child version of training round `round`, idempotently: when the round
+    /// already published a version, that version is returned with `true` and nothing is
+    /// written (a trainer that died between publishing and completing retries safely). The
+    /// round must exist and not have failed, and `parent` must be its parent version.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn register_round_policy(
+        &self,
+        version: &PolicyVersion,
+        manifest_json: &str,
+        weights: &[u8],
+        sha256: &str,
+        parent: Option<&PolicyVersion>,
+        round: &RoundId,
+        now: i64,
+    ) -> Result<(PolicyVersion, bool)> {
+        const OP: &str = "registering a round's policy";
+        let actual = check_package(manifest_json, weights, sha256)?;
+        let mut tx = self.write().await?;
+        let r = sqlx::query(
+            "SELECT r.parent_version, r.status,
+                    (SELECT version FROM policies p WHERE p.round_id = r.id) AS published
+             FROM training_rounds r WHERE r.id = ?",
+        )
+        .bind(&round.0)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db(OP))?
+        .ok_or_else(|| Error::NotFound {
+            kind: "training round",
+            id: round.0.clone(),
+        })?;
+        if let Some(v) = r.get::<Option<String>, _>("published") {
+            return Ok((PolicyVersion(v), true));
+        }
+        if r.get::<String, _>("status") == "failed" {
+            return Err(Error::FailedPrecondition(format!(
+                "training round {round} has failed; it publishes nothing"
+            )));
+        }
+        let round_parent = PolicyVersion(r.get("parent_version"));
+        if parent.is_some_and(|p| *p != round_parent) {
+            return Err(Error::invalid(
+                "parent_version",
+                format!("round {round} retrains `{round_parent}`"),
+            ));
+        }
+        insert_policy(
+            &mut tx,
+            version,
+            manifest_json,
+            weights,
+            actual,
+            Some(&round_parent),
+            Some(round),
+            now,
+        )
+        .await?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok((version.clone(), false))
     }
 
     /// Every version, oldest first.
     pub async fn policies(&self) -> Result<Vec<PolicyRow>> {
         let rows = sqlx::query(
             "SELECT version, manifest_json, weights_sha256, weights_bytes, parent_version,
-                    created_ms FROM policies ORDER BY created_ms, version",
+                    round_id, created_ms FROM policies ORDER BY created_ms, version",
         )
         .fetch_all(&self.pool)
         .await
@@ -107,6 +135,7 @@ impl Store {
                 weights_sha256: r.get("weights_sha256"),
                 weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
                 parent_version: r.get("parent_version"),
+                round_id: r.get("round_id"),
                 created_ms: r.get("created_ms"),
             })
             .collect())
@@ -116,7 +145,7 @@ impl Store {
     pub async fn policy_weights(&self, version: &PolicyVersion) -> Result<(PolicyRow, Vec<u8>)> {
         let r = sqlx::query(
             "SELECT version, manifest_json, weights_sha256, weights_bytes, parent_version,
-                    created_ms, weights, weights_path FROM policies WHERE version = ?",
+                    round_id, created_ms, weights, weights_path FROM policies WHERE version = ?",
         )
         .bind(&version.0)
         .fetch_optional(&self.pool)
@@ -132,6 +161,7 @@ impl Store {
             weights_sha256: r.get("weights_sha256"),
             weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
             parent_version: r.get("parent_version"),
+            round_id: r.get("round_id"),
             created_ms: r.get("created_ms"),
         };
         let inline: Option<Vec<u8>> = r.get("weights");
@@ -166,4 +196,72 @@ async fn policy_exists(c: &mut SqliteConnection, version: &PolicyVersion) -> Res
         .await
         .map_err(Error::db("checking a policy version"))?
         .is_some())
+}
+
+/// Checks a package before anything is written; returns the weights' SHA-256.
+fn check_package(manifest_json: &str, weights: &[u8], sha256: &str) -> Result<String> {
+    let actual = sha256_hex(weights);
+    if !actual.eq_ignore_ascii_case(sha256) {
+        return Err(Error::invalid(
+            "weights_sha256",
+            format!("the weights hash to {actual}, not {sha256}"),
+        ));
+    }
+    match serde_json::from_str::<serde_json::Value>(manifest_json) {
+        Ok(serde_json::Value::Object(_)) => Ok(actual),
+        _ => Err(Error::invalid("manifest_json", "must be a JSON object")),
+    }
+}
+
+/// Inserts a checked version inside `c`'s transaction.
+#[allow(clippy::too_many_arguments)]
+async fn insert_policy(
+    c: &mut SqliteConnection,
+    version: &PolicyVersion,
+    manifest_json: &str,
+    weights: &[u8],
+    sha256: String,
+    parent: Option<&PolicyVersion>,
+    round: Option<&RoundId>,
+    now: i64,
+) -> Result<PolicyRow> {
+    if policy_exists(c, version).await? {
+        return Err(Error::AlreadyExists {
+            kind: "policy version",
+            id: version.0.clone(),
+            reason: "versions are immutable; publish a new one".into(),
+        });
+    }
+    if let Some(p) = parent
+        && !policy_exists(c, p).await?
+    {
+        return Err(Error::NotFound {
+            kind: "parent policy version",
+            id: p.0.clone(),
+        });
+    }
+    sqlx::query(
+        "INSERT INTO policies (version, manifest_json, weights_sha256, weights, weights_bytes,
+             parent_version, round_id, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    )
+    .bind(&version.0)
+    .bind(manifest_json)
+    .bind(&sha256)
+    .bind(weights)
+    .bind(weights.len() as i64)
+    .bind(parent.map(|p| p.0.as_str()))
+    .bind(round.map(|r| r.0.as_str()))
+    .bind(now)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db("registering a policy"))?;
+    Ok(PolicyRow {
+        version: version.clone(),
+        manifest_json: manifest_json.to_string(),
+        weights_sha256: sha256,
+        weights_bytes: weights.len() as u64,
+        parent_version: parent.map(|p| p.0.clone()),
+        round_id: round.map(|r| r.0.clone()),
+        created_ms: now,
+    })
 }

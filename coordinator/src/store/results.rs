@@ -297,7 +297,7 @@ async fn complete_scene(c: &mut SqliteConnection, scene: i64, now: i64) -> Resul
         "INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version,
              status, created_ms, updated_ms)
          SELECT ?1, s.id, ?2, b.policy_version, 'pending', ?3, ?3
-         FROM scenes s JOIN batches b ON b.id = s.batch_id WHERE s.id = ?4",
+         FROM scenes s JOIN batches b ON b.id = s.batch_id WHERE s.id = ?4 AND b.augment = 1",
     )
     .bind(JobId::random().0)
     .bind(combination)

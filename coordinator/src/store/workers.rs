@@ -79,6 +79,24 @@ impl Store {
         Ok(())
     }
 
+    /// The role `id` registered with; `NotFound` for an unknown worker.
+    pub async fn worker_role(&self, id: &WorkerId) -> Result<Role> {
+        let role: Option<String> = sqlx::query_scalar("SELECT role FROM workers WHERE id = ?")
+            .bind(&id.0)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(Error::db("reading a worker's role"))?;
+        match role.as_deref() {
+            Some("search") => Ok(Role::Search),
+            Some("trainer") => Ok(Role::Trainer),
+            Some(other) => Err(super::corrupt("worker role", id, other)),
+            None => Err(Error::NotFound {
+                kind: "worker",
+                id: id.0.clone(),
+            }),
+        }
+    }
+
     /// Workers seen since `since_ms`.
     pub async fn live_workers(&self, since_ms: i64) -> Result<u64> {
         let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM workers WHERE last_seen_ms >= ?")

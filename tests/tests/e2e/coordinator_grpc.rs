@@ -126,6 +126,7 @@ async fn bad_batches_are_rejected_with_field_details_and_write_nothing() {
             scene_index: 0,
             start_frame: 0,
         })),
+        ..Default::default()
     };
     cases.push((
         "unreadable dataset",
@@ -592,6 +593,7 @@ async fn health_policies_and_protocol_checks() {
             weights_sha256: "00".repeat(32),
             weights: b"other".to_vec(),
             parent_version: POLICY.into(),
+            round_id: String::new(),
         })
         .await
         .expect_err("hash mismatch");
@@ -611,6 +613,7 @@ async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
             scene_index: 0,
             start_frame,
         })),
+        ..Default::default()
     };
     let req = pb::SubmitBatchRequest {
         scenes: vec![dataset(0)],

@@ -166,6 +166,7 @@ pub(super) fn request(
                     scene_index: 0,
                     start_frame: *s,
                 })),
+                ..Default::default()
             })
             .collect(),
         settings: Some(pb::SearchSettings {

@@ -143,6 +143,51 @@ pub enum Published {
     AlreadyRegistered { version: String },
 }
 
+/// Publishes a verified checkpoint as the child of training round `round` (whose parent is
+/// `parent`). Idempotent by round: when the round already published a version, the coordinator
+/// answers with that version ([`Published::AlreadyRegistered`]) and writes nothing, so a
+/// trainer retrying a round after a crash never makes a second child.
+#[tracing::instrument(skip_all, fields(version = %ck.version, round = %round))]
+pub async fn publish_round(
+    work: &mut WorkServiceClient<Channel>,
+    ck: &CheckpointPolicy,
+    round: &str,
+    parent: &str,
+) -> Result<Published, PublishError> {
+    let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
+    if size > MAX_MESSAGE_BYTES {
+        return Err(PublishError::TooLarge {
+            size,
+            limit: MAX_MESSAGE_BYTES,
+        });
+    }
+    let r = work
+        .publish_policy(pb::PublishPolicyRequest {
+            version: ck.version.clone(),
+            manifest_json: ck.package.manifest_json.clone(),
+            weights_sha256: ck.package.sha256(),
+            weights: ck.package.weights.clone(),
+            parent_version: parent.to_string(),
+            round_id: round.to_string(),
+        })
+        .await
+        .map_err(|status| PublishError::Rpc {
+            what: format!("publishing {} for round {round}", ck.version),
+            status,
+        })?
+        .into_inner();
+    if r.already_published {
+        tracing::info!(published = %r.version, "the round had already published a version");
+        Ok(Published::AlreadyRegistered { version: r.version })
+    } else {
+        tracing::info!("round's policy published");
+        Ok(Published::Registered {
+            version: r.version,
+            parent: Some(parent.to_string()),
+        })
+    }
+}
+
 /// Every registered policy version, oldest first (ListPolicies).
 pub async fn list_policies(
     c: &mut SearchServiceClient<Channel>,
@@ -210,6 +255,7 @@ pub async fn publish(
             weights_sha256: sha256,
             weights: ck.package.weights.clone(),
             parent_version: parent.clone().unwrap_or_default(),
+            round_id: String::new(),
         })
         .await;
     match r {

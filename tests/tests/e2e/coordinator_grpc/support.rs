@@ -156,6 +156,7 @@ pub fn inline_scene(cars: usize, frames: usize, steps: u32) -> pb::SceneInput {
             steps,
             frames,
         })),
+        ..Default::default()
     }
 }
 

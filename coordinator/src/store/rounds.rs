@@ -1,0 +1,795 @@
+//! Training rounds: the pending augmentation jobs of one policy version, leased to one trainer
+//! as a unit that publishes one child version.
+//!
+//! A round is formed when a trainer polls and some version's jobs are *ready* under the
+//! coordinator's [`RoundTrigger`] (or an operator asked for that version with
+//! RequestTrainingRound). Its lease works like a shard's: polls naming it extend the deadline,
+//! the reaper returns an expired round to `pending` (the same jobs, the next trainer gets it
+//! whole) and fails it after the last attempt with its last error. Only the lease holder at the
+//! granted attempt can complete or fail it; anything else is *stale* and changes nothing, so a
+//! trainer that was presumed dead cannot overwrite its successor's outcome.
+
+use sqlx::{Row, SqliteConnection};
+
+use super::Store;
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, WorkerId};
+
+/// When the pending jobs of a version become a round.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RoundTrigger {
+    /// When the batch that produced the jobs has finished (the default): a round sees every
+    /// critical scenario of its batch.
+    #[default]
+    BatchComplete,
+    /// When at least this many jobs of one version are pending, whatever their batches.
+    Pending(u32),
+    /// Only when asked (RequestTrainingRound, `drfsearch retrain --policy V`).
+    OnDemand,
+}
+
+impl std::str::FromStr for RoundTrigger {
+    type Err = String;
+
+    /// `batch-complete`, `pending:N` (N >= 1) or `on-demand`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "batch-complete" => Ok(Self::BatchComplete),
+            "on-demand" => Ok(Self::OnDemand),
+            _ => match s.strip_prefix("pending:").map(str::parse::<u32>) {
+                Some(Ok(n)) if n >= 1 => Ok(Self::Pending(n)),
+                _ => Err(format!(
+                    "`{s}` is not a round trigger (batch-complete, pending:N with N >= 1, on-demand)"
+                )),
+            },
+        }
+    }
+}
+
+/// Lifecycle of a round.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RoundStatus {
+    Pending,
+    Leased,
+    Done,
+    Failed,
+}
+
+impl RoundStatus {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Pending => "pending",
+            Self::Leased => "leased",
+            Self::Done => "done",
+            Self::Failed => "failed",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "pending" => Self::Pending,
+            "leased" => Self::Leased,
+            "done" => Self::Done,
+            "failed" => Self::Failed,
+            _ => return None,
+        })
+    }
+}
+
+/// One job of a leased round, with where its scenario comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoundJob {
+    pub id: JobId,
+    pub scene: SceneId,
+    pub batch: BatchId,
+    pub combination: u64,
+    pub cost: f64,
+    /// The dataset reference of the scene (None for an inline window).
+    pub dataset_path: Option<String>,
+    pub scene_index: u64,
+    pub start_frame: u64,
+}
+
+/// A granted round lease.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoundLease {
+    pub id: RoundId,
+    pub attempt: u32,
+    pub deadline_ms: i64,
+    pub parent: PolicyVersion,
+    /// Lower-case hex SHA-256 of the parent's weights.
+    pub parent_sha256: String,
+    pub generation: u32,
+    pub jobs: Vec<RoundJob>,
+    /// The version an earlier attempt published, if any.
+    pub published: Option<PolicyVersion>,
+}
+
+/// A round as dashboards and ListTrainingRounds see it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoundRow {
+    pub id: RoundId,
+    pub status: RoundStatus,
+    pub parent: PolicyVersion,
+    pub child: Option<PolicyVersion>,
+    pub generation: u32,
+    pub jobs: u32,
+    pub accepted: u32,
+    pub rejected: u32,
+    pub attempts: u32,
+    pub last_error: Option<String>,
+    pub validation_batches: Vec<BatchId>,
+    pub search_batch: Option<BatchId>,
+    pub created_ms: i64,
+    pub updated_ms: i64,
+}
+
+/// One job's outcome as the trainer reported it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct JobOutcome {
+    pub job: JobId,
+    pub accepted: bool,
+    pub rejection: Option<String>,
+}
+
+/// What a completion or failure report did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Reported {
+    /// Applied.
+    Applied,
+    /// Ignored: the round is not leased to this worker at this attempt.
+    Stale,
+}
+
+/// What the reaper did to rounds.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ReapedRounds {
+    pub requeued: Vec<RoundId>,
+    pub failed: Vec<RoundId>,
+}
+
+/// One row of the paper's Table 2 (the `cycle_table` view).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CycleRow {
+    /// `parent` or `child`.
+    pub policy: String,
+    pub policy_version: String,
+    /// `log-replay` or `critical`.
+    pub scenario: String,
+    pub scenarios: u32,
+    pub collision_front: u32,
+    pub collision_rear: u32,
+    pub collision_side: u32,
+    pub off_road: u32,
+    pub aggressive_driving: u32,
+    pub interventions: u32,
+}
+
+const ROUND_SELECT: &str = "
+SELECT r.id, r.status, r.parent_version, r.child_version, r.generation, r.attempts,
+       r.last_error, r.created_ms, r.updated_ms,
+       (SELECT COUNT(*) FROM augmentation_jobs j WHERE j.round_id = r.id) AS n_jobs,
+       (SELECT COUNT(*) FROM augmentation_jobs j WHERE j.round_id = r.id AND j.accepted = 1)
+           AS n_accepted,
+       (SELECT COUNT(*) FROM augmentation_jobs j WHERE j.round_id = r.id AND j.accepted = 0)
+           AS n_rejected
+FROM training_rounds r";
+
+impl Store {
+    /// Leases a round to `worker`: a round handed back earlier first (oldest first), else a new
+    /// one from the oldest ready version's pending jobs (at most `max_jobs`, oldest first).
+    pub async fn lease_round(
+        &self,
+        worker: &WorkerId,
+        max_jobs: u32,
+        trigger: RoundTrigger,
+        now: i64,
+        lease_ms: i64,
+    ) -> Result<Option<RoundLease>> {
+        const OP: &str = "leasing a training round";
+        let mut tx = self.write().await?;
+        let deadline = now + lease_ms;
+        let requeued: Option<String> = sqlx::query_scalar(
+            "UPDATE training_rounds SET status = 'leased', lease_owner = ?1,
+                 lease_deadline_ms = ?2, attempts = attempts + 1, leased_ms = ?3, updated_ms = ?3
+             WHERE id = (SELECT id FROM training_rounds WHERE status = 'pending'
+                         ORDER BY created_ms, id LIMIT 1)
+             RETURNING id",
+        )
+        .bind(&worker.0)
+        .bind(deadline)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db(OP))?;
+        let id = match requeued {
+            Some(id) => RoundId(id),
+            None => match form_round(&mut tx, worker, max_jobs, trigger, now, deadline).await? {
+                Some(id) => id,
+                None => return Ok(None),
+            },
+        };
+        let lease = read_lease(&mut tx, &id).await?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(Some(lease))
+    }
+
+    /// Extends the lease of `round` held by `worker` at `attempt`; false when it is no longer
+    /// theirs (revoked).
+    pub async fn extend_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        now: i64,
+        lease_ms: i64,
+    ) -> Result<bool> {
+        let mut c = self.write_statements().await?;
+        let done = sqlx::query(
+            "UPDATE training_rounds SET lease_deadline_ms = ?4, updated_ms = ?5
+             WHERE id = ?1 AND lease_owner = ?2 AND attempts = ?3 AND status = 'leased'",
+        )
+        .bind(&round.0)
+        .bind(&worker.0)
+        .bind(attempt)
+        .bind(now + lease_ms)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("extending a round lease"))?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    /// Asks for a round of `version` now (whatever the trigger); returns its pending jobs.
+    pub async fn request_round(&self, version: &PolicyVersion, now: i64) -> Result<u32> {
+        const OP: &str = "requesting a training round";
+        let mut tx = self.write().await?;
+        let known: Option<i64> = sqlx::query_scalar("SELECT 1 FROM policies WHERE version = ?")
+            .bind(&version.0)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(Error::db(OP))?;
+        if known.is_none() {
+            return Err(Error::NotFound {
+                kind: "policy version",
+                id: version.0.clone(),
+            });
+        }
+        let pending: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM augmentation_jobs
+             WHERE policy_version = ? AND status = 'pending' AND round_id IS NULL",
+        )
+        .bind(&version.0)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(Error::db(OP))?;
+        if pending == 0 {
+            return Err(Error::FailedPrecondition(format!(
+                "policy version `{version}` has no pending augmentation job to retrain on"
+            )));
+        }
+        sqlx::query(
+            "INSERT INTO round_requests (policy_version, requested_ms) VALUES (?, ?)
+             ON CONFLICT (policy_version) DO NOTHING",
+        )
+        .bind(&version.0)
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db(OP))?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(pending as u32)
+    }
+
+    /// The version `round` published, if any.
+    pub async fn round_child(&self, round: &RoundId) -> Result<Option<PolicyVersion>> {
+        let v: Option<String> =
+            sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ?")
+                .bind(&round.0)
+                .fetch_optional(self.pool())
+                .await
+                .map_err(Error::db("reading a round's published version"))?;
+        Ok(v.map(PolicyVersion))
+    }
+
+    /// Records a successful round: its published version and every job's outcome. `outcomes`
+    /// must name each job of the round once; the child must have been published for this
+    /// round. Stale when the round is not leased to `worker` at `attempt`.
+    pub async fn complete_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        child: &PolicyVersion,
+        outcomes: &[JobOutcome],
+        now: i64,
+    ) -> Result<Reported> {
+        const OP: &str = "completing a training round";
+        let mut tx = self.write().await?;
+        if !holds(&mut tx, worker, round, attempt).await? {
+            return Ok(Reported::Stale);
+        }
+        let published: Option<String> =
+            sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ?")
+                .bind(&round.0)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(Error::db(OP))?;
+        match published {
+            Some(v) if v == child.0 => {}
+            Some(v) => {
+                return Err(Error::invalid(
+                    "result.published_version",
+                    format!("round {round} published `{v}`, not `{child}`"),
+                ));
+            }
+            None => {
+                return Err(Error::invalid(
+                    "result.published_version",
+                    format!(
+                        "`{child}` was not published for round {round} (PublishPolicy with \
+                         round_id first)"
+                    ),
+                ));
+            }
+        }
+        let jobs: Vec<String> =
+            sqlx::query_scalar("SELECT id FROM augmentation_jobs WHERE round_id = ? ORDER BY id")
+                .bind(&round.0)
+                .fetch_all(&mut *tx)
+                .await
+                .map_err(Error::db(OP))?;
+        let mut named: Vec<&str> = outcomes.iter().map(|o| o.job.0.as_str()).collect();
+        named.sort_unstable();
+        if named != jobs.iter().map(String::as_str).collect::<Vec<_>>() {
+            return Err(Error::invalid(
+                "result.jobs",
+                format!(
+                    "must name each of the round's {} jobs once ({} outcomes given)",
+                    jobs.len(),
+                    outcomes.len()
+                ),
+            ));
+        }
+        for o in outcomes {
+            sqlx::query(
+                "UPDATE augmentation_jobs SET status = 'done', accepted = ?2, rejection = ?3,
+                     updated_ms = ?4 WHERE id = ?1",
+            )
+            .bind(&o.job.0)
+            .bind(o.accepted)
+            .bind(o.rejection.as_deref())
+            .bind(now)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db(OP))?;
+        }
+        sqlx::query(
+            "UPDATE training_rounds SET status = 'done', child_version = ?2, lease_owner = NULL,
+                 lease_deadline_ms = NULL, finished_ms = ?3, updated_ms = ?3 WHERE id = ?1",
+        )
+        .bind(&round.0)
+        .bind(&child.0)
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db(OP))?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(Reported::Applied)
+    }
+
+    /// Records a failed attempt: back to `pending` when `retryable` and attempts remain, else
+    /// the round and its jobs fail with `reason`.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn fail_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        retryable: bool,
+        reason: &str,
+        max_attempts: u32,
+        now: i64,
+    ) -> Result<(Reported, RoundStatus)> {
+        const OP: &str = "failing a training round";
+        let mut tx = self.write().await?;
+        if !holds(&mut tx, worker, round, attempt).await? {
+            return Ok((Reported::Stale, RoundStatus::Leased));
+        }
+        let status = if retryable && attempt < max_attempts {
+            RoundStatus::Pending
+        } else {
+            RoundStatus::Failed
+        };
+        set_outcome(&mut tx, round, status, reason, now).await?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok((Reported::Applied, status))
+    }
+
+    /// Returns expired round leases to `pending`, or fails them after `max_attempts`.
+    pub async fn reap_rounds(&self, now: i64, max_attempts: u32) -> Result<ReapedRounds> {
+        const OP: &str = "reaping training rounds";
+        let mut tx = self.write().await?;
+        let expired = sqlx::query(
+            "SELECT id, attempts FROM training_rounds
+             WHERE status = 'leased' AND lease_deadline_ms < ?",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await
+        .map_err(Error::db(OP))?;
+        let mut out = ReapedRounds::default();
+        for r in expired {
+            let id = RoundId(r.get("id"));
+            let attempts: i64 = r.get("attempts");
+            let status = if attempts < max_attempts as i64 {
+                out.requeued.push(id.clone());
+                RoundStatus::Pending
+            } else {
+                out.failed.push(id.clone());
+                RoundStatus::Failed
+            };
+            set_outcome(&mut tx, &id, status, "lease expired", now).await?;
+        }
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(out)
+    }
+
+    /// Every round (of `parent`, when given), oldest first.
+    pub async fn list_rounds(&self, parent: Option<&PolicyVersion>) -> Result<Vec<RoundRow>> {
+        let sql = format!(
+            "{ROUND_SELECT} WHERE (?1 IS NULL OR r.parent_version = ?1) ORDER BY r.created_ms, r.id"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(parent.map(|p| p.0.as_str()))
+            .fetch_all(self.pool())
+            .await
+            .map_err(Error::db("listing training rounds"))?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in rows {
+            out.push(self.round_row(r).await?);
+        }
+        Ok(out)
+    }
+
+    /// One round; `NotFound` when unknown.
+    pub async fn round(&self, id: &RoundId) -> Result<RoundRow> {
+        let sql = format!("{ROUND_SELECT} WHERE r.id = ?1");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&id.0)
+            .fetch_optional(self.pool())
+            .await
+            .map_err(Error::db("reading a training round"))?
+            .ok_or_else(|| Error::NotFound {
+                kind: "training round",
+                id: id.0.clone(),
+            })?;
+        self.round_row(row).await
+    }
+
+    /// The round that published `child`, if any.
+    pub async fn round_of_child(&self, child: &PolicyVersion) -> Result<Option<RoundRow>> {
+        let sql = format!("{ROUND_SELECT} WHERE r.child_version = ?1");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&child.0)
+            .fetch_optional(self.pool())
+            .await
+            .map_err(Error::db("reading a training round"))?;
+        match row {
+            Some(r) => Ok(Some(self.round_row(r).await?)),
+            None => Ok(None),
+        }
+    }
+
+    async fn round_row(&self, r: sqlx::sqlite::SqliteRow) -> Result<RoundRow> {
+        let id = RoundId(r.get("id"));
+        let status: String = r.get("status");
+        let batches = sqlx::query(
+            "SELECT id, purpose FROM batches WHERE round_id = ? ORDER BY created_ms, id",
+        )
+        .bind(&id.0)
+        .fetch_all(self.pool())
+        .await
+        .map_err(Error::db("reading a round's batches"))?;
+        let (mut validation, mut search) = (Vec::new(), None);
+        for b in batches {
+            let bid = BatchId(b.get("id"));
+            if b.get::<String, _>("purpose") == "validation" {
+                validation.push(bid);
+            } else {
+                search = Some(bid);
+            }
+        }
+        Ok(RoundRow {
+            status: RoundStatus::parse(&status)
+                .ok_or_else(|| super::corrupt("round status", &id, &status))?,
+            parent: PolicyVersion(r.get("parent_version")),
+            child: r
+                .get::<Option<String>, _>("child_version")
+                .map(PolicyVersion),
+            generation: r.get::<i64, _>("generation") as u32,
+            jobs: r.get::<i64, _>("n_jobs") as u32,
+            accepted: r.get::<i64, _>("n_accepted") as u32,
+            rejected: r.get::<i64, _>("n_rejected") as u32,
+            attempts: r.get::<i64, _>("attempts") as u32,
+            last_error: r.get("last_error"),
+            validation_batches: validation,
+            search_batch: search,
+            created_ms: r.get("created_ms"),
+            updated_ms: r.get("updated_ms"),
+            id,
+        })
+    }
+
+    /// The `cycle_table` rows of `round`: log-replay then critical, parent then child.
+    pub async fn cycle_table(&self, round: &RoundId) -> Result<Vec<CycleRow>> {
+        let rows = sqlx::query(
+            "SELECT policy, policy_version, scenario, scenarios, collision_front, collision_rear,
+                    collision_side, off_road, aggressive_driving, interventions
+             FROM cycle_table WHERE round_id = ?
+             ORDER BY scenario DESC, policy DESC",
+        )
+        .bind(&round.0)
+        .fetch_all(self.pool())
+        .await
+        .map_err(Error::db("reading the cycle table"))?;
+        let n =
+            |r: &sqlx::sqlite::SqliteRow, c: &str| r.get::<Option<i64>, _>(c).unwrap_or(0) as u32;
+        Ok(rows
+            .iter()
+            .map(|r| CycleRow {
+                policy: r.get("policy"),
+                policy_version: r.get("policy_version"),
+                scenario: r.get("scenario"),
+                scenarios: n(r, "scenarios"),
+                collision_front: n(r, "collision_front"),
+                collision_rear: n(r, "collision_rear"),
+                collision_side: n(r, "collision_side"),
+                off_road: n(r, "off_road"),
+                aggressive_driving: n(r, "aggressive_driving"),
+                interventions: n(r, "interventions"),
+            })
+            .collect())
+    }
+
+    /// The jobs of `round`, oldest first.
+    pub async fn round_jobs(&self, round: &RoundId) -> Result<Vec<RoundJob>> {
+        let mut c = self
+            .pool()
+            .acquire()
+            .await
+            .map_err(Error::db("acquiring a connection"))?;
+        round_jobs(&mut c, round).await
+    }
+
+    /// Validation scenes of `round` without a result yet.
+    pub async fn round_validation_pending(&self, round: &RoundId) -> Result<u32> {
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM scenes s JOIN batches b ON b.id = s.batch_id
+             WHERE b.round_id = ? AND b.purpose = 'validation'
+               AND s.status IN ('pending', 'running')",
+        )
+        .bind(&round.0)
+        .fetch_one(self.pool())
+        .await
+        .map_err(Error::db("counting a round's validation scenes"))?;
+        Ok(n as u32)
+    }
+
+    /// Jobs by status (for the Prometheus gauge).
+    pub async fn job_counts(&self) -> Result<Vec<(String, u64)>> {
+        let rows: Vec<(String, i64)> =
+            sqlx::query_as("SELECT status, COUNT(*) FROM augmentation_jobs GROUP BY status")
+                .fetch_all(self.pool())
+                .await
+                .map_err(Error::db("counting augmentation jobs"))?;
+        Ok(rows.into_iter().map(|(s, n)| (s, n as u64)).collect())
+    }
+}
+
+/// Whether `round` is leased to `worker` at `attempt`.
+async fn holds(
+    c: &mut SqliteConnection,
+    worker: &WorkerId,
+    round: &RoundId,
+    attempt: u32,
+) -> Result<bool> {
+    let ok: Option<i64> = sqlx::query_scalar(
+        "SELECT 1 FROM training_rounds
+         WHERE id = ? AND lease_owner = ? AND attempts = ? AND status = 'leased'",
+    )
+    .bind(&round.0)
+    .bind(&worker.0)
+    .bind(attempt)
+    .fetch_optional(&mut *c)
+    .await
+    .map_err(Error::db("checking a round lease"))?;
+    Ok(ok.is_some())
+}
+
+/// Moves a leased round to `pending` (keeping its jobs) or `failed` (failing its jobs).
+async fn set_outcome(
+    c: &mut SqliteConnection,
+    round: &RoundId,
+    status: RoundStatus,
+    reason: &str,
+    now: i64,
+) -> Result<()> {
+    const OP: &str = "ending a round lease";
+    let finished = (status == RoundStatus::Failed).then_some(now);
+    sqlx::query(
+        "UPDATE training_rounds SET status = ?2, last_error = ?3, lease_owner = NULL,
+             lease_deadline_ms = NULL, finished_ms = ?4, updated_ms = ?5 WHERE id = ?1",
+    )
+    .bind(&round.0)
+    .bind(status.as_str())
+    .bind(reason)
+    .bind(finished)
+    .bind(now)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db(OP))?;
+    if status == RoundStatus::Failed {
+        sqlx::query(
+            "UPDATE augmentation_jobs SET status = 'failed', last_error = ?2, updated_ms = ?3
+             WHERE round_id = ?1",
+        )
+        .bind(&round.0)
+        .bind(reason)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db(OP))?;
+    }
+    Ok(())
+}
+
+/// The SQL condition on a pending job `j` (of batch `b`) that makes it ready under `trigger`,
+/// besides an operator's request for its version. The threshold is the coordinator's own
+/// setting, an integer, written into the statement.
+fn ready_condition(trigger: RoundTrigger) -> String {
+    match trigger {
+        RoundTrigger::BatchComplete => "b.status IN ('succeeded', 'failed', 'cancelled')".into(),
+        RoundTrigger::Pending(n) => format!(
+            "(SELECT COUNT(*) FROM augmentation_jobs p WHERE p.policy_version = j.policy_version
+                 AND p.status = 'pending' AND p.round_id IS NULL) >= {n}"
+        ),
+        RoundTrigger::OnDemand => "0".into(),
+    }
+}
+
+/// Makes a new round of the oldest ready version's pending jobs and leases it; None when no
+/// version is ready.
+async fn form_round(
+    c: &mut SqliteConnection,
+    worker: &WorkerId,
+    max_jobs: u32,
+    trigger: RoundTrigger,
+    now: i64,
+    deadline: i64,
+) -> Result<Option<RoundId>> {
+    const OP: &str = "forming a training round";
+    let ready = format!(
+        "j.status = 'pending' AND j.round_id IS NULL AND ({} OR j.policy_version IN
+             (SELECT policy_version FROM round_requests))",
+        ready_condition(trigger)
+    );
+    let version: Option<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+        "SELECT j.policy_version FROM augmentation_jobs j
+         JOIN scenes s ON s.id = j.scene_id JOIN batches b ON b.id = s.batch_id
+         WHERE {ready}
+         GROUP BY j.policy_version ORDER BY MIN(j.created_ms), j.policy_version LIMIT 1"
+    )))
+    .fetch_optional(&mut *c)
+    .await
+    .map_err(Error::db(OP))?;
+    let Some(version) = version else {
+        return Ok(None);
+    };
+    let jobs: Vec<(String, Option<i64>)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+        "SELECT j.id, (SELECT r.generation FROM training_rounds r WHERE r.id = b.round_id)
+         FROM augmentation_jobs j
+         JOIN scenes s ON s.id = j.scene_id JOIN batches b ON b.id = s.batch_id
+         WHERE {ready} AND j.policy_version = ?1
+         ORDER BY j.created_ms, j.id LIMIT ?2"
+    )))
+    .bind(&version)
+    .bind(max_jobs)
+    .fetch_all(&mut *c)
+    .await
+    .map_err(Error::db(OP))?;
+    // A job of a batch a round submitted is one generation on from that round.
+    let generation = jobs
+        .iter()
+        .map(|(_, g)| g.map_or(1, |g| g + 1))
+        .max()
+        .unwrap_or(1);
+    let id = RoundId::random();
+    sqlx::query(
+        "INSERT INTO training_rounds (id, parent_version, generation, status, attempts,
+             lease_owner, lease_deadline_ms, created_ms, updated_ms, leased_ms)
+         VALUES (?1, ?2, ?3, 'leased', 1, ?4, ?5, ?6, ?6, ?6)",
+    )
+    .bind(&id.0)
+    .bind(&version)
+    .bind(generation)
+    .bind(&worker.0)
+    .bind(deadline)
+    .bind(now)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db(OP))?;
+    for (job, _) in &jobs {
+        sqlx::query(
+            "UPDATE augmentation_jobs SET status = 'leased', round_id = ?2, updated_ms = ?3
+             WHERE id = ?1",
+        )
+        .bind(job)
+        .bind(&id.0)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db(OP))?;
+    }
+    sqlx::query("DELETE FROM round_requests WHERE policy_version = ?")
+        .bind(&version)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db(OP))?;
+    Ok(Some(id))
+}
+
+/// The lease of a round just granted.
+async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease> {
+    const OP: &str = "reading a round lease";
+    let r = sqlx::query(
+        "SELECT r.attempts, r.lease_deadline_ms, r.parent_version, r.generation,
+                (SELECT version FROM policies p WHERE p.round_id = r.id) AS published,
+                (SELECT weights_sha256 FROM policies p WHERE p.version = r.parent_version)
+                    AS parent_sha256
+         FROM training_rounds r WHERE r.id = ?",
+    )
+    .bind(&id.0)
+    .fetch_one(&mut *c)
+    .await
+    .map_err(Error::db(OP))?;
+    let jobs = round_jobs(c, id).await?;
+    Ok(RoundLease {
+        id: id.clone(),
+        attempt: r.get::<i64, _>("attempts") as u32,
+        deadline_ms: r.get("lease_deadline_ms"),
+        parent: PolicyVersion(r.get("parent_version")),
+        generation: r.get::<i64, _>("generation") as u32,
+        published: r.get::<Option<String>, _>("published").map(PolicyVersion),
+        parent_sha256: r.get("parent_sha256"),
+        jobs,
+    })
+}
+
+/// The jobs of round `id`, oldest first, with their scenes' sources.
+async fn round_jobs(c: &mut SqliteConnection, id: &RoundId) -> Result<Vec<RoundJob>> {
+    let jobs = sqlx::query(
+        "SELECT j.id, j.scene_id, s.batch_id, j.combination, s.dataset_path, s.scene_index,
+                s.start_frame, COALESCE(k.cost, 0.0) AS cost
+         FROM augmentation_jobs j JOIN scenes s ON s.id = j.scene_id
+         LEFT JOIN critical_picks k ON k.scene_id = j.scene_id
+         WHERE j.round_id = ? ORDER BY j.created_ms, j.id",
+    )
+    .bind(&id.0)
+    .fetch_all(&mut *c)
+    .await
+    .map_err(Error::db("reading a round's jobs"))?;
+    Ok(jobs
+        .iter()
+        .map(|j| RoundJob {
+            id: JobId(j.get("id")),
+            scene: SceneId(j.get("scene_id")),
+            batch: BatchId(j.get("batch_id")),
+            combination: j.get::<i64, _>("combination") as u64,
+            cost: j.get("cost"),
+            dataset_path: j.get("dataset_path"),
+            scene_index: j.get::<i64, _>("scene_index") as u64,
+            start_frame: j.get::<i64, _>("start_frame") as u64,
+        })
+        .collect())
+}
