@@ -61,6 +61,16 @@ enum Command {
     /// Verify a trained checkpoint folder and register it with the coordinator as a policy
     /// version (`il-<manifest version>`) that batches can be searched against.
     Publish(cmd::policies::PublishArgs),
+    /// Run a trainer that leases training rounds from a coordinator: replays their critical
+    /// scenarios with the DRF-controlled ego, fine-tunes the parent and publishes the child.
+    Trainer(cmd::trainer::Args),
+    /// The seed paper's Table 2 for a retrained version: log-replay and critical rows, parent
+    /// and child.
+    Table(cmd::rounds::TableArgs),
+    /// List the coordinator's training rounds.
+    Rounds(cmd::rounds::RoundsArgs),
+    /// Make a version's pending augmentation jobs a training round now.
+    Retrain(cmd::rounds::RetrainArgs),
     /// Coordinator and N workers in one process on loopback with a local SQLite file;
     /// `--submit` searches a batch and prints its results.
     Up(cmd::up::Args),
@@ -96,6 +106,10 @@ fn main() -> anyhow::Result<()> {
         Command::Policies(a) => cmd::policies::run_list(a),
         Command::Publish(a) => cmd::policies::run_publish(a),
         Command::Up(a) => cmd::up::run(a),
+        Command::Trainer(a) => cmd::trainer::run(a),
+        Command::Table(a) => cmd::rounds::run_table(a),
+        Command::Rounds(a) => cmd::rounds::run_rounds(a),
+        Command::Retrain(a) => cmd::rounds::run_retrain(a),
         Command::BenchUp(a) => cmd::bench_up::run(a),
     }
 }

@@ -15,3 +15,4 @@
 pub mod policy;
 pub mod service;
 pub mod telemetry;
+pub mod trainer;

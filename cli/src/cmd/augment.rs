@@ -91,7 +91,7 @@ pub struct BehavioursArgs {
     pub toml: bool,
 }
 
-fn behaviour_set(file: Option<&PathBuf>) -> anyhow::Result<BehaviourSet> {
+pub fn behaviour_set(file: Option<&PathBuf>) -> anyhow::Result<BehaviourSet> {
     let mut set = BehaviourSet::builtin();
     if let Some(f) = file {
         set.load(f)?;

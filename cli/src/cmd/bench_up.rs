@@ -124,6 +124,9 @@ async fn embedded(
         idle_poll_ms: Some(a.idle_poll_ms),
         no_builtin_policies: false,
         register_checkpoint: None,
+        round_trigger: d.round_trigger,
+        round_lease_s: d.round_lease_duration.as_secs_f64(),
+        max_generations: d.max_generations,
     };
     let mut embedded = Embedded::start(&cfg, 0, &a.worker, n, "bench-worker").await?;
     let (c, url) = (embedded.coordinator.clone(), embedded.url.clone());

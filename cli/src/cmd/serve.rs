@@ -64,6 +64,22 @@ pub struct CoordinatorConfigArgs {
     /// when missing (it is loaded first, as a worker would).
     #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
     pub register_checkpoint: Option<PathBuf>,
+    /// When pending augmentation jobs become a training round: `batch-complete` (when the
+    /// batch that produced them finished), `pending:N` (N jobs of one version pending) or
+    /// `on-demand` (only `drfsearch retrain --policy V`).
+    #[arg(
+        long,
+        default_value = "batch-complete",
+        env = "DRFSEARCH_ROUND_TRIGGER"
+    )]
+    pub round_trigger: drfsearch_coordinator::config::RoundTrigger,
+    /// Lease of a training round without a trainer's poll (seconds).
+    #[arg(long, default_value_t = Config::default().round_lease_duration.as_secs_f64(), env = "DRFSEARCH_ROUND_LEASE_S")]
+    pub round_lease_s: f64,
+    /// Rounds of retraining a cycle runs: a child's fresh search queues the next round's jobs
+    /// only while its generation is below this.
+    #[arg(long, default_value_t = Config::default().max_generations, env = "DRFSEARCH_MAX_GENERATIONS")]
+    pub max_generations: u32,
 }
 
 /// `--idle-poll-ms` of `up` and `bench-up` when unset (see [`CoordinatorConfigArgs`]).
@@ -77,6 +93,10 @@ impl CoordinatorConfigArgs {
             "--lease-s must be positive"
         );
         let lease = Duration::from_secs_f64(self.lease_s);
+        anyhow::ensure!(
+            self.round_lease_s.is_finite() && self.round_lease_s > 0.0,
+            "--round-lease-s must be positive"
+        );
         let idle = self.idle_poll_ms.map_or(idle_poll, Duration::from_millis);
         let cfg = Config {
             shard_size: self.shard_size,
@@ -88,6 +108,9 @@ impl CoordinatorConfigArgs {
             max_attempts: self.max_attempts,
             reaper_interval: Duration::from_millis(self.reaper_ms).min(lease),
             idle_poll_interval: idle.max(Duration::from_millis(1)).min(lease / 2),
+            round_trigger: self.round_trigger,
+            round_lease_duration: Duration::from_secs_f64(self.round_lease_s),
+            max_generations: self.max_generations,
             ..Config::default()
         };
         cfg.validate()?;

@@ -75,6 +75,9 @@ pub struct Manifest {
     pub version: String,
     /// The version this one was trained from, if any.
     pub parent: Option<String>,
+    /// The coordinator's training round that produced it, if any (`drfsearch trainer`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub round: Option<String>,
     pub model: ModelConfig,
     pub normalisation: Normalisation,
     /// Absent for checkpoints not produced by the trainer.
@@ -99,6 +102,7 @@ pub struct SaveInfo<'a> {
     pub iteration: u64,
     pub datasets: &'a [DatasetFingerprint],
     pub parent: Option<&'a str>,
+    pub round: Option<&'a str>,
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -152,6 +156,7 @@ pub fn save_with_augmentation(
         format_version: MANIFEST_VERSION,
         version: weights_sha256[..16].to_string(),
         parent: info.parent.map(str::to_string),
+        round: info.round.map(str::to_string),
         model: *info.model,
         normalisation: Normalisation::current(),
         training: info.training.cloned(),
@@ -468,6 +473,7 @@ mod tests {
             iteration: 0,
             datasets: &[],
             parent: None,
+            round: None,
         };
         let saved = save(tmp.path(), &BTreeMap::new(), None, &info).expect("save");
         assert_eq!(saved.augmentation, None);

@@ -425,6 +425,7 @@ pub struct Trainer {
     /// Present exactly when `cfg.augmented_fraction > 0`.
     augmented: Option<AugmentedData>,
     parent: Option<String>,
+    round: Option<String>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -499,6 +500,7 @@ impl Trainer {
             datasets,
             augmented,
             parent: None,
+            round: None,
         })
     }
 
@@ -588,6 +590,11 @@ impl Trainer {
         }
         t.parent = Some(loaded.manifest.version.clone());
         Ok(t)
+    }
+
+    /// Records the coordinator's training round in the checkpoints this run saves.
+    pub fn set_round(&mut self, round: impl Into<String>) {
+        self.round = Some(round.into());
     }
 
     pub fn model(&self) -> &UrbanDriver {
@@ -697,6 +704,7 @@ impl Trainer {
                 iteration: self.iteration,
                 datasets: &self.datasets,
                 parent: self.parent.as_deref(),
+                round: self.round.as_deref(),
             },
             self.augmentation().as_ref(),
         )

@@ -147,6 +147,22 @@ impl PolicyCache {
         Ok(policy)
     }
 
+    /// Fetches `r` into its cache folder unless already there (hash checked either way) and
+    /// returns the folder: a checkpoint folder (manifest and weights) a trainer fine-tunes.
+    pub async fn fetch_folder(
+        &self,
+        r: &PolicyRef,
+        client: &mut WorkServiceClient<Channel>,
+    ) -> Result<PathBuf, ShardError> {
+        let _guard = self.loaded.lock().await;
+        let folder = self.folder(r);
+        if read_cached(&folder, &r.sha256).await.is_none() {
+            let (manifest, weights) = fetch(r, client).await?;
+            write_cached(&folder, &manifest, &weights).await?;
+        }
+        Ok(folder)
+    }
+
     fn folder(&self, r: &PolicyRef) -> PathBuf {
         let short: String = r.sha256.chars().take(16).collect();
         self.dir.join(format!("{}-{short}", r.version))

@@ -1,0 +1,528 @@
+//! The trainer process (`drfsearch trainer`): the fourth step of the development cycle.
+//!
+//! It registers with the coordinator as a TRAINER and polls for training rounds. For a round
+//! it fetches the parent policy (FetchPolicy, SHA-256 checked, cached on disk like a search
+//! worker's policies), replays every critical scenario with the DRF-controlled ego showing the
+//! desired behaviour ([`round::build_demonstrations`]), fine-tunes the parent on its training
+//! data plus the accepted demonstrations ([`round::fine_tune`]), publishes the child with
+//! PublishPolicy naming the round (idempotent by round: a retried round never makes a second
+//! version) and completes the round with every job's outcome. The CPU work runs on a blocking
+//! thread; meanwhile the loop keeps polling with the round named, which extends its lease.
+//!
+//! Everything follows one cancellation token: cancelling it (SIGTERM) stops the fine-tuning
+//! between iterations and hands the round back as a retryable failure, so the next trainer
+//! takes it at once instead of after the lease expires. A revoked lease (it expired and was
+//! granted again) stops the work the same way, without a report: the round is someone
+//! else's now.
+
+pub mod round;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use drfsearch_sim::augment::NamedBehaviour;
+use tokio_util::sync::CancellationToken;
+use tonic::Code;
+use tonic::transport::{Channel, Endpoint};
+use tracing::{Instrument, info, info_span, warn};
+
+use crate::policy::TrainConfig;
+use crate::policy::publish::{Published, publish_round};
+use crate::service::policy_cache::PolicyCache;
+use crate::service::task::PolicyRef;
+
+pub use round::{Outcome, RoundTimings};
+
+/// What a trainer trains on and how.
+#[derive(Debug, Clone)]
+pub struct TrainerSettings {
+    /// The original training data (Lyft-format zarr datasets).
+    pub data: Vec<PathBuf>,
+    /// The desired behaviour the DRF ego shows in the demonstrations.
+    pub behaviour: NamedBehaviour,
+    /// Keep only demonstrations in which the behaviour's follower rule applied.
+    pub require_rule: bool,
+    /// Fine-tuning: iterations, learning rate, seed, and the share of every batch drawn from
+    /// the demonstrations (`augmented_fraction`).
+    pub train: TrainConfig,
+    /// Frames between the starts of consecutive training windows.
+    pub stride: usize,
+}
+
+/// A trainer process's configuration.
+#[derive(Debug, Clone)]
+pub struct TrainerConfig {
+    /// The coordinator's URL (`http://host:port`).
+    pub coordinator: String,
+    /// Free-form name for logs and dashboards.
+    pub name: String,
+    /// Most augmentation jobs in one round.
+    pub max_jobs: u32,
+    /// Rounds' demonstrations and checkpoints (`<work_dir>/round-<id>/`) and the policy cache
+    /// (`<work_dir>/policies/`).
+    pub work_dir: PathBuf,
+    pub settings: TrainerSettings,
+    /// Timeout of each call to the coordinator.
+    pub rpc_timeout: Duration,
+}
+
+/// Why the trainer stopped, or a round could not be trained.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainerError {
+    #[error("trainer setting: {0}")]
+    Setup(String),
+    #[error("coordinator endpoint `{endpoint}`")]
+    Endpoint {
+        endpoint: String,
+        #[source]
+        source: tonic::transport::Error,
+    },
+    #[error("{what}: {} ({:?})", status.message(), status.code())]
+    Rpc { what: String, status: tonic::Status },
+    /// The round's lease is malformed: no retry can fix it.
+    #[error("malformed round: {0}")]
+    BadRound(String),
+    #[error("augmentation: {0}")]
+    Augment(String),
+    #[error("training: {0}")]
+    Training(String),
+    #[error("fetching the parent policy: {0}")]
+    Parent(String),
+    #[error("publishing the child: {0}")]
+    Publish(String),
+    #[error("no demonstration was accepted ({0})")]
+    NothingAccepted(String),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+impl TrainerError {
+    /// Whether another attempt (by this or another trainer) may succeed.
+    fn retryable(&self) -> bool {
+        !matches!(self, Self::BadRound(_) | Self::NothingAccepted(_))
+    }
+}
+
+/// What a trainer reports while it runs.
+#[derive(Debug, Clone)]
+pub enum TrainerEvent {
+    Registered {
+        worker_id: String,
+    },
+    RoundLeased {
+        round_id: String,
+        attempt: u32,
+        jobs: usize,
+        parent: String,
+    },
+    Demonstrations {
+        accepted: usize,
+        rejected: usize,
+    },
+    Iteration {
+        iteration: u64,
+        of: u64,
+        smoothed_loss: f64,
+    },
+    RoundCompleted {
+        round_id: String,
+        child: String,
+        timings: RoundTimings,
+        batch_ids: Vec<String>,
+    },
+    RoundHandedBack {
+        round_id: String,
+        reason: String,
+    },
+}
+
+fn rpc(what: impl Into<String>) -> impl FnOnce(tonic::Status) -> TrainerError {
+    let what = what.into();
+    move |status| TrainerError::Rpc { what, status }
+}
+
+/// Runs a trainer until `shutdown` is cancelled. `on_event` sees its progress (the CLI prints
+/// it; `cycle` waits on it).
+pub async fn run(
+    config: TrainerConfig,
+    shutdown: CancellationToken,
+    on_event: impl Fn(TrainerEvent) + Send + Sync + 'static,
+) -> Result<(), TrainerError> {
+    if config.max_jobs == 0 {
+        return Err(TrainerError::Setup("max_jobs must be at least 1".into()));
+    }
+    config
+        .settings
+        .train
+        .validate()
+        .map_err(|e| TrainerError::Setup(e.to_string()))?;
+    let endpoint = Endpoint::from_shared(config.coordinator.clone())
+        .map_err(|source| TrainerError::Endpoint {
+            endpoint: config.coordinator.clone(),
+            source,
+        })?
+        .connect_timeout(config.rpc_timeout)
+        .timeout(config.rpc_timeout);
+    let client = WorkServiceClient::new(endpoint.connect_lazy())
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let span = info_span!("trainer", name = %config.name);
+    Loop {
+        policies: PolicyCache::new(config.work_dir.join("policies"), 1),
+        config,
+        client,
+        on_event: std::sync::Arc::new(on_event),
+    }
+    .run(shutdown)
+    .instrument(span)
+    .await
+}
+
+struct Loop<F> {
+    config: TrainerConfig,
+    client: WorkServiceClient<Channel>,
+    policies: PolicyCache,
+    on_event: std::sync::Arc<F>,
+}
+
+/// Waits `d` or until `shutdown`; false when shut down.
+async fn pause(d: Duration, shutdown: &CancellationToken) -> bool {
+    tokio::select! {
+        _ = shutdown.cancelled() => false,
+        _ = tokio::time::sleep(d) => true,
+    }
+}
+
+impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
+    async fn run(mut self, shutdown: CancellationToken) -> Result<(), TrainerError> {
+        let Some(worker) = self.register(&shutdown).await? else {
+            return Ok(());
+        };
+        (self.on_event)(TrainerEvent::Registered {
+            worker_id: worker.clone(),
+        });
+        let mut idle = Duration::from_millis(200);
+        while !shutdown.is_cancelled() {
+            let poll = self
+                .client
+                .poll_training_round(pb::PollTrainingRoundRequest {
+                    worker_id: worker.clone(),
+                    max_jobs: self.config.max_jobs,
+                    active: None,
+                })
+                .await;
+            let r = match poll {
+                Ok(r) => r.into_inner(),
+                Err(s) if transient(&s) => {
+                    warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
+                    if !pause(idle, &shutdown).await {
+                        break;
+                    }
+                    idle = (idle * 2).min(Duration::from_secs(5));
+                    continue;
+                }
+                Err(s) => return Err(rpc("polling for a training round")(s)),
+            };
+            idle = Duration::from_millis(200);
+            match r.round {
+                Some(round) => self.round(&worker, round, &shutdown).await?,
+                None => {
+                    let wait = Duration::from_millis(r.poll_after_ms.clamp(50, 5_000));
+                    if !pause(wait, &shutdown).await {
+                        break;
+                    }
+                }
+            }
+        }
+        info!("trainer stopped");
+        Ok(())
+    }
+
+    /// Registers (retrying while the coordinator is unreachable); None when shut down first.
+    async fn register(
+        &mut self,
+        shutdown: &CancellationToken,
+    ) -> Result<Option<String>, TrainerError> {
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            let req = pb::RegisterWorkerRequest {
+                protocol_version: PROTOCOL_VERSION,
+                role: pb::WorkerRole::Trainer as i32,
+                capacity: 1,
+                name: self.config.name.clone(),
+            };
+            let res = tokio::select! {
+                _ = shutdown.cancelled() => return Ok(None),
+                r = self.client.register_worker(req) => r,
+            };
+            match res {
+                Ok(r) => {
+                    let id = r.into_inner().worker_id;
+                    info!(worker = %id, "trainer registered");
+                    return Ok(Some(id));
+                }
+                Err(s) if transient(&s) => {
+                    warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
+                    if !pause(backoff, shutdown).await {
+                        return Ok(None);
+                    }
+                    backoff = (backoff * 2).min(Duration::from_secs(5));
+                }
+                Err(s) => return Err(rpc("registering as a trainer")(s)),
+            }
+        }
+    }
+
+    /// Trains one round while keeping its lease, then reports it.
+    async fn round(
+        &mut self,
+        worker: &str,
+        round: pb::TrainingRound,
+        shutdown: &CancellationToken,
+    ) -> Result<(), TrainerError> {
+        let id = round.round_id.clone();
+        let attempt = round.attempt;
+        (self.on_event)(TrainerEvent::RoundLeased {
+            round_id: id.clone(),
+            attempt,
+            jobs: round.jobs.len(),
+            parent: round.parent_version.clone(),
+        });
+        let span = info_span!("round", round = %id, attempt);
+        // Stops the work on shutdown or when the lease is revoked.
+        let stop = shutdown.child_token();
+        let keepalive = {
+            let mut client = self.client.clone();
+            let (worker, id, stop) = (worker.to_string(), id.clone(), stop.clone());
+            let every = Duration::from_millis(
+                (round.deadline_unix_ms - now_ms()).clamp(300, 60_000) as u64 / 3,
+            );
+            tokio::spawn(async move {
+                loop {
+                    if !pause(every, &stop).await {
+                        return false;
+                    }
+                    let r = client
+                        .poll_training_round(pb::PollTrainingRoundRequest {
+                            worker_id: worker.clone(),
+                            max_jobs: 1,
+                            active: Some(pb::RoundRef {
+                                round_id: id.clone(),
+                                attempt,
+                            }),
+                        })
+                        .await;
+                    match r {
+                        Ok(r) if r.get_ref().revoked => {
+                            warn!(round = %id, "round revoked; dropping the work");
+                            stop.cancel();
+                            return true;
+                        }
+                        Ok(_) => {}
+                        Err(s) => warn!(round = %id, cause = %s.message(), "heartbeat failed"),
+                    }
+                }
+            })
+        };
+        let result = self.train(round, &stop).instrument(span).await;
+        stop.cancel();
+        let revoked = keepalive.await.unwrap_or(false);
+        let outcome = match result {
+            Ok((child, outcomes, timings)) => {
+                let r = self
+                    .complete(
+                        worker,
+                        &id,
+                        attempt,
+                        pb::complete_training_round_request::Outcome::Result(pb::RoundResult {
+                            published_version: child.clone(),
+                            jobs: outcomes
+                                .iter()
+                                .map(|o| pb::JobOutcome {
+                                    job_id: o.job_id.clone(),
+                                    accepted: o.accepted,
+                                    rejection: o.rejection.clone().unwrap_or_default(),
+                                })
+                                .collect(),
+                        }),
+                    )
+                    .await?;
+                if r.stale {
+                    warn!(round = %id, "completion was stale (the round is someone else's now)");
+                } else {
+                    (self.on_event)(TrainerEvent::RoundCompleted {
+                        round_id: id.clone(),
+                        child,
+                        timings,
+                        batch_ids: r.batch_ids,
+                    });
+                }
+                return Ok(());
+            }
+            Err(e) => e,
+        };
+        if revoked {
+            return Ok(());
+        }
+        let reason = match &outcome {
+            TrainerError::Cancelled => "trainer shutting down: round handed back".to_string(),
+            e => format!("{e}"),
+        };
+        warn!(round = %id, reason = %reason, "round not trained");
+        self.complete(
+            worker,
+            &id,
+            attempt,
+            pb::complete_training_round_request::Outcome::Failure(pb::ShardFailure {
+                retryable: outcome.retryable(),
+                reason: reason.clone(),
+            }),
+        )
+        .await?;
+        (self.on_event)(TrainerEvent::RoundHandedBack {
+            round_id: id,
+            reason,
+        });
+        Ok(())
+    }
+
+    async fn complete(
+        &mut self,
+        worker: &str,
+        id: &str,
+        attempt: u32,
+        outcome: pb::complete_training_round_request::Outcome,
+    ) -> Result<pb::CompleteTrainingRoundResponse, TrainerError> {
+        self.client
+            .complete_training_round(pb::CompleteTrainingRoundRequest {
+                worker_id: worker.to_string(),
+                round_id: id.to_string(),
+                attempt,
+                outcome: Some(outcome),
+            })
+            .await
+            .map(|r| r.into_inner())
+            .map_err(rpc(format!("completing round {id}")))
+    }
+
+    /// Demonstrations, fine-tuning and publishing; returns the child version.
+    async fn train(
+        &mut self,
+        round: pb::TrainingRound,
+        stop: &CancellationToken,
+    ) -> Result<(String, Vec<Outcome>, RoundTimings), TrainerError> {
+        let dir = self
+            .config
+            .work_dir
+            .join(format!("round-{}", round.round_id));
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| TrainerError::Setup(format!("{}: {e}", dir.display())))?;
+        let settings = self.config.settings.clone();
+        let (round, dir, demos) = {
+            let (behaviour, rule) = (settings.behaviour.clone(), settings.require_rule);
+            tokio::task::spawn_blocking(move || {
+                let d = round::build_demonstrations(&round, &behaviour, rule, &dir);
+                (round, dir, d)
+            })
+            .await
+            .map_err(|e| TrainerError::Augment(format!("demonstration task: {e}")))?
+        };
+        let demos = demos?;
+        let accepted = demos.outcomes.iter().filter(|o| o.accepted).count();
+        (self.on_event)(TrainerEvent::Demonstrations {
+            accepted,
+            rejected: demos.outcomes.len() - accepted,
+        });
+        let mut timings = RoundTimings {
+            demonstrations: demos.elapsed,
+            ..RoundTimings::default()
+        };
+        if !round.published_version.is_empty() {
+            info!(child = %round.published_version, "an earlier attempt published the child; completing");
+            return Ok((round.published_version.clone(), demos.outcomes, timings));
+        }
+        if accepted == 0 {
+            let mut reasons: Vec<String> = demos
+                .outcomes
+                .iter()
+                .filter_map(|o| o.rejection.clone())
+                .collect();
+            reasons.sort();
+            reasons.dedup();
+            return Err(TrainerError::NothingAccepted(format!(
+                "{} rejected: {}",
+                demos.outcomes.len(),
+                reasons.join("; ")
+            )));
+        }
+        let parent = PolicyRef {
+            version: round.parent_version.clone(),
+            sha256: round.parent_sha256.to_ascii_lowercase(),
+        };
+        let parent_dir = self
+            .policies
+            .fetch_folder(&parent, &mut self.client)
+            .await
+            .map_err(|e| TrainerError::Parent(e.to_string()))?;
+        let (ck, elapsed) = {
+            let (stop, events) = (stop.clone(), self.on_event.clone());
+            let round_id = round.round_id.clone();
+            let datasets = demos.datasets.clone();
+            tokio::task::spawn_blocking(move || {
+                round::fine_tune(
+                    &settings,
+                    &parent_dir,
+                    &datasets,
+                    &round_id,
+                    &dir.join("train"),
+                    &stop,
+                    |iteration, of, smoothed_loss| {
+                        if iteration % 10 == 0 || iteration == of {
+                            events(TrainerEvent::Iteration {
+                                iteration,
+                                of,
+                                smoothed_loss,
+                            });
+                        }
+                    },
+                )
+            })
+            .await
+            .map_err(|e| TrainerError::Training(format!("training task: {e}")))??
+        };
+        timings.fine_tuning = elapsed;
+        let started = std::time::Instant::now();
+        let published = publish_round(
+            &mut self.client,
+            &ck,
+            &round.round_id,
+            &round.parent_version,
+        )
+        .await
+        .map_err(|e| TrainerError::Publish(format!("{e:#}")))?;
+        timings.publishing = started.elapsed();
+        let child = match published {
+            Published::Registered { version, .. } | Published::AlreadyRegistered { version } => {
+                version
+            }
+        };
+        Ok((child, demos.outcomes, timings))
+    }
+}
+
+fn transient(s: &tonic::Status) -> bool {
+    matches!(
+        s.code(),
+        Code::Unavailable | Code::Unknown | Code::DeadlineExceeded
+    )
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}

@@ -1,0 +1,222 @@
+//! One training round's CPU work, off the async runtime: the round's demonstrations (each
+//! critical scenario replayed with the DRF-controlled ego, checked, written as Lyft-format
+//! scenes with provenance) and the parent fine-tuned on its training data plus them.
+//!
+//! Demonstrations unroll the window the lease carries (exactly what the search unrolled); only
+//! writing them needs the source dataset, for the logged history frames before the window. A
+//! job whose scene came inline (no dataset on this side) is therefore rejected with that reason
+//! rather than failing the round.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::TrackId;
+use drfsearch_sim::augment::{
+    AugmentConfig, CriticalPick, Demonstration, DrfEgo, NamedBehaviour, ResolvedPick, demonstrate,
+    write_demonstrations,
+};
+use drfsearch_sim::drf::{BinaryPalette, DrfParams};
+use drfsearch_sim::metrics::MetricsConfig;
+use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::zarr::ZarrDataset;
+use tokio_util::sync::CancellationToken;
+
+use super::{TrainerError, TrainerSettings};
+use crate::policy::publish::{CheckpointPolicy, read_checkpoint};
+use crate::policy::run::{self, final_dir};
+use crate::policy::{Device, Trainer};
+
+/// One job's outcome, as CompleteTrainingRound reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Outcome {
+    pub job_id: String,
+    /// The demonstration was accepted and trained on.
+    pub accepted: bool,
+    pub rejection: Option<String>,
+}
+
+/// Where a round's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RoundTimings {
+    pub demonstrations: Duration,
+    pub fine_tuning: Duration,
+    pub publishing: Duration,
+}
+
+/// A round's demonstrations, written.
+#[derive(Debug)]
+pub struct Demonstrations {
+    pub outcomes: Vec<Outcome>,
+    /// One augmented dataset per source dataset with an accepted demonstration.
+    pub datasets: Vec<PathBuf>,
+    pub elapsed: Duration,
+}
+
+fn bad_job(job: &pb::TrainingJob, field: &str, reason: impl std::fmt::Display) -> TrainerError {
+    TrainerError::BadRound(format!("job {} field `{field}`: {reason}", job.job_id))
+}
+
+/// The pick, its exact window and the search's palette and thresholds of one job.
+fn job_parts(
+    job: &pb::TrainingJob,
+) -> Result<(CriticalPick, ResolvedPick, BinaryPalette, MetricsConfig), TrainerError> {
+    let sc = job
+        .scenario
+        .as_ref()
+        .ok_or_else(|| bad_job(job, "scenario", "required"))?;
+    let scenario = Scenario::try_from(sc).map_err(|e| bad_job(job, "scenario", e))?;
+    let params = |p: Option<&pb::DrfParams>, f: &str| {
+        let p = p.ok_or_else(|| bad_job(job, f, "required"))?;
+        DrfParams::try_from(p).map_err(|e| bad_job(job, f, e))
+    };
+    let palette = BinaryPalette {
+        clear: params(job.cautious.as_ref(), "cautious")?,
+        set: params(job.aggressive.as_ref(), "aggressive")?,
+    };
+    let metrics = match &job.metrics {
+        Some(m) => MetricsConfig::try_from(m).map_err(|e| bad_job(job, "metrics", e))?,
+        None => MetricsConfig::default(),
+    };
+    let agents: Vec<TrackId> = job.agent_track_ids.iter().map(|t| TrackId(*t)).collect();
+    if job.combination_index >> agents.len().min(63) != 0 {
+        return Err(bad_job(
+            job,
+            "combination_index",
+            format!(
+                "{} needs more than {} agents",
+                job.combination_index,
+                agents.len()
+            ),
+        ));
+    }
+    let pick = CriticalPick {
+        scene: scenario.scene_index,
+        start_frame: scenario.start_frame,
+        steps: scenario.steps,
+        agents: agents.clone(),
+        m: None,
+        combination: job.combination_index,
+    };
+    Ok((pick, ResolvedPick { scenario, agents }, palette, metrics))
+}
+
+/// Replays every job of `round` with `behaviour` and writes the accepted demonstrations under
+/// `dir` (one `aug-<n>.zarr` per source dataset). Blocking.
+pub fn build_demonstrations(
+    round: &pb::TrainingRound,
+    behaviour: &NamedBehaviour,
+    require_rule: bool,
+    dir: &Path,
+) -> Result<Demonstrations, TrainerError> {
+    let started = Instant::now();
+    let ego = DrfEgo::new(behaviour.clone())
+        .map_err(|e| TrainerError::Setup(format!("behaviour `{}`: {e}", behaviour.name)))?;
+    let mut outcomes = Vec::with_capacity(round.jobs.len());
+    // Accepted demonstrations by source dataset (with the config they were built with).
+    let mut by_source: BTreeMap<String, (AugmentConfig, Vec<Demonstration>)> = BTreeMap::new();
+    for job in &round.jobs {
+        let (pick, resolved, palette, metrics) = job_parts(job)?;
+        let Some(source) = job.dataset.as_ref().map(|d| d.dataset_path.clone()) else {
+            outcomes.push(Outcome {
+                job_id: job.job_id.clone(),
+                accepted: false,
+                rejection: Some(
+                    "inline scene: no dataset to take the logged history frames from".into(),
+                ),
+            });
+            continue;
+        };
+        let cfg = AugmentConfig {
+            palette,
+            metrics,
+            require_rule,
+            ..AugmentConfig::default()
+        };
+        if pick.start_frame < cfg.history {
+            outcomes.push(Outcome {
+                job_id: job.job_id.clone(),
+                accepted: false,
+                rejection: Some(format!(
+                    "the window starts at frame {}: fewer than the {} logged history frames a \
+                     demonstration keeps",
+                    pick.start_frame, cfg.history
+                )),
+            });
+            continue;
+        }
+        let demo = demonstrate(&pick, resolved, &ego, &cfg)
+            .map_err(|e| TrainerError::Augment(format!("job {}: {e}", job.job_id)))?;
+        outcomes.push(Outcome {
+            job_id: job.job_id.clone(),
+            accepted: demo.rejection.is_none(),
+            rejection: demo.rejection.map(|r| r.as_str().to_string()),
+        });
+        if demo.rejection.is_none() {
+            by_source
+                .entry(source)
+                .or_insert_with(|| (cfg, Vec::new()))
+                .1
+                .push(demo);
+        }
+    }
+    let mut datasets = Vec::new();
+    for (i, (source, (cfg, demos))) in by_source.iter().enumerate() {
+        let ds = ZarrDataset::open(source)
+            .map_err(|e| TrainerError::Augment(format!("source dataset {source}: {e}")))?;
+        let out = dir.join(format!("aug-{i}.zarr"));
+        write_demonstrations(&out, &ds, demos, behaviour, cfg, true)
+            .map_err(|e| TrainerError::Augment(format!("writing {}: {e}", out.display())))?;
+        datasets.push(out);
+    }
+    Ok(Demonstrations {
+        outcomes,
+        datasets,
+        elapsed: started.elapsed(),
+    })
+}
+
+/// Fine-tunes the parent checkpoint in `parent_dir` on the trainer's data plus `augmented`,
+/// saving into `out` (`out/final` at the end). Checks `cancel` between iterations. Blocking.
+pub fn fine_tune(
+    settings: &TrainerSettings,
+    parent_dir: &Path,
+    augmented: &[PathBuf],
+    round_id: &str,
+    out: &Path,
+    cancel: &CancellationToken,
+    mut progress: impl FnMut(u64, u64, f64),
+) -> Result<(CheckpointPolicy, Duration), TrainerError> {
+    let started = Instant::now();
+    let cfg = settings.train.clone();
+    let (data, prints) = run::training_data(&settings.data, augmented, &cfg, settings.stride)
+        .map_err(|e| TrainerError::Training(format!("loading training data: {e}")))?;
+    let mut trainer =
+        Trainer::fine_tune(parent_dir, &cfg, data, prints, &Device::Cpu).map_err(|e| {
+            TrainerError::Training(format!("fine-tuning {}: {e}", parent_dir.display()))
+        })?;
+    trainer.set_round(round_id);
+    let mut smoothed = 0.0;
+    while trainer.iteration() < cfg.iterations {
+        if cancel.is_cancelled() {
+            return Err(TrainerError::Cancelled);
+        }
+        let s = trainer.step().map_err(|e| {
+            TrainerError::Training(format!("iteration {}: {e}", trainer.iteration()))
+        })?;
+        smoothed = if s.iteration == 1 {
+            s.loss
+        } else {
+            0.95 * smoothed + 0.05 * s.loss
+        };
+        progress(s.iteration, cfg.iterations, smoothed);
+    }
+    let dir = final_dir(out);
+    trainer
+        .save(&dir)
+        .map_err(|e| TrainerError::Training(format!("saving {}: {e}", dir.display())))?;
+    let ck = read_checkpoint(&dir)
+        .map_err(|e| TrainerError::Training(format!("verifying {}: {e}", dir.display())))?;
+    Ok((ck, started.elapsed()))
+}
