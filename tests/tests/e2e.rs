@@ -1,8 +1,8 @@
 //! The workspace's integration tests, all in one binary so CI links a single test executable:
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
-//! checkpoints (`publish`) and l5kit reading
-//! augmented demonstrations (`l5kit_reader`).
+//! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`) and the
+//! closed cycle with a real trainer (`trainer`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -18,4 +18,5 @@ mod e2e {
     mod python_client;
     mod reference_behaviours;
     mod search;
+    mod trainer;
 }

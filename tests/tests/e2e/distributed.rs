@@ -83,6 +83,10 @@ impl RunningCoordinator {
         self.coordinator.store.close().await;
     }
 
+    pub(super) fn coordinator(&self) -> &Arc<Coordinator> {
+        &self.coordinator
+    }
+
     pub(super) async fn client(&self) -> SearchServiceClient<Channel> {
         let ch = Channel::from_shared(format!("http://{}", self.addr))
             .expect("uri")

@@ -40,6 +40,7 @@ fn fresh_checkpoint(dir: &Path, seed: u64) -> Manifest {
         iteration: 0,
         datasets: &[],
         parent: None,
+        round: None,
     };
     checkpoint::save(dir, &params::named_tensors(&varmap), None, &info).expect("save")
 }

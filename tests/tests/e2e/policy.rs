@@ -247,6 +247,7 @@ fn save_then_load_gives_bit_identical_outputs_and_damage_is_rejected() {
         iteration: 0,
         datasets: &[],
         parent: None,
+        round: None,
     };
     let manifest = checkpoint::save(&ck, &weights, None, &info).expect("save");
     // Saving is deterministic: the same weights give the same file hash.

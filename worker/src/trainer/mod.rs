@@ -95,6 +95,9 @@ pub enum TrainerError {
     Publish(String),
     #[error("no demonstration was accepted ({0})")]
     NothingAccepted(String),
+    /// The round's scenarios are too short to train on with these settings.
+    #[error("{0}")]
+    TooShort(String),
     #[error("cancelled")]
     Cancelled,
 }
@@ -102,7 +105,10 @@ pub enum TrainerError {
 impl TrainerError {
     /// Whether another attempt (by this or another trainer) may succeed.
     fn retryable(&self) -> bool {
-        !matches!(self, Self::BadRound(_) | Self::NothingAccepted(_))
+        !matches!(
+            self,
+            Self::BadRound(_) | Self::NothingAccepted(_) | Self::TooShort(_)
+        )
     }
 }
 
@@ -292,8 +298,10 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             parent: round.parent_version.clone(),
         });
         let span = info_span!("round", round = %id, attempt);
-        // Stops the work on shutdown or when the lease is revoked.
+        // Stops the work on shutdown, when the lease is revoked, and when this future is
+        // dropped (the keep-alive task and the fine-tuning thread must not outlive it).
         let stop = shutdown.child_token();
+        let _stop_on_drop = stop.clone().drop_guard();
         let keepalive = {
             let mut client = self.client.clone();
             let (worker, id, stop) = (worker.to_string(), id.clone(), stop.clone());

@@ -192,6 +192,17 @@ pub fn fine_tune(
     let cfg = settings.train.clone();
     let (data, prints) = run::training_data(&settings.data, augmented, &cfg, settings.stride)
         .map_err(|e| TrainerError::Training(format!("loading training data: {e}")))?;
+    if data
+        .augmented
+        .as_ref()
+        .is_some_and(|a| a.windows.is_empty())
+    {
+        return Err(TrainerError::TooShort(format!(
+            "the demonstrations give no training window: a window needs {} steps after the \
+             logged history (--unroll-steps + --horizon), longer than the searched windows",
+            cfg.window_steps()
+        )));
+    }
     let mut trainer =
         Trainer::fine_tune(parent_dir, &cfg, data, prints, &Device::Cpu).map_err(|e| {
             TrainerError::Training(format!("fine-tuning {}: {e}", parent_dir.display()))

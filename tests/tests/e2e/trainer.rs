@@ -1,0 +1,307 @@
+//! The closed development cycle over real gRPC and SQLite: a batch searched against the
+//! shipped IL base policy by two real search workers; its critical picks become one training
+//! round; a real trainer (`drfsearch_worker::trainer::run`) replays them with the DRF ego,
+//! fine-tunes the base on the sample plus the demonstrations, publishes the child and completes
+//! the round; the coordinator's re-validation batches run and the cycle table has the parent's
+//! and the child's rows. And a trainer killed mid-round: the round is leased again after its
+//! deadline, the second trainer completes it, and exactly one child exists.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use drfsearch_coordinator::{Config, PolicyVersion};
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use drfsearch_sim::augment::BehaviourSet;
+use drfsearch_worker::policy::TrainConfig;
+use drfsearch_worker::policy::publish::read_checkpoint;
+use drfsearch_worker::trainer::{TrainerConfig, TrainerSettings};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::Channel;
+
+use super::distributed::{
+    RunningCoordinator, config, loopback, request, start_worker, stop_workers, submit,
+    wait_finished,
+};
+
+/// The base policy shipped for `drfsearch cycle`.
+fn base_checkpoint() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/policies/il-small-synth101")
+}
+
+/// M: 2^3 = 8 combinations per window.
+const AGENTS: u32 = 3;
+/// Windows of the sample (at least 10 frames in: demonstrations keep 10 logged frames).
+const STARTS: [u32; 3] = [10, 60, 110];
+
+fn cycle_config(round_lease: Duration) -> Config {
+    Config {
+        round_lease_duration: round_lease,
+        ..config(8)
+    }
+}
+
+/// Registers the shipped base with the coordinator's store; returns its version.
+async fn register_base(c: &RunningCoordinator) -> String {
+    let ck = read_checkpoint(&base_checkpoint()).expect("the shipped base checkpoint loads");
+    c.coordinator()
+        .store
+        .register_policy(
+            &PolicyVersion::parse(&ck.version).expect("version"),
+            &ck.package.manifest_json,
+            &ck.package.weights,
+            &ck.package.sha256(),
+            None,
+            0,
+        )
+        .await
+        .expect("register the base");
+    ck.version
+}
+
+fn trainer(
+    c: &RunningCoordinator,
+    work: &Path,
+    iterations: u64,
+) -> (CancellationToken, JoinHandle<()>) {
+    let settings = TrainerSettings {
+        data: vec![drfsearch_sim::testdata::require_lyft_sample()],
+        behaviour: BehaviourSet::builtin()
+            .get("assertive-when-followed")
+            .expect("behaviour"),
+        require_rule: false,
+        // The searched windows are 20 steps: train on 6 + 10 of them.
+        train: TrainConfig {
+            unroll_steps: 6,
+            horizon: 10,
+            iterations,
+            batch_size: 4,
+            checkpoint_every: 0,
+            augmented_fraction: 0.5,
+            seed: 3,
+            ..TrainConfig::default()
+        },
+        stride: 10,
+    };
+    let cfg = TrainerConfig {
+        coordinator: format!("http://{}", c.addr),
+        name: "test-trainer".into(),
+        max_jobs: 64,
+        work_dir: work.to_path_buf(),
+        settings,
+        rpc_timeout: Duration::from_secs(30),
+    };
+    let token = CancellationToken::new();
+    let handle = tokio::spawn({
+        let t = token.clone();
+        async move {
+            drfsearch_worker::trainer::run(cfg, t, |_| {})
+                .await
+                .expect("trainer run")
+        }
+    });
+    (token, handle)
+}
+
+async fn rounds(client: &mut SearchServiceClient<Channel>) -> Vec<pb::TrainingRoundInfo> {
+    client
+        .list_training_rounds(pb::ListTrainingRoundsRequest::default())
+        .await
+        .expect("list rounds")
+        .into_inner()
+        .rounds
+}
+
+/// Polls until a round has `status` (or panics after `limit`).
+async fn wait_round(
+    client: &mut SearchServiceClient<Channel>,
+    status: pb::RoundStatus,
+    limit: Duration,
+) -> pb::TrainingRoundInfo {
+    let t0 = Instant::now();
+    loop {
+        let rs = rounds(client).await;
+        if let Some(r) = rs.iter().find(|r| r.status() == status) {
+            return r.clone();
+        }
+        assert!(
+            t0.elapsed() < limit,
+            "no round {status:?} after {limit:?}: {rs:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Searches the sample windows against the base with two workers; returns the batch id.
+async fn search(c: &RunningCoordinator, base: &str, dir: &Path) -> String {
+    let mut client = c.client().await;
+    let workers: Vec<_> = (0..2)
+        .map(|i| start_worker(c.addr, &format!("s{i}"), 1, dir))
+        .collect();
+    let batch = submit(&mut client, request(base, &STARTS, AGENTS, "cycle")).await;
+    let b = wait_finished(&mut client, &batch, Duration::from_secs(120)).await;
+    assert_eq!(
+        b.batch.as_ref().map(|s| s.status()),
+        Some(pb::BatchStatus::Succeeded)
+    );
+    stop_workers(workers).await;
+    batch
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_batch_is_retrained_and_revalidated() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let c = RunningCoordinator::start(
+        &dir.path().join("cycle.db"),
+        cycle_config(Duration::from_secs(30)),
+        loopback(),
+    )
+    .await;
+    let base = register_base(&c).await;
+    let mut client = c.client().await;
+    search(&c, &base, dir.path()).await;
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM augmentation_jobs WHERE status = 'pending'")
+            .await,
+        STARTS.len() as i64,
+        "one job per critical pick"
+    );
+
+    let (stop, t) = trainer(&c, &dir.path().join("trainer"), 12);
+    let round = wait_round(&mut client, pb::RoundStatus::Done, Duration::from_secs(180)).await;
+    assert_eq!(round.parent_version, base);
+    assert_eq!(
+        round.jobs,
+        STARTS.len() as u32,
+        "the batch's picks are one round"
+    );
+    assert_eq!(round.accepted + round.rejected, round.jobs);
+    assert_eq!(round.generation, 1);
+    let policies = client
+        .list_policies(pb::ListPoliciesRequest {})
+        .await
+        .expect("list")
+        .into_inner()
+        .policies;
+    let child = policies
+        .iter()
+        .find(|p| p.version == round.child_version)
+        .expect("the child is registered");
+    assert_eq!(
+        child.parent_version, base,
+        "the child's parent is the searched version"
+    );
+    assert_eq!(child.round_id, round.round_id);
+    let manifest: serde_json::Value = serde_json::from_str(&child.manifest_json).expect("manifest");
+    assert_eq!(
+        manifest["round"],
+        round.round_id.as_str(),
+        "the manifest names the round"
+    );
+
+    // Re-validation: critical and log-replay scenes of the child, log replay of the parent,
+    // and the child's fresh search.
+    assert_eq!(round.validation_batch_ids.len(), 2);
+    assert!(!round.search_batch_id.is_empty());
+    let workers: Vec<_> = (0..2)
+        .map(|i| start_worker(c.addr, &format!("v{i}"), 1, dir.path()))
+        .collect();
+    for b in round
+        .validation_batch_ids
+        .iter()
+        .chain(std::iter::once(&round.search_batch_id))
+    {
+        let done = wait_finished(&mut client, b, Duration::from_secs(120)).await;
+        assert_eq!(
+            done.batch.as_ref().map(|s| s.status()),
+            Some(pb::BatchStatus::Succeeded),
+            "{b}"
+        );
+    }
+    stop_workers(workers).await;
+    let table = client
+        .get_cycle_table(pb::GetCycleTableRequest {
+            policy_version: round.child_version.clone(),
+        })
+        .await
+        .expect("cycle table")
+        .into_inner();
+    assert!(!table.incomplete);
+    let rows: Vec<(String, String, u32)> = table
+        .rows
+        .iter()
+        .map(|r| (r.scenario.clone(), r.policy.clone(), r.scenarios))
+        .collect();
+    let n = STARTS.len() as u32;
+    assert_eq!(
+        rows,
+        [
+            ("log-replay".to_string(), "parent".to_string(), n),
+            ("log-replay".into(), "child".into(), n),
+            ("critical".into(), "parent".into(), n),
+            ("critical".into(), "child".into(), n),
+        ]
+    );
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM cycle_table").await,
+        4,
+        "the dashboard view has the same four rows"
+    );
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM policy_lineage WHERE round_id IS NOT NULL")
+            .await,
+        1
+    );
+    // max_generations = 1: the child's search queues no further round.
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM augmentation_jobs WHERE status = 'pending'")
+            .await,
+        0
+    );
+    stop.cancel();
+    t.await.expect("trainer task");
+    c.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_trainer_killed_mid_round_makes_exactly_one_child() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let c = RunningCoordinator::start(
+        &dir.path().join("killed.db"),
+        cycle_config(Duration::from_secs(2)),
+        loopback(),
+    )
+    .await;
+    let base = register_base(&c).await;
+    let mut client = c.client().await;
+    search(&c, &base, dir.path()).await;
+
+    // The first trainer would fine-tune for a very long time; it dies mid-round, without
+    // handing the round back (its task is aborted, as a crash would).
+    let (_stop, first) = trainer(&c, &dir.path().join("t1"), 1_000_000);
+    let leased = wait_round(
+        &mut client,
+        pb::RoundStatus::Leased,
+        Duration::from_secs(60),
+    )
+    .await;
+    assert_eq!(leased.attempts, 1);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    first.abort();
+    let _ = first.await;
+
+    let (stop, second) = trainer(&c, &dir.path().join("t2"), 8);
+    let done = wait_round(&mut client, pb::RoundStatus::Done, Duration::from_secs(180)).await;
+    assert_eq!(done.round_id, leased.round_id, "the same round");
+    assert_eq!(done.attempts, 2, "leased again after its deadline");
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM policies WHERE round_id IS NOT NULL")
+            .await,
+        1,
+        "exactly one child version"
+    );
+    stop.cancel();
+    second.await.expect("trainer task");
+    c.stop().await;
+}
