@@ -1,4 +1,5 @@
-//! Why a rendering failed: bad options, a rollout that does not fit its scenario, or output.
+//! Why a rendering failed: bad options, a rollout that does not fit its scenario, a panel of a
+//! comparison that does not fit, or output.
 
 use std::path::PathBuf;
 
@@ -18,6 +19,18 @@ pub enum RenderError {
         expected: usize,
         got: usize,
     },
+    /// One panel of a comparison is wrong; `source` says how (a [`RenderError::Mismatch`]
+    /// names the field).
+    #[error("comparison panel {index} (`{title}`): {source}")]
+    Panel {
+        index: usize,
+        title: String,
+        #[source]
+        source: Box<RenderError>,
+    },
+    /// The bundled font did not load (a broken build, never bad input).
+    #[error("the bundled font `{name}` does not parse: {reason}")]
+    Font { name: &'static str, reason: String },
     #[error("encoding {format} failed: {source}")]
     Encode {
         format: &'static str,

@@ -1,7 +1,8 @@
 //! One frame: the layers of a top-down picture of step `t`, bottom to top.
 //!
 //! Background, heat map, the ego's logged path, its simulated path so far, the planned
-//! trajectory, log-replayed agents, controlled agents, the ego, and the scale bar.
+//! trajectory, log-replayed agents, controlled agents, the ego, collision markers, the scale
+//! bar, the clock box and the legend (the overlays only when asked for).
 
 use tiny_skia::Pixmap;
 
@@ -9,7 +10,9 @@ use crate::geometry::{Pose2, Vec2};
 use crate::render::canvas::Canvas;
 use crate::render::heat::draw_heat;
 use crate::render::options::RenderOptions;
+use crate::render::overlay::{self, CollisionMark, LegendEntry};
 use crate::render::style::{self, Style};
+use crate::render::text::Fonts;
 use crate::render::view::{View, scale_bar_metres};
 use crate::rollout::Rollout;
 use crate::scenario::Scenario;
@@ -32,6 +35,15 @@ pub(crate) struct FrameInput<'a> {
     pub t: usize,
     pub planned: Option<&'a [Pose2]>,
     pub heat: Option<&'a dyn Fn(Vec2) -> f64>,
+    pub overlay: Option<Overlay<'a>>,
+}
+
+/// What the overlays of one frame need (drawn as `opts.overlays` says).
+pub(crate) struct Overlay<'a> {
+    pub fonts: &'static Fonts,
+    pub title: Option<&'a str>,
+    pub marks: &'a [CollisionMark],
+    pub legend: &'a [LegendEntry],
 }
 
 /// Renders the frame; returns `None` only if the pixmap cannot be allocated.
@@ -96,8 +108,23 @@ pub(crate) fn draw(input: &FrameInput<'_>) -> Option<Pixmap> {
         style::EGO,
         EGO_OUTLINE_PX,
     );
+    let overlays = &opts.overlays;
+    if let Some(o) = &input.overlay
+        && overlays.collisions
+    {
+        overlay::draw_marks(&mut c, o.marks, input.t);
+    }
     if opts.draw_scale_bar {
         draw_scale_bar(&mut c);
+    }
+    if let Some(o) = &input.overlay {
+        if overlays.clock {
+            let lines = overlay::clock_lines(input.scenario, input.rollout, o.marks, input.t);
+            overlay::draw_clock(&mut pixmap, o.fonts, opts, o.title, &lines);
+        }
+        if overlays.legend {
+            overlay::draw_legend(&mut pixmap, o.fonts, opts, o.legend);
+        }
     }
     Some(pixmap)
 }

@@ -145,6 +145,53 @@ impl Default for HeatOptions {
     }
 }
 
+/// Annotations drawn over the scene, all off by default (so plain renders stay as they were).
+///
+/// They make a frame readable on its own, as in the seed paper's Fig. 4: which moment it is,
+/// how fast the ego goes, where it collided, and what the colours mean. Text sizes follow the
+/// image like line widths do (the sizes below are at 800 px).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OverlayOptions {
+    /// A box in the top-left corner: the title (where one is given), the time `t = 1.3 s`,
+    /// `step k/N`, the ego's speed in m/s and, from the first collision on, what it hit.
+    pub clock: bool,
+    /// A marker at the place of each collision (the first with each agent), from its frame on.
+    pub collisions: bool,
+    /// A legend of the colours in the bottom-right corner.
+    pub legend: bool,
+    /// Body text height in pixels at 800 px (titles are a little larger).
+    pub text_px: f32,
+}
+
+impl Default for OverlayOptions {
+    fn default() -> Self {
+        Self {
+            clock: false,
+            collisions: false,
+            legend: false,
+            text_px: 15.0,
+        }
+    }
+}
+
+impl OverlayOptions {
+    /// Every overlay on (what a comparison uses).
+    pub fn all() -> Self {
+        Self {
+            clock: true,
+            collisions: true,
+            legend: true,
+            ..Self::default()
+        }
+    }
+
+    /// Whether anything at all is drawn.
+    pub fn any(&self) -> bool {
+        self.clock || self.collisions || self.legend
+    }
+}
+
 /// Everything that decides how a frame looks.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -170,6 +217,8 @@ pub struct RenderOptions {
     /// Shades for controlled agents by track; unlisted controlled agents are plain blue.
     pub track_styles: BTreeMap<TrackId, BehaviourLabel>,
     pub heat: HeatOptions,
+    /// Time, speed, collision markers and legend (none by default).
+    pub overlays: OverlayOptions,
 }
 
 impl Default for RenderOptions {
@@ -187,6 +236,7 @@ impl Default for RenderOptions {
             frame_delay_ms: 100,
             track_styles: BTreeMap::new(),
             heat: HeatOptions::default(),
+            overlays: OverlayOptions::default(),
         }
     }
 }
@@ -247,6 +297,13 @@ impl RenderOptions {
             return Err(bad(
                 "heat.opacity",
                 format!("{} is outside [0, 1]", h.opacity),
+            ));
+        }
+        let t = self.overlays.text_px;
+        if !(t.is_finite() && (4.0..=200.0).contains(&t)) {
+            return Err(bad(
+                "overlays.text_px",
+                format!("{t} px is outside 4..=200"),
             ));
         }
         Ok(())

@@ -10,7 +10,7 @@ use tiny_skia::Pixmap;
 
 use crate::render::heat::ramp_pixel;
 use crate::render::options::{HeatOptions, Rgb};
-use crate::render::style::FIXED_COLOURS;
+use crate::render::style::{FIXED_COLOURS, LABEL_BOX, OVERLAY_COLOURS, TEXT};
 
 const BITS: u32 = 5;
 const LEVELS: usize = 1 << BITS;
@@ -47,6 +47,19 @@ fn bucket(r: u8, g: u8, b: u8) -> usize {
 impl Palette {
     /// The palette for frames on `background` with heat drawn as `heat` says.
     pub fn new(background: Rgb, heat: &HeatOptions) -> Self {
+        Self::build(background, heat, &[])
+    }
+
+    /// The palette for frames that also carry overlays: their colours, their blends with the
+    /// background and with the white label boxes, and the text's blends with those boxes are
+    /// exact too (anti-aliased text stays crisp).
+    pub fn with_overlays(background: Rgb, heat: &HeatOptions) -> Self {
+        Self::build(background, heat, &OVERLAY_COLOURS)
+    }
+
+    /// `extra` colours come right after the fixed ones (with their blends); without any the
+    /// palette is exactly what it always was.
+    fn build(background: Rgb, heat: &HeatOptions, extra: &[Rgb]) -> Self {
         let mut colours: Vec<Rgb> = Vec::with_capacity(256);
         let push = |c: Rgb, colours: &mut Vec<Rgb>| {
             if colours.len() < 256 && !colours.contains(&c) {
@@ -60,6 +73,17 @@ impl Palette {
         for c in FIXED_COLOURS {
             for s in [0.25, 0.5, 0.75] {
                 push(blend(background, c, s), &mut colours);
+            }
+        }
+        for &c in extra {
+            push(c, &mut colours);
+        }
+        if !extra.is_empty() {
+            for &c in extra.iter().chain([&TEXT]) {
+                for s in [0.25, 0.5, 0.75] {
+                    push(blend(background, c, s), &mut colours);
+                    push(blend(LABEL_BOX.fill, c, s), &mut colours);
+                }
             }
         }
         for k in 0..12 {
@@ -105,7 +129,13 @@ impl Palette {
             }
             *slot = best.1 as u8;
         }
-        // The exact colours own their buckets, the background above all.
+        // The exact colours own their buckets, the background above all, then the fixed
+        // colours, then the overlays' colours.
+        for c in extra.iter().rev() {
+            if let Some(i) = colours.iter().position(|x| x == c) {
+                lut[bucket(c.0[0], c.0[1], c.0[2])] = i as u8;
+            }
+        }
         for (i, c) in colours
             .iter()
             .enumerate()

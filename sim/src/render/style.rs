@@ -51,6 +51,30 @@ pub(crate) const SIMULATED_PATH: Rgb = Rgb::new(0xa0, 0x14, 0x14);
 pub(crate) const PLANNED_PATH: Rgb = Rgb::new(0xff, 0x8c, 0x00);
 pub(crate) const SCALE_BAR: Rgb = Rgb::new(0x20, 0x20, 0x20);
 
+/// Collision marker (a star at the place of contact), and the text that reports the collision.
+pub(crate) const COLLISION: Style = Style {
+    fill: Rgb::new(0xe8, 0x11, 0x9b),
+    outline: Rgb::new(0x5c, 0x00, 0x40),
+};
+/// Boxes behind overlay text (clock, legend) and their border.
+pub(crate) const LABEL_BOX: Style = Style {
+    fill: Rgb::new(0xff, 0xff, 0xff),
+    outline: Rgb::new(0x9a, 0x9a, 0x9a),
+};
+/// Overlay text.
+pub(crate) const TEXT: Rgb = SCALE_BAR;
+/// The line between the panels of a comparison.
+pub(crate) const SEPARATOR: Rgb = SCALE_BAR;
+
+/// The colours only overlays use. They enter the GIF palette only when an overlay is drawn, so
+/// that renders without overlays keep their palette (and bytes).
+pub(crate) const OVERLAY_COLOURS: [Rgb; 4] = [
+    COLLISION.fill,
+    COLLISION.outline,
+    LABEL_BOX.fill,
+    LABEL_BOX.outline,
+];
+
 /// The heat ramp from the lowest drawn value (0) to saturation (1).
 pub(crate) const HEAT_RAMP: [(f32, Rgb); 3] = [
     (0.0, Rgb::new(0xff, 0xe0, 0x66)),

@@ -11,12 +11,12 @@ use crate::geometry::{Pose2, Vec2};
 use crate::rollout::{Instance, LogReplay, ScriptedEgo, StepView, TrafficModel, unroll};
 use crate::scene::{AgentClass, AgentState, LoggedFrame};
 
-const CONTROLLED_ID: TrackId = TrackId(1);
+pub(super) const CONTROLLED_ID: TrackId = TrackId(1);
 const REPLAYED_ID: TrackId = TrackId(2);
 const PEDESTRIAN_ID: TrackId = TrackId(3);
 
 /// Moves its one agent 1 m along +x per step.
-struct Push([TrackId; 1]);
+pub(super) struct Push(pub(super) [TrackId; 1]);
 
 impl TrafficModel for Push {
     fn controlled(&self) -> &[TrackId] {
@@ -29,7 +29,14 @@ impl TrafficModel for Push {
     }
 }
 
-fn agent(id: TrackId, x: f64, y: f64, class: AgentClass, length: f64, width: f64) -> AgentState {
+pub(super) fn agent(
+    id: TrackId,
+    x: f64,
+    y: f64,
+    class: AgentClass,
+    length: f64,
+    width: f64,
+) -> AgentState {
     AgentState {
         track_id: id,
         position: Vec2::new(x, y),
@@ -46,7 +53,7 @@ fn agent(id: TrackId, x: f64, y: f64, class: AgentClass, length: f64, width: f64
 /// 0, so the simulated ego (1 m per step along +x) leaves its logged path at once. A car at
 /// (15, 0) is controlled (pushed 1 m per step, its log stands still), a car at (-10, 8) and a
 /// pedestrian at (10, -10) replay their (static) logs.
-fn synthetic() -> (Scenario, Rollout) {
+pub(super) fn synthetic() -> (Scenario, Rollout) {
     let frames = (0..5)
         .map(|k| LoggedFrame {
             frame_index: k,
@@ -72,13 +79,13 @@ fn synthetic() -> (Scenario, Rollout) {
 
 /// The pixel under world point `p` when the view follows an ego at `ego`, with the default
 /// 800 px / 80 m (10 px per metre) and +y up.
-fn px(ego: Vec2, p: Vec2) -> (u32, u32) {
+pub(super) fn px(ego: Vec2, p: Vec2) -> (u32, u32) {
     let x = 400.0 + (p.x - ego.x) * 10.0;
     let y = 400.0 - (p.y - ego.y) * 10.0;
     (x.floor() as u32, y.floor() as u32)
 }
 
-fn rgb(pix: &Pixmap, (x, y): (u32, u32)) -> [u8; 3] {
+pub(super) fn rgb(pix: &Pixmap, (x, y): (u32, u32)) -> [u8; 3] {
     let c = pix
         .pixel(x, y)
         .expect("pixel inside the image")
@@ -86,11 +93,11 @@ fn rgb(pix: &Pixmap, (x, y): (u32, u32)) -> [u8; 3] {
     [c.red(), c.green(), c.blue()]
 }
 
-fn is_red([r, g, b]: [u8; 3]) -> bool {
+pub(super) fn is_red([r, g, b]: [u8; 3]) -> bool {
     r > 180 && g < 90 && b < 90
 }
 
-fn is_blue([r, g, b]: [u8; 3]) -> bool {
+pub(super) fn is_blue([r, g, b]: [u8; 3]) -> bool {
     b as i32 > r as i32 + 60 && b >= g
 }
 
@@ -377,7 +384,7 @@ fn png_decodes_with_the_right_size_and_pixels() {
     assert!(is_red(rgb(&png, (160, 120))));
 }
 
-fn decode_gif(bytes: &[u8]) -> (u16, u16, Vec<(u16, Vec<u8>)>) {
+pub(super) fn decode_gif(bytes: &[u8]) -> (u16, u16, Vec<(u16, Vec<u8>)>) {
     let mut o = gif::DecodeOptions::new();
     o.set_color_output(gif::ColorOutput::RGBA);
     let mut d = o.read_info(bytes).expect("gif header");

@@ -88,13 +88,25 @@ pub(crate) fn fixed_view(
     if opts.view != ViewMode::Fixed {
         return None;
     }
-    let mut lo = Vec2::new(f64::INFINITY, f64::INFINITY);
-    let mut hi = Vec2::new(f64::NEG_INFINITY, f64::NEG_INFINITY);
-    let points = rollout
+    Some(view_covering(opts, fixed_view_points(scenario, rollout)))
+}
+
+/// The points a fixed view must show: the ego's simulated and logged paths.
+pub(crate) fn fixed_view_points<'a>(
+    scenario: &'a Scenario,
+    rollout: &'a Rollout,
+) -> impl Iterator<Item = Vec2> + 'a {
+    rollout
         .ego
         .iter()
         .map(|p| p.position())
-        .chain(scenario.logged_ego_path().map(|p| p.position()));
+        .chain(scenario.logged_ego_path().map(|p| p.position()))
+}
+
+/// A view that covers `points` with a margin, never narrower than `metres_per_width`.
+pub(crate) fn view_covering(opts: &RenderOptions, points: impl IntoIterator<Item = Vec2>) -> View {
+    let mut lo = Vec2::new(f64::INFINITY, f64::INFINITY);
+    let mut hi = Vec2::new(f64::NEG_INFINITY, f64::NEG_INFINITY);
     for p in points {
         lo = lo.inf(&p);
         hi = hi.sup(&p);
@@ -104,7 +116,7 @@ pub(crate) fn fixed_view(
     let needed = extent.x.max(extent.y * aspect);
     let margin = (FIXED_MARGIN * needed).max(FIXED_MARGIN_MIN_M);
     let width_m = (needed + 2.0 * margin).max(opts.metres_per_width);
-    Some(View::new(0.5 * (lo + hi), width_m, opts.width, opts.height))
+    View::new(0.5 * (lo + hi), width_m, opts.width, opts.height)
 }
 
 /// The scale bar's length for a view this many metres wide: the largest 1, 2 or 5 x 10^k
