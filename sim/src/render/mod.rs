@@ -16,7 +16,7 @@
 //! before and after retraining, for instance, which is how the development cycle ends.
 //!
 //! Drawing uses tiny-skia (anti-aliased paths); GIF frames are mapped onto one fixed palette
-//! ([`palette`]) rather than quantised one by one, which is fast and deterministic, and are
+//! (`palette.rs`) rather than quantised one by one, which is fast and deterministic, and are
 //! rendered and LZW-compressed in parallel. The same inputs always give the same bytes, on
 //! any number of threads.
 //!
@@ -114,7 +114,7 @@ impl std::fmt::Debug for Renderer<'_> {
 }
 
 /// Checks that the rollout was produced from this scenario's window.
-fn check_shapes(scenario: &Scenario, rollout: &Rollout) -> Result<(), RenderError> {
+pub(crate) fn check_shapes(scenario: &Scenario, rollout: &Rollout) -> Result<(), RenderError> {
     let mismatch = |field, expected, got| {
         Err(RenderError::Mismatch {
             field,
@@ -155,7 +155,7 @@ impl<'a> Renderer<'a> {
         check_shapes(scenario, rollout)?;
         let o = &opts.overlays;
         let marks = if o.collisions || o.clock {
-            collision_marks(scenario, rollout)
+            overlay::find_collisions(scenario, rollout)
         } else {
             Vec::new()
         };

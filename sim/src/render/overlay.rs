@@ -23,6 +23,7 @@ use crate::render::canvas::Canvas;
 use crate::render::options::{RenderOptions, Rgb};
 use crate::render::style::{self, Style};
 use crate::render::text::{Fonts, TextStyle, Weight};
+use crate::render::{RenderError, check_shapes};
 use crate::rollout::Rollout;
 use crate::scenario::Scenario;
 use crate::scene::{AgentState, ego_box};
@@ -45,10 +46,18 @@ pub struct CollisionMark {
     pub at: Vec2,
 }
 
-/// The collisions of a rollout, one per agent hit, in the order they happened.
-///
-/// The rollout must fit the scenario (see [`crate::render::Renderer::new`]).
-pub fn collision_marks(scenario: &Scenario, rollout: &Rollout) -> Vec<CollisionMark> {
+/// The collisions of a rollout, one per agent hit, in the order they happened; an error (naming
+/// the field) when the rollout does not fit the scenario.
+pub fn collision_marks(
+    scenario: &Scenario,
+    rollout: &Rollout,
+) -> Result<Vec<CollisionMark>, RenderError> {
+    check_shapes(scenario, rollout)?;
+    Ok(find_collisions(scenario, rollout))
+}
+
+/// [`collision_marks`] for a rollout already checked against its scenario.
+pub(crate) fn find_collisions(scenario: &Scenario, rollout: &Rollout) -> Vec<CollisionMark> {
     let mut marks: Vec<CollisionMark> = Vec::new();
     let mut agents: Vec<AgentState> = Vec::new();
     for (t, pose) in rollout.ego.iter().enumerate().take(rollout.steps + 1) {

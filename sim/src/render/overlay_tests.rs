@@ -90,7 +90,7 @@ fn overlays_are_off_by_default_and_change_nothing_then() {
 #[test]
 fn clock_lines_say_time_step_speed_and_what_was_hit() {
     let (s, r) = crash();
-    let marks = collision_marks(&s, &r);
+    let marks = collision_marks(&s, &r).expect("marks");
     let lines = |t| {
         overlay::clock_lines(&s, &r, &marks, t)
             .into_iter()
@@ -171,7 +171,7 @@ fn legend_shows_every_colour_in_the_bottom_right_corner() {
 #[test]
 fn collisions_are_found_as_the_metrics_find_them() {
     let (s, r) = crash();
-    let marks = collision_marks(&s, &r);
+    let marks = collision_marks(&s, &r).expect("marks");
     assert_eq!(
         marks,
         [CollisionMark {
@@ -188,7 +188,15 @@ fn collisions_are_found_as_the_metrics_find_them() {
         (2, PARKED_ID, CollisionKind::Front)
     );
     let (s, r) = synthetic();
-    assert!(collision_marks(&s, &r).is_empty());
+    assert!(collision_marks(&s, &r).expect("marks").is_empty());
+    let cut = Rollout {
+        ego: r.ego[..2].to_vec(),
+        ..r
+    };
+    assert!(matches!(
+        collision_marks(&s, &cut),
+        Err(RenderError::Mismatch { field: "ego", .. })
+    ));
 }
 
 #[test]
@@ -481,4 +489,12 @@ fn renders_a_comparison_of_the_real_lyft_sample() {
         .save_png("/tmp/drfsearch_compare_sample.png")
         .expect("write /tmp/drfsearch_compare_sample.png");
     std::fs::write("/tmp/drfsearch_compare_sample.gif", &gif).expect("write the sample gif");
+    // The same overlays on a single render (800 px, following the ego).
+    let mut single = with_overlays(OverlayOptions::all());
+    single.track_styles = panels[0].track_styles.clone();
+    Renderer::new(&scenario, &before, &single)
+        .expect("renderer")
+        .with_title("before: stop (parent)")
+        .save_png(12, "/tmp/drfsearch_render_sample_overlays.png")
+        .expect("write /tmp/drfsearch_render_sample_overlays.png");
 }
