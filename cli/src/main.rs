@@ -19,6 +19,10 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The whole development cycle in one process on loopback: search critical scenarios of a
+    /// base policy, retrain it on DRF-augmented demonstrations, re-validate, print the seed
+    /// paper's Table 2 and render one scenario before and after side by side.
+    Cycle(cmd::cycle::Args),
     /// Synthesise a dataset, search one scenario and render the critical unroll: the main job
     /// on a fresh machine, with nothing to start or download.
     Demo(cmd::demo::Args),
@@ -87,6 +91,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Cycle(a) => cmd::cycle::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Search(a) => cmd::search::run(a),
         Command::Inspect(a) => cmd::inspect::run(a),

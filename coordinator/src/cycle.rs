@@ -23,15 +23,16 @@ use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene};
 use crate::store::policies::sha256_hex;
 use crate::store::rounds::RoundJob;
 
-/// Submits round `round`'s re-validation and search batches; returns their ids (validation
-/// first). The round must be done.
-pub async fn revalidate(c: &Coordinator, round: &RoundId) -> Result<Vec<BatchId>> {
+/// Submits round `round`'s re-validation and search batches for its published `child`;
+/// returns their ids (validation first). Called before the round is marked done, so a round
+/// reads `done` only once its batches exist.
+pub async fn revalidate(
+    c: &Coordinator,
+    round: &RoundId,
+    child: &PolicyVersion,
+) -> Result<Vec<BatchId>> {
     let r = c.store.round(round).await?;
-    let Some(child) = r.child.clone() else {
-        return Err(crate::Error::FailedPrecondition(format!(
-            "round {round} has published no version yet"
-        )));
-    };
+    let child = child.clone();
     let jobs = c.store.round_jobs(round).await?;
     // A batch has one set of settings: jobs from several searched batches make one group each.
     let mut by_batch: BTreeMap<BatchId, Vec<RoundJob>> = BTreeMap::new();

@@ -5,6 +5,7 @@ pub mod bench_up;
 pub mod client;
 pub mod coordinator;
 pub mod critical;
+pub mod cycle;
 pub mod demo;
 pub mod eval;
 pub mod inspect;

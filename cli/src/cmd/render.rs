@@ -76,3 +76,34 @@ pub fn write(
     eprintln!("wrote {}", out.display());
     Ok(())
 }
+
+/// The same scenario unrolled before and after retraining, side by side as one GIF at `out`
+/// (the seed paper's Fig. 4): the DRF agents shaded by their behaviour in `combination`.
+pub fn write_before_after(
+    scenario: &drfsearch_sim::scenario::Scenario,
+    agents: &[drfsearch_sim::TrackId],
+    combination: u64,
+    before: (&str, &drfsearch_sim::rollout::Rollout),
+    after: (&str, &drfsearch_sim::rollout::Rollout),
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    use drfsearch_sim::render::{BehaviourLabel, compare};
+    let styles: std::collections::BTreeMap<_, _> = agents
+        .iter()
+        .enumerate()
+        .map(|(i, id)| {
+            let label = if combination >> i & 1 == 1 {
+                BehaviourLabel::Aggressive
+            } else {
+                BehaviourLabel::Cautious
+            };
+            (*id, label)
+        })
+        .collect();
+    let panels = [
+        compare::Panel::new(scenario, before.1, before.0).with_track_styles(styles.clone()),
+        compare::Panel::new(scenario, after.1, after.0).with_track_styles(styles),
+    ];
+    compare::save_gif(&panels, &compare::default_options(), out)
+        .with_context(|| format!("writing {}", out.display()))
+}

@@ -192,6 +192,51 @@ impl WorkApi {
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
+                if !self.c.store.holds_round(&worker, &id, r.attempt).await? {
+                    return stale("completion");
+                }
+                match self.c.store.round_child(&id).await? {
+                    Some(v) if v == child => {}
+                    Some(v) => {
+                        return Err(Error::invalid(
+                            "result.published_version",
+                            format!("round {id} published `{v}`, not `{child}`"),
+                        ));
+                    }
+                    None => {
+                        return Err(Error::invalid(
+                            "result.published_version",
+                            format!(
+                                "`{child}` was not published for round {id} (PublishPolicy \
+                                 with round_id first)"
+                            ),
+                        ));
+                    }
+                }
+                let mut expected: Vec<String> = self
+                    .c
+                    .store
+                    .round_jobs(&id)
+                    .await?
+                    .into_iter()
+                    .map(|j| j.id.0)
+                    .collect();
+                expected.sort_unstable();
+                let mut named: Vec<String> = outcomes.iter().map(|o| o.job.0.clone()).collect();
+                named.sort_unstable();
+                if named != expected {
+                    return Err(Error::invalid(
+                        "result.jobs",
+                        format!(
+                            "must name each of the round's {} jobs once ({} outcomes given)",
+                            expected.len(),
+                            outcomes.len()
+                        ),
+                    ));
+                }
+                // The batches first (idempotent by round), then the outcome: a round reads
+                // `done` only once its re-validation exists.
+                let batches = crate::cycle::revalidate(&self.c, &id, &child).await?;
                 let reported = self
                     .c
                     .store
@@ -210,7 +255,6 @@ impl WorkApi {
                         "training round completed"
                     );
                 }
-                let batches = crate::cycle::revalidate(&self.c, &id).await?;
                 self.c.notify();
                 Ok(pb::CompleteTrainingRoundResponse {
                     stale: false,

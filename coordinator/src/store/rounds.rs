@@ -281,6 +281,21 @@ impl Store {
         Ok(pending as u32)
     }
 
+    /// Whether `round` is leased to `worker` at `attempt`.
+    pub async fn holds_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+    ) -> Result<bool> {
+        let mut c = self
+            .pool()
+            .acquire()
+            .await
+            .map_err(Error::db("acquiring a connection"))?;
+        holds(&mut c, worker, round, attempt).await
+    }
+
     /// The version `round` published, if any.
     pub async fn round_child(&self, round: &RoundId) -> Result<Option<PolicyVersion>> {
         let v: Option<String> =

@@ -1,0 +1,447 @@
+//! `drfsearch cycle`: the whole development cycle in one process on loopback, the product's
+//! main job. A coordinator on a fresh SQLite file, search workers and a trainer (like `up`),
+//! on a seeded synthetic dataset plus the real sample:
+//! 1. the base policy (a `small` checkpoint shipped in `assets/policies/`, trained on the same
+//!    seeded dataset; `--base` takes another) is registered;
+//! 2. a batch searches windows of both datasets against it; every critical pick becomes an
+//!    augmentation job;
+//! 3. when the batch completes the jobs form a training round: the trainer replays them with
+//!    the DRF-controlled ego, fine-tunes the base on the data plus the accepted demonstrations
+//!    and publishes the child;
+//! 4. the coordinator re-validates (critical and log-replay scenes, parent and child, and the
+//!    child's fresh search); then Table 2 is printed and one critical scenario is rendered
+//!    before (parent) and after (child) retraining, side by side, as one GIF.
+//!
+//! Every step is seeded, so the printed table is the same on every run on the same machine.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use drfsearch_coordinator::ids::RoundId;
+use drfsearch_coordinator::{BatchId, Coordinator, PolicyVersion};
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::TrackId;
+use drfsearch_sim::rollout::Rollout;
+use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::search::{SearchConfig, unroll_combination};
+use drfsearch_sim::source::{SceneSource, cut_window};
+use drfsearch_sim::synth::{SynthConfig, generate};
+use drfsearch_sim::zarr::{WriteOptions, write_dataset};
+use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
+
+use crate::cmd::client::{connect, runtime, shutdown_on_signal, status};
+use crate::cmd::rounds::{cycle_table, render_table, table_json};
+use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
+use crate::cmd::submit::{IndexList, parse_list, watch};
+use crate::cmd::trainer::{TrainerOptions, print_event};
+use crate::cmd::worker::WorkerOptions;
+
+/// The base policy shipped with the repository (see `assets/policies/README.md`).
+fn shipped_base() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/policies/il-small-synth101")
+}
+
+/// `drfsearch cycle`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Output folder: database, datasets, the trainer's work, the GIF and `table2.json`.
+    #[arg(long, default_value = "out/cycle", env = "DRFSEARCH_CYCLE_OUT")]
+    pub out: PathBuf,
+    /// The base policy checkpoint folder (default: the shipped `small` policy trained on the
+    /// seeded synthetic dataset).
+    #[arg(long, env = "DRFSEARCH_BASE")]
+    pub base: Option<PathBuf>,
+    /// Scenes of the synthetic training dataset (seeded; the shipped base was trained on 60
+    /// scenes of seed 101).
+    #[arg(long, default_value_t = 60, env = "DRFSEARCH_SYNTH_SCENES")]
+    pub synth_scenes: usize,
+    #[arg(long, default_value_t = 101, env = "DRFSEARCH_SYNTH_SEED")]
+    pub synth_seed: u64,
+    /// Synthetic scenes searched (indices or ranges).
+    #[arg(long, default_value = "0-11", value_parser = parse_list, env = "DRFSEARCH_CYCLE_SCENES")]
+    pub scenes: IndexList,
+    /// Window starts searched in each scene (at least 10: demonstrations keep 10 logged
+    /// frames before the window).
+    #[arg(long, default_value = "10,50", value_parser = parse_list, env = "DRFSEARCH_CYCLE_STARTS")]
+    pub starts: IndexList,
+    /// Window starts searched in the real sample scene.
+    #[arg(long, default_value = "10,60,110", value_parser = parse_list, env = "DRFSEARCH_SAMPLE_STARTS")]
+    pub sample_starts: IndexList,
+    /// M: agents given a DRF behaviour (2^M combinations per window).
+    #[arg(long, default_value_t = 4, env = "DRFSEARCH_AGENTS")]
+    pub agents: u32,
+    /// Search workers in this process.
+    #[arg(long, default_value_t = 2, env = "DRFSEARCH_WORKERS")]
+    pub workers: u32,
+    #[command(flatten)]
+    pub trainer: TrainerOptions,
+    #[command(flatten)]
+    pub worker: WorkerOptions,
+    /// Print Table 2 as JSON on stdout instead of a table.
+    #[arg(long, env = "DRFSEARCH_JSON")]
+    pub json: bool,
+}
+
+/// Where the phases' time went.
+#[derive(Debug, Default)]
+struct Phases(Vec<(&'static str, Duration)>);
+
+impl Phases {
+    fn done(&mut self, what: &'static str, since: Instant) {
+        let d = since.elapsed();
+        eprintln!("== {what}: {:.1} s", d.as_secs_f64());
+        self.0.push((what, d));
+    }
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.starts
+            .0
+            .iter()
+            .chain(&a.sample_starts.0)
+            .all(|s| *s >= 10),
+        "window starts must be at least 10 (demonstrations keep 10 logged frames before them)"
+    );
+    let started = Instant::now();
+    let mut phases = Phases::default();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let out = std::path::absolute(&a.out)?;
+    let t = Instant::now();
+    let synth = out.join("synth.zarr");
+    eprintln!(
+        "== synthetic dataset: {} scenes, seed {} -> {}",
+        a.synth_scenes,
+        a.synth_seed,
+        synth.display()
+    );
+    let contents = generate(&SynthConfig {
+        num_scenes: a.synth_scenes,
+        seed: a.synth_seed,
+        ..SynthConfig::default()
+    })?;
+    write_dataset(
+        &synth,
+        &contents,
+        &WriteOptions {
+            overwrite: true,
+            ..WriteOptions::default()
+        },
+    )
+    .with_context(|| format!("writing {}", synth.display()))?;
+    phases.done("dataset", t);
+    let sample = std::path::absolute(drfsearch_sim::testdata::lyft_sample_path())?;
+    anyhow::ensure!(
+        sample.exists(),
+        "the real sample {} is missing (set DRFSEARCH_DATA or DRFSEARCH_LYFT_SAMPLE)",
+        sample.display()
+    );
+    let base = a.base.clone().unwrap_or_else(shipped_base);
+    let db = out.join("cycle.db");
+    for f in ["", "-wal", "-shm"] {
+        let p = PathBuf::from(format!("{}{f}", db.display()));
+        if p.exists() {
+            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
+    let mut trainer_opts = a.trainer.clone();
+    if trainer_opts.train_data.is_empty() {
+        trainer_opts.train_data = vec![synth.clone(), sample.clone()];
+    }
+    let config = CoordinatorConfigArgs {
+        db: db.clone(),
+        register_checkpoint: Some(base.clone()),
+        ..default_coordinator_args()
+    };
+    let trainer_cfg =
+        crate::cmd::trainer::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
+    runtime()?.block_on(async move {
+        let signal = shutdown_on_signal();
+        let embedded = Embedded::start(&config, 0, &a.worker, a.workers, "cycle-worker").await?;
+        let url = embedded.url.clone();
+        let coordinator = embedded.coordinator.clone();
+        let trainer_stop = signal.child_token();
+        let trainer = tokio::spawn(drfsearch_worker::trainer::run(
+            drfsearch_worker::trainer::TrainerConfig {
+                coordinator: url.clone(),
+                ..trainer_cfg
+            },
+            trainer_stop.clone(),
+            print_event,
+        ));
+        let work = async {
+            let mut client = connect(&url).await?;
+            let base_version = drfsearch_worker::policy::publish::read_checkpoint(&base)?.version;
+            eprintln!(
+                "coordinator on {url} (database {}), {} search workers, 1 trainer; base policy \
+                 {base_version}",
+                db.display(),
+                a.workers
+            );
+            let t = Instant::now();
+            let req = search_request(&a, &synth, &sample, &base_version);
+            let n = req.scenes.len();
+            let r = client
+                .submit_batch(req)
+                .await
+                .map_err(|s| status("submitting the search batch", s))?
+                .into_inner();
+            eprintln!(
+                "== search: {n} windows x 2^{} combinations against {base_version}",
+                a.agents
+            );
+            watch(&mut client, &r.batch_id).await?;
+            phases.done("search", t);
+            let t = Instant::now();
+            eprintln!("== retraining: waiting for the training round");
+            let round = wait_round(&mut client, &base_version, &signal).await?;
+            phases.done("retraining", t);
+            let t = Instant::now();
+            let child = round.child_version.clone();
+            eprintln!(
+                "== re-validation of {child}: {} batches",
+                round.validation_batch_ids.len() + 1
+            );
+            for b in round
+                .validation_batch_ids
+                .iter()
+                .chain(std::iter::once(&round.search_batch_id))
+            {
+                watch(&mut client, b).await?;
+            }
+            phases.done("re-validation", t);
+            let table = cycle_table(&mut client, &child).await?;
+            let t = Instant::now();
+            let gif = out.join("before-after.gif");
+            render_before_after(&coordinator, &round, &base, &out, &gif).await?;
+            phases.done("render", t);
+            std::fs::write(
+                out.join("table2.json"),
+                serde_json::to_vec_pretty(&table_json(&table))?,
+            )?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&table_json(&table))?);
+            } else {
+                print!("{}", render_table(&table));
+            }
+            eprintln!(
+                "before/after GIF: {}\ncycle done in {:.1} s ({})",
+                gif.display(),
+                started.elapsed().as_secs_f64(),
+                phases
+                    .0
+                    .iter()
+                    .map(|(w, d)| format!("{w} {:.1} s", d.as_secs_f64()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            anyhow::Ok(())
+        };
+        let outcome = tokio::select! {
+            r = work => r,
+            _ = signal.cancelled() => Err(anyhow::anyhow!("interrupted")),
+        };
+        trainer_stop.cancel();
+        match trainer.await {
+            Ok(Err(e)) => tracing::warn!(cause = %e, "trainer stopped with an error"),
+            Err(e) => tracing::warn!(cause = %e, "trainer task failed"),
+            Ok(Ok(())) => {}
+        }
+        embedded.stop().await?;
+        outcome
+    })
+}
+
+/// The coordinator flags' defaults, as `drfsearch up` would parse them.
+fn default_coordinator_args() -> CoordinatorConfigArgs {
+    use clap::Parser;
+    #[derive(clap::Parser)]
+    struct Defaults {
+        #[command(flatten)]
+        c: CoordinatorConfigArgs,
+    }
+    Defaults::parse_from(["cycle"]).c
+}
+
+/// The search batch: every (scene, start) of the synthetic dataset and the sample's starts.
+fn search_request(a: &Args, synth: &Path, sample: &Path, policy: &str) -> pb::SubmitBatchRequest {
+    let dataset = |path: &Path, scene: u32, start: u32| pb::SceneInput {
+        source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+            dataset_path: path.to_string_lossy().into_owned(),
+            scene_index: scene,
+            start_frame: start,
+        })),
+        ..Default::default()
+    };
+    let mut scenes = Vec::new();
+    for s in &a.scenes.0 {
+        for st in &a.starts.0 {
+            scenes.push(dataset(synth, *s, *st));
+        }
+    }
+    for st in &a.sample_starts.0 {
+        scenes.push(dataset(sample, 0, *st));
+    }
+    pb::SubmitBatchRequest {
+        scenes,
+        settings: Some(pb::SearchSettings {
+            agents: a.agents,
+            radius_m: 60.0,
+            allow_fewer: true,
+            steps: 40,
+            ..Default::default()
+        }),
+        policy_version: policy.to_string(),
+        idempotency_key: String::new(),
+        label: "cycle search".into(),
+    }
+}
+
+/// Waits until the round retraining `parent` is done (or failed: an error).
+async fn wait_round(
+    client: &mut drfsearch_proto::v1::search_service_client::SearchServiceClient<
+        tonic::transport::Channel,
+    >,
+    parent: &str,
+    signal: &tokio_util::sync::CancellationToken,
+) -> anyhow::Result<pb::TrainingRoundInfo> {
+    loop {
+        let rounds = client
+            .list_training_rounds(pb::ListTrainingRoundsRequest {
+                parent_version: parent.to_string(),
+            })
+            .await
+            .map_err(|s| status("listing training rounds", s))?
+            .into_inner()
+            .rounds;
+        if let Some(r) = rounds.first() {
+            match pb::RoundStatus::try_from(r.status) {
+                Ok(pb::RoundStatus::Done) => return Ok(r.clone()),
+                Ok(pb::RoundStatus::Failed) => {
+                    anyhow::bail!("training round {} failed: {}", r.round_id, r.last_error)
+                }
+                _ => {}
+            }
+        }
+        tokio::select! {
+            _ = signal.cancelled() => anyhow::bail!("interrupted"),
+            _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+        }
+    }
+}
+
+/// One critical scenario of the round, unrolled with the parent and with the child.
+struct BeforeAfter {
+    scenario: Scenario,
+    agents: Vec<TrackId>,
+    combination: u64,
+    parent: Rollout,
+    child: Rollout,
+}
+
+/// Writes the child's weights from the registry into a checkpoint folder under `out`.
+async fn child_checkpoint(c: &Coordinator, version: &str, out: &Path) -> anyhow::Result<PathBuf> {
+    let (row, weights) = c
+        .store
+        .policy_weights(&PolicyVersion::parse(version)?)
+        .await?;
+    let dir = out.join("policies").join(version);
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("weights.safetensors"), weights)?;
+    std::fs::write(dir.join("manifest.json"), row.manifest_json)?;
+    Ok(dir)
+}
+
+/// Picks the round's most telling scenario (the parent has an accident and the child none,
+/// else the parent's first accident, else the first job), unrolls it with both policies and
+/// renders them side by side.
+async fn render_before_after(
+    c: &Coordinator,
+    round: &pb::TrainingRoundInfo,
+    base: &Path,
+    out: &Path,
+    gif: &Path,
+) -> anyhow::Result<()> {
+    let id = RoundId::parse(&round.round_id)?;
+    let jobs = c.store.round_jobs(&id).await?;
+    let child_dir = child_checkpoint(c, &round.child_version, out).await?;
+    let mut cases = Vec::new();
+    for j in &jobs {
+        let Some(path) = &j.dataset_path else {
+            continue;
+        };
+        let settings = c.store.batch_settings(&BatchId(j.batch.0.clone())).await?;
+        let payload = c.store.scene_payload(j.scene).await?;
+        let agents: Vec<u64> = serde_json::from_str(&payload.agents_json)?;
+        cases.push((
+            path.clone(),
+            j.scene_index,
+            j.start_frame,
+            agents,
+            j.combination,
+            settings,
+        ));
+    }
+    let base = base.to_path_buf();
+    let (child_version, parent_version) =
+        (round.child_version.clone(), round.parent_version.clone());
+    let gif = gif.to_path_buf();
+    tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
+        let opts = InferenceOptions::default();
+        let parent = IlPolicy::load(&base, &opts)?;
+        let child = IlPolicy::load(&child_dir, &opts)?;
+        let mut source = SceneSource::default();
+        let mut best: Option<(u8, BeforeAfter)> = None;
+        for (path, scene, start, agents, combination, settings) in cases {
+            let s = source.scene(&path, scene as u32)?;
+            let sc = cut_window(s, start as usize, &settings.window())?;
+            let agents: Vec<TrackId> = agents.into_iter().map(TrackId).collect();
+            let cfg = SearchConfig {
+                palette: drfsearch_sim::drf::BinaryPalette {
+                    clear: settings.cautious.clone(),
+                    set: settings.aggressive.clone(),
+                },
+                weights: settings.cost_weights,
+                metrics: settings.metrics.clone(),
+                ..SearchConfig::default()
+            };
+            let p = unroll_combination(&sc, &agents, &cfg, &parent, combination)?;
+            let ch = unroll_combination(&sc, &agents, &cfg, &child, combination)?;
+            let crashed = |r: &Rollout| {
+                drfsearch_sim::metrics::evaluate(&sc, r, &cfg.metrics)
+                    .collisions
+                    .iter()
+                    .any(Option::is_some)
+            };
+            let score = match (crashed(&p), crashed(&ch)) {
+                (true, false) => 3,
+                (true, true) => 2,
+                _ => 1,
+            };
+            if best.as_ref().is_none_or(|(b, _)| score > *b) {
+                best = Some((
+                    score,
+                    BeforeAfter {
+                        scenario: sc,
+                        agents,
+                        combination,
+                        parent: p,
+                        child: ch,
+                    },
+                ));
+            }
+        }
+        let (_, b) = best.context("the round has no scenario from a dataset to render")?;
+        crate::cmd::render::write_before_after(
+            &b.scenario,
+            &b.agents,
+            b.combination,
+            (&format!("before: {parent_version}"), &b.parent),
+            (&format!("after: {child_version}"), &b.child),
+            &gif,
+        )
+    })
+    .await
+    .context("render task")?
+}
