@@ -1,7 +1,7 @@
 //! The workspace's integration tests, all in one binary so CI links a single test executable:
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
-//! checkpoints (`publish`) and l5kit reading
+//! checkpoints (`publish`), training rounds and re-validation (`rounds`) and l5kit reading
 //! augmented demonstrations (`l5kit_reader`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
@@ -17,5 +17,6 @@ mod e2e {
     mod publish;
     mod python_client;
     mod reference_behaviours;
+    mod rounds;
     mod search;
 }

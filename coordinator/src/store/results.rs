@@ -266,7 +266,8 @@ impl Store {
 }
 
 /// Records the critical pick of a scene whose results are complete, enqueues its augmentation
-/// job and marks it complete. Returns the critical combination.
+/// job (unless its batch queues none, or it is a log replay: without DRF agents there is no
+/// critical scenario to augment) and marks it complete. Returns the critical combination.
 async fn complete_scene(c: &mut SqliteConnection, scene: i64, now: i64) -> Result<Option<u64>> {
     let pick = sqlx::query(
         "SELECT combination, cost, distance, accidents FROM combination_results
@@ -297,7 +298,8 @@ async fn complete_scene(c: &mut SqliteConnection, scene: i64, now: i64) -> Resul
         "INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version,
              status, created_ms, updated_ms)
          SELECT ?1, s.id, ?2, b.policy_version, 'pending', ?3, ?3
-         FROM scenes s JOIN batches b ON b.id = s.batch_id WHERE s.id = ?4 AND b.augment = 1",
+         FROM scenes s JOIN batches b ON b.id = s.batch_id
+         WHERE s.id = ?4 AND b.augment = 1 AND s.log_replay = 0",
     )
     .bind(JobId::random().0)
     .bind(combination)
