@@ -7,8 +7,10 @@
 //! `SubmitBatch` unrolls listed combinations and log replays. Shards are completed by a fake
 //! search worker whose results depend on the policy version (see [`fake_metrics`]).
 
+// The coordinator_grpc harness, compiled a second time here (its module is private there);
+// this module uses only part of it.
 #[path = "coordinator_grpc/support.rs"]
-#[allow(dead_code)]
+#[allow(dead_code, clippy::duplicate_mod)]
 mod support;
 
 use std::collections::{BTreeSet, HashMap};
