@@ -1,8 +1,9 @@
 //! The workspace's integration tests, all in one binary so CI links a single test executable:
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
-//! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`) and the
-//! closed cycle with a real trainer (`trainer`).
+//! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
+//! rounds and re-validation over gRPC (`rounds`) and the closed cycle with a real trainer
+//! (`trainer`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -17,6 +18,7 @@ mod e2e {
     mod publish;
     mod python_client;
     mod reference_behaviours;
+    mod rounds;
     mod search;
     mod trainer;
 }
