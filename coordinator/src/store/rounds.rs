@@ -203,7 +203,18 @@ impl Store {
         .await
         .map_err(Error::db(OP))?;
         let id = match requeued {
-            Some(id) => RoundId(id),
+            Some(id) => {
+                sqlx::query(
+                    "UPDATE augmentation_jobs SET status = 'leased', updated_ms = ?2
+                     WHERE round_id = ?1",
+                )
+                .bind(&id)
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db(OP))?;
+                RoundId(id)
+            }
             None => match form_round(&mut tx, worker, max_jobs, trigger, now, deadline).await? {
                 Some(id) => id,
                 None => return Ok(None),
@@ -644,14 +655,21 @@ async fn set_outcome(
     .execute(&mut *c)
     .await
     .map_err(Error::db(OP))?;
-    if status == RoundStatus::Failed {
+    // The jobs follow: back to `pending` (still in this round) or failed with the round.
+    if status != RoundStatus::Leased {
+        let job_status = if status == RoundStatus::Failed {
+            "failed"
+        } else {
+            "pending"
+        };
         sqlx::query(
-            "UPDATE augmentation_jobs SET status = 'failed', last_error = ?2, updated_ms = ?3
+            "UPDATE augmentation_jobs SET status = ?4, last_error = ?2, updated_ms = ?3
              WHERE round_id = ?1",
         )
         .bind(&round.0)
         .bind(reason)
         .bind(now)
+        .bind(job_status)
         .execute(&mut *c)
         .await
         .map_err(Error::db(OP))?;

@@ -340,7 +340,9 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         let revoked = keepalive.await.unwrap_or(false);
         let outcome = match result {
             Ok((child, outcomes, timings)) => {
-                let r = self
+                // A refused completion is logged, not fatal: the lease expires and the next
+                // attempt completes with the version already published.
+                let r = match self
                     .complete(
                         worker,
                         &id,
@@ -357,7 +359,14 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                                 .collect(),
                         }),
                     )
-                    .await?;
+                    .await
+                {
+                    Ok(r) => r,
+                    Err(e) => {
+                        warn!(round = %id, cause = %e, "completing the round failed");
+                        return Ok(());
+                    }
+                };
                 if r.stale {
                     warn!(round = %id, "completion was stale (the round is someone else's now)");
                 } else {
@@ -380,16 +389,21 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             e => format!("{e}"),
         };
         warn!(round = %id, reason = %reason, "round not trained");
-        self.complete(
-            worker,
-            &id,
-            attempt,
-            pb::complete_training_round_request::Outcome::Failure(pb::ShardFailure {
-                retryable: outcome.retryable(),
-                reason: reason.clone(),
-            }),
-        )
-        .await?;
+        if let Err(e) = self
+            .complete(
+                worker,
+                &id,
+                attempt,
+                pb::complete_training_round_request::Outcome::Failure(pb::ShardFailure {
+                    retryable: outcome.retryable(),
+                    reason: reason.clone(),
+                }),
+            )
+            .await
+        {
+            warn!(round = %id, cause = %e, "reporting the round's failure failed");
+            return Ok(());
+        }
         (self.on_event)(TrainerEvent::RoundHandedBack {
             round_id: id,
             reason,
