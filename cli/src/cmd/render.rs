@@ -104,6 +104,18 @@ pub fn write_before_after(
         compare::Panel::new(scenario, before.1, before.0).with_track_styles(styles.clone()),
         compare::Panel::new(scenario, after.1, after.0).with_track_styles(styles),
     ];
-    compare::save_gif(&panels, &compare::default_options(), out)
-        .with_context(|| format!("writing {}", out.display()))
+    let cmp = compare::Comparison::new(&panels, &compare::default_options())?;
+    cmp.save_gif(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    // A still of the moment that matters: the first collision before retraining, or else the
+    // last frame.
+    let marks = drfsearch_sim::render::collision_marks(scenario, before.1)?;
+    let frame = marks
+        .iter()
+        .map(|m| m.frame)
+        .min()
+        .map_or(cmp.frames() - 1, |f| (f + 5).min(cmp.frames() - 1));
+    let png = out.with_extension("png");
+    cmp.save_png(frame, &png)
+        .with_context(|| format!("writing {}", png.display()))
 }

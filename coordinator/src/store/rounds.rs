@@ -177,7 +177,7 @@ FROM training_rounds r";
 
 impl Store {
     /// Leases a round to `worker`: a round handed back earlier first (oldest first), else a new
-    /// one from the oldest ready version's pending jobs (at most `max_jobs`, oldest first).
+    /// one from the oldest ready version's pending jobs (at most `max_jobs`, oldest batch first, in scene order).
     pub async fn lease_round(
         &self,
         worker: &WorkerId,
@@ -578,7 +578,7 @@ impl Store {
             .collect())
     }
 
-    /// The jobs of `round`, oldest first.
+    /// The jobs of `round`, in submission order (see `round_jobs`).
     pub async fn round_jobs(&self, round: &RoundId) -> Result<Vec<RoundJob>> {
         let mut c = self
             .pool()
@@ -724,7 +724,7 @@ async fn form_round(
          FROM augmentation_jobs j
          JOIN scenes s ON s.id = j.scene_id JOIN batches b ON b.id = s.batch_id
          WHERE {ready} AND j.policy_version = ?1
-         ORDER BY j.created_ms, j.id LIMIT ?2"
+         ORDER BY b.created_ms, b.id, s.position LIMIT ?2"
     )))
     .bind(&version)
     .bind(max_jobs)
@@ -799,14 +799,17 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
     })
 }
 
-/// The jobs of round `id`, oldest first, with their scenes' sources.
+/// The jobs of round `id` with their scenes' sources, in submission order (batch, then the
+/// scene's position): the order the demonstrations are written and sampled in, so it must not
+/// depend on when each scene happened to complete (`created_ms`) or on random job ids.
 async fn round_jobs(c: &mut SqliteConnection, id: &RoundId) -> Result<Vec<RoundJob>> {
     let jobs = sqlx::query(
         "SELECT j.id, j.scene_id, s.batch_id, j.combination, s.dataset_path, s.scene_index,
                 s.start_frame, COALESCE(k.cost, 0.0) AS cost
          FROM augmentation_jobs j JOIN scenes s ON s.id = j.scene_id
+         JOIN batches b ON b.id = s.batch_id
          LEFT JOIN critical_picks k ON k.scene_id = j.scene_id
-         WHERE j.round_id = ? ORDER BY j.created_ms, j.id",
+         WHERE j.round_id = ? ORDER BY b.created_ms, b.id, s.position",
     )
     .bind(&id.0)
     .fetch_all(&mut *c)
