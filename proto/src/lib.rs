@@ -47,7 +47,16 @@ mod tests {
 
     #[test]
     fn descriptor_set_names_both_services() {
-        let fds = prost_types_lite::decode(FILE_DESCRIPTOR_SET);
+        let set = prost_types::FileDescriptorSet::decode(FILE_DESCRIPTOR_SET).expect("decode");
+        let fds: Vec<String> = set
+            .file
+            .iter()
+            .flat_map(|f| {
+                f.service
+                    .iter()
+                    .map(move |s| format!("{}.{}", f.package(), s.name()))
+            })
+            .collect();
         assert!(
             fds.contains(&"drfsearch.v1.SearchService".to_string()),
             "{fds:?}"
@@ -69,42 +78,5 @@ mod tests {
         };
         let back = v1::ShardLease::decode(lease.encode_to_vec().as_slice()).expect("decode");
         assert_eq!(back, lease);
-    }
-
-    /// Just enough of `google.protobuf.FileDescriptorSet` to list service names, so the test needs
-    /// no `prost-types` dependency.
-    mod prost_types_lite {
-        use prost::Message;
-
-        #[derive(Clone, PartialEq, Message)]
-        struct Set {
-            #[prost(message, repeated, tag = "1")]
-            file: Vec<File>,
-        }
-        #[derive(Clone, PartialEq, Message)]
-        struct File {
-            #[prost(string, optional, tag = "2")]
-            package: Option<String>,
-            #[prost(message, repeated, tag = "6")]
-            service: Vec<Service>,
-        }
-        #[derive(Clone, PartialEq, Message)]
-        struct Service {
-            #[prost(string, optional, tag = "1")]
-            name: Option<String>,
-        }
-
-        pub fn decode(bytes: &[u8]) -> Vec<String> {
-            let set = Set::decode(bytes).unwrap_or_default();
-            set.file
-                .iter()
-                .flat_map(|f| {
-                    let pkg = f.package.clone().unwrap_or_default();
-                    f.service
-                        .iter()
-                        .map(move |s| format!("{pkg}.{}", s.name.clone().unwrap_or_default()))
-                })
-                .collect()
-        }
     }
 }
