@@ -2,7 +2,8 @@
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`) and l5kit reading
-//! augmented demonstrations (`l5kit_reader`).
+//! augmented demonstrations (`l5kit_reader`), a worker stopped while it registers again
+//! (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -18,4 +19,5 @@ mod e2e {
     mod python_client;
     mod reference_behaviours;
     mod search;
+    mod worker_shutdown;
 }

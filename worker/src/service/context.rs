@@ -8,6 +8,7 @@ use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use tonic::transport::Channel;
 
 use super::config::WorkerConfig;
+use super::ids::WorkerId;
 use super::policy_cache::PolicyCache;
 
 #[derive(Debug)]
@@ -15,7 +16,7 @@ pub struct Context {
     pub config: WorkerConfig,
     pub client: WorkServiceClient<Channel>,
     pub cache: PolicyCache,
-    worker_id: RwLock<String>,
+    worker_id: RwLock<WorkerId>,
 }
 
 impl Context {
@@ -25,18 +26,18 @@ impl Context {
             config,
             client,
             cache,
-            worker_id: RwLock::new(String::new()),
+            worker_id: RwLock::new(WorkerId::default()),
         }
     }
 
-    pub fn worker_id(&self) -> String {
+    pub fn worker_id(&self) -> WorkerId {
         self.worker_id
             .read()
             .map(|g| g.clone())
             .unwrap_or_else(|e| e.into_inner().clone())
     }
 
-    pub fn set_worker_id(&self, id: String) {
+    pub fn set_worker_id(&self, id: WorkerId) {
         match self.worker_id.write() {
             Ok(mut g) => *g = id,
             Err(e) => *e.into_inner() = id,

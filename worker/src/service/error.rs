@@ -6,13 +6,14 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::SearchError;
 
 use super::config::WorkerConfigError;
+use super::ids::{BatchId, PolicyVersion, SceneId};
 
 /// Why the worker process stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
     #[error(transparent)]
     Config(#[from] WorkerConfigError),
-    #[error("coordinator endpoint `{endpoint}`: {source}")]
+    #[error("coordinator endpoint `{endpoint}`")]
     Endpoint {
         endpoint: String,
         #[source]
@@ -23,11 +24,10 @@ pub enum WorkerError {
     Register(tonic::Status),
     #[error("the coordinator speaks protocol {coordinator}, this worker {worker}")]
     Protocol { coordinator: u32, worker: u32 },
-    #[error("creating the policy cache `{path}`: {source}")]
+    #[error("creating the policy cache `{path}`: {cause}")]
     Cache {
         path: std::path::PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 }
 
@@ -39,35 +39,48 @@ pub enum ShardError {
     Lease { field: String, reason: String },
     /// The policy could not be downloaded (coordinator unreachable, stream cut).
     #[error("fetching policy `{version}`: {reason}")]
-    PolicyFetch { version: String, reason: String },
+    PolicyFetch {
+        version: PolicyVersion,
+        reason: String,
+    },
     /// The downloaded weights do not hash to what the lease names.
     #[error("policy `{version}`: weights hash to {actual}, the lease names {expected}")]
     PolicyHash {
-        version: String,
+        version: PolicyVersion,
         expected: String,
         actual: String,
     },
     /// The policy's manifest or weights cannot be turned into a policy.
     #[error("loading policy `{version}`: {reason}")]
-    PolicyLoad { version: String, reason: String },
-    #[error("policy cache `{path}`: {source}")]
+    PolicyLoad {
+        version: PolicyVersion,
+        reason: String,
+    },
+    #[error("policy cache `{path}`: {cause}")]
     CacheIo {
         path: std::path::PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("search: {0}")]
-    Search(#[from] SearchError),
+    Search(SearchError),
     /// The lease left out the scenario window of a scene this worker does not hold (a
     /// coordinator that ignored the poll's `cached_scenes`); a new lease carries it.
     #[error("the lease has no scenario window and scene {scene} of batch {batch} is not cached")]
-    ScenarioNotHeld { batch: String, scene: String },
+    ScenarioNotHeld { batch: BatchId, scene: SceneId },
     /// The unroll panicked or its thread was lost.
     #[error("the shard's thread failed: {0}")]
     Crashed(String),
     /// The worker is shutting down and the drain timeout passed.
     #[error("worker shutting down before the shard finished")]
     Shutdown,
+}
+
+// By hand rather than `#[from]`, which would also make the error its `source()`: the
+// message already states it.
+impl From<SearchError> for ShardError {
+    fn from(e: SearchError) -> Self {
+        Self::Search(e)
+    }
 }
 
 impl ShardError {

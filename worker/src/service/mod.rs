@@ -13,6 +13,8 @@
 //! - [`scenarios`]: the scenario windows held between leases (left out of later leases);
 //! - [`task`]: wire lease -> domain [`ShardTask`], results -> wire;
 //! - [`policy_cache`]: versions -> loaded policies, and the packages `up` registers;
+//! - [`ids`]: the coordinator's ids as newtypes, made from the wire strings once;
+//! - [`retry`] (module `retry`): the one exponential retry policy (`backon`);
 //! - [`error`]: [`WorkerError`], [`ShardError`] and its conversion to a `ShardFailure`.
 //!
 //! Metrics (the `metrics` facade; the binary installs an exporter): `drfsearch_worker_rollouts_total`
@@ -24,7 +26,9 @@
 pub mod config;
 mod context;
 pub mod error;
+pub mod ids;
 pub mod policy_cache;
+mod retry;
 mod run;
 pub mod scenarios;
 pub mod shard;

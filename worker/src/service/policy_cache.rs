@@ -138,7 +138,7 @@ impl PolicyCache {
         let version = r.version.clone();
         let dir = folder.clone();
         let policy = tokio::task::spawn_blocking(move || {
-            build_policy(&version, &manifest, &weights, &dir, threads)
+            build_policy(version.as_str(), &manifest, &weights, &dir, threads)
         })
         .await
         .map_err(|e| ShardError::Crashed(e.to_string()))??;
@@ -169,7 +169,10 @@ async fn read_cached(folder: &Path, sha256: &str) -> Option<(String, Vec<u8>)> {
 async fn write_cached(folder: &Path, manifest: &str, weights: &[u8]) -> Result<(), ShardError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
-        move |source| ShardError::CacheIo { path, source }
+        move |source| ShardError::CacheIo {
+            path,
+            cause: source,
+        }
     };
     tokio::fs::create_dir_all(folder)
         .await
@@ -197,7 +200,7 @@ async fn fetch(
     };
     let mut stream = client
         .fetch_policy(pb::FetchPolicyRequest {
-            version: r.version.clone(),
+            version: r.version.clone().into(),
         })
         .await
         .map_err(|s| failed(s.message().to_string()))?
@@ -249,7 +252,7 @@ fn build_policy(
     threads: usize,
 ) -> Result<SharedPolicy, ShardError> {
     let load_err = |reason: String| ShardError::PolicyLoad {
-        version: version.to_string(),
+        version: version.into(),
         reason,
     };
     let json: serde_json::Value =

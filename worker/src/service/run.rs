@@ -11,6 +11,9 @@
 //! Shutdown (the token, e.g. SIGTERM) starts a drain: no new leases, heartbeats continue, and
 //! in-flight shards get `drain_timeout` to finish and report; whatever is left is handed back
 //! as a retryable failure so another worker takes it at once instead of after the lease expires.
+//! That one token is the whole life of the worker: it also ends a registration being retried,
+//! the first one or one after the coordinator forgot the worker (`NotFound` on a poll), so
+//! SIGTERM stops a worker whose coordinator is gone.
 //! Dropping the future (a crash, in tests an aborted task) aborts every shard task: the
 //! coordinator's reaper re-leases them when their leases expire.
 
@@ -18,6 +21,7 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::Duration;
 
+use backon::Retryable;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
@@ -33,6 +37,8 @@ use tracing::{Instrument, debug, info, info_span, warn};
 use super::config::WorkerConfig;
 use super::context::Context;
 use super::error::{ShardError, WorkerError};
+use super::ids::{ShardId, WorkerId};
+use super::retry::{POLL, REGISTER};
 use super::scenarios::ScenarioCache;
 use super::shard::{ShardEnd, run_lease};
 
@@ -48,7 +54,7 @@ pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<()
     config.validate()?;
     std::fs::create_dir_all(&config.policy_cache_dir).map_err(|source| WorkerError::Cache {
         path: config.policy_cache_dir.clone(),
-        source,
+        cause: source,
     })?;
     let endpoint = Endpoint::from_shared(config.coordinator.clone())
         .map_err(|source| WorkerError::Endpoint {
@@ -68,20 +74,20 @@ pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<()
         let Some(agreed) = register(&ctx, &shutdown).await? else {
             return Ok(());
         };
-        Loop::new(ctx, agreed).run(shutdown).await;
+        Loop::new(ctx, agreed, shutdown).run().await;
         Ok(())
     }
     .instrument(span)
     .await
 }
 
-/// Registers (retrying while the coordinator is unreachable); `None` when shut down first.
+/// Registers (retrying while the coordinator is unreachable); `None` when `shutdown` is
+/// cancelled first, however long the retrying has gone on.
 async fn register(
     ctx: &Context,
     shutdown: &CancellationToken,
 ) -> Result<Option<Agreed>, WorkerError> {
-    let mut backoff = Duration::from_millis(100);
-    loop {
+    let attempt = || {
         let mut client = ctx.client.clone();
         let req = pb::RegisterWorkerRequest {
             protocol_version: PROTOCOL_VERSION,
@@ -89,42 +95,35 @@ async fn register(
             capacity: ctx.config.capacity,
             name: ctx.config.name.clone(),
         };
-        let res = tokio::select! {
-            _ = shutdown.cancelled() => return Ok(None),
-            r = client.register_worker(req) => r,
-        };
-        match res {
-            Ok(r) => {
-                let r = r.into_inner();
-                if r.protocol_version != PROTOCOL_VERSION {
-                    return Err(WorkerError::Protocol {
-                        coordinator: r.protocol_version,
-                        worker: PROTOCOL_VERSION,
-                    });
-                }
-                let hb = Duration::from_millis(r.heartbeat_interval_ms.max(1));
-                let heartbeat = ctx.config.poll_interval.min(hb);
-                info!(worker = %r.worker_id, lease_ms = r.lease_duration_ms,
-                      heartbeat_ms = heartbeat.as_millis() as u64, "registered");
-                ctx.set_worker_id(r.worker_id);
-                return Ok(Some(Agreed { heartbeat }));
-            }
-            Err(s)
-                if matches!(
-                    s.code(),
-                    Code::Unavailable | Code::Unknown | Code::DeadlineExceeded
-                ) =>
-            {
-                warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
-                tokio::select! {
-                    _ = shutdown.cancelled() => return Ok(None),
-                    _ = tokio::time::sleep(backoff) => {}
-                }
-                backoff = (backoff * 2).min(Duration::from_secs(5));
-            }
-            Err(s) => return Err(WorkerError::Register(s)),
-        }
+        async move { client.register_worker(req).await }
+    };
+    let registering = attempt
+        .retry(REGISTER.builder())
+        .when(|s: &tonic::Status| {
+            matches!(
+                s.code(),
+                Code::Unavailable | Code::Unknown | Code::DeadlineExceeded
+            )
+        })
+        .notify(|s, _| {
+            warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
+        });
+    let r = tokio::select! {
+        _ = shutdown.cancelled() => return Ok(None),
+        r = registering => r.map_err(WorkerError::Register)?.into_inner(),
+    };
+    if r.protocol_version != PROTOCOL_VERSION {
+        return Err(WorkerError::Protocol {
+            coordinator: r.protocol_version,
+            worker: PROTOCOL_VERSION,
+        });
     }
+    let hb = Duration::from_millis(r.heartbeat_interval_ms.max(1));
+    let heartbeat = ctx.config.poll_interval.min(hb);
+    info!(worker = %r.worker_id, lease_ms = r.lease_duration_ms,
+          heartbeat_ms = heartbeat.as_millis() as u64, "registered");
+    ctx.set_worker_id(WorkerId::from(r.worker_id));
+    Ok(Some(Agreed { heartbeat }))
 }
 
 /// A shard being worked on.
@@ -135,6 +134,7 @@ struct Active {
 
 /// A lease waiting for a slot, with its scenario window resolved on arrival.
 struct Queued {
+    id: ShardId,
     lease: pb::ShardLease,
     scenario: Result<Arc<Scenario>, ShardError>,
 }
@@ -142,28 +142,33 @@ struct Queued {
 struct Loop {
     ctx: Arc<Context>,
     agreed: Agreed,
+    /// The worker's one shutdown token (SIGTERM): it starts the drain, and it ends any
+    /// registering again that is under way.
+    shutdown: CancellationToken,
     /// Every lease held: unrolling, reporting, or queued (all listed in heartbeats).
-    active: HashMap<String, Active>,
+    active: HashMap<ShardId, Active>,
     /// Leases waiting for a free slot (the prefetch), oldest first.
     queued: VecDeque<Queued>,
     /// Scenario windows of recent scenes, listed in every poll.
     scenarios: ScenarioCache,
     /// Shards whose unroll is still running (at most `capacity`).
-    computing: HashSet<String>,
-    computed_tx: mpsc::UnboundedSender<String>,
-    computed_rx: mpsc::UnboundedReceiver<String>,
-    tasks: JoinSet<(String, ShardEnd)>,
-    /// Cancelled when the drain times out: shard tasks stop reporting.
+    computing: HashSet<ShardId>,
+    computed_tx: mpsc::UnboundedSender<ShardId>,
+    computed_rx: mpsc::UnboundedReceiver<ShardId>,
+    tasks: JoinSet<(ShardId, ShardEnd)>,
+    /// Cancelled when the drain times out (after `shutdown`, never by itself): shard tasks
+    /// stop reporting.
     stop: CancellationToken,
 }
 
 impl Loop {
-    fn new(ctx: Arc<Context>, agreed: Agreed) -> Self {
+    fn new(ctx: Arc<Context>, agreed: Agreed, shutdown: CancellationToken) -> Self {
         let (computed_tx, computed_rx) = mpsc::unbounded_channel();
         let scenarios = ScenarioCache::new(ctx.config.scenario_cache);
         Self {
             ctx,
             agreed,
+            shutdown,
             active: HashMap::new(),
             queued: VecDeque::new(),
             scenarios,
@@ -175,7 +180,7 @@ impl Loop {
         }
     }
 
-    fn finished(&mut self, joined: Result<(String, ShardEnd), tokio::task::JoinError>) {
+    fn finished(&mut self, joined: Result<(ShardId, ShardEnd), tokio::task::JoinError>) {
         match joined {
             Ok((id, end)) => {
                 debug!(shard = %id, end = ?end, "shard task ended");
@@ -187,10 +192,11 @@ impl Loop {
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
     }
 
-    async fn run(mut self, shutdown: CancellationToken) {
+    async fn run(mut self) {
+        let shutdown = self.shutdown.clone();
         let capacity = self.ctx.config.capacity as usize;
         let mut drain_deadline: Option<Instant> = None;
-        let mut backoff = Duration::from_millis(100);
+        let mut delays = POLL.delays();
         loop {
             while let Some(j) = self.tasks.try_join_next() {
                 self.finished(j);
@@ -218,15 +224,16 @@ impl Loop {
             let mut wait = self.agreed.heartbeat;
             match self.poll(free).await {
                 Ok(r) => {
-                    backoff = Duration::from_millis(100);
-                    for id in &r.revoked_shard_ids {
-                        if let Some(a) = self.active.get(id) {
+                    delays.reset();
+                    for id in r.revoked_shard_ids.into_iter().map(ShardId::from) {
+                        if let Some(a) = self.active.get(&id) {
                             info!(shard = %id, "lease revoked");
                             a.revoke.cancel();
                         }
-                        if let Some(i) = self.queued.iter().position(|q| &q.lease.shard_id == id) {
+                        let queued = self.queued.iter().position(|q| q.id == id);
+                        if let Some(i) = queued {
                             self.queued.remove(i);
-                            self.active.remove(id);
+                            self.active.remove(&id);
                         }
                     }
                     let got = r.leases.len();
@@ -242,16 +249,17 @@ impl Loop {
                 }
                 Err(s) if s.code() == Code::NotFound => {
                     warn!(cause = %s.message(), "the coordinator does not know this worker; registering again");
-                    match register(&self.ctx, &CancellationToken::new()).await {
+                    match register(&self.ctx, &shutdown).await {
                         Ok(Some(a)) => self.agreed = a,
+                        // Shut down while registering: the wait below ends at once and the
+                        // next turn starts the drain.
                         Ok(None) => {}
                         Err(e) => warn!(cause = %e, "registering again failed"),
                     }
                 }
                 Err(s) => {
                     warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
-                    wait = backoff.min(self.agreed.heartbeat);
-                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                    wait = delays.next_delay().min(self.agreed.heartbeat);
                 }
             }
             if let Some(deadline) = drain_deadline {
@@ -278,9 +286,9 @@ impl Loop {
         let mut client = self.ctx.client.clone();
         client
             .poll_work(pb::PollWorkRequest {
-                worker_id: self.ctx.worker_id(),
+                worker_id: self.ctx.worker_id().into(),
                 free_slots: free,
-                active_shard_ids: self.active.keys().cloned().collect(),
+                active_shard_ids: self.active.keys().map(String::from).collect(),
                 cached_scenes: self.scenarios.advertise(),
             })
             .await
@@ -289,31 +297,41 @@ impl Loop {
 
     /// Takes a new lease: runs it if a slot is free, else queues it.
     fn start(&mut self, mut lease: pb::ShardLease) {
-        if self.active.contains_key(&lease.shard_id) {
+        let id = ShardId::from(lease.shard_id.clone());
+        if self.active.contains_key(&id) {
             return;
         }
         let scenario = self.scenarios.resolve(&mut lease);
         self.active.insert(
-            lease.shard_id.clone(),
+            id.clone(),
             Active {
                 revoke: CancellationToken::new(),
             },
         );
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
-        self.queued.push_back(Queued { lease, scenario });
+        self.queued.push_back(Queued {
+            id,
+            lease,
+            scenario,
+        });
         self.start_queued();
     }
 
     /// Starts queued leases while fewer than `capacity` shards unroll.
     fn start_queued(&mut self) {
         while self.computing.len() < self.ctx.config.capacity as usize {
-            let Some(Queued { lease, scenario }) = self.queued.pop_front() else {
+            let Some(Queued {
+                id,
+                lease,
+                scenario,
+            }) = self.queued.pop_front()
+            else {
                 return;
             };
-            let Some(revoke) = self.active.get(&lease.shard_id).map(|a| a.revoke.clone()) else {
+            let Some(revoke) = self.active.get(&id).map(|a| a.revoke.clone()) else {
                 continue;
             };
-            self.computing.insert(lease.shard_id.clone());
+            self.computing.insert(id);
             self.tasks.spawn(run_lease(
                 self.ctx.clone(),
                 lease,
@@ -328,12 +346,12 @@ impl Loop {
     /// Drain started: queued leases are handed back at once (retryable), not run.
     async fn hand_back_queued(&mut self) {
         let failure = pb::ShardFailure::from(&ShardError::Shutdown);
-        for Queued { lease, .. } in std::mem::take(&mut self.queued) {
-            self.active.remove(&lease.shard_id);
+        for Queued { id, lease, .. } in std::mem::take(&mut self.queued) {
+            self.active.remove(&id);
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {
-                worker_id: self.ctx.worker_id(),
-                shard_id: lease.shard_id.clone(),
+                worker_id: self.ctx.worker_id().into(),
+                shard_id: id.into(),
                 attempt: lease.attempt,
                 outcome: Some(pb::complete_shard_request::Outcome::Failure(
                     failure.clone(),
@@ -357,8 +375,8 @@ impl Loop {
         for id in self.active.keys() {
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {
-                worker_id: self.ctx.worker_id(),
-                shard_id: id.clone(),
+                worker_id: self.ctx.worker_id().into(),
+                shard_id: id.into(),
                 attempt: 0,
                 outcome: Some(pb::complete_shard_request::Outcome::Failure(
                     failure.clone(),

@@ -15,10 +15,8 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::Scenario;
 
 use super::error::ShardError;
+use super::ids::SceneRef;
 use super::task::decode_scenario;
-
-/// (batch id, scene id) as on the wire.
-type SceneKey = (String, String);
 
 #[derive(Debug)]
 struct Entry {
@@ -31,7 +29,7 @@ struct Entry {
 #[derive(Debug)]
 pub struct ScenarioCache {
     capacity: usize,
-    entries: HashMap<SceneKey, Entry>,
+    entries: HashMap<SceneRef, Entry>,
     uses: u64,
 }
 
@@ -49,7 +47,7 @@ impl ScenarioCache {
     /// Trims the cache to its capacity and lists what it holds, for a poll request.
     pub fn advertise(&mut self) -> Vec<pb::SceneRef> {
         if self.entries.len() > self.capacity {
-            let mut by_use: Vec<(u64, SceneKey)> = self
+            let mut by_use: Vec<(u64, SceneRef)> = self
                 .entries
                 .iter()
                 .map(|(k, e)| (e.used, k.clone()))
@@ -60,20 +58,17 @@ impl ScenarioCache {
                 self.entries.remove(&key);
             }
         }
-        self.entries
-            .keys()
-            .map(|(batch_id, scene_id)| pb::SceneRef {
-                batch_id: batch_id.clone(),
-                scene_id: scene_id.clone(),
-            })
-            .collect()
+        self.entries.keys().map(pb::SceneRef::from).collect()
     }
 
     /// The window to unroll for `lease`: decoded from the lease when it carries one (the
     /// decoded window is kept, and the wire copy dropped), else the one held for its scene.
     pub fn resolve(&mut self, lease: &mut pb::ShardLease) -> Result<Arc<Scenario>, ShardError> {
         self.uses += 1;
-        let key = (lease.batch_id.clone(), lease.scene_id.clone());
+        let key = SceneRef {
+            batch: lease.batch_id.clone().into(),
+            scene: lease.scene_id.clone().into(),
+        };
         match lease.scenario.take() {
             Some(wire) => {
                 let scenario = Arc::new(decode_scenario(&wire)?);
@@ -92,8 +87,8 @@ impl ScenarioCache {
                     self.entries
                         .get_mut(&key)
                         .ok_or_else(|| ShardError::ScenarioNotHeld {
-                            batch: lease.batch_id.clone(),
-                            scene: lease.scene_id.clone(),
+                            batch: key.batch.clone(),
+                            scene: key.scene.clone(),
                         })?;
                 entry.used = self.uses;
                 metrics::counter!("drfsearch_worker_scenario_cache_hits_total").increment(1);

@@ -5,7 +5,9 @@
 //! the coordinator is unreachable (its lease stays alive: the poll loop keeps listing the shard).
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
+
+use backon::Retryable;
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::Scenario;
@@ -17,6 +19,8 @@ use tracing::{Instrument, debug, info, info_span, warn};
 
 use super::context::Context;
 use super::error::ShardError;
+use super::ids::ShardId;
+use super::retry::REPORT;
 use super::task::{ShardKey, ShardTask, results_to_pb};
 
 /// How a shard task ended (for the poll loop's bookkeeping and tests).
@@ -40,8 +44,8 @@ pub async fn run_lease(
     scenario: Result<Arc<Scenario>, ShardError>,
     revoked: CancellationToken,
     stop: CancellationToken,
-    computed: mpsc::UnboundedSender<String>,
-) -> (String, ShardEnd) {
+    computed: mpsc::UnboundedSender<ShardId>,
+) -> (ShardId, ShardEnd) {
     let key = ShardKey::of(&lease);
     let span = info_span!("shard", batch = %key.batch_id, scene = %key.scene_id,
                           shard = %key.shard_id, attempt = key.attempt);
@@ -123,46 +127,43 @@ async fn report(
             pb::complete_shard_request::Outcome::Failure(pb::ShardFailure::from(e))
         }
     };
-    let mut backoff = Duration::from_millis(50);
-    loop {
+    // Each try is built afresh: the worker id changes if the poll loop registered again.
+    let send = || {
         let req = pb::CompleteShardRequest {
-            worker_id: ctx.worker_id(),
-            shard_id: key.shard_id.clone(),
+            worker_id: ctx.worker_id().into(),
+            shard_id: key.shard_id.clone().into(),
             attempt: key.attempt,
             outcome: Some(outcome.clone()),
         };
         let mut client = ctx.client.clone();
-        let sent = tokio::select! {
-            _ = revoked.cancelled() => return ShardEnd::Revoked,
-            _ = stop.cancelled() => return ShardEnd::Abandoned,
-            r = client.complete_shard(req) => r,
-        };
-        match sent {
-            Ok(r) => {
-                let r = r.into_inner();
-                info!(
-                    duplicate = r.duplicate,
-                    discarded = r.discarded,
-                    "shard reported"
-                );
-                metrics::counter!("drfsearch_worker_shards_reported_total").increment(1);
-                return ShardEnd::Reported;
-            }
-            Err(s) if transient(s.code()) || s.code() == Code::NotFound => {
-                // NotFound: the coordinator forgot this worker; the poll loop re-registers
-                // and the next try carries the new id.
-                warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
-                tokio::select! {
-                    _ = revoked.cancelled() => return ShardEnd::Revoked,
-                    _ = stop.cancelled() => return ShardEnd::Abandoned,
-                    _ = tokio::time::sleep(backoff) => {}
-                }
-                backoff = (backoff * 2).min(Duration::from_secs(2));
-            }
-            Err(s) => {
-                warn!(code = ?s.code(), cause = %s.message(), "the coordinator refused the report");
-                return ShardEnd::Reported;
-            }
+        async move { client.complete_shard(req).await }
+    };
+    let sending = send
+        .retry(REPORT.builder())
+        // NotFound: the coordinator forgot this worker; the poll loop re-registers and the
+        // next try carries the new id.
+        .when(|s: &tonic::Status| transient(s.code()) || s.code() == Code::NotFound)
+        .notify(|s, _| {
+            warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
+        });
+    let sent = tokio::select! {
+        _ = revoked.cancelled() => return ShardEnd::Revoked,
+        _ = stop.cancelled() => return ShardEnd::Abandoned,
+        r = sending => r,
+    };
+    match sent {
+        Ok(r) => {
+            let r = r.into_inner();
+            info!(
+                duplicate = r.duplicate,
+                discarded = r.discarded,
+                "shard reported"
+            );
+            metrics::counter!("drfsearch_worker_shards_reported_total").increment(1);
+        }
+        Err(s) => {
+            warn!(code = ?s.code(), cause = %s.message(), "the coordinator refused the report");
         }
     }
+    ShardEnd::Reported
 }

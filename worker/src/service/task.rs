@@ -16,20 +16,21 @@ use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig};
 
 use super::error::ShardError;
+use super::ids::{BatchId, PolicyVersion, SceneId, SceneRef, ShardId};
 
 /// Identifies a shard in logs and spans.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ShardKey {
-    pub shard_id: String,
-    pub batch_id: String,
-    pub scene_id: String,
+    pub shard_id: ShardId,
+    pub batch_id: BatchId,
+    pub scene_id: SceneId,
     pub attempt: u32,
 }
 
 /// Which policy a shard is unrolled against.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct PolicyRef {
-    pub version: String,
+    pub version: PolicyVersion,
     /// Lower-case hex SHA-256 of the weights.
     pub sha256: String,
 }
@@ -64,10 +65,18 @@ fn violations(v: Violations) -> ShardError {
 impl ShardKey {
     pub fn of(l: &pb::ShardLease) -> Self {
         Self {
-            shard_id: l.shard_id.clone(),
-            batch_id: l.batch_id.clone(),
-            scene_id: l.scene_id.clone(),
+            shard_id: l.shard_id.clone().into(),
+            batch_id: l.batch_id.clone().into(),
+            scene_id: l.scene_id.clone().into(),
             attempt: l.attempt,
+        }
+    }
+
+    /// The scene this shard belongs to.
+    pub fn scene(&self) -> SceneRef {
+        SceneRef {
+            batch: self.batch_id.clone(),
+            scene: self.scene_id.clone(),
         }
     }
 }
@@ -161,7 +170,7 @@ impl ShardTask {
                 ..SearchConfig::default()
             },
             policy: PolicyRef {
-                version: l.policy_version.clone(),
+                version: l.policy_version.clone().into(),
                 sha256: l.policy_sha256.to_ascii_lowercase(),
             },
             range: l.combination_start..l.combination_end,
