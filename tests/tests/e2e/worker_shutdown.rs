@@ -115,35 +115,46 @@ async fn pipe(
 ) {
     let (mut client_rx, mut client_tx) = client.into_split();
     let (mut server_rx, mut server_tx) = server.into_split();
-    let up = async {
-        let _ = tokio::io::copy(&mut client_rx, &mut server_tx).await;
-    };
-    let down = async {
-        let mut frames = FrameCounter::default();
-        let mut buf = vec![0u8; 16 * 1024];
-        loop {
-            let n = match server_rx.read(&mut buf).await {
-                Ok(0) | Err(_) => return,
-                Ok(n) => n,
-            };
-            let ends = frames.feed(&buf[..n]);
-            if client_tx.write_all(&buf[..n]).await.is_err() {
-                return;
-            }
-            if ends > 0 {
-                answered.fetch_add(ends, Ordering::SeqCst);
-                if matches!(route, Route::OneAnswerFrom(_)) {
-                    let _ = client_tx.flush().await;
-                    control.send_replace(Route::Refuse);
-                    return;
+    let cut = {
+        let up = async {
+            let _ = tokio::io::copy(&mut client_rx, &mut server_tx).await;
+        };
+        let down = async {
+            let mut frames = FrameCounter::default();
+            let mut buf = vec![0u8; 16 * 1024];
+            loop {
+                let n = match server_rx.read(&mut buf).await {
+                    Ok(0) | Err(_) => return false,
+                    Ok(n) => n,
+                };
+                let ends = frames.feed(&buf[..n]);
+                if client_tx.write_all(&buf[..n]).await.is_err() {
+                    return false;
+                }
+                if ends > 0 {
+                    answered.fetch_add(ends, Ordering::SeqCst);
+                    if matches!(route, Route::OneAnswerFrom(_)) {
+                        control.send_replace(Route::Refuse);
+                        return true;
+                    }
                 }
             }
+        };
+        tokio::select! {
+            _ = up => false,
+            cut = down => cut,
+            _ = routes.changed() => false,
         }
     };
-    tokio::select! {
-        _ = up => {}
-        _ = down => {}
-        _ = routes.changed() => {}
+    if cut {
+        // Close like a server going away: FIN after the answer, then read what the client still
+        // sends until it closes too (dropping unread input would reset the connection, and a
+        // reset can destroy the answer before the client reads it).
+        drop(server_tx);
+        let _ = client_tx.shutdown().await;
+        let mut sink = vec![0u8; 16 * 1024];
+        let drain = async { while matches!(client_rx.read(&mut sink).await, Ok(n) if n > 0) {} };
+        let _ = tokio::time::timeout(Duration::from_secs(5), drain).await;
     }
 }
 

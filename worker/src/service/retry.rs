@@ -7,6 +7,17 @@
 use std::time::Duration;
 
 use backon::{BackoffBuilder, ExponentialBuilder};
+use tonic::Code;
+
+/// Codes a client sees when the coordinator could not be reached or went away mid-call: the
+/// same request can succeed later. `Cancelled` is what tonic reports for a call whose
+/// connection closed under it (a coordinator stopping, a proxy dropping the connection).
+pub(crate) fn unreachable(code: Code) -> bool {
+    matches!(
+        code,
+        Code::Unavailable | Code::Unknown | Code::DeadlineExceeded | Code::Cancelled
+    )
+}
 
 /// First delay and cap of one kind of retry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -38,7 +38,7 @@ use super::config::WorkerConfig;
 use super::context::Context;
 use super::error::{ShardError, WorkerError};
 use super::ids::{ShardId, WorkerId};
-use super::retry::{POLL, REGISTER};
+use super::retry::{POLL, REGISTER, unreachable};
 use super::scenarios::ScenarioCache;
 use super::shard::{ShardEnd, run_lease};
 
@@ -99,12 +99,7 @@ async fn register(
     };
     let registering = attempt
         .retry(REGISTER.builder())
-        .when(|s: &tonic::Status| {
-            matches!(
-                s.code(),
-                Code::Unavailable | Code::Unknown | Code::DeadlineExceeded
-            )
-        })
+        .when(|s: &tonic::Status| unreachable(s.code()))
         .notify(|s, _| {
             warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
         });

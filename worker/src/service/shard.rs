@@ -20,7 +20,7 @@ use tracing::{Instrument, debug, info, info_span, warn};
 use super::context::Context;
 use super::error::ShardError;
 use super::ids::ShardId;
-use super::retry::REPORT;
+use super::retry::{REPORT, unreachable};
 use super::task::{ShardKey, ShardTask, results_to_pb};
 
 /// How a shard task ended (for the poll loop's bookkeeping and tests).
@@ -106,10 +106,7 @@ async fn execute(
 
 /// Codes after which resending the same report can succeed.
 fn transient(code: Code) -> bool {
-    matches!(
-        code,
-        Code::Unavailable | Code::Unknown | Code::DeadlineExceeded | Code::Aborted | Code::Internal
-    )
+    unreachable(code) || matches!(code, Code::Aborted | Code::Internal)
 }
 
 async fn report(
