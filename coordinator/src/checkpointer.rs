@@ -25,7 +25,7 @@ pub async fn run(c: Arc<Coordinator>, shutdown: CancellationToken) {
             _ = shutdown.cancelled() => return,
             _ = tick.tick() => match c.store.checkpoint().await {
                 Ok((wal, done)) => debug!(wal_pages = wal, checkpointed = done, "WAL checkpoint"),
-                Err(e) => error!(cause = %e, "WAL checkpoint failed"),
+                Err(e) => error!(cause = %crate::error::Chain(&e), "WAL checkpoint failed"),
             },
         }
     }

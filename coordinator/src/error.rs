@@ -4,6 +4,10 @@
 //! codes are chosen (as quickwit-proto does). Bad input becomes `InvalidArgument` with
 //! field-level details (`google.rpc.BadRequest` through tonic-types); database and other
 //! internal failures are logged with their cause and reach clients only as a bare `Internal`.
+//!
+//! A variant either states its cause in its message or returns it from `source()`, never both,
+//! so a cause chain (anyhow's `{:#}`, [`Chain`]) says each thing once. `Database` and `Migrate`
+//! return theirs (sqlx's errors keep details in their own sources); log them with [`Chain`].
 
 use tonic::{Code, Status};
 use tonic_types::{ErrorDetails, StatusExt};
@@ -11,6 +15,23 @@ use tonic_types::{ErrorDetails, StatusExt};
 /// One bad field of a request (shared with the wire conversions, which report them).
 pub use drfsearch_proto::convert::FieldViolation;
 use drfsearch_proto::convert::Violations;
+
+/// An error followed by each of its sources, `: `-separated (what anyhow's `{:#}` prints),
+/// for log fields: `error!(cause = %Chain(&e), ...)`.
+#[derive(Debug, Clone, Copy)]
+pub struct Chain<'a>(pub &'a (dyn std::error::Error + 'static));
+
+impl std::fmt::Display for Chain<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)?;
+        let mut next = self.0.source();
+        while let Some(e) = next {
+            write!(f, ": {e}")?;
+            next = e.source();
+        }
+        Ok(())
+    }
+}
 
 /// Everything that can go wrong in the coordinator.
 #[derive(Debug, thiserror::Error)]
@@ -27,13 +48,13 @@ pub enum Error {
     },
     #[error("{0}")]
     FailedPrecondition(String),
-    #[error("database error while {operation}: {source}")]
+    #[error("database error while {operation}")]
     Database {
         operation: &'static str,
         #[source]
         source: sqlx::Error,
     },
-    #[error("database migration failed: {0}")]
+    #[error("database migration failed")]
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("stored {kind} `{id}` is unreadable: {reason}")]
     Corrupt {
@@ -112,7 +133,7 @@ impl From<Error> for Status {
                 Status::with_error_details(Code::InvalidArgument, e.to_string(), details)
             }
             Code::Internal | Code::Unavailable => {
-                tracing::error!(cause = %e, "request failed");
+                tracing::error!(cause = %Chain(&e), "request failed");
                 let msg = if e.code() == Code::Unavailable {
                     "the coordinator is overloaded, retry later"
                 } else {
@@ -144,6 +165,22 @@ mod tests {
             .map(|f| f.field.as_str())
             .collect();
         assert_eq!(fields, ["settings.agents", "scenes"]);
+    }
+
+    /// The database's own message appears once in the logged chain, not in the error's.
+    #[test]
+    fn database_errors_state_their_cause_once() {
+        let e = Error::Database {
+            operation: "leasing shards",
+            source: sqlx::Error::Protocol("disk I/O error".into()),
+        };
+        assert_eq!(e.to_string(), "database error while leasing shards");
+        let chain = Chain(&e).to_string();
+        assert_eq!(chain.matches("disk I/O error").count(), 1, "{chain}");
+        assert!(
+            chain.starts_with("database error while leasing shards: "),
+            "{chain}"
+        );
     }
 
     #[test]

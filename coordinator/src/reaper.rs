@@ -42,7 +42,7 @@ pub async fn run(c: Arc<Coordinator>, shutdown: CancellationToken) {
             _ = shutdown.cancelled() => return,
             _ = tick.tick() => {
                 if let Err(e) = reap_once(&c).await {
-                    error!(cause = %e, "reaper pass failed");
+                    error!(cause = %crate::error::Chain(&e), "reaper pass failed");
                 }
             }
         }

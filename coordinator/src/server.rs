@@ -20,9 +20,9 @@ use crate::{checkpointer, reaper};
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
-    #[error("building the reflection service: {0}")]
+    #[error("building the reflection service")]
     Reflection(#[from] tonic_reflection::server::Error),
-    #[error("gRPC transport: {0}")]
+    #[error("gRPC transport")]
     Transport(#[from] tonic::transport::Error),
 }
 

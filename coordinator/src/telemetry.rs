@@ -11,7 +11,7 @@ use metrics_exporter_prometheus::PrometheusBuilder;
 
 /// Why the exporter could not start.
 #[derive(Debug, thiserror::Error)]
-#[error("starting the Prometheus endpoint on {addr}: {source}")]
+#[error("starting the Prometheus endpoint on {addr}")]
 pub struct TelemetryError {
     pub addr: SocketAddr,
     #[source]

@@ -2,7 +2,8 @@
 //!
 //! The sample is licensed for non-commercial use and must never be copied into the repository:
 //! it lives in `../shared/data/lyft-sample/` beside the checkout, and `DRFSEARCH_LYFT_SAMPLE`
-//! can point anywhere else (the full dataset, for instance).
+//! can point anywhere else (the full dataset, for instance). Also the check that an error's
+//! cause chain says each thing once ([`assert_chain_says_once`]).
 
 use std::path::PathBuf;
 
@@ -29,4 +30,33 @@ pub fn require_lyft_sample() -> PathBuf {
         p.display()
     );
     p
+}
+
+/// The messages of `e` and of each of its sources, outermost first: what anyhow's `{:#}` joins
+/// with `: `. Tests use it to check that an error chain says each thing once (a message that
+/// embeds its cause must not also return it from `source()`).
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> Vec<String> {
+    let mut out = vec![e.to_string()];
+    let mut next = e.source();
+    while let Some(s) = next {
+        out.push(s.to_string());
+        next = s.source();
+    }
+    out
+}
+
+/// Panics unless no message of `e`'s chain repeats one of its sources' messages, and `part`
+/// appears exactly once in the whole chain.
+pub fn assert_chain_says_once(e: &(dyn std::error::Error + 'static), part: &str) {
+    let chain = error_chain(e);
+    for (i, outer) in chain.iter().enumerate() {
+        for inner in &chain[i + 1..] {
+            assert!(
+                !outer.contains(inner.as_str()),
+                "`{outer}` repeats its cause `{inner}`: {chain:?}"
+            );
+        }
+    }
+    let all = chain.join(": ");
+    assert_eq!(all.matches(part).count(), 1, "`{part}` in {chain:?}");
 }

@@ -198,17 +198,15 @@ pub struct NamedBehaviour {
 pub enum BehaviourError {
     #[error("unknown behaviour `{name}`: expected one of {known}")]
     Unknown { name: String, known: String },
-    #[error("cannot read behaviour file {path}: {source}")]
+    #[error("cannot read behaviour file {path}: {cause}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
-    #[error("behaviour file {origin} is not valid TOML: {source}")]
+    #[error("behaviour file {origin} is not valid TOML: {cause}")]
     Toml {
         origin: String,
-        #[source]
-        source: toml::de::Error,
+        cause: toml::de::Error,
     },
     #[error("behaviour file {origin}: {message}")]
     Layout { origin: String, message: String },
@@ -218,12 +216,11 @@ pub enum BehaviourError {
         name: String,
         message: String,
     },
-    #[error("behaviour file {origin}, behaviour `{name}`: {source}")]
+    #[error("behaviour file {origin}, behaviour `{name}`: {cause}")]
     Invalid {
         origin: String,
         name: String,
-        #[source]
-        source: ParamsError,
+        cause: ParamsError,
     },
 }
 
@@ -301,7 +298,7 @@ impl BehaviourSet {
     pub fn load(&mut self, path: &Path) -> Result<(), BehaviourError> {
         let text = std::fs::read_to_string(path).map_err(|source| BehaviourError::Io {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         })?;
         self.merge_toml(&text, &path.display().to_string())
     }
@@ -310,7 +307,7 @@ impl BehaviourSet {
     pub fn merge_toml(&mut self, text: &str, origin: &str) -> Result<(), BehaviourError> {
         let value: Value = toml::from_str(text).map_err(|source| BehaviourError::Toml {
             origin: origin.to_string(),
-            source,
+            cause: source,
         })?;
         let raw: RawFile = serde_json::from_value(value).map_err(|e| BehaviourError::Layout {
             origin: origin.to_string(),
@@ -415,7 +412,7 @@ impl BehaviourSet {
         b.validate().map_err(|source| BehaviourError::Invalid {
             origin: origin.to_string(),
             name: name.to_string(),
-            source,
+            cause: source,
         })?;
         Ok(b)
     }

@@ -142,33 +142,26 @@ pub struct Demonstration {
 pub enum AugmentError {
     #[error(transparent)]
     Pick(#[from] PickError),
-    #[error("dataset {}: {source}", path.display())]
-    Dataset {
-        path: PathBuf,
-        #[source]
-        source: ZarrError,
-    },
-    #[error("pick scene {scene} frame {start}: {source}")]
+    #[error("dataset {}: {cause}", path.display())]
+    Dataset { path: PathBuf, cause: ZarrError },
+    #[error("pick scene {scene} frame {start}: {cause}")]
     Traffic {
         scene: usize,
         start: usize,
-        #[source]
-        source: DrfTrafficError,
+        cause: DrfTrafficError,
     },
-    #[error("pick scene {scene} frame {start}: {source}")]
+    #[error("pick scene {scene} frame {start}: {cause}")]
     Rollout {
         scene: usize,
         start: usize,
-        #[source]
-        source: RolloutError,
+        cause: RolloutError,
     },
     #[error("{}: {reason}", path.display())]
     Output { path: PathBuf, reason: String },
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {cause}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 }
 
@@ -186,13 +179,13 @@ pub fn demonstrate(
         DrfTraffic::new(sc, &resolved.agents, &params).map_err(|source| AugmentError::Traffic {
             scene,
             start,
-            source,
+            cause: source,
         })?;
     let rollout = unroll(&mut [Instance::new(sc, traffic)], ego)
         .map_err(|source| AugmentError::Rollout {
             scene,
             start,
-            source,
+            cause: source,
         })?
         .remove(0);
     let metrics = evaluate(sc, &rollout, &cfg.metrics);
@@ -238,7 +231,7 @@ pub fn demonstrate_all(
                     .load_scene(p.scene)
                     .map_err(|source| AugmentError::Dataset {
                         path: path.clone(),
-                        source,
+                        cause: source,
                     })?,
             );
         }
@@ -306,7 +299,7 @@ impl Provenance {
             .attributes()
             .map_err(|source| AugmentError::Dataset {
                 path: path.clone(),
-                source,
+                cause: source,
             })?;
         attrs
             .get(PROVENANCE_KEY)
@@ -388,7 +381,7 @@ pub fn demonstration_contents(
     let path = source.path().to_path_buf();
     let ds_err = |source| AugmentError::Dataset {
         path: path.clone(),
-        source,
+        cause: source,
     };
     let mut out = DatasetContents::default();
     let mut prov = Vec::with_capacity(demos.len());
@@ -542,12 +535,15 @@ pub fn write_demonstrations(
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|source| AugmentError::Io {
         path: parent.to_path_buf(),
-        source,
+        cause: source,
     })?;
     let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
     let io = |path: &Path| {
         let path = path.to_path_buf();
-        move |source| AugmentError::Io { path, source }
+        move |source| AugmentError::Io {
+            path,
+            cause: source,
+        }
     };
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
@@ -555,7 +551,10 @@ pub fn write_demonstrations(
     let written = write_dataset_with_attrs(&tmp, &contents, &WriteOptions::default(), &attrs);
     if let Err(source) = written {
         let _ = std::fs::remove_dir_all(&tmp);
-        return Err(AugmentError::Dataset { path: tmp, source });
+        return Err(AugmentError::Dataset {
+            path: tmp,
+            cause: source,
+        });
     }
     if out.exists() {
         std::fs::remove_dir_all(out).map_err(io(out))?;

@@ -57,12 +57,11 @@ pub enum PickError {
         start: usize,
         needed: usize,
     },
-    #[error("pick scene {scene} frame {start}: {source}")]
+    #[error("pick scene {scene} frame {start}: {cause}")]
     Window {
         scene: usize,
         start: usize,
-        #[source]
-        source: ScenarioError,
+        cause: ScenarioError,
     },
     #[error("pick scene {scene} frame {start}: give `agents` (track ids) or `m`")]
     NoAgents { scene: usize, start: usize },
@@ -76,12 +75,11 @@ pub enum PickError {
         m: usize,
         total: u64,
     },
-    #[error("pick scene {scene} frame {start}: agents: {source}")]
+    #[error("pick scene {scene} frame {start}: agents: {cause}")]
     Selection {
         scene: usize,
         start: usize,
-        #[source]
-        source: SelectionError,
+        cause: SelectionError,
     },
     #[error("pick scene {scene} frame {start}: agents: track {track} is not in the start frame")]
     MissingTrack {
@@ -125,7 +123,7 @@ impl CriticalPick {
         let scenario = Scenario::from_scene(scene, &cfg).map_err(|source| PickError::Window {
             scene: sc,
             start: st,
-            source,
+            cause: source,
         })?;
         let agents = if !self.agents.is_empty() {
             if let Some(&track) = self
@@ -152,7 +150,7 @@ impl CriticalPick {
             select_agents(&scenario, &sel).map_err(|source| PickError::Selection {
                 scene: sc,
                 start: st,
-                source,
+                cause: source,
             })?
         };
         let m = agents.len();

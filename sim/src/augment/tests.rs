@@ -277,6 +277,18 @@ fn bad_picks_name_the_field_and_write_nothing() {
         ..pick(12, 0)
     }]);
     assert!(e.contains("999999"), "{e}");
+    // Each part of an error's chain is said once (anyhow's `{:#}` prints all of them).
+    let e = demonstrate_all(&source, &[pick(70, 0)], &ego, &cfg()).expect_err("past the end");
+    let chain = crate::testdata::error_chain(&e);
+    assert!(chain[0].starts_with("pick scene 0 frame 70: "), "{chain:?}");
+    crate::testdata::assert_chain_says_once(&e, "pick scene 0 frame 70");
+    let mut set = BehaviourSet::builtin();
+    let e = set
+        .merge_toml("[behaviours.x\n", "extra.toml")
+        .expect_err("bad TOML");
+    crate::testdata::assert_chain_says_once(&e, "extra.toml");
+    let chain = crate::testdata::error_chain(&e);
+    assert!(chain[0].contains("is not valid TOML: "), "{chain:?}");
     // A missing dataset is an error naming it.
     let e = ZarrDataset::open(dir.path().join("nope.zarr")).expect_err("missing");
     assert!(e.to_string().contains("nope.zarr"), "{e}");

@@ -35,12 +35,8 @@ pub enum DrfTrafficError {
     },
     #[error("DRF track {track} is listed twice")]
     DuplicateTrack { track: TrackId },
-    #[error("DRF track {track}: {source}")]
-    Params {
-        track: TrackId,
-        #[source]
-        source: ParamsError,
-    },
+    #[error("DRF track {track}: {cause}")]
+    Params { track: TrackId, cause: ParamsError },
 }
 
 /// A vehicle that keeps its logged path and takes its speed from the DRF controller: the part
@@ -138,8 +134,10 @@ impl DrfTraffic {
             if tracks[..k].contains(&track) {
                 return Err(DrfTrafficError::DuplicateTrack { track });
             }
-            p.validate()
-                .map_err(|source| DrfTrafficError::Params { track, source })?;
+            p.validate().map_err(|source| DrfTrafficError::Params {
+                track,
+                cause: source,
+            })?;
             let start = scenario
                 .frame(0)
                 .agents

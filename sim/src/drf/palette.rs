@@ -31,25 +31,22 @@ use super::params::{DrfParams, PRESET_NAMES, ParamsError, normalise_name};
 /// Why a palette could not be loaded or used.
 #[derive(Debug, thiserror::Error)]
 pub enum PaletteError {
-    #[error("cannot read behaviour palette {path}: {source}")]
+    #[error("cannot read behaviour palette {path}: {cause}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("behaviour palette {path}: unknown extension, expected .toml or .json")]
     Extension { path: PathBuf },
-    #[error("behaviour palette {origin} is not valid TOML: {source}")]
+    #[error("behaviour palette {origin} is not valid TOML: {cause}")]
     Toml {
         origin: String,
-        #[source]
-        source: toml::de::Error,
+        cause: toml::de::Error,
     },
-    #[error("behaviour palette {origin} is not valid JSON: {source}")]
+    #[error("behaviour palette {origin} is not valid JSON: {cause}")]
     Json {
         origin: String,
-        #[source]
-        source: serde_json::Error,
+        cause: serde_json::Error,
     },
     #[error("behaviour palette {origin}: {message}")]
     Layout { origin: String, message: String },
@@ -59,19 +56,14 @@ pub enum PaletteError {
         name: String,
         message: String,
     },
-    #[error("behaviour palette {origin}, behaviour `{name}`: {source}")]
+    #[error("behaviour palette {origin}, behaviour `{name}`: {cause}")]
     Invalid {
         origin: String,
         name: String,
-        #[source]
-        source: ParamsError,
+        cause: ParamsError,
     },
-    #[error("behaviour palette {origin}, [binary]: {source}")]
-    Binary {
-        origin: String,
-        #[source]
-        source: ParamsError,
-    },
+    #[error("behaviour palette {origin}, [binary]: {cause}")]
+    Binary { origin: String, cause: ParamsError },
 }
 
 /// The behaviours used for a clear and a set combination bit.
@@ -162,7 +154,7 @@ impl BehaviourPalette {
     pub fn load(path: &Path) -> Result<Self, PaletteError> {
         let text = std::fs::read_to_string(path).map_err(|source| PaletteError::Io {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         })?;
         let origin = path.display().to_string();
         match path.extension().and_then(|e| e.to_str()) {
@@ -194,7 +186,7 @@ impl BehaviourPalette {
     fn parse_toml(text: &str, origin: String) -> Result<Self, PaletteError> {
         let value: Value = toml::from_str(text).map_err(|source| PaletteError::Toml {
             origin: origin.clone(),
-            source,
+            cause: source,
         })?;
         Self::from_value(value, origin)
     }
@@ -202,7 +194,7 @@ impl BehaviourPalette {
     fn parse_json(text: &str, origin: String) -> Result<Self, PaletteError> {
         let value: Value = serde_json::from_str(text).map_err(|source| PaletteError::Json {
             origin: origin.clone(),
-            source,
+            cause: source,
         })?;
         Self::from_value(value, origin)
     }
@@ -237,7 +229,7 @@ impl BehaviourPalette {
                 .map_err(|source| PaletteError::Invalid {
                     origin: origin.clone(),
                     name: name.clone(),
-                    source,
+                    cause: source,
                 })?;
         }
         if let Some(b) = raw.binary {
@@ -247,7 +239,7 @@ impl BehaviourPalette {
             .binary_palette()
             .map_err(|source| PaletteError::Binary {
                 origin: origin.clone(),
-                source,
+                cause: source,
             })?;
         Ok(palette)
     }
@@ -373,7 +365,7 @@ mod tests {
         assert!(
             matches!(
                 &err,
-                PaletteError::Invalid { name, source: ParamsError::OutOfRange { field: "c", .. }, .. }
+                PaletteError::Invalid { name, cause: ParamsError::OutOfRange { field: "c", .. }, .. }
                     if name == "y"
             ),
             "{err}"

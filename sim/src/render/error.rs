@@ -18,16 +18,14 @@ pub enum RenderError {
         expected: usize,
         got: usize,
     },
-    #[error("encoding {format} failed: {source}")]
+    #[error("encoding {format} failed: {cause}")]
     Encode {
         format: &'static str,
-        #[source]
-        source: BoxError,
+        cause: BoxError,
     },
-    #[error("writing {}: {source}", path.display())]
+    #[error("writing {}: {cause}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 }

@@ -179,7 +179,7 @@ impl<'a> Renderer<'a> {
             .encode_png()
             .map_err(|e| RenderError::Encode {
                 format: "PNG",
-                source: Box::new(e),
+                cause: Box::new(e),
             })
     }
 
@@ -205,7 +205,7 @@ impl<'a> Renderer<'a> {
             .collect::<Result<_, RenderError>>()?;
         let gif_err = |e: gif::EncodingError| RenderError::Encode {
             format: "GIF",
-            source: Box::new(e),
+            cause: Box::new(e),
         };
         let mut enc = gif::Encoder::new(Vec::new(), w, h, &palette.rgb_table()).map_err(gif_err)?;
         enc.set_repeat(gif::Repeat::Infinite).map_err(gif_err)?;
@@ -224,7 +224,7 @@ impl<'a> Renderer<'a> {
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), RenderError> {
     std::fs::write(path, bytes).map_err(|source| RenderError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     })?;
     tracing::debug!(path = %path.display(), bytes = bytes.len(), "wrote rendering");
     Ok(())

@@ -20,11 +20,10 @@ pub enum EgoAction {
 
 /// A policy failure (for example a tensor error in a neural policy).
 #[derive(Debug, thiserror::Error)]
-#[error("ego policy `{policy}` failed: {source}")]
+#[error("ego policy `{policy}` failed: {cause}")]
 pub struct PolicyError {
     pub policy: String,
-    #[source]
-    pub source: Box<dyn std::error::Error + Send + Sync>,
+    pub cause: Box<dyn std::error::Error + Send + Sync>,
 }
 
 /// Drives the ego of every instance in a batch.

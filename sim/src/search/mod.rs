@@ -85,7 +85,7 @@ pub enum SearchError {
     #[error(transparent)]
     Selection(#[from] SelectionError),
     #[error("palette: {0}")]
-    Palette(#[from] ParamsError),
+    Palette(ParamsError),
     #[error("combination range {start}..{end} is not within 0..{total} (2^{agents})")]
     Range {
         start: u64,
@@ -101,6 +101,14 @@ pub enum SearchError {
     Rollout(#[from] RolloutError),
     #[error("building the thread pool: {0}")]
     ThreadPool(String),
+}
+
+// By hand rather than `#[from]`, which would also make the error its `source()`: the
+// message already states it.
+impl From<ParamsError> for SearchError {
+    fn from(e: ParamsError) -> Self {
+        Self::Palette(e)
+    }
 }
 
 /// The critical combination: argmin of the cost, ties to the lowest index.

@@ -98,26 +98,32 @@ impl WindowOutcome {
 /// Why a multi-window search stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum WindowsError {
-    #[error("scene {scene}, window from frame {start}: {source}")]
+    #[error("scene {scene}, window from frame {start}: {cause}")]
     Window {
         scene: usize,
         start: usize,
-        #[source]
-        source: ScenarioError,
+        cause: ScenarioError,
     },
-    #[error("scene {scene}, window from frame {start}: {source}")]
+    #[error("scene {scene}, window from frame {start}: {cause}")]
     Search {
         scene: usize,
         start: usize,
-        #[source]
-        source: SearchError,
+        cause: SearchError,
     },
     #[error("agents: {0}")]
-    Selection(#[from] SelectionError),
+    Selection(SelectionError),
     #[error("at least one policy replica (one per thread) is needed")]
     NoPolicy,
     #[error("building the thread pool: {0}")]
     ThreadPool(String),
+}
+
+// By hand rather than `#[from]`, which would also make the error its `source()`: the
+// message already states it.
+impl From<SelectionError> for WindowsError {
+    fn from(e: SelectionError) -> Self {
+        Self::Selection(e)
+    }
 }
 
 /// Searches every window exhaustively, on one thread per entry of `policies` (replicas of the
@@ -162,7 +168,7 @@ pub fn search_window(
     let sc = Scenario::from_scene(w.scene, &w.window).map_err(|source| WindowsError::Window {
         scene,
         start,
-        source,
+        cause: source,
     })?;
     let outcome = |result| WindowOutcome {
         scene,
@@ -186,7 +192,7 @@ pub fn search_window(
         run_shard(&sc, &agents, cfg, policy, 0..total).map_err(|source| WindowsError::Search {
             scene,
             start,
-            source,
+            cause: source,
         })?;
     let critical = critical_pick(&results).unwrap_or(0);
     let with_accidents = results.iter().filter(|r| r.terms.accidents > 0).count() as u64;

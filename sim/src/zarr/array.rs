@@ -147,7 +147,7 @@ impl<R: Record> ZarrArray<R> {
             ChunkCodec::BloscLz4 { .. } => {
                 blosc::decode(&bytes, expected).map_err(|source| ZarrError::CorruptChunk {
                     path: path(),
-                    source,
+                    cause: source,
                 })
             }
         }
@@ -172,7 +172,7 @@ impl<R: Record> ZarrArray<R> {
                 let nblocks = blosc::Frame::parse(&file, expected)
                     .map_err(|source| ZarrError::CorruptChunk {
                         path: self.chunk_path(index),
-                        source,
+                        cause: source,
                     })?
                     .nblocks();
                 Ok(ChunkState {
@@ -258,7 +258,7 @@ impl<R: Record> ZarrArray<R> {
         let ChunkState { file, data, done } = state;
         let corrupt = |source| ZarrError::CorruptChunk {
             path: self.chunk_path(c),
-            source,
+            cause: source,
         };
         let frame = blosc::Frame::parse(file, data.len()).map_err(corrupt)?;
         let mut tmp = Vec::new();

@@ -211,7 +211,7 @@ impl ZarrDataset {
         Scene::from_records(index, &record, &frames, &agents, agents_range.start as i64).map_err(
             |source| ZarrError::Scene {
                 path: self.root.clone(),
-                source,
+                cause: source,
             },
         )
     }

@@ -13,11 +13,10 @@ use super::blosc::BloscError;
 #[derive(Debug, thiserror::Error)]
 pub enum ZarrError {
     /// An operating-system error while reading or writing `path`.
-    #[error("{}: I/O error: {source}", path.display())]
+    #[error("{}: I/O error: {cause}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 
     /// A metadata file (`.zgroup`, `.zarray`) or a chunk file that must exist does not.
@@ -38,12 +37,8 @@ pub enum ZarrError {
     UnsupportedDtype { path: PathBuf, problem: String },
 
     /// A chunk file could not be decoded (bad blosc header, sizes that do not add up, LZ4 error).
-    #[error("{}: corrupt chunk: {source}", path.display())]
-    CorruptChunk {
-        path: PathBuf,
-        #[source]
-        source: BloscError,
-    },
+    #[error("{}: corrupt chunk: {cause}", path.display())]
+    CorruptChunk { path: PathBuf, cause: BloscError },
 
     /// An uncompressed chunk file does not hold exactly one chunk of records.
     #[error("{}: raw chunk is {actual} bytes, expected {expected}", path.display())]
@@ -95,12 +90,8 @@ pub enum ZarrError {
     },
 
     /// The records of a scene were read but do not form a valid scene.
-    #[error("{}: {source}", path.display())]
-    Scene {
-        path: PathBuf,
-        #[source]
-        source: SceneError,
-    },
+    #[error("{}: {cause}", path.display())]
+    Scene { path: PathBuf, cause: SceneError },
 
     /// The contents given to the writer cannot be stored in the format (a string longer than
     /// 16 characters, a NUL character in a string).
@@ -153,7 +144,7 @@ impl ZarrError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),
-            source,
+            cause: source,
         }
     }
 }

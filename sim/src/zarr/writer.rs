@@ -186,7 +186,7 @@ impl EncodedArray {
                     blosc::encode(&padded, self.record_size, shuffle).map_err(|source| {
                         ZarrError::CorruptChunk {
                             path: path.clone(),
-                            source,
+                            cause: source,
                         }
                     })?,
                 ),

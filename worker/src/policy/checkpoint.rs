@@ -165,7 +165,7 @@ pub fn save_with_augmentation(
     let path = dir.join(MANIFEST_FILE);
     let json = serde_json::to_vec_pretty(&manifest).map_err(|source| Error::Manifest {
         path: path.clone(),
-        source,
+        cause: source,
     })?;
     write_atomic(&path, &json)?;
     Ok(manifest)
@@ -186,7 +186,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, Error> {
     let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
     let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|source| Error::Manifest {
         path: path.clone(),
-        source,
+        cause: source,
     })?;
     if manifest.format_version != MANIFEST_VERSION {
         return Err(Error::ManifestVersion {

@@ -6,20 +6,18 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error("tensor operation failed: {0}")]
-    Candle(#[from] candle_core::Error),
+    Candle(candle_core::Error),
     #[error("invalid configuration `{field}`: {reason}")]
     InvalidConfig { field: &'static str, reason: String },
-    #[error("{path}: {source}")]
+    #[error("{path}: {cause}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
-    #[error("{path}: malformed manifest: {source}")]
+    #[error("{path}: malformed manifest: {cause}")]
     Manifest {
         path: PathBuf,
-        #[source]
-        source: serde_json::Error,
+        cause: serde_json::Error,
     },
     #[error("{path}: manifest format version {found}, this build reads version {expected}")]
     ManifestVersion {
@@ -45,11 +43,19 @@ pub enum Error {
     Rollout(#[from] drfsearch_sim::rollout::RolloutError),
 }
 
+// By hand rather than `#[from]`, which would also make the error its `source()`: the
+// message already states it.
+impl From<candle_core::Error> for Error {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Candle(e)
+    }
+}
+
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            cause: source,
         }
     }
 }

@@ -184,7 +184,7 @@ impl EgoPolicy for IlPolicy {
             })
             .map_err(|e| PolicyError {
                 policy: self.name.clone(),
-                source: Box::new(e),
+                cause: Box::new(e),
             })
     }
 }

@@ -229,19 +229,26 @@ impl PolicyOutcomes {
 #[derive(Debug, thiserror::Error)]
 pub enum TableError {
     #[error("palette: {0}")]
-    Palette(#[from] ParamsError),
+    Palette(ParamsError),
     #[error("batch must be at least 1")]
     Batch,
-    #[error("pick {index} (scene {scene} frame {start}): {source}")]
+    #[error("pick {index} (scene {scene} frame {start}): {cause}")]
     Drf {
         index: usize,
         scene: usize,
         start: usize,
-        #[source]
-        source: DrfTrafficError,
+        cause: DrfTrafficError,
     },
     #[error(transparent)]
     Rollout(#[from] RolloutError),
+}
+
+// By hand rather than `#[from]`, which would also make the error its `source()`: the
+// message already states it.
+impl From<ParamsError> for TableError {
+    fn from(e: ParamsError) -> Self {
+        Self::Palette(e)
+    }
 }
 
 /// Unrolls `policy` on every window in both settings, `cfg.batch` instances at a time (the
@@ -279,7 +286,7 @@ pub fn evaluate_windows(
                             index: i,
                             scene: w.pick.scene,
                             start: w.pick.start_frame,
-                            source,
+                            cause: source,
                         })?;
                     Instance::new(sc, traffic)
                 }

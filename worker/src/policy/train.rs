@@ -337,7 +337,7 @@ impl EgoPolicy for Recorder<'_> {
         plan_with(self.model, None, self.device, &mut scratch, views, actions).map_err(|e| {
             PolicyError {
                 policy: self.name(),
-                source: Box::new(e),
+                cause: Box::new(e),
             }
         })?;
         let head = self.model.config().head;

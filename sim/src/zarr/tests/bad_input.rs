@@ -150,7 +150,7 @@ fn truncated_blosc_chunk() {
     std::fs::write(&chunk, &data[..data.len() / 2]).expect("truncate");
     let err = read_err(&dir);
     assert!(
-        matches!(&err, ZarrError::CorruptChunk { path, source: BloscError::LengthMismatch { .. } } if *path == chunk),
+        matches!(&err, ZarrError::CorruptChunk { path, cause: BloscError::LengthMismatch { .. } } if *path == chunk),
         "{err}"
     );
     assert!(err.to_string().contains("agents/1"), "{err}");
@@ -160,10 +160,30 @@ fn truncated_blosc_chunk() {
     assert!(matches!(
         read_err(&dir),
         ZarrError::CorruptChunk {
-            source: BloscError::TooShort { len: 7 },
+            cause: BloscError::TooShort { len: 7 },
             ..
         }
     ));
+}
+
+/// The example: `agents/0` cut to 1000 bytes. Loaded as the coordinator loads a
+/// referenced scene, the chain (anyhow's `{:#}`) names the chunk and the blosc problem once each.
+#[test]
+fn a_truncated_chunk_error_says_each_part_once() {
+    let (_tmp, dir) = copy_sample();
+    let chunk = dir.join("agents/0");
+    let data = std::fs::read(&chunk).expect("read");
+    std::fs::write(&chunk, &data[..1000]).expect("truncate");
+    let ds = ZarrDataset::open(&dir).expect("open");
+    let err = crate::source::load_scene(&ds, 0).expect_err("truncated");
+    let chain = crate::testdata::error_chain(&err);
+    assert!(
+        chain[0].contains("agents/0: corrupt chunk: header says the frame is"),
+        "{chain:?}"
+    );
+    assert!(chain[0].ends_with("bytes but it is 1000"), "{chain:?}");
+    crate::testdata::assert_chain_says_once(&err, "header says the frame is");
+    crate::testdata::assert_chain_says_once(&err, "agents/0");
 }
 
 #[test]
@@ -179,7 +199,7 @@ fn damage_outside_the_needed_blocks_is_not_read() {
     assert!(matches!(
         ds.agents_array().decode_chunk(1),
         Err(ZarrError::CorruptChunk {
-            source: BloscError::Truncated { block: 5, .. },
+            cause: BloscError::Truncated { block: 5, .. },
             ..
         })
     ));
@@ -208,7 +228,7 @@ fn corrupt_blosc_header_and_stream() {
     assert!(matches!(
         read_err(&dir),
         ZarrError::CorruptChunk {
-            source: BloscError::UnsupportedVersion { version: 7 },
+            cause: BloscError::UnsupportedVersion { version: 7 },
             ..
         }
     ));
@@ -219,7 +239,7 @@ fn corrupt_blosc_header_and_stream() {
     assert!(matches!(
         read_err(&dir),
         ZarrError::CorruptChunk {
-            source: BloscError::UnexpectedSize { header: 1000, .. },
+            cause: BloscError::UnexpectedSize { header: 1000, .. },
             ..
         }
     ));
@@ -235,7 +255,7 @@ fn corrupt_blosc_header_and_stream() {
         matches!(
             &err,
             ZarrError::CorruptChunk {
-                source: BloscError::Truncated { block: 0, .. },
+                cause: BloscError::Truncated { block: 0, .. },
                 ..
             }
         ),
@@ -256,7 +276,7 @@ fn corrupt_blosc_header_and_stream() {
         matches!(
             &err,
             ZarrError::CorruptChunk {
-                source: BloscError::Lz4 { block: 0, .. } | BloscError::BlockSize { block: 0, .. },
+                cause: BloscError::Lz4 { block: 0, .. } | BloscError::BlockSize { block: 0, .. },
                 ..
             }
         ),
@@ -412,7 +432,7 @@ fn unsupported_codecs() {
     patch(&chunk, 2, &[(flags & 0x1f) | (4 << 5)]);
     let err = read_err(&dir);
     assert!(
-        matches!(&err, ZarrError::CorruptChunk { path, source: BloscError::Unsupported { .. } } if *path == chunk),
+        matches!(&err, ZarrError::CorruptChunk { path, cause: BloscError::Unsupported { .. } } if *path == chunk),
         "{err}"
     );
     assert!(err.to_string().contains("zstd"), "{err}");
@@ -520,7 +540,7 @@ fn empty_scene_and_non_finite_pose_are_scene_errors() {
     assert!(matches!(
         ds.load_scene(0),
         Err(ZarrError::Scene {
-            source: SceneError::Empty { scene: 0 },
+            cause: SceneError::Empty { scene: 0 },
             ..
         })
     ));
@@ -542,7 +562,7 @@ fn empty_scene_and_non_finite_pose_are_scene_errors() {
     assert!(matches!(
         ds.load_scene(1),
         Err(ZarrError::Scene {
-            source: SceneError::NonFiniteEgo { scene: 1, frame: 1 },
+            cause: SceneError::NonFiniteEgo { scene: 1, frame: 1 },
             ..
         })
     ));
