@@ -9,6 +9,43 @@ use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::zarr::ZarrDataset;
 use indicatif::{ProgressBar, ProgressStyle};
 
+/// How long a window is, in one of two counts (every command with a window shares them):
+/// `--steps N` is drfsearch's count, `--frames N` l5kit's (`num_simulation_steps = N`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
+pub struct Steps {
+    /// Number of 0.1 s steps to unroll after the logged start state: N steps give N + 1 frames
+    /// (frame 0 is the logged start), and every per-frame metric covers frames 0..=N. l5kit's
+    /// `num_simulation_steps = N` unrolls N frames in all: ask for that with `--frames N`.
+    #[arg(
+        long = "steps",
+        default_value_t = 40,
+        env = "DRFSEARCH_STEPS",
+        conflicts_with = "frames",
+        value_parser = clap::value_parser!(u32).range(1..)
+    )]
+    steps: u32,
+    /// Frames of the window in all, the logged start frame included, as l5kit counts them
+    /// (`num_simulation_steps = N`): `--frames N` is `--steps N-1`. At least 2.
+    #[arg(
+        long = "frames",
+        env = "DRFSEARCH_FRAMES",
+        value_parser = clap::value_parser!(u32).range(2..)
+    )]
+    frames: Option<u32>,
+}
+
+impl Steps {
+    /// Simulated steps (frames minus the logged start frame).
+    pub fn get(&self) -> u32 {
+        self.frames.map_or(self.steps, |f| f - 1)
+    }
+
+    /// [`Steps::get`] as a count.
+    pub fn count(&self) -> usize {
+        self.get() as usize
+    }
+}
+
 /// Which scenario to unroll.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ScenarioArgs {
@@ -21,11 +58,8 @@ pub struct ScenarioArgs {
     /// Scene-local frame index of the first step.
     #[arg(long, default_value_t = 0, env = "DRFSEARCH_START")]
     pub start: usize,
-    /// Number of 0.1 s steps to unroll after the logged start state: N steps give N + 1 frames
-    /// (frame 0 is the logged start), and every per-frame metric covers frames 0..=N. l5kit's
-    /// `num_simulation_steps = N` unrolls N frames in all, so it matches `--steps N-1` here.
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: usize,
+    #[command(flatten)]
+    pub steps: Steps,
 }
 
 impl ScenarioArgs {
@@ -45,7 +79,7 @@ impl ScenarioArgs {
             .with_context(|| format!("loading scene {}", self.scene))?;
         let cfg = ScenarioConfig {
             start_frame: self.start,
-            steps: self.steps,
+            steps: self.steps.count(),
             ..ScenarioConfig::default()
         };
         Ok(Scenario::from_scene(&scene, &cfg)?)

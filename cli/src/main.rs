@@ -110,6 +110,31 @@ mod tests {
         super::Cli::command().debug_assert();
     }
 
+    /// `--frames N` is l5kit's count (N frames in all) and means N - 1 steps; it excludes
+    /// `--steps`, and the default stays 40 steps.
+    #[test]
+    fn frames_count_like_l5kit_and_exclude_steps() {
+        use clap::Parser;
+        let steps = |args: &[&str]| match super::Cli::try_parse_from(args).map(|c| c.command) {
+            Ok(super::Command::Simulate(a)) => Ok(a.scenario.steps.get()),
+            Ok(super::Command::Submit(a)) => Ok(a.batch.steps.get()),
+            Ok(other) => panic!("{other:?}"),
+            Err(e) => Err(e.kind()),
+        };
+        assert_eq!(steps(&["drfsearch", "simulate"]), Ok(40));
+        assert_eq!(steps(&["drfsearch", "simulate", "--steps", "20"]), Ok(20));
+        assert_eq!(steps(&["drfsearch", "simulate", "--frames", "21"]), Ok(20));
+        assert_eq!(steps(&["drfsearch", "submit", "--frames", "41"]), Ok(40));
+        assert_eq!(
+            steps(&["drfsearch", "simulate", "--steps", "20", "--frames", "21"]),
+            Err(clap::error::ErrorKind::ArgumentConflict)
+        );
+        assert_eq!(
+            steps(&["drfsearch", "simulate", "--frames", "1"]),
+            Err(clap::error::ErrorKind::ValueValidation)
+        );
+    }
+
     /// Every flag of every command can also be set from a `DRFSEARCH_*` environment variable
     /// (positional arguments and `--help`/`--version` aside).
     #[test]

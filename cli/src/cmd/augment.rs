@@ -15,7 +15,7 @@ use drfsearch_sim::search::SelectionConfig;
 use drfsearch_sim::zarr::ZarrDataset;
 use serde_json::json;
 
-use crate::common::{spinner, table};
+use crate::common::{Steps, spinner, table};
 
 /// `drfsearch augment`.
 #[derive(Debug, clap::Args)]
@@ -33,9 +33,8 @@ pub struct Args {
     /// One pick: scene-local start frame.
     #[arg(long, default_value_t = 10, env = "DRFSEARCH_START")]
     pub start: usize,
-    /// One pick: simulated 0.1 s steps of the window (N steps give N + 1 frames).
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: usize,
+    #[command(flatten)]
+    pub steps: Steps,
     /// One pick: M, the DRF agents (selected as the search does: nearest moving vehicles
     /// within --radius).
     #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
@@ -119,7 +118,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             vec![CriticalPick {
                 scene: args.scene,
                 start_frame: args.start,
-                steps: args.steps,
+                steps: args.steps.count(),
                 agents: args.track.iter().copied().map(TrackId).collect(),
                 m: args.track.is_empty().then_some(args.agents),
                 combination,

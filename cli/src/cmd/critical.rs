@@ -22,7 +22,7 @@ use serde::Serialize;
 
 use crate::cmd::search::SearchArgs;
 use crate::cmd::submit::{IndexList, parse_list};
-use crate::common::{EgoArgs, progress, table};
+use crate::common::{EgoArgs, Steps, progress, table};
 
 /// `drfsearch critical`.
 #[derive(Debug, clap::Args)]
@@ -41,10 +41,8 @@ pub struct Args {
     /// for are skipped and counted).
     #[arg(long, value_parser = parse_list, env = "DRFSEARCH_STARTS")]
     pub starts: Option<IndexList>,
-    /// Simulated 0.1 s steps per window: N steps give N + 1 frames (0..=N; l5kit's
-    /// `num_simulation_steps = N` unrolls N frames in all).
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: usize,
+    #[command(flatten)]
+    pub steps: Steps,
     /// Logged frames the scene must have before a window's start (10 lets `augment --history
     /// 10` cut demonstrations from the picks). The searched window itself keeps 3, as `search`
     /// and `eval --critical` do.
@@ -162,7 +160,7 @@ impl ReportRow {
 /// The start frames of a scene's windows, and how many requested starts it is too short for.
 fn starts_in(scene: &Scene, args: &Args) -> (Vec<usize>, usize) {
     let frames = scene.frames.len();
-    let fits = |s: usize| s >= args.history && s + args.steps + FUTURE < frames;
+    let fits = |s: usize| s >= args.history && s + args.steps.count() + FUTURE < frames;
     match &args.starts {
         Some(list) => {
             let all: Vec<usize> = list.0.iter().map(|&s| s as usize).collect();
@@ -171,7 +169,7 @@ fn starts_in(scene: &Scene, args: &Args) -> (Vec<usize>, usize) {
             (ok, bad)
         }
         None => {
-            let every = args.start_every.unwrap_or(args.steps).max(1);
+            let every = args.start_every.unwrap_or(args.steps.count()).max(1);
             let ok = (args.history..frames)
                 .step_by(every)
                 .filter(|&s| fits(s))
@@ -214,7 +212,10 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+    anyhow::ensure!(
+        args.steps.count() > 0,
+        "--steps must be at least 1 (--frames at least 2)"
+    );
     anyhow::ensure!(
         args.start_every != Some(0),
         "--start-every must be at least 1"
@@ -235,7 +236,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             scene,
             window: ScenarioConfig {
                 start_frame,
-                steps: args.steps,
+                steps: args.steps.count(),
                 // What `search`, default batches and `eval --critical` keep, so a pick replays bit
                 // for bit there (a DRF agent's speed limit reads every kept frame).
                 history: HISTORY,
@@ -251,7 +252,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "{}: no window of {} steps with {} history frames and {FUTURE} after fits the chosen \
          scenes and starts ({out_of_scene} starts too close to a scene's end)",
         path.display(),
-        args.steps,
+        args.steps.count(),
         args.history
     );
     let threads = match args.search.threads {
@@ -283,7 +284,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         dataset: path.display().to_string(),
         ego,
         agents: args.search.agents,
-        steps: args.steps,
+        steps: args.steps.count(),
         windows: outcomes.len(),
         searched,
         skipped: outcomes.len() - searched,

@@ -1,6 +1,7 @@
 //! `drfsearch demo`: the main job end to end on an embedded default, with nothing to start or
 //! download: synthesise a dataset, search one scenario exhaustively, render the critical unroll.
 
+use crate::common::Steps;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -27,9 +28,8 @@ pub struct Args {
     /// First frame of the searched window.
     #[arg(long, default_value_t = 30, env = "DRFSEARCH_START")]
     pub start: usize,
-    /// Steps of the searched window.
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: usize,
+    #[command(flatten)]
+    pub steps: Steps,
     #[command(flatten)]
     pub search: SearchArgs,
     #[command(flatten)]
@@ -62,7 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &scene,
         &ScenarioConfig {
             start_frame: args.start,
-            steps: args.steps,
+            steps: args.steps.count(),
             ..Default::default()
         },
     )?;

@@ -21,7 +21,7 @@ use drfsearch_worker::policy::table::{
 };
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
 
-use crate::common::{spinner, table};
+use crate::common::{Steps, spinner, table};
 
 /// `drfsearch eval`.
 #[derive(Debug, clap::Args)]
@@ -40,10 +40,8 @@ pub struct Args {
     /// Lyft-format zarr dataset (default: the sample).
     #[arg(long, env = "DRFSEARCH_DATA")]
     pub data: Option<PathBuf>,
-    /// Simulated 0.1 s steps per log-replay scenario, N steps giving N + 1 frames (Table 1;
-    /// picks carry their own).
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: usize,
+    #[command(flatten)]
+    pub steps: Steps,
     /// Frames between scenario starts (Table 1; default: the scenario length, no overlap).
     #[arg(long, env = "DRFSEARCH_EVAL_STRIDE")]
     pub stride: Option<usize>,
@@ -135,10 +133,10 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
                 .with_context(|| format!("{}: loading scene {i}", path.display()))
         })
         .collect::<anyhow::Result<Vec<Scene>>>()?;
-    let stride = args.stride.unwrap_or(args.steps);
+    let stride = args.stride.unwrap_or(args.steps.count());
     let mut scenarios: Vec<Scenario> = scenes
         .iter()
-        .flat_map(|s| eval_windows(s, args.steps, stride))
+        .flat_map(|s| eval_windows(s, args.steps.count(), stride))
         .collect();
     if args.max_scenarios > 0 {
         scenarios.truncate(args.max_scenarios);
@@ -147,7 +145,7 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
         !scenarios.is_empty(),
         "{}: no scenario of {} steps",
         path.display(),
-        args.steps
+        args.steps.count()
     );
     let mut columns = Vec::new();
     for p in policies(args)? {
@@ -165,7 +163,7 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     println!(
         "{} log-replay scenarios of {} steps from {}",
         scenarios.len(),
-        args.steps,
+        args.steps.count(),
         path.display()
     );
     let mut header = vec!["metric"];

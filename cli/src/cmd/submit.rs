@@ -17,7 +17,7 @@ use prost::Message;
 use tonic::transport::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
-use crate::common::progress;
+use crate::common::{Steps, progress};
 
 /// A list of indices given as `0,2,5-7`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -58,9 +58,8 @@ pub struct BatchArgs {
     /// Start frames of the windows (every scene gets one window per start), e.g. `10,60`.
     #[arg(long, default_value = "10", value_parser = parse_list, env = "DRFSEARCH_START")]
     pub start: IndexList,
-    /// Simulated 0.1 s steps per window.
-    #[arg(long, default_value_t = 40, env = "DRFSEARCH_STEPS")]
-    pub steps: u32,
+    #[command(flatten)]
+    pub steps: Steps,
     /// M: agents given a DRF behaviour (2^M combinations per scene).
     #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
     pub agents: u32,
@@ -110,7 +109,7 @@ impl BatchArgs {
                 agents: self.agents,
                 radius_m: self.radius,
                 allow_fewer: self.allow_fewer,
-                steps: self.steps,
+                steps: self.steps.get(),
                 ..Default::default()
             }),
             policy_version: self.policy_version.clone(),
