@@ -2,8 +2,8 @@
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
-//! rounds and re-validation over gRPC (`rounds`) and the closed cycle with a real trainer
-//! (`trainer`).
+//! rounds and re-validation over gRPC (`rounds`), the closed cycle with a real trainer
+//! (`trainer`) and a worker stopped while it registers again (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -21,4 +21,5 @@ mod e2e {
     mod rounds;
     mod search;
     mod trainer;
+    mod worker_shutdown;
 }

@@ -144,7 +144,7 @@ impl<'a> Comparison<'a> {
                 .map_err(|e| RenderError::Panel {
                     index,
                     title: p.title.clone(),
-                    source: Box::new(e),
+                    cause: Box::new(e),
                 })?
                 .with_title(p.title.clone());
             renderers.push(match p.planned {
@@ -227,7 +227,7 @@ impl<'a> Comparison<'a> {
             .encode_png()
             .map_err(|e| RenderError::Encode {
                 format: "PNG",
-                source: Box::new(e),
+                cause: Box::new(e),
             })
     }
 

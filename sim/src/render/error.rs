@@ -21,26 +21,23 @@ pub enum RenderError {
     },
     /// One panel of a comparison is wrong; `source` says how (a [`RenderError::Mismatch`]
     /// names the field).
-    #[error("comparison panel {index} (`{title}`): {source}")]
+    #[error("comparison panel {index} (`{title}`): {cause}")]
     Panel {
         index: usize,
         title: String,
-        #[source]
-        source: Box<RenderError>,
+        cause: Box<RenderError>,
     },
     /// The bundled font did not load (a broken build, never bad input).
     #[error("the bundled font `{name}` does not parse: {reason}")]
     Font { name: &'static str, reason: String },
-    #[error("encoding {format} failed: {source}")]
+    #[error("encoding {format} failed: {cause}")]
     Encode {
         format: &'static str,
-        #[source]
-        source: BoxError,
+        cause: BoxError,
     },
-    #[error("writing {}: {source}", path.display())]
+    #[error("writing {}: {cause}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 }

@@ -258,7 +258,7 @@ impl<'a> Renderer<'a> {
             .encode_png()
             .map_err(|e| RenderError::Encode {
                 format: "PNG",
-                source: Box::new(e),
+                cause: Box::new(e),
             })
     }
 
@@ -323,7 +323,7 @@ fn encode_gif(
         .collect::<Result<_, RenderError>>()?;
     let gif_err = |e: gif::EncodingError| RenderError::Encode {
         format: "GIF",
-        source: Box::new(e),
+        cause: Box::new(e),
     };
     let mut enc = gif::Encoder::new(Vec::new(), w, h, &palette.rgb_table()).map_err(gif_err)?;
     enc.set_repeat(gif::Repeat::Infinite).map_err(gif_err)?;
@@ -339,7 +339,7 @@ fn encode_gif(
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), RenderError> {
     let io = |source| RenderError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     };
     let name = path.file_name().ok_or_else(|| {
         io(std::io::Error::new(

@@ -311,10 +311,10 @@ fn mismatched_panels_name_the_panel_and_the_field() {
         RenderError::Panel {
             index: 1,
             title,
-            source,
+            cause,
         } if title == "after: broken" => {
             assert!(matches!(
-                **source,
+                **cause,
                 RenderError::Mismatch { field: "ego", .. }
             ))
         }

@@ -25,13 +25,13 @@ use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use drfsearch_sim::augment::NamedBehaviour;
 use tokio_util::sync::CancellationToken;
-use tonic::Code;
 use tonic::transport::{Channel, Endpoint};
 use tracing::{Instrument, info, info_span, warn};
 
 use crate::policy::TrainConfig;
 use crate::policy::publish::{Published, publish_round};
 use crate::service::policy_cache::PolicyCache;
+use crate::service::retry;
 use crate::service::task::PolicyRef;
 
 pub use round::{Outcome, RoundTimings};
@@ -210,7 +210,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         (self.on_event)(TrainerEvent::Registered {
             worker_id: worker.clone(),
         });
-        let mut idle = Duration::from_millis(200);
+        let mut failures = retry::POLL.delays();
         while !shutdown.is_cancelled() {
             let poll = self
                 .client
@@ -224,15 +224,14 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                 Ok(r) => r.into_inner(),
                 Err(s) if transient(&s) => {
                     warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
-                    if !pause(idle, &shutdown).await {
+                    if !pause(failures.next_delay(), &shutdown).await {
                         break;
                     }
-                    idle = (idle * 2).min(Duration::from_secs(5));
                     continue;
                 }
                 Err(s) => return Err(rpc("polling for a training round")(s)),
             };
-            idle = Duration::from_millis(200);
+            failures.reset();
             match r.round {
                 Some(round) => self.round(&worker, round, &shutdown).await?,
                 None => {
@@ -252,7 +251,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         &mut self,
         shutdown: &CancellationToken,
     ) -> Result<Option<String>, TrainerError> {
-        let mut backoff = Duration::from_millis(100);
+        let mut failures = retry::REGISTER.delays();
         loop {
             let req = pb::RegisterWorkerRequest {
                 protocol_version: PROTOCOL_VERSION,
@@ -272,10 +271,9 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                 }
                 Err(s) if transient(&s) => {
                     warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
-                    if !pause(backoff, shutdown).await {
+                    if !pause(failures.next_delay(), shutdown).await {
                         return Ok(None);
                     }
-                    backoff = (backoff * 2).min(Duration::from_secs(5));
                 }
                 Err(s) => return Err(rpc("registering as a trainer")(s)),
             }
@@ -481,7 +479,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             )));
         }
         let parent = PolicyRef {
-            version: round.parent_version.clone(),
+            version: round.parent_version.clone().into(),
             sha256: round.parent_sha256.to_ascii_lowercase(),
         };
         let parent_dir = self
@@ -535,11 +533,9 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     }
 }
 
+/// A coordinator that is away (restarting, unreachable, a closed connection): retry.
 fn transient(s: &tonic::Status) -> bool {
-    matches!(
-        s.code(),
-        Code::Unavailable | Code::Unknown | Code::DeadlineExceeded
-    )
+    retry::unreachable(s.code())
 }
 
 fn now_ms() -> i64 {
