@@ -403,7 +403,7 @@ async fn render_before_after(
                     set: settings.aggressive.clone(),
                 },
                 weights: settings.cost_weights,
-                metrics: settings.metrics.clone(),
+                metrics: settings.metrics,
                 ..SearchConfig::default()
             };
             let p = unroll_combination(&sc, &agents, &cfg, &parent, combination)?;

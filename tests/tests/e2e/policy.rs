@@ -379,9 +379,9 @@ fn a_checkpoint_without_optimizer_state_loads_for_inference_and_fine_tuning() {
     assert!(weights.optimizer.is_none());
     Trainer::fine_tune(dir.path(), &cfg, ws.clone(), vec![], &Device::Cpu).expect("fine-tune");
     // An exact resume needs the moments and says which file is missing.
-    let err = checkpoint::load(dir.path(), None, &Device::Cpu)
-        .err()
-        .expect("the moments are missing");
+    let Err(err) = checkpoint::load(dir.path(), None, &Device::Cpu) else {
+        panic!("the moments are missing, yet the checkpoint loaded with them");
+    };
     assert!(
         err.to_string().contains(checkpoint::OPTIMIZER_FILE),
         "{err}"
