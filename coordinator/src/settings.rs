@@ -4,8 +4,10 @@
 //! Requests leave most fields unset; [`BatchSettings::resolve`] fills them (presets, overrides,
 //! defaults) and checks them against this coordinator's limits ([`Config`]), which is why it
 //! lives here and not with the wire conversions in `drfsearch_proto::convert` (those it uses for
-//! the pieces: DRF overrides, validator thresholds, the window). The result is stored as JSON
-//! with the batch, so leases and restarts read exactly what was accepted.
+//! the pieces: DRF overrides, validator thresholds, the window). The result is stored with the
+//! batch as the explicit `SearchSettings` message (`From<&BatchSettings>`, every field set), so
+//! leases, GetBatch and restarts read exactly what was accepted. The serde derives remain for
+//! reading databases written before that (`settings_json`, converted by the migration).
 
 use drfsearch_proto::convert::Violations;
 use drfsearch_proto::convert::params::{apply_overrides, window_config};
@@ -35,6 +37,10 @@ pub struct BatchSettings {
     pub history: usize,
     /// Logged frames kept after a dataset window.
     pub future: usize,
+    /// How many of a scene's most critical combinations keep their per-frame series in the
+    /// database (`None`: all).
+    #[serde(default)]
+    pub keep_series: Option<u32>,
 }
 
 /// Default radius for agent selection (m): the domain's default, so a request that leaves it
@@ -144,6 +150,13 @@ impl BatchSettings {
                 MetricsConfig::default()
             }
         };
+        if s.keep_series == Some(0) {
+            v.push(
+                "settings.keep_series",
+                "must be at least 1 (the critical pick); leave it unset to keep every \
+                 combination's per-frame series",
+            );
+        }
         v.into_result(BatchSettings {
             selection: SelectionConfig {
                 agents: agents as usize,
@@ -159,6 +172,7 @@ impl BatchSettings {
             steps: window.steps,
             history: window.history,
             future: window.future,
+            keep_series: s.keep_series,
         })
     }
 
@@ -188,6 +202,7 @@ impl From<&BatchSettings> for pb::SearchSettings {
             history: Some(b.history as u32),
             future: Some(b.future as u32),
             metrics: Some(pb::MetricsConfig::from(&b.metrics)),
+            keep_series: b.keep_series,
         }
     }
 }
@@ -256,6 +271,7 @@ mod tests {
                 speed_margin: Some(0.0),
                 ..Default::default()
             }),
+            keep_series: Some(0),
             ..Default::default()
         };
         let v = BatchSettings::resolve(Some(&req), &Config::default()).expect_err("rejected");
@@ -268,7 +284,8 @@ mod tests {
                 "settings.palette.aggressive.preset",
                 "settings.palette.cautious",
                 "settings.cost_weights.distance",
-                "settings.metrics.speed_margin"
+                "settings.metrics.speed_margin",
+                "settings.keep_series"
             ]
         );
     }

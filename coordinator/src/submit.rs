@@ -139,15 +139,13 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
                 continue;
             }
         };
-        let scenario_json = match serde_json::to_string(&scenario) {
-            Ok(j) => j,
-            Err(e) => return Err(Error::Internal(e.to_string())),
-        };
+        // Stored as the message leases carry, so a lease needs no conversion.
+        let scenario_pb = pb::Scenario::from(&scenario).encode_to_vec();
         scenes.push(NewScene {
             dataset_path,
             scene_index: scenario.scene_index as u64,
             start_frame: scenario.start_frame as u64,
-            scenario_json,
+            scenario_pb,
             agents,
         });
     }

@@ -83,6 +83,13 @@ pub struct BatchArgs {
     /// A label for the batch.
     #[arg(long, default_value = "", env = "DRFSEARCH_LABEL")]
     pub label: String,
+    /// Keep the per-frame series (displacement, distance to reference, speed difference, ego
+    /// risk) of only the K most critical combinations of each scene in the results database
+    /// (1: the critical pick only); cost terms and verdicts stay for every combination.
+    /// Unset: every combination keeps its series.
+    #[arg(long, value_name = "K", env = "DRFSEARCH_KEEP_SERIES",
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub keep_series: Option<u32>,
 }
 
 impl BatchArgs {
@@ -111,6 +118,7 @@ impl BatchArgs {
                 radius_m: self.radius,
                 allow_fewer: self.allow_fewer,
                 steps: self.steps,
+                keep_series: self.keep_series,
                 ..Default::default()
             }),
             policy_version: self.policy_version.clone(),

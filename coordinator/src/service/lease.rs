@@ -1,14 +1,15 @@
 //! Building `ShardLease` messages: the per-scene part (scenario window, agents, palette,
-//! weights, metrics config, policy) is decoded from the database once and cached.
+//! weights, metrics config, policy) is read from the database once and cached. The stored
+//! window and settings are the wire messages themselves (prost-encoded), so building it is a
+//! prost decode, with no domain types in between.
 
 use std::sync::Arc;
 
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::scenario::Scenario;
+use prost::Message;
 
 use crate::error::{Error, Result};
 use crate::ids::SceneId;
-use crate::settings::BatchSettings;
 use crate::state::Coordinator;
 use crate::store::corrupt;
 use crate::store::leases::{Lease, ScenePayload};
@@ -32,8 +33,7 @@ async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>>
         return Ok(t);
     }
     let p = c.store.scene_payload(scene).await?;
-    // Parsing a window's JSON (about 1 MB) and converting it is CPU work: off the runtime that
-    // serves polls.
+    // Decoding a window (a few hundred kB) is CPU work: off the runtime that serves polls.
     let t = tokio::task::spawn_blocking(move || build_template(p, scene))
         .await
         .map_err(|e| Error::Internal(format!("building a lease template: {e}")))??;
@@ -42,23 +42,38 @@ async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>>
     Ok(t)
 }
 
-fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTemplate> {
-    let scenario: Scenario =
-        serde_json::from_str(&p.scenario_json).map_err(|e| corrupt("scenario", scene, e))?;
+pub(crate) fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTemplate> {
+    let scenario = pb::Scenario::decode(p.scenario_pb.as_slice())
+        .map_err(|e| corrupt("scenario", scene, e))?;
     let agents: Vec<u64> =
         serde_json::from_str(&p.agents_json).map_err(|e| corrupt("scene agents", scene, e))?;
-    let settings: BatchSettings = serde_json::from_str(&p.settings_json)
-        .map_err(|e| corrupt("batch settings", &p.batch, e))?;
-    Ok(LeaseTemplate {
-        batch_id: p.batch.0,
-        scenario: pb::Scenario::from(&scenario),
+    let settings = pb::SearchSettings::decode(p.settings_pb.as_slice())
+        .map_err(|e| corrupt("batch settings", &p.batch.0, e))?;
+    // Stored settings state every field (`From<&BatchSettings>`): the behaviours' overrides
+    // are the complete DRF parameters a lease carries.
+    let batch = p.batch.0;
+    let missing = |what: &str| corrupt("batch settings", &batch, format!("{what} is unset"));
+    let palette = settings.palette.ok_or_else(|| missing("palette"))?;
+    let behaviour = |b: Option<pb::Behaviour>, path: &str| {
+        b.and_then(|b| b.overrides)
+            .ok_or_else(|| missing(&format!("palette.{path}.overrides")))
+    };
+    let template = LeaseTemplate {
+        batch_id: String::new(),
+        scenario,
         agents,
-        aggressive: pb::DrfParams::from(&settings.aggressive),
-        cautious: pb::DrfParams::from(&settings.cautious),
-        weights: pb::CostWeights::from(&settings.cost_weights),
-        metrics: pb::MetricsConfig::from(&settings.metrics),
+        aggressive: behaviour(palette.aggressive, "aggressive")?,
+        cautious: behaviour(palette.cautious, "cautious")?,
+        weights: settings
+            .cost_weights
+            .ok_or_else(|| missing("cost_weights"))?,
+        metrics: settings.metrics.ok_or_else(|| missing("metrics"))?,
         policy_version: p.policy_version,
         policy_sha256: p.weights_sha256,
+    };
+    Ok(LeaseTemplate {
+        batch_id: batch,
+        ..template
     })
 }
 

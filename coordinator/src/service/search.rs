@@ -2,7 +2,6 @@
 
 use std::sync::Arc;
 
-use drfsearch_proto::convert::results::{Series, result_to_pb};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_server::SearchService;
 use tokio::sync::mpsc;
@@ -109,7 +108,7 @@ impl SearchService for SearchApi {
         Ok(Response::new(pb::GetBatchResponse {
             batch: Some(batch_summary(&b)),
             scenes: scenes.iter().map(scene_summary).collect(),
-            settings: Some(pb::SearchSettings::from(&settings)),
+            settings: Some(settings),
         }))
     }
 
@@ -173,7 +172,11 @@ impl SearchService for SearchApi {
             n => n.min(4096),
         };
         let scene = self.c.store.scene(id).await?;
-        let results = self.c.store.scene_results(id, r.start_index, limit).await?;
+        let results = self
+            .c
+            .store
+            .scene_results(id, r.start_index, limit, r.omit_series)
+            .await?;
         let next = if results.len() == limit as usize {
             results.last().map(|x| x.index + 1)
         } else {
@@ -181,10 +184,7 @@ impl SearchService for SearchApi {
         };
         Ok(Response::new(pb::GetSceneResultsResponse {
             scene: Some(scene_summary(&scene)),
-            results: results
-                .iter()
-                .map(|x| result_to_pb(x, Series::omit_if(r.omit_series)))
-                .collect(),
+            results,
             next_start_index: next,
         }))
     }

@@ -2,7 +2,7 @@
 
 use drfsearch_proto::v1 as pb;
 
-use crate::store::batches::{BatchRow, BatchStatus, SceneRow};
+use crate::store::batches::{BatchRow, BatchStatus, SceneRow, SceneStatus};
 use crate::store::policies::PolicyRow;
 
 pub fn batch_status(s: BatchStatus) -> pb::BatchStatus {
@@ -15,14 +15,13 @@ pub fn batch_status(s: BatchStatus) -> pb::BatchStatus {
     }
 }
 
-pub fn scene_status(s: &str) -> pb::SceneStatus {
+pub fn scene_status(s: SceneStatus) -> pb::SceneStatus {
     match s {
-        "pending" => pb::SceneStatus::Pending,
-        "running" => pb::SceneStatus::Running,
-        "complete" => pb::SceneStatus::Complete,
-        "failed" => pb::SceneStatus::Failed,
-        "cancelled" => pb::SceneStatus::Cancelled,
-        _ => pb::SceneStatus::Unspecified,
+        SceneStatus::Pending => pb::SceneStatus::Pending,
+        SceneStatus::Running => pb::SceneStatus::Running,
+        SceneStatus::Complete => pb::SceneStatus::Complete,
+        SceneStatus::Failed => pb::SceneStatus::Failed,
+        SceneStatus::Cancelled => pb::SceneStatus::Cancelled,
     }
 }
 
@@ -57,7 +56,7 @@ pub fn scene_summary(s: &SceneRow) -> pb::SceneSummary {
     pb::SceneSummary {
         scene_id: s.id.to_string(),
         position: s.position,
-        status: scene_status(&s.status) as i32,
+        status: scene_status(s.status) as i32,
         dataset_path: s.dataset_path.clone().unwrap_or_default(),
         scene_index: s.scene_index,
         start_frame: s.start_frame,

@@ -35,7 +35,7 @@ pub async fn run(
         let summary = batch_summary(&row);
         let finished: Vec<pb::SceneSummary> = scenes
             .iter()
-            .filter(|s| matches!(s.status.as_str(), "complete" | "failed" | "cancelled"))
+            .filter(|s| s.status.is_terminal())
             .filter(|s| reported.insert(s.id.0))
             .map(scene_summary)
             .collect();

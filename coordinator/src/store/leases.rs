@@ -5,7 +5,8 @@
 use sqlx::{Row, SqliteConnection};
 
 use super::Store;
-use super::batches::finish_batch_if_done;
+use super::batches::lifecycle::finish_batch_if_done;
+use super::status::ShardStatus;
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId, ShardId, WorkerId};
 
@@ -21,13 +22,14 @@ pub struct Lease {
     pub deadline_ms: i64,
 }
 
-/// What a lease carries besides the range: the scene's window and the batch's settings.
+/// What a lease carries besides the range: the scene's window and the batch's settings, as
+/// stored (prost-encoded `Scenario` and `SearchSettings`; the agents as a JSON array).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ScenePayload {
     pub batch: BatchId,
-    pub scenario_json: String,
+    pub scenario_pb: Vec<u8>,
     pub agents_json: String,
-    pub settings_json: String,
+    pub settings_pb: Vec<u8>,
     pub policy_version: String,
     pub weights_sha256: String,
 }
@@ -85,7 +87,7 @@ impl Store {
     /// The payload of a scene's leases.
     pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
         let row = sqlx::query(
-            "SELECT s.batch_id, w.scenario_json, s.agent_track_ids, b.settings_json,
+            "SELECT s.batch_id, w.scenario_pb, s.agent_track_ids, b.settings_pb,
                     b.policy_version, p.weights_sha256
              FROM scenes s JOIN scene_scenarios w ON w.scene_id = s.id
              JOIN batches b ON b.id = s.batch_id
@@ -100,11 +102,16 @@ impl Store {
             kind: "scene",
             id: scene.to_string(),
         })?;
+        let blob = |column: &'static str| -> Result<Vec<u8>> {
+            row.try_get::<Option<Vec<u8>>, _>(column)
+                .map_err(Error::db("reading a lease payload"))?
+                .ok_or_else(|| super::corrupt("scene", scene, format!("{column} is NULL")))
+        };
         Ok(ScenePayload {
             batch: BatchId(row.get("batch_id")),
-            scenario_json: row.get("scenario_json"),
+            scenario_pb: blob("scenario_pb")?,
             agents_json: row.get("agent_track_ids"),
-            settings_json: row.get("settings_json"),
+            settings_pb: blob("settings_pb")?,
             policy_version: row.get("policy_version"),
             weights_sha256: row.get("weights_sha256"),
         })
@@ -142,9 +149,11 @@ impl Store {
                 kind: "shard",
                 id: shard.to_string(),
             })?;
-        let status: String = row.get("status");
+        let status: ShardStatus = row
+            .try_get("status")
+            .map_err(Error::db("reading a shard's status"))?;
         let attempts: i64 = row.get("attempts");
-        if status != "leased" {
+        if status != ShardStatus::Leased {
             return Ok(FailureOutcome::Ignored);
         }
         let outcome = if retryable && attempts < max_attempts as i64 {

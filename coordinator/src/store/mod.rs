@@ -18,17 +18,21 @@
 //! Instead [`Store::checkpoint`] runs a `PASSIVE` checkpoint, which never takes the write lock,
 //! from a background task (the server's checkpointer).
 //!
-//! Submodules own one table family each: [`batches`] (batches, scenes, shards at submit time),
-//! [`leases`] (leasing, heartbeats, the reaper), [`results`] (results, critical picks,
-//! augmentation jobs), [`policies`] and [`workers`].
+//! Submodules own one table family each: [`batches`] (batches, scenes, shards at submit time,
+//! their read models and lifecycle), [`leases`] (leasing, heartbeats, the reaper), [`results`]
+//! (results, critical picks, augmentation jobs), [`policies`] and [`workers`]. [`status`] holds
+//! the lifecycles as enums, [`encoding`] the BLOB encodings (prost messages of the wire
+//! contract), [`migrations`] the schema and the one data conversion.
 
 pub mod batches;
+pub mod encoding;
 mod gate;
 pub mod jobs;
 pub mod leases;
 pub mod migrations;
 pub mod policies;
 pub mod results;
+pub mod status;
 pub mod workers;
 
 use std::path::Path;
@@ -161,7 +165,7 @@ impl Store {
                 .connect_with(options(path).create_if_missing(true))
                 .await
                 .map_err(Error::db("creating the database"))?;
-            migrations::migrator().run(&first).await?;
+            migrations::run(&first).await?;
             first.close().await;
         }
         let pool = SqlitePoolOptions::new()
@@ -233,7 +237,7 @@ impl Store {
     }
 }
 
-/// A JSON column that failed to parse: the database was edited by hand or by a newer version.
+/// A stored value that failed to decode: the database was edited by hand or by a newer version.
 pub(crate) fn corrupt(kind: &'static str, id: impl ToString, e: impl ToString) -> Error {
     Error::Corrupt {
         kind,

@@ -3,29 +3,73 @@
 //! what happens when a scene's last result
 //! lands: its critical pick (argmin cost, ties to the lowest index), an augmentation job
 //! `pending`, the scene `complete` and possibly the batch finished.
+//!
+//! Metrics are stored as prost-encoded messages in two parts (see [`super::encoding`]). A batch
+//! with `keep_series = k` keeps the per-frame series of only its k most critical combinations
+//! per scene (lowest cost first, ties to the lowest index, the critical pick's order): a shard
+//! stores the series of its own k most critical rows only (any of the scene's k most critical
+//! is among them), and completing the scene drops the rest. Scalar verdicts and cost terms stay
+//! for every combination.
 
+use std::cmp::Ordering;
+
+use drfsearch_proto::v1 as pb;
 use drfsearch_sim::metrics::{Metrics, Validator};
-use drfsearch_sim::search::{CombinationResult, CostTerms};
+use drfsearch_sim::search::CombinationResult;
 use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 
-use super::batches::finish_batch_if_done;
+use super::batches::lifecycle::finish_batch_if_done;
+use super::encoding::{StoredMetrics, decode_metrics};
+use super::status::{SceneStatus, ShardStatus};
 use super::{Store, corrupt};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 
-/// Rows per result statement (one guarded multi-row INSERT of 24 columns each: SQLite allows
+/// Rows per result statement (one guarded multi-row INSERT of 25 columns each: SQLite allows
 /// 32766 bound values). A poll waits for the write lock behind at most one such statement
 /// (see `complete_shard`): with 8 instant fake workers on 2 cores, 64 rows gave a PollWork p99
 /// of 7.6–9.7 ms at 27–34k results/s, 32 rows 6.0–6.3 ms at 28–30k/s, 16 rows 5.8–6.0 ms but
 /// only 19–21k/s.
 pub const ROWS_PER_STATEMENT: usize = 32;
 
-/// A shard's scene and combination range `[start, end)`.
+/// A shard's scene and combination range `[start, end)`, and how many of its scene's most
+/// critical combinations keep their per-frame series (`None`: all).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ShardSpan {
     pub scene: SceneId,
     pub start: u64,
     pub end: u64,
+    pub keep_series: Option<u32>,
+}
+
+/// The critical pick's order: lower cost first, ties to the lower index (SQLite compares the
+/// finite REAL costs the same way: `ORDER BY cost, combination`).
+fn critical_order(a: &CombinationResult, b: &CombinationResult) -> Ordering {
+    a.cost
+        .partial_cmp(&b.cost)
+        .unwrap_or(Ordering::Equal)
+        .then(a.index.cmp(&b.index))
+}
+
+/// Encodes a shard's results for storage: every row's summary, and the per-frame series of
+/// all rows (`keep_series` unset) or of the shard's `k` most critical only.
+fn encode_rows(
+    results: Vec<CombinationResult>,
+    keep_series: Option<u32>,
+) -> Vec<(CombinationResult, StoredMetrics)> {
+    let keep: Option<std::collections::HashSet<u64>> = keep_series.map(|k| {
+        let mut order: Vec<&CombinationResult> = results.iter().collect();
+        order.sort_by(|a, b| critical_order(a, b));
+        order.iter().take(k as usize).map(|r| r.index).collect()
+    });
+    results
+        .into_iter()
+        .map(|r| {
+            let series = keep.as_ref().is_none_or(|k| k.contains(&r.index));
+            let stored = StoredMetrics::encode(&r.metrics, series);
+            (r, stored)
+        })
+        .collect()
 }
 
 /// What storing a shard's results did.
@@ -54,7 +98,7 @@ fn b(v: bool) -> i64 {
 fn insert_queries(
     scene: i64,
     shard: i64,
-    rows: &[(CombinationResult, String)],
+    rows: &[(CombinationResult, StoredMetrics)],
     now: i64,
 ) -> Vec<QueryBuilder<Sqlite>> {
     rows.chunks(ROWS_PER_STATEMENT)
@@ -65,10 +109,10 @@ fn insert_queries(
                      displacement_failed, passive_ego, aggressive_ego, aggressive_driving,
                      intervention, intervention_frame, first_collision_frame,
                      first_collision_track, driven_distance, driven_distance_before_intervention,
-                     max_displacement, max_distance_to_reference, metrics_json, shard_id,
-                     created_ms) SELECT * FROM (",
+                     max_displacement, max_distance_to_reference, metrics_pb, series_pb,
+                     shard_id, created_ms) SELECT * FROM (",
             );
-            q.push_values(chunk, |mut row, (r, json)| {
+            q.push_values(chunk, |mut row, (r, stored)| {
                 let m: &Metrics = &r.metrics;
                 let first = m.first_any_collision();
                 row.push_bind(scene)
@@ -92,7 +136,8 @@ fn insert_queries(
                     .push_bind(m.driven_distance_before_intervention)
                     .push_bind(m.max_displacement())
                     .push_bind(m.max_distance_to_reference())
-                    .push_bind(json.as_str())
+                    .push_bind(stored.summary.as_slice())
+                    .push_bind(stored.series.as_deref())
                     .push_bind(shard)
                     .push_bind(now);
             });
@@ -127,20 +172,12 @@ impl Store {
         results: Vec<CombinationResult>,
         now: i64,
     ) -> Result<Completion> {
-        // Serialise on the blocking pool, outside the write lock: it is the expensive part and
-        // must not stall the runtime that answers polls.
-        let encoded: Vec<(CombinationResult, String)> = tokio::task::spawn_blocking(move || {
-            results
-                .into_iter()
-                .map(|r| {
-                    serde_json::to_string(&r.metrics)
-                        .map(|j| (r, j))
-                        .map_err(|e| Error::Internal(e.to_string()))
-                })
-                .collect::<Result<Vec<_>>>()
-        })
-        .await
-        .map_err(|e| Error::Internal(format!("encoding results: {e}")))??;
+        // Encode on the blocking pool, outside the write lock: it is CPU work that must not
+        // stall the runtime that answers polls.
+        let keep_series = span.keep_series;
+        let encoded = tokio::task::spawn_blocking(move || encode_rows(results, keep_series))
+            .await
+            .map_err(|e| Error::Internal(format!("encoding results: {e}")))?;
         let scene = span.scene.0;
         let mut out = Completion::default();
         for (i, mut insert) in insert_queries(scene, shard.0, &encoded, now)
@@ -172,13 +209,13 @@ impl Store {
         let Some(batch) = batch else {
             // Closed meanwhile: done by another copy (the rest is there already), or cancelled
             // or failed.
-            let status: String = sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
+            let status: ShardStatus = sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
                 .bind(shard.0)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(Error::db("reading a shard"))?;
             tx.commit().await.map_err(Error::db("storing results"))?;
-            if status == "done" {
+            if status == ShardStatus::Done {
                 out.duplicate = out.inserted == 0;
             } else {
                 out.discarded = true;
@@ -197,7 +234,7 @@ impl Store {
         .await
         .map_err(Error::db("counting a scene's results"))?;
         if left.is_some_and(|l| l <= 0) {
-            let critical = complete_scene(&mut tx, scene, now).await?;
+            let critical = complete_scene(&mut tx, scene, span.keep_series, now).await?;
             out.scene_completed = critical.map(|c| (SceneId(scene), c));
             if finish_batch_if_done(&mut tx, &batch, now).await? {
                 out.batch_finished = Some(BatchId(batch));
@@ -211,7 +248,8 @@ impl Store {
     /// neither ever changes).
     pub async fn shard_span(&self, shard: ShardId) -> Result<ShardSpan> {
         let row = sqlx::query(
-            "SELECT scene_id, combination_start, combination_end FROM shards WHERE id = ?",
+            "SELECT h.scene_id, h.combination_start, h.combination_end, b.keep_series
+             FROM shards h JOIN batches b ON b.id = h.batch_id WHERE h.id = ?",
         )
         .bind(shard.0)
         .fetch_optional(&self.pool)
@@ -225,40 +263,56 @@ impl Store {
             scene: SceneId(row.get("scene_id")),
             start: row.get::<i64, _>("combination_start") as u64,
             end: row.get::<i64, _>("combination_end") as u64,
+            keep_series: row
+                .get::<Option<i64>, _>("keep_series")
+                .map(|k| k.clamp(0, i64::from(u32::MAX)) as u32),
         })
     }
 
-    /// A scene's results with index in `start..`, at most `limit`, in index order.
+    /// A scene's results with index in `start..`, at most `limit`, in index order, as the
+    /// wire messages GetSceneResults returns: the stored metrics are decoded by prost only
+    /// (no domain types), and with `omit_series` the series column is not even read.
     pub async fn scene_results(
         &self,
         scene: SceneId,
         start: u64,
         limit: u32,
-    ) -> Result<Vec<CombinationResult>> {
-        let rows = sqlx::query(
-            "SELECT combination, distance, accidents, cost, metrics_json FROM combination_results
-             WHERE scene_id = ? AND combination >= ? ORDER BY combination LIMIT ?",
-        )
-        .bind(scene.0)
-        .bind(start as i64)
-        .bind(limit as i64)
-        .fetch_all(&self.pool)
-        .await
-        .map_err(Error::db("reading results"))?;
+        omit_series: bool,
+    ) -> Result<Vec<pb::CombinationResult>> {
+        let sql = if omit_series {
+            "SELECT combination, distance, accidents, cost, metrics_pb, NULL AS series_pb
+             FROM combination_results
+             WHERE scene_id = ? AND combination >= ? ORDER BY combination LIMIT ?"
+        } else {
+            "SELECT combination, distance, accidents, cost, metrics_pb, series_pb
+             FROM combination_results
+             WHERE scene_id = ? AND combination >= ? ORDER BY combination LIMIT ?"
+        };
+        let rows = sqlx::query(sql)
+            .bind(scene.0)
+            .bind(start as i64)
+            .bind(limit as i64)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(Error::db("reading results"))?;
         rows.iter()
             .map(|r| {
                 let index = r.get::<i64, _>("combination") as u64;
-                let json: String = r.get("metrics_json");
-                let metrics: Metrics = serde_json::from_str(&json)
+                let summary: Option<&[u8]> = r.get("metrics_pb");
+                let series: Option<&[u8]> = r.get("series_pb");
+                let summary = summary.ok_or_else(|| {
+                    corrupt("result", format!("{scene}/{index}"), "metrics_pb is NULL")
+                })?;
+                let metrics = decode_metrics(summary, series)
                     .map_err(|e| corrupt("result", format!("{scene}/{index}"), e))?;
-                Ok(CombinationResult {
+                Ok(pb::CombinationResult {
                     index,
-                    terms: CostTerms {
+                    terms: Some(pb::CostTerms {
                         distance: r.get("distance"),
                         accidents: r.get::<i64, _>("accidents") as u32,
-                    },
+                    }),
                     cost: r.get("cost"),
-                    metrics,
+                    metrics: Some(metrics),
                 })
             })
             .collect()
@@ -266,8 +320,14 @@ impl Store {
 }
 
 /// Records the critical pick of a scene whose results are complete, enqueues its augmentation
-/// job and marks it complete. Returns the critical combination.
-async fn complete_scene(c: &mut SqliteConnection, scene: i64, now: i64) -> Result<Option<u64>> {
+/// job, drops the per-frame series past the `keep_series` most critical combinations and marks
+/// it complete. Returns the critical combination.
+async fn complete_scene(
+    c: &mut SqliteConnection,
+    scene: i64,
+    keep_series: Option<u32>,
+    now: i64,
+) -> Result<Option<u64>> {
     let pick = sqlx::query(
         "SELECT combination, cost, distance, accidents FROM combination_results
          WHERE scene_id = ? ORDER BY cost ASC, combination ASC LIMIT 1",
@@ -306,12 +366,26 @@ async fn complete_scene(c: &mut SqliteConnection, scene: i64, now: i64) -> Resul
     .execute(&mut *c)
     .await
     .map_err(Error::db("enqueueing an augmentation job"))?;
+    if let Some(k) = keep_series {
+        sqlx::query(
+            "UPDATE combination_results SET series_pb = NULL
+             WHERE scene_id = ?1 AND series_pb IS NOT NULL AND combination NOT IN
+                 (SELECT combination FROM combination_results WHERE scene_id = ?1
+                  ORDER BY cost ASC, combination ASC LIMIT ?2)",
+        )
+        .bind(scene)
+        .bind(i64::from(k))
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("dropping per-frame series past the kept ones"))?;
+    }
     sqlx::query(
-        "UPDATE scenes SET status = 'complete', updated_ms = ?2
+        "UPDATE scenes SET status = ?3, updated_ms = ?2
          WHERE id = ?1 AND status IN ('pending', 'running')",
     )
     .bind(scene)
     .bind(now)
+    .bind(SceneStatus::Complete)
     .execute(&mut *c)
     .await
     .map_err(Error::db("completing a scene"))?;

@@ -75,6 +75,16 @@ async fn bad_batches_are_rejected_with_field_details_and_write_nothing() {
     r.scenes.clear();
     cases.push(("no scenes", r, Code::InvalidArgument, "scenes"));
     let mut r = request(1, 3, "");
+    if let Some(settings) = &mut r.settings {
+        settings.keep_series = Some(0);
+    }
+    cases.push((
+        "no series kept",
+        r,
+        Code::InvalidArgument,
+        "settings.keep_series",
+    ));
+    let mut r = request(1, 3, "");
     if let Some(pb::scene_input::Source::Inline(s)) = &mut r.scenes[0].source {
         s.frames.clear();
     }
@@ -711,5 +721,95 @@ async fn a_shard_of_several_insert_statements_stores_every_row_once() {
         .into_inner();
     let critical = got.scenes[0].critical.as_ref().expect("critical pick");
     assert_eq!((critical.index, critical.cost), (4, 96.0));
+    h.stop().await;
+}
+
+/// Runs one batch of a scene at M = 4 (16 combinations, shards of 2) to the end with fake
+/// results and returns its results, series included where stored.
+async fn results_of_a_batch(
+    h: &mut Harness,
+    keep_series: Option<u32>,
+) -> Vec<pb::CombinationResult> {
+    let mut r = request(1, 4, "");
+    if let Some(settings) = &mut r.settings {
+        settings.keep_series = keep_series;
+    }
+    let b = h.search.submit_batch(r).await.expect("submit").into_inner();
+    let w = h.register().await;
+    loop {
+        let leases = poll(&mut h.work, &w, 4).await;
+        if leases.is_empty() {
+            break;
+        }
+        for l in &leases {
+            complete(&mut h.work, &w, l).await;
+        }
+    }
+    let got = h
+        .search
+        .get_batch(pb::GetBatchRequest {
+            batch_id: b.batch_id.clone(),
+        })
+        .await
+        .expect("get")
+        .into_inner();
+    assert_eq!(
+        got.settings.as_ref().and_then(|s| s.keep_series),
+        keep_series,
+        "GetBatch states the setting"
+    );
+    h.search
+        .get_scene_results(pb::GetSceneResultsRequest {
+            scene_id: b.scene_ids[0].clone(),
+            start_index: 0,
+            limit: 100,
+            omit_series: false,
+        })
+        .await
+        .expect("results")
+        .into_inner()
+        .results
+}
+
+#[tokio::test]
+async fn keep_series_stores_the_series_of_the_most_critical_combinations_only() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let all = results_of_a_batch(&mut h, None).await;
+    assert_eq!(all.len(), 16);
+    assert!(
+        all.iter().all(|r| r
+            .metrics
+            .as_ref()
+            .is_some_and(|m| m.displacement_error.len() == 11)),
+        "by default every combination keeps its series"
+    );
+    // fake_cost: 96 at 4, 9, 14 (the three most critical, ties to the lowest index), then 97
+    // at 3, 8, 13.
+    for (k, kept) in [(1, vec![4]), (3, vec![4, 9, 14]), (4, vec![3, 4, 9, 14])] {
+        let some = results_of_a_batch(&mut h, Some(k)).await;
+        assert_eq!(some.len(), all.len());
+        for (a, s) in all.iter().zip(&some) {
+            let keeps = kept.contains(&a.index);
+            let mut expected = a.clone();
+            if !keeps && let Some(m) = &mut expected.metrics {
+                m.displacement_error.clear();
+                m.distance_to_reference.clear();
+                m.speed_difference.clear();
+                m.ego_risk.clear();
+            }
+            assert_eq!(s, &expected, "k = {k}, combination {}", a.index);
+        }
+    }
+    let stored: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM combination_results WHERE series_pb IS NOT NULL")
+            .fetch_one(h.coordinator.store.pool())
+            .await
+            .expect("count");
+    assert_eq!(
+        stored,
+        16 + 1 + 3 + 4,
+        "the dropped series are gone from the database"
+    );
     h.stop().await;
 }

@@ -1,0 +1,98 @@
+//! Transitions of a whole batch: cancellation (its unfinished shards and scenes with it) and
+//! finishing once its last scene has ended. `finish_batch_if_done` runs inside the write
+//! transaction that ended a scene (a result, a failure, the reaper), so a batch finishes in the
+//! same commit as its last scene.
+
+use sqlx::{Row, SqliteConnection};
+
+use super::BatchStatus;
+use crate::error::{Error, Result};
+use crate::ids::BatchId;
+use crate::store::Store;
+
+impl Store {
+    /// Cancels a batch's unfinished work; finished batches are left as they are.
+    pub async fn cancel_batch(&self, id: &BatchId, now: i64) -> Result<()> {
+        let mut tx = self.write().await?;
+        let status: Option<BatchStatus> =
+            sqlx::query_scalar("SELECT status FROM batches WHERE id = ?")
+                .bind(&id.0)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(Error::db("reading a batch"))?;
+        let status = status.ok_or_else(|| Error::NotFound {
+            kind: "batch",
+            id: id.0.clone(),
+        })?;
+        if status.is_terminal() {
+            return Ok(());
+        }
+        for sql in [
+            "UPDATE shards SET status = 'cancelled', lease_owner = NULL, lease_deadline_ms = NULL,
+                 updated_ms = ?2 WHERE batch_id = ?1 AND status IN ('pending', 'leased')",
+            "UPDATE scenes SET status = 'cancelled', updated_ms = ?2
+                 WHERE batch_id = ?1 AND status IN ('pending', 'running')",
+            "UPDATE batches SET status = 'cancelled', updated_ms = ?2 WHERE id = ?1",
+        ] {
+            sqlx::query(sql)
+                .bind(&id.0)
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("cancelling a batch"))?;
+        }
+        tx.commit().await.map_err(Error::db("cancelling a batch"))?;
+        Ok(())
+    }
+}
+
+/// Finishes a batch whose scenes have all ended: `succeeded`, or `failed` with the first failed
+/// scene's error. Called inside the write transaction that ended a scene.
+pub(crate) async fn finish_batch_if_done(
+    c: &mut SqliteConnection,
+    batch: &str,
+    now: i64,
+) -> Result<bool> {
+    let row = sqlx::query(
+        "SELECT SUM(status IN ('pending', 'running')) AS open,
+                SUM(status = 'failed') AS failed,
+                (SELECT error FROM scenes WHERE batch_id = ?1 AND status = 'failed'
+                 ORDER BY position LIMIT 1) AS error
+         FROM scenes WHERE batch_id = ?1",
+    )
+    .bind(batch)
+    .fetch_one(&mut *c)
+    .await
+    .map_err(Error::db("checking batch completion"))?;
+    let open: i64 = row
+        .try_get::<Option<i64>, _>("open")
+        .ok()
+        .flatten()
+        .unwrap_or(0);
+    if open > 0 {
+        return Ok(false);
+    }
+    let failed: i64 = row
+        .try_get::<Option<i64>, _>("failed")
+        .ok()
+        .flatten()
+        .unwrap_or(0);
+    let error: Option<String> = row.try_get("error").ok().flatten();
+    let status = if failed > 0 {
+        BatchStatus::Failed
+    } else {
+        BatchStatus::Succeeded
+    };
+    sqlx::query(
+        "UPDATE batches SET status = ?, error = ?, updated_ms = ?
+         WHERE id = ? AND status IN ('pending', 'running')",
+    )
+    .bind(status)
+    .bind(error)
+    .bind(now)
+    .bind(batch)
+    .execute(&mut *c)
+    .await
+    .map_err(Error::db("finishing a batch"))?;
+    Ok(true)
+}

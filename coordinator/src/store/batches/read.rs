@@ -1,0 +1,243 @@
+//! The read models of batches and scenes: a batch with its progress counts (GetBatch,
+//! ListBatches, WatchBatch), its scenes with their critical picks, and the settings it was
+//! accepted with. Reads go to the pool, never through the writer gate.
+
+use drfsearch_proto::v1 as pb;
+use prost::Message;
+use sqlx::Row;
+
+use super::{BatchStatus, SceneStatus};
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, SceneId};
+use crate::store::{Store, corrupt};
+
+/// A batch with its progress counts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchRow {
+    pub id: BatchId,
+    pub label: String,
+    pub status: BatchStatus,
+    pub policy_version: String,
+    pub agents: u32,
+    pub steps: u32,
+    pub total_combinations: u64,
+    pub done_combinations: u64,
+    pub error: Option<String>,
+    pub created_ms: i64,
+    pub updated_ms: i64,
+    pub scenes: u32,
+    pub scenes_complete: u32,
+    pub scenes_failed: u32,
+    pub shards: u32,
+    pub shards_pending: u32,
+    pub shards_leased: u32,
+    pub shards_done: u32,
+    pub shards_failed: u32,
+    pub shards_cancelled: u32,
+}
+
+/// A scene with its critical pick, if any.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneRow {
+    pub id: SceneId,
+    pub batch_id: BatchId,
+    pub position: u32,
+    pub status: SceneStatus,
+    pub dataset_path: Option<String>,
+    pub scene_index: u64,
+    pub start_frame: u64,
+    pub agents: Vec<u64>,
+    pub total_combinations: u64,
+    pub done_combinations: u64,
+    pub error: Option<String>,
+    pub updated_ms: i64,
+    pub critical: Option<CriticalRow>,
+}
+
+/// A scene's critical pick and the augmentation job made from it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CriticalRow {
+    pub combination: u64,
+    pub cost: f64,
+    pub distance: f64,
+    pub accidents: u32,
+    pub job_id: Option<String>,
+}
+
+const BATCH_SELECT: &str = "
+SELECT b.id, b.label, b.status, b.policy_version, b.agents, b.steps, b.total_combinations,
+       b.error, b.created_ms, b.updated_ms,
+       (SELECT COALESCE(SUM(done_combinations), 0) FROM scenes WHERE batch_id = b.id) AS done_c,
+       (SELECT COUNT(*) FROM scenes WHERE batch_id = b.id) AS n_scenes,
+       (SELECT COUNT(*) FROM scenes WHERE batch_id = b.id AND status = 'complete') AS n_complete,
+       (SELECT COUNT(*) FROM scenes WHERE batch_id = b.id AND status = 'failed') AS n_failed,
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id) AS n_shards,
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'pending') AS s_pending,
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'leased') AS s_leased,
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'done') AS s_done,
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'failed') AS s_failed,
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'cancelled') AS s_cancelled
+FROM batches b";
+
+const SCENE_SELECT: &str = "
+SELECT s.id, s.batch_id, s.position, s.status, s.dataset_path, s.scene_index, s.start_frame,
+       s.agent_track_ids, s.total_combinations, s.done_combinations, s.error, s.updated_ms,
+       p.combination, p.cost, p.distance, p.accidents, j.id AS job_id
+FROM scenes s
+LEFT JOIN critical_picks p ON p.scene_id = s.id
+LEFT JOIN augmentation_jobs j ON j.scene_id = s.id";
+
+fn batch_row(r: &sqlx::sqlite::SqliteRow) -> Result<BatchRow> {
+    let get = |e: sqlx::Error| Error::Database {
+        operation: "reading a batch",
+        source: e,
+    };
+    let id: String = r.try_get("id").map_err(get)?;
+    let n = |c: &str| -> Result<u32> { Ok(r.try_get::<i64, _>(c).map_err(get)? as u32) };
+    Ok(BatchRow {
+        status: r.try_get("status").map_err(get)?,
+        label: r.try_get("label").map_err(get)?,
+        policy_version: r.try_get("policy_version").map_err(get)?,
+        agents: n("agents")?,
+        steps: n("steps")?,
+        total_combinations: r.try_get::<i64, _>("total_combinations").map_err(get)? as u64,
+        done_combinations: r.try_get::<i64, _>("done_c").map_err(get)? as u64,
+        error: r.try_get("error").map_err(get)?,
+        created_ms: r.try_get("created_ms").map_err(get)?,
+        updated_ms: r.try_get("updated_ms").map_err(get)?,
+        scenes: n("n_scenes")?,
+        scenes_complete: n("n_complete")?,
+        scenes_failed: n("n_failed")?,
+        shards: n("n_shards")?,
+        shards_pending: n("s_pending")?,
+        shards_leased: n("s_leased")?,
+        shards_done: n("s_done")?,
+        shards_failed: n("s_failed")?,
+        shards_cancelled: n("s_cancelled")?,
+        id: BatchId(id),
+    })
+}
+
+fn scene_row(r: &sqlx::sqlite::SqliteRow) -> Result<SceneRow> {
+    let get = |e: sqlx::Error| Error::Database {
+        operation: "reading a scene",
+        source: e,
+    };
+    let id: i64 = r.try_get("id").map_err(get)?;
+    let agents_json: String = r.try_get("agent_track_ids").map_err(get)?;
+    let agents: Vec<u64> =
+        serde_json::from_str(&agents_json).map_err(|e| corrupt("scene", id, e))?;
+    let combination: Option<i64> = r.try_get("combination").map_err(get)?;
+    let critical = match combination {
+        Some(c) => Some(CriticalRow {
+            combination: c as u64,
+            cost: r.try_get("cost").map_err(get)?,
+            distance: r.try_get("distance").map_err(get)?,
+            accidents: r.try_get::<i64, _>("accidents").map_err(get)? as u32,
+            job_id: r.try_get("job_id").map_err(get)?,
+        }),
+        None => None,
+    };
+    Ok(SceneRow {
+        id: SceneId(id),
+        batch_id: BatchId(r.try_get("batch_id").map_err(get)?),
+        position: r.try_get::<i64, _>("position").map_err(get)? as u32,
+        status: r.try_get("status").map_err(get)?,
+        dataset_path: r.try_get("dataset_path").map_err(get)?,
+        scene_index: r.try_get::<i64, _>("scene_index").map_err(get)? as u64,
+        start_frame: r.try_get::<i64, _>("start_frame").map_err(get)? as u64,
+        agents,
+        total_combinations: r.try_get::<i64, _>("total_combinations").map_err(get)? as u64,
+        done_combinations: r.try_get::<i64, _>("done_combinations").map_err(get)? as u64,
+        error: r.try_get("error").map_err(get)?,
+        updated_ms: r.try_get("updated_ms").map_err(get)?,
+        critical,
+    })
+}
+
+impl Store {
+    /// One batch with its progress.
+    pub async fn batch(&self, id: &BatchId) -> Result<BatchRow> {
+        let sql = format!("{BATCH_SELECT} WHERE b.id = ?");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&id.0)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(Error::db("reading a batch"))?;
+        match row {
+            Some(r) => batch_row(&r),
+            None => Err(Error::NotFound {
+                kind: "batch",
+                id: id.0.clone(),
+            }),
+        }
+    }
+
+    /// Batches newest first; `after` is the (created_ms, id) of the last one of the previous
+    /// page.
+    pub async fn list_batches(
+        &self,
+        limit: u32,
+        after: Option<(i64, String)>,
+    ) -> Result<Vec<BatchRow>> {
+        let (ms, id) = after.unwrap_or((i64::MAX, String::new()));
+        let sql = format!(
+            "{BATCH_SELECT} WHERE (b.created_ms < ?1 OR (b.created_ms = ?1 AND b.id < ?2) OR ?2 = '')
+             ORDER BY b.created_ms DESC, b.id DESC LIMIT ?3"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(ms)
+            .bind(id)
+            .bind(limit as i64)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(Error::db("listing batches"))?;
+        rows.iter().map(batch_row).collect()
+    }
+
+    /// The resolved settings a batch was accepted with, every field explicit: the stored
+    /// message itself, decoded by prost only (GetBatch returns it as it is).
+    pub async fn batch_settings(&self, id: &BatchId) -> Result<pb::SearchSettings> {
+        let bytes: Option<Option<Vec<u8>>> =
+            sqlx::query_scalar("SELECT settings_pb FROM batches WHERE id = ?")
+                .bind(&id.0)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(Error::db("reading batch settings"))?;
+        let bytes = bytes.ok_or_else(|| Error::NotFound {
+            kind: "batch",
+            id: id.0.clone(),
+        })?;
+        let bytes = bytes.ok_or_else(|| corrupt("batch settings", &id.0, "settings_pb is NULL"))?;
+        pb::SearchSettings::decode(bytes.as_slice())
+            .map_err(|e| corrupt("batch settings", &id.0, e))
+    }
+
+    /// A batch's scenes in submission order.
+    pub async fn scenes(&self, batch: &BatchId) -> Result<Vec<SceneRow>> {
+        let sql = format!("{SCENE_SELECT} WHERE s.batch_id = ? ORDER BY s.position");
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&batch.0)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(Error::db("reading scenes"))?;
+        rows.iter().map(scene_row).collect()
+    }
+
+    /// One scene.
+    pub async fn scene(&self, id: SceneId) -> Result<SceneRow> {
+        let sql = format!("{SCENE_SELECT} WHERE s.id = ?");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(id.0)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(Error::db("reading a scene"))?;
+        match row {
+            Some(r) => scene_row(&r),
+            None => Err(Error::NotFound {
+                kind: "scene",
+                id: id.to_string(),
+            }),
+        }
+    }
+}
