@@ -179,7 +179,16 @@ async fn stored_results(
     let mut out = Vec::new();
     for s in c.store.scenes(batch).await? {
         let total = u32::try_from(s.total_combinations)?;
-        out.push(c.store.scene_results(s.id, 0, total).await?);
+        let stored = c.store.scene_results(s.id, 0, total, false).await?;
+        let decoded = stored
+            .iter()
+            .map(|r| {
+                CombinationResult::try_from(r).map_err(|e| {
+                    anyhow::anyhow!("stored result {} of scene {}: {e}", r.index, s.id)
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        out.push(decoded);
     }
     Ok(out)
 }
