@@ -53,7 +53,7 @@ pub async fn revalidate(
                 dataset_path: j.dataset_path.clone(),
                 scene_index: j.scene_index,
                 start_frame: j.start_frame,
-                scenario_json: p.scenario_json.clone(),
+                scenario_pb: p.scenario_pb.clone(),
                 agents: agents.iter().map(|a| drfsearch_sim::TrackId(*a)).collect(),
                 combinations,
                 log_replay,
@@ -70,7 +70,12 @@ pub async fn revalidate(
             parent_scenes.push(scene(&[], None, true, job));
             search_scenes.push(scene(&agents, None, false, None));
         }
-        let settings = c.store.batch_settings(searched).await?;
+        // The stored settings are explicit in every field, so they resolve to themselves.
+        let stored = c.store.batch_settings(searched).await?;
+        let settings =
+            crate::settings::BatchSettings::resolve(Some(&stored), &c.config).map_err(|v| {
+                crate::store::corrupt("batch settings", searched, crate::Error::from(v))
+            })?;
         let plan = [
             (BatchPurpose::Validation, &child, child_scenes, false),
             (BatchPurpose::Validation, &r.parent, parent_scenes, false),

@@ -371,7 +371,9 @@ async fn render_before_after(
         let Some(path) = &j.dataset_path else {
             continue;
         };
-        let settings = c.store.batch_settings(&BatchId(j.batch.0.clone())).await?;
+        let stored = c.store.batch_settings(&BatchId(j.batch.0.clone())).await?;
+        let settings = drfsearch_coordinator::BatchSettings::resolve(Some(&stored), &c.config)
+            .map_err(drfsearch_coordinator::Error::from)?;
         let payload = c.store.scene_payload(j.scene).await?;
         let agents: Vec<u64> = serde_json::from_str(&payload.agents_json)?;
         cases.push((

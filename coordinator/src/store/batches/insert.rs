@@ -1,0 +1,304 @@
+//! Storing a validated batch: the batch row (settings as the prost-encoded `SearchSettings`
+//! that GetBatch returns), one row per scene with its scenario window (a prost-encoded
+//! `Scenario`, exactly what leases carry), and its shards, all in one transaction so a batch
+//! is either entirely there or not at all. A repeated idempotency key with the same body
+//! returns the batch it created; with another body it is refused.
+
+use drfsearch_proto::v1 as pb;
+use prost::Message;
+use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
+
+use super::{BatchStatus, SceneStatus, ShardStatus};
+use crate::error::{Error, Result};
+use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId};
+use crate::settings::BatchSettings;
+use crate::store::Store;
+use drfsearch_sim::TrackId;
+
+/// One validated scene, ready to store.
+#[derive(Debug, Clone)]
+pub struct NewScene {
+    pub dataset_path: Option<String>,
+    pub scene_index: u64,
+    pub start_frame: u64,
+    /// The scenario window as the prost-encoded `drfsearch.v1.Scenario` sent in leases
+    /// (`pb::Scenario::from(&scenario).encode_to_vec()`).
+    pub scenario_pb: Vec<u8>,
+    /// The DRF agents, nearest first (none for a log-replay scene).
+    pub agents: Vec<TrackId>,
+    /// The combinations to unroll, ascending and distinct, each below 2^agents; None: all.
+    pub combinations: Option<Vec<u64>>,
+    /// No DRF agents: the log alone, one unroll (combination 0).
+    pub log_replay: bool,
+    /// The augmentation job whose critical scenario this validation scene re-runs.
+    pub validates_job: Option<JobId>,
+}
+
+impl NewScene {
+    /// The combination indices this scene unrolls, as shard-sized ranges.
+    pub fn shard_ranges(&self, shard_size: u64) -> Vec<(u64, u64)> {
+        let all = [(
+            0,
+            if self.log_replay {
+                1
+            } else {
+                1u64 << self.agents.len()
+            },
+        )];
+        let runs: Vec<(u64, u64)> = match &self.combinations {
+            None => all.to_vec(),
+            // Consecutive indices make one run: a listed range is as cheap as a full one.
+            Some(list) => list.iter().fold(Vec::new(), |mut runs, &c| {
+                match runs.last_mut() {
+                    Some((_, hi)) if *hi == c => *hi = c + 1,
+                    _ => runs.push((c, c + 1)),
+                }
+                runs
+            }),
+        };
+        runs.into_iter()
+            .flat_map(|(lo, hi)| {
+                (lo..hi)
+                    .step_by(shard_size as usize)
+                    .map(move |a| (a, (a + shard_size).min(hi)))
+            })
+            .collect()
+    }
+
+    /// How many combinations this scene unrolls.
+    pub fn total_combinations(&self) -> u64 {
+        match (&self.combinations, self.log_replay) {
+            (_, true) => 1,
+            (Some(list), false) => list.len() as u64,
+            (None, false) => 1u64 << self.agents.len(),
+        }
+    }
+}
+
+/// Why the coordinator itself submitted a batch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BatchOrigin {
+    pub round: RoundId,
+    pub purpose: BatchPurpose,
+}
+
+/// What a round's batch is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchPurpose {
+    /// Critical and log-replay scenes of the round's jobs.
+    Validation,
+    /// The child's fresh exhaustive search.
+    Search,
+}
+
+impl BatchPurpose {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Validation => "validation",
+            Self::Search => "search",
+        }
+    }
+}
+
+/// A validated batch, ready to store.
+#[derive(Debug, Clone)]
+pub struct NewBatch {
+    pub id: BatchId,
+    pub label: String,
+    pub policy_version: PolicyVersion,
+    pub idempotency_key: Option<String>,
+    /// SHA-256 of the request body without its idempotency key.
+    pub request_sha256: String,
+    pub settings: BatchSettings,
+    pub scenes: Vec<NewScene>,
+    /// Combinations per shard.
+    pub shard_size: u64,
+    /// Set for the batches a training round submits.
+    pub origin: Option<BatchOrigin>,
+    /// Whether complete scenes queue an augmentation job for their critical pick.
+    pub augment: bool,
+}
+
+/// What `insert_batch` did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InsertedBatch {
+    pub batch_id: BatchId,
+    pub scene_ids: Vec<SceneId>,
+    pub total_combinations: u64,
+    /// True when the idempotency key had already created this batch.
+    pub deduplicated: bool,
+}
+
+/// The batch an idempotency key created and that request's hash.
+async fn by_key(c: &mut SqliteConnection, key: &str) -> Result<Option<(BatchId, String)>> {
+    let row = sqlx::query("SELECT id, request_sha256 FROM batches WHERE idempotency_key = ?")
+        .bind(key)
+        .fetch_optional(&mut *c)
+        .await
+        .map_err(Error::db("looking up an idempotency key"))?;
+    Ok(row.map(|r| (BatchId(r.get("id")), r.get("request_sha256"))))
+}
+
+async fn scene_ids(c: &mut SqliteConnection, batch: &BatchId) -> Result<Vec<SceneId>> {
+    let rows = sqlx::query("SELECT id FROM scenes WHERE batch_id = ? ORDER BY position")
+        .bind(&batch.0)
+        .fetch_all(&mut *c)
+        .await
+        .map_err(Error::db("listing a batch's scenes"))?;
+    Ok(rows.iter().map(|r| SceneId(r.get("id"))).collect())
+}
+
+async fn existing(c: &mut SqliteConnection, key: &str, sha: &str) -> Result<Option<InsertedBatch>> {
+    let Some((id, stored)) = by_key(c, key).await? else {
+        return Ok(None);
+    };
+    if stored != sha {
+        return Err(Error::AlreadyExists {
+            kind: "idempotency key",
+            id: key.to_string(),
+            reason: format!("it created batch {id} with a different request body"),
+        });
+    }
+    let total: i64 = sqlx::query_scalar("SELECT total_combinations FROM batches WHERE id = ?")
+        .bind(&id.0)
+        .fetch_one(&mut *c)
+        .await
+        .map_err(Error::db("reading a batch"))?;
+    let scene_ids = scene_ids(c, &id).await?;
+    Ok(Some(InsertedBatch {
+        batch_id: id,
+        scene_ids,
+        total_combinations: total as u64,
+        deduplicated: true,
+    }))
+}
+
+impl Store {
+    /// The earlier batch of an idempotency key when the body matches; `AlreadyExists` when the
+    /// key was used with a different body; `None` for a new key.
+    pub async fn find_idempotent(&self, key: &str, sha: &str) -> Result<Option<InsertedBatch>> {
+        let mut c = self
+            .pool
+            .acquire()
+            .await
+            .map_err(Error::db("acquiring a connection"))?;
+        existing(&mut c, key, sha).await
+    }
+
+    /// Stores a validated batch, its scenes and its shards in one transaction. Returns the
+    /// existing batch for a repeated idempotency key with the same body.
+    pub async fn insert_batch(&self, b: &NewBatch, now: i64) -> Result<InsertedBatch> {
+        // The settings as GetBatch states them (every field explicit), encoded before the
+        // write lock is taken.
+        let settings = pb::SearchSettings::from(&b.settings).encode_to_vec();
+        let mut tx = self.write().await?;
+        if let Some(key) = &b.idempotency_key
+            && let Some(found) = existing(&mut tx, key, &b.request_sha256).await?
+        {
+            return Ok(found);
+        }
+        let policy = sqlx::query("SELECT 1 FROM policies WHERE version = ?")
+            .bind(&b.policy_version.0)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(Error::db("checking the policy version"))?;
+        if policy.is_none() {
+            return Err(Error::NotFound {
+                kind: "policy version",
+                id: b.policy_version.0.clone(),
+            });
+        }
+        let total: u64 = b.scenes.iter().map(NewScene::total_combinations).sum();
+        sqlx::query(
+            "INSERT INTO batches (id, label, status, policy_version, idempotency_key,
+                 request_sha256, settings_pb, keep_series, agents, steps, total_combinations,
+                 created_ms, updated_ms, round_id, purpose, augment)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&b.id.0)
+        .bind(&b.label)
+        .bind(BatchStatus::Pending)
+        .bind(&b.policy_version.0)
+        .bind(&b.idempotency_key)
+        .bind(&b.request_sha256)
+        .bind(settings)
+        .bind(b.settings.keep_series.map(i64::from))
+        .bind(b.settings.selection.agents as i64)
+        .bind(b.settings.steps as i64)
+        .bind(total as i64)
+        .bind(now)
+        .bind(now)
+        .bind(b.origin.as_ref().map(|o| o.round.0.as_str()))
+        .bind(b.origin.as_ref().map_or("search", |o| o.purpose.as_str()))
+        .bind(b.augment)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("inserting a batch"))?;
+        let mut ids = Vec::with_capacity(b.scenes.len());
+        for (pos, s) in b.scenes.iter().enumerate() {
+            let agents: Vec<u64> = s.agents.iter().map(|a| a.0).collect();
+            let combos = s.total_combinations();
+            let listed = match &s.combinations {
+                Some(l) => {
+                    Some(serde_json::to_string(l).map_err(|e| Error::Internal(e.to_string()))?)
+                }
+                None => None,
+            };
+            let id: i64 = sqlx::query_scalar(
+                "INSERT INTO scenes (batch_id, position, status, dataset_path, scene_index,
+                     start_frame, agent_track_ids, total_combinations, created_ms, updated_ms,
+                     combinations, log_replay, validates_job)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+            )
+            .bind(&b.id.0)
+            .bind(pos as i64)
+            .bind(SceneStatus::Pending)
+            .bind(&s.dataset_path)
+            .bind(s.scene_index as i64)
+            .bind(s.start_frame as i64)
+            .bind(serde_json::to_string(&agents).map_err(|e| Error::Internal(e.to_string()))?)
+            .bind(combos as i64)
+            .bind(now)
+            .bind(now)
+            .bind(listed)
+            .bind(s.log_replay)
+            .bind(s.validates_job.as_ref().map(|j| j.0.as_str()))
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(Error::db("inserting a scene"))?;
+            sqlx::query("INSERT INTO scene_scenarios (scene_id, scenario_pb) VALUES (?, ?)")
+                .bind(id)
+                .bind(s.scenario_pb.as_slice())
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("inserting a scene's scenario window"))?;
+            let ranges = s.shard_ranges(b.shard_size);
+            for chunk in ranges.chunks(500) {
+                let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
+                    "INSERT INTO shards (scene_id, batch_id, combination_start, combination_end,
+                         status, updated_ms) ",
+                );
+                q.push_values(chunk, |mut row, (lo, hi)| {
+                    row.push_bind(id)
+                        .push_bind(&b.id.0)
+                        .push_bind(*lo as i64)
+                        .push_bind(*hi as i64)
+                        .push_bind(ShardStatus::Pending)
+                        .push_bind(now);
+                });
+                q.build()
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(Error::db("inserting shards"))?;
+            }
+            ids.push(SceneId(id));
+        }
+        tx.commit().await.map_err(Error::db("committing a batch"))?;
+        Ok(InsertedBatch {
+            batch_id: b.id.clone(),
+            scene_ids: ids,
+            total_combinations: total,
+            deduplicated: false,
+        })
+    }
+}
