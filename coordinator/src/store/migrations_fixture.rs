@@ -25,13 +25,19 @@ const FIXTURE: &str = concat!(
 );
 
 /// Every row of a table or view as one JSON array per row, in a stable order.
-async fn dump(pool: &SqlitePool, name: &str) -> Vec<String> {
+async fn columns(pool: &SqlitePool, name: &str) -> Vec<String> {
     let columns: Vec<String> = sqlx::query_scalar("SELECT name FROM pragma_table_info(?)")
         .bind(name)
         .fetch_all(pool)
         .await
         .expect("columns");
     assert!(!columns.is_empty(), "{name} has columns");
+    columns
+}
+
+/// The rows of `name`, restricted to `columns`: the columns the old code wrote (later
+/// migrations may add columns, with defaults, which the old rows do not know).
+async fn dump(pool: &SqlitePool, name: &str, columns: &[String]) -> Vec<String> {
     let list = columns
         .iter()
         .map(|c| format!("\"{c}\""))
@@ -59,7 +65,7 @@ struct Old {
         Vec<pb::CombinationResult>,
     )>,
     /// Dashboard views and the tables that did not change.
-    views: Vec<(&'static str, Vec<String>)>,
+    views: Vec<(&'static str, Vec<String>, Vec<String>)>,
 }
 
 const UNCHANGED: [&str; 7] = [
@@ -152,7 +158,9 @@ async fn old(pool: &SqlitePool) -> Old {
     }
     let mut views = Vec::new();
     for name in UNCHANGED {
-        views.push((name, dump(pool, name).await));
+        let cols = columns(pool, name).await;
+        let rows = dump(pool, name, &cols).await;
+        views.push((name, cols, rows));
     }
     Old {
         settings,
@@ -213,8 +221,8 @@ async fn a_database_written_with_json_columns_reads_back_the_same_after_migratin
             .expect("results");
         assert_eq!(&got, slim, "scene {scene} without series");
     }
-    for (name, rows) in &expected.views {
-        assert_eq!(&dump(store.pool(), name).await, rows, "{name}");
+    for (name, cols, rows) in &expected.views {
+        assert_eq!(&dump(store.pool(), name, cols).await, rows, "{name}");
     }
 
     // The pending batch's shards lease as before, with the window the old code sent.
