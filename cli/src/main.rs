@@ -184,3 +184,71 @@ mod tests {
         );
     }
 }
+
+/// The main job end to end on a tiny input: `drfsearch cycle` parses its flags, runs the
+/// coordinator, two search workers and a trainer on loopback, and leaves Table 2 and the
+/// before/after pictures behind.
+#[cfg(test)]
+mod cycle_tests {
+    use clap::Parser;
+
+    #[test]
+    fn a_small_cycle_prints_table_2_and_writes_the_gif() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join("cycle");
+        let args = [
+            "drfsearch",
+            "cycle",
+            "--out",
+            out.to_str().expect("utf-8 path"),
+            "--synth-scenes",
+            "4",
+            "--scenes",
+            "0-1",
+            "--starts",
+            "10",
+            "--sample-starts",
+            "10",
+            "--agents",
+            "3",
+            "--train-iterations",
+            "6",
+            "--json",
+        ];
+        let super::Command::Cycle(a) = super::Cli::parse_from(args).command else {
+            panic!("not the cycle command");
+        };
+        crate::cmd::cycle::run(a).expect("the cycle runs");
+        let gif = std::fs::read(out.join("before-after.gif")).expect("the GIF");
+        assert!(gif.starts_with(b"GIF89a"), "a GIF");
+        // Two 640 px panels side by side.
+        assert_eq!(u16::from_le_bytes([gif[6], gif[7]]), 1280);
+        let png = std::fs::read(out.join("before-after.png")).expect("the still");
+        assert!(png.starts_with(b"\x89PNG"));
+        let table: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("table2.json")).expect("table"))
+                .expect("JSON");
+        let rows = table["rows"].as_array().expect("rows");
+        let kinds: Vec<(&str, &str, u64)> = rows
+            .iter()
+            .map(|r| {
+                (
+                    r["scenario"].as_str().unwrap_or_default(),
+                    r["policy"].as_str().unwrap_or_default(),
+                    r["scenarios"].as_u64().unwrap_or_default(),
+                )
+            })
+            .collect();
+        assert_eq!(
+            kinds,
+            [
+                ("log-replay", "parent", 3),
+                ("log-replay", "child", 3),
+                ("critical", "parent", 3),
+                ("critical", "child", 3),
+            ]
+        );
+        assert_eq!(table["incomplete"], false);
+        assert_eq!(table["round"]["parent_version"], "il-49ff2d24f5e740af");
+    }
+}

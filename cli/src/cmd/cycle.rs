@@ -37,9 +37,25 @@ use crate::cmd::submit::{IndexList, parse_list, watch};
 use crate::cmd::trainer::{TrainerOptions, print_event};
 use crate::cmd::worker::WorkerOptions;
 
-/// The base policy shipped with the repository (see `assets/policies/README.md`).
-fn shipped_base() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/policies/il-small-synth101")
+/// The base policy shipped with the repository (see `assets/policies/README.md`), embedded in
+/// the binary so an installed `drfsearch` needs no source tree: written to `<out>/base`.
+fn shipped_base(out: &Path) -> anyhow::Result<PathBuf> {
+    const MANIFEST: &[u8] =
+        include_bytes!("../../../assets/policies/il-small-synth101/manifest.json");
+    const WEIGHTS: &[u8] =
+        include_bytes!("../../../assets/policies/il-small-synth101/weights.safetensors");
+    let dir = out.join("base");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (name, bytes) in [
+        ("weights.safetensors", WEIGHTS),
+        ("manifest.json", MANIFEST),
+    ] {
+        let path = dir.join(name);
+        let tmp = dir.join(format!("{name}.part"));
+        std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(dir)
 }
 
 /// `drfsearch cycle`.
@@ -137,7 +153,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "the real sample {} is missing (set DRFSEARCH_DATA or DRFSEARCH_LYFT_SAMPLE)",
         sample.display()
     );
-    let base = a.base.clone().unwrap_or_else(shipped_base);
+    let base = match &a.base {
+        Some(b) => b.clone(),
+        None => shipped_base(&out)?,
+    };
     let db = out.join("cycle.db");
     for f in ["", "-wal", "-shm"] {
         let p = PathBuf::from(format!("{}{f}", db.display()));
