@@ -5,10 +5,11 @@ use std::time::Instant;
 
 use drfsearch_sim::metrics::{Metrics, evaluate};
 use drfsearch_sim::render::{BehaviourLabel, RenderOptions, Renderer};
-use drfsearch_sim::rollout::{EgoPolicy, Instance, unroll};
+use drfsearch_sim::rollout::{EgoPolicy, Instance, Sharing, unroll};
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{
-    SearchConfig, SearchOutcome, SelectionConfig, exhaustive, unroll_combination,
+    SearchConfig, SearchOutcome, SearchProfile, SelectionConfig, exhaustive_profiled,
+    unroll_combination,
 };
 use serde::Serialize;
 
@@ -44,6 +45,26 @@ pub struct SearchArgs {
     /// Combinations per batched unroll.
     #[arg(long, default_value_t = 64, env = "DRFSEARCH_BATCH")]
     pub batch: usize,
+    /// Plan combinations whose worlds are still identical once (`exact`) or every combination
+    /// at every step (`off`); the results are the same bits either way.
+    #[arg(long, value_enum, default_value_t = SharingArg::Exact, env = "DRFSEARCH_SHARING")]
+    pub sharing: SharingArg,
+}
+
+/// `--sharing` ([`Sharing`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SharingArg {
+    Exact,
+    Off,
+}
+
+impl From<SharingArg> for Sharing {
+    fn from(s: SharingArg) -> Self {
+        match s {
+            SharingArg::Exact => Sharing::Exact,
+            SharingArg::Off => Sharing::Off,
+        }
+    }
 }
 
 impl SearchArgs {
@@ -61,6 +82,7 @@ impl SearchArgs {
                 accidents: self.w_accidents,
             },
             batch: self.batch,
+            sharing: self.sharing.into(),
             ..SearchConfig::default()
         }
     }
@@ -148,6 +170,8 @@ pub struct Report {
     pub seconds: f64,
     pub log_replay: Metrics,
     pub distribution: CostDistribution,
+    /// What the search did and where its time went.
+    pub profile: SearchProfile,
     pub outcome: SearchOutcome,
 }
 
@@ -166,7 +190,7 @@ pub fn search_and_report(
         cfg.selection.agents
     ));
     let t0 = Instant::now();
-    let outcome = exhaustive(sc, policy, cfg, threads)?;
+    let (outcome, profile) = exhaustive_profiled(sc, policy, cfg, threads)?;
     let seconds = t0.elapsed().as_secs_f64();
     pb.finish_and_clear();
     let costs: Vec<f64> = outcome.results.iter().map(|r| r.cost).collect();
@@ -178,6 +202,7 @@ pub fn search_and_report(
         seconds,
         log_replay,
         distribution: CostDistribution::of(&costs),
+        profile,
         outcome,
     };
     if json {
@@ -200,6 +225,7 @@ fn print_report(r: &Report) {
         o.agents.len(),
         r.seconds
     );
+    print_profile(&r.profile);
     println!("\nlog replay (every agent follows its log):");
     print_metrics(&r.log_replay);
     let c = o.critical_result();
@@ -235,6 +261,30 @@ fn print_report(r: &Report) {
     println!(
         "combinations with an accident: {accidents} of {}",
         o.results.len()
+    );
+}
+
+/// Where the search's time went, and how many worlds it stepped.
+fn print_profile(p: &SearchProfile) {
+    let u = &p.unroll;
+    println!(
+        "{} distinct worlds stepped of {} combination steps ({:.1} %), {} policy calls",
+        u.worlds_stepped,
+        u.instance_steps,
+        100.0 * u.worlds_stepped as f64 / u.instance_steps.max(1) as f64,
+        u.policy_calls
+    );
+    println!(
+        "thread time {:.3} s: forward passes {:.3} s, features {:.3} s, rest of the policy {:.3} s, \
+         traffic (DRF) {:.3} s, engine {:.3} s, setup {:.3} s, metrics {:.3} s",
+        p.busy_s,
+        u.forward_s,
+        u.features_s,
+        (u.plan_s - u.forward_s - u.features_s).max(0.0),
+        u.traffic_s,
+        u.engine_s,
+        p.setup_s,
+        p.metrics_s
     );
 }
 

@@ -5,11 +5,20 @@
 //! Everything that does not change during an unroll (paths, desired speeds, validated
 //! parameters) is prepared in [`DrfTraffic::new`]; a step allocates nothing once the sample
 //! buffer has grown to the scene's size.
+//!
+//! The combinations of one search batch differ only in which behaviour each agent has, and
+//! while their worlds are identical ([`crate::rollout::Sharing`]) agent `i` decides the same way
+//! in every combination that gives it the same behaviour: its state, its arc length along the
+//! path and everything it perceives are the same bits. [`SharedDecisions`] lets the traffic of
+//! a batch's combinations compute each such decision once per world and copy it to the rest.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 use crate::DT;
 use crate::geometry::{OrientedBox, Pose2};
 use crate::ids::TrackId;
-use crate::rollout::{StepView, TrafficModel};
+use crate::rollout::{StepView, TrafficModel, WorldId};
 use crate::scenario::Scenario;
 use crate::scene::{AgentState, ego_box};
 
@@ -37,6 +46,49 @@ pub enum DrfTrafficError {
     DuplicateTrack { track: TrackId },
     #[error("DRF track {track}: {cause}")]
     Params { track: TrackId, cause: ParamsError },
+    #[error(
+        "DRF track {track}: behaviour {behaviour} was registered with other parameters in the \
+         shared decisions"
+    )]
+    SharedBehaviour { track: TrackId, behaviour: u32 },
+}
+
+/// One agent's step, as decided in some world: what a traffic model sharing it copies.
+#[derive(Debug, Clone, Copy)]
+struct SharedStep {
+    state: AgentState,
+    s: f64,
+    cursor: PathCursor,
+    decision: Decision,
+}
+
+#[derive(Debug, Default)]
+struct DecisionTable {
+    /// The (unroll, step) the entries belong to; older entries are dropped.
+    at: Option<(u64, usize)>,
+    /// (world instance, agent index, behaviour) -> that agent's step.
+    steps: HashMap<(usize, usize, u32), SharedStep>,
+    /// (agent index, behaviour) -> the parameters registered for it.
+    behaviours: HashMap<(usize, u32), DrfParams>,
+}
+
+/// Decisions shared between the DRF traffic of one batch's combinations (same scenario, same
+/// tracks in the same order): agent `i` with behaviour `b` decides once per world.
+///
+/// Exact because a world id ([`WorldId`]) names the same bits for every view carrying it and an
+/// agent's decision reads nothing else besides its parameters, which a behaviour id pins
+/// ([`DrfTraffic::sharing_decisions`] refuses a behaviour registered with other parameters).
+#[derive(Debug, Clone, Default)]
+pub struct SharedDecisions(Arc<Mutex<DecisionTable>>);
+
+impl SharedDecisions {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn table(&self) -> std::sync::MutexGuard<'_, DecisionTable> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 /// A vehicle that keeps its logged path and takes its speed from the DRF controller: the part
@@ -111,6 +163,8 @@ pub struct DrfTraffic {
     agents: Vec<Agent>,
     /// Reused quadrature buffer.
     samples: RiskSamples,
+    /// The batch's shared decisions and each agent's behaviour id, when sharing.
+    shared: Option<(SharedDecisions, Vec<u32>)>,
 }
 
 impl DrfTraffic {
@@ -184,7 +238,42 @@ impl DrfTraffic {
             tracks: tracks.to_vec(),
             agents,
             samples: RiskSamples::new(),
+            shared: None,
         })
+    }
+
+    /// [`DrfTraffic::new`] whose agents share their decisions through `shared` with the other
+    /// traffic models built on it: agent `i` has behaviour id `behaviours[i]`, and every model
+    /// sharing `shared` must control the same tracks of the same scenario, giving equal ids
+    /// equal parameters (checked: a behaviour id registered with other parameters is refused).
+    pub fn sharing_decisions(
+        scenario: &Scenario,
+        tracks: &[TrackId],
+        params: &[DrfParams],
+        behaviours: &[u32],
+        shared: &SharedDecisions,
+    ) -> Result<DrfTraffic, DrfTrafficError> {
+        if behaviours.len() != tracks.len() {
+            return Err(DrfTrafficError::CountMismatch {
+                tracks: tracks.len(),
+                params: behaviours.len(),
+            });
+        }
+        let mut traffic = Self::new(scenario, tracks, params)?;
+        {
+            let mut table = shared.table();
+            for (i, (&b, p)) in behaviours.iter().zip(params).enumerate() {
+                let known = table.behaviours.entry((i, b)).or_insert_with(|| p.clone());
+                if known != p {
+                    return Err(DrfTrafficError::SharedBehaviour {
+                        track: tracks[i],
+                        behaviour: b,
+                    });
+                }
+            }
+        }
+        traffic.shared = Some((shared.clone(), behaviours.to_vec()));
+        Ok(traffic)
     }
 
     /// The parameters of controlled track `i`.
@@ -235,11 +324,64 @@ impl TrafficModel for DrfTraffic {
     }
 
     fn step(&mut self, view: &StepView<'_>, current: &[AgentState], next: &mut [AgentState]) {
-        self.advance(view.step, &view.ego_pose(), view.agents, current, next);
+        match self.shared.take() {
+            None => self.advance(view.step, &view.ego_pose(), view.agents, current, next),
+            Some(shared) => {
+                self.advance_shared(view, current, next, &shared);
+                self.shared = Some(shared);
+            }
+        }
     }
 }
 
 impl DrfTraffic {
+    /// [`DrfTraffic::advance`] through the shared decisions: each agent's step is copied when
+    /// another model already made it in this world with this behaviour, and recorded otherwise.
+    fn advance_shared(
+        &mut self,
+        view: &StepView<'_>,
+        current: &[AgentState],
+        next: &mut [AgentState],
+        (shared, behaviours): &(SharedDecisions, Vec<u32>),
+    ) {
+        let WorldId {
+            unroll,
+            step,
+            instance,
+        } = view.world;
+        let mut table = shared.table();
+        if table.at != Some((unroll, step)) {
+            table.at = Some((unroll, step));
+            table.steps.clear();
+        }
+        let ego = ego_box(&view.ego_pose());
+        for (i, agent) in self.agents.iter_mut().enumerate() {
+            let (Some(cur), Some(out)) = (current.get(i), next.get_mut(i)) else {
+                continue;
+            };
+            let key = (instance, i, behaviours[i]);
+            if let Some(done) = table.steps.get(&key) {
+                agent.driver.s = done.s;
+                agent.driver.cursor = done.cursor;
+                agent.last = Some(done.decision);
+                *out = done.state;
+                continue;
+            }
+            let (decision, state) =
+                step_agent(agent, step, &ego, view.agents, cur, &mut self.samples);
+            *out = state;
+            table.steps.insert(
+                key,
+                SharedStep {
+                    state,
+                    s: agent.driver.s,
+                    cursor: agent.driver.cursor,
+                    decision,
+                },
+            );
+        }
+    }
+
     /// One step of every controlled agent: what [`TrafficModel::step`] does with its view.
     /// `agents` are all agents of the step (controlled ones at their current states), `current`
     /// and `next` are indexed like [`TrafficModel::controlled`]. Step 0 restarts every agent at
@@ -257,29 +399,41 @@ impl DrfTraffic {
             let (Some(cur), Some(out)) = (current.get(i), next.get_mut(i)) else {
                 continue;
             };
-            if step == 0 {
-                agent.driver.s = 0.0;
-                agent.driver.cursor = PathCursor::default();
-            }
-            let others = std::iter::once(ego).chain(
-                agents
-                    .iter()
-                    .filter(|a| a.track_id != agent.track && a.class.is_vehicle())
-                    .map(AgentState::bbox),
-            );
-            let decision = agent
-                .driver
-                .decide(&cur.pose(), cur.speed, others, &mut self.samples);
-            let p = agent.driver.advance(decision.speed);
-            agent.last = Some(decision);
-            *out = AgentState {
-                position: p.position(),
-                yaw: p.yaw,
-                speed: decision.speed,
-                ..*cur
-            };
+            *out = step_agent(agent, step, &ego, agents, cur, &mut self.samples).1;
         }
     }
+}
+
+/// One agent's step among `agents` (all of the step's agents, itself included) and the ego's
+/// box: its decision and its next state. Step 0 restarts it at the beginning of its path.
+fn step_agent(
+    agent: &mut Agent,
+    step: usize,
+    ego: &OrientedBox,
+    agents: &[AgentState],
+    cur: &AgentState,
+    samples: &mut RiskSamples,
+) -> (Decision, AgentState) {
+    if step == 0 {
+        agent.driver.s = 0.0;
+        agent.driver.cursor = PathCursor::default();
+    }
+    let others = std::iter::once(*ego).chain(
+        agents
+            .iter()
+            .filter(|a| a.track_id != agent.track && a.class.is_vehicle())
+            .map(AgentState::bbox),
+    );
+    let decision = agent.driver.decide(&cur.pose(), cur.speed, others, samples);
+    let p = agent.driver.advance(decision.speed);
+    agent.last = Some(decision);
+    let state = AgentState {
+        position: p.position(),
+        yaw: p.yaw,
+        speed: decision.speed,
+        ..*cur
+    };
+    (decision, state)
 }
 
 #[cfg(test)]

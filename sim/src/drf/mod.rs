@@ -25,7 +25,7 @@ pub mod speed;
 #[cfg(test)]
 mod behaviour_tests;
 
-pub use agent::{DrfTraffic, DrfTrafficError};
+pub use agent::{DrfTraffic, DrfTrafficError, SharedDecisions};
 pub use controller::{ControlCase, Decision, next_speed, sample_window};
 pub use ego::{AggressiveDrivingConfig, ego_risk, steering_between};
 pub use field::{Field, FieldPoint};

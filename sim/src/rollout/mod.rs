@@ -14,8 +14,10 @@
 pub mod policy;
 pub mod traffic;
 
-pub use policy::{EgoAction, EgoPolicy, PolicyError, ScriptedEgo};
+pub use policy::{EgoAction, EgoPolicy, PlanTiming, PolicyError, ScriptedEgo};
 pub use traffic::{LogReplay, TrafficModel};
+
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
@@ -40,6 +42,29 @@ pub struct StepView<'a> {
     /// Simulated states of the controlled tracks for steps `0..=step`, `controlled.len()` per
     /// step.
     controlled_history: &'a [AgentState],
+    /// Which world this is: views with equal ids at a step see the same bits in everything
+    /// above (see [`WorldId`]).
+    pub world: WorldId,
+}
+
+/// Names one distinct world at one step of one unroll: two views with the same id show the
+/// same scenario, step, ego poses and controlled agents' histories, bit for bit, and no two
+/// different worlds of any unroll share an id. A traffic model may therefore reuse a decision
+/// it made for one view for every view of the same id (`DrfTraffic::sharing_decisions`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct WorldId {
+    /// The unroll (a process-wide counter).
+    pub unroll: u64,
+    pub step: usize,
+    /// The instance planned for this world (the lowest of its group).
+    pub instance: usize,
+}
+
+impl WorldId {
+    fn next_unroll() -> u64 {
+        static UNROLLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        UNROLLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    }
 }
 
 impl<'a> StepView<'a> {
@@ -202,6 +227,63 @@ pub enum RolloutError {
     NonFiniteEgo { scene: usize, step: usize },
 }
 
+/// Whether the engine unrolls instances whose worlds are bitwise identical once.
+///
+/// Combinations of one scenario start from the same world and stay in it until some DRF
+/// agent's behaviour first makes a difference (and for good when an agent's behaviour never
+/// matters in the window). Everything the policy sees at a step (the ego's poses so far, every
+/// controlled agent's states so far, the scenario and the step) is then the same bits for all
+/// of them, and a policy plans from nothing else ([`EgoPolicy::plan`] takes `&self`), so one
+/// planned row serves the whole group. Each member still steps its own traffic model, whose
+/// parameters differ, and a group splits the moment its members' next states differ in any
+/// bit. The results are therefore bit for bit those of unrolling every instance alone, which
+/// the tests check for scripted, replay and IL egos.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sharing {
+    /// Plan every instance at every step.
+    Off,
+    /// Plan one representative of each group of identical worlds.
+    #[default]
+    Exact,
+}
+
+/// What one unroll did and where its time went (thread time, summed over calls).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UnrollProfile {
+    /// Instance steps simulated: each instance's steps, summed (2^M x steps for a search).
+    pub instance_steps: u64,
+    /// Distinct worlds planned and stepped: the rows the policy was asked for. Equal to
+    /// `instance_steps` without sharing.
+    pub worlds_stepped: u64,
+    /// Batched policy calls (one per step).
+    pub policy_calls: u64,
+    /// Seconds inside the policy's `plan`.
+    pub plan_s: f64,
+    /// Of `plan_s`: building the policy's inputs, where the policy reports it.
+    pub features_s: f64,
+    /// Of `plan_s`: forward passes, where the policy reports them.
+    pub forward_s: f64,
+    /// Seconds in the traffic models (DRF agents).
+    pub traffic_s: f64,
+    /// Seconds in the engine itself: merging frames, grouping, bookkeeping.
+    pub engine_s: f64,
+}
+
+impl UnrollProfile {
+    /// Adds `other`'s counts and times to these.
+    pub fn add(&mut self, other: &UnrollProfile) {
+        self.instance_steps += other.instance_steps;
+        self.worlds_stepped += other.worlds_stepped;
+        self.policy_calls += other.policy_calls;
+        self.plan_s += other.plan_s;
+        self.features_s += other.features_s;
+        self.forward_s += other.forward_s;
+        self.traffic_s += other.traffic_s;
+        self.engine_s += other.engine_s;
+    }
+}
+
 /// Per-instance working state of the engine.
 struct Live {
     ego: Vec<Pose2>,
@@ -210,12 +292,107 @@ struct Live {
     merged: Vec<AgentState>,
 }
 
+/// Bitwise equality of two agent states (`==` would call -0.0 and 0.0 equal, and a NaN
+/// unequal to itself).
+fn same_bits(a: &AgentState, b: &AgentState) -> bool {
+    a.track_id == b.track_id
+        && a.position.x.to_bits() == b.position.x.to_bits()
+        && a.position.y.to_bits() == b.position.y.to_bits()
+        && a.yaw.to_bits() == b.yaw.to_bits()
+        && a.speed.to_bits() == b.speed.to_bits()
+        && a.length.to_bits() == b.length.to_bits()
+        && a.width.to_bits() == b.width.to_bits()
+        && a.class == b.class
+        && a.p_car.to_bits() == b.p_car.to_bits()
+}
+
+/// A cheap fingerprint of a slice of agent states (equal bits give equal fingerprints), so
+/// splitting a group compares full states only between likely equals.
+fn fingerprint(states: &[AgentState]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut mix = |v: u64| {
+        h = (h ^ v).wrapping_mul(0x0000_0100_0000_01b3).rotate_left(29);
+    };
+    for s in states {
+        mix(s.position.x.to_bits());
+        mix(s.position.y.to_bits());
+        mix(s.yaw.to_bits());
+        mix(s.speed.to_bits());
+    }
+    h
+}
+
+/// The instances that share one world; the first is the one planned.
+type Group = Vec<usize>;
+
+/// The initial groups: with sharing, instances of the same scenario (the same object) that
+/// control the same tracks start in the same world; without, every instance is alone.
+fn initial_groups(instances: &[Instance<'_>], live: &[Live], sharing: Sharing) -> Vec<Group> {
+    let mut groups: Vec<Group> = Vec::new();
+    for i in 0..instances.len() {
+        let joins = match sharing {
+            Sharing::Off => None,
+            Sharing::Exact => groups.iter().position(|g| {
+                let r = g[0];
+                std::ptr::eq(instances[r].scenario, instances[i].scenario)
+                    && live[r].controlled == live[i].controlled
+            }),
+        };
+        match joins {
+            Some(g) => groups[g].push(i),
+            None => groups.push(vec![i]),
+        }
+    }
+    groups
+}
+
+/// Splits `group` by its members' next controlled states (bit for bit), appending the parts to
+/// `out`. Members keep their order, so the first of each part is its lowest instance.
+fn split(group: Group, nexts: &[Vec<AgentState>], out: &mut Vec<Group>) {
+    if group.len() == 1 {
+        out.push(group);
+        return;
+    }
+    let first = out.len();
+    let mut prints: Vec<u64> = Vec::new();
+    for i in group {
+        let f = fingerprint(&nexts[i]);
+        let part = prints.iter().zip(&out[first..]).position(|(&p, g)| {
+            p == f
+                && nexts[g[0]].len() == nexts[i].len()
+                && nexts[g[0]].iter().zip(&nexts[i]).all(|(a, b)| same_bits(a, b))
+        });
+        match part {
+            Some(k) => out[first + k].push(i),
+            None => {
+                prints.push(f);
+                out.push(vec![i]);
+            }
+        }
+    }
+}
+
 /// Unrolls every instance to the end of its scenario against `policy`, in lockstep, and
-/// returns one [`Rollout`] per instance in input order.
+/// returns one [`Rollout`] per instance in input order. Every instance is planned at every
+/// step: [`unroll_with`] shares identical worlds.
 pub fn unroll(
     instances: &mut [Instance<'_>],
     policy: &dyn EgoPolicy,
 ) -> Result<Vec<Rollout>, RolloutError> {
+    Ok(unroll_with(instances, policy, Sharing::Off)?.0)
+}
+
+/// [`unroll`] with a choice of [`Sharing`], and what the unroll did. The rollouts are the same
+/// bits whatever `sharing` is.
+pub fn unroll_with(
+    instances: &mut [Instance<'_>],
+    policy: &dyn EgoPolicy,
+    sharing: Sharing,
+) -> Result<(Vec<Rollout>, UnrollProfile), RolloutError> {
+    use std::time::Instant;
+    let began = Instant::now();
+    let unroll_id = WorldId::next_unroll();
+    let mut profile = UnrollProfile::default();
     let mut live = Vec::with_capacity(instances.len());
     for inst in instances.iter() {
         let sc = inst.scenario;
@@ -251,13 +428,20 @@ pub fn unroll(
         .map(|i| i.scenario.steps)
         .max()
         .unwrap_or(0);
-    let mut actions: Vec<EgoAction> = Vec::with_capacity(instances.len());
-    let mut active: Vec<usize> = Vec::with_capacity(instances.len());
+    let mut groups = initial_groups(instances, &live, sharing);
+    let mut next_groups: Vec<Group> = Vec::with_capacity(groups.len());
+    let mut actions: Vec<EgoAction> = Vec::with_capacity(groups.len());
+    // Indices into `groups` of those still running (all members share a scenario).
+    let mut active: Vec<usize> = Vec::with_capacity(groups.len());
+    let (mut plan_time, mut traffic_time) = (Duration::ZERO, Duration::ZERO);
+    let mut timing = PlanTiming::default();
     for t in 0..max_steps {
         active.clear();
-        active.extend((0..instances.len()).filter(|&i| t < instances[i].scenario.steps));
-        // Merge the controlled agents' current states into this step's logged frame.
-        for &i in &active {
+        active.extend((0..groups.len()).filter(|&g| t < instances[groups[g][0]].scenario.steps));
+        // Merge the controlled agents' current states into this step's logged frame, once per
+        // world.
+        for &g in &active {
+            let i = groups[g][0];
             let l = &mut live[i];
             let m = l.controlled.len();
             if m == 0 {
@@ -280,7 +464,8 @@ pub fn unroll(
         }
         let views: Vec<StepView<'_>> = active
             .iter()
-            .map(|&i| {
+            .map(|&g| {
+                let i = groups[g][0];
                 let l = &live[i];
                 let sc = instances[i].scenario;
                 StepView {
@@ -294,43 +479,77 @@ pub fn unroll(
                     },
                     controlled: &l.controlled,
                     controlled_history: &l.history,
+                    world: WorldId {
+                        unroll: unroll_id,
+                        step: t,
+                        instance: i,
+                    },
                 }
             })
             .collect();
         actions.clear();
         actions.resize(views.len(), EgoAction::Relative(Pose2::default()));
-        policy.plan(&views, &mut actions)?;
-        // Traffic models decide from the same state the policy saw.
-        for (v, &i) in views.iter().zip(&active) {
-            let l = &live[i];
-            let m = l.controlled.len();
-            if m > 0 {
-                let cur = &l.history[t * m..(t + 1) * m];
-                let next = &mut nexts[i];
-                next.clear();
-                next.extend_from_slice(cur);
-                instances[i].traffic.step(v, cur, next);
+        let planning = Instant::now();
+        policy.plan_timed(&views, &mut actions, &mut timing)?;
+        plan_time += planning.elapsed();
+        profile.policy_calls += 1;
+        profile.worlds_stepped += views.len() as u64;
+        // Traffic models decide from the same state the policy saw: each member's own model
+        // (their parameters differ) from its group's world.
+        let stepping = Instant::now();
+        for (v, &g) in views.iter().zip(&active) {
+            for &i in &groups[g] {
+                let l = &live[i];
+                let m = l.controlled.len();
+                if m > 0 {
+                    let cur = &l.history[t * m..(t + 1) * m];
+                    let next = &mut nexts[i];
+                    next.clear();
+                    next.extend_from_slice(cur);
+                    instances[i].traffic.step(v, cur, next);
+                }
             }
         }
+        traffic_time += stepping.elapsed();
         drop(views);
-        for (&i, action) in active.iter().zip(&actions) {
-            let l = &mut live[i];
-            let cur = l.ego[t];
+        for (&g, action) in active.iter().zip(&actions) {
+            let r = groups[g][0];
+            let cur = live[r].ego[t];
             let pose = match action {
                 EgoAction::Relative(d) => cur.compose(d),
                 EgoAction::Absolute(p) => *p,
             };
             if !pose.is_finite() {
                 return Err(RolloutError::NonFiniteEgo {
-                    scene: instances[i].scenario.scene_index,
+                    scene: instances[r].scenario.scene_index,
                     step: t,
                 });
             }
-            l.ego.push(pose);
-            l.history.extend_from_slice(&nexts[i]);
+            for &i in &groups[g] {
+                let l = &mut live[i];
+                l.ego.push(pose);
+                l.history.extend_from_slice(&nexts[i]);
+            }
+            profile.instance_steps += groups[g].len() as u64;
         }
+        // Worlds whose members' next states differ part here; finished groups stay as they are.
+        next_groups.clear();
+        for (g, group) in groups.drain(..).enumerate() {
+            if active.binary_search(&g).is_ok() {
+                split(group, &nexts, &mut next_groups);
+            } else {
+                next_groups.push(group);
+            }
+        }
+        std::mem::swap(&mut groups, &mut next_groups);
     }
-    Ok(instances
+    profile.plan_s = plan_time.as_secs_f64();
+    profile.features_s = timing.features.as_secs_f64();
+    profile.forward_s = timing.forward.as_secs_f64();
+    profile.traffic_s = traffic_time.as_secs_f64();
+    profile.engine_s =
+        (began.elapsed().as_secs_f64() - profile.plan_s - profile.traffic_s).max(0.0);
+    let rollouts = instances
         .iter()
         .zip(live)
         .map(|(inst, l)| Rollout {
@@ -341,5 +560,6 @@ pub fn unroll(
             controlled: l.controlled,
             controlled_states: l.history,
         })
-        .collect())
+        .collect();
+    Ok((rollouts, profile))
 }

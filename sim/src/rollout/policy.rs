@@ -34,6 +34,27 @@ pub trait EgoPolicy: Send + Sync {
     /// Plans one 0.1 s step for every view; `actions[i]` answers `batch[i]`. Both slices have
     /// the same length.
     fn plan(&self, batch: &[StepView<'_>], actions: &mut [EgoAction]) -> Result<(), PolicyError>;
+
+    /// [`EgoPolicy::plan`], adding to `timing` the time spent building inputs and in forward
+    /// passes where the policy can tell them apart (a neural planner). The default tells
+    /// nothing and just plans.
+    fn plan_timed(
+        &self,
+        batch: &[StepView<'_>],
+        actions: &mut [EgoAction],
+        timing: &mut PlanTiming,
+    ) -> Result<(), PolicyError> {
+        let _ = timing;
+        self.plan(batch, actions)
+    }
+}
+
+/// Time inside [`EgoPolicy::plan_timed`] that a policy can attribute: building its inputs and
+/// its forward passes. The rest of the call is the policy's own overhead.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlanTiming {
+    pub features: std::time::Duration,
+    pub forward: std::time::Duration,
 }
 
 /// Scripted egos for tests and baselines.

@@ -12,18 +12,22 @@ pub mod cost;
 pub mod selection;
 pub mod windows;
 
+#[cfg(test)]
+mod sharing_tests;
+
 pub use cost::{CostTerms, CostWeights};
 pub use selection::{SelectionConfig, SelectionError, select_agents};
 
 use std::ops::Range;
+use std::time::Instant;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError};
+use crate::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError, SharedDecisions};
 use crate::ids::TrackId;
 use crate::metrics::{Metrics, MetricsConfig, evaluate};
-use crate::rollout::{EgoPolicy, Instance, RolloutError, unroll};
+use crate::rollout::{EgoPolicy, Instance, RolloutError, Sharing, UnrollProfile, unroll, unroll_with};
 use crate::scenario::Scenario;
 
 /// Everything a search needs besides the scenario and the policy.
@@ -36,7 +40,11 @@ pub struct SearchConfig {
     pub weights: CostWeights,
     pub metrics: MetricsConfig,
     /// Combinations unrolled together in one batch (one policy call per step for all of them).
+    /// With state sharing, combinations share worlds only within a batch.
     pub batch: usize,
+    /// Whether combinations whose worlds are still identical are planned once
+    /// ([`Sharing`]); the results are the same bits either way.
+    pub sharing: Sharing,
 }
 
 impl Default for SearchConfig {
@@ -47,6 +55,7 @@ impl Default for SearchConfig {
             weights: CostWeights::default(),
             metrics: MetricsConfig::default(),
             batch: 64,
+            sharing: Sharing::default(),
         }
     }
 }
@@ -119,6 +128,34 @@ pub fn critical_pick(results: &[CombinationResult]) -> Option<u64> {
         .map(|r| r.index)
 }
 
+/// What a search did and where its time went: thread time summed over its batches, except
+/// `wall_s`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct SearchProfile {
+    /// The unrolls: instance steps, distinct worlds stepped, policy calls, and the time in
+    /// the policy (features, forward passes), the traffic models and the engine.
+    #[serde(flatten)]
+    pub unroll: UnrollProfile,
+    /// Seconds building the DRF traffic of every combination.
+    pub setup_s: f64,
+    /// Seconds scoring the unrolls: l5kit metrics and cost terms.
+    pub metrics_s: f64,
+    /// Seconds in the search's batches, summed over threads.
+    pub busy_s: f64,
+    /// Wall-clock seconds of the whole search (0 for a single shard's profile).
+    pub wall_s: f64,
+}
+
+impl SearchProfile {
+    /// Adds `other`'s counts and thread times to these (not the wall time).
+    pub fn add(&mut self, other: &SearchProfile) {
+        self.unroll.add(&other.unroll);
+        self.setup_s += other.setup_s;
+        self.metrics_s += other.metrics_s;
+        self.busy_s += other.busy_s;
+    }
+}
+
 /// Unrolls the combinations in `range` for the given DRF agents, in batches of `cfg.batch`,
 /// and scores each. Results come back in index order and do not depend on how the range is
 /// split, so shards run anywhere combine into the same answer.
@@ -129,6 +166,18 @@ pub fn run_shard(
     policy: &dyn EgoPolicy,
     range: Range<u64>,
 ) -> Result<Vec<CombinationResult>, SearchError> {
+    Ok(run_shard_profiled(scenario, agents, cfg, policy, range)?.0)
+}
+
+/// [`run_shard`], and what it did ([`SearchProfile`]).
+pub fn run_shard_profiled(
+    scenario: &Scenario,
+    agents: &[TrackId],
+    cfg: &SearchConfig,
+    policy: &dyn EgoPolicy,
+    range: Range<u64>,
+) -> Result<(Vec<CombinationResult>, SearchProfile), SearchError> {
+    let began = Instant::now();
     let total = 1u64 << agents.len();
     if range.start > range.end || range.end > total {
         return Err(SearchError::Range {
@@ -143,18 +192,31 @@ pub fn run_shard(
     }
     cfg.palette.clear.validate()?;
     cfg.palette.set.validate()?;
+    let mut profile = SearchProfile::default();
     let mut out = Vec::with_capacity((range.end - range.start) as usize);
     let mut lo = range.start;
     while lo < range.end {
         let hi = (lo + cfg.batch as u64).min(range.end);
+        let setup = Instant::now();
         let mut instances = Vec::with_capacity((hi - lo) as usize);
+        // Sharing worlds, the batch's agents also share their decisions: agent i's behaviour
+        // id is its bit of the combination.
+        let shared = SharedDecisions::new();
         for j in lo..hi {
-            instances.push(Instance::new(
-                scenario,
-                DrfTraffic::new(scenario, agents, &cfg.palette.assign(j, agents.len()))?,
-            ));
+            let params = cfg.palette.assign(j, agents.len());
+            let traffic = match cfg.sharing {
+                Sharing::Off => DrfTraffic::new(scenario, agents, &params)?,
+                Sharing::Exact => {
+                    let bits: Vec<u32> = (0..agents.len()).map(|i| (j >> i & 1) as u32).collect();
+                    DrfTraffic::sharing_decisions(scenario, agents, &params, &bits, &shared)?
+                }
+            };
+            instances.push(Instance::new(scenario, traffic));
         }
-        let rollouts = unroll(&mut instances, policy)?;
+        profile.setup_s += setup.elapsed().as_secs_f64();
+        let (rollouts, unrolled) = unroll_with(&mut instances, policy, cfg.sharing)?;
+        profile.unroll.add(&unrolled);
+        let scoring = Instant::now();
         for (j, r) in (lo..hi).zip(&rollouts) {
             let metrics = evaluate(scenario, r, &cfg.metrics);
             let terms = CostTerms::of(r, &metrics);
@@ -165,9 +227,11 @@ pub fn run_shard(
                 metrics,
             });
         }
+        profile.metrics_s += scoring.elapsed().as_secs_f64();
         lo = hi;
     }
-    Ok(out)
+    profile.busy_s = began.elapsed().as_secs_f64();
+    Ok((out, profile))
 }
 
 /// Unrolls all 2^M combinations of the scenario on `threads` threads (0 = all cores) and picks
@@ -178,6 +242,17 @@ pub fn exhaustive(
     cfg: &SearchConfig,
     threads: usize,
 ) -> Result<SearchOutcome, SearchError> {
+    Ok(exhaustive_profiled(scenario, policy, cfg, threads)?.0)
+}
+
+/// [`exhaustive`], and what it did ([`SearchProfile`], with its wall time).
+pub fn exhaustive_profiled(
+    scenario: &Scenario,
+    policy: &dyn EgoPolicy,
+    cfg: &SearchConfig,
+    threads: usize,
+) -> Result<(SearchOutcome, SearchProfile), SearchError> {
+    let began = Instant::now();
     let agents = select_agents(scenario, &cfg.selection)?;
     let total = 1u64 << agents.len();
     let batch = cfg.batch.max(1) as u64;
@@ -188,22 +263,30 @@ pub fn exhaustive(
         .num_threads(threads)
         .build()
         .map_err(|e| SearchError::ThreadPool(e.to_string()))?;
-    let parts: Vec<Result<Vec<CombinationResult>, SearchError>> = pool.install(|| {
-        chunks
-            .into_par_iter()
-            .map(|r| run_shard(scenario, &agents, cfg, policy, r))
-            .collect()
-    });
+    let parts: Vec<Result<(Vec<CombinationResult>, SearchProfile), SearchError>> =
+        pool.install(|| {
+            chunks
+                .into_par_iter()
+                .map(|r| run_shard_profiled(scenario, &agents, cfg, policy, r))
+                .collect()
+        });
     let mut results = Vec::with_capacity(total as usize);
+    let mut profile = SearchProfile::default();
     for p in parts {
-        results.extend(p?);
+        let (part, prof) = p?;
+        results.extend(part);
+        profile.add(&prof);
     }
     let critical = critical_pick(&results).unwrap_or(0);
-    Ok(SearchOutcome {
-        agents,
-        results,
-        critical,
-    })
+    profile.wall_s = began.elapsed().as_secs_f64();
+    Ok((
+        SearchOutcome {
+            agents,
+            results,
+            critical,
+        },
+        profile,
+    ))
 }
 
 /// Unrolls one combination and returns its full record (for rendering or inspection).

@@ -1,16 +1,20 @@
 //! Frozen batched inference: [`IlPolicy`] plans a whole batch of rollout instances with one
-//! forward pass, on a rayon pool of its own (the thread-count setting). On the CPU the forward
-//! pass ([`crate::policy::folded`]) runs its fused kernels on that pool's thread and candle's
-//! GEMMs on that pool; it avoids candle's large element-wise ops, which would fan out to
-//! candle's own global pool (sized by `CANDLE_NUM_THREADS`, not by this setting).
+//! forward pass. With one thread (the default) the pass runs on the caller's thread, so a search
+//! that unrolls shards on several threads runs that many passes at once: the policy holds no
+//! lock while it plans (each caller takes a feature buffer of its own) and its GEMMs stay on
+//! the calling thread ([`crate::policy::folded`]). With more threads it runs on a rayon pool of
+//! its own of that size, for a single caller with big batches. On the CPU the forward pass
+//! avoids candle's large element-wise ops, which would fan out to candle's own global pool
+//! (sized by `CANDLE_NUM_THREADS`, not by this setting).
 
 use std::path::Path;
 use std::sync::Mutex;
+use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use drfsearch_sim::geometry::Pose2;
-use drfsearch_sim::rollout::{EgoAction, EgoPolicy, PolicyError, StepView};
+use drfsearch_sim::rollout::{EgoAction, EgoPolicy, PlanTiming, PolicyError, StepView};
 
 use crate::policy::checkpoint::{self, Manifest};
 use crate::policy::error::Error;
@@ -35,7 +39,8 @@ pub fn next_pose(head: HeadKind, out: &[f32]) -> Pose2 {
 }
 
 /// Runs `model` on `views` and writes one action per view. `batch` is scratch space; `folded`
-/// (frozen weights of `model`) selects the folded inference path.
+/// (frozen weights of `model`) selects the folded inference path. Adds the time spent building
+/// and packing the inputs and in the forward pass (to the outputs on the host) to `timing`.
 pub(crate) fn plan_with(
     model: &UrbanDriver,
     folded: Option<&FoldedWeights>,
@@ -43,21 +48,26 @@ pub(crate) fn plan_with(
     batch: &mut FeatureBatch,
     views: &[StepView<'_>],
     actions: &mut [EgoAction],
+    timing: &mut PlanTiming,
 ) -> Result<(), Error> {
     if views.is_empty() {
         return Ok(());
     }
+    let began = Instant::now();
     batch.clear();
     for v in views {
         batch.push(v);
     }
     let inputs = batch.pack(device)?;
+    let packed = Instant::now();
+    timing.features += packed - began;
     let out = match folded {
         Some(f) => model.forward_folded(&inputs, f)?,
         None => model.forward(&inputs, Mode::Infer)?,
     }
     .detach();
     let out: Vec<f32> = out.flatten_all()?.to_vec1()?;
+    timing.forward += packed.elapsed();
     let k = model.config().head.outputs();
     for (i, a) in actions.iter_mut().enumerate() {
         *a = EgoAction::Relative(next_pose(model.config().head, &out[i * k..(i + 1) * k]));
@@ -90,8 +100,11 @@ pub struct IlPolicy {
     /// The model's weights folded for inference (they never change: the policy is frozen).
     folded: FoldedWeights,
     device: Device,
-    pool: rayon::ThreadPool,
-    batch: Mutex<FeatureBatch>,
+    /// A pool of its own for more than one thread; `None`: the caller's thread.
+    pool: Option<rayon::ThreadPool>,
+    /// Idle feature buffers: a caller takes one (or makes one) and puts it back, so callers
+    /// on different threads never wait for each other.
+    batches: Mutex<Vec<FeatureBatch>>,
     manifest: Option<Manifest>,
 }
 
@@ -114,20 +127,25 @@ impl IlPolicy {
 
     /// Wraps a model built elsewhere.
     pub fn from_model(model: UrbanDriver, opts: &InferenceOptions) -> Result<Self, Error> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(opts.threads)
-            .thread_name(|i| format!("il-policy-{i}"))
-            .build()
-            .map_err(|e| Error::InvalidConfig {
-                field: "threads",
-                reason: e.to_string(),
-            })?;
+        let pool = match opts.threads {
+            1 => None,
+            n => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .thread_name(|i| format!("il-policy-{i}"))
+                    .build()
+                    .map_err(|e| Error::InvalidConfig {
+                        field: "threads",
+                        reason: e.to_string(),
+                    })?,
+            ),
+        };
         let cfg: ModelConfig = *model.config();
         let folded = FoldedWeights::new(&model)?;
         Ok(Self {
             folded,
             name: format!("il-{}", cfg.head.as_str()),
-            batch: Mutex::new(FeatureBatch::new(cfg.features)),
+            batches: Mutex::new(Vec::new()),
             model,
             device: opts.device.clone(),
             pool,
@@ -151,8 +169,7 @@ impl IlPolicy {
 
     /// Raw network outputs for `views`, `(views.len(), outputs)` row-major.
     pub fn predict(&self, views: &[StepView<'_>]) -> Result<Vec<f32>, Error> {
-        self.pool.install(|| {
-            let mut batch = self.batch.lock().unwrap_or_else(|e| e.into_inner());
+        self.run(|batch| {
             batch.clear();
             for v in views {
                 batch.push(v);
@@ -162,6 +179,24 @@ impl IlPolicy {
             Ok(out.flatten_all()?.to_vec1()?)
         })
     }
+
+    /// Runs `f` with a feature buffer of its own, on the policy's pool if it has one.
+    fn run<R: Send>(
+        &self,
+        f: impl FnOnce(&mut FeatureBatch) -> Result<R, Error> + Send,
+    ) -> Result<R, Error> {
+        let taken = self.batches.lock().unwrap_or_else(|e| e.into_inner()).pop();
+        let mut batch = taken.unwrap_or_else(|| FeatureBatch::new(self.model.config().features));
+        let out = match &self.pool {
+            Some(pool) => pool.install(|| f(&mut batch)),
+            None => f(&mut batch),
+        };
+        self.batches
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(batch);
+        out
+    }
 }
 
 impl EgoPolicy for IlPolicy {
@@ -170,22 +205,30 @@ impl EgoPolicy for IlPolicy {
     }
 
     fn plan(&self, views: &[StepView<'_>], actions: &mut [EgoAction]) -> Result<(), PolicyError> {
-        self.pool
-            .install(|| {
-                let mut batch = self.batch.lock().unwrap_or_else(|e| e.into_inner());
-                plan_with(
-                    &self.model,
-                    Some(&self.folded),
-                    &self.device,
-                    &mut batch,
-                    views,
-                    actions,
-                )
-            })
-            .map_err(|e| PolicyError {
-                policy: self.name.clone(),
-                cause: Box::new(e),
-            })
+        self.plan_timed(views, actions, &mut PlanTiming::default())
+    }
+
+    fn plan_timed(
+        &self,
+        views: &[StepView<'_>],
+        actions: &mut [EgoAction],
+        timing: &mut PlanTiming,
+    ) -> Result<(), PolicyError> {
+        self.run(|batch| {
+            plan_with(
+                &self.model,
+                Some(&self.folded),
+                &self.device,
+                batch,
+                views,
+                actions,
+                timing,
+            )
+        })
+        .map_err(|e| PolicyError {
+            policy: self.name.clone(),
+            cause: Box::new(e),
+        })
     }
 }
 

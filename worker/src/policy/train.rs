@@ -22,7 +22,9 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use drfsearch_sim::rollout::{self, EgoAction, EgoPolicy, Instance, PolicyError, StepView};
+use drfsearch_sim::rollout::{
+    self, EgoAction, EgoPolicy, Instance, PlanTiming, PolicyError, StepView,
+};
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::scene::Scene;
 use rand::{Rng, SeedableRng};
@@ -334,7 +336,16 @@ impl EgoPolicy for Recorder<'_> {
 
     fn plan(&self, views: &[StepView<'_>], actions: &mut [EgoAction]) -> Result<(), PolicyError> {
         let mut scratch = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
-        plan_with(self.model, None, self.device, &mut scratch, views, actions).map_err(|e| {
+        plan_with(
+            self.model,
+            None,
+            self.device,
+            &mut scratch,
+            views,
+            actions,
+            &mut PlanTiming::default(),
+        )
+        .map_err(|e| {
             PolicyError {
                 policy: self.name(),
                 cause: Box::new(e),

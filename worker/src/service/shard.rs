@@ -11,7 +11,7 @@ use backon::Retryable;
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::Scenario;
-use drfsearch_sim::search::{CombinationResult, run_shard};
+use drfsearch_sim::search::{CombinationResult, run_shard_profiled};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
@@ -80,9 +80,9 @@ async fn execute(
     let started = Instant::now();
     let span = tracing::Span::current();
     let n = task.range.end.saturating_sub(task.range.start);
-    let results = tokio::task::spawn_blocking(move || {
+    let (results, profile) = tokio::task::spawn_blocking(move || {
         let _enter = span.enter();
-        run_shard(
+        run_shard_profiled(
             &task.scenario,
             &task.agents,
             &task.config,
@@ -95,10 +95,19 @@ async fn execute(
     let secs = started.elapsed().as_secs_f64();
     metrics::histogram!("drfsearch_worker_shard_seconds").record(secs);
     metrics::counter!("drfsearch_worker_rollouts_total").increment(n);
-    debug!(
+    let u = &profile.unroll;
+    info!(
         combinations = n,
         seconds = secs,
         rollouts_per_s = n as f64 / secs.max(1e-9),
+        worlds_stepped = u.worlds_stepped,
+        combination_steps = u.instance_steps,
+        policy_calls = u.policy_calls,
+        forward_s = u.forward_s,
+        features_s = u.features_s,
+        traffic_s = u.traffic_s,
+        engine_s = u.engine_s,
+        metrics_s = profile.metrics_s,
         "shard unrolled"
     );
     Ok(results)
