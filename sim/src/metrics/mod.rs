@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::DT;
 use crate::drf::{AggressiveDrivingConfig, FieldParams, ego_risk, steering_between};
-use crate::rollout::Rollout;
+use crate::rollout::{Rollout, Worlds};
 use crate::scenario::Scenario;
 use crate::scene::ego_box;
 
@@ -219,20 +219,85 @@ fn first_sustained(series: &[f64], need: usize, bad: impl Fn(f64) -> bool) -> Op
 /// Measures one unroll against its scenario.
 pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> Metrics {
     let steps = rollout.steps.min(rollout.ego.len().saturating_sub(1));
+    let mut others = Vec::new();
+    evaluate_from(
+        scenario,
+        rollout,
+        cfg,
+        &mut |t| frame_collision(scenario, rollout, t),
+        &mut |t| ego_risk_at(scenario, rollout, steps, t, &cfg.risk_field, &mut others),
+    )
+}
+
+/// [`evaluate`] of every rollout of one unroll of `scenario`, each frame's collision and ego
+/// risk computed once per distinct world ([`Worlds`]): instances that shared their world up to
+/// frame `t` (or `t + 1`, which the risk's steering reads) share that frame's value, so the
+/// results are [`evaluate`]'s bits for each rollout.
+pub fn evaluate_unroll(
+    scenario: &Scenario,
+    rollouts: &[Rollout],
+    worlds: &Worlds,
+    cfg: &MetricsConfig,
+) -> Vec<Metrics> {
+    let n = rollouts.len();
+    let frames = rollouts.iter().map(|r| r.ego.len()).max().unwrap_or(0);
+    let mut hits: Vec<Option<Option<CollisionEvent>>> = vec![None; frames * n];
+    let mut risks: Vec<Option<f64>> = vec![None; frames * n];
+    let mut others = Vec::new();
+    rollouts
+        .iter()
+        .enumerate()
+        .map(|(i, rollout)| {
+            let steps = rollout.steps.min(rollout.ego.len().saturating_sub(1));
+            evaluate_from(
+                scenario,
+                rollout,
+                cfg,
+                &mut |t| {
+                    let w = worlds.at(t, i);
+                    *hits[t * n + w].get_or_insert_with(|| {
+                        frame_collision(scenario, &rollouts[w], t)
+                    })
+                },
+                &mut |t| {
+                    // Frame t's risk reads the pose at t + 1 (the steering) except at the end.
+                    let f = if t < steps { t + 1 } else { t };
+                    let w = worlds.at(f, i);
+                    *risks[t * n + w].get_or_insert_with(|| {
+                        ego_risk_at(scenario, &rollouts[w], steps, t, &cfg.risk_field, &mut others)
+                    })
+                },
+            )
+        })
+        .collect()
+}
+
+/// The first agent (dataset order) hitting the ego at frame `t`.
+fn frame_collision(scenario: &Scenario, rollout: &Rollout, t: usize) -> Option<CollisionEvent> {
+    let ego = ego_box(&rollout.ego[t]);
+    let mut hit = None;
+    rollout.for_each_agent(scenario, t, |a, _| {
+        if hit.is_none() {
+            hit = collision::check_agent(&ego, a, t);
+        }
+    });
+    hit
+}
+
+/// [`evaluate`] with each frame's collision and the ego's risk at each frame from `collision_at`
+/// and `risk_at` (the latter only when `cfg.ego_risk`).
+fn evaluate_from(
+    scenario: &Scenario,
+    rollout: &Rollout,
+    cfg: &MetricsConfig,
+    collision_at: &mut dyn FnMut(usize) -> Option<CollisionEvent>,
+    risk_at: &mut dyn FnMut(usize) -> f64,
+) -> Metrics {
+    let steps = rollout.steps.min(rollout.ego.len().saturating_sub(1));
     let n = steps + 1;
     let logged: Vec<_> = (0..n).map(|t| scenario.frame(t).ego).collect();
 
-    let mut collisions = Vec::with_capacity(n);
-    for t in 0..n {
-        let ego = ego_box(&rollout.ego[t]);
-        let mut hit = None;
-        rollout.for_each_agent(scenario, t, |a, _| {
-            if hit.is_none() {
-                hit = collision::check_agent(&ego, a, t);
-            }
-        });
-        collisions.push(hit);
-    }
+    let collisions: Vec<Option<CollisionEvent>> = (0..n).map(&mut *collision_at).collect();
 
     let displacement_error: Vec<f64> = (0..n)
         .map(|t| (rollout.ego[t].position() - logged[t].position()).norm())
@@ -321,7 +386,7 @@ pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> 
     };
 
     let (ego_risk, aggressive_driving) = if cfg.ego_risk {
-        let risks = ego_risk_series(scenario, rollout, steps, &cfg.risk_field);
+        let risks: Vec<f64> = (0..=steps).map(&mut *risk_at).collect();
         // Frame 0 is the logged start state: only simulated frames vote.
         let flag = cfg
             .aggressive_driving
@@ -346,36 +411,33 @@ pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> 
     }
 }
 
-/// The ego's perceived risk at every frame `0..=steps`: speed from the last displacement (the
+/// The ego's perceived risk at frame `t` of `0..=steps`: speed from the last displacement (the
 /// logged speed at frame 0), steering from the arc to the next pose (the previous one at the
-/// last frame).
-fn ego_risk_series(
+/// last frame). `others` is scratch space.
+fn ego_risk_at(
     scenario: &Scenario,
     rollout: &Rollout,
     steps: usize,
+    t: usize,
     field: &FieldParams,
-) -> Vec<f64> {
+    others: &mut Vec<crate::scene::AgentState>,
+) -> f64 {
     let ego = &rollout.ego;
-    let mut out = Vec::with_capacity(steps + 1);
-    let mut others = Vec::new();
-    for t in 0..=steps {
-        let speed = if t == 0 {
-            scenario.frame(0).ego_speed
-        } else {
-            (ego[t].position() - ego[t - 1].position()).norm() / DT
-        };
-        let steering = if t < steps {
-            steering_between(&ego[t], &ego[t + 1], field.wheelbase)
-        } else if t > 0 {
-            steering_between(&ego[t - 1], &ego[t], field.wheelbase)
-        } else {
-            0.0
-        };
-        others.clear();
-        rollout.for_each_agent(scenario, t, |a, _| others.push(*a));
-        out.push(ego_risk(ego[t], speed, steering, others.iter(), field));
-    }
-    out
+    let speed = if t == 0 {
+        scenario.frame(0).ego_speed
+    } else {
+        (ego[t].position() - ego[t - 1].position()).norm() / DT
+    };
+    let steering = if t < steps {
+        steering_between(&ego[t], &ego[t + 1], field.wheelbase)
+    } else if t > 0 {
+        steering_between(&ego[t - 1], &ego[t], field.wheelbase)
+    } else {
+        0.0
+    };
+    others.clear();
+    rollout.for_each_agent(scenario, t, |a, _| others.push(*a));
+    ego_risk(ego[t], speed, steering, others.iter(), field)
 }
 
 #[cfg(test)]

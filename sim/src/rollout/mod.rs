@@ -284,6 +284,59 @@ impl UnrollProfile {
     }
 }
 
+/// Which instances shared their world, frame by frame: `at(t, i)` is the first instance of the
+/// group `i` was in with frames `0..=t` (after an instance's last step, its last group).
+/// Instances with equal entries at frame `t` have the same bits in frames `0..=t`, so anything
+/// computed from those frames (a collision check, the ego's risk) is computed once per world.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Worlds {
+    instances: usize,
+    /// `frames * instances` entries, frame-major.
+    firsts: Vec<u32>,
+}
+
+impl Worlds {
+    /// Every instance alone (what an unroll without sharing records).
+    pub fn alone(instances: usize, frames: usize) -> Self {
+        Self {
+            instances,
+            firsts: (0..frames).flat_map(|_| 0..instances as u32).collect(),
+        }
+    }
+
+    /// The first instance of the world `i` was in at frame `t`.
+    pub fn at(&self, t: usize, i: usize) -> usize {
+        let frames = self.firsts.len() / self.instances.max(1);
+        self.firsts[t.min(frames.saturating_sub(1)) * self.instances + i] as usize
+    }
+
+    /// Distinct worlds at frame `t`.
+    pub fn count(&self, t: usize) -> usize {
+        let row = &self.firsts[t * self.instances..(t + 1) * self.instances];
+        row.iter().enumerate().filter(|&(i, &w)| w as usize == i).count()
+    }
+
+    fn record(&mut self, groups: &[Group]) {
+        let base = self.firsts.len();
+        self.firsts.resize(base + self.instances, 0);
+        for g in groups {
+            for &i in g {
+                self.firsts[base + i] = g[0] as u32;
+            }
+        }
+    }
+}
+
+/// What [`unroll_with`] returns.
+#[derive(Debug, Clone)]
+pub struct Unrolled {
+    /// One per instance, in input order.
+    pub rollouts: Vec<Rollout>,
+    /// Which instances shared their world at each frame.
+    pub worlds: Worlds,
+    pub profile: UnrollProfile,
+}
+
 /// Per-instance working state of the engine.
 struct Live {
     ego: Vec<Pose2>,
@@ -379,7 +432,7 @@ pub fn unroll(
     instances: &mut [Instance<'_>],
     policy: &dyn EgoPolicy,
 ) -> Result<Vec<Rollout>, RolloutError> {
-    Ok(unroll_with(instances, policy, Sharing::Off)?.0)
+    Ok(unroll_with(instances, policy, Sharing::Off)?.rollouts)
 }
 
 /// [`unroll`] with a choice of [`Sharing`], and what the unroll did. The rollouts are the same
@@ -388,7 +441,7 @@ pub fn unroll_with(
     instances: &mut [Instance<'_>],
     policy: &dyn EgoPolicy,
     sharing: Sharing,
-) -> Result<(Vec<Rollout>, UnrollProfile), RolloutError> {
+) -> Result<Unrolled, RolloutError> {
     use std::time::Instant;
     let began = Instant::now();
     let unroll_id = WorldId::next_unroll();
@@ -429,6 +482,10 @@ pub fn unroll_with(
         .max()
         .unwrap_or(0);
     let mut groups = initial_groups(instances, &live, sharing);
+    let mut worlds = Worlds {
+        instances: instances.len(),
+        firsts: Vec::with_capacity((max_steps + 1) * instances.len()),
+    };
     let mut next_groups: Vec<Group> = Vec::with_capacity(groups.len());
     let mut actions: Vec<EgoAction> = Vec::with_capacity(groups.len());
     // Indices into `groups` of those still running (all members share a scenario).
@@ -436,6 +493,7 @@ pub fn unroll_with(
     let (mut plan_time, mut traffic_time) = (Duration::ZERO, Duration::ZERO);
     let mut timing = PlanTiming::default();
     for t in 0..max_steps {
+        worlds.record(&groups);
         active.clear();
         active.extend((0..groups.len()).filter(|&g| t < instances[groups[g][0]].scenario.steps));
         // Merge the controlled agents' current states into this step's logged frame, once per
@@ -543,6 +601,7 @@ pub fn unroll_with(
         }
         std::mem::swap(&mut groups, &mut next_groups);
     }
+    worlds.record(&groups);
     profile.plan_s = plan_time.as_secs_f64();
     profile.features_s = timing.features.as_secs_f64();
     profile.forward_s = timing.forward.as_secs_f64();
@@ -561,5 +620,9 @@ pub fn unroll_with(
             controlled_states: l.history,
         })
         .collect();
-    Ok((rollouts, profile))
+    Ok(Unrolled {
+        rollouts,
+        worlds,
+        profile,
+    })
 }

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError, SharedDecisions};
 use crate::ids::TrackId;
-use crate::metrics::{Metrics, MetricsConfig, evaluate};
+use crate::metrics::{Metrics, MetricsConfig, evaluate_unroll};
 use crate::rollout::{EgoPolicy, Instance, RolloutError, Sharing, UnrollProfile, unroll, unroll_with};
 use crate::scenario::Scenario;
 
@@ -214,11 +214,12 @@ pub fn run_shard_profiled(
             instances.push(Instance::new(scenario, traffic));
         }
         profile.setup_s += setup.elapsed().as_secs_f64();
-        let (rollouts, unrolled) = unroll_with(&mut instances, policy, cfg.sharing)?;
-        profile.unroll.add(&unrolled);
+        let unrolled = unroll_with(&mut instances, policy, cfg.sharing)?;
+        profile.unroll.add(&unrolled.profile);
         let scoring = Instant::now();
-        for (j, r) in (lo..hi).zip(&rollouts) {
-            let metrics = evaluate(scenario, r, &cfg.metrics);
+        let metrics =
+            evaluate_unroll(scenario, &unrolled.rollouts, &unrolled.worlds, &cfg.metrics);
+        for ((j, r), metrics) in (lo..hi).zip(&unrolled.rollouts).zip(metrics) {
             let terms = CostTerms::of(r, &metrics);
             out.push(CombinationResult {
                 index: j,

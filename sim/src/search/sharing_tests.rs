@@ -6,7 +6,8 @@
 
 use super::*;
 use crate::drf::DrfTraffic;
-use crate::rollout::{Rollout, ScriptedEgo};
+use crate::rollout::{Rollout, ScriptedEgo, Worlds};
+use crate::search::cost::CostTerms;
 use crate::scenario::ScenarioConfig;
 use crate::scene::Scene;
 use crate::synth::{SynthConfig, generate_scene};
@@ -96,6 +97,14 @@ fn compare(
     assert_eq!(off.unroll.worlds_stepped, off.unroll.instance_steps);
     assert_eq!(on.unroll.instance_steps, off.unroll.instance_steps);
     assert!(on.unroll.worlds_stepped <= off.unroll.worlds_stepped);
+    // And both are what each combination gives unrolled and scored alone.
+    let cfg = config(agents, batch, Sharing::Exact);
+    for r in &shared.results {
+        let alone = unroll_combination(sc, &shared.agents, &cfg, ego, r.index).expect("alone");
+        let metrics = crate::metrics::evaluate(sc, &alone, &cfg.metrics);
+        assert_eq!(format!("{metrics:?}"), format!("{:?}", r.metrics), "combination {}", r.index);
+        assert_eq!(CostTerms::of(&alone, &metrics).cost(&cfg.weights).to_bits(), r.cost.to_bits());
+    }
     (off, on)
 }
 
@@ -180,8 +189,13 @@ fn unrolls_of_mixed_batches_are_the_same_bits() {
         v
     };
     let ego = ScriptedEgo::Advance(1.0);
-    let (plain, off) = unroll_with(&mut build(), &ego, Sharing::Off).expect("plain");
-    let (shared, on) = unroll_with(&mut build(), &ego, Sharing::Exact).expect("shared");
+    let plain = unroll_with(&mut build(), &ego, Sharing::Off).expect("plain");
+    let shared = unroll_with(&mut build(), &ego, Sharing::Exact).expect("shared");
+    let n = plain.rollouts.len();
+    assert_eq!(plain.worlds, Worlds::alone(n, 21));
+    assert_eq!(shared.worlds.count(0), 5);
+    let (off, on) = (plain.profile, shared.profile);
+    let (plain, shared) = (plain.rollouts, shared.rollouts);
     assert_eq!(plain.len(), shared.len());
     assert_eq!(rollout_bits(&plain), rollout_bits(&shared));
     for (p, s) in plain.iter().zip(&shared) {

@@ -15,7 +15,7 @@ use drfsearch_sim::search::{CombinationResult, run_shard_profiled};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
-use tracing::{Instrument, debug, info, info_span, warn};
+use tracing::{Instrument, info, info_span, warn};
 
 use super::context::Context;
 use super::error::ShardError;
