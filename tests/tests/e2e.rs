@@ -11,6 +11,7 @@ mod e2e {
     mod coordinator_grpc;
     mod distributed;
     mod il_distributed;
+    mod il_search;
     mod inline_submit;
     mod l5kit_reader;
     mod metrics;

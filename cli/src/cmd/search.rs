@@ -42,8 +42,9 @@ pub struct SearchArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0, env = "DRFSEARCH_THREADS")]
     pub threads: usize,
-    /// Combinations per batched unroll.
-    #[arg(long, default_value_t = 64, env = "DRFSEARCH_BATCH")]
+    /// Combinations per batched unroll (fewer when that gives every thread a batch); sharing,
+    /// bigger batches share more worlds.
+    #[arg(long, default_value_t = 256, env = "DRFSEARCH_BATCH")]
     pub batch: usize,
     /// Plan combinations whose worlds are still identical once (`exact`) or every combination
     /// at every step (`off`); the results are the same bits either way.

@@ -30,8 +30,9 @@ pub struct WorkerOptions {
     /// CPU threads of a neural policy's forward pass (0 = all cores).
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_WORKER_THREADS")]
     pub threads: usize,
-    /// Combinations per batched policy call.
-    #[arg(long, default_value_t = 64, env = "DRFSEARCH_BATCH")]
+    /// Combinations unrolled together (one policy call per step for their distinct worlds):
+    /// a shard up to this size is one batch, and worlds are shared within a batch.
+    #[arg(long, default_value_t = 256, env = "DRFSEARCH_BATCH")]
     pub batch: usize,
     /// Scenes whose scenario window is kept between leases, so later leases of the scene come
     /// without it (0: every lease carries its window; at most 256).

@@ -255,16 +255,22 @@ pub fn evaluate_unroll(
                 cfg,
                 &mut |t| {
                     let w = worlds.at(t, i);
-                    *hits[t * n + w].get_or_insert_with(|| {
-                        frame_collision(scenario, &rollouts[w], t)
-                    })
+                    *hits[t * n + w]
+                        .get_or_insert_with(|| frame_collision(scenario, &rollouts[w], t))
                 },
                 &mut |t| {
                     // Frame t's risk reads the pose at t + 1 (the steering) except at the end.
                     let f = if t < steps { t + 1 } else { t };
                     let w = worlds.at(f, i);
                     *risks[t * n + w].get_or_insert_with(|| {
-                        ego_risk_at(scenario, &rollouts[w], steps, t, &cfg.risk_field, &mut others)
+                        ego_risk_at(
+                            scenario,
+                            &rollouts[w],
+                            steps,
+                            t,
+                            &cfg.risk_field,
+                            &mut others,
+                        )
                     })
                 },
             )

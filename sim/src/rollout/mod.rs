@@ -313,7 +313,10 @@ impl Worlds {
     /// Distinct worlds at frame `t`.
     pub fn count(&self, t: usize) -> usize {
         let row = &self.firsts[t * self.instances..(t + 1) * self.instances];
-        row.iter().enumerate().filter(|&(i, &w)| w as usize == i).count()
+        row.iter()
+            .enumerate()
+            .filter(|&(i, &w)| w as usize == i)
+            .count()
     }
 
     fn record(&mut self, groups: &[Group]) {
@@ -413,7 +416,10 @@ fn split(group: Group, nexts: &[Vec<AgentState>], out: &mut Vec<Group>) {
         let part = prints.iter().zip(&out[first..]).position(|(&p, g)| {
             p == f
                 && nexts[g[0]].len() == nexts[i].len()
-                && nexts[g[0]].iter().zip(&nexts[i]).all(|(a, b)| same_bits(a, b))
+                && nexts[g[0]]
+                    .iter()
+                    .zip(&nexts[i])
+                    .all(|(a, b)| same_bits(a, b))
         });
         match part {
             Some(k) => out[first + k].push(i),

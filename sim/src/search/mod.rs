@@ -27,7 +27,9 @@ use serde::{Deserialize, Serialize};
 use crate::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError, SharedDecisions};
 use crate::ids::TrackId;
 use crate::metrics::{Metrics, MetricsConfig, evaluate_unroll};
-use crate::rollout::{EgoPolicy, Instance, RolloutError, Sharing, UnrollProfile, unroll, unroll_with};
+use crate::rollout::{
+    EgoPolicy, Instance, RolloutError, Sharing, UnrollProfile, unroll, unroll_with,
+};
 use crate::scenario::Scenario;
 
 /// Everything a search needs besides the scenario and the policy.
@@ -40,7 +42,8 @@ pub struct SearchConfig {
     pub weights: CostWeights,
     pub metrics: MetricsConfig,
     /// Combinations unrolled together in one batch (one policy call per step for all of them).
-    /// With state sharing, combinations share worlds only within a batch.
+    /// With state sharing, combinations share worlds only within a batch, so bigger batches
+    /// step fewer worlds: 256 = every combination of M = 8.
     pub batch: usize,
     /// Whether combinations whose worlds are still identical are planned once
     /// ([`Sharing`]); the results are the same bits either way.
@@ -54,7 +57,7 @@ impl Default for SearchConfig {
             palette: BinaryPalette::default(),
             weights: CostWeights::default(),
             metrics: MetricsConfig::default(),
-            batch: 64,
+            batch: 256,
             sharing: Sharing::default(),
         }
     }
@@ -217,8 +220,7 @@ pub fn run_shard_profiled(
         let unrolled = unroll_with(&mut instances, policy, cfg.sharing)?;
         profile.unroll.add(&unrolled.profile);
         let scoring = Instant::now();
-        let metrics =
-            evaluate_unroll(scenario, &unrolled.rollouts, &unrolled.worlds, &cfg.metrics);
+        let metrics = evaluate_unroll(scenario, &unrolled.rollouts, &unrolled.worlds, &cfg.metrics);
         for ((j, r), metrics) in (lo..hi).zip(&unrolled.rollouts).zip(metrics) {
             let terms = CostTerms::of(r, &metrics);
             out.push(CombinationResult {
@@ -236,7 +238,8 @@ pub fn run_shard_profiled(
 }
 
 /// Unrolls all 2^M combinations of the scenario on `threads` threads (0 = all cores) and picks
-/// the critical one. The result is identical for any thread count.
+/// the critical one, in batches of `cfg.batch` combinations, smaller when that gives every
+/// thread one. The result is identical for any thread count.
 pub fn exhaustive(
     scenario: &Scenario,
     policy: &dyn EgoPolicy,
@@ -256,14 +259,17 @@ pub fn exhaustive_profiled(
     let began = Instant::now();
     let agents = select_agents(scenario, &cfg.selection)?;
     let total = 1u64 << agents.len();
-    let batch = cfg.batch.max(1) as u64;
-    let chunks: Vec<Range<u64>> = (0..total.div_ceil(batch))
-        .map(|k| k * batch..((k + 1) * batch).min(total))
-        .collect();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| SearchError::ThreadPool(e.to_string()))?;
+    // Batches of `cfg.batch`, but at least one per thread: a batch is what runs on one thread
+    // (and, sharing, the most combinations that share worlds).
+    let per_thread = total.div_ceil(pool.current_num_threads() as u64).max(1);
+    let batch = (cfg.batch.max(1) as u64).min(per_thread);
+    let chunks: Vec<Range<u64>> = (0..total.div_ceil(batch))
+        .map(|k| k * batch..((k + 1) * batch).min(total))
+        .collect();
     let parts: Vec<Result<(Vec<CombinationResult>, SearchProfile), SearchError>> =
         pool.install(|| {
             chunks

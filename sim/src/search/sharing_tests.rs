@@ -7,9 +7,9 @@
 use super::*;
 use crate::drf::DrfTraffic;
 use crate::rollout::{Rollout, ScriptedEgo, Worlds};
-use crate::search::cost::CostTerms;
 use crate::scenario::ScenarioConfig;
 use crate::scene::Scene;
+use crate::search::cost::CostTerms;
 use crate::synth::{SynthConfig, generate_scene};
 use crate::zarr::ZarrDataset;
 
@@ -102,8 +102,16 @@ fn compare(
     for r in &shared.results {
         let alone = unroll_combination(sc, &shared.agents, &cfg, ego, r.index).expect("alone");
         let metrics = crate::metrics::evaluate(sc, &alone, &cfg.metrics);
-        assert_eq!(format!("{metrics:?}"), format!("{:?}", r.metrics), "combination {}", r.index);
-        assert_eq!(CostTerms::of(&alone, &metrics).cost(&cfg.weights).to_bits(), r.cost.to_bits());
+        assert_eq!(
+            format!("{metrics:?}"),
+            format!("{:?}", r.metrics),
+            "combination {}",
+            r.index
+        );
+        assert_eq!(
+            CostTerms::of(&alone, &metrics).cost(&cfg.weights).to_bits(),
+            r.cost.to_bits()
+        );
     }
     (off, on)
 }
@@ -143,7 +151,10 @@ fn sharing_changes_no_bit_on_the_sample() {
         .and_then(|d| d.load_scene(0))
         .expect("sample scene");
     let sc = window(&scene, 100, 25);
-    for ego in [&ScriptedEgo::Replay as &dyn EgoPolicy, &ScriptedEgo::Advance(0.8)] {
+    for ego in [
+        &ScriptedEgo::Replay as &dyn EgoPolicy,
+        &ScriptedEgo::Advance(0.8),
+    ] {
         let (off, on) = compare(&sc, ego, 6, 64);
         assert!(
             on.unroll.worlds_stepped < off.unroll.worlds_stepped,
@@ -206,19 +217,4 @@ fn unrolls_of_mixed_batches_are_the_same_bits() {
     // At step 0 the worlds are: the two log replays of `sa` (one group), the log replay of
     // `sb`, the DRF traffic of `sa`, of `sb`, and the odd one: 5 groups.
     assert!(on.worlds_stepped >= 5 * 20 && on.worlds_stepped < off.worlds_stepped);
-}
-
-#[test]
-fn tmp_print_sharing() {
-    let path = crate::testdata::require_lyft_sample();
-    let scene = ZarrDataset::open(&path).and_then(|d| d.load_scene(0)).expect("sample scene");
-    let sc = window(&scene, 100, 40);
-    for batch in [64, 256] {
-        for ego in [&ScriptedEgo::Replay as &dyn EgoPolicy, &ScriptedEgo::Advance(0.8), &ScriptedEgo::Stop] {
-            let (_, on) = exhaustive_profiled(&sc, ego, &config(8, batch, Sharing::Exact), 1).expect("x");
-            eprintln!("batch {batch} {}: worlds {} of {}: {:?}", ego.name(), on.unroll.worlds_stepped, on.unroll.instance_steps, on);
-            let (_, off) = exhaustive_profiled(&sc, ego, &config(8, batch, Sharing::Off), 1).expect("x");
-            eprintln!("   off: {:?}", off);
-        }
-    }
 }

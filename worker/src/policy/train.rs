@@ -345,11 +345,9 @@ impl EgoPolicy for Recorder<'_> {
             actions,
             &mut PlanTiming::default(),
         )
-        .map_err(|e| {
-            PolicyError {
-                policy: self.name(),
-                cause: Box::new(e),
-            }
+        .map_err(|e| PolicyError {
+            policy: self.name(),
+            cause: Box::new(e),
         })?;
         let head = self.model.config().head;
         let mut rec = self.record.lock().unwrap_or_else(|e| e.into_inner());
