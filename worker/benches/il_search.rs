@@ -10,7 +10,8 @@
 //! time, the time in forward passes (the search's own, as its profile measures them), wall /
 //! forward, and speed-ups. Each pair's outcomes are compared bit for bit. The ego is
 //! `DRFSEARCH_BENCH_CHECKPOINT` (a checkpoint folder) or else a seeded `urban-driver`
-//! (`DRFSEARCH_BENCH_PRESET=small` for the small one).
+//! (`DRFSEARCH_BENCH_PRESET=small` for the small one). `DRFSEARCH_BENCH_SYNTHETIC=0` runs the
+//! sample window only.
 
 use std::time::Duration;
 
@@ -32,7 +33,9 @@ type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn main() -> Result<()> {
     let reps: usize = env_or("DRFSEARCH_BENCH_REPS", 3);
-    let policy = load_policy()?;
+    let policy = load_policy(1)?;
+    // The same weights with a forward pass of two threads (a pool of its own).
+    let policy2 = load_policy(2)?;
     println!("ego {}; {}", policy.name(), cpu_model());
     let path = drfsearch_sim::testdata::require_lyft_sample();
     let sample = ZarrDataset::open(&path)?.load_scene(0)?;
@@ -65,6 +68,12 @@ fn main() -> Result<()> {
             2,
         ),
         (
+            "sample M=8, shared, 2 GEMM threads",
+            vec![window.clone()],
+            m8(Sharing::Exact, 256),
+            1,
+        ),
+        (
             "20 synthetic M=6, plain, 1 thread",
             synthetic()?,
             config(6, 60.0, 64, Sharing::Off),
@@ -77,13 +86,24 @@ fn main() -> Result<()> {
             1,
         ),
     ];
+    // DRFSEARCH_BENCH_SYNTHETIC=0 leaves the synthetic windows out (a shorter run).
+    let runs: Vec<_> = if env_or("DRFSEARCH_BENCH_SYNTHETIC", 1) == 0 {
+        runs.into_iter().take(5).collect()
+    } else {
+        runs
+    };
     let mut samples: Vec<Vec<(SearchProfile, String)>> = vec![Vec::new(); runs.len()];
     for _ in 0..reps {
-        for (k, (_, windows, cfg, threads)) in runs.iter().enumerate() {
+        for (k, (name, windows, cfg, threads)) in runs.iter().enumerate() {
+            let ego = if name.contains("GEMM threads") {
+                &policy2
+            } else {
+                &policy
+            };
             let mut total = SearchProfile::default();
             let mut outcomes = String::new();
             for sc in windows {
-                let (o, p) = exhaustive_profiled(sc, &policy, cfg, *threads)?;
+                let (o, p) = exhaustive_profiled(sc, ego, cfg, *threads)?;
                 total.add(&p);
                 total.wall_s += p.wall_s;
                 outcomes.push_str(&format!("{o:?}"));
@@ -114,7 +134,10 @@ fn main() -> Result<()> {
         );
         medians.push(*p);
     }
-    for (a, b) in [(0, 1), (2, 3), (4, 5)] {
+    for (a, b) in [(0, 1), (2, 3), (1, 4), (5, 6)]
+        .into_iter()
+        .filter(|&(_, b)| b < runs.len())
+    {
         assert_eq!(
             samples[a][0].1, samples[b][0].1,
             "{} vs {}: results differ",
@@ -129,7 +152,7 @@ fn main() -> Result<()> {
             medians[a].wall_s / medians[b].wall_s
         );
     }
-    for (a, b) in [(0, 2), (1, 3)] {
+    for (a, b) in [(0, 2), (1, 3), (1, 4)] {
         println!(
             "{} -> 2 threads: {:.2}x",
             runs[a].0,
@@ -207,8 +230,11 @@ fn synthetic() -> Result<Vec<Scenario>> {
     Ok(out)
 }
 
-fn load_policy() -> Result<IlPolicy> {
-    let opts = InferenceOptions::default();
+fn load_policy(threads: usize) -> Result<IlPolicy> {
+    let opts = InferenceOptions {
+        threads,
+        ..InferenceOptions::default()
+    };
     if let Ok(dir) = std::env::var("DRFSEARCH_BENCH_CHECKPOINT") {
         return Ok(IlPolicy::load(std::path::Path::new(&dir), &opts)?);
     }
