@@ -12,8 +12,6 @@
 # `shared/data` folder beside the checkout); paths in a batch are the ones the coordinator
 # sees, so by-reference batches name /data/...; `submit --inline` needs no shared path.
 
-name: drfsearch
-
 x-drfsearch: &drfsearch
   image: ${DRFSEARCH_IMAGE:-drfsearch:local}
   # Every drfsearch service names the build, so `up --build` never tries to pull the local tag

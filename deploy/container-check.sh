@@ -1,0 +1,194 @@
+#!/usr/bin/env bash
+# Hand-run container check of deploy/ on a Debian host with no container registry (not part
+# of `cargo test` or CI; about 30-60 min on 2 cores, most of it the image's release build):
+#
+#  1. a Docker engine: Debian's docker.io and docker-compose, `dockerd --storage-driver=vfs`
+#     started in the background if none answers;
+#  2. the base images the Dockerfile names, made locally: `debian:bookworm-slim` from
+#     debootstrap + `docker import`, and `rust:1-slim-bookworm` from it plus gcc and this
+#     host's Rust toolchain and crate cache (no registry of images is reachable);
+#  3. `docker build -f deploy/Dockerfile` unchanged; Prometheus (Debian's package) and
+#     Datasette (PyPI) images built locally under the names compose.yaml takes from
+#     PROMETHEUS_IMAGE and DATASETTE_IMAGE; Grafana has no Debian package, so its service is
+#     left out here (deploy/validate.sh checks its files);
+#  4. `docker-compose up` of the coordinator, two workers, the trainer, Prometheus and
+#     Datasette; one batch submitted from the host with this checkout's drfsearch, waited for,
+#     and its every combination compared with the in-process search of the same window;
+#  5. Prometheus scraped the coordinator and both workers (their counters moved), Datasette
+#     answers the `batch_progress` canned query with the batch, and, when chromium is
+#     installed, a screenshot of that page is written;
+#  6. everything torn down (`docker-compose down -v`, the dockerd it started).
+#
+# Run as root from anywhere: `bash deploy/container-check.sh`. Needs a built host binary
+# (`cargo build --release -p drfsearch`, or DRFSEARCH_BIN) and the Lyft sample beside the
+# checkout (or DRFSEARCH_DATA_DIR, the folder holding lyft-sample/).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+root="$PWD"
+work="${DRFSEARCH_CHECK_DIR:-/tmp/drfsearch-container-check}"
+bin="${DRFSEARCH_BIN:-$root/target/release/drfsearch}"
+data_dir="${DRFSEARCH_DATA_DIR:-$(cd "$root/.." && pwd)/shared/data}"
+project=drfsearch-check
+mkdir -p "$work"
+log() { echo "== $(date -u +%H:%M:%S) $*"; }
+die() { echo "container-check: $*" >&2; exit 1; }
+
+[ -x "$bin" ] || die "no drfsearch binary at $bin (cargo build --release -p drfsearch)"
+[ -d "$data_dir/lyft-sample/single_scene.zarr" ] || die "no Lyft sample under $data_dir"
+[ "$(id -u)" = 0 ] || die "run as root (apt-get, dockerd)"
+
+# ---------------------------------------------------------------- 1. the engine
+started_dockerd=""
+cleanup() {
+  set +e
+  if [ -n "${compose_up:-}" ]; then
+    log "tearing down"
+    dc down -v --remove-orphans >"$work/down.log" 2>&1
+  fi
+  if [ -n "$started_dockerd" ]; then
+    kill "$started_dockerd" 2>/dev/null
+    wait "$started_dockerd" 2>/dev/null
+  fi
+}
+trap cleanup EXIT
+
+if ! docker info >/dev/null 2>&1; then
+  log "installing docker.io, docker-compose and debootstrap (Debian)"
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q docker.io docker-compose debootstrap \
+    >"$work/apt.log" 2>&1 || die "apt-get install failed: $work/apt.log"
+  log "starting dockerd --storage-driver=vfs"
+  dockerd --storage-driver=vfs >"$work/dockerd.log" 2>&1 &
+  started_dockerd=$!
+  for _ in $(seq 60); do docker info >/dev/null 2>&1 && break; sleep 1; done
+  docker info >/dev/null 2>&1 || die "dockerd did not start: $work/dockerd.log"
+fi
+command -v docker-compose >/dev/null || DEBIAN_FRONTEND=noninteractive apt-get install -y -q docker-compose >>"$work/apt.log" 2>&1
+command -v debootstrap >/dev/null || DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >>"$work/apt.log" 2>&1
+
+export DRFSEARCH_IMAGE=drfsearch:check
+export PROMETHEUS_IMAGE=drfsearch-check/prometheus:local
+export DATASETTE_IMAGE=drfsearch-check/datasette:local
+export DRFSEARCH_DATA_DIR="$data_dir"
+dc() { docker-compose -p "$project" -f "$root/deploy/compose.yaml" "$@"; }
+
+# ---------------------------------------------------------------- 2. base images
+if ! docker image inspect debian:bookworm-slim >/dev/null 2>&1; then
+  log "debootstrap bookworm (minbase) -> debian:bookworm-slim"
+  rm -rf "$work/rootfs"
+  debootstrap --variant=minbase bookworm "$work/rootfs" http://deb.debian.org/debian \
+    >"$work/debootstrap.log" 2>&1 || die "debootstrap failed: $work/debootstrap.log"
+  tar -C "$work/rootfs" -c . | docker import - debian:bookworm-slim >/dev/null
+  rm -rf "$work/rootfs"
+fi
+if ! docker image inspect rust:1-slim-bookworm >/dev/null 2>&1; then
+  log "rust:1-slim-bookworm from debian:bookworm-slim + this host's toolchain and crate cache"
+  ctx="$work/rust-base"
+  rm -rf "$ctx"; mkdir -p "$ctx"
+  toolchain="$(rustc --print sysroot)"
+  cp -a "$toolchain" "$ctx/toolchain"
+  mkdir -p "$ctx/cargo-home"
+  cp -a "${CARGO_HOME:-$HOME/.cargo}/registry" "$ctx/cargo-home/registry"
+  cat >"$ctx/Dockerfile" <<'EOF'
+FROM debian:bookworm-slim
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev ca-certificates \
+    && rm -rf /var/lib/apt/lists/*
+COPY toolchain /usr/local/rust
+COPY cargo-home /usr/local/cargo
+ENV PATH=/usr/local/rust/bin:$PATH CARGO_HOME=/usr/local/cargo
+EOF
+  docker build -q -t rust:1-slim-bookworm "$ctx" >"$work/rust-base.log" 2>&1 \
+    || die "building the Rust base failed: $work/rust-base.log"
+  rm -rf "$ctx"
+fi
+
+# ---------------------------------------------------------------- 3. images
+log "docker build -f deploy/Dockerfile (the release build: the long part)"
+t0=$(date +%s)
+docker build -f deploy/Dockerfile -t "$DRFSEARCH_IMAGE" . >"$work/build.log" 2>&1 \
+  || { tail -30 "$work/build.log"; die "the image build failed: $work/build.log"; }
+log "image built in $(( $(date +%s) - t0 )) s: $(docker image inspect -f '{{.Size}}' "$DRFSEARCH_IMAGE") bytes"
+docker run --rm "$DRFSEARCH_IMAGE" --version
+[ "$(docker run --rm --entrypoint id "$DRFSEARCH_IMAGE" -u)" = 10001 ] || die "the image does not run as 10001"
+for name in prometheus datasette; do
+  ctx="$work/$name"; rm -rf "$ctx"; mkdir -p "$ctx"
+  if [ $name = prometheus ]; then
+    printf '%s\n' 'FROM debian:bookworm-slim' \
+      'RUN apt-get update && apt-get install -y --no-install-recommends prometheus && rm -rf /var/lib/apt/lists/*' \
+      'ENTRYPOINT ["/usr/bin/prometheus"]' >"$ctx/Dockerfile"
+    tag=$PROMETHEUS_IMAGE
+  else
+    printf '%s\n' 'FROM debian:bookworm-slim' \
+      'RUN apt-get update && apt-get install -y --no-install-recommends python3-venv && rm -rf /var/lib/apt/lists/*' \
+      'RUN python3 -m venv /opt/datasette && /opt/datasette/bin/pip install --quiet datasette==0.65.1' \
+      'ENV PATH=/opt/datasette/bin:$PATH' >"$ctx/Dockerfile"
+    tag=$DATASETTE_IMAGE
+  fi
+  log "image $tag"
+  docker build -q -t "$tag" "$ctx" >"$work/$name-image.log" 2>&1 || die "building $tag failed: $work/$name-image.log"
+done
+
+# ---------------------------------------------------------------- 4. up, submit, compare
+log "docker-compose up (Grafana left out: no package on this host)"
+compose_up=1
+dc up -d --no-build coordinator worker-1 worker-2 trainer prometheus datasette >"$work/up.log" 2>&1 \
+  || { cat "$work/up.log"; die "compose up failed"; }
+for _ in $(seq 60); do
+  [ "$(docker inspect -f '{{.State.Health.Status}}' "$(dc ps -q coordinator)")" = healthy ] && break
+  sleep 2
+done
+"$bin" health --addr 127.0.0.1:50051 || { dc logs coordinator | tail -20; die "the coordinator is not healthy"; }
+
+log "submitting a batch from the host"
+batch_args=(--start 10 --agents 4 --steps 20 --radius 60)
+"$bin" submit --coordinator http://127.0.0.1:50051 --data /data/lyft-sample/single_scene.zarr \
+  "${batch_args[@]}" --wait >"$work/submit.out" 2>"$work/submit.err" \
+  || { cat "$work/submit.err"; die "the batch failed"; }
+batch="$(head -1 "$work/submit.out")"
+"$bin" results --coordinator http://127.0.0.1:50051 "$batch" --scene 0 --json >"$work/distributed.json"
+"$bin" search --data "$data_dir/lyft-sample/single_scene.zarr" "${batch_args[@]}" --json \
+  >"$work/in-process.json" 2>/dev/null
+python3 - "$work/distributed.json" "$work/in-process.json" <<'EOF'
+import json, sys
+got = json.load(open(sys.argv[1]))
+want = json.load(open(sys.argv[2]))["outcome"]
+assert len(got) == len(want["results"]) > 0, (len(got), len(want["results"]))
+for g, w in zip(got, want["results"]):
+    assert g["index"] == w["index"] and g["cost"] == w["cost"], (g, w)
+crit = [g["index"] for g in got if g["critical"]]
+assert crit == [want["critical"]], (crit, want["critical"])
+print(f"   {len(got)} combinations equal to the in-process search, critical {crit[0]}")
+EOF
+
+# ---------------------------------------------------------------- 5. Prometheus, Datasette
+log "Prometheus scraped both sides"
+sleep 12
+q() { curl -fsS --get "http://127.0.0.1:9090/api/v1/query" --data-urlencode "query=$1"; }
+python3 - "$(q 'up')" "$(q 'drfsearch_results_persisted_total')" "$(q 'sum by (instance) (drfsearch_worker_rollouts_total)')" <<'EOF'
+import json, sys
+up, results, rollouts = (json.loads(a)["data"]["result"] for a in sys.argv[1:])
+ups = {r["labels"]["instance"] if "labels" in r else r["metric"]["instance"]: r["value"][1] for r in up}
+for t in ("coordinator:9100", "worker-1:9101", "worker-2:9101", "trainer:9101"):
+    assert ups.get(t) == "1", ("not up", t, ups)
+assert results and float(results[0]["value"][1]) > 0, results
+assert sum(float(r["value"][1]) for r in rollouts) > 0, rollouts
+print(f"   targets up: {sorted(ups)}; results persisted {results[0]['value'][1]}; "
+      f"rollouts per worker {[(r['metric']['instance'], r['value'][1]) for r in rollouts]}")
+EOF
+log "Datasette canned query batch_progress"
+for _ in $(seq 30); do curl -fsS http://127.0.0.1:8001/-/versions.json >/dev/null 2>&1 && break; sleep 1; done
+curl -fsS "http://127.0.0.1:8001/results/batch_progress.json?_shape=array" >"$work/datasette.json"
+python3 - "$work/datasette.json" "$batch" <<'EOF'
+import json, sys
+rows = json.load(open(sys.argv[1]))
+row = next(r for r in rows if r["batch_id"] == sys.argv[2])
+assert row["status"] == "succeeded" and row["done_combinations"] == row["total_combinations"], row
+print(f"   batch_progress: {row['batch_id']} {row['status']} {row['done_combinations']}/{row['total_combinations']}")
+EOF
+if command -v chromium >/dev/null; then
+  chromium --headless --no-sandbox --disable-gpu --window-size=1400,900 \
+    --screenshot="$work/datasette-batch-progress.png" \
+    "http://127.0.0.1:8001/results/batch_progress" >/dev/null 2>&1 || true
+  [ -s "$work/datasette-batch-progress.png" ] && log "screenshot: $work/datasette-batch-progress.png"
+fi
+
+log "container check passed (logs in $work)"
