@@ -87,6 +87,12 @@ node "$node_dir/check_crds.mjs" "$out/crds.json"
 
 echo "== compose.yaml (check-jsonschema, compose-spec)"
 "$env_dir/venv/bin/check-jsonschema" --builtin-schema vendor.compose-spec deploy/compose.yaml
+# Where a Compose implementation is installed, its own parser too (not needed, not installed).
+if command -v docker-compose >/dev/null; then
+  DRFSEARCH_DATA_DIR=/nonexistent docker-compose -f deploy/compose.yaml config -q \
+    || die "docker-compose config rejects deploy/compose.yaml"
+  echo "   docker-compose $(docker-compose version --short 2>/dev/null) config: ok"
+fi
 
 echo "== dashboards, scrape targets, canned queries, cross-field rules"
 "$py" deploy/validate/check_stack.py check "$out"

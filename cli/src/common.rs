@@ -63,15 +63,14 @@ pub struct ScenarioArgs {
 }
 
 impl ScenarioArgs {
-    pub fn dataset_path(&self) -> PathBuf {
-        self.data
-            .clone()
-            .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path)
+    /// `--data`, or the sample found at run time ([`crate::dataset`]).
+    pub fn dataset_path(&self) -> Result<PathBuf, crate::dataset::NoDefaultDataset> {
+        crate::dataset::dataset_or_default(self.data.as_deref())
     }
 
     /// Opens the dataset and cuts the scenario window.
     pub fn load(&self) -> anyhow::Result<Scenario> {
-        let path = self.dataset_path();
+        let path = self.dataset_path()?;
         let ds = ZarrDataset::open(&path)
             .with_context(|| format!("opening dataset {}", path.display()))?;
         let scene = ds

@@ -5,6 +5,7 @@
 
 mod cmd;
 mod common;
+mod dataset;
 
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
@@ -54,6 +55,9 @@ enum Command {
     Coordinator(cmd::coordinator::Args),
     /// Run a search worker that pulls shards from a coordinator.
     Worker(cmd::worker::Args),
+    /// Ask a server's gRPC health service whether it serves: prints SERVING and exits 0, or
+    /// prints one line and exits 1 (for container health checks and scripts).
+    Health(cmd::health::Args),
     /// Submit a batch of dataset scenes to a coordinator (`--wait` follows it to the end).
     Submit(cmd::submit::Args),
     /// Follow a batch's progress until it ends.
@@ -105,6 +109,7 @@ fn main() -> anyhow::Result<()> {
         Command::Critical(a) => cmd::critical::run(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),
         Command::Worker(a) => cmd::worker::run(a),
+        Command::Health(a) => cmd::health::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Watch(a) => cmd::submit::run_watch(a),
         Command::Results(a) => cmd::results::run(a),

@@ -33,6 +33,19 @@ fn incoming(listener: TcpListener) -> TcpIncoming {
     TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
+/// What reflection describes, identically in v1 and v1alpha (grpcurl 1.8 and Python's
+/// reflection client speak only v1alpha; newer tools v1): our services, the health service, the
+/// `google.rpc` error details our errors carry (so grpcurl decodes `BadRequest` field
+/// violations), and both reflection services, so either version lists both.
+fn reflection() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_types::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET)
+}
+
 /// Serves SearchService, WorkService, grpc.health.v1 and reflection on `listener` until
 /// `shutdown` is cancelled, running the reaper and the checkpointer alongside; returns once in-flight requests and
 /// background tasks have stopped.
@@ -52,12 +65,8 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SearchServiceServer<SearchApi>>().await;
     health.set_serving::<WorkServiceServer<WorkApi>>().await;
-    let reflection_v1 = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-        .build_v1()?;
-    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-        .build_v1alpha()?;
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
 
     let max = coordinator.config.max_message_bytes;
     let search = SearchServiceServer::new(SearchApi::new(coordinator.clone(), shutdown.clone()))

@@ -9,12 +9,14 @@
 //!
 //! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
 //! - [`convert`]: `From`/`TryFrom` between wire and domain types, field-level [`convert::Violations`];
+//! - [`health`]: the gRPC health probe behind `drfsearch health`;
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
 //! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
 //! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send;
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
 pub mod convert;
+pub mod health;
 
 /// The generated code of package `drfsearch.v1`.
 #[allow(missing_debug_implementations, clippy::all, clippy::unwrap_used)]

@@ -2,7 +2,8 @@
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
-//! rounds and re-validation over gRPC (`rounds`), the closed cycle with a real trainer
+//! rounds and re-validation over gRPC (`rounds`), grpcurl against reflection and health
+//! (`grpcurl`), the closed cycle with a real trainer
 //! (`trainer`) and a worker stopped while it registers again (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
@@ -10,6 +11,7 @@
 mod e2e {
     mod coordinator_grpc;
     mod distributed;
+    mod grpcurl;
     mod il_distributed;
     mod inline_submit;
     mod l5kit_reader;

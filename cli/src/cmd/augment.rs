@@ -126,10 +126,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     anyhow::ensure!(!picks.is_empty(), "no critical picks to replay");
-    let path = args
-        .data
-        .clone()
-        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
     let dataset =
         ZarrDataset::open(&path).with_context(|| format!("opening dataset {}", path.display()))?;
     let cfg = AugmentConfig {

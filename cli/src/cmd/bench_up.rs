@@ -133,7 +133,7 @@ async fn embedded(
     let mut client = connect(&url).await?;
     let started = Instant::now();
     let batch = client
-        .submit_batch(a.batch.request())
+        .submit_batch(a.batch.request()?)
         .await
         .map_err(|s| status("submitting the batch", s))?
         .into_inner();

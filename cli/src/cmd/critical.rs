@@ -222,10 +222,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let cfg = args.search.config();
     cfg.selection.validate().context("search flags")?;
-    let path = args
-        .data
-        .clone()
-        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
     let scenes = load_scenes(&path, args.scenes.as_ref())?;
     let mut specs = Vec::new();
     let mut out_of_scene = 0;

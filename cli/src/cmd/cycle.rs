@@ -81,6 +81,10 @@ pub struct Args {
     /// frames before the window).
     #[arg(long, default_value = "10,50", value_parser = parse_list, env = "DRFSEARCH_CYCLE_STARTS")]
     pub starts: IndexList,
+    /// The real Lyft sample (its scene 0) whose windows are searched beside the synthetic ones
+    /// (default: `DRFSEARCH_LYFT_SAMPLE`, or the sample beside the checkout).
+    #[arg(long, env = "DRFSEARCH_DATA")]
+    pub sample: Option<PathBuf>,
     /// Window starts searched in the real sample scene.
     #[arg(long, default_value = "10,60,110", value_parser = parse_list, env = "DRFSEARCH_SAMPLE_STARTS")]
     pub sample_starts: IndexList,
@@ -147,10 +151,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     )
     .with_context(|| format!("writing {}", synth.display()))?;
     phases.done("dataset", t);
-    let sample = std::path::absolute(drfsearch_sim::testdata::lyft_sample_path())?;
+    let sample = std::path::absolute(crate::dataset::dataset_or_default(a.sample.as_deref())?)?;
     anyhow::ensure!(
         sample.exists(),
-        "the real sample {} is missing (set DRFSEARCH_DATA or DRFSEARCH_LYFT_SAMPLE)",
+        "the real sample {} is missing (pass --sample PATH or set DRFSEARCH_DATA)",
         sample.display()
     );
     let base = match &a.base {

@@ -82,10 +82,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let path = args
-        .data
-        .clone()
-        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
     match &args.critical {
         Some(picks) => run_table2(&args, &path, picks),
         None => run_table1(&args, &path),

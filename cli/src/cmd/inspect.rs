@@ -51,9 +51,7 @@ struct Report {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let path = args
-        .data
-        .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
     let ds =
         ZarrDataset::open(&path).with_context(|| format!("opening dataset {}", path.display()))?;
     let n = if args.scenes == 0 {

@@ -8,6 +8,7 @@ pub mod critical;
 pub mod cycle;
 pub mod demo;
 pub mod eval;
+pub mod health;
 pub mod inspect;
 pub mod policies;
 pub mod policy;

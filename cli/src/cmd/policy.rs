@@ -79,11 +79,11 @@ pub struct TrainArgs {
 /// The share of a batch drawn from augmented windows when `--augmented` is given alone.
 const DEFAULT_AUGMENTED_FRACTION: f64 = 0.4;
 
-fn data_paths(given: &[PathBuf]) -> Vec<PathBuf> {
+fn data_paths(given: &[PathBuf]) -> Result<Vec<PathBuf>, crate::dataset::NoDefaultDataset> {
     if given.is_empty() {
-        vec![drfsearch_sim::testdata::lyft_sample_path()]
+        Ok(vec![crate::dataset::default_dataset()?])
     } else {
-        given.to_vec()
+        Ok(given.to_vec())
     }
 }
 
@@ -108,7 +108,7 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     };
     cfg.validate()?;
     let (data, prints) =
-        run::training_data(&data_paths(&args.data), &args.augmented, &cfg, args.stride)?;
+        run::training_data(&data_paths(&args.data)?, &args.augmented, &cfg, args.stride)?;
     let device = candle_device();
     let mut trainer = if let Some(dir) = &args.resume {
         Trainer::resume(dir, Some(&cfg), data, prints, &device)?

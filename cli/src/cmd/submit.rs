@@ -92,11 +92,9 @@ pub struct BatchArgs {
 }
 
 impl BatchArgs {
-    pub fn request(&self) -> pb::SubmitBatchRequest {
-        let data = self
-            .data
-            .clone()
-            .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
+    /// The request; the dataset is `--data` or the sample found at run time ([`crate::dataset`]).
+    pub fn request(&self) -> Result<pb::SubmitBatchRequest, crate::dataset::NoDefaultDataset> {
+        let data = crate::dataset::dataset_or_default(self.data.as_deref())?;
         let data = std::path::absolute(&data).unwrap_or(data);
         let mut scenes = Vec::new();
         for scene in &self.scenes.0 {
@@ -111,7 +109,7 @@ impl BatchArgs {
                 });
             }
         }
-        pb::SubmitBatchRequest {
+        Ok(pb::SubmitBatchRequest {
             scenes,
             settings: Some(pb::SearchSettings {
                 agents: self.agents,
@@ -124,7 +122,7 @@ impl BatchArgs {
             policy_version: self.policy_version.clone(),
             idempotency_key: self.idempotency_key.clone().unwrap_or_default(),
             label: self.label.clone(),
-        }
+        })
     }
 }
 
@@ -276,7 +274,7 @@ pub async fn watch(
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
-        let mut req = a.batch.request();
+        let mut req = a.batch.request()?;
         if a.inline {
             // Blocking zarr reads: off the async workers.
             req = tokio::task::spawn_blocking(move || inline_windows(&mut req).map(|()| req))
@@ -342,7 +340,7 @@ mod tests {
         let data = data.to_string_lossy();
         let mut argv = vec!["batch", "--data", &data];
         argv.extend_from_slice(args);
-        let mut req = Batch::try_parse_from(argv).expect("args").batch.request();
+        let mut req = Batch::try_parse_from(argv).expect("args").batch.request().expect("request");
         let r = inline_windows(&mut req);
         (req, r)
     }

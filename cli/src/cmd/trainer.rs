@@ -84,7 +84,7 @@ impl TrainerOptions {
         };
         train.validate()?;
         let data = if self.train_data.is_empty() {
-            vec![drfsearch_sim::testdata::lyft_sample_path()]
+            vec![crate::dataset::default_dataset()?]
         } else {
             self.train_data.clone()
         };
@@ -109,6 +109,11 @@ pub struct Args {
     /// Rounds' demonstrations and checkpoints, and the policy cache.
     #[arg(long, default_value = "trainer-work", env = "DRFSEARCH_TRAINER_DIR")]
     pub work_dir: PathBuf,
+    /// Serve Prometheus metrics on this address (e.g. 0.0.0.0:9101), so a scraper sees the
+    /// process; off when unset. The rounds themselves are counted by the coordinator
+    /// (`drfsearch_rounds_*`).
+    #[arg(long, env = "DRFSEARCH_METRICS_LISTEN")]
+    pub metrics_listen: Option<std::net::SocketAddr>,
     #[command(flatten)]
     pub options: TrainerOptions,
 }
@@ -176,6 +181,9 @@ pub fn print_event(e: TrainerEvent) {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = config(&a.options, &a.coordinator.url, &a.name, a.work_dir.clone())?;
     runtime()?.block_on(async move {
+        if let Some(addr) = a.metrics_listen {
+            drfsearch_worker::telemetry::install_prometheus(addr)?;
+        }
         let shutdown = shutdown_on_signal();
         drfsearch_worker::trainer::run(cfg, shutdown, print_event).await?;
         Ok(())

@@ -47,7 +47,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.submit {
             let mut client = connect(&url).await?;
             let followed = async {
-                let r = submit(&mut client, a.batch.request()).await?;
+                let r = submit(&mut client, a.batch.request()?).await?;
                 watch(&mut client, &r.batch_id).await?;
                 crate::cmd::results::print_batch(&mut client, &r.batch_id, false).await?;
                 anyhow::Ok(())

@@ -1,0 +1,157 @@
+//! The default dataset, decided at run time.
+//!
+//! Every dataset argument (`--data`, `DRFSEARCH_DATA`) falls back to the real Lyft sample when
+//! it is not given. That fallback is looked up when the command runs, never compiled in: an
+//! installed `drfsearch` (a container image, a copied binary) must neither open nor print the
+//! build machine's checkout. In order:
+//!
+//! 1. `DRFSEARCH_LYFT_SAMPLE` (the variable the tests and CI use for the sample's folder);
+//! 2. `shared/data/lyft-sample/single_scene.zarr` beside a checkout: in the current directory
+//!    or one of its parents, then beside the executable or one of its parents (so `cargo run`
+//!    and `target/release/drfsearch` in a checkout with `../shared/` find it);
+//! 3. otherwise an error that says how to name a dataset.
+
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+
+/// The variable that names the sample's folder (also read by `drfsearch_sim::testdata`).
+pub const SAMPLE_ENV: &str = "DRFSEARCH_LYFT_SAMPLE";
+
+/// Where the sample lies relative to the folder that holds a checkout and `shared/`.
+pub const SAMPLE_BESIDE_CHECKOUT: &str = "shared/data/lyft-sample/single_scene.zarr";
+
+/// No dataset was named and no sample was found.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error(
+    "no dataset given: pass --data PATH or set DRFSEARCH_DATA (no Lyft sample in \
+     {SAMPLE_ENV}, nor at {SAMPLE_BESIDE_CHECKOUT} above the current directory or the executable)"
+)]
+pub struct NoDefaultDataset;
+
+/// `explicit` (the flag or `DRFSEARCH_DATA`, which clap reads), else the sample found at run
+/// time (see the module doc).
+pub fn dataset_or_default(explicit: Option<&Path>) -> Result<PathBuf, NoDefaultDataset> {
+    match explicit {
+        Some(p) => Ok(p.to_path_buf()),
+        None => default_dataset(),
+    }
+}
+
+/// The sample found from this process's environment, current directory and executable.
+pub fn default_dataset() -> Result<PathBuf, NoDefaultDataset> {
+    let mut starts = Vec::new();
+    if let Ok(cwd) = std::env::current_dir() {
+        starts.push(cwd);
+    }
+    if let Some(dir) = std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.parent().map(Path::to_path_buf))
+    {
+        starts.push(dir);
+    }
+    find_sample(std::env::var_os(SAMPLE_ENV), &starts)
+}
+
+/// The lookup itself, with its inputs explicit: `env_sample` wins when set (even if the folder
+/// is missing, so the error that follows names it); otherwise the first of `starts` and their
+/// ancestors under which [`SAMPLE_BESIDE_CHECKOUT`] is a zarr group.
+pub fn find_sample(
+    env_sample: Option<OsString>,
+    starts: &[PathBuf],
+) -> Result<PathBuf, NoDefaultDataset> {
+    if let Some(p) = env_sample.filter(|p| !p.is_empty()) {
+        return Ok(PathBuf::from(p));
+    }
+    starts
+        .iter()
+        .flat_map(|s| s.ancestors())
+        .map(|a| a.join(SAMPLE_BESIDE_CHECKOUT))
+        .find(|p| is_zarr(p))
+        .ok_or(NoDefaultDataset)
+}
+
+/// A Lyft zarr folder: a group, or at least its `scenes` array.
+fn is_zarr(p: &Path) -> bool {
+    p.join(".zgroup").is_file() || p.join("scenes/.zarray").is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A folder laid out like a machine with a checkout and `shared/` beside it.
+    fn layout() -> (tempfile::TempDir, PathBuf, PathBuf) {
+        let root = tempfile::tempdir().expect("tempdir");
+        let sample = root.path().join(SAMPLE_BESIDE_CHECKOUT);
+        std::fs::create_dir_all(&sample).expect("mkdir");
+        std::fs::write(sample.join(".zgroup"), "{\"zarr_format\": 2}").expect("zgroup");
+        let deep = root.path().join("checkout/target/release");
+        std::fs::create_dir_all(&deep).expect("mkdir");
+        (root, sample, deep)
+    }
+
+    #[test]
+    fn the_sample_beside_a_checkout_is_found_from_inside_it() {
+        let (_root, sample, deep) = layout();
+        assert_eq!(find_sample(None, std::slice::from_ref(&deep)), Ok(sample.clone()));
+        // The executable's folder is the second place to look.
+        let elsewhere = tempfile::tempdir().expect("tempdir");
+        assert_eq!(
+            find_sample(None, &[elsewhere.path().to_path_buf(), deep]),
+            Ok(sample)
+        );
+    }
+
+    #[test]
+    fn the_environment_wins_and_an_explicit_path_wins_over_everything() {
+        let (_root, _sample, deep) = layout();
+        let named = PathBuf::from("/data/full.zarr");
+        assert_eq!(
+            find_sample(Some(named.clone().into_os_string()), &[deep]),
+            Ok(named.clone())
+        );
+        assert_eq!(dataset_or_default(Some(named.as_path())), Ok(named));
+    }
+
+    /// An installed binary far from any checkout says how to name a dataset, and the message
+    /// carries no path at all (in particular not the build machine's source tree).
+    #[test]
+    fn without_a_sample_the_error_names_the_flag_and_no_path() {
+        let nowhere = tempfile::tempdir().expect("tempdir");
+        let err = find_sample(Some(OsString::new()), &[nowhere.path().to_path_buf()])
+            .expect_err("no sample there");
+        let msg = err.to_string();
+        assert!(msg.contains("--data PATH") && msg.contains("DRFSEARCH_DATA"), "{msg}");
+        assert!(!msg.contains(env!("CARGO_MANIFEST_DIR")), "{msg}");
+        assert!(!msg.contains(&nowhere.path().display().to_string()), "{msg}");
+        // A folder named like the sample that is not a zarr does not count.
+        std::fs::create_dir_all(nowhere.path().join(SAMPLE_BESIDE_CHECKOUT)).expect("mkdir");
+        assert_eq!(
+            find_sample(None, &[nowhere.path().to_path_buf()]),
+            Err(NoDefaultDataset)
+        );
+    }
+
+    /// No command of the binary falls back to `drfsearch_sim::testdata`, whose path is the
+    /// build machine's (`env!("CARGO_MANIFEST_DIR")`): every default goes through this module.
+    #[test]
+    fn no_command_uses_the_compiled_in_sample_path() {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+        let mut offenders = Vec::new();
+        let mut stack = vec![src];
+        while let Some(dir) = stack.pop() {
+            for entry in std::fs::read_dir(&dir).expect("read_dir") {
+                let path = entry.expect("entry").path();
+                if path.is_dir() {
+                    stack.push(path);
+                } else if path.extension().is_some_and(|e| e == "rs") {
+                    let text = std::fs::read_to_string(&path).expect("read");
+                    if text.contains(&["testdata::", "lyft_sample_path"].concat()) {
+                        offenders.push(path.display().to_string());
+                    }
+                }
+            }
+        }
+        assert!(offenders.is_empty(), "compiled-in sample path used in {offenders:?}");
+    }
+}
