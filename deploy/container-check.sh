@@ -88,13 +88,18 @@ if ! docker image inspect rust:1-slim-bookworm >/dev/null 2>&1; then
   cp -a "$toolchain" "$ctx/toolchain"
   mkdir -p "$ctx/cargo-home"
   cp -a "${CARGO_HOME:-$HOME/.cargo}/registry" "$ctx/cargo-home/registry"
+  # This host's CA bundle too: where registries are reached through a TLS proxy, cargo in
+  # the build container then trusts what the host trusts (the crate cache usually suffices).
+  cp /etc/ssl/certs/ca-certificates.crt "$ctx/host-ca.crt"
   cat >"$ctx/Dockerfile" <<'EOF'
 FROM debian:bookworm-slim
 RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev ca-certificates \
     && rm -rf /var/lib/apt/lists/*
+COPY host-ca.crt /usr/local/share/host-ca.crt
 COPY toolchain /usr/local/rust
 COPY cargo-home /usr/local/cargo
-ENV PATH=/usr/local/rust/bin:$PATH CARGO_HOME=/usr/local/cargo
+ENV PATH=/usr/local/rust/bin:$PATH CARGO_HOME=/usr/local/cargo \
+    CARGO_HTTP_CAINFO=/usr/local/share/host-ca.crt CARGO_NET_OFFLINE=false
 EOF
   docker build -q -t rust:1-slim-bookworm "$ctx" >"$work/rust-base.log" 2>&1 \
     || die "building the Rust base failed: $work/rust-base.log"
@@ -110,18 +115,22 @@ log "image built in $(( $(date +%s) - t0 )) s: $(docker image inspect -f '{{.Siz
 docker run --rm "$DRFSEARCH_IMAGE" --version
 [ "$(docker run --rm --entrypoint id "$DRFSEARCH_IMAGE" -u)" = 10001 ] || die "the image does not run as 10001"
 for name in prometheus datasette; do
+  if [ $name = prometheus ]; then tag=$PROMETHEUS_IMAGE; else tag=$DATASETTE_IMAGE; fi
+  if docker image inspect "$tag" >/dev/null 2>&1; then continue; fi
   ctx="$work/$name"; rm -rf "$ctx"; mkdir -p "$ctx"
   if [ $name = prometheus ]; then
     printf '%s\n' 'FROM debian:bookworm-slim' \
       'RUN apt-get update && apt-get install -y --no-install-recommends prometheus && rm -rf /var/lib/apt/lists/*' \
       'ENTRYPOINT ["/usr/bin/prometheus"]' >"$ctx/Dockerfile"
-    tag=$PROMETHEUS_IMAGE
   else
+    # The wheels come from the host's pip (its proxy and CA settings), installed offline.
+    python3 -m pip download --quiet datasette==0.65.1 -d "$ctx/wheels" >"$work/datasette-wheels.log" 2>&1 \
+      || die "pip download datasette failed: $work/datasette-wheels.log"
     printf '%s\n' 'FROM debian:bookworm-slim' \
       'RUN apt-get update && apt-get install -y --no-install-recommends python3-venv && rm -rf /var/lib/apt/lists/*' \
-      'RUN python3 -m venv /opt/datasette && /opt/datasette/bin/pip install --quiet datasette==0.65.1' \
+      'COPY wheels /tmp/wheels' \
+      'RUN python3 -m venv /opt/datasette && /opt/datasette/bin/pip install --quiet --no-index --find-links /tmp/wheels datasette==0.65.1 && rm -rf /tmp/wheels' \
       'ENV PATH=/opt/datasette/bin:$PATH' >"$ctx/Dockerfile"
-    tag=$DATASETTE_IMAGE
   fi
   log "image $tag"
   docker build -q -t "$tag" "$ctx" >"$work/$name-image.log" 2>&1 || die "building $tag failed: $work/$name-image.log"
