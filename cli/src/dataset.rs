@@ -93,7 +93,10 @@ mod tests {
     #[test]
     fn the_sample_beside_a_checkout_is_found_from_inside_it() {
         let (_root, sample, deep) = layout();
-        assert_eq!(find_sample(None, std::slice::from_ref(&deep)), Ok(sample.clone()));
+        assert_eq!(
+            find_sample(None, std::slice::from_ref(&deep)),
+            Ok(sample.clone())
+        );
         // The executable's folder is the second place to look.
         let elsewhere = tempfile::tempdir().expect("tempdir");
         assert_eq!(
@@ -121,9 +124,15 @@ mod tests {
         let err = find_sample(Some(OsString::new()), &[nowhere.path().to_path_buf()])
             .expect_err("no sample there");
         let msg = err.to_string();
-        assert!(msg.contains("--data PATH") && msg.contains("DRFSEARCH_DATA"), "{msg}");
+        assert!(
+            msg.contains("--data PATH") && msg.contains("DRFSEARCH_DATA"),
+            "{msg}"
+        );
         assert!(!msg.contains(env!("CARGO_MANIFEST_DIR")), "{msg}");
-        assert!(!msg.contains(&nowhere.path().display().to_string()), "{msg}");
+        assert!(
+            !msg.contains(&nowhere.path().display().to_string()),
+            "{msg}"
+        );
         // A folder named like the sample that is not a zarr does not count.
         std::fs::create_dir_all(nowhere.path().join(SAMPLE_BESIDE_CHECKOUT)).expect("mkdir");
         assert_eq!(
@@ -152,6 +161,9 @@ mod tests {
                 }
             }
         }
-        assert!(offenders.is_empty(), "compiled-in sample path used in {offenders:?}");
+        assert!(
+            offenders.is_empty(),
+            "compiled-in sample path used in {offenders:?}"
+        );
     }
 }

@@ -115,7 +115,10 @@ mod tests {
     #[test]
     fn host_and_port_get_a_scheme() {
         assert_eq!(endpoint_url("127.0.0.1:50051"), "http://127.0.0.1:50051");
-        assert_eq!(endpoint_url("http://coordinator:50051"), "http://coordinator:50051");
+        assert_eq!(
+            endpoint_url("http://coordinator:50051"),
+            "http://coordinator:50051"
+        );
     }
 
     #[test]

@@ -112,7 +112,10 @@ mod tests {
                 .await
                 .expect_err("unknown service")
                 .to_string();
-            assert!(unknown.starts_with(&url) && unknown.contains("NotFound"), "{unknown}");
+            assert!(
+                unknown.starts_with(&url) && unknown.contains("NotFound"),
+                "{unknown}"
+            );
 
             shutdown.cancel();
             server.await.expect("join").expect("serve");

@@ -340,7 +340,11 @@ mod tests {
         let data = data.to_string_lossy();
         let mut argv = vec!["batch", "--data", &data];
         argv.extend_from_slice(args);
-        let mut req = Batch::try_parse_from(argv).expect("args").batch.request().expect("request");
+        let mut req = Batch::try_parse_from(argv)
+            .expect("args")
+            .batch
+            .request()
+            .expect("request");
         let r = inline_windows(&mut req);
         (req, r)
     }
