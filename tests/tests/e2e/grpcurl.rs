@@ -128,13 +128,15 @@ async fn grpcurl_lists_checks_health_and_decodes_field_violations() {
     .await;
     assert!(!out.status.success(), "the batch must be rejected: {text}");
     assert!(text.contains("Code: InvalidArgument"), "{text}");
+    // grpcurl 1.8 prints each detail as compact JSON; match without whitespace either way.
+    let compact: String = text.chars().filter(|c| !c.is_whitespace()).collect();
     assert!(
-        text.contains("\"@type\": \"type.googleapis.com/google.rpc.BadRequest\""),
+        compact.contains(r#""@type":"type.googleapis.com/google.rpc.BadRequest""#),
         "details not decoded: {text}"
     );
-    assert!(text.contains("\"fieldViolations\""), "{text}");
-    assert!(text.contains("\"field\": \"scenes\""), "{text}");
-    assert!(text.contains("\"field\": \"settings.agents\""), "{text}");
+    assert!(compact.contains(r#""fieldViolations":["#), "{text}");
+    assert!(compact.contains(r#""field":"scenes""#), "{text}");
+    assert!(compact.contains(r#""field":"settings.agents""#), "{text}");
     let batches = coord.scalar("SELECT COUNT(*) FROM batches").await;
     assert_eq!(batches, 0, "a rejected batch writes nothing");
 
