@@ -2,7 +2,7 @@
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
-//! rounds and re-validation over gRPC (`rounds`), the closed cycle with a real trainer
+//! rounds and re-validation over gRPC (`rounds`), who may fail or complete a leased shard (`lease_ownership`), the closed cycle with a real trainer
 //! (`trainer`) and a worker stopped while it registers again (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
@@ -13,6 +13,7 @@ mod e2e {
     mod il_distributed;
     mod inline_submit;
     mod l5kit_reader;
+    mod lease_ownership;
     mod metrics;
     mod policy;
     mod publish;

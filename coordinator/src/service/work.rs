@@ -148,6 +148,7 @@ impl WorkApi {
                 Ok(pb::CompleteShardResponse {
                     duplicate: false,
                     discarded: outcome == FailureOutcome::Ignored,
+                    stale: false,
                 })
             }
             Some(pb::complete_shard_request::Outcome::Results(res)) => {
@@ -175,6 +176,7 @@ impl WorkApi {
                 Ok(pb::CompleteShardResponse {
                     duplicate: done.duplicate,
                     discarded: done.discarded,
+                    stale: false,
                 })
             }
         }

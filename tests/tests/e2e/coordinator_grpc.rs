@@ -2,7 +2,7 @@
 //! validation, idempotency, lease exclusivity, expiry and re-lease, idempotent results,
 //! critical picks, restart recovery, health, policies.
 
-mod support;
+pub(super) mod support;
 
 use std::collections::HashSet;
 use std::time::Duration;
