@@ -138,8 +138,11 @@ impl WorkApi {
         let worker = self.trainer(&r.worker_id).await?;
         let id = round_id("round_id", &r.round_id)?;
         let now = self.c.now();
-        let stale = |what: &str| {
-            warn!(round = %id, attempt = r.attempt, worker = %worker, "stale {what} ignored");
+        let stale = |what: &'static str| {
+            let _span =
+                tracing::warn_span!("complete_round", round = %id, attempt = r.attempt, worker = %worker)
+                    .entered();
+            super::work::stale_report("round", what);
             Ok(pb::CompleteTrainingRoundResponse {
                 stale: true,
                 batch_ids: Vec::new(),
@@ -193,7 +196,7 @@ impl WorkApi {
                     })
                     .collect::<Result<Vec<_>>>()?;
                 if !self.c.store.holds_round(&worker, &id, r.attempt).await? {
-                    return stale("completion");
+                    return stale("results");
                 }
                 match self.c.store.round_child(&id).await? {
                     Some(v) if v == child => {}
@@ -243,7 +246,7 @@ impl WorkApi {
                     .complete_round(&worker, &id, r.attempt, &child, &outcomes, now)
                     .await?;
                 if reported == Reported::Stale {
-                    return stale("completion");
+                    return stale("results");
                 }
                 metrics::counter!("drfsearch_rounds_completed_total").increment(1);
                 if let Some(row) = self.c.store.round_of_child(&child).await? {

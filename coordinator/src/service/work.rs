@@ -116,8 +116,9 @@ impl WorkApi {
         // `instrument` rather than a held `span.enter()`: a guard held across an `.await` keeps
         // the span entered on this thread while it polls other requests (their events would
         // carry this shard) and exits it on whichever thread the task resumes on.
-        let span = tracing::info_span!("complete_shard", worker = %worker, shard = %shard);
-        self.apply_outcome(worker, shard, now, r.outcome)
+        let span = tracing::info_span!("complete_shard", worker = %worker, shard = %shard,
+                                       attempt = r.attempt);
+        self.apply_outcome(worker, shard, r.attempt, now, r.outcome)
             .instrument(span)
             .await
     }
@@ -127,6 +128,7 @@ impl WorkApi {
         &self,
         worker: WorkerId,
         shard: ShardId,
+        attempt: u32,
         now: i64,
         outcome: Option<pb::complete_shard_request::Outcome>,
     ) -> Result<pb::CompleteShardResponse> {
@@ -138,17 +140,29 @@ impl WorkApi {
                 let outcome = self
                     .c
                     .store
-                    .fail_shard(shard, f.retryable, &reason, self.c.config.max_attempts, now)
+                    .fail_shard(
+                        &worker,
+                        shard,
+                        attempt,
+                        f.retryable,
+                        &reason,
+                        self.c.config.max_attempts,
+                        now,
+                    )
                     .await?;
-                warn!(retryable = f.retryable, reason = %reason, outcome = ?outcome, "shard failed");
+                if outcome == FailureOutcome::Stale {
+                    stale_report("shard", "failure");
+                } else {
+                    warn!(retryable = f.retryable, reason = %reason, outcome = ?outcome, "shard failed");
+                }
                 if outcome == FailureOutcome::Failed {
                     metrics::counter!("drfsearch_shards_failed_total").increment(1);
                 }
                 self.c.notify();
                 Ok(pb::CompleteShardResponse {
                     duplicate: false,
-                    discarded: outcome == FailureOutcome::Ignored,
-                    stale: false,
+                    discarded: matches!(outcome, FailureOutcome::Ignored | FailureOutcome::Stale),
+                    stale: outcome == FailureOutcome::Stale,
                 })
             }
             Some(pb::complete_shard_request::Outcome::Results(res)) => {
@@ -161,8 +175,11 @@ impl WorkApi {
                 let done = self
                     .c
                     .store
-                    .complete_shard(&worker, shard, span, decoded, now)
+                    .complete_shard(&worker, shard, attempt, span, decoded, now)
                     .await?;
+                if done.stale {
+                    stale_report("shard", "results");
+                }
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");
@@ -176,11 +193,20 @@ impl WorkApi {
                 Ok(pb::CompleteShardResponse {
                     duplicate: done.duplicate,
                     discarded: done.discarded,
-                    stale: false,
+                    stale: done.stale,
                 })
             }
         }
     }
+}
+
+/// A report from someone who does not hold the lease (shard or round) at the attempt it names:
+/// ignored by the store, counted and logged at warn in the caller's span (which names the
+/// worker, the shard or round and the attempt).
+pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
+    metrics::counter!("drfsearch_stale_reports_total", "kind" => kind, "report" => report)
+        .increment(1);
+    warn!(kind, report, "stale report ignored: not the lease holder at this attempt");
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.

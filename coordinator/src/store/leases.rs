@@ -1,6 +1,11 @@
 //! Shard leases: granting them in one write transaction (so no shard is leased twice at once),
 //! extending them on heartbeats, failures reported by workers, and the reaper that returns
 //! expired leases to the queue or fails a shard after its last attempt.
+//!
+//! A lease is (shard, owner, attempt). Only that triple is heard when a worker fails or hands
+//! back a shard (here) or reports its results (`results.rs`): a worker whose lease expired and
+//! was granted again, presumed dead but only slow, would otherwise fail the new owner's scene
+//! or overwrite nothing but still be counted. Anything else is [`FailureOutcome::Stale`].
 
 use sqlx::{Row, SqliteConnection};
 
@@ -48,8 +53,12 @@ pub struct Reaped {
 pub enum FailureOutcome {
     Requeued,
     Failed,
-    /// The shard was no longer leased (done, cancelled, failed): nothing changed.
+    /// The shard was closed meanwhile (cancelled or failed): nothing changed.
     Ignored,
+    /// The shard is not leased to this worker at this attempt (its lease expired and was
+    /// granted again, it was done by its owner, or the attempt is not the lease's): nothing
+    /// changed.
+    Stale,
 }
 
 impl Store {
@@ -130,17 +139,21 @@ impl Store {
         extend(&mut c, worker, active, now, lease_ms).await
     }
 
-    /// Records a failure a worker reported for a shard.
+    /// Records a failure `worker` reported for a shard it holds at `attempt` (a retryable one
+    /// hands the shard back while attempts remain); from anyone else it changes nothing.
+    #[allow(clippy::too_many_arguments)]
     pub async fn fail_shard(
         &self,
+        worker: &WorkerId,
         shard: ShardId,
+        attempt: u32,
         retryable: bool,
         reason: &str,
         max_attempts: u32,
         now: i64,
     ) -> Result<FailureOutcome> {
         let mut tx = self.write().await?;
-        let row = sqlx::query("SELECT status, attempts FROM shards WHERE id = ?")
+        let row = sqlx::query("SELECT status, attempts, lease_owner FROM shards WHERE id = ?")
             .bind(shard.0)
             .fetch_optional(&mut *tx)
             .await
@@ -153,8 +166,13 @@ impl Store {
             .try_get("status")
             .map_err(Error::db("reading a shard's status"))?;
         let attempts: i64 = row.get("attempts");
-        if status != ShardStatus::Leased {
-            return Ok(FailureOutcome::Ignored);
+        let owner: Option<String> = row.get("lease_owner");
+        match status {
+            ShardStatus::Cancelled | ShardStatus::Failed => return Ok(FailureOutcome::Ignored),
+            ShardStatus::Leased
+                if owner.as_deref() == Some(worker.0.as_str())
+                    && attempts == i64::from(attempt) => {}
+            _ => return Ok(FailureOutcome::Stale),
         }
         let outcome = if retryable && attempts < max_attempts as i64 {
             sqlx::query(

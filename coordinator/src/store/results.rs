@@ -77,8 +77,12 @@ fn encode_rows(
 pub struct Completion {
     /// The shard was already done: nothing changed.
     pub duplicate: bool,
-    /// The shard was cancelled or failed meanwhile: nothing was stored.
+    /// The shard was cancelled or failed meanwhile, or the report is stale: nothing was
+    /// stored.
     pub discarded: bool,
+    /// The shard is not leased to the reporting worker at the reported attempt (its lease
+    /// expired and was granted again, or the attempt is not the lease's): nothing was stored.
+    pub stale: bool,
     /// Result rows actually inserted.
     pub inserted: u64,
     /// Set when this shard completed its scene: (scene, critical combination).
@@ -92,15 +96,17 @@ fn b(v: bool) -> i64 {
 }
 
 /// The multi-row INSERTs of a shard's rows, with every value bound, each inserting only while
-/// the shard is still open (pending or leased: not done, cancelled or failed). Built before
-/// the writer turn is taken: binding thousands of values is CPU work that need not hold the
-/// write lock.
-fn insert_queries(
+/// the shard is still leased to `owner` at `attempt` (a stale worker stores nothing). Built
+/// before the writer turn is taken: binding thousands of values is CPU work that need not hold
+/// the write lock.
+fn insert_queries<'a>(
     scene: i64,
     shard: i64,
-    rows: &[(CombinationResult, StoredMetrics)],
+    owner: &'a WorkerId,
+    attempt: u32,
+    rows: &'a [(CombinationResult, StoredMetrics)],
     now: i64,
-) -> Vec<QueryBuilder<Sqlite>> {
+) -> Vec<QueryBuilder<'a, Sqlite>> {
     rows.chunks(ROWS_PER_STATEMENT)
         .map(|chunk| {
             let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
@@ -143,16 +149,23 @@ fn insert_queries(
             });
             q.push(") WHERE EXISTS (SELECT 1 FROM shards WHERE id = ")
                 .push_bind(shard)
-                .push(" AND status IN ('pending', 'leased'))");
+                .push(" AND status = 'leased' AND lease_owner = ")
+                .push_bind(owner.0.as_str())
+                .push(" AND attempts = ")
+                .push_bind(i64::from(attempt))
+                .push(")");
             q
         })
         .collect()
 }
 
 impl Store {
-    /// Stores every result of a shard reported by `worker` (its heartbeat is recorded with the
-    /// first rows). `span` is the shard's, from [`Store::shard_span`]; `results` must cover
-    /// its range exactly (the caller checks).
+    /// Stores every result of a shard reported by `worker` for its lease at `attempt` (its
+    /// heartbeat is recorded with the first rows). `span` is the shard's, from
+    /// [`Store::shard_span`]; `results` must cover its range exactly (the caller checks).
+    /// Only the lease holder at the granted attempt stores anything: any other report is
+    /// [`Completion::stale`] and changes nothing, and the shard, once done, keeps its last
+    /// owner so that the holder's own second report reads as a duplicate, not as stale.
     ///
     /// The rows go in as single guarded INSERT statements of at most [`ROWS_PER_STATEMENT`] rows, each
     /// atomic on its own and one round trip to SQLite under the writer turn, so a poll waiting
@@ -168,6 +181,7 @@ impl Store {
         &self,
         worker: &WorkerId,
         shard: ShardId,
+        attempt: u32,
         span: ShardSpan,
         results: Vec<CombinationResult>,
         now: i64,
@@ -180,7 +194,7 @@ impl Store {
             .map_err(|e| Error::Internal(format!("encoding results: {e}")))?;
         let scene = span.scene.0;
         let mut out = Completion::default();
-        for (i, mut insert) in insert_queries(scene, shard.0, &encoded, now)
+        for (i, mut insert) in insert_queries(scene, shard.0, worker, attempt, &encoded, now)
             .into_iter()
             .enumerate()
         {
@@ -197,28 +211,39 @@ impl Store {
         }
         let mut tx = self.write().await?;
         let batch: Option<String> = sqlx::query_scalar(
-            "UPDATE shards SET status = 'done', lease_owner = NULL, lease_deadline_ms = NULL,
-                 updated_ms = ?2
-             WHERE id = ?1 AND status IN ('pending', 'leased') RETURNING batch_id",
+            "UPDATE shards SET status = 'done', lease_deadline_ms = NULL, updated_ms = ?2
+             WHERE id = ?1 AND status = 'leased' AND lease_owner = ?3 AND attempts = ?4
+             RETURNING batch_id",
         )
         .bind(shard.0)
         .bind(now)
+        .bind(&worker.0)
+        .bind(i64::from(attempt))
         .fetch_optional(&mut *tx)
         .await
         .map_err(Error::db("finishing a shard"))?;
         let Some(batch) = batch else {
-            // Closed meanwhile: done by another copy (the rest is there already), or cancelled
-            // or failed.
-            let status: ShardStatus = sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
+            // Not this lease's any more: done already (by this very lease: a duplicate report),
+            // cancelled or failed, or leased to someone else or at another attempt.
+            let row = sqlx::query("SELECT status, lease_owner, attempts FROM shards WHERE id = ?")
                 .bind(shard.0)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(Error::db("reading a shard"))?;
             tx.commit().await.map_err(Error::db("storing results"))?;
-            if status == ShardStatus::Done {
-                out.duplicate = out.inserted == 0;
-            } else {
-                out.discarded = true;
+            let status: ShardStatus = row
+                .try_get("status")
+                .map_err(Error::db("reading a shard's status"))?;
+            let owner: Option<String> = row.get("lease_owner");
+            let same_lease = owner.as_deref() == Some(worker.0.as_str())
+                && row.get::<i64, _>("attempts") == i64::from(attempt);
+            match status {
+                ShardStatus::Done if same_lease => out.duplicate = out.inserted == 0,
+                ShardStatus::Cancelled | ShardStatus::Failed => out.discarded = true,
+                _ => {
+                    out.discarded = true;
+                    out.stale = true;
+                }
             }
             return Ok(out);
         };

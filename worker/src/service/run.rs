@@ -125,6 +125,9 @@ async fn register(
 #[derive(Debug)]
 struct Active {
     revoke: CancellationToken,
+    /// The lease's attempt: every report names it, and the coordinator hears only the holder
+    /// at the granted attempt (a hand-back naming another is ignored as stale).
+    attempt: u32,
 }
 
 /// A lease waiting for a slot, with its scenario window resolved on arrival.
@@ -301,6 +304,7 @@ impl Loop {
             id.clone(),
             Active {
                 revoke: CancellationToken::new(),
+                attempt: lease.attempt,
             },
         );
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
@@ -367,12 +371,12 @@ impl Loop {
         self.stop.cancel();
         self.tasks.abort_all();
         let failure = pb::ShardFailure::from(&ShardError::Shutdown);
-        for id in self.active.keys() {
+        for (id, active) in &self.active {
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {
                 worker_id: self.ctx.worker_id().into(),
                 shard_id: id.into(),
-                attempt: 0,
+                attempt: active.attempt,
                 outcome: Some(pb::complete_shard_request::Outcome::Failure(
                     failure.clone(),
                 )),

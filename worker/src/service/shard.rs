@@ -154,6 +154,7 @@ async fn report(
             info!(
                 duplicate = r.duplicate,
                 discarded = r.discarded,
+                stale = r.stale,
                 "shard reported"
             );
             metrics::counter!("drfsearch_worker_shards_reported_total").increment(1);
