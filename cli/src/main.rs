@@ -52,6 +52,9 @@ enum Command {
     Synth(cmd::synth::Args),
     /// Run the coordinator: gRPC services on a port, SQLite database, reaper.
     Coordinator(cmd::coordinator::Args),
+    /// Copy a coordinator's database consistently while it runs (SQLite `VACUUM INTO` a
+    /// temporary file, checked, then renamed over `--out`).
+    Backup(cmd::backup::Args),
     /// Run a search worker that pulls shards from a coordinator.
     Worker(cmd::worker::Args),
     /// Submit a batch of dataset scenes to a coordinator (`--wait` follows it to the end).
@@ -104,6 +107,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Critical(a) => cmd::critical::run(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),
+        Command::Backup(a) => cmd::backup::run(a),
         Command::Worker(a) => cmd::worker::run(a),
         Command::Submit(a) => cmd::submit::run(a),
         Command::Watch(a) => cmd::submit::run_watch(a),

@@ -53,6 +53,10 @@ pub struct Config {
     /// Generations of retraining a cycle runs: the child's fresh search queues the next
     /// round's jobs only while its generation is below this.
     pub max_generations: u32,
+    /// The directories whose datasets SubmitBatch dataset references may name
+    /// ([`crate::datasets`]); each must exist when the coordinator opens. Empty: dataset
+    /// references are refused and clients send their scenes inline.
+    pub dataset_roots: Vec<std::path::PathBuf>,
 }
 
 impl Default for Config {
@@ -75,6 +79,7 @@ impl Default for Config {
             round_trigger: RoundTrigger::default(),
             round_lease_duration: Duration::from_secs(120),
             max_generations: 1,
+            dataset_roots: Vec::new(),
         }
     }
 }

@@ -8,10 +8,12 @@
 //! links it: the wire <-> domain conversions both use are in `drfsearch_proto::convert`; only
 //! what needs this server's limits (resolving a request's settings, [`settings`]) is here.
 
+pub mod auth;
 pub mod checkpointer;
 pub mod clock;
 pub mod config;
 pub mod cycle;
+pub mod datasets;
 pub mod error;
 pub mod ids;
 pub mod reaper;
@@ -26,6 +28,6 @@ pub mod telemetry;
 pub use config::{Config, ConfigError};
 pub use error::{Error, FieldViolation, Result};
 pub use ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
-pub use server::{ServeError, serve};
+pub use server::{ServeError, ServeOptions, serve, serve_with};
 pub use settings::BatchSettings;
 pub use state::Coordinator;

@@ -1,5 +1,9 @@
 //! `serve`: the coordinator's gRPC server on a caller-owned listener, with health, reflection
 //! (v1 and v1alpha), the reaper and the WAL checkpointer, until the caller's token is cancelled (mini-redis style).
+//!
+//! [`serve_with`] adds what a server reachable by others needs ([`ServeOptions`]): bearer tokens
+//! checked in front of both services, TLS (and mutual TLS for workers), reflection on or off
+//! ([`crate::auth`]). Health stays open: probes carry no token.
 
 use std::sync::Arc;
 
@@ -9,9 +13,11 @@ use drfsearch_proto::v1::work_service_server::WorkServiceServer;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
-use tracing::info;
+use tracing::{info, warn};
 
+use crate::auth::{Guard, ServerTls, Service, Tokens};
 use crate::service::search::SearchApi;
 use crate::service::work::WorkApi;
 use crate::state::Coordinator;
@@ -24,6 +30,29 @@ pub enum ServeError {
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("gRPC transport")]
     Transport(#[from] tonic::transport::Error),
+}
+
+/// How the server faces its network: who may call it, over what, and what it shows.
+/// `Default` is `up`'s and the tests': no tokens (open), plaintext, reflection on.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Bearer tokens by role; empty: authentication off.
+    pub tokens: Tokens,
+    /// TLS; with a client CA, WorkService needs a client certificate.
+    pub tls: Option<ServerTls>,
+    /// Serve gRPC reflection (v1 and v1alpha), so grpcurl and other tools can list and call
+    /// the services; it reveals the schema only, never data.
+    pub reflection: bool,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self {
+            tokens: Tokens::default(),
+            tls: None,
+            reflection: true,
+        }
+    }
 }
 
 /// The accepted connections of `listener` with `TCP_NODELAY`. Without it Nagle's algorithm
@@ -41,7 +70,31 @@ pub async fn serve(
     coordinator: Arc<Coordinator>,
     shutdown: CancellationToken,
 ) -> Result<(), ServeError> {
+    serve_with(listener, coordinator, ServeOptions::default(), shutdown).await
+}
+
+/// As [`serve`], with tokens, TLS and reflection as `options` say.
+pub async fn serve_with(
+    listener: TcpListener,
+    coordinator: Arc<Coordinator>,
+    options: ServeOptions,
+    shutdown: CancellationToken,
+) -> Result<(), ServeError> {
     let addr = listener.local_addr().ok();
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = &options.tls {
+        server = server.tls_config(tls.config())?;
+    }
+    let mutual_tls = options
+        .tls
+        .as_ref()
+        .is_some_and(|t| t.client_ca_pem.is_some());
+    if options.tokens.is_empty() {
+        let loopback = addr.is_some_and(|a| a.ip().is_loopback());
+        if !loopback {
+            warn!(addr = ?addr, "no tokens configured: anyone who reaches this port may call every service");
+        }
+    }
     let tracker = TaskTracker::new();
     tracker.spawn(reaper::run(coordinator.clone(), shutdown.child_token()));
     tracker.spawn(checkpointer::run(
@@ -59,6 +112,12 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
+    let (reflection_v1, reflection_v1alpha) = if options.reflection {
+        (Some(reflection_v1), Some(reflection_v1alpha))
+    } else {
+        (None, None)
+    };
+
     let max = coordinator.config.max_message_bytes;
     let search = SearchServiceServer::new(SearchApi::new(coordinator.clone(), shutdown.clone()))
         .max_decoding_message_size(max)
@@ -66,11 +125,20 @@ pub async fn serve(
     let work = WorkServiceServer::new(WorkApi::new(coordinator.clone()))
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    info!(addr = ?addr, "coordinator serving");
-    let result = tonic::transport::Server::builder()
+    let search = InterceptedService::new(
+        search,
+        Guard::new(Service::Search, &options.tokens, false),
+    );
+    let work = InterceptedService::new(
+        work,
+        Guard::new(Service::Work, &options.tokens, mutual_tls),
+    );
+    info!(addr = ?addr, tls = options.tls.is_some(), mutual_tls, tokens = ?options.tokens,
+          reflection = options.reflection, "coordinator serving");
+    let result = server
         .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
+        .add_optional_service(reflection_v1)
+        .add_optional_service(reflection_v1alpha)
         .add_service(search)
         .add_service(work)
         .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled())

@@ -11,6 +11,7 @@ use tokio::sync::watch;
 
 use crate::clock::{SharedClock, SystemClock};
 use crate::config::Config;
+use crate::datasets::DatasetRoot;
 use crate::error::{Error, Result};
 use crate::ids::SceneId;
 use crate::service::lease::LeaseTemplate;
@@ -59,6 +60,8 @@ impl PayloadCache {
 pub struct Coordinator {
     pub store: Store,
     pub config: Config,
+    /// `config.dataset_roots`, canonicalised at open.
+    pub dataset_roots: Arc<Vec<DatasetRoot>>,
     pub clock: SharedClock,
     /// Bumped after every write that changes a batch's progress.
     changes: watch::Sender<u64>,
@@ -80,10 +83,20 @@ impl Coordinator {
         config
             .validate()
             .map_err(|e| Error::FailedPrecondition(e.to_string()))?;
+        let dataset_roots = config
+            .dataset_roots
+            .iter()
+            .map(|r| {
+                DatasetRoot::new(r).map_err(|e| {
+                    Error::FailedPrecondition(format!("dataset root {}: {e}", r.display()))
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         let store = Store::open(db).await?;
         Ok(Arc::new(Coordinator {
             store,
             config,
+            dataset_roots: Arc::new(dataset_roots),
             clock,
             changes: watch::channel(0).0,
             payloads: PayloadCache::new(PAYLOAD_CACHE),

@@ -2,7 +2,9 @@
 //! violation at once. Nothing here writes: a rejected batch leaves the database unchanged.
 //!
 //! Scenes come from dataset references (read with the zarr reader; this blocks, so it runs on
-//! the blocking pool) or inline windows; the DRF agents of each scene are chosen here with
+//! the blocking pool), resolved only under the coordinator's dataset roots ([`crate::datasets`]:
+//! a reference outside them rejects the batch with `PermissionDenied` naming the field), or
+//! inline windows; the DRF agents of each scene are chosen here with
 //! `drfsearch_sim::search::select_agents` and stored, so every shard uses the same agents.
 //!
 //! How a dataset reference becomes a window is the domain's (`drfsearch_sim::source`, with the
@@ -19,6 +21,7 @@ use drfsearch_sim::source::{SceneSource, SourceError, cut_window};
 use prost::Message;
 
 use crate::config::Config;
+use crate::datasets::{self, DatasetRoot, Refusal};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion};
 use crate::settings::BatchSettings;
@@ -48,9 +51,16 @@ pub fn idempotency_key(req: &pb::SubmitBatchRequest) -> Result<Option<String>> {
     Ok(Some(k.clone()))
 }
 
-/// Validates a request into a batch (blocking: dataset scenes are read from disk).
-pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
+/// Validates a request into a batch (blocking: dataset scenes are read from disk, only under
+/// `roots`).
+pub fn prepare(
+    req: &pb::SubmitBatchRequest,
+    cfg: &Config,
+    roots: &[DatasetRoot],
+) -> Result<NewBatch> {
     let mut v = Violations::default();
+    // Fields naming a dataset outside the roots: refused before anything else is reported.
+    let mut denied: Vec<String> = Vec::new();
     let key = match idempotency_key(req) {
         Ok(k) => k,
         Err(Error::InvalidArgument(mut e)) => {
@@ -126,8 +136,26 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
                 }
             }
             Some(pb::scene_input::Source::Dataset(d)) => {
-                match dataset_scene(d, &window, &path, &mut source, &mut v) {
-                    Some(x) => (x, Some(d.dataset_path.clone())),
+                let field = format!("{path}.dataset.dataset_path");
+                if d.dataset_path.is_empty() {
+                    v.push(field, "required");
+                    continue;
+                }
+                let resolved = match datasets::resolve(roots, &d.dataset_path) {
+                    Ok(p) => p,
+                    Err(Refusal::Outside) => {
+                        denied.push(field);
+                        continue;
+                    }
+                    Err(Refusal::Missing) => {
+                        v.push(field, "no dataset at this path under the dataset roots");
+                        continue;
+                    }
+                };
+                let resolved = resolved.to_string_lossy().into_owned();
+                match dataset_scene(d, &resolved, &window, &path, &mut source, &mut v) {
+                    // The canonical path is stored: the trainer reads the same dataset there.
+                    Some(x) => (x, Some(resolved)),
                     None => continue,
                 }
             }
@@ -158,6 +186,22 @@ pub fn prepare(req: &pb::SubmitBatchRequest, cfg: &Config) -> Result<NewBatch> {
             log_replay: s.log_replay,
             validates_job: None,
         });
+    }
+    if !denied.is_empty() {
+        // One message whatever the path: it never says whether the path exists.
+        let why = if roots.is_empty() {
+            "this coordinator reads no datasets (no dataset root configured): send the scenes \
+             inline"
+        } else {
+            "not under any of the coordinator's dataset roots"
+        };
+        return Err(Error::PermissionDenied(
+            denied
+                .iter()
+                .map(|f| format!("{f}: {why}"))
+                .collect::<Vec<_>>()
+                .join("; "),
+        ));
     }
     if !v.is_empty() {
         return Err(v.into());
@@ -215,18 +259,16 @@ fn combinations(
     Some(Some(list))
 }
 
+/// The window a dataset reference names, read from `resolved` (its path under a root).
 fn dataset_scene(
     d: &pb::DatasetSceneRef,
+    resolved: &str,
     window: &ScenarioConfig,
     path: &str,
     source: &mut SceneSource,
     v: &mut Violations,
 ) -> Option<Scenario> {
-    if d.dataset_path.is_empty() {
-        v.push(format!("{path}.dataset.dataset_path"), "required");
-        return None;
-    }
-    let scene = match source.scene(&d.dataset_path, d.scene_index) {
+    let scene = match source.scene(resolved, d.scene_index) {
         Ok(s) => s,
         Err(SourceError::Open(e)) => {
             v.push(

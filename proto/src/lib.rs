@@ -9,11 +9,13 @@
 //!
 //! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
 //! - [`convert`]: `From`/`TryFrom` between wire and domain types, field-level [`convert::Violations`];
+//! - [`client`]: how clients connect: the bearer token on every call, TLS for `https://` URLs;
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
 //! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
 //! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send;
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
+pub mod client;
 pub mod convert;
 
 /// The generated code of package `drfsearch.v1`.

@@ -127,6 +127,7 @@ async fn embedded(
         round_trigger: d.round_trigger,
         round_lease_s: d.round_lease_duration.as_secs_f64(),
         max_generations: d.max_generations,
+        dataset_roots: vec![a.batch.data_path()],
     };
     let mut embedded = Embedded::start(&cfg, 0, &a.worker, n, "bench-worker").await?;
     let (c, url) = (embedded.coordinator.clone(), embedded.url.clone());
@@ -207,7 +208,7 @@ async fn in_process(
     let channel = tonic::transport::Endpoint::from_shared(url.to_string())?
         .connect()
         .await?;
-    let mut work = WorkServiceClient::new(channel)
+    let mut work = WorkServiceClient::new(drfsearch_proto::client::without_token(channel))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let cache_dir = tempfile::tempdir()?;

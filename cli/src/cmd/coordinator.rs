@@ -2,14 +2,81 @@
 //! reflection, the reaper, optionally a Prometheus endpoint) until Ctrl-C or SIGTERM.
 //!
 //! Only wiring: flags -> `drfsearch_coordinator::Config` (the flags `up` shares, in
-//! `cmd/serve.rs`), bind the listener, `serve`.
+//! `cmd/serve.rs`) and `ServeOptions` (tokens, TLS, reflection: [`SecurityArgs`]), bind the
+//! listener, `serve_with`.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 
 use anyhow::Context;
-use drfsearch_coordinator::{Config, serve};
+use drfsearch_coordinator::auth::{Role, ServerTls, Tokens};
+use drfsearch_coordinator::{Config, ServeOptions, serve_with};
 
 use crate::cmd::serve::{CoordinatorConfigArgs, open};
+
+/// Who may call the coordinator and over what. Tokens come from files or environment
+/// variables, never from arguments (every user of the machine can read those).
+#[derive(Debug, Clone, clap::Args)]
+pub struct SecurityArgs {
+    /// File of client tokens (SearchService: submit, watch, results, policies, rounds), one
+    /// per line, `#` comments; repeatable. The DRFSEARCH_CLIENT_TOKENS variable may hold more
+    /// (comma-separated). No token of any role configured: authentication is off.
+    #[arg(long, env = "DRFSEARCH_CLIENT_TOKEN_FILE")]
+    pub client_token_file: Vec<PathBuf>,
+    /// File of worker tokens (WorkService: search workers and trainers, PublishPolicy
+    /// included); repeatable; also DRFSEARCH_WORKER_TOKENS.
+    #[arg(long, env = "DRFSEARCH_WORKER_TOKEN_FILE")]
+    pub worker_token_file: Vec<PathBuf>,
+    /// File of admin tokens (both services: `drfsearch publish`, operators); repeatable; also
+    /// DRFSEARCH_ADMIN_TOKENS.
+    #[arg(long, env = "DRFSEARCH_ADMIN_TOKEN_FILE")]
+    pub admin_token_file: Vec<PathBuf>,
+    /// PEM certificate (chain) of this server: serve TLS (clients then use https:// URLs).
+    #[arg(long, env = "DRFSEARCH_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "DRFSEARCH_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA whose client certificates workers must present (mutual TLS on WorkService;
+    /// SearchService clients may present one but need not).
+    #[arg(long, env = "DRFSEARCH_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Do not serve gRPC reflection (it shows the schema, never data).
+    #[arg(long, env = "DRFSEARCH_NO_REFLECTION")]
+    pub no_reflection: bool,
+}
+
+impl SecurityArgs {
+    /// The server options these flags and the token variables name, read now.
+    pub fn options(&self) -> anyhow::Result<ServeOptions> {
+        let mut tokens = Tokens::default();
+        for (role, files, var) in [
+            (Role::Client, &self.client_token_file, "DRFSEARCH_CLIENT_TOKENS"),
+            (Role::Worker, &self.worker_token_file, "DRFSEARCH_WORKER_TOKENS"),
+            (Role::Admin, &self.admin_token_file, "DRFSEARCH_ADMIN_TOKENS"),
+        ] {
+            for f in files {
+                tokens.add_file(role, f)?;
+            }
+            if let Ok(list) = std::env::var(var) {
+                tokens.add_list(role, &list, var)?;
+            }
+        }
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(ServerTls::from_files(
+                cert,
+                key,
+                self.tls_client_ca.as_deref(),
+            )?),
+            _ => None,
+        };
+        Ok(ServeOptions {
+            tokens,
+            tls,
+            reflection: !self.no_reflection,
+        })
+    }
+}
 
 /// Runs the coordinator.
 #[derive(Debug, clap::Args)]
@@ -22,6 +89,8 @@ pub struct Args {
     pub metrics_listen: Option<SocketAddr>,
     #[command(flatten)]
     pub config: CoordinatorConfigArgs,
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 /// Builds a runtime and serves until Ctrl-C / SIGTERM.
@@ -38,12 +107,13 @@ pub async fn run_async(args: Args) -> anyhow::Result<()> {
     if let Some(addr) = args.metrics_listen {
         drfsearch_coordinator::telemetry::install_prometheus(addr)?;
     }
+    let options = args.security.options()?;
     let coordinator = open(&args.config, Config::default().idle_poll_interval).await?;
     let listener = tokio::net::TcpListener::bind(args.listen)
         .await
         .with_context(|| format!("binding {}", args.listen))?;
     eprintln!("coordinator listening on {}", listener.local_addr()?);
     let shutdown = crate::cmd::client::shutdown_on_signal();
-    serve(listener, coordinator, shutdown).await?;
+    serve_with(listener, coordinator, options, shutdown).await?;
     Ok(())
 }

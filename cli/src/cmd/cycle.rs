@@ -172,7 +172,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         db: db.clone(),
         register_checkpoint: Some(base.clone()),
         ..default_coordinator_args()
-    };
+    }
+    .with_default_roots(&[&synth, &sample]);
     let trainer_cfg =
         crate::cmd::trainer::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
     runtime()?.block_on(async move {
@@ -320,7 +321,7 @@ fn search_request(a: &Args, synth: &Path, sample: &Path, policy: &str) -> pb::Su
 /// Waits until the round retraining `parent` is done (or failed: an error).
 async fn wait_round(
     client: &mut drfsearch_proto::v1::search_service_client::SearchServiceClient<
-        tonic::transport::Channel,
+        drfsearch_proto::client::Channel,
     >,
     parent: &str,
     signal: &tokio_util::sync::CancellationToken,

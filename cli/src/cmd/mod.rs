@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod augment;
+pub mod backup;
 pub mod bench_up;
 pub mod client;
 pub mod coordinator;

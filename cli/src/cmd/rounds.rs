@@ -4,7 +4,7 @@
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use tonic::transport::Channel;
+use drfsearch_proto::client::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
 use crate::common::table;

@@ -80,12 +80,29 @@ pub struct CoordinatorConfigArgs {
     /// only while its generation is below this.
     #[arg(long, default_value_t = Config::default().max_generations, env = "DRFSEARCH_MAX_GENERATIONS")]
     pub max_generations: u32,
+    /// A directory whose datasets SubmitBatch dataset references may name (repeatable; the
+    /// variable takes a comma-separated list). References resolve only under these, symlinks
+    /// and `..` included; anything else is refused with PermissionDenied. None: `coordinator`
+    /// reads no dataset (clients send scenes inline); `up`, `bench-up` and `cycle` default to
+    /// the datasets they submit themselves.
+    #[arg(long = "dataset-root", env = "DRFSEARCH_DATASET_ROOTS", value_delimiter = ',')]
+    pub dataset_roots: Vec<PathBuf>,
 }
 
 /// `--idle-poll-ms` of `up` and `bench-up` when unset (see [`CoordinatorConfigArgs`]).
 pub const LOOPBACK_IDLE_POLL: Duration = Duration::from_millis(50);
 
 impl CoordinatorConfigArgs {
+    /// These settings with `roots` as the dataset roots unless some were given (`up`,
+    /// `bench-up` and `cycle`: the datasets they submit).
+    pub fn with_default_roots(&self, roots: &[&Path]) -> CoordinatorConfigArgs {
+        let mut a = self.clone();
+        if a.dataset_roots.is_empty() {
+            a.dataset_roots = roots.iter().map(|p| p.to_path_buf()).collect();
+        }
+        a
+    }
+
     /// The coordinator configuration; `idle_poll` is the command's `--idle-poll-ms` default.
     pub fn config(&self, idle_poll: Duration) -> anyhow::Result<Config> {
         anyhow::ensure!(
@@ -111,6 +128,7 @@ impl CoordinatorConfigArgs {
             round_trigger: self.round_trigger,
             round_lease_duration: Duration::from_secs_f64(self.round_lease_s),
             max_generations: self.max_generations,
+            dataset_roots: self.dataset_roots.clone(),
             ..Config::default()
         };
         cfg.validate()?;

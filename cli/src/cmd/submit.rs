@@ -14,7 +14,7 @@ use anyhow::Context;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use prost::Message;
-use tonic::transport::Channel;
+use drfsearch_proto::client::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
 use crate::common::{Steps, progress};
@@ -92,12 +92,17 @@ pub struct BatchArgs {
 }
 
 impl BatchArgs {
-    pub fn request(&self) -> pb::SubmitBatchRequest {
+    /// The dataset the batch's references name, as an absolute path.
+    pub fn data_path(&self) -> PathBuf {
         let data = self
             .data
             .clone()
             .unwrap_or_else(drfsearch_sim::testdata::lyft_sample_path);
-        let data = std::path::absolute(&data).unwrap_or(data);
+        std::path::absolute(&data).unwrap_or(data)
+    }
+
+    pub fn request(&self) -> pb::SubmitBatchRequest {
+        let data = self.data_path();
         let mut scenes = Vec::new();
         for scene in &self.scenes.0 {
             for start in &self.start.0 {

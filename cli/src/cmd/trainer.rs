@@ -127,6 +127,7 @@ pub fn config(
         work_dir,
         settings: options.settings()?,
         rpc_timeout: Duration::from_secs(120),
+        security: Default::default(),
     })
 }
 
@@ -174,7 +175,8 @@ pub fn print_event(e: TrainerEvent) {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let cfg = config(&a.options, &a.coordinator.url, &a.name, a.work_dir.clone())?;
+    let mut cfg = config(&a.options, &a.coordinator.url, &a.name, a.work_dir.clone())?;
+    cfg.security = a.coordinator.security()?;
     runtime()?.block_on(async move {
         let shutdown = shutdown_on_signal();
         drfsearch_worker::trainer::run(cfg, shutdown, print_event).await?;

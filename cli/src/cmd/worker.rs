@@ -84,7 +84,8 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
+    let mut cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
+    cfg.security = a.coordinator.security()?;
     runtime()?.block_on(async move {
         if let Some(addr) = a.metrics_listen {
             drfsearch_worker::telemetry::install_prometheus(addr)?;

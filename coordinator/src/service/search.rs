@@ -43,7 +43,8 @@ impl SearchApi {
             return Ok(submitted(found));
         }
         let cfg = self.c.config.clone();
-        let new = tokio::task::spawn_blocking(move || submit::prepare(&req, &cfg))
+        let roots = self.c.dataset_roots.clone();
+        let new = tokio::task::spawn_blocking(move || submit::prepare(&req, &cfg, &roots))
             .await
             .map_err(|e| Error::Internal(format!("validation task: {e}")))??;
         let inserted = self.c.store.insert_batch(&new, self.c.now()).await?;

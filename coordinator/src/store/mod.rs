@@ -21,10 +21,12 @@
 //! Submodules own one table family each: [`batches`] (batches, scenes, shards at submit time,
 //! their read models and lifecycle), [`leases`] (leasing, heartbeats, the reaper), [`results`]
 //! (results, critical picks, augmentation jobs), [`rounds`] (training rounds of augmentation
-//! jobs), [`policies`] and [`workers`]. [`status`] holds
+//! jobs), [`policies`] and [`workers`]; [`backup`] checks a file before it is opened and copies
+//! a live database. [`status`] holds
 //! the lifecycles as enums, [`encoding`] the BLOB encodings (prost messages of the wire
 //! contract), [`migrations`] the schema and the one data conversion.
 
+pub mod backup;
 pub mod batches;
 pub mod encoding;
 mod gate;
@@ -156,8 +158,11 @@ fn options(path: &Path) -> SqliteConnectOptions {
 }
 
 impl Store {
-    /// Opens (creating if needed) and migrates the database at `path`.
+    /// Opens (creating if needed) and migrates the database at `path`. An existing file that
+    /// is not SQLite, is corrupt or belongs to another program is refused unchanged
+    /// ([`backup::preflight`]).
     pub async fn open(path: &Path) -> Result<Store> {
+        backup::preflight(path).await?;
         // One connection creates the file, switches it to WAL and migrates; only then does the
         // pool connect (two connections creating a new file at once get "database is locked").
         {

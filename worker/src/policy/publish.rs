@@ -21,7 +21,7 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use tonic::Code;
-use tonic::transport::Channel;
+use drfsearch_proto::client::Channel;
 
 use super::checkpoint::Manifest;
 use super::{IlPolicy, InferenceOptions};

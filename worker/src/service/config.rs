@@ -47,6 +47,9 @@ pub struct WorkerConfig {
     /// their later leases come without it); 0 keeps none. At most
     /// [`drfsearch_proto::MAX_CACHED_SCENES`].
     pub scenario_cache: usize,
+    /// The worker token and TLS settings (`https://` URLs, a client certificate for mutual
+    /// TLS) it connects with; none by default (`up` on loopback).
+    pub security: drfsearch_proto::client::ClientSecurity,
 }
 
 impl Default for WorkerConfig {
@@ -64,6 +67,7 @@ impl Default for WorkerConfig {
             drain_timeout: Duration::from_secs(30),
             rpc_timeout: Duration::from_secs(30),
             scenario_cache: 16,
+            security: Default::default(),
         }
     }
 }

@@ -5,7 +5,7 @@
 use std::sync::RwLock;
 
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use tonic::transport::Channel;
+use drfsearch_proto::client::Channel;
 
 use super::config::WorkerConfig;
 use super::ids::WorkerId;

@@ -13,12 +13,9 @@ use super::ids::{BatchId, PolicyVersion, SceneId};
 pub enum WorkerError {
     #[error(transparent)]
     Config(#[from] WorkerConfigError),
-    #[error("coordinator endpoint `{endpoint}`")]
-    Endpoint {
-        endpoint: String,
-        #[source]
-        source: tonic::transport::Error,
-    },
+    /// The coordinator's address, token or TLS settings cannot be used.
+    #[error(transparent)]
+    Connect(#[from] drfsearch_proto::client::ClientError),
     /// Registration failed for good (wrong protocol version, invalid request).
     #[error("registering with the coordinator: {0}")]
     Register(tonic::Status),

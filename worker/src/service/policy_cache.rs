@@ -19,7 +19,7 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_sim::rollout::{EgoPolicy, ScriptedEgo};
 use tokio::sync::Mutex;
-use tonic::transport::Channel;
+use drfsearch_proto::client::Channel;
 use tracing::info;
 
 use super::error::ShardError;

@@ -31,7 +31,6 @@ use tokio::task::JoinSet;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
-use tonic::transport::Endpoint;
 use tracing::{Instrument, debug, info, info_span, warn};
 
 use super::config::WorkerConfig;
@@ -56,15 +55,13 @@ pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<()
         path: config.policy_cache_dir.clone(),
         cause: source,
     })?;
-    let endpoint = Endpoint::from_shared(config.coordinator.clone())
-        .map_err(|source| WorkerError::Endpoint {
-            endpoint: config.coordinator.clone(),
-            source,
-        })?
+    let endpoint = config
+        .security
+        .endpoint(&config.coordinator)?
         .connect_timeout(config.rpc_timeout)
         .timeout(config.rpc_timeout)
         .tcp_nodelay(true);
-    let channel = endpoint.connect_lazy();
+    let channel = config.security.connect_lazy(endpoint);
     let client = WorkServiceClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);

@@ -25,7 +25,7 @@ use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use drfsearch_sim::augment::NamedBehaviour;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::{Channel, Endpoint};
+use drfsearch_proto::client::{Channel, ClientSecurity};
 use tracing::{Instrument, info, info_span, warn};
 
 use crate::policy::TrainConfig;
@@ -67,6 +67,8 @@ pub struct TrainerConfig {
     pub settings: TrainerSettings,
     /// Timeout of each call to the coordinator.
     pub rpc_timeout: Duration,
+    /// The worker token and TLS settings (`https://` URLs) it connects with.
+    pub security: ClientSecurity,
 }
 
 /// Why the trainer stopped, or a round could not be trained.
@@ -74,12 +76,9 @@ pub struct TrainerConfig {
 pub enum TrainerError {
     #[error("trainer setting: {0}")]
     Setup(String),
-    #[error("coordinator endpoint `{endpoint}`")]
-    Endpoint {
-        endpoint: String,
-        #[source]
-        source: tonic::transport::Error,
-    },
+    /// The coordinator's address, token or TLS settings cannot be used.
+    #[error(transparent)]
+    Connect(#[from] drfsearch_proto::client::ClientError),
     #[error("{what}: {} ({:?})", status.message(), status.code())]
     Rpc { what: String, status: tonic::Status },
     /// The round's lease is malformed: no retry can fix it.
@@ -165,14 +164,12 @@ pub async fn run(
         .train
         .validate()
         .map_err(|e| TrainerError::Setup(e.to_string()))?;
-    let endpoint = Endpoint::from_shared(config.coordinator.clone())
-        .map_err(|source| TrainerError::Endpoint {
-            endpoint: config.coordinator.clone(),
-            source,
-        })?
+    let endpoint = config
+        .security
+        .endpoint(&config.coordinator)?
         .connect_timeout(config.rpc_timeout)
         .timeout(config.rpc_timeout);
-    let client = WorkServiceClient::new(endpoint.connect_lazy())
+    let client = WorkServiceClient::new(config.security.connect_lazy(endpoint))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let span = info_span!("trainer", name = %config.name);

@@ -1,0 +1,163 @@
+//! The database file's safety at both ends of its life: [`preflight`] checks an existing file
+//! before the coordinator touches it, and [`backup`] copies a live database.
+//!
+//! Opening a file for the coordinator changes it (WAL mode, migrations), so a wrong `--db`
+//! (another program's SQLite file, a text file, a damaged copy) would be altered before any
+//! error. [`preflight`] looks first: the SQLite header, then, over a read-only connection, an
+//! integrity check and the tables. A file that is not SQLite, is corrupt, or holds tables but
+//! no migration history of ours is refused with a clear error and left exactly as it was.
+//!
+//! [`backup`] uses `VACUUM INTO`, which reads one consistent snapshot of the database (a read
+//! transaction: the coordinator keeps writing meanwhile, WAL readers never block writers) and
+//! writes a compact copy. It writes to a temporary file beside the target and renames it, so
+//! the target is either the previous backup or a complete new one, never half of one.
+
+use std::path::{Path, PathBuf};
+
+use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
+
+use crate::error::{Error, Result};
+
+/// The first 16 bytes of every SQLite 3 database file.
+const SQLITE_HEADER: &[u8; 16] = b"SQLite format 3\0";
+
+fn refuse(path: &Path, why: impl std::fmt::Display) -> Error {
+    Error::FailedPrecondition(format!(
+        "the database file {} {why}; it was left unchanged (is --db the right file?)",
+        path.display()
+    ))
+}
+
+/// Checks an existing database file without changing it: SQLite, intact, and either empty or
+/// ours (it has our migration history). A missing or empty file passes (it will be created).
+pub async fn preflight(path: &Path) -> Result<()> {
+    let mut header = [0u8; 16];
+    let n = match std::fs::File::open(path) {
+        Ok(mut f) => {
+            use std::io::Read;
+            let mut read = 0;
+            while read < header.len() {
+                match f.read(&mut header[read..]) {
+                    Ok(0) => break,
+                    Ok(k) => read += k,
+                    Err(e) => return Err(refuse(path, format_args!("cannot be read ({e})"))),
+                }
+            }
+            read
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(refuse(path, format_args!("cannot be opened ({e})"))),
+    };
+    if n == 0 {
+        return Ok(());
+    }
+    if n < header.len() || &header != SQLITE_HEADER {
+        return Err(refuse(path, "is not an SQLite database"));
+    }
+    let opts = SqliteConnectOptions::new()
+        .filename(path)
+        .read_only(true)
+        .create_if_missing(false);
+    let pool = SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(opts)
+        .await
+        .map_err(|e| refuse(path, format_args!("cannot be opened as SQLite ({e})")))?;
+    let checked = async {
+        let problems: Vec<String> = sqlx::query_scalar("PRAGMA quick_check(5)")
+            .fetch_all(&pool)
+            .await
+            .map_err(|e| refuse(path, format_args!("is corrupt ({e})")))?;
+        if problems != ["ok"] {
+            return Err(refuse(
+                path,
+                format_args!("is corrupt ({})", problems.join("; ")),
+            ));
+        }
+        let tables: Vec<String> = sqlx::query_scalar(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'
+             ORDER BY name",
+        )
+        .fetch_all(&pool)
+        .await
+        .map_err(|e| refuse(path, format_args!("is corrupt ({e})")))?;
+        if !tables.is_empty() && !tables.iter().any(|t| t == "_sqlx_migrations") {
+            let shown: Vec<&str> = tables.iter().take(5).map(String::as_str).collect();
+            return Err(refuse(
+                path,
+                format_args!(
+                    "is not a drfsearch database: it has tables ({}{}) but no drfsearch \
+                     migration history",
+                    shown.join(", "),
+                    if tables.len() > 5 { ", ..." } else { "" }
+                ),
+            ));
+        }
+        Ok(())
+    }
+    .await;
+    pool.close().await;
+    checked
+}
+
+/// What a backup wrote.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Backup {
+    pub path: PathBuf,
+    pub bytes: u64,
+}
+
+/// Copies the live database at `db` to `out` (`VACUUM INTO` a temporary file beside `out`,
+/// checked, then renamed over `out`). Safe while a coordinator writes to `db`.
+pub async fn backup(db: &Path, out: &Path) -> Result<Backup> {
+    if !db.exists() {
+        return Err(Error::FailedPrecondition(format!(
+            "no database at {}",
+            db.display()
+        )));
+    }
+    preflight(db).await?;
+    let name = out
+        .file_name()
+        .ok_or_else(|| Error::FailedPrecondition(format!("{} is not a file path", out.display())))?
+        .to_string_lossy()
+        .into_owned();
+    let tmp = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_file(&tmp);
+    let io = |what: &'static str| {
+        move |e: std::io::Error| Error::Internal(format!("{what}: {e}"))
+    };
+    // No journal mode or other setting is changed on the source: only read.
+    let opts = SqliteConnectOptions::new()
+        .filename(db)
+        .create_if_missing(false)
+        .busy_timeout(std::time::Duration::from_secs(30));
+    let pool = SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(opts)
+        .await
+        .map_err(Error::db("opening the database to back up"))?;
+    let copied = sqlx::query("VACUUM INTO ?")
+        .bind(tmp.to_string_lossy().into_owned())
+        .execute(&pool)
+        .await
+        .map_err(Error::db("copying the database (VACUUM INTO)"));
+    pool.close().await;
+    if let Err(e) = copied {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    // The copy must itself pass the start-up check before it replaces anything.
+    if let Err(e) = preflight(&tmp).await {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, out).map_err(io("renaming the backup into place"))?;
+    let bytes = std::fs::metadata(out)
+        .map_err(io("reading the backup's size"))?
+        .len();
+    Ok(Backup {
+        path: out.to_path_buf(),
+        bytes,
+    })
+}
