@@ -2,13 +2,17 @@
 //! end to end (`distributed`, `search`, ...), the coordinator over gRPC (`coordinator_grpc`),
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
-//! rounds and re-validation over gRPC (`rounds`), who may fail or complete a leased shard (`lease_ownership`), the closed cycle with a real trainer
-//! (`trainer`) and a worker stopped while it registers again (`worker_shutdown`).
+//! rounds and re-validation over gRPC (`rounds`), who may fail or complete a leased shard
+//! (`lease_ownership`), tokens, TLS and mutual TLS (`security`), dataset roots
+//! (`dataset_roots`), backups and refused database files (`backup`), the closed cycle with a
+//! real trainer (`trainer`) and a worker stopped while it registers again (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
 mod e2e {
+    mod backup;
     mod coordinator_grpc;
+    mod dataset_roots;
     mod distributed;
     mod il_distributed;
     mod inline_submit;
@@ -21,6 +25,7 @@ mod e2e {
     mod reference_behaviours;
     mod rounds;
     mod search;
+    mod security;
     mod trainer;
     mod worker_shutdown;
 }

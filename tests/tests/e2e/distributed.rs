@@ -115,6 +115,7 @@ pub(super) fn config(shard_size: u64) -> Config {
         idle_poll_interval: Duration::from_millis(50),
         watch_interval: Duration::from_millis(100),
         max_attempts: 5,
+        dataset_roots: vec![dataset()],
         ..Config::default()
     }
 }

@@ -36,7 +36,55 @@ pub fn test_config() -> Config {
     }
 }
 
-pub async fn start(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Harness {
+/// A coordinator served on a loopback port, without clients (for servers whose clients need
+/// tokens or TLS: `security`).
+pub struct Server {
+    pub coordinator: Arc<Coordinator>,
+    pub addr: std::net::SocketAddr,
+    pub shutdown: CancellationToken,
+    pub server: JoinHandle<()>,
+}
+
+impl Server {
+    pub async fn stop(self) {
+        self.shutdown.cancel();
+        self.server.await.expect("server task");
+        self.coordinator.store.close().await;
+    }
+}
+
+/// Opens the coordinator (with the test policy registered) and serves it with `options`.
+pub async fn start_server(
+    db: &Path,
+    cfg: Config,
+    clock: Option<SharedClock>,
+    options: drfsearch_coordinator::ServeOptions,
+) -> Server {
+    let coordinator = open(db, cfg, clock).await;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let shutdown = CancellationToken::new();
+    let server = tokio::spawn({
+        let c = coordinator.clone();
+        let s = shutdown.clone();
+        async move {
+            drfsearch_coordinator::serve_with(listener, c, options, s)
+                .await
+                .expect("serve");
+        }
+    });
+    Server {
+        coordinator,
+        addr,
+        shutdown,
+        server,
+    }
+}
+
+/// Opens the coordinator at `db` and registers the test policy when missing.
+pub async fn open(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Arc<Coordinator> {
     let coordinator = match clock {
         Some(c) => Coordinator::open_with_clock(db, cfg, c).await,
         None => Coordinator::open(db, cfg).await,
@@ -63,6 +111,11 @@ pub async fn start(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Harnes
             .await
             .expect("register policy");
     }
+    coordinator
+}
+
+pub async fn start(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Harness {
+    let coordinator = open(db, cfg, clock).await;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
