@@ -63,7 +63,12 @@ async fn submit_is_idempotent_per_key_and_body() {
 #[tokio::test]
 async fn bad_batches_are_rejected_with_field_details_and_write_nothing() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    // The temp folder is a dataset root: a missing dataset inside it is an ordinary bad field.
+    let cfg = drfsearch_coordinator::Config {
+        dataset_roots: vec![dir.path().to_path_buf()],
+        ..test_config()
+    };
+    let mut h = start(&dir.path().join("r.db"), cfg, None).await;
     let mut cases: Vec<(&str, pb::SubmitBatchRequest, Code, &str)> = Vec::new();
     cases.push((
         "M above the limit",
@@ -616,7 +621,11 @@ async fn health_policies_and_protocol_checks() {
 async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
     let sample = drfsearch_sim::testdata::require_lyft_sample();
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let cfg = drfsearch_coordinator::Config {
+        dataset_roots: vec![sample.clone()],
+        ..test_config()
+    };
+    let mut h = start(&dir.path().join("r.db"), cfg, None).await;
     let dataset = |start_frame| pb::SceneInput {
         source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
             dataset_path: sample.display().to_string(),
@@ -651,7 +660,9 @@ async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
         .expect("get")
         .into_inner();
     let s = &got.scenes[0];
-    assert_eq!(s.dataset_path, sample.display().to_string());
+    // Stored canonical: the trainer reads the same dataset at that path.
+    let canonical = sample.canonicalize().expect("canonical sample path");
+    assert_eq!(s.dataset_path, canonical.display().to_string());
     assert_eq!(s.total_combinations, 1 << s.agent_track_ids.len());
     let w = h.register().await;
     let lease = poll(&mut h.work, &w, 1).await.remove(0);

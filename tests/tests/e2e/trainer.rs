@@ -91,6 +91,7 @@ fn trainer(
         work_dir: work.to_path_buf(),
         settings,
         rpc_timeout: Duration::from_secs(30),
+        security: Default::default(),
     };
     let token = CancellationToken::new();
     let handle = tokio::spawn({
