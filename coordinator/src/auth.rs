@@ -148,7 +148,7 @@ impl Tokens {
         let mut found = [Choice::from(0); 3];
         for (t, role) in &self.entries {
             let i = Role::ALL.iter().position(|r| r == role).unwrap_or(0);
-            found[i] |= t.ct_eq(&d);
+            found[i] |= t[..].ct_eq(&d[..]);
         }
         // Admin first: a token configured in several roles gets the widest.
         [Role::Admin, Role::Worker, Role::Client]

@@ -39,6 +39,8 @@ pub enum ClientError {
     BadToken { from: String, reason: &'static str },
     #[error("coordinator address `{url}`: {reason}")]
     Url { url: String, reason: String },
+    #[error("a client certificate needs its key, and a key its certificate")]
+    Identity,
     #[error("TLS settings for {url}")]
     Tls {
         url: String,
@@ -156,13 +158,7 @@ impl ClientTls {
                 read("the client key", k)?,
             )),
             (None, None) => None,
-            _ => {
-                return Err(ClientError::Url {
-                    url: String::new(),
-                    reason: "a client certificate needs its key and a key its certificate"
-                        .into(),
-                });
-            }
+            _ => return Err(ClientError::Identity),
         };
         Ok(ClientTls {
             ca_pem: ca.map(|p| read("the CA file", p)).transpose()?,

@@ -62,6 +62,7 @@ impl WorkerOptions {
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_s),
             rpc_timeout: d.rpc_timeout,
             scenario_cache: self.scenario_cache,
+            security: Default::default(),
         };
         cfg.validate()?;
         Ok(cfg)

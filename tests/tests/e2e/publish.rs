@@ -15,17 +15,18 @@ use drfsearch_worker::policy::train::windows_from_scene;
 use drfsearch_worker::policy::{
     Device, HeadKind, Manifest, ModelConfig, Preset, TrainConfig, Trainer,
 };
-use tonic::transport::Channel;
+use drfsearch_proto::client::{Channel, without_token};
 
 use super::distributed::{RunningCoordinator, loopback};
 
 /// Both clients of the coordinator at `addr`, with the drfsearch message limit.
 async fn clients(addr: SocketAddr) -> (SearchServiceClient<Channel>, WorkServiceClient<Channel>) {
-    let ch = Channel::from_shared(format!("http://{addr}"))
+    let ch = tonic::transport::Channel::from_shared(format!("http://{addr}"))
         .expect("uri")
         .connect()
         .await
         .expect("connect");
+    let ch = without_token(ch);
     (
         SearchServiceClient::new(ch.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)

@@ -66,7 +66,7 @@ impl Ca {
             .push(DnType::CommonName, names.first().copied().unwrap_or("client"));
         p.extended_key_usages = vec![usage];
         let key = KeyPair::generate().expect("key");
-        let cert = p.signed_by(&key, &self.issuer).expect("sign");
+        let cert = p.signed_by(&key, &*self.issuer).expect("sign");
         Pem {
             cert: cert.pem(),
             key: key.serialize_pem(),
