@@ -117,3 +117,47 @@ pub async fn run_async(args: Args) -> anyhow::Result<()> {
     serve_with(listener, coordinator, options, shutdown).await?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Cli {
+        #[command(flatten)]
+        security: super::SecurityArgs,
+    }
+
+    /// Token files of every role are read (one token per line, comments skipped) and a file
+    /// without a token is refused, naming the file but not printing any token.
+    #[test]
+    fn token_files_are_read_by_role() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let client = dir.path().join("client.tokens");
+        std::fs::write(&client, "# rotated\nclient-token-aaaaaaaaaaaa\nclient-token-bbbbbbbbbbbb\n")
+            .expect("write");
+        let worker = dir.path().join("worker.tokens");
+        std::fs::write(&worker, "worker-token-cccccccccccc\n").expect("write");
+        let empty = dir.path().join("empty.tokens");
+        std::fs::write(&empty, "# nothing yet\n").expect("write");
+        let path = |p: &std::path::Path| p.to_str().expect("utf-8").to_string();
+        let args = Cli::parse_from([
+            "x".to_string(),
+            "--client-token-file".into(),
+            path(&client),
+            "--worker-token-file".into(),
+            path(&worker),
+        ]);
+        let o = args.security.options().expect("options");
+        assert_eq!(
+            format!("{:?}", o.tokens),
+            "Tokens(client: 2, worker: 1, admin: 0)"
+        );
+        assert!(o.reflection && o.tls.is_none());
+        let args = Cli::parse_from(["x".to_string(), "--admin-token-file".into(), path(&empty)]);
+        let e = args.security.options().expect_err("empty file");
+        assert!(e.to_string().contains("empty.tokens"), "{e}");
+        // A certificate needs its key.
+        assert!(Cli::try_parse_from(["x", "--tls-cert", "c.pem"]).is_err());
+    }
+}

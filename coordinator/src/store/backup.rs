@@ -54,9 +54,14 @@ pub async fn preflight(path: &Path) -> Result<()> {
     if n < header.len() || &header != SQLITE_HEADER {
         return Err(refuse(path, "is not an SQLite database"));
     }
+    // Without a WAL beside it the file alone is the whole database: open it immutable, so not
+    // even a `-shm` or `-wal` file is created. With one (a coordinator running, or stopped
+    // without a checkpoint), read it the WAL-aware way: the file alone may be mid-checkpoint.
+    let wal = PathBuf::from(format!("{}-wal", path.display()));
     let opts = SqliteConnectOptions::new()
         .filename(path)
         .read_only(true)
+        .immutable(!wal.exists())
         .create_if_missing(false);
     let pool = SqlitePoolOptions::new()
         .max_connections(1)
