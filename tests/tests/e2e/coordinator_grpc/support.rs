@@ -12,7 +12,7 @@ use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use sha2::{Digest, Sha256};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
-use tonic::transport::Channel;
+use drfsearch_proto::client::{Channel, without_token};
 
 pub const POLICY: &str = "il-v1";
 pub const WEIGHTS: &[u8] = b"fake safetensors weights for tests";
@@ -128,11 +128,14 @@ pub async fn start(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Harnes
             serve(listener, c, s).await.expect("serve");
         }
     });
-    let channel = Channel::from_shared(format!("http://{addr}"))
-        .expect("uri")
-        .connect()
-        .await
-        .expect("connect");
+    // Through the clients' own channel type, without a token (this server has none).
+    let channel = without_token(
+        tonic::transport::Channel::from_shared(format!("http://{addr}"))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connect"),
+    );
     Harness {
         coordinator,
         search: SearchServiceClient::new(channel.clone()).max_decoding_message_size(64 << 20),
