@@ -99,14 +99,14 @@ fn b(v: bool) -> i64 {
 /// the shard is still leased to `owner` at `attempt` (a stale worker stores nothing). Built
 /// before the writer turn is taken: binding thousands of values is CPU work that need not hold
 /// the write lock.
-fn insert_queries<'a>(
+fn insert_queries(
     scene: i64,
     shard: i64,
-    owner: &'a WorkerId,
+    owner: &WorkerId,
     attempt: u32,
-    rows: &'a [(CombinationResult, StoredMetrics)],
+    rows: &[(CombinationResult, StoredMetrics)],
     now: i64,
-) -> Vec<QueryBuilder<'a, Sqlite>> {
+) -> Vec<QueryBuilder<Sqlite>> {
     rows.chunks(ROWS_PER_STATEMENT)
         .map(|chunk| {
             let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
@@ -150,7 +150,7 @@ fn insert_queries<'a>(
             q.push(") WHERE EXISTS (SELECT 1 FROM shards WHERE id = ")
                 .push_bind(shard)
                 .push(" AND status = 'leased' AND lease_owner = ")
-                .push_bind(owner.0.as_str())
+                .push_bind(owner.0.clone())
                 .push(" AND attempts = ")
                 .push_bind(i64::from(attempt))
                 .push(")");
