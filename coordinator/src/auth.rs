@@ -345,7 +345,7 @@ mod tests {
         assert_eq!(t.role_of(b"client-token-012345678"), None);
         let search = Guard::new(Service::Search, &t, false);
         let work = Guard::new(Service::Work, &t, false);
-        use tonic::Code::*;
+        use tonic::Code::{PermissionDenied, Unauthenticated};
         assert_eq!(call(&search, None), Err(Unauthenticated));
         assert_eq!(call(&search, Some("Bearer nope-nope-nope-nope")), Err(Unauthenticated));
         assert_eq!(call(&search, Some("client-token-0123456789")), Err(Unauthenticated));
