@@ -193,16 +193,15 @@ impl ServerTls {
         Ok(ServerTls {
             cert_pem: read("the TLS certificate", cert)?,
             key_pem: read("the TLS key", key)?,
-            client_ca_pem: client_ca
-                .map(|p| read("the client CA", p))
-                .transpose()?,
+            client_ca_pem: client_ca.map(|p| read("the client CA", p)).transpose()?,
         })
     }
 
     /// tonic's (rustls) configuration. Client certificates are verified against the client
     /// CA when presented and optional at the TLS layer; [`Guard`] requires one on WorkService.
     pub fn config(&self) -> ServerTlsConfig {
-        let mut c = ServerTlsConfig::new().identity(Identity::from_pem(&self.cert_pem, &self.key_pem));
+        let mut c =
+            ServerTlsConfig::new().identity(Identity::from_pem(&self.cert_pem, &self.key_pem));
         if let Some(ca) = &self.client_ca_pem {
             c = c
                 .client_ca_root(Certificate::from_pem(ca))
@@ -259,7 +258,12 @@ impl Guard {
         }
     }
 
-    fn reject(&self, code: tonic::Code, why: &'static str, peer: Option<std::net::SocketAddr>) -> Status {
+    fn reject(
+        &self,
+        code: tonic::Code,
+        why: &'static str,
+        peer: Option<std::net::SocketAddr>,
+    ) -> Status {
         metrics::counter!("drfsearch_auth_rejected_total",
             "service" => self.service.name(), "code" => format!("{code:?}"))
         .increment(1);
@@ -299,8 +303,12 @@ impl Guard {
             return Err(self.reject(
                 tonic::Code::PermissionDenied,
                 match self.service {
-                    Service::Search => "this token may not call SearchService (it needs a client or admin token)",
-                    Service::Work => "this token may not call WorkService (it needs a worker or admin token)",
+                    Service::Search => {
+                        "this token may not call SearchService (it needs a client or admin token)"
+                    }
+                    Service::Work => {
+                        "this token may not call WorkService (it needs a worker or admin token)"
+                    }
                 },
                 peer,
             ));
@@ -322,10 +330,14 @@ mod tests {
 
     fn tokens() -> Tokens {
         let mut t = Tokens::default();
-        t.add(Role::Client, "client-token-0123456789", "test").expect("client");
-        t.add(Role::Client, "client-token-rotated-99", "test").expect("client 2");
-        t.add(Role::Worker, "worker-token-0123456789", "test").expect("worker");
-        t.add(Role::Admin, "admin-token-01234567890", "test").expect("admin");
+        t.add(Role::Client, "client-token-0123456789", "test")
+            .expect("client");
+        t.add(Role::Client, "client-token-rotated-99", "test")
+            .expect("client 2");
+        t.add(Role::Worker, "worker-token-0123456789", "test")
+            .expect("worker");
+        t.add(Role::Admin, "admin-token-01234567890", "test")
+            .expect("admin");
         t
     }
 
@@ -347,14 +359,32 @@ mod tests {
         let work = Guard::new(Service::Work, &t, false);
         use tonic::Code::{PermissionDenied, Unauthenticated};
         assert_eq!(call(&search, None), Err(Unauthenticated));
-        assert_eq!(call(&search, Some("Bearer nope-nope-nope-nope")), Err(Unauthenticated));
-        assert_eq!(call(&search, Some("client-token-0123456789")), Err(Unauthenticated));
-        assert_eq!(call(&search, Some("Bearer client-token-0123456789")), Ok(()));
-        assert_eq!(call(&search, Some("Bearer admin-token-01234567890")), Ok(()));
-        assert_eq!(call(&search, Some("Bearer worker-token-0123456789")), Err(PermissionDenied));
+        assert_eq!(
+            call(&search, Some("Bearer nope-nope-nope-nope")),
+            Err(Unauthenticated)
+        );
+        assert_eq!(
+            call(&search, Some("client-token-0123456789")),
+            Err(Unauthenticated)
+        );
+        assert_eq!(
+            call(&search, Some("Bearer client-token-0123456789")),
+            Ok(())
+        );
+        assert_eq!(
+            call(&search, Some("Bearer admin-token-01234567890")),
+            Ok(())
+        );
+        assert_eq!(
+            call(&search, Some("Bearer worker-token-0123456789")),
+            Err(PermissionDenied)
+        );
         assert_eq!(call(&work, Some("Bearer worker-token-0123456789")), Ok(()));
         assert_eq!(call(&work, Some("Bearer admin-token-01234567890")), Ok(()));
-        assert_eq!(call(&work, Some("Bearer client-token-0123456789")), Err(PermissionDenied));
+        assert_eq!(
+            call(&work, Some("Bearer client-token-0123456789")),
+            Err(PermissionDenied)
+        );
         // No token configured: open.
         let open = Guard::new(Service::Work, &Tokens::default(), false);
         assert_eq!(call(&open, None), Ok(()));
@@ -370,10 +400,16 @@ mod tests {
         let g = Guard::new(Service::Search, &t, false);
         assert!(!format!("{g:?}").contains("token-0123"));
         let mut e = Tokens::default();
-        let err = e.add(Role::Worker, "short-secret", "the env").expect_err("short");
+        let err = e
+            .add(Role::Worker, "short-secret", "the env")
+            .expect_err("short");
         assert!(!err.to_string().contains("short-secret"), "{err}");
         let err = e
-            .add_list(Role::Worker, "good-token-0123456789,bad secret", "DRFSEARCH_WORKER_TOKENS")
+            .add_list(
+                Role::Worker,
+                "good-token-0123456789,bad secret",
+                "DRFSEARCH_WORKER_TOKENS",
+            )
             .expect_err("bad");
         assert!(err.to_string().contains("DRFSEARCH_WORKER_TOKENS"), "{err}");
     }

@@ -147,11 +147,22 @@ mod tests {
             ok(root.join("a.zarr").to_str().expect("utf-8")),
             Some(canonical.join("a.zarr"))
         );
-        assert!(matches!(resolve(&roots, "nope.zarr"), Err(Refusal::Missing)));
+        assert!(matches!(
+            resolve(&roots, "nope.zarr"),
+            Err(Refusal::Missing)
+        ));
         // Outside, existing or not: the same refusal.
         for r in [
-            outside.join("secret.zarr").to_str().expect("utf-8").to_string(),
-            outside.join("missing.zarr").to_str().expect("utf-8").to_string(),
+            outside
+                .join("secret.zarr")
+                .to_str()
+                .expect("utf-8")
+                .to_string(),
+            outside
+                .join("missing.zarr")
+                .to_str()
+                .expect("utf-8")
+                .to_string(),
             "../private/secret.zarr".into(),
             "../private/missing.zarr".into(),
             format!("{}/../private/secret.zarr", root.display()),

@@ -125,14 +125,10 @@ pub async fn serve_with(
     let work = WorkServiceServer::new(WorkApi::new(coordinator.clone()))
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    let search = InterceptedService::new(
-        search,
-        Guard::new(Service::Search, &options.tokens, false),
-    );
-    let work = InterceptedService::new(
-        work,
-        Guard::new(Service::Work, &options.tokens, mutual_tls),
-    );
+    let search =
+        InterceptedService::new(search, Guard::new(Service::Search, &options.tokens, false));
+    let work =
+        InterceptedService::new(work, Guard::new(Service::Work, &options.tokens, mutual_tls));
     info!(addr = ?addr, tls = options.tls.is_some(), mutual_tls, tokens = ?options.tokens,
           reflection = options.reflection, "coordinator serving");
     let result = server

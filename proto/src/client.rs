@@ -291,11 +291,12 @@ mod tests {
         let t = Token::new("0123456789abcdef-secret", "test").expect("token");
         assert!(!format!("{t:?}").contains("secret"));
         assert!(!format!("{:?}", Bearer::new(Some(&t))).contains("secret"));
-        for bad in ["short", "has a space in it, 16+", "tab\there-0123456789"] {
+        for bad in ["tiny-x", "has a space in it, 16+", "tab\there-0123456789"] {
             let e = Token::new(bad, "the env").expect_err(bad);
             assert!(!e.to_string().contains(bad), "{e}");
         }
-        let listed: Vec<_> = tokens_in("# rotated 2026-12\n\n  a-token-of-16-chars \nsecond\n").collect();
+        let listed: Vec<_> =
+            tokens_in("# rotated 2026-12\n\n  a-token-of-16-chars \nsecond\n").collect();
         assert_eq!(listed, ["a-token-of-16-chars", "second"]);
     }
 
@@ -328,7 +329,11 @@ mod tests {
             s.endpoint("http://127.0.0.1:1"),
             Err(ClientError::Url { .. })
         ));
-        assert!(ClientSecurity::default().endpoint("http://127.0.0.1:1").is_ok());
+        assert!(
+            ClientSecurity::default()
+                .endpoint("http://127.0.0.1:1")
+                .is_ok()
+        );
         assert!(ClientSecurity::default().endpoint("127.0.0.1:1").is_err());
     }
 }

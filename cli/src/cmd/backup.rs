@@ -24,7 +24,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let b = drfsearch_coordinator::store::backup::backup(&a.db, &a.out)
             .await
             .with_context(|| format!("backing up {}", a.db.display()))?;
-        println!("backed up {} to {} ({} bytes)", a.db.display(), b.path.display(), b.bytes);
+        println!(
+            "backed up {} to {} ({} bytes)",
+            a.db.display(),
+            b.path.display(),
+            b.bytes
+        );
         Ok(())
     })
 }

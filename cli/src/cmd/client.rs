@@ -67,17 +67,21 @@ impl CoordinatorAddr {
     }
 
     pub async fn connect(&self) -> anyhow::Result<SearchServiceClient<Channel>> {
-        Ok(SearchServiceClient::new(channel(&self.url, &self.security()?).await?)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES))
+        Ok(
+            SearchServiceClient::new(channel(&self.url, &self.security()?).await?)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
     }
 
     /// A WorkService client (`publish` sends a policy's weights in one PublishPolicy message,
     /// so it needs the same limit as the server's `max_message_bytes`).
     pub async fn connect_work(&self) -> anyhow::Result<WorkServiceClient<Channel>> {
-        Ok(WorkServiceClient::new(channel(&self.url, &self.security()?).await?)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES))
+        Ok(
+            WorkServiceClient::new(channel(&self.url, &self.security()?).await?)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
     }
 }
 

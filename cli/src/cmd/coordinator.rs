@@ -51,9 +51,21 @@ impl SecurityArgs {
     pub fn options(&self) -> anyhow::Result<ServeOptions> {
         let mut tokens = Tokens::default();
         for (role, files, var) in [
-            (Role::Client, &self.client_token_file, "DRFSEARCH_CLIENT_TOKENS"),
-            (Role::Worker, &self.worker_token_file, "DRFSEARCH_WORKER_TOKENS"),
-            (Role::Admin, &self.admin_token_file, "DRFSEARCH_ADMIN_TOKENS"),
+            (
+                Role::Client,
+                &self.client_token_file,
+                "DRFSEARCH_CLIENT_TOKENS",
+            ),
+            (
+                Role::Worker,
+                &self.worker_token_file,
+                "DRFSEARCH_WORKER_TOKENS",
+            ),
+            (
+                Role::Admin,
+                &self.admin_token_file,
+                "DRFSEARCH_ADMIN_TOKENS",
+            ),
         ] {
             for f in files {
                 tokens.add_file(role, f)?;
@@ -134,8 +146,11 @@ mod tests {
     fn token_files_are_read_by_role() {
         let dir = tempfile::tempdir().expect("tempdir");
         let client = dir.path().join("client.tokens");
-        std::fs::write(&client, "# rotated\nclient-token-aaaaaaaaaaaa\nclient-token-bbbbbbbbbbbb\n")
-            .expect("write");
+        std::fs::write(
+            &client,
+            "# rotated\nclient-token-aaaaaaaaaaaa\nclient-token-bbbbbbbbbbbb\n",
+        )
+        .expect("write");
         let worker = dir.path().join("worker.tokens");
         std::fs::write(&worker, "worker-token-cccccccccccc\n").expect("write");
         let empty = dir.path().join("empty.tokens");

@@ -1,10 +1,10 @@
 //! `drfsearch results`: a batch's scenes and critical picks as a table, or one scene's
 //! per-combination results; `--json` prints the responses as JSON instead.
 
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use serde_json::json;
-use drfsearch_proto::client::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
 use crate::common::table;

@@ -2,9 +2,9 @@
 //! coordinator, the seed paper's Table 2 for a retrained version (GetCycleTable, the
 //! `cycle_table` view), and asking for a round now.
 
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use drfsearch_proto::client::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
 use crate::common::table;

@@ -85,7 +85,11 @@ pub struct CoordinatorConfigArgs {
     /// and `..` included; anything else is refused with PermissionDenied. None: `coordinator`
     /// reads no dataset (clients send scenes inline); `up`, `bench-up` and `cycle` default to
     /// the datasets they submit themselves.
-    #[arg(long = "dataset-root", env = "DRFSEARCH_DATASET_ROOTS", value_delimiter = ',')]
+    #[arg(
+        long = "dataset-root",
+        env = "DRFSEARCH_DATASET_ROOTS",
+        value_delimiter = ','
+    )]
     pub dataset_roots: Vec<PathBuf>,
 }
 

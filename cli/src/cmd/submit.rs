@@ -11,10 +11,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use prost::Message;
-use drfsearch_proto::client::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
 use crate::common::{Steps, progress};

@@ -37,8 +37,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let signal = shutdown_on_signal();
         // Its own data: the dataset `--submit` names is the default dataset root.
         let config = a.config.with_default_roots(&[&a.batch.data_path()]);
-        let embedded =
-            Embedded::start(&config, a.port, &a.worker, a.workers, "up-worker").await?;
+        let embedded = Embedded::start(&config, a.port, &a.worker, a.workers, "up-worker").await?;
         let url = embedded.url.clone();
         eprintln!(
             "coordinator on {url} (database {}), {} workers; Ctrl-C to stop",

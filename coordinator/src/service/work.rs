@@ -206,7 +206,10 @@ impl WorkApi {
 pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
     metrics::counter!("drfsearch_stale_reports_total", "kind" => kind, "report" => report)
         .increment(1);
-    warn!(kind, report, "stale report ignored: not the lease holder at this attempt");
+    warn!(
+        kind,
+        report, "stale report ignored: not the lease holder at this attempt"
+    );
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.

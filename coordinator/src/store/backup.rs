@@ -129,9 +129,7 @@ pub async fn backup(db: &Path, out: &Path) -> Result<Backup> {
         .into_owned();
     let tmp = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_file(&tmp);
-    let io = |what: &'static str| {
-        move |e: std::io::Error| Error::Internal(format!("{what}: {e}"))
-    };
+    let io = |what: &'static str| move |e: std::io::Error| Error::Internal(format!("{what}: {e}"));
     // No journal mode or other setting is changed on the source: only read.
     let opts = SqliteConnectOptions::new()
         .filename(db)

@@ -57,12 +57,19 @@ async fn a_live_database_is_backed_up_while_the_coordinator_serves() {
         .collect();
     assert_eq!(left, ["r-copy.db"], "no temporary file is left");
     // The copy is a complete, consistent coordinator database.
-    let copy = Coordinator::open(&out, test_config()).await.expect("open the copy");
+    let copy = Coordinator::open(&out, test_config())
+        .await
+        .expect("open the copy");
     let pool = copy.store.pool();
     let results = scalar(pool, "SELECT COUNT(*) FROM combination_results").await;
     let done = scalar(pool, "SELECT COUNT(*) FROM shards WHERE status = 'done'").await;
     assert!(results >= 2 * leases.len() as i64, "{results}");
-    assert_eq!(results, 2 * done, "every done shard's rows and no others (shard size 2)");
+    // Every done shard's rows; at most one more shard's, stored but not yet marked done (its
+    // rows go in before the closing transaction, and the writer reports one at a time).
+    assert!(
+        (2 * done..=2 * done + 2).contains(&results),
+        "{results} rows for {done} done shards of 2"
+    );
     assert_eq!(scalar(pool, "SELECT COUNT(*) FROM batches").await, 1);
     copy.store.close().await;
     // A missing database is an error, not a new empty one.
@@ -134,6 +141,8 @@ async fn a_corrupt_or_foreign_database_is_refused_and_left_unchanged() {
     // An empty file is a new database.
     let empty = dir.path().join("empty.db");
     std::fs::write(&empty, b"").expect("empty");
-    let c = Coordinator::open(&empty, test_config()).await.expect("empty file");
+    let c = Coordinator::open(&empty, test_config())
+        .await
+        .expect("empty file");
     c.store.close().await;
 }

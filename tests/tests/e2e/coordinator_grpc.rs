@@ -500,9 +500,9 @@ async fn a_restarted_coordinator_resumes_from_the_database() {
         .await
         .expect("submit")
         .into_inner();
-    let w = h.register().await;
-    let leases = poll(&mut h.work, &w, 2).await;
-    complete(&mut h.work, &w, &leases[0]).await;
+    let w0 = h.register().await;
+    let leases = poll(&mut h.work, &w0, 2).await;
+    complete(&mut h.work, &w0, &leases[0]).await;
     h.stop().await;
 
     let mut h = start(&db, test_config(), None).await;
@@ -517,8 +517,15 @@ async fn a_restarted_coordinator_resumes_from_the_database() {
         "the idempotency key survives a restart"
     );
     let w = h.register().await;
-    // The shard leased before the restart is still leased to the old worker; finish it late.
-    complete(&mut h.work, &w, &leases[1]).await;
+    // The shard leased before the restart is still leased to the old worker (the lease is in
+    // the database): it finishes it late, and only it may.
+    let r = complete(&mut h.work, &w, &leases[1]).await;
+    assert!(
+        r.stale,
+        "another worker's report of a leased shard is stale: {r:?}"
+    );
+    let r = complete(&mut h.work, &w0, &leases[1]).await;
+    assert!(!r.stale && !r.discarded, "{r:?}");
     loop {
         let more = poll(&mut h.work, &w, 4).await;
         if more.is_empty() {

@@ -17,7 +17,7 @@ fn synth(path: &Path) {
     let contents = generate(&SynthConfig {
         num_scenes: 1,
         seed: 7,
-        frames_per_scene: 40,
+        frames_per_scene: 60,
         ..SynthConfig::default()
     })
     .expect("synthesise");
@@ -98,11 +98,7 @@ async fn references_outside_the_roots_are_refused_and_write_nothing() {
     }
     let mut messages = std::collections::HashSet::new();
     for r in &refused {
-        let e = h
-            .search
-            .submit_batch(by_reference(r))
-            .await
-            .expect_err(r);
+        let e = h.search.submit_batch(by_reference(r)).await.expect_err(r);
         assert_eq!(e.code(), Code::PermissionDenied, "{r}: {e:?}");
         assert!(
             e.message().starts_with("scenes[0].dataset.dataset_path: "),
@@ -122,18 +118,27 @@ async fn references_outside_the_roots_are_refused_and_write_nothing() {
     }
     // One bad scene refuses the whole batch, the good ones with it.
     let mut mixed = by_reference("synth.zarr");
-    mixed.scenes.extend(by_reference("../private/secret.zarr").scenes);
+    mixed
+        .scenes
+        .extend(by_reference("../private/secret.zarr").scenes);
     let e = h.search.submit_batch(mixed).await.expect_err("mixed");
     assert_eq!(e.code(), Code::PermissionDenied);
-    assert!(e.message().starts_with("scenes[1].dataset.dataset_path: "), "{}", e.message());
+    assert!(
+        e.message().starts_with("scenes[1].dataset.dataset_path: "),
+        "{}",
+        e.message()
+    );
     assert_eq!(h.count("batches").await, 0);
 
     // Inside the root: relative and absolute references search, and the canonical path is
     // what the batch keeps (the trainer reads it there).
     let canonical = l.root.join("synth.zarr").canonicalize().expect("canonical");
-    for (i, r) in ["synth.zarr".to_string(), outside(&l.root.join("synth.zarr"))]
-        .iter()
-        .enumerate()
+    for (i, r) in [
+        "synth.zarr".to_string(),
+        outside(&l.root.join("synth.zarr")),
+    ]
+    .iter()
+    .enumerate()
     {
         let b = h
             .search
@@ -142,11 +147,12 @@ async fn references_outside_the_roots_are_refused_and_write_nothing() {
             .unwrap_or_else(|e| panic!("{r}: {e:?}"))
             .into_inner();
         assert_eq!(h.count("batches").await, i as i64 + 1);
-        let stored: String = sqlx::query_scalar("SELECT dataset_path FROM scenes WHERE batch_id = ?")
-            .bind(&b.batch_id)
-            .fetch_one(h.coordinator.store.pool())
-            .await
-            .expect("scene");
+        let stored: String =
+            sqlx::query_scalar("SELECT dataset_path FROM scenes WHERE batch_id = ?")
+                .bind(&b.batch_id)
+                .fetch_one(h.coordinator.store.pool())
+                .await
+                .expect("scene");
         assert_eq!(stored, canonical.to_string_lossy());
     }
     // Missing inside the root: an ordinary InvalidArgument (existence inside is no secret).

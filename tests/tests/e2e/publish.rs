@@ -7,6 +7,7 @@ use std::net::SocketAddr;
 
 use drfsearch_coordinator::Config;
 use drfsearch_proto::MAX_MESSAGE_BYTES;
+use drfsearch_proto::client::{Channel, without_token};
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_sim::zarr::ZarrDataset;
@@ -15,7 +16,6 @@ use drfsearch_worker::policy::train::windows_from_scene;
 use drfsearch_worker::policy::{
     Device, HeadKind, Manifest, ModelConfig, Preset, TrainConfig, Trainer,
 };
-use drfsearch_proto::client::{Channel, without_token};
 
 use super::distributed::{RunningCoordinator, loopback};
 

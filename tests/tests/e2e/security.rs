@@ -62,8 +62,10 @@ impl Ca {
     fn sign(&self, names: &[&str], usage: ExtendedKeyUsagePurpose) -> Pem {
         let mut p = CertificateParams::new(names.iter().map(|s| s.to_string()).collect::<Vec<_>>())
             .expect("params");
-        p.distinguished_name
-            .push(DnType::CommonName, names.first().copied().unwrap_or("client"));
+        p.distinguished_name.push(
+            DnType::CommonName,
+            names.first().copied().unwrap_or("client"),
+        );
         p.extended_key_usages = vec![usage];
         let key = KeyPair::generate().expect("key");
         let cert = p.signed_by(&key, &*self.issuer).expect("sign");
@@ -77,14 +79,18 @@ impl Ca {
 fn tokens() -> Tokens {
     let mut t = Tokens::default();
     t.add(Role::Client, CLIENT, "test").expect("client");
-    t.add(Role::Client, CLIENT_ROTATED, "test").expect("client 2");
+    t.add(Role::Client, CLIENT_ROTATED, "test")
+        .expect("client 2");
     t.add(Role::Worker, WORKER, "test").expect("worker");
     t.add(Role::Admin, ADMIN, "test").expect("admin");
     t
 }
 
 fn server_tls(ca: &Ca, client_ca: Option<&Ca>) -> ServerTls {
-    let server = ca.sign(&["127.0.0.1", "localhost"], ExtendedKeyUsagePurpose::ServerAuth);
+    let server = ca.sign(
+        &["127.0.0.1", "localhost"],
+        ExtendedKeyUsagePurpose::ServerAuth,
+    );
     ServerTls {
         cert_pem: server.cert.into_bytes(),
         key_pem: server.key.into_bytes(),
@@ -102,7 +108,10 @@ fn security(token: Option<&str>, ca: &Ca, identity: Option<&Pem>) -> ClientSecur
     }
 }
 
-async fn channel(s: &Server, security: &ClientSecurity) -> Result<Channel, tonic::transport::Error> {
+async fn channel(
+    s: &Server,
+    security: &ClientSecurity,
+) -> Result<Channel, tonic::transport::Error> {
     let endpoint = security
         .endpoint(&format!("https://{}", s.addr))
         .expect("endpoint")
@@ -115,7 +124,10 @@ async fn clients(
     security: &ClientSecurity,
 ) -> (SearchServiceClient<Channel>, WorkServiceClient<Channel>) {
     let ch = channel(s, security).await.expect("connect over TLS");
-    (SearchServiceClient::new(ch.clone()), WorkServiceClient::new(ch))
+    (
+        SearchServiceClient::new(ch.clone()),
+        WorkServiceClient::new(ch),
+    )
 }
 
 fn register_request() -> pb::RegisterWorkerRequest {
@@ -229,7 +241,9 @@ async fn tokens_decide_who_may_call_what_over_tls() {
         .expect("admin on WorkService");
 
     // Health stays open: a probe carries no token.
-    let ch = channel(&s, &security(None, &ca, None)).await.expect("connect");
+    let ch = channel(&s, &security(None, &ca, None))
+        .await
+        .expect("connect");
     let status = tonic_health::pb::health_client::HealthClient::new(ch)
         .check(tonic_health::pb::HealthCheckRequest {
             service: "drfsearch.v1.SearchService".into(),
@@ -242,7 +256,9 @@ async fn tokens_decide_who_may_call_what_over_tls() {
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
     // Reflection is off in this server.
-    let ch = channel(&s, &security(None, &ca, None)).await.expect("connect");
+    let ch = channel(&s, &security(None, &ca, None))
+        .await
+        .expect("connect");
     let mut grpc = tonic::client::Grpc::new(ch);
     grpc.ready().await.expect("ready");
     let e = grpc
@@ -302,7 +318,11 @@ async fn mutual_tls_refuses_a_worker_without_a_client_certificate() {
         .await
         .expect_err("no client certificate");
     assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
-    assert!(e.message().contains("client certificate"), "{}", e.message());
+    assert!(
+        e.message().contains("client certificate"),
+        "{}",
+        e.message()
+    );
     // A certificate from another CA fails the handshake (or the first call).
     let foreign = ca.sign(&["intruder"], ExtendedKeyUsagePurpose::ClientAuth);
     match channel(&s, &security(Some(WORKER), &ca, Some(&foreign))).await {
@@ -364,11 +384,7 @@ async fn a_real_worker_searches_through_token_tls_and_client_certificate() {
     let (mut search, _) = clients(&s, &security(Some(CLIENT), &ca, None)).await;
     let mut req = request(2, 2, "real-worker");
     req.policy_version = "replay".into();
-    let b = search
-        .submit_batch(req)
-        .await
-        .expect("submit")
-        .into_inner();
+    let b = search.submit_batch(req).await.expect("submit").into_inner();
     let cert = workers_ca.sign(&["worker-1"], ExtendedKeyUsagePurpose::ClientAuth);
     let cfg = WorkerConfig {
         coordinator: format!("https://{}", s.addr),

@@ -17,11 +17,11 @@
 use std::path::{Path, PathBuf};
 
 use drfsearch_proto::MAX_MESSAGE_BYTES;
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use tonic::Code;
-use drfsearch_proto::client::Channel;
 
 use super::checkpoint::Manifest;
 use super::{IlPolicy, InferenceOptions};

@@ -4,8 +4,8 @@
 
 use std::sync::RwLock;
 
-use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_proto::client::Channel;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 
 use super::config::WorkerConfig;
 use super::ids::WorkerId;

@@ -15,11 +15,11 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_sim::rollout::{EgoPolicy, ScriptedEgo};
 use tokio::sync::Mutex;
-use drfsearch_proto::client::Channel;
 use tracing::info;
 
 use super::error::ShardError;

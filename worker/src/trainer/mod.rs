@@ -20,12 +20,12 @@ pub mod round;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use drfsearch_proto::client::{Channel, ClientSecurity};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use drfsearch_sim::augment::NamedBehaviour;
 use tokio_util::sync::CancellationToken;
-use drfsearch_proto::client::{Channel, ClientSecurity};
 use tracing::{Instrument, info, info_span, warn};
 
 use crate::policy::TrainConfig;

@@ -6,13 +6,13 @@ use std::sync::Arc;
 
 use drfsearch_coordinator::clock::SharedClock;
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, serve};
+use drfsearch_proto::client::{Channel, without_token};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use sha2::{Digest, Sha256};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
-use drfsearch_proto::client::{Channel, without_token};
 
 pub const POLICY: &str = "il-v1";
 pub const WEIGHTS: &[u8] = b"fake safetensors weights for tests";
