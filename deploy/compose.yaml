@@ -51,6 +51,8 @@ services:
       - --listen=0.0.0.0:50051
       - --db=/var/lib/drfsearch/db/results.db
       - --metrics-listen=0.0.0.0:9100
+      # Dataset references resolve only under this folder (the read-only mount below).
+      - --dataset-root=/data
     volumes:
       - results:/var/lib/drfsearch/db
       - ${DRFSEARCH_DATA_DIR:-../../shared/data}:/data:ro

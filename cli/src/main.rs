@@ -53,6 +53,9 @@ enum Command {
     Synth(cmd::synth::Args),
     /// Run the coordinator: gRPC services on a port, SQLite database, reaper.
     Coordinator(cmd::coordinator::Args),
+    /// Copy a coordinator's database consistently while it runs (SQLite `VACUUM INTO` a
+    /// temporary file, checked, then renamed over `--out`).
+    Backup(cmd::backup::Args),
     /// Run a search worker that pulls shards from a coordinator.
     Worker(cmd::worker::Args),
     /// Ask a server's gRPC health service whether it serves: prints SERVING and exits 0, or
@@ -108,6 +111,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Critical(a) => cmd::critical::run(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),
+        Command::Backup(a) => cmd::backup::run(a),
         Command::Worker(a) => cmd::worker::run(a),
         Command::Health(a) => cmd::health::run(a),
         Command::Submit(a) => cmd::submit::run(a),

@@ -3,19 +3,25 @@
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
 //! rounds and re-validation over gRPC (`rounds`), grpcurl against reflection and health
-//! (`grpcurl`), the closed cycle with a real trainer
-//! (`trainer`) and a worker stopped while it registers again (`worker_shutdown`).
+//! (`grpcurl`), who may fail or complete a leased shard (`lease_ownership`), tokens, TLS and
+//! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
+//! (`backup`), the IL search with shared worlds and the pinned forward hashes (`il_search`), the
+//! closed cycle with a real trainer (`trainer`) and a worker stopped while it registers again
+//! (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
 mod e2e {
+    mod backup;
     mod coordinator_grpc;
+    mod dataset_roots;
     mod distributed;
     mod grpcurl;
     mod il_distributed;
     mod il_search;
     mod inline_submit;
     mod l5kit_reader;
+    mod lease_ownership;
     mod metrics;
     mod policy;
     mod publish;
@@ -23,6 +29,7 @@ mod e2e {
     mod reference_behaviours;
     mod rounds;
     mod search;
+    mod security;
     mod trainer;
     mod worker_shutdown;
 }

@@ -11,10 +11,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use prost::Message;
-use tonic::transport::Channel;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
 use crate::common::{Steps, progress};
@@ -92,10 +92,16 @@ pub struct BatchArgs {
 }
 
 impl BatchArgs {
-    /// The request; the dataset is `--data` or the sample found at run time ([`crate::dataset`]).
-    pub fn request(&self) -> Result<pb::SubmitBatchRequest, crate::dataset::NoDefaultDataset> {
+    /// The dataset the batch's references name, as an absolute path: `--data` or the sample
+    /// found at run time ([`crate::dataset`]).
+    pub fn data_path(&self) -> Result<PathBuf, crate::dataset::NoDefaultDataset> {
         let data = crate::dataset::dataset_or_default(self.data.as_deref())?;
-        let data = std::path::absolute(&data).unwrap_or(data);
+        Ok(std::path::absolute(&data).unwrap_or(data))
+    }
+
+    /// The request.
+    pub fn request(&self) -> Result<pb::SubmitBatchRequest, crate::dataset::NoDefaultDataset> {
+        let data = self.data_path()?;
         let mut scenes = Vec::new();
         for scene in &self.scenes.0 {
             for start in &self.start.0 {

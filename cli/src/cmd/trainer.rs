@@ -132,6 +132,7 @@ pub fn config(
         work_dir,
         settings: options.settings()?,
         rpc_timeout: Duration::from_secs(120),
+        security: Default::default(),
     })
 }
 
@@ -179,7 +180,8 @@ pub fn print_event(e: TrainerEvent) {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let cfg = config(&a.options, &a.coordinator.url, &a.name, a.work_dir.clone())?;
+    let mut cfg = config(&a.options, &a.coordinator.url, &a.name, a.work_dir.clone())?;
+    cfg.security = a.coordinator.security()?;
     runtime()?.block_on(async move {
         if let Some(addr) = a.metrics_listen {
             drfsearch_worker::telemetry::install_prometheus(addr)?;

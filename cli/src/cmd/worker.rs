@@ -63,6 +63,7 @@ impl WorkerOptions {
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_s),
             rpc_timeout: d.rpc_timeout,
             scenario_cache: self.scenario_cache,
+            security: Default::default(),
         };
         cfg.validate()?;
         Ok(cfg)
@@ -85,7 +86,8 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
+    let mut cfg = a.options.config(&a.coordinator.url, a.name.clone())?;
+    cfg.security = a.coordinator.security()?;
     runtime()?.block_on(async move {
         if let Some(addr) = a.metrics_listen {
             drfsearch_worker::telemetry::install_prometheus(addr)?;

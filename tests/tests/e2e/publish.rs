@@ -7,6 +7,7 @@ use std::net::SocketAddr;
 
 use drfsearch_coordinator::Config;
 use drfsearch_proto::MAX_MESSAGE_BYTES;
+use drfsearch_proto::client::{Channel, without_token};
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_sim::zarr::ZarrDataset;
@@ -15,17 +16,17 @@ use drfsearch_worker::policy::train::windows_from_scene;
 use drfsearch_worker::policy::{
     Device, HeadKind, Manifest, ModelConfig, Preset, TrainConfig, Trainer,
 };
-use tonic::transport::Channel;
 
 use super::distributed::{RunningCoordinator, loopback};
 
 /// Both clients of the coordinator at `addr`, with the drfsearch message limit.
 async fn clients(addr: SocketAddr) -> (SearchServiceClient<Channel>, WorkServiceClient<Channel>) {
-    let ch = Channel::from_shared(format!("http://{addr}"))
+    let ch = tonic::transport::Channel::from_shared(format!("http://{addr}"))
         .expect("uri")
         .connect()
         .await
         .expect("connect");
+    let ch = without_token(ch);
     (
         SearchServiceClient::new(ch.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)

@@ -31,7 +31,6 @@ use tokio::task::JoinSet;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
-use tonic::transport::Endpoint;
 use tracing::{Instrument, debug, info, info_span, warn};
 
 use super::config::WorkerConfig;
@@ -56,15 +55,13 @@ pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<()
         path: config.policy_cache_dir.clone(),
         cause: source,
     })?;
-    let endpoint = Endpoint::from_shared(config.coordinator.clone())
-        .map_err(|source| WorkerError::Endpoint {
-            endpoint: config.coordinator.clone(),
-            source,
-        })?
+    let endpoint = config
+        .security
+        .endpoint(&config.coordinator)?
         .connect_timeout(config.rpc_timeout)
         .timeout(config.rpc_timeout)
         .tcp_nodelay(true);
-    let channel = endpoint.connect_lazy();
+    let channel = config.security.connect_lazy(endpoint);
     let client = WorkServiceClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -125,6 +122,9 @@ async fn register(
 #[derive(Debug)]
 struct Active {
     revoke: CancellationToken,
+    /// The lease's attempt: every report names it, and the coordinator hears only the holder
+    /// at the granted attempt (a hand-back naming another is ignored as stale).
+    attempt: u32,
 }
 
 /// A lease waiting for a slot, with its scenario window resolved on arrival.
@@ -301,6 +301,7 @@ impl Loop {
             id.clone(),
             Active {
                 revoke: CancellationToken::new(),
+                attempt: lease.attempt,
             },
         );
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
@@ -367,12 +368,12 @@ impl Loop {
         self.stop.cancel();
         self.tasks.abort_all();
         let failure = pb::ShardFailure::from(&ShardError::Shutdown);
-        for id in self.active.keys() {
+        for (id, active) in &self.active {
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {
                 worker_id: self.ctx.worker_id().into(),
                 shard_id: id.into(),
-                attempt: 0,
+                attempt: active.attempt,
                 outcome: Some(pb::complete_shard_request::Outcome::Failure(
                     failure.clone(),
                 )),
