@@ -178,11 +178,9 @@ fn seeded_forward_passes_give_the_pinned_bits_on_every_cpu() {
         let model = seeded(preset, 7);
         let folded = FoldedWeights::new(&model).expect("fold");
         let (fast, plain) = probe::with_views(&ws, 2, |views| {
-            let mut fb = FeatureBatch::new(model.config().features);
-            for v in views {
-                fb.push(v);
-            }
-            let inputs = fb.pack(&Device::Cpu).expect("pack");
+            let inputs = FeatureBatch::new(model.config().features)
+                .pack_views(views, &Device::Cpu)
+                .expect("pack");
             let fast: Vec<f32> = model
                 .forward_folded(&inputs, &folded)
                 .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))

@@ -139,6 +139,25 @@ fn register_request() -> pb::RegisterWorkerRequest {
     }
 }
 
+/// A coordinator wanting tokens, TLS (server certificate from the first CA) and, on
+/// WorkService, a client certificate from the second (the workers' CA).
+async fn start_mutual_tls(dir: &std::path::Path) -> (Server, Ca, Ca) {
+    let ca = Ca::new("drfsearch test CA");
+    let workers_ca = Ca::new("drfsearch workers CA");
+    let s = start_server(
+        &dir.join("r.db"),
+        test_config(),
+        None,
+        ServeOptions {
+            tokens: tokens(),
+            tls: Some(server_tls(&ca, Some(&workers_ca))),
+            reflection: true,
+        },
+    )
+    .await;
+    (s, ca, workers_ca)
+}
+
 async fn batches(s: &Server) -> i64 {
     sqlx::query_scalar("SELECT COUNT(*) FROM batches")
         .fetch_one(s.coordinator.store.pool())
@@ -298,19 +317,7 @@ async fn tokens_decide_who_may_call_what_over_tls() {
 #[tokio::test]
 async fn mutual_tls_refuses_a_worker_without_a_client_certificate() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let ca = Ca::new("drfsearch test CA");
-    let workers_ca = Ca::new("drfsearch workers CA");
-    let s = start_server(
-        &dir.path().join("r.db"),
-        test_config(),
-        None,
-        ServeOptions {
-            tokens: tokens(),
-            tls: Some(server_tls(&ca, Some(&workers_ca))),
-            reflection: true,
-        },
-    )
-    .await;
+    let (s, ca, workers_ca) = start_mutual_tls(dir.path()).await;
     // A worker token but no client certificate: refused.
     let (_, mut work) = clients(&s, &security(Some(WORKER), &ca, None)).await;
     let e = work
@@ -355,19 +362,7 @@ async fn mutual_tls_refuses_a_worker_without_a_client_certificate() {
 #[tokio::test]
 async fn a_real_worker_searches_through_token_tls_and_client_certificate() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let ca = Ca::new("drfsearch test CA");
-    let workers_ca = Ca::new("drfsearch workers CA");
-    let s = start_server(
-        &dir.path().join("r.db"),
-        test_config(),
-        None,
-        ServeOptions {
-            tokens: tokens(),
-            tls: Some(server_tls(&ca, Some(&workers_ca))),
-            reflection: true,
-        },
-    )
-    .await;
+    let (s, ca, workers_ca) = start_mutual_tls(dir.path()).await;
     let pkg = PolicyPackage::scripted("replay");
     s.coordinator
         .store

@@ -423,6 +423,19 @@ impl FeatureBatch {
         }
     }
 
+    /// The model inputs of exactly `views` (what was accumulated before is dropped).
+    pub fn pack_views(
+        &mut self,
+        views: &[StepView<'_>],
+        device: &Device,
+    ) -> Result<ModelInputs, Error> {
+        self.clear();
+        for v in views {
+            self.push(v);
+        }
+        self.pack(device)
+    }
+
     /// Packs the accumulated instances into model inputs on `device`.
     pub fn pack(&mut self, device: &Device) -> Result<ModelInputs, Error> {
         let (slots, points) = (self.slots, self.points);

@@ -54,11 +54,7 @@ pub(crate) fn plan_with(
         return Ok(());
     }
     let began = Instant::now();
-    batch.clear();
-    for v in views {
-        batch.push(v);
-    }
-    let inputs = batch.pack(device)?;
+    let inputs = batch.pack_views(views, device)?;
     let packed = Instant::now();
     timing.features += packed - began;
     let out = match folded {
@@ -170,11 +166,7 @@ impl IlPolicy {
     /// Raw network outputs for `views`, `(views.len(), outputs)` row-major.
     pub fn predict(&self, views: &[StepView<'_>]) -> Result<Vec<f32>, Error> {
         self.run(|batch| {
-            batch.clear();
-            for v in views {
-                batch.push(v);
-            }
-            let inputs = batch.pack(&self.device)?;
+            let inputs = batch.pack_views(views, &self.device)?;
             let out = self.model.forward_folded(&inputs, &self.folded)?;
             Ok(out.flatten_all()?.to_vec1()?)
         })
