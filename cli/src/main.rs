@@ -88,6 +88,11 @@ enum Command {
     /// Time the same batch with `up` and 1, 2, ... workers and in process (one thread), check
     /// the results are bit-identical, and print the speed-up and overhead ratios.
     BenchUp(cmd::bench_up::Args),
+    /// Crash-safety check on loopback: a coordinator and N worker processes search a batch
+    /// while workers are SIGKILLed every few seconds and the coordinator is killed and
+    /// restarted; then every result is checked stored exactly once and bit-identical to the
+    /// in-process search.
+    Chaos(cmd::chaos::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -125,6 +130,7 @@ fn main() -> anyhow::Result<()> {
         Command::Rounds(a) => cmd::rounds::run_rounds(a),
         Command::Retrain(a) => cmd::rounds::run_retrain(a),
         Command::BenchUp(a) => cmd::bench_up::run(a),
+        Command::Chaos(a) => cmd::chaos::run(a),
     }
 }
 

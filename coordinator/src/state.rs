@@ -15,6 +15,7 @@ use crate::datasets::DatasetRoot;
 use crate::error::{Error, Result};
 use crate::ids::SceneId;
 use crate::service::lease::LeaseTemplate;
+use crate::service::watch::BatchFeeds;
 use crate::store::Store;
 
 /// Lease payloads kept in memory at most: one per scene being worked on, each a few hundred kB
@@ -65,6 +66,8 @@ pub struct Coordinator {
     pub clock: SharedClock,
     /// Bumped after every write that changes a batch's progress.
     changes: watch::Sender<u64>,
+    /// WatchBatch's feeds, one per watched batch.
+    pub(crate) feeds: BatchFeeds,
     payloads: PayloadCache,
 }
 
@@ -99,6 +102,7 @@ impl Coordinator {
             dataset_roots: Arc::new(dataset_roots),
             clock,
             changes: watch::channel(0).0,
+            feeds: BatchFeeds::default(),
             payloads: PayloadCache::new(PAYLOAD_CACHE),
         }))
     }
@@ -107,9 +111,14 @@ impl Coordinator {
         self.clock.now_ms()
     }
 
-    /// Wakes every WatchBatch stream.
+    /// Wakes every WatchBatch feed.
     pub fn notify(&self) {
         self.changes.send_modify(|v| *v = v.wrapping_add(1));
+    }
+
+    /// WatchBatch feeds running now: one per batch being watched, however many streams.
+    pub fn watch_feeds(&self) -> usize {
+        self.feeds.len()
     }
 
     pub fn subscribe(&self) -> watch::Receiver<u64> {

@@ -10,19 +10,15 @@
 //! registration, the policy download, every lease round trip and result write.
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::Context;
-use drfsearch_coordinator::ids::ShardId;
-use drfsearch_coordinator::store::leases::Lease;
-use drfsearch_coordinator::{BatchId, Coordinator};
+use drfsearch_coordinator::BatchId;
 use drfsearch_proto::v1 as pb;
-use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use drfsearch_sim::search::{CombinationResult, run_shard};
-use drfsearch_worker::service::ShardTask;
-use drfsearch_worker::service::policy_cache::PolicyCache;
+use drfsearch_sim::search::CombinationResult;
 
-use crate::cmd::client::{MAX_MESSAGE_BYTES, connect, runtime, status};
+use crate::cmd::client::{connect, runtime, status};
+use crate::cmd::reference;
 use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
@@ -110,24 +106,11 @@ async fn embedded(
     db: &Path,
     inproc: bool,
 ) -> anyhow::Result<(Run, Option<(f64, Vec<Vec<CombinationResult>>)>)> {
-    let d = drfsearch_coordinator::Config::default();
     let cfg = CoordinatorConfigArgs {
-        db: db.to_path_buf(),
         shard_size: a.shard_size,
-        max_agents: d.max_agents,
-        default_agents: d.default_agents,
-        max_steps: d.max_steps,
-        max_scenes: d.max_scenes_per_batch,
-        lease_s: d.lease_duration.as_secs_f64(),
-        max_attempts: d.max_attempts,
-        reaper_ms: d.reaper_interval.as_millis() as u64,
         idle_poll_ms: Some(a.idle_poll_ms),
-        no_builtin_policies: false,
-        register_checkpoint: None,
-        round_trigger: d.round_trigger,
-        round_lease_s: d.round_lease_duration.as_secs_f64(),
-        max_generations: d.max_generations,
         dataset_roots: vec![a.batch.data_path()?],
+        ..CoordinatorConfigArgs::defaults(db.to_path_buf())
     };
     let mut embedded = Embedded::start(&cfg, 0, &a.worker, n, "bench-worker").await?;
     let (c, url) = (embedded.coordinator.clone(), embedded.url.clone());
@@ -165,84 +148,13 @@ async fn embedded(
     );
     embedded.stop_workers().await;
     let id = BatchId(batch.batch_id);
-    let results = stored_results(&c, &id).await?;
+    let results = reference::stored_results(&c, &id).await?;
     let baseline = if inproc {
-        Some(in_process(&c, &id, &url, a).await?)
+        Some(reference::in_process(&c, &id, &url, &a.worker).await?)
     } else {
         None
     };
     drop(c);
     embedded.stop().await?;
     Ok((Run { secs, results }, baseline))
-}
-
-async fn stored_results(
-    c: &Coordinator,
-    batch: &BatchId,
-) -> anyhow::Result<Vec<Vec<CombinationResult>>> {
-    let mut out = Vec::new();
-    for s in c.store.scenes(batch).await? {
-        let total = u32::try_from(s.total_combinations)?;
-        let stored = c.store.scene_results(s.id, 0, total, false).await?;
-        let decoded = stored
-            .iter()
-            .map(|r| {
-                CombinationResult::try_from(r).map_err(|e| {
-                    anyhow::anyhow!("stored result {} of scene {}: {e}", r.index, s.id)
-                })
-            })
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        out.push(decoded);
-    }
-    Ok(out)
-}
-
-/// The same scenes searched in process on one thread: each scene's whole range in one
-/// `run_shard` call, its inputs decoded from the lease the coordinator would send.
-async fn in_process(
-    c: &Coordinator,
-    batch: &BatchId,
-    url: &str,
-    a: &Args,
-) -> anyhow::Result<(f64, Vec<Vec<CombinationResult>>)> {
-    let channel = tonic::transport::Endpoint::from_shared(url.to_string())?
-        .connect()
-        .await?;
-    let mut work = WorkServiceClient::new(drfsearch_proto::client::without_token(channel))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let cache_dir = tempfile::tempdir()?;
-    let cache = PolicyCache::new(cache_dir.path().to_path_buf(), a.worker.threads);
-    let mut tasks = Vec::new();
-    for s in c.store.scenes(batch).await? {
-        let lease = Lease {
-            shard: ShardId(0),
-            scene: s.id,
-            batch: batch.clone(),
-            start: 0,
-            end: s.total_combinations,
-            attempt: 1,
-            deadline_ms: 0,
-        };
-        let wire = drfsearch_coordinator::service::lease::lease_to_pb(c, &lease, true).await?;
-        tasks.push(ShardTask::from_lease(&wire, a.worker.batch)?);
-    }
-    let mut elapsed = Duration::ZERO;
-    let mut out = Vec::new();
-    for t in tasks {
-        let policy = cache.get(&t.policy, &mut work).await?;
-        let started = Instant::now();
-        let results = tokio::task::block_in_place(|| {
-            run_shard(
-                &t.scenario,
-                &t.agents,
-                &t.config,
-                policy.as_ref(),
-                t.range.clone(),
-            )
-        })?;
-        elapsed += started.elapsed();
-        out.push(results);
-    }
-    Ok((elapsed.as_secs_f64(), out))
 }

@@ -3,6 +3,7 @@
 pub mod augment;
 pub mod backup;
 pub mod bench_up;
+pub mod chaos;
 pub mod client;
 pub mod coordinator;
 pub mod critical;
@@ -13,6 +14,7 @@ pub mod health;
 pub mod inspect;
 pub mod policies;
 pub mod policy;
+pub mod reference;
 pub mod render;
 pub mod results;
 pub mod rounds;

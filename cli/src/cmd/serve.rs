@@ -97,6 +97,29 @@ pub struct CoordinatorConfigArgs {
 pub const LOOPBACK_IDLE_POLL: Duration = Duration::from_millis(50);
 
 impl CoordinatorConfigArgs {
+    /// Every setting at its default, on database `db` (`bench-up`, `chaos`).
+    pub fn defaults(db: PathBuf) -> CoordinatorConfigArgs {
+        let d = Config::default();
+        CoordinatorConfigArgs {
+            db,
+            shard_size: d.shard_size,
+            max_agents: d.max_agents,
+            default_agents: d.default_agents,
+            max_steps: d.max_steps,
+            max_scenes: d.max_scenes_per_batch,
+            lease_s: d.lease_duration.as_secs_f64(),
+            max_attempts: d.max_attempts,
+            reaper_ms: d.reaper_interval.as_millis() as u64,
+            idle_poll_ms: None,
+            no_builtin_policies: false,
+            register_checkpoint: None,
+            round_trigger: d.round_trigger,
+            round_lease_s: d.round_lease_duration.as_secs_f64(),
+            max_generations: d.max_generations,
+            dataset_roots: Vec::new(),
+        }
+    }
+
     /// These settings with `roots` as the dataset roots unless some were given (`up`,
     /// `bench-up` and `cycle`: the datasets they submit).
     pub fn with_default_roots(&self, roots: &[&Path]) -> CoordinatorConfigArgs {

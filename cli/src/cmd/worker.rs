@@ -44,6 +44,24 @@ pub struct WorkerOptions {
 }
 
 impl WorkerOptions {
+    /// These settings as `drfsearch worker` flags (`chaos` starts worker processes with them;
+    /// the policy cache is the caller's to choose).
+    pub fn to_args(&self) -> Vec<String> {
+        [
+            ("--capacity", self.capacity.to_string()),
+            ("--prefetch", self.prefetch.to_string()),
+            ("--poll-interval-ms", self.poll_interval_ms.to_string()),
+            ("--max-poll-wait-ms", self.max_poll_wait_ms.to_string()),
+            ("--threads", self.threads.to_string()),
+            ("--batch", self.batch.to_string()),
+            ("--scenario-cache", self.scenario_cache.to_string()),
+            ("--drain-timeout-s", self.drain_timeout_s.to_string()),
+        ]
+        .into_iter()
+        .flat_map(|(flag, value)| [flag.to_string(), value])
+        .collect()
+    }
+
     pub fn config(&self, coordinator: &str, name: Option<String>) -> anyhow::Result<WorkerConfig> {
         anyhow::ensure!(
             self.drain_timeout_s.is_finite() && self.drain_timeout_s >= 0.0,

@@ -2,9 +2,17 @@
 //! and N fake workers that return precomputed results instantly. Reports the sustained rate of
 //! combination results persisted per second and the PollWork latency percentiles.
 //!
-//! `coordinator-bench [scenes=16] [agents=10] [shard_size=256] [workers=8]`
+//! `coordinator-bench [scenes=16] [agents=10] [shard_size=256] [workers=8] [watchers=0]
+//! [submitters=0]`
+//!
+//! The load check: `watchers` WatchBatch streams follow the batch from its submit to its end
+//! and `submitters` clients each submit [`BATCHES_PER_SUBMITTER`] small batches while it runs
+//! (the fake workers search those too). Reported beside the figures above: the CPU time of the
+//! coordinator's threads (its runtime and SQLite's) from `/proc/self/task`, and the events the
+//! streams received.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use drfsearch_coordinator::store::policies::sha256_hex;
@@ -14,6 +22,9 @@ use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::Channel;
+
+/// Batches each submitter of the load check submits (one scene each, M = 4).
+const BATCHES_PER_SUBMITTER: usize = 5;
 
 fn arg(i: usize, default: u64) -> u64 {
     std::env::args()
@@ -112,6 +123,7 @@ async fn fake_worker(
     addr: std::net::SocketAddr,
     i: usize,
     tpl: Arc<pb::CombinationResult>,
+    submitting: Arc<AtomicBool>,
 ) -> Result<Seen, Box<dyn std::error::Error + Send + Sync>> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .tcp_nodelay(true)
@@ -146,6 +158,11 @@ async fn fake_worker(
         let took = t.elapsed();
         let Some(lease) = r.leases.into_iter().next() else {
             seen.empty.push(took);
+            if submitting.load(Ordering::Acquire) {
+                // The load check's submitters are still adding batches.
+                tokio::time::sleep(Duration::from_millis(5)).await;
+                continue;
+            }
             break;
         };
         if seen.first.is_none() {
@@ -174,6 +191,85 @@ async fn fake_worker(
     Ok(seen)
 }
 
+/// CPU seconds of this process's threads whose names start with one of `prefixes`
+/// (utime + stime of `/proc/self/task/*/stat`, at the kernel's 100 ticks per second).
+fn thread_cpu_s(prefixes: &[&str]) -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return f64::NAN;
+    };
+    let mut ticks = 0u64;
+    for t in tasks.flatten() {
+        let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
+        if !prefixes.iter().any(|p| comm.starts_with(p)) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(t.path().join("stat")).unwrap_or_default();
+        // Fields after the parenthesised name: state is field 3, utime 14, stime 15.
+        let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        let get = |i: usize| {
+            f.get(i - 3)
+                .and_then(|v| v.parse::<u64>().ok())
+                .unwrap_or(0)
+        };
+        ticks += get(14) + get(15);
+    }
+    ticks as f64 / 100.0
+}
+
+/// A WatchBatch stream followed to its end: the events it received.
+async fn watcher(
+    addr: std::net::SocketAddr,
+    batch: String,
+) -> Result<usize, Box<dyn std::error::Error + Send + Sync>> {
+    let channel = Channel::from_shared(format!("http://{addr}"))?
+        .connect()
+        .await?;
+    let mut search = SearchServiceClient::new(channel);
+    let mut events = search
+        .watch_batch(pb::WatchBatchRequest { batch_id: batch })
+        .await?
+        .into_inner();
+    let mut n = 0;
+    while let Some(e) = events.message().await? {
+        n += 1;
+        if e.finished {
+            break;
+        }
+    }
+    Ok(n)
+}
+
+/// One submitter of the load check: [`BATCHES_PER_SUBMITTER`] one-scene batches, one after
+/// the other, on its own connection.
+async fn submitter(
+    addr: std::net::SocketAddr,
+    steps: u32,
+) -> Result<Vec<Duration>, Box<dyn std::error::Error + Send + Sync>> {
+    let channel = Channel::from_shared(format!("http://{addr}"))?
+        .connect()
+        .await?;
+    let mut search = SearchServiceClient::new(channel);
+    let mut took = Vec::new();
+    for _ in 0..BATCHES_PER_SUBMITTER {
+        let t = Instant::now();
+        search
+            .submit_batch(pb::SubmitBatchRequest {
+                scenes: vec![scene(6, steps as usize + 14, steps)],
+                settings: Some(pb::SearchSettings {
+                    agents: 4,
+                    steps,
+                    ..Default::default()
+                }),
+                policy_version: "bench".into(),
+                ..Default::default()
+            })
+            .await?;
+        took.push(t.elapsed());
+    }
+    Ok(took)
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -186,6 +282,10 @@ fn pct(v: &[Duration], p: f64) -> f64 {
     let i = ((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1;
     ms(v[i])
 }
+
+/// Thread names of the coordinator's side: its runtime (named below) and sqlx's SQLite
+/// workers.
+const COORDINATOR_THREADS: &[&str] = &["coordinator", "sqlx-sqlite"];
 
 fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     // The coordinator gets its own runtime (as its own process would): the fake workers'
@@ -203,6 +303,8 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let agents = arg(2, 10) as u32;
     let shard_size = arg(3, 256);
     let workers = arg(4, 8) as usize;
+    let watchers = arg(5, 0) as usize;
+    let submitters = arg(6, 0) as usize;
     let steps = 40;
     let dir = std::env::temp_dir().join(format!("drfsearch-bench-{}", uuid::Uuid::new_v4()));
     std::fs::create_dir_all(&dir)?;
@@ -253,10 +355,23 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
             .into_inner();
         let submit_s = t0.elapsed().as_secs_f64();
         let tpl = Arc::new(template(steps));
-        let start = Instant::now();
-        let tasks: Vec<_> = (0..workers)
-            .map(|i| tokio::spawn(fake_worker(addr, i, tpl.clone())))
+        let watching: Vec<_> = (0..watchers)
+            .map(|_| tokio::spawn(watcher(addr, batch.batch_id.clone())))
             .collect();
+        let submitting = Arc::new(AtomicBool::new(submitters > 0));
+        let submitted: Vec<_> = (0..submitters)
+            .map(|_| tokio::spawn(submitter(addr, steps)))
+            .collect();
+        let start = Instant::now();
+        let cpu0 = thread_cpu_s(COORDINATOR_THREADS);
+        let tasks: Vec<_> = (0..workers)
+            .map(|i| tokio::spawn(fake_worker(addr, i, tpl.clone(), submitting.clone())))
+            .collect();
+        let mut submits = Vec::new();
+        for t in submitted {
+            submits.extend(t.await??);
+        }
+        submitting.store(false, Ordering::Release);
         let mut all = Seen::default();
         let mut firsts = Vec::new();
         for t in tasks {
@@ -266,15 +381,22 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
             all.empty.extend(s.empty);
         }
         let wall = start.elapsed().as_secs_f64();
+        let cpu = thread_cpu_s(COORDINATOR_THREADS) - cpu0;
+        let mut events = 0;
+        for t in watching {
+            events += t.await??;
+        }
+        submits.sort();
         Ok::<_, Box<dyn std::error::Error + Send + Sync>>((
             batch.total_combinations,
             submit_s,
             wall,
             all,
             firsts,
+            (cpu, events, submits),
         ))
     })?;
-    let (total, submit_s, wall, mut all, mut firsts) = report;
+    let (total, submit_s, wall, mut all, mut firsts, (cpu, events, submits)) = report;
     let stored: i64 = server_rt.block_on(
         sqlx::query_scalar("SELECT COUNT(*) FROM combination_results").fetch_one(c.store.pool()),
     )?;
@@ -286,6 +408,20 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
          workers (one connection each; coordinator on its own runtime)"
     );
     println!("submit: {submit_s:.3} s");
+    if watchers + submitters > 0 {
+        println!(
+            "load: {watchers} WatchBatch streams on the batch ({events} events received), \
+             {submitters} submitters x {BATCHES_PER_SUBMITTER} one-scene batches (SubmitBatch \
+             p50 {:.2} ms, p99 {:.2} ms)",
+            pct(&submits, 0.5),
+            pct(&submits, 0.99)
+        );
+    }
+    println!(
+        "coordinator CPU (its runtime and SQLite threads): {cpu:.2} s over {wall:.2} s = {:.0} % \
+         of one core",
+        100.0 * cpu / wall
+    );
     println!(
         "results persisted: {stored} in {wall:.2} s = {:.0} results/s",
         stored as f64 / wall

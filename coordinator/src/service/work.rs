@@ -21,6 +21,7 @@ use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::FailureOutcome;
+use crate::store::policies::{RoundHolder, RoundPublish};
 use crate::store::workers::Role;
 
 /// The worker-facing service.
@@ -351,7 +352,12 @@ impl WorkService for WorkApi {
         ))
     }
 
-    #[instrument(skip_all, fields(version = %request.get_ref().version))]
+    #[instrument(skip_all, fields(
+        version = %request.get_ref().version,
+        round = %request.get_ref().round_id,
+        worker = %request.get_ref().worker_id,
+        attempt = request.get_ref().attempt,
+    ))]
     async fn publish_policy(
         &self,
         request: Request<pb::PublishPolicyRequest>,
@@ -382,12 +388,16 @@ impl WorkService for WorkApi {
             info!("policy published");
             return Ok(Response::new(pb::PublishPolicyResponse {
                 version: version.0,
-                already_published: false,
+                ..Default::default()
             }));
         }
         let round =
             RoundId::parse(&r.round_id).map_err(|e| Error::invalid("round_id", e.to_string()))?;
-        let (published, already) = self
+        let holder = RoundHolder {
+            worker: &r.worker_id,
+            attempt: r.attempt,
+        };
+        let outcome = self
             .c
             .store
             .register_round_policy(
@@ -397,17 +407,28 @@ impl WorkService for WorkApi {
                 &r.weights_sha256,
                 parent.as_ref(),
                 &round,
+                &holder,
                 self.c.now(),
             )
             .await?;
-        if already {
-            info!(round = %round, published = %published, "the round had already published a version");
-        } else {
-            info!(round = %round, "round's policy published");
-        }
+        let (version, already_published, stale) = match outcome {
+            RoundPublish::Published(v) => {
+                info!(round = %round, "round's policy published");
+                (v.0, false, false)
+            }
+            RoundPublish::AlreadyPublished(v) => {
+                info!(round = %round, published = %v, "the round had already published a version");
+                (v.0, true, false)
+            }
+            RoundPublish::Stale => {
+                stale_report("round", "publish");
+                (String::new(), false, true)
+            }
+        };
         Ok(Response::new(pb::PublishPolicyResponse {
-            version: published.0,
-            already_published: already,
+            version,
+            already_published,
+            stale,
         }))
     }
 }

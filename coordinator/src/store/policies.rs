@@ -26,6 +26,24 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// Who publishes a round's policy: the worker and the attempt it was leased the round at.
+#[derive(Debug, Clone, Copy)]
+pub struct RoundHolder<'a> {
+    pub worker: &'a str,
+    pub attempt: u32,
+}
+
+/// What a round's publish did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RoundPublish {
+    /// The version was registered as the round's child.
+    Published(PolicyVersion),
+    /// The round had published this version before; nothing was written.
+    AlreadyPublished(PolicyVersion),
+    /// The publisher does not hold the round's lease at this attempt; nothing was written.
+    Stale,
+}
+
 impl Store {
     /// Registers a version. `sha256` must match the weights; the manifest must be a JSON object;
     /// an existing version is `AlreadyExists`.
@@ -70,13 +88,14 @@ impl Store {
         sha256: &str,
         parent: Option<&PolicyVersion>,
         round: &RoundId,
+        holder: &RoundHolder<'_>,
         now: i64,
-    ) -> Result<(PolicyVersion, bool)> {
+    ) -> Result<RoundPublish> {
         const OP: &str = "registering a round's policy";
         let actual = check_package(manifest_json, weights, sha256)?;
         let mut tx = self.write().await?;
         let r = sqlx::query(
-            "SELECT r.parent_version, r.status,
+            "SELECT r.parent_version, r.status, r.lease_owner, r.attempts,
                     (SELECT version FROM policies p WHERE p.round_id = r.id) AS published
              FROM training_rounds r WHERE r.id = ?",
         )
@@ -89,12 +108,19 @@ impl Store {
             id: round.0.clone(),
         })?;
         if let Some(v) = r.get::<Option<String>, _>("published") {
-            return Ok((PolicyVersion(v), true));
+            return Ok(RoundPublish::AlreadyPublished(PolicyVersion(v)));
         }
+
         if r.get::<String, _>("status") == "failed" {
             return Err(Error::FailedPrecondition(format!(
                 "training round {round} has failed; it publishes nothing"
             )));
+        }
+        let holds = r.get::<String, _>("status") == "leased"
+            && r.get::<Option<String>, _>("lease_owner").as_deref() == Some(holder.worker)
+            && r.get::<i64, _>("attempts") == i64::from(holder.attempt);
+        if !holds {
+            return Ok(RoundPublish::Stale);
         }
         let round_parent = PolicyVersion(r.get("parent_version"));
         if parent.is_some_and(|p| *p != round_parent) {
@@ -115,7 +141,7 @@ impl Store {
         )
         .await?;
         tx.commit().await.map_err(Error::db(OP))?;
-        Ok((version.clone(), false))
+        Ok(RoundPublish::Published(version.clone()))
     }
 
     /// Every version, oldest first.

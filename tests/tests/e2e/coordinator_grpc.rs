@@ -489,6 +489,98 @@ async fn results_are_idempotent_and_complete_scenes_pick_the_critical_combinatio
     h.stop().await;
 }
 
+/// Many WatchBatch streams on one batch share one feed (the batch is read once per change,
+/// not once per stream), each stream still reports every scene exactly once and ends with
+/// the batch, a stream that leaves early does not end the others, one that joins after the
+/// end gets every scene in one event, and no feed outlives its batch.
+#[tokio::test]
+async fn watchers_share_one_feed_and_each_reports_every_scene_once() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let b = h
+        .search
+        .submit_batch(request(6, 3, ""))
+        .await
+        .expect("submit")
+        .into_inner();
+    let watch = |mut search: pb::search_service_client::SearchServiceClient<_>| {
+        let id = b.batch_id.clone();
+        async move {
+            search
+                .watch_batch(pb::WatchBatchRequest { batch_id: id })
+                .await
+                .expect("watch")
+                .into_inner()
+        }
+    };
+    let mut streams = Vec::new();
+    for _ in 0..30 {
+        streams.push(watch(h.search.clone()).await);
+    }
+    let early = watch(h.search.clone()).await;
+    // Every stream's first event (the batch as submitted) comes from the one feed.
+    let mut firsts = Vec::new();
+    for s in &mut streams {
+        firsts.push(s.message().await.expect("event").expect("first event"));
+    }
+    assert!(
+        firsts
+            .iter()
+            .all(|e| !e.finished && e.scenes_finished.is_empty())
+    );
+    assert_eq!(h.coordinator.watch_feeds(), 1, "31 streams, one feed");
+    drop(early);
+    let followers: Vec<_> = streams
+        .into_iter()
+        .map(|mut s| {
+            tokio::spawn(async move {
+                let mut scenes = Vec::new();
+                let mut last = None;
+                while let Some(e) = s.message().await.expect("event") {
+                    scenes.extend(e.scenes_finished.iter().map(|s| s.scene_id.clone()));
+                    last = Some(e);
+                }
+                (scenes, last.expect("an event"))
+            })
+        })
+        .collect();
+    let w = h.register().await;
+    loop {
+        let leases = poll(&mut h.work, &w, 1).await;
+        if leases.is_empty() {
+            break;
+        }
+        for l in &leases {
+            complete(&mut h.work, &w, l).await;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut want = b.scene_ids.clone();
+    want.sort();
+    for f in followers {
+        let (mut scenes, last) = f.await.expect("follower");
+        scenes.sort();
+        assert_eq!(scenes, want, "every scene once");
+        assert!(last.finished);
+        let summary = last.batch.expect("summary");
+        assert_eq!(summary.status, pb::BatchStatus::Succeeded as i32);
+        assert_eq!(summary.progress.map(|p| p.done_combinations), Some(48));
+    }
+    let mut late = watch(h.search.clone()).await;
+    let e = late.message().await.expect("event").expect("one event");
+    assert!(e.finished);
+    assert_eq!(e.scenes_finished.len(), 6);
+    assert!(late.message().await.expect("end").is_none());
+    for _ in 0..100 {
+        if h.coordinator.watch_feeds() == 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(h.coordinator.watch_feeds(), 0, "feeds end with their batch");
+    h.stop().await;
+}
+
 #[tokio::test]
 async fn a_restarted_coordinator_resumes_from_the_database() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -615,7 +707,7 @@ async fn health_policies_and_protocol_checks() {
             weights_sha256: "00".repeat(32),
             weights: b"other".to_vec(),
             parent_version: POLICY.into(),
-            round_id: String::new(),
+            ..Default::default()
         })
         .await
         .expect_err("hash mismatch");

@@ -74,7 +74,7 @@ async fn publish_and_search(shard_size: u64, starts: &[u32]) {
             weights_sha256: pkg.sha256(),
             weights: pkg.weights.clone(),
             parent_version: String::new(),
-            round_id: String::new(),
+            ..Default::default()
         })
         .await
         .expect("publish")

@@ -228,11 +228,13 @@ async fn lease(h: &mut Harness, trainer: &str) -> pb::TrainingRound {
     r.round.expect("a round is available")
 }
 
+/// Publishes `version` as `round`'s child, as `trainer` at the round's attempt.
 async fn publish(
     h: &mut Harness,
     version: &str,
     weights: &[u8],
-    round: &str,
+    trainer: &str,
+    round: &pb::TrainingRound,
 ) -> Result<pb::PublishPolicyResponse, tonic::Status> {
     h.work
         .publish_policy(pb::PublishPolicyRequest {
@@ -241,7 +243,9 @@ async fn publish(
             weights_sha256: sha(weights),
             weights: weights.to_vec(),
             parent_version: POLICY.into(),
-            round_id: round.into(),
+            round_id: round.round_id.clone(),
+            worker_id: trainer.into(),
+            attempt: round.attempt,
         })
         .await
         .map(tonic::Response::into_inner)
@@ -540,9 +544,18 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
     let t = trainer(&mut h, "trainer").await;
     let round = lease(&mut h, &t).await;
 
-    let err = publish(&mut h, CHILD, CHILD_WEIGHTS, &RoundId::random().0)
-        .await
-        .expect_err("unknown round");
+    let err = publish(
+        &mut h,
+        CHILD,
+        CHILD_WEIGHTS,
+        &t,
+        &pb::TrainingRound {
+            round_id: RoundId::random().0,
+            ..round.clone()
+        },
+    )
+    .await
+    .expect_err("unknown round");
     assert_eq!(err.code(), Code::NotFound, "{err:?}");
     // A version of another lineage is not this round's parent.
     h.work
@@ -552,7 +565,7 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
             weights_sha256: sha(b"other"),
             weights: b"other".to_vec(),
             parent_version: String::new(),
-            round_id: String::new(),
+            ..Default::default()
         })
         .await
         .expect("publish an unrelated version");
@@ -563,6 +576,8 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
         weights: CHILD_WEIGHTS.to_vec(),
         parent_version: "other".into(),
         round_id: round.round_id.clone(),
+        worker_id: t.clone(),
+        attempt: round.attempt,
     };
     let err = h
         .work
@@ -585,7 +600,28 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
         "nothing written for the round"
     );
 
-    let first = publish(&mut h, CHILD, CHILD_WEIGHTS, &round.round_id)
+    // Only the lease holder at its attempt publishes: another worker, or the holder naming
+    // another attempt, is ignored and nothing is written.
+    for (who, attempt) in [
+        ("someone-else", round.attempt),
+        (t.as_str(), round.attempt + 1),
+    ] {
+        let stale = publish(
+            &mut h,
+            CHILD,
+            CHILD_WEIGHTS,
+            who,
+            &pb::TrainingRound {
+                attempt,
+                ..round.clone()
+            },
+        )
+        .await
+        .expect("a stale publish is answered");
+        assert!(stale.stale && stale.version.is_empty(), "{stale:?}");
+    }
+    assert_eq!(h.count("policies").await, 2, "nothing written when stale");
+    let first = publish(&mut h, CHILD, CHILD_WEIGHTS, &t, &round)
         .await
         .expect("publish the child");
     assert_eq!(
@@ -594,14 +630,14 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
     );
     // A trainer that died after publishing retries, even under another name with other
     // weights: it gets the first version back and nothing is written.
-    let again = publish(&mut h, "il-v2b", b"other weights", &round.round_id)
+    let again = publish(&mut h, "il-v2b", b"other weights", &t, &round)
         .await
         .expect("publish again");
     assert_eq!(
         (again.version.as_str(), again.already_published),
         (CHILD, true)
     );
-    let same = publish(&mut h, CHILD, CHILD_WEIGHTS, &round.round_id)
+    let same = publish(&mut h, CHILD, CHILD_WEIGHTS, &t, &round)
         .await
         .expect("publish the same again");
     assert_eq!(
@@ -637,7 +673,7 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
     let t = trainer(&mut h, "trainer").await;
     let round = lease(&mut h, &t).await;
     assert_eq!(round.jobs.len(), 3);
-    publish(&mut h, CHILD, CHILD_WEIGHTS, &round.round_id)
+    publish(&mut h, CHILD, CHILD_WEIGHTS, &t, &round)
         .await
         .expect("publish");
 
@@ -968,7 +1004,7 @@ async fn a_stale_trainers_completion_is_ignored_and_one_child_exists() {
         pb::RoundStatus::Leased as i32
     );
     // A publishes, then dies before completing.
-    publish(&mut h, CHILD, CHILD_WEIGHTS, &ra.round_id)
+    publish(&mut h, CHILD, CHILD_WEIGHTS, &a, &ra)
         .await
         .expect("publish");
     clock.advance(ROUND_LEASE + Duration::from_secs(1));
@@ -1021,7 +1057,7 @@ async fn a_stale_trainers_completion_is_ignored_and_one_child_exists() {
     assert!(!poll_round(&mut h, &b, Some(&rb)).await.revoked);
 
     // B publishes again (idempotent) and completes.
-    let again = publish(&mut h, "il-v2-b", b"b's weights", &rb.round_id)
+    let again = publish(&mut h, "il-v2-b", b"b's weights", &b, &rb)
         .await
         .expect("publish");
     assert_eq!(
@@ -1092,7 +1128,7 @@ async fn a_round_whose_lease_keeps_expiring_fails_with_its_last_error() {
     );
     assert!(poll_round(&mut h, &t, Some(&second)).await.revoked);
     assert!(complete_round(&mut h, &t, &second, 2, CHILD).await.stale);
-    let err = publish(&mut h, CHILD, CHILD_WEIGHTS, &first.round_id)
+    let err = publish(&mut h, CHILD, CHILD_WEIGHTS, &t, &first)
         .await
         .expect_err("a failed round publishes nothing");
     assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
@@ -1471,7 +1507,7 @@ async fn the_childs_search_feeds_the_next_generation_up_to_max_generations() {
     let w = register(&mut h, pb::WorkerRole::Search, "search").await;
     let first = lease(&mut h, &t).await;
     assert_eq!(first.generation, 1);
-    publish(&mut h, CHILD, CHILD_WEIGHTS, &first.round_id)
+    publish(&mut h, CHILD, CHILD_WEIGHTS, &t, &first)
         .await
         .expect("publish");
     let done = complete_round(&mut h, &t, &first, 1, CHILD).await;
@@ -1498,6 +1534,8 @@ async fn the_childs_search_feeds_the_next_generation_up_to_max_generations() {
             weights: grandchild.to_vec(),
             parent_version: CHILD.into(),
             round_id: second.round_id.clone(),
+            worker_id: t.clone(),
+            attempt: second.attempt,
         })
         .await
         .expect("publish generation 2");

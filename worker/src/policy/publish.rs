@@ -71,6 +71,12 @@ pub enum PublishError {
     /// The coordinator refused or failed the call; its message is shown as is.
     #[error("{what}: {} ({:?})", status.message(), status.code())]
     Rpc { what: String, status: tonic::Status },
+    /// The round's lease is no longer this trainer's at this attempt (it expired and was
+    /// granted again): the coordinator ignored the publish.
+    #[error(
+        "round {round} is no longer leased to this trainer at attempt {attempt}: publish ignored"
+    )]
+    Stale { round: String, attempt: u32 },
 }
 
 /// A trained checkpoint folder, read and verified, ready to register with a coordinator.
@@ -146,12 +152,15 @@ pub enum Published {
 /// Publishes a verified checkpoint as the child of training round `round` (whose parent is
 /// `parent`). Idempotent by round: when the round already published a version, the coordinator
 /// answers with that version ([`Published::AlreadyRegistered`]) and writes nothing, so a
-/// trainer retrying a round after a crash never makes a second child.
-#[tracing::instrument(skip_all, fields(version = %ck.version, round = %round))]
+/// trainer retrying a round after a crash never makes a second child. Only the round's lease
+/// holder (`worker` at `attempt`) publishes; otherwise [`PublishError::Stale`].
+#[tracing::instrument(skip_all, fields(version = %ck.version, round = %round, attempt))]
 pub async fn publish_round(
     work: &mut WorkServiceClient<Channel>,
     ck: &CheckpointPolicy,
     round: &str,
+    worker: &str,
+    attempt: u32,
     parent: &str,
 ) -> Result<Published, PublishError> {
     let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
@@ -169,6 +178,8 @@ pub async fn publish_round(
             weights: ck.package.weights.clone(),
             parent_version: parent.to_string(),
             round_id: round.to_string(),
+            worker_id: worker.to_string(),
+            attempt,
         })
         .await
         .map_err(|status| PublishError::Rpc {
@@ -176,6 +187,12 @@ pub async fn publish_round(
             status,
         })?
         .into_inner();
+    if r.stale {
+        return Err(PublishError::Stale {
+            round: round.to_string(),
+            attempt,
+        });
+    }
     if r.already_published {
         tracing::info!(published = %r.version, "the round had already published a version");
         Ok(Published::AlreadyRegistered { version: r.version })
@@ -255,7 +272,7 @@ pub async fn publish(
             weights_sha256: sha256,
             weights: ck.package.weights.clone(),
             parent_version: parent.clone().unwrap_or_default(),
-            round_id: String::new(),
+            ..Default::default()
         })
         .await;
     match r {

@@ -330,7 +330,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                 }
             })
         };
-        let result = self.train(round, &stop).instrument(span).await;
+        let result = self.train(worker, round, &stop).instrument(span).await;
         stop.cancel();
         let revoked = keepalive.await.unwrap_or(false);
         let outcome = match result {
@@ -428,6 +428,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     /// Demonstrations, fine-tuning and publishing; returns the child version.
     async fn train(
         &mut self,
+        worker: &str,
         round: pb::TrainingRound,
         stop: &CancellationToken,
     ) -> Result<(String, Vec<Outcome>, RoundTimings), TrainerError> {
@@ -516,6 +517,8 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             &mut self.client,
             &ck,
             &round.round_id,
+            worker,
+            round.attempt,
             &round.parent_version,
         )
         .await

@@ -237,6 +237,31 @@ impl Store {
         rows.iter().map(scene_row).collect()
     }
 
+    /// A batch's ended scenes (complete, failed or cancelled) other than `except`, in
+    /// submission order: what a WatchBatch feed has not reported yet. Only these rows are
+    /// read and decoded, so following a batch reads each scene once however long it runs.
+    pub async fn ended_scenes_except(
+        &self,
+        batch: &BatchId,
+        except: &[SceneId],
+    ) -> Result<Vec<SceneRow>> {
+        let ids: Vec<String> = except.iter().map(|s| s.0.to_string()).collect();
+        let except = format!("[{}]", ids.join(","));
+        let sql = format!(
+            "{SCENE_SELECT} WHERE s.batch_id = ?1
+               AND s.status IN ('complete', 'failed', 'cancelled')
+               AND s.id NOT IN (SELECT value FROM json_each(?2))
+             ORDER BY s.position"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(&batch.0)
+            .bind(except)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(Error::db("reading ended scenes"))?;
+        rows.iter().map(scene_row).collect()
+    }
+
     /// One scene.
     pub async fn scene(&self, id: SceneId) -> Result<SceneRow> {
         let sql = format!("{SCENE_SELECT} WHERE s.id = ?");

@@ -1,0 +1,489 @@
+//! `drfsearch chaos`: the service's crash safety checked end to end, bounded and on loopback.
+//!
+//! A coordinator and N search workers run as separate processes of this binary (`drfsearch
+//! coordinator`, `drfsearch worker`) on a fresh SQLite file. One batch is submitted; while it
+//! runs, a random worker is killed with SIGKILL every few seconds (and started again at once)
+//! and the coordinator is killed with SIGKILL and started again on the same database and port
+//! as the batch passes evenly spaced fractions of its combinations. When the batch ends, every
+//! process is stopped, the database is opened in this process and checked: the batch
+//! succeeded, every (scene, combination) result is stored exactly once, and each equals the
+//! in-process search of the same scene bit for bit (the check `bench-up` makes). The kill
+//! schedule comes from `--seed`; every process's log is kept in `--dir`.
+
+use std::net::{Ipv4Addr, SocketAddr, TcpListener};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use drfsearch_coordinator::BatchId;
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::search::CombinationResult;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::process::{Child, Command};
+use tokio_util::sync::CancellationToken;
+
+use crate::cmd::client::{connect, runtime};
+use crate::cmd::reference;
+use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL, open};
+use crate::cmd::submit::{BatchArgs, submit};
+use crate::cmd::worker::WorkerOptions;
+
+/// `drfsearch chaos`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Search worker processes.
+    #[arg(long = "worker-processes", default_value_t = 4)]
+    pub workers: u32,
+    /// Mean seconds between SIGKILLs of a random worker (each gap drawn from half to one and
+    /// a half times this); the killed worker is started again at once.
+    #[arg(long, default_value_t = 2.0)]
+    pub kill_every_s: f64,
+    /// Coordinator restarts (SIGKILL, then a new process on the same database and port), as
+    /// the batch passes 1/(N+1), 2/(N+1), ... of its combinations.
+    #[arg(long, default_value_t = 3)]
+    pub restarts: u32,
+    /// Seed of the kill schedule (which worker, when).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The run fails as stuck if the batch has not ended after this many seconds.
+    #[arg(long, default_value_t = 900.0)]
+    pub timeout_s: f64,
+    /// Folder for the database and every process's log (default: a new temporary folder,
+    /// kept when the run fails).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// The coordinator's lease duration (seconds): a killed worker's shards are leased again
+    /// after this.
+    #[arg(long = "chaos-lease-s", default_value_t = 2.0)]
+    pub lease_s: f64,
+    /// Combinations per shard.
+    #[arg(long = "chaos-shard-size", default_value_t = 16)]
+    pub shard_size: u64,
+    #[command(flatten)]
+    pub worker: WorkerOptions,
+    #[command(flatten)]
+    pub batch: BatchArgs,
+}
+
+/// What happened, for the summary.
+#[derive(Debug, Default)]
+struct Tally {
+    worker_kills: u32,
+    coordinator_restarts: u32,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.kill_every_s.is_finite() && a.kill_every_s > 0.0,
+        "--kill-every-s must be positive"
+    );
+    anyhow::ensure!(
+        (1..=64).contains(&a.workers),
+        "--worker-processes must be 1 to 64"
+    );
+    let (dir, _temp) = match &a.dir {
+        Some(d) => {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            (d.clone(), None)
+        }
+        None => {
+            let t = tempfile::Builder::new()
+                .prefix("drfsearch-chaos-")
+                .tempdir()
+                .context("creating a temp folder")?;
+            (t.path().to_path_buf(), Some(t))
+        }
+    };
+    let outcome = runtime()?.block_on(chaos(&a, &dir));
+    if outcome.is_err()
+        && let Some(t) = _temp
+    {
+        let kept = t.keep();
+        eprintln!("chaos: logs and database kept in {}", kept.display());
+    }
+    outcome
+}
+
+async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
+    let request = a.batch.request()?;
+    let scenes = request.scenes.len();
+    if scenes < 100 {
+        eprintln!("chaos: {scenes} scenes (a light run; the full check uses 100 or more)");
+    }
+    let data = a.batch.data_path()?;
+    let db = dir.join("chaos.db");
+    let port = free_port()?;
+    let url = format!("http://127.0.0.1:{port}");
+    let mut cluster = Cluster {
+        exe: std::env::current_exe().context("finding this executable")?,
+        dir: dir.to_path_buf(),
+        db: db.clone(),
+        data: data.clone(),
+        port,
+        url: url.clone(),
+        lease_s: a.lease_s,
+        shard_size: a.shard_size,
+        worker: a.worker.clone(),
+        coordinator: None,
+        coordinator_gen: 0,
+        workers: Vec::new(),
+        spawned: 0,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
+    let mut tally = Tally::default();
+    cluster.start_coordinator().await?;
+    for i in 0..a.workers as usize {
+        cluster.start_worker(i)?;
+    }
+    let batch = submit(&mut connect(&url).await?, request).await?;
+    let total = batch.total_combinations.max(1);
+    eprintln!(
+        "chaos: batch {} ({scenes} scenes, {} combinations) on {url}, {} workers, seed {}",
+        batch.batch_id, batch.total_combinations, a.workers, a.seed
+    );
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs_f64(a.timeout_s);
+    let gap =
+        |rng: &mut ChaCha8Rng| Duration::from_secs_f64(a.kill_every_s * rng.random_range(0.5..1.5));
+    let mut next_kill = Instant::now() + gap(&mut rng);
+    let mut next_report = Instant::now() + Duration::from_secs(5);
+    let mut client = None;
+    let ended = loop {
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "the batch is stuck: not ended after {:.0} s (logs in {})",
+            a.timeout_s,
+            dir.display()
+        );
+        if Instant::now() >= next_kill {
+            let i = rng.random_range(0..cluster.workers.len());
+            cluster.kill_worker(i).await?;
+            cluster.start_worker(i)?;
+            tally.worker_kills += 1;
+            next_kill = Instant::now() + gap(&mut rng);
+        }
+        let summary = match poll_batch(&mut client, &url, &batch.batch_id).await {
+            Some(s) => s,
+            None => {
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                continue;
+            }
+        };
+        let done = summary.progress.as_ref().map_or(0, |p| p.done_combinations);
+        let status = pb::BatchStatus::try_from(summary.status).unwrap_or_default();
+        if matches!(
+            status,
+            pb::BatchStatus::Succeeded | pb::BatchStatus::Failed | pb::BatchStatus::Cancelled
+        ) {
+            break summary;
+        }
+        let next = tally.coordinator_restarts + 1;
+        if tally.coordinator_restarts < a.restarts
+            && done * u64::from(a.restarts + 1) >= total * u64::from(next)
+        {
+            eprintln!(
+                "chaos: {:6.1} s  {done}/{total} combinations: SIGKILL the coordinator ({next} of {})",
+                started.elapsed().as_secs_f64(),
+                a.restarts
+            );
+            cluster.kill_coordinator().await?;
+            client = None;
+            cluster.start_coordinator().await?;
+            tally.coordinator_restarts += 1;
+        }
+        if Instant::now() >= next_report {
+            eprintln!(
+                "chaos: {:6.1} s  {done}/{total} combinations, {} worker kills, {} coordinator restarts",
+                started.elapsed().as_secs_f64(),
+                tally.worker_kills,
+                tally.coordinator_restarts
+            );
+            next_report = Instant::now() + Duration::from_secs(5);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let secs = started.elapsed().as_secs_f64();
+    cluster.stop().await;
+    anyhow::ensure!(
+        ended.status == pb::BatchStatus::Succeeded as i32,
+        "the batch ended {:?}: {}",
+        pb::BatchStatus::try_from(ended.status).unwrap_or_default(),
+        ended.error
+    );
+    anyhow::ensure!(
+        tally.coordinator_restarts >= a.restarts,
+        "the batch ended after {} of {} coordinator restarts: submit more scenes",
+        tally.coordinator_restarts,
+        a.restarts
+    );
+    let check = verify(&db, &data, &BatchId(batch.batch_id.clone()), &a.worker).await?;
+    let stale = count_in_logs(dir, "coordinator-", "stale report ignored")?;
+    println!(
+        "chaos: batch {} succeeded in {secs:.1} s: {scenes} scenes, {} combinations, {} worker \
+         processes, seed {}",
+        batch.batch_id, batch.total_combinations, a.workers, a.seed
+    );
+    println!(
+        "  worker kills (SIGKILL): {}, coordinator restarts (SIGKILL): {}, stale reports \
+         ignored: {stale}",
+        tally.worker_kills, tally.coordinator_restarts
+    );
+    println!(
+        "  results checked: {} of {}, bit-identical to the in-process search: {}; duplicates \
+         {}, lost {}",
+        check.checked, check.expected, check.equal, check.duplicates, check.lost
+    );
+    anyhow::ensure!(
+        check.duplicates == 0 && check.lost == 0 && check.equal == check.expected,
+        "{} duplicate, {} lost and {} differing results (database and logs in {})",
+        check.duplicates,
+        check.lost,
+        check.expected - check.equal,
+        dir.display()
+    );
+    Ok(())
+}
+
+/// The coordinator and worker processes, and how to start them again.
+struct Cluster {
+    exe: PathBuf,
+    dir: PathBuf,
+    db: PathBuf,
+    data: PathBuf,
+    port: u16,
+    url: String,
+    lease_s: f64,
+    shard_size: u64,
+    worker: WorkerOptions,
+    coordinator: Option<Child>,
+    coordinator_gen: u32,
+    workers: Vec<Option<Child>>,
+    /// Worker processes started so far (names and log files).
+    spawned: u32,
+}
+
+impl Cluster {
+    fn log(&self, name: &str) -> anyhow::Result<(Stdio, Stdio)> {
+        let path = self.dir.join(format!("{name}.log"));
+        let f =
+            std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        Ok((Stdio::from(f.try_clone()?), Stdio::from(f)))
+    }
+
+    /// Starts a coordinator process and waits until it answers a health check.
+    async fn start_coordinator(&mut self) -> anyhow::Result<()> {
+        self.coordinator_gen += 1;
+        let (out, err) = self.log(&format!("coordinator-{}", self.coordinator_gen))?;
+        let child = Command::new(&self.exe)
+            .arg("coordinator")
+            .args(["--listen", &format!("127.0.0.1:{}", self.port)])
+            .arg("--db")
+            .arg(&self.db)
+            .arg("--dataset-root")
+            .arg(&self.data)
+            .args(["--lease-s", &self.lease_s.to_string()])
+            .args(["--shard-size", &self.shard_size.to_string()])
+            .args([
+                "--max-attempts",
+                "1000",
+                "--reaper-ms",
+                "200",
+                "--idle-poll-ms",
+                "50",
+            ])
+            .env("DRFSEARCH_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .kill_on_drop(true)
+            .spawn()
+            .context("starting the coordinator process")?;
+        self.coordinator = Some(child);
+        let give_up = Instant::now() + Duration::from_secs(60);
+        loop {
+            let up = drfsearch_proto::health::check(&self.url, "", Duration::from_secs(2)).await;
+            if up.is_ok() {
+                return Ok(());
+            }
+            if let Some(c) = self.coordinator.as_mut()
+                && let Some(exit) = c.try_wait()?
+            {
+                anyhow::bail!(
+                    "the coordinator exited ({exit}); see {}",
+                    self.dir
+                        .join(format!("coordinator-{}.log", self.coordinator_gen))
+                        .display()
+                );
+            }
+            anyhow::ensure!(
+                Instant::now() < give_up,
+                "the coordinator did not serve within 60 s"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    async fn kill_coordinator(&mut self) -> anyhow::Result<()> {
+        if let Some(mut c) = self.coordinator.take() {
+            c.kill().await.context("killing the coordinator")?;
+        }
+        Ok(())
+    }
+
+    /// Starts worker `i` (a new process with a new name, its own policy cache).
+    fn start_worker(&mut self, i: usize) -> anyhow::Result<()> {
+        self.spawned += 1;
+        let name = format!("worker-{i}-{}", self.spawned);
+        let (out, err) = self.log(&name)?;
+        let child = Command::new(&self.exe)
+            .arg("worker")
+            .args(["--coordinator", &self.url, "--name", &name])
+            .arg("--policy-cache")
+            .arg(self.dir.join(format!("policy-cache-{i}")))
+            .args(self.worker.to_args())
+            .env("DRFSEARCH_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .kill_on_drop(true)
+            .spawn()
+            .context("starting a worker process")?;
+        if self.workers.len() <= i {
+            self.workers.resize_with(i + 1, || None);
+        }
+        self.workers[i] = Some(child);
+        Ok(())
+    }
+
+    async fn kill_worker(&mut self, i: usize) -> anyhow::Result<()> {
+        if let Some(mut w) = self.workers.get_mut(i).and_then(Option::take) {
+            w.kill().await.context("killing a worker")?;
+        }
+        Ok(())
+    }
+
+    /// Kills every process and waits for each.
+    async fn stop(&mut self) {
+        for w in self.workers.iter_mut().filter_map(Option::take) {
+            let mut w = w;
+            let _ = w.kill().await;
+        }
+        let _ = self.kill_coordinator().await;
+    }
+}
+
+/// A port on loopback that was free a moment ago (the coordinator is restarted on it).
+fn free_port() -> anyhow::Result<u16> {
+    let l = TcpListener::bind(SocketAddr::from((Ipv4Addr::LOCALHOST, 0)))
+        .context("finding a free port on 127.0.0.1")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// The batch's summary, or None while the coordinator does not answer (it is restarting).
+async fn poll_batch(
+    client: &mut Option<
+        pb::search_service_client::SearchServiceClient<drfsearch_proto::client::Channel>,
+    >,
+    url: &str,
+    batch: &str,
+) -> Option<pb::BatchSummary> {
+    if client.is_none() {
+        *client = connect(url).await.ok();
+    }
+    let c = client.as_mut()?;
+    let r = c
+        .get_batch(pb::GetBatchRequest {
+            batch_id: batch.to_string(),
+        })
+        .await;
+    match r {
+        Ok(r) => r.into_inner().batch,
+        Err(_) => {
+            *client = None;
+            None
+        }
+    }
+}
+
+/// The database checked against the in-process search.
+#[derive(Debug)]
+struct Check {
+    expected: usize,
+    checked: usize,
+    equal: usize,
+    duplicates: usize,
+    lost: usize,
+}
+
+/// Opens the database in this process (every chaos process is stopped) and compares each
+/// scene's stored results with the same scene searched in process.
+async fn verify(
+    db: &Path,
+    data: &Path,
+    batch: &BatchId,
+    worker: &WorkerOptions,
+) -> anyhow::Result<Check> {
+    let cfg = CoordinatorConfigArgs {
+        dataset_roots: vec![data.to_path_buf()],
+        ..CoordinatorConfigArgs::defaults(db.to_path_buf())
+    };
+    let c = open(&cfg, LOOPBACK_IDLE_POLL).await?;
+    let listener = tokio::net::TcpListener::bind((Ipv4Addr::LOCALHOST, 0)).await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let stop = CancellationToken::new();
+    let server = tokio::spawn(drfsearch_coordinator::serve(
+        listener,
+        c.clone(),
+        stop.clone(),
+    ));
+    let stored = reference::stored_results(&c, batch).await;
+    let (_, inproc) = reference::in_process(&c, batch, &url, worker).await?;
+    stop.cancel();
+    server.await.context("coordinator task")??;
+    c.store.close().await;
+    Ok(compare(&stored?, &inproc))
+}
+
+fn compare(stored: &[Vec<CombinationResult>], inproc: &[Vec<CombinationResult>]) -> Check {
+    let mut check = Check {
+        expected: inproc.iter().map(Vec::len).sum(),
+        checked: stored.iter().map(Vec::len).sum(),
+        equal: 0,
+        duplicates: 0,
+        lost: 0,
+    };
+    for (i, want) in inproc.iter().enumerate() {
+        let got = stored.get(i).map_or(&[][..], Vec::as_slice);
+        let mut seen = std::collections::BTreeMap::<u64, Vec<&CombinationResult>>::new();
+        for r in got {
+            seen.entry(r.index).or_default().push(r);
+        }
+        for w in want {
+            match seen.get(&w.index).map(Vec::as_slice) {
+                None | Some([]) => check.lost += 1,
+                Some(rs) => {
+                    check.duplicates += rs.len() - 1;
+                    if rs.iter().all(|r| *r == w) {
+                        check.equal += 1;
+                    }
+                }
+            }
+        }
+    }
+    check
+}
+
+/// Lines containing `needle` in the logs whose names start with `prefix`.
+fn count_in_logs(dir: &Path, prefix: &str, needle: &str) -> anyhow::Result<usize> {
+    let mut n = 0;
+    for e in std::fs::read_dir(dir)? {
+        let e = e?;
+        if e.file_name().to_string_lossy().starts_with(prefix) {
+            let text = std::fs::read_to_string(e.path())?;
+            n += text.lines().filter(|l| l.contains(needle)).count();
+        }
+    }
+    Ok(n)
+}
