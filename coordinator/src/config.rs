@@ -41,6 +41,10 @@ pub struct Config {
     pub worker_timeout: Duration,
     /// How often a WatchBatch stream re-reads progress when nothing signals a change.
     pub watch_interval: Duration,
+    /// After shutdown is requested, how long in-flight requests and open connections get to
+    /// finish before the server closes them: HTTP/2's graceful close waits for every client
+    /// to acknowledge, and a client that is hung (a paused VM, a stopped process) never does.
+    pub shutdown_grace: Duration,
     /// Largest gRPC message accepted or sent (bytes): shard results and policies are big.
     pub max_message_bytes: usize,
     /// Size of one FetchPolicy chunk (bytes).
@@ -74,6 +78,7 @@ impl Default for Config {
             idle_poll_interval: Duration::from_millis(500),
             worker_timeout: Duration::from_secs(30),
             watch_interval: Duration::from_millis(500),
+            shutdown_grace: Duration::from_secs(10),
             max_message_bytes: drfsearch_proto::MAX_MESSAGE_BYTES,
             policy_chunk_bytes: 1 << 20,
             round_trigger: RoundTrigger::default(),

@@ -140,14 +140,25 @@ pub async fn serve_with(
         InterceptedService::new(work, Guard::new(Service::Work, &options.tokens, mutual_tls));
     info!(addr = ?addr, tls = options.tls.is_some(), mutual_tls, tokens = ?options.tokens,
           reflection = options.reflection, "coordinator serving");
-    let result = server
+    let serving = server
         .add_service(health_service)
         .add_optional_service(reflection_v1)
         .add_optional_service(reflection_v1alpha)
         .add_service(search)
         .add_service(work)
-        .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled())
-        .await;
+        .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled());
+    let grace = coordinator.config.shutdown_grace;
+    let result = tokio::select! {
+        r = serving => r,
+        _ = async {
+            shutdown.cancelled().await;
+            tokio::time::sleep(grace).await;
+        } => {
+            warn!(grace_s = grace.as_secs_f64(),
+                  "connections still open after the shutdown grace period (a client that does not answer); closing them");
+            Ok(())
+        }
+    };
     shutdown.cancel();
     tracker.close();
     tracker.wait().await;

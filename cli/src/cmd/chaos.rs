@@ -2,9 +2,12 @@
 //!
 //! A coordinator and N search workers run as separate processes of this binary (`drfsearch
 //! coordinator`, `drfsearch worker`) on a fresh SQLite file. One batch is submitted; while it
-//! runs, a random worker is killed with SIGKILL every few seconds (and started again at once)
-//! and the coordinator is killed with SIGKILL and started again on the same database and port
-//! as the batch passes evenly spaced fractions of its combinations. When the batch ends, every
+//! runs, every few seconds a random worker is either killed with SIGKILL (and started again at
+//! once) or frozen with SIGSTOP for twice the lease duration and then let go on (its lease is
+//! granted to another worker meanwhile, so what it reports afterwards is stale and must be
+//! ignored), and the coordinator is stopped (SIGKILL and SIGTERM in turn) and started again on
+//! the same database and port as the batch passes evenly spaced fractions of its
+//! combinations. When the batch ends, every
 //! process is stopped, the database is opened in this process and checked: the batch
 //! succeeded, every (scene, combination) result is stored exactly once, and each equals the
 //! in-process search of the same scene bit for bit (the check `bench-up` makes). The kill
@@ -16,6 +19,8 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use nix::sys::signal::Signal;
+use nix::unistd::Pid;
 use drfsearch_coordinator::BatchId;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::CombinationResult;
@@ -36,12 +41,13 @@ pub struct Args {
     /// Search worker processes.
     #[arg(long = "worker-processes", default_value_t = 4)]
     pub workers: u32,
-    /// Mean seconds between SIGKILLs of a random worker (each gap drawn from half to one and
-    /// a half times this); the killed worker is started again at once.
+    /// Mean seconds between two blows to a random worker (each gap drawn from half to one and
+    /// a half times this): SIGKILL (the worker is started again at once) or, one time in two,
+    /// SIGSTOP for twice the lease duration, then SIGCONT.
     #[arg(long, default_value_t = 2.0)]
     pub kill_every_s: f64,
-    /// Coordinator restarts (SIGKILL, then a new process on the same database and port), as
-    /// the batch passes 1/(N+1), 2/(N+1), ... of its combinations.
+    /// Coordinator restarts (SIGKILL and SIGTERM in turn, then a new process on the same
+    /// database and port), as the batch passes 1/(N+1), 2/(N+1), ... of its combinations.
     #[arg(long, default_value_t = 3)]
     pub restarts: u32,
     /// Seed of the kill schedule (which worker, when).
@@ -61,6 +67,10 @@ pub struct Args {
     /// Combinations per shard.
     #[arg(long = "chaos-shard-size", default_value_t = 16)]
     pub shard_size: u64,
+    /// A trained checkpoint folder the coordinator registers (as `il-<manifest version>`),
+    /// to search with an IL ego (`--policy il-...`) instead of a scripted one.
+    #[arg(long)]
+    pub register_checkpoint: Option<PathBuf>,
     #[command(flatten)]
     pub worker: WorkerOptions,
     #[command(flatten)]
@@ -71,6 +81,7 @@ pub struct Args {
 #[derive(Debug, Default)]
 struct Tally {
     worker_kills: u32,
+    worker_freezes: u32,
     coordinator_restarts: u32,
 }
 
@@ -125,10 +136,12 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         url: url.clone(),
         lease_s: a.lease_s,
         shard_size: a.shard_size,
+        checkpoint: a.register_checkpoint.clone(),
         worker: a.worker.clone(),
         coordinator: None,
         coordinator_gen: 0,
         workers: Vec::new(),
+        frozen: Vec::new(),
         spawned: 0,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
@@ -157,11 +170,17 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
             a.timeout_s,
             dir.display()
         );
+        cluster.thaw_due()?;
         if Instant::now() >= next_kill {
             let i = rng.random_range(0..cluster.workers.len());
-            cluster.kill_worker(i).await?;
-            cluster.start_worker(i)?;
-            tally.worker_kills += 1;
+            if rng.random_bool(0.5) && cluster.frozen.iter().all(|(w, _)| *w != i) {
+                cluster.freeze_worker(i, Duration::from_secs_f64(2.0 * a.lease_s))?;
+                tally.worker_freezes += 1;
+            } else {
+                cluster.kill_worker(i).await?;
+                cluster.start_worker(i)?;
+                tally.worker_kills += 1;
+            }
             next_kill = Instant::now() + gap(&mut rng);
         }
         let summary = match poll_batch(&mut client, &url, &batch.batch_id).await {
@@ -183,21 +202,29 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         if tally.coordinator_restarts < a.restarts
             && done * u64::from(a.restarts + 1) >= total * u64::from(next)
         {
+            let graceful = next % 2 == 0;
             eprintln!(
-                "chaos: {:6.1} s  {done}/{total} combinations: SIGKILL the coordinator ({next} of {})",
+                "chaos: {:6.1} s  {done}/{total} combinations: {} the coordinator ({next} of {})",
                 started.elapsed().as_secs_f64(),
+                if graceful { "SIGTERM" } else { "SIGKILL" },
                 a.restarts
             );
-            cluster.kill_coordinator().await?;
+            if graceful {
+                cluster.stop_coordinator().await?;
+            } else {
+                cluster.kill_coordinator().await?;
+            }
             client = None;
             cluster.start_coordinator().await?;
             tally.coordinator_restarts += 1;
         }
         if Instant::now() >= next_report {
             eprintln!(
-                "chaos: {:6.1} s  {done}/{total} combinations, {} worker kills, {} coordinator restarts",
+                "chaos: {:6.1} s  {done}/{total} combinations, {} worker kills, {} freezes, {} \
+                 coordinator restarts",
                 started.elapsed().as_secs_f64(),
                 tally.worker_kills,
+                tally.worker_freezes,
                 tally.coordinator_restarts
             );
             next_report = Instant::now() + Duration::from_secs(5);
@@ -226,9 +253,9 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         batch.batch_id, batch.total_combinations, a.workers, a.seed
     );
     println!(
-        "  worker kills (SIGKILL): {}, coordinator restarts (SIGKILL): {}, stale reports \
-         ignored: {stale}",
-        tally.worker_kills, tally.coordinator_restarts
+        "  worker kills (SIGKILL): {}, worker freezes (SIGSTOP past the lease): {}, coordinator \
+         restarts (SIGKILL, SIGTERM in turn): {}, stale reports ignored: {stale}",
+        tally.worker_kills, tally.worker_freezes, tally.coordinator_restarts
     );
     println!(
         "  results checked: {} of {}, bit-identical to the in-process search: {}; duplicates \
@@ -256,10 +283,13 @@ struct Cluster {
     url: String,
     lease_s: f64,
     shard_size: u64,
+    checkpoint: Option<PathBuf>,
     worker: WorkerOptions,
     coordinator: Option<Child>,
     coordinator_gen: u32,
     workers: Vec<Option<Child>>,
+    /// Frozen workers and when to let each go on.
+    frozen: Vec<(usize, Instant)>,
     /// Worker processes started so far (names and log files).
     spawned: u32,
 }
@@ -276,8 +306,12 @@ impl Cluster {
     async fn start_coordinator(&mut self) -> anyhow::Result<()> {
         self.coordinator_gen += 1;
         let (out, err) = self.log(&format!("coordinator-{}", self.coordinator_gen))?;
-        let child = Command::new(&self.exe)
-            .arg("coordinator")
+        let mut cmd = Command::new(&self.exe);
+        cmd.arg("coordinator");
+        if let Some(ck) = &self.checkpoint {
+            cmd.arg("--register-checkpoint").arg(ck);
+        }
+        let child = cmd
             .args(["--listen", &format!("127.0.0.1:{}", self.port)])
             .arg("--db")
             .arg(&self.db)
@@ -357,7 +391,52 @@ impl Cluster {
         Ok(())
     }
 
+    /// SIGSTOP to worker `i`; [`Self::thaw_due`] sends SIGCONT after `for_`.
+    fn freeze_worker(&mut self, i: usize, for_: Duration) -> anyhow::Result<()> {
+        if let Some(pid) = self.workers.get(i).and_then(|w| w.as_ref()?.id()) {
+            signal(pid, Signal::SIGSTOP)?;
+            self.frozen.push((i, Instant::now() + for_));
+        }
+        Ok(())
+    }
+
+    /// SIGCONT to every frozen worker whose time is up.
+    fn thaw_due(&mut self) -> anyhow::Result<()> {
+        let now = Instant::now();
+        let (due, later): (Vec<_>, Vec<_>) = self.frozen.drain(..).partition(|(_, t)| *t <= now);
+        self.frozen = later;
+        for (i, _) in due {
+            if let Some(pid) = self.workers.get(i).and_then(|w| w.as_ref()?.id()) {
+                signal(pid, Signal::SIGCONT)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// SIGTERM to the coordinator, and waits for it to drain and exit.
+    async fn stop_coordinator(&mut self) -> anyhow::Result<()> {
+        if let Some(mut c) = self.coordinator.take() {
+            if let Some(pid) = c.id() {
+                signal(pid, Signal::SIGTERM)?;
+            }
+            // Frozen workers are let go on at their time meanwhile: the wait is part of the run.
+            let give_up = Instant::now() + Duration::from_secs(30);
+            loop {
+                self.thaw_due()?;
+                if c.try_wait().context("waiting for the coordinator")?.is_some() {
+                    break;
+                }
+                if Instant::now() >= give_up {
+                    anyhow::bail!("the coordinator did not stop within 30 s of SIGTERM");
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+        Ok(())
+    }
+
     async fn kill_worker(&mut self, i: usize) -> anyhow::Result<()> {
+        self.frozen.retain(|(w, _)| *w != i);
         if let Some(mut w) = self.workers.get_mut(i).and_then(Option::take) {
             w.kill().await.context("killing a worker")?;
         }
@@ -372,6 +451,11 @@ impl Cluster {
         }
         let _ = self.kill_coordinator().await;
     }
+}
+
+fn signal(pid: u32, sig: Signal) -> anyhow::Result<()> {
+    let pid = Pid::from_raw(i32::try_from(pid).context("process id")?);
+    nix::sys::signal::kill(pid, sig).with_context(|| format!("sending {sig} to process {pid}"))
 }
 
 /// A port on loopback that was free a moment ago (the coordinator is restarted on it).

@@ -173,9 +173,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         trainer_opts.train_data = vec![synth.clone(), sample.clone()];
     }
     let config = CoordinatorConfigArgs {
-        db: db.clone(),
         register_checkpoint: Some(base.clone()),
-        ..default_coordinator_args()
+        ..CoordinatorConfigArgs::defaults(db.clone())
     }
     .with_default_roots(&[&synth, &sample]);
     let trainer_cfg =
@@ -275,17 +274,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         embedded.stop().await?;
         outcome
     })
-}
-
-/// The coordinator flags' defaults, as `drfsearch up` would parse them.
-fn default_coordinator_args() -> CoordinatorConfigArgs {
-    use clap::Parser;
-    #[derive(clap::Parser)]
-    struct Defaults {
-        #[command(flatten)]
-        c: CoordinatorConfigArgs,
-    }
-    Defaults::parse_from(["cycle"]).c
 }
 
 /// The search batch: every (scene, start) of the synthetic dataset and the sample's starts.

@@ -56,6 +56,10 @@ pub struct CoordinatorConfigArgs {
     /// `coordinator`, where many remote workers may be idle at once.
     #[arg(long, env = "DRFSEARCH_IDLE_POLL_MS")]
     pub idle_poll_ms: Option<u64>,
+    /// After SIGTERM, seconds in-flight requests and open connections get before they are
+    /// closed (a hung client never acknowledges HTTP/2's graceful close).
+    #[arg(long, default_value_t = Config::default().shutdown_grace.as_secs_f64(), env = "DRFSEARCH_SHUTDOWN_GRACE_S")]
+    pub shutdown_grace_s: f64,
     /// Do not register the built-in scripted policy versions (`replay`, `stop`,
     /// `constant-speed`).
     #[arg(long, env = "DRFSEARCH_NO_BUILTIN_POLICIES")]
@@ -97,26 +101,18 @@ pub struct CoordinatorConfigArgs {
 pub const LOOPBACK_IDLE_POLL: Duration = Duration::from_millis(50);
 
 impl CoordinatorConfigArgs {
-    /// Every setting at its default, on database `db` (`bench-up`, `chaos`).
+    /// The flags' defaults (and the DRFSEARCH_* variables that set them), as `up` would parse
+    /// them, on database `db` (`bench-up`, `cycle`, `chaos`).
     pub fn defaults(db: PathBuf) -> CoordinatorConfigArgs {
-        let d = Config::default();
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Defaults {
+            #[command(flatten)]
+            c: CoordinatorConfigArgs,
+        }
         CoordinatorConfigArgs {
             db,
-            shard_size: d.shard_size,
-            max_agents: d.max_agents,
-            default_agents: d.default_agents,
-            max_steps: d.max_steps,
-            max_scenes: d.max_scenes_per_batch,
-            lease_s: d.lease_duration.as_secs_f64(),
-            max_attempts: d.max_attempts,
-            reaper_ms: d.reaper_interval.as_millis() as u64,
-            idle_poll_ms: None,
-            no_builtin_policies: false,
-            register_checkpoint: None,
-            round_trigger: d.round_trigger,
-            round_lease_s: d.round_lease_duration.as_secs_f64(),
-            max_generations: d.max_generations,
-            dataset_roots: Vec::new(),
+            ..Defaults::parse_from(["drfsearch"]).c
         }
     }
 
@@ -141,6 +137,10 @@ impl CoordinatorConfigArgs {
             self.round_lease_s.is_finite() && self.round_lease_s > 0.0,
             "--round-lease-s must be positive"
         );
+        anyhow::ensure!(
+            self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0,
+            "--shutdown-grace-s must be non-negative"
+        );
         let idle = self.idle_poll_ms.map_or(idle_poll, Duration::from_millis);
         let cfg = Config {
             shard_size: self.shard_size,
@@ -156,6 +156,7 @@ impl CoordinatorConfigArgs {
             round_lease_duration: Duration::from_secs_f64(self.round_lease_s),
             max_generations: self.max_generations,
             dataset_roots: self.dataset_roots.clone(),
+            shutdown_grace: Duration::from_secs_f64(self.shutdown_grace_s),
             ..Config::default()
         };
         cfg.validate()?;
