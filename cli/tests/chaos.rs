@@ -1,0 +1,47 @@
+//! `drfsearch chaos`, light: the real binary runs a coordinator and four worker processes on
+//! loopback over 30 windows of the sample while workers are killed and frozen and the
+//! coordinator is killed and stopped, then checks every result stored exactly once and
+//! bit-identical to the in-process search. The full run (100 scenes or more, three restarts)
+//! is the README's command.
+
+use std::process::Command;
+
+use drfsearch_sim::testdata::require_lyft_sample;
+
+#[test]
+fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
+    let sample = require_lyft_sample();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_drfsearch"))
+        .arg("chaos")
+        .arg("--data")
+        .arg(&sample)
+        .args(["--start", "0-29", "--agents", "5", "--allow-fewer", "--steps", "30"])
+        .args(["--restarts", "2", "--kill-every-s", "0.7", "--chaos-lease-s", "1"])
+        .args(["--chaos-shard-size", "8", "--timeout-s", "300", "--seed", "7"])
+        .arg("--dir")
+        .arg(dir.path())
+        .env_remove("DRFSEARCH_DATA")
+        .output()
+        .expect("running drfsearch chaos");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "chaos failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(stdout.contains("duplicates 0, lost 0"), "{stdout}");
+    assert!(
+        stdout.contains("coordinator restarts (SIGKILL, SIGTERM in turn): 2"),
+        "{stdout}"
+    );
+    let checked = stdout
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("results checked: "))
+        .expect("a results line");
+    let (got, rest) = checked.split_once(" of ").expect("N of M");
+    let want = rest.split_once(',').expect("M,").0;
+    assert_eq!(got, want, "{stdout}");
+    assert!(got.parse::<u64>().expect("a count") > 0);
+}
