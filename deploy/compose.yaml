@@ -116,16 +116,11 @@ services:
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
       GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/drfsearch.json
-      # "Batches by status" reads the results database (no Prometheus metric carries batch
-      # statuses); Grafana downloads this plugin at its first start. Leave it empty on a host
-      # without access to Grafana's plugin catalogue: that one panel then shows an error.
-      GF_INSTALL_PLUGINS: ${GF_INSTALL_PLUGINS:-frser-sqlite-datasource}
+    # Every panel reads Prometheus (batches by status too: the coordinator's
+    # drfsearch_batches{status} gauge), so Grafana needs no plugin and no database mount.
     volumes:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
       - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
-      # Read-only, opened with mode=ro (datasource.yaml): SQLite reads a WAL database whose
-      # -wal and -shm files the running coordinator keeps, without writing to them.
-      - results:/var/lib/drfsearch/db:ro
     ports:
       - "127.0.0.1:3000:3000"
     depends_on:

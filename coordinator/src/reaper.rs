@@ -1,6 +1,6 @@
 //! The reaper: a loop that returns expired shard and training-round leases to their queues (or
-//! fails them after their last attempt) and refreshes the queue-depth and worker gauges. It stops when
-//! its token is cancelled.
+//! fails them after their last attempt) and refreshes the queue-depth, batches-by-status and
+//! worker gauges. It stops when its token is cancelled.
 
 use std::sync::Arc;
 
@@ -40,6 +40,9 @@ pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> 
     }
     let depth = c.store.queue_depth().await?;
     metrics::gauge!("drfsearch_queue_depth_shards").set(depth as f64);
+    for (status, n) in c.store.batch_counts().await? {
+        metrics::gauge!("drfsearch_batches", "status" => status.as_str()).set(n as f64);
+    }
     let since = now - c.config.worker_timeout.as_millis() as i64;
     metrics::gauge!("drfsearch_workers_live").set(c.store.live_workers(since).await? as f64);
     Ok(reaped)

@@ -1,5 +1,6 @@
 //! The Prometheus endpoint. Metric names (all prefixed `drfsearch_`): `queue_depth_shards`
-//! (gauge), `workers_live` (gauge), `leases_granted_total`, `leases_expired_total`,
+//! (gauge), `batches{status}` (gauge: batches per status, every status present, 0 when none),
+//! `workers_live` (gauge), `leases_granted_total`, `leases_expired_total`,
 //! `results_persisted_total` (rate = results/s), `shards_failed_total`,
 //! `scenes_completed_total`, `batches_submitted_total` (counters), `poll_seconds` (histogram).
 //!

@@ -109,13 +109,16 @@ def check_compose():
     if not any(str(v).startswith("results:") for v in coord.get("volumes", [])):
         fail("compose.yaml: the coordinator's database is not on the named volume `results`")
     db = flag_value(coord.get("command"), "--db") or ""
-    for name in ("grafana", "datasette"):
+    for name in ("datasette",):
         mounts = [str(v) for v in services.get(name, {}).get("volumes", [])]
         results = [m for m in mounts if m.startswith("results:")]
         if not results or not results[0].endswith(":ro"):
             fail(f"compose.yaml: {name} must mount the results volume read-only")
         elif not db.startswith(results[0].split(":")[1] + "/"):
             fail(f"compose.yaml: {name} mounts the results volume where {db} is not")
+    for v in services.get("grafana", {}).get("volumes", []):
+        if str(v).startswith("results:") and not str(v).endswith(":ro"):
+            fail("compose.yaml: grafana must not mount the results volume writable")
     if db and not any(db == a for a in services.get("datasette", {}).get("command", [])):
         fail(f"compose.yaml: datasette does not serve the coordinator's database {db}")
     for name, s in services.items():
@@ -160,7 +163,7 @@ REQUIRED_PANELS = {
     "pollwork": "drfsearch_poll_seconds",
     "live workers": "drfsearch_workers_live",
     "failed shards": "drfsearch_shards_failed_total",
-    "batches by status": "batch_summary",
+    "batches by status": "drfsearch_batches",
 }
 PANEL_TYPES = {"timeseries", "stat", "gauge", "bargauge", "table", "piechart", "text",
                "barchart", "heatmap", "state-timeline"}
@@ -184,13 +187,6 @@ def check_grafana(c, metrics):
     for d in datasources.values():
         if d["type"] not in ("prometheus",) and d["type"] not in plugins:
             fail(f"data source {d['uid']} of type {d['type']} is neither built in nor installed")
-        if d["type"] == "frser-sqlite-datasource":
-            db = flag_value(c["services"]["coordinator"].get("command"), "--db")
-            if d.get("jsonData", {}).get("path") != db:
-                fail(f"data source {d['uid']} reads {d.get('jsonData', {}).get('path')}, "
-                     f"not the coordinator's {db}")
-            if "mode=ro" not in d.get("jsonData", {}).get("pathOptions", ""):
-                fail(f"data source {d['uid']} must open the database read-only (mode=ro)")
 
     boards = sorted(glob.glob(os.path.join(DEPLOY, "grafana", "dashboards", "*.json")))
     if not boards:
@@ -247,7 +243,9 @@ def check_grafana(c, metrics):
                     sql.append((where, q))
                     text += q
             for key, needle in REQUIRED_PANELS.items():
-                if key in title.lower() and needle in text:
+                # The whole name: drfsearch_batches is not drfsearch_batches_submitted_total.
+                if key in title.lower() and re.search(re.escape(needle) + r"(?![a-z0-9_])",
+                                                      text):
                     found[key] = pid
         for key in REQUIRED_PANELS:
             if key not in found:

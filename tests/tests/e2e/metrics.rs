@@ -85,6 +85,7 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
         ("drfsearch_worker_shard_seconds_count", 4.0),
         ("drfsearch_worker_scenario_windows_decoded_total", 1.0),
         ("drfsearch_worker_scenario_cache_hits_total", 1.0),
+        ("drfsearch_batches{status=\"succeeded\"}", 1.0),
     ];
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
     let text = loop {
@@ -107,6 +108,32 @@ async fn the_metrics_endpoint_serves_coordinator_and_worker_series() {
     assert!(
         text.contains("drfsearch_queue_depth_shards"),
         "queue depth gauge missing\n{text}"
+    );
+    // drfsearch_batches{status}: every status is a series, 0 when no batch has it; this
+    // database's counts are exact (the scrape above may carry another test's coordinator's).
+    for status in ["pending", "running", "succeeded", "failed", "cancelled"] {
+        let series = format!("drfsearch_batches{{status=\"{status}\"}} ");
+        assert!(
+            text.lines().any(|l| l.starts_with(&series)),
+            "{series}missing\n{text}"
+        );
+    }
+    let counts = c
+        .coordinator()
+        .store
+        .batch_counts()
+        .await
+        .expect("batch counts");
+    let counts: Vec<(&str, u64)> = counts.iter().map(|(s, n)| (s.as_str(), *n)).collect();
+    assert_eq!(
+        counts,
+        [
+            ("pending", 0),
+            ("running", 0),
+            ("succeeded", 1),
+            ("failed", 0),
+            ("cancelled", 0)
+        ]
     );
     stop_workers(vec![worker]).await;
     c.stop().await;

@@ -237,6 +237,23 @@ impl Store {
         rows.iter().map(scene_row).collect()
     }
 
+    /// How many batches are in each status, every status listed in lifecycle order (0 when
+    /// none is): the `drfsearch_batches{status}` gauge.
+    pub async fn batch_counts(&self) -> Result<Vec<(BatchStatus, u64)>> {
+        let rows: Vec<(BatchStatus, i64)> =
+            sqlx::query_as("SELECT status, COUNT(*) FROM batches GROUP BY status")
+                .fetch_all(&self.pool)
+                .await
+                .map_err(Error::db("counting batches by status"))?;
+        Ok(BatchStatus::ALL
+            .iter()
+            .map(|s| {
+                let n = rows.iter().find(|(r, _)| r == s).map_or(0, |(_, n)| *n);
+                (*s, n as u64)
+            })
+            .collect())
+    }
+
     /// One scene.
     pub async fn scene(&self, id: SceneId) -> Result<SceneRow> {
         let sql = format!("{SCENE_SELECT} WHERE s.id = ?");
