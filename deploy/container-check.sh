@@ -13,11 +13,15 @@
 #     left out here (deploy/validate.sh checks its files);
 #  4. `docker-compose up` of the coordinator, two workers, the trainer, Prometheus and
 #     Datasette; one batch submitted from the host with this checkout's drfsearch, waited for,
-#     and its every combination compared with the in-process search of the same window;
-#  5. Prometheus scraped the coordinator and both workers (their counters moved), Datasette
-#     answers the `batch_progress` canned query with the batch, and, when chromium is
-#     installed, a screenshot of that page is written;
+#     and its every combination compared with the in-process search of each window;
+#  5. Prometheus scraped the coordinator, both workers and the trainer (their counters moved,
+#     `drfsearch_batches{status}` counts the batch as succeeded), Datasette answers the
+#     `batch_progress` and `critical_scenes` canned queries with the batch and its critical
+#     pick, and, when chromium is installed, screenshots of those pages are written to
+#     DRFSEARCH_SHOTS_DIR (default $work/shots);
 #  6. everything torn down (`docker-compose down -v`, the dockerd it started).
+#
+# Each step prints one `==` line with the time; the summary lines are indented under them.
 #
 # Run as root from anywhere: `bash deploy/container-check.sh`. Needs a built host binary
 # (`cargo build --release -p drfsearch`, or DRFSEARCH_BIN) and the Lyft sample beside the
@@ -28,8 +32,10 @@ root="$PWD"
 work="${DRFSEARCH_CHECK_DIR:-/tmp/drfsearch-container-check}"
 bin="${DRFSEARCH_BIN:-$root/target/release/drfsearch}"
 data_dir="${DRFSEARCH_DATA_DIR:-$(cd "$root/.." && pwd)/shared/data}"
+shots="${DRFSEARCH_SHOTS_DIR:-$work/shots}"
 project=drfsearch-check
-mkdir -p "$work"
+mkdir -p "$work" "$shots"
+t_start=$(date +%s)
 log() { echo "== $(date -u +%H:%M:%S) $*"; }
 die() { echo "container-check: $*" >&2; exit 1; }
 
@@ -148,33 +154,47 @@ done
 "$bin" health --addr 127.0.0.1:50051 || { dc logs coordinator | tail -20; die "the coordinator is not healthy"; }
 
 log "submitting a batch from the host"
-batch_args=(--start 10 --agents 4 --steps 20 --radius 60)
+# Four windows of the sample's scene (four shards of 16 combinations: both workers get leases,
+# capacity 1 + prefetch 1 each), every one compared with its own in-process search.
+starts=(10 60 110 160)
+window_args=(--agents 4 --steps 20 --radius 60)
+t0=$(date +%s)
 "$bin" submit --coordinator http://127.0.0.1:50051 --data /data/lyft-sample/single_scene.zarr \
-  "${batch_args[@]}" --wait >"$work/submit.out" 2>"$work/submit.err" \
-  || { cat "$work/submit.err"; die "the batch failed"; }
+  --start "$(IFS=,; echo "${starts[*]}")" "${window_args[@]}" --wait \
+  >"$work/submit.out" 2>"$work/submit.err" || { cat "$work/submit.err"; die "the batch failed"; }
 batch="$(head -1 "$work/submit.out")"
-"$bin" results --coordinator http://127.0.0.1:50051 "$batch" --scene 0 --json >"$work/distributed.json"
-"$bin" search --data "$data_dir/lyft-sample/single_scene.zarr" "${batch_args[@]}" --json \
-  >"$work/in-process.json" 2>/dev/null
-python3 - "$work/distributed.json" "$work/in-process.json" <<'EOF'
+echo "   batch $batch (${#starts[@]} windows) searched by the compose workers in $(( $(date +%s) - t0 )) s"
+for i in "${!starts[@]}"; do
+  "$bin" results --coordinator http://127.0.0.1:50051 "$batch" --scene "$i" --json \
+    >"$work/distributed-$i.json"
+  "$bin" search --data "$data_dir/lyft-sample/single_scene.zarr" --start "${starts[$i]}" \
+    "${window_args[@]}" --json >"$work/in-process-$i.json" 2>/dev/null
+done
+python3 - "$work" "${starts[@]}" <<'EOF'
 import json, sys
-got = json.load(open(sys.argv[1]))
-want = json.load(open(sys.argv[2]))["outcome"]
-assert len(got) == len(want["results"]) > 0, (len(got), len(want["results"]))
-for g, w in zip(got, want["results"]):
-    assert g["index"] == w["index"] and g["cost"] == w["cost"], (g, w)
-crit = [g["index"] for g in got if g["critical"]]
-assert crit == [want["critical"]], (crit, want["critical"])
-print(f"   {len(got)} combinations equal to the in-process search, critical {crit[0]}")
+work, starts = sys.argv[1], sys.argv[2:]
+total, picks = 0, []
+for i, start in enumerate(starts):
+    got = json.load(open(f"{work}/distributed-{i}.json"))
+    want = json.load(open(f"{work}/in-process-{i}.json"))["outcome"]
+    assert len(got) == len(want["results"]) > 0, (start, len(got), len(want["results"]))
+    for g, w in zip(got, want["results"]):
+        assert g["index"] == w["index"] and g["cost"] == w["cost"], (start, g, w)
+    crit = [g["index"] for g in got if g["critical"]]
+    assert crit == [want["critical"]], (start, crit, want["critical"])
+    total += len(got)
+    picks.append(f"{start}:{crit[0]}")
+print(f"   {total} combinations in {len(starts)} windows equal to the in-process search "
+      f"(cost bit for bit); critical picks (start:combination) {' '.join(picks)}")
 EOF
 
 # ---------------------------------------------------------------- 5. Prometheus, Datasette
 log "Prometheus scraped both sides"
 sleep 12
 q() { curl -fsS --get "http://127.0.0.1:9090/api/v1/query" --data-urlencode "query=$1"; }
-python3 - "$(q 'up')" "$(q 'drfsearch_results_persisted_total')" "$(q 'sum by (instance) (drfsearch_worker_rollouts_total)')" <<'EOF'
+python3 - "$(q 'up')" "$(q 'drfsearch_results_persisted_total')" "$(q 'sum by (instance) (drfsearch_worker_rollouts_total)')" "$(q 'drfsearch_batches')" <<'EOF'
 import json, sys
-up, results, rollouts = (json.loads(a)["data"]["result"] for a in sys.argv[1:])
+up, results, rollouts, batches = (json.loads(a)["data"]["result"] for a in sys.argv[1:])
 ups = {r["labels"]["instance"] if "labels" in r else r["metric"]["instance"]: r["value"][1] for r in up}
 for t in ("coordinator:9100", "worker-1:9101", "worker-2:9101", "trainer:9101"):
     assert ups.get(t) == "1", ("not up", t, ups)
@@ -182,6 +202,10 @@ assert results and float(results[0]["value"][1]) > 0, results
 assert sum(float(r["value"][1]) for r in rollouts) > 0, rollouts
 print(f"   targets up: {sorted(ups)}; results persisted {results[0]['value'][1]}; "
       f"rollouts per worker {[(r['metric']['instance'], r['value'][1]) for r in rollouts]}")
+by_status = {r["metric"]["status"]: r["value"][1] for r in batches}
+assert set(by_status) == {"pending", "running", "succeeded", "failed", "cancelled"}, by_status
+assert by_status["succeeded"] == "1", by_status
+print(f"   drfsearch_batches: {by_status}")
 EOF
 log "Datasette canned query batch_progress"
 for _ in $(seq 30); do curl -fsS http://127.0.0.1:8001/-/versions.json >/dev/null 2>&1 && break; sleep 1; done
@@ -193,11 +217,36 @@ row = next(r for r in rows if r["batch_id"] == sys.argv[2])
 assert row["status"] == "succeeded" and row["done_combinations"] == row["total_combinations"], row
 print(f"   batch_progress: {row['batch_id']} {row['status']} {row['done_combinations']}/{row['total_combinations']}")
 EOF
+log "Datasette canned query critical_scenes"
+curl -fsS --get "http://127.0.0.1:8001/results/critical_scenes.json" --data-urlencode "batch_id=$batch" \
+  --data-urlencode _shape=array >"$work/datasette-critical.json"
+python3 - "$work" "${starts[@]}" <<'EOF'
+import json, sys
+work, starts = sys.argv[1], sys.argv[2:]
+rows = {r["start_frame"]: r for r in json.load(open(f"{work}/datasette-critical.json"))}
+assert sorted(rows) == sorted(int(s) for s in starts), sorted(rows)
+for i, start in enumerate(starts):
+    want = json.load(open(f"{work}/in-process-{i}.json"))["outcome"]
+    r = rows[int(start)]
+    assert r["combination"] == want["critical"], (start, r, want["critical"])
+print(f"   critical_scenes: {len(rows)} rows for the batch, each window's critical combination "
+      f"as in process (lowest J {min(r['cost'] for r in rows.values()):.3f})")
+EOF
 if command -v chromium >/dev/null; then
-  chromium --headless --no-sandbox --disable-gpu --window-size=1400,900 \
-    --screenshot="$work/datasette-batch-progress.png" \
-    "http://127.0.0.1:8001/results/batch_progress" >/dev/null 2>&1 || true
-  [ -s "$work/datasette-batch-progress.png" ] && log "screenshot: $work/datasette-batch-progress.png"
+  log "screenshots (headless Chromium) in $shots"
+  shot() {
+    local profile; profile="$(mktemp -d)"
+    timeout 120 chromium --headless --no-sandbox --disable-gpu --disable-quic --no-first-run \
+      --disable-background-networking --disable-component-update --disable-sync \
+      --user-data-dir="$profile" --window-size=1400,1000 --screenshot="$shots/$1.png" "$2" \
+      >"$work/chromium-$1.log" 2>&1 || true
+    rm -rf "$profile"
+    if [ -s "$shots/$1.png" ]; then echo "   $shots/$1.png: $2"; else echo "   no screenshot of $2"; fi
+  }
+  shot datasette-batch-progress "http://127.0.0.1:8001/results/batch_progress"
+  shot datasette-critical-scenes "http://127.0.0.1:8001/results/critical_scenes?batch_id=$batch"
+  shot datasette-table2 "http://127.0.0.1:8001/results/table2_per_policy"
+  shot prometheus-batches "http://127.0.0.1:9090/graph?g0.expr=drfsearch_batches&g0.tab=1"
 fi
 
-log "container check passed (logs in $work)"
+log "container check passed in $(( $(date +%s) - t_start )) s (logs in $work)"
