@@ -1,5 +1,5 @@
 # drfsearch on one host with its dashboards: a coordinator (SQLite on a named volume), two
-# search workers, a trainer, Prometheus scraping every process, Grafana with its data sources
+# search workers, a trainer, Prometheus scraping every process, Grafana with its data source
 # and the drfsearch dashboard provisioned, and Datasette serving the results database
 # read-only with canned queries for the documented views. Step by step: deploy/README.md.
 #

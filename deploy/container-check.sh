@@ -17,9 +17,13 @@
 #  5. Prometheus scraped the coordinator, both workers and the trainer (their counters moved,
 #     `drfsearch_batches{status}` counts the batch as succeeded), Datasette answers the
 #     `batch_progress` and `critical_scenes` canned queries with the batch and its critical
-#     pick, and, when chromium is installed, screenshots of those pages are written to
-#     DRFSEARCH_SHOTS_DIR (default $work/shots);
-#  6. everything torn down (`docker-compose down -v`, the dockerd it started).
+#     picks;
+#  6. the development cycle on the stack (DRFSEARCH_CHECK_CYCLE=0 skips it): the shipped base
+#     policy published from the host and searched, the trainer container's round, the
+#     re-validation, and Table 2 equal through GetCycleTable and Datasette; then, when
+#     chromium is installed, screenshots of the Datasette pages and of drfsearch_batches in
+#     Prometheus, written to DRFSEARCH_SHOTS_DIR (default $work/shots);
+#  7. everything torn down (`docker-compose down -v`, the dockerd it started).
 #
 # Each step prints one `==` line with the time; the summary lines are indented under them.
 #
@@ -232,6 +236,68 @@ for i, start in enumerate(starts):
 print(f"   critical_scenes: {len(rows)} rows for the batch, each window's critical combination "
       f"as in process (lowest J {min(r['cost'] for r in rows.values()):.3f})")
 EOF
+# ---------------------------------------------------------------- 6. the cycle (trainer)
+# The shipped base policy published from the host, three windows searched against it; the
+# batch's critical picks become a round (round trigger batch-complete), the trainer container
+# fine-tunes and publishes the child, the coordinator re-validates: Table 2 (GetCycleTable and
+# Datasette's table2_per_policy) then has its four rows. DRFSEARCH_CHECK_CYCLE=0 skips it.
+if [ "${DRFSEARCH_CHECK_CYCLE:-1}" = 1 ]; then
+  log "the development cycle: publish, search, the trainer's round, re-validation"
+  t0=$(date +%s)
+  coord=(--coordinator http://127.0.0.1:50051)
+  "$bin" publish "${coord[@]}" --checkpoint "$root/assets/policies/il-small-synth101" >"$work/publish.out"
+  parent="$(grep -o 'il-[0-9a-f]*' "$work/publish.out" | head -1)"
+  "$bin" submit "${coord[@]}" --policy "$parent" --data /data/lyft-sample/single_scene.zarr \
+    --start 10,60,110 --agents 4 --wait >"$work/submit-il.out" 2>"$work/submit-il.err" \
+    || { cat "$work/submit-il.err"; die "the batch against $parent failed"; }
+  echo "   published $parent; batch $(head -1 "$work/submit-il.out") searched against it in $(( $(date +%s) - t0 )) s"
+  child=""
+  for _ in $(seq 180); do
+    "$bin" rounds "${coord[@]}" --policy "$parent" --json >"$work/rounds.json"
+    state="$(python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print(r[0]["status"] + " " + r[0]["child_version"] if r else "none")' "$work/rounds.json")"
+    case "$state" in
+      ROUND_STATUS_DONE\ il-*) child="${state#* }"; break ;;
+      ROUND_STATUS_FAILED*) cat "$work/rounds.json"; dc logs trainer | tail -20; die "the round failed" ;;
+    esac
+    sleep 5
+  done
+  [ -n "$child" ] || { dc logs trainer | tail -20; die "no round of $parent completed within 15 min"; }
+  dc logs --no-color trainer 2>/dev/null | grep -o 'published il-.*' | tail -1 | sed 's/^/   trainer: /'
+  for _ in $(seq 120); do
+    "$bin" table "${coord[@]}" --policy "$child" --json >"$work/table2.json"
+    python3 -c 'import json,sys; sys.exit(json.load(open(sys.argv[1]))["incomplete"])' "$work/table2.json" && break
+    sleep 5
+  done
+  curl -fsS "http://127.0.0.1:8001/results/table2_per_policy.json?_shape=array" >"$work/datasette-table2.json"
+  python3 - "$work/table2.json" "$work/datasette-table2.json" "$child" <<'EOF'
+import json, sys
+grpc = json.load(open(sys.argv[1]))
+child = sys.argv[3]
+assert not grpc["incomplete"], grpc
+cols = ("scenarios", "collision_front", "collision_rear", "collision_side", "off_road",
+        "aggressive_driving", "interventions")
+want = {(r["scenario"], r["policy"]): tuple(r[c] for c in cols) for r in grpc["rows"]}
+got = {(r["scenario"], r["policy"]): tuple(r[c] for c in cols)
+       for r in json.load(open(sys.argv[2])) if r["child_version"] == child}
+assert len(want) == 4 and got == want, (got, want)
+print(f"   Table 2 of {child} (GetCycleTable = Datasette table2_per_policy), "
+      f"{'/'.join(cols)}:")
+for (scenario, policy), v in sorted(want.items(), reverse=True):
+    print(f"     {scenario:10} {policy:6} {' '.join(str(x) for x in v)}")
+EOF
+  sleep 12
+  curl -fsS "http://127.0.0.1:8001/results/batch_progress.json?_shape=array" >"$work/datasette.json"
+  python3 - "$(q 'drfsearch_batches')" "$work/datasette.json" <<'EOF'
+import json, sys
+by_status = {r["metric"]["status"]: r["value"][1] for r in json.loads(sys.argv[1])["data"]["result"]}
+rows = json.load(open(sys.argv[2]))
+succeeded = sum(r["status"] == "succeeded" for r in rows)
+assert len(rows) == succeeded and by_status["succeeded"] == str(succeeded), (by_status, rows)
+print(f"   drfsearch_batches: {by_status} (Datasette: {succeeded} batches, all succeeded)")
+EOF
+  echo "   the cycle took $(( $(date +%s) - t0 )) s"
+fi
+
 if command -v chromium >/dev/null; then
   log "screenshots (headless Chromium) in $shots"
   shot() {
