@@ -158,8 +158,9 @@ done
 "$bin" health --addr 127.0.0.1:50051 || { dc logs coordinator | tail -20; die "the coordinator is not healthy"; }
 
 log "submitting a batch from the host"
-# Four windows of the sample's scene (four shards of 16 combinations: both workers get leases,
-# capacity 1 + prefetch 1 each), every one compared with its own in-process search.
+# Four windows of the sample's scene (four shards of 16 combinations, leased to whichever worker
+# polls first: one worker may take them all, a shard takes milliseconds), every one compared
+# with its own in-process search.
 starts=(10 60 110 160)
 window_args=(--agents 4 --steps 20 --radius 60)
 t0=$(date +%s)
@@ -262,6 +263,7 @@ if [ "${DRFSEARCH_CHECK_CYCLE:-1}" = 1 ]; then
     sleep 5
   done
   [ -n "$child" ] || { dc logs trainer | tail -20; die "no round of $parent completed within 15 min"; }
+  "$bin" rounds "${coord[@]}" --json >"$work/rounds-all.json"
   dc logs --no-color trainer 2>/dev/null | grep -o 'published il-.*' | tail -1 | sed 's/^/   trainer: /'
   for _ in $(seq 120); do
     "$bin" table "${coord[@]}" --policy "$child" --json >"$work/table2.json"
@@ -304,7 +306,8 @@ if command -v chromium >/dev/null; then
     local profile; profile="$(mktemp -d)"
     timeout 120 chromium --headless --no-sandbox --disable-gpu --disable-quic --no-first-run \
       --disable-background-networking --disable-component-update --disable-sync \
-      --user-data-dir="$profile" --window-size=1400,1000 --screenshot="$shots/$1.png" "$2" \
+      --user-data-dir="$profile" --window-size=1400,1000 --virtual-time-budget=10000 \
+      --screenshot="$shots/$1.png" "$2" \
       >"$work/chromium-$1.log" 2>&1 || true
     rm -rf "$profile"
     if [ -s "$shots/$1.png" ]; then echo "   $shots/$1.png: $2"; else echo "   no screenshot of $2"; fi
