@@ -208,6 +208,23 @@ impl Store {
         rows.iter().map(batch_row).collect()
     }
 
+    /// How many batches are in each status, every status listed in lifecycle order (0 when
+    /// none is): the `drfsearch_batches{status}` gauge.
+    pub async fn batch_counts(&self) -> Result<Vec<(BatchStatus, u64)>> {
+        let rows: Vec<(BatchStatus, i64)> =
+            sqlx::query_as("SELECT status, COUNT(*) FROM batches GROUP BY status")
+                .fetch_all(&self.pool)
+                .await
+                .map_err(Error::db("counting batches by status"))?;
+        Ok(BatchStatus::ALL
+            .iter()
+            .map(|s| {
+                let n = rows.iter().find(|(r, _)| r == s).map_or(0, |(_, n)| *n);
+                (*s, n as u64)
+            })
+            .collect())
+    }
+
     /// The resolved settings a batch was accepted with, every field explicit: the stored
     /// message itself, decoded by prost only (GetBatch returns it as it is).
     pub async fn batch_settings(&self, id: &BatchId) -> Result<pb::SearchSettings> {
@@ -235,23 +252,6 @@ impl Store {
             .await
             .map_err(Error::db("reading scenes"))?;
         rows.iter().map(scene_row).collect()
-    }
-
-    /// How many batches are in each status, every status listed in lifecycle order (0 when
-    /// none is): the `drfsearch_batches{status}` gauge.
-    pub async fn batch_counts(&self) -> Result<Vec<(BatchStatus, u64)>> {
-        let rows: Vec<(BatchStatus, i64)> =
-            sqlx::query_as("SELECT status, COUNT(*) FROM batches GROUP BY status")
-                .fetch_all(&self.pool)
-                .await
-                .map_err(Error::db("counting batches by status"))?;
-        Ok(BatchStatus::ALL
-            .iter()
-            .map(|s| {
-                let n = rows.iter().find(|(r, _)| r == s).map_or(0, |(_, n)| *n);
-                (*s, n as u64)
-            })
-            .collect())
     }
 
     /// One scene.
