@@ -1,5 +1,5 @@
 //! `drfsearch chaos`, light: the real binary runs a coordinator and four worker processes on
-//! loopback over 30 windows of the sample while workers are killed and frozen and the
+//! loopback over 30 windows of the sample (M = 6) while workers are killed and frozen and the
 //! coordinator is killed and stopped, then checks every result stored exactly once and
 //! bit-identical to the in-process search. The full run (100 scenes or more, three restarts)
 //! is the README's command.
@@ -16,7 +16,7 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
         .arg("chaos")
         .arg("--data")
         .arg(&sample)
-        .args(["--start", "0-29", "--agents", "5", "--allow-fewer", "--steps", "30"])
+        .args(["--start", "0-29", "--agents", "6", "--allow-fewer", "--steps", "30"])
         .args(["--restarts", "2", "--kill-every-s", "0.7", "--chaos-lease-s", "1"])
         .args(["--chaos-shard-size", "8", "--timeout-s", "300", "--seed", "7"])
         .arg("--dir")

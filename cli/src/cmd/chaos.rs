@@ -229,7 +229,7 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
             );
             next_report = Instant::now() + Duration::from_secs(5);
         }
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        tokio::time::sleep(Duration::from_millis(100)).await;
     };
     let secs = started.elapsed().as_secs_f64();
     cluster.stop().await;

@@ -61,7 +61,7 @@ pub async fn run_lease(
         let _ = computed.send(key.shard_id.clone());
         match outcome {
             None => ShardEnd::Revoked,
-            Some(outcome) => report(&ctx, &key, outcome, &revoked, &stop).await,
+            Some(outcome) => report(&ctx, &key, outcome, &stop).await,
         }
     }
     .instrument(span)
@@ -122,7 +122,6 @@ async fn report(
     ctx: &Context,
     key: &ShardKey,
     outcome: Result<Vec<CombinationResult>, ShardError>,
-    revoked: &CancellationToken,
     stop: &CancellationToken,
 ) -> ShardEnd {
     let outcome = match &outcome {
@@ -152,8 +151,11 @@ async fn report(
         .notify(|s, _| {
             warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
         });
+    // A revocation no longer stops the report: the results are computed, sending them is
+    // cheap, and the coordinator decides (a heartbeat that crosses the report names a shard
+    // the report has just completed, and the coordinator answers it revoked; dropping the
+    // reply then lost the count of a shard that was stored).
     let sent = tokio::select! {
-        _ = revoked.cancelled() => return ShardEnd::Revoked,
         _ = stop.cancelled() => return ShardEnd::Abandoned,
         r = sending => r,
     };
