@@ -16,9 +16,31 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
         .arg("chaos")
         .arg("--data")
         .arg(&sample)
-        .args(["--start", "0-29", "--agents", "6", "--allow-fewer", "--steps", "30"])
-        .args(["--restarts", "2", "--kill-every-s", "0.7", "--chaos-lease-s", "1"])
-        .args(["--chaos-shard-size", "8", "--timeout-s", "300", "--seed", "7"])
+        .args([
+            "--start",
+            "0-29",
+            "--agents",
+            "6",
+            "--allow-fewer",
+            "--steps",
+            "30",
+        ])
+        .args([
+            "--restarts",
+            "2",
+            "--kill-every-s",
+            "0.7",
+            "--chaos-lease-s",
+            "1",
+        ])
+        .args([
+            "--chaos-shard-size",
+            "8",
+            "--timeout-s",
+            "300",
+            "--seed",
+            "7",
+        ])
         .arg("--dir")
         .arg(dir.path())
         .env_remove("DRFSEARCH_DATA")

@@ -19,11 +19,11 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use nix::sys::signal::Signal;
-use nix::unistd::Pid;
 use drfsearch_coordinator::BatchId;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::CombinationResult;
+use nix::sys::signal::Signal;
+use nix::unistd::Pid;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::process::{Child, Command};
@@ -39,37 +39,49 @@ use crate::cmd::worker::WorkerOptions;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Search worker processes.
-    #[arg(long = "worker-processes", default_value_t = 4)]
+    #[arg(
+        long = "worker-processes",
+        default_value_t = 4,
+        env = "DRFSEARCH_CHAOS_WORKERS"
+    )]
     pub workers: u32,
     /// Mean seconds between two blows to a random worker (each gap drawn from half to one and
     /// a half times this): SIGKILL (the worker is started again at once) or, one time in two,
     /// SIGSTOP for twice the lease duration, then SIGCONT.
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, env = "DRFSEARCH_CHAOS_KILL_EVERY_S")]
     pub kill_every_s: f64,
     /// Coordinator restarts (SIGKILL and SIGTERM in turn, then a new process on the same
     /// database and port), as the batch passes 1/(N+1), 2/(N+1), ... of its combinations.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, env = "DRFSEARCH_CHAOS_RESTARTS")]
     pub restarts: u32,
     /// Seed of the kill schedule (which worker, when).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, env = "DRFSEARCH_CHAOS_SEED")]
     pub seed: u64,
     /// The run fails as stuck if the batch has not ended after this many seconds.
-    #[arg(long, default_value_t = 900.0)]
+    #[arg(long, default_value_t = 900.0, env = "DRFSEARCH_CHAOS_TIMEOUT_S")]
     pub timeout_s: f64,
     /// Folder for the database and every process's log (default: a new temporary folder,
     /// kept when the run fails).
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_CHAOS_DIR")]
     pub dir: Option<PathBuf>,
     /// The coordinator's lease duration (seconds): a killed worker's shards are leased again
     /// after this.
-    #[arg(long = "chaos-lease-s", default_value_t = 2.0)]
+    #[arg(
+        long = "chaos-lease-s",
+        default_value_t = 2.0,
+        env = "DRFSEARCH_CHAOS_LEASE_S"
+    )]
     pub lease_s: f64,
     /// Combinations per shard.
-    #[arg(long = "chaos-shard-size", default_value_t = 16)]
+    #[arg(
+        long = "chaos-shard-size",
+        default_value_t = 16,
+        env = "DRFSEARCH_CHAOS_SHARD_SIZE"
+    )]
     pub shard_size: u64,
     /// A trained checkpoint folder the coordinator registers (as `il-<manifest version>`),
     /// to search with an IL ego (`--policy il-...`) instead of a scripted one.
-    #[arg(long)]
+    #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
     pub register_checkpoint: Option<PathBuf>,
     #[command(flatten)]
     pub worker: WorkerOptions,
@@ -423,7 +435,10 @@ impl Cluster {
             let give_up = Instant::now() + Duration::from_secs(30);
             loop {
                 self.thaw_due()?;
-                if c.try_wait().context("waiting for the coordinator")?.is_some() {
+                if c.try_wait()
+                    .context("waiting for the coordinator")?
+                    .is_some()
+                {
                     break;
                 }
                 if Instant::now() >= give_up {
