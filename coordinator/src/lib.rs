@@ -15,6 +15,8 @@ pub mod config;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod ids;
 pub mod reaper;
 pub mod server;

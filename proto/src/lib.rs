@@ -18,6 +18,8 @@
 
 pub mod client;
 pub mod convert;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod health;
 
 /// The generated code of package `drfsearch.v1`.

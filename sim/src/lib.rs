@@ -21,6 +21,8 @@
 
 pub mod augment;
 pub mod drf;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod geometry;
 pub mod ids;
 pub mod metrics;

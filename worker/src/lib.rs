@@ -12,6 +12,8 @@
 //! the CLI share one implementation. This crate never links the coordinator: the wire
 //! conversions it shares with it are in `drfsearch_proto::convert`.
 
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod policy;
 pub mod service;
 pub mod telemetry;

@@ -44,7 +44,7 @@ fn shard_id(field: &str, s: &str) -> Result<ShardId> {
 }
 
 /// The scenes a poll says the worker holds the window of.
-fn cached_scenes(refs: &[pb::SceneRef]) -> Result<HashSet<(BatchId, SceneId)>> {
+pub(crate) fn cached_scenes(refs: &[pb::SceneRef]) -> Result<HashSet<(BatchId, SceneId)>> {
     if refs.len() > MAX_CACHED_SCENES {
         return Err(Error::invalid(
             "cached_scenes",
@@ -213,7 +213,7 @@ pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.
-fn decode_results(res: &pb::ShardResults, start: u64, end: u64) -> Result<Vec<CombinationResult>> {
+pub(crate) fn decode_results(res: &pb::ShardResults, start: u64, end: u64) -> Result<Vec<CombinationResult>> {
     let mut v = Violations::default();
     let mut decoded = Vec::with_capacity(res.results.len());
     for (i, x) in res.results.iter().enumerate() {

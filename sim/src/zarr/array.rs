@@ -135,22 +135,12 @@ impl<R: Record> ZarrArray<R> {
     /// bytes (the last chunk is stored full size; records past `len()` are padding).
     pub fn decode_chunk(&self, index: usize) -> Result<Vec<u8>, ZarrError> {
         let bytes = self.read_file(index)?;
-        let path = || self.chunk_path(index);
-        let expected = self.chunk_bytes();
-        match self.meta.codec {
-            ChunkCodec::Raw if bytes.len() == expected => Ok(bytes),
-            ChunkCodec::Raw => Err(ZarrError::ChunkSize {
-                path: path(),
-                expected,
-                actual: bytes.len(),
-            }),
-            ChunkCodec::BloscLz4 { .. } => {
-                blosc::decode(&bytes, expected).map_err(|source| ZarrError::CorruptChunk {
-                    path: path(),
-                    cause: source,
-                })
-            }
-        }
+        decode_chunk_bytes(
+            self.meta.codec,
+            bytes,
+            self.chunk_bytes(),
+            &self.chunk_path(index),
+        )
     }
 
     /// Loads chunk `index` (file read and header checked, nothing decoded yet).
@@ -231,15 +221,7 @@ impl<R: Record> ZarrArray<R> {
             let chunk = self.chunk(c)?;
             let mut state = lock(&chunk);
             self.decode_blocks(c, &mut state, bytes.clone())?;
-            for (k, rec) in state.data[bytes].chunks_exact(R::SIZE).enumerate() {
-                let r = R::decode(rec).map_err(|e| ZarrError::CorruptRecord {
-                    path: self.chunk_path(c),
-                    index: next + k,
-                    field: e.field,
-                    problem: e.problem,
-                })?;
-                out.push(r);
-            }
+            decode_records(&state.data[bytes], next, &self.chunk_path(c), &mut out)?;
             next = hi;
         }
         Ok(out)
@@ -282,4 +264,48 @@ impl<R: Record> ZarrArray<R> {
     pub fn read_all(&self) -> Result<Vec<R>, ZarrError> {
         self.read(0..self.meta.len)
     }
+}
+
+/// Decodes the file bytes of a chunk read from `path` (named in errors) into its
+/// `expected` uncompressed bytes.
+pub fn decode_chunk_bytes(
+    codec: ChunkCodec,
+    bytes: Vec<u8>,
+    expected: usize,
+    path: &Path,
+) -> Result<Vec<u8>, ZarrError> {
+    match codec {
+        ChunkCodec::Raw if bytes.len() == expected => Ok(bytes),
+        ChunkCodec::Raw => Err(ZarrError::ChunkSize {
+            path: path.to_path_buf(),
+            expected,
+            actual: bytes.len(),
+        }),
+        ChunkCodec::BloscLz4 { .. } => {
+            blosc::decode(&bytes, expected).map_err(|source| ZarrError::CorruptChunk {
+                path: path.to_path_buf(),
+                cause: source,
+            })
+        }
+    }
+}
+
+/// Decodes the packed records `bytes` (whole records only; a trailing partial record is
+/// ignored) of the chunk file `path`, the first being global record `first_index`, onto `out`.
+pub fn decode_records<R: Record>(
+    bytes: &[u8],
+    first_index: usize,
+    path: &Path,
+    out: &mut Vec<R>,
+) -> Result<(), ZarrError> {
+    for (k, rec) in bytes.chunks_exact(R::SIZE).enumerate() {
+        let r = R::decode(rec).map_err(|e| ZarrError::CorruptRecord {
+            path: path.to_path_buf(),
+            index: first_index + k,
+            field: e.field,
+            problem: e.problem,
+        })?;
+        out.push(r);
+    }
+    Ok(())
 }

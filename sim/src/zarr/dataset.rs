@@ -59,21 +59,10 @@ impl ZarrDataset {
     /// as `drfsearch augment` keep provenance.
     pub fn attributes(&self) -> Result<serde_json::Map<String, serde_json::Value>, ZarrError> {
         let file = self.root.join(".zattrs");
-        let text = match std::fs::read_to_string(&file) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Default::default()),
-            Err(e) => return Err(ZarrError::io(&file, e)),
-        };
-        match serde_json::from_str(&text) {
-            Ok(serde_json::Value::Object(m)) => Ok(m),
-            Ok(_) => Err(ZarrError::InvalidMetadata {
-                path: file,
-                problem: "attributes are not a JSON object".into(),
-            }),
-            Err(e) => Err(ZarrError::InvalidMetadata {
-                path: file,
-                problem: e.to_string(),
-            }),
+        match std::fs::read(&file) {
+            Ok(text) => parse_attributes(&file, &text),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Default::default()),
+            Err(e) => Err(ZarrError::io(&file, e)),
         }
     }
 
@@ -226,6 +215,24 @@ impl ZarrDataset {
         };
         check_contents(&self.root, &contents)?;
         Ok(contents)
+    }
+}
+
+/// Parses the text of the group's `.zattrs` read from `file` (named in errors): a JSON object.
+pub fn parse_attributes(
+    file: &Path,
+    text: &[u8],
+) -> Result<serde_json::Map<String, serde_json::Value>, ZarrError> {
+    match serde_json::from_slice(text) {
+        Ok(serde_json::Value::Object(m)) => Ok(m),
+        Ok(_) => Err(ZarrError::InvalidMetadata {
+            path: file.to_path_buf(),
+            problem: "attributes are not a JSON object".into(),
+        }),
+        Err(e) => Err(ZarrError::InvalidMetadata {
+            path: file.to_path_buf(),
+            problem: e.to_string(),
+        }),
     }
 }
 

@@ -63,17 +63,24 @@ fn invalid(path: &Path, problem: impl Into<String>) -> ZarrError {
 
 /// Reads and parses a JSON metadata file, reporting a missing file as [`ZarrError::Missing`].
 pub fn read_json(path: &Path, what: &'static str) -> Result<Map<String, Value>, ZarrError> {
-    let text = match std::fs::read(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(ZarrError::Missing {
-                path: path.to_path_buf(),
-                what,
-            });
-        }
-        Err(e) => return Err(ZarrError::io(path, e)),
-    };
-    match serde_json::from_slice::<Value>(&text) {
+    parse_json(path, &read_file(path, what)?)
+}
+
+/// The bytes of the metadata file `path`, a missing file being [`ZarrError::Missing`].
+fn read_file(path: &Path, what: &'static str) -> Result<Vec<u8>, ZarrError> {
+    match std::fs::read(path) {
+        Ok(t) => Ok(t),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
+            path: path.to_path_buf(),
+            what,
+        }),
+        Err(e) => Err(ZarrError::io(path, e)),
+    }
+}
+
+/// Parses the text of a JSON metadata file read from `path` (named in errors): a JSON object.
+pub fn parse_json(path: &Path, text: &[u8]) -> Result<Map<String, Value>, ZarrError> {
+    match serde_json::from_slice::<Value>(text) {
         Ok(Value::Object(m)) => Ok(m),
         Ok(_) => Err(invalid(path, "not a JSON object")),
         Err(e) => Err(invalid(path, format!("broken JSON: {e}"))),
@@ -82,7 +89,11 @@ pub fn read_json(path: &Path, what: &'static str) -> Result<Map<String, Value>, 
 
 /// Checks a `.zgroup` (`{"zarr_format": 2}`).
 pub fn check_group(path: &Path) -> Result<(), ZarrError> {
-    let m = read_json(path, ".zgroup (not a zarr group)")?;
+    check_group_json(path, &read_json(path, ".zgroup (not a zarr group)")?)
+}
+
+/// Checks the parsed `.zgroup` read from `path`.
+pub fn check_group_json(path: &Path, m: &Map<String, Value>) -> Result<(), ZarrError> {
     match m.get("zarr_format").and_then(Value::as_i64) {
         Some(2) => Ok(()),
         other => Err(invalid(
@@ -191,7 +202,17 @@ fn check_dtype(path: &Path, m: &Map<String, Value>, fields: &[FieldSpec]) -> Res
 
 /// Reads and checks the `.zarray` at `path` against the expected record `fields`.
 pub fn read_array_meta(path: &Path, fields: &[FieldSpec]) -> Result<ArrayMeta, ZarrError> {
-    let m = read_json(path, ".zarray")?;
+    parse_array_meta(path, &read_file(path, ".zarray")?, fields)
+}
+
+/// Parses and checks the text of the `.zarray` read from `path` (named in errors) against the
+/// expected record `fields`.
+pub fn parse_array_meta(
+    path: &Path,
+    text: &[u8],
+    fields: &[FieldSpec],
+) -> Result<ArrayMeta, ZarrError> {
+    let m = parse_json(path, text)?;
     match m.get("zarr_format").and_then(Value::as_i64) {
         Some(2) => {}
         other => {

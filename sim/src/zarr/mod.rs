@@ -18,7 +18,7 @@ pub mod dataset;
 pub mod error;
 pub mod meta;
 pub mod records;
-mod validate;
+pub(crate) mod validate;
 pub mod writer;
 
 #[cfg(test)]

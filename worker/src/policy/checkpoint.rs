@@ -189,18 +189,62 @@ pub struct Loaded {
 pub fn read_manifest(dir: &Path) -> Result<Manifest, Error> {
     let path = dir.join(MANIFEST_FILE);
     let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-    let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|source| Error::Manifest {
-        path: path.clone(),
+    parse_manifest(&path, &bytes)
+}
+
+/// Parses the text of the manifest read from `path` (named in errors) and checks its format
+/// version.
+pub fn parse_manifest(path: &Path, bytes: &[u8]) -> Result<Manifest, Error> {
+    let manifest: Manifest = serde_json::from_slice(bytes).map_err(|source| Error::Manifest {
+        path: path.to_path_buf(),
         cause: source,
     })?;
     if manifest.format_version != MANIFEST_VERSION {
         return Err(Error::ManifestVersion {
-            path,
+            path: path.to_path_buf(),
             found: manifest.format_version,
             expected: MANIFEST_VERSION,
         });
     }
     Ok(manifest)
+}
+
+/// Checks a parsed manifest (read from `path`, named in errors) before any weights are read:
+/// the architecture (equal to `expected` when given, and valid), the normalisation constants
+/// against this build's, and the parameter count against the architecture's.
+pub fn check_manifest(
+    path: &Path,
+    manifest: &Manifest,
+    expected: Option<&ModelConfig>,
+) -> Result<(), Error> {
+    let mismatch = |reason: String| Error::Mismatch {
+        path: path.to_path_buf(),
+        reason,
+    };
+    if let Some(exp) = expected
+        && exp != &manifest.model
+    {
+        return Err(mismatch(format!(
+            "architecture {:?} was expected, the manifest has {:?}",
+            exp, manifest.model
+        )));
+    }
+    manifest.model.validate()?;
+    if manifest.normalisation != Normalisation::current() {
+        return Err(mismatch(format!(
+            "normalisation {:?} differs from this build's {:?}",
+            manifest.normalisation,
+            Normalisation::current()
+        )));
+    }
+    if manifest.parameters != manifest.model.num_parameters() {
+        return Err(mismatch(format!(
+            "{} parameters recorded, the architecture has {}",
+            manifest.parameters,
+            manifest.model.num_parameters()
+        )));
+    }
+    Ok(())
 }
 
 fn read_verified(path: PathBuf, expected: &str) -> Result<Vec<u8>, Error> {
@@ -241,34 +285,7 @@ fn load_parts(
     with_optimizer: bool,
 ) -> Result<Loaded, Error> {
     let manifest = read_manifest(dir)?;
-    let mpath = dir.join(MANIFEST_FILE);
-    let mismatch = |reason: String| Error::Mismatch {
-        path: mpath.clone(),
-        reason,
-    };
-    if let Some(exp) = expected
-        && exp != &manifest.model
-    {
-        return Err(mismatch(format!(
-            "architecture {:?} was expected, the manifest has {:?}",
-            exp, manifest.model
-        )));
-    }
-    manifest.model.validate()?;
-    if manifest.normalisation != Normalisation::current() {
-        return Err(mismatch(format!(
-            "normalisation {:?} differs from this build's {:?}",
-            manifest.normalisation,
-            Normalisation::current()
-        )));
-    }
-    if manifest.parameters != manifest.model.num_parameters() {
-        return Err(mismatch(format!(
-            "{} parameters recorded, the architecture has {}",
-            manifest.parameters,
-            manifest.model.num_parameters()
-        )));
-    }
+    check_manifest(&dir.join(MANIFEST_FILE), &manifest, expected)?;
     let wpath = dir.join(WEIGHTS_FILE);
     let bytes = read_verified(wpath.clone(), &manifest.weights_sha256)?;
     let weights =
