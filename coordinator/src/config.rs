@@ -103,8 +103,11 @@ impl Config {
                 ),
             );
         }
-        if self.max_steps == 0 {
-            return bad("max_steps", "must be at least 1".into());
+        if self.max_steps == 0 || self.max_steps > drfsearch_proto::MAX_STEPS {
+            return bad(
+                "max_steps",
+                format!("must be in 1..={} (the wire's limit)", drfsearch_proto::MAX_STEPS),
+            );
         }
         if self.max_scenes_per_batch == 0 {
             return bad("max_scenes_per_batch", "must be at least 1".into());

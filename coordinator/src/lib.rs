@@ -27,6 +27,9 @@ pub mod store;
 pub mod submit;
 pub mod telemetry;
 
+#[cfg(test)]
+mod fuzz_props;
+
 pub use config::{Config, ConfigError};
 pub use error::{Error, FieldViolation, Result};
 pub use ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};

@@ -107,3 +107,133 @@ pub fn wire(data: &[u8]) {
     combination_result(data);
     params(data);
 }
+
+/// A 14-frame window (origin 0, 10 steps) of an ego at 10 m/s along +x with `agents` cars
+/// ahead: the scenario of [`seed_messages`].
+pub fn seed_scenario(agents: usize) -> pb::Scenario {
+    let frames = (0..14u64)
+        .map(|i| {
+            let x = i as f64;
+            pb::LoggedFrame {
+                frame_index: i,
+                timestamp_ns: i as i64 * 100_000_000,
+                ego: Some(pb::Pose2 { x, y: 0.0, yaw: 0.0 }),
+                ego_speed: 10.0,
+                agents: (0..agents)
+                    .map(|k| pb::AgentState {
+                        track_id: 100 + k as u64,
+                        x: x + 10.0 * (k + 1) as f64,
+                        y: 3.5 * (k % 2) as f64,
+                        yaw: 0.0,
+                        speed: 10.0,
+                        length: 4.5,
+                        width: 1.8,
+                        class: pb::AgentClass::Car as i32,
+                        p_car: 0.9,
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    pb::Scenario {
+        scene_index: 0,
+        origin: 0,
+        steps: 10,
+        frames,
+    }
+}
+
+/// Valid encodings of every message the fuzzed conversions and validations take, to start
+/// fuzzing from (`write_fuzz_seed_corpus` tests) and for the proptest tests to break.
+pub fn seed_messages() -> Vec<Vec<u8>> {
+    let scenario = seed_scenario(3);
+    let result = pb::CombinationResult {
+        index: 0,
+        terms: Some(pb::CostTerms {
+            distance: 99.0,
+            accidents: 1,
+        }),
+        cost: 98.0,
+        metrics: Some(pb::Metrics {
+            steps: 10,
+            collisions: vec![pb::CollisionEvent {
+                kind: pb::CollisionKind::Rear as i32,
+                frame: 3,
+                track_id: 101,
+            }],
+            displacement_error: vec![0.5; 11],
+            distance_to_reference: vec![0.25; 8],
+            speed_difference: vec![-0.1; 11],
+            failures: vec![pb::Failure {
+                validator: pb::Validator::CollisionRear as i32,
+                frame: 3,
+            }],
+            intervention: None,
+            driven_distance: 100.0,
+            driven_distance_before_intervention: 100.0,
+            ego_risk: vec![1.0; 11],
+            aggressive_driving: false,
+        }),
+    };
+    let params = pb::DrfParams::from(&DrfParams::default());
+    let metrics = pb::MetricsConfig::from(&MetricsConfig::default());
+    let settings = pb::SearchSettings {
+        agents: 2,
+        steps: 10,
+        metrics: Some(metrics.clone()),
+        ..Default::default()
+    };
+    let submit = pb::SubmitBatchRequest {
+        scenes: vec![pb::SceneInput {
+            source: Some(pb::scene_input::Source::Inline(scenario.clone())),
+            combinations: vec![0, 3],
+            ..Default::default()
+        }],
+        settings: Some(settings.clone()),
+        policy_version: "replay".into(),
+        idempotency_key: "key-1".into(),
+        label: "fuzz".into(),
+    };
+    let lease = pb::ShardLease {
+        shard_id: "1".into(),
+        attempt: 1,
+        batch_id: "6f1c8a52-8b1e-4c39-9a57-3f2e1d0c9b8a".into(),
+        scene_id: "1".into(),
+        scenario: Some(scenario.clone()),
+        agent_track_ids: vec![100, 101],
+        aggressive: Some(params.clone()),
+        cautious: Some(params.clone()),
+        cost_weights: Some(pb::CostWeights {
+            distance: Some(1.0),
+            accidents: Some(1000.0),
+        }),
+        metrics: Some(metrics.clone()),
+        policy_version: "replay".into(),
+        policy_sha256: "00".repeat(32),
+        combination_start: 0,
+        combination_end: 4,
+        ..Default::default()
+    };
+    let poll = pb::PollWorkRequest {
+        worker_id: "6f1c8a52-8b1e-4c39-9a57-3f2e1d0c9b8a".into(),
+        cached_scenes: vec![pb::SceneRef {
+            batch_id: "6f1c8a52-8b1e-4c39-9a57-3f2e1d0c9b8a".into(),
+            scene_id: "2".into(),
+        }],
+        ..Default::default()
+    };
+    vec![
+        scenario.encode_to_vec(),
+        result.encode_to_vec(),
+        pb::ShardResults {
+            results: vec![result.clone(), pb::CombinationResult { index: 1, ..result }],
+        }
+        .encode_to_vec(),
+        params.encode_to_vec(),
+        metrics.encode_to_vec(),
+        settings.encode_to_vec(),
+        submit.encode_to_vec(),
+        lease.encode_to_vec(),
+        poll.encode_to_vec(),
+    ]
+}

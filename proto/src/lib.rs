@@ -13,6 +13,7 @@
 //! - [`client`]: how clients connect: the bearer token on every call, TLS for `https://` URLs;
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
 //! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
+//! - [`MAX_STEPS`]: the most steps a reported result may have;
 //! - [`MAX_CACHED_SCENES`]: the longest `cached_scenes` list a poll may send;
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
@@ -42,6 +43,12 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// must agree, so it lives with the contract; the coordinator's `max_message_bytes` can change
 /// its side.
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Most simulated steps a combination's metrics may report (over 16 minutes at 10 Hz; a Lyft
+/// scene is 25 s). Decoding refuses more before allocating anything per step, so a message of a
+/// few bytes cannot make the coordinator allocate state for billions of steps; the
+/// coordinator's `max_steps` is at most this.
+pub const MAX_STEPS: u32 = 10_000;
 
 /// Most scenes one `PollWorkRequest` may list in `cached_scenes`.
 pub const MAX_CACHED_SCENES: usize = 256;

@@ -216,18 +216,26 @@ impl Scene {
                 });
             }
             let [start, end] = f.agent_index_interval;
-            let (lo, hi) = (start - agent_offset, end - agent_offset);
-            if lo < 0 || hi < lo || hi as usize > agents.len() {
-                return Err(SceneError::AgentInterval {
-                    scene: index,
-                    frame: fi,
-                    start,
-                    end,
-                    len: agents.len(),
-                });
-            }
-            let mut list = Vec::with_capacity((hi - lo) as usize);
-            for (ai, a) in agents[lo as usize..hi as usize].iter().enumerate() {
+            // Relative to the agents given; an interval that does not fit in i64 from there
+            // (any record's values are possible) is outside them too.
+            let local = |g: i64| {
+                g.checked_sub(agent_offset)
+                    .and_then(|v| usize::try_from(v).ok())
+            };
+            let (lo, hi) = match (local(start), local(end)) {
+                (Some(lo), Some(hi)) if lo <= hi && hi <= agents.len() => (lo, hi),
+                _ => {
+                    return Err(SceneError::AgentInterval {
+                        scene: index,
+                        frame: fi,
+                        start,
+                        end,
+                        len: agents.len(),
+                    });
+                }
+            };
+            let mut list = Vec::with_capacity(hi - lo);
+            for (ai, a) in agents[lo..hi].iter().enumerate() {
                 let bad = |field| SceneError::NonFiniteAgent {
                     scene: index,
                     frame: fi,
@@ -299,7 +307,12 @@ impl Scene {
 /// Seconds between two frames, falling back to the nominal 10 Hz step where the timestamps are
 /// missing or not increasing (synthetic data, broken logs).
 fn frame_dt(a: &LoggedFrame, b: &LoggedFrame) -> f64 {
-    let dt = (b.timestamp_ns - a.timestamp_ns) as f64 * 1e-9;
+    // Timestamps come from the records as they are: a difference that does not fit in i64
+    // is no plausible frame step either.
+    let Some(ns) = b.timestamp_ns.checked_sub(a.timestamp_ns) else {
+        return DT;
+    };
+    let dt = ns as f64 * 1e-9;
     if dt > 0.01 && dt < 1.0 { dt } else { DT }
 }
 

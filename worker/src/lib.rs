@@ -18,3 +18,6 @@ pub mod policy;
 pub mod service;
 pub mod telemetry;
 pub mod trainer;
+
+#[cfg(test)]
+mod fuzz_props;

@@ -215,6 +215,16 @@ pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.
 pub(crate) fn decode_results(res: &pb::ShardResults, start: u64, end: u64) -> Result<Vec<CombinationResult>> {
     let mut v = Violations::default();
+    let count = |given: usize| {
+        Error::invalid(
+            "results.results",
+            format!("the indices must be exactly {start}..{end}, each once ({given} given)"),
+        )
+    };
+    // Counted before anything is decoded: each result's metrics allocate per step.
+    if res.results.len() as u64 != end.saturating_sub(start) {
+        return Err(count(res.results.len()));
+    }
     let mut decoded = Vec::with_capacity(res.results.len());
     for (i, x) in res.results.iter().enumerate() {
         match CombinationResult::try_from(x) {
@@ -224,17 +234,11 @@ pub(crate) fn decode_results(res: &pb::ShardResults, start: u64, end: u64) -> Re
     }
     let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
     idx.sort_unstable();
-    if v.is_empty() && !idx.iter().copied().eq(start..end) {
-        v.push(
-            "results.results",
-            format!(
-                "the indices must be exactly {start}..{end}, each once ({} given)",
-                idx.len()
-            ),
-        );
-    }
     if !v.is_empty() {
         return Err(v.into());
+    }
+    if !idx.iter().copied().eq(start..end) {
+        return Err(count(idx.len()));
     }
     Ok(decoded)
 }

@@ -119,6 +119,9 @@ pub(crate) fn join(path: &str, field: &str) -> String {
 }
 
 #[cfg(test)]
+mod fuzz_props;
+
+#[cfg(test)]
 mod tests {
     use super::*;
 

@@ -141,6 +141,13 @@ impl TryFrom<&pb::Metrics> for Metrics {
 
     fn try_from(m: &pb::Metrics) -> Result<Self, Violations> {
         let mut v = Violations::default();
+        if m.steps > crate::MAX_STEPS {
+            v.push(
+                "steps",
+                format!("{} is above the limit of {}", m.steps, crate::MAX_STEPS),
+            );
+            return Err(v);
+        }
         let n = m.steps as usize + 1;
         let mut collisions = vec![None; n];
         for (i, c) in m.collisions.iter().enumerate() {

@@ -150,19 +150,46 @@ impl ModelConfig {
         if self.mlp_hidden == 0 {
             return Err(bad("mlp_hidden", "must be positive"));
         }
+        // Sizes come from manifests too: one whose parameter count does not fit is refused
+        // before anything is computed from it.
+        if self.checked_parameters().is_none() {
+            return Err(bad(
+                "d_model",
+                "with mlp_hidden and subgraph_layers, too many parameters to count",
+            ));
+        }
         self.features.validate()
     }
 
-    /// Exact number of learned parameters.
+    /// Exact number of learned parameters (`usize::MAX` for sizes [`ModelConfig::validate`]
+    /// refuses because the count overflows).
     pub fn num_parameters(&self) -> usize {
+        self.checked_parameters().unwrap_or(usize::MAX)
+    }
+
+    fn checked_parameters(&self) -> Option<usize> {
         let d = self.d_model;
         let h = self.mlp_hidden;
-        let input = 3 * d + d;
-        let layer = d * d + 2 * d + 2 * d * d + d;
-        let types = NUM_ELEMENT_TYPES * d;
-        let attention = 4 * (d * d + d);
-        let mlp = d * h + h + h * h + h + h * self.head.outputs() + self.head.outputs();
-        input + self.subgraph_layers * layer + types + attention + mlp
+        let o = self.head.outputs();
+        let dd = d.checked_mul(d)?;
+        let input = d.checked_mul(4)?;
+        // d^2 + 2d + 2d^2 + d
+        let layer = dd.checked_mul(3)?.checked_add(d.checked_mul(3)?)?;
+        let types = NUM_ELEMENT_TYPES.checked_mul(d)?;
+        let attention = dd.checked_add(d)?.checked_mul(4)?;
+        // dh + h + h^2 + h + ho + o
+        let mlp = [d.checked_mul(h)?, h, h.checked_mul(h)?, h, h.checked_mul(o)?, o]
+            .into_iter()
+            .try_fold(0usize, usize::checked_add)?;
+        [
+            input,
+            self.subgraph_layers.checked_mul(layer)?,
+            types,
+            attention,
+            mlp,
+        ]
+        .into_iter()
+        .try_fold(0usize, usize::checked_add)
     }
 
     /// FLOPs (multiply-adds count 2) of one frozen forward pass as the folded CPU inference path

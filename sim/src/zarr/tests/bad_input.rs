@@ -16,7 +16,7 @@ use crate::zarr::{
 const IDENTITY: [[f64; 3]; 3] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 
 /// Two scenes of three frames, two agents and one traffic light face per frame.
-fn tiny_contents() -> DatasetContents {
+pub(super) fn tiny_contents() -> DatasetContents {
     let mut c = DatasetContents::default();
     for s in 0..2i64 {
         c.scenes.push(SceneRecord {

@@ -3,3 +3,4 @@
 mod bad_input;
 mod round_trip;
 mod sample;
+mod fuzz_props;
