@@ -106,7 +106,10 @@ impl Config {
         if self.max_steps == 0 || self.max_steps > drfsearch_proto::MAX_STEPS {
             return bad(
                 "max_steps",
-                format!("must be in 1..={} (the wire's limit)", drfsearch_proto::MAX_STEPS),
+                format!(
+                    "must be in 1..={} (the wire's limit)",
+                    drfsearch_proto::MAX_STEPS
+                ),
             );
         }
         if self.max_scenes_per_batch == 0 {

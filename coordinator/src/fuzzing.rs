@@ -93,7 +93,15 @@ pub fn ids(data: &[u8]) {
             }
         )*};
     }
-    round_trip!(BatchId, WorkerId, JobId, RoundId, SceneId, ShardId, PolicyVersion);
+    round_trip!(
+        BatchId,
+        WorkerId,
+        JobId,
+        RoundId,
+        SceneId,
+        ShardId,
+        PolicyVersion
+    );
 }
 
 /// Every request validation of this crate on the same bytes.

@@ -22,7 +22,11 @@ use crate::v1 as pb;
 fn described(v: &Violations) {
     assert!(!v.is_empty(), "an error without violations");
     for f in &v.0 {
-        assert!(!f.description.is_empty(), "violation of {} says nothing", f.field);
+        assert!(
+            !f.description.is_empty(),
+            "violation of {} says nothing",
+            f.field
+        );
     }
     let _ = v.to_string();
 }
@@ -35,7 +39,11 @@ pub fn scenario(data: &[u8]) {
     match Scenario::try_from(&m) {
         Ok(s) => {
             let back = pb::Scenario::from(&s);
-            assert_eq!(back.encode_to_vec(), m.encode_to_vec(), "scenario round trip");
+            assert_eq!(
+                back.encode_to_vec(),
+                m.encode_to_vec(),
+                "scenario round trip"
+            );
         }
         Err(v) => described(&v),
     }
@@ -117,7 +125,11 @@ pub fn seed_scenario(agents: usize) -> pb::Scenario {
             pb::LoggedFrame {
                 frame_index: i,
                 timestamp_ns: i as i64 * 100_000_000,
-                ego: Some(pb::Pose2 { x, y: 0.0, yaw: 0.0 }),
+                ego: Some(pb::Pose2 {
+                    x,
+                    y: 0.0,
+                    yaw: 0.0,
+                }),
                 ego_speed: 10.0,
                 agents: (0..agents)
                     .map(|k| pb::AgentState {

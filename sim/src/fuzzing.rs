@@ -91,7 +91,11 @@ pub fn blosc_decode(data: &[u8]) {
                 for block in 0..f.nblocks() {
                     let r = f.block_range(block);
                     let overlaps = r.start < hi && lo < r.end;
-                    assert_eq!(blocks.contains(&block), overlaps, "{lo}..{hi} block {block}");
+                    assert_eq!(
+                        blocks.contains(&block),
+                        overlaps,
+                        "{lo}..{hi} block {block}"
+                    );
                 }
             }
         }

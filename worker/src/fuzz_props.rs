@@ -45,8 +45,11 @@ fn checkpoint_seed() -> Vec<u8> {
     let tmp = tempfile::tempdir().expect("tmp");
     let cfg = tiny_model();
     let varmap = VarMap::new();
-    UrbanDriver::new(&cfg, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))
-        .expect("model");
+    UrbanDriver::new(
+        &cfg,
+        VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
+    )
+    .expect("model");
     let info = SaveInfo {
         model: &cfg,
         training: None,

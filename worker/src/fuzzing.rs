@@ -43,7 +43,10 @@ pub fn manifest(data: &[u8]) {
         }
         Err(e) => {
             let msg = e.to_string();
-            assert!(msg.contains(MANIFEST_FILE), "error does not name the file: {msg}");
+            assert!(
+                msg.contains(MANIFEST_FILE),
+                "error does not name the file: {msg}"
+            );
         }
     }
 }
@@ -55,10 +58,7 @@ impl Scratch {
     fn new() -> std::io::Result<Self> {
         static NEXT: AtomicUsize = AtomicUsize::new(0);
         let n = NEXT.fetch_add(1, Ordering::Relaxed);
-        let dir = std::env::temp_dir().join(format!(
-            "drfsearch-fuzz-{}-{n}",
-            std::process::id()
-        ));
+        let dir = std::env::temp_dir().join(format!("drfsearch-fuzz-{}-{n}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         Ok(Self(dir))
     }
@@ -95,7 +95,10 @@ pub fn policy_load(data: &[u8]) {
         return;
     }
     match IlPolicy::load(&dir.0, &InferenceOptions::default()) {
-        Ok(p) => assert!(p.manifest().is_some(), "a loaded checkpoint keeps its manifest"),
+        Ok(p) => assert!(
+            p.manifest().is_some(),
+            "a loaded checkpoint keeps its manifest"
+        ),
         Err(e) => {
             let _ = e.to_string();
         }

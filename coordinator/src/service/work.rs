@@ -213,7 +213,11 @@ pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.
-pub(crate) fn decode_results(res: &pb::ShardResults, start: u64, end: u64) -> Result<Vec<CombinationResult>> {
+pub(crate) fn decode_results(
+    res: &pb::ShardResults,
+    start: u64,
+    end: u64,
+) -> Result<Vec<CombinationResult>> {
     let mut v = Violations::default();
     let count = |given: usize| {
         Error::invalid(

@@ -178,9 +178,16 @@ impl ModelConfig {
         let types = NUM_ELEMENT_TYPES.checked_mul(d)?;
         let attention = dd.checked_add(d)?.checked_mul(4)?;
         // dh + h + h^2 + h + ho + o
-        let mlp = [d.checked_mul(h)?, h, h.checked_mul(h)?, h, h.checked_mul(o)?, o]
-            .into_iter()
-            .try_fold(0usize, usize::checked_add)?;
+        let mlp = [
+            d.checked_mul(h)?,
+            h,
+            h.checked_mul(h)?,
+            h,
+            h.checked_mul(o)?,
+            o,
+        ]
+        .into_iter()
+        .try_fold(0usize, usize::checked_add)?;
         [
             input,
             self.subgraph_layers.checked_mul(layer)?,
