@@ -192,7 +192,7 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
     let settings = pb::SearchSettings {
         agents: 2,
         steps: 10,
-        metrics: Some(metrics.clone()),
+        metrics: Some(metrics),
         ..Default::default()
     };
     let submit = pb::SubmitBatchRequest {
@@ -219,7 +219,7 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
             distance: Some(1.0),
             accidents: Some(1000.0),
         }),
-        metrics: Some(metrics.clone()),
+        metrics: Some(metrics),
         policy_version: "replay".into(),
         policy_sha256: "00".repeat(32),
         combination_start: 0,
