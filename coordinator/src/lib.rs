@@ -15,6 +15,8 @@ pub mod config;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod ids;
 pub mod reaper;
 pub mod server;
@@ -24,6 +26,9 @@ pub mod state;
 pub mod store;
 pub mod submit;
 pub mod telemetry;
+
+#[cfg(test)]
+mod fuzz_props;
 
 pub use config::{Config, ConfigError};
 pub use error::{Error, FieldViolation, Result};
