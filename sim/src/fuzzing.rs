@@ -25,6 +25,24 @@ use crate::zarr::{
 /// properties stay small so that a run does many executions).
 pub const MAX_DECODED: usize = 1 << 22;
 
+/// Writes `seeds` (file name, bytes) into `$DRFSEARCH_FUZZ_CORPUS/<target>/`, the corpus a
+/// fuzz target starts from; nothing when the variable is unset. The crates' ignored
+/// `write_fuzz_seed_corpus` tests call it (README.md, Fuzzing).
+pub fn write_seed_corpus<B: AsRef<[u8]>>(
+    target: &str,
+    seeds: impl IntoIterator<Item = (String, B)>,
+) -> std::io::Result<()> {
+    let Some(root) = std::env::var_os("DRFSEARCH_FUZZ_CORPUS") else {
+        return Ok(());
+    };
+    let dir = std::path::PathBuf::from(root).join(target);
+    std::fs::create_dir_all(&dir)?;
+    for (name, bytes) in seeds {
+        std::fs::write(dir.join(name), bytes)?;
+    }
+    Ok(())
+}
+
 /// Applies byte edits to `seed` (so proptest can start from valid encodings and break them):
 /// each `(op, at, byte)` overwrites, inserts or removes the byte at `at % len`, or truncates.
 pub fn mutate(seed: &[u8], edits: &[(u8, usize, u8)]) -> Vec<u8> {

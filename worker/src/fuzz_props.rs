@@ -106,15 +106,14 @@ proptest! {
 #[test]
 #[ignore = "writes the fuzz seed corpus; run on demand"]
 fn write_fuzz_seed_corpus() {
-    let Some(root) = std::env::var_os("DRFSEARCH_FUZZ_CORPUS") else {
-        return;
-    };
-    let dir = std::path::PathBuf::from(root).join("checkpoint_manifest");
-    std::fs::create_dir_all(&dir).expect("corpus folder");
     let seed = checkpoint_seed();
     let split = seed.iter().position(|b| *b == 0).expect("separator");
-    std::fs::write(dir.join("seed-checkpoint"), &seed).expect("seed");
-    std::fs::write(dir.join("seed-manifest"), &seed[..split]).expect("seed");
+    let seeds = [
+        ("seed-checkpoint".to_string(), seed.clone()),
+        ("seed-manifest".to_string(), seed[..split].to_vec()),
+    ];
+    drfsearch_sim::fuzzing::write_seed_corpus("checkpoint_manifest", seeds)
+        .expect("writing the seed corpus");
 }
 
 /// Found while writing the `checkpoint_manifest` target (before its runs): a manifest whose

@@ -460,8 +460,7 @@ impl Cluster {
 
     /// Kills every process and waits for each.
     async fn stop(&mut self) {
-        for w in self.workers.iter_mut().filter_map(Option::take) {
-            let mut w = w;
+        for mut w in self.workers.iter_mut().filter_map(Option::take) {
             let _ = w.kill().await;
         }
         let _ = self.kill_coordinator().await;

@@ -48,14 +48,12 @@ fn seed_messages_convert() {
 #[test]
 #[ignore = "writes the fuzz seed corpus; run on demand"]
 fn write_fuzz_seed_corpus() {
-    let Some(root) = std::env::var_os("DRFSEARCH_FUZZ_CORPUS") else {
-        return;
-    };
-    let dir = std::path::PathBuf::from(root).join("wire_convert");
-    std::fs::create_dir_all(&dir).expect("corpus folder");
-    for (i, s) in seed_messages().iter().enumerate() {
-        std::fs::write(dir.join(format!("seed-wire-{i}")), s).expect("seed");
-    }
+    let named = seed_messages()
+        .into_iter()
+        .enumerate()
+        .map(|(i, s)| (format!("seed-wire-{i}"), s));
+    drfsearch_sim::fuzzing::write_seed_corpus("wire_convert", named)
+        .expect("writing the seed corpus");
 }
 
 /// Found while writing the `wire_convert` target (before its runs): metrics claiming

@@ -144,10 +144,6 @@ proptest! {
 #[test]
 #[ignore = "writes the fuzz seed corpus; run on demand"]
 fn write_fuzz_seed_corpus() {
-    let Some(root) = std::env::var_os("DRFSEARCH_FUZZ_CORPUS") else {
-        return;
-    };
-    let root = std::path::PathBuf::from(root);
     let mut chunk_seeds = chunks();
     chunk_seeds.push(scene_input());
     for (target, seeds) in [
@@ -155,11 +151,11 @@ fn write_fuzz_seed_corpus() {
         ("chunk_records", chunk_seeds),
         ("zarr_meta", metadata()),
     ] {
-        let dir = root.join(target);
-        std::fs::create_dir_all(&dir).expect("corpus folder");
-        for (i, s) in seeds.iter().enumerate() {
-            std::fs::write(dir.join(format!("seed-sim-{i}")), s).expect("seed");
-        }
+        let named = seeds
+            .into_iter()
+            .enumerate()
+            .map(|(i, s)| (format!("seed-sim-{i}"), s));
+        crate::fuzzing::write_seed_corpus(target, named).expect("writing the seed corpus");
     }
 }
 
