@@ -5,6 +5,8 @@
 //! - [`behaviour`]: named desired behaviours ([`EgoBehaviour`]) and their TOML files;
 //! - [`ego`]: [`DrfEgo`], the [`crate::rollout::EgoPolicy`] that drives along the logged path;
 //! - [`pick`]: [`CriticalPick`], the scenario and combination a search picked;
+//! - [`dagger`]: [`CriticalWindow`] and [`query_expert`], the DRF ego queried from the states
+//!   a policy reaches in the critical traffic (fine-tuning in that traffic, DAgger-style);
 //! - [`demo`]: replaying, checking and writing demonstrations as Lyft-format scenes with
 //!   provenance.
 //!
@@ -12,6 +14,7 @@
 //! so a demonstration is the same on any machine and in any batch.
 
 pub mod behaviour;
+pub mod dagger;
 pub mod demo;
 pub mod ego;
 pub mod pick;
@@ -19,6 +22,7 @@ pub mod pick;
 pub use behaviour::{
     BUILTIN_BEHAVIOURS, BehaviourError, BehaviourSet, EgoBehaviour, FollowedRule, NamedBehaviour,
 };
+pub use dagger::{CriticalWindow, DaggerError, ExpertQuery, first_collision_step, query_expert};
 pub use demo::{
     AugmentConfig, AugmentError, AugmentSummary, Demonstration, PROVENANCE_KEY, Provenance,
     Rejection, SceneProvenance, demonstrate, demonstrate_all, demonstration_contents,
