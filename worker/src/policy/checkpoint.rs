@@ -18,7 +18,7 @@ use sha2::{Digest, Sha256};
 use crate::policy::error::Error;
 use crate::policy::features::{EGO_NORM, OTHER_NORM};
 use crate::policy::model::ModelConfig;
-use crate::policy::train::TrainConfig;
+use crate::policy::train::{AugmentationMode, TrainConfig};
 
 /// Version of the manifest layout.
 pub const MANIFEST_VERSION: u32 = 1;
@@ -53,15 +53,36 @@ pub struct DatasetFingerprint {
     pub scenes: usize,
 }
 
-/// The augmented demonstrations (`drfsearch augment`'s datasets) a run mixed into its batches.
+/// The augmented data a run mixed into its batches: `drfsearch augment`'s demonstrations, or
+/// the critical windows it fine-tuned in (DAgger).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AugmentationInfo {
+    /// The demonstrations' datasets, or the datasets the critical windows were cut from.
     pub datasets: Vec<DatasetFingerprint>,
-    /// The desired DRF behaviour that produced them, from the datasets' `.zattrs`; several
-    /// different ones are joined by `,`.
+    /// The desired DRF behaviour that produced the demonstrations, from the datasets'
+    /// `.zattrs` (several different ones are joined by `,`), or the DAgger expert's.
     pub behaviour: Option<String>,
-    /// Share of every batch drawn from them (`TrainConfig::augmented_fraction`).
+    /// Share of every batch drawn from them (`TrainConfig::augmented_fraction`), after the ramp.
     pub fraction: f64,
+    /// Replayed demonstrations or DAgger (absent in manifests from before DAgger existed).
+    #[serde(default)]
+    pub mode: AugmentationMode,
+    /// Iterations over which the share rose from none to `fraction` (0: no ramp).
+    #[serde(default)]
+    pub ramp: u64,
+    /// DAgger: which critical windows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critical: Option<CriticalInfo>,
+}
+
+/// The critical windows of a DAgger run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CriticalInfo {
+    pub windows: usize,
+    /// `CriticalData::fingerprint`: the windows, their DRF agents and parameters, the expert.
+    pub sha256: String,
+    /// The expert was queried every this many steps.
+    pub query_every: usize,
 }
 
 /// The key of a dataset's `.zattrs` under which `drfsearch augment` describes the augmentation.

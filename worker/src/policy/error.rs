@@ -41,6 +41,8 @@ pub enum Error {
     NoData { reason: String },
     #[error(transparent)]
     Rollout(#[from] drfsearch_sim::rollout::RolloutError),
+    #[error(transparent)]
+    Dagger(#[from] drfsearch_sim::augment::DaggerError),
 }
 
 // By hand rather than `#[from]`, which would also make the error its `source()`: the

@@ -1,6 +1,7 @@
 //! The imitation-learning ego policy (POLICY.md): vectorised features, the Urban Driver network
 //! with a spline (seed paper) or waypoint (baseline) head, closed-loop training with offline
-//! expert queries, checkpoints with verified manifests, and frozen batched inference behind
+//! expert queries (on logged windows, and DAgger in critical traffic with the DRF ego as the
+//! expert: [`dagger`]), checkpoints with verified manifests, and frozen batched inference behind
 //! [`drfsearch_sim::rollout::EgoPolicy`]; also what a trainer process needs around them: the
 //! training run's loop and checkpoint cadence ([`run`]) and checkpoint verification, version
 //! naming and the publish client ([`publish`]).
@@ -19,6 +20,7 @@ pub use folded::FoldedWeights;
 pub use model::{HeadKind, Mode, ModelConfig, Preset, UrbanDriver};
 pub mod bench;
 pub mod checkpoint;
+pub mod dagger;
 pub mod eval;
 pub mod params;
 pub mod planner;
@@ -28,7 +30,8 @@ pub mod run;
 pub mod table;
 pub mod train;
 
-pub use checkpoint::{AugmentationInfo, DatasetFingerprint, Manifest};
+pub use checkpoint::{AugmentationInfo, CriticalInfo, DatasetFingerprint, Manifest};
+pub use dagger::{CriticalData, DaggerConfig};
 pub use planner::{ConstantSpeed, IlPolicy, InferenceOptions};
 pub use table::{Table2, TableConfig, TableWindow, evaluate_windows, mcnemar_exact};
-pub use train::{AugmentedData, Pick, TrainConfig, Trainer, TrainingData};
+pub use train::{AugmentationMode, AugmentedData, Pick, TrainConfig, Trainer, TrainingData};

@@ -8,13 +8,19 @@
 //! (`<out>/iter-<n>`, `<out>/final`); the CLI only parses flags, builds the trainer and prints
 //! the [`RunEvent`]s.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use drfsearch_sim::augment::{CriticalPick, CriticalWindow, NamedBehaviour, PickError};
+use drfsearch_sim::drf::BinaryPalette;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
+use drfsearch_sim::search::SelectionConfig;
 use drfsearch_sim::zarr::{ZarrDataset, ZarrError};
 
 use super::checkpoint::{self, DatasetFingerprint, Manifest};
+use super::dagger::CriticalData;
+use super::table::{FUTURE, HISTORY};
 use super::train::{
     AugmentedData, StepStats, TrainConfig, Trainer, TrainingData, windows_from_scene,
 };
@@ -34,6 +40,12 @@ pub enum RunError {
         scene: usize,
         #[source]
         source: Box<ZarrError>,
+    },
+    #[error("{path}: {source}")]
+    Pick {
+        path: PathBuf,
+        #[source]
+        source: Box<PickError>,
     },
     #[error(transparent)]
     Policy(#[from] super::Error),
@@ -94,8 +106,68 @@ pub fn training_data(
     let data = TrainingData {
         windows: windows(&scenes, cfg, stride),
         augmented,
+        critical: None,
     };
     Ok((data, prints))
+}
+
+/// The critical windows of `picks` (a `drfsearch critical` output, or any list it reads) cut
+/// from `dataset` the way the search cut them ([`HISTORY`] logged frames before, [`FUTURE`]
+/// after), their DRF agents under `palette`, with `expert` as the DAgger expert. Blocking:
+/// reads the picks' scenes and fingerprints the dataset.
+pub fn critical_data(
+    dataset: &Path,
+    picks: &Path,
+    expert: NamedBehaviour,
+    palette: &BinaryPalette,
+    selection: &SelectionConfig,
+) -> Result<CriticalData, RunError> {
+    let pick_err = |source: PickError| RunError::Pick {
+        path: picks.to_path_buf(),
+        source: Box::new(source),
+    };
+    let list = CriticalPick::load(picks).map_err(pick_err)?;
+    let ds = ZarrDataset::open(dataset).map_err(|source| RunError::Open {
+        path: dataset.to_path_buf(),
+        source: Box::new(source),
+    })?;
+    let n = ds.num_scenes();
+    let mut scenes: BTreeMap<usize, Scene> = BTreeMap::new();
+    let mut windows = Vec::with_capacity(list.len());
+    for (i, pick) in list.iter().enumerate() {
+        if pick.scene >= n {
+            return Err(pick_err(PickError::Parse {
+                origin: picks.display().to_string(),
+                message: format!(
+                    "pick {i}: scene {} is not in {} ({n} scenes)",
+                    pick.scene,
+                    dataset.display()
+                ),
+            }));
+        }
+        if let std::collections::btree_map::Entry::Vacant(e) = scenes.entry(pick.scene) {
+            let scene = ds.load_scene(pick.scene).map_err(|source| RunError::Scene {
+                path: dataset.to_path_buf(),
+                scene: pick.scene,
+                source: Box::new(source),
+            })?;
+            e.insert(scene);
+        }
+        let resolved = pick
+            .resolve(
+                &scenes[&pick.scene],
+                HISTORY.min(pick.start_frame),
+                FUTURE,
+                selection,
+            )
+            .map_err(pick_err)?;
+        windows.push(CriticalWindow::from_pick(pick, resolved, palette));
+    }
+    Ok(CriticalData {
+        windows,
+        expert,
+        datasets: vec![checkpoint::fingerprint_zarr(dataset, n)?],
+    })
 }
 
 /// The folder of the checkpoint saved after `iteration` in a run writing to `out`.

@@ -8,9 +8,15 @@
 //! pass over all recorded states minimises `sum_t gamma^(t - K) L1(pred_t, target_t)`
 //! (normalised by the weights' sum and the output size) with AdamW.
 //!
-//! Augmented demonstrations (POLICY.md, "Data augmentation with DRF"): a second pool of windows,
-//! cut the same way from the datasets `drfsearch augment` writes, supplies
-//! `round(augmented_fraction * batch_size)` windows of every batch ([`sample_batch`]).
+//! Augmented data supplies `round(share * batch_size)` windows of every batch ([`sample_batch`]),
+//! the share rising linearly from none to `augmented_fraction` over the first `augmented_ramp`
+//! iterations (all of it from the start without a ramp). It comes in one of two modes
+//! ([`AugmentationMode`]):
+//! - replayed demonstrations (POLICY.md, "Data augmentation with DRF"): a second pool of
+//!   windows, cut the same way from the datasets `drfsearch augment` writes, trained exactly
+//!   like the original ones (log replay, logged targets);
+//! - DAgger: critical windows the policy drives in their critical traffic, labelled by the
+//!   DRF-controlled ego queried from every state it reaches ([`super::dagger`]).
 //!
 //! Determinism: the windows of iteration `i` come from a ChaCha8 stream `(seed, stream i)`, the
 //! weights from a seeded initialisation, and the optimizer is our own AdamW (same update as
@@ -22,6 +28,8 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use drfsearch_sim::augment::DrfEgo;
+use drfsearch_sim::geometry::Pose2;
 use drfsearch_sim::rollout::{
     self, EgoAction, EgoPolicy, Instance, PlanTiming, PolicyError, StepView,
 };
@@ -31,7 +39,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::policy::checkpoint::{self, AugmentationInfo, DatasetFingerprint, Manifest, SaveInfo};
+use crate::policy::checkpoint::{
+    self, AugmentationInfo, CriticalInfo, DatasetFingerprint, Manifest, SaveInfo,
+};
+use crate::policy::dagger::{self, CriticalData, DaggerConfig, Labelled};
 use crate::policy::error::Error;
 use crate::policy::features::FeatureBatch;
 use crate::policy::model::{HeadKind, Mode, ModelConfig, UrbanDriver, WAYPOINT_STEPS};
@@ -63,12 +74,64 @@ pub struct TrainConfig {
     pub iterations: u64,
     /// Save a checkpoint every this many iterations (0 = only at the end).
     pub checkpoint_every: u64,
-    /// Share of every batch drawn from the augmented demonstrations, in [0, 1]; the count is
+    /// Share of every batch drawn from the augmented data (replayed demonstrations or, in
+    /// DAgger mode, critical windows), in [0, 1]; the count is
     /// `round(augmented_fraction * batch_size)` windows (see [`sample_batch`]). 0 (the default,
     /// and what manifests written before augmentation existed read as) samples the original
     /// windows alone, exactly as before.
     #[serde(default)]
     pub augmented_fraction: f64,
+    /// What the augmented share is made of.
+    #[serde(default)]
+    pub augmentation_mode: AugmentationMode,
+    /// Iterations over which the augmented share rises linearly from none to
+    /// `augmented_fraction` (as CAT ramps its adversarial share); 0: the whole share from the
+    /// first iteration. At most `iterations`.
+    #[serde(default)]
+    pub augmented_ramp: u64,
+    /// How DAgger queries its expert (DAgger mode only).
+    #[serde(default)]
+    pub dagger: DaggerConfig,
+}
+
+/// Where the augmented windows of a batch come from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AugmentationMode {
+    /// Demonstrations of the DRF ego written by `drfsearch augment`, replayed like the logs.
+    #[default]
+    Demonstrations,
+    /// Critical windows driven by the policy, the DRF ego queried from its states.
+    Dagger,
+}
+
+impl AugmentationMode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            AugmentationMode::Demonstrations => "demonstrations",
+            AugmentationMode::Dagger => "dagger",
+        }
+    }
+}
+
+impl std::fmt::Display for AugmentationMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for AugmentationMode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "demonstrations" => Ok(AugmentationMode::Demonstrations),
+            "dagger" => Ok(AugmentationMode::Dagger),
+            other => Err(format!(
+                "unknown augmentation mode `{other}`: expected `demonstrations` or `dagger`"
+            )),
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -85,6 +148,9 @@ impl Default for TrainConfig {
             iterations: 1000,
             checkpoint_every: 500,
             augmented_fraction: 0.0,
+            augmentation_mode: AugmentationMode::Demonstrations,
+            augmented_ramp: 0,
+            dagger: DaggerConfig::default(),
         }
     }
 }
@@ -117,7 +183,22 @@ impl TrainConfig {
         {
             return Err(bad("augmented_fraction", "must be in [0, 1]"));
         }
-        Ok(())
+        if self.augmented_ramp > self.iterations {
+            return Err(Error::InvalidConfig {
+                field: "augmented_ramp",
+                reason: format!(
+                    "{} iterations is longer than the run ({} iterations)",
+                    self.augmented_ramp, self.iterations
+                ),
+            });
+        }
+        if self.augmented_ramp > 0 && self.augmented_fraction == 0.0 {
+            return Err(bad(
+                "augmented_ramp",
+                "ramps the augmented share up to augmented_fraction, which is 0",
+            ));
+        }
+        self.dagger.validate()
     }
 
     /// The learning rate of iteration `i` (0-based).
@@ -135,9 +216,36 @@ impl TrainConfig {
         self.horizon + 1
     }
 
-    /// Augmented windows per batch: `round(augmented_fraction * batch_size)`, halves away from 0.
+    /// Augmented windows per batch once any ramp is over: `round(augmented_fraction *
+    /// batch_size)`, halves away from 0.
     pub fn augmented_per_batch(&self) -> usize {
-        ((self.augmented_fraction * self.batch_size as f64).round() as usize).min(self.batch_size)
+        self.windows_of(self.augmented_fraction)
+    }
+
+    /// The augmented share of iteration `i` (0-based): `augmented_fraction`, times
+    /// `i / augmented_ramp` while the ramp lasts.
+    pub fn augmented_fraction_at(&self, i: u64) -> f64 {
+        if self.augmented_ramp == 0 {
+            self.augmented_fraction
+        } else {
+            self.augmented_fraction * (i as f64 / self.augmented_ramp as f64).min(1.0)
+        }
+    }
+
+    /// Augmented windows of iteration `i`'s batch ([`TrainConfig::augmented_fraction_at`]).
+    pub fn augmented_per_batch_at(&self, i: u64) -> usize {
+        self.windows_of(self.augmented_fraction_at(i))
+    }
+
+    fn windows_of(&self, fraction: f64) -> usize {
+        ((fraction * self.batch_size as f64).round() as usize).min(self.batch_size)
+    }
+
+    /// The weight one original window carries in the loss: `sum_{t=K..=T} gamma^(t - K)`.
+    pub fn window_weight(&self) -> f64 {
+        (0..=self.horizon - self.unroll_steps)
+            .map(|j| self.gamma.powi(j as i32))
+            .sum()
     }
 }
 
@@ -149,9 +257,10 @@ pub enum Pick {
 }
 
 /// The windows of iteration `iteration` given pools of `original` and `augmented` windows: a
-/// pure function of `cfg.seed`, `cfg.batch_size`, `cfg.augmented_fraction` and its arguments.
+/// pure function of `cfg.seed`, `cfg.batch_size`, `cfg.augmented_fraction`,
+/// `cfg.augmented_ramp` and its arguments.
 ///
-/// With no augmented window in the batch ([`TrainConfig::augmented_per_batch`] is 0, or the
+/// With no augmented window in the batch ([`TrainConfig::augmented_per_batch_at`] is 0, or the
 /// augmented pool is empty) this is the sampling of runs before augmentation existed: every
 /// original window in order when the batch covers them all, otherwise `batch_size` draws with
 /// replacement from the ChaCha8 stream `(seed, stream iteration)`. Otherwise the batch is always
@@ -166,7 +275,7 @@ pub fn sample_batch(
     let n_aug = if augmented == 0 {
         0
     } else {
-        cfg.augmented_per_batch()
+        cfg.augmented_per_batch_at(iteration)
     };
     if n_aug == 0 && cfg.batch_size >= original {
         return (0..original).map(Pick::Original).collect();
@@ -207,10 +316,26 @@ pub fn windows_from_scene(scene: &Scene, cfg: &TrainConfig, stride: usize) -> Ve
     out
 }
 
-/// The expert's target for the state `view` (in its drifted ego frame), appended to `out`.
+/// The expert's target for the state `view` (in its drifted ego frame), appended to `out`: the
+/// logged future poses.
 pub fn expert_target(head: HeadKind, view: &StepView<'_>, out: &mut Vec<f32>) {
-    let here = view.ego_pose();
-    let at = |k: usize| here.relative(&view.scenario.logged_ego((view.step + k) as isize));
+    target_from(
+        head,
+        &view.ego_pose(),
+        |k| view.scenario.logged_ego((view.step + k) as isize),
+        out,
+    );
+}
+
+/// The target for a state at pose `here` whose expert is at `future(k)` (world frame) `k`
+/// steps later, in the frame of `here`, appended to `out`.
+pub fn target_from(
+    head: HeadKind,
+    here: &Pose2,
+    future: impl Fn(usize) -> Pose2,
+    out: &mut Vec<f32>,
+) {
+    let at = |k: usize| here.relative(&future(k));
     match head {
         HeadKind::Spline => {
             let c = spline::poses_to_coeffs(&CONTROL_STEPS.map(at));
@@ -313,10 +438,13 @@ impl AdamW {
     }
 }
 
-/// The unroll-time policy: plans with the current weights and records the training states.
+/// The unroll-time policy: plans with the current weights and records the training states of
+/// the log-replay instances (those below `replayed`: the unroll plans without sharing, so a
+/// view's world names its instance).
 struct Recorder<'a> {
     model: &'a UrbanDriver,
     device: &'a Device,
+    replayed: usize,
     from_step: usize,
     gamma: f64,
     scratch: Mutex<FeatureBatch>,
@@ -351,7 +479,10 @@ impl EgoPolicy for Recorder<'_> {
         })?;
         let head = self.model.config().head;
         let mut rec = self.record.lock().unwrap_or_else(|e| e.into_inner());
-        for v in views.iter().filter(|v| v.step >= self.from_step) {
+        let recorded = views
+            .iter()
+            .filter(|v| v.world.instance < self.replayed && v.step >= self.from_step);
+        for v in recorded {
             rec.batch.push(v);
             expert_target(head, v, &mut rec.targets);
             rec.weights
@@ -369,6 +500,10 @@ pub struct StepStats {
     pub loss: f64,
     /// States in the loss.
     pub states: usize,
+    /// Of `states`: those of critical windows labelled by the DRF ego (DAgger mode).
+    pub critical_states: usize,
+    /// The weighted L1 loss of the critical states alone (0 without any).
+    pub critical_loss: f64,
 }
 
 /// Augmented demonstrations: windows cut with [`windows_from_scene`] from the datasets
@@ -383,11 +518,14 @@ pub struct AugmentedData {
 }
 
 /// What a run samples its batches from. A `Vec<Scenario>` converts into original windows alone.
+/// At most one of `augmented` (replayed-demonstration mode) and `critical` (DAgger mode) is
+/// given, the one [`TrainConfig::augmentation_mode`] names.
 #[derive(Debug, Clone, Default)]
 pub struct TrainingData {
     /// Windows of the original (logged) demonstrations.
     pub windows: Vec<Scenario>,
     pub augmented: Option<AugmentedData>,
+    pub critical: Option<CriticalData>,
 }
 
 impl From<Vec<Scenario>> for TrainingData {
@@ -395,6 +533,7 @@ impl From<Vec<Scenario>> for TrainingData {
         Self {
             windows,
             augmented: None,
+            critical: None,
         }
     }
 }
@@ -431,8 +570,10 @@ pub struct Trainer {
     iteration: u64,
     windows: Vec<Scenario>,
     datasets: Vec<DatasetFingerprint>,
-    /// Present exactly when `cfg.augmented_fraction > 0`.
+    /// Present exactly when `cfg.augmented_fraction > 0` in replayed-demonstration mode.
     augmented: Option<AugmentedData>,
+    /// Present exactly when `cfg.augmented_fraction > 0` in DAgger mode, with its expert.
+    critical: Option<(CriticalData, DrfEgo)>,
     parent: Option<String>,
     round: Option<String>,
 }
@@ -448,14 +589,19 @@ impl std::fmt::Debug for Trainer {
                 "augmented_windows",
                 &self.augmented.as_ref().map(|a| a.windows.len()),
             )
+            .field(
+                "critical_windows",
+                &self.critical.as_ref().map(|(c, _)| c.windows.len()),
+            )
             .field("parent", &self.parent)
             .finish()
     }
 }
 
 impl Trainer {
-    /// A fresh run with weights initialised from `cfg.seed`. `data` holds augmented windows
-    /// exactly when `cfg.augmented_fraction > 0`.
+    /// A fresh run with weights initialised from `cfg.seed`. `data` holds augmented windows (in
+    /// replayed-demonstration mode) or critical windows (in DAgger mode) exactly when
+    /// `cfg.augmented_fraction > 0`.
     pub fn new(
         model_cfg: &ModelConfig,
         cfg: &TrainConfig,
@@ -465,33 +611,66 @@ impl Trainer {
     ) -> Result<Self, Error> {
         model_cfg.validate()?;
         cfg.validate()?;
-        let TrainingData { windows, augmented } = data.into();
+        let TrainingData {
+            windows,
+            augmented,
+            critical,
+        } = data.into();
         check_windows(&windows, cfg, "original")?;
         let augmented = augmented.filter(|a| !a.windows.is_empty());
+        let critical = critical.filter(|c| !c.windows.is_empty());
         let unusable = |reason: String| Error::InvalidConfig {
             field: "augmented_fraction",
             reason,
         };
-        match &augmented {
-            Some(a) if cfg.augmented_per_batch() > 0 => {
-                check_windows(&a.windows, cfg, "augmented")?
+        let wrong_mode = |given: &str| Error::InvalidConfig {
+            field: "augmentation_mode",
+            reason: format!("is {} but {given} were given", cfg.augmentation_mode),
+        };
+        let pool = match (cfg.augmentation_mode, &augmented, &critical) {
+            (AugmentationMode::Demonstrations, _, Some(_)) => {
+                return Err(wrong_mode("critical windows"));
             }
-            Some(a) => {
+            (AugmentationMode::Dagger, Some(_), _) => {
+                return Err(wrong_mode("augmented demonstrations"));
+            }
+            (_, Some(a), _) => Some(("augmented", a.windows.len())),
+            (_, _, Some(c)) => Some(("critical", c.windows.len())),
+            (_, None, None) => None,
+        };
+        match pool {
+            Some((kind, n)) if cfg.augmented_per_batch() == 0 => {
                 return Err(unusable(format!(
-                    "{} of a batch of {} draws none of the {} augmented windows given",
-                    cfg.augmented_fraction,
-                    cfg.batch_size,
-                    a.windows.len()
+                    "{} of a batch of {} draws none of the {n} {kind} windows given",
+                    cfg.augmented_fraction, cfg.batch_size,
                 )));
             }
             None if cfg.augmented_fraction > 0.0 => {
                 return Err(unusable(format!(
-                    "is {} but no augmented window was given",
-                    cfg.augmented_fraction
+                    "is {} but no {} window was given",
+                    cfg.augmented_fraction,
+                    match cfg.augmentation_mode {
+                        AugmentationMode::Demonstrations => "augmented",
+                        AugmentationMode::Dagger => "critical",
+                    }
                 )));
             }
-            None => {}
+            _ => {}
         }
+        if let Some(a) = &augmented {
+            check_windows(&a.windows, cfg, "augmented")?;
+        }
+        let critical = match critical {
+            None => None,
+            Some(c) => {
+                c.check()?;
+                let expert = DrfEgo::new(c.expert.clone()).map_err(|e| Error::InvalidConfig {
+                    field: "expert",
+                    reason: format!("behaviour `{}`: {e}", c.expert.name),
+                })?;
+                Some((c, expert))
+            }
+        };
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model = UrbanDriver::new(model_cfg, vb)?;
@@ -508,6 +687,7 @@ impl Trainer {
             windows,
             datasets,
             augmented,
+            critical,
             parent: None,
             round: None,
         })
@@ -628,37 +808,71 @@ impl Trainer {
         self.augmented.as_ref()
     }
 
-    /// What the manifest records about the augmented demonstrations.
+    /// The critical windows, when the run fine-tunes in them (DAgger mode).
+    pub fn critical(&self) -> Option<&CriticalData> {
+        self.critical.as_ref().map(|(c, _)| c)
+    }
+
+    /// What the manifest records about the augmented data: mode, fraction, ramp, datasets,
+    /// behaviour, and for DAgger the critical windows' count and fingerprint.
     pub fn augmentation(&self) -> Option<AugmentationInfo> {
-        self.augmented.as_ref().map(|a| AugmentationInfo {
-            datasets: a.datasets.clone(),
-            behaviour: a.behaviour.clone(),
+        let info = |datasets: &[DatasetFingerprint], behaviour: Option<String>| AugmentationInfo {
+            datasets: datasets.to_vec(),
+            behaviour,
             fraction: self.cfg.augmented_fraction,
+            mode: self.cfg.augmentation_mode,
+            ramp: self.cfg.augmented_ramp,
+            critical: None,
+        };
+        if let Some(a) = &self.augmented {
+            return Some(info(&a.datasets, a.behaviour.clone()));
+        }
+        self.critical.as_ref().map(|(c, _)| AugmentationInfo {
+            critical: Some(CriticalInfo {
+                windows: c.windows.len(),
+                sha256: c.fingerprint(),
+                query_every: self.cfg.dagger.query_every,
+            }),
+            ..info(&c.datasets, Some(c.expert.name.clone()))
         })
     }
 
-    /// The windows of iteration `i` (see [`sample_batch`]).
+    /// The windows of iteration `i` (see [`sample_batch`]); augmented picks index the critical
+    /// windows in DAgger mode.
     pub fn sample(&self, i: u64) -> Vec<Pick> {
-        let augmented = self.augmented.as_ref().map_or(0, |a| a.windows.len());
+        let augmented = match (&self.augmented, &self.critical) {
+            (Some(a), _) => a.windows.len(),
+            (None, Some((c, _))) => c.windows.len(),
+            (None, None) => 0,
+        };
         sample_batch(&self.cfg, i, self.windows.len(), augmented)
     }
 
-    /// Runs one iteration.
+    /// Runs one iteration: the batch's log-replay windows (original ones and replayed
+    /// demonstrations) and critical windows (DAgger) unrolled together with the current
+    /// weights, then one update on every recorded state.
     pub fn step(&mut self) -> Result<StepStats, Error> {
         let picks = self.sample(self.iteration);
         let steps = self.cfg.window_steps();
+        let head = self.model_cfg.head;
         let augmented: &[Scenario] = self.augmented.as_ref().map_or(&[], |a| &a.windows);
-        let scenarios: Vec<Scenario> = picks
-            .iter()
-            .map(|&p| match p {
-                Pick::Original(i) => self.windows[i].with_steps(steps),
-                Pick::Augmented(i) => augmented[i].with_steps(steps),
-            })
-            .collect();
-        let mut instances: Vec<Instance<'_>> = scenarios.iter().map(Instance::log_replay).collect();
+        let mut replayed: Vec<Scenario> = Vec::with_capacity(picks.len());
+        let mut critical = Vec::new();
+        for &p in &picks {
+            match (p, &self.critical) {
+                (Pick::Original(i), _) => replayed.push(self.windows[i].with_steps(steps)),
+                (Pick::Augmented(i), Some((c, _))) => critical.push(&c.windows[i]),
+                (Pick::Augmented(i), None) => replayed.push(augmented[i].with_steps(steps)),
+            }
+        }
+        let mut instances: Vec<Instance<'_>> = replayed.iter().map(Instance::log_replay).collect();
+        for w in &critical {
+            instances.push(w.instance()?);
+        }
         let recorder = Recorder {
             model: &self.model,
             device: &self.device,
+            replayed: replayed.len(),
             from_step: self.cfg.unroll_steps,
             gamma: self.cfg.gamma,
             scratch: Mutex::new(FeatureBatch::new(self.model_cfg.features)),
@@ -668,34 +882,81 @@ impl Trainer {
                 weights: Vec::new(),
             }),
         };
-        rollout::unroll(&mut instances, &recorder)?;
+        let rollouts = rollout::unroll(&mut instances, &recorder)?;
         let mut rec = recorder
             .record
             .into_inner()
             .unwrap_or_else(|e| e.into_inner());
+        let first_critical = rec.batch.len();
+        if let Some((_, expert)) = &self.critical {
+            let window_weight = self.cfg.window_weight() as f32;
+            for (w, r) in critical.iter().zip(&rollouts[replayed.len()..]) {
+                dagger::label_states(
+                    head,
+                    w,
+                    r,
+                    expert,
+                    &self.cfg.dagger,
+                    window_weight,
+                    Labelled {
+                        batch: &mut rec.batch,
+                        targets: &mut rec.targets,
+                        weights: &mut rec.weights,
+                    },
+                )?;
+            }
+        }
         let states = rec.batch.len();
-        let k = self.model_cfg.head.outputs();
+        let critical_states = states - first_critical;
+        self.opt.lr = self.cfg.lr_at(self.iteration);
+        self.iteration += 1;
+        if states == 0 {
+            // Every critical window collided at once and nothing else was drawn: no update.
+            tracing::warn!(iteration = self.iteration, "no state to train on: step skipped");
+            return Ok(StepStats {
+                iteration: self.iteration,
+                loss: 0.0,
+                states,
+                critical_states,
+                critical_loss: 0.0,
+            });
+        }
+        let k = head.outputs();
         let inputs = rec.batch.pack(&self.device)?;
         let pred = self.model.forward(&inputs, Mode::Train)?;
         let target = Tensor::from_slice(&rec.targets, (states, k), &self.device)?;
         let w = Tensor::from_slice(&rec.weights, (states, 1), &self.device)?;
         let norm: f64 = rec.weights.iter().map(|&v| v as f64).sum::<f64>() * k as f64;
-        let loss = ((pred - target)?.abs()?.broadcast_mul(&w)?.sum_all()? / norm)?;
+        let per_state = (pred - target)?.abs()?.broadcast_mul(&w)?;
+        let loss = (per_state.sum_all()? / norm)?;
         let value = loss.to_scalar::<f32>()? as f64;
+        let critical_loss = if critical_states > 0 {
+            let part = per_state.narrow(0, first_critical, critical_states)?;
+            let norm: f64 = rec.weights[first_critical..]
+                .iter()
+                .map(|&v| v as f64)
+                .sum::<f64>()
+                * k as f64;
+            part.sum_all()?.to_scalar::<f32>()? as f64 / norm
+        } else {
+            0.0
+        };
         let grads = loss.backward()?;
-        self.opt.lr = self.cfg.lr_at(self.iteration);
         self.opt.step(&grads)?;
-        self.iteration += 1;
         tracing::debug!(
             iteration = self.iteration,
             loss = value,
             states,
+            critical_states,
+            critical_loss,
             "training step"
         );
         Ok(StepStats {
             iteration: self.iteration,
             loss: value,
             states,
+            critical_states,
+            critical_loss,
         })
     }
 
@@ -732,7 +993,12 @@ fn same_augmentation(saved: Option<&AugmentationInfo>, given: Option<&Augmentati
     match (saved, given) {
         (None, None) => true,
         (Some(s), Some(g)) => {
-            s.fraction == g.fraction && s.behaviour == g.behaviour && content(s) == content(g)
+            s.fraction == g.fraction
+                && s.mode == g.mode
+                && s.ramp == g.ramp
+                && s.critical == g.critical
+                && s.behaviour == g.behaviour
+                && content(s) == content(g)
         }
         _ => false,
     }
@@ -848,6 +1114,198 @@ mod tests {
     }
 
     #[test]
+    fn a_ramp_raises_the_augmented_share_over_its_iterations() {
+        let cfg = TrainConfig {
+            augmented_ramp: 40,
+            iterations: 100,
+            ..with_fraction(3, 8, 0.5)
+        };
+        let share = |i: u64| {
+            sample_batch(&cfg, i, 50, 20)
+                .iter()
+                .filter(|p| matches!(p, Pick::Augmented(_)))
+                .count()
+        };
+        assert_eq!(share(0), 0, "no augmented window at the start");
+        assert_eq!(cfg.augmented_per_batch_at(20), 2, "half way: 0.25 of 8");
+        assert_eq!(share(20), 2);
+        let counts: Vec<usize> = (0..100).map(share).collect();
+        assert!(counts.windows(2).all(|w| w[0] <= w[1]), "{counts:?}");
+        assert!(counts[40..].iter().all(|&n| n == 4), "{counts:?}");
+        // Without a ramp the share is the fraction's from the first iteration, as before.
+        let flat = with_fraction(3, 8, 0.5);
+        for i in 0..10 {
+            assert_eq!(flat.augmented_per_batch_at(i), 4);
+            let ramped_later = TrainConfig {
+                augmented_ramp: 1,
+                iterations: 100,
+                ..flat.clone()
+            };
+            if i >= 1 {
+                assert_eq!(sample_batch(&ramped_later, i, 50, 20), sample_batch(&flat, i, 50, 20));
+            }
+        }
+    }
+
+    #[test]
+    fn a_ramp_longer_than_the_run_or_without_a_share_is_rejected() {
+        let field = |cfg: &TrainConfig| match cfg.validate() {
+            Err(Error::InvalidConfig { field, reason }) => (field, reason),
+            other => panic!("expected InvalidConfig, got {other:?}"),
+        };
+        let long = TrainConfig {
+            augmented_ramp: 101,
+            iterations: 100,
+            ..with_fraction(0, 6, 0.4)
+        };
+        let (f, reason) = field(&long);
+        assert_eq!(f, "augmented_ramp");
+        assert!(reason.contains("longer than the run"), "{reason}");
+        let whole_run = TrainConfig {
+            augmented_ramp: 100,
+            ..long.clone()
+        };
+        assert!(whole_run.validate().is_ok());
+        let no_share = TrainConfig {
+            augmented_ramp: 10,
+            iterations: 100,
+            ..with_fraction(0, 6, 0.0)
+        };
+        assert_eq!(field(&no_share).0, "augmented_ramp");
+        let never = TrainConfig {
+            dagger: DaggerConfig { query_every: 0 },
+            ..TrainConfig::default()
+        };
+        assert_eq!(field(&never).0, "dagger.query_every");
+    }
+
+    fn critical_data() -> CriticalData {
+        CriticalData {
+            windows: crate::policy::dagger::tests::sample_windows(),
+            expert: drfsearch_sim::augment::BehaviourSet::builtin()
+                .get("drf-only")
+                .expect("builtin"),
+            datasets: vec![DatasetFingerprint {
+                name: "sample".to_string(),
+                sha256: "b".repeat(64),
+                scenes: 1,
+            }],
+        }
+    }
+
+    fn dagger(fraction: f64, iterations: u64, ramp: u64) -> TrainConfig {
+        TrainConfig {
+            augmentation_mode: AugmentationMode::Dagger,
+            augmented_ramp: ramp,
+            ..quick(fraction, iterations)
+        }
+    }
+
+    #[test]
+    fn dagger_fine_tuning_twice_gives_the_same_weights_and_resumes_exactly() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let model = ModelConfig::preset(Preset::Small, HeadKind::Spline);
+        let cpu = Device::Cpu;
+        let cfg = dagger(0.5, 3, 1);
+        let (original, _) = split_windows(&cfg);
+        let parent_dir = tmp.path().join("parent");
+        Trainer::new(&model, &quick(0.0, 1), original.clone(), vec![], &cpu)
+            .expect("parent")
+            .save(&parent_dir)
+            .expect("save parent");
+        let data = || TrainingData {
+            windows: original.clone(),
+            augmented: None,
+            critical: Some(critical_data()),
+        };
+        let mut critical_states = 0;
+        let mut run = |cfg: &TrainConfig, data: TrainingData, out: &str| -> Manifest {
+            let mut t =
+                Trainer::fine_tune(&parent_dir, cfg, data, vec![], &cpu).expect("fine-tune");
+            while t.iteration() < cfg.iterations {
+                let s = t.step().expect("step");
+                assert!(s.loss.is_finite() && s.critical_loss.is_finite());
+                critical_states += s.critical_states;
+            }
+            t.save(&tmp.path().join(out)).expect("save")
+        };
+        let a = run(&cfg, data(), "a");
+        let b = run(&cfg, data(), "b");
+        assert_eq!(a.weights_sha256, b.weights_sha256, "same inputs, same weights");
+        assert!(critical_states > 0, "the critical windows were trained on");
+        let info = a.augmentation.clone().expect("augmentation recorded");
+        assert_eq!(info.mode, AugmentationMode::Dagger);
+        assert_eq!((info.fraction, info.ramp), (0.5, 1));
+        assert_eq!(info.behaviour.as_deref(), Some("drf-only"));
+        let critical = info.critical.expect("critical windows recorded");
+        assert_eq!(critical.windows, 3);
+        assert_eq!(critical.sha256, critical_data().fingerprint());
+        assert_eq!(a.training.as_ref().map(|t| t.augmentation_mode), Some(AugmentationMode::Dagger));
+        // The critical windows do enter the batches.
+        let plain = run(&quick(0.0, 3), original.clone().into(), "plain");
+        assert_ne!(plain.weights_sha256, a.weights_sha256);
+
+        // Two iterations, then a resume: the same weights; other critical windows are refused.
+        let mut t = Trainer::fine_tune(&parent_dir, &cfg, data(), vec![], &cpu).expect("ft");
+        t.step().expect("step");
+        t.step().expect("step");
+        let half = tmp.path().join("half");
+        t.save(&half).expect("save");
+        let mut r = Trainer::resume(&half, Some(&cfg), data(), vec![], &cpu).expect("resume");
+        r.step().expect("step");
+        let resumed = r.save(&tmp.path().join("resumed")).expect("save");
+        assert_eq!(resumed.weights_sha256, a.weights_sha256, "resume is exact");
+        let mut fewer = critical_data();
+        fewer.windows.pop();
+        let other = TrainingData {
+            critical: Some(fewer),
+            ..data()
+        };
+        let err = Trainer::resume(&half, Some(&cfg), other, vec![], &cpu).expect_err("other windows");
+        assert!(matches!(err, Error::Mismatch { .. }), "{err}");
+    }
+
+    #[test]
+    fn the_mode_must_match_the_data_given() {
+        let model = ModelConfig::preset(Preset::Small, HeadKind::Spline);
+        let cpu = Device::Cpu;
+        let (original, augmented) = split_windows(&quick(0.5, 1));
+        let field_of = |r: Result<Trainer, Error>| match r {
+            Err(Error::InvalidConfig { field, .. }) => field,
+            Err(other) => panic!("expected InvalidConfig, got {other}"),
+            Ok(_) => panic!("expected an error"),
+        };
+        let critical = TrainingData {
+            windows: original.clone(),
+            augmented: None,
+            critical: Some(critical_data()),
+        };
+        // Critical windows in replayed-demonstration mode, demonstrations in DAgger mode.
+        assert_eq!(
+            field_of(Trainer::new(&model, &quick(0.5, 1), critical.clone(), vec![], &cpu)),
+            "augmentation_mode"
+        );
+        let demos = TrainingData {
+            windows: original.clone(),
+            augmented: Some(augmented_data(augmented, "assertive")),
+            critical: None,
+        };
+        assert_eq!(
+            field_of(Trainer::new(&model, &dagger(0.5, 1, 0), demos, vec![], &cpu)),
+            "augmentation_mode"
+        );
+        // DAgger with no critical window, and critical windows a fraction of 0 would ignore.
+        assert_eq!(
+            field_of(Trainer::new(&model, &dagger(0.5, 1, 0), original, vec![], &cpu)),
+            "augmented_fraction"
+        );
+        assert_eq!(
+            field_of(Trainer::new(&model, &dagger(0.0, 1, 0), critical, vec![], &cpu)),
+            "augmented_fraction"
+        );
+    }
+
+    #[test]
     fn an_invalid_augmented_fraction_is_rejected_naming_the_field() {
         let field_of = |e: Error| match e {
             Error::InvalidConfig { field, .. } => field,
@@ -869,6 +1327,7 @@ mod tests {
         let empty = TrainingData {
             windows: original.clone(),
             augmented: Some(AugmentedData::default()),
+            critical: None,
         };
         let err = Trainer::new(&model, &quick(0.5, 1), empty, vec![], &cpu)
             .expect_err("empty augmented pool");
@@ -877,6 +1336,7 @@ mod tests {
         let unused = TrainingData {
             windows: original,
             augmented: Some(augmented_data(augmented, "assertive")),
+            critical: None,
         };
         let err = Trainer::new(&model, &quick(0.0, 1), unused.clone(), vec![], &cpu)
             .expect_err("unused augmented pool");
@@ -901,6 +1361,7 @@ mod tests {
             iterations,
             checkpoint_every: 0,
             augmented_fraction,
+            ..TrainConfig::default()
         }
     }
 
@@ -946,6 +1407,7 @@ mod tests {
         let data = |behaviour: &str| TrainingData {
             windows: original.clone(),
             augmented: Some(augmented_data(augmented.clone(), behaviour)),
+            critical: None,
         };
         let run = |cfg: &TrainConfig, data: TrainingData, out: &str| -> Manifest {
             let mut t =
@@ -969,6 +1431,9 @@ mod tests {
                 datasets: augmented_data(vec![], "").datasets,
                 behaviour: Some("assertive".to_string()),
                 fraction: 0.5,
+                mode: AugmentationMode::Demonstrations,
+                ramp: 0,
+                critical: None,
             })
         );
         // The augmented windows do enter the batches: without them the weights differ.
