@@ -69,8 +69,16 @@ pub struct Args {
     #[arg(long, env = "DRFSEARCH_REQUIRE_RULE")]
     pub require_rule: bool,
     /// Output zarr (written to a temporary folder beside it, then renamed).
-    #[arg(long, env = "DRFSEARCH_AUGMENT_OUT")]
-    pub out: PathBuf,
+    #[arg(
+        long,
+        env = "DRFSEARCH_AUGMENT_OUT",
+        required_unless_present = "check_only"
+    )]
+    pub out: Option<PathBuf>,
+    /// Replay and check every pick and report, writing nothing: how often the DRF ego itself
+    /// fails in these critical scenarios (the floor a policy is compared with).
+    #[arg(long, env = "DRFSEARCH_CHECK_ONLY", conflicts_with_all = ["out", "overwrite"])]
+    pub check_only: bool,
     /// Replace an existing output.
     #[arg(long, env = "DRFSEARCH_OVERWRITE")]
     pub overwrite: bool,
@@ -99,11 +107,13 @@ pub fn behaviour_set(file: Option<&PathBuf>) -> anyhow::Result<BehaviourSet> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.overwrite || !args.out.exists(),
-        "{} exists (pass --overwrite to replace it)",
-        args.out.display()
-    );
+    if let Some(out) = &args.out {
+        anyhow::ensure!(
+            args.overwrite || !out.exists(),
+            "{} exists (pass --overwrite to replace it)",
+            out.display()
+        );
+    }
     let set = behaviour_set(args.behaviours.as_ref())?;
     let behaviour = set.get(&args.behaviour)?;
     let ego = DrfEgo::new(behaviour.clone())
@@ -143,17 +153,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let sp = spinner(&format!("replaying {} picks", picks.len()));
     let demos = demonstrate_all(&dataset, &picks, &ego, &cfg)?;
     let summary = AugmentSummary::of(&demos);
-    let written = if summary.accepted > 0 {
-        Some(write_demonstrations(
-            &args.out,
+    let written = match &args.out {
+        Some(out) if summary.accepted > 0 => Some(write_demonstrations(
+            out,
             &dataset,
             &demos,
             &behaviour,
             &cfg,
             args.overwrite,
-        )?)
-    } else {
-        None
+        )?),
+        _ => None,
     };
     sp.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
@@ -170,7 +179,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(&json!({
-                "out": written.as_ref().map(|_| args.out.display().to_string()),
+                "out": written.as_ref().and(args.out.as_ref()).map(|p| p.display().to_string()),
                 "behaviour": behaviour.name,
                 "summary": summary,
                 "rejected": rejected,
@@ -218,17 +227,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     }
-    match written {
-        Some(p) => eprintln!(
+    match (written, &args.out) {
+        (Some(p), Some(out)) => eprintln!(
             "wrote {} demonstrations to {} ({} rejected, not written)",
             p.scenes.len(),
-            args.out.display(),
+            out.display(),
             summary.picks - summary.accepted
         ),
-        None => anyhow::bail!(
+        (_, None) => eprintln!(
+            "checked {} picks: {} accepted, {} rejected (nothing written: --check-only)",
+            summary.picks,
+            summary.accepted,
+            summary.picks - summary.accepted
+        ),
+        (None, Some(out)) => anyhow::bail!(
             "no demonstration was accepted ({} picks rejected): nothing written to {}",
             summary.picks,
-            args.out.display()
+            out.display()
         ),
     }
     Ok(())
