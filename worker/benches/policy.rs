@@ -4,17 +4,22 @@
 //! (`urban-driver,small`) and `DRFSEARCH_BENCH_HEADS` (`spline,waypoints`) pick what to run,
 //! `DRFSEARCH_BENCH_BATCHES` (`1,32,256`) the batch sizes (an empty list skips a part: empty
 //! presets skip the inference measurement). `DRFSEARCH_BENCH_TRAIN` picks the training
-//! measurements: `train` (a fresh run) and `fine-tune` (fine-tuning with 40 % augmented windows
-//! per batch against none, side by side), both by default, `0` for neither.
+//! measurements: `train` (a fresh run) and `fine-tune` (fine-tuning with 40 % of every batch
+//! replayed demonstrations, with 40 % critical windows in DAgger mode, and the control with
+//! neither, side by side), both by default, `0` for neither.
 
 use std::time::{Duration, Instant};
 
+use drfsearch_sim::augment::{BehaviourSet, CriticalPick, CriticalWindow};
+use drfsearch_sim::drf::BinaryPalette;
 use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::search::SelectionConfig;
 use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::bench::{bench_inference, bench_training};
 use drfsearch_worker::policy::train::windows_from_scene;
 use drfsearch_worker::policy::{
-    AugmentedData, Device, HeadKind, ModelConfig, Preset, TrainConfig, Trainer, TrainingData,
+    AugmentationMode, AugmentedData, CriticalData, Device, HeadKind, ModelConfig, Preset,
+    TrainConfig, Trainer, TrainingData,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -103,11 +108,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
-/// Fine-tuning iterations per second from a seeded parent checkpoint with 40 % of every batch
-/// drawn from augmented windows and with none, alternating the two so drift hits both alike.
-/// The augmented pool stands in for `drfsearch augment`'s output: the sample's windows two
-/// frames later than the original ones (the cost of an iteration depends on the windows'
-/// traffic, not on where they come from).
+/// Fine-tuning iterations per second from a seeded parent checkpoint in the three modes side by
+/// side, interleaved so that drift in the machine's load hits all alike: the control (original
+/// windows only), replayed demonstrations (40 % of every batch from augmented windows) and
+/// DAgger (40 % of every batch critical windows of the sample driven by the policy, the DRF ego
+/// queried every `DaggerConfig::default().query_every` steps). The demonstrations stand in for
+/// `drfsearch augment`'s output: the sample's windows two frames later than the original ones
+/// (an iteration's cost depends on the windows' traffic, not on where they come from).
 fn bench_fine_tune(
     scene: &drfsearch_sim::scene::Scene,
     model: &ModelConfig,
@@ -119,45 +126,113 @@ fn bench_fine_tune(
     let tmp = tempfile::tempdir()?;
     let parent = tmp.path().join("parent");
     Trainer::new(model, cfg, original.clone(), vec![], &Device::Cpu)?.save(&parent)?;
-    let mixed_cfg = TrainConfig {
+    let mixed = |mode| TrainConfig {
         augmented_fraction: 0.4,
+        augmentation_mode: mode,
         ..cfg.clone()
     };
-    let mut plain = Trainer::fine_tune(&parent, cfg, original.clone(), vec![], &Device::Cpu)?;
-    let mixed_data = TrainingData {
-        windows: original,
+    let demos = TrainingData {
+        windows: original.clone(),
         augmented: Some(AugmentedData {
             windows: augmented,
             ..AugmentedData::default()
         }),
+        critical: None,
     };
-    let mut mixed = Trainer::fine_tune(&parent, &mixed_cfg, mixed_data, vec![], &Device::Cpu)?;
-    plain.step()?;
-    mixed.step()?;
+    let critical = TrainingData {
+        windows: original.clone(),
+        augmented: None,
+        critical: Some(sample_critical_windows(scene)?),
+    };
+    let runs: Vec<(&str, TrainConfig, TrainingData)> = vec![
+        ("control", cfg.clone(), original.into()),
+        ("demonstrations", mixed(AugmentationMode::Demonstrations), demos),
+        ("dagger", mixed(AugmentationMode::Dagger), critical),
+    ];
+    let mut trainers = Vec::new();
+    for (name, c, data) in runs {
+        let mut t = Trainer::fine_tune(&parent, &c, data, vec![], &Device::Cpu)?;
+        t.step()?;
+        trainers.push((name, c, t, Duration::ZERO, 0usize));
+    }
     let (rounds, per_round) = (10, 2);
-    let (mut t_plain, mut t_mixed) = (Duration::ZERO, Duration::ZERO);
     for _ in 0..rounds {
-        for (t, spent) in [(&mut plain, &mut t_plain), (&mut mixed, &mut t_mixed)] {
+        for (_, _, t, spent, states) in trainers.iter_mut() {
             let start = Instant::now();
             for _ in 0..per_round {
-                t.step()?;
+                *states += t.step()?.states;
             }
             *spent += start.elapsed();
         }
     }
     let n = (rounds * per_round) as f64;
-    let (its_plain, its_mixed) = (n / t_plain.as_secs_f64(), n / t_mixed.as_secs_f64());
     println!(
-        "fine-tuning (small, spline, batch {}, K {}, T {}): augmented 0.0: {its_plain:.2} \
-         iterations/s, augmented 0.4 ({} of {} windows): {its_mixed:.2} iterations/s ({:+.1} %)",
+        "fine-tuning (small, spline, batch {}, K {}, T {}) on {}, side by side:",
         cfg.batch_size,
         cfg.unroll_steps,
         cfg.horizon,
-        mixed_cfg.augmented_per_batch(),
-        cfg.batch_size,
-        100.0 * (its_mixed / its_plain - 1.0)
+        cpu_model()
     );
+    let control_its = n / trainers[0].3.as_secs_f64();
+    for (name, c, _, spent, states) in &trainers {
+        let its = n / spent.as_secs_f64();
+        println!(
+            "  {name:<15} {:>2} of {} windows augmented: {its:>5.2} iterations/s ({:+5.1} % vs \
+             control), {:.0} states per iteration",
+            c.augmented_per_batch(),
+            c.batch_size,
+            100.0 * (its / control_its - 1.0),
+            *states as f64 / n
+        );
+    }
     Ok(())
+}
+
+/// Critical windows of the sample for the DAgger measurement: 40-step windows every 20 frames,
+/// their 4 nearest DRF agents alternately aggressive and cautious, the DRF ego as expert.
+fn sample_critical_windows(
+    scene: &drfsearch_sim::scene::Scene,
+) -> Result<CriticalData, Box<dyn std::error::Error>> {
+    let selection = SelectionConfig {
+        agents: 4,
+        allow_fewer: true,
+        ..SelectionConfig::default()
+    };
+    let mut windows = Vec::new();
+    for start_frame in (10..190).step_by(20) {
+        let pick = CriticalPick {
+            scene: 0,
+            start_frame,
+            steps: 40,
+            agents: Vec::new(),
+            m: Some(4),
+            combination: 0b0101,
+        };
+        let resolved = pick.resolve(scene, 3, 10, &selection)?;
+        windows.push(CriticalWindow::from_pick(
+            &pick,
+            resolved,
+            &BinaryPalette::default(),
+        ));
+    }
+    Ok(CriticalData {
+        windows,
+        expert: BehaviourSet::builtin().get("drf-only")?,
+        datasets: vec![],
+    })
+}
+
+/// The CPU's model name, as `/proc/cpuinfo` gives it.
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| "an unknown CPU".into())
 }
 
 /// The comma-separated values of environment variable `var`, or of `default` when unset.
