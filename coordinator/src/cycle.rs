@@ -48,7 +48,7 @@ pub async fn revalidate(
         for j in jobs {
             let p = c.store.scene_payload(j.scene).await?;
             let agents: Vec<u64> = serde_json::from_str(&p.agents_json)
-                .map_err(|e| crate::store::corrupt("scene agents", j.scene, e))?;
+                .map_err(|e| crate::store::corrupt("scenes", "agent_track_ids", j.scene, e))?;
             let scene = |agents: &[u64], combinations, log_replay, job| NewScene {
                 dataset_path: j.dataset_path.clone(),
                 scene_index: j.scene_index,
@@ -74,7 +74,7 @@ pub async fn revalidate(
         let stored = c.store.batch_settings(searched).await?;
         let settings =
             crate::settings::BatchSettings::resolve(Some(&stored), &c.config).map_err(|v| {
-                crate::store::corrupt("batch settings", searched, crate::Error::from(v))
+                crate::store::corrupt("batches", "settings_pb", searched, crate::Error::from(v))
             })?;
         let plan = [
             (BatchPurpose::Validation, &child, child_scenes, false),

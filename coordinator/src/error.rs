@@ -59,10 +59,13 @@ pub enum Error {
     },
     #[error("database migration failed")]
     Migrate(#[from] sqlx::migrate::MigrateError),
-    #[error("stored {kind} `{id}` is unreadable: {reason}")]
+    /// A stored value that does not decode (a database edited by hand or by another
+    /// program): names the table and column, and the row when it is known.
+    #[error("stored {table}.{column}{} is unreadable: {reason}", of_row(.row))]
     Corrupt {
-        kind: &'static str,
-        id: String,
+        table: &'static str,
+        column: &'static str,
+        row: Option<String>,
         reason: String,
     },
     #[error("internal error: {0}")]
@@ -71,6 +74,12 @@ pub enum Error {
 
 /// The coordinator's result type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+fn of_row(row: &Option<String>) -> String {
+    row.as_ref()
+        .map(|r| format!(" of `{r}`"))
+        .unwrap_or_default()
+}
 
 fn summarise(v: &[FieldViolation]) -> String {
     v.iter()

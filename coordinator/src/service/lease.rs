@@ -44,15 +44,16 @@ pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<Leas
 
 pub(crate) fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTemplate> {
     let scenario = pb::Scenario::decode(p.scenario_pb.as_slice())
-        .map_err(|e| corrupt("scenario", scene, e))?;
-    let agents: Vec<u64> =
-        serde_json::from_str(&p.agents_json).map_err(|e| corrupt("scene agents", scene, e))?;
+        .map_err(|e| corrupt("scene_scenarios", "scenario_pb", scene, e))?;
+    let agents: Vec<u64> = serde_json::from_str(&p.agents_json)
+        .map_err(|e| corrupt("scenes", "agent_track_ids", scene, e))?;
     let settings = pb::SearchSettings::decode(p.settings_pb.as_slice())
-        .map_err(|e| corrupt("batch settings", &p.batch.0, e))?;
+        .map_err(|e| corrupt("batches", "settings_pb", &p.batch.0, e))?;
     // Stored settings state every field (`From<&BatchSettings>`): the behaviours' overrides
     // are the complete DRF parameters a lease carries.
     let batch = p.batch.0;
-    let missing = |what: &str| corrupt("batch settings", &batch, format!("{what} is unset"));
+    let missing =
+        |what: &str| corrupt("batches", "settings_pb", &batch, format!("{what} is unset"));
     let palette = settings.palette.ok_or_else(|| missing("palette"))?;
     let behaviour = |b: Option<pb::Behaviour>, path: &str| {
         b.and_then(|b| b.overrides)

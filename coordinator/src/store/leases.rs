@@ -7,11 +7,11 @@
 //! was granted again, presumed dead but only slow, would otherwise fail the new owner's scene
 //! or overwrite nothing but still be counted. Anything else is [`FailureOutcome::Stale`].
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
-use super::Store;
 use super::batches::lifecycle::finish_batch_if_done;
 use super::status::ShardStatus;
+use super::{Columns, Store};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId, ShardId, WorkerId};
 
@@ -111,18 +111,20 @@ impl Store {
             kind: "scene",
             id: scene.to_string(),
         })?;
-        let blob = |column: &'static str| -> Result<Vec<u8>> {
-            row.try_get::<Option<Vec<u8>>, _>(column)
-                .map_err(Error::db("reading a lease payload"))?
-                .ok_or_else(|| super::corrupt("scene", scene, format!("{column} is NULL")))
+        let scenes = Columns::of("scenes", &row);
+        let blob = |table: &'static str, column: &'static str| -> Result<Vec<u8>> {
+            scenes
+                .from(table)
+                .get::<Option<Vec<u8>>>(column)?
+                .ok_or_else(|| super::corrupt(table, column, scene, "NULL"))
         };
         Ok(ScenePayload {
-            batch: BatchId(row.get("batch_id")),
-            scenario_pb: blob("scenario_pb")?,
-            agents_json: row.get("agent_track_ids"),
-            settings_pb: blob("settings_pb")?,
-            policy_version: row.get("policy_version"),
-            weights_sha256: row.get("weights_sha256"),
+            batch: BatchId(scenes.get("batch_id")?),
+            scenario_pb: blob("scene_scenarios", "scenario_pb")?,
+            agents_json: scenes.get("agent_track_ids")?,
+            settings_pb: blob("batches", "settings_pb")?,
+            policy_version: scenes.from("batches").get("policy_version")?,
+            weights_sha256: scenes.from("policies").get("weights_sha256")?,
         })
     }
 
@@ -162,11 +164,10 @@ impl Store {
                 kind: "shard",
                 id: shard.to_string(),
             })?;
-        let status: ShardStatus = row
-            .try_get("status")
-            .map_err(Error::db("reading a shard's status"))?;
-        let attempts: i64 = row.get("attempts");
-        let owner: Option<String> = row.get("lease_owner");
+        let shards = Columns::of("shards", &row);
+        let status: ShardStatus = shards.get("status")?;
+        let attempts: i64 = shards.get("attempts")?;
+        let owner: Option<String> = shards.get("lease_owner")?;
         match status {
             ShardStatus::Cancelled | ShardStatus::Failed => return Ok(FailureOutcome::Ignored),
             ShardStatus::Leased
@@ -213,9 +214,10 @@ impl Store {
         .map_err(Error::db("finding expired leases"))?;
         let mut out = Reaped::default();
         for r in &rows {
-            let id = ShardId(r.get("id"));
-            let attempts: i64 = r.get("attempts");
-            let owner: Option<String> = r.get("lease_owner");
+            let r = Columns::of("shards", r);
+            let id = ShardId(r.get("id")?);
+            let attempts: i64 = r.get("attempts")?;
+            let owner: Option<String> = r.get("lease_owner")?;
             let why = format!(
                 "lease expired on worker {} (attempt {attempts} of {max_attempts})",
                 owner.unwrap_or_default()
@@ -271,8 +273,9 @@ async fn fail_shards(
         .fetch_one(&mut *c)
         .await
         .map_err(Error::db("failing a shard"))?;
-        let scene: i64 = row.get("scene_id");
-        let batch: String = row.get("batch_id");
+        let row = Columns::of("shards", &row);
+        let scene: i64 = row.get("scene_id")?;
+        let batch: String = row.get("batch_id")?;
         sqlx::query(
             "UPDATE scenes SET status = 'failed', error = ?2, updated_ms = ?3
              WHERE id = ?1 AND status IN ('pending', 'running')",
@@ -326,16 +329,19 @@ async fn lease(
     .map_err(Error::db("leasing shards"))?;
     let mut leases: Vec<Lease> = rows
         .iter()
-        .map(|r| Lease {
-            shard: ShardId(r.get("id")),
-            scene: SceneId(r.get("scene_id")),
-            batch: BatchId(r.get("batch_id")),
-            start: r.get::<i64, _>("combination_start") as u64,
-            end: r.get::<i64, _>("combination_end") as u64,
-            attempt: r.get::<i64, _>("attempts") as u32,
-            deadline_ms: deadline,
+        .map(|r| {
+            let r = Columns::of("shards", r);
+            Ok(Lease {
+                shard: ShardId(r.get("id")?),
+                scene: SceneId(r.get("scene_id")?),
+                batch: BatchId(r.get("batch_id")?),
+                start: r.int("combination_start")?,
+                end: r.int("combination_end")?,
+                attempt: r.int("attempts")?,
+                deadline_ms: deadline,
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     leases.sort_by_key(|l| l.shard);
     Ok(leases)
 }

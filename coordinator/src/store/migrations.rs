@@ -18,11 +18,11 @@ use drfsearch_sim::metrics::Metrics;
 use drfsearch_sim::scenario::Scenario;
 use prost::Message;
 use sqlx::migrate::{Migration, MigrationType, Migrator};
-use sqlx::{Row, SqlSafeStr, SqlitePool};
+use sqlx::{SqlSafeStr, SqlitePool};
 use tracing::info;
 
-use super::corrupt;
 use super::encoding::StoredMetrics;
+use super::{Columns, corrupt};
 use crate::error::{Error, Result};
 use crate::settings::BatchSettings;
 
@@ -162,22 +162,18 @@ pub async fn convert_json_columns(pool: &SqlitePool) -> Result<()> {
                 .await
                 .map_err(Error::db("reading rows to convert"))?;
             let Some(last) = rows.last() else { break };
-            after = last
-                .try_get("row_key")
-                .map_err(Error::db("reading rows to convert"))?;
+            after = Columns::of(c.table, last).get("row_key")?;
             let mut tx = pool
                 .begin_with("BEGIN IMMEDIATE")
                 .await
                 .map_err(Error::db("starting a conversion transaction"))?;
             for r in &rows {
-                let json: &str = r
-                    .try_get(c.json_column)
-                    .map_err(Error::db("reading rows to convert"))?;
+                let json: &str = Columns::of(c.table, r).get(c.json_column)?;
                 match c.table {
                     "batches" => {
-                        let id: String = r.get("id");
+                        let id: String = Columns::of("batches", r).get("id")?;
                         let s: BatchSettings = serde_json::from_str(json)
-                            .map_err(|e| corrupt("batch settings", &id, e))?;
+                            .map_err(|e| corrupt("batches", "settings_json", &id, e))?;
                         sqlx::query("UPDATE batches SET settings_pb = ? WHERE id = ?")
                             .bind(pb::SearchSettings::from(&s).encode_to_vec())
                             .bind(&id)
@@ -186,9 +182,9 @@ pub async fn convert_json_columns(pool: &SqlitePool) -> Result<()> {
                             .map_err(Error::db("converting batch settings"))?;
                     }
                     "scene_scenarios" => {
-                        let scene: i64 = r.get("scene_id");
+                        let scene: i64 = Columns::of("scene_scenarios", r).get("scene_id")?;
                         let s: Scenario = serde_json::from_str(json)
-                            .map_err(|e| corrupt("scenario", scene, e))?;
+                            .map_err(|e| corrupt("scene_scenarios", "scenario_json", scene, e))?;
                         sqlx::query(
                             "UPDATE scene_scenarios SET scenario_pb = ? WHERE scene_id = ?",
                         )
@@ -199,10 +195,13 @@ pub async fn convert_json_columns(pool: &SqlitePool) -> Result<()> {
                         .map_err(Error::db("converting a scenario window"))?;
                     }
                     _ => {
-                        let scene: i64 = r.get("scene_id");
-                        let combination: i64 = r.get("combination");
-                        let m: Metrics = serde_json::from_str(json)
-                            .map_err(|e| corrupt("result", format!("{scene}/{combination}"), e))?;
+                        let r = Columns::of("combination_results", r);
+                        let scene: i64 = r.get("scene_id")?;
+                        let combination: i64 = r.get("combination")?;
+                        let m: Metrics = serde_json::from_str(json).map_err(|e| {
+                            let row = format!("{scene}/{combination}");
+                            corrupt("combination_results", "metrics_json", row, e)
+                        })?;
                         let stored = StoredMetrics::encode(&m, true);
                         sqlx::query(
                             "UPDATE combination_results SET metrics_pb = ?, series_pb = ?

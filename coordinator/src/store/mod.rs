@@ -25,6 +25,10 @@
 //! a live database. [`status`] holds
 //! the lifecycles as enums, [`encoding`] the BLOB encodings (prost messages of the wire
 //! contract), [`migrations`] the schema and the one data conversion.
+//!
+//! Rows are read column by column through [`Columns`]: a value of the wrong type (a database
+//! edited by hand or by another program) is an [`Error::Corrupt`] naming its table and
+//! column, never a panic.
 
 pub mod backup;
 pub mod batches;
@@ -38,6 +42,9 @@ pub mod rounds;
 pub mod status;
 pub mod workers;
 
+#[cfg(test)]
+mod corruption_tests;
+
 use std::path::Path;
 use std::time::Duration;
 
@@ -47,7 +54,8 @@ use sqlx::sqlite::{
 use std::ops::{Deref, DerefMut};
 
 use sqlx::pool::PoolConnection;
-use sqlx::{Sqlite, SqliteConnection, Transaction};
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, Sqlite, SqliteConnection, Transaction};
 
 use self::gate::{Gate, Priority, Turn};
 use crate::error::{Error, Result};
@@ -243,12 +251,102 @@ impl Store {
     }
 }
 
-/// A stored value that failed to decode: the database was edited by hand or by a newer version.
-pub(crate) fn corrupt(kind: &'static str, id: impl ToString, e: impl ToString) -> Error {
+/// A stored value of `table.column` (in row `row`) that failed to decode: the database was
+/// edited by hand or by another program.
+pub(crate) fn corrupt(
+    table: &'static str,
+    column: &'static str,
+    row: impl ToString,
+    e: impl ToString,
+) -> Error {
     Error::Corrupt {
-        kind,
-        id: id.to_string(),
+        table,
+        column,
+        row: Some(row.to_string()),
         reason: e.to_string(),
+    }
+}
+
+/// A failed read of `table.column` with `query_scalar` or `query_as`: a value that does not
+/// decode is [`Error::Corrupt`], anything else a database error while `operation`.
+pub(crate) fn read_error(
+    table: &'static str,
+    column: &'static str,
+    operation: &'static str,
+) -> impl FnOnce(sqlx::Error) -> Error {
+    move |e| match e {
+        sqlx::Error::ColumnDecode { source, .. } => Error::Corrupt {
+            table,
+            column,
+            row: None,
+            reason: source.to_string(),
+        },
+        source => Error::Database { operation, source },
+    }
+}
+
+/// A row's columns read by name. A value of the wrong type, or an integer outside its field's
+/// range, is [`Error::Corrupt`] naming the table and column: database content never panics
+/// the coordinator (`Row::get` would).
+#[derive(Clone, Copy)]
+pub(crate) struct Columns<'r> {
+    row: &'r SqliteRow,
+    table: &'static str,
+}
+
+impl std::fmt::Debug for Columns<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Columns")
+            .field("table", &self.table)
+            .finish()
+    }
+}
+
+impl<'r> Columns<'r> {
+    /// The columns of `row`, read from `table`.
+    pub(crate) fn of(table: &'static str, row: &'r SqliteRow) -> Self {
+        Columns { row, table }
+    }
+
+    /// The same row's columns that come from `table` (a join, a subquery).
+    pub(crate) fn from(self, table: &'static str) -> Self {
+        Columns { table, ..self }
+    }
+
+    fn corrupt(&self, column: &'static str, reason: impl ToString) -> Error {
+        Error::Corrupt {
+            table: self.table,
+            column,
+            row: None,
+            reason: reason.to_string(),
+        }
+    }
+
+    /// `column` decoded as `T`.
+    pub(crate) fn get<T>(&self, column: &'static str) -> Result<T>
+    where
+        T: sqlx::Decode<'r, Sqlite> + sqlx::Type<Sqlite>,
+    {
+        self.row.try_get(column).map_err(|e| match e {
+            sqlx::Error::ColumnDecode { source, .. } => self.corrupt(column, source),
+            e => self.corrupt(column, e),
+        })
+    }
+
+    /// An integer column as `T` (`u32`, `u64`...): a value outside `T`'s range is corrupt.
+    pub(crate) fn int<T: TryFrom<i64>>(&self, column: &'static str) -> Result<T> {
+        let v: i64 = self.get(column)?;
+        T::try_from(v).map_err(|_| self.corrupt(column, format!("{v} is out of range")))
+    }
+
+    /// A nullable integer column as `T`.
+    pub(crate) fn opt_int<T: TryFrom<i64>>(&self, column: &'static str) -> Result<Option<T>> {
+        match self.get::<Option<i64>>(column)? {
+            None => Ok(None),
+            Some(v) => T::try_from(v)
+                .map(Some)
+                .map_err(|_| self.corrupt(column, format!("{v} is out of range"))),
+        }
     }
 }
 

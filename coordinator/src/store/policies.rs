@@ -2,9 +2,9 @@
 //! row is written, so a visible version always has the weights its hash names.
 
 use sha2::{Digest, Sha256};
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
-use super::Store;
+use super::{Columns, Store};
 use crate::error::{Error, Result};
 use crate::ids::{PolicyVersion, RoundId};
 
@@ -19,6 +19,19 @@ pub struct PolicyRow {
     /// The training round that published it, if any.
     pub round_id: Option<String>,
     pub created_ms: i64,
+}
+
+fn policy_row(r: &sqlx::sqlite::SqliteRow) -> Result<PolicyRow> {
+    let r = Columns::of("policies", r);
+    Ok(PolicyRow {
+        version: PolicyVersion(r.get("version")?),
+        manifest_json: r.get("manifest_json")?,
+        weights_sha256: r.get("weights_sha256")?,
+        weights_bytes: r.int("weights_bytes")?,
+        parent_version: r.get("parent_version")?,
+        round_id: r.get("round_id")?,
+        created_ms: r.get("created_ms")?,
+    })
 }
 
 /// Lower-case hex SHA-256.
@@ -107,22 +120,23 @@ impl Store {
             kind: "training round",
             id: round.0.clone(),
         })?;
-        if let Some(v) = r.get::<Option<String>, _>("published") {
+        let r = Columns::of("training_rounds", &r);
+        if let Some(v) = r.from("policies").get::<Option<String>>("published")? {
             return Ok(RoundPublish::AlreadyPublished(PolicyVersion(v)));
         }
-
-        if r.get::<String, _>("status") == "failed" {
+        let status: String = r.get("status")?;
+        if status == "failed" {
             return Err(Error::FailedPrecondition(format!(
                 "training round {round} has failed; it publishes nothing"
             )));
         }
-        let holds = r.get::<String, _>("status") == "leased"
-            && r.get::<Option<String>, _>("lease_owner").as_deref() == Some(holder.worker)
-            && r.get::<i64, _>("attempts") == i64::from(holder.attempt);
+        let holds = status == "leased"
+            && r.get::<Option<String>>("lease_owner")?.as_deref() == Some(holder.worker)
+            && r.get::<i64>("attempts")? == i64::from(holder.attempt);
         if !holds {
             return Ok(RoundPublish::Stale);
         }
-        let round_parent = PolicyVersion(r.get("parent_version"));
+        let round_parent = PolicyVersion(r.get("parent_version")?);
         if parent.is_some_and(|p| *p != round_parent) {
             return Err(Error::invalid(
                 "parent_version",
@@ -153,18 +167,7 @@ impl Store {
         .fetch_all(&self.pool)
         .await
         .map_err(Error::db("listing policies"))?;
-        Ok(rows
-            .iter()
-            .map(|r| PolicyRow {
-                version: PolicyVersion(r.get("version")),
-                manifest_json: r.get("manifest_json"),
-                weights_sha256: r.get("weights_sha256"),
-                weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
-                parent_version: r.get("parent_version"),
-                round_id: r.get("round_id"),
-                created_ms: r.get("created_ms"),
-            })
-            .collect())
+        rows.iter().map(policy_row).collect()
     }
 
     /// A version's manifest, hash and weights (read from the path when stored by path).
@@ -181,34 +184,27 @@ impl Store {
             kind: "policy version",
             id: version.0.clone(),
         })?;
-        let row = PolicyRow {
-            version: PolicyVersion(r.get("version")),
-            manifest_json: r.get("manifest_json"),
-            weights_sha256: r.get("weights_sha256"),
-            weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
-            parent_version: r.get("parent_version"),
-            round_id: r.get("round_id"),
-            created_ms: r.get("created_ms"),
-        };
-        let inline: Option<Vec<u8>> = r.get("weights");
-        let weights = match inline {
-            Some(w) => w,
+        let row = policy_row(&r)?;
+        let r = Columns::of("policies", &r);
+        let inline: Option<Vec<u8>> = r.get("weights")?;
+        let (column, weights) = match inline {
+            Some(w) => ("weights", w),
             None => {
-                let path: Option<String> = r.get("weights_path");
+                let path: Option<String> = r.get("weights_path")?;
                 let path = path.unwrap_or_default();
-                tokio::fs::read(&path).await.map_err(|e| Error::Corrupt {
-                    kind: "policy weights",
-                    id: version.0.clone(),
-                    reason: format!("{path}: {e}"),
-                })?
+                let weights = tokio::fs::read(&path).await.map_err(|e| {
+                    super::corrupt("policies", "weights_path", version, format!("{path}: {e}"))
+                })?;
+                ("weights_path", weights)
             }
         };
         if sha256_hex(&weights) != row.weights_sha256 {
-            return Err(Error::Corrupt {
-                kind: "policy weights",
-                id: version.0.clone(),
-                reason: "the stored weights no longer match their SHA-256".into(),
-            });
+            return Err(super::corrupt(
+                "policies",
+                column,
+                version,
+                "the stored weights no longer match their SHA-256",
+            ));
         }
         Ok((row, weights))
     }

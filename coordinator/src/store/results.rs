@@ -16,12 +16,12 @@ use std::cmp::Ordering;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::metrics::{Metrics, Validator};
 use drfsearch_sim::search::CombinationResult;
-use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
+use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
 
 use super::batches::lifecycle::finish_batch_if_done;
 use super::encoding::{StoredMetrics, decode_metrics};
 use super::status::{SceneStatus, ShardStatus};
-use super::{Store, corrupt};
+use super::{Columns, Store, corrupt};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 
@@ -231,12 +231,11 @@ impl Store {
                 .await
                 .map_err(Error::db("reading a shard"))?;
             tx.commit().await.map_err(Error::db("storing results"))?;
-            let status: ShardStatus = row
-                .try_get("status")
-                .map_err(Error::db("reading a shard's status"))?;
-            let owner: Option<String> = row.get("lease_owner");
+            let row = Columns::of("shards", &row);
+            let status: ShardStatus = row.get("status")?;
+            let owner: Option<String> = row.get("lease_owner")?;
             let same_lease = owner.as_deref() == Some(worker.0.as_str())
-                && row.get::<i64, _>("attempts") == i64::from(attempt);
+                && row.get::<i64>("attempts")? == i64::from(attempt);
             match status {
                 ShardStatus::Done if same_lease => out.duplicate = out.inserted == 0,
                 ShardStatus::Cancelled | ShardStatus::Failed => out.discarded = true,
@@ -284,13 +283,12 @@ impl Store {
             kind: "shard",
             id: shard.to_string(),
         })?;
+        let row = Columns::of("shards", &row);
         Ok(ShardSpan {
-            scene: SceneId(row.get("scene_id")),
-            start: row.get::<i64, _>("combination_start") as u64,
-            end: row.get::<i64, _>("combination_end") as u64,
-            keep_series: row
-                .get::<Option<i64>, _>("keep_series")
-                .map(|k| k.clamp(0, i64::from(u32::MAX)) as u32),
+            scene: SceneId(row.get("scene_id")?),
+            start: row.int("combination_start")?,
+            end: row.int("combination_end")?,
+            keep_series: row.from("batches").opt_int("keep_series")?,
         })
     }
 
@@ -322,21 +320,22 @@ impl Store {
             .map_err(Error::db("reading results"))?;
         rows.iter()
             .map(|r| {
-                let index = r.get::<i64, _>("combination") as u64;
-                let summary: Option<&[u8]> = r.get("metrics_pb");
-                let series: Option<&[u8]> = r.get("series_pb");
-                let summary = summary.ok_or_else(|| {
-                    corrupt("result", format!("{scene}/{index}"), "metrics_pb is NULL")
-                })?;
+                let r = Columns::of("combination_results", r);
+                let index: u64 = r.int("combination")?;
+                let summary: Option<&[u8]> = r.get("metrics_pb")?;
+                let series: Option<&[u8]> = r.get("series_pb")?;
+                let at = || format!("{scene}/{index}");
+                let summary = summary
+                    .ok_or_else(|| corrupt("combination_results", "metrics_pb", at(), "NULL"))?;
                 let metrics = decode_metrics(summary, series)
-                    .map_err(|e| corrupt("result", format!("{scene}/{index}"), e))?;
+                    .map_err(|e| corrupt("combination_results", "metrics_pb", at(), e))?;
                 Ok(pb::CombinationResult {
                     index,
                     terms: Some(pb::CostTerms {
-                        distance: r.get("distance"),
-                        accidents: r.get::<i64, _>("accidents") as u32,
+                        distance: r.get("distance")?,
+                        accidents: r.int("accidents")?,
                     }),
-                    cost: r.get("cost"),
+                    cost: r.get("cost")?,
                     metrics: Some(metrics),
                 })
             })
@@ -365,16 +364,17 @@ async fn complete_scene(
     let Some(pick) = pick else {
         return Ok(None);
     };
-    let combination: i64 = pick.get("combination");
+    let pick = Columns::of("combination_results", &pick);
+    let combination: i64 = pick.get("combination")?;
     sqlx::query(
         "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost, distance, accidents,
              created_ms) VALUES (?, ?, ?, ?, ?, ?)",
     )
     .bind(scene)
     .bind(combination)
-    .bind(pick.get::<f64, _>("cost"))
-    .bind(pick.get::<f64, _>("distance"))
-    .bind(pick.get::<i64, _>("accidents"))
+    .bind(pick.get::<f64>("cost")?)
+    .bind(pick.get::<f64>("distance")?)
+    .bind(pick.get::<i64>("accidents")?)
     .bind(now)
     .execute(&mut *c)
     .await

@@ -9,9 +9,9 @@
 //! granted attempt can complete or fail it; anything else is *stale* and changes nothing, so a
 //! trainer that was presumed dead cannot overwrite its successor's outcome.
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
-use super::Store;
+use super::{Columns, Store, read_error};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, WorkerId};
 
@@ -446,8 +446,9 @@ impl Store {
         .map_err(Error::db(OP))?;
         let mut out = ReapedRounds::default();
         for r in expired {
-            let id = RoundId(r.get("id"));
-            let attempts: i64 = r.get("attempts");
+            let r = Columns::of("training_rounds", &r);
+            let id = RoundId(r.get("id")?);
+            let attempts: i64 = r.get("attempts")?;
             let status = if attempts < max_attempts as i64 {
                 out.requeued.push(id.clone());
                 RoundStatus::Pending
@@ -508,8 +509,9 @@ impl Store {
     }
 
     async fn round_row(&self, r: sqlx::sqlite::SqliteRow) -> Result<RoundRow> {
-        let id = RoundId(r.get("id"));
-        let status: String = r.get("status");
+        let r = Columns::of("training_rounds", &r);
+        let id = RoundId(r.get("id")?);
+        let status: String = r.get("status")?;
         let batches = sqlx::query(
             "SELECT id, purpose FROM batches WHERE round_id = ? ORDER BY created_ms, id",
         )
@@ -518,31 +520,31 @@ impl Store {
         .await
         .map_err(Error::db("reading a round's batches"))?;
         let (mut validation, mut search) = (Vec::new(), None);
-        for b in batches {
-            let bid = BatchId(b.get("id"));
-            if b.get::<String, _>("purpose") == "validation" {
+        for b in &batches {
+            let b = Columns::of("batches", b);
+            let bid = BatchId(b.get("id")?);
+            if b.get::<String>("purpose")? == "validation" {
                 validation.push(bid);
             } else {
                 search = Some(bid);
             }
         }
         Ok(RoundRow {
-            status: RoundStatus::parse(&status)
-                .ok_or_else(|| super::corrupt("round status", &id, &status))?,
-            parent: PolicyVersion(r.get("parent_version")),
-            child: r
-                .get::<Option<String>, _>("child_version")
-                .map(PolicyVersion),
-            generation: r.get::<i64, _>("generation") as u32,
-            jobs: r.get::<i64, _>("n_jobs") as u32,
-            accepted: r.get::<i64, _>("n_accepted") as u32,
-            rejected: r.get::<i64, _>("n_rejected") as u32,
-            attempts: r.get::<i64, _>("attempts") as u32,
-            last_error: r.get("last_error"),
+            status: RoundStatus::parse(&status).ok_or_else(|| {
+                super::corrupt("training_rounds", "status", &id, format!("`{status}`"))
+            })?,
+            parent: PolicyVersion(r.get("parent_version")?),
+            child: r.get::<Option<String>>("child_version")?.map(PolicyVersion),
+            generation: r.int("generation")?,
+            jobs: r.from("augmentation_jobs").int("n_jobs")?,
+            accepted: r.from("augmentation_jobs").int("n_accepted")?,
+            rejected: r.from("augmentation_jobs").int("n_rejected")?,
+            attempts: r.int("attempts")?,
+            last_error: r.get("last_error")?,
             validation_batches: validation,
             search_batch: search,
-            created_ms: r.get("created_ms"),
-            updated_ms: r.get("updated_ms"),
+            created_ms: r.get("created_ms")?,
+            updated_ms: r.get("updated_ms")?,
             id,
         })
     }
@@ -559,23 +561,24 @@ impl Store {
         .fetch_all(self.pool())
         .await
         .map_err(Error::db("reading the cycle table"))?;
-        let n =
-            |r: &sqlx::sqlite::SqliteRow, c: &str| r.get::<Option<i64>, _>(c).unwrap_or(0) as u32;
-        Ok(rows
-            .iter()
-            .map(|r| CycleRow {
-                policy: r.get("policy"),
-                policy_version: r.get("policy_version"),
-                scenario: r.get("scenario"),
-                scenarios: n(r, "scenarios"),
-                collision_front: n(r, "collision_front"),
-                collision_rear: n(r, "collision_rear"),
-                collision_side: n(r, "collision_side"),
-                off_road: n(r, "off_road"),
-                aggressive_driving: n(r, "aggressive_driving"),
-                interventions: n(r, "interventions"),
+        rows.iter()
+            .map(|r| {
+                let r = Columns::of("cycle_table", r);
+                let n = |c: &'static str| -> Result<u32> { Ok(r.opt_int(c)?.unwrap_or(0)) };
+                Ok(CycleRow {
+                    policy: r.get("policy")?,
+                    policy_version: r.get("policy_version")?,
+                    scenario: r.get("scenario")?,
+                    scenarios: n("scenarios")?,
+                    collision_front: n("collision_front")?,
+                    collision_rear: n("collision_rear")?,
+                    collision_side: n("collision_side")?,
+                    off_road: n("off_road")?,
+                    aggressive_driving: n("aggressive_driving")?,
+                    interventions: n("interventions")?,
+                })
             })
-            .collect())
+            .collect()
     }
 
     /// The jobs of `round`, in submission order (see `round_jobs`).
@@ -608,7 +611,11 @@ impl Store {
             sqlx::query_as("SELECT status, COUNT(*) FROM augmentation_jobs GROUP BY status")
                 .fetch_all(self.pool())
                 .await
-                .map_err(Error::db("counting augmentation jobs"))?;
+                .map_err(read_error(
+                    "augmentation_jobs",
+                    "status",
+                    "counting augmentation jobs",
+                ))?;
         Ok(rows.into_iter().map(|(s, n)| (s, n as u64)).collect())
     }
 }
@@ -787,14 +794,18 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
     .await
     .map_err(Error::db(OP))?;
     let jobs = round_jobs(c, id).await?;
+    let r = Columns::of("training_rounds", &r);
     Ok(RoundLease {
         id: id.clone(),
-        attempt: r.get::<i64, _>("attempts") as u32,
-        deadline_ms: r.get("lease_deadline_ms"),
-        parent: PolicyVersion(r.get("parent_version")),
-        generation: r.get::<i64, _>("generation") as u32,
-        published: r.get::<Option<String>, _>("published").map(PolicyVersion),
-        parent_sha256: r.get("parent_sha256"),
+        attempt: r.int("attempts")?,
+        deadline_ms: r.get("lease_deadline_ms")?,
+        parent: PolicyVersion(r.get("parent_version")?),
+        generation: r.int("generation")?,
+        published: r
+            .from("policies")
+            .get::<Option<String>>("published")?
+            .map(PolicyVersion),
+        parent_sha256: r.from("policies").get("parent_sha256")?,
         jobs,
     })
 }
@@ -815,17 +826,20 @@ async fn round_jobs(c: &mut SqliteConnection, id: &RoundId) -> Result<Vec<RoundJ
     .fetch_all(&mut *c)
     .await
     .map_err(Error::db("reading a round's jobs"))?;
-    Ok(jobs
-        .iter()
-        .map(|j| RoundJob {
-            id: JobId(j.get("id")),
-            scene: SceneId(j.get("scene_id")),
-            batch: BatchId(j.get("batch_id")),
-            combination: j.get::<i64, _>("combination") as u64,
-            cost: j.get("cost"),
-            dataset_path: j.get("dataset_path"),
-            scene_index: j.get::<i64, _>("scene_index") as u64,
-            start_frame: j.get::<i64, _>("start_frame") as u64,
+    jobs.iter()
+        .map(|j| {
+            let j = Columns::of("augmentation_jobs", j);
+            let s = j.from("scenes");
+            Ok(RoundJob {
+                id: JobId(j.get("id")?),
+                scene: SceneId(j.get("scene_id")?),
+                batch: BatchId(s.get("batch_id")?),
+                combination: j.int("combination")?,
+                cost: j.from("critical_picks").get("cost")?,
+                dataset_path: s.get("dataset_path")?,
+                scene_index: s.int("scene_index")?,
+                start_frame: s.int("start_frame")?,
+            })
         })
-        .collect())
+        .collect()
 }

@@ -85,11 +85,15 @@ impl Store {
             .bind(&id.0)
             .fetch_optional(&self.pool)
             .await
-            .map_err(Error::db("reading a worker's role"))?;
+            .map_err(super::read_error(
+                "workers",
+                "role",
+                "reading a worker's role",
+            ))?;
         match role.as_deref() {
             Some("search") => Ok(Role::Search),
             Some("trainer") => Ok(Role::Trainer),
-            Some(other) => Err(super::corrupt("worker role", id, other)),
+            Some(other) => Err(super::corrupt("workers", "role", id, format!("`{other}`"))),
             None => Err(Error::NotFound {
                 kind: "worker",
                 id: id.0.clone(),

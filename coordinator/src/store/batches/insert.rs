@@ -6,13 +6,13 @@
 
 use drfsearch_proto::v1 as pb;
 use prost::Message;
-use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
+use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
 
 use super::{BatchStatus, SceneStatus, ShardStatus};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId};
 use crate::settings::BatchSettings;
-use crate::store::Store;
+use crate::store::{Columns, Store, corrupt, read_error};
 use drfsearch_sim::TrackId;
 
 /// One validated scene, ready to store.
@@ -136,7 +136,9 @@ async fn by_key(c: &mut SqliteConnection, key: &str) -> Result<Option<(BatchId, 
         .fetch_optional(&mut *c)
         .await
         .map_err(Error::db("looking up an idempotency key"))?;
-    Ok(row.map(|r| (BatchId(r.get("id")), r.get("request_sha256"))))
+    let Some(row) = row else { return Ok(None) };
+    let r = Columns::of("batches", &row);
+    Ok(Some((BatchId(r.get("id")?), r.get("request_sha256")?)))
 }
 
 async fn scene_ids(c: &mut SqliteConnection, batch: &BatchId) -> Result<Vec<SceneId>> {
@@ -145,7 +147,9 @@ async fn scene_ids(c: &mut SqliteConnection, batch: &BatchId) -> Result<Vec<Scen
         .fetch_all(&mut *c)
         .await
         .map_err(Error::db("listing a batch's scenes"))?;
-    Ok(rows.iter().map(|r| SceneId(r.get("id"))).collect())
+    rows.iter()
+        .map(|r| Ok(SceneId(Columns::of("scenes", r).get("id")?)))
+        .collect()
 }
 
 async fn existing(c: &mut SqliteConnection, key: &str, sha: &str) -> Result<Option<InsertedBatch>> {
@@ -163,12 +167,24 @@ async fn existing(c: &mut SqliteConnection, key: &str, sha: &str) -> Result<Opti
         .bind(&id.0)
         .fetch_one(&mut *c)
         .await
-        .map_err(Error::db("reading a batch"))?;
+        .map_err(read_error(
+            "batches",
+            "total_combinations",
+            "reading a batch",
+        ))?;
+    let total = u64::try_from(total).map_err(|_| {
+        corrupt(
+            "batches",
+            "total_combinations",
+            &id.0,
+            format!("{total} is negative"),
+        )
+    })?;
     let scene_ids = scene_ids(c, &id).await?;
     Ok(Some(InsertedBatch {
         batch_id: id,
         scene_ids,
-        total_combinations: total as u64,
+        total_combinations: total,
         deduplicated: true,
     }))
 }

@@ -3,12 +3,12 @@
 //! transaction that ended a scene (a result, a failure, the reaper), so a batch finishes in the
 //! same commit as its last scene.
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
 use super::BatchStatus;
 use crate::error::{Error, Result};
 use crate::ids::BatchId;
-use crate::store::Store;
+use crate::store::{Columns, Store, read_error};
 
 impl Store {
     /// Cancels a batch's unfinished work; finished batches are left as they are.
@@ -19,7 +19,7 @@ impl Store {
                 .bind(&id.0)
                 .fetch_optional(&mut *tx)
                 .await
-                .map_err(Error::db("reading a batch"))?;
+                .map_err(read_error("batches", "status", "reading a batch"))?;
         let status = status.ok_or_else(|| Error::NotFound {
             kind: "batch",
             id: id.0.clone(),
@@ -64,20 +64,14 @@ pub(crate) async fn finish_batch_if_done(
     .fetch_one(&mut *c)
     .await
     .map_err(Error::db("checking batch completion"))?;
-    let open: i64 = row
-        .try_get::<Option<i64>, _>("open")
-        .ok()
-        .flatten()
-        .unwrap_or(0);
+    let row = Columns::of("scenes", &row);
+    // SUM over no rows is NULL: a batch without scenes has none open.
+    let open: i64 = row.get::<Option<i64>>("open")?.unwrap_or(0);
     if open > 0 {
         return Ok(false);
     }
-    let failed: i64 = row
-        .try_get::<Option<i64>, _>("failed")
-        .ok()
-        .flatten()
-        .unwrap_or(0);
-    let error: Option<String> = row.try_get("error").ok().flatten();
+    let failed: i64 = row.get::<Option<i64>>("failed")?.unwrap_or(0);
+    let error: Option<String> = row.get("error")?;
     let status = if failed > 0 {
         BatchStatus::Failed
     } else {

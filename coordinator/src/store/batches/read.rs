@@ -2,14 +2,12 @@
 //! ListBatches, WatchBatch), its scenes with their critical picks, and the settings it was
 //! accepted with. Reads go to the pool, never through the writer gate.
 
-use drfsearch_proto::v1 as pb;
-use prost::Message;
-use sqlx::Row;
-
 use super::{BatchStatus, SceneStatus};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId};
-use crate::store::{Store, corrupt};
+use crate::store::{Columns, Store, corrupt, read_error};
+use drfsearch_proto::v1 as pb;
+use prost::Message;
 
 /// A batch with its progress counts.
 #[derive(Debug, Clone, PartialEq)]
@@ -70,7 +68,8 @@ pub struct CriticalRow {
 const BATCH_SELECT: &str = "
 SELECT b.id, b.label, b.status, b.policy_version, b.agents, b.steps, b.total_combinations,
        b.error, b.created_ms, b.updated_ms,
-       (SELECT COALESCE(SUM(done_combinations), 0) FROM scenes WHERE batch_id = b.id) AS done_c,
+       (SELECT COALESCE(SUM(done_combinations), 0) FROM scenes WHERE batch_id = b.id)
+           AS done_combinations,
        (SELECT COUNT(*) FROM scenes WHERE batch_id = b.id) AS n_scenes,
        (SELECT COUNT(*) FROM scenes WHERE batch_id = b.id AND status = 'complete') AS n_complete,
        (SELECT COUNT(*) FROM scenes WHERE batch_id = b.id AND status = 'failed') AS n_failed,
@@ -85,29 +84,27 @@ FROM batches b";
 const SCENE_SELECT: &str = "
 SELECT s.id, s.batch_id, s.position, s.status, s.dataset_path, s.scene_index, s.start_frame,
        s.agent_track_ids, s.total_combinations, s.done_combinations, s.error, s.updated_ms,
-       s.combinations AS listed, s.log_replay, p.combination, p.cost, p.distance, p.accidents, j.id AS job_id
+       s.combinations, s.log_replay, p.combination, p.cost, p.distance, p.accidents, j.id AS job_id
 FROM scenes s
 LEFT JOIN critical_picks p ON p.scene_id = s.id
 LEFT JOIN augmentation_jobs j ON j.scene_id = s.id";
 
 fn batch_row(r: &sqlx::sqlite::SqliteRow) -> Result<BatchRow> {
-    let get = |e: sqlx::Error| Error::Database {
-        operation: "reading a batch",
-        source: e,
-    };
-    let id: String = r.try_get("id").map_err(get)?;
-    let n = |c: &str| -> Result<u32> { Ok(r.try_get::<i64, _>(c).map_err(get)? as u32) };
+    let r = Columns::of("batches", r);
+    // Counts of the batch's scenes and shards (the `batch_summary` columns).
+    let n = |c: &'static str| r.from("batch_summary").int::<u32>(c);
     Ok(BatchRow {
-        status: r.try_get("status").map_err(get)?,
-        label: r.try_get("label").map_err(get)?,
-        policy_version: r.try_get("policy_version").map_err(get)?,
-        agents: n("agents")?,
-        steps: n("steps")?,
-        total_combinations: r.try_get::<i64, _>("total_combinations").map_err(get)? as u64,
-        done_combinations: r.try_get::<i64, _>("done_c").map_err(get)? as u64,
-        error: r.try_get("error").map_err(get)?,
-        created_ms: r.try_get("created_ms").map_err(get)?,
-        updated_ms: r.try_get("updated_ms").map_err(get)?,
+        id: BatchId(r.get("id")?),
+        status: r.get("status")?,
+        label: r.get("label")?,
+        policy_version: r.get("policy_version")?,
+        agents: r.int("agents")?,
+        steps: r.int("steps")?,
+        total_combinations: r.int("total_combinations")?,
+        done_combinations: r.from("scenes").int("done_combinations")?,
+        error: r.get("error")?,
+        created_ms: r.get("created_ms")?,
+        updated_ms: r.get("updated_ms")?,
         scenes: n("n_scenes")?,
         scenes_complete: n("n_complete")?,
         scenes_failed: n("n_failed")?,
@@ -117,54 +114,50 @@ fn batch_row(r: &sqlx::sqlite::SqliteRow) -> Result<BatchRow> {
         shards_done: n("s_done")?,
         shards_failed: n("s_failed")?,
         shards_cancelled: n("s_cancelled")?,
-        id: BatchId(id),
     })
 }
 
 fn scene_row(r: &sqlx::sqlite::SqliteRow) -> Result<SceneRow> {
-    let get = |e: sqlx::Error| Error::Database {
-        operation: "reading a scene",
-        source: e,
-    };
-    let id: i64 = r.try_get("id").map_err(get)?;
-    let agents_json: String = r.try_get("agent_track_ids").map_err(get)?;
-    let agents: Vec<u64> =
-        serde_json::from_str(&agents_json).map_err(|e| corrupt("scene", id, e))?;
-    let listed: Option<String> = r.try_get("listed").map_err(get)?;
+    let r = Columns::of("scenes", r);
+    let id: i64 = r.get("id")?;
+    let agents_json: String = r.get("agent_track_ids")?;
+    let agents: Vec<u64> = serde_json::from_str(&agents_json)
+        .map_err(|e| corrupt("scenes", "agent_track_ids", id, e))?;
+    let listed: Option<String> = r.get("combinations")?;
     let combinations = match listed {
         Some(l) => Some(
             serde_json::from_str::<Vec<u64>>(&l)
-                .map_err(|e| corrupt("scene combinations", id, e))?,
+                .map_err(|e| corrupt("scenes", "combinations", id, e))?,
         ),
         None => None,
     };
-    let combination: Option<i64> = r.try_get("combination").map_err(get)?;
-    let critical = match combination {
-        Some(c) => Some(CriticalRow {
-            combination: c as u64,
-            cost: r.try_get("cost").map_err(get)?,
-            distance: r.try_get("distance").map_err(get)?,
-            accidents: r.try_get::<i64, _>("accidents").map_err(get)? as u32,
-            job_id: r.try_get("job_id").map_err(get)?,
-        }),
+    let pick = r.from("critical_picks");
+    let critical = match pick.opt_int::<u64>("combination")? {
         None => None,
+        Some(combination) => Some(CriticalRow {
+            combination,
+            cost: pick.get("cost")?,
+            distance: pick.get("distance")?,
+            accidents: pick.int("accidents")?,
+            job_id: r.from("augmentation_jobs").get("job_id")?,
+        }),
     };
     Ok(SceneRow {
         id: SceneId(id),
-        batch_id: BatchId(r.try_get("batch_id").map_err(get)?),
-        position: r.try_get::<i64, _>("position").map_err(get)? as u32,
-        status: r.try_get("status").map_err(get)?,
-        dataset_path: r.try_get("dataset_path").map_err(get)?,
-        scene_index: r.try_get::<i64, _>("scene_index").map_err(get)? as u64,
-        start_frame: r.try_get::<i64, _>("start_frame").map_err(get)? as u64,
+        batch_id: BatchId(r.get("batch_id")?),
+        position: r.int("position")?,
+        status: r.get("status")?,
+        dataset_path: r.get("dataset_path")?,
+        scene_index: r.int("scene_index")?,
+        start_frame: r.int("start_frame")?,
         agents,
-        total_combinations: r.try_get::<i64, _>("total_combinations").map_err(get)? as u64,
-        done_combinations: r.try_get::<i64, _>("done_combinations").map_err(get)? as u64,
-        error: r.try_get("error").map_err(get)?,
-        updated_ms: r.try_get("updated_ms").map_err(get)?,
+        total_combinations: r.int("total_combinations")?,
+        done_combinations: r.int("done_combinations")?,
+        error: r.get("error")?,
+        updated_ms: r.get("updated_ms")?,
         critical,
         combinations,
-        log_replay: r.try_get::<bool, _>("log_replay").map_err(get)?,
+        log_replay: r.get::<bool>("log_replay")?,
     })
 }
 
@@ -215,7 +208,11 @@ impl Store {
             sqlx::query_as("SELECT status, COUNT(*) FROM batches GROUP BY status")
                 .fetch_all(&self.pool)
                 .await
-                .map_err(Error::db("counting batches by status"))?;
+                .map_err(read_error(
+                    "batches",
+                    "status",
+                    "counting batches by status",
+                ))?;
         Ok(BatchStatus::ALL
             .iter()
             .map(|s| {
@@ -233,14 +230,18 @@ impl Store {
                 .bind(&id.0)
                 .fetch_optional(&self.pool)
                 .await
-                .map_err(Error::db("reading batch settings"))?;
+                .map_err(read_error(
+                    "batches",
+                    "settings_pb",
+                    "reading batch settings",
+                ))?;
         let bytes = bytes.ok_or_else(|| Error::NotFound {
             kind: "batch",
             id: id.0.clone(),
         })?;
-        let bytes = bytes.ok_or_else(|| corrupt("batch settings", &id.0, "settings_pb is NULL"))?;
+        let bytes = bytes.ok_or_else(|| corrupt("batches", "settings_pb", &id.0, "NULL"))?;
         pb::SearchSettings::decode(bytes.as_slice())
-            .map_err(|e| corrupt("batch settings", &id.0, e))
+            .map_err(|e| corrupt("batches", "settings_pb", &id.0, e))
     }
 
     /// A batch's scenes in submission order.
