@@ -1,13 +1,11 @@
 //! Arguments and helpers shared by several subcommands: choosing a dataset and a scenario,
-//! progress bars, tables.
+//! tables.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::Context;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::zarr::ZarrDataset;
-use indicatif::{ProgressBar, ProgressStyle};
 
 /// How long a window is, in one of two counts (every command with a window shares them):
 /// `--steps N` is drfsearch's count, `--frames N` l5kit's (`num_simulation_steps = N`).
@@ -85,39 +83,12 @@ impl ScenarioArgs {
     }
 }
 
-/// A progress bar on stderr with the house style; hidden when stderr is not a terminal.
-pub fn progress(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} {msg:<12} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb.enable_steady_tick(Duration::from_millis(200));
-    pb
-}
-
 /// A table with the house style.
 pub fn table(header: &[&str]) -> comfy_table::Table {
     let mut t = comfy_table::Table::new();
     t.load_preset(comfy_table::presets::UTF8_FULL_CONDENSED);
     t.set_header(header.iter().copied());
     t
-}
-
-/// A spinner for work without a known length.
-pub fn spinner(what: &str) -> ProgressBar {
-    let pb = ProgressBar::new_spinner();
-    pb.set_style(
-        ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
-    );
-    pb.set_message(what.to_string());
-    pb.enable_steady_tick(Duration::from_millis(120));
-    pb
 }
 
 /// Which ego policy drives: a scripted one, or a trained checkpoint.

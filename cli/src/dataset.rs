@@ -9,7 +9,13 @@
 //! 2. `shared/data/lyft-sample/single_scene.zarr` beside a checkout: in the current directory
 //!    or one of its parents, then beside the executable or one of its parents (so `cargo run`
 //!    and `target/release/drfsearch` in a checkout with `../shared/` find it);
-//! 3. otherwise an error that says how to name a dataset.
+//! 3. otherwise nothing: the commands that must run anywhere (`cycle`, `up --submit`) then
+//!    write the embedded synthetic default ([`SyntheticDefault`]) and say so in one line; the
+//!    others stop with an error that says how to name a dataset.
+//!
+//! Every command resolves its dataset and opens it ([`open`]) before any work starts, so a
+//! wrong path fails at once with what was expected there ("not a Lyft zarr dataset (no
+//! .zgroup)"), never halfway through.
 
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
@@ -27,6 +33,106 @@ pub const SAMPLE_BESIDE_CHECKOUT: &str = "shared/data/lyft-sample/single_scene.z
      {SAMPLE_ENV}, nor at {SAMPLE_BESIDE_CHECKOUT} above the current directory or the executable)"
 )]
 pub struct NoDefaultDataset;
+
+/// Where a command's dataset comes from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Resolved {
+    /// Named by a flag or `DRFSEARCH_DATA`.
+    Named(PathBuf),
+    /// The real sample, found at run time.
+    Sample(PathBuf),
+    /// Nothing named and no sample found.
+    NotFound,
+}
+
+impl Resolved {
+    /// The dataset's path, when there is one.
+    pub fn path(&self) -> Option<&Path> {
+        match self {
+            Self::Named(p) | Self::Sample(p) => Some(p),
+            Self::NotFound => None,
+        }
+    }
+}
+
+/// `explicit`, else the sample found from this process's environment, else
+/// [`Resolved::NotFound`].
+pub fn resolve(explicit: Option<&Path>) -> Resolved {
+    match explicit {
+        Some(p) => Resolved::Named(p.to_path_buf()),
+        None => default_dataset().map_or(Resolved::NotFound, Resolved::Sample),
+    }
+}
+
+/// The dataset the main commands run on when none is named and no sample is found: seeded
+/// synthetic scenes in the Lyft format, generated in a second or two, the same bits on every
+/// machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SyntheticDefault {
+    pub scenes: usize,
+    pub seed: u64,
+}
+
+impl SyntheticDefault {
+    /// What the shipped base policy (`assets/policies/`) was trained on.
+    pub const SHIPPED: SyntheticDefault = SyntheticDefault {
+        scenes: 60,
+        seed: 101,
+    };
+
+    /// The one line a command prints when it falls back to this dataset.
+    pub fn notice(&self) -> String {
+        format!(
+            "no Lyft sample found; using {} synthetic scenes, seed {}; pass --data to use yours",
+            self.scenes, self.seed
+        )
+    }
+
+    /// Generates the scenes and writes them to `path` (replacing what is there: the same
+    /// configuration always gives the same dataset).
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let contents = drfsearch_sim::synth::generate(&drfsearch_sim::synth::SynthConfig {
+            num_scenes: self.scenes,
+            seed: self.seed,
+            ..Default::default()
+        })?;
+        drfsearch_sim::zarr::write_dataset(
+            path,
+            &contents,
+            &drfsearch_sim::zarr::WriteOptions {
+                overwrite: true,
+                ..Default::default()
+            },
+        )
+        .with_context(|| format!("writing the synthetic dataset {}", path.display()))
+    }
+}
+
+/// Opens the dataset `flag` names at `path`, so that a wrong path fails before any work starts
+/// with what was expected there (the reader's error names the path and the problem).
+pub fn open(flag: &str, path: &Path) -> anyhow::Result<drfsearch_sim::zarr::ZarrDataset> {
+    use anyhow::Context;
+    drfsearch_sim::zarr::ZarrDataset::open(path)
+        .with_context(|| format!("{flag} {}", path.display()))
+}
+
+/// Checks that every scene index in `scenes` is in the dataset `flag` names.
+pub fn check_scenes(
+    flag: &str,
+    ds: &drfsearch_sim::zarr::ZarrDataset,
+    scenes: impl IntoIterator<Item = usize>,
+) -> anyhow::Result<()> {
+    let n = ds.num_scenes();
+    if let Some(bad) = scenes.into_iter().find(|&s| s >= n) {
+        anyhow::bail!(
+            "{flag}: scene {bad} is not in {} ({n} scenes, 0-{})",
+            ds.path().display(),
+            n.saturating_sub(1)
+        );
+    }
+    Ok(())
+}
 
 /// `explicit` (the flag or `DRFSEARCH_DATA`, which clap reads), else the sample found at run
 /// time (see the module doc).

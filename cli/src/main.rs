@@ -6,6 +6,7 @@
 mod cmd;
 mod common;
 mod dataset;
+mod progress;
 
 use clap::{Parser, Subcommand};
 use tracing_subscriber::EnvFilter;
@@ -44,6 +45,9 @@ enum Command {
     /// Search many windows of a dataset against a policy in process and write their critical
     /// picks (for `eval --critical` and `augment`) and a per-window report.
     Critical(cmd::critical::Args),
+    /// Write critical picks as OpenSCENARIO XML 1.2 or ScenarioNet scenarios (one file per
+    /// pick and an index) for replay in other simulators.
+    Export(cmd::export::Args),
     /// Replay critical picks with the DRF-controlled ego showing a desired behaviour and write
     /// the accepted unrolls as Lyft-format demonstrations (with provenance).
     Augment(cmd::augment::Args),
@@ -115,6 +119,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(a) => cmd::policy::run_train(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Critical(a) => cmd::critical::run(a),
+        Command::Export(a) => cmd::export::run(a),
         Command::Coordinator(a) => cmd::coordinator::run(a),
         Command::Backup(a) => cmd::backup::run(a),
         Command::Worker(a) => cmd::worker::run(a),

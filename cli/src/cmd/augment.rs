@@ -15,7 +15,8 @@ use drfsearch_sim::search::SelectionConfig;
 use drfsearch_sim::zarr::ZarrDataset;
 use serde_json::json;
 
-use crate::common::{Steps, spinner, table};
+use crate::common::{Steps, table};
+use crate::progress::Progress;
 
 /// `drfsearch augment`.
 #[derive(Debug, clap::Args)]
@@ -140,7 +141,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..AugmentConfig::default()
     };
     let started = Instant::now();
-    let sp = spinner(&format!("replaying {} picks", picks.len()));
+    let sp = Progress::spinner(&format!("replaying {} picks", picks.len()));
     let demos = demonstrate_all(&dataset, &picks, &ego, &cfg)?;
     let summary = AugmentSummary::of(&demos);
     let written = if summary.accepted > 0 {

@@ -22,7 +22,8 @@ use serde::Serialize;
 
 use crate::cmd::search::SearchArgs;
 use crate::cmd::submit::{IndexList, parse_list};
-use crate::common::{EgoArgs, Steps, progress, table};
+use crate::common::{EgoArgs, Steps, table};
+use crate::progress::Progress;
 
 /// `drfsearch critical`.
 #[derive(Debug, clap::Args)]
@@ -52,8 +53,8 @@ pub struct Args {
     pub search: SearchArgs,
     #[command(flatten)]
     pub ego: EgoArgs,
-    /// Where to write the critical picks (JSON list; written to a temporary file, then
-    /// renamed).
+    /// Where to write the critical picks (JSON: the dataset with its fingerprint, the policy
+    /// and the list of picks; written to a temporary file, then renamed).
     #[arg(long, env = "DRFSEARCH_PICKS_OUT", value_name = "PICKS.json")]
     pub out: PathBuf,
     /// Also write the per-window report (critical cost, accidents, skipped windows) as JSON.
@@ -223,6 +224,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = args.search.config();
     cfg.selection.validate().context("search flags")?;
     let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
+    crate::dataset::open("--data", &path)?;
+    let sha256 = drfsearch_sim::zarr::fingerprint(&path)?;
     let scenes = load_scenes(&path, args.scenes.as_ref())?;
     let mut specs = Vec::new();
     let mut out_of_scene = 0;
@@ -262,7 +265,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect::<anyhow::Result<_>>()?;
     let policies: Vec<&dyn EgoPolicy> = replicas.iter().map(|p| p.as_ref()).collect();
     let ego = policies[0].name();
-    let pb = progress(specs.len() as u64, "windows");
+    let pb = Progress::bar(specs.len() as u64, "windows");
     let t0 = Instant::now();
     let outcomes = search_windows(&specs, &cfg, &policies, &|_| pb.inc(1))?;
     let seconds = t0.elapsed().as_secs_f64();
@@ -275,7 +278,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .filter(|o| !args.accidents_only || has_accident(o))
         .filter_map(WindowOutcome::pick)
         .collect();
-    write_atomic(&args.out, &serde_json::to_vec_pretty(&picks)?)?;
+    // The picks with where they come from: `export` checks the dataset against the
+    // fingerprint and the policy against the name before replaying them.
+    let document = serde_json::json!({
+        "dataset": {"path": path.display().to_string(), "sha256": sha256},
+        "policy": ego,
+        "picks": picks,
+    });
+    write_atomic(&args.out, &serde_json::to_vec_pretty(&document)?)?;
     let searched = outcomes.iter().filter(|o| o.searched().is_some()).count();
     let report = Report {
         dataset: path.display().to_string(),

@@ -1,6 +1,6 @@
 //! `drfsearch cycle`: the whole development cycle in one process on loopback, the product's
 //! main job. A coordinator on a fresh SQLite file, search workers and a trainer (like `up`),
-//! on a seeded synthetic dataset plus the real sample:
+//! on a seeded synthetic dataset plus the real sample when there is one:
 //! 1. the base policy (a `small` checkpoint shipped in `assets/policies/`, trained on the same
 //!    seeded dataset; `--base` takes another) is registered;
 //! 2. a batch searches windows of both datasets against it; every critical pick becomes an
@@ -26,8 +26,6 @@ use drfsearch_sim::rollout::Rollout;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{SearchConfig, unroll_combination};
 use drfsearch_sim::source::{SceneSource, cut_window};
-use drfsearch_sim::synth::{SynthConfig, generate};
-use drfsearch_sim::zarr::{WriteOptions, write_dataset};
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal, status};
@@ -82,8 +80,9 @@ pub struct Args {
     #[arg(long, default_value = "10,50", value_parser = parse_list, env = "DRFSEARCH_CYCLE_STARTS")]
     pub starts: IndexList,
     /// The real Lyft sample (its scene 0) whose windows are searched beside the synthetic ones
-    /// (default: `DRFSEARCH_LYFT_SAMPLE`, or the sample beside the checkout).
-    #[arg(long, env = "DRFSEARCH_DATA")]
+    /// (default: `DRFSEARCH_LYFT_SAMPLE`, or the sample beside the checkout; with neither, the
+    /// synthetic windows alone).
+    #[arg(long, visible_alias = "data", env = "DRFSEARCH_DATA")]
     pub sample: Option<PathBuf>,
     /// Window starts searched in the real sample scene.
     #[arg(long, default_value = "10,60,110", value_parser = parse_list, env = "DRFSEARCH_SAMPLE_STARTS")]
@@ -124,6 +123,29 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .all(|s| *s >= 10),
         "window starts must be at least 10 (demonstrations keep 10 logged frames before them)"
     );
+    // Every input is resolved and checked before any work starts.
+    let sample = match crate::dataset::resolve(a.sample.as_deref()) {
+        crate::dataset::Resolved::NotFound => {
+            eprintln!(
+                "{}",
+                crate::dataset::SyntheticDefault {
+                    scenes: a.synth_scenes,
+                    seed: a.synth_seed
+                }
+                .notice()
+            );
+            None
+        }
+        r => {
+            let path = std::path::absolute(r.path().context("a resolved dataset")?)?;
+            crate::dataset::open("--data", &path)?;
+            Some(path)
+        }
+    };
+    if let Some(b) = &a.base {
+        drfsearch_worker::policy::publish::read_checkpoint(b)
+            .with_context(|| format!("--base {}", b.display()))?;
+    }
     let started = Instant::now();
     let mut phases = Phases::default();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -136,27 +158,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.synth_seed,
         synth.display()
     );
-    let contents = generate(&SynthConfig {
-        num_scenes: a.synth_scenes,
+    crate::dataset::SyntheticDefault {
+        scenes: a.synth_scenes,
         seed: a.synth_seed,
-        ..SynthConfig::default()
-    })?;
-    write_dataset(
-        &synth,
-        &contents,
-        &WriteOptions {
-            overwrite: true,
-            ..WriteOptions::default()
-        },
-    )
-    .with_context(|| format!("writing {}", synth.display()))?;
+    }
+    .write(&synth)?;
     phases.done("dataset", t);
-    let sample = std::path::absolute(crate::dataset::dataset_or_default(a.sample.as_deref())?)?;
-    anyhow::ensure!(
-        sample.exists(),
-        "the real sample {} is missing (pass --sample PATH or set DRFSEARCH_DATA)",
-        sample.display()
-    );
     let base = match &a.base {
         Some(b) => b.clone(),
         None => shipped_base(&out)?,
@@ -169,14 +176,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     let mut trainer_opts = a.trainer.clone();
+    let datasets: Vec<&Path> = std::iter::once(synth.as_path())
+        .chain(sample.as_deref())
+        .collect();
     if trainer_opts.train_data.is_empty() {
-        trainer_opts.train_data = vec![synth.clone(), sample.clone()];
+        trainer_opts.train_data = datasets.iter().map(|p| p.to_path_buf()).collect();
     }
     let config = CoordinatorConfigArgs {
         register_checkpoint: Some(base.clone()),
         ..CoordinatorConfigArgs::defaults(db.clone())
     }
-    .with_default_roots(&[&synth, &sample]);
+    .with_default_roots(&datasets);
     let trainer_cfg =
         crate::cmd::trainer::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
     runtime()?.block_on(async move {
@@ -203,7 +213,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 a.workers
             );
             let t = Instant::now();
-            let req = search_request(&a, &synth, &sample, &base_version);
+            let req = search_request(&a, &synth, sample.as_deref(), &base_version);
             let n = req.scenes.len();
             let r = client
                 .submit_batch(req)
@@ -277,7 +287,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 }
 
 /// The search batch: every (scene, start) of the synthetic dataset and the sample's starts.
-fn search_request(a: &Args, synth: &Path, sample: &Path, policy: &str) -> pb::SubmitBatchRequest {
+fn search_request(
+    a: &Args,
+    synth: &Path,
+    sample: Option<&Path>,
+    policy: &str,
+) -> pb::SubmitBatchRequest {
     let dataset = |path: &Path, scene: u32, start: u32| pb::SceneInput {
         source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
             dataset_path: path.to_string_lossy().into_owned(),
@@ -292,8 +307,10 @@ fn search_request(a: &Args, synth: &Path, sample: &Path, policy: &str) -> pb::Su
             scenes.push(dataset(synth, *s, *st));
         }
     }
-    for st in &a.sample_starts.0 {
-        scenes.push(dataset(sample, 0, *st));
+    if let Some(p) = sample {
+        for st in &a.sample_starts.0 {
+            scenes.push(dataset(p, 0, *st));
+        }
     }
     pb::SubmitBatchRequest {
         scenes,

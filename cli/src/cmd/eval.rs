@@ -21,7 +21,8 @@ use drfsearch_worker::policy::table::{
 };
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
 
-use crate::common::{Steps, spinner, table};
+use crate::common::{Steps, table};
+use crate::progress::Progress;
 
 /// `drfsearch eval`.
 #[derive(Debug, clap::Args)]
@@ -237,7 +238,7 @@ fn run_table2(args: &Args, data: &Path, picks: &Path) -> anyhow::Result<()> {
     };
     let mut outcomes = Vec::new();
     for p in policies(args)? {
-        let pb = spinner(&format!(
+        let pb = Progress::spinner(&format!(
             "{}: {} windows, log-replay and critical",
             p.name(),
             windows.len()

@@ -8,7 +8,8 @@ use drfsearch_sim::augment::Provenance;
 use drfsearch_sim::zarr::ZarrDataset;
 use serde::Serialize;
 
-use crate::common::{progress, table};
+use crate::common::table;
+use crate::progress::Progress;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -59,7 +60,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         args.scenes.min(ds.num_scenes())
     };
-    let pb = progress(n as u64, "scanning");
+    let pb = Progress::bar(n as u64, "scanning");
     let mut scanned = Vec::with_capacity(n);
     let mut classes = BTreeMap::new();
     for i in 0..n {

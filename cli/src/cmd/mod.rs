@@ -10,6 +10,7 @@ pub mod critical;
 pub mod cycle;
 pub mod demo;
 pub mod eval;
+pub mod export;
 pub mod health;
 pub mod inspect;
 pub mod policies;

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use drfsearch_worker::policy::run::{self, RunEvent};
 use drfsearch_worker::policy::{Device, HeadKind, ModelConfig, Preset, TrainConfig, Trainer};
 
-use crate::common::progress;
+use crate::progress::Progress;
 
 /// `drfsearch train`.
 #[derive(Debug, clap::Args)]
@@ -148,7 +148,7 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
             cfg.batch_size
         );
     }
-    let pb = progress(
+    let pb = Progress::bar(
         cfg.iterations.saturating_sub(trainer.iteration()),
         "training",
     );

@@ -6,7 +6,8 @@ use anyhow::{Context, bail};
 use drfsearch_sim::render::{RenderOptions, Renderer};
 use drfsearch_sim::rollout::{Instance, unroll};
 
-use crate::common::{EgoArgs, ScenarioArgs, progress};
+use crate::common::{EgoArgs, ScenarioArgs};
+use crate::progress::Progress;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -62,7 +63,7 @@ pub fn write(
                 .with_context(|| format!("writing {}", out.display()))?;
         }
         Some("gif") => {
-            let pb = progress(1, "encoding gif");
+            let pb = Progress::bar(1, "encoding gif");
             renderer
                 .save_gif(out)
                 .with_context(|| format!("writing {}", out.display()))?;

@@ -51,7 +51,8 @@ pub async fn print_batch(
                 json!({
                     "scene_id": s.scene_id, "position": s.position,
                     "status": format!("{:?}", s.status()), "scene_index": s.scene_index,
-                    "start_frame": s.start_frame, "agents": s.agent_track_ids,
+                    "start_frame": s.start_frame, "dataset_path": s.dataset_path,
+                    "agents": s.agent_track_ids,
                     "combinations": s.total_combinations, "done": s.done_combinations,
                     "critical": s.critical.as_ref().map(|k| json!({
                         "index": k.index, "cost": k.cost,

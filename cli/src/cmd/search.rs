@@ -14,7 +14,8 @@ use drfsearch_sim::search::{
 use serde::Serialize;
 
 use crate::cmd::simulate::print_metrics;
-use crate::common::{EgoArgs, ScenarioArgs, spinner, table};
+use crate::common::{EgoArgs, ScenarioArgs, table};
+use crate::progress::Progress;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct SearchArgs {
@@ -186,7 +187,7 @@ pub fn search_and_report(
 ) -> anyhow::Result<Report> {
     let mut base = [Instance::log_replay(sc)];
     let log_replay = evaluate(sc, &unroll(&mut base, policy)?[0], &cfg.metrics);
-    let pb = spinner(&format!(
+    let pb = Progress::spinner(&format!(
         "unrolling 2^{} combinations",
         cfg.selection.agents
     ));

@@ -7,7 +7,7 @@
 //! (`drfsearch_proto::convert::inline::inline_dataset_refs`, over `drfsearch_sim::source`) and
 //! sends them in the request, so both ways search the same scenarios and give the same results.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -17,7 +17,8 @@ use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use prost::Message;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
-use crate::common::{Steps, progress};
+use crate::common::Steps;
+use crate::progress::Progress;
 
 /// A list of indices given as `0,2,5-7`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -99,9 +100,13 @@ impl BatchArgs {
         Ok(std::path::absolute(&data).unwrap_or(data))
     }
 
-    /// The request.
+    /// The request, on `--data` or the sample found at run time.
     pub fn request(&self) -> Result<pb::SubmitBatchRequest, crate::dataset::NoDefaultDataset> {
-        let data = self.data_path()?;
+        Ok(self.request_on(&self.data_path()?))
+    }
+
+    /// The request, its scenes named in the dataset at `data`.
+    pub fn request_on(&self, data: &Path) -> pb::SubmitBatchRequest {
         let mut scenes = Vec::new();
         for scene in &self.scenes.0 {
             for start in &self.start.0 {
@@ -115,7 +120,7 @@ impl BatchArgs {
                 });
             }
         }
-        Ok(pb::SubmitBatchRequest {
+        pb::SubmitBatchRequest {
             scenes,
             settings: Some(pb::SearchSettings {
                 agents: self.agents,
@@ -128,7 +133,14 @@ impl BatchArgs {
             policy_version: self.policy_version.clone(),
             idempotency_key: self.idempotency_key.clone().unwrap_or_default(),
             label: self.label.clone(),
-        })
+        }
+    }
+
+    /// Opens the dataset at `data` and checks that the batch's scenes are in it, before
+    /// anything is submitted.
+    pub fn check_on(&self, data: &Path) -> anyhow::Result<()> {
+        let ds = crate::dataset::open("--data", data)?;
+        crate::dataset::check_scenes("--scenes", &ds, self.scenes.0.iter().map(|&s| s as usize))
     }
 }
 
@@ -155,7 +167,7 @@ pub struct Args {
 /// cutting), and checks that the request fits in one message.
 pub fn inline_windows(req: &mut pb::SubmitBatchRequest) -> anyhow::Result<()> {
     let t0 = Instant::now();
-    let bar = progress(req.scenes.len() as u64, "windows");
+    let bar = Progress::bar(req.scenes.len() as u64, "windows");
     let cut = drfsearch_proto::convert::inline::inline_dataset_refs(req, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
@@ -223,7 +235,7 @@ pub async fn watch(
         .await
         .map_err(|s| status("watching the batch", s))?
         .into_inner();
-    let bar = progress(0, "unrolls");
+    let bar = Progress::bar(0, "unrolls");
     let mut last = None;
     while let Some(ev) = stream
         .message()
@@ -252,11 +264,7 @@ pub async fn watch(
                     .map(|c| format!(", critical combination {} (J = {:.2})", c.index, c.cost))
                     .unwrap_or_default()
             );
-            if bar.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                bar.println(line);
-            }
+            bar.println(line);
         }
         last = ev.batch.clone();
         if ev.finished {

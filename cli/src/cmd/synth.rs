@@ -6,7 +6,7 @@ use anyhow::Context;
 use drfsearch_sim::synth::{SynthConfig, generate};
 use drfsearch_sim::zarr::{Compression, WriteOptions, write_dataset};
 
-use crate::common::spinner;
+use crate::progress::Progress;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -50,7 +50,7 @@ pub fn synthesise(args: &Args) -> anyhow::Result<drfsearch_sim::zarr::DatasetCon
         frames_per_scene: args.frames,
         ..Default::default()
     };
-    let pb = spinner(&format!("generating {} scenes", args.scenes));
+    let pb = Progress::spinner(&format!("generating {} scenes", args.scenes));
     let contents = generate(&cfg)?;
     pb.set_message(format!("writing {}", args.out.display()));
     let compression = if args.compression == "raw" {

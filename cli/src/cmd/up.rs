@@ -1,12 +1,18 @@
 //! `drfsearch up`: the whole service in one process on loopback: a coordinator on a local
 //! SQLite file (created and migrated before anything connects) and N search workers, and
 //! optionally a batch submitted from a dataset, followed to the end and printed. Ctrl-C stops
-//! the workers (drain) and then the coordinator.
+//! the workers (drain) and then the coordinator. With no dataset named and no sample found,
+//! `--submit` searches the embedded synthetic default, so it runs on any machine.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal};
 use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
 use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
+use crate::dataset::{Resolved, SyntheticDefault};
 
 /// `drfsearch up`.
 #[derive(Debug, clap::Args)]
@@ -31,12 +37,40 @@ pub struct Args {
     pub serve: bool,
 }
 
+/// The dataset `up` serves and `--submit` searches: `--data`, the sample, or (to submit with
+/// neither) the synthetic default written beside the database. Opened and checked here,
+/// before anything starts.
+fn dataset(a: &Args) -> anyhow::Result<Option<PathBuf>> {
+    let path = match crate::dataset::resolve(a.batch.data.as_deref()) {
+        Resolved::NotFound if a.submit => {
+            let synthetic = SyntheticDefault::SHIPPED;
+            eprintln!("{}", synthetic.notice());
+            let dir = std::path::absolute(&a.config.db)?
+                .parent()
+                .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
+            let path = dir.join("drfsearch-synth.zarr");
+            synthetic.write(&path)?;
+            path
+        }
+        Resolved::NotFound => return Ok(None),
+        r => std::path::absolute(r.path().context("a resolved dataset")?)?,
+    };
+    if a.submit {
+        a.batch.check_on(&path)?;
+    } else {
+        crate::dataset::open("--data", &path)?;
+    }
+    Ok(Some(path))
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.workers <= 256, "--workers {} is above 256", a.workers);
+    let data = dataset(&a)?;
     runtime()?.block_on(async move {
         let signal = shutdown_on_signal();
-        // Its own data: the dataset `--submit` names is the default dataset root.
-        let config = a.config.with_default_roots(&[&a.batch.data_path()?]);
+        // Its own data: the dataset `--submit` searches is the default dataset root.
+        let roots: Vec<&Path> = data.iter().map(PathBuf::as_path).collect();
+        let config = a.config.with_default_roots(&roots);
         let embedded = Embedded::start(&config, a.port, &a.worker, a.workers, "up-worker").await?;
         let url = embedded.url.clone();
         eprintln!(
@@ -48,7 +82,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.submit {
             let mut client = connect(&url).await?;
             let followed = async {
-                let r = submit(&mut client, a.batch.request()?).await?;
+                let data = data.as_deref().context("a dataset to submit")?;
+                let r = submit(&mut client, a.batch.request_on(data)).await?;
                 watch(&mut client, &r.batch_id).await?;
                 crate::cmd::results::print_batch(&mut client, &r.batch_id, false).await?;
                 anyhow::Ok(())

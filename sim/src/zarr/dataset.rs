@@ -31,6 +31,16 @@ impl ZarrDataset {
     /// Opens the zarr group at `path`: checks `.zgroup` and the four arrays' `.zarray`s.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, ZarrError> {
         let root = path.as_ref().to_path_buf();
+        let not_a_dataset = |reason| ZarrError::NotADataset {
+            path: root.clone(),
+            reason,
+        };
+        if !root.exists() {
+            return Err(not_a_dataset("no such file or folder"));
+        }
+        if !root.join(".zgroup").is_file() {
+            return Err(not_a_dataset("no .zgroup"));
+        }
         check_group(&root.join(".zgroup"))?;
         let ds = Self {
             scenes: ZarrArray::open(root.join(SceneRecord::ARRAY))?,

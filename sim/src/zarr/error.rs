@@ -23,6 +23,11 @@ pub enum ZarrError {
     #[error("{}: missing {what}", path.display())]
     Missing { path: PathBuf, what: &'static str },
 
+    /// The path given as a dataset is not a Lyft zarr folder at all: it does not exist, or it
+    /// is a file or a folder without a `.zgroup` (`reason` says which).
+    #[error("{}: not a Lyft zarr dataset ({reason})", path.display())]
+    NotADataset { path: PathBuf, reason: &'static str },
+
     /// A metadata file exists but is not valid JSON or lacks / mistypes a field.
     #[error("{}: invalid metadata: {problem}", path.display())]
     InvalidMetadata { path: PathBuf, problem: String },
@@ -126,6 +131,7 @@ impl ZarrError {
         match self {
             Self::Io { path, .. }
             | Self::Missing { path, .. }
+            | Self::NotADataset { path, .. }
             | Self::InvalidMetadata { path, .. }
             | Self::UnsupportedCodec { path, .. }
             | Self::UnsupportedDtype { path, .. }

@@ -10,12 +10,14 @@
 //! - [`array`] — one lazily read array with a small chunk cache;
 //! - [`dataset`] — [`ZarrDataset`], scene loading and whole reads;
 //! - [`writer`] — [`write_dataset`] and its options;
-//! - [`error`] — [`ZarrError`], which always names the file at fault.
+//! - [`error`] — [`ZarrError`], which always names the file at fault;
+//! - [`fingerprint`] — which dataset a pick, a checkpoint or an export came from.
 
 pub mod array;
 pub mod blosc;
 pub mod dataset;
 pub mod error;
+pub mod fingerprint;
 pub mod meta;
 pub mod records;
 pub(crate) mod validate;
@@ -27,6 +29,7 @@ mod tests;
 pub use array::ZarrArray;
 pub use dataset::{ZarrDataset, check_contents};
 pub use error::{IntervalProblem, ZarrError};
+pub use fingerprint::fingerprint;
 pub use records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLightFaceRecord};
 pub use writer::{ChunkSizes, Compression, WriteOptions, write_dataset, write_dataset_with_attrs};
 

@@ -329,38 +329,15 @@ fn load_parts(
     })
 }
 
-/// A fingerprint of a zarr dataset folder: SHA-256 over its metadata files (`.zgroup`,
-/// `.zattrs`, every array's `.zarray`) and the scenes array's chunks, which index every frame.
-/// Cheap even for the full dataset, and it changes whenever the scenes change.
+/// A fingerprint of a zarr dataset folder ([`drfsearch_sim::zarr::fingerprint`]: SHA-256 over
+/// its metadata files and the scenes array's chunks, which index every frame).
 pub fn fingerprint_zarr(path: &Path, scenes: usize) -> Result<DatasetFingerprint, Error> {
-    let mut h = Sha256::new();
-    let mut files: Vec<PathBuf> = vec![path.join(".zgroup"), path.join(".zattrs")];
-    for array in ["scenes", "frames", "agents", "traffic_light_faces"] {
-        files.push(path.join(array).join(".zarray"));
-    }
-    let scenes_dir = path.join("scenes");
-    let mut chunks: Vec<PathBuf> = std::fs::read_dir(&scenes_dir)
-        .map_err(|e| Error::io(&scenes_dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| !n.to_string_lossy().starts_with('.'))
-        })
-        .collect();
-    chunks.sort();
-    files.extend(chunks);
-    for f in files {
-        if let Ok(bytes) = std::fs::read(&f) {
-            let rel = f.strip_prefix(path).unwrap_or(&f);
-            h.update(rel.to_string_lossy().as_bytes());
-            h.update((bytes.len() as u64).to_le_bytes());
-            h.update(&bytes);
-        }
-    }
-    let digest = h.finalize();
     Ok(DatasetFingerprint {
         name: path.display().to_string(),
-        sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+        sha256: drfsearch_sim::zarr::fingerprint(path).map_err(|e| match e {
+            drfsearch_sim::zarr::ZarrError::Io { path, cause } => Error::Io { path, cause },
+            other => Error::io(path, std::io::Error::other(other.to_string())),
+        })?,
         scenes,
     })
 }

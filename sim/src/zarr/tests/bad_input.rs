@@ -390,14 +390,34 @@ fn missing_metadata_files() {
         "{err}"
     );
     std::fs::remove_file(dir.join(".zgroup")).expect("rm");
-    assert!(matches!(
-        read_err(&dir),
-        ZarrError::Missing { path, .. } if path.ends_with(".zgroup")
-    ));
-    assert!(matches!(
-        read_err(&dir.join("no-such-dataset")),
-        ZarrError::Missing { .. }
-    ));
+    let err = read_err(&dir);
+    assert_eq!(
+        err.to_string(),
+        format!("{}: not a Lyft zarr dataset (no .zgroup)", dir.display())
+    );
+    let missing = dir.join("no-such-dataset");
+    assert_eq!(
+        read_err(&missing).to_string(),
+        format!(
+            "{}: not a Lyft zarr dataset (no such file or folder)",
+            missing.display()
+        )
+    );
+}
+
+/// A file given where a dataset folder belongs (`--data README.md`) says what was expected
+/// there, not the operating system's "Not a directory".
+#[test]
+fn a_file_is_not_a_dataset() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let file = tmp.path().join("README.md");
+    std::fs::write(&file, "# not a dataset").expect("write");
+    let err = read_err(&file);
+    assert_eq!(
+        err.to_string(),
+        format!("{}: not a Lyft zarr dataset (no .zgroup)", file.display())
+    );
+    assert!(matches!(err, ZarrError::NotADataset { .. }), "{err:?}");
 }
 
 #[test]
