@@ -6,8 +6,9 @@
 //! (`grpcurl`), who may fail or complete a leased shard (`lease_ownership`), tokens, TLS and
 //! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
 //! (`backup`), the IL search with shared worlds and the pinned forward hashes (`il_search`), the
-//! closed cycle with a real trainer (`trainer`) and a worker stopped while it registers again
-//! (`worker_shutdown`).
+//! closed cycle with a real trainer (`trainer`), a worker stopped while it registers again
+//! (`worker_shutdown`) and exports checked by the OpenSCENARIO and ScenarioNet tools
+//! (`export_formats`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -16,6 +17,7 @@ mod e2e {
     mod coordinator_grpc;
     mod dataset_roots;
     mod distributed;
+    mod export_formats;
     mod grpcurl;
     mod il_distributed;
     mod il_search;

@@ -137,9 +137,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             None
         }
         r => {
-            let path = std::path::absolute(r.path().context("a resolved dataset")?)?;
-            crate::dataset::open("--data", &path)?;
-            Some(path)
+            let path = r.path().context("a resolved dataset")?;
+            crate::dataset::open("--data", path)?;
+            Some(std::path::absolute(path)?)
         }
     };
     if let Some(b) = &a.base {

@@ -53,14 +53,14 @@ fn dataset(a: &Args) -> anyhow::Result<Option<PathBuf>> {
             path
         }
         Resolved::NotFound => return Ok(None),
-        r => std::path::absolute(r.path().context("a resolved dataset")?)?,
+        r => r.path().context("a resolved dataset")?.to_path_buf(),
     };
     if a.submit {
         a.batch.check_on(&path)?;
     } else {
         crate::dataset::open("--data", &path)?;
     }
-    Ok(Some(path))
+    Ok(Some(std::path::absolute(&path)?))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {

@@ -1,0 +1,140 @@
+//! A newcomer's first commands on a machine with nothing but the binary: the built `drfsearch`
+//! copied to an empty folder (no checkout, no Lyft sample above it) and run there with no
+//! environment variables at all, as an installed binary runs. `cycle` (on a small
+//! configuration; the README's default is the same code on more windows) writes Table 2 and
+//! the before/after GIF, `up --submit` searches and prints its batch, both on the embedded
+//! synthetic default, and a wrong `--data` fails before any work with what was expected there.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The binary, copied into a fresh empty folder.
+fn fresh_folder() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let exe = dir.path().join("drfsearch");
+    std::fs::copy(env!("CARGO_BIN_EXE_drfsearch"), &exe).expect("copying the binary");
+    (dir, exe)
+}
+
+/// Runs the copied binary in its folder with an empty environment.
+fn run(exe: &Path, args: &[&str]) -> Output {
+    Command::new(exe)
+        .args(args)
+        .current_dir(exe.parent().expect("folder"))
+        .env_clear()
+        .output()
+        .expect("running drfsearch")
+}
+
+fn text(out: &Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
+    let (dir, exe) = fresh_folder();
+    let out = run(
+        &exe,
+        &[
+            "cycle",
+            "--synth-scenes",
+            "4",
+            "--scenes",
+            "0-1",
+            "--starts",
+            "10",
+            "--agents",
+            "3",
+            "--train-iterations",
+            "6",
+        ],
+    );
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "cycle failed:\n{stdout}\n{stderr}");
+    assert!(
+        stderr.lines().next()
+            == Some(
+                "no Lyft sample found; using 4 synthetic scenes, seed 101; pass --data to use yours"
+            ),
+        "{stderr}"
+    );
+    assert!(stdout.contains("Table 2: "), "{stdout}");
+    let cycle = dir.path().join("out/cycle");
+    let gif = std::fs::read(cycle.join("before-after.gif")).expect("the GIF");
+    assert!(gif.starts_with(b"GIF89a"));
+    let table: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(cycle.join("table2.json")).expect("table"))
+            .expect("JSON");
+    let rows: Vec<(&str, &str, u64)> = table["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .map(|r| {
+            (
+                r["scenario"].as_str().unwrap_or_default(),
+                r["policy"].as_str().unwrap_or_default(),
+                r["scenarios"].as_u64().unwrap_or_default(),
+            )
+        })
+        .collect();
+    // Two synthetic windows, and no sample windows: there is no sample here.
+    assert_eq!(
+        rows,
+        [
+            ("log-replay", "parent", 2),
+            ("log-replay", "child", 2),
+            ("critical", "parent", 2),
+            ("critical", "child", 2),
+        ]
+    );
+
+    let out = run(&exe, &["up", "--submit"]);
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "up --submit failed:\n{stdout}\n{stderr}");
+    assert!(
+        stderr.starts_with(
+            "no Lyft sample found; using 60 synthetic scenes, seed 101; pass --data to use yours\n"
+        ),
+        "{stderr}"
+    );
+    assert!(stdout.contains("Succeeded: policy replay, M = 6, 40 steps"), "{stdout}");
+    assert!(stdout.contains("Complete"), "{stdout}");
+    assert!(dir.path().join("drfsearch-synth.zarr/.zgroup").is_file());
+}
+
+/// A path that is not a dataset fails at once, naming the flag and what was expected, and
+/// leaves nothing behind.
+#[test]
+fn a_wrong_dataset_fails_before_any_work() {
+    let (dir, exe) = fresh_folder();
+    std::fs::write(dir.path().join("README.md"), "# not a dataset").expect("write");
+    for args in [
+        &["cycle", "--data", "README.md"][..],
+        &["up", "--submit", "--data", "README.md"],
+    ] {
+        let out = run(&exe, args);
+        let (_, stderr) = text(&out);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(
+            stderr.contains("--data README.md")
+                && stderr.contains("README.md: not a Lyft zarr dataset (no .zgroup)"),
+            "{args:?}: {stderr}"
+        );
+        assert!(!stderr.contains("Not a directory"), "{stderr}");
+    }
+    let out = run(&exe, &["up", "--submit", "--data", "missing.zarr"]);
+    let (_, stderr) = text(&out);
+    assert!(
+        stderr.contains("missing.zarr: not a Lyft zarr dataset (no such file or folder)"),
+        "{stderr}"
+    );
+    let mut left: Vec<String> = std::fs::read_dir(dir.path())
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["README.md", "drfsearch"], "nothing written");
+}
