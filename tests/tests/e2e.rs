@@ -3,7 +3,8 @@
 //! the Prometheus endpoint (`metrics`), the IL policy on the sample (`policy`), publishing
 //! checkpoints (`publish`), l5kit reading augmented demonstrations (`l5kit_reader`), training
 //! rounds and re-validation over gRPC (`rounds`), grpcurl against reflection and health
-//! (`grpcurl`), who may fail or complete a leased shard (`lease_ownership`), tokens, TLS and
+//! (`grpcurl`), who may fail or complete a leased shard (`lease_ownership`), leases across
+//! outages and drains (`leases`), tokens, TLS and
 //! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
 //! (`backup`), the IL search with shared worlds and the pinned forward hashes (`il_search`), the
 //! closed cycle with a real trainer (`trainer`) and a worker stopped while it registers again
@@ -22,6 +23,7 @@ mod e2e {
     mod inline_submit;
     mod l5kit_reader;
     mod lease_ownership;
+    mod leases;
     mod metrics;
     mod policy;
     mod publish;

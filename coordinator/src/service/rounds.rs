@@ -149,7 +149,27 @@ impl WorkApi {
             })
         };
         match r.outcome {
-            None => Err(Error::invalid("outcome", "set `result` or `failure`")),
+            None => Err(Error::invalid(
+                "outcome",
+                "set `result`, `failure` or `hand_back`",
+            )),
+            Some(pb::complete_training_round_request::Outcome::HandBack(h)) => {
+                let reason: String = h.reason.chars().take(2000).collect();
+                let reported = self
+                    .c
+                    .store
+                    .hand_back_round(&worker, &id, r.attempt, &reason, now)
+                    .await?;
+                if reported == Reported::Stale {
+                    return stale("hand_back");
+                }
+                info!(round = %id, reason = %reason, "training round handed back");
+                metrics::counter!("drfsearch_rounds_handed_back_total").increment(1);
+                Ok(pb::CompleteTrainingRoundResponse {
+                    stale: false,
+                    batch_ids: Vec::new(),
+                })
+            }
             Some(pb::complete_training_round_request::Outcome::Failure(f)) => {
                 let (reported, status) = self
                     .c

@@ -134,7 +134,31 @@ impl WorkApi {
         outcome: Option<pb::complete_shard_request::Outcome>,
     ) -> Result<pb::CompleteShardResponse> {
         match outcome {
-            None => Err(Error::invalid("outcome", "set `results` or `failure`")),
+            None => Err(Error::invalid(
+                "outcome",
+                "set `results`, `failure` or `hand_back`",
+            )),
+            Some(pb::complete_shard_request::Outcome::HandBack(h)) => {
+                self.c.store.touch_worker(&worker, now).await?;
+                let reason: String = h.reason.chars().take(2000).collect();
+                let outcome = self
+                    .c
+                    .store
+                    .hand_back_shard(&worker, shard, attempt, &reason, now)
+                    .await?;
+                if outcome == FailureOutcome::Stale {
+                    stale_report("shard", "hand_back");
+                } else {
+                    info!(reason = %reason, outcome = ?outcome, "shard handed back");
+                    metrics::counter!("drfsearch_shards_handed_back_total").increment(1);
+                }
+                self.c.notify();
+                Ok(pb::CompleteShardResponse {
+                    duplicate: false,
+                    discarded: matches!(outcome, FailureOutcome::Ignored | FailureOutcome::Stale),
+                    stale: outcome == FailureOutcome::Stale,
+                })
+            }
             Some(pb::complete_shard_request::Outcome::Failure(f)) => {
                 self.c.store.touch_worker(&worker, now).await?;
                 let reason: String = f.reason.chars().take(2000).collect();

@@ -114,7 +114,7 @@ struct Ids {
     open_round: (RoundId, u32),
 }
 
-fn scene(agents: usize) -> NewScene {
+pub(super) fn scene(agents: usize) -> NewScene {
     NewScene {
         dataset_path: Some("data/synth.zarr".into()),
         scene_index: 3,
@@ -127,7 +127,7 @@ fn scene(agents: usize) -> NewScene {
     }
 }
 
-fn batch(
+pub(super) fn batch(
     version: &PolicyVersion,
     key: &str,
     scenes: Vec<NewScene>,
@@ -151,7 +151,7 @@ fn batch(
     }
 }
 
-fn results(lease: &Lease) -> Vec<CombinationResult> {
+pub(super) fn results(lease: &Lease) -> Vec<CombinationResult> {
     (lease.start..lease.end)
         .map(|index| CombinationResult {
             index,
@@ -177,7 +177,7 @@ fn results(lease: &Lease) -> Vec<CombinationResult> {
         .collect()
 }
 
-async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
+pub(super) async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
     let span = store.shard_span(lease.shard).await.expect("span");
     let c = store
         .complete_shard(

@@ -1,6 +1,8 @@
 //! Shard leases: granting them in one write transaction (so no shard is leased twice at once),
-//! extending them on heartbeats, failures reported by workers, and the reaper that returns
-//! expired leases to the queue or fails a shard after its last attempt.
+//! extending them on heartbeats, failures reported by workers, hand-backs (a stopping worker's
+//! unfinished leases: back to the queue at once, counted in `handed_back`, not as failed
+//! attempts) and the reaper that returns expired leases to the queue or fails a shard after its
+//! last failed attempt.
 //!
 //! A lease is (shard, owner, attempt). Only that triple is heard when a worker fails or hands
 //! back a shard (here) or reports its results (`results.rs`): a worker whose lease expired and
@@ -155,18 +157,21 @@ impl Store {
         now: i64,
     ) -> Result<FailureOutcome> {
         let mut tx = self.write().await?;
-        let row = sqlx::query("SELECT status, attempts, lease_owner FROM shards WHERE id = ?")
-            .bind(shard.0)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(Error::db("reading a shard"))?
-            .ok_or_else(|| Error::NotFound {
-                kind: "shard",
-                id: shard.to_string(),
-            })?;
+        let row = sqlx::query(
+            "SELECT status, attempts, handed_back, lease_owner FROM shards WHERE id = ?",
+        )
+        .bind(shard.0)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("reading a shard"))?
+        .ok_or_else(|| Error::NotFound {
+            kind: "shard",
+            id: shard.to_string(),
+        })?;
         let shards = Columns::of("shards", &row);
         let status: ShardStatus = shards.get("status")?;
         let attempts: i64 = shards.get("attempts")?;
+        let failed_attempts = attempts - shards.get::<i64>("handed_back")?;
         let owner: Option<String> = shards.get("lease_owner")?;
         match status {
             ShardStatus::Cancelled | ShardStatus::Failed => return Ok(FailureOutcome::Ignored),
@@ -175,7 +180,7 @@ impl Store {
                     && attempts == i64::from(attempt) => {}
             _ => return Ok(FailureOutcome::Stale),
         }
-        let outcome = if retryable && attempts < max_attempts as i64 {
+        let outcome = if retryable && failed_attempts < i64::from(max_attempts) {
             sqlx::query(
                 "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
                      last_error = ?2, updated_ms = ?3 WHERE id = ?1",
@@ -189,7 +194,7 @@ impl Store {
             FailureOutcome::Requeued
         } else {
             let why = if retryable {
-                format!("{reason} (attempt {attempts} of {max_attempts})")
+                format!("{reason} (failed attempt {failed_attempts} of {max_attempts})")
             } else {
                 reason.to_string()
             };
@@ -200,13 +205,57 @@ impl Store {
         Ok(outcome)
     }
 
+    /// A lease `worker` gives back unfinished at `attempt` (it is stopping): the shard returns
+    /// to the queue at once and the lease is not counted as a failed attempt. From anyone
+    /// else it changes nothing.
+    pub async fn hand_back_shard(
+        &self,
+        worker: &WorkerId,
+        shard: ShardId,
+        attempt: u32,
+        reason: &str,
+        now: i64,
+    ) -> Result<FailureOutcome> {
+        let mut c = self.write_statements().await?;
+        let back = sqlx::query(
+            "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
+                 handed_back = handed_back + 1, last_error = ?4, updated_ms = ?5
+             WHERE id = ?1 AND status = 'leased' AND lease_owner = ?2 AND attempts = ?3",
+        )
+        .bind(shard.0)
+        .bind(&worker.0)
+        .bind(i64::from(attempt))
+        .bind(reason)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("handing a shard back"))?;
+        if back.rows_affected() == 1 {
+            return Ok(FailureOutcome::Requeued);
+        }
+        let status: Option<ShardStatus> =
+            sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
+                .bind(shard.0)
+                .fetch_optional(&mut *c)
+                .await
+                .map_err(super::read_error("shards", "status", "reading a shard"))?;
+        match status {
+            None => Err(Error::NotFound {
+                kind: "shard",
+                id: shard.to_string(),
+            }),
+            Some(ShardStatus::Cancelled | ShardStatus::Failed) => Ok(FailureOutcome::Ignored),
+            Some(_) => Ok(FailureOutcome::Stale),
+        }
+    }
+
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
     /// they were its last attempt.
     pub async fn reap_expired(&self, now: i64, max_attempts: u32) -> Result<Reaped> {
         let mut tx = self.write().await?;
         let rows = sqlx::query(
-            "SELECT id, attempts, lease_owner FROM shards
-             WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
+            "SELECT id, attempts, attempts - handed_back AS failed_attempts, lease_owner
+             FROM shards WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
         )
         .bind(now)
         .fetch_all(&mut *tx)
@@ -216,13 +265,13 @@ impl Store {
         for r in &rows {
             let r = Columns::of("shards", r);
             let id = ShardId(r.get("id")?);
-            let attempts: i64 = r.get("attempts")?;
+            let failed: i64 = r.get("failed_attempts")?;
             let owner: Option<String> = r.get("lease_owner")?;
             let why = format!(
-                "lease expired on worker {} (attempt {attempts} of {max_attempts})",
+                "lease expired on worker {} (failed attempt {failed} of {max_attempts})",
                 owner.unwrap_or_default()
             );
-            if attempts >= max_attempts as i64 {
+            if failed >= i64::from(max_attempts) {
                 fail_shards(&mut tx, &[id], &why, now).await?;
                 out.failed.push(id);
             } else {
@@ -253,8 +302,9 @@ impl Store {
     }
 }
 
-/// Fails shards with `why`: their scene fails (its other pending shards are cancelled) and the
-/// batch finishes when it has no open scene left.
+/// Fails shards with `why`: their scene fails, its other open shards are cancelled (the leased
+/// ones too: their holders are told at their next poll, and their results are not stored), and
+/// the batch finishes when it has no open scene left.
 async fn fail_shards(
     c: &mut SqliteConnection,
     shards: &[ShardId],
@@ -287,8 +337,9 @@ async fn fail_shards(
         .await
         .map_err(Error::db("failing a scene"))?;
         sqlx::query(
-            "UPDATE shards SET status = 'cancelled', updated_ms = ?2
-             WHERE scene_id = ?1 AND status = 'pending'",
+            "UPDATE shards SET status = 'cancelled', lease_owner = NULL, lease_deadline_ms = NULL,
+                 updated_ms = ?2
+             WHERE scene_id = ?1 AND status IN ('pending', 'leased')",
         )
         .bind(scene)
         .bind(now)

@@ -15,8 +15,15 @@
 //! thread, and `BEGIN`/`COMMIT` would double them while the write lock is held. Automatic WAL checkpoints are off: SQLite runs
 //! them inside the commit that crosses the threshold, holding the write lock for tens of
 //! milliseconds while it copies pages, and every poll queued behind it waited as long.
-//! Instead [`Store::checkpoint`] runs a `PASSIVE` checkpoint, which never takes the write lock,
-//! from a background task (the server's checkpointer).
+//! Instead [`Store::checkpoint`] runs from a background task (the server's checkpointer): a
+//! `PASSIVE` checkpoint, which never takes the write lock, and, once the WAL has grown past
+//! [`WAL_TRUNCATE_BYTES`], a `TRUNCATE` one. A passive checkpoint never resets the WAL while a
+//! reader (a dashboard, Datasette) holds a snapshot taken before its last frame, so with
+//! readers that keep overlapping, or writes that never stop, the WAL would grow without bound.
+//! `TRUNCATE` waits for the readers of old snapshots to finish (new ones read the database file
+//! once every frame is copied) and empties the file; it holds the write lock meanwhile, so it
+//! takes this process's writer turn and gives up after [`WAL_TRUNCATE_WAIT`] (busy readers:
+//! the next pass tries again). The WAL's size is the `drfsearch_wal_bytes` gauge.
 //!
 //! Submodules own one table family each: [`batches`] (batches, scenes, shards at submit time,
 //! their read models and lifecycle), [`leases`] (leasing, heartbeats, the reaper), [`results`]
@@ -44,6 +51,10 @@ pub mod workers;
 
 #[cfg(test)]
 mod corruption_tests;
+#[cfg(test)]
+mod lease_tests;
+#[cfg(test)]
+mod wal_tests;
 
 use std::path::Path;
 use std::time::Duration;
@@ -64,12 +75,35 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
+    /// The database file (its WAL is beside it, `-wal`).
+    path: std::path::PathBuf,
     /// Serialises this process's write transactions before they ask SQLite for its write
     /// lock, small ones first (see [`gate`]). busy_timeout still covers other processes
     /// (dashboards, a second coordinator by mistake).
     gate: Gate,
     /// When this process last wrote each worker's heartbeat.
     heartbeats: std::sync::Arc<Heartbeats>,
+}
+
+/// The WAL size past which a checkpoint pass also truncates the WAL (64 MiB): a bound on the
+/// file that holds whatever the readers do, up to what the writers add during one pass.
+pub const WAL_TRUNCATE_BYTES: u64 = 64 << 20;
+
+/// How long a truncating checkpoint waits for readers of old snapshots (and holds the write
+/// lock while it waits) before it gives up until the next pass.
+pub const WAL_TRUNCATE_WAIT: Duration = Duration::from_millis(200);
+
+/// What one checkpoint pass did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Checkpoint {
+    /// Frames in the WAL and frames copied into the database file, by the passive checkpoint.
+    pub wal_pages: i64,
+    pub checkpointed_pages: i64,
+    /// The WAL file's size after the pass.
+    pub wal_bytes: u64,
+    /// Whether a truncating checkpoint ran (`Some`) and emptied the WAL (`true`) or was kept
+    /// from it by readers or writers (`false`).
+    pub truncated: Option<bool>,
 }
 
 /// How often a worker's `last_seen_ms` is written (ms): a poll or report within this long of
@@ -79,13 +113,23 @@ pub const HEARTBEAT_WRITE_MS: i64 = 1_000;
 
 /// The last heartbeat this process wrote per worker. Derived state only: after a restart it
 /// starts empty and the first poll of each worker writes (and so checks) its row again.
+/// Workers get a new id at every start, so entries older than [`HEARTBEAT_WRITE_MS`] (whose
+/// next heartbeat is due anyway) are dropped whenever the map has doubled since the last
+/// sweep: it holds about as many entries as workers poll, amortised O(1) per write.
 #[derive(Debug, Default)]
 pub(crate) struct Heartbeats {
-    last: std::sync::Mutex<std::collections::HashMap<String, i64>>,
+    last: std::sync::Mutex<HeartbeatMap>,
+}
+
+#[derive(Debug, Default)]
+struct HeartbeatMap {
+    last: std::collections::HashMap<String, i64>,
+    /// Entries left by the last sweep.
+    swept_to: usize,
 }
 
 impl Heartbeats {
-    fn map(&self) -> std::sync::MutexGuard<'_, std::collections::HashMap<String, i64>> {
+    fn map(&self) -> std::sync::MutexGuard<'_, HeartbeatMap> {
         // A map of plain numbers, consistent after every statement.
         self.last.lock().unwrap_or_else(|e| e.into_inner())
     }
@@ -93,13 +137,25 @@ impl Heartbeats {
     /// Whether `worker`'s heartbeat at `now` must be written (and its row checked).
     pub(crate) fn due(&self, worker: &str, now: i64) -> bool {
         self.map()
+            .last
             .get(worker)
             .is_none_or(|&last| now - last >= HEARTBEAT_WRITE_MS || now < last)
     }
 
     /// Records a heartbeat written (committed) at `now`.
     pub(crate) fn written(&self, worker: &str, now: i64) {
-        self.map().insert(worker.to_string(), now);
+        let mut m = self.map();
+        m.last.insert(worker.to_string(), now);
+        if m.last.len() >= 2 * m.swept_to.max(32) {
+            m.last
+                .retain(|_, &mut last| now - last < HEARTBEAT_WRITE_MS && now >= last);
+            m.swept_to = m.last.len();
+        }
+    }
+
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.map().last.len()
     }
 }
 
@@ -189,6 +245,7 @@ impl Store {
             .map_err(Error::db("opening the database"))?;
         Ok(Store {
             pool,
+            path: path.to_path_buf(),
             gate: Gate::default(),
             heartbeats: Default::default(),
         })
@@ -234,15 +291,54 @@ impl Store {
         Ok(WriteTx { tx, _turn: turn })
     }
 
-    /// One `PASSIVE` WAL checkpoint: copies committed pages into the database file as far as
-    /// readers allow, without taking the write lock (writers go on appending meanwhile).
-    /// Returns the WAL's size and the frames checkpointed so far, in pages.
-    pub async fn checkpoint(&self) -> Result<(i64, i64)> {
+    /// One checkpoint pass (see the module doc): `PASSIVE`, which copies committed pages into
+    /// the database file as far as readers allow without taking the write lock; then, when the
+    /// WAL file is still larger than `truncate_above` bytes, `TRUNCATE`, which empties it
+    /// unless readers of old snapshots outlast [`WAL_TRUNCATE_WAIT`].
+    pub async fn checkpoint(&self, truncate_above: u64) -> Result<Checkpoint> {
         let row: (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
             .fetch_one(&self.pool)
             .await
             .map_err(Error::db("checkpointing the WAL"))?;
-        Ok((row.1, row.2))
+        let mut out = Checkpoint {
+            wal_pages: row.1,
+            checkpointed_pages: row.2,
+            wal_bytes: self.wal_bytes(),
+            truncated: None,
+        };
+        if out.wal_bytes > truncate_above {
+            let _turn = self.gate.enter(Priority::Bulk).await;
+            let mut c = self
+                .pool
+                .acquire()
+                .await
+                .map_err(Error::db("acquiring a connection"))?;
+            let wait = WAL_TRUNCATE_WAIT.as_millis();
+            sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA busy_timeout = {wait}")))
+                .execute(&mut *c)
+                .await
+                .map_err(Error::db("checkpointing the WAL"))?;
+            let truncated: Result<(i64, i64, i64), _> =
+                sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+                    .fetch_one(&mut *c)
+                    .await;
+            // The pooled connection goes back with the store's busy timeout.
+            sqlx::query("PRAGMA busy_timeout = 30000")
+                .execute(&mut *c)
+                .await
+                .map_err(Error::db("checkpointing the WAL"))?;
+            // The first column is 1 when readers or writers kept it from finishing.
+            out.truncated = Some(truncated.map_err(Error::db("truncating the WAL"))?.0 == 0);
+            out.wal_bytes = self.wal_bytes();
+        }
+        Ok(out)
+    }
+
+    /// The size of the WAL file in bytes (0 when there is none).
+    pub fn wal_bytes(&self) -> u64 {
+        let mut wal = self.path.as_os_str().to_owned();
+        wal.push("-wal");
+        std::fs::metadata(wal).map_or(0, |m| m.len())
     }
 
     /// Closes every connection (checkpointing the WAL).
@@ -364,5 +460,23 @@ mod tests {
         assert!(h.due("b", 5_001), "workers are throttled separately");
         // A clock stepped back (restart on another host) must not silence a worker.
         assert!(h.due("a", 4_000));
+    }
+
+    /// Every restart of a worker brings a new id: the map holds the ids seen lately, not
+    /// every id ever seen.
+    #[test]
+    fn heartbeats_forget_workers_that_stopped_polling() {
+        let h = Heartbeats::default();
+        for i in 0..10_000i64 {
+            // A new worker every 10 ms, each polling once.
+            h.written(&format!("w{i}"), i * 10);
+        }
+        assert!(
+            h.len() <= 2 * 32.max(HEARTBEAT_WRITE_MS as usize / 10),
+            "{}",
+            h.len()
+        );
+        // Throttling of the live ones is intact.
+        assert!(!h.due("w9999", 99_990 + HEARTBEAT_WRITE_MS - 1));
     }
 }

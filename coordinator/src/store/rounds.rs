@@ -422,7 +422,13 @@ impl Store {
         if !holds(&mut tx, worker, round, attempt).await? {
             return Ok((Reported::Stale, RoundStatus::Leased));
         }
-        let status = if retryable && attempt < max_attempts {
+        let handed_back: i64 =
+            sqlx::query_scalar("SELECT handed_back FROM training_rounds WHERE id = ?")
+                .bind(&round.0)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(read_error("training_rounds", "handed_back", OP))?;
+        let status = if retryable && i64::from(attempt) - handed_back < i64::from(max_attempts) {
             RoundStatus::Pending
         } else {
             RoundStatus::Failed
@@ -432,12 +438,39 @@ impl Store {
         Ok((Reported::Applied, status))
     }
 
-    /// Returns expired round leases to `pending`, or fails them after `max_attempts`.
+    /// A round `worker` gives back unfinished at `attempt` (the trainer is stopping): back to
+    /// `pending` with its jobs, not counted as a failed attempt. Stale when the round is not
+    /// leased to `worker` at `attempt`.
+    pub async fn hand_back_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        reason: &str,
+        now: i64,
+    ) -> Result<Reported> {
+        const OP: &str = "handing a training round back";
+        let mut tx = self.write().await?;
+        if !holds(&mut tx, worker, round, attempt).await? {
+            return Ok(Reported::Stale);
+        }
+        sqlx::query("UPDATE training_rounds SET handed_back = handed_back + 1 WHERE id = ?")
+            .bind(&round.0)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db(OP))?;
+        set_outcome(&mut tx, round, RoundStatus::Pending, reason, now).await?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(Reported::Applied)
+    }
+
+    /// Returns expired round leases to `pending`, or fails them after `max_attempts` failed
+    /// attempts (hand-backs do not count).
     pub async fn reap_rounds(&self, now: i64, max_attempts: u32) -> Result<ReapedRounds> {
         const OP: &str = "reaping training rounds";
         let mut tx = self.write().await?;
         let expired = sqlx::query(
-            "SELECT id, attempts FROM training_rounds
+            "SELECT id, attempts - handed_back AS failed_attempts FROM training_rounds
              WHERE status = 'leased' AND lease_deadline_ms < ?",
         )
         .bind(now)
@@ -448,8 +481,8 @@ impl Store {
         for r in expired {
             let r = Columns::of("training_rounds", &r);
             let id = RoundId(r.get("id")?);
-            let attempts: i64 = r.get("attempts")?;
-            let status = if attempts < max_attempts as i64 {
+            let failed: i64 = r.get("failed_attempts")?;
+            let status = if failed < i64::from(max_attempts) {
                 out.requeued.push(id.clone());
                 RoundStatus::Pending
             } else {

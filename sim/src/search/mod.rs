@@ -107,12 +107,23 @@ pub enum SearchError {
     },
     #[error("batch must be at least 1")]
     Batch,
+    /// 2^agents combinations do not fit a 64-bit index.
+    #[error("{agents} DRF agents: at most 63 (2^agents combinations, indexed by a u64)")]
+    TooManyAgents { agents: usize },
     #[error(transparent)]
     Drf(#[from] DrfTrafficError),
     #[error(transparent)]
     Rollout(#[from] RolloutError),
     #[error("building the thread pool: {0}")]
     ThreadPool(String),
+}
+
+/// The number of combinations of `agents` DRF agents: 2^agents, an error above 63 agents.
+pub fn combination_count(agents: usize) -> Result<u64, SearchError> {
+    u32::try_from(agents)
+        .ok()
+        .and_then(|m| 1u64.checked_shl(m))
+        .ok_or(SearchError::TooManyAgents { agents })
 }
 
 // By hand rather than `#[from]`, which would also make the error its `source()`: the
@@ -181,7 +192,7 @@ pub fn run_shard_profiled(
     range: Range<u64>,
 ) -> Result<(Vec<CombinationResult>, SearchProfile), SearchError> {
     let began = Instant::now();
-    let total = 1u64 << agents.len();
+    let total = combination_count(agents.len())?;
     if range.start > range.end || range.end > total {
         return Err(SearchError::Range {
             start: range.start,
@@ -258,7 +269,7 @@ pub fn exhaustive_profiled(
 ) -> Result<(SearchOutcome, SearchProfile), SearchError> {
     let began = Instant::now();
     let agents = select_agents(scenario, &cfg.selection)?;
-    let total = 1u64 << agents.len();
+    let total = combination_count(agents.len())?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -304,7 +315,7 @@ pub fn unroll_combination(
     policy: &dyn EgoPolicy,
     combination: u64,
 ) -> Result<crate::rollout::Rollout, SearchError> {
-    let total = 1u64 << agents.len();
+    let total = combination_count(agents.len())?;
     if combination >= total {
         return Err(SearchError::Range {
             start: combination,

@@ -218,3 +218,20 @@ fn unrolls_of_mixed_batches_are_the_same_bits() {
     // `sb`, the DRF traffic of `sa`, of `sb`, and the odd one: 5 groups.
     assert!(on.worlds_stepped >= 5 * 20 && on.worlds_stepped < off.worlds_stepped);
 }
+
+/// 64 agents would index 2^64 combinations: an error naming the count, never a shift that
+/// overflows (a panic in debug builds, a wrong range in release).
+#[test]
+fn more_than_63_agents_is_an_error_not_an_overflow() {
+    let w = window(&synth_scene(0), 10, 5);
+    let agents: Vec<TrackId> = (1..=64).map(TrackId).collect();
+    let cfg = config(1, 1, Sharing::Exact);
+    let err = run_shard(&w, &agents, &cfg, &ScriptedEgo::Replay, 0..1).expect_err("64 agents");
+    assert!(
+        matches!(err, SearchError::TooManyAgents { agents: 64 }),
+        "{err}"
+    );
+    let err = unroll_combination(&w, &agents, &cfg, &ScriptedEgo::Replay, 0).expect_err("64");
+    assert!(matches!(err, SearchError::TooManyAgents { agents: 64 }));
+    assert_eq!(combination_count(63).expect("63 agents"), 1 << 63);
+}

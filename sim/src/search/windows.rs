@@ -187,7 +187,11 @@ pub fn search_window(
         }
         Err(e) => return Err(e.into()),
     };
-    let total = 1u64 << agents.len();
+    let total = super::combination_count(agents.len()).map_err(|source| WindowsError::Search {
+        scene,
+        start,
+        cause: source,
+    })?;
     let mut results =
         run_shard(&sc, &agents, cfg, policy, 0..total).map_err(|source| WindowsError::Search {
             scene,

@@ -127,7 +127,18 @@ pub(super) fn start_worker(
     capacity: u32,
     cache: &Path,
 ) -> (CancellationToken, JoinHandle<()>) {
-    let cfg = WorkerConfig {
+    start_worker_with(addr, name, capacity, cache, |_| {})
+}
+
+/// [`start_worker`] with the test's own changes to the configuration.
+pub(super) fn start_worker_with(
+    addr: SocketAddr,
+    name: &str,
+    capacity: u32,
+    cache: &Path,
+    change: impl FnOnce(&mut WorkerConfig),
+) -> (CancellationToken, JoinHandle<()>) {
+    let mut cfg = WorkerConfig {
         coordinator: format!("http://{addr}"),
         name: name.to_string(),
         capacity,
@@ -138,6 +149,7 @@ pub(super) fn start_worker(
         rpc_timeout: Duration::from_secs(5),
         ..WorkerConfig::default()
     };
+    change(&mut cfg);
     let token = CancellationToken::new();
     let handle = tokio::spawn({
         let t = token.clone();

@@ -8,9 +8,15 @@
 //! also list the scenes whose scenario window the worker holds ([`ScenarioCache`]), so a
 //! scene's window travels and is decoded once per worker, not once per shard.
 //!
+//! Work is keyed by lease, (shard, attempt): a shard revoked and granted again in one poll (the
+//! reaper requeued it during a coordinator outage longer than the lease, and this worker is
+//! the first to poll after it) is a new lease that runs, while the old one's task winds down
+//! without touching the new one's bookkeeping.
+//!
 //! Shutdown (the token, e.g. SIGTERM) starts a drain: no new leases, heartbeats continue, and
 //! in-flight shards get `drain_timeout` to finish and report; whatever is left is handed back
-//! as a retryable failure so another worker takes it at once instead of after the lease expires.
+//! (a `HandBack` report, which is no failed attempt) so another worker takes it at once instead
+//! of after the lease expires.
 //! That one token is the whole life of the worker: it also ends a registration being retried,
 //! the first one or one after the coordinator forgot the worker (`NotFound` on a poll), so
 //! SIGTERM stops a worker whose coordinator is gone.
@@ -39,7 +45,7 @@ use super::error::{ShardError, WorkerError};
 use super::ids::{ShardId, WorkerId};
 use super::retry::{POLL, REGISTER, unreachable};
 use super::scenarios::ScenarioCache;
-use super::shard::{ShardEnd, run_lease};
+use super::shard::{LeaseId, ShardEnd, run_lease};
 
 /// Timings agreed at registration.
 #[derive(Debug, Clone, Copy)]
@@ -146,11 +152,11 @@ struct Loop {
     queued: VecDeque<Queued>,
     /// Scenario windows of recent scenes, listed in every poll.
     scenarios: ScenarioCache,
-    /// Shards whose unroll is still running (at most `capacity`).
-    computing: HashSet<ShardId>,
-    computed_tx: mpsc::UnboundedSender<ShardId>,
-    computed_rx: mpsc::UnboundedReceiver<ShardId>,
-    tasks: JoinSet<(ShardId, ShardEnd)>,
+    /// Leases whose unroll is still running (at most `capacity`).
+    computing: HashSet<LeaseId>,
+    computed_tx: mpsc::UnboundedSender<LeaseId>,
+    computed_rx: mpsc::UnboundedReceiver<LeaseId>,
+    tasks: JoinSet<(LeaseId, ShardEnd)>,
     /// Cancelled when the drain times out (after `shutdown`, never by itself): shard tasks
     /// stop reporting.
     stop: CancellationToken,
@@ -175,12 +181,15 @@ impl Loop {
         }
     }
 
-    fn finished(&mut self, joined: Result<(ShardId, ShardEnd), tokio::task::JoinError>) {
+    fn finished(&mut self, joined: Result<(LeaseId, ShardEnd), tokio::task::JoinError>) {
         match joined {
-            Ok((id, end)) => {
-                debug!(shard = %id, end = ?end, "shard task ended");
-                self.active.remove(&id);
-                self.computing.remove(&id);
+            Ok(((id, attempt), end)) => {
+                debug!(shard = %id, attempt, end = ?end, "shard task ended");
+                // Only this lease's entry: the shard may hold a newer lease by now.
+                if self.active.get(&id).is_some_and(|a| a.attempt == attempt) {
+                    self.active.remove(&id);
+                }
+                self.computing.remove(&(id, attempt));
             }
             Err(e) => warn!(cause = %e, "a shard task failed"),
         }
@@ -220,16 +229,10 @@ impl Loop {
             match self.poll(free).await {
                 Ok(r) => {
                     delays.reset();
+                    // Revocations name the leases this poll listed; leases granted in the same
+                    // answer (the same shard again among them) start afresh below.
                     for id in r.revoked_shard_ids.into_iter().map(ShardId::from) {
-                        if let Some(a) = self.active.get(&id) {
-                            info!(shard = %id, "lease revoked");
-                            a.revoke.cancel();
-                        }
-                        let queued = self.queued.iter().position(|q| q.id == id);
-                        if let Some(i) = queued {
-                            self.queued.remove(i);
-                            self.active.remove(&id);
-                        }
+                        self.revoke(&id);
                     }
                     let got = r.leases.len();
                     for lease in r.leases {
@@ -264,8 +267,8 @@ impl Loop {
                 _ = tokio::time::sleep(wait) => {}
                 Some(j) = self.tasks.join_next(), if !self.tasks.is_empty() => self.finished(j),
                 // An unroll ended: start a queued shard, and poll at once to refill the queue.
-                Some(id) = self.computed_rx.recv() => {
-                    self.computing.remove(&id);
+                Some(lease) = self.computed_rx.recv() => {
+                    self.computing.remove(&lease);
                     self.start_queued();
                 }
                 _ = shutdown.cancelled(), if drain_deadline.is_none() => {}
@@ -290,11 +293,25 @@ impl Loop {
             .map(|r| r.into_inner())
     }
 
-    /// Takes a new lease: runs it if a slot is free, else queues it.
+    /// Drops the lease held on `id`: its task stops without reporting, a queued one is
+    /// forgotten.
+    fn revoke(&mut self, id: &ShardId) {
+        if let Some(a) = self.active.remove(id) {
+            info!(shard = %id, attempt = a.attempt, "lease revoked");
+            a.revoke.cancel();
+        }
+        self.queued.retain(|q| q.id != *id);
+        metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
+    }
+
+    /// Takes a new lease: runs it if a slot is free, else queues it. A lease of a shard held
+    /// at an older attempt supersedes it (the coordinator granted the shard again).
     fn start(&mut self, mut lease: pb::ShardLease) {
         let id = ShardId::from(lease.shard_id.clone());
-        if self.active.contains_key(&id) {
-            return;
+        match self.active.get(&id) {
+            Some(a) if a.attempt == lease.attempt => return,
+            Some(_) => self.revoke(&id),
+            None => {}
         }
         let scenario = self.scenarios.resolve(&mut lease);
         self.active.insert(
@@ -327,7 +344,7 @@ impl Loop {
             let Some(revoke) = self.active.get(&id).map(|a| a.revoke.clone()) else {
                 continue;
             };
-            self.computing.insert(id);
+            self.computing.insert((id, lease.attempt));
             self.tasks.spawn(run_lease(
                 self.ctx.clone(),
                 lease,
@@ -339,27 +356,15 @@ impl Loop {
         }
     }
 
-    /// Drain started: queued leases are handed back at once (retryable), not run.
+    /// Drain started: queued leases are handed back at once, not run.
     async fn hand_back_queued(&mut self) {
-        let failure = pb::ShardFailure::from(&ShardError::Shutdown);
         for Queued { id, lease, .. } in std::mem::take(&mut self.queued) {
             self.active.remove(&id);
-            let mut client = self.ctx.client.clone();
-            let req = pb::CompleteShardRequest {
-                worker_id: self.ctx.worker_id().into(),
-                shard_id: id.into(),
-                attempt: lease.attempt,
-                outcome: Some(pb::complete_shard_request::Outcome::Failure(
-                    failure.clone(),
-                )),
-            };
-            if let Err(s) = client.complete_shard(req).await {
-                warn!(shard = %lease.shard_id, cause = %s.message(), "handing a queued shard back failed");
-            }
+            self.send_hand_back(id, lease.attempt).await;
         }
     }
 
-    /// Drain timed out: report every unfinished shard as a retryable failure.
+    /// Drain timed out: every unfinished lease is handed back.
     async fn hand_back(&mut self) {
         warn!(
             shards = self.active.len(),
@@ -367,21 +372,26 @@ impl Loop {
         );
         self.stop.cancel();
         self.tasks.abort_all();
-        let failure = pb::ShardFailure::from(&ShardError::Shutdown);
-        for (id, active) in &self.active {
-            let mut client = self.ctx.client.clone();
-            let req = pb::CompleteShardRequest {
-                worker_id: self.ctx.worker_id().into(),
-                shard_id: id.into(),
-                attempt: active.attempt,
-                outcome: Some(pb::complete_shard_request::Outcome::Failure(
-                    failure.clone(),
-                )),
-            };
-            if let Err(s) = client.complete_shard(req).await {
-                warn!(shard = %id, cause = %s.message(), "handing the shard back failed");
-            }
+        for (id, active) in std::mem::take(&mut self.active) {
+            self.send_hand_back(id, active.attempt).await;
         }
-        self.active.clear();
+    }
+
+    /// Gives one lease back unfinished (not a failed attempt: the shard is queued again).
+    async fn send_hand_back(&self, id: ShardId, attempt: u32) {
+        let mut client = self.ctx.client.clone();
+        let req = pb::CompleteShardRequest {
+            worker_id: self.ctx.worker_id().into(),
+            shard_id: id.clone().into(),
+            attempt,
+            outcome: Some(pb::complete_shard_request::Outcome::HandBack(
+                pb::HandBack {
+                    reason: ShardError::Shutdown.to_string(),
+                },
+            )),
+        };
+        if let Err(s) = client.complete_shard(req).await {
+            warn!(shard = %id, cause = %s.message(), "handing the shard back failed");
+        }
     }
 }

@@ -19,7 +19,7 @@ use tracing::{Instrument, info, info_span, warn};
 
 use super::context::Context;
 use super::error::ShardError;
-use super::ids::ShardId;
+use super::ids::{ShardId, WorkerId};
 use super::retry::{REPORT, unreachable};
 use super::task::{ShardKey, ShardTask, results_to_pb};
 
@@ -34,22 +34,28 @@ pub enum ShardEnd {
     Abandoned,
 }
 
+/// One lease of a shard: the shard and the attempt it was granted at. A shard revoked and
+/// granted again (even to the same worker, in the same poll) is another lease.
+pub type LeaseId = (ShardId, u32);
+
 /// Runs one lease to the end. `revoked` is cancelled when the coordinator takes the shard back;
-/// `stop` when the worker gives up on in-flight work (drain timeout). The shard's id is sent
-/// on `computed` once the unroll is over (before the report), so the poll loop can start the
-/// next shard while this one's results travel.
+/// `stop` when the worker gives up on in-flight work (drain timeout). The lease is sent on
+/// `computed` once the unroll is over (before the report), so the poll loop can start the
+/// next shard while this one's results travel. The report names the worker that held the
+/// lease: a worker registered again under a new id holds none of its old leases.
 pub async fn run_lease(
     ctx: Arc<Context>,
     lease: pb::ShardLease,
     scenario: Result<Arc<Scenario>, ShardError>,
     revoked: CancellationToken,
     stop: CancellationToken,
-    computed: mpsc::UnboundedSender<ShardId>,
-) -> (ShardId, ShardEnd) {
+    computed: mpsc::UnboundedSender<LeaseId>,
+) -> (LeaseId, ShardEnd) {
     let key = ShardKey::of(&lease);
     let span = info_span!("shard", batch = %key.batch_id, scene = %key.scene_id,
                           shard = %key.shard_id, attempt = key.attempt);
-    let id = key.shard_id.clone();
+    let id = (key.shard_id.clone(), key.attempt);
+    let holder = ctx.worker_id();
     let end = async move {
         let work = async { execute(&ctx, &lease, scenario?).await };
         let outcome = tokio::select! {
@@ -58,10 +64,10 @@ pub async fn run_lease(
             r = work => Some(r),
         };
         // The receiver lives as long as the poll loop; a send error means it is gone.
-        let _ = computed.send(key.shard_id.clone());
+        let _ = computed.send((key.shard_id.clone(), key.attempt));
         match outcome {
             None => ShardEnd::Revoked,
-            Some(outcome) => report(&ctx, &key, outcome, &stop).await,
+            Some(outcome) => report(&ctx, &holder, &key, outcome, &stop).await,
         }
     }
     .instrument(span)
@@ -120,6 +126,7 @@ fn transient(code: Code) -> bool {
 
 async fn report(
     ctx: &Context,
+    holder: &WorkerId,
     key: &ShardKey,
     outcome: Result<Vec<CombinationResult>, ShardError>,
     stop: &CancellationToken,
@@ -132,10 +139,9 @@ async fn report(
             pb::complete_shard_request::Outcome::Failure(pb::ShardFailure::from(e))
         }
     };
-    // Each try is built afresh: the worker id changes if the poll loop registered again.
     let send = || {
         let req = pb::CompleteShardRequest {
-            worker_id: ctx.worker_id().into(),
+            worker_id: holder.clone().into(),
             shard_id: key.shard_id.clone().into(),
             attempt: key.attempt,
             outcome: Some(outcome.clone()),
@@ -145,9 +151,9 @@ async fn report(
     };
     let sending = send
         .retry(REPORT.builder())
-        // NotFound: the coordinator forgot this worker; the poll loop re-registers and the
-        // next try carries the new id.
-        .when(|s: &tonic::Status| transient(s.code()) || s.code() == Code::NotFound)
+        // Not NotFound: the coordinator forgot the lease's holder, so the lease is gone with it
+        // (the poll loop registers again and gets new leases).
+        .when(|s: &tonic::Status| transient(s.code()))
         .notify(|s, _| {
             warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
         });

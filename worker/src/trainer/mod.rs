@@ -10,8 +10,8 @@
 //! thread; meanwhile the loop keeps polling with the round named, which extends its lease.
 //!
 //! Everything follows one cancellation token: cancelling it (SIGTERM) stops the fine-tuning
-//! between iterations and hands the round back as a retryable failure, so the next trainer
-//! takes it at once instead of after the lease expires. A revoked lease (it expired and was
+//! between iterations and hands the round back (a `HandBack`, no failed attempt), so the next
+//! trainer takes it at once instead of after the lease expires. A revoked lease (it expired and was
 //! granted again) stops the work the same way, without a report: the round is someone
 //! else's now.
 
@@ -379,23 +379,31 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         if revoked {
             return Ok(());
         }
-        let reason = match &outcome {
-            TrainerError::Cancelled => "trainer shutting down: round handed back".to_string(),
-            e => format!("{e}"),
+        let (reason, report) = match &outcome {
+            // Stopping is no failed attempt: a hand-back.
+            TrainerError::Cancelled => {
+                let reason = "trainer shutting down: round handed back".to_string();
+                let back = pb::HandBack {
+                    reason: reason.clone(),
+                };
+                (
+                    reason,
+                    pb::complete_training_round_request::Outcome::HandBack(back),
+                )
+            }
+            e => {
+                let failure = pb::ShardFailure {
+                    retryable: e.retryable(),
+                    reason: e.to_string(),
+                };
+                (
+                    failure.reason.clone(),
+                    pb::complete_training_round_request::Outcome::Failure(failure),
+                )
+            }
         };
         warn!(round = %id, reason = %reason, "round not trained");
-        if let Err(e) = self
-            .complete(
-                worker,
-                &id,
-                attempt,
-                pb::complete_training_round_request::Outcome::Failure(pb::ShardFailure {
-                    retryable: outcome.retryable(),
-                    reason: reason.clone(),
-                }),
-            )
-            .await
-        {
+        if let Err(e) = self.complete(worker, &id, attempt, report).await {
             warn!(round = %id, cause = %e, "reporting the round's failure failed");
             return Ok(());
         }

@@ -186,9 +186,11 @@ impl Store {
         limit: u32,
         after: Option<(i64, String)>,
     ) -> Result<Vec<BatchRow>> {
-        let (ms, id) = after.unwrap_or((i64::MAX, String::new()));
+        // No `after`: from the newest. Otherwise strictly after (created_ms, id) in the
+        // page order, whatever the id (an empty one included).
+        let (ms, id) = after.map_or((None, String::new()), |(ms, id)| (Some(ms), id));
         let sql = format!(
-            "{BATCH_SELECT} WHERE (b.created_ms < ?1 OR (b.created_ms = ?1 AND b.id < ?2) OR ?2 = '')
+            "{BATCH_SELECT} WHERE (?1 IS NULL OR b.created_ms < ?1 OR (b.created_ms = ?1 AND b.id < ?2))
              ORDER BY b.created_ms DESC, b.id DESC LIMIT ?3"
         );
         let rows = sqlx::query(sqlx::AssertSqlSafe(sql))

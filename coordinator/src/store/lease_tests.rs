@@ -1,0 +1,152 @@
+//! Lease transitions of the store: a failed scene takes its leased shards with it, and
+//! hand-backs are no failed attempts. And ListBatches' pages.
+
+use super::corruption_tests::{batch, results, scene};
+use crate::ids::{PolicyVersion, WorkerId};
+use crate::store::Store;
+use crate::store::leases::FailureOutcome;
+use crate::store::policies::sha256_hex;
+use crate::store::workers::Role;
+
+const NOW: i64 = 1_000_000;
+const LEASE_MS: i64 = 60_000;
+
+async fn store_with_batch(agents: usize) -> (tempfile::TempDir, Store, WorkerId, WorkerId) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = Store::open(&dir.path().join("l.db")).await.expect("open");
+    let version = PolicyVersion("replay".into());
+    let manifest = r#"{"kind":"scripted","ego":"replay"}"#;
+    store
+        .register_policy(&version, manifest, b"r", &sha256_hex(b"r"), None, NOW)
+        .await
+        .expect("policy");
+    let a = store
+        .register_worker(Role::Search, 1, "a", 1, NOW)
+        .await
+        .expect("a");
+    let b = store
+        .register_worker(Role::Search, 1, "b", 1, NOW)
+        .await
+        .expect("b");
+    store
+        .insert_batch(&batch(&version, "k", vec![scene(agents)], None), NOW)
+        .await
+        .expect("batch");
+    (dir, store, a, b)
+}
+
+async fn status(store: &Store, shard: i64) -> String {
+    sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
+        .bind(shard)
+        .fetch_one(store.pool())
+        .await
+        .expect("status")
+}
+
+#[tokio::test]
+async fn a_failed_scene_cancels_its_leased_shards_and_stores_none_of_their_results() {
+    let (_dir, store, a, b) = store_with_batch(1).await;
+    let la = store.lease_shards(&a, 1, NOW, LEASE_MS).await.expect("a")[0].clone();
+    let lb = store.lease_shards(&b, 1, NOW, LEASE_MS).await.expect("b")[0].clone();
+    let failed = store
+        .fail_shard(&a, la.shard, la.attempt, false, "bad input", 3, NOW + 1)
+        .await
+        .expect("fail");
+    assert_eq!(failed, FailureOutcome::Failed);
+    assert_eq!(status(&store, lb.shard.0).await, "cancelled");
+    // Its holder learns at its next poll, and its results go nowhere.
+    let (revoked, _) = store
+        .poll(&b, &[lb.shard], 0, NOW + 2, LEASE_MS)
+        .await
+        .expect("poll");
+    assert_eq!(revoked, vec![lb.shard]);
+    let span = store.shard_span(lb.shard).await.expect("span");
+    let done = store
+        .complete_shard(&b, lb.shard, lb.attempt, span, results(&lb), NOW + 3)
+        .await
+        .expect("complete");
+    assert!(done.discarded && done.inserted == 0, "{done:?}");
+    let rows: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM combination_results")
+        .fetch_one(store.pool())
+        .await
+        .expect("rows");
+    assert_eq!(rows, 0);
+}
+
+#[tokio::test]
+async fn hand_backs_are_not_failed_attempts() {
+    let (_dir, store, a, _) = store_with_batch(0).await;
+    let max_attempts = 3;
+    for i in 0..2 * max_attempts {
+        let l = store
+            .lease_shards(&a, 1, NOW, LEASE_MS)
+            .await
+            .expect("lease")[0]
+            .clone();
+        assert_eq!(l.attempt, i + 1, "attempts count leases");
+        let back = store
+            .hand_back_shard(&a, l.shard, l.attempt, "stopping", NOW)
+            .await
+            .expect("hand back");
+        assert_eq!(back, FailureOutcome::Requeued);
+        assert_eq!(status(&store, l.shard.0).await, "pending");
+        // A second hand-back of the same lease is stale.
+        let again = store
+            .hand_back_shard(&a, l.shard, l.attempt, "stopping", NOW)
+            .await
+            .expect("again");
+        assert_eq!(again, FailureOutcome::Stale);
+    }
+    // Failed attempts still count, from the first one on.
+    for i in 1..=max_attempts {
+        let l = store
+            .lease_shards(&a, 1, NOW, LEASE_MS)
+            .await
+            .expect("lease")[0]
+            .clone();
+        let out = store
+            .fail_shard(&a, l.shard, l.attempt, true, "crash", max_attempts, NOW)
+            .await
+            .expect("fail");
+        let expected = if i < max_attempts {
+            FailureOutcome::Requeued
+        } else {
+            FailureOutcome::Failed
+        };
+        assert_eq!(out, expected, "failed attempt {i}");
+    }
+    // And so do expired leases (the reaper), which are no hand-backs.
+    let (_dir, store, a, _) = store_with_batch(0).await;
+    for i in 1..=max_attempts {
+        store
+            .lease_shards(&a, 1, NOW, LEASE_MS)
+            .await
+            .expect("lease");
+        let reaped = store
+            .reap_expired(NOW + LEASE_MS + 1, max_attempts)
+            .await
+            .expect("reap");
+        assert_eq!(reaped.failed.len(), usize::from(i == max_attempts), "{i}");
+    }
+}
+
+/// A page token whose id is empty (a client building one by hand from a timestamp) continues
+/// after that time; it must not start over from the newest batch.
+#[tokio::test]
+async fn a_page_token_with_an_empty_id_continues_after_its_time() {
+    let (_dir, store, _, _) = store_with_batch(0).await;
+    let version = PolicyVersion("replay".into());
+    store
+        .insert_batch(&batch(&version, "newer", vec![scene(0)], None), NOW + 10)
+        .await
+        .expect("newer batch");
+    let all = store.list_batches(10, None).await.expect("all");
+    assert_eq!(all.len(), 2);
+    assert_eq!(all[0].created_ms, NOW + 10, "newest first");
+    let after = store
+        .list_batches(10, Some((NOW + 10, String::new())))
+        .await
+        .expect("page");
+    let ids: Vec<_> = after.iter().map(|b| b.id.clone()).collect();
+    assert_eq!(ids, vec![all[1].id.clone()]);
+}

@@ -1,0 +1,146 @@
+//! The WAL stays bounded while a reader never lets go: two connections take turns holding read
+//! snapshots, each opened before the other closes (a dashboard refreshing, Datasette serving
+//! two users), while shards of results are written and a checkpoint pass runs every 50 ms.
+//! Passive checkpoints alone cannot reset the WAL under such a reader (the control arm shows
+//! it growing past the bound); with truncation past the threshold it stays below
+//! `threshold + 4 MiB` (one pass's writes here are well under 4 MiB).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
+
+use super::corruption_tests::{batch, complete, scene};
+use crate::ids::PolicyVersion;
+use crate::store::Store;
+use crate::store::policies::sha256_hex;
+use crate::store::workers::Role;
+
+const NOW: i64 = 1_000_000;
+
+/// Writes `scenes` scenes of 2^10 results each with readers overlapping all along and a
+/// checkpoint pass (truncating above `threshold`) every 50 ms; returns the largest WAL size
+/// seen after a pass.
+async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("wal.db");
+    let store = Store::open(&path).await.expect("open");
+    let version = PolicyVersion("replay".into());
+    let manifest = r#"{"kind":"scripted","ego":"replay"}"#;
+    store
+        .register_policy(&version, manifest, b"r", &sha256_hex(b"r"), None, NOW)
+        .await
+        .expect("policy");
+    let worker = store
+        .register_worker(Role::Search, 1, "w", 1, NOW)
+        .await
+        .expect("worker");
+    let mut b = batch(
+        &version,
+        "wal",
+        (0..scenes).map(|_| scene(10)).collect(),
+        None,
+    );
+    b.shard_size = 256;
+    store.insert_batch(&b, NOW).await.expect("batch");
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let readers = SqlitePoolOptions::new()
+        .max_connections(2)
+        .connect_with(SqliteConnectOptions::new().filename(&path).read_only(true))
+        .await
+        .expect("readers");
+    // Two snapshots alternate, each taken before the other is released: at every moment one
+    // reader holds a snapshot, as a dashboard that never stops would.
+    let reader = tokio::spawn({
+        let (stop, readers) = (stop.clone(), readers.clone());
+        async move {
+            let mut held = readers.begin().await.expect("begin");
+            let mut reads = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                let mut next = readers.begin().await.expect("begin");
+                let _: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM combination_results")
+                    .fetch_one(&mut *next)
+                    .await
+                    .expect("read");
+                tokio::time::sleep(Duration::from_millis(5)).await;
+                held.commit().await.expect("end snapshot");
+                held = next;
+                reads += 1;
+            }
+            held.commit().await.expect("end snapshot");
+            reads
+        }
+    });
+    let peak = Arc::new(AtomicU64::new(0));
+    let checkpointer = tokio::spawn({
+        let (stop, store, peak) = (stop.clone(), store.clone(), peak.clone());
+        async move {
+            while !stop.load(Ordering::Relaxed) {
+                let p = store.checkpoint(threshold).await.expect("checkpoint");
+                peak.fetch_max(p.wal_bytes, Ordering::Relaxed);
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    });
+    loop {
+        let leases = store
+            .lease_shards(&worker, 8, NOW, 60_000)
+            .await
+            .expect("lease");
+        if leases.is_empty() {
+            break;
+        }
+        for l in &leases {
+            complete(&store, &worker, l).await;
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    checkpointer.await.expect("checkpointer");
+    let reads = reader.await.expect("reader");
+    assert!(reads > 10, "the reader kept reading ({reads} snapshots)");
+    let stored: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM combination_results")
+        .fetch_one(store.pool())
+        .await
+        .expect("count");
+    assert_eq!(stored, (scenes << 10) as i64);
+    readers.close().await;
+    store.close().await;
+    peak.load(Ordering::Relaxed)
+}
+
+/// The light run: about 20 000 results and a 2 MiB threshold.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_wal_stays_bounded_under_a_reader_that_never_stops() {
+    const THRESHOLD: u64 = 2 << 20;
+    const BOUND: u64 = THRESHOLD + (4 << 20);
+    let passive = peak_wal(20, u64::MAX).await;
+    assert!(
+        passive > BOUND,
+        "control: passive checkpoints alone reach {passive} bytes, not past {BOUND}: \
+         the reader does not hold the WAL"
+    );
+    let bounded = peak_wal(20, THRESHOLD).await;
+    assert!(
+        bounded < BOUND,
+        "WAL peaked at {bounded} bytes (bound {BOUND})"
+    );
+}
+
+/// The acceptance run: 102 400 results with the coordinator's own threshold.
+/// `cargo test -p drfsearch-coordinator --release --lib wal_bound_100k -- --ignored --nocapture`
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "heavy: 100 000 results (about a minute in release)"]
+async fn wal_bound_100k() {
+    let threshold = super::WAL_TRUNCATE_BYTES;
+    let bound = threshold + (4 << 20);
+    let passive = peak_wal(100, u64::MAX).await;
+    let bounded = peak_wal(100, threshold).await;
+    println!("peak WAL: passive only {passive} bytes, truncating above {threshold}: {bounded}");
+    assert!(passive > bound, "control: {passive}");
+    assert!(
+        bounded < bound,
+        "WAL peaked at {bounded} bytes (bound {bound})"
+    );
+}
