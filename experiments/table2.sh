@@ -24,7 +24,15 @@ REQUIRE_RULE=${REQUIRE_RULE:-1}
 cargo build --release --quiet
 bin=${CARGO_TARGET_DIR:-target}/release/drfsearch
 mkdir -p "$out"
-step() { echo "== $*" >&2; }
+# Each step says where the experiment is and how long it has run; the commands themselves show
+# a bar on a terminal and, in a log (stderr not a terminal), a line every ~10 s with
+# done/total, rate and time left.
+steps=7 done_steps=0 started=$SECONDS
+step() {
+    done_steps=$((done_steps + 1))
+    local t=$((SECONDS - started))
+    printf '== [%d/%d, %dm%02ds] %s\n' "$done_steps" "$steps" $((t / 60)) $((t % 60)) "$*" >&2
+}
 
 step "datasets: $TRAIN_SCENES training scenes (seed 101), $HELDOUT_SCENES held-out scenes (seed 202)"
 $bin synth --scenes "$TRAIN_SCENES" --seed 101 --out "$out/train.zarr" --overwrite
@@ -67,3 +75,5 @@ for a in base control; do
             | tee "$out/table2-$a-vs-retrained-aggressive-$fraction.txt"
     done
 done
+t=$((SECONDS - started))
+printf '== done in %dm%02ds: %s\n' $((t / 60)) $((t % 60)) "$out" >&2

@@ -69,8 +69,7 @@ impl ScenarioArgs {
     /// Opens the dataset and cuts the scenario window.
     pub fn load(&self) -> anyhow::Result<Scenario> {
         let path = self.dataset_path()?;
-        let ds = ZarrDataset::open(&path)
-            .with_context(|| format!("opening dataset {}", path.display()))?;
+        let ds = crate::dataset::open("--data", &path)?;
         let scene = ds
             .load_scene(self.scene)
             .with_context(|| format!("loading scene {}", self.scene))?;

@@ -7,12 +7,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 use drfsearch_sim::augment::{
-    AugmentConfig, AugmentSummary, BehaviourSet, CriticalPick, DrfEgo, demonstrate_all,
+    AugmentConfig, AugmentSummary, BehaviourSet, CriticalPick, DrfEgo, demonstrate_all_with,
     write_demonstrations,
 };
 use drfsearch_sim::ids::TrackId;
 use drfsearch_sim::search::SelectionConfig;
-use drfsearch_sim::zarr::ZarrDataset;
 use serde_json::json;
 
 use crate::common::{Steps, table};
@@ -128,8 +127,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     anyhow::ensure!(!picks.is_empty(), "no critical picks to replay");
     let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
-    let dataset =
-        ZarrDataset::open(&path).with_context(|| format!("opening dataset {}", path.display()))?;
+    let dataset = crate::dataset::open("--data", &path)?;
     let cfg = AugmentConfig {
         history: args.history,
         require_rule: args.require_rule,
@@ -141,8 +139,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..AugmentConfig::default()
     };
     let started = Instant::now();
-    let sp = Progress::spinner(&format!("replaying {} picks", picks.len()));
-    let demos = demonstrate_all(&dataset, &picks, &ego, &cfg)?;
+    let sp = Progress::bar(picks.len() as u64, "demonstrations");
+    let demos = demonstrate_all_with(&dataset, &picks, &ego, &cfg, &|| sp.inc(1))?;
     let summary = AugmentSummary::of(&demos);
     let written = if summary.accepted > 0 {
         Some(write_demonstrations(

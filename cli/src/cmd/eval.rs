@@ -15,9 +15,9 @@ use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::SelectionConfig;
 use drfsearch_sim::zarr::ZarrDataset;
-use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy};
+use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy_with};
 use drfsearch_worker::policy::table::{
-    Column, Comparison, PickId, Table2, TableConfig, TableWindow, evaluate_windows,
+    Column, Comparison, PickId, Table2, TableConfig, TableWindow, evaluate_windows_with,
 };
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
 
@@ -109,7 +109,7 @@ fn policies(args: &Args) -> anyhow::Result<Vec<IlPolicy>> {
 }
 
 fn open(path: &Path) -> anyhow::Result<ZarrDataset> {
-    ZarrDataset::open(path).with_context(|| format!("opening dataset {}", path.display()))
+    crate::dataset::open("--data", path)
 }
 
 /// The validators' thresholds, with the aggressive-driving rule from the flags.
@@ -147,7 +147,11 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     );
     let mut columns = Vec::new();
     for p in policies(args)? {
-        let s = evaluate_policy(&p, &scenarios, &metrics_config(args), args.batch)?;
+        let pb = Progress::bar(scenarios.len() as u64, &format!("{} log replay", p.name()));
+        let s = evaluate_policy_with(&p, &scenarios, &metrics_config(args), args.batch, &mut |n| {
+            pb.inc(n as u64)
+        })?;
+        pb.finish_and_clear();
         columns.push((p.name(), s));
     }
     if args.json {
@@ -238,12 +242,11 @@ fn run_table2(args: &Args, data: &Path, picks: &Path) -> anyhow::Result<()> {
     };
     let mut outcomes = Vec::new();
     for p in policies(args)? {
-        let pb = Progress::spinner(&format!(
-            "{}: {} windows, log-replay and critical",
-            p.name(),
-            windows.len()
-        ));
-        let o = evaluate_windows(&p, &windows, &cfg)?;
+        let pb = Progress::bar(
+            2 * windows.len() as u64,
+            &format!("{} log replay and critical", p.name()),
+        );
+        let o = evaluate_windows_with(&p, &windows, &cfg, &mut |n| pb.inc(n as u64))?;
         pb.finish_and_clear();
         outcomes.push(o);
     }

@@ -153,9 +153,9 @@ fn dataset_path(args: &Args, picks: &[(CriticalPick, Origin)]) -> anyhow::Result
 pub fn run(args: Args) -> anyhow::Result<()> {
     // Every input is checked before anything is unrolled.
     drfsearch_export::files::check_output(&args.out, args.overwrite)?;
-    let text = std::fs::read_to_string(&args.picks).with_context(|| {
-        format!(
-            "--picks {}: expected a JSON file of critical picks",
+    let text = std::fs::read_to_string(&args.picks).map_err(|e| {
+        anyhow::anyhow!(
+            "--picks {}: expected a JSON file of critical picks: {e}",
             args.picks.display()
         )
     })?;

@@ -222,6 +222,18 @@ pub fn demonstrate_all(
     ego: &DrfEgo,
     cfg: &AugmentConfig,
 ) -> Result<Vec<Demonstration>, AugmentError> {
+    demonstrate_all_with(dataset, picks, ego, cfg, &|| {})
+}
+
+/// [`demonstrate_all`], calling `on_done` once per finished demonstration (from the worker
+/// threads, in any order): for progress reports.
+pub fn demonstrate_all_with(
+    dataset: &ZarrDataset,
+    picks: &[CriticalPick],
+    ego: &DrfEgo,
+    cfg: &AugmentConfig,
+    on_done: &(dyn Fn() + Sync),
+) -> Result<Vec<Demonstration>, AugmentError> {
     let path = dataset.path().to_path_buf();
     let mut scenes = BTreeMap::new();
     for p in picks {
@@ -261,7 +273,11 @@ pub fn demonstrate_all(
     picks
         .par_iter()
         .zip(resolved)
-        .map(|(p, r)| demonstrate(p, r, ego, cfg))
+        .map(|(p, r)| {
+            let d = demonstrate(p, r, ego, cfg);
+            on_done();
+            d
+        })
         .collect()
 }
 

@@ -174,7 +174,8 @@ impl CriticalPick {
             origin: origin.to_string(),
             message,
         };
-        let value: Value = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
+        let value: Value = serde_json::from_str(text)
+            .map_err(|e| bad(format!("expected a JSON file of critical picks: {e}")))?;
         let list = |v: Value| -> Result<Vec<CriticalPick>, PickError> {
             let Value::Array(items) = v else {
                 return Err(bad("expected a list of picks".into()));
@@ -244,7 +245,7 @@ impl CriticalPick {
     pub fn load(path: &std::path::Path) -> Result<Vec<CriticalPick>, PickError> {
         let text = std::fs::read_to_string(path).map_err(|e| PickError::Parse {
             origin: path.display().to_string(),
-            message: e.to_string(),
+            message: format!("expected a JSON file of critical picks: {e}"),
         })?;
         Self::parse_json(&text, &path.display().to_string())
     }

@@ -37,6 +37,18 @@ pub fn evaluate_policy(
     cfg: &MetricsConfig,
     batch: usize,
 ) -> Result<Summary, Error> {
+    evaluate_policy_with(policy, scenarios, cfg, batch, &mut |_| {})
+}
+
+/// [`evaluate_policy`], calling `on_unrolled(n)` after each batch of `n` scenarios: for
+/// progress reports.
+pub fn evaluate_policy_with(
+    policy: &dyn EgoPolicy,
+    scenarios: &[Scenario],
+    cfg: &MetricsConfig,
+    batch: usize,
+    on_unrolled: &mut dyn FnMut(usize),
+) -> Result<Summary, Error> {
     let mut all = Vec::with_capacity(scenarios.len());
     for chunk in scenarios.chunks(batch.max(1)) {
         let mut inst: Vec<Instance<'_>> = chunk.iter().map(Instance::log_replay).collect();
@@ -44,6 +56,7 @@ pub fn evaluate_policy(
         for (s, r) in chunk.iter().zip(&rs) {
             all.push(metrics::evaluate(s, r, cfg));
         }
+        on_unrolled(chunk.len());
     }
     Ok(Summary::of(&all))
 }

@@ -258,6 +258,17 @@ pub fn evaluate_windows(
     windows: &[TableWindow],
     cfg: &TableConfig,
 ) -> Result<PolicyOutcomes, TableError> {
+    evaluate_windows_with(policy, windows, cfg, &mut |_| {})
+}
+
+/// [`evaluate_windows`], calling `on_unrolled(n)` after each batch with the number of unrolls
+/// it finished (two per window: log replay and critical): for progress reports.
+pub fn evaluate_windows_with(
+    policy: &dyn EgoPolicy,
+    windows: &[TableWindow],
+    cfg: &TableConfig,
+    on_unrolled: &mut dyn FnMut(usize),
+) -> Result<PolicyOutcomes, TableError> {
     if cfg.batch == 0 {
         return Err(TableError::Batch);
     }
@@ -304,6 +315,7 @@ pub fn evaluate_windows(
                 Setting::Critical => out.critical.push(flags),
             }
         }
+        on_unrolled(chunk.len());
     }
     Ok(out)
 }
