@@ -27,7 +27,11 @@ fn ok(out: Output) -> String {
 }
 
 fn fails(out: Output) -> String {
-    assert!(!out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        !out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
@@ -35,13 +39,31 @@ fn fails(out: Output) -> String {
 fn picks(dir: &Path) -> (PathBuf, PathBuf) {
     let data = dir.join("synth.zarr");
     ok(drfsearch(
-        &["synth", "--scenes", "2", "--seed", "5", "--out", "synth.zarr"],
+        &[
+            "synth",
+            "--scenes",
+            "2",
+            "--seed",
+            "5",
+            "--out",
+            "synth.zarr",
+        ],
         dir,
     ));
     ok(drfsearch(
         &[
-            "critical", "--data", "synth.zarr", "--agents", "3", "--allow-fewer", "--starts",
-            "10", "--steps", "20", "--out", "picks.json",
+            "critical",
+            "--data",
+            "synth.zarr",
+            "--agents",
+            "3",
+            "--allow-fewer",
+            "--starts",
+            "10",
+            "--steps",
+            "20",
+            "--out",
+            "picks.json",
         ],
         dir,
     ));
@@ -71,7 +93,15 @@ fn critical_picks_export_to_both_formats_with_an_index() {
 
     // The dataset comes from the picks file: no --data needed.
     ok(drfsearch(
-        &["export", "--picks", "picks.json", "--format", "xosc", "--out", "xosc"],
+        &[
+            "export",
+            "--picks",
+            "picks.json",
+            "--format",
+            "xosc",
+            "--out",
+            "xosc",
+        ],
         dir,
     ));
     let index: serde_json::Value =
@@ -83,14 +113,26 @@ fn critical_picks_export_to_both_formats_with_an_index() {
     for f in files {
         let name = f["file"].as_str().expect("file");
         let xml = std::fs::read_to_string(dir.join("xosc").join(name)).expect("xosc");
-        assert!(xml.contains("<FileHeader revMajor=\"1\" revMinor=\"2\""), "{name}");
+        assert!(
+            xml.contains("<FileHeader revMajor=\"1\" revMinor=\"2\""),
+            "{name}"
+        );
         assert_eq!(f["provenance"]["ego_trajectory"], "simulated");
     }
 
     ok(drfsearch(
         &[
-            "export", "--picks", "picks.json", "--only", "0", "--format", "scenarionet",
-            "--ego-trajectory", "logged", "--out", "sn",
+            "export",
+            "--picks",
+            "picks.json",
+            "--only",
+            "0",
+            "--format",
+            "scenarionet",
+            "--ego-trajectory",
+            "logged",
+            "--out",
+            "sn",
         ],
         dir,
     ));
@@ -98,7 +140,11 @@ fn critical_picks_export_to_both_formats_with_an_index() {
     assert_eq!(names.len(), 4, "{names:?}");
     assert!(names.contains(&"dataset_summary.pkl".to_string()));
     assert!(names.contains(&"dataset_mapping.pkl".to_string()));
-    assert!(names.iter().any(|n| n.starts_with("sd_drfsearch_") && n.ends_with(".pkl")));
+    assert!(
+        names
+            .iter()
+            .any(|n| n.starts_with("sd_drfsearch_") && n.ends_with(".pkl"))
+    );
 }
 
 #[test]
@@ -115,7 +161,8 @@ fn bad_input_names_the_flag_or_file_and_writes_nothing() {
 
     let e = fails(export(&["--picks", "picks.json", "--format", "opendrive"]));
     assert!(
-        e.contains("--format") && e.contains("unknown format `opendrive`: expected xosc or scenarionet"),
+        e.contains("--format")
+            && e.contains("unknown format `opendrive`: expected xosc or scenarionet"),
         "{e}"
     );
 
@@ -125,7 +172,12 @@ fn bad_input_names_the_flag_or_file_and_writes_nothing() {
     let agents = doc["picks"][0]["agents"].as_array().expect("agents").len();
     doc["picks"][0]["combination"] = (1u64 << agents).into();
     std::fs::write(dir.join("bad-combination.json"), doc.to_string()).expect("write");
-    let e = fails(export(&["--picks", "bad-combination.json", "--format", "xosc"]));
+    let e = fails(export(&[
+        "--picks",
+        "bad-combination.json",
+        "--format",
+        "xosc",
+    ]));
     assert!(
         e.contains("bad-combination.json: pick 0")
             && e.contains(&format!(
@@ -138,24 +190,49 @@ fn bad_input_names_the_flag_or_file_and_writes_nothing() {
 
     // Another dataset than the one the picks were searched on.
     ok(drfsearch(
-        &["synth", "--scenes", "2", "--seed", "6", "--out", "other.zarr"],
+        &[
+            "synth",
+            "--scenes",
+            "2",
+            "--seed",
+            "6",
+            "--out",
+            "other.zarr",
+        ],
         dir,
     ));
-    let e = fails(export(&["--picks", "picks.json", "--data", "other.zarr", "--format", "xosc"]));
+    let e = fails(export(&[
+        "--picks",
+        "picks.json",
+        "--data",
+        "other.zarr",
+        "--format",
+        "xosc",
+    ]));
     assert!(
         e.contains("--data other.zarr: not the dataset the picks name"),
         "{e}"
     );
 
     // Another policy than the one the picks were searched against.
-    let e = fails(export(&["--picks", "picks.json", "--ego", "stop", "--format", "xosc"]));
+    let e = fails(export(&[
+        "--picks",
+        "picks.json",
+        "--ego",
+        "stop",
+        "--format",
+        "xosc",
+    ]));
     assert!(e.contains("searched against `replay`"), "{e}");
 
     // An existing output is kept.
     std::fs::create_dir(dir.join("out")).expect("mkdir");
     std::fs::write(dir.join("out/mine.txt"), "keep me").expect("write");
     let e = fails(export(&["--picks", "picks.json", "--format", "xosc"]));
-    assert!(e.contains("out: exists (pass --overwrite to replace it)"), "{e}");
+    assert!(
+        e.contains("out: exists (pass --overwrite to replace it)"),
+        "{e}"
+    );
     assert_eq!(entries(&dir.join("out")), ["mine.txt"]);
     std::fs::remove_dir_all(dir.join("out")).expect("rm");
 

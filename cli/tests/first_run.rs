@@ -93,14 +93,20 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
 
     let out = run(&exe, &["up", "--submit"]);
     let (stdout, stderr) = text(&out);
-    assert!(out.status.success(), "up --submit failed:\n{stdout}\n{stderr}");
+    assert!(
+        out.status.success(),
+        "up --submit failed:\n{stdout}\n{stderr}"
+    );
     assert!(
         stderr.starts_with(
             "no Lyft sample found; using 60 synthetic scenes, seed 101; pass --data to use yours\n"
         ),
         "{stderr}"
     );
-    assert!(stdout.contains("Succeeded: policy replay, M = 6, 40 steps"), "{stdout}");
+    assert!(
+        stdout.contains("Succeeded: policy replay, M = 6, 40 steps"),
+        "{stdout}"
+    );
     assert!(stdout.contains("Complete"), "{stdout}");
     assert!(dir.path().join("drfsearch-synth.zarr/.zgroup").is_file());
 }

@@ -48,23 +48,46 @@ fn num(v: f64) -> String {
     format!("{v}")
 }
 
+/// `<tag attrs>inner</tag>`.
+fn element(w: &mut W, tag: &str, attrs: &[(&str, &str)], inner: impl FnOnce(&mut W) -> Io) -> Io {
+    w.create_element(tag)
+        .with_attributes(attrs.iter().copied())
+        .write_inner_content(inner)?;
+    Ok(())
+}
+
+/// `<tag attrs/>`.
+fn empty(w: &mut W, tag: &str, attrs: &[(&str, &str)]) -> Io {
+    w.create_element(tag)
+        .with_attributes(attrs.iter().copied())
+        .write_empty()?;
+    Ok(())
+}
+
+/// `<a><b>inner</b></a>` for a chain of tags without attributes.
+fn nested(w: &mut W, tags: &[&str], inner: impl FnOnce(&mut W) -> Io) -> Io {
+    match tags.split_first() {
+        None => inner(w),
+        Some((tag, rest)) => element(w, tag, &[], |w| nested(w, rest, inner)),
+    }
+}
+
 fn write_document(w: &mut W, e: &Exported) -> Io {
     w.write_event(Event::Decl(BytesDecl::new("1.0", Some("UTF-8"), None)))?;
-    w.create_element("OpenSCENARIO")
-        .with_attribute(("xmlns:xsi", "http://www.w3.org/2001/XMLSchema-instance"))
-        .with_attribute(("xsi:noNamespaceSchemaLocation", "OpenSCENARIO.xsd"))
-        .write_inner_content(|w| {
-            file_header(w, e)?;
-            parameters(w, e)?;
-            w.create_element("CatalogLocations").write_empty()?;
-            w.create_element("RoadNetwork").write_empty()?;
-            w.create_element("Entities").write_inner_content(|w| {
-                e.entities.iter().try_for_each(|x| scenario_object(w, x))
-            })?;
-            storyboard(w, e)?;
-            Ok(())
+    let root = [
+        ("xmlns:xsi", "http://www.w3.org/2001/XMLSchema-instance"),
+        ("xsi:noNamespaceSchemaLocation", "OpenSCENARIO.xsd"),
+    ];
+    element(w, "OpenSCENARIO", &root, |w| {
+        file_header(w, e)?;
+        parameters(w, e)?;
+        empty(w, "CatalogLocations", &[])?;
+        empty(w, "RoadNetwork", &[])?;
+        element(w, "Entities", &[], |w| {
+            e.entities.iter().try_for_each(|x| scenario_object(w, x))
         })?;
-    Ok(())
+        storyboard(w, e)
+    })
 }
 
 fn file_header(w: &mut W, e: &Exported) -> Io {
@@ -83,17 +106,18 @@ fn file_header(w: &mut W, e: &Exported) -> Io {
         p.policy,
         p.ego_trajectory.as_str()
     );
-    w.create_element("FileHeader")
-        .with_attribute(("revMajor", "1"))
-        .with_attribute(("revMinor", "2"))
-        .with_attribute(("date", p.created.as_str()))
-        .with_attribute(("description", description.as_str()))
-        .with_attribute((
-            "author",
-            format!("drfsearch {}", p.project_version).as_str(),
-        ))
-        .write_empty()?;
-    Ok(())
+    let author = format!("drfsearch {}", p.project_version);
+    empty(
+        w,
+        "FileHeader",
+        &[
+            ("revMajor", "1"),
+            ("revMinor", "2"),
+            ("date", &p.created),
+            ("description", &description),
+            ("author", &author),
+        ],
+    )
 }
 
 /// The provenance as parameters, in the order a reader sees them.
@@ -137,18 +161,17 @@ pub fn provenance_parameters(e: &Exported) -> Vec<(&'static str, &'static str, S
 }
 
 fn parameters(w: &mut W, e: &Exported) -> Io {
-    w.create_element("ParameterDeclarations")
-        .write_inner_content(|w| {
-            for (name, kind, value) in provenance_parameters(e) {
-                w.create_element("ParameterDeclaration")
-                    .with_attribute(("name", name))
-                    .with_attribute(("parameterType", kind))
-                    .with_attribute(("value", value.as_str()))
-                    .write_empty()?;
-            }
-            Ok(())
-        })?;
-    Ok(())
+    element(w, "ParameterDeclarations", &[], |w| {
+        provenance_parameters(e)
+            .iter()
+            .try_for_each(|(name, kind, value)| {
+                empty(
+                    w,
+                    "ParameterDeclaration",
+                    &[("name", name), ("parameterType", kind), ("value", value)],
+                )
+            })
+    })
 }
 
 /// The entity's box and class as it is declared (the first state's dimensions: an entity's
@@ -159,83 +182,83 @@ fn scenario_object(w: &mut W, x: &Entity) -> Io {
         return Ok(());
     };
     let bbox = |w: &mut W| -> Io {
-        w.create_element("BoundingBox").write_inner_content(|w| {
-            w.create_element("Center")
-                .with_attribute(("x", "0"))
-                .with_attribute(("y", "0"))
-                .with_attribute(("z", num(x.height / 2.0).as_str()))
-                .write_empty()?;
-            w.create_element("Dimensions")
-                .with_attribute(("width", num(first.width).as_str()))
-                .with_attribute(("length", num(first.length).as_str()))
-                .with_attribute(("height", num(x.height).as_str()))
-                .write_empty()?;
-            Ok(())
-        })?;
-        Ok(())
+        element(w, "BoundingBox", &[], |w| {
+            empty(
+                w,
+                "Center",
+                &[("x", "0"), ("y", "0"), ("z", &num(x.height / 2.0))],
+            )?;
+            empty(
+                w,
+                "Dimensions",
+                &[
+                    ("width", &num(first.width)),
+                    ("length", &num(first.length)),
+                    ("height", &num(x.height)),
+                ],
+            )
+        })
     };
     let properties = |w: &mut W| -> Io {
-        w.create_element("Properties").write_inner_content(|w| {
-            let mut props = vec![
-                ("drfsearch_role", x.role.as_str().to_string()),
-                ("drfsearch_class", x.class.as_str().to_string()),
+        element(w, "Properties", &[], |w| {
+            let track = x.track.map(|t| t.to_string());
+            let props = [
+                Some(("drfsearch_role", x.role.as_str())),
+                Some(("drfsearch_class", x.class.as_str())),
+                track.as_deref().map(|t| ("drfsearch_track", t)),
             ];
-            if let Some(t) = x.track {
-                props.push(("drfsearch_track", t.to_string()));
-            }
-            for (k, v) in props {
-                w.create_element("Property")
-                    .with_attribute(("name", k))
-                    .with_attribute(("value", v.as_str()))
-                    .write_empty()?;
-            }
-            Ok(())
-        })?;
-        Ok(())
+            props
+                .into_iter()
+                .flatten()
+                .try_for_each(|(k, v)| empty(w, "Property", &[("name", k), ("value", v)]))
+        })
     };
-    w.create_element("ScenarioObject")
-        .with_attribute(("name", name.as_str()))
-        .write_inner_content(|w| {
-            match vehicle_category(x.class) {
-                Some(category) => {
-                    w.create_element("Vehicle")
-                        .with_attribute(("name", name.as_str()))
-                        .with_attribute(("vehicleCategory", category))
-                        .write_inner_content(|w| {
-                            bbox(w)?;
-                            w.create_element("Performance")
-                                .with_attribute(("maxSpeed", "70"))
-                                .with_attribute(("maxAcceleration", "10"))
-                                .with_attribute(("maxDeceleration", "10"))
-                                .write_empty()?;
-                            axles(w, first)?;
-                            properties(w)
-                        })?;
-                }
-                None if x.class == AgentClass::Pedestrian => {
-                    w.create_element("Pedestrian")
-                        .with_attribute(("name", name.as_str()))
-                        .with_attribute(("mass", "80"))
-                        .with_attribute(("pedestrianCategory", "pedestrian"))
-                        .write_inner_content(|w| {
-                            bbox(w)?;
-                            properties(w)
-                        })?;
-                }
-                None => {
-                    w.create_element("MiscObject")
-                        .with_attribute(("name", name.as_str()))
-                        .with_attribute(("mass", "100"))
-                        .with_attribute(("miscObjectCategory", "none"))
-                        .write_inner_content(|w| {
-                            bbox(w)?;
-                            properties(w)
-                        })?;
-                }
+    element(
+        w,
+        "ScenarioObject",
+        &[("name", &name)],
+        |w| match vehicle_category(x.class) {
+            Some(category) => {
+                let attrs = [("name", name.as_str()), ("vehicleCategory", category)];
+                element(w, "Vehicle", &attrs, |w| {
+                    bbox(w)?;
+                    empty(
+                        w,
+                        "Performance",
+                        &[
+                            ("maxSpeed", "70"),
+                            ("maxAcceleration", "10"),
+                            ("maxDeceleration", "10"),
+                        ],
+                    )?;
+                    axles(w, first)?;
+                    properties(w)
+                })
             }
-            Ok(())
-        })?;
-    Ok(())
+            None if x.class == AgentClass::Pedestrian => {
+                let attrs = [
+                    ("name", name.as_str()),
+                    ("mass", "80"),
+                    ("pedestrianCategory", "pedestrian"),
+                ];
+                element(w, "Pedestrian", &attrs, |w| {
+                    bbox(w)?;
+                    properties(w)
+                })
+            }
+            None => {
+                let attrs = [
+                    ("name", name.as_str()),
+                    ("mass", "100"),
+                    ("miscObjectCategory", "none"),
+                ];
+                element(w, "MiscObject", &attrs, |w| {
+                    bbox(w)?;
+                    properties(w)
+                })
+            }
+        },
+    )
 }
 
 /// The OpenSCENARIO vehicle category of a Lyft class; `None` for pedestrians and unknown
@@ -254,125 +277,96 @@ pub fn vehicle_category(class: AgentClass) -> Option<&'static str> {
 
 /// Axles 30 % of the length ahead of and behind the box centre (the entity's reference point).
 fn axles(w: &mut W, s: &State) -> Io {
-    w.create_element("Axles").write_inner_content(|w| {
-        for (tag, x, steering) in [("FrontAxle", 0.3, 0.5), ("RearAxle", -0.3, 0.0)] {
-            w.create_element(tag)
-                .with_attribute(("maxSteering", num(steering).as_str()))
-                .with_attribute(("wheelDiameter", "0.7"))
-                .with_attribute(("trackWidth", num(s.width * 0.85).as_str()))
-                .with_attribute(("positionX", num(x * s.length).as_str()))
-                .with_attribute(("positionZ", "0.35"))
-                .write_empty()?;
-        }
-        Ok(())
-    })?;
-    Ok(())
+    element(w, "Axles", &[], |w| {
+        [("FrontAxle", 0.3, 0.5), ("RearAxle", -0.3, 0.0)]
+            .into_iter()
+            .try_for_each(|(tag, x, steering)| {
+                empty(
+                    w,
+                    tag,
+                    &[
+                        ("maxSteering", &num(steering)),
+                        ("wheelDiameter", "0.7"),
+                        ("trackWidth", &num(s.width * 0.85)),
+                        ("positionX", &num(x * s.length)),
+                        ("positionZ", "0.35"),
+                    ],
+                )
+            })
+    })
 }
 
 fn world_position(w: &mut W, s: &State) -> Io {
-    w.create_element("Position").write_inner_content(|w| {
-        w.create_element("WorldPosition")
-            .with_attribute(("x", num(s.x).as_str()))
-            .with_attribute(("y", num(s.y).as_str()))
-            .with_attribute(("z", "0"))
-            .with_attribute(("h", num(s.yaw).as_str()))
-            .write_empty()?;
-        Ok(())
-    })?;
-    Ok(())
+    element(w, "Position", &[], |w| {
+        empty(
+            w,
+            "WorldPosition",
+            &[
+                ("x", &num(s.x)),
+                ("y", &num(s.y)),
+                ("z", "0"),
+                ("h", &num(s.yaw)),
+            ],
+        )
+    })
 }
 
+/// Adds the entity at `add`, or deletes it.
 fn entity_action(w: &mut W, name: &str, add: Option<&State>) -> Io {
-    w.create_element("GlobalAction").write_inner_content(|w| {
-        w.create_element("EntityAction")
-            .with_attribute(("entityRef", name))
-            .write_inner_content(|w| {
-                match add {
-                    Some(s) => {
-                        w.create_element("AddEntityAction")
-                            .write_inner_content(|w| world_position(w, s))?;
-                    }
-                    None => {
-                        w.create_element("DeleteEntityAction").write_empty()?;
-                    }
-                }
-                Ok(())
-            })?;
-        Ok(())
-    })?;
-    Ok(())
+    element(w, "GlobalAction", &[], |w| {
+        element(w, "EntityAction", &[("entityRef", name)], |w| match add {
+            Some(s) => element(w, "AddEntityAction", &[], |w| world_position(w, s)),
+            None => empty(w, "DeleteEntityAction", &[]),
+        })
+    })
 }
 
-/// A trigger that fires once simulation time reaches `t` seconds.
+/// A trigger that fires once simulation time passes `t` seconds by `rule`.
 fn time_trigger(w: &mut W, tag: &str, rule: &str, t: f64) -> Io {
-    w.create_element(tag).write_inner_content(|w| {
-        w.create_element("ConditionGroup")
-            .write_inner_content(|w| {
-                w.create_element("Condition")
-                    .with_attribute(("name", "simulation time"))
-                    .with_attribute(("delay", "0"))
-                    .with_attribute(("conditionEdge", "none"))
-                    .write_inner_content(|w| {
-                        w.create_element("ByValueCondition")
-                            .write_inner_content(|w| {
-                                w.create_element("SimulationTimeCondition")
-                                    .with_attribute(("value", num(t).as_str()))
-                                    .with_attribute(("rule", rule))
-                                    .write_empty()?;
-                                Ok(())
-                            })?;
-                        Ok(())
-                    })?;
-                Ok(())
-            })?;
-        Ok(())
-    })?;
-    Ok(())
+    nested(w, &[tag, "ConditionGroup"], |w| {
+        let condition = [
+            ("name", "simulation time"),
+            ("delay", "0"),
+            ("conditionEdge", "none"),
+        ];
+        element(w, "Condition", &condition, |w| {
+            nested(w, &["ByValueCondition"], |w| {
+                empty(
+                    w,
+                    "SimulationTimeCondition",
+                    &[("value", &num(t)), ("rule", rule)],
+                )
+            })
+        })
+    })
 }
 
 fn storyboard(w: &mut W, e: &Exported) -> Io {
     let present: Vec<&Entity> = e.entities.iter().filter(|x| x.first().is_some()).collect();
-    w.create_element("Storyboard").write_inner_content(|w| {
-        w.create_element("Init").write_inner_content(|w| {
-            w.create_element("Actions").write_inner_content(|w| {
-                for x in present.iter().filter(|x| x.states[0].is_none()) {
-                    entity_action(w, &entity_name(x), None)?;
+    element(w, "Storyboard", &[], |w| {
+        nested(w, &["Init", "Actions"], |w| {
+            for x in present.iter().filter(|x| x.states[0].is_none()) {
+                entity_action(w, &entity_name(x), None)?;
+            }
+            for x in &present {
+                if let Some(s) = &x.states[0] {
+                    element(w, "Private", &[("entityRef", &entity_name(x))], |w| {
+                        nested(w, &["PrivateAction", "TeleportAction"], |w| {
+                            world_position(w, s)
+                        })
+                    })?;
                 }
-                for x in present.iter() {
-                    if let Some(s) = &x.states[0] {
-                        w.create_element("Private")
-                            .with_attribute(("entityRef", entity_name(x).as_str()))
-                            .write_inner_content(|w| {
-                                w.create_element("PrivateAction").write_inner_content(|w| {
-                                    w.create_element("TeleportAction")
-                                        .write_inner_content(|w| world_position(w, s))?;
-                                    Ok(())
-                                })?;
-                                Ok(())
-                            })?;
-                    }
-                }
-                Ok(())
-            })?;
+            }
             Ok(())
         })?;
-        w.create_element("Story")
-            .with_attribute(("name", "replay"))
-            .write_inner_content(|w| {
-                w.create_element("Act")
-                    .with_attribute(("name", "replay"))
-                    .write_inner_content(|w| {
-                        for x in &present {
-                            maneuver_group(w, e, x)?;
-                        }
-                        time_trigger(w, "StartTrigger", "greaterOrEqual", 0.0)
-                    })?;
-                Ok(())
-            })?;
-        let end = e.time(e.provenance.steps);
-        time_trigger(w, "StopTrigger", "greaterThan", end)
-    })?;
-    Ok(())
+        element(w, "Story", &[("name", "replay")], |w| {
+            element(w, "Act", &[("name", "replay")], |w| {
+                present.iter().try_for_each(|x| maneuver_group(w, e, x))?;
+                time_trigger(w, "StartTrigger", "greaterOrEqual", 0.0)
+            })
+        })?;
+        time_trigger(w, "StopTrigger", "greaterThan", e.time(e.provenance.steps))
+    })
 }
 
 /// The entity's events: added at its first frame (when not in the first), following its
@@ -390,97 +384,76 @@ fn maneuver_group(w: &mut W, e: &Exported, x: &Entity) -> Io {
         .filter_map(|(t, s)| s.as_ref().map(|s| (t, s)))
         .collect();
     let event = |w: &mut W, what: &str, at: f64, action: &dyn Fn(&mut W) -> Io| -> Io {
-        w.create_element("Event")
-            .with_attribute(("name", what))
-            .with_attribute(("priority", "parallel"))
-            .write_inner_content(|w| {
-                w.create_element("Action")
-                    .with_attribute(("name", what))
-                    .write_inner_content(|w| action(w))?;
+        element(
+            w,
+            "Event",
+            &[("name", what), ("priority", "parallel")],
+            |w| {
+                element(w, "Action", &[("name", what)], |w| action(w))?;
                 time_trigger(w, "StartTrigger", "greaterOrEqual", at)
-            })?;
-        Ok(())
+            },
+        )
     };
-    w.create_element("ManeuverGroup")
-        .with_attribute(("name", name.as_str()))
-        .with_attribute(("maximumExecutionCount", "1"))
-        .write_inner_content(|w| {
-            w.create_element("Actors")
-                .with_attribute(("selectTriggeringEntities", "false"))
-                .write_inner_content(|w| {
-                    w.create_element("EntityRef")
-                        .with_attribute(("entityRef", name.as_str()))
-                        .write_empty()?;
-                    Ok(())
-                })?;
-            w.create_element("Maneuver")
-                .with_attribute(("name", name.as_str()))
-                .write_inner_content(|w| {
-                    if first > 0 {
-                        event(w, "add", e.time(first), &|w| {
-                            entity_action(w, &name, Some(first_state))
-                        })?;
-                    }
-                    if vertices.len() >= 2 {
-                        event(w, "follow", e.time(first), &|w| {
-                            follow_trajectory(w, e, &name, &vertices)
-                        })?;
-                    }
-                    if last < e.provenance.steps {
-                        event(w, "delete", e.time(last + 1), &|w| {
-                            entity_action(w, &name, None)
-                        })?;
-                    }
-                    Ok(())
-                })?;
-            Ok(())
+    let group = [("name", name.as_str()), ("maximumExecutionCount", "1")];
+    element(w, "ManeuverGroup", &group, |w| {
+        element(w, "Actors", &[("selectTriggeringEntities", "false")], |w| {
+            empty(w, "EntityRef", &[("entityRef", &name)])
         })?;
-    Ok(())
+        element(w, "Maneuver", &[("name", &name)], |w| {
+            if first > 0 {
+                event(w, "add", e.time(first), &|w| {
+                    entity_action(w, &name, Some(first_state))
+                })?;
+            }
+            if vertices.len() >= 2 {
+                event(w, "follow", e.time(first), &|w| {
+                    follow_trajectory(w, e, &name, &vertices)
+                })?;
+            }
+            if last < e.provenance.steps {
+                event(w, "delete", e.time(last + 1), &|w| {
+                    entity_action(w, &name, None)
+                })?;
+            }
+            Ok(())
+        })
+    })
 }
 
 fn follow_trajectory(w: &mut W, e: &Exported, name: &str, vertices: &[(usize, &State)]) -> Io {
-    w.create_element("PrivateAction").write_inner_content(|w| {
-        w.create_element("RoutingAction").write_inner_content(|w| {
-            w.create_element("FollowTrajectoryAction")
-                .write_inner_content(|w| {
-                    w.create_element("TrajectoryRef").write_inner_content(|w| {
-                        w.create_element("Trajectory")
-                            .with_attribute(("name", name))
-                            .with_attribute(("closed", "false"))
-                            .write_inner_content(|w| {
-                                w.create_element("Shape").write_inner_content(|w| {
-                                    w.create_element("Polyline").write_inner_content(|w| {
-                                        for (t, s) in vertices {
-                                            w.create_element("Vertex")
-                                                .with_attribute(("time", num(e.time(*t)).as_str()))
-                                                .write_inner_content(|w| world_position(w, s))?;
-                                        }
-                                        Ok(())
-                                    })?;
-                                    Ok(())
-                                })?;
-                                Ok(())
-                            })?;
-                        Ok(())
-                    })?;
-                    w.create_element("TimeReference").write_inner_content(|w| {
-                        w.create_element("Timing")
-                            .with_attribute(("domainAbsoluteRelative", "absolute"))
-                            .with_attribute(("scale", "1"))
-                            .with_attribute(("offset", "0"))
-                            .write_empty()?;
-                        Ok(())
-                    })?;
-                    w.create_element("TrajectoryFollowingMode")
-                        .with_attribute(("followingMode", "position"))
-                        .write_empty()?;
-                    Ok(())
-                })?;
-            Ok(())
-        })?;
-        Ok(())
-    })?;
-    Ok(())
+    nested(
+        w,
+        &["PrivateAction", "RoutingAction", "FollowTrajectoryAction"],
+        |w| {
+            element(w, "TrajectoryRef", &[], |w| {
+                element(
+                    w,
+                    "Trajectory",
+                    &[("name", name), ("closed", "false")],
+                    |w| {
+                        nested(w, &["Shape", "Polyline"], |w| {
+                            vertices.iter().try_for_each(|(t, s)| {
+                                element(w, "Vertex", &[("time", &num(e.time(*t)))], |w| {
+                                    world_position(w, s)
+                                })
+                            })
+                        })
+                    },
+                )
+            })?;
+            let timing = [
+                ("domainAbsoluteRelative", "absolute"),
+                ("scale", "1"),
+                ("offset", "0"),
+            ];
+            nested(w, &["TimeReference"], |w| empty(w, "Timing", &timing))?;
+            empty(
+                w,
+                "TrajectoryFollowingMode",
+                &[("followingMode", "position")],
+            )
+        },
+    )
 }
 
 /// One vertex read back: simulation time (s), x, y, heading.

@@ -18,6 +18,7 @@ Exits 1 when a check fails.
 import copy
 import importlib.util
 import json
+import math
 import os
 import pickle
 import sys
@@ -47,6 +48,10 @@ def to_json(v):
         return [to_json(x) for x in v]
     if isinstance(v, set):
         return sorted(to_json(x) for x in v)
+    if isinstance(v, float) and not math.isfinite(v):
+        # The summaries hold -inf where there is nothing to measure (no map): JSON has no
+        # infinities.
+        return str(v)
     return v
 
 

@@ -181,8 +181,7 @@ fn starts_in(scene: &Scene, args: &Args) -> (Vec<usize>, usize) {
 }
 
 fn load_scenes(path: &Path, which: Option<&IndexList>) -> anyhow::Result<Vec<Scene>> {
-    let ds =
-        crate::dataset::open("--data", path)?;
+    let ds = crate::dataset::open("--data", path)?;
     let n = ds.num_scenes();
     let indices: Vec<usize> = match which {
         Some(list) => list.0.iter().map(|&i| i as usize).collect(),

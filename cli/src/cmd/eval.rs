@@ -148,9 +148,13 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     let mut columns = Vec::new();
     for p in policies(args)? {
         let pb = Progress::bar(scenarios.len() as u64, &format!("{} log replay", p.name()));
-        let s = evaluate_policy_with(&p, &scenarios, &metrics_config(args), args.batch, &mut |n| {
-            pb.inc(n as u64)
-        })?;
+        let s = evaluate_policy_with(
+            &p,
+            &scenarios,
+            &metrics_config(args),
+            args.batch,
+            &mut |n| pb.inc(n as u64),
+        )?;
         pb.finish_and_clear();
         columns.push((p.name(), s));
     }

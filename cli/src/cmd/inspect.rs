@@ -53,8 +53,7 @@ struct Report {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
-    let ds =
-        crate::dataset::open("dataset", &path)?;
+    let ds = crate::dataset::open("dataset", &path)?;
     let n = if args.scenes == 0 {
         ds.num_scenes()
     } else {

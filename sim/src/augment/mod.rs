@@ -21,8 +21,8 @@ pub use behaviour::{
 };
 pub use demo::{
     AugmentConfig, AugmentError, AugmentSummary, Demonstration, PROVENANCE_KEY, Provenance,
-    Rejection, SceneProvenance, demonstrate, demonstrate_all, demonstrate_all_with, demonstration_contents,
-    representable_yaw, write_demonstrations, yaw_rotation,
+    Rejection, SceneProvenance, demonstrate, demonstrate_all, demonstrate_all_with,
+    demonstration_contents, representable_yaw, write_demonstrations, yaw_rotation,
 };
 pub use ego::{DrfEgo, EgoStep, is_followed};
 pub use pick::{CriticalPick, PickError, ResolvedPick};

@@ -54,8 +54,8 @@ fn case(scene: &Scene, start: usize, policy: ScriptedEgo, ego_trajectory: EgoTra
     let r = pick
         .resolve(scene, window.history, window.future, &cfg.selection)
         .expect("pick");
-    let rollout =
-        unroll_combination(&r.scenario, &r.agents, &cfg, &policy, pick.combination).expect("unroll");
+    let rollout = unroll_combination(&r.scenario, &r.agents, &cfg, &policy, pick.combination)
+        .expect("unroll");
     let exported = Exported::new(
         &r.scenario,
         &rollout,
@@ -93,9 +93,19 @@ fn cases() -> Vec<Case> {
     let synthetic =
         Scene::from_records(0, &c.scenes[0], &c.frames, &c.agents, 0).expect("synthetic scene");
     vec![
-        case(&sample, 120, ScriptedEgo::Advance(1.2), EgoTrajectory::Simulated),
+        case(
+            &sample,
+            120,
+            ScriptedEgo::Advance(1.2),
+            EgoTrajectory::Simulated,
+        ),
         case(&sample, 40, ScriptedEgo::Replay, EgoTrajectory::Logged),
-        case(&synthetic, 10, ScriptedEgo::Advance(0.8), EgoTrajectory::Simulated),
+        case(
+            &synthetic,
+            10,
+            ScriptedEgo::Advance(0.8),
+            EgoTrajectory::Simulated,
+        ),
     ]
 }
 
@@ -119,7 +129,9 @@ fn unrolled(c: &Case) -> Vec<(String, usize, f64, f64, f64)> {
 
 fn python(env: &str, requirements: &[&[&str]], script: &str, args: &[&Path]) -> Value {
     let python = drfsearch_tests::python_env(env, requirements);
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("python").join(script);
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("python")
+        .join(script);
     let out = Command::new(python)
         .arg(&script)
         .args(args)
@@ -154,15 +166,29 @@ fn exports_pass_the_formats_own_checkers_and_read_back_pose_for_pose() {
     );
     for (c, path) in cases.iter().zip(&files) {
         let r = &xosc_report[path.to_str().expect("utf-8")];
-        assert_eq!(r["schema_errors"], Value::Array(vec![]), "{}", path.display());
-        assert_eq!(r["failed_checkers"], Value::Array(vec![]), "{}", path.display());
+        assert_eq!(
+            r["schema_errors"],
+            Value::Array(vec![]),
+            "{}",
+            path.display()
+        );
+        assert_eq!(
+            r["failed_checkers"],
+            Value::Array(vec![]),
+            "{}",
+            path.display()
+        );
         let completed = r["checkers"]
             .as_object()
             .expect("checkers")
             .values()
             .filter(|v| v["status"] == "completed")
             .count();
-        assert!(completed >= 15, "{}: {completed} checks completed", path.display());
+        assert!(
+            completed >= 15,
+            "{}: {completed} checks completed",
+            path.display()
+        );
         let trajectories = r["trajectories"].as_object().expect("trajectories");
         let mut compared = 0;
         for (name, step, x, y, yaw) in unrolled(c) {
@@ -181,7 +207,11 @@ fn exports_pass_the_formats_own_checkers_and_read_back_pose_for_pose() {
                 .find(|v| v[0].as_f64() == Some(time))
                 .unwrap_or_else(|| panic!("{entity} has no vertex at {time} s"));
             let got = [v[1].as_f64(), v[2].as_f64(), v[3].as_f64()];
-            assert_eq!(got, [Some(x), Some(y), Some(yaw)], "{entity} at step {step}");
+            assert_eq!(
+                got,
+                [Some(x), Some(y), Some(yaw)],
+                "{entity} at step {step}"
+            );
             compared += 1;
         }
         assert!(compared > 100, "{compared} poses compared");
@@ -210,7 +240,10 @@ fn exports_pass_the_formats_own_checkers_and_read_back_pose_for_pose() {
         assert_eq!(meta["combination"].as_u64(), Some(p.combination));
         let agents: Vec<String> = p.agents.iter().map(TrackId::to_string).collect();
         assert_eq!(meta["agents"], serde_json::json!(agents));
-        assert_eq!(r["metadata"]["objects_of_interest"], serde_json::json!(agents));
+        assert_eq!(
+            r["metadata"]["objects_of_interest"],
+            serde_json::json!(agents)
+        );
         let tracks = r["tracks"].as_object().expect("tracks");
         assert_eq!(tracks.len(), c.exported.entities.len());
         let mut present = std::collections::BTreeMap::<String, usize>::new();
