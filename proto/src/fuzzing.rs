@@ -185,6 +185,14 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
             driven_distance_before_intervention: 100.0,
             ego_risk: vec![1.0; 11],
             aggressive_driving: false,
+            contacts: vec![pb::Contact {
+                track_id: 101,
+                frame: 3,
+                category: pb::CollisionCategory::StoppedEgo as i32,
+                ego_speed: 0.0,
+                track_speed: 6.0,
+                off_corridor: false,
+            }],
         }),
     };
     let params = pb::DrfParams::from(&DrfParams::default());

@@ -144,6 +144,19 @@ impl OrientedBox {
     /// Length of the part of segment `p`-`q` inside this closed box (Cyrus-Beck clipping in the
     /// box's own axes).
     pub fn clip_segment_length(&self, p: Vec2, q: Vec2) -> f64 {
+        self.clip_segment(p, q)
+            .map_or(0.0, |(t0, t1)| (t1 - t0).max(0.0) * (q - p).norm())
+    }
+
+    /// Whether segment `p`-`q` shares at least one point with this closed box (touching
+    /// counts, as `shapely`'s `intersects` says).
+    pub fn meets_segment(&self, p: Vec2, q: Vec2) -> bool {
+        self.clip_segment(p, q).is_some()
+    }
+
+    /// The parameter interval `[t0, t1]` of segment `p + t (q - p)`, `t` in `[0, 1]`, inside this
+    /// closed box (Cyrus-Beck clipping in the box's own axes), or `None` when they do not meet.
+    fn clip_segment(&self, p: Vec2, q: Vec2) -> Option<(f64, f64)> {
         const EPS: f64 = 1e-9;
         let (f, l) = self.axes();
         let (hl, hw) = (0.5 * self.length + EPS, 0.5 * self.width + EPS);
@@ -155,7 +168,7 @@ impl OrientedBox {
         for (start, delta, half) in [(p0, d0, hl), (p1, d1, hw)] {
             if delta.abs() < 1e-15 {
                 if start.abs() > half {
-                    return 0.0;
+                    return None;
                 }
                 continue;
             }
@@ -166,10 +179,10 @@ impl OrientedBox {
             t0 = t0.max(ta);
             t1 = t1.min(tb);
             if t0 > t1 {
-                return 0.0;
+                return None;
             }
         }
-        (t1 - t0).max(0.0) * (q - p).norm()
+        Some((t0, t1))
     }
 }
 

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use drfsearch_sim::augment::CriticalPick;
-use drfsearch_sim::metrics::{MetricsConfig, Summary};
+use drfsearch_sim::metrics::{CollisionCategory, MetricsConfig, Summary};
 use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
@@ -167,21 +167,35 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     header.extend(columns.iter().map(|(n, _)| n.as_str()));
     let mut t = table(&header);
     type Count = fn(&Summary) -> usize;
-    let rows: [(&str, Count); 5] = [
+    let rows: [(&str, Count); 7] = [
         ("collisions front", |s| s.collision_front),
         ("collisions rear", |s| s.collision_rear),
         ("collisions side", |s| s.collision_side),
         ("off-road", |s| s.off_road),
         ("aggressive driving", |s| s.aggressive_driving),
+        ("at fault (nuPlan)", |s| s.at_fault),
+        ("at-fault collisions", |s| s.at_fault_collisions),
     ];
     for (label, get) in rows {
         let mut row = vec![label.to_string()];
         row.extend(columns.iter().map(|(_, s)| get(s).to_string()));
         t.add_row(row);
     }
+    for c in CollisionCategory::ALL {
+        let mut row = vec![format!("  {}", c.label())];
+        row.extend(columns.iter().map(|(_, s)| s.categories.get(c).to_string()));
+        t.add_row(row);
+    }
     println!("{t}");
+    println!("{CATEGORIES_NOTE}");
     Ok(())
 }
+
+/// What the at-fault rows mean, printed under both tables.
+const CATEGORIES_NOTE: &str = "at fault: scenarios with a collision the ego could have avoided \
+     (nuPlan's rule: active front, stopped track, or lateral while off its lane corridor); \
+     the categories count scenarios with a collision of each kind (each track classified once, \
+     at its first contact).";
 
 /// Reads the picks and resolves each against its scene of the dataset; every error names the
 /// picks file, the pick and the field.
@@ -280,6 +294,19 @@ fn print_table2(t: &Table2) {
         tab.add_row(cells);
     }
     println!("{tab}");
+    let mut header = vec!["collisions by category"];
+    header.extend(CollisionCategory::ALL.iter().map(CollisionCategory::label));
+    let mut tab = table(&header);
+    for row in &t.rows {
+        let mut cells = vec![row.label()];
+        cells.extend(
+            CollisionCategory::ALL
+                .iter()
+                .map(|c| row.categories.get(*c).to_string()),
+        );
+        tab.add_row(cells);
+    }
+    println!("{tab}\n{CATEGORIES_NOTE}");
 }
 
 /// Up to `max` ids, then how many more.

@@ -69,6 +69,7 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
         "off-road",
         "aggressive",
         "interventions",
+        "at fault",
     ]);
     for r in &t.rows {
         out.add_row(vec![
@@ -81,6 +82,30 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
             r.off_road.to_string(),
             r.aggressive_driving.to_string(),
             r.interventions.to_string(),
+            r.at_fault.to_string(),
+        ]);
+    }
+    let mut categories = table(&[
+        "scenarios",
+        "policy",
+        "classified",
+        "stopped ego",
+        "stopped track",
+        "active front",
+        "active rear",
+        "active lateral",
+    ]);
+    for r in &t.rows {
+        let c = r.categories.unwrap_or_default();
+        categories.add_row(vec![
+            r.scenario.clone(),
+            format!("{} {}", r.policy, r.policy_version),
+            r.classified.to_string(),
+            c.stopped_ego.to_string(),
+            c.stopped_track.to_string(),
+            c.active_front.to_string(),
+            c.active_rear.to_string(),
+            c.active_lateral.to_string(),
         ]);
     }
     let mut text = String::new();
@@ -103,6 +128,9 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
         ));
     }
     text.push_str(&out.to_string());
+    text.push_str("\ncollisions by nuPlan category (scenarios; at fault: active front, stopped track, lateral off the lane corridor)\n");
+    text.push_str(&categories.to_string());
+    text.push('\n');
     text
 }
 
@@ -117,7 +145,13 @@ pub fn table_json(t: &pb::GetCycleTableResponse) -> serde_json::Value {
                 "scenarios": r.scenarios, "collision_front": r.collision_front,
                 "collision_rear": r.collision_rear, "collision_side": r.collision_side,
                 "off_road": r.off_road, "aggressive_driving": r.aggressive_driving,
-                "interventions": r.interventions,
+                "interventions": r.interventions, "classified": r.classified,
+                "at_fault": r.at_fault, "at_fault_collisions": r.at_fault_collisions,
+                "categories": r.categories.map(|c| serde_json::json!({
+                    "stopped_ego": c.stopped_ego, "stopped_track": c.stopped_track,
+                    "active_front": c.active_front, "active_rear": c.active_rear,
+                    "active_lateral": c.active_lateral,
+                })),
             })
         })
         .collect();

@@ -102,6 +102,14 @@ fn template(steps: u32) -> pb::CombinationResult {
             driven_distance_before_intervention: 11.9,
             ego_risk: (0..n).map(|i| 1000.0 + i as f64 * 17.0).collect(),
             aggressive_driving: false,
+            contacts: vec![pb::Contact {
+                track_id: 101,
+                frame: 12,
+                category: pb::CollisionCategory::StoppedEgo as i32,
+                ego_speed: 0.0,
+                track_speed: 8.0,
+                off_corridor: false,
+            }],
         }),
     }
 }

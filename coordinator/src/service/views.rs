@@ -135,5 +135,9 @@ pub fn cycle_row(r: &CycleRow) -> pb::CycleTableRow {
         off_road: r.off_road,
         aggressive_driving: r.aggressive_driving,
         interventions: r.interventions,
+        classified: r.classified,
+        at_fault: r.at_fault,
+        at_fault_collisions: r.at_fault_collisions,
+        categories: Some(pb::CategoryCounts::from(&r.categories)),
     }
 }

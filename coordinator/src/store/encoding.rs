@@ -64,7 +64,7 @@ mod tests {
     use super::*;
     use drfsearch_sim::TrackId;
     use drfsearch_sim::geometry::CollisionKind;
-    use drfsearch_sim::metrics::{CollisionEvent, Failure, Validator};
+    use drfsearch_sim::metrics::{CollisionCategory, CollisionEvent, Contact, Failure, Validator};
 
     fn metrics() -> Metrics {
         let n = 5;
@@ -92,6 +92,14 @@ mod tests {
             driven_distance_before_intervention: 9.0,
             ego_risk: vec![1.0, 2.0, 3.0, 4.0, 5.0],
             aggressive_driving: true,
+            contacts: vec![Contact {
+                track_id: TrackId(17),
+                frame: 3,
+                category: CollisionCategory::StoppedEgo,
+                ego_speed: 0.0,
+                track_speed: 7.5,
+                off_corridor: false,
+            }],
         }
     }
 

@@ -14,7 +14,7 @@
 use std::cmp::Ordering;
 
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::metrics::{Metrics, Validator};
+use drfsearch_sim::metrics::{CollisionCategory, Metrics, Validator};
 use drfsearch_sim::search::CombinationResult;
 use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 
@@ -116,7 +116,9 @@ fn insert_queries(
                      intervention, intervention_frame, first_collision_frame,
                      first_collision_track, driven_distance, driven_distance_before_intervention,
                      max_displacement, max_distance_to_reference, metrics_pb, series_pb,
-                     shard_id, created_ms) SELECT * FROM (",
+                     shard_id, created_ms, at_fault, at_fault_collisions, stopped_ego,
+                     stopped_track, active_front, active_rear, active_lateral)
+                 SELECT * FROM (",
             );
             q.push_values(chunk, |mut row, (r, stored)| {
                 let m: &Metrics = &r.metrics;
@@ -145,7 +147,12 @@ fn insert_queries(
                     .push_bind(stored.summary.as_slice())
                     .push_bind(stored.series.as_deref())
                     .push_bind(shard)
-                    .push_bind(now);
+                    .push_bind(now)
+                    .push_bind(b(m.at_fault()))
+                    .push_bind(m.at_fault_collisions() as i64);
+                for c in CollisionCategory::ALL {
+                    row.push_bind(b(m.has_category(c)));
+                }
             });
             q.push(") WHERE EXISTS (SELECT 1 FROM shards WHERE id = ")
                 .push_bind(shard)

@@ -9,6 +9,7 @@
 //! granted attempt can complete or fail it; anything else is *stale* and changes nothing, so a
 //! trainer that was presumed dead cannot overwrite its successor's outcome.
 
+use drfsearch_sim::metrics::CategoryCounts;
 use sqlx::{Row, SqliteConnection};
 
 use super::Store;
@@ -163,6 +164,15 @@ pub struct CycleRow {
     pub off_road: u32,
     pub aggressive_driving: u32,
     pub interventions: u32,
+    /// Scenarios whose results carry nuPlan's classification (all but results stored before
+    /// it existed).
+    pub classified: u32,
+    /// Scenarios with a collision the ego could have avoided.
+    pub at_fault: u32,
+    /// At-fault collisions, one per track and scenario.
+    pub at_fault_collisions: u32,
+    /// Scenarios with a collision of each nuPlan category.
+    pub categories: CategoryCounts,
 }
 
 const ROUND_SELECT: &str = "
@@ -551,7 +561,9 @@ impl Store {
     pub async fn cycle_table(&self, round: &RoundId) -> Result<Vec<CycleRow>> {
         let rows = sqlx::query(
             "SELECT policy, policy_version, scenario, scenarios, collision_front, collision_rear,
-                    collision_side, off_road, aggressive_driving, interventions
+                    collision_side, off_road, aggressive_driving, interventions, classified,
+                    at_fault, at_fault_collisions, stopped_ego, stopped_track, active_front,
+                    active_rear, active_lateral
              FROM cycle_table WHERE round_id = ?
              ORDER BY scenario DESC, policy DESC",
         )
@@ -574,6 +586,16 @@ impl Store {
                 off_road: n(r, "off_road"),
                 aggressive_driving: n(r, "aggressive_driving"),
                 interventions: n(r, "interventions"),
+                classified: n(r, "classified"),
+                at_fault: n(r, "at_fault"),
+                at_fault_collisions: n(r, "at_fault_collisions"),
+                categories: CategoryCounts {
+                    stopped_ego: n(r, "stopped_ego") as usize,
+                    stopped_track: n(r, "stopped_track") as usize,
+                    active_front: n(r, "active_front") as usize,
+                    active_rear: n(r, "active_rear") as usize,
+                    active_lateral: n(r, "active_lateral") as usize,
+                },
             })
             .collect())
     }

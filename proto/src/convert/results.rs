@@ -7,7 +7,9 @@
 
 use drfsearch_sim::TrackId;
 use drfsearch_sim::geometry::CollisionKind;
-use drfsearch_sim::metrics::{CollisionEvent, Failure, Metrics, Validator};
+use drfsearch_sim::metrics::{
+    CategoryCounts, CollisionCategory, CollisionEvent, Contact, Failure, Metrics, Validator,
+};
 use drfsearch_sim::search::{CombinationResult, CostTerms};
 
 use super::Violations;
@@ -43,6 +45,67 @@ fn kind_from_pb(k: i32) -> Option<CollisionKind> {
         pb::CollisionKind::Rear => Some(CollisionKind::Rear),
         pb::CollisionKind::Side => Some(CollisionKind::Side),
         pb::CollisionKind::Unspecified => None,
+    }
+}
+
+impl From<CollisionCategory> for pb::CollisionCategory {
+    fn from(c: CollisionCategory) -> Self {
+        match c {
+            CollisionCategory::StoppedEgo => pb::CollisionCategory::StoppedEgo,
+            CollisionCategory::StoppedTrack => pb::CollisionCategory::StoppedTrack,
+            CollisionCategory::ActiveFront => pb::CollisionCategory::ActiveFront,
+            CollisionCategory::ActiveRear => pb::CollisionCategory::ActiveRear,
+            CollisionCategory::ActiveLateral => pb::CollisionCategory::ActiveLateral,
+        }
+    }
+}
+
+fn category_from_pb(c: i32) -> Option<CollisionCategory> {
+    Some(match pb::CollisionCategory::try_from(c).ok()? {
+        pb::CollisionCategory::StoppedEgo => CollisionCategory::StoppedEgo,
+        pb::CollisionCategory::StoppedTrack => CollisionCategory::StoppedTrack,
+        pb::CollisionCategory::ActiveFront => CollisionCategory::ActiveFront,
+        pb::CollisionCategory::ActiveRear => CollisionCategory::ActiveRear,
+        pb::CollisionCategory::ActiveLateral => CollisionCategory::ActiveLateral,
+        pb::CollisionCategory::Unspecified => return None,
+    })
+}
+
+impl From<&Contact> for pb::Contact {
+    fn from(c: &Contact) -> Self {
+        pb::Contact {
+            track_id: c.track_id.0,
+            frame: c.frame as u32,
+            category: pb::CollisionCategory::from(c.category) as i32,
+            ego_speed: c.ego_speed,
+            track_speed: c.track_speed,
+            off_corridor: c.off_corridor,
+        }
+    }
+}
+
+impl From<&CategoryCounts> for pb::CategoryCounts {
+    fn from(c: &CategoryCounts) -> Self {
+        let n = |x: usize| u32::try_from(x).unwrap_or(u32::MAX);
+        pb::CategoryCounts {
+            stopped_ego: n(c.stopped_ego),
+            stopped_track: n(c.stopped_track),
+            active_front: n(c.active_front),
+            active_rear: n(c.active_rear),
+            active_lateral: n(c.active_lateral),
+        }
+    }
+}
+
+impl From<&pb::CategoryCounts> for CategoryCounts {
+    fn from(c: &pb::CategoryCounts) -> Self {
+        CategoryCounts {
+            stopped_ego: c.stopped_ego as usize,
+            stopped_track: c.stopped_track as usize,
+            active_front: c.active_front as usize,
+            active_rear: c.active_rear as usize,
+            active_lateral: c.active_lateral as usize,
+        }
     }
 }
 
@@ -109,6 +172,7 @@ pub fn metrics_to_pb(m: &Metrics, series: Series) -> pb::Metrics {
         driven_distance_before_intervention: m.driven_distance_before_intervention,
         ego_risk: series(&m.ego_risk),
         aggressive_driving: m.aggressive_driving,
+        contacts: m.contacts.iter().map(pb::Contact::from).collect(),
     }
 }
 
@@ -201,6 +265,12 @@ impl TryFrom<&pb::Metrics> for Metrics {
             .intervention
             .as_ref()
             .and_then(|f| failure_from_pb(f, "intervention", &mut v));
+        let contacts: Vec<Contact> = m
+            .contacts
+            .iter()
+            .enumerate()
+            .filter_map(|(i, c)| contact_from_pb(c, m.steps, &format!("contacts[{i}]"), &mut v))
+            .collect();
         v.into_result(Metrics {
             steps: m.steps as usize,
             collisions,
@@ -213,8 +283,35 @@ impl TryFrom<&pb::Metrics> for Metrics {
             driven_distance_before_intervention: m.driven_distance_before_intervention,
             ego_risk: m.ego_risk.clone(),
             aggressive_driving: m.aggressive_driving,
+            contacts,
         })
     }
+}
+
+fn contact_from_pb(c: &pb::Contact, steps: u32, path: &str, v: &mut Violations) -> Option<Contact> {
+    if c.frame > steps {
+        v.push(
+            format!("{path}.frame"),
+            format!("{} is past the last frame {steps}", c.frame),
+        );
+    }
+    v.finite(|| format!("{path}.ego_speed"), c.ego_speed);
+    v.finite(|| format!("{path}.track_speed"), c.track_speed);
+    let Some(category) = category_from_pb(c.category) else {
+        v.push(
+            format!("{path}.category"),
+            format!("unknown collision category {}", c.category),
+        );
+        return None;
+    };
+    Some(Contact {
+        track_id: TrackId(c.track_id),
+        frame: c.frame as usize,
+        category,
+        ego_speed: c.ego_speed,
+        track_speed: c.track_speed,
+        off_corridor: c.off_corridor,
+    })
 }
 
 impl From<&CostTerms> for pb::CostTerms {
@@ -324,6 +421,14 @@ pub(crate) mod tests {
                 driven_distance_before_intervention: 11.0,
                 ego_risk: (0..n).map(|i| 1000.0 * i as f64).collect(),
                 aggressive_driving: index.is_multiple_of(3),
+                contacts: vec![Contact {
+                    track_id: TrackId(101),
+                    frame: 12.min(steps),
+                    category: CollisionCategory::ActiveRear,
+                    ego_speed: 4.25,
+                    track_speed: 9.5,
+                    off_corridor: index.is_multiple_of(2),
+                }],
             },
         }
     }
@@ -350,6 +455,8 @@ pub(crate) mod tests {
         if let Some(m) = wire.metrics.as_mut() {
             m.collisions[0].frame = 50;
             m.ego_risk[3] = f64::NAN;
+            m.contacts[0].category = 9;
+            m.contacts[0].ego_speed = f64::NAN;
         }
         let v = CombinationResult::try_from(&wire)
             .expect_err("rejected")
@@ -360,7 +467,9 @@ pub(crate) mod tests {
             [
                 "results[0].cost",
                 "results[0].metrics.collisions[0].frame",
-                "results[0].metrics.ego_risk[3]"
+                "results[0].metrics.ego_risk[3]",
+                "results[0].metrics.contacts[0].ego_speed",
+                "results[0].metrics.contacts[0].category"
             ]
         );
     }

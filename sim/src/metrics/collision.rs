@@ -1,4 +1,5 @@
-//! Per-frame collision detection: the first agent in dataset order whose box meets the ego's.
+//! Per-frame collision detection: the agents whose boxes meet the ego's, the first in dataset
+//! order being l5kit's collision.
 //!
 //! This is the hot part of the metrics (every frame of every unroll checks ~100 agents), so the
 //! cheap centre-distance prefilter runs before the exact separating-axis test.
@@ -18,22 +19,20 @@ pub struct CollisionEvent {
     pub track_id: TrackId,
 }
 
-/// The collision of the ego with `agent` at `frame`, if their boxes meet.
-#[inline]
-pub(crate) fn check_agent(
-    ego: &OrientedBox,
-    agent: &AgentState,
-    frame: usize,
-) -> Option<CollisionEvent> {
-    let b = agent.bbox();
-    if !may_touch(ego, &b) || !ego.intersects(&b) {
-        return None;
-    }
-    Some(CollisionEvent {
-        kind: classify_collision(ego, &b),
+/// The l5kit collision event of `agent`, whose box is known to meet the ego's.
+pub(crate) fn event_of(ego: &OrientedBox, agent: &AgentState, frame: usize) -> CollisionEvent {
+    CollisionEvent {
+        kind: classify_collision(ego, &agent.bbox()),
         frame,
         track_id: agent.track_id,
-    })
+    }
+}
+
+/// Whether `agent`'s box meets the ego's (the prefilter first).
+#[inline]
+pub(crate) fn touches(ego: &OrientedBox, agent: &AgentState) -> bool {
+    let b = agent.bbox();
+    may_touch(ego, &b) && ego.intersects(&b)
 }
 
 /// The first agent of `agents` (dataset order) that collides with the ego box, as l5kit's
@@ -43,5 +42,8 @@ pub fn detect_collision<'a>(
     agents: impl IntoIterator<Item = &'a AgentState>,
     frame: usize,
 ) -> Option<CollisionEvent> {
-    agents.into_iter().find_map(|a| check_agent(ego, a, frame))
+    agents
+        .into_iter()
+        .find(|a| touches(ego, a))
+        .map(|a| event_of(ego, a, frame))
 }

@@ -3,15 +3,19 @@
 //! [`evaluate`] reads one [`Rollout`] against its [`Scenario`] and produces per-frame series
 //! (displacement, distance to the reference trajectory, speed difference, collisions), the
 //! verdict of every validator with the frame where it first fails, and the l5kit
-//! "intervention" view in which only the earliest failure counts. Keeping the raw series lets
-//! callers re-threshold without re-running; [`Summary`] aggregates many scenarios into the seed
-//! paper's Table 1 counts.
+//! "intervention" view in which only the earliest failure counts, and beside l5kit's collision
+//! sides nuPlan's classification of every collision into whether the ego could have avoided it
+//! (`at_fault`). Keeping the raw series lets callers re-threshold without re-running;
+//! [`Summary`] aggregates many scenarios into the seed paper's Table 1 counts.
 
+mod at_fault;
 mod collision;
+pub mod stats;
 mod summary;
 
+pub use at_fault::{AtFaultConfig, CollisionCategory, Contact, Corridor, classify};
 pub use collision::{CollisionEvent, detect_collision};
-pub use summary::Summary;
+pub use summary::{CategoryCounts, Summary};
 
 use serde::{Deserialize, Serialize};
 
@@ -19,7 +23,7 @@ use crate::DT;
 use crate::drf::{AggressiveDrivingConfig, FieldParams, ego_risk, steering_between};
 use crate::rollout::{Rollout, Worlds};
 use crate::scenario::Scenario;
-use crate::scene::ego_box;
+use crate::scene::{AgentState, ego_box};
 
 /// Thresholds of the validators (l5kit's defaults).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -41,6 +45,8 @@ pub struct MetricsConfig {
     pub risk_field: FieldParams,
     /// When an unroll counts as aggressive driving.
     pub aggressive_driving: AggressiveDrivingConfig,
+    /// nuPlan's at-fault classification of collisions.
+    pub at_fault: AtFaultConfig,
 }
 
 impl Default for MetricsConfig {
@@ -54,6 +60,7 @@ impl Default for MetricsConfig {
             ego_risk: true,
             risk_field: FieldParams::ego_default(),
             aggressive_driving: AggressiveDrivingConfig::default(),
+            at_fault: AtFaultConfig::default(),
         }
     }
 }
@@ -133,6 +140,10 @@ pub struct Metrics {
     pub ego_risk: Vec<f64>,
     /// Whether the ego's risk marks this unroll as aggressive driving (false when not computed).
     pub aggressive_driving: bool,
+    /// Every other track the ego's box met, once, classified at its first contact (nuPlan's
+    /// rule), in frame order (dataset order within a frame).
+    #[serde(default)]
+    pub contacts: Vec<Contact>,
 }
 
 impl Metrics {
@@ -144,6 +155,22 @@ impl Metrics {
     /// The first collision of any kind.
     pub fn first_any_collision(&self) -> Option<&CollisionEvent> {
         self.collisions.iter().flatten().next()
+    }
+
+    /// Whether some collision is the ego's fault (nuPlan's `no_ego_at_fault_collisions` fails).
+    pub fn at_fault(&self) -> bool {
+        self.contacts.iter().any(Contact::at_fault)
+    }
+
+    /// How many tracks the ego collided with by its fault (nuPlan's
+    /// `number_of_all_at_fault_collisions`).
+    pub fn at_fault_collisions(&self) -> usize {
+        self.contacts.iter().filter(|c| c.at_fault()).count()
+    }
+
+    /// Whether some collision falls in `category`.
+    pub fn has_category(&self, category: CollisionCategory) -> bool {
+        self.contacts.iter().any(|c| c.category == category)
     }
 
     /// Whether a validator fails in the raw (not intervention-processed) view.
@@ -224,7 +251,7 @@ pub fn evaluate(scenario: &Scenario, rollout: &Rollout, cfg: &MetricsConfig) -> 
         scenario,
         rollout,
         cfg,
-        &mut |t| frame_collision(scenario, rollout, t),
+        &mut |t| frame_contacts(scenario, rollout, t),
         &mut |t| ego_risk_at(scenario, rollout, steps, t, &cfg.risk_field, &mut others),
     )
 }
@@ -241,7 +268,7 @@ pub fn evaluate_unroll(
 ) -> Vec<Metrics> {
     let n = rollouts.len();
     let frames = rollouts.iter().map(|r| r.ego.len()).max().unwrap_or(0);
-    let mut hits: Vec<Option<Option<CollisionEvent>>> = vec![None; frames * n];
+    let mut hits: Vec<Option<Vec<AgentState>>> = vec![None; frames * n];
     let mut risks: Vec<Option<f64>> = vec![None; frames * n];
     let mut others = Vec::new();
     rollouts
@@ -255,8 +282,9 @@ pub fn evaluate_unroll(
                 cfg,
                 &mut |t| {
                     let w = worlds.at(t, i);
-                    *hits[t * n + w]
-                        .get_or_insert_with(|| frame_collision(scenario, &rollouts[w], t))
+                    hits[t * n + w]
+                        .get_or_insert_with(|| frame_contacts(scenario, &rollouts[w], t))
+                        .clone()
                 },
                 &mut |t| {
                     // Frame t's risk reads the pose at t + 1 (the steering) except at the end.
@@ -278,32 +306,43 @@ pub fn evaluate_unroll(
         .collect()
 }
 
-/// The first agent (dataset order) hitting the ego at frame `t`.
-fn frame_collision(scenario: &Scenario, rollout: &Rollout, t: usize) -> Option<CollisionEvent> {
+/// The agents (dataset order) whose boxes meet the ego's at frame `t`; the first is l5kit's
+/// collision.
+fn frame_contacts(scenario: &Scenario, rollout: &Rollout, t: usize) -> Vec<AgentState> {
     let ego = ego_box(&rollout.ego[t]);
-    let mut hit = None;
+    let mut hit = Vec::new();
     rollout.for_each_agent(scenario, t, |a, _| {
-        if hit.is_none() {
-            hit = collision::check_agent(&ego, a, t);
+        if collision::touches(&ego, a) {
+            hit.push(*a);
         }
     });
     hit
 }
 
-/// [`evaluate`] with each frame's collision and the ego's risk at each frame from `collision_at`
-/// and `risk_at` (the latter only when `cfg.ego_risk`).
+/// [`evaluate`] with the agents touching the ego at each frame from `contacts_at` and the ego's
+/// risk at each frame from `risk_at` (the latter only when `cfg.ego_risk`).
 fn evaluate_from(
     scenario: &Scenario,
     rollout: &Rollout,
     cfg: &MetricsConfig,
-    collision_at: &mut dyn FnMut(usize) -> Option<CollisionEvent>,
+    contacts_at: &mut dyn FnMut(usize) -> Vec<AgentState>,
     risk_at: &mut dyn FnMut(usize) -> f64,
 ) -> Metrics {
     let steps = rollout.steps.min(rollout.ego.len().saturating_sub(1));
     let n = steps + 1;
     let logged: Vec<_> = (0..n).map(|t| scenario.frame(t).ego).collect();
 
-    let collisions: Vec<Option<CollisionEvent>> = (0..n).map(&mut *collision_at).collect();
+    let touching: Vec<Vec<AgentState>> = (0..n).map(&mut *contacts_at).collect();
+    let collisions: Vec<Option<CollisionEvent>> = touching
+        .iter()
+        .enumerate()
+        .map(|(t, agents)| {
+            agents
+                .first()
+                .map(|a| collision::event_of(&ego_box(&rollout.ego[t]), a, t))
+        })
+        .collect();
+    let contacts = at_fault::contacts(scenario, &rollout.ego[..n], &touching, &cfg.at_fault);
 
     let displacement_error: Vec<f64> = (0..n)
         .map(|t| (rollout.ego[t].position() - logged[t].position()).norm())
@@ -414,6 +453,7 @@ fn evaluate_from(
         driven_distance_before_intervention,
         ego_risk,
         aggressive_driving,
+        contacts,
     }
 }
 
@@ -426,7 +466,7 @@ fn ego_risk_at(
     steps: usize,
     t: usize,
     field: &FieldParams,
-    others: &mut Vec<crate::scene::AgentState>,
+    others: &mut Vec<AgentState>,
 ) -> f64 {
     let ego = &rollout.ego;
     let speed = if t == 0 {

@@ -68,11 +68,23 @@ fn distinct_scenes(scenes: usize) -> pb::SubmitBatchRequest {
     req
 }
 
+/// A classified collision with `track_id` at frame 3.
+fn contact(track_id: u64, category: pb::CollisionCategory) -> pb::Contact {
+    pb::Contact {
+        track_id,
+        frame: 3,
+        category: category as i32,
+        ego_speed: 5.0,
+        track_speed: 5.0,
+        off_corridor: false,
+    }
+}
+
 /// What the fake search worker measures for combination `j` of `lease`. The searched
-/// version (`il-v1`) collides from behind (an intervention) in every odd combination and
-/// leaves the road (an intervention) in log replay; any other version never collides but
-/// drives aggressively in odd combinations and is clean in log replay. A lease without DRF
-/// agents is a log replay.
+/// version (`il-v1`) is hit from behind (an intervention, not its fault) in every odd
+/// combination and leaves the road (an intervention) in log replay; any other version drives
+/// aggressively into the car ahead (an intervention, its fault) in odd combinations and is
+/// clean in log replay. A lease without DRF agents is a log replay.
 fn fake_metrics(lease: &pb::ShardLease, j: u64) -> pb::Metrics {
     let steps = lease.scenario.as_ref().map_or(0, |s| s.steps);
     let fail = |v: pb::Validator| pb::Failure {
@@ -103,8 +115,25 @@ fn fake_metrics(lease: &pb::ShardLease, j: u64) -> pb::Metrics {
             m.failures = vec![fail(pb::Validator::CollisionRear)];
             m.intervention = Some(fail(pb::Validator::CollisionRear));
             m.driven_distance_before_intervention = 3.0;
+            m.contacts = vec![contact(
+                lease.agent_track_ids[0],
+                pb::CollisionCategory::ActiveRear,
+            )];
         }
-        (false, false) if j % 2 == 1 => m.aggressive_driving = true,
+        (false, false) if j % 2 == 1 => {
+            m.aggressive_driving = true;
+            m.collisions = vec![pb::CollisionEvent {
+                kind: pb::CollisionKind::Front as i32,
+                frame: 3,
+                track_id: lease.agent_track_ids[0],
+            }];
+            m.failures = vec![fail(pb::Validator::CollisionFront)];
+            m.intervention = Some(fail(pb::Validator::CollisionFront));
+            m.contacts = vec![contact(
+                lease.agent_track_ids[0],
+                pb::CollisionCategory::ActiveFront,
+            )];
+        }
         _ => {}
     }
     m
@@ -877,7 +906,7 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
         (tr.round_id.as_str(), tr.status),
         (round.round_id.as_str(), pb::RoundStatus::Done as i32)
     );
-    let row = |policy: &str, version: &str, scenario: &str, counts: [u32; 6]| pb::CycleTableRow {
+    let row = |policy: &str, version: &str, scenario: &str, counts: [u32; 8]| pb::CycleTableRow {
         policy: policy.into(),
         policy_version: version.into(),
         scenario: scenario.into(),
@@ -888,14 +917,23 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
         off_road: counts[3],
         aggressive_driving: counts[4],
         interventions: counts[5],
+        classified: 3,
+        at_fault: counts[6],
+        at_fault_collisions: counts[6],
+        categories: Some(pb::CategoryCounts {
+            active_rear: counts[7],
+            active_front: counts[6],
+            ..Default::default()
+        }),
     };
     // See fake_metrics: the searched version leaves the road in log replay and is hit from
-    // behind in the critical (odd) combination; the child is clean but drives aggressively.
+    // behind in the critical (odd) combination (not its fault); the child drives aggressively
+    // into the car ahead (its fault).
     let expected = vec![
-        row("parent", POLICY, "log-replay", [0, 0, 0, 3, 0, 3]),
-        row("child", CHILD, "log-replay", [0, 0, 0, 0, 0, 0]),
-        row("parent", POLICY, "critical", [0, 3, 0, 0, 0, 3]),
-        row("child", CHILD, "critical", [0, 0, 0, 0, 3, 0]),
+        row("parent", POLICY, "log-replay", [0, 0, 0, 3, 0, 3, 0, 0]),
+        row("child", CHILD, "log-replay", [0, 0, 0, 0, 0, 0, 0, 0]),
+        row("parent", POLICY, "critical", [0, 3, 0, 0, 0, 3, 0, 3]),
+        row("child", CHILD, "critical", [3, 0, 0, 0, 3, 3, 3, 0]),
     ];
     assert_eq!(table.rows, expected);
 
@@ -914,11 +952,14 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
         i64,
         i64,
         i64,
+        i64,
+        i64,
+        i64,
     );
     let view: Vec<ViewRow> = sqlx::query_as(
         "SELECT round_id, parent_version, child_version, scenario, policy, policy_version,
                 scenarios, collision_front, collision_rear, collision_side, off_road,
-                aggressive_driving, interventions
+                aggressive_driving, interventions, at_fault, active_front, active_rear
          FROM cycle_table WHERE child_version = ? ORDER BY scenario DESC, policy DESC",
     )
     .bind(CHILD)
@@ -943,6 +984,14 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
                 off_road: v.10 as u32,
                 aggressive_driving: v.11 as u32,
                 interventions: v.12 as u32,
+                classified: 3,
+                at_fault: v.13 as u32,
+                at_fault_collisions: v.13 as u32,
+                categories: Some(pb::CategoryCounts {
+                    active_front: v.14 as u32,
+                    active_rear: v.15 as u32,
+                    ..Default::default()
+                }),
             }
         })
         .collect();

@@ -7,11 +7,13 @@
 //! exactly the unroll the search scored). Unrolls run [`TableConfig::batch`] instances at a
 //! time, so a neural policy runs batched forward passes. Per window and row the table keeps one
 //! boolean per column with [`Summary`]'s semantics (raw validator view; "interventions" is any
-//! l5kit intervention), so a log-replay row counts what Table 1 counts for the same windows.
+//! l5kit intervention; "at fault" is a collision the ego could have avoided, nuPlan's rule), so
+//! a log-replay row counts what Table 1 counts for the same windows; each row also counts its
+//! windows per nuPlan collision category.
 //!
 //! With two policies, [`Comparison`] lists per row pair and column the windows that fail for
-//! one policy and not the other, and an exact McNemar test of the difference ([`mcnemar_exact`],
-//! written here: it is a two-sided binomial test on the discordant counts and needs no crate).
+//! one policy and not the other, and an exact McNemar test of the difference
+//! ([`mcnemar_exact`]).
 //!
 //! [`Summary`]: drfsearch_sim::metrics::Summary
 
@@ -19,7 +21,8 @@ use std::fmt;
 
 use drfsearch_sim::augment::{CriticalPick, PickError, ResolvedPick};
 use drfsearch_sim::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError};
-use drfsearch_sim::metrics::{self, Metrics, MetricsConfig, Validator};
+pub use drfsearch_sim::metrics::stats::mcnemar_exact;
+use drfsearch_sim::metrics::{self, CategoryCounts, Metrics, MetricsConfig, Validator};
 use drfsearch_sim::rollout::{self, EgoPolicy, Instance, RolloutError};
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::SelectionConfig;
@@ -123,16 +126,19 @@ pub enum Column {
     AggressiveDriving,
     /// Any l5kit intervention.
     Interventions,
+    /// A collision the ego could have avoided (nuPlan's `no_ego_at_fault_collisions`).
+    AtFault,
 }
 
 impl Column {
-    pub const ALL: [Column; 6] = [
+    pub const ALL: [Column; 7] = [
         Column::CollisionFront,
         Column::CollisionRear,
         Column::CollisionSide,
         Column::OffRoad,
         Column::AggressiveDriving,
         Column::Interventions,
+        Column::AtFault,
     ];
 
     /// Header label.
@@ -144,6 +150,7 @@ impl Column {
             Column::OffRoad => "off-road",
             Column::AggressiveDriving => "aggressive driving",
             Column::Interventions => "interventions",
+            Column::AtFault => "at fault",
         }
     }
 }
@@ -157,6 +164,7 @@ pub struct PerColumn<T> {
     pub off_road: T,
     pub aggressive_driving: T,
     pub interventions: T,
+    pub at_fault: T,
 }
 
 impl<T> PerColumn<T> {
@@ -168,6 +176,7 @@ impl<T> PerColumn<T> {
             Column::OffRoad => &self.off_road,
             Column::AggressiveDriving => &self.aggressive_driving,
             Column::Interventions => &self.interventions,
+            Column::AtFault => &self.at_fault,
         }
     }
 
@@ -180,6 +189,7 @@ impl<T> PerColumn<T> {
             off_road: f(Column::OffRoad),
             aggressive_driving: f(Column::AggressiveDriving),
             interventions: f(Column::Interventions),
+            at_fault: f(Column::AtFault),
         }
     }
 }
@@ -198,16 +208,20 @@ impl Flags {
             off_road: m.fails(Validator::DistanceToReference),
             aggressive_driving: m.aggressive_driving,
             interventions: m.intervention.is_some(),
+            at_fault: m.at_fault(),
         }
     }
 }
 
-/// One policy's flags on every window, in window order.
+/// One policy's flags on every window, in window order, and its windows per nuPlan collision
+/// category.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyOutcomes {
     pub policy: String,
     pub log_replay: Vec<Flags>,
     pub critical: Vec<Flags>,
+    pub log_replay_categories: CategoryCounts,
+    pub critical_categories: CategoryCounts,
 }
 
 impl PolicyOutcomes {
@@ -215,6 +229,14 @@ impl PolicyOutcomes {
         match s {
             Setting::LogReplay => &self.log_replay,
             Setting::Critical => &self.critical,
+        }
+    }
+
+    /// Windows with a collision of each nuPlan category in one setting.
+    pub fn categories(&self, s: Setting) -> CategoryCounts {
+        match s {
+            Setting::LogReplay => self.log_replay_categories,
+            Setting::Critical => self.critical_categories,
         }
     }
 
@@ -270,6 +292,8 @@ pub fn evaluate_windows(
         policy: policy.name(),
         log_replay: Vec::with_capacity(windows.len()),
         critical: Vec::with_capacity(windows.len()),
+        log_replay_categories: CategoryCounts::default(),
+        critical_categories: CategoryCounts::default(),
     };
     for chunk in jobs.chunks(cfg.batch) {
         let mut instances = Vec::with_capacity(chunk.len());
@@ -294,14 +318,17 @@ pub fn evaluate_windows(
         }
         let rollouts = rollout::unroll(&mut instances, policy)?;
         for (&(i, setting), r) in chunk.iter().zip(&rollouts) {
-            let flags = Flags::of(&metrics::evaluate(
-                &windows[i].resolved.scenario,
-                r,
-                &cfg.metrics,
-            ));
+            let m = metrics::evaluate(&windows[i].resolved.scenario, r, &cfg.metrics);
+            let categories = CategoryCounts::of(&m);
             match setting {
-                Setting::LogReplay => out.log_replay.push(flags),
-                Setting::Critical => out.critical.push(flags),
+                Setting::LogReplay => {
+                    out.log_replay.push(Flags::of(&m));
+                    out.log_replay_categories.add(&categories);
+                }
+                Setting::Critical => {
+                    out.critical.push(Flags::of(&m));
+                    out.critical_categories.add(&categories);
+                }
             }
         }
     }
@@ -314,6 +341,8 @@ pub struct Row {
     pub setting: Setting,
     pub policy: String,
     pub counts: PerColumn<usize>,
+    /// Windows with a collision of each nuPlan category (a window may count in several).
+    pub categories: CategoryCounts,
 }
 
 impl Row {
@@ -411,6 +440,7 @@ impl Table2 {
                     setting,
                     policy: p.policy.clone(),
                     counts: p.counts(setting),
+                    categories: p.categories(setting),
                 })
             })
             .collect();
@@ -426,29 +456,6 @@ impl Table2 {
     }
 }
 
-/// Exact two-sided McNemar test: with `b` and `c` the discordant counts (pairs failing only
-/// under A, only under B), p = min(1, 2 * P[X <= min(b, c)]) for X ~ Binomial(b + c, 1/2), and
-/// 1 without discordant pairs. The binomial terms are summed in log space (log-sum-exp), so
-/// b + c of many thousands neither overflows nor underflows to a wrong 0.
-pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
-    let n = b + c;
-    if n == 0 {
-        return 1.0;
-    }
-    let k = b.min(c);
-    // ln C(n, j) for j = 0..=k, by C(n, j + 1) = C(n, j) * (n - j) / (j + 1).
-    let mut terms = Vec::with_capacity(k + 1);
-    let mut ln_c = 0.0f64;
-    for j in 0..=k {
-        terms.push(ln_c);
-        ln_c += ((n - j) as f64).ln() - ((j + 1) as f64).ln();
-    }
-    let max = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let ln_sum = max + terms.iter().map(|t| (t - max).exp()).sum::<f64>().ln();
-    let ln_p = std::f64::consts::LN_2 + ln_sum - n as f64 * std::f64::consts::LN_2;
-    ln_p.exp().min(1.0)
-}
-
 #[cfg(test)]
 mod tests {
     use drfsearch_sim::rollout::ScriptedEgo;
@@ -457,28 +464,6 @@ mod tests {
 
     use super::*;
     use crate::policy::eval::evaluate_policy;
-
-    /// Reference values: b = 0, c = 6: 2 / 2^6; b = 1, c = 9: 2 * 11 / 2^10 = 0.021484375;
-    /// b = 3, c = 10: 2 * (1 + 13 + 78 + 286) / 2^13 = 0.0922851...; equal counts: 1.
-    #[test]
-    fn mcnemar_exact_matches_the_binomial_test() {
-        let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.max(1e-300);
-        assert!(close(mcnemar_exact(0, 6), 0.03125));
-        assert!(close(mcnemar_exact(6, 0), 0.03125));
-        assert!(close(mcnemar_exact(1, 9), 22.0 / 1024.0));
-        assert!(close(mcnemar_exact(3, 10), 2.0 * 378.0 / 8192.0));
-        assert_eq!(mcnemar_exact(0, 0), 1.0);
-        assert_eq!(mcnemar_exact(1, 0), 1.0);
-        for n in [1, 2, 7, 50, 1000] {
-            assert_eq!(mcnemar_exact(n, n), 1.0, "b = c = {n}");
-        }
-        // Large n: 2 * 2^-3000 underflows f64 but must be 0 (not NaN); 1400 vs 1600 is about
-        // 2.7e-4 (normal approximation with continuity: z = 199 / sqrt(3000) = 3.633).
-        assert_eq!(mcnemar_exact(0, 3000), 0.0);
-        let p = mcnemar_exact(1400, 1600);
-        assert!(p > 2.0e-4 && p < 3.5e-4, "{p}");
-        assert!(mcnemar_exact(1500, 1510) > 0.8);
-    }
 
     fn synth_scene() -> Scene {
         let cfg = SynthConfig {
@@ -559,6 +544,8 @@ mod tests {
                 ]
             );
             assert_eq!(c.aggressive_driving, s.aggressive_driving);
+            assert_eq!(c.at_fault, s.at_fault);
+            assert_eq!(out.categories(Setting::LogReplay), s.categories);
             let i = &s.interventions;
             assert_eq!(
                 c.interventions,
@@ -572,6 +559,9 @@ mod tests {
         // The stopped ego is hit from behind somewhere, the fast one leaves its path.
         let (ca, cb) = (a.counts(Setting::Critical), b.counts(Setting::Critical));
         assert!(ca.collision_rear + cb.off_road > 0, "{ca:?} {cb:?}");
+        // A stopped ego is never at fault, whoever hits it.
+        assert_eq!(ca.at_fault, 0);
+        assert!(a.categories(Setting::Critical).stopped_ego > 0);
         let t = Table2::new(&windows, &[a.clone(), b.clone()]);
         assert_eq!(t.rows.len(), 4);
         assert_eq!(t.rows[1].label(), format!("log-replay {}", fast.name()));
