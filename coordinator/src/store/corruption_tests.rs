@@ -172,6 +172,7 @@ pub(super) fn results(lease: &Lease) -> Vec<CombinationResult> {
                 driven_distance_before_intervention: 1.0,
                 ego_risk: Vec::new(),
                 aggressive_driving: false,
+                contacts: Vec::new(),
             },
         })
         .collect()
