@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
-use drfsearch_sim::zarr::ZarrDataset;
 
 /// How long a window is, in one of two counts (every command with a window shares them):
 /// `--steps N` is drfsearch's count, `--frames N` l5kit's (`num_simulation_steps = N`).

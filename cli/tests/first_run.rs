@@ -8,11 +8,15 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// The binary, copied into a fresh empty folder.
+/// The binary, placed in a fresh empty folder (hard-linked where the file system allows: the
+/// process sees only its new path, as a copy would, without writing 150 MB of debug binary).
 fn fresh_folder() -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().expect("tempdir");
     let exe = dir.path().join("drfsearch");
-    std::fs::copy(env!("CARGO_BIN_EXE_drfsearch"), &exe).expect("copying the binary");
+    let built = env!("CARGO_BIN_EXE_drfsearch");
+    if std::fs::hard_link(built, &exe).is_err() {
+        std::fs::copy(built, &exe).expect("copying the binary");
+    }
     (dir, exe)
 }
 

@@ -16,7 +16,6 @@ use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::windows::{WindowOutcome, WindowResult, WindowSpec, search_windows};
-use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::table::{FUTURE, HISTORY};
 use serde::Serialize;
 

@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use drfsearch_sim::augment::Provenance;
-use drfsearch_sim::zarr::ZarrDataset;
 use serde::Serialize;
 
 use crate::common::table;
