@@ -17,10 +17,12 @@
 //! - [`drf`]: the Driver's Risk Field, perceived risk and DRF-controlled traffic agents;
 //! - [`augment`]: the DRF-controlled ego with a desired behaviour, and augmented
 //!   demonstrations written as Lyft-format scenes;
-//! - [`render`]: top-down PNG frames and animated GIFs of an unroll.
+//! - [`render`]: top-down PNG frames and animated GIFs of an unroll;
+//! - [`files`]: the atomic, durable file write every crate writes its files with.
 
 pub mod augment;
 pub mod drf;
+pub mod files;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod geometry;

@@ -22,6 +22,7 @@ use drfsearch_coordinator::ids::RoundId;
 use drfsearch_coordinator::{BatchId, Coordinator, PolicyVersion};
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::TrackId;
+use drfsearch_sim::files::write_atomic;
 use drfsearch_sim::rollout::Rollout;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{SearchConfig, unroll_combination};
@@ -51,9 +52,7 @@ fn shipped_base(out: &Path) -> anyhow::Result<PathBuf> {
         ("manifest.json", MANIFEST),
     ] {
         let path = dir.join(name);
-        let tmp = dir.join(format!("{name}.part"));
-        std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+        write_atomic(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(dir)
 }
@@ -239,10 +238,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let gif = out.join("before-after.gif");
             render_before_after(&coordinator, &round, &base, &out, &gif).await?;
             phases.done("render", t);
-            std::fs::write(
-                out.join("table2.json"),
-                serde_json::to_vec_pretty(&table_json(&table))?,
-            )?;
+            let json = out.join("table2.json");
+            write_atomic(&json, &serde_json::to_vec_pretty(&table_json(&table))?)
+                .with_context(|| format!("writing {}", json.display()))?;
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&table_json(&table))?);
             } else {
@@ -360,8 +358,8 @@ async fn child_checkpoint(c: &Coordinator, version: &str, out: &Path) -> anyhow:
         .await?;
     let dir = out.join("policies").join(version);
     std::fs::create_dir_all(&dir)?;
-    std::fs::write(dir.join("weights.safetensors"), weights)?;
-    std::fs::write(dir.join("manifest.json"), row.manifest_json)?;
+    write_atomic(&dir.join("weights.safetensors"), &weights)?;
+    write_atomic(&dir.join("manifest.json"), row.manifest_json.as_bytes())?;
     Ok(dir)
 }
 

@@ -155,7 +155,7 @@ pub async fn backup(db: &Path, out: &Path) -> Result<Backup> {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
     }
-    std::fs::rename(&tmp, out).map_err(io("renaming the backup into place"))?;
+    drfsearch_sim::files::persist(&tmp, out).map_err(io("renaming the backup into place"))?;
     let bytes = std::fs::metadata(out)
         .map_err(io("reading the backup's size"))?
         .len();

@@ -559,7 +559,7 @@ pub fn write_demonstrations(
     if out.exists() {
         std::fs::remove_dir_all(out).map_err(io(out))?;
     }
-    std::fs::rename(&tmp, out).map_err(io(out))?;
+    crate::files::persist(&tmp, out).map_err(io(out))?;
     tracing::info!(
         path = %out.display(),
         scenes = accepted.len(),

@@ -341,25 +341,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), RenderError> {
         path: path.to_path_buf(),
         cause: source,
     };
-    let name = path.file_name().ok_or_else(|| {
-        io(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "the output path names no file",
-        ))
-    })?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    // Unique per process and call, so concurrent writers of one path never share a file.
-    static SERIAL: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let serial = SERIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    tmp_name.push(format!(".{}-{serial}.tmp", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
-    let written = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
-    if let Err(e) = written {
-        // Best effort: the temporary file may not even exist.
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io(e));
-    }
+    crate::files::write_atomic(path, bytes).map_err(io)?;
     tracing::debug!(path = %path.display(), bytes = bytes.len(), "wrote rendering");
     Ok(())
 }

@@ -111,9 +111,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    drfsearch_sim::files::write_atomic(path, bytes).map_err(|e| Error::io(path, e))
 }
 
 fn serialize(tensors: &BTreeMap<String, Tensor>) -> Result<Vec<u8>, Error> {

@@ -169,7 +169,8 @@ impl PolicyCache {
     }
 }
 
-/// The cached manifest and weights, if present and still hashing to `sha256`.
+/// The cached manifest and weights, if present and still hashing to `sha256`. The hash (up to
+/// 64 MiB of weights) is computed on the blocking pool, off the runtime that sends heartbeats.
 async fn read_cached(folder: &Path, sha256: &str) -> Option<(String, Vec<u8>)> {
     let manifest = tokio::fs::read_to_string(folder.join(checkpoint::MANIFEST_FILE))
         .await
@@ -177,32 +178,38 @@ async fn read_cached(folder: &Path, sha256: &str) -> Option<(String, Vec<u8>)> {
     let weights = tokio::fs::read(folder.join(checkpoint::WEIGHTS_FILE))
         .await
         .ok()?;
-    (sha256_hex(&weights) == sha256).then_some((manifest, weights))
+    let (hash, weights) = tokio::task::spawn_blocking(move || (sha256_hex(&weights), weights))
+        .await
+        .ok()?;
+    (hash == sha256).then_some((manifest, weights))
 }
 
-/// Writes weights then manifest, each through a temporary file, so a folder with a manifest is
-/// complete.
+/// Writes weights then manifest, each atomically under a temporary name of its own (two
+/// worker processes sharing a cache folder never write the same temporary file), so a folder
+/// with a manifest is complete. On the blocking pool: the weights are up to 64 MiB.
 async fn write_cached(folder: &Path, manifest: &str, weights: &[u8]) -> Result<(), ShardError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| ShardError::CacheIo {
-            path,
-            cause: source,
+    let folder = folder.to_path_buf();
+    let (manifest, weights) = (manifest.to_string(), weights.to_vec());
+    tokio::task::spawn_blocking(move || {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| ShardError::CacheIo {
+                path,
+                cause: source,
+            }
+        };
+        std::fs::create_dir_all(&folder).map_err(io(&folder))?;
+        for (name, bytes) in [
+            (checkpoint::WEIGHTS_FILE, weights.as_slice()),
+            (checkpoint::MANIFEST_FILE, manifest.as_bytes()),
+        ] {
+            let path = folder.join(name);
+            drfsearch_sim::files::write_atomic(&path, bytes).map_err(io(&path))?;
         }
-    };
-    tokio::fs::create_dir_all(folder)
-        .await
-        .map_err(io(folder))?;
-    for (name, bytes) in [
-        (checkpoint::WEIGHTS_FILE, weights),
-        (checkpoint::MANIFEST_FILE, manifest.as_bytes()),
-    ] {
-        let path = folder.join(name);
-        let tmp = folder.join(format!("{name}.part"));
-        tokio::fs::write(&tmp, bytes).await.map_err(io(&tmp))?;
-        tokio::fs::rename(&tmp, &path).await.map_err(io(&path))?;
-    }
-    Ok(())
+        Ok(())
+    })
+    .await
+    .map_err(|e| ShardError::Crashed(format!("writing the policy cache: {e}")))?
 }
 
 /// Downloads a version and checks its hash against the lease's.
@@ -248,7 +255,10 @@ async fn fetch(
     if first {
         return Err(failed("the stream was empty".into()));
     }
-    let actual = sha256_hex(&weights);
+    // Off the runtime: up to 64 MiB of weights.
+    let (actual, weights) = tokio::task::spawn_blocking(move || (sha256_hex(&weights), weights))
+        .await
+        .map_err(|e| ShardError::Crashed(format!("hashing the policy: {e}")))?;
     if actual != r.sha256 || !announced.eq_ignore_ascii_case(&r.sha256) {
         return Err(ShardError::PolicyHash {
             version: r.version.clone(),
