@@ -74,6 +74,13 @@ impl Gate {
         }
     }
 
+    /// Writers waiting for their turn (tests wait on it to queue writers in a known order).
+    #[cfg(test)]
+    fn waiting(&self) -> usize {
+        let s = self.lock();
+        s.small.len() + s.bulk.len()
+    }
+
     /// Hands the gate to the next live waiter, or opens it.
     fn pass(&self) {
         let mut s = self.lock();
@@ -113,6 +120,17 @@ mod tests {
 
     use super::*;
 
+    /// Waits until more than `n` writers wait at `gate`.
+    async fn queue_grows_past(gate: &Gate, n: usize) {
+        tokio::time::timeout(Duration::from_secs(5), async {
+            while gate.waiting() <= n {
+                tokio::task::yield_now().await;
+            }
+        })
+        .await
+        .expect("the writer queued");
+    }
+
     #[tokio::test]
     async fn small_writers_go_before_waiting_bulk_writers_and_cancelled_waiters_are_skipped() {
         let gate = Gate::default();
@@ -126,21 +144,23 @@ mod tests {
             ("small-2", Priority::Small),
         ] {
             let (g, o) = (gate.clone(), order.clone());
+            let queued = gate.waiting();
             tasks.push(tokio::spawn(async move {
                 let _t = g.enter(p).await;
                 o.lock().expect("order").push(name);
-                tokio::time::sleep(Duration::from_millis(1)).await;
+                tokio::task::yield_now().await;
             }));
-            // Queue them in this order.
-            tokio::time::sleep(Duration::from_millis(5)).await;
+            // Queue them in this order: each is waiting before the next is spawned.
+            queue_grows_past(&gate, queued).await;
         }
         // A waiter that gives up before its turn must not block the others.
         let g = gate.clone();
+        let queued = gate.waiting();
         let cancelled = tokio::spawn(async move {
             let _t = g.enter(Priority::Small).await;
             unreachable!("aborted before its turn");
         });
-        tokio::time::sleep(Duration::from_millis(5)).await;
+        queue_grows_past(&gate, queued).await;
         cancelled.abort();
         let _ = cancelled.await;
         drop(first);

@@ -50,6 +50,24 @@ pub struct Reaped {
     pub failed: Vec<ShardId>,
 }
 
+/// Every shard of a batch, its leases and its outcome (the crash checks of `drfsearch chaos`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LeaseAudit {
+    pub shards: u64,
+    pub done: u64,
+    /// Leases granted over all shards.
+    pub leases: u64,
+    /// Shards leased more than once.
+    pub leased_again: u64,
+    pub handed_back: u64,
+    /// The most failed attempts (leases not handed back) of one shard.
+    pub most_failed_attempts: u64,
+    /// Shards whose stored rows are not exactly their range.
+    pub bad_ranges: u64,
+    /// Stored rows whose `shard_id` is not the shard whose range holds them.
+    pub misattributed: u64,
+}
+
 /// How a reported failure was handled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FailureOutcome {
@@ -290,6 +308,44 @@ impl Store {
         }
         tx.commit().await.map_err(Error::db("reaping leases"))?;
         Ok(out)
+    }
+
+    /// Every shard of `batch`: leases, hand-backs, outcomes, and whether its stored rows are
+    /// exactly its range and name it.
+    pub async fn lease_audit(&self, batch: &BatchId) -> Result<LeaseAudit> {
+        const OP: &str = "auditing a batch's leases";
+        let row = sqlx::query(
+            "SELECT COUNT(*) AS shards, COALESCE(SUM(status = 'done'), 0) AS done,
+                    COALESCE(SUM(attempts), 0) AS leases,
+                    COALESCE(SUM(attempts > 1), 0) AS leased_again,
+                    COALESCE(SUM(handed_back), 0) AS handed_back,
+                    COALESCE(MAX(attempts - handed_back), 0) AS most_failed_attempts,
+                    COALESCE(SUM(combination_end - combination_start <>
+                        (SELECT COUNT(*) FROM combination_results r WHERE r.scene_id = h.scene_id
+                            AND r.combination >= h.combination_start
+                            AND r.combination < h.combination_end)), 0) AS bad_ranges,
+                    (SELECT COUNT(*) FROM combination_results r JOIN shards s ON s.id = r.shard_id
+                     JOIN scenes c ON c.id = r.scene_id
+                     WHERE c.batch_id = ?1 AND (s.scene_id <> r.scene_id
+                        OR r.combination < s.combination_start
+                        OR r.combination >= s.combination_end)) AS misattributed
+             FROM shards h WHERE h.batch_id = ?1",
+        )
+        .bind(&batch.0)
+        .fetch_one(&self.pool)
+        .await
+        .map_err(Error::db(OP))?;
+        let r = Columns::of("shards", &row);
+        Ok(LeaseAudit {
+            shards: r.int("shards")?,
+            done: r.int("done")?,
+            leases: r.int("leases")?,
+            leased_again: r.int("leased_again")?,
+            handed_back: r.int("handed_back")?,
+            most_failed_attempts: r.int("most_failed_attempts")?,
+            bad_ranges: r.int("bad_ranges")?,
+            misattributed: r.int("misattributed")?,
+        })
     }
 
     /// Pending shards over all batches (the queue-depth gauge).

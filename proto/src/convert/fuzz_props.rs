@@ -37,9 +37,31 @@ proptest! {
 
 #[test]
 fn seed_messages_convert() {
-    // The seeds are valid, so the round trips of the properties run on them.
-    for s in seed_messages() {
-        fuzzing::wire(&s);
+    use crate::v1 as pb;
+    use drfsearch_sim::drf::DrfParams;
+    use drfsearch_sim::metrics::MetricsConfig;
+    use drfsearch_sim::scenario::Scenario;
+    use drfsearch_sim::search::CombinationResult;
+    use prost::Message;
+    let seeds = seed_messages();
+    // Each seed converts as the message it was made as, so the round trips of the
+    // properties run on valid values (a seed that only fails to decode checks nothing).
+    let scenario = pb::Scenario::decode(seeds[0].as_slice()).expect("seed 0 is a Scenario");
+    Scenario::try_from(&scenario).expect("the seed scenario converts");
+    let result = pb::CombinationResult::decode(seeds[1].as_slice()).expect("seed 1 decodes");
+    CombinationResult::try_from(&result).expect("the seed result converts");
+    let results = pb::ShardResults::decode(seeds[2].as_slice()).expect("seed 2 decodes");
+    assert_eq!(results.results.len(), 2);
+    for r in &results.results {
+        CombinationResult::try_from(r).expect("each seed shard result converts");
+    }
+    let params = pb::DrfParams::decode(seeds[3].as_slice()).expect("seed 3 decodes");
+    DrfParams::try_from(&params).expect("the seed DRF parameters convert");
+    let metrics = pb::MetricsConfig::decode(seeds[4].as_slice()).expect("seed 4 decodes");
+    MetricsConfig::try_from(&metrics).expect("the seed thresholds convert");
+    for (i, s) in seeds.iter().enumerate() {
+        assert!(!s.is_empty(), "seed {i} is empty");
+        fuzzing::wire(s);
     }
 }
 

@@ -392,7 +392,6 @@ async fn a_killed_worker_loses_nothing() {
     }
     victim.abort();
     let _ = victim.await;
-    tokio::time::sleep(Duration::from_millis(20)).await;
     let orphans: Vec<i64> = sqlx::query_scalar(
         "SELECT s.id FROM shards s JOIN workers w ON w.id = s.lease_owner
          WHERE w.name = 'victim' AND s.status = 'leased'",

@@ -1,10 +1,13 @@
 //! The search against IL egos: exact state sharing changes no bit of any result (both presets,
-//! the real sample and synthetic windows, one and two threads), and the forward pass gives the
-//! same bits on every CPU: SHA-256 of seeded `small` and `urban-driver` outputs on fixed inputs,
-//! pinned here once. The fused kernels reduce over a fixed number of lanes and every GEMM is at
-//! most 512 deep (one fused multiply-add chain per output, whatever the vector width), so an
-//! AVX2 machine and an AVX-512 one must print the same hashes; if they ever differ, the kernels
-//! are what must be fixed, not these constants.
+//! the real sample and synthetic windows, one and two threads), and a regression pin of the
+//! forward pass: SHA-256 of seeded `small` and `urban-driver` outputs on fixed inputs, computed
+//! with this candle and gemm version on the CPU named at [`AVX2_REGRESSION_PIN`]. The fused
+//! kernels reduce over a fixed number of lanes and every GEMM is at most 512 deep (one fused
+//! multiply-add chain per output, whatever the vector width), so an AVX-512 machine should print
+//! the same hashes; that is the design's claim, not yet checked on a second CPU kind, so the
+//! constants are named for the one they were computed on. A mismatch on another CPU kind means
+//! the claim fails there (the kernels are what must be fixed); a mismatch here after a
+//! dependency update means the update changed the forward pass's bits.
 
 use std::sync::OnceLock;
 
@@ -156,7 +159,7 @@ fn sha_of(values: &[f32]) -> String {
 
 /// (preset, folded inference, training forward) SHA-256 of the outputs' f32 bits, computed on
 /// an AMD EPYC (AVX2, no AVX-512) and pinned.
-const PINNED: [(Preset, &str, &str); 2] = [
+const AVX2_REGRESSION_PIN: [(Preset, &str, &str); 2] = [
     (
         Preset::Small,
         "86f076b6bb2da2ecfb3d9fcf6703602e60a91b393a56a531e39b0caf9de50636",
@@ -170,11 +173,11 @@ const PINNED: [(Preset, &str, &str); 2] = [
 ];
 
 #[test]
-fn seeded_forward_passes_give_the_pinned_bits_on_every_cpu() {
+fn seeded_forward_passes_match_the_avx2_regression_pin() {
     let ws = pinned_inputs();
     assert!(ws.len() >= 4, "only {} windows", ws.len());
     let mut got = Vec::new();
-    for (preset, folded_sha, plain_sha) in PINNED {
+    for (preset, folded_sha, plain_sha) in AVX2_REGRESSION_PIN {
         let model = seeded(preset, 7);
         let folded = FoldedWeights::new(&model).expect("fold");
         let (fast, plain) = probe::with_views(&ws, 2, |views| {

@@ -128,3 +128,54 @@ async fn drained_workers_never_use_up_attempts() {
     stop_workers(vec![w]).await;
     c.stop().await;
 }
+
+/// A coordinator away for longer than the lease: when it is back, the reaper requeues every
+/// lease that ran out, and the workers that held them get them again in their first poll and
+/// run them at once. Measured: restart to batch completion, against the lease.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let db = dir.path().join("r.db");
+    let lease = Duration::from_secs(5);
+    let cfg = || Config {
+        lease_duration: lease,
+        ..config(64)
+    };
+    let c = RunningCoordinator::start(&db, cfg(), loopback()).await;
+    let addr = c.addr;
+    let mut client = c.client().await;
+    let batch = submit(&mut client, request("replay", &[10, 60], 6, "outage")).await;
+    // One worker holding both shards (one running, one queued) when the coordinator goes.
+    let worker = start_worker_with(addr, "w", 1, dir.path(), |w| {
+        w.poll_interval = Duration::from_millis(50);
+    });
+    wait_count(
+        &c,
+        "SELECT COUNT(*) FROM shards WHERE status = 'leased'",
+        2,
+        Duration::from_secs(20),
+    )
+    .await;
+    drop(client);
+    c.stop().await;
+    tokio::time::sleep(lease + Duration::from_secs(1)).await;
+    let restarted = Instant::now();
+    let c = RunningCoordinator::start(&db, cfg(), addr).await;
+    let mut client = c.client().await;
+    let b = wait_finished(&mut client, &batch, 4 * lease).await;
+    let took = restarted.elapsed();
+    println!(
+        "outage of {:?} with a {lease:?} lease: restart to batch end {took:?}",
+        lease + Duration::from_secs(1)
+    );
+    assert_eq!(
+        b.batch.as_ref().map(|s| s.status()),
+        Some(drfsearch_proto::v1::BatchStatus::Succeeded)
+    );
+    assert!(
+        took < lease,
+        "the batch waited {took:?}, a lease is {lease:?}"
+    );
+    stop_workers(vec![worker]).await;
+    c.stop().await;
+}

@@ -288,7 +288,23 @@ async fn a_trainer_killed_mid_round_makes_exactly_one_child() {
     )
     .await;
     assert_eq!(leased.attempts, 1);
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Mid-round: the trainer has extended its lease at least once (it is training, not
+    // starting), then dies.
+    let first_deadline = c
+        .scalar("SELECT lease_deadline_ms FROM training_rounds WHERE status = 'leased'")
+        .await;
+    let t0 = Instant::now();
+    while c
+        .scalar("SELECT lease_deadline_ms FROM training_rounds WHERE status = 'leased'")
+        .await
+        <= first_deadline
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the lease was never extended"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     first.abort();
     let _ = first.await;
 
@@ -305,4 +321,48 @@ async fn a_trainer_killed_mid_round_makes_exactly_one_child() {
     stop.cancel();
     second.await.expect("trainer task");
     c.stop().await;
+}
+
+/// The trainer's lifecycle is the search worker's: a coordinator that does not know it (its
+/// database was replaced, or a new coordinator answers at the address) gets a new
+/// registration, and the trainer keeps polling; it does not exit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trainer_registers_again_with_a_coordinator_that_forgot_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = || Config {
+        idle_poll_interval: Duration::from_millis(50),
+        ..cycle_config(Duration::from_secs(2))
+    };
+    let a = RunningCoordinator::start(&dir.path().join("a.db"), cfg(), loopback()).await;
+    let addr = a.addr;
+    let (stop, t) = trainer(&a, &dir.path().join("t"), 8);
+    let registered = "SELECT COUNT(*) FROM workers WHERE role = 'trainer'";
+    let t0 = Instant::now();
+    while a.scalar(registered).await < 1 {
+        assert!(t0.elapsed() < Duration::from_secs(20), "never registered");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    a.stop().await;
+    // A coordinator with an empty database at the same address: the trainer's next poll is
+    // answered NotFound.
+    let b = RunningCoordinator::start(&dir.path().join("b.db"), cfg(), addr).await;
+    let t0 = Instant::now();
+    while b.scalar(registered).await < 1 {
+        assert!(
+            !t.is_finished(),
+            "the trainer exited instead of registering again"
+        );
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "never registered again"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(!t.is_finished());
+    stop.cancel();
+    tokio::time::timeout(Duration::from_secs(10), t)
+        .await
+        .expect("the trainer stops")
+        .expect("trainer task");
+    b.stop().await;
 }

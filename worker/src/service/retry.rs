@@ -1,6 +1,8 @@
-//! The worker's one retry policy for RPCs against a coordinator that cannot be reached:
-//! exponential delays (doubling from a first delay up to a cap, never giving up), built with
-//! `backon`. Registration, polls and shard reports each pick their delays here; none of them
+//! The one retry policy of both worker roles (search workers and trainers) for RPCs against a
+//! coordinator that cannot be reached: exponential delays (doubling from a first delay up to a
+//! cap, never giving up) with jitter (each delay drawn between itself and twice itself, so
+//! workers that lost the coordinator together do not all come back in the same millisecond),
+//! built with `backon`. Registration, polls and shard reports each pick their delays here; none of them
 //! ends by itself, so each waits under a cancellation token (shutdown, a revoked lease, the
 //! drain timeout) that ends the retrying at once.
 
@@ -51,6 +53,7 @@ impl RetryPolicy {
             .with_min_delay(self.first)
             .with_max_delay(self.cap)
             .with_factor(2.0)
+            .with_jitter()
             .without_max_times()
     }
 
@@ -91,12 +94,15 @@ mod tests {
         let mut d = POLL.delays();
         // backon multiplies in f32 seconds: compare whole milliseconds.
         let ms = |d: Duration| (d.as_secs_f64() * 1e3).round() as u64;
+        // Each delay is the doubled one (capped) plus a jitter below itself.
         let got: Vec<u64> = (0..7).map(|_| ms(d.next_delay())).collect();
-        assert_eq!(got, [100, 200, 400, 800, 1600, 2000, 2000]);
+        for (g, want) in got.iter().zip([100, 200, 400, 800, 1600, 2000, 2000]) {
+            assert!((want..=2 * want).contains(g), "{got:?}");
+        }
         d.reset();
-        assert_eq!(ms(d.next_delay()), 100);
+        assert!((100..=200).contains(&ms(d.next_delay())));
         let mut r = REGISTER.delays();
-        let last = (0..20).map(|_| r.next_delay()).last();
-        assert_eq!(last, Some(Duration::from_secs(5)));
+        let last = (0..20).map(|_| ms(r.next_delay())).last().expect("a delay");
+        assert!((5_000..=10_000).contains(&last), "{last}");
     }
 }

@@ -9,6 +9,12 @@
 //! version) and completes the round with every job's outcome. The CPU work runs on a blocking
 //! thread; meanwhile the loop keeps polling with the round named, which extends its lease.
 //!
+//! Its lifecycle is the search worker's: register (retrying while the coordinator is away),
+//! poll, register again when the coordinator answers NotFound (it lost its database, or is a
+//! new one), keep a lease alive at the cadence the coordinator gave (a relative duration, never
+//! its deadline read against this machine's clock), drain on shutdown, and back off with jitter
+//! (the shared [`crate::service::retry`] policy).
+//!
 //! Everything follows one cancellation token: cancelling it (SIGTERM) stops the fine-tuning
 //! between iterations and hands the round back (a `HandBack`, no failed attempt), so the next
 //! trainer takes it at once instead of after the lease expires. A revoked lease (it expired and was
@@ -201,7 +207,7 @@ async fn pause(d: Duration, shutdown: &CancellationToken) -> bool {
 
 impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     async fn run(mut self, shutdown: CancellationToken) -> Result<(), TrainerError> {
-        let Some(worker) = self.register(&shutdown).await? else {
+        let Some(mut worker) = self.register(&shutdown).await? else {
             return Ok(());
         };
         (self.on_event)(TrainerEvent::Registered {
@@ -226,11 +232,26 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                     }
                     continue;
                 }
+                Err(s) if s.code() == tonic::Code::NotFound => {
+                    warn!(cause = %s.message(), "the coordinator does not know this trainer; registering again");
+                    let Some(again) = self.register(&shutdown).await? else {
+                        break;
+                    };
+                    worker = again;
+                    (self.on_event)(TrainerEvent::Registered {
+                        worker_id: worker.clone(),
+                    });
+                    continue;
+                }
                 Err(s) => return Err(rpc("polling for a training round")(s)),
             };
             failures.reset();
             match r.round {
-                Some(round) => self.round(&worker, round, &shutdown).await?,
+                Some(round) => {
+                    // The coordinator's cadence for this lease (a third of it), relative.
+                    let every = Duration::from_millis(r.poll_after_ms.clamp(100, 60_000));
+                    self.round(&worker, round, every, &shutdown).await?
+                }
                 None => {
                     let wait = Duration::from_millis(r.poll_after_ms.clamp(50, 5_000));
                     if !pause(wait, &shutdown).await {
@@ -282,6 +303,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         &mut self,
         worker: &str,
         round: pb::TrainingRound,
+        every: Duration,
         shutdown: &CancellationToken,
     ) -> Result<(), TrainerError> {
         let id = round.round_id.clone();
@@ -300,9 +322,6 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         let keepalive = {
             let mut client = self.client.clone();
             let (worker, id, stop) = (worker.to_string(), id.clone(), stop.clone());
-            let every = Duration::from_millis(
-                (round.deadline_unix_ms - now_ms()).clamp(300, 60_000) as u64 / 3,
-            );
             tokio::spawn(async move {
                 loop {
                     if !pause(every, &stop).await {
@@ -544,11 +563,4 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
 /// A coordinator that is away (restarting, unreachable, a closed connection): retry.
 fn transient(s: &tonic::Status) -> bool {
     retry::unreachable(s.code())
-}
-
-fn now_ms() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as i64)
-        .unwrap_or(0)
 }
