@@ -7,8 +7,9 @@
 //! outages and drains (`leases`), tokens, TLS and
 //! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
 //! (`backup`), the IL search with shared worlds and the pinned forward hashes (`il_search`), the
-//! closed cycle with a real trainer (`trainer`) and a worker stopped while it registers again
-//! (`worker_shutdown`).
+//! closed cycle with a real trainer (`trainer`), a worker stopped while it registers again
+//! (`worker_shutdown`) and exports checked by the OpenSCENARIO and ScenarioNet tools
+//! (`export_formats`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -17,6 +18,7 @@ mod e2e {
     mod coordinator_grpc;
     mod dataset_roots;
     mod distributed;
+    mod export_formats;
     mod grpcurl;
     mod il_distributed;
     mod il_search;
