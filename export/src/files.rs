@@ -141,7 +141,7 @@ fn replace(tmp: &Path, out: &Path, overwrite: bool) -> Result<(), ExportError> {
     } else {
         None
     };
-    std::fs::rename(tmp, out).map_err(io(out))?;
+    drfsearch_sim::files::persist(tmp, out).map_err(io(out))?;
     if let Some(old) = old {
         let gone = if old.is_dir() {
             std::fs::remove_dir_all(&old)

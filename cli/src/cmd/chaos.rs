@@ -1,17 +1,24 @@
 //! `drfsearch chaos`: the service's crash safety checked end to end, bounded and on loopback.
 //!
-//! A coordinator and N search workers run as separate processes of this binary (`drfsearch
-//! coordinator`, `drfsearch worker`) on a fresh SQLite file. One batch is submitted; while it
-//! runs, every few seconds a random worker is either killed with SIGKILL (and started again at
-//! once) or frozen with SIGSTOP for twice the lease duration and then let go on (its lease is
-//! granted to another worker meanwhile, so what it reports afterwards is stale and must be
-//! ignored), and the coordinator is stopped (SIGKILL and SIGTERM in turn) and started again on
-//! the same database and port as the batch passes evenly spaced fractions of its
-//! combinations. When the batch ends, every
-//! process is stopped, the database is opened in this process and checked: the batch
-//! succeeded, every (scene, combination) result is stored exactly once, and each equals the
-//! in-process search of the same scene bit for bit (the check `bench-up` makes). The kill
-//! schedule comes from `--seed`; every process's log is kept in `--dir`.
+//! A coordinator (with its default `--max-attempts` unless `--chaos-max-attempts` says
+//! otherwise) and N search workers run as separate
+//! processes of this binary (`drfsearch coordinator`, `drfsearch worker`) on a fresh SQLite
+//! file. One batch is submitted; while it runs, every few seconds a random worker is either
+//! killed with SIGKILL (and started again at once) or frozen with SIGSTOP for twice the lease
+//! duration and then let go on (its lease is granted to another worker meanwhile, so what it
+//! reports afterwards is stale and must be ignored); as the batch passes evenly spaced
+//! fractions of its combinations, the coordinator is stopped (SIGKILL and SIGTERM in turn)
+//! and started again on the same database and port, and every worker is drained in turn
+//! (SIGTERM, as a rolling deploy or a scale-down does, then a new process in its place).
+//!
+//! When the batch ends, every process is stopped and the database is opened in this process
+//! and checked, with checks that can fail: the batch succeeded; every shard is done, never
+//! past the coordinator's attempt limit, and its stored rows cover exactly its range and name
+//! it; every (scene, combination) of the in-process search of the same scenes is stored, none
+//! other, and each result's prost encoding equals the in-process one byte for byte (so 0.0
+//! and -0.0 differ, as `==` on floats would not say). Stale reports are read from the
+//! coordinators' `drfsearch_stale_reports_total`. The kill schedule comes from `--seed`;
+//! every process's log is kept in `--dir`.
 
 use std::net::{Ipv4Addr, SocketAddr, TcpListener};
 use std::path::{Path, PathBuf};
@@ -20,10 +27,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use drfsearch_coordinator::BatchId;
+use drfsearch_coordinator::store::leases::LeaseAudit;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::CombinationResult;
 use nix::sys::signal::Signal;
 use nix::unistd::Pid;
+use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::process::{Child, Command};
@@ -54,6 +63,15 @@ pub struct Args {
     /// database and port), as the batch passes 1/(N+1), 2/(N+1), ... of its combinations.
     #[arg(long, default_value_t = 3, env = "DRFSEARCH_CHAOS_RESTARTS")]
     pub restarts: u32,
+    /// Rolling drains: every worker in turn gets SIGTERM (its drain hands its leases back) and
+    /// is replaced by a new process once it has exited, as the batch passes 1/(2N), 3/(2N),
+    /// ... of its combinations.
+    #[arg(long, default_value_t = 2, env = "DRFSEARCH_CHAOS_ROLLING_DRAINS")]
+    pub rolling_drains: u32,
+    /// The coordinator's `--max-attempts`: failed attempts (expired or failed leases, not
+    /// hand-backs) after which a shard fails its scene. Default: the coordinator's own.
+    #[arg(long = "chaos-max-attempts", default_value_t = drfsearch_coordinator::Config::default().max_attempts, env = "DRFSEARCH_CHAOS_MAX_ATTEMPTS")]
+    pub max_attempts: u32,
     /// Seed of the kill schedule (which worker, when).
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_CHAOS_SEED")]
     pub seed: u64,
@@ -95,6 +113,9 @@ struct Tally {
     worker_kills: u32,
     worker_freezes: u32,
     coordinator_restarts: u32,
+    rolling_drains: u32,
+    /// Workers stopped by SIGTERM (drained) over all rolling drains.
+    drained: u32,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -138,6 +159,10 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
     let data = a.batch.data_path()?;
     let db = dir.join("chaos.db");
     let port = free_port()?;
+    let mut metrics_port = free_port()?;
+    while metrics_port == port {
+        metrics_port = free_port()?;
+    }
     let url = format!("http://127.0.0.1:{port}");
     let mut cluster = Cluster {
         exe: std::env::current_exe().context("finding this executable")?,
@@ -145,8 +170,11 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         db: db.clone(),
         data: data.clone(),
         port,
+        metrics_port,
+        stale: Vec::new(),
         url: url.clone(),
         lease_s: a.lease_s,
+        max_attempts: a.max_attempts,
         shard_size: a.shard_size,
         checkpoint: a.register_checkpoint.clone(),
         worker: a.worker.clone(),
@@ -210,6 +238,19 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         ) {
             break summary;
         }
+        cluster.scrape_stale().await;
+        let drain = tally.rolling_drains + 1;
+        if tally.rolling_drains < a.rolling_drains
+            && 2 * done * u64::from(a.rolling_drains) >= total * u64::from(2 * drain - 1)
+        {
+            eprintln!(
+                "chaos: {:6.1} s  {done}/{total} combinations: rolling drain {drain} of {}",
+                started.elapsed().as_secs_f64(),
+                a.rolling_drains
+            );
+            tally.drained += cluster.rolling_drain().await?;
+            tally.rolling_drains += 1;
+        }
         let next = tally.coordinator_restarts + 1;
         if tally.coordinator_restarts < a.restarts
             && done * u64::from(a.restarts + 1) >= total * u64::from(next)
@@ -257,8 +298,15 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         tally.coordinator_restarts,
         a.restarts
     );
-    let check = verify(&db, &data, &BatchId(batch.batch_id.clone()), &a.worker).await?;
-    let stale = count_in_logs(dir, "coordinator-", "stale report ignored")?;
+    anyhow::ensure!(
+        tally.rolling_drains >= a.rolling_drains,
+        "the batch ended after {} of {} rolling drains: submit more scenes",
+        tally.rolling_drains,
+        a.rolling_drains
+    );
+    let stale: u64 = cluster.stale.iter().sum();
+    let max_attempts = a.max_attempts;
+    let (shards, check) = verify(&db, &data, &BatchId(batch.batch_id.clone()), &a.worker).await?;
     println!(
         "chaos: batch {} succeeded in {secs:.1} s: {scenes} scenes, {} combinations, {} worker \
          processes, seed {}",
@@ -266,19 +314,46 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
     );
     println!(
         "  worker kills (SIGKILL): {}, worker freezes (SIGSTOP past the lease): {}, coordinator \
-         restarts (SIGKILL, SIGTERM in turn): {}, stale reports ignored: {stale}",
-        tally.worker_kills, tally.worker_freezes, tally.coordinator_restarts
+         restarts (SIGKILL, SIGTERM in turn): {}, rolling drains: {} ({} workers drained), \
+         stale reports ignored (drfsearch_stale_reports_total): {stale}",
+        tally.worker_kills,
+        tally.worker_freezes,
+        tally.coordinator_restarts,
+        tally.rolling_drains,
+        tally.drained
     );
     println!(
-        "  results checked: {} of {}, bit-identical to the in-process search: {}; duplicates \
-         {}, lost {}",
-        check.checked, check.expected, check.equal, check.duplicates, check.lost
+        "  shards: {} done of {}, leases {} ({} shards leased more than once), hand-backs {}, \
+         most failed attempts of one shard {} (limit {}), shards whose rows miss or exceed \
+         their range {}, rows naming another shard {}",
+        shards.done,
+        shards.shards,
+        shards.leases,
+        shards.leased_again,
+        shards.handed_back,
+        shards.most_failed_attempts,
+        max_attempts,
+        shards.bad_ranges,
+        shards.misattributed
+    );
+    println!(
+        "  results checked: {} of {}, byte-identical to the in-process search: {}; lost {}, \
+         unexpected {}",
+        check.checked, check.expected, check.equal, check.lost, check.unexpected
     );
     anyhow::ensure!(
-        check.duplicates == 0 && check.lost == 0 && check.equal == check.expected,
-        "{} duplicate, {} lost and {} differing results (database and logs in {})",
-        check.duplicates,
+        shards.done == shards.shards
+            && shards.most_failed_attempts <= u64::from(max_attempts)
+            && shards.bad_ranges == 0
+            && shards.misattributed == 0,
+        "shard check failed: {shards:?} (database and logs in {})",
+        dir.display()
+    );
+    anyhow::ensure!(
+        check.lost == 0 && check.unexpected == 0 && check.equal == check.expected,
+        "{} lost, {} unexpected and {} differing results (database and logs in {})",
         check.lost,
+        check.unexpected,
         check.expected - check.equal,
         dir.display()
     );
@@ -292,8 +367,13 @@ struct Cluster {
     db: PathBuf,
     data: PathBuf,
     port: u16,
+    /// The coordinator's Prometheus port.
+    metrics_port: u16,
+    /// `drfsearch_stale_reports_total` as last scraped, per coordinator process.
+    stale: Vec<u64>,
     url: String,
     lease_s: f64,
+    max_attempts: u32,
     shard_size: u64,
     checkpoint: Option<PathBuf>,
     worker: WorkerOptions,
@@ -331,13 +411,11 @@ impl Cluster {
             .arg(&self.data)
             .args(["--lease-s", &self.lease_s.to_string()])
             .args(["--shard-size", &self.shard_size.to_string()])
+            .args(["--max-attempts", &self.max_attempts.to_string()])
+            .args(["--reaper-ms", "200", "--idle-poll-ms", "50"])
             .args([
-                "--max-attempts",
-                "1000",
-                "--reaper-ms",
-                "200",
-                "--idle-poll-ms",
-                "50",
+                "--metrics-listen",
+                &format!("127.0.0.1:{}", self.metrics_port),
             ])
             .env("DRFSEARCH_LOG", "info")
             .stdin(Stdio::null())
@@ -347,6 +425,7 @@ impl Cluster {
             .spawn()
             .context("starting the coordinator process")?;
         self.coordinator = Some(child);
+        self.stale.push(0);
         let give_up = Instant::now() + Duration::from_secs(60);
         loop {
             let up = drfsearch_proto::health::check(&self.url, "", Duration::from_secs(2)).await;
@@ -371,7 +450,18 @@ impl Cluster {
         }
     }
 
+    /// Reads the running coordinator's `drfsearch_stale_reports_total` (summed over its
+    /// labels) into this process's entry; nothing when it does not answer.
+    async fn scrape_stale(&mut self) {
+        if let Some(n) = scrape_counter(self.metrics_port, "drfsearch_stale_reports_total").await
+            && let Some(last) = self.stale.last_mut()
+        {
+            *last = n;
+        }
+    }
+
     async fn kill_coordinator(&mut self) -> anyhow::Result<()> {
+        self.scrape_stale().await;
         if let Some(mut c) = self.coordinator.take() {
             c.kill().await.context("killing the coordinator")?;
         }
@@ -425,8 +515,45 @@ impl Cluster {
         Ok(())
     }
 
+    /// SIGTERM to every worker in turn (a frozen one is let go on first, or it could not
+    /// drain), waiting for each to exit before a new process takes its place. Returns how many
+    /// were drained.
+    async fn rolling_drain(&mut self) -> anyhow::Result<u32> {
+        let mut drained = 0;
+        for i in 0..self.workers.len() {
+            if self.frozen.iter().any(|(w, _)| *w == i) {
+                self.frozen.retain(|(w, _)| *w != i);
+                if let Some(pid) = self.workers[i].as_ref().and_then(Child::id) {
+                    signal(pid, Signal::SIGCONT)?;
+                }
+            }
+            if let Some(mut w) = self.workers[i].take() {
+                if let Some(pid) = w.id() {
+                    signal(pid, Signal::SIGTERM)?;
+                }
+                let give_up = Instant::now() + Duration::from_secs(120);
+                loop {
+                    self.thaw_due()?;
+                    self.scrape_stale().await;
+                    if w.try_wait().context("waiting for a worker")?.is_some() {
+                        break;
+                    }
+                    anyhow::ensure!(
+                        Instant::now() < give_up,
+                        "worker {i} did not drain within 120 s of SIGTERM"
+                    );
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                drained += 1;
+            }
+            self.start_worker(i)?;
+        }
+        Ok(drained)
+    }
+
     /// SIGTERM to the coordinator, and waits for it to drain and exit.
     async fn stop_coordinator(&mut self) -> anyhow::Result<()> {
+        self.scrape_stale().await;
         if let Some(mut c) = self.coordinator.take() {
             if let Some(pid) = c.id() {
                 signal(pid, Signal::SIGTERM)?;
@@ -510,19 +637,22 @@ async fn poll_batch(
 struct Check {
     expected: usize,
     checked: usize,
+    /// Results whose prost encoding equals the in-process one, byte for byte.
     equal: usize,
-    duplicates: usize,
     lost: usize,
+    /// Stored results the in-process search has no such combination for.
+    unexpected: usize,
 }
 
-/// Opens the database in this process (every chaos process is stopped) and compares each
-/// scene's stored results with the same scene searched in process.
+/// Opens the database in this process (every chaos process is stopped), reads every shard's
+/// leases and outcome, and compares each scene's stored results with the same scene searched
+/// in process.
 async fn verify(
     db: &Path,
     data: &Path,
     batch: &BatchId,
     worker: &WorkerOptions,
-) -> anyhow::Result<Check> {
+) -> anyhow::Result<(LeaseAudit, Check)> {
     let cfg = CoordinatorConfigArgs {
         dataset_roots: vec![data.to_path_buf()],
         ..CoordinatorConfigArgs::defaults(db.to_path_buf())
@@ -536,52 +666,65 @@ async fn verify(
         c.clone(),
         stop.clone(),
     ));
+    let audit = c.store.lease_audit(batch).await;
     let stored = reference::stored_results(&c, batch).await;
     let (_, inproc) = reference::in_process(&c, batch, &url, worker).await?;
     stop.cancel();
     server.await.context("coordinator task")??;
     c.store.close().await;
-    Ok(compare(&stored?, &inproc))
+    Ok((audit?, compare(&stored?, &inproc)))
 }
 
 fn compare(stored: &[Vec<CombinationResult>], inproc: &[Vec<CombinationResult>]) -> Check {
+    let bytes = |r: &CombinationResult| pb::CombinationResult::from(r).encode_to_vec();
     let mut check = Check {
         expected: inproc.iter().map(Vec::len).sum(),
         checked: stored.iter().map(Vec::len).sum(),
         equal: 0,
-        duplicates: 0,
         lost: 0,
+        unexpected: 0,
     };
     for (i, want) in inproc.iter().enumerate() {
-        let got = stored.get(i).map_or(&[][..], Vec::as_slice);
-        let mut seen = std::collections::BTreeMap::<u64, Vec<&CombinationResult>>::new();
-        for r in got {
-            seen.entry(r.index).or_default().push(r);
-        }
+        let got: std::collections::BTreeMap<u64, &CombinationResult> = stored
+            .get(i)
+            .map_or(&[][..], Vec::as_slice)
+            .iter()
+            .map(|r| (r.index, r))
+            .collect();
+        let wanted: std::collections::BTreeSet<u64> = want.iter().map(|w| w.index).collect();
+        check.unexpected += got.keys().filter(|k| !wanted.contains(k)).count();
         for w in want {
-            match seen.get(&w.index).map(Vec::as_slice) {
-                None | Some([]) => check.lost += 1,
-                Some(rs) => {
-                    check.duplicates += rs.len() - 1;
-                    if rs.iter().all(|r| *r == w) {
-                        check.equal += 1;
-                    }
-                }
+            match got.get(&w.index) {
+                None => check.lost += 1,
+                Some(r) if bytes(r) == bytes(w) => check.equal += 1,
+                Some(_) => {}
             }
         }
     }
+    check.unexpected += stored.len().saturating_sub(inproc.len());
     check
 }
 
-/// Lines containing `needle` in the logs whose names start with `prefix`.
-fn count_in_logs(dir: &Path, prefix: &str, needle: &str) -> anyhow::Result<usize> {
-    let mut n = 0;
-    for e in std::fs::read_dir(dir)? {
-        let e = e?;
-        if e.file_name().to_string_lossy().starts_with(prefix) {
-            let text = std::fs::read_to_string(e.path())?;
-            n += text.lines().filter(|l| l.contains(needle)).count();
-        }
-    }
-    Ok(n)
+/// Sums the samples of `counter` (all its label sets) on the Prometheus endpoint at
+/// `127.0.0.1:port`; None when it does not answer.
+async fn scrape_counter(port: u16, counter: &str) -> Option<u64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let read = async {
+        let mut s = tokio::net::TcpStream::connect((Ipv4Addr::LOCALHOST, port)).await?;
+        s.write_all(b"GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
+            .await?;
+        let mut body = String::new();
+        s.read_to_string(&mut body).await?;
+        std::io::Result::Ok(body)
+    };
+    let body = tokio::time::timeout(Duration::from_secs(2), read)
+        .await
+        .ok()?
+        .ok()?;
+    let sum = body
+        .lines()
+        .filter(|l| l.starts_with(counter) && !l.starts_with('#'))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum::<f64>();
+    Some(sum as u64)
 }
