@@ -573,7 +573,20 @@ mod tests {
         assert!(ca.collision_rear + cb.off_road > 0, "{ca:?} {cb:?}");
         // A stopped ego is never at fault, whoever hits it.
         assert_eq!(ca.at_fault, 0);
-        assert!(a.categories(Setting::Critical).stopped_ego > 0);
+        // Every contact of the stopped ego is a stopped-ego one, and there is one exactly
+        // when some window of it collides.
+        let cat = a.categories(Setting::Critical);
+        assert_eq!(
+            cat,
+            CategoryCounts {
+                stopped_ego: cat.stopped_ego,
+                ..CategoryCounts::default()
+            }
+        );
+        assert_eq!(
+            cat.stopped_ego > 0,
+            ca.collision_front + ca.collision_rear + ca.collision_side > 0
+        );
         let t = Table2::new(&windows, &[a.clone(), b.clone()]);
         assert_eq!(t.rows.len(), 4);
         assert_eq!(t.rows[1].label(), format!("log-replay {}", fast.name()));
