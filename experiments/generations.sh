@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Does the development cycle make the policy better than a control? Three generations of
+# Does the development cycle make the policy better than a control? Generations of
 # fine-tuning in process on seeded synthetic data, two ways and a control, two fine-tuning seeds:
 #
 #   base policy (the shipped one, or BASE=train to train it here)
@@ -11,23 +11,26 @@
 #     (each arm's parent is its own previous generation: scenarios regenerated against the
 #     current policy)
 #   held-out: the base policy's critical picks on HELDOUT_SCENES scenes never used for training
-#   or augmentation (a window every 40 frames, so windows do not overlap), re-unrolled with
-#   every policy; Table 2 of each arm against the control of the same seed and generation, with
-#   exact McNemar tests, and the DRF ego's own failures on the same picks (the floor).
+#   or augmentation (a window every 40 frames, so windows do not overlap: 5 per scene), fixed
+#   before any fine-tuning; every policy is evaluated once on them (critical and log-replay
+#   windows), and the DRF ego itself on the same picks (the floor); summarise.py pairs each arm
+#   with the control of its seed and generation (exact McNemar tests, paired differences).
 #
-# usage: experiments/generations.sh [OUT_DIR]      every step is seeded; see the README section
-# "Closing the cycle in process" for what it measured and how long it takes.
+# usage: experiments/generations.sh [OUT_DIR]      every step is seeded and skipped when its
+# output exists (a run resumes); see the README section "Closing the cycle" for what it
+# measured and how long it takes.
 # Knobs (environment; the defaults are the documented run):
-#   GENERATIONS (3), FT_ITERS (400 per generation), FRACTION (0.4: share of every batch from
-#   the critical data), RAMP (0: iterations over which that share rises from none), SEEDS
-#   ("11 12"), AGENTS (4), TRAIN_SCENES (60, seed 101), HELDOUT_SCENES (1000, seed 404),
-#   EXPERT (drf-only: the DRF ego's behaviour for both modes), JOBS (2: runs side by side),
-#   BASE (shipped | train), ARMS ("dagger demos control"), BIN (a built drfsearch to use
-#   instead of building one).
+#   GENERATIONS (2), LATER_ARMS ("dagger control": the arms of generations 2 and later),
+#   FT_ITERS (400 per generation), FRACTION (0.4: share of every batch from the critical data),
+#   RAMP (0: iterations over which that share rises from none), SEEDS ("11 12"), AGENTS (4),
+#   TRAIN_SCENES (60, seed 101), HELDOUT_SCENES (1000, seed 404), EXPERT (drf-only: the DRF
+#   ego's behaviour for both modes), JOBS (2: processes side by side), BASE (shipped | train),
+#   ARMS ("dagger demos control"), BIN (a built drfsearch to use instead of building one).
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 out=${1:-out/generations}
-GENERATIONS=${GENERATIONS:-3}
+GENERATIONS=${GENERATIONS:-2}
+LATER_ARMS=${LATER_ARMS:-dagger control}
 FT_ITERS=${FT_ITERS:-400}
 FRACTION=${FRACTION:-0.4}
 RAMP=${RAMP:-0}
@@ -45,6 +48,8 @@ if [ -z "${BIN:-}" ]; then
 fi
 bin=${BIN:-${CARGO_TARGET_DIR:-target}/release/drfsearch}
 mkdir -p "$out"
+git rev-parse HEAD >"$out/commit.txt"
+git status --short --untracked-files=no >"$out/uncommitted.txt"
 log() { echo "== $(date +%H:%M:%S) $*" >&2; }
 # Runs "$@" with its output in $out/logs/<name>.log, timing it.
 mkdir -p "$out/logs"
@@ -73,7 +78,7 @@ else
     base=assets/policies/il-small-synth101
 fi
 
-search=(--agents "$AGENTS" --radius 60 --allow-fewer --threads 1)
+search=(--agents "$AGENTS" --radius 60 --allow-fewer)
 ft=(--data "$out/train.zarr" --iterations "$FT_ITERS" --checkpoint-every 0 --stride 5 --lr 1e-4
     --lr-min 1e-5 --batch-size 8)
 mix=(--augmented-fraction "$FRACTION" --augmented-ramp "$RAMP")
@@ -89,14 +94,14 @@ generation() {
         if [ "$g" = 1 ]; then
             picks=$out/train-picks.json
         else
-            [ -e "$picks" ] || run "g$g-search-$arm-s$seed" $bin critical --data "$out/train.zarr" \
+            [ -e "$picks" ] || run "g$g-search-$arm-s$seed" $bin critical --data "$out/train.zarr" --threads 1 \
                 --policy "$parent" "${search[@]}" --history 10 --start-every 20 --out "$picks"
         fi
     fi
     case $arm in
         dagger)
             run "g$g-train-$arm-s$seed" $bin train --fine-tune "$parent" "${ft[@]}" --seed "$seed" \
-                --dagger "$picks" --expert "$EXPERT" "${mix[@]}" --curve "$dir.csv" --out "$dir" ;;
+                --dagger "$picks" --dagger-history 10 --expert "$EXPERT" "${mix[@]}" --curve "$dir.csv" --out "$dir" ;;
         demos)
             local aug=$out/g$g/aug-$arm-s$seed.zarr
             [ -e "$aug" ] || run "g$g-augment-$arm-s$seed" $bin augment --data "$out/train.zarr" \
@@ -111,53 +116,52 @@ generation() {
 
 log "critical scenarios of the $((TRAIN_SCENES * 10)) training windows against the base policy"
 [ -e "$out/train-picks.json" ] || run train-search $bin critical --data "$out/train.zarr" \
-    --policy "$base" "${search[@]}" --history 10 --start-every 20 --out "$out/train-picks.json"
+    --policy "$base" "${search[@]}" --threads "$JOBS" --history 10 --start-every 20 \
+    --out "$out/train-picks.json"
 
-for g in $(seq 1 "$GENERATIONS"); do
-    log "generation $g: arms $ARMS, seeds $SEEDS, $FT_ITERS iterations each"
-    for seed in $SEEDS; do
-        for arm in $ARMS; do
-            parent=$base
-            [ "$g" -gt 1 ] && parent=$out/g$((g - 1))/$arm-s$seed/final
-            throttle
-            generation "$arm" "$seed" "$g" "$parent" &
-        done
-    done
-    wait_all
-done
-
+# The held-out picks are fixed by the base policy alone, before any fine-tuning.
 log "critical scenarios of the $((HELDOUT_SCENES * 5)) held-out windows against the base policy"
 [ -e "$out/heldout-picks.json" ] || run heldout-search $bin critical --data "$out/heldout.zarr" \
-    --policy "$base" --agents "$AGENTS" --radius 60 --allow-fewer --history 10 --start-every 40 \
-    --out "$out/heldout-picks.json" --report "$out/heldout-report.json"
+    --policy "$base" --agents "$AGENTS" --radius 60 --allow-fewer --threads "$JOBS" --history 10 \
+    --start-every 40 --out "$out/heldout-picks.json" --report "$out/heldout-report.json"
 
-log "the floor: the DRF ego ($EXPERT) on the held-out picks"
-[ -e "$out/heldout-expert.json" ] || $bin augment --data "$out/heldout.zarr" \
-    --picks "$out/heldout-picks.json" --behaviour "$EXPERT" --check-only --json \
-    >"$out/heldout-expert.json"
-
-log "Table 2 on the held-out windows: each arm against the control of its seed and generation"
-mkdir -p "$out/tables"
-# Table 2 of two policies on the held-out picks as JSON in $1 (written whole or not at all).
-table() {
-    local t=$1
-    shift
-    $bin eval --data "$out/heldout.zarr" --critical "$out/heldout-picks.json" "$@" --json \
-        >"$t.tmp" && mv "$t.tmp" "$t"
+# Each policy is evaluated once on the held-out picks (critical and log-replay rows, one flag
+# per window); summarise.py pairs the per-window flags. $1: name, $2: checkpoint.
+mkdir -p "$out/evals"
+evaluate() {
+    local e=$out/evals/$1.json t0=$SECONDS
+    [ -e "$e" ] && return 0
+    $bin eval --data "$out/heldout.zarr" --critical "$out/heldout-picks.json" --history 10 \
+        --policy "$2" --json >"$e.tmp" 2>"$out/logs/eval-$1.log" && mv "$e.tmp" "$e" &&
+        echo "eval-$1 $((SECONDS - t0)) s" >>"$out/timings.txt"
 }
+# The floor: the DRF ego itself on the held-out picks; and the base policy.
+floor() {
+    local e=$out/evals/expert.json t0=$SECONDS
+    [ -e "$e" ] && return 0
+    $bin augment --data "$out/heldout.zarr" --picks "$out/heldout-picks.json" --history 10 \
+        --behaviour "$EXPERT" --check-only --json >"$e.tmp" 2>"$out/logs/expert.log" &&
+        mv "$e.tmp" "$e" && echo "expert $((SECONDS - t0)) s" >>"$out/timings.txt"
+}
+throttle
+{ floor && evaluate base "$base"; } &
 for g in $(seq 1 "$GENERATIONS"); do
+    arms=$ARMS
+    [ "$g" -gt 1 ] && arms=${LATER_ARMS:-$ARMS}
     for seed in $SEEDS; do
-        for arm in $ARMS; do
-            [ "$arm" = control ] && continue
-            t=$out/tables/g$g-$arm-s$seed-vs-control.json
-            [ -e "$t" ] && continue
+        for arm in $arms; do
+            parent=$base
+            [ "$g" -gt 1 ] && parent=$out/g$((g - 1))/$arm-s$seed/final
+            # A generation's arm needs its parent: wait for the jobs still training it.
+            while [ "$g" -gt 1 ] && [ ! -e "$parent" ]; do
+                [ "$(jobs -rp | wc -l)" -eq 0 ] && { echo "missing $parent" >&2; exit 1; }
+                wait -n || true
+            done
             throttle
-            table "$t" --policy "$out/g$g/control-s$seed/final" \
-                --compare "$out/g$g/$arm-s$seed/final" &
+            log "generation $g: $arm, seed $seed, $FT_ITERS iterations"
+            { generation "$arm" "$seed" "$g" "$parent" &&
+                evaluate "g$g-$arm-s$seed" "$out/g$g/$arm-s$seed/final"; } &
         done
-        t=$out/tables/g$g-control-s$seed-vs-base.json
-        [ -e "$t" ] || { throttle; table "$t" --policy "$base" \
-            --compare "$out/g$g/control-s$seed/final" & }
     done
 done
 wait_all

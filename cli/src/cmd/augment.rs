@@ -7,15 +7,16 @@ use std::time::Instant;
 
 use anyhow::Context;
 use drfsearch_sim::augment::{
-    AugmentConfig, AugmentSummary, BehaviourSet, CriticalPick, DrfEgo, demonstrate_all,
+    AugmentConfig, AugmentSummary, BehaviourSet, CriticalPick, DrfEgo, demonstrate_all_with,
     write_demonstrations,
 };
 use drfsearch_sim::ids::TrackId;
+use drfsearch_sim::metrics::Validator;
 use drfsearch_sim::search::SelectionConfig;
-use drfsearch_sim::zarr::ZarrDataset;
 use serde_json::json;
 
-use crate::common::{Steps, spinner, table};
+use crate::common::{Steps, table};
+use crate::progress::Progress;
 
 /// `drfsearch augment`.
 #[derive(Debug, clap::Args)]
@@ -137,8 +138,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     anyhow::ensure!(!picks.is_empty(), "no critical picks to replay");
     let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
-    let dataset =
-        ZarrDataset::open(&path).with_context(|| format!("opening dataset {}", path.display()))?;
+    let dataset = crate::dataset::open("--data", &path)?;
     let cfg = AugmentConfig {
         history: args.history,
         require_rule: args.require_rule,
@@ -150,8 +150,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..AugmentConfig::default()
     };
     let started = Instant::now();
-    let sp = spinner(&format!("replaying {} picks", picks.len()));
-    let demos = demonstrate_all(&dataset, &picks, &ego, &cfg)?;
+    let sp = Progress::bar(picks.len() as u64, "demonstrations");
+    let demos = demonstrate_all_with(&dataset, &picks, &ego, &cfg, &|| sp.inc(1))?;
     let summary = AugmentSummary::of(&demos);
     let written = match &args.out {
         Some(out) if summary.accepted > 0 => Some(write_demonstrations(
@@ -183,6 +183,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "behaviour": behaviour.name,
                 "summary": summary,
                 "rejected": rejected,
+                // Per pick, the DRF ego's own failures in the columns of Table 2: the floor a
+                // policy evaluated on the same picks is compared with.
+                "flags": demos.iter().map(|d| json!({
+                    "scene": d.pick.scene,
+                    "start_frame": d.pick.start_frame,
+                    "at_fault": d.metrics.at_fault(),
+                    "collision_front": d.metrics.fails(Validator::CollisionFront),
+                    "collision_rear": d.metrics.fails(Validator::CollisionRear),
+                    "collision_side": d.metrics.fails(Validator::CollisionSide),
+                    "off_road": d.metrics.fails(Validator::DistanceToReference),
+                })).collect::<Vec<_>>(),
                 "seconds": secs,
             }))?
         );

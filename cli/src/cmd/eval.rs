@@ -9,19 +9,20 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use drfsearch_sim::augment::CriticalPick;
-use drfsearch_sim::metrics::{MetricsConfig, Summary};
+use drfsearch_sim::metrics::{CollisionCategory, MetricsConfig, Summary};
 use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::SelectionConfig;
 use drfsearch_sim::zarr::ZarrDataset;
-use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy};
+use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy_with};
 use drfsearch_worker::policy::table::{
-    Column, Comparison, PickId, Table2, TableConfig, TableWindow, evaluate_windows,
+    Column, Comparison, PickId, Table2, TableConfig, TableWindow, evaluate_windows_with,
 };
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
 
-use crate::common::{Steps, spinner, table};
+use crate::common::{Steps, table};
+use crate::progress::Progress;
 
 /// `drfsearch eval`.
 #[derive(Debug, clap::Args)]
@@ -108,7 +109,7 @@ fn policies(args: &Args) -> anyhow::Result<Vec<IlPolicy>> {
 }
 
 fn open(path: &Path) -> anyhow::Result<ZarrDataset> {
-    ZarrDataset::open(path).with_context(|| format!("opening dataset {}", path.display()))
+    crate::dataset::open("--data", path)
 }
 
 /// The validators' thresholds, with the aggressive-driving rule from the flags.
@@ -146,7 +147,15 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     );
     let mut columns = Vec::new();
     for p in policies(args)? {
-        let s = evaluate_policy(&p, &scenarios, &metrics_config(args), args.batch)?;
+        let pb = Progress::bar(scenarios.len() as u64, &format!("{} log replay", p.name()));
+        let s = evaluate_policy_with(
+            &p,
+            &scenarios,
+            &metrics_config(args),
+            args.batch,
+            &mut |n| pb.inc(n as u64),
+        )?;
+        pb.finish_and_clear();
         columns.push((p.name(), s));
     }
     if args.json {
@@ -167,21 +176,35 @@ fn run_table1(args: &Args, path: &Path) -> anyhow::Result<()> {
     header.extend(columns.iter().map(|(n, _)| n.as_str()));
     let mut t = table(&header);
     type Count = fn(&Summary) -> usize;
-    let rows: [(&str, Count); 5] = [
+    let rows: [(&str, Count); 7] = [
         ("collisions front", |s| s.collision_front),
         ("collisions rear", |s| s.collision_rear),
         ("collisions side", |s| s.collision_side),
         ("off-road", |s| s.off_road),
         ("aggressive driving", |s| s.aggressive_driving),
+        ("at fault (nuPlan)", |s| s.at_fault),
+        ("at-fault collisions", |s| s.at_fault_collisions),
     ];
     for (label, get) in rows {
         let mut row = vec![label.to_string()];
         row.extend(columns.iter().map(|(_, s)| get(s).to_string()));
         t.add_row(row);
     }
+    for c in CollisionCategory::ALL {
+        let mut row = vec![format!("  {}", c.label())];
+        row.extend(columns.iter().map(|(_, s)| s.categories.get(c).to_string()));
+        t.add_row(row);
+    }
     println!("{t}");
+    println!("{CATEGORIES_NOTE}");
     Ok(())
 }
+
+/// What the at-fault rows mean, printed under both tables.
+const CATEGORIES_NOTE: &str = "at fault: scenarios with a collision the ego could have avoided \
+     (nuPlan's rule: active front, stopped track, or lateral while off its lane corridor); \
+     the categories count scenarios with a collision of each kind (each track classified once, \
+     at its first contact).";
 
 /// Reads the picks and resolves each against its scene of the dataset; every error names the
 /// picks file, the pick and the field.
@@ -237,12 +260,11 @@ fn run_table2(args: &Args, data: &Path, picks: &Path) -> anyhow::Result<()> {
     };
     let mut outcomes = Vec::new();
     for p in policies(args)? {
-        let pb = spinner(&format!(
-            "{}: {} windows, log-replay and critical",
-            p.name(),
-            windows.len()
-        ));
-        let o = evaluate_windows(&p, &windows, &cfg)?;
+        let pb = Progress::bar(
+            2 * windows.len() as u64,
+            &format!("{} log replay and critical", p.name()),
+        );
+        let o = evaluate_windows_with(&p, &windows, &cfg, &mut |n| pb.inc(n as u64))?;
         pb.finish_and_clear();
         outcomes.push(o);
     }
@@ -280,6 +302,19 @@ fn print_table2(t: &Table2) {
         tab.add_row(cells);
     }
     println!("{tab}");
+    let mut header = vec!["collisions by category"];
+    header.extend(CollisionCategory::ALL.iter().map(CollisionCategory::label));
+    let mut tab = table(&header);
+    for row in &t.rows {
+        let mut cells = vec![row.label()];
+        cells.extend(
+            CollisionCategory::ALL
+                .iter()
+                .map(|c| row.categories.get(*c).to_string()),
+        );
+        tab.add_row(cells);
+    }
+    println!("{tab}\n{CATEGORIES_NOTE}");
 }
 
 /// Up to `max` ids, then how many more.

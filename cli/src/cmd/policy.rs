@@ -15,7 +15,7 @@ use drfsearch_worker::policy::{
 };
 
 use crate::cmd::augment::behaviour_set;
-use crate::common::progress;
+use crate::progress::Progress;
 
 /// `drfsearch train`.
 #[derive(Debug, clap::Args)]
@@ -102,6 +102,17 @@ pub struct TrainArgs {
         value_name = "N"
     )]
     pub dagger_query_every: usize,
+    /// Logged frames kept before each --dagger pick's window: the search's --history (a DRF
+    /// agent's speed limit reads every kept frame, so another value drives a slightly
+    /// different scenario).
+    #[arg(
+        long,
+        default_value_t = drfsearch_worker::policy::table::HISTORY,
+        env = "DRFSEARCH_DAGGER_HISTORY",
+        requires = "dagger",
+        value_name = "FRAMES"
+    )]
+    pub dagger_history: usize,
     /// Share of every batch drawn from the --augmented or --dagger windows, in [0, 1]
     /// (rounded to whole windows: 0.4 of a batch of 6 is 2). Default 0.4.
     #[arg(
@@ -207,6 +218,7 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
                 expert,
                 &BinaryPalette::default(),
                 &SelectionConfig::default(),
+                args.dagger_history,
             )
             .with_context(|| format!("--dagger {}", picks.display()))?,
         );
@@ -276,7 +288,7 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         None => None,
     };
     let mut curve_error = None;
-    let pb = progress(
+    let pb = Progress::bar(
         cfg.iterations.saturating_sub(trainer.iteration()),
         "training",
     );

@@ -127,7 +127,18 @@ pub(super) fn start_worker(
     capacity: u32,
     cache: &Path,
 ) -> (CancellationToken, JoinHandle<()>) {
-    let cfg = WorkerConfig {
+    start_worker_with(addr, name, capacity, cache, |_| {})
+}
+
+/// [`start_worker`] with the test's own changes to the configuration.
+pub(super) fn start_worker_with(
+    addr: SocketAddr,
+    name: &str,
+    capacity: u32,
+    cache: &Path,
+    change: impl FnOnce(&mut WorkerConfig),
+) -> (CancellationToken, JoinHandle<()>) {
+    let mut cfg = WorkerConfig {
         coordinator: format!("http://{addr}"),
         name: name.to_string(),
         capacity,
@@ -138,6 +149,7 @@ pub(super) fn start_worker(
         rpc_timeout: Duration::from_secs(5),
         ..WorkerConfig::default()
     };
+    change(&mut cfg);
     let token = CancellationToken::new();
     let handle = tokio::spawn({
         let t = token.clone();
@@ -380,7 +392,6 @@ async fn a_killed_worker_loses_nothing() {
     }
     victim.abort();
     let _ = victim.await;
-    tokio::time::sleep(Duration::from_millis(20)).await;
     let orphans: Vec<i64> = sqlx::query_scalar(
         "SELECT s.id FROM shards s JOIN workers w ON w.id = s.lease_owner
          WHERE w.name = 'victim' AND s.status = 'leased'",

@@ -20,7 +20,7 @@ use drfsearch_sim::zarr::{ZarrDataset, ZarrError};
 
 use super::checkpoint::{self, DatasetFingerprint, Manifest};
 use super::dagger::CriticalData;
-use super::table::{FUTURE, HISTORY};
+use super::table::FUTURE;
 use super::train::{
     AugmentedData, StepStats, TrainConfig, Trainer, TrainingData, windows_from_scene,
 };
@@ -112,15 +112,17 @@ pub fn training_data(
 }
 
 /// The critical windows of `picks` (a `drfsearch critical` output, or any list it reads) cut
-/// from `dataset` the way the search cut them ([`HISTORY`] logged frames before, [`FUTURE`]
-/// after), their DRF agents under `palette`, with `expert` as the DAgger expert. Blocking:
-/// reads the picks' scenes and fingerprints the dataset.
+/// from `dataset` the way the search cut them (`history` logged frames before, fewer near the
+/// scene start, and [`FUTURE`] after: give the search's `--history`, as a DRF agent's speed
+/// limit reads every kept frame), their DRF agents under `palette`, with `expert` as the DAgger
+/// expert. Blocking: reads the picks' scenes and fingerprints the dataset.
 pub fn critical_data(
     dataset: &Path,
     picks: &Path,
     expert: NamedBehaviour,
     palette: &BinaryPalette,
     selection: &SelectionConfig,
+    history: usize,
 ) -> Result<CriticalData, RunError> {
     let pick_err = |source: PickError| RunError::Pick {
         path: picks.to_path_buf(),
@@ -156,7 +158,7 @@ pub fn critical_data(
         let resolved = pick
             .resolve(
                 &scenes[&pick.scene],
-                HISTORY.min(pick.start_frame),
+                history.min(pick.start_frame),
                 FUTURE,
                 selection,
             )
