@@ -1218,21 +1218,21 @@ mod tests {
             augmented: None,
             critical: Some(critical_data()),
         };
-        let mut critical_states = 0;
-        let mut run = |cfg: &TrainConfig, data: TrainingData, out: &str| -> Manifest {
+        let critical_states = std::cell::Cell::new(0);
+        let run = |cfg: &TrainConfig, data: TrainingData, out: &str| -> Manifest {
             let mut t =
                 Trainer::fine_tune(&parent_dir, cfg, data, vec![], &cpu).expect("fine-tune");
             while t.iteration() < cfg.iterations {
                 let s = t.step().expect("step");
                 assert!(s.loss.is_finite() && s.critical_loss.is_finite());
-                critical_states += s.critical_states;
+                critical_states.set(critical_states.get() + s.critical_states);
             }
             t.save(&tmp.path().join(out)).expect("save")
         };
         let a = run(&cfg, data(), "a");
         let b = run(&cfg, data(), "b");
         assert_eq!(a.weights_sha256, b.weights_sha256, "same inputs, same weights");
-        assert!(critical_states > 0, "the critical windows were trained on");
+        assert!(critical_states.get() > 0, "the critical windows were trained on");
         let info = a.augmentation.clone().expect("augmentation recorded");
         assert_eq!(info.mode, AugmentationMode::Dagger);
         assert_eq!((info.fraction, info.ramp), (0.5, 1));
