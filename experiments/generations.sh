@@ -61,7 +61,7 @@ run() {
     echo "$name $((SECONDS - t0)) s" >>"$out/timings.txt"
 }
 # At most $JOBS background jobs at a time; wait_all fails if any of them failed.
-throttle() { while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done; }
+throttle() { while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n || true; done; }
 wait_all() { local rc=0 p; for p in $(jobs -p); do wait "$p" || rc=1; done; return $rc; }
 
 log "datasets: $TRAIN_SCENES training scenes (seed 101), $HELDOUT_SCENES held-out scenes (seed 404)"
