@@ -48,8 +48,8 @@ if [ -z "${BIN:-}" ]; then
 fi
 bin=${BIN:-${CARGO_TARGET_DIR:-target}/release/drfsearch}
 mkdir -p "$out"
-git rev-parse HEAD >"$out/commit.txt"
-git status --short --untracked-files=no >"$out/uncommitted.txt"
+[ -e "$out/commit.txt" ] || git rev-parse HEAD >"$out/commit.txt"   # the first run's: a resumed run keeps it
+[ -e "$out/uncommitted.txt" ] || git status --short --untracked-files=no >"$out/uncommitted.txt"
 log() { echo "== $(date +%H:%M:%S) $*" >&2; }
 # Runs "$@" with its output in $out/logs/<name>.log, timing it.
 mkdir -p "$out/logs"
