@@ -146,7 +146,11 @@ fn bench_fine_tune(
     };
     let runs: Vec<(&str, TrainConfig, TrainingData)> = vec![
         ("control", cfg.clone(), original.into()),
-        ("demonstrations", mixed(AugmentationMode::Demonstrations), demos),
+        (
+            "demonstrations",
+            mixed(AugmentationMode::Demonstrations),
+            demos,
+        ),
         ("dagger", mixed(AugmentationMode::Dagger), critical),
     ];
     let mut trainers = Vec::new();

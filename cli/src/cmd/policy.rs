@@ -385,7 +385,14 @@ mod tests {
                 "--augmented-fraction -0.1 is outside [0, 1]",
             ),
             (
-                &["--dagger", "p.json", "--iterations", "100", "--augmented-ramp", "101"],
+                &[
+                    "--dagger",
+                    "p.json",
+                    "--iterations",
+                    "100",
+                    "--augmented-ramp",
+                    "101",
+                ],
                 "--augmented-ramp 101 is longer than the run (--iterations 100)",
             ),
             (

@@ -14,7 +14,9 @@
 //! (`sum_{t=K..T} gamma^(t-K)`), so the fraction of critical windows in a batch is also their
 //! share of the loss, whatever the window's length.
 
-use drfsearch_sim::augment::{CriticalWindow, DrfEgo, NamedBehaviour, first_collision_step, query_expert};
+use drfsearch_sim::augment::{
+    CriticalWindow, DrfEgo, NamedBehaviour, first_collision_step, query_expert,
+};
 use drfsearch_sim::rollout::Rollout;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -29,7 +31,11 @@ use crate::policy::train::target_from;
 /// Steps the expert drives from each queried state: as far as any head's target reaches.
 pub const LOOKAHEAD: usize = {
     let s = CONTROL_STEPS[CONTROL_STEPS.len() - 1];
-    if s > WAYPOINT_STEPS { s } else { WAYPOINT_STEPS }
+    if s > WAYPOINT_STEPS {
+        s
+    } else {
+        WAYPOINT_STEPS
+    }
 };
 
 /// How a run queries the expert (stored in the training configuration).
@@ -255,9 +261,7 @@ pub(crate) mod tests {
                 );
                 t.push((v.step, out));
                 self.features.lock().expect("lock").push(v);
-                *a = drfsearch_sim::rollout::EgoAction::Absolute(
-                    self.rollout.ego[v.step + 1],
-                );
+                *a = drfsearch_sim::rollout::EgoAction::Absolute(self.rollout.ego[v.step + 1]);
             }
             Ok(())
         }
@@ -309,7 +313,9 @@ pub(crate) mod tests {
                 for b in 0..batch.len() {
                     for slot in 0..slots {
                         assert!(
-                            batch.element_points(b, slot).eq(seen.element_points(b, slot)),
+                            batch
+                                .element_points(b, slot)
+                                .eq(seen.element_points(b, slot)),
                             "state {b} slot {slot}"
                         );
                     }

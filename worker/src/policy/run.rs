@@ -148,11 +148,13 @@ pub fn critical_data(
             }));
         }
         if let std::collections::btree_map::Entry::Vacant(e) = scenes.entry(pick.scene) {
-            let scene = ds.load_scene(pick.scene).map_err(|source| RunError::Scene {
-                path: dataset.to_path_buf(),
-                scene: pick.scene,
-                source: Box::new(source),
-            })?;
+            let scene = ds
+                .load_scene(pick.scene)
+                .map_err(|source| RunError::Scene {
+                    path: dataset.to_path_buf(),
+                    scene: pick.scene,
+                    source: Box::new(source),
+                })?;
             e.insert(scene);
         }
         let resolved = pick

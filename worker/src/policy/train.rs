@@ -912,7 +912,10 @@ impl Trainer {
         self.iteration += 1;
         if states == 0 {
             // Every critical window collided at once and nothing else was drawn: no update.
-            tracing::warn!(iteration = self.iteration, "no state to train on: step skipped");
+            tracing::warn!(
+                iteration = self.iteration,
+                "no state to train on: step skipped"
+            );
             return Ok(StepStats {
                 iteration: self.iteration,
                 loss: 0.0,
@@ -1142,7 +1145,10 @@ mod tests {
                 ..flat.clone()
             };
             if i >= 1 {
-                assert_eq!(sample_batch(&ramped_later, i, 50, 20), sample_batch(&flat, i, 50, 20));
+                assert_eq!(
+                    sample_batch(&ramped_later, i, 50, 20),
+                    sample_batch(&flat, i, 50, 20)
+                );
             }
         }
     }
@@ -1231,8 +1237,14 @@ mod tests {
         };
         let a = run(&cfg, data(), "a");
         let b = run(&cfg, data(), "b");
-        assert_eq!(a.weights_sha256, b.weights_sha256, "same inputs, same weights");
-        assert!(critical_states.get() > 0, "the critical windows were trained on");
+        assert_eq!(
+            a.weights_sha256, b.weights_sha256,
+            "same inputs, same weights"
+        );
+        assert!(
+            critical_states.get() > 0,
+            "the critical windows were trained on"
+        );
         let info = a.augmentation.clone().expect("augmentation recorded");
         assert_eq!(info.mode, AugmentationMode::Dagger);
         assert_eq!((info.fraction, info.ramp), (0.5, 1));
@@ -1240,7 +1252,10 @@ mod tests {
         let critical = info.critical.expect("critical windows recorded");
         assert_eq!(critical.windows, 3);
         assert_eq!(critical.sha256, critical_data().fingerprint());
-        assert_eq!(a.training.as_ref().map(|t| t.augmentation_mode), Some(AugmentationMode::Dagger));
+        assert_eq!(
+            a.training.as_ref().map(|t| t.augmentation_mode),
+            Some(AugmentationMode::Dagger)
+        );
         // The critical windows do enter the batches.
         let plain = run(&quick(0.0, 3), original.clone().into(), "plain");
         assert_ne!(plain.weights_sha256, a.weights_sha256);
@@ -1261,7 +1276,8 @@ mod tests {
             critical: Some(fewer),
             ..data()
         };
-        let err = Trainer::resume(&half, Some(&cfg), other, vec![], &cpu).expect_err("other windows");
+        let err =
+            Trainer::resume(&half, Some(&cfg), other, vec![], &cpu).expect_err("other windows");
         assert!(matches!(err, Error::Mismatch { .. }), "{err}");
     }
 
@@ -1282,7 +1298,13 @@ mod tests {
         };
         // Critical windows in replayed-demonstration mode, demonstrations in DAgger mode.
         assert_eq!(
-            field_of(Trainer::new(&model, &quick(0.5, 1), critical.clone(), vec![], &cpu)),
+            field_of(Trainer::new(
+                &model,
+                &quick(0.5, 1),
+                critical.clone(),
+                vec![],
+                &cpu
+            )),
             "augmentation_mode"
         );
         let demos = TrainingData {
@@ -1291,16 +1313,34 @@ mod tests {
             critical: None,
         };
         assert_eq!(
-            field_of(Trainer::new(&model, &dagger(0.5, 1, 0), demos, vec![], &cpu)),
+            field_of(Trainer::new(
+                &model,
+                &dagger(0.5, 1, 0),
+                demos,
+                vec![],
+                &cpu
+            )),
             "augmentation_mode"
         );
         // DAgger with no critical window, and critical windows a fraction of 0 would ignore.
         assert_eq!(
-            field_of(Trainer::new(&model, &dagger(0.5, 1, 0), original, vec![], &cpu)),
+            field_of(Trainer::new(
+                &model,
+                &dagger(0.5, 1, 0),
+                original,
+                vec![],
+                &cpu
+            )),
             "augmented_fraction"
         );
         assert_eq!(
-            field_of(Trainer::new(&model, &dagger(0.0, 1, 0), critical, vec![], &cpu)),
+            field_of(Trainer::new(
+                &model,
+                &dagger(0.0, 1, 0),
+                critical,
+                vec![],
+                &cpu
+            )),
             "augmented_fraction"
         );
     }
