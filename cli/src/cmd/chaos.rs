@@ -8,7 +8,7 @@
 //! duration and then let go on (its lease is granted to another worker meanwhile, so what it
 //! reports afterwards is stale and must be ignored); as the batch passes evenly spaced
 //! fractions of its combinations, the coordinator is stopped (SIGKILL and SIGTERM in turn)
-//! and started again on the same database and port, and every worker is drained in turn
+//! and started again on the same database and port, and then every worker is drained in turn
 //! (SIGTERM, as a rolling deploy or a scale-down does, then a new process in its place).
 //!
 //! When the batch ends, every process is stopped and the database is opened in this process
@@ -150,6 +150,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     outcome
 }
 
+/// One of the blows dealt at evenly spaced fractions of the batch's combinations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Blow {
+    Restart,
+    Drain,
+}
+
+impl Blow {
+    /// The coordinator restarts first, the rolling drains last: a drain takes seconds while the
+    /// other workers go on computing, so a drain placed early can leave the later blows no
+    /// work to land in.
+    fn schedule(restarts: u32, drains: u32) -> Vec<Blow> {
+        let restarts = std::iter::repeat_n(Blow::Restart, restarts as usize);
+        restarts
+            .chain(std::iter::repeat_n(Blow::Drain, drains as usize))
+            .collect()
+    }
+}
+
 async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
     let request = a.batch.request()?;
     let scenes = request.scenes.len();
@@ -196,6 +215,8 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         "chaos: batch {} ({scenes} scenes, {} combinations) on {url}, {} workers, seed {}",
         batch.batch_id, batch.total_combinations, a.workers, a.seed
     );
+    let blows = Blow::schedule(a.restarts, a.rolling_drains);
+    let mut fired = 0;
     let started = Instant::now();
     let deadline = started + Duration::from_secs_f64(a.timeout_s);
     let gap =
@@ -239,37 +260,40 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
             break summary;
         }
         cluster.scrape_stale().await;
-        let drain = tally.rolling_drains + 1;
-        if tally.rolling_drains < a.rolling_drains
-            && 2 * done * u64::from(a.rolling_drains) >= total * u64::from(2 * drain - 1)
+        if let Some(blow) = blows.get(fired)
+            && done * (blows.len() as u64 + 1) >= total * (fired as u64 + 1)
         {
-            eprintln!(
-                "chaos: {:6.1} s  {done}/{total} combinations: rolling drain {drain} of {}",
-                started.elapsed().as_secs_f64(),
-                a.rolling_drains
-            );
-            tally.drained += cluster.rolling_drain().await?;
-            tally.rolling_drains += 1;
-        }
-        let next = tally.coordinator_restarts + 1;
-        if tally.coordinator_restarts < a.restarts
-            && done * u64::from(a.restarts + 1) >= total * u64::from(next)
-        {
-            let graceful = next % 2 == 0;
-            eprintln!(
-                "chaos: {:6.1} s  {done}/{total} combinations: {} the coordinator ({next} of {})",
-                started.elapsed().as_secs_f64(),
-                if graceful { "SIGTERM" } else { "SIGKILL" },
-                a.restarts
-            );
-            if graceful {
-                cluster.stop_coordinator().await?;
-            } else {
-                cluster.kill_coordinator().await?;
+            let at = started.elapsed().as_secs_f64();
+            match blow {
+                Blow::Restart => {
+                    let next = tally.coordinator_restarts + 1;
+                    let graceful = next % 2 == 0;
+                    eprintln!(
+                        "chaos: {at:6.1} s  {done}/{total} combinations: {} the coordinator \
+                         ({next} of {})",
+                        if graceful { "SIGTERM" } else { "SIGKILL" },
+                        a.restarts
+                    );
+                    if graceful {
+                        cluster.stop_coordinator().await?;
+                    } else {
+                        cluster.kill_coordinator().await?;
+                    }
+                    client = None;
+                    cluster.start_coordinator().await?;
+                    tally.coordinator_restarts += 1;
+                }
+                Blow::Drain => {
+                    eprintln!(
+                        "chaos: {at:6.1} s  {done}/{total} combinations: rolling drain {} of {}",
+                        tally.rolling_drains + 1,
+                        a.rolling_drains
+                    );
+                    tally.drained += cluster.rolling_drain().await?;
+                    tally.rolling_drains += 1;
+                }
             }
-            client = None;
-            cluster.start_coordinator().await?;
-            tally.coordinator_restarts += 1;
+            fired += 1;
         }
         if Instant::now() >= next_report {
             eprintln!(
