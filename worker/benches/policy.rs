@@ -5,7 +5,8 @@
 //! `DRFSEARCH_BENCH_BATCHES` (`1,32,256`) the batch sizes (an empty list skips a part: empty
 //! presets skip the inference measurement). `DRFSEARCH_BENCH_TRAIN` picks the training
 //! measurements: `train` (a fresh run) and `fine-tune` (fine-tuning with 40 % augmented windows
-//! per batch against none, side by side), both by default, `0` for neither.
+//! per batch against none, side by side), both by default, `0` for neither, and
+//! `DRFSEARCH_BENCH_TRAIN_PRESETS` (`small,urban-driver`) the architectures they train.
 
 use std::time::{Duration, Instant};
 
@@ -89,18 +90,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             format!("DRFSEARCH_BENCH_TRAIN: `{t}` is neither `train` nor `fine-tune`").into(),
         );
     }
-    let small = ModelConfig::preset(Preset::Small, HeadKind::Spline);
-    if train.iter().any(|t| t == "train") {
-        let its = bench_training(windows_from_scene(&scene, &cfg, 5), &small, &cfg, 10)?;
-        println!(
-            "training (small, spline, batch {}, K {}, T {}): {its:.2} iterations/s",
-            cfg.batch_size, cfg.unroll_steps, cfg.horizon
-        );
-    }
-    if train.iter().any(|t| t == "fine-tune") {
-        bench_fine_tune(&scene, &small, &cfg)?;
+    let train_presets: Vec<Preset> = list("DRFSEARCH_BENCH_TRAIN_PRESETS", "small,urban-driver")?;
+    for &preset in &train_presets {
+        let model = ModelConfig::preset(preset, HeadKind::Spline);
+        if train.iter().any(|t| t == "train") {
+            let its = bench_training(windows_from_scene(&scene, &cfg, 5), &model, &cfg, 10)?;
+            println!(
+                "training ({}, spline, batch {}, K {}, T {}): {its:.2} iterations/s",
+                preset_name(preset),
+                cfg.batch_size,
+                cfg.unroll_steps,
+                cfg.horizon
+            );
+        }
+        if train.iter().any(|t| t == "fine-tune") {
+            bench_fine_tune(&scene, preset, &model, &cfg)?;
+        }
     }
     Ok(())
+}
+
+fn preset_name(preset: Preset) -> &'static str {
+    match preset {
+        Preset::UrbanDriver => "urban-driver",
+        Preset::Small => "small",
+    }
 }
 
 /// Fine-tuning iterations per second from a seeded parent checkpoint with 40 % of every batch
@@ -110,6 +124,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 /// traffic, not on where they come from).
 fn bench_fine_tune(
     scene: &drfsearch_sim::scene::Scene,
+    preset: Preset,
     model: &ModelConfig,
     cfg: &TrainConfig,
 ) -> Result<(), Box<dyn std::error::Error>> {
@@ -148,8 +163,9 @@ fn bench_fine_tune(
     let n = (rounds * per_round) as f64;
     let (its_plain, its_mixed) = (n / t_plain.as_secs_f64(), n / t_mixed.as_secs_f64());
     println!(
-        "fine-tuning (small, spline, batch {}, K {}, T {}): augmented 0.0: {its_plain:.2} \
+        "fine-tuning ({}, spline, batch {}, K {}, T {}): augmented 0.0: {its_plain:.2} \
          iterations/s, augmented 0.4 ({} of {} windows): {its_mixed:.2} iterations/s ({:+.1} %)",
+        preset_name(preset),
         cfg.batch_size,
         cfg.unroll_steps,
         cfg.horizon,
