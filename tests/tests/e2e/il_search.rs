@@ -1,9 +1,10 @@
 //! The search against IL egos: exact state sharing changes no bit of any result (both presets,
-//! the real sample and synthetic windows, one and two threads), and the forward pass gives the
+//! the real sample and synthetic windows, one and two threads), and the forward passes give the
 //! same bits on every CPU: SHA-256 of seeded `small` and `urban-driver` outputs on fixed inputs,
-//! pinned here once. The fused kernels reduce over a fixed number of lanes and every GEMM is at
-//! most 512 deep (one fused multiply-add chain per output, whatever the vector width), so an
-//! AVX2 machine and an AVX-512 one must print the same hashes; if they ever differ, the kernels
+//! pinned here once, and reproduced with every kernel choice this CPU has (gemm and the
+//! reference kernel on each instruction set: `drfsearch_worker::policy::kernels`). The reference
+//! kernels are CPU-independent by construction, so gemm agreeing with them here is what makes
+//! an AVX2 machine and an AVX-512 one print the same hashes; if they ever differ, the kernels
 //! are what must be fixed, not these constants.
 
 use std::sync::OnceLock;
@@ -17,6 +18,7 @@ use drfsearch_sim::search::{SearchConfig, SearchOutcome, SelectionConfig, exhaus
 use drfsearch_sim::synth::{SynthConfig, generate_scene};
 use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::features::FeatureBatch;
+use drfsearch_worker::policy::kernels::{Kernels, with_kernels};
 use drfsearch_worker::policy::train::windows_from_scene;
 use drfsearch_worker::policy::{
     FoldedWeights, HeadKind, IlPolicy, InferenceOptions, Mode, ModelConfig, Preset, TrainConfig,
@@ -154,51 +156,72 @@ fn sha_of(values: &[f32]) -> String {
     hex::encode(h.finalize())
 }
 
-/// (preset, folded inference, training forward) SHA-256 of the outputs' f32 bits, computed on
-/// an AMD EPYC (AVX2, no AVX-512) and pinned.
-const PINNED: [(Preset, &str, &str); 2] = [
+/// (preset, folded inference, the network's frozen pass, its training forward) SHA-256 of the
+/// outputs' f32 bits, pinned on an AMD EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm
+/// 0.19.0.
+const PINNED: [(Preset, [&str; 3]); 2] = [
     (
         Preset::Small,
-        "86f076b6bb2da2ecfb3d9fcf6703602e60a91b393a56a531e39b0caf9de50636",
-        "674bee30e29303f27fab22db6b55ad2010319ca1ce00772145fe50700bdd9955",
+        [
+            "36006fc92d88453ba38e90ba396776681aa96cae43338b37fdc6006e57f221f0",
+            "3ff7d6c42e549e9a83a4693fae53961f7a55c80566ca7a7ddb8f84016fae82b4",
+            "71cc251b4b98a5e1694f161f8890ce5695578eafdc43f86a245c2de2adacfa68",
+        ],
     ),
     (
         Preset::UrbanDriver,
-        "3981455a2426e1fb1aaa16c0f6fa39da284349bb95c17edad0cc37a05739110b",
-        "cc8ccb107fbd2bb82b7a34e4a465510e7e886796a975043d8586ac4279be49d2",
+        [
+            "4cfb998769f6812dd1ed011592b4487c03b96dd7768f6df260f0bae4cecd8456",
+            "fbe68cfc81478ade9bc24405fdf655281d93c41fce0017eb1e31a35348a4efa5",
+            "fcdfcfa3a786d5ce6032d2b6b56bb3972d6ccd9e18aa475ce67fe527891c14db",
+        ],
     ),
 ];
 
 #[test]
-fn seeded_forward_passes_give_the_pinned_bits_on_every_cpu() {
+fn seeded_forward_passes_give_the_pinned_bits_with_every_kernel_choice() {
     let ws = pinned_inputs();
     assert!(ws.len() >= 4, "only {} windows", ws.len());
+    let kernels = Kernels::supported();
+    assert!(
+        kernels.len() >= 3,
+        "gemm, scalar and at least AVX2: {kernels:?}"
+    );
     let mut got = Vec::new();
-    for (preset, folded_sha, plain_sha) in PINNED {
+    for (preset, pinned) in PINNED {
         let model = seeded(preset, 7);
         let folded = FoldedWeights::new(&model).expect("fold");
-        let (fast, plain) = probe::with_views(&ws, 2, |views| {
-            let inputs = FeatureBatch::new(model.config().features)
-                .pack_views(views, &Device::Cpu)
-                .expect("pack");
-            let fast: Vec<f32> = model
-                .forward_folded(&inputs, &folded)
-                .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))
-                .expect("folded");
-            let plain: Vec<f32> = model
-                .forward(&inputs, Mode::Infer)
-                .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))
-                .expect("plain");
-            (fast, plain)
-        })
-        .expect("probe");
-        got.push((preset, sha_of(&fast), sha_of(&plain), folded_sha, plain_sha));
+        for &k in &kernels {
+            let shas = with_kernels(k, || {
+                probe::with_views(&ws, 2, |views| {
+                    let inputs = FeatureBatch::new(model.config().features)
+                        .pack_views(views, &Device::Cpu)
+                        .expect("pack");
+                    let sha =
+                        |out: Result<candle_core::Tensor, drfsearch_worker::policy::Error>| {
+                            let v: Vec<f32> = out
+                                .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))
+                                .expect("forward");
+                            sha_of(&v)
+                        };
+                    [
+                        sha(model.forward_folded(&inputs, &folded)),
+                        sha(model.forward(&inputs, Mode::Infer)),
+                        sha(model.forward(&inputs, Mode::Train)),
+                    ]
+                })
+                .expect("probe")
+            })
+            .expect("a supported choice");
+            got.push((preset, k, shas, pinned));
+        }
     }
-    for (preset, fast, plain, folded_sha, plain_sha) in &got {
+    for (preset, k, shas, pinned) in &got {
         assert_eq!(
-            (fast.as_str(), plain.as_str()),
-            (*folded_sha, *plain_sha),
-            "{preset:?}: the forward pass's bits differ from the pinned ones (all: {got:?})"
+            shas.each_ref().map(String::as_str),
+            *pinned,
+            "{preset:?} with {k} kernels: the forward passes' bits (folded, frozen, training) \
+             differ from the pinned ones (all: {got:?})"
         );
     }
 }

@@ -37,10 +37,10 @@ use candle_core::{DType, Tensor};
 use crate::policy::error::Error;
 use crate::policy::features::ModelInputs;
 use crate::policy::fused::{
-    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, K_BLOCK, MaxAddNormalize,
-    SMALL_ROWS, SmallMatmul,
+    AddNormReluMax, BiasAct, Chunk, EgoAttention, EmbedNormReluMax, MaxAddNormalize,
 };
-use crate::policy::model::{Mode, Segments, UrbanDriver, bias_of};
+use crate::policy::model::{Segments, UrbanDriver, bias_of};
+use crate::policy::ops::matmul;
 
 /// Points per chunk of the CPU subgraph: `(1024, 256)` f32 is 1 MB, so a chunk's matrices and
 /// the layer's weights stay within a 2 MB L2 (see the module doc).
@@ -133,12 +133,11 @@ impl FoldedWeights {
             candle_core::bail!("the model has no subgraph layer")
         };
         let w1 = first.linear.weight();
-        let input = w1.matmul(model.input_embed.weight())?.t()?.contiguous()?;
-        let table = model
-            .pos
-            .broadcast_add(bias_of(&model.input_embed)?)?
-            .matmul(&w1.t()?)?
-            .contiguous()?;
+        let input = matmul(w1, model.input_embed.weight())?.t()?.contiguous()?;
+        let table = matmul(
+            &model.pos.broadcast_add(bias_of(&model.input_embed)?)?,
+            &w1.t()?,
+        )?;
         let mut layers = Vec::with_capacity(model.layers.len());
         for (i, layer) in model.layers.iter().enumerate() {
             let wr = layer.remap.weight();
@@ -151,9 +150,9 @@ impl FoldedWeights {
                     // G^T = A^T W^T, H^T = B^T W^T, g = c W^T.
                     let wt = w.t()?;
                     (
-                        a.t()?.matmul(&wt)?,
-                        b.t()?.matmul(&wt)?,
-                        c.unsqueeze(0)?.matmul(&wt)?.squeeze(0)?,
+                        matmul(&a.t()?, &wt)?,
+                        matmul(&b.t()?, &wt)?,
+                        matmul(&c.unsqueeze(0)?, &wt)?.squeeze(0)?,
                     )
                 }
                 None => (a.t()?, b.t()?, c.clone()),
@@ -213,7 +212,7 @@ impl FoldedWeights {
 }
 
 impl UrbanDriver {
-    /// `(batch, outputs)` like [`forward`](Self::forward) in [`Mode::Infer`], with `folded`
+    /// `(batch, outputs)` like [`forward`](Self::forward) in [`Mode::Infer`](crate::policy::model::Mode::Infer), with `folded`
     /// (which must come from this model's current weights).
     pub fn forward_folded(&self, x: &ModelInputs, folded: &FoldedWeights) -> Result<Tensor, Error> {
         if x.rows.device().is_cpu() && x.rows.dtype() == DType::F32 {
@@ -221,7 +220,7 @@ impl UrbanDriver {
             return Ok(tail_fused(self, &e, x, &folded.tail)?);
         }
         let e = subgraph_folded(self, x, &Segments::new(&x.levels), folded)?;
-        Ok(self.tail(&e, x, Mode::Infer)?)
+        Ok(self.tail(&e, x)?)
     }
 }
 
@@ -237,9 +236,7 @@ fn subgraph_folded(
         .add(&f.table.index_select(&x.row_point, 0)?)?;
     let last = f.layers.len().saturating_sub(1);
     for (i, l) in f.layers.iter().enumerate() {
-        let h = model
-            .layer_norm(&pre, &l.norm_w, &l.norm_b, Mode::Infer)?
-            .relu()?;
+        let h = model.layer_norm(&pre, &l.norm_w, &l.norm_b)?.relu()?;
         let per_elem = seg.max(&h)?.matmul(&l.elem)?.broadcast_add(&l.bias)?; // (E, d)
         let xp = h.matmul(&l.point)?; // (N, d)
         if i == last {
@@ -277,8 +274,8 @@ fn subgraph_chunked(
         };
         let mut hm = x.rows.apply_op2_no_bwd(&x.row_point, &embed)?; // (rows + e, d)
         for (i, l) in f.layers.iter().enumerate() {
-            let per_elem = hm.narrow(0, rows, e)?.matmul(&l.elem)?; // (e, d), bias not added
-            let xp = hm.narrow(0, 0, rows)?.matmul(&l.point)?; // (rows, d)
+            let per_elem = matmul(&hm.narrow(0, rows, e)?, &l.elem)?; // (e, d), bias not added
+            let xp = matmul(&hm.narrow(0, 0, rows)?, &l.point)?; // (rows, d)
             match f.layers.get(i + 1) {
                 Some(next) => {
                     let op = AddNormReluMax {
@@ -305,30 +302,6 @@ fn subgraph_chunked(
         1 => Ok(outs.swap_remove(0)),
         _ => Tensor::cat(&outs, 0),
     }
-}
-
-/// `x w` for the tail (contiguous operands): [`SmallMatmul`] for a few rows, else candle's
-/// GEMM, one call per [`K_BLOCK`] of the inner dimension with the partial products added in
-/// order. Both give each row the same bits, so an instance's outputs do not depend on the batch
-/// it is in (see [`K_BLOCK`]).
-fn matmul(x: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
-    let rows = x.dims().iter().rev().nth(1).copied().unwrap_or(0);
-    let k = x.dims().last().copied().unwrap_or(0);
-    if rows <= SMALL_ROWS {
-        return x.apply_op2_no_bwd(w, &SmallMatmul);
-    }
-    if k <= K_BLOCK {
-        return x.matmul(w);
-    }
-    let (xd, wd) = (x.rank() - 1, w.rank() - 2);
-    let mut sum = x
-        .narrow(xd, 0, K_BLOCK)?
-        .matmul(&w.narrow(wd, 0, K_BLOCK)?)?;
-    for lo in (K_BLOCK..k).step_by(K_BLOCK) {
-        let len = K_BLOCK.min(k - lo);
-        sum = sum.add(&x.narrow(xd, lo, len)?.matmul(&w.narrow(wd, lo, len)?)?)?;
-    }
-    Ok(sum)
 }
 
 /// `(batch, outputs)` from the normalised elements `e` `(E, d)`: the rewritten attention (see
@@ -381,7 +354,7 @@ mod tests {
 
     use super::*;
     use crate::policy::features::FeatureBatch;
-    use crate::policy::model::{HeadKind, ModelConfig, Preset};
+    use crate::policy::model::{HeadKind, Mode, ModelConfig, Preset};
     use crate::policy::train::{TrainConfig, windows_from_scene};
     use crate::policy::{params, probe};
 

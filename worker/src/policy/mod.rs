@@ -9,7 +9,9 @@ pub mod error;
 pub mod features;
 pub mod folded;
 mod fused;
+pub mod kernels;
 pub mod model;
+pub mod ops;
 pub mod spline;
 
 pub use candle_core::Device;

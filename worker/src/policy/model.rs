@@ -17,12 +17,15 @@
 //! - after the last layer, `max_p(x_p A^T + e) = max_p(x_p A^T) + e` (rounding is monotone, so
 //!   this is bit-exact too).
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::policy::error::Error;
 use crate::policy::features::{FeatureConfig, ModelInputs, NUM_ELEMENT_TYPES};
+use crate::policy::fused::NormRelu;
+use crate::policy::kernels;
+use crate::policy::ops::{self, expand_last, linear, matmul, row_sum};
 use crate::policy::spline::NUM_COEFFS;
 
 /// Future steps predicted by the waypoint head (1 s at 10 Hz).
@@ -279,6 +282,11 @@ fn sinusoidal(points: usize, d: usize, device: &Device) -> candle_core::Result<T
 impl UrbanDriver {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self, Error> {
         cfg.validate()?;
+        // A bad `DRFSEARCH_KERNELS` fails here, before any work, not in the first product.
+        kernels::process_default().map_err(|e| Error::InvalidConfig {
+            field: kernels::KERNELS_VAR,
+            reason: e.to_string(),
+        })?;
         let d = cfg.d_model;
         let input_embed = candle_nn::linear(3, d, vb.pp("input_embed"))?;
         let mut layers = Vec::with_capacity(cfg.subgraph_layers);
@@ -330,7 +338,7 @@ impl UrbanDriver {
     pub fn forward(&self, x: &ModelInputs, mode: Mode) -> Result<Tensor, Error> {
         let seg = Segments::new(&x.levels);
         let e = self.subgraph(x, &seg, mode)?;
-        Ok(self.tail(&e, x, mode)?)
+        Ok(self.tail(&e, x)?)
     }
 
     pub(crate) fn layer_norm(
@@ -338,13 +346,29 @@ impl UrbanDriver {
         t: &Tensor,
         w: &Tensor,
         b: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        ops::layer_norm(t, w, b, self.cfg.layer_norm_eps)
+    }
+
+    /// `relu(LayerNorm(t))`: differentiable in [`Mode::Train`], one fused pass over the rows on
+    /// the CPU in [`Mode::Infer`] (the same function, other rounding).
+    fn norm_relu(
+        &self,
+        t: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
         mode: Mode,
     ) -> candle_core::Result<Tensor> {
-        let eps = self.cfg.layer_norm_eps as f32;
-        match mode {
-            Mode::Train => candle_nn::ops::layer_norm_slow(t, w, b, eps),
-            Mode::Infer => candle_nn::ops::layer_norm(t, w, b, eps),
+        if mode == Mode::Infer && t.device().is_cpu() && t.dtype() == DType::F32 {
+            let (weight, bias): (Vec<f32>, Vec<f32>) = (w.to_vec1()?, b.to_vec1()?);
+            let op = NormRelu {
+                weight: &weight,
+                bias: &bias,
+                eps: self.cfg.layer_norm_eps as f32,
+            };
+            return t.contiguous()?.apply_op1_no_bwd(&op);
         }
+        self.layer_norm(t, w, b)?.relu()
     }
 
     /// `(E, d)`: the local subgraph, one vector per valid element (before normalisation).
@@ -359,24 +383,20 @@ impl UrbanDriver {
                     // Folded input embedding: (W1 W_in) f + (b_in + pos) W1^T.
                     let w_in = self.input_embed.weight();
                     let b_in = bias_of(&self.input_embed)?;
-                    let fused = w1.matmul(w_in)?; // (d, 3)
-                    let table = self.pos.broadcast_add(b_in)?.matmul(&w1.t()?)?; // (P, d)
-                    x.rows
-                        .matmul(&fused.t()?)?
-                        .add(&table.index_select(&x.row_point, 0)?)?
+                    let fused = matmul(w1, w_in)?; // (d, 3)
+                    let table = matmul(&self.pos.broadcast_add(b_in)?, &w1.t()?)?; // (P, d)
+                    matmul(&x.rows, &fused.t()?)?.add(&table.index_select(&x.row_point, 0)?)?
                 }
-                Some(prev) => prev.matmul(&w1.t()?)?,
+                Some(prev) => matmul(prev, &w1.t()?)?,
             };
-            let h = self
-                .layer_norm(&pre, &layer.norm_w, &layer.norm_b, mode)?
-                .relu()?;
+            let h = self.norm_relu(&pre, &layer.norm_w, &layer.norm_b, mode)?;
             let agg = seg.max(&h)?; // (E, d)
             let wr = layer.remap.weight();
             let wa = wr.narrow(1, 0, d)?.contiguous()?;
             let wb = wr.narrow(1, d, d)?.contiguous()?;
             let br = bias_of(&layer.remap)?;
-            let per_elem = agg.matmul(&wb.t()?)?.broadcast_add(br)?; // (E, d)
-            let xa = h.matmul(&wa.t()?)?; // (N, d)
+            let per_elem = matmul(&agg, &wb.t()?)?.broadcast_add(br)?; // (E, d)
+            let xa = matmul(&h, &wa.t()?)?; // (N, d)
             if li + 1 == n_layers {
                 return seg.max(&xa)?.add(&per_elem);
             }
@@ -386,23 +406,18 @@ impl UrbanDriver {
     }
 
     /// From the elements `(E, d)` to the outputs: L2 normalisation, attention, MLP, head.
-    pub(crate) fn tail(
-        &self,
-        e: &Tensor,
-        x: &ModelInputs,
-        mode: Mode,
-    ) -> candle_core::Result<Tensor> {
+    pub(crate) fn tail(&self, e: &Tensor, x: &ModelInputs) -> candle_core::Result<Tensor> {
         let d = self.cfg.d_model;
         // L2 normalise, scale by sqrt(d).
-        let norm = e.sqr()?.sum_keepdim(1)?.sqrt()?.maximum(1e-12)?;
-        let e = (e.broadcast_div(&norm)? * (d as f64).sqrt())?;
+        let norm = row_sum(&e.sqr()?)?.sqrt()?.maximum(1e-12)?;
+        let e = (e.div(&expand_last(&norm, d)?)? * (d as f64).sqrt())?;
 
         let (b, s, heads) = (x.batch, x.slots, self.cfg.heads);
         let dh = d / heads;
         let types = self.type_embedding.index_select(&x.elem_type, 0)?;
-        let k = self.k.forward(&e.add(&types)?)?;
-        let v = self.v.forward(&e)?;
-        let q = self.q.forward(&e.index_select(&x.ego_row, 0)?)?;
+        let k = linear(&e.add(&types)?, &self.k)?;
+        let v = linear(&e, &self.v)?;
+        let q = linear(&e.index_select(&x.ego_row, 0)?, &self.q)?;
         let pad = Tensor::zeros((1, d), e.dtype(), e.device())?;
         let kp = Tensor::cat(&[&k, &pad], 0)?
             .index_select(&x.slot_row, 0)?
@@ -411,22 +426,19 @@ impl UrbanDriver {
             .index_select(&x.slot_row, 0)?
             .reshape((b, s, heads, dh))?;
         let q = (q * (1.0 / (dh as f64).sqrt()))?.reshape((b, 1, heads, dh))?;
-        let scores = kp.broadcast_mul(&q)?.sum(3)?.broadcast_add(&x.attn_bias)?; // (b, s, heads)
-        let att = match mode {
-            Mode::Train => candle_nn::ops::softmax(&scores, 1)?,
-            Mode::Infer => {
-                candle_nn::ops::softmax_last_dim(&scores.transpose(1, 2)?.contiguous()?)?
-                    .transpose(1, 2)?
-            }
-        };
+        // (b, s, heads); the softmax and the weighted sum reduce over the slots (dimension 1).
+        let scores = row_sum(&kp.broadcast_mul(&q)?)?
+            .squeeze(3)?
+            .broadcast_add(&x.attn_bias)?;
+        let att = candle_nn::ops::softmax(&scores, 1)?;
         let out = vp
-            .broadcast_mul(&att.unsqueeze(3)?)?
+            .mul(&expand_last(&att.unsqueeze(3)?, dh)?)?
             .sum(1)?
             .reshape((b, d))?;
-        let out = self.o.forward(&out)?;
-        let out = self.mlp1.forward(&out)?.relu()?;
-        let out = self.mlp2.forward(&out)?.relu()?;
-        let out = self.head.forward(&out)?.broadcast_mul(&self.scale)?;
+        let out = linear(&out, &self.o)?;
+        let out = linear(&out, &self.mlp1)?.relu()?;
+        let out = linear(&out, &self.mlp2)?.relu()?;
+        let out = linear(&out, &self.head)?.broadcast_mul(&self.scale)?;
         debug_assert_eq!(out.dims(), &[b, self.cfg.head.outputs()]);
         out.to_dtype(DType::F32)
     }

@@ -20,6 +20,7 @@ use crate::policy::checkpoint::{self, Manifest};
 use crate::policy::error::Error;
 use crate::policy::features::{FeatureBatch, ModelInputs};
 use crate::policy::folded::FoldedWeights;
+use crate::policy::kernels::{self, Kernels};
 use crate::policy::model::{HeadKind, Mode, ModelConfig, UrbanDriver};
 use crate::policy::spline::{self, NUM_COEFFS};
 
@@ -179,9 +180,11 @@ impl IlPolicy {
     ) -> Result<R, Error> {
         let taken = self.batches.lock().unwrap_or_else(|e| e.into_inner()).pop();
         let mut batch = taken.unwrap_or_else(|| FeatureBatch::new(self.model.config().features));
-        let out = match &self.pool {
-            Some(pool) => pool.install(|| f(&mut batch)),
-            None => f(&mut batch),
+        let out = match (&self.pool, Kernels::current()) {
+            // The pool's threads compute with the caller's kernels (see `kernels::with_kernels`).
+            (Some(pool), Ok(k)) => pool.install(|| kernels::scoped(k, || f(&mut batch))),
+            (Some(pool), Err(_)) => pool.install(|| f(&mut batch)),
+            (None, _) => f(&mut batch),
         };
         self.batches
             .lock()

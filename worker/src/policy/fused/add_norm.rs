@@ -3,7 +3,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
-use super::{Chunk, norm_relu, pool_row, rows_and_elements, simd};
+use super::{Chunk, norm_relu, pool_row, rows_and_elements};
+use crate::policy::kernels::simd;
 
 /// `(rows + elements, d)` for one [`Chunk`]: rows `0..rows` are
 /// `relu(LayerNorm(x + (elem[j] + bias)))` for `x` `(rows, d)` and the per-element term `elem`
@@ -57,7 +58,7 @@ impl CustomOp2 for AddNormReluMax<'_> {
                     },
                 );
             },
-        );
+        )?;
         out.extend_from_slice(&m);
         Ok((CpuStorage::F32(out), Shape::from((rows + e, d))))
     }

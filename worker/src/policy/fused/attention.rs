@@ -3,7 +3,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
-use super::{contiguous, lane_dot, simd};
+use super::contiguous;
+use crate::policy::kernels::{lane_dot, simd};
 
 /// `(heads, batch, d)`: for each instance `i` and head `h`, `sum_s a_s e_s` over the instance's
 /// valid slots, where `a = softmax_s(r_{h,i} . (e_s + types[type_s]))`. `e` `(E, d)` holds the
@@ -92,7 +93,7 @@ impl CustomOp2 for EgoAttention<'_> {
                     }
                 }
             },
-        );
+        )?;
         Ok((CpuStorage::F32(out), Shape::from((heads, b, d))))
     }
 }

@@ -2,7 +2,7 @@
 
 use candle_core::{CpuStorage, InplaceOp1, Layout};
 
-use super::simd;
+use crate::policy::kernels::simd;
 
 /// In place on a contiguous `(rows, n)` matrix: `x = (x + bias) * scale`, then a ReLU if `relu`
 /// (`bias` and `scale` `(n,)`; an empty `scale` means 1).
@@ -49,7 +49,7 @@ impl InplaceOp1 for BiasAct<'_> {
                     }
                 }
             },
-        );
+        )?;
         Ok(())
     }
 }

@@ -3,7 +3,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
-use super::{Chunk, contiguous, contiguous_u32, norm_relu, pool_row, simd};
+use super::{Chunk, contiguous, contiguous_u32, norm_relu, pool_row};
+use crate::policy::kernels::simd;
 
 /// `(rows + elements, d)` for one [`Chunk`]: rows `0..rows` are
 /// `relu(LayerNorm(f input + table[point]))` for the chunk's points (features `f` `(N, 3)` f32
@@ -97,7 +98,7 @@ impl CustomOp2 for EmbedNormReluMax<'_> {
                     },
                 );
             },
-        );
+        )?;
         out.extend_from_slice(&m);
         Ok((CpuStorage::F32(out), Shape::from((rows + e, d))))
     }

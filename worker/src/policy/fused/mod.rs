@@ -14,14 +14,17 @@
 //! - [`EgoAttention`]: the single-query attention with the key and value projections moved to
 //!   the query side (see [`crate::policy::folded`]), over the valid slots only;
 //! - [`BiasAct`]: in place, `(x + bias) * scale`, optionally through a ReLU (a Linear's epilogue);
-//! - [`SmallMatmul`]: products with at most [`SMALL_ROWS`] rows (the tail at batch 1).
+//! - [`NormRelu`]: `relu(LayerNorm(x))` alone, for the unfolded network's frozen pass.
+//!
+//! The products between them are [`crate::policy::ops::matmul`]'s.
 //!
 //! They run on CPU f32 only (no backward) and single-threaded on the caller's thread: candle's
 //! own element-wise ops above 64 Ki elements fan out to a global pool sized by
 //! `CANDLE_NUM_THREADS`, not by the policy's thread setting, which these kernels avoid.
-//! Their loops are compiled for AVX-512 and AVX2 as well and picked at run time ([`simd`]).
-//! Reductions use a fixed number of lanes in a fixed order, so the results are deterministic,
-//! the same whatever the instruction set, and independent of how the batch is split into chunks.
+//! Their loops are compiled for the instruction set [`crate::policy::kernels`] picks (the best
+//! of this CPU unless forced). Reductions use a fixed number of lanes in a fixed order, so the
+//! results are deterministic, the same whatever the instruction set, and independent of how
+//! the batch is split into chunks.
 //!
 //! One file per kernel, so that each kernel's loop, its shape checks and its doc comment read
 //! together, and this file holds only what they share:
@@ -29,43 +32,29 @@
 //! - `embed`, `add_norm`, `normalize`: the three point-row kernels above, in the order the
 //!   forward pass runs them;
 //! - `attention`: [`EgoAttention`];
-//! - `bias_act`, `matmul`: the tail's Linear epilogue and [`SmallMatmul`] (with [`SMALL_ROWS`]
-//!   and [`K_BLOCK`]);
-//! - here: run-time instruction-set dispatch ([`simd`]), the fixed-order lane reductions every
-//!   kernel's determinism rests on, the LayerNorm/ReLU and max-pooling row steps, and the
-//!   input checks.
-//!
-//! The split moved code only: the loops, their order of operations and their inlining
-//! attributes are those of the single-file version, so every output is bit-identical.
+//! - `bias_act`: the tail's Linear epilogue;
+//! - `norm_relu`: [`NormRelu`];
+//! - here: the LayerNorm/ReLU and max-pooling row steps, and the input checks.
 
 mod add_norm;
 mod attention;
 mod bias_act;
 mod chunk;
 mod embed;
-mod matmul;
+mod norm_relu;
 mod normalize;
 
 use candle_core::{CpuStorage, Layout};
+
+use crate::policy::kernels::{lane_sum, lane_sum_sq};
 
 pub(crate) use add_norm::AddNormReluMax;
 pub(crate) use attention::EgoAttention;
 pub(crate) use bias_act::BiasAct;
 pub(crate) use chunk::Chunk;
 pub(crate) use embed::EmbedNormReluMax;
-pub(crate) use matmul::{K_BLOCK, SMALL_ROWS, SmallMatmul};
+pub(crate) use norm_relu::NormRelu;
 pub(crate) use normalize::MaxAddNormalize;
-
-/// Lanes of the vectorisable reductions (a fixed order: results never depend on the data size).
-const LANES: usize = 16;
-
-/// Runs `f` compiled for the best instruction set of this CPU, detected at run time (AVX-512 or
-/// AVX2 where present): the kernels' plain loops, inlined into it, vectorise to its width. The
-/// results do not depend on it: nothing is reassociated, the lane sums keep their fixed order.
-#[inline(always)]
-fn simd<R>(f: impl FnOnce() -> R) -> R {
-    pulp::Arch::new().dispatch(f)
-}
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
@@ -85,58 +74,6 @@ fn contiguous_u32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core:
         Some((a, b)) => Ok(&v[a..b]),
         None => candle_core::bail!("{what}: expected a contiguous tensor"),
     }
-}
-
-/// Sum of `x` in [`LANES`] interleaved partial sums, combined in a fixed order.
-#[inline(always)]
-fn lane_sum(x: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut it = x.chunks_exact(LANES);
-    for c in &mut it {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v;
-        }
-    }
-    let mut s = 0f32;
-    for &v in it.remainder() {
-        s += v;
-    }
-    acc.iter().fold(0f32, |t, &a| t + a) + s
-}
-
-/// Sum of squares of `x`, like [`lane_sum`].
-#[inline(always)]
-fn lane_sum_sq(x: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut it = x.chunks_exact(LANES);
-    for c in &mut it {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v * v;
-        }
-    }
-    let mut s = 0f32;
-    for &v in it.remainder() {
-        s += v * v;
-    }
-    acc.iter().fold(0f32, |t, &a| t + a) + s
-}
-
-/// Dot product of `a` and `b`, like [`lane_sum`].
-#[inline(always)]
-fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut ia = a.chunks_exact(LANES);
-    let mut ib = b.chunks_exact(LANES);
-    for (x, y) in (&mut ia).zip(&mut ib) {
-        for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
-            *s += u * v;
-        }
-    }
-    let mut s = 0f32;
-    for (&u, &v) in ia.remainder().iter().zip(ib.remainder()) {
-        s += u * v;
-    }
-    acc.iter().fold(0f32, |t, &a| t + a) + s
 }
 
 #[inline(always)]
@@ -198,17 +135,4 @@ fn rows_and_elements<'a>(
         candle_core::bail!("{what}: widths do not match d = {d}")
     }
     Ok((x, el, d))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn lane_reductions_match_plain_sums_on_exact_values() {
-        let x: Vec<f32> = (0..37).map(|i| i as f32).collect();
-        assert_eq!(lane_sum(&x), (0..37).sum::<i32>() as f32);
-        assert_eq!(lane_sum_sq(&x), (0..37).map(|i| i * i).sum::<i32>() as f32);
-        assert_eq!(lane_dot(&x, &x), lane_sum_sq(&x));
-    }
 }

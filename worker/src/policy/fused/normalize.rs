@@ -3,7 +3,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
-use super::{Chunk, lane_sum_sq, max_into, rows_and_elements, simd};
+use super::{Chunk, max_into, rows_and_elements};
+use crate::policy::kernels::{lane_sum_sq, simd};
 
 /// `(elements, d)` for one [`Chunk`]: `v = max_p x + (elem + bias)` per element (`x`
 /// `(rows, d)`, `elem` `(elements, d)`), then `v / max(|v|, 1e-12) * sqrt(d)`.
@@ -55,7 +56,7 @@ impl CustomOp2 for MaxAddNormalize<'_> {
                     }
                 }
             },
-        );
+        )?;
         Ok((CpuStorage::F32(out), Shape::from((e, d))))
     }
 }
