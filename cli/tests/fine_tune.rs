@@ -13,7 +13,16 @@ use drfsearch_sim::testdata::require_lyft_sample;
 
 /// `weights_sha256` of the fine-tuned `small` and `urban-driver` checkpoints, pinned on an AMD
 /// EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm 0.19.0.
-const PINNED: [(&str, &str); 2] = [("small", "?"), ("urban-driver", "?")];
+const PINNED: [(&str, &str); 2] = [
+    (
+        "small",
+        "205e74413eddef2bcf91eb260cc5777436dcf93dc8645439910630aad86e7999",
+    ),
+    (
+        "urban-driver",
+        "437a867294edfe8d9b3c638a191c66b2c5477dbd196b7f7e2c709eed09711fac",
+    ),
+];
 
 /// The choices of `DRFSEARCH_KERNELS` this CPU can run.
 fn kernel_choices() -> Vec<&'static str> {

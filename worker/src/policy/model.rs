@@ -16,6 +16,9 @@
 //!   per element instead of once per point;
 //! - after the last layer, `max_p(x_p A^T + e) = max_p(x_p A^T) + e` (rounding is monotone, so
 //!   this is bit-exact too).
+//!
+//! Every product and every sum over a row, forward and backward, is one of [`crate::policy::ops`]'
+//! (a fixed order of operations), so a training run publishes the same weights on every CPU.
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Linear, VarBuilder};

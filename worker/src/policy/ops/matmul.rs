@@ -202,28 +202,43 @@ fn reference(a: &View<'_>, b: &View<'_>, out: &mut [f32]) {
         return;
     }
     let mut block = vec![0f32; if k > K_BLOCK { n } else { 0 }];
-    // `b`'s rows as slices: a copy when its columns are not adjacent (a transposed view).
+    // `b` with adjacent columns: a copy of a transposed view.
     let mut dense = Vec::new();
+    let mut column = vec![0f32; if a.strides[2] == 1 { 0 } else { k }];
     for bi in 0..batch {
-        let rows: Vec<&[f32]> = if b.row(bi, 0).is_some() {
-            (0..k).filter_map(|r| b.row(bi, r)).collect()
-        } else {
-            dense.clear();
-            for r in 0..k {
-                dense.extend((0..n).map(|c| b.at(bi, r, c)));
+        let (b_rows, b_stride) = match b.row(bi, 0) {
+            Some(_) => (&b.data[b.offset + bi * b.strides[0]..], b.strides[1]),
+            None => {
+                dense.clear();
+                for r in 0..k {
+                    dense.extend((0..n).map(|c| b.at(bi, r, c)));
+                }
+                (&dense[..], n)
             }
-            dense.chunks_exact(n).collect()
         };
         for (i, row) in out[bi * m * n..(bi + 1) * m * n]
             .chunks_exact_mut(n)
             .enumerate()
         {
-            for (j, lo) in (0..k).step_by(K_BLOCK).enumerate() {
+            let a_row: &[f32] = match a.row(bi, i) {
+                Some(r) => r,
+                None => {
+                    for (kk, c) in column.iter_mut().enumerate() {
+                        *c = a.at(bi, i, kk);
+                    }
+                    &column
+                }
+            };
+            for (j, (lo, xs)) in (0..k)
+                .step_by(K_BLOCK)
+                .zip(a_row.chunks(K_BLOCK))
+                .enumerate()
+            {
                 let acc: &mut [f32] = if j == 0 { &mut *row } else { &mut block[..] };
                 acc.fill(0.0);
-                for (kk, br) in rows.iter().enumerate().skip(lo).take(K_BLOCK) {
-                    let av = a.at(bi, i, kk);
-                    for (o, &v) in acc.iter_mut().zip(*br) {
+                for (kk, &av) in (lo..).zip(xs) {
+                    let br = &b_rows[kk * b_stride..kk * b_stride + n];
+                    for (o, &v) in acc.iter_mut().zip(br) {
                         *o = av.mul_add(v, *o);
                     }
                 }

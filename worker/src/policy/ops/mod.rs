@@ -42,7 +42,11 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     if !(exact_path(a) && exact_path(b)) {
         return a.matmul(b);
     }
-    a.apply_op2(b, MatMul)
+    if a.track_op() || b.track_op() {
+        a.apply_op2(b, MatMul)
+    } else {
+        a.apply_op2_no_bwd(b, &MatMul)
+    }
 }
 
 /// `x W^T + b` for a Linear layer (`x` of rank 2 or 3).
