@@ -230,15 +230,12 @@ fn subgraph_folded(
     seg: &Segments,
     f: &FoldedWeights,
 ) -> candle_core::Result<Tensor> {
-    let mut pre = x
-        .rows
-        .matmul(&f.input)?
-        .add(&f.table.index_select(&x.row_point, 0)?)?;
+    let mut pre = matmul(&x.rows, &f.input)?.add(&f.table.index_select(&x.row_point, 0)?)?;
     let last = f.layers.len().saturating_sub(1);
     for (i, l) in f.layers.iter().enumerate() {
         let h = model.layer_norm(&pre, &l.norm_w, &l.norm_b)?.relu()?;
-        let per_elem = seg.max(&h)?.matmul(&l.elem)?.broadcast_add(&l.bias)?; // (E, d)
-        let xp = h.matmul(&l.point)?; // (N, d)
+        let per_elem = matmul(&seg.max(&h)?, &l.elem)?.broadcast_add(&l.bias)?; // (E, d)
+        let xp = matmul(&h, &l.point)?; // (N, d)
         if i == last {
             return seg.max(&xp)?.add(&per_elem);
         }

@@ -212,33 +212,28 @@ pub(crate) const LANES: usize = 16;
 /// Sum of `x` in [`LANES`] interleaved partial sums, combined in a fixed order.
 #[inline(always)]
 pub(crate) fn lane_sum(x: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut it = x.chunks_exact(LANES);
-    for c in &mut it {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v;
-        }
-    }
-    let mut s = 0f32;
-    for &v in it.remainder() {
-        s += v;
-    }
-    acc.iter().fold(0f32, |t, &a| t + a) + s
+    lane_sum_of(x, |v| v)
 }
 
 /// Sum of squares of `x`, like [`lane_sum`].
 #[inline(always)]
 pub(crate) fn lane_sum_sq(x: &[f32]) -> f32 {
+    lane_sum_of(x, |v| v * v)
+}
+
+/// Sum of `f` over `x`, like [`lane_sum`].
+#[inline(always)]
+fn lane_sum_of(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0f32; LANES];
     let mut it = x.chunks_exact(LANES);
     for c in &mut it {
         for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v * v;
+            *a += f(v);
         }
     }
     let mut s = 0f32;
     for &v in it.remainder() {
-        s += v * v;
+        s += f(v);
     }
     acc.iter().fold(0f32, |t, &a| t + a) + s
 }

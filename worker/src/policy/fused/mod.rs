@@ -56,7 +56,12 @@ pub(crate) use embed::EmbedNormReluMax;
 pub(crate) use norm_relu::NormRelu;
 pub(crate) use normalize::MaxAddNormalize;
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+/// `s` as the f32 slice `l` covers, which must be contiguous.
+pub(crate) fn contiguous<'a>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         candle_core::bail!("{what}: expected f32")
     };

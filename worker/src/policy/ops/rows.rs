@@ -4,17 +4,8 @@
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 
+use crate::policy::fused::contiguous;
 use crate::policy::kernels::{lane_sum, simd};
-
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("{what}: expected f32")
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("{what}: expected a contiguous tensor"),
-    }
-}
 
 /// `(.., n)` to `(.., 1)`: each row's sum over [`crate::policy::kernels::LANES`] interleaved
 /// partial sums combined in a fixed order. Backward: the gradient spread over the row.
