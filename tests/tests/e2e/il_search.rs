@@ -1,11 +1,14 @@
 //! The search against IL egos: exact state sharing changes no bit of any result (both presets,
-//! the real sample and synthetic windows, one and two threads), and the forward passes give the
-//! same bits on every CPU: SHA-256 of seeded `small` and `urban-driver` outputs on fixed inputs,
-//! pinned here once, and reproduced with every kernel choice this CPU has (gemm and the
-//! reference kernel on each instruction set: `drfsearch_worker::policy::kernels`). The reference
-//! kernels are CPU-independent by construction, so gemm agreeing with them here is what makes
-//! an AVX2 machine and an AVX-512 one print the same hashes; if they ever differ, the kernels
-//! are what must be fixed, not these constants.
+//! the real sample and synthetic windows, one and two threads), and the forward passes' bits:
+//! SHA-256 of seeded `small` and `urban-driver` outputs on fixed inputs, computed with this
+//! candle and gemm version on the CPU named at [`AVX2_REGRESSION_PIN`], and reproduced there with
+//! every kernel choice the CPU has (gemm, and the reference kernel compiled for each instruction
+//! set: `drfsearch_worker::policy::kernels`). The reference kernel compiled for the baseline
+//! instruction set is scalar code that no vector width or cache size can reorder, so gemm
+//! agreeing with it is the evidence that an AVX-512 machine prints the same hashes; the
+//! constants stay named for the CPU kind they were computed on until a second kind has run
+//! this test. A mismatch on another CPU kind means the kernels must be fixed there, not these
+//! constants; a mismatch here after a dependency update means the update changed the bits.
 
 use std::sync::OnceLock;
 
@@ -157,9 +160,9 @@ fn sha_of(values: &[f32]) -> String {
 }
 
 /// (preset, folded inference, the network's frozen pass, its training forward) SHA-256 of the
-/// outputs' f32 bits, pinned on an AMD EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm
-/// 0.19.0.
-const PINNED: [(Preset, [&str; 3]); 2] = [
+/// outputs' f32 bits, computed on an AMD EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm
+/// 0.19.0, and pinned.
+const AVX2_REGRESSION_PIN: [(Preset, [&str; 3]); 2] = [
     (
         Preset::Small,
         [
@@ -188,7 +191,7 @@ fn seeded_forward_passes_give_the_pinned_bits_with_every_kernel_choice() {
         "gemm, scalar and at least AVX2: {kernels:?}"
     );
     let mut got = Vec::new();
-    for (preset, pinned) in PINNED {
+    for (preset, pinned) in AVX2_REGRESSION_PIN {
         let model = seeded(preset, 7);
         let folded = FoldedWeights::new(&model).expect("fold");
         for &k in &kernels {
