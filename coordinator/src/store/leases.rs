@@ -1,17 +1,19 @@
 //! Shard leases: granting them in one write transaction (so no shard is leased twice at once),
-//! extending them on heartbeats, failures reported by workers, and the reaper that returns
-//! expired leases to the queue or fails a shard after its last attempt.
+//! extending them on heartbeats, failures reported by workers, hand-backs (a stopping worker's
+//! unfinished leases: back to the queue at once, counted in `handed_back`, not as failed
+//! attempts) and the reaper that returns expired leases to the queue or fails a shard after its
+//! last failed attempt.
 //!
 //! A lease is (shard, owner, attempt). Only that triple is heard when a worker fails or hands
 //! back a shard (here) or reports its results (`results.rs`): a worker whose lease expired and
 //! was granted again, presumed dead but only slow, would otherwise fail the new owner's scene
 //! or overwrite nothing but still be counted. Anything else is [`FailureOutcome::Stale`].
 
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
-use super::Store;
 use super::batches::lifecycle::finish_batch_if_done;
 use super::status::ShardStatus;
+use super::{Columns, Store};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, SceneId, ShardId, WorkerId};
 
@@ -111,18 +113,20 @@ impl Store {
             kind: "scene",
             id: scene.to_string(),
         })?;
-        let blob = |column: &'static str| -> Result<Vec<u8>> {
-            row.try_get::<Option<Vec<u8>>, _>(column)
-                .map_err(Error::db("reading a lease payload"))?
-                .ok_or_else(|| super::corrupt("scene", scene, format!("{column} is NULL")))
+        let scenes = Columns::of("scenes", &row);
+        let blob = |table: &'static str, column: &'static str| -> Result<Vec<u8>> {
+            scenes
+                .from(table)
+                .get::<Option<Vec<u8>>>(column)?
+                .ok_or_else(|| super::corrupt(table, column, scene, "NULL"))
         };
         Ok(ScenePayload {
-            batch: BatchId(row.get("batch_id")),
-            scenario_pb: blob("scenario_pb")?,
-            agents_json: row.get("agent_track_ids"),
-            settings_pb: blob("settings_pb")?,
-            policy_version: row.get("policy_version"),
-            weights_sha256: row.get("weights_sha256"),
+            batch: BatchId(scenes.get("batch_id")?),
+            scenario_pb: blob("scene_scenarios", "scenario_pb")?,
+            agents_json: scenes.get("agent_track_ids")?,
+            settings_pb: blob("batches", "settings_pb")?,
+            policy_version: scenes.from("batches").get("policy_version")?,
+            weights_sha256: scenes.from("policies").get("weights_sha256")?,
         })
     }
 
@@ -153,20 +157,22 @@ impl Store {
         now: i64,
     ) -> Result<FailureOutcome> {
         let mut tx = self.write().await?;
-        let row = sqlx::query("SELECT status, attempts, lease_owner FROM shards WHERE id = ?")
-            .bind(shard.0)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(Error::db("reading a shard"))?
-            .ok_or_else(|| Error::NotFound {
-                kind: "shard",
-                id: shard.to_string(),
-            })?;
-        let status: ShardStatus = row
-            .try_get("status")
-            .map_err(Error::db("reading a shard's status"))?;
-        let attempts: i64 = row.get("attempts");
-        let owner: Option<String> = row.get("lease_owner");
+        let row = sqlx::query(
+            "SELECT status, attempts, handed_back, lease_owner FROM shards WHERE id = ?",
+        )
+        .bind(shard.0)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("reading a shard"))?
+        .ok_or_else(|| Error::NotFound {
+            kind: "shard",
+            id: shard.to_string(),
+        })?;
+        let shards = Columns::of("shards", &row);
+        let status: ShardStatus = shards.get("status")?;
+        let attempts: i64 = shards.get("attempts")?;
+        let failed_attempts = attempts - shards.get::<i64>("handed_back")?;
+        let owner: Option<String> = shards.get("lease_owner")?;
         match status {
             ShardStatus::Cancelled | ShardStatus::Failed => return Ok(FailureOutcome::Ignored),
             ShardStatus::Leased
@@ -174,7 +180,7 @@ impl Store {
                     && attempts == i64::from(attempt) => {}
             _ => return Ok(FailureOutcome::Stale),
         }
-        let outcome = if retryable && attempts < max_attempts as i64 {
+        let outcome = if retryable && failed_attempts < i64::from(max_attempts) {
             sqlx::query(
                 "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
                      last_error = ?2, updated_ms = ?3 WHERE id = ?1",
@@ -188,7 +194,7 @@ impl Store {
             FailureOutcome::Requeued
         } else {
             let why = if retryable {
-                format!("{reason} (attempt {attempts} of {max_attempts})")
+                format!("{reason} (failed attempt {failed_attempts} of {max_attempts})")
             } else {
                 reason.to_string()
             };
@@ -199,13 +205,57 @@ impl Store {
         Ok(outcome)
     }
 
+    /// A lease `worker` gives back unfinished at `attempt` (it is stopping): the shard returns
+    /// to the queue at once and the lease is not counted as a failed attempt. From anyone
+    /// else it changes nothing.
+    pub async fn hand_back_shard(
+        &self,
+        worker: &WorkerId,
+        shard: ShardId,
+        attempt: u32,
+        reason: &str,
+        now: i64,
+    ) -> Result<FailureOutcome> {
+        let mut c = self.write_statements().await?;
+        let back = sqlx::query(
+            "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
+                 handed_back = handed_back + 1, last_error = ?4, updated_ms = ?5
+             WHERE id = ?1 AND status = 'leased' AND lease_owner = ?2 AND attempts = ?3",
+        )
+        .bind(shard.0)
+        .bind(&worker.0)
+        .bind(i64::from(attempt))
+        .bind(reason)
+        .bind(now)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("handing a shard back"))?;
+        if back.rows_affected() == 1 {
+            return Ok(FailureOutcome::Requeued);
+        }
+        let status: Option<ShardStatus> =
+            sqlx::query_scalar("SELECT status FROM shards WHERE id = ?")
+                .bind(shard.0)
+                .fetch_optional(&mut *c)
+                .await
+                .map_err(super::read_error("shards", "status", "reading a shard"))?;
+        match status {
+            None => Err(Error::NotFound {
+                kind: "shard",
+                id: shard.to_string(),
+            }),
+            Some(ShardStatus::Cancelled | ShardStatus::Failed) => Ok(FailureOutcome::Ignored),
+            Some(_) => Ok(FailureOutcome::Stale),
+        }
+    }
+
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
     /// they were its last attempt.
     pub async fn reap_expired(&self, now: i64, max_attempts: u32) -> Result<Reaped> {
         let mut tx = self.write().await?;
         let rows = sqlx::query(
-            "SELECT id, attempts, lease_owner FROM shards
-             WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
+            "SELECT id, attempts, attempts - handed_back AS failed_attempts, lease_owner
+             FROM shards WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
         )
         .bind(now)
         .fetch_all(&mut *tx)
@@ -213,14 +263,15 @@ impl Store {
         .map_err(Error::db("finding expired leases"))?;
         let mut out = Reaped::default();
         for r in &rows {
-            let id = ShardId(r.get("id"));
-            let attempts: i64 = r.get("attempts");
-            let owner: Option<String> = r.get("lease_owner");
+            let r = Columns::of("shards", r);
+            let id = ShardId(r.get("id")?);
+            let failed: i64 = r.get("failed_attempts")?;
+            let owner: Option<String> = r.get("lease_owner")?;
             let why = format!(
-                "lease expired on worker {} (attempt {attempts} of {max_attempts})",
+                "lease expired on worker {} (failed attempt {failed} of {max_attempts})",
                 owner.unwrap_or_default()
             );
-            if attempts >= max_attempts as i64 {
+            if failed >= i64::from(max_attempts) {
                 fail_shards(&mut tx, &[id], &why, now).await?;
                 out.failed.push(id);
             } else {
@@ -251,8 +302,9 @@ impl Store {
     }
 }
 
-/// Fails shards with `why`: their scene fails (its other pending shards are cancelled) and the
-/// batch finishes when it has no open scene left.
+/// Fails shards with `why`: their scene fails, its other open shards are cancelled (the leased
+/// ones too: their holders are told at their next poll, and their results are not stored), and
+/// the batch finishes when it has no open scene left.
 async fn fail_shards(
     c: &mut SqliteConnection,
     shards: &[ShardId],
@@ -271,8 +323,9 @@ async fn fail_shards(
         .fetch_one(&mut *c)
         .await
         .map_err(Error::db("failing a shard"))?;
-        let scene: i64 = row.get("scene_id");
-        let batch: String = row.get("batch_id");
+        let row = Columns::of("shards", &row);
+        let scene: i64 = row.get("scene_id")?;
+        let batch: String = row.get("batch_id")?;
         sqlx::query(
             "UPDATE scenes SET status = 'failed', error = ?2, updated_ms = ?3
              WHERE id = ?1 AND status IN ('pending', 'running')",
@@ -284,8 +337,9 @@ async fn fail_shards(
         .await
         .map_err(Error::db("failing a scene"))?;
         sqlx::query(
-            "UPDATE shards SET status = 'cancelled', updated_ms = ?2
-             WHERE scene_id = ?1 AND status = 'pending'",
+            "UPDATE shards SET status = 'cancelled', lease_owner = NULL, lease_deadline_ms = NULL,
+                 updated_ms = ?2
+             WHERE scene_id = ?1 AND status IN ('pending', 'leased')",
         )
         .bind(scene)
         .bind(now)
@@ -326,16 +380,19 @@ async fn lease(
     .map_err(Error::db("leasing shards"))?;
     let mut leases: Vec<Lease> = rows
         .iter()
-        .map(|r| Lease {
-            shard: ShardId(r.get("id")),
-            scene: SceneId(r.get("scene_id")),
-            batch: BatchId(r.get("batch_id")),
-            start: r.get::<i64, _>("combination_start") as u64,
-            end: r.get::<i64, _>("combination_end") as u64,
-            attempt: r.get::<i64, _>("attempts") as u32,
-            deadline_ms: deadline,
+        .map(|r| {
+            let r = Columns::of("shards", r);
+            Ok(Lease {
+                shard: ShardId(r.get("id")?),
+                scene: SceneId(r.get("scene_id")?),
+                batch: BatchId(r.get("batch_id")?),
+                start: r.int("combination_start")?,
+                end: r.int("combination_end")?,
+                attempt: r.int("attempts")?,
+                deadline_ms: deadline,
+            })
         })
-        .collect();
+        .collect::<Result<_>>()?;
     leases.sort_by_key(|l| l.shard);
     Ok(leases)
 }

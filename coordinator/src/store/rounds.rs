@@ -10,9 +10,9 @@
 //! trainer that was presumed dead cannot overwrite its successor's outcome.
 
 use drfsearch_sim::metrics::CategoryCounts;
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
-use super::Store;
+use super::{Columns, Store, read_error};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, WorkerId};
 
@@ -432,7 +432,13 @@ impl Store {
         if !holds(&mut tx, worker, round, attempt).await? {
             return Ok((Reported::Stale, RoundStatus::Leased));
         }
-        let status = if retryable && attempt < max_attempts {
+        let handed_back: i64 =
+            sqlx::query_scalar("SELECT handed_back FROM training_rounds WHERE id = ?")
+                .bind(&round.0)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(read_error("training_rounds", "handed_back", OP))?;
+        let status = if retryable && i64::from(attempt) - handed_back < i64::from(max_attempts) {
             RoundStatus::Pending
         } else {
             RoundStatus::Failed
@@ -442,12 +448,39 @@ impl Store {
         Ok((Reported::Applied, status))
     }
 
-    /// Returns expired round leases to `pending`, or fails them after `max_attempts`.
+    /// A round `worker` gives back unfinished at `attempt` (the trainer is stopping): back to
+    /// `pending` with its jobs, not counted as a failed attempt. Stale when the round is not
+    /// leased to `worker` at `attempt`.
+    pub async fn hand_back_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        reason: &str,
+        now: i64,
+    ) -> Result<Reported> {
+        const OP: &str = "handing a training round back";
+        let mut tx = self.write().await?;
+        if !holds(&mut tx, worker, round, attempt).await? {
+            return Ok(Reported::Stale);
+        }
+        sqlx::query("UPDATE training_rounds SET handed_back = handed_back + 1 WHERE id = ?")
+            .bind(&round.0)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db(OP))?;
+        set_outcome(&mut tx, round, RoundStatus::Pending, reason, now).await?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(Reported::Applied)
+    }
+
+    /// Returns expired round leases to `pending`, or fails them after `max_attempts` failed
+    /// attempts (hand-backs do not count).
     pub async fn reap_rounds(&self, now: i64, max_attempts: u32) -> Result<ReapedRounds> {
         const OP: &str = "reaping training rounds";
         let mut tx = self.write().await?;
         let expired = sqlx::query(
-            "SELECT id, attempts FROM training_rounds
+            "SELECT id, attempts - handed_back AS failed_attempts FROM training_rounds
              WHERE status = 'leased' AND lease_deadline_ms < ?",
         )
         .bind(now)
@@ -456,9 +489,10 @@ impl Store {
         .map_err(Error::db(OP))?;
         let mut out = ReapedRounds::default();
         for r in expired {
-            let id = RoundId(r.get("id"));
-            let attempts: i64 = r.get("attempts");
-            let status = if attempts < max_attempts as i64 {
+            let r = Columns::of("training_rounds", &r);
+            let id = RoundId(r.get("id")?);
+            let failed: i64 = r.get("failed_attempts")?;
+            let status = if failed < i64::from(max_attempts) {
                 out.requeued.push(id.clone());
                 RoundStatus::Pending
             } else {
@@ -518,8 +552,9 @@ impl Store {
     }
 
     async fn round_row(&self, r: sqlx::sqlite::SqliteRow) -> Result<RoundRow> {
-        let id = RoundId(r.get("id"));
-        let status: String = r.get("status");
+        let r = Columns::of("training_rounds", &r);
+        let id = RoundId(r.get("id")?);
+        let status: String = r.get("status")?;
         let batches = sqlx::query(
             "SELECT id, purpose FROM batches WHERE round_id = ? ORDER BY created_ms, id",
         )
@@ -528,31 +563,31 @@ impl Store {
         .await
         .map_err(Error::db("reading a round's batches"))?;
         let (mut validation, mut search) = (Vec::new(), None);
-        for b in batches {
-            let bid = BatchId(b.get("id"));
-            if b.get::<String, _>("purpose") == "validation" {
+        for b in &batches {
+            let b = Columns::of("batches", b);
+            let bid = BatchId(b.get("id")?);
+            if b.get::<String>("purpose")? == "validation" {
                 validation.push(bid);
             } else {
                 search = Some(bid);
             }
         }
         Ok(RoundRow {
-            status: RoundStatus::parse(&status)
-                .ok_or_else(|| super::corrupt("round status", &id, &status))?,
-            parent: PolicyVersion(r.get("parent_version")),
-            child: r
-                .get::<Option<String>, _>("child_version")
-                .map(PolicyVersion),
-            generation: r.get::<i64, _>("generation") as u32,
-            jobs: r.get::<i64, _>("n_jobs") as u32,
-            accepted: r.get::<i64, _>("n_accepted") as u32,
-            rejected: r.get::<i64, _>("n_rejected") as u32,
-            attempts: r.get::<i64, _>("attempts") as u32,
-            last_error: r.get("last_error"),
+            status: RoundStatus::parse(&status).ok_or_else(|| {
+                super::corrupt("training_rounds", "status", &id, format!("`{status}`"))
+            })?,
+            parent: PolicyVersion(r.get("parent_version")?),
+            child: r.get::<Option<String>>("child_version")?.map(PolicyVersion),
+            generation: r.int("generation")?,
+            jobs: r.from("augmentation_jobs").int("n_jobs")?,
+            accepted: r.from("augmentation_jobs").int("n_accepted")?,
+            rejected: r.from("augmentation_jobs").int("n_rejected")?,
+            attempts: r.int("attempts")?,
+            last_error: r.get("last_error")?,
             validation_batches: validation,
             search_batch: search,
-            created_ms: r.get("created_ms"),
-            updated_ms: r.get("updated_ms"),
+            created_ms: r.get("created_ms")?,
+            updated_ms: r.get("updated_ms")?,
             id,
         })
     }
@@ -571,33 +606,34 @@ impl Store {
         .fetch_all(self.pool())
         .await
         .map_err(Error::db("reading the cycle table"))?;
-        let n =
-            |r: &sqlx::sqlite::SqliteRow, c: &str| r.get::<Option<i64>, _>(c).unwrap_or(0) as u32;
-        Ok(rows
-            .iter()
-            .map(|r| CycleRow {
-                policy: r.get("policy"),
-                policy_version: r.get("policy_version"),
-                scenario: r.get("scenario"),
-                scenarios: n(r, "scenarios"),
-                collision_front: n(r, "collision_front"),
-                collision_rear: n(r, "collision_rear"),
-                collision_side: n(r, "collision_side"),
-                off_road: n(r, "off_road"),
-                aggressive_driving: n(r, "aggressive_driving"),
-                interventions: n(r, "interventions"),
-                classified: n(r, "classified"),
-                at_fault: n(r, "at_fault"),
-                at_fault_collisions: n(r, "at_fault_collisions"),
-                categories: CategoryCounts {
-                    stopped_ego: n(r, "stopped_ego") as usize,
-                    stopped_track: n(r, "stopped_track") as usize,
-                    active_front: n(r, "active_front") as usize,
-                    active_rear: n(r, "active_rear") as usize,
-                    active_lateral: n(r, "active_lateral") as usize,
-                },
+        rows.iter()
+            .map(|r| {
+                let r = Columns::of("cycle_table", r);
+                let n = |c: &'static str| -> Result<u32> { Ok(r.opt_int(c)?.unwrap_or(0)) };
+                Ok(CycleRow {
+                    policy: r.get("policy")?,
+                    policy_version: r.get("policy_version")?,
+                    scenario: r.get("scenario")?,
+                    scenarios: n("scenarios")?,
+                    collision_front: n("collision_front")?,
+                    collision_rear: n("collision_rear")?,
+                    collision_side: n("collision_side")?,
+                    off_road: n("off_road")?,
+                    aggressive_driving: n("aggressive_driving")?,
+                    interventions: n("interventions")?,
+                    classified: n("classified")?,
+                    at_fault: n("at_fault")?,
+                    at_fault_collisions: n("at_fault_collisions")?,
+                    categories: CategoryCounts {
+                        stopped_ego: n("stopped_ego")? as usize,
+                        stopped_track: n("stopped_track")? as usize,
+                        active_front: n("active_front")? as usize,
+                        active_rear: n("active_rear")? as usize,
+                        active_lateral: n("active_lateral")? as usize,
+                    },
+                })
             })
-            .collect())
+            .collect()
     }
 
     /// The jobs of `round`, in submission order (see `round_jobs`).
@@ -630,7 +666,11 @@ impl Store {
             sqlx::query_as("SELECT status, COUNT(*) FROM augmentation_jobs GROUP BY status")
                 .fetch_all(self.pool())
                 .await
-                .map_err(Error::db("counting augmentation jobs"))?;
+                .map_err(read_error(
+                    "augmentation_jobs",
+                    "status",
+                    "counting augmentation jobs",
+                ))?;
         Ok(rows.into_iter().map(|(s, n)| (s, n as u64)).collect())
     }
 }
@@ -809,14 +849,18 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
     .await
     .map_err(Error::db(OP))?;
     let jobs = round_jobs(c, id).await?;
+    let r = Columns::of("training_rounds", &r);
     Ok(RoundLease {
         id: id.clone(),
-        attempt: r.get::<i64, _>("attempts") as u32,
-        deadline_ms: r.get("lease_deadline_ms"),
-        parent: PolicyVersion(r.get("parent_version")),
-        generation: r.get::<i64, _>("generation") as u32,
-        published: r.get::<Option<String>, _>("published").map(PolicyVersion),
-        parent_sha256: r.get("parent_sha256"),
+        attempt: r.int("attempts")?,
+        deadline_ms: r.get("lease_deadline_ms")?,
+        parent: PolicyVersion(r.get("parent_version")?),
+        generation: r.int("generation")?,
+        published: r
+            .from("policies")
+            .get::<Option<String>>("published")?
+            .map(PolicyVersion),
+        parent_sha256: r.from("policies").get("parent_sha256")?,
         jobs,
     })
 }
@@ -837,17 +881,20 @@ async fn round_jobs(c: &mut SqliteConnection, id: &RoundId) -> Result<Vec<RoundJ
     .fetch_all(&mut *c)
     .await
     .map_err(Error::db("reading a round's jobs"))?;
-    Ok(jobs
-        .iter()
-        .map(|j| RoundJob {
-            id: JobId(j.get("id")),
-            scene: SceneId(j.get("scene_id")),
-            batch: BatchId(j.get("batch_id")),
-            combination: j.get::<i64, _>("combination") as u64,
-            cost: j.get("cost"),
-            dataset_path: j.get("dataset_path"),
-            scene_index: j.get::<i64, _>("scene_index") as u64,
-            start_frame: j.get::<i64, _>("start_frame") as u64,
+    jobs.iter()
+        .map(|j| {
+            let j = Columns::of("augmentation_jobs", j);
+            let s = j.from("scenes");
+            Ok(RoundJob {
+                id: JobId(j.get("id")?),
+                scene: SceneId(j.get("scene_id")?),
+                batch: BatchId(s.get("batch_id")?),
+                combination: j.int("combination")?,
+                cost: j.from("critical_picks").get("cost")?,
+                dataset_path: s.get("dataset_path")?,
+                scene_index: s.int("scene_index")?,
+                start_frame: s.int("start_frame")?,
+            })
         })
-        .collect())
+        .collect()
 }
