@@ -16,7 +16,6 @@ use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::windows::{WindowOutcome, WindowResult, WindowSpec, search_windows};
-use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::table::{FUTURE, HISTORY};
 use serde::Serialize;
 
@@ -201,14 +200,10 @@ fn load_scenes(path: &Path, which: Option<&IndexList>) -> anyhow::Result<Vec<Sce
         .collect()
 }
 
-/// Writes `bytes` to a temporary file beside `path`, then renames it into place.
+/// Writes `bytes` to `path` atomically ([`drfsearch_sim::files::write_atomic`]).
 fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    drfsearch_sim::files::write_atomic(path, bytes)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
