@@ -185,8 +185,24 @@ pub fn prepare(
             combinations,
             log_replay: s.log_replay,
             validates_job: None,
+            holdout: false,
+            validates_scene: None,
         });
     }
+    // The held-out split, once every scene is known (a dataset named as validation data must
+    // be one the scenes reference).
+    let cycle = req.cycle.as_ref().map(|c| {
+        let resolve = |p: &str| {
+            datasets::resolve(roots, p)
+                .ok()
+                .map(|r| r.to_string_lossy().into_owned())
+        };
+        let (cycle, held) = crate::cycle::check_cycle(c, cfg, &scenes, resolve, &mut v);
+        for (s, h) in scenes.iter_mut().zip(held) {
+            s.holdout = h;
+        }
+        cycle
+    });
     if !denied.is_empty() {
         // One message whatever the path: it never says whether the path exists.
         let why = if roots.is_empty() {
@@ -220,6 +236,7 @@ pub fn prepare(
         shard_size: cfg.shard_size,
         origin: None,
         augment: true,
+        cycle,
     })
 }
 

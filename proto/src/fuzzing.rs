@@ -213,6 +213,7 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
         policy_version: "replay".into(),
         idempotency_key: "key-1".into(),
         label: "fuzz".into(),
+        cycle: None,
     };
     let lease = pb::ShardLease {
         shard_id: "1".into(),

@@ -322,6 +322,7 @@ fn search_request(
         policy_version: policy.to_string(),
         idempotency_key: String::new(),
         label: "cycle search".into(),
+        cycle: None,
     }
 }
 

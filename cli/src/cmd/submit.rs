@@ -133,6 +133,7 @@ impl BatchArgs {
             policy_version: self.policy_version.clone(),
             idempotency_key: self.idempotency_key.clone().unwrap_or_default(),
             label: self.label.clone(),
+            cycle: None,
         }
     }
 

@@ -11,7 +11,7 @@ use super::lease::template;
 use super::work::WorkApi;
 use crate::error::{Error, Result};
 use crate::ids::{JobId, PolicyVersion, RoundId, WorkerId};
-use crate::store::rounds::{JobOutcome, Reported, RoundLease, RoundStatus};
+use crate::store::rounds::{Arm, JobOutcome, Reported, RoundLease, RoundStatus};
 use crate::store::workers::Role;
 
 fn worker_id(s: &str) -> Result<WorkerId> {
@@ -127,6 +127,16 @@ impl WorkApi {
             generation: l.generation,
             jobs,
             published_version: l.published.map(|p| p.0).unwrap_or_default(),
+            cycle: l.cycle,
+            held_out: l
+                .held_out
+                .into_iter()
+                .map(|(dataset_path, scene_index)| pb::HeldOutScene {
+                    dataset_path,
+                    scene_index: scene_index as u32,
+                })
+                .collect(),
+            published_control: l.published_control.map(|p| p.0).unwrap_or_default(),
         })
     }
 
@@ -201,6 +211,14 @@ impl WorkApi {
             Some(pb::complete_training_round_request::Outcome::Result(res)) => {
                 let child = PolicyVersion::parse(&res.published_version)
                     .map_err(|e| Error::invalid("result.published_version", e.to_string()))?;
+                let control = if res.control_version.is_empty() {
+                    None
+                } else {
+                    Some(
+                        PolicyVersion::parse(&res.control_version)
+                            .map_err(|e| Error::invalid("result.control_version", e.to_string()))?,
+                    )
+                };
                 let outcomes = res
                     .jobs
                     .iter()
@@ -257,13 +275,64 @@ impl WorkApi {
                         ),
                     ));
                 }
+                let jobs = self.c.store.round_jobs(&id).await?;
+                let wants_control = match jobs.first() {
+                    Some(j) => self
+                        .c
+                        .store
+                        .batch_cycle(&j.batch)
+                        .await?
+                        .is_some_and(|c| c.control),
+                    None => false,
+                };
+                match (&control, wants_control) {
+                    (None, true) => {
+                        return Err(Error::invalid(
+                            "result.control_version",
+                            "required: the round's cycle settings ask for a control arm",
+                        ));
+                    }
+                    (Some(_), false) => {
+                        return Err(Error::invalid(
+                            "result.control_version",
+                            "the round's cycle settings ask for no control arm",
+                        ));
+                    }
+                    _ => {}
+                }
+                if let Some(c) = &control
+                    && self
+                        .c
+                        .store
+                        .round_published(&id, Arm::Control)
+                        .await?
+                        .as_ref()
+                        != Some(c)
+                {
+                    return Err(Error::invalid(
+                        "result.control_version",
+                        format!(
+                            "`{c}` was not published as round {id}'s control (PublishPolicy \
+                             with round_id and control first)"
+                        ),
+                    ));
+                }
                 // The batches first (idempotent by round), then the outcome: a round reads
                 // `done` only once its re-validation exists.
-                let batches = crate::cycle::revalidate(&self.c, &id, &child).await?;
+                let batches =
+                    crate::cycle::revalidate(&self.c, &id, &child, control.as_ref()).await?;
                 let reported = self
                     .c
                     .store
-                    .complete_round(&worker, &id, r.attempt, &child, &outcomes, now)
+                    .complete_round(
+                        &worker,
+                        &id,
+                        r.attempt,
+                        &child,
+                        control.as_ref(),
+                        &outcomes,
+                        now,
+                    )
                     .await?;
                 if reported == Reported::Stale {
                     return stale("results");

@@ -11,7 +11,9 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::{info, instrument};
 
-use super::views::{batch_summary, cycle_row, policy_info, round_info, scene_summary};
+use super::views::{
+    batch_summary, cycle_comparison, cycle_row, policy_info, round_info, scene_summary,
+};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion, SceneId};
 use crate::state::Coordinator;
@@ -247,12 +249,14 @@ impl SearchService for SearchApi {
                 id: v.0.clone(),
             })?;
         let rows = self.c.store.cycle_table(&round.id).await?;
+        let comparisons = self.c.store.cycle_comparisons(&round.id).await?;
         let incomplete = self.c.store.round_validation_pending(&round.id).await? > 0
             || round.validation_batches.is_empty();
         Ok(Response::new(pb::GetCycleTableResponse {
             round: Some(round_info(&round)),
             rows: rows.iter().map(cycle_row).collect(),
             incomplete,
+            comparisons: comparisons.iter().map(cycle_comparison).collect(),
         }))
     }
 }

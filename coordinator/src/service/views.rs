@@ -4,7 +4,7 @@ use drfsearch_proto::v1 as pb;
 
 use crate::store::batches::{BatchRow, BatchStatus, SceneRow, SceneStatus};
 use crate::store::policies::PolicyRow;
-use crate::store::rounds::{CycleRow, RoundRow, RoundStatus};
+use crate::store::rounds::{CycleComparison, CycleRow, RoundRow, RoundStatus};
 
 pub fn batch_status(s: BatchStatus) -> pb::BatchStatus {
     match s {
@@ -120,6 +120,32 @@ pub fn round_info(r: &RoundRow) -> pb::TrainingRoundInfo {
             .unwrap_or_default(),
         created_unix_ms: r.created_ms,
         updated_unix_ms: r.updated_ms,
+        control_version: r.control.as_ref().map(|c| c.0.clone()).unwrap_or_default(),
+        control_search_batch_id: r
+            .control_search_batch
+            .as_ref()
+            .map(|b| b.0.clone())
+            .unwrap_or_default(),
+        held_out_windows: r.held_out_windows,
+    }
+}
+
+pub fn cycle_comparison(c: &CycleComparison) -> pb::CycleComparison {
+    pb::CycleComparison {
+        windows: c.windows.clone(),
+        scenario: c.scenario.clone(),
+        a: c.a.clone(),
+        b: c.b.clone(),
+        paired: c.paired,
+        columns: c
+            .discordant
+            .iter()
+            .map(|(column, a_only, b_only)| pb::ColumnDiscordance {
+                column: (*column).to_string(),
+                a_only: *a_only,
+                b_only: *b_only,
+            })
+            .collect(),
     }
 }
 
@@ -139,5 +165,7 @@ pub fn cycle_row(r: &CycleRow) -> pb::CycleTableRow {
         at_fault: r.at_fault,
         at_fault_collisions: r.at_fault_collisions,
         categories: Some(pb::CategoryCounts::from(&r.categories)),
+        windows: r.windows.clone(),
+        at_fault_or_off_road: r.at_fault_or_off_road,
     }
 }

@@ -22,6 +22,7 @@ use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::FailureOutcome;
 use crate::store::policies::{RoundHolder, RoundPublish};
+use crate::store::rounds::Arm;
 use crate::store::workers::Role;
 
 /// The worker-facing service.
@@ -439,6 +440,7 @@ impl WorkService for WorkApi {
                 &r.weights_sha256,
                 parent.as_ref(),
                 &round,
+                if r.control { Arm::Control } else { Arm::Child },
                 &holder,
                 self.c.now(),
             )

@@ -66,12 +66,14 @@ const SQL_ONLY: &[&str] = &[
     "combination_results.scene_id",
     "combination_results.shard_id",
     "critical_picks.created_ms",
+    "policies.arm",
     "policies.parent_version",
     "policies.weights_path",
     "round_requests.policy_version",
     "round_requests.requested_ms",
     "scenes.created_ms",
     "scenes.validates_job",
+    "scenes.validates_scene",
     "shards.batch_id",
     "shards.last_error",
     "shards.lease_deadline_ms",
@@ -124,6 +126,8 @@ pub(super) fn scene(agents: usize) -> NewScene {
         combinations: None,
         log_replay: false,
         validates_job: None,
+        holdout: false,
+        validates_scene: None,
     }
 }
 
@@ -148,6 +152,7 @@ pub(super) fn batch(
         shard_size: 1,
         origin,
         augment: true,
+        cycle: None,
     }
 }
 
@@ -258,6 +263,7 @@ async fn populate(path: &Path) -> Ids {
             &sha256_hex(b"child"),
             Some(&version),
             &first.id,
+            crate::store::rounds::Arm::Child,
             &holder,
             NOW,
         )
@@ -273,7 +279,15 @@ async fn populate(path: &Path) -> Ids {
         })
         .collect();
     store
-        .complete_round(&trainer, &first.id, first.attempt, &child, &outcomes, NOW)
+        .complete_round(
+            &trainer,
+            &first.id,
+            first.attempt,
+            &child,
+            None,
+            &outcomes,
+            NOW,
+        )
         .await
         .expect("round done");
     // The child's search: a batch of the done round.
@@ -595,10 +609,12 @@ async fn a_wrong_type_in_any_column_is_an_error_naming_it_never_a_panic() {
         "columns no read reported:\n{}",
         unreported.join("\n")
     );
-    // Only the rowid aliases (INTEGER PRIMARY KEY) refuse another type.
+    // Only the rowid aliases (INTEGER PRIMARY KEY) refuse another type, and the held-out flag,
+    // which a trigger keeps from ever changing.
     let rowids = [
         "critical_picks.scene_id",
         "scene_scenarios.scene_id",
+        "scenes.holdout",
         "scenes.id",
         "shards.id",
     ];

@@ -30,7 +30,7 @@ use crate::settings::BatchSettings;
 pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 8] = [
+const MIGRATIONS: [(i64, &str, &str); 9] = [
     (
         20261201000000,
         "initial",
@@ -65,6 +65,11 @@ const MIGRATIONS: [(i64, &str, &str); 8] = [
         20261223100000,
         "at_fault",
         include_str!("../../../migrations/20261223100000_at_fault.sql"),
+    ),
+    (
+        20261223110000,
+        "cycle_split",
+        include_str!("../../../migrations/20261223110000_cycle_split.sql"),
     ),
     (
         20261223200000,

@@ -4,6 +4,7 @@
 use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
 
+use super::rounds::Arm;
 use super::{Columns, Store};
 use crate::error::{Error, Result};
 use crate::ids::{PolicyVersion, RoundId};
@@ -101,6 +102,7 @@ impl Store {
         sha256: &str,
         parent: Option<&PolicyVersion>,
         round: &RoundId,
+        arm: Arm,
         holder: &RoundHolder<'_>,
         now: i64,
     ) -> Result<RoundPublish> {
@@ -109,10 +111,12 @@ impl Store {
         let mut tx = self.write().await?;
         let r = sqlx::query(
             "SELECT r.parent_version, r.status, r.lease_owner, r.attempts,
-                    (SELECT version FROM policies p WHERE p.round_id = r.id) AS published
-             FROM training_rounds r WHERE r.id = ?",
+                    (SELECT version FROM policies p WHERE p.round_id = r.id AND p.arm = ?2)
+                        AS published
+             FROM training_rounds r WHERE r.id = ?1",
         )
         .bind(&round.0)
+        .bind(arm.as_str())
         .fetch_optional(&mut *tx)
         .await
         .map_err(Error::db(OP))?
@@ -150,7 +154,7 @@ impl Store {
             weights,
             actual,
             Some(&round_parent),
-            Some(round),
+            Some((round, arm)),
             now,
         )
         .await?;
@@ -244,7 +248,7 @@ async fn insert_policy(
     weights: &[u8],
     sha256: String,
     parent: Option<&PolicyVersion>,
-    round: Option<&RoundId>,
+    round: Option<(&RoundId, Arm)>,
     now: i64,
 ) -> Result<PolicyRow> {
     if policy_exists(c, version).await? {
@@ -264,7 +268,7 @@ async fn insert_policy(
     }
     sqlx::query(
         "INSERT INTO policies (version, manifest_json, weights_sha256, weights, weights_bytes,
-             parent_version, round_id, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+             parent_version, round_id, arm, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
     )
     .bind(&version.0)
     .bind(manifest_json)
@@ -272,7 +276,8 @@ async fn insert_policy(
     .bind(weights)
     .bind(weights.len() as i64)
     .bind(parent.map(|p| p.0.as_str()))
-    .bind(round.map(|r| r.0.as_str()))
+    .bind(round.map(|(r, _)| r.0.as_str()))
+    .bind(round.map_or(Arm::Child, |(_, a)| a).as_str())
     .bind(now)
     .execute(&mut *c)
     .await
@@ -283,7 +288,7 @@ async fn insert_policy(
         weights_sha256: sha256,
         weights_bytes: weights.len() as u64,
         parent_version: parent.map(|p| p.0.clone()),
-        round_id: round.map(|r| r.0.clone()),
+        round_id: round.map(|(r, _)| r.0.clone()),
         created_ms: now,
     })
 }

@@ -391,7 +391,7 @@ async fn complete_scene(
              status, created_ms, updated_ms)
          SELECT ?1, s.id, ?2, b.policy_version, 'pending', ?3, ?3
          FROM scenes s JOIN batches b ON b.id = s.batch_id
-         WHERE s.id = ?4 AND b.augment = 1 AND s.log_replay = 0",
+         WHERE s.id = ?4 AND b.augment = 1 AND s.log_replay = 0 AND s.holdout = 0",
     )
     .bind(JobId::random().0)
     .bind(combination)

@@ -9,6 +9,8 @@
 //! granted attempt can complete or fail it; anything else is *stale* and changes nothing, so a
 //! trainer that was presumed dead cannot overwrite its successor's outcome.
 
+use std::collections::BTreeMap;
+
 use drfsearch_sim::metrics::CategoryCounts;
 use sqlx::SqliteConnection;
 
@@ -104,6 +106,45 @@ pub struct RoundLease {
     pub jobs: Vec<RoundJob>,
     /// The version an earlier attempt published, if any.
     pub published: Option<PolicyVersion>,
+    /// The control an earlier attempt published, if any.
+    pub published_control: Option<PolicyVersion>,
+    /// The lineage's cycle settings (of the batch the first job came from).
+    pub cycle: Option<drfsearch_proto::v1::CycleSettings>,
+    /// Every (dataset path, scene index) held out in the batches the round's jobs came from.
+    pub held_out: Vec<(String, u64)>,
+}
+
+/// A held-out window of a searched batch, with what re-validation needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeldOutWindow {
+    pub scene: SceneId,
+    pub dataset_path: Option<String>,
+    pub scene_index: u64,
+    pub start_frame: u64,
+    /// The window as the prost-encoded `Scenario` leases carry.
+    pub scenario_pb: Vec<u8>,
+    /// The DRF agents, nearest first.
+    pub agents: Vec<u64>,
+    /// The searched policy's critical combination (None while the scene has no pick).
+    pub pick: Option<u64>,
+}
+
+/// Which arm of a round a published version is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arm {
+    /// Fine-tuned with the round's critical data.
+    Child,
+    /// Fine-tuned from the same parent, iterations and seed without it.
+    Control,
+}
+
+impl Arm {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Arm::Child => "child",
+            Arm::Control => "control",
+        }
+    }
 }
 
 /// A round as dashboards and ListTrainingRounds see it.
@@ -121,6 +162,12 @@ pub struct RoundRow {
     pub last_error: Option<String>,
     pub validation_batches: Vec<BatchId>,
     pub search_batch: Option<BatchId>,
+    /// The control version (with a control arm).
+    pub control: Option<PolicyVersion>,
+    /// The control's search of the held-out windows.
+    pub control_search_batch: Option<BatchId>,
+    /// Held-out windows the round validates on.
+    pub held_out_windows: u32,
     pub created_ms: i64,
     pub updated_ms: i64,
 }
@@ -155,7 +202,9 @@ pub struct CycleRow {
     /// `parent` or `child`.
     pub policy: String,
     pub policy_version: String,
-    /// `log-replay` or `critical`.
+    /// `held-out` or `in-sample`.
+    pub windows: String,
+    /// `log-replay`, `critical` or `own-critical`.
     pub scenario: String,
     pub scenarios: u32,
     pub collision_front: u32,
@@ -173,6 +222,32 @@ pub struct CycleRow {
     pub at_fault_collisions: u32,
     /// Scenarios with a collision of each nuPlan category.
     pub categories: CategoryCounts,
+    /// Scenarios with an at-fault collision or off-road.
+    pub at_fault_or_off_road: u32,
+}
+
+/// The columns two policies are compared on, window by window, in [`CycleComparison`].
+pub const COMPARED: [&str; 8] = [
+    "collision_front",
+    "collision_rear",
+    "collision_side",
+    "off_road",
+    "aggressive_driving",
+    "interventions",
+    "at_fault",
+    "at_fault_or_off_road",
+];
+
+/// Policy `a` against `b` on the windows of one kind both have a result for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CycleComparison {
+    pub windows: String,
+    pub scenario: String,
+    pub a: String,
+    pub b: String,
+    pub paired: u32,
+    /// Per column of [`COMPARED`]: windows failing for `a` only, for `b` only.
+    pub discordant: Vec<(&'static str, u32, u32)>,
 }
 
 const ROUND_SELECT: &str = "
@@ -182,7 +257,9 @@ SELECT r.id, r.status, r.parent_version, r.child_version, r.generation, r.attemp
        (SELECT COUNT(*) FROM augmentation_jobs j WHERE j.round_id = r.id AND j.accepted = 1)
            AS n_accepted,
        (SELECT COUNT(*) FROM augmentation_jobs j WHERE j.round_id = r.id AND j.accepted = 0)
-           AS n_rejected
+           AS n_rejected,
+       r.control_version,
+       (SELECT COUNT(*) FROM round_held_out h WHERE h.round_id = r.id) AS n_held_out
 FROM training_rounds r";
 
 impl Store {
@@ -319,13 +396,56 @@ impl Store {
 
     /// The version `round` published, if any.
     pub async fn round_child(&self, round: &RoundId) -> Result<Option<PolicyVersion>> {
+        self.round_published(round, Arm::Child).await
+    }
+
+    /// The version `round` published as `arm`, if any.
+    pub async fn round_published(
+        &self,
+        round: &RoundId,
+        arm: Arm,
+    ) -> Result<Option<PolicyVersion>> {
         let v: Option<String> =
-            sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ?")
+            sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ? AND arm = ?")
                 .bind(&round.0)
+                .bind(arm.as_str())
                 .fetch_optional(self.pool())
                 .await
                 .map_err(Error::db("reading a round's published version"))?;
         Ok(v.map(PolicyVersion))
+    }
+
+    /// The held-out windows of a searched batch, in submission order, with the searched
+    /// policy's critical pick of each.
+    pub async fn held_out_windows(&self, batch: &BatchId) -> Result<Vec<HeldOutWindow>> {
+        let rows = sqlx::query(
+            "SELECT s.id, s.dataset_path, s.scene_index, s.start_frame, s.agent_track_ids,
+                    w.scenario_pb, p.combination
+             FROM scenes s JOIN scene_scenarios w ON w.scene_id = s.id
+             LEFT JOIN critical_picks p ON p.scene_id = s.id
+             WHERE s.batch_id = ? AND s.holdout = 1 ORDER BY s.position",
+        )
+        .bind(&batch.0)
+        .fetch_all(self.pool())
+        .await
+        .map_err(Error::db("reading a batch's held-out windows"))?;
+        rows.iter()
+            .map(|row| {
+                let r = Columns::of("scenes", row);
+                let scene = SceneId(r.get("id")?);
+                let agents: String = r.get("agent_track_ids")?;
+                Ok(HeldOutWindow {
+                    scene,
+                    dataset_path: r.get("dataset_path")?,
+                    scene_index: r.int("scene_index")?,
+                    start_frame: r.int("start_frame")?,
+                    agents: serde_json::from_str(&agents)
+                        .map_err(|e| super::corrupt("scenes", "agent_track_ids", scene, e))?,
+                    scenario_pb: r.from("scene_scenarios").get("scenario_pb")?,
+                    pick: r.from("critical_picks").opt_int("combination")?,
+                })
+            })
+            .collect()
     }
 
     /// Records a successful round: its published version and every job's outcome. `outcomes`
@@ -337,6 +457,7 @@ impl Store {
         round: &RoundId,
         attempt: u32,
         child: &PolicyVersion,
+        control: Option<&PolicyVersion>,
         outcomes: &[JobOutcome],
         now: i64,
     ) -> Result<Reported> {
@@ -345,28 +466,40 @@ impl Store {
         if !holds(&mut tx, worker, round, attempt).await? {
             return Ok(Reported::Stale);
         }
-        let published: Option<String> =
-            sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ?")
-                .bind(&round.0)
-                .fetch_optional(&mut *tx)
-                .await
-                .map_err(Error::db(OP))?;
-        match published {
-            Some(v) if v == child.0 => {}
-            Some(v) => {
-                return Err(Error::invalid(
-                    "result.published_version",
-                    format!("round {round} published `{v}`, not `{child}`"),
-                ));
-            }
-            None => {
-                return Err(Error::invalid(
-                    "result.published_version",
-                    format!(
-                        "`{child}` was not published for round {round} (PublishPolicy with \
-                         round_id first)"
-                    ),
-                ));
+        let arms = [
+            (Arm::Child, Some(child), "result.published_version"),
+            (Arm::Control, control, "result.control_version"),
+        ];
+        for (arm, named, field) in arms {
+            let Some(named) = named else { continue };
+            let published: Option<String> =
+                sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ? AND arm = ?")
+                    .bind(&round.0)
+                    .bind(arm.as_str())
+                    .fetch_optional(&mut *tx)
+                    .await
+                    .map_err(Error::db(OP))?;
+            match published {
+                Some(v) if v == named.0 => {}
+                Some(v) => {
+                    return Err(Error::invalid(
+                        field,
+                        format!(
+                            "round {round} published `{v}` as its {}, not `{named}`",
+                            arm.as_str()
+                        ),
+                    ));
+                }
+                None => {
+                    return Err(Error::invalid(
+                        field,
+                        format!(
+                            "`{named}` was not published as round {round}'s {} (PublishPolicy \
+                             with round_id first)",
+                            arm.as_str()
+                        ),
+                    ));
+                }
             }
         }
         let jobs: Vec<String> =
@@ -401,12 +534,14 @@ impl Store {
             .map_err(Error::db(OP))?;
         }
         sqlx::query(
-            "UPDATE training_rounds SET status = 'done', child_version = ?2, lease_owner = NULL,
-                 lease_deadline_ms = NULL, finished_ms = ?3, updated_ms = ?3 WHERE id = ?1",
+            "UPDATE training_rounds SET status = 'done', child_version = ?2, control_version = ?4,
+                 lease_owner = NULL, lease_deadline_ms = NULL, finished_ms = ?3, updated_ms = ?3
+             WHERE id = ?1",
         )
         .bind(&round.0)
         .bind(&child.0)
         .bind(now)
+        .bind(control.map(|c| c.0.as_str()))
         .execute(&mut *tx)
         .await
         .map_err(Error::db(OP))?;
@@ -555,19 +690,26 @@ impl Store {
         let r = Columns::of("training_rounds", &r);
         let id = RoundId(r.get("id")?);
         let status: String = r.get("status")?;
+        let control: Option<PolicyVersion> = r
+            .get::<Option<String>>("control_version")?
+            .map(PolicyVersion);
         let batches = sqlx::query(
-            "SELECT id, purpose FROM batches WHERE round_id = ? ORDER BY created_ms, id",
+            "SELECT id, purpose, policy_version FROM batches WHERE round_id = ?
+             ORDER BY created_ms, id",
         )
         .bind(&id.0)
         .fetch_all(self.pool())
         .await
         .map_err(Error::db("reading a round's batches"))?;
-        let (mut validation, mut search) = (Vec::new(), None);
+        let (mut validation, mut search, mut control_search) = (Vec::new(), None, None);
         for b in &batches {
             let b = Columns::of("batches", b);
             let bid = BatchId(b.get("id")?);
+            let policy: String = b.get("policy_version")?;
             if b.get::<String>("purpose")? == "validation" {
                 validation.push(bid);
+            } else if control.as_ref().is_some_and(|c| c.0 == policy) {
+                control_search = Some(bid);
             } else {
                 search = Some(bid);
             }
@@ -586,6 +728,9 @@ impl Store {
             last_error: r.get("last_error")?,
             validation_batches: validation,
             search_batch: search,
+            control,
+            control_search_batch: control_search,
+            held_out_windows: r.from("scenes").int("n_held_out")?,
             created_ms: r.get("created_ms")?,
             updated_ms: r.get("updated_ms")?,
             id,
@@ -595,12 +740,14 @@ impl Store {
     /// The `cycle_table` rows of `round`: log-replay then critical, parent then child.
     pub async fn cycle_table(&self, round: &RoundId) -> Result<Vec<CycleRow>> {
         let rows = sqlx::query(
-            "SELECT policy, policy_version, scenario, scenarios, collision_front, collision_rear,
-                    collision_side, off_road, aggressive_driving, interventions, classified,
-                    at_fault, at_fault_collisions, stopped_ego, stopped_track, active_front,
-                    active_rear, active_lateral
+            "SELECT windows, policy, policy_version, scenario, scenarios, collision_front,
+                    collision_rear, collision_side, off_road, aggressive_driving, interventions,
+                    classified, at_fault, at_fault_collisions, stopped_ego, stopped_track,
+                    active_front, active_rear, active_lateral, at_fault_or_off_road
              FROM cycle_table WHERE round_id = ?
-             ORDER BY scenario DESC, policy DESC",
+             ORDER BY windows,
+                      CASE scenario WHEN 'log-replay' THEN 0 WHEN 'critical' THEN 1 ELSE 2 END,
+                      CASE policy WHEN 'parent' THEN 0 WHEN 'control' THEN 1 ELSE 2 END",
         )
         .bind(&round.0)
         .fetch_all(self.pool())
@@ -611,6 +758,7 @@ impl Store {
                 let r = Columns::of("cycle_table", r);
                 let n = |c: &'static str| -> Result<u32> { Ok(r.opt_int(c)?.unwrap_or(0)) };
                 Ok(CycleRow {
+                    windows: r.get("windows")?,
                     policy: r.get("policy")?,
                     policy_version: r.get("policy_version")?,
                     scenario: r.get("scenario")?,
@@ -631,9 +779,86 @@ impl Store {
                         active_rear: n("active_rear")? as usize,
                         active_lateral: n("active_lateral")? as usize,
                     },
+                    at_fault_or_off_road: n("at_fault_or_off_road")?,
                 })
             })
             .collect()
+    }
+
+    /// The child against the control and against the parent, window by window, for every
+    /// (windows, scenario) of `round`'s `cycle_results`.
+    pub async fn cycle_comparisons(&self, round: &RoundId) -> Result<Vec<CycleComparison>> {
+        let rows = sqlx::query(
+            "SELECT windows, scenario, policy, window_id, collision_front, collision_rear,
+                    collision_side, off_road, aggressive_driving, intervention IS NOT NULL
+                        AS interventions,
+                    COALESCE(at_fault, 0) AS at_fault,
+                    (COALESCE(at_fault, 0) = 1 OR off_road = 1) AS at_fault_or_off_road
+             FROM cycle_results WHERE round_id = ?
+             ORDER BY windows,
+                      CASE scenario WHEN 'log-replay' THEN 0 WHEN 'critical' THEN 1 ELSE 2 END,
+                      CASE policy WHEN 'parent' THEN 0 WHEN 'control' THEN 1 ELSE 2 END, window_id",
+        )
+        .bind(&round.0)
+        .fetch_all(self.pool())
+        .await
+        .map_err(Error::db("reading the cycle results"))?;
+        type Key = (String, String);
+        // (windows, scenario) -> policy -> window -> failing columns.
+        let mut by_kind: BTreeMap<Key, BTreeMap<String, BTreeMap<i64, [bool; 8]>>> =
+            BTreeMap::new();
+        let mut order: Vec<Key> = Vec::new();
+        for row in &rows {
+            let r = Columns::of("cycle_results", row);
+            let key: Key = (r.get("windows")?, r.get("scenario")?);
+            if !order.contains(&key) {
+                order.push(key.clone());
+            }
+            let mut flags = [false; 8];
+            for (f, c) in flags.iter_mut().zip(COMPARED) {
+                *f = r.get::<i64>(c)? != 0;
+            }
+            by_kind
+                .entry(key)
+                .or_default()
+                .entry(r.get("policy")?)
+                .or_default()
+                .insert(r.get("window_id")?, flags);
+        }
+        let mut out = Vec::new();
+        for key in order {
+            let policies = &by_kind[&key];
+            let Some(child) = policies.get("child") else {
+                continue;
+            };
+            for other in ["control", "parent"] {
+                let Some(b) = policies.get(other) else {
+                    continue;
+                };
+                let paired: Vec<(&[bool; 8], &[bool; 8])> = child
+                    .iter()
+                    .filter_map(|(w, fa)| b.get(w).map(|fb| (fa, fb)))
+                    .collect();
+                let discordant = COMPARED
+                    .iter()
+                    .enumerate()
+                    .map(|(i, c)| {
+                        let a_only = paired.iter().filter(|(x, y)| x[i] && !y[i]).count();
+                        let b_only = paired.iter().filter(|(x, y)| !x[i] && y[i]).count();
+                        (*c, a_only as u32, b_only as u32)
+                    })
+                    .collect();
+                out.push(CycleComparison {
+                    windows: key.0.clone(),
+                    scenario: key.1.clone(),
+                    a: "child".into(),
+                    b: other.into(),
+                    paired: paired.len() as u32,
+                    discordant,
+                });
+            }
+        }
+        Ok(out)
     }
 
     /// The jobs of `round`, in submission order (see `round_jobs`).
@@ -650,7 +875,8 @@ impl Store {
     pub async fn round_validation_pending(&self, round: &RoundId) -> Result<u32> {
         let n: i64 = sqlx::query_scalar(
             "SELECT COUNT(*) FROM scenes s JOIN batches b ON b.id = s.batch_id
-             WHERE b.round_id = ? AND b.purpose = 'validation'
+             WHERE b.round_id = ?
+               AND (b.purpose = 'validation' OR s.validates_scene IS NOT NULL)
                AND s.status IN ('pending', 'running')",
         )
         .bind(&round.0)
@@ -839,7 +1065,10 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
     const OP: &str = "reading a round lease";
     let r = sqlx::query(
         "SELECT r.attempts, r.lease_deadline_ms, r.parent_version, r.generation,
-                (SELECT version FROM policies p WHERE p.round_id = r.id) AS published,
+                (SELECT version FROM policies p WHERE p.round_id = r.id AND p.arm = 'child')
+                    AS published,
+                (SELECT version FROM policies p WHERE p.round_id = r.id AND p.arm = 'control')
+                    AS published_control,
                 (SELECT weights_sha256 FROM policies p WHERE p.version = r.parent_version)
                     AS parent_sha256
          FROM training_rounds r WHERE r.id = ?",
@@ -849,6 +1078,41 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
     .await
     .map_err(Error::db(OP))?;
     let jobs = round_jobs(c, id).await?;
+    let cycle = match jobs.first() {
+        Some(j) => {
+            let bytes: Option<Vec<u8>> =
+                sqlx::query_scalar("SELECT cycle_pb FROM batches WHERE id = ?")
+                    .bind(&j.batch.0)
+                    .fetch_optional(&mut *c)
+                    .await
+                    .map_err(read_error("batches", "cycle_pb", OP))?
+                    .flatten();
+            bytes
+                .map(|b| {
+                    <drfsearch_proto::v1::CycleSettings as prost::Message>::decode(b.as_slice())
+                        .map_err(|e| super::corrupt("batches", "cycle_pb", &j.batch.0, e))
+                })
+                .transpose()?
+        }
+        None => None,
+    };
+    let held = sqlx::query(
+        "SELECT DISTINCT s.dataset_path, s.scene_index FROM round_held_out h
+         JOIN scenes s ON s.id = h.scene_id
+         WHERE h.round_id = ? AND s.dataset_path IS NOT NULL
+         ORDER BY s.dataset_path, s.scene_index",
+    )
+    .bind(&id.0)
+    .fetch_all(&mut *c)
+    .await
+    .map_err(Error::db(OP))?;
+    let held_out = held
+        .iter()
+        .map(|h| {
+            let h = Columns::of("scenes", h);
+            Ok((h.get("dataset_path")?, h.int("scene_index")?))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let r = Columns::of("training_rounds", &r);
     Ok(RoundLease {
         id: id.clone(),
@@ -860,8 +1124,14 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
             .from("policies")
             .get::<Option<String>>("published")?
             .map(PolicyVersion),
+        published_control: r
+            .from("policies")
+            .get::<Option<String>>("published_control")?
+            .map(PolicyVersion),
         parent_sha256: r.from("policies").get("parent_sha256")?,
         jobs,
+        cycle,
+        held_out,
     })
 }
 

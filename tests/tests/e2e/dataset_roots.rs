@@ -43,6 +43,7 @@ fn by_reference(path: &str) -> pb::SubmitBatchRequest {
         policy_version: POLICY.into(),
         idempotency_key: String::new(),
         label: "roots".into(),
+        cycle: None,
     }
 }
 

@@ -194,6 +194,7 @@ pub(super) fn request(
         policy_version: policy.into(),
         idempotency_key: key.into(),
         label: "distributed e2e".into(),
+        cycle: None,
     }
 }
 

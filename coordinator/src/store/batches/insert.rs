@@ -32,6 +32,10 @@ pub struct NewScene {
     pub log_replay: bool,
     /// The augmentation job whose critical scenario this validation scene re-runs.
     pub validates_job: Option<JobId>,
+    /// A held-out validation window: searched, never an augmentation job.
+    pub holdout: bool,
+    /// The held-out scene this scene of a round's batch re-runs.
+    pub validates_scene: Option<SceneId>,
 }
 
 impl NewScene {
@@ -115,8 +119,12 @@ pub struct NewBatch {
     pub shard_size: u64,
     /// Set for the batches a training round submits.
     pub origin: Option<BatchOrigin>,
-    /// Whether complete scenes queue an augmentation job for their critical pick.
+    /// Whether complete scenes queue an augmentation job for their critical pick (never a
+    /// held-out one's).
     pub augment: bool,
+    /// The lineage's cycle settings (stored as `batches.cycle_pb`), for a user's batch that set
+    /// them and the searches its rounds submit.
+    pub cycle: Option<pb::CycleSettings>,
 }
 
 /// What `insert_batch` did.
@@ -207,6 +215,7 @@ impl Store {
         // The settings as GetBatch states them (every field explicit), encoded before the
         // write lock is taken.
         let settings = pb::SearchSettings::from(&b.settings).encode_to_vec();
+        let cycle = b.cycle.as_ref().map(Message::encode_to_vec);
         let mut tx = self.write().await?;
         if let Some(key) = &b.idempotency_key
             && let Some(found) = existing(&mut tx, key, &b.request_sha256).await?
@@ -228,8 +237,8 @@ impl Store {
         sqlx::query(
             "INSERT INTO batches (id, label, status, policy_version, idempotency_key,
                  request_sha256, settings_pb, keep_series, agents, steps, total_combinations,
-                 created_ms, updated_ms, round_id, purpose, augment)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 created_ms, updated_ms, round_id, purpose, augment, cycle_pb)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&b.id.0)
         .bind(&b.label)
@@ -247,6 +256,7 @@ impl Store {
         .bind(b.origin.as_ref().map(|o| o.round.0.as_str()))
         .bind(b.origin.as_ref().map_or("search", |o| o.purpose.as_str()))
         .bind(b.augment)
+        .bind(cycle)
         .execute(&mut *tx)
         .await
         .map_err(Error::db("inserting a batch"))?;
@@ -263,8 +273,8 @@ impl Store {
             let id: i64 = sqlx::query_scalar(
                 "INSERT INTO scenes (batch_id, position, status, dataset_path, scene_index,
                      start_frame, agent_track_ids, total_combinations, created_ms, updated_ms,
-                     combinations, log_replay, validates_job)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                     combinations, log_replay, validates_job, holdout, validates_scene)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
             )
             .bind(&b.id.0)
             .bind(pos as i64)
@@ -279,6 +289,8 @@ impl Store {
             .bind(listed)
             .bind(s.log_replay)
             .bind(s.validates_job.as_ref().map(|j| j.0.as_str()))
+            .bind(s.holdout)
+            .bind(s.validates_scene.map(|id| id.0))
             .fetch_one(&mut *tx)
             .await
             .map_err(Error::db("inserting a scene"))?;

@@ -246,6 +246,23 @@ impl Store {
             .map_err(|e| corrupt("batches", "settings_pb", &id.0, e))
     }
 
+    /// The lineage's cycle settings stored with a batch (None: in-sample validation only).
+    pub async fn batch_cycle(&self, id: &BatchId) -> Result<Option<pb::CycleSettings>> {
+        let bytes: Option<Vec<u8>> =
+            sqlx::query_scalar("SELECT cycle_pb FROM batches WHERE id = ?")
+                .bind(&id.0)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(read_error("batches", "cycle_pb", "reading cycle settings"))?
+                .flatten();
+        bytes
+            .map(|b| {
+                pb::CycleSettings::decode(b.as_slice())
+                    .map_err(|e| corrupt("batches", "cycle_pb", &id.0, e))
+            })
+            .transpose()
+    }
+
     /// A batch's scenes in submission order.
     pub async fn scenes(&self, batch: &BatchId) -> Result<Vec<SceneRow>> {
         let sql = format!("{SCENE_SELECT} WHERE s.batch_id = ? ORDER BY s.position");

@@ -230,6 +230,7 @@ pub fn request(scenes: usize, agents: u32, key: &str) -> pb::SubmitBatchRequest 
         policy_version: POLICY.into(),
         idempotency_key: key.into(),
         label: "test".into(),
+        cycle: None,
     }
 }
 
