@@ -162,6 +162,7 @@ pub async fn publish_round(
     worker: &str,
     attempt: u32,
     parent: &str,
+    control: bool,
 ) -> Result<Published, PublishError> {
     let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
     if size > MAX_MESSAGE_BYTES {
@@ -180,6 +181,7 @@ pub async fn publish_round(
             round_id: round.to_string(),
             worker_id: worker.to_string(),
             attempt,
+            control,
         })
         .await
         .map_err(|status| PublishError::Rpc {

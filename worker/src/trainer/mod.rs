@@ -35,7 +35,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{Instrument, info, info_span, warn};
 
 use crate::policy::TrainConfig;
-use crate::policy::publish::{Published, publish_round};
+use crate::policy::publish::{CheckpointPolicy, Published, publish_round};
 use crate::service::policy_cache::PolicyCache;
 use crate::service::retry;
 use crate::service::task::PolicyRef;
@@ -141,6 +141,8 @@ pub enum TrainerEvent {
     RoundCompleted {
         round_id: String,
         child: String,
+        /// The control trained beside the child, when the round asked for one.
+        control: Option<String>,
         timings: RoundTimings,
         batch_ids: Vec<String>,
     },
@@ -353,7 +355,12 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         stop.cancel();
         let revoked = keepalive.await.unwrap_or(false);
         let outcome = match result {
-            Ok((child, outcomes, timings)) => {
+            Ok(Trained {
+                child,
+                control,
+                outcomes,
+                timings,
+            }) => {
                 // A refused completion is logged, not fatal: the lease expires and the next
                 // attempt completes with the version already published.
                 let r = match self
@@ -363,6 +370,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                         attempt,
                         pb::complete_training_round_request::Outcome::Result(pb::RoundResult {
                             published_version: child.clone(),
+                            control_version: control.clone().unwrap_or_default(),
                             jobs: outcomes
                                 .iter()
                                 .map(|o| pb::JobOutcome {
@@ -387,6 +395,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                     (self.on_event)(TrainerEvent::RoundCompleted {
                         round_id: id.clone(),
                         child,
+                        control,
                         timings,
                         batch_ids: r.batch_ids,
                     });
@@ -452,20 +461,23 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             .map_err(rpc(format!("completing round {id}")))
     }
 
-    /// Demonstrations, fine-tuning and publishing; returns the child version.
+    /// Demonstrations, fine-tuning and publishing; returns the child version and, when the
+    /// round's cycle settings ask for a control arm, the control's: the same parent,
+    /// iterations and seed without the critical data.
     async fn train(
         &mut self,
         worker: &str,
         round: pb::TrainingRound,
         stop: &CancellationToken,
-    ) -> Result<(String, Vec<Outcome>, RoundTimings), TrainerError> {
+    ) -> Result<Trained, TrainerError> {
         let dir = self
             .config
             .work_dir
             .join(format!("round-{}", round.round_id));
         std::fs::create_dir_all(&dir)
             .map_err(|e| TrainerError::Setup(format!("{}: {e}", dir.display())))?;
-        let settings = self.config.settings.clone();
+        let settings = round::round_settings(&self.config.settings, round.cycle.as_ref())?;
+        let wants_control = round.cycle.as_ref().is_some_and(|c| c.control);
         let (round, dir, demos) = {
             let (behaviour, rule) = (settings.behaviour.clone(), settings.require_rule);
             tokio::task::spawn_blocking(move || {
@@ -485,9 +497,19 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             demonstrations: demos.elapsed,
             ..RoundTimings::default()
         };
-        if !round.published_version.is_empty() {
-            info!(child = %round.published_version, "an earlier attempt published the child; completing");
-            return Ok((round.published_version.clone(), demos.outcomes, timings));
+        let published = |v: &str| (!v.is_empty()).then(|| v.to_string());
+        let (mut child, mut control) = (
+            published(&round.published_version),
+            published(&round.published_control),
+        );
+        if child.is_some() && (control.is_some() || !wants_control) {
+            info!(child = ?child, control = ?control, "an earlier attempt published the round; completing");
+            return Ok(Trained {
+                child: child.unwrap_or_default(),
+                control,
+                outcomes: demos.outcomes,
+                timings,
+            });
         }
         if accepted == 0 {
             let mut reasons: Vec<String> = demos
@@ -512,52 +534,107 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             .fetch_folder(&parent, &mut self.client)
             .await
             .map_err(|e| TrainerError::Parent(e.to_string()))?;
-        let (ck, elapsed) = {
-            let (stop, events) = (stop.clone(), self.on_event.clone());
-            let round_id = round.round_id.clone();
-            let datasets = demos.datasets.clone();
-            tokio::task::spawn_blocking(move || {
-                round::fine_tune(
-                    &settings,
-                    &parent_dir,
-                    &datasets,
-                    &round_id,
-                    &dir.join("train"),
-                    &stop,
-                    |iteration, of, smoothed_loss| {
-                        if iteration % 10 == 0 || iteration == of {
-                            events(TrainerEvent::Iteration {
-                                iteration,
-                                of,
-                                smoothed_loss,
-                            });
-                        }
-                    },
-                )
-            })
-            .await
-            .map_err(|e| TrainerError::Training(format!("training task: {e}")))??
-        };
-        timings.fine_tuning = elapsed;
+        let round = std::sync::Arc::new(round);
+        if child.is_none() {
+            let job = round::FineTuneJob {
+                settings: settings.clone(),
+                parent_dir: parent_dir.clone(),
+                augmented: demos.datasets.clone(),
+                out: dir.join("train"),
+            };
+            let (ck, elapsed) = self.fine_tune(job, &round, stop).await?;
+            timings.fine_tuning = elapsed;
+            let (version, took) = self.publish(worker, &round, &ck, false).await?;
+            timings.publishing += took;
+            child = Some(version);
+        }
+        if wants_control && control.is_none() {
+            let job = round::FineTuneJob {
+                settings: round::control_settings(&settings),
+                parent_dir,
+                augmented: Vec::new(),
+                out: dir.join("control"),
+            };
+            let (ck, elapsed) = self.fine_tune(job, &round, stop).await?;
+            timings.control_fine_tuning = elapsed;
+            let (version, took) = self.publish(worker, &round, &ck, true).await?;
+            timings.publishing += took;
+            control = Some(version);
+        }
+        Ok(Trained {
+            child: child.unwrap_or_default(),
+            control,
+            outcomes: demos.outcomes,
+            timings,
+        })
+    }
+
+    /// One fine-tuning run of `round` on a blocking thread, reporting its iterations.
+    async fn fine_tune(
+        &self,
+        job: round::FineTuneJob,
+        round: &std::sync::Arc<pb::TrainingRound>,
+        stop: &CancellationToken,
+    ) -> Result<(CheckpointPolicy, std::time::Duration), TrainerError> {
+        let (stop, events, round) = (stop.clone(), self.on_event.clone(), round.clone());
+        tokio::task::spawn_blocking(move || {
+            round::fine_tune(
+                &job,
+                &round.held_out,
+                &round.round_id,
+                &stop,
+                |iteration, of, smoothed_loss| {
+                    if iteration % 10 == 0 || iteration == of {
+                        events(TrainerEvent::Iteration {
+                            iteration,
+                            of,
+                            smoothed_loss,
+                        });
+                    }
+                },
+            )
+        })
+        .await
+        .map_err(|e| TrainerError::Training(format!("training task: {e}")))?
+    }
+
+    /// Publishes `ck` as the round's child (or its control); returns the version the
+    /// coordinator holds for that arm and how long it took.
+    async fn publish(
+        &mut self,
+        worker: &str,
+        round: &pb::TrainingRound,
+        ck: &CheckpointPolicy,
+        control: bool,
+    ) -> Result<(String, std::time::Duration), TrainerError> {
         let started = std::time::Instant::now();
         let published = publish_round(
             &mut self.client,
-            &ck,
+            ck,
             &round.round_id,
             worker,
             round.attempt,
             &round.parent_version,
+            control,
         )
         .await
         .map_err(|e| TrainerError::Publish(format!("{e:#}")))?;
-        timings.publishing = started.elapsed();
-        let child = match published {
+        let version = match published {
             Published::Registered { version, .. } | Published::AlreadyRegistered { version } => {
                 version
             }
         };
-        Ok((child, demos.outcomes, timings))
+        Ok((version, started.elapsed()))
     }
+}
+
+/// What a trained round reports.
+#[derive(Debug)]
+struct Trained {
+    child: String,
+    control: Option<String>,
+    outcomes: Vec<Outcome>,
+    timings: RoundTimings,
 }
 
 /// A coordinator that is away (restarting, unreachable, a closed connection): retry.

@@ -7,7 +7,7 @@
 //! job whose scene came inline (no dataset on this side) is therefore rejected with that reason
 //! rather than failing the round.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -20,12 +20,15 @@ use drfsearch_sim::augment::{
 use drfsearch_sim::drf::{BinaryPalette, DrfParams};
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
+use drfsearch_sim::scene::Scene;
 use drfsearch_sim::zarr::ZarrDataset;
 use tokio_util::sync::CancellationToken;
 
 use super::{TrainerError, TrainerSettings};
+use crate::policy::checkpoint::DatasetFingerprint;
 use crate::policy::publish::{CheckpointPolicy, read_checkpoint};
 use crate::policy::run::{self, final_dir};
+use crate::policy::train::TrainingData;
 use crate::policy::{Device, Trainer};
 
 /// One job's outcome, as CompleteTrainingRound reports it.
@@ -41,7 +44,10 @@ pub struct Outcome {
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RoundTimings {
     pub demonstrations: Duration,
+    /// The child's fine-tuning.
     pub fine_tuning: Duration,
+    /// The control's fine-tuning (zero without a control arm).
+    pub control_fine_tuning: Duration,
     pub publishing: Duration,
 }
 
@@ -177,21 +183,113 @@ pub fn build_demonstrations(
     })
 }
 
-/// Fine-tunes the parent checkpoint in `parent_dir` on the trainer's data plus `augmented`,
-/// saving into `out` (`out/final` at the end). Checks `cancel` between iterations. Blocking.
-pub fn fine_tune(
+/// One fine-tuning run of a round: the child (the trainer's data plus the demonstrations) or
+/// the control (the trainer's data alone).
+#[derive(Debug, Clone)]
+pub struct FineTuneJob {
+    pub settings: TrainerSettings,
+    /// The parent checkpoint's folder.
+    pub parent_dir: PathBuf,
+    /// Augmented datasets (the accepted demonstrations); none for a control.
+    pub augmented: Vec<PathBuf>,
+    /// Where the run saves (`out/final` at the end).
+    pub out: PathBuf,
+}
+
+/// The trainer's settings for a round: its own, with the fine-tuning the round's cycle settings
+/// ask for. A share outside [0, 1], or a ramp or mode this trainer cannot honour, fails the
+/// round with the field named before any work starts.
+pub fn round_settings(
+    base: &TrainerSettings,
+    cycle: Option<&pb::CycleSettings>,
+) -> Result<TrainerSettings, TrainerError> {
+    let mut s = base.clone();
+    let Some(ft) = cycle.and_then(|c| c.fine_tuning.as_ref()) else {
+        return Ok(s);
+    };
+    if let Some(f) = ft.critical_fraction {
+        if !(0.0..=1.0).contains(&f) {
+            return Err(TrainerError::BadRound(format!(
+                "cycle.fine_tuning.critical_fraction: must be in [0, 1], got {f}"
+            )));
+        }
+        s.train.augmented_fraction = f;
+    }
+    if let Some(r) = ft.ramp_iterations {
+        return Err(TrainerError::BadRound(format!(
+            "cycle.fine_tuning.ramp_iterations: {r}: this trainer fine-tunes without a ramp"
+        )));
+    }
+    match pb::FineTuningMode::try_from(ft.mode) {
+        Ok(pb::FineTuningMode::Unspecified | pb::FineTuningMode::Demonstrations) => {}
+        Ok(pb::FineTuningMode::Dagger) => {
+            return Err(TrainerError::BadRound(
+                "cycle.fine_tuning.mode: this trainer fine-tunes on replayed demonstrations only"
+                    .into(),
+            ));
+        }
+        Err(_) => {
+            return Err(TrainerError::BadRound(format!(
+                "cycle.fine_tuning.mode: unknown mode {}",
+                ft.mode
+            )));
+        }
+    }
+    Ok(s)
+}
+
+/// The control's settings: the child's without any share for critical data (it has none), so
+/// its manifest says what it trained on.
+pub fn control_settings(child: &TrainerSettings) -> TrainerSettings {
+    let mut s = child.clone();
+    s.train.augmented_fraction = 0.0;
+    s
+}
+
+/// The trainer's own training data without the scenes `held_out` names (matched by dataset
+/// path, canonicalised), plus `augmented`; the fingerprints of the trainer's datasets. With no
+/// held-out scene this is exactly [`run::training_data`].
+pub fn training_data(
     settings: &TrainerSettings,
-    parent_dir: &Path,
     augmented: &[PathBuf],
+    held_out: &[pb::HeldOutScene],
+) -> Result<(TrainingData, Vec<DatasetFingerprint>), TrainerError> {
+    let cfg = &settings.train;
+    let load = |e: run::RunError| TrainerError::Training(format!("loading training data: {e}"));
+    let (mut data, _) = run::training_data(&[], augmented, cfg, settings.stride).map_err(load)?;
+    let canonical = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    let mut prints = Vec::with_capacity(settings.data.len());
+    for path in &settings.data {
+        let (scenes, mut print) = run::load_datasets(std::slice::from_ref(path)).map_err(load)?;
+        let here = canonical(path);
+        let held: BTreeSet<u64> = held_out
+            .iter()
+            .filter(|h| canonical(Path::new(&h.dataset_path)) == here)
+            .map(|h| u64::from(h.scene_index))
+            .collect();
+        let kept: Vec<Scene> = scenes
+            .into_iter()
+            .filter(|s| !held.contains(&(s.index as u64)))
+            .collect();
+        data.windows
+            .extend(run::windows(&kept, cfg, settings.stride));
+        prints.append(&mut print);
+    }
+    Ok((data, prints))
+}
+
+/// Fine-tunes `job`'s parent on its data, leaving out the `held_out` scenes, saving into
+/// `job.out` (`out/final` at the end). Checks `cancel` between iterations. Blocking.
+pub fn fine_tune(
+    job: &FineTuneJob,
+    held_out: &[pb::HeldOutScene],
     round_id: &str,
-    out: &Path,
     cancel: &CancellationToken,
     mut progress: impl FnMut(u64, u64, f64),
 ) -> Result<(CheckpointPolicy, Duration), TrainerError> {
     let started = Instant::now();
-    let cfg = settings.train.clone();
-    let (data, prints) = run::training_data(&settings.data, augmented, &cfg, settings.stride)
-        .map_err(|e| TrainerError::Training(format!("loading training data: {e}")))?;
+    let cfg = job.settings.train.clone();
+    let (data, prints) = training_data(&job.settings, &job.augmented, held_out)?;
     if data
         .augmented
         .as_ref()
@@ -203,6 +301,7 @@ pub fn fine_tune(
             cfg.window_steps()
         )));
     }
+    let parent_dir = &job.parent_dir;
     let mut trainer =
         Trainer::fine_tune(parent_dir, &cfg, data, prints, &Device::Cpu).map_err(|e| {
             TrainerError::Training(format!("fine-tuning {}: {e}", parent_dir.display()))
@@ -223,7 +322,7 @@ pub fn fine_tune(
         };
         progress(s.iteration, cfg.iterations, smoothed);
     }
-    let dir = final_dir(out);
+    let dir = final_dir(&job.out);
     trainer
         .save(&dir)
         .map_err(|e| TrainerError::Training(format!("saving {}: {e}", dir.display())))?;
