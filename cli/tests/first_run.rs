@@ -72,28 +72,39 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
     let table: serde_json::Value =
         serde_json::from_slice(&std::fs::read(cycle.join("table2.json")).expect("table"))
             .expect("JSON");
-    let rows: Vec<(&str, &str, u64)> = table["rows"]
+    let rows: Vec<(&str, &str, &str, u64)> = table["rows"]
         .as_array()
         .expect("rows")
         .iter()
         .map(|r| {
             (
+                r["windows"].as_str().unwrap_or_default(),
                 r["scenario"].as_str().unwrap_or_default(),
                 r["policy"].as_str().unwrap_or_default(),
                 r["scenarios"].as_u64().unwrap_or_default(),
             )
         })
         .collect();
-    // Two synthetic windows, and no sample windows: there is no sample here.
-    assert_eq!(
-        rows,
-        [
-            ("log-replay", "parent", 2),
-            ("log-replay", "child", 2),
-            ("critical", "parent", 2),
-            ("critical", "child", 2),
-        ]
+    // Two synthetic windows of two scenes, and no sample windows: there is no sample here.
+    // The default split holds one scene out; the other is the round's one in-sample window.
+    let mut expected = Vec::new();
+    for (windows, scenarios) in [
+        ("held-out", &["log-replay", "critical", "own-critical"][..]),
+        ("in-sample", &["log-replay", "critical"]),
+    ] {
+        for scenario in scenarios {
+            for policy in ["parent", "control", "child"] {
+                expected.push((windows, *scenario, policy, 1));
+            }
+        }
+    }
+    assert_eq!(rows, expected);
+    assert_eq!(table["round"]["held_out_windows"], 1);
+    assert!(
+        stdout.contains("child vs control on held-out critical windows"),
+        "{stdout}"
     );
+    assert!(stdout.contains("power: 1 paired windows"), "{stdout}");
 
     let out = run(&exe, &["up", "--submit"]);
     let (stdout, stderr) = text(&out);

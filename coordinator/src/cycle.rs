@@ -137,6 +137,16 @@ pub fn check_cycle(
     (out, flags)
 }
 
+/// How many of `scenes` distinct scenes a validation fraction holds out: `round(fraction *
+/// scenes)`, at least one when the fraction is above 0 (so a split never silently leaves no
+/// validation scene), none at 0. All of them means no scene is left to train on.
+pub fn held_out_count(scenes: usize, fraction: f64) -> usize {
+    if fraction.is_nan() || fraction <= 0.0 || scenes == 0 {
+        return 0;
+    }
+    ((fraction.min(1.0) * scenes as f64).round() as usize).clamp(1, scenes)
+}
+
 /// The `round(fraction * n)` scenes (at least one when the fraction is above 0) with the lowest
 /// SHA-256 of (seed, dataset path, scene index): the same scenes for the same seed whatever
 /// their order or the other scenes of the batch.
@@ -145,10 +155,10 @@ fn seeded_share(
     fraction: f64,
     seed: u64,
 ) -> BTreeSet<(Option<String>, u64)> {
-    if fraction <= 0.0 || scenes.is_empty() {
+    let k = held_out_count(scenes.len(), fraction);
+    if k == 0 {
         return BTreeSet::new();
     }
-    let k = ((fraction * scenes.len() as f64).round() as usize).clamp(1, scenes.len());
     let mut ranked: Vec<(String, &(Option<String>, u64))> = scenes
         .iter()
         .map(|s| {

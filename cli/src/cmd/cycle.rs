@@ -5,12 +5,19 @@
 //!    seeded dataset; `--base` takes another) is registered;
 //! 2. a batch searches windows of both datasets against it; every critical pick becomes an
 //!    augmentation job;
+//!    a seeded share of the scenes (`--validation-fraction`, by scene) is held out: searched,
+//!    never trained on;
 //! 3. when the batch completes the jobs form a training round: the trainer replays them with
 //!    the DRF-controlled ego, fine-tunes the base on the data plus the accepted demonstrations
-//!    and publishes the child;
-//! 4. the coordinator re-validates (critical and log-replay scenes, parent and child, and the
-//!    child's fresh search); then Table 2 is printed and one critical scenario is rendered
-//!    before (parent) and after (child) retraining, side by side, as one GIF.
+//!    and publishes the child, and beside it a control (the same parent, iterations and seed
+//!    without the critical data);
+//! 4. the coordinator re-validates child, control and parent on the held-out windows (the
+//!    parent's critical combinations re-unrolled, log replays, each policy's own search) and on
+//!    the round's in-sample windows, and searches the child's training windows, whose critical
+//!    picks train the next generation (`--generations`);
+//! 5. Table 2 of every generation is printed, with the child against the control window by
+//!    window (McNemar), rates with 95 % intervals and the power line, and one critical scenario
+//!    of the first generation is rendered before (parent) and after (child), as one GIF.
 //!
 //! Every step is seeded, so the printed table is the same on every run on the same machine.
 
@@ -96,9 +103,34 @@ pub struct Args {
     pub trainer: TrainerOptions,
     #[command(flatten)]
     pub worker: WorkerOptions,
+    /// Share of the searched scenes held out for validation, in [0, 1]: chosen by scene (every
+    /// window of a scene goes the same way) from a SHA-256 of the seed and the scene, never
+    /// trained on by any generation. 0: Table 2 on the in-sample windows only.
+    #[arg(long, default_value_t = 0.25, value_parser = fraction, env = "DRFSEARCH_VALIDATION_FRACTION")]
+    pub validation_fraction: f64,
+    #[arg(long, default_value_t = 7, env = "DRFSEARCH_VALIDATION_SEED")]
+    pub validation_seed: u64,
+    /// Train no control arm (by default each round also fine-tunes the parent with the same
+    /// iterations and seed without the critical data, and Table 2 compares the child with it).
+    #[arg(long, env = "DRFSEARCH_NO_CONTROL")]
+    pub no_control: bool,
+    /// Rounds in the lineage: each next generation retrains the previous child on its own
+    /// critical picks of the training windows.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=10), env = "DRFSEARCH_GENERATIONS")]
+    pub generations: u32,
     /// Print Table 2 as JSON on stdout instead of a table.
     #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
+}
+
+/// A share in [0, 1].
+fn fraction(s: &str) -> Result<f64, String> {
+    let f: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..=1.0).contains(&f) {
+        Ok(f)
+    } else {
+        Err(format!("{f} is not in [0, 1]"))
+    }
 }
 
 /// Where the phases' time went.
@@ -111,6 +143,23 @@ impl Phases {
         eprintln!("== {what}: {:.1} s", d.as_secs_f64());
         self.0.push((what, d));
     }
+
+    /// `what 1.2 s, ...`.
+    fn line(&self) -> String {
+        self.0
+            .iter()
+            .map(|(w, d)| format!("{w} {:.1} s", d.as_secs_f64()))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
+/// Table 2 of every generation: the last one's rows at the top level (what `drfsearch table`
+/// prints for its child), every generation's table under `generations`.
+fn tables_json(tables: &[pb::GetCycleTableResponse]) -> serde_json::Value {
+    let mut doc = tables.last().map(table_json).unwrap_or_default();
+    doc["generations"] = tables.iter().map(table_json).collect();
+    doc
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -145,6 +194,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         drfsearch_worker::policy::publish::read_checkpoint(b)
             .with_context(|| format!("--base {}", b.display()))?;
     }
+    // The split, checked before anything is written (the coordinator checks it again).
+    let distinct = a.scenes.0.len() + usize::from(sample.is_some());
+    let held = drfsearch_coordinator::cycle::held_out_count(distinct, a.validation_fraction);
+    anyhow::ensure!(
+        held < distinct,
+        "--validation-fraction {} holds out all {distinct} distinct scenes searched: no scene is \
+         left to train on (pass a smaller share, or more --scenes)",
+        a.validation_fraction
+    );
     let started = Instant::now();
     let mut phases = Phases::default();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -183,6 +241,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let config = CoordinatorConfigArgs {
         register_checkpoint: Some(base.clone()),
+        max_generations: a.generations,
         ..CoordinatorConfigArgs::defaults(db.clone())
     }
     .with_default_roots(&datasets);
@@ -225,47 +284,89 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             );
             watch(&mut client, &r.batch_id).await?;
             phases.done("search", t);
-            let t = Instant::now();
-            eprintln!("== retraining: waiting for the training round");
-            let round = wait_round(&mut client, &base_version, &signal).await?;
-            phases.done("retraining", t);
-            let t = Instant::now();
-            let child = round.child_version.clone();
-            eprintln!(
-                "== re-validation of {child}: {} batches",
-                round.validation_batch_ids.len() + 1
-            );
-            for b in round
-                .validation_batch_ids
-                .iter()
-                .chain(std::iter::once(&round.search_batch_id))
-            {
-                watch(&mut client, b).await?;
+            // Per generation: the search whose critical picks train it, its round (the
+            // trainer's demonstrations and fine-tuning of child and control), its re-validation.
+            let mut parent = base_version.clone();
+            let mut rounds: Vec<pb::TrainingRoundInfo> = Vec::new();
+            let mut generations: Vec<Phases> = Vec::new();
+            for g in 1..=a.generations {
+                let mut split = Phases::default();
+                match rounds.last() {
+                    None => split.0.push(("search", phases.0.last().map_or(Duration::ZERO, |p| p.1))),
+                    Some(previous) => {
+                        let t = Instant::now();
+                        eprintln!("== generation {g}: the search of {parent}'s training windows");
+                        watch(&mut client, &previous.search_batch_id).await?;
+                        split.done("search", t);
+                    }
+                }
+                let t = Instant::now();
+                eprintln!("== generation {g}: waiting for the training round retraining {parent}");
+                let round = wait_round(&mut client, &parent, &signal).await?;
+                split.done("fine-tuning", t);
+                let t = Instant::now();
+                let child = round.child_version.clone();
+                let mut batches: Vec<&String> = round.validation_batch_ids.iter().collect();
+                if !round.control_search_batch_id.is_empty() {
+                    batches.push(&round.control_search_batch_id);
+                }
+                if g == a.generations {
+                    // The child's search holds its own-critical rows of the held-out windows.
+                    batches.push(&round.search_batch_id);
+                }
+                eprintln!(
+                    "== generation {g}: re-validation of {child}{}: {} batches",
+                    if round.control_version.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" and its control {}", round.control_version)
+                    },
+                    batches.len()
+                );
+                for b in batches {
+                    watch(&mut client, b).await?;
+                }
+                split.done("re-validation", t);
+                rounds.push(round);
+                generations.push(split);
+                parent = child;
             }
-            phases.done("re-validation", t);
-            let table = cycle_table(&mut client, &child).await?;
+            let mut tables = Vec::with_capacity(rounds.len());
+            for r in &rounds {
+                tables.push(cycle_table(&mut client, &r.child_version).await?);
+            }
+            let first_round = rounds.into_iter().next();
+            let round = first_round.context("at least one generation")?;
             let t = Instant::now();
             let gif = out.join("before-after.gif");
             render_before_after(&coordinator, &round, &base, &out, &gif).await?;
             phases.done("render", t);
             let json = out.join("table2.json");
-            write_atomic(&json, &serde_json::to_vec_pretty(&table_json(&table))?)
+            let document = tables_json(&tables);
+            write_atomic(&json, &serde_json::to_vec_pretty(&document)?)
                 .with_context(|| format!("writing {}", json.display()))?;
-            if a.json {
-                println!("{}", serde_json::to_string_pretty(&table_json(&table))?);
-            } else {
-                print!("{}", render_table(&table));
+            {
+                use std::io::Write;
+                let mut stdout = std::io::stdout().lock();
+                if a.json {
+                    writeln!(stdout, "{}", serde_json::to_string_pretty(&document)?)?;
+                } else {
+                    for (g, table) in tables.iter().enumerate() {
+                        writeln!(stdout, "== generation {}", g + 1)?;
+                        write!(stdout, "{}", render_table(table))?;
+                    }
+                }
+                // Everything on stdout is out before the timing line on stderr.
+                stdout.flush()?;
+            }
+            for (g, split) in generations.iter().enumerate() {
+                eprintln!("generation {}: {}", g + 1, split.line());
             }
             eprintln!(
                 "before/after GIF: {}\ncycle done in {:.1} s ({})",
                 gif.display(),
                 started.elapsed().as_secs_f64(),
-                phases
-                    .0
-                    .iter()
-                    .map(|(w, d)| format!("{w} {:.1} s", d.as_secs_f64()))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                phases.line()
             );
             anyhow::Ok(())
         };
@@ -322,7 +423,13 @@ fn search_request(
         policy_version: policy.to_string(),
         idempotency_key: String::new(),
         label: "cycle search".into(),
-        cycle: None,
+        cycle: Some(pb::CycleSettings {
+            validation_fraction: a.validation_fraction,
+            validation_seed: a.validation_seed,
+            control: !a.no_control,
+            generations: Some(a.generations),
+            ..Default::default()
+        }),
     }
 }
 

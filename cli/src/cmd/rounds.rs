@@ -6,6 +6,8 @@ use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 
+use drfsearch_sim::metrics::stats::{Power, mcnemar_exact, paired_difference, wilson};
+
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
 use crate::common::table;
 
@@ -57,9 +59,73 @@ pub async fn cycle_table(
     .into_inner())
 }
 
-/// Table 2 as text: one row per (scenario, policy), one column per failure count.
+/// Significance level of Table 2's paired comparisons and the power its power line states.
+const ALPHA: f64 = 0.01;
+const POWER: f64 = 0.8;
+
+/// The columns of a Table 2 row, as `CycleComparison` names them.
+fn column(r: &pb::CycleTableRow, name: &str) -> u32 {
+    match name {
+        "collision_front" => r.collision_front,
+        "collision_rear" => r.collision_rear,
+        "collision_side" => r.collision_side,
+        "off_road" => r.off_road,
+        "aggressive_driving" => r.aggressive_driving,
+        "interventions" => r.interventions,
+        "at_fault" => r.at_fault,
+        "at_fault_or_off_road" => r.at_fault_or_off_road,
+        _ => 0,
+    }
+}
+
+fn row<'a>(
+    t: &'a pb::GetCycleTableResponse,
+    windows: &str,
+    scenario: &str,
+    policy: &str,
+) -> Option<&'a pb::CycleTableRow> {
+    t.rows
+        .iter()
+        .find(|r| r.windows == windows && r.scenario == scenario && r.policy == policy)
+}
+
+/// A rate with its 95 % Wilson interval, in percent.
+fn rate(k: u32, n: u32) -> String {
+    let i = wilson(k as usize, n as usize, 0.95);
+    format!(
+        "{k}/{n} = {:.1} % [{:.1}, {:.1}]",
+        100.0 * k as f64 / n.max(1) as f64,
+        100.0 * i.low,
+        100.0 * i.high
+    )
+}
+
+/// The smallest effect `paired` windows can detect at the observed discordant rate.
+fn power_line(paired: u32, discordant: u32) -> String {
+    let rate = discordant as f64 / paired.max(1) as f64;
+    let p = Power::of(paired as usize, rate, ALPHA, POWER);
+    let smallest = match p.min_difference {
+        Some(d) => format!(
+            "the smallest difference detected with {:.0} % power is {:.1} percentage points",
+            100.0 * POWER,
+            100.0 * d
+        ),
+        None => "no difference is detectable".to_string(),
+    };
+    format!(
+        "power: {paired} paired windows; p < {ALPHA} needs at least {} discordant windows all one \
+         way; at the observed discordant rate ({:.1} %) {smallest}",
+        p.min_discordant,
+        100.0 * rate
+    )
+}
+
+/// Table 2 as text: one row per (windows, scenario, policy), one column per failure count,
+/// the collisions by nuPlan category, then the child against the control and the parent window
+/// by window (McNemar), with rates, 95 % intervals and what the window count could detect.
 pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
     let mut out = table(&[
+        "windows",
         "scenarios",
         "policy",
         "n",
@@ -73,6 +139,7 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
     ]);
     for r in &t.rows {
         out.add_row(vec![
+            r.windows.clone(),
             r.scenario.clone(),
             format!("{} {}", r.policy, r.policy_version),
             r.scenarios.to_string(),
@@ -86,6 +153,7 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
         ]);
     }
     let mut categories = table(&[
+        "windows",
         "scenarios",
         "policy",
         "classified",
@@ -98,6 +166,7 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
     for r in &t.rows {
         let c = r.categories.unwrap_or_default();
         categories.add_row(vec![
+            r.windows.clone(),
             r.scenario.clone(),
             format!("{} {}", r.policy, r.policy_version),
             r.classified.to_string(),
@@ -110,9 +179,23 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
     }
     let mut text = String::new();
     if let Some(r) = &t.round {
+        let control = if r.control_version.is_empty() {
+            String::new()
+        } else {
+            format!(", control {}", r.control_version)
+        };
+        let windows = if r.held_out_windows == 0 {
+            "in-sample windows only (the round's own critical windows)".to_string()
+        } else {
+            format!(
+                "{} held-out windows (scenes no round of the lineage trained on) and the \
+                 round's in-sample windows",
+                r.held_out_windows
+            )
+        };
         text.push_str(&format!(
-            "Table 2: {} retrained from {} (round {}, generation {}: {} critical scenarios, {} \
-             demonstrations accepted, {} rejected){}\n",
+            "Table 2: {} retrained from {}{control} (round {}, generation {}: {} critical \
+             scenarios, {} demonstrations accepted, {} rejected); {windows}{}\n",
             r.child_version,
             r.parent_version,
             r.round_id,
@@ -131,22 +214,71 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
     text.push_str("\ncollisions by nuPlan category (scenarios; at fault: active front, stopped track, lateral off the lane corridor)\n");
     text.push_str(&categories.to_string());
     text.push('\n');
+    for c in &t.comparisons {
+        let (Some(a), Some(b)) = (
+            row(t, &c.windows, &c.scenario, &c.a),
+            row(t, &c.windows, &c.scenario, &c.b),
+        ) else {
+            continue;
+        };
+        let mut cmp = table(&[
+            "column",
+            &c.a,
+            &c.b,
+            &format!("{} only", c.a),
+            &format!("{} only", c.b),
+            "difference [95 %]",
+            "McNemar p",
+        ]);
+        for d in &c.columns {
+            let i = paired_difference(d.a_only as usize, d.b_only as usize, c.paired as usize, 0.95);
+            cmp.add_row(vec![
+                d.column.clone(),
+                rate(column(a, &d.column), a.scenarios),
+                rate(column(b, &d.column), b.scenarios),
+                d.a_only.to_string(),
+                d.b_only.to_string(),
+                format!(
+                    "{:+.1} pp [{:+.1}, {:+.1}]",
+                    100.0 * i.estimate,
+                    100.0 * i.low,
+                    100.0 * i.high
+                ),
+                format!("{:.3}", mcnemar_exact(d.a_only as usize, d.b_only as usize)),
+            ]);
+        }
+        text.push_str(&format!(
+            "\n{} vs {} on {} {} windows, window by window ({} paired)\n",
+            c.a, c.b, c.windows, c.scenario, c.paired
+        ));
+        text.push_str(&cmp.to_string());
+        text.push('\n');
+        let at_fault = c
+            .columns
+            .iter()
+            .find(|d| d.column == "at_fault")
+            .map_or(0, |d| d.a_only + d.b_only);
+        text.push_str(&power_line(c.paired, at_fault));
+        text.push_str(" (at-fault column)\n");
+    }
     text
 }
 
-/// The rows as JSON (one object per row, with the round).
+/// The rows as JSON (one object per row, with the round and the paired comparisons).
 pub fn table_json(t: &pb::GetCycleTableResponse) -> serde_json::Value {
     let rows: Vec<_> = t
         .rows
         .iter()
         .map(|r| {
             serde_json::json!({
+                "windows": r.windows,
                 "scenario": r.scenario, "policy": r.policy, "policy_version": r.policy_version,
                 "scenarios": r.scenarios, "collision_front": r.collision_front,
                 "collision_rear": r.collision_rear, "collision_side": r.collision_side,
                 "off_road": r.off_road, "aggressive_driving": r.aggressive_driving,
                 "interventions": r.interventions, "classified": r.classified,
                 "at_fault": r.at_fault, "at_fault_collisions": r.at_fault_collisions,
+                "at_fault_or_off_road": r.at_fault_or_off_road,
                 "categories": r.categories.map(|c| serde_json::json!({
                     "stopped_ego": c.stopped_ego, "stopped_track": c.stopped_track,
                     "active_front": c.active_front, "active_rear": c.active_rear,
@@ -155,14 +287,42 @@ pub fn table_json(t: &pb::GetCycleTableResponse) -> serde_json::Value {
             })
         })
         .collect();
+    let comparisons: Vec<_> = t
+        .comparisons
+        .iter()
+        .map(|c| {
+            let columns: Vec<_> = c
+                .columns
+                .iter()
+                .map(|d| {
+                    let (a, b, n) = (d.a_only as usize, d.b_only as usize, c.paired as usize);
+                    let i = paired_difference(a, b, n, 0.95);
+                    serde_json::json!({
+                        "column": d.column, "a_only": d.a_only, "b_only": d.b_only,
+                        "p_value": mcnemar_exact(a, b),
+                        "difference": i.estimate, "difference_low": i.low,
+                        "difference_high": i.high,
+                    })
+                })
+                .collect();
+            serde_json::json!({
+                "windows": c.windows, "scenario": c.scenario, "a": c.a, "b": c.b,
+                "paired": c.paired, "columns": columns,
+            })
+        })
+        .collect();
     let round = t.round.as_ref().map(|r| {
         serde_json::json!({
             "round_id": r.round_id, "parent_version": r.parent_version,
-            "child_version": r.child_version, "generation": r.generation, "jobs": r.jobs,
+            "child_version": r.child_version, "control_version": r.control_version,
+            "generation": r.generation, "jobs": r.jobs,
             "accepted": r.accepted, "rejected": r.rejected,
+            "held_out_windows": r.held_out_windows,
         })
     });
-    serde_json::json!({ "round": round, "rows": rows, "incomplete": t.incomplete })
+    serde_json::json!({
+        "round": round, "rows": rows, "comparisons": comparisons, "incomplete": t.incomplete,
+    })
 }
 
 pub fn run_table(a: TableArgs) -> anyhow::Result<()> {

@@ -163,13 +163,26 @@ pub fn print_event(e: TrainerEvent) {
         TrainerEvent::RoundCompleted {
             round_id,
             child,
+            control,
             timings,
             batch_ids,
         } => eprintln!(
-            "round {round_id} published {child} (demonstrations {:.1} s, fine-tuning {:.1} s, \
+            "round {round_id} published {child}{} (demonstrations {:.1} s, fine-tuning {:.1} s{}, \
              publishing {:.2} s); {} re-validation batches",
+            control
+                .as_ref()
+                .map(|c| format!(" and its control {c}"))
+                .unwrap_or_default(),
             timings.demonstrations.as_secs_f64(),
             timings.fine_tuning.as_secs_f64(),
+            if control.is_some() {
+                format!(
+                    ", control fine-tuning {:.1} s",
+                    timings.control_fine_tuning.as_secs_f64()
+                )
+            } else {
+                String::new()
+            },
             timings.publishing.as_secs_f64(),
             batch_ids.len()
         ),

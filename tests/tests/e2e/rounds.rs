@@ -275,6 +275,7 @@ async fn publish(
             round_id: round.round_id.clone(),
             worker_id: trainer.into(),
             attempt: round.attempt,
+            control: false,
         })
         .await
         .map(tonic::Response::into_inner)
@@ -315,6 +316,7 @@ async fn complete_round(
                 pb::RoundResult {
                     published_version: child.into(),
                     jobs: outcomes(round),
+                    control_version: String::new(),
                 },
             )),
         })
@@ -607,6 +609,7 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
         round_id: round.round_id.clone(),
         worker_id: t.clone(),
         attempt: round.attempt,
+        control: false,
     };
     let err = h
         .work
@@ -715,6 +718,7 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
             pb::RoundResult {
                 published_version: CHILD.into(),
                 jobs: outcomes(&round)[..2].to_vec(),
+                control_version: String::new(),
             },
         )),
     };
@@ -729,6 +733,7 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
         pb::RoundResult {
             published_version: "other".into(),
             jobs: outcomes(&round),
+            control_version: String::new(),
         },
     ));
     let err = h
@@ -925,6 +930,9 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
             active_front: counts[6],
             ..Default::default()
         }),
+        windows: "in-sample".into(),
+        // Every scenario of a row fails alike, so at fault or off-road is the larger.
+        at_fault_or_off_road: counts[3].max(counts[6]),
     };
     // See fake_metrics: the searched version leaves the road in log replay and is hit from
     // behind in the critical (odd) combination (not its fault); the child drives aggressively
@@ -992,6 +1000,8 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
                     active_rear: v.15 as u32,
                     ..Default::default()
                 }),
+                windows: "in-sample".into(),
+                at_fault_or_off_road: (v.10 as u32).max(v.13 as u32),
             }
         })
         .collect();
@@ -1585,6 +1595,7 @@ async fn the_childs_search_feeds_the_next_generation_up_to_max_generations() {
             round_id: second.round_id.clone(),
             worker_id: t.clone(),
             attempt: second.attempt,
+            control: false,
         })
         .await
         .expect("publish generation 2");
@@ -1621,5 +1632,245 @@ async fn the_childs_search_feeds_the_next_generation_up_to_max_generations() {
             .await
             .expect("lineage");
     assert_eq!(generation, Some(2));
+    h.stop().await;
+}
+
+/// `scenes` distinct scenes, each its own scene of the (inline) log, with a held-out split.
+fn split_scenes(scenes: usize, cycle: pb::CycleSettings) -> pb::SubmitBatchRequest {
+    let mut req = distinct_scenes(scenes);
+    for (i, s) in req.scenes.iter_mut().enumerate() {
+        if let Some(pb::scene_input::Source::Inline(sc)) = &mut s.source {
+            sc.scene_index = i as u64;
+        }
+    }
+    req.cycle = Some(cycle);
+    req
+}
+
+/// Held-out scenes are searched but never trained on: no augmentation job is queued for them,
+/// the store refuses one whatever writes it, and a scene never changes sides. The round must
+/// train its control; child and control are re-validated on the held-out windows and compared
+/// window by window.
+#[tokio::test]
+async fn a_round_that_trains_on_validation_scenes_is_impossible() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), cfg(), None).await;
+    let cycle = pb::CycleSettings {
+        validation_fraction: 0.5,
+        validation_seed: 3,
+        control: true,
+        ..Default::default()
+    };
+    let b = h
+        .search
+        .submit_batch(split_scenes(4, cycle))
+        .await
+        .expect("submit")
+        .into_inner();
+    let w = register(&mut h, pb::WorkerRole::Search, "search").await;
+    drain(&mut h, &w).await;
+    let held: Vec<i64> =
+        sqlx::query_scalar("SELECT id FROM scenes WHERE batch_id = ? AND holdout = 1")
+            .bind(&b.batch_id)
+            .fetch_all(h.coordinator.store.pool())
+            .await
+            .expect("held-out scenes");
+    assert_eq!(held.len(), 2, "half of 4 scenes");
+    let picked: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM critical_picks p JOIN scenes s ON s.id = p.scene_id
+         WHERE s.batch_id = ? AND s.holdout = 1",
+    )
+    .bind(&b.batch_id)
+    .fetch_one(h.coordinator.store.pool())
+    .await
+    .expect("picks");
+    assert_eq!(picked, 2, "held-out windows are searched");
+    assert_eq!(h.count("augmentation_jobs").await, 2, "the training scenes' jobs only");
+
+    // Whatever writes it, a held-out scene never becomes an augmentation job...
+    let err = sqlx::query(
+        "INSERT INTO augmentation_jobs (id, scene_id, combination, policy_version, status,
+             created_ms, updated_ms) VALUES ('forced', ?, 3, ?, 'pending', 0, 0)",
+    )
+    .bind(held[0])
+    .bind(POLICY)
+    .execute(h.coordinator.store.pool())
+    .await
+    .expect_err("a job on a held-out scene");
+    assert!(
+        err.to_string()
+            .contains("a held-out validation scene never becomes an augmentation job"),
+        "{err}"
+    );
+    // ...and no scene changes sides after it is stored.
+    let err = sqlx::query("UPDATE scenes SET holdout = 0 WHERE id = ?")
+        .bind(held[0])
+        .execute(h.coordinator.store.pool())
+        .await
+        .expect_err("moving a held-out scene to training");
+    assert!(err.to_string().contains("never changes"), "{err}");
+
+    let t = trainer(&mut h, "trainer").await;
+    let round = lease(&mut h, &t).await;
+    assert_eq!(round.jobs.len(), 2);
+    for j in &round.jobs {
+        assert!(!held.iter().any(|s| s.to_string() == j.scene_id), "{j:?}");
+    }
+    assert!(round.cycle.as_ref().is_some_and(|c| c.control));
+    publish(&mut h, CHILD, CHILD_WEIGHTS, &t, &round)
+        .await
+        .expect("publish the child");
+    let err = h
+        .work
+        .complete_training_round(pb::CompleteTrainingRoundRequest {
+            worker_id: t.clone(),
+            round_id: round.round_id.clone(),
+            attempt: round.attempt,
+            outcome: Some(pb::complete_training_round_request::Outcome::Result(
+                pb::RoundResult {
+                    published_version: CHILD.into(),
+                    jobs: outcomes(&round),
+                    control_version: String::new(),
+                },
+            )),
+        })
+        .await
+        .expect_err("no control");
+    assert_eq!(fields(&err), ["result.control_version"], "{err:?}");
+    let control = b"fake control weights";
+    h.work
+        .publish_policy(pb::PublishPolicyRequest {
+            version: "il-control".into(),
+            manifest_json: format!(r#"{{"kind":"test","parent":"{POLICY}"}}"#),
+            weights_sha256: sha(control),
+            weights: control.to_vec(),
+            parent_version: POLICY.into(),
+            round_id: round.round_id.clone(),
+            worker_id: t.clone(),
+            attempt: round.attempt,
+            control: true,
+        })
+        .await
+        .expect("publish the control");
+    let done = h
+        .work
+        .complete_training_round(pb::CompleteTrainingRoundRequest {
+            worker_id: t.clone(),
+            round_id: round.round_id.clone(),
+            attempt: round.attempt,
+            outcome: Some(pb::complete_training_round_request::Outcome::Result(
+                pb::RoundResult {
+                    published_version: CHILD.into(),
+                    jobs: outcomes(&round),
+                    control_version: "il-control".into(),
+                },
+            )),
+        })
+        .await
+        .expect("complete with the control")
+        .into_inner();
+    assert_eq!(
+        done.batch_ids.len(),
+        5,
+        "validation of child, parent and control; searches of child and control: {done:?}"
+    );
+    drain(&mut h, &w).await;
+    assert_eq!(
+        h.count("augmentation_jobs").await,
+        2,
+        "generation 1 is the last: the child's search queues nothing"
+    );
+
+    let table = cycle_table(&mut h, CHILD).await;
+    assert!(!table.incomplete);
+    let info = table.round.as_ref().expect("round");
+    assert_eq!(
+        (info.control_version.as_str(), info.held_out_windows),
+        ("il-control", 2)
+    );
+    let kinds: BTreeSet<(&str, &str, &str, u32)> = table
+        .rows
+        .iter()
+        .map(|r| {
+            (
+                r.windows.as_str(),
+                r.scenario.as_str(),
+                r.policy.as_str(),
+                r.scenarios,
+            )
+        })
+        .collect();
+    for scenario in ["log-replay", "critical", "own-critical"] {
+        for policy in ["parent", "control", "child"] {
+            assert!(
+                kinds.contains(&("held-out", scenario, policy, 2)),
+                "held-out {scenario} {policy}: {kinds:?}"
+            );
+        }
+    }
+    // See fake_metrics: every version but the searched one drives into the car ahead (its
+    // fault) in the critical combination, so child and control fail alike and the child fails
+    // where the parent was hit from behind.
+    let cmp = |b: &str| {
+        table
+            .comparisons
+            .iter()
+            .find(|c| c.windows == "held-out" && c.scenario == "critical" && c.b == b)
+            .unwrap_or_else(|| panic!("child vs {b}: {:?}", table.comparisons))
+    };
+    let at_fault = |c: &pb::CycleComparison| {
+        let d = c
+            .columns
+            .iter()
+            .find(|d| d.column == "at_fault")
+            .expect("at_fault");
+        (c.paired, d.a_only, d.b_only)
+    };
+    assert_eq!(at_fault(cmp("control")), (2, 0, 0));
+    assert_eq!(at_fault(cmp("parent")), (2, 2, 0));
+    h.stop().await;
+}
+
+/// A split that leaves no scene on one side, and generations below 1, are refused naming the
+/// field, and nothing is written.
+#[tokio::test]
+async fn a_split_without_scenes_on_one_side_is_refused_and_writes_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), cfg(), None).await;
+    let cases = [
+        (
+            pb::CycleSettings {
+                validation_fraction: 1.0,
+                ..Default::default()
+            },
+            "cycle.validation_fraction",
+        ),
+        (
+            pb::CycleSettings {
+                validation_fraction: 0.5,
+                generations: Some(0),
+                ..Default::default()
+            },
+            "cycle.generations",
+        ),
+        (
+            pb::CycleSettings {
+                validation_datasets: vec!["/nowhere/val.zarr".into()],
+                ..Default::default()
+            },
+            "cycle.validation_datasets[0]",
+        ),
+    ];
+    for (cycle, field) in cases {
+        let err = h
+            .search
+            .submit_batch(split_scenes(3, cycle))
+            .await
+            .expect_err(field);
+        assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+        assert_eq!(fields(&err), [field], "{err:?}");
+    }
+    assert_eq!(h.count("batches").await, 0);
+    assert_eq!(h.count("scenes").await, 0);
     h.stop().await;
 }
