@@ -6,7 +6,8 @@
 //! presets skip the inference measurement). `DRFSEARCH_BENCH_TRAIN` picks the training
 //! measurements: `train` (a fresh run) and `fine-tune` (fine-tuning with 40 % of every batch
 //! replayed demonstrations, with 40 % critical windows in DAgger mode, and the control with
-//! neither, side by side), both by default, `0` for neither.
+//! neither, side by side), both by default, `0` for neither, and
+//! `DRFSEARCH_BENCH_TRAIN_PRESETS` (`small,urban-driver`) the architectures they train.
 
 use std::time::{Duration, Instant};
 
@@ -94,18 +95,31 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             format!("DRFSEARCH_BENCH_TRAIN: `{t}` is neither `train` nor `fine-tune`").into(),
         );
     }
-    let small = ModelConfig::preset(Preset::Small, HeadKind::Spline);
-    if train.iter().any(|t| t == "train") {
-        let its = bench_training(windows_from_scene(&scene, &cfg, 5), &small, &cfg, 10)?;
-        println!(
-            "training (small, spline, batch {}, K {}, T {}): {its:.2} iterations/s",
-            cfg.batch_size, cfg.unroll_steps, cfg.horizon
-        );
-    }
-    if train.iter().any(|t| t == "fine-tune") {
-        bench_fine_tune(&scene, &small, &cfg)?;
+    let train_presets: Vec<Preset> = list("DRFSEARCH_BENCH_TRAIN_PRESETS", "small,urban-driver")?;
+    for &preset in &train_presets {
+        let model = ModelConfig::preset(preset, HeadKind::Spline);
+        if train.iter().any(|t| t == "train") {
+            let its = bench_training(windows_from_scene(&scene, &cfg, 5), &model, &cfg, 10)?;
+            println!(
+                "training ({}, spline, batch {}, K {}, T {}): {its:.2} iterations/s",
+                preset_name(preset),
+                cfg.batch_size,
+                cfg.unroll_steps,
+                cfg.horizon
+            );
+        }
+        if train.iter().any(|t| t == "fine-tune") {
+            bench_fine_tune(&scene, preset, &model, &cfg)?;
+        }
     }
     Ok(())
+}
+
+fn preset_name(preset: Preset) -> &'static str {
+    match preset {
+        Preset::UrbanDriver => "urban-driver",
+        Preset::Small => "small",
+    }
 }
 
 /// Fine-tuning iterations per second from a seeded parent checkpoint in the three modes side by
@@ -117,6 +131,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 /// (an iteration's cost depends on the windows' traffic, not on where they come from).
 fn bench_fine_tune(
     scene: &drfsearch_sim::scene::Scene,
+    preset: Preset,
     model: &ModelConfig,
     cfg: &TrainConfig,
 ) -> Result<(), Box<dyn std::error::Error>> {
@@ -171,7 +186,8 @@ fn bench_fine_tune(
     }
     let n = (rounds * per_round) as f64;
     println!(
-        "fine-tuning (small, spline, batch {}, K {}, T {}) on {}, side by side:",
+        "fine-tuning ({}, spline, batch {}, K {}, T {}) on {}, side by side:",
+        preset_name(preset),
         cfg.batch_size,
         cfg.unroll_steps,
         cfg.horizon,
