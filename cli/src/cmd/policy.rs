@@ -381,7 +381,7 @@ mod tests {
                 "--augmented-fraction 1.5 is outside [0, 1]",
             ),
             (
-                &["--augmented", "a.zarr", "--augmented-fraction", "-0.1"],
+                &["--augmented", "a.zarr", "--augmented-fraction=-0.1"],
                 "--augmented-fraction -0.1 is outside [0, 1]",
             ),
             (

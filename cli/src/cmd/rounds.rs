@@ -231,7 +231,12 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
             "McNemar p",
         ]);
         for d in &c.columns {
-            let i = paired_difference(d.a_only as usize, d.b_only as usize, c.paired as usize, 0.95);
+            let i = paired_difference(
+                d.a_only as usize,
+                d.b_only as usize,
+                c.paired as usize,
+                0.95,
+            );
             cmp.add_row(vec![
                 d.column.clone(),
                 rate(column(a, &d.column), a.scenarios),
