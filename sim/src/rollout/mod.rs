@@ -17,6 +17,7 @@ pub mod traffic;
 pub use policy::{EgoAction, EgoPolicy, PlanTiming, PolicyError, ScriptedEgo};
 pub use traffic::{LogReplay, TrafficModel};
 
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
@@ -225,6 +226,45 @@ pub enum RolloutError {
     },
     #[error("scene {scene}: the ego policy produced a non-finite pose at step {step}")]
     NonFiniteEgo { scene: usize, step: usize },
+    #[error("the unroll was cancelled at step {step}")]
+    Cancelled { step: usize },
+}
+
+/// How far a running unroll has got, shared with whoever watches it from another thread (a
+/// worker's heartbeats report it), and a way to stop it between two steps.
+///
+/// Counting is one relaxed atomic add per step of the whole batch, so watching costs the
+/// unroll nothing measurable; the count is the instance steps simulated so far (each
+/// instance's steps, summed: 2^M x steps for a whole search when it ends).
+#[derive(Debug, Default)]
+pub struct Progress {
+    instance_steps: AtomicU64,
+    cancelled: AtomicBool,
+}
+
+impl Progress {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Instance steps simulated so far, over every unroll that reported here.
+    pub fn instance_steps(&self) -> u64 {
+        self.instance_steps.load(Ordering::Relaxed)
+    }
+
+    /// Asks the unrolls watched by this to stop before their next step
+    /// ([`RolloutError::Cancelled`]).
+    pub fn cancel(&self) {
+        self.cancelled.store(true, Ordering::Relaxed);
+    }
+
+    pub fn is_cancelled(&self) -> bool {
+        self.cancelled.load(Ordering::Relaxed)
+    }
+
+    fn add(&self, steps: u64) {
+        self.instance_steps.fetch_add(steps, Ordering::Relaxed);
+    }
 }
 
 /// Whether the engine unrolls instances whose worlds are bitwise identical once.
@@ -448,6 +488,17 @@ pub fn unroll_with(
     policy: &dyn EgoPolicy,
     sharing: Sharing,
 ) -> Result<Unrolled, RolloutError> {
+    unroll_watched(instances, policy, sharing, &Progress::new())
+}
+
+/// [`unroll_with`], counting its steps into `progress` as it goes and stopping before the next
+/// step once `progress` is cancelled.
+pub fn unroll_watched(
+    instances: &mut [Instance<'_>],
+    policy: &dyn EgoPolicy,
+    sharing: Sharing,
+    progress: &Progress,
+) -> Result<Unrolled, RolloutError> {
     use std::time::Instant;
     let began = Instant::now();
     let unroll_id = WorldId::next_unroll();
@@ -499,6 +550,10 @@ pub fn unroll_with(
     let (mut plan_time, mut traffic_time) = (Duration::ZERO, Duration::ZERO);
     let mut timing = PlanTiming::default();
     for t in 0..max_steps {
+        if progress.is_cancelled() {
+            return Err(RolloutError::Cancelled { step: t });
+        }
+        let stepped_before = profile.instance_steps;
         worlds.record(&groups);
         active.clear();
         active.extend((0..groups.len()).filter(|&g| t < instances[groups[g][0]].scenario.steps));
@@ -606,6 +661,7 @@ pub fn unroll_with(
             }
         }
         std::mem::swap(&mut groups, &mut next_groups);
+        progress.add(profile.instance_steps - stepped_before);
     }
     worlds.record(&groups);
     profile.plan_s = plan_time.as_secs_f64();

@@ -28,7 +28,7 @@ use crate::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError, Shared
 use crate::ids::TrackId;
 use crate::metrics::{Metrics, MetricsConfig, evaluate_unroll};
 use crate::rollout::{
-    EgoPolicy, Instance, RolloutError, Sharing, UnrollProfile, unroll, unroll_with,
+    EgoPolicy, Instance, Progress, RolloutError, Sharing, UnrollProfile, unroll, unroll_watched,
 };
 use crate::scenario::Scenario;
 
@@ -191,6 +191,20 @@ pub fn run_shard_profiled(
     policy: &dyn EgoPolicy,
     range: Range<u64>,
 ) -> Result<(Vec<CombinationResult>, SearchProfile), SearchError> {
+    run_shard_watched(scenario, agents, cfg, policy, range, &Progress::new())
+}
+
+/// [`run_shard_profiled`], counting the combination steps done into `progress` as the unroll
+/// goes (a long shard's heartbeats report them) and stopping between two steps once
+/// `progress` is cancelled (`SearchError::Rollout(RolloutError::Cancelled)`).
+pub fn run_shard_watched(
+    scenario: &Scenario,
+    agents: &[TrackId],
+    cfg: &SearchConfig,
+    policy: &dyn EgoPolicy,
+    range: Range<u64>,
+    progress: &Progress,
+) -> Result<(Vec<CombinationResult>, SearchProfile), SearchError> {
     let began = Instant::now();
     let total = combination_count(agents.len())?;
     if range.start > range.end || range.end > total {
@@ -228,7 +242,7 @@ pub fn run_shard_profiled(
             instances.push(Instance::new(scenario, traffic));
         }
         profile.setup_s += setup.elapsed().as_secs_f64();
-        let unrolled = unroll_with(&mut instances, policy, cfg.sharing)?;
+        let unrolled = unroll_watched(&mut instances, policy, cfg.sharing, progress)?;
         profile.unroll.add(&unrolled.profile);
         let scoring = Instant::now();
         let metrics = evaluate_unroll(scenario, &unrolled.rollouts, &unrolled.worlds, &cfg.metrics);

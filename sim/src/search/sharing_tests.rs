@@ -6,7 +6,7 @@
 
 use super::*;
 use crate::drf::DrfTraffic;
-use crate::rollout::{Rollout, ScriptedEgo, Worlds};
+use crate::rollout::{Progress, Rollout, ScriptedEgo, Worlds, unroll_with};
 use crate::scenario::ScenarioConfig;
 use crate::scene::Scene;
 use crate::search::cost::CostTerms;
@@ -234,4 +234,37 @@ fn more_than_63_agents_is_an_error_not_an_overflow() {
     let err = unroll_combination(&w, &agents, &cfg, &ScriptedEgo::Replay, 0).expect_err("64");
     assert!(matches!(err, SearchError::TooManyAgents { agents: 64 }));
     assert_eq!(combination_count(63).expect("63 agents"), 1 << 63);
+}
+
+/// A watched shard counts every combination step into its progress (what a worker's
+/// heartbeats report) and gives the same bits as an unwatched one; a cancelled one stops
+/// before its next step instead of running to the end.
+#[test]
+fn watched_shards_count_their_steps_and_stop_when_cancelled() {
+    let scene = synth_scene(0);
+    let sc = window(&scene, 5, 30);
+    let cfg = config(4, 5, Sharing::Exact);
+    let agents = select_agents(&sc, &cfg.selection).expect("agents");
+    let combos = 1u64 << agents.len();
+    let ego = ScriptedEgo::Advance(1.2);
+    let progress = Progress::new();
+    let (watched, profile) =
+        run_shard_watched(&sc, &agents, &cfg, &ego, 0..combos, &progress).expect("watched");
+    let (plain, _) = run_shard_profiled(&sc, &agents, &cfg, &ego, 0..combos).expect("plain");
+    assert_eq!(format!("{watched:?}"), format!("{plain:?}"));
+    assert_eq!(progress.instance_steps(), combos * 30);
+    assert_eq!(progress.instance_steps(), profile.unroll.instance_steps);
+
+    let cancelled = Progress::new();
+    cancelled.cancel();
+    let err = run_shard_watched(&sc, &agents, &cfg, &ego, 0..combos, &cancelled)
+        .expect_err("cancelled");
+    assert!(
+        matches!(
+            err,
+            SearchError::Rollout(RolloutError::Cancelled { step: 0 })
+        ),
+        "{err}"
+    );
+    assert_eq!(cancelled.instance_steps(), 0);
 }
