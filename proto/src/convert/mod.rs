@@ -17,11 +17,13 @@
 //! configuration. Encoding never fails.
 //!
 //! - [`scenario`]: scenario windows (leases, inline scenes);
-//! - [`results`]: metrics, cost terms and combination results (CompleteShard, GetSceneResults);
+//! - [`results`]: metrics, cost terms and combination results (GetSceneResults);
+//! - [`columns`]: a shard's results in columns (CompleteShard) and their checks;
 //! - [`params`]: DRF parameters, cost weights, validator thresholds, and the window a request's
 //!   settings ask for;
 //! - [`inline`]: a request's dataset references replaced by the windows they name.
 
+pub mod columns;
 pub mod inline;
 pub mod params;
 pub mod results;

@@ -39,7 +39,7 @@ impl From<CollisionKind> for pb::CollisionKind {
     }
 }
 
-fn kind_from_pb(k: i32) -> Option<CollisionKind> {
+pub(crate) fn kind_from_pb(k: i32) -> Option<CollisionKind> {
     match pb::CollisionKind::try_from(k).ok()? {
         pb::CollisionKind::Front => Some(CollisionKind::Front),
         pb::CollisionKind::Rear => Some(CollisionKind::Rear),
@@ -60,7 +60,7 @@ impl From<CollisionCategory> for pb::CollisionCategory {
     }
 }
 
-fn category_from_pb(c: i32) -> Option<CollisionCategory> {
+pub(crate) fn category_from_pb(c: i32) -> Option<CollisionCategory> {
     Some(match pb::CollisionCategory::try_from(c).ok()? {
         pb::CollisionCategory::StoppedEgo => CollisionCategory::StoppedEgo,
         pb::CollisionCategory::StoppedTrack => CollisionCategory::StoppedTrack,
@@ -123,7 +123,7 @@ impl From<Validator> for pb::Validator {
     }
 }
 
-fn validator_from_pb(v: i32) -> Option<Validator> {
+pub(crate) fn validator_from_pb(v: i32) -> Option<Validator> {
     Some(match pb::Validator::try_from(v).ok()? {
         pb::Validator::Displacement => Validator::Displacement,
         pb::Validator::DistanceToReference => Validator::DistanceToReference,
