@@ -4,6 +4,7 @@
 
 use std::time::Duration;
 
+pub use crate::store::batches::ShardSizing;
 pub use crate::store::rounds::RoundTrigger;
 
 /// Why a configuration was rejected.
@@ -25,10 +26,20 @@ pub struct Config {
     pub max_steps: u32,
     /// Largest number of scenes in one batch.
     pub max_scenes_per_batch: usize,
-    /// Combinations per shard (the unit of a lease).
-    pub shard_size: u64,
+    /// Most combinations per shard (the unit of a lease); `None`: as many as
+    /// `lease_combination_steps` allows, a whole scene by default. Combinations share worlds
+    /// only within one unroll, so every split of a scene steps worlds twice that one lease
+    /// steps once.
+    pub shard_size: Option<u64>,
+    /// Most combination steps (combinations x the window's steps: the work a lease is
+    /// expected to take) per shard. A scene with more is cut into equal power-of-two shards
+    /// within it. The default, 2^12 x 40, leases any scene of 40-step windows whole.
+    pub lease_combination_steps: u64,
     /// How long a lease lasts without a heartbeat.
     pub lease_duration: Duration,
+    /// A lease whose unroll reports no progress for this long is not extended any more, even
+    /// while heartbeats arrive (a hung unroll), and expires.
+    pub stall_timeout: Duration,
     /// Leases a shard may get before it fails with its last error.
     pub max_attempts: u32,
     /// How often the reaper returns expired leases to the queue.
@@ -70,8 +81,10 @@ impl Default for Config {
             default_agents: 6,
             max_steps: 300,
             max_scenes_per_batch: 10_000,
-            shard_size: 64,
+            shard_size: None,
+            lease_combination_steps: (1 << 12) * 40,
             lease_duration: Duration::from_secs(60),
+            stall_timeout: Duration::from_secs(300),
             max_attempts: 3,
             reaper_interval: Duration::from_secs(1),
             max_leases_per_poll: 16,
@@ -120,8 +133,20 @@ impl Config {
         if self.max_scenes_per_batch == 0 {
             return bad("max_scenes_per_batch", "must be at least 1".into());
         }
-        if self.shard_size == 0 {
+        if self.shard_size == Some(0) {
             return bad("shard_size", "must be at least 1".into());
+        }
+        if self.lease_combination_steps == 0 {
+            return bad("lease_combination_steps", "must be at least 1".into());
+        }
+        if self.stall_timeout < self.lease_duration {
+            return bad(
+                "stall_timeout",
+                format!(
+                    "{:?} must be at least lease_duration ({:?})",
+                    self.stall_timeout, self.lease_duration
+                ),
+            );
         }
         if self.max_attempts == 0 {
             return bad("max_attempts", "must be at least 1".into());
@@ -179,6 +204,19 @@ impl Config {
     pub fn lease_ms(&self) -> i64 {
         self.lease_duration.as_millis().min(i64::MAX as u128) as i64
     }
+
+    /// The stall timeout in milliseconds.
+    pub fn stall_ms(&self) -> i64 {
+        self.stall_timeout.as_millis().min(i64::MAX as u128) as i64
+    }
+
+    /// How batches are cut into shards.
+    pub fn shard_sizing(&self) -> ShardSizing {
+        ShardSizing {
+            max_combinations: self.shard_size,
+            max_combination_steps: self.lease_combination_steps,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -199,10 +237,15 @@ mod tests {
         };
         assert_eq!(c.validate().map_err(|e| e.field), Err("reaper_interval"));
         let c = Config {
-            shard_size: 0,
+            shard_size: Some(0),
             ..Config::default()
         };
         assert_eq!(c.validate().map_err(|e| e.field), Err("shard_size"));
+        let c = Config {
+            stall_timeout: Duration::from_secs(10),
+            ..Config::default()
+        };
+        assert_eq!(c.validate().map_err(|e| e.field), Err("stall_timeout"));
         let c = Config {
             max_agents: 21,
             ..Config::default()

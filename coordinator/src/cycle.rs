@@ -91,7 +91,7 @@ pub async fn revalidate(
                 idempotency_key: Some(key),
                 settings: settings.clone(),
                 scenes,
-                shard_size: c.config.shard_size,
+                shard_sizing: c.config.shard_sizing(),
                 origin: Some(BatchOrigin {
                     round: round.clone(),
                     purpose,

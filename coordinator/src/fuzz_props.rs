@@ -75,6 +75,7 @@ fn shard_results_are_counted_before_they_are_decoded() {
     };
     let res = pb::ShardResults {
         results: vec![one; 1000],
+        ..Default::default()
     };
     let err = crate::service::work::decode_results(&res, 0, 2).expect_err("count");
     assert!(err.to_string().contains("0..2"), "{err}");

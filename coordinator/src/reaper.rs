@@ -13,7 +13,9 @@ use crate::state::Coordinator;
 /// One pass (also called directly by tests with a manual clock).
 pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> {
     let now = c.now();
-    let reaped = c.store.reap_expired(now, c.config.max_attempts).await?;
+    let reaped = c.store
+        .reap_expired(now, c.config.max_attempts, c.config.stall_ms())
+        .await?;
     let rounds = c.store.reap_rounds(now, c.config.max_attempts).await?;
     for r in &rounds.requeued {
         warn!(round = %r, "round lease expired, round requeued");

@@ -217,7 +217,7 @@ pub fn prepare(
         request_sha256: request_hash(req),
         settings,
         scenes,
-        shard_size: cfg.shard_size,
+        shard_sizing: cfg.shard_sizing(),
         origin: None,
         augment: true,
     })

@@ -247,6 +247,7 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
         result.encode_to_vec(),
         pb::ShardResults {
             results: vec![result.clone(), pb::CombinationResult { index: 1, ..result }],
+            ..Default::default()
         }
         .encode_to_vec(),
         params.encode_to_vec(),

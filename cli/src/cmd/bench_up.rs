@@ -2,14 +2,20 @@
 //! searched by `up`'s embedded service (coordinator + N workers on loopback, a fresh SQLite
 //! file each time) for every N asked for, then in process on one thread (`run_shard` over each
 //! scene's whole range, inputs decoded from the coordinator's own leases), and the results of
-//! every run are checked bit for bit against the in-process ones. It prints the times and the
-//! ratios: the N-worker speed-up over 1 worker and each run's overhead over in-process.
+//! every run are checked bit for bit against the in-process ones. It prints the times, the
+//! ratios (the N-worker speed-up over 1 worker and over the in-process thread) and the worlds
+//! each search stepped: with a scene leased whole (the default) the distributed search steps
+//! exactly the in-process one's.
+//!
+//! With `--repeat R` the configurations take turns (the first worker count, in process, the
+//! other worker counts, then again), so a machine whose load swings affects each alike; the
+//! best time of each counts.
 //!
 //! A distributed time runs from SubmitBatch to the WatchBatch event that ends the batch, with
 //! the workers started just before the submit (as `up --submit` does): it includes
 //! registration, the policy download, every lease round trip and result write.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -18,7 +24,7 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::CombinationResult;
 
 use crate::cmd::client::{connect, runtime, status};
-use crate::cmd::reference;
+use crate::cmd::reference::{self, InProcess};
 use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
@@ -29,15 +35,19 @@ pub struct Args {
     /// Worker counts to time, e.g. `1,2`.
     #[arg(long = "worker-counts", default_value = "1,2", value_parser = parse_list, env = "DRFSEARCH_BENCH_WORKER_COUNTS")]
     pub worker_counts: IndexList,
-    /// Combinations per shard.
-    #[arg(long, default_value_t = 64, env = "DRFSEARCH_SHARD_SIZE")]
-    pub shard_size: u64,
+    /// Most combinations per shard (unset: the coordinator's default, a scene per lease).
+    #[arg(long, env = "DRFSEARCH_SHARD_SIZE")]
+    pub shard_size: Option<u64>,
     /// Wait the coordinator suggests to idle workers (milliseconds), as `up --idle-poll-ms`.
     #[arg(long, default_value_t = 50, env = "DRFSEARCH_IDLE_POLL_MS")]
     pub idle_poll_ms: u64,
-    /// Times each configuration is run (the best time counts; the machine is noisy).
+    /// Times each configuration is run, in turns (the best time counts; the machine is noisy).
     #[arg(long, default_value_t = 1, env = "DRFSEARCH_BENCH_REPEAT")]
     pub repeat: u32,
+    /// Also register this trained checkpoint folder as `il-<manifest version>` (search it
+    /// with `--policy il-...`), as `up --register-checkpoint` does.
+    #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
+    pub register_checkpoint: Option<PathBuf>,
     #[command(flatten)]
     pub worker: WorkerOptions,
     #[command(flatten)]
@@ -48,48 +58,105 @@ pub struct Args {
 struct Run {
     secs: f64,
     results: Vec<Vec<CombinationResult>>,
+    /// The batch's progress when it ended (the worlds its shards stepped).
+    progress: pb::BatchProgress,
+}
+
+/// The best time of one configuration and the work of its runs.
+struct Timed {
+    workers: u32,
+    best: f64,
+    worlds_stepped: u64,
+    combination_steps: u64,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let dir = tempfile::tempdir().context("creating a temp folder")?;
     runtime()?.block_on(async move {
-        let mut times: Vec<(u32, f64)> = Vec::new();
-        let mut reference: Option<Vec<Vec<CombinationResult>>> = None;
-        let mut inproc = f64::INFINITY;
-        for &n in &a.worker_counts.0 {
-            let mut best = f64::INFINITY;
-            for rep in 0..a.repeat.max(1) {
+        let mut timed: Vec<Timed> = Vec::new();
+        let mut inproc: Option<InProcess> = None;
+        let mut inproc_best = f64::INFINITY;
+        for rep in 0..a.repeat.max(1) {
+            for (k, &n) in a.worker_counts.0.iter().enumerate() {
                 let db = dir.path().join(format!("bench-{n}-{rep}.db"));
-                let want_inproc = reference.is_none();
-                let (r, baseline) = embedded(&a, n, &db, want_inproc).await?;
-                eprintln!("{n} worker(s), run {}: {:.3} s", rep + 1, r.secs);
-                best = best.min(r.secs);
-                if let Some((secs, results)) = baseline {
-                    inproc = inproc.min(secs);
-                    reference = Some(results);
+                // The in-process search runs after the first configuration of each turn, on the
+                // coordinator that configuration used.
+                let (r, baseline) = embedded(&a, n, &db, k == 0).await?;
+                eprintln!(
+                    "{n} worker(s), run {}: {:.3} s, {} worlds stepped",
+                    rep + 1,
+                    r.secs,
+                    r.progress.worlds_stepped
+                );
+                if let Some(b) = baseline {
+                    eprintln!(
+                        "in process, run {}: {:.3} s, {} worlds stepped",
+                        rep + 1,
+                        b.seconds,
+                        b.worlds_stepped
+                    );
+                    inproc_best = inproc_best.min(b.seconds);
+                    inproc = Some(b);
                 }
-                let reference = reference.as_ref().context("no in-process reference")?;
+                let reference = inproc.as_ref().context("no in-process reference")?;
                 anyhow::ensure!(
-                    &r.results == reference,
+                    r.results == reference.results,
                     "{n} worker(s): results differ from the in-process search"
                 );
+                match timed.iter_mut().find(|t| t.workers == n) {
+                    Some(t) => t.best = t.best.min(r.secs),
+                    None => timed.push(Timed {
+                        workers: n,
+                        best: r.secs,
+                        worlds_stepped: r.progress.worlds_stepped,
+                        combination_steps: r.progress.combination_steps,
+                    }),
+                }
             }
-            times.push((n, best));
         }
-        let combos: usize = reference.iter().flatten().map(Vec::len).sum();
+        let reference = inproc.context("no in-process reference")?;
+        let combos: usize = reference.results.iter().map(Vec::len).sum();
         println!(
-            "batch: {} scenes, {combos} combinations, shard size {}, policy {}",
-            reference.as_ref().map_or(0, Vec::len),
-            a.shard_size,
+            "batch: {} scenes, {combos} combinations ({} combination steps), {}, policy {}",
+            reference.results.len(),
+            reference.combination_steps,
+            a.shard_size
+                .map_or("a scene per lease".to_string(), |s| format!(
+                    "at most {s} combinations per lease"
+                )),
             a.batch.policy_version
         );
-        println!("in process, 1 thread: {inproc:.3} s");
-        let one = times.iter().find(|(n, _)| *n == 1).map(|(_, t)| *t);
-        for (n, t) in &times {
-            let speedup = one.map_or(String::new(), |o| format!(", {:.2}x of 1 worker", o / t));
+        println!(
+            "in process, 1 thread: {inproc_best:.3} s, {} worlds stepped",
+            reference.worlds_stepped
+        );
+        let one = timed.iter().find(|t| t.workers == 1).map(|t| t.best);
+        for t in &timed {
+            let speedup = one.map_or(String::new(), |o| {
+                format!(", {:.2}x faster than 1 worker", o / t.best)
+            });
+            let worlds = if t.worlds_stepped == reference.worlds_stepped {
+                "the same worlds as in process".to_string()
+            } else {
+                format!(
+                    "{} worlds stepped, {:.2}x the in-process search's",
+                    t.worlds_stepped,
+                    t.worlds_stepped as f64 / reference.worlds_stepped.max(1) as f64
+                )
+            };
             println!(
-                "up --workers {n}: {t:.3} s ({:.2}x the in-process time{speedup})",
-                t / inproc
+                "up --workers {}: {:.3} s ({:.2}x the in-process time, {:.2}x faster than it{speedup}); {worlds}",
+                t.workers,
+                t.best,
+                t.best / inproc_best,
+                inproc_best / t.best,
+            );
+            anyhow::ensure!(
+                t.combination_steps == reference.combination_steps,
+                "{} worker(s) reported {} combination steps, the in-process search {}",
+                t.workers,
+                t.combination_steps,
+                reference.combination_steps
             );
         }
         println!("results: every run bit-identical to the in-process search");
@@ -99,17 +166,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
 /// Starts `up`'s embedded service with `n` workers on a fresh database, searches the batch and
 /// stops it. With `inproc`, also searches the same scenes in process (after the distributed
-/// run, on this thread) and returns that time and its results.
+/// run, on this thread) and returns that search.
 async fn embedded(
     a: &Args,
     n: u32,
     db: &Path,
     inproc: bool,
-) -> anyhow::Result<(Run, Option<(f64, Vec<Vec<CombinationResult>>)>)> {
+) -> anyhow::Result<(Run, Option<InProcess>)> {
     let cfg = CoordinatorConfigArgs {
         shard_size: a.shard_size,
         idle_poll_ms: Some(a.idle_poll_ms),
         dataset_roots: vec![a.batch.data_path()?],
+        register_checkpoint: a.register_checkpoint.clone(),
         ..CoordinatorConfigArgs::defaults(db.to_path_buf())
     };
     let mut embedded = Embedded::start(&cfg, 0, &a.worker, n, "bench-worker").await?;
@@ -156,5 +224,13 @@ async fn embedded(
     };
     drop(c);
     embedded.stop().await?;
-    Ok((Run { secs, results }, baseline))
+    let progress = summary.progress.unwrap_or_default();
+    Ok((
+        Run {
+            secs,
+            results,
+            progress,
+        },
+        baseline,
+    ))
 }

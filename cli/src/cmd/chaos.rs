@@ -537,7 +537,7 @@ async fn verify(
         stop.clone(),
     ));
     let stored = reference::stored_results(&c, batch).await;
-    let (_, inproc) = reference::in_process(&c, batch, &url, worker).await?;
+    let inproc = reference::in_process(&c, batch, &url, worker).await?.results;
     stop.cancel();
     server.await.context("coordinator task")??;
     c.store.close().await;

@@ -8,7 +8,7 @@ use drfsearch_coordinator::ids::ShardId;
 use drfsearch_coordinator::store::leases::Lease;
 use drfsearch_coordinator::{BatchId, Coordinator};
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use drfsearch_sim::search::{CombinationResult, run_shard};
+use drfsearch_sim::search::{CombinationResult, run_shard_profiled};
 use drfsearch_worker::service::ShardTask;
 use drfsearch_worker::service::policy_cache::PolicyCache;
 
@@ -38,14 +38,27 @@ pub async fn stored_results(
     Ok(out)
 }
 
+/// A batch searched in process: its time, results and what its unrolls did.
+#[derive(Debug)]
+pub struct InProcess {
+    /// Seconds in the unrolls alone (the leases' decoding and the policy download excluded).
+    pub seconds: f64,
+    /// Every scene's results in index order, scenes in submission order.
+    pub results: Vec<Vec<CombinationResult>>,
+    /// Combination steps and distinct worlds stepped, summed over the scenes.
+    pub combination_steps: u64,
+    pub worlds_stepped: u64,
+}
+
 /// The same scenes searched in process on one thread: each scene's whole range in one
-/// `run_shard` call, its inputs decoded from the lease the coordinator would send.
+/// `run_shard` call (batches of `worker.batch` combinations, the worker's own), its inputs
+/// decoded from the lease the coordinator would send.
 pub async fn in_process(
     c: &Coordinator,
     batch: &BatchId,
     url: &str,
     worker: &WorkerOptions,
-) -> anyhow::Result<(f64, Vec<Vec<CombinationResult>>)> {
+) -> anyhow::Result<InProcess> {
     let channel = tonic::transport::Endpoint::from_shared(url.to_string())?
         .connect()
         .await?;
@@ -69,12 +82,17 @@ pub async fn in_process(
         tasks.push(ShardTask::from_lease(&wire, worker.batch)?);
     }
     let mut elapsed = Duration::ZERO;
-    let mut out = Vec::new();
+    let mut out = InProcess {
+        seconds: 0.0,
+        results: Vec::new(),
+        combination_steps: 0,
+        worlds_stepped: 0,
+    };
     for t in tasks {
         let policy = cache.get(&t.policy, &mut work).await?;
         let started = Instant::now();
-        let results = tokio::task::block_in_place(|| {
-            run_shard(
+        let (results, profile) = tokio::task::block_in_place(|| {
+            run_shard_profiled(
                 &t.scenario,
                 &t.agents,
                 &t.config,
@@ -83,7 +101,10 @@ pub async fn in_process(
             )
         })?;
         elapsed += started.elapsed();
-        out.push(results);
+        out.results.push(results);
+        out.combination_steps += profile.unroll.instance_steps;
+        out.worlds_stepped += profile.unroll.worlds_stepped;
     }
-    Ok((elapsed.as_secs_f64(), out))
+    out.seconds = elapsed.as_secs_f64();
+    Ok(out)
 }

@@ -26,9 +26,19 @@ pub struct CoordinatorConfigArgs {
     /// SQLite database file (created and migrated when missing).
     #[arg(long, default_value = "drfsearch.db", env = "DRFSEARCH_DB")]
     pub db: PathBuf,
-    /// Combinations per shard (the unit of a lease).
-    #[arg(long, default_value_t = Config::default().shard_size, env = "DRFSEARCH_SHARD_SIZE")]
-    pub shard_size: u64,
+    /// Most combinations per shard (the unit of a lease). Unset: a scene is one lease unless
+    /// its combinations x steps exceed --lease-steps (combinations share worlds only within a
+    /// lease, so every split steps shared worlds again).
+    #[arg(long, env = "DRFSEARCH_SHARD_SIZE")]
+    pub shard_size: Option<u64>,
+    /// Most combination steps (combinations x window steps, the work a lease is expected to
+    /// take) per lease: a scene with more is cut into equal power-of-two shards within it.
+    #[arg(long, default_value_t = Config::default().lease_combination_steps, env = "DRFSEARCH_LEASE_STEPS")]
+    pub lease_steps: u64,
+    /// Seconds a leased shard's unroll may report no progress before its lease is no longer
+    /// extended, heartbeats or not (a hung unroll); at least --lease-s.
+    #[arg(long, default_value_t = Config::default().stall_timeout.as_secs_f64(), env = "DRFSEARCH_STALL_TIMEOUT_S")]
+    pub stall_timeout_s: f64,
     /// Largest M (agents per scene) a batch may ask for.
     #[arg(long, default_value_t = Config::default().max_agents, env = "DRFSEARCH_MAX_AGENTS")]
     pub max_agents: u32,
@@ -141,9 +151,15 @@ impl CoordinatorConfigArgs {
             self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0,
             "--shutdown-grace-s must be non-negative"
         );
+        anyhow::ensure!(
+            self.stall_timeout_s.is_finite() && self.stall_timeout_s > 0.0,
+            "--stall-timeout-s must be positive"
+        );
         let idle = self.idle_poll_ms.map_or(idle_poll, Duration::from_millis);
         let cfg = Config {
             shard_size: self.shard_size,
+            lease_combination_steps: self.lease_steps,
+            stall_timeout: Duration::from_secs_f64(self.stall_timeout_s),
             max_agents: self.max_agents,
             default_agents: self.default_agents,
             max_steps: self.max_steps,

@@ -191,7 +191,10 @@ async fn fake_worker(
             shard_id: lease.shard_id,
             attempt: lease.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(
-                pb::ShardResults { results },
+                pb::ShardResults {
+                    results,
+                    ..Default::default()
+                },
             )),
         })
         .await?;
@@ -317,7 +320,7 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let dir = std::env::temp_dir().join(format!("drfsearch-bench-{}", uuid::Uuid::new_v4()));
     std::fs::create_dir_all(&dir)?;
     let cfg = Config {
-        shard_size,
+        shard_size: Some(shard_size),
         max_leases_per_poll: 1,
         ..Config::default()
     };

@@ -48,6 +48,9 @@ pub fn batch_summary(b: &BatchRow) -> pb::BatchSummary {
             total_scenes: b.scenes,
             complete_scenes: b.scenes_complete,
             failed_scenes: b.scenes_failed,
+            combination_steps: b.combination_steps,
+            worlds_stepped: b.worlds_stepped,
+            policy_calls: b.policy_calls,
         }),
         error: b.error.clone().unwrap_or_default(),
     }

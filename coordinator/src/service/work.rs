@@ -10,6 +10,10 @@ use drfsearch_proto::convert::Violations;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_server::WorkService;
 use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
+
+/// Most shards one poll may list as active (and most progress reports): far more than any
+/// worker's capacity and prefetch, small enough to bound the poll's statement.
+const MAX_ACTIVE_SHARDS: usize = 1024;
 use drfsearch_sim::search::CombinationResult;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -20,7 +24,8 @@ use super::lease::lease_to_pb;
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
-use crate::store::leases::FailureOutcome;
+use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
+use crate::store::results::ShardWork;
 use crate::store::policies::{RoundHolder, RoundPublish};
 use crate::store::workers::Role;
 
@@ -42,6 +47,40 @@ fn worker_id(s: &str) -> Result<WorkerId> {
 
 fn shard_id(field: &str, s: &str) -> Result<ShardId> {
     ShardId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
+}
+
+/// The shards a poll lists, each with the progress it reports (a shard with progress is
+/// active even when `active_shard_ids` leaves it out).
+pub(crate) fn active_shards(r: &pb::PollWorkRequest) -> Result<Vec<ActiveShard>> {
+    let limit = MAX_ACTIVE_SHARDS;
+    if r.active_shard_ids.len() > limit || r.progress.len() > limit {
+        return Err(Error::invalid(
+            "active_shard_ids",
+            format!(
+                "{} shards and {} progress reports (at most {limit} each)",
+                r.active_shard_ids.len(),
+                r.progress.len()
+            ),
+        ));
+    }
+    let mut active = r
+        .active_shard_ids
+        .iter()
+        .enumerate()
+        .map(|(i, s)| Ok(ActiveShard::waiting(shard_id(&format!("active_shard_ids[{i}]"), s)?)))
+        .collect::<Result<Vec<_>>>()?;
+    for (i, p) in r.progress.iter().enumerate() {
+        let shard = shard_id(&format!("progress[{i}].shard_id"), &p.shard_id)?;
+        let steps = Some(p.combination_steps);
+        match active.iter_mut().find(|a| a.shard == shard) {
+            Some(a) => a.progress = a.progress.max(steps),
+            None => active.push(ActiveShard {
+                shard,
+                progress: steps,
+            }),
+        }
+    }
+    Ok(active)
 }
 
 /// The scenes a poll says the worker holds the window of.
@@ -71,21 +110,15 @@ impl WorkApi {
     pub async fn poll(&self, r: pb::PollWorkRequest) -> Result<pb::PollWorkResponse> {
         let started = Instant::now();
         let worker = worker_id(&r.worker_id)?;
-        let active = r
-            .active_shard_ids
-            .iter()
-            .enumerate()
-            .map(|(i, s)| shard_id(&format!("active_shard_ids[{i}]"), s))
-            .collect::<Result<Vec<_>>>()?;
+        let active = active_shards(&r)?;
         let cached = cached_scenes(&r.cached_scenes)?;
-        let now = self.c.now();
-        let lease_ms = self.c.config.lease_ms();
+        let clock = LeaseClock {
+            now: self.c.now(),
+            lease_ms: self.c.config.lease_ms(),
+            stall_ms: self.c.config.stall_ms(),
+        };
         let n = r.free_slots.min(self.c.config.max_leases_per_poll);
-        let (revoked, granted) = self
-            .c
-            .store
-            .poll(&worker, &active, n, now, lease_ms)
-            .await?;
+        let (revoked, granted) = self.c.store.poll(&worker, &active, n, clock).await?;
         let mut leases = Vec::with_capacity(granted.len());
         for l in &granted {
             debug!(worker = %worker, batch = %l.batch, scene = %l.scene, shard = %l.shard,
@@ -192,6 +225,7 @@ impl WorkApi {
             }
             Some(pb::complete_shard_request::Outcome::Results(res)) => {
                 let span = self.c.store.shard_span(shard).await?;
+                let work = res.stats.as_ref().map(shard_work).transpose()?;
                 // Decoding and checking thousands of metrics is CPU work: off the runtime.
                 let (start, end) = (span.start, span.end);
                 let decoded = tokio::task::spawn_blocking(move || decode_results(&res, start, end))
@@ -200,12 +234,18 @@ impl WorkApi {
                 let done = self
                     .c
                     .store
-                    .complete_shard(&worker, shard, attempt, span, decoded, now)
+                    .complete_shard(&worker, shard, attempt, span, decoded, work, now)
                     .await?;
                 if done.stale {
                     stale_report("shard", "results");
                 }
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
+                if let (true, Some(w)) = (done.completed, work) {
+                    metrics::counter!("drfsearch_combination_steps_total")
+                        .increment(w.combination_steps);
+                    metrics::counter!("drfsearch_worlds_stepped_total")
+                        .increment(w.worlds_stepped);
+                }
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");
                     self.c.forget_payload(scene);
@@ -235,6 +275,31 @@ pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
         kind,
         report, "stale report ignored: not the lease holder at this attempt"
     );
+}
+
+/// The work a shard's worker reports with its results.
+fn shard_work(s: &pb::UnrollStats) -> Result<ShardWork> {
+    if s.worlds_stepped > s.combination_steps {
+        return Err(Error::invalid(
+            "results.stats.worlds_stepped",
+            format!(
+                "{} is more than the {} combination steps",
+                s.worlds_stepped, s.combination_steps
+            ),
+        ));
+    }
+    if !(s.seconds.is_finite() && s.seconds >= 0.0) {
+        return Err(Error::invalid(
+            "results.stats.seconds",
+            "must be finite and non-negative",
+        ));
+    }
+    Ok(ShardWork {
+        combination_steps: s.combination_steps,
+        worlds_stepped: s.worlds_stepped,
+        policy_calls: s.policy_calls,
+        compute_ms: (s.seconds * 1e3).round() as u64,
+    })
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once.

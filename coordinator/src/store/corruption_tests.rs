@@ -20,8 +20,8 @@ use crate::config::Config;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::settings::BatchSettings;
 use crate::store::Store;
-use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene};
-use crate::store::leases::Lease;
+use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene, ShardSizing};
+use crate::store::leases::{ActiveShard, Lease, LeaseClock};
 use crate::store::policies::{RoundHolder, sha256_hex};
 use crate::store::rounds::{JobOutcome, RoundTrigger};
 use crate::store::workers::Role;
@@ -73,8 +73,13 @@ const SQL_ONLY: &[&str] = &[
     "scenes.created_ms",
     "scenes.validates_job",
     "shards.batch_id",
+    // Written from a worker's report; only dashboards read it.
+    "shards.compute_ms",
     "shards.last_error",
     "shards.lease_deadline_ms",
+    // Read back only by the reaper, into the error of a lease that stalled.
+    "shards.progress_ms",
+    "shards.progress_steps",
     "shards.updated_ms",
     "training_rounds.finished_ms",
     "training_rounds.lease_deadline_ms",
@@ -145,7 +150,10 @@ pub(super) fn batch(
         request_sha256: format!("sha-{key}"),
         settings: BatchSettings::resolve(Some(&settings), &Config::default()).expect("settings"),
         scenes,
-        shard_size: 1,
+        shard_sizing: ShardSizing {
+            max_combinations: Some(1),
+            max_combination_steps: u64::MAX,
+        },
         origin,
         augment: true,
     }
@@ -187,6 +195,7 @@ pub(super) async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
             lease.attempt,
             span,
             results(lease),
+            None,
             NOW,
         )
         .await
@@ -431,13 +440,18 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
     });
     // Writes that read what they change.
     o.add("poll", |s, i| async move {
-        s.poll(&i.worker, &[i.leased.shard], 0, NOW + 1, LEASE_MS)
+        let clock = LeaseClock {
+            now: NOW + 1,
+            lease_ms: LEASE_MS,
+            stall_ms: 5 * LEASE_MS,
+        };
+        s.poll(&i.worker, &[ActiveShard::waiting(i.leased.shard)], 0, clock)
             .await
     });
     o.add("complete_shard", |s, i| async move {
         let l = &i.leased;
         let span = s.shard_span(l.shard).await?;
-        s.complete_shard(&i.worker, l.shard, l.attempt, span, results(l), NOW + 2)
+        s.complete_shard(&i.worker, l.shard, l.attempt, span, results(l), None, NOW + 2)
             .await
     });
     o.add("fail_shard", |s, i| async move {
@@ -459,7 +473,7 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
             .await
     });
     o.add("reap_expired", |s, _| async move {
-        s.reap_expired(NOW + 10 * LEASE_MS, 3).await
+        s.reap_expired(NOW + 10 * LEASE_MS, 3, 5 * LEASE_MS).await
     });
     o.add("reap_rounds", |s, _| async move {
         s.reap_rounds(NOW + 10 * LEASE_MS, 3).await

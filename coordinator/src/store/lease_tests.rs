@@ -4,12 +4,21 @@
 use super::corruption_tests::{batch, results, scene};
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
-use crate::store::leases::FailureOutcome;
+use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
 use crate::store::policies::sha256_hex;
 use crate::store::workers::Role;
 
 const NOW: i64 = 1_000_000;
 const LEASE_MS: i64 = 60_000;
+const STALL_MS: i64 = 5 * LEASE_MS;
+
+fn clock(now: i64) -> LeaseClock {
+    LeaseClock {
+        now,
+        lease_ms: LEASE_MS,
+        stall_ms: STALL_MS,
+    }
+}
 
 async fn store_with_batch(agents: usize) -> (tempfile::TempDir, Store, WorkerId, WorkerId) {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -56,13 +65,13 @@ async fn a_failed_scene_cancels_its_leased_shards_and_stores_none_of_their_resul
     assert_eq!(status(&store, lb.shard.0).await, "cancelled");
     // Its holder learns at its next poll, and its results go nowhere.
     let (revoked, _) = store
-        .poll(&b, &[lb.shard], 0, NOW + 2, LEASE_MS)
+        .poll(&b, &[ActiveShard::waiting(lb.shard)], 0, clock(NOW + 2))
         .await
         .expect("poll");
     assert_eq!(revoked, vec![lb.shard]);
     let span = store.shard_span(lb.shard).await.expect("span");
     let done = store
-        .complete_shard(&b, lb.shard, lb.attempt, span, results(&lb), NOW + 3)
+        .complete_shard(&b, lb.shard, lb.attempt, span, results(&lb), None, NOW + 3)
         .await
         .expect("complete");
     assert!(done.discarded && done.inserted == 0, "{done:?}");
@@ -123,7 +132,7 @@ async fn hand_backs_are_not_failed_attempts() {
             .await
             .expect("lease");
         let reaped = store
-            .reap_expired(NOW + LEASE_MS + 1, max_attempts)
+            .reap_expired(NOW + LEASE_MS + 1, max_attempts, STALL_MS)
             .await
             .expect("reap");
         assert_eq!(reaped.failed.len(), usize::from(i == max_attempts), "{i}");
@@ -149,4 +158,62 @@ async fn a_page_token_with_an_empty_id_continues_after_its_time() {
         .expect("page");
     let ids: Vec<_> = after.iter().map(|b| b.id.clone()).collect();
     assert_eq!(ids, vec![all[1].id.clone()]);
+}
+
+/// A lease is extended while its unroll's progress grows; once it stands still for the stall
+/// timeout the heartbeats stop extending it, it expires, and the reaper says why. A lease
+/// listed without progress (queued behind another) is extended as before.
+#[tokio::test]
+async fn a_lease_whose_progress_stands_still_expires_despite_its_heartbeats() {
+    let (_dir, store, a, _) = store_with_batch(2).await;
+    let leases = store.lease_shards(&a, 2, NOW, LEASE_MS).await.expect("lease");
+    let (running, queued) = (leases[0].shard, leases[1].shard);
+    let deadline = |shard: i64| {
+        let pool = store.pool().clone();
+        async move {
+            sqlx::query_scalar::<_, Option<i64>>("SELECT lease_deadline_ms FROM shards WHERE id = ?")
+                .bind(shard)
+                .fetch_one(&pool)
+                .await
+                .expect("deadline")
+        }
+    };
+    let beat = |t: i64, steps: u64| {
+        let (store, a) = (&store, &a);
+        async move {
+            let active = [
+                ActiveShard {
+                    shard: running,
+                    progress: Some(steps),
+                },
+                ActiveShard::waiting(queued),
+            ];
+            let (revoked, _) = store.poll(a, &active, 0, clock(t)).await.expect("poll");
+            assert!(revoked.is_empty(), "{revoked:?}");
+        }
+    };
+    // Progress grows: extended.
+    let t1 = NOW + LEASE_MS / 2;
+    beat(t1, 100).await;
+    assert_eq!(deadline(running.0).await, Some(t1 + LEASE_MS));
+    // It stands still, but within the stall timeout: still extended.
+    let t2 = t1 + STALL_MS - 1;
+    beat(t2, 100).await;
+    assert_eq!(deadline(running.0).await, Some(t2 + LEASE_MS));
+    // Past it: the deadline stays, the queued lease is extended all the same.
+    let t3 = t1 + STALL_MS + 1;
+    beat(t3, 100).await;
+    assert_eq!(deadline(running.0).await, Some(t2 + LEASE_MS));
+    assert_eq!(deadline(queued.0).await, Some(t3 + LEASE_MS));
+    let reaped = store
+        .reap_expired(t2 + LEASE_MS + 1, 3, STALL_MS)
+        .await
+        .expect("reap");
+    assert_eq!(reaped.requeued, vec![running]);
+    let why: String = sqlx::query_scalar("SELECT last_error FROM shards WHERE id = ?")
+        .bind(running.0)
+        .fetch_one(store.pool())
+        .await
+        .expect("error");
+    assert!(why.contains("no progress") && why.contains("100 combination steps"), "{why}");
 }

@@ -29,6 +29,35 @@ pub struct Lease {
     pub deadline_ms: i64,
 }
 
+/// A shard a worker's poll lists as its own: its lease is extended, and `progress`, the
+/// combination steps its unroll has done (`None` while it waits to start), must keep growing
+/// for the lease to keep being extended (see [`Store::poll`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActiveShard {
+    pub shard: ShardId,
+    pub progress: Option<u64>,
+}
+
+impl ActiveShard {
+    /// A shard listed without progress (queued, or a worker that reports none).
+    pub fn waiting(shard: ShardId) -> Self {
+        Self {
+            shard,
+            progress: None,
+        }
+    }
+}
+
+/// The coordinator's clock and lease timings, as a poll applies them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LeaseClock {
+    pub now: i64,
+    /// A lease granted or extended now lasts until `now + lease_ms`.
+    pub lease_ms: i64,
+    /// A listed shard whose progress has not grown for this long is not extended.
+    pub stall_ms: i64,
+}
+
 /// What a lease carries besides the range: the scene's window and the batch's settings, as
 /// stored (prost-encoded `Scenario` and `SearchSettings`; the agents as a JSON array).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -68,18 +97,21 @@ impl Store {
     /// those it lost) and up to `n` new leases. Each is one statement, atomic on its own, run
     /// in autocommit under one writer turn: the poll costs one or two round trips to SQLite
     /// while it holds the write lock (the heartbeat is written at most once a second).
+    ///
+    /// A listed shard with progress keeps the furthest count; its lease is extended while
+    /// the count grew within the last `clock.stall_ms` (an unroll that hangs while the
+    /// worker's heartbeats go on is not extended, and the reaper takes the shard back).
     pub async fn poll(
         &self,
         worker: &WorkerId,
-        active: &[ShardId],
+        active: &[ActiveShard],
         n: u32,
-        now: i64,
-        lease_ms: i64,
+        clock: LeaseClock,
     ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
         let mut c = self.write_statements().await?;
-        self.heartbeat(&mut c, worker, now).await?;
-        let revoked = extend(&mut c, worker, active, now, lease_ms).await?;
-        let leases = lease(&mut c, worker, n, now, lease_ms).await?;
+        self.heartbeat(&mut c, worker, clock.now).await?;
+        let revoked = extend(&mut c, worker, active, clock).await?;
+        let leases = lease(&mut c, worker, n, clock.now, clock.lease_ms).await?;
         Ok((revoked, leases))
     }
 
@@ -135,12 +167,11 @@ impl Store {
     pub async fn extend_leases(
         &self,
         worker: &WorkerId,
-        active: &[ShardId],
-        now: i64,
-        lease_ms: i64,
+        active: &[ActiveShard],
+        clock: LeaseClock,
     ) -> Result<Vec<ShardId>> {
         let mut c = self.write_statements().await?;
-        extend(&mut c, worker, active, now, lease_ms).await
+        extend(&mut c, worker, active, clock).await
     }
 
     /// Records a failure `worker` reported for a shard it holds at `attempt` (a retryable one
@@ -250,11 +281,13 @@ impl Store {
     }
 
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
-    /// they were its last attempt.
-    pub async fn reap_expired(&self, now: i64, max_attempts: u32) -> Result<Reaped> {
+    /// they were its last attempt. A lease that expired because its unroll stopped making
+    /// progress for `stall_ms` says so in the shard's error.
+    pub async fn reap_expired(&self, now: i64, max_attempts: u32, stall_ms: i64) -> Result<Reaped> {
         let mut tx = self.write().await?;
         let rows = sqlx::query(
-            "SELECT id, attempts, attempts - handed_back AS failed_attempts, lease_owner
+            "SELECT id, attempts - handed_back AS failed_attempts, lease_owner, progress_steps,
+                    progress_ms
              FROM shards WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
         )
         .bind(now)
@@ -267,10 +300,22 @@ impl Store {
             let id = ShardId(r.get("id")?);
             let failed: i64 = r.get("failed_attempts")?;
             let owner: Option<String> = r.get("lease_owner")?;
-            let why = format!(
-                "lease expired on worker {} (failed attempt {failed} of {max_attempts})",
-                owner.unwrap_or_default()
-            );
+            let progress_ms: Option<i64> = r.get("progress_ms")?;
+            let progress: i64 = r.get("progress_steps")?;
+            let stalled = progress_ms.filter(|&p| now - p > stall_ms);
+            let why = match stalled {
+                Some(p) => format!(
+                    "lease expired on worker {}: its unroll made no progress for {:.0} s \
+                     (stuck at {progress} combination steps; failed attempt {failed} of \
+                     {max_attempts})",
+                    owner.unwrap_or_default(),
+                    (now - p) as f64 / 1e3
+                ),
+                None => format!(
+                    "lease expired on worker {} (failed attempt {failed} of {max_attempts})",
+                    owner.unwrap_or_default()
+                ),
+            };
             if failed >= i64::from(max_attempts) {
                 fail_shards(&mut tx, &[id], &why, now).await?;
                 out.failed.push(id);
@@ -367,7 +412,7 @@ async fn lease(
     let deadline = now + lease_ms;
     let rows = sqlx::query(
         "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
-             attempts = attempts + 1, updated_ms = ?3
+             attempts = attempts + 1, updated_ms = ?3, progress_steps = 0, progress_ms = ?3
          WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id LIMIT ?4)
          RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts",
     )
@@ -397,34 +442,51 @@ async fn lease(
     Ok(leases)
 }
 
-/// Extends `worker`'s leases among `active` in one statement; returns the lost ones.
+/// Extends `worker`'s leases among `active` in one statement (keeping each listed progress
+/// and when it last grew; a shard whose progress has not grown for `clock.stall_ms` is left
+/// to expire); returns the lost ones.
 async fn extend(
     c: &mut SqliteConnection,
     worker: &WorkerId,
-    active: &[ShardId],
-    now: i64,
-    lease_ms: i64,
+    active: &[ActiveShard],
+    clock: LeaseClock,
 ) -> Result<Vec<ShardId>> {
     if active.is_empty() {
         return Ok(Vec::new());
     }
-    let ids = serde_json::to_string(active).map_err(|e| Error::Internal(e.to_string()))?;
+    let listed: Vec<serde_json::Value> = active
+        .iter()
+        .map(|a| match a.progress {
+            Some(p) => serde_json::json!([a.shard.0, p]),
+            None => serde_json::json!([a.shard.0]),
+        })
+        .collect();
+    let listed = serde_json::Value::Array(listed).to_string();
     let kept: Vec<i64> = sqlx::query_scalar(
-        "UPDATE shards SET lease_deadline_ms = ?3, updated_ms = ?4
-         WHERE id IN (SELECT value FROM json_each(?1)) AND status = 'leased'
-             AND lease_owner = ?2
-         RETURNING id",
+        "UPDATE shards SET
+             lease_deadline_ms = CASE
+                 WHEN a.steps IS NULL OR a.steps > shards.progress_steps
+                     OR COALESCE(shards.progress_ms, ?4) >= ?5 THEN ?3
+                 ELSE shards.lease_deadline_ms END,
+             progress_ms = CASE WHEN a.steps > shards.progress_steps THEN ?4
+                 ELSE shards.progress_ms END,
+             progress_steps = MAX(shards.progress_steps, COALESCE(a.steps, 0)),
+             updated_ms = ?4
+         FROM (SELECT value ->> 0 AS id, value ->> 1 AS steps FROM json_each(?1)) AS a
+         WHERE shards.id = a.id AND shards.status = 'leased' AND shards.lease_owner = ?2
+         RETURNING shards.id",
     )
-    .bind(ids)
+    .bind(listed)
     .bind(&worker.0)
-    .bind(now + lease_ms)
-    .bind(now)
+    .bind(clock.now + clock.lease_ms)
+    .bind(clock.now)
+    .bind(clock.now - clock.stall_ms)
     .fetch_all(&mut *c)
     .await
     .map_err(Error::db("extending leases"))?;
     Ok(active
         .iter()
-        .copied()
+        .map(|a| a.shard)
         .filter(|s| !kept.contains(&s.0))
         .collect())
 }

@@ -30,7 +30,7 @@ use crate::settings::BatchSettings;
 pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 8] = [
+const MIGRATIONS: [(i64, &str, &str); 9] = [
     (
         20261201000000,
         "initial",
@@ -70,6 +70,11 @@ const MIGRATIONS: [(i64, &str, &str); 8] = [
         20261223200000,
         "hand_backs",
         include_str!("../../../migrations/20261223200000_hand_backs.sql"),
+    ),
+    (
+        20261224100000,
+        "shard_work",
+        include_str!("../../../migrations/20261224100000_shard_work.sql"),
     ),
 ];
 

@@ -72,6 +72,20 @@ fn encode_rows(
         .collect()
 }
 
+/// The work a shard's unroll did, as its worker reported it (stored on the shard; the batch's
+/// progress sums it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ShardWork {
+    /// Combination steps simulated: each combination's steps, summed.
+    pub combination_steps: u64,
+    /// Distinct worlds planned and stepped (at most `combination_steps`).
+    pub worlds_stepped: u64,
+    /// Batched policy calls.
+    pub policy_calls: u64,
+    /// Wall-clock milliseconds of the unroll on the worker.
+    pub compute_ms: u64,
+}
+
 /// What storing a shard's results did.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct Completion {
@@ -89,6 +103,8 @@ pub struct Completion {
     pub scene_completed: Option<(SceneId, u64)>,
     /// Set when the batch finished with this shard.
     pub batch_finished: Option<BatchId>,
+    /// True when this report completed the shard (its work is counted once, here).
+    pub completed: bool,
 }
 
 fn b(v: bool) -> i64 {
@@ -184,6 +200,7 @@ impl Store {
     /// (still open) and its second report fills in exactly the missing rows; a scene
     /// completes exactly once (its status guards it). A shard cancelled or failed between two
     /// statements keeps the rows already stored and counts as discarded.
+    #[allow(clippy::too_many_arguments)]
     pub async fn complete_shard(
         &self,
         worker: &WorkerId,
@@ -191,6 +208,7 @@ impl Store {
         attempt: u32,
         span: ShardSpan,
         results: Vec<CombinationResult>,
+        work: Option<ShardWork>,
         now: i64,
     ) -> Result<Completion> {
         // Encode on the blocking pool, outside the write lock: it is CPU work that must not
@@ -217,8 +235,10 @@ impl Store {
                 .rows_affected();
         }
         let mut tx = self.write().await?;
+        let n = |f: fn(&ShardWork) -> u64| work.as_ref().map(|w| f(w).min(i64::MAX as u64) as i64);
         let batch: Option<String> = sqlx::query_scalar(
-            "UPDATE shards SET status = 'done', lease_deadline_ms = NULL, updated_ms = ?2
+            "UPDATE shards SET status = 'done', lease_deadline_ms = NULL, updated_ms = ?2,
+                 combination_steps = ?5, worlds_stepped = ?6, policy_calls = ?7, compute_ms = ?8
              WHERE id = ?1 AND status = 'leased' AND lease_owner = ?3 AND attempts = ?4
              RETURNING batch_id",
         )
@@ -226,6 +246,10 @@ impl Store {
         .bind(now)
         .bind(&worker.0)
         .bind(i64::from(attempt))
+        .bind(n(|w| w.combination_steps))
+        .bind(n(|w| w.worlds_stepped))
+        .bind(n(|w| w.policy_calls))
+        .bind(n(|w| w.compute_ms))
         .fetch_optional(&mut *tx)
         .await
         .map_err(Error::db("finishing a shard"))?;
@@ -253,6 +277,7 @@ impl Store {
             }
             return Ok(out);
         };
+        out.completed = true;
         let left: Option<i64> = sqlx::query_scalar(
             "UPDATE scenes SET done_combinations =
                  (SELECT COUNT(*) FROM combination_results WHERE scene_id = ?1), updated_ms = ?2

@@ -42,7 +42,7 @@ async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
         (0..scenes).map(|_| scene(10)).collect(),
         None,
     );
-    b.shard_size = 256;
+    b.shard_sizing.max_combinations = Some(256);
     store.insert_batch(&b, NOW).await.expect("batch");
 
     let stop = Arc::new(AtomicBool::new(false));

@@ -258,6 +258,7 @@ async fn leases_leave_out_the_scenario_windows_a_worker_holds() {
             free_slots: 7,
             active_shard_ids: vec![first[0].shard_id.clone()],
             cached_scenes: vec![held.clone(), elsewhere.clone()],
+            ..Default::default()
         })
         .await
         .expect("poll listing a held scene")
@@ -788,7 +789,7 @@ async fn a_shard_of_several_insert_statements_stores_every_row_once() {
     use drfsearch_coordinator::store::results::ROWS_PER_STATEMENT;
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = drfsearch_coordinator::Config {
-        shard_size: 64,
+        shard_size: Some(64),
         ..test_config()
     };
     // The shard must need several statements.

@@ -19,6 +19,7 @@ use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_sim::rollout::{EgoPolicy, ScriptedEgo};
 use drfsearch_sim::search::{
     CombinationResult, SearchConfig, SearchOutcome, SelectionConfig, exhaustive,
+    exhaustive_profiled,
 };
 use drfsearch_tests::sample_scenario;
 use drfsearch_worker::service::{PolicyPackage, WorkerConfig};
@@ -109,7 +110,7 @@ pub(super) fn config(shard_size: u64) -> Config {
     Config {
         max_agents: 8,
         default_agents: 4,
-        shard_size,
+        shard_size: Some(shard_size),
         lease_duration: Duration::from_millis(1500),
         reaper_interval: Duration::from_millis(100),
         idle_poll_interval: Duration::from_millis(50),
@@ -362,6 +363,70 @@ async fn three_workers_match_the_in_process_search() {
     assert_eq!(shards, 12, "16 combinations / 4 per shard x 3 scenes");
     stop_workers(workers).await;
     c.stop().await;
+}
+
+/// With the coordinator's default sizing a scene is one lease, so its combinations share
+/// worlds exactly as in the in-process search: the batch's progress reports the same worlds
+/// and combination steps as `exhaustive` on one thread, and the results are its bits. Cut into
+/// shards, the same batch steps more worlds for the same results.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn whole_scene_leases_step_the_worlds_of_the_in_process_search() {
+    let starts = [10, 60, 110];
+    let agents = 6;
+    let mut worlds = 0;
+    for start in starts {
+        let cfg = SearchConfig {
+            selection: SelectionConfig {
+                agents,
+                max_agents: 8,
+                ..SelectionConfig::default()
+            },
+            ..SearchConfig::default()
+        };
+        let (_, profile) = exhaustive_profiled(
+            &sample_scenario(start as usize, STEPS),
+            &ScriptedEgo::Replay,
+            &cfg,
+            1,
+        )
+        .expect("in-process search");
+        worlds += profile.unroll.worlds_stepped;
+    }
+    let total = (starts.len() << agents) as u64;
+    let mut stepped = Vec::new();
+    for shard_size in [None, Some(8)] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = Config {
+            shard_size,
+            ..config(1)
+        };
+        let c = RunningCoordinator::start(&dir.path().join("w.db"), cfg, loopback()).await;
+        let workers: Vec<_> = (0..2)
+            .map(|i| start_worker(c.addr, &format!("w{i}"), 1, dir.path()))
+            .collect();
+        let mut client = c.client().await;
+        let key = format!("worlds-{shard_size:?}");
+        let batch = submit(&mut client, request(POLICY, &starts, agents as u32, &key)).await;
+        let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
+        assert_matches_in_process(&mut client, &b, &starts, agents, &ScriptedEgo::Replay).await;
+        let progress = b
+            .batch
+            .as_ref()
+            .and_then(|s| s.progress)
+            .expect("progress");
+        assert_eq!(progress.combination_steps, total * STEPS as u64);
+        assert!(progress.policy_calls > 0);
+        stepped.push((progress.total_shards, progress.worlds_stepped));
+        stop_workers(workers).await;
+        c.stop().await;
+    }
+    assert_eq!(stepped[0], (3, worlds), "a scene per lease: the in-process worlds");
+    assert_eq!(stepped[1].0, 3 * 64 / 8);
+    assert!(
+        stepped[1].1 > worlds,
+        "8-combination shards step more worlds ({} vs {worlds})",
+        stepped[1].1
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -158,7 +158,10 @@ async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
             shard_id: l.shard_id.clone(),
             attempt: l.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(
-                pb::ShardResults { results },
+                pb::ShardResults {
+                    results,
+                    ..Default::default()
+                },
             )),
         })
         .await

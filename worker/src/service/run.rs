@@ -31,6 +31,7 @@ use backon::Retryable;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use drfsearch_sim::rollout::Progress;
 use drfsearch_sim::scenario::Scenario;
 use tokio::sync::mpsc;
 use tokio::task::JoinSet;
@@ -128,6 +129,9 @@ async fn register(
 #[derive(Debug)]
 struct Active {
     revoke: CancellationToken,
+    /// How far its unroll has got, listed in every poll once it started (the coordinator
+    /// stops extending a lease whose progress stands still).
+    progress: Arc<Progress>,
     /// The lease's attempt: every report names it, and the coordinator hears only the holder
     /// at the granted attempt (a hand-back naming another is ignored as stale).
     attempt: u32,
@@ -288,6 +292,17 @@ impl Loop {
                 free_slots: free,
                 active_shard_ids: self.active.keys().map(String::from).collect(),
                 cached_scenes: self.scenarios.advertise(),
+                progress: self
+                    .computing
+                    .iter()
+                    .filter_map(|(id, attempt)| {
+                        let a = self.active.get(id).filter(|a| a.attempt == *attempt)?;
+                        Some(pb::ShardProgress {
+                            shard_id: id.into(),
+                            combination_steps: a.progress.instance_steps(),
+                        })
+                    })
+                    .collect(),
             })
             .await
             .map(|r| r.into_inner())
@@ -318,6 +333,7 @@ impl Loop {
             id.clone(),
             Active {
                 revoke: CancellationToken::new(),
+                progress: Arc::new(Progress::new()),
                 attempt: lease.attempt,
             },
         );
@@ -341,7 +357,11 @@ impl Loop {
             else {
                 return;
             };
-            let Some(revoke) = self.active.get(&id).map(|a| a.revoke.clone()) else {
+            let Some((revoke, progress)) = self
+                .active
+                .get(&id)
+                .map(|a| (a.revoke.clone(), a.progress.clone()))
+            else {
                 continue;
             };
             self.computing.insert((id, lease.attempt));
@@ -350,6 +370,7 @@ impl Loop {
                 lease,
                 scenario,
                 revoke,
+                progress,
                 self.stop.clone(),
                 self.computed_tx.clone(),
             ));

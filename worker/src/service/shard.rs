@@ -11,7 +11,8 @@ use backon::Retryable;
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::Scenario;
-use drfsearch_sim::search::{CombinationResult, run_shard_profiled};
+use drfsearch_sim::rollout::Progress;
+use drfsearch_sim::search::{CombinationResult, SearchProfile, run_shard_watched};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
@@ -39,15 +40,18 @@ pub enum ShardEnd {
 pub type LeaseId = (ShardId, u32);
 
 /// Runs one lease to the end. `revoked` is cancelled when the coordinator takes the shard back;
-/// `stop` when the worker gives up on in-flight work (drain timeout). The lease is sent on
-/// `computed` once the unroll is over (before the report), so the poll loop can start the
-/// next shard while this one's results travel. The report names the worker that held the
-/// lease: a worker registered again under a new id holds none of its old leases.
+/// `stop` when the worker gives up on in-flight work (drain timeout); either also stops the
+/// unroll itself between two steps. The unroll counts its steps into `progress`, which the
+/// poll loop's heartbeats report. The lease is sent on `computed` once the unroll is over
+/// (before the report), so the poll loop can start the next shard while this one's results
+/// travel. The report names the worker that held the lease: a worker registered again under a
+/// new id holds none of its old leases.
 pub async fn run_lease(
     ctx: Arc<Context>,
     lease: pb::ShardLease,
     scenario: Result<Arc<Scenario>, ShardError>,
     revoked: CancellationToken,
+    progress: Arc<Progress>,
     stop: CancellationToken,
     computed: mpsc::UnboundedSender<LeaseId>,
 ) -> (LeaseId, ShardEnd) {
@@ -57,12 +61,15 @@ pub async fn run_lease(
     let id = (key.shard_id.clone(), key.attempt);
     let holder = ctx.worker_id();
     let end = async move {
-        let work = async { execute(&ctx, &lease, scenario?).await };
+        let work = async { execute(&ctx, &lease, scenario?, progress.clone()).await };
         let outcome = tokio::select! {
             _ = revoked.cancelled() => None,
             _ = stop.cancelled() => Some(Err(ShardError::Shutdown)),
             r = work => Some(r),
         };
+        // A revoked or abandoned unroll stops at its next step instead of running on for
+        // nothing on the blocking pool.
+        progress.cancel();
         // The receiver lives as long as the poll loop; a send error means it is gone.
         let _ = computed.send((key.shard_id.clone(), key.attempt));
         match outcome {
@@ -75,11 +82,19 @@ pub async fn run_lease(
     (id, end)
 }
 
+/// What an unroll gives the report: every result, what the unroll did and how long it took.
+struct Unrolled {
+    results: Vec<CombinationResult>,
+    profile: SearchProfile,
+    seconds: f64,
+}
+
 async fn execute(
     ctx: &Context,
     lease: &pb::ShardLease,
     scenario: Arc<Scenario>,
-) -> Result<Vec<CombinationResult>, ShardError> {
+    progress: Arc<Progress>,
+) -> Result<Unrolled, ShardError> {
     let task = ShardTask::with_scenario(lease, ctx.config.batch, scenario)?;
     let mut client = ctx.client.clone();
     let policy = ctx.cache.get(&task.policy, &mut client).await?;
@@ -88,12 +103,13 @@ async fn execute(
     let n = task.range.end.saturating_sub(task.range.start);
     let (results, profile) = tokio::task::spawn_blocking(move || {
         let _enter = span.enter();
-        run_shard_profiled(
+        run_shard_watched(
             &task.scenario,
             &task.agents,
             &task.config,
             policy.as_ref(),
             task.range.clone(),
+            &progress,
         )
     })
     .await
@@ -101,6 +117,8 @@ async fn execute(
     let secs = started.elapsed().as_secs_f64();
     metrics::histogram!("drfsearch_worker_shard_seconds").record(secs);
     metrics::counter!("drfsearch_worker_rollouts_total").increment(n);
+    metrics::counter!("drfsearch_worker_worlds_stepped_total")
+        .increment(profile.unroll.worlds_stepped);
     let u = &profile.unroll;
     info!(
         combinations = n,
@@ -116,7 +134,11 @@ async fn execute(
         metrics_s = profile.metrics_s,
         "shard unrolled"
     );
-    Ok(results)
+    Ok(Unrolled {
+        results,
+        profile,
+        seconds: secs,
+    })
 }
 
 /// Codes after which resending the same report can succeed.
@@ -128,11 +150,15 @@ async fn report(
     ctx: &Context,
     holder: &WorkerId,
     key: &ShardKey,
-    outcome: Result<Vec<CombinationResult>, ShardError>,
+    outcome: Result<Unrolled, ShardError>,
     stop: &CancellationToken,
 ) -> ShardEnd {
     let outcome = match &outcome {
-        Ok(results) => pb::complete_shard_request::Outcome::Results(results_to_pb(results)),
+        Ok(u) => pb::complete_shard_request::Outcome::Results(results_to_pb(
+            &u.results,
+            &u.profile,
+            u.seconds,
+        )),
         Err(e) => {
             warn!(cause = %e, retryable = e.retryable(), "shard failed");
             metrics::counter!("drfsearch_worker_shards_failed_total").increment(1);

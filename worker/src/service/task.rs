@@ -13,7 +13,7 @@ use drfsearch_sim::TrackId;
 use drfsearch_sim::drf::{BinaryPalette, DrfParams};
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
-use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig};
+use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig, SearchProfile};
 
 use super::error::ShardError;
 use super::ids::{BatchId, PolicyVersion, SceneId, SceneRef, ShardId};
@@ -178,9 +178,20 @@ impl ShardTask {
     }
 }
 
-/// Encodes a shard's results for CompleteShard (with every per-frame series).
-pub fn results_to_pb(results: &[CombinationResult]) -> pb::ShardResults {
+/// Encodes a shard's results for CompleteShard (with every per-frame series), with what its
+/// unroll did (`profile`) and its wall-clock `seconds`.
+pub fn results_to_pb(
+    results: &[CombinationResult],
+    profile: &SearchProfile,
+    seconds: f64,
+) -> pb::ShardResults {
     pb::ShardResults {
         results: results.iter().map(pb::CombinationResult::from).collect(),
+        stats: Some(pb::UnrollStats {
+            combination_steps: profile.unroll.instance_steps,
+            worlds_stepped: profile.unroll.worlds_stepped,
+            policy_calls: profile.unroll.policy_calls,
+            seconds,
+        }),
     }
 }

@@ -34,8 +34,32 @@ pub struct NewScene {
     pub validates_job: Option<JobId>,
 }
 
+/// How a scene's combinations are cut into shards, the units of a lease. Combinations share
+/// worlds only within one unroll (README "Exact state sharing"), so a scene is cut as little
+/// as its expected work allows: one shard, unless 2^M x steps is above
+/// `max_combination_steps` or 2^M above `max_combinations`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShardSizing {
+    /// Most combinations per shard (`None`: only the work bounds it).
+    pub max_combinations: Option<u64>,
+    /// Most combination steps (combinations x the window's steps) per shard.
+    pub max_combination_steps: u64,
+}
+
+impl ShardSizing {
+    /// Combinations per shard for windows of `steps` steps: the largest power of two whose
+    /// work is within `max_combination_steps` (so a scene's shards are aligned, equal halves,
+    /// quarters, ... of its 2^M, as an in-process search's batches are), and at most
+    /// `max_combinations`; at least 1.
+    pub fn combinations(&self, steps: usize) -> u64 {
+        let by_work = (self.max_combination_steps / steps.max(1) as u64).max(1);
+        let by_work = 1u64 << (63 - by_work.leading_zeros());
+        self.max_combinations.map_or(by_work, |m| m.clamp(1, by_work))
+    }
+}
+
 impl NewScene {
-    /// The combination indices this scene unrolls, as shard-sized ranges.
+    /// The combination indices this scene unrolls, as ranges of at most `shard_size`.
     pub fn shard_ranges(&self, shard_size: u64) -> Vec<(u64, u64)> {
         let all = [(
             0,
@@ -111,8 +135,8 @@ pub struct NewBatch {
     pub request_sha256: String,
     pub settings: BatchSettings,
     pub scenes: Vec<NewScene>,
-    /// Combinations per shard.
-    pub shard_size: u64,
+    /// How scenes are cut into shards.
+    pub shard_sizing: ShardSizing,
     /// Set for the batches a training round submits.
     pub origin: Option<BatchOrigin>,
     /// Whether complete scenes queue an augmentation job for their critical pick.
@@ -288,7 +312,7 @@ impl Store {
                 .execute(&mut *tx)
                 .await
                 .map_err(Error::db("inserting a scene's scenario window"))?;
-            let ranges = s.shard_ranges(b.shard_size);
+            let ranges = s.shard_ranges(b.shard_sizing.combinations(b.settings.steps));
             for chunk in ranges.chunks(500) {
                 let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
                     "INSERT INTO shards (scene_id, batch_id, combination_start, combination_end,

@@ -13,5 +13,5 @@ pub(crate) mod lifecycle;
 mod read;
 
 pub use super::status::{BatchStatus, SceneStatus, ShardStatus};
-pub use insert::{BatchOrigin, BatchPurpose, InsertedBatch, NewBatch, NewScene};
+pub use insert::{BatchOrigin, BatchPurpose, InsertedBatch, NewBatch, NewScene, ShardSizing};
 pub use read::{BatchRow, CriticalRow, SceneRow};

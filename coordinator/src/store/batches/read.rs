@@ -32,6 +32,11 @@ pub struct BatchRow {
     pub shards_done: u32,
     pub shards_failed: u32,
     pub shards_cancelled: u32,
+    /// The work of the batch's done shards, as their workers reported it (shards done
+    /// before workers reported it count 0).
+    pub combination_steps: u64,
+    pub worlds_stepped: u64,
+    pub policy_calls: u64,
 }
 
 /// A scene with its critical pick, if any.
@@ -78,7 +83,13 @@ SELECT b.id, b.label, b.status, b.policy_version, b.agents, b.steps, b.total_com
        (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'leased') AS s_leased,
        (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'done') AS s_done,
        (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'failed') AS s_failed,
-       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'cancelled') AS s_cancelled
+       (SELECT COUNT(*) FROM shards WHERE batch_id = b.id AND status = 'cancelled') AS s_cancelled,
+       (SELECT COALESCE(SUM(combination_steps), 0) FROM shards
+           WHERE batch_id = b.id AND status = 'done') AS combination_steps,
+       (SELECT COALESCE(SUM(worlds_stepped), 0) FROM shards
+           WHERE batch_id = b.id AND status = 'done') AS worlds_stepped,
+       (SELECT COALESCE(SUM(policy_calls), 0) FROM shards
+           WHERE batch_id = b.id AND status = 'done') AS policy_calls
 FROM batches b";
 
 const SCENE_SELECT: &str = "
@@ -114,6 +125,9 @@ fn batch_row(r: &sqlx::sqlite::SqliteRow) -> Result<BatchRow> {
         shards_done: n("s_done")?,
         shards_failed: n("s_failed")?,
         shards_cancelled: n("s_cancelled")?,
+        combination_steps: r.from("shards").int("combination_steps")?,
+        worlds_stepped: r.from("shards").int("worlds_stepped")?,
+        policy_calls: r.from("shards").int("policy_calls")?,
     })
 }
 

@@ -30,7 +30,7 @@ pub fn test_config() -> Config {
     Config {
         max_agents: 6,
         default_agents: 3,
-        shard_size: 2,
+        shard_size: Some(2),
         max_attempts: 2,
         ..Config::default()
     }
@@ -277,6 +277,7 @@ pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
                 }),
             })
             .collect(),
+        ..Default::default()
     }
 }
 
