@@ -13,7 +13,8 @@ use crate::state::Coordinator;
 /// One pass (also called directly by tests with a manual clock).
 pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> {
     let now = c.now();
-    let reaped = c.store
+    let reaped = c
+        .store
         .reap_expired(now, c.config.max_attempts, c.config.stall_ms())
         .await?;
     let rounds = c.store.reap_rounds(now, c.config.max_attempts).await?;

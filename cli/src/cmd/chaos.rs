@@ -692,7 +692,9 @@ async fn verify(
     ));
     let audit = c.store.lease_audit(batch).await;
     let stored = reference::stored_results(&c, batch).await;
-    let inproc = reference::in_process(&c, batch, &url, worker).await?.results;
+    let inproc = reference::in_process(&c, batch, &url, worker)
+        .await?
+        .results;
     stop.cancel();
     server.await.context("coordinator task")??;
     c.store.close().await;

@@ -25,8 +25,8 @@ use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
-use crate::store::results::ShardWork;
 use crate::store::policies::{RoundHolder, RoundPublish};
+use crate::store::results::ShardWork;
 use crate::store::workers::Role;
 
 /// The worker-facing service.
@@ -67,7 +67,12 @@ pub(crate) fn active_shards(r: &pb::PollWorkRequest) -> Result<Vec<ActiveShard>>
         .active_shard_ids
         .iter()
         .enumerate()
-        .map(|(i, s)| Ok(ActiveShard::waiting(shard_id(&format!("active_shard_ids[{i}]"), s)?)))
+        .map(|(i, s)| {
+            Ok(ActiveShard::waiting(shard_id(
+                &format!("active_shard_ids[{i}]"),
+                s,
+            )?))
+        })
         .collect::<Result<Vec<_>>>()?;
     for (i, p) in r.progress.iter().enumerate() {
         let shard = shard_id(&format!("progress[{i}].shard_id"), &p.shard_id)?;
@@ -243,8 +248,7 @@ impl WorkApi {
                 if let (true, Some(w)) = (done.completed, work) {
                     metrics::counter!("drfsearch_combination_steps_total")
                         .increment(w.combination_steps);
-                    metrics::counter!("drfsearch_worlds_stepped_total")
-                        .increment(w.worlds_stepped);
+                    metrics::counter!("drfsearch_worlds_stepped_total").increment(w.worlds_stepped);
                 }
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");

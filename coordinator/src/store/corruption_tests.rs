@@ -451,8 +451,16 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
     o.add("complete_shard", |s, i| async move {
         let l = &i.leased;
         let span = s.shard_span(l.shard).await?;
-        s.complete_shard(&i.worker, l.shard, l.attempt, span, results(l), None, NOW + 2)
-            .await
+        s.complete_shard(
+            &i.worker,
+            l.shard,
+            l.attempt,
+            span,
+            results(l),
+            None,
+            NOW + 2,
+        )
+        .await
     });
     o.add("fail_shard", |s, i| async move {
         let l = &i.leased;

@@ -166,16 +166,21 @@ async fn a_page_token_with_an_empty_id_continues_after_its_time() {
 #[tokio::test]
 async fn a_lease_whose_progress_stands_still_expires_despite_its_heartbeats() {
     let (_dir, store, a, _) = store_with_batch(2).await;
-    let leases = store.lease_shards(&a, 2, NOW, LEASE_MS).await.expect("lease");
+    let leases = store
+        .lease_shards(&a, 2, NOW, LEASE_MS)
+        .await
+        .expect("lease");
     let (running, queued) = (leases[0].shard, leases[1].shard);
     let deadline = |shard: i64| {
         let pool = store.pool().clone();
         async move {
-            sqlx::query_scalar::<_, Option<i64>>("SELECT lease_deadline_ms FROM shards WHERE id = ?")
-                .bind(shard)
-                .fetch_one(&pool)
-                .await
-                .expect("deadline")
+            sqlx::query_scalar::<_, Option<i64>>(
+                "SELECT lease_deadline_ms FROM shards WHERE id = ?",
+            )
+            .bind(shard)
+            .fetch_one(&pool)
+            .await
+            .expect("deadline")
         }
     };
     let beat = |t: i64, steps: u64| {
@@ -215,5 +220,8 @@ async fn a_lease_whose_progress_stands_still_expires_despite_its_heartbeats() {
         .fetch_one(store.pool())
         .await
         .expect("error");
-    assert!(why.contains("no progress") && why.contains("100 combination steps"), "{why}");
+    assert!(
+        why.contains("no progress") && why.contains("100 combination steps"),
+        "{why}"
+    );
 }

@@ -217,7 +217,10 @@ pub fn check(c: &pb::ShardColumns, want: &Expected) -> Result<Offsets, Violation
     if c.steps != want.steps {
         v.push(
             "steps",
-            format!("{} steps, but the batch's windows have {}", c.steps, want.steps),
+            format!(
+                "{} steps, but the batch's windows have {}",
+                c.steps, want.steps
+            ),
         );
         return Err(v);
     }
@@ -235,7 +238,10 @@ pub fn check(c: &pb::ShardColumns, want: &Expected) -> Result<Offsets, Violation
             c.driven_distance_before_intervention.len(),
         ),
         ("max_displacement", c.max_displacement.len()),
-        ("max_distance_to_reference", c.max_distance_to_reference.len()),
+        (
+            "max_distance_to_reference",
+            c.max_distance_to_reference.len(),
+        ),
     ];
     for (name, len) in lens {
         if len != n {
@@ -284,7 +290,10 @@ pub fn check(c: &pb::ShardColumns, want: &Expected) -> Result<Offsets, Violation
     }
     for (k, (&iv, &frame)) in c.intervention.iter().zip(&c.intervention_frame).enumerate() {
         if iv != pb::Validator::Unspecified as i32 && validator_from_pb(iv).is_none() {
-            v.push(format!("intervention[{k}]"), format!("unknown validator {iv}"));
+            v.push(
+                format!("intervention[{k}]"),
+                format!("unknown validator {iv}"),
+            );
         }
         if frame > c.steps {
             v.push(
@@ -324,7 +333,11 @@ pub fn check(c: &pb::ShardColumns, want: &Expected) -> Result<Offsets, Violation
             v.push(name, format!("{len} entries for {hits} collisions"));
         }
     }
-    if let Some(k) = e.collision_kinds.iter().position(|&x| kind_from_pb(x).is_none()) {
+    if let Some(k) = e
+        .collision_kinds
+        .iter()
+        .position(|&x| kind_from_pb(x).is_none())
+    {
         v.push(
             format!("events.collision_kinds[{k}]"),
             "unknown collision kind",
@@ -450,12 +463,11 @@ pub fn combination(
             off_corridor: e.contact_off_corridor[h],
         })
         .collect();
-    let intervention = (c.intervention[k] != pb::Validator::Unspecified as i32).then(|| {
-        pb::Failure {
+    let intervention =
+        (c.intervention[k] != pb::Validator::Unspecified as i32).then(|| pb::Failure {
             validator: c.intervention[k],
             frame: c.intervention_frame[k],
-        }
-    });
+        });
     let s = series.cloned().unwrap_or_default();
     pb::CombinationResult {
         index: start + k as u64,
@@ -569,10 +581,7 @@ mod tests {
         want_kept.sort_by(|a, b| critical_order((a.cost, a.index), (b.cost, b.index)));
         let mut kept: Vec<u64> = want_kept[..3].iter().map(|r| r.index).collect();
         kept.sort_unstable();
-        assert_eq!(
-            c.series.iter().map(|s| s.index).collect::<Vec<_>>(),
-            kept
-        );
+        assert_eq!(c.series.iter().map(|s| s.index).collect::<Vec<_>>(), kept);
         let back = from_columns(
             &c,
             &Expected {

@@ -257,8 +257,8 @@ fn watched_shards_count_their_steps_and_stop_when_cancelled() {
 
     let cancelled = Progress::new();
     cancelled.cancel();
-    let err = run_shard_watched(&sc, &agents, &cfg, &ego, 0..combos, &cancelled)
-        .expect_err("cancelled");
+    let err =
+        run_shard_watched(&sc, &agents, &cfg, &ego, 0..combos, &cancelled).expect_err("cancelled");
     assert!(
         matches!(
             err,

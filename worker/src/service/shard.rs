@@ -10,8 +10,8 @@ use std::time::Instant;
 use backon::Retryable;
 
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::rollout::Progress;
+use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{CombinationResult, SearchProfile, run_shard_watched};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
@@ -155,9 +155,7 @@ async fn report(
 ) -> ShardEnd {
     let outcome = match &outcome {
         Ok(u) => pb::complete_shard_request::Outcome::Results(results_to_pb(
-            &u.results,
-            &u.profile,
-            u.seconds,
+            &u.results, &u.profile, u.seconds,
         )),
         Err(e) => {
             warn!(cause = %e, retryable = e.retryable(), "shard failed");

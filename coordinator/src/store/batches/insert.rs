@@ -54,7 +54,8 @@ impl ShardSizing {
     pub fn combinations(&self, steps: usize) -> u64 {
         let by_work = (self.max_combination_steps / steps.max(1) as u64).max(1);
         let by_work = 1u64 << (63 - by_work.leading_zeros());
-        self.max_combinations.map_or(by_work, |m| m.clamp(1, by_work))
+        self.max_combinations
+            .map_or(by_work, |m| m.clamp(1, by_work))
     }
 }
 
