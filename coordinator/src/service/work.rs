@@ -27,6 +27,7 @@ use crate::state::Coordinator;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
 use crate::store::policies::{RoundHolder, RoundPublish};
 use crate::store::results::ShardWork;
+use crate::store::rounds::Arm;
 use crate::store::workers::Role;
 
 /// The worker-facing service.
@@ -508,6 +509,7 @@ impl WorkService for WorkApi {
                 &r.weights_sha256,
                 parent.as_ref(),
                 &round,
+                if r.control { Arm::Control } else { Arm::Child },
                 &holder,
                 self.c.now(),
             )

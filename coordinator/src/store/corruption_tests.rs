@@ -66,12 +66,14 @@ const SQL_ONLY: &[&str] = &[
     "combination_results.scene_id",
     "combination_results.shard_id",
     "critical_picks.created_ms",
+    "policies.arm",
     "policies.parent_version",
     "policies.weights_path",
     "round_requests.policy_version",
     "round_requests.requested_ms",
     "scenes.created_ms",
     "scenes.validates_job",
+    "scenes.validates_scene",
     "shards.batch_id",
     // Written from a worker's report; only dashboards read it.
     "shards.compute_ms",
@@ -129,6 +131,8 @@ pub(super) fn scene(agents: usize) -> NewScene {
         combinations: None,
         log_replay: false,
         validates_job: None,
+        holdout: false,
+        validates_scene: None,
     }
 }
 
@@ -156,6 +160,7 @@ pub(super) fn batch(
         },
         origin,
         augment: true,
+        cycle: None,
     }
 }
 
@@ -267,6 +272,7 @@ async fn populate(path: &Path) -> Ids {
             &sha256_hex(b"child"),
             Some(&version),
             &first.id,
+            crate::store::rounds::Arm::Child,
             &holder,
             NOW,
         )
@@ -282,7 +288,15 @@ async fn populate(path: &Path) -> Ids {
         })
         .collect();
     store
-        .complete_round(&trainer, &first.id, first.attempt, &child, &outcomes, NOW)
+        .complete_round(
+            &trainer,
+            &first.id,
+            first.attempt,
+            &child,
+            None,
+            &outcomes,
+            NOW,
+        )
         .await
         .expect("round done");
     // The child's search: a batch of the done round.
@@ -617,10 +631,12 @@ async fn a_wrong_type_in_any_column_is_an_error_naming_it_never_a_panic() {
         "columns no read reported:\n{}",
         unreported.join("\n")
     );
-    // Only the rowid aliases (INTEGER PRIMARY KEY) refuse another type.
+    // Only the rowid aliases (INTEGER PRIMARY KEY) refuse another type, and the held-out flag,
+    // which a trigger keeps from ever changing.
     let rowids = [
         "critical_picks.scene_id",
         "scene_scenarios.scene_id",
+        "scenes.holdout",
         "scenes.id",
         "shards.id",
     ];
