@@ -201,15 +201,20 @@ pub(super) fn request(
 
 /// The in-process search of `ego` with the settings the coordinator resolves for `request`.
 fn in_process(start: u32, agents: usize, ego: &dyn EgoPolicy) -> SearchOutcome {
-    let cfg = SearchConfig {
+    let cfg = search_config(agents);
+    exhaustive(&sample_scenario(start as usize, STEPS), ego, &cfg, 1).expect("in-process search")
+}
+
+/// The settings the coordinator resolves for [`request`] with M = `agents`.
+fn search_config(agents: usize) -> SearchConfig {
+    SearchConfig {
         selection: SelectionConfig {
             agents,
             max_agents: 8,
             ..SelectionConfig::default()
         },
         ..SearchConfig::default()
-    };
-    exhaustive(&sample_scenario(start as usize, STEPS), ego, &cfg, 1).expect("in-process search")
+    }
 }
 
 /// Polls GetBatch until the batch ends (or panics after `limit`).
@@ -366,6 +371,20 @@ async fn three_workers_match_the_in_process_search() {
     c.stop().await;
 }
 
+/// The worlds the in-process search of the replayed ego steps over `starts`, one thread.
+fn in_process_worlds(starts: &[u32], agents: usize) -> u64 {
+    let cfg = search_config(agents);
+    starts
+        .iter()
+        .map(|&start| {
+            let scenario = sample_scenario(start as usize, STEPS);
+            let (_, profile) = exhaustive_profiled(&scenario, &ScriptedEgo::Replay, &cfg, 1)
+                .expect("in-process search");
+            profile.unroll.worlds_stepped
+        })
+        .sum()
+}
+
 /// With the coordinator's default sizing a scene is one lease, so its combinations share
 /// worlds exactly as in the in-process search: the batch's progress reports the same worlds
 /// and combination steps as `exhaustive` on one thread, and the results are its bits. Cut into
@@ -374,25 +393,7 @@ async fn three_workers_match_the_in_process_search() {
 async fn whole_scene_leases_step_the_worlds_of_the_in_process_search() {
     let starts = [10, 60, 110];
     let agents = 6;
-    let mut worlds = 0;
-    for start in starts {
-        let cfg = SearchConfig {
-            selection: SelectionConfig {
-                agents,
-                max_agents: 8,
-                ..SelectionConfig::default()
-            },
-            ..SearchConfig::default()
-        };
-        let (_, profile) = exhaustive_profiled(
-            &sample_scenario(start as usize, STEPS),
-            &ScriptedEgo::Replay,
-            &cfg,
-            1,
-        )
-        .expect("in-process search");
-        worlds += profile.unroll.worlds_stepped;
-    }
+    let worlds = in_process_worlds(&starts, agents);
     let total = (starts.len() << agents) as u64;
     let mut stepped = Vec::new();
     for shard_size in [None, Some(8)] {
@@ -410,18 +411,18 @@ async fn whole_scene_leases_step_the_worlds_of_the_in_process_search() {
         let batch = submit(&mut client, request(POLICY, &starts, agents as u32, &key)).await;
         let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
         assert_matches_in_process(&mut client, &b, &starts, agents, &ScriptedEgo::Replay).await;
-        let progress = b
-            .batch
-            .as_ref()
-            .and_then(|s| s.progress)
-            .expect("progress");
+        let progress = b.batch.as_ref().and_then(|s| s.progress).expect("progress");
         assert_eq!(progress.combination_steps, total * STEPS as u64);
         assert!(progress.policy_calls > 0);
         stepped.push((progress.total_shards, progress.worlds_stepped));
         stop_workers(workers).await;
         c.stop().await;
     }
-    assert_eq!(stepped[0], (3, worlds), "a scene per lease: the in-process worlds");
+    assert_eq!(
+        stepped[0],
+        (3, worlds),
+        "a scene per lease: the in-process worlds"
+    );
     assert_eq!(stepped[1].0, 3 * 64 / 8);
     assert!(
         stepped[1].1 > worlds,
@@ -524,6 +525,88 @@ async fn a_restarted_coordinator_resumes_the_batch() {
     assert_one_row_per_combination(&c, 3 * 32).await;
     let batches = c.scalar("SELECT COUNT(*) FROM batches").await;
     assert_eq!(batches, 1);
+    for (t, h) in workers {
+        t.cancel();
+        let _ = tokio::time::timeout(Duration::from_secs(5), h).await;
+    }
+    c.stop().await;
+}
+
+/// A scene per lease (the default sizing) makes leases long: a coordinator restarted while
+/// workers hold whole scenes still ends with every combination stored once, the in-process
+/// bits, and the in-process worlds (each scene's one lease counted once).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_with_whole_scene_leases_in_flight_loses_and_duplicates_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let db = dir.path().join("long.db");
+    let cfg = || Config {
+        shard_size: None,
+        ..config(1)
+    };
+    let c = RunningCoordinator::start(&db, cfg(), loopback()).await;
+    let addr = c.addr;
+    let workers: Vec<_> = (0..2)
+        .map(|i| start_worker(addr, &format!("w{i}"), 1, dir.path()))
+        .collect();
+    let mut client = c.client().await;
+    let starts = [10, 60, 110];
+    let agents = 6;
+    let batch = submit(
+        &mut client,
+        request(POLICY, &starts, agents, "long-restart"),
+    )
+    .await;
+    let t0 = Instant::now();
+    while c
+        .scalar("SELECT COUNT(*) FROM shards WHERE status = 'leased'")
+        .await
+        == 0
+    {
+        assert!(t0.elapsed() < Duration::from_secs(20), "nothing leased");
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    drop(client);
+    c.stop().await;
+    let (shards, in_flight) = {
+        let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+            .await
+            .expect("db");
+        let count = |sql: &'static str| {
+            let pool = pool.clone();
+            async move {
+                sqlx::query_scalar::<_, i64>(sql)
+                    .fetch_one(&pool)
+                    .await
+                    .expect(sql)
+            }
+        };
+        let out = (
+            count("SELECT COUNT(*) FROM shards").await,
+            count("SELECT COUNT(*) FROM shards WHERE status = 'leased'").await,
+        );
+        pool.close().await;
+        out
+    };
+    assert_eq!(shards, starts.len() as i64, "a scene per shard");
+    assert!(in_flight > 0, "the restart found no lease in flight");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let c = RunningCoordinator::start(&db, cfg(), addr).await;
+    let mut client = c.client().await;
+    let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
+    assert_matches_in_process(
+        &mut client,
+        &b,
+        &starts,
+        agents as usize,
+        &ScriptedEgo::Replay,
+    )
+    .await;
+    assert_one_row_per_combination(&c, (starts.len() << agents) as i64).await;
+    let progress = b.batch.and_then(|s| s.progress).expect("progress");
+    assert_eq!(
+        progress.worlds_stepped,
+        in_process_worlds(&starts, agents as usize)
+    );
     for (t, h) in workers {
         t.cancel();
         let _ = tokio::time::timeout(Duration::from_secs(5), h).await;
