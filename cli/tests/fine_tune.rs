@@ -5,6 +5,11 @@
 //! CPU-independent by construction, so the default path agreeing with them here is the argument
 //! that a Xeon (AVX-512) and an AMD EPYC (AVX2) publish the same child. The runs are tiny (two
 //! iterations of a batch of 2 over 3 steps): the bits, not the learning, are under test.
+//!
+//! The same for the cycle's child version, whose default-path run is pinned in the normal suite
+//! (`cycle_tests` in `cli/src/main.rs`): with every forced choice it is a minute or more of
+//! reference kernels, so it is ignored, run with
+//! `cargo test -p drfsearch --test fine_tune -- --ignored`.
 
 use std::path::Path;
 use std::process::Command;
@@ -110,6 +115,38 @@ fn seeded_fine_tunes_give_the_pinned_weights_with_every_thread_count_and_kernel_
             sha, pinned,
             "{preset}, {threads} threads, {k} kernels: weights differ from the pinned ones \
              (all: {got:?})"
+        );
+    }
+}
+
+/// The child version `cycle_tests` in `cli/src/main.rs` pins for its small cycle.
+const PINNED_CHILD: &str = "il-fff7e84500901f5a";
+
+#[test]
+#[ignore = "a minute or more per kernel choice: cargo test -p drfsearch --test fine_tune -- --ignored"]
+fn the_small_cycle_publishes_the_pinned_child_with_every_forced_kernel_choice() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for k in &kernel_choices()[1..] {
+        let out = dir.path().join(k);
+        let run = Command::new(env!("CARGO_BIN_EXE_drfsearch"))
+            .arg("cycle")
+            .arg("--out")
+            .arg(&out)
+            .args(["--synth-scenes", "4", "--scenes", "0-1", "--starts", "10"])
+            .args(["--sample-starts", "10", "--agents", "3"])
+            .args(["--train-iterations", "6"])
+            .arg("--json")
+            .env("DRFSEARCH_KERNELS", k)
+            .env("DRFSEARCH_LOG", "warn")
+            .output()
+            .expect("run drfsearch cycle");
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(run.status.success(), "drfsearch cycle with {k}: {stderr}");
+        let table = std::fs::read(out.join("table2.json")).expect("table2.json");
+        let table: serde_json::Value = serde_json::from_slice(&table).expect("JSON");
+        assert_eq!(
+            table["round"]["child_version"], PINNED_CHILD,
+            "{k} kernels: the cycle published another child"
         );
     }
 }
