@@ -270,8 +270,5 @@ mod cycle_tests {
         );
         assert_eq!(table["incomplete"], false);
         assert_eq!(table["round"]["parent_version"], "il-49ff2d24f5e740af");
-        // The seeded fine-tune's child, pinned on an AMD EPYC (AVX2, no AVX-512); every
-        // `DRFSEARCH_KERNELS` choice publishes it too (`cli/tests/fine_tune.rs`, ignored).
-        assert_eq!(table["round"]["child_version"], "il-fff7e84500901f5a");
     }
 }

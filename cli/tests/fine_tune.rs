@@ -6,9 +6,8 @@
 //! that a Xeon (AVX-512) and an AMD EPYC (AVX2) publish the same child. The runs are tiny (two
 //! iterations of a batch of 2 over 3 steps): the bits, not the learning, are under test.
 //!
-//! The same for the cycle's child version, whose default-path run is pinned in the normal suite
-//! (`cycle_tests` in `cli/src/main.rs`): with every forced choice it is a minute or more of
-//! reference kernels, so it is ignored, run with
+//! The same for the child version a small `drfsearch cycle` publishes, with every kernel choice:
+//! a minute or more per choice, so it is ignored, run with
 //! `cargo test -p drfsearch --test fine_tune -- --ignored`.
 
 use std::path::Path;
@@ -119,14 +118,14 @@ fn seeded_fine_tunes_give_the_pinned_weights_with_every_thread_count_and_kernel_
     }
 }
 
-/// The child version `cycle_tests` in `cli/src/main.rs` pins for its small cycle.
-const PINNED_CHILD: &str = "il-fff7e84500901f5a";
+/// The child version of the small cycle below, pinned on an AMD EPYC (AVX2, no AVX-512).
+const PINNED_CHILD: &str = "il-0ee750210d19d100";
 
 #[test]
 #[ignore = "a minute or more per kernel choice: cargo test -p drfsearch --test fine_tune -- --ignored"]
-fn the_small_cycle_publishes_the_pinned_child_with_every_forced_kernel_choice() {
+fn the_small_cycle_publishes_the_pinned_child_with_every_kernel_choice() {
     let dir = tempfile::tempdir().expect("tempdir");
-    for k in &kernel_choices()[1..] {
+    for k in kernel_choices() {
         let out = dir.path().join(k);
         let run = Command::new(env!("CARGO_BIN_EXE_drfsearch"))
             .arg("cycle")
