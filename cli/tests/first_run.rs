@@ -126,8 +126,8 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
     assert!(dir.path().join("drfsearch-synth.zarr/.zgroup").is_file());
 }
 
-/// A path that is not a dataset fails at once, naming the flag and what was expected, and
-/// leaves nothing behind.
+/// A path that is not a dataset, and cycle settings that cannot run, fail at once, naming the
+/// flag and what was expected, and leave nothing behind.
 #[test]
 fn a_wrong_dataset_fails_before_any_work() {
     let (dir, exe) = fresh_folder();
@@ -145,6 +145,26 @@ fn a_wrong_dataset_fails_before_any_work() {
             "{args:?}: {stderr}"
         );
         assert!(!stderr.contains("Not a directory"), "{stderr}");
+    }
+    // Cycle settings that cannot run: the flag named, nothing written.
+    for (args, says) in [
+        (
+            &["cycle", "--scenes", "0-1", "--validation-fraction", "1"][..],
+            "--validation-fraction 1 holds out all 2 distinct scenes searched",
+        ),
+        (
+            &["cycle", "--validation-fraction", "1.5"],
+            "invalid value '1.5' for '--validation-fraction <VALIDATION_FRACTION>'",
+        ),
+        (
+            &["cycle", "--generations", "0"],
+            "invalid value '0' for '--generations <GENERATIONS>'",
+        ),
+    ] {
+        let out = run(&exe, args);
+        let (_, stderr) = text(&out);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
     }
     let out = run(&exe, &["up", "--submit", "--data", "missing.zarr"]);
     let (_, stderr) = text(&out);

@@ -292,7 +292,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             for g in 1..=a.generations {
                 let mut split = Phases::default();
                 match rounds.last() {
-                    None => split.0.push(("search", phases.0.last().map_or(Duration::ZERO, |p| p.1))),
+                    None => split
+                        .0
+                        .push(("search", phases.0.last().map_or(Duration::ZERO, |p| p.1))),
                     Some(previous) => {
                         let t = Instant::now();
                         eprintln!("== generation {g}: the search of {parent}'s training windows");

@@ -231,7 +231,12 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
             "McNemar p",
         ]);
         for d in &c.columns {
-            let i = paired_difference(d.a_only as usize, d.b_only as usize, c.paired as usize, 0.95);
+            let i = paired_difference(
+                d.a_only as usize,
+                d.b_only as usize,
+                c.paired as usize,
+                0.95,
+            );
             cmp.add_row(vec![
                 d.column.clone(),
                 rate(column(a, &d.column), a.scenarios),
@@ -376,6 +381,9 @@ pub fn run_rounds(a: RoundsArgs) -> anyhow::Result<()> {
                         "status": pb::RoundStatus::try_from(r.status)
                             .map(|s| s.as_str_name()).unwrap_or("unknown"),
                         "parent_version": r.parent_version, "child_version": r.child_version,
+                        "control_version": r.control_version,
+                        "held_out_windows": r.held_out_windows,
+                        "control_search_batch_id": r.control_search_batch_id,
                         "generation": r.generation, "jobs": r.jobs, "accepted": r.accepted,
                         "rejected": r.rejected, "attempts": r.attempts,
                         "last_error": r.last_error,
@@ -392,6 +400,7 @@ pub fn run_rounds(a: RoundsArgs) -> anyhow::Result<()> {
             "status",
             "parent",
             "child",
+            "control",
             "gen",
             "jobs",
             "accepted",
@@ -411,6 +420,7 @@ pub fn run_rounds(a: RoundsArgs) -> anyhow::Result<()> {
                     .unwrap_or_default(),
                 r.parent_version.clone(),
                 r.child_version.clone(),
+                r.control_version.clone(),
                 r.generation.to_string(),
                 r.jobs.to_string(),
                 r.accepted.to_string(),

@@ -1685,7 +1685,11 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
     .await
     .expect("picks");
     assert_eq!(picked, 2, "held-out windows are searched");
-    assert_eq!(h.count("augmentation_jobs").await, 2, "the training scenes' jobs only");
+    assert_eq!(
+        h.count("augmentation_jobs").await,
+        2,
+        "the training scenes' jobs only"
+    );
 
     // Whatever writes it, a held-out scene never becomes an augmentation job...
     let err = sqlx::query(

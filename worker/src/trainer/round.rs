@@ -216,15 +216,22 @@ pub fn round_settings(
         s.train.augmented_fraction = f;
     }
     if let Some(r) = ft.ramp_iterations {
-        return Err(TrainerError::BadRound(format!(
-            "cycle.fine_tuning.ramp_iterations: {r}: this trainer fine-tunes without a ramp"
-        )));
+        if r > s.train.iterations {
+            return Err(TrainerError::BadRound(format!(
+                "cycle.fine_tuning.ramp_iterations: {r} is longer than the run's {} iterations",
+                s.train.iterations
+            )));
+        }
+        s.train.augmented_ramp = r;
     }
     match pb::FineTuningMode::try_from(ft.mode) {
         Ok(pb::FineTuningMode::Unspecified | pb::FineTuningMode::Demonstrations) => {}
         Ok(pb::FineTuningMode::Dagger) => {
+            // The library's DAgger mode (`AugmentationMode::Dagger`) needs the round's critical
+            // scenarios as `CriticalData`; rounds build replayed demonstrations only.
             return Err(TrainerError::BadRound(
-                "cycle.fine_tuning.mode: this trainer fine-tunes on replayed demonstrations only"
+                "cycle.fine_tuning.mode: rounds fine-tune on replayed demonstrations only \
+                 (DAgger runs through `drfsearch train --dagger`)"
                     .into(),
             ));
         }
@@ -329,4 +336,64 @@ pub fn fine_tune(
     let ck = read_checkpoint(&dir)
         .map_err(|e| TrainerError::Training(format!("verifying {}: {e}", dir.display())))?;
     Ok((ck, started.elapsed()))
+}
+
+#[cfg(test)]
+mod tests {
+    use drfsearch_sim::augment::BehaviourSet;
+    use drfsearch_sim::synth::{SynthConfig, generate};
+    use drfsearch_sim::zarr::{WriteOptions, write_dataset};
+
+    use super::*;
+    use crate::policy::TrainConfig;
+
+    /// The trainer's own data never holds a window of a held-out scene: the round's held-out
+    /// scenes of this dataset go, every other scene's windows stay, and a held-out scene of
+    /// another dataset leaves this one alone.
+    #[test]
+    fn held_out_scenes_are_left_out_of_the_trainers_own_data() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("d.zarr");
+        let contents = generate(&SynthConfig {
+            num_scenes: 3,
+            seed: 5,
+            ..Default::default()
+        })
+        .expect("synthetic scenes");
+        write_dataset(&path, &contents, &WriteOptions::default()).expect("write");
+        let settings = TrainerSettings {
+            data: vec![path.clone()],
+            behaviour: BehaviourSet::builtin()
+                .get("assertive-when-followed")
+                .expect("behaviour"),
+            require_rule: false,
+            train: TrainConfig::default(),
+            stride: 20,
+        };
+        let scenes_of = |held: &[pb::HeldOutScene]| {
+            let (data, prints) = training_data(&settings, &[], held).expect("training data");
+            assert_eq!(prints.len(), 1);
+            data.windows
+                .iter()
+                .map(|w| w.scene_index)
+                .collect::<BTreeSet<_>>()
+        };
+        let all = scenes_of(&[]);
+        assert_eq!(all.len(), 3, "{all:?}");
+        let held = |dataset: &Path, scene: u32| pb::HeldOutScene {
+            dataset_path: dataset.to_string_lossy().into_owned(),
+            scene_index: scene,
+        };
+        // The coordinator names the dataset by its canonical path.
+        let canonical = std::fs::canonicalize(&path).expect("canonical");
+        let kept = scenes_of(&[held(canonical.as_path(), 1)]);
+        assert_eq!(
+            kept,
+            all.iter()
+                .copied()
+                .filter(|s| *s != 1)
+                .collect::<BTreeSet<_>>()
+        );
+        assert_eq!(scenes_of(&[held(Path::new("/elsewhere/d.zarr"), 1)]), all);
+    }
 }
