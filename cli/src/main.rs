@@ -249,25 +249,31 @@ mod cycle_tests {
             serde_json::from_slice(&std::fs::read(out.join("table2.json")).expect("table"))
                 .expect("JSON");
         let rows = table["rows"].as_array().expect("rows");
-        let kinds: Vec<(&str, &str, u64)> = rows
+        let kinds: Vec<(&str, &str, &str, u64)> = rows
             .iter()
             .map(|r| {
                 (
+                    r["windows"].as_str().unwrap_or_default(),
                     r["scenario"].as_str().unwrap_or_default(),
                     r["policy"].as_str().unwrap_or_default(),
                     r["scenarios"].as_u64().unwrap_or_default(),
                 )
             })
             .collect();
-        assert_eq!(
-            kinds,
-            [
-                ("log-replay", "parent", 3),
-                ("log-replay", "child", 3),
-                ("critical", "parent", 3),
-                ("critical", "child", 3),
-            ]
-        );
+        // One of the three scenes is held out: parent, control and child on its window in
+        // all three scenario kinds, then the in-sample rows on the two training windows.
+        let mut want = Vec::new();
+        for scenario in ["log-replay", "critical", "own-critical"] {
+            for policy in ["parent", "control", "child"] {
+                want.push(("held-out", scenario, policy, 1));
+            }
+        }
+        for scenario in ["log-replay", "critical"] {
+            for policy in ["parent", "control", "child"] {
+                want.push(("in-sample", scenario, policy, 2));
+            }
+        }
+        assert_eq!(kinds, want);
         assert_eq!(table["incomplete"], false);
         assert_eq!(table["round"]["parent_version"], "il-49ff2d24f5e740af");
     }

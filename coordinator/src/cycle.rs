@@ -148,8 +148,9 @@ pub fn held_out_count(scenes: usize, fraction: f64) -> usize {
 }
 
 /// The `round(fraction * n)` scenes (at least one when the fraction is above 0) with the lowest
-/// SHA-256 of (seed, dataset path, scene index): the same scenes for the same seed whatever
-/// their order or the other scenes of the batch.
+/// SHA-256 of (seed, dataset file name, scene index): the same scenes for the same seed whatever
+/// their order, the other scenes of the batch or the folder the dataset sits in (a full path
+/// would give another split, and so another child, in every temporary directory).
 fn seeded_share(
     scenes: &BTreeSet<(Option<String>, u64)>,
     fraction: f64,
@@ -163,7 +164,13 @@ fn seeded_share(
         .iter()
         .map(|s| {
             let mut bytes = seed.to_le_bytes().to_vec();
-            bytes.extend_from_slice(s.0.as_deref().unwrap_or("").as_bytes());
+            let name = s.0.as_deref().map_or("", |p| {
+                std::path::Path::new(p)
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or(p)
+            });
+            bytes.extend_from_slice(name.as_bytes());
             bytes.push(0);
             bytes.extend_from_slice(&s.1.to_le_bytes());
             (sha256_hex(&bytes), s)
@@ -395,6 +402,17 @@ mod tests {
         )
         .expect("valid");
         assert_ne!(other, flags, "another seed, other scenes");
+        // The same dataset in another folder (another machine, another temporary directory)
+        // is split the same way.
+        let moved: Vec<NewScene> = scenes
+            .iter()
+            .map(|s| scene(Some("/elsewhere/x/a.zarr"), s.scene_index, s.start_frame))
+            .collect();
+        assert_eq!(
+            split(&cycle, &moved).expect("valid"),
+            flags,
+            "path-independent"
+        );
         // A named validation dataset holds out all its scenes and none of the others.
         let mut mixed = scenes.clone();
         mixed.push(scene(Some("/d/val.zarr"), 0, 10));
