@@ -11,7 +11,7 @@ use super::lease::template;
 use super::work::WorkApi;
 use crate::error::{Error, Result};
 use crate::ids::{JobId, PolicyVersion, RoundId, WorkerId};
-use crate::store::rounds::{Arm, JobOutcome, Reported, RoundLease, RoundStatus};
+use crate::store::rounds::{Arm, JobOutcome, Published, Reported, RoundLease, RoundStatus};
 use crate::store::workers::Role;
 
 fn worker_id(s: &str) -> Result<WorkerId> {
@@ -328,8 +328,10 @@ impl WorkApi {
                         &worker,
                         &id,
                         r.attempt,
-                        &child,
-                        control.as_ref(),
+                        Published {
+                            child: &child,
+                            control: control.as_ref(),
+                        },
                         &outcomes,
                         now,
                     )

@@ -292,8 +292,10 @@ async fn populate(path: &Path) -> Ids {
             &trainer,
             &first.id,
             first.attempt,
-            &child,
-            None,
+            super::rounds::Published {
+                child: &child,
+                control: None,
+            },
             &outcomes,
             NOW,
         )

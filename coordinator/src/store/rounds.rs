@@ -172,6 +172,13 @@ pub struct RoundRow {
     pub updated_ms: i64,
 }
 
+/// What a round published: its child and, when the round trained one, its control.
+#[derive(Debug, Clone, Copy)]
+pub struct Published<'a> {
+    pub child: &'a PolicyVersion,
+    pub control: Option<&'a PolicyVersion>,
+}
+
 /// One job's outcome as the trainer reported it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct JobOutcome {
@@ -456,12 +463,12 @@ impl Store {
         worker: &WorkerId,
         round: &RoundId,
         attempt: u32,
-        child: &PolicyVersion,
-        control: Option<&PolicyVersion>,
+        published: Published<'_>,
         outcomes: &[JobOutcome],
         now: i64,
     ) -> Result<Reported> {
         const OP: &str = "completing a training round";
+        let Published { child, control } = published;
         let mut tx = self.write().await?;
         if !holds(&mut tx, worker, round, attempt).await? {
             return Ok(Reported::Stale);
