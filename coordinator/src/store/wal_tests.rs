@@ -1,12 +1,12 @@
 //! The WAL stays bounded while a reader never lets go: two connections take turns holding read
 //! snapshots, each opened before the other closes (a dashboard refreshing, Datasette serving
-//! two users), while shards of results are written and a checkpoint pass runs every 50 ms.
+//! two users), while shards of results are written with a checkpoint pass after every 8 shards.
 //! Passive checkpoints alone cannot reset the WAL under such a reader (the control arm shows
 //! it growing past the bound); with truncation past the threshold it stays below
 //! `threshold + 4 MiB` (one pass's writes here are well under 4 MiB).
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
@@ -20,8 +20,8 @@ use crate::store::workers::Role;
 const NOW: i64 = 1_000_000;
 
 /// Writes `scenes` scenes of 2^10 results each with readers overlapping all along and a
-/// checkpoint pass (truncating above `threshold`) every 50 ms; returns the largest WAL size
-/// seen after a pass.
+/// checkpoint pass (truncating above `threshold`) after every 8 shards; returns the largest
+/// WAL size a pass found.
 async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("wal.db");
@@ -73,17 +73,10 @@ async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
             reads
         }
     });
-    let peak = Arc::new(AtomicU64::new(0));
-    let checkpointer = tokio::spawn({
-        let (stop, store, peak) = (stop.clone(), store.clone(), peak.clone());
-        async move {
-            while !stop.load(Ordering::Relaxed) {
-                let p = store.checkpoint(threshold).await.expect("checkpoint");
-                peak.fetch_max(p.wal_bytes, Ordering::Relaxed);
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-        }
-    });
+    // A checkpoint pass after every lease's shards: what a pass has to absorb is fixed by
+    // the writes (8 shards of 256 results), not by how the scheduler spaces a timer on a
+    // loaded machine.
+    let mut peak = 0;
     loop {
         let leases = store
             .lease_shards(&worker, 8, NOW, 60_000)
@@ -95,9 +88,10 @@ async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
         for l in &leases {
             complete(&store, &worker, l).await;
         }
+        let p = store.checkpoint(threshold).await.expect("checkpoint");
+        peak = peak.max(p.wal_bytes);
     }
     stop.store(true, Ordering::Relaxed);
-    checkpointer.await.expect("checkpointer");
     let reads = reader.await.expect("reader");
     assert!(reads > 10, "the reader kept reading ({reads} snapshots)");
     let stored: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM combination_results")
@@ -107,7 +101,7 @@ async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
     assert_eq!(stored, (scenes << 10) as i64);
     readers.close().await;
     store.close().await;
-    peak.load(Ordering::Relaxed)
+    peak
 }
 
 /// The light run: about 20 000 results and a 2 MiB threshold.
