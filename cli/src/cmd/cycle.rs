@@ -7,10 +7,12 @@
 //!    augmentation job;
 //!    a seeded share of the scenes (`--validation-fraction`, by scene) is held out: searched,
 //!    never trained on;
-//! 3. when the batch completes the jobs form a training round: the trainer replays them with
-//!    the DRF-controlled ego, fine-tunes the base on the data plus the accepted demonstrations
-//!    and publishes the child, and beside it a control (the same parent, iterations and seed
-//!    without the critical data);
+//! 3. when the batch completes the jobs form a training round: the trainer fine-tunes the base
+//!    on the data plus the critical scenarios and publishes the child, and beside it a control
+//!    (the same parent, iterations and seed without the critical data). By default
+//!    (`--fine-tuning dagger`) the policy drives each critical scenario in its critical traffic
+//!    with the DRF-controlled ego, queried from every state it reaches, as the expert; with
+//!    `--fine-tuning demonstrations` it trains on the DRF ego's replayed unrolls instead;
 //! 4. the coordinator re-validates child, control and parent on the held-out windows (the
 //!    parent's critical combinations re-unrolled, log replays, each policy's own search) and on
 //!    the round's in-sample windows, and searches the child's training windows, whose critical
@@ -110,6 +112,11 @@ pub struct Args {
     pub validation_fraction: f64,
     #[arg(long, default_value_t = 7, env = "DRFSEARCH_VALIDATION_SEED")]
     pub validation_seed: u64,
+    /// How the child trains on the critical scenarios: `dagger` (the policy drives them in
+    /// their critical traffic, the DRF-controlled ego queried from every state it reaches gives
+    /// the targets) or `demonstrations` (the DRF ego's unrolls, replayed like the logs).
+    #[arg(long, default_value = "dagger", value_parser = fine_tuning_mode, env = "DRFSEARCH_FINE_TUNING")]
+    pub fine_tuning: pb::FineTuningMode,
     /// Train no control arm (by default each round also fine-tunes the parent with the same
     /// iterations and seed without the critical data, and Table 2 compares the child with it).
     #[arg(long, env = "DRFSEARCH_NO_CONTROL")]
@@ -303,7 +310,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     }
                 }
                 let t = Instant::now();
-                eprintln!("== generation {g}: waiting for the training round retraining {parent}");
+                eprintln!(
+                    "== generation {g}: waiting for the training round retraining {parent} \
+                     ({})",
+                    fine_tuning_label(a.fine_tuning)
+                );
                 let round = wait_round(&mut client, &parent, &signal).await?;
                 split.done("fine-tuning", t);
                 let t = Instant::now();
@@ -430,8 +441,31 @@ fn search_request(
             validation_seed: a.validation_seed,
             control: !a.no_control,
             generations: Some(a.generations),
+            fine_tuning: Some(pb::FineTuning {
+                mode: a.fine_tuning.into(),
+                ..Default::default()
+            }),
             ..Default::default()
         }),
+    }
+}
+
+/// `--fine-tuning`: `dagger` or `demonstrations`.
+fn fine_tuning_mode(s: &str) -> Result<pb::FineTuningMode, String> {
+    match s {
+        "dagger" => Ok(pb::FineTuningMode::Dagger),
+        "demonstrations" => Ok(pb::FineTuningMode::Demonstrations),
+        other => Err(format!(
+            "unknown fine-tuning mode `{other}`: expected `dagger` or `demonstrations`"
+        )),
+    }
+}
+
+/// How the progress lines name a fine-tuning mode.
+fn fine_tuning_label(mode: pb::FineTuningMode) -> &'static str {
+    match mode {
+        pb::FineTuningMode::Demonstrations => "fine-tuning on replayed DRF demonstrations",
+        _ => "DAgger fine-tuning in the critical traffic, the DRF ego as the expert",
     }
 }
 

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use drfsearch_worker::policy::TrainConfig;
+use drfsearch_worker::policy::train::AugmentationMode;
 use drfsearch_worker::trainer::{TrainerConfig, TrainerEvent, TrainerSettings};
 
 use crate::cmd::augment::behaviour_set;
@@ -148,9 +149,18 @@ pub fn print_event(e: TrainerEvent) {
         } => {
             eprintln!("round {round_id} (attempt {attempt}): {jobs} critical scenarios of {parent}")
         }
-        TrainerEvent::Demonstrations { accepted, rejected } => {
-            eprintln!("  demonstrations: {accepted} accepted, {rejected} rejected")
-        }
+        TrainerEvent::Demonstrations {
+            mode,
+            accepted,
+            rejected,
+        } => match mode {
+            AugmentationMode::Dagger => {
+                eprintln!("  DAgger critical windows: {accepted} accepted, {rejected} rejected")
+            }
+            AugmentationMode::Demonstrations => {
+                eprintln!("  demonstrations: {accepted} accepted, {rejected} rejected")
+            }
+        },
         TrainerEvent::Iteration {
             iteration,
             of,
@@ -167,7 +177,7 @@ pub fn print_event(e: TrainerEvent) {
             timings,
             batch_ids,
         } => eprintln!(
-            "round {round_id} published {child}{} (demonstrations {:.1} s, fine-tuning {:.1} s{}, \
+            "round {round_id} published {child}{} (critical data {:.1} s, fine-tuning {:.1} s{}, \
              publishing {:.2} s); {} re-validation batches",
             control
                 .as_ref()

@@ -36,6 +36,7 @@ use tracing::{Instrument, info, info_span, warn};
 
 use crate::policy::TrainConfig;
 use crate::policy::publish::{CheckpointPolicy, Published, publish_round};
+use crate::policy::train::AugmentationMode;
 use crate::service::policy_cache::PolicyCache;
 use crate::service::retry;
 use crate::service::task::PolicyRef;
@@ -129,7 +130,10 @@ pub enum TrainerEvent {
         jobs: usize,
         parent: String,
     },
+    /// The round's critical data is ready: replayed demonstrations written, or DAgger's
+    /// critical windows cut.
     Demonstrations {
+        mode: AugmentationMode,
         accepted: usize,
         rejected: usize,
     },
@@ -478,18 +482,34 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             .map_err(|e| TrainerError::Setup(format!("{}: {e}", dir.display())))?;
         let settings = round::round_settings(&self.config.settings, round.cycle.as_ref())?;
         let wants_control = round.cycle.as_ref().is_some_and(|c| c.control);
-        let (round, dir, demos) = {
+        let dagger = settings.train.augmentation_mode == AugmentationMode::Dagger;
+        let (round, dir, prepared) = {
             let (behaviour, rule) = (settings.behaviour.clone(), settings.require_rule);
             tokio::task::spawn_blocking(move || {
-                let d = round::build_demonstrations(&round, &behaviour, rule, &dir);
-                (round, dir, d)
+                let p = if dagger {
+                    round::critical_windows(&round, &behaviour).map(|c| Prepared {
+                        outcomes: c.outcomes,
+                        augmented: Vec::new(),
+                        critical: c.data,
+                        elapsed: c.elapsed,
+                    })
+                } else {
+                    round::build_demonstrations(&round, &behaviour, rule, &dir).map(|d| Prepared {
+                        outcomes: d.outcomes,
+                        augmented: d.datasets,
+                        critical: None,
+                        elapsed: d.elapsed,
+                    })
+                };
+                (round, dir, p)
             })
             .await
-            .map_err(|e| TrainerError::Augment(format!("demonstration task: {e}")))?
+            .map_err(|e| TrainerError::Augment(format!("critical data task: {e}")))?
         };
-        let demos = demos?;
+        let demos = prepared?;
         let accepted = demos.outcomes.iter().filter(|o| o.accepted).count();
         (self.on_event)(TrainerEvent::Demonstrations {
+            mode: settings.train.augmentation_mode,
             accepted,
             rejected: demos.outcomes.len() - accepted,
         });
@@ -539,7 +559,8 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             let job = round::FineTuneJob {
                 settings: settings.clone(),
                 parent_dir: parent_dir.clone(),
-                augmented: demos.datasets.clone(),
+                augmented: demos.augmented.clone(),
+                critical: demos.critical.clone(),
                 out: dir.join("train"),
             };
             let (ck, elapsed) = self.fine_tune(job, &round, stop).await?;
@@ -553,6 +574,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                 settings: round::control_settings(&settings),
                 parent_dir,
                 augmented: Vec::new(),
+                critical: None,
                 out: dir.join("control"),
             };
             let (ck, elapsed) = self.fine_tune(job, &round, stop).await?;
@@ -626,6 +648,16 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         };
         Ok((version, started.elapsed()))
     }
+}
+
+/// A round's critical data, in either mode, with every job's outcome.
+struct Prepared {
+    outcomes: Vec<Outcome>,
+    /// Replayed demonstrations: the written datasets.
+    augmented: Vec<PathBuf>,
+    /// DAgger: the critical windows.
+    critical: Option<crate::policy::dagger::CriticalData>,
+    elapsed: std::time::Duration,
 }
 
 /// What a trained round reports.

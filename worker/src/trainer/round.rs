@@ -1,11 +1,16 @@
-//! One training round's CPU work, off the async runtime: the round's demonstrations (each
-//! critical scenario replayed with the DRF-controlled ego, checked, written as Lyft-format
-//! scenes with provenance) and the parent fine-tuned on its training data plus them.
+//! One training round's CPU work, off the async runtime: the round's critical data and the
+//! parent fine-tuned on its training data plus them. The critical data takes one of two forms
+//! (the round's `cycle.fine_tuning.mode`, else the trainer's own setting):
+//! - DAgger ([`critical_windows`]): each job's window, its DRF agents under the pick's
+//!   combination, is driven by the policy during fine-tuning with the DRF-controlled ego queried
+//!   from every state it reaches ([`crate::policy::dagger`]);
+//! - replayed demonstrations ([`build_demonstrations`]): each critical scenario replayed with
+//!   the DRF-controlled ego, checked, written as Lyft-format scenes with provenance.
 //!
-//! Demonstrations unroll the window the lease carries (exactly what the search unrolled); only
-//! writing them needs the source dataset, for the logged history frames before the window. A
-//! job whose scene came inline (no dataset on this side) is therefore rejected with that reason
-//! rather than failing the round.
+//! Both use the window the lease carries (exactly what the search unrolled). Writing a
+//! demonstration also needs the source dataset, for the logged history frames before the
+//! window, so a demonstration of a scene that came inline is rejected with that reason rather
+//! than failing the round; a DAgger window needs the look-ahead frames after it instead.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -14,8 +19,8 @@ use std::time::{Duration, Instant};
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::TrackId;
 use drfsearch_sim::augment::{
-    AugmentConfig, CriticalPick, Demonstration, DrfEgo, NamedBehaviour, ResolvedPick, demonstrate,
-    write_demonstrations,
+    AugmentConfig, CriticalPick, CriticalWindow, Demonstration, DrfEgo, NamedBehaviour,
+    ResolvedPick, demonstrate, write_demonstrations,
 };
 use drfsearch_sim::drf::{BinaryPalette, DrfParams};
 use drfsearch_sim::metrics::MetricsConfig;
@@ -25,10 +30,11 @@ use drfsearch_sim::zarr::ZarrDataset;
 use tokio_util::sync::CancellationToken;
 
 use super::{TrainerError, TrainerSettings};
-use crate::policy::checkpoint::DatasetFingerprint;
+use crate::policy::checkpoint::{self, DatasetFingerprint};
+use crate::policy::dagger::{CriticalData, LOOKAHEAD};
 use crate::policy::publish::{CheckpointPolicy, read_checkpoint};
 use crate::policy::run::{self, final_dir};
-use crate::policy::train::TrainingData;
+use crate::policy::train::{AugmentationMode, TrainingData};
 use crate::policy::{Device, Trainer};
 
 /// One job's outcome, as CompleteTrainingRound reports it.
@@ -183,6 +189,78 @@ pub fn build_demonstrations(
     })
 }
 
+/// A round's critical windows for DAgger, with `behaviour` as the expert.
+#[derive(Debug)]
+pub struct CriticalWindows {
+    pub outcomes: Vec<Outcome>,
+    /// The accepted windows, in the round's job order; `None` when no job was accepted.
+    pub data: Option<CriticalData>,
+    pub elapsed: Duration,
+}
+
+/// Every job of `round` as a DAgger critical window: the lease's window (what the search
+/// unrolled), its DRF agents with the pick's combination under the search's palette. A window
+/// that keeps fewer than [`LOOKAHEAD`] frames after its steps is rejected with that reason (the
+/// expert is queried from its last state). The datasets the windows came from are fingerprinted
+/// for the manifest. Blocking.
+pub fn critical_windows(
+    round: &pb::TrainingRound,
+    behaviour: &NamedBehaviour,
+) -> Result<CriticalWindows, TrainerError> {
+    let started = Instant::now();
+    DrfEgo::new(behaviour.clone())
+        .map_err(|e| TrainerError::Setup(format!("behaviour `{}`: {e}", behaviour.name)))?;
+    let mut outcomes = Vec::with_capacity(round.jobs.len());
+    let mut windows = Vec::new();
+    let mut sources = BTreeSet::new();
+    for job in &round.jobs {
+        let (pick, resolved, palette, _) = job_parts(job)?;
+        let future = resolved.scenario.future_len();
+        if future < LOOKAHEAD {
+            outcomes.push(Outcome {
+                job_id: job.job_id.clone(),
+                accepted: false,
+                rejection: Some(format!(
+                    "the window keeps {future} frames after its steps: fewer than the \
+                     {LOOKAHEAD} the DAgger expert looks ahead"
+                )),
+            });
+            continue;
+        }
+        if let Some(d) = &job.dataset {
+            sources.insert(d.dataset_path.clone());
+        }
+        windows.push(CriticalWindow::from_pick(&pick, resolved, &palette));
+        outcomes.push(Outcome {
+            job_id: job.job_id.clone(),
+            accepted: true,
+            rejection: None,
+        });
+    }
+    let data = if windows.is_empty() {
+        None
+    } else {
+        let mut datasets = Vec::with_capacity(sources.len());
+        for source in &sources {
+            let ds = ZarrDataset::open(source)
+                .map_err(|e| TrainerError::Augment(format!("source dataset {source}: {e}")))?;
+            let print = checkpoint::fingerprint_zarr(Path::new(source), ds.num_scenes())
+                .map_err(|e| TrainerError::Augment(format!("source dataset {source}: {e}")))?;
+            datasets.push(print);
+        }
+        Some(CriticalData {
+            windows,
+            expert: behaviour.clone(),
+            datasets,
+        })
+    };
+    Ok(CriticalWindows {
+        outcomes,
+        data,
+        elapsed: started.elapsed(),
+    })
+}
+
 /// One fine-tuning run of a round: the child (the trainer's data plus the demonstrations) or
 /// the control (the trainer's data alone).
 #[derive(Debug, Clone)]
@@ -190,8 +268,10 @@ pub struct FineTuneJob {
     pub settings: TrainerSettings,
     /// The parent checkpoint's folder.
     pub parent_dir: PathBuf,
-    /// Augmented datasets (the accepted demonstrations); none for a control.
+    /// Augmented datasets (the accepted demonstrations); none for a control or in DAgger mode.
     pub augmented: Vec<PathBuf>,
+    /// The critical windows (DAgger mode); none for a control.
+    pub critical: Option<CriticalData>,
     /// Where the run saves (`out/final` at the end).
     pub out: PathBuf,
 }
@@ -225,16 +305,11 @@ pub fn round_settings(
         s.train.augmented_ramp = r;
     }
     match pb::FineTuningMode::try_from(ft.mode) {
-        Ok(pb::FineTuningMode::Unspecified | pb::FineTuningMode::Demonstrations) => {}
-        Ok(pb::FineTuningMode::Dagger) => {
-            // The library's DAgger mode (`AugmentationMode::Dagger`) needs the round's critical
-            // scenarios as `CriticalData`; rounds build replayed demonstrations only.
-            return Err(TrainerError::BadRound(
-                "cycle.fine_tuning.mode: rounds fine-tune on replayed demonstrations only \
-                 (DAgger runs through `drfsearch train --dagger`)"
-                    .into(),
-            ));
+        Ok(pb::FineTuningMode::Unspecified) => {}
+        Ok(pb::FineTuningMode::Demonstrations) => {
+            s.train.augmentation_mode = AugmentationMode::Demonstrations;
         }
+        Ok(pb::FineTuningMode::Dagger) => s.train.augmentation_mode = AugmentationMode::Dagger,
         Err(_) => {
             return Err(TrainerError::BadRound(format!(
                 "cycle.fine_tuning.mode: unknown mode {}",
@@ -296,7 +371,8 @@ pub fn fine_tune(
 ) -> Result<(CheckpointPolicy, Duration), TrainerError> {
     let started = Instant::now();
     let cfg = job.settings.train.clone();
-    let (data, prints) = training_data(&job.settings, &job.augmented, held_out)?;
+    let (mut data, prints) = training_data(&job.settings, &job.augmented, held_out)?;
+    data.critical = job.critical.clone();
     if data
         .augmented
         .as_ref()
