@@ -4,7 +4,8 @@
 //! fine-tunes the base on the sample plus the demonstrations, publishes the child and completes
 //! the round; the coordinator's re-validation batches run and the cycle table has the parent's
 //! and the child's rows. And a trainer killed mid-round: the round is leased again after its
-//! deadline, the second trainer completes it, and exactly one child exists.
+//! deadline, the second trainer completes it, and exactly one child exists. And a round in DAgger
+//! mode: its child's manifest says so, and the same round trained twice gives the same weights.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -263,6 +264,76 @@ async fn a_batch_is_retrained_and_revalidated() {
     stop.cancel();
     t.await.expect("trainer task");
     c.stop().await;
+}
+
+/// On a fresh coordinator in `dir`: the sample windows searched against the base in a batch
+/// asking for DAgger fine-tuning, its round trained by a real trainer; returns the child's
+/// registry entry.
+async fn dagger_child(dir: &Path) -> pb::PolicyInfo {
+    let c = RunningCoordinator::start(
+        &dir.join("cycle.db"),
+        cycle_config(Duration::from_secs(30)),
+        loopback(),
+    )
+    .await;
+    let base = register_base(&c).await;
+    let mut client = c.client().await;
+    let workers: Vec<_> = (0..2)
+        .map(|i| start_worker(c.addr, &format!("s{i}"), 1, dir))
+        .collect();
+    let mut req = request(&base, &STARTS, AGENTS, "dagger");
+    req.cycle = Some(pb::CycleSettings {
+        fine_tuning: Some(pb::FineTuning {
+            mode: pb::FineTuningMode::Dagger.into(),
+            critical_fraction: Some(0.5),
+            ramp_iterations: Some(4),
+        }),
+        ..Default::default()
+    });
+    let batch = submit(&mut client, req).await;
+    wait_finished(&mut client, &batch, Duration::from_secs(120)).await;
+    stop_workers(workers).await;
+    let (stop, t) = trainer(&c, &dir.join("trainer"), 8);
+    let round = wait_round(&mut client, pb::RoundStatus::Done, Duration::from_secs(180)).await;
+    assert_eq!(round.parent_version, base);
+    stop.cancel();
+    t.await.expect("trainer task");
+    let child = client
+        .list_policies(pb::ListPoliciesRequest {})
+        .await
+        .expect("list")
+        .into_inner()
+        .policies
+        .into_iter()
+        .find(|p| p.version == round.child_version)
+        .expect("the child is registered");
+    c.stop().await;
+    child
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_dagger_round_records_its_mode_and_trains_the_same_weights_twice() {
+    let (a, b) = (
+        tempfile::tempdir().expect("tempdir"),
+        tempfile::tempdir().expect("tempdir"),
+    );
+    let first = dagger_child(a.path()).await;
+    let manifest: serde_json::Value = serde_json::from_str(&first.manifest_json).expect("manifest");
+    let aug = &manifest["augmentation"];
+    assert_eq!(aug["mode"], "dagger", "{manifest}");
+    assert_eq!(aug["fraction"], 0.5);
+    assert_eq!(aug["ramp"], 4);
+    assert_eq!(
+        aug["critical"]["windows"],
+        STARTS.len(),
+        "every pick is a critical window"
+    );
+    assert_eq!(aug["behaviour"], "assertive-when-followed");
+    assert_eq!(manifest["training"]["augmentation_mode"], "dagger");
+    // The same round on another coordinator, another trainer and folder: the same weights.
+    let second = dagger_child(b.path()).await;
+    assert_eq!(first.version, second.version);
+    assert_eq!(first.weights_sha256, second.weights_sha256);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
