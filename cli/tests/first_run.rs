@@ -66,6 +66,11 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
         "{stderr}"
     );
     assert!(stdout.contains("Table 2: "), "{stdout}");
+    assert!(
+        stderr.contains("(DAgger fine-tuning in the critical traffic, the DRF ego as the expert)")
+            && stderr.contains("DAgger critical windows: "),
+        "the cycle fine-tunes in DAgger mode by default and says so: {stderr}"
+    );
     let cycle = dir.path().join("out/cycle");
     let gif = std::fs::read(cycle.join("before-after.gif")).expect("the GIF");
     assert!(gif.starts_with(b"GIF89a"));
@@ -159,6 +164,11 @@ fn a_wrong_dataset_fails_before_any_work() {
         (
             &["cycle", "--generations", "0"],
             "invalid value '0' for '--generations <GENERATIONS>'",
+        ),
+        (
+            &["cycle", "--fine-tuning", "replay"],
+            "invalid value 'replay' for '--fine-tuning <FINE_TUNING>': unknown fine-tuning mode \
+             `replay`: expected `dagger` or `demonstrations`",
         ),
     ] {
         let out = run(&exe, args);
