@@ -118,8 +118,9 @@ fn seeded_fine_tunes_give_the_pinned_weights_with_every_thread_count_and_kernel_
     }
 }
 
-/// The child version of the small cycle below, pinned on an AMD EPYC (AVX2, no AVX-512).
-const PINNED_CHILD: &str = "il-0ee750210d19d100";
+/// The child version of the small cycle below (DAgger fine-tuning, the default), pinned on an
+/// AMD EPYC (AVX2, no AVX-512).
+const PINNED_CHILD: &str = "il-569daf8a4127b531";
 
 #[test]
 #[ignore = "a minute or more per kernel choice: cargo test -p drfsearch --test fine_tune -- --ignored"]
