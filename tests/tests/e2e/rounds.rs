@@ -1729,18 +1729,7 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
         .expect("publish the child");
     let err = h
         .work
-        .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.clone(),
-            round_id: round.round_id.clone(),
-            attempt: round.attempt,
-            outcome: Some(pb::complete_training_round_request::Outcome::Result(
-                pb::RoundResult {
-                    published_version: CHILD.into(),
-                    jobs: outcomes(&round),
-                    control_version: String::new(),
-                },
-            )),
-        })
+        .complete_training_round(child_result(&t, &round, ""))
         .await
         .expect_err("no control");
     assert_eq!(fields(&err), ["result.control_version"], "{err:?}");
@@ -1761,18 +1750,7 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
         .expect("publish the control");
     let done = h
         .work
-        .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.clone(),
-            round_id: round.round_id.clone(),
-            attempt: round.attempt,
-            outcome: Some(pb::complete_training_round_request::Outcome::Result(
-                pb::RoundResult {
-                    published_version: CHILD.into(),
-                    jobs: outcomes(&round),
-                    control_version: "il-control".into(),
-                },
-            )),
-        })
+        .complete_training_round(child_result(&t, &round, "il-control"))
         .await
         .expect("complete with the control")
         .into_inner();
@@ -1880,4 +1858,25 @@ async fn a_split_without_scenes_on_one_side_is_refused_and_writes_nothing() {
     assert_eq!(h.count("batches").await, 0);
     assert_eq!(h.count("scenes").await, 0);
     h.stop().await;
+}
+
+/// The trainer's report that `round` published `CHILD` and the control `control` (none when
+/// empty), every job accepted.
+fn child_result(
+    trainer: &str,
+    round: &pb::TrainingRound,
+    control: &str,
+) -> pb::CompleteTrainingRoundRequest {
+    pb::CompleteTrainingRoundRequest {
+        worker_id: trainer.to_string(),
+        round_id: round.round_id.clone(),
+        attempt: round.attempt,
+        outcome: Some(pb::complete_training_round_request::Outcome::Result(
+            pb::RoundResult {
+                published_version: CHILD.into(),
+                jobs: outcomes(round),
+                control_version: control.to_string(),
+            },
+        )),
+    }
 }
