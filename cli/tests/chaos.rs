@@ -31,11 +31,6 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
             "2",
             "--rolling-drains",
             "1",
-            // This short run packs its blows densely: at the coordinator's default of 3
-            // failed attempts it failed a shard (three expired leases) in two runs of two, an
-            // open finding; the full run (README) keeps the default.
-            "--chaos-max-attempts",
-            "10",
             "--kill-every-s",
             "1.5",
             "--chaos-lease-s",

@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use tokio_util::sync::CancellationToken;
-use tracing::{error, warn};
+use tracing::{error, info, warn};
 
 use crate::error::Result;
 use crate::state::Coordinator;
@@ -51,8 +51,30 @@ pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> 
     Ok(reaped)
 }
 
-/// Runs [`reap_once`] every `reaper_interval` until `shutdown`.
+/// Gives every open lease a full lease period from now (see [`Store::renew_leases_on_start`]):
+/// called once when a coordinator starts serving, before its first reaper pass.
+///
+/// [`Store::renew_leases_on_start`]: crate::store::Store::renew_leases_on_start
+pub async fn renew_on_start(c: &Coordinator) -> Result<()> {
+    let (shards, rounds) = c
+        .store
+        .renew_leases_on_start(c.now(), c.config.lease_ms(), c.config.round_lease_ms())
+        .await?;
+    if shards + rounds > 0 {
+        info!(
+            shards,
+            rounds, "leases held when the coordinator started renewed for one lease period"
+        );
+    }
+    Ok(())
+}
+
+/// Renews the leases held at start ([`renew_on_start`]), then runs [`reap_once`] every
+/// `reaper_interval` until `shutdown`.
 pub async fn run(c: Arc<Coordinator>, shutdown: CancellationToken) {
+    if let Err(e) = renew_on_start(&c).await {
+        error!(cause = %crate::error::Chain(&e), "renewing the leases held at start failed");
+    }
     let mut tick = tokio::time::interval(c.config.reaper_interval);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {

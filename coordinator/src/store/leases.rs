@@ -298,6 +298,45 @@ impl Store {
         }
     }
 
+    /// A coordinator starting: every open shard lease runs until at least `now + lease_ms`
+    /// and every open round lease until `now + round_lease_ms`, and the stall clock of each
+    /// leased shard starts again. No worker could heartbeat while no coordinator ran, so a
+    /// lease that ran out meanwhile says nothing about its holder: reaping it would spend an
+    /// attempt of every shard in flight on each restart (three restarts fail a batch at the
+    /// default limit) and take running shards from live workers. A holder that died during
+    /// the outage is found one lease period after the start. Returns the leases renewed
+    /// (shards, rounds).
+    pub async fn renew_leases_on_start(
+        &self,
+        now: i64,
+        lease_ms: i64,
+        round_lease_ms: i64,
+    ) -> Result<(u64, u64)> {
+        let mut tx = self.write().await?;
+        let shards = sqlx::query(
+            "UPDATE shards SET lease_deadline_ms = MAX(COALESCE(lease_deadline_ms, ?1), ?1),
+                 progress_ms = MAX(COALESCE(progress_ms, ?2), ?2)
+             WHERE status = 'leased'",
+        )
+        .bind(now.saturating_add(lease_ms))
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("renewing shard leases"))?
+        .rows_affected();
+        let rounds = sqlx::query(
+            "UPDATE training_rounds SET lease_deadline_ms = MAX(COALESCE(lease_deadline_ms, ?1), ?1)
+             WHERE status = 'leased'",
+        )
+        .bind(now.saturating_add(round_lease_ms))
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("renewing training round leases"))?
+        .rows_affected();
+        tx.commit().await.map_err(Error::db("renewing leases"))?;
+        Ok((shards, rounds))
+    }
+
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
     /// they were its last attempt. A lease that expired because its unroll stopped making
     /// progress for `stall_ms` says so in the shard's error.

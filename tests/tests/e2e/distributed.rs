@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use drfsearch_coordinator::clock::{SharedClock, SystemClock};
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, serve};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
@@ -43,7 +44,19 @@ pub(super) struct RunningCoordinator {
 impl RunningCoordinator {
     /// Opens (creating and migrating) `db` and serves on `addr` (port 0: any free port).
     pub(super) async fn start(db: &Path, cfg: Config, addr: SocketAddr) -> Self {
-        let coordinator = Coordinator::open(db, cfg).await.expect("open coordinator");
+        Self::start_with_clock(db, cfg, addr, Arc::new(SystemClock)).await
+    }
+
+    /// As [`RunningCoordinator::start`], on `clock` (one skewed from the workers', say).
+    pub(super) async fn start_with_clock(
+        db: &Path,
+        cfg: Config,
+        addr: SocketAddr,
+        clock: SharedClock,
+    ) -> Self {
+        let coordinator = Coordinator::open_with_clock(db, cfg, clock)
+            .await
+            .expect("open coordinator");
         let version = PolicyVersion::parse(POLICY).expect("version");
         let known = coordinator.store.policies().await.expect("policies");
         if !known.iter().any(|p| p.version == version) {

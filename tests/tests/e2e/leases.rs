@@ -1,8 +1,9 @@
 //! Leases under the operations operators do every day, with the real coordinator and workers:
 //!
-//! - a shard the reaper requeued (its lease ran out while the coordinator was away) and that
-//!   the next poll of the same worker both revokes and grants again is run again at once, not
-//!   left leased to nobody until the new lease expires;
+//! - a shard the reaper requeued and that the next poll of the same worker both revokes and
+//!   grants again is run again at once, not left leased to nobody until the new lease expires;
+//! - a coordinator away for longer than the lease spends no attempt: the leases held when it
+//!   went are renewed when it starts;
 //! - workers drained again and again (SIGTERM: rolling deploys, scale-downs) hand their leases
 //!   back without using up the shards' attempts: the batch still succeeds under the default
 //!   `max_attempts`.
@@ -52,8 +53,8 @@ async fn a_shard_revoked_and_granted_again_in_one_poll_runs_again_at_once() {
         Duration::from_secs(20),
     )
     .await;
-    // What the reaper does to a lease that ran out during an outage: the shard is pending
-    // again, its attempt spent. The worker still runs it and lists it in its next poll, which
+    // What the reaper does to a lease that ran out (its worker looked dead): the shard is
+    // pending again, its attempt spent. The worker still runs it and lists it in its next poll, which
     // revokes it and, the shard being the oldest pending one, grants it to the same worker.
     let requeued = sqlx::query(
         "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL
@@ -129,9 +130,11 @@ async fn drained_workers_never_use_up_attempts() {
     c.stop().await;
 }
 
-/// A coordinator away for longer than the lease: when it is back, the reaper requeues every
-/// lease that ran out, and the workers that held them get them again in their first poll and
-/// run them at once. Measured: restart to batch completion, against the lease.
+/// A coordinator away for longer than the lease: when it is back, every lease held when it
+/// went is renewed for a lease period (no worker could heartbeat meanwhile), so the workers
+/// that held them go on with them, no attempt is spent (one attempt allowed here: reaping
+/// the leases that ran out during the outage would fail the batch) and no shard waits a lease
+/// period. Measured: restart to batch completion, against the lease.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -139,6 +142,7 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     let lease = Duration::from_secs(5);
     let cfg = || Config {
         lease_duration: lease,
+        max_attempts: 1,
         ..config(64)
     };
     let c = RunningCoordinator::start(&db, cfg(), loopback()).await;
@@ -170,8 +174,12 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     );
     assert_eq!(
         b.batch.as_ref().map(|s| s.status()),
-        Some(drfsearch_proto::v1::BatchStatus::Succeeded)
+        Some(drfsearch_proto::v1::BatchStatus::Succeeded),
+        "{:?}",
+        b.batch
     );
+    let attempts = c.scalar("SELECT MAX(attempts) FROM shards").await;
+    assert_eq!(attempts, 1, "the outage spent an attempt");
     assert!(
         took < lease,
         "the batch waited {took:?}, a lease is {lease:?}"

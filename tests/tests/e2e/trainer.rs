@@ -3,13 +3,16 @@
 //! round; a real trainer (`drfsearch_worker::trainer::run`) replays them with the DRF ego,
 //! fine-tunes the base on the sample plus the demonstrations, publishes the child and completes
 //! the round; the coordinator's re-validation batches run and the cycle table has the parent's
-//! and the child's rows. And a trainer killed mid-round: the round is leased again after its
+//! and the child's rows. And a trainer killed mid-round, on a coordinator whose clock is an hour
+//! ahead (the leases are kept alive meanwhile all the same): the round is leased again after its
 //! deadline, the second trainer completes it, and exactly one child exists. And a round in DAgger
 //! mode: its child's manifest says so, and the same round trained twice gives the same weights.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use drfsearch_coordinator::clock::{Clock, SystemClock};
 use drfsearch_coordinator::{Config, PolicyVersion};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
@@ -336,18 +339,42 @@ async fn a_dagger_round_records_its_mode_and_trains_the_same_weights_twice() {
     assert_eq!(first.weights_sha256, second.weights_sha256);
 }
 
+/// The system clock an hour ahead: a coordinator on another host whose clock is off.
+#[derive(Debug)]
+struct AheadClock;
+
+const SKEW_MS: i64 = 3_600_000;
+
+impl Clock for AheadClock {
+    fn now_ms(&self) -> i64 {
+        SystemClock.now_ms() + SKEW_MS
+    }
+}
+
+/// Also the keep-alive under clock skew: the coordinator's clock is an hour ahead of the
+/// workers' and the trainer's, so a lease deadline read against their own clocks would seem an
+/// hour away. Both roles keep their leases alive at the relative cadence the coordinator
+/// gives: the search succeeds at one attempt per shard, and the round's lease is extended
+/// over several lease periods without expiring.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_trainer_killed_mid_round_makes_exactly_one_child() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let c = RunningCoordinator::start(
+    let round_lease = Duration::from_secs(2);
+    let c = RunningCoordinator::start_with_clock(
         &dir.path().join("killed.db"),
-        cycle_config(Duration::from_secs(2)),
+        cycle_config(round_lease),
         loopback(),
+        Arc::new(AheadClock),
     )
     .await;
     let base = register_base(&c).await;
     let mut client = c.client().await;
     search(&c, &base, dir.path()).await;
+    assert_eq!(
+        c.scalar("SELECT MAX(attempts) FROM shards").await,
+        1,
+        "a shard lease expired under clock skew"
+    );
 
     // The first trainer would fine-tune for a very long time; it dies mid-round, without
     // handing the round back (its task is aborted, as a crash would).
@@ -359,20 +386,27 @@ async fn a_trainer_killed_mid_round_makes_exactly_one_child() {
     )
     .await;
     assert_eq!(leased.attempts, 1);
-    // Mid-round: the trainer has extended its lease at least once (it is training, not
-    // starting), then dies.
-    let first_deadline = c
-        .scalar("SELECT lease_deadline_ms FROM training_rounds WHERE status = 'leased'")
-        .await;
+    // Mid-round: the trainer keeps its lease past three lease periods from its first
+    // deadline (it is training, not starting, and its keep-alive ignores the skew), then dies.
+    let deadline = "SELECT COALESCE(MAX(lease_deadline_ms), 0) FROM training_rounds
+                    WHERE status = 'leased' AND attempts = 1";
+    let first_deadline = c.scalar(deadline).await;
+    assert!(first_deadline > 0, "the round is not leased");
+    let kept_until = first_deadline + 3 * round_lease.as_millis() as i64;
     let t0 = Instant::now();
-    while c
-        .scalar("SELECT lease_deadline_ms FROM training_rounds WHERE status = 'leased'")
-        .await
-        <= first_deadline
-    {
+    loop {
+        let d = c.scalar(deadline).await;
+        assert!(
+            d > 0,
+            "the round's lease expired under clock skew: {:?}",
+            rounds(&mut client).await
+        );
+        if d >= kept_until {
+            break;
+        }
         assert!(
             t0.elapsed() < Duration::from_secs(60),
-            "the lease was never extended"
+            "the lease was not kept for three lease periods"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }

@@ -31,7 +31,8 @@ pub enum ShardEnd {
     Reported,
     /// The coordinator revoked the lease; nothing was sent.
     Revoked,
-    /// The worker stopped before the report could be delivered.
+    /// The report was not delivered: the worker stopped first, or registered again (its
+    /// old id's leases are gone, so the report could only be stale).
     Abandoned,
 }
 
@@ -146,6 +147,12 @@ fn transient(code: Code) -> bool {
     unreachable(code) || matches!(code, Code::Aborted | Code::Internal)
 }
 
+/// Whether the worker still has the registration that held a lease (it registers again when
+/// the coordinator forgets it, and the old id's leases are gone).
+fn still_holds(ctx: &Context, holder: &WorkerId) -> bool {
+    ctx.worker_id() == *holder
+}
+
 async fn report(
     ctx: &Context,
     holder: &WorkerId,
@@ -176,8 +183,10 @@ async fn report(
     let sending = send
         .retry(REPORT.builder())
         // Not NotFound: the coordinator forgot the lease's holder, so the lease is gone with it
-        // (the poll loop registers again and gets new leases).
-        .when(|s: &tonic::Status| transient(s.code()))
+        // (the poll loop registers again and gets new leases). Nor once the worker has
+        // registered again: the lease went with the old id, and the coordinator could only
+        // answer the report stale.
+        .when(|s: &tonic::Status| transient(s.code()) && still_holds(ctx, holder))
         .notify(|s, _| {
             warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
         });
@@ -190,6 +199,12 @@ async fn report(
         r = sending => r,
     };
     match sent {
+        Err(s) if !still_holds(ctx, holder) => {
+            warn!(code = ?s.code(), cause = %s.message(),
+                  "the report was not delivered before the worker registered again; the lease \
+                   went with its old id");
+            return ShardEnd::Abandoned;
+        }
         Ok(r) => {
             let r = r.into_inner();
             info!(
@@ -205,4 +220,71 @@ async fn report(
         }
     }
     ShardEnd::Reported
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+    use crate::service::config::WorkerConfig;
+
+    /// A report the coordinator cannot take (nothing listens at its address) is retried while
+    /// the worker holds the lease's registration, and given up as soon as the worker has
+    /// registered again: it could only be stale.
+    #[tokio::test]
+    async fn a_report_is_not_retried_after_the_worker_registered_again() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = WorkerConfig {
+            coordinator: format!("http://127.0.0.1:{port}"),
+            policy_cache_dir: dir.path().to_path_buf(),
+            rpc_timeout: Duration::from_secs(1),
+            ..WorkerConfig::default()
+        };
+        let channel = tonic::transport::Channel::from_shared(config.coordinator.clone())
+            .expect("uri")
+            .connect_lazy();
+        let client = pb::work_service_client::WorkServiceClient::new(
+            drfsearch_proto::client::without_token(channel),
+        );
+        let ctx = Arc::new(Context::new(config, client));
+        ctx.set_worker_id(WorkerId::from("w-old"));
+        let holder = ctx.worker_id();
+        let key = ShardKey {
+            shard_id: ShardId::from("7"),
+            batch_id: Default::default(),
+            scene_id: Default::default(),
+            attempt: 1,
+        };
+        let stop = CancellationToken::new();
+        let reporting = tokio::spawn({
+            let (ctx, stop) = (ctx.clone(), stop.clone());
+            async move {
+                report(
+                    &ctx,
+                    &holder,
+                    &key,
+                    Err(ShardError::Crashed("x".into())),
+                    &stop,
+                )
+                .await
+            }
+        });
+        // Retrying while the registration holds.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(
+            !reporting.is_finished(),
+            "the report gave up while it could still land"
+        );
+        ctx.set_worker_id(WorkerId::from("w-new"));
+        let end = tokio::time::timeout(Duration::from_secs(10), reporting)
+            .await
+            .expect("the report was still retried after the worker registered again")
+            .expect("report task");
+        assert_eq!(end, ShardEnd::Abandoned);
+    }
 }
