@@ -56,14 +56,16 @@ pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> 
 ///
 /// [`Store::renew_leases_on_start`]: crate::store::Store::renew_leases_on_start
 pub async fn renew_on_start(c: &Coordinator) -> Result<()> {
-    let (shards, rounds) = c
+    let r = c
         .store
         .renew_leases_on_start(c.now(), c.config.lease_ms(), c.config.round_lease_ms())
         .await?;
-    if shards + rounds > 0 {
+    if r.shards + r.rounds > 0 {
         info!(
-            shards,
-            rounds, "leases held when the coordinator started renewed for one lease period"
+            shards = r.shards,
+            shards_run_out = r.shards_run_out,
+            rounds = r.rounds,
+            "leases held when the coordinator started renewed for one lease period"
         );
     }
     Ok(())

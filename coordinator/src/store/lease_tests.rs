@@ -1,10 +1,11 @@
 //! Lease transitions of the store: a failed scene takes its leased shards with it, and
-//! hand-backs are no failed attempts. And ListBatches' pages.
+//! hand-backs are no failed attempts, leases that ran out while no coordinator ran are renewed
+//! at start. And ListBatches' pages.
 
 use super::corruption_tests::{batch, results, scene};
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
-use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
+use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock, Renewed};
 use crate::store::policies::sha256_hex;
 use crate::store::workers::Role;
 
@@ -224,4 +225,51 @@ async fn a_lease_whose_progress_stands_still_expires_despite_its_heartbeats() {
         why.contains("no progress") && why.contains("100 combination steps"),
         "{why}"
     );
+}
+
+/// A coordinator that was away for longer than the lease renews every open lease when it
+/// starts: its first reaper pass takes nothing back and spends no attempt, even at the last
+/// one; a lease still running out later (its holder died meanwhile) is reaped as ever.
+#[tokio::test]
+async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
+    let (_dir, store, a, _) = store_with_batch(1).await;
+    let lease = store
+        .lease_shards(&a, 1, NOW, LEASE_MS)
+        .await
+        .expect("lease")[0]
+        .clone();
+    let back = NOW + 3 * LEASE_MS;
+    let renewed = store
+        .renew_leases_on_start(back, LEASE_MS, LEASE_MS)
+        .await
+        .expect("renew");
+    assert_eq!(
+        renewed,
+        Renewed {
+            shards: 1,
+            shards_run_out: 1,
+            rounds: 0
+        }
+    );
+    let reaped = store
+        .reap_expired(back + 1, 1, STALL_MS)
+        .await
+        .expect("reap");
+    assert!(
+        reaped.requeued.is_empty() && reaped.failed.is_empty(),
+        "{reaped:?}"
+    );
+    assert_eq!(status(&store, lease.shard.0).await, "leased");
+    // Its holder polls again: the lease goes on at the same attempt.
+    let (revoked, _) = store
+        .poll(&a, &[ActiveShard::waiting(lease.shard)], 0, clock(back + 2))
+        .await
+        .expect("poll");
+    assert!(revoked.is_empty(), "{revoked:?}");
+    // No poll for a lease period after the start: reaped (here its last attempt).
+    let reaped = store
+        .reap_expired(back + 2 + LEASE_MS + 1, 1, STALL_MS)
+        .await
+        .expect("reap");
+    assert_eq!(reaped.failed, vec![lease.shard]);
 }

@@ -79,6 +79,18 @@ pub struct Reaped {
     pub failed: Vec<ShardId>,
 }
 
+/// What a starting coordinator's lease renewal did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Renewed {
+    /// Shard leases renewed.
+    pub shards: u64,
+    /// Of those, the ones whose deadline had passed (the reaper would have taken them back,
+    /// each a failed attempt).
+    pub shards_run_out: u64,
+    /// Training round leases renewed.
+    pub rounds: u64,
+}
+
 /// Every shard of a batch, its leases and its outcome (the crash checks of `drfsearch chaos`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LeaseAudit {
@@ -304,15 +316,21 @@ impl Store {
     /// lease that ran out meanwhile says nothing about its holder: reaping it would spend an
     /// attempt of every shard in flight on each restart (three restarts fail a batch at the
     /// default limit) and take running shards from live workers. A holder that died during
-    /// the outage is found one lease period after the start. Returns the leases renewed
-    /// (shards, rounds).
+    /// the outage is found one lease period after the start.
     pub async fn renew_leases_on_start(
         &self,
         now: i64,
         lease_ms: i64,
         round_lease_ms: i64,
-    ) -> Result<(u64, u64)> {
+    ) -> Result<Renewed> {
         let mut tx = self.write().await?;
+        let run_out: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM shards WHERE status = 'leased' AND lease_deadline_ms < ?",
+        )
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(Error::db("counting leases that ran out"))?;
         let shards = sqlx::query(
             "UPDATE shards SET lease_deadline_ms = MAX(COALESCE(lease_deadline_ms, ?1), ?1),
                  progress_ms = MAX(COALESCE(progress_ms, ?2), ?2)
@@ -334,7 +352,11 @@ impl Store {
         .map_err(Error::db("renewing training round leases"))?
         .rows_affected();
         tx.commit().await.map_err(Error::db("renewing leases"))?;
-        Ok((shards, rounds))
+        Ok(Renewed {
+            shards,
+            shards_run_out: run_out as u64,
+            rounds,
+        })
     }
 
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
