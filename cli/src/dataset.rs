@@ -246,30 +246,4 @@ mod tests {
             Err(NoDefaultDataset)
         );
     }
-
-    /// No command of the binary falls back to `drfsearch_sim::testdata`, whose path is the
-    /// build machine's (`env!("CARGO_MANIFEST_DIR")`): every default goes through this module.
-    #[test]
-    fn no_command_uses_the_compiled_in_sample_path() {
-        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-        let mut offenders = Vec::new();
-        let mut stack = vec![src];
-        while let Some(dir) = stack.pop() {
-            for entry in std::fs::read_dir(&dir).expect("read_dir") {
-                let path = entry.expect("entry").path();
-                if path.is_dir() {
-                    stack.push(path);
-                } else if path.extension().is_some_and(|e| e == "rs") {
-                    let text = std::fs::read_to_string(&path).expect("read");
-                    if text.contains(&["testdata::", "lyft_sample_path"].concat()) {
-                        offenders.push(path.display().to_string());
-                    }
-                }
-            }
-        }
-        assert!(
-            offenders.is_empty(),
-            "compiled-in sample path used in {offenders:?}"
-        );
-    }
 }

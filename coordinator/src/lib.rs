@@ -15,6 +15,7 @@ pub mod config;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod ids;

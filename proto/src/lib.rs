@@ -19,6 +19,7 @@
 
 pub mod client;
 pub mod convert;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod health;

@@ -23,18 +23,22 @@
 pub mod augment;
 pub mod drf;
 pub mod files;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod geometry;
 pub mod ids;
 pub mod metrics;
+#[cfg(feature = "render")]
 pub mod render;
 pub mod rollout;
 pub mod scenario;
 pub mod scene;
 pub mod search;
 pub mod source;
+#[cfg(any(test, feature = "synth"))]
 pub mod synth;
+#[cfg(any(test, feature = "testdata"))]
 pub mod testdata;
 pub mod zarr;
 

@@ -10,14 +10,28 @@ use std::path::PathBuf;
 /// Environment variable that overrides the sample dataset's path.
 pub const SAMPLE_ENV: &str = "DRFSEARCH_LYFT_SAMPLE";
 
-/// The sample's path: `$DRFSEARCH_LYFT_SAMPLE`, or `../shared/data/lyft-sample/single_scene.zarr`
-/// next to the workspace root.
+/// Where the sample sits relative to the folder that holds the checkout.
+const SHARED_SAMPLE: &str = "shared/data/lyft-sample/single_scene.zarr";
+
+/// The sample's path: `$DRFSEARCH_LYFT_SAMPLE`, or `shared/data/lyft-sample/single_scene.zarr`
+/// in the nearest folder above the running crate that has one (`../shared` beside the checkout).
+///
+/// The search starts from `CARGO_MANIFEST_DIR` as cargo sets it when it runs a test or a
+/// benchmark, else from the working directory: nothing about the machine that built the library
+/// is compiled into it.
 pub fn lyft_sample_path() -> PathBuf {
-    match std::env::var_os(SAMPLE_ENV) {
-        Some(p) => PathBuf::from(p),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../../shared/data/lyft-sample/single_scene.zarr"),
+    if let Some(p) = std::env::var_os(SAMPLE_ENV) {
+        return PathBuf::from(p);
     }
+    let start = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .or_else(|| std::env::current_dir().ok())
+        .unwrap_or_default();
+    start
+        .ancestors()
+        .map(|dir| dir.join(SHARED_SAMPLE))
+        .find(|p| p.is_dir())
+        .unwrap_or_else(|| start.join("../..").join(SHARED_SAMPLE))
 }
 
 /// The sample's path, or a panic that says exactly what is missing: tests that need the real

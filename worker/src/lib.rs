@@ -12,6 +12,7 @@
 //! the CLI share one implementation. This crate never links the coordinator: the wire
 //! conversions it shares with it are in `drfsearch_proto::convert`.
 
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod policy;
