@@ -8,29 +8,22 @@
 //! used) happens only while a poll request is built, never while its response is processed:
 //! every scene a poll listed is still here when its window-less leases arrive.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::Scenario;
+use lru::LruCache;
 
 use super::error::ShardError;
 use super::ids::SceneRef;
 use super::task::decode_scenario;
 
-#[derive(Debug)]
-struct Entry {
-    scenario: Arc<Scenario>,
-    /// Value of the use counter at the last lease of this scene.
-    used: u64,
-}
-
 /// Decoded scenario windows by scene, least recently used evicted first.
 #[derive(Debug)]
 pub struct ScenarioCache {
     capacity: usize,
-    entries: HashMap<SceneRef, Entry>,
-    uses: u64,
+    /// Unbounded between polls: only [`ScenarioCache::advertise`] trims it to `capacity`.
+    entries: LruCache<SceneRef, Arc<Scenario>>,
 }
 
 impl ScenarioCache {
@@ -39,32 +32,24 @@ impl ScenarioCache {
     pub fn new(capacity: usize) -> Self {
         Self {
             capacity,
-            entries: HashMap::new(),
-            uses: 0,
+            entries: LruCache::unbounded(),
         }
     }
 
     /// Trims the cache to its capacity and lists what it holds, for a poll request.
     pub fn advertise(&mut self) -> Vec<pb::SceneRef> {
-        if self.entries.len() > self.capacity {
-            let mut by_use: Vec<(u64, SceneRef)> = self
-                .entries
-                .iter()
-                .map(|(k, e)| (e.used, k.clone()))
-                .collect();
-            by_use.sort_unstable();
-            let excess = self.entries.len() - self.capacity;
-            for (_, key) in by_use.into_iter().take(excess) {
-                self.entries.remove(&key);
-            }
+        while self.entries.len() > self.capacity {
+            self.entries.pop_lru();
         }
-        self.entries.keys().map(pb::SceneRef::from).collect()
+        self.entries
+            .iter()
+            .map(|(k, _)| pb::SceneRef::from(k))
+            .collect()
     }
 
     /// The window to unroll for `lease`: decoded from the lease when it carries one (the
     /// decoded window is kept, and the wire copy dropped), else the one held for its scene.
     pub fn resolve(&mut self, lease: &mut pb::ShardLease) -> Result<Arc<Scenario>, ShardError> {
-        self.uses += 1;
         let key = SceneRef {
             batch: lease.batch_id.clone().into(),
             scene: lease.scene_id.clone().into(),
@@ -74,25 +59,21 @@ impl ScenarioCache {
                 let scenario = Arc::new(decode_scenario(&wire)?);
                 metrics::counter!("drfsearch_worker_scenario_windows_decoded_total").increment(1);
                 if self.capacity > 0 {
-                    let entry = Entry {
-                        scenario: scenario.clone(),
-                        used: self.uses,
-                    };
-                    self.entries.insert(key, entry);
+                    self.entries.put(key, scenario.clone());
                 }
                 Ok(scenario)
             }
             None => {
-                let entry =
+                let held =
                     self.entries
-                        .get_mut(&key)
+                        .get(&key)
+                        .cloned()
                         .ok_or_else(|| ShardError::ScenarioNotHeld {
                             batch: key.batch.clone(),
                             scene: key.scene.clone(),
                         })?;
-                entry.used = self.uses;
                 metrics::counter!("drfsearch_worker_scenario_cache_hits_total").increment(1);
-                Ok(entry.scenario.clone())
+                Ok(held)
             }
         }
     }
