@@ -7,12 +7,6 @@
 //! `SubmitBatch` unrolls listed combinations and log replays. Shards are completed by a fake
 //! search worker whose results depend on the policy version (see [`fake_metrics`]).
 
-// The coordinator_grpc harness, compiled a second time here (its module is private there);
-// this module uses only part of it.
-#[path = "coordinator_grpc/support.rs"]
-#[allow(dead_code, clippy::duplicate_mod)]
-mod support;
-
 use std::collections::{BTreeSet, HashMap};
 use std::time::Duration;
 
@@ -22,7 +16,7 @@ use drfsearch_coordinator::reaper::reap_once;
 use drfsearch_coordinator::{Config, RoundId, WorkerId};
 use drfsearch_proto::v1 as pb;
 use sha2::{Digest, Sha256};
-use support::*;
+use super::coordinator_grpc::support::*;
 use tonic::Code;
 use tonic_types::StatusExt;
 
