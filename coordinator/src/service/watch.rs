@@ -6,7 +6,7 @@
 //! [`Snapshot`] on a `watch` channel; each stream turns the snapshots it sees into events
 //! (tonic's streaming example: mpsc) and ends after the batch ends, when its client goes away
 //! or on shutdown. So a hundred streams on one batch cost one row read per change and one
-//! read of each scene, where a reader per stream used to read every scene of the batch for
+//! read of each scene, where a reader per stream would read every scene of the batch for
 //! every stream on every change. The feed ends with the batch, on shutdown, or when its last
 //! stream goes.
 

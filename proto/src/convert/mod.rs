@@ -4,7 +4,7 @@
 //! Why here: the coordinator decodes inline scenes and shard results and encodes leases; the
 //! worker decodes leases and encodes results. Had each its own copy, a distributed search could
 //! drift from the in-process one; had one end's crate hold them, the other would link it (the
-//! worker used to link the coordinator, SQLite included, for this alone). Ballista keeps its
+//! worker would link the coordinator, SQLite included, for this alone). Ballista keeps its
 //! protobuf serde in the core crate that scheduler and executor share in the same way. The
 //! proto crate depends on `sim` (the domain has no wire types to depend back on), so these are
 //! trait impls on the generated types, `From` for encoding and `TryFrom` for decoding.

@@ -1,4 +1,4 @@
-//! Training rounds over real gRPC on loopback with a real SQLite file (issue 12): a batch's
+//! Training rounds over real gRPC on loopback with a real SQLite file: a batch's
 //! critical picks become one round, a trainer (here a plain gRPC client registered with role
 //! TRAINER) leases it, publishes the child idempotently by round and completes it; the
 //! coordinator re-validates the child (Table 2: `GetCycleTable`, the `cycle_table` and
@@ -10,13 +10,13 @@
 use std::collections::{BTreeSet, HashMap};
 use std::time::Duration;
 
+use super::coordinator_grpc::support::*;
 use drfsearch_coordinator::clock::ManualClock;
 use drfsearch_coordinator::config::RoundTrigger;
 use drfsearch_coordinator::reaper::reap_once;
 use drfsearch_coordinator::{Config, RoundId, WorkerId};
 use drfsearch_proto::v1 as pb;
 use sha2::{Digest, Sha256};
-use super::coordinator_grpc::support::*;
 use tonic::Code;
 use tonic_types::StatusExt;
 

@@ -181,10 +181,10 @@ async fn report(
         .notify(|s, _| {
             warn!(code = ?s.code(), cause = %s.message(), "reporting the shard failed; retrying");
         });
-    // A revocation no longer stops the report: the results are computed, sending them is
+    // A revocation does not stop the report: the results are computed, sending them is
     // cheap, and the coordinator decides (a heartbeat that crosses the report names a shard
     // the report has just completed, and the coordinator answers it revoked; dropping the
-    // reply then lost the count of a shard that was stored).
+    // reply would lose the count of a shard that was stored).
     let sent = tokio::select! {
         _ = stop.cancelled() => return ShardEnd::Abandoned,
         r = sending => r,
