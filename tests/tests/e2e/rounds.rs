@@ -1,4 +1,4 @@
-//! Training rounds over real gRPC on loopback with a real SQLite file (issue 12): a batch's
+//! Training rounds over real gRPC on loopback with a real SQLite file: a batch's
 //! critical picks become one round, a trainer (here a plain gRPC client registered with role
 //! TRAINER) leases it, publishes the child idempotently by round and completes it; the
 //! coordinator re-validates the child (Table 2: `GetCycleTable`, the `cycle_table` and
@@ -7,22 +7,16 @@
 //! `SubmitBatch` unrolls listed combinations and log replays. Shards are completed by a fake
 //! search worker whose results depend on the policy version (see [`fake_metrics`]).
 
-// The coordinator_grpc harness, compiled a second time here (its module is private there);
-// this module uses only part of it.
-#[path = "coordinator_grpc/support.rs"]
-#[allow(dead_code, clippy::duplicate_mod)]
-mod support;
-
 use std::collections::{BTreeSet, HashMap};
 use std::time::Duration;
 
+use super::coordinator_grpc::support::*;
 use drfsearch_coordinator::clock::ManualClock;
 use drfsearch_coordinator::config::RoundTrigger;
 use drfsearch_coordinator::reaper::reap_once;
 use drfsearch_coordinator::{Config, RoundId, WorkerId};
 use drfsearch_proto::v1 as pb;
 use sha2::{Digest, Sha256};
-use support::*;
 use tonic::Code;
 use tonic_types::StatusExt;
 
