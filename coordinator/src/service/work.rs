@@ -481,7 +481,7 @@ impl WorkService for WorkApi {
                 .register_policy(
                     &version,
                     &r.manifest_json,
-                    &r.weights,
+                    r.weights,
                     &r.weights_sha256,
                     parent.as_ref(),
                     self.c.now(),
@@ -505,7 +505,7 @@ impl WorkService for WorkApi {
             .register_round_policy(
                 &version,
                 &r.manifest_json,
-                &r.weights,
+                r.weights,
                 &r.weights_sha256,
                 parent.as_ref(),
                 &round,

@@ -1,6 +1,8 @@
 //! The policy registry: versions with a manifest and weights, verified by SHA-256 before the
 //! row is written, so a visible version always has the weights its hash names.
 
+use std::borrow::Cow;
+
 use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
 
@@ -65,18 +67,19 @@ impl Store {
         &self,
         version: &PolicyVersion,
         manifest_json: &str,
-        weights: &[u8],
+        weights: impl Into<Cow<'_, [u8]>>,
         sha256: &str,
         parent: Option<&PolicyVersion>,
         now: i64,
     ) -> Result<PolicyRow> {
-        let actual = check_package(manifest_json, weights, sha256)?;
+        let (actual, weights) =
+            check_package(manifest_json, weights.into().into_owned(), sha256).await?;
         let mut tx = self.write().await?;
         let row = insert_policy(
             &mut tx,
             version,
             manifest_json,
-            weights,
+            &weights,
             actual,
             parent,
             None,
@@ -98,7 +101,7 @@ impl Store {
         &self,
         version: &PolicyVersion,
         manifest_json: &str,
-        weights: &[u8],
+        weights: impl Into<Cow<'_, [u8]>>,
         sha256: &str,
         parent: Option<&PolicyVersion>,
         round: &RoundId,
@@ -107,7 +110,8 @@ impl Store {
         now: i64,
     ) -> Result<RoundPublish> {
         const OP: &str = "registering a round's policy";
-        let actual = check_package(manifest_json, weights, sha256)?;
+        let (actual, weights) =
+            check_package(manifest_json, weights.into().into_owned(), sha256).await?;
         let mut tx = self.write().await?;
         let r = sqlx::query(
             "SELECT r.parent_version, r.status, r.lease_owner, r.attempts,
@@ -151,7 +155,7 @@ impl Store {
             &mut tx,
             version,
             manifest_json,
-            weights,
+            &weights,
             actual,
             Some(&round_parent),
             Some((round, arm)),
@@ -202,7 +206,8 @@ impl Store {
                 ("weights_path", weights)
             }
         };
-        if sha256_hex(&weights) != row.weights_sha256 {
+        let (actual, weights) = sha256_off_runtime(weights).await?;
+        if actual != row.weights_sha256 {
             return Err(super::corrupt(
                 "policies",
                 column,
@@ -224,19 +229,36 @@ async fn policy_exists(c: &mut SqliteConnection, version: &PolicyVersion) -> Res
         .is_some())
 }
 
-/// Checks a package before anything is written; returns the weights' SHA-256.
-fn check_package(manifest_json: &str, weights: &[u8], sha256: &str) -> Result<String> {
-    let actual = sha256_hex(weights);
+/// The SHA-256 of `weights` (up to 64 MiB: tens of milliseconds of CPU) computed on the
+/// blocking pool, so the runtime serving every worker's polls and reports never waits for it;
+/// the weights come back with it.
+async fn sha256_off_runtime(weights: Vec<u8>) -> Result<(String, Vec<u8>)> {
+    tokio::task::spawn_blocking(move || (sha256_hex(&weights), weights))
+        .await
+        .map_err(|e| Error::Internal(format!("hashing policy weights: {e}")))
+}
+
+/// Checks a package before anything is written; returns the weights' SHA-256 with the
+/// weights.
+async fn check_package(
+    manifest_json: &str,
+    weights: Vec<u8>,
+    sha256: &str,
+) -> Result<(String, Vec<u8>)> {
+    if !matches!(
+        serde_json::from_str::<serde_json::Value>(manifest_json),
+        Ok(serde_json::Value::Object(_))
+    ) {
+        return Err(Error::invalid("manifest_json", "must be a JSON object"));
+    }
+    let (actual, weights) = sha256_off_runtime(weights).await?;
     if !actual.eq_ignore_ascii_case(sha256) {
         return Err(Error::invalid(
             "weights_sha256",
             format!("the weights hash to {actual}, not {sha256}"),
         ));
     }
-    match serde_json::from_str::<serde_json::Value>(manifest_json) {
-        Ok(serde_json::Value::Object(_)) => Ok(actual),
-        _ => Err(Error::invalid("manifest_json", "must be a JSON object")),
-    }
+    Ok((actual, weights))
 }
 
 /// Inserts a checked version inside `c`'s transaction.
