@@ -4,7 +4,10 @@
 //! heartbeat interval (a third of the lease), so a busy worker is never taken for dead. It
 //! holds `prefetch` leases beyond its `capacity` in a queue: when an unroll ends the next
 //! queued shard starts at once (its results are reported meanwhile) and a poll refills the
-//! queue, so the CPU never waits for the report and poll round trips between shards. Polls
+//! queue, so the CPU never waits for the report and poll round trips between shards. Leases
+//! whose results are still being reported count against the slots beyond `capacity` of them:
+//! a coordinator that stores results slower than they are computed backs the worker up
+//! instead of leaving it holding ever more leases that its death would all cost an attempt. Polls
 //! also list the scenes whose scenario window the worker holds ([`ScenarioCache`]), so a
 //! scene's window travels and is decoded once per worker, not once per shard.
 //!
@@ -227,7 +230,7 @@ impl Loop {
             let free = if drain_deadline.is_some() {
                 0
             } else {
-                slots.saturating_sub(self.computing.len() + self.queued.len()) as u32
+                self.free_slots(slots)
             };
             let mut wait = self.agreed.heartbeat;
             match self.poll(free).await {
@@ -282,6 +285,19 @@ impl Loop {
         self.tasks.abort_all();
         while self.tasks.join_next().await.is_some() {}
         info!("worker stopped");
+    }
+
+    /// How many leases to ask for: the `slots` (unrolling and queued) not taken, and never
+    /// more than `capacity` leases held beyond them whose results are still being reported.
+    /// A coordinator slower to store results than its workers are to compute them (a busy
+    /// database, a restart) so backs the workers up, instead of each worker holding ever more
+    /// finished but unreported leases: a worker that dies holding them costs every one of them
+    /// a failed attempt, dozens where its capacity is two.
+    fn free_slots(&self, slots: usize) -> u32 {
+        let capacity = self.ctx.config.capacity as usize;
+        let not_started = slots.saturating_sub(self.computing.len() + self.queued.len());
+        let unreported = (slots + capacity).saturating_sub(self.active.len());
+        not_started.min(unreported) as u32
     }
 
     async fn poll(&mut self, free: u32) -> Result<pb::PollWorkResponse, tonic::Status> {
