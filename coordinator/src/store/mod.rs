@@ -8,7 +8,7 @@
 //! runs the migrations on a single connection before the pool opens, so no two connections
 //! race to create it.
 //!
-//! Write transactions of this process first take turns at the writer [`gate`](gate) (polls and
+//! Write transactions of this process first take turns at the writer gate (`gate`: polls and
 //! other short writes before result writes). Writes that are single statements, each atomic
 //! on its own (a poll's heartbeat, lease extension and lease grant; a chunk of results), run
 //! in autocommit under the turn instead: every statement is a round trip to the connection's
@@ -33,7 +33,7 @@
 //! the lifecycles as enums, [`encoding`] the BLOB encodings (prost messages of the wire
 //! contract), [`migrations`] the schema and the one data conversion.
 //!
-//! Rows are read column by column through [`Columns`]: a value of the wrong type (a database
+//! Rows are read column by column through `Columns`: a value of the wrong type (a database
 //! edited by hand or by another program) is an [`Error::Corrupt`] naming its table and
 //! column, never a panic.
 

@@ -7,11 +7,11 @@
 //! - [`records`] — the record types and their byte layouts;
 //! - [`blosc`] — our own blosc-1 frame codec on top of `lz4_flex`;
 //! - [`meta`] — `.zgroup` / `.zattrs` / `.zarray` parsing and writing;
-//! - [`array`] — one lazily read array with a small chunk cache;
+//! - [`array`](mod@array) — one lazily read array with a small chunk cache;
 //! - [`dataset`] — [`ZarrDataset`], scene loading and whole reads;
 //! - [`writer`] — [`write_dataset`] and its options;
 //! - [`error`] — [`ZarrError`], which always names the file at fault;
-//! - [`fingerprint`] — which dataset a pick, a checkpoint or an export came from.
+//! - [`fingerprint`](mod@fingerprint) — which dataset a pick, a checkpoint or an export came from.
 
 pub mod array;
 pub mod blosc;

@@ -348,7 +348,7 @@ fn load_parts(
     })
 }
 
-/// A fingerprint of a zarr dataset folder ([`drfsearch_sim::zarr::fingerprint`]: SHA-256 over
+/// A fingerprint of a zarr dataset folder ([`drfsearch_sim::zarr::fingerprint()`]: SHA-256 over
 /// its metadata files and the scenes array's chunks, which index every frame).
 pub fn fingerprint_zarr(path: &Path, scenes: usize) -> Result<DatasetFingerprint, Error> {
     Ok(DatasetFingerprint {

@@ -14,7 +14,7 @@
 //! - [`task`]: wire lease -> domain [`ShardTask`], results -> wire;
 //! - [`policy_cache`]: versions -> loaded policies, and the packages `up` registers;
 //! - [`ids`]: the coordinator's ids as newtypes, made from the wire strings once;
-//! - [`retry`] (module `retry`): the one exponential retry policy (`backon`);
+//! - `retry`: the one exponential retry policy (`backon`);
 //! - [`error`]: [`WorkerError`], [`ShardError`] and its conversion to a `ShardFailure`.
 //!
 //! Metrics (the `metrics` facade; the binary installs an exporter): `drfsearch_worker_rollouts_total`

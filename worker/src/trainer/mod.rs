@@ -13,7 +13,7 @@
 //! poll, register again when the coordinator answers NotFound (it lost its database, or is a
 //! new one), keep a lease alive at the cadence the coordinator gave (a relative duration, never
 //! its deadline read against this machine's clock), drain on shutdown, and back off with jitter
-//! (the shared [`crate::service::retry`] policy).
+//! (the shared `service::retry` policy).
 //!
 //! Everything follows one cancellation token: cancelling it (SIGTERM) stops the fine-tuning
 //! between iterations and hands the round back (a `HandBack`, no failed attempt), so the next
