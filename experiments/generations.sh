@@ -17,7 +17,7 @@
 #   with the control of its seed and generation (exact McNemar tests, paired differences).
 #
 # usage: experiments/generations.sh [OUT_DIR]      every step is seeded and skipped when its
-# output exists (a run resumes); see the README section "Closing the cycle" for what it
+# output exists (a run resumes); see docs/EXPERIMENTS.md for what it
 # measured and how long it takes.
 # Knobs (environment; the defaults are the documented run):
 #   GENERATIONS (2), LATER_ARMS ("dagger control": the arms of generations 2 and later),

@@ -2,7 +2,7 @@
 //! four worker processes on loopback over 30 windows of the sample (M = 6) while workers are
 //! killed, frozen and drained and the coordinator is killed and stopped, then checks every
 //! shard done within its attempts and every result stored and byte-identical to the in-process
-//! search. The full run (200 scenes, three restarts, two rolling drains) is the README's
+//! search. The full run (200 scenes, three restarts, two rolling drains) is docs/OPERATIONS.md's
 //! command.
 
 use std::process::Command;
@@ -33,7 +33,7 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
             "1",
             // This short run packs its blows densely: at the coordinator's default of 3
             // failed attempts it failed a shard (three expired leases) in two runs of two, an
-            // open finding; the full run (README) keeps the default.
+            // open finding; the full run (docs/OPERATIONS.md) keeps the default.
             "--chaos-max-attempts",
             "10",
             "--kill-every-s",

@@ -27,7 +27,7 @@ pub const MAX_DECODED: usize = 1 << 22;
 
 /// Writes `seeds` (file name, bytes) into `$DRFSEARCH_FUZZ_CORPUS/<target>/`, the corpus a
 /// fuzz target starts from; nothing when the variable is unset. The crates' ignored
-/// `write_fuzz_seed_corpus` tests call it (README.md, Fuzzing).
+/// `write_fuzz_seed_corpus` tests call it (docs/DEVELOPING.md, Fuzzing).
 pub fn write_seed_corpus<B: AsRef<[u8]>>(
     target: &str,
     seeds: impl IntoIterator<Item = (String, B)>,

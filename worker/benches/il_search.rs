@@ -1,7 +1,7 @@
 //! `cargo bench -p drfsearch-worker --bench il_search`: the exhaustive search against an IL ego,
 //! plain against exact state sharing, side by side in one run, with ratios.
 //!
-//! - the sample window of the README (start frame 100, radius 80, M = 8, 40 steps: 256
+//! - the sample window of docs/BENCHMARKS.md (start frame 100, radius 80, M = 8, 40 steps: 256
 //!   combinations, 10 240 combination steps) with 1 and 2 threads;
 //! - 20 synthetic windows (10 seeded scenes, frames 5 and 40, M = 6, 40 steps), 1 thread.
 //!

@@ -102,7 +102,7 @@ proptest! {
 }
 
 /// Writes seed inputs under `$DRFSEARCH_FUZZ_CORPUS/<target>/`; ignored in normal runs (see
-/// README.md, Fuzzing).
+/// docs/DEVELOPING.md, Fuzzing).
 #[test]
 #[ignore = "writes the fuzz seed corpus; run on demand"]
 fn write_fuzz_seed_corpus() {

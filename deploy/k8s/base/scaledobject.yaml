@@ -52,7 +52,7 @@ spec:
           + (sum(drfsearch_worker_active_shards) or vector(0))
         # Outstanding shards per replica: capacity + prefetch (2 + 1, config/worker.env)
         # keeps every replica's slots full with no idle replica; raise it to trade latency
-        # for fewer pods (README).
+        # for fewer pods (deploy/README.md).
         threshold: "3"
         # Activate (0 -> 1) as soon as one shard is outstanding.
         activationThreshold: "0"

@@ -66,7 +66,7 @@ fn seed_messages_convert() {
 }
 
 /// Writes the seed messages under `$DRFSEARCH_FUZZ_CORPUS/wire_convert/`; ignored in normal
-/// runs (see README.md, Fuzzing).
+/// runs (see docs/DEVELOPING.md, Fuzzing).
 #[test]
 #[ignore = "writes the fuzz seed corpus; run on demand"]
 fn write_fuzz_seed_corpus() {

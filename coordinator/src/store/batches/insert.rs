@@ -39,7 +39,7 @@ pub struct NewScene {
 }
 
 /// How a scene's combinations are cut into shards, the units of a lease. Combinations share
-/// worlds only within one unroll (README "Exact state sharing"), so a scene is cut as little
+/// worlds only within one unroll (docs/DETERMINISM.md, "Exact state sharing"), so a scene is cut as little
 /// as its expected work allows: one shard, unless 2^M x steps is above
 /// `max_combination_steps` or 2^M above `max_combinations`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

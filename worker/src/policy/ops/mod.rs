@@ -14,7 +14,7 @@
 //!   built from them. candle sums a contiguous last dimension with AVX2 where the CPU has it,
 //!   and autograd reduces every broadcast over a last dimension that way.
 //!
-//! What these rest on, and what stays candle's (see README, "Determinism"): candle reduces
+//! What these rest on, and what stays candle's (see docs/DETERMINISM.md): candle reduces
 //! over any other dimension (the biases' and LayerNorm weights' gradients, the softmax over the
 //! slots) with a plain loop in index order, single-threaded; index-add, element-wise ops and
 //! the optimizer's updates are exact per element; `exp` is the system libm's.
