@@ -2,7 +2,7 @@
 //! four worker processes on loopback over 30 windows of the sample (M = 6) while workers are
 //! killed, frozen and drained and the coordinator is killed and stopped, then checks every
 //! shard done within its attempts and every result stored and byte-identical to the in-process
-//! search. The full run (200 scenes, three restarts, two rolling drains) is the README's
+//! search. The full run (200 scenes, three restarts, two rolling drains) is docs/OPERATIONS.md's
 //! command.
 
 use std::process::Command;
