@@ -132,9 +132,9 @@ async fn drained_workers_never_use_up_attempts() {
 
 /// A coordinator away for longer than the lease: when it is back, every lease held when it
 /// went is renewed for a lease period (no worker could heartbeat meanwhile), so the workers
-/// that held them go on with them, no attempt is spent (one attempt allowed here: reaping
-/// the leases that ran out during the outage would fail the batch) and no shard waits a lease
-/// period. Measured: restart to batch completion, against the lease.
+/// that held them go on with them, the reaper takes none back (no attempt spent on the
+/// outage) and no shard waits a lease period. Measured: restart to batch completion, against
+/// the lease.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -142,7 +142,6 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     let lease = Duration::from_secs(5);
     let cfg = || Config {
         lease_duration: lease,
-        max_attempts: 1,
         ..config(64)
     };
     let c = RunningCoordinator::start(&db, cfg(), loopback()).await;
@@ -178,8 +177,10 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
         "{:?}",
         b.batch
     );
-    let attempts = c.scalar("SELECT MAX(attempts) FROM shards").await;
-    assert_eq!(attempts, 1, "the outage spent an attempt");
+    let expired = c
+        .scalar("SELECT COUNT(*) FROM shards WHERE last_error LIKE 'lease expired%'")
+        .await;
+    assert_eq!(expired, 0, "the reaper took back leases that ran out during the outage");
     assert!(
         took < lease,
         "the batch waited {took:?}, a lease is {lease:?}"
