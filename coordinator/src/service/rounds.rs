@@ -11,7 +11,7 @@ use super::lease::template;
 use super::work::WorkApi;
 use crate::error::{Error, Result};
 use crate::ids::{JobId, PolicyVersion, RoundId, WorkerId};
-use crate::store::rounds::{Arm, JobOutcome, Published, Reported, RoundLease, RoundStatus};
+use crate::store::rounds::{JobOutcome, Published, Reported, RoundLease, RoundStatus};
 use crate::store::workers::Role;
 
 fn worker_id(s: &str) -> Result<WorkerId> {
@@ -233,89 +233,17 @@ impl WorkApi {
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
-                if !self.c.store.holds_round(&worker, &id, r.attempt).await? {
-                    return stale("results");
-                }
-                match self.c.store.round_child(&id).await? {
-                    Some(v) if v == child => {}
-                    Some(v) => {
-                        return Err(Error::invalid(
-                            "result.published_version",
-                            format!("round {id} published `{v}`, not `{child}`"),
-                        ));
-                    }
-                    None => {
-                        return Err(Error::invalid(
-                            "result.published_version",
-                            format!(
-                                "`{child}` was not published for round {id} (PublishPolicy \
-                                 with round_id first)"
-                            ),
-                        ));
-                    }
-                }
-                let mut expected: Vec<String> = self
+                let published = Published {
+                    child: &child,
+                    control: control.as_ref(),
+                };
+                let checked = self
                     .c
                     .store
-                    .round_jobs(&id)
-                    .await?
-                    .into_iter()
-                    .map(|j| j.id.0)
-                    .collect();
-                expected.sort_unstable();
-                let mut named: Vec<String> = outcomes.iter().map(|o| o.job.0.clone()).collect();
-                named.sort_unstable();
-                if named != expected {
-                    return Err(Error::invalid(
-                        "result.jobs",
-                        format!(
-                            "must name each of the round's {} jobs once ({} outcomes given)",
-                            expected.len(),
-                            outcomes.len()
-                        ),
-                    ));
-                }
-                let jobs = self.c.store.round_jobs(&id).await?;
-                let wants_control = match jobs.first() {
-                    Some(j) => self
-                        .c
-                        .store
-                        .batch_cycle(&j.batch)
-                        .await?
-                        .is_some_and(|c| c.control),
-                    None => false,
-                };
-                match (&control, wants_control) {
-                    (None, true) => {
-                        return Err(Error::invalid(
-                            "result.control_version",
-                            "required: the round's cycle settings ask for a control arm",
-                        ));
-                    }
-                    (Some(_), false) => {
-                        return Err(Error::invalid(
-                            "result.control_version",
-                            "the round's cycle settings ask for no control arm",
-                        ));
-                    }
-                    _ => {}
-                }
-                if let Some(c) = &control
-                    && self
-                        .c
-                        .store
-                        .round_published(&id, Arm::Control)
-                        .await?
-                        .as_ref()
-                        != Some(c)
-                {
-                    return Err(Error::invalid(
-                        "result.control_version",
-                        format!(
-                            "`{c}` was not published as round {id}'s control (PublishPolicy \
-                             with round_id and control first)"
-                        ),
-                    ));
+                    .check_round_result(&worker, &id, r.attempt, published, &outcomes)
+                    .await?;
+                if checked == Reported::Stale {
+                    return stale("results");
                 }
                 // The batches first (idempotent by round), then the outcome: a round reads
                 // `done` only once its re-validation exists.
@@ -324,17 +252,7 @@ impl WorkApi {
                 let reported = self
                     .c
                     .store
-                    .complete_round(
-                        &worker,
-                        &id,
-                        r.attempt,
-                        Published {
-                            child: &child,
-                            control: control.as_ref(),
-                        },
-                        &outcomes,
-                        now,
-                    )
+                    .complete_round(&worker, &id, r.attempt, published, &outcomes, now)
                     .await?;
                 if reported == Reported::Stale {
                     return stale("results");

@@ -386,21 +386,6 @@ impl Store {
         Ok(pending as u32)
     }
 
-    /// Whether `round` is leased to `worker` at `attempt`.
-    pub async fn holds_round(
-        &self,
-        worker: &WorkerId,
-        round: &RoundId,
-        attempt: u32,
-    ) -> Result<bool> {
-        let mut c = self
-            .pool()
-            .acquire()
-            .await
-            .map_err(Error::db("acquiring a connection"))?;
-        holds(&mut c, worker, round, attempt).await
-    }
-
     /// The version `round` published, if any.
     pub async fn round_child(&self, round: &RoundId) -> Result<Option<PolicyVersion>> {
         self.round_published(round, Arm::Child).await
@@ -455,9 +440,33 @@ impl Store {
             .collect()
     }
 
-    /// Records a successful round: its published version and every job's outcome. `outcomes`
-    /// must name each job of the round once; the child must have been published for this
-    /// round. Stale when the round is not leased to `worker` at `attempt`.
+    /// Checks a round's result as [`Store::complete_round`] will, without writing: the
+    /// service runs it before it creates the child's re-validation batches, so a report that
+    /// cannot complete the round creates none. Stale when the round is not leased to `worker`
+    /// at `attempt`.
+    pub async fn check_round_result(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        published: Published<'_>,
+        outcomes: &[JobOutcome],
+    ) -> Result<Reported> {
+        let mut c = self
+            .pool()
+            .acquire()
+            .await
+            .map_err(Error::db("acquiring a connection"))?;
+        if !holds(&mut c, worker, round, attempt).await? {
+            return Ok(Reported::Stale);
+        }
+        check_result(&mut c, round, published, outcomes).await?;
+        Ok(Reported::Applied)
+    }
+
+    /// Records a successful round: its published versions and every job's outcome, after the
+    /// checks of [`Store::check_round_result`] made again inside the transaction. Stale when the
+    /// round is not leased to `worker` at `attempt`.
     pub async fn complete_round(
         &self,
         worker: &WorkerId,
@@ -473,60 +482,7 @@ impl Store {
         if !holds(&mut tx, worker, round, attempt).await? {
             return Ok(Reported::Stale);
         }
-        let arms = [
-            (Arm::Child, Some(child), "result.published_version"),
-            (Arm::Control, control, "result.control_version"),
-        ];
-        for (arm, named, field) in arms {
-            let Some(named) = named else { continue };
-            let published: Option<String> =
-                sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ? AND arm = ?")
-                    .bind(&round.0)
-                    .bind(arm.as_str())
-                    .fetch_optional(&mut *tx)
-                    .await
-                    .map_err(Error::db(OP))?;
-            match published {
-                Some(v) if v == named.0 => {}
-                Some(v) => {
-                    return Err(Error::invalid(
-                        field,
-                        format!(
-                            "round {round} published `{v}` as its {}, not `{named}`",
-                            arm.as_str()
-                        ),
-                    ));
-                }
-                None => {
-                    return Err(Error::invalid(
-                        field,
-                        format!(
-                            "`{named}` was not published as round {round}'s {} (PublishPolicy \
-                             with round_id first)",
-                            arm.as_str()
-                        ),
-                    ));
-                }
-            }
-        }
-        let jobs: Vec<String> =
-            sqlx::query_scalar("SELECT id FROM augmentation_jobs WHERE round_id = ? ORDER BY id")
-                .bind(&round.0)
-                .fetch_all(&mut *tx)
-                .await
-                .map_err(Error::db(OP))?;
-        let mut named: Vec<&str> = outcomes.iter().map(|o| o.job.0.as_str()).collect();
-        named.sort_unstable();
-        if named != jobs.iter().map(String::as_str).collect::<Vec<_>>() {
-            return Err(Error::invalid(
-                "result.jobs",
-                format!(
-                    "must name each of the round's {} jobs once ({} outcomes given)",
-                    jobs.len(),
-                    outcomes.len()
-                ),
-            ));
-        }
+        check_result(&mut tx, round, published, outcomes).await?;
         for o in outcomes {
             sqlx::query(
                 "UPDATE augmentation_jobs SET status = 'done', accepted = ?2, rejection = ?3,
@@ -909,6 +865,99 @@ impl Store {
 }
 
 /// Whether `round` is leased to `worker` at `attempt`.
+/// Why a round's result cannot be recorded, read on `c`: the child (and the control, when one
+/// is named) published for this round by PublishPolicy under the names the result gives; each
+/// job of the round named once; a control exactly when the round's cycle settings ask for one.
+async fn check_result(
+    c: &mut SqliteConnection,
+    round: &RoundId,
+    published: Published<'_>,
+    outcomes: &[JobOutcome],
+) -> Result<()> {
+    const OP: &str = "checking a training round's result";
+    let Published { child, control } = published;
+    let arms = [
+        (Arm::Child, Some(child), "result.published_version"),
+        (Arm::Control, control, "result.control_version"),
+    ];
+    for (arm, named, field) in arms {
+        let Some(named) = named else { continue };
+        let published: Option<String> =
+            sqlx::query_scalar("SELECT version FROM policies WHERE round_id = ? AND arm = ?")
+                .bind(&round.0)
+                .bind(arm.as_str())
+                .fetch_optional(&mut *c)
+                .await
+                .map_err(Error::db(OP))?;
+        match published {
+            Some(v) if v == named.0 => {}
+            Some(v) => {
+                return Err(Error::invalid(
+                    field,
+                    format!(
+                        "round {round} published `{v}` as its {}, not `{named}`",
+                        arm.as_str()
+                    ),
+                ));
+            }
+            None => {
+                return Err(Error::invalid(
+                    field,
+                    format!(
+                        "`{named}` was not published as round {round}'s {} (PublishPolicy \
+                         with round_id first)",
+                        arm.as_str()
+                    ),
+                ));
+            }
+        }
+    }
+    let jobs = round_jobs(c, round).await?;
+    let mut expected: Vec<&str> = jobs.iter().map(|j| j.id.0.as_str()).collect();
+    expected.sort_unstable();
+    let mut named: Vec<&str> = outcomes.iter().map(|o| o.job.0.as_str()).collect();
+    named.sort_unstable();
+    if named != expected {
+        return Err(Error::invalid(
+            "result.jobs",
+            format!(
+                "must name each of the round's {} jobs once ({} outcomes given)",
+                jobs.len(),
+                outcomes.len()
+            ),
+        ));
+    }
+    // Every job of a round comes from one search batch, whose cycle settings say whether the
+    // round trains a control.
+    let mut wants_control = false;
+    if let Some(j) = jobs.first() {
+        let cycle: Option<Vec<u8>> =
+            sqlx::query_scalar("SELECT cycle_pb FROM batches WHERE id = ?")
+                .bind(&j.batch.0)
+                .fetch_optional(&mut *c)
+                .await
+                .map_err(read_error("batches", "cycle_pb", OP))?
+                .flatten();
+        if let Some(b) = cycle {
+            wants_control =
+                <drfsearch_proto::v1::CycleSettings as prost::Message>::decode(b.as_slice())
+                    .map_err(|e| super::corrupt("batches", "cycle_pb", &j.batch.0, e))?
+                    .control;
+        }
+    }
+    match (control, wants_control) {
+        (None, true) => Err(Error::invalid(
+            "result.control_version",
+            "required: the round's cycle settings ask for a control arm",
+        )),
+        (Some(_), false) => Err(Error::invalid(
+            "result.control_version",
+            "the round's cycle settings ask for no control arm",
+        )),
+        _ => Ok(()),
+    }
+}
+
 async fn holds(
     c: &mut SqliteConnection,
     worker: &WorkerId,
