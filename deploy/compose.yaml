@@ -3,9 +3,14 @@
 # and the drfsearch dashboard provisioned, and Datasette serving the results database
 # read-only with canned queries for the documented views. Step by step: deploy/README.md.
 #
+#   export DRFSEARCH_WORKER_TOKEN=$(openssl rand -hex 32) DRFSEARCH_CLIENT_TOKEN=$(openssl rand -hex 32)
 #   docker compose -f deploy/compose.yaml up -d --build
-#   drfsearch submit --coordinator http://127.0.0.1:50051 \
+#   DRFSEARCH_TOKEN=$DRFSEARCH_CLIENT_TOKEN drfsearch submit --coordinator http://127.0.0.1:50051 \
 #       --data /data/lyft-sample/single_scene.zarr --start 10,60 --agents 6 --wait
+#
+# The two tokens are required (compose refuses to start without them): the coordinator listens
+# on the containers' network and serves nobody without a token. gRPC stays plaintext here, on a
+# host port bound to 127.0.0.1; beyond one host use TLS (deploy/README.md, Kubernetes).
 #
 # Host ports are bound to 127.0.0.1 only: gRPC 50051, Prometheus 9090, Grafana 3000,
 # Datasette 8001. Datasets are mounted read-only at /data (DRFSEARCH_DATA_DIR, default the
@@ -24,6 +29,10 @@ x-drfsearch: &drfsearch
     DRFSEARCH_LOG: ${DRFSEARCH_LOG:-info}
     # The default dataset of every command run inside a container.
     DRFSEARCH_LYFT_SAMPLE: /data/lyft-sample/single_scene.zarr
+    # Workers and the trainer present the worker token; the coordinator takes both tokens.
+    DRFSEARCH_TOKEN: ${DRFSEARCH_WORKER_TOKEN:?set DRFSEARCH_WORKER_TOKEN (openssl rand -hex 32)}
+    DRFSEARCH_WORKER_TOKENS: ${DRFSEARCH_WORKER_TOKEN:?set DRFSEARCH_WORKER_TOKEN}
+    DRFSEARCH_CLIENT_TOKENS: ${DRFSEARCH_CLIENT_TOKEN:?set DRFSEARCH_CLIENT_TOKEN (openssl rand -hex 32)}
   volumes:
     - ${DRFSEARCH_DATA_DIR:-../../shared/data}:/data:ro
 

@@ -79,6 +79,11 @@ export DRFSEARCH_IMAGE=drfsearch:check
 export PROMETHEUS_IMAGE=drfsearch-check/prometheus:local
 export DATASETTE_IMAGE=drfsearch-check/datasette:local
 export DRFSEARCH_DATA_DIR="$data_dir"
+# The stack's tokens (compose requires them); the host-side commands below use the client's.
+DRFSEARCH_WORKER_TOKEN="$(od -An -N32 -tx1 /dev/urandom | tr -d ' \n')"
+DRFSEARCH_CLIENT_TOKEN="$(od -An -N32 -tx1 /dev/urandom | tr -d ' \n')"
+export DRFSEARCH_WORKER_TOKEN DRFSEARCH_CLIENT_TOKEN
+export DRFSEARCH_TOKEN="$DRFSEARCH_CLIENT_TOKEN"
 dc() { docker-compose -p "$project" -f "$root/deploy/compose.yaml" "$@"; }
 
 # ---------------------------------------------------------------- 2. base images

@@ -145,3 +145,12 @@ impl EgoArgs {
         }
     }
 }
+
+/// `s` with control characters replaced by spaces: text from the coordinator (a worker's
+/// failure reason) printed to a terminal must not carry escape sequences that move the cursor,
+/// rewrite earlier lines or change the terminal's title.
+pub fn printable(s: &str) -> String {
+    s.chars()
+        .map(|c| if c.is_control() { ' ' } else { c })
+        .collect()
+}

@@ -110,6 +110,15 @@ impl Tokens {
             path: path.to_path_buf(),
             source,
         })?;
+        #[cfg(unix)]
+        if let Ok(meta) = std::fs::metadata(path) {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = meta.permissions().mode();
+            if mode & 0o077 != 0 {
+                tracing::warn!(path = %path.display(), mode = format!("{:o}", mode & 0o777),
+                    "the token file is readable or writable by other users than its owner (chmod 600 it)");
+            }
+        }
         let from = format!("the {} token file {}", role.as_str(), path.display());
         let mut n = 0;
         for t in tokens_in(&text) {
@@ -272,8 +281,9 @@ impl Guard {
         Status::new(code, why)
     }
 
-    /// Checks one call's metadata and connection.
-    pub fn check<T>(&self, req: &Request<T>) -> Result<(), Status> {
+    /// Checks one call's metadata and connection; returns the caller's role (`Admin` when
+    /// authentication is off: anyone may do anything).
+    pub fn check<T>(&self, req: &Request<T>) -> Result<Role, Status> {
         let peer = req.remote_addr();
         if self.client_cert && req.peer_certs().is_none_or(|c| c.is_empty()) {
             return Err(self.reject(
@@ -283,7 +293,7 @@ impl Guard {
             ));
         }
         let Some(tokens) = &self.tokens else {
-            return Ok(());
+            return Ok(Role::Admin);
         };
         let Some(header) = req.metadata().get("authorization") else {
             return Err(self.reject(
@@ -313,15 +323,27 @@ impl Guard {
                 peer,
             ));
         }
-        Ok(())
+        Ok(role)
     }
 }
 
+/// The caller's role, as the [`Guard`] found it, in every request's extensions: handlers that
+/// allow more to an admin than to a worker read it ([`caller`]).
 impl Interceptor for Guard {
-    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
-        self.check(&req)?;
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        let role = self.check(&req)?;
+        req.extensions_mut().insert(role);
         Ok(req)
     }
+}
+
+/// The role the [`Guard`] admitted `req` with; `Admin` for a request that never passed a guard
+/// (in-process callers).
+pub fn caller<T>(req: &Request<T>) -> Role {
+    req.extensions()
+        .get::<Role>()
+        .copied()
+        .unwrap_or(Role::Admin)
 }
 
 #[cfg(test)]
@@ -347,7 +369,7 @@ mod tests {
             req.metadata_mut()
                 .insert("authorization", h.parse().expect("header"));
         }
-        g.check(&req).map_err(|s| s.code())
+        g.check(&req).map(|_| ()).map_err(|s| s.code())
     }
 
     #[test]

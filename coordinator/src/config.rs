@@ -25,6 +25,19 @@ pub struct Config {
     pub max_steps: u32,
     /// Largest number of scenes in one batch.
     pub max_scenes_per_batch: usize,
+    /// Most logged frames in one scene's window (history and future included).
+    pub max_frames_per_scene: usize,
+    /// Most agents in one logged frame.
+    pub max_agents_per_frame: usize,
+    /// Most agent observations in one batch, over every frame of every scene: what
+    /// validation, agent selection and storage cost grows with.
+    pub max_agents_per_batch: usize,
+    /// Most bytes of one scene's window as stored and leased (the encoded `Scenario`): at
+    /// most a quarter of `max_message_bytes`, so a lease response always has room for it.
+    pub max_scene_bytes: usize,
+    /// Most combinations one batch may ask for, over all its scenes (each is one unroll and
+    /// one result row).
+    pub max_combinations_per_batch: u64,
     /// Combinations per shard (the unit of a lease).
     pub shard_size: u64,
     /// How long a lease lasts without a heartbeat.
@@ -70,6 +83,11 @@ impl Default for Config {
             default_agents: 6,
             max_steps: 300,
             max_scenes_per_batch: 10_000,
+            max_frames_per_scene: 1_000,
+            max_agents_per_frame: 1_000,
+            max_agents_per_batch: 2_000_000,
+            max_scene_bytes: 8 << 20,
+            max_combinations_per_batch: 1 << 22,
             shard_size: 64,
             lease_duration: Duration::from_secs(60),
             max_attempts: 3,
@@ -119,6 +137,27 @@ impl Config {
         }
         if self.max_scenes_per_batch == 0 {
             return bad("max_scenes_per_batch", "must be at least 1".into());
+        }
+        if self.max_frames_per_scene == 0
+            || self.max_agents_per_frame == 0
+            || self.max_agents_per_batch == 0
+            || self.max_combinations_per_batch == 0
+        {
+            return bad(
+                "max_frames_per_scene",
+                "the frame, agent and combination limits must be at least 1".into(),
+            );
+        }
+        if self.max_scene_bytes < (64 << 10) || self.max_scene_bytes > self.max_message_bytes / 4 {
+            return bad(
+                "max_scene_bytes",
+                format!(
+                    "{} must be in 64 KiB..=max_message_bytes / 4 ({}), so a lease response \
+                     always has room for a window",
+                    self.max_scene_bytes,
+                    self.max_message_bytes / 4
+                ),
+            );
         }
         if self.shard_size == 0 {
             return bad("shard_size", "must be at least 1".into());

@@ -36,8 +36,8 @@ impl std::fmt::Display for Chain<'_> {
 /// Everything that can go wrong in the coordinator.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("invalid request: {}", summarise(.0))]
-    InvalidArgument(Vec<FieldViolation>),
+    #[error("invalid request: {0}")]
+    InvalidArgument(Violations),
     #[error("{kind} `{id}` not found")]
     NotFound { kind: &'static str, id: String },
     #[error("{kind} `{id}` already exists: {reason}")]
@@ -51,6 +51,10 @@ pub enum Error {
     /// The caller may not do this (for example a search worker polling training rounds).
     #[error("{0}")]
     PermissionDenied(String),
+    /// The caller's credentials do not prove who it says it is (a worker id without its
+    /// registration's secret).
+    #[error("{0}")]
+    Unauthenticated(String),
     #[error("database error while {operation}")]
     Database {
         operation: &'static str,
@@ -65,6 +69,12 @@ pub enum Error {
         id: String,
         reason: String,
     },
+    /// The caller went away before the work finished (its result would reach nobody).
+    #[error("the request was cancelled")]
+    Cancelled,
+    /// A limit of this coordinator's (a quota, a rate) or of its disk was reached.
+    #[error("{0}")]
+    ResourceExhausted(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -72,24 +82,42 @@ pub enum Error {
 /// The coordinator's result type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
-fn summarise(v: &[FieldViolation]) -> String {
-    v.iter()
-        .map(|f| format!("{}: {}", f.field, f.description))
-        .collect::<Vec<_>>()
-        .join("; ")
+/// Most bytes of a status message a client is sent: a message naming thousands of fields (or
+/// quoting a long value) would otherwise travel in one HTTP/2 trailer, which clients refuse
+/// past 16 KiB and which the server must build in memory first.
+pub const MAX_STATUS_MESSAGE_BYTES: usize = 2048;
+
+/// Most bytes of `google.rpc.BadRequest` field violations in a status's details (before
+/// base64; the details also repeat the message): violations past it are only counted in the
+/// message. With the message, the trailer stays well inside the 16 KiB clients accept.
+pub const MAX_STATUS_DETAILS_BYTES: usize = 6144;
+
+/// Most bytes of one violation's field path or description in the details.
+const MAX_DETAIL_FIELD_BYTES: usize = 256;
+
+/// `s` cut to at most `max` bytes on a character boundary, with `...` when cut.
+pub fn truncated(s: &str, max: usize) -> std::borrow::Cow<'_, str> {
+    if s.len() <= max {
+        return s.into();
+    }
+    let mut end = max.saturating_sub(3);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &s[..end]).into()
 }
 
 /// Every bad field of a request: `InvalidArgument`.
 impl From<Violations> for Error {
     fn from(v: Violations) -> Self {
-        Error::InvalidArgument(v.0)
+        Error::InvalidArgument(v)
     }
 }
 
 impl Error {
     /// A single-field `InvalidArgument`.
     pub fn invalid(field: impl Into<String>, description: impl Into<String>) -> Self {
-        Error::InvalidArgument(vec![FieldViolation::new(field, description)])
+        Error::InvalidArgument(Violations::one(field, description))
     }
 
     /// Wraps a sqlx error with what the store was doing.
@@ -105,7 +133,11 @@ impl Error {
             Error::AlreadyExists { .. } => Code::AlreadyExists,
             Error::FailedPrecondition(_) => Code::FailedPrecondition,
             Error::PermissionDenied(_) => Code::PermissionDenied,
+            Error::Unauthenticated(_) => Code::Unauthenticated,
+            Error::Cancelled => Code::Cancelled,
+            Error::ResourceExhausted(_) => Code::ResourceExhausted,
             Error::Database { source, .. } if is_busy(source) => Code::Unavailable,
+            Error::Database { source, .. } if is_full(source) => Code::ResourceExhausted,
             Error::Database { .. }
             | Error::Migrate(_)
             | Error::Corrupt { .. }
@@ -123,6 +155,16 @@ fn is_busy(e: &sqlx::Error) -> bool {
     }
 }
 
+/// SQLite's "database or disk is full" (SQLITE_FULL, 13): an operator's problem the client can
+/// only wait out, not a bug.
+fn is_full(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(d) => d.code().as_deref() == Some("13"),
+        sqlx::Error::Io(io) => io.raw_os_error() == Some(28),
+        _ => false,
+    }
+}
+
 impl From<Error> for Status {
     fn from(e: Error) -> Status {
         match e.code() {
@@ -131,10 +173,22 @@ impl From<Error> for Status {
                     return Status::invalid_argument(e.to_string());
                 };
                 let mut details = ErrorDetails::new();
-                for v in violations {
-                    details.add_bad_request_violation(v.field.clone(), v.description.clone());
+                let mut budget = MAX_STATUS_DETAILS_BYTES;
+                for v in &violations.0 {
+                    let field = truncated(&v.field, MAX_DETAIL_FIELD_BYTES);
+                    let description = truncated(&v.description, MAX_DETAIL_FIELD_BYTES);
+                    let cost = field.len() + description.len() + 8;
+                    if cost > budget {
+                        break;
+                    }
+                    budget -= cost;
+                    details.add_bad_request_violation(field, description);
                 }
-                Status::with_error_details(Code::InvalidArgument, e.to_string(), details)
+                Status::with_error_details(
+                    Code::InvalidArgument,
+                    truncated(&e.to_string(), MAX_STATUS_MESSAGE_BYTES),
+                    details,
+                )
             }
             Code::Internal | Code::Unavailable => {
                 tracing::error!(cause = %Chain(&e), "request failed");
@@ -145,7 +199,14 @@ impl From<Error> for Status {
                 };
                 Status::new(e.code(), msg)
             }
-            code => Status::new(code, e.to_string()),
+            Code::ResourceExhausted if matches!(e, Error::Database { .. }) => {
+                tracing::error!(cause = %Chain(&e), "request failed: the database's disk is full");
+                Status::new(
+                    Code::ResourceExhausted,
+                    "the coordinator's disk is full; retry once an operator has made room",
+                )
+            }
+            code => Status::new(code, truncated(&e.to_string(), MAX_STATUS_MESSAGE_BYTES)),
         }
     }
 }
@@ -156,10 +217,10 @@ mod tests {
 
     #[test]
     fn invalid_argument_carries_field_violations() {
-        let e = Error::InvalidArgument(vec![
-            FieldViolation::new("settings.agents", "13 is above the limit of 12"),
-            FieldViolation::new("scenes", "at least one scene is required"),
-        ]);
+        let mut v = Violations::default();
+        v.push("settings.agents", "13 is above the limit of 12");
+        v.push("scenes", "at least one scene is required");
+        let e = Error::InvalidArgument(v);
         let s = Status::from(e);
         assert_eq!(s.code(), Code::InvalidArgument);
         let br = s.get_details_bad_request().expect("bad request details");
@@ -169,6 +230,38 @@ mod tests {
             .map(|f| f.field.as_str())
             .collect();
         assert_eq!(fields, ["settings.agents", "scenes"]);
+    }
+
+    /// Thousands of violations, or one enormous description, still make a status of a few
+    /// kilobytes.
+    #[test]
+    fn statuses_are_bounded_whatever_the_error() {
+        let mut v = Violations::default();
+        for i in 0..100_000 {
+            v.push(
+                format!("scenes[0].inline.frames[0].agents[{i}].length"),
+                "x".repeat(10_000),
+            );
+        }
+        let s = Status::from(Error::InvalidArgument(v));
+        assert!(
+            s.message().len() <= MAX_STATUS_MESSAGE_BYTES,
+            "{}",
+            s.message().len()
+        );
+        assert!(
+            s.details().len() <= MAX_STATUS_DETAILS_BYTES + MAX_STATUS_MESSAGE_BYTES + 128,
+            "{}",
+            s.details().len()
+        );
+        assert!(
+            !s.get_details_bad_request()
+                .expect("details")
+                .field_violations
+                .is_empty()
+        );
+        let s = Status::from(Error::FailedPrecondition("é".repeat(100_000)));
+        assert!(s.message().len() <= MAX_STATUS_MESSAGE_BYTES);
     }
 
     /// The database's own message appears once in the logged chain, not in the error's.

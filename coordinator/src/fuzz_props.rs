@@ -76,6 +76,53 @@ fn shard_results_are_counted_before_they_are_decoded() {
     let res = pb::ShardResults {
         results: vec![one; 1000],
     };
-    let err = crate::service::work::decode_results(&res, 0, 2).expect_err("count");
+    let checks = crate::service::work::ResultChecks {
+        steps: 40,
+        weights: Default::default(),
+    };
+    let err = crate::service::work::decode_results(&res, 0, 2, &checks).expect_err("count");
     assert!(err.to_string().contains("0..2"), "{err}");
+}
+
+/// A frame of many empty agents (two bytes each on the wire, two violations each): the
+/// validation's error stays small ([`fuzzing::bounded_validation`] without an allocator; the
+/// `request_bounds` fuzz target measures its heap too).
+#[test]
+fn a_frame_of_many_empty_agents_makes_a_small_error() {
+    use drfsearch_proto::v1 as pb;
+    use prost::Message;
+    let submit = seed_messages()
+        .into_iter()
+        .find_map(|s| {
+            pb::SubmitBatchRequest::decode(&s[..])
+                .ok()
+                .filter(|r| !r.scenes.is_empty() && r.settings.is_some())
+        })
+        .expect("a SubmitBatch seed");
+    let mut hostile = submit.clone();
+    if let Some(pb::scene_input::Source::Inline(sc)) = &mut hostile.scenes[0].source {
+        sc.frames[0]
+            .agents
+            .extend(std::iter::repeat_n(pb::AgentState::default(), 200_000));
+    }
+    fuzzing::bounded_validation(&hostile.encode_to_vec(), &|f| {
+        f();
+        0
+    });
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    /// The seed requests with a few byte edits: errors stay bounded (the twin of the
+    /// `request_bounds` fuzz target, which also bounds the heap used per input byte).
+    #[test]
+    fn validation_errors_are_bounded(e in edits()) {
+        for seed in seed_messages() {
+            fuzzing::bounded_validation(&mutate(&seed, &e), &|f| {
+                f();
+                0
+            });
+        }
+    }
 }

@@ -18,15 +18,86 @@ use prost::Message;
 use crate::config::Config;
 use crate::error::Error;
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
-use crate::service::work::{cached_scenes, decode_results};
+use crate::service::work::{ResultChecks, cached_scenes, decode_results};
 use crate::submit::{idempotency_key, prepare, request_hash};
 
 fn checked_error(e: Error) {
     if let Error::InvalidArgument(v) = &e {
         assert!(!v.is_empty(), "InvalidArgument without violations");
+        assert!(
+            v.0.len() <= drfsearch_proto::convert::MAX_VIOLATIONS,
+            "{} violations kept",
+            v.0.len()
+        );
     }
     let _ = e.to_string();
-    let _ = tonic::Status::from(e);
+    let s = tonic::Status::from(e);
+    // What reaches the client is small whatever the input: one HTTP/2 trailer.
+    assert!(
+        s.message().len() <= crate::error::MAX_STATUS_MESSAGE_BYTES,
+        "a {}-byte status message",
+        s.message().len()
+    );
+    assert!(
+        s.details().len()
+            <= crate::error::MAX_STATUS_DETAILS_BYTES
+                + crate::error::MAX_STATUS_MESSAGE_BYTES
+                + 128,
+        "{} bytes of status details",
+        s.details().len()
+    );
+}
+
+/// Measures the peak heap growth (bytes) while a closure runs: the fuzz target's counting
+/// allocator, or nothing (`|f| { f(); 0 }`) where none is installed.
+pub type PeakBytes<'a> = &'a dyn Fn(&mut dyn FnMut()) -> usize;
+
+/// Heap the coordinator's validation may use per byte of request, on top of a constant: the
+/// decoded domain values of what is valid (a few times their wire size) and the stored
+/// encodings. What is invalid costs its first violations and a count.
+pub const VALIDATION_BYTES_PER_INPUT_BYTE: usize = 16;
+
+/// The constant part of [`VALIDATION_BYTES_PER_INPUT_BYTE`]'s bound.
+pub const VALIDATION_BYTES_BASE: usize = 4 << 20;
+
+/// SubmitBatch and CompleteShard validation on the bytes decoded as each request, with the
+/// heap they use bounded by the input's size (`peak` measures it; see [`PeakBytes`]) and the
+/// error they return bounded whatever the input ([`checked_error`]).
+pub fn bounded_validation(data: &[u8], peak: PeakBytes<'_>) {
+    let bound = VALIDATION_BYTES_BASE + VALIDATION_BYTES_PER_INPUT_BYTE * data.len();
+    if let Ok(req) = pb::SubmitBatchRequest::decode(data) {
+        let used = peak(&mut || match prepare(&req, &Config::default(), &[]) {
+            Ok(_) => {}
+            Err(e) => checked_error(e),
+        });
+        assert!(
+            used <= bound,
+            "SubmitBatch validation used {used} bytes for {} input bytes",
+            data.len()
+        );
+    }
+    if let Ok(req) = pb::CompleteShardRequest::decode(data)
+        && let Some(pb::complete_shard_request::Outcome::Results(res)) = &req.outcome
+    {
+        let n = res.results.len() as u64;
+        let checks = ResultChecks {
+            steps: res
+                .results
+                .first()
+                .and_then(|r| r.metrics.as_ref())
+                .map_or(0, |m| m.steps),
+            weights: Default::default(),
+        };
+        let used = peak(&mut || match decode_results(res, 0, n, &checks) {
+            Ok(_) => {}
+            Err(e) => checked_error(e),
+        });
+        assert!(
+            used <= bound,
+            "CompleteShard validation used {used} bytes for {} input bytes",
+            data.len()
+        );
+    }
 }
 
 /// SubmitBatch validation ([`prepare`] with the default configuration and no dataset roots).
@@ -61,8 +132,18 @@ pub fn submit_batch(data: &[u8]) {
 pub fn worker_reports(data: &[u8]) {
     if let Ok(res) = pb::ShardResults::decode(data) {
         let n = res.results.len() as u64;
+        // The batch's steps as the first result states them (so the checks after decoding
+        // run too), under the default weights.
+        let checks = ResultChecks {
+            steps: res
+                .results
+                .first()
+                .and_then(|r| r.metrics.as_ref())
+                .map_or(0, |m| m.steps),
+            weights: Default::default(),
+        };
         for (start, end) in [(0, n), (1, n + 1)] {
-            match decode_results(&res, start, end) {
+            match decode_results(&res, start, end, &checks) {
                 Ok(decoded) => {
                     let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
                     idx.sort_unstable();

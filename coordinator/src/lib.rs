@@ -12,12 +12,15 @@ pub mod auth;
 pub mod checkpointer;
 pub mod clock;
 pub mod config;
+pub mod connections;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod identity;
 pub mod ids;
+pub mod limits;
 pub mod reaper;
 pub mod server;
 pub mod service;

@@ -14,10 +14,11 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 use tracing::{info, warn};
 
 use crate::auth::{Guard, ServerTls, Service, Tokens};
+use crate::connections::{ConnectionLimits, incoming};
+use crate::limits::{ClientLimitLayer, ClientLimits};
 use crate::service::search::SearchApi;
 use crate::service::work::WorkApi;
 use crate::state::Coordinator;
@@ -30,6 +31,15 @@ pub enum ServeError {
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("gRPC transport")]
     Transport(#[from] tonic::transport::Error),
+    #[error("binding the health listener")]
+    HealthListen(#[source] std::io::Error),
+    /// Serving beyond loopback with no token configured, without `insecure`.
+    #[error(
+        "refusing to serve on {addr} without authentication: it is reachable beyond loopback and \
+         no client, worker or admin token is configured (configure tokens, listen on 127.0.0.1, \
+         or pass --insecure to serve anyone who reaches the port)"
+    )]
+    Insecure { addr: std::net::SocketAddr },
 }
 
 /// How the server faces its network: who may call it, over what, and what it shows.
@@ -43,6 +53,17 @@ pub struct ServeOptions {
     /// Serve gRPC reflection (v1 and v1alpha), so grpcurl and other tools can list and call
     /// the services; it reveals the schema only, never data.
     pub reflection: bool,
+    /// Serve beyond loopback with no token configured (anyone who reaches the port may call
+    /// every service). Off: such a server refuses to start ([`ServeError::Insecure`]).
+    pub insecure: bool,
+    /// How many connections at once and how long each may stay silent.
+    pub connections: ConnectionLimits,
+    /// How much one client may ask of SearchService ([`crate::limits`]).
+    pub client_limits: ClientLimits,
+    /// Also serve the health service alone, in plaintext, here: probes that speak no TLS
+    /// (Kubernetes' gRPC probes) check a TLS-only coordinator there. It shows serving status
+    /// only.
+    pub health_listen: Option<std::net::SocketAddr>,
 }
 
 impl Default for ServeOptions {
@@ -51,15 +72,12 @@ impl Default for ServeOptions {
             tokens: Tokens::default(),
             tls: None,
             reflection: true,
+            insecure: false,
+            connections: ConnectionLimits::default(),
+            health_listen: None,
+            client_limits: ClientLimits::default(),
         }
     }
-}
-
-/// The accepted connections of `listener` with `TCP_NODELAY`. Without it Nagle's algorithm
-/// holds a response's trailing HTTP/2 frames until the client's delayed ACK, about 40 ms
-/// later: every small RPC (PollWork) took 40 ms on loopback.
-fn incoming(listener: TcpListener) -> TcpIncoming {
-    TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
 /// What reflection describes, identically in v1 and v1alpha (grpcurl 1.8 and Python's
@@ -94,7 +112,13 @@ pub async fn serve_with(
     shutdown: CancellationToken,
 ) -> Result<(), ServeError> {
     let addr = listener.local_addr().ok();
-    let mut server = tonic::transport::Server::builder();
+    // Keep-alive pings every 30 s, answered within 20 s or the connection closes: a client
+    // that stops answering (a paused VM, a dead peer) does not keep its streams open for ever.
+    let mut server = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(20)))
+        .max_concurrent_streams(256)
+        .layer(ClientLimitLayer::new(options.client_limits));
     if let Some(tls) = &options.tls {
         server = server.tls_config(tls.config())?;
     }
@@ -102,10 +126,17 @@ pub async fn serve_with(
         .tls
         .as_ref()
         .is_some_and(|t| t.client_ca_pem.is_some());
-    if options.tokens.is_empty() {
-        let loopback = addr.is_some_and(|a| a.ip().is_loopback());
-        if !loopback {
-            warn!(addr = ?addr, "no tokens configured: anyone who reaches this port may call every service");
+    let loopback = addr.is_some_and(|a| a.ip().is_loopback());
+    if !loopback {
+        if options.tokens.is_empty() {
+            match (options.insecure, addr) {
+                (false, Some(addr)) => return Err(ServeError::Insecure { addr }),
+                _ => {
+                    warn!(addr = ?addr, "--insecure: no tokens configured, anyone who reaches this port may call every service")
+                }
+            }
+        } else if options.tls.is_none() {
+            warn!(addr = ?addr, "tokens travel in plaintext beyond loopback: anyone on the network path can read and replay them (configure --tls-cert and --tls-key)");
         }
     }
     let tracker = TaskTracker::new();
@@ -118,6 +149,25 @@ pub async fn serve_with(
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SearchServiceServer<SearchApi>>().await;
     health.set_serving::<WorkServiceServer<WorkApi>>().await;
+    if let Some(at) = options.health_listen {
+        let listener = TcpListener::bind(at)
+            .await
+            .map_err(ServeError::HealthListen)?;
+        let health_only = health_service.clone();
+        let stop = shutdown.child_token();
+        tracker.spawn(async move {
+            let served = tonic::transport::Server::builder()
+                .add_service(health_only)
+                .serve_with_incoming_shutdown(
+                    incoming(listener, ConnectionLimits::default()),
+                    stop.cancelled(),
+                )
+                .await;
+            if let Err(e) = served {
+                warn!(cause = %e, "the plaintext health listener stopped");
+            }
+        });
+    }
     let reflection_v1 = reflection().build_v1()?;
     let reflection_v1alpha = reflection().build_v1alpha()?;
 
@@ -146,7 +196,10 @@ pub async fn serve_with(
         .add_optional_service(reflection_v1alpha)
         .add_service(search)
         .add_service(work)
-        .serve_with_incoming_shutdown(incoming(listener), shutdown.cancelled());
+        .serve_with_incoming_shutdown(
+            incoming(listener, options.connections),
+            shutdown.cancelled(),
+        );
     let grace = coordinator.config.shutdown_grace;
     let result = tokio::select! {
         r = serving => r,

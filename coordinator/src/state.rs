@@ -2,9 +2,9 @@
 //! WatchBatch streams and a cache of lease payloads. It holds nothing that is not derived from
 //! the database, so a restarted coordinator rebuilds it by opening the same file.
 
-use std::num::NonZeroUsize;
+use std::collections::HashMap;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 
 use lru::LruCache;
 use tokio::sync::watch;
@@ -13,45 +13,70 @@ use crate::clock::{SharedClock, SystemClock};
 use crate::config::Config;
 use crate::datasets::DatasetRoot;
 use crate::error::{Error, Result};
-use crate::ids::SceneId;
+use crate::identity::WorkerKeys;
+use crate::ids::{PolicyVersion, SceneId, WorkerId};
 use crate::service::lease::LeaseTemplate;
 use crate::service::watch::BatchFeeds;
 use crate::store::Store;
+use crate::store::policies::PolicyRow;
 
-/// Lease payloads kept in memory at most: one per scene being worked on, each a few hundred kB
-/// (its decoded scenario window), so at most about 100 MB.
-const PAYLOAD_CACHE: NonZeroUsize = NonZeroUsize::new(256).expect("256 is not zero");
+/// Most bytes of decoded lease payloads kept in memory (their windows' encoded size, about
+/// their size in memory): one per scene being worked on, each a few hundred kB for a 40-step
+/// window of the sample, so about a thousand such scenes, whatever the scenes' sizes.
+const PAYLOAD_CACHE_BYTES: usize = 256 << 20;
 
-/// Decoded lease payloads by scene, bounded and least recently used first out.
+/// Decoded lease payloads by scene, bounded by bytes and least recently used first out.
 ///
 /// A scene's entry goes as soon as the scene completes (no lease will need it again). Past
-/// [`PAYLOAD_CACHE`] scenes in flight, the one whose leases were built longest ago is evicted
-/// and rebuilt from the database if a lease needs it again, so the scenes being leased now stay
+/// [`PAYLOAD_CACHE_BYTES`], the scenes whose leases were built longest ago are evicted and
+/// rebuilt from the database if a lease needs them again, so the scenes being leased now stay
 /// cached (emptying the whole cache instead made every scene in flight decode its window again).
 #[derive(Debug)]
-struct PayloadCache(Mutex<LruCache<SceneId, Arc<LeaseTemplate>>>);
+struct PayloadCache(Mutex<Payloads>);
+
+#[derive(Debug)]
+struct Payloads {
+    lru: LruCache<SceneId, Arc<LeaseTemplate>>,
+    bytes: usize,
+    most: usize,
+}
 
 impl PayloadCache {
-    fn new(capacity: NonZeroUsize) -> Self {
-        Self(Mutex::new(LruCache::new(capacity)))
+    fn new(most_bytes: usize) -> Self {
+        Self(Mutex::new(Payloads {
+            lru: LruCache::unbounded(),
+            bytes: 0,
+            most: most_bytes,
+        }))
     }
 
     /// The scene's payload, now the most recently used.
     fn get(&self, scene: SceneId) -> Option<Arc<LeaseTemplate>> {
-        self.0.lock().ok()?.get(&scene).cloned()
+        self.0.lock().ok()?.lru.get(&scene).cloned()
     }
 
     /// Keeps the scene's payload as the most recently used, evicting the least recently used
-    /// one when full.
+    /// ones while the cache holds more than its bytes (never the one just put).
     fn put(&self, scene: SceneId, t: Arc<LeaseTemplate>) {
         if let Ok(mut m) = self.0.lock() {
-            m.put(scene, t);
+            m.bytes += t.window_bytes;
+            if let Some(old) = m.lru.put(scene, t) {
+                m.bytes -= old.window_bytes;
+            }
+            while m.bytes > m.most && m.lru.len() > 1 {
+                match m.lru.pop_lru() {
+                    Some((_, old)) => m.bytes -= old.window_bytes,
+                    None => break,
+                }
+            }
         }
     }
 
     fn forget(&self, scene: SceneId) {
-        if let Ok(mut m) = self.0.lock() {
-            m.pop(&scene);
+        if let Ok(mut m) = self.0.lock()
+            && let Some(old) = m.lru.pop(&scene)
+        {
+            m.bytes -= old.window_bytes;
         }
     }
 }
@@ -69,6 +94,12 @@ pub struct Coordinator {
     /// WatchBatch's feeds, one per watched batch.
     pub(crate) feeds: BatchFeeds,
     payloads: PayloadCache,
+    /// Registration digests of the workers verified lately ([`crate::identity`]).
+    pub(crate) worker_keys: WorkerKeys,
+    /// Policy weights being streamed, one copy per version however many FetchPolicy streams
+    /// send it (weak: dropped with the last stream). Locked while a missing version loads, so
+    /// concurrent first fetches wait for one read instead of each reading its own copy.
+    weights: tokio::sync::Mutex<HashMap<PolicyVersion, (PolicyRow, Weak<Vec<u8>>)>>,
 }
 
 impl Coordinator {
@@ -103,8 +134,33 @@ impl Coordinator {
             clock,
             changes: watch::channel(0).0,
             feeds: BatchFeeds::default(),
-            payloads: PayloadCache::new(PAYLOAD_CACHE),
+            payloads: PayloadCache::new(PAYLOAD_CACHE_BYTES),
+            worker_keys: WorkerKeys::default(),
+            weights: Default::default(),
         }))
+    }
+
+    /// The worker `id` names, if `secret` is its registration's ([`WorkerKeys::verify`]).
+    pub async fn authenticate_worker(&self, id: &str, secret: &str) -> Result<WorkerId> {
+        self.worker_keys.verify(&self.store, id, secret).await
+    }
+
+    /// A version's row and weights, shared with every other stream sending them now.
+    pub async fn policy_weights(
+        &self,
+        version: &PolicyVersion,
+    ) -> Result<(PolicyRow, Arc<Vec<u8>>)> {
+        let mut shared = self.weights.lock().await;
+        if let Some((row, w)) = shared.get(version)
+            && let Some(w) = w.upgrade()
+        {
+            return Ok((row.clone(), w));
+        }
+        let (row, weights) = self.store.policy_weights(version).await?;
+        let weights = Arc::new(weights);
+        shared.retain(|_, (_, w)| w.strong_count() > 0);
+        shared.insert(version.clone(), (row.clone(), Arc::downgrade(&weights)));
+        Ok((row, weights))
     }
 
     pub fn now(&self) -> i64 {
@@ -146,6 +202,7 @@ mod tests {
     fn template(batch: &str) -> Arc<LeaseTemplate> {
         Arc::new(LeaseTemplate {
             batch_id: batch.to_owned(),
+            window_bytes: 100,
             scenario: Default::default(),
             agents: Vec::new(),
             aggressive: Default::default(),
@@ -163,7 +220,7 @@ mod tests {
 
     #[test]
     fn the_least_recently_used_scene_is_evicted_first() {
-        let c = PayloadCache::new(NonZeroUsize::new(3).expect("3"));
+        let c = PayloadCache::new(300);
         for s in 1..=3 {
             c.put(SceneId(s), template(&format!("b{s}")));
         }
@@ -183,7 +240,7 @@ mod tests {
 
     #[test]
     fn a_completed_scene_is_forgotten_and_frees_its_place() {
-        let c = PayloadCache::new(NonZeroUsize::new(2).expect("2"));
+        let c = PayloadCache::new(200);
         c.put(SceneId(1), template("b1"));
         c.put(SceneId(2), template("b2"));
         c.forget(SceneId(1));

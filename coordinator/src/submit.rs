@@ -14,14 +14,17 @@
 //! same scenario, bit for bit, or the two submissions would search different scenes.
 
 use drfsearch_proto::convert::Violations;
+use drfsearch_proto::convert::scenario::scenario_with_steps;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::search::select_agents;
 use drfsearch_sim::source::{SceneSource, SourceError, cut_window};
+use drfsearch_sim::zarr::ZarrDataset;
 use prost::Message;
+use tokio_util::sync::CancellationToken;
 
 use crate::config::Config;
-use crate::datasets::{self, DatasetRoot, Refusal};
+use crate::datasets::{self, DatasetRoot, Refusal, Resolved};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion};
 use crate::settings::BatchSettings;
@@ -58,13 +61,93 @@ pub fn prepare(
     cfg: &Config,
     roots: &[DatasetRoot],
 ) -> Result<NewBatch> {
+    prepare_until(req, cfg, roots, &CancellationToken::new())
+}
+
+/// What a batch has used of its limits so far while its scenes are validated.
+#[derive(Debug, Default)]
+struct Budget {
+    agents: usize,
+    combinations: u64,
+}
+
+/// Checks a window's shape against the limits before anything is decoded or selected in it
+/// (counts and the encoded size only: nothing is allocated), adding its agents to `budget`.
+/// The first bad frame is reported, not every one.
+fn check_shape(
+    sc: &pb::Scenario,
+    field: &str,
+    cfg: &Config,
+    budget: &mut Budget,
+    v: &mut Violations,
+) -> bool {
+    let before = v.count();
+    if sc.frames.len() > cfg.max_frames_per_scene {
+        v.push(
+            format!("{field}.frames"),
+            format!(
+                "{} frames is above the limit of {} per scene",
+                sc.frames.len(),
+                cfg.max_frames_per_scene
+            ),
+        );
+    }
+    if let Some((i, f)) = sc
+        .frames
+        .iter()
+        .enumerate()
+        .find(|(_, f)| f.agents.len() > cfg.max_agents_per_frame)
+    {
+        v.push(
+            format!("{field}.frames[{i}].agents"),
+            format!(
+                "{} agents is above the limit of {} per frame",
+                f.agents.len(),
+                cfg.max_agents_per_frame
+            ),
+        );
+    }
+    let agents: usize = sc.frames.iter().map(|f| f.agents.len()).sum();
+    budget.agents = budget.agents.saturating_add(agents);
+    if budget.agents > cfg.max_agents_per_batch {
+        v.push(
+            format!("{field}.frames"),
+            format!(
+                "the batch's scenes up to this one hold {} agent observations, above the \
+                 limit of {} per batch",
+                budget.agents, cfg.max_agents_per_batch
+            ),
+        );
+    }
+    let bytes = sc.encoded_len();
+    if bytes > cfg.max_scene_bytes {
+        v.push(
+            field.to_string(),
+            format!(
+                "the window is {bytes} bytes encoded, above the limit of {} per scene (a \
+                 lease must carry it)",
+                cfg.max_scene_bytes
+            ),
+        );
+    }
+    v.count() == before
+}
+
+/// As [`prepare`], stopping with [`Error::Cancelled`] between scenes once `cancel` is
+/// cancelled (the client went away: its validation is not worth finishing).
+pub fn prepare_until(
+    req: &pb::SubmitBatchRequest,
+    cfg: &Config,
+    roots: &[DatasetRoot],
+    cancel: &CancellationToken,
+) -> Result<NewBatch> {
     let mut v = Violations::default();
     // Fields naming a dataset outside the roots: refused before anything else is reported.
     let mut denied: Vec<String> = Vec::new();
     let key = match idempotency_key(req) {
         Ok(k) => k,
-        Err(Error::InvalidArgument(mut e)) => {
-            v.0.append(&mut e);
+        Err(Error::InvalidArgument(e)) => {
+            v.append(e);
             None
         }
         Err(e) => return Err(e),
@@ -81,8 +164,8 @@ pub fn prepare(
     }
     let settings = match BatchSettings::resolve(req.settings.as_ref(), cfg) {
         Ok(s) => Some(s),
-        Err(mut e) => {
-            v.0.append(&mut e.0);
+        Err(e) => {
+            v.append(e);
             None
         }
     };
@@ -106,7 +189,15 @@ pub fn prepare(
     let window = settings.window();
     let mut source = SceneSource::default();
     let mut scenes = Vec::with_capacity(req.scenes.len());
+    let mut budget = Budget::default();
     for (i, s) in req.scenes.iter().enumerate() {
+        if cancel.is_cancelled() {
+            return Err(Error::Cancelled);
+        }
+        // Past the batch's agent budget every later scene would only repeat the violation.
+        if budget.agents > cfg.max_agents_per_batch {
+            break;
+        }
         let path = format!("scenes[{i}]");
         let (scenario, dataset_path) = match &s.source {
             None => {
@@ -114,12 +205,10 @@ pub fn prepare(
                 continue;
             }
             Some(pb::scene_input::Source::Inline(sc)) => {
-                let mut sc = sc.clone();
-                if sc.steps == 0 {
-                    sc.steps = settings.steps as u32;
-                } else if sc.steps as usize != settings.steps {
+                let field = format!("{path}.inline");
+                if sc.steps != 0 && sc.steps as usize != settings.steps {
                     v.push(
-                        format!("{path}.inline.steps"),
+                        format!("{field}.steps"),
                         format!(
                             "{} differs from the batch's {} steps",
                             sc.steps, settings.steps
@@ -127,10 +216,13 @@ pub fn prepare(
                     );
                     continue;
                 }
-                match Scenario::try_from(&sc) {
+                if !check_shape(sc, &field, cfg, &mut budget, &mut v) {
+                    continue;
+                }
+                match scenario_with_steps(sc, settings.steps as u32) {
                     Ok(x) => (x, None),
                     Err(e) => {
-                        v.extend_under(&format!("{path}.inline"), e);
+                        v.extend_under(&field, e);
                         continue;
                     }
                 }
@@ -152,14 +244,26 @@ pub fn prepare(
                         continue;
                     }
                 };
-                let resolved = resolved.to_string_lossy().into_owned();
                 match dataset_scene(d, &resolved, &window, &path, &mut source, &mut v) {
-                    // The canonical path is stored: the trainer reads the same dataset there.
-                    Some(x) => (x, Some(resolved)),
+                    // The path below its root is stored: the trainer reads the same dataset there.
+                    Some(x) => (x, Some(resolved.path.to_string_lossy().into_owned())),
                     None => continue,
                 }
             }
         };
+        // Stored as the message leases carry, so a lease needs no conversion.
+        let scenario_msg = pb::Scenario::from(&scenario);
+        if dataset_path.is_some()
+            && !check_shape(
+                &scenario_msg,
+                &format!("{path}.dataset"),
+                cfg,
+                &mut budget,
+                &mut v,
+            )
+        {
+            continue;
+        }
         let agents = if s.log_replay {
             Vec::new()
         } else {
@@ -174,13 +278,27 @@ pub fn prepare(
         let Some(combinations) = combinations(s, agents.len(), &path, &mut v) else {
             continue;
         };
-        // Stored as the message leases carry, so a lease needs no conversion.
-        let scenario_pb = pb::Scenario::from(&scenario).encode_to_vec();
+        let count = match &combinations {
+            Some(list) => list.len() as u64,
+            None => 1u64 << agents.len(),
+        };
+        budget.combinations = budget.combinations.saturating_add(count);
+        if budget.combinations > cfg.max_combinations_per_batch {
+            v.push(
+                path.clone(),
+                format!(
+                    "the batch's scenes up to this one ask for {} combinations, above the \
+                     limit of {} per batch",
+                    budget.combinations, cfg.max_combinations_per_batch
+                ),
+            );
+            break;
+        }
         scenes.push(NewScene {
             dataset_path,
             scene_index: scenario.scene_index as u64,
             start_frame: scenario.start_frame as u64,
-            scenario_pb,
+            scenario_pb: scenario_msg.encode_to_vec(),
             agents,
             combinations,
             log_replay: s.log_replay,
@@ -259,16 +377,22 @@ fn combinations(
     Some(Some(list))
 }
 
-/// The window a dataset reference names, read from `resolved` (its path under a root).
+/// The window a dataset reference names, read through `resolved` (below its root). Errors name
+/// files by the client's reference, never by the server's paths.
 fn dataset_scene(
     d: &pb::DatasetSceneRef,
-    resolved: &str,
+    resolved: &Resolved,
     window: &ScenarioConfig,
     path: &str,
     source: &mut SceneSource,
     v: &mut Violations,
 ) -> Option<Scenario> {
-    let scene = match source.scene(resolved, d.scene_index) {
+    let key = resolved.path.to_string_lossy();
+    let files = resolved.files.clone();
+    let shown = std::path::PathBuf::from(&d.dataset_path);
+    let scene = match source.scene_in(&key, d.scene_index, move || {
+        ZarrDataset::open_in(files, shown)
+    }) {
         Ok(s) => s,
         Err(SourceError::Open(e)) => {
             v.push(

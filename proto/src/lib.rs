@@ -10,6 +10,7 @@
 //! - [`v1`]: messages, the `SearchService` and `WorkService` clients and servers;
 //! - [`convert`]: `From`/`TryFrom` between wire and domain types, field-level [`convert::Violations`];
 //! - [`health`]: the gRPC health probe behind `drfsearch health`;
+//! - [`codec`]: prost's codec with malformed messages answered `InvalidArgument`;
 //! - [`client`]: how clients connect: the bearer token on every call, TLS for `https://` URLs;
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection;
 //! - [`PROTOCOL_VERSION`]: the worker protocol version checked at registration;
@@ -18,6 +19,7 @@
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
 pub mod client;
+pub mod codec;
 pub mod convert;
 #[doc(hidden)]
 pub mod fuzzing;
@@ -34,9 +36,10 @@ pub mod v1 {
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/drfsearch_descriptor.bin"));
 
-/// The worker protocol version this contract defines. A worker registering with another version
+/// The worker protocol version this contract defines (2: calls naming a worker carry its
+/// registration's secret). A worker registering with another version
 /// is refused with `FailedPrecondition`; bump it on any incompatible change to `WorkService`.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest gRPC message the drfsearch binaries send and accept by default (64 MiB): shard
 /// results with every per-frame series, inline windows, published policy weights. Both ends

@@ -89,13 +89,25 @@ impl SceneSource {
     /// Scene `index` of the dataset at `path`, opening the dataset and loading the scene unless
     /// it is the one loaded last. Blocking: reads the zarr dataset.
     pub fn scene(&mut self, path: &str, index: u32) -> Result<&Scene, SourceError> {
+        self.scene_in(path, index, || ZarrDataset::open(path))
+    }
+
+    /// As [`SceneSource::scene`] for the dataset known as `key`, opened with `open` the first
+    /// time (a reader of its own, such as one confined below a directory handle).
+    pub fn scene_in(
+        &mut self,
+        key: &str,
+        index: u32,
+        open: impl FnOnce() -> Result<ZarrDataset, ZarrError>,
+    ) -> Result<&Scene, SourceError> {
+        let path = key;
         let cached = match self.last.take() {
             Some(l) if l.0 == path && l.1 == index => l,
             _ => {
                 let ds = self
                     .datasets
                     .entry(path.to_string())
-                    .or_insert_with(|| ZarrDataset::open(path).map_err(Arc::new))
+                    .or_insert_with(|| open().map_err(Arc::new))
                     .as_ref()
                     .map_err(|e| SourceError::Open(e.clone()))?;
                 let scene = load_scene(ds, index as usize).map_err(SourceError::Scene)?;

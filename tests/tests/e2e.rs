@@ -5,7 +5,7 @@
 //! rounds and re-validation over gRPC (`rounds`), grpcurl against reflection and health
 //! (`grpcurl`), who may fail or complete a leased shard (`lease_ownership`), tokens, TLS and
 //! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
-//! (`backup`), the IL search with shared worlds and the pinned forward hashes (`il_search`), the
+//! (`backup`), hostile requests and limits (`hardening`), the IL search with shared worlds and the pinned forward hashes (`il_search`), the
 //! closed cycle with a real trainer (`trainer`) and a worker stopped while it registers again
 //! (`worker_shutdown`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
@@ -17,6 +17,7 @@ mod e2e {
     mod dataset_roots;
     mod distributed;
     mod grpcurl;
+    mod hardening;
     mod il_distributed;
     mod il_search;
     mod inline_submit;

@@ -44,6 +44,15 @@ pub struct SecurityArgs {
     /// Do not serve gRPC reflection (it shows the schema, never data).
     #[arg(long, env = "DRFSEARCH_NO_REFLECTION")]
     pub no_reflection: bool,
+    /// Serve beyond loopback with no token configured: anyone who reaches the port may submit,
+    /// cancel, register as a worker and publish policies. Without it such a coordinator
+    /// refuses to start.
+    #[arg(long, env = "DRFSEARCH_INSECURE")]
+    pub insecure: bool,
+    /// Also serve the gRPC health service alone, in plaintext, on this address: for probes
+    /// that speak no TLS (Kubernetes' gRPC probes) in front of a TLS-only coordinator.
+    #[arg(long, env = "DRFSEARCH_HEALTH_LISTEN")]
+    pub health_listen: Option<std::net::SocketAddr>,
 }
 
 impl SecurityArgs {
@@ -71,6 +80,12 @@ impl SecurityArgs {
                 tokens.add_file(role, f)?;
             }
             if let Ok(list) = std::env::var(var) {
+                // Set but empty (a template with an unfilled value): refused, not read as
+                // "no tokens", which would turn authentication off.
+                anyhow::ensure!(
+                    tokens_in_list(&list) > 0,
+                    "{var} is set but holds no token (unset it, or put the tokens in it)"
+                );
                 tokens.add_list(role, &list, var)?;
             }
         }
@@ -86,8 +101,32 @@ impl SecurityArgs {
             tokens,
             tls,
             reflection: !self.no_reflection,
+            insecure: self.insecure,
+            health_listen: self.health_listen,
+            ..ServeOptions::default()
         })
     }
+}
+
+/// Raises the soft limit on open files to the hard one: every connection is a descriptor, and
+/// the usual soft limit of 1024 would cap connections far below the server's own limit.
+fn raise_descriptor_limit() {
+    use nix::sys::resource::{Resource, getrlimit, setrlimit};
+    match getrlimit(Resource::RLIMIT_NOFILE) {
+        Ok((soft, hard)) if soft < hard => match setrlimit(Resource::RLIMIT_NOFILE, hard, hard) {
+            Ok(()) => tracing::info!(from = soft, to = hard, "raised the open-file limit"),
+            Err(e) => tracing::warn!(cause = %e, soft, "could not raise the open-file limit"),
+        },
+        Ok(_) => {}
+        Err(e) => tracing::warn!(cause = %e, "could not read the open-file limit"),
+    }
+}
+
+/// How many tokens a token variable's value lists (comma, space or newline separated).
+fn tokens_in_list(list: &str) -> usize {
+    list.split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|t| !t.is_empty())
+        .count()
 }
 
 /// Runs the coordinator.
@@ -120,6 +159,7 @@ pub async fn run_async(args: Args) -> anyhow::Result<()> {
         drfsearch_coordinator::telemetry::install_prometheus(addr)?;
     }
     let options = args.security.options()?;
+    raise_descriptor_limit();
     let coordinator = open(&args.config, Config::default().idle_poll_interval).await?;
     let listener = tokio::net::TcpListener::bind(args.listen)
         .await

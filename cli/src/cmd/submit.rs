@@ -272,7 +272,7 @@ pub async fn watch(
         if b.error.is_empty() {
             String::new()
         } else {
-            format!(": {}", b.error)
+            format!(": {}", crate::common::printable(&b.error))
         }
     );
     Ok(b)

@@ -133,7 +133,7 @@ async fn fake_worker(
     let mut work = WorkServiceClient::new(channel)
         .max_encoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES)
         .max_decoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES);
-    let id = work
+    let registered = work
         .register_worker(pb::RegisterWorkerRequest {
             protocol_version: drfsearch_proto::PROTOCOL_VERSION,
             role: pb::WorkerRole::Search as i32,
@@ -141,14 +141,15 @@ async fn fake_worker(
             name: format!("bench-{i}"),
         })
         .await?
-        .into_inner()
-        .worker_id;
+        .into_inner();
+    let (id, secret) = (registered.worker_id, registered.worker_secret);
     let mut seen = Seen::default();
     loop {
         let t = Instant::now();
         let r = work
             .poll_work(pb::PollWorkRequest {
                 worker_id: id.clone(),
+                worker_secret: secret.clone(),
                 free_slots: 1,
                 active_shard_ids: vec![],
                 ..Default::default()
@@ -174,12 +175,18 @@ async fn fake_worker(
             .map(|j| {
                 let mut r = (*tpl).clone();
                 r.index = j;
-                r.cost += j as f64 * 1e-3;
+                // Distinct costs, each the one its terms give (the coordinator checks it)
+                // under the batch's default weights.
+                if let Some(t) = &mut r.terms {
+                    t.distance += j as f64 * 1e-3;
+                    r.cost = t.distance - f64::from(t.accidents);
+                }
                 r
             })
             .collect();
         work.complete_shard(pb::CompleteShardRequest {
             worker_id: id.clone(),
+            worker_secret: secret.clone(),
             shard_id: lease.shard_id,
             attempt: lease.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(

@@ -18,6 +18,9 @@ use crate::store::leases::{Lease, ScenePayload};
 #[derive(Debug, Clone, PartialEq)]
 pub struct LeaseTemplate {
     pub batch_id: String,
+    /// The encoded size of `scenario` (bytes): what the payload cache and a poll's response
+    /// budget count.
+    pub window_bytes: usize,
     pub scenario: pb::Scenario,
     pub agents: Vec<u64>,
     pub aggressive: pb::DrfParams,
@@ -60,6 +63,7 @@ pub(crate) fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTem
     };
     let template = LeaseTemplate {
         batch_id: String::new(),
+        window_bytes: scenario.encoded_len(),
         scenario,
         agents,
         aggressive: behaviour(palette.aggressive, "aggressive")?,
@@ -102,4 +106,100 @@ pub async fn lease_to_pb(
         combination_start: l.start,
         combination_end: l.end,
     })
+}
+
+/// The bytes a poll's response may hold, and what it holds so far: leases are added while they
+/// fit, the first always (a scene's window is at most `max_scene_bytes`, a quarter of the
+/// message limit, so one lease always fits), and a scene's window is counted once when only
+/// its first lease in the response carries it.
+#[derive(Debug)]
+pub struct ResponseBudget {
+    left: usize,
+    windows_once: bool,
+    sent: std::collections::HashSet<SceneId>,
+}
+
+/// Bytes kept free in every response for the envelope and the lists beside the leases.
+const RESPONSE_MARGIN: usize = 64 << 10;
+
+impl ResponseBudget {
+    /// The budget of a response of at most `max_message_bytes`; `windows_once`: the worker
+    /// keeps a window for the later leases of the same response.
+    pub fn new(max_message_bytes: usize, windows_once: bool) -> Self {
+        Self {
+            left: max_message_bytes.saturating_sub(RESPONSE_MARGIN),
+            windows_once,
+            sent: Default::default(),
+        }
+    }
+
+    /// Whether this lease's window must be sent, given that the worker does not hold it.
+    pub fn needs_window(&self, scene: SceneId) -> bool {
+        !(self.windows_once && self.sent.contains(&scene))
+    }
+
+    /// Takes `lease` when it fits (the first lease always does); false: it is left out.
+    pub fn take(&mut self, lease: &pb::ShardLease, scene: SceneId) -> bool {
+        let bytes = lease.encoded_len() + 8;
+        let first = self.sent.is_empty();
+        if bytes > self.left && !first {
+            return false;
+        }
+        self.left = self.left.saturating_sub(bytes);
+        if lease.scenario.is_some() || first {
+            self.sent.insert(scene);
+        }
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lease(window: usize) -> pb::ShardLease {
+        pb::ShardLease {
+            scenario: (window > 0).then(|| pb::Scenario {
+                frames: vec![
+                    pb::LoggedFrame {
+                        agents: vec![
+                            pb::AgentState {
+                                x: 1.0,
+                                ..Default::default()
+                            };
+                            window / 11
+                        ],
+                        ..Default::default()
+                    };
+                    1
+                ],
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_response_takes_leases_while_they_fit_and_each_window_once() {
+        let mut b = ResponseBudget::new((1 << 20) + RESPONSE_MARGIN, true);
+        // The first lease always fits.
+        assert!(b.take(&lease(700 << 10), SceneId(1)));
+        assert!(
+            !b.needs_window(SceneId(1)),
+            "scene 1's window went with its first lease"
+        );
+        // Later leases of scene 1 carry no window: small, they fit.
+        assert!(b.take(&lease(0), SceneId(1)));
+        // Another scene's window does not fit any more.
+        assert!(b.needs_window(SceneId(2)));
+        assert!(!b.take(&lease(400 << 10), SceneId(2)));
+        let mut b = ResponseBudget::new((1 << 20) + RESPONSE_MARGIN, false);
+        assert!(b.take(&lease(400 << 10), SceneId(1)));
+        assert!(
+            b.needs_window(SceneId(1)),
+            "without windows_once every lease carries it"
+        );
+        assert!(b.take(&lease(400 << 10), SceneId(1)));
+        assert!(!b.take(&lease(400 << 10), SceneId(1)));
+    }
 }

@@ -14,22 +14,18 @@ use crate::ids::{JobId, PolicyVersion, RoundId, WorkerId};
 use crate::store::rounds::{JobOutcome, Reported, RoundLease, RoundStatus};
 use crate::store::workers::Role;
 
-fn worker_id(s: &str) -> Result<WorkerId> {
-    WorkerId::parse(s).map_err(|e| Error::invalid("worker_id", e.to_string()))
-}
-
 fn round_id(field: &str, s: &str) -> Result<RoundId> {
     RoundId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
 }
 
 impl WorkApi {
-    /// Only workers registered as trainers train.
-    async fn trainer(&self, raw: &str) -> Result<WorkerId> {
-        let worker = worker_id(raw)?;
+    /// Only workers registered as trainers train (and only with their registration's secret).
+    async fn trainer(&self, raw: &str, secret: &str) -> Result<WorkerId> {
+        let worker = self.c.authenticate_worker(raw, secret).await?;
         let role = self.c.store.worker_role(&worker).await?;
         if role != Role::Trainer {
             return Err(Error::PermissionDenied(format!(
-                "worker {worker} registered as a {} worker; only trainers (role TRAINER) poll \
+                "this worker registered as a {} worker; only trainers (role TRAINER) poll \
                  training rounds",
                 role.as_str()
             )));
@@ -42,7 +38,7 @@ impl WorkApi {
         &self,
         r: pb::PollTrainingRoundRequest,
     ) -> Result<pb::PollTrainingRoundResponse> {
-        let worker = self.trainer(&r.worker_id).await?;
+        let worker = self.trainer(&r.worker_id, &r.worker_secret).await?;
         if r.max_jobs == 0 {
             return Err(Error::invalid("max_jobs", "must be at least 1"));
         }
@@ -135,7 +131,7 @@ impl WorkApi {
         &self,
         r: pb::CompleteTrainingRoundRequest,
     ) -> Result<pb::CompleteTrainingRoundResponse> {
-        let worker = self.trainer(&r.worker_id).await?;
+        let worker = self.trainer(&r.worker_id, &r.worker_secret).await?;
         let id = round_id("round_id", &r.round_id)?;
         let now = self.c.now();
         let stale = |what: &'static str| {
@@ -151,6 +147,7 @@ impl WorkApi {
         match r.outcome {
             None => Err(Error::invalid("outcome", "set `result` or `failure`")),
             Some(pb::complete_training_round_request::Outcome::Failure(f)) => {
+                let reason = super::work::printable(&f.reason, 2000);
                 let (reported, status) = self
                     .c
                     .store
@@ -159,7 +156,7 @@ impl WorkApi {
                         &id,
                         r.attempt,
                         f.retryable,
-                        &f.reason,
+                        &reason,
                         self.c.config.max_attempts,
                         now,
                     )
@@ -169,9 +166,9 @@ impl WorkApi {
                 }
                 if status == RoundStatus::Failed {
                     metrics::counter!("drfsearch_rounds_failed_total").increment(1);
-                    warn!(round = %id, reason = %f.reason, "training round failed");
+                    warn!(round = %id, reason = %reason, "training round failed");
                 } else {
-                    info!(round = %id, reason = %f.reason, "training round handed back");
+                    info!(round = %id, reason = %reason, "training round handed back");
                 }
                 Ok(pb::CompleteTrainingRoundResponse {
                     stale: false,
@@ -191,7 +188,8 @@ impl WorkApi {
                                 Error::invalid(format!("result.jobs[{i}].job_id"), e.to_string())
                             })?,
                             accepted: o.accepted,
-                            rejection: (!o.accepted).then(|| o.rejection.clone()),
+                            rejection: (!o.accepted)
+                                .then(|| super::work::printable(&o.rejection, 2000)),
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;

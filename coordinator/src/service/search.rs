@@ -44,9 +44,14 @@ impl SearchApi {
         }
         let cfg = self.c.config.clone();
         let roots = self.c.dataset_roots.clone();
-        let new = tokio::task::spawn_blocking(move || submit::prepare(&req, &cfg, &roots))
-            .await
-            .map_err(|e| Error::Internal(format!("validation task: {e}")))??;
+        // Dropped with this future when the client goes away: validation stops at its next
+        // scene instead of running to the end for nobody.
+        let cancel = CancellationToken::new();
+        let _stop_validation = cancel.clone().drop_guard();
+        let new =
+            tokio::task::spawn_blocking(move || submit::prepare_until(&req, &cfg, &roots, &cancel))
+                .await
+                .map_err(|e| Error::Internal(format!("validation task: {e}")))??;
         let inserted = self.c.store.insert_batch(&new, self.c.now()).await?;
         if !inserted.deduplicated {
             info!(batch = %inserted.batch_id, scenes = inserted.scene_ids.len(),
@@ -193,11 +198,40 @@ impl SearchService for SearchApi {
 
     async fn list_policies(
         &self,
-        _request: Request<pb::ListPoliciesRequest>,
+        request: Request<pb::ListPoliciesRequest>,
     ) -> Result<Response<pb::ListPoliciesResponse>, Status> {
-        let rows = self.c.store.policies().await?;
+        let r = request.into_inner();
+        let most = if r.with_manifests { 64 } else { 1000 };
+        let size = match r.page_size {
+            0 => 100,
+            n => n,
+        }
+        .min(most);
+        let after = if r.page_token.is_empty() {
+            None
+        } else {
+            let (ms, version) = r
+                .page_token
+                .split_once(':')
+                .and_then(|(ms, v)| Some((ms.parse::<i64>().ok()?, v.to_string())))
+                .ok_or_else(|| Error::invalid("page_token", "not a token from ListPolicies"))?;
+            Some((ms, version))
+        };
+        let rows = self
+            .c
+            .store
+            .policies_page(after, size, r.with_manifests)
+            .await?;
+        let next = if rows.len() == size as usize {
+            rows.last()
+                .map(|p| format!("{}:{}", p.created_ms, p.version))
+                .unwrap_or_default()
+        } else {
+            String::new()
+        };
         Ok(Response::new(pb::ListPoliciesResponse {
             policies: rows.iter().map(policy_info).collect(),
+            next_page_token: next,
         }))
     }
 

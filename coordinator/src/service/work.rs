@@ -10,19 +10,21 @@ use drfsearch_proto::convert::Violations;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_server::WorkService;
 use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
-use drfsearch_sim::search::CombinationResult;
+use drfsearch_sim::search::{CombinationResult, CostWeights};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{Instrument, debug, info, instrument, warn};
 
-use super::lease::lease_to_pb;
+use super::lease::{LeaseTemplate, ResponseBudget, lease_to_pb, template};
+use crate::auth::Role;
 use crate::error::{Error, Result};
+use crate::identity::new_secret;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::FailureOutcome;
 use crate::store::policies::{RoundHolder, RoundPublish};
-use crate::store::workers::Role;
+use crate::store::workers::Role as WorkerRole;
 
 /// The worker-facing service.
 #[derive(Debug, Clone)]
@@ -34,10 +36,6 @@ impl WorkApi {
     pub fn new(c: Arc<Coordinator>) -> Self {
         Self { c }
     }
-}
-
-fn worker_id(s: &str) -> Result<WorkerId> {
-    WorkerId::parse(s).map_err(|e| Error::invalid("worker_id", e.to_string()))
 }
 
 fn shard_id(field: &str, s: &str) -> Result<ShardId> {
@@ -70,7 +68,10 @@ impl WorkApi {
     /// PollWork without the transport.
     pub async fn poll(&self, r: pb::PollWorkRequest) -> Result<pb::PollWorkResponse> {
         let started = Instant::now();
-        let worker = worker_id(&r.worker_id)?;
+        let worker = self
+            .c
+            .authenticate_worker(&r.worker_id, &r.worker_secret)
+            .await?;
         let active = r
             .active_shard_ids
             .iter()
@@ -87,21 +88,38 @@ impl WorkApi {
             .poll(&worker, &active, n, now, lease_ms)
             .await?;
         let mut leases = Vec::with_capacity(granted.len());
+        let mut budget = ResponseBudget::new(self.c.config.max_message_bytes, r.windows_once);
+        let mut unsent = Vec::new();
         for l in &granted {
-            debug!(worker = %worker, batch = %l.batch, scene = %l.scene, shard = %l.shard,
-                   attempt = l.attempt, "shard leased");
-            let window = !cached.contains(&(l.batch.clone(), l.scene));
-            leases.push(lease_to_pb(&self.c, l, window).await?);
+            if !unsent.is_empty() {
+                unsent.push(l.shard);
+                continue;
+            }
+            let window =
+                !cached.contains(&(l.batch.clone(), l.scene)) && budget.needs_window(l.scene);
+            let pb = lease_to_pb(&self.c, l, window).await?;
+            if budget.take(&pb, l.scene) {
+                debug!(worker = %worker, batch = %l.batch, scene = %l.scene, shard = %l.shard,
+                       attempt = l.attempt, "shard leased");
+                leases.push(pb);
+            } else {
+                unsent.push(l.shard);
+            }
+        }
+        if !unsent.is_empty() {
+            debug!(worker = %worker, unsent = unsent.len(), "the response is full: leases handed back");
+            self.c.store.hand_back_unsent(&worker, &unsent).await?;
         }
         if !granted.is_empty() {
-            metrics::counter!("drfsearch_leases_granted_total").increment(granted.len() as u64);
+            metrics::counter!("drfsearch_leases_granted_total").increment(leases.len() as u64);
             self.c.notify();
         }
         metrics::histogram!("drfsearch_poll_seconds").record(started.elapsed().as_secs_f64());
+        let idle = leases.is_empty();
         Ok(pb::PollWorkResponse {
             leases,
             revoked_shard_ids: revoked.iter().map(|s| s.to_string()).collect(),
-            poll_after_ms: if granted.is_empty() {
+            poll_after_ms: if idle {
                 self.c.config.idle_poll_interval.as_millis() as u64
             } else {
                 0
@@ -111,7 +129,10 @@ impl WorkApi {
 
     /// CompleteShard without the transport.
     pub async fn complete(&self, r: pb::CompleteShardRequest) -> Result<pb::CompleteShardResponse> {
-        let worker = worker_id(&r.worker_id)?;
+        let worker = self
+            .c
+            .authenticate_worker(&r.worker_id, &r.worker_secret)
+            .await?;
         let shard = shard_id("shard_id", &r.shard_id)?;
         let now = self.c.now();
         // `instrument` rather than a held `span.enter()`: a guard held across an `.await` keeps
@@ -137,7 +158,7 @@ impl WorkApi {
             None => Err(Error::invalid("outcome", "set `results` or `failure`")),
             Some(pb::complete_shard_request::Outcome::Failure(f)) => {
                 self.c.store.touch_worker(&worker, now).await?;
-                let reason: String = f.reason.chars().take(2000).collect();
+                let reason = printable(&f.reason, 2000);
                 let outcome = self
                     .c
                     .store
@@ -168,11 +189,14 @@ impl WorkApi {
             }
             Some(pb::complete_shard_request::Outcome::Results(res)) => {
                 let span = self.c.store.shard_span(shard).await?;
+                let t = template(&self.c, span.scene).await?;
+                let checks = ResultChecks::of(&t);
                 // Decoding and checking thousands of metrics is CPU work: off the runtime.
                 let (start, end) = (span.start, span.end);
-                let decoded = tokio::task::spawn_blocking(move || decode_results(&res, start, end))
-                    .await
-                    .map_err(|e| Error::Internal(format!("decoding results: {e}")))??;
+                let decoded =
+                    tokio::task::spawn_blocking(move || decode_results(&res, start, end, &checks))
+                        .await
+                        .map_err(|e| Error::Internal(format!("decoding results: {e}")))??;
                 let done = self
                     .c
                     .store
@@ -213,11 +237,98 @@ pub(crate) fn stale_report(kind: &'static str, report: &'static str) {
     );
 }
 
-/// Decodes a shard's results and checks they cover `start..end` exactly, each index once.
+/// `s` without control characters (a terminal printing a worker's failure text must not run
+/// its escape sequences), at most `max` characters.
+pub(crate) fn printable(s: &str, max: usize) -> String {
+    s.chars()
+        .map(|c| if c.is_control() { ' ' } else { c })
+        .take(max)
+        .collect()
+}
+
+/// What every result of a shard must agree with: its batch's steps and cost weights.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct ResultChecks {
+    pub steps: u32,
+    pub weights: CostWeights,
+}
+
+impl ResultChecks {
+    pub(crate) fn of(t: &LeaseTemplate) -> ResultChecks {
+        ResultChecks {
+            steps: t.scenario.steps,
+            // Stored settings state both weights (`From<&BatchSettings>`).
+            weights: CostWeights {
+                distance: t
+                    .weights
+                    .distance
+                    .unwrap_or(CostWeights::default().distance),
+                accidents: t
+                    .weights
+                    .accidents
+                    .unwrap_or(CostWeights::default().accidents),
+            },
+        }
+    }
+
+    /// The cheap checks of one decoded result: its steps are the batch's, its per-frame series
+    /// have a value per frame (or none), its distance term is non-negative and its cost is
+    /// the one its terms give under the batch's weights, bit for bit (a worker computes it so).
+    fn check(&self, r: &CombinationResult, v: &mut Violations) {
+        let m = &r.metrics;
+        if m.steps != self.steps as usize {
+            v.push_with(
+                || "metrics.steps".into(),
+                || format!("{} differs from the batch's {} steps", m.steps, self.steps),
+            );
+            return;
+        }
+        let n = m.steps + 1;
+        for (name, s) in [
+            ("displacement_error", &m.displacement_error),
+            ("speed_difference", &m.speed_difference),
+            ("ego_risk", &m.ego_risk),
+        ] {
+            if !s.is_empty() && s.len() != n {
+                v.push_with(
+                    || format!("metrics.{name}"),
+                    || {
+                        format!(
+                            "{} values; a series has one per frame ({n}) or none",
+                            s.len()
+                        )
+                    },
+                );
+            }
+        }
+        if r.terms.distance < 0.0 {
+            v.push_with(
+                || "terms.distance".into(),
+                || format!("{} is negative (a sum of distances)", r.terms.distance),
+            );
+        }
+        let expected = r.terms.cost(&self.weights);
+        if r.cost.to_bits() != expected.to_bits() {
+            v.push_with(
+                || "cost".into(),
+                || {
+                    format!(
+                        "{} is not the cost of its terms under the batch's weights ({expected})",
+                        r.cost
+                    )
+                },
+            );
+        }
+    }
+}
+
+/// Decodes a shard's results and checks they cover `start..end` exactly, each index once, and
+/// agree with the batch ([`ResultChecks`]).
 pub(crate) fn decode_results(
     res: &pb::ShardResults,
     start: u64,
     end: u64,
+    checks: &ResultChecks,
 ) -> Result<Vec<CombinationResult>> {
     let mut v = Violations::default();
     let count = |given: usize| {
@@ -230,10 +341,33 @@ pub(crate) fn decode_results(
     if res.results.len() as u64 != end.saturating_sub(start) {
         return Err(count(res.results.len()));
     }
+    // Steps checked before decoding too: a result's metrics allocate per step.
+    if let Some((i, m)) = res.results.iter().enumerate().find_map(|(i, x)| {
+        x.metrics
+            .as_ref()
+            .map(|m| (i, m))
+            .filter(|(_, m)| m.steps != checks.steps)
+    }) {
+        return Err(Error::invalid(
+            format!("results.results[{i}].metrics.steps"),
+            format!(
+                "{} differs from the batch's {} steps",
+                m.steps, checks.steps
+            ),
+        ));
+    }
     let mut decoded = Vec::with_capacity(res.results.len());
     for (i, x) in res.results.iter().enumerate() {
         match CombinationResult::try_from(x) {
-            Ok(d) => decoded.push(d),
+            Ok(d) => {
+                let mut e = Violations::default();
+                checks.check(&d, &mut e);
+                if e.is_empty() {
+                    decoded.push(d);
+                } else {
+                    v.extend_under(&format!("results.results[{i}]"), e);
+                }
+            }
             Err(e) => v.extend_under(&format!("results.results[{i}]"), e),
         }
     }
@@ -264,18 +398,26 @@ impl WorkService for WorkApi {
             .into());
         }
         let role = match pb::WorkerRole::try_from(r.role) {
-            Ok(pb::WorkerRole::Search) => Role::Search,
-            Ok(pb::WorkerRole::Trainer) => Role::Trainer,
+            Ok(pb::WorkerRole::Search) => WorkerRole::Search,
+            Ok(pb::WorkerRole::Trainer) => WorkerRole::Trainer,
             _ => return Err(Error::invalid("role", "must be SEARCH or TRAINER").into()),
         };
         if r.capacity == 0 {
             return Err(Error::invalid("capacity", "must be at least 1").into());
         }
-        let name: String = r.name.chars().take(200).collect();
+        let name = printable(&r.name, 200);
+        let (secret, digest) = new_secret();
         let id = self
             .c
             .store
-            .register_worker(role, r.capacity, &name, r.protocol_version, self.c.now())
+            .register_worker(
+                role,
+                r.capacity,
+                &name,
+                r.protocol_version,
+                &digest,
+                self.c.now(),
+            )
             .await?;
         info!(worker = %id, name = %name, "worker registered");
         let lease_ms = self.c.config.lease_ms() as u64;
@@ -284,6 +426,7 @@ impl WorkService for WorkApi {
             protocol_version: PROTOCOL_VERSION,
             lease_duration_ms: lease_ms,
             heartbeat_interval_ms: (lease_ms / 3).max(1),
+            worker_secret: secret,
         }))
     }
 
@@ -310,7 +453,7 @@ impl WorkService for WorkApi {
     ) -> Result<Response<Self::FetchPolicyStream>, Status> {
         let version = PolicyVersion::parse(&request.get_ref().version)
             .map_err(|e| Error::invalid("version", e.to_string()))?;
-        let (row, weights) = self.c.store.policy_weights(&version).await?;
+        let (row, weights) = self.c.policy_weights(&version).await?;
         let chunk = self.c.config.policy_chunk_bytes;
         let (tx, rx) = mpsc::channel(4);
         tokio::spawn(async move {
@@ -370,9 +513,18 @@ impl WorkService for WorkApi {
         &self,
         request: Request<pb::PublishPolicyRequest>,
     ) -> Result<Response<pb::PublishPolicyResponse>, Status> {
+        let role = crate::auth::caller(&request);
         let r = request.into_inner();
         let version = PolicyVersion::parse(&r.version)
             .map_err(|e| Error::invalid("version", e.to_string()))?;
+        // Lineage is the registry's record of what was trained from what: a round states it
+        // (its parent is the round's), otherwise only an admin may.
+        if r.round_id.is_empty() && !r.parent_version.is_empty() && role != Role::Admin {
+            return Err(Error::PermissionDenied(
+                "parent_version outside a training round needs an admin token".into(),
+            )
+            .into());
+        }
         let parent = if r.parent_version.is_empty() {
             None
         } else {
@@ -401,8 +553,12 @@ impl WorkService for WorkApi {
         }
         let round =
             RoundId::parse(&r.round_id).map_err(|e| Error::invalid("round_id", e.to_string()))?;
+        let worker = self
+            .c
+            .authenticate_worker(&r.worker_id, &r.worker_secret)
+            .await?;
         let holder = RoundHolder {
-            worker: &r.worker_id,
+            worker: &worker.0,
             attempt: r.attempt,
         };
         let outcome = self

@@ -11,6 +11,14 @@
 //! transaction: the coordinator keeps writing meanwhile, WAL readers never block writers) and
 //! writes a compact copy. It writes to a temporary file beside the target and renames it, so
 //! the target is either the previous backup or a complete new one, never half of one.
+//!
+//! The rename would replace whatever the target is, so [`backup`] first refuses a target that
+//! is the database itself or one of its `-wal`, `-shm` or `-journal` files, by path (after
+//! resolving symlinks) and by device and inode (a hard link), and a target that is itself a
+//! live SQLite database (a `-wal` or `-shm` beside it): renaming over the live file would leave
+//! the coordinator writing to an unlinked inode while its WAL no longer matches the file at the
+//! path, and every later write would be lost at the next restart. The temporary file is created
+//! exclusively under a random name (`O_EXCL`: never a file or symlink someone put there).
 
 use std::path::{Path, PathBuf};
 
@@ -112,8 +120,78 @@ pub struct Backup {
     pub bytes: u64,
 }
 
+/// The files SQLite keeps beside a database: its WAL, shared-memory index and rollback journal.
+const COMPANIONS: [&str; 3] = ["-wal", "-shm", "-journal"];
+
+/// `p` with its directory resolved (the file itself need not exist).
+fn resolved(p: &Path) -> Option<PathBuf> {
+    if let Ok(c) = p.canonicalize() {
+        return Some(c);
+    }
+    let parent = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.canonicalize().ok()?,
+        _ => std::env::current_dir().ok()?,
+    };
+    Some(parent.join(p.file_name()?))
+}
+
+fn with_suffix(p: &Path, suffix: &str) -> PathBuf {
+    let mut s = p.as_os_str().to_owned();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+/// Refuses a backup target that is the database, one of its companion files, or another live
+/// SQLite database (see the module docs).
+fn check_target(db: &Path, out: &Path) -> Result<()> {
+    let refuse = |why: String| {
+        Err(Error::FailedPrecondition(format!(
+            "refusing to back up to {}: {why}; nothing was written",
+            out.display()
+        )))
+    };
+    let (Some(db_path), Some(out_path)) = (resolved(db), resolved(out)) else {
+        return refuse("its directory does not exist".into());
+    };
+    let db_files: Vec<PathBuf> = std::iter::once(db_path.clone())
+        .chain(COMPANIONS.iter().map(|s| with_suffix(&db_path, s)))
+        .collect();
+    if db_files.contains(&out_path) {
+        return refuse(format!(
+            "it is the database {} or one of its own files",
+            db.display()
+        ));
+    }
+    #[cfg(unix)]
+    if let Ok(target) = std::fs::metadata(out) {
+        use std::os::unix::fs::MetadataExt;
+        let same = db_files
+            .iter()
+            .filter_map(|f| std::fs::metadata(f).ok())
+            .any(|m| (m.dev(), m.ino()) == (target.dev(), target.ino()));
+        if same {
+            return refuse(format!(
+                "it is the same file as the database {} or one of its own files (a link)",
+                db.display()
+            ));
+        }
+    }
+    if let Some(live) = COMPANIONS[..2]
+        .iter()
+        .map(|s| with_suffix(&out_path, s))
+        .find(|f| f.exists())
+    {
+        return refuse(format!(
+            "it is a live SQLite database ({} is beside it)",
+            live.display()
+        ));
+    }
+    Ok(())
+}
+
 /// Copies the live database at `db` to `out` (`VACUUM INTO` a temporary file beside `out`,
-/// checked, then renamed over `out`). Safe while a coordinator writes to `db`.
+/// checked, then renamed over `out`). Safe while a coordinator writes to `db`; refuses an `out`
+/// that is the database, one of its files or another live database.
 pub async fn backup(db: &Path, out: &Path) -> Result<Backup> {
     if !db.exists() {
         return Err(Error::FailedPrecondition(format!(
@@ -121,25 +199,38 @@ pub async fn backup(db: &Path, out: &Path) -> Result<Backup> {
             db.display()
         )));
     }
+    check_target(db, out)?;
     preflight(db).await?;
     let name = out
         .file_name()
         .ok_or_else(|| Error::FailedPrecondition(format!("{} is not a file path", out.display())))?
         .to_string_lossy()
         .into_owned();
-    let tmp = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-    let _ = std::fs::remove_file(&tmp);
     let io = |what: &'static str| move |e: std::io::Error| Error::Internal(format!("{what}: {e}"));
+    // Created here, exclusively (`O_EXCL` never follows a symlink): `VACUUM INTO` writes into
+    // an empty file, and this one is ours.
+    let tmp = out.with_file_name(format!(".{name}.partial-{}", uuid::Uuid::new_v4().simple()));
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&tmp)
+        .map_err(io("creating the temporary backup file"))?;
     // No journal mode or other setting is changed on the source: only read.
     let opts = SqliteConnectOptions::new()
         .filename(db)
         .create_if_missing(false)
         .busy_timeout(std::time::Duration::from_secs(30));
-    let pool = SqlitePoolOptions::new()
+    let pool = match SqlitePoolOptions::new()
         .max_connections(1)
         .connect_with(opts)
         .await
-        .map_err(Error::db("opening the database to back up"))?;
+    {
+        Ok(p) => p,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(Error::db("opening the database to back up")(e));
+        }
+    };
     let copied = sqlx::query("VACUUM INTO ?")
         .bind(tmp.to_string_lossy().into_owned())
         .execute(&pool)
@@ -152,6 +243,11 @@ pub async fn backup(db: &Path, out: &Path) -> Result<Backup> {
     }
     // The copy must itself pass the start-up check before it replaces anything.
     if let Err(e) = preflight(&tmp).await {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    // Checked again just before the rename: the target may have changed meanwhile.
+    if let Err(e) = check_target(db, out) {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
     }

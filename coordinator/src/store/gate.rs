@@ -8,6 +8,11 @@
 //! oldest waiting *small* writer, and to a bulk writer (results) only when no small one
 //! waits. Bulk writers cannot starve: small writers are bounded by the number of workers and
 //! each holds the gate for well under a millisecond.
+//!
+//! Clients' writes (submissions, cancellations, round requests) wait in a queue of their own:
+//! any number of clients may send them, so they must not go before workers' writes the way
+//! small writes do. When no small writer waits, bulk and client writers take turns, so neither
+//! a flood of client writes holds back result writes nor the other way round.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -21,6 +26,8 @@ pub(crate) enum Priority {
     Small,
     /// Result writes: many rows, served when no small writer waits.
     Bulk,
+    /// Clients' writes: served when no small writer waits, taking turns with bulk ones.
+    Client,
 }
 
 #[derive(Debug, Default)]
@@ -28,6 +35,35 @@ struct State {
     held: bool,
     small: VecDeque<oneshot::Sender<Turn>>,
     bulk: VecDeque<oneshot::Sender<Turn>>,
+    client: VecDeque<oneshot::Sender<Turn>>,
+    /// Whether the last turn given from the bulk and client queues went to a client.
+    client_last: bool,
+}
+
+impl State {
+    /// The next waiter: small ones first, then bulk and client ones in turn.
+    fn next(&mut self) -> Option<oneshot::Sender<Turn>> {
+        if let Some(tx) = self.small.pop_front() {
+            return Some(tx);
+        }
+        let client_first = !self.client_last;
+        let next = if client_first {
+            self.client.pop_front().map(|t| (t, true))
+        } else {
+            self.bulk.pop_front().map(|t| (t, false))
+        }
+        .or_else(|| {
+            if client_first {
+                self.bulk.pop_front().map(|t| (t, false))
+            } else {
+                self.client.pop_front().map(|t| (t, true))
+            }
+        });
+        next.map(|(tx, client)| {
+            self.client_last = client;
+            tx
+        })
+    }
 }
 
 /// A FIFO-per-priority mutual exclusion for writers (cheap to clone).
@@ -63,6 +99,7 @@ impl Gate {
             match priority {
                 Priority::Small => s.small.push_back(tx),
                 Priority::Bulk => s.bulk.push_back(tx),
+                Priority::Client => s.client.push_back(tx),
             }
             rx
         };
@@ -78,7 +115,7 @@ impl Gate {
     fn pass(&self) {
         let mut s = self.lock();
         loop {
-            let next = s.small.pop_front().or_else(|| s.bulk.pop_front());
+            let next = s.next();
             let Some(tx) = next else {
                 s.held = false;
                 return;
@@ -152,7 +189,41 @@ mod tests {
             vec!["small-1", "small-2", "bulk-1", "bulk-2"]
         );
         // Open again: an uncontended writer enters at once.
+        let t = tokio::time::timeout(Duration::from_secs(1), gate.enter(Priority::Client)).await;
+        assert!(t.is_ok());
+        drop(t);
         let t = tokio::time::timeout(Duration::from_secs(1), gate.enter(Priority::Bulk)).await;
         assert!(t.is_ok());
+    }
+
+    /// Client writes never hold back result writes: with both queued, they take turns.
+    #[tokio::test]
+    async fn client_and_bulk_writers_take_turns() {
+        let gate = Gate::default();
+        let first = gate.enter(Priority::Small).await;
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let mut tasks = Vec::new();
+        for (name, p) in [
+            ("client-1", Priority::Client),
+            ("client-2", Priority::Client),
+            ("client-3", Priority::Client),
+            ("bulk-1", Priority::Bulk),
+            ("bulk-2", Priority::Bulk),
+        ] {
+            let (g, o) = (gate.clone(), order.clone());
+            tasks.push(tokio::spawn(async move {
+                let _t = g.enter(p).await;
+                o.lock().expect("order").push(name);
+            }));
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        drop(first);
+        for t in tasks {
+            t.await.expect("writer task");
+        }
+        assert_eq!(
+            *order.lock().expect("order"),
+            vec!["client-1", "bulk-1", "client-2", "bulk-2", "client-3"]
+        );
     }
 }

@@ -93,6 +93,28 @@ impl Store {
         lease(&mut c, worker, n, now, lease_ms).await
     }
 
+    /// Returns leases just granted to `worker` that its poll's response had no room for: back
+    /// to pending as if never granted (the attempt is not counted), for the next poll.
+    pub async fn hand_back_unsent(&self, worker: &WorkerId, shards: &[ShardId]) -> Result<()> {
+        if shards.is_empty() {
+            return Ok(());
+        }
+        let ids = serde_json::to_string(shards).map_err(|e| Error::Internal(e.to_string()))?;
+        let mut c = self.write_statements().await?;
+        sqlx::query(
+            "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
+                 attempts = attempts - 1
+             WHERE id IN (SELECT value FROM json_each(?1)) AND status = 'leased'
+                 AND lease_owner = ?2",
+        )
+        .bind(ids)
+        .bind(&worker.0)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("handing back unsent leases"))?;
+        Ok(())
+    }
+
     /// The payload of a scene's leases.
     pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
         let row = sqlx::query(
@@ -216,10 +238,10 @@ impl Store {
             let id = ShardId(r.get("id"));
             let attempts: i64 = r.get("attempts");
             let owner: Option<String> = r.get("lease_owner");
-            let why = format!(
-                "lease expired on worker {} (attempt {attempts} of {max_attempts})",
-                owner.unwrap_or_default()
-            );
+            // Clients read a shard's last error: the worker's id stays in the log.
+            tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""), attempts,
+                            "lease expired");
+            let why = format!("lease expired (attempt {attempts} of {max_attempts})");
             if attempts >= max_attempts as i64 {
                 fail_shards(&mut tx, &[id], &why, now).await?;
                 out.failed.push(id);

@@ -30,7 +30,7 @@ use crate::settings::BatchSettings;
 pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 6] = [
+const MIGRATIONS: [(i64, &str, &str); 7] = [
     (
         20261201000000,
         "initial",
@@ -60,6 +60,11 @@ const MIGRATIONS: [(i64, &str, &str); 6] = [
         20261218200000,
         "training_rounds",
         include_str!("../../../migrations/20261218200000_training_rounds.sql"),
+    ),
+    (
+        20261223300000,
+        "worker_secrets",
+        include_str!("../../../migrations/20261223300000_worker_secrets.sql"),
     ),
 ];
 

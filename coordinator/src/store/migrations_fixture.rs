@@ -108,11 +108,13 @@ async fn old(pool: &SqlitePool) -> Old {
         let s = &by_batch[&batch];
         let scenario: Scenario =
             serde_json::from_str(r.get("scenario_json")).expect("old scenario parses");
+        let scenario = pb::Scenario::from(&scenario);
         templates.push((
             SceneId(r.get("id")),
             LeaseTemplate {
                 batch_id: batch.clone(),
-                scenario: pb::Scenario::from(&scenario),
+                window_bytes: prost::Message::encoded_len(&scenario),
+                scenario,
                 agents: serde_json::from_str(r.get("agent_track_ids")).expect("agents"),
                 aggressive: pb::DrfParams::from(&s.aggressive),
                 cautious: pb::DrfParams::from(&s.cautious),
@@ -227,7 +229,7 @@ async fn a_database_written_with_json_columns_reads_back_the_same_after_migratin
 
     // The pending batch's shards lease as before, with the window the old code sent.
     let worker = store
-        .register_worker(Role::Search, 4, "fixture", 1, 1)
+        .register_worker(Role::Search, 4, "fixture", 1, "", 1)
         .await
         .expect("worker");
     let leases = store

@@ -172,6 +172,23 @@ impl Store {
                 .await
                 .map_err(Error::db("creating the database"))?;
             migrations::run(&first).await?;
+            // The start-up check ends with a checkpoint: a WAL that cannot be copied into the
+            // database (damaged, or left by a file replaced under a running coordinator) fails
+            // here, before anything is served, instead of at the next restart.
+            let (busy, log, done): (i64, i64, i64) =
+                sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
+                    .fetch_one(&first)
+                    .await
+                    .map_err(Error::db("checkpointing the WAL at start-up"))?;
+            if busy != 0 || log != done {
+                tracing::warn!(
+                    busy,
+                    wal_pages = log,
+                    checkpointed = done,
+                    "the WAL could not be checkpointed completely at start-up: another process \
+                     is reading or writing the database"
+                );
+            }
             first.close().await;
         }
         let pool = SqlitePoolOptions::new()
@@ -194,6 +211,12 @@ impl Store {
     /// A write transaction holding SQLite's write lock from its start.
     pub(crate) async fn write(&self) -> Result<WriteTx> {
         self.begin(Priority::Small).await
+    }
+
+    /// A write transaction for a client's request (submitting, cancelling), taking turns with
+    /// result writes instead of going before them.
+    pub(crate) async fn write_client(&self) -> Result<WriteTx> {
+        self.begin(Priority::Client).await
     }
 
     /// An autocommit connection holding the writer turn (small priority).

@@ -1,5 +1,10 @@
 //! The policy registry: versions with a manifest and weights, verified by SHA-256 before the
 //! row is written, so a visible version always has the weights its hash names.
+//!
+//! A manifest is at most [`MAX_MANIFEST_BYTES`], and a version named like a checkpoint's,
+//! `il-<hex>`, must carry weights whose SHA-256 starts with that hex: the name is the weights'
+//! (`drfsearch publish` and trainers name them so), and nobody can take the name of weights
+//! that do not exist yet. Listings are paged and leave manifests out unless asked.
 
 use sha2::{Digest, Sha256};
 use sqlx::{Row, SqliteConnection};
@@ -20,6 +25,9 @@ pub struct PolicyRow {
     pub round_id: Option<String>,
     pub created_ms: i64,
 }
+
+/// Most bytes of a version's manifest (a checkpoint's is about 2 KiB).
+pub const MAX_MANIFEST_BYTES: usize = 64 << 10;
 
 /// Lower-case hex SHA-256.
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -56,7 +64,7 @@ impl Store {
         parent: Option<&PolicyVersion>,
         now: i64,
     ) -> Result<PolicyRow> {
-        let actual = check_package(manifest_json, weights, sha256)?;
+        let actual = check_package(version, manifest_json, weights, sha256)?;
         let mut tx = self.write().await?;
         let row = insert_policy(
             &mut tx,
@@ -92,7 +100,7 @@ impl Store {
         now: i64,
     ) -> Result<RoundPublish> {
         const OP: &str = "registering a round's policy";
-        let actual = check_package(manifest_json, weights, sha256)?;
+        let actual = check_package(version, manifest_json, weights, sha256)?;
         let mut tx = self.write().await?;
         let r = sqlx::query(
             "SELECT r.parent_version, r.status, r.lease_owner, r.attempts,
@@ -150,6 +158,45 @@ impl Store {
             "SELECT version, manifest_json, weights_sha256, weights_bytes, parent_version,
                     round_id, created_ms FROM policies ORDER BY created_ms, version",
         )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(Error::db("listing policies"))?;
+        Ok(rows
+            .iter()
+            .map(|r| PolicyRow {
+                version: PolicyVersion(r.get("version")),
+                manifest_json: r.get("manifest_json"),
+                weights_sha256: r.get("weights_sha256"),
+                weights_bytes: r.get::<i64, _>("weights_bytes") as u64,
+                parent_version: r.get("parent_version"),
+                round_id: r.get("round_id"),
+                created_ms: r.get("created_ms"),
+            })
+            .collect())
+    }
+
+    /// A page of versions oldest first, after `after` (the last one of the previous page), at
+    /// most `limit`; manifests only when `manifests` (and only those within the limit).
+    pub async fn policies_page(
+        &self,
+        after: Option<(i64, String)>,
+        limit: u32,
+        manifests: bool,
+    ) -> Result<Vec<PolicyRow>> {
+        let (after_ms, after_version) = after.unwrap_or((i64::MIN, String::new()));
+        let rows = sqlx::query(
+            "SELECT version,
+                    CASE WHEN ?4 AND length(manifest_json) <= ?5 THEN manifest_json ELSE '' END
+                        AS manifest_json,
+                    weights_sha256, weights_bytes, parent_version, round_id, created_ms
+             FROM policies WHERE (created_ms, version) > (?1, ?2)
+             ORDER BY created_ms, version LIMIT ?3",
+        )
+        .bind(after_ms)
+        .bind(after_version)
+        .bind(i64::from(limit))
+        .bind(manifests)
+        .bind(MAX_MANIFEST_BYTES as i64)
         .fetch_all(&self.pool)
         .await
         .map_err(Error::db("listing policies"))?;
@@ -225,12 +272,39 @@ async fn policy_exists(c: &mut SqliteConnection, version: &PolicyVersion) -> Res
 }
 
 /// Checks a package before anything is written; returns the weights' SHA-256.
-fn check_package(manifest_json: &str, weights: &[u8], sha256: &str) -> Result<String> {
+fn check_package(
+    version: &PolicyVersion,
+    manifest_json: &str,
+    weights: &[u8],
+    sha256: &str,
+) -> Result<String> {
+    if manifest_json.len() > MAX_MANIFEST_BYTES {
+        return Err(Error::invalid(
+            "manifest_json",
+            format!(
+                "{} bytes is above the limit of {MAX_MANIFEST_BYTES}",
+                manifest_json.len()
+            ),
+        ));
+    }
     let actual = sha256_hex(weights);
     if !actual.eq_ignore_ascii_case(sha256) {
         return Err(Error::invalid(
             "weights_sha256",
             format!("the weights hash to {actual}, not {sha256}"),
+        ));
+    }
+    if let Some(hex) = version.0.strip_prefix("il-")
+        && !hex.is_empty()
+        && hex.bytes().all(|b| b.is_ascii_hexdigit())
+        && !actual.starts_with(&hex.to_ascii_lowercase())
+    {
+        return Err(Error::invalid(
+            "version",
+            format!(
+                "`il-<hex>` names the weights by their SHA-256: these weights are il-{}",
+                &actual[..16]
+            ),
         ));
     }
     match serde_json::from_str::<serde_json::Value>(manifest_json) {

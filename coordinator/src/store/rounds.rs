@@ -254,7 +254,7 @@ impl Store {
     /// Asks for a round of `version` now (whatever the trigger); returns its pending jobs.
     pub async fn request_round(&self, version: &PolicyVersion, now: i64) -> Result<u32> {
         const OP: &str = "requesting a training round";
-        let mut tx = self.write().await?;
+        let mut tx = self.write_client().await?;
         let known: Option<i64> = sqlx::query_scalar("SELECT 1 FROM policies WHERE version = ?")
             .bind(&version.0)
             .fetch_optional(&mut *tx)

@@ -1,4 +1,6 @@
-//! Registered workers and their heartbeats (`last_seen_ms`, refreshed by every poll).
+//! Registered workers, the SHA-256 of the secret each registration returned (the worker's
+//! credential for every later call), and their heartbeats (`last_seen_ms`, refreshed by every
+//! poll).
 
 use sqlx::SqliteConnection;
 
@@ -23,19 +25,22 @@ impl Role {
 }
 
 impl Store {
+    /// Registers a worker whose later calls must present a secret hashing to `secret_sha256`
+    /// (lower-case hex).
     pub async fn register_worker(
         &self,
         role: Role,
         capacity: u32,
         name: &str,
         protocol: u32,
+        secret_sha256: &str,
         now: i64,
     ) -> Result<WorkerId> {
         let id = WorkerId::random();
         let mut tx = self.write().await?;
         sqlx::query(
             "INSERT INTO workers (id, role, capacity, name, protocol_version, registered_ms,
-                 last_seen_ms) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                 last_seen_ms, secret_sha256) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&id.0)
         .bind(role.as_str())
@@ -44,6 +49,7 @@ impl Store {
         .bind(protocol as i64)
         .bind(now)
         .bind(now)
+        .bind(secret_sha256)
         .execute(&mut *tx)
         .await
         .map_err(Error::db("registering a worker"))?;
@@ -77,6 +83,21 @@ impl Store {
             self.heartbeats.written(&worker.0, now);
         }
         Ok(())
+    }
+
+    /// The SHA-256 (hex) of `id`'s registration secret: `NotFound` for an unknown worker,
+    /// `None` for one registered before secrets existed.
+    pub async fn worker_secret_sha256(&self, id: &WorkerId) -> Result<Option<String>> {
+        let row: Option<Option<String>> =
+            sqlx::query_scalar("SELECT secret_sha256 FROM workers WHERE id = ?")
+                .bind(&id.0)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(Error::db("reading a worker's credentials"))?;
+        row.ok_or_else(|| Error::NotFound {
+            kind: "worker",
+            id: id.0.clone(),
+        })
     }
 
     /// The role `id` registered with; `NotFound` for an unknown worker.

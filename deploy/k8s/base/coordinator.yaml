@@ -82,30 +82,33 @@ spec:
           envFrom:
             - configMapRef:
                 name: drfsearch-coordinator
+            # Required: the tokens (see deploy/README.md, "Secrets and TLS"). Without them
+            # the pod does not start, and the coordinator refuses to serve without tokens.
             - secretRef:
                 name: drfsearch-secrets
-                optional: true
           ports:
             - name: grpc
               containerPort: 50051
             - name: metrics
               containerPort: 9100
+            - name: health
+              containerPort: 50052
           # Native gRPC probes (grpc.health.v1, Kubernetes >= 1.27): the same check as
-          # `drfsearch health`. Start-up allows for migrating a large database.
+          # `drfsearch health`, on the plaintext health-only port (the probes speak no TLS). Start-up allows for migrating a large database.
           startupProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 5
             failureThreshold: 60
           readinessProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 10
             timeoutSeconds: 5
             failureThreshold: 6
@@ -122,6 +125,9 @@ spec:
             capabilities:
               drop: [ALL]
           volumeMounts:
+            - name: tls
+              mountPath: /etc/drfsearch/tls
+              readOnly: true
             - name: db
               mountPath: /var/lib/drfsearch/db
             - name: datasets
@@ -130,6 +136,11 @@ spec:
             - name: tmp
               mountPath: /tmp
       volumes:
+        # The server's certificate and key (a cert-manager Certificate or
+        # `kubectl create secret tls drfsearch-tls`): the coordinator serves TLS only.
+        - name: tls
+          secret:
+            secretName: drfsearch-tls
         - name: datasets
           persistentVolumeClaim:
             claimName: drfsearch-datasets

@@ -18,7 +18,6 @@ resources:
   - scaledobject.yaml
   - pdb.yaml
   - networkpolicy.yaml
-  - secret.yaml
 
 # Settings as environment variables (every flag has one: `drfsearch <command> --help`). The
 # generated names carry a hash of the contents, so a changed setting rolls the pods.

@@ -53,9 +53,10 @@ spec:
           envFrom:
             - configMapRef:
                 name: drfsearch-trainer
+            # Required: the tokens (see deploy/README.md, "Secrets and TLS"). Without them
+            # the pod does not start, and the coordinator refuses to serve without tokens.
             - secretRef:
                 name: drfsearch-secrets
-                optional: true
           ports:
             - name: metrics
               containerPort: 9101
@@ -79,6 +80,10 @@ spec:
             capabilities:
               drop: [ALL]
           volumeMounts:
+            # ca.crt: the CA the coordinator's certificate is checked against.
+            - name: tls
+              mountPath: /etc/drfsearch/tls
+              readOnly: true
             - name: work
               mountPath: /var/lib/drfsearch/trainer
             - name: datasets
@@ -87,6 +92,12 @@ spec:
             - name: tmp
               mountPath: /tmp
       volumes:
+        - name: tls
+          secret:
+            secretName: drfsearch-tls
+            items:
+              - key: ca.crt
+                path: ca.crt
         - name: work
           emptyDir:
             sizeLimit: 10Gi

@@ -53,9 +53,10 @@ spec:
           envFrom:
             - configMapRef:
                 name: drfsearch-worker
+            # Required: the tokens (see deploy/README.md, "Secrets and TLS"). Without them
+            # the pod does not start, and the coordinator refuses to serve without tokens.
             - secretRef:
                 name: drfsearch-secrets
-                optional: true
           ports:
             - name: metrics
               containerPort: 9101
@@ -83,11 +84,21 @@ spec:
             capabilities:
               drop: [ALL]
           volumeMounts:
+            # ca.crt: the CA the coordinator's certificate is checked against.
+            - name: tls
+              mountPath: /etc/drfsearch/tls
+              readOnly: true
             - name: cache
               mountPath: /var/cache/drfsearch
             - name: tmp
               mountPath: /tmp
       volumes:
+        - name: tls
+          secret:
+            secretName: drfsearch-tls
+            items:
+              - key: ca.crt
+                path: ca.crt
         - name: cache
           emptyDir:
             sizeLimit: 2Gi

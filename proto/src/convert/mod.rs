@@ -47,26 +47,63 @@ impl FieldViolation {
     }
 }
 
+/// Most violations a [`Violations`] keeps: past these only a count is kept, so a message with
+/// millions of bad fields (a frame of millions of empty agents) costs its first few and a
+/// number, and the error that reaches the client stays small.
+pub const MAX_VIOLATIONS: usize = 100;
+
 /// Every bad field found while decoding a message (or validating a request), in the order
-/// found.
+/// found: the first [`MAX_VIOLATIONS`] of them, and how many more there were.
 #[derive(Debug, Clone, Default, PartialEq, Eq, thiserror::Error)]
-pub struct Violations(pub Vec<FieldViolation>);
+pub struct Violations(pub Vec<FieldViolation>, u64);
 
 impl fmt::Display for Violations {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        // The count first: a message cut short still says how many there were.
+        if self.1 > 0 {
+            write!(f, "{} problems, the first {}: ", self.count(), self.0.len())?;
+        }
         for (i, v) in self.0.iter().enumerate() {
             if i > 0 {
                 f.write_str("; ")?;
             }
             write!(f, "{}: {}", v.field, v.description)?;
         }
+        if self.1 > 0 {
+            write!(f, "; and {} more", self.1)?;
+        }
         Ok(())
     }
 }
 
 impl Violations {
+    /// One violation.
+    pub fn one(field: impl Into<String>, description: impl Into<String>) -> Self {
+        let mut v = Violations::default();
+        v.push(field, description);
+        v
+    }
+
     pub fn push(&mut self, field: impl Into<String>, description: impl Into<String>) {
-        self.0.push(FieldViolation::new(field, description));
+        if self.0.len() < MAX_VIOLATIONS {
+            self.0.push(FieldViolation::new(field, description));
+        } else {
+            self.1 += 1;
+        }
+    }
+
+    /// As [`Violations::push`], building the strings only when the violation is kept (the
+    /// hot paths of per-agent and per-step checks).
+    pub fn push_with(
+        &mut self,
+        field: impl FnOnce() -> String,
+        description: impl FnOnce() -> String,
+    ) {
+        if self.0.len() < MAX_VIOLATIONS {
+            self.0.push(FieldViolation::new(field(), description()));
+        } else {
+            self.1 += 1;
+        }
     }
 
     /// Adds a violation when `v` is not finite; returns whether it was.
@@ -74,13 +111,23 @@ impl Violations {
         if v.is_finite() {
             true
         } else {
-            self.push(field(), format!("must be finite, got {v}"));
+            self.push_with(field, || format!("must be finite, got {v}"));
             false
         }
     }
 
     pub fn is_empty(&self) -> bool {
-        self.0.is_empty()
+        self.0.is_empty() && self.1 == 0
+    }
+
+    /// How many violations were found, kept or not.
+    pub fn count(&self) -> u64 {
+        self.0.len() as u64 + self.1
+    }
+
+    /// How many violations were found past the [`MAX_VIOLATIONS`] kept.
+    pub fn omitted(&self) -> u64 {
+        self.1
     }
 
     /// The same violations with `prefix` in front of each path: `frames[0].ego` under
@@ -93,9 +140,18 @@ impl Violations {
         self
     }
 
-    /// Appends `other`'s violations, each under `prefix` (see [`Violations::under`]).
+    /// Appends `other`'s violations, each under `prefix` (see [`Violations::under`]), keeping
+    /// at most [`MAX_VIOLATIONS`] in all.
     pub fn extend_under(&mut self, prefix: &str, other: Violations) {
-        self.0.extend(other.under(prefix).0);
+        self.append(other.under(prefix));
+    }
+
+    /// Appends `other`'s violations, keeping at most [`MAX_VIOLATIONS`] in all.
+    pub fn append(&mut self, other: Violations) {
+        let room = MAX_VIOLATIONS.saturating_sub(self.0.len());
+        let n = other.0.len();
+        self.0.extend(other.0.into_iter().take(room));
+        self.1 += other.1 + n.saturating_sub(room) as u64;
     }
 
     /// `Ok(value)` when nothing was reported, otherwise the violations.
@@ -124,6 +180,29 @@ mod fuzz_props;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_the_first_violations_are_kept_and_the_rest_counted() {
+        let mut v = Violations::default();
+        for i in 0..(MAX_VIOLATIONS + 5) {
+            v.push_with(|| format!("f[{i}]"), || "bad".into());
+        }
+        assert_eq!(
+            (v.0.len(), v.omitted(), v.count()),
+            (MAX_VIOLATIONS, 5, 105)
+        );
+        let mut w = Violations::one("x", "bad");
+        w.extend_under("s", v);
+        assert_eq!((w.0.len(), w.omitted()), (MAX_VIOLATIONS, 6));
+        assert_eq!(w.0[1].field, "s.f[0]");
+        assert!(
+            w.to_string()
+                .starts_with("106 problems, the first 100: x: bad; "),
+            "{w}"
+        );
+        assert!(w.to_string().ends_with("; and 6 more"), "{w}");
+        assert!(!w.is_empty());
+    }
 
     #[test]
     fn paths_join_under_a_prefix() {

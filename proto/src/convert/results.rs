@@ -119,16 +119,20 @@ impl From<&Metrics> for pb::Metrics {
     }
 }
 
-fn failure_from_pb(f: &pb::Failure, path: &str, v: &mut Violations) -> Option<Failure> {
+fn failure_from_pb(
+    f: &pb::Failure,
+    path: impl FnOnce() -> String,
+    v: &mut Violations,
+) -> Option<Failure> {
     match validator_from_pb(f.validator) {
         Some(validator) => Some(Failure {
             validator,
             frame: f.frame as usize,
         }),
         None => {
-            v.push(
-                format!("{path}.validator"),
-                format!("unknown validator {}", f.validator),
+            v.push_with(
+                || format!("{}.validator", path()),
+                || format!("unknown validator {}", f.validator),
             );
             None
         }
@@ -151,11 +155,10 @@ impl TryFrom<&pb::Metrics> for Metrics {
         let n = m.steps as usize + 1;
         let mut collisions = vec![None; n];
         for (i, c) in m.collisions.iter().enumerate() {
-            let cp = format!("collisions[{i}]");
             let Some(kind) = kind_from_pb(c.kind) else {
-                v.push(
-                    format!("{cp}.kind"),
-                    format!("unknown collision kind {}", c.kind),
+                v.push_with(
+                    || format!("collisions[{i}].kind"),
+                    || format!("unknown collision kind {}", c.kind),
                 );
                 continue;
             };
@@ -167,9 +170,9 @@ impl TryFrom<&pb::Metrics> for Metrics {
                         track_id: TrackId(c.track_id),
                     })
                 }
-                None => v.push(
-                    format!("{cp}.frame"),
-                    format!("{} is past the last frame {}", c.frame, m.steps),
+                None => v.push_with(
+                    || format!("collisions[{i}].frame"),
+                    || format!("{} is past the last frame {}", c.frame, m.steps),
                 ),
             }
         }
@@ -195,12 +198,12 @@ impl TryFrom<&pb::Metrics> for Metrics {
             .failures
             .iter()
             .enumerate()
-            .filter_map(|(i, f)| failure_from_pb(f, &format!("failures[{i}]"), &mut v))
+            .filter_map(|(i, f)| failure_from_pb(f, || format!("failures[{i}]"), &mut v))
             .collect();
         let intervention = m
             .intervention
             .as_ref()
-            .and_then(|f| failure_from_pb(f, "intervention", &mut v));
+            .and_then(|f| failure_from_pb(f, || "intervention".into(), &mut v));
         v.into_result(Metrics {
             steps: m.steps as usize,
             collisions,

@@ -95,38 +95,40 @@ impl From<&Scenario> for pb::Scenario {
     }
 }
 
-/// Decodes one agent observation, reporting bad fields under `ap` (`frames[i].agents[k]`).
-fn agent_from_pb(a: &pb::AgentState, ap: &str, v: &mut Violations) -> AgentState {
-    v.finite(|| format!("{ap}.x"), a.x);
-    v.finite(|| format!("{ap}.y"), a.y);
-    v.finite(|| format!("{ap}.yaw"), a.yaw);
+/// Checks one agent observation, reporting bad fields under `frames[i].agents[k]` (the path
+/// is built only for a violation kept).
+fn check_agent(a: &pb::AgentState, i: usize, k: usize, v: &mut Violations) {
+    let ap = |name: &str| format!("frames[{i}].agents[{k}].{name}");
+    v.finite(|| ap("x"), a.x);
+    v.finite(|| ap("y"), a.y);
+    v.finite(|| ap("yaw"), a.yaw);
     if !(a.speed.is_finite() && a.speed >= 0.0) {
-        v.push(
-            format!("{ap}.speed"),
-            format!("must be finite and non-negative, got {}", a.speed),
+        v.push_with(
+            || ap("speed"),
+            || format!("must be finite and non-negative, got {}", a.speed),
         );
     }
     for (name, val) in [("length", a.length), ("width", a.width)] {
         if !(val.is_finite() && val > 0.0) {
-            v.push(
-                format!("{ap}.{name}"),
-                format!("must be finite and positive, got {val}"),
+            v.push_with(
+                || ap(name),
+                || format!("must be finite and positive, got {val}"),
             );
         }
     }
     if !(a.p_car.is_finite() && (0.0..=1.0).contains(&a.p_car)) {
-        v.push(
-            format!("{ap}.p_car"),
-            format!("must be in [0, 1], got {}", a.p_car),
+        v.push_with(
+            || ap("p_car"),
+            || format!("must be in [0, 1], got {}", a.p_car),
         );
     }
-    let class = match pb::AgentClass::try_from(a.class) {
-        Ok(c) => AgentClass::from(c),
-        Err(_) => {
-            v.push(format!("{ap}.class"), format!("unknown class {}", a.class));
-            AgentClass::Unknown
-        }
-    };
+    if pb::AgentClass::try_from(a.class).is_err() {
+        v.push_with(|| ap("class"), || format!("unknown class {}", a.class));
+    }
+}
+
+/// One checked agent observation.
+fn agent_from_pb(a: &pb::AgentState) -> AgentState {
     AgentState {
         track_id: TrackId(a.track_id),
         position: Vec2::new(a.x, a.y),
@@ -134,93 +136,99 @@ fn agent_from_pb(a: &pb::AgentState, ap: &str, v: &mut Violations) -> AgentState
         speed: a.speed,
         length: a.length,
         width: a.width,
-        class,
+        class: pb::AgentClass::try_from(a.class)
+            .map(AgentClass::from)
+            .unwrap_or(AgentClass::Unknown),
         p_car: a.p_car,
     }
 }
 
-/// Decodes one logged frame, reporting bad fields under `fp` (`frames[i]`).
-fn frame_from_pb(f: &pb::LoggedFrame, fp: &str, v: &mut Violations) -> LoggedFrame {
-    let ego = match &f.ego {
+/// Checks one logged frame, reporting bad fields under `frames[i]`.
+fn check_frame(f: &pb::LoggedFrame, i: usize, v: &mut Violations) {
+    match &f.ego {
         Some(e) => {
-            v.finite(|| format!("{fp}.ego.x"), e.x);
-            v.finite(|| format!("{fp}.ego.y"), e.y);
-            v.finite(|| format!("{fp}.ego.yaw"), e.yaw);
-            Pose2::new(e.x, e.y, e.yaw)
+            v.finite(|| format!("frames[{i}].ego.x"), e.x);
+            v.finite(|| format!("frames[{i}].ego.y"), e.y);
+            v.finite(|| format!("frames[{i}].ego.yaw"), e.yaw);
         }
-        None => {
-            v.push(format!("{fp}.ego"), "the ego pose is required");
-            Pose2::default()
-        }
-    };
+        None => v.push_with(
+            || format!("frames[{i}].ego"),
+            || "the ego pose is required".into(),
+        ),
+    }
     if !(f.ego_speed.is_finite() && f.ego_speed >= 0.0) {
-        v.push(
-            format!("{fp}.ego_speed"),
-            format!("must be finite and non-negative, got {}", f.ego_speed),
+        v.push_with(
+            || format!("frames[{i}].ego_speed"),
+            || format!("must be finite and non-negative, got {}", f.ego_speed),
         );
     }
-    let agents = f
-        .agents
-        .iter()
-        .enumerate()
-        .map(|(k, a)| agent_from_pb(a, &format!("{fp}.agents[{k}]"), v))
-        .collect();
+    for (k, a) in f.agents.iter().enumerate() {
+        check_agent(a, i, k, v);
+    }
+}
+
+/// One checked logged frame.
+fn frame_from_pb(f: &pb::LoggedFrame) -> LoggedFrame {
+    let ego = f
+        .ego
+        .as_ref()
+        .map_or_else(Pose2::default, |e| Pose2::new(e.x, e.y, e.yaw));
     LoggedFrame {
         frame_index: f.frame_index as usize,
         timestamp_ns: f.timestamp_ns,
         ego,
         ego_speed: f.ego_speed,
-        agents,
+        agents: f.agents.iter().map(agent_from_pb).collect(),
     }
 }
 
 /// Decodes a scenario window, reporting every bad field (paths relative to the scenario:
-/// `frames[3].agents[1].x`).
+/// `frames[3].agents[1].x`). Everything is checked before anything is built, so a rejected
+/// window allocates only its violations (at most [`super::MAX_VIOLATIONS`]).
 impl TryFrom<&pb::Scenario> for Scenario {
     type Error = Violations;
 
     fn try_from(s: &pb::Scenario) -> Result<Self, Violations> {
-        let mut v = Violations::default();
-        if s.frames.is_empty() {
-            v.push("frames", "a scene needs at least one frame");
-            return Err(v);
-        }
-        if s.steps == 0 {
-            v.push("steps", "must be at least 1");
-        }
-        let needed = s.origin as u64 + s.steps as u64;
-        if needed >= s.frames.len() as u64 {
-            v.push(
-                "frames",
-                format!(
-                    "{} frames given; origin {} + steps {} needs frame index {needed}",
-                    s.frames.len(),
-                    s.origin,
-                    s.steps
-                ),
-            );
-        }
-        let frames: Vec<LoggedFrame> = s
-            .frames
-            .iter()
-            .enumerate()
-            .map(|(i, f)| frame_from_pb(f, &format!("frames[{i}]"), &mut v))
-            .collect();
-        if !v.is_empty() {
-            return Err(v);
-        }
-        Scenario::from_frames(
-            s.scene_index as usize,
-            frames,
-            s.origin as usize,
-            s.steps as usize,
-        )
-        .map_err(|e| {
-            let mut v = Violations::default();
-            v.push("frames", e.to_string());
-            v
-        })
+        scenario_with_steps(s, s.steps)
     }
+}
+
+/// Decodes `s` as a window of `steps` steps whatever its own `steps` says (an inline scene of
+/// a request may leave them to the batch), without copying the message.
+pub fn scenario_with_steps(s: &pb::Scenario, steps: u32) -> Result<Scenario, Violations> {
+    let mut v = Violations::default();
+    if s.frames.is_empty() {
+        v.push("frames", "a scene needs at least one frame");
+        return Err(v);
+    }
+    if steps == 0 {
+        v.push("steps", "must be at least 1");
+    }
+    let needed = s.origin as u64 + steps as u64;
+    if needed >= s.frames.len() as u64 {
+        v.push(
+            "frames",
+            format!(
+                "{} frames given; origin {} + steps {} needs frame index {needed}",
+                s.frames.len(),
+                s.origin,
+                steps
+            ),
+        );
+    }
+    for (i, f) in s.frames.iter().enumerate() {
+        check_frame(f, i, &mut v);
+    }
+    if !v.is_empty() {
+        return Err(v);
+    }
+    Scenario::from_frames(
+        s.scene_index as usize,
+        s.frames.iter().map(frame_from_pb).collect(),
+        s.origin as usize,
+        steps as usize,
+    )
+    .map_err(|e| Violations::one("frames", e.to_string()))
 }
 
 #[cfg(test)]

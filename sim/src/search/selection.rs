@@ -4,6 +4,8 @@
 //! present in every frame of the window (a DRF agent needs its logged path for the whole
 //! unroll), ordered nearest first. Bit i of a combination index belongs to the i-th of them.
 
+use std::collections::HashMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::ids::TrackId;
@@ -88,15 +90,29 @@ pub fn select_agents(
     cfg.validate()?;
     let start = scenario.frame(0);
     let ego = start.ego.position();
-    let mut candidates: Vec<(f64, TrackId)> = start
+    let near: Vec<(f64, TrackId)> = start
         .agents
         .iter()
         .filter(|a| a.class.is_vehicle())
         .map(|a| ((a.position - ego).norm(), a.track_id))
         .filter(|(d, _)| *d <= cfg.radius)
-        .filter(|(_, id)| {
-            (1..=scenario.steps).all(|t| scenario.frame(t).agents.iter().any(|a| a.track_id == *id))
-        })
+        .collect();
+    // Frames of the window each candidate is present in, counted in one pass over the window
+    // (linear in its agent observations: a frame of thousands of agents costs thousands, not
+    // millions). A count reaches `t` only if the agent is in every frame up to `t`.
+    let mut present: HashMap<TrackId, usize> = near.iter().map(|(_, id)| (*id, 0)).collect();
+    for t in 1..=scenario.steps {
+        for a in &scenario.frame(t).agents {
+            if let Some(n) = present.get_mut(&a.track_id)
+                && *n == t - 1
+            {
+                *n = t;
+            }
+        }
+    }
+    let mut candidates: Vec<(f64, TrackId)> = near
+        .into_iter()
+        .filter(|(_, id)| present.get(id) == Some(&scenario.steps))
         .collect();
     candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     if candidates.len() < cfg.agents && !cfg.allow_fewer {

@@ -16,7 +16,8 @@ use std::sync::{Arc, Mutex};
 
 use super::blosc;
 use super::error::ZarrError;
-use super::meta::{ArrayMeta, ChunkCodec, read_array_meta};
+use super::files::{Files, Folder};
+use super::meta::{ArrayMeta, ChunkCodec, parse_array_meta, read_file_in};
 use super::records::Record;
 
 /// Decoded chunks kept per array.
@@ -44,7 +45,11 @@ const MAX_PREALLOC: usize = 1 << 20;
 /// A lazily read one-dimensional array of records of type `R`.
 #[derive(Debug)]
 pub struct ZarrArray<R: Record> {
+    /// The folder as errors name it.
     dir: PathBuf,
+    /// Where its files are read, and the folder's path there.
+    files: Arc<dyn Files>,
+    rel: PathBuf,
     meta: ArrayMeta,
     /// Most recently used last.
     cache: Mutex<VecDeque<(usize, CachedChunk)>>,
@@ -61,8 +66,16 @@ impl<R: Record> ZarrArray<R> {
     /// Opens the array folder `dir`, reading and checking its `.zarray` only.
     pub fn open(dir: impl Into<PathBuf>) -> Result<Self, ZarrError> {
         let dir = dir.into();
+        Self::open_in(Arc::new(Folder(dir.clone())), PathBuf::new(), dir)
+    }
+
+    /// Opens the array folder `rel` of `files` (named `shown` in errors), reading and checking
+    /// its `.zarray` only.
+    pub fn open_in(files: Arc<dyn Files>, rel: PathBuf, shown: PathBuf) -> Result<Self, ZarrError> {
+        let dir = shown;
         let meta_path = dir.join(".zarray");
-        let meta = read_array_meta(&meta_path, R::FIELDS)?;
+        let text = read_file_in(&*files, &rel.join(".zarray"), &meta_path, ".zarray")?;
+        let meta = parse_array_meta(&meta_path, &text, R::FIELDS)?;
         if meta.chunk_len.saturating_mul(R::SIZE) > MAX_CHUNK_BYTES {
             return Err(ZarrError::InvalidMetadata {
                 path: meta_path,
@@ -75,6 +88,8 @@ impl<R: Record> ZarrArray<R> {
         }
         Ok(Self {
             dir,
+            files,
+            rel,
             meta,
             cache: Mutex::new(VecDeque::new()),
             _record: PhantomData,
@@ -121,7 +136,7 @@ impl<R: Record> ZarrArray<R> {
 
     fn read_file(&self, index: usize) -> Result<Vec<u8>, ZarrError> {
         let path = self.chunk_path(index);
-        match std::fs::read(&path) {
+        match self.files.read(&self.rel.join(index.to_string())) {
             Ok(b) => Ok(b),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
                 path,

@@ -6,13 +6,15 @@
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use tracing::debug;
 
 use super::DatasetContents;
 use super::array::ZarrArray;
 use super::error::ZarrError;
-use super::meta::check_group;
+use super::files::{Files, Folder};
+use super::meta::{check_group_json, parse_json, read_file_in};
 use super::records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLightFaceRecord};
 use super::validate::{IntervalSpec, check_intervals};
 use crate::scene::Scene;
@@ -20,7 +22,9 @@ use crate::scene::Scene;
 /// An opened dataset; cheap to open, `Send + Sync`, reads chunks on demand.
 #[derive(Debug)]
 pub struct ZarrDataset {
+    /// The group's folder as errors name it.
     root: PathBuf,
+    files: Arc<dyn Files>,
     scenes: ZarrArray<SceneRecord>,
     frames: ZarrArray<FrameRecord>,
     agents: ZarrArray<AgentRecord>,
@@ -31,12 +35,40 @@ impl ZarrDataset {
     /// Opens the zarr group at `path`: checks `.zgroup` and the four arrays' `.zarray`s.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, ZarrError> {
         let root = path.as_ref().to_path_buf();
-        check_group(&root.join(".zgroup"))?;
+        Self::open_in(Arc::new(Folder(root.clone())), root)
+    }
+
+    /// Opens the zarr group whose files `files` reads (errors name them under `shown`): checks
+    /// `.zgroup` and the four arrays' `.zarray`s; every later read goes through `files`.
+    pub fn open_in(files: Arc<dyn Files>, shown: PathBuf) -> Result<Self, ZarrError> {
+        let root = shown;
+        let zgroup = root.join(".zgroup");
+        let text = read_file_in(
+            &*files,
+            Path::new(".zgroup"),
+            &zgroup,
+            ".zgroup (not a zarr group)",
+        )?;
+        check_group_json(&zgroup, &parse_json(&zgroup, &text)?)?;
+        let array = |name: &str| (files.clone(), PathBuf::from(name), root.join(name));
         let ds = Self {
-            scenes: ZarrArray::open(root.join(SceneRecord::ARRAY))?,
-            frames: ZarrArray::open(root.join(FrameRecord::ARRAY))?,
-            agents: ZarrArray::open(root.join(AgentRecord::ARRAY))?,
-            traffic_light_faces: ZarrArray::open(root.join(TrafficLightFaceRecord::ARRAY))?,
+            scenes: {
+                let (f, r, s) = array(SceneRecord::ARRAY);
+                ZarrArray::open_in(f, r, s)?
+            },
+            frames: {
+                let (f, r, s) = array(FrameRecord::ARRAY);
+                ZarrArray::open_in(f, r, s)?
+            },
+            agents: {
+                let (f, r, s) = array(AgentRecord::ARRAY);
+                ZarrArray::open_in(f, r, s)?
+            },
+            traffic_light_faces: {
+                let (f, r, s) = array(TrafficLightFaceRecord::ARRAY);
+                ZarrArray::open_in(f, r, s)?
+            },
+            files,
             root,
         };
         debug!(
@@ -59,7 +91,7 @@ impl ZarrDataset {
     /// as `drfsearch augment` keep provenance.
     pub fn attributes(&self) -> Result<serde_json::Map<String, serde_json::Value>, ZarrError> {
         let file = self.root.join(".zattrs");
-        match std::fs::read(&file) {
+        match self.files.read(Path::new(".zattrs")) {
             Ok(text) => parse_attributes(&file, &text),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Default::default()),
             Err(e) => Err(ZarrError::io(&file, e)),

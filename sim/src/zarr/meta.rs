@@ -5,7 +5,7 @@
 //! must match the expected field list of its record type exactly (names, types, shapes and hence
 //! byte offsets), because the records are decoded by fixed offsets.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value, json};
 
@@ -68,7 +68,19 @@ pub fn read_json(path: &Path, what: &'static str) -> Result<Map<String, Value>, 
 
 /// The bytes of the metadata file `path`, a missing file being [`ZarrError::Missing`].
 fn read_file(path: &Path, what: &'static str) -> Result<Vec<u8>, ZarrError> {
-    match std::fs::read(path) {
+    read_file_in(&crate::zarr::Folder(PathBuf::new()), path, path, what)
+}
+
+/// The bytes of the metadata file `rel` of `files` (named `shown` in errors), a missing file
+/// being [`ZarrError::Missing`].
+pub fn read_file_in(
+    files: &dyn crate::zarr::Files,
+    rel: &Path,
+    shown: &Path,
+    what: &'static str,
+) -> Result<Vec<u8>, ZarrError> {
+    let path = shown;
+    match files.read(rel) {
         Ok(t) => Ok(t),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
             path: path.to_path_buf(),

@@ -16,6 +16,7 @@ pub mod array;
 pub mod blosc;
 pub mod dataset;
 pub mod error;
+pub mod files;
 pub mod meta;
 pub mod records;
 pub(crate) mod validate;
@@ -27,6 +28,7 @@ mod tests;
 pub use array::ZarrArray;
 pub use dataset::{ZarrDataset, check_contents};
 pub use error::{IntervalProblem, ZarrError};
+pub use files::{Files, Folder};
 pub use records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLightFaceRecord};
 pub use writer::{ChunkSizes, Compression, WriteOptions, write_dataset, write_dataset_with_attrs};
 

@@ -254,10 +254,12 @@ async fn leases_leave_out_the_scenario_windows_a_worker_holds() {
     let r = h
         .work
         .poll_work(pb::PollWorkRequest {
-            worker_id: w.clone(),
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
             free_slots: 7,
             active_shard_ids: vec![first[0].shard_id.clone()],
             cached_scenes: vec![held.clone(), elsewhere.clone()],
+            windows_once: false,
         })
         .await
         .expect("poll listing a held scene")
@@ -278,7 +280,8 @@ async fn leases_leave_out_the_scenario_windows_a_worker_holds() {
     let bad = h
         .work
         .poll_work(pb::PollWorkRequest {
-            worker_id: w.clone(),
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
             free_slots: 0,
             cached_scenes: vec![
                 held,
@@ -330,7 +333,8 @@ async fn expired_leases_are_requeued_then_fail_after_max_attempts() {
     let hb = h
         .work
         .poll_work(pb::PollWorkRequest {
-            worker_id: w.clone(),
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
             free_slots: 0,
             active_shard_ids: vec![first[0].shard_id.clone()],
             ..Default::default()
@@ -674,7 +678,10 @@ async fn health_policies_and_protocol_checks() {
 
     let list = h
         .search
-        .list_policies(pb::ListPoliciesRequest {})
+        .list_policies(pb::ListPoliciesRequest {
+            with_manifests: true,
+            ..Default::default()
+        })
         .await
         .expect("list")
         .into_inner();

@@ -182,3 +182,57 @@ async fn without_roots_only_inline_scenes_are_accepted() {
         .expect("inline scenes need no root");
     h.stop().await;
 }
+
+/// Whether a directory outside the roots exists is never told by the answer: `..` is refused
+/// as written, before the filesystem is asked. A dataset whose array directory is a symlink out
+/// of the root (a directory swapped for one while the dataset is read) is read below the root
+/// only: refused, never followed. Errors name the client's reference, not the server's paths.
+#[tokio::test]
+async fn roots_cannot_be_probed_or_left_through_a_swapped_directory() {
+    let l = layout();
+    let cfg = drfsearch_coordinator::Config {
+        dataset_roots: vec![l.root.clone()],
+        ..test_config()
+    };
+    let mut h = start(&l.private.join("r.db"), cfg, None).await;
+    let root = l.root.canonicalize().expect("canonical");
+    let mut answers = Vec::new();
+    for probe in [
+        format!("/etc/../{}/synth.zarr", root.display()),
+        format!("/no-such-dir/../{}/synth.zarr", root.display()),
+    ] {
+        let e = h
+            .search
+            .submit_batch(by_reference(&probe))
+            .await
+            .expect_err("refused");
+        assert_eq!(e.code(), Code::PermissionDenied, "{probe}: {e:?}");
+        answers.push(e.message().to_string());
+    }
+    assert_eq!(
+        answers[0], answers[1],
+        "the answer tells which directory exists"
+    );
+    // A copy of the dataset whose `agents` array is a symlink to the private dataset's.
+    let swapped = l.root.join("swapped.zarr");
+    synth(&swapped);
+    std::fs::remove_dir_all(swapped.join("agents")).expect("rm agents");
+    std::os::unix::fs::symlink(l.private.join("secret.zarr/agents"), swapped.join("agents"))
+        .expect("swap");
+    let e = h
+        .search
+        .submit_batch(by_reference("swapped.zarr"))
+        .await
+        .expect_err("read outside the root");
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("swapped.zarr"), "{}", e.message());
+    for server_path in [root.display().to_string(), l.private.display().to_string()] {
+        assert!(
+            !e.message().contains(&server_path),
+            "a server path in {}",
+            e.message()
+        );
+    }
+    assert_eq!(h.count("batches").await, 0);
+    h.stop().await;
+}

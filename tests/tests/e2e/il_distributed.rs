@@ -83,7 +83,10 @@ async fn publish_and_search(shard_size: u64, starts: &[u32]) {
 
     let mut client = c.client().await;
     let listed = client
-        .list_policies(pb::ListPoliciesRequest {})
+        .list_policies(pb::ListPoliciesRequest {
+            with_manifests: true,
+            ..Default::default()
+        })
         .await
         .expect("list")
         .into_inner()

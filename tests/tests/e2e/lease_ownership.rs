@@ -12,9 +12,10 @@ use drfsearch_proto::v1 as pb;
 
 use super::coordinator_grpc::support::*;
 
-fn failure(worker: &str, lease: &pb::ShardLease, attempt: u32) -> pb::CompleteShardRequest {
+fn failure(worker: &Worker, lease: &pb::ShardLease, attempt: u32) -> pb::CompleteShardRequest {
     pb::CompleteShardRequest {
-        worker_id: worker.into(),
+        worker_id: worker.id.clone(),
+        worker_secret: worker.secret.clone(),
         shard_id: lease.shard_id.clone(),
         attempt,
         outcome: Some(pb::complete_shard_request::Outcome::Failure(
@@ -28,13 +29,22 @@ fn failure(worker: &str, lease: &pb::ShardLease, attempt: u32) -> pb::CompleteSh
 }
 
 /// Results that differ from the real ones (every cost 0, so index 0 would be critical).
-fn wrong_results(worker: &str, lease: &pb::ShardLease, attempt: u32) -> pb::CompleteShardRequest {
+fn wrong_results(
+    worker: &Worker,
+    lease: &pb::ShardLease,
+    attempt: u32,
+) -> pb::CompleteShardRequest {
     let mut results = fake_results(lease);
     for r in &mut results.results {
         r.cost = 0.0;
+        r.terms = Some(pb::CostTerms {
+            distance: 0.0,
+            accidents: 0,
+        });
     }
     pb::CompleteShardRequest {
-        worker_id: worker.into(),
+        worker_id: worker.id.clone(),
+        worker_secret: worker.secret.clone(),
         shard_id: lease.shard_id.clone(),
         attempt,
         outcome: Some(pb::complete_shard_request::Outcome::Results(results)),
@@ -97,11 +107,11 @@ async fn a_stale_workers_failure_and_completion_are_ignored() {
             .await
             .expect("failure")
             .into_inner();
-        assert!(r.stale, "worker {w} attempt {attempt}: {r:?}");
+        assert!(r.stale, "worker {w:?} attempt {attempt}: {r:?}");
     }
     assert_eq!(
         shard_row(&h, &first[0].shard_id).await,
-        ("leased".into(), Some(owner.clone()), 2),
+        ("leased".into(), Some(owner.id.clone()), 2),
         "the shard is still the owner's"
     );
     // Its results are not stored either.

@@ -110,7 +110,7 @@ fn fake_metrics(lease: &pb::ShardLease, j: u64) -> pb::Metrics {
     m
 }
 
-async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
+async fn report(h: &mut Harness, worker: &Worker, l: &pb::ShardLease) {
     let results = (l.combination_start..l.combination_end)
         .map(|j| pb::CombinationResult {
             index: j,
@@ -125,7 +125,8 @@ async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
     let r = h
         .work
         .complete_shard(pb::CompleteShardRequest {
-            worker_id: worker.into(),
+            worker_id: worker.id.clone(),
+            worker_secret: worker.secret.clone(),
             shard_id: l.shard_id.clone(),
             attempt: l.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(
@@ -140,7 +141,7 @@ async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
 
 /// The fake search worker: leases shards until none is left and reports every one; returns
 /// the leases it got.
-async fn drain(h: &mut Harness, worker: &str) -> Vec<pb::ShardLease> {
+async fn drain(h: &mut Harness, worker: &Worker) -> Vec<pb::ShardLease> {
     let mut all = Vec::new();
     loop {
         let leases = poll(&mut h.work, worker, 16).await;
@@ -154,21 +155,22 @@ async fn drain(h: &mut Harness, worker: &str) -> Vec<pb::ShardLease> {
     }
 }
 
-async fn register(h: &mut Harness, role: pb::WorkerRole, name: &str) -> String {
-    h.work
-        .register_worker(pb::RegisterWorkerRequest {
-            protocol_version: drfsearch_proto::PROTOCOL_VERSION,
-            role: role as i32,
-            capacity: 1,
-            name: name.into(),
-        })
-        .await
-        .expect("register")
-        .into_inner()
-        .worker_id
+async fn register(h: &mut Harness, role: pb::WorkerRole, name: &str) -> Worker {
+    Worker::of(
+        h.work
+            .register_worker(pb::RegisterWorkerRequest {
+                protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+                role: role as i32,
+                capacity: 1,
+                name: name.into(),
+            })
+            .await
+            .expect("register")
+            .into_inner(),
+    )
 }
 
-async fn trainer(h: &mut Harness, name: &str) -> String {
+async fn trainer(h: &mut Harness, name: &str) -> Worker {
     register(h, pb::WorkerRole::Trainer, name).await
 }
 
@@ -194,13 +196,14 @@ async fn searched(
 
 async fn try_poll_round(
     h: &mut Harness,
-    worker: &str,
+    worker: &Worker,
     max_jobs: u32,
     active: Option<&pb::TrainingRound>,
 ) -> Result<pb::PollTrainingRoundResponse, tonic::Status> {
     h.work
         .poll_training_round(pb::PollTrainingRoundRequest {
-            worker_id: worker.into(),
+            worker_id: worker.id.clone(),
+            worker_secret: worker.secret.clone(),
             max_jobs,
             active: active.map(|r| pb::RoundRef {
                 round_id: r.round_id.clone(),
@@ -213,7 +216,7 @@ async fn try_poll_round(
 
 async fn poll_round(
     h: &mut Harness,
-    trainer: &str,
+    trainer: &Worker,
     active: Option<&pb::TrainingRound>,
 ) -> pb::PollTrainingRoundResponse {
     try_poll_round(h, trainer, 100, active)
@@ -222,7 +225,7 @@ async fn poll_round(
 }
 
 /// Leases a round; panics when none is available.
-async fn lease(h: &mut Harness, trainer: &str) -> pb::TrainingRound {
+async fn lease(h: &mut Harness, trainer: &Worker) -> pb::TrainingRound {
     let r = poll_round(h, trainer, None).await;
     assert!(!r.revoked);
     r.round.expect("a round is available")
@@ -233,7 +236,7 @@ async fn publish(
     h: &mut Harness,
     version: &str,
     weights: &[u8],
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
 ) -> Result<pb::PublishPolicyResponse, tonic::Status> {
     h.work
@@ -244,7 +247,8 @@ async fn publish(
             weights: weights.to_vec(),
             parent_version: POLICY.into(),
             round_id: round.round_id.clone(),
-            worker_id: trainer.into(),
+            worker_id: trainer.id.clone(),
+            worker_secret: trainer.secret.clone(),
             attempt: round.attempt,
         })
         .await
@@ -272,14 +276,15 @@ fn outcomes(round: &pb::TrainingRound) -> Vec<pb::JobOutcome> {
 
 async fn complete_round(
     h: &mut Harness,
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
     attempt: u32,
     child: &str,
 ) -> pb::CompleteTrainingRoundResponse {
     h.work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: trainer.into(),
+            worker_id: trainer.id.clone(),
+            worker_secret: trainer.secret.clone(),
             round_id: round.round_id.clone(),
             attempt,
             outcome: Some(pb::complete_training_round_request::Outcome::Result(
@@ -296,7 +301,7 @@ async fn complete_round(
 
 async fn fail_round(
     h: &mut Harness,
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
     attempt: u32,
     retryable: bool,
@@ -304,7 +309,8 @@ async fn fail_round(
 ) -> pb::CompleteTrainingRoundResponse {
     h.work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: trainer.into(),
+            worker_id: trainer.id.clone(),
+            worker_secret: trainer.secret.clone(),
             round_id: round.round_id.clone(),
             attempt,
             outcome: Some(pb::complete_training_round_request::Outcome::Failure(
@@ -360,7 +366,10 @@ async fn list_batches(h: &mut Harness) -> Vec<String> {
 
 async fn policies(h: &mut Harness) -> Vec<pb::PolicyInfo> {
     h.search
-        .list_policies(pb::ListPoliciesRequest {})
+        .list_policies(pb::ListPoliciesRequest {
+            with_manifests: true,
+            ..Default::default()
+        })
         .await
         .expect("list policies")
         .into_inner()
@@ -576,7 +585,8 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
         weights: CHILD_WEIGHTS.to_vec(),
         parent_version: "other".into(),
         round_id: round.round_id.clone(),
-        worker_id: t.clone(),
+        worker_id: t.id.clone(),
+        worker_secret: t.secret.clone(),
         attempt: round.attempt,
     };
     let err = h
@@ -602,10 +612,8 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
 
     // Only the lease holder at its attempt publishes: another worker, or the holder naming
     // another attempt, is ignored and nothing is written.
-    for (who, attempt) in [
-        ("someone-else", round.attempt),
-        (t.as_str(), round.attempt + 1),
-    ] {
+    let someone_else = trainer(&mut h, "someone-else").await;
+    for (who, attempt) in [(&someone_else, round.attempt), (&t, round.attempt + 1)] {
         let stale = publish(
             &mut h,
             CHILD,
@@ -679,7 +687,8 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
 
     // A completion must name each job once and the version published for the round.
     let mut bad = pb::CompleteTrainingRoundRequest {
-        worker_id: t.clone(),
+        worker_id: t.id.clone(),
+        worker_secret: t.secret.clone(),
         round_id: round.round_id.clone(),
         attempt: 1,
         outcome: Some(pb::complete_training_round_request::Outcome::Result(
@@ -1167,7 +1176,8 @@ async fn trainer_rpcs_refuse_search_workers_and_bad_arguments() {
     let err = h
         .work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: w.clone(),
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
             round_id: round_ref.round_id.clone(),
             attempt: 1,
             outcome: Some(pb::complete_training_round_request::Outcome::Failure(
@@ -1187,7 +1197,11 @@ async fn trainer_rpcs_refuse_search_workers_and_bad_arguments() {
         .expect_err("max_jobs = 0");
     assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
     assert_eq!(fields(&err), ["max_jobs"]);
-    let err = try_poll_round(&mut h, &WorkerId::random().0, 10, None)
+    let unknown = Worker {
+        id: WorkerId::random().0,
+        secret: String::new(),
+    };
+    let err = try_poll_round(&mut h, &unknown, 10, None)
         .await
         .expect_err("unknown worker");
     assert_eq!(err.code(), Code::NotFound, "{err:?}");
@@ -1206,7 +1220,8 @@ async fn trainer_rpcs_refuse_search_workers_and_bad_arguments() {
     let err = h
         .work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             round_id: round_ref.round_id.clone(),
             attempt: 1,
             outcome: None,
@@ -1534,7 +1549,8 @@ async fn the_childs_search_feeds_the_next_generation_up_to_max_generations() {
             weights: grandchild.to_vec(),
             parent_version: CHILD.into(),
             round_id: second.round_id.clone(),
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             attempt: second.attempt,
         })
         .await

@@ -152,6 +152,7 @@ async fn start_mutual_tls(dir: &std::path::Path) -> (Server, Ca, Ca) {
             tokens: tokens(),
             tls: Some(server_tls(&ca, Some(&workers_ca))),
             reflection: true,
+            ..Default::default()
         },
     )
     .await;
@@ -177,6 +178,7 @@ async fn tokens_decide_who_may_call_what_over_tls() {
             tokens: tokens(),
             tls: Some(server_tls(&ca, None)),
             reflection: false,
+            ..Default::default()
         },
     )
     .await;
@@ -231,12 +233,12 @@ async fn tokens_decide_who_may_call_what_over_tls() {
         .await
         .expect("the rotated client token works too");
     let (_, mut work) = clients(&s, &security(Some(WORKER), &ca, None)).await;
-    let w = work
-        .register_worker(register_request())
-        .await
-        .expect("a worker token registers")
-        .into_inner()
-        .worker_id;
+    let w = Worker::of(
+        work.register_worker(register_request())
+            .await
+            .expect("a worker token registers")
+            .into_inner(),
+    );
     let leases = poll(&mut work, &w, 1).await;
     assert_eq!(leases.len(), 1);
     let r = complete(&mut work, &w, &leases[0]).await;

@@ -180,7 +180,10 @@ async fn a_batch_is_retrained_and_revalidated() {
     assert_eq!(round.accepted + round.rejected, round.jobs);
     assert_eq!(round.generation, 1);
     let policies = client
-        .list_policies(pb::ListPoliciesRequest {})
+        .list_policies(pb::ListPoliciesRequest {
+            with_manifests: true,
+            ..Default::default()
+        })
         .await
         .expect("list")
         .into_inner()

@@ -153,13 +153,15 @@ pub enum Published {
 /// `parent`). Idempotent by round: when the round already published a version, the coordinator
 /// answers with that version ([`Published::AlreadyRegistered`]) and writes nothing, so a
 /// trainer retrying a round after a crash never makes a second child. Only the round's lease
-/// holder (`worker` at `attempt`) publishes; otherwise [`PublishError::Stale`].
+/// holder (`worker`, with its registration's secret, at `attempt`) publishes; otherwise
+/// [`PublishError::Stale`].
 #[tracing::instrument(skip_all, fields(version = %ck.version, round = %round, attempt))]
 pub async fn publish_round(
     work: &mut WorkServiceClient<Channel>,
     ck: &CheckpointPolicy,
     round: &str,
     worker: &str,
+    worker_secret: &str,
     attempt: u32,
     parent: &str,
 ) -> Result<Published, PublishError> {
@@ -179,6 +181,7 @@ pub async fn publish_round(
             parent_version: parent.to_string(),
             round_id: round.to_string(),
             worker_id: worker.to_string(),
+            worker_secret: worker_secret.to_string(),
             attempt,
         })
         .await
@@ -205,18 +208,32 @@ pub async fn publish_round(
     }
 }
 
-/// Every registered policy version, oldest first (ListPolicies).
+/// Every registered policy version with its manifest, oldest first (ListPolicies, page by
+/// page).
 pub async fn list_policies(
     c: &mut SearchServiceClient<Channel>,
 ) -> Result<Vec<pb::PolicyInfo>, PublishError> {
-    Ok(c.list_policies(pb::ListPoliciesRequest {})
-        .await
-        .map_err(|status| PublishError::Rpc {
-            what: "listing policies".into(),
-            status,
-        })?
-        .into_inner()
-        .policies)
+    let mut all = Vec::new();
+    let mut page_token = String::new();
+    loop {
+        let r = c
+            .list_policies(pb::ListPoliciesRequest {
+                page_size: 0,
+                page_token,
+                with_manifests: true,
+            })
+            .await
+            .map_err(|status| PublishError::Rpc {
+                what: "listing policies".into(),
+                status,
+            })?
+            .into_inner();
+        all.extend(r.policies);
+        if r.next_page_token.is_empty() {
+            return Ok(all);
+        }
+        page_token = r.next_page_token;
+    }
 }
 
 /// Publishes a verified checkpoint (see [`read_checkpoint`]) as `ck.version`. `parent`

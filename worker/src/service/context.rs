@@ -1,6 +1,6 @@
 //! What every task of a worker shares: the configuration, the gRPC client (cheap to clone: one
-//! HTTP/2 connection), the current worker id (it changes if the worker must register again) and
-//! the policy cache.
+//! HTTP/2 connection), the current registration (its worker id and the secret every call
+//! naming it carries; both change if the worker must register again) and the policy cache.
 
 use std::sync::RwLock;
 
@@ -16,7 +16,30 @@ pub struct Context {
     pub config: WorkerConfig,
     pub client: WorkServiceClient<Channel>,
     pub cache: PolicyCache,
-    worker_id: RwLock<WorkerId>,
+    registration: RwLock<(WorkerId, WorkerSecret)>,
+}
+
+/// The secret of a registration: sent with every call naming the worker, never logged (`Debug`
+/// hides it).
+#[derive(Clone, Default, PartialEq, Eq)]
+pub struct WorkerSecret(String);
+
+impl std::fmt::Debug for WorkerSecret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("WorkerSecret(<redacted>)")
+    }
+}
+
+impl From<String> for WorkerSecret {
+    fn from(wire: String) -> Self {
+        Self(wire)
+    }
+}
+
+impl From<WorkerSecret> for String {
+    fn from(s: WorkerSecret) -> String {
+        s.0
+    }
 }
 
 impl Context {
@@ -26,21 +49,30 @@ impl Context {
             config,
             client,
             cache,
-            worker_id: RwLock::new(WorkerId::default()),
+            registration: RwLock::new(Default::default()),
         }
     }
 
-    pub fn worker_id(&self) -> WorkerId {
-        self.worker_id
+    fn registration(&self) -> (WorkerId, WorkerSecret) {
+        self.registration
             .read()
             .map(|g| g.clone())
             .unwrap_or_else(|e| e.into_inner().clone())
     }
 
-    pub fn set_worker_id(&self, id: WorkerId) {
-        match self.worker_id.write() {
-            Ok(mut g) => *g = id,
-            Err(e) => *e.into_inner() = id,
+    pub fn worker_id(&self) -> WorkerId {
+        self.registration().0
+    }
+
+    /// The secret every call naming [`Context::worker_id`] carries.
+    pub fn worker_secret(&self) -> WorkerSecret {
+        self.registration().1
+    }
+
+    pub fn set_registration(&self, id: WorkerId, secret: WorkerSecret) {
+        match self.registration.write() {
+            Ok(mut g) => *g = (id, secret),
+            Err(e) => *e.into_inner() = (id, secret),
         }
     }
 }

@@ -114,7 +114,7 @@ async fn register(
     let heartbeat = ctx.config.poll_interval.min(hb);
     info!(worker = %r.worker_id, lease_ms = r.lease_duration_ms,
           heartbeat_ms = heartbeat.as_millis() as u64, "registered");
-    ctx.set_worker_id(WorkerId::from(r.worker_id));
+    ctx.set_registration(WorkerId::from(r.worker_id), r.worker_secret.into());
     Ok(Some(Agreed { heartbeat }))
 }
 
@@ -282,9 +282,11 @@ impl Loop {
         client
             .poll_work(pb::PollWorkRequest {
                 worker_id: self.ctx.worker_id().into(),
+                worker_secret: self.ctx.worker_secret().into(),
                 free_slots: free,
                 active_shard_ids: self.active.keys().map(String::from).collect(),
                 cached_scenes: self.scenarios.advertise(),
+                windows_once: self.scenarios.keeps_windows(),
             })
             .await
             .map(|r| r.into_inner())
@@ -347,6 +349,7 @@ impl Loop {
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {
                 worker_id: self.ctx.worker_id().into(),
+                worker_secret: self.ctx.worker_secret().into(),
                 shard_id: id.into(),
                 attempt: lease.attempt,
                 outcome: Some(pb::complete_shard_request::Outcome::Failure(
@@ -372,6 +375,7 @@ impl Loop {
             let mut client = self.ctx.client.clone();
             let req = pb::CompleteShardRequest {
                 worker_id: self.ctx.worker_id().into(),
+                worker_secret: self.ctx.worker_secret().into(),
                 shard_id: id.into(),
                 attempt: active.attempt,
                 outcome: Some(pb::complete_shard_request::Outcome::Failure(

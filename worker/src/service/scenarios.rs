@@ -97,6 +97,12 @@ impl ScenarioCache {
         }
     }
 
+    /// Whether a window decoded from one lease is kept for the next leases of its scene (a
+    /// poll may then ask for each window once per response).
+    pub fn keeps_windows(&self) -> bool {
+        self.capacity > 0
+    }
+
     /// Windows held now.
     pub fn len(&self) -> usize {
         self.entries.len()

@@ -136,6 +136,7 @@ async fn report(
     let send = || {
         let req = pb::CompleteShardRequest {
             worker_id: ctx.worker_id().into(),
+            worker_secret: ctx.worker_secret().into(),
             shard_id: key.shard_id.clone().into(),
             attempt: key.attempt,
             outcome: Some(outcome.clone()),

@@ -111,6 +111,20 @@ impl TrainerError {
     }
 }
 
+/// This trainer as the coordinator registered it: the id and the secret every call naming it
+/// carries (`Debug` hides the secret).
+#[derive(Clone)]
+struct Registration {
+    id: String,
+    secret: String,
+}
+
+impl std::fmt::Debug for Registration {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Registration({}, <secret>)", self.id)
+    }
+}
+
 /// What a trainer reports while it runs.
 #[derive(Debug, Clone)]
 pub enum TrainerEvent {
@@ -205,14 +219,15 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             return Ok(());
         };
         (self.on_event)(TrainerEvent::Registered {
-            worker_id: worker.clone(),
+            worker_id: worker.id.clone(),
         });
         let mut failures = retry::POLL.delays();
         while !shutdown.is_cancelled() {
             let poll = self
                 .client
                 .poll_training_round(pb::PollTrainingRoundRequest {
-                    worker_id: worker.clone(),
+                    worker_id: worker.id.clone(),
+                    worker_secret: worker.secret.clone(),
                     max_jobs: self.config.max_jobs,
                     active: None,
                 })
@@ -247,7 +262,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     async fn register(
         &mut self,
         shutdown: &CancellationToken,
-    ) -> Result<Option<String>, TrainerError> {
+    ) -> Result<Option<Registration>, TrainerError> {
         let mut failures = retry::REGISTER.delays();
         loop {
             let req = pb::RegisterWorkerRequest {
@@ -262,9 +277,12 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             };
             match res {
                 Ok(r) => {
-                    let id = r.into_inner().worker_id;
-                    info!(worker = %id, "trainer registered");
-                    return Ok(Some(id));
+                    let r = r.into_inner();
+                    info!(worker = %r.worker_id, "trainer registered");
+                    return Ok(Some(Registration {
+                        id: r.worker_id,
+                        secret: r.worker_secret,
+                    }));
                 }
                 Err(s) if transient(&s) => {
                     warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
@@ -280,7 +298,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     /// Trains one round while keeping its lease, then reports it.
     async fn round(
         &mut self,
-        worker: &str,
+        worker: &Registration,
         round: pb::TrainingRound,
         shutdown: &CancellationToken,
     ) -> Result<(), TrainerError> {
@@ -299,7 +317,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         let _stop_on_drop = stop.clone().drop_guard();
         let keepalive = {
             let mut client = self.client.clone();
-            let (worker, id, stop) = (worker.to_string(), id.clone(), stop.clone());
+            let (worker, id, stop) = (worker.clone(), id.clone(), stop.clone());
             let every = Duration::from_millis(
                 (round.deadline_unix_ms - now_ms()).clamp(300, 60_000) as u64 / 3,
             );
@@ -310,7 +328,8 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                     }
                     let r = client
                         .poll_training_round(pb::PollTrainingRoundRequest {
-                            worker_id: worker.clone(),
+                            worker_id: worker.id.clone(),
+                            worker_secret: worker.secret.clone(),
                             max_jobs: 1,
                             active: Some(pb::RoundRef {
                                 round_id: id.clone(),
@@ -408,14 +427,15 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
 
     async fn complete(
         &mut self,
-        worker: &str,
+        worker: &Registration,
         id: &str,
         attempt: u32,
         outcome: pb::complete_training_round_request::Outcome,
     ) -> Result<pb::CompleteTrainingRoundResponse, TrainerError> {
         self.client
             .complete_training_round(pb::CompleteTrainingRoundRequest {
-                worker_id: worker.to_string(),
+                worker_id: worker.id.clone(),
+                worker_secret: worker.secret.clone(),
                 round_id: id.to_string(),
                 attempt,
                 outcome: Some(outcome),
@@ -428,7 +448,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     /// Demonstrations, fine-tuning and publishing; returns the child version.
     async fn train(
         &mut self,
-        worker: &str,
+        worker: &Registration,
         round: pb::TrainingRound,
         stop: &CancellationToken,
     ) -> Result<(String, Vec<Outcome>, RoundTimings), TrainerError> {
@@ -517,7 +537,8 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             &mut self.client,
             &ck,
             &round.round_id,
-            worker,
+            &worker.id,
+            &worker.secret,
             round.attempt,
             &round.parent_version,
         )

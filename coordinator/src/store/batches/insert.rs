@@ -191,7 +191,7 @@ impl Store {
         // The settings as GetBatch states them (every field explicit), encoded before the
         // write lock is taken.
         let settings = pb::SearchSettings::from(&b.settings).encode_to_vec();
-        let mut tx = self.write().await?;
+        let mut tx = self.write_client().await?;
         if let Some(key) = &b.idempotency_key
             && let Some(found) = existing(&mut tx, key, &b.request_sha256).await?
         {

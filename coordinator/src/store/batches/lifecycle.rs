@@ -11,9 +11,27 @@ use crate::ids::BatchId;
 use crate::store::Store;
 
 impl Store {
-    /// Cancels a batch's unfinished work; finished batches are left as they are.
+    /// Cancels a batch's unfinished work; finished batches are left as they are. Whether there
+    /// is anything to cancel is read first, without a writer turn: cancelling a finished batch
+    /// again and again costs reads, never a write turn ahead of workers' reports.
     pub async fn cancel_batch(&self, id: &BatchId, now: i64) -> Result<()> {
-        let mut tx = self.write().await?;
+        let status: Option<BatchStatus> =
+            sqlx::query_scalar("SELECT status FROM batches WHERE id = ?")
+                .bind(&id.0)
+                .fetch_optional(&self.pool)
+                .await
+                .map_err(Error::db("reading a batch"))?;
+        match status {
+            None => {
+                return Err(Error::NotFound {
+                    kind: "batch",
+                    id: id.0.clone(),
+                });
+            }
+            Some(s) if s.is_terminal() => return Ok(()),
+            Some(_) => {}
+        }
+        let mut tx = self.write_client().await?;
         let status: Option<BatchStatus> =
             sqlx::query_scalar("SELECT status FROM batches WHERE id = ?")
                 .bind(&id.0)

@@ -153,18 +153,19 @@ impl Harness {
         self.coordinator.store.close().await;
     }
 
-    pub async fn register(&mut self) -> String {
-        self.work
-            .register_worker(pb::RegisterWorkerRequest {
-                protocol_version: drfsearch_proto::PROTOCOL_VERSION,
-                role: pb::WorkerRole::Search as i32,
-                capacity: 4,
-                name: "test".into(),
-            })
-            .await
-            .expect("register")
-            .into_inner()
-            .worker_id
+    pub async fn register(&mut self) -> Worker {
+        Worker::of(
+            self.work
+                .register_worker(pb::RegisterWorkerRequest {
+                    protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+                    role: pb::WorkerRole::Search as i32,
+                    capacity: 4,
+                    name: "test".into(),
+                })
+                .await
+                .expect("register")
+                .into_inner(),
+        )
     }
 
     pub async fn count(&self, table: &str) -> i64 {
@@ -172,6 +173,22 @@ impl Harness {
             .fetch_one(self.coordinator.store.pool())
             .await
             .expect("count")
+    }
+}
+
+/// A registered worker: its id and the secret every call naming it carries.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Worker {
+    pub id: String,
+    pub secret: String,
+}
+
+impl Worker {
+    pub fn of(r: pb::RegisterWorkerResponse) -> Worker {
+        Worker {
+            id: r.worker_id,
+            secret: r.worker_secret,
+        }
     }
 }
 
@@ -241,7 +258,8 @@ pub fn fake_cost(j: u64) -> f64 {
 
 /// Fake results for a lease: every index of its range.
 pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
-    let steps = lease.scenario.as_ref().map_or(0, |s| s.steps);
+    // A lease without its window (the worker holds it) is of a test batch: 10 steps.
+    let steps = lease.scenario.as_ref().map_or(10, |s| s.steps);
     pb::ShardResults {
         results: (lease.combination_start..lease.combination_end)
             .map(|j| pb::CombinationResult {
@@ -282,11 +300,12 @@ pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
 
 pub async fn complete(
     work: &mut WorkServiceClient<Channel>,
-    worker: &str,
+    worker: &Worker,
     lease: &pb::ShardLease,
 ) -> pb::CompleteShardResponse {
     work.complete_shard(pb::CompleteShardRequest {
-        worker_id: worker.into(),
+        worker_id: worker.id.clone(),
+        worker_secret: worker.secret.clone(),
         shard_id: lease.shard_id.clone(),
         attempt: lease.attempt,
         outcome: Some(pb::complete_shard_request::Outcome::Results(fake_results(
@@ -300,11 +319,12 @@ pub async fn complete(
 
 pub async fn poll(
     work: &mut WorkServiceClient<Channel>,
-    worker: &str,
+    worker: &Worker,
     slots: u32,
 ) -> Vec<pb::ShardLease> {
     work.poll_work(pb::PollWorkRequest {
-        worker_id: worker.into(),
+        worker_id: worker.id.clone(),
+        worker_secret: worker.secret.clone(),
         free_slots: slots,
         active_shard_ids: vec![],
         ..Default::default()

@@ -1,0 +1,189 @@
+//! The codec every generated client and server of this crate uses: prost's, except that bytes
+//! that are not a valid encoding of the expected message are `InvalidArgument` (the sender's
+//! fault, said in so many words) rather than tonic's default `Internal`, which would tell an
+//! operator the coordinator is broken whenever anyone sends it garbage.
+//!
+//! And one message is looked at before prost decodes it: a `SubmitBatchRequest`'s inline
+//! agents are counted on the wire ([`count_nested`], no allocation), and a request with more
+//! than [`MAX_REQUEST_AGENTS`] is refused. An agent with every field unset is two bytes on the
+//! wire and some seventy in memory once decoded, so without this count a 64 MiB request would
+//! make the server allocate gigabytes before any validation of its own could run.
+
+use std::any::TypeId;
+use std::marker::PhantomData;
+
+use prost::Message;
+use tonic::Status;
+use tonic::codec::{BufferSettings, DecodeBuf};
+use tonic_prost::ProstEncoder;
+
+/// prost encoding and decoding with malformed input mapped to `InvalidArgument`.
+pub struct Codec<T, U>(PhantomData<fn(T) -> U>);
+
+impl<T, U> Default for Codec<T, U> {
+    fn default() -> Self {
+        Self(PhantomData)
+    }
+}
+
+impl<T, U> std::fmt::Debug for Codec<T, U> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Codec")
+    }
+}
+
+impl<T, U> tonic::codec::Codec for Codec<T, U>
+where
+    T: Message + Send + 'static,
+    U: Message + Default + Send + 'static,
+{
+    type Encode = T;
+    type Decode = U;
+    type Encoder = ProstEncoder<T>;
+    type Decoder = Decoder<U>;
+
+    fn encoder(&mut self) -> Self::Encoder {
+        ProstEncoder::new(BufferSettings::default())
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        Decoder(PhantomData)
+    }
+}
+
+/// prost decoding; a malformed message is `InvalidArgument`.
+pub struct Decoder<U>(PhantomData<fn() -> U>);
+
+impl<U> std::fmt::Debug for Decoder<U> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Decoder")
+    }
+}
+
+/// Most agent observations (over every frame of every inline scene) one `SubmitBatchRequest` may
+/// carry: checked on the wire before the message is decoded. The coordinator's own limit
+/// (`max_agents_per_batch`) is at most this.
+pub const MAX_REQUEST_AGENTS: u64 = 4_000_000;
+
+/// `SubmitBatchRequest.scenes[].inline.frames[].agents`, by field number.
+const INLINE_AGENTS: [u32; 4] = [1, 2, 4, 5];
+
+fn varint(b: &mut &[u8]) -> Option<u64> {
+    let mut v = 0u64;
+    for i in 0..10 {
+        let (&byte, rest) = b.split_first()?;
+        *b = rest;
+        v |= u64::from(byte & 0x7f) << (7 * i);
+        if byte < 0x80 {
+            return Some(v);
+        }
+    }
+    None
+}
+
+/// How many elements the nested repeated message field `path` (field numbers, outermost first)
+/// has in the encoded message `buf`, counted without decoding anything; `None` when the bytes
+/// are not well-formed protobuf (prost then says why).
+pub fn count_nested(mut buf: &[u8], path: &[u32]) -> Option<u64> {
+    let (&field, deeper) = path.split_first()?;
+    let mut n = 0u64;
+    while !buf.is_empty() {
+        let key = varint(&mut buf)?;
+        match key & 7 {
+            0 => {
+                varint(&mut buf)?;
+            }
+            1 => buf = buf.get(8..)?,
+            5 => buf = buf.get(4..)?,
+            2 => {
+                let len = usize::try_from(varint(&mut buf)?).ok()?;
+                let inner = buf.get(..len)?;
+                buf = buf.get(len..)?;
+                if key >> 3 == u64::from(field) {
+                    n += if deeper.is_empty() {
+                        1
+                    } else {
+                        count_nested(inner, deeper)?
+                    };
+                }
+            }
+            _ => return None,
+        }
+    }
+    Some(n)
+}
+
+impl<U: Message + Default + 'static> tonic::codec::Decoder for Decoder<U> {
+    type Item = U;
+    type Error = Status;
+
+    fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
+        use prost::bytes::Buf;
+        if TypeId::of::<U>() == TypeId::of::<crate::v1::SubmitBatchRequest>() {
+            let bytes = buf.chunk();
+            if bytes.len() == buf.remaining()
+                && let Some(n) = count_nested(bytes, &INLINE_AGENTS)
+                && n > MAX_REQUEST_AGENTS
+            {
+                return Err(Status::invalid_argument(format!(
+                    "scenes[].inline.frames[].agents: {n} agent observations, above the limit \
+                     of {MAX_REQUEST_AGENTS} per request (checked before decoding)"
+                )));
+            }
+        }
+        U::decode(buf).map(Some).map_err(|e| {
+            Status::invalid_argument(format!("the message is not valid protobuf: {e}"))
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::v1 as pb;
+
+    #[test]
+    fn inline_agents_are_counted_on_the_wire_as_prost_decodes_them() {
+        let frame = |agents: usize| pb::LoggedFrame {
+            agents: vec![pb::AgentState::default(); agents],
+            ego: Some(pb::Pose2::default()),
+            ..Default::default()
+        };
+        let req = pb::SubmitBatchRequest {
+            scenes: vec![
+                pb::SceneInput {
+                    source: Some(pb::scene_input::Source::Inline(pb::Scenario {
+                        frames: vec![frame(3), frame(0), frame(5)],
+                        steps: 2,
+                        ..Default::default()
+                    })),
+                    combinations: vec![1, 2],
+                    ..Default::default()
+                },
+                pb::SceneInput {
+                    source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+                        dataset_path: "a.zarr".into(),
+                        ..Default::default()
+                    })),
+                    ..Default::default()
+                },
+                pb::SceneInput {
+                    source: Some(pb::scene_input::Source::Inline(pb::Scenario {
+                        frames: vec![frame(7)],
+                        ..Default::default()
+                    })),
+                    ..Default::default()
+                },
+            ],
+            label: "x".into(),
+            ..Default::default()
+        };
+        let bytes = req.encode_to_vec();
+        assert_eq!(count_nested(&bytes, &INLINE_AGENTS), Some(15));
+        assert_eq!(count_nested(&bytes, &[1]), Some(3));
+        assert_eq!(
+            count_nested(&bytes[..bytes.len() - 1], &INLINE_AGENTS),
+            None
+        );
+    }
+}
