@@ -63,10 +63,13 @@ pub enum Error {
     },
     #[error("database migration failed")]
     Migrate(#[from] sqlx::migrate::MigrateError),
-    #[error("stored {kind} `{id}` is unreadable: {reason}")]
+    /// A stored value that does not decode (a database edited by hand or by another
+    /// program): names the table and column, and the row when it is known.
+    #[error("stored {table}.{column}{} is unreadable: {reason}", of_row(.row))]
     Corrupt {
-        kind: &'static str,
-        id: String,
+        table: &'static str,
+        column: &'static str,
+        row: Option<String>,
         reason: String,
     },
     /// The caller went away before the work finished (its result would reach nobody).
@@ -81,6 +84,12 @@ pub enum Error {
 
 /// The coordinator's result type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+fn of_row(row: &Option<String>) -> String {
+    row.as_ref()
+        .map(|r| format!(" of `{r}`"))
+        .unwrap_or_default()
+}
 
 /// Most bytes of a status message a client is sent: a message naming thousands of fields (or
 /// quoting a long value) would otherwise travel in one HTTP/2 trailer, which clients refuse

@@ -68,7 +68,7 @@ impl WorkerKeys {
                         })?;
                 let mut d = [0u8; 32];
                 hex::decode_to_slice(&stored, &mut d).map_err(|e| {
-                    crate::store::corrupt("worker secret digest", &id, e.to_string())
+                    crate::store::corrupt("workers", "secret_sha256", &id, e.to_string())
                 })?;
                 if let Ok(mut m) = self.0.lock() {
                     m.put(id.clone(), d);

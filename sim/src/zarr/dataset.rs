@@ -35,6 +35,12 @@ impl ZarrDataset {
     /// Opens the zarr group at `path`: checks `.zgroup` and the four arrays' `.zarray`s.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, ZarrError> {
         let root = path.as_ref().to_path_buf();
+        if !root.exists() {
+            return Err(ZarrError::NotADataset {
+                path: root,
+                reason: "no such file or folder",
+            });
+        }
         Self::open_in(Arc::new(Folder(root.clone())), root)
     }
 
@@ -43,12 +49,15 @@ impl ZarrDataset {
     pub fn open_in(files: Arc<dyn Files>, shown: PathBuf) -> Result<Self, ZarrError> {
         let root = shown;
         let zgroup = root.join(".zgroup");
-        let text = read_file_in(
-            &*files,
-            Path::new(".zgroup"),
-            &zgroup,
-            ".zgroup (not a zarr group)",
-        )?;
+        let text = match read_file_in(&*files, Path::new(".zgroup"), &zgroup, ".zgroup") {
+            Err(ZarrError::Missing { .. }) => {
+                return Err(ZarrError::NotADataset {
+                    path: root,
+                    reason: "no .zgroup",
+                });
+            }
+            r => r?,
+        };
         check_group_json(&zgroup, &parse_json(&zgroup, &text)?)?;
         let array = |name: &str| (files.clone(), PathBuf::from(name), root.join(name));
         let ds = Self {
