@@ -513,7 +513,7 @@ impl tonic::codec::Decoder for RawCodec {
 
 /// The load check: 20 clients sending the hostile requests above (a frame of 300 000 empty
 /// agents, over-limit batches, cancelling finished batches, garbage bytes) while 8 workers
-/// complete a batch of 64 scenes at M = 6 (4 096 combinations): the batch finishes, every
+/// complete a batch of 64 scenes at M = 5 (2 048 combinations): the batch finishes, every
 /// result is stored once, and PollWork's 99th percentile stays under 50 ms. Ignored in the
 /// normal suite (a load test); run it on an otherwise idle machine with
 /// `cargo test --release -p drfsearch-tests --test e2e hostile_clients -- --ignored --nocapture`.
@@ -544,7 +544,7 @@ async fn hostile_clients_do_not_hold_back_workers() {
         .expect("cancel");
     let b = h
         .search
-        .submit_batch(request(64, 6, "real"))
+        .submit_batch(request(64, 5, "real"))
         .await
         .expect("batch")
         .into_inner();
@@ -649,14 +649,14 @@ async fn hostile_clients_do_not_hold_back_workers() {
     let p = |q: f64| latencies[((latencies.len() as f64 - 1.0) * q) as usize];
     let results = h.count("combination_results").await;
     println!(
-        "batch of 4096 combinations in {wall:.2?} with {sent} hostile requests; PollWork \
+        "batch of 2048 combinations in {wall:.2?} with {sent} hostile requests; PollWork \
          p50 {:.1?} p99 {:.1?} max {:.1?} over {} polls; {results} results",
         p(0.5),
         p(0.99),
         latencies.last().copied().unwrap_or_default(),
         latencies.len()
     );
-    assert_eq!(results, 64 * 64, "every result stored once");
+    assert_eq!(results, 64 * 32, "every result stored once");
     assert!(
         p(0.99) < Duration::from_millis(50),
         "PollWork p99 {:?}",

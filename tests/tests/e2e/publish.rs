@@ -117,14 +117,15 @@ async fn publish_registers_verified_checkpoints_once() {
         }
     );
 
-    // The same version name with other weights: the coordinator's refusal is shown.
+    // The same version name with other weights: the coordinator's refusal is shown (an
+    // `il-<hex>` name is the weights' hash, so it names the weights' own name).
     let mut impostor = read_checkpoint(&child_dir).expect("verified");
     impostor.version = ck.version.clone();
     let e = publish(&mut search, &mut work, &impostor, None)
         .await
         .expect_err("taken");
     let msg = format!("{e:#}");
-    assert!(msg.contains("immutable"), "{msg}");
+    assert!(msg.contains(&ck_child.version), "{msg}");
     // An unknown parent given by flag: the coordinator says so.
     let mut orphan = read_checkpoint(&child_dir).expect("verified");
     orphan.version = "il-orphan".into();
