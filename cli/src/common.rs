@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
-use drfsearch_sim::zarr::ZarrDataset;
 
 /// How long a window is, in one of two counts (every command with a window shares them):
 /// `--steps N` is drfsearch's count, `--frames N` l5kit's (`num_simulation_steps = N`).
@@ -69,8 +68,7 @@ impl ScenarioArgs {
     /// Opens the dataset and cuts the scenario window.
     pub fn load(&self) -> anyhow::Result<Scenario> {
         let path = self.dataset_path()?;
-        let ds = ZarrDataset::open(&path)
-            .with_context(|| format!("opening dataset {}", path.display()))?;
+        let ds = crate::dataset::open("--data", &path)?;
         let scene = ds
             .load_scene(self.scene)
             .with_context(|| format!("loading scene {}", self.scene))?;

@@ -16,7 +16,6 @@ use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::windows::{WindowOutcome, WindowResult, WindowSpec, search_windows};
-use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::table::{FUTURE, HISTORY};
 use serde::Serialize;
 
@@ -181,8 +180,7 @@ fn starts_in(scene: &Scene, args: &Args) -> (Vec<usize>, usize) {
 }
 
 fn load_scenes(path: &Path, which: Option<&IndexList>) -> anyhow::Result<Vec<Scene>> {
-    let ds =
-        ZarrDataset::open(path).with_context(|| format!("opening dataset {}", path.display()))?;
+    let ds = crate::dataset::open("--data", path)?;
     let n = ds.num_scenes();
     let indices: Vec<usize> = match which {
         Some(list) => list.0.iter().map(|&i| i as usize).collect(),

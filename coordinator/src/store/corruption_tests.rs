@@ -114,7 +114,7 @@ struct Ids {
     open_round: (RoundId, u32),
 }
 
-fn scene(agents: usize) -> NewScene {
+pub(super) fn scene(agents: usize) -> NewScene {
     NewScene {
         dataset_path: Some("data/synth.zarr".into()),
         scene_index: 3,
@@ -127,7 +127,7 @@ fn scene(agents: usize) -> NewScene {
     }
 }
 
-fn batch(
+pub(super) fn batch(
     version: &PolicyVersion,
     key: &str,
     scenes: Vec<NewScene>,
@@ -151,7 +151,7 @@ fn batch(
     }
 }
 
-fn results(lease: &Lease) -> Vec<CombinationResult> {
+pub(super) fn results(lease: &Lease) -> Vec<CombinationResult> {
     (lease.start..lease.end)
         .map(|index| CombinationResult {
             index,
@@ -172,12 +172,13 @@ fn results(lease: &Lease) -> Vec<CombinationResult> {
                 driven_distance_before_intervention: 1.0,
                 ego_risk: Vec::new(),
                 aggressive_driving: false,
+                contacts: Vec::new(),
             },
         })
         .collect()
 }
 
-async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
+pub(super) async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
     let span = store.shard_span(lease.shard).await.expect("span");
     let c = store
         .complete_shard(
@@ -394,6 +395,9 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
     });
     o.add("trainer role", |s, i| async move {
         s.worker_role(&i.trainer).await
+    });
+    o.add("worker credentials", |s, i| async move {
+        s.worker_secret_sha256(&i.worker).await
     });
     o.add(
         "live_workers",

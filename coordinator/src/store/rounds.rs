@@ -9,6 +9,7 @@
 //! granted attempt can complete or fail it; anything else is *stale* and changes nothing, so a
 //! trainer that was presumed dead cannot overwrite its successor's outcome.
 
+use drfsearch_sim::metrics::CategoryCounts;
 use sqlx::SqliteConnection;
 
 use super::{Columns, Store, read_error};
@@ -163,6 +164,15 @@ pub struct CycleRow {
     pub off_road: u32,
     pub aggressive_driving: u32,
     pub interventions: u32,
+    /// Scenarios whose results carry nuPlan's classification (all but results stored before
+    /// it existed).
+    pub classified: u32,
+    /// Scenarios with a collision the ego could have avoided.
+    pub at_fault: u32,
+    /// At-fault collisions, one per track and scenario.
+    pub at_fault_collisions: u32,
+    /// Scenarios with a collision of each nuPlan category.
+    pub categories: CategoryCounts,
 }
 
 const ROUND_SELECT: &str = "
@@ -422,7 +432,13 @@ impl Store {
         if !holds(&mut tx, worker, round, attempt).await? {
             return Ok((Reported::Stale, RoundStatus::Leased));
         }
-        let status = if retryable && attempt < max_attempts {
+        let handed_back: i64 =
+            sqlx::query_scalar("SELECT handed_back FROM training_rounds WHERE id = ?")
+                .bind(&round.0)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(read_error("training_rounds", "handed_back", OP))?;
+        let status = if retryable && i64::from(attempt) - handed_back < i64::from(max_attempts) {
             RoundStatus::Pending
         } else {
             RoundStatus::Failed
@@ -432,12 +448,39 @@ impl Store {
         Ok((Reported::Applied, status))
     }
 
-    /// Returns expired round leases to `pending`, or fails them after `max_attempts`.
+    /// A round `worker` gives back unfinished at `attempt` (the trainer is stopping): back to
+    /// `pending` with its jobs, not counted as a failed attempt. Stale when the round is not
+    /// leased to `worker` at `attempt`.
+    pub async fn hand_back_round(
+        &self,
+        worker: &WorkerId,
+        round: &RoundId,
+        attempt: u32,
+        reason: &str,
+        now: i64,
+    ) -> Result<Reported> {
+        const OP: &str = "handing a training round back";
+        let mut tx = self.write().await?;
+        if !holds(&mut tx, worker, round, attempt).await? {
+            return Ok(Reported::Stale);
+        }
+        sqlx::query("UPDATE training_rounds SET handed_back = handed_back + 1 WHERE id = ?")
+            .bind(&round.0)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db(OP))?;
+        set_outcome(&mut tx, round, RoundStatus::Pending, reason, now).await?;
+        tx.commit().await.map_err(Error::db(OP))?;
+        Ok(Reported::Applied)
+    }
+
+    /// Returns expired round leases to `pending`, or fails them after `max_attempts` failed
+    /// attempts (hand-backs do not count).
     pub async fn reap_rounds(&self, now: i64, max_attempts: u32) -> Result<ReapedRounds> {
         const OP: &str = "reaping training rounds";
         let mut tx = self.write().await?;
         let expired = sqlx::query(
-            "SELECT id, attempts FROM training_rounds
+            "SELECT id, attempts - handed_back AS failed_attempts FROM training_rounds
              WHERE status = 'leased' AND lease_deadline_ms < ?",
         )
         .bind(now)
@@ -448,8 +491,8 @@ impl Store {
         for r in expired {
             let r = Columns::of("training_rounds", &r);
             let id = RoundId(r.get("id")?);
-            let attempts: i64 = r.get("attempts")?;
-            let status = if attempts < max_attempts as i64 {
+            let failed: i64 = r.get("failed_attempts")?;
+            let status = if failed < i64::from(max_attempts) {
                 out.requeued.push(id.clone());
                 RoundStatus::Pending
             } else {
@@ -553,7 +596,9 @@ impl Store {
     pub async fn cycle_table(&self, round: &RoundId) -> Result<Vec<CycleRow>> {
         let rows = sqlx::query(
             "SELECT policy, policy_version, scenario, scenarios, collision_front, collision_rear,
-                    collision_side, off_road, aggressive_driving, interventions
+                    collision_side, off_road, aggressive_driving, interventions, classified,
+                    at_fault, at_fault_collisions, stopped_ego, stopped_track, active_front,
+                    active_rear, active_lateral
              FROM cycle_table WHERE round_id = ?
              ORDER BY scenario DESC, policy DESC",
         )
@@ -576,6 +621,16 @@ impl Store {
                     off_road: n("off_road")?,
                     aggressive_driving: n("aggressive_driving")?,
                     interventions: n("interventions")?,
+                    classified: n("classified")?,
+                    at_fault: n("at_fault")?,
+                    at_fault_collisions: n("at_fault_collisions")?,
+                    categories: CategoryCounts {
+                        stopped_ego: n("stopped_ego")? as usize,
+                        stopped_track: n("stopped_track")? as usize,
+                        active_front: n("active_front")? as usize,
+                        active_rear: n("active_rear")? as usize,
+                        active_lateral: n("active_lateral")? as usize,
+                    },
                 })
             })
             .collect()

@@ -93,7 +93,11 @@ impl Store {
                 .bind(&id.0)
                 .fetch_optional(&self.pool)
                 .await
-                .map_err(Error::db("reading a worker's credentials"))?;
+                .map_err(super::read_error(
+                    "workers",
+                    "secret_sha256",
+                    "reading a worker's credentials",
+                ))?;
         row.ok_or_else(|| Error::NotFound {
             kind: "worker",
             id: id.0.clone(),

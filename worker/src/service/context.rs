@@ -53,7 +53,9 @@ impl Context {
         }
     }
 
-    fn registration(&self) -> (WorkerId, WorkerSecret) {
+    /// The current worker id with its secret, read together (a call naming one id carries
+    /// that id's secret even while the poll loop registers again).
+    pub fn registration(&self) -> (WorkerId, WorkerSecret) {
         self.registration
             .read()
             .map(|g| g.clone())
