@@ -6,6 +6,12 @@
 //! an unauthenticated loopback server, share one key). A call over either limit is answered
 //! `ResourceExhausted` at once, before it is decoded. WorkService is not limited here: workers
 //! are bounded by their leases, and every worker token is shared by a fleet.
+//!
+//! And all clients together: decoding and validating a submission takes a core for as long
+//! as its size says, so at most [`ClientLimits::submissions`] `SubmitBatch` calls are decoded
+//! and validated at once (by default half the cores); the others wait their turn, in order,
+//! with their bodies left unread. However many clients submit, the other cores stay free for
+//! the workers' polls and reports.
 
 use std::num::NonZeroUsize;
 use std::pin::Pin;
@@ -28,17 +34,24 @@ pub struct ClientLimits {
     pub per_second: f64,
     /// Calls one client may start at once after being idle (the bucket's size).
     pub burst: f64,
+    /// `SubmitBatch` calls of all clients decoded and validated at once; later ones wait.
+    pub submissions: u32,
 }
 
 impl Default for ClientLimits {
     fn default() -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         Self {
             concurrent: 32,
             per_second: 500.0,
             burst: 1000.0,
+            submissions: (cores / 2).max(1) as u32,
         }
     }
 }
+
+/// The one method whose requests [`ClientLimits::submissions`] bounds.
+const SUBMIT_BATCH: &str = "/drfsearch.v1.SearchService/SubmitBatch";
 
 /// Clients remembered at most (least recently seen forgotten first).
 const CLIENTS: NonZeroUsize = NonZeroUsize::new(10_000).expect("not zero");
@@ -55,6 +68,8 @@ struct Client {
 struct Limiter {
     limits: ClientLimits,
     clients: Mutex<LruCache<[u8; 16], Client>>,
+    /// Turns of all clients' submissions (fair: waiters are served in order).
+    submissions: Arc<Semaphore>,
 }
 
 impl Limiter {
@@ -92,6 +107,7 @@ impl ClientLimitLayer {
         Self(Arc::new(Limiter {
             limits,
             clients: Mutex::new(LruCache::new(CLIENTS)),
+            submissions: Arc::new(Semaphore::new(limits.submissions.max(1) as usize)),
         }))
     }
 }
@@ -150,10 +166,17 @@ where
         }
         match self.limiter.admit(key(&req)) {
             Ok(permit) => {
+                let submissions =
+                    (req.uri().path() == SUBMIT_BATCH).then(|| self.limiter.submissions.clone());
+                // The call's future decodes its request only when first polled: after its turn.
                 let call = self.inner.call(req);
                 Box::pin(async move {
+                    let turn = match submissions {
+                        Some(s) => Some(s.acquire_owned().await.ok()),
+                        None => None,
+                    };
                     let r = call.await;
-                    drop(permit);
+                    drop((turn, permit));
                     r
                 })
             }
@@ -177,8 +200,10 @@ mod tests {
                 concurrent: 2,
                 per_second: 0.0,
                 burst: 3.0,
+                submissions: 1,
             },
             clients: Mutex::new(LruCache::new(CLIENTS)),
+            submissions: Arc::new(Semaphore::new(1)),
         };
         let a = l.admit([1; 16]).expect("1st");
         let b = l.admit([1; 16]).expect("2nd");
@@ -187,5 +212,76 @@ mod tests {
         drop((a, b));
         let _c = l.admit([1; 16]).expect("3rd after the first two ended");
         assert!(l.admit([1; 16]).is_err(), "the bucket is empty (no refill)");
+    }
+}
+
+#[cfg(test)]
+mod submission_tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::time::Duration;
+
+    use super::*;
+
+    /// Counts the calls it is running at once (the most ever seen too) and takes 20 ms each.
+    #[derive(Clone, Default)]
+    struct Slow {
+        running: Arc<AtomicUsize>,
+        most: Arc<AtomicUsize>,
+    }
+
+    impl Service<http::Request<()>> for Slow {
+        type Response = http::Response<()>;
+        type Error = std::convert::Infallible;
+        type Future = BoxFuture<Result<http::Response<()>, Self::Error>>;
+
+        fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+            Poll::Ready(Ok(()))
+        }
+
+        fn call(&mut self, _: http::Request<()>) -> Self::Future {
+            let (running, most) = (self.running.clone(), self.most.clone());
+            Box::pin(async move {
+                let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+                most.fetch_max(now, Ordering::SeqCst);
+                tokio::time::sleep(Duration::from_millis(20)).await;
+                running.fetch_sub(1, Ordering::SeqCst);
+                Ok(http::Response::new(()))
+            })
+        }
+    }
+
+    fn call(s: &mut ClientLimit<Slow>, method: &str, token: &str) -> BoxFuture<()> {
+        let req = http::Request::builder()
+            .uri(format!("/drfsearch.v1.SearchService/{method}"))
+            .header(http::header::AUTHORIZATION, token)
+            .body(())
+            .expect("request");
+        let f = s.call(req);
+        Box::pin(async move {
+            f.await.expect("infallible");
+        })
+    }
+
+    /// Submissions of several clients run one at a time (they wait, none is refused), while
+    /// other calls do not wait for them.
+    #[tokio::test]
+    async fn submissions_of_all_clients_take_turns_and_other_calls_pass() {
+        let slow = Slow::default();
+        let mut s = ClientLimitLayer::new(ClientLimits {
+            submissions: 1,
+            ..ClientLimits::default()
+        })
+        .layer(slow.clone());
+        let started = Instant::now();
+        let submissions: Vec<_> = (0..4)
+            .map(|i| call(&mut s, "SubmitBatch", &format!("Bearer client-{i}")))
+            .collect();
+        let reads: Vec<_> = (0..4)
+            .map(|i| call(&mut s, "GetBatch", &format!("Bearer client-{i}")))
+            .collect();
+        futures::future::join_all(reads.into_iter().chain(submissions)).await;
+        // Four submissions in turn: 80 ms at least; the reads ran beside them.
+        assert!(started.elapsed() >= Duration::from_millis(80));
+        assert_eq!(slow.most.load(Ordering::SeqCst), 5, "one submission and four reads");
     }
 }

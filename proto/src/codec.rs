@@ -8,6 +8,11 @@
 //! than [`MAX_REQUEST_AGENTS`] is refused. An agent with every field unset is two bytes on the
 //! wire and some seventy in memory once decoded, so without this count a 64 MiB request would
 //! make the server allocate gigabytes before any validation of its own could run.
+//!
+//! A large message (from [`BLOCKING_DECODE_BYTES`]) is decoded inside
+//! [`tokio::task::block_in_place`]: decoding a few megabytes takes a runtime thread for tens of
+//! milliseconds, and on a multi-thread runtime the thread's other tasks (a worker's poll behind
+//! a client's big submission) move to another thread meanwhile instead of waiting for it.
 
 use std::any::TypeId;
 use std::marker::PhantomData;
@@ -113,28 +118,51 @@ pub fn count_nested(mut buf: &[u8], path: &[u32]) -> Option<u64> {
     Some(n)
 }
 
+/// Messages from this size on are decoded off the runtime's scheduling (see the module doc).
+pub const BLOCKING_DECODE_BYTES: usize = 256 << 10;
+
+/// Runs `f` in `block_in_place` when the message is large and this is a multi-thread runtime's
+/// thread (elsewhere, as on a current-thread runtime, `block_in_place` is not allowed: `f` runs
+/// as is).
+fn off_runtime<R>(bytes: usize, f: impl FnOnce() -> R) -> R {
+    use tokio::runtime::{Handle, RuntimeFlavor};
+    let multi_thread =
+        || Handle::try_current().is_ok_and(|h| h.runtime_flavor() == RuntimeFlavor::MultiThread);
+    if bytes >= BLOCKING_DECODE_BYTES && multi_thread() {
+        tokio::task::block_in_place(f)
+    } else {
+        f()
+    }
+}
+
 impl<U: Message + Default + 'static> tonic::codec::Decoder for Decoder<U> {
     type Item = U;
     type Error = Status;
 
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        use prost::bytes::Buf;
-        if TypeId::of::<U>() == TypeId::of::<crate::v1::SubmitBatchRequest>() {
-            let bytes = buf.chunk();
-            if bytes.len() == buf.remaining()
-                && let Some(n) = count_nested(bytes, &INLINE_AGENTS)
-                && n > MAX_REQUEST_AGENTS
-            {
-                return Err(Status::invalid_argument(format!(
-                    "scenes[].inline.frames[].agents: {n} agent observations, above the limit \
-                     of {MAX_REQUEST_AGENTS} per request (checked before decoding)"
-                )));
-            }
-        }
-        U::decode(buf).map(Some).map_err(|e| {
-            Status::invalid_argument(format!("the message is not valid protobuf: {e}"))
-        })
+        let bytes = prost::bytes::Buf::remaining(buf);
+        off_runtime(bytes, || decode(buf))
     }
+}
+
+/// The wire-level check of a `SubmitBatchRequest`, then prost.
+fn decode<U: Message + Default + 'static>(buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
+    use prost::bytes::Buf;
+    if TypeId::of::<U>() == TypeId::of::<crate::v1::SubmitBatchRequest>() {
+        let bytes = buf.chunk();
+        if bytes.len() == buf.remaining()
+            && let Some(n) = count_nested(bytes, &INLINE_AGENTS)
+            && n > MAX_REQUEST_AGENTS
+        {
+            return Err(Status::invalid_argument(format!(
+                "scenes[].inline.frames[].agents: {n} agent observations, above the limit \
+                 of {MAX_REQUEST_AGENTS} per request (checked before decoding)"
+            )));
+        }
+    }
+    U::decode(buf)
+        .map(Some)
+        .map_err(|e| Status::invalid_argument(format!("the message is not valid protobuf: {e}")))
 }
 
 #[cfg(test)]

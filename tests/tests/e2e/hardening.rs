@@ -511,15 +511,17 @@ impl tonic::codec::Decoder for RawCodec {
     }
 }
 
-/// The load check: 20 clients sending the hostile requests above (a frame of 300 000 empty
-/// agents, over-limit batches, cancelling finished batches, garbage bytes) while 8 workers
-/// complete a batch of 64 scenes at M = 5 (2 048 combinations): the batch finishes, every
-/// result is stored once, and PollWork's 99th percentile stays under 50 ms. Ignored in the
+/// The load check: 20 clients, each on a connection of its own, sending the hostile requests
+/// above (a frame of 300 000 empty agents, over-limit batches, cancelling finished batches,
+/// garbage bytes) while 8 workers, each on its own connection, complete a batch of 64 scenes at
+/// M = 5 (2 048 combinations): the batch finishes, every result is stored once, and PollWork's
+/// 99th percentile stays under 50 ms. Ignored in the
 /// normal suite (a load test); run it on an otherwise idle machine with
 /// `cargo test --release -p drfsearch-tests --test e2e hostile_clients -- --ignored --nocapture`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "load check: run by hand (see the doc comment)"]
 async fn hostile_clients_do_not_hold_back_workers() {
+    use std::sync::Arc;
     use std::time::{Duration, Instant};
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = Config {
@@ -548,44 +550,43 @@ async fn hostile_clients_do_not_hold_back_workers() {
         .await
         .expect("batch")
         .into_inner();
+    // Each hostile client encodes its requests once and sends the bytes again and again over a
+    // connection of its own (as separate client processes would): what is measured is the
+    // coordinator's work, not this process building messages on the runtime it shares.
+    use prost::Message;
+    let hostile: Arc<[(&str, Vec<u8>)]> = Arc::from(vec![
+        ("SubmitBatch", hostile_request(14, 300_000).encode_to_vec()),
+        ("SubmitBatch", request(2_000, 6, "").encode_to_vec()),
+        (
+            "CancelBatch",
+            pb::CancelBatchRequest {
+                batch_id: done_batch.batch_id.clone(),
+            }
+            .encode_to_vec(),
+        ),
+        ("SubmitBatch", vec![0x0a, 0x7f, 0x01]),
+    ]);
     let stop = tokio_util::sync::CancellationToken::new();
     let mut clients = Vec::new();
     for i in 0..20 {
-        let mut search = h.search.clone();
-        let channel = h.channel.clone();
+        let channel = connect(h.addr).await;
         let stop = stop.clone();
-        let finished = done_batch.batch_id.clone();
+        let hostile = hostile.clone();
         clients.push(tokio::spawn(async move {
+            let mut grpc = tonic::client::Grpc::new(channel).max_decoding_message_size(64 << 20);
             let mut sent = 0u64;
             while !stop.is_cancelled() {
-                match (i + sent) % 4 {
-                    0 => {
-                        let _ = search.submit_batch(hostile_request(14, 300_000)).await;
-                    }
-                    1 => {
-                        let _ = search.submit_batch(request(2_000, 6, "")).await;
-                    }
-                    2 => {
-                        let _ = search
-                            .cancel_batch(pb::CancelBatchRequest {
-                                batch_id: finished.clone(),
-                            })
-                            .await;
-                    }
-                    _ => {
-                        let mut grpc = tonic::client::Grpc::new(channel.clone());
-                        if grpc.ready().await.is_ok() {
-                            let _ = grpc
-                                .unary::<Vec<u8>, Vec<u8>, _>(
-                                    tonic::Request::new(vec![0x0a, 0x7f, 0x01]),
-                                    "/drfsearch.v1.SearchService/SubmitBatch"
-                                        .parse()
-                                        .expect("path"),
-                                    RawCodec,
-                                )
-                                .await;
-                        }
-                    }
+                let (method, body) = &hostile[(i + sent as usize) % hostile.len()];
+                if grpc.ready().await.is_ok() {
+                    let _ = grpc
+                        .unary::<Vec<u8>, Vec<u8>, _>(
+                            tonic::Request::new(body.clone()),
+                            format!("/drfsearch.v1.SearchService/{method}")
+                                .parse()
+                                .expect("path"),
+                            RawCodec,
+                        )
+                        .await;
                 }
                 sent += 1;
             }
@@ -595,7 +596,8 @@ async fn hostile_clients_do_not_hold_back_workers() {
     let mut workers = Vec::new();
     for _ in 0..8 {
         let w = h.register().await;
-        let mut work = h.work.clone();
+        let mut work = pb::work_service_client::WorkServiceClient::new(connect(h.addr).await)
+            .max_decoding_message_size(64 << 20);
         let stop = stop.clone();
         workers.push(tokio::spawn(async move {
             let mut latencies = Vec::new();
@@ -767,6 +769,7 @@ async fn a_client_over_its_call_budget_is_told_to_slow_down_and_workers_are_not(
                 concurrent: 4,
                 per_second: 0.0,
                 burst: 3.0,
+                ..Default::default()
             },
             ..Default::default()
         },

@@ -22,6 +22,7 @@ pub struct Harness {
     pub search: SearchServiceClient<Channel>,
     pub work: WorkServiceClient<Channel>,
     pub channel: Channel,
+    pub addr: std::net::SocketAddr,
     pub shutdown: CancellationToken,
     pub server: JoinHandle<()>,
 }
@@ -128,22 +129,28 @@ pub async fn start(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Harnes
             serve(listener, c, s).await.expect("serve");
         }
     });
-    // Through the clients' own channel type, without a token (this server has none).
-    let channel = without_token(
-        tonic::transport::Channel::from_shared(format!("http://{addr}"))
-            .expect("uri")
-            .connect()
-            .await
-            .expect("connect"),
-    );
+    let channel = connect(addr).await;
     Harness {
         coordinator,
         search: SearchServiceClient::new(channel.clone()).max_decoding_message_size(64 << 20),
         work: WorkServiceClient::new(channel.clone()).max_decoding_message_size(64 << 20),
         channel,
+        addr,
         shutdown,
         server,
     }
+}
+
+/// A connection of its own to the server at `addr`, through the clients' own channel type,
+/// without a token (the harness's server has none).
+pub async fn connect(addr: std::net::SocketAddr) -> Channel {
+    without_token(
+        tonic::transport::Channel::from_shared(format!("http://{addr}"))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connect"),
+    )
 }
 
 impl Harness {
