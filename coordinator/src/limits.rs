@@ -282,6 +282,10 @@ mod submission_tests {
         futures::future::join_all(reads.into_iter().chain(submissions)).await;
         // Four submissions in turn: 80 ms at least; the reads ran beside them.
         assert!(started.elapsed() >= Duration::from_millis(80));
-        assert_eq!(slow.most.load(Ordering::SeqCst), 5, "one submission and four reads");
+        assert_eq!(
+            slow.most.load(Ordering::SeqCst),
+            5,
+            "one submission and four reads"
+        );
     }
 }
