@@ -164,6 +164,7 @@ pub async fn publish_round(
     worker_secret: &str,
     attempt: u32,
     parent: &str,
+    control: bool,
 ) -> Result<Published, PublishError> {
     let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
     if size > MAX_MESSAGE_BYTES {
@@ -183,6 +184,7 @@ pub async fn publish_round(
             worker_id: worker.to_string(),
             worker_secret: worker_secret.to_string(),
             attempt,
+            control,
         })
         .await
         .map_err(|status| PublishError::Rpc {

@@ -254,6 +254,7 @@ pub fn request(scenes: usize, agents: u32, key: &str) -> pb::SubmitBatchRequest 
         policy_version: POLICY.into(),
         idempotency_key: key.into(),
         label: "test".into(),
+        cycle: None,
     }
 }
 
