@@ -313,7 +313,7 @@ pub fn prepare_until(
         let resolve = |p: &str| {
             datasets::resolve(roots, p)
                 .ok()
-                .map(|r| r.to_string_lossy().into_owned())
+                .map(|r| r.path.to_string_lossy().into_owned())
         };
         let (cycle, held) = crate::cycle::check_cycle(c, cfg, &scenes, resolve, &mut v);
         for (s, h) in scenes.iter_mut().zip(held) {

@@ -1739,7 +1739,8 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
     let err = h
         .work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             round_id: round.round_id.clone(),
             attempt: round.attempt,
             outcome: Some(pb::complete_training_round_request::Outcome::Result(
@@ -1762,7 +1763,8 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
             weights: control.to_vec(),
             parent_version: POLICY.into(),
             round_id: round.round_id.clone(),
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             attempt: round.attempt,
             control: true,
         })
@@ -1771,7 +1773,8 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
     let done = h
         .work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             round_id: round.round_id.clone(),
             attempt: round.attempt,
             outcome: Some(pb::complete_training_round_request::Outcome::Result(

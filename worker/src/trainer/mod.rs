@@ -622,7 +622,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     /// coordinator holds for that arm and how long it took.
     async fn publish(
         &mut self,
-        worker: &str,
+        worker: &Registration,
         round: &pb::TrainingRound,
         ck: &CheckpointPolicy,
         control: bool,
