@@ -66,6 +66,11 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
         "{stderr}"
     );
     assert!(stdout.contains("Table 2: "), "{stdout}");
+    assert!(
+        stderr.contains("(DAgger fine-tuning in the critical traffic, the DRF ego as the expert)")
+            && stderr.contains("DAgger critical windows: "),
+        "the cycle fine-tunes in DAgger mode by default and says so: {stderr}"
+    );
     let cycle = dir.path().join("out/cycle");
     let gif = std::fs::read(cycle.join("before-after.gif")).expect("the GIF");
     assert!(gif.starts_with(b"GIF89a"));
@@ -126,8 +131,8 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
     assert!(dir.path().join("drfsearch-synth.zarr/.zgroup").is_file());
 }
 
-/// A path that is not a dataset fails at once, naming the flag and what was expected, and
-/// leaves nothing behind.
+/// A path that is not a dataset, and cycle settings that cannot run, fail at once, naming the
+/// flag and what was expected, and leave nothing behind.
 #[test]
 fn a_wrong_dataset_fails_before_any_work() {
     let (dir, exe) = fresh_folder();
@@ -145,6 +150,31 @@ fn a_wrong_dataset_fails_before_any_work() {
             "{args:?}: {stderr}"
         );
         assert!(!stderr.contains("Not a directory"), "{stderr}");
+    }
+    // Cycle settings that cannot run: the flag named, nothing written.
+    for (args, says) in [
+        (
+            &["cycle", "--scenes", "0-1", "--validation-fraction", "1"][..],
+            "--validation-fraction 1 holds out all 2 distinct scenes searched",
+        ),
+        (
+            &["cycle", "--validation-fraction", "1.5"],
+            "invalid value '1.5' for '--validation-fraction <VALIDATION_FRACTION>'",
+        ),
+        (
+            &["cycle", "--generations", "0"],
+            "invalid value '0' for '--generations <GENERATIONS>'",
+        ),
+        (
+            &["cycle", "--fine-tuning", "replay"],
+            "invalid value 'replay' for '--fine-tuning <FINE_TUNING>': unknown fine-tuning mode \
+             `replay`: expected `dagger` or `demonstrations`",
+        ),
+    ] {
+        let out = run(&exe, args);
+        let (_, stderr) = text(&out);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
     }
     let out = run(&exe, &["up", "--submit", "--data", "missing.zarr"]);
     let (_, stderr) = text(&out);

@@ -75,6 +75,7 @@ fn shard_results_are_counted_before_they_are_decoded() {
     };
     let res = pb::ShardResults {
         results: vec![one; 1000],
+        ..Default::default()
     };
     let checks = crate::service::work::ResultChecks {
         steps: 40,

@@ -351,7 +351,7 @@ pub fn prepare_until(
         request_sha256: request_hash(req),
         settings,
         scenes,
-        shard_size: cfg.shard_size,
+        shard_sizing: cfg.shard_sizing(),
         origin: None,
         augment: true,
         cycle,

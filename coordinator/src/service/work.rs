@@ -22,10 +22,15 @@ use crate::error::{Error, Result};
 use crate::identity::new_secret;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
-use crate::store::leases::FailureOutcome;
+use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
 use crate::store::policies::{RoundHolder, RoundPublish};
+use crate::store::results::ShardWork;
 use crate::store::rounds::Arm;
 use crate::store::workers::Role as WorkerRole;
+
+/// Most shards one poll may list as active (and most progress reports): far more than any
+/// worker's capacity and prefetch, small enough to bound the poll's statement.
+const MAX_ACTIVE_SHARDS: usize = 1024;
 
 /// The worker-facing service.
 #[derive(Debug, Clone)]
@@ -41,6 +46,45 @@ impl WorkApi {
 
 fn shard_id(field: &str, s: &str) -> Result<ShardId> {
     ShardId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
+}
+
+/// The shards a poll lists, each with the progress it reports (a shard with progress is
+/// active even when `active_shard_ids` leaves it out).
+pub(crate) fn active_shards(r: &pb::PollWorkRequest) -> Result<Vec<ActiveShard>> {
+    let limit = MAX_ACTIVE_SHARDS;
+    if r.active_shard_ids.len() > limit || r.progress.len() > limit {
+        return Err(Error::invalid(
+            "active_shard_ids",
+            format!(
+                "{} shards and {} progress reports (at most {limit} each)",
+                r.active_shard_ids.len(),
+                r.progress.len()
+            ),
+        ));
+    }
+    let mut active = r
+        .active_shard_ids
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            Ok(ActiveShard::waiting(shard_id(
+                &format!("active_shard_ids[{i}]"),
+                s,
+            )?))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    for (i, p) in r.progress.iter().enumerate() {
+        let shard = shard_id(&format!("progress[{i}].shard_id"), &p.shard_id)?;
+        let steps = Some(p.combination_steps);
+        match active.iter_mut().find(|a| a.shard == shard) {
+            Some(a) => a.progress = a.progress.max(steps),
+            None => active.push(ActiveShard {
+                shard,
+                progress: steps,
+            }),
+        }
+    }
+    Ok(active)
 }
 
 /// The scenes a poll says the worker holds the window of.
@@ -73,21 +117,15 @@ impl WorkApi {
             .c
             .authenticate_worker(&r.worker_id, &r.worker_secret)
             .await?;
-        let active = r
-            .active_shard_ids
-            .iter()
-            .enumerate()
-            .map(|(i, s)| shard_id(&format!("active_shard_ids[{i}]"), s))
-            .collect::<Result<Vec<_>>>()?;
+        let active = active_shards(&r)?;
         let cached = cached_scenes(&r.cached_scenes)?;
-        let now = self.c.now();
-        let lease_ms = self.c.config.lease_ms();
+        let clock = LeaseClock {
+            now: self.c.now(),
+            lease_ms: self.c.config.lease_ms(),
+            stall_ms: self.c.config.stall_ms(),
+        };
         let n = r.free_slots.min(self.c.config.max_leases_per_poll);
-        let (revoked, granted) = self
-            .c
-            .store
-            .poll(&worker, &active, n, now, lease_ms)
-            .await?;
+        let (revoked, granted) = self.c.store.poll(&worker, &active, n, clock).await?;
         let mut leases = Vec::with_capacity(granted.len());
         let mut budget = ResponseBudget::new(self.c.config.max_message_bytes, r.windows_once);
         let mut unsent = Vec::new();
@@ -216,6 +254,12 @@ impl WorkApi {
                 let span = self.c.store.shard_span(shard).await?;
                 let t = template(&self.c, span.scene).await?;
                 let checks = ResultChecks::of(&t);
+                let most_steps = (span.end - span.start).saturating_mul(u64::from(checks.steps));
+                let work = res
+                    .stats
+                    .as_ref()
+                    .map(|s| shard_work(s, most_steps))
+                    .transpose()?;
                 // Decoding and checking thousands of metrics is CPU work: off the runtime.
                 let (start, end) = (span.start, span.end);
                 let decoded =
@@ -225,12 +269,17 @@ impl WorkApi {
                 let done = self
                     .c
                     .store
-                    .complete_shard(&worker, shard, attempt, span, decoded, now)
+                    .complete_shard(&worker, shard, attempt, span, decoded, work, now)
                     .await?;
                 if done.stale {
                     stale_report("shard", "results");
                 }
                 metrics::counter!("drfsearch_results_persisted_total").increment(done.inserted);
+                if let (true, Some(w)) = (done.completed, work) {
+                    metrics::counter!("drfsearch_combination_steps_total")
+                        .increment(w.combination_steps);
+                    metrics::counter!("drfsearch_worlds_stepped_total").increment(w.worlds_stepped);
+                }
                 if let Some((scene, critical)) = done.scene_completed {
                     info!(scene = %scene, critical, "scene complete");
                     self.c.forget_payload(scene);
@@ -345,6 +394,41 @@ impl ResultChecks {
             );
         }
     }
+}
+
+/// The work a shard's worker reports with its results: at most `most_steps`, the shard's
+/// combinations x the batch's steps.
+fn shard_work(s: &pb::UnrollStats, most_steps: u64) -> Result<ShardWork> {
+    if s.combination_steps > most_steps {
+        return Err(Error::invalid(
+            "results.stats.combination_steps",
+            format!(
+                "{} is more than the shard's combinations x steps ({most_steps})",
+                s.combination_steps
+            ),
+        ));
+    }
+    if s.worlds_stepped > s.combination_steps {
+        return Err(Error::invalid(
+            "results.stats.worlds_stepped",
+            format!(
+                "{} is more than the {} combination steps",
+                s.worlds_stepped, s.combination_steps
+            ),
+        ));
+    }
+    if !(s.seconds.is_finite() && s.seconds >= 0.0) {
+        return Err(Error::invalid(
+            "results.stats.seconds",
+            "must be finite and non-negative",
+        ));
+    }
+    Ok(ShardWork {
+        combination_steps: s.combination_steps,
+        worlds_stepped: s.worlds_stepped,
+        policy_calls: s.policy_calls,
+        compute_ms: (s.seconds * 1e3).round() as u64,
+    })
 }
 
 /// Decodes a shard's results and checks they cover `start..end` exactly, each index once, and

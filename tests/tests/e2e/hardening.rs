@@ -200,7 +200,7 @@ async fn a_poll_response_stays_within_the_message_limit_and_sends_each_window_on
         max_scene_bytes: 256 << 10,
         policy_chunk_bytes: 256 << 10,
         max_agents_per_frame: 10_000,
-        shard_size: 1,
+        shard_size: Some(1),
         max_agents: 3,
         ..test_config()
     };
@@ -321,9 +321,16 @@ async fn a_worker_id_without_its_secret_changes_nothing_and_results_are_checked(
         m.steps += 1;
         m.displacement_error.push(0.5);
     }
+    // Work beyond the shard's combinations x steps would inflate the batch's progress.
+    let mut inflated = fake_results(&lease);
+    inflated.stats = Some(pb::UnrollStats {
+        combination_steps: u64::MAX,
+        ..Default::default()
+    });
     for (results, field) in [
         (bad, "results.results[0].cost"),
         (wrong_steps, "results.results[1].metrics.steps"),
+        (inflated, "results.stats.combination_steps"),
     ] {
         let e = h
             .work
@@ -526,7 +533,7 @@ async fn hostile_clients_do_not_hold_back_workers() {
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = Config {
         max_agents: 6,
-        shard_size: 16,
+        shard_size: Some(16),
         max_agents_per_frame: 1_000_000,
         max_combinations_per_batch: 8192,
         ..test_config()

@@ -159,7 +159,10 @@ async fn report(h: &mut Harness, worker: &Worker, l: &pb::ShardLease) {
             shard_id: l.shard_id.clone(),
             attempt: l.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(
-                pb::ShardResults { results },
+                pb::ShardResults {
+                    results,
+                    ..Default::default()
+                },
             )),
         })
         .await
@@ -1701,7 +1704,11 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
     .await
     .expect("picks");
     assert_eq!(picked, 2, "held-out windows are searched");
-    assert_eq!(h.count("augmentation_jobs").await, 2, "the training scenes' jobs only");
+    assert_eq!(
+        h.count("augmentation_jobs").await,
+        2,
+        "the training scenes' jobs only"
+    );
 
     // Whatever writes it, a held-out scene never becomes an augmentation job...
     let err = sqlx::query(
@@ -1738,19 +1745,7 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
         .expect("publish the child");
     let err = h
         .work
-        .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.id.clone(),
-            worker_secret: t.secret.clone(),
-            round_id: round.round_id.clone(),
-            attempt: round.attempt,
-            outcome: Some(pb::complete_training_round_request::Outcome::Result(
-                pb::RoundResult {
-                    published_version: CHILD.into(),
-                    jobs: outcomes(&round),
-                    control_version: String::new(),
-                },
-            )),
-        })
+        .complete_training_round(child_result(&t, &round, ""))
         .await
         .expect_err("no control");
     assert_eq!(fields(&err), ["result.control_version"], "{err:?}");
@@ -1772,19 +1767,7 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
         .expect("publish the control");
     let done = h
         .work
-        .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.id.clone(),
-            worker_secret: t.secret.clone(),
-            round_id: round.round_id.clone(),
-            attempt: round.attempt,
-            outcome: Some(pb::complete_training_round_request::Outcome::Result(
-                pb::RoundResult {
-                    published_version: CHILD.into(),
-                    jobs: outcomes(&round),
-                    control_version: "il-control".into(),
-                },
-            )),
-        })
+        .complete_training_round(child_result(&t, &round, "il-control"))
         .await
         .expect("complete with the control")
         .into_inner();
@@ -1892,4 +1875,26 @@ async fn a_split_without_scenes_on_one_side_is_refused_and_writes_nothing() {
     assert_eq!(h.count("batches").await, 0);
     assert_eq!(h.count("scenes").await, 0);
     h.stop().await;
+}
+
+/// The trainer's report that `round` published `CHILD` and the control `control` (none when
+/// empty), every job accepted.
+fn child_result(
+    trainer: &Worker,
+    round: &pb::TrainingRound,
+    control: &str,
+) -> pb::CompleteTrainingRoundRequest {
+    pb::CompleteTrainingRoundRequest {
+        worker_id: trainer.id.clone(),
+        worker_secret: trainer.secret.clone(),
+        round_id: round.round_id.clone(),
+        attempt: round.attempt,
+        outcome: Some(pb::complete_training_round_request::Outcome::Result(
+            pb::RoundResult {
+                published_version: CHILD.into(),
+                jobs: outcomes(round),
+                control_version: control.to_string(),
+            },
+        )),
+    }
 }
