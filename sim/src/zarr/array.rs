@@ -138,7 +138,7 @@ impl<R: Record> ZarrArray<R> {
         let path = self.chunk_path(index);
         match self.files.read(&self.rel.join(index.to_string())) {
             Ok(b) => Ok(b),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
+            Err(e) if crate::zarr::meta::missing(&e) => Err(ZarrError::Missing {
                 path,
                 what: "chunk file",
             }),

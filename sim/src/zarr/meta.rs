@@ -82,12 +82,22 @@ pub fn read_file_in(
     let path = shown;
     match files.read(rel) {
         Ok(t) => Ok(t),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
+        // A file where a folder belongs (`README.md/.zgroup`) is as missing as no file.
+        Err(e) if missing(&e) => Err(ZarrError::Missing {
             path: path.to_path_buf(),
             what,
         }),
         Err(e) => Err(ZarrError::io(path, e)),
     }
+}
+
+/// Whether a read failed because the file is not there (or a component of its path is a
+/// file, not a folder).
+pub(crate) fn missing(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory
+    )
 }
 
 /// Parses the text of a JSON metadata file read from `path` (named in errors): a JSON object.
