@@ -99,8 +99,11 @@ pub struct Coordinator {
     /// Policy weights being streamed, one copy per version however many FetchPolicy streams
     /// send it (weak: dropped with the last stream). Locked while a missing version loads, so
     /// concurrent first fetches wait for one read instead of each reading its own copy.
-    weights: tokio::sync::Mutex<HashMap<PolicyVersion, (PolicyRow, Weak<Vec<u8>>)>>,
+    weights: tokio::sync::Mutex<StreamedWeights>,
 }
+
+/// Each version being streamed: its row and a weak handle on its one copy of the weights.
+type StreamedWeights = HashMap<PolicyVersion, (PolicyRow, Weak<Vec<u8>>)>;
 
 impl Coordinator {
     /// Opens (creating and migrating) the database at `db` with the system clock.

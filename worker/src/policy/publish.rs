@@ -149,23 +149,22 @@ pub enum Published {
     AlreadyRegistered { version: String },
 }
 
-/// Publishes a verified checkpoint as the child of training round `round` (whose parent is
-/// `parent`). Idempotent by round: when the round already published a version, the coordinator
+/// Publishes a verified checkpoint as the child of the training round `lease` holds (the child
+/// of its parent version). Idempotent by round: when the round already published a version, the coordinator
 /// answers with that version ([`Published::AlreadyRegistered`]) and writes nothing, so a
 /// trainer retrying a round after a crash never makes a second child. Only the round's lease
-/// holder (`worker`, with its registration's secret, at `attempt`) publishes; otherwise
+/// holder (`worker`, with its registration's secret, at the lease's attempt) publishes; otherwise
 /// [`PublishError::Stale`].
-#[tracing::instrument(skip_all, fields(version = %ck.version, round = %round, attempt))]
+#[tracing::instrument(skip_all, fields(version = %ck.version, round = %lease.round_id, attempt = lease.attempt))]
 pub async fn publish_round(
     work: &mut WorkServiceClient<Channel>,
     ck: &CheckpointPolicy,
-    round: &str,
+    lease: &pb::TrainingRound,
     worker: &str,
     worker_secret: &str,
-    attempt: u32,
-    parent: &str,
     control: bool,
 ) -> Result<Published, PublishError> {
+    let (round, attempt, parent) = (&lease.round_id, lease.attempt, &lease.parent_version);
     let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
     if size > MAX_MESSAGE_BYTES {
         return Err(PublishError::TooLarge {
@@ -180,7 +179,7 @@ pub async fn publish_round(
             weights_sha256: ck.package.sha256(),
             weights: ck.package.weights.clone(),
             parent_version: parent.to_string(),
-            round_id: round.to_string(),
+            round_id: round.clone(),
             worker_id: worker.to_string(),
             worker_secret: worker_secret.to_string(),
             attempt,

@@ -653,11 +653,9 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         let published = publish_round(
             &mut self.client,
             ck,
-            &round.round_id,
+            round,
             &worker.id,
             &worker.secret,
-            round.attempt,
-            &round.parent_version,
             control,
         )
         .await
