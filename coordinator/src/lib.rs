@@ -12,13 +12,16 @@ pub mod auth;
 pub mod checkpointer;
 pub mod clock;
 pub mod config;
+pub mod connections;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod identity;
 pub mod ids;
+pub mod limits;
 pub mod reaper;
 pub mod server;
 pub mod service;

@@ -227,11 +227,11 @@ async fn populate(path: &Path) -> Ids {
         .await
         .expect("policy");
     let worker = store
-        .register_worker(Role::Search, 4, "w", 1, NOW)
+        .register_worker(Role::Search, 4, "w", 1, "", NOW)
         .await
         .expect("worker");
     let trainer = store
-        .register_worker(Role::Trainer, 1, "t", 1, NOW)
+        .register_worker(Role::Trainer, 1, "t", 1, "", NOW)
         .await
         .expect("trainer");
     let done = store
@@ -420,6 +420,9 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
     });
     o.add("trainer role", |s, i| async move {
         s.worker_role(&i.trainer).await
+    });
+    o.add("worker credentials", |s, i| async move {
+        s.worker_secret_sha256(&i.worker).await
     });
     o.add(
         "live_workers",

@@ -183,16 +183,20 @@ impl From<&Metrics> for pb::Metrics {
     }
 }
 
-fn failure_from_pb(f: &pb::Failure, path: &str, v: &mut Violations) -> Option<Failure> {
+fn failure_from_pb(
+    f: &pb::Failure,
+    path: impl FnOnce() -> String,
+    v: &mut Violations,
+) -> Option<Failure> {
     match validator_from_pb(f.validator) {
         Some(validator) => Some(Failure {
             validator,
             frame: f.frame as usize,
         }),
         None => {
-            v.push(
-                format!("{path}.validator"),
-                format!("unknown validator {}", f.validator),
+            v.push_with(
+                || format!("{}.validator", path()),
+                || format!("unknown validator {}", f.validator),
             );
             None
         }
@@ -215,11 +219,10 @@ impl TryFrom<&pb::Metrics> for Metrics {
         let n = m.steps as usize + 1;
         let mut collisions = vec![None; n];
         for (i, c) in m.collisions.iter().enumerate() {
-            let cp = format!("collisions[{i}]");
             let Some(kind) = kind_from_pb(c.kind) else {
-                v.push(
-                    format!("{cp}.kind"),
-                    format!("unknown collision kind {}", c.kind),
+                v.push_with(
+                    || format!("collisions[{i}].kind"),
+                    || format!("unknown collision kind {}", c.kind),
                 );
                 continue;
             };
@@ -231,9 +234,9 @@ impl TryFrom<&pb::Metrics> for Metrics {
                         track_id: TrackId(c.track_id),
                     })
                 }
-                None => v.push(
-                    format!("{cp}.frame"),
-                    format!("{} is past the last frame {}", c.frame, m.steps),
+                None => v.push_with(
+                    || format!("collisions[{i}].frame"),
+                    || format!("{} is past the last frame {}", c.frame, m.steps),
                 ),
             }
         }
@@ -259,17 +262,17 @@ impl TryFrom<&pb::Metrics> for Metrics {
             .failures
             .iter()
             .enumerate()
-            .filter_map(|(i, f)| failure_from_pb(f, &format!("failures[{i}]"), &mut v))
+            .filter_map(|(i, f)| failure_from_pb(f, || format!("failures[{i}]"), &mut v))
             .collect();
         let intervention = m
             .intervention
             .as_ref()
-            .and_then(|f| failure_from_pb(f, "intervention", &mut v));
+            .and_then(|f| failure_from_pb(f, || "intervention".into(), &mut v));
         let contacts: Vec<Contact> = m
             .contacts
             .iter()
             .enumerate()
-            .filter_map(|(i, c)| contact_from_pb(c, m.steps, &format!("contacts[{i}]"), &mut v))
+            .filter_map(|(i, c)| contact_from_pb(c, m.steps, i, &mut v))
             .collect();
         v.into_result(Metrics {
             steps: m.steps as usize,
@@ -288,19 +291,20 @@ impl TryFrom<&pb::Metrics> for Metrics {
     }
 }
 
-fn contact_from_pb(c: &pb::Contact, steps: u32, path: &str, v: &mut Violations) -> Option<Contact> {
+/// Decodes `contacts[i]`; the field paths are built only for a violation that is kept.
+fn contact_from_pb(c: &pb::Contact, steps: u32, i: usize, v: &mut Violations) -> Option<Contact> {
     if c.frame > steps {
-        v.push(
-            format!("{path}.frame"),
-            format!("{} is past the last frame {steps}", c.frame),
+        v.push_with(
+            || format!("contacts[{i}].frame"),
+            || format!("{} is past the last frame {steps}", c.frame),
         );
     }
-    v.finite(|| format!("{path}.ego_speed"), c.ego_speed);
-    v.finite(|| format!("{path}.track_speed"), c.track_speed);
+    v.finite(|| format!("contacts[{i}].ego_speed"), c.ego_speed);
+    v.finite(|| format!("contacts[{i}].track_speed"), c.track_speed);
     let Some(category) = category_from_pb(c.category) else {
-        v.push(
-            format!("{path}.category"),
-            format!("unknown collision category {}", c.category),
+        v.push_with(
+            || format!("contacts[{i}].category"),
+            || format!("unknown collision category {}", c.category),
         );
         return None;
     };

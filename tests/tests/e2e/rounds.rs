@@ -133,7 +133,7 @@ fn fake_metrics(lease: &pb::ShardLease, j: u64) -> pb::Metrics {
     m
 }
 
-async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
+async fn report(h: &mut Harness, worker: &Worker, l: &pb::ShardLease) {
     let results = (l.combination_start..l.combination_end)
         .map(|j| pb::CombinationResult {
             index: j,
@@ -148,7 +148,8 @@ async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
     let r = h
         .work
         .complete_shard(pb::CompleteShardRequest {
-            worker_id: worker.into(),
+            worker_id: worker.id.clone(),
+            worker_secret: worker.secret.clone(),
             shard_id: l.shard_id.clone(),
             attempt: l.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(
@@ -166,7 +167,7 @@ async fn report(h: &mut Harness, worker: &str, l: &pb::ShardLease) {
 
 /// The fake search worker: leases shards until none is left and reports every one; returns
 /// the leases it got.
-async fn drain(h: &mut Harness, worker: &str) -> Vec<pb::ShardLease> {
+async fn drain(h: &mut Harness, worker: &Worker) -> Vec<pb::ShardLease> {
     let mut all = Vec::new();
     loop {
         let leases = poll(&mut h.work, worker, 16).await;
@@ -180,21 +181,22 @@ async fn drain(h: &mut Harness, worker: &str) -> Vec<pb::ShardLease> {
     }
 }
 
-async fn register(h: &mut Harness, role: pb::WorkerRole, name: &str) -> String {
-    h.work
-        .register_worker(pb::RegisterWorkerRequest {
-            protocol_version: drfsearch_proto::PROTOCOL_VERSION,
-            role: role as i32,
-            capacity: 1,
-            name: name.into(),
-        })
-        .await
-        .expect("register")
-        .into_inner()
-        .worker_id
+async fn register(h: &mut Harness, role: pb::WorkerRole, name: &str) -> Worker {
+    Worker::of(
+        h.work
+            .register_worker(pb::RegisterWorkerRequest {
+                protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+                role: role as i32,
+                capacity: 1,
+                name: name.into(),
+            })
+            .await
+            .expect("register")
+            .into_inner(),
+    )
 }
 
-async fn trainer(h: &mut Harness, name: &str) -> String {
+async fn trainer(h: &mut Harness, name: &str) -> Worker {
     register(h, pb::WorkerRole::Trainer, name).await
 }
 
@@ -220,13 +222,14 @@ async fn searched(
 
 async fn try_poll_round(
     h: &mut Harness,
-    worker: &str,
+    worker: &Worker,
     max_jobs: u32,
     active: Option<&pb::TrainingRound>,
 ) -> Result<pb::PollTrainingRoundResponse, tonic::Status> {
     h.work
         .poll_training_round(pb::PollTrainingRoundRequest {
-            worker_id: worker.into(),
+            worker_id: worker.id.clone(),
+            worker_secret: worker.secret.clone(),
             max_jobs,
             active: active.map(|r| pb::RoundRef {
                 round_id: r.round_id.clone(),
@@ -239,7 +242,7 @@ async fn try_poll_round(
 
 async fn poll_round(
     h: &mut Harness,
-    trainer: &str,
+    trainer: &Worker,
     active: Option<&pb::TrainingRound>,
 ) -> pb::PollTrainingRoundResponse {
     try_poll_round(h, trainer, 100, active)
@@ -248,7 +251,7 @@ async fn poll_round(
 }
 
 /// Leases a round; panics when none is available.
-async fn lease(h: &mut Harness, trainer: &str) -> pb::TrainingRound {
+async fn lease(h: &mut Harness, trainer: &Worker) -> pb::TrainingRound {
     let r = poll_round(h, trainer, None).await;
     assert!(!r.revoked);
     r.round.expect("a round is available")
@@ -259,7 +262,7 @@ async fn publish(
     h: &mut Harness,
     version: &str,
     weights: &[u8],
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
 ) -> Result<pb::PublishPolicyResponse, tonic::Status> {
     h.work
@@ -270,7 +273,8 @@ async fn publish(
             weights: weights.to_vec(),
             parent_version: POLICY.into(),
             round_id: round.round_id.clone(),
-            worker_id: trainer.into(),
+            worker_id: trainer.id.clone(),
+            worker_secret: trainer.secret.clone(),
             attempt: round.attempt,
             control: false,
         })
@@ -299,14 +303,15 @@ fn outcomes(round: &pb::TrainingRound) -> Vec<pb::JobOutcome> {
 
 async fn complete_round(
     h: &mut Harness,
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
     attempt: u32,
     child: &str,
 ) -> pb::CompleteTrainingRoundResponse {
     h.work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: trainer.into(),
+            worker_id: trainer.id.clone(),
+            worker_secret: trainer.secret.clone(),
             round_id: round.round_id.clone(),
             attempt,
             outcome: Some(pb::complete_training_round_request::Outcome::Result(
@@ -324,7 +329,7 @@ async fn complete_round(
 
 async fn fail_round(
     h: &mut Harness,
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
     attempt: u32,
     retryable: bool,
@@ -332,7 +337,8 @@ async fn fail_round(
 ) -> pb::CompleteTrainingRoundResponse {
     h.work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: trainer.into(),
+            worker_id: trainer.id.clone(),
+            worker_secret: trainer.secret.clone(),
             round_id: round.round_id.clone(),
             attempt,
             outcome: Some(pb::complete_training_round_request::Outcome::Failure(
@@ -388,7 +394,10 @@ async fn list_batches(h: &mut Harness) -> Vec<String> {
 
 async fn policies(h: &mut Harness) -> Vec<pb::PolicyInfo> {
     h.search
-        .list_policies(pb::ListPoliciesRequest {})
+        .list_policies(pb::ListPoliciesRequest {
+            with_manifests: true,
+            ..Default::default()
+        })
         .await
         .expect("list policies")
         .into_inner()
@@ -604,7 +613,8 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
         weights: CHILD_WEIGHTS.to_vec(),
         parent_version: "other".into(),
         round_id: round.round_id.clone(),
-        worker_id: t.clone(),
+        worker_id: t.id.clone(),
+        worker_secret: t.secret.clone(),
         attempt: round.attempt,
         control: false,
     };
@@ -631,10 +641,8 @@ async fn publishing_a_rounds_child_is_idempotent_by_round() {
 
     // Only the lease holder at its attempt publishes: another worker, or the holder naming
     // another attempt, is ignored and nothing is written.
-    for (who, attempt) in [
-        ("someone-else", round.attempt),
-        (t.as_str(), round.attempt + 1),
-    ] {
+    let someone_else = trainer(&mut h, "someone-else").await;
+    for (who, attempt) in [(&someone_else, round.attempt), (&t, round.attempt + 1)] {
         let stale = publish(
             &mut h,
             CHILD,
@@ -708,7 +716,8 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
 
     // A completion must name each job once and the version published for the round.
     let mut bad = pb::CompleteTrainingRoundRequest {
-        worker_id: t.clone(),
+        worker_id: t.id.clone(),
+        worker_secret: t.secret.clone(),
         round_id: round.round_id.clone(),
         attempt: 1,
         outcome: Some(pb::complete_training_round_request::Outcome::Result(
@@ -1223,7 +1232,8 @@ async fn trainer_rpcs_refuse_search_workers_and_bad_arguments() {
     let err = h
         .work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: w.clone(),
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
             round_id: round_ref.round_id.clone(),
             attempt: 1,
             outcome: Some(pb::complete_training_round_request::Outcome::Failure(
@@ -1243,7 +1253,11 @@ async fn trainer_rpcs_refuse_search_workers_and_bad_arguments() {
         .expect_err("max_jobs = 0");
     assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
     assert_eq!(fields(&err), ["max_jobs"]);
-    let err = try_poll_round(&mut h, &WorkerId::random().0, 10, None)
+    let unknown = Worker {
+        id: WorkerId::random().0,
+        secret: String::new(),
+    };
+    let err = try_poll_round(&mut h, &unknown, 10, None)
         .await
         .expect_err("unknown worker");
     assert_eq!(err.code(), Code::NotFound, "{err:?}");
@@ -1262,7 +1276,8 @@ async fn trainer_rpcs_refuse_search_workers_and_bad_arguments() {
     let err = h
         .work
         .complete_training_round(pb::CompleteTrainingRoundRequest {
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             round_id: round_ref.round_id.clone(),
             attempt: 1,
             outcome: None,
@@ -1590,7 +1605,8 @@ async fn the_childs_search_feeds_the_next_generation_up_to_max_generations() {
             weights: grandchild.to_vec(),
             parent_version: CHILD.into(),
             round_id: second.round_id.clone(),
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             attempt: second.attempt,
             control: false,
         })
@@ -1736,7 +1752,8 @@ async fn a_round_that_trains_on_validation_scenes_is_impossible() {
             weights: control.to_vec(),
             parent_version: POLICY.into(),
             round_id: round.round_id.clone(),
-            worker_id: t.clone(),
+            worker_id: t.id.clone(),
+            worker_secret: t.secret.clone(),
             attempt: round.attempt,
             control: true,
         })
@@ -1857,12 +1874,13 @@ async fn a_split_without_scenes_on_one_side_is_refused_and_writes_nothing() {
 /// The trainer's report that `round` published `CHILD` and the control `control` (none when
 /// empty), every job accepted.
 fn child_result(
-    trainer: &str,
+    trainer: &Worker,
     round: &pb::TrainingRound,
     control: &str,
 ) -> pb::CompleteTrainingRoundRequest {
     pb::CompleteTrainingRoundRequest {
-        worker_id: trainer.to_string(),
+        worker_id: trainer.id.clone(),
+        worker_secret: trainer.secret.clone(),
         round_id: round.round_id.clone(),
         attempt: round.attempt,
         outcome: Some(pb::complete_training_round_request::Outcome::Result(

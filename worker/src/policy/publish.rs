@@ -149,21 +149,22 @@ pub enum Published {
     AlreadyRegistered { version: String },
 }
 
-/// Publishes a verified checkpoint as the child of training round `round` (whose parent is
-/// `parent`). Idempotent by round: when the round already published a version, the coordinator
+/// Publishes a verified checkpoint as the child of the training round `lease` holds (the child
+/// of its parent version). Idempotent by round: when the round already published a version, the coordinator
 /// answers with that version ([`Published::AlreadyRegistered`]) and writes nothing, so a
 /// trainer retrying a round after a crash never makes a second child. Only the round's lease
-/// holder (`worker` at `attempt`) publishes; otherwise [`PublishError::Stale`].
-#[tracing::instrument(skip_all, fields(version = %ck.version, round = %round, attempt))]
+/// holder (`worker`, with its registration's secret, at the lease's attempt) publishes; otherwise
+/// [`PublishError::Stale`].
+#[tracing::instrument(skip_all, fields(version = %ck.version, round = %lease.round_id, attempt = lease.attempt))]
 pub async fn publish_round(
     work: &mut WorkServiceClient<Channel>,
     ck: &CheckpointPolicy,
-    round: &str,
+    lease: &pb::TrainingRound,
     worker: &str,
-    attempt: u32,
-    parent: &str,
+    worker_secret: &str,
     control: bool,
 ) -> Result<Published, PublishError> {
+    let (round, attempt, parent) = (&lease.round_id, lease.attempt, &lease.parent_version);
     let size = ck.package.weights.len() + ck.package.manifest_json.len() + ENVELOPE_BYTES;
     if size > MAX_MESSAGE_BYTES {
         return Err(PublishError::TooLarge {
@@ -178,8 +179,9 @@ pub async fn publish_round(
             weights_sha256: ck.package.sha256(),
             weights: ck.package.weights.clone(),
             parent_version: parent.to_string(),
-            round_id: round.to_string(),
+            round_id: round.clone(),
             worker_id: worker.to_string(),
+            worker_secret: worker_secret.to_string(),
             attempt,
             control,
         })
@@ -207,18 +209,32 @@ pub async fn publish_round(
     }
 }
 
-/// Every registered policy version, oldest first (ListPolicies).
+/// Every registered policy version with its manifest, oldest first (ListPolicies, page by
+/// page).
 pub async fn list_policies(
     c: &mut SearchServiceClient<Channel>,
 ) -> Result<Vec<pb::PolicyInfo>, PublishError> {
-    Ok(c.list_policies(pb::ListPoliciesRequest {})
-        .await
-        .map_err(|status| PublishError::Rpc {
-            what: "listing policies".into(),
-            status,
-        })?
-        .into_inner()
-        .policies)
+    let mut all = Vec::new();
+    let mut page_token = String::new();
+    loop {
+        let r = c
+            .list_policies(pb::ListPoliciesRequest {
+                page_size: 0,
+                page_token,
+                with_manifests: true,
+            })
+            .await
+            .map_err(|status| PublishError::Rpc {
+                what: "listing policies".into(),
+                status,
+            })?
+            .into_inner();
+        all.extend(r.policies);
+        if r.next_page_token.is_empty() {
+            return Ok(all);
+        }
+        page_token = r.next_page_token;
+    }
 }
 
 /// Publishes a verified checkpoint (see [`read_checkpoint`]) as `ck.version`. `parent`

@@ -241,7 +241,7 @@ impl Store {
         // write lock is taken.
         let settings = pb::SearchSettings::from(&b.settings).encode_to_vec();
         let cycle = b.cycle.as_ref().map(Message::encode_to_vec);
-        let mut tx = self.write().await?;
+        let mut tx = self.write_client().await?;
         if let Some(key) = &b.idempotency_key
             && let Some(found) = existing(&mut tx, key, &b.request_sha256).await?
         {
