@@ -3,8 +3,6 @@
 //! Table 2 on critical scenarios and their log-replay counterparts, and with `--compare` the
 //! windows on which the two policies disagree with exact McNemar p-values.
 
-use std::collections::BTreeMap;
-use std::collections::btree_map::Entry;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -14,6 +12,7 @@ use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::SelectionConfig;
+use drfsearch_sim::source::SceneSource;
 use drfsearch_sim::zarr::ZarrDataset;
 use drfsearch_worker::policy::eval::{eval_windows, evaluate_policy_with};
 use drfsearch_worker::policy::table::{
@@ -223,7 +222,8 @@ pub fn load_windows(
     }
     let ds = open(data)?;
     let n = ds.num_scenes();
-    let mut scenes: BTreeMap<usize, Scene> = BTreeMap::new();
+    let key = data.display().to_string();
+    let mut source = SceneSource::default();
     let mut out = Vec::with_capacity(picks.len());
     for (i, pick) in picks.into_iter().enumerate() {
         anyhow::ensure!(
@@ -232,13 +232,9 @@ pub fn load_windows(
             pick.scene,
             data.display()
         );
-        let scene = match scenes.entry(pick.scene) {
-            Entry::Occupied(e) => e.into_mut(),
-            Entry::Vacant(e) => e
-                .insert(ds.load_scene(pick.scene).with_context(|| {
-                    format!("{}: loading scene {}", data.display(), pick.scene)
-                })?),
-        };
+        let scene = source
+            .scene_in(&key, pick.scene as u32, || ZarrDataset::open(data))
+            .with_context(|| format!("{}: loading scene {}", data.display(), pick.scene))?;
         let w = TableWindow::resolve(pick, scene, history, selection)
             .with_context(|| format!("{file}: pick {i}"))?;
         out.push(w);

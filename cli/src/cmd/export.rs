@@ -8,7 +8,6 @@
 //! combination. Then each pick is unrolled as the search unrolled it and
 //! [`drfsearch_export::write_exports`] writes the files and the index, all or nothing.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -16,6 +15,8 @@ use drfsearch_export::{EgoTrajectory, Exported, Format, Provenance};
 use drfsearch_sim::augment::CriticalPick;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::search::{SearchConfig, SelectionConfig, unroll_combination};
+use drfsearch_sim::source::SceneSource;
+use drfsearch_sim::zarr::ZarrDataset;
 use serde_json::Value;
 
 use crate::cmd::submit::{IndexList, parse_list};
@@ -203,24 +204,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let scene_indices: Vec<usize> = picks.iter().map(|(p, _)| p.scene).collect();
     crate::dataset::check_scenes("--picks", &dataset, scene_indices.iter().copied())?;
-    let mut scenes = BTreeMap::new();
-    for &i in &scene_indices {
-        if let std::collections::btree_map::Entry::Vacant(e) = scenes.entry(i) {
-            e.insert(
-                dataset
-                    .load_scene(i)
-                    .with_context(|| format!("{}: loading scene {i}", path.display()))?,
-            );
-        }
-    }
     // The window exactly as the search cut it, so the unroll is the pick's.
     let window = ScenarioConfig::default();
+    let key = path.display().to_string();
+    let mut source = SceneSource::default();
     let resolved = picks
         .iter()
         .enumerate()
         .map(|(i, (p, _))| {
+            let scene = source
+                .scene_in(&key, p.scene as u32, || ZarrDataset::open(&path))
+                .with_context(|| format!("{}: loading scene {}", path.display(), p.scene))?;
             p.resolve(
-                &scenes[&p.scene],
+                scene,
                 window.history,
                 window.future,
                 &SelectionConfig::default(),
