@@ -11,25 +11,21 @@ use super::lease::template;
 use super::work::WorkApi;
 use crate::error::{Error, Result};
 use crate::ids::{JobId, PolicyVersion, RoundId, WorkerId};
-use crate::store::rounds::{Arm, JobOutcome, Published, Reported, RoundLease, RoundStatus};
+use crate::store::rounds::{JobOutcome, Published, Reported, RoundLease, RoundStatus};
 use crate::store::workers::Role;
-
-fn worker_id(s: &str) -> Result<WorkerId> {
-    WorkerId::parse(s).map_err(|e| Error::invalid("worker_id", e.to_string()))
-}
 
 fn round_id(field: &str, s: &str) -> Result<RoundId> {
     RoundId::parse(s).map_err(|e| Error::invalid(field, e.to_string()))
 }
 
 impl WorkApi {
-    /// Only workers registered as trainers train.
-    async fn trainer(&self, raw: &str) -> Result<WorkerId> {
-        let worker = worker_id(raw)?;
+    /// Only workers registered as trainers train (and only with their registration's secret).
+    async fn trainer(&self, raw: &str, secret: &str) -> Result<WorkerId> {
+        let worker = self.c.authenticate_worker(raw, secret).await?;
         let role = self.c.store.worker_role(&worker).await?;
         if role != Role::Trainer {
             return Err(Error::PermissionDenied(format!(
-                "worker {worker} registered as a {} worker; only trainers (role TRAINER) poll \
+                "this worker registered as a {} worker; only trainers (role TRAINER) poll \
                  training rounds",
                 role.as_str()
             )));
@@ -42,7 +38,7 @@ impl WorkApi {
         &self,
         r: pb::PollTrainingRoundRequest,
     ) -> Result<pb::PollTrainingRoundResponse> {
-        let worker = self.trainer(&r.worker_id).await?;
+        let worker = self.trainer(&r.worker_id, &r.worker_secret).await?;
         if r.max_jobs == 0 {
             return Err(Error::invalid("max_jobs", "must be at least 1"));
         }
@@ -145,7 +141,7 @@ impl WorkApi {
         &self,
         r: pb::CompleteTrainingRoundRequest,
     ) -> Result<pb::CompleteTrainingRoundResponse> {
-        let worker = self.trainer(&r.worker_id).await?;
+        let worker = self.trainer(&r.worker_id, &r.worker_secret).await?;
         let id = round_id("round_id", &r.round_id)?;
         let now = self.c.now();
         let stale = |what: &'static str| {
@@ -181,6 +177,7 @@ impl WorkApi {
                 })
             }
             Some(pb::complete_training_round_request::Outcome::Failure(f)) => {
+                let reason = super::work::printable(&f.reason, 2000);
                 let (reported, status) = self
                     .c
                     .store
@@ -189,7 +186,7 @@ impl WorkApi {
                         &id,
                         r.attempt,
                         f.retryable,
-                        &f.reason,
+                        &reason,
                         self.c.config.max_attempts,
                         now,
                     )
@@ -199,9 +196,9 @@ impl WorkApi {
                 }
                 if status == RoundStatus::Failed {
                     metrics::counter!("drfsearch_rounds_failed_total").increment(1);
-                    warn!(round = %id, reason = %f.reason, "training round failed");
+                    warn!(round = %id, reason = %reason, "training round failed");
                 } else {
-                    info!(round = %id, reason = %f.reason, "training round handed back");
+                    info!(round = %id, reason = %reason, "training round handed back");
                 }
                 Ok(pb::CompleteTrainingRoundResponse {
                     stale: false,
@@ -229,93 +226,22 @@ impl WorkApi {
                                 Error::invalid(format!("result.jobs[{i}].job_id"), e.to_string())
                             })?,
                             accepted: o.accepted,
-                            rejection: (!o.accepted).then(|| o.rejection.clone()),
+                            rejection: (!o.accepted)
+                                .then(|| super::work::printable(&o.rejection, 2000)),
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
-                if !self.c.store.holds_round(&worker, &id, r.attempt).await? {
-                    return stale("results");
-                }
-                match self.c.store.round_child(&id).await? {
-                    Some(v) if v == child => {}
-                    Some(v) => {
-                        return Err(Error::invalid(
-                            "result.published_version",
-                            format!("round {id} published `{v}`, not `{child}`"),
-                        ));
-                    }
-                    None => {
-                        return Err(Error::invalid(
-                            "result.published_version",
-                            format!(
-                                "`{child}` was not published for round {id} (PublishPolicy \
-                                 with round_id first)"
-                            ),
-                        ));
-                    }
-                }
-                let mut expected: Vec<String> = self
+                let published = Published {
+                    child: &child,
+                    control: control.as_ref(),
+                };
+                let checked = self
                     .c
                     .store
-                    .round_jobs(&id)
-                    .await?
-                    .into_iter()
-                    .map(|j| j.id.0)
-                    .collect();
-                expected.sort_unstable();
-                let mut named: Vec<String> = outcomes.iter().map(|o| o.job.0.clone()).collect();
-                named.sort_unstable();
-                if named != expected {
-                    return Err(Error::invalid(
-                        "result.jobs",
-                        format!(
-                            "must name each of the round's {} jobs once ({} outcomes given)",
-                            expected.len(),
-                            outcomes.len()
-                        ),
-                    ));
-                }
-                let jobs = self.c.store.round_jobs(&id).await?;
-                let wants_control = match jobs.first() {
-                    Some(j) => self
-                        .c
-                        .store
-                        .batch_cycle(&j.batch)
-                        .await?
-                        .is_some_and(|c| c.control),
-                    None => false,
-                };
-                match (&control, wants_control) {
-                    (None, true) => {
-                        return Err(Error::invalid(
-                            "result.control_version",
-                            "required: the round's cycle settings ask for a control arm",
-                        ));
-                    }
-                    (Some(_), false) => {
-                        return Err(Error::invalid(
-                            "result.control_version",
-                            "the round's cycle settings ask for no control arm",
-                        ));
-                    }
-                    _ => {}
-                }
-                if let Some(c) = &control
-                    && self
-                        .c
-                        .store
-                        .round_published(&id, Arm::Control)
-                        .await?
-                        .as_ref()
-                        != Some(c)
-                {
-                    return Err(Error::invalid(
-                        "result.control_version",
-                        format!(
-                            "`{c}` was not published as round {id}'s control (PublishPolicy \
-                             with round_id and control first)"
-                        ),
-                    ));
+                    .check_round_result(&worker, &id, r.attempt, published, &outcomes)
+                    .await?;
+                if checked == Reported::Stale {
+                    return stale("results");
                 }
                 // The batches first (idempotent by round), then the outcome: a round reads
                 // `done` only once its re-validation exists.
@@ -324,17 +250,7 @@ impl WorkApi {
                 let reported = self
                     .c
                     .store
-                    .complete_round(
-                        &worker,
-                        &id,
-                        r.attempt,
-                        Published {
-                            child: &child,
-                            control: control.as_ref(),
-                        },
-                        &outcomes,
-                        now,
-                    )
+                    .complete_round(&worker, &id, r.attempt, published, &outcomes, now)
                     .await?;
                 if reported == Reported::Stale {
                     return stale("results");

@@ -157,6 +157,28 @@ impl Store {
         lease(&mut c, worker, n, now, lease_ms).await
     }
 
+    /// Returns leases just granted to `worker` that its poll's response had no room for: back
+    /// to pending as if never granted (the attempt is not counted), for the next poll.
+    pub async fn hand_back_unsent(&self, worker: &WorkerId, shards: &[ShardId]) -> Result<()> {
+        if shards.is_empty() {
+            return Ok(());
+        }
+        let ids = serde_json::to_string(shards).map_err(|e| Error::Internal(e.to_string()))?;
+        let mut c = self.write_statements().await?;
+        sqlx::query(
+            "UPDATE shards SET status = 'pending', lease_owner = NULL, lease_deadline_ms = NULL,
+                 attempts = attempts - 1
+             WHERE id IN (SELECT value FROM json_each(?1)) AND status = 'leased'
+                 AND lease_owner = ?2",
+        )
+        .bind(ids)
+        .bind(&worker.0)
+        .execute(&mut *c)
+        .await
+        .map_err(Error::db("handing back unsent leases"))?;
+        Ok(())
+    }
+
     /// The payload of a scene's leases.
     pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
         let row = sqlx::query(
@@ -382,18 +404,16 @@ impl Store {
             let progress_ms: Option<i64> = r.get("progress_ms")?;
             let progress: i64 = r.get("progress_steps")?;
             let stalled = progress_ms.filter(|&p| now - p > stall_ms);
+            // Clients read a shard's last error: the worker's id stays in the log.
+            tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""), failed,
+                            stalled = stalled.is_some(), "lease expired");
             let why = match stalled {
                 Some(p) => format!(
-                    "lease expired on worker {}: its unroll made no progress for {:.0} s \
-                     (stuck at {progress} combination steps; failed attempt {failed} of \
-                     {max_attempts})",
-                    owner.unwrap_or_default(),
+                    "lease expired: its unroll made no progress for {:.0} s (stuck at {progress} \
+                     combination steps; failed attempt {failed} of {max_attempts})",
                     (now - p) as f64 / 1e3
                 ),
-                None => format!(
-                    "lease expired on worker {} (failed attempt {failed} of {max_attempts})",
-                    owner.unwrap_or_default()
-                ),
+                None => format!("lease expired (failed attempt {failed} of {max_attempts})"),
             };
             if failed >= i64::from(max_attempts) {
                 fail_shards(&mut tx, &[id], &why, now).await?;

@@ -30,7 +30,7 @@ use crate::settings::BatchSettings;
 pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 10] = [
+const MIGRATIONS: [(i64, &str, &str); 11] = [
     (
         20261201000000,
         "initial",
@@ -75,6 +75,11 @@ const MIGRATIONS: [(i64, &str, &str); 10] = [
         20261223200000,
         "hand_backs",
         include_str!("../../../migrations/20261223200000_hand_backs.sql"),
+    ),
+    (
+        20261223300000,
+        "worker_secrets",
+        include_str!("../../../migrations/20261223300000_worker_secrets.sql"),
     ),
     (
         20261224100000,

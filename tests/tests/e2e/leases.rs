@@ -180,7 +180,10 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     let expired = c
         .scalar("SELECT COUNT(*) FROM shards WHERE last_error LIKE 'lease expired%'")
         .await;
-    assert_eq!(expired, 0, "the reaper took back leases that ran out during the outage");
+    assert_eq!(
+        expired, 0,
+        "the reaper took back leases that ran out during the outage"
+    );
     assert!(
         took < lease,
         "the batch waited {took:?}, a lease is {lease:?}"

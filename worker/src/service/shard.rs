@@ -18,7 +18,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::Code;
 use tracing::{Instrument, info, info_span, warn};
 
-use super::context::Context;
+use super::context::{Context, WorkerSecret};
 use super::error::ShardError;
 use super::ids::{ShardId, WorkerId};
 use super::retry::{REPORT, unreachable};
@@ -60,7 +60,7 @@ pub async fn run_lease(
     let span = info_span!("shard", batch = %key.batch_id, scene = %key.scene_id,
                           shard = %key.shard_id, attempt = key.attempt);
     let id = (key.shard_id.clone(), key.attempt);
-    let holder = ctx.worker_id();
+    let holder = ctx.registration();
     let end = async move {
         let work = async { execute(&ctx, &lease, scenario?, progress.clone()).await };
         let outcome = tokio::select! {
@@ -155,7 +155,7 @@ fn still_holds(ctx: &Context, holder: &WorkerId) -> bool {
 
 async fn report(
     ctx: &Context,
-    holder: &WorkerId,
+    holder: &(WorkerId, WorkerSecret),
     key: &ShardKey,
     outcome: Result<Unrolled, ShardError>,
     stop: &CancellationToken,
@@ -172,7 +172,8 @@ async fn report(
     };
     let send = || {
         let req = pb::CompleteShardRequest {
-            worker_id: holder.clone().into(),
+            worker_id: holder.0.clone().into(),
+            worker_secret: holder.1.clone().into(),
             shard_id: key.shard_id.clone().into(),
             attempt: key.attempt,
             outcome: Some(outcome.clone()),
