@@ -149,8 +149,8 @@ fn transient(code: Code) -> bool {
 
 /// Whether the worker still has the registration that held a lease (it registers again when
 /// the coordinator forgets it, and the old id's leases are gone).
-fn still_holds(ctx: &Context, holder: &WorkerId) -> bool {
-    ctx.worker_id() == *holder
+fn still_holds(ctx: &Context, holder: &(WorkerId, WorkerSecret)) -> bool {
+    ctx.worker_id() == holder.0
 }
 
 async fn report(
@@ -253,8 +253,8 @@ mod tests {
             drfsearch_proto::client::without_token(channel),
         );
         let ctx = Arc::new(Context::new(config, client));
-        ctx.set_worker_id(WorkerId::from("w-old"));
-        let holder = ctx.worker_id();
+        ctx.set_registration(WorkerId::from("w-old"), WorkerSecret::default());
+        let holder = ctx.registration();
         let key = ShardKey {
             shard_id: ShardId::from("7"),
             batch_id: Default::default(),
@@ -281,7 +281,7 @@ mod tests {
             !reporting.is_finished(),
             "the report gave up while it could still land"
         );
-        ctx.set_worker_id(WorkerId::from("w-new"));
+        ctx.set_registration(WorkerId::from("w-new"), WorkerSecret::default());
         let end = tokio::time::timeout(Duration::from_secs(10), reporting)
             .await
             .expect("the report was still retried after the worker registered again")
