@@ -79,6 +79,18 @@ pub struct Reaped {
     pub failed: Vec<ShardId>,
 }
 
+/// What a starting coordinator's lease renewal did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Renewed {
+    /// Shard leases renewed.
+    pub shards: u64,
+    /// Of those, the ones whose deadline had passed (the reaper would have taken them back,
+    /// each a failed attempt).
+    pub shards_run_out: u64,
+    /// Training round leases renewed.
+    pub rounds: u64,
+}
+
 /// Every shard of a batch, its leases and its outcome (the crash checks of `drfsearch chaos`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LeaseAudit {
@@ -318,6 +330,55 @@ impl Store {
             Some(ShardStatus::Cancelled | ShardStatus::Failed) => Ok(FailureOutcome::Ignored),
             Some(_) => Ok(FailureOutcome::Stale),
         }
+    }
+
+    /// A coordinator starting: every open shard lease runs until at least `now + lease_ms`
+    /// and every open round lease until `now + round_lease_ms`, and the stall clock of each
+    /// leased shard starts again. No worker could heartbeat while no coordinator ran, so a
+    /// lease that ran out meanwhile says nothing about its holder: reaping it would spend an
+    /// attempt of every shard in flight on each restart (three restarts fail a batch at the
+    /// default limit) and take running shards from live workers. A holder that died during
+    /// the outage is found one lease period after the start.
+    pub async fn renew_leases_on_start(
+        &self,
+        now: i64,
+        lease_ms: i64,
+        round_lease_ms: i64,
+    ) -> Result<Renewed> {
+        let mut tx = self.write().await?;
+        let run_out: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM shards WHERE status = 'leased' AND lease_deadline_ms < ?",
+        )
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(Error::db("counting leases that ran out"))?;
+        let shards = sqlx::query(
+            "UPDATE shards SET lease_deadline_ms = MAX(COALESCE(lease_deadline_ms, ?1), ?1),
+                 progress_ms = MAX(COALESCE(progress_ms, ?2), ?2)
+             WHERE status = 'leased'",
+        )
+        .bind(now.saturating_add(lease_ms))
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("renewing shard leases"))?
+        .rows_affected();
+        let rounds = sqlx::query(
+            "UPDATE training_rounds SET lease_deadline_ms = MAX(COALESCE(lease_deadline_ms, ?1), ?1)
+             WHERE status = 'leased'",
+        )
+        .bind(now.saturating_add(round_lease_ms))
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("renewing training round leases"))?
+        .rows_affected();
+        tx.commit().await.map_err(Error::db("renewing leases"))?;
+        Ok(Renewed {
+            shards,
+            shards_run_out: run_out as u64,
+            rounds,
+        })
     }
 
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
