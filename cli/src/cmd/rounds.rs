@@ -195,7 +195,7 @@ pub fn render_table(t: &pb::GetCycleTableResponse) -> String {
         };
         text.push_str(&format!(
             "Table 2: {} retrained from {}{control} (round {}, generation {}: {} critical \
-             scenarios, {} demonstrations accepted, {} rejected); {windows}{}\n",
+             scenarios: {} accepted for fine-tuning, {} rejected); {windows}{}\n",
             r.child_version,
             r.parent_version,
             r.round_id,

@@ -15,7 +15,7 @@ use crate::cmd::client::{CoordinatorAddr, runtime, shutdown_on_signal};
 /// What the trainer trains on and how (shared by `trainer` and `cycle`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainerOptions {
-    /// The original training data the parent is fine-tuned on with the demonstrations
+    /// The original training data the parent is fine-tuned on beside the critical data
     /// (Lyft-format zarr datasets; repeatable; default: the real sample).
     #[arg(
         long = "train-data",
@@ -23,7 +23,8 @@ pub struct TrainerOptions {
         value_delimiter = ','
     )]
     pub train_data: Vec<PathBuf>,
-    /// The desired behaviour of the DRF-controlled ego (see `drfsearch behaviours`).
+    /// The desired behaviour of the DRF-controlled ego, the expert (see `drfsearch
+    /// behaviours`).
     #[arg(
         long,
         default_value = "assertive-when-followed",
@@ -33,7 +34,8 @@ pub struct TrainerOptions {
     /// A TOML file of extra or overriding behaviours.
     #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]
     pub behaviours: Option<PathBuf>,
-    /// Keep only demonstrations in which the behaviour's follower rule applied.
+    /// Keep only demonstrations in which the behaviour's follower rule applied (rounds that
+    /// ask for replayed demonstrations).
     #[arg(long, env = "DRFSEARCH_REQUIRE_RULE")]
     pub require_rule: bool,
     /// Most augmentation jobs per round.
@@ -46,7 +48,9 @@ pub struct TrainerOptions {
         env = "DRFSEARCH_TRAIN_ITERATIONS"
     )]
     pub iterations: u64,
-    /// Share of every batch drawn from the round's demonstrations, in (0, 1].
+    /// Share of every batch drawn from the round's critical data, in (0, 1] (a round may ask
+    /// for another). How the round fine-tunes is the round's choice: DAgger unless its batch
+    /// asked for replayed demonstrations (`drfsearch cycle --fine-tuning`).
     #[arg(long, default_value_t = 0.4, env = "DRFSEARCH_AUGMENTED_FRACTION")]
     pub augmented_fraction: f64,
     #[arg(long, default_value_t = 1e-4, env = "DRFSEARCH_LR")]
@@ -107,7 +111,7 @@ pub struct Args {
     /// Name shown in the coordinator's logs.
     #[arg(long, default_value = "trainer", env = "DRFSEARCH_TRAINER_NAME")]
     pub name: String,
-    /// Rounds' demonstrations and checkpoints, and the policy cache.
+    /// Rounds' critical data and checkpoints, and the policy cache.
     #[arg(long, default_value = "trainer-work", env = "DRFSEARCH_TRAINER_DIR")]
     pub work_dir: PathBuf,
     /// Serve Prometheus metrics on this address (e.g. 0.0.0.0:9101), so a scraper sees the

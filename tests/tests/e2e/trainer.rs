@@ -201,6 +201,9 @@ async fn a_batch_is_retrained_and_revalidated() {
         round.round_id.as_str(),
         "the manifest names the round"
     );
+    // The batch named no fine-tuning mode: the round trains in DAgger mode, the default.
+    assert_eq!(manifest["augmentation"]["mode"], "dagger", "{manifest}");
+    assert_eq!(manifest["training"]["augmentation_mode"], "dagger");
 
     // Re-validation: critical and log-replay scenes of the child, log replay of the parent,
     // and the child's fresh search.

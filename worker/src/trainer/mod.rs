@@ -2,9 +2,12 @@
 //!
 //! It registers with the coordinator as a TRAINER and polls for training rounds. For a round
 //! it fetches the parent policy (FetchPolicy, SHA-256 checked, cached on disk like a search
-//! worker's policies), replays every critical scenario with the DRF-controlled ego showing the
-//! desired behaviour ([`round::build_demonstrations`]), fine-tunes the parent on its training
-//! data plus the accepted demonstrations ([`round::fine_tune`]), publishes the child with
+//! worker's policies), prepares the critical data in the round's mode (DAgger, the default:
+//! every critical scenario cut as a window the policy drives in its critical traffic, the
+//! DRF-controlled ego with the desired behaviour queried from the states it reaches,
+//! [`round::critical_windows`]; or, when the round asks for them, replayed demonstrations of
+//! that ego, [`round::build_demonstrations`]), fine-tunes the parent on its training data plus
+//! that critical data ([`round::fine_tune`]), publishes the child with
 //! PublishPolicy naming the round (idempotent by round: a retried round never makes a second
 //! version) and completes the round with every job's outcome. The CPU work runs on a blocking
 //! thread; meanwhile the loop keeps polling with the round named, which extends its lease.
@@ -48,12 +51,15 @@ pub use round::{Outcome, RoundTimings};
 pub struct TrainerSettings {
     /// The original training data (Lyft-format zarr datasets).
     pub data: Vec<PathBuf>,
-    /// The desired behaviour the DRF ego shows in the demonstrations.
+    /// The desired behaviour of the DRF-controlled ego: DAgger's expert, or the ego of the
+    /// replayed demonstrations.
     pub behaviour: NamedBehaviour,
-    /// Keep only demonstrations in which the behaviour's follower rule applied.
+    /// Keep only demonstrations in which the behaviour's follower rule applied (replayed
+    /// demonstrations only).
     pub require_rule: bool,
     /// Fine-tuning: iterations, learning rate, seed, and the share of every batch drawn from
-    /// the demonstrations (`augmented_fraction`).
+    /// the critical data (`augmented_fraction`). Its `augmentation_mode` is set per round by
+    /// [`round::round_settings`]: the round, not the trainer, names the mode.
     pub train: TrainConfig,
     /// Frames between the starts of consecutive training windows.
     pub stride: usize,
@@ -68,7 +74,7 @@ pub struct TrainerConfig {
     pub name: String,
     /// Most augmentation jobs in one round.
     pub max_jobs: u32,
-    /// Rounds' demonstrations and checkpoints (`<work_dir>/round-<id>/`) and the policy cache
+    /// Rounds' critical data and checkpoints (`<work_dir>/round-<id>/`) and the policy cache
     /// (`<work_dir>/policies/`).
     pub work_dir: PathBuf,
     pub settings: TrainerSettings,

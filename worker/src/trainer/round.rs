@@ -277,14 +277,29 @@ pub struct FineTuneJob {
 }
 
 /// The trainer's settings for a round: its own, with the fine-tuning the round's cycle settings
-/// ask for. A share outside [0, 1], or a ramp or mode this trainer cannot honour, fails the
-/// round with the field named before any work starts.
+/// ask for. The mode is the round's, never the trainer's: DAgger unless the round asks for
+/// replayed demonstrations (so the same round trains the same weights on any trainer). A share
+/// outside [0, 1], or a ramp or mode this trainer cannot honour, fails the round with the field
+/// named before any work starts.
 pub fn round_settings(
     base: &TrainerSettings,
     cycle: Option<&pb::CycleSettings>,
 ) -> Result<TrainerSettings, TrainerError> {
     let mut s = base.clone();
-    let Some(ft) = cycle.and_then(|c| c.fine_tuning.as_ref()) else {
+    let ft = cycle.and_then(|c| c.fine_tuning.as_ref());
+    let mode = ft.map_or(pb::FineTuningMode::Unspecified as i32, |f| f.mode);
+    s.train.augmentation_mode = match pb::FineTuningMode::try_from(mode) {
+        Ok(pb::FineTuningMode::Unspecified | pb::FineTuningMode::Dagger) => {
+            AugmentationMode::Dagger
+        }
+        Ok(pb::FineTuningMode::Demonstrations) => AugmentationMode::Demonstrations,
+        Err(_) => {
+            return Err(TrainerError::BadRound(format!(
+                "cycle.fine_tuning.mode: unknown mode {mode}"
+            )));
+        }
+    };
+    let Some(ft) = ft else {
         return Ok(s);
     };
     if let Some(f) = ft.critical_fraction {
@@ -303,19 +318,6 @@ pub fn round_settings(
             )));
         }
         s.train.augmented_ramp = r;
-    }
-    match pb::FineTuningMode::try_from(ft.mode) {
-        Ok(pb::FineTuningMode::Unspecified) => {}
-        Ok(pb::FineTuningMode::Demonstrations) => {
-            s.train.augmentation_mode = AugmentationMode::Demonstrations;
-        }
-        Ok(pb::FineTuningMode::Dagger) => s.train.augmentation_mode = AugmentationMode::Dagger,
-        Err(_) => {
-            return Err(TrainerError::BadRound(format!(
-                "cycle.fine_tuning.mode: unknown mode {}",
-                ft.mode
-            )));
-        }
     }
     Ok(s)
 }
@@ -423,6 +425,67 @@ mod tests {
     use super::*;
     use crate::policy::TrainConfig;
 
+    fn settings(data: Vec<PathBuf>, train: TrainConfig) -> TrainerSettings {
+        TrainerSettings {
+            data,
+            behaviour: BehaviourSet::builtin()
+                .get("assertive-when-followed")
+                .expect("behaviour"),
+            require_rule: false,
+            train,
+            stride: 20,
+        }
+    }
+
+    /// A round that names no mode trains in DAgger mode, whatever the trainer's own settings
+    /// say; replayed demonstrations only when the round asks for them.
+    #[test]
+    fn a_round_that_names_no_mode_fine_tunes_in_dagger_mode() {
+        let base = settings(
+            Vec::new(),
+            TrainConfig {
+                augmentation_mode: AugmentationMode::Demonstrations,
+                ..TrainConfig::default()
+            },
+        );
+        let mode = |cycle: Option<pb::CycleSettings>| {
+            round_settings(&base, cycle.as_ref())
+                .expect("settings")
+                .train
+                .augmentation_mode
+        };
+        let with_mode = |m: pb::FineTuningMode| pb::CycleSettings {
+            fine_tuning: Some(pb::FineTuning {
+                mode: m.into(),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        assert_eq!(mode(None), AugmentationMode::Dagger, "no cycle settings");
+        assert_eq!(
+            mode(Some(pb::CycleSettings::default())),
+            AugmentationMode::Dagger,
+            "no fine-tuning settings"
+        );
+        assert_eq!(
+            mode(Some(with_mode(pb::FineTuningMode::Unspecified))),
+            AugmentationMode::Dagger
+        );
+        assert_eq!(
+            mode(Some(with_mode(pb::FineTuningMode::Demonstrations))),
+            AugmentationMode::Demonstrations
+        );
+        let unknown = pb::CycleSettings {
+            fine_tuning: Some(pb::FineTuning {
+                mode: 9,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let err = round_settings(&base, Some(&unknown)).expect_err("unknown mode");
+        assert!(err.to_string().contains("cycle.fine_tuning.mode"), "{err}");
+    }
+
     /// The trainer's own data never holds a window of a held-out scene: the round's held-out
     /// scenes of this dataset go, every other scene's windows stay, and a held-out scene of
     /// another dataset leaves this one alone.
@@ -437,15 +500,7 @@ mod tests {
         })
         .expect("synthetic scenes");
         write_dataset(&path, &contents, &WriteOptions::default()).expect("write");
-        let settings = TrainerSettings {
-            data: vec![path.clone()],
-            behaviour: BehaviourSet::builtin()
-                .get("assertive-when-followed")
-                .expect("behaviour"),
-            require_rule: false,
-            train: TrainConfig::default(),
-            stride: 20,
-        };
+        let settings = settings(vec![path.clone()], TrainConfig::default());
         let scenes_of = |held: &[pb::HeldOutScene]| {
             let (data, prints) = training_data(&settings, &[], held).expect("training data");
             assert_eq!(prints.len(), 1);
