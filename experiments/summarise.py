@@ -2,9 +2,13 @@
 """Summarises experiments/generations.sh as markdown.
 
 Reads OUT/evals/<policy>.json (`drfsearch eval --critical --json` of one policy on the held-out
-picks: one flag per window and column, in pick order), OUT/evals/expert.json (`drfsearch augment
---check-only --json`: the DRF ego's own flags on the same picks), the learning curves
-OUT/g*/<arm>-s<seed>.csv and OUT/timings.txt, and prints:
+picks: one flag per window and column, in pick order) and OUT/evals/topup/<policy>.json (the
+same on the top-up scenes' picks), of which it keeps the first WINDOWS (argument, default
+5 000) in scene then start order; OUT/evals/expert.json and its top-up (`drfsearch augment
+--check-only --json`: the DRF ego's own flags on the same picks); OUT/evals/own/<policy>.json
+(the policy on its own critical picks, OUT/own/<policy>-picks.json, paired window by window on
+the kept windows), the learning curves OUT/g*/<arm>-s<seed>.csv, OUT/timings.txt and
+OUT/runs.txt, and prints:
 
 - the floor (the DRF ego) and the base policy on the held-out picks;
 - per generation, arm and fine-tuning seed, against the control of the same seed and
@@ -14,6 +18,8 @@ OUT/g*/<arm>-s<seed>.csv and OUT/timings.txt, and prints:
 - the paper's columns with the same test; collisions per nuPlan category;
 - the power: the smallest difference of at-fault rates detected with probability 0.8 at
   alpha = 0.01 at the observed discordant rate (Connor 1987);
+- own-critical rows: each searched policy on its own worst case, against the control's own
+  worst case on the same windows;
 - learning curves and timings.
 
 Standard library only.
@@ -117,6 +123,28 @@ def load(path: Path) -> dict:
     return policy
 
 
+def window_keys(picks: Path) -> list[tuple[int, int]]:
+    return [(p["scene"], p["start_frame"]) for p in json.loads(picks.read_text())["picks"]]
+
+
+def load_parts(evals: Path, stem: str, keep: int) -> dict | None:
+    """A policy's held-out evaluation and its top-up's, concatenated and cut to the first
+    `keep` windows (None when the main part is missing). Categories are counted by the
+    evaluation, not per window: they cover every window of the parts read (`categories_n`)."""
+    main = evals / f"{stem}.json"
+    if not main.exists():
+        return None
+    policy = load(main)
+    topup = evals / "topup" / f"{stem}.json"
+    parts = [policy] + ([load(topup)] if topup.exists() else [])
+    merged = {k: sum((p[k] for p in parts), [])[:keep] for k in ("critical", "log_replay")}
+    for k in ("critical_categories", "log_replay_categories"):
+        merged[k] = {c: sum(p.get(k, {}).get(c, 0) for p in parts) for c in policy.get(k, {})}
+    merged["categories_n"] = sum(len(p["critical"]) for p in parts)
+    merged["parts"] = len(parts)
+    return merged
+
+
 def curve_summary(path: Path) -> str:
     rows = [line.split(",") for line in path.read_text().splitlines()[1:] if line]
     if not rows:
@@ -132,17 +160,29 @@ def curve_summary(path: Path) -> str:
     return text
 
 
-def main(out: Path) -> None:
+def main(out: Path, keep: int) -> None:
     evals = out / "evals"
-    policies = {p.stem: load(p) for p in sorted(evals.glob("*.json")) if p.stem != "expert"}
+    stems = [p.stem for p in sorted(evals.glob("*.json")) if p.stem != "expert"]
+    policies = {s: load_parts(evals, s, keep) for s in stems}
     if "base" not in policies:
         sys.exit(f"no {evals / 'base.json'}")
     base = policies["base"]
     n = len(base["critical"])
+    # Every policy's evaluation must cover the same windows as the base's.
+    short = [k for k, p in policies.items() if len(p["critical"]) != n]
+    for k in short:
+        print(f"(left out: {k} covers {len(policies[k]['critical'])} windows, not {n})\n")
+        del policies[k]
     commit = (out / "commit.txt").read_text().strip() if (out / "commit.txt").exists() else "?"
     print(f"# Held-out critical windows: {out}\n")
     print(f"{n} held-out critical windows (the base policy's critical picks on scenes never used "
-          f"for training or augmentation); binary built from commit `{commit}`.\n")
+          f"for training or augmentation: the first {keep} in scene then start order, of "
+          f"{'the held-out and top-up scenes' if base['parts'] > 1 else 'the held-out scenes'}); "
+          f"the first run's binary built from commit `{commit}` (every invocation: runs.txt).\n")
+    keys = window_keys(out / "heldout-picks.json")
+    if base["parts"] > 1 and (out / "heldout-topup-picks.json").exists():
+        keys += window_keys(out / "heldout-topup-picks.json")
+    keys = keys[:keep]
 
     # The floor and the base policy.
     print("## The floor and the base policy (critical windows; count, rate, Wilson 95 %)\n")
@@ -152,6 +192,10 @@ def main(out: Path) -> None:
     expert_path = evals / "expert.json"
     if expert_path.exists():
         flags = json.loads(expert_path.read_text()).get("flags", [])
+        topup_path = evals / "topup" / "expert.json"
+        if base["parts"] > 1 and topup_path.exists():
+            flags += json.loads(topup_path.read_text()).get("flags", [])
+        flags = flags[:keep]
         if len(flags) == n:
             cells = [pct(sum(column(flags, c)), n) for c in cols]
             print("| DRF ego (the expert) | " + " | ".join(cells) + " |")
@@ -223,7 +267,11 @@ def main(out: Path) -> None:
         print(f"| {key} | {sum(af)} | {ob} / {op} | {mcnemar_exact(ob, op):.2g} | "
               + " | ".join(map(str, counts)) + " |")
 
-    print("\n## Collisions per nuPlan category (critical windows)\n")
+    own_section(out, evals, policies, keys, runs)
+
+    print(f"\n## Collisions per nuPlan category (critical windows; counted over all "
+          f"{base['categories_n']} evaluated windows, the top-up's past the first {keep} "
+          "included)\n")
     cats = sorted(base.get("critical_categories", {}).keys())
     if cats:
         print("| policy | " + " | ".join(cats) + " |")
@@ -244,7 +292,61 @@ def main(out: Path) -> None:
         print("```")
         print(timings.read_text().rstrip())
         print("```")
+    invocations = out / "runs.txt"
+    if invocations.exists():
+        print("\n## Invocations (binary commit, knobs, load average)\n")
+        print("```")
+        print(invocations.read_text().rstrip())
+        print("```")
+
+
+def own_section(out: Path, evals: Path, policies: dict, keys: list, runs: list) -> None:
+    """Each searched policy on its own critical picks of the kept held-out windows, beside the
+    base policy's own (its critical picks are the held-out picks), and each arm against the
+    control of its seed and generation, window by window."""
+    kept = {k: i for i, k in enumerate(keys)}
+    own = {}
+    for path in sorted((evals / "own").glob("*.json")):
+        name = path.stem
+        picks = window_keys(out / "own" / f"{name}-picks.json")
+        flags = load(path)["critical"]
+        topup = evals / "own" / "topup" / f"{name}.json"
+        if topup.exists():
+            picks += window_keys(out / "own" / f"{name}-topup-picks.json")
+            flags += load(topup)["critical"]
+        own[name] = {k: f for k, f in zip(picks, flags) if k in kept}
+    if not own:
+        return
+    # The windows every searched policy covers (the first OWN_SCENES scenes).
+    common = sorted(set.intersection(*(set(o) for o in own.values())), key=kept.get)
+    m = len(common)
+    base = [policies["base"]["critical"][kept[k]] for k in common]
+    print(f"\n## Own-critical: each policy's own critical search of {m} held-out windows\n")
+    print("Each policy searched over the 2^M combinations of the same windows (its worst case: "
+          "what a user searching it sees), evaluated on its own picks; the base policy's own "
+          "picks are the held-out picks.\n")
+    cols = [AT_FAULT, "collision_front", "collision_rear", "collision_side", "off_road"]
+    print("| policy | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    print("| base policy | " + " | ".join(pct(sum(column(base, c)), m) for c in cols) + " |")
+    for name in own:
+        flags = [own[name][k] for k in common]
+        print(f"| {name} | " + " | ".join(pct(sum(column(flags, c)), m) for c in cols) + " |")
+    print("\n| gen | arm | seed | own at fault control / arm | only control / only arm "
+          "| McNemar p | power: min. detectable |")
+    print("|---|---|---|---|---|---|---|")
+    for g, arm, seed in runs:
+        a, b = own.get(f"g{g}-control-s{seed}"), own.get(f"g{g}-{arm}-s{seed}")
+        if arm == "control" or a is None or b is None:
+            continue
+        x = column([a[k] for k in common], AT_FAULT)
+        y = column([b[k] for k in common], AT_FAULT)
+        oc, oa = pair(x, y)
+        mdd = min_detectable(m, (oc + oa) / m)
+        print(f"| {g} | {arm} | {seed} | {sum(x)} / {sum(y)} | {oc} / {oa} "
+              f"| {mcnemar_exact(oc, oa):.2g} | {'-' if mdd is None else f'{100 * mdd:.2f} pp'} |")
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "out/generations"))
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "out/generations"),
+         int(sys.argv[2]) if len(sys.argv) > 2 else 5000)
