@@ -35,7 +35,8 @@
 #   generation's, "none" for none), OWN_SCENES (HELDOUT_SCENES + HELDOUT_TOPUP), EXPERT (drf-only: the DRF
 #   ego's behaviour for both modes), JOBS (2: processes side by side), BASE (shipped | train),
 #   ARMS ("dagger demos control"), BIN (a built drfsearch to use instead of building one) with
-#   BIN_COMMIT (the commit it was built from, recorded in runs.txt).
+#   BIN_COMMIT (the commit it was built from, recorded in runs.txt), STOP_AT (a time such as
+#   22:25: no step starts after it; the run resumes later).
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 out=${1:-out/generations}
@@ -70,11 +71,17 @@ echo "$(date -u +%FT%TZ) commit ${BIN_COMMIT:-$(git rev-parse HEAD)} GENERATIONS
 log() { echo "== $(date +%H:%M:%S) $*" >&2; }
 # "<name> <seconds> s (load <1-minute load average at the end>)" in timings.txt.
 timed() { echo "$1 $((SECONDS - $2)) s (load $(cut -d' ' -f1 /proc/loadavg))" >>"$out/timings.txt"; }
+# Whether STOP_AT has passed (then no step starts: it fails, naming itself).
+stopped() {
+    [ -n "${STOP_AT:-}" ] && [ "$(date +%s)" -ge "$(date -d "$STOP_AT" +%s)" ] &&
+        echo "STOP_AT $STOP_AT passed: $1 not started" >&2
+}
 # Runs "$@" with its output in $out/logs/<name>.log, timing it.
 mkdir -p "$out/logs"
 run() {
     local name=$1
     shift
+    stopped "$name" && return 1
     local t0=$SECONDS
     "$@" >"$out/logs/$name.log" 2>&1 || { echo "failed: $name (see $out/logs/$name.log)" >&2; return 1; }
     timed "$name" "$t0"
@@ -174,6 +181,7 @@ evaluate() {
             e=$dir/$1.json data=$out/heldout.zarr
         fi
         [ -e "$e" ] && continue
+        stopped "$tag${part:+-$part}" && return 1
         mkdir -p "$(dirname "$e")"
         t0=$SECONDS
         $bin eval --data "$data" --critical "$out/$picks${part:+-$part}-picks.json" --history 10 \
@@ -185,6 +193,7 @@ evaluate() {
 # The floor: the DRF ego itself on the held-out picks; and the base policy.
 floor() {
     local e=$out/evals/expert.json t0=$SECONDS
+    stopped expert && return 1
     if [ ! -e "$e" ]; then
         $bin augment --data "$out/heldout.zarr" --picks "$out/heldout-picks.json" --history 10 \
             --behaviour "$EXPERT" --check-only --json >"$e.tmp" 2>"$out/logs/expert.log" &&
