@@ -24,7 +24,7 @@
 #   picks a user searching it sees), evaluated there; paired window by window like the rest.
 #
 # usage: experiments/generations.sh [OUT_DIR]      every step is seeded and skipped when its
-# output exists (a run resumes); see the README section "Closing the cycle" for what it
+# output exists (a run resumes); see docs/EXPERIMENTS.md for what it
 # measured and how long it takes.
 # Knobs (environment; the defaults are the documented run):
 #   GENERATIONS (3), LATER_ARMS (ARMS: the arms of generations 2 and later),
