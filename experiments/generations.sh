@@ -193,14 +193,15 @@ evaluate() {
 # The floor: the DRF ego itself on the held-out picks; and the base policy.
 floor() {
     local e=$out/evals/expert.json t0=$SECONDS
-    stopped expert && return 1
     if [ ! -e "$e" ]; then
+        stopped expert && return 1
         $bin augment --data "$out/heldout.zarr" --picks "$out/heldout-picks.json" --history 10 \
             --behaviour "$EXPERT" --check-only --json >"$e.tmp" 2>"$out/logs/expert.log" &&
             mv "$e.tmp" "$e" && timed expert "$t0" || return 1
     fi
     e=$out/evals/topup/expert.json t0=$SECONDS
     [ "$HELDOUT_TOPUP" -eq 0 ] || [ -e "$e" ] && return 0
+    stopped expert-topup && return 1
     $bin augment --data "$out/heldout-topup.zarr" --picks "$out/heldout-topup-picks.json" \
         --history 10 --behaviour "$EXPERT" --check-only --json >"$e.tmp" 2>"$out/logs/expert-topup.log" &&
         mv "$e.tmp" "$e" && timed expert-topup "$t0"
