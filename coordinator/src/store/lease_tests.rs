@@ -30,11 +30,11 @@ async fn store_with_batch(agents: usize) -> (tempfile::TempDir, Store, WorkerId,
         .await
         .expect("policy");
     let a = store
-        .register_worker(Role::Search, 1, "a", 1, NOW)
+        .register_worker(Role::Search, 1, "a", 1, "", NOW)
         .await
         .expect("a");
     let b = store
-        .register_worker(Role::Search, 1, "b", 1, NOW)
+        .register_worker(Role::Search, 1, "b", 1, "", NOW)
         .await
         .expect("b");
     store

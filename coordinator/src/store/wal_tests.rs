@@ -33,7 +33,7 @@ async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
         .await
         .expect("policy");
     let worker = store
-        .register_worker(Role::Search, 1, "w", 1, NOW)
+        .register_worker(Role::Search, 1, "w", 1, "", NOW)
         .await
         .expect("worker");
     let mut b = batch(

@@ -5,7 +5,7 @@
 //! must match the expected field list of its record type exactly (names, types, shapes and hence
 //! byte offsets), because the records are decoded by fixed offsets.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value, json};
 
@@ -68,14 +68,36 @@ pub fn read_json(path: &Path, what: &'static str) -> Result<Map<String, Value>, 
 
 /// The bytes of the metadata file `path`, a missing file being [`ZarrError::Missing`].
 fn read_file(path: &Path, what: &'static str) -> Result<Vec<u8>, ZarrError> {
-    match std::fs::read(path) {
+    read_file_in(&crate::zarr::Folder(PathBuf::new()), path, path, what)
+}
+
+/// The bytes of the metadata file `rel` of `files` (named `shown` in errors), a missing file
+/// being [`ZarrError::Missing`].
+pub fn read_file_in(
+    files: &dyn crate::zarr::Files,
+    rel: &Path,
+    shown: &Path,
+    what: &'static str,
+) -> Result<Vec<u8>, ZarrError> {
+    let path = shown;
+    match files.read(rel) {
         Ok(t) => Ok(t),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ZarrError::Missing {
+        // A file where a folder belongs (`README.md/.zgroup`) is as missing as no file.
+        Err(e) if missing(&e) => Err(ZarrError::Missing {
             path: path.to_path_buf(),
             what,
         }),
         Err(e) => Err(ZarrError::io(path, e)),
     }
+}
+
+/// Whether a read failed because the file is not there (or a component of its path is a
+/// file, not a folder).
+pub(crate) fn missing(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory
+    )
 }
 
 /// Parses the text of a JSON metadata file read from `path` (named in errors): a JSON object.

@@ -121,7 +121,7 @@ async fn register(
     let heartbeat = ctx.config.poll_interval.min(hb);
     info!(worker = %r.worker_id, lease_ms = r.lease_duration_ms,
           heartbeat_ms = heartbeat.as_millis() as u64, "registered");
-    ctx.set_worker_id(WorkerId::from(r.worker_id));
+    ctx.set_registration(WorkerId::from(r.worker_id), r.worker_secret.into());
     Ok(Some(Agreed { heartbeat }))
 }
 
@@ -289,9 +289,11 @@ impl Loop {
         client
             .poll_work(pb::PollWorkRequest {
                 worker_id: self.ctx.worker_id().into(),
+                worker_secret: self.ctx.worker_secret().into(),
                 free_slots: free,
                 active_shard_ids: self.active.keys().map(String::from).collect(),
                 cached_scenes: self.scenarios.advertise(),
+                windows_once: self.scenarios.keeps_windows(),
                 progress: self
                     .computing
                     .iter()
@@ -401,8 +403,10 @@ impl Loop {
     /// Gives one lease back unfinished (not a failed attempt: the shard is queued again).
     async fn send_hand_back(&self, id: ShardId, attempt: u32) {
         let mut client = self.ctx.client.clone();
+        let (worker_id, worker_secret) = self.ctx.registration();
         let req = pb::CompleteShardRequest {
-            worker_id: self.ctx.worker_id().into(),
+            worker_id: worker_id.into(),
+            worker_secret: worker_secret.into(),
             shard_id: id.clone().into(),
             attempt,
             outcome: Some(pb::complete_shard_request::Outcome::HandBack(

@@ -22,6 +22,7 @@ pub struct Harness {
     pub search: SearchServiceClient<Channel>,
     pub work: WorkServiceClient<Channel>,
     pub channel: Channel,
+    pub addr: std::net::SocketAddr,
     pub shutdown: CancellationToken,
     pub server: JoinHandle<()>,
 }
@@ -128,22 +129,28 @@ pub async fn start(db: &Path, cfg: Config, clock: Option<SharedClock>) -> Harnes
             serve(listener, c, s).await.expect("serve");
         }
     });
-    // Through the clients' own channel type, without a token (this server has none).
-    let channel = without_token(
-        tonic::transport::Channel::from_shared(format!("http://{addr}"))
-            .expect("uri")
-            .connect()
-            .await
-            .expect("connect"),
-    );
+    let channel = connect(addr).await;
     Harness {
         coordinator,
         search: SearchServiceClient::new(channel.clone()).max_decoding_message_size(64 << 20),
         work: WorkServiceClient::new(channel.clone()).max_decoding_message_size(64 << 20),
         channel,
+        addr,
         shutdown,
         server,
     }
+}
+
+/// A connection of its own to the server at `addr`, through the clients' own channel type,
+/// without a token (the harness's server has none).
+pub async fn connect(addr: std::net::SocketAddr) -> Channel {
+    without_token(
+        tonic::transport::Channel::from_shared(format!("http://{addr}"))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connect"),
+    )
 }
 
 impl Harness {
@@ -153,18 +160,19 @@ impl Harness {
         self.coordinator.store.close().await;
     }
 
-    pub async fn register(&mut self) -> String {
-        self.work
-            .register_worker(pb::RegisterWorkerRequest {
-                protocol_version: drfsearch_proto::PROTOCOL_VERSION,
-                role: pb::WorkerRole::Search as i32,
-                capacity: 4,
-                name: "test".into(),
-            })
-            .await
-            .expect("register")
-            .into_inner()
-            .worker_id
+    pub async fn register(&mut self) -> Worker {
+        Worker::of(
+            self.work
+                .register_worker(pb::RegisterWorkerRequest {
+                    protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+                    role: pb::WorkerRole::Search as i32,
+                    capacity: 4,
+                    name: "test".into(),
+                })
+                .await
+                .expect("register")
+                .into_inner(),
+        )
     }
 
     pub async fn count(&self, table: &str) -> i64 {
@@ -172,6 +180,22 @@ impl Harness {
             .fetch_one(self.coordinator.store.pool())
             .await
             .expect("count")
+    }
+}
+
+/// A registered worker: its id and the secret every call naming it carries.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Worker {
+    pub id: String,
+    pub secret: String,
+}
+
+impl Worker {
+    pub fn of(r: pb::RegisterWorkerResponse) -> Worker {
+        Worker {
+            id: r.worker_id,
+            secret: r.worker_secret,
+        }
     }
 }
 
@@ -242,7 +266,8 @@ pub fn fake_cost(j: u64) -> f64 {
 
 /// Fake results for a lease: every index of its range.
 pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
-    let steps = lease.scenario.as_ref().map_or(0, |s| s.steps);
+    // A lease without its window (the worker holds it) is of a test batch: 10 steps.
+    let steps = lease.scenario.as_ref().map_or(10, |s| s.steps);
     pb::ShardResults {
         results: (lease.combination_start..lease.combination_end)
             .map(|j| pb::CombinationResult {
@@ -284,11 +309,12 @@ pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
 
 pub async fn complete(
     work: &mut WorkServiceClient<Channel>,
-    worker: &str,
+    worker: &Worker,
     lease: &pb::ShardLease,
 ) -> pb::CompleteShardResponse {
     work.complete_shard(pb::CompleteShardRequest {
-        worker_id: worker.into(),
+        worker_id: worker.id.clone(),
+        worker_secret: worker.secret.clone(),
         shard_id: lease.shard_id.clone(),
         attempt: lease.attempt,
         outcome: Some(pb::complete_shard_request::Outcome::Results(fake_results(
@@ -302,11 +328,12 @@ pub async fn complete(
 
 pub async fn poll(
     work: &mut WorkServiceClient<Channel>,
-    worker: &str,
+    worker: &Worker,
     slots: u32,
 ) -> Vec<pb::ShardLease> {
     work.poll_work(pb::PollWorkRequest {
-        worker_id: worker.into(),
+        worker_id: worker.id.clone(),
+        worker_secret: worker.secret.clone(),
         free_slots: slots,
         active_shard_ids: vec![],
         ..Default::default()
