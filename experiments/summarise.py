@@ -286,18 +286,13 @@ def main(out: Path, keep: int) -> None:
         if csv.exists():
             print(f"- g{g} {arm} s{seed}: {curve_summary(csv)}")
 
-    timings = out / "timings.txt"
-    if timings.exists():
-        print("\n## Timings (wall seconds, 2 cores shared)\n")
-        print("```")
-        print(timings.read_text().rstrip())
-        print("```")
-    invocations = out / "runs.txt"
-    if invocations.exists():
-        print("\n## Invocations (binary commit, knobs, load average)\n")
-        print("```")
-        print(invocations.read_text().rstrip())
-        print("```")
+    for file, title in [("timings.txt", "Timings (wall seconds, 2 cores shared)"),
+                        ("runs.txt", "Invocations (binary commit, knobs, load average)")]:
+        if (out / file).exists():
+            print(f"\n## {title}\n")
+            print("```")
+            print((out / file).read_text().rstrip())
+            print("```")
 
 
 def own_section(out: Path, evals: Path, policies: dict, keys: list, runs: list) -> None:
