@@ -927,24 +927,7 @@ async fn check_result(
             ),
         ));
     }
-    // Every job of a round comes from one search batch, whose cycle settings say whether the
-    // round trains a control.
-    let mut wants_control = false;
-    if let Some(j) = jobs.first() {
-        let cycle: Option<Vec<u8>> =
-            sqlx::query_scalar("SELECT cycle_pb FROM batches WHERE id = ?")
-                .bind(&j.batch.0)
-                .fetch_optional(&mut *c)
-                .await
-                .map_err(read_error("batches", "cycle_pb", OP))?
-                .flatten();
-        if let Some(b) = cycle {
-            wants_control =
-                <drfsearch_proto::v1::CycleSettings as prost::Message>::decode(b.as_slice())
-                    .map_err(|e| super::corrupt("batches", "cycle_pb", &j.batch.0, e))?
-                    .control;
-        }
-    }
+    let wants_control = round_cycle(c, &jobs).await?.is_some_and(|c| c.control);
     match (control, wants_control) {
         (None, true) => Err(Error::invalid(
             "result.control_version",
@@ -956,6 +939,33 @@ async fn check_result(
         )),
         _ => Ok(()),
     }
+}
+
+/// The cycle settings of a round: those of the search batch its jobs come from (every job of a
+/// round comes from one batch), if that batch has any.
+async fn round_cycle(
+    c: &mut SqliteConnection,
+    jobs: &[RoundJob],
+) -> Result<Option<drfsearch_proto::v1::CycleSettings>> {
+    let Some(j) = jobs.first() else {
+        return Ok(None);
+    };
+    let bytes: Option<Vec<u8>> = sqlx::query_scalar("SELECT cycle_pb FROM batches WHERE id = ?")
+        .bind(&j.batch.0)
+        .fetch_optional(&mut *c)
+        .await
+        .map_err(read_error(
+            "batches",
+            "cycle_pb",
+            "reading a round's cycle settings",
+        ))?
+        .flatten();
+    bytes
+        .map(|b| {
+            <drfsearch_proto::v1::CycleSettings as prost::Message>::decode(b.as_slice())
+                .map_err(|e| super::corrupt("batches", "cycle_pb", &j.batch.0, e))
+        })
+        .transpose()
 }
 
 async fn holds(
@@ -1134,24 +1144,7 @@ async fn read_lease(c: &mut SqliteConnection, id: &RoundId) -> Result<RoundLease
     .await
     .map_err(Error::db(OP))?;
     let jobs = round_jobs(c, id).await?;
-    let cycle = match jobs.first() {
-        Some(j) => {
-            let bytes: Option<Vec<u8>> =
-                sqlx::query_scalar("SELECT cycle_pb FROM batches WHERE id = ?")
-                    .bind(&j.batch.0)
-                    .fetch_optional(&mut *c)
-                    .await
-                    .map_err(read_error("batches", "cycle_pb", OP))?
-                    .flatten();
-            bytes
-                .map(|b| {
-                    <drfsearch_proto::v1::CycleSettings as prost::Message>::decode(b.as_slice())
-                        .map_err(|e| super::corrupt("batches", "cycle_pb", &j.batch.0, e))
-                })
-                .transpose()?
-        }
-        None => None,
-    };
+    let cycle = round_cycle(c, &jobs).await?;
     let held = sqlx::query(
         "SELECT DISTINCT s.dataset_path, s.scene_index FROM round_held_out h
          JOIN scenes s ON s.id = h.scene_id
