@@ -1,6 +1,6 @@
 //! Lease transitions of the store: a failed scene takes its leased shards with it, and
 //! hand-backs are no failed attempts, leases that ran out while no coordinator ran are renewed
-//! at start. And ListBatches' pages.
+//! at start. And ListBatches' pages, and cancellations that change nothing.
 
 use super::corruption_tests::{batch, results, scene};
 use crate::ids::{PolicyVersion, WorkerId};
@@ -159,6 +159,27 @@ async fn a_page_token_with_an_empty_id_continues_after_its_time() {
         .expect("page");
     let ids: Vec<_> = after.iter().map(|b| b.id.clone()).collect();
     assert_eq!(ids, vec![all[1].id.clone()]);
+}
+
+/// Cancelling a batch that has ended changes nothing, so it costs a read and never waits for
+/// the writer's turn: a client repeating CancelBatch cannot hold back result writes.
+#[tokio::test]
+async fn cancelling_an_ended_batch_takes_no_write_turn() {
+    let (_dir, store, _, _) = store_with_batch(0).await;
+    let id = store.list_batches(1, None).await.expect("list")[0]
+        .id
+        .clone();
+    store.cancel_batch(&id, NOW).await.expect("cancel");
+    // A result writer holds the turn while the batch is cancelled again.
+    let held = store.write_statements_bulk().await.expect("turn");
+    let again = tokio::time::timeout(
+        std::time::Duration::from_secs(5),
+        store.cancel_batch(&id, NOW + 1),
+    )
+    .await
+    .expect("a cancellation that changes nothing waited for the writer's turn");
+    again.expect("cancel again");
+    drop(held);
 }
 
 /// A lease is extended while its unroll's progress grows; once it stands still for the stall
