@@ -33,16 +33,8 @@ impl StoredMetrics {
     /// Encodes `m`, keeping its per-frame series when `keep_series` is set.
     pub fn encode(m: &Metrics, keep_series: bool) -> Self {
         let summary = metrics_to_pb(m, Series::Omit).encode_to_vec();
-        let series = keep_series.then(|| {
-            pb::Metrics {
-                displacement_error: m.displacement_error.clone(),
-                distance_to_reference: m.distance_to_reference.clone(),
-                speed_difference: m.speed_difference.clone(),
-                ego_risk: m.ego_risk.clone(),
-                ..Default::default()
-            }
-            .encode_to_vec()
-        });
+        let series =
+            keep_series.then(|| drfsearch_proto::convert::columns::series_only(m).encode_to_vec());
         StoredMetrics { summary, series }
     }
 }
