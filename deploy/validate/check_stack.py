@@ -343,15 +343,26 @@ def check_k8s(rendered_dir):
             fail(f"{where}: coordinator StatefulSet, worker and trainer Deployments and the "
                  "ScaledObject must all be rendered")
             continue
-        # Coordinator: one replica, native gRPC probes on its listen port, DB on the claim.
+        # Coordinator: one replica, native gRPC probes on the port that serves health (the
+        # plaintext health-only listener where one is set, since the kubelet's gRPC probes
+        # speak no TLS; the listen port otherwise), that port declared, DB on the claim.
         if coord["spec"].get("replicas") != 1:
             fail(f"{where}: the coordinator must have exactly one replica (one SQLite writer)")
         c = coord["spec"]["template"]["spec"]["containers"][0]
         cenv = env_of(c, objs)
-        port = int(cenv.get("DRFSEARCH_LISTEN", "127.0.0.1:50051").rsplit(":", 1)[1])
-        for probe in ("readinessProbe", "livenessProbe"):
+        listen_port = int(cenv.get("DRFSEARCH_LISTEN", "127.0.0.1:50051").rsplit(":", 1)[1])
+        health = cenv.get("DRFSEARCH_HEALTH_LISTEN")
+        port = int(health.rsplit(":", 1)[1]) if health else listen_port
+        if cenv.get("DRFSEARCH_TLS_CERT") and not health:
+            fail(f"{where}: the coordinator serves TLS but sets no DRFSEARCH_HEALTH_LISTEN: "
+                 "the kubelet's gRPC probes cannot speak TLS")
+        for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
             if c.get(probe, {}).get("grpc", {}).get("port") != port:
                 fail(f"{where}: the coordinator's {probe} is not a gRPC probe on port {port}")
+        declared = {p.get("containerPort") for p in c.get("ports", [])}
+        if not {listen_port, port} <= declared:
+            fail(f"{where}: the coordinator's ports {sorted(declared)} do not declare "
+                 f"{listen_port} (DRFSEARCH_LISTEN) and {port} (health)")
         db_dir = os.path.dirname(cenv.get("DRFSEARCH_DB", ""))
         claims = {t["metadata"]["name"] for t in coord["spec"].get("volumeClaimTemplates", [])}
         if not any(m["mountPath"] == db_dir and m["name"] in claims
@@ -372,8 +383,17 @@ def check_k8s(rendered_dir):
                  "or no limits")
         if "replicas" in worker["spec"]:
             fail(f"{where}: the worker Deployment sets replicas, which KEDA owns")
-        if not wenv.get("DRFSEARCH_COORDINATOR", "").startswith("http://drfsearch-coordinator:"):
-            fail(f"{where}: workers do not point at the coordinator Service")
+        # Workers and the trainer reach the coordinator Service on its listen port, over TLS
+        # with a CA file where the coordinator serves TLS.
+        scheme = "https" if cenv.get("DRFSEARCH_TLS_CERT") else "http"
+        want = f"{scheme}://drfsearch-coordinator:{listen_port}"
+        for role, spec_ in (("worker", w), ("trainer", trainer["spec"]["template"]["spec"])):
+            renv = env_of(spec_["containers"][0], objs)
+            if renv.get("DRFSEARCH_COORDINATOR", "").rstrip("/") != want:
+                fail(f"{where}: the {role} points at {renv.get('DRFSEARCH_COORDINATOR')!r}, "
+                     f"not the coordinator Service {want}")
+            if scheme == "https" and not renv.get("DRFSEARCH_CA_FILE"):
+                fail(f"{where}: the {role} talks TLS without DRFSEARCH_CA_FILE")
         # ScaledObject: the worker Deployment, to zero, on queue depth, cooldown > lease.
         spec = so["spec"]
         if spec.get("scaleTargetRef", {}).get("name") not in by.get("Deployment", {}):
