@@ -115,7 +115,7 @@ impl Gate {
     #[cfg(test)]
     fn waiting(&self) -> usize {
         let s = self.lock();
-        s.small.len() + s.bulk.len()
+        s.small.len() + s.bulk.len() + s.client.len()
     }
 
     /// Hands the gate to the next live waiter, or opens it.
@@ -231,11 +231,13 @@ mod tests {
             ("bulk-2", Priority::Bulk),
         ] {
             let (g, o) = (gate.clone(), order.clone());
+            let queued = gate.waiting();
             tasks.push(tokio::spawn(async move {
                 let _t = g.enter(p).await;
                 o.lock().expect("order").push(name);
             }));
-            tokio::time::sleep(Duration::from_millis(5)).await;
+            // Queue them in this order: each is waiting before the next is spawned.
+            queue_grows_past(&gate, queued).await;
         }
         drop(first);
         for t in tasks {

@@ -90,6 +90,12 @@ impl RunningCoordinator {
         }
     }
 
+    /// Starts a graceful stop without waiting for it: the server answers no new call, and
+    /// those in flight go on to their answer ([`RunningCoordinator::stop`] waits for them).
+    pub(super) fn begin_stop(&self) {
+        self.shutdown.cancel();
+    }
+
     /// Graceful stop: in-flight requests finish, the database is closed.
     pub(super) async fn stop(self) {
         self.shutdown.cancel();

@@ -7,10 +7,13 @@
 //! - workers drained again and again (SIGTERM: rolling deploys, scale-downs) hand their leases
 //!   back without using up the shards' attempts: the batch still succeeds under the default
 //!   `max_attempts`.
+//! - a shard whose policy a worker could not fetch because the coordinator was going away is
+//!   handed back, not failed: the restart costs it no attempt.
 
 use std::time::{Duration, Instant};
 
-use drfsearch_coordinator::Config;
+use drfsearch_coordinator::{Config, PolicyVersion};
+use drfsearch_worker::service::PolicyPackage;
 
 use super::distributed::{
     RunningCoordinator, config, loopback, request, start_worker_with, stop_workers, submit,
@@ -188,6 +191,103 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
         took < lease,
         "the batch waited {took:?}, a lease is {lease:?}"
     );
+    stop_workers(vec![worker]).await;
+    c.stop().await;
+}
+
+/// A coordinator that goes away just as a worker is to fetch a shard's policy: the fetch fails
+/// for want of a coordinator, which says nothing against the shard, so the worker hands the
+/// lease back and the shard runs again after the restart without spending an attempt (one
+/// attempt allowed here: a fetch failure counted as a failed attempt fails the batch).
+///
+/// The order is made, not waited for: the shard (of a policy the worker has not cached) is
+/// submitted and parked (cancelled) before the worker starts. Under SQLite's write lock, taken
+/// by the test, it is made pending again, so the worker's next poll waits for the lock; the
+/// coordinator's graceful stop begins while that poll is in flight, and only then is the lock
+/// released. The poll's answer grants the shard, and its policy fetch finds a coordinator that
+/// answers no new call.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_fetch_cut_off_by_a_coordinator_restart_spends_no_attempt() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let db = dir.path().join("r.db");
+    let cfg = || Config {
+        max_attempts: 1,
+        ..config(256)
+    };
+    let c = RunningCoordinator::start(&db, cfg(), loopback()).await;
+    let addr = c.addr;
+    let stop = PolicyPackage::scripted("stop");
+    c.coordinator()
+        .store
+        .register_policy(
+            &PolicyVersion::parse("stop").expect("version"),
+            &stop.manifest_json,
+            &stop.weights,
+            &stop.sha256(),
+            None,
+            c.coordinator().now(),
+        )
+        .await
+        .expect("register `stop`");
+    let mut client = c.client().await;
+    let batch = submit(&mut client, request("stop", &[60], 2, "fetch")).await;
+    let pool = c.coordinator().store.pool().clone();
+    let park = |status: &'static str| {
+        sqlx::query("UPDATE shards SET status = ? WHERE batch_id = ?")
+            .bind(status)
+            .bind(batch.clone())
+    };
+    park("cancelled").execute(&pool).await.expect("park");
+    let worker = start_worker_with(addr, "w", 1, dir.path(), |w| {
+        w.poll_interval = Duration::from_millis(50);
+    });
+    wait_count(
+        &c,
+        "SELECT COUNT(*) FROM workers",
+        1,
+        Duration::from_secs(20),
+    )
+    .await;
+    let mut lock = pool.acquire().await.expect("a connection");
+    sqlx::query("BEGIN IMMEDIATE")
+        .execute(&mut *lock)
+        .await
+        .expect("the write lock");
+    park("pending").execute(&mut *lock).await.expect("unpark");
+    // The idle worker polls every 50 ms: within this, a poll is waiting for the lock (well
+    // inside its 5 s RPC timeout and SQLite's 30 s busy timeout).
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    c.begin_stop();
+    sqlx::query("COMMIT")
+        .execute(&mut *lock)
+        .await
+        .expect("commit");
+    drop(lock);
+    drop(pool);
+    drop(client);
+    c.stop().await;
+    // The outage: the shard's fetch fails within milliseconds of the poll's answer.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let c = RunningCoordinator::start(&db, cfg(), addr).await;
+    let mut client = c.client().await;
+    let b = wait_finished(&mut client, &batch, Duration::from_secs(30)).await;
+    assert_eq!(
+        b.batch.as_ref().map(|s| s.status()),
+        Some(drfsearch_proto::v1::BatchStatus::Succeeded),
+        "the failed fetch spent the shard's only attempt: {:?}",
+        b.batch
+    );
+    let (handed_back, failed_attempts): (i64, i64) =
+        sqlx::query_as("SELECT handed_back, attempts - handed_back FROM shards WHERE batch_id = ?")
+            .bind(&batch)
+            .fetch_one(c.coordinator().store.pool())
+            .await
+            .expect("the shard");
+    assert_eq!(
+        handed_back, 1,
+        "the policy was not fetched during the outage: the test did not run its case"
+    );
+    assert_eq!(failed_attempts, 1, "only the lease that ran counts");
     stop_workers(vec![worker]).await;
     c.stop().await;
 }

@@ -1,6 +1,8 @@
 //! The worker's errors: [`WorkerError`] ends the process (bad config, the coordinator refusing
 //! registration); [`ShardError`] ends one shard and becomes a `ShardFailure` through the one
-//! conversion below, which decides whether another attempt may succeed.
+//! conversion below, which decides whether another attempt may succeed, unless it is no
+//! failure of the shard at all ([`ShardError::hands_back`]: the worker stopping, a coordinator
+//! it could not reach) and the lease is handed back instead.
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::SearchError;
@@ -34,9 +36,18 @@ pub enum ShardError {
     /// The lease itself is malformed (a field of the wire message, with its path).
     #[error("lease field `{field}`: {reason}")]
     Lease { field: String, reason: String },
-    /// The policy could not be downloaded (coordinator unreachable, stream cut).
+    /// The coordinator answered the policy's download with an error (NOT_FOUND, say) or a
+    /// malformed stream.
     #[error("fetching policy `{version}`: {reason}")]
     PolicyFetch {
+        version: PolicyVersion,
+        reason: String,
+    },
+    /// The policy could not be downloaded because the coordinator could not be reached or went
+    /// away mid-stream (a transport error, UNAVAILABLE, a deadline): nothing is known against
+    /// the shard or the policy, so the lease is handed back, not failed.
+    #[error("fetching policy `{version}`: the coordinator is unreachable ({reason})")]
+    PolicyUnreachable {
         version: PolicyVersion,
         reason: String,
     },
@@ -86,6 +97,7 @@ impl ShardError {
         match self {
             ShardError::Lease { .. } | ShardError::PolicyLoad { .. } => false,
             ShardError::PolicyFetch { .. }
+            | ShardError::PolicyUnreachable { .. }
             | ShardError::PolicyHash { .. }
             | ShardError::CacheIo { .. }
             | ShardError::ScenarioNotHeld { .. }
@@ -93,6 +105,18 @@ impl ShardError {
             | ShardError::Shutdown => true,
             ShardError::Search(e) => matches!(e, SearchError::ThreadPool(_)),
         }
+    }
+
+    /// True when the shard did not fail at all: the worker is stopping, or the coordinator
+    /// could not be reached to fetch the policy (an outage, a restart). Such a lease is handed
+    /// back (a `HandBack`, which costs the shard no attempt), never reported as a failure: a
+    /// coordinator restart must not spend an attempt of every shard whose policy a worker was
+    /// fetching.
+    pub fn hands_back(&self) -> bool {
+        matches!(
+            self,
+            ShardError::PolicyUnreachable { .. } | ShardError::Shutdown
+        )
     }
 }
 
@@ -139,6 +163,18 @@ mod tests {
             actual: "bb".into(),
         };
         assert!(pb::ShardFailure::from(&hash).retryable);
+        assert!(!hash.hands_back(), "wrong weights are the policy's fault");
         assert!(pb::ShardFailure::from(&ShardError::Shutdown).retryable);
+        assert!(ShardError::Shutdown.hands_back());
+        let unreachable = ShardError::PolicyUnreachable {
+            version: "il-v1".into(),
+            reason: "connection refused".into(),
+        };
+        assert!(unreachable.hands_back());
+        let refused = ShardError::PolicyFetch {
+            version: "il-v1".into(),
+            reason: "not found".into(),
+        };
+        assert!(!refused.hands_back());
     }
 }

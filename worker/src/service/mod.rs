@@ -20,7 +20,9 @@
 //! Metrics (the `metrics` facade; the binary installs an exporter): `drfsearch_worker_rollouts_total`
 //! (rate = rollouts/s), `drfsearch_worker_shard_seconds` (histogram),
 //! `drfsearch_worker_active_shards` (gauge), `drfsearch_worker_shards_reported_total`,
-//! `drfsearch_worker_shards_failed_total`, `drfsearch_worker_scenario_windows_decoded_total`
+//! `drfsearch_worker_shards_failed_total`, `drfsearch_worker_shards_handed_back_total` (leases
+//! given back unfinished: the coordinator was unreachable for their policy),
+//! `drfsearch_worker_scenario_windows_decoded_total`
 //! and `drfsearch_worker_scenario_cache_hits_total` (leases that came without their window).
 
 pub mod config;

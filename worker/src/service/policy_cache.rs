@@ -23,6 +23,7 @@ use tokio::sync::Mutex;
 use tracing::info;
 
 use super::error::ShardError;
+use super::retry::unreachable;
 use super::task::PolicyRef;
 use crate::policy::checkpoint::{self, sha256_hex};
 use crate::policy::{ConstantSpeed, IlPolicy, InferenceOptions};
@@ -221,22 +222,30 @@ async fn fetch(
         version: r.version.clone(),
         reason,
     };
+    // A coordinator that cannot be reached (down, restarting, gone mid-stream) says nothing
+    // against the policy: the shard is handed back. Any other answer is the policy's.
+    let refused = |s: tonic::Status| {
+        if unreachable(s.code()) {
+            ShardError::PolicyUnreachable {
+                version: r.version.clone(),
+                reason: format!("{:?}: {}", s.code(), s.message()),
+            }
+        } else {
+            failed(format!("{:?}: {}", s.code(), s.message()))
+        }
+    };
     let mut stream = client
         .fetch_policy(pb::FetchPolicyRequest {
             version: r.version.clone().into(),
         })
         .await
-        .map_err(|s| failed(s.message().to_string()))?
+        .map_err(refused)?
         .into_inner();
     let mut manifest = String::new();
     let mut announced = String::new();
     let mut weights: Vec<u8> = Vec::new();
     let mut first = true;
-    while let Some(chunk) = stream
-        .message()
-        .await
-        .map_err(|s| failed(s.message().to_string()))?
-    {
+    while let Some(chunk) = stream.message().await.map_err(refused)? {
         if first {
             manifest = chunk.manifest_json;
             announced = chunk.weights_sha256;

@@ -3,6 +3,9 @@
 //! cache, unroll with `drfsearch_sim::search::run_shard` on the blocking pool (never on the
 //! runtime that sends heartbeats), then report results or a failure, retrying the report while
 //! the coordinator is unreachable (its lease stays alive: the poll loop keeps listing the shard).
+//! A shard whose policy could not be fetched because the coordinator was unreachable did not
+//! fail: its lease is handed back (no attempt spent), so a coordinator restart while workers
+//! download a new version costs those shards nothing.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -164,6 +167,15 @@ async fn report(
         Ok(u) => pb::complete_shard_request::Outcome::Results(results_to_pb(
             &u.results, &u.profile, u.seconds,
         )),
+        // Not the shard's failure (the coordinator was unreachable for its policy): another
+        // lease, here or elsewhere, runs it without spending an attempt.
+        Err(e) if e.hands_back() => {
+            warn!(cause = %e, "shard handed back");
+            metrics::counter!("drfsearch_worker_shards_handed_back_total").increment(1);
+            pb::complete_shard_request::Outcome::HandBack(pb::HandBack {
+                reason: e.to_string(),
+            })
+        }
         Err(e) => {
             warn!(cause = %e, retryable = e.retryable(), "shard failed");
             metrics::counter!("drfsearch_worker_shards_failed_total").increment(1);

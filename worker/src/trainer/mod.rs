@@ -102,7 +102,7 @@ pub enum TrainerError {
     #[error("training: {0}")]
     Training(String),
     #[error("fetching the parent policy: {0}")]
-    Parent(String),
+    Parent(crate::service::ShardError),
     #[error("publishing the child: {0}")]
     Publish(String),
     #[error("no demonstration was accepted ({0})")]
@@ -121,6 +121,16 @@ impl TrainerError {
             self,
             Self::BadRound(_) | Self::NothingAccepted(_) | Self::TooShort(_)
         )
+    }
+
+    /// Whether the round did not fail at all and is handed back (no failed attempt): the
+    /// trainer is stopping, or the coordinator could not be reached for the parent policy.
+    fn hands_back(&self) -> bool {
+        match self {
+            Self::Cancelled => true,
+            Self::Parent(e) => e.hands_back(),
+            _ => false,
+        }
     }
 }
 
@@ -437,9 +447,13 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             return Ok(());
         }
         let (reason, report) = match &outcome {
-            // Stopping is no failed attempt: a hand-back.
-            TrainerError::Cancelled => {
-                let reason = "trainer shutting down: round handed back".to_string();
+            // Stopping, or a coordinator out of reach for the parent, is no failed attempt:
+            // a hand-back.
+            e if e.hands_back() => {
+                let reason = match e {
+                    TrainerError::Cancelled => "trainer shutting down: round handed back".into(),
+                    e => format!("{e}: round handed back"),
+                };
                 let back = pb::HandBack {
                     reason: reason.clone(),
                 };
@@ -579,7 +593,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             .policies
             .fetch_folder(&parent, &mut self.client)
             .await
-            .map_err(|e| TrainerError::Parent(e.to_string()))?;
+            .map_err(TrainerError::Parent)?;
         let round = std::sync::Arc::new(round);
         if child.is_none() {
             let job = round::FineTuneJob {
