@@ -76,6 +76,25 @@ fn the_checkpoint_seed_loads() {
     fuzzing::policy_load(&seed);
 }
 
+/// The lease seed the `leases_never_panic` edits start from is a lease the worker takes, so
+/// the edits explore the neighbourhood of a valid lease, not of a refused one.
+#[test]
+fn the_lease_seed_is_a_valid_lease() {
+    use drfsearch_proto::v1 as pb;
+    use prost::Message;
+    let lease = seed_messages()
+        .into_iter()
+        .find_map(|s| {
+            pb::ShardLease::decode(&s[..])
+                .ok()
+                .filter(|l| l.scenario.is_some() && !l.policy_version.is_empty())
+        })
+        .expect("a ShardLease seed");
+    let task = crate::service::ShardTask::from_lease(&lease, 1).expect("the seed lease is valid");
+    assert_eq!(task.range, 0..4);
+    assert_eq!(task.agents.len(), 2);
+}
+
 proptest! {
     #![proptest_config(config())]
 

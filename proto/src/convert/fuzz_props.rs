@@ -59,6 +59,33 @@ fn seed_messages_convert() {
     DrfParams::try_from(&params).expect("the seed DRF parameters convert");
     let metrics = pb::MetricsConfig::decode(seeds[4].as_slice()).expect("seed 4 decodes");
     MetricsConfig::try_from(&metrics).expect("the seed thresholds convert");
+    // The request seeds (the other crates' fuzz targets start from them: the coordinator's
+    // `the_seed_request_is_valid` and the worker's `the_lease_seed_is_a_valid_lease` check them
+    // whole): every part this crate converts does.
+    let settings = pb::SearchSettings::decode(seeds[5].as_slice()).expect("seed 5 decodes");
+    MetricsConfig::try_from(settings.metrics.as_ref().expect("seed 5 has thresholds"))
+        .expect("the seed settings' thresholds convert");
+    let submit = pb::SubmitBatchRequest::decode(seeds[6].as_slice()).expect("seed 6 decodes");
+    let Some(pb::scene_input::Source::Inline(inline)) = &submit.scenes[0].source else {
+        panic!("seed 6 submits an inline scene");
+    };
+    Scenario::try_from(inline).expect("the seed submission's scene converts");
+    let lease = pb::ShardLease::decode(seeds[7].as_slice()).expect("seed 7 decodes");
+    Scenario::try_from(lease.scenario.as_ref().expect("seed 7 has a window"))
+        .expect("the seed lease's window converts");
+    for p in [&lease.aggressive, &lease.cautious] {
+        DrfParams::try_from(p.as_ref().expect("seed 7 has both behaviours"))
+            .expect("the seed lease's behaviours convert");
+    }
+    MetricsConfig::try_from(lease.metrics.as_ref().expect("seed 7 has thresholds"))
+        .expect("the seed lease's thresholds convert");
+    let poll = pb::PollWorkRequest::decode(seeds[8].as_slice()).expect("seed 8 decodes");
+    assert_eq!(poll.cached_scenes.len(), 1, "seed 8 is the poll");
+    assert_eq!(
+        seeds.len(),
+        9,
+        "a new seed needs its conversion checked here"
+    );
     for (i, s) in seeds.iter().enumerate() {
         assert!(!s.is_empty(), "seed {i} is empty");
         fuzzing::wire(s);
