@@ -37,6 +37,7 @@ use drfsearch_proto::v1 as pb;
 use crate::config::Config;
 use crate::error::Result;
 use crate::ids::{BatchId, PolicyVersion, RoundId};
+use crate::service::lease::in_process_lease;
 use crate::state::Coordinator;
 use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene};
 use crate::store::policies::sha256_hex;
@@ -178,6 +179,19 @@ fn seeded_share(
         .collect();
     ranked.sort();
     ranked.into_iter().take(k).map(|(_, s)| s.clone()).collect()
+}
+
+/// A round's critical scenarios, one per job in job order, each as an in-process lease of its
+/// one critical combination (the stored window, the DRF agents and the searched batch's
+/// settings, [`in_process_lease`]): what `drfsearch cycle` unrolls with the parent and the child
+/// to show a before/after, read as a worker reads a lease.
+pub async fn round_case_leases(c: &Coordinator, round: &RoundId) -> Result<Vec<pb::ShardLease>> {
+    let mut out = Vec::new();
+    for j in c.store.round_jobs(round).await? {
+        let range = j.combination..j.combination.saturating_add(1);
+        out.push(in_process_lease(c, j.scene, range).await?);
+    }
+    Ok(out)
 }
 
 /// Submits round `round`'s re-validation and search batches for its published `child` (and

@@ -166,6 +166,36 @@ impl Coordinator {
         Ok((row, weights))
     }
 
+    /// Registers `version` as an admin would (no parent) unless the registry already has it:
+    /// what a stack started in one process does with its built-in scripted versions and a
+    /// shipped checkpoint. Returns whether it was registered now.
+    pub async fn register_if_absent(
+        &self,
+        version: &PolicyVersion,
+        manifest_json: &str,
+        weights: &[u8],
+    ) -> Result<bool> {
+        if self
+            .store
+            .policies()
+            .await?
+            .iter()
+            .any(|p| &p.version == version)
+        {
+            return Ok(false);
+        }
+        let sha256 = crate::store::policies::sha256_hex(weights);
+        self.store
+            .register_policy(version, manifest_json, weights, &sha256, None, self.now())
+            .await?;
+        Ok(true)
+    }
+
+    /// Closes the database (after the server stopped): every write is on disk when it returns.
+    pub async fn close(&self) {
+        self.store.close().await;
+    }
+
     pub fn now(&self) -> i64 {
         self.clock.now_ms()
     }

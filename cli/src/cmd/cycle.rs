@@ -27,16 +27,14 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use drfsearch_coordinator::cycle::round_case_leases;
 use drfsearch_coordinator::ids::RoundId;
-use drfsearch_coordinator::{BatchId, Coordinator, PolicyVersion};
+use drfsearch_coordinator::{Coordinator, PolicyVersion};
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::TrackId;
 use drfsearch_sim::files::write_atomic;
-use drfsearch_sim::rollout::Rollout;
-use drfsearch_sim::scenario::Scenario;
-use drfsearch_sim::search::{SearchConfig, unroll_combination};
-use drfsearch_sim::source::{SceneSource, cut_window};
+use drfsearch_sim::search::compare::BeforeAfter;
 use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
+use drfsearch_worker::service::ShardTask;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal, status};
 use crate::cmd::rounds::{cycle_table, render_table, table_json};
@@ -502,21 +500,9 @@ async fn wait_round(
     }
 }
 
-/// One critical scenario of the round, unrolled with the parent and with the child.
-struct BeforeAfter {
-    scenario: Scenario,
-    agents: Vec<TrackId>,
-    combination: u64,
-    parent: Rollout,
-    child: Rollout,
-}
-
 /// Writes the child's weights from the registry into a checkpoint folder under `out`.
 async fn child_checkpoint(c: &Coordinator, version: &str, out: &Path) -> anyhow::Result<PathBuf> {
-    let (row, weights) = c
-        .store
-        .policy_weights(&PolicyVersion::parse(version)?)
-        .await?;
+    let (row, weights) = c.policy_weights(&PolicyVersion::parse(version)?).await?;
     let dir = out.join("policies").join(version);
     std::fs::create_dir_all(&dir)?;
     write_atomic(&dir.join("weights.safetensors"), &weights)?;
@@ -524,9 +510,9 @@ async fn child_checkpoint(c: &Coordinator, version: &str, out: &Path) -> anyhow:
     Ok(dir)
 }
 
-/// Picks the round's most telling scenario (the parent has an accident and the child none,
-/// else the parent's first accident, else the first job), unrolls it with both policies and
-/// renders them side by side.
+/// Unrolls each of the round's critical scenarios with the parent and with the child, keeps the
+/// most telling pair ([`BeforeAfter::telling`]; ties keep the first job) and renders it side by
+/// side.
 async fn render_before_after(
     c: &Coordinator,
     round: &pb::TrainingRoundInfo,
@@ -534,84 +520,41 @@ async fn render_before_after(
     out: &Path,
     gif: &Path,
 ) -> anyhow::Result<()> {
-    let id = RoundId::parse(&round.round_id)?;
-    let jobs = c.store.round_jobs(&id).await?;
+    let leases = round_case_leases(c, &RoundId::parse(&round.round_id)?).await?;
+    let cases = leases
+        .iter()
+        .map(|l| ShardTask::from_lease(l, 1))
+        .collect::<Result<Vec<_>, _>>()?;
     let child_dir = child_checkpoint(c, &round.child_version, out).await?;
-    let mut cases = Vec::new();
-    for j in &jobs {
-        let Some(path) = &j.dataset_path else {
-            continue;
-        };
-        let stored = c.store.batch_settings(&BatchId(j.batch.0.clone())).await?;
-        let settings = drfsearch_coordinator::BatchSettings::resolve(Some(&stored), &c.config)
-            .map_err(drfsearch_coordinator::Error::from)?;
-        let payload = c.store.scene_payload(j.scene).await?;
-        let agents: Vec<u64> = serde_json::from_str(&payload.agents_json)?;
-        cases.push((
-            path.clone(),
-            j.scene_index,
-            j.start_frame,
-            agents,
-            j.combination,
-            settings,
-        ));
-    }
     let base = base.to_path_buf();
-    let (child_version, parent_version) =
-        (round.child_version.clone(), round.parent_version.clone());
+    let before = format!("before: {}", round.parent_version);
+    let after = format!("after: {}", round.child_version);
     let gif = gif.to_path_buf();
     tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
         let opts = InferenceOptions::default();
         let parent = IlPolicy::load(&base, &opts)?;
         let child = IlPolicy::load(&child_dir, &opts)?;
-        let mut source = SceneSource::default();
-        let mut best: Option<(u8, BeforeAfter)> = None;
-        for (path, scene, start, agents, combination, settings) in cases {
-            let s = source.scene(&path, scene as u32)?;
-            let sc = cut_window(s, start as usize, &settings.window())?;
-            let agents: Vec<TrackId> = agents.into_iter().map(TrackId).collect();
-            let cfg = SearchConfig {
-                palette: drfsearch_sim::drf::BinaryPalette {
-                    clear: settings.cautious.clone(),
-                    set: settings.aggressive.clone(),
-                },
-                weights: settings.cost_weights,
-                metrics: settings.metrics,
-                ..SearchConfig::default()
-            };
-            let p = unroll_combination(&sc, &agents, &cfg, &parent, combination)?;
-            let ch = unroll_combination(&sc, &agents, &cfg, &child, combination)?;
-            let crashed = |r: &Rollout| {
-                drfsearch_sim::metrics::evaluate(&sc, r, &cfg.metrics)
-                    .collisions
-                    .iter()
-                    .any(Option::is_some)
-            };
-            let score = match (crashed(&p), crashed(&ch)) {
-                (true, false) => 3,
-                (true, true) => 2,
-                _ => 1,
-            };
-            if best.as_ref().is_none_or(|(b, _)| score > *b) {
-                best = Some((
-                    score,
-                    BeforeAfter {
-                        scenario: sc,
-                        agents,
-                        combination,
-                        parent: p,
-                        child: ch,
-                    },
-                ));
+        let mut best: Option<(&ShardTask, BeforeAfter)> = None;
+        for t in &cases {
+            let b = BeforeAfter::unroll(
+                &t.scenario,
+                &t.agents,
+                &t.config,
+                t.range.start,
+                &parent,
+                &child,
+            )?;
+            if best.as_ref().is_none_or(|(_, x)| b.telling() > x.telling()) {
+                best = Some((t, b));
             }
         }
-        let (_, b) = best.context("the round has no scenario from a dataset to render")?;
+        let (t, b) = best.context("the round has no critical scenario to render")?;
         crate::cmd::render::write_before_after(
-            &b.scenario,
-            &b.agents,
+            &t.scenario,
+            &t.agents,
             b.combination,
-            (&format!("before: {parent_version}"), &b.parent),
-            (&format!("after: {child_version}"), &b.child),
+            (&before, &b.before),
+            (&after, &b.after),
             &gif,
         )
     })

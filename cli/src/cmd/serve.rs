@@ -262,7 +262,7 @@ impl Embedded {
         self.stop_workers().await;
         self.server_stop.cancel();
         self.server.await.context("coordinator task")??;
-        self.coordinator.store.close().await;
+        self.coordinator.close().await;
         Ok(())
     }
 }
@@ -286,24 +286,15 @@ pub async fn register_policies(
         let ck = read_checkpoint(dir)?;
         packages.push((ck.version, ck.package));
     }
-    let known = c.store.policies().await?;
     for (version, pkg) in packages {
         let v = PolicyVersion::parse(&version)?;
-        if known.iter().any(|p| p.version == v) {
-            continue;
-        }
-        c.store
-            .register_policy(
-                &v,
-                &pkg.manifest_json,
-                &pkg.weights,
-                &pkg.sha256(),
-                None,
-                c.now(),
-            )
+        let registered = c
+            .register_if_absent(&v, &pkg.manifest_json, &pkg.weights)
             .await
             .with_context(|| format!("registering policy {version}"))?;
-        tracing::info!(version = %version, "policy registered");
+        if registered {
+            tracing::info!(version = %version, "policy registered");
+        }
     }
     Ok(())
 }

@@ -3,6 +3,7 @@
 //! window and settings are the wire messages themselves (prost-encoded), so building it is a
 //! prost decode, with no domain types in between.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use drfsearch_proto::v1 as pb;
@@ -94,8 +95,35 @@ pub async fn lease_to_pb(
         shard_id: l.shard.to_string(),
         attempt: l.attempt,
         deadline_unix_ms: l.deadline_ms,
+        ..scene_lease(&t, l.scene, l.start..l.end, with_scenario)
+    })
+}
+
+/// A lease of `range` of `scene`'s combinations as a worker would receive it (window included),
+/// with no shard, attempt or deadline: what a caller unrolls in process to check or compare
+/// against the distributed search (the in-process reference, a round's before/after), decoded by
+/// the worker's own lease decoding so that both read the stored settings identically.
+pub async fn in_process_lease(
+    c: &Coordinator,
+    scene: SceneId,
+    range: Range<u64>,
+) -> Result<pb::ShardLease> {
+    Ok(scene_lease(&*template(c, scene).await?, scene, range, true))
+}
+
+/// The scene's part of a lease of `range`, shard fields unset.
+fn scene_lease(
+    t: &LeaseTemplate,
+    scene: SceneId,
+    range: Range<u64>,
+    with_scenario: bool,
+) -> pb::ShardLease {
+    pb::ShardLease {
+        shard_id: String::new(),
+        attempt: 0,
+        deadline_unix_ms: 0,
         batch_id: t.batch_id.clone(),
-        scene_id: l.scene.to_string(),
+        scene_id: scene.to_string(),
         scenario: with_scenario.then(|| t.scenario.clone()),
         agent_track_ids: t.agents.clone(),
         aggressive: Some(t.aggressive.clone()),
@@ -104,9 +132,9 @@ pub async fn lease_to_pb(
         metrics: Some(t.metrics),
         policy_version: t.policy_version.clone(),
         policy_sha256: t.policy_sha256.clone(),
-        combination_start: l.start,
-        combination_end: l.end,
-    })
+        combination_start: range.start,
+        combination_end: range.end,
+    }
 }
 
 /// The bytes a poll's response may hold, and what it holds so far: leases are added while they

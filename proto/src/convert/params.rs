@@ -8,7 +8,7 @@
 //! exception: [`window_config`], which a client cutting inline windows must resolve exactly as
 //! the coordinator does.
 
-use drfsearch_sim::drf::{DesiredSpeed, DrfParams};
+use drfsearch_sim::drf::{BinaryPalette, DesiredSpeed, DrfParams};
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::search::CostWeights;
@@ -111,6 +111,30 @@ impl TryFrom<&pb::DrfParams> for DrfParams {
         apply_overrides(&mut p, o).into_result(())?;
         Ok(p)
     }
+}
+
+/// The binary palette a lease or a training job carries as two behaviours, `cautious` for a
+/// clear combination bit and `aggressive` for a set one, each decoded as [`DrfParams`] are
+/// (paths `cautious.*` and `aggressive.*`; a missing one is a violation: leases and jobs state
+/// both). Workers and trainers read their palette through this one function.
+pub fn binary_palette(
+    cautious: Option<&pb::DrfParams>,
+    aggressive: Option<&pb::DrfParams>,
+) -> Result<BinaryPalette, Violations> {
+    let mut v = Violations::default();
+    let mut side = |wire: Option<&pb::DrfParams>, field: &str| match wire {
+        None => {
+            v.push(field, "required");
+            DrfParams::default()
+        }
+        Some(w) => DrfParams::try_from(w).unwrap_or_else(|e| {
+            v.extend_under(field, e);
+            DrfParams::default()
+        }),
+    };
+    let clear = side(cautious, "cautious");
+    let set = side(aggressive, "aggressive");
+    v.into_result(BinaryPalette { clear, set })
 }
 
 impl From<&CostWeights> for pb::CostWeights {

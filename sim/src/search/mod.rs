@@ -8,6 +8,7 @@
 //! one (argmin J, ties to the lowest index). The distributed workers call the same
 //! [`run_shard`], so a distributed search equals the in-process one bit for bit.
 
+pub mod compare;
 pub mod cost;
 pub mod selection;
 pub mod windows;

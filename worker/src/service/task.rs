@@ -8,9 +8,10 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use drfsearch_proto::convert::Violations;
+use drfsearch_proto::convert::params::binary_palette;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::TrackId;
-use drfsearch_sim::drf::{BinaryPalette, DrfParams};
+use drfsearch_sim::drf::BinaryPalette;
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig, SearchProfile};
@@ -117,18 +118,11 @@ impl ShardTask {
         scenario: Arc<Scenario>,
     ) -> Result<Self, ShardError> {
         let mut v = Violations::default();
-        let aggressive = l
-            .aggressive
-            .as_ref()
-            .ok_or_else(|| lease_err("aggressive", "required"))?;
-        let cautious = l
-            .cautious
-            .as_ref()
-            .ok_or_else(|| lease_err("cautious", "required"))?;
-        let palette = BinaryPalette {
-            clear: collect::<_, DrfParams>(cautious, "cautious", &mut v),
-            set: collect::<_, DrfParams>(aggressive, "aggressive", &mut v),
-        };
+        let palette =
+            binary_palette(l.cautious.as_ref(), l.aggressive.as_ref()).unwrap_or_else(|e| {
+                v.append(e);
+                BinaryPalette::default()
+            });
         let w = l
             .cost_weights
             .as_ref()

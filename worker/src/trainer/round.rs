@@ -16,13 +16,14 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use drfsearch_proto::convert::params::binary_palette;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::TrackId;
 use drfsearch_sim::augment::{
     AugmentConfig, CriticalPick, CriticalWindow, Demonstration, DrfEgo, NamedBehaviour,
     ResolvedPick, demonstrate, write_demonstrations,
 };
-use drfsearch_sim::drf::{BinaryPalette, DrfParams};
+use drfsearch_sim::drf::BinaryPalette;
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
@@ -79,14 +80,10 @@ fn job_parts(
         .as_ref()
         .ok_or_else(|| bad_job(job, "scenario", "required"))?;
     let scenario = Scenario::try_from(sc).map_err(|e| bad_job(job, "scenario", e))?;
-    let params = |p: Option<&pb::DrfParams>, f: &str| {
-        let p = p.ok_or_else(|| bad_job(job, f, "required"))?;
-        DrfParams::try_from(p).map_err(|e| bad_job(job, f, e))
-    };
-    let palette = BinaryPalette {
-        clear: params(job.cautious.as_ref(), "cautious")?,
-        set: params(job.aggressive.as_ref(), "aggressive")?,
-    };
+    let palette = binary_palette(job.cautious.as_ref(), job.aggressive.as_ref()).map_err(|e| {
+        let field = e.0.first().map(|f| f.field.clone()).unwrap_or_default();
+        bad_job(job, &field, e)
+    })?;
     let metrics = match &job.metrics {
         Some(m) => MetricsConfig::try_from(m).map_err(|e| bad_job(job, "metrics", e))?,
         None => MetricsConfig::default(),
