@@ -227,6 +227,26 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_palette_decodes_each_side_and_names_the_missing_or_bad_one() {
+        let (c, a) = (
+            pb::DrfParams::from(&DrfParams::cautious()),
+            pb::DrfParams::from(&DrfParams::aggressive()),
+        );
+        let p = binary_palette(Some(&c), Some(&a)).expect("both sides");
+        assert_eq!(
+            (p.clear, p.set),
+            (DrfParams::cautious(), DrfParams::aggressive())
+        );
+        let bad = pb::DrfParams {
+            risk_threshold: Some(f64::NAN),
+            ..a.clone()
+        };
+        let e = binary_palette(None, Some(&bad)).expect_err("one missing, one bad");
+        let fields: Vec<&str> = e.0.iter().map(|f| f.field.as_str()).collect();
+        assert_eq!(fields, ["cautious", "aggressive.risk_threshold"], "{e}");
+    }
+
+    #[test]
     fn params_round_trip_through_a_lease() {
         for p in [DrfParams::aggressive(), DrfParams::cautious()] {
             let wire = pb::DrfParams::from(&p);
