@@ -1,8 +1,11 @@
-//! Shared helpers for the end-to-end tests: loading the real Lyft sample.
+//! Shared helpers for the end-to-end tests: loading the real Lyft sample, reading the registry.
 
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::zarr::ZarrDataset;
+use tonic::transport::Channel;
 
 /// The real sample's only scene; panics with the path when the sample is missing.
 pub fn sample_scene() -> Scene {
@@ -83,4 +86,16 @@ pub fn python_env(name: &str, requirements: &[&[&str]]) -> std::path::PathBuf {
         let _ = std::fs::remove_dir_all(&tmp);
     }
     python(&dir)
+}
+
+/// Every registered version with its manifest (the first page: the tests register a handful).
+pub async fn policies_with_manifests(c: &mut SearchServiceClient<Channel>) -> Vec<pb::PolicyInfo> {
+    c.list_policies(pb::ListPoliciesRequest {
+        with_manifests: true,
+        ..Default::default()
+    })
+    .await
+    .expect("list policies")
+    .into_inner()
+    .policies
 }

@@ -12,6 +12,7 @@ use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use drfsearch_tests::policies_with_manifests;
 use drfsearch_worker::policy::checkpoint::{self, Manifest, SaveInfo};
 use drfsearch_worker::policy::{
     HeadKind, IlPolicy, InferenceOptions, ModelConfig, Preset, UrbanDriver, params,
@@ -82,15 +83,7 @@ async fn publish_and_search(shard_size: u64, starts: &[u32]) {
     assert_eq!(published.version, version);
 
     let mut client = c.client().await;
-    let listed = client
-        .list_policies(pb::ListPoliciesRequest {
-            with_manifests: true,
-            ..Default::default()
-        })
-        .await
-        .expect("list")
-        .into_inner()
-        .policies;
+    let listed = policies_with_manifests(&mut client).await;
     let info = listed
         .iter()
         .find(|p| p.version == version)

@@ -17,6 +17,7 @@ use drfsearch_coordinator::{Config, PolicyVersion};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_sim::augment::BehaviourSet;
+use drfsearch_tests::policies_with_manifests;
 use drfsearch_worker::policy::TrainConfig;
 use drfsearch_worker::policy::publish::read_checkpoint;
 use drfsearch_worker::trainer::{TrainerConfig, TrainerSettings};
@@ -183,15 +184,7 @@ async fn a_batch_is_retrained_and_revalidated() {
     );
     assert_eq!(round.accepted + round.rejected, round.jobs);
     assert_eq!(round.generation, 1);
-    let policies = client
-        .list_policies(pb::ListPoliciesRequest {
-            with_manifests: true,
-            ..Default::default()
-        })
-        .await
-        .expect("list")
-        .into_inner()
-        .policies;
+    let policies = policies_with_manifests(&mut client).await;
     let child = policies
         .iter()
         .find(|p| p.version == round.child_version)
@@ -307,15 +300,8 @@ async fn dagger_child(dir: &Path) -> pb::PolicyInfo {
     assert_eq!(round.parent_version, base);
     stop.cancel();
     t.await.expect("trainer task");
-    let child = client
-        .list_policies(pb::ListPoliciesRequest {
-            with_manifests: true,
-            ..Default::default()
-        })
+    let child = policies_with_manifests(&mut client)
         .await
-        .expect("list")
-        .into_inner()
-        .policies
         .into_iter()
         .find(|p| p.version == round.child_version)
         .expect("the child is registered");
