@@ -86,9 +86,8 @@ run() {
     "$@" >"$out/logs/$name.log" 2>&1 || { echo "failed: $name (see $out/logs/$name.log)" >&2; return 1; }
     timed "$name" "$t0"
 }
-# At most $JOBS background jobs at a time; wait_all fails if any of them failed.
-throttle() { while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n || true; done; }
-wait_all() { local rc=0 p; for p in $(jobs -p); do wait "$p" || rc=1; done; return $rc; }
+# At most $JOBS background jobs at a time (throttle, wait_one); wait_all fails if any failed.
+source experiments/jobs.sh
 
 log "datasets: $TRAIN_SCENES training scenes (seed 101), $HELDOUT_SCENES held-out scenes (seed 404)"
 [ -e "$out/train.zarr" ] || $bin synth --scenes "$TRAIN_SCENES" --seed 101 --out "$out/train.zarr"
@@ -218,7 +217,7 @@ for g in $(seq 1 "$GENERATIONS"); do
             # A generation's arm needs its parent: wait for the jobs still training it.
             while [ "$g" -gt 1 ] && [ ! -e "$parent" ]; do
                 [ "$(jobs -rp | wc -l)" -eq 0 ] && { echo "missing $parent" >&2; exit 1; }
-                wait -n || true
+                wait_one
             done
             throttle
             log "generation $g: $arm, seed $seed, $FT_ITERS iterations"

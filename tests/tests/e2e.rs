@@ -9,7 +9,8 @@
 //! (`backup`), hostile requests and limits (`hardening`), the IL search with shared worlds and
 //! the pinned forward hashes (`il_search`), the closed cycle with a real trainer (`trainer`), a
 //! worker stopped while it registers again (`worker_shutdown`) and exports checked by the
-//! OpenSCENARIO and ScenarioNet tools (`export_formats`).
+//! OpenSCENARIO and ScenarioNet tools (`export_formats`), and the experiment scripts' job control
+//! (`experiment_jobs`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -18,6 +19,7 @@ mod e2e {
     mod coordinator_grpc;
     mod dataset_roots;
     mod distributed;
+    mod experiment_jobs;
     mod export_formats;
     mod grpcurl;
     mod hardening;
