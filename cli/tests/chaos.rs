@@ -1,7 +1,7 @@
 //! `drfsearch chaos`, light: the real binary runs a coordinator (default `--max-attempts`) and
 //! four worker processes on loopback over 30 windows of the sample (M = 6) while workers are
 //! killed, frozen and drained and the coordinator is killed and stopped, then checks every
-//! shard done within its attempts and every result stored and byte-identical to the in-process
+//! shard done within its attempts and every result stored and bit-identical to the in-process
 //! search. The full run (200 scenes, three restarts, two rolling drains) is docs/OPERATIONS.md's
 //! command.
 

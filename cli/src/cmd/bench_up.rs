@@ -20,11 +20,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 use drfsearch_coordinator::BatchId;
+use drfsearch_harness::{InProcess, compare, in_process, stored_results};
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::CombinationResult;
 
 use crate::cmd::client::{connect, runtime, status};
-use crate::cmd::reference::{self, InProcess};
 use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
@@ -99,9 +99,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     inproc = Some(b);
                 }
                 let reference = inproc.as_ref().context("no in-process reference")?;
+                let check = compare(&r.results, &reference.results);
                 anyhow::ensure!(
-                    r.results == reference.results,
-                    "{n} worker(s): results differ from the in-process search"
+                    check.is_exact(),
+                    "{n} worker(s): results differ from the in-process search: {check:?}"
                 );
                 match timed.iter_mut().find(|t| t.workers == n) {
                     Some(t) => t.best = t.best.min(r.secs),
@@ -216,9 +217,9 @@ async fn embedded(
     );
     embedded.stop_workers().await;
     let id = BatchId(batch.batch_id);
-    let results = reference::stored_results(&c, &id).await?;
+    let results = stored_results(&c, &id).await?;
     let baseline = if inproc {
-        Some(reference::in_process(&c, &id, &url, &a.worker).await?)
+        Some(in_process(&c, &id, &url, a.worker.threads, a.worker.batch).await?)
     } else {
         None
     };

@@ -15,8 +15,9 @@
 //! and checked, with checks that can fail: the batch succeeded; every shard is done, never
 //! past the coordinator's attempt limit, and its stored rows cover exactly its range and name
 //! it; every (scene, combination) of the in-process search of the same scenes is stored, none
-//! other, and each result's prost encoding equals the in-process one byte for byte (so 0.0
-//! and -0.0 differ, as `==` on floats would not say). Stale reports are read from the
+//! other, and each result is bit-identical to the in-process one (`drfsearch_harness::same_bits`:
+//! 0.0 and -0.0 differ, as neither `==` on floats nor the prost encoding alone would say). Stale
+//! reports are read from the
 //! coordinators' `drfsearch_stale_reports_total`. The kill schedule comes from `--seed`;
 //! every process's log is kept in `--dir`.
 
@@ -28,18 +29,16 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use drfsearch_coordinator::BatchId;
 use drfsearch_coordinator::store::leases::LeaseAudit;
+use drfsearch_harness::{Comparison, compare, in_process, lease_audit, stored_results};
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::search::CombinationResult;
 use nix::sys::signal::Signal;
 use nix::unistd::Pid;
-use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::process::{Child, Command};
 use tokio_util::sync::CancellationToken;
 
 use crate::cmd::client::{connect, runtime};
-use crate::cmd::reference;
 use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL, open};
 use crate::cmd::submit::{BatchArgs, submit};
 use crate::cmd::worker::WorkerOptions;
@@ -361,7 +360,7 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         shards.misattributed
     );
     println!(
-        "  results checked: {} of {}, byte-identical to the in-process search: {}; lost {}, \
+        "  results checked: {} of {}, bit-identical to the in-process search: {}; lost {}, \
          unexpected {}",
         check.checked, check.expected, check.equal, check.lost, check.unexpected
     );
@@ -374,7 +373,7 @@ async fn chaos(a: &Args, dir: &Path) -> anyhow::Result<()> {
         dir.display()
     );
     anyhow::ensure!(
-        check.lost == 0 && check.unexpected == 0 && check.equal == check.expected,
+        check.is_exact(),
         "{} lost, {} unexpected and {} differing results (database and logs in {})",
         check.lost,
         check.unexpected,
@@ -656,18 +655,6 @@ async fn poll_batch(
     }
 }
 
-/// The database checked against the in-process search.
-#[derive(Debug)]
-struct Check {
-    expected: usize,
-    checked: usize,
-    /// Results whose prost encoding equals the in-process one, byte for byte.
-    equal: usize,
-    lost: usize,
-    /// Stored results the in-process search has no such combination for.
-    unexpected: usize,
-}
-
 /// Opens the database in this process (every chaos process is stopped), reads every shard's
 /// leases and outcome, and compares each scene's stored results with the same scene searched
 /// in process.
@@ -676,7 +663,7 @@ async fn verify(
     data: &Path,
     batch: &BatchId,
     worker: &WorkerOptions,
-) -> anyhow::Result<(LeaseAudit, Check)> {
+) -> anyhow::Result<(LeaseAudit, Comparison)> {
     let cfg = CoordinatorConfigArgs {
         dataset_roots: vec![data.to_path_buf()],
         ..CoordinatorConfigArgs::defaults(db.to_path_buf())
@@ -690,45 +677,15 @@ async fn verify(
         c.clone(),
         stop.clone(),
     ));
-    let audit = c.store.lease_audit(batch).await;
-    let stored = reference::stored_results(&c, batch).await;
-    let inproc = reference::in_process(&c, batch, &url, worker)
+    let audit = lease_audit(&c, batch).await;
+    let stored = stored_results(&c, batch).await;
+    let inproc = in_process(&c, batch, &url, worker.threads, worker.batch)
         .await?
         .results;
     stop.cancel();
     server.await.context("coordinator task")??;
-    c.store.close().await;
+    c.close().await;
     Ok((audit?, compare(&stored?, &inproc)))
-}
-
-fn compare(stored: &[Vec<CombinationResult>], inproc: &[Vec<CombinationResult>]) -> Check {
-    let bytes = |r: &CombinationResult| pb::CombinationResult::from(r).encode_to_vec();
-    let mut check = Check {
-        expected: inproc.iter().map(Vec::len).sum(),
-        checked: stored.iter().map(Vec::len).sum(),
-        equal: 0,
-        lost: 0,
-        unexpected: 0,
-    };
-    for (i, want) in inproc.iter().enumerate() {
-        let got: std::collections::BTreeMap<u64, &CombinationResult> = stored
-            .get(i)
-            .map_or(&[][..], Vec::as_slice)
-            .iter()
-            .map(|r| (r.index, r))
-            .collect();
-        let wanted: std::collections::BTreeSet<u64> = want.iter().map(|w| w.index).collect();
-        check.unexpected += got.keys().filter(|k| !wanted.contains(k)).count();
-        for w in want {
-            match got.get(&w.index) {
-                None => check.lost += 1,
-                Some(r) if bytes(r) == bytes(w) => check.equal += 1,
-                Some(_) => {}
-            }
-        }
-    }
-    check.unexpected += stored.len().saturating_sub(inproc.len());
-    check
 }
 
 /// Sums the samples of `counter` (all its label sets) on the Prometheus endpoint at

@@ -15,7 +15,6 @@ pub mod health;
 pub mod inspect;
 pub mod policies;
 pub mod policy;
-pub mod reference;
 pub mod render;
 pub mod results;
 pub mod rounds;
