@@ -16,6 +16,7 @@ pub mod connections;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod identity;

@@ -21,6 +21,7 @@
 pub mod client;
 pub mod codec;
 pub mod convert;
+#[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod health;
