@@ -6,6 +6,8 @@
 //! (`drfsearch publish` and trainers name them so), and nobody can take the name of weights
 //! that do not exist yet. Listings are paged and leave manifests out unless asked.
 
+use std::borrow::Cow;
+
 use sha2::{Digest, Sha256};
 use sqlx::SqliteConnection;
 
@@ -73,18 +75,19 @@ impl Store {
         &self,
         version: &PolicyVersion,
         manifest_json: &str,
-        weights: &[u8],
+        weights: impl Into<Cow<'_, [u8]>>,
         sha256: &str,
         parent: Option<&PolicyVersion>,
         now: i64,
     ) -> Result<PolicyRow> {
-        let actual = check_package(version, manifest_json, weights, sha256)?;
+        let (actual, weights) =
+            check_package(version, manifest_json, weights.into().into_owned(), sha256).await?;
         let mut tx = self.write().await?;
         let row = insert_policy(
             &mut tx,
             version,
             manifest_json,
-            weights,
+            &weights,
             actual,
             parent,
             None,
@@ -106,7 +109,7 @@ impl Store {
         &self,
         version: &PolicyVersion,
         manifest_json: &str,
-        weights: &[u8],
+        weights: impl Into<Cow<'_, [u8]>>,
         sha256: &str,
         parent: Option<&PolicyVersion>,
         round: &RoundId,
@@ -115,7 +118,8 @@ impl Store {
         now: i64,
     ) -> Result<RoundPublish> {
         const OP: &str = "registering a round's policy";
-        let actual = check_package(version, manifest_json, weights, sha256)?;
+        let (actual, weights) =
+            check_package(version, manifest_json, weights.into().into_owned(), sha256).await?;
         let mut tx = self.write().await?;
         let r = sqlx::query(
             "SELECT r.parent_version, r.status, r.lease_owner, r.attempts,
@@ -159,7 +163,7 @@ impl Store {
             &mut tx,
             version,
             manifest_json,
-            weights,
+            &weights,
             actual,
             Some(&round_parent),
             Some((round, arm)),
@@ -238,7 +242,8 @@ impl Store {
                 ("weights_path", weights)
             }
         };
-        if sha256_hex(&weights) != row.weights_sha256 {
+        let (actual, weights) = sha256_off_runtime(weights).await?;
+        if actual != row.weights_sha256 {
             return Err(super::corrupt(
                 "policies",
                 column,
@@ -260,13 +265,23 @@ async fn policy_exists(c: &mut SqliteConnection, version: &PolicyVersion) -> Res
         .is_some())
 }
 
-/// Checks a package before anything is written; returns the weights' SHA-256.
-fn check_package(
+/// The SHA-256 of `weights` (up to 64 MiB: tens of milliseconds of CPU) computed on the
+/// blocking pool, so the runtime serving every worker's polls and reports never waits for it;
+/// the weights come back with it.
+async fn sha256_off_runtime(weights: Vec<u8>) -> Result<(String, Vec<u8>)> {
+    tokio::task::spawn_blocking(move || (sha256_hex(&weights), weights))
+        .await
+        .map_err(|e| Error::Internal(format!("hashing policy weights: {e}")))
+}
+
+/// Checks a package before anything is written; returns the weights' SHA-256 with the
+/// weights (hashed on the blocking pool).
+async fn check_package(
     version: &PolicyVersion,
     manifest_json: &str,
-    weights: &[u8],
+    weights: Vec<u8>,
     sha256: &str,
-) -> Result<String> {
+) -> Result<(String, Vec<u8>)> {
     if manifest_json.len() > MAX_MANIFEST_BYTES {
         return Err(Error::invalid(
             "manifest_json",
@@ -276,7 +291,7 @@ fn check_package(
             ),
         ));
     }
-    let actual = sha256_hex(weights);
+    let (actual, weights) = sha256_off_runtime(weights).await?;
     if !actual.eq_ignore_ascii_case(sha256) {
         return Err(Error::invalid(
             "weights_sha256",
@@ -297,7 +312,7 @@ fn check_package(
         ));
     }
     match serde_json::from_str::<serde_json::Value>(manifest_json) {
-        Ok(serde_json::Value::Object(_)) => Ok(actual),
+        Ok(serde_json::Value::Object(_)) => Ok((actual, weights)),
         _ => Err(Error::invalid("manifest_json", "must be a JSON object")),
     }
 }
