@@ -39,6 +39,11 @@ pub struct Config {
     /// Most combinations one batch may ask for, over all its scenes (each is one unroll and
     /// one result row).
     pub max_combinations_per_batch: u64,
+    /// Most combinations of one client's unfinished (pending or running) batches together,
+    /// the submitted one included: a SubmitBatch over it is refused with `ResourceExhausted`
+    /// until some finish or are cancelled. A client is its token (clients without one share a
+    /// key); the coordinator's own training batches count for no client.
+    pub max_client_pending_combinations: u64,
     /// Most combinations per shard (the unit of a lease); `None`: as many as
     /// `lease_combination_steps` allows, a whole scene by default. Combinations share worlds
     /// only within one unroll, so every split of a scene steps worlds twice that one lease
@@ -99,6 +104,7 @@ impl Default for Config {
             max_agents_per_batch: 2_000_000,
             max_scene_bytes: 8 << 20,
             max_combinations_per_batch: 1 << 22,
+            max_client_pending_combinations: 1 << 24,
             shard_size: None,
             lease_combination_steps: (1 << 12) * 40,
             lease_duration: Duration::from_secs(60),
@@ -155,6 +161,7 @@ impl Config {
             || self.max_agents_per_frame == 0
             || self.max_agents_per_batch == 0
             || self.max_combinations_per_batch == 0
+            || self.max_client_pending_combinations == 0
         {
             return bad(
                 "max_frames_per_scene",

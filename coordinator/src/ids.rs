@@ -43,6 +43,26 @@ pub struct RoundId(pub String);
 #[serde(transparent)]
 pub struct PolicyVersion(pub String);
 
+/// A SearchService client, as the per-client limits and quotas know it: the first 16 bytes of a
+/// domain-separated SHA-256 of its `authorization` header (a token's digest, never the token;
+/// every client without a header shares one key). Stored with the batches it submits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ClientKey(pub [u8; 16]);
+
+impl ClientKey {
+    /// The key of a call whose `authorization` header is `header` (empty: none).
+    pub fn of_authorization(header: &[u8]) -> Self {
+        use sha2::{Digest, Sha256};
+        let d = Sha256::new()
+            .chain_update(b"drfsearch client key\0")
+            .chain_update(header)
+            .finalize();
+        let mut k = [0u8; 16];
+        k.copy_from_slice(&d[..16]);
+        Self(k)
+    }
+}
+
 /// Why a string is not a valid id.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("`{value}` is not a valid {kind} id")]

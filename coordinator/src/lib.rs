@@ -36,7 +36,7 @@ mod fuzz_props;
 
 pub use config::{Config, ConfigError};
 pub use error::{Error, FieldViolation, Result};
-pub use ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
+pub use ids::{BatchId, ClientKey, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 pub use server::{ServeError, ServeOptions, serve, serve_with};
 pub use settings::BatchSettings;
 pub use state::Coordinator;

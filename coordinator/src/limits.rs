@@ -20,10 +20,11 @@ use std::task::{Context, Poll};
 use std::time::Instant;
 
 use lru::LruCache;
-use sha2::{Digest, Sha256};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::codegen::http;
 use tower::{Layer, Service};
+
+use crate::ids::ClientKey;
 
 /// How much one client may ask of SearchService.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -137,10 +138,7 @@ fn key<B>(req: &http::Request<B>) -> [u8; 16] {
         .get(http::header::AUTHORIZATION)
         .map(|v| v.as_bytes())
         .unwrap_or_default();
-    let d = Sha256::digest(header);
-    let mut k = [0u8; 16];
-    k.copy_from_slice(&d[..16]);
-    k
+    ClientKey::of_authorization(header).0
 }
 
 type BoxFuture<T> = Pin<Box<dyn std::future::Future<Output = T> + Send>>;

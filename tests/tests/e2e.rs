@@ -15,6 +15,7 @@
 
 mod e2e {
     mod backup;
+    mod client_quota;
     mod coordinator_grpc;
     mod dataset_roots;
     mod distributed;

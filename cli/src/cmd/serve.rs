@@ -51,6 +51,11 @@ pub struct CoordinatorConfigArgs {
     /// Largest number of scenes per batch.
     #[arg(long, default_value_t = Config::default().max_scenes_per_batch, env = "DRFSEARCH_MAX_SCENES")]
     pub max_scenes: usize,
+    /// Most combinations of one client's unfinished (pending or running) batches together; a
+    /// submission over it is refused until some finish or are cancelled. A client is its
+    /// token; clients without one share a quota.
+    #[arg(long, default_value_t = Config::default().max_client_pending_combinations, env = "DRFSEARCH_MAX_CLIENT_PENDING_COMBINATIONS")]
+    pub max_client_pending_combinations: u64,
     /// Lease duration without a heartbeat (seconds).
     #[arg(long, default_value_t = Config::default().lease_duration.as_secs_f64(), env = "DRFSEARCH_LEASE_S")]
     pub lease_s: f64,
@@ -164,6 +169,7 @@ impl CoordinatorConfigArgs {
             default_agents: self.default_agents,
             max_steps: self.max_steps,
             max_scenes_per_batch: self.max_scenes,
+            max_client_pending_combinations: self.max_client_pending_combinations,
             lease_duration: lease,
             max_attempts: self.max_attempts,
             reaper_interval: Duration::from_millis(self.reaper_ms).min(lease),

@@ -15,8 +15,9 @@ use super::views::{
     batch_summary, cycle_comparison, cycle_row, policy_info, round_info, scene_summary,
 };
 use crate::error::{Error, Result};
-use crate::ids::{BatchId, PolicyVersion, SceneId};
+use crate::ids::{BatchId, ClientKey, PolicyVersion, SceneId};
 use crate::state::Coordinator;
+use crate::store::batches::ClientQuota;
 use crate::submit;
 
 /// The client-facing service.
@@ -31,9 +32,14 @@ impl SearchApi {
         Self { c, shutdown }
     }
 
-    /// SubmitBatch without the transport (also used by in-process callers).
+    /// SubmitBatch without the transport, for `client` (its unfinished combinations are
+    /// capped by `Config::max_client_pending_combinations`).
     #[instrument(skip_all, fields(scenes = req.scenes.len()))]
-    pub async fn submit(&self, req: pb::SubmitBatchRequest) -> Result<pb::SubmitBatchResponse> {
+    pub async fn submit(
+        &self,
+        client: ClientKey,
+        req: pb::SubmitBatchRequest,
+    ) -> Result<pb::SubmitBatchResponse> {
         // A retry with a known key answers without re-reading datasets.
         if let Some(key) = submit::idempotency_key(&req)?
             && let Some(found) = self
@@ -54,7 +60,15 @@ impl SearchApi {
             tokio::task::spawn_blocking(move || submit::prepare_until(&req, &cfg, &roots, &cancel))
                 .await
                 .map_err(|e| Error::Internal(format!("validation task: {e}")))??;
-        let inserted = self.c.store.insert_batch(&new, self.c.now()).await?;
+        let quota = ClientQuota {
+            client,
+            max_pending_combinations: self.c.config.max_client_pending_combinations,
+        };
+        let inserted = self
+            .c
+            .store
+            .insert_client_batch(&new, self.c.now(), &quota)
+            .await?;
         if !inserted.deduplicated {
             info!(batch = %inserted.batch_id, scenes = inserted.scene_ids.len(),
                   combinations = inserted.total_combinations, "batch accepted");
@@ -84,7 +98,16 @@ impl SearchService for SearchApi {
         &self,
         request: Request<pb::SubmitBatchRequest>,
     ) -> Result<Response<pb::SubmitBatchResponse>, Status> {
-        Ok(Response::new(self.submit(request.into_inner()).await?))
+        // The same client as the per-client limits in front of this service see.
+        let client = ClientKey::of_authorization(
+            request
+                .metadata()
+                .get("authorization")
+                .map_or(&[][..], |v| v.as_bytes()),
+        );
+        Ok(Response::new(
+            self.submit(client, request.into_inner()).await?,
+        ))
     }
 
     type WatchBatchStream = ReceiverStream<Result<pb::BatchEvent, Status>>;

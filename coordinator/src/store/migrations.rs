@@ -30,7 +30,7 @@ use crate::settings::BatchSettings;
 pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 11] = [
+const MIGRATIONS: [(i64, &str, &str); 12] = [
     (
         20261201000000,
         "initial",
@@ -85,6 +85,11 @@ const MIGRATIONS: [(i64, &str, &str); 11] = [
         20261224100000,
         "shard_work",
         include_str!("../../../migrations/20261224100000_shard_work.sql"),
+    ),
+    (
+        20261224300000,
+        "client_quota",
+        include_str!("../../../migrations/20261224300000_client_quota.sql"),
     ),
 ];
 

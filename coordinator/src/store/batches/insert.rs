@@ -8,6 +8,7 @@ use drfsearch_proto::v1 as pb;
 use prost::Message;
 use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
 
+use super::quota::ClientQuota;
 use super::{BatchStatus, SceneStatus, ShardStatus};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId};
@@ -237,6 +238,16 @@ impl Store {
     /// Stores a validated batch, its scenes and its shards in one transaction. Returns the
     /// existing batch for a repeated idempotency key with the same body.
     pub async fn insert_batch(&self, b: &NewBatch, now: i64) -> Result<InsertedBatch> {
+        self.insert(b, now, None).await
+    }
+
+    /// [`Store::insert_batch`], for `quota`'s client when given (checked and recorded).
+    pub(super) async fn insert(
+        &self,
+        b: &NewBatch,
+        now: i64,
+        quota: Option<&ClientQuota>,
+    ) -> Result<InsertedBatch> {
         // The settings as GetBatch states them (every field explicit), encoded before the
         // write lock is taken.
         let settings = pb::SearchSettings::from(&b.settings).encode_to_vec();
@@ -259,11 +270,14 @@ impl Store {
             });
         }
         let total: u64 = b.scenes.iter().map(NewScene::total_combinations).sum();
+        if let Some(q) = quota {
+            super::quota::check(&mut tx, q, total).await?;
+        }
         sqlx::query(
             "INSERT INTO batches (id, label, status, policy_version, idempotency_key,
                  request_sha256, settings_pb, keep_series, agents, steps, total_combinations,
-                 created_ms, updated_ms, round_id, purpose, augment, cycle_pb)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 created_ms, updated_ms, round_id, purpose, augment, cycle_pb, client_key)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&b.id.0)
         .bind(&b.label)
@@ -282,6 +296,7 @@ impl Store {
         .bind(b.origin.as_ref().map_or("search", |o| o.purpose.as_str()))
         .bind(b.augment)
         .bind(cycle)
+        .bind(quota.map(|q| q.client.0.to_vec()))
         .execute(&mut *tx)
         .await
         .map_err(Error::db("inserting a batch"))?;

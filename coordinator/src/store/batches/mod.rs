@@ -3,6 +3,8 @@
 //!   with their encoded scenario windows, shards as ranges of combination indices;
 //! - `read`: the read models of GetBatch / ListBatches / WatchBatch (progress counts, scenes
 //!   with their critical picks, the stored settings);
+//! - `quota`: the per-client cap on unfinished combinations, checked in the insert's
+//!   transaction;
 //! - `lifecycle`: the transitions of a whole batch (cancellation, finishing once its last
 //!   scene ended), shared with the lease and result writers.
 //!
@@ -10,8 +12,10 @@
 
 mod insert;
 pub(crate) mod lifecycle;
+mod quota;
 mod read;
 
 pub use super::status::{BatchStatus, SceneStatus, ShardStatus};
 pub use insert::{BatchOrigin, BatchPurpose, InsertedBatch, NewBatch, NewScene, ShardSizing};
+pub use quota::ClientQuota;
 pub use read::{BatchRow, CriticalRow, SceneRow};
