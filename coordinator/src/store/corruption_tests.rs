@@ -44,6 +44,7 @@ const SQL_ONLY: &[&str] = &[
     "augmentation_jobs.status",
     "augmentation_jobs.updated_ms",
     "batches.augment",
+    "batches.client_key",
     "batches.idempotency_key",
     "batches.round_id",
     "combination_results.aggressive_driving",
