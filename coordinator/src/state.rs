@@ -212,6 +212,7 @@ mod tests {
             cautious: Default::default(),
             weights: Default::default(),
             metrics: Default::default(),
+            keep_series: None,
             policy_version: String::new(),
             policy_sha256: String::new(),
         })

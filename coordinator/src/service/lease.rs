@@ -29,6 +29,8 @@ pub struct LeaseTemplate {
     pub metrics: pb::MetricsConfig,
     pub policy_version: String,
     pub policy_sha256: String,
+    /// The batch's `keep_series` (`None`: every combination's series).
+    pub keep_series: Option<u32>,
 }
 
 pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>> {
@@ -75,6 +77,7 @@ pub(crate) fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTem
         metrics: settings.metrics.ok_or_else(|| missing("metrics"))?,
         policy_version: p.policy_version,
         policy_sha256: p.weights_sha256,
+        keep_series: settings.keep_series,
     };
     Ok(LeaseTemplate {
         batch_id: batch,
@@ -106,6 +109,7 @@ pub async fn lease_to_pb(
         policy_sha256: t.policy_sha256.clone(),
         combination_start: l.start,
         combination_end: l.end,
+        keep_series: t.keep_series,
     })
 }
 

@@ -10,7 +10,8 @@ use drfsearch_proto::convert::Violations;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_server::WorkService;
 use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
-use drfsearch_sim::search::{CombinationResult, CostWeights};
+use drfsearch_proto::convert::columns::{self, Expected, SeriesKept, to_columns};
+use drfsearch_sim::search::{CombinationResult, CostTerms, CostWeights};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
@@ -24,6 +25,7 @@ use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
 use crate::store::policies::{RoundHolder, RoundPublish};
+use crate::store::encoding::StoredShard;
 use crate::store::results::ShardWork;
 use crate::store::rounds::Arm;
 use crate::store::workers::Role as WorkerRole;
@@ -260,16 +262,18 @@ impl WorkApi {
                     .as_ref()
                     .map(|s| shard_work(s, most_steps))
                     .transpose()?;
-                // Decoding and checking thousands of metrics is CPU work: off the runtime.
+                // Checking and encoding a shard's results is CPU work: off the runtime.
                 let (start, end) = (span.start, span.end);
-                let decoded =
-                    tokio::task::spawn_blocking(move || decode_results(&res, start, end, &checks))
-                        .await
-                        .map_err(|e| Error::Internal(format!("decoding results: {e}")))??;
+                let kept = SeriesKept::from_keep(span.keep_series);
+                let stored = tokio::task::spawn_blocking(move || {
+                    encode_results(res, start, end, &checks, kept)
+                })
+                .await
+                .map_err(|e| Error::Internal(format!("encoding results: {e}")))??;
                 let done = self
                     .c
                     .store
-                    .complete_shard(&worker, shard, attempt, span, decoded, work, now)
+                    .complete_shard(&worker, shard, attempt, span, stored, work, now)
                     .await?;
                 if done.stale {
                     stale_report("shard", "results");
@@ -342,6 +346,58 @@ impl ResultChecks {
                     .accidents
                     .unwrap_or(CostWeights::default().accidents),
             },
+        }
+    }
+
+    /// The checks of [`ResultChecks::check`] on columns that passed `columns::check` (which
+    /// checked the steps, the lengths and that every number is finite): every distance term
+    /// is non-negative, every cost is the one its terms give under the batch's weights, bit
+    /// for bit, and each series has a value per frame or none.
+    fn check_columns(&self, c: &pb::ShardColumns, v: &mut Violations) {
+        for (k, (&distance, &accidents)) in c.distance.iter().zip(&c.accidents).enumerate() {
+            if distance < 0.0 {
+                v.push_with(
+                    || format!("distance[{k}]"),
+                    || format!("{distance} is negative (a sum of distances)"),
+                );
+            }
+            let expected = CostTerms {
+                distance,
+                accidents,
+            }
+            .cost(&self.weights);
+            if c.cost[k].to_bits() != expected.to_bits() {
+                v.push_with(
+                    || format!("cost[{k}]"),
+                    || {
+                        format!(
+                            "{} is not the cost of its terms under the batch's weights ({expected})",
+                            c.cost[k]
+                        )
+                    },
+                );
+            }
+        }
+        let n = self.steps as usize + 1;
+        for (i, s) in c.series.iter().enumerate() {
+            let Some(m) = &s.series else { continue };
+            for (name, xs) in [
+                ("displacement_error", &m.displacement_error),
+                ("speed_difference", &m.speed_difference),
+                ("ego_risk", &m.ego_risk),
+            ] {
+                if !xs.is_empty() && xs.len() != n {
+                    v.push_with(
+                        || format!("series[{i}].series.{name}"),
+                        || {
+                            format!(
+                                "{} values; a series has one per frame ({n}) or none",
+                                xs.len()
+                            )
+                        },
+                    );
+                }
+            }
         }
     }
 
@@ -428,6 +484,44 @@ fn shard_work(s: &pb::UnrollStats, most_steps: u64) -> Result<ShardWork> {
         worlds_stepped: s.worlds_stepped,
         policy_calls: s.policy_calls,
         compute_ms: (s.seconds * 1e3).round() as u64,
+    })
+}
+
+/// Checks a shard's results against its range `start..end` and its batch ([`ResultChecks`])
+/// and encodes them for storage, keeping the series `kept` asks for. Columns (what workers
+/// send) are checked as they are; one message per combination is decoded and put in columns.
+pub(crate) fn encode_results(
+    res: pb::ShardResults,
+    start: u64,
+    end: u64,
+    checks: &ResultChecks,
+    kept: SeriesKept,
+) -> Result<StoredShard> {
+    let columns = match res.columns {
+        Some(_) if !res.results.is_empty() => {
+            return Err(Error::invalid(
+                "results",
+                "set `columns` or `results`, not both",
+            ));
+        }
+        Some(c) => c,
+        None => to_columns(&decode_results(&res, start, end, checks)?, kept),
+    };
+    let want = Expected {
+        range: start..end,
+        steps: checks.steps,
+    };
+    let at = columns::check(&columns, &want).map_err(|v| Error::from(v.under("results.columns")))?;
+    let mut v = Violations::default();
+    checks.check_columns(&columns, &mut v);
+    if !v.is_empty() {
+        return Err(v.under("results.columns").into());
+    }
+    StoredShard::encode(columns, &at, start, kept).ok_or_else(|| {
+        Error::invalid(
+            "results",
+            format!("the shard {start}..{end} has no combinations"),
+        )
     })
 }
 

@@ -20,6 +20,8 @@ use crate::config::Config;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::settings::BatchSettings;
 use crate::store::Store;
+use crate::store::encoding::StoredShard;
+use drfsearch_proto::convert::columns::SeriesKept;
 use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene, ShardSizing};
 use crate::store::leases::{ActiveShard, Lease, LeaseClock};
 use crate::store::policies::{RoundHolder, sha256_hex};
@@ -46,25 +48,6 @@ const SQL_ONLY: &[&str] = &[
     "batches.augment",
     "batches.idempotency_key",
     "batches.round_id",
-    "combination_results.aggressive_driving",
-    "combination_results.aggressive_ego",
-    "combination_results.collision_front",
-    "combination_results.collision_rear",
-    "combination_results.collision_side",
-    "combination_results.created_ms",
-    "combination_results.displacement_failed",
-    "combination_results.driven_distance",
-    "combination_results.driven_distance_before_intervention",
-    "combination_results.first_collision_frame",
-    "combination_results.first_collision_track",
-    "combination_results.intervention",
-    "combination_results.intervention_frame",
-    "combination_results.max_displacement",
-    "combination_results.max_distance_to_reference",
-    "combination_results.off_road",
-    "combination_results.passive_ego",
-    "combination_results.scene_id",
-    "combination_results.shard_id",
     "critical_picks.created_ms",
     "policies.arm",
     "policies.parent_version",
@@ -74,6 +57,15 @@ const SQL_ONLY: &[&str] = &[
     "scenes.created_ms",
     "scenes.validates_job",
     "scenes.validates_scene",
+    // Read when a scene's last shard lands (its critical pick); no operation here completes a
+    // scene that already has a stored shard.
+    "shard_results.best_accidents",
+    "shard_results.best_combination",
+    "shard_results.best_cost",
+    "shard_results.best_distance",
+    "shard_results.created_ms",
+    "shard_results.scene_id",
+    "shard_results.verdicts",
     "shards.batch_id",
     // Written from a worker's report; only dashboards read it.
     "shards.compute_ms",
@@ -191,6 +183,11 @@ pub(super) fn results(lease: &Lease) -> Vec<CombinationResult> {
         .collect()
 }
 
+/// [`results`] encoded for storage (every series kept).
+pub(super) fn stored(lease: &Lease) -> StoredShard {
+    StoredShard::from_results(&results(lease), lease.start, SeriesKept::All).expect("a shard")
+}
+
 pub(super) async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
     let span = store.shard_span(lease.shard).await.expect("span");
     let c = store
@@ -199,7 +196,7 @@ pub(super) async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
             lease.shard,
             lease.attempt,
             span,
-            results(lease),
+            stored(lease),
             None,
             NOW,
         )
@@ -475,7 +472,7 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
             l.shard,
             l.attempt,
             span,
-            results(l),
+            stored(l),
             None,
             NOW + 2,
         )
@@ -643,6 +640,7 @@ async fn a_wrong_type_in_any_column_is_an_error_naming_it_never_a_panic() {
         "scene_scenarios.scene_id",
         "scenes.holdout",
         "scenes.id",
+        "shard_results.shard_id",
         "shards.id",
     ];
     assert_eq!(refused, rowids.iter().map(|c| c.to_string()).collect());

@@ -6,19 +6,211 @@
 //! - A scenario window is the `Scenario` message that leases carry.
 //! - A batch's settings are the `SearchSettings` message GetBatch returns (every field
 //!   explicit, from `From<&BatchSettings>`).
-//! - A combination's metrics are stored in two parts: `metrics_pb`, the `Metrics` message
-//!   without its per-frame series (verdicts, collisions, failures, distances; what
-//!   `GetSceneResults { omit_series }` returns), and `series_pb`, a `Metrics` message holding
-//!   only the four per-frame series, or NULL where the batch's `keep_series` setting dropped
-//!   them. Protobuf merges concatenated messages field by field (repeated fields append,
-//!   absent scalars stay), so decoding `metrics_pb` and merging `series_pb` into it gives the
-//!   full message, equal to what the worker's results encode to; dropping the series is a
-//!   plain `UPDATE ... SET series_pb = NULL`, with no decoding.
+//! - A shard's results are one `shard_results` row ([`StoredShard`]): `columns_pb`, the
+//!   `ShardColumns` message without per-frame series (costs, verdicts, failures, collisions,
+//!   distances of every combination: what `GetSceneResults { omit_series }` returns), and
+//!   `series_pb`, a `ShardColumns` message holding only `series`, the per-frame series of the
+//!   combinations the batch's `keep_series` kept (NULL: none). Protobuf merges concatenated
+//!   messages field by field (repeated fields append, absent scalars stay), so decoding
+//!   `columns_pb` and merging `series_pb` into it gives the columns the worker sent. Beside
+//!   them, `verdicts` holds each combination's cost terms and verdicts as JSON
+//!   ([`verdicts_json`]), which SQL can read: the `combination_results` view expands it.
+//! - Databases written before the columnar rows kept one `Metrics` per combination in two
+//!   parts ([`StoredMetrics`], what their conversion reads).
 
+use std::cmp::Ordering;
+
+use drfsearch_proto::convert::columns::{
+    self, Offsets, SeriesKept, at_fault_summary, first_collision, most_critical,
+};
 use drfsearch_proto::convert::results::{Series, metrics_to_pb};
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::metrics::Metrics;
+use drfsearch_sim::metrics::{Metrics, Validator};
 use prost::Message;
+
+/// The most critical combination of a shard (the critical pick's order: lower cost first,
+/// ties to the lower index, as SQLite's `ORDER BY cost, combination` compares finite REALs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Best {
+    pub combination: u64,
+    pub cost: f64,
+    pub distance: f64,
+    pub accidents: u32,
+}
+
+/// A shard's results as one `shard_results` row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredShard {
+    /// Combinations of the shard (its range's length).
+    pub combinations: u64,
+    /// `ShardColumns` without `series`.
+    pub columns_pb: Vec<u8>,
+    /// `ShardColumns` with only `series`; `None` when no series is kept.
+    pub series_pb: Option<Vec<u8>>,
+    /// Per combination, the JSON array the `combination_results` view reads.
+    pub verdicts: String,
+    pub best: Best,
+}
+
+/// One combination's cost terms and verdicts, as the `verdicts` JSON holds them (an array, in
+/// this field order; `migrations/README.md` documents it). `at_fault` is `None` for results
+/// stored before the at-fault classification existed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Verdict {
+    pub distance: f64,
+    pub accidents: u32,
+    pub cost: f64,
+    /// Failing validators: bit (v - 1) for `drfsearch.v1.Validator` v.
+    pub failed: u32,
+    pub aggressive_driving: bool,
+    pub intervention: Option<(Validator, u32)>,
+    /// The first collision's frame and other track.
+    pub first_collision: Option<(u32, u64)>,
+    pub driven_distance: f64,
+    pub driven_distance_before_intervention: f64,
+    pub max_displacement: f64,
+    pub max_distance_to_reference: f64,
+    /// Tracks hit by the ego's fault, and the collision categories that occur (bit (c - 1)
+    /// for `drfsearch.v1.CollisionCategory` c).
+    pub at_fault: Option<(u32, u32)>,
+}
+
+type VerdictRow = (
+    f64,
+    u32,
+    f64,
+    u32,
+    u8,
+    Option<&'static str>,
+    Option<u32>,
+    Option<u32>,
+    Option<u64>,
+    f64,
+    f64,
+    f64,
+    f64,
+    Option<u8>,
+    Option<u32>,
+    Option<u32>,
+);
+
+impl Verdict {
+    /// Combination `k` of checked columns.
+    pub fn of(c: &pb::ShardColumns, at: &Offsets, k: usize) -> Self {
+        Verdict {
+            distance: c.distance[k],
+            accidents: c.accidents[k],
+            cost: c.cost[k],
+            failed: c.failed[k],
+            aggressive_driving: c.aggressive_driving[k],
+            intervention: columns::intervention(c, k).map(|v| (v, c.intervention_frame[k])),
+            first_collision: first_collision(c, at, k),
+            driven_distance: c.driven_distance[k],
+            driven_distance_before_intervention: c.driven_distance_before_intervention[k],
+            max_displacement: c.max_displacement[k],
+            max_distance_to_reference: c.max_distance_to_reference[k],
+            at_fault: Some(at_fault_summary(c, at, k)),
+        }
+    }
+
+    fn row(&self) -> VerdictRow {
+        (
+            self.distance,
+            self.accidents,
+            self.cost,
+            self.failed,
+            u8::from(self.aggressive_driving),
+            self.intervention.map(|(v, _)| v.as_str()),
+            self.intervention.map(|(_, f)| f),
+            self.first_collision.map(|(f, _)| f),
+            self.first_collision.map(|(_, t)| t),
+            self.driven_distance,
+            self.driven_distance_before_intervention,
+            self.max_displacement,
+            self.max_distance_to_reference,
+            self.at_fault.map(|(n, _)| u8::from(n > 0)),
+            self.at_fault.map(|(n, _)| n),
+            self.at_fault.map(|(_, c)| c),
+        )
+    }
+}
+
+/// The `verdicts` JSON of a shard: one array per combination, in index order. Numbers are
+/// written in their shortest form that reads back as the same double.
+pub fn verdicts_json(verdicts: impl Iterator<Item = Verdict>) -> String {
+    let rows: Vec<VerdictRow> = verdicts.map(|v| v.row()).collect();
+    serde_json::to_string(&rows).unwrap_or_else(|_| "[]".into())
+}
+
+/// The critical pick's order between two (cost, index) pairs of finite costs.
+fn pick_order(a: (f64, u64), b: (f64, u64)) -> Ordering {
+    a.0.partial_cmp(&b.0)
+        .unwrap_or(Ordering::Equal)
+        .then(a.1.cmp(&b.1))
+}
+
+/// The most critical combination of checked columns starting at `start` (`None`: empty).
+pub fn best_of(c: &pb::ShardColumns, start: u64) -> Option<Best> {
+    let k = (0..c.cost.len())
+        .min_by(|&a, &b| pick_order((c.cost[a], a as u64), (c.cost[b], b as u64)))?;
+    Some(Best {
+        combination: start + k as u64,
+        cost: c.cost[k],
+        distance: c.distance[k],
+        accidents: c.accidents[k],
+    })
+}
+
+impl StoredShard {
+    /// Encodes checked columns of the shard starting at `start` (`at` from
+    /// `columns::check`), keeping the series of the combinations `kept` asks for among those
+    /// sent. `None` for a shard without combinations.
+    pub fn encode(mut c: pb::ShardColumns, at: &Offsets, start: u64, kept: SeriesKept) -> Option<Self> {
+        let n = c.cost.len();
+        let best = best_of(&c, start)?;
+        if let SeriesKept::MostCritical(k) = kept {
+            let keep: std::collections::HashSet<u64> = most_critical(&c.cost, k as usize)
+                .into_iter()
+                .map(|i| start + i as u64)
+                .collect();
+            c.series.retain(|s| keep.contains(&s.index));
+        }
+        let verdicts = verdicts_json((0..n).map(|k| Verdict::of(&c, at, k)));
+        let series = std::mem::take(&mut c.series);
+        let series_pb = (!series.is_empty()).then(|| {
+            pb::ShardColumns {
+                series,
+                ..Default::default()
+            }
+            .encode_to_vec()
+        });
+        Some(StoredShard {
+            combinations: n as u64,
+            columns_pb: c.encode_to_vec(),
+            series_pb,
+            verdicts,
+            best,
+        })
+    }
+}
+
+impl StoredShard {
+    /// Encodes a shard's results (in index order, contiguous from `start`): what tests and the
+    /// conversion of older rows store.
+    pub fn from_results(
+        results: &[drfsearch_sim::search::CombinationResult],
+        start: u64,
+        kept: SeriesKept,
+    ) -> Option<Self> {
+        let c = columns::to_columns(results, kept);
+        let want = columns::Expected {
+            range: start..start + results.len() as u64,
+            steps: c.steps,
+        };
+        let at = columns::check(&c, &want).ok()?;
+        Self::encode(c, &at, start, kept)
+    }
+}
 
 /// A combination's metrics as stored: the summary and, if kept, the per-frame series.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -2,7 +2,7 @@
 //! hand-backs are no failed attempts, leases that ran out while no coordinator ran are renewed
 //! at start. And ListBatches' pages, and cancellations that change nothing.
 
-use super::corruption_tests::{batch, results, scene};
+use super::corruption_tests::{batch, scene, stored};
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock, Renewed};
@@ -72,7 +72,7 @@ async fn a_failed_scene_cancels_its_leased_shards_and_stores_none_of_their_resul
     assert_eq!(revoked, vec![lb.shard]);
     let span = store.shard_span(lb.shard).await.expect("span");
     let done = store
-        .complete_shard(&b, lb.shard, lb.attempt, span, results(&lb), None, NOW + 3)
+        .complete_shard(&b, lb.shard, lb.attempt, span, stored(&lb), None, NOW + 3)
         .await
         .expect("complete");
     assert!(done.discarded && done.inserted == 0, "{done:?}");
@@ -171,7 +171,7 @@ async fn cancelling_an_ended_batch_takes_no_write_turn() {
         .clone();
     store.cancel_batch(&id, NOW).await.expect("cancel");
     // A result writer holds the turn while the batch is cancelled again.
-    let held = store.write_statements_bulk().await.expect("turn");
+    let held = store.write_bulk().await.expect("turn");
     let again = tokio::time::timeout(
         std::time::Duration::from_secs(5),
         store.cancel_batch(&id, NOW + 1),

@@ -10,6 +10,11 @@
 //! [`PROTOBUF_COLUMNS`] (which adds the BLOB columns), converts every row's JSON into the
 //! prost-encoded messages here in Rust ([`convert_json_columns`]), and only then runs the
 //! migration that drops the JSON. This is the only code that still reads those serde forms.
+//!
+//! Databases written before the columnar results kept one `combination_results` row per
+//! combination. [`run`] migrates up to [`SHARD_RESULTS`] (which adds `shard_results`), turns
+//! each done shard's rows into its `shard_results` row ([`convert_combination_rows`]), and
+//! only then runs the migration that replaces the table with a view.
 
 use std::borrow::Cow;
 
@@ -21,7 +26,10 @@ use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::{SqlSafeStr, SqlitePool};
 use tracing::info;
 
-use super::encoding::StoredMetrics;
+use drfsearch_proto::convert::columns::{self, Expected, SeriesKept, to_columns};
+use drfsearch_sim::search::CombinationResult;
+
+use super::encoding::{StoredMetrics, StoredShard, Verdict, verdicts_json};
 use super::{Columns, corrupt};
 use crate::error::{Error, Result};
 use crate::settings::BatchSettings;
@@ -29,8 +37,11 @@ use crate::settings::BatchSettings;
 /// The migration that adds the BLOB columns beside the JSON ones.
 pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 
+/// The migration that adds `shard_results` beside the per-combination rows.
+pub const SHARD_RESULTS: i64 = 20261224400000;
+
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 11] = [
+const MIGRATIONS: [(i64, &str, &str); 13] = [
     (
         20261201000000,
         "initial",
@@ -86,6 +97,16 @@ const MIGRATIONS: [(i64, &str, &str); 11] = [
         "shard_work",
         include_str!("../../../migrations/20261224100000_shard_work.sql"),
     ),
+    (
+        SHARD_RESULTS,
+        "shard_results",
+        include_str!("../../../migrations/20261224400000_shard_results.sql"),
+    ),
+    (
+        20261224400100,
+        "combination_results_view",
+        include_str!("../../../migrations/20261224400100_combination_results_view.sql"),
+    ),
 ];
 
 /// The migrator the store runs at start-up.
@@ -114,6 +135,8 @@ pub async fn run(pool: &SqlitePool) -> Result<()> {
     let m = migrator();
     m.run_to(PROTOBUF_COLUMNS, pool).await?;
     convert_json_columns(pool).await?;
+    m.run_to(SHARD_RESULTS, pool).await?;
+    convert_combination_rows(pool).await?;
     m.run(pool).await?;
     Ok(())
 }
@@ -256,6 +279,191 @@ pub async fn convert_json_columns(pool: &SqlitePool) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Shards converted per transaction (a shard holds up to a few thousand rows).
+const SHARD_CHUNK: i64 = 32;
+
+/// Whether `name` is a table (the per-combination rows are a view once the last migration
+/// ran).
+async fn is_table(pool: &SqlitePool, name: &str) -> Result<bool> {
+    let n: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM sqlite_master WHERE type = 'table' AND name = ?")
+            .bind(name)
+            .fetch_one(pool)
+            .await
+            .map_err(Error::db("reading the schema"))?;
+    Ok(n > 0)
+}
+
+/// Writes every done shard's `combination_results` rows as its `shard_results` row (a
+/// database written before [`SHARD_RESULTS`]): its columns are rebuilt from each row's stored
+/// metrics, its series from the rows that kept theirs, and its verdicts are those the rows
+/// state (the at-fault ones NULL where the rows' are). Each chunk of shards is its own
+/// transaction and only shards without a row are read, so an interrupted conversion resumes
+/// where it stopped. A done shard whose rows do not cover its range, or whose metrics do not
+/// decode, stops the migration with an error naming it, before the rows are dropped.
+pub async fn convert_combination_rows(pool: &SqlitePool) -> Result<()> {
+    if !is_table(pool, "combination_results").await? {
+        return Ok(());
+    }
+    let mut after = 0i64;
+    let mut converted = 0u64;
+    loop {
+        let shards = sqlx::query(
+            "SELECT id, scene_id, combination_start, combination_end FROM shards h
+             WHERE id > ? AND status = 'done'
+               AND NOT EXISTS (SELECT 1 FROM shard_results r WHERE r.shard_id = h.id)
+             ORDER BY id LIMIT ?",
+        )
+        .bind(after)
+        .bind(SHARD_CHUNK)
+        .fetch_all(pool)
+        .await
+        .map_err(Error::db("reading shards to convert"))?;
+        let Some(last) = shards.last() else { break };
+        after = Columns::of("shards", last).get("id")?;
+        let mut tx = pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(Error::db("starting a conversion transaction"))?;
+        for h in &shards {
+            let h = Columns::of("shards", h);
+            let shard: i64 = h.get("id")?;
+            let scene: i64 = h.get("scene_id")?;
+            let start: u64 = h.int("combination_start")?;
+            let end: u64 = h.int("combination_end")?;
+            let rows = sqlx::query(
+                "SELECT combination, distance, accidents, cost, metrics_pb, series_pb,
+                        at_fault IS NULL AS unclassified, created_ms
+                 FROM combination_results
+                 WHERE scene_id = ? AND combination >= ? AND combination < ?
+                 ORDER BY combination",
+            )
+            .bind(scene)
+            .bind(start as i64)
+            .bind(end as i64)
+            .fetch_all(&mut *tx)
+            .await
+            .map_err(Error::db("reading results to convert"))?;
+            let Some(stored) = shard_from_rows(shard, start, end, &rows)? else {
+                continue;
+            };
+            let created: i64 = rows
+                .iter()
+                .filter_map(|r| Columns::of("combination_results", r).get("created_ms").ok())
+                .min()
+                .unwrap_or(0);
+            sqlx::query(
+                "INSERT INTO shard_results (shard_id, scene_id, combination_start, combinations,
+                     columns_pb, series_pb, verdicts, best_combination, best_cost,
+                     best_distance, best_accidents, created_ms)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            )
+            .bind(shard)
+            .bind(scene)
+            .bind(start as i64)
+            .bind(stored.combinations as i64)
+            .bind(&stored.columns_pb)
+            .bind(stored.series_pb.as_deref())
+            .bind(&stored.verdicts)
+            .bind(stored.best.combination as i64)
+            .bind(stored.best.cost)
+            .bind(stored.best.distance)
+            .bind(i64::from(stored.best.accidents))
+            .bind(created)
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db("converting a shard's results"))?;
+            converted += 1;
+        }
+        tx.commit()
+            .await
+            .map_err(Error::db("committing a conversion"))?;
+    }
+    if converted > 0 {
+        info!(
+            shards = converted,
+            "converted per-combination rows to shard rows"
+        );
+    }
+    Ok(())
+}
+
+/// A done shard's `shard_results` row from its per-combination rows (`None`: a shard of an
+/// empty range, which has none).
+fn shard_from_rows(
+    shard: i64,
+    start: u64,
+    end: u64,
+    rows: &[sqlx::sqlite::SqliteRow],
+) -> Result<Option<StoredShard>> {
+    let bad = |why: String| corrupt("combination_results", "combination", format!("shard {shard}"), why);
+    if rows.len() as u64 != end.saturating_sub(start) {
+        return Err(bad(format!(
+            "{} rows for the done shard's {} combinations {start}..{end}",
+            rows.len(),
+            end.saturating_sub(start)
+        )));
+    }
+    let mut results = Vec::with_capacity(rows.len());
+    let mut series = Vec::new();
+    let mut unclassified = Vec::with_capacity(rows.len());
+    for (k, r) in rows.iter().enumerate() {
+        let r = Columns::of("combination_results", r);
+        let index: u64 = r.int("combination")?;
+        if index != start + k as u64 {
+            return Err(bad(format!("combination {} is missing", start + k as u64)));
+        }
+        let at = || format!("{shard}/{index}");
+        let summary: Option<&[u8]> = r.get("metrics_pb")?;
+        let summary = summary.ok_or_else(|| corrupt("combination_results", "metrics_pb", at(), "NULL"))?;
+        let kept: Option<&[u8]> = r.get("series_pb")?;
+        let metrics = pb::Metrics::decode(summary)
+            .map_err(|e| corrupt("combination_results", "metrics_pb", at(), e))?;
+        if let Some(s) = kept {
+            let s = pb::Metrics::decode(s)
+                .map_err(|e| corrupt("combination_results", "series_pb", at(), e))?;
+            series.push(pb::CombinationSeries {
+                index,
+                series: Some(s),
+            });
+        }
+        let wire = pb::CombinationResult {
+            index,
+            terms: Some(pb::CostTerms {
+                distance: r.get("distance")?,
+                accidents: r.int("accidents")?,
+            }),
+            cost: r.get("cost")?,
+            metrics: Some(metrics),
+        };
+        results.push(
+            CombinationResult::try_from(&wire)
+                .map_err(|e| corrupt("combination_results", "metrics_pb", at(), e))?,
+        );
+        unclassified.push(r.get::<bool>("unclassified")?);
+    }
+    let mut c = to_columns(&results, SeriesKept::MostCritical(0));
+    c.series = series;
+    let want = Expected {
+        range: start..end,
+        steps: c.steps,
+    };
+    let at = columns::check(&c, &want).map_err(|v| bad(v.to_string()))?;
+    let verdicts = verdicts_json((0..results.len()).map(|k| Verdict {
+        at_fault: if unclassified[k] {
+            None
+        } else {
+            Some(columns::at_fault_summary(&c, &at, k))
+        },
+        ..Verdict::of(&c, &at, k)
+    }));
+    let Some(mut stored) = StoredShard::encode(c, &at, start, SeriesKept::All) else {
+        return Ok(None);
+    };
+    stored.verdicts = verdicts;
+    Ok(Some(stored))
 }
 
 #[cfg(test)]

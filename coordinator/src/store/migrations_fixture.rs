@@ -122,6 +122,7 @@ async fn old(pool: &SqlitePool) -> Old {
                 metrics: pb::MetricsConfig::from(&s.metrics),
                 policy_version: r.get("policy_version"),
                 policy_sha256: r.get("weights_sha256"),
+                keep_series: s.keep_series,
             },
         ));
     }

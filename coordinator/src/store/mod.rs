@@ -289,9 +289,9 @@ impl Store {
         self.statements(Priority::Small).await
     }
 
-    /// An autocommit connection holding the writer turn for bulk work (results).
-    pub(crate) async fn write_statements_bulk(&self) -> Result<WriteConn> {
-        self.statements(Priority::Bulk).await
+    /// A write transaction for a shard's results, served when no small writer waits.
+    pub(crate) async fn write_bulk(&self) -> Result<WriteTx> {
+        self.begin(Priority::Bulk).await
     }
 
     async fn statements(&self, priority: Priority) -> Result<WriteConn> {

@@ -1,36 +1,30 @@
-//! Per-combination results: idempotent writes (one row per scene and combination, `INSERT OR
-//! IGNORE`, a shard in a few short transactions whose rows and counts commit together), and
-//! what happens when a scene's last result
-//! lands: its critical pick (argmin cost, ties to the lowest index), an augmentation job
+//! A shard's results: one `shard_results` row per shard, written in one statement (see
+//! [`super::encoding`]: the shard's columns as the worker sent them, the kept per-frame series
+//! apart, each combination's cost terms and verdicts as JSON for SQL, and the shard's most
+//! critical combination), and what happens when a scene's last shard lands: its critical pick
+//! (argmin cost, ties to the lowest index: the minimum of its shards' own), an augmentation job
 //! `pending`, the scene `complete` and possibly the batch finished.
 //!
-//! Metrics are stored as prost-encoded messages in two parts (see [`super::encoding`]). A batch
-//! with `keep_series = k` keeps the per-frame series of only its k most critical combinations
-//! per scene (lowest cost first, ties to the lowest index, the critical pick's order): a shard
-//! stores the series of its own k most critical rows only (any of the scene's k most critical
-//! is among them), and completing the scene drops the rest. Scalar verdicts and cost terms stay
-//! for every combination.
+//! Dashboards read one row per combination from the `combination_results` view, which expands
+//! the JSON. A batch with `keep_series = k` keeps the per-frame series of only its k most
+//! critical combinations per scene (lowest cost first, ties to the lowest index, the critical
+//! pick's order): a shard stores the series of its own k most critical only (any of the
+//! scene's k most critical is among them), and completing a scene of several shards drops the
+//! rest. Costs and verdicts stay for every combination.
 
-use std::cmp::Ordering;
+use std::collections::HashSet;
 
+use drfsearch_proto::convert::columns::{self, Expected, most_critical};
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::metrics::{CollisionCategory, Metrics, Validator};
-use drfsearch_sim::search::CombinationResult;
-use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
+use prost::Message;
+use sqlx::SqliteConnection;
 
 use super::batches::lifecycle::finish_batch_if_done;
-use super::encoding::{StoredMetrics, decode_metrics};
+use super::encoding::StoredShard;
 use super::status::{SceneStatus, ShardStatus};
 use super::{Columns, Store, corrupt};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
-
-/// Rows per result statement (one guarded multi-row INSERT of 25 columns each: SQLite allows
-/// 32766 bound values). A poll waits for the write lock behind at most one such statement
-/// (see `complete_shard`): with 8 instant fake workers on 2 cores, 64 rows gave a PollWork p99
-/// of 7.6–9.7 ms at 27–34k results/s, 32 rows 6.0–6.3 ms at 28–30k/s, 16 rows 5.8–6.0 ms but
-/// only 19–21k/s.
-pub const ROWS_PER_STATEMENT: usize = 32;
 
 /// A shard's scene and combination range `[start, end)`, and how many of its scene's most
 /// critical combinations keep their per-frame series (`None`: all).
@@ -40,36 +34,6 @@ pub struct ShardSpan {
     pub start: u64,
     pub end: u64,
     pub keep_series: Option<u32>,
-}
-
-/// The critical pick's order: lower cost first, ties to the lower index (SQLite compares the
-/// finite REAL costs the same way: `ORDER BY cost, combination`).
-fn critical_order(a: &CombinationResult, b: &CombinationResult) -> Ordering {
-    a.cost
-        .partial_cmp(&b.cost)
-        .unwrap_or(Ordering::Equal)
-        .then(a.index.cmp(&b.index))
-}
-
-/// Encodes a shard's results for storage: every row's summary, and the per-frame series of
-/// all rows (`keep_series` unset) or of the shard's `k` most critical only.
-fn encode_rows(
-    results: Vec<CombinationResult>,
-    keep_series: Option<u32>,
-) -> Vec<(CombinationResult, StoredMetrics)> {
-    let keep: Option<std::collections::HashSet<u64>> = keep_series.map(|k| {
-        let mut order: Vec<&CombinationResult> = results.iter().collect();
-        order.sort_by(|a, b| critical_order(a, b));
-        order.iter().take(k as usize).map(|r| r.index).collect()
-    });
-    results
-        .into_iter()
-        .map(|r| {
-            let series = keep.as_ref().is_none_or(|k| k.contains(&r.index));
-            let stored = StoredMetrics::encode(&r.metrics, series);
-            (r, stored)
-        })
-        .collect()
 }
 
 /// The work a shard's unroll did, as its worker reported it (stored on the shard; the batch's
@@ -97,7 +61,7 @@ pub struct Completion {
     /// The shard is not leased to the reporting worker at the reported attempt (its lease
     /// expired and was granted again, or the attempt is not the lease's): nothing was stored.
     pub stale: bool,
-    /// Result rows actually inserted.
+    /// Combination results stored (the shard's combinations, or 0).
     pub inserted: u64,
     /// Set when this shard completed its scene: (scene, critical combination).
     pub scene_completed: Option<(SceneId, u64)>,
@@ -107,99 +71,21 @@ pub struct Completion {
     pub completed: bool,
 }
 
-fn b(v: bool) -> i64 {
-    i64::from(v)
-}
-
-/// The multi-row INSERTs of a shard's rows, with every value bound, each inserting only while
-/// the shard is still leased to `owner` at `attempt` (a stale worker stores nothing). Built
-/// before the writer turn is taken: binding thousands of values is CPU work that need not hold
-/// the write lock.
-fn insert_queries(
-    scene: i64,
-    shard: i64,
-    owner: &WorkerId,
-    attempt: u32,
-    rows: &[(CombinationResult, StoredMetrics)],
-    now: i64,
-) -> Vec<QueryBuilder<Sqlite>> {
-    rows.chunks(ROWS_PER_STATEMENT)
-        .map(|chunk| {
-            let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
-                "INSERT OR IGNORE INTO combination_results (scene_id, combination, distance,
-                     accidents, cost, collision_front, collision_rear, collision_side, off_road,
-                     displacement_failed, passive_ego, aggressive_ego, aggressive_driving,
-                     intervention, intervention_frame, first_collision_frame,
-                     first_collision_track, driven_distance, driven_distance_before_intervention,
-                     max_displacement, max_distance_to_reference, metrics_pb, series_pb,
-                     shard_id, created_ms, at_fault, at_fault_collisions, stopped_ego,
-                     stopped_track, active_front, active_rear, active_lateral)
-                 SELECT * FROM (",
-            );
-            q.push_values(chunk, |mut row, (r, stored)| {
-                let m: &Metrics = &r.metrics;
-                let first = m.first_any_collision();
-                row.push_bind(scene)
-                    .push_bind(r.index as i64)
-                    .push_bind(r.terms.distance)
-                    .push_bind(r.terms.accidents as i64)
-                    .push_bind(r.cost)
-                    .push_bind(b(m.fails(Validator::CollisionFront)))
-                    .push_bind(b(m.fails(Validator::CollisionRear)))
-                    .push_bind(b(m.fails(Validator::CollisionSide)))
-                    .push_bind(b(m.fails(Validator::DistanceToReference)))
-                    .push_bind(b(m.fails(Validator::Displacement)))
-                    .push_bind(b(m.fails(Validator::PassiveEgo)))
-                    .push_bind(b(m.fails(Validator::AggressiveEgo)))
-                    .push_bind(b(m.aggressive_driving))
-                    .push_bind(m.intervention.map(|f| f.validator.as_str()))
-                    .push_bind(m.intervention.map(|f| f.frame as i64))
-                    .push_bind(first.map(|c| c.frame as i64))
-                    .push_bind(first.map(|c| c.track_id.0 as i64))
-                    .push_bind(m.driven_distance)
-                    .push_bind(m.driven_distance_before_intervention)
-                    .push_bind(m.max_displacement())
-                    .push_bind(m.max_distance_to_reference())
-                    .push_bind(stored.summary.as_slice())
-                    .push_bind(stored.series.as_deref())
-                    .push_bind(shard)
-                    .push_bind(now)
-                    .push_bind(b(m.at_fault()))
-                    .push_bind(m.at_fault_collisions() as i64);
-                for c in CollisionCategory::ALL {
-                    row.push_bind(b(m.has_category(c)));
-                }
-            });
-            q.push(") WHERE EXISTS (SELECT 1 FROM shards WHERE id = ")
-                .push_bind(shard)
-                .push(" AND status = 'leased' AND lease_owner = ")
-                .push_bind(owner.0.clone())
-                .push(" AND attempts = ")
-                .push_bind(i64::from(attempt))
-                .push(")");
-            q
-        })
-        .collect()
-}
-
 impl Store {
-    /// Stores every result of a shard reported by `worker` for its lease at `attempt` (its
-    /// heartbeat is recorded with the first rows). `span` is the shard's, from
-    /// [`Store::shard_span`]; `results` must cover its range exactly (the caller checks).
+    /// Stores the results of a shard reported by `worker` for its lease at `attempt` (its
+    /// heartbeat is recorded with them). `span` is the shard's, from [`Store::shard_span`];
+    /// `stored` is its results encoded ([`StoredShard::encode`], from columns checked against
+    /// its range and batch: the caller checks, off the runtime).
     /// Only the lease holder at the granted attempt stores anything: any other report is
     /// [`Completion::stale`] and changes nothing, and the shard, once done, keeps its last
     /// owner so that the holder's own second report reads as a duplicate, not as stale.
     ///
-    /// The rows go in as single guarded INSERT statements of at most [`ROWS_PER_STATEMENT`] rows, each
-    /// atomic on its own and one round trip to SQLite under the writer turn, so a poll waiting
-    /// for the write lock waits behind a fraction of a millisecond of inserts. Then one
-    /// transaction marks the shard `done`, recounts the scene's stored results and, when they
-    /// are all there, completes the scene (critical pick, augmentation job) and maybe the
-    /// batch. Nothing is lost or counted twice: rows are unique (`INSERT OR IGNORE`) and the
-    /// count is recounted, not incremented, so a shard half-stored before a crash is re-leased
-    /// (still open) and its second report fills in exactly the missing rows; a scene
-    /// completes exactly once (its status guards it). A shard cancelled or failed between two
-    /// statements keeps the rows already stored and counts as discarded.
+    /// One transaction: the shard's row goes in as a single guarded `INSERT` (inserting only
+    /// while the shard is still leased to `worker` at `attempt`), the shard turns `done`, the
+    /// scene's stored combinations are recounted and, when they are all there, the scene
+    /// completes (critical pick, augmentation job) and maybe the batch. Nothing is lost or
+    /// counted twice: a shard's row is unique and written with its completion, and the count
+    /// is recounted, not incremented; a scene completes exactly once (its status guards it).
     #[allow(clippy::too_many_arguments)]
     pub async fn complete_shard(
         &self,
@@ -207,34 +93,44 @@ impl Store {
         shard: ShardId,
         attempt: u32,
         span: ShardSpan,
-        results: Vec<CombinationResult>,
+        stored: StoredShard,
         work: Option<ShardWork>,
         now: i64,
     ) -> Result<Completion> {
-        // Encode on the blocking pool, outside the write lock: it is CPU work that must not
-        // stall the runtime that answers polls.
-        let keep_series = span.keep_series;
-        let encoded = tokio::task::spawn_blocking(move || encode_rows(results, keep_series))
-            .await
-            .map_err(|e| Error::Internal(format!("encoding results: {e}")))?;
+        let start = span.start;
         let scene = span.scene.0;
         let mut out = Completion::default();
-        for (i, mut insert) in insert_queries(scene, shard.0, worker, attempt, &encoded, now)
-            .into_iter()
-            .enumerate()
-        {
-            let mut c = self.write_statements_bulk().await?;
-            if i == 0 {
-                self.heartbeat(&mut c, worker, now).await?;
-            }
-            out.inserted += insert
-                .build()
-                .execute(&mut *c)
-                .await
-                .map_err(Error::db("inserting results"))?
-                .rows_affected();
+        let mut tx = self.write_bulk().await?;
+        self.heartbeat(&mut tx, worker, now).await?;
+        let inserted = sqlx::query(
+            "INSERT OR IGNORE INTO shard_results (shard_id, scene_id, combination_start,
+                 combinations, columns_pb, series_pb, verdicts, best_combination, best_cost,
+                 best_distance, best_accidents, created_ms)
+             SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12
+             WHERE EXISTS (SELECT 1 FROM shards WHERE id = ?1 AND status = 'leased'
+                 AND lease_owner = ?13 AND attempts = ?14)",
+        )
+        .bind(shard.0)
+        .bind(scene)
+        .bind(start as i64)
+        .bind(stored.combinations as i64)
+        .bind(&stored.columns_pb)
+        .bind(stored.series_pb.as_deref())
+        .bind(&stored.verdicts)
+        .bind(stored.best.combination as i64)
+        .bind(stored.best.cost)
+        .bind(stored.best.distance)
+        .bind(i64::from(stored.best.accidents))
+        .bind(now)
+        .bind(&worker.0)
+        .bind(i64::from(attempt))
+        .execute(&mut *tx)
+        .await
+        .map_err(Error::db("inserting results"))?
+        .rows_affected();
+        if inserted > 0 {
+            out.inserted = stored.combinations;
         }
-        let mut tx = self.write().await?;
         let n = |f: fn(&ShardWork) -> u64| work.as_ref().map(|w| f(w).min(i64::MAX as u64) as i64);
         let batch: Option<String> = sqlx::query_scalar(
             "UPDATE shards SET status = 'done', lease_deadline_ms = NULL, updated_ms = ?2,
@@ -280,7 +176,8 @@ impl Store {
         out.completed = true;
         let left: Option<i64> = sqlx::query_scalar(
             "UPDATE scenes SET done_combinations =
-                 (SELECT COUNT(*) FROM combination_results WHERE scene_id = ?1), updated_ms = ?2
+                 (SELECT COALESCE(SUM(combinations), 0) FROM shard_results WHERE scene_id = ?1),
+                 updated_ms = ?2
              WHERE id = ?1 AND status IN ('pending', 'running')
              RETURNING total_combinations - done_combinations",
         )
@@ -325,8 +222,8 @@ impl Store {
     }
 
     /// A scene's results with index in `start..`, at most `limit`, in index order, as the
-    /// wire messages GetSceneResults returns: the stored metrics are decoded by prost only
-    /// (no domain types), and with `omit_series` the series column is not even read.
+    /// wire messages GetSceneResults returns: built from the stored columns of the shards that
+    /// hold them (no domain types), and with `omit_series` the series column is not even read.
     pub async fn scene_results(
         &self,
         scene: SceneId,
@@ -335,44 +232,75 @@ impl Store {
         omit_series: bool,
     ) -> Result<Vec<pb::CombinationResult>> {
         let sql = if omit_series {
-            "SELECT combination, distance, accidents, cost, metrics_pb, NULL AS series_pb
-             FROM combination_results
-             WHERE scene_id = ? AND combination >= ? ORDER BY combination LIMIT ?"
+            "SELECT shard_id, combination_start, combinations, columns_pb, NULL AS series_pb
+             FROM shard_results
+             WHERE scene_id = ?1 AND combination_start + combinations > ?2
+             ORDER BY combination_start"
         } else {
-            "SELECT combination, distance, accidents, cost, metrics_pb, series_pb
-             FROM combination_results
-             WHERE scene_id = ? AND combination >= ? ORDER BY combination LIMIT ?"
+            "SELECT shard_id, combination_start, combinations, columns_pb, series_pb
+             FROM shard_results
+             WHERE scene_id = ?1 AND combination_start + combinations > ?2
+             ORDER BY combination_start"
         };
-        let rows = sqlx::query(sql)
-            .bind(scene.0)
-            .bind(start as i64)
-            .bind(limit as i64)
-            .fetch_all(&self.pool)
-            .await
-            .map_err(Error::db("reading results"))?;
-        rows.iter()
-            .map(|r| {
-                let r = Columns::of("combination_results", r);
-                let index: u64 = r.int("combination")?;
-                let summary: Option<&[u8]> = r.get("metrics_pb")?;
-                let series: Option<&[u8]> = r.get("series_pb")?;
-                let at = || format!("{scene}/{index}");
-                let summary = summary
-                    .ok_or_else(|| corrupt("combination_results", "metrics_pb", at(), "NULL"))?;
-                let metrics = decode_metrics(summary, series)
-                    .map_err(|e| corrupt("combination_results", "metrics_pb", at(), e))?;
-                Ok(pb::CombinationResult {
-                    index,
-                    terms: Some(pb::CostTerms {
-                        distance: r.get("distance")?,
-                        accidents: r.int("accidents")?,
-                    }),
-                    cost: r.get("cost")?,
-                    metrics: Some(metrics),
-                })
-            })
-            .collect()
+        let mut rows = sqlx::query(sql).bind(scene.0).bind(start as i64).fetch(&self.pool);
+        let mut out = Vec::new();
+        let limit = limit as usize;
+        while out.len() < limit {
+            use futures::TryStreamExt;
+            let Some(r) = rows
+                .try_next()
+                .await
+                .map_err(Error::db("reading results"))?
+            else {
+                break;
+            };
+            let r = Columns::of("shard_results", &r);
+            let shard: i64 = r.get("shard_id")?;
+            let first: u64 = r.int("combination_start")?;
+            let n: u64 = r.int("combinations")?;
+            let c = stored_columns(&r, shard)?;
+            let want = Expected {
+                range: first..first.saturating_add(n),
+                steps: c.steps,
+            };
+            let at = columns::check(&c, &want)
+                .map_err(|v| corrupt("shard_results", "columns_pb", shard, v))?;
+            let series: std::collections::HashMap<u64, &pb::Metrics> = c
+                .series
+                .iter()
+                .filter_map(|s| Some((s.index, s.series.as_ref()?)))
+                .collect();
+            let from = start.saturating_sub(first) as usize;
+            for k in from..n as usize {
+                if out.len() >= limit {
+                    break;
+                }
+                let index = first + k as u64;
+                out.push(columns::combination(
+                    &c,
+                    &at,
+                    first,
+                    k,
+                    series.get(&index).copied(),
+                ));
+            }
+        }
+        Ok(out)
     }
+}
+
+/// The columns of a `shard_results` row (`columns_pb` with `series_pb` merged in).
+fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
+    let columns: Option<&[u8]> = r.get("columns_pb")?;
+    let series: Option<&[u8]> = r.get("series_pb")?;
+    let columns = columns.ok_or_else(|| corrupt("shard_results", "columns_pb", shard, "NULL"))?;
+    let mut c = pb::ShardColumns::decode(columns)
+        .map_err(|e| corrupt("shard_results", "columns_pb", shard, e))?;
+    if let Some(s) = series {
+        c.merge(s)
+            .map_err(|e| corrupt("shard_results", "series_pb", shard, e))?;
+    }
+    Ok(c)
 }
 
 /// Records the critical pick of a scene whose results are complete, enqueues its augmentation
@@ -386,8 +314,9 @@ async fn complete_scene(
     now: i64,
 ) -> Result<Option<u64>> {
     let pick = sqlx::query(
-        "SELECT combination, cost, distance, accidents FROM combination_results
-         WHERE scene_id = ? ORDER BY cost ASC, combination ASC LIMIT 1",
+        "SELECT best_combination, best_cost, best_distance, best_accidents
+         FROM shard_results WHERE scene_id = ? ORDER BY best_cost ASC, best_combination ASC
+         LIMIT 1",
     )
     .bind(scene)
     .fetch_optional(&mut *c)
@@ -396,17 +325,17 @@ async fn complete_scene(
     let Some(pick) = pick else {
         return Ok(None);
     };
-    let pick = Columns::of("combination_results", &pick);
-    let combination: i64 = pick.get("combination")?;
+    let pick = Columns::of("shard_results", &pick);
+    let combination: i64 = pick.get("best_combination")?;
     sqlx::query(
         "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost, distance, accidents,
              created_ms) VALUES (?, ?, ?, ?, ?, ?)",
     )
     .bind(scene)
     .bind(combination)
-    .bind(pick.get::<f64>("cost")?)
-    .bind(pick.get::<f64>("distance")?)
-    .bind(pick.get::<i64>("accidents")?)
+    .bind(pick.get::<f64>("best_cost")?)
+    .bind(pick.get::<f64>("best_distance")?)
+    .bind(pick.get::<i64>("best_accidents")?)
     .bind(now)
     .execute(&mut *c)
     .await
@@ -426,17 +355,7 @@ async fn complete_scene(
     .await
     .map_err(Error::db("enqueueing an augmentation job"))?;
     if let Some(k) = keep_series {
-        sqlx::query(
-            "UPDATE combination_results SET series_pb = NULL
-             WHERE scene_id = ?1 AND series_pb IS NOT NULL AND combination NOT IN
-                 (SELECT combination FROM combination_results WHERE scene_id = ?1
-                  ORDER BY cost ASC, combination ASC LIMIT ?2)",
-        )
-        .bind(scene)
-        .bind(i64::from(k))
-        .execute(&mut *c)
-        .await
-        .map_err(Error::db("dropping per-frame series past the kept ones"))?;
+        drop_series_past(c, scene, k).await?;
     }
     sqlx::query(
         "UPDATE scenes SET status = ?3, updated_ms = ?2
@@ -449,4 +368,72 @@ async fn complete_scene(
     .await
     .map_err(Error::db("completing a scene"))?;
     Ok(Some(combination as u64))
+}
+
+/// Drops the per-frame series of a complete scene's combinations past its `k` most critical:
+/// each shard kept its own k most critical, so only a scene of several shards has any to
+/// drop, and only the shards holding series are read.
+async fn drop_series_past(c: &mut SqliteConnection, scene: i64, k: u32) -> Result<()> {
+    let rows = sqlx::query(
+        "SELECT shard_id, combination_start, combinations, columns_pb, series_pb
+         FROM shard_results WHERE scene_id = ? AND series_pb IS NOT NULL",
+    )
+    .bind(scene)
+    .fetch_all(&mut *c)
+    .await
+    .map_err(Error::db("reading kept per-frame series"))?;
+    if rows.len() < 2 {
+        return Ok(());
+    }
+    let mut shards = Vec::with_capacity(rows.len());
+    let mut costs = Vec::new();
+    for r in &rows {
+        let r = Columns::of("shard_results", r);
+        let shard: i64 = r.get("shard_id")?;
+        let first: u64 = r.int("combination_start")?;
+        let cols = stored_columns(&r, shard)?;
+        for s in &cols.series {
+            let cost = s
+                .index
+                .checked_sub(first)
+                .and_then(|k| cols.cost.get(k as usize))
+                .ok_or_else(|| {
+                    corrupt(
+                        "shard_results",
+                        "series_pb",
+                        shard,
+                        format!("series of combination {} outside the shard", s.index),
+                    )
+                })?;
+            costs.push((*cost, s.index));
+        }
+        shards.push((shard, cols.series));
+    }
+    costs.sort_by(|a, b| a.1.cmp(&b.1));
+    let order: Vec<f64> = costs.iter().map(|c| c.0).collect();
+    let keep: HashSet<u64> = most_critical(&order, k as usize)
+        .into_iter()
+        .map(|i| costs[i].1)
+        .collect();
+    for (shard, mut series) in shards {
+        let before = series.len();
+        series.retain(|s| keep.contains(&s.index));
+        if series.len() == before {
+            continue;
+        }
+        let blob = (!series.is_empty()).then(|| {
+            pb::ShardColumns {
+                series,
+                ..Default::default()
+            }
+            .encode_to_vec()
+        });
+        sqlx::query("UPDATE shard_results SET series_pb = ? WHERE shard_id = ?")
+            .bind(blob)
+            .bind(shard)
+            .execute(&mut *c)
+            .await
+            .map_err(Error::db("dropping per-frame series past the kept ones"))?;
+    }
+    Ok(())
 }

@@ -536,6 +536,11 @@ pub fn from_columns(
     v.into_result(out)
 }
 
+/// The intervention validator of combination `k` of checked columns, if any.
+pub fn intervention(c: &pb::ShardColumns, k: usize) -> Option<Validator> {
+    validator_from_pb(c.intervention[k])
+}
+
 /// The first collision of combination `k` (frame and other agent), for dashboards.
 pub fn first_collision(c: &pb::ShardColumns, at: &Offsets, k: usize) -> Option<(u32, u64)> {
     let e = c.events.as_ref()?;

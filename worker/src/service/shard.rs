@@ -23,6 +23,7 @@ use super::error::ShardError;
 use super::ids::{ShardId, WorkerId};
 use super::retry::{REPORT, unreachable};
 use super::task::{ShardKey, ShardTask, results_to_pb};
+use drfsearch_proto::convert::columns::SeriesKept;
 
 /// How a shard task ended (for the poll loop's bookkeeping and tests).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -86,6 +87,8 @@ pub async fn run_lease(
 /// What an unroll gives the report: every result, what the unroll did and how long it took.
 struct Unrolled {
     results: Vec<CombinationResult>,
+    /// Whose per-frame series the report carries (the lease's `keep_series`).
+    series: SeriesKept,
     profile: SearchProfile,
     seconds: f64,
 }
@@ -102,6 +105,7 @@ async fn execute(
     let started = Instant::now();
     let span = tracing::Span::current();
     let n = task.range.end.saturating_sub(task.range.start);
+    let series = task.series;
     let (results, profile) = tokio::task::spawn_blocking(move || {
         let _enter = span.enter();
         run_shard_watched(
@@ -137,6 +141,7 @@ async fn execute(
     );
     Ok(Unrolled {
         results,
+        series,
         profile,
         seconds: secs,
     })
@@ -162,7 +167,7 @@ async fn report(
 ) -> ShardEnd {
     let outcome = match &outcome {
         Ok(u) => pb::complete_shard_request::Outcome::Results(results_to_pb(
-            &u.results, &u.profile, u.seconds,
+            &u.results, u.series, &u.profile, u.seconds,
         )),
         Err(e) => {
             warn!(cause = %e, retryable = e.retryable(), "shard failed");

@@ -8,6 +8,7 @@ use std::ops::Range;
 use std::sync::Arc;
 
 use drfsearch_proto::convert::Violations;
+use drfsearch_proto::convert::columns::{SeriesKept, to_columns};
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::TrackId;
 use drfsearch_sim::drf::{BinaryPalette, DrfParams};
@@ -45,6 +46,8 @@ pub struct ShardTask {
     pub config: SearchConfig,
     pub policy: PolicyRef,
     pub range: Range<u64>,
+    /// Which combinations' per-frame series the report carries (the lease's `keep_series`).
+    pub series: SeriesKept,
 }
 
 fn lease_err(field: &str, reason: impl Into<String>) -> ShardError {
@@ -174,19 +177,22 @@ impl ShardTask {
                 sha256: l.policy_sha256.to_ascii_lowercase(),
             },
             range: l.combination_start..l.combination_end,
+            series: SeriesKept::from_keep(l.keep_series),
         })
     }
 }
 
-/// Encodes a shard's results for CompleteShard (with every per-frame series), with what its
-/// unroll did (`profile`) and its wall-clock `seconds`.
+/// Encodes a shard's results for CompleteShard as columns, with the per-frame series of the
+/// combinations `series` keeps, what its unroll did (`profile`) and its wall-clock `seconds`.
 pub fn results_to_pb(
     results: &[CombinationResult],
+    series: SeriesKept,
     profile: &SearchProfile,
     seconds: f64,
 ) -> pb::ShardResults {
     pb::ShardResults {
-        results: results.iter().map(pb::CombinationResult::from).collect(),
+        results: Vec::new(),
+        columns: Some(to_columns(results, series)),
         stats: Some(pb::UnrollStats {
             combination_steps: profile.unroll.instance_steps,
             worlds_stepped: profile.unroll.worlds_stepped,
