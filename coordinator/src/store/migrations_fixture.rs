@@ -272,3 +272,182 @@ async fn a_database_written_with_json_columns_reads_back_the_same_after_migratin
         full
     );
 }
+
+const SHARD_ROWS: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/fixtures/shard_rows.db"
+);
+
+/// The dashboard views and the per-combination columns dashboards read, which the columnar
+/// results keep as a view of the same name.
+const READ_BY_DASHBOARDS: [&str; 6] = [
+    "batch_summary",
+    "scene_critical_results",
+    "policy_metrics",
+    "cycle_results",
+    "critical_picks",
+    "scenes",
+];
+
+/// A database written with one row per combination (`tests/fixtures/shard_rows.db`, see the
+/// README beside it) reads back the same after its rows become shard rows: GetSceneResults
+/// with and without series (what exports and the trainer's pull read), the dashboards' views,
+/// and `combination_results` row for row (every column but the two blobs); its pending batch
+/// still leases, and its results then land in the new form.
+#[tokio::test]
+async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_migrating() {
+    use super::super::encoding::decode_metrics;
+
+    let dir = tempfile::tempdir().expect("temp folder");
+    let path = dir.path().join("old.db");
+    std::fs::copy(SHARD_ROWS, &path).expect("copying the fixture");
+    let before = SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(super::super::options(&path))
+        .await
+        .expect("opening the fixture");
+    // What the old code served: each row's two blobs merged.
+    let mut expected = Vec::new();
+    let scenes: Vec<i64> = sqlx::query_scalar("SELECT id FROM scenes ORDER BY id")
+        .fetch_all(&before)
+        .await
+        .expect("scenes");
+    for &scene in &scenes {
+        let rows = sqlx::query(
+            "SELECT combination, distance, accidents, cost, metrics_pb, series_pb
+             FROM combination_results WHERE scene_id = ? ORDER BY combination",
+        )
+        .bind(scene)
+        .fetch_all(&before)
+        .await
+        .expect("rows");
+        let result = |r: &sqlx::sqlite::SqliteRow, series: bool| pb::CombinationResult {
+            index: r.get::<i64, _>("combination") as u64,
+            terms: Some(pb::CostTerms {
+                distance: r.get("distance"),
+                accidents: r.get::<i64, _>("accidents") as u32,
+            }),
+            cost: r.get("cost"),
+            metrics: Some(
+                decode_metrics(
+                    r.get("metrics_pb"),
+                    if series { r.get("series_pb") } else { None },
+                )
+                .expect("old metrics decode"),
+            ),
+        };
+        let full: Vec<_> = rows.iter().map(|r| result(r, true)).collect();
+        let slim: Vec<_> = rows.iter().map(|r| result(r, false)).collect();
+        expected.push((SceneId(scene), full, slim));
+    }
+    let per_combination: Vec<String> = columns(&before, "combination_results")
+        .await
+        .into_iter()
+        .filter(|c| c != "metrics_pb" && c != "series_pb")
+        .collect();
+    let old_rows = dump(&before, "combination_results", &per_combination).await;
+    let mut views = Vec::new();
+    for name in READ_BY_DASHBOARDS {
+        let cols = columns(&before, name).await;
+        views.push((name, dump(&before, name, &cols).await, cols));
+    }
+    let kept_series: i64 =
+        sqlx::query_scalar("SELECT COUNT(*) FROM combination_results WHERE series_pb IS NOT NULL")
+            .fetch_one(&before)
+            .await
+            .expect("kept series");
+    before.close().await;
+    assert!(old_rows.len() >= 16, "the fixture has results");
+    assert!(
+        expected.iter().any(|(_, full, _)| full.is_empty()),
+        "the fixture has a pending scene"
+    );
+
+    let store = Store::open(&path).await.expect("migrating the fixture");
+    for (scene, full, slim) in &expected {
+        let got = store.scene_results(*scene, 0, 4096, false).await.expect("results");
+        assert_eq!(&got, full, "scene {scene} with series");
+        let got = store.scene_results(*scene, 0, 4096, true).await.expect("results");
+        assert_eq!(&got, slim, "scene {scene} without series");
+        // The view's numbers are the stored doubles, bit for bit.
+        let costs: Vec<(f64, f64)> = sqlx::query_as(
+            "SELECT cost, distance FROM combination_results WHERE scene_id = ?
+             ORDER BY combination",
+        )
+        .bind(scene.0)
+        .fetch_all(store.pool())
+        .await
+        .expect("costs");
+        let want: Vec<(u64, u64)> = full
+            .iter()
+            .map(|r| (r.cost.to_bits(), r.terms.unwrap_or_default().distance.to_bits()))
+            .collect();
+        let got: Vec<(u64, u64)> = costs.iter().map(|(c, d)| (c.to_bits(), d.to_bits())).collect();
+        assert_eq!(got, want, "scene {scene}: costs through the view");
+        if full.len() > 2 {
+            let page = store.scene_results(*scene, 1, 2, false).await.expect("a page");
+            assert_eq!(page, full[1..3], "scene {scene} from combination 1, two");
+        }
+    }
+    assert_eq!(
+        dump(store.pool(), "combination_results", &per_combination).await,
+        old_rows,
+        "combination_results, row for row"
+    );
+    for (name, rows, cols) in &views {
+        assert_eq!(&dump(store.pool(), name, cols).await, rows, "{name}");
+    }
+    let shard_rows: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shard_results")
+        .fetch_one(store.pool())
+        .await
+        .expect("shard rows");
+    let done_shards: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards WHERE status = 'done'")
+        .fetch_one(store.pool())
+        .await
+        .expect("done shards");
+    assert_eq!(shard_rows, done_shards, "one row per done shard");
+    let series: i64 = sqlx::query_scalar(
+        "SELECT COALESCE(SUM(length(series_pb) > 0), 0) FROM shard_results",
+    )
+    .fetch_one(store.pool())
+    .await
+    .expect("series");
+    assert!(series > 0 && kept_series > 0, "series kept where they were");
+
+    // The pending batch leases and completes in the new form; its scenes complete.
+    let worker = store
+        .register_worker(Role::Search, 4, "fixture", 1, "", 1)
+        .await
+        .expect("worker");
+    let leases = store
+        .lease_shards(&worker, 64, 2, 60_000)
+        .await
+        .expect("leases");
+    assert!(!leases.is_empty(), "the fixture has pending shards");
+    for l in &leases {
+        let span = store.shard_span(l.shard).await.expect("span");
+        let results = super::super::corruption_tests::results(l);
+        let stored = super::super::encoding::StoredShard::from_results(
+            &results,
+            l.start,
+            drfsearch_proto::convert::columns::SeriesKept::from_keep(span.keep_series),
+        )
+        .expect("a shard");
+        let done = store
+            .complete_shard(&worker, l.shard, l.attempt, span, stored, None, 3)
+            .await
+            .expect("complete");
+        assert_eq!(done.inserted, l.end - l.start, "{done:?}");
+        let (scene, critical) = done.scene_completed.expect("the scene completes");
+        assert_eq!(scene, l.scene);
+        assert_eq!(critical, l.start, "the lowest cost of the helper's results");
+    }
+    store.close().await;
+    // Reopening converts nothing more.
+    let again = Store::open(&path).await.expect("reopening");
+    let (scene, full, _) = &expected[0];
+    assert_eq!(
+        &again.scene_results(*scene, 0, 4096, false).await.expect("results"),
+        full
+    );
+}
