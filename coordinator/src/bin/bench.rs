@@ -3,7 +3,11 @@
 //! combination results persisted per second and the PollWork latency percentiles.
 //!
 //! `coordinator-bench [scenes=16] [agents=10] [shard_size=256] [workers=8] [watchers=0]
-//! [submitters=0]`
+//! [submitters=0] [keep_series=0]`
+//!
+//! The fake workers send what a worker sends: each shard's results as `ShardColumns`, with the
+//! per-frame series of every combination, or of the `keep_series` most critical of each shard
+//! when it is set (the batch's `keep_series`; 0: all).
 //!
 //! The load check: `watchers` WatchBatch streams follow the batch from its submit to its end
 //! and `submitters` clients each submit [`BATCHES_PER_SUBMITTER`] small batches while it runs
@@ -17,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use drfsearch_coordinator::store::policies::sha256_hex;
 use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, serve};
+use drfsearch_proto::convert::columns::{SeriesKept, pb_to_columns};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
@@ -114,6 +119,48 @@ fn template(steps: u32) -> pb::CombinationResult {
     }
 }
 
+/// A lease's results as a worker sends them: columns, with the series of the lease's
+/// `keep_series` only. Every result is the template with a distinct distance (its index's)
+/// and the cost its terms give under the batch's default weights (the coordinator checks it).
+/// The first shard of each size is encoded in full; later ones patch a copy of it (a real
+/// worker's encoding runs on its own cores, not beside the coordinator's).
+fn shard_columns(
+    tpl: &pb::CombinationResult,
+    lease: &pb::ShardLease,
+    made: &mut Option<(u64, pb::ShardColumns)>,
+) -> Result<pb::ShardColumns, Box<dyn std::error::Error + Send + Sync>> {
+    let (start, end) = (lease.combination_start, lease.combination_end);
+    let terms = tpl.terms.unwrap_or_default();
+    let distance = |j: u64| terms.distance + j as f64 * 1e-3;
+    if let Some((first, c)) = made.as_ref().filter(|(_, c)| c.cost.len() as u64 == end - start) {
+        let mut c = c.clone();
+        for (k, j) in (start..end).enumerate() {
+            c.distance[k] = distance(j);
+            c.cost[k] = c.distance[k] - f64::from(terms.accidents);
+        }
+        for s in &mut c.series {
+            s.index = s.index - first + start;
+        }
+        return Ok(c);
+    }
+    let results: Vec<pb::CombinationResult> = (start..end)
+        .map(|j| {
+            let mut r = tpl.clone();
+            r.index = j;
+            r.terms = Some(pb::CostTerms {
+                distance: distance(j),
+                accidents: terms.accidents,
+            });
+            r.cost = distance(j) - f64::from(terms.accidents);
+            r
+        })
+        .collect();
+    let c = pb_to_columns(&results, SeriesKept::from_keep(lease.keep_series))
+        .map_err(|v| v.to_string())?;
+    *made = Some((start, c.clone()));
+    Ok(c)
+}
+
 /// What one fake worker saw.
 #[derive(Default)]
 struct Seen {
@@ -152,6 +199,7 @@ async fn fake_worker(
         .into_inner();
     let (id, secret) = (registered.worker_id, registered.worker_secret);
     let mut seen = Seen::default();
+    let mut made = None;
     loop {
         let t = Instant::now();
         let r = work
@@ -179,19 +227,7 @@ async fn fake_worker(
         } else {
             seen.leased.push(took);
         }
-        let results = (lease.combination_start..lease.combination_end)
-            .map(|j| {
-                let mut r = (*tpl).clone();
-                r.index = j;
-                // Distinct costs, each the one its terms give (the coordinator checks it)
-                // under the batch's default weights.
-                if let Some(t) = &mut r.terms {
-                    t.distance += j as f64 * 1e-3;
-                    r.cost = t.distance - f64::from(t.accidents);
-                }
-                r
-            })
-            .collect();
+        let columns = shard_columns(&tpl, &lease, &mut made)?;
         work.complete_shard(pb::CompleteShardRequest {
             worker_id: id.clone(),
             worker_secret: secret.clone(),
@@ -199,7 +235,7 @@ async fn fake_worker(
             attempt: lease.attempt,
             outcome: Some(pb::complete_shard_request::Outcome::Results(
                 pb::ShardResults {
-                    results,
+                    columns: Some(columns),
                     ..Default::default()
                 },
             )),
@@ -323,6 +359,7 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let workers = arg(4, 8) as usize;
     let watchers = arg(5, 0) as usize;
     let submitters = arg(6, 0) as usize;
+    let keep_series = arg(7, 0) as u32;
     let steps = 40;
     let dir = std::env::temp_dir().join(format!("drfsearch-bench-{}", uuid::Uuid::new_v4()));
     std::fs::create_dir_all(&dir)?;
@@ -364,6 +401,7 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
                 settings: Some(pb::SearchSettings {
                     agents,
                     steps,
+                    keep_series: (keep_series > 0).then_some(keep_series),
                     ..Default::default()
                 }),
                 policy_version: "bench".into(),
@@ -416,14 +454,20 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     })?;
     let (total, submit_s, wall, mut all, mut firsts, (cpu, events, submits)) = report;
     let stored: i64 = server_rt.block_on(
-        sqlx::query_scalar("SELECT COUNT(*) FROM combination_results").fetch_one(c.store.pool()),
+        sqlx::query_scalar("SELECT COALESCE(SUM(combinations), 0) FROM shard_results")
+            .fetch_one(c.store.pool()),
     )?;
     all.leased.sort();
     all.empty.sort();
     firsts.sort();
     println!(
         "scenes {scenes}, M {agents} ({total} combinations), shard size {shard_size}, {workers} \
-         workers (one connection each; coordinator on its own runtime)"
+         workers (one connection each; coordinator on its own runtime), series kept: {}",
+        if keep_series == 0 {
+            "all".to_string()
+        } else {
+            format!("{keep_series} per scene")
+        }
     );
     println!("submit: {submit_s:.3} s");
     if watchers + submitters > 0 {
@@ -441,8 +485,10 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         100.0 * cpu / wall
     );
     println!(
-        "results persisted: {stored} in {wall:.2} s = {:.0} results/s",
-        stored as f64 / wall
+        "results persisted: {stored} in {wall:.2} s = {:.0} results/s; coordinator CPU per \
+         result {:.2} us",
+        stored as f64 / wall,
+        cpu * 1e6 / stored.max(1) as f64
     );
     println!(
         "first poll of each worker (connection set-up): max {:.2} ms",
