@@ -132,7 +132,10 @@ fn shard_columns(
     let (start, end) = (lease.combination_start, lease.combination_end);
     let terms = tpl.terms.unwrap_or_default();
     let distance = |j: u64| terms.distance + j as f64 * 1e-3;
-    if let Some((first, c)) = made.as_ref().filter(|(_, c)| c.cost.len() as u64 == end - start) {
+    if let Some((first, c)) = made
+        .as_ref()
+        .filter(|(_, c)| c.cost.len() as u64 == end - start)
+    {
         let mut c = c.clone();
         for (k, j) in (start..end).enumerate() {
             c.distance[k] = distance(j);

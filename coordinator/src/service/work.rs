@@ -7,10 +7,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use drfsearch_proto::convert::Violations;
+use drfsearch_proto::convert::columns::{self, Expected, SeriesKept, to_columns};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_server::WorkService;
 use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
-use drfsearch_proto::convert::columns::{self, Expected, SeriesKept, to_columns};
 use drfsearch_sim::search::{CombinationResult, CostTerms, CostWeights};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -23,9 +23,9 @@ use crate::error::{Error, Result};
 use crate::identity::new_secret;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
+use crate::store::encoding::StoredShard;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
 use crate::store::policies::{RoundHolder, RoundPublish};
-use crate::store::encoding::StoredShard;
 use crate::store::results::ShardWork;
 use crate::store::rounds::Arm;
 use crate::store::workers::Role as WorkerRole;
@@ -511,7 +511,8 @@ pub(crate) fn encode_results(
         range: start..end,
         steps: checks.steps,
     };
-    let at = columns::check(&columns, &want).map_err(|v| Error::from(v.under("results.columns")))?;
+    let at =
+        columns::check(&columns, &want).map_err(|v| Error::from(v.under("results.columns")))?;
     let mut v = Violations::default();
     checks.check_columns(&columns, &mut v);
     if !v.is_empty() {

@@ -20,13 +20,13 @@ use crate::config::Config;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::settings::BatchSettings;
 use crate::store::Store;
-use crate::store::encoding::StoredShard;
-use drfsearch_proto::convert::columns::SeriesKept;
 use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene, ShardSizing};
+use crate::store::encoding::StoredShard;
 use crate::store::leases::{ActiveShard, Lease, LeaseClock};
 use crate::store::policies::{RoundHolder, sha256_hex};
 use crate::store::rounds::{JobOutcome, RoundTrigger};
 use crate::store::workers::Role;
+use drfsearch_proto::convert::columns::SeriesKept;
 
 /// Columns only SQL reads (filters, joins, ordering, dashboards' views), and keys that rows are
 /// found by (a wrong value orphans the row: NotFound, or nothing to join): a wrong type there

@@ -165,7 +165,12 @@ impl StoredShard {
     /// Encodes checked columns of the shard starting at `start` (`at` from
     /// `columns::check`), keeping the series of the combinations `kept` asks for among those
     /// sent. `None` for a shard without combinations.
-    pub fn encode(mut c: pb::ShardColumns, at: &Offsets, start: u64, kept: SeriesKept) -> Option<Self> {
+    pub fn encode(
+        mut c: pb::ShardColumns,
+        at: &Offsets,
+        start: u64,
+        kept: SeriesKept,
+    ) -> Option<Self> {
         let n = c.cost.len();
         let best = best_of(&c, start)?;
         if let SeriesKept::MostCritical(k) = kept {

@@ -398,7 +398,14 @@ fn shard_from_rows(
     end: u64,
     rows: &[sqlx::sqlite::SqliteRow],
 ) -> Result<Option<StoredShard>> {
-    let bad = |why: String| corrupt("combination_results", "combination", format!("shard {shard}"), why);
+    let bad = |why: String| {
+        corrupt(
+            "combination_results",
+            "combination",
+            format!("shard {shard}"),
+            why,
+        )
+    };
     if rows.len() as u64 != end.saturating_sub(start) {
         return Err(bad(format!(
             "{} rows for the done shard's {} combinations {start}..{end}",
@@ -417,7 +424,8 @@ fn shard_from_rows(
         }
         let at = || format!("{shard}/{index}");
         let summary: Option<&[u8]> = r.get("metrics_pb")?;
-        let summary = summary.ok_or_else(|| corrupt("combination_results", "metrics_pb", at(), "NULL"))?;
+        let summary =
+            summary.ok_or_else(|| corrupt("combination_results", "metrics_pb", at(), "NULL"))?;
         let kept: Option<&[u8]> = r.get("series_pb")?;
         let metrics = pb::Metrics::decode(summary)
             .map_err(|e| corrupt("combination_results", "metrics_pb", at(), e))?;

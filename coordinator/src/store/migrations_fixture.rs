@@ -273,10 +273,7 @@ async fn a_database_written_with_json_columns_reads_back_the_same_after_migratin
     );
 }
 
-const SHARD_ROWS: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/tests/fixtures/shard_rows.db"
-);
+const SHARD_ROWS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/shard_rows.db");
 
 /// The dashboard views and the per-combination columns dashboards read, which the columnar
 /// results keep as a view of the same name.
@@ -365,9 +362,15 @@ async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_
 
     let store = Store::open(&path).await.expect("migrating the fixture");
     for (scene, full, slim) in &expected {
-        let got = store.scene_results(*scene, 0, 4096, false).await.expect("results");
+        let got = store
+            .scene_results(*scene, 0, 4096, false)
+            .await
+            .expect("results");
         assert_eq!(&got, full, "scene {scene} with series");
-        let got = store.scene_results(*scene, 0, 4096, true).await.expect("results");
+        let got = store
+            .scene_results(*scene, 0, 4096, true)
+            .await
+            .expect("results");
         assert_eq!(&got, slim, "scene {scene} without series");
         // The view's numbers are the stored doubles, bit for bit.
         let costs: Vec<(f64, f64)> = sqlx::query_as(
@@ -380,12 +383,23 @@ async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_
         .expect("costs");
         let want: Vec<(u64, u64)> = full
             .iter()
-            .map(|r| (r.cost.to_bits(), r.terms.unwrap_or_default().distance.to_bits()))
+            .map(|r| {
+                (
+                    r.cost.to_bits(),
+                    r.terms.unwrap_or_default().distance.to_bits(),
+                )
+            })
             .collect();
-        let got: Vec<(u64, u64)> = costs.iter().map(|(c, d)| (c.to_bits(), d.to_bits())).collect();
+        let got: Vec<(u64, u64)> = costs
+            .iter()
+            .map(|(c, d)| (c.to_bits(), d.to_bits()))
+            .collect();
         assert_eq!(got, want, "scene {scene}: costs through the view");
         if full.len() > 2 {
-            let page = store.scene_results(*scene, 1, 2, false).await.expect("a page");
+            let page = store
+                .scene_results(*scene, 1, 2, false)
+                .await
+                .expect("a page");
             assert_eq!(page, full[1..3], "scene {scene} from combination 1, two");
         }
     }
@@ -406,12 +420,11 @@ async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_
         .await
         .expect("done shards");
     assert_eq!(shard_rows, done_shards, "one row per done shard");
-    let series: i64 = sqlx::query_scalar(
-        "SELECT COALESCE(SUM(length(series_pb) > 0), 0) FROM shard_results",
-    )
-    .fetch_one(store.pool())
-    .await
-    .expect("series");
+    let series: i64 =
+        sqlx::query_scalar("SELECT COALESCE(SUM(length(series_pb) > 0), 0) FROM shard_results")
+            .fetch_one(store.pool())
+            .await
+            .expect("series");
     assert!(series > 0 && kept_series > 0, "series kept where they were");
 
     // The pending batch leases and completes in the new form; its scenes complete.
@@ -447,7 +460,10 @@ async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_
     let again = Store::open(&path).await.expect("reopening");
     let (scene, full, _) = &expected[0];
     assert_eq!(
-        &again.scene_results(*scene, 0, 4096, false).await.expect("results"),
+        &again
+            .scene_results(*scene, 0, 4096, false)
+            .await
+            .expect("results"),
         full
     );
 }

@@ -242,7 +242,10 @@ impl Store {
              WHERE scene_id = ?1 AND combination_start + combinations > ?2
              ORDER BY combination_start"
         };
-        let mut rows = sqlx::query(sql).bind(scene.0).bind(start as i64).fetch(&self.pool);
+        let mut rows = sqlx::query(sql)
+            .bind(scene.0)
+            .bind(start as i64)
+            .fetch(&self.pool);
         let mut out = Vec::new();
         let limit = limit as usize;
         while out.len() < limit {
