@@ -41,7 +41,7 @@ pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 pub const SHARD_RESULTS: i64 = 20261224400000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 13] = [
+const MIGRATIONS: [(i64, &str, &str); 14] = [
     (
         20261201000000,
         "initial",
@@ -96,6 +96,11 @@ const MIGRATIONS: [(i64, &str, &str); 13] = [
         20261224100000,
         "shard_work",
         include_str!("../../../migrations/20261224100000_shard_work.sql"),
+    ),
+    (
+        20261224300000,
+        "client_quota",
+        include_str!("../../../migrations/20261224300000_client_quota.sql"),
     ),
     (
         SHARD_RESULTS,

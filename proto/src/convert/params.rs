@@ -8,7 +8,7 @@
 //! exception: [`window_config`], which a client cutting inline windows must resolve exactly as
 //! the coordinator does.
 
-use drfsearch_sim::drf::{DesiredSpeed, DrfParams};
+use drfsearch_sim::drf::{BinaryPalette, DesiredSpeed, DrfParams};
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::search::CostWeights;
@@ -113,6 +113,30 @@ impl TryFrom<&pb::DrfParams> for DrfParams {
     }
 }
 
+/// The binary palette a lease or a training job carries as two behaviours, `cautious` for a
+/// clear combination bit and `aggressive` for a set one, each decoded as [`DrfParams`] are
+/// (paths `cautious.*` and `aggressive.*`; a missing one is a violation: leases and jobs state
+/// both). Workers and trainers read their palette through this one function.
+pub fn binary_palette(
+    cautious: Option<&pb::DrfParams>,
+    aggressive: Option<&pb::DrfParams>,
+) -> Result<BinaryPalette, Violations> {
+    let mut v = Violations::default();
+    let mut side = |wire: Option<&pb::DrfParams>, field: &str| match wire {
+        None => {
+            v.push(field, "required");
+            DrfParams::default()
+        }
+        Some(w) => DrfParams::try_from(w).unwrap_or_else(|e| {
+            v.extend_under(field, e);
+            DrfParams::default()
+        }),
+    };
+    let clear = side(cautious, "cautious");
+    let set = side(aggressive, "aggressive");
+    v.into_result(BinaryPalette { clear, set })
+}
+
 impl From<&CostWeights> for pb::CostWeights {
     fn from(w: &CostWeights) -> Self {
         pb::CostWeights {
@@ -201,6 +225,26 @@ pub fn window_config(settings: Option<&pb::SearchSettings>) -> ScenarioConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_palette_decodes_each_side_and_names_the_missing_or_bad_one() {
+        let (c, a) = (
+            pb::DrfParams::from(&DrfParams::cautious()),
+            pb::DrfParams::from(&DrfParams::aggressive()),
+        );
+        let p = binary_palette(Some(&c), Some(&a)).expect("both sides");
+        assert_eq!(
+            (p.clear, p.set),
+            (DrfParams::cautious(), DrfParams::aggressive())
+        );
+        let bad = pb::DrfParams {
+            risk_threshold: Some(f64::NAN),
+            ..a.clone()
+        };
+        let e = binary_palette(None, Some(&bad)).expect_err("one missing, one bad");
+        let fields: Vec<&str> = e.0.iter().map(|f| f.field.as_str()).collect();
+        assert_eq!(fields, ["cautious", "aggressive.risk_threshold"], "{e}");
+    }
 
     #[test]
     fn params_round_trip_through_a_lease() {
