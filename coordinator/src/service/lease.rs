@@ -30,6 +30,8 @@ pub struct LeaseTemplate {
     pub metrics: pb::MetricsConfig,
     pub policy_version: String,
     pub policy_sha256: String,
+    /// The batch's `keep_series` (`None`: every combination's series).
+    pub keep_series: Option<u32>,
 }
 
 pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>> {
@@ -76,6 +78,7 @@ pub(crate) fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTem
         metrics: settings.metrics.ok_or_else(|| missing("metrics"))?,
         policy_version: p.policy_version,
         policy_sha256: p.weights_sha256,
+        keep_series: settings.keep_series,
     };
     Ok(LeaseTemplate {
         batch_id: batch,
@@ -134,6 +137,7 @@ fn scene_lease(
         policy_sha256: t.policy_sha256.clone(),
         combination_start: range.start,
         combination_end: range.end,
+        keep_series: t.keep_series,
     }
 }
 
