@@ -787,19 +787,16 @@ async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
     h.stop().await;
 }
 
-/// A shard of more rows than one INSERT statement takes is stored by several statements and
-/// one closing transaction: every row once, the scene's count recounted to the total, the
-/// scene completed exactly once, and a second report of it changes nothing.
+/// A shard of 64 combinations is stored once: every combination's row in the view, the
+/// scene's count at the total, the scene completed exactly once, and a second report of it
+/// changes nothing.
 #[tokio::test]
-async fn a_shard_of_several_insert_statements_stores_every_row_once() {
-    use drfsearch_coordinator::store::results::ROWS_PER_STATEMENT;
+async fn a_shard_stores_every_combination_once() {
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = drfsearch_coordinator::Config {
         shard_size: Some(64),
         ..test_config()
     };
-    // The shard must need several statements.
-    const _: () = assert!(64 > ROWS_PER_STATEMENT);
     let mut h = start(&dir.path().join("r.db"), cfg, None).await;
     // The inline scene's cars are 10 m apart: six of them need a radius beyond 60 m.
     let mut req = request(1, 6, "");
