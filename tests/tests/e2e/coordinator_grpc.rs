@@ -787,19 +787,17 @@ async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
     h.stop().await;
 }
 
-/// A shard of more rows than one INSERT statement takes is stored by several statements and
-/// one closing transaction: every row once, the scene's count recounted to the total, the
-/// scene completed exactly once, and a second report of it changes nothing.
+/// A shard of 64 combinations is stored as one `shard_results` row that the
+/// `combination_results` view shows as 64: every combination once, the scene's count
+/// recounted to the total, the scene completed exactly once, and a second report of it
+/// changes nothing.
 #[tokio::test]
-async fn a_shard_of_several_insert_statements_stores_every_row_once() {
-    use drfsearch_coordinator::store::results::ROWS_PER_STATEMENT;
+async fn a_shard_is_one_row_that_the_view_shows_once_per_combination() {
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = drfsearch_coordinator::Config {
         shard_size: Some(64),
         ..test_config()
     };
-    // The shard must need several statements.
-    const _: () = assert!(64 > ROWS_PER_STATEMENT);
     let mut h = start(&dir.path().join("r.db"), cfg, None).await;
     // The inline scene's cars are 10 m apart: six of them need a radius beyond 60 m.
     let mut req = request(1, 6, "");
@@ -819,6 +817,7 @@ async fn a_shard_of_several_insert_statements_stores_every_row_once() {
     assert_eq!((l.combination_start, l.combination_end), (0, 64));
     let r = complete(&mut h.work, &w, l).await;
     assert!(!r.duplicate && !r.discarded);
+    assert_eq!(h.count("shard_results").await, 1);
     assert_eq!(h.count("combination_results").await, 64);
     let (status, done): (String, i64) =
         sqlx::query_as("SELECT status, done_combinations FROM scenes")
@@ -828,6 +827,7 @@ async fn a_shard_of_several_insert_statements_stores_every_row_once() {
     assert_eq!((status.as_str(), done), ("complete", 64));
     let again = complete(&mut h.work, &w, l).await;
     assert!(again.duplicate, "a second report changes nothing");
+    assert_eq!(h.count("shard_results").await, 1);
     assert_eq!(h.count("combination_results").await, 64);
     assert_eq!(h.count("critical_picks").await, 1);
     assert_eq!(h.count("augmentation_jobs").await, 1);
