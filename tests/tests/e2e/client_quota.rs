@@ -58,7 +58,10 @@ async fn finish_all(s: &Server) {
     }
 }
 
-async fn status(search: &mut SearchServiceClient<drfsearch_proto::client::Channel>, id: &str) -> i32 {
+async fn status(
+    search: &mut SearchServiceClient<drfsearch_proto::client::Channel>,
+    id: &str,
+) -> i32 {
     search
         .get_batch(pb::GetBatchRequest {
             batch_id: id.into(),
@@ -117,7 +120,11 @@ async fn a_clients_unfinished_combinations_are_capped_until_its_batches_end() {
         "--max-client-pending-combinations",
         "DRFSEARCH_MAX_CLIENT_PENDING_COMBINATIONS",
     ] {
-        assert!(e.message().contains(part), "{part:?} not in {}", e.message());
+        assert!(
+            e.message().contains(part),
+            "{part:?} not in {}",
+            e.message()
+        );
     }
     let batches = |s: &Server| {
         let pool = s.coordinator.store.pool().clone();
@@ -138,9 +145,7 @@ async fn a_clients_unfinished_combinations_are_capped_until_its_batches_end() {
     assert!(again.deduplicated);
     assert_eq!(again.batch_id, first.batch_id);
     // Another client's quota is its own.
-    bob.submit_batch(request(4, 2, ""))
-        .await
-        .expect("bob's 16");
+    bob.submit_batch(request(4, 2, "")).await.expect("bob's 16");
     // A cancelled batch frees its share at once.
     alice
         .cancel_batch(pb::CancelBatchRequest {

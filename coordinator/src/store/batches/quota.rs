@@ -10,8 +10,8 @@
 
 use sqlx::SqliteConnection;
 
-use super::insert::NewBatch;
 use super::InsertedBatch;
+use super::insert::NewBatch;
 use crate::error::{Error, Result};
 use crate::ids::ClientKey;
 use crate::store::Store;
