@@ -921,11 +921,21 @@ async fn keep_series_stores_the_series_of_the_most_critical_combinations_only() 
             assert_eq!(s, &expected, "k = {k}, combination {}", a.index);
         }
     }
-    let stored: i64 =
-        sqlx::query_scalar("SELECT COUNT(*) FROM combination_results WHERE series_pb IS NOT NULL")
-            .fetch_one(h.coordinator.store.pool())
-            .await
-            .expect("count");
+    // Each shard's kept series are its row's `series_pb` (ShardColumns with only `series`).
+    let rows: Vec<Option<Vec<u8>>> = sqlx::query_scalar("SELECT series_pb FROM shard_results")
+        .fetch_all(h.coordinator.store.pool())
+        .await
+        .expect("series");
+    let stored: usize = rows
+        .iter()
+        .flatten()
+        .map(|b| {
+            <pb::ShardColumns as prost::Message>::decode(b.as_slice())
+                .expect("ShardColumns")
+                .series
+                .len()
+        })
+        .sum();
     assert_eq!(
         stored,
         16 + 1 + 3 + 4,
