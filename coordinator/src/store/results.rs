@@ -412,7 +412,7 @@ async fn drop_series_past(c: &mut SqliteConnection, scene: i64, k: u32) -> Resul
         }
         shards.push((shard, cols.series));
     }
-    costs.sort_by(|a, b| a.1.cmp(&b.1));
+    costs.sort_by_key(|c| c.1);
     let order: Vec<f64> = costs.iter().map(|c| c.0).collect();
     let keep: HashSet<u64> = most_critical(&order, k as usize)
         .into_iter()
