@@ -52,6 +52,34 @@ pub struct StoredShard {
     pub best: Best,
 }
 
+impl StoredShard {
+    /// Binds the shard's `shard_results` row, in the table's column order (`shard_id`,
+    /// `scene_id`, `combination_start`, `combinations`, `columns_pb`, `series_pb`, `verdicts`,
+    /// the four `best_*`, `created_ms`), to the next twelve parameters of `q`: the one place
+    /// that maps a shard onto its row, for the report's guarded insert and the migration's.
+    pub(crate) fn bind_row<'q>(
+        &'q self,
+        q: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
+        shard: i64,
+        scene: i64,
+        start: u64,
+        created_ms: i64,
+    ) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+        q.bind(shard)
+            .bind(scene)
+            .bind(start as i64)
+            .bind(self.combinations as i64)
+            .bind(&self.columns_pb)
+            .bind(self.series_pb.as_deref())
+            .bind(&self.verdicts)
+            .bind(self.best.combination as i64)
+            .bind(self.best.cost)
+            .bind(self.best.distance)
+            .bind(i64::from(self.best.accidents))
+            .bind(created_ms)
+    }
+}
+
 /// One combination's cost terms and verdicts, as the `verdicts` JSON holds them (an array, in
 /// this field order; `migrations/README.md` documents it). `at_fault` is `None` for results
 /// stored before the at-fault classification existed.

@@ -359,27 +359,17 @@ pub async fn convert_combination_rows(pool: &SqlitePool) -> Result<()> {
                 .filter_map(|r| Columns::of("combination_results", r).get("created_ms").ok())
                 .min()
                 .unwrap_or(0);
-            sqlx::query(
+            let insert = sqlx::query(
                 "INSERT INTO shard_results (shard_id, scene_id, combination_start, combinations,
                      columns_pb, series_pb, verdicts, best_combination, best_cost,
                      best_distance, best_accidents, created_ms)
                  VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            )
-            .bind(shard)
-            .bind(scene)
-            .bind(start as i64)
-            .bind(stored.combinations as i64)
-            .bind(&stored.columns_pb)
-            .bind(stored.series_pb.as_deref())
-            .bind(&stored.verdicts)
-            .bind(stored.best.combination as i64)
-            .bind(stored.best.cost)
-            .bind(stored.best.distance)
-            .bind(i64::from(stored.best.accidents))
-            .bind(created)
-            .execute(&mut *tx)
-            .await
-            .map_err(Error::db("converting a shard's results"))?;
+            );
+            stored
+                .bind_row(insert, shard, scene, start, created)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db("converting a shard's results"))?;
             converted += 1;
         }
         tx.commit()

@@ -102,32 +102,27 @@ impl Store {
         let mut out = Completion::default();
         let mut tx = self.write_bulk().await?;
         self.heartbeat(&mut tx, worker, now).await?;
-        let inserted = sqlx::query(
-            "INSERT OR IGNORE INTO shard_results (shard_id, scene_id, combination_start,
-                 combinations, columns_pb, series_pb, verdicts, best_combination, best_cost,
-                 best_distance, best_accidents, created_ms)
-             SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12
-             WHERE EXISTS (SELECT 1 FROM shards WHERE id = ?1 AND status = 'leased'
-                 AND lease_owner = ?13 AND attempts = ?14)",
-        )
-        .bind(shard.0)
-        .bind(scene)
-        .bind(start as i64)
-        .bind(stored.combinations as i64)
-        .bind(&stored.columns_pb)
-        .bind(stored.series_pb.as_deref())
-        .bind(&stored.verdicts)
-        .bind(stored.best.combination as i64)
-        .bind(stored.best.cost)
-        .bind(stored.best.distance)
-        .bind(i64::from(stored.best.accidents))
-        .bind(now)
-        .bind(&worker.0)
-        .bind(i64::from(attempt))
-        .execute(&mut *tx)
-        .await
-        .map_err(Error::db("inserting results"))?
-        .rows_affected();
+        let inserted = stored
+            .bind_row(
+                sqlx::query(
+                    "INSERT OR IGNORE INTO shard_results (shard_id, scene_id, combination_start,
+                         combinations, columns_pb, series_pb, verdicts, best_combination,
+                         best_cost, best_distance, best_accidents, created_ms)
+                     SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12
+                     WHERE EXISTS (SELECT 1 FROM shards WHERE id = ?1 AND status = 'leased'
+                         AND lease_owner = ?13 AND attempts = ?14)",
+                ),
+                shard.0,
+                scene,
+                start,
+                now,
+            )
+            .bind(&worker.0)
+            .bind(i64::from(attempt))
+            .execute(&mut *tx)
+            .await
+            .map_err(Error::db("inserting results"))?
+            .rows_affected();
         if inserted > 0 {
             out.inserted = stored.combinations;
         }
