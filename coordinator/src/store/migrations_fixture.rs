@@ -173,17 +173,23 @@ async fn old(pool: &SqlitePool) -> Old {
     }
 }
 
-#[tokio::test]
-async fn a_database_written_with_json_columns_reads_back_the_same_after_migrating() {
-    let dir = tempfile::tempdir().expect("temp folder");
-    let path = dir.path().join("old.db");
-    std::fs::copy(FIXTURE, &path).expect("copying the fixture");
-
-    let before = SqlitePoolOptions::new()
+/// A copy of the fixture at `fixture` in `dir` (as `old.db`), opened unmigrated on one
+/// connection: what the old code's database looked like.
+async fn open_copy(fixture: &str, dir: &std::path::Path) -> (std::path::PathBuf, SqlitePool) {
+    let path = dir.join("old.db");
+    std::fs::copy(fixture, &path).expect("copying the fixture");
+    let pool = SqlitePoolOptions::new()
         .max_connections(1)
         .connect_with(super::super::options(&path))
         .await
         .expect("opening the fixture");
+    (path, pool)
+}
+
+#[tokio::test]
+async fn a_database_written_with_json_columns_reads_back_the_same_after_migrating() {
+    let dir = tempfile::tempdir().expect("temp folder");
+    let (path, before) = open_copy(FIXTURE, dir.path()).await;
     let expected = old(&before).await;
     before.close().await;
     assert!(
@@ -296,13 +302,7 @@ async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_
     use super::super::encoding::decode_metrics;
 
     let dir = tempfile::tempdir().expect("temp folder");
-    let path = dir.path().join("old.db");
-    std::fs::copy(SHARD_ROWS, &path).expect("copying the fixture");
-    let before = SqlitePoolOptions::new()
-        .max_connections(1)
-        .connect_with(super::super::options(&path))
-        .await
-        .expect("opening the fixture");
+    let (path, before) = open_copy(SHARD_ROWS, dir.path()).await;
     // What the old code served: each row's two blobs merged.
     let mut expected = Vec::new();
     let scenes: Vec<i64> = sqlx::query_scalar("SELECT id FROM scenes ORDER BY id")
