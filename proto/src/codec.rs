@@ -214,4 +214,61 @@ mod tests {
             None
         );
     }
+
+    /// Bytes prost accepts that no generated encoder writes: unknown fields of group wire
+    /// type (prost skips them, nested groups too), at the top level and inside the frames.
+    /// The count still sees every agent prost decodes.
+    #[test]
+    fn unknown_groups_do_not_hide_agents_from_the_count() {
+        use prost::encoding::{WireType, encode_key, encode_varint};
+        let group = |field: u32, inner: &[u8], out: &mut Vec<u8>| {
+            encode_key(field, WireType::StartGroup, out);
+            out.extend_from_slice(inner);
+            encode_key(field, WireType::EndGroup, out);
+        };
+        let delimited = |field: u32, body: &[u8], out: &mut Vec<u8>| {
+            encode_key(field, WireType::LengthDelimited, out);
+            encode_varint(body.len() as u64, out);
+            out.extend_from_slice(body);
+        };
+        // A group holding a varint, a fixed64, bytes and a nested group.
+        let mut nested = Vec::new();
+        group(7, &[], &mut nested);
+        let mut inner = vec![0x08, 0x96, 0x01, 0x11, 0, 0, 0, 0, 0, 0, 0, 0];
+        delimited(3, b"abc", &mut inner);
+        inner.extend_from_slice(&nested);
+        let mut frame = pb::LoggedFrame {
+            agents: vec![pb::AgentState::default(); 4],
+            ..Default::default()
+        }
+        .encode_to_vec();
+        group(900, &inner, &mut frame);
+        let mut scenario = Vec::new();
+        delimited(4, &frame, &mut scenario);
+        delimited(4, &frame, &mut scenario);
+        let mut scene = Vec::new();
+        delimited(2, &scenario, &mut scene);
+        let mut bytes = Vec::new();
+        group(1000, &inner, &mut bytes);
+        delimited(1, &scene, &mut bytes);
+        group(1000, &[], &mut bytes);
+        let decoded = pb::SubmitBatchRequest::decode(&bytes[..]).expect("prost accepts it");
+        let agents: usize = decoded
+            .scenes
+            .iter()
+            .filter_map(|s| match &s.source {
+                Some(pb::scene_input::Source::Inline(sc)) => Some(&sc.frames),
+                _ => None,
+            })
+            .flatten()
+            .map(|f| f.agents.len())
+            .sum();
+        assert_eq!(agents, 8);
+        assert_eq!(count_nested(&bytes, &INLINE_AGENTS), Some(8));
+        // An end without its start, or a start never ended: prost refuses, and so does the count.
+        for bad in [vec![0x7c], vec![0x7b, 0x08, 0x01]] {
+            assert!(pb::SubmitBatchRequest::decode(&bad[..]).is_err());
+            assert_eq!(count_nested(&bad, &INLINE_AGENTS), None);
+        }
+    }
 }

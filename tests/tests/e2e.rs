@@ -6,7 +6,8 @@
 //! (`grpcurl`), who may fail or complete a leased shard (`lease_ownership`), leases across
 //! outages and drains (`leases`), tokens, TLS and
 //! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
-//! (`backup`), hostile requests and limits (`hardening`), the IL search with shared worlds and
+//! (`backup`), hostile requests and limits (`hardening`), the connection cap and
+//! silent-connection timeouts (`connections`), the IL search with shared worlds and
 //! the pinned forward hashes (`il_search`), the closed cycle with a real trainer (`trainer`), a
 //! worker stopped while it registers again (`worker_shutdown`) and exports checked by the
 //! OpenSCENARIO and ScenarioNet tools (`export_formats`), and the experiment scripts' job control
@@ -17,6 +18,7 @@
 mod e2e {
     mod backup;
     mod client_quota;
+    mod connections;
     mod coordinator_grpc;
     mod dataset_roots;
     mod distributed;

@@ -205,14 +205,25 @@ async fn a_poll_response_stays_within_the_message_limit_and_sends_each_window_on
         ..test_config()
     };
     let mut h = start(&dir.path().join("r.db"), cfg, None).await;
-    // Two batches: one of 8 shards of one 200 kB scene, one of 4 scenes of 200 kB (2 shards
-    // each at M = 1). On their own, 16 leases carrying their windows make 3 MB.
+    // Two batches: one of 8 shards of one 250 kB scene, one of 4 scenes of 250 kB (2 shards
+    // each at M = 1). On their own, 16 leases carrying their windows make 4 MB; each window
+    // once, the five windows still make 1.25 MB, over the 1 MiB limit: only the byte budget
+    // keeps a poll of 16 free slots inside it.
+    let window = big_scene(250_000);
+    let Some(pb::scene_input::Source::Inline(sc)) = &window.source else {
+        unreachable!("inline");
+    };
+    let bytes = prost::Message::encoded_len(sc);
+    assert!(
+        (240_000..=256 << 10).contains(&bytes),
+        "a {bytes} byte window"
+    );
     let mut one = request(1, 3, "");
-    one.scenes[0] = big_scene(200 << 10);
+    one.scenes[0] = window.clone();
     h.search.submit_batch(one).await.expect("one big scene");
     let mut four = request(4, 1, "");
     for s in &mut four.scenes {
-        *s = big_scene(200 << 10);
+        *s = window.clone();
     }
     h.search.submit_batch(four).await.expect("four big scenes");
     let w = h.register().await;
@@ -520,22 +531,30 @@ impl tonic::codec::Decoder for RawCodec {
 
 /// The load check: 20 clients, each on a connection of its own, sending the hostile requests
 /// above (a frame of 300 000 empty agents, over-limit batches, cancelling finished batches,
-/// garbage bytes) while 8 workers, each on its own connection, complete a batch of 64 scenes at
-/// M = 5 (2 048 combinations): the batch finishes, every result is stored once, and PollWork's
-/// 99th percentile stays under 50 ms. Ignored in the
-/// normal suite (a load test); run it on an otherwise idle machine with
-/// `cargo test --release -p drfsearch-tests --test e2e hostile_clients -- --ignored --nocapture`.
+/// garbage bytes) while 8 workers, each on its own connection, complete a batch of
+/// `DRFSEARCH_LOAD_SCENES` scenes (default 1 024) at M = 5 in shards of 2 combinations (16
+/// shards a scene: 16 384 leases and reports by default, about a minute or more in release on
+/// 2 cores): the batch finishes, no hostile request creates a batch, every result is stored
+/// once, and PollWork's 99th percentile stays under 50 ms. Ignored in the normal suite (a load
+/// test); run it on an otherwise idle machine with
+/// `cargo test --release -p drfsearch-tests --test e2e hostile_clients -- --ignored --nocapture`
+/// (`DRFSEARCH_LOAD_SCENES=64` for a quick run).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "load check: run by hand (see the doc comment)"]
 async fn hostile_clients_do_not_hold_back_workers() {
     use std::sync::Arc;
     use std::time::{Duration, Instant};
     let dir = tempfile::tempdir().expect("tempdir");
+    let scenes: usize = std::env::var("DRFSEARCH_LOAD_SCENES")
+        .map_or(1024, |v| v.parse().expect("DRFSEARCH_LOAD_SCENES: a number of scenes"));
+    let combinations = scenes as i64 * 32;
+    // The hostile over-limit batch (2 000 scenes at M = 6) stays over the limit.
+    assert!(combinations < 2_000 * 64, "at most 3 999 scenes");
     let cfg = Config {
         max_agents: 6,
-        shard_size: Some(16),
+        shard_size: Some(2),
         max_agents_per_frame: 1_000_000,
-        max_combinations_per_batch: 8192,
+        max_combinations_per_batch: combinations as u64,
         ..test_config()
     };
     let mut h = start(&dir.path().join("r.db"), cfg, None).await;
@@ -553,7 +572,7 @@ async fn hostile_clients_do_not_hold_back_workers() {
         .expect("cancel");
     let b = h
         .search
-        .submit_batch(request(64, 5, "real"))
+        .submit_batch(request(scenes, 5, "real"))
         .await
         .expect("batch")
         .into_inner();
@@ -639,7 +658,7 @@ async fn hostile_clients_do_not_hold_back_workers() {
             break;
         }
         assert!(
-            started.elapsed() < Duration::from_secs(300),
+            started.elapsed() < Duration::from_secs(1800),
             "the batch did not finish"
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -657,15 +676,24 @@ async fn hostile_clients_do_not_hold_back_workers() {
     latencies.sort();
     let p = |q: f64| latencies[((latencies.len() as f64 - 1.0) * q) as usize];
     let results = h.count("combination_results").await;
+    let picks = h.count("critical_picks").await;
     println!(
-        "batch of 2048 combinations in {wall:.2?} with {sent} hostile requests; PollWork \
-         p50 {:.1?} p99 {:.1?} max {:.1?} over {} polls; {results} results",
+        "batch of {combinations} combinations ({scenes} scenes, {} shards) in {wall:.2?} with \
+         {sent} hostile requests; PollWork p50 {:.1?} p99 {:.1?} max {:.1?} over {} polls; \
+         {results} results, {picks} critical picks",
+        combinations / 2,
         p(0.5),
         p(0.99),
         latencies.last().copied().unwrap_or_default(),
         latencies.len()
     );
-    assert_eq!(results, 64 * 32, "every result stored once");
+    assert_eq!(results, combinations, "every result stored once");
+    assert_eq!(picks, scenes as i64, "every scene complete");
+    assert_eq!(
+        h.count("batches").await,
+        2,
+        "no hostile request created a batch"
+    );
     assert!(
         p(0.99) < Duration::from_millis(50),
         "PollWork p99 {:?}",
@@ -833,4 +861,134 @@ async fn a_client_over_its_call_budget_is_told_to_slow_down_and_workers_are_not(
         .expect("count");
     assert_eq!(done, 1);
     s.stop().await;
+}
+
+/// `hostile_bytes(bytes)` followed by an unknown field of group wire type (field 1000, start
+/// and end group): prost skips it, so the message decodes exactly as without it.
+fn hostile_bytes_with_a_group(bytes: usize) -> Vec<u8> {
+    use prost::encoding::{WireType, encode_key};
+    let mut out = hostile_bytes(bytes);
+    encode_key(1000, WireType::StartGroup, &mut out);
+    encode_key(1000, WireType::EndGroup, &mut out);
+    out
+}
+
+/// A SubmitBatch of 4.5 million empty agents (9 MB, inside the 64 MiB message limit) is
+/// refused by counting them on the wire, before prost decodes them into some 300 MB; decoded,
+/// they would be refused later by the per-frame limit, which says so in other words. An unknown
+/// field of group wire type, which prost skips, does not get the request past the count.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn agents_beyond_the_request_limit_are_refused_before_decoding() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let agents = drfsearch_proto::codec::MAX_REQUEST_AGENTS as usize + 500_000;
+    for (what, body) in [
+        ("plain", hostile_bytes(agents * 2 + 4096)),
+        ("with a group", hostile_bytes_with_a_group(agents * 2 + 4096)),
+    ] {
+        let mut grpc = tonic::client::Grpc::new(h.channel.clone())
+            .max_encoding_message_size(usize::MAX)
+            .max_decoding_message_size(usize::MAX);
+        grpc.ready().await.expect("ready");
+        let e = grpc
+            .unary::<Vec<u8>, Vec<u8>, _>(
+                tonic::Request::new(body),
+                "/drfsearch.v1.SearchService/SubmitBatch"
+                    .parse()
+                    .expect("path"),
+                RawCodec,
+            )
+            .await
+            .expect_err("refused");
+        assert_eq!(e.code(), Code::InvalidArgument, "{what}: {}", e.message());
+        assert!(
+            e.message().contains("checked before decoding")
+                && e.message().contains(&format!("{agents} agent observations")),
+            "{what}: {}",
+            e.message()
+        );
+    }
+    assert_eq!(h.count("batches").await, 0);
+    h.stop().await;
+}
+
+/// Requests whose refusal would name hundreds of thousands of fields or quote megabytes of
+/// the request: every status the client gets, message and details, stays within the caps
+/// (what one HTTP/2 trailer of 16 KiB holds once base64-encoded).
+#[tokio::test]
+async fn refusals_of_hostile_requests_stay_within_the_status_caps() {
+    use drfsearch_coordinator::error::{MAX_STATUS_DETAILS_BYTES, MAX_STATUS_MESSAGE_BYTES};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = Config {
+        max_agents_per_frame: 1_000_000,
+        ..test_config()
+    };
+    let mut h = start(&dir.path().join("r.db"), cfg, None).await;
+    let huge = "x".repeat(1 << 20);
+    let mut quoted = request(3, 2, "");
+    quoted.policy_version = format!("il-{huge}");
+    quoted.label = huge.clone();
+    quoted.idempotency_key = huge.clone();
+    quoted.scenes.push(pb::SceneInput {
+        source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+            dataset_path: format!("/{huge}/a.zarr"),
+            ..Default::default()
+        })),
+        ..Default::default()
+    });
+    let refusals = [
+        (
+            "600 000 violations",
+            h.search
+                .submit_batch(hostile_request(14, 300_000))
+                .await
+                .expect_err("refused"),
+        ),
+        (
+            "megabyte values",
+            h.search.submit_batch(quoted).await.expect_err("refused"),
+        ),
+        (
+            "a megabyte batch id",
+            h.search
+                .get_batch(pb::GetBatchRequest {
+                    batch_id: huge.clone(),
+                })
+                .await
+                .expect_err("refused"),
+        ),
+        (
+            "a megabyte batch id to cancel",
+            h.search
+                .cancel_batch(pb::CancelBatchRequest {
+                    batch_id: format!("b-{huge}"),
+                })
+                .await
+                .expect_err("refused"),
+        ),
+    ];
+    for (what, s) in refusals {
+        println!(
+            "{what}: {:?}, message {} bytes, details {} bytes",
+            s.code(),
+            s.message().len(),
+            s.details().len()
+        );
+        assert!(
+            s.message().len() <= MAX_STATUS_MESSAGE_BYTES,
+            "{what}: a {} byte message",
+            s.message().len()
+        );
+        // The details repeat the message beside the field violations.
+        assert!(
+            s.details().len() <= MAX_STATUS_DETAILS_BYTES + MAX_STATUS_MESSAGE_BYTES + 128,
+            "{what}: {} bytes of details",
+            s.details().len()
+        );
+    }
+    h.search
+        .submit_batch(request(1, 2, ""))
+        .await
+        .expect("a good batch after the hostile ones");
+    h.stop().await;
 }
