@@ -88,34 +88,56 @@ fn varint(b: &mut &[u8]) -> Option<u64> {
 
 /// How many elements the nested repeated message field `path` (field numbers, outermost first)
 /// has in the encoded message `buf`, counted without decoding anything; `None` when the bytes
-/// are not well-formed protobuf (prost then says why).
+/// are not well-formed protobuf (prost would refuse them too). Every field prost would skip
+/// is skipped the same way, groups included, so nothing prost decodes goes uncounted.
 pub fn count_nested(mut buf: &[u8], path: &[u32]) -> Option<u64> {
     let (&field, deeper) = path.split_first()?;
     let mut n = 0u64;
     while !buf.is_empty() {
         let key = varint(&mut buf)?;
-        match key & 7 {
-            0 => {
-                varint(&mut buf)?;
+        if key & 7 == 2 {
+            let len = usize::try_from(varint(&mut buf)?).ok()?;
+            let inner = buf.get(..len)?;
+            buf = buf.get(len..)?;
+            if key >> 3 == u64::from(field) {
+                n += if deeper.is_empty() {
+                    1
+                } else {
+                    count_nested(inner, deeper)?
+                };
             }
-            1 => buf = buf.get(8..)?,
-            5 => buf = buf.get(4..)?,
-            2 => {
-                let len = usize::try_from(varint(&mut buf)?).ok()?;
-                let inner = buf.get(..len)?;
-                buf = buf.get(len..)?;
-                if key >> 3 == u64::from(field) {
-                    n += if deeper.is_empty() {
-                        1
-                    } else {
-                        count_nested(inner, deeper)?
-                    };
-                }
-            }
-            _ => return None,
+        } else {
+            skip(&mut buf, key, 0)?;
         }
     }
     Some(n)
+}
+
+/// Deepest nesting of groups [`skip`] follows (prost refuses anything nested deeper than 100
+/// messages and groups together).
+const MAX_GROUP_DEPTH: u32 = 100;
+
+/// Moves `buf` past the value of the field whose key was just read, as prost's `skip_field`
+/// does: a group through its matching end. `None`: not well-formed (an end without its start,
+/// a group never ended, a wire type that does not exist, a truncated value).
+fn skip(buf: &mut &[u8], key: u64, depth: u32) -> Option<()> {
+    match key & 7 {
+        0 => varint(buf).map(drop),
+        1 => buf.get(8..).map(|rest| *buf = rest),
+        2 => {
+            let len = usize::try_from(varint(buf)?).ok()?;
+            buf.get(len..).map(|rest| *buf = rest)
+        }
+        3 if depth < MAX_GROUP_DEPTH => loop {
+            let inner = varint(buf)?;
+            if inner & 7 == 4 {
+                return (inner >> 3 == key >> 3).then_some(());
+            }
+            skip(buf, inner, depth + 1)?;
+        },
+        5 => buf.get(4..).map(|rest| *buf = rest),
+        _ => None,
+    }
 }
 
 /// Messages from this size on are decoded off the runtime's scheduling (see the module doc).
@@ -150,14 +172,19 @@ fn decode<U: Message + Default + 'static>(buf: &mut DecodeBuf<'_>) -> Result<Opt
     use prost::bytes::Buf;
     if TypeId::of::<U>() == TypeId::of::<crate::v1::SubmitBatchRequest>() {
         let bytes = buf.chunk();
-        if bytes.len() == buf.remaining()
-            && let Some(n) = count_nested(bytes, &INLINE_AGENTS)
-            && n > MAX_REQUEST_AGENTS
-        {
-            return Err(Status::invalid_argument(format!(
-                "scenes[].inline.frames[].agents: {n} agent observations, above the limit \
-                 of {MAX_REQUEST_AGENTS} per request (checked before decoding)"
-            )));
+        if bytes.len() == buf.remaining() {
+            // Not countable is not decodable either: refused here, never left to prost.
+            let Some(n) = count_nested(bytes, &INLINE_AGENTS) else {
+                return Err(Status::invalid_argument(
+                    "the message is not valid protobuf (checked before decoding)",
+                ));
+            };
+            if n > MAX_REQUEST_AGENTS {
+                return Err(Status::invalid_argument(format!(
+                    "scenes[].inline.frames[].agents: {n} agent observations, above the limit \
+                     of {MAX_REQUEST_AGENTS} per request (checked before decoding)"
+                )));
+            }
         }
     }
     U::decode(buf)

@@ -90,7 +90,11 @@ async fn a_connection_over_the_cap_is_closed_and_a_freed_slot_serves_again() {
             .expect_err("a call over the cap"),
         Err(e) => tonic::Status::unavailable(e.to_string()),
     };
-    assert_eq!(e.code(), tonic::Code::Unavailable, "{e:?}");
+    // The connection closes under the call: Unavailable, or Cancelled as hyper reports it.
+    assert!(
+        matches!(e.code(), tonic::Code::Unavailable | tonic::Code::Cancelled),
+        "{e:?}"
+    );
     list(&mut first).await.expect("first connection, still");
     list(&mut second).await.expect("second connection, still");
     // One closes: its slot serves a new connection (once the server has seen it close).

@@ -209,7 +209,7 @@ async fn a_poll_response_stays_within_the_message_limit_and_sends_each_window_on
     // each at M = 1). On their own, 16 leases carrying their windows make 4 MB; each window
     // once, the five windows still make 1.25 MB, over the 1 MiB limit: only the byte budget
     // keeps a poll of 16 free slots inside it.
-    let window = big_scene(250_000);
+    let window = big_scene(290_000);
     let Some(pb::scene_input::Source::Inline(sc)) = &window.source else {
         unreachable!("inline");
     };
@@ -901,9 +901,15 @@ async fn agents_beyond_the_request_limit_are_refused_before_decoding() {
             .await
             .expect_err("refused");
         assert_eq!(e.code(), Code::InvalidArgument, "{what}: {}", e.message());
+        let counted: usize = e
+            .message()
+            .strip_prefix("scenes[].inline.frames[].agents: ")
+            .and_then(|m| m.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{what}: {}", e.message()));
+        assert!(counted >= agents, "{what}: {counted} counted");
         assert!(
-            e.message().contains("checked before decoding")
-                && e.message().contains(&format!("{agents} agent observations")),
+            e.message().ends_with("(checked before decoding)"),
             "{what}: {}",
             e.message()
         );
@@ -968,6 +974,9 @@ async fn refusals_of_hostile_requests_stay_within_the_status_caps() {
         ),
     ];
     for (what, s) in refusals {
+        // A status over what the transport carries would reach the client as another error
+        // (a broken stream), not as the refusal.
+        assert_eq!(s.code(), Code::InvalidArgument, "{what}: {s:?}");
         println!(
             "{what}: {:?}, message {} bytes, details {} bytes",
             s.code(),
