@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use drfsearch_coordinator::store::leases::LeaseAudit;
 use drfsearch_coordinator::{BatchId, Coordinator};
 use drfsearch_proto::v1 as pb;
-use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use drfsearch_sim::search::{CombinationResult, SearchError, run_shard_profiled};
 use drfsearch_worker::service::policy_cache::PolicyCache;
 use drfsearch_worker::service::{ShardError, ShardTask};
@@ -96,18 +95,7 @@ pub async fn in_process(
     threads: usize,
     unroll_batch: usize,
 ) -> Result<InProcess, Error> {
-    let connect_err = |source| Error::Connect {
-        url: url.to_string(),
-        source,
-    };
-    let channel = tonic::transport::Endpoint::from_shared(url.to_string())
-        .map_err(connect_err)?
-        .connect()
-        .await
-        .map_err(connect_err)?;
-    let mut work = WorkServiceClient::new(drfsearch_proto::client::without_token(channel))
-        .max_decoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES);
+    let mut work = crate::loopback::work_client(url).await?;
     let cache_dir = tempfile::tempdir().map_err(Error::CacheDir)?;
     let cache = PolicyCache::new(cache_dir.path().to_path_buf(), threads);
     let mut tasks = Vec::new();

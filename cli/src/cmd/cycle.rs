@@ -38,7 +38,7 @@ use drfsearch_worker::service::ShardTask;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal, status};
 use crate::cmd::rounds::{cycle_table, render_table, table_json};
-use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
+use crate::cmd::serve::{CoordinatorConfigArgs, start_embedded};
 use crate::cmd::submit::{IndexList, parse_list, watch};
 use crate::cmd::trainer::{TrainerOptions, print_event};
 use crate::cmd::worker::WorkerOptions;
@@ -254,7 +254,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         crate::cmd::trainer::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
     runtime()?.block_on(async move {
         let signal = shutdown_on_signal();
-        let embedded = Embedded::start(&config, 0, &a.worker, a.workers, "cycle-worker").await?;
+        let embedded = start_embedded(&config, 0, &a.worker, a.workers, "cycle-worker").await?;
         let url = embedded.url.clone();
         let coordinator = embedded.coordinator.clone();
         let trainer_stop = signal.child_token();

@@ -5,17 +5,15 @@
 //! fresh database can be searched at once (verified and named by
 //! `drfsearch_worker::policy::publish`, as `drfsearch publish` does).
 
-use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::Context;
-use drfsearch_coordinator::{Config, Coordinator, PolicyVersion, ServeError};
+use drfsearch_coordinator::{Config, Coordinator, PolicyVersion};
+use drfsearch_harness::Embedded;
+use drfsearch_harness::embedded::Setup;
 use drfsearch_worker::policy::publish::read_checkpoint;
-use drfsearch_worker::service::{PolicyPackage, WorkerError, builtin_policies};
-use tokio::task::{JoinHandle, JoinSet};
-use tokio_util::sync::CancellationToken;
+use drfsearch_worker::service::{PolicyPackage, WorkerConfig, builtin_policies};
 
 use crate::cmd::worker::WorkerOptions;
 
@@ -141,6 +139,17 @@ impl CoordinatorConfigArgs {
         a
     }
 
+    /// The coordinator's configuration and the policies it registers.
+    pub fn setup(&self, idle_poll: Duration) -> anyhow::Result<Setup> {
+        Ok(Setup {
+            config: self.config(idle_poll)?,
+            policies: policy_packages(
+                !self.no_builtin_policies,
+                self.register_checkpoint.as_deref(),
+            )?,
+        })
+    }
+
     /// The coordinator configuration; `idle_poll` is the command's `--idle-poll-ms` default.
     pub fn config(&self, idle_poll: Duration) -> anyhow::Result<Config> {
         anyhow::ensure!(
@@ -192,94 +201,30 @@ pub async fn open(
     a: &CoordinatorConfigArgs,
     idle_poll: Duration,
 ) -> anyhow::Result<Arc<Coordinator>> {
-    let cfg = a.config(idle_poll)?;
-    let c = Coordinator::open(&a.db, cfg)
-        .await
-        .with_context(|| format!("opening the database {}", a.db.display()))?;
-    register_policies(&c, !a.no_builtin_policies, a.register_checkpoint.as_deref()).await?;
-    Ok(c)
+    Ok(drfsearch_harness::embedded::open(&a.db, &a.setup(idle_poll)?).await?)
 }
 
-/// A coordinator and search workers in this process on loopback (`up`, `bench-up`): the
-/// database opened (and migrated) first, then the server, then the workers.
-pub struct Embedded {
-    pub coordinator: Arc<Coordinator>,
-    /// The coordinator's endpoint, `http://127.0.0.1:<port>`.
-    pub url: String,
-    server: JoinHandle<Result<(), ServeError>>,
-    server_stop: CancellationToken,
-    workers: JoinSet<Result<(), WorkerError>>,
-    workers_stop: CancellationToken,
+/// `up`'s embedded service ([`Embedded`]): the database opened (and migrated) first, then the
+/// server on 127.0.0.1:`port` (0: any free port), then `workers` search workers named
+/// `<name>-<i>`.
+pub async fn start_embedded(
+    config: &CoordinatorConfigArgs,
+    port: u16,
+    worker: &WorkerOptions,
+    workers: u32,
+    name: &str,
+) -> anyhow::Result<Embedded> {
+    let coordinator = open(config, LOOPBACK_IDLE_POLL).await?;
+    let worker = worker.config(&WorkerConfig::default().coordinator, None)?;
+    Ok(Embedded::start(coordinator, port, &worker, workers, name).await?)
 }
 
-impl Embedded {
-    /// Starts a coordinator on 127.0.0.1:`port` (0: any free port) with `config` and `workers`
-    /// search workers named `<name>-<i>`.
-    pub async fn start(
-        config: &CoordinatorConfigArgs,
-        port: u16,
-        worker: &WorkerOptions,
-        workers: u32,
-        name: &str,
-    ) -> anyhow::Result<Embedded> {
-        // The only process that touches the file: it creates and migrates it first.
-        let coordinator = open(config, LOOPBACK_IDLE_POLL).await?;
-        let addr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), port);
-        let listener = tokio::net::TcpListener::bind(addr)
-            .await
-            .with_context(|| format!("binding {addr}"))?;
-        let url = format!("http://{}", listener.local_addr()?);
-        let server_stop = CancellationToken::new();
-        let server = tokio::spawn(drfsearch_coordinator::serve(
-            listener,
-            coordinator.clone(),
-            server_stop.clone(),
-        ));
-        let workers_stop = CancellationToken::new();
-        let mut set = JoinSet::new();
-        for i in 0..workers {
-            let cfg = worker.config(&url, Some(format!("{name}-{i}")))?;
-            set.spawn(drfsearch_worker::service::run(cfg, workers_stop.clone()));
-        }
-        Ok(Embedded {
-            coordinator,
-            url,
-            server,
-            server_stop,
-            workers: set,
-            workers_stop,
-        })
-    }
-
-    /// Drains the workers and waits for each (a failed one is logged).
-    pub async fn stop_workers(&mut self) {
-        self.workers_stop.cancel();
-        while let Some(w) = self.workers.join_next().await {
-            match w {
-                Ok(Err(e)) => tracing::warn!(cause = %e, "worker stopped with an error"),
-                Err(e) => tracing::warn!(cause = %e, "worker task failed"),
-                Ok(Ok(())) => {}
-            }
-        }
-    }
-
-    /// Stops the workers, then the coordinator, and closes the database.
-    pub async fn stop(mut self) -> anyhow::Result<()> {
-        self.stop_workers().await;
-        self.server_stop.cancel();
-        self.server.await.context("coordinator task")??;
-        self.coordinator.close().await;
-        Ok(())
-    }
-}
-
-/// Registers the built-in scripted versions (`replay`, `stop`, `constant-speed`) and a trained
-/// checkpoint (as `il-<version>`), skipping versions the database already has.
-pub async fn register_policies(
-    c: &Coordinator,
+/// The built-in scripted versions (`replay`, `stop`, `constant-speed`) and a trained
+/// checkpoint (as `il-<version>`, loaded first as a worker would), to register when missing.
+pub fn policy_packages(
     builtin: bool,
     checkpoint: Option<&Path>,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Vec<(PolicyVersion, PolicyPackage)>> {
     let mut packages: Vec<(String, PolicyPackage)> = Vec::new();
     if builtin {
         packages.extend(
@@ -292,15 +237,8 @@ pub async fn register_policies(
         let ck = read_checkpoint(dir)?;
         packages.push((ck.version, ck.package));
     }
-    for (version, pkg) in packages {
-        let v = PolicyVersion::parse(&version)?;
-        let registered = c
-            .register_if_absent(&v, &pkg.manifest_json, &pkg.weights)
-            .await
-            .with_context(|| format!("registering policy {version}"))?;
-        if registered {
-            tracing::info!(version = %version, "policy registered");
-        }
-    }
-    Ok(())
+    packages
+        .into_iter()
+        .map(|(v, p)| Ok((PolicyVersion::parse(&v)?, p)))
+        .collect()
 }

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal};
-use crate::cmd::serve::{CoordinatorConfigArgs, Embedded};
+use crate::cmd::serve::{CoordinatorConfigArgs, start_embedded};
 use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
 use crate::dataset::{Resolved, SyntheticDefault};
@@ -71,7 +71,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         // Its own data: the dataset `--submit` searches is the default dataset root.
         let roots: Vec<&Path> = data.iter().map(PathBuf::as_path).collect();
         let config = a.config.with_default_roots(&roots);
-        let embedded = Embedded::start(&config, a.port, &a.worker, a.workers, "up-worker").await?;
+        let embedded = start_embedded(&config, a.port, &a.worker, a.workers, "up-worker").await?;
         let url = embedded.url.clone();
         eprintln!(
             "coordinator on {url} (database {}), {} workers; Ctrl-C to stop",

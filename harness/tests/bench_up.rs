@@ -1,0 +1,81 @@
+//! `bench_up::run` on three windows of the sample with one and two embedded workers: every run
+//! is checked bit for bit against the in-process search inside `run` (an error otherwise), a
+//! scene leased whole steps exactly the in-process search's worlds, and each run is reported.
+
+use drfsearch_coordinator::{Config, PolicyVersion};
+use drfsearch_harness::bench_up::{BenchUpConfig, Event, run};
+use drfsearch_harness::embedded::Setup;
+use drfsearch_proto::v1 as pb;
+use drfsearch_sim::testdata::require_lyft_sample;
+use drfsearch_worker::service::{WorkerConfig, builtin_policies};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
+    let sample = require_lyft_sample();
+    let setup = Setup {
+        config: Config {
+            dataset_roots: vec![sample.clone()],
+            ..Config::default()
+        },
+        policies: builtin_policies()
+            .into_iter()
+            .map(|(v, p)| (PolicyVersion::parse(v).expect("a built-in version"), p))
+            .collect(),
+    };
+    let cfg = BenchUpConfig {
+        worker_counts: vec![1, 2],
+        repeat: 1,
+        worker: WorkerConfig {
+            policy_cache_dir: tempfile::tempdir().expect("tempdir").keep(),
+            ..WorkerConfig::default()
+        },
+        setup,
+    };
+    let scenes = [10, 40, 70]
+        .map(|start| pb::SceneInput {
+            source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
+                dataset_path: sample.to_string_lossy().into_owned(),
+                scene_index: 0,
+                start_frame: start,
+            })),
+            ..Default::default()
+        })
+        .to_vec();
+    let request = pb::SubmitBatchRequest {
+        scenes,
+        settings: Some(pb::SearchSettings {
+            agents: 4,
+            radius_m: 60.0,
+            allow_fewer: true,
+            steps: 20,
+            ..Default::default()
+        }),
+        policy_version: "replay".into(),
+        ..Default::default()
+    };
+    let mut events = Vec::new();
+    let report = run(&cfg, &request, |e| events.push(e.clone()))
+        .await
+        .expect("bench-up");
+    assert_eq!(report.scenes, 3);
+    assert!(report.combinations >= 3, "{report:?}");
+    assert_eq!(
+        report.timed.iter().map(|t| t.workers).collect::<Vec<_>>(),
+        [1, 2]
+    );
+    for t in &report.timed {
+        assert_eq!(t.worlds_stepped, report.worlds_stepped, "{t:?}");
+        assert_eq!(t.combination_steps, report.combination_steps, "{t:?}");
+        assert!(t.best > 0.0);
+    }
+    let in_process = events
+        .iter()
+        .filter(|e| matches!(e, Event::InProcess { .. }))
+        .count();
+    assert_eq!((events.len(), in_process), (3, 1), "{events:?}");
+    let printed = report.to_string();
+    assert!(
+        printed.contains("up --workers 2:") && printed.contains("the same worlds as in process"),
+        "{printed}"
+    );
+}
