@@ -10,6 +10,7 @@
 
 pub mod bench_up;
 pub mod chaos;
+pub mod cycle;
 pub mod embedded;
 pub mod loopback;
 pub mod reference;

@@ -24,22 +24,18 @@
 //! Every step is seeded, so the printed table is the same on every run on the same machine.
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::Context;
-use drfsearch_coordinator::cycle::round_case_leases;
-use drfsearch_coordinator::ids::RoundId;
-use drfsearch_coordinator::{Coordinator, PolicyVersion};
+use drfsearch_harness::cycle::{CycleConfig, Event};
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::files::write_atomic;
-use drfsearch_sim::search::compare::BeforeAfter;
-use drfsearch_worker::policy::{IlPolicy, InferenceOptions};
-use drfsearch_worker::service::ShardTask;
+use drfsearch_worker::service::WorkerConfig;
 
-use crate::cmd::client::{connect, runtime, shutdown_on_signal, status};
-use crate::cmd::rounds::{cycle_table, render_table, table_json};
-use crate::cmd::serve::{CoordinatorConfigArgs, start_embedded};
-use crate::cmd::submit::{IndexList, parse_list, watch};
+use crate::cmd::client::{runtime, shutdown_on_signal};
+use crate::cmd::rounds::{render_table, table_json};
+use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL};
+use crate::cmd::submit::{BatchBar, IndexList, parse_list};
 use crate::cmd::trainer::{TrainerOptions, print_event};
 use crate::cmd::worker::WorkerOptions;
 
@@ -138,27 +134,6 @@ fn fraction(s: &str) -> Result<f64, String> {
     }
 }
 
-/// Where the phases' time went.
-#[derive(Debug, Default)]
-struct Phases(Vec<(&'static str, Duration)>);
-
-impl Phases {
-    fn done(&mut self, what: &'static str, since: Instant) {
-        let d = since.elapsed();
-        eprintln!("== {what}: {:.1} s", d.as_secs_f64());
-        self.0.push((what, d));
-    }
-
-    /// `what 1.2 s, ...`.
-    fn line(&self) -> String {
-        self.0
-            .iter()
-            .map(|(w, d)| format!("{w} {:.1} s", d.as_secs_f64()))
-            .collect::<Vec<_>>()
-            .join(", ")
-    }
-}
-
 /// Table 2 of every generation: the last one's rows at the top level (what `drfsearch table`
 /// prints for its child), every generation's table under `generations`.
 fn tables_json(tables: &[pb::GetCycleTableResponse]) -> serde_json::Value {
@@ -209,7 +184,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.validation_fraction
     );
     let started = Instant::now();
-    let mut phases = Phases::default();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let out = std::path::absolute(&a.out)?;
     let t = Instant::now();
@@ -225,7 +199,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         seed: a.synth_seed,
     }
     .write(&synth)?;
-    phases.done("dataset", t);
+    let dataset_s = t.elapsed().as_secs_f64();
     let base = match &a.base {
         Some(b) => b.clone(),
         None => shipped_base(&out)?,
@@ -252,148 +226,87 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     .with_default_roots(&datasets);
     let trainer_cfg =
         crate::cmd::trainer::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
-    runtime()?.block_on(async move {
+    let base_version = drfsearch_worker::policy::publish::read_checkpoint(&base)?.version;
+    let cfg = CycleConfig {
+        db: db.clone(),
+        setup: config.setup(LOOPBACK_IDLE_POLL)?,
+        workers: a.workers,
+        worker: a
+            .worker
+            .config(&WorkerConfig::default().coordinator, None)?,
+        trainer: trainer_cfg,
+        base: base.clone(),
+        request: search_request(&a, &synth, sample.as_deref(), &base_version),
+        generations: a.generations,
+        out: out.clone(),
+    };
+    let outcome = runtime()?.block_on(async {
         let signal = shutdown_on_signal();
-        let embedded = start_embedded(&config, 0, &a.worker, a.workers, "cycle-worker").await?;
-        let url = embedded.url.clone();
-        let coordinator = embedded.coordinator.clone();
-        let trainer_stop = signal.child_token();
-        let trainer = tokio::spawn(drfsearch_worker::trainer::run(
-            drfsearch_worker::trainer::TrainerConfig {
-                coordinator: url.clone(),
-                ..trainer_cfg
-            },
-            trainer_stop.clone(),
-            print_event,
-        ));
-        let work = async {
-            let mut client = connect(&url).await?;
-            let base_version = drfsearch_worker::policy::publish::read_checkpoint(&base)?.version;
-            eprintln!(
+        let mut bar: Option<BatchBar> = None;
+        let on_event = |e: Event<'_>| match e {
+            Event::Started { url } => eprintln!(
                 "coordinator on {url} (database {}), {} search workers, 1 trainer; base policy \
                  {base_version}",
                 db.display(),
                 a.workers
-            );
-            let t = Instant::now();
-            let req = search_request(&a, &synth, sample.as_deref(), &base_version);
-            let n = req.scenes.len();
-            let r = client
-                .submit_batch(req)
-                .await
-                .map_err(|s| status("submitting the search batch", s))?
-                .into_inner();
-            eprintln!(
-                "== search: {n} windows x 2^{} combinations against {base_version}",
-                a.agents
-            );
-            watch(&mut client, &r.batch_id).await?;
-            phases.done("search", t);
-            // Per generation: the search whose critical picks train it, its round (the
-            // trainer's demonstrations and fine-tuning of child and control), its re-validation.
-            let mut parent = base_version.clone();
-            let mut rounds: Vec<pb::TrainingRoundInfo> = Vec::new();
-            let mut generations: Vec<Phases> = Vec::new();
-            for g in 1..=a.generations {
-                let mut split = Phases::default();
-                match rounds.last() {
-                    None => split
-                        .0
-                        .push(("search", phases.0.last().map_or(Duration::ZERO, |p| p.1))),
-                    Some(previous) => {
-                        let t = Instant::now();
-                        eprintln!("== generation {g}: the search of {parent}'s training windows");
-                        watch(&mut client, &previous.search_batch_id).await?;
-                        split.done("search", t);
-                    }
+            ),
+            Event::Phase {
+                generation: 0,
+                what,
+            } => eprintln!("== {what}"),
+            Event::Phase { generation, what } => eprintln!("== generation {generation}: {what}"),
+            Event::PhaseDone { what, seconds, .. } => eprintln!("== {what}: {seconds:.1} s"),
+            Event::Batch(ev) => {
+                bar.get_or_insert_with(BatchBar::new).update(ev);
+                if ev.finished
+                    && let Some(b) = bar.take()
+                {
+                    b.finish();
                 }
-                let t = Instant::now();
-                eprintln!(
-                    "== generation {g}: waiting for the training round retraining {parent} \
-                     ({})",
-                    fine_tuning_label(a.fine_tuning)
-                );
-                let round = wait_round(&mut client, &parent, &signal).await?;
-                split.done("fine-tuning", t);
-                let t = Instant::now();
-                let child = round.child_version.clone();
-                let mut batches: Vec<&String> = round.validation_batch_ids.iter().collect();
-                if !round.control_search_batch_id.is_empty() {
-                    batches.push(&round.control_search_batch_id);
-                }
-                if g == a.generations {
-                    // The child's search holds its own-critical rows of the held-out windows.
-                    batches.push(&round.search_batch_id);
-                }
-                eprintln!(
-                    "== generation {g}: re-validation of {child}{}: {} batches",
-                    if round.control_version.is_empty() {
-                        String::new()
-                    } else {
-                        format!(" and its control {}", round.control_version)
-                    },
-                    batches.len()
-                );
-                for b in batches {
-                    watch(&mut client, b).await?;
-                }
-                split.done("re-validation", t);
-                rounds.push(round);
-                generations.push(split);
-                parent = child;
             }
-            let mut tables = Vec::with_capacity(rounds.len());
-            for r in &rounds {
-                tables.push(cycle_table(&mut client, &r.child_version).await?);
-            }
-            let first_round = rounds.into_iter().next();
-            let round = first_round.context("at least one generation")?;
-            let t = Instant::now();
-            let gif = out.join("before-after.gif");
-            render_before_after(&coordinator, &round, &base, &out, &gif).await?;
-            phases.done("render", t);
-            let json = out.join("table2.json");
-            let document = tables_json(&tables);
-            write_atomic(&json, &serde_json::to_vec_pretty(&document)?)
-                .with_context(|| format!("writing {}", json.display()))?;
-            {
-                use std::io::Write;
-                let mut stdout = std::io::stdout().lock();
-                if a.json {
-                    writeln!(stdout, "{}", serde_json::to_string_pretty(&document)?)?;
-                } else {
-                    for (g, table) in tables.iter().enumerate() {
-                        writeln!(stdout, "== generation {}", g + 1)?;
-                        write!(stdout, "{}", render_table(table))?;
-                    }
-                }
-                // Everything on stdout is out before the timing line on stderr.
-                stdout.flush()?;
-            }
-            for (g, split) in generations.iter().enumerate() {
-                eprintln!("generation {}: {}", g + 1, split.line());
-            }
-            eprintln!(
-                "before/after GIF: {}\ncycle done in {:.1} s ({})",
-                gif.display(),
-                started.elapsed().as_secs_f64(),
-                phases.line()
-            );
-            anyhow::Ok(())
         };
-        let outcome = tokio::select! {
-            r = work => r,
-            _ = signal.cancelled() => Err(anyhow::anyhow!("interrupted")),
-        };
-        trainer_stop.cancel();
-        match trainer.await {
-            Ok(Err(e)) => tracing::warn!(cause = %e, "trainer stopped with an error"),
-            Err(e) => tracing::warn!(cause = %e, "trainer task failed"),
-            Ok(Ok(())) => {}
+        drfsearch_harness::cycle::run(&cfg, &signal, on_event, print_event).await
+    })?;
+    let t = Instant::now();
+    let gif = out.join("before-after.gif");
+    let case = &outcome.before_after;
+    crate::cmd::render::write_before_after(
+        &case.task.scenario,
+        &case.task.agents,
+        case.unrolls.combination,
+        (&format!("before: {}", case.parent), &case.unrolls.before),
+        (&format!("after: {}", case.child), &case.unrolls.after),
+        &gif,
+    )?;
+    let render_s = t.elapsed().as_secs_f64();
+    let json = out.join("table2.json");
+    let document = tables_json(&outcome.tables);
+    write_atomic(&json, &serde_json::to_vec_pretty(&document)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    {
+        use std::io::Write;
+        let mut stdout = std::io::stdout().lock();
+        if a.json {
+            writeln!(stdout, "{}", serde_json::to_string_pretty(&document)?)?;
+        } else {
+            for (g, table) in outcome.tables.iter().enumerate() {
+                writeln!(stdout, "== generation {}", g + 1)?;
+                write!(stdout, "{}", render_table(table))?;
+            }
         }
-        embedded.stop().await?;
-        outcome
-    })
+        // Everything on stdout is out before the timing line on stderr.
+        stdout.flush()?;
+    }
+    for (g, split) in outcome.generations.iter().enumerate() {
+        eprintln!("generation {}: {}", g + 1, split.line());
+    }
+    eprintln!(
+        "before/after GIF: {}\ncycle done in {:.1} s (dataset {dataset_s:.1} s, render \
+         {render_s:.1} s)",
+        gif.display(),
+        started.elapsed().as_secs_f64(),
+    );
+    Ok(())
 }
 
 /// The search batch: every (scene, start) of the synthetic dataset and the sample's starts.
@@ -457,107 +370,4 @@ fn fine_tuning_mode(s: &str) -> Result<pb::FineTuningMode, String> {
             "unknown fine-tuning mode `{other}`: expected `dagger` or `demonstrations`"
         )),
     }
-}
-
-/// How the progress lines name a fine-tuning mode.
-fn fine_tuning_label(mode: pb::FineTuningMode) -> &'static str {
-    match mode {
-        pb::FineTuningMode::Demonstrations => "fine-tuning on replayed DRF demonstrations",
-        _ => "DAgger fine-tuning in the critical traffic, the DRF ego as the expert",
-    }
-}
-
-/// Waits until the round retraining `parent` is done (or failed: an error).
-async fn wait_round(
-    client: &mut drfsearch_proto::v1::search_service_client::SearchServiceClient<
-        drfsearch_proto::client::Channel,
-    >,
-    parent: &str,
-    signal: &tokio_util::sync::CancellationToken,
-) -> anyhow::Result<pb::TrainingRoundInfo> {
-    loop {
-        let rounds = client
-            .list_training_rounds(pb::ListTrainingRoundsRequest {
-                parent_version: parent.to_string(),
-            })
-            .await
-            .map_err(|s| status("listing training rounds", s))?
-            .into_inner()
-            .rounds;
-        if let Some(r) = rounds.first() {
-            match pb::RoundStatus::try_from(r.status) {
-                Ok(pb::RoundStatus::Done) => return Ok(r.clone()),
-                Ok(pb::RoundStatus::Failed) => {
-                    anyhow::bail!("training round {} failed: {}", r.round_id, r.last_error)
-                }
-                _ => {}
-            }
-        }
-        tokio::select! {
-            _ = signal.cancelled() => anyhow::bail!("interrupted"),
-            _ = tokio::time::sleep(Duration::from_millis(250)) => {}
-        }
-    }
-}
-
-/// Writes the child's weights from the registry into a checkpoint folder under `out`.
-async fn child_checkpoint(c: &Coordinator, version: &str, out: &Path) -> anyhow::Result<PathBuf> {
-    let (row, weights) = c.policy_weights(&PolicyVersion::parse(version)?).await?;
-    let dir = out.join("policies").join(version);
-    std::fs::create_dir_all(&dir)?;
-    write_atomic(&dir.join("weights.safetensors"), &weights)?;
-    write_atomic(&dir.join("manifest.json"), row.manifest_json.as_bytes())?;
-    Ok(dir)
-}
-
-/// Unrolls each of the round's critical scenarios with the parent and with the child, keeps the
-/// most telling pair ([`BeforeAfter::telling`]; ties keep the first job) and renders it side by
-/// side.
-async fn render_before_after(
-    c: &Coordinator,
-    round: &pb::TrainingRoundInfo,
-    base: &Path,
-    out: &Path,
-    gif: &Path,
-) -> anyhow::Result<()> {
-    let leases = round_case_leases(c, &RoundId::parse(&round.round_id)?).await?;
-    let cases = leases
-        .iter()
-        .map(|l| ShardTask::from_lease(l, 1))
-        .collect::<Result<Vec<_>, _>>()?;
-    let child_dir = child_checkpoint(c, &round.child_version, out).await?;
-    let base = base.to_path_buf();
-    let before = format!("before: {}", round.parent_version);
-    let after = format!("after: {}", round.child_version);
-    let gif = gif.to_path_buf();
-    tokio::task::spawn_blocking(move || -> anyhow::Result<()> {
-        let opts = InferenceOptions::default();
-        let parent = IlPolicy::load(&base, &opts)?;
-        let child = IlPolicy::load(&child_dir, &opts)?;
-        let mut best: Option<(&ShardTask, BeforeAfter)> = None;
-        for t in &cases {
-            let b = BeforeAfter::unroll(
-                &t.scenario,
-                &t.agents,
-                &t.config,
-                t.range.start,
-                &parent,
-                &child,
-            )?;
-            if best.as_ref().is_none_or(|(_, x)| b.telling() > x.telling()) {
-                best = Some((t, b));
-            }
-        }
-        let (t, b) = best.context("the round has no critical scenario to render")?;
-        crate::cmd::render::write_before_after(
-            &t.scenario,
-            &t.agents,
-            b.combination,
-            (&before, &b.before),
-            (&after, &b.after),
-            &gif,
-        )
-    })
-    .await
-    .context("render task")?
 }

@@ -236,26 +236,57 @@ pub async fn watch(
         .await
         .map_err(|s| status("watching the batch", s))?
         .into_inner();
-    let bar = Progress::bar(0, "unrolls");
-    let mut last = None;
+    let mut bar = BatchBar::new();
     while let Some(ev) = stream
         .message()
         .await
         .map_err(|s| status("watching the batch", s))?
     {
+        bar.update(&ev);
+        if ev.finished {
+            break;
+        }
+    }
+    bar.finish()
+        .context("the watch stream ended without an event")
+}
+
+/// A progress bar following one batch's WatchBatch events: the combinations done, a line per
+/// finished scene, and the batch's status when it ends.
+pub struct BatchBar {
+    bar: Progress,
+    last: Option<pb::BatchSummary>,
+}
+
+impl Default for BatchBar {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl BatchBar {
+    pub fn new() -> BatchBar {
+        BatchBar {
+            bar: Progress::bar(0, "unrolls"),
+            last: None,
+        }
+    }
+
+    pub fn update(&mut self, ev: &pb::BatchEvent) {
         if let Some(b) = &ev.batch {
             let p = b.progress.unwrap_or_default();
-            bar.set_length(p.total_combinations);
-            bar.set_position(p.done_combinations);
-            bar.set_message(format!(
+            self.bar.set_length(p.total_combinations);
+            self.bar.set_position(p.done_combinations);
+            self.bar.set_message(format!(
                 "{:?} {}/{} scenes",
                 b.status(),
                 p.complete_scenes,
                 p.total_scenes
             ));
+            self.last = Some(b.clone());
         }
         for s in &ev.scenes_finished {
-            let line = format!(
+            self.bar.println(format!(
                 "scene {} (position {}): {:?}{}",
                 s.scene_id,
                 s.position,
@@ -264,27 +295,26 @@ pub async fn watch(
                     .as_ref()
                     .map(|c| format!(", critical combination {} (J = {:.2})", c.index, c.cost))
                     .unwrap_or_default()
-            );
-            bar.println(line);
-        }
-        last = ev.batch.clone();
-        if ev.finished {
-            break;
+            ));
         }
     }
-    bar.finish_and_clear();
-    let b = last.context("the watch stream ended without an event")?;
-    eprintln!(
-        "batch {} {:?}{}",
-        b.batch_id,
-        b.status(),
-        if b.error.is_empty() {
-            String::new()
-        } else {
-            format!(": {}", crate::common::printable(&b.error))
-        }
-    );
-    Ok(b)
+
+    /// Clears the bar and prints the batch's status; its last summary, if any event came.
+    pub fn finish(self) -> Option<pb::BatchSummary> {
+        self.bar.finish_and_clear();
+        let b = self.last?;
+        eprintln!(
+            "batch {} {:?}{}",
+            b.batch_id,
+            b.status(),
+            if b.error.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", crate::common::printable(&b.error))
+            }
+        );
+        Some(b)
+    }
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
