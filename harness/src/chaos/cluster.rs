@@ -76,28 +76,34 @@ impl Cluster {
         self.stale.iter().sum()
     }
 
-    fn log(&self, name: &str) -> Result<(Stdio, Stdio), Error> {
+    /// Starts `cmd` with its stdout and stderr in `<name>.log` of the run's folder, killed
+    /// when dropped.
+    fn spawn(&self, cmd: &mut Command, name: &str, what: &str) -> Result<Child, Error> {
         let path = self.dir.join(format!("{name}.log"));
         let f = std::fs::File::create(&path)
             .map_err(Error::io(format!("creating {}", path.display())))?;
         let out = f
             .try_clone()
             .map_err(Error::io(format!("opening {}", path.display())))?;
-        Ok((Stdio::from(out), Stdio::from(f)))
+        cmd.env("DRFSEARCH_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(f)
+            .kill_on_drop(true)
+            .spawn()
+            .map_err(Error::io(format!("starting {what}")))
     }
 
     /// Starts a coordinator process and waits until it answers a health check.
     pub(super) async fn start_coordinator(&mut self) -> Result<(), Error> {
         self.coordinator_gen += 1;
         let log = format!("coordinator-{}", self.coordinator_gen);
-        let (out, err) = self.log(&log)?;
         let mut cmd = Command::new(&self.exe);
         cmd.arg("coordinator");
         if let Some(ck) = &self.checkpoint {
             cmd.arg("--register-checkpoint").arg(ck);
         }
-        let child = cmd
-            .args(["--listen", &format!("127.0.0.1:{}", self.port)])
+        cmd.args(["--listen", &format!("127.0.0.1:{}", self.port)])
             .arg("--db")
             .arg(&self.db)
             .arg("--dataset-root")
@@ -109,15 +115,8 @@ impl Cluster {
             .args([
                 "--metrics-listen",
                 &format!("127.0.0.1:{}", self.metrics_port),
-            ])
-            .env("DRFSEARCH_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err)
-            .kill_on_drop(true)
-            .spawn()
-            .map_err(Error::io("starting the coordinator process"))?;
-        self.coordinator = Some(child);
+            ]);
+        self.coordinator = Some(self.spawn(&mut cmd, &log, "the coordinator process")?);
         self.stale.push(0);
         let give_up = Instant::now() + Duration::from_secs(60);
         loop {
@@ -168,20 +167,13 @@ impl Cluster {
     pub(super) fn start_worker(&mut self, i: usize) -> Result<(), Error> {
         self.spawned += 1;
         let name = format!("worker-{i}-{}", self.spawned);
-        let (out, err) = self.log(&name)?;
-        let child = Command::new(&self.exe)
-            .arg("worker")
+        let mut cmd = Command::new(&self.exe);
+        cmd.arg("worker")
             .args(["--coordinator", &self.url, "--name", &name])
             .arg("--policy-cache")
             .arg(self.dir.join(format!("policy-cache-{i}")))
-            .args(&self.worker_args)
-            .env("DRFSEARCH_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(err)
-            .kill_on_drop(true)
-            .spawn()
-            .map_err(Error::io("starting a worker process"))?;
+            .args(&self.worker_args);
+        let child = self.spawn(&mut cmd, &name, "a worker process")?;
         if self.workers.len() <= i {
             self.workers.resize_with(i + 1, || None);
         }
