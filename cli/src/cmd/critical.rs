@@ -11,13 +11,12 @@ use std::time::Instant;
 
 use anyhow::Context;
 use drfsearch_sim::augment::CriticalPick;
-use drfsearch_sim::metrics::Validator;
 use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::ScenarioConfig;
 use drfsearch_sim::scene::Scene;
-use drfsearch_sim::search::windows::{WindowOutcome, WindowResult, WindowSpec, search_windows};
+use drfsearch_sim::search::report::{CriticalSummary, Report, ReportRow};
+use drfsearch_sim::search::windows::{WindowOutcome, WindowSpec, search_windows};
 use drfsearch_worker::policy::table::{FUTURE, HISTORY};
-use serde::Serialize;
 
 use crate::cmd::search::SearchArgs;
 use crate::cmd::submit::{IndexList, parse_list};
@@ -68,93 +67,6 @@ pub struct Args {
     /// Print the report as JSON on stdout instead of the summary.
     #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
-}
-
-/// One window of the report.
-#[derive(Debug, Serialize)]
-pub struct ReportRow {
-    pub scene: usize,
-    pub start_frame: usize,
-    pub steps: usize,
-    /// `searched` or `skipped`.
-    pub status: &'static str,
-    /// Candidate agents found, for skipped windows.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub found: Option<usize>,
-    #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub agents: Vec<drfsearch_sim::TrackId>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub critical: Option<CriticalSummary>,
-}
-
-/// A searched window's critical combination.
-#[derive(Debug, Serialize)]
-pub struct CriticalSummary {
-    pub combination: u64,
-    /// J under the search's weights.
-    pub cost: f64,
-    /// The distance term of J (m).
-    pub distance: f64,
-    pub accidents: u32,
-    /// The validators its unroll fails (raw view).
-    pub failures: Vec<&'static str>,
-    /// Of the window's 2^M combinations, how many had an accident.
-    pub combinations_with_accidents: u64,
-    pub combinations: u64,
-}
-
-/// The whole run.
-#[derive(Debug, Serialize)]
-pub struct Report {
-    pub dataset: String,
-    pub ego: String,
-    pub agents: usize,
-    pub steps: usize,
-    pub windows: usize,
-    pub searched: usize,
-    pub skipped: usize,
-    /// Requested starts a scene was too short for (not among `windows`).
-    pub out_of_scene: usize,
-    pub with_accidents: usize,
-    pub picks_written: usize,
-    pub seconds: f64,
-    pub rows: Vec<ReportRow>,
-}
-
-impl ReportRow {
-    fn of(o: &WindowOutcome) -> ReportRow {
-        let mut row = ReportRow {
-            scene: o.scene,
-            start_frame: o.start_frame,
-            steps: o.steps,
-            status: "skipped",
-            found: None,
-            agents: Vec::new(),
-            critical: None,
-        };
-        match &o.result {
-            WindowResult::Skipped { found, .. } => row.found = Some(*found),
-            WindowResult::Searched(s) => {
-                let c = &s.critical;
-                row.status = "searched";
-                row.agents = s.agents.clone();
-                row.critical = Some(CriticalSummary {
-                    combination: c.index,
-                    cost: c.cost,
-                    distance: c.terms.distance,
-                    accidents: c.terms.accidents,
-                    failures: Validator::ALL
-                        .iter()
-                        .filter(|v| c.metrics.fails(**v))
-                        .map(Validator::as_str)
-                        .collect(),
-                    combinations_with_accidents: s.with_accidents,
-                    combinations: s.combinations,
-                });
-            }
-        }
-        row
-    }
 }
 
 /// The start frames of a scene's windows, and how many requested starts it is too short for.

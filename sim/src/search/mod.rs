@@ -10,6 +10,7 @@
 
 pub mod compare;
 pub mod cost;
+pub mod report;
 pub mod selection;
 pub mod windows;
 
