@@ -38,6 +38,29 @@ fn the_seed_request_is_valid() {
     assert_eq!(batch.scenes[0].combinations, Some(vec![0, 3]));
 }
 
+#[test]
+fn the_seed_columns_are_a_valid_report() {
+    use drfsearch_proto::convert::columns::SeriesKept;
+    use drfsearch_proto::v1 as pb;
+    use prost::Message;
+    let res = seed_messages()
+        .into_iter()
+        .find_map(|s| {
+            pb::ShardResults::decode(&s[..])
+                .ok()
+                .filter(|r| r.columns.is_some())
+        })
+        .expect("a ShardResults seed with columns");
+    let checks = crate::service::work::ResultChecks {
+        steps: 10,
+        weights: Default::default(),
+    };
+    let stored = crate::service::work::encode_results(res, 0, 2, &checks, SeriesKept::All)
+        .expect("the seed columns are a valid report of 0..2");
+    assert_eq!(stored.combinations, 2);
+    assert!(stored.series_pb.is_some());
+}
+
 proptest! {
     #![proptest_config(config())]
 

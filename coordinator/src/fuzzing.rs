@@ -18,7 +18,9 @@ use prost::Message;
 use crate::config::Config;
 use crate::error::Error;
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
-use crate::service::work::{ResultChecks, cached_scenes, decode_results};
+use drfsearch_proto::convert::columns::SeriesKept;
+
+use crate::service::work::{ResultChecks, cached_scenes, decode_results, encode_results};
 use crate::submit::{idempotency_key, prepare, request_hash};
 
 fn checked_error(e: Error) {
@@ -127,29 +129,45 @@ pub fn submit_batch(data: &[u8]) {
     }
 }
 
-/// CompleteShard's results (checked to cover `0..n` for the `n` results given, and once for
-/// `1..n+1`) and PollWork's cached scenes.
+/// CompleteShard's results, as one message per combination or as columns (checked to cover
+/// `0..n` for the `n` combinations given, and once for `1..n+1`, then encoded for storage as a
+/// report is), and PollWork's cached scenes.
 pub fn worker_reports(data: &[u8]) {
     if let Ok(res) = pb::ShardResults::decode(data) {
-        let n = res.results.len() as u64;
-        // The batch's steps as the first result states them (so the checks after decoding
-        // run too), under the default weights.
-        let checks = ResultChecks {
-            steps: res
+        let n = res
+            .columns
+            .as_ref()
+            .map_or(res.results.len(), |c| c.cost.len()) as u64;
+        // The batch's steps as the first result or the columns state them (so the checks
+        // after decoding run too), under the default weights.
+        let steps = match &res.columns {
+            Some(c) => c.steps,
+            None => res
                 .results
                 .first()
                 .and_then(|r| r.metrics.as_ref())
                 .map_or(0, |m| m.steps),
+        };
+        let checks = ResultChecks {
+            steps,
             weights: Default::default(),
         };
         for (start, end) in [(0, n), (1, n + 1)] {
-            match decode_results(&res, start, end, &checks) {
-                Ok(decoded) => {
-                    let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
-                    idx.sort_unstable();
-                    assert!(idx.into_iter().eq(start..end), "indices {start}..{end}");
+            if res.columns.is_none() {
+                match decode_results(&res, start, end, &checks) {
+                    Ok(decoded) => {
+                        let mut idx: Vec<u64> = decoded.iter().map(|d| d.index).collect();
+                        idx.sort_unstable();
+                        assert!(idx.into_iter().eq(start..end), "indices {start}..{end}");
+                    }
+                    Err(e) => checked_error(e),
                 }
-                Err(e) => checked_error(e),
+            }
+            for kept in [SeriesKept::All, SeriesKept::MostCritical(1)] {
+                match encode_results(res.clone(), start, end, &checks, kept) {
+                    Ok(stored) => assert_eq!(stored.combinations, end - start, "{start}..{end}"),
+                    Err(e) => checked_error(e),
+                }
             }
         }
     }

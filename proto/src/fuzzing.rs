@@ -155,6 +155,19 @@ pub fn seed_scenario(agents: usize) -> pb::Scenario {
     }
 }
 
+/// `result` at indices 0 and 1 as one shard's columns, every series kept.
+fn seed_columns(result: &pb::CombinationResult) -> pb::ShardColumns {
+    let decoded = CombinationResult::try_from(result).expect("the seed result decodes");
+    let second = CombinationResult {
+        index: 1,
+        ..decoded.clone()
+    };
+    crate::convert::columns::to_columns(
+        &[decoded, second],
+        crate::convert::columns::SeriesKept::All,
+    )
+}
+
 /// Valid encodings of every message the fuzzed conversions and validations take, to start
 /// fuzzing from (`write_fuzz_seed_corpus` tests) and for the proptest tests to break.
 pub fn seed_messages() -> Vec<Vec<u8>> {
@@ -247,7 +260,19 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
         scenario.encode_to_vec(),
         result.encode_to_vec(),
         pb::ShardResults {
-            results: vec![result.clone(), pb::CombinationResult { index: 1, ..result }],
+            results: vec![
+                result.clone(),
+                pb::CombinationResult {
+                    index: 1,
+                    ..result.clone()
+                },
+            ],
+            ..Default::default()
+        }
+        .encode_to_vec(),
+        // The same two results as columns, as workers send them.
+        pb::ShardResults {
+            columns: Some(seed_columns(&result)),
             ..Default::default()
         }
         .encode_to_vec(),
