@@ -270,17 +270,17 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
             ..Default::default()
         }
         .encode_to_vec(),
-        // The same two results as columns, as workers send them.
-        pb::ShardResults {
-            columns: Some(seed_columns(&result)),
-            ..Default::default()
-        }
-        .encode_to_vec(),
         params.encode_to_vec(),
         metrics.encode_to_vec(),
         settings.encode_to_vec(),
         submit.encode_to_vec(),
         lease.encode_to_vec(),
         poll.encode_to_vec(),
+        // The two results of the shard above as columns, as workers send them.
+        pb::ShardResults {
+            columns: Some(seed_columns(&result)),
+            ..Default::default()
+        }
+        .encode_to_vec(),
     ]
 }

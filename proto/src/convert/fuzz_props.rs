@@ -81,9 +81,18 @@ fn seed_messages_convert() {
         .expect("the seed lease's thresholds convert");
     let poll = pb::PollWorkRequest::decode(seeds[8].as_slice()).expect("seed 8 decodes");
     assert_eq!(poll.cached_scenes.len(), 1, "seed 8 is the poll");
+    let columns = pb::ShardResults::decode(seeds[9].as_slice())
+        .expect("seed 9 decodes")
+        .columns
+        .expect("seed 9 is a shard's columns");
+    let want = crate::convert::columns::Expected {
+        range: 0..2,
+        steps: 10,
+    };
+    crate::convert::columns::check(&columns, &want).expect("the seed columns check");
     assert_eq!(
         seeds.len(),
-        9,
+        10,
         "a new seed needs its conversion checked here"
     );
     for (i, s) in seeds.iter().enumerate() {
