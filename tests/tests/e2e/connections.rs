@@ -104,10 +104,7 @@ async fn a_connection_over_the_cap_is_closed_and_a_freed_slot_serves_again() {
         let mut again = client(&s).await;
         match list(&mut again).await {
             Ok(()) => break,
-            Err(e) => assert!(
-                t.elapsed() < Duration::from_secs(5),
-                "no slot freed: {e:?}"
-            ),
+            Err(e) => assert!(t.elapsed() < Duration::from_secs(5), "no slot freed: {e:?}"),
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -132,7 +129,10 @@ async fn a_connection_that_never_speaks_is_closed_after_the_handshake_timeout() 
     let closed = closed_after(&mut silent, Duration::from_secs(5))
         .await
         .expect("a connection without a preface stayed open for 5 s");
-    assert!(closed >= Duration::from_millis(250), "closed after {closed:?}");
+    assert!(
+        closed >= Duration::from_millis(250),
+        "closed after {closed:?}"
+    );
     // A client that speaks is served.
     list(&mut client(&s).await).await.expect("a live client");
     s.stop().await;

@@ -545,8 +545,10 @@ async fn hostile_clients_do_not_hold_back_workers() {
     use std::sync::Arc;
     use std::time::{Duration, Instant};
     let dir = tempfile::tempdir().expect("tempdir");
-    let scenes: usize = std::env::var("DRFSEARCH_LOAD_SCENES")
-        .map_or(1024, |v| v.parse().expect("DRFSEARCH_LOAD_SCENES: a number of scenes"));
+    let scenes: usize = std::env::var("DRFSEARCH_LOAD_SCENES").map_or(1024, |v| {
+        v.parse()
+            .expect("DRFSEARCH_LOAD_SCENES: a number of scenes")
+    });
     let combinations = scenes as i64 * 32;
     // The hostile over-limit batch (2 000 scenes at M = 6) stays over the limit.
     assert!(combinations < 2_000 * 64, "at most 3 999 scenes");
@@ -884,7 +886,10 @@ async fn agents_beyond_the_request_limit_are_refused_before_decoding() {
     let agents = drfsearch_proto::codec::MAX_REQUEST_AGENTS as usize + 500_000;
     for (what, body) in [
         ("plain", hostile_bytes(agents * 2 + 4096)),
-        ("with a group", hostile_bytes_with_a_group(agents * 2 + 4096)),
+        (
+            "with a group",
+            hostile_bytes_with_a_group(agents * 2 + 4096),
+        ),
     ] {
         let mut grpc = tonic::client::Grpc::new(h.channel.clone())
             .max_encoding_message_size(usize::MAX)
