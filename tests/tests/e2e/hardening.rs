@@ -736,6 +736,23 @@ fn hostile_bytes(bytes: usize) -> Vec<u8> {
     out
 }
 
+/// Sends `body` as a SubmitBatchRequest's bytes, whatever its size, and returns the refusal.
+async fn submit_bytes(channel: &drfsearch_proto::client::Channel, body: Vec<u8>) -> tonic::Status {
+    let mut grpc = tonic::client::Grpc::new(channel.clone())
+        .max_encoding_message_size(usize::MAX)
+        .max_decoding_message_size(usize::MAX);
+    grpc.ready().await.expect("ready");
+    grpc.unary::<Vec<u8>, Vec<u8>, _>(
+        tonic::Request::new(body),
+        "/drfsearch.v1.SearchService/SubmitBatch"
+            .parse()
+            .expect("path"),
+        RawCodec,
+    )
+    .await
+    .expect_err("refused")
+}
+
 /// This process's resident set now and at its peak since the last reset (bytes).
 fn rss() -> (u64, u64) {
     let status = std::fs::read_to_string("/proc/self/status").expect("status");
@@ -766,20 +783,7 @@ async fn memory_probe_of_hostile_requests() {
         // Resets VmHWM to the current resident set (Linux).
         std::fs::write("/proc/self/clear_refs", "5").expect("clear_refs");
         let (before, _) = rss();
-        let mut grpc = tonic::client::Grpc::new(h.channel.clone())
-            .max_encoding_message_size(usize::MAX)
-            .max_decoding_message_size(usize::MAX);
-        grpc.ready().await.expect("ready");
-        let e = grpc
-            .unary::<Vec<u8>, Vec<u8>, _>(
-                tonic::Request::new(body),
-                "/drfsearch.v1.SearchService/SubmitBatch"
-                    .parse()
-                    .expect("path"),
-                RawCodec,
-            )
-            .await
-            .expect_err("refused");
+        let e = submit_bytes(&h.channel, body).await;
         let (_, peak) = rss();
         println!(
             "{mib:>2} MiB request ({len} bytes, {} agents): {:?} in {} bytes; peak RSS growth {:.1} MiB",
@@ -891,20 +895,7 @@ async fn agents_beyond_the_request_limit_are_refused_before_decoding() {
             hostile_bytes_with_a_group(agents * 2 + 4096),
         ),
     ] {
-        let mut grpc = tonic::client::Grpc::new(h.channel.clone())
-            .max_encoding_message_size(usize::MAX)
-            .max_decoding_message_size(usize::MAX);
-        grpc.ready().await.expect("ready");
-        let e = grpc
-            .unary::<Vec<u8>, Vec<u8>, _>(
-                tonic::Request::new(body),
-                "/drfsearch.v1.SearchService/SubmitBatch"
-                    .parse()
-                    .expect("path"),
-                RawCodec,
-            )
-            .await
-            .expect_err("refused");
+        let e = submit_bytes(&h.channel, body).await;
         assert_eq!(e.code(), Code::InvalidArgument, "{what}: {}", e.message());
         let counted: usize = e
             .message()
