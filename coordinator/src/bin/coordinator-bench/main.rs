@@ -5,6 +5,9 @@
 //! `coordinator-bench [scenes=16] [agents=10] [shard_size=256] [workers=8] [watchers=0]
 //! [submitters=0] [keep_series=0]`
 //!
+//! `coordinator-bench fleet ...` is the fleet-sized load check instead: hundreds of simulated
+//! workers with realistic compute delays, some slow, some dying ([`fleet`]).
+//!
 //! The fake workers send what a worker sends: each shard's results as `ShardColumns`, with the
 //! per-frame series of every combination, or of the `keep_series` most critical of each shard
 //! when it is set (the batch's `keep_series`; 0: all).
@@ -27,6 +30,10 @@ use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use tokio_util::sync::CancellationToken;
 use tonic::transport::Channel;
+
+mod fleet;
+
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Batches each submitter of the load check submits (one scene each, M = 4).
 const BATCHES_PER_SUBMITTER: usize = 5;
@@ -128,7 +135,7 @@ fn shard_columns(
     tpl: &pb::CombinationResult,
     lease: &pb::ShardLease,
     made: &mut Option<(u64, pb::ShardColumns)>,
-) -> Result<pb::ShardColumns, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<pb::ShardColumns, BoxError> {
     let (start, end) = (lease.combination_start, lease.combination_end);
     let terms = tpl.terms.unwrap_or_default();
     let distance = |j: u64| terms.distance + j as f64 * 1e-3;
@@ -182,7 +189,7 @@ async fn fake_worker(
     i: usize,
     tpl: Arc<pb::CombinationResult>,
     submitting: Arc<AtomicBool>,
-) -> Result<Seen, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<Seen, BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .tcp_nodelay(true)
         .http2_adaptive_window(true)
@@ -278,7 +285,7 @@ fn thread_cpu_s(prefixes: &[&str]) -> f64 {
 async fn watcher(
     addr: std::net::SocketAddr,
     batch: String,
-) -> Result<usize, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<usize, BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .connect()
         .await?;
@@ -302,7 +309,7 @@ async fn watcher(
 async fn submitter(
     addr: std::net::SocketAddr,
     steps: u32,
-) -> Result<Vec<Duration>, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<Vec<Duration>, BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .connect()
         .await?;
@@ -344,18 +351,81 @@ fn pct(v: &[Duration], p: f64) -> f64 {
 /// workers.
 const COORDINATOR_THREADS: &[&str] = &["coordinator", "sqlx-sqlite"];
 
-fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
-    // The coordinator gets its own runtime (as its own process would): the fake workers'
-    // encoding work must not queue on the threads that answer polls. Both still share the
-    // machine's cores.
-    let server_rt = tokio::runtime::Builder::new_multi_thread()
-        .thread_name("coordinator")
-        .enable_all()
-        .build()?;
-    let client_rt = tokio::runtime::Builder::new_multi_thread()
-        .thread_name("fake-workers")
-        .enable_all()
-        .build()?;
+/// A coordinator serving on loopback from a temp-file database, on its own runtime (as its own
+/// process would: the fake workers' work must not queue on the threads that answer polls; both
+/// still share the machine's cores), with the `bench` policy registered, and a runtime for the
+/// clients.
+struct Server {
+    coordinator_rt: tokio::runtime::Runtime,
+    clients: tokio::runtime::Runtime,
+    c: Arc<Coordinator>,
+    addr: std::net::SocketAddr,
+    shutdown: CancellationToken,
+    served: tokio::task::JoinHandle<Result<(), drfsearch_coordinator::ServeError>>,
+    dir: std::path::PathBuf,
+}
+
+impl Server {
+    fn start(cfg: Config) -> Result<Server, BoxError> {
+        let coordinator_rt = tokio::runtime::Builder::new_multi_thread()
+            .thread_name("coordinator")
+            .enable_all()
+            .build()?;
+        let clients = tokio::runtime::Builder::new_multi_thread()
+            .thread_name("fake-workers")
+            .enable_all()
+            .build()?;
+        let dir = std::env::temp_dir().join(format!("drfsearch-bench-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&dir)?;
+        let db = dir.join("bench.db");
+        let (c, addr, shutdown, served) = coordinator_rt.block_on(async {
+            let c = Coordinator::open(&db, cfg).await?;
+            let weights = b"bench weights";
+            c.store
+                .register_policy(
+                    &PolicyVersion::parse("bench")?,
+                    "{}",
+                    weights,
+                    &sha256_hex(weights),
+                    None,
+                    c.now(),
+                )
+                .await?;
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+            let addr = listener.local_addr()?;
+            let shutdown = CancellationToken::new();
+            let served = tokio::spawn(serve(listener, c.clone(), shutdown.clone()));
+            Ok::<_, BoxError>((c, addr, shutdown, served))
+        })?;
+        Ok(Server {
+            coordinator_rt,
+            clients,
+            c,
+            addr,
+            shutdown,
+            served,
+            dir,
+        })
+    }
+
+    /// Shuts the server down and removes its database.
+    fn stop(self) -> Result<(), BoxError> {
+        self.coordinator_rt.block_on(async {
+            self.shutdown.cancel();
+            self.served.await??;
+            self.c.store.close().await;
+            Ok::<_, BoxError>(())
+        })?;
+        std::fs::remove_dir_all(&self.dir)?;
+        Ok(())
+    }
+}
+
+fn main() -> Result<(), BoxError> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("fleet") {
+        return fleet::run(&args[1..]);
+    }
     let scenes = arg(1, 16) as usize;
     let agents = arg(2, 10) as u32;
     let shard_size = arg(3, 256);
@@ -364,33 +434,14 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     let submitters = arg(6, 0) as usize;
     let keep_series = arg(7, 0) as u32;
     let steps = 40;
-    let dir = std::env::temp_dir().join(format!("drfsearch-bench-{}", uuid::Uuid::new_v4()));
-    std::fs::create_dir_all(&dir)?;
     let cfg = Config {
         shard_size: Some(shard_size),
         max_leases_per_poll: 1,
         ..Config::default()
     };
-    let (c, addr, shutdown, server) = server_rt.block_on(async {
-        let c = Coordinator::open(&dir.join("bench.db"), cfg).await?;
-        let weights = b"bench weights";
-        c.store
-            .register_policy(
-                &PolicyVersion::parse("bench")?,
-                "{}",
-                weights,
-                &sha256_hex(weights),
-                None,
-                c.now(),
-            )
-            .await?;
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let addr = listener.local_addr()?;
-        let shutdown = CancellationToken::new();
-        let server = tokio::spawn(serve(listener, c.clone(), shutdown.clone()));
-        Ok::<_, Box<dyn std::error::Error + Send + Sync>>((c, addr, shutdown, server))
-    })?;
-    let report = client_rt.block_on(async move {
+    let server = Server::start(cfg)?;
+    let addr = server.addr;
+    let report = server.clients.block_on(async move {
         let channel = Channel::from_shared(format!("http://{addr}"))?
             .connect()
             .await?;
@@ -446,7 +497,7 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
             events += t.await??;
         }
         submits.sort();
-        Ok::<_, Box<dyn std::error::Error + Send + Sync>>((
+        Ok::<_, BoxError>((
             batch.total_combinations,
             submit_s,
             wall,
@@ -456,9 +507,9 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         ))
     })?;
     let (total, submit_s, wall, mut all, mut firsts, (cpu, events, submits)) = report;
-    let stored: i64 = server_rt.block_on(
+    let stored: i64 = server.coordinator_rt.block_on(
         sqlx::query_scalar("SELECT COALESCE(SUM(combinations), 0) FROM shard_results")
-            .fetch_one(c.store.pool()),
+            .fetch_one(server.c.store.pool()),
     )?;
     all.leased.sort();
     all.empty.sort();
@@ -512,12 +563,5 @@ fn main() -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         pct(&all.empty, 0.5),
         pct(&all.empty, 1.0)
     );
-    server_rt.block_on(async {
-        shutdown.cancel();
-        server.await??;
-        c.store.close().await;
-        Ok::<_, Box<dyn std::error::Error + Send + Sync>>(())
-    })?;
-    std::fs::remove_dir_all(&dir)?;
-    Ok(())
+    server.stop()
 }

@@ -1,0 +1,416 @@
+//! The fleet-sized load check, `coordinator-bench fleet`: hundreds of simulated workers, each
+//! its own connection, against a real coordinator on loopback with a temp-file database.
+//!
+//! `coordinator-bench fleet [workers=256] [scenes=512] [agents=8] [profile=il] [speedup=1]
+//! [slow=0.1] [dying=0.02] [keep_series=0] [seed=7]`
+//!
+//! A simulated worker polls for one lease at a time (the coordinator's default sizing: a scene
+//! is one lease), "computes" it by sleeping for a delay drawn from the measured per-core time of
+//! the profile's search, heartbeats meanwhile as a worker does (a poll listing the shard and its
+//! progress every third of the lease), then reports the shard's results as `ShardColumns`.
+//!
+//! - `profile`: `il` draws a scene's time of 256 combinations uniformly from 0.34-0.39 s (the
+//!   `il_search` bench, shared, one thread, urban-driver checkpoint, docs/BENCHMARKS.md);
+//!   `replay` from 0.04-0.13 s (the exhaustive M = 8 log-replay search, shared, same table).
+//!   A lease of n combinations takes n / 256 of the draw.
+//! - `speedup`: delays are divided by it, so each simulated worker stands for `speedup` cores
+//!   (the coordinator cannot tell: it only sees reports arrive faster).
+//! - `slow`: the fraction of workers whose every lease takes 3x as long.
+//! - `dying`: the probability that a lease's worker dies halfway through it: its task ends
+//!   without a word, the lease expires (lease duration 6 s here) and is granted again, and a
+//!   fresh worker registers in its place after 0.5 s (a restarted pod).
+//!
+//! Reported: results/s persisted, coordinator CPU per result, PollWork p50/p99 (polls that
+//! granted a lease, heartbeats, empty polls), leases granted more than once, and the worker
+//! cores one coordinator core could feed at the profile's per-core rate.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use drfsearch_proto::v1 as pb;
+use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tonic::transport::Channel;
+
+use super::{BoxError, COORDINATOR_THREADS, pct, scene, shard_columns, template, thread_cpu_s};
+
+/// The lease duration and stall timeout of the check: short, so that a dead worker's lease
+/// comes back within the run (the default, 60 s, would outlast it).
+const LEASE: Duration = Duration::from_secs(6);
+/// How long a dead worker's replacement takes to register.
+const RESTART: Duration = Duration::from_millis(500);
+/// Slow workers take this many times as long per lease.
+const SLOW_FACTOR: f64 = 3.0;
+/// The run gives up after this long (a bound on a bench that would otherwise wait forever).
+const DEADLINE: Duration = Duration::from_secs(600);
+
+/// Whose measured per-core times the delays are drawn from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Profile {
+    Il,
+    Replay,
+}
+
+impl Profile {
+    fn parse(s: &str) -> Result<Self, BoxError> {
+        match s {
+            "il" => Ok(Profile::Il),
+            "replay" => Ok(Profile::Replay),
+            _ => Err(format!("profile `{s}`: expected `il` or `replay`").into()),
+        }
+    }
+
+    /// Seconds one core takes for a scene of 256 combinations of 40 steps: the measured
+    /// range (docs/BENCHMARKS.md), drawn from uniformly.
+    fn seconds_per_256(self) -> (f64, f64) {
+        match self {
+            Profile::Il => (0.34, 0.39),
+            Profile::Replay => (0.04, 0.13),
+        }
+    }
+
+    /// Results one worker core produces per second (at the range's midpoint).
+    fn per_core_rate(self) -> f64 {
+        let (lo, hi) = self.seconds_per_256();
+        256.0 / ((lo + hi) / 2.0)
+    }
+}
+
+/// The check's parameters.
+#[derive(Debug, Clone, Copy)]
+struct Fleet {
+    workers: usize,
+    scenes: usize,
+    agents: u32,
+    profile: Profile,
+    speedup: f64,
+    slow: f64,
+    dying: f64,
+    keep_series: u32,
+    seed: u64,
+}
+
+impl Fleet {
+    fn from_args(args: &[String]) -> Result<Self, BoxError> {
+        let num = |i: usize, default: f64| -> Result<f64, BoxError> {
+            args.get(i).map_or(Ok(default), |a| {
+                a.parse()
+                    .map_err(|e| format!("argument {} `{a}`: {e}", i + 1).into())
+            })
+        };
+        let f = Fleet {
+            workers: num(0, 256.0)? as usize,
+            scenes: num(1, 512.0)? as usize,
+            agents: num(2, 8.0)? as u32,
+            profile: Profile::parse(args.get(3).map_or("il", String::as_str))?,
+            speedup: num(4, 1.0)?,
+            slow: num(5, 0.1)?,
+            dying: num(6, 0.02)?,
+            keep_series: num(7, 0.0)? as u32,
+            seed: num(8, 7.0)? as u64,
+        };
+        if f.workers == 0 || f.scenes == 0 || !(f.speedup > 0.0) {
+            return Err("workers, scenes and speedup must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&f.slow) || !(0.0..1.0).contains(&f.dying) {
+            return Err("slow must be in 0..=1 and dying in 0..1".into());
+        }
+        Ok(f)
+    }
+
+    /// The compute delay of a lease of `n` combinations on a worker (`slow` or not).
+    fn delay(&self, rng: &mut ChaCha8Rng, n: u64, slow: bool) -> Duration {
+        let (lo, hi) = self.profile.seconds_per_256();
+        let s = rng.random_range(lo..hi) * n as f64 / 256.0 / self.speedup;
+        Duration::from_secs_f64(if slow { s * SLOW_FACTOR } else { s })
+    }
+}
+
+/// Poll latencies by what the poll did, and the fleet's events.
+#[derive(Default)]
+struct Polls {
+    leased: Vec<Duration>,
+    heartbeat: Vec<Duration>,
+    empty: Vec<Duration>,
+    deaths: u64,
+    /// Reports the coordinator discarded (the lease was lost meanwhile).
+    discarded: u64,
+}
+
+impl Polls {
+    fn extend(&mut self, o: Polls) {
+        self.leased.extend(o.leased);
+        self.heartbeat.extend(o.heartbeat);
+        self.empty.extend(o.empty);
+        self.deaths += o.deaths;
+        self.discarded += o.discarded;
+    }
+}
+
+/// How one incarnation of a simulated worker ended.
+enum End {
+    /// The batch finished.
+    Done,
+    /// It died holding a lease.
+    Died,
+}
+
+/// One incarnation of a simulated worker: register, then lease, compute, heartbeat and report
+/// until the batch is finished or it dies.
+async fn incarnation(
+    addr: std::net::SocketAddr,
+    name: String,
+    fleet: Fleet,
+    slow: bool,
+    rng: &mut ChaCha8Rng,
+    tpl: &pb::CombinationResult,
+    finished: &AtomicBool,
+    polls: &mut Polls,
+) -> Result<End, BoxError> {
+    let channel = Channel::from_shared(format!("http://{addr}"))?
+        .tcp_nodelay(true)
+        .http2_adaptive_window(true)
+        .connect()
+        .await?;
+    let mut work = WorkServiceClient::new(channel)
+        .max_encoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES);
+    let registered = work
+        .register_worker(pb::RegisterWorkerRequest {
+            protocol_version: drfsearch_proto::PROTOCOL_VERSION,
+            role: pb::WorkerRole::Search as i32,
+            capacity: 1,
+            name,
+        })
+        .await?
+        .into_inner();
+    let (id, secret) = (registered.worker_id, registered.worker_secret);
+    let poll = |free_slots: u32, active: Option<(&str, u64)>| pb::PollWorkRequest {
+        worker_id: id.clone(),
+        worker_secret: secret.clone(),
+        free_slots,
+        active_shard_ids: active.iter().map(|a| a.0.to_string()).collect(),
+        progress: active
+            .iter()
+            .map(|a| pb::ShardProgress {
+                shard_id: a.0.to_string(),
+                combination_steps: a.1,
+            })
+            .collect(),
+        ..Default::default()
+    };
+    let mut made = None;
+    let heartbeat_every = LEASE / 3;
+    while !finished.load(Ordering::Acquire) {
+        let t = Instant::now();
+        let r = work.poll_work(poll(1, None)).await?.into_inner();
+        let took = t.elapsed();
+        let Some(lease) = r.leases.into_iter().next() else {
+            polls.empty.push(took);
+            tokio::time::sleep(Duration::from_millis(r.poll_after_ms.clamp(10, 500))).await;
+            continue;
+        };
+        polls.leased.push(took);
+        let n = lease.combination_end - lease.combination_start;
+        let steps = n * u64::from(lease.scenario.as_ref().map_or(40, |s| s.steps));
+        let delay = fleet.delay(rng, n, slow);
+        let dies = rng.random_bool(fleet.dying);
+        let until = Instant::now() + if dies { delay / 2 } else { delay };
+        let started = Instant::now();
+        loop {
+            let left = until.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            tokio::time::sleep(left.min(heartbeat_every)).await;
+            if Instant::now() < until {
+                let done = started.elapsed().as_secs_f64() / delay.as_secs_f64();
+                let t = Instant::now();
+                work.poll_work(poll(0, Some((&lease.shard_id, (done * steps as f64) as u64))))
+                    .await?;
+                polls.heartbeat.push(t.elapsed());
+            }
+        }
+        if dies {
+            polls.deaths += 1;
+            return Ok(End::Died);
+        }
+        let columns = shard_columns(tpl, &lease, &mut made)?;
+        let done = work.complete_shard(pb::CompleteShardRequest {
+            worker_id: id.clone(),
+            worker_secret: secret.clone(),
+            shard_id: lease.shard_id,
+            attempt: lease.attempt,
+            outcome: Some(pb::complete_shard_request::Outcome::Results(
+                pb::ShardResults {
+                    columns: Some(columns),
+                    stats: Some(pb::UnrollStats {
+                        combination_steps: steps,
+                        worlds_stepped: steps,
+                        policy_calls: 0,
+                        seconds: delay.as_secs_f64(),
+                    }),
+                    ..Default::default()
+                },
+            )),
+        })
+        .await?
+        .into_inner();
+        polls.discarded += u64::from(done.discarded);
+    }
+    Ok(End::Done)
+}
+
+/// A worker slot: incarnations one after the other (a dead one is replaced after
+/// [`RESTART`]) until the batch is finished.
+async fn slot(
+    addr: std::net::SocketAddr,
+    i: usize,
+    fleet: Fleet,
+    tpl: Arc<pb::CombinationResult>,
+    finished: Arc<AtomicBool>,
+) -> Result<Polls, BoxError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(fleet.seed ^ (i as u64).wrapping_mul(0x9e37_79b9));
+    let slow = rng.random_bool(fleet.slow);
+    let mut polls = Polls::default();
+    for life in 0.. {
+        let name = format!("fleet-{i}-{life}");
+        match incarnation(addr, name, fleet, slow, &mut rng, &tpl, &finished, &mut polls).await? {
+            End::Done => break,
+            End::Died => tokio::time::sleep(RESTART).await,
+        }
+    }
+    Ok(polls)
+}
+
+/// Runs the check with `args` (after `fleet`) and prints its report.
+pub fn run(args: &[String]) -> Result<(), BoxError> {
+    let fleet = Fleet::from_args(args)?;
+    let cfg = drfsearch_coordinator::Config {
+        max_leases_per_poll: 1,
+        lease_duration: LEASE,
+        stall_timeout: LEASE,
+        reaper_interval: Duration::from_millis(200),
+        ..drfsearch_coordinator::Config::default()
+    };
+    let server = super::Server::start(cfg)?;
+    let addr = server.addr;
+    let steps = 40;
+    let (total, wall, cpu, polls) = server.clients.block_on(async move {
+        let channel = Channel::from_shared(format!("http://{addr}"))?
+            .connect()
+            .await?;
+        let mut search = SearchServiceClient::new(channel);
+        let batch = search
+            .submit_batch(pb::SubmitBatchRequest {
+                scenes: (0..fleet.scenes)
+                    .map(|_| scene(fleet.agents as usize + 2, steps as usize + 14, steps))
+                    .collect(),
+                settings: Some(pb::SearchSettings {
+                    agents: fleet.agents,
+                    steps,
+                    keep_series: (fleet.keep_series > 0).then_some(fleet.keep_series),
+                    ..Default::default()
+                }),
+                policy_version: "bench".into(),
+                ..Default::default()
+            })
+            .await?
+            .into_inner();
+        let tpl = Arc::new(template(steps));
+        let finished = Arc::new(AtomicBool::new(false));
+        let start = Instant::now();
+        let cpu0 = thread_cpu_s(COORDINATOR_THREADS);
+        let slots: Vec<_> = (0..fleet.workers)
+            .map(|i| tokio::spawn(slot(addr, i, fleet, tpl.clone(), finished.clone())))
+            .collect();
+        // The batch's end, seen by its WatchBatch stream, stops the fleet.
+        let watched = tokio::time::timeout(DEADLINE, super::watcher(addr, batch.batch_id.clone()))
+            .await;
+        let wall = start.elapsed().as_secs_f64();
+        let cpu = thread_cpu_s(COORDINATOR_THREADS) - cpu0;
+        finished.store(true, Ordering::Release);
+        watched.map_err(|_| format!("the batch did not finish within {DEADLINE:?}"))??;
+        let mut polls = Polls::default();
+        for s in slots {
+            polls.extend(s.await??);
+        }
+        Ok::<_, BoxError>((batch.total_combinations, wall, cpu, polls))
+    })?;
+    let (stored, regranted, leases) = server.coordinator_rt.block_on(async {
+        let pool = server.c.store.pool();
+        let stored: i64 =
+            sqlx::query_scalar("SELECT COALESCE(SUM(combinations), 0) FROM shard_results")
+                .fetch_one(pool)
+                .await?;
+        let regranted: i64 =
+            sqlx::query_scalar("SELECT COALESCE(SUM(attempts - 1), 0) FROM shards WHERE attempts > 1")
+                .fetch_one(pool)
+                .await?;
+        let shards: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards")
+            .fetch_one(pool)
+            .await?;
+        Ok::<_, BoxError>((stored, regranted, shards))
+    })?;
+    let mut polls = polls;
+    for v in [&mut polls.leased, &mut polls.heartbeat, &mut polls.empty] {
+        v.sort();
+    }
+    let rate = fleet.profile.per_core_rate();
+    let per_result = cpu / stored.max(1) as f64;
+    println!(
+        "fleet: {} workers (one connection each, {:.0} % slow x{SLOW_FACTOR}, {:.1} % of leases \
+         die halfway), profile {:?} ({rate:.0} results/s per worker core), speedup {} (each \
+         worker stands for that many cores), {} scenes, M {} ({total} combinations, {leases} \
+         leases), series kept: {}",
+        fleet.workers,
+        fleet.slow * 100.0,
+        fleet.dying * 100.0,
+        fleet.profile,
+        fleet.speedup,
+        fleet.scenes,
+        fleet.agents,
+        if fleet.keep_series == 0 {
+            "all".to_string()
+        } else {
+            format!("{} per scene", fleet.keep_series)
+        }
+    );
+    println!(
+        "results persisted: {stored} of {total} in {wall:.2} s = {:.0} results/s (offered: {:.0} \
+         results/s at the profile's rate); {} workers died, {regranted} leases granted again, {} reports discarded",
+        stored as f64 / wall,
+        fleet.workers as f64 * fleet.speedup * rate,
+        polls.deaths,
+        polls.discarded
+    );
+    println!(
+        "coordinator CPU: {cpu:.2} s = {:.0} % of one core; per result {:.2} us: one coordinator \
+         core feeds {:.0} results/s = {:.0} worker cores at {rate:.0} results/s each",
+        100.0 * cpu / wall,
+        per_result * 1e6,
+        1.0 / per_result,
+        1.0 / per_result / rate
+    );
+    for (what, v) in [
+        ("granting a lease", &polls.leased),
+        ("heartbeat", &polls.heartbeat),
+        ("empty", &polls.empty),
+    ] {
+        println!(
+            "PollWork {what}: {} polls, p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+            v.len(),
+            pct(v, 0.5),
+            pct(v, 0.99),
+            pct(v, 1.0)
+        );
+    }
+    server.stop()?;
+    if stored as u64 != total {
+        return Err(format!("{stored} results stored of {total}").into());
+    }
+    Ok(())
+}
