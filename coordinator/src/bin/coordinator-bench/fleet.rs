@@ -229,8 +229,11 @@ async fn incarnation(
             if Instant::now() < until {
                 let done = started.elapsed().as_secs_f64() / delay.as_secs_f64();
                 let t = Instant::now();
-                work.poll_work(poll(0, Some((&lease.shard_id, (done * steps as f64) as u64))))
-                    .await?;
+                work.poll_work(poll(
+                    0,
+                    Some((&lease.shard_id, (done * steps as f64) as u64)),
+                ))
+                .await?;
                 polls.heartbeat.push(t.elapsed());
             }
         }
@@ -239,26 +242,27 @@ async fn incarnation(
             return Ok(End::Died);
         }
         let columns = shard_columns(tpl, &lease, &mut made)?;
-        let done = work.complete_shard(pb::CompleteShardRequest {
-            worker_id: id.clone(),
-            worker_secret: secret.clone(),
-            shard_id: lease.shard_id,
-            attempt: lease.attempt,
-            outcome: Some(pb::complete_shard_request::Outcome::Results(
-                pb::ShardResults {
-                    columns: Some(columns),
-                    stats: Some(pb::UnrollStats {
-                        combination_steps: steps,
-                        worlds_stepped: steps,
-                        policy_calls: 0,
-                        seconds: delay.as_secs_f64(),
-                    }),
-                    ..Default::default()
-                },
-            )),
-        })
-        .await?
-        .into_inner();
+        let done = work
+            .complete_shard(pb::CompleteShardRequest {
+                worker_id: id.clone(),
+                worker_secret: secret.clone(),
+                shard_id: lease.shard_id,
+                attempt: lease.attempt,
+                outcome: Some(pb::complete_shard_request::Outcome::Results(
+                    pb::ShardResults {
+                        columns: Some(columns),
+                        stats: Some(pb::UnrollStats {
+                            combination_steps: steps,
+                            worlds_stepped: steps,
+                            policy_calls: 0,
+                            seconds: delay.as_secs_f64(),
+                        }),
+                        ..Default::default()
+                    },
+                )),
+            })
+            .await?
+            .into_inner();
         polls.discarded += u64::from(done.discarded);
     }
     Ok(End::Done)
@@ -278,7 +282,11 @@ async fn slot(
     let mut polls = Polls::default();
     for life in 0.. {
         let name = format!("fleet-{i}-{life}");
-        match incarnation(addr, name, fleet, slow, &mut rng, &tpl, &finished, &mut polls).await? {
+        match incarnation(
+            addr, name, fleet, slow, &mut rng, &tpl, &finished, &mut polls,
+        )
+        .await?
+        {
             End::Done => break,
             End::Died => tokio::time::sleep(RESTART).await,
         }
@@ -328,8 +336,8 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
             .map(|i| tokio::spawn(slot(addr, i, fleet, tpl.clone(), finished.clone())))
             .collect();
         // The batch's end, seen by its WatchBatch stream, stops the fleet.
-        let watched = tokio::time::timeout(DEADLINE, super::watcher(addr, batch.batch_id.clone()))
-            .await;
+        let watched =
+            tokio::time::timeout(DEADLINE, super::watcher(addr, batch.batch_id.clone())).await;
         let wall = start.elapsed().as_secs_f64();
         let cpu = thread_cpu_s(COORDINATOR_THREADS) - cpu0;
         finished.store(true, Ordering::Release);
@@ -346,10 +354,11 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
             sqlx::query_scalar("SELECT COALESCE(SUM(combinations), 0) FROM shard_results")
                 .fetch_one(pool)
                 .await?;
-        let regranted: i64 =
-            sqlx::query_scalar("SELECT COALESCE(SUM(attempts - 1), 0) FROM shards WHERE attempts > 1")
-                .fetch_one(pool)
-                .await?;
+        let regranted: i64 = sqlx::query_scalar(
+            "SELECT COALESCE(SUM(attempts - 1), 0) FROM shards WHERE attempts > 1",
+        )
+        .fetch_one(pool)
+        .await?;
         let shards: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards")
             .fetch_one(pool)
             .await?;

@@ -282,10 +282,7 @@ fn thread_cpu_s(prefixes: &[&str]) -> f64 {
 }
 
 /// A WatchBatch stream followed to its end: the events it received.
-async fn watcher(
-    addr: std::net::SocketAddr,
-    batch: String,
-) -> Result<usize, BoxError> {
+async fn watcher(addr: std::net::SocketAddr, batch: String) -> Result<usize, BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .connect()
         .await?;
@@ -306,10 +303,7 @@ async fn watcher(
 
 /// One submitter of the load check: [`BATCHES_PER_SUBMITTER`] one-scene batches, one after
 /// the other, on its own connection.
-async fn submitter(
-    addr: std::net::SocketAddr,
-    steps: u32,
-) -> Result<Vec<Duration>, BoxError> {
+async fn submitter(addr: std::net::SocketAddr, steps: u32) -> Result<Vec<Duration>, BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .connect()
         .await?;
