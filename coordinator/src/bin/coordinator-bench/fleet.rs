@@ -112,7 +112,7 @@ impl Fleet {
             keep_series: num(7, 0.0)? as u32,
             seed: num(8, 7.0)? as u64,
         };
-        if f.workers == 0 || f.scenes == 0 || !(f.speedup > 0.0) {
+        if f.workers == 0 || f.scenes == 0 || f.speedup.is_nan() || f.speedup <= 0.0 {
             return Err("workers, scenes and speedup must be positive".into());
         }
         if !(0.0..=1.0).contains(&f.slow) || !(0.0..1.0).contains(&f.dying) {
@@ -161,15 +161,18 @@ enum End {
 /// One incarnation of a simulated worker: register, then lease, compute, heartbeat and report
 /// until the batch is finished or it dies.
 async fn incarnation(
-    addr: std::net::SocketAddr,
+    w: &Slot,
     name: String,
-    fleet: Fleet,
-    slow: bool,
     rng: &mut ChaCha8Rng,
-    tpl: &pb::CombinationResult,
-    finished: &AtomicBool,
     polls: &mut Polls,
 ) -> Result<End, BoxError> {
+    let Slot {
+        addr,
+        fleet,
+        slow,
+        ref tpl,
+        ref finished,
+    } = *w;
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .tcp_nodelay(true)
         .http2_adaptive_window(true)
@@ -268,6 +271,16 @@ async fn incarnation(
     Ok(End::Done)
 }
 
+/// What every incarnation of one worker slot shares.
+struct Slot {
+    addr: std::net::SocketAddr,
+    fleet: Fleet,
+    /// Whether this slot's leases take [`SLOW_FACTOR`] times as long.
+    slow: bool,
+    tpl: Arc<pb::CombinationResult>,
+    finished: Arc<AtomicBool>,
+}
+
 /// A worker slot: incarnations one after the other (a dead one is replaced after
 /// [`RESTART`]) until the batch is finished.
 async fn slot(
@@ -278,15 +291,17 @@ async fn slot(
     finished: Arc<AtomicBool>,
 ) -> Result<Polls, BoxError> {
     let mut rng = ChaCha8Rng::seed_from_u64(fleet.seed ^ (i as u64).wrapping_mul(0x9e37_79b9));
-    let slow = rng.random_bool(fleet.slow);
+    let w = Slot {
+        addr,
+        fleet,
+        slow: rng.random_bool(fleet.slow),
+        tpl,
+        finished,
+    };
     let mut polls = Polls::default();
     for life in 0.. {
         let name = format!("fleet-{i}-{life}");
-        match incarnation(
-            addr, name, fleet, slow, &mut rng, &tpl, &finished, &mut polls,
-        )
-        .await?
-        {
+        match incarnation(&w, name, &mut rng, &mut polls).await? {
             End::Done => break,
             End::Died => tokio::time::sleep(RESTART).await,
         }
