@@ -30,7 +30,6 @@ use std::time::{Duration, Instant};
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use drfsearch_proto::v1::work_service_client::WorkServiceClient;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tonic::transport::Channel;
@@ -173,24 +172,7 @@ async fn incarnation(
         ref tpl,
         ref finished,
     } = *w;
-    let channel = Channel::from_shared(format!("http://{addr}"))?
-        .tcp_nodelay(true)
-        .http2_adaptive_window(true)
-        .connect()
-        .await?;
-    let mut work = WorkServiceClient::new(channel)
-        .max_encoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES)
-        .max_decoding_message_size(drfsearch_proto::MAX_MESSAGE_BYTES);
-    let registered = work
-        .register_worker(pb::RegisterWorkerRequest {
-            protocol_version: drfsearch_proto::PROTOCOL_VERSION,
-            role: pb::WorkerRole::Search as i32,
-            capacity: 1,
-            name,
-        })
-        .await?
-        .into_inner();
-    let (id, secret) = (registered.worker_id, registered.worker_secret);
+    let (mut work, id, secret) = super::register(addr, name).await?;
     let poll = |free_slots: u32, active: Option<(&str, u64)>| pb::PollWorkRequest {
         worker_id: id.clone(),
         worker_secret: secret.clone(),

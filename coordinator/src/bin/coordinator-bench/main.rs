@@ -182,14 +182,12 @@ struct Seen {
     first: Option<Duration>,
 }
 
-/// One fake worker on its own connection (a worker process has its own): poll one lease,
-/// report precomputed results at once, until a poll returns nothing.
-async fn fake_worker(
+/// A search worker registered as `name` (capacity 1) on its own connection, as a worker
+/// process has: its client, id and secret.
+async fn register(
     addr: std::net::SocketAddr,
-    i: usize,
-    tpl: Arc<pb::CombinationResult>,
-    submitting: Arc<AtomicBool>,
-) -> Result<Seen, BoxError> {
+    name: String,
+) -> Result<(WorkServiceClient<Channel>, String, String), BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .tcp_nodelay(true)
         .http2_adaptive_window(true)
@@ -203,11 +201,22 @@ async fn fake_worker(
             protocol_version: drfsearch_proto::PROTOCOL_VERSION,
             role: pb::WorkerRole::Search as i32,
             capacity: 1,
-            name: format!("bench-{i}"),
+            name,
         })
         .await?
         .into_inner();
-    let (id, secret) = (registered.worker_id, registered.worker_secret);
+    Ok((work, registered.worker_id, registered.worker_secret))
+}
+
+/// One fake worker on its own connection (a worker process has its own): poll one lease,
+/// report precomputed results at once, until a poll returns nothing.
+async fn fake_worker(
+    addr: std::net::SocketAddr,
+    i: usize,
+    tpl: Arc<pb::CombinationResult>,
+    submitting: Arc<AtomicBool>,
+) -> Result<Seen, BoxError> {
+    let (mut work, id, secret) = register(addr, format!("bench-{i}")).await?;
     let mut seen = Seen::default();
     let mut made = None;
     loop {
