@@ -345,7 +345,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         }
         Ok::<_, BoxError>((batch.total_combinations, wall, cpu, polls))
     })?;
-    let (stored, regranted, leases) = server.coordinator_rt.block_on(async {
+    let (stored, regranted, leases, failed) = server.coordinator_rt.block_on(async {
         let pool = server.c.store.pool();
         let stored: i64 =
             sqlx::query_scalar("SELECT COALESCE(SUM(combinations), 0) FROM shard_results")
@@ -359,7 +359,14 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         let shards: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards")
             .fetch_one(pool)
             .await?;
-        Ok::<_, BoxError>((stored, regranted, shards))
+        // A shard whose workers died `max_attempts` times fails, as it would in production.
+        let failed: i64 = sqlx::query_scalar(
+            "SELECT COALESCE(SUM(combination_end - combination_start), 0) FROM shards
+             WHERE status = 'failed'",
+        )
+        .fetch_one(pool)
+        .await?;
+        Ok::<_, BoxError>((stored, regranted, shards, failed))
     })?;
     let mut polls = polls;
     for v in [&mut polls.leased, &mut polls.heartbeat, &mut polls.empty] {
@@ -387,7 +394,8 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     );
     println!(
         "results persisted: {stored} of {total} in {wall:.2} s = {:.0} results/s (offered: {:.0} \
-         results/s at the profile's rate); {} workers died, {regranted} leases granted again, {} reports discarded",
+         results/s at the profile's rate); {} workers died, {regranted} leases granted again, {} reports discarded, \
+         {failed} combinations failed (their shard's workers died max_attempts times)",
         stored as f64 / wall,
         fleet.workers as f64 * fleet.speedup * rate,
         polls.deaths,
@@ -415,8 +423,8 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         );
     }
     server.stop()?;
-    if stored as u64 != total {
-        return Err(format!("{stored} results stored of {total}").into());
+    if (stored + failed) as u64 != total {
+        return Err(format!("{stored} results stored and {failed} failed of {total}").into());
     }
     Ok(())
 }
