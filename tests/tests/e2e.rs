@@ -8,7 +8,8 @@
 //! mutual TLS (`security`), dataset roots (`dataset_roots`), backups and refused database files
 //! (`backup`), hostile requests and limits (`hardening`), the IL search with shared worlds and
 //! the pinned forward hashes (`il_search`), the closed cycle with a real trainer (`trainer`), a
-//! worker stopped while it registers again (`worker_shutdown`) and exports checked by the
+//! worker stopped while it registers again (`worker_shutdown`), both worker roles registering
+//! again with a coordinator that forgot them (`lifecycle`) and exports checked by the
 //! OpenSCENARIO and ScenarioNet tools (`export_formats`), and the experiment scripts' job control
 //! (`experiment_jobs`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
@@ -28,6 +29,7 @@ mod e2e {
     mod il_search;
     mod inline_submit;
     mod l5kit_reader;
+    mod lifecycle;
     mod lease_ownership;
     mod leases;
     mod metrics;

@@ -4,6 +4,8 @@
 //! - [`policy`]: features, the Urban Driver network with spline and waypoint heads, closed-loop
 //!   training with offline expert queries and its checkpoint cadence, verified checkpoints and
 //!   the publish client, batched frozen inference and closed-loop evaluation;
+//! - [`lifecycle`]: what both worker roles share: registration, the poll as heartbeat,
+//!   registering again, the drain and the delivery of reports that end a lease;
 //! - [`service`]: the search worker process (registration, the poll/heartbeat loop, shard
 //!   execution, the policy cache, the drain), a gRPC client of the coordinator;
 //! - [`telemetry`]: the worker process's Prometheus endpoint.
@@ -15,6 +17,7 @@
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod lifecycle;
 pub mod policy;
 pub mod service;
 pub mod telemetry;

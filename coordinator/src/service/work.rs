@@ -624,7 +624,11 @@ impl WorkService for WorkApi {
             )
             .await?;
         info!(worker = %id, name = %name, "worker registered");
-        let lease_ms = self.c.config.lease_ms() as u64;
+        // The role's own lease: shards for a search worker, training rounds for a trainer.
+        let lease_ms = match role {
+            WorkerRole::Search => self.c.config.lease_ms(),
+            WorkerRole::Trainer => self.c.config.round_lease_ms(),
+        } as u64;
         Ok(Response::new(pb::RegisterWorkerResponse {
             worker_id: id.0,
             protocol_version: PROTOCOL_VERSION,

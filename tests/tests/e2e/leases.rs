@@ -7,6 +7,7 @@
 //! - workers drained again and again (SIGTERM: rolling deploys, scale-downs) hand their leases
 //!   back without using up the shards' attempts: the batch still succeeds under the default
 //!   `max_attempts`.
+//! - a worker drained while the coordinator is away hands its leases back when it is back;
 //! - a shard whose policy a worker could not fetch because the coordinator was going away is
 //!   handed back, not failed: the restart costs it no attempt.
 
@@ -130,6 +131,74 @@ async fn drained_workers_never_use_up_attempts() {
         b.batch
     );
     stop_workers(vec![w]).await;
+    c.stop().await;
+}
+
+/// A worker drained (SIGTERM) while the coordinator is away hands its leases back once the
+/// coordinator is back, instead of trying once and leaving them leased to a worker that is
+/// gone: another worker finishes the batch long before those leases would have expired.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drain_during_an_outage_hands_back_once_the_coordinator_is_back() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let db = dir.path().join("r.db");
+    // Far longer than the test's patience: a lease left to run out would fail it.
+    let lease = Duration::from_secs(120);
+    let cfg = || Config {
+        lease_duration: lease,
+        ..config(8)
+    };
+    let c = RunningCoordinator::start(&db, cfg(), loopback()).await;
+    let addr = c.addr;
+    let mut client = c.client().await;
+    let batch = submit(&mut client, request("replay", &[10], 6, "drain-outage")).await;
+    let w = start_worker_with(addr, "gone", 1, dir.path(), |w| {
+        w.prefetch = 2;
+        w.drain_timeout = Duration::from_millis(100);
+    });
+    wait_count(
+        &c,
+        "SELECT COUNT(*) FROM shards WHERE status = 'leased'",
+        2,
+        Duration::from_secs(20),
+    )
+    .await;
+    drop(client);
+    c.stop().await;
+    // Drained while no coordinator answers: its hand-backs cannot be heard yet.
+    w.0.cancel();
+    let t0 = Instant::now();
+    while !w.1.is_finished() && t0.elapsed() < Duration::from_secs(2) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let c = RunningCoordinator::start(&db, cfg(), addr).await;
+    let restarted = Instant::now();
+    let mut client = c.client().await;
+    wait_count(
+        &c,
+        "SELECT COUNT(*) FROM shards WHERE handed_back > 0",
+        1,
+        Duration::from_secs(30),
+    )
+    .await;
+    tokio::time::timeout(Duration::from_secs(10), w.1)
+        .await
+        .expect("the drained worker stops once its hand-backs are delivered")
+        .expect("worker task");
+    let next = start_worker_with(addr, "next", 2, dir.path(), |_| {});
+    let b = wait_finished(&mut client, &batch, Duration::from_secs(60)).await;
+    assert_eq!(
+        b.batch.as_ref().map(|s| s.status()),
+        Some(drfsearch_proto::v1::BatchStatus::Succeeded),
+        "{:?}",
+        b.batch
+    );
+    assert!(restarted.elapsed() < lease, "a lease ran out");
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM shards WHERE status = 'leased'")
+            .await,
+        0
+    );
+    stop_workers(vec![next]).await;
     c.stop().await;
 }
 

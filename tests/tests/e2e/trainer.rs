@@ -40,7 +40,7 @@ const AGENTS: u32 = 3;
 /// Windows of the sample (at least 10 frames in: demonstrations keep 10 logged frames).
 const STARTS: [u32; 3] = [10, 60, 110];
 
-fn cycle_config(round_lease: Duration) -> Config {
+pub(super) fn cycle_config(round_lease: Duration) -> Config {
     Config {
         round_lease_duration: round_lease,
         ..config(8)
@@ -65,7 +65,7 @@ async fn register_base(c: &RunningCoordinator) -> String {
     ck.version
 }
 
-fn trainer(
+pub(super) fn trainer(
     c: &RunningCoordinator,
     work: &Path,
     iterations: u64,
@@ -423,46 +423,60 @@ async fn a_trainer_killed_mid_round_makes_exactly_one_child() {
     c.stop().await;
 }
 
-/// The trainer's lifecycle is the search worker's: a coordinator that does not know it (its
-/// database was replaced, or a new coordinator answers at the address) gets a new
-/// registration, and the trainer keeps polling; it does not exit.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_trainer_registers_again_with_a_coordinator_that_forgot_it() {
+/// A round's hand-back that the coordinator could not hear (it was down when the trainer
+/// stopped) is delivered once the coordinator is back: the round goes back to pending, no
+/// failed attempt counted, long before its lease would have expired. A report tried once and
+/// dropped would leave the round leased to a trainer that is gone until the deadline, then
+/// spend an attempt on it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_round_handed_back_during_an_outage_is_delivered_when_the_coordinator_is_back() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let cfg = || Config {
-        idle_poll_interval: Duration::from_millis(50),
-        ..cycle_config(Duration::from_secs(2))
-    };
-    let a = RunningCoordinator::start(&dir.path().join("a.db"), cfg(), loopback()).await;
-    let addr = a.addr;
-    let (stop, t) = trainer(&a, &dir.path().join("t"), 8);
-    let registered = "SELECT COUNT(*) FROM workers WHERE role = 'trainer'";
-    let t0 = Instant::now();
-    while a.scalar(registered).await < 1 {
-        assert!(t0.elapsed() < Duration::from_secs(20), "never registered");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    a.stop().await;
-    // A coordinator with an empty database at the same address: the trainer's next poll is
-    // answered NotFound.
-    let b = RunningCoordinator::start(&dir.path().join("b.db"), cfg(), addr).await;
-    let t0 = Instant::now();
-    while b.scalar(registered).await < 1 {
-        assert!(
-            !t.is_finished(),
-            "the trainer exited instead of registering again"
-        );
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "never registered again"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert!(!t.is_finished());
+    let db = dir.path().join("outage.db");
+    // A lease far longer than the test: the round cannot come back by expiring.
+    let round_lease = Duration::from_secs(120);
+    let c = RunningCoordinator::start(&db, cycle_config(round_lease), loopback()).await;
+    let addr = c.addr;
+    let base = register_base(&c).await;
+    let mut client = c.client().await;
+    search(&c, &base, dir.path()).await;
+    let (stop, t) = trainer(&c, &dir.path().join("t"), 1_000_000);
+    let leased = wait_round(
+        &mut client,
+        pb::RoundStatus::Leased,
+        Duration::from_secs(60),
+    )
+    .await;
+    drop(client);
+    c.stop().await;
+    // The trainer stops while the coordinator is away: its hand-back cannot be heard.
     stop.cancel();
+    let t0 = Instant::now();
+    while !t.is_finished() && t0.elapsed() < Duration::from_secs(2) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let c = RunningCoordinator::start(&db, cycle_config(round_lease), addr).await;
+    let restarted = Instant::now();
+    let back = "SELECT COUNT(*) FROM training_rounds
+                WHERE status = 'pending' AND handed_back = 1 AND attempts = 1";
+    while c.scalar(back).await < 1 {
+        assert!(
+            restarted.elapsed() < Duration::from_secs(30),
+            "the hand-back was lost in the outage: the round waits out its {round_lease:?} \
+             lease (trainer finished: {})",
+            t.is_finished()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     tokio::time::timeout(Duration::from_secs(10), t)
         .await
-        .expect("the trainer stops")
+        .expect("the trainer stops once its hand-back is delivered")
         .expect("trainer task");
-    b.stop().await;
+    let mut client = c.client().await;
+    let r = rounds(&mut client).await;
+    let round = r
+        .iter()
+        .find(|r| r.round_id == leased.round_id)
+        .expect("the round");
+    assert_eq!(round.status(), pb::RoundStatus::Pending, "{round:?}");
+    c.stop().await;
 }

@@ -19,10 +19,8 @@ pub enum WorkerError {
     #[error(transparent)]
     Connect(#[from] drfsearch_proto::client::ClientError),
     /// Registration failed for good (wrong protocol version, invalid request).
-    #[error("registering with the coordinator: {0}")]
-    Register(tonic::Status),
-    #[error("the coordinator speaks protocol {coordinator}, this worker {worker}")]
-    Protocol { coordinator: u32, worker: u32 },
+    #[error(transparent)]
+    Lifecycle(#[from] crate::lifecycle::LifecycleError),
     #[error("creating the policy cache `{path}`: {cause}")]
     Cache {
         path: std::path::PathBuf,

@@ -1,4 +1,4 @@
-//! The worker's main loop (Ballista's `execution_loop`): register, then poll. A poll is also the
+//! The search worker's main loop (Ballista's `execution_loop`): register, then poll. A poll is also the
 //! heartbeat: it lists the shards still running (so their leases are extended) and asks for as
 //! many new ones as there are free slots. While shards run, the loop polls at least every
 //! heartbeat interval (a third of the lease), so a busy worker is never taken for dead. It
@@ -16,13 +16,12 @@
 //! the first to poll after it) is a new lease that runs, while the old one's task winds down
 //! without touching the new one's bookkeeping.
 //!
+//! Registering, registering again, backoff and the delivery of hand-backs are the
+//! [`crate::lifecycle`] both roles share; this module is the search role's part of it.
 //! Shutdown (the token, e.g. SIGTERM) starts a drain: no new leases, heartbeats continue, and
 //! in-flight shards get `drain_timeout` to finish and report; whatever is left is handed back
 //! (a `HandBack` report, which is no failed attempt) so another worker takes it at once instead
 //! of after the lease expires.
-//! That one token is the whole life of the worker: it also ends a registration being retried,
-//! the first one or one after the coordinator forgot the worker (`NotFound` on a poll), so
-//! SIGTERM stops a worker whose coordinator is gone.
 //! Dropping the future (a crash, in tests an aborted task) aborts every shard task: the
 //! coordinator's reaper re-leases them when their leases expire.
 
@@ -30,33 +29,25 @@ use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::Duration;
 
-use backon::Retryable;
+use drfsearch_proto::MAX_MESSAGE_BYTES;
+use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 use drfsearch_sim::rollout::Progress;
 use drfsearch_sim::scenario::Scenario;
 use tokio::sync::mpsc;
 use tokio::task::JoinSet;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
-use tonic::Code;
 use tracing::{Instrument, debug, info, info_span, warn};
 
 use super::config::WorkerConfig;
 use super::context::Context;
 use super::error::{ShardError, WorkerError};
 use super::ids::{ShardId, WorkerId};
-use super::retry::{POLL, REGISTER, unreachable};
 use super::scenarios::ScenarioCache;
 use super::shard::{LeaseId, ShardEnd, run_lease};
-
-/// Timings agreed at registration.
-#[derive(Debug, Clone, Copy)]
-struct Agreed {
-    /// Longest gap between polls while shards run.
-    heartbeat: Duration,
-}
+use crate::lifecycle::{self, Role, Session, WorkerSecret};
 
 /// Runs a search worker until `shutdown` is cancelled and the drain is over.
 pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<(), WorkerError> {
@@ -75,57 +66,16 @@ pub async fn run(config: WorkerConfig, shutdown: CancellationToken) -> Result<()
     let client = WorkServiceClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let ctx = Arc::new(Context::new(config, client));
+    let ctx = Arc::new(Context::new(config, client, shutdown));
     let span = info_span!("worker", name = %ctx.config.name);
     async move {
-        let Some(agreed) = register(&ctx, &shutdown).await? else {
-            return Ok(());
-        };
-        Loop::new(ctx, agreed, shutdown).run().await;
-        Ok(())
+        let mut worker = Loop::new(ctx.clone());
+        let lived = lifecycle::live(&ctx.session, &mut worker).await;
+        worker.stopped().await;
+        lived
     }
     .instrument(span)
     .await
-}
-
-/// Registers (retrying while the coordinator is unreachable); `None` when `shutdown` is
-/// cancelled first, however long the retrying has gone on.
-async fn register(
-    ctx: &Context,
-    shutdown: &CancellationToken,
-) -> Result<Option<Agreed>, WorkerError> {
-    let attempt = || {
-        let mut client = ctx.client.clone();
-        let req = pb::RegisterWorkerRequest {
-            protocol_version: PROTOCOL_VERSION,
-            role: pb::WorkerRole::Search as i32,
-            capacity: ctx.config.capacity,
-            name: ctx.config.name.clone(),
-        };
-        async move { client.register_worker(req).await }
-    };
-    let registering = attempt
-        .retry(REGISTER.builder())
-        .when(|s: &tonic::Status| unreachable(s.code()))
-        .notify(|s, _| {
-            warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
-        });
-    let r = tokio::select! {
-        _ = shutdown.cancelled() => return Ok(None),
-        r = registering => r.map_err(WorkerError::Register)?.into_inner(),
-    };
-    if r.protocol_version != PROTOCOL_VERSION {
-        return Err(WorkerError::Protocol {
-            coordinator: r.protocol_version,
-            worker: PROTOCOL_VERSION,
-        });
-    }
-    let hb = Duration::from_millis(r.heartbeat_interval_ms.max(1));
-    let heartbeat = ctx.config.poll_interval.min(hb);
-    info!(worker = %r.worker_id, lease_ms = r.lease_duration_ms,
-          heartbeat_ms = heartbeat.as_millis() as u64, "registered");
-    ctx.set_registration(WorkerId::from(r.worker_id), r.worker_secret.into());
-    Ok(Some(Agreed { heartbeat }))
 }
 
 /// A shard being worked on.
@@ -149,10 +99,6 @@ struct Queued {
 
 struct Loop {
     ctx: Arc<Context>,
-    agreed: Agreed,
-    /// The worker's one shutdown token (SIGTERM): it starts the drain, and it ends any
-    /// registering again that is under way.
-    shutdown: CancellationToken,
     /// Every lease held: unrolling, reporting, or queued (all listed in heartbeats).
     active: HashMap<ShardId, Active>,
     /// Leases waiting for a free slot (the prefetch), oldest first.
@@ -164,19 +110,21 @@ struct Loop {
     computed_tx: mpsc::UnboundedSender<LeaseId>,
     computed_rx: mpsc::UnboundedReceiver<LeaseId>,
     tasks: JoinSet<(LeaseId, ShardEnd)>,
-    /// Cancelled when the drain times out (after `shutdown`, never by itself): shard tasks
+    /// Cancelled when the drain times out (after shutdown, never by itself): shard tasks
     /// stop reporting.
     stop: CancellationToken,
+    /// Set when the drain starts (the shutdown token cancelled): it ends by then.
+    drain_deadline: Option<Instant>,
+    /// Leases the next poll asks for.
+    free: u32,
 }
 
 impl Loop {
-    fn new(ctx: Arc<Context>, agreed: Agreed, shutdown: CancellationToken) -> Self {
+    fn new(ctx: Arc<Context>) -> Self {
         let (computed_tx, computed_rx) = mpsc::unbounded_channel();
         let scenarios = ScenarioCache::new(ctx.config.scenario_cache);
         Self {
             ctx,
-            agreed,
-            shutdown,
             active: HashMap::new(),
             queued: VecDeque::new(),
             scenarios,
@@ -185,6 +133,8 @@ impl Loop {
             computed_rx,
             tasks: JoinSet::new(),
             stop: CancellationToken::new(),
+            drain_deadline: None,
+            free: 0,
         }
     }
 
@@ -203,88 +153,17 @@ impl Loop {
         metrics::gauge!("drfsearch_worker_active_shards").set(self.active.len() as f64);
     }
 
-    async fn run(mut self) {
-        let shutdown = self.shutdown.clone();
-        let capacity = self.ctx.config.capacity as usize;
-        let mut drain_deadline: Option<Instant> = None;
-        let mut delays = POLL.delays();
-        loop {
-            while let Some(j) = self.tasks.try_join_next() {
-                self.finished(j);
-            }
-            if shutdown.is_cancelled() && drain_deadline.is_none() {
-                info!(in_flight = self.active.len(), "draining");
-                drain_deadline = Some(Instant::now() + self.ctx.config.drain_timeout);
-                self.hand_back_queued().await;
-            }
-            if let Some(deadline) = drain_deadline {
-                if self.active.is_empty() {
-                    break;
-                }
-                if Instant::now() >= deadline {
-                    self.hand_back().await;
-                    break;
-                }
-            }
-            let slots = capacity + self.ctx.config.prefetch as usize;
-            let free = if drain_deadline.is_some() {
-                0
-            } else {
-                self.free_slots(slots)
-            };
-            let mut wait = self.agreed.heartbeat;
-            match self.poll(free).await {
-                Ok(r) => {
-                    delays.reset();
-                    // Revocations name the leases this poll listed; leases granted in the same
-                    // answer (the same shard again among them) start afresh below.
-                    for id in r.revoked_shard_ids.into_iter().map(ShardId::from) {
-                        self.revoke(&id);
-                    }
-                    let got = r.leases.len();
-                    for lease in r.leases {
-                        self.start(lease);
-                    }
-                    if got == 0 && free > 0 {
-                        let hint = Duration::from_millis(r.poll_after_ms.max(1));
-                        wait = wait.min(hint).min(self.ctx.config.max_poll_wait);
-                    } else if got > 0 && self.computing.len() + self.queued.len() < slots {
-                        wait = Duration::ZERO;
-                    }
-                }
-                Err(s) if s.code() == Code::NotFound => {
-                    warn!(cause = %s.message(), "the coordinator does not know this worker; registering again");
-                    match register(&self.ctx, &shutdown).await {
-                        Ok(Some(a)) => self.agreed = a,
-                        // Shut down while registering: the wait below ends at once and the
-                        // next turn starts the drain.
-                        Ok(None) => {}
-                        Err(e) => warn!(cause = %e, "registering again failed"),
-                    }
-                }
-                Err(s) => {
-                    warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
-                    wait = delays.next_delay().min(self.agreed.heartbeat);
-                }
-            }
-            if let Some(deadline) = drain_deadline {
-                wait = wait.min(deadline.saturating_duration_since(Instant::now()));
-            }
-            tokio::select! {
-                _ = tokio::time::sleep(wait) => {}
-                Some(j) = self.tasks.join_next(), if !self.tasks.is_empty() => self.finished(j),
-                // An unroll ended: start a queued shard, and poll at once to refill the queue.
-                Some(lease) = self.computed_rx.recv() => {
-                    self.computing.remove(&lease);
-                    self.start_queued();
-                }
-                _ = shutdown.cancelled(), if drain_deadline.is_none() => {}
-            }
-        }
+    /// After the last poll: every shard task stops, then the worker.
+    async fn stopped(&mut self) {
         self.stop.cancel();
         self.tasks.abort_all();
         while self.tasks.join_next().await.is_some() {}
         info!("worker stopped");
+    }
+
+    /// Leases held unrolling or queued at most.
+    fn slots(&self) -> usize {
+        (self.ctx.config.capacity + self.ctx.config.prefetch) as usize
     }
 
     /// How many leases to ask for: the `slots` (unrolling and queued) not taken, and never
@@ -298,32 +177,6 @@ impl Loop {
         let not_started = slots.saturating_sub(self.computing.len() + self.queued.len());
         let unreported = (slots + capacity).saturating_sub(self.active.len());
         not_started.min(unreported) as u32
-    }
-
-    async fn poll(&mut self, free: u32) -> Result<pb::PollWorkResponse, tonic::Status> {
-        let mut client = self.ctx.client.clone();
-        client
-            .poll_work(pb::PollWorkRequest {
-                worker_id: self.ctx.worker_id().into(),
-                worker_secret: self.ctx.worker_secret().into(),
-                free_slots: free,
-                active_shard_ids: self.active.keys().map(String::from).collect(),
-                cached_scenes: self.scenarios.advertise(),
-                windows_once: self.scenarios.keeps_windows(),
-                progress: self
-                    .computing
-                    .iter()
-                    .filter_map(|(id, attempt)| {
-                        let a = self.active.get(id).filter(|a| a.attempt == *attempt)?;
-                        Some(pb::ShardProgress {
-                            shard_id: id.into(),
-                            combination_steps: a.progress.instance_steps(),
-                        })
-                    })
-                    .collect(),
-            })
-            .await
-            .map(|r| r.into_inner())
     }
 
     /// Drops the lease held on `id`: its task stops without reporting, a queued one is
@@ -416,9 +269,9 @@ impl Loop {
         }
     }
 
-    /// Gives one lease back unfinished (not a failed attempt: the shard is queued again).
+    /// Gives one lease back unfinished (not a failed attempt: the shard is queued again),
+    /// retried while the coordinator is away until the lease would have expired.
     async fn send_hand_back(&self, id: ShardId, attempt: u32) {
-        let mut client = self.ctx.client.clone();
         let (worker_id, worker_secret) = self.ctx.registration();
         let req = pb::CompleteShardRequest {
             worker_id: worker_id.into(),
@@ -431,8 +284,115 @@ impl Loop {
                 },
             )),
         };
-        if let Err(s) = client.complete_shard(req).await {
+        let session = &self.ctx.session;
+        let send = || {
+            let (mut client, req) = (session.client(), req.clone());
+            async move { client.complete_shard(req).await }
+        };
+        if let Err(s) = session.deliver("hand-back", send).await {
             warn!(shard = %id, cause = %s.message(), "handing the shard back failed");
+        }
+    }
+}
+
+impl Role for Loop {
+    type Answer = pb::PollWorkResponse;
+    type Error = WorkerError;
+
+    async fn before_poll(&mut self, session: &Session) -> bool {
+        while let Some(j) = self.tasks.try_join_next() {
+            self.finished(j);
+        }
+        if session.shutdown().is_cancelled() && self.drain_deadline.is_none() {
+            info!(in_flight = self.active.len(), "draining");
+            self.drain_deadline = Some(Instant::now() + self.ctx.config.drain_timeout);
+            self.hand_back_queued().await;
+        }
+        if let Some(deadline) = self.drain_deadline {
+            if self.active.is_empty() {
+                return false;
+            }
+            if Instant::now() >= deadline {
+                self.hand_back().await;
+                return false;
+            }
+        }
+        let slots = self.slots();
+        self.free = if self.drain_deadline.is_some() {
+            0
+        } else {
+            self.free_slots(slots)
+        };
+        true
+    }
+
+    fn poll(
+        &mut self,
+        mut client: WorkServiceClient<Channel>,
+        id: WorkerId,
+        secret: WorkerSecret,
+    ) -> impl Future<Output = Result<tonic::Response<pb::PollWorkResponse>, tonic::Status>> + Send
+    {
+        let req = pb::PollWorkRequest {
+            worker_id: id.into(),
+            worker_secret: secret.into(),
+            free_slots: self.free,
+            active_shard_ids: self.active.keys().map(String::from).collect(),
+            cached_scenes: self.scenarios.advertise(),
+            windows_once: self.scenarios.keeps_windows(),
+            progress: self
+                .computing
+                .iter()
+                .filter_map(|(id, attempt)| {
+                    let a = self.active.get(id).filter(|a| a.attempt == *attempt)?;
+                    Some(pb::ShardProgress {
+                        shard_id: id.into(),
+                        combination_steps: a.progress.instance_steps(),
+                    })
+                })
+                .collect(),
+        };
+        async move { client.poll_work(req).await }
+    }
+
+    async fn answered(
+        &mut self,
+        session: &Session,
+        r: pb::PollWorkResponse,
+    ) -> Result<Duration, WorkerError> {
+        let mut wait = session.agreed().heartbeat;
+        // Revocations name the leases this poll listed; leases granted in the same answer
+        // (the same shard again among them) start afresh below.
+        for id in r.revoked_shard_ids.into_iter().map(ShardId::from) {
+            self.revoke(&id);
+        }
+        let got = r.leases.len();
+        for lease in r.leases {
+            self.start(lease);
+        }
+        if got == 0 && self.free > 0 {
+            let hint = Duration::from_millis(r.poll_after_ms.max(1));
+            wait = wait.min(hint).min(self.ctx.config.max_poll_wait);
+        } else if got > 0 && self.computing.len() + self.queued.len() < self.slots() {
+            wait = Duration::ZERO;
+        }
+        Ok(wait)
+    }
+
+    async fn wait(&mut self, session: &Session, mut wait: Duration) {
+        if let Some(deadline) = self.drain_deadline {
+            wait = wait.min(deadline.saturating_duration_since(Instant::now()));
+        }
+        let draining = self.drain_deadline.is_some();
+        tokio::select! {
+            _ = tokio::time::sleep(wait) => {}
+            Some(j) = self.tasks.join_next(), if !self.tasks.is_empty() => self.finished(j),
+            // An unroll ended: start a queued shard, and poll at once to refill the queue.
+            Some(lease) = self.computed_rx.recv() => {
+                self.computing.remove(&lease);
+                self.start_queued();
+            }
+            _ = session.shutdown().cancelled(), if !draining => {}
         }
     }
 }

@@ -21,7 +21,8 @@ use tokio_util::sync::CancellationToken;
 use tonic::Code;
 use tracing::{Instrument, info, info_span, warn};
 
-use super::context::{Context, WorkerSecret};
+use super::context::Context;
+use crate::lifecycle::WorkerSecret;
 use super::error::ShardError;
 use super::ids::{ShardId, WorkerId};
 use super::retry::{REPORT, unreachable};
@@ -269,8 +270,8 @@ mod tests {
         let client = pb::work_service_client::WorkServiceClient::new(
             drfsearch_proto::client::without_token(channel),
         );
-        let ctx = Arc::new(Context::new(config, client));
-        ctx.set_registration(WorkerId::from("w-old"), WorkerSecret::default());
+        let ctx = Arc::new(Context::new(config, client, CancellationToken::new()));
+        ctx.session.set_registration(WorkerId::from("w-old"), WorkerSecret::default());
         let holder = ctx.registration();
         let key = ShardKey {
             shard_id: ShardId::from("7"),
@@ -298,7 +299,7 @@ mod tests {
             !reporting.is_finished(),
             "the report gave up while it could still land"
         );
-        ctx.set_registration(WorkerId::from("w-new"), WorkerSecret::default());
+        ctx.session.set_registration(WorkerId::from("w-new"), WorkerSecret::default());
         let end = tokio::time::timeout(Duration::from_secs(10), reporting)
             .await
             .expect("the report was still retried after the worker registered again")

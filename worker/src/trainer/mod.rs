@@ -12,11 +12,14 @@
 //! version) and completes the round with every job's outcome. The CPU work runs on a blocking
 //! thread; meanwhile the loop keeps polling with the round named, which extends its lease.
 //!
-//! Its lifecycle is the search worker's: register (retrying while the coordinator is away),
-//! poll, register again when the coordinator answers NotFound (it lost its database, or is a
-//! new one), keep a lease alive at the cadence the coordinator gave (a relative duration, never
-//! its deadline read against this machine's clock), drain on shutdown, and back off with jitter
-//! (the shared `service::retry` policy).
+//! Its lifecycle is the search worker's, the same code ([`crate::lifecycle`]): register
+//! (retrying while the coordinator is away), poll, register again when the coordinator answers
+//! NotFound (it lost its database, or is a new one), keep a lease alive at the cadence the
+//! coordinator gave at registration (a relative duration, never its deadline read against this
+//! machine's clock), drain on shutdown, back off with jitter, and deliver a round's completion,
+//! failure or hand-back while the coordinator is away until it is back or the round's lease
+//! would have expired (dropped after one try, the round would wait out its lease and spend an
+//! attempt).
 //!
 //! Everything follows one cancellation token: cancelling it (SIGTERM) stops the fine-tuning
 //! between iterations and hands the round back (a `HandBack`, no failed attempt), so the next
@@ -32,16 +35,17 @@ use std::time::Duration;
 use drfsearch_proto::client::{Channel, ClientSecurity};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use drfsearch_proto::{MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use drfsearch_proto::MAX_MESSAGE_BYTES;
 use drfsearch_sim::augment::NamedBehaviour;
 use tokio_util::sync::CancellationToken;
 use tracing::{Instrument, info, info_span, warn};
 
+use crate::lifecycle::{self, Identity, LifecycleError, Role, Session, WorkerSecret};
 use crate::policy::TrainConfig;
 use crate::policy::publish::{CheckpointPolicy, Published, publish_round};
 use crate::policy::train::AugmentationMode;
 use crate::service::policy_cache::PolicyCache;
-use crate::service::retry;
+use crate::service::ids::WorkerId;
 use crate::service::task::PolicyRef;
 
 pub use round::{Outcome, RoundTimings};
@@ -112,6 +116,8 @@ pub enum TrainerError {
     TooShort(String),
     #[error("cancelled")]
     Cancelled,
+    #[error(transparent)]
+    Lifecycle(#[from] LifecycleError),
 }
 
 impl TrainerError {
@@ -134,19 +140,9 @@ impl TrainerError {
     }
 }
 
-/// This trainer as the coordinator registered it: the id and the secret every call naming it
-/// carries (`Debug` hides the secret).
-#[derive(Clone)]
-struct Registration {
-    id: String,
-    secret: String,
-}
-
-impl std::fmt::Debug for Registration {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Registration({}, <secret>)", self.id)
-    }
-}
+/// This trainer as the coordinator registered it when a round was leased: the id and the
+/// secret every report on the round carries.
+type Registration = (WorkerId, WorkerSecret);
 
 /// What a trainer reports while it runs.
 #[derive(Debug, Clone)]
@@ -215,16 +211,29 @@ pub async fn run(
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let span = info_span!("trainer", name = %config.name);
-    Loop {
+    let identity = Identity {
+        role: pb::WorkerRole::Trainer,
+        capacity: 1,
+        name: config.name.clone(),
+    };
+    let session = Session::new(client.clone(), identity, MAX_HEARTBEAT, shutdown);
+    let mut trainer = Loop {
         policies: PolicyCache::new(config.work_dir.join("policies"), 1),
         config,
         client,
         on_event: std::sync::Arc::new(on_event),
+    };
+    async {
+        lifecycle::live(&session, &mut trainer).await?;
+        info!("trainer stopped");
+        Ok::<_, TrainerError>(())
     }
-    .run(shutdown)
     .instrument(span)
     .await
 }
+
+/// The longest gap between a trainer's polls, whatever the coordinator asks.
+const MAX_HEARTBEAT: Duration = Duration::from_secs(60);
 
 struct Loop<F> {
     config: TrainerConfig,
@@ -241,113 +250,66 @@ async fn pause(d: Duration, shutdown: &CancellationToken) -> bool {
     }
 }
 
-impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
-    async fn run(mut self, shutdown: CancellationToken) -> Result<(), TrainerError> {
-        let Some(mut worker) = self.register(&shutdown).await? else {
-            return Ok(());
-        };
+impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Role for Loop<F> {
+    type Answer = pb::PollTrainingRoundResponse;
+    type Error = TrainerError;
+
+    fn registered(&mut self, session: &Session) {
         (self.on_event)(TrainerEvent::Registered {
-            worker_id: worker.id.clone(),
+            worker_id: session.registration().0.into(),
         });
-        let mut failures = retry::POLL.delays();
-        while !shutdown.is_cancelled() {
-            let poll = self
-                .client
-                .poll_training_round(pb::PollTrainingRoundRequest {
-                    worker_id: worker.id.clone(),
-                    worker_secret: worker.secret.clone(),
-                    max_jobs: self.config.max_jobs,
-                    active: None,
-                })
-                .await;
-            let r = match poll {
-                Ok(r) => r.into_inner(),
-                Err(s) if transient(&s) => {
-                    warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
-                    if !pause(failures.next_delay(), &shutdown).await {
-                        break;
-                    }
-                    continue;
-                }
-                Err(s) if s.code() == tonic::Code::NotFound => {
-                    warn!(cause = %s.message(), "the coordinator does not know this trainer; registering again");
-                    let Some(again) = self.register(&shutdown).await? else {
-                        break;
-                    };
-                    worker = again;
-                    (self.on_event)(TrainerEvent::Registered {
-                        worker_id: worker.id.clone(),
-                    });
-                    continue;
-                }
-                Err(s) => return Err(rpc("polling for a training round")(s)),
-            };
-            failures.reset();
-            match r.round {
-                Some(round) => {
-                    // The coordinator's cadence for this lease (a third of it), relative.
-                    let every = Duration::from_millis(r.poll_after_ms.clamp(100, 60_000));
-                    self.round(&worker, round, every, &shutdown).await?
-                }
-                None => {
-                    let wait = Duration::from_millis(r.poll_after_ms.clamp(50, 5_000));
-                    if !pause(wait, &shutdown).await {
-                        break;
-                    }
-                }
-            }
-        }
-        info!("trainer stopped");
-        Ok(())
     }
 
-    /// Registers (retrying while the coordinator is unreachable); None when shut down first.
-    async fn register(
+    async fn before_poll(&mut self, session: &Session) -> bool {
+        !session.shutdown().is_cancelled()
+    }
+
+    fn poll(
         &mut self,
-        shutdown: &CancellationToken,
-    ) -> Result<Option<Registration>, TrainerError> {
-        let mut failures = retry::REGISTER.delays();
-        loop {
-            let req = pb::RegisterWorkerRequest {
-                protocol_version: PROTOCOL_VERSION,
-                role: pb::WorkerRole::Trainer as i32,
-                capacity: 1,
-                name: self.config.name.clone(),
-            };
-            let res = tokio::select! {
-                _ = shutdown.cancelled() => return Ok(None),
-                r = self.client.register_worker(req) => r,
-            };
-            match res {
-                Ok(r) => {
-                    let r = r.into_inner();
-                    info!(worker = %r.worker_id, "trainer registered");
-                    return Ok(Some(Registration {
-                        id: r.worker_id,
-                        secret: r.worker_secret,
-                    }));
-                }
-                Err(s) if transient(&s) => {
-                    warn!(code = ?s.code(), cause = %s.message(), "coordinator unreachable; retrying");
-                    if !pause(failures.next_delay(), shutdown).await {
-                        return Ok(None);
-                    }
-                }
-                Err(s) => return Err(rpc("registering as a trainer")(s)),
+        mut client: WorkServiceClient<Channel>,
+        id: WorkerId,
+        secret: WorkerSecret,
+    ) -> impl Future<
+        Output = Result<tonic::Response<pb::PollTrainingRoundResponse>, tonic::Status>,
+    > + Send {
+        let req = pb::PollTrainingRoundRequest {
+            worker_id: id.into(),
+            worker_secret: secret.into(),
+            max_jobs: self.config.max_jobs,
+            active: None,
+        };
+        async move { client.poll_training_round(req).await }
+    }
+
+    async fn answered(
+        &mut self,
+        session: &Session,
+        r: pb::PollTrainingRoundResponse,
+    ) -> Result<Duration, TrainerError> {
+        match r.round {
+            Some(round) => {
+                self.round(session, round).await?;
+                Ok(Duration::ZERO)
             }
+            None => Ok(Duration::from_millis(r.poll_after_ms.clamp(50, 5_000))),
         }
     }
 
+    async fn wait(&mut self, session: &Session, d: Duration) {
+        pause(d, session.shutdown()).await;
+    }
+}
+
+impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
     /// Trains one round while keeping its lease, then reports it.
     async fn round(
         &mut self,
-        worker: &Registration,
+        session: &Session,
         round: pb::TrainingRound,
-        every: Duration,
-        shutdown: &CancellationToken,
     ) -> Result<(), TrainerError> {
         let id = round.round_id.clone();
         let attempt = round.attempt;
+        let worker = session.registration();
         (self.on_event)(TrainerEvent::RoundLeased {
             round_id: id.clone(),
             attempt,
@@ -356,43 +318,44 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         });
         let span = info_span!("round", round = %id, attempt);
         // Stops the work on shutdown, when the lease is revoked, and when this future is
-        // dropped (the keep-alive task and the fine-tuning thread must not outlive it).
-        let stop = shutdown.child_token();
+        // dropped (the fine-tuning thread must not outlive it).
+        let stop = session.shutdown().child_token();
         let _stop_on_drop = stop.clone().drop_guard();
-        let keepalive = {
-            let mut client = self.client.clone();
-            let (worker, id, stop) = (worker.clone(), id.clone(), stop.clone());
-            tokio::spawn(async move {
-                loop {
-                    if !pause(every, &stop).await {
-                        return false;
-                    }
-                    let r = client
-                        .poll_training_round(pb::PollTrainingRoundRequest {
-                            worker_id: worker.id.clone(),
-                            worker_secret: worker.secret.clone(),
-                            max_jobs: 1,
-                            active: Some(pb::RoundRef {
-                                round_id: id.clone(),
-                                attempt,
-                            }),
-                        })
-                        .await;
-                    match r {
-                        Ok(r) if r.get_ref().revoked => {
-                            warn!(round = %id, "round revoked; dropping the work");
-                            stop.cancel();
-                            return true;
-                        }
-                        Ok(_) => {}
-                        Err(s) => warn!(round = %id, cause = %s.message(), "heartbeat failed"),
-                    }
+        // The lease kept alive every heartbeat interval (relative to the last poll) until the
+        // work ends; true when the coordinator revoked it.
+        let keepalive = async {
+            let every = session.agreed().heartbeat;
+            loop {
+                if !pause(every, &stop).await {
+                    return false;
                 }
-            })
+                let mut client = session.client();
+                let call = client.poll_training_round(pb::PollTrainingRoundRequest {
+                    worker_id: worker.0.clone().into(),
+                    worker_secret: worker.1.clone().into(),
+                    max_jobs: 1,
+                    active: Some(pb::RoundRef {
+                        round_id: id.clone(),
+                        attempt,
+                    }),
+                });
+                match session.heartbeat(call).await {
+                    Ok(r) if r.revoked => {
+                        warn!(round = %id, "round revoked; dropping the work");
+                        stop.cancel();
+                        return true;
+                    }
+                    Ok(_) => {}
+                    Err(s) => warn!(round = %id, cause = %s.message(), "heartbeat failed"),
+                }
+            }
         };
-        let result = self.train(worker, round, &stop).instrument(span).await;
-        stop.cancel();
-        let revoked = keepalive.await.unwrap_or(false);
+        let training = async {
+            let r = self.train(&worker, round, &stop).instrument(span).await;
+            stop.cancel();
+            r
+        };
+        let (result, revoked) = tokio::join!(training, keepalive);
         let outcome = match result {
             Ok(Trained {
                 child,
@@ -400,28 +363,22 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
                 outcomes,
                 timings,
             }) => {
-                // A refused completion is logged, not fatal: the lease expires and the next
-                // attempt completes with the version already published.
-                let r = match self
-                    .complete(
-                        worker,
-                        &id,
-                        attempt,
-                        pb::complete_training_round_request::Outcome::Result(pb::RoundResult {
-                            published_version: child.clone(),
-                            control_version: control.clone().unwrap_or_default(),
-                            jobs: outcomes
-                                .iter()
-                                .map(|o| pb::JobOutcome {
-                                    job_id: o.job_id.clone(),
-                                    accepted: o.accepted,
-                                    rejection: o.rejection.clone().unwrap_or_default(),
-                                })
-                                .collect(),
-                        }),
-                    )
-                    .await
-                {
+                // A completion the coordinator never heard is logged, not fatal: the lease
+                // expires and the next attempt completes with the version already published.
+                let result = pb::RoundResult {
+                    published_version: child.clone(),
+                    control_version: control.clone().unwrap_or_default(),
+                    jobs: outcomes
+                        .iter()
+                        .map(|o| pb::JobOutcome {
+                            job_id: o.job_id.clone(),
+                            accepted: o.accepted,
+                            rejection: o.rejection.clone().unwrap_or_default(),
+                        })
+                        .collect(),
+                };
+                let outcome = pb::complete_training_round_request::Outcome::Result(result);
+                let r = match complete(session, &worker, &id, attempt, outcome).await {
                     Ok(r) => r,
                     Err(e) => {
                         warn!(round = %id, cause = %e, "completing the round failed");
@@ -474,7 +431,7 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             }
         };
         warn!(round = %id, reason = %reason, "round not trained");
-        if let Err(e) = self.complete(worker, &id, attempt, report).await {
+        if let Err(e) = complete(session, &worker, &id, attempt, report).await {
             warn!(round = %id, cause = %e, "reporting the round's failure failed");
             return Ok(());
         }
@@ -483,26 +440,6 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             reason,
         });
         Ok(())
-    }
-
-    async fn complete(
-        &mut self,
-        worker: &Registration,
-        id: &str,
-        attempt: u32,
-        outcome: pb::complete_training_round_request::Outcome,
-    ) -> Result<pb::CompleteTrainingRoundResponse, TrainerError> {
-        self.client
-            .complete_training_round(pb::CompleteTrainingRoundRequest {
-                worker_id: worker.id.clone(),
-                worker_secret: worker.secret.clone(),
-                round_id: id.to_string(),
-                attempt,
-                outcome: Some(outcome),
-            })
-            .await
-            .map(|r| r.into_inner())
-            .map_err(rpc(format!("completing round {id}")))
     }
 
     /// Demonstrations, fine-tuning and publishing; returns the child version and, when the
@@ -674,8 +611,8 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
             &mut self.client,
             ck,
             round,
-            &worker.id,
-            &worker.secret,
+            worker.0.as_str(),
+            worker.1.expose(),
             control,
         )
         .await
@@ -687,6 +624,32 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Loop<F> {
         };
         Ok((version, started.elapsed()))
     }
+}
+
+/// Reports how a round ended, as `worker` (the registration that leased it), delivered while the
+/// coordinator is away until the round's lease would have expired.
+async fn complete(
+    session: &Session,
+    worker: &Registration,
+    id: &str,
+    attempt: u32,
+    outcome: pb::complete_training_round_request::Outcome,
+) -> Result<pb::CompleteTrainingRoundResponse, TrainerError> {
+    let req = pb::CompleteTrainingRoundRequest {
+        worker_id: worker.0.clone().into(),
+        worker_secret: worker.1.clone().into(),
+        round_id: id.to_string(),
+        attempt,
+        outcome: Some(outcome),
+    };
+    let send = || {
+        let (mut client, req) = (session.client(), req.clone());
+        async move { client.complete_training_round(req).await }
+    };
+    session
+        .deliver("a training round's report", send)
+        .await
+        .map_err(rpc(format!("completing round {id}")))
 }
 
 /// A round's critical data, in either mode, with every job's outcome.
@@ -708,7 +671,4 @@ struct Trained {
     timings: RoundTimings,
 }
 
-/// A coordinator that is away (restarting, unreachable, a closed connection): retry.
-fn transient(s: &tonic::Status) -> bool {
-    retry::unreachable(s.code())
-}
+
