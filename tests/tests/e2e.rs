@@ -29,9 +29,9 @@ mod e2e {
     mod il_search;
     mod inline_submit;
     mod l5kit_reader;
-    mod lifecycle;
     mod lease_ownership;
     mod leases;
+    mod lifecycle;
     mod metrics;
     mod policy;
     mod publish;

@@ -26,10 +26,10 @@ use std::sync::RwLock;
 use std::time::Duration;
 
 use backon::Retryable;
+use drfsearch_proto::PROTOCOL_VERSION;
 use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use drfsearch_proto::PROTOCOL_VERSION;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
@@ -241,7 +241,8 @@ impl Session {
                 worker: PROTOCOL_VERSION,
             });
         }
-        let heartbeat = Duration::from_millis(r.heartbeat_interval_ms.max(1)).min(self.max_heartbeat);
+        let heartbeat =
+            Duration::from_millis(r.heartbeat_interval_ms.max(1)).min(self.max_heartbeat);
         let lease = Duration::from_millis(r.lease_duration_ms.max(1));
         info!(worker = %r.worker_id, role = ?self.identity.role,
               lease_ms = lease.as_millis() as u64,
@@ -294,7 +295,9 @@ impl Session {
             }
             Err(s) => {
                 warn!(code = ?s.code(), cause = %s.message(), "poll failed; retrying");
-                Ok(Polled::Retry(failures.next_delay().min(self.agreed().heartbeat)))
+                Ok(Polled::Retry(
+                    failures.next_delay().min(self.agreed().heartbeat),
+                ))
             }
         }
     }

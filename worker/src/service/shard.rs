@@ -22,11 +22,11 @@ use tonic::Code;
 use tracing::{Instrument, info, info_span, warn};
 
 use super::context::Context;
-use crate::lifecycle::WorkerSecret;
 use super::error::ShardError;
 use super::ids::{ShardId, WorkerId};
 use super::retry::{REPORT, unreachable};
 use super::task::{ShardKey, ShardTask, results_to_pb};
+use crate::lifecycle::WorkerSecret;
 use drfsearch_proto::convert::columns::SeriesKept;
 
 /// How a shard task ended (for the poll loop's bookkeeping and tests).
@@ -271,7 +271,8 @@ mod tests {
             drfsearch_proto::client::without_token(channel),
         );
         let ctx = Arc::new(Context::new(config, client, CancellationToken::new()));
-        ctx.session.set_registration(WorkerId::from("w-old"), WorkerSecret::default());
+        ctx.session
+            .set_registration(WorkerId::from("w-old"), WorkerSecret::default());
         let holder = ctx.registration();
         let key = ShardKey {
             shard_id: ShardId::from("7"),
@@ -299,7 +300,8 @@ mod tests {
             !reporting.is_finished(),
             "the report gave up while it could still land"
         );
-        ctx.session.set_registration(WorkerId::from("w-new"), WorkerSecret::default());
+        ctx.session
+            .set_registration(WorkerId::from("w-new"), WorkerSecret::default());
         let end = tokio::time::timeout(Duration::from_secs(10), reporting)
             .await
             .expect("the report was still retried after the worker registered again")

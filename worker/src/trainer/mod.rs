@@ -32,10 +32,10 @@ pub mod round;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use drfsearch_proto::MAX_MESSAGE_BYTES;
 use drfsearch_proto::client::{Channel, ClientSecurity};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
-use drfsearch_proto::MAX_MESSAGE_BYTES;
 use drfsearch_sim::augment::NamedBehaviour;
 use tokio_util::sync::CancellationToken;
 use tracing::{Instrument, info, info_span, warn};
@@ -44,8 +44,8 @@ use crate::lifecycle::{self, Identity, LifecycleError, Role, Session, WorkerSecr
 use crate::policy::TrainConfig;
 use crate::policy::publish::{CheckpointPolicy, Published, publish_round};
 use crate::policy::train::AugmentationMode;
-use crate::service::policy_cache::PolicyCache;
 use crate::service::ids::WorkerId;
+use crate::service::policy_cache::PolicyCache;
 use crate::service::task::PolicyRef;
 
 pub use round::{Outcome, RoundTimings};
@@ -269,9 +269,8 @@ impl<F: Fn(TrainerEvent) + Send + Sync + 'static> Role for Loop<F> {
         mut client: WorkServiceClient<Channel>,
         id: WorkerId,
         secret: WorkerSecret,
-    ) -> impl Future<
-        Output = Result<tonic::Response<pb::PollTrainingRoundResponse>, tonic::Status>,
-    > + Send {
+    ) -> impl Future<Output = Result<tonic::Response<pb::PollTrainingRoundResponse>, tonic::Status>> + Send
+    {
         let req = pb::PollTrainingRoundRequest {
             worker_id: id.into(),
             worker_secret: secret.into(),
@@ -670,5 +669,3 @@ struct Trained {
     outcomes: Vec<Outcome>,
     timings: RoundTimings,
 }
-
-
