@@ -1,7 +1,7 @@
 //! The one lifecycle of both worker roles, search workers and trainers: register, poll (the
 //! poll is the heartbeat), register again when the coordinator answers `NotFound` (its
 //! database was replaced, or a new coordinator answers at the address), drain on shutdown, and
-//! back off with jitter ([`crate::service::retry`]) while the coordinator is away.
+//! back off with jitter (the shared `service::retry` delays) while the coordinator is away.
 //!
 //! A role ([`Role`]) supplies only what differs: its poll request, what it does with an
 //! answer, how it waits between polls and when its drain is over. [`live`] drives it; the
