@@ -9,7 +9,8 @@
 //! (`backup`), hostile requests and limits (`hardening`), the connection cap and
 //! silent-connection timeouts (`connections`), the IL search with shared worlds and
 //! the pinned forward hashes (`il_search`), the closed cycle with a real trainer (`trainer`), a
-//! worker stopped while it registers again (`worker_shutdown`) and exports checked by the
+//! worker stopped while it registers again (`worker_shutdown`), both worker roles registering
+//! again with a coordinator that forgot them (`lifecycle`) and exports checked by the
 //! OpenSCENARIO and ScenarioNet tools (`export_formats`), and the experiment scripts' job control
 //! (`experiment_jobs`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
@@ -32,6 +33,7 @@ mod e2e {
     mod l5kit_reader;
     mod lease_ownership;
     mod leases;
+    mod lifecycle;
     mod metrics;
     mod policy;
     mod publish;
