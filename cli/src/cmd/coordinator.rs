@@ -10,6 +10,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use drfsearch_coordinator::auth::{Role, ServerTls, Tokens};
+use drfsearch_coordinator::connections::ConnectionLimits;
+use drfsearch_coordinator::limits::ClientLimits;
 use drfsearch_coordinator::{Config, ServeOptions, serve_with};
 
 use crate::cmd::serve::{CoordinatorConfigArgs, open};
@@ -49,6 +51,29 @@ pub struct SecurityArgs {
     /// refuses to start.
     #[arg(long, env = "DRFSEARCH_INSECURE")]
     pub insecure: bool,
+    /// Connections open at once; one more is closed as soon as it is accepted.
+    #[arg(long, default_value_t = ConnectionLimits::default().max, env = "DRFSEARCH_MAX_CONNECTIONS")]
+    pub max_connections: usize,
+    /// Seconds a new connection has to send its first bytes.
+    #[arg(long, default_value_t = ConnectionLimits::default().handshake.as_secs_f64(), env = "DRFSEARCH_HANDSHAKE_TIMEOUT_S")]
+    pub handshake_timeout_s: f64,
+    /// Longest silence of an established connection (seconds; above the clients' HTTP/2
+    /// keep-alive interval plus its timeout).
+    #[arg(long, default_value_t = ConnectionLimits::default().idle.as_secs_f64(), env = "DRFSEARCH_IDLE_TIMEOUT_S")]
+    pub idle_timeout_s: f64,
+    /// SearchService calls of one client in flight at once (a client is its token).
+    #[arg(long, default_value_t = ClientLimits::default().concurrent, env = "DRFSEARCH_CLIENT_MAX_IN_FLIGHT")]
+    pub client_max_in_flight: u32,
+    /// SearchService calls one client may start per second, on average.
+    #[arg(long, default_value_t = ClientLimits::default().per_second, env = "DRFSEARCH_CLIENT_CALLS_PER_S")]
+    pub client_calls_per_s: f64,
+    /// Calls one client may start at once after being idle.
+    #[arg(long, default_value_t = ClientLimits::default().burst, env = "DRFSEARCH_CLIENT_BURST")]
+    pub client_burst: f64,
+    /// SubmitBatch calls of all clients decoded and validated at once (default: half the
+    /// cores); later ones wait.
+    #[arg(long, default_value_t = ClientLimits::default().submissions, env = "DRFSEARCH_MAX_CONCURRENT_SUBMISSIONS")]
+    pub max_concurrent_submissions: u32,
     /// Also serve the gRPC health service alone, in plaintext, on this address: for probes
     /// that speak no TLS (Kubernetes' gRPC probes) in front of a TLS-only coordinator.
     #[arg(long, env = "DRFSEARCH_HEALTH_LISTEN")]
@@ -97,15 +122,47 @@ impl SecurityArgs {
             )?),
             _ => None,
         };
+        anyhow::ensure!(
+            self.max_connections >= 1,
+            "--max-connections must be at least 1"
+        );
+        anyhow::ensure!(
+            self.client_max_in_flight >= 1 && self.max_concurrent_submissions >= 1,
+            "--client-max-in-flight and --max-concurrent-submissions must be at least 1"
+        );
+        anyhow::ensure!(
+            self.client_calls_per_s.is_finite() && self.client_calls_per_s >= 0.0,
+            "--client-calls-per-s must be a non-negative number"
+        );
+        anyhow::ensure!(
+            self.client_burst.is_finite() && self.client_burst >= 1.0,
+            "--client-burst must be at least 1"
+        );
         Ok(ServeOptions {
             tokens,
             tls,
             reflection: !self.no_reflection,
             insecure: self.insecure,
             health_listen: self.health_listen,
-            ..ServeOptions::default()
+            connections: ConnectionLimits {
+                max: self.max_connections,
+                handshake: seconds("--handshake-timeout-s", self.handshake_timeout_s)?,
+                idle: seconds("--idle-timeout-s", self.idle_timeout_s)?,
+            },
+            client_limits: ClientLimits {
+                concurrent: self.client_max_in_flight,
+                per_second: self.client_calls_per_s,
+                burst: self.client_burst,
+                submissions: self.max_concurrent_submissions,
+            },
         })
     }
+}
+
+/// A positive number of seconds from `flag`.
+fn seconds(flag: &str, s: f64) -> anyhow::Result<std::time::Duration> {
+    anyhow::ensure!(s.is_finite() && s > 0.0, "{flag} must be positive");
+    Ok(std::time::Duration::from_secs_f64(s))
 }
 
 /// Raises the soft limit on open files to the hard one: every connection is a descriptor, and

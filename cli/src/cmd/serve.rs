@@ -49,6 +49,28 @@ pub struct CoordinatorConfigArgs {
     /// Largest number of scenes per batch.
     #[arg(long, default_value_t = Config::default().max_scenes_per_batch, env = "DRFSEARCH_MAX_SCENES")]
     pub max_scenes: usize,
+    /// Most logged frames in one scene's window (history and future included).
+    #[arg(long = "max-frames", default_value_t = Config::default().max_frames_per_scene, env = "DRFSEARCH_MAX_FRAMES")]
+    pub max_frames_per_scene: usize,
+    /// Most agents in one logged frame (counted on the wire before an inline scene is decoded).
+    #[arg(long, default_value_t = Config::default().max_agents_per_frame, env = "DRFSEARCH_MAX_AGENTS_PER_FRAME")]
+    pub max_agents_per_frame: usize,
+    /// Most agent observations in one batch, over every frame of every scene.
+    #[arg(long, default_value_t = Config::default().max_agents_per_batch, env = "DRFSEARCH_MAX_AGENTS_PER_BATCH")]
+    pub max_agents_per_batch: usize,
+    /// Most bytes of one scene's window as stored and leased (at most a quarter of
+    /// --max-message-bytes, so a lease response always has room for it).
+    #[arg(long, default_value_t = Config::default().max_scene_bytes, env = "DRFSEARCH_MAX_SCENE_BYTES")]
+    pub max_scene_bytes: usize,
+    /// Most combinations one batch may ask for, over all its scenes.
+    #[arg(long = "max-combinations", default_value_t = Config::default().max_combinations_per_batch, env = "DRFSEARCH_MAX_COMBINATIONS")]
+    pub max_combinations_per_batch: u64,
+    /// Most leases one poll hands out, whatever the worker's free slots.
+    #[arg(long, default_value_t = Config::default().max_leases_per_poll, env = "DRFSEARCH_MAX_LEASES_PER_POLL")]
+    pub max_leases_per_poll: u32,
+    /// Largest gRPC message accepted or sent (bytes).
+    #[arg(long, default_value_t = Config::default().max_message_bytes, env = "DRFSEARCH_MAX_MESSAGE_BYTES")]
+    pub max_message_bytes: usize,
     /// Most combinations of one client's unfinished (pending or running) batches together; a
     /// submission over it is refused until some finish or are cancelled. A client is its
     /// token; clients without one share a quota.
@@ -179,6 +201,13 @@ impl CoordinatorConfigArgs {
             max_steps: self.max_steps,
             max_scenes_per_batch: self.max_scenes,
             max_client_pending_combinations: self.max_client_pending_combinations,
+            max_frames_per_scene: self.max_frames_per_scene,
+            max_agents_per_frame: self.max_agents_per_frame,
+            max_agents_per_batch: self.max_agents_per_batch,
+            max_scene_bytes: self.max_scene_bytes,
+            max_combinations_per_batch: self.max_combinations_per_batch,
+            max_leases_per_poll: self.max_leases_per_poll,
+            max_message_bytes: self.max_message_bytes,
             lease_duration: lease,
             max_attempts: self.max_attempts,
             reaper_interval: Duration::from_millis(self.reaper_ms).min(lease),
