@@ -3,9 +3,10 @@
 //! fault, said in so many words) rather than tonic's default `Internal`, which would tell an
 //! operator the coordinator is broken whenever anyone sends it garbage.
 //!
-//! And one message is looked at before prost decodes it: a `SubmitBatchRequest`'s inline
+//! And two messages are looked at before prost decodes them: a `SubmitBatchRequest`'s inline
 //! agents are counted on the wire ([`count_nested`], no allocation), and a request with more
-//! than [`MAX_REQUEST_AGENTS`] is refused. An agent with every field unset is two bytes on the
+//! than [`MAX_REQUEST_AGENTS`] is refused; a `CompleteShardRequest`'s results, series and events
+//! likewise against [`MAX_REPORT_MESSAGES`]. An agent with every field unset is two bytes on the
 //! wire and some seventy in memory once decoded, so without this count a 64 MiB request would
 //! make the server allocate gigabytes before any validation of its own could run.
 //!
@@ -72,6 +73,26 @@ pub const MAX_REQUEST_AGENTS: u64 = 4_000_000;
 
 /// `SubmitBatchRequest.scenes[].inline.frames[].agents`, by field number.
 const INLINE_AGENTS: [u32; 4] = [1, 2, 4, 5];
+
+/// Most nested messages one `CompleteShardRequest` may carry (results, kept series and the
+/// collisions, failures and contacts inside them): a shard has at most 2^20 combinations (M is at
+/// most 20). Checked on the wire before the message is decoded, as the agents of a submission
+/// are: an empty result is two bytes on the wire and hundreds in memory once decoded.
+pub const MAX_REPORT_MESSAGES: u64 = 1 << 20;
+
+/// The repeated message fields of a `CompleteShardRequest` counted against
+/// [`MAX_REPORT_MESSAGES`], by field number: `results.results[]` and `results.columns.series[]`,
+/// and each one's `metrics` / `series` `collisions`, `failures` and `contacts`.
+const REPORT_MESSAGES: [&[u32]; 8] = [
+    &[4, 1],
+    &[4, 1, 4, 2],
+    &[4, 1, 4, 6],
+    &[4, 1, 4, 12],
+    &[4, 3, 14],
+    &[4, 3, 14, 2, 2],
+    &[4, 3, 14, 2, 6],
+    &[4, 3, 14, 2, 12],
+];
 
 fn varint(b: &mut &[u8]) -> Option<u64> {
     let mut v = 0u64;
@@ -167,29 +188,55 @@ impl<U: Message + Default + 'static> tonic::codec::Decoder for Decoder<U> {
     }
 }
 
-/// The wire-level check of a `SubmitBatchRequest`, then prost.
+/// The wire-level checks of a `SubmitBatchRequest` and a `CompleteShardRequest`, then prost.
 fn decode<U: Message + Default + 'static>(buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
     use prost::bytes::Buf;
-    if TypeId::of::<U>() == TypeId::of::<crate::v1::SubmitBatchRequest>() {
-        let bytes = buf.chunk();
-        if bytes.len() == buf.remaining() {
-            // Not countable is not decodable either: refused here, never left to prost.
-            let Some(n) = count_nested(bytes, &INLINE_AGENTS) else {
-                return Err(Status::invalid_argument(
-                    "the message is not valid protobuf (checked before decoding)",
-                ));
-            };
-            if n > MAX_REQUEST_AGENTS {
-                return Err(Status::invalid_argument(format!(
-                    "scenes[].inline.frames[].agents: {n} agent observations, above the limit \
-                     of {MAX_REQUEST_AGENTS} per request (checked before decoding)"
-                )));
-            }
-        }
+    let bytes = buf.chunk();
+    if bytes.len() == buf.remaining() {
+        wire_check::<U>(bytes)?;
     }
     U::decode(buf)
         .map(Some)
         .map_err(|e| Status::invalid_argument(format!("the message is not valid protobuf: {e}")))
+}
+
+/// What a message of type `U` may hold, counted in its encoded bytes before prost decodes it.
+/// Bytes that cannot be counted cannot be decoded either: refused here, never left to prost.
+fn wire_check<U: 'static>(bytes: &[u8]) -> Result<(), Status> {
+    // The fields counted, their limit, and how the refusal names them.
+    let (paths, limit, field, counted, unit): (&[&[u32]], u64, &str, &str, &str) =
+        if TypeId::of::<U>() == TypeId::of::<crate::v1::SubmitBatchRequest>() {
+            (
+                &[&INLINE_AGENTS],
+                MAX_REQUEST_AGENTS,
+                "scenes[].inline.frames[].agents",
+                "agent observations",
+                "request",
+            )
+        } else if TypeId::of::<U>() == TypeId::of::<crate::v1::CompleteShardRequest>() {
+            (
+                &REPORT_MESSAGES,
+                MAX_REPORT_MESSAGES,
+                "results",
+                "results, series and events",
+                "report",
+            )
+        } else {
+            return Ok(());
+        };
+    let mut n = 0u64;
+    for path in paths {
+        n += count_nested(bytes, path).ok_or_else(|| {
+            Status::invalid_argument("the message is not valid protobuf (checked before decoding)")
+        })?;
+    }
+    if n > limit {
+        return Err(Status::invalid_argument(format!(
+            "{field}: {n} {counted}, above the limit of {limit} per {unit} (checked before \
+             decoding)"
+        )));
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -240,6 +287,69 @@ mod tests {
             count_nested(&bytes[..bytes.len() - 1], &INLINE_AGENTS),
             None
         );
+    }
+
+    #[test]
+    fn a_reports_results_series_and_events_are_counted_before_decoding() {
+        let metrics = pb::Metrics {
+            collisions: vec![pb::CollisionEvent::default(); 2],
+            failures: vec![pb::Failure::default()],
+            ..Default::default()
+        };
+        let report = |results: usize, series: usize| pb::CompleteShardRequest {
+            outcome: Some(pb::complete_shard_request::Outcome::Results(
+                pb::ShardResults {
+                    results: vec![
+                        pb::CombinationResult {
+                            metrics: Some(metrics.clone()),
+                            ..Default::default()
+                        };
+                        results
+                    ],
+                    columns: Some(pb::ShardColumns {
+                        series: vec![
+                            pb::CombinationSeries {
+                                series: Some(pb::Metrics {
+                                    contacts: vec![pb::Contact::default()],
+                                    ..Default::default()
+                                }),
+                                ..Default::default()
+                            };
+                            series
+                        ],
+                        ..Default::default()
+                    }),
+                    ..Default::default()
+                },
+            )),
+            ..Default::default()
+        };
+        let bytes = report(3, 2).encode_to_vec();
+        let counted: u64 = REPORT_MESSAGES
+            .iter()
+            .map(|p| count_nested(&bytes, p).expect("well-formed"))
+            .sum();
+        assert_eq!(counted, 3 * (1 + 2 + 1) + 2 * (1 + 1));
+        assert!(wire_check::<pb::CompleteShardRequest>(&bytes).is_ok());
+        // One empty result more than the limit: two bytes each on the wire, refused unread.
+        let many = pb::CompleteShardRequest {
+            outcome: Some(pb::complete_shard_request::Outcome::Results(
+                pb::ShardResults {
+                    results: vec![
+                        pb::CombinationResult::default();
+                        MAX_REPORT_MESSAGES as usize + 1
+                    ],
+                    ..Default::default()
+                },
+            )),
+            ..Default::default()
+        }
+        .encode_to_vec();
+        let e = wire_check::<pb::CompleteShardRequest>(&many).expect_err("over the limit");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("1048577 results"), "{}", e.message());
+        // Other messages are not counted.
+        assert!(wire_check::<pb::PollWorkRequest>(&many).is_ok());
     }
 
     /// Bytes prost accepts that no generated encoder writes: unknown fields of group wire
