@@ -914,6 +914,42 @@ async fn agents_beyond_the_request_limit_are_refused_before_decoding() {
     h.stop().await;
 }
 
+/// A CompleteShard of a million empty results (2 MB on the wire, hundreds of MB decoded) is
+/// refused by counting them on the wire before prost decodes them, whoever sends it; decoded,
+/// it would be refused later for naming no lease of its sender.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_report_of_a_million_empty_results_is_refused_before_decoding() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), test_config(), None).await;
+    let w = h.register().await;
+    let mut work = pb::work_service_client::WorkServiceClient::new(connect(h.addr).await)
+        .max_encoding_message_size(64 << 20);
+    let n = drfsearch_proto::codec::MAX_REPORT_MESSAGES as usize + 1;
+    let e = work
+        .complete_shard(pb::CompleteShardRequest {
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
+            shard_id: "1".into(),
+            attempt: 1,
+            outcome: Some(pb::complete_shard_request::Outcome::Results(
+                pb::ShardResults {
+                    results: vec![pb::CombinationResult::default(); n],
+                    ..Default::default()
+                },
+            )),
+        })
+        .await
+        .expect_err("over the limit");
+    assert_eq!(e.code(), Code::InvalidArgument, "{}", e.message());
+    assert!(
+        e.message().starts_with(&format!("results: {n} results"))
+            && e.message().ends_with("(checked before decoding)"),
+        "{}",
+        e.message()
+    );
+    h.stop().await;
+}
+
 /// Requests whose refusal would name hundreds of thousands of fields or quote megabytes of
 /// the request: every status the client gets, message and details, stays within the caps
 /// (what one HTTP/2 trailer of 16 KiB holds once base64-encoded).
