@@ -532,9 +532,9 @@ impl tonic::codec::Decoder for RawCodec {
 /// The load check: 20 clients, each on a connection of its own, sending the hostile requests
 /// above (a frame of 300 000 empty agents, over-limit batches, cancelling finished batches,
 /// garbage bytes) while 8 workers, each on its own connection, complete a batch of
-/// `DRFSEARCH_LOAD_SCENES` scenes (default 1 024) at M = 5 in shards of 2 combinations (16
-/// shards a scene: 16 384 leases and reports by default, about a minute or more in release on
-/// 2 cores): the batch finishes, no hostile request creates a batch, every result is stored
+/// `DRFSEARCH_LOAD_SCENES` scenes (default 2 048) at M = 5 in shards of 2 combinations (16
+/// shards a scene: 32 768 leases and reports by default, 76-84 s in release on a 2-core AMD
+/// EPYC, about 2 000 hostile requests landing meanwhile): the batch finishes, no hostile request creates a batch, every result is stored
 /// once, and PollWork's 99th percentile stays under 50 ms. Ignored in the normal suite (a load
 /// test); run it on an otherwise idle machine with
 /// `cargo test --release -p drfsearch-tests --test e2e hostile_clients -- --ignored --nocapture`
@@ -545,7 +545,7 @@ async fn hostile_clients_do_not_hold_back_workers() {
     use std::sync::Arc;
     use std::time::{Duration, Instant};
     let dir = tempfile::tempdir().expect("tempdir");
-    let scenes: usize = std::env::var("DRFSEARCH_LOAD_SCENES").map_or(1024, |v| {
+    let scenes: usize = std::env::var("DRFSEARCH_LOAD_SCENES").map_or(2048, |v| {
         v.parse()
             .expect("DRFSEARCH_LOAD_SCENES: a number of scenes")
     });
