@@ -16,7 +16,7 @@
 //! shard is done, never past the coordinator's attempt limit, and its stored rows cover exactly
 //! its range and name it; every (scene, combination) of the in-process search of the same scenes
 //! is stored, none other, and each result is bit-identical to the in-process one
-//! ([`crate::same_bits`]: 0.0 and -0.0 differ, as neither `==` on floats nor the prost encoding
+//! ([`crate::reference::same_bits`]: 0.0 and -0.0 differ, as neither `==` on floats nor the prost encoding
 //! alone would say). Stale reports are read from the coordinators'
 //! `drfsearch_stale_reports_total`. The schedule of blows comes from the seed; every process's
 //! log is kept in the run's folder.
