@@ -83,6 +83,9 @@ pub struct Store {
     gate: Gate,
     /// When this process last wrote each worker's heartbeat.
     heartbeats: std::sync::Arc<Heartbeats>,
+    /// Truncating checkpoints given up in a row (readers kept old snapshots past the wait):
+    /// each doubles the next one's wait, up to [`WAL_TRUNCATE_MAX_WAIT`].
+    truncations_given_up: std::sync::Arc<std::sync::atomic::AtomicU32>,
 }
 
 /// The WAL size past which a checkpoint pass also truncates the WAL (64 MiB): a bound on the
@@ -90,8 +93,15 @@ pub struct Store {
 pub const WAL_TRUNCATE_BYTES: u64 = 64 << 20;
 
 /// How long a truncating checkpoint waits for readers of old snapshots (and holds the write
-/// lock while it waits) before it gives up until the next pass.
+/// lock while it waits) before it gives up until the next pass. Each pass given up in a row
+/// doubles the wait, up to [`WAL_TRUNCATE_MAX_WAIT`]: readers whose queries each last longer
+/// than the wait (a dashboard expanding every combination of a large database) would otherwise
+/// keep the WAL from ever being reset, while writers wait only as long as such a pass takes,
+/// and only while the WAL stays past the threshold.
 pub const WAL_TRUNCATE_WAIT: Duration = Duration::from_millis(200);
+
+/// The longest wait of a truncating checkpoint (see [`WAL_TRUNCATE_WAIT`]).
+pub const WAL_TRUNCATE_MAX_WAIT: Duration = Duration::from_millis(3200);
 
 /// What one checkpoint pass did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -265,6 +275,7 @@ impl Store {
             path: path.to_path_buf(),
             gate: Gate::default(),
             heartbeats: Default::default(),
+            truncations_given_up: Default::default(),
         })
     }
 
@@ -336,7 +347,10 @@ impl Store {
                 .acquire()
                 .await
                 .map_err(Error::db("acquiring a connection"))?;
-            let wait = WAL_TRUNCATE_WAIT.as_millis();
+            use std::sync::atomic::Ordering;
+            let given_up = self.truncations_given_up.load(Ordering::Relaxed).min(16);
+            let wait =
+                (WAL_TRUNCATE_WAIT.as_millis() << given_up).min(WAL_TRUNCATE_MAX_WAIT.as_millis());
             sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA busy_timeout = {wait}")))
                 .execute(&mut *c)
                 .await
@@ -351,7 +365,13 @@ impl Store {
                 .await
                 .map_err(Error::db("checkpointing the WAL"))?;
             // The first column is 1 when readers or writers kept it from finishing.
-            out.truncated = Some(truncated.map_err(Error::db("truncating the WAL"))?.0 == 0);
+            let done = truncated.map_err(Error::db("truncating the WAL"))?.0 == 0;
+            if done {
+                self.truncations_given_up.store(0, Ordering::Relaxed);
+            } else {
+                self.truncations_given_up.fetch_add(1, Ordering::Relaxed);
+            }
+            out.truncated = Some(done);
             out.wal_bytes = self.wal_bytes();
         }
         Ok(out)
