@@ -43,17 +43,6 @@ pub struct CoordinatorAddr {
 }
 
 impl CoordinatorAddr {
-    /// An address without a token or TLS files (`up`, `cycle`: their own loopback server).
-    pub fn loopback(url: &str) -> CoordinatorAddr {
-        CoordinatorAddr {
-            url: url.to_string(),
-            token_file: None,
-            ca_file: None,
-            client_cert: None,
-            client_key: None,
-        }
-    }
-
     /// The token and TLS settings the flags (and DRFSEARCH_TOKEN) name, read now.
     pub fn security(&self) -> anyhow::Result<ClientSecurity> {
         Ok(ClientSecurity {
@@ -98,7 +87,7 @@ async fn channel(url: &str, security: &ClientSecurity) -> anyhow::Result<Channel
 
 /// A SearchService client on `url` without a token (the CLI's own loopback coordinator).
 pub async fn connect(url: &str) -> anyhow::Result<SearchServiceClient<Channel>> {
-    CoordinatorAddr::loopback(url).connect().await
+    Ok(drfsearch_harness::loopback::search_client(url).await?)
 }
 
 /// A multi-threaded runtime for one subcommand.
