@@ -5,7 +5,6 @@
 
 mod cmd;
 mod common;
-mod dataset;
 mod progress;
 
 use clap::{Parser, Subcommand};

@@ -16,6 +16,8 @@ pub mod connections;
 pub mod cycle;
 pub mod datasets;
 pub mod error;
+#[cfg(feature = "clap")]
+pub mod flags;
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;

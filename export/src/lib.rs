@@ -15,6 +15,7 @@
 //! links an XML or pickle library.
 
 pub mod files;
+pub mod picks;
 pub mod pickle;
 pub mod scenarionet;
 pub mod xosc;

@@ -11,9 +11,14 @@
 pub mod bench_up;
 pub mod chaos;
 pub mod cycle;
+#[cfg(feature = "clap")]
+pub mod cycle_args;
 pub mod embedded;
 pub mod loopback;
 pub mod reference;
+pub mod report;
+#[cfg(feature = "clap")]
+pub mod serve;
 
 pub use embedded::Embedded;
 

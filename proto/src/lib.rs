@@ -19,6 +19,8 @@
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
 pub mod client;
+#[cfg(feature = "clap")]
+pub mod flags;
 pub mod codec;
 pub mod convert;
 #[cfg(any(test, feature = "fuzzing"))]

@@ -21,8 +21,11 @@
 //! - [`files`]: the atomic, durable file write every crate writes its files with.
 
 pub mod augment;
+pub mod dataset;
 pub mod drf;
 pub mod files;
+#[cfg(feature = "clap")]
+pub mod flags;
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;

@@ -2,110 +2,18 @@
 //! DRF-controlled ego and written as Lyft-format demonstrations, and the desired behaviours
 //! that ego can show.
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use drfsearch_sim::augment::{
-    AugmentConfig, AugmentSummary, BehaviourSet, CriticalPick, DrfEgo, demonstrate_all_with,
-    write_demonstrations,
-};
-use drfsearch_sim::ids::TrackId;
+use drfsearch_sim::augment::{AugmentSummary, DrfEgo, demonstrate_all_with, write_demonstrations};
 use drfsearch_sim::metrics::Validator;
-use drfsearch_sim::search::SelectionConfig;
 use serde_json::json;
 
-use crate::common::{Steps, table};
+use crate::common::table;
 use crate::progress::Progress;
 
-/// `drfsearch augment`.
-#[derive(Debug, clap::Args)]
-pub struct Args {
-    /// The dataset the picks come from (default: the real sample beside the checkout).
-    #[arg(long, env = "DRFSEARCH_DATA")]
-    pub data: Option<PathBuf>,
-    /// Critical picks as JSON: a list of picks, `{"picks": [...]}` or `drfsearch results
-    /// --json` output. Without it, one pick from --scene/--start/--agents/--combination.
-    #[arg(long, env = "DRFSEARCH_PICKS", conflicts_with_all = ["combination", "track"])]
-    pub picks: Option<PathBuf>,
-    /// One pick: scene index.
-    #[arg(long, default_value_t = 0, env = "DRFSEARCH_SCENE")]
-    pub scene: usize,
-    /// One pick: scene-local start frame.
-    #[arg(long, default_value_t = 10, env = "DRFSEARCH_START")]
-    pub start: usize,
-    #[command(flatten)]
-    pub steps: Steps,
-    /// One pick: M, the DRF agents (selected as the search does: nearest moving vehicles
-    /// within --radius).
-    #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
-    pub agents: usize,
-    /// One pick: the DRF agents' track ids, nearest first, instead of selecting M.
-    #[arg(long = "track", value_delimiter = ',', env = "DRFSEARCH_TRACKS")]
-    pub track: Vec<u64>,
-    /// One pick: the combination index (bit i set = agent i aggressive).
-    #[arg(long, env = "DRFSEARCH_COMBINATION")]
-    pub combination: Option<u64>,
-    /// The desired behaviour of the ego (see `drfsearch behaviours`).
-    #[arg(
-        long,
-        default_value = "assertive-when-followed",
-        env = "DRFSEARCH_BEHAVIOUR"
-    )]
-    pub behaviour: String,
-    /// A TOML file of extra or overriding behaviours.
-    #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]
-    pub behaviours: Option<PathBuf>,
-    /// Logged frames written before each window (the start frame needs this many).
-    #[arg(long, default_value_t = 10, env = "DRFSEARCH_HISTORY")]
-    pub history: usize,
-    /// Agent selection for picks that give M: vehicles within this distance (m).
-    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_RADIUS")]
-    pub radius: f64,
-    /// Agent selection: skip vehicles whose logged speed stays below this (m/s).
-    #[arg(long, default_value_t = 1.0, env = "DRFSEARCH_MIN_SPEED")]
-    pub min_speed: f64,
-    /// Keep only demonstrations in which the behaviour's follower rule applied (the others are
-    /// rejected as `rule_inactive`).
-    #[arg(long, env = "DRFSEARCH_REQUIRE_RULE")]
-    pub require_rule: bool,
-    /// Output zarr (written to a temporary folder beside it, then renamed).
-    #[arg(
-        long,
-        env = "DRFSEARCH_AUGMENT_OUT",
-        required_unless_present = "check_only"
-    )]
-    pub out: Option<PathBuf>,
-    /// Replay and check every pick and report, writing nothing: how often the DRF ego itself
-    /// fails in these critical scenarios (the floor a policy is compared with).
-    #[arg(long, env = "DRFSEARCH_CHECK_ONLY", conflicts_with_all = ["out", "overwrite"])]
-    pub check_only: bool,
-    /// Replace an existing output.
-    #[arg(long, env = "DRFSEARCH_OVERWRITE")]
-    pub overwrite: bool,
-    /// Print JSON instead of a table.
-    #[arg(long, env = "DRFSEARCH_JSON")]
-    pub json: bool,
-}
-
-/// `drfsearch behaviours`.
-#[derive(Debug, clap::Args)]
-pub struct BehavioursArgs {
-    /// A TOML file of extra or overriding behaviours to list with the built-in ones.
-    #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]
-    pub behaviours: Option<PathBuf>,
-    /// Print every behaviour in full as TOML (a starting point for a behaviour file).
-    #[arg(long, env = "DRFSEARCH_TOML")]
-    pub toml: bool,
-}
-
-pub fn behaviour_set(file: Option<&PathBuf>) -> anyhow::Result<BehaviourSet> {
-    let mut set = BehaviourSet::builtin();
-    if let Some(f) = file {
-        set.load(f)?;
-    }
-    Ok(set)
-}
+pub use drfsearch_sim::flags::{AugmentArgs as Args, BehavioursArgs};
+use drfsearch_sim::flags::behaviour_set;
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
@@ -115,40 +23,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             out.display()
         );
     }
-    let set = behaviour_set(args.behaviours.as_ref())?;
-    let behaviour = set.get(&args.behaviour)?;
+    let behaviour = args.behaviour()?;
     let ego = DrfEgo::new(behaviour.clone())
         .with_context(|| format!("behaviour `{}`", behaviour.name))?;
-    let picks = match &args.picks {
-        Some(p) => CriticalPick::load(p)?,
-        None => {
-            let combination = args.combination.context(
-                "give --picks FILE, or one pick with --scene, --start, --agents (or --track) \
-                 and --combination",
-            )?;
-            vec![CriticalPick {
-                scene: args.scene,
-                start_frame: args.start,
-                steps: args.steps.count(),
-                agents: args.track.iter().copied().map(TrackId).collect(),
-                m: args.track.is_empty().then_some(args.agents),
-                combination,
-            }]
-        }
-    };
-    anyhow::ensure!(!picks.is_empty(), "no critical picks to replay");
-    let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
-    let dataset = crate::dataset::open("--data", &path)?;
-    let cfg = AugmentConfig {
-        history: args.history,
-        require_rule: args.require_rule,
-        selection: SelectionConfig {
-            radius: args.radius,
-            min_logged_speed: args.min_speed,
-            ..SelectionConfig::default()
-        },
-        ..AugmentConfig::default()
-    };
+    let picks = args.picks()?;
+    let path = drfsearch_sim::dataset::dataset_or_default(args.data.as_deref())?;
+    let dataset = drfsearch_sim::dataset::open("--data", &path)?;
+    let cfg = args.config();
     let started = Instant::now();
     let sp = Progress::bar(picks.len() as u64, "demonstrations");
     let demos = demonstrate_all_with(&dataset, &picks, &ego, &cfg, &|| sp.inc(1))?;

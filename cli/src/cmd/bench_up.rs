@@ -9,7 +9,7 @@ use drfsearch_harness::bench_up::BenchUpConfig;
 use drfsearch_worker::service::WorkerConfig;
 
 use crate::cmd::client::runtime;
-use crate::cmd::serve::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL};
+use drfsearch_coordinator::flags::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
 
@@ -53,7 +53,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         worker: a
             .worker
             .config(&WorkerConfig::default().coordinator, None)?,
-        setup: coordinator.setup(LOOPBACK_IDLE_POLL)?,
+        setup: drfsearch_harness::serve::setup(&coordinator, LOOPBACK_IDLE_POLL)?,
     };
     let request = a.batch.request()?;
     let report = runtime()?.block_on(drfsearch_harness::bench_up::run(&cfg, &request, |e| {

@@ -1,11 +1,8 @@
 //! `drfsearch inspect`: what is in a dataset.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use anyhow::Context;
-use drfsearch_sim::augment::Provenance;
-use serde::Serialize;
+use drfsearch_sim::zarr::inventory::Inventory;
 
 use crate::common::table;
 use crate::progress::Progress;
@@ -23,80 +20,17 @@ pub struct Args {
     pub json: bool,
 }
 
-#[derive(Debug, Serialize)]
-struct SceneSummary {
-    index: usize,
-    host: String,
-    frames: usize,
-    agents: usize,
-    tracks: usize,
-    duration_s: f64,
-    ego_speed_min: f64,
-    ego_speed_max: f64,
-}
-
-#[derive(Debug, Serialize)]
-struct Report {
-    path: String,
-    scenes: usize,
-    frames: usize,
-    agents: usize,
-    traffic_light_faces: usize,
-    scanned: Vec<SceneSummary>,
-    /// Agent observations per class (argmax label) over the scanned scenes.
-    classes: BTreeMap<String, usize>,
-    /// Where an augmented dataset's demonstrations come from (`drfsearch augment`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    augmentation: Option<Provenance>,
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let path = crate::dataset::dataset_or_default(args.data.as_deref())?;
-    let ds = crate::dataset::open("dataset", &path)?;
+    let path = drfsearch_sim::dataset::dataset_or_default(args.data.as_deref())?;
+    let ds = drfsearch_sim::dataset::open("dataset", &path)?;
     let n = if args.scenes == 0 {
         ds.num_scenes()
     } else {
         args.scenes.min(ds.num_scenes())
     };
     let pb = Progress::bar(n as u64, "scanning");
-    let mut scanned = Vec::with_capacity(n);
-    let mut classes = BTreeMap::new();
-    for i in 0..n {
-        let scene = ds
-            .load_scene(i)
-            .with_context(|| format!("loading scene {i}"))?;
-        let agents: usize = scene.frames.iter().map(|f| f.agents.len()).sum();
-        for a in scene.frames.iter().flat_map(|f| &f.agents) {
-            *classes.entry(a.class.as_str().to_string()).or_insert(0) += 1;
-        }
-        let speeds = scene.frames.iter().map(|f| f.ego_speed);
-        let duration_s = match (scene.frames.first(), scene.frames.last()) {
-            (Some(a), Some(b)) => (b.timestamp_ns - a.timestamp_ns) as f64 * 1e-9,
-            _ => 0.0,
-        };
-        scanned.push(SceneSummary {
-            index: i,
-            host: scene.host.clone(),
-            frames: scene.frames.len(),
-            agents,
-            tracks: scene.num_tracks(),
-            duration_s,
-            ego_speed_min: speeds.clone().fold(f64::INFINITY, f64::min),
-            ego_speed_max: speeds.fold(0.0, f64::max),
-        });
-        pb.inc(1);
-    }
+    let report = Inventory::scan(&ds, path.display().to_string(), n, &mut || pb.inc(1))?;
     pb.finish_and_clear();
-    let report = Report {
-        path: path.display().to_string(),
-        scenes: ds.num_scenes(),
-        frames: ds.num_frames(),
-        agents: ds.num_agents(),
-        traffic_light_faces: ds.num_traffic_light_faces(),
-        scanned,
-        classes,
-        augmentation: Provenance::read(&ds)?,
-    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());

@@ -19,7 +19,6 @@ pub mod render;
 pub mod results;
 pub mod rounds;
 pub mod search;
-pub mod serve;
 pub mod simulate;
 pub mod submit;
 pub mod synth;

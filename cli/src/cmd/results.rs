@@ -4,10 +4,11 @@
 use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use serde_json::json;
+use drfsearch_harness::report::{
+    batch_json, batch_table, scene_results_json, scene_results_table,
+};
 
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
-use crate::common::table;
 
 /// `drfsearch results`.
 #[derive(Debug, clap::Args)]
@@ -24,12 +25,6 @@ pub struct Args {
     pub json: bool,
 }
 
-fn hex_bits(index: u64, agents: usize) -> String {
-    (0..agents)
-        .map(|i| if (index >> i) & 1 == 1 { 'A' } else { 'c' })
-        .collect()
-}
-
 /// Prints the batch's scenes (status, agents, critical pick).
 pub async fn print_batch(
     c: &mut SearchServiceClient<Channel>,
@@ -44,66 +39,14 @@ pub async fn print_batch(
         .map_err(|s| status("reading the batch", s))?
         .into_inner();
     if as_json {
-        let scenes: Vec<_> = b
-            .scenes
-            .iter()
-            .map(|s| {
-                json!({
-                    "scene_id": s.scene_id, "position": s.position,
-                    "status": format!("{:?}", s.status()), "scene_index": s.scene_index,
-                    "start_frame": s.start_frame, "dataset_path": s.dataset_path,
-                    "agents": s.agent_track_ids,
-                    "combinations": s.total_combinations, "done": s.done_combinations,
-                    "critical": s.critical.as_ref().map(|k| json!({
-                        "index": k.index, "cost": k.cost,
-                        "distance": k.terms.map(|t| t.distance),
-                        "accidents": k.terms.map(|t| t.accidents),
-                    })),
-                    "error": s.error,
-                })
-            })
-            .collect();
-        let summary = b.batch.as_ref().map(|s| {
-            json!({"batch_id": s.batch_id, "status": format!("{:?}", s.status()),
-                   "policy_version": s.policy_version, "agents": s.agents, "steps": s.steps,
-                   "error": s.error})
-        });
+        let doc = batch_json(&b);
         println!(
             "{}",
-            serde_json::to_string_pretty(&json!({"batch": summary, "scenes": scenes}))?
+            serde_json::to_string_pretty(&doc)?
         );
         return Ok(b);
     }
-    let mut t = table(&[
-        "pos",
-        "scene id",
-        "scene",
-        "start",
-        "status",
-        "agents",
-        "critical",
-        "behaviours",
-        "J",
-        "accidents",
-    ]);
-    for s in &b.scenes {
-        let k = s.critical.as_ref();
-        t.add_row(vec![
-            s.position.to_string(),
-            s.scene_id.clone(),
-            s.scene_index.to_string(),
-            s.start_frame.to_string(),
-            format!("{:?}", s.status()),
-            s.agent_track_ids.len().to_string(),
-            k.map(|k| k.index.to_string()).unwrap_or_default(),
-            k.map(|k| hex_bits(k.index, s.agent_track_ids.len()))
-                .unwrap_or_default(),
-            k.map(|k| format!("{:.3}", k.cost)).unwrap_or_default(),
-            k.and_then(|k| k.terms)
-                .map(|t| t.accidents.to_string())
-                .unwrap_or_default(),
-        ]);
-    }
+    let t = batch_table(&b);
     if let Some(s) = &b.batch {
         println!(
             "batch {} {:?}: policy {}, M = {}, {} steps",
@@ -152,51 +95,11 @@ async fn print_scene(
     let m = scene.agent_track_ids.len();
     let critical = scene.critical.as_ref().map(|k| k.index);
     if as_json {
-        let rows: Vec<_> = results
-            .iter()
-            .map(|r| {
-                let mt = r.metrics.as_ref();
-                json!({"index": r.index, "cost": r.cost,
-                       "distance": r.terms.map(|t| t.distance),
-                       "accidents": r.terms.map(|t| t.accidents),
-                       "collisions": mt.map(|m| m.collisions.len()),
-                       "intervention": mt.and_then(|m| m.intervention).map(|f| json!({
-                           "validator": format!("{:?}", f.validator()), "frame": f.frame})),
-                       "critical": Some(r.index) == critical})
-            })
-            .collect();
+        let rows = scene_results_json(&results, critical);
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
-    let mut t = table(&[
-        "index",
-        "behaviours",
-        "J",
-        "distance",
-        "accidents",
-        "intervention",
-        "",
-    ]);
-    for r in &results {
-        let mt = r.metrics.as_ref();
-        t.add_row(vec![
-            r.index.to_string(),
-            hex_bits(r.index, m),
-            format!("{:.3}", r.cost),
-            r.terms
-                .map(|t| format!("{:.1}", t.distance))
-                .unwrap_or_default(),
-            r.terms.map(|t| t.accidents.to_string()).unwrap_or_default(),
-            mt.and_then(|m| m.intervention)
-                .map(|f| format!("{:?} @ {}", f.validator(), f.frame))
-                .unwrap_or_default(),
-            if Some(r.index) == critical {
-                "critical".into()
-            } else {
-                String::new()
-            },
-        ]);
-    }
+    let t = scene_results_table(&results, m, critical);
     println!(
         "scene {} (position {position}): agents {:?}",
         scene.scene_id, scene.agent_track_ids

@@ -20,130 +20,9 @@ use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
 use crate::common::Steps;
 use crate::progress::Progress;
 
-/// A list of indices given as `0,2,5-7`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct IndexList(pub Vec<u32>);
+pub use drfsearch_sim::flags::{IndexList, parse_list};
 
-/// Parses `0,2,5-7` into `[0, 2, 5, 6, 7]`.
-pub fn parse_list(s: &str) -> Result<IndexList, String> {
-    let mut out = Vec::new();
-    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        match part.split_once('-') {
-            Some((a, b)) => {
-                let a: u32 = a.trim().parse().map_err(|_| format!("bad number `{a}`"))?;
-                let b: u32 = b.trim().parse().map_err(|_| format!("bad number `{b}`"))?;
-                if b < a || b - a > 100_000 {
-                    return Err(format!("bad range `{part}`"));
-                }
-                out.extend(a..=b);
-            }
-            None => out.push(part.parse().map_err(|_| format!("bad number `{part}`"))?),
-        }
-    }
-    if out.is_empty() {
-        return Err("empty list".into());
-    }
-    Ok(IndexList(out))
-}
-
-/// What to search: scenes of a dataset and the search settings.
-#[derive(Debug, Clone, clap::Args)]
-pub struct BatchArgs {
-    /// Lyft-format zarr dataset, as the coordinator sees it (default: the real sample); with
-    /// `submit --inline`, as this machine sees it.
-    #[arg(long, env = "DRFSEARCH_DATA")]
-    pub data: Option<PathBuf>,
-    /// Scene indices: a list and/or ranges, e.g. `0,2,5-7`.
-    #[arg(long, default_value = "0", value_parser = parse_list, env = "DRFSEARCH_SCENES")]
-    pub scenes: IndexList,
-    /// Start frames of the windows (every scene gets one window per start), e.g. `10,60`.
-    #[arg(long, default_value = "10", value_parser = parse_list, env = "DRFSEARCH_START")]
-    pub start: IndexList,
-    #[command(flatten)]
-    pub steps: Steps,
-    /// M: agents given a DRF behaviour (2^M combinations per scene).
-    #[arg(long, default_value_t = 6, env = "DRFSEARCH_AGENTS")]
-    pub agents: u32,
-    /// Only vehicles within this distance of the ego at the first step (m).
-    #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_RADIUS")]
-    pub radius: f64,
-    /// Search with fewer agents when a scene has fewer candidates.
-    #[arg(long, env = "DRFSEARCH_ALLOW_FEWER")]
-    pub allow_fewer: bool,
-    /// Policy version to search against (see the coordinator's registered versions).
-    #[arg(
-        long = "policy",
-        default_value = "replay",
-        env = "DRFSEARCH_POLICY_VERSION"
-    )]
-    pub policy_version: String,
-    /// Idempotency key: resubmitting with the same key and body returns the same batch.
-    #[arg(long = "key", env = "DRFSEARCH_IDEMPOTENCY_KEY")]
-    pub idempotency_key: Option<String>,
-    /// A label for the batch.
-    #[arg(long, default_value = "", env = "DRFSEARCH_LABEL")]
-    pub label: String,
-    /// Keep the per-frame series (displacement, distance to reference, speed difference, ego
-    /// risk) of only the K most critical combinations of each scene in the results database
-    /// (1: the critical pick only); cost terms and verdicts stay for every combination.
-    /// Unset: every combination keeps its series.
-    #[arg(long, value_name = "K", env = "DRFSEARCH_KEEP_SERIES",
-          value_parser = clap::value_parser!(u32).range(1..))]
-    pub keep_series: Option<u32>,
-}
-
-impl BatchArgs {
-    /// The dataset the batch's references name, as an absolute path: `--data` or the sample
-    /// found at run time ([`crate::dataset`]).
-    pub fn data_path(&self) -> Result<PathBuf, crate::dataset::NoDefaultDataset> {
-        let data = crate::dataset::dataset_or_default(self.data.as_deref())?;
-        Ok(std::path::absolute(&data).unwrap_or(data))
-    }
-
-    /// The request, on `--data` or the sample found at run time.
-    pub fn request(&self) -> Result<pb::SubmitBatchRequest, crate::dataset::NoDefaultDataset> {
-        Ok(self.request_on(&self.data_path()?))
-    }
-
-    /// The request, its scenes named in the dataset at `data`.
-    pub fn request_on(&self, data: &Path) -> pb::SubmitBatchRequest {
-        let mut scenes = Vec::new();
-        for scene in &self.scenes.0 {
-            for start in &self.start.0 {
-                scenes.push(pb::SceneInput {
-                    source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
-                        dataset_path: data.to_string_lossy().into_owned(),
-                        scene_index: *scene,
-                        start_frame: *start,
-                    })),
-                    ..Default::default()
-                });
-            }
-        }
-        pb::SubmitBatchRequest {
-            scenes,
-            settings: Some(pb::SearchSettings {
-                agents: self.agents,
-                radius_m: self.radius,
-                allow_fewer: self.allow_fewer,
-                steps: self.steps.get(),
-                keep_series: self.keep_series,
-                ..Default::default()
-            }),
-            policy_version: self.policy_version.clone(),
-            idempotency_key: self.idempotency_key.clone().unwrap_or_default(),
-            label: self.label.clone(),
-            cycle: None,
-        }
-    }
-
-    /// Opens the dataset at `data` and checks that the batch's scenes are in it, before
-    /// anything is submitted.
-    pub fn check_on(&self, data: &Path) -> anyhow::Result<()> {
-        let ds = crate::dataset::open("--data", data)?;
-        crate::dataset::check_scenes("--scenes", &ds, self.scenes.0.iter().map(|&s| s as usize))
-    }
-}
+pub use drfsearch_proto::flags::BatchArgs;
 
 /// `drfsearch submit`.
 #[derive(Debug, clap::Args)]
@@ -363,15 +242,6 @@ pub fn run_watch(a: WatchArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn lists_and_ranges_parse() {
-        assert_eq!(parse_list("0,2,5-7"), Ok(IndexList(vec![0, 2, 5, 6, 7])));
-        assert_eq!(parse_list(" 3 "), Ok(IndexList(vec![3])));
-        assert!(parse_list("7-5").is_err());
-        assert!(parse_list("x").is_err());
-        assert!(parse_list("").is_err());
-    }
 
     #[derive(clap::Parser)]
     struct Batch {

@@ -9,10 +9,11 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal};
-use crate::cmd::serve::{CoordinatorConfigArgs, start_embedded};
+use drfsearch_coordinator::flags::CoordinatorConfigArgs;
+use drfsearch_harness::serve::start_embedded;
 use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
-use crate::dataset::{Resolved, SyntheticDefault};
+use drfsearch_sim::dataset::{Resolved, SyntheticDefault};
 
 /// `drfsearch up`.
 #[derive(Debug, clap::Args)]
@@ -41,7 +42,7 @@ pub struct Args {
 /// neither) the synthetic default written beside the database. Opened and checked here,
 /// before anything starts.
 fn dataset(a: &Args) -> anyhow::Result<Option<PathBuf>> {
-    let path = match crate::dataset::resolve(a.batch.data.as_deref()) {
+    let path = match drfsearch_sim::dataset::resolve(a.batch.data.as_deref()) {
         Resolved::NotFound if a.submit => {
             let synthetic = SyntheticDefault::SHIPPED;
             eprintln!("{}", synthetic.notice());
@@ -58,7 +59,7 @@ fn dataset(a: &Args) -> anyhow::Result<Option<PathBuf>> {
     if a.submit {
         a.batch.check_on(&path)?;
     } else {
-        crate::dataset::open("--data", &path)?;
+        drfsearch_sim::dataset::open("--data", &path)?;
     }
     Ok(Some(std::path::absolute(&path)?))
 }

@@ -267,3 +267,49 @@ pub fn save_gif(
 ) -> Result<(), RenderError> {
     Comparison::new(panels, opts)?.save_gif(path)
 }
+
+/// The DRF agents' shading in combination `combination` of `agents` (bit i set: agent i,
+/// nearest first, aggressive).
+pub fn behaviour_styles(agents: &[TrackId], combination: u64) -> BTreeMap<TrackId, BehaviourLabel> {
+    agents
+        .iter()
+        .enumerate()
+        .map(|(i, id)| {
+            let label = if combination >> i & 1 == 1 {
+                BehaviourLabel::Aggressive
+            } else {
+                BehaviourLabel::Cautious
+            };
+            (*id, label)
+        })
+        .collect()
+}
+
+/// The same scenario unrolled before and after retraining, side by side as one GIF at `out`
+/// (the seed paper's Fig. 4), the DRF agents shaded by their behaviour in `combination`, and
+/// beside it (`out` with a `.png` extension) a still of the moment that matters: the first
+/// collision before retraining, or else the last frame. `before` and `after` are each a
+/// panel's title and unroll.
+pub fn write_before_after(
+    scenario: &Scenario,
+    agents: &[TrackId],
+    combination: u64,
+    before: (&str, &Rollout),
+    after: (&str, &Rollout),
+    out: &Path,
+) -> Result<(), RenderError> {
+    let styles = behaviour_styles(agents, combination);
+    let panels = [
+        Panel::new(scenario, before.1, before.0).with_track_styles(styles.clone()),
+        Panel::new(scenario, after.1, after.0).with_track_styles(styles),
+    ];
+    let cmp = Comparison::new(&panels, &default_options())?;
+    cmp.save_gif(out)?;
+    let marks = crate::render::collision_marks(scenario, before.1)?;
+    let frame = marks
+        .iter()
+        .map(|m| m.frame)
+        .min()
+        .map_or(cmp.frames() - 1, |f| (f + 5).min(cmp.frames() - 1));
+    cmp.save_png(frame, out.with_extension("png"))
+}

@@ -12,6 +12,7 @@ pub mod compare;
 pub mod cost;
 pub mod report;
 pub mod selection;
+pub mod single;
 pub mod windows;
 
 #[cfg(test)]

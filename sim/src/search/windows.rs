@@ -336,3 +336,122 @@ mod tests {
         assert!(e.to_string().contains("window from frame 85"), "{e}");
     }
 }
+
+/// Where a search's windows start in each scene.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Starts {
+    /// A window every this many frames, from frame `min_history` on.
+    Every(usize),
+    /// These start frames in every scene.
+    List(Vec<usize>),
+}
+
+/// Which windows of a dataset's scenes `drfsearch critical` searches: where they start, how
+/// long they are and what they keep around them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WindowPlan {
+    pub starts: Starts,
+    /// Simulated steps per window.
+    pub steps: usize,
+    /// Logged frames the scene must have before a window's start.
+    pub min_history: usize,
+    /// Logged frames the window keeps before its start, and after its last step.
+    pub history: usize,
+    pub future: usize,
+    /// At most this many windows, in scene then start order (0 = all).
+    pub max_windows: usize,
+}
+
+impl WindowPlan {
+    /// The start frames of a scene's windows, and how many listed starts it is too short for.
+    pub fn starts_in(&self, scene: &Scene) -> (Vec<usize>, usize) {
+        let frames = scene.frames.len();
+        let fits = |s: usize| s >= self.min_history && s + self.steps + self.future < frames;
+        match &self.starts {
+            Starts::List(all) => {
+                let ok: Vec<usize> = all.iter().copied().filter(|&s| fits(s)).collect();
+                let bad = all.len() - ok.len();
+                (ok, bad)
+            }
+            Starts::Every(every) => {
+                let ok = (self.min_history..frames)
+                    .step_by((*every).max(1))
+                    .filter(|&s| fits(s))
+                    .collect();
+                (ok, 0)
+            }
+        }
+    }
+
+    /// Every window of `scenes`, and how many listed starts the scenes were too short for.
+    pub fn specs<'a>(&self, scenes: &'a [Scene]) -> (Vec<WindowSpec<'a>>, usize) {
+        let mut specs = Vec::new();
+        let mut out_of_scene = 0;
+        for scene in scenes {
+            let (starts, bad) = self.starts_in(scene);
+            out_of_scene += bad;
+            specs.extend(starts.into_iter().map(|start_frame| WindowSpec {
+                scene,
+                window: ScenarioConfig {
+                    start_frame,
+                    steps: self.steps,
+                    history: self.history,
+                    future: self.future,
+                },
+            }));
+        }
+        if self.max_windows > 0 {
+            specs.truncate(self.max_windows);
+        }
+        (specs, out_of_scene)
+    }
+}
+
+#[cfg(test)]
+mod plan_tests {
+    use super::{Starts, WindowPlan};
+    use crate::scene::Scene;
+
+    fn scene(frames: usize) -> Scene {
+        Scene {
+            index: 0,
+            host: String::new(),
+            frames: (0..frames)
+                .map(|t| crate::scene::LoggedFrame {
+                    frame_index: t,
+                    timestamp_ns: t as i64 * 100_000_000,
+                    ego: Default::default(),
+                    ego_speed: 0.0,
+                    agents: Vec::new(),
+                })
+                .collect(),
+        }
+    }
+
+    fn plan(starts: Starts, steps: usize) -> WindowPlan {
+        WindowPlan {
+            starts,
+            steps,
+            min_history: 3,
+            history: 3,
+            future: 10,
+            max_windows: 0,
+        }
+    }
+
+    /// Windows need `min_history` frames before the start and `steps + future` after it.
+    #[test]
+    fn starts_fit_history_and_future() {
+        let s = scene(100);
+        assert_eq!(
+            plan(Starts::Every(20), 40).starts_in(&s),
+            (vec![3, 23, 43], 0)
+        );
+        assert_eq!(
+            plan(Starts::Every(20), 20).starts_in(&s).0,
+            vec![3, 23, 43, 63]
+        );
+        let list = plan(Starts::List(vec![0, 2, 3, 4, 49, 50]), 40);
+        assert_eq!(list.starts_in(&s), (vec![3, 4, 49], 3));
+    }
+}

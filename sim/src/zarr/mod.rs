@@ -19,6 +19,7 @@ pub mod dataset;
 pub mod error;
 pub mod files;
 pub mod fingerprint;
+pub mod inventory;
 pub mod meta;
 pub mod records;
 pub(crate) mod validate;

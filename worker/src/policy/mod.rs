@@ -13,6 +13,8 @@ mod fused;
 pub mod kernels;
 pub mod model;
 pub mod ops;
+#[cfg(feature = "clap")]
+pub mod options;
 pub mod spline;
 
 pub use candle_core::Device;

@@ -18,14 +18,18 @@
 //! [`Summary`]: drfsearch_sim::metrics::Summary
 
 use std::fmt;
+use std::path::{Path, PathBuf};
 
 use drfsearch_sim::augment::{CriticalPick, PickError, ResolvedPick};
+use drfsearch_sim::dataset::DatasetError;
 use drfsearch_sim::drf::{BinaryPalette, DrfTraffic, DrfTrafficError, ParamsError};
 pub use drfsearch_sim::metrics::stats::mcnemar_exact;
 use drfsearch_sim::metrics::{self, CategoryCounts, Metrics, MetricsConfig, Validator};
 use drfsearch_sim::rollout::{self, EgoPolicy, Instance, RolloutError};
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::search::SelectionConfig;
+use drfsearch_sim::source::{SceneSource, SourceError};
+use drfsearch_sim::zarr::ZarrDataset;
 use serde::{Deserialize, Serialize};
 
 /// Logged frames kept before a pick's window: what the search's windows keep
@@ -468,6 +472,90 @@ impl Table2 {
     }
 }
 
+/// Why critical picks could not be made into Table 2's windows; each names the picks file, the
+/// pick and the field, or the dataset.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadWindowsError {
+    #[error("reading --critical picks")]
+    Read(#[source] PickError),
+    #[error("{}: no critical picks", file.display())]
+    Empty { file: PathBuf },
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error("{}: pick {index}: scene {scene} is not in {} ({scenes} scenes)", file.display(), data.display())]
+    NoScene {
+        file: PathBuf,
+        index: usize,
+        scene: usize,
+        data: PathBuf,
+        scenes: usize,
+    },
+    #[error("{}: loading scene {scene}", data.display())]
+    Scene {
+        data: PathBuf,
+        scene: usize,
+        source: SourceError,
+    },
+    #[error("{}: pick {index}", file.display())]
+    Pick {
+        file: PathBuf,
+        index: usize,
+        source: PickError,
+    },
+}
+
+/// Reads the picks and resolves each against its scene of the dataset (at most `max` of
+/// them, 0: all); every error names the picks file, the pick and the field.
+pub fn load_windows(
+    picks_path: &Path,
+    data: &Path,
+    history: usize,
+    selection: &SelectionConfig,
+    max: usize,
+) -> Result<Vec<TableWindow>, LoadWindowsError> {
+    let file = || picks_path.to_path_buf();
+    let mut picks = CriticalPick::load(picks_path).map_err(LoadWindowsError::Read)?;
+    if picks.is_empty() {
+        return Err(LoadWindowsError::Empty { file: file() });
+    }
+    if max > 0 {
+        picks.truncate(max);
+    }
+    let ds = drfsearch_sim::dataset::open("--data", data)?;
+    let n = ds.num_scenes();
+    let key = data.display().to_string();
+    let mut source = SceneSource::default();
+    let mut out = Vec::with_capacity(picks.len());
+    for (index, pick) in picks.into_iter().enumerate() {
+        if pick.scene >= n {
+            return Err(LoadWindowsError::NoScene {
+                file: file(),
+                index,
+                scene: pick.scene,
+                data: data.to_path_buf(),
+                scenes: n,
+            });
+        }
+        let scene_index = pick.scene;
+        let scene = source
+            .scene_in(&key, scene_index as u32, || ZarrDataset::open(data))
+            .map_err(|source| LoadWindowsError::Scene {
+                data: data.to_path_buf(),
+                scene: scene_index,
+                source,
+            })?;
+        let w = TableWindow::resolve(pick, scene, history, selection).map_err(|source| {
+            LoadWindowsError::Pick {
+                file: file(),
+                index,
+                source,
+            }
+        })?;
+        out.push(w);
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use drfsearch_sim::rollout::ScriptedEgo;
@@ -611,5 +699,61 @@ mod tests {
             }
         }
         assert!(Table2::new(&windows, &[a]).comparison.is_none());
+    }
+}
+
+#[cfg(test)]
+mod load_windows_tests {
+    use drfsearch_sim::search::SelectionConfig;
+
+    use super::load_windows;
+
+    /// Bad picks name the picks file, the pick and what is wrong; good ones resolve with the
+    /// search's window shape.
+    #[test]
+    fn load_windows_names_the_file_and_field() {
+        let data = drfsearch_sim::testdata::require_lyft_sample();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let sel = SelectionConfig::default();
+        let try_picks = |name: &str, json: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, json).expect("write");
+            load_windows(&p, &data, 3, &sel, 0).map_err(|e| format!("{e:#}"))
+        };
+        let ok = try_picks(
+            "ok.json",
+            r#"[{"scene": 0, "start_frame": 1, "m": 2, "combination": 3},
+                {"scene": 0, "start_frame": 30, "steps": 20, "m": 3, "combination": 0}]"#,
+        )
+        .expect("good picks");
+        assert_eq!(ok[0].resolved.scenario.history_len(), 1);
+        assert_eq!(ok[1].resolved.scenario.history_len(), 3);
+        assert_eq!(ok[1].resolved.scenario.future_len(), 10);
+        assert_eq!(ok[1].resolved.agents.len(), 3);
+        let cases = [
+            (
+                "scene.json",
+                r#"[{"scene": 7, "start_frame": 10, "m": 2, "combination": 1}]"#,
+                "pick 0: scene 7 is not in",
+            ),
+            (
+                "comb.json",
+                r#"{"picks": [{"scene": 0, "start_frame": 10, "m": 2, "combination": 1},
+                              {"scene": 0, "start_frame": 10, "m": 2, "combination": 4}]}"#,
+                "pick 1: pick scene 0 frame 10: combination 4 is not below 2^2",
+            ),
+            ("empty.json", "[]", "no critical picks"),
+            ("field.json", r#"[{"scene": 0}]"#, "pick 0: missing field"),
+        ];
+        for (name, json, want) in cases {
+            let e = try_picks(name, json).expect_err(name);
+            assert!(e.contains(name) && e.contains(want), "{name}: {e}");
+        }
+        let missing = dir.path().join("missing.json");
+        let e = format!(
+            "{:#}",
+            load_windows(&missing, &data, 3, &sel, 0).expect_err("missing")
+        );
+        assert!(e.contains("missing.json"), "{e}");
     }
 }

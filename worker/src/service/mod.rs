@@ -8,6 +8,7 @@
 //! re-leases.
 //!
 //! - [`config`]: [`WorkerConfig`] (`Default`, `validate`);
+//! - `options` (the `clap` feature): the worker's flags, mapped onto [`WorkerConfig`];
 //! - [`run`] (module `run`): the poll loop and the drain;
 //! - [`shard`]: one lease from decode to report;
 //! - [`scenarios`]: the scenario windows held between leases (left out of later leases);
@@ -29,6 +30,8 @@ pub mod config;
 mod context;
 pub mod error;
 pub mod ids;
+#[cfg(feature = "clap")]
+pub mod options;
 pub mod policy_cache;
 pub(crate) mod retry;
 mod run;

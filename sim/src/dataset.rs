@@ -20,7 +20,45 @@
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
-/// The variable that names the sample's folder (also read by `drfsearch_sim::testdata`).
+use crate::zarr::{ZarrDataset, ZarrError};
+
+/// A dataset a command names that cannot be used; each message names the flag and the path.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{flag} {}", path.display())]
+    Open {
+        flag: String,
+        path: PathBuf,
+        source: ZarrError,
+    },
+    #[error("{flag}: scene {scene} is not in {} ({scenes} scenes, 0-{})", path.display(), scenes.saturating_sub(1))]
+    NoScene {
+        flag: String,
+        scene: usize,
+        path: PathBuf,
+        scenes: usize,
+    },
+    #[error("{flag}: scene {scene} is not in {} ({scenes} scenes)", path.display())]
+    NotInDataset {
+        flag: String,
+        scene: usize,
+        path: PathBuf,
+        scenes: usize,
+    },
+    #[error("{}: loading scene {scene}", path.display())]
+    LoadScene {
+        path: PathBuf,
+        scene: usize,
+        source: ZarrError,
+    },
+    #[cfg(any(test, feature = "synth"))]
+    #[error(transparent)]
+    Synth(#[from] crate::synth::SynthError),
+    #[error("writing the synthetic dataset {}", path.display())]
+    WriteSynthetic { path: PathBuf, source: ZarrError },
+}
+
+/// The variable that names the sample's folder (also read by `testdata` in tests).
 pub const SAMPLE_ENV: &str = "DRFSEARCH_LYFT_SAMPLE";
 
 /// Where the sample lies relative to the folder that holds a checkout and `shared/`.
@@ -90,48 +128,85 @@ impl SyntheticDefault {
 
     /// Generates the scenes and writes them to `path` (replacing what is there: the same
     /// configuration always gives the same dataset).
-    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
-        use anyhow::Context;
-        let contents = drfsearch_sim::synth::generate(&drfsearch_sim::synth::SynthConfig {
+    #[cfg(any(test, feature = "synth"))]
+    pub fn write(&self, path: &Path) -> Result<(), DatasetError> {
+        let contents = crate::synth::generate(&crate::synth::SynthConfig {
             num_scenes: self.scenes,
             seed: self.seed,
             ..Default::default()
         })?;
-        drfsearch_sim::zarr::write_dataset(
+        crate::zarr::write_dataset(
             path,
             &contents,
-            &drfsearch_sim::zarr::WriteOptions {
+            &crate::zarr::WriteOptions {
                 overwrite: true,
                 ..Default::default()
             },
         )
-        .with_context(|| format!("writing the synthetic dataset {}", path.display()))
+        .map_err(|source| DatasetError::WriteSynthetic {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 }
 
 /// Opens the dataset `flag` names at `path`, so that a wrong path fails before any work starts
 /// with what was expected there (the reader's error names the path and the problem).
-pub fn open(flag: &str, path: &Path) -> anyhow::Result<drfsearch_sim::zarr::ZarrDataset> {
-    use anyhow::Context;
-    drfsearch_sim::zarr::ZarrDataset::open(path)
-        .with_context(|| format!("{flag} {}", path.display()))
+pub fn open(flag: &str, path: &Path) -> Result<ZarrDataset, DatasetError> {
+    ZarrDataset::open(path).map_err(|source| DatasetError::Open {
+        flag: flag.to_string(),
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Checks that every scene index in `scenes` is in the dataset `flag` names.
 pub fn check_scenes(
     flag: &str,
-    ds: &drfsearch_sim::zarr::ZarrDataset,
+    ds: &ZarrDataset,
     scenes: impl IntoIterator<Item = usize>,
-) -> anyhow::Result<()> {
+) -> Result<(), DatasetError> {
     let n = ds.num_scenes();
-    if let Some(bad) = scenes.into_iter().find(|&s| s >= n) {
-        anyhow::bail!(
-            "{flag}: scene {bad} is not in {} ({n} scenes, 0-{})",
-            ds.path().display(),
-            n.saturating_sub(1)
-        );
+    match scenes.into_iter().find(|&s| s >= n) {
+        Some(scene) => Err(DatasetError::NoScene {
+            flag: flag.to_string(),
+            scene,
+            path: ds.path().to_path_buf(),
+            scenes: n,
+        }),
+        None => Ok(()),
     }
-    Ok(())
+}
+
+/// Opens the dataset at `path` (named by `--data`) and loads the scenes `which` lists (those
+/// `flag` names; `None`: every scene), in that order.
+pub fn load_scenes(
+    flag: &str,
+    path: &Path,
+    which: Option<&[usize]>,
+) -> Result<Vec<crate::scene::Scene>, DatasetError> {
+    let ds = open("--data", path)?;
+    let n = ds.num_scenes();
+    let indices: Vec<usize> = which.map_or_else(|| (0..n).collect(), <[usize]>::to_vec);
+    indices
+        .into_iter()
+        .map(|scene| {
+            if scene >= n {
+                return Err(DatasetError::NotInDataset {
+                    flag: flag.to_string(),
+                    scene,
+                    path: path.to_path_buf(),
+                    scenes: n,
+                });
+            }
+            ds.load_scene(scene)
+                .map_err(|source| DatasetError::LoadScene {
+                    path: path.to_path_buf(),
+                    scene,
+                    source,
+                })
+        })
+        .collect()
 }
 
 /// `explicit` (the flag or `DRFSEARCH_DATA`, which clap reads), else the sample found at run
