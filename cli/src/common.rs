@@ -1,8 +1,8 @@
 //! Arguments and helpers shared by several subcommands: choosing a dataset and a scenario,
 //! tables.
 
-pub use drfsearch_sim::flags::{ScenarioArgs, Steps};
 pub use drfsearch_harness::report::table;
+pub use drfsearch_sim::flags::{ScenarioArgs, Steps};
 
 pub use drfsearch_worker::policy::options::EgoArgs;
 

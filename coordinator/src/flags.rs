@@ -376,14 +376,12 @@ fn seconds(flag: &str, s: f64) -> Result<Duration, FlagError> {
     Ok(Duration::from_secs_f64(s))
 }
 
-
 /// How many tokens a token variable's value lists (comma, space or newline separated).
 fn tokens_in_list(list: &str) -> usize {
     list.split(|c: char| c == ',' || c.is_whitespace())
         .filter(|t| !t.is_empty())
         .count()
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -15,8 +15,8 @@
 //! links an XML or pickle library.
 
 pub mod files;
-pub mod picks;
 pub mod pickle;
+pub mod picks;
 pub mod scenarionet;
 pub mod xosc;
 

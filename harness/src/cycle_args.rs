@@ -55,8 +55,7 @@ fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> CycleAr
 /// The base policy shipped with the repository (see `assets/policies/README.md`), embedded in
 /// the binary so an installed `drfsearch` needs no source tree: written to `<out>/base`.
 fn shipped_base(out: &Path) -> Result<PathBuf, CycleArgsError> {
-    const MANIFEST: &[u8] =
-        include_bytes!("../../assets/policies/il-small-synth101/manifest.json");
+    const MANIFEST: &[u8] = include_bytes!("../../assets/policies/il-small-synth101/manifest.json");
     const WEIGHTS: &[u8] =
         include_bytes!("../../assets/policies/il-small-synth101/weights.safetensors");
     let dir = out.join("base");
@@ -147,7 +146,6 @@ fn fraction(s: &str) -> Result<f64, String> {
     }
 }
 
-
 impl CycleArgs {
     /// The seeded synthetic dataset the cycle searches and trains on.
     pub fn synthetic(&self) -> SyntheticDefault {
@@ -231,7 +229,8 @@ impl CycleArgs {
             ..CoordinatorConfigArgs::defaults(db.clone())
         }
         .with_default_roots(&datasets);
-        let trainer = trainer_options::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
+        let trainer =
+            trainer_options::config(&trainer_opts, "", "cycle-trainer", out.join("trainer"))?;
         let base_version = read_checkpoint(&base)?.version;
         let cfg = CycleConfig {
             db,

@@ -300,66 +300,65 @@ pub fn table_json(t: &pb::GetCycleTableResponse) -> serde_json::Value {
     })
 }
 
-
 /// The training rounds as JSON, one object per round.
 pub fn rounds_json(rounds: &[pb::TrainingRoundInfo]) -> serde_json::Value {
     rounds
-                .iter()
-                .map(|r| {
-                    serde_json::json!({
-                        "round_id": r.round_id,
-                        "status": pb::RoundStatus::try_from(r.status)
-                            .map(|s| s.as_str_name()).unwrap_or("unknown"),
-                        "parent_version": r.parent_version, "child_version": r.child_version,
-                        "control_version": r.control_version,
-                        "held_out_windows": r.held_out_windows,
-                        "control_search_batch_id": r.control_search_batch_id,
-                        "generation": r.generation, "jobs": r.jobs, "accepted": r.accepted,
-                        "rejected": r.rejected, "attempts": r.attempts,
-                        "last_error": r.last_error,
-                        "validation_batch_ids": r.validation_batch_ids,
-                        "search_batch_id": r.search_batch_id,
-                    })
-                })
-                .collect()
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "round_id": r.round_id,
+                "status": pb::RoundStatus::try_from(r.status)
+                    .map(|s| s.as_str_name()).unwrap_or("unknown"),
+                "parent_version": r.parent_version, "child_version": r.child_version,
+                "control_version": r.control_version,
+                "held_out_windows": r.held_out_windows,
+                "control_search_batch_id": r.control_search_batch_id,
+                "generation": r.generation, "jobs": r.jobs, "accepted": r.accepted,
+                "rejected": r.rejected, "attempts": r.attempts,
+                "last_error": r.last_error,
+                "validation_batch_ids": r.validation_batch_ids,
+                "search_batch_id": r.search_batch_id,
+            })
+        })
+        .collect()
 }
 
 /// The training rounds as a table, one row per round.
 pub fn rounds_table(rounds: &[pb::TrainingRoundInfo]) -> comfy_table::Table {
     let mut t = table(&[
-            "round",
-            "status",
-            "parent",
-            "child",
-            "control",
-            "gen",
-            "jobs",
-            "accepted",
-            "rejected",
-            "attempts",
-            "last error",
+        "round",
+        "status",
+        "parent",
+        "child",
+        "control",
+        "gen",
+        "jobs",
+        "accepted",
+        "rejected",
+        "attempts",
+        "last error",
+    ]);
+    for r in rounds {
+        t.add_row(vec![
+            r.round_id.clone(),
+            pb::RoundStatus::try_from(r.status)
+                .map(|s| {
+                    s.as_str_name()
+                        .trim_start_matches("ROUND_STATUS_")
+                        .to_lowercase()
+                })
+                .unwrap_or_default(),
+            r.parent_version.clone(),
+            r.child_version.clone(),
+            r.control_version.clone(),
+            r.generation.to_string(),
+            r.jobs.to_string(),
+            r.accepted.to_string(),
+            r.rejected.to_string(),
+            r.attempts.to_string(),
+            r.last_error.clone(),
         ]);
-        for r in rounds {
-            t.add_row(vec![
-                r.round_id.clone(),
-                pb::RoundStatus::try_from(r.status)
-                    .map(|s| {
-                        s.as_str_name()
-                            .trim_start_matches("ROUND_STATUS_")
-                            .to_lowercase()
-                    })
-                    .unwrap_or_default(),
-                r.parent_version.clone(),
-                r.child_version.clone(),
-                r.control_version.clone(),
-                r.generation.to_string(),
-                r.jobs.to_string(),
-                r.accepted.to_string(),
-                r.rejected.to_string(),
-                r.attempts.to_string(),
-                r.last_error.clone(),
-            ]);
-        }
+    }
     t
 }
 
@@ -444,7 +443,10 @@ pub fn batch_table(b: &pb::GetBatchResponse) -> comfy_table::Table {
 }
 
 /// One scene's combinations as JSON; `critical`: the scene's critical combination.
-pub fn scene_results_json(results: &[pb::CombinationResult], critical: Option<u64>) -> serde_json::Value {
+pub fn scene_results_json(
+    results: &[pb::CombinationResult],
+    critical: Option<u64>,
+) -> serde_json::Value {
     results
         .iter()
         .map(|r| {
@@ -691,7 +693,8 @@ pub fn metrics(out: &mut impl Write, m: &Metrics) -> fmt::Result {
 /// metrics, the cost distribution.
 pub fn search(out: &mut impl Write, r: &Report) -> fmt::Result {
     let o = &r.outcome;
-    writeln!(out, 
+    writeln!(
+        out,
         "scene {} from frame {}, {} steps, ego {}: {} combinations of {} agents in {:.2} s",
         r.scene,
         r.start_frame,
@@ -705,7 +708,8 @@ pub fn search(out: &mut impl Write, r: &Report) -> fmt::Result {
     writeln!(out, "\nlog replay (every agent follows its log):")?;
     metrics(out, &r.log_replay)?;
     let c = o.critical_result();
-    writeln!(out, 
+    writeln!(
+        out,
         "\ncritical combination {} (J = {:.2}, distance term {:.2}, accidents {}):",
         c.index, c.cost, c.terms.distance, c.terms.accidents
     )?;
@@ -721,7 +725,8 @@ pub fn search(out: &mut impl Write, r: &Report) -> fmt::Result {
     writeln!(out, "{t}")?;
     metrics(out, &c.metrics)?;
     let d = &r.distribution;
-    writeln!(out, 
+    writeln!(
+        out,
         "\ncost distribution over {} combinations ({} distinct values):",
         o.results.len(),
         d.distinct
@@ -734,7 +739,8 @@ pub fn search(out: &mut impl Write, r: &Report) -> fmt::Result {
     );
     writeln!(out, "{t}")?;
     let accidents = o.results.iter().filter(|r| r.terms.accidents > 0).count();
-    writeln!(out, 
+    writeln!(
+        out,
         "combinations with an accident: {accidents} of {}",
         o.results.len()
     )?;
@@ -744,14 +750,16 @@ pub fn search(out: &mut impl Write, r: &Report) -> fmt::Result {
 /// Where the search's time went, and how many worlds it stepped.
 pub fn profile(out: &mut impl Write, p: &SearchProfile) -> fmt::Result {
     let u = &p.unroll;
-    writeln!(out, 
+    writeln!(
+        out,
         "{} distinct worlds stepped of {} combination steps ({:.1} %), {} policy calls",
         u.worlds_stepped,
         u.instance_steps,
         100.0 * u.worlds_stepped as f64 / u.instance_steps.max(1) as f64,
         u.policy_calls
     )?;
-    writeln!(out, 
+    writeln!(
+        out,
         "thread time {:.3} s: forward passes {:.3} s, features {:.3} s, rest of the policy {:.3} s, \
          traffic (DRF) {:.3} s, engine {:.3} s, setup {:.3} s, metrics {:.3} s",
         p.busy_s,
@@ -808,13 +816,15 @@ pub fn critical(
         }
         writeln!(out, "{t}")?;
         if hits.len() > LISTED {
-            writeln!(out, 
+            writeln!(
+                out,
                 "({} more windows with an accident in the report)",
                 hits.len() - LISTED
             )?;
         }
     }
-    writeln!(out, 
+    writeln!(
+        out,
         "{} windows of {} steps against {} (M = {}): {} searched, {} skipped ({}){}; {} \
          critical picks with an accident; {:.1} s ({:.2} windows/s)",
         r.windows,
@@ -837,7 +847,8 @@ pub fn critical(
         r.seconds,
         r.windows as f64 / r.seconds.max(1e-9)
     )?;
-    writeln!(out, 
+    writeln!(
+        out,
         "{} picks written to {}",
         r.picks_written,
         picks.display()
@@ -923,7 +934,8 @@ fn id_list(ids: &[PickId], max: usize) -> String {
 /// p-values; at most `max` ids listed per cell.
 pub fn comparison(out: &mut impl Write, c: &Comparison, max: usize) -> fmt::Result {
     for sc in &c.settings {
-        writeln!(out, 
+        writeln!(
+            out,
             "\n{}: windows failing for one policy only (scene/start), exact McNemar test",
             sc.setting.as_str()
         )?;

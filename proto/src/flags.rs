@@ -197,4 +197,3 @@ impl BatchArgs {
         dataset::check_scenes("--scenes", &ds, self.scenes.0.iter().map(|&s| s as usize))
     }
 }
-

@@ -19,10 +19,10 @@
 //! - [`MAX_MESSAGE_BYTES`]: the default gRPC message size limit of both ends.
 
 pub mod client;
-#[cfg(feature = "clap")]
-pub mod flags;
 pub mod codec;
 pub mod convert;
+#[cfg(feature = "clap")]
+pub mod flags;
 #[cfg(any(test, feature = "fuzzing"))]
 #[doc(hidden)]
 pub mod fuzzing;

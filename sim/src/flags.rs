@@ -206,7 +206,6 @@ impl SearchArgs {
     }
 }
 
-
 /// `drfsearch augment`.
 #[derive(Debug, clap::Args)]
 pub struct AugmentArgs {
@@ -287,7 +286,6 @@ pub struct BehavioursArgs {
     #[arg(long, env = "DRFSEARCH_TOML")]
     pub toml: bool,
 }
-
 
 /// The built-in behaviours and those of `file`.
 pub fn behaviour_set(file: Option<&PathBuf>) -> Result<BehaviourSet, BehaviourError> {

@@ -12,8 +12,8 @@ use serde_json::json;
 use crate::common::table;
 use crate::progress::Progress;
 
-pub use drfsearch_sim::flags::{AugmentArgs as Args, BehavioursArgs};
 use drfsearch_sim::flags::behaviour_set;
+pub use drfsearch_sim::flags::{AugmentArgs as Args, BehavioursArgs};
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(out) = &args.out {

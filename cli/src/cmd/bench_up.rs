@@ -9,9 +9,9 @@ use drfsearch_harness::bench_up::BenchUpConfig;
 use drfsearch_worker::service::WorkerConfig;
 
 use crate::cmd::client::runtime;
-use drfsearch_coordinator::flags::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL};
 use crate::cmd::submit::{BatchArgs, IndexList, parse_list};
 use crate::cmd::worker::WorkerOptions;
+use drfsearch_coordinator::flags::{CoordinatorConfigArgs, LOOPBACK_IDLE_POLL};
 
 /// `drfsearch bench-up`.
 #[derive(Debug, clap::Args)]

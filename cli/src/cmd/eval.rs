@@ -5,11 +5,11 @@
 
 use std::path::Path;
 
+use crate::progress::Progress;
 use drfsearch_harness::report;
 use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_worker::policy::eval::evaluate_policy_with;
 use drfsearch_worker::policy::table::{Table2, evaluate_windows_with};
-use crate::progress::Progress;
 
 pub use drfsearch_worker::policy::options::EvalArgs as Args;
 

@@ -43,7 +43,10 @@ pub fn run_list(a: ListArgs) -> anyhow::Result<()> {
         let mut c = a.coordinator.connect().await?;
         let policies = list_policies(&mut c).await?;
         if a.json {
-            println!("{}", serde_json::to_string_pretty(&policies_json(&policies))?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&policies_json(&policies))?
+            );
         } else {
             println!("{}", policies_table(&policies));
         }

@@ -1,12 +1,10 @@
 //! `drfsearch results`: a batch's scenes and critical picks as a table, or one scene's
 //! per-combination results; `--json` prints the responses as JSON instead.
 
+use drfsearch_harness::report::{batch_json, batch_table, scene_results_json, scene_results_table};
 use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use drfsearch_harness::report::{
-    batch_json, batch_table, scene_results_json, scene_results_table,
-};
 
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
 
@@ -40,10 +38,7 @@ pub async fn print_batch(
         .into_inner();
     if as_json {
         let doc = batch_json(&b);
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&doc)?
-        );
+        println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(b);
     }
     let t = batch_table(&b);

@@ -2,10 +2,10 @@
 //! coordinator, the seed paper's Table 2 for a retrained version (GetCycleTable, the
 //! `cycle_table` view), and asking for a round now.
 
+use drfsearch_harness::report::{render_table, rounds_json, rounds_table, table_json};
 use drfsearch_proto::client::Channel;
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
-use drfsearch_harness::report::{render_table, rounds_json, rounds_table, table_json};
 
 use crate::cmd::client::{CoordinatorAddr, runtime, status};
 

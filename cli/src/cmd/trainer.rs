@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use drfsearch_worker::trainer::TrainerEvent;
 
-pub use drfsearch_worker::trainer::options::{TrainerOptions, config};
 use crate::cmd::client::{CoordinatorAddr, runtime, shutdown_on_signal};
+pub use drfsearch_worker::trainer::options::{TrainerOptions, config};
 
 /// `drfsearch trainer`.
 #[derive(Debug, clap::Args)]

@@ -9,10 +9,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::cmd::client::{connect, runtime, shutdown_on_signal};
-use drfsearch_coordinator::flags::CoordinatorConfigArgs;
-use drfsearch_harness::serve::start_embedded;
 use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
+use drfsearch_coordinator::flags::CoordinatorConfigArgs;
+use drfsearch_harness::serve::start_embedded;
 use drfsearch_sim::dataset::{Resolved, SyntheticDefault};
 
 /// `drfsearch up`.

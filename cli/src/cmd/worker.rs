@@ -1,11 +1,10 @@
 //! `drfsearch worker`: one search worker process (`drfsearch_worker::service::run`) pulling
 //! shards from a coordinator until Ctrl-C / SIGTERM, then draining.
 
-use std::net::SocketAddr;
 pub use drfsearch_worker::service::options::WorkerOptions;
+use std::net::SocketAddr;
 
 use crate::cmd::client::{CoordinatorAddr, runtime, shutdown_on_signal};
-
 
 /// `drfsearch worker`.
 #[derive(Debug, clap::Args)]

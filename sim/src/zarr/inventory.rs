@@ -47,7 +47,6 @@ pub struct Inventory {
     pub augmentation: Option<Provenance>,
 }
 
-
 impl Inventory {
     /// Scans the first `n` scenes of `ds` (named `path` in the report); `on_scene` after each.
     pub fn scan(

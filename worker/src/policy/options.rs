@@ -206,88 +206,88 @@ fn check_flags(args: &TrainArgs) -> Result<(), OptionsError> {
 impl TrainArgs {
     /// The run's configuration, every flag checked (by its name) before anything is read.
     pub fn config(&self) -> Result<TrainConfig, OptionsError> {
-    let args = self;
-    check_flags(args)?;
-    let augmenting = !args.augmented.is_empty() || args.dagger.is_some();
-    let cfg = TrainConfig {
-        unroll_steps: args.unroll_steps,
-        horizon: args.horizon,
-        gamma: args.gamma,
-        batch_size: args.batch_size,
-        lr: args.lr,
-        lr_min: args.lr_min,
-        weight_decay: args.weight_decay,
-        seed: args.seed,
-        iterations: args.iterations,
-        checkpoint_every: args.checkpoint_every,
-        augmented_fraction: match (augmenting, args.augmented_fraction) {
-            (false, _) => 0.0,
-            (true, f) => f.unwrap_or(DEFAULT_AUGMENTED_FRACTION),
-        },
-        augmentation_mode: if args.dagger.is_some() {
-            AugmentationMode::Dagger
-        } else {
-            AugmentationMode::Demonstrations
-        },
-        augmented_ramp: args.augmented_ramp,
-        dagger: DaggerConfig {
-            query_every: args.dagger_query_every,
-        },
-    };
-    cfg.validate()?;
-    Ok(cfg)
+        let args = self;
+        check_flags(args)?;
+        let augmenting = !args.augmented.is_empty() || args.dagger.is_some();
+        let cfg = TrainConfig {
+            unroll_steps: args.unroll_steps,
+            horizon: args.horizon,
+            gamma: args.gamma,
+            batch_size: args.batch_size,
+            lr: args.lr,
+            lr_min: args.lr_min,
+            weight_decay: args.weight_decay,
+            seed: args.seed,
+            iterations: args.iterations,
+            checkpoint_every: args.checkpoint_every,
+            augmented_fraction: match (augmenting, args.augmented_fraction) {
+                (false, _) => 0.0,
+                (true, f) => f.unwrap_or(DEFAULT_AUGMENTED_FRACTION),
+            },
+            augmentation_mode: if args.dagger.is_some() {
+                AugmentationMode::Dagger
+            } else {
+                AugmentationMode::Demonstrations
+            },
+            augmented_ramp: args.augmented_ramp,
+            dagger: DaggerConfig {
+                query_every: args.dagger_query_every,
+            },
+        };
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     /// The trainer of `cfg` ([`Self::config`]): resumed, fine-tuned or new, on the data the
     /// flags name.
     pub fn trainer(&self, cfg: &TrainConfig, device: &Device) -> Result<Trainer, OptionsError> {
-    let args = self;
-    let preset: Preset = args.preset.parse()?;
-    let head: HeadKind = args.head.parse()?;
-    let paths = data_paths(&args.data)?;
-    // The expert is looked up before any data is read: a typo fails at once.
-    let expert = match &args.dagger {
-        Some(_) => {
-            let mut set = BehaviourSet::builtin();
-            if let Some(f) = &args.behaviours {
-                set.load(f)?;
+        let args = self;
+        let preset: Preset = args.preset.parse()?;
+        let head: HeadKind = args.head.parse()?;
+        let paths = data_paths(&args.data)?;
+        // The expert is looked up before any data is read: a typo fails at once.
+        let expert = match &args.dagger {
+            Some(_) => {
+                let mut set = BehaviourSet::builtin();
+                if let Some(f) = &args.behaviours {
+                    set.load(f)?;
+                }
+                Some(set.get(&args.expert)?)
             }
-            Some(set.get(&args.expert)?)
+            None => None,
+        };
+        let (mut data, prints) = run::training_data(&paths, &args.augmented, cfg, args.stride)?;
+        if let (Some(picks), Some(expert)) = (&args.dagger, expert) {
+            let source = args.dagger_data.as_ref().unwrap_or(&paths[0]);
+            data.critical = Some(
+                run::critical_data(
+                    source,
+                    picks,
+                    expert,
+                    &BinaryPalette::default(),
+                    &SelectionConfig::default(),
+                    args.dagger_history,
+                )
+                .map_err(|source| OptionsError::Dagger {
+                    path: picks.clone(),
+                    source,
+                })?,
+            );
         }
-        None => None,
-    };
-    let (mut data, prints) = run::training_data(&paths, &args.augmented, cfg, args.stride)?;
-    if let (Some(picks), Some(expert)) = (&args.dagger, expert) {
-        let source = args.dagger_data.as_ref().unwrap_or(&paths[0]);
-        data.critical = Some(
-            run::critical_data(
-                source,
-                picks,
-                expert,
-                &BinaryPalette::default(),
-                &SelectionConfig::default(),
-                args.dagger_history,
-            )
-            .map_err(|source| OptionsError::Dagger {
-                path: picks.clone(),
-                source,
-            })?,
-        );
-    }
-    let trainer = if let Some(dir) = &args.resume {
-        Trainer::resume(dir, Some(cfg), data, prints, device)?
-    } else if let Some(dir) = &args.fine_tune {
-        Trainer::fine_tune(dir, cfg, data, prints, device)?
-    } else {
-        Trainer::new(
-            &ModelConfig::preset(preset, head),
-            cfg,
-            data,
-            prints,
-            device,
-        )?
-    };
-    Ok(trainer)
+        let trainer = if let Some(dir) = &args.resume {
+            Trainer::resume(dir, Some(cfg), data, prints, device)?
+        } else if let Some(dir) = &args.fine_tune {
+            Trainer::fine_tune(dir, cfg, data, prints, device)?
+        } else {
+            Trainer::new(
+                &ModelConfig::preset(preset, head),
+                cfg,
+                data,
+                prints,
+                device,
+            )?
+        };
+        Ok(trainer)
     }
 }
 
@@ -320,7 +320,6 @@ impl EgoArgs {
         }
     }
 }
-
 
 /// `drfsearch eval`.
 #[derive(Debug, clap::Args)]
@@ -379,7 +378,6 @@ pub struct EvalArgs {
     #[arg(long, env = "DRFSEARCH_JSON")]
     pub json: bool,
 }
-
 
 impl EvalArgs {
     /// The policy and, with --compare, the second one, each on --threads threads.
@@ -445,7 +443,13 @@ impl EvalArgs {
             min_logged_speed: self.min_speed,
             ..SelectionConfig::default()
         };
-        Ok(load_windows(picks, data, self.history, &selection, self.max_scenarios)?)
+        Ok(load_windows(
+            picks,
+            data,
+            self.history,
+            &selection,
+            self.max_scenarios,
+        )?)
     }
 
     /// How Table 2's windows are evaluated.

@@ -189,7 +189,9 @@ impl TrainerEvent {
     /// fine-tuning's iterations, of which every 50th and the last.
     pub fn is_notable(&self) -> bool {
         match self {
-            TrainerEvent::Iteration { iteration, of, .. } => *iteration % 50 == 0 || iteration == of,
+            TrainerEvent::Iteration { iteration, of, .. } => {
+                *iteration % 50 == 0 || iteration == of
+            }
             _ => true,
         }
     }
@@ -199,62 +201,74 @@ impl TrainerEvent {
 impl std::fmt::Display for TrainerEvent {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-        TrainerEvent::Registered { worker_id } => write!(f, "trainer registered as {worker_id}"),
-        TrainerEvent::RoundLeased {
-            round_id,
-            attempt,
-            jobs,
-            parent,
-        } => {
-            write!(f, "round {round_id} (attempt {attempt}): {jobs} critical scenarios of {parent}")
-        }
-        TrainerEvent::Demonstrations {
-            mode,
-            accepted,
-            rejected,
-        } => match mode {
-            AugmentationMode::Dagger => {
-                write!(f, "  DAgger critical windows: {accepted} accepted, {rejected} rejected")
+            TrainerEvent::Registered { worker_id } => {
+                write!(f, "trainer registered as {worker_id}")
             }
-            AugmentationMode::Demonstrations => {
-                write!(f, "  demonstrations: {accepted} accepted, {rejected} rejected")
-            }
-        },
-        TrainerEvent::Iteration {
-            iteration,
-            of,
-            smoothed_loss,
-        } => write!(f, "  fine-tuning {iteration}/{of}, loss {smoothed_loss:.4}"),
-        TrainerEvent::RoundCompleted {
-            round_id,
-            child,
-            control,
-            timings,
-            batch_ids,
-        } => write!(f, 
-            "round {round_id} published {child}{} (critical data {:.1} s, fine-tuning {:.1} s{}, \
-             publishing {:.2} s); {} re-validation batches",
-            control
-                .as_ref()
-                .map(|c| format!(" and its control {c}"))
-                .unwrap_or_default(),
-            timings.demonstrations.as_secs_f64(),
-            timings.fine_tuning.as_secs_f64(),
-            if control.is_some() {
-                format!(
-                    ", control fine-tuning {:.1} s",
-                    timings.control_fine_tuning.as_secs_f64()
+            TrainerEvent::RoundLeased {
+                round_id,
+                attempt,
+                jobs,
+                parent,
+            } => {
+                write!(
+                    f,
+                    "round {round_id} (attempt {attempt}): {jobs} critical scenarios of {parent}"
                 )
-            } else {
-                String::new()
+            }
+            TrainerEvent::Demonstrations {
+                mode,
+                accepted,
+                rejected,
+            } => match mode {
+                AugmentationMode::Dagger => {
+                    write!(
+                        f,
+                        "  DAgger critical windows: {accepted} accepted, {rejected} rejected"
+                    )
+                }
+                AugmentationMode::Demonstrations => {
+                    write!(
+                        f,
+                        "  demonstrations: {accepted} accepted, {rejected} rejected"
+                    )
+                }
             },
-            timings.publishing.as_secs_f64(),
-            batch_ids.len()
-        ),
-        TrainerEvent::RoundHandedBack { round_id, reason } => {
-            write!(f, "round {round_id} handed back: {reason}")
+            TrainerEvent::Iteration {
+                iteration,
+                of,
+                smoothed_loss,
+            } => write!(f, "  fine-tuning {iteration}/{of}, loss {smoothed_loss:.4}"),
+            TrainerEvent::RoundCompleted {
+                round_id,
+                child,
+                control,
+                timings,
+                batch_ids,
+            } => write!(
+                f,
+                "round {round_id} published {child}{} (critical data {:.1} s, fine-tuning {:.1} s{}, \
+             publishing {:.2} s); {} re-validation batches",
+                control
+                    .as_ref()
+                    .map(|c| format!(" and its control {c}"))
+                    .unwrap_or_default(),
+                timings.demonstrations.as_secs_f64(),
+                timings.fine_tuning.as_secs_f64(),
+                if control.is_some() {
+                    format!(
+                        ", control fine-tuning {:.1} s",
+                        timings.control_fine_tuning.as_secs_f64()
+                    )
+                } else {
+                    String::new()
+                },
+                timings.publishing.as_secs_f64(),
+                batch_ids.len()
+            ),
+            TrainerEvent::RoundHandedBack { round_id, reason } => {
+                write!(f, "round {round_id} handed back: {reason}")
+            }
         }
-    }
     }
 }
 

@@ -83,7 +83,9 @@ pub struct TrainerOptions {
 impl TrainerOptions {
     pub fn settings(&self) -> Result<TrainerSettings, OptionsError> {
         if self.max_jobs < 1 {
-            return Err(OptionsError::Invalid("--max-jobs must be at least 1".into()));
+            return Err(OptionsError::Invalid(
+                "--max-jobs must be at least 1".into(),
+            ));
         }
         if !(self.augmented_fraction > 0.0 && self.augmented_fraction <= 1.0) {
             return Err(OptionsError::Invalid(format!(
@@ -139,4 +141,3 @@ pub fn config(
         security: Default::default(),
     })
 }
-
