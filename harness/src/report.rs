@@ -478,7 +478,7 @@ pub fn scene_results_table(
         "intervention",
         "",
     ]);
-    for r in &results {
+    for r in results {
         let mt = r.metrics.as_ref();
         t.add_row(vec![
             r.index.to_string(),

@@ -12,11 +12,10 @@ use std::time::Instant;
 use anyhow::Context;
 use drfsearch_sim::augment::CriticalPick;
 use drfsearch_sim::rollout::EgoPolicy;
-use drfsearch_sim::search::report::{CriticalSummary, Report, ReportRow};
+use drfsearch_sim::search::report::{Report, ReportRow};
 use drfsearch_sim::search::windows::{WindowOutcome, search_windows};
 use drfsearch_worker::policy::table::FUTURE;
 
-use crate::common::table;
 use crate::progress::Progress;
 
 pub use drfsearch_worker::policy::options::CriticalArgs as Args;
@@ -59,7 +58,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     .min(specs.len());
     let replicas: Vec<Box<dyn EgoPolicy>> = (0..threads)
-        .map(|_| args.ego.load())
+        .map(|_| Ok(args.ego.load()?))
         .collect::<anyhow::Result<_>>()?;
     let policies: Vec<&dyn EgoPolicy> = replicas.iter().map(|p| p.as_ref()).collect();
     let ego = policies[0].name();

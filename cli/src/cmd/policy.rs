@@ -4,7 +4,6 @@
 //! trainer process calls too; this module prints the progress.
 
 use std::io::Write;
-use std::path::PathBuf;
 
 use anyhow::Context;
 use drfsearch_worker::policy::Device;

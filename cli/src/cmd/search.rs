@@ -4,14 +4,12 @@ use std::path::PathBuf;
 
 use drfsearch_sim::render::compare::behaviour_styles;
 use drfsearch_sim::render::{RenderOptions, Renderer};
-use drfsearch_sim::rollout::{EgoPolicy, Sharing};
+use drfsearch_sim::rollout::EgoPolicy;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::single::Report;
-use drfsearch_sim::search::{
-    SearchConfig, SearchOutcome, SearchProfile, SelectionConfig, unroll_combination,
-};
+use drfsearch_sim::search::{SearchConfig, SearchOutcome, unroll_combination};
 
-use crate::common::{EgoArgs, ScenarioArgs, table};
+use crate::common::{EgoArgs, ScenarioArgs};
 use crate::progress::Progress;
 
 pub use drfsearch_sim::flags::SearchArgs;

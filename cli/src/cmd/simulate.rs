@@ -1,10 +1,10 @@
 //! `drfsearch simulate`: one closed-loop unroll with a scripted ego and log-replay agents.
 
-use drfsearch_sim::metrics::{Metrics, MetricsConfig, Validator, evaluate};
+use drfsearch_sim::metrics::{Metrics, MetricsConfig, evaluate};
 use drfsearch_sim::rollout::{Instance, unroll};
 use serde::Serialize;
 
-use crate::common::{EgoArgs, ScenarioArgs, table};
+use crate::common::{EgoArgs, ScenarioArgs};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {

@@ -7,7 +7,6 @@
 //! (`drfsearch_proto::convert::inline::inline_dataset_refs`, over `drfsearch_sim::source`) and
 //! sends them in the request, so both ways search the same scenarios and give the same results.
 
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -17,7 +16,6 @@ use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use prost::Message;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
-use crate::common::Steps;
 use crate::progress::Progress;
 
 pub use drfsearch_sim::flags::{IndexList, parse_list};
