@@ -31,7 +31,7 @@ use drfsearch_harness::report::{render_table, tables_json};
 use drfsearch_sim::files::write_atomic;
 
 use crate::cmd::client::{runtime, shutdown_on_signal};
-use crate::cmd::submit::BatchBar;
+use crate::progress::BatchBar;
 use crate::cmd::trainer::print_event;
 
 pub use drfsearch_harness::cycle_args::CycleArgs as Args;

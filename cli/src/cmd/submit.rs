@@ -16,7 +16,7 @@ use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use prost::Message;
 
 use crate::cmd::client::{CoordinatorAddr, MAX_MESSAGE_BYTES, runtime, status};
-use crate::progress::Progress;
+use crate::progress::{BatchBar, Progress};
 
 pub use drfsearch_sim::flags::{IndexList, parse_list};
 
@@ -126,72 +126,6 @@ pub async fn watch(
     }
     bar.finish()
         .context("the watch stream ended without an event")
-}
-
-/// A progress bar following one batch's WatchBatch events: the combinations done, a line per
-/// finished scene, and the batch's status when it ends.
-pub struct BatchBar {
-    bar: Progress,
-    last: Option<pb::BatchSummary>,
-}
-
-impl Default for BatchBar {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl BatchBar {
-    pub fn new() -> BatchBar {
-        BatchBar {
-            bar: Progress::bar(0, "unrolls"),
-            last: None,
-        }
-    }
-
-    pub fn update(&mut self, ev: &pb::BatchEvent) {
-        if let Some(b) = &ev.batch {
-            let p = b.progress.unwrap_or_default();
-            self.bar.set_length(p.total_combinations);
-            self.bar.set_position(p.done_combinations);
-            self.bar.set_message(format!(
-                "{:?} {}/{} scenes",
-                b.status(),
-                p.complete_scenes,
-                p.total_scenes
-            ));
-            self.last = Some(b.clone());
-        }
-        for s in &ev.scenes_finished {
-            self.bar.println(format!(
-                "scene {} (position {}): {:?}{}",
-                s.scene_id,
-                s.position,
-                s.status(),
-                s.critical
-                    .as_ref()
-                    .map(|c| format!(", critical combination {} (J = {:.2})", c.index, c.cost))
-                    .unwrap_or_default()
-            ));
-        }
-    }
-
-    /// Clears the bar and prints the batch's status; its last summary, if any event came.
-    pub fn finish(self) -> Option<pb::BatchSummary> {
-        self.bar.finish_and_clear();
-        let b = self.last?;
-        eprintln!(
-            "batch {} {:?}{}",
-            b.batch_id,
-            b.status(),
-            if b.error.is_empty() {
-                String::new()
-            } else {
-                format!(": {}", crate::common::printable(&b.error))
-            }
-        );
-        Some(b)
-    }
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {

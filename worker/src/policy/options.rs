@@ -8,7 +8,8 @@
 
 use std::path::{Path, PathBuf};
 
-use drfsearch_sim::augment::{BehaviourError, BehaviourSet};
+use drfsearch_sim::augment::BehaviourError;
+use drfsearch_sim::flags::behaviour_set;
 use drfsearch_sim::dataset::{NoDefaultDataset, default_dataset};
 use drfsearch_sim::drf::BinaryPalette;
 use drfsearch_sim::metrics::MetricsConfig;
@@ -248,11 +249,7 @@ impl TrainArgs {
         // The expert is looked up before any data is read: a typo fails at once.
         let expert = match &args.dagger {
             Some(_) => {
-                let mut set = BehaviourSet::builtin();
-                if let Some(f) = &args.behaviours {
-                    set.load(f)?;
-                }
-                Some(set.get(&args.expert)?)
+                Some(behaviour_set(args.behaviours.as_ref())?.get(&args.expert)?)
             }
             None => None,
         };

@@ -5,24 +5,12 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use drfsearch_sim::augment::{BehaviourError, BehaviourSet};
-use drfsearch_sim::dataset::{NoDefaultDataset, default_dataset};
+use drfsearch_sim::dataset::default_dataset;
+use drfsearch_sim::flags::behaviour_set;
 
 use crate::policy::TrainConfig;
+pub use crate::policy::options::OptionsError;
 use crate::trainer::{TrainerConfig, TrainerSettings};
-
-/// An option out of range (the message names it), an unknown behaviour, no training data.
-#[derive(Debug, thiserror::Error)]
-pub enum OptionsError {
-    #[error("{0}")]
-    Invalid(String),
-    #[error(transparent)]
-    Behaviour(#[from] BehaviourError),
-    #[error(transparent)]
-    Train(#[from] crate::policy::Error),
-    #[error(transparent)]
-    Data(#[from] NoDefaultDataset),
-}
 
 /// What the trainer trains on and how (shared by `trainer` and `cycle`).
 #[derive(Debug, Clone, clap::Args)]
@@ -93,11 +81,7 @@ impl TrainerOptions {
                 self.augmented_fraction
             )));
         }
-        let mut behaviours = BehaviourSet::builtin();
-        if let Some(f) = &self.behaviours {
-            behaviours.load(f)?;
-        }
-        let behaviour = behaviours.get(&self.behaviour)?;
+        let behaviour = behaviour_set(self.behaviours.as_ref())?.get(&self.behaviour)?;
         let train = TrainConfig {
             batch_size: self.batch_size,
             lr: self.lr,
