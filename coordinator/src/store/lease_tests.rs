@@ -125,13 +125,27 @@ async fn hand_backs_are_not_failed_attempts() {
         };
         assert_eq!(out, expected, "failed attempt {i}");
     }
-    // And so do expired leases (the reaper), which are no hand-backs.
+    // And so do expired leases (the reaper) of shards whose unroll had reported progress,
+    // which are no hand-backs.
     let (_dir, store, a, _) = store_with_batch(0).await;
     for i in 1..=max_attempts {
-        store
+        let l = store
             .lease_shards(&a, 1, NOW, LEASE_MS)
             .await
-            .expect("lease");
+            .expect("lease")[0]
+            .clone();
+        store
+            .poll(
+                &a,
+                &[ActiveShard {
+                    shard: l.shard,
+                    progress: Some(8),
+                }],
+                0,
+                clock(NOW),
+            )
+            .await
+            .expect("progress");
         let reaped = store
             .reap_expired(NOW + LEASE_MS + 1, max_attempts, STALL_MS)
             .await
@@ -287,10 +301,72 @@ async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
         .await
         .expect("poll");
     assert!(revoked.is_empty(), "{revoked:?}");
+    let progress = [ActiveShard {
+        shard: lease.shard,
+        progress: Some(8),
+    }];
+    store
+        .poll(&a, &progress, 0, clock(back + 2))
+        .await
+        .expect("progress");
     // No poll for a lease period after the start: reaped (here its last attempt).
     let reaped = store
         .reap_expired(back + 2 + LEASE_MS + 1, 1, STALL_MS)
         .await
         .expect("reap");
     assert_eq!(reaped.failed, vec![lease.shard]);
+}
+
+/// A lease that runs out before its worker reported a single combination step (queued behind
+/// another, or its worker killed or frozen before its first heartbeat) lost no work: it goes
+/// back to the queue like a hand-back, not as a failed attempt, so a worker holding prefetched
+/// leases costs their shards nothing when it dies. Only while the shard has had fewer than
+/// twice `max_attempts` leases: a shard that kills every worker before its first heartbeat
+/// still fails. Once progress was reported, an expiry is a failed attempt as ever.
+#[tokio::test]
+async fn a_lease_that_runs_out_before_any_progress_is_no_failed_attempt_within_a_bound() {
+    let (_dir, store, a, _) = store_with_batch(0).await;
+    let max_attempts = 3u32;
+    let mut t = NOW;
+    let mut lease = || {
+        t += 2 * LEASE_MS;
+        let (store, a, now) = (&store, &a, t);
+        async move {
+            let l = store
+                .lease_shards(a, 1, now, LEASE_MS)
+                .await
+                .expect("lease");
+            assert_eq!(l.len(), 1, "the shard is pending again at {now}");
+            let reaped = store
+                .reap_expired(now + LEASE_MS + 1, max_attempts, STALL_MS)
+                .await
+                .expect("reap");
+            (l[0].attempt, reaped)
+        }
+    };
+    // Leases 1 to 2 x max_attempts - 1 run out without progress: each requeued, none failed
+    // (on a store that counts them, the third one fails the shard).
+    for _ in 1..2 * max_attempts {
+        let (attempt, reaped) = lease().await;
+        assert!(
+            reaped.failed.is_empty() && reaped.requeued.len() == 1,
+            "lease {attempt} ran out before any progress: {reaped:?}"
+        );
+    }
+    let (handed_back, why): (i64, String) =
+        sqlx::query_as("SELECT handed_back, last_error FROM shards")
+            .fetch_one(store.pool())
+            .await
+            .expect("shard");
+    assert_eq!(handed_back, i64::from(2 * max_attempts - 1));
+    assert!(why.contains("before any progress"), "{why}");
+    // From the bound on, they count: max_attempts more and the shard fails.
+    for i in 1..=max_attempts {
+        let (attempt, reaped) = lease().await;
+        assert_eq!(
+            reaped.failed.len(),
+            usize::from(i == max_attempts),
+            "lease {attempt}: {reaped:?}"
+        );
+    }
 }

@@ -2,7 +2,8 @@
 //! extending them on heartbeats, failures reported by workers, hand-backs (a stopping worker's
 //! unfinished leases: back to the queue at once, counted in `handed_back`, not as failed
 //! attempts) and the reaper that returns expired leases to the queue or fails a shard after its
-//! last failed attempt.
+//! last failed attempt (an expired lease on which no progress was reported lost nothing and is
+//! counted as a hand-back, within a bound: [`Store::reap_expired`]).
 //!
 //! A lease is (shard, owner, attempt). Only that triple is heard when a worker fails or hands
 //! back a shard (here) or reports its results (`results.rs`): a worker whose lease expired and
@@ -100,6 +101,7 @@ pub struct LeaseAudit {
     pub leases: u64,
     /// Shards leased more than once.
     pub leased_again: u64,
+    /// Leases handed back or expired before any progress (no failed attempts).
     pub handed_back: u64,
     /// The most failed attempts (leases not handed back) of one shard.
     pub most_failed_attempts: u64,
@@ -384,11 +386,18 @@ impl Store {
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
     /// they were its last attempt. A lease that expired because its unroll stopped making
     /// progress for `stall_ms` says so in the shard's error.
+    ///
+    /// A lease on which no combination step was reported (queued behind another on its
+    /// worker, or its worker killed or frozen before the first heartbeat of the unroll) lost no
+    /// work: it is returned as a hand-back is, not as a failed attempt, so a worker that dies
+    /// with prefetched leases costs their shards nothing. Only while the shard has had fewer
+    /// than `2 * max_attempts` leases, so that a shard that kills every worker before its first
+    /// heartbeat still fails, after at most `3 * max_attempts - 1` leases.
     pub async fn reap_expired(&self, now: i64, max_attempts: u32, stall_ms: i64) -> Result<Reaped> {
         let mut tx = self.write().await?;
         let rows = sqlx::query(
-            "SELECT id, attempts - handed_back AS failed_attempts, lease_owner, progress_steps,
-                    progress_ms
+            "SELECT id, attempts, attempts - handed_back AS failed_attempts, lease_owner,
+                    progress_steps, progress_ms
              FROM shards WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
         )
         .bind(now)
@@ -399,11 +408,36 @@ impl Store {
         for r in &rows {
             let r = Columns::of("shards", r);
             let id = ShardId(r.get("id")?);
+            let leases: i64 = r.get("attempts")?;
             let failed: i64 = r.get("failed_attempts")?;
             let owner: Option<String> = r.get("lease_owner")?;
             let progress_ms: Option<i64> = r.get("progress_ms")?;
             let progress: i64 = r.get("progress_steps")?;
             let stalled = progress_ms.filter(|&p| now - p > stall_ms);
+            if progress == 0 && leases < 2 * i64::from(max_attempts) {
+                // No combination step was reported: nothing was lost, the shard goes back
+                // as a hand-back does.
+                tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""),
+                                "lease expired before any progress");
+                sqlx::query(
+                    "UPDATE shards SET status = 'pending', lease_owner = NULL,
+                         lease_deadline_ms = NULL, handed_back = handed_back + 1,
+                         last_error = ?2, updated_ms = ?3 WHERE id = ?1",
+                )
+                .bind(id.0)
+                .bind(format!(
+                    "lease expired before any progress was reported (lease {leases}; not a \
+                     failed attempt)"
+                ))
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db(
+                    "requeueing a lease that expired before any progress",
+                ))?;
+                out.requeued.push(id);
+                continue;
+            }
             // Clients read a shard's last error: the worker's id stays in the log.
             tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""), failed,
                             stalled = stalled.is_some(), "lease expired");

@@ -288,7 +288,8 @@ impl fmt::Display for Report {
         )?;
         writeln!(
             f,
-            "  shards: {} done of {}, leases {} ({} shards leased more than once), hand-backs {}, \
+            "  shards: {} done of {}, leases {} ({} shards leased more than once), hand-backs (drains, \
+             leases expired before any progress) {}, \
              most failed attempts of one shard {} (limit {}), shards whose rows miss or exceed \
              their range {}, rows naming another shard {}",
             s.done,

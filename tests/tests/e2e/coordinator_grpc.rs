@@ -328,17 +328,23 @@ async fn expired_leases_are_requeued_then_fail_after_max_attempts() {
     assert_eq!(first.len(), 1);
     assert_eq!(first[0].attempt, 1);
     assert_eq!(first[0].deadline_unix_ms, 1_010_000);
-    // A heartbeat listing the shard extends its lease past the first deadline.
+    // A heartbeat listing the shard (its unroll under way: an expiry before any progress is
+    // no failed attempt) extends its lease past the first deadline.
     clock.advance(Duration::from_secs(8));
+    let beat = |shard: &str| pb::PollWorkRequest {
+        worker_id: w.id.clone(),
+        worker_secret: w.secret.clone(),
+        free_slots: 0,
+        active_shard_ids: vec![shard.to_string()],
+        progress: vec![pb::ShardProgress {
+            shard_id: shard.to_string(),
+            combination_steps: 8,
+        }],
+        ..Default::default()
+    };
     let hb = h
         .work
-        .poll_work(pb::PollWorkRequest {
-            worker_id: w.id.clone(),
-            worker_secret: w.secret.clone(),
-            free_slots: 0,
-            active_shard_ids: vec![first[0].shard_id.clone()],
-            ..Default::default()
-        })
+        .poll_work(beat(&first[0].shard_id))
         .await
         .expect("heartbeat")
         .into_inner();
@@ -355,6 +361,10 @@ async fn expired_leases_are_requeued_then_fail_after_max_attempts() {
         (second[0].shard_id.as_str(), second[0].attempt),
         (first[0].shard_id.as_str(), 2)
     );
+    h.work
+        .poll_work(beat(&second[0].shard_id))
+        .await
+        .expect("heartbeat");
     clock.advance(Duration::from_secs(11));
     let r = reap_once(&h.coordinator).await.expect("reap");
     assert_eq!(r.failed.len(), 1, "second attempt was the last");
