@@ -370,3 +370,32 @@ async fn insert_policy(
         created_ms: now,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Hashing a package's weights leaves the runtime thread free: on a one-thread runtime the
+    /// hash of 64 MiB is still running when the task that started it has been polled once, so
+    /// polls and reports of every other worker go on meanwhile. (Hashed inline, the first poll
+    /// of that task would return only with the hash done.)
+    #[test]
+    fn weights_are_hashed_off_the_runtime_thread() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .expect("runtime");
+        rt.block_on(async {
+            let weights = vec![7u8; 64 << 20];
+            let expected = sha256_hex(&weights);
+            let hashing = tokio::spawn(sha256_off_runtime(weights));
+            // The spawned task gets its first poll here.
+            tokio::task::yield_now().await;
+            assert!(
+                !hashing.is_finished(),
+                "the hash ran on the runtime thread, during the task's first poll"
+            );
+            let (hash, weights) = hashing.await.expect("join").expect("hash");
+            assert_eq!((hash, weights.len()), (expected, 64 << 20));
+        });
+    }
+}
