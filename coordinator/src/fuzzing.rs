@@ -113,7 +113,10 @@ pub fn submit_batch(data: &[u8]) {
         Ok(batch) => {
             assert_eq!(batch.scenes.len(), req.scenes.len(), "every scene is kept");
             for s in &batch.scenes {
-                let wire = pb::Scenario::decode(&s.scenario_pb[..]).expect("stored window decodes");
+                let crate::store::batches::StoredWindow::Bytes(bytes) = &s.window else {
+                    panic!("without dataset roots every window is sent inline, and kept");
+                };
+                let wire = pb::Scenario::decode(&bytes[..]).expect("stored window decodes");
                 Scenario::try_from(&wire).expect("stored window converts");
                 if let Some(list) = &s.combinations {
                     assert!(list.windows(2).all(|w| w[0] < w[1]), "sorted, distinct");

@@ -30,6 +30,7 @@ pub mod state;
 pub mod store;
 pub mod submit;
 pub mod telemetry;
+pub mod windows;
 
 #[cfg(test)]
 mod fuzz_props;

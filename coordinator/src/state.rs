@@ -19,6 +19,7 @@ use crate::service::lease::LeaseTemplate;
 use crate::service::watch::BatchFeeds;
 use crate::store::Store;
 use crate::store::policies::PolicyRow;
+use crate::windows::WindowSource;
 
 /// Most bytes of decoded lease payloads kept in memory (their windows' encoded size, about
 /// their size in memory): one per scene being worked on, each a few hundred kB for a 40-step
@@ -88,6 +89,8 @@ pub struct Coordinator {
     pub config: Config,
     /// `config.dataset_roots`, canonicalised at open.
     pub dataset_roots: Arc<Vec<DatasetRoot>>,
+    /// Cuts the windows stored as dataset references again, under `dataset_roots`.
+    pub(crate) windows: Arc<WindowSource>,
     pub clock: SharedClock,
     /// Bumped after every write that changes a batch's progress.
     changes: watch::Sender<u64>,
@@ -130,10 +133,12 @@ impl Coordinator {
             })
             .collect::<Result<Vec<_>>>()?;
         let store = Store::open(db).await?;
+        let dataset_roots = Arc::new(dataset_roots);
         Ok(Arc::new(Coordinator {
             store,
             config,
-            dataset_roots: Arc::new(dataset_roots),
+            windows: Arc::new(WindowSource::new(dataset_roots.clone())),
+            dataset_roots,
             clock,
             changes: watch::channel(0).0,
             feeds: BatchFeeds::default(),

@@ -28,7 +28,7 @@ use crate::datasets::{self, DatasetRoot, Refusal, Resolved};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, PolicyVersion};
 use crate::settings::BatchSettings;
-use crate::store::batches::{NewBatch, NewScene};
+use crate::store::batches::{NewBatch, NewScene, StoredWindow};
 use crate::store::policies::sha256_hex;
 
 /// The SHA-256 of a request body without its idempotency key: equal bodies hash equally
@@ -294,11 +294,20 @@ pub fn prepare_until(
             );
             break;
         }
+        let bytes = scenario_msg.encode_to_vec();
+        // A dataset window is cut again from its reference when leased: only its hash is kept.
+        let window = if dataset_path.is_some() {
+            StoredWindow::Dataset {
+                sha256: sha256_hex(&bytes),
+            }
+        } else {
+            StoredWindow::Bytes(bytes)
+        };
         scenes.push(NewScene {
             dataset_path,
             scene_index: scenario.scene_index as u64,
             start_frame: scenario.start_frame as u64,
-            scenario_pb: scenario_msg.encode_to_vec(),
+            window,
             agents,
             combinations,
             log_replay: s.log_replay,

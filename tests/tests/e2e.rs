@@ -11,8 +11,8 @@
 //! the pinned forward hashes (`il_search`), the closed cycle with a real trainer (`trainer`), a
 //! worker stopped while it registers again (`worker_shutdown`), both worker roles registering
 //! again with a coordinator that forgot them (`lifecycle`) and exports checked by the
-//! OpenSCENARIO and ScenarioNet tools (`export_formats`), and the experiment scripts' job control
-//! (`experiment_jobs`).
+//! OpenSCENARIO and ScenarioNet tools (`export_formats`), windows stored as their dataset
+//! reference (`window_refs`), and the experiment scripts' job control (`experiment_jobs`).
 //! `drfsearch-coordinator` and `drfsearch-worker` set `autotests = false`; add new integration
 //! tests here as modules.
 
@@ -43,5 +43,6 @@ mod e2e {
     mod search;
     mod security;
     mod trainer;
+    mod window_refs;
     mod worker_shutdown;
 }

@@ -1,7 +1,9 @@
 //! Building `ShardLease` messages: the per-scene part (scenario window, agents, palette,
 //! weights, metrics config, policy) is read from the database once and cached. The stored
 //! window and settings are the wire messages themselves (prost-encoded), so building it is a
-//! prost decode, with no domain types in between.
+//! prost decode, with no domain types in between; a window stored as its dataset reference is
+//! cut from the dataset again ([`crate::windows`]), and a scene whose window cannot be (its
+//! dataset gone or changed) fails with the reason.
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -14,6 +16,7 @@ use crate::ids::SceneId;
 use crate::state::Coordinator;
 use crate::store::corrupt;
 use crate::store::leases::{Lease, ScenePayload};
+use crate::windows::WindowSource;
 
 /// The scene-level part of every lease of one scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,22 +42,39 @@ pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<Leas
         return Ok(t);
     }
     let p = c.store.scene_payload(scene).await?;
-    // Decoding a window (a few hundred kB) is CPU work: off the runtime that serves polls.
-    let t = tokio::task::spawn_blocking(move || build_template(p, scene))
+    // Decoding a window (a few hundred kB), or cutting it from its dataset, is CPU and disk
+    // work: off the runtime that serves polls.
+    let windows = c.windows.clone();
+    let t = tokio::task::spawn_blocking(move || build_template(p, scene, &windows))
         .await
-        .map_err(|e| Error::Internal(format!("building a lease template: {e}")))??;
-    let t = Arc::new(t);
+        .map_err(|e| Error::Internal(format!("building a lease template: {e}")))?;
+    let t = match t {
+        Ok(t) => Arc::new(t),
+        Err(e @ Error::FailedPrecondition(_)) => {
+            // The window's dataset is gone or changed: no lease of this scene can be built.
+            tracing::warn!(scene = %scene, error = %e, "failing a scene whose window is unavailable");
+            c.store.fail_scene(scene, &e.to_string(), c.now()).await?;
+            c.notify();
+            return Err(e);
+        }
+        Err(e) => return Err(e),
+    };
     c.cache_payload(scene, t.clone());
     Ok(t)
 }
 
-pub(crate) fn build_template(p: ScenePayload, scene: SceneId) -> Result<LeaseTemplate> {
-    let scenario = pb::Scenario::decode(p.scenario_pb.as_slice())
-        .map_err(|e| corrupt("scene_scenarios", "scenario_pb", scene, e))?;
+/// A scene's lease template from its stored payload; a window stored as a dataset reference
+/// is cut again by `windows` (blocking).
+pub(crate) fn build_template(
+    p: ScenePayload,
+    scene: SceneId,
+    windows: &WindowSource,
+) -> Result<LeaseTemplate> {
     let agents: Vec<u64> = serde_json::from_str(&p.agents_json)
         .map_err(|e| corrupt("scenes", "agent_track_ids", scene, e))?;
     let settings = pb::SearchSettings::decode(p.settings_pb.as_slice())
         .map_err(|e| corrupt("batches", "settings_pb", &p.batch.0, e))?;
+    let scenario = windows.scenario(&p, &settings, scene)?;
     // Stored settings state every field (`From<&BatchSettings>`): the behaviours' overrides
     // are the complete DRF parameters a lease carries.
     let batch = p.batch.0;

@@ -119,7 +119,7 @@ pub(super) fn scene(agents: usize) -> NewScene {
         dataset_path: Some("data/synth.zarr".into()),
         scene_index: 3,
         start_frame: 10,
-        scenario_pb: pb::Scenario::default().encode_to_vec(),
+        window: crate::store::batches::StoredWindow::Bytes(pb::Scenario::default().encode_to_vec()),
         agents: (0..agents as u64).map(|a| TrackId(a + 1)).collect(),
         combinations: None,
         log_replay: false,
@@ -401,7 +401,7 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
         });
         o.add(format!("lease template {scene}"), |s, _| async move {
             let p = s.scene_payload(scene).await?;
-            crate::service::lease::build_template(p, scene)
+            crate::service::lease::build_template(p, scene, &Default::default())
         });
     }
     for &shard in &ids.shards {

@@ -12,6 +12,7 @@
 
 use sqlx::SqliteConnection;
 
+use super::batches::StoredWindow;
 use super::batches::lifecycle::finish_batch_if_done;
 use super::status::ShardStatus;
 use super::{Columns, Store};
@@ -60,11 +61,15 @@ pub struct LeaseClock {
 }
 
 /// What a lease carries besides the range: the scene's window and the batch's settings, as
-/// stored (prost-encoded `Scenario` and `SearchSettings`; the agents as a JSON array).
+/// stored (prost-encoded `Scenario` and `SearchSettings`; the agents as a JSON array), and the
+/// scene's dataset reference, which gives the window when only its hash is stored.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ScenePayload {
     pub batch: BatchId,
-    pub scenario_pb: Vec<u8>,
+    pub window: StoredWindow,
+    pub dataset_path: Option<String>,
+    pub scene_index: u64,
+    pub start_frame: u64,
     pub agents_json: String,
     pub settings_pb: Vec<u8>,
     pub policy_version: String,
@@ -184,8 +189,9 @@ impl Store {
     /// The payload of a scene's leases.
     pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
         let row = sqlx::query(
-            "SELECT s.batch_id, w.scenario_pb, s.agent_track_ids, b.settings_pb,
-                    b.policy_version, p.weights_sha256
+            "SELECT s.batch_id, w.scenario_pb, w.window_sha256, s.dataset_path, s.scene_index,
+                    s.start_frame, s.agent_track_ids, b.settings_pb, b.policy_version,
+                    p.weights_sha256
              FROM scenes s JOIN scene_scenarios w ON w.scene_id = s.id
              JOIN batches b ON b.id = s.batch_id
              JOIN policies p ON p.version = b.policy_version
@@ -206,9 +212,13 @@ impl Store {
                 .get::<Option<Vec<u8>>>(column)?
                 .ok_or_else(|| super::corrupt(table, column, scene, "NULL"))
         };
+        let window = StoredWindow::read(&scenes, scene)?;
         Ok(ScenePayload {
             batch: BatchId(scenes.get("batch_id")?),
-            scenario_pb: blob("scene_scenarios", "scenario_pb")?,
+            window,
+            dataset_path: scenes.get("dataset_path")?,
+            scene_index: scenes.int("scene_index")?,
+            start_frame: scenes.int("start_frame")?,
             agents_json: scenes.get("agent_track_ids")?,
             settings_pb: blob("batches", "settings_pb")?,
             policy_version: scenes.from("batches").get("policy_version")?,
@@ -515,6 +525,29 @@ impl Store {
             .await
             .map_err(Error::db("counting pending shards"))?;
         Ok(n as u64)
+    }
+}
+
+impl Store {
+    /// Fails `scene` with `why` (its open shards failed or cancelled, the batch finished when
+    /// no scene is left open): a scene whose lease cannot be built (its window's dataset gone
+    /// or changed) would otherwise be granted and lost again at every poll. Nothing when the
+    /// scene has no open shard.
+    pub async fn fail_scene(&self, scene: SceneId, why: &str, now: i64) -> Result<()> {
+        let mut tx = self.write().await?;
+        let open: Option<i64> = sqlx::query_scalar(
+            "SELECT id FROM shards WHERE scene_id = ? AND status IN ('pending', 'leased')
+             ORDER BY id LIMIT 1",
+        )
+        .bind(scene.0)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("finding a scene's open shards"))?;
+        if let Some(id) = open {
+            fail_shards(&mut tx, &[ShardId(id)], why, now).await?;
+        }
+        tx.commit().await.map_err(Error::db("failing a scene"))?;
+        Ok(())
     }
 }
 

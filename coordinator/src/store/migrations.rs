@@ -41,7 +41,7 @@ pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 pub const SHARD_RESULTS: i64 = 20261224400000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 14] = [
+const MIGRATIONS: [(i64, &str, &str); 15] = [
     (
         20261201000000,
         "initial",
@@ -111,6 +111,11 @@ const MIGRATIONS: [(i64, &str, &str); 14] = [
         20261224400100,
         "combination_results_view",
         include_str!("../../../migrations/20261224400100_combination_results_view.sql"),
+    ),
+    (
+        20261224900000,
+        "window_refs",
+        include_str!("../../../migrations/20261224900000_window_refs.sql"),
     ),
 ];
 

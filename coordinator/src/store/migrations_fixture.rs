@@ -210,7 +210,7 @@ async fn a_database_written_with_json_columns_reads_back_the_same_after_migratin
     for (scene, template) in &expected.templates {
         let payload = store.scene_payload(*scene).await.expect("payload");
         assert_eq!(
-            &build_template(payload, *scene).expect("template"),
+            &build_template(payload, *scene, &Default::default()).expect("template"),
             template
         );
         if store.scene(*scene).await.expect("scene").status == SceneStatus::Complete {
@@ -251,7 +251,10 @@ async fn a_database_written_with_json_columns_reads_back_the_same_after_migratin
             .find(|(s, _)| *s == l.scene)
             .expect("a known scene");
         let payload = store.scene_payload(l.scene).await.expect("payload");
-        assert_eq!(&build_template(payload, l.scene).expect("template"), t);
+        assert_eq!(
+            &build_template(payload, l.scene, &Default::default()).expect("template"),
+            t
+        );
     }
 
     // The JSON is gone; reopening (nothing left to convert) is a no-op.

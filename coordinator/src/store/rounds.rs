@@ -14,6 +14,7 @@ use std::collections::BTreeMap;
 use drfsearch_sim::metrics::CategoryCounts;
 use sqlx::SqliteConnection;
 
+use super::batches::StoredWindow;
 use super::{Columns, Store, read_error};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, PolicyVersion, RoundId, SceneId, WorkerId};
@@ -121,8 +122,8 @@ pub struct HeldOutWindow {
     pub dataset_path: Option<String>,
     pub scene_index: u64,
     pub start_frame: u64,
-    /// The window as the prost-encoded `Scenario` leases carry.
-    pub scenario_pb: Vec<u8>,
+    /// The window as stored (its bytes, or the hash of the window its reference names).
+    pub window: StoredWindow,
     /// The DRF agents, nearest first.
     pub agents: Vec<u64>,
     /// The searched policy's critical combination (None while the scene has no pick).
@@ -412,7 +413,7 @@ impl Store {
     pub async fn held_out_windows(&self, batch: &BatchId) -> Result<Vec<HeldOutWindow>> {
         let rows = sqlx::query(
             "SELECT s.id, s.dataset_path, s.scene_index, s.start_frame, s.agent_track_ids,
-                    w.scenario_pb, p.combination
+                    w.scenario_pb, w.window_sha256, p.combination
              FROM scenes s JOIN scene_scenarios w ON w.scene_id = s.id
              LEFT JOIN critical_picks p ON p.scene_id = s.id
              WHERE s.batch_id = ? AND s.holdout = 1 ORDER BY s.position",
@@ -433,7 +434,7 @@ impl Store {
                     start_frame: r.int("start_frame")?,
                     agents: serde_json::from_str(&agents)
                         .map_err(|e| super::corrupt("scenes", "agent_track_ids", scene, e))?,
-                    scenario_pb: r.from("scene_scenarios").get("scenario_pb")?,
+                    window: StoredWindow::read(&r, scene)?,
                     pick: r.from("critical_picks").opt_int("combination")?,
                 })
             })

@@ -1,6 +1,7 @@
 //! Storing a validated batch: the batch row (settings as the prost-encoded `SearchSettings`
 //! that GetBatch returns), one row per scene with its scenario window (a prost-encoded
-//! `Scenario`, exactly what leases carry), and its shards, all in one transaction so a batch
+//! `Scenario`, exactly what leases carry; for a dataset reference only the hash of the window
+//! it names, [`StoredWindow`]), and its shards, all in one transaction so a batch
 //! is either entirely there or not at all. A repeated idempotency key with the same body
 //! returns the batch it created; with another body it is refused.
 
@@ -22,9 +23,8 @@ pub struct NewScene {
     pub dataset_path: Option<String>,
     pub scene_index: u64,
     pub start_frame: u64,
-    /// The scenario window as the prost-encoded `drfsearch.v1.Scenario` sent in leases
-    /// (`pb::Scenario::from(&scenario).encode_to_vec()`).
-    pub scenario_pb: Vec<u8>,
+    /// The scenario window, or for a dataset reference the hash of the one it names.
+    pub window: StoredWindow,
     /// The DRF agents, nearest first (none for a log-replay scene).
     pub agents: Vec<TrackId>,
     /// The combinations to unroll, ascending and distinct, each below 2^agents; None: all.
@@ -37,6 +37,47 @@ pub struct NewScene {
     pub holdout: bool,
     /// The held-out scene this scene of a round's batch re-runs.
     pub validates_scene: Option<SceneId>,
+}
+
+/// How a scene's window is stored.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StoredWindow {
+    /// The window as the prost-encoded `drfsearch.v1.Scenario` sent in leases
+    /// (`pb::Scenario::from(&scenario).encode_to_vec()`): windows sent inline, and copies of
+    /// them.
+    Bytes(Vec<u8>),
+    /// A window cut from the scene's dataset reference (its `dataset_path`, `scene_index` and
+    /// `start_frame`, with the batch's window settings), cut again whenever it is needed; only
+    /// the SHA-256 (hex) of its prost encoding as cut at submit is stored, to check that the
+    /// dataset still gives the same window.
+    Dataset { sha256: String },
+}
+
+impl StoredWindow {
+    /// The window of a row that joins `scene_scenarios` (its `scenario_pb` and
+    /// `window_sha256`): exactly one of the two is set.
+    pub(crate) fn read(row: &Columns<'_>, scene: SceneId) -> Result<Self> {
+        let w = row.from("scene_scenarios");
+        match (
+            w.get::<Option<Vec<u8>>>("scenario_pb")?,
+            w.get::<Option<String>>("window_sha256")?,
+        ) {
+            (Some(bytes), None) => Ok(StoredWindow::Bytes(bytes)),
+            (None, Some(sha256)) => Ok(StoredWindow::Dataset { sha256 }),
+            (Some(_), Some(_)) => Err(corrupt(
+                "scene_scenarios",
+                "window_sha256",
+                scene,
+                "set beside the window's bytes",
+            )),
+            (None, None) => Err(corrupt(
+                "scene_scenarios",
+                "scenario_pb",
+                scene,
+                "NULL without a window_sha256",
+            )),
+        }
+    }
 }
 
 /// How a scene's combinations are cut into shards, the units of a lease. Combinations share
@@ -334,9 +375,16 @@ impl Store {
             .fetch_one(&mut *tx)
             .await
             .map_err(Error::db("inserting a scene"))?;
-            sqlx::query("INSERT INTO scene_scenarios (scene_id, scenario_pb) VALUES (?, ?)")
+            let (bytes, sha256) = match &s.window {
+                StoredWindow::Bytes(b) => (Some(b.as_slice()), None),
+                StoredWindow::Dataset { sha256 } => (None, Some(sha256.as_str())),
+            };
+            sqlx::query(
+                "INSERT INTO scene_scenarios (scene_id, scenario_pb, window_sha256) VALUES (?, ?, ?)",
+            )
                 .bind(id)
-                .bind(s.scenario_pb.as_slice())
+                .bind(bytes)
+                .bind(sha256)
                 .execute(&mut *tx)
                 .await
                 .map_err(Error::db("inserting a scene's scenario window"))?;

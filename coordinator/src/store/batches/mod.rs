@@ -16,6 +16,8 @@ mod quota;
 mod read;
 
 pub use super::status::{BatchStatus, SceneStatus, ShardStatus};
-pub use insert::{BatchOrigin, BatchPurpose, InsertedBatch, NewBatch, NewScene, ShardSizing};
+pub use insert::{
+    BatchOrigin, BatchPurpose, InsertedBatch, NewBatch, NewScene, ShardSizing, StoredWindow,
+};
 pub use quota::ClientQuota;
 pub use read::{BatchRow, CriticalRow, SceneRow};
