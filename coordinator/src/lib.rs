@@ -32,6 +32,7 @@ pub mod state;
 pub mod store;
 pub mod submit;
 pub mod telemetry;
+pub mod windows;
 
 #[cfg(test)]
 mod fuzz_props;

@@ -2,7 +2,8 @@
 //! extending them on heartbeats, failures reported by workers, hand-backs (a stopping worker's
 //! unfinished leases: back to the queue at once, counted in `handed_back`, not as failed
 //! attempts) and the reaper that returns expired leases to the queue or fails a shard after its
-//! last failed attempt.
+//! last failed attempt (an expired lease on which no progress was reported lost nothing and is
+//! counted as a hand-back, within a bound: [`Store::reap_expired`]).
 //!
 //! A lease is (shard, owner, attempt). Only that triple is heard when a worker fails or hands
 //! back a shard (here) or reports its results (`results.rs`): a worker whose lease expired and
@@ -11,6 +12,7 @@
 
 use sqlx::SqliteConnection;
 
+use super::batches::StoredWindow;
 use super::batches::lifecycle::finish_batch_if_done;
 use super::status::ShardStatus;
 use super::{Columns, Store};
@@ -59,11 +61,15 @@ pub struct LeaseClock {
 }
 
 /// What a lease carries besides the range: the scene's window and the batch's settings, as
-/// stored (prost-encoded `Scenario` and `SearchSettings`; the agents as a JSON array).
+/// stored (prost-encoded `Scenario` and `SearchSettings`; the agents as a JSON array), and the
+/// scene's dataset reference, which gives the window when only its hash is stored.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ScenePayload {
     pub batch: BatchId,
-    pub scenario_pb: Vec<u8>,
+    pub window: StoredWindow,
+    pub dataset_path: Option<String>,
+    pub scene_index: u64,
+    pub start_frame: u64,
     pub agents_json: String,
     pub settings_pb: Vec<u8>,
     pub policy_version: String,
@@ -100,6 +106,7 @@ pub struct LeaseAudit {
     pub leases: u64,
     /// Shards leased more than once.
     pub leased_again: u64,
+    /// Leases handed back or expired before any progress (no failed attempts).
     pub handed_back: u64,
     /// The most failed attempts (leases not handed back) of one shard.
     pub most_failed_attempts: u64,
@@ -182,8 +189,9 @@ impl Store {
     /// The payload of a scene's leases.
     pub async fn scene_payload(&self, scene: SceneId) -> Result<ScenePayload> {
         let row = sqlx::query(
-            "SELECT s.batch_id, w.scenario_pb, s.agent_track_ids, b.settings_pb,
-                    b.policy_version, p.weights_sha256
+            "SELECT s.batch_id, w.scenario_pb, w.window_sha256, s.dataset_path, s.scene_index,
+                    s.start_frame, s.agent_track_ids, b.settings_pb, b.policy_version,
+                    p.weights_sha256
              FROM scenes s JOIN scene_scenarios w ON w.scene_id = s.id
              JOIN batches b ON b.id = s.batch_id
              JOIN policies p ON p.version = b.policy_version
@@ -204,9 +212,13 @@ impl Store {
                 .get::<Option<Vec<u8>>>(column)?
                 .ok_or_else(|| super::corrupt(table, column, scene, "NULL"))
         };
+        let window = StoredWindow::read(&scenes, scene)?;
         Ok(ScenePayload {
             batch: BatchId(scenes.get("batch_id")?),
-            scenario_pb: blob("scene_scenarios", "scenario_pb")?,
+            window,
+            dataset_path: scenes.get("dataset_path")?,
+            scene_index: scenes.int("scene_index")?,
+            start_frame: scenes.int("start_frame")?,
             agents_json: scenes.get("agent_track_ids")?,
             settings_pb: blob("batches", "settings_pb")?,
             policy_version: scenes.from("batches").get("policy_version")?,
@@ -384,11 +396,18 @@ impl Store {
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
     /// they were its last attempt. A lease that expired because its unroll stopped making
     /// progress for `stall_ms` says so in the shard's error.
+    ///
+    /// A lease on which no combination step was reported (queued behind another on its
+    /// worker, or its worker killed or frozen before the first heartbeat of the unroll) lost no
+    /// work: it is returned as a hand-back is, not as a failed attempt, so a worker that dies
+    /// with prefetched leases costs their shards nothing. Only while the shard has had fewer
+    /// than `2 * max_attempts` leases, so that a shard that kills every worker before its first
+    /// heartbeat still fails, after at most `3 * max_attempts - 1` leases.
     pub async fn reap_expired(&self, now: i64, max_attempts: u32, stall_ms: i64) -> Result<Reaped> {
         let mut tx = self.write().await?;
         let rows = sqlx::query(
-            "SELECT id, attempts - handed_back AS failed_attempts, lease_owner, progress_steps,
-                    progress_ms
+            "SELECT id, attempts, attempts - handed_back AS failed_attempts, lease_owner,
+                    progress_steps, progress_ms
              FROM shards WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
         )
         .bind(now)
@@ -399,11 +418,36 @@ impl Store {
         for r in &rows {
             let r = Columns::of("shards", r);
             let id = ShardId(r.get("id")?);
+            let leases: i64 = r.get("attempts")?;
             let failed: i64 = r.get("failed_attempts")?;
             let owner: Option<String> = r.get("lease_owner")?;
             let progress_ms: Option<i64> = r.get("progress_ms")?;
             let progress: i64 = r.get("progress_steps")?;
             let stalled = progress_ms.filter(|&p| now - p > stall_ms);
+            if progress == 0 && leases < 2 * i64::from(max_attempts) {
+                // No combination step was reported: nothing was lost, the shard goes back
+                // as a hand-back does.
+                tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""),
+                                "lease expired before any progress");
+                sqlx::query(
+                    "UPDATE shards SET status = 'pending', lease_owner = NULL,
+                         lease_deadline_ms = NULL, handed_back = handed_back + 1,
+                         last_error = ?2, updated_ms = ?3 WHERE id = ?1",
+                )
+                .bind(id.0)
+                .bind(format!(
+                    "lease expired before any progress was reported (lease {leases}; not a \
+                     failed attempt)"
+                ))
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(Error::db(
+                    "requeueing a lease that expired before any progress",
+                ))?;
+                out.requeued.push(id);
+                continue;
+            }
             // Clients read a shard's last error: the worker's id stays in the log.
             tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""), failed,
                             stalled = stalled.is_some(), "lease expired");
@@ -481,6 +525,29 @@ impl Store {
             .await
             .map_err(Error::db("counting pending shards"))?;
         Ok(n as u64)
+    }
+}
+
+impl Store {
+    /// Fails `scene` with `why` (its open shards failed or cancelled, the batch finished when
+    /// no scene is left open): a scene whose lease cannot be built (its window's dataset gone
+    /// or changed) would otherwise be granted and lost again at every poll. Nothing when the
+    /// scene has no open shard.
+    pub async fn fail_scene(&self, scene: SceneId, why: &str, now: i64) -> Result<()> {
+        let mut tx = self.write().await?;
+        let open: Option<i64> = sqlx::query_scalar(
+            "SELECT id FROM shards WHERE scene_id = ? AND status IN ('pending', 'leased')
+             ORDER BY id LIMIT 1",
+        )
+        .bind(scene.0)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("finding a scene's open shards"))?;
+        if let Some(id) = open {
+            fail_shards(&mut tx, &[ShardId(id)], why, now).await?;
+        }
+        tx.commit().await.map_err(Error::db("failing a scene"))?;
+        Ok(())
     }
 }
 
