@@ -80,73 +80,7 @@ impl Progress {
     }
 
     /// A bar that reports as lines to `sink` every `interval`, whatever stderr is.
-    /// A progress bar following one batch's WatchBatch events: the combinations done, a line per
-/// finished scene, and the batch's status when it ends.
-pub struct BatchBar {
-    bar: Progress,
-    last: Option<pb::BatchSummary>,
-}
-
-impl Default for BatchBar {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl BatchBar {
-    pub fn new() -> BatchBar {
-        BatchBar {
-            bar: Progress::bar(0, "unrolls"),
-            last: None,
-        }
-    }
-
-    pub fn update(&mut self, ev: &pb::BatchEvent) {
-        if let Some(b) = &ev.batch {
-            let p = b.progress.unwrap_or_default();
-            self.bar.set_length(p.total_combinations);
-            self.bar.set_position(p.done_combinations);
-            self.bar.set_message(format!(
-                "{:?} {}/{} scenes",
-                b.status(),
-                p.complete_scenes,
-                p.total_scenes
-            ));
-            self.last = Some(b.clone());
-        }
-        for s in &ev.scenes_finished {
-            self.bar.println(format!(
-                "scene {} (position {}): {:?}{}",
-                s.scene_id,
-                s.position,
-                s.status(),
-                s.critical
-                    .as_ref()
-                    .map(|c| format!(", critical combination {} (J = {:.2})", c.index, c.cost))
-                    .unwrap_or_default()
-            ));
-        }
-    }
-
-    /// Clears the bar and prints the batch's status; its last summary, if any event came.
-    pub fn finish(self) -> Option<pb::BatchSummary> {
-        self.bar.finish_and_clear();
-        let b = self.last?;
-        eprintln!(
-            "batch {} {:?}{}",
-            b.batch_id,
-            b.status(),
-            if b.error.is_empty() {
-                String::new()
-            } else {
-                format!(": {}", crate::common::printable(&b.error))
-            }
-        );
-        Some(b)
-    }
-}
-
-#[cfg(test)]
+    #[cfg(test)]
     fn lines(len: u64, what: &str, interval: Duration, sink: Sink) -> Progress {
         let bar = ProgressBar::hidden();
         bar.set_length(len);
@@ -253,6 +187,72 @@ fn status_line(what: &str, bar: &ProgressBar, done: bool) -> String {
         }
         None if done => format!("{what}: done in {elapsed:.1} s{tail}"),
         None => format!("{what}: {elapsed:.0} s so far{tail}"),
+    }
+}
+
+/// A progress bar following one batch's WatchBatch events: the combinations done, a line per
+/// finished scene, and the batch's status when it ends.
+pub struct BatchBar {
+    bar: Progress,
+    last: Option<pb::BatchSummary>,
+}
+
+impl Default for BatchBar {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl BatchBar {
+    pub fn new() -> BatchBar {
+        BatchBar {
+            bar: Progress::bar(0, "unrolls"),
+            last: None,
+        }
+    }
+
+    pub fn update(&mut self, ev: &pb::BatchEvent) {
+        if let Some(b) = &ev.batch {
+            let p = b.progress.unwrap_or_default();
+            self.bar.set_length(p.total_combinations);
+            self.bar.set_position(p.done_combinations);
+            self.bar.set_message(format!(
+                "{:?} {}/{} scenes",
+                b.status(),
+                p.complete_scenes,
+                p.total_scenes
+            ));
+            self.last = Some(b.clone());
+        }
+        for s in &ev.scenes_finished {
+            self.bar.println(format!(
+                "scene {} (position {}): {:?}{}",
+                s.scene_id,
+                s.position,
+                s.status(),
+                s.critical
+                    .as_ref()
+                    .map(|c| format!(", critical combination {} (J = {:.2})", c.index, c.cost))
+                    .unwrap_or_default()
+            ));
+        }
+    }
+
+    /// Clears the bar and prints the batch's status; its last summary, if any event came.
+    pub fn finish(self) -> Option<pb::BatchSummary> {
+        self.bar.finish_and_clear();
+        let b = self.last?;
+        eprintln!(
+            "batch {} {:?}{}",
+            b.batch_id,
+            b.status(),
+            if b.error.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", crate::common::printable(&b.error))
+            }
+        );
+        Some(b)
     }
 }
 
