@@ -31,8 +31,8 @@ use drfsearch_harness::report::{render_table, tables_json};
 use drfsearch_sim::files::write_atomic;
 
 use crate::cmd::client::{runtime, shutdown_on_signal};
-use crate::progress::BatchBar;
 use crate::cmd::trainer::print_event;
+use crate::progress::BatchBar;
 
 pub use drfsearch_harness::cycle_args::CycleArgs as Args;
 

@@ -9,9 +9,9 @@
 use std::path::{Path, PathBuf};
 
 use drfsearch_sim::augment::BehaviourError;
-use drfsearch_sim::flags::behaviour_set;
 use drfsearch_sim::dataset::{NoDefaultDataset, default_dataset};
 use drfsearch_sim::drf::BinaryPalette;
+use drfsearch_sim::flags::behaviour_set;
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::SelectionConfig;
@@ -248,9 +248,7 @@ impl TrainArgs {
         let paths = data_paths(&args.data)?;
         // The expert is looked up before any data is read: a typo fails at once.
         let expert = match &args.dagger {
-            Some(_) => {
-                Some(behaviour_set(args.behaviours.as_ref())?.get(&args.expert)?)
-            }
+            Some(_) => Some(behaviour_set(args.behaviours.as_ref())?.get(&args.expert)?),
             None => None,
         };
         let (mut data, prints) = run::training_data(&paths, &args.augmented, cfg, args.stride)?;

@@ -705,6 +705,7 @@ mod tests {
 #[cfg(test)]
 mod load_windows_tests {
     use drfsearch_sim::search::SelectionConfig;
+    use drfsearch_sim::testdata::error_chain;
 
     use super::load_windows;
 
@@ -718,7 +719,7 @@ mod load_windows_tests {
         let try_picks = |name: &str, json: &str| {
             let p = dir.path().join(name);
             std::fs::write(&p, json).expect("write");
-            load_windows(&p, &data, 3, &sel, 0).map_err(|e| format!("{e:#}"))
+            load_windows(&p, &data, 3, &sel, 0).map_err(|e| error_chain(&e).join(": "))
         };
         let ok = try_picks(
             "ok.json",
@@ -750,10 +751,8 @@ mod load_windows_tests {
             assert!(e.contains(name) && e.contains(want), "{name}: {e}");
         }
         let missing = dir.path().join("missing.json");
-        let e = format!(
-            "{:#}",
-            load_windows(&missing, &data, 3, &sel, 0).expect_err("missing")
-        );
+        let e = error_chain(&load_windows(&missing, &data, 3, &sel, 0).expect_err("missing"))
+            .join(": ");
         assert!(e.contains("missing.json"), "{e}");
     }
 }
