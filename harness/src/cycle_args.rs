@@ -27,11 +27,14 @@ pub enum CycleArgsError {
     #[error("{0}")]
     Invalid(String),
     #[error(transparent)]
-    Dataset(#[from] DatasetError),
+    Dataset(Box<DatasetError>),
     #[error("--base {}", dir.display())]
-    Base { dir: PathBuf, source: PublishError },
+    Base {
+        dir: PathBuf,
+        source: Box<PublishError>,
+    },
     #[error(transparent)]
-    Checkpoint(#[from] PublishError),
+    Checkpoint(Box<PublishError>),
     #[error("{what} {}", path.display())]
     Io {
         what: &'static str,
@@ -39,12 +42,31 @@ pub enum CycleArgsError {
         source: std::io::Error,
     },
     #[error(transparent)]
-    Setup(#[from] SetupError),
+    Setup(Box<SetupError>),
     #[error(transparent)]
-    Worker(#[from] OptionsError),
+    Worker(Box<OptionsError>),
     #[error(transparent)]
-    Trainer(#[from] trainer_options::OptionsError),
+    Trainer(Box<trainer_options::OptionsError>),
 }
+
+/// `?` boxes each library's error (some are large) into its variant.
+macro_rules! boxed_from {
+    ($($variant:ident($error:ty)),* $(,)?) => {$(
+        impl From<$error> for CycleArgsError {
+            fn from(e: $error) -> Self {
+                CycleArgsError::$variant(Box::new(e))
+            }
+        }
+    )*};
+}
+
+boxed_from!(
+    Dataset(DatasetError),
+    Checkpoint(PublishError),
+    Setup(SetupError),
+    Worker(OptionsError),
+    Trainer(trainer_options::OptionsError),
+);
 
 /// A `map_err` for an I/O error while doing `what` to `path`.
 fn io(what: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> CycleArgsError {
@@ -182,7 +204,7 @@ impl CycleArgs {
         if let Some(b) = &self.base {
             read_checkpoint(b).map_err(|source| CycleArgsError::Base {
                 dir: b.clone(),
-                source,
+                source: Box::new(source),
             })?;
         }
         let distinct = self.scenes.0.len() + usize::from(sample.is_some());

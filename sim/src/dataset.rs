@@ -29,7 +29,7 @@ pub enum DatasetError {
     Open {
         flag: String,
         path: PathBuf,
-        source: ZarrError,
+        source: Box<ZarrError>,
     },
     #[error("{flag}: scene {scene} is not in {} ({scenes} scenes, 0-{})", path.display(), scenes.saturating_sub(1))]
     NoScene {
@@ -49,13 +49,16 @@ pub enum DatasetError {
     LoadScene {
         path: PathBuf,
         scene: usize,
-        source: ZarrError,
+        source: Box<ZarrError>,
     },
     #[cfg(any(test, feature = "synth"))]
     #[error(transparent)]
     Synth(#[from] crate::synth::SynthError),
     #[error("writing the synthetic dataset {}", path.display())]
-    WriteSynthetic { path: PathBuf, source: ZarrError },
+    WriteSynthetic {
+        path: PathBuf,
+        source: Box<ZarrError>,
+    },
 }
 
 /// The variable that names the sample's folder (also read by `testdata` in tests).
@@ -145,7 +148,7 @@ impl SyntheticDefault {
         )
         .map_err(|source| DatasetError::WriteSynthetic {
             path: path.to_path_buf(),
-            source,
+            source: Box::new(source),
         })
     }
 }
@@ -156,7 +159,7 @@ pub fn open(flag: &str, path: &Path) -> Result<ZarrDataset, DatasetError> {
     ZarrDataset::open(path).map_err(|source| DatasetError::Open {
         flag: flag.to_string(),
         path: path.to_path_buf(),
-        source,
+        source: Box::new(source),
     })
 }
 
@@ -203,7 +206,7 @@ pub fn load_scenes(
                 .map_err(|source| DatasetError::LoadScene {
                     path: path.to_path_buf(),
                     scene,
-                    source,
+                    source: Box::new(source),
                 })
         })
         .collect()

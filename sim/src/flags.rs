@@ -24,7 +24,10 @@ pub enum ScenarioArgsError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
     #[error("loading scene {scene}")]
-    Scene { scene: usize, source: ZarrError },
+    Scene {
+        scene: usize,
+        source: Box<ZarrError>,
+    },
     #[error(transparent)]
     Scenario(#[from] ScenarioError),
 }
@@ -122,7 +125,7 @@ impl ScenarioArgs {
             .load_scene(self.scene)
             .map_err(|source| ScenarioArgsError::Scene {
                 scene: self.scene,
-                source,
+                source: Box::new(source),
             })?;
         let cfg = ScenarioConfig {
             start_frame: self.start,
