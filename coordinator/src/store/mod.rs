@@ -493,6 +493,23 @@ impl<'r> Columns<'r> {
 mod tests {
     use super::*;
 
+    /// The bundled SQLite has the query planner stability guarantee compiled in
+    /// (`.cargo/config.toml`): without it every statement with a `LIMIT ?` or a `column = ?`
+    /// filter is parsed and planned again at each execution (sqlx clears the bindings before
+    /// each one, which expires a statement marked for re-preparation on rebinding).
+    #[tokio::test]
+    async fn statements_are_planned_once_whatever_is_bound_to_them() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("q.db")).await.expect("open");
+        let qpsg: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM pragma_compile_options WHERE compile_options = 'ENABLE_QPSG'",
+        )
+        .fetch_one(store.pool())
+        .await
+        .expect("compile options");
+        assert_eq!(qpsg, 1, "SQLite was built without SQLITE_ENABLE_QPSG (LIBSQLITE3_FLAGS)");
+    }
+
     #[test]
     fn heartbeats_are_written_at_most_once_per_interval_per_worker() {
         let h = Heartbeats::default();

@@ -2,7 +2,7 @@
 //! its own connection, against a real coordinator on loopback with a temp-file database.
 //!
 //! `coordinator-bench fleet [workers=256] [scenes=512] [agents=8] [profile=il] [speedup=1]
-//! [slow=0.1] [dying=0.02] [keep_series=0] [seed=7]`
+//! [slow=0.1] [dying=0.02] [keep_series=0] [seed=7] [lease_ms=6000] [idle_poll_ms=500]`
 //!
 //! A simulated worker polls for one lease at a time (the coordinator's default sizing: a scene
 //! is one lease), "computes" it by sleeping for a delay drawn from the measured per-core time of
@@ -17,8 +17,10 @@
 //!   (the coordinator cannot tell: it only sees reports arrive faster).
 //! - `slow`: the fraction of workers whose every lease takes 3x as long.
 //! - `dying`: the probability that a lease's worker dies halfway through it: its task ends
-//!   without a word, the lease expires (lease duration 6 s here) and is granted again, and a
-//!   fresh worker registers in its place after 0.5 s (a restarted pod).
+//!   without a word, the lease expires (`lease_ms`, 6 s by default here) and is granted again,
+//!   and a fresh worker registers in its place after 0.5 s (a restarted pod).
+//! - `idle_poll_ms`: how long the coordinator tells a worker it had no lease for to wait
+//!   before its next poll (the coordinator's `idle_poll_interval`).
 //!
 //! Reported: results/s persisted, coordinator CPU per result, PollWork p50/p99 (polls that
 //! granted a lease, heartbeats, empty polls), leases granted more than once, and the worker
@@ -36,9 +38,9 @@ use tonic::transport::Channel;
 
 use super::{BoxError, COORDINATOR_THREADS, pct, scene, shard_columns, template, thread_cpu_s};
 
-/// The lease duration and stall timeout of the check: short, so that a dead worker's lease
-/// comes back within the run (the default, 60 s, would outlast it).
-const LEASE: Duration = Duration::from_secs(6);
+/// The default lease duration and stall timeout of the check: short, so that a dead worker's
+/// lease comes back within the run (the coordinator's default, 60 s, would outlast it).
+const LEASE_MS: f64 = 6_000.0;
 /// How long a dead worker's replacement takes to register.
 const RESTART: Duration = Duration::from_millis(500);
 /// Slow workers take this many times as long per lease.
@@ -90,6 +92,8 @@ struct Fleet {
     dying: f64,
     keep_series: u32,
     seed: u64,
+    lease: Duration,
+    idle_poll: Duration,
 }
 
 impl Fleet {
@@ -110,6 +114,8 @@ impl Fleet {
             dying: num(6, 0.02)?,
             keep_series: num(7, 0.0)? as u32,
             seed: num(8, 7.0)? as u64,
+            lease: Duration::from_secs_f64(num(9, LEASE_MS)? / 1e3),
+            idle_poll: Duration::from_secs_f64(num(10, 500.0)? / 1e3),
         };
         if f.workers == 0 || f.scenes == 0 || f.speedup.is_nan() || f.speedup <= 0.0 {
             return Err("workers, scenes and speedup must be positive".into());
@@ -188,7 +194,7 @@ async fn incarnation(
         ..Default::default()
     };
     let mut made = None;
-    let heartbeat_every = LEASE / 3;
+    let heartbeat_every = fleet.lease / 3;
     while !finished.load(Ordering::Acquire) {
         let t = Instant::now();
         let r = work.poll_work(poll(1, None)).await?.into_inner();
@@ -296,8 +302,9 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     let fleet = Fleet::from_args(args)?;
     let cfg = drfsearch_coordinator::Config {
         max_leases_per_poll: 1,
-        lease_duration: LEASE,
-        stall_timeout: LEASE,
+        lease_duration: fleet.lease,
+        stall_timeout: fleet.lease,
+        idle_poll_interval: fleet.idle_poll,
         reaper_interval: Duration::from_millis(200),
         ..drfsearch_coordinator::Config::default()
     };
