@@ -5,9 +5,11 @@
 //! writers contending inside SQLite wait far longer than writers queued in process. And a
 //! poll (heartbeat + lease grant, well under a millisecond of SQL) must not queue behind
 //! several shards of results (a few milliseconds each): when the gate opens it goes to the
-//! oldest waiting *small* writer, and to a bulk writer (results) only when no small one
-//! waits. Bulk writers cannot starve: small writers are bounded by the number of workers and
-//! each holds the gate for well under a millisecond.
+//! oldest waiting *small* writer, and to a bulk writer (results) when no small one waits or
+//! after [`SMALL_TURNS_IN_A_ROW`] small turns in a row. That bound is what keeps bulk writers
+//! from starving: a fleet whose polls arrive faster than the writer serves them keeps the
+//! small queue from ever emptying, and the shards' results would wait behind them until their
+//! leases ran out and were granted again.
 //!
 //! Clients' writes (submissions, cancellations, round requests) wait in a queue of their own:
 //! any number of clients may send them, so they must not go before workers' writes the way
@@ -18,6 +20,9 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use tokio::sync::oneshot;
+
+/// The most turns in a row that go to small writers while bulk or client writers wait.
+pub(crate) const SMALL_TURNS_IN_A_ROW: u32 = 4;
 
 /// Which queue a writer waits in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,14 +43,24 @@ struct State {
     client: VecDeque<oneshot::Sender<Turn>>,
     /// Whether the last turn given from the bulk and client queues went to a client.
     client_last: bool,
+    /// Small turns given in a row while bulk or client writers waited.
+    small_in_a_row: u32,
 }
 
 impl State {
-    /// The next waiter: small ones first, then bulk and client ones in turn.
+    /// The next waiter: small ones first (up to [`SMALL_TURNS_IN_A_ROW`] while others wait),
+    /// then bulk and client ones in turn.
     fn next(&mut self) -> Option<oneshot::Sender<Turn>> {
-        if let Some(tx) = self.small.pop_front() {
-            return Some(tx);
+        let others_wait = !self.bulk.is_empty() || !self.client.is_empty();
+        if !others_wait || self.small_in_a_row < SMALL_TURNS_IN_A_ROW {
+            if let Some(tx) = self.small.pop_front() {
+                if others_wait {
+                    self.small_in_a_row += 1;
+                }
+                return Some(tx);
+            }
         }
+        self.small_in_a_row = 0;
         let client_first = !self.client_last;
         let next = if client_first {
             self.client.pop_front().map(|t| (t, true))
@@ -113,7 +128,7 @@ impl Gate {
 
     /// Writers waiting for their turn (tests wait on it to queue writers in a known order).
     #[cfg(test)]
-    fn waiting(&self) -> usize {
+    pub(crate) fn waiting(&self) -> usize {
         let s = self.lock();
         s.small.len() + s.bulk.len() + s.client.len()
     }
@@ -246,6 +261,46 @@ mod tests {
         assert_eq!(
             *order.lock().expect("order"),
             vec!["client-1", "bulk-1", "client-2", "bulk-2", "client-3"]
+        );
+    }
+
+    /// Small writers that keep arriving (a fleet polling faster than the writer serves it)
+    /// never keep a bulk writer waiting for more than [`SMALL_TURNS_IN_A_ROW`] turns.
+    #[tokio::test]
+    async fn a_stream_of_small_writers_does_not_starve_a_bulk_writer() {
+        use std::sync::atomic::{AtomicU32, Ordering};
+        /// A small writer that, holding its turn, queues the next one (`left` more): the
+        /// small queue never empties.
+        fn small(gate: Gate, turns: Arc<AtomicU32>, left: u32) {
+            tokio::spawn(async move {
+                let _t = gate.enter(Priority::Small).await;
+                if left > 0 {
+                    let queued = gate.waiting();
+                    small(gate.clone(), turns.clone(), left - 1);
+                    queue_grows_past(&gate, queued).await;
+                }
+                turns.fetch_add(1, Ordering::SeqCst);
+            });
+        }
+        let gate = Gate::default();
+        let first = gate.enter(Priority::Small).await;
+        let turns = Arc::new(AtomicU32::new(0));
+        small(gate.clone(), turns.clone(), 100);
+        queue_grows_past(&gate, 0).await;
+        let (g, t) = (gate.clone(), turns.clone());
+        let bulk = tokio::spawn(async move {
+            let _t = g.enter(Priority::Bulk).await;
+            t.load(Ordering::SeqCst)
+        });
+        queue_grows_past(&gate, 1).await;
+        drop(first);
+        let after = tokio::time::timeout(Duration::from_secs(10), bulk)
+            .await
+            .expect("the bulk writer got a turn")
+            .expect("bulk task");
+        assert!(
+            after <= SMALL_TURNS_IN_A_ROW,
+            "the bulk writer waited {after} small turns"
         );
     }
 }

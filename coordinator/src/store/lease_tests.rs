@@ -3,6 +3,7 @@
 //! at start. And ListBatches' pages, and cancellations that change nothing.
 
 use super::corruption_tests::{batch, scene, stored};
+use std::time::Duration;
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock, Renewed};
@@ -293,4 +294,44 @@ async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
         .await
         .expect("reap");
     assert_eq!(reaped.failed, vec![lease.shard]);
+}
+
+/// A report that arrived in time but waits for the writer (busy with polls and other reports)
+/// until after its lease's deadline is stored: the reaper, whose small write goes first, does
+/// not take the shard back from under it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_report_waiting_for_the_writer_keeps_its_lease_from_the_reaper() {
+    let (_dir, store, a, _b) = store_with_batch(1).await;
+    let lease = store.lease_shards(&a, 1, NOW, LEASE_MS).await.expect("lease")[0].clone();
+    let span = store.shard_span(lease.shard).await.expect("span");
+    let busy = store.write().await.expect("the writer");
+    let waiting = |n: usize| {
+        let gate = store.gate.clone();
+        async move {
+            tokio::time::timeout(Duration::from_secs(10), async {
+                while gate.waiting() < n {
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
+            })
+            .await
+            .expect("the writer queued");
+        }
+    };
+    let (s, w, l) = (store.clone(), a.clone(), lease.clone());
+    let report = tokio::spawn(async move {
+        s.complete_shard(&w, l.shard, l.attempt, span, stored(&l), None, NOW + 1)
+            .await
+    });
+    waiting(1).await;
+    // The lease runs out while the report waits; the reaper queues behind the busy writer too.
+    let s = store.clone();
+    let reaper =
+        tokio::spawn(async move { s.reap_expired(NOW + LEASE_MS + 1, 3, STALL_MS).await });
+    waiting(2).await;
+    drop(busy);
+    let reaped = reaper.await.expect("reaper").expect("reap");
+    let done = report.await.expect("report").expect("stored");
+    assert!(reaped.requeued.is_empty() && reaped.failed.is_empty(), "{reaped:?}");
+    assert!(done.completed && done.inserted > 0 && !done.discarded, "{done:?}");
+    assert_eq!(status(&store, lease.shard.0).await, "done");
 }

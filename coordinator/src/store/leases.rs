@@ -124,9 +124,10 @@ pub enum FailureOutcome {
 
 impl Store {
     /// A worker's poll: its heartbeat, the extension of the leases it still runs (returning
-    /// those it lost) and up to `n` new leases. Each is one statement, atomic on its own, run
-    /// in autocommit under one writer turn: the poll costs one or two round trips to SQLite
-    /// while it holds the write lock (the heartbeat is written at most once a second).
+    /// those it lost) and up to `n` new leases. Polls waiting for the writer together are
+    /// written together, in one writer turn (the `polls` module); a poll alone runs its
+    /// statements in autocommit, one or two round trips to SQLite while it holds the write
+    /// lock (the heartbeat is written at most once a second).
     ///
     /// A listed shard with progress keeps the furthest count; its lease is extended while
     /// the count grew within the last `clock.stall_ms` (an unroll that hangs while the
@@ -138,11 +139,7 @@ impl Store {
         n: u32,
         clock: LeaseClock,
     ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
-        let mut c = self.write_statements().await?;
-        self.heartbeat(&mut c, worker, clock.now).await?;
-        let revoked = extend(&mut c, worker, active, clock).await?;
-        let leases = lease(&mut c, worker, n, clock.now, clock.lease_ms).await?;
-        Ok((revoked, leases))
+        self.poll_batched(worker, active, n, clock).await
     }
 
     /// Leases up to `n` pending shards (oldest first) to `worker` until `now + lease_ms`.
@@ -384,14 +381,22 @@ impl Store {
     /// One reaper pass: leases past their deadline go back to the queue, or fail the shard when
     /// they were its last attempt. A lease that expired because its unroll stopped making
     /// progress for `stall_ms` says so in the shard's error.
+    ///
+    /// A lease whose results have arrived and wait for the writer (see `Store::complete_shard`)
+    /// is not reaped: its worker reported in time, and taking the shard back would discard the
+    /// report and grant the work again.
     pub async fn reap_expired(&self, now: i64, max_attempts: u32, stall_ms: i64) -> Result<Reaped> {
         let mut tx = self.write().await?;
+        let reporting = self.reporting.ids_json();
         let rows = sqlx::query(
             "SELECT id, attempts - handed_back AS failed_attempts, lease_owner, progress_steps,
                     progress_ms
-             FROM shards WHERE status = 'leased' AND lease_deadline_ms < ? ORDER BY id",
+             FROM shards WHERE status = 'leased' AND lease_deadline_ms < ?1
+                 AND id NOT IN (SELECT value FROM json_each(?2))
+             ORDER BY id",
         )
         .bind(now)
+        .bind(reporting)
         .fetch_all(&mut *tx)
         .await
         .map_err(Error::db("finding expired leases"))?;
@@ -536,7 +541,7 @@ async fn fail_shards(
 /// Leases up to `n` pending shards, oldest first, in one statement (atomic on its own: no
 /// shard can be leased twice at once). The `shard_lease_starts_scene` trigger moves their
 /// scenes and batches to `running`.
-async fn lease(
+pub(super) async fn lease(
     c: &mut SqliteConnection,
     worker: &WorkerId,
     n: u32,
@@ -551,7 +556,8 @@ async fn lease(
         "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
              attempts = attempts + 1, updated_ms = ?3, progress_steps = 0, progress_ms = ?3
          WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id LIMIT ?4)
-         RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts",
+         RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts,
+             lease_owner, lease_deadline_ms",
     )
     .bind(&worker.0)
     .bind(deadline)
@@ -562,18 +568,7 @@ async fn lease(
     .map_err(Error::db("leasing shards"))?;
     let mut leases: Vec<Lease> = rows
         .iter()
-        .map(|r| {
-            let r = Columns::of("shards", r);
-            Ok(Lease {
-                shard: ShardId(r.get("id")?),
-                scene: SceneId(r.get("scene_id")?),
-                batch: BatchId(r.get("batch_id")?),
-                start: r.int("combination_start")?,
-                end: r.int("combination_end")?,
-                attempt: r.int("attempts")?,
-                deadline_ms: deadline,
-            })
-        })
+        .map(|r| lease_from_row(r).map(|(_, l)| l))
         .collect::<Result<_>>()?;
     leases.sort_by_key(|l| l.shard);
     Ok(leases)
@@ -582,7 +577,7 @@ async fn lease(
 /// Extends `worker`'s leases among `active` in one statement (keeping each listed progress
 /// and when it last grew; a shard whose progress has not grown for `clock.stall_ms` is left
 /// to expire); returns the lost ones.
-async fn extend(
+pub(super) async fn extend(
     c: &mut SqliteConnection,
     worker: &WorkerId,
     active: &[ActiveShard],
@@ -626,4 +621,22 @@ async fn extend(
         .map(|a| a.shard)
         .filter(|s| !kept.contains(&s.0))
         .collect())
+}
+
+/// A granted lease and its owner from a grant's `RETURNING id, scene_id, batch_id,
+/// combination_start, combination_end, attempts, lease_owner, lease_deadline_ms`.
+pub(super) fn lease_from_row(r: &sqlx::sqlite::SqliteRow) -> Result<(String, Lease)> {
+    let r = Columns::of("shards", r);
+    Ok((
+        r.get("lease_owner")?,
+        Lease {
+            shard: ShardId(r.get("id")?),
+            scene: SceneId(r.get("scene_id")?),
+            batch: BatchId(r.get("batch_id")?),
+            start: r.int("combination_start")?,
+            end: r.int("combination_end")?,
+            attempt: r.int("attempts")?,
+            deadline_ms: r.get("lease_deadline_ms")?,
+        },
+    ))
 }

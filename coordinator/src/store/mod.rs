@@ -9,7 +9,9 @@
 //! race to create it.
 //!
 //! Write transactions of this process first take turns at the writer gate (`gate`: polls and
-//! other short writes before result writes). Writes that are single statements, each atomic
+//! other short writes before result writes, within a bound). Polls and shard reports that
+//! queue there are written together, one writer turn and one transaction per batch
+//! (`polls`, `combine`). Writes that are single statements, each atomic
 //! on its own (a poll's heartbeat, lease extension and lease grant; a chunk of results), run
 //! in autocommit under the turn instead: every statement is a round trip to the connection's
 //! thread, and `BEGIN`/`COMMIT` would double them while the write lock is held. Automatic WAL checkpoints are off: SQLite runs
@@ -39,11 +41,13 @@
 
 pub mod backup;
 pub mod batches;
+mod combine;
 pub mod encoding;
 mod gate;
 pub mod leases;
 pub mod migrations;
 pub mod policies;
+mod polls;
 pub mod results;
 pub mod rounds;
 pub mod status;
@@ -86,6 +90,12 @@ pub struct Store {
     /// Truncating checkpoints given up in a row (readers kept old snapshots past the wait):
     /// each doubles the next one's wait, up to [`WAL_TRUNCATE_MAX_WAIT`].
     truncations_given_up: std::sync::Arc<std::sync::atomic::AtomicU32>,
+    /// Polls waiting to be written together ([`polls`]).
+    polls: std::sync::Arc<polls::PollQueue>,
+    /// Shard reports waiting to be written together ([`results::Report`]).
+    reports: std::sync::Arc<combine::Combiner<results::Report>>,
+    /// Shards whose reports arrived and are not answered yet (the reaper leaves them).
+    reporting: std::sync::Arc<results::Reporting>,
 }
 
 /// The WAL size past which a checkpoint pass also truncates the WAL (64 MiB): a bound on the
@@ -276,6 +286,9 @@ impl Store {
             gate: Gate::default(),
             heartbeats: Default::default(),
             truncations_given_up: Default::default(),
+            polls: Default::default(),
+            reports: Default::default(),
+            reporting: Default::default(),
         })
     }
 
@@ -300,7 +313,8 @@ impl Store {
         self.statements(Priority::Small).await
     }
 
-    /// A write transaction for a shard's results, served when no small writer waits.
+    /// A write transaction taking turns as a shard's results do (tests hold the writer).
+    #[cfg(test)]
     pub(crate) async fn write_bulk(&self) -> Result<WriteTx> {
         self.begin(Priority::Bulk).await
     }

@@ -19,7 +19,10 @@ use drfsearch_proto::v1 as pb;
 use prost::Message;
 use sqlx::SqliteConnection;
 
+use tokio::sync::oneshot;
+
 use super::batches::lifecycle::finish_batch_if_done;
+use super::gate::Priority;
 use super::encoding::StoredShard;
 use super::status::{SceneStatus, ShardStatus};
 use super::{Columns, Store, corrupt};
@@ -71,6 +74,73 @@ pub struct Completion {
     pub completed: bool,
 }
 
+/// The shards whose reports have arrived and are not answered yet: their leases are not reaped
+/// while the reports wait for the writer (see [`Store::reap_expired`]).
+#[derive(Debug, Default)]
+pub(crate) struct Reporting {
+    shards: std::sync::Mutex<std::collections::HashMap<ShardId, u32>>,
+}
+
+/// A report in flight, until dropped.
+#[derive(Debug)]
+pub(crate) struct Arrived<'a> {
+    reporting: &'a Reporting,
+    shard: ShardId,
+}
+
+impl Reporting {
+    fn lock(&self) -> std::sync::MutexGuard<'_, std::collections::HashMap<ShardId, u32>> {
+        // A map of counts, consistent after every statement.
+        self.shards.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Records a report of `shard` in flight (a shard may have several: a worker's retry).
+    pub(crate) fn arrived(&self, shard: ShardId) -> Arrived<'_> {
+        *self.lock().entry(shard).or_default() += 1;
+        Arrived {
+            reporting: self,
+            shard,
+        }
+    }
+
+    /// The shards with reports in flight, as a JSON array of ids.
+    pub(crate) fn ids_json(&self) -> String {
+        let ids: Vec<i64> = self.lock().keys().map(|s| s.0).collect();
+        serde_json::Value::from(ids).to_string()
+    }
+}
+
+impl Drop for Arrived<'_> {
+    fn drop(&mut self) {
+        let mut m = self.reporting.lock();
+        if let Some(n) = m.get_mut(&self.shard) {
+            *n -= 1;
+            if *n == 0 {
+                m.remove(&self.shard);
+            }
+        }
+    }
+}
+
+/// Most shard reports written in one transaction: a batch holds the writer for its whole
+/// transaction, so polls waiting behind it wait at most this many reports' statements.
+pub const REPORTS_PER_TRANSACTION: usize = 16;
+
+/// A shard report waiting for its batch: reports that queue at the writer are stored in one
+/// transaction (group commit, [`super::combine`]); should it fail, each is stored again in a
+/// transaction of its own, so one report's failure is its answer alone.
+#[derive(Debug)]
+pub(crate) struct Report {
+    worker: WorkerId,
+    shard: ShardId,
+    attempt: u32,
+    span: ShardSpan,
+    stored: StoredShard,
+    work: Option<ShardWork>,
+    now: i64,
+    reply: oneshot::Sender<Result<Completion>>,
+}
+
 impl Store {
     /// Stores the results of a shard reported by `worker` for its lease at `attempt` (its
     /// heartbeat is recorded with them). `span` is the shard's, from [`Store::shard_span`];
@@ -80,7 +150,7 @@ impl Store {
     /// [`Completion::stale`] and changes nothing, and the shard, once done, keeps its last
     /// owner so that the holder's own second report reads as a duplicate, not as stale.
     ///
-    /// One transaction: the shard's row goes in as a single guarded `INSERT` (inserting only
+    /// One transaction, shared with the reports queued with it (group commit): the shard's row goes in as a single guarded `INSERT` (inserting only
     /// while the shard is still leased to `worker` at `attempt`), the shard turns `done`, the
     /// scene's stored combinations are recounted and, when they are all there, the scene
     /// completes (critical pick, augmentation job) and maybe the batch. Nothing is lost or
@@ -97,11 +167,110 @@ impl Store {
         work: Option<ShardWork>,
         now: i64,
     ) -> Result<Completion> {
+        // Until answered (or dropped), the reaper leaves this lease alone.
+        let _arrived = self.reporting.arrived(shard);
+        let (reply, answer) = oneshot::channel();
+        let start = self.reports.push(Report {
+            worker: worker.clone(),
+            shard,
+            attempt,
+            span,
+            stored,
+            work,
+            now,
+            reply,
+        });
+        if start {
+            let store = self.clone();
+            tokio::spawn(async move { store.run_report_batches().await });
+        }
+        answer
+            .await
+            .map_err(|_| Error::Internal("the batch of shard reports ended without an answer".into()))?
+    }
+
+    /// The reports' batch task (see [`Report`]): one writer turn and one transaction per batch
+    /// of at most [`REPORTS_PER_TRANSACTION`], until the queue is empty.
+    async fn run_report_batches(self) {
+        loop {
+            let turn = self.gate.enter(Priority::Bulk).await;
+            let Some(reports) = self.reports.take(REPORTS_PER_TRANSACTION) else {
+                return;
+            };
+            metrics::histogram!("drfsearch_report_batch_size").record(reports.len() as f64);
+            let together = if reports.len() > 1 {
+                match self.complete_together(&reports).await {
+                    Ok(outcomes) => Some(outcomes),
+                    Err(e) => {
+                        tracing::warn!(error = %e, reports = reports.len(),
+                                       "a batch of shard reports failed: each is stored on its own");
+                        None
+                    }
+                }
+            } else {
+                None
+            };
+            match together {
+                Some(outcomes) => {
+                    for (r, out) in reports.into_iter().zip(outcomes) {
+                        let _ = r.reply.send(Ok(out));
+                    }
+                }
+                None => {
+                    for r in reports {
+                        let out = self.complete_alone(&r).await;
+                        let _ = r.reply.send(out);
+                    }
+                }
+            }
+            drop(turn);
+        }
+    }
+
+    /// Every report of a batch in one transaction (group commit): all are stored or none.
+    async fn complete_together(&self, reports: &[Report]) -> Result<Vec<Completion>> {
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(Error::db("starting a write transaction"))?;
+        let mut out = Vec::with_capacity(reports.len());
+        for r in reports {
+            out.push(self.complete_in(&mut tx, r).await?);
+        }
+        tx.commit().await.map_err(Error::db("storing results"))?;
+        Ok(out)
+    }
+
+    /// One report in a transaction of its own (under the batch's writer turn).
+    async fn complete_alone(&self, r: &Report) -> Result<Completion> {
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(Error::db("starting a write transaction"))?;
+        let out = self.complete_in(&mut tx, r).await?;
+        tx.commit().await.map_err(Error::db("storing results"))?;
+        Ok(out)
+    }
+
+    /// A report's statements on `tx` (see [`Store::complete_shard`]), not committed.
+    async fn complete_in(&self, tx: &mut SqliteConnection, r: &Report) -> Result<Completion> {
+        let Report {
+            worker,
+            shard,
+            attempt,
+            span,
+            stored,
+            work,
+            now,
+            ..
+        } = r;
+        let (shard, attempt, span, now) = (*shard, *attempt, *span, *now);
         let start = span.start;
         let scene = span.scene.0;
         let mut out = Completion::default();
-        let mut tx = self.write_bulk().await?;
-        self.heartbeat(&mut tx, worker, now).await?;
+        self.heartbeat(&mut *tx, worker, now).await?;
         let inserted = stored
             .bind_row(
                 sqlx::query(
@@ -152,7 +321,6 @@ impl Store {
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(Error::db("reading a shard"))?;
-            tx.commit().await.map_err(Error::db("storing results"))?;
             let row = Columns::of("shards", &row);
             let status: ShardStatus = row.get("status")?;
             let owner: Option<String> = row.get("lease_owner")?;
@@ -182,13 +350,12 @@ impl Store {
         .await
         .map_err(Error::db("counting a scene's results"))?;
         if left.is_some_and(|l| l <= 0) {
-            let critical = complete_scene(&mut tx, scene, span.keep_series, now).await?;
+            let critical = complete_scene(&mut *tx, scene, span.keep_series, now).await?;
             out.scene_completed = critical.map(|c| (SceneId(scene), c));
-            if finish_batch_if_done(&mut tx, &batch, now).await? {
+            if finish_batch_if_done(&mut *tx, &batch, now).await? {
                 out.batch_finished = Some(BatchId(batch));
             }
         }
-        tx.commit().await.map_err(Error::db("storing results"))?;
         Ok(out)
     }
 
