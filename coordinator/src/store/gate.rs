@@ -298,8 +298,9 @@ mod tests {
             .await
             .expect("the bulk writer got a turn")
             .expect("bulk task");
+        // Not until the stream of 101 small writers ended, and within the bound.
         assert!(
-            after <= SMALL_TURNS_IN_A_ROW,
+            after < 101 && after <= SMALL_TURNS_IN_A_ROW,
             "the bulk writer waited {after} small turns"
         );
     }
