@@ -3,12 +3,12 @@
 //! at start. And ListBatches' pages, and cancellations that change nothing.
 
 use super::corruption_tests::{batch, scene, stored};
-use std::time::Duration;
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock, Renewed};
 use crate::store::policies::sha256_hex;
 use crate::store::workers::Role;
+use std::time::Duration;
 
 const NOW: i64 = 1_000_000;
 const LEASE_MS: i64 = 60_000;
@@ -126,13 +126,27 @@ async fn hand_backs_are_not_failed_attempts() {
         };
         assert_eq!(out, expected, "failed attempt {i}");
     }
-    // And so do expired leases (the reaper), which are no hand-backs.
+    // And so do expired leases (the reaper) of shards whose unroll had reported progress,
+    // which are no hand-backs.
     let (_dir, store, a, _) = store_with_batch(0).await;
     for i in 1..=max_attempts {
-        store
+        let l = store
             .lease_shards(&a, 1, NOW, LEASE_MS)
             .await
-            .expect("lease");
+            .expect("lease")[0]
+            .clone();
+        store
+            .poll(
+                &a,
+                &[ActiveShard {
+                    shard: l.shard,
+                    progress: Some(8),
+                }],
+                0,
+                clock(NOW),
+            )
+            .await
+            .expect("progress");
         let reaped = store
             .reap_expired(NOW + LEASE_MS + 1, max_attempts, STALL_MS)
             .await
@@ -288,6 +302,14 @@ async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
         .await
         .expect("poll");
     assert!(revoked.is_empty(), "{revoked:?}");
+    let progress = [ActiveShard {
+        shard: lease.shard,
+        progress: Some(8),
+    }];
+    store
+        .poll(&a, &progress, 0, clock(back + 2))
+        .await
+        .expect("progress");
     // No poll for a lease period after the start: reaped (here its last attempt).
     let reaped = store
         .reap_expired(back + 2 + LEASE_MS + 1, 1, STALL_MS)
@@ -302,7 +324,11 @@ async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_report_waiting_for_the_writer_keeps_its_lease_from_the_reaper() {
     let (_dir, store, a, _b) = store_with_batch(1).await;
-    let lease = store.lease_shards(&a, 1, NOW, LEASE_MS).await.expect("lease")[0].clone();
+    let lease = store
+        .lease_shards(&a, 1, NOW, LEASE_MS)
+        .await
+        .expect("lease")[0]
+        .clone();
     let span = store.shard_span(lease.shard).await.expect("span");
     let busy = store.write().await.expect("the writer");
     let waiting = |n: usize| {
@@ -325,13 +351,72 @@ async fn a_report_waiting_for_the_writer_keeps_its_lease_from_the_reaper() {
     waiting(1).await;
     // The lease runs out while the report waits; the reaper queues behind the busy writer too.
     let s = store.clone();
-    let reaper =
-        tokio::spawn(async move { s.reap_expired(NOW + LEASE_MS + 1, 3, STALL_MS).await });
+    let reaper = tokio::spawn(async move { s.reap_expired(NOW + LEASE_MS + 1, 3, STALL_MS).await });
     waiting(2).await;
     drop(busy);
     let reaped = reaper.await.expect("reaper").expect("reap");
     let done = report.await.expect("report").expect("stored");
-    assert!(reaped.requeued.is_empty() && reaped.failed.is_empty(), "{reaped:?}");
-    assert!(done.completed && done.inserted > 0 && !done.discarded, "{done:?}");
+    assert!(
+        reaped.requeued.is_empty() && reaped.failed.is_empty(),
+        "{reaped:?}"
+    );
+    assert!(
+        done.completed && done.inserted > 0 && !done.discarded,
+        "{done:?}"
+    );
     assert_eq!(status(&store, lease.shard.0).await, "done");
+}
+
+/// A lease that runs out before its worker reported a single combination step (queued behind
+/// another, or its worker killed or frozen before its first heartbeat) lost no work: it goes
+/// back to the queue like a hand-back, not as a failed attempt, so a worker holding prefetched
+/// leases costs their shards nothing when it dies. Only while the shard has had fewer than
+/// twice `max_attempts` leases: a shard that kills every worker before its first heartbeat
+/// still fails. Once progress was reported, an expiry is a failed attempt as ever.
+#[tokio::test]
+async fn a_lease_that_runs_out_before_any_progress_is_no_failed_attempt_within_a_bound() {
+    let (_dir, store, a, _) = store_with_batch(0).await;
+    let max_attempts = 3u32;
+    let mut t = NOW;
+    let mut lease = || {
+        t += 2 * LEASE_MS;
+        let (store, a, now) = (&store, &a, t);
+        async move {
+            let l = store
+                .lease_shards(a, 1, now, LEASE_MS)
+                .await
+                .expect("lease");
+            assert_eq!(l.len(), 1, "the shard is pending again at {now}");
+            let reaped = store
+                .reap_expired(now + LEASE_MS + 1, max_attempts, STALL_MS)
+                .await
+                .expect("reap");
+            (l[0].attempt, reaped)
+        }
+    };
+    // Leases 1 to 2 x max_attempts - 1 run out without progress: each requeued, none failed
+    // (on a store that counts them, the third one fails the shard).
+    for _ in 1..2 * max_attempts {
+        let (attempt, reaped) = lease().await;
+        assert!(
+            reaped.failed.is_empty() && reaped.requeued.len() == 1,
+            "lease {attempt} ran out before any progress: {reaped:?}"
+        );
+    }
+    let (handed_back, why): (i64, String) =
+        sqlx::query_as("SELECT handed_back, last_error FROM shards")
+            .fetch_one(store.pool())
+            .await
+            .expect("shard");
+    assert_eq!(handed_back, i64::from(2 * max_attempts - 1));
+    assert!(why.contains("before any progress"), "{why}");
+    // From the bound on, they count: max_attempts more and the shard fails.
+    for i in 1..=max_attempts {
+        let (attempt, reaped) = lease().await;
+        assert_eq!(
+            reaped.failed.len(),
+            usize::from(i == max_attempts),
+            "lease {attempt}: {reaped:?}"
+        );
+    }
 }

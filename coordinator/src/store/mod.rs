@@ -521,7 +521,10 @@ mod tests {
         .fetch_one(store.pool())
         .await
         .expect("compile options");
-        assert_eq!(qpsg, 1, "SQLite was built without SQLITE_ENABLE_QPSG (LIBSQLITE3_FLAGS)");
+        assert_eq!(
+            qpsg, 1,
+            "SQLite was built without SQLITE_ENABLE_QPSG (LIBSQLITE3_FLAGS)"
+        );
     }
 
     #[test]

@@ -126,7 +126,11 @@ impl Store {
 async fn answer_alone(store: &Store, polls: Vec<Poll>) {
     for p in polls {
         let out = match store.pool.acquire().await {
-            Ok(mut c) => store.poll_one(&mut c, &p.worker, &p.active, p.n, p.clock).await,
+            Ok(mut c) => {
+                store
+                    .poll_one(&mut c, &p.worker, &p.active, p.n, p.clock)
+                    .await
+            }
             Err(e) => Err(Error::db("acquiring a connection")(e)),
         };
         let _ = p.reply.send(out);
@@ -362,8 +366,14 @@ mod tests {
         let store = Store::open(&dir.path().join("p.db")).await.expect("open");
         let version = PolicyVersion("replay".into());
         store
-            .register_policy(&version, r#"{"kind":"scripted","ego":"replay"}"#, b"r",
-                             &sha256_hex(b"r"), None, NOW)
+            .register_policy(
+                &version,
+                r#"{"kind":"scripted","ego":"replay"}"#,
+                b"r",
+                &sha256_hex(b"r"),
+                None,
+                NOW,
+            )
             .await
             .expect("policy");
         let mut workers = Vec::new();
@@ -406,12 +416,18 @@ mod tests {
         let mut granted = HashSet::new();
         for ((w, _, _), answer) in polls.iter().zip(&answers) {
             if w.0 == "nobody" {
-                assert!(matches!(answer, Err(Error::NotFound { kind: "worker", .. })), "{answer:?}");
+                assert!(
+                    matches!(answer, Err(Error::NotFound { kind: "worker", .. })),
+                    "{answer:?}"
+                );
                 continue;
             }
             let (revoked, leases) = answer.as_ref().expect("a known worker's poll");
             assert_eq!(leases.len(), 3, "{w}");
-            assert!(leases.windows(2).all(|p| p[0].shard < p[1].shard), "oldest first");
+            assert!(
+                leases.windows(2).all(|p| p[0].shard < p[1].shard),
+                "oldest first"
+            );
             for l in leases {
                 assert!(granted.insert(l.shard), "{} granted twice", l.shard);
                 assert_ne!(l.shard, held.shard);
@@ -425,18 +441,25 @@ mod tests {
                 .expect("the granted shard is leased");
                 assert_eq!((owner.as_str(), attempts), (w.0.as_str(), 1));
             }
-            let expect_revoked = if w == &workers[1] { vec![held.shard] } else { vec![] };
+            let expect_revoked = if w == &workers[1] {
+                vec![held.shard]
+            } else {
+                vec![]
+            };
             assert_eq!(revoked, &expect_revoked, "{w}");
         }
         assert_eq!(granted.len(), 120);
-        let (deadline, steps): (i64, i64) = sqlx::query_as(
-            "SELECT lease_deadline_ms, progress_steps FROM shards WHERE id = ?",
-        )
-        .bind(held.shard.0)
-        .fetch_one(store.pool())
-        .await
-        .expect("held");
-        assert_eq!((deadline, steps), (NOW + 1 + LEASE_MS, 5), "the holder's lease is extended");
+        let (deadline, steps): (i64, i64) =
+            sqlx::query_as("SELECT lease_deadline_ms, progress_steps FROM shards WHERE id = ?")
+                .bind(held.shard.0)
+                .fetch_one(store.pool())
+                .await
+                .expect("held");
+        assert_eq!(
+            (deadline, steps),
+            (NOW + 1 + LEASE_MS, 5),
+            "the holder's lease is extended"
+        );
         // 7 shards left for 40 polls asking 3 each: 7 grants, none twice.
         let polls: Vec<_> = workers.iter().map(|w| (w.clone(), vec![], 3)).collect();
         let answers = poll_together(&store, polls, NOW + 2).await;
@@ -448,12 +471,11 @@ mod tests {
             }
         }
         assert_eq!(last, 7);
-        let (leased, attempts): (i64, i64) = sqlx::query_as(
-            "SELECT COUNT(*), SUM(attempts) FROM shards WHERE status = 'leased'",
-        )
-        .fetch_one(store.pool())
-        .await
-        .expect("count");
+        let (leased, attempts): (i64, i64) =
+            sqlx::query_as("SELECT COUNT(*), SUM(attempts) FROM shards WHERE status = 'leased'")
+                .fetch_one(store.pool())
+                .await
+                .expect("count");
         assert_eq!((leased, attempts), (128, 128));
     }
 
@@ -466,17 +488,32 @@ mod tests {
         let store = Store::open(&dir.path().join("r.db")).await.expect("open");
         let version = PolicyVersion("replay".into());
         store
-            .register_policy(&version, r#"{"kind":"scripted","ego":"replay"}"#, b"r",
-                             &sha256_hex(b"r"), None, NOW)
+            .register_policy(
+                &version,
+                r#"{"kind":"scripted","ego":"replay"}"#,
+                b"r",
+                &sha256_hex(b"r"),
+                None,
+                NOW,
+            )
             .await
             .expect("policy");
-        let a = store.register_worker(Role::Search, 8, "a", 1, "", NOW).await.expect("a");
-        let b = store.register_worker(Role::Search, 8, "b", 1, "", NOW).await.expect("b");
+        let a = store
+            .register_worker(Role::Search, 8, "a", 1, "", NOW)
+            .await
+            .expect("a");
+        let b = store
+            .register_worker(Role::Search, 8, "b", 1, "", NOW)
+            .await
+            .expect("b");
         store
             .insert_batch(&batch(&version, "k", vec![scene(4)], None), NOW)
             .await
             .expect("batch");
-        let leases = store.lease_shards(&a, 10, NOW, LEASE_MS).await.expect("lease");
+        let leases = store
+            .lease_shards(&a, 10, NOW, LEASE_MS)
+            .await
+            .expect("lease");
         let busy = store.write().await.expect("the writer turn");
         let mut reports = Vec::new();
         // Worker b reports a shard leased to a: stale.
@@ -506,7 +543,10 @@ mod tests {
         assert_eq!(stale.len(), 1);
         assert_eq!(stale[0].inserted, 0);
         assert_eq!(stored_ones.len(), 10);
-        assert!(stored_ones.iter().all(|c| c.completed && c.inserted == 1), "{stored_ones:?}");
+        assert!(
+            stored_ones.iter().all(|c| c.completed && c.inserted == 1),
+            "{stored_ones:?}"
+        );
         let (rows, done): (i64, i64) = sqlx::query_as(
             "SELECT (SELECT COUNT(*) FROM shard_results),
                     (SELECT COUNT(*) FROM shards WHERE status = 'done')",

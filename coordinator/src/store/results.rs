@@ -22,8 +22,8 @@ use sqlx::SqliteConnection;
 use tokio::sync::oneshot;
 
 use super::batches::lifecycle::finish_batch_if_done;
-use super::gate::Priority;
 use super::encoding::StoredShard;
+use super::gate::Priority;
 use super::status::{SceneStatus, ShardStatus};
 use super::{Columns, Store, corrupt};
 use crate::error::{Error, Result};
@@ -184,9 +184,9 @@ impl Store {
             let store = self.clone();
             tokio::spawn(async move { store.run_report_batches().await });
         }
-        answer
-            .await
-            .map_err(|_| Error::Internal("the batch of shard reports ended without an answer".into()))?
+        answer.await.map_err(|_| {
+            Error::Internal("the batch of shard reports ended without an answer".into())
+        })?
     }
 
     /// The reports' batch task (see [`Report`]): one writer turn and one transaction per batch
