@@ -324,6 +324,25 @@ mod tests {
         }
     }
 
+    /// A new store with the scripted replay policy registered.
+    async fn store_with_policy() -> (tempfile::TempDir, Store, PolicyVersion) {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("s.db")).await.expect("open");
+        let version = PolicyVersion("replay".into());
+        store
+            .register_policy(
+                &version,
+                r#"{"kind":"scripted","ego":"replay"}"#,
+                b"r",
+                &sha256_hex(b"r"),
+                None,
+                NOW,
+            )
+            .await
+            .expect("policy");
+        (dir, store, version)
+    }
+
     /// Polls the writer has not served yet, waiting for the batch task.
     fn queued(store: &Store) -> usize {
         store.polls.len()
@@ -362,20 +381,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn polls_waiting_together_get_distinct_shards_in_one_turn_and_none_twice() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(&dir.path().join("p.db")).await.expect("open");
-        let version = PolicyVersion("replay".into());
-        store
-            .register_policy(
-                &version,
-                r#"{"kind":"scripted","ego":"replay"}"#,
-                b"r",
-                &sha256_hex(b"r"),
-                None,
-                NOW,
-            )
-            .await
-            .expect("policy");
+        let (_dir, store, version) = store_with_policy().await;
         let mut workers = Vec::new();
         for i in 0..40 {
             let w = store
@@ -484,20 +490,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn reports_waiting_together_are_stored_in_one_turn_and_a_stale_one_changes_nothing() {
         use super::super::corruption_tests::stored;
-        let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(&dir.path().join("r.db")).await.expect("open");
-        let version = PolicyVersion("replay".into());
-        store
-            .register_policy(
-                &version,
-                r#"{"kind":"scripted","ego":"replay"}"#,
-                b"r",
-                &sha256_hex(b"r"),
-                None,
-                NOW,
-            )
-            .await
-            .expect("policy");
+        let (_dir, store, version) = store_with_policy().await;
         let a = store
             .register_worker(Role::Search, 8, "a", 1, "", NOW)
             .await

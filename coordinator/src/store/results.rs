@@ -150,8 +150,9 @@ impl Store {
     /// [`Completion::stale`] and changes nothing, and the shard, once done, keeps its last
     /// owner so that the holder's own second report reads as a duplicate, not as stale.
     ///
-    /// One transaction, shared with the reports queued with it (group commit): the shard's row goes in as a single guarded `INSERT` (inserting only
-    /// while the shard is still leased to `worker` at `attempt`), the shard turns `done`, the
+    /// One transaction, shared with the reports queued with it (group commit): the shard's row
+    /// goes in as a single guarded `INSERT` (inserting only while the shard is still leased to
+    /// `worker` at `attempt`), the shard turns `done`, the
     /// scene's stored combinations are recounted and, when they are all there, the scene
     /// completes (critical pick, augmentation job) and maybe the batch. Nothing is lost or
     /// counted twice: a shard's row is unique and written with its completion, and the count
@@ -244,14 +245,9 @@ impl Store {
 
     /// One report in a transaction of its own (under the batch's writer turn).
     async fn complete_alone(&self, r: &Report) -> Result<Completion> {
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(Error::db("starting a write transaction"))?;
-        let out = self.complete_in(&mut tx, r).await?;
-        tx.commit().await.map_err(Error::db("storing results"))?;
-        Ok(out)
+        let mut out = self.complete_together(std::slice::from_ref(r)).await?;
+        out.pop()
+            .ok_or_else(|| Error::Internal("a report stored without an outcome".into()))
     }
 
     /// A report's statements on `tx` (see [`Store::complete_shard`]), not committed.
