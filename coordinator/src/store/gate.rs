@@ -52,13 +52,13 @@ impl State {
     /// then bulk and client ones in turn.
     fn next(&mut self) -> Option<oneshot::Sender<Turn>> {
         let others_wait = !self.bulk.is_empty() || !self.client.is_empty();
-        if !others_wait || self.small_in_a_row < SMALL_TURNS_IN_A_ROW {
-            if let Some(tx) = self.small.pop_front() {
-                if others_wait {
-                    self.small_in_a_row += 1;
-                }
-                return Some(tx);
+        if (!others_wait || self.small_in_a_row < SMALL_TURNS_IN_A_ROW)
+            && let Some(tx) = self.small.pop_front()
+        {
+            if others_wait {
+                self.small_in_a_row += 1;
             }
+            return Some(tx);
         }
         self.small_in_a_row = 0;
         let client_first = !self.client_last;
@@ -298,10 +298,10 @@ mod tests {
             .await
             .expect("the bulk writer got a turn")
             .expect("bulk task");
-        // Not until the stream of 101 small writers ended, and within the bound.
-        assert!(
-            after < 101 && after <= SMALL_TURNS_IN_A_ROW,
-            "the bulk writer waited {after} small turns"
+        // The bound's turns, not the whole stream's 101.
+        assert_eq!(
+            after, SMALL_TURNS_IN_A_ROW,
+            "small turns before the bulk writer's"
         );
     }
 }
