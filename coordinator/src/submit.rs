@@ -18,7 +18,7 @@ use drfsearch_proto::convert::scenario::scenario_with_steps;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::scenario::{Scenario, ScenarioConfig};
 use drfsearch_sim::search::select_agents;
-use drfsearch_sim::source::{SceneSource, SourceError, cut_window};
+use drfsearch_sim::source::{SceneSource, SourceError, WindowError};
 use drfsearch_sim::zarr::ZarrDataset;
 use prost::Message;
 use tokio_util::sync::CancellationToken;
@@ -416,26 +416,22 @@ fn dataset_scene(
     let key = resolved.path.to_string_lossy();
     let files = resolved.files.clone();
     let shown = std::path::PathBuf::from(&d.dataset_path);
-    let scene = match source.scene_in(&key, d.scene_index, move || {
-        ZarrDataset::open_in(files, shown)
-    }) {
-        Ok(s) => s,
+    let open = move || ZarrDataset::open_in(files, shown);
+    match source.window_in(&key, d.scene_index, d.start_frame as usize, window, open) {
+        Ok(s) => Some(s),
         Err(SourceError::Open(e)) => {
             v.push(
                 format!("{path}.dataset.dataset_path"),
                 format!("cannot read the dataset: {e}"),
             );
-            return None;
+            None
+        }
+        Err(SourceError::Scene(e @ WindowError::Cut(_))) => {
+            v.push(format!("{path}.dataset.start_frame"), e.to_string());
+            None
         }
         Err(SourceError::Scene(e)) => {
             v.push(format!("{path}.dataset.scene_index"), e.to_string());
-            return None;
-        }
-    };
-    match cut_window(scene, d.start_frame as usize, window) {
-        Ok(s) => Some(s),
-        Err(e) => {
-            v.push(format!("{path}.dataset.start_frame"), e.to_string());
             None
         }
     }

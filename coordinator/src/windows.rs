@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 
 use drfsearch_proto::convert::params::window_config;
 use drfsearch_proto::v1 as pb;
-use drfsearch_sim::source::{SceneSource, SourceError, cut_window};
+use drfsearch_sim::source::{SceneSource, SourceError, WindowError};
 use drfsearch_sim::zarr::ZarrDataset;
 use prost::Message;
 
@@ -80,23 +80,25 @@ impl WindowSource {
                 Refusal::Missing => "which no longer exists".into(),
             })
         })?;
-        let window = window_config(Some(settings));
+        let index = u32::try_from(p.scene_index)
+            .map_err(|_| crate::store::corrupt("scenes", "scene_index", scene, "too large"))?;
+        let (files, shown) = (resolved.files.clone(), resolved.path.clone());
         let cut = {
             let mut scenes = self.scenes.lock().unwrap_or_else(|e| e.into_inner());
-            let files = resolved.files.clone();
-            let shown = resolved.path.clone();
-            let index = u32::try_from(p.scene_index)
-                .map_err(|_| crate::store::corrupt("scenes", "scene_index", scene, "too large"))?;
-            let loaded = scenes
-                .scene_in(&resolved.path.to_string_lossy(), index, move || {
-                    ZarrDataset::open_in(files, shown)
-                })
-                .map_err(|e| match e {
-                    SourceError::Open(e) => unavailable(format!("which cannot be read: {e}")),
-                    SourceError::Scene(e) => unavailable(format!("whose scene is gone: {e}")),
-                })?;
-            cut_window(loaded, p.start_frame as usize, &window)
-                .map_err(|e| unavailable(format!("which no longer gives that window: {e}")))?
+            let cut = scenes.window_in(
+                &resolved.path.to_string_lossy(),
+                index,
+                p.start_frame as usize,
+                &window_config(Some(settings)),
+                move || ZarrDataset::open_in(files, shown),
+            );
+            cut.map_err(|e| match e {
+                SourceError::Open(e) => unavailable(format!("which cannot be read: {e}")),
+                SourceError::Scene(e @ WindowError::Cut(_)) => {
+                    unavailable(format!("which no longer gives that window: {e}"))
+                }
+                SourceError::Scene(e) => unavailable(format!("whose scene is gone: {e}")),
+            })?
         };
         let msg = pb::Scenario::from(&cut);
         if sha256_hex(&msg.encode_to_vec()) != *sha256 {

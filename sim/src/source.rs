@@ -125,7 +125,21 @@ impl SceneSource {
         start_frame: usize,
         window: &ScenarioConfig,
     ) -> Result<Scenario, SourceError> {
-        let scene = self.scene(path, index)?;
+        self.window_in(path, index, start_frame, window, || ZarrDataset::open(path))
+    }
+
+    /// As [`SceneSource::window`] for the dataset known as `key`, opened with `open` the first
+    /// time (as [`SceneSource::scene_in`]). A window the scene does not have is
+    /// `SourceError::Scene(WindowError::Cut(_))`.
+    pub fn window_in(
+        &mut self,
+        key: &str,
+        index: u32,
+        start_frame: usize,
+        window: &ScenarioConfig,
+        open: impl FnOnce() -> Result<ZarrDataset, ZarrError>,
+    ) -> Result<Scenario, SourceError> {
+        let scene = self.scene_in(key, index, open)?;
         cut_window(scene, start_frame, window).map_err(SourceError::Scene)
     }
 }

@@ -429,34 +429,17 @@ impl Store {
             let progress_ms: Option<i64> = r.get("progress_ms")?;
             let progress: i64 = r.get("progress_steps")?;
             let stalled = progress_ms.filter(|&p| now - p > stall_ms);
-            if progress == 0 && leases < 2 * i64::from(max_attempts) {
-                // No combination step was reported: nothing was lost, the shard goes back
-                // as a hand-back does.
-                tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""),
-                                "lease expired before any progress");
-                sqlx::query(
-                    "UPDATE shards SET status = 'pending', lease_owner = NULL,
-                         lease_deadline_ms = NULL, handed_back = handed_back + 1,
-                         last_error = ?2, updated_ms = ?3 WHERE id = ?1",
-                )
-                .bind(id.0)
-                .bind(format!(
-                    "lease expired before any progress was reported (lease {leases}; not a \
-                     failed attempt)"
-                ))
-                .bind(now)
-                .execute(&mut *tx)
-                .await
-                .map_err(Error::db(
-                    "requeueing a lease that expired before any progress",
-                ))?;
-                out.requeued.push(id);
-                continue;
-            }
+            // No combination step reported: nothing was lost, the lease goes back as a
+            // hand-back does (within the bound).
+            let lost_nothing = progress == 0 && leases < 2 * i64::from(max_attempts);
             // Clients read a shard's last error: the worker's id stays in the log.
             tracing::debug!(shard = %id, worker = owner.as_deref().unwrap_or(""), failed,
-                            stalled = stalled.is_some(), "lease expired");
+                            stalled = stalled.is_some(), lost_nothing, "lease expired");
             let why = match stalled {
+                _ if lost_nothing => format!(
+                    "lease expired before any progress was reported (lease {leases}; not a \
+                     failed attempt)"
+                ),
                 Some(p) => format!(
                     "lease expired: its unroll made no progress for {:.0} s (stuck at {progress} \
                      combination steps; failed attempt {failed} of {max_attempts})",
@@ -464,17 +447,19 @@ impl Store {
                 ),
                 None => format!("lease expired (failed attempt {failed} of {max_attempts})"),
             };
-            if failed >= i64::from(max_attempts) {
+            if !lost_nothing && failed >= i64::from(max_attempts) {
                 fail_shards(&mut tx, &[id], &why, now).await?;
                 out.failed.push(id);
             } else {
                 sqlx::query(
                     "UPDATE shards SET status = 'pending', lease_owner = NULL,
-                         lease_deadline_ms = NULL, last_error = ?2, updated_ms = ?3 WHERE id = ?1",
+                         lease_deadline_ms = NULL, handed_back = handed_back + ?4,
+                         last_error = ?2, updated_ms = ?3 WHERE id = ?1",
                 )
                 .bind(id.0)
                 .bind(&why)
                 .bind(now)
+                .bind(i64::from(lost_nothing))
                 .execute(&mut *tx)
                 .await
                 .map_err(Error::db("requeueing an expired lease"))?;
