@@ -92,6 +92,11 @@ impl WindowSource {
                 &window_config(Some(settings)),
                 move || ZarrDataset::open_in(files, shown),
             );
+            if cut.is_err() {
+                // A source remembers a dataset that failed to open for good: a dataset back
+                // in place must be read again by the next scene that names it.
+                *scenes = SceneSource::default();
+            }
             cut.map_err(|e| match e {
                 SourceError::Open(e) => unavailable(format!("which cannot be read: {e}")),
                 SourceError::Scene(e @ WindowError::Cut(_)) => {

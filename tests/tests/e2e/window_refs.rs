@@ -179,3 +179,51 @@ async fn a_dataset_changed_or_removed_after_submit_fails_its_scene_and_says_why(
         h.stop().await;
     }
 }
+
+/// A dataset that cannot be read for a while fails the scenes leased meanwhile, and only them:
+/// once it is readable again, a scene submitted after it is leased with its window (the
+/// coordinator does not remember the failed open).
+#[tokio::test]
+async fn a_dataset_unreadable_for_a_while_fails_only_the_scenes_leased_meanwhile() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (mut h, dataset) = harness(dir.path()).await;
+    let search = h.search.clone();
+    let submit = |req| {
+        let mut search = search.clone();
+        async move {
+            search
+                .submit_batch(req)
+                .await
+                .expect("submit")
+                .into_inner()
+                .batch_id
+        }
+    };
+    submit(by_reference(&dataset, "while unreadable")).await;
+    let meta = dataset.join("scenes").join(".zarray");
+    let good = std::fs::read(&meta).expect("array metadata");
+    std::fs::write(&meta, b"not json").expect("break the metadata");
+    let w = h.register().await;
+    let err = h
+        .work
+        .poll_work(pb::PollWorkRequest {
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
+            free_slots: 1,
+            ..Default::default()
+        })
+        .await
+        .expect_err("the dataset cannot be read");
+    assert!(
+        err.message().contains("cannot be read"),
+        "{}",
+        err.message()
+    );
+    std::fs::write(&meta, good).expect("restore the metadata");
+    let later = submit(by_reference(&dataset, "readable again")).await;
+    let leases = poll(&mut h.work, &w, 1).await;
+    assert_eq!(leases.len(), 1, "the later scene is leased");
+    assert_eq!(leases[0].batch_id, later);
+    assert!(leases[0].scenario.is_some(), "with its window");
+    h.stop().await;
+}
