@@ -67,6 +67,29 @@ async fn harness(dir: &Path) -> (Harness, std::path::PathBuf) {
     (start(&dir.join("r.db"), cfg, None).await, dataset)
 }
 
+async fn submit(h: &Harness, req: pb::SubmitBatchRequest) -> String {
+    h.search
+        .clone()
+        .submit_batch(req)
+        .await
+        .expect("submit")
+        .into_inner()
+        .batch_id
+}
+
+/// A poll for one lease that the coordinator must refuse.
+async fn refused_poll(h: &mut Harness, w: &Worker) -> tonic::Status {
+    h.work
+        .poll_work(pb::PollWorkRequest {
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
+            free_slots: 1,
+            ..Default::default()
+        })
+        .await
+        .expect_err("no lease can be built")
+}
+
 #[tokio::test]
 async fn a_dataset_window_is_stored_as_its_reference_and_leased_as_if_sent_inline() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -75,19 +98,8 @@ async fn a_dataset_window_is_stored_as_its_reference_and_leased_as_if_sent_inlin
     let mut inline = by_ref.clone();
     inline.label = "inline".into();
     inline_dataset_refs(&mut inline, |_, _| {}).expect("cut the window as a client does");
-    let submit = |req| {
-        let mut search = h.search.clone();
-        async move {
-            search
-                .submit_batch(req)
-                .await
-                .expect("submit")
-                .into_inner()
-                .batch_id
-        }
-    };
-    let a = submit(by_ref).await;
-    let b = submit(inline).await;
+    let a = submit(&h, by_ref).await;
+    let b = submit(&h, inline).await;
     let w = h.register().await;
     let leases = poll(&mut h.work, &w, 4).await;
     assert_eq!(leases.len(), 2, "one shard per batch");
@@ -136,25 +148,10 @@ async fn a_dataset_changed_or_removed_after_submit_fails_its_scene_and_says_why(
     ] {
         let dir = tempfile::tempdir().expect("tempdir");
         let (mut h, dataset) = harness(dir.path()).await;
-        let batch = h
-            .search
-            .submit_batch(by_reference(&dataset, case))
-            .await
-            .expect("submit")
-            .into_inner()
-            .batch_id;
+        let batch = submit(&h, by_reference(&dataset, case)).await;
         change(&dataset);
         let w = h.register().await;
-        let err = h
-            .work
-            .poll_work(pb::PollWorkRequest {
-                worker_id: w.id.clone(),
-                worker_secret: w.secret.clone(),
-                free_slots: 1,
-                ..Default::default()
-            })
-            .await
-            .expect_err("no lease can be built");
+        let err = refused_poll(&mut h, &w).await;
         assert_eq!(err.code(), Code::FailedPrecondition, "{case}: {err:?}");
         assert!(
             err.message().contains(expected),
@@ -187,40 +184,19 @@ async fn a_dataset_changed_or_removed_after_submit_fails_its_scene_and_says_why(
 async fn a_dataset_unreadable_for_a_while_fails_only_the_scenes_leased_meanwhile() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (mut h, dataset) = harness(dir.path()).await;
-    let search = h.search.clone();
-    let submit = |req| {
-        let mut search = search.clone();
-        async move {
-            search
-                .submit_batch(req)
-                .await
-                .expect("submit")
-                .into_inner()
-                .batch_id
-        }
-    };
-    submit(by_reference(&dataset, "while unreadable")).await;
+    submit(&h, by_reference(&dataset, "while unreadable")).await;
     let meta = dataset.join("scenes").join(".zarray");
     let good = std::fs::read(&meta).expect("array metadata");
     std::fs::write(&meta, b"not json").expect("break the metadata");
     let w = h.register().await;
-    let err = h
-        .work
-        .poll_work(pb::PollWorkRequest {
-            worker_id: w.id.clone(),
-            worker_secret: w.secret.clone(),
-            free_slots: 1,
-            ..Default::default()
-        })
-        .await
-        .expect_err("the dataset cannot be read");
+    let err = refused_poll(&mut h, &w).await;
     assert!(
         err.message().contains("cannot be read"),
         "{}",
         err.message()
     );
     std::fs::write(&meta, good).expect("restore the metadata");
-    let later = submit(by_reference(&dataset, "readable again")).await;
+    let later = submit(&h, by_reference(&dataset, "readable again")).await;
     let leases = poll(&mut h.work, &w, 1).await;
     assert_eq!(leases.len(), 1, "the later scene is leased");
     assert_eq!(leases[0].batch_id, later);
