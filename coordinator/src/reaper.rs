@@ -39,7 +39,7 @@ pub async fn reap_once(c: &Coordinator) -> Result<crate::store::leases::Reaped> 
         }
         metrics::counter!("drfsearch_leases_expired_total")
             .increment((reaped.requeued.len() + reaped.failed.len()) as u64);
-        c.notify();
+        c.work_arrived();
     }
     let depth = c.store.queue_depth().await?;
     metrics::gauge!("drfsearch_queue_depth_shards").set(depth as f64);

@@ -181,7 +181,7 @@ pub async fn serve_with(
     let search = SearchServiceServer::new(SearchApi::new(coordinator.clone(), shutdown.clone()))
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
-    let work = WorkServiceServer::new(WorkApi::new(coordinator.clone()))
+    let work = WorkServiceServer::new(WorkApi::new(coordinator.clone(), shutdown.clone()))
         .max_decoding_message_size(max)
         .max_encoding_message_size(max);
     let search =

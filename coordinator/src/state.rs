@@ -1,8 +1,15 @@
 //! The coordinator's shared state: the store, the configuration, the clock, a change signal for
-//! WatchBatch streams and a cache of lease payloads. It holds nothing that is not derived from
-//! the database, so a restarted coordinator rebuilds it by opening the same file.
+//! WatchBatch streams, a "work arrived" signal for the polls waiting for work and a cache of
+//! lease payloads. It holds nothing that is not derived from the database, so a restarted
+//! coordinator rebuilds it by opening the same file.
+//!
+//! A PollWork that finds nothing to lease may wait for work ([`Coordinator::wait_permit`]): an
+//! idle worker then hears of a batch the moment it is submitted instead of after its next idle
+//! interval. The work signal is its own, apart from the change signal that every lease and
+//! result bumps, so a waiting poll wakes only when a lease may be granted now, and the polls
+//! that wait are bounded: one per worker, [`MAX_WAITING_POLLS`] in all.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use std::sync::{Arc, Mutex, Weak};
 
@@ -20,6 +27,11 @@ use crate::service::watch::BatchFeeds;
 use crate::store::Store;
 use crate::store::policies::PolicyRow;
 use crate::windows::WindowSource;
+
+/// Most PollWork calls waiting for work at once, over all workers: each holds a task and a
+/// signal receiver, and every arrival of work wakes them all to try the queue. Polls beyond it
+/// are answered at once, as polls that ask for no wait are.
+pub const MAX_WAITING_POLLS: usize = 4096;
 
 /// Most bytes of decoded lease payloads kept in memory (their windows' encoded size, about
 /// their size in memory): one per scene being worked on, each a few hundred kB for a 40-step
@@ -82,6 +94,26 @@ impl PayloadCache {
     }
 }
 
+/// The workers whose poll waits for work now (at most one each).
+#[derive(Debug, Default)]
+struct WaitingPolls(Mutex<HashSet<WorkerId>>);
+
+/// A poll's leave to wait for work ([`Coordinator::wait_permit`]), given back when dropped.
+#[derive(Debug)]
+pub(crate) struct WaitPermit<'a> {
+    polls: &'a WaitingPolls,
+    worker: WorkerId,
+}
+
+impl Drop for WaitPermit<'_> {
+    fn drop(&mut self) {
+        if let Ok(mut w) = self.polls.0.lock() {
+            w.remove(&self.worker);
+            metrics::gauge!("drfsearch_waiting_polls").set(w.len() as f64);
+        }
+    }
+}
+
 /// Everything the services share.
 #[derive(Debug)]
 pub struct Coordinator {
@@ -94,6 +126,11 @@ pub struct Coordinator {
     pub clock: SharedClock,
     /// Bumped after every write that changes a batch's progress.
     changes: watch::Sender<u64>,
+    /// Bumped after every write that may make a lease grantable (a submit, a requeue, a
+    /// hand-back): wakes the polls waiting for work.
+    work: watch::Sender<u64>,
+    /// The polls waiting for work now, by worker.
+    waiting: WaitingPolls,
     /// WatchBatch's feeds, one per watched batch.
     pub(crate) feeds: BatchFeeds,
     payloads: PayloadCache,
@@ -141,6 +178,8 @@ impl Coordinator {
             dataset_roots,
             clock,
             changes: watch::channel(0).0,
+            work: watch::channel(0).0,
+            waiting: WaitingPolls::default(),
             feeds: BatchFeeds::default(),
             payloads: PayloadCache::new(PAYLOAD_CACHE_BYTES),
             worker_keys: WorkerKeys::default(),
@@ -217,6 +256,39 @@ impl Coordinator {
 
     pub fn subscribe(&self) -> watch::Receiver<u64> {
         self.changes.subscribe()
+    }
+
+    /// Wakes the polls waiting for work, and every WatchBatch feed: a write made a lease
+    /// grantable (a batch submitted, a lease requeued, handed back or failed for a retry).
+    pub fn work_arrived(&self) {
+        self.work.send_modify(|v| *v = v.wrapping_add(1));
+        self.notify();
+    }
+
+    /// A receiver of [`Coordinator::work_arrived`], subscribed now: taken before a poll tries
+    /// the queue, it also sees work that arrives between that try and the wait.
+    pub(crate) fn work_arrivals(&self) -> watch::Receiver<u64> {
+        self.work.subscribe()
+    }
+
+    /// Leave for `worker`'s poll to wait for work, while it is held; `None` when the worker
+    /// has a poll waiting already or [`MAX_WAITING_POLLS`] wait.
+    pub(crate) fn wait_permit(&self, worker: &WorkerId) -> Option<WaitPermit<'_>> {
+        let mut w = self.waiting.0.lock().ok()?;
+        if w.len() >= MAX_WAITING_POLLS || w.contains(worker) {
+            return None;
+        }
+        w.insert(worker.clone());
+        metrics::gauge!("drfsearch_waiting_polls").set(w.len() as f64);
+        Some(WaitPermit {
+            polls: &self.waiting,
+            worker: worker.clone(),
+        })
+    }
+
+    /// PollWork calls waiting for work now.
+    pub fn waiting_polls(&self) -> usize {
+        self.waiting.0.lock().map_or(0, |w| w.len())
     }
 
     pub(crate) fn cached_payload(&self, scene: SceneId) -> Option<Arc<LeaseTemplate>> {

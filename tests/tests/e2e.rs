@@ -34,6 +34,7 @@ mod e2e {
     mod lease_ownership;
     mod leases;
     mod lifecycle;
+    mod long_poll;
     mod metrics;
     mod policy;
     mod publish;

@@ -74,7 +74,7 @@ impl SearchApi {
                   combinations = inserted.total_combinations, "batch accepted");
             metrics::counter!("drfsearch_batches_submitted_total").increment(1);
         }
-        self.c.notify();
+        self.c.work_arrived();
         Ok(submitted(inserted))
     }
 }

@@ -4,7 +4,7 @@
 
 use std::collections::HashSet;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use drfsearch_proto::convert::Violations;
 use drfsearch_proto::convert::columns::{self, Expected, SeriesKept, to_columns};
@@ -14,6 +14,7 @@ use drfsearch_proto::{MAX_CACHED_SCENES, PROTOCOL_VERSION};
 use drfsearch_sim::search::{CombinationResult, CostTerms, CostWeights};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::{Instrument, debug, info, instrument, warn};
 
@@ -24,7 +25,7 @@ use crate::identity::new_secret;
 use crate::ids::{BatchId, PolicyVersion, RoundId, SceneId, ShardId, WorkerId};
 use crate::state::Coordinator;
 use crate::store::encoding::StoredShard;
-use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock};
+use crate::store::leases::{ActiveShard, FailureOutcome, Lease, LeaseClock};
 use crate::store::policies::{RoundHolder, RoundPublish};
 use crate::store::results::ShardWork;
 use crate::store::rounds::Arm;
@@ -38,11 +39,34 @@ const MAX_ACTIVE_SHARDS: usize = 1024;
 #[derive(Debug, Clone)]
 pub struct WorkApi {
     pub(crate) c: Arc<Coordinator>,
+    /// The server's shutdown: ends the polls waiting for work at once.
+    pub(crate) shutdown: CancellationToken,
 }
 
 impl WorkApi {
-    pub fn new(c: Arc<Coordinator>) -> Self {
-        Self { c }
+    pub fn new(c: Arc<Coordinator>, shutdown: CancellationToken) -> Self {
+        Self { c, shutdown }
+    }
+}
+
+/// How a poll's wait for work ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Waited {
+    /// Work arrived and the poll got a lease (or lost one).
+    Served,
+    /// The wait was over with nothing to lease.
+    Out,
+    /// The server began shutting down.
+    Stopped,
+}
+
+impl Waited {
+    fn as_str(self) -> &'static str {
+        match self {
+            Waited::Served => "served",
+            Waited::Out => "out",
+            Waited::Stopped => "stopped",
+        }
     }
 }
 
@@ -112,7 +136,11 @@ pub(crate) fn cached_scenes(refs: &[pb::SceneRef]) -> Result<HashSet<(BatchId, S
 }
 
 impl WorkApi {
-    /// PollWork without the transport.
+    /// PollWork without the transport. A poll that asks for a wait (`wait_ms`), has free
+    /// slots and finds nothing to lease and nothing revoked waits for work: it tries the queue
+    /// again each time work arrives ([`Coordinator::work_arrived`]) and answers with the first
+    /// lease granted, or when its wait (capped at the idle poll interval) is over, or at once
+    /// on shutdown. Leases are extended by every try, the first included.
     pub async fn poll(&self, r: pb::PollWorkRequest) -> Result<pb::PollWorkResponse> {
         let started = Instant::now();
         let worker = self
@@ -121,13 +149,40 @@ impl WorkApi {
             .await?;
         let active = active_shards(&r)?;
         let cached = cached_scenes(&r.cached_scenes)?;
-        let clock = LeaseClock {
-            now: self.c.now(),
-            lease_ms: self.c.config.lease_ms(),
-            stall_ms: self.c.config.stall_ms(),
-        };
         let n = r.free_slots.min(self.c.config.max_leases_per_poll);
-        let (revoked, granted) = self.c.store.poll(&worker, &active, n, clock).await?;
+        // Subscribed before the first try: work arriving between it and the wait wakes it.
+        let mut arrivals = self.c.work_arrivals();
+        let (mut revoked, mut granted) = self.try_poll(&worker, &active, n).await?;
+        let mut waited = None;
+        if granted.is_empty() && revoked.is_empty() && n > 0 && r.wait_ms > 0 {
+            let wait =
+                Duration::from_millis(r.wait_ms.into()).min(self.c.config.idle_poll_interval);
+            if let Some(_permit) = self.c.wait_permit(&worker) {
+                let from = Instant::now();
+                let until = tokio::time::Instant::from_std(from) + wait;
+                let end = loop {
+                    tokio::select! {
+                        _ = self.shutdown.cancelled() => break Waited::Stopped,
+                        _ = tokio::time::sleep_until(until) => break Waited::Out,
+                        changed = arrivals.changed() => {
+                            if changed.is_err() {
+                                break Waited::Stopped;
+                            }
+                            (revoked, granted) = self.try_poll(&worker, &active, n).await?;
+                            if !granted.is_empty() || !revoked.is_empty() {
+                                break Waited::Served;
+                            }
+                        }
+                    }
+                };
+                metrics::counter!("drfsearch_poll_waits_total", "end" => end.as_str()).increment(1);
+                waited = Some((end, from.elapsed()));
+            }
+        }
+        if !revoked.is_empty() {
+            // A revoked lease may be back in the queue.
+            self.c.work_arrived();
+        }
         let mut leases = Vec::with_capacity(granted.len());
         let mut budget = ResponseBudget::new(self.c.config.max_message_bytes, r.windows_once);
         let mut unsent = Vec::new();
@@ -150,22 +205,44 @@ impl WorkApi {
         if !unsent.is_empty() {
             debug!(worker = %worker, unsent = unsent.len(), "the response is full: leases handed back");
             self.c.store.hand_back_unsent(&worker, &unsent).await?;
+            self.c.work_arrived();
         }
         if !granted.is_empty() {
             metrics::counter!("drfsearch_leases_granted_total").increment(leases.len() as u64);
             self.c.notify();
         }
-        metrics::histogram!("drfsearch_poll_seconds").record(started.elapsed().as_secs_f64());
-        let idle = leases.is_empty();
+        // The poll's own cost: the time it waited for work is not the coordinator's.
+        let waited_for = waited.map_or(Duration::ZERO, |(_, d)| d);
+        metrics::histogram!("drfsearch_poll_seconds")
+            .record(started.elapsed().saturating_sub(waited_for).as_secs_f64());
+        // A poll that waited its wait out comes back at once; one that could not wait, or
+        // was cut short by shutdown, after the idle interval.
+        let poll_after_ms = match waited {
+            _ if !leases.is_empty() => 0,
+            Some((Waited::Out | Waited::Served, _)) => 0,
+            _ => self.c.config.idle_poll_interval.as_millis() as u64,
+        };
         Ok(pb::PollWorkResponse {
             leases,
             revoked_shard_ids: revoked.iter().map(|s| s.to_string()).collect(),
-            poll_after_ms: if idle {
-                self.c.config.idle_poll_interval.as_millis() as u64
-            } else {
-                0
-            },
+            poll_after_ms,
         })
+    }
+
+    /// One try of a poll against the store: extends the leases `active` lists, revokes
+    /// those the worker lost and grants up to `n` new ones.
+    async fn try_poll(
+        &self,
+        worker: &WorkerId,
+        active: &[ActiveShard],
+        n: u32,
+    ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
+        let clock = LeaseClock {
+            now: self.c.now(),
+            lease_ms: self.c.config.lease_ms(),
+            stall_ms: self.c.config.stall_ms(),
+        };
+        self.c.store.poll(worker, active, n, clock).await
     }
 
     /// CompleteShard without the transport.
@@ -214,7 +291,7 @@ impl WorkApi {
                     info!(reason = %reason, outcome = ?outcome, "shard handed back");
                     metrics::counter!("drfsearch_shards_handed_back_total").increment(1);
                 }
-                self.c.notify();
+                self.c.work_arrived();
                 Ok(pb::CompleteShardResponse {
                     duplicate: false,
                     discarded: matches!(outcome, FailureOutcome::Ignored | FailureOutcome::Stale),
@@ -245,7 +322,7 @@ impl WorkApi {
                 if outcome == FailureOutcome::Failed {
                     metrics::counter!("drfsearch_shards_failed_total").increment(1);
                 }
-                self.c.notify();
+                self.c.work_arrived();
                 Ok(pb::CompleteShardResponse {
                     duplicate: false,
                     discarded: matches!(outcome, FailureOutcome::Ignored | FailureOutcome::Stale),

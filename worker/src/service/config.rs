@@ -32,6 +32,12 @@ pub struct WorkerConfig {
     pub poll_interval: Duration,
     /// Longest wait between polls while idle, whatever the coordinator suggests.
     pub max_poll_wait: Duration,
+    /// How long a poll with free slots and nothing queued may wait on the coordinator for
+    /// work (a long poll, never longer than the heartbeat interval; the coordinator caps it
+    /// at its idle poll interval): an idle worker hears of a batch as soon as it is submitted.
+    /// Zero: polls are answered at once and an idle worker sleeps the coordinator's suggested
+    /// wait between them.
+    pub poll_wait: Duration,
     /// Where fetched policy weights are cached, one folder per version and hash.
     pub policy_cache_dir: PathBuf,
     /// CPU threads of a neural policy's forward pass (1 = single-threaded, 0 = all cores).
@@ -61,6 +67,7 @@ impl Default for WorkerConfig {
             prefetch: 1,
             poll_interval: Duration::from_secs(2),
             max_poll_wait: Duration::from_secs(2),
+            poll_wait: Duration::from_secs(2),
             policy_cache_dir: std::env::temp_dir().join("drfsearch-policy-cache"),
             threads: 1,
             batch: 64,
@@ -105,6 +112,15 @@ impl WorkerConfig {
         }
         if self.max_poll_wait < Duration::from_millis(1) {
             return bad("max_poll_wait", "must be at least 1 ms".into());
+        }
+        if self.poll_wait >= self.rpc_timeout / 2 {
+            return bad(
+                "poll_wait",
+                format!(
+                    "{:?} must be under half the RPC timeout ({:?}): a poll that waits is still                      one RPC",
+                    self.poll_wait, self.rpc_timeout
+                ),
+            );
         }
         if self.batch == 0 {
             return bad("batch", "must be at least 1".into());

@@ -32,6 +32,10 @@ pub struct WorkerOptions {
     /// Longest wait between polls while idle (milliseconds).
     #[arg(long, default_value_t = 2000, env = "DRFSEARCH_MAX_POLL_WAIT_MS")]
     pub max_poll_wait_ms: u64,
+    /// How long an idle worker's poll may wait on the coordinator for work (milliseconds;
+    /// the coordinator caps it at its idle poll interval). 0: no waiting polls.
+    #[arg(long, default_value_t = 2000, env = "DRFSEARCH_POLL_WAIT_MS")]
+    pub poll_wait_ms: u64,
     /// Policy cache folder (default: a folder in the system temp dir).
     #[arg(long, env = "DRFSEARCH_POLICY_CACHE")]
     pub policy_cache: Option<PathBuf>,
@@ -60,6 +64,7 @@ impl WorkerOptions {
             ("--prefetch", self.prefetch.to_string()),
             ("--poll-interval-ms", self.poll_interval_ms.to_string()),
             ("--max-poll-wait-ms", self.max_poll_wait_ms.to_string()),
+            ("--poll-wait-ms", self.poll_wait_ms.to_string()),
             ("--threads", self.threads.to_string()),
             ("--batch", self.batch.to_string()),
             ("--scenario-cache", self.scenario_cache.to_string()),
@@ -88,6 +93,7 @@ impl WorkerOptions {
             prefetch: self.prefetch,
             poll_interval: Duration::from_millis(self.poll_interval_ms),
             max_poll_wait: Duration::from_millis(self.max_poll_wait_ms),
+            poll_wait: Duration::from_millis(self.poll_wait_ms),
             policy_cache_dir: self.policy_cache.clone().unwrap_or(d.policy_cache_dir),
             threads: self.threads,
             batch: self.batch,

@@ -9,7 +9,10 @@
 //! a coordinator that stores results slower than they are computed backs the worker up
 //! instead of leaving it holding ever more leases that its death would all cost an attempt. Polls
 //! also list the scenes whose scenario window the worker holds ([`ScenarioCache`]), so a
-//! scene's window travels and is decoded once per worker, not once per shard.
+//! scene's window travels and is decoded once per worker, not once per shard. A poll with
+//! free slots and nothing queued asks the coordinator to hold it until work arrives
+//! (`wait_ms`, [`WorkerConfig::poll_wait`]): an idle worker starts a batch's first lease as soon
+//! as the batch is submitted, not an idle interval later.
 //!
 //! Work is keyed by lease, (shard, attempt): a shard revoked and granted again in one poll (the
 //! reaper requeued it during a coordinator outage longer than the lease, and this worker is
@@ -179,6 +182,22 @@ impl Loop {
         not_started.min(unreported) as u32
     }
 
+    /// How long the next poll may wait on the coordinator for work: only with free slots and
+    /// nothing queued (a queued lease must start as soon as an unroll ends, and the loop hears
+    /// of that only between polls), never past the heartbeat interval (the poll that waits is
+    /// the one that extends the leases held), and not while draining (no slots are free).
+    fn poll_wait_ms(&self) -> u32 {
+        if self.free == 0 || !self.queued.is_empty() {
+            return 0;
+        }
+        let wait = self
+            .ctx
+            .config
+            .poll_wait
+            .min(self.ctx.session.agreed().heartbeat);
+        u32::try_from(wait.as_millis()).unwrap_or(u32::MAX)
+    }
+
     /// Drops the lease held on `id`: its task stops without reporting, a queued one is
     /// forgotten.
     fn revoke(&mut self, id: &ShardId) {
@@ -337,6 +356,7 @@ impl Role for Loop {
             worker_id: id.into(),
             worker_secret: secret.into(),
             free_slots: self.free,
+            wait_ms: self.poll_wait_ms(),
             active_shard_ids: self.active.keys().map(String::from).collect(),
             cached_scenes: self.scenarios.advertise(),
             windows_once: self.scenarios.keeps_windows(),
