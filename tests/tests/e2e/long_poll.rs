@@ -203,7 +203,11 @@ async fn an_idle_worker_starts_a_batch_submitted_while_it_waits() {
     )
     .await;
     let (stop, worker) = start_worker_with(coord.addr, "w0", 1, dir.path(), |c| {
+        // Nothing but the coordinator's answer makes it poll sooner than the idle interval.
         c.max_poll_wait = IDLE;
+        c.poll_interval = IDLE;
+        // A drain waits for the poll in flight: a short wait keeps the stop quick.
+        c.poll_wait = Duration::from_millis(500);
     });
     let mut client = coord.client().await;
     // Registered, and idle a while: its first poll found nothing.
