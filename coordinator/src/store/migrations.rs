@@ -41,7 +41,7 @@ pub const PROTOBUF_COLUMNS: i64 = 20261218100000;
 pub const SHARD_RESULTS: i64 = 20261224400000;
 
 /// (version, description, SQL) of every migration, oldest first.
-const MIGRATIONS: [(i64, &str, &str); 15] = [
+const MIGRATIONS: [(i64, &str, &str); 16] = [
     (
         20261201000000,
         "initial",
@@ -116,6 +116,11 @@ const MIGRATIONS: [(i64, &str, &str); 15] = [
         20261224900000,
         "window_refs",
         include_str!("../../../migrations/20261224900000_window_refs.sql"),
+    ),
+    (
+        20261225000000,
+        "scenes_open",
+        include_str!("../../../migrations/20261225000000_scenes_open.sql"),
     ),
 ];
 

@@ -36,7 +36,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tonic::transport::Channel;
 
-use super::{BoxError, COORDINATOR_THREADS, pct, scene, shard_columns, template, thread_cpu_s};
+use super::{BoxError, Cpu, pct, scene, shard_columns, template};
 
 /// The default lease duration and stall timeout of the check: short, so that a dead worker's
 /// lease comes back within the run (the coordinator's default, 60 s, would outlast it).
@@ -335,7 +335,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         let tpl = Arc::new(template(steps));
         let finished = Arc::new(AtomicBool::new(false));
         let start = Instant::now();
-        let cpu0 = thread_cpu_s(COORDINATOR_THREADS);
+        let cpu0 = Cpu::now();
         let slots: Vec<_> = (0..fleet.workers)
             .map(|i| tokio::spawn(slot(addr, i, fleet, tpl.clone(), finished.clone())))
             .collect();
@@ -343,7 +343,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         let watched =
             tokio::time::timeout(DEADLINE, super::watcher(addr, batch.batch_id.clone())).await;
         let wall = start.elapsed().as_secs_f64();
-        let cpu = thread_cpu_s(COORDINATOR_THREADS) - cpu0;
+        let cpu = Cpu::now().since(cpu0);
         finished.store(true, Ordering::Release);
         watched.map_err(|_| format!("the batch did not finish within {DEADLINE:?}"))??;
         let mut polls = Polls::default();
@@ -380,7 +380,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         v.sort();
     }
     let rate = fleet.profile.per_core_rate();
-    let per_result = cpu / stored.max(1) as f64;
+    let per_result = cpu.all / stored.max(1) as f64;
     println!(
         "fleet: {} workers (one connection each, {:.0} % slow x{SLOW_FACTOR}, {:.1} % of leases \
          die halfway), profile {:?} ({rate:.0} results/s per worker core), speedup {} (each \
@@ -409,10 +409,11 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         polls.discarded
     );
     println!(
-        "coordinator CPU: {cpu:.2} s = {:.0} % of one core; per result {:.2} us: one coordinator \
-         core feeds {:.0} results/s = {:.0} worker cores at {rate:.0} results/s each",
-        100.0 * cpu / wall,
-        per_result * 1e6,
+        "coordinator CPU: {:.2} s = {:.0} % of one core; {}: one coordinator core feeds {:.0} \
+         results/s = {:.0} worker cores at {rate:.0} results/s each",
+        cpu.all,
+        100.0 * cpu.all / wall,
+        cpu.per_result(stored),
         1.0 / per_result,
         1.0 / per_result / rate
     );

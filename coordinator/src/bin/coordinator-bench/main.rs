@@ -353,6 +353,43 @@ fn pct(v: &[Duration], p: f64) -> f64 {
 /// Thread names of the coordinator's side: its runtime (named below) and sqlx's SQLite
 /// workers.
 const COORDINATOR_THREADS: &[&str] = &["coordinator", "sqlx-sqlite"];
+/// The SQLite side alone: statements run on each connection's own thread, so this is the
+/// writer's time (and the checkpointer's and readers'), the part that more cores would not
+/// spread (one writer at a time).
+const SQLITE_THREADS: &[&str] = &["sqlx-sqlite"];
+
+/// Coordinator CPU seconds, all of it and its SQLite threads' part.
+#[derive(Debug, Clone, Copy, Default)]
+struct Cpu {
+    all: f64,
+    sqlite: f64,
+}
+
+impl Cpu {
+    fn now() -> Cpu {
+        Cpu {
+            all: thread_cpu_s(COORDINATOR_THREADS),
+            sqlite: thread_cpu_s(SQLITE_THREADS),
+        }
+    }
+
+    fn since(self, start: Cpu) -> Cpu {
+        Cpu {
+            all: self.all - start.all,
+            sqlite: self.sqlite - start.sqlite,
+        }
+    }
+
+    /// "N us per result, of which M us on SQLite's threads".
+    fn per_result(self, results: i64) -> String {
+        let n = results.max(1) as f64;
+        format!(
+            "{:.2} us per result, of which {:.2} us on SQLite's threads",
+            self.all * 1e6 / n,
+            self.sqlite * 1e6 / n
+        )
+    }
+}
 
 /// A coordinator serving on loopback from a temp-file database, on its own runtime (as its own
 /// process would: the fake workers' work must not queue on the threads that answer polls; both
@@ -476,7 +513,7 @@ fn main() -> Result<(), BoxError> {
             .map(|_| tokio::spawn(submitter(addr, steps)))
             .collect();
         let start = Instant::now();
-        let cpu0 = thread_cpu_s(COORDINATOR_THREADS);
+        let cpu0 = Cpu::now();
         let tasks: Vec<_> = (0..workers)
             .map(|i| tokio::spawn(fake_worker(addr, i, tpl.clone(), submitting.clone())))
             .collect();
@@ -494,7 +531,7 @@ fn main() -> Result<(), BoxError> {
             all.empty.extend(s.empty);
         }
         let wall = start.elapsed().as_secs_f64();
-        let cpu = thread_cpu_s(COORDINATOR_THREADS) - cpu0;
+        let cpu = Cpu::now().since(cpu0);
         let mut events = 0;
         for t in watching {
             events += t.await??;
@@ -537,15 +574,15 @@ fn main() -> Result<(), BoxError> {
         );
     }
     println!(
-        "coordinator CPU (its runtime and SQLite threads): {cpu:.2} s over {wall:.2} s = {:.0} % \
+        "coordinator CPU (its runtime and SQLite threads): {:.2} s over {wall:.2} s = {:.0} % \
          of one core",
-        100.0 * cpu / wall
+        cpu.all,
+        100.0 * cpu.all / wall
     );
     println!(
-        "results persisted: {stored} in {wall:.2} s = {:.0} results/s; coordinator CPU per \
-         result {:.2} us",
+        "results persisted: {stored} in {wall:.2} s = {:.0} results/s; coordinator CPU {}",
         stored as f64 / wall,
-        cpu * 1e6 / stored.max(1) as f64
+        cpu.per_result(stored)
     );
     println!(
         "first poll of each worker (connection set-up): max {:.2} ms",

@@ -64,6 +64,18 @@ impl Store {
     }
 }
 
+/// Whether a batch has scenes still open: read from the `scenes_open` index alone, so the
+/// question costs the same whatever the batch's size (it is asked at every scene's end).
+const OPEN_SCENES: &str = "SELECT EXISTS (SELECT 1 FROM scenes
+                 WHERE batch_id = ?1 AND status IN ('pending', 'running'))";
+
+/// How a batch whose scenes have all ended went: its failed scenes and the first one's error
+/// (read once per batch, when it finishes).
+const ENDED_SCENES: &str = "SELECT SUM(status = 'failed') AS failed,
+                (SELECT error FROM scenes WHERE batch_id = ?1 AND status = 'failed'
+                 ORDER BY position LIMIT 1) AS error
+         FROM scenes WHERE batch_id = ?1";
+
 /// Finishes a batch whose scenes have all ended: `succeeded`, or `failed` with the first failed
 /// scene's error. Called inside the write transaction that ended a scene.
 pub(crate) async fn finish_batch_if_done(
@@ -71,23 +83,20 @@ pub(crate) async fn finish_batch_if_done(
     batch: &str,
     now: i64,
 ) -> Result<bool> {
-    let row = sqlx::query(
-        "SELECT SUM(status IN ('pending', 'running')) AS open,
-                SUM(status = 'failed') AS failed,
-                (SELECT error FROM scenes WHERE batch_id = ?1 AND status = 'failed'
-                 ORDER BY position LIMIT 1) AS error
-         FROM scenes WHERE batch_id = ?1",
-    )
-    .bind(batch)
-    .fetch_one(&mut *c)
-    .await
-    .map_err(Error::db("checking batch completion"))?;
-    let row = Columns::of("scenes", &row);
-    // SUM over no rows is NULL: a batch without scenes has none open.
-    let open: i64 = row.get::<Option<i64>>("open")?.unwrap_or(0);
-    if open > 0 {
+    let open: bool = sqlx::query_scalar(OPEN_SCENES)
+        .bind(batch)
+        .fetch_one(&mut *c)
+        .await
+        .map_err(Error::db("checking batch completion"))?;
+    if open {
         return Ok(false);
     }
+    let row = sqlx::query(ENDED_SCENES)
+        .bind(batch)
+        .fetch_one(&mut *c)
+        .await
+        .map_err(Error::db("checking batch completion"))?;
+    let row = Columns::of("scenes", &row);
     let failed: i64 = row.get::<Option<i64>>("failed")?.unwrap_or(0);
     let error: Option<String> = row.get("error")?;
     let status = if failed > 0 {
@@ -107,4 +116,39 @@ pub(crate) async fn finish_batch_if_done(
     .await
     .map_err(Error::db("finishing a batch"))?;
     Ok(true)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::OPEN_SCENES;
+    use crate::store::Store;
+
+    /// Every scene's end asks whether its batch has scenes left; that question must cost the
+    /// same in a batch of 10 000 scenes as in one of ten (it runs in the writer's transaction,
+    /// once per scene: reading every scene of the batch made a batch's completions quadratic,
+    /// 74 ms a scene at 100 000 scenes). SQLite's plan says what the statement reads: only the
+    /// index of open scenes, never the batch's scenes one by one.
+    #[tokio::test]
+    async fn asking_whether_a_batch_is_done_reads_only_its_open_scenes() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("f.db")).await.expect("open");
+        let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "EXPLAIN QUERY PLAN {OPEN_SCENES}"
+        )))
+        .bind("b")
+        .fetch_all(store.pool())
+        .await
+        .expect("plan");
+        let steps: Vec<&str> = plan.iter().map(|p| p.3.as_str()).collect();
+        assert!(
+            steps.iter().any(|s| s.contains("scenes_open")),
+            "the open-scene check does not use the index of open scenes: {steps:?}"
+        );
+        assert!(
+            !steps
+                .iter()
+                .any(|s| s.contains("sqlite_autoindex_scenes") || s.starts_with("SCAN scenes")),
+            "the open-scene check reads the batch's scenes one by one: {steps:?}"
+        );
+    }
 }
