@@ -22,21 +22,31 @@ use sqlx::SqliteConnection;
 use tokio::sync::oneshot;
 
 use super::batches::lifecycle::finish_batch_if_done;
-use super::encoding::StoredShard;
+use super::encoding::{Best, StoredShard};
 use super::gate::Priority;
 use super::status::{SceneStatus, ShardStatus};
 use super::{Columns, Store, corrupt};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 
-/// A shard's scene and combination range `[start, end)`, and how many of its scene's most
-/// critical combinations keep their per-frame series (`None`: all).
+/// A shard's scene and combination range `[start, end)`, the scene's combinations, and how
+/// many of its scene's most critical combinations keep their per-frame series (`None`: all).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ShardSpan {
     pub scene: SceneId,
     pub start: u64,
     pub end: u64,
+    pub scene_combinations: u64,
     pub keep_series: Option<u32>,
+}
+
+impl ShardSpan {
+    /// Whether the shard is its scene's only one (a scene leased whole, the default sizing):
+    /// its most critical combination is then the scene's, and it has no other shard's series
+    /// to drop.
+    pub fn whole_scene(&self) -> bool {
+        self.start == 0 && self.end == self.scene_combinations
+    }
 }
 
 /// The work a shard's unroll did, as its worker reported it (stored on the shard; the batch's
@@ -346,7 +356,8 @@ impl Store {
         .await
         .map_err(Error::db("counting a scene's results"))?;
         if left.is_some_and(|l| l <= 0) {
-            let critical = complete_scene(&mut *tx, scene, span.keep_series, now).await?;
+            let only = span.whole_scene().then_some(&stored.best);
+            let critical = complete_scene(&mut *tx, scene, only, span.keep_series, now).await?;
             out.scene_completed = critical.map(|c| (SceneId(scene), c));
             if finish_batch_if_done(&mut *tx, &batch, now).await? {
                 out.batch_finished = Some(BatchId(batch));
@@ -359,7 +370,9 @@ impl Store {
     /// neither ever changes).
     pub async fn shard_span(&self, shard: ShardId) -> Result<ShardSpan> {
         let row = sqlx::query(
-            "SELECT h.scene_id, h.combination_start, h.combination_end, b.keep_series
+            "SELECT h.scene_id, h.combination_start, h.combination_end, b.keep_series,
+                    (SELECT total_combinations FROM scenes WHERE id = h.scene_id)
+                        AS total_combinations
              FROM shards h JOIN batches b ON b.id = h.batch_id WHERE h.id = ?",
         )
         .bind(shard.0)
@@ -375,6 +388,7 @@ impl Store {
             scene: SceneId(row.get("scene_id")?),
             start: row.int("combination_start")?,
             end: row.int("combination_end")?,
+            scene_combinations: row.from("scenes").int("total_combinations")?,
             keep_series: row.from("batches").opt_int("keep_series")?,
         })
     }
@@ -468,35 +482,34 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
 /// job (unless its batch queues none, or it is a log replay: without DRF agents there is no
 /// critical scenario to augment), drops the per-frame series past the `keep_series` most
 /// critical combinations and marks it complete. Returns the critical combination.
+///
+/// `only`: the most critical combination of the scene's only shard, when it has one (the pick
+/// is then that, and no series is left to drop: nothing is read back). Otherwise the pick is
+/// the minimum of the stored shards' own.
 async fn complete_scene(
     c: &mut SqliteConnection,
     scene: i64,
+    only: Option<&Best>,
     keep_series: Option<u32>,
     now: i64,
 ) -> Result<Option<u64>> {
-    let pick = sqlx::query(
-        "SELECT best_combination, best_cost, best_distance, best_accidents
-         FROM shard_results WHERE scene_id = ? ORDER BY best_cost ASC, best_combination ASC
-         LIMIT 1",
-    )
-    .bind(scene)
-    .fetch_optional(&mut *c)
-    .await
-    .map_err(Error::db("picking the critical combination"))?;
-    let Some(pick) = pick else {
-        return Ok(None);
+    let pick = match only {
+        Some(b) => *b,
+        None => match scene_pick(c, scene).await? {
+            Some(b) => b,
+            None => return Ok(None),
+        },
     };
-    let pick = Columns::of("shard_results", &pick);
-    let combination: i64 = pick.get("best_combination")?;
+    let combination = pick.combination as i64;
     sqlx::query(
         "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost, distance, accidents,
              created_ms) VALUES (?, ?, ?, ?, ?, ?)",
     )
     .bind(scene)
     .bind(combination)
-    .bind(pick.get::<f64>("best_cost")?)
-    .bind(pick.get::<f64>("best_distance")?)
-    .bind(pick.get::<i64>("best_accidents")?)
+    .bind(pick.cost)
+    .bind(pick.distance)
+    .bind(i64::from(pick.accidents))
     .bind(now)
     .execute(&mut *c)
     .await
@@ -515,7 +528,7 @@ async fn complete_scene(
     .execute(&mut *c)
     .await
     .map_err(Error::db("enqueueing an augmentation job"))?;
-    if let Some(k) = keep_series {
+    if let (Some(k), None) = (keep_series, only) {
         drop_series_past(c, scene, k).await?;
     }
     sqlx::query(
@@ -529,6 +542,30 @@ async fn complete_scene(
     .await
     .map_err(Error::db("completing a scene"))?;
     Ok(Some(combination as u64))
+}
+
+/// A complete scene's critical pick from its stored shards: the lowest (cost, combination) of
+/// their own most critical (`None`: no shard stored).
+async fn scene_pick(c: &mut SqliteConnection, scene: i64) -> Result<Option<Best>> {
+    let pick = sqlx::query(
+        "SELECT best_combination, best_cost, best_distance, best_accidents
+         FROM shard_results WHERE scene_id = ? ORDER BY best_cost ASC, best_combination ASC
+         LIMIT 1",
+    )
+    .bind(scene)
+    .fetch_optional(&mut *c)
+    .await
+    .map_err(Error::db("picking the critical combination"))?;
+    let Some(pick) = pick else {
+        return Ok(None);
+    };
+    let pick = Columns::of("shard_results", &pick);
+    Ok(Some(Best {
+        combination: pick.int("best_combination")?,
+        cost: pick.get("best_cost")?,
+        distance: pick.get("best_distance")?,
+        accidents: pick.int("best_accidents")?,
+    }))
 }
 
 /// Drops the per-frame series of a complete scene's combinations past its `k` most critical:

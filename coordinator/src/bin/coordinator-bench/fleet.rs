@@ -43,6 +43,8 @@ use super::{BoxError, Cpu, pct, scene, shard_columns, template};
 const LEASE_MS: f64 = 6_000.0;
 /// How long a dead worker's replacement takes to register.
 const RESTART: Duration = Duration::from_millis(500);
+/// The most scenes in one submitted batch (more scenes make several batches).
+const SCENES_PER_BATCH: usize = 512;
 /// Slow workers take this many times as long per lease.
 const SLOW_FACTOR: f64 = 3.0;
 /// The run gives up after this long (a bound on a bench that would otherwise wait forever).
@@ -137,6 +139,10 @@ impl Fleet {
 /// Poll latencies by what the poll did, and the fleet's events.
 #[derive(Default)]
 struct Polls {
+    /// Each incarnation's first poll that granted a lease: a fleet started at once is a herd of
+    /// these (every worker registers and polls in the same moment).
+    first: Vec<Duration>,
+    /// Every later poll that granted a lease.
     leased: Vec<Duration>,
     heartbeat: Vec<Duration>,
     empty: Vec<Duration>,
@@ -147,6 +153,7 @@ struct Polls {
 
 impl Polls {
     fn extend(&mut self, o: Polls) {
+        self.first.extend(o.first);
         self.leased.extend(o.leased);
         self.heartbeat.extend(o.heartbeat);
         self.empty.extend(o.empty);
@@ -195,6 +202,7 @@ async fn incarnation(
     };
     let mut made = None;
     let heartbeat_every = fleet.lease / 3;
+    let mut first = true;
     while !finished.load(Ordering::Acquire) {
         let t = Instant::now();
         let r = work.poll_work(poll(1, None)).await?.into_inner();
@@ -204,7 +212,12 @@ async fn incarnation(
             tokio::time::sleep(Duration::from_millis(r.poll_after_ms.clamp(10, 500))).await;
             continue;
         };
-        polls.leased.push(took);
+        if first {
+            polls.first.push(took);
+            first = false;
+        } else {
+            polls.leased.push(took);
+        }
         let n = lease.combination_end - lease.combination_start;
         let steps = n * u64::from(lease.scenario.as_ref().map_or(40, |s| s.steps));
         let delay = fleet.delay(rng, n, slow);
@@ -316,22 +329,31 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
             .connect()
             .await?;
         let mut search = SearchServiceClient::new(channel);
-        let batch = search
-            .submit_batch(pb::SubmitBatchRequest {
-                scenes: (0..fleet.scenes)
-                    .map(|_| scene(fleet.agents as usize + 2, steps as usize + 14, steps))
-                    .collect(),
-                settings: Some(pb::SearchSettings {
-                    agents: fleet.agents,
-                    steps,
-                    keep_series: (fleet.keep_series > 0).then_some(fleet.keep_series),
+        // Batches of at most SCENES_PER_BATCH scenes (a batch of inline windows is one
+        // message, at most 64 MiB), submitted before the fleet starts.
+        let mut batches = Vec::new();
+        let mut total = 0;
+        for first in (0..fleet.scenes).step_by(SCENES_PER_BATCH) {
+            let n = SCENES_PER_BATCH.min(fleet.scenes - first);
+            let batch = search
+                .submit_batch(pb::SubmitBatchRequest {
+                    scenes: (0..n)
+                        .map(|_| scene(fleet.agents as usize + 2, steps as usize + 14, steps))
+                        .collect(),
+                    settings: Some(pb::SearchSettings {
+                        agents: fleet.agents,
+                        steps,
+                        keep_series: (fleet.keep_series > 0).then_some(fleet.keep_series),
+                        ..Default::default()
+                    }),
+                    policy_version: "bench".into(),
                     ..Default::default()
-                }),
-                policy_version: "bench".into(),
-                ..Default::default()
-            })
-            .await?
-            .into_inner();
+                })
+                .await?
+                .into_inner();
+            total += batch.total_combinations;
+            batches.push(batch.batch_id);
+        }
         let tpl = Arc::new(template(steps));
         let finished = Arc::new(AtomicBool::new(false));
         let start = Instant::now();
@@ -339,18 +361,23 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         let slots: Vec<_> = (0..fleet.workers)
             .map(|i| tokio::spawn(slot(addr, i, fleet, tpl.clone(), finished.clone())))
             .collect();
-        // The batch's end, seen by its WatchBatch stream, stops the fleet.
-        let watched =
-            tokio::time::timeout(DEADLINE, super::watcher(addr, batch.batch_id.clone())).await;
+        // The batches' ends, seen by their WatchBatch streams, stop the fleet.
+        let watched = tokio::time::timeout(DEADLINE, async {
+            for b in batches {
+                super::watcher(addr, b).await?;
+            }
+            Ok::<_, BoxError>(())
+        })
+        .await;
         let wall = start.elapsed().as_secs_f64();
         let cpu = Cpu::now().since(cpu0);
         finished.store(true, Ordering::Release);
-        watched.map_err(|_| format!("the batch did not finish within {DEADLINE:?}"))??;
+        watched.map_err(|_| format!("the batches did not finish within {DEADLINE:?}"))??;
         let mut polls = Polls::default();
         for s in slots {
             polls.extend(s.await??);
         }
-        Ok::<_, BoxError>((batch.total_combinations, wall, cpu, polls))
+        Ok::<_, BoxError>((total, wall, cpu, polls))
     })?;
     let (stored, regranted, leases, failed) = server.coordinator_rt.block_on(async {
         let pool = server.c.store.pool();
@@ -376,7 +403,12 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         Ok::<_, BoxError>((stored, regranted, shards, failed))
     })?;
     let mut polls = polls;
-    for v in [&mut polls.leased, &mut polls.heartbeat, &mut polls.empty] {
+    for v in [
+        &mut polls.first,
+        &mut polls.leased,
+        &mut polls.heartbeat,
+        &mut polls.empty,
+    ] {
         v.sort();
     }
     let rate = fleet.profile.per_core_rate();
@@ -418,7 +450,11 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         1.0 / per_result / rate
     );
     for (what, v) in [
-        ("granting a lease", &polls.leased),
+        (
+            "granting a worker's first lease (the start-up herd)",
+            &polls.first,
+        ),
+        ("granting a lease, every later one", &polls.leased),
         ("heartbeat", &polls.heartbeat),
         ("empty", &polls.empty),
     ] {
