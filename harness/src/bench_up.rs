@@ -14,12 +14,18 @@
 //! A distributed time runs from SubmitBatch to the WatchBatch event that ends the batch, with
 //! the workers started just before the submit (as `up --submit` does): it includes
 //! registration, the policy download, every lease round trip and result write.
+//!
+//! With `side_by_side`, each turn also runs two in-process searches at once, one thread each
+//! (what two workers' unrolls do on one machine): how much slower each is than one alone
+//! bounds what N workers can gain on this machine whatever the service does.
 
 use std::fmt;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use drfsearch_coordinator::BatchId;
+use std::sync::Arc;
+
+use drfsearch_coordinator::{BatchId, Coordinator};
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::CombinationResult;
 use drfsearch_worker::service::WorkerConfig;
@@ -58,6 +64,8 @@ pub struct BenchUpConfig {
     pub worker: WorkerConfig,
     /// Each run's fresh coordinator: its configuration and the policies it registers.
     pub setup: Setup,
+    /// Also time two in-process searches running at once, each turn.
+    pub side_by_side: bool,
 }
 
 /// One configuration's best time and the work of its runs.
@@ -83,6 +91,8 @@ pub enum Event {
         seconds: f64,
         worlds_stepped: u64,
     },
+    /// Two in-process searches at once: each one's unroll seconds.
+    SideBySide { run: u32, seconds: [f64; 2] },
 }
 
 impl fmt::Display for Event {
@@ -105,6 +115,11 @@ impl fmt::Display for Event {
                 f,
                 "in process, run {run}: {seconds:.3} s, {worlds_stepped} worlds stepped"
             ),
+            Event::SideBySide { run, seconds } => write!(
+                f,
+                "two in-process searches at once, run {run}: {:.3} s and {:.3} s",
+                seconds[0], seconds[1]
+            ),
         }
     }
 }
@@ -120,6 +135,9 @@ pub struct Report {
     pub in_process: f64,
     pub worlds_stepped: u64,
     pub timed: Vec<Timed>,
+    /// Two in-process searches at once (`side_by_side`): the best turn's mean of their
+    /// seconds.
+    pub side_by_side: Option<f64>,
 }
 
 impl fmt::Display for Report {
@@ -153,6 +171,15 @@ impl fmt::Display for Report {
                 self.in_process / t.best,
             )?;
         }
+        if let Some(pair) = self.side_by_side {
+            let slower = pair / self.in_process;
+            writeln!(
+                f,
+                "two in-process searches at once, one thread each: {pair:.3} s each ({slower:.2}x \
+                 one alone): 2 workers are at most {:.2}x faster than one thread here",
+                2.0 / slower
+            )?;
+        }
         writeln!(
             f,
             "results: every run bit-identical to the in-process search"
@@ -178,12 +205,13 @@ pub async fn run(
     let mut timed: Vec<Timed> = Vec::new();
     let mut inproc: Option<InProcess> = None;
     let mut inproc_best = f64::INFINITY;
+    let mut pair_best: Option<f64> = None;
     for rep in 0..cfg.repeat.max(1) {
         for (k, &n) in cfg.worker_counts.iter().enumerate() {
             let db = dir.path().join(format!("bench-{n}-{rep}.db"));
             // The in-process search runs after the first configuration of each turn, on the
             // coordinator that configuration used.
-            let (r, baseline) = embedded(cfg, request, n, db, k == 0).await?;
+            let (r, baseline, pair) = embedded(cfg, request, n, db, k == 0).await?;
             on_event(&Event::Distributed {
                 workers: n,
                 run: rep + 1,
@@ -198,6 +226,14 @@ pub async fn run(
                 });
                 inproc_best = inproc_best.min(b.seconds);
                 inproc = Some(b);
+            }
+            if let Some(seconds) = pair {
+                on_event(&Event::SideBySide {
+                    run: rep + 1,
+                    seconds,
+                });
+                let mean = (seconds[0] + seconds[1]) / 2.0;
+                pair_best = Some(pair_best.map_or(mean, |b| b.min(mean)));
             }
             let reference = inproc
                 .as_ref()
@@ -238,19 +274,21 @@ pub async fn run(
         in_process: inproc_best,
         worlds_stepped: reference.worlds_stepped,
         timed,
+        side_by_side: pair_best,
     })
 }
 
 /// Starts the embedded service with `n` workers on a fresh database, searches the batch and
 /// stops it. With `inproc`, also searches the same scenes in process (after the distributed
-/// run, on this thread) and returns that search.
+/// run, on this thread) and returns that search, and with `cfg.side_by_side` then two such
+/// searches at once (their seconds).
 async fn embedded(
     cfg: &BenchUpConfig,
     request: &pb::SubmitBatchRequest,
     n: u32,
     db: PathBuf,
     inproc: bool,
-) -> Result<(Run, Option<InProcess>), Error> {
+) -> Result<(Run, Option<InProcess>, Option<[f64; 2]>), Error> {
     let coordinator = crate::embedded::open(&db, &cfg.setup).await?;
     let mut embedded = Embedded::start(coordinator, 0, &cfg.worker, n, "bench-worker").await?;
     let (c, url) = (embedded.coordinator.clone(), embedded.url.clone());
@@ -298,6 +336,11 @@ async fn embedded(
     } else {
         None
     };
+    let pair = if inproc && cfg.side_by_side {
+        Some(side_by_side(&c, &id, &url, cfg.worker.threads, cfg.worker.batch).await?)
+    } else {
+        None
+    };
     drop(c);
     embedded.stop().await?;
     let progress = summary.progress.unwrap_or_default();
@@ -308,5 +351,28 @@ async fn embedded(
             progress,
         },
         baseline,
+        pair,
     ))
+}
+
+/// Two in-process searches of the batch at once, each on a thread of its own; their unroll
+/// seconds.
+async fn side_by_side(
+    c: &Arc<Coordinator>,
+    id: &BatchId,
+    url: &str,
+    threads: usize,
+    batch: usize,
+) -> Result<[f64; 2], Error> {
+    let search = || {
+        let (c, id, url) = (c.clone(), id.clone(), url.to_owned());
+        tokio::spawn(async move { in_process(&c, &id, &url, threads, batch).await })
+    };
+    let (a, b) = (search(), search());
+    let joined = |r: Result<Result<InProcess, crate::Error>, tokio::task::JoinError>| {
+        r.map_err(|e| Error::Batch(format!("an in-process search failed: {e}")))?
+            .map(|s| s.seconds)
+            .map_err(Error::from)
+    };
+    Ok([joined(a.await)?, joined(b.await)?])
 }

@@ -1,6 +1,7 @@
 //! `bench_up::run` on three windows of the sample with one and two embedded workers: every run
 //! is checked bit for bit against the in-process search inside `run` (an error otherwise), a
-//! scene leased whole steps exactly the in-process search's worlds, and each run is reported.
+//! scene leased whole steps exactly the in-process search's worlds, and each run is reported
+//! (two in-process searches at once among them).
 
 use drfsearch_coordinator::{Config, PolicyVersion};
 use drfsearch_harness::bench_up::{BenchUpConfig, Event, run};
@@ -30,6 +31,7 @@ async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
             ..WorkerConfig::default()
         },
         setup,
+        side_by_side: true,
     };
     let scenes = [10, 40, 70]
         .map(|start| pb::SceneInput {
@@ -72,10 +74,17 @@ async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
         .iter()
         .filter(|e| matches!(e, Event::InProcess { .. }))
         .count();
-    assert_eq!((events.len(), in_process), (3, 1), "{events:?}");
+    let pairs = events
+        .iter()
+        .filter(|e| matches!(e, Event::SideBySide { seconds, .. } if seconds.iter().all(|s| *s > 0.0)))
+        .count();
+    assert_eq!((events.len(), in_process, pairs), (4, 1, 1), "{events:?}");
+    assert!(report.side_by_side.is_some_and(|s| s > 0.0), "{report:?}");
     let printed = report.to_string();
     assert!(
-        printed.contains("up --workers 2:") && printed.contains("the same worlds as in process"),
+        printed.contains("up --workers 2:")
+            && printed.contains("the same worlds as in process")
+            && printed.contains("two in-process searches at once"),
         "{printed}"
     );
 }

@@ -32,6 +32,10 @@ pub struct Args {
     /// with `--policy il-...`), as `up --register-checkpoint` does.
     #[arg(long, env = "DRFSEARCH_REGISTER_CHECKPOINT")]
     pub register_checkpoint: Option<PathBuf>,
+    /// Also time two in-process searches at once, one thread each, every turn: how much two
+    /// unrolls side by side slow each other on this machine (the bound on what 2 workers gain).
+    #[arg(long, env = "DRFSEARCH_BENCH_SIDE_BY_SIDE")]
+    pub side_by_side: bool,
     #[command(flatten)]
     pub worker: WorkerOptions,
     #[command(flatten)]
@@ -54,6 +58,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .worker
             .config(&WorkerConfig::default().coordinator, None)?,
         setup: drfsearch_harness::serve::setup(&coordinator, LOOPBACK_IDLE_POLL)?,
+        side_by_side: a.side_by_side,
     };
     let request = a.batch.request()?;
     let report = runtime()?.block_on(drfsearch_harness::bench_up::run(&cfg, &request, |e| {
