@@ -76,7 +76,9 @@ async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
         .count();
     let pairs = events
         .iter()
-        .filter(|e| matches!(e, Event::SideBySide { seconds, .. } if seconds.iter().all(|s| *s > 0.0)))
+        .filter(
+            |e| matches!(e, Event::SideBySide { seconds, .. } if seconds.iter().all(|s| *s > 0.0)),
+        )
         .count();
     assert_eq!((events.len(), in_process, pairs), (4, 1, 1), "{events:?}");
     assert!(report.side_by_side.is_some_and(|s| s > 0.0), "{report:?}");

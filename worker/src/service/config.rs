@@ -33,8 +33,8 @@ pub struct WorkerConfig {
     /// Longest wait between polls while idle, whatever the coordinator suggests.
     pub max_poll_wait: Duration,
     /// How long a poll with free slots and nothing queued may wait on the coordinator for
-    /// work (a long poll, never longer than the heartbeat interval; the coordinator caps it
-    /// at its idle poll interval): an idle worker hears of a batch as soon as it is submitted.
+    /// work (a long poll, never longer than the heartbeat interval nor half `rpc_timeout`;
+    /// the coordinator caps it at its idle poll interval): an idle worker hears of a batch as soon as it is submitted.
     /// Zero: polls are answered at once and an idle worker sleeps the coordinator's suggested
     /// wait between them.
     pub poll_wait: Duration,
@@ -112,15 +112,6 @@ impl WorkerConfig {
         }
         if self.max_poll_wait < Duration::from_millis(1) {
             return bad("max_poll_wait", "must be at least 1 ms".into());
-        }
-        if self.poll_wait >= self.rpc_timeout / 2 {
-            return bad(
-                "poll_wait",
-                format!(
-                    "{:?} must be under half the RPC timeout ({:?}): a poll that waits is still                      one RPC",
-                    self.poll_wait, self.rpc_timeout
-                ),
-            );
         }
         if self.batch == 0 {
             return bad("batch", "must be at least 1".into());

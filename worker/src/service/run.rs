@@ -185,16 +185,17 @@ impl Loop {
     /// How long the next poll may wait on the coordinator for work: only with free slots and
     /// nothing queued (a queued lease must start as soon as an unroll ends, and the loop hears
     /// of that only between polls), never past the heartbeat interval (the poll that waits is
-    /// the one that extends the leases held), and not while draining (no slots are free).
+    /// the one that extends the leases held) nor half the RPC timeout (a waiting poll is still
+    /// one RPC), and not while draining (no slots are free).
     fn poll_wait_ms(&self) -> u32 {
         if self.free == 0 || !self.queued.is_empty() {
             return 0;
         }
-        let wait = self
-            .ctx
-            .config
+        let config = &self.ctx.config;
+        let wait = config
             .poll_wait
-            .min(self.ctx.session.agreed().heartbeat);
+            .min(self.ctx.session.agreed().heartbeat)
+            .min(config.rpc_timeout / 2);
         u32::try_from(wait.as_millis()).unwrap_or(u32::MAX)
     }
 
