@@ -24,13 +24,11 @@ fn idle_config() -> Config {
     }
 }
 
+/// A poll in flight: its answer and how long it took.
+type PollTask = tokio::task::JoinHandle<(Result<pb::PollWorkResponse, tonic::Status>, Duration)>;
+
 /// A poll of `worker` for `slots` leases that may wait up to `wait` for work.
-fn waiting_poll(
-    h: &Harness,
-    worker: &Worker,
-    slots: u32,
-    wait: Duration,
-) -> tokio::task::JoinHandle<(Result<pb::PollWorkResponse, tonic::Status>, Duration)> {
+fn waiting_poll(h: &Harness, worker: &Worker, slots: u32, wait: Duration) -> PollTask {
     let mut work: WorkServiceClient<_> = h.work.clone();
     let req = pb::PollWorkRequest {
         worker_id: worker.id.clone(),
@@ -47,10 +45,7 @@ fn waiting_poll(
 }
 
 /// Waits until the poll `p` is waiting on the coordinator (or panics after a second).
-async fn until_waiting(
-    h: &Harness,
-    p: &tokio::task::JoinHandle<(Result<pb::PollWorkResponse, tonic::Status>, Duration)>,
-) {
+async fn until_waiting(h: &Harness, p: &PollTask) {
     let t0 = Instant::now();
     while h.coordinator.waiting_polls() == 0 {
         assert!(
@@ -65,13 +60,20 @@ async fn until_waiting(
     }
 }
 
+/// An empty coordinator in `dir` with the idle interval [`IDLE`], and a registered worker
+/// whose poll for `slots` leases waits on it.
+async fn one_poll_waiting(dir: &std::path::Path, slots: u32) -> (Harness, Worker, PollTask) {
+    let mut h = start(&dir.join("r.db"), idle_config(), None).await;
+    let w = h.register().await;
+    let p = waiting_poll(&h, &w, slots, IDLE);
+    until_waiting(&h, &p).await;
+    (h, w, p)
+}
+
 #[tokio::test]
 async fn a_waiting_poll_gets_the_lease_of_a_batch_submitted_meanwhile() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut h = start(&dir.path().join("r.db"), idle_config(), None).await;
-    let w = h.register().await;
-    let p = waiting_poll(&h, &w, 2, IDLE);
-    until_waiting(&h, &p).await;
+    let (mut h, w, p) = one_poll_waiting(dir.path(), 2).await;
     // Still waiting a while later: nothing arrived.
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert!(!p.is_finished(), "the poll ended with no work to lease");
@@ -123,10 +125,7 @@ async fn a_waiting_poll_gets_the_lease_of_a_batch_submitted_meanwhile() {
 #[tokio::test]
 async fn shutdown_ends_a_waiting_poll_at_once() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut h = start(&dir.path().join("r.db"), idle_config(), None).await;
-    let w = h.register().await;
-    let p = waiting_poll(&h, &w, 1, IDLE);
-    until_waiting(&h, &p).await;
+    let (h, _, p) = one_poll_waiting(dir.path(), 1).await;
     let stopping = Instant::now();
     h.shutdown.cancel();
     let (r, _) = tokio::time::timeout(Duration::from_secs(2), p)
@@ -151,10 +150,7 @@ async fn shutdown_ends_a_waiting_poll_at_once() {
 #[tokio::test]
 async fn a_worker_has_one_waiting_poll_and_a_poll_without_a_wait_answers_at_once() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut h = start(&dir.path().join("r.db"), idle_config(), None).await;
-    let w = h.register().await;
-    let p = waiting_poll(&h, &w, 1, IDLE);
-    until_waiting(&h, &p).await;
+    let (mut h, w, p) = one_poll_waiting(dir.path(), 1).await;
     // The same worker again: answered at once, told to come back after the idle interval.
     let (second, took) = waiting_poll(&h, &w, 1, IDLE).await.expect("poll task");
     let second = second.expect("second poll");
