@@ -119,8 +119,8 @@ const MIGRATIONS: [(i64, &str, &str); 16] = [
     ),
     (
         20261225000000,
-        "scenes_open",
-        include_str!("../../../migrations/20261225000000_scenes_open.sql"),
+        "scene_end_indexes",
+        include_str!("../../../migrations/20261225000000_scene_end_indexes.sql"),
     ),
 ];
 

@@ -56,6 +56,8 @@ pub mod workers;
 #[cfg(test)]
 mod corruption_tests;
 #[cfg(test)]
+mod cost_tests;
+#[cfg(test)]
 mod lease_tests;
 #[cfg(test)]
 mod wal_tests;

@@ -486,7 +486,7 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
 /// `only`: the most critical combination of the scene's only shard, when it has one (the pick
 /// is then that, and no series is left to drop: nothing is read back). Otherwise the pick is
 /// the minimum of the stored shards' own.
-async fn complete_scene(
+pub(super) async fn complete_scene(
     c: &mut SqliteConnection,
     scene: i64,
     only: Option<&Best>,
