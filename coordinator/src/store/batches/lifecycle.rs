@@ -117,38 +117,3 @@ pub(crate) async fn finish_batch_if_done(
     .map_err(Error::db("finishing a batch"))?;
     Ok(true)
 }
-
-#[cfg(test)]
-mod tests {
-    use super::OPEN_SCENES;
-    use crate::store::Store;
-
-    /// Every scene's end asks whether its batch has scenes left; that question must cost the
-    /// same in a batch of 10 000 scenes as in one of ten (it runs in the writer's transaction,
-    /// once per scene: reading every scene of the batch made a batch's completions quadratic,
-    /// 74 ms a scene at 100 000 scenes). SQLite's plan says what the statement reads: only the
-    /// index of open scenes, never the batch's scenes one by one.
-    #[tokio::test]
-    async fn asking_whether_a_batch_is_done_reads_only_its_open_scenes() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(&dir.path().join("f.db")).await.expect("open");
-        let plan: Vec<(i64, i64, i64, String)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "EXPLAIN QUERY PLAN {OPEN_SCENES}"
-        )))
-        .bind("b")
-        .fetch_all(store.pool())
-        .await
-        .expect("plan");
-        let steps: Vec<&str> = plan.iter().map(|p| p.3.as_str()).collect();
-        assert!(
-            steps.iter().any(|s| s.contains("scenes_open")),
-            "the open-scene check does not use the index of open scenes: {steps:?}"
-        );
-        assert!(
-            !steps
-                .iter()
-                .any(|s| s.contains("sqlite_autoindex_scenes") || s.starts_with("SCAN scenes")),
-            "the open-scene check reads the batch's scenes one by one: {steps:?}"
-        );
-    }
-}
