@@ -114,6 +114,24 @@ struct Ids {
     open_round: (RoundId, u32),
 }
 
+/// A new store at `path` with the scripted replay policy registered at `now`.
+pub(super) async fn replay_store(path: &Path, now: i64) -> (Store, PolicyVersion) {
+    let store = Store::open(path).await.expect("open");
+    let version = PolicyVersion("replay".into());
+    store
+        .register_policy(
+            &version,
+            r#"{"kind":"scripted","ego":"replay"}"#,
+            b"r",
+            &sha256_hex(b"r"),
+            None,
+            now,
+        )
+        .await
+        .expect("policy");
+    (store, version)
+}
+
 pub(super) fn scene(agents: usize) -> NewScene {
     NewScene {
         dataset_path: Some("data/synth.zarr".into()),

@@ -8,12 +8,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use super::batches::lifecycle::finish_batch_if_done;
-use super::corruption_tests::{batch, scene};
+use super::corruption_tests::{batch, replay_store, scene};
 use super::encoding::Best;
 use super::results::complete_scene;
-use crate::ids::PolicyVersion;
-use crate::store::Store;
-use crate::store::policies::sha256_hex;
 
 const NOW: i64 = 1_000_000;
 
@@ -21,13 +18,7 @@ const NOW: i64 = 1_000_000;
 /// and the check whether its batch is done) in a batch of `scenes` scenes, none ended yet.
 async fn scene_end_instructions(scenes: usize) -> u64 {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(&dir.path().join("c.db")).await.expect("open");
-    let version = PolicyVersion("replay".into());
-    let manifest = r#"{"kind":"scripted","ego":"replay"}"#;
-    store
-        .register_policy(&version, manifest, b"r", &sha256_hex(b"r"), None, NOW)
-        .await
-        .expect("policy");
+    let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
     let scenes = (0..scenes)
         .map(|i| {
             let mut s = scene(1);

@@ -2,11 +2,10 @@
 //! hand-backs are no failed attempts, leases that ran out while no coordinator ran are renewed
 //! at start. And ListBatches' pages, and cancellations that change nothing.
 
-use super::corruption_tests::{batch, scene, stored};
+use super::corruption_tests::{batch, replay_store, scene, stored};
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock, Renewed};
-use crate::store::policies::sha256_hex;
 use crate::store::workers::Role;
 use std::time::Duration;
 
@@ -24,13 +23,7 @@ fn clock(now: i64) -> LeaseClock {
 
 async fn store_with_batch(agents: usize) -> (tempfile::TempDir, Store, WorkerId, WorkerId) {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(&dir.path().join("l.db")).await.expect("open");
-    let version = PolicyVersion("replay".into());
-    let manifest = r#"{"kind":"scripted","ego":"replay"}"#;
-    store
-        .register_policy(&version, manifest, b"r", &sha256_hex(b"r"), None, NOW)
-        .await
-        .expect("policy");
+    let (store, version) = replay_store(&dir.path().join("l.db"), NOW).await;
     let a = store
         .register_worker(Role::Search, 1, "a", 1, "", NOW)
         .await

@@ -305,12 +305,11 @@ mod tests {
     use std::collections::HashSet;
     use std::time::Duration;
 
-    use super::super::corruption_tests::{batch, scene};
+    use super::super::corruption_tests::{batch, replay_store, scene};
     use crate::error::Error;
     use crate::ids::{PolicyVersion, WorkerId};
     use crate::store::Store;
     use crate::store::leases::{ActiveShard, LeaseClock};
-    use crate::store::policies::sha256_hex;
     use crate::store::workers::Role;
 
     const NOW: i64 = 1_000_000;
@@ -327,19 +326,7 @@ mod tests {
     /// A new store with the scripted replay policy registered.
     async fn store_with_policy() -> (tempfile::TempDir, Store, PolicyVersion) {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(&dir.path().join("s.db")).await.expect("open");
-        let version = PolicyVersion("replay".into());
-        store
-            .register_policy(
-                &version,
-                r#"{"kind":"scripted","ego":"replay"}"#,
-                b"r",
-                &sha256_hex(b"r"),
-                None,
-                NOW,
-            )
-            .await
-            .expect("policy");
+        let (store, version) = replay_store(&dir.path().join("s.db"), NOW).await;
         (dir, store, version)
     }
 

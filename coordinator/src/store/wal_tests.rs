@@ -11,10 +11,7 @@ use std::time::Duration;
 
 use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
 
-use super::corruption_tests::{batch, complete, scene};
-use crate::ids::PolicyVersion;
-use crate::store::Store;
-use crate::store::policies::sha256_hex;
+use super::corruption_tests::{batch, complete, replay_store, scene};
 use crate::store::workers::Role;
 
 const NOW: i64 = 1_000_000;
@@ -25,13 +22,7 @@ const NOW: i64 = 1_000_000;
 async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("wal.db");
-    let store = Store::open(&path).await.expect("open");
-    let version = PolicyVersion("replay".into());
-    let manifest = r#"{"kind":"scripted","ego":"replay"}"#;
-    store
-        .register_policy(&version, manifest, b"r", &sha256_hex(b"r"), None, NOW)
-        .await
-        .expect("policy");
+    let (store, version) = replay_store(&path, NOW).await;
     let worker = store
         .register_worker(Role::Search, 1, "w", 1, "", NOW)
         .await
