@@ -37,7 +37,10 @@ impl Store {
         now: i64,
     ) -> Result<WorkerId> {
         let id = WorkerId::random();
-        let mut tx = self.write().await?;
+        // One statement, atomic on its own: autocommit under the writer turn, a round trip to
+        // the connection's thread instead of three (a fleet starting at once registers
+        // hundreds of workers in the same moment, one writer turn each).
+        let mut c = self.write_statements().await?;
         sqlx::query(
             "INSERT INTO workers (id, role, capacity, name, protocol_version, registered_ms,
                  last_seen_ms, secret_sha256) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -50,12 +53,9 @@ impl Store {
         .bind(now)
         .bind(now)
         .bind(secret_sha256)
-        .execute(&mut *tx)
+        .execute(&mut *c)
         .await
         .map_err(Error::db("registering a worker"))?;
-        tx.commit()
-            .await
-            .map_err(Error::db("registering a worker"))?;
         Ok(id)
     }
 
