@@ -3,7 +3,7 @@
 //! lease payloads. It holds nothing that is not derived from the database, so a restarted
 //! coordinator rebuilds it by opening the same file.
 //!
-//! A PollWork that finds nothing to lease may wait for work ([`Coordinator::wait_permit`]): an
+//! A PollWork that finds nothing to lease may wait for work (`Coordinator::wait_permit`): an
 //! idle worker then hears of a batch the moment it is submitted instead of after its next idle
 //! interval. The work signal is its own, apart from the change signal that every lease and
 //! result bumps, so a waiting poll wakes only when a lease may be granted now, and the polls
