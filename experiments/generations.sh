@@ -86,7 +86,8 @@ run() {
     "$@" >"$out/logs/$name.log" 2>&1 || { echo "failed: $name (see $out/logs/$name.log)" >&2; return 1; }
     timed "$name" "$t0"
 }
-# At most $JOBS background jobs at a time (throttle, wait_one); wait_all fails if any failed.
+# At most $JOBS background jobs at a time (throttle, wait_one); each started as `... & track`;
+# wait_all fails if any failed.
 source experiments/jobs.sh
 
 log "datasets: $TRAIN_SCENES training scenes (seed 101), $HELDOUT_SCENES held-out scenes (seed 404)"
@@ -206,7 +207,7 @@ floor() {
         mv "$e.tmp" "$e" && timed expert-topup "$t0"
 }
 throttle
-{ floor && evaluate base "$base"; } &
+{ floor && evaluate base "$base"; } & track
 for g in $(seq 1 "$GENERATIONS"); do
     arms=$ARMS
     [ "$g" -gt 1 ] && arms=${LATER_ARMS:-$ARMS}
@@ -222,7 +223,7 @@ for g in $(seq 1 "$GENERATIONS"); do
             throttle
             log "generation $g: $arm, seed $seed, $FT_ITERS iterations"
             { generation "$arm" "$seed" "$g" "$parent" &&
-                evaluate "g$g-$arm-s$seed" "$out/g$g/$arm-s$seed/final"; } &
+                evaluate "g$g-$arm-s$seed" "$out/g$g/$arm-s$seed/final"; } & track
         done
     done
 done
@@ -249,7 +250,7 @@ for name in $OWN; do
         [ "$OWN_SCENES" -gt "$HELDOUT_SCENES" ] || HELDOUT_TOPUP=0
         heldout_search "own/$name" "$ckpt" --scenes "$own_scenes" &&
             evaluate "$name" "$ckpt" "own/$name" "$out/evals/own"
-    } &
+    } & track
 done
 wait_all
 python3 experiments/summarise.py "$out" "$HELDOUT_WINDOWS" | tee "$out/summary.md"
