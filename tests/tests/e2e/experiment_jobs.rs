@@ -29,7 +29,10 @@ fn a_job_that_failed_while_throttling_fails_wait_all() {
 #[test]
 fn wait_all_fails_for_a_job_it_reaps_and_passes_when_all_succeed() {
     assert_ne!(with_jobs("(exit 2) & track\nwait_all"), 0);
-    assert_eq!(with_jobs("true & track\nthrottle\ntrue & track\nwait_all"), 0);
+    assert_eq!(
+        with_jobs("true & track\nthrottle\ntrue & track\nwait_all"),
+        0
+    );
 }
 
 /// A job that failed and ended well before wait_all (gone from bash's job table by then) still
