@@ -27,7 +27,7 @@ use crate::state::Coordinator;
 use crate::store::encoding::StoredShard;
 use crate::store::leases::{ActiveShard, FailureOutcome, Lease, LeaseClock};
 use crate::store::policies::{RoundHolder, RoundPublish};
-use crate::store::results::ShardWork;
+use crate::store::results::{ShardReport, ShardWork};
 use crate::store::rounds::Arm;
 use crate::store::workers::Role as WorkerRole;
 
@@ -350,7 +350,15 @@ impl WorkApi {
                 let done = self
                     .c
                     .store
-                    .complete_shard(&worker, shard, attempt, span, stored, work, now)
+                    .complete_shard(ShardReport {
+                        worker,
+                        shard,
+                        attempt,
+                        span,
+                        stored,
+                        work,
+                        now,
+                    })
                     .await?;
                 if done.stale {
                     stale_report("shard", "results");

@@ -24,6 +24,7 @@ use crate::store::batches::{BatchOrigin, BatchPurpose, NewBatch, NewScene, Shard
 use crate::store::encoding::StoredShard;
 use crate::store::leases::{ActiveShard, Lease, LeaseClock};
 use crate::store::policies::{RoundHolder, sha256_hex};
+use crate::store::results::{ShardReport, ShardSpan};
 use crate::store::rounds::{JobOutcome, RoundTrigger};
 use crate::store::workers::Role;
 use drfsearch_proto::convert::columns::SeriesKept;
@@ -207,18 +208,23 @@ pub(super) fn stored(lease: &Lease) -> StoredShard {
     StoredShard::from_results(&results(lease), lease.start, SeriesKept::All).expect("a shard")
 }
 
+/// `lease`'s report of its [`stored`] results by `worker` at `now`.
+pub(super) fn report(worker: &WorkerId, lease: &Lease, span: ShardSpan, now: i64) -> ShardReport {
+    ShardReport {
+        worker: worker.clone(),
+        shard: lease.shard,
+        attempt: lease.attempt,
+        span,
+        stored: stored(lease),
+        work: None,
+        now,
+    }
+}
+
 pub(super) async fn complete(store: &Store, worker: &WorkerId, lease: &Lease) {
     let span = store.shard_span(lease.shard).await.expect("span");
     let c = store
-        .complete_shard(
-            worker,
-            lease.shard,
-            lease.attempt,
-            span,
-            stored(lease),
-            None,
-            NOW,
-        )
+        .complete_shard(report(worker, lease, span, NOW))
         .await
         .expect("complete");
     assert!(c.inserted > 0, "{c:?}");
@@ -486,16 +492,7 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
     o.add("complete_shard", |s, i| async move {
         let l = &i.leased;
         let span = s.shard_span(l.shard).await?;
-        s.complete_shard(
-            &i.worker,
-            l.shard,
-            l.attempt,
-            span,
-            stored(l),
-            None,
-            NOW + 2,
-        )
-        .await
+        s.complete_shard(report(&i.worker, l, span, NOW + 2)).await
     });
     o.add("fail_shard", |s, i| async move {
         let l = &i.leased;

@@ -2,7 +2,7 @@
 //! hand-backs are no failed attempts, leases that ran out while no coordinator ran are renewed
 //! at start. And ListBatches' pages, and cancellations that change nothing.
 
-use super::corruption_tests::{batch, replay_store, scene, stored};
+use super::corruption_tests::{batch, replay_store, report, scene};
 use crate::ids::{PolicyVersion, WorkerId};
 use crate::store::Store;
 use crate::store::leases::{ActiveShard, FailureOutcome, LeaseClock, Renewed};
@@ -66,7 +66,7 @@ async fn a_failed_scene_cancels_its_leased_shards_and_stores_none_of_their_resul
     assert_eq!(revoked, vec![lb.shard]);
     let span = store.shard_span(lb.shard).await.expect("span");
     let done = store
-        .complete_shard(&b, lb.shard, lb.attempt, span, stored(&lb), None, NOW + 3)
+        .complete_shard(report(&b, &lb, span, NOW + 3))
         .await
         .expect("complete");
     assert!(done.discarded && done.inserted == 0, "{done:?}");
@@ -337,10 +337,7 @@ async fn a_report_waiting_for_the_writer_keeps_its_lease_from_the_reaper() {
         }
     };
     let (s, w, l) = (store.clone(), a.clone(), lease.clone());
-    let report = tokio::spawn(async move {
-        s.complete_shard(&w, l.shard, l.attempt, span, stored(&l), None, NOW + 1)
-            .await
-    });
+    let report = tokio::spawn(async move { s.complete_shard(report(&w, &l, span, NOW + 1)).await });
     waiting(1).await;
     // The lease runs out while the report waits; the reaper queues behind the busy writer too.
     let s = store.clone();

@@ -450,7 +450,15 @@ async fn a_database_written_with_per_combination_rows_reads_back_the_same_after_
         )
         .expect("a shard");
         let done = store
-            .complete_shard(&worker, l.shard, l.attempt, span, stored, None, 3)
+            .complete_shard(crate::store::results::ShardReport {
+                worker: worker.clone(),
+                shard: l.shard,
+                attempt: l.attempt,
+                span,
+                stored,
+                work: None,
+                now: 3,
+            })
             .await
             .expect("complete");
         assert_eq!(done.inserted, l.end - l.start, "{done:?}");

@@ -305,7 +305,7 @@ mod tests {
     use std::collections::HashSet;
     use std::time::Duration;
 
-    use super::super::corruption_tests::{batch, replay_store, scene};
+    use super::super::corruption_tests::{batch, replay_store, report, scene};
     use crate::error::Error;
     use crate::ids::{PolicyVersion, WorkerId};
     use crate::store::Store;
@@ -476,7 +476,6 @@ mod tests {
     /// them changes nothing and takes nothing from the others.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn reports_waiting_together_are_stored_in_one_turn_and_a_stale_one_changes_nothing() {
-        use super::super::corruption_tests::stored;
         let (_dir, store, version) = store_with_policy().await;
         let a = store
             .register_worker(Role::Search, 8, "a", 1, "", NOW)
@@ -501,8 +500,7 @@ mod tests {
             let (s, w, l) = (store.clone(), w.clone(), l.clone());
             let span = store.shard_span(l.shard).await.expect("span");
             reports.push(tokio::spawn(async move {
-                s.complete_shard(&w, l.shard, l.attempt, span, stored(&l), None, NOW + 1)
-                    .await
+                s.complete_shard(report(&w, &l, span, NOW + 1)).await
             }));
         }
         tokio::time::timeout(Duration::from_secs(10), async {

@@ -136,61 +136,51 @@ impl Drop for Arrived<'_> {
 /// transaction, so polls waiting behind it wait at most this many reports' statements.
 pub const REPORTS_PER_TRANSACTION: usize = 16;
 
+/// A shard's results as its lease holder reported them, for [`Store::complete_shard`].
+#[derive(Debug)]
+pub struct ShardReport {
+    /// The reporting worker, and the lease (shard and attempt) it reports for.
+    pub worker: WorkerId,
+    pub shard: ShardId,
+    pub attempt: u32,
+    /// The shard's span, from [`Store::shard_span`].
+    pub span: ShardSpan,
+    /// Its results encoded ([`StoredShard::encode`], from columns checked against its range
+    /// and batch: the caller checks, off the runtime).
+    pub stored: StoredShard,
+    /// What its unroll did, when the worker said.
+    pub work: Option<ShardWork>,
+    pub now: i64,
+}
+
 /// A shard report waiting for its batch: reports that queue at the writer are stored in one
 /// transaction (group commit, [`super::combine`]); should it fail, each is stored again in a
 /// transaction of its own, so one report's failure is its answer alone.
 #[derive(Debug)]
 pub(crate) struct Report {
-    worker: WorkerId,
-    shard: ShardId,
-    attempt: u32,
-    span: ShardSpan,
-    stored: StoredShard,
-    work: Option<ShardWork>,
-    now: i64,
+    report: ShardReport,
     reply: oneshot::Sender<Result<Completion>>,
 }
 
 impl Store {
-    /// Stores the results of a shard reported by `worker` for its lease at `attempt` (its
-    /// heartbeat is recorded with them). `span` is the shard's, from [`Store::shard_span`];
-    /// `stored` is its results encoded ([`StoredShard::encode`], from columns checked against
-    /// its range and batch: the caller checks, off the runtime).
+    /// Stores the results of a shard reported by its worker for its lease at its attempt
+    /// (the worker's heartbeat is recorded with them).
     /// Only the lease holder at the granted attempt stores anything: any other report is
     /// [`Completion::stale`] and changes nothing, and the shard, once done, keeps its last
     /// owner so that the holder's own second report reads as a duplicate, not as stale.
     ///
     /// One transaction, shared with the reports queued with it (group commit): the shard's row
     /// goes in as a single guarded `INSERT` (inserting only while the shard is still leased to
-    /// `worker` at `attempt`), the shard turns `done`, the
+    /// the worker at the attempt), the shard turns `done`, the
     /// scene's stored combinations are recounted and, when they are all there, the scene
     /// completes (critical pick, augmentation job) and maybe the batch. Nothing is lost or
     /// counted twice: a shard's row is unique and written with its completion, and the count
     /// is recounted, not incremented; a scene completes exactly once (its status guards it).
-    #[allow(clippy::too_many_arguments)]
-    pub async fn complete_shard(
-        &self,
-        worker: &WorkerId,
-        shard: ShardId,
-        attempt: u32,
-        span: ShardSpan,
-        stored: StoredShard,
-        work: Option<ShardWork>,
-        now: i64,
-    ) -> Result<Completion> {
+    pub async fn complete_shard(&self, report: ShardReport) -> Result<Completion> {
         // Until answered (or dropped), the reaper leaves this lease alone.
-        let _arrived = self.reporting.arrived(shard);
+        let _arrived = self.reporting.arrived(report.shard);
         let (reply, answer) = oneshot::channel();
-        let start = self.reports.push(Report {
-            worker: worker.clone(),
-            shard,
-            attempt,
-            span,
-            stored,
-            work,
-            now,
-            reply,
-        });
+        let start = self.reports.push(Report { report, reply });
         if start {
             let store = self.clone();
             tokio::spawn(async move { store.run_report_batches().await });
@@ -262,7 +252,7 @@ impl Store {
 
     /// A report's statements on `tx` (see [`Store::complete_shard`]), not committed.
     async fn complete_in(&self, tx: &mut SqliteConnection, r: &Report) -> Result<Completion> {
-        let Report {
+        let ShardReport {
             worker,
             shard,
             attempt,
@@ -270,8 +260,7 @@ impl Store {
             stored,
             work,
             now,
-            ..
-        } = r;
+        } = &r.report;
         let (shard, attempt, span, now) = (*shard, *attempt, *span, *now);
         let start = span.start;
         let scene = span.scene.0;
