@@ -67,7 +67,6 @@ const SQL_ONLY: &[&str] = &[
     "shard_results.best_distance",
     "shard_results.created_ms",
     "shard_results.scene_id",
-    "shard_results.verdicts",
     "shards.batch_id",
     // Written from a worker's report; only dashboards read it.
     "shards.compute_ms",

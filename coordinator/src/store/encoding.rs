@@ -6,15 +6,17 @@
 //! - A scenario window is the `Scenario` message that leases carry.
 //! - A batch's settings are the `SearchSettings` message GetBatch returns (every field
 //!   explicit, from `From<&BatchSettings>`).
-//! - A shard's results are one `shard_results` row ([`StoredShard`]): `columns_pb`, the
-//!   `ShardColumns` message without per-frame series (costs, verdicts, failures, collisions,
-//!   distances of every combination: what `GetSceneResults { omit_series }` returns), and
-//!   `series_pb`, a `ShardColumns` message holding only `series`, the per-frame series of the
-//!   combinations the batch's `keep_series` kept (NULL: none). Protobuf merges concatenated
-//!   messages field by field (repeated fields append, absent scalars stay), so decoding
-//!   `columns_pb` and merging `series_pb` into it gives the columns the worker sent. Beside
-//!   them, `verdicts` holds each combination's cost terms and verdicts as JSON
-//!   ([`verdicts_json`]), which SQL can read: the `combination_results` view expands it.
+//! - A shard's results are one `shard_results` row ([`StoredShard`]), each value stored once:
+//!   `verdicts` holds every combination's cost terms and verdicts as JSON ([`verdicts_json`]),
+//!   which SQL can read (the `combination_results` view expands it); `columns_pb`, a
+//!   `ShardColumns` message, holds what the JSON does not, the steps and the variable-length
+//!   events (failure frames, collisions, contacts); `series_pb`, a `ShardColumns` message
+//!   holding only `series`, the per-frame series of the combinations the batch's `keep_series`
+//!   kept (NULL: none). Reading a row decodes `columns_pb`, fills the per-combination columns
+//!   from the JSON ([`fill_from_verdicts`]: shortest round-trip numbers read back bit for bit)
+//!   and merges `series_pb` in (protobuf merges concatenated messages field by field), which
+//!   gives the columns the worker sent. Rows written before the JSON was the only copy hold
+//!   every column in `columns_pb` as well, and are read as they are.
 //! - Databases written before the columnar rows kept one `Metrics` per combination in two
 //!   parts ([`StoredMetrics`], what their conversion reads).
 
@@ -43,7 +45,8 @@ pub struct Best {
 pub struct StoredShard {
     /// Combinations of the shard (its range's length).
     pub combinations: u64,
-    /// `ShardColumns` without `series`.
+    /// `ShardColumns` with only `steps` and `events`: the per-combination columns are in
+    /// `verdicts`.
     pub columns_pb: Vec<u8>,
     /// `ShardColumns` with only `series`; `None` when no series is kept.
     pub series_pb: Option<Vec<u8>>,
@@ -170,6 +173,72 @@ pub fn verdicts_json(verdicts: impl Iterator<Item = Verdict>) -> String {
     serde_json::to_string(&rows).unwrap_or_else(|_| "[]".into())
 }
 
+/// One combination of the `verdicts` JSON as [`fill_from_verdicts`] reads it: the
+/// [`VerdictRow`] fields the columns hold, the rest (derived from the events) skipped.
+#[derive(Debug, serde::Deserialize)]
+struct ReadVerdict(
+    f64,
+    u32,
+    f64,
+    u32,
+    u8,
+    Option<String>,
+    Option<u32>,
+    serde::de::IgnoredAny,
+    serde::de::IgnoredAny,
+    f64,
+    f64,
+    f64,
+    f64,
+    serde::de::IgnoredAny,
+    serde::de::IgnoredAny,
+    serde::de::IgnoredAny,
+);
+
+/// Fills the per-combination columns of `c` (a stored `columns_pb`, which holds only the
+/// steps and events) from its row's `verdicts` JSON. An `Err` says what in the JSON is wrong.
+pub fn fill_from_verdicts(c: &mut pb::ShardColumns, verdicts: &str) -> Result<(), String> {
+    let rows: Vec<ReadVerdict> = serde_json::from_str(verdicts).map_err(|e| e.to_string())?;
+    let n = rows.len();
+    c.distance = Vec::with_capacity(n);
+    c.accidents = Vec::with_capacity(n);
+    c.cost = Vec::with_capacity(n);
+    c.failed = Vec::with_capacity(n);
+    c.aggressive_driving = Vec::with_capacity(n);
+    c.intervention = Vec::with_capacity(n);
+    c.intervention_frame = Vec::with_capacity(n);
+    c.driven_distance = Vec::with_capacity(n);
+    c.driven_distance_before_intervention = Vec::with_capacity(n);
+    c.max_displacement = Vec::with_capacity(n);
+    c.max_distance_to_reference = Vec::with_capacity(n);
+    for (k, r) in rows.into_iter().enumerate() {
+        let intervention = match r.5.as_deref() {
+            None => pb::Validator::Unspecified,
+            Some(name) => Validator::ALL
+                .iter()
+                .find(|v| v.as_str() == name)
+                .map(|&v| pb::Validator::from(v))
+                .ok_or_else(|| format!("[{k}][5]: unknown validator {name:?}"))?,
+        };
+        c.distance.push(r.0);
+        c.accidents.push(r.1);
+        c.cost.push(r.2);
+        c.failed.push(r.3);
+        c.aggressive_driving.push(match r.4 {
+            0 => false,
+            1 => true,
+            x => return Err(format!("[{k}][4]: {x} is not 0 or 1")),
+        });
+        c.intervention.push(intervention as i32);
+        c.intervention_frame.push(r.6.unwrap_or(0));
+        c.driven_distance.push(r.9);
+        c.driven_distance_before_intervention.push(r.10);
+        c.max_displacement.push(r.11);
+        c.max_distance_to_reference.push(r.12);
+    }
+    Ok(())
+}
+
 /// The critical pick's order between two (cost, index) pairs of finite costs.
 fn pick_order(a: (f64, u64), b: (f64, u64)) -> Ordering {
     a.0.partial_cmp(&b.0)
@@ -217,9 +286,15 @@ impl StoredShard {
             }
             .encode_to_vec()
         });
+        let columns_pb = pb::ShardColumns {
+            steps: c.steps,
+            events: c.events.take(),
+            ..Default::default()
+        }
+        .encode_to_vec();
         Some(StoredShard {
             combinations: n as u64,
-            columns_pb: c.encode_to_vec(),
+            columns_pb,
             series_pb,
             verdicts,
             best,
@@ -332,6 +407,105 @@ mod tests {
         assert_eq!(slim, metrics_to_pb(&m, Series::Omit));
         assert_eq!(StoredMetrics::encode(&m, false).series, None);
         assert_eq!(StoredMetrics::encode(&m, false).summary, stored.summary);
+    }
+
+    /// Three combinations that differ in every per-combination column: with and without an
+    /// intervention, collisions, contacts and failures, driving aggressively or not.
+    fn shard() -> Vec<drfsearch_sim::search::CombinationResult> {
+        use drfsearch_sim::search::{CombinationResult, CostTerms};
+        (0..3u64)
+            .map(|i| {
+                let mut m = metrics();
+                if i == 1 {
+                    m.collisions = vec![None; 5];
+                    m.failures.clear();
+                    m.intervention = None;
+                    m.contacts.clear();
+                    m.aggressive_driving = false;
+                }
+                m.driven_distance += 0.1 * i as f64;
+                let terms = CostTerms {
+                    distance: 7.25 + i as f64 / 3.0,
+                    accidents: u32::from(i != 1),
+                };
+                CombinationResult {
+                    index: 40 + i,
+                    terms,
+                    cost: terms.distance - 1e3 * f64::from(terms.accidents),
+                    metrics: m,
+                }
+            })
+            .collect()
+    }
+
+    /// A stored row holds each value once: `columns_pb` only the steps and the events (the
+    /// per-combination columns are in `verdicts`), and the three columns read back as the
+    /// columns the worker sent, bit for bit.
+    #[test]
+    fn a_row_stores_each_value_once_and_reads_back_the_columns_sent() {
+        let results = shard();
+        let sent = columns::to_columns(&results, SeriesKept::All);
+        let stored = StoredShard::from_results(&results, 40, SeriesKept::All).expect("a shard");
+        let columns = pb::ShardColumns::decode(stored.columns_pb.as_slice()).expect("decodes");
+        assert_eq!(
+            columns,
+            pb::ShardColumns {
+                steps: sent.steps,
+                events: sent.events.clone(),
+                ..Default::default()
+            },
+            "columns_pb holds only what the verdicts JSON does not"
+        );
+        let mut read = columns;
+        fill_from_verdicts(&mut read, &stored.verdicts).expect("the JSON reads");
+        read.merge(stored.series_pb.as_deref().expect("series kept"))
+            .expect("series decode");
+        assert_eq!(read, sent);
+        let bits = |c: &pb::ShardColumns| {
+            [
+                &c.distance,
+                &c.cost,
+                &c.driven_distance,
+                &c.max_displacement,
+            ]
+            .map(|xs| xs.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+        };
+        assert_eq!(bits(&read), bits(&sent));
+        assert!(
+            read.intervention
+                .contains(&(pb::Validator::Unspecified as i32))
+                && read
+                    .intervention
+                    .iter()
+                    .any(|&v| v != pb::Validator::Unspecified as i32),
+            "the shard has combinations with and without an intervention"
+        );
+    }
+
+    /// A `verdicts` JSON that does not read as the columns is an error naming what is wrong.
+    #[test]
+    fn a_bad_verdicts_json_is_an_error_not_a_panic() {
+        let stored =
+            StoredShard::from_results(&shard(), 40, SeriesKept::MostCritical(0)).expect("a shard");
+        let fill = |json: &str| fill_from_verdicts(&mut pb::ShardColumns::default(), json);
+        assert!(fill(&stored.verdicts).is_ok());
+        for bad in [
+            "not json",
+            "[[1.0, 2]]",
+            "{}",
+            &stored
+                .verdicts
+                .replacen("\"collision_rear\"", "\"no_such\"", 1),
+        ] {
+            assert!(fill(bad).is_err(), "{bad} read as columns");
+        }
+        let flag = stored.verdicts.replacen(",1,\"", ",7,\"", 1);
+        assert_ne!(
+            flag, stored.verdicts,
+            "the JSON has an aggressive flag before a validator"
+        );
+        let e = fill(&flag).expect_err("an aggressive flag of 7");
+        assert!(e.contains("[0][4]"), "{e}");
     }
 
     #[test]

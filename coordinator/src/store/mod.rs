@@ -60,6 +60,8 @@ mod cost_tests;
 #[cfg(test)]
 mod lease_tests;
 #[cfg(test)]
+mod row_tests;
+#[cfg(test)]
 mod wal_tests;
 
 use std::path::Path;

@@ -22,7 +22,7 @@ use sqlx::SqliteConnection;
 use tokio::sync::oneshot;
 
 use super::batches::lifecycle::finish_batch_if_done;
-use super::encoding::{Best, StoredShard};
+use super::encoding::{Best, StoredShard, fill_from_verdicts};
 use super::gate::Priority;
 use super::status::{SceneStatus, ShardStatus};
 use super::{Columns, Store, corrupt};
@@ -393,12 +393,13 @@ impl Store {
         omit_series: bool,
     ) -> Result<Vec<pb::CombinationResult>> {
         let sql = if omit_series {
-            "SELECT shard_id, combination_start, combinations, columns_pb, NULL AS series_pb
+            "SELECT shard_id, combination_start, combinations, columns_pb, NULL AS series_pb,
+                 verdicts
              FROM shard_results
              WHERE scene_id = ?1 AND combination_start + combinations > ?2
              ORDER BY combination_start"
         } else {
-            "SELECT shard_id, combination_start, combinations, columns_pb, series_pb
+            "SELECT shard_id, combination_start, combinations, columns_pb, series_pb, verdicts
              FROM shard_results
              WHERE scene_id = ?1 AND combination_start + combinations > ?2
              ORDER BY combination_start"
@@ -453,13 +454,20 @@ impl Store {
     }
 }
 
-/// The columns of a `shard_results` row (`columns_pb` with `series_pb` merged in).
+/// The columns of a `shard_results` row: `columns_pb` with the per-combination columns of
+/// `verdicts` and the series of `series_pb` (see [`super::encoding`]).
 fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
     let columns: Option<&[u8]> = r.get("columns_pb")?;
     let series: Option<&[u8]> = r.get("series_pb")?;
     let columns = columns.ok_or_else(|| corrupt("shard_results", "columns_pb", shard, "NULL"))?;
     let mut c = pb::ShardColumns::decode(columns)
         .map_err(|e| corrupt("shard_results", "columns_pb", shard, e))?;
+    // A row written while `columns_pb` held every column as well needs nothing from the JSON.
+    if c.cost.is_empty() {
+        let verdicts: &str = r.get("verdicts")?;
+        fill_from_verdicts(&mut c, verdicts)
+            .map_err(|e| corrupt("shard_results", "verdicts", shard, e))?;
+    }
     if let Some(s) = series {
         c.merge(s)
             .map_err(|e| corrupt("shard_results", "series_pb", shard, e))?;
@@ -562,7 +570,7 @@ async fn scene_pick(c: &mut SqliteConnection, scene: i64) -> Result<Option<Best>
 /// drop, and only the shards holding series are read.
 async fn drop_series_past(c: &mut SqliteConnection, scene: i64, k: u32) -> Result<()> {
     let rows = sqlx::query(
-        "SELECT shard_id, combination_start, combinations, columns_pb, series_pb
+        "SELECT shard_id, combination_start, combinations, columns_pb, series_pb, verdicts
          FROM shard_results WHERE scene_id = ? AND series_pb IS NOT NULL",
     )
     .bind(scene)

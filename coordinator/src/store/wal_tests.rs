@@ -95,18 +95,18 @@ async fn peak_wal(scenes: usize, threshold: u64) -> u64 {
     peak
 }
 
-/// The light run: about 20 000 results and a 2 MiB threshold.
+/// The light run: about 28 000 results and a 2 MiB threshold.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_wal_stays_bounded_under_a_reader_that_never_stops() {
     const THRESHOLD: u64 = 2 << 20;
     const BOUND: u64 = THRESHOLD + (4 << 20);
-    let passive = peak_wal(20, u64::MAX).await;
+    let passive = peak_wal(28, u64::MAX).await;
     assert!(
         passive > BOUND,
         "control: passive checkpoints alone reach {passive} bytes, not past {BOUND}: \
          the reader does not hold the WAL"
     );
-    let bounded = peak_wal(20, THRESHOLD).await;
+    let bounded = peak_wal(28, THRESHOLD).await;
     assert!(
         bounded < BOUND,
         "WAL peaked at {bounded} bytes (bound {BOUND})"

@@ -300,6 +300,11 @@ pub fn check(c: &pb::ShardColumns, want: &Expected) -> Result<Offsets, Violation
                 format!("intervention_frame[{k}]"),
                 format!("{frame} is past the last frame {}", c.steps),
             );
+        } else if iv == pb::Validator::Unspecified as i32 && frame != 0 {
+            v.push(
+                format!("intervention_frame[{k}]"),
+                format!("{frame} without an intervention (0 without one)"),
+            );
         }
     }
     let offsets = Offsets {
@@ -646,5 +651,26 @@ mod tests {
         )
         .expect_err("steps");
         assert_eq!(v.0[0].field, "steps");
+    }
+
+    /// A frame without an intervention has no meaning (and the store keeps none: it keeps
+    /// the frame with its intervention), so it is rejected rather than dropped unsaid.
+    #[test]
+    fn an_intervention_frame_without_an_intervention_is_rejected() {
+        let results = shard(0, 4, 10);
+        let mut c = to_columns(&results, SeriesKept::All);
+        let want = Expected {
+            range: 0..4,
+            steps: 10,
+        };
+        let k = c
+            .intervention
+            .iter()
+            .position(|&v| v == pb::Validator::Unspecified as i32)
+            .expect("a combination without an intervention");
+        assert!(check(&c, &want).is_ok());
+        c.intervention_frame[k] = 3;
+        let v = check(&c, &want).expect_err("rejected");
+        assert_eq!(v.0[0].field, format!("intervention_frame[{k}]"), "{v}");
     }
 }

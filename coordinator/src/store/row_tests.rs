@@ -1,0 +1,76 @@
+//! How a `shard_results` row is read ([`super::encoding`]): its per-combination columns come
+//! from the `verdicts` JSON, and a row written while `columns_pb` held every column as well
+//! (databases of earlier versions) reads from `columns_pb` alone.
+
+use drfsearch_proto::convert::columns::{self, SeriesKept};
+use drfsearch_proto::convert::results::{Series, result_to_pb};
+use drfsearch_proto::v1 as pb;
+use prost::Message;
+
+use super::corruption_tests::{batch, complete, replay_store, results, scene};
+use super::workers::Role;
+use crate::ids::SceneId;
+
+const NOW: i64 = 1_000_000;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rows_of_either_form_read_back_as_the_results_sent() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
+    let worker = store
+        .register_worker(Role::Search, 4, "w", 1, "", NOW)
+        .await
+        .expect("worker");
+    store
+        .insert_batch(&batch(&version, "k", vec![scene(1)], None), NOW)
+        .await
+        .expect("batch");
+    let leases = store
+        .lease_shards(&worker, 4, NOW, 60_000)
+        .await
+        .expect("leases");
+    assert_eq!(leases.len(), 2, "M = 1 in shards of one combination");
+    for l in &leases {
+        complete(&store, &worker, l).await;
+    }
+    let scene = SceneId(leases[0].scene.0);
+    let sent: Vec<pb::CombinationResult> = leases
+        .iter()
+        .flat_map(results)
+        .map(|r| result_to_pb(&r, Series::Keep))
+        .collect();
+    let read = |omit| {
+        let store = store.clone();
+        async move {
+            store
+                .scene_results(scene, 0, 100, omit)
+                .await
+                .expect("results")
+        }
+    };
+    assert_eq!(read(false).await, sent, "rows as this version writes them");
+
+    // The form of earlier versions: every column in `columns_pb`. Its JSON is not read (a
+    // JSON of the wrong length shows it).
+    for l in &leases {
+        let mut full = columns::to_columns(&results(l), SeriesKept::All);
+        full.series.clear();
+        sqlx::query("UPDATE shard_results SET columns_pb = ?, verdicts = '[]' WHERE shard_id = ?")
+            .bind(full.encode_to_vec())
+            .bind(l.shard.0)
+            .execute(store.pool())
+            .await
+            .expect("rewrite the row");
+    }
+    assert_eq!(
+        read(false).await,
+        sent,
+        "rows as earlier versions wrote them"
+    );
+    let slim: Vec<pb::CombinationResult> = leases
+        .iter()
+        .flat_map(results)
+        .map(|r| result_to_pb(&r, Series::Omit))
+        .collect();
+    assert_eq!(read(true).await, slim, "without series");
+}
