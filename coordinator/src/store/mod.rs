@@ -83,6 +83,11 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
+    /// The one connection every write under the writer turn uses ([`gate`]): SQLite drops a
+    /// connection's page cache whenever another connection wrote since its last transaction,
+    /// so writes spread over the pool re-read the pages they touch from the file, one system
+    /// call a page; a single writer keeps its cache.
+    writer: SqlitePool,
     /// The database file (its WAL is beside it, `-wal`).
     path: std::path::PathBuf,
     /// Serialises this process's write transactions before they ask SQLite for its write
@@ -284,8 +289,14 @@ impl Store {
             .connect_with(options(path))
             .await
             .map_err(Error::db("opening the database"))?;
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options(path))
+            .await
+            .map_err(Error::db("opening the database"))?;
         Ok(Store {
             pool,
+            writer,
             path: path.to_path_buf(),
             gate: Gate::default(),
             heartbeats: Default::default(),
@@ -326,7 +337,7 @@ impl Store {
     async fn statements(&self, priority: Priority) -> Result<WriteConn> {
         let turn = self.gate.enter(priority).await;
         let conn = self
-            .pool
+            .writer
             .acquire()
             .await
             .map_err(Error::db("acquiring a connection"))?;
@@ -336,7 +347,7 @@ impl Store {
     async fn begin(&self, priority: Priority) -> Result<WriteTx> {
         let turn = self.gate.enter(priority).await;
         let tx = self
-            .pool
+            .writer
             .begin_with("BEGIN IMMEDIATE")
             .await
             .map_err(Error::db("starting a write transaction"))?;
@@ -361,7 +372,7 @@ impl Store {
         if out.wal_bytes > truncate_above {
             let _turn = self.gate.enter(Priority::Bulk).await;
             let mut c = self
-                .pool
+                .writer
                 .acquire()
                 .await
                 .map_err(Error::db("acquiring a connection"))?;
@@ -404,6 +415,7 @@ impl Store {
 
     /// Closes every connection (checkpointing the WAL).
     pub async fn close(&self) {
+        self.writer.close().await;
         self.pool.close().await;
     }
 }

@@ -83,7 +83,7 @@ impl Store {
             // A poll whose caller went away (a cancelled request) is granted nothing.
             let polls: Vec<Poll> = polls.into_iter().filter(|p| !p.reply.is_closed()).collect();
             metrics::histogram!("drfsearch_poll_batch_size").record(polls.len() as f64);
-            match self.pool.acquire().await {
+            match self.writer.acquire().await {
                 Ok(mut c) if polls.len() > 1 => match grant_together(&self, &mut c, &polls).await {
                     Ok(outcomes) => {
                         for (p, out) in polls.into_iter().zip(outcomes) {
@@ -125,7 +125,7 @@ impl Store {
 /// Runs each poll on its own, in autocommit, and answers it (under the batch's writer turn).
 async fn answer_alone(store: &Store, polls: Vec<Poll>) {
     for p in polls {
-        let out = match store.pool.acquire().await {
+        let out = match store.writer.acquire().await {
             Ok(mut c) => {
                 store
                     .poll_one(&mut c, &p.worker, &p.active, p.n, p.clock)

@@ -231,7 +231,7 @@ impl Store {
     /// Every report of a batch in one transaction (group commit): all are stored or none.
     async fn complete_together(&self, reports: &[Report]) -> Result<Vec<Completion>> {
         let mut tx = self
-            .pool
+            .writer
             .begin_with("BEGIN IMMEDIATE")
             .await
             .map_err(Error::db("starting a write transaction"))?;
