@@ -7,7 +7,6 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::batches::lifecycle::finish_batch_if_done;
 use super::corruption_tests::{batch, replay_store, scene};
 use super::encoding::Best;
 use super::results::complete_scene;
@@ -15,7 +14,7 @@ use super::results::complete_scene;
 const NOW: i64 = 1_000_000;
 
 /// The VM instructions a scene's end costs (its critical pick, augmentation job and status,
-/// and the check whether its batch is done) in a batch of `scenes` scenes, none ended yet.
+/// and the question whether its batch has scenes open) in a batch of `scenes` scenes, none ended yet.
 async fn scene_end_instructions(scenes: usize) -> u64 {
     let dir = tempfile::tempdir().expect("tempdir");
     let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
@@ -49,12 +48,11 @@ async fn scene_end_instructions(scenes: usize) -> u64 {
         distance: 2.0,
         accidents: 1,
     };
-    complete_scene(&mut c, first, Some(&pick), None, NOW)
+    let end = complete_scene(&mut c, first, &id.0, Some(&pick), None, NOW)
         .await
-        .expect("complete the scene");
-    finish_batch_if_done(&mut c, &id.0, NOW)
-        .await
-        .expect("finish check");
+        .expect("complete the scene")
+        .expect("a pick");
+    assert!(end.batch_open, "the batch's other scenes are open: {end:?}");
     c.lock_handle()
         .await
         .expect("handle")

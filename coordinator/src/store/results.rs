@@ -21,7 +21,7 @@ use sqlx::SqliteConnection;
 
 use tokio::sync::oneshot;
 
-use super::batches::lifecycle::finish_batch_if_done;
+use super::batches::lifecycle::{finish_batch, finish_batch_if_done};
 use super::encoding::{Best, StoredShard, fill_from_verdicts};
 use super::gate::Priority;
 use super::status::{SceneStatus, ShardStatus};
@@ -346,9 +346,14 @@ impl Store {
         .map_err(Error::db("counting a scene's results"))?;
         if left.is_some_and(|l| l <= 0) {
             let only = span.whole_scene().then_some(&stored.best);
-            let critical = complete_scene(&mut *tx, scene, only, span.keep_series, now).await?;
-            out.scene_completed = critical.map(|c| (SceneId(scene), c));
-            if finish_batch_if_done(&mut *tx, &batch, now).await? {
+            let end = complete_scene(&mut *tx, scene, &batch, only, span.keep_series, now).await?;
+            if let Some(end) = end {
+                out.scene_completed = Some((SceneId(scene), end.critical));
+                if !end.batch_open {
+                    finish_batch(&mut *tx, &batch, now).await?;
+                    out.batch_finished = Some(BatchId(batch));
+                }
+            } else if finish_batch_if_done(&mut *tx, &batch, now).await? {
                 out.batch_finished = Some(BatchId(batch));
             }
         }
@@ -475,10 +480,39 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
     Ok(c)
 }
 
-/// Records the critical pick of a scene whose results are complete, enqueues its augmentation
-/// job (unless its batch queues none, or it is a log replay: without DRF agents there is no
-/// critical scenario to augment), drops the per-frame series past the `keep_series` most
-/// critical combinations and marks it complete. Returns the critical combination.
+/// A scene's end, three statements and a question sent as one (one round trip to the
+/// connection's thread): its critical pick, its augmentation job (none unless its batch
+/// queues them, nor for a log replay or a held-out scene), its status, then whether its batch
+/// has scenes still open (the only row; from the `scenes_open` index alone, as
+/// `finish_batch_if_done` asks it). Its parameters are plain `?`s, bound in order across the
+/// statements ([`complete_scene`]): sqlx numbers a multi-statement query's parameters that
+/// way, and a numbered one (`?NNN`) past a gap in a later statement would go unbound.
+const SCENE_END: &str = "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost,
+         distance, accidents, created_ms) VALUES (?, ?, ?, ?, ?, ?);
+     INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version, status,
+         created_ms, updated_ms)
+     SELECT ?, s.id, ?, b.policy_version, 'pending', ?, ?
+     FROM scenes s JOIN batches b ON b.id = s.batch_id
+     WHERE s.id = ? AND b.augment = 1 AND s.log_replay = 0 AND s.holdout = 0;
+     UPDATE scenes SET status = ?, updated_ms = ?
+     WHERE id = ? AND status IN ('pending', 'running');
+     SELECT EXISTS (SELECT 1 FROM scenes
+         WHERE batch_id = ? AND status IN ('pending', 'running'))";
+
+/// How a scene ended ([`complete_scene`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct SceneEnd {
+    /// Its critical combination.
+    pub critical: u64,
+    /// Whether its batch still has scenes open.
+    pub batch_open: bool,
+}
+
+/// Records the critical pick of a scene of `batch` whose results are complete, enqueues its
+/// augmentation job (unless its batch queues none, or it is a log replay: without DRF agents
+/// there is no critical scenario to augment), drops the per-frame series past the
+/// `keep_series` most critical combinations and marks it complete. `None`: no shard of it is
+/// stored.
 ///
 /// `only`: the most critical combination of the scene's only shard, when it has one (the pick
 /// is then that, and no series is left to drop: nothing is read back). Otherwise the pick is
@@ -486,10 +520,11 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
 pub(super) async fn complete_scene(
     c: &mut SqliteConnection,
     scene: i64,
+    batch: &str,
     only: Option<&Best>,
     keep_series: Option<u32>,
     now: i64,
-) -> Result<Option<u64>> {
+) -> Result<Option<SceneEnd>> {
     let pick = match only {
         Some(b) => *b,
         None => match scene_pick(c, scene).await? {
@@ -497,48 +532,37 @@ pub(super) async fn complete_scene(
             None => return Ok(None),
         },
     };
-    let combination = pick.combination as i64;
-    sqlx::query(
-        "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost, distance, accidents,
-             created_ms) VALUES (?, ?, ?, ?, ?, ?)",
-    )
-    .bind(scene)
-    .bind(combination)
-    .bind(pick.cost)
-    .bind(pick.distance)
-    .bind(i64::from(pick.accidents))
-    .bind(now)
-    .execute(&mut *c)
-    .await
-    .map_err(Error::db("recording a critical pick"))?;
-    sqlx::query(
-        "INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version,
-             status, created_ms, updated_ms)
-         SELECT ?1, s.id, ?2, b.policy_version, 'pending', ?3, ?3
-         FROM scenes s JOIN batches b ON b.id = s.batch_id
-         WHERE s.id = ?4 AND b.augment = 1 AND s.log_replay = 0 AND s.holdout = 0",
-    )
-    .bind(JobId::random().0)
-    .bind(combination)
-    .bind(now)
-    .bind(scene)
-    .execute(&mut *c)
-    .await
-    .map_err(Error::db("enqueueing an augmentation job"))?;
     if let (Some(k), None) = (keep_series, only) {
         drop_series_past(c, scene, k).await?;
     }
-    sqlx::query(
-        "UPDATE scenes SET status = ?3, updated_ms = ?2
-         WHERE id = ?1 AND status IN ('pending', 'running')",
-    )
-    .bind(scene)
-    .bind(now)
-    .bind(SceneStatus::Complete)
-    .execute(&mut *c)
-    .await
-    .map_err(Error::db("completing a scene"))?;
-    Ok(Some(combination as u64))
+    let combination = pick.combination as i64;
+    let batch_open: bool = sqlx::query_scalar(SCENE_END)
+        // The critical pick.
+        .bind(scene)
+        .bind(combination)
+        .bind(pick.cost)
+        .bind(pick.distance)
+        .bind(i64::from(pick.accidents))
+        .bind(now)
+        // The augmentation job.
+        .bind(JobId::random().0)
+        .bind(combination)
+        .bind(now)
+        .bind(now)
+        .bind(scene)
+        // The status.
+        .bind(SceneStatus::Complete)
+        .bind(now)
+        .bind(scene)
+        // Open scenes of the batch.
+        .bind(batch)
+        .fetch_one(&mut *c)
+        .await
+        .map_err(Error::db("completing a scene"))?;
+    Ok(Some(SceneEnd {
+        critical: pick.combination,
+        batch_open,
+    }))
 }
 
 /// A complete scene's critical pick from its stored shards: the lowest (cost, combination) of

@@ -64,7 +64,7 @@ impl Store {
     }
 }
 
-/// Whether a batch has scenes still open: read from the `scenes_open` index alone, so the
+/// Whether a batch (?1) has scenes still open: read from the `scenes_open` index alone, so the
 /// question costs the same whatever the batch's size (it is asked at every scene's end).
 const OPEN_SCENES: &str = "SELECT EXISTS (SELECT 1 FROM scenes
                  WHERE batch_id = ?1 AND status IN ('pending', 'running'))";
@@ -91,6 +91,12 @@ pub(crate) async fn finish_batch_if_done(
     if open {
         return Ok(false);
     }
+    finish_batch(c, batch, now).await?;
+    Ok(true)
+}
+
+/// Finishes a batch none of whose scenes is open (asked in the same write transaction): `succeeded`, or `failed` with the first failed scene's error.
+pub(crate) async fn finish_batch(c: &mut SqliteConnection, batch: &str, now: i64) -> Result<()> {
     let row = sqlx::query(ENDED_SCENES)
         .bind(batch)
         .fetch_one(&mut *c)
@@ -115,5 +121,5 @@ pub(crate) async fn finish_batch_if_done(
     .execute(&mut *c)
     .await
     .map_err(Error::db("finishing a batch"))?;
-    Ok(true)
+    Ok(())
 }
