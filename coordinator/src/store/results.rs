@@ -484,9 +484,16 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
 /// connection's thread): its critical pick, its augmentation job (none unless its batch
 /// queues them, nor for a log replay or a held-out scene), its status, then whether its batch
 /// has scenes still open (the only row; from the `scenes_open` index alone, as
-/// `finish_batch_if_done` asks it). Its parameters are plain `?`s, bound in order across the
-/// statements ([`complete_scene`]): sqlx numbers a multi-statement query's parameters that
-/// way, and a numbered one (`?NNN`) past a gap in a later statement would go unbound.
+/// `finish_batch_if_done` asks it). Every statement sent on its own costs two thread hops
+/// (sqlx runs SQLite on its own thread), which in the writer's turn are most of a statement's
+/// time: one query instead of four cuts the SQLite threads' time per lease by about a sixth
+/// (docs/BENCHMARKS.md). Its parameters are plain `?`s, bound in order across the statements
+/// ([`complete_scene`]): sqlx numbers a multi-statement query's parameters that way, and a
+/// numbered one (`?NNN`) past a gap in a later statement would go unbound.
+///
+/// Several statements with bind parameters in one query is a feature of sqlx's SQLite driver
+/// alone, which sqlx means to deprecate (launchbadge/sqlx#3108): should a release drop it,
+/// every test that completes a scene fails here, and the fix is the four statements apart.
 const SCENE_END: &str = "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost,
          distance, accidents, created_ms) VALUES (?, ?, ?, ?, ?, ?);
      INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version, status,
