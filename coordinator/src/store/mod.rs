@@ -9,7 +9,9 @@
 //! race to create it.
 //!
 //! Write transactions of this process first take turns at the writer gate (`gate`: polls and
-//! other short writes before result writes, within a bound). Polls and shard reports that
+//! other short writes before result writes, within a bound), then write through one dedicated
+//! connection, whose page cache survives from turn to turn (SQLite drops a connection's cache
+//! whenever another connection wrote since its last transaction). Polls and shard reports that
 //! queue there are written together, one writer turn and one transaction per batch
 //! (`polls`, `combine`). Writes that are single statements, each atomic
 //! on its own (a poll's heartbeat, lease extension and lease grant; a chunk of results), run

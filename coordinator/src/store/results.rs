@@ -472,6 +472,11 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
         let verdicts: &str = r.get("verdicts")?;
         fill_from_verdicts(&mut c, verdicts)
             .map_err(|e| corrupt("shard_results", "verdicts", shard, e))?;
+        let n: u64 = r.int("combinations")?;
+        if c.cost.len() as u64 != n {
+            let e = format!("{} combinations for a shard of {n}", c.cost.len());
+            return Err(corrupt("shard_results", "verdicts", shard, e));
+        }
     }
     if let Some(s) = series {
         c.merge(s)

@@ -50,6 +50,33 @@ async fn rows_of_either_form_read_back_as_the_results_sent() {
     };
     assert_eq!(read(false).await, sent, "rows as this version writes them");
 
+    // A JSON of another length than the shard's is a corrupt row, named as such.
+    let first = leases[0].shard.0;
+    let verdicts: String =
+        sqlx::query_scalar("SELECT verdicts FROM shard_results WHERE shard_id = ?")
+            .bind(first)
+            .fetch_one(store.pool())
+            .await
+            .expect("verdicts");
+    let set = |json: String| {
+        let store = store.clone();
+        async move {
+            sqlx::query("UPDATE shard_results SET verdicts = ? WHERE shard_id = ?")
+                .bind(json)
+                .bind(first)
+                .execute(store.pool())
+                .await
+                .expect("rewrite the JSON");
+        }
+    };
+    set("[]".into()).await;
+    let e = store
+        .scene_results(scene, 0, 100, true)
+        .await
+        .expect_err("a JSON without the shard's combination");
+    assert!(e.to_string().contains("shard_results.verdicts"), "{e}");
+    set(verdicts).await;
+
     // The form of earlier versions: every column in `columns_pb`. Its JSON is not read (a
     // JSON of the wrong length shows it).
     for l in &leases {
