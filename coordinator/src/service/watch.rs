@@ -1,8 +1,9 @@
 //! WatchBatch: one feed per watched batch, shared by every stream that watches it.
 //!
 //! The feed re-reads the batch's row (its status and progress counts) when the coordinator
-//! signals a change, or every `watch_interval`, and reads scenes only when that row says more
-//! of them ended, and then only the ones it has not read yet. It publishes an immutable
+//! signals a change (at most every `MIN_READ_SPACING`: changes that come faster are read
+//! together), or every `watch_interval`, and reads scenes only when that row says more of them
+//! ended, and then only the ones it has not read yet. It publishes an immutable
 //! [`Snapshot`] on a `watch` channel; each stream turns the snapshots it sees into events
 //! (tonic's streaming example: mpsc) and ends after the batch ends, when its client goes away
 //! or on shutdown. So a hundred streams on one batch cost one row read per change and one
@@ -41,7 +42,12 @@ type FeedSender = Arc<watch::Sender<FeedState>>;
 
 /// The running feeds by batch.
 #[derive(Debug, Default)]
-pub struct BatchFeeds(Mutex<HashMap<BatchId, FeedSender>>);
+pub struct BatchFeeds {
+    feeds: Mutex<HashMap<BatchId, FeedSender>>,
+    /// Reads of every feed so far (tests count them).
+    #[cfg(test)]
+    reads: std::sync::atomic::AtomicU64,
+}
 
 impl BatchFeeds {
     /// A receiver of `batch`'s feed, starting the feed if none runs.
@@ -51,7 +57,7 @@ impl BatchFeeds {
         batch: &BatchId,
         shutdown: &CancellationToken,
     ) -> watch::Receiver<FeedState> {
-        let mut feeds = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut feeds = self.feeds.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(tx) = feeds.get(batch) {
             return tx.subscribe();
         }
@@ -65,7 +71,7 @@ impl BatchFeeds {
     /// Removes `tx`'s entry if nobody watches it any more (checked under the lock that
     /// [`Self::subscribe`] takes, so no stream joins a feed that is leaving).
     fn retire_if_unwatched(&self, batch: &BatchId, tx: &FeedSender) -> bool {
-        let mut feeds = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut feeds = self.feeds.lock().unwrap_or_else(|p| p.into_inner());
         if tx.receiver_count() > 0 {
             return false;
         }
@@ -76,7 +82,7 @@ impl BatchFeeds {
     }
 
     fn remove(&self, batch: &BatchId, tx: &FeedSender) {
-        let mut feeds = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        let mut feeds = self.feeds.lock().unwrap_or_else(|p| p.into_inner());
         if feeds.get(batch).is_some_and(|t| Arc::ptr_eq(t, tx)) {
             feeds.remove(batch);
         }
@@ -84,7 +90,7 @@ impl BatchFeeds {
 
     /// Feeds running now.
     pub fn len(&self) -> usize {
-        self.0.lock().map_or(0, |f| f.len())
+        self.feeds.lock().map_or(0, |f| f.len())
     }
 
     pub fn is_empty(&self) -> bool {
@@ -92,13 +98,26 @@ impl BatchFeeds {
     }
 }
 
+/// The least time between two reads of a feed (or `watch_interval`, when shorter): a read costs
+/// time in proportion to its batch (the row's counts run over the batch's scenes and shards),
+/// and with changes arriving faster than reads finish (every lease and report is one) a feed
+/// would read back to back. Ten reads a second at most bound a watched batch's cost, while its
+/// progress still moves several times a second.
+const MIN_READ_SPACING: std::time::Duration = std::time::Duration::from_millis(100);
+
 /// The feed of `batch`: reads, publishes, waits for a change, until the batch ends, shutdown,
 /// or its last stream goes.
 async fn feed(c: Arc<Coordinator>, batch: BatchId, tx: FeedSender, shutdown: CancellationToken) {
     let mut changes = c.subscribe();
     let mut reader = Reader::default();
+    let spacing = MIN_READ_SPACING.min(c.config.watch_interval);
     loop {
+        let read_at = tokio::time::Instant::now();
         let state = reader.read(&c, &batch).await;
+        #[cfg(test)]
+        c.feeds
+            .reads
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let last = match &state {
             Ok(s) => s.done,
             Err(_) => true,
@@ -128,7 +147,13 @@ async fn feed(c: Arc<Coordinator>, batch: BatchId, tx: FeedSender, shutdown: Can
                     return;
                 }
             }
-            _ = changes.changed() => {}
+            _ = changes.changed() => {
+                // The changes that come meanwhile are read together.
+                tokio::select! {
+                    _ = shutdown.cancelled() => break,
+                    _ = tokio::time::sleep_until(read_at + spacing) => {}
+                }
+            }
             _ = tokio::time::sleep(c.config.watch_interval) => {}
         }
     }
@@ -228,5 +253,54 @@ pub async fn run(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::Ordering;
+    use std::time::{Duration, Instant};
+
+    use super::*;
+    use crate::config::Config;
+    use crate::store::corruption_tests::{batch, replay_store, scene};
+
+    /// Changes far faster than reads (a notification every millisecond, as a busy fleet's
+    /// leases and reports make) cost a watched batch at most one read per `MIN_READ_SPACING`,
+    /// and the feed still follows them.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_feed_reads_at_a_bounded_rate_however_fast_changes_come() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("c.db");
+        let (store, version) = replay_store(&db, 1_000).await;
+        let b = batch(&version, "watched", vec![scene(2), scene(2)], None);
+        let id = b.id.clone();
+        store.insert_batch(&b, 1_000).await.expect("batch");
+        store.close().await;
+        let c = Coordinator::open(&db, Config::default())
+            .await
+            .expect("open");
+        let (tx, mut events) = mpsc::channel(64);
+        let shutdown = CancellationToken::new();
+        tokio::spawn(run(c.clone(), id, tx, shutdown.clone()));
+        events.recv().await.expect("a first event").expect("ok");
+        let before = c.feeds.reads.load(Ordering::Relaxed);
+        let churn = Duration::from_millis(600);
+        let t0 = Instant::now();
+        while t0.elapsed() < churn {
+            c.notify();
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        let reads = c.feeds.reads.load(Ordering::Relaxed) - before;
+        shutdown.cancel();
+        let most = (churn.as_millis() / MIN_READ_SPACING.as_millis()) as u64 + 2;
+        assert!(
+            reads <= most,
+            "{reads} reads of the batch in {churn:?} of changes (at most {most})"
+        );
+        assert!(
+            reads >= 2,
+            "the feed stopped following changes ({reads} reads)"
+        );
     }
 }

@@ -115,7 +115,7 @@ struct Ids {
 }
 
 /// A new store at `path` with the scripted replay policy registered at `now`.
-pub(super) async fn replay_store(path: &Path, now: i64) -> (Store, PolicyVersion) {
+pub(crate) async fn replay_store(path: &Path, now: i64) -> (Store, PolicyVersion) {
     let store = Store::open(path).await.expect("open");
     let version = PolicyVersion("replay".into());
     store
@@ -132,7 +132,7 @@ pub(super) async fn replay_store(path: &Path, now: i64) -> (Store, PolicyVersion
     (store, version)
 }
 
-pub(super) fn scene(agents: usize) -> NewScene {
+pub(crate) fn scene(agents: usize) -> NewScene {
     NewScene {
         dataset_path: Some("data/synth.zarr".into()),
         scene_index: 3,
@@ -147,7 +147,7 @@ pub(super) fn scene(agents: usize) -> NewScene {
     }
 }
 
-pub(super) fn batch(
+pub(crate) fn batch(
     version: &PolicyVersion,
     key: &str,
     scenes: Vec<NewScene>,

@@ -56,7 +56,7 @@ pub mod status;
 pub mod workers;
 
 #[cfg(test)]
-mod corruption_tests;
+pub(crate) mod corruption_tests;
 #[cfg(test)]
 mod cost_tests;
 #[cfg(test)]
