@@ -114,9 +114,9 @@ async fn the_wal_stays_bounded_under_a_reader_that_never_stops() {
 }
 
 /// The acceptance run, with the coordinator's own threshold: 262 144 results (more than the
-/// 100 000 asked for: a shard's results are one columnar row, about 350 bytes of WAL per result,
-/// so 102 400 results write some 36 MB and the passive control never reaches the 64 MiB
-/// threshold; 256 scenes take it past the bound, which shows the truncation working).
+/// 100 000 asked for: a shard's results are one columnar row, about 300 bytes of WAL per result,
+/// so 102 400 results write some 30 MB and the passive control never reaches the 64 MiB
+/// threshold; 256 scenes take it past the bound (78 MB), which shows the truncation working).
 /// `cargo test -p drfsearch-coordinator --release --lib wal_bound_100k -- --ignored --nocapture`
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "heavy: 262 144 results (about 20 s in release)"]
