@@ -332,19 +332,27 @@ impl Store {
             return Ok(out);
         };
         out.completed = true;
-        let left: Option<i64> = sqlx::query_scalar(
-            "UPDATE scenes SET done_combinations =
-                 (SELECT COALESCE(SUM(combinations), 0) FROM shard_results WHERE scene_id = ?1),
-                 updated_ms = ?2
-             WHERE id = ?1 AND status IN ('pending', 'running')
-             RETURNING total_combinations - done_combinations",
-        )
-        .bind(scene)
-        .bind(now)
-        .fetch_optional(&mut *tx)
-        .await
-        .map_err(Error::db("counting a scene's results"))?;
-        if left.is_some_and(|l| l <= 0) {
+        // A scene leased whole ends with this row (its end sets the count); any other's stored
+        // combinations are recounted.
+        let ended = if span.whole_scene() && inserted > 0 {
+            true
+        } else {
+            let left: Option<i64> = sqlx::query_scalar(
+                "UPDATE scenes SET done_combinations =
+                     (SELECT COALESCE(SUM(combinations), 0) FROM shard_results
+                      WHERE scene_id = ?1),
+                     updated_ms = ?2
+                 WHERE id = ?1 AND status IN ('pending', 'running')
+                 RETURNING total_combinations - done_combinations",
+            )
+            .bind(scene)
+            .bind(now)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(Error::db("counting a scene's results"))?;
+            left.is_some_and(|l| l <= 0)
+        };
+        if ended {
             let only = span.whole_scene().then_some(&stored.best);
             let end = complete_scene(&mut *tx, scene, &batch, only, span.keep_series, now).await?;
             if let Some(end) = end {
@@ -486,9 +494,10 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
 }
 
 /// A scene's end, three statements and a question sent as one (one round trip to the
-/// connection's thread): its critical pick, its augmentation job (none unless its batch
-/// queues them, nor for a log replay or a held-out scene), its status, then whether its batch
-/// has scenes still open (the only row; from the `scenes_open` index alone, as
+/// connection's thread), each a no-op unless the scene is still open: its critical pick, its
+/// augmentation job (none unless its batch queues them, nor for a log replay or a held-out
+/// scene), its status and count (all its combinations), then the only row: whether it ended
+/// here and whether its batch has scenes still open (from the `scenes_open` index alone, as
 /// `finish_batch_if_done` asks it). Every statement sent on its own costs two thread hops
 /// (sqlx runs SQLite on its own thread), which in the writer's turn are most of a statement's
 /// time: one query instead of four cuts the SQLite threads' time per lease by about a sixth
@@ -500,16 +509,19 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
 /// alone, which sqlx means to deprecate (launchbadge/sqlx#3108): should a release drop it,
 /// every test that completes a scene fails here, and the fix is the four statements apart.
 const SCENE_END: &str = "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost,
-         distance, accidents, created_ms) VALUES (?, ?, ?, ?, ?, ?);
+         distance, accidents, created_ms)
+     SELECT ?, ?, ?, ?, ?, ?
+     WHERE EXISTS (SELECT 1 FROM scenes WHERE id = ? AND status IN ('pending', 'running'));
      INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version, status,
          created_ms, updated_ms)
      SELECT ?, s.id, ?, b.policy_version, 'pending', ?, ?
      FROM scenes s JOIN batches b ON b.id = s.batch_id
-     WHERE s.id = ? AND b.augment = 1 AND s.log_replay = 0 AND s.holdout = 0;
-     UPDATE scenes SET status = ?, updated_ms = ?
+     WHERE s.id = ? AND s.status IN ('pending', 'running') AND b.augment = 1
+         AND s.log_replay = 0 AND s.holdout = 0;
+     UPDATE scenes SET status = ?, done_combinations = total_combinations, updated_ms = ?
      WHERE id = ? AND status IN ('pending', 'running');
-     SELECT EXISTS (SELECT 1 FROM scenes
-         WHERE batch_id = ? AND status IN ('pending', 'running'))";
+     SELECT changes() = 1 AS ended, EXISTS (SELECT 1 FROM scenes
+         WHERE batch_id = ? AND status IN ('pending', 'running')) AS batch_open";
 
 /// How a scene ended ([`complete_scene`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -524,7 +536,7 @@ pub(super) struct SceneEnd {
 /// augmentation job (unless its batch queues none, or it is a log replay: without DRF agents
 /// there is no critical scenario to augment), drops the per-frame series past the
 /// `keep_series` most critical combinations and marks it complete. `None`: no shard of it is
-/// stored.
+/// stored, or it is not open (failed or cancelled meanwhile): nothing changes.
 ///
 /// `only`: the most critical combination of the scene's only shard, when it has one (the pick
 /// is then that, and no series is left to drop: nothing is read back). Otherwise the pick is
@@ -548,7 +560,7 @@ pub(super) async fn complete_scene(
         drop_series_past(c, scene, k).await?;
     }
     let combination = pick.combination as i64;
-    let batch_open: bool = sqlx::query_scalar(SCENE_END)
+    let (ended, batch_open): (bool, bool) = sqlx::query_as(SCENE_END)
         // The critical pick.
         .bind(scene)
         .bind(combination)
@@ -556,6 +568,7 @@ pub(super) async fn complete_scene(
         .bind(pick.distance)
         .bind(i64::from(pick.accidents))
         .bind(now)
+        .bind(scene)
         // The augmentation job.
         .bind(JobId::random().0)
         .bind(combination)
@@ -571,7 +584,7 @@ pub(super) async fn complete_scene(
         .fetch_one(&mut *c)
         .await
         .map_err(Error::db("completing a scene"))?;
-    Ok(Some(SceneEnd {
+    Ok(ended.then_some(SceneEnd {
         critical: pick.combination,
         batch_open,
     }))

@@ -101,3 +101,42 @@ async fn rows_of_either_form_read_back_as_the_results_sent() {
         .collect();
     assert_eq!(read(true).await, slim, "without series");
 }
+
+/// A scene's end changes nothing for a scene no longer open (cancelled with its batch): no
+/// critical pick, no augmentation job, its status and count as they were.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scene_no_longer_open_gets_no_pick_nor_job() {
+    use super::encoding::Best;
+    use super::results::complete_scene;
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
+    let b = batch(&version, "k", vec![scene(1)], None);
+    let id = b.id.clone();
+    store.insert_batch(&b, NOW).await.expect("batch");
+    store.cancel_batch(&id, NOW).await.expect("cancel");
+    let first: i64 = sqlx::query_scalar("SELECT MIN(id) FROM scenes")
+        .fetch_one(store.pool())
+        .await
+        .expect("scene");
+    let pick = Best {
+        combination: 1,
+        cost: -3.0,
+        distance: 2.0,
+        accidents: 1,
+    };
+    let mut c = store.pool().acquire().await.expect("connection");
+    let end = complete_scene(&mut c, first, &id.0, Some(&pick), None, NOW + 1)
+        .await
+        .expect("the scene's end runs");
+    assert_eq!(end, None, "a cancelled scene does not end again");
+    let (picks, jobs, status, done): (i64, i64, String, i64) = sqlx::query_as(
+        "SELECT (SELECT COUNT(*) FROM critical_picks), (SELECT COUNT(*) FROM augmentation_jobs),
+             status, done_combinations FROM scenes WHERE id = ?",
+    )
+    .bind(first)
+    .fetch_one(&mut *c)
+    .await
+    .expect("counts");
+    assert_eq!((picks, jobs, status.as_str(), done), (0, 0, "cancelled", 0));
+}
