@@ -212,7 +212,25 @@ pub fn fill_from_verdicts(c: &mut pb::ShardColumns, verdicts: &str) -> Result<()
     c.max_displacement = Vec::with_capacity(n);
     c.max_distance_to_reference = Vec::with_capacity(n);
     for (k, r) in rows.into_iter().enumerate() {
-        let intervention = match r.5.as_deref() {
+        let ReadVerdict(
+            distance,
+            accidents,
+            cost,
+            failed,
+            aggressive,
+            intervention,
+            intervention_frame,
+            _,
+            _,
+            driven,
+            driven_before_intervention,
+            max_displacement,
+            max_distance_to_reference,
+            _,
+            _,
+            _,
+        ) = r;
+        let intervention = match intervention.as_deref() {
             None => pb::Validator::Unspecified,
             Some(name) => Validator::ALL
                 .iter()
@@ -220,21 +238,22 @@ pub fn fill_from_verdicts(c: &mut pb::ShardColumns, verdicts: &str) -> Result<()
                 .map(|&v| pb::Validator::from(v))
                 .ok_or_else(|| format!("[{k}][5]: unknown validator {name:?}"))?,
         };
-        c.distance.push(r.0);
-        c.accidents.push(r.1);
-        c.cost.push(r.2);
-        c.failed.push(r.3);
-        c.aggressive_driving.push(match r.4 {
+        c.distance.push(distance);
+        c.accidents.push(accidents);
+        c.cost.push(cost);
+        c.failed.push(failed);
+        c.aggressive_driving.push(match aggressive {
             0 => false,
             1 => true,
             x => return Err(format!("[{k}][4]: {x} is not 0 or 1")),
         });
         c.intervention.push(intervention as i32);
-        c.intervention_frame.push(r.6.unwrap_or(0));
-        c.driven_distance.push(r.9);
-        c.driven_distance_before_intervention.push(r.10);
-        c.max_displacement.push(r.11);
-        c.max_distance_to_reference.push(r.12);
+        c.intervention_frame.push(intervention_frame.unwrap_or(0));
+        c.driven_distance.push(driven);
+        c.driven_distance_before_intervention
+            .push(driven_before_intervention);
+        c.max_displacement.push(max_displacement);
+        c.max_distance_to_reference.push(max_distance_to_reference);
     }
     Ok(())
 }
