@@ -106,13 +106,15 @@ pub struct Verdict {
     pub at_fault: Option<(u32, u32)>,
 }
 
-type VerdictRow = (
+/// One combination's array in the `verdicts` JSON, in [`Verdict`]'s field order: written with
+/// the validator's name borrowed (`S = &'static str`), read back with it owned.
+type VerdictRow<S = &'static str> = (
     f64,
     u32,
     f64,
     u32,
     u8,
-    Option<&'static str>,
+    Option<S>,
     Option<u32>,
     Option<u32>,
     Option<u64>,
@@ -173,32 +175,11 @@ pub fn verdicts_json(verdicts: impl Iterator<Item = Verdict>) -> String {
     serde_json::to_string(&rows).unwrap_or_else(|_| "[]".into())
 }
 
-/// One combination of the `verdicts` JSON as [`fill_from_verdicts`] reads it: the
-/// [`VerdictRow`] fields the columns hold, the rest (derived from the events) skipped.
-#[derive(Debug, serde::Deserialize)]
-struct ReadVerdict(
-    f64,
-    u32,
-    f64,
-    u32,
-    u8,
-    Option<String>,
-    Option<u32>,
-    serde::de::IgnoredAny,
-    serde::de::IgnoredAny,
-    f64,
-    f64,
-    f64,
-    f64,
-    serde::de::IgnoredAny,
-    serde::de::IgnoredAny,
-    serde::de::IgnoredAny,
-);
-
 /// Fills the per-combination columns of `c` (a stored `columns_pb`, which holds only the
 /// steps and events) from its row's `verdicts` JSON. An `Err` says what in the JSON is wrong.
 pub fn fill_from_verdicts(c: &mut pb::ShardColumns, verdicts: &str) -> Result<(), String> {
-    let rows: Vec<ReadVerdict> = serde_json::from_str(verdicts).map_err(|e| e.to_string())?;
+    let rows: Vec<VerdictRow<String>> =
+        serde_json::from_str(verdicts).map_err(|e| e.to_string())?;
     let n = rows.len();
     c.distance = Vec::with_capacity(n);
     c.accidents = Vec::with_capacity(n);
@@ -212,7 +193,8 @@ pub fn fill_from_verdicts(c: &mut pb::ShardColumns, verdicts: &str) -> Result<()
     c.max_displacement = Vec::with_capacity(n);
     c.max_distance_to_reference = Vec::with_capacity(n);
     for (k, r) in rows.into_iter().enumerate() {
-        let ReadVerdict(
+        // The rest (first collision, at-fault summary) is derived from the events.
+        let (
             distance,
             accidents,
             cost,
