@@ -286,13 +286,18 @@ impl Store {
             }
             first.close().await;
         }
+        // No ping before each acquire (sqlx's default): a connection to a local file cannot
+        // have hung up, and the ping is a round trip to the connection's thread, two thread
+        // hops for every statement set (docs/BENCHMARKS.md).
         let pool = SqlitePoolOptions::new()
             .max_connections(4)
+            .test_before_acquire(false)
             .connect_with(options(path))
             .await
             .map_err(Error::db("opening the database"))?;
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
+            .test_before_acquire(false)
             .connect_with(options(path))
             .await
             .map_err(Error::db("opening the database"))?;
