@@ -7,15 +7,16 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::corruption_tests::{batch, replay_store, scene};
-use super::encoding::Best;
-use super::results::complete_scene;
+use super::corruption_tests::{batch, replay_store, report, scene};
+use super::results::report_whole_scene;
+use super::workers::Role;
 
 const NOW: i64 = 1_000_000;
 
-/// The VM instructions a scene's end costs (its critical pick, augmentation job and status,
-/// and the question whether its batch has scenes open) in a batch of `scenes` scenes, none ended yet.
-async fn scene_end_instructions(scenes: usize) -> u64 {
+/// The VM instructions a report of a scene leased whole costs (its row, its shard done, and its
+/// scene's end: critical pick, augmentation job, status and the question whether its batch has
+/// scenes open) in a batch of `scenes` scenes, none ended yet.
+async fn whole_scene_report_instructions(scenes: usize) -> u64 {
     let dir = tempfile::tempdir().expect("tempdir");
     let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
     let scenes = (0..scenes)
@@ -25,13 +26,22 @@ async fn scene_end_instructions(scenes: usize) -> u64 {
             s
         })
         .collect();
-    let b = batch(&version, "k", scenes, None);
-    let id = b.id.clone();
+    let mut b = batch(&version, "k", scenes, None);
+    b.shard_sizing.max_combinations = None;
     store.insert_batch(&b, NOW).await.expect("batch");
-    let first: i64 = sqlx::query_scalar("SELECT MIN(id) FROM scenes")
-        .fetch_one(store.pool())
+    let worker = store
+        .register_worker(Role::Search, 1, "w", 1, "", NOW)
         .await
-        .expect("scene");
+        .expect("worker");
+    let lease = store
+        .lease_shards(&worker, 1, NOW, 60_000)
+        .await
+        .expect("lease")
+        .pop()
+        .expect("a lease");
+    let span = store.shard_span(lease.shard).await.expect("span");
+    assert!(span.whole_scene(), "{span:?}");
+    let report = report(&worker, &lease, span, NOW);
     let mut c = store.pool().acquire().await.expect("connection");
     let counted = Arc::new(AtomicU64::new(0));
     {
@@ -42,17 +52,14 @@ async fn scene_end_instructions(scenes: usize) -> u64 {
             true
         });
     }
-    let pick = Best {
-        combination: 1,
-        cost: -3.0,
-        distance: 2.0,
-        accidents: 1,
-    };
-    let end = complete_scene(&mut c, first, &id.0, Some(&pick), None, NOW)
+    let end = report_whole_scene(&mut c, &report)
         .await
-        .expect("complete the scene")
-        .expect("a pick");
-    assert!(end.batch_open, "the batch's other scenes are open: {end:?}");
+        .expect("store the report");
+    assert!(end.scene_completed.is_some(), "the scene ends: {end:?}");
+    assert!(
+        end.batch_finished.is_none(),
+        "the batch's other scenes are open: {end:?}"
+    );
     c.lock_handle()
         .await
         .expect("handle")
@@ -60,16 +67,16 @@ async fn scene_end_instructions(scenes: usize) -> u64 {
     counted.load(Ordering::Relaxed)
 }
 
-/// A scene's end costs the same in a batch of 2 000 scenes as in one of 20 (within a margin
+/// A scene's report and end cost the same in a batch of 2 000 scenes as in one of 20 (within a margin
 /// for B-tree depth): no statement or trigger of it reads the batch's other scenes one by one.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_scene_end_costs_the_same_whatever_the_batch_size() {
-    let small = scene_end_instructions(20).await;
-    let large = scene_end_instructions(2_000).await;
+async fn a_whole_scene_report_costs_the_same_whatever_the_batch_size() {
+    let small = whole_scene_report_instructions(20).await;
+    let large = whole_scene_report_instructions(2_000).await;
     assert!(small > 0, "the progress handler counted nothing");
     assert!(
         large < small * 2,
-        "a scene's end costs {large} VM instructions in a batch of 2 000 scenes against {small} \
+        "a scene's report costs {large} VM instructions in a batch of 2 000 scenes against {small} \
          in one of 20"
     );
 }

@@ -29,6 +29,67 @@ use super::{Columns, Store, corrupt};
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, JobId, SceneId, ShardId, WorkerId};
 
+/// A report's row, inserted only while its shard is leased to the reporting worker at the
+/// reported attempt: the row's twelve values ([`StoredShard::bind_row`]), then the shard, the
+/// worker and the attempt ([`bind_report`]).
+macro_rules! insert_results {
+    () => {
+        "INSERT OR IGNORE INTO shard_results (shard_id, scene_id, combination_start,
+             combinations, columns_pb, series_pb, verdicts, best_combination, best_cost,
+             best_distance, best_accidents, created_ms)
+         SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?
+         WHERE EXISTS (SELECT 1 FROM shards WHERE id = ? AND status = 'leased'
+             AND lease_owner = ? AND attempts = ?)"
+    };
+}
+
+/// A reported shard `done`, under the same guard as its row ([`insert_results`]): its row
+/// goes in exactly when this statement returns the shard's batch. Parameters: the time, the
+/// four work counters, then the shard, the worker and the attempt ([`bind_finish`]).
+macro_rules! finish_shard {
+    () => {
+        "UPDATE shards SET status = 'done', lease_deadline_ms = NULL, updated_ms = ?,
+             combination_steps = ?, worlds_stepped = ?, policy_calls = ?, compute_ms = ?
+         WHERE id = ? AND status = 'leased' AND lease_owner = ? AND attempts = ?
+         RETURNING batch_id"
+    };
+}
+
+/// A scene's end: three statements and a question, each a no-op unless the scene is still
+/// open (and `$guard` holds): its critical pick, its augmentation job (none unless its batch
+/// queues them, nor for a log replay or a held-out scene), its status and count (all its
+/// combinations), then the only row: whether it ended here and whether its batch (`$batch`)
+/// has scenes still open (from the `scenes_open` index alone, as `finish_batch_if_done` asks
+/// it). Parameters: [`bind_scene_end`], then `$batch`'s.
+macro_rules! scene_end {
+    ($guard:literal, $batch:literal) => {
+        concat!(
+            "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost, distance,
+                 accidents, created_ms)
+             SELECT ?, ?, ?, ?, ?, ?
+             WHERE EXISTS (SELECT 1 FROM scenes WHERE id = ? AND status IN ('pending', 'running'))",
+            $guard,
+            ";
+             INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version,
+                 status, created_ms, updated_ms)
+             SELECT ?, s.id, ?, b.policy_version, 'pending', ?, ?
+             FROM scenes s JOIN batches b ON b.id = s.batch_id
+             WHERE s.id = ? AND s.status IN ('pending', 'running') AND b.augment = 1
+                 AND s.log_replay = 0 AND s.holdout = 0",
+            $guard,
+            ";
+             UPDATE scenes SET status = ?, done_combinations = total_combinations, updated_ms = ?
+             WHERE id = ? AND status IN ('pending', 'running')",
+            $guard,
+            ";
+             SELECT changes() = 1 AS ended, EXISTS (SELECT 1 FROM scenes
+                 WHERE batch_id = ",
+            $batch,
+            " AND status IN ('pending', 'running')) AS batch_open"
+        )
+    };
+}
+
 /// A shard's scene and combination range `[start, end)`, the scene's combinations, and how
 /// many of its scene's most critical combinations keep their per-frame series (`None`: all).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -252,109 +313,50 @@ impl Store {
 
     /// A report's statements on `tx` (see [`Store::complete_shard`]), not committed.
     async fn complete_in(&self, tx: &mut SqliteConnection, r: &Report) -> Result<Completion> {
-        let ShardReport {
-            worker,
-            shard,
-            attempt,
-            span,
-            stored,
-            work,
-            now,
-        } = &r.report;
-        let (shard, attempt, span, now) = (*shard, *attempt, *span, *now);
-        let start = span.start;
-        let scene = span.scene.0;
-        let mut out = Completion::default();
-        self.heartbeat(&mut *tx, worker, now).await?;
-        let inserted = stored
-            .bind_row(
-                sqlx::query(
-                    "INSERT OR IGNORE INTO shard_results (shard_id, scene_id, combination_start,
-                         combinations, columns_pb, series_pb, verdicts, best_combination,
-                         best_cost, best_distance, best_accidents, created_ms)
-                     SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12
-                     WHERE EXISTS (SELECT 1 FROM shards WHERE id = ?1 AND status = 'leased'
-                         AND lease_owner = ?13 AND attempts = ?14)",
-                ),
-                shard.0,
-                scene,
-                start,
-                now,
-            )
-            .bind(&worker.0)
-            .bind(i64::from(attempt))
+        let r = &r.report;
+        self.heartbeat(&mut *tx, &r.worker, r.now).await?;
+        if r.span.whole_scene() {
+            return report_whole_scene(tx, r).await;
+        }
+        let (scene, now) = (r.span.scene.0, r.now);
+        let inserted = bind_report(sqlx::query(insert_results!()), r)
             .execute(&mut *tx)
             .await
             .map_err(Error::db("inserting results"))?
             .rows_affected();
-        if inserted > 0 {
-            out.inserted = stored.combinations;
-        }
-        let n = |f: fn(&ShardWork) -> u64| work.as_ref().map(|w| f(w).min(i64::MAX as u64) as i64);
-        let batch: Option<String> = sqlx::query_scalar(
-            "UPDATE shards SET status = 'done', lease_deadline_ms = NULL, updated_ms = ?2,
-                 combination_steps = ?5, worlds_stepped = ?6, policy_calls = ?7, compute_ms = ?8
-             WHERE id = ?1 AND status = 'leased' AND lease_owner = ?3 AND attempts = ?4
-             RETURNING batch_id",
-        )
-        .bind(shard.0)
-        .bind(now)
-        .bind(&worker.0)
-        .bind(i64::from(attempt))
-        .bind(n(|w| w.combination_steps))
-        .bind(n(|w| w.worlds_stepped))
-        .bind(n(|w| w.policy_calls))
-        .bind(n(|w| w.compute_ms))
-        .fetch_optional(&mut *tx)
-        .await
-        .map_err(Error::db("finishing a shard"))?;
-        let Some(batch) = batch else {
-            // Not this lease's any more: done already (by this very lease: a duplicate report),
-            // cancelled or failed, or leased to someone else or at another attempt.
-            let row = sqlx::query("SELECT status, lease_owner, attempts FROM shards WHERE id = ?")
-                .bind(shard.0)
-                .fetch_one(&mut *tx)
-                .await
-                .map_err(Error::db("reading a shard"))?;
-            let row = Columns::of("shards", &row);
-            let status: ShardStatus = row.get("status")?;
-            let owner: Option<String> = row.get("lease_owner")?;
-            let same_lease = owner.as_deref() == Some(worker.0.as_str())
-                && row.get::<i64>("attempts")? == i64::from(attempt);
-            match status {
-                ShardStatus::Done if same_lease => out.duplicate = out.inserted == 0,
-                ShardStatus::Cancelled | ShardStatus::Failed => out.discarded = true,
-                _ => {
-                    out.discarded = true;
-                    out.stale = true;
-                }
-            }
-            return Ok(out);
+        let mut out = Completion {
+            inserted: if inserted > 0 {
+                r.stored.combinations
+            } else {
+                0
+            },
+            ..Completion::default()
         };
-        out.completed = true;
-        // A scene leased whole ends with this row (its end sets the count); any other's stored
-        // combinations are recounted.
-        let ended = if span.whole_scene() && inserted > 0 {
-            true
-        } else {
-            let left: Option<i64> = sqlx::query_scalar(
-                "UPDATE scenes SET done_combinations =
-                     (SELECT COALESCE(SUM(combinations), 0) FROM shard_results
-                      WHERE scene_id = ?1),
-                     updated_ms = ?2
-                 WHERE id = ?1 AND status IN ('pending', 'running')
-                 RETURNING total_combinations - done_combinations",
-            )
-            .bind(scene)
-            .bind(now)
+        let batch: Option<String> = bind_finish(sqlx::query(finish_shard!()), r)
             .fetch_optional(&mut *tx)
             .await
-            .map_err(Error::db("counting a scene's results"))?;
-            left.is_some_and(|l| l <= 0)
+            .map_err(Error::db("finishing a shard"))?
+            .map(|row| Columns::of("shards", &row).get("batch_id"))
+            .transpose()?;
+        let Some(batch) = batch else {
+            return unfinished(tx, r, out).await;
         };
-        if ended {
-            let only = span.whole_scene().then_some(&stored.best);
-            let end = complete_scene(&mut *tx, scene, &batch, only, span.keep_series, now).await?;
+        out.completed = true;
+        // The scene's stored combinations are recounted.
+        let left: Option<i64> = sqlx::query_scalar(
+            "UPDATE scenes SET done_combinations =
+                 (SELECT COALESCE(SUM(combinations), 0) FROM shard_results WHERE scene_id = ?1),
+                 updated_ms = ?2
+             WHERE id = ?1 AND status IN ('pending', 'running')
+             RETURNING total_combinations - done_combinations",
+        )
+        .bind(scene)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(Error::db("counting a scene's results"))?;
+        if left.is_some_and(|l| l <= 0) {
+            let end = complete_scene(&mut *tx, scene, &batch, r.span.keep_series, now).await?;
             if let Some(end) = end {
                 out.scene_completed = Some((SceneId(scene), end.critical));
                 if !end.batch_open {
@@ -493,35 +495,175 @@ fn stored_columns(r: &Columns<'_>, shard: i64) -> Result<pb::ShardColumns> {
     Ok(c)
 }
 
-/// A scene's end, three statements and a question sent as one (one round trip to the
-/// connection's thread), each a no-op unless the scene is still open: its critical pick, its
-/// augmentation job (none unless its batch queues them, nor for a log replay or a held-out
-/// scene), its status and count (all its combinations), then the only row: whether it ended
-/// here and whether its batch has scenes still open (from the `scenes_open` index alone, as
-/// `finish_batch_if_done` asks it). Every statement sent on its own costs two thread hops
-/// (sqlx runs SQLite on its own thread), which in the writer's turn are most of a statement's
-/// time: one query instead of four cuts the SQLite threads' time per lease by about a sixth
-/// (docs/BENCHMARKS.md). Its parameters are plain `?`s, bound in order across the statements
-/// ([`complete_scene`]): sqlx numbers a multi-statement query's parameters that way, and a
-/// numbered one (`?NNN`) past a gap in a later statement would go unbound.
+/// A scene's end sent as one query (one round trip to the connection's thread; see
+/// [`scene_end`]), for a scene of several shards once its last one is stored. Every statement
+/// sent on its own costs two thread hops (sqlx runs SQLite on its own thread), which in the
+/// writer's turn are most of a statement's time (docs/BENCHMARKS.md). Its parameters are
+/// plain `?`s, bound in order across the statements: sqlx numbers a multi-statement query's
+/// parameters that way, and a numbered one (`?NNN`) past a gap in a later statement would go
+/// unbound.
 ///
 /// Several statements with bind parameters in one query is a feature of sqlx's SQLite driver
 /// alone, which sqlx means to deprecate (launchbadge/sqlx#3108): should a release drop it,
-/// every test that completes a scene fails here, and the fix is the four statements apart.
-const SCENE_END: &str = "INSERT OR IGNORE INTO critical_picks (scene_id, combination, cost,
-         distance, accidents, created_ms)
-     SELECT ?, ?, ?, ?, ?, ?
-     WHERE EXISTS (SELECT 1 FROM scenes WHERE id = ? AND status IN ('pending', 'running'));
-     INSERT OR IGNORE INTO augmentation_jobs (id, scene_id, combination, policy_version, status,
-         created_ms, updated_ms)
-     SELECT ?, s.id, ?, b.policy_version, 'pending', ?, ?
-     FROM scenes s JOIN batches b ON b.id = s.batch_id
-     WHERE s.id = ? AND s.status IN ('pending', 'running') AND b.augment = 1
-         AND s.log_replay = 0 AND s.holdout = 0;
-     UPDATE scenes SET status = ?, done_combinations = total_combinations, updated_ms = ?
-     WHERE id = ? AND status IN ('pending', 'running');
-     SELECT changes() = 1 AS ended, EXISTS (SELECT 1 FROM scenes
-         WHERE batch_id = ? AND status IN ('pending', 'running')) AS batch_open";
+/// every test that completes a scene fails here and in [`WHOLE_SCENE_REPORT`], and the fix is
+/// their statements sent apart.
+const SCENE_END: &str = scene_end!("", "?");
+
+/// A report of a scene leased whole (the default sizing), all of it one query: its row
+/// ([`insert_results`]), its shard done ([`finish_shard`]) and, when that happened, its
+/// scene's end ([`scene_end`], guarded by [`shard_done_by_lease`]), the pick being the
+/// shard's own most critical combination and the count the scene's total. The scene end's
+/// guard: the shard is done by the reporting lease (parameters: the shard, the worker and the
+/// attempt), so a report that did not finish it (stale, discarded) ends nothing, and a second
+/// report of the same lease finds its scene ended already. Rows come back in statement order:
+/// the shard's batch when this report finished it, then the scene end's.
+const WHOLE_SCENE_REPORT: &str = concat!(
+    insert_results!(),
+    ";",
+    finish_shard!(),
+    ";",
+    scene_end!(
+        " AND EXISTS (SELECT 1 FROM shards WHERE id = ? AND status = 'done'
+             AND lease_owner = ? AND attempts = ?)",
+        "(SELECT batch_id FROM shards WHERE id = ?)"
+    )
+);
+
+type Query<'q> = sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>;
+
+/// Binds [`insert_results`]'s parameters for `r`.
+fn bind_report<'q>(q: Query<'q>, r: &'q ShardReport) -> Query<'q> {
+    r.stored
+        .bind_row(q, r.shard.0, r.span.scene.0, r.span.start, r.now)
+        .bind(r.shard.0)
+        .bind(&r.worker.0)
+        .bind(i64::from(r.attempt))
+}
+
+/// Binds [`finish_shard`]'s parameters for `r`.
+fn bind_finish<'q>(q: Query<'q>, r: &'q ShardReport) -> Query<'q> {
+    let n = |f: fn(&ShardWork) -> u64| r.work.as_ref().map(|w| f(w).min(i64::MAX as u64) as i64);
+    q.bind(r.now)
+        .bind(n(|w| w.combination_steps))
+        .bind(n(|w| w.worlds_stepped))
+        .bind(n(|w| w.policy_calls))
+        .bind(n(|w| w.compute_ms))
+        .bind(r.shard.0)
+        .bind(&r.worker.0)
+        .bind(i64::from(r.attempt))
+}
+
+/// Binds [`scene_end`]'s parameters but `$batch`'s: scene `scene` ends at `now` with `pick`,
+/// each statement guarded by `guard`'s parameters when it has them.
+fn bind_scene_end<'q>(
+    mut q: Query<'q>,
+    scene: i64,
+    pick: &Best,
+    now: i64,
+    guard: Option<&'q ShardReport>,
+) -> Query<'q> {
+    let guarded = |q: Query<'q>| match guard {
+        Some(r) => q
+            .bind(r.shard.0)
+            .bind(&r.worker.0)
+            .bind(i64::from(r.attempt)),
+        None => q,
+    };
+    let combination = pick.combination as i64;
+    // The critical pick.
+    q = q
+        .bind(scene)
+        .bind(combination)
+        .bind(pick.cost)
+        .bind(pick.distance)
+        .bind(i64::from(pick.accidents))
+        .bind(now)
+        .bind(scene);
+    q = guarded(q);
+    // The augmentation job.
+    q = q
+        .bind(JobId::random().0)
+        .bind(combination)
+        .bind(now)
+        .bind(now)
+        .bind(scene);
+    q = guarded(q);
+    // The status.
+    q = q.bind(SceneStatus::Complete).bind(now).bind(scene);
+    guarded(q)
+}
+
+/// A report of a scene leased whole, in one round trip ([`WHOLE_SCENE_REPORT`]).
+pub(super) async fn report_whole_scene(
+    tx: &mut SqliteConnection,
+    r: &ShardReport,
+) -> Result<Completion> {
+    let q = bind_finish(bind_report(sqlx::query(WHOLE_SCENE_REPORT), r), r);
+    let rows = bind_scene_end(q, r.span.scene.0, &r.stored.best, r.now, Some(r))
+        .bind(r.shard.0)
+        .fetch_all(&mut *tx)
+        .await
+        .map_err(Error::db("storing a scene's results"))?;
+    let (finished, end) = match rows.as_slice() {
+        [end] => (None, end),
+        [finished, end] => (Some(finished), end),
+        _ => {
+            return Err(Error::Internal(format!(
+                "a scene's report returned {} rows",
+                rows.len()
+            )));
+        }
+    };
+    let Some(finished) = finished else {
+        return unfinished(tx, r, Completion::default()).await;
+    };
+    let batch: String = Columns::of("shards", finished).get("batch_id")?;
+    let end = Columns::of("scenes", end);
+    let mut out = Completion {
+        inserted: r.stored.combinations,
+        completed: true,
+        ..Completion::default()
+    };
+    if end.get::<bool>("ended")? {
+        out.scene_completed = Some((r.span.scene, r.stored.best.combination));
+        if !end.get::<bool>("batch_open")? {
+            finish_batch(&mut *tx, &batch, r.now).await?;
+            out.batch_finished = Some(BatchId(batch));
+        }
+    } else if finish_batch_if_done(&mut *tx, &batch, r.now).await? {
+        out.batch_finished = Some(BatchId(batch));
+    }
+    Ok(out)
+}
+
+/// What a report that did not finish its shard did: nothing, because the shard is done
+/// already (by this very lease: a duplicate report, when `out` inserted nothing), cancelled or
+/// failed, or leased to someone else or at another attempt (stale).
+async fn unfinished(
+    tx: &mut SqliteConnection,
+    r: &ShardReport,
+    mut out: Completion,
+) -> Result<Completion> {
+    let row = sqlx::query("SELECT status, lease_owner, attempts FROM shards WHERE id = ?")
+        .bind(r.shard.0)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(Error::db("reading a shard"))?;
+    let row = Columns::of("shards", &row);
+    let status: ShardStatus = row.get("status")?;
+    let owner: Option<String> = row.get("lease_owner")?;
+    let same_lease = owner.as_deref() == Some(r.worker.0.as_str())
+        && row.get::<i64>("attempts")? == i64::from(r.attempt);
+    match status {
+        ShardStatus::Done if same_lease => out.duplicate = out.inserted == 0,
+        ShardStatus::Cancelled | ShardStatus::Failed => out.discarded = true,
+        _ => {
+            out.discarded = true;
+            out.stale = true;
+        }
+    }
+    Ok(out)
+}
 
 /// How a scene ended ([`complete_scene`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -536,54 +678,29 @@ pub(super) struct SceneEnd {
 /// augmentation job (unless its batch queues none, or it is a log replay: without DRF agents
 /// there is no critical scenario to augment), drops the per-frame series past the
 /// `keep_series` most critical combinations and marks it complete. `None`: no shard of it is
-/// stored, or it is not open (failed or cancelled meanwhile): nothing changes.
-///
-/// `only`: the most critical combination of the scene's only shard, when it has one (the pick
-/// is then that, and no series is left to drop: nothing is read back). Otherwise the pick is
-/// the minimum of the stored shards' own.
+/// stored, or it is not open (failed or cancelled meanwhile): nothing changes. The pick is the
+/// minimum of the stored shards' own. (A scene leased whole ends in its report's query
+/// instead, [`WHOLE_SCENE_REPORT`].)
 pub(super) async fn complete_scene(
     c: &mut SqliteConnection,
     scene: i64,
     batch: &str,
-    only: Option<&Best>,
     keep_series: Option<u32>,
     now: i64,
 ) -> Result<Option<SceneEnd>> {
-    let pick = match only {
-        Some(b) => *b,
-        None => match scene_pick(c, scene).await? {
-            Some(b) => b,
-            None => return Ok(None),
-        },
+    let Some(pick) = scene_pick(c, scene).await? else {
+        return Ok(None);
     };
-    if let (Some(k), None) = (keep_series, only) {
+    if let Some(k) = keep_series {
         drop_series_past(c, scene, k).await?;
     }
-    let combination = pick.combination as i64;
-    let (ended, batch_open): (bool, bool) = sqlx::query_as(SCENE_END)
-        // The critical pick.
-        .bind(scene)
-        .bind(combination)
-        .bind(pick.cost)
-        .bind(pick.distance)
-        .bind(i64::from(pick.accidents))
-        .bind(now)
-        .bind(scene)
-        // The augmentation job.
-        .bind(JobId::random().0)
-        .bind(combination)
-        .bind(now)
-        .bind(now)
-        .bind(scene)
-        // The status.
-        .bind(SceneStatus::Complete)
-        .bind(now)
-        .bind(scene)
-        // Open scenes of the batch.
+    let row = bind_scene_end(sqlx::query(SCENE_END), scene, &pick, now, None)
         .bind(batch)
         .fetch_one(&mut *c)
         .await
         .map_err(Error::db("completing a scene"))?;
+    let row = Columns::of("scenes", &row);
+    let (ended, batch_open): (bool, bool) = (row.get("ended")?, row.get("batch_open")?);
     Ok(ended.then_some(SceneEnd {
         critical: pick.combination,
         batch_open,

@@ -102,41 +102,51 @@ async fn rows_of_either_form_read_back_as_the_results_sent() {
     assert_eq!(read(true).await, slim, "without series");
 }
 
-/// A scene's end changes nothing for a scene no longer open (cancelled with its batch): no
-/// critical pick, no augmentation job, its status and count as they were.
+/// A report of a scene leased whole ends nothing when its scene is no longer open (it closed
+/// while its shard was leased): its results are stored and its shard done, but the scene gets
+/// no critical pick nor augmentation job and keeps its status and count.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scene_no_longer_open_gets_no_pick_nor_job() {
-    use super::encoding::Best;
-    use super::results::complete_scene;
+    use super::corruption_tests::report;
 
     let dir = tempfile::tempdir().expect("tempdir");
     let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
-    let b = batch(&version, "k", vec![scene(1)], None);
-    let id = b.id.clone();
+    let worker = store
+        .register_worker(Role::Search, 1, "w", 1, "", NOW)
+        .await
+        .expect("worker");
+    let mut b = batch(&version, "k", vec![scene(1)], None);
+    b.shard_sizing.max_combinations = None;
     store.insert_batch(&b, NOW).await.expect("batch");
-    store.cancel_batch(&id, NOW).await.expect("cancel");
-    let first: i64 = sqlx::query_scalar("SELECT MIN(id) FROM scenes")
-        .fetch_one(store.pool())
+    let lease = store
+        .lease_shards(&worker, 1, NOW, 60_000)
         .await
-        .expect("scene");
-    let pick = Best {
-        combination: 1,
-        cost: -3.0,
-        distance: 2.0,
-        accidents: 1,
-    };
-    let mut c = store.pool().acquire().await.expect("connection");
-    let end = complete_scene(&mut c, first, &id.0, Some(&pick), None, NOW + 1)
+        .expect("lease")
+        .pop()
+        .expect("a lease");
+    let span = store.shard_span(lease.shard).await.expect("span");
+    assert!(span.whole_scene(), "{span:?}");
+    sqlx::query("UPDATE scenes SET status = 'failed' WHERE id = ?")
+        .bind(span.scene.0)
+        .execute(store.pool())
         .await
-        .expect("the scene's end runs");
-    assert_eq!(end, None, "a cancelled scene does not end again");
+        .expect("the scene closes");
+    let done = store
+        .complete_shard(report(&worker, &lease, span, NOW + 1))
+        .await
+        .expect("the report is stored");
+    assert!(done.completed && done.inserted == 2, "{done:?}");
+    assert_eq!(
+        done.scene_completed, None,
+        "a closed scene does not end again"
+    );
     let (picks, jobs, status, done): (i64, i64, String, i64) = sqlx::query_as(
         "SELECT (SELECT COUNT(*) FROM critical_picks), (SELECT COUNT(*) FROM augmentation_jobs),
              status, done_combinations FROM scenes WHERE id = ?",
     )
-    .bind(first)
-    .fetch_one(&mut *c)
+    .bind(span.scene.0)
+    .fetch_one(store.pool())
     .await
     .expect("counts");
-    assert_eq!((picks, jobs, status.as_str(), done), (0, 0, "cancelled", 0));
+    assert_eq!((picks, jobs, status.as_str(), done), (0, 0, "failed", 0));
 }
