@@ -150,3 +150,69 @@ async fn a_scene_no_longer_open_gets_no_pick_nor_job() {
     .expect("counts");
     assert_eq!((picks, jobs, status.as_str(), done), (0, 0, "failed", 0));
 }
+
+/// A report of a scene leased whole by a worker that does not hold the lease (its lease ran
+/// out and went to another) stores nothing and ends nothing; the holder's report then ends
+/// the scene once, and a second report of that lease is a duplicate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stale_report_of_a_whole_scene_ends_nothing_and_the_holders_ends_it_once() {
+    use super::corruption_tests::report;
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
+    let mut workers = Vec::new();
+    for name in ["a", "b"] {
+        let w = store
+            .register_worker(Role::Search, 1, name, 1, "", NOW)
+            .await
+            .expect("worker");
+        workers.push(w);
+    }
+    let mut b = batch(&version, "k", vec![scene(1), scene(1)], None);
+    b.shard_sizing.max_combinations = None;
+    store.insert_batch(&b, NOW).await.expect("batch");
+    let lease = store
+        .lease_shards(&workers[0], 1, NOW, 60_000)
+        .await
+        .expect("lease")
+        .pop()
+        .expect("a lease");
+    let span = store.shard_span(lease.shard).await.expect("span");
+    assert!(span.whole_scene(), "{span:?}");
+    let counts = || async {
+        let (rows, picks, jobs, status): (i64, i64, i64, String) = sqlx::query_as(
+            "SELECT (SELECT COUNT(*) FROM shard_results), (SELECT COUNT(*) FROM critical_picks),
+                 (SELECT COUNT(*) FROM augmentation_jobs), status FROM scenes WHERE id = ?",
+        )
+        .bind(span.scene.0)
+        .fetch_one(store.pool())
+        .await
+        .expect("counts");
+        (rows, picks, jobs, status)
+    };
+    let stale = store
+        .complete_shard(report(&workers[1], &lease, span, NOW + 1))
+        .await
+        .expect("a stale report is answered");
+    assert!(
+        stale.stale && stale.discarded && !stale.completed,
+        "{stale:?}"
+    );
+    assert_eq!(counts().await, (0, 0, 0, "running".to_string()));
+
+    let done = store
+        .complete_shard(report(&workers[0], &lease, span, NOW + 2))
+        .await
+        .expect("the holder's report");
+    assert!(done.completed && done.inserted == 2, "{done:?}");
+    assert_eq!(done.scene_completed, Some((span.scene, 0)));
+    assert_eq!(done.batch_finished, None, "the other scene is open");
+    assert_eq!(counts().await, (1, 1, 1, "complete".to_string()));
+
+    let again = store
+        .complete_shard(report(&workers[0], &lease, span, NOW + 3))
+        .await
+        .expect("a second report");
+    assert!(again.duplicate && !again.completed, "{again:?}");
+    assert_eq!(counts().await, (1, 1, 1, "complete".to_string()));
+}
