@@ -184,6 +184,7 @@ impl SearchService for SearchApi {
     ) -> Result<Response<pb::CancelBatchResponse>, Status> {
         let id = batch_id(&request.get_ref().batch_id)?;
         self.c.store.cancel_batch(&id, self.c.now()).await?;
+        self.c.feeds.ended(&id);
         self.c.notify();
         info!("batch cancelled");
         let b = self.c.store.batch(&id).await?;

@@ -2,7 +2,8 @@
 //!
 //! The feed re-reads the batch's row (its status and progress counts) when the coordinator
 //! signals a change (at most every `MIN_READ_SPACING`: changes that come faster are read
-//! together), or every `watch_interval`, and reads scenes only when that row says more of them
+//! together; a batch's end, which the coordinator signals to its feed, is read at once), or
+//! every `watch_interval`, and reads scenes only when that row says more of them
 //! ended, and then only the ones it has not read yet. It publishes an immutable
 //! [`Snapshot`] on a `watch` channel; each stream turns the snapshots it sees into events
 //! (tonic's streaming example: mpsc) and ends after the batch ends, when its client goes away
@@ -13,9 +14,10 @@
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use drfsearch_proto::v1 as pb;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{Notify, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 use tonic::Status;
 
@@ -40,13 +42,34 @@ pub struct Snapshot {
 type FeedState = Option<Result<Arc<Snapshot>, Status>>;
 type FeedSender = Arc<watch::Sender<FeedState>>;
 
+/// A running feed: its sender, and the signal that its batch ended (a feed waiting out
+/// [`MIN_READ_SPACING`] reads at once: a batch's end is published without that delay).
+#[derive(Debug, Clone)]
+struct Feed {
+    tx: FeedSender,
+    ended: Arc<Notify>,
+}
+
 /// The running feeds by batch.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct BatchFeeds {
-    feeds: Mutex<HashMap<BatchId, FeedSender>>,
+    feeds: Mutex<HashMap<BatchId, Feed>>,
+    /// The least time between two reads of a feed ([`MIN_READ_SPACING`]; tests lengthen it).
+    spacing: Mutex<Duration>,
     /// Reads of every feed so far (tests count them).
     #[cfg(test)]
     reads: std::sync::atomic::AtomicU64,
+}
+
+impl Default for BatchFeeds {
+    fn default() -> Self {
+        Self {
+            feeds: Mutex::default(),
+            spacing: Mutex::new(MIN_READ_SPACING),
+            #[cfg(test)]
+            reads: Default::default(),
+        }
+    }
 }
 
 impl BatchFeeds {
@@ -58,14 +81,30 @@ impl BatchFeeds {
         shutdown: &CancellationToken,
     ) -> watch::Receiver<FeedState> {
         let mut feeds = self.feeds.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(tx) = feeds.get(batch) {
-            return tx.subscribe();
+        if let Some(f) = feeds.get(batch) {
+            return f.tx.subscribe();
         }
         let (tx, rx) = watch::channel(None);
-        let tx = Arc::new(tx);
-        feeds.insert(batch.clone(), tx.clone());
-        tokio::spawn(feed(c.clone(), batch.clone(), tx, shutdown.clone()));
+        let f = Feed {
+            tx: Arc::new(tx),
+            ended: Arc::default(),
+        };
+        feeds.insert(batch.clone(), f.clone());
+        tokio::spawn(feed(c.clone(), batch.clone(), f, shutdown.clone()));
         rx
+    }
+
+    /// Tells `batch`'s feed, if one runs, that the batch ended: it reads at once.
+    pub(crate) fn ended(&self, batch: &BatchId) {
+        let feeds = self.feeds.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(f) = feeds.get(batch) {
+            // A permit is kept if the feed is not waiting yet: its next wait ends at once.
+            f.ended.notify_one();
+        }
+    }
+
+    fn spacing(&self) -> Duration {
+        *self.spacing.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Removes `tx`'s entry if nobody watches it any more (checked under the lock that
@@ -75,7 +114,7 @@ impl BatchFeeds {
         if tx.receiver_count() > 0 {
             return false;
         }
-        if feeds.get(batch).is_some_and(|t| Arc::ptr_eq(t, tx)) {
+        if feeds.get(batch).is_some_and(|f| Arc::ptr_eq(&f.tx, tx)) {
             feeds.remove(batch);
         }
         true
@@ -83,7 +122,7 @@ impl BatchFeeds {
 
     fn remove(&self, batch: &BatchId, tx: &FeedSender) {
         let mut feeds = self.feeds.lock().unwrap_or_else(|p| p.into_inner());
-        if feeds.get(batch).is_some_and(|t| Arc::ptr_eq(t, tx)) {
+        if feeds.get(batch).is_some_and(|f| Arc::ptr_eq(&f.tx, tx)) {
             feeds.remove(batch);
         }
     }
@@ -103,14 +142,15 @@ impl BatchFeeds {
 /// and with changes arriving faster than reads finish (every lease and report is one) a feed
 /// would read back to back. Ten reads a second at most bound a watched batch's cost, while its
 /// progress still moves several times a second.
-const MIN_READ_SPACING: std::time::Duration = std::time::Duration::from_millis(100);
+const MIN_READ_SPACING: Duration = Duration::from_millis(100);
 
 /// The feed of `batch`: reads, publishes, waits for a change, until the batch ends, shutdown,
 /// or its last stream goes.
-async fn feed(c: Arc<Coordinator>, batch: BatchId, tx: FeedSender, shutdown: CancellationToken) {
+async fn feed(c: Arc<Coordinator>, batch: BatchId, f: Feed, shutdown: CancellationToken) {
+    let Feed { tx, ended } = f;
     let mut changes = c.subscribe();
     let mut reader = Reader::default();
-    let spacing = MIN_READ_SPACING.min(c.config.watch_interval);
+    let spacing = c.feeds.spacing().min(c.config.watch_interval);
     loop {
         let read_at = tokio::time::Instant::now();
         let state = reader.read(&c, &batch).await;
@@ -148,12 +188,14 @@ async fn feed(c: Arc<Coordinator>, batch: BatchId, tx: FeedSender, shutdown: Can
                 }
             }
             _ = changes.changed() => {
-                // The changes that come meanwhile are read together.
+                // The changes that come meanwhile are read together, unless the batch ends.
                 tokio::select! {
                     _ = shutdown.cancelled() => break,
+                    _ = ended.notified() => {}
                     _ = tokio::time::sleep_until(read_at + spacing) => {}
                 }
             }
+            _ = ended.notified() => {}
             _ = tokio::time::sleep(c.config.watch_interval) => {}
         }
     }
@@ -302,5 +344,49 @@ mod tests {
             reads >= 2,
             "the feed stopped following changes ({reads} reads)"
         );
+    }
+
+    /// A batch's end is published at once, however long the feed would wait before its next
+    /// read of ordinary changes: `submit --wait` and `bench-up` see a batch end when it ends.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_batch_end_is_read_at_once_whatever_the_read_spacing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("c.db");
+        let (store, version) = replay_store(&db, 1_000).await;
+        let b = batch(&version, "ending", vec![scene(2)], None);
+        let id = b.id.clone();
+        store.insert_batch(&b, 1_000).await.expect("batch");
+        store.close().await;
+        // Neither the spacing nor the periodic read would show the end within the test.
+        let cfg = Config {
+            watch_interval: Duration::from_secs(600),
+            ..Config::default()
+        };
+        let c = Coordinator::open(&db, cfg).await.expect("open");
+        *c.feeds.spacing.lock().expect("spacing") = Duration::from_secs(600);
+        let (tx, mut events) = mpsc::channel(64);
+        let shutdown = CancellationToken::new();
+        tokio::spawn(run(c.clone(), id.clone(), tx, shutdown.clone()));
+        events.recv().await.expect("a first event").expect("ok");
+        // The feed has read the batch (the first event) and waits out the spacing before it
+        // reads again. The batch ends, as CancelBatch ends it.
+        c.store.cancel_batch(&id, 2_000).await.expect("cancel");
+        c.feeds.ended(&id);
+        c.notify();
+        let last = tokio::time::timeout(Duration::from_secs(10), async {
+            loop {
+                let e = events.recv().await.expect("an event").expect("ok");
+                if e.finished {
+                    return e;
+                }
+            }
+        })
+        .await
+        .expect("the batch's end is published within seconds, not after the spacing");
+        assert_eq!(
+            last.batch.expect("the batch").status,
+            pb::BatchStatus::Cancelled as i32
+        );
+        shutdown.cancel();
     }
 }

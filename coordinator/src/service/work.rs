@@ -376,6 +376,7 @@ impl WorkApi {
                 }
                 if let Some(b) = &done.batch_finished {
                     info!(batch = %b, "batch finished");
+                    self.c.feeds.ended(b);
                 }
                 self.c.notify();
                 Ok(pb::CompleteShardResponse {
