@@ -150,11 +150,14 @@ impl WorkApi {
         let active = active_shards(&r)?;
         let cached = cached_scenes(&r.cached_scenes)?;
         let n = r.free_slots.min(self.c.config.max_leases_per_poll);
+        let prefetch = r.prefetch_slots.min(n);
         // Subscribed before the first try: work arriving between it and the wait wakes it.
         let mut arrivals = self.c.work_arrivals();
-        let (mut revoked, mut granted) = self.try_poll(&worker, &active, n).await?;
+        let (mut revoked, mut granted) = self.try_poll(&worker, &active, n, prefetch).await?;
         let mut waited = None;
-        if granted.is_empty() && revoked.is_empty() && n > 0 && r.wait_ms > 0 {
+        // Only a poll with an idle slot waits: one whose free slots would all queue behind
+        // running leases is answered at once, so its worker hears of its unrolls' ends.
+        if granted.is_empty() && revoked.is_empty() && n > prefetch && r.wait_ms > 0 {
             let wait =
                 Duration::from_millis(r.wait_ms.into()).min(self.c.config.idle_poll_interval);
             if let Some(_permit) = self.c.wait_permit(&worker) {
@@ -168,7 +171,8 @@ impl WorkApi {
                             if changed.is_err() {
                                 break Waited::Stopped;
                             }
-                            (revoked, granted) = self.try_poll(&worker, &active, n).await?;
+                            (revoked, granted) =
+                                self.try_poll(&worker, &active, n, prefetch).await?;
                             if !granted.is_empty() || !revoked.is_empty() {
                                 break Waited::Served;
                             }
@@ -230,19 +234,21 @@ impl WorkApi {
     }
 
     /// One try of a poll against the store: extends the leases `active` lists, revokes
-    /// those the worker lost and grants up to `n` new ones.
+    /// those the worker lost and grants up to `n` new ones (`prefetch` of them only while the
+    /// queue is long enough, [`crate::store::Store::poll`]).
     async fn try_poll(
         &self,
         worker: &WorkerId,
         active: &[ActiveShard],
         n: u32,
+        prefetch: u32,
     ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
         let clock = LeaseClock {
             now: self.c.now(),
             lease_ms: self.c.config.lease_ms(),
             stall_ms: self.c.config.stall_ms(),
         };
-        self.c.store.poll(worker, active, n, clock).await
+        self.c.store.poll(worker, active, n, prefetch, clock).await
     }
 
     /// CompleteShard without the transport.

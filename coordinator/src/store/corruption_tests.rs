@@ -485,8 +485,14 @@ fn operations(store: &Store, ids: &Ids) -> Vec<Op> {
             lease_ms: LEASE_MS,
             stall_ms: 5 * LEASE_MS,
         };
-        s.poll(&i.worker, &[ActiveShard::waiting(i.leased.shard)], 0, clock)
-            .await
+        s.poll(
+            &i.worker,
+            &[ActiveShard::waiting(i.leased.shard)],
+            0,
+            0,
+            clock,
+        )
+        .await
     });
     o.add("complete_shard", |s, i| async move {
         let l = &i.leased;

@@ -60,7 +60,7 @@ async fn a_failed_scene_cancels_its_leased_shards_and_stores_none_of_their_resul
     assert_eq!(status(&store, lb.shard.0).await, "cancelled");
     // Its holder learns at its next poll, and its results go nowhere.
     let (revoked, _) = store
-        .poll(&b, &[ActiveShard::waiting(lb.shard)], 0, clock(NOW + 2))
+        .poll(&b, &[ActiveShard::waiting(lb.shard)], 0, 0, clock(NOW + 2))
         .await
         .expect("poll");
     assert_eq!(revoked, vec![lb.shard]);
@@ -135,6 +135,7 @@ async fn hand_backs_are_not_failed_attempts() {
                     shard: l.shard,
                     progress: Some(8),
                 }],
+                0,
                 0,
                 clock(NOW),
             )
@@ -223,7 +224,7 @@ async fn a_lease_whose_progress_stands_still_expires_despite_its_heartbeats() {
                 },
                 ActiveShard::waiting(queued),
             ];
-            let (revoked, _) = store.poll(a, &active, 0, clock(t)).await.expect("poll");
+            let (revoked, _) = store.poll(a, &active, 0, 0, clock(t)).await.expect("poll");
             assert!(revoked.is_empty(), "{revoked:?}");
         }
     };
@@ -291,7 +292,13 @@ async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
     assert_eq!(status(&store, lease.shard.0).await, "leased");
     // Its holder polls again: the lease goes on at the same attempt.
     let (revoked, _) = store
-        .poll(&a, &[ActiveShard::waiting(lease.shard)], 0, clock(back + 2))
+        .poll(
+            &a,
+            &[ActiveShard::waiting(lease.shard)],
+            0,
+            0,
+            clock(back + 2),
+        )
         .await
         .expect("poll");
     assert!(revoked.is_empty(), "{revoked:?}");
@@ -300,7 +307,7 @@ async fn leases_that_ran_out_while_no_coordinator_ran_are_renewed_at_start() {
         progress: Some(8),
     }];
     store
-        .poll(&a, &progress, 0, clock(back + 2))
+        .poll(&a, &progress, 0, 0, clock(back + 2))
         .await
         .expect("progress");
     // No poll for a lease period after the start: reaped (here its last attempt).

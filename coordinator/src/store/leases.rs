@@ -144,9 +144,10 @@ impl Store {
         worker: &WorkerId,
         active: &[ActiveShard],
         n: u32,
+        prefetch: u32,
         clock: LeaseClock,
     ) -> Result<(Vec<ShardId>, Vec<Lease>)> {
-        self.poll_batched(worker, active, n, clock).await
+        self.poll_batched(worker, active, n, prefetch, clock).await
     }
 
     /// Leases up to `n` pending shards (oldest first) to `worker` until `now + lease_ms`.
@@ -588,6 +589,36 @@ async fn fail_shards(
         finish_batch_if_done(c, &batch, now).await?;
     }
     Ok(())
+}
+
+/// Of `prefetch` slots asked for beside `idle` ones, how many may be filled: the shards pending
+/// beyond one for each live search worker (seen within a lease), less the idle slots, so a
+/// batch's last shards are not queued behind running ones while workers come free for them.
+/// The count reads at most that many pending shards (a bounded index range, whatever the
+/// queue's length).
+pub(super) async fn prefetch_allowed(
+    c: &mut SqliteConnection,
+    idle: u32,
+    prefetch: u32,
+    clock: LeaseClock,
+) -> Result<u32> {
+    if prefetch == 0 {
+        return Ok(0);
+    }
+    let spare: i64 = sqlx::query_scalar(
+        "WITH live AS (SELECT COUNT(*) AS n FROM workers
+                       WHERE role = 'search' AND last_seen_ms >= ?1)
+         SELECT (SELECT COUNT(*) FROM (SELECT 1 FROM shards WHERE status = 'pending'
+                     LIMIT (SELECT n FROM live) + ?2))
+             - (SELECT n FROM live) - ?3",
+    )
+    .bind(clock.now - clock.lease_ms)
+    .bind(i64::from(idle) + i64::from(prefetch))
+    .bind(i64::from(idle))
+    .fetch_one(&mut *c)
+    .await
+    .map_err(Error::db("counting pending shards"))?;
+    Ok(u32::try_from(spare.clamp(0, i64::from(prefetch))).unwrap_or(0))
 }
 
 /// Leases up to `n` pending shards, oldest first, in one statement (atomic on its own: no

@@ -27,7 +27,9 @@ use tokio::sync::oneshot;
 use super::Store;
 use super::combine::Combiner;
 use super::gate::Priority;
-use super::leases::{ActiveShard, Lease, LeaseClock, extend, lease, lease_from_row};
+use super::leases::{
+    ActiveShard, Lease, LeaseClock, extend, lease, lease_from_row, prefetch_allowed,
+};
 use crate::error::{Error, Result};
 use crate::ids::{ShardId, WorkerId};
 
@@ -40,6 +42,8 @@ pub(crate) struct Poll {
     worker: WorkerId,
     active: Vec<ActiveShard>,
     n: u32,
+    /// Of `n`, the slots that would queue a lease behind running ones ([`prefetch_allowed`]).
+    prefetch: u32,
     clock: LeaseClock,
     reply: oneshot::Sender<Result<PollOutcome>>,
 }
@@ -54,6 +58,7 @@ impl Store {
         worker: &WorkerId,
         active: &[ActiveShard],
         n: u32,
+        prefetch: u32,
         clock: LeaseClock,
     ) -> Result<PollOutcome> {
         let (reply, answer) = oneshot::channel();
@@ -61,6 +66,7 @@ impl Store {
             worker: worker.clone(),
             active: active.to_vec(),
             n,
+            prefetch: prefetch.min(n),
             clock,
             reply,
         });
@@ -113,10 +119,13 @@ impl Store {
         worker: &WorkerId,
         active: &[ActiveShard],
         n: u32,
+        prefetch: u32,
         clock: LeaseClock,
     ) -> Result<PollOutcome> {
         self.heartbeat(c, worker, clock.now).await?;
         let revoked = extend(c, worker, active, clock).await?;
+        let idle = n - prefetch;
+        let n = idle + prefetch_allowed(c, idle, prefetch, clock).await?;
         let leases = lease(c, worker, n, clock.now, clock.lease_ms).await?;
         Ok((revoked, leases))
     }
@@ -128,7 +137,7 @@ async fn answer_alone(store: &Store, polls: Vec<Poll>) {
         let out = match store.writer.acquire().await {
             Ok(mut c) => {
                 store
-                    .poll_one(&mut c, &p.worker, &p.active, p.n, p.clock)
+                    .poll_one(&mut c, &p.worker, &p.active, p.n, p.prefetch, p.clock)
                     .await
             }
             Err(e) => Err(Error::db("acquiring a connection")(e)),
@@ -219,17 +228,24 @@ async fn grant_together(
         .map_err(Error::db("extending leases"))?;
         kept = rows.into_iter().collect();
     }
-    // Grants: a slot per lease asked for, in the polls' order; the oldest pending shards fill
-    // them in order, in one UPDATE.
+    // Grants: a slot per lease asked for, the idle ones in the polls' order, then the
+    // prefetch ones as far as the queue allows ([`prefetch_allowed`]); the oldest pending
+    // shards fill them in order, in one UPDATE.
+    let slot =
+        |p: &Poll| serde_json::json!([p.worker.0, p.clock.now + p.clock.lease_ms, p.clock.now]);
     let mut slots = Vec::new();
     for p in polls.iter().filter(known) {
-        for _ in 0..p.n {
-            slots.push(serde_json::json!([
-                p.worker.0,
-                p.clock.now + p.clock.lease_ms,
-                p.clock.now
-            ]));
-        }
+        slots.extend((p.prefetch..p.n).map(|_| slot(p)));
+    }
+    let prefetch: u32 = polls.iter().filter(known).map(|p| p.prefetch).sum();
+    if let Some(p) = polls.iter().find(|p| p.prefetch > 0) {
+        let idle = u32::try_from(slots.len()).unwrap_or(u32::MAX);
+        let allowed = prefetch_allowed(&mut tx, idle, prefetch, p.clock).await?;
+        let queued = polls
+            .iter()
+            .filter(known)
+            .flat_map(|p| (0..p.prefetch).map(move |_| p));
+        slots.extend(queued.take(allowed as usize).map(slot));
     }
     let mut granted: HashMap<String, Vec<Lease>> = HashMap::new();
     if !slots.is_empty() {
@@ -335,20 +351,20 @@ mod tests {
         store.polls.len()
     }
 
-    /// `polls` (worker, listed shards, leases asked for) sent at once while the writer is busy:
-    /// they wait together and are answered by one batch.
+    /// `polls` (worker, listed shards, leases asked for, of which prefetch) sent at once while
+    /// the writer is busy: they wait together and are answered by one batch.
     async fn poll_together(
         store: &Store,
-        polls: Vec<(WorkerId, Vec<ActiveShard>, u32)>,
+        polls: Vec<(WorkerId, Vec<ActiveShard>, u32, u32)>,
         now: i64,
     ) -> Vec<crate::error::Result<super::PollOutcome>> {
         let busy = store.write().await.expect("the writer turn");
         let n = polls.len();
         let tasks: Vec<_> = polls
             .into_iter()
-            .map(|(w, active, k)| {
+            .map(|(w, active, k, prefetch)| {
                 let s = store.clone();
-                tokio::spawn(async move { s.poll(&w, &active, k, clock(now)).await })
+                tokio::spawn(async move { s.poll(&w, &active, k, prefetch, clock(now)).await })
             })
             .collect();
         tokio::time::timeout(Duration::from_secs(10), async {
@@ -396,9 +412,9 @@ mod tests {
         let mut polls: Vec<_> = workers
             .iter()
             .enumerate()
-            .map(|(i, w)| (w.clone(), if i < 2 { vec![progress] } else { vec![] }, 3))
+            .map(|(i, w)| (w.clone(), if i < 2 { vec![progress] } else { vec![] }, 3, 0))
             .collect();
-        polls.insert(7, (WorkerId("nobody".into()), vec![], 3));
+        polls.insert(7, (WorkerId("nobody".into()), vec![], 3, 0));
         let before = store.polls.batches();
         let answers = poll_together(&store, polls.clone(), NOW + 1).await;
         assert_eq!(
@@ -407,7 +423,7 @@ mod tests {
             "the 41 polls took one writer turn"
         );
         let mut granted = HashSet::new();
-        for ((w, _, _), answer) in polls.iter().zip(&answers) {
+        for ((w, _, _, _), answer) in polls.iter().zip(&answers) {
             if w.0 == "nobody" {
                 assert!(
                     matches!(answer, Err(Error::NotFound { kind: "worker", .. })),
@@ -454,7 +470,7 @@ mod tests {
             "the holder's lease is extended"
         );
         // 7 shards left for 40 polls asking 3 each: 7 grants, none twice.
-        let polls: Vec<_> = workers.iter().map(|w| (w.clone(), vec![], 3)).collect();
+        let polls: Vec<_> = workers.iter().map(|w| (w.clone(), vec![], 3, 0)).collect();
         let answers = poll_together(&store, polls, NOW + 2).await;
         let mut last = 0;
         for a in answers {
@@ -533,5 +549,75 @@ mod tests {
         .await
         .expect("count");
         assert_eq!((rows, done), (10, 10));
+    }
+
+    /// Prefetch slots are filled only from the shards pending beyond one for each live search
+    /// worker (and the idle slots asked for with them), on a poll alone and on polls answered
+    /// together: a batch's last shards are left to the workers that come free.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn prefetch_slots_are_filled_only_while_more_shards_wait_than_workers_live() {
+        let (_dir, store, version) = store_with_policy().await;
+        let mut workers = Vec::new();
+        for i in 0..2 {
+            let w = store
+                .register_worker(Role::Search, 1, &format!("w{i}"), 1, "", NOW)
+                .await
+                .expect("worker");
+            workers.push(w);
+        }
+        let (a, b) = (&workers[0], &workers[1]);
+        let pending = || async {
+            let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM shards WHERE status = 'pending'")
+                .fetch_one(store.pool())
+                .await
+                .expect("count");
+            n
+        };
+        // Four scenes leased whole: 4 pending, 2 live workers.
+        let mut scenes = Vec::new();
+        for i in 0..4 {
+            let mut s = scene(1);
+            s.scene_index = i;
+            scenes.push(s);
+        }
+        let mut four = batch(&version, "four", scenes, None);
+        four.shard_sizing.max_combinations = None;
+        store.insert_batch(&four, NOW).await.expect("batch");
+        // An idle slot and a prefetch one: 4 - 2 live - 1 idle leaves one to prefetch.
+        let (_, got) = store.poll(a, &[], 2, 1, clock(NOW)).await.expect("poll");
+        assert_eq!(got.len(), 2, "{got:?}");
+        // A prefetch slot alone: 2 pending, not more than the 2 live workers.
+        let (_, got) = store.poll(b, &[], 1, 1, clock(NOW)).await.expect("poll");
+        assert!(got.is_empty(), "{got:?}");
+        assert_eq!(pending().await, 2);
+        // Idle slots are filled whatever the queue.
+        let (_, got) = store.poll(b, &[], 1, 0, clock(NOW)).await.expect("poll");
+        assert_eq!(got.len(), 1);
+
+        // Answered together, 5 pending: a's idle slot, then 2 of the 3 prefetch slots (5 - 2
+        // live - 1 idle), in the polls' order (a's, then b's first): 3 granted, 2 left for
+        // the workers that come free.
+        let mut scenes = Vec::new();
+        for i in 0..4 {
+            let mut s = scene(1);
+            s.scene_index = 10 + i;
+            scenes.push(s);
+        }
+        let mut more = batch(&version, "more", scenes, None);
+        more.shard_sizing.max_combinations = None;
+        store.insert_batch(&more, NOW).await.expect("batch");
+        assert_eq!(pending().await, 5);
+        let answers = poll_together(
+            &store,
+            vec![(a.clone(), vec![], 2, 1), (b.clone(), vec![], 2, 2)],
+            NOW + 1,
+        )
+        .await;
+        let got: Vec<usize> = answers
+            .into_iter()
+            .map(|r| r.expect("poll").1.len())
+            .collect();
+        assert_eq!(got, vec![2, 1], "a: idle + prefetch, b: one prefetch");
+        assert_eq!(pending().await, 2);
     }
 }

@@ -236,3 +236,34 @@ async fn an_idle_worker_starts_a_batch_submitted_while_it_waits() {
     worker.await.expect("worker");
     coord.stop().await;
 }
+
+/// A poll whose free slots would all queue behind running leases (prefetch) does not wait for
+/// work, however long it asks to: its worker must hear of its unrolls' ends, and the poll
+/// after one asks with an idle slot.
+#[tokio::test]
+async fn a_poll_with_only_prefetch_slots_is_answered_at_once() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut h = start(&dir.path().join("r.db"), idle_config(), None).await;
+    let w = h.register().await;
+    let mut work: WorkServiceClient<_> = h.work.clone();
+    let t0 = Instant::now();
+    let r = work
+        .poll_work(pb::PollWorkRequest {
+            worker_id: w.id.clone(),
+            worker_secret: w.secret.clone(),
+            free_slots: 1,
+            prefetch_slots: 1,
+            wait_ms: IDLE.as_millis() as u32,
+            ..Default::default()
+        })
+        .await
+        .expect("poll")
+        .into_inner();
+    let took = t0.elapsed();
+    assert!(r.leases.is_empty(), "{r:?}");
+    assert!(
+        took < IDLE / 2,
+        "a prefetch-only poll waited {took:?} for work (the idle interval is {IDLE:?})"
+    );
+    assert_eq!(h.coordinator.waiting_polls(), 0);
+}

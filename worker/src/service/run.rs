@@ -182,13 +182,25 @@ impl Loop {
         not_started.min(unreported) as u32
     }
 
-    /// How long the next poll may wait on the coordinator for work: only with free slots and
-    /// nothing queued (a queued lease must start as soon as an unroll ends, and the loop hears
-    /// of that only between polls), never past the heartbeat interval (the poll that waits is
-    /// the one that extends the leases held) nor half the RPC timeout (a waiting poll is still
-    /// one RPC), and not while draining (no slots are free).
+    /// Of the free slots, those that would queue a lease behind running ones (the prefetch,
+    /// beyond the idle part of `capacity`): the coordinator fills them only while its queue is
+    /// longer than its workers are many, so a batch's last shards go to workers as they come
+    /// free.
+    fn prefetch_slots(&self) -> u32 {
+        let capacity = self.ctx.config.capacity as usize;
+        let idle = capacity.saturating_sub(self.computing.len() + self.queued.len());
+        self.free
+            .saturating_sub(u32::try_from(idle).unwrap_or(u32::MAX))
+    }
+
+    /// How long the next poll may wait on the coordinator for work: only with an idle slot
+    /// and nothing queued (a queued lease must start, and a worker with only prefetch slots
+    /// free must poll again, as soon as an unroll ends, and the loop hears of that only
+    /// between polls), never past the heartbeat interval (the poll that waits is the one that
+    /// extends the leases held) nor half the RPC timeout (a waiting poll is still one RPC),
+    /// and not while draining (no slots are free).
     fn poll_wait_ms(&self) -> u32 {
-        if self.free == 0 || !self.queued.is_empty() {
+        if self.free == 0 || !self.queued.is_empty() || self.prefetch_slots() == self.free {
             return 0;
         }
         let config = &self.ctx.config;
@@ -357,6 +369,7 @@ impl Role for Loop {
             worker_id: id.into(),
             worker_secret: secret.into(),
             free_slots: self.free,
+            prefetch_slots: self.prefetch_slots(),
             wait_ms: self.poll_wait_ms(),
             active_shard_ids: self.active.keys().map(String::from).collect(),
             cached_scenes: self.scenarios.advertise(),
