@@ -351,29 +351,29 @@ mod tests {
         store.polls.len()
     }
 
-    /// `polls` (worker, listed shards, leases asked for, of which prefetch) sent at once while
-    /// the writer is busy: they wait together and are answered by one batch.
+    /// `polls` (worker, listed shards, leases asked for, of which prefetch) sent while the
+    /// writer is busy, each queued before the next is sent: they wait together, in this
+    /// order, and are answered by one batch.
     async fn poll_together(
         store: &Store,
         polls: Vec<(WorkerId, Vec<ActiveShard>, u32, u32)>,
         now: i64,
     ) -> Vec<crate::error::Result<super::PollOutcome>> {
         let busy = store.write().await.expect("the writer turn");
-        let n = polls.len();
-        let tasks: Vec<_> = polls
-            .into_iter()
-            .map(|(w, active, k, prefetch)| {
-                let s = store.clone();
-                tokio::spawn(async move { s.poll(&w, &active, k, prefetch, clock(now)).await })
+        let mut tasks = Vec::new();
+        for (i, (w, active, k, prefetch)) in polls.into_iter().enumerate() {
+            let s = store.clone();
+            tasks.push(tokio::spawn(async move {
+                s.poll(&w, &active, k, prefetch, clock(now)).await
+            }));
+            tokio::time::timeout(Duration::from_secs(10), async {
+                while queued(store) <= i {
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
             })
-            .collect();
-        tokio::time::timeout(Duration::from_secs(10), async {
-            while queued(store) < n {
-                tokio::time::sleep(Duration::from_millis(1)).await;
-            }
-        })
-        .await
-        .expect("every poll queued");
+            .await
+            .expect("the poll queued");
+        }
         drop(busy);
         let mut out = Vec::new();
         for t in tasks {
