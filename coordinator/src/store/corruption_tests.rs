@@ -175,6 +175,28 @@ pub(crate) fn batch(
     }
 }
 
+/// A batch of `scenes`, each leased whole, inserted into `store`, and its first scene leased to
+/// `worker`: the lease and its span.
+pub(crate) async fn whole_scene_lease(
+    store: &Store,
+    version: &PolicyVersion,
+    worker: &WorkerId,
+    scenes: Vec<NewScene>,
+) -> (Lease, ShardSpan) {
+    let mut b = batch(version, "whole", scenes, None);
+    b.shard_sizing.max_combinations = None;
+    store.insert_batch(&b, NOW).await.expect("batch");
+    let lease = store
+        .lease_shards(worker, 1, NOW, 60_000)
+        .await
+        .expect("lease")
+        .pop()
+        .expect("a lease");
+    let span = store.shard_span(lease.shard).await.expect("span");
+    assert!(span.whole_scene(), "{span:?}");
+    (lease, span)
+}
+
 pub(super) fn results(lease: &Lease) -> Vec<CombinationResult> {
     (lease.start..lease.end)
         .map(|index| CombinationResult {

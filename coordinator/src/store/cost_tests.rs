@@ -7,7 +7,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::corruption_tests::{batch, replay_store, report, scene};
+use super::corruption_tests::{replay_store, report, scene, whole_scene_lease};
 use super::results::report_whole_scene;
 use super::workers::Role;
 
@@ -26,21 +26,11 @@ async fn whole_scene_report_instructions(scenes: usize) -> u64 {
             s
         })
         .collect();
-    let mut b = batch(&version, "k", scenes, None);
-    b.shard_sizing.max_combinations = None;
-    store.insert_batch(&b, NOW).await.expect("batch");
     let worker = store
         .register_worker(Role::Search, 1, "w", 1, "", NOW)
         .await
         .expect("worker");
-    let lease = store
-        .lease_shards(&worker, 1, NOW, 60_000)
-        .await
-        .expect("lease")
-        .pop()
-        .expect("a lease");
-    let span = store.shard_span(lease.shard).await.expect("span");
-    assert!(span.whole_scene(), "{span:?}");
+    let (lease, span) = whole_scene_lease(&store, &version, &worker, scenes).await;
     let report = report(&worker, &lease, span, NOW);
     let mut c = store.pool().acquire().await.expect("connection");
     let counted = Arc::new(AtomicU64::new(0));

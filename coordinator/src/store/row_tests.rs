@@ -107,7 +107,7 @@ async fn rows_of_either_form_read_back_as_the_results_sent() {
 /// no critical pick nor augmentation job and keeps its status and count.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scene_no_longer_open_gets_no_pick_nor_job() {
-    use super::corruption_tests::report;
+    use super::corruption_tests::{report, whole_scene_lease};
 
     let dir = tempfile::tempdir().expect("tempdir");
     let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
@@ -115,17 +115,7 @@ async fn a_scene_no_longer_open_gets_no_pick_nor_job() {
         .register_worker(Role::Search, 1, "w", 1, "", NOW)
         .await
         .expect("worker");
-    let mut b = batch(&version, "k", vec![scene(1)], None);
-    b.shard_sizing.max_combinations = None;
-    store.insert_batch(&b, NOW).await.expect("batch");
-    let lease = store
-        .lease_shards(&worker, 1, NOW, 60_000)
-        .await
-        .expect("lease")
-        .pop()
-        .expect("a lease");
-    let span = store.shard_span(lease.shard).await.expect("span");
-    assert!(span.whole_scene(), "{span:?}");
+    let (lease, span) = whole_scene_lease(&store, &version, &worker, vec![scene(1)]).await;
     sqlx::query("UPDATE scenes SET status = 'failed' WHERE id = ?")
         .bind(span.scene.0)
         .execute(store.pool())
@@ -156,7 +146,7 @@ async fn a_scene_no_longer_open_gets_no_pick_nor_job() {
 /// the scene once, and a second report of that lease is a duplicate.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stale_report_of_a_whole_scene_ends_nothing_and_the_holders_ends_it_once() {
-    use super::corruption_tests::report;
+    use super::corruption_tests::{report, whole_scene_lease};
 
     let dir = tempfile::tempdir().expect("tempdir");
     let (store, version) = replay_store(&dir.path().join("c.db"), NOW).await;
@@ -168,17 +158,8 @@ async fn a_stale_report_of_a_whole_scene_ends_nothing_and_the_holders_ends_it_on
             .expect("worker");
         workers.push(w);
     }
-    let mut b = batch(&version, "k", vec![scene(1), scene(1)], None);
-    b.shard_sizing.max_combinations = None;
-    store.insert_batch(&b, NOW).await.expect("batch");
-    let lease = store
-        .lease_shards(&workers[0], 1, NOW, 60_000)
-        .await
-        .expect("lease")
-        .pop()
-        .expect("a lease");
-    let span = store.shard_span(lease.shard).await.expect("span");
-    assert!(span.whole_scene(), "{span:?}");
+    let scenes = vec![scene(1), scene(1)];
+    let (lease, span) = whole_scene_lease(&store, &version, &workers[0], scenes).await;
     let counts = || async {
         let (rows, picks, jobs, status): (i64, i64, i64, String) = sqlx::query_as(
             "SELECT (SELECT COUNT(*) FROM shard_results), (SELECT COUNT(*) FROM critical_picks),
