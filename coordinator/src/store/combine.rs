@@ -68,6 +68,12 @@ impl<T> Combiner<T> {
         }
     }
 
+    /// Takes every entry waiting, for a batch of another queue's task to serve with its own:
+    /// the queue's own task, if one runs, goes on as it would (it finds fewer or none).
+    pub(crate) fn take_waiting(&self) -> Vec<T> {
+        std::mem::take(&mut self.lock().entries)
+    }
+
     /// Entries waiting.
     #[cfg(test)]
     pub(crate) fn len(&self) -> usize {

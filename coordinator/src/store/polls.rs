@@ -9,7 +9,9 @@
 //! queue, and writes all of them in one transaction of at most three statements (every
 //! heartbeat due, every listed lease's extension, every grant), whatever the queue's length.
 //! A poll on an idle coordinator is alone in its batch and runs as before: three statements
-//! in autocommit.
+//! in autocommit. Polls that queue while a batch of shard reports is being written ride in
+//! that batch's transaction instead ([`RidingPolls`]): granted after the reports, answered when
+//! it commits, without a turn and a commit of their own (the queue's task then finds nothing).
 //!
 //! Grants keep the single poll's order and invariants: pending shards, oldest first, go to the
 //! polls in the order they joined, each poll getting at most its `n`; the grant is one
@@ -159,6 +161,70 @@ async fn grant_together(
         .begin_with("BEGIN IMMEDIATE")
         .await
         .map_err(Error::db("starting a batch of polls"))?;
+    let granted = grant_in(store, &mut tx, polls).await?;
+    tx.commit()
+        .await
+        .map_err(Error::db("committing a batch of polls"))?;
+    Ok(granted.committed(store))
+}
+
+/// Polls answered in a transaction of another writer's (a batch of shard reports): they are
+/// granted with its statements and answered once it commits, instead of taking a writer turn
+/// and a commit of their own after it.
+#[derive(Debug, Default)]
+pub(crate) struct RidingPolls {
+    polls: Vec<Poll>,
+    granted: Option<Granted>,
+}
+
+impl RidingPolls {
+    /// Takes the polls waiting now and grants them on `tx` (not committed). Should that fail,
+    /// they are answered each on its own by [`RidingPolls::answer`].
+    pub(crate) async fn grant(&mut self, store: &Store, tx: &mut SqliteConnection) -> Result<()> {
+        let polls = store.polls.take_waiting();
+        self.polls = polls.into_iter().filter(|p| !p.reply.is_closed()).collect();
+        if self.polls.is_empty() {
+            return Ok(());
+        }
+        metrics::histogram!("drfsearch_poll_batch_size").record(self.polls.len() as f64);
+        self.granted = Some(grant_in(store, tx, &self.polls).await?);
+        Ok(())
+    }
+
+    /// Answers the polls: with their grants when `committed`, else each on its own (under the
+    /// caller's writer turn).
+    pub(crate) async fn answer(self, store: &Store, committed: bool) {
+        match (self.granted, committed) {
+            (Some(g), true) => {
+                for (p, out) in self.polls.into_iter().zip(g.committed(store)) {
+                    let _ = p.reply.send(out);
+                }
+            }
+            _ => answer_alone(store, self.polls).await,
+        }
+    }
+}
+
+/// A batch of polls' statements, run and not committed yet: their answers, and the heartbeats
+/// written with them (recorded as written once committed).
+#[derive(Debug)]
+struct Granted {
+    outcomes: Vec<Result<PollOutcome>>,
+    heartbeats: Vec<(String, i64)>,
+}
+
+impl Granted {
+    /// The answers, once the statements are committed.
+    fn committed(self, store: &Store) -> Vec<Result<PollOutcome>> {
+        for (w, now) in &self.heartbeats {
+            store.heartbeats.written(w, *now);
+        }
+        self.outcomes
+    }
+}
+
+/// The statements of [`grant_together`] on `tx`.
+async fn grant_in(store: &Store, tx: &mut SqliteConnection, polls: &[Poll]) -> Result<Granted> {
     // Heartbeats: the due ones, one UPDATE; a worker it does not find is unknown.
     let mut due: Vec<(&str, i64)> = Vec::new();
     for p in polls {
@@ -240,7 +306,7 @@ async fn grant_together(
     let prefetch: u32 = polls.iter().filter(known).map(|p| p.prefetch).sum();
     if let Some(p) = polls.iter().find(|p| p.prefetch > 0) {
         let idle = u32::try_from(slots.len()).unwrap_or(u32::MAX);
-        let allowed = prefetch_allowed(&mut tx, idle, prefetch, p.clock).await?;
+        let allowed = prefetch_allowed(&mut *tx, idle, prefetch, p.clock).await?;
         let queued = polls
             .iter()
             .filter(known)
@@ -278,15 +344,12 @@ async fn grant_together(
             leases.sort_by_key(|l| std::cmp::Reverse(l.shard));
         }
     }
-    tx.commit()
-        .await
-        .map_err(Error::db("committing a batch of polls"))?;
-    for (w, now) in &due {
-        if !unknown.contains(*w) {
-            store.heartbeats.written(w, *now);
-        }
-    }
-    Ok(polls
+    let heartbeats = due
+        .iter()
+        .filter(|(w, _)| !unknown.contains(*w))
+        .map(|(w, now)| (w.to_string(), *now))
+        .collect();
+    let outcomes = polls
         .iter()
         .map(|p| {
             if unknown.contains(&p.worker.0) {
@@ -313,7 +376,11 @@ async fn grant_together(
             };
             Ok((revoked, leases))
         })
-        .collect())
+        .collect();
+    Ok(Granted {
+        outcomes,
+        heartbeats,
+    })
 }
 
 #[cfg(test)]
@@ -619,5 +686,74 @@ mod tests {
             .collect();
         assert_eq!(got, vec![2, 1], "a: idle + prefetch, b: one prefetch");
         assert_eq!(pending().await, 2);
+    }
+
+    /// A report batch's transaction holding the writer while a poll of `w` queues, and the
+    /// poll taken into it ([`super::RidingPolls::grant`]).
+    async fn ride(
+        store: &Store,
+        w: &WorkerId,
+    ) -> (
+        crate::store::WriteTx,
+        super::RidingPolls,
+        tokio::task::JoinHandle<crate::error::Result<super::PollOutcome>>,
+        u64,
+    ) {
+        let mut tx = store.write_bulk().await.expect("the writer turn");
+        let (s, w) = (store.clone(), w.clone());
+        let poll = tokio::spawn(async move { s.poll(&w, &[], 1, 0, clock(NOW)).await });
+        tokio::time::timeout(Duration::from_secs(10), async {
+            while queued(store) == 0 {
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+        })
+        .await
+        .expect("the poll queued");
+        let before = store.polls.batches();
+        let mut riding = super::RidingPolls::default();
+        riding.grant(store, &mut tx).await.expect("granted");
+        assert_eq!(queued(store), 0, "the riding batch took the poll");
+        (tx, riding, poll, before)
+    }
+
+    /// Polls waiting while a batch of shard reports is written ride in its transaction: they
+    /// are granted with its statements and answered once it commits, taking no writer turn of
+    /// their own; a failed transaction answers each on its own.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn polls_waiting_during_a_report_batch_are_granted_in_its_transaction() {
+        let (_dir, store, version) = store_with_policy().await;
+        let w = store
+            .register_worker(Role::Search, 1, "w", 1, "", NOW)
+            .await
+            .expect("worker");
+        store
+            .insert_batch(&batch(&version, "k", vec![scene(1)], None), NOW)
+            .await
+            .expect("batch");
+        let (tx, riding, poll, before) = ride(&store, &w).await;
+        tx.commit().await.expect("commit");
+        riding.answer(&store, true).await;
+        let (_, leases) = poll.await.expect("poll task").expect("poll");
+        assert_eq!(leases.len(), 1, "{leases:?}");
+        assert_eq!(
+            store.polls.batches(),
+            before,
+            "the poll took no batch of its own"
+        );
+        let owner: Option<String> =
+            sqlx::query_scalar("SELECT lease_owner FROM shards WHERE id = ?")
+                .bind(leases[0].shard.0)
+                .fetch_one(store.pool())
+                .await
+                .expect("owner");
+        assert_eq!(owner.as_deref(), Some(w.0.as_str()));
+
+        // The transaction fails (here: rolled back): the poll is answered on its own.
+        let (tx, riding, poll, _) = ride(&store, &w).await;
+        drop(tx);
+        riding.answer(&store, false).await;
+        let (_, again) = poll.await.expect("poll task").expect("poll");
+        assert_eq!(again.len(), 1, "{again:?}");
+        assert_ne!(again[0].shard, leases[0].shard, "no shard granted twice");
     }
 }

@@ -24,6 +24,7 @@ use tokio::sync::oneshot;
 use super::batches::lifecycle::{finish_batch, finish_batch_if_done};
 use super::encoding::{Best, StoredShard, fill_from_verdicts};
 use super::gate::Priority;
+use super::polls::RidingPolls;
 use super::status::{SceneStatus, ShardStatus};
 use super::{Columns, Store, corrupt};
 use crate::error::{Error, Result};
@@ -260,18 +261,17 @@ impl Store {
                 return;
             };
             metrics::histogram!("drfsearch_report_batch_size").record(reports.len() as f64);
-            let together = if reports.len() > 1 {
-                match self.complete_together(&reports).await {
-                    Ok(outcomes) => Some(outcomes),
-                    Err(e) => {
-                        tracing::warn!(error = %e, reports = reports.len(),
-                                       "a batch of shard reports failed: each is stored on its own");
-                        None
-                    }
+            // The polls waiting when the reports are written are granted in their transaction.
+            let mut riding = RidingPolls::default();
+            let together = match self.complete_together(&reports, Some(&mut riding)).await {
+                Ok(outcomes) => Some(outcomes),
+                Err(e) => {
+                    tracing::warn!(error = %e, reports = reports.len(),
+                                   "a batch of shard reports failed: each is stored on its own");
+                    None
                 }
-            } else {
-                None
             };
+            riding.answer(&self, together.is_some()).await;
             match together {
                 Some(outcomes) => {
                     for (r, out) in reports.into_iter().zip(outcomes) {
@@ -289,8 +289,13 @@ impl Store {
         }
     }
 
-    /// Every report of a batch in one transaction (group commit): all are stored or none.
-    async fn complete_together(&self, reports: &[Report]) -> Result<Vec<Completion>> {
+    /// Every report of a batch in one transaction (group commit): all are stored or none. With
+    /// `riding`, the polls waiting by the end are granted in it too ([`RidingPolls`]).
+    async fn complete_together(
+        &self,
+        reports: &[Report],
+        riding: Option<&mut RidingPolls>,
+    ) -> Result<Vec<Completion>> {
         let mut tx = self
             .writer
             .begin_with("BEGIN IMMEDIATE")
@@ -300,13 +305,18 @@ impl Store {
         for r in reports {
             out.push(self.complete_in(&mut tx, r).await?);
         }
+        if let Some(riding) = riding {
+            riding.grant(self, &mut tx).await?;
+        }
         tx.commit().await.map_err(Error::db("storing results"))?;
         Ok(out)
     }
 
     /// One report in a transaction of its own (under the batch's writer turn).
     async fn complete_alone(&self, r: &Report) -> Result<Completion> {
-        let mut out = self.complete_together(std::slice::from_ref(r)).await?;
+        let mut out = self
+            .complete_together(std::slice::from_ref(r), None)
+            .await?;
         out.pop()
             .ok_or_else(|| Error::Internal("a report stored without an outcome".into()))
     }
