@@ -233,11 +233,12 @@ impl Store {
     ///
     /// One transaction, shared with the reports queued with it (group commit): the shard's row
     /// goes in as a single guarded `INSERT` (inserting only while the shard is still leased to
-    /// the worker at the attempt), the shard turns `done`, the
-    /// scene's stored combinations are recounted and, when they are all there, the scene
-    /// completes (critical pick, augmentation job) and maybe the batch. Nothing is lost or
-    /// counted twice: a shard's row is unique and written with its completion, and the count
-    /// is recounted, not incremented; a scene completes exactly once (its status guards it).
+    /// the worker at the attempt), the shard turns `done`, and the scene completes (critical
+    /// pick, augmentation job) and maybe the batch: at once for a scene leased whole (one
+    /// query, [`WHOLE_SCENE_REPORT`]), else when a recount of its stored combinations finds
+    /// them all there. Nothing is lost or counted twice: a shard's row is unique and written
+    /// with its completion, and the count is set or recounted, not incremented; a scene
+    /// completes exactly once (its status guards it).
     pub async fn complete_shard(&self, report: ShardReport) -> Result<Completion> {
         // Until answered (or dropped), the reaper leaves this lease alone.
         let _arrived = self.reporting.arrived(report.shard);
