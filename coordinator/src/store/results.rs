@@ -235,7 +235,7 @@ impl Store {
     /// goes in as a single guarded `INSERT` (inserting only while the shard is still leased to
     /// the worker at the attempt), the shard turns `done`, and the scene completes (critical
     /// pick, augmentation job) and maybe the batch: at once for a scene leased whole (one
-    /// query, [`WHOLE_SCENE_REPORT`]), else when a recount of its stored combinations finds
+    /// query, `WHOLE_SCENE_REPORT`), else when a recount of its stored combinations finds
     /// them all there. Nothing is lost or counted twice: a shard's row is unique and written
     /// with its completion, and the count is set or recounted, not incremented; a scene
     /// completes exactly once (its status guards it).
