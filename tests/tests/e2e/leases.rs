@@ -220,8 +220,9 @@ async fn after_an_outage_longer_than_the_lease_no_shard_waits_a_lease_period() {
     let addr = c.addr;
     let mut client = c.client().await;
     let batch = submit(&mut client, request("replay", &[10, 60], 6, "outage")).await;
-    // One worker holding both shards (one running, one queued) when the coordinator goes.
-    let worker = start_worker_with(addr, "w", 1, dir.path(), |w| {
+    // One worker running both shards when the coordinator goes (two slots: a queued lease
+    // is not granted while its shard is one of the last, one per live worker).
+    let worker = start_worker_with(addr, "w", 2, dir.path(), |w| {
         w.poll_interval = Duration::from_millis(50);
     });
     wait_count(
