@@ -159,7 +159,7 @@ impl Store {
         lease_ms: i64,
     ) -> Result<Vec<Lease>> {
         let mut c = self.write_statements().await?;
-        lease(&mut c, worker, n, now, lease_ms).await
+        lease(&mut c, worker, n, 0, now, lease_ms).await
     }
 
     /// Returns leases just granted to `worker` that its poll's response had no room for: back
@@ -591,64 +591,64 @@ async fn fail_shards(
     Ok(())
 }
 
-/// Of `prefetch` slots asked for beside `idle` ones, how many may be filled: the shards pending
-/// beyond one for each live search worker (seen within a lease), less the idle slots, so a
+/// How many pending shards a grant leases, as a SQL expression of its parameters `idle`,
+/// `prefetch` and `cutoff`: every idle slot's, and of the `prefetch` slots (those that would
+/// queue a lease behind running ones) only as many as there are shards pending beyond one for
+/// each live search worker (seen since `cutoff`, a lease ago) and the idle slots, so a
 /// batch's last shards are not queued behind running ones while workers come free for them.
-/// The count reads at most that many pending shards (a bounded index range, whatever the
-/// queue's length).
-pub(super) async fn prefetch_allowed(
-    c: &mut SqliteConnection,
-    idle: u32,
-    prefetch: u32,
-    clock: LeaseClock,
-) -> Result<u32> {
-    if prefetch == 0 {
-        return Ok(0);
-    }
-    let spare: i64 = sqlx::query_scalar(
-        "WITH live AS (SELECT COUNT(*) AS n FROM workers
-                       WHERE role = 'search' AND last_seen_ms >= ?1)
-         SELECT (SELECT COUNT(*) FROM (SELECT 1 FROM shards WHERE status = 'pending'
-                     LIMIT (SELECT n FROM live) + ?2))
-             - (SELECT n FROM live) - ?3",
+/// It is part of the grant's own statement (no round trip of its own), skips the counts when
+/// no prefetch slot is asked for, and reads at most that many pending shards (a bounded index
+/// range, whatever the queue's length).
+pub(super) fn leasable(idle: &str, prefetch: &str, cutoff: &str) -> String {
+    let live = format!(
+        "(SELECT COUNT(*) FROM workers WHERE role = 'search' AND last_seen_ms >= {cutoff})"
+    );
+    format!(
+        "{idle} + CASE WHEN {prefetch} = 0 THEN 0 ELSE MIN({prefetch}, MAX(0,
+             (SELECT COUNT(*) FROM (SELECT 1 FROM shards WHERE status = 'pending'
+                  LIMIT {live} + {idle} + {prefetch})) - {live} - {idle})) END"
     )
-    .bind(clock.now - clock.lease_ms)
-    .bind(i64::from(idle) + i64::from(prefetch))
-    .bind(i64::from(idle))
-    .fetch_one(&mut *c)
-    .await
-    .map_err(Error::db("counting pending shards"))?;
-    Ok(u32::try_from(spare.clamp(0, i64::from(prefetch))).unwrap_or(0))
 }
 
-/// Leases up to `n` pending shards, oldest first, in one statement (atomic on its own: no
-/// shard can be leased twice at once). The `shard_lease_starts_scene` trigger moves their
-/// scenes and batches to `running`.
+/// [`lease`]'s statement.
+static LEASE: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
+        "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
+             attempts = attempts + 1, updated_ms = ?3, progress_steps = 0, progress_ms = ?3
+         WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id
+                      LIMIT {})
+         RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts,
+             lease_owner, lease_deadline_ms",
+        leasable("?4", "?5", "?6")
+    )
+});
+
+/// Leases up to `idle` pending shards, oldest first, and up to `prefetch` more while the
+/// queue allows ([`leasable`]), in one statement (atomic on its own: no shard can be leased
+/// twice at once). The `shard_lease_starts_scene` trigger moves their scenes and batches to
+/// `running`.
 pub(super) async fn lease(
     c: &mut SqliteConnection,
     worker: &WorkerId,
-    n: u32,
+    idle: u32,
+    prefetch: u32,
     now: i64,
     lease_ms: i64,
 ) -> Result<Vec<Lease>> {
-    if n == 0 {
+    if idle + prefetch == 0 {
         return Ok(Vec::new());
     }
     let deadline = now + lease_ms;
-    let rows = sqlx::query(
-        "UPDATE shards SET status = 'leased', lease_owner = ?1, lease_deadline_ms = ?2,
-             attempts = attempts + 1, updated_ms = ?3, progress_steps = 0, progress_ms = ?3
-         WHERE id IN (SELECT id FROM shards WHERE status = 'pending' ORDER BY id LIMIT ?4)
-         RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts,
-             lease_owner, lease_deadline_ms",
-    )
-    .bind(&worker.0)
-    .bind(deadline)
-    .bind(now)
-    .bind(n as i64)
-    .fetch_all(&mut *c)
-    .await
-    .map_err(Error::db("leasing shards"))?;
+    let rows = sqlx::query(LEASE.as_str())
+        .bind(&worker.0)
+        .bind(deadline)
+        .bind(now)
+        .bind(i64::from(idle))
+        .bind(i64::from(prefetch))
+        .bind(now - lease_ms)
+        .fetch_all(&mut *c)
+        .await
+        .map_err(Error::db("leasing shards"))?;
     let mut leases: Vec<Lease> = rows
         .iter()
         .map(|r| lease_from_row(r).map(|(_, l)| l))

@@ -29,9 +29,7 @@ use tokio::sync::oneshot;
 use super::Store;
 use super::combine::Combiner;
 use super::gate::Priority;
-use super::leases::{
-    ActiveShard, Lease, LeaseClock, extend, lease, lease_from_row, prefetch_allowed,
-};
+use super::leases::{ActiveShard, Lease, LeaseClock, extend, leasable, lease, lease_from_row};
 use crate::error::{Error, Result};
 use crate::ids::{ShardId, WorkerId};
 
@@ -44,7 +42,7 @@ pub(crate) struct Poll {
     worker: WorkerId,
     active: Vec<ActiveShard>,
     n: u32,
-    /// Of `n`, the slots that would queue a lease behind running ones ([`prefetch_allowed`]).
+    /// Of `n`, the slots that would queue a lease behind running ones ([`leasable`]).
     prefetch: u32,
     clock: LeaseClock,
     reply: oneshot::Sender<Result<PollOutcome>>,
@@ -126,9 +124,7 @@ impl Store {
     ) -> Result<PollOutcome> {
         self.heartbeat(c, worker, clock.now).await?;
         let revoked = extend(c, worker, active, clock).await?;
-        let idle = n - prefetch;
-        let n = idle + prefetch_allowed(c, idle, prefetch, clock).await?;
-        let leases = lease(c, worker, n, clock.now, clock.lease_ms).await?;
+        let leases = lease(c, worker, n - prefetch, prefetch, clock.now, clock.lease_ms).await?;
         Ok((revoked, leases))
     }
 }
@@ -147,6 +143,28 @@ async fn answer_alone(store: &Store, polls: Vec<Poll>) {
         let _ = p.reply.send(out);
     }
 }
+
+/// The grant of a batch of polls: the slots (`?1`, a JSON array of [owner, deadline, now],
+/// the idle ones first) filled in order by the oldest pending shards, as many as
+/// [`leasable`] allows for the idle (`?2`) and prefetch (`?3`) slots, live workers counted
+/// since `?4`.
+static GRANT: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
+        "UPDATE shards SET status = 'leased', lease_owner = g.owner,
+             lease_deadline_ms = g.deadline, attempts = attempts + 1, updated_ms = g.now,
+             progress_steps = 0, progress_ms = g.now
+         FROM (SELECT p.id, o.value ->> 0 AS owner, o.value ->> 1 AS deadline,
+                      o.value ->> 2 AS now
+               FROM (SELECT id, row_number() OVER (ORDER BY id) - 1 AS slot
+                     FROM (SELECT id FROM shards WHERE status = 'pending'
+                           ORDER BY id LIMIT {})) AS p
+               JOIN json_each(?1) AS o ON o.key = p.slot) AS g
+         WHERE shards.id = g.id
+         RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts,
+             lease_owner, lease_deadline_ms",
+        leasable("?2", "?3", "?4")
+    )
+});
 
 /// Every poll of a batch in one transaction: the heartbeats due, the listed leases' extension
 /// and the grants, one statement each. The outer `Err` is the transaction's (nothing of it
@@ -295,46 +313,30 @@ async fn grant_in(store: &Store, tx: &mut SqliteConnection, polls: &[Poll]) -> R
         kept = rows.into_iter().collect();
     }
     // Grants: a slot per lease asked for, the idle ones in the polls' order, then the
-    // prefetch ones as far as the queue allows ([`prefetch_allowed`]); the oldest pending
-    // shards fill them in order, in one UPDATE.
+    // prefetch ones; the oldest pending shards fill them in order, as many as the queue
+    // allows ([`leasable`]), in one UPDATE.
     let slot =
         |p: &Poll| serde_json::json!([p.worker.0, p.clock.now + p.clock.lease_ms, p.clock.now]);
     let mut slots = Vec::new();
     for p in polls.iter().filter(known) {
         slots.extend((p.prefetch..p.n).map(|_| slot(p)));
     }
-    let prefetch: u32 = polls.iter().filter(known).map(|p| p.prefetch).sum();
-    if let Some(p) = polls.iter().find(|p| p.prefetch > 0) {
-        let idle = u32::try_from(slots.len()).unwrap_or(u32::MAX);
-        let allowed = prefetch_allowed(&mut *tx, idle, prefetch, p.clock).await?;
-        let queued = polls
-            .iter()
-            .filter(known)
-            .flat_map(|p| (0..p.prefetch).map(move |_| p));
-        slots.extend(queued.take(allowed as usize).map(slot));
+    let idle = slots.len() as i64;
+    for p in polls.iter().filter(known) {
+        slots.extend((0..p.prefetch).map(|_| slot(p)));
     }
+    let prefetch = slots.len() as i64 - idle;
     let mut granted: HashMap<String, Vec<Lease>> = HashMap::new();
     if !slots.is_empty() {
-        let n = slots.len() as i64;
-        let rows = sqlx::query(
-            "UPDATE shards SET status = 'leased', lease_owner = g.owner,
-                 lease_deadline_ms = g.deadline, attempts = attempts + 1, updated_ms = g.now,
-                 progress_steps = 0, progress_ms = g.now
-             FROM (SELECT p.id, o.value ->> 0 AS owner, o.value ->> 1 AS deadline,
-                          o.value ->> 2 AS now
-                   FROM (SELECT id, row_number() OVER (ORDER BY id) - 1 AS slot
-                         FROM (SELECT id FROM shards WHERE status = 'pending'
-                               ORDER BY id LIMIT ?2)) AS p
-                   JOIN json_each(?1) AS o ON o.key = p.slot) AS g
-             WHERE shards.id = g.id
-             RETURNING id, scene_id, batch_id, combination_start, combination_end, attempts,
-                 lease_owner, lease_deadline_ms",
-        )
-        .bind(serde_json::Value::Array(slots).to_string())
-        .bind(n)
-        .fetch_all(&mut *tx)
-        .await
-        .map_err(Error::db("leasing shards"))?;
+        let cutoff = polls.first().map_or(0, |p| p.clock.now - p.clock.lease_ms);
+        let rows = sqlx::query(GRANT.as_str())
+            .bind(serde_json::Value::Array(slots).to_string())
+            .bind(idle)
+            .bind(prefetch)
+            .bind(cutoff)
+            .fetch_all(&mut *tx)
+            .await
+            .map_err(Error::db("leasing shards"))?;
         for r in &rows {
             let (owner, l) = lease_from_row(r)?;
             granted.entry(owner).or_default().push(l);
