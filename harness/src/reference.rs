@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use drfsearch_coordinator::store::leases::LeaseAudit;
 use drfsearch_coordinator::{BatchId, Coordinator};
+use drfsearch_proto::convert::columns::drop_unkept_series;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::search::{CombinationResult, SearchError, run_shard_profiled};
 use drfsearch_worker::service::policy_cache::PolicyCache;
@@ -118,7 +119,7 @@ pub async fn in_process(
     for t in tasks {
         let policy = cache.get(&t.policy, &mut work).await?;
         let started = Instant::now();
-        let (results, profile) = tokio::task::block_in_place(|| {
+        let (mut results, profile) = tokio::task::block_in_place(|| {
             run_shard_profiled(
                 &t.scenario,
                 &t.agents,
@@ -128,6 +129,8 @@ pub async fn in_process(
             )
         })?;
         elapsed += started.elapsed();
+        // Compared with what the store keeps: the series of the batch's most critical only.
+        drop_unkept_series(&mut results, t.series);
         out.results.push(results);
         out.combination_steps += profile.unroll.instance_steps;
         out.worlds_stepped += profile.unroll.worlds_stepped;

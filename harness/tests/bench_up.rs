@@ -10,12 +10,12 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_sim::testdata::require_lyft_sample;
 use drfsearch_worker::service::{WorkerConfig, builtin_policies};
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
+/// An embedded set-up on the sample, `worker_counts` timed once each.
+fn config(worker_counts: Vec<u32>, side_by_side: bool) -> BenchUpConfig {
     let sample = require_lyft_sample();
     let setup = Setup {
         config: Config {
-            dataset_roots: vec![sample.clone()],
+            dataset_roots: vec![sample],
             ..Config::default()
         },
         policies: builtin_policies()
@@ -23,16 +23,21 @@ async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
             .map(|(v, p)| (PolicyVersion::parse(v).expect("a built-in version"), p))
             .collect(),
     };
-    let cfg = BenchUpConfig {
-        worker_counts: vec![1, 2],
+    BenchUpConfig {
+        worker_counts,
         repeat: 1,
         worker: WorkerConfig {
             policy_cache_dir: tempfile::tempdir().expect("tempdir").keep(),
             ..WorkerConfig::default()
         },
         setup,
-        side_by_side: true,
-    };
+        side_by_side,
+    }
+}
+
+/// Three windows of the sample at M = 4, 20 steps, the replayed ego.
+fn request(keep_series: Option<u32>) -> pb::SubmitBatchRequest {
+    let sample = require_lyft_sample();
     let scenes = [10, 40, 70]
         .map(|start| pb::SceneInput {
             source: Some(pb::scene_input::Source::Dataset(pb::DatasetSceneRef {
@@ -43,18 +48,25 @@ async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
             ..Default::default()
         })
         .to_vec();
-    let request = pb::SubmitBatchRequest {
+    pb::SubmitBatchRequest {
         scenes,
         settings: Some(pb::SearchSettings {
             agents: 4,
             radius_m: 60.0,
             allow_fewer: true,
             steps: 20,
+            keep_series,
             ..Default::default()
         }),
         policy_version: "replay".into(),
         ..Default::default()
-    };
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
+    let cfg = config(vec![1, 2], true);
+    let request = request(None);
     let mut events = Vec::new();
     let report = run(&cfg, &request, |e| events.push(e.clone()))
         .await
@@ -89,4 +101,17 @@ async fn one_and_two_workers_match_the_in_process_search_and_its_worlds() {
             && printed.contains("two in-process searches at once"),
         "{printed}"
     );
+}
+
+/// A batch that keeps the series of only its most critical combinations stores no others: the
+/// in-process search it is checked against keeps the same ones (its other results the same
+/// bits), so the check passes, here with one series kept of each scene's combinations.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_keeping_few_series_matches_the_in_process_search_keeping_the_same() {
+    let cfg = config(vec![1], false);
+    let report = run(&cfg, &request(Some(1)), |_| {})
+        .await
+        .expect("bench-up with one series kept per scene");
+    assert_eq!(report.scenes, 3);
+    assert!(report.combinations > report.scenes, "{report:?}");
 }

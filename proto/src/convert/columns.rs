@@ -68,6 +68,29 @@ pub fn series_only(m: &Metrics) -> pb::Metrics {
     }
 }
 
+/// `results` (a scene's, or a shard's) as they read back once stored with `series` kept: the
+/// four per-frame series of every combination `series` does not keep are emptied.
+pub fn drop_unkept_series(results: &mut [CombinationResult], series: SeriesKept) {
+    let SeriesKept::MostCritical(k) = series else {
+        return;
+    };
+    let costs: Vec<f64> = results.iter().map(|r| r.cost).collect();
+    let kept = most_critical(&costs, k as usize);
+    for (i, r) in results.iter_mut().enumerate() {
+        if kept.binary_search(&i).is_err() {
+            let m = &mut r.metrics;
+            for series in [
+                &mut m.displacement_error,
+                &mut m.distance_to_reference,
+                &mut m.speed_difference,
+                &mut m.ego_risk,
+            ] {
+                series.clear();
+            }
+        }
+    }
+}
+
 /// Encodes a shard's results, in index order and contiguous, as columns, with the series of
 /// the combinations `series` keeps.
 pub fn to_columns(results: &[CombinationResult], series: SeriesKept) -> pb::ShardColumns {
