@@ -23,8 +23,12 @@
 //!   before its next poll (the coordinator's `idle_poll_interval`).
 //!
 //! Reported: results/s persisted, coordinator CPU per result, PollWork p50/p99 (polls that
-//! granted a lease, heartbeats, empty polls), leases granted more than once, and the worker
-//! cores one coordinator core could feed at the profile's per-core rate.
+//! granted a lease, heartbeats, empty polls) as the workers saw them and as the coordinator
+//! timed its handling of them (its `drfsearch_poll_seconds`, read from an in-process Prometheus
+//! recorder: the difference is the time a request spends on the wire, in HTTP/2 and waiting
+//! for a runtime thread, on either side), the sizes of the writer's batches of reports and
+//! polls, leases granted more than once, and the worker cores one coordinator core could feed
+//! at the profile's per-core rate.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -313,6 +317,13 @@ async fn slot(
 /// Runs the check with `args` (after `fleet`) and prints its report.
 pub fn run(args: &[String]) -> Result<(), BoxError> {
     let fleet = Fleet::from_args(args)?;
+    // The coordinator's own metrics, read back at the end.
+    // As histograms (cumulative over the run), read back at bucket resolution.
+    let recorder = metrics_exporter_prometheus::PrometheusBuilder::new()
+        .set_buckets(&BUCKETS)
+        .map_err(|e| format!("the metrics buckets: {e}"))?
+        .install_recorder()
+        .map_err(|e| format!("installing a metrics recorder: {e}"))?;
     let cfg = drfsearch_coordinator::Config {
         max_leases_per_poll: 1,
         lease_duration: fleet.lease,
@@ -466,9 +477,65 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
             pct(v, 1.0)
         );
     }
+    let metrics = recorder.render();
+    let q = |name: &str, quantile: f64| histogram_quantile(&metrics, name, quantile);
+    let ms = |s: f64| s * 1e3;
+    println!(
+        "PollWork as the coordinator timed it (every poll, the start-up herd's included, waits for work excluded; bucket \
+         bounds): p50 <= {:.2} ms, p99 <= {:.2} ms, max <= {:.2} ms",
+        ms(q("drfsearch_poll_seconds", 0.5)),
+        ms(q("drfsearch_poll_seconds", 0.99)),
+        ms(q("drfsearch_poll_seconds", 1.0))
+    );
+    println!(
+        "the writer's batches (bucket bounds): reports p50 <= {}, p99 <= {}, max <= {}; polls \
+         p50 <= {}, p99 <= {}, max <= {}",
+        q("drfsearch_report_batch_size", 0.5),
+        q("drfsearch_report_batch_size", 0.99),
+        q("drfsearch_report_batch_size", 1.0),
+        q("drfsearch_poll_batch_size", 0.5),
+        q("drfsearch_poll_batch_size", 0.99),
+        q("drfsearch_poll_batch_size", 1.0)
+    );
     server.stop()?;
     if (stored + failed) as u64 != total {
         return Err(format!("{stored} results stored and {failed} failed of {total}").into());
     }
     Ok(())
+}
+
+/// Histogram bucket bounds: seconds from 50 µs to 2 s for latencies, whole numbers up to 256
+/// for batch sizes (one set serves both: each metric reads its own range).
+const BUCKETS: [f64; 30] = [
+    0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0,
+    2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0, 256.0, 512.0,
+];
+
+/// The upper bound of the bucket of histogram `name` (Prometheus text `metrics`) that holds its
+/// `quantile`: the `quantile` is at most that (NaN when the histogram is absent or empty).
+fn histogram_quantile(metrics: &str, name: &str, quantile: f64) -> f64 {
+    let prefix = format!("{name}_bucket{{le=\"");
+    let buckets: Vec<(f64, f64)> = metrics
+        .lines()
+        .filter_map(|l| l.strip_prefix(&prefix))
+        .filter_map(|l| {
+            let (le, count) = l.split_once("\"} ")?;
+            let le = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().ok()?
+            };
+            Some((le, count.trim().parse().ok()?))
+        })
+        .collect();
+    let Some(&(_, total)) = buckets.last() else {
+        return f64::NAN;
+    };
+    if total == 0.0 {
+        return f64::NAN;
+    }
+    buckets
+        .iter()
+        .find(|(_, n)| *n >= quantile * total)
+        .map_or(f64::NAN, |(le, _)| *le)
 }
