@@ -16,7 +16,8 @@ use std::process::Command;
 use drfsearch_sim::testdata::require_lyft_sample;
 
 /// `weights_sha256` of the fine-tuned `small` and `urban-driver` checkpoints, pinned on an AMD
-/// EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm 0.19.0.
+/// EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm 0.19.0; the same on an AVX-512 CPU (an
+/// AMD EPYC of family 26) with every choice there, `avx512` included (docs/DETERMINISM.md).
 const PINNED: [(&str, &str); 2] = [
     (
         "small",
@@ -119,7 +120,7 @@ fn seeded_fine_tunes_give_the_pinned_weights_with_every_thread_count_and_kernel_
 }
 
 /// The child version of the small cycle below (DAgger fine-tuning, the default), pinned on an
-/// AMD EPYC (AVX2, no AVX-512).
+/// AMD EPYC (AVX2, no AVX-512); the same on an AVX-512 AMD EPYC (family 26) with every choice.
 const PINNED_CHILD: &str = "il-569daf8a4127b531";
 
 #[test]

@@ -1,14 +1,14 @@
 //! The search against IL egos: exact state sharing changes no bit of any result (both presets,
 //! the real sample and synthetic windows, one and two threads), and the forward passes' bits:
 //! SHA-256 of seeded `small` and `urban-driver` outputs on fixed inputs, computed with this
-//! candle and gemm version on the CPU named at [`AVX2_REGRESSION_PIN`], and reproduced there with
+//! candle and gemm version on the CPU named at [`PINNED_FORWARD`], and reproduced there with
 //! every kernel choice the CPU has (gemm, and the reference kernel compiled for each instruction
 //! set: `drfsearch_worker::policy::kernels`). The reference kernel compiled for the baseline
 //! instruction set is scalar code that no vector width or cache size can reorder, so gemm
-//! agreeing with it is the evidence that an AVX-512 machine prints the same hashes; the
-//! constants stay named for the CPU kind they were computed on until a second kind has run
-//! this test. A mismatch on another CPU kind means the kernels must be fixed there, not these
-//! constants; a mismatch here after a dependency update means the update changed the bits.
+//! agreeing with it is the evidence that an AVX-512 machine prints the same hashes, and one
+//! has (an AMD EPYC of family 26, `avx512` among the choices: docs/DETERMINISM.md). A mismatch
+//! on another CPU kind means the kernels must be fixed there, not these constants; a mismatch
+//! after a dependency update means the update changed the bits.
 
 use std::sync::OnceLock;
 
@@ -161,8 +161,8 @@ fn sha_of(values: &[f32]) -> String {
 
 /// (preset, folded inference, the network's frozen pass, its training forward) SHA-256 of the
 /// outputs' f32 bits, computed on an AMD EPYC (AVX2, no AVX-512) with candle 0.11.1 and gemm
-/// 0.19.0, and pinned.
-const AVX2_REGRESSION_PIN: [(Preset, [&str; 3]); 2] = [
+/// 0.19.0, and pinned; the same on an AVX-512 AMD EPYC (family 26) with every choice there.
+const PINNED_FORWARD: [(Preset, [&str; 3]); 2] = [
     (
         Preset::Small,
         [
@@ -191,7 +191,7 @@ fn seeded_forward_passes_give_the_pinned_bits_with_every_kernel_choice() {
         "gemm, scalar and at least AVX2: {kernels:?}"
     );
     let mut got = Vec::new();
-    for (preset, pinned) in AVX2_REGRESSION_PIN {
+    for (preset, pinned) in PINNED_FORWARD {
         let model = seeded(preset, 7);
         let folded = FoldedWeights::new(&model).expect("fold");
         for &k in &kernels {
