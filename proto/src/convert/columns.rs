@@ -635,6 +635,35 @@ mod tests {
         }
     }
 
+    /// Results with the unkept series dropped are what columns keeping that many decode to.
+    #[test]
+    fn dropping_the_unkept_series_is_what_the_columns_keep() {
+        let results = shard(0, 16, 10);
+        let want = Expected {
+            range: 0..16,
+            steps: 10,
+        };
+        for series in [
+            SeriesKept::All,
+            SeriesKept::MostCritical(0),
+            SeriesKept::MostCritical(3),
+            SeriesKept::MostCritical(16),
+        ] {
+            let mut dropped = results.clone();
+            drop_unkept_series(&mut dropped, series);
+            let stored = from_columns(&to_columns(&results, series), &want).expect("decodes");
+            assert_eq!(dropped, stored, "{series:?}");
+        }
+        let mut one = results.clone();
+        drop_unkept_series(&mut one, SeriesKept::MostCritical(1));
+        assert_eq!(
+            one.iter()
+                .filter(|r| !r.metrics.displacement_error.is_empty())
+                .count(),
+            1
+        );
+    }
+
     #[test]
     fn bad_columns_name_their_fields() {
         let results = shard(0, 4, 10);

@@ -317,8 +317,8 @@ async fn slot(
 /// Runs the check with `args` (after `fleet`) and prints its report.
 pub fn run(args: &[String]) -> Result<(), BoxError> {
     let fleet = Fleet::from_args(args)?;
-    // The coordinator's own metrics, read back at the end.
-    // As histograms (cumulative over the run), read back at bucket resolution.
+    // The coordinator's own metrics, as histograms over the whole run (the exporter's default
+    // summaries cover a recent window only), read back at the end at bucket resolution.
     let recorder = metrics_exporter_prometheus::PrometheusBuilder::new()
         .set_buckets(&BUCKETS)
         .map_err(|e| format!("the metrics buckets: {e}"))?
@@ -481,8 +481,8 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     let q = |name: &str, quantile: f64| histogram_quantile(&metrics, name, quantile);
     let ms = |s: f64| s * 1e3;
     println!(
-        "PollWork as the coordinator timed it (every poll, the start-up herd's included, waits for work excluded; bucket \
-         bounds): p50 <= {:.2} ms, p99 <= {:.2} ms, max <= {:.2} ms",
+        "PollWork as the coordinator timed it (every poll, the start-up herd's included, waits \
+         for work excluded; bucket bounds): p50 <= {:.2} ms, p99 <= {:.2} ms, max <= {:.2} ms",
         ms(q("drfsearch_poll_seconds", 0.5)),
         ms(q("drfsearch_poll_seconds", 0.99)),
         ms(q("drfsearch_poll_seconds", 1.0))
