@@ -78,3 +78,34 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
     assert_eq!(got, want, "{stdout}");
     assert!(got.parse::<u64>().expect("a count") > 0);
 }
+
+/// The batch flags' defaults (one window) are too short a batch for the default restarts and
+/// drains: refused before any process starts, with the light run's flags as the hint.
+#[test]
+fn a_batch_too_short_for_its_restarts_is_refused_before_it_starts() {
+    let sample = require_lyft_sample();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_drfsearch"))
+        .arg("chaos")
+        .arg("--data")
+        .arg(&sample)
+        .arg("--dir")
+        .arg(dir.path())
+        .env_remove("DRFSEARCH_DATA")
+        .output()
+        .expect("running drfsearch chaos");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("too few for 3 coordinator restarts and 2 rolling drains")
+            && stderr.contains("--start 0-29"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path())
+            .expect("the run's folder")
+            .count(),
+        0,
+        "nothing was started"
+    );
+}
