@@ -96,6 +96,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "--worker-processes must be 1 to 64"
     );
     let request = a.batch.request()?;
+    let scenes = request.scenes.len();
+    // Each restart and drain needs at least a round of shards across the workers while the
+    // batch runs; a batch with fewer ends before them, so it is refused before any process
+    // starts (a lower bound: a batch longer than this can still end too soon, and says so).
+    let most_shards =
+        scenes as u64 * (1u64 << a.batch.agents.min(24)).div_ceil(a.shard_size.max(1));
+    let needed = (u64::from(a.restarts) + u64::from(a.rolling_drains) + 1) * u64::from(a.workers);
+    anyhow::ensure!(
+        most_shards >= needed,
+        "{scenes} window(s) of at most {most_shards} shards are too few for {} coordinator \
+         restarts and {} rolling drains among {} workers (at least {needed} shards): pass more \
+         windows, e.g. `--start 0-29 --agents 6 --allow-fewer --steps 30` (the light run of the \
+         test suite), or the full run of docs/OPERATIONS.md",
+        a.restarts,
+        a.rolling_drains,
+        a.workers
+    );
     let (dir, temp) = match &a.dir {
         Some(d) => {
             std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
@@ -127,23 +144,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         threads: a.worker.threads,
         unroll_batch: a.worker.batch,
     };
-    let scenes = request.scenes.len();
-    // Each restart and drain needs at least a round of shards across the workers while the
-    // batch runs; a batch with fewer ends before them, so it is refused before any process
-    // starts (a lower bound: a shorter batch than this can still end too soon, and says so).
-    let most_shards =
-        scenes as u64 * (1u64 << a.batch.agents.min(24)).div_ceil(a.shard_size.max(1));
-    let needed = u64::from(a.restarts + a.rolling_drains + 1) * u64::from(a.workers);
-    anyhow::ensure!(
-        most_shards >= needed,
-        "{scenes} window(s) of at most {most_shards} shards are too few for {} coordinator \
-         restarts and {} rolling drains among {} workers (at least {needed} shards): pass more \
-         windows, e.g. `--start 0-29 --agents 6 --allow-fewer --steps 30` (the light run of the \
-         test suite), or the full run of docs/OPERATIONS.md",
-        a.restarts,
-        a.rolling_drains,
-        a.workers
-    );
     if scenes < 100 {
         eprintln!("chaos: {scenes} scenes (a light run; the full check uses 100 or more)");
     }
