@@ -5,19 +5,31 @@
 //! search. The full run (200 scenes, three restarts, two rolling drains) is docs/OPERATIONS.md's
 //! command.
 
-use std::process::Command;
+use std::path::Path;
+use std::process::{Command, Output};
 
 use drfsearch_sim::testdata::require_lyft_sample;
 
-#[test]
-fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
-    let sample = require_lyft_sample();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let out = Command::new(env!("CARGO_BIN_EXE_drfsearch"))
+/// `drfsearch chaos` on the sample with `args`, its folder in `dir`.
+fn chaos(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_drfsearch"))
         .arg("chaos")
         .arg("--data")
-        .arg(&sample)
-        .args([
+        .arg(require_lyft_sample())
+        .args(args)
+        .arg("--dir")
+        .arg(dir)
+        .env_remove("DRFSEARCH_DATA")
+        .output()
+        .expect("running drfsearch chaos")
+}
+
+#[test]
+fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = chaos(
+        dir.path(),
+        &[
             "--start",
             "0-29",
             "--agents",
@@ -25,8 +37,6 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
             "--allow-fewer",
             "--steps",
             "30",
-        ])
-        .args([
             "--restarts",
             "2",
             "--rolling-drains",
@@ -35,20 +45,14 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
             "1.5",
             "--chaos-lease-s",
             "3",
-        ])
-        .args([
             "--chaos-shard-size",
             "8",
             "--timeout-s",
             "300",
             "--seed",
             "7",
-        ])
-        .arg("--dir")
-        .arg(dir.path())
-        .env_remove("DRFSEARCH_DATA")
-        .output()
-        .expect("running drfsearch chaos");
+        ],
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -83,17 +87,8 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
 /// drains: refused before any process starts, with the light run's flags as the hint.
 #[test]
 fn a_batch_too_short_for_its_restarts_is_refused_before_it_starts() {
-    let sample = require_lyft_sample();
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = Command::new(env!("CARGO_BIN_EXE_drfsearch"))
-        .arg("chaos")
-        .arg("--data")
-        .arg(&sample)
-        .arg("--dir")
-        .arg(dir.path())
-        .env_remove("DRFSEARCH_DATA")
-        .output()
-        .expect("running drfsearch chaos");
+    let out = chaos(dir.path(), &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(
