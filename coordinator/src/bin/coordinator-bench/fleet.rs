@@ -24,8 +24,8 @@
 //!
 //! Reported: results/s persisted, coordinator CPU per result, PollWork p50/p99 (polls that
 //! granted a lease, heartbeats, empty polls) as the workers saw them and as the coordinator
-//! timed its handling of them (its `drfsearch_poll_seconds`, read from an in-process Prometheus
-//! recorder: the difference is the time a request spends on the wire, in HTTP/2 and waiting
+//! timed its handling of them (its `drfsearch_poll_seconds`, every sample read from an
+//! in-process metrics recorder: the difference is the time a request spends on the wire, in HTTP/2 and waiting
 //! for a runtime thread, on either side), the sizes of the writer's batches of reports and
 //! polls, leases granted more than once, and the worker cores one coordinator core could feed
 //! at the profile's per-core rate.
@@ -40,7 +40,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tonic::transport::Channel;
 
-use super::{BoxError, Cpu, pct, scene, shard_columns, template};
+use super::{BoxError, Cpu, nearest_rank, pct, scene, shard_columns, template};
 
 /// The default lease duration and stall timeout of the check: short, so that a dead worker's
 /// lease comes back within the run (the coordinator's default, 60 s, would outlast it).
@@ -317,12 +317,11 @@ async fn slot(
 /// Runs the check with `args` (after `fleet`) and prints its report.
 pub fn run(args: &[String]) -> Result<(), BoxError> {
     let fleet = Fleet::from_args(args)?;
-    // The coordinator's own metrics, as histograms over the whole run (the exporter's default
-    // summaries cover a recent window only), read back at the end at bucket resolution.
-    let recorder = metrics_exporter_prometheus::PrometheusBuilder::new()
-        .set_buckets(&BUCKETS)
-        .map_err(|e| format!("the metrics buckets: {e}"))?
-        .install_recorder()
+    // The coordinator's own metrics, every sample kept, read at the end.
+    let recorder = metrics_util::debugging::DebuggingRecorder::new();
+    let snapshotter = recorder.snapshotter();
+    recorder
+        .install()
         .map_err(|e| format!("installing a metrics recorder: {e}"))?;
     let cfg = drfsearch_coordinator::Config {
         max_leases_per_poll: 1,
@@ -477,25 +476,26 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
             pct(v, 1.0)
         );
     }
-    let metrics = recorder.render();
-    let q = |name: &str, quantile: f64| histogram_quantile(&metrics, name, quantile);
-    let ms = |s: f64| s * 1e3;
+    let mut samples = histograms(&snapshotter);
+    let mut q = |name: &str| {
+        let v = samples.entry(name.to_string()).or_default();
+        v.sort_by(f64::total_cmp);
+        let at = |p| nearest_rank(v, p).unwrap_or(f64::NAN);
+        (at(0.5), at(0.99), at(1.0))
+    };
+    let (p50, p99, max) = q("drfsearch_poll_seconds");
     println!(
         "PollWork as the coordinator timed it (every poll, the start-up herd's included, waits \
-         for work excluded; bucket bounds): p50 <= {:.2} ms, p99 <= {:.2} ms, max <= {:.2} ms",
-        ms(q("drfsearch_poll_seconds", 0.5)),
-        ms(q("drfsearch_poll_seconds", 0.99)),
-        ms(q("drfsearch_poll_seconds", 1.0))
+         for work excluded): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        p50 * 1e3,
+        p99 * 1e3,
+        max * 1e3
     );
+    let (r50, r99, rmax) = q("drfsearch_report_batch_size");
+    let (b50, b99, bmax) = q("drfsearch_poll_batch_size");
     println!(
-        "the writer's batches (bucket bounds): reports p50 <= {}, p99 <= {}, max <= {}; polls \
-         p50 <= {}, p99 <= {}, max <= {}",
-        q("drfsearch_report_batch_size", 0.5),
-        q("drfsearch_report_batch_size", 0.99),
-        q("drfsearch_report_batch_size", 1.0),
-        q("drfsearch_poll_batch_size", 0.5),
-        q("drfsearch_poll_batch_size", 0.99),
-        q("drfsearch_poll_batch_size", 1.0)
+        "the writer's batches: reports p50 {r50}, p99 {r99}, max {rmax}; polls p50 {b50}, p99 \
+         {b99}, max {bmax}"
     );
     server.stop()?;
     if (stored + failed) as u64 != total {
@@ -504,38 +504,17 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     Ok(())
 }
 
-/// Histogram bucket bounds: seconds from 50 µs to 2 s for latencies, whole numbers up to 256
-/// for batch sizes (one set serves both: each metric reads its own range).
-const BUCKETS: [f64; 30] = [
-    0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0,
-    2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0, 256.0, 512.0,
-];
-
-/// The upper bound of the bucket of histogram `name` (Prometheus text `metrics`) that holds its
-/// `quantile`: the `quantile` is at most that (NaN when the histogram is absent or empty).
-fn histogram_quantile(metrics: &str, name: &str, quantile: f64) -> f64 {
-    let prefix = format!("{name}_bucket{{le=\"");
-    let buckets: Vec<(f64, f64)> = metrics
-        .lines()
-        .filter_map(|l| l.strip_prefix(&prefix))
-        .filter_map(|l| {
-            let (le, count) = l.split_once("\"} ")?;
-            let le = if le == "+Inf" {
-                f64::INFINITY
-            } else {
-                le.parse().ok()?
-            };
-            Some((le, count.trim().parse().ok()?))
-        })
-        .collect();
-    let Some(&(_, total)) = buckets.last() else {
-        return f64::NAN;
-    };
-    if total == 0.0 {
-        return f64::NAN;
+/// Every histogram's samples recorded so far, by metric name (labels merged).
+fn histograms(
+    snapshotter: &metrics_util::debugging::Snapshotter,
+) -> std::collections::HashMap<String, Vec<f64>> {
+    let mut out: std::collections::HashMap<String, Vec<f64>> = Default::default();
+    for (key, _, _, value) in snapshotter.snapshot().into_vec() {
+        if let metrics_util::debugging::DebugValue::Histogram(v) = value {
+            out.entry(key.key().name().to_string())
+                .or_default()
+                .extend(v.into_iter().map(|x| x.into_inner()));
+        }
     }
-    buckets
-        .iter()
-        .find(|(_, n)| *n >= quantile * total)
-        .map_or(f64::NAN, |(le, _)| *le)
+    out
 }

@@ -343,11 +343,13 @@ fn ms(d: Duration) -> f64 {
 
 /// `p`-quantile of sorted durations (nearest rank), in milliseconds.
 fn pct(v: &[Duration], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1;
-    ms(v[i])
+    nearest_rank(v, p).map_or(f64::NAN, ms)
+}
+
+/// The nearest-rank `p` quantile of sorted `v` (`None` when it is empty).
+fn nearest_rank<T: Copy>(v: &[T], p: f64) -> Option<T> {
+    let i = ((v.len() as f64 * p).ceil() as usize).clamp(1, v.len().max(1)) - 1;
+    v.get(i).copied()
 }
 
 /// Thread names of the coordinator's side: its runtime (named below) and sqlx's SQLite
