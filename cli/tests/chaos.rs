@@ -1,6 +1,7 @@
 //! `drfsearch chaos`, light: the real binary runs a coordinator (default `--max-attempts`) and
 //! four worker processes on loopback over 30 windows of the sample (M = 6) while workers are
-//! killed, frozen and drained and the coordinator is killed and stopped, then checks every
+//! killed, frozen and drained (one kill and one freeze at fixed fractions of the batch, others at
+//! random times) and the coordinator is killed and stopped, then checks every
 //! shard done within its attempts and every result stored and bit-identical to the in-process
 //! search. The full run (200 scenes, three restarts, two rolling drains) is docs/OPERATIONS.md's
 //! command.
@@ -73,6 +74,30 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
         stdout.contains("coordinator restarts (SIGKILL, SIGTERM in turn): 2"),
         "{stdout}"
     );
+    // A worker killed and one frozen while the batch runs, whatever the random blows' clock
+    // (a fast machine can finish the light batch before the first of them).
+    for blow in ["SIGKILL worker", "SIGSTOP worker"] {
+        assert!(
+            stderr
+                .lines()
+                .filter(|l| l.contains(blow))
+                .any(|l| work_left(l).expect("done/total combinations")),
+            "no `{blow}` while work was left:\n{stderr}"
+        );
+    }
+    let dealt = |what: &str| -> u32 {
+        let (_, rest) = stdout.split_once(what).expect(what);
+        let n = rest
+            .trim_start()
+            .split(|c: char| !c.is_ascii_digit())
+            .next();
+        n.and_then(|n| n.parse().ok()).expect(what)
+    };
+    assert!(dealt("worker kills (SIGKILL):") >= 1, "{stdout}");
+    assert!(
+        dealt("worker freezes (SIGSTOP past the lease):") >= 1,
+        "{stdout}"
+    );
     let checked = stdout
         .lines()
         .find_map(|l| l.trim().strip_prefix("results checked: "))
@@ -81,6 +106,13 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
     let want = rest.split_once(',').expect("M,").0;
     assert_eq!(got, want, "{stdout}");
     assert!(got.parse::<u64>().expect("a count") > 0);
+}
+
+/// Whether an event line's `done/total combinations` has combinations left.
+fn work_left(line: &str) -> Option<bool> {
+    let counts = line.split_whitespace().find(|w| w.contains('/'))?;
+    let (done, total) = counts.split_once('/')?;
+    Some(done.parse::<u64>().ok()? < total.parse::<u64>().ok()?)
 }
 
 /// The batch flags' defaults (one window) are too short a batch for the default restarts and

@@ -31,12 +31,13 @@ pub struct Args {
     #[arg(long, default_value_t = 2.0, env = "DRFSEARCH_CHAOS_KILL_EVERY_S")]
     pub kill_every_s: f64,
     /// Coordinator restarts (SIGKILL and SIGTERM in turn, then a new process on the same
-    /// database and port), as the batch passes 1/(N+1), 2/(N+1), ... of its combinations.
+    /// database and port). They, the drains, and one worker kill and one freeze before them,
+    /// are dealt in that order as the batch passes 1/(k+1), ..., k/(k+1) of its combinations
+    /// (k blows in all).
     #[arg(long, default_value_t = 3, env = "DRFSEARCH_CHAOS_RESTARTS")]
     pub restarts: u32,
-    /// Rolling drains: every worker in turn gets SIGTERM (its drain hands its leases back) and
-    /// is replaced by a new process once it has exited, as the batch passes 1/(2N), 3/(2N),
-    /// ... of its combinations.
+    /// Rolling drains, after the restarts: every worker in turn gets SIGTERM (its drain hands
+    /// its leases back) and is replaced by a new process once it has exited.
     #[arg(long, default_value_t = 2, env = "DRFSEARCH_CHAOS_ROLLING_DRAINS")]
     pub rolling_drains: u32,
     /// The coordinator's `--max-attempts`: failed attempts (expired or failed leases, not

@@ -5,11 +5,12 @@
 //! `worker` subcommands) on a fresh SQLite file. One batch is submitted; while it runs, every
 //! few seconds a random worker is either killed with SIGKILL (and started again at once) or
 //! frozen with SIGSTOP for twice the lease duration and then let go on (its lease is granted to
-//! another worker meanwhile, so what it reports afterwards is stale and must be ignored); as the
-//! batch passes evenly spaced fractions of its combinations, the coordinator is stopped (SIGKILL
-//! and SIGTERM in turn) and started again on the same database and port, and then every worker
-//! is drained in turn (SIGTERM, as a rolling deploy or a scale-down does, then a new process in
-//! its place).
+//! another worker meanwhile, so what it reports afterwards is stale and must be ignored). As the
+//! batch passes evenly spaced fractions of its combinations, a worker is killed and another
+//! frozen (so that every run deals both while work is in flight, however fast the batch goes
+//! against the clock of the random blows), the coordinator is stopped (SIGKILL and SIGTERM in
+//! turn) and started again on the same database and port, and then every worker is drained in
+//! turn (SIGTERM, as a rolling deploy or a scale-down does, then a new process in its place).
 //!
 //! When the batch ends, every process is stopped and the database is opened in this process
 //! and checked, with checks that can fail ([`Report::verdict`]): the batch succeeded; every
@@ -163,6 +164,14 @@ pub enum Event {
         nth: u32,
         of: u32,
     },
+    /// A scheduled worker blow: SIGKILL (and a new process), or SIGSTOP for `freeze`.
+    WorkerBlow {
+        at: f64,
+        done: u64,
+        total: u64,
+        worker: usize,
+        freeze: Option<Duration>,
+    },
     Progress {
         at: f64,
         done: u64,
@@ -201,6 +210,24 @@ impl fmt::Display for Event {
                 f,
                 "{at:6.1} s  {done}/{total} combinations: rolling drain {nth} of {of}"
             ),
+            Event::WorkerBlow {
+                at,
+                done,
+                total,
+                worker,
+                freeze,
+            } => match freeze {
+                Some(d) => write!(
+                    f,
+                    "{at:6.1} s  {done}/{total} combinations: SIGSTOP worker {worker} for {:.1} s",
+                    d.as_secs_f64()
+                ),
+                None => write!(
+                    f,
+                    "{at:6.1} s  {done}/{total} combinations: SIGKILL worker {worker}, a new one \
+                     in its place"
+                ),
+            },
             Event::Progress {
                 at,
                 done,
@@ -314,17 +341,21 @@ impl fmt::Display for Report {
 /// One of the blows dealt at evenly spaced fractions of the batch's combinations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Blow {
+    WorkerKill,
+    WorkerFreeze,
     Restart,
     Drain,
 }
 
 impl Blow {
-    /// The coordinator restarts first, the rolling drains last: a drain takes seconds while the
+    /// A worker kill and a freeze first (the earliest fractions, when every worker is busy),
+    /// then the coordinator restarts, the rolling drains last: a drain takes seconds while the
     /// other workers go on computing, so a drain placed early can leave the later blows no
     /// work to land in.
     fn schedule(restarts: u32, drains: u32) -> Vec<Blow> {
-        let restarts = std::iter::repeat_n(Blow::Restart, restarts as usize);
-        restarts
+        [Blow::WorkerKill, Blow::WorkerFreeze]
+            .into_iter()
+            .chain(std::iter::repeat_n(Blow::Restart, restarts as usize))
             .chain(std::iter::repeat_n(Blow::Drain, drains as usize))
             .collect()
     }
@@ -390,9 +421,7 @@ pub async fn run(
                 cluster.freeze_worker(i, 2 * cfg.lease)?;
                 tally.worker_freezes += 1;
             } else {
-                cluster.kill_worker(i).await?;
-                cluster.start_worker(i)?;
-                tally.worker_kills += 1;
+                kill_worker(&mut cluster, i, &mut tally).await?;
             }
             next_kill = Instant::now() + gap(&mut rng);
         }
@@ -414,6 +443,34 @@ pub async fn run(
         {
             let at = started.elapsed().as_secs_f64();
             match blow {
+                Blow::WorkerKill => {
+                    let worker = rng.random_range(0..cluster.workers());
+                    on_event(&Event::WorkerBlow {
+                        at,
+                        done,
+                        total,
+                        worker,
+                        freeze: None,
+                    });
+                    kill_worker(&mut cluster, worker, &mut tally).await?;
+                }
+                Blow::WorkerFreeze => {
+                    let thawed: Vec<usize> = (0..cluster.workers())
+                        .filter(|&i| !cluster.is_frozen(i))
+                        .collect();
+                    // Every worker frozen by the random blows: this one is dealt already.
+                    if let Some(&worker) = thawed.get(rng.random_range(0..thawed.len().max(1))) {
+                        on_event(&Event::WorkerBlow {
+                            at,
+                            done,
+                            total,
+                            worker,
+                            freeze: Some(2 * cfg.lease),
+                        });
+                        cluster.freeze_worker(worker, 2 * cfg.lease)?;
+                        tally.worker_freezes += 1;
+                    }
+                }
                 Blow::Restart => {
                     let nth = tally.coordinator_restarts + 1;
                     let graceful = nth % 2 == 0;
@@ -569,6 +626,14 @@ async fn verify(
     Ok((audit?, compare(&stored?, &inproc?.results)))
 }
 
+/// SIGKILL to worker `i` and a new process in its place.
+async fn kill_worker(cluster: &mut Cluster, i: usize, tally: &mut Tally) -> Result<(), Error> {
+    cluster.kill_worker(i).await?;
+    cluster.start_worker(i)?;
+    tally.worker_kills += 1;
+    Ok(())
+}
+
 /// A port on loopback for the coordinator's Prometheus endpoint, other than `port`.
 pub(crate) fn metrics_port(port: u16) -> Result<u16, Error> {
     loop {
@@ -584,11 +649,17 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_restarts_come_before_the_drains() {
+    fn worker_blows_come_first_and_the_restarts_before_the_drains() {
         assert_eq!(
             Blow::schedule(2, 1),
-            [Blow::Restart, Blow::Restart, Blow::Drain]
+            [
+                Blow::WorkerKill,
+                Blow::WorkerFreeze,
+                Blow::Restart,
+                Blow::Restart,
+                Blow::Drain
+            ]
         );
-        assert!(Blow::schedule(0, 0).is_empty());
+        assert_eq!(Blow::schedule(0, 0), [Blow::WorkerKill, Blow::WorkerFreeze]);
     }
 }
