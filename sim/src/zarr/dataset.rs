@@ -19,6 +19,40 @@ use super::records::{AgentRecord, FrameRecord, Record, SceneRecord, TrafficLight
 use super::validate::{IntervalSpec, check_intervals};
 use crate::scene::Scene;
 
+/// Most entries of a folder looked at for the datasets it holds: a wrong `--data` naming a
+/// huge folder costs a bounded listing.
+const ENTRIES_LOOKED_AT: usize = 256;
+
+/// The zarr groups (folders with a `.zgroup`) one or two levels below `root`, sorted: what a
+/// folder a dataset was unpacked in holds. At most [`ENTRIES_LOOKED_AT`] entries of each
+/// folder are looked at; unreadable ones are skipped (this only words an error).
+fn datasets_inside(root: &Path) -> Vec<PathBuf> {
+    let folders = |dir: &Path| -> Vec<PathBuf> {
+        std::fs::read_dir(dir).map_or_else(
+            |_| Vec::new(),
+            |entries| {
+                entries
+                    .take(ENTRIES_LOOKED_AT)
+                    .filter_map(Result::ok)
+                    .map(|e| e.path())
+                    .filter(|p| p.is_dir())
+                    .collect()
+            },
+        )
+    };
+    let is_group = |p: &Path| p.join(".zgroup").is_file();
+    let mut found = Vec::new();
+    for child in folders(root) {
+        if is_group(&child) {
+            found.push(child);
+        } else {
+            found.extend(folders(&child).into_iter().filter(|p| is_group(p)));
+        }
+    }
+    found.sort();
+    found
+}
+
 /// An opened dataset; cheap to open, `Send + Sync`, reads chunks on demand.
 #[derive(Debug)]
 pub struct ZarrDataset {
@@ -38,10 +72,32 @@ impl ZarrDataset {
         if !root.exists() {
             return Err(ZarrError::NotADataset {
                 path: root,
-                reason: "no such file or folder",
+                reason: "no such file or folder".into(),
             });
         }
-        Self::open_in(Arc::new(Folder(root.clone())), root)
+        match Self::open_in(Arc::new(Folder(root.clone())), root.clone()) {
+            Err(ZarrError::NotADataset { path, reason }) if root.is_dir() => {
+                let inside = datasets_inside(&root);
+                let reason = match inside.as_slice() {
+                    [] => reason,
+                    [one] => format!(
+                        "{reason}; it holds the dataset {}: pass that folder",
+                        one.display()
+                    )
+                    .into(),
+                    many => format!(
+                        "{reason}; it holds the datasets {}: pass one of those folders",
+                        many.iter()
+                            .map(|p| p.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )
+                    .into(),
+                };
+                Err(ZarrError::NotADataset { path, reason })
+            }
+            r => r,
+        }
     }
 
     /// Opens the zarr group whose files `files` reads (errors name them under `shown`): checks
@@ -53,7 +109,7 @@ impl ZarrDataset {
             Err(ZarrError::Missing { .. }) => {
                 return Err(ZarrError::NotADataset {
                     path: root,
-                    reason: "no .zgroup",
+                    reason: "no .zgroup".into(),
                 });
             }
             r => r?,

@@ -24,9 +24,13 @@ pub enum ZarrError {
     Missing { path: PathBuf, what: &'static str },
 
     /// The path given as a dataset is not a Lyft zarr folder at all: it does not exist, or it
-    /// is a file or a folder without a `.zgroup` (`reason` says which).
+    /// is a file or a folder without a `.zgroup` (`reason` says which, and names the datasets
+    /// a folder holds one or two levels down: the folder a dataset was unpacked in).
     #[error("{}: not a Lyft zarr dataset ({reason})", path.display())]
-    NotADataset { path: PathBuf, reason: &'static str },
+    NotADataset {
+        path: PathBuf,
+        reason: std::borrow::Cow<'static, str>,
+    },
 
     /// A metadata file exists but is not valid JSON or lacks / mistypes a field.
     #[error("{}: invalid metadata: {problem}", path.display())]

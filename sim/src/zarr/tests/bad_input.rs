@@ -420,6 +420,41 @@ fn a_file_is_not_a_dataset() {
     assert!(matches!(err, ZarrError::NotADataset { .. }), "{err:?}");
 }
 
+/// The folder a dataset was unpacked in (`lyft-sample/` holding `single_scene.zarr`, a
+/// download's `scenes/` holding `sample.zarr`) names the datasets it holds, one or two levels
+/// down, as the one to pass instead.
+#[test]
+fn a_folder_holding_a_dataset_names_it() {
+    let (tmp, dir) = write_tiny(Compression::Raw);
+    let err = read_err(tmp.path());
+    assert_eq!(
+        err.to_string(),
+        format!(
+            "{}: not a Lyft zarr dataset (no .zgroup; it holds the dataset {}: pass that folder)",
+            tmp.path().display(),
+            dir.display()
+        )
+    );
+    let outer = tempfile::tempdir().expect("tmp");
+    let nested = outer.path().join("scenes");
+    std::fs::create_dir(&nested).expect("mkdir");
+    for name in ["b.zarr", "a.zarr"] {
+        copy_dir(&dir, &nested.join(name));
+    }
+    std::fs::create_dir(outer.path().join("aerial_map")).expect("mkdir");
+    let err = read_err(outer.path());
+    assert_eq!(
+        err.to_string(),
+        format!(
+            "{}: not a Lyft zarr dataset (no .zgroup; it holds the datasets {}, {}: pass one \
+             of those folders)",
+            outer.path().display(),
+            nested.join("a.zarr").display(),
+            nested.join("b.zarr").display()
+        )
+    );
+}
+
 #[test]
 fn unsupported_codecs() {
     let (_tmp, dir) = write_tiny(Compression::default());
