@@ -65,17 +65,53 @@ impl fmt::Display for Violations {
         if self.1 > 0 {
             write!(f, "{} problems, the first {}: ", self.count(), self.0.len())?;
         }
-        for (i, v) in self.0.iter().enumerate() {
+        // A run of the same problem at fields that differ only in their indices (every scene
+        // naming the same unreadable dataset) is said once, with its first and last field.
+        let mut i = 0;
+        while i < self.0.len() {
+            let v = &self.0[i];
+            let same = self.0[i + 1..]
+                .iter()
+                .take_while(|w| {
+                    w.description == v.description
+                        && indices_blanked(&w.field) == indices_blanked(&v.field)
+                })
+                .count();
             if i > 0 {
                 f.write_str("; ")?;
             }
-            write!(f, "{}: {}", v.field, v.description)?;
+            if same >= 2 {
+                let last = &self.0[i + same].field;
+                write!(
+                    f,
+                    "{} (and {same} more of its kind, to {last}): {}",
+                    v.field, v.description
+                )?;
+                i += same + 1;
+            } else {
+                write!(f, "{}: {}", v.field, v.description)?;
+                i += 1;
+            }
         }
         if self.1 > 0 {
             write!(f, "; and {} more", self.1)?;
         }
         Ok(())
     }
+}
+
+/// `field` with every run of digits replaced by `#`: `scenes[3].agents[12]` is
+/// `scenes[#].agents[#]`.
+fn indices_blanked(field: &str) -> String {
+    let mut out = String::with_capacity(field.len());
+    for c in field.chars() {
+        if !c.is_ascii_digit() {
+            out.push(c);
+        } else if !out.ends_with('#') {
+            out.push('#');
+        }
+    }
+    out
 }
 
 impl Violations {
@@ -204,6 +240,29 @@ mod tests {
         );
         assert!(w.to_string().ends_with("; and 6 more"), "{w}");
         assert!(!w.is_empty());
+    }
+
+    #[test]
+    fn the_same_problem_at_fields_of_one_kind_is_said_once() {
+        let mut v = Violations::one("settings.steps", "must be positive");
+        for i in 0..30 {
+            v.push(
+                format!("scenes[{i}].dataset.dataset_path"),
+                "cannot read the dataset",
+            );
+        }
+        v.push("scenes[30].dataset.scene_index", "cannot read the dataset");
+        v.push("scenes[31].agents[0]", "unknown");
+        v.push("scenes[32].agents[1]", "unknown");
+        assert_eq!(
+            v.to_string(),
+            "settings.steps: must be positive; scenes[0].dataset.dataset_path (and 29 more of its \
+             kind, to scenes[29].dataset.dataset_path): cannot read the dataset; \
+             scenes[30].dataset.scene_index: cannot read the dataset; scenes[31].agents[0]: \
+             unknown; scenes[32].agents[1]: unknown"
+        );
+        // The kept list is unchanged: every field is still there for the status details.
+        assert_eq!(v.count(), 34);
     }
 
     #[test]
