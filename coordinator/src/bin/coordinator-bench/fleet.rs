@@ -11,8 +11,11 @@
 //!
 //! - `profile`: `il` draws a scene's time of 256 combinations uniformly from 0.34-0.39 s (the
 //!   `il_search` bench, shared, one thread, urban-driver checkpoint, docs/BENCHMARKS.md);
-//!   `replay` from 0.04-0.13 s (the exhaustive M = 8 log-replay search, shared, same table).
-//!   A lease of n combinations takes n / 256 of the draw.
+//!   `replay` from 0.04-0.13 s (the exhaustive M = 8 log-replay search, shared, same table):
+//!   one window's run-to-run range, so every lease takes about as long and a fleet started
+//!   together stays in step. `il-windows` and `replay-windows` draw one of 15 windows of the
+//!   sample as measured (0.17-1.26 s and 0.025-0.19 s on a faster core): scenes differ, and
+//!   so do their leases. A lease of n combinations takes n / 256 of the draw.
 //! - `speedup`: delays are divided by it, so each simulated worker stands for `speedup` cores
 //!   (the coordinator cannot tell: it only sees reports arrive faster).
 //! - `slow`: the fraction of workers whose every lease takes 3x as long.
@@ -54,11 +57,29 @@ const SLOW_FACTOR: f64 = 3.0;
 /// The run gives up after this long (a bound on a bench that would otherwise wait forever).
 const DEADLINE: Duration = Duration::from_secs(600);
 
+/// Seconds one core took for each whole scene of 256 combinations (M = 8, 40 steps) among the
+/// sample's windows starting at frames 10, 20, ..., 200 with 8 vehicles within 80 m (15 of the
+/// 20), one worker, `drfsearch up --workers 1`, the mean of two runs: against the urban-driver
+/// checkpoint (40 training iterations) and the log-replay ego. AMD EPYC (Zen 5, AVX-512), 2 cores,
+/// docs/BENCHMARKS.md. The window of the `il_search` bench (frame 100) is the cheapest but one.
+const IL_WINDOWS: [f64; 15] = [
+    0.824, 0.963, 0.358, 0.538, 0.242, 0.168, 0.776, 0.803, 0.900, 0.574, 0.946, 0.522, 0.619,
+    0.602, 1.262,
+];
+const REPLAY_WINDOWS: [f64; 15] = [
+    0.110, 0.134, 0.056, 0.058, 0.038, 0.025, 0.116, 0.176, 0.145, 0.071, 0.142, 0.065, 0.066,
+    0.073, 0.186,
+];
+
 /// Whose measured per-core times the delays are drawn from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Profile {
+    /// One window's run-to-run range, uniformly.
     Il,
     Replay,
+    /// The sample's windows: a scene is one of them, drawn uniformly.
+    IlWindows,
+    ReplayWindows,
 }
 
 impl Profile {
@@ -66,23 +87,41 @@ impl Profile {
         match s {
             "il" => Ok(Profile::Il),
             "replay" => Ok(Profile::Replay),
-            _ => Err(format!("profile `{s}`: expected `il` or `replay`").into()),
+            "il-windows" => Ok(Profile::IlWindows),
+            "replay-windows" => Ok(Profile::ReplayWindows),
+            _ => Err(format!(
+                "profile `{s}`: expected `il`, `replay`, `il-windows` or `replay-windows`"
+            )
+            .into()),
         }
     }
 
-    /// Seconds one core takes for a scene of 256 combinations of 40 steps: the measured
-    /// range (docs/BENCHMARKS.md), drawn from uniformly.
-    fn seconds_per_256(self) -> (f64, f64) {
+    /// Seconds one core takes for a scene of 256 combinations of 40 steps, drawn: uniformly
+    /// from one window's measured range (`il`: the `il_search` bench's window, `replay`: the
+    /// exhaustive-search row, docs/BENCHMARKS.md), or one of the measured windows.
+    fn draw_seconds_per_256(self, rng: &mut ChaCha8Rng) -> f64 {
         match self {
-            Profile::Il => (0.34, 0.39),
-            Profile::Replay => (0.04, 0.13),
+            Profile::Il => rng.random_range(0.34..0.39),
+            Profile::Replay => rng.random_range(0.04..0.13),
+            Profile::IlWindows => IL_WINDOWS[rng.random_range(0..IL_WINDOWS.len())],
+            Profile::ReplayWindows => REPLAY_WINDOWS[rng.random_range(0..REPLAY_WINDOWS.len())],
         }
     }
 
-    /// Results one worker core produces per second (at the range's midpoint).
+    /// The mean of [`Profile::draw_seconds_per_256`].
+    fn mean_seconds_per_256(self) -> f64 {
+        let mean = |w: &[f64]| w.iter().sum::<f64>() / w.len() as f64;
+        match self {
+            Profile::Il => (0.34 + 0.39) / 2.0,
+            Profile::Replay => (0.04 + 0.13) / 2.0,
+            Profile::IlWindows => mean(&IL_WINDOWS),
+            Profile::ReplayWindows => mean(&REPLAY_WINDOWS),
+        }
+    }
+
+    /// Results one worker core produces per second, on average.
     fn per_core_rate(self) -> f64 {
-        let (lo, hi) = self.seconds_per_256();
-        256.0 / ((lo + hi) / 2.0)
+        256.0 / self.mean_seconds_per_256()
     }
 }
 
@@ -134,8 +173,7 @@ impl Fleet {
 
     /// The compute delay of a lease of `n` combinations on a worker (`slow` or not).
     fn delay(&self, rng: &mut ChaCha8Rng, n: u64, slow: bool) -> Duration {
-        let (lo, hi) = self.profile.seconds_per_256();
-        let s = rng.random_range(lo..hi) * n as f64 / 256.0 / self.speedup;
+        let s = self.profile.draw_seconds_per_256(rng) * n as f64 / 256.0 / self.speedup;
         Duration::from_secs_f64(if slow { s * SLOW_FACTOR } else { s })
     }
 }
