@@ -83,17 +83,34 @@ enum Profile {
 }
 
 impl Profile {
-    fn parse(s: &str) -> Result<Self, BoxError> {
-        match s {
-            "il" => Ok(Profile::Il),
-            "replay" => Ok(Profile::Replay),
-            "il-windows" => Ok(Profile::IlWindows),
-            "replay-windows" => Ok(Profile::ReplayWindows),
-            _ => Err(format!(
-                "profile `{s}`: expected `il`, `replay`, `il-windows` or `replay-windows`"
-            )
-            .into()),
+    const ALL: [Profile; 4] = [
+        Profile::Il,
+        Profile::Replay,
+        Profile::IlWindows,
+        Profile::ReplayWindows,
+    ];
+
+    /// The name the command line gives it.
+    fn name(self) -> &'static str {
+        match self {
+            Profile::Il => "il",
+            Profile::Replay => "replay",
+            Profile::IlWindows => "il-windows",
+            Profile::ReplayWindows => "replay-windows",
         }
+    }
+
+    fn parse(s: &str) -> Result<Self, BoxError> {
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = Self::ALL
+                    .iter()
+                    .map(|p| format!("`{}`", p.name()))
+                    .collect();
+                format!("profile `{s}`: expected one of {}", names.join(", ")).into()
+            })
     }
 
     /// Seconds one core takes for a scene of 256 combinations of 40 steps, drawn: uniformly
@@ -463,13 +480,13 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     let per_result = cpu.all / stored.max(1) as f64;
     println!(
         "fleet: {} workers (one connection each, {:.0} % slow x{SLOW_FACTOR}, {:.1} % of leases \
-         die halfway), profile {:?} ({rate:.0} results/s per worker core), speedup {} (each \
+         die halfway), profile {} ({rate:.0} results/s per worker core), speedup {} (each \
          worker stands for that many cores), {} scenes, M {} ({total} combinations, {leases} \
          leases), series kept: {}",
         fleet.workers,
         fleet.slow * 100.0,
         fleet.dying * 100.0,
-        fleet.profile,
+        fleet.profile.name(),
         fleet.speedup,
         fleet.scenes,
         fleet.agents,
@@ -555,4 +572,34 @@ fn histograms(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_profile_is_parsed_from_its_name_and_draws_what_it_was_measured_at() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for p in Profile::ALL {
+            assert_eq!(Profile::parse(p.name()).expect("a profile's name"), p);
+            let (lo, hi) = match p {
+                Profile::Il => (0.34, 0.39),
+                Profile::Replay => (0.04, 0.13),
+                Profile::IlWindows => (0.168, 1.262),
+                Profile::ReplayWindows => (0.025, 0.186),
+            };
+            let draws: Vec<f64> = (0..2000)
+                .map(|_| p.draw_seconds_per_256(&mut rng))
+                .collect();
+            assert!(draws.iter().all(|d| (lo..=hi).contains(d)), "{p:?}");
+            let mean = draws.iter().sum::<f64>() / draws.len() as f64;
+            let want = 256.0 / p.per_core_rate();
+            assert!(
+                (mean - want).abs() < 0.05 * want,
+                "{p:?}: {mean} against {want}"
+            );
+        }
+        assert!(Profile::parse("IlWindows").is_err());
+    }
 }
