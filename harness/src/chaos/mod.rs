@@ -458,7 +458,8 @@ pub async fn run(
                     let thawed: Vec<usize> = (0..cluster.workers())
                         .filter(|&i| !cluster.is_frozen(i))
                         .collect();
-                    // Every worker frozen by the random blows: this one is dealt already.
+                    // None left to freeze when the random blows froze them all: this blow
+                    // is theirs.
                     if let Some(&worker) = thawed.get(rng.random_range(0..thawed.len().max(1))) {
                         on_event(&Event::WorkerBlow {
                             at,
