@@ -145,6 +145,60 @@ fn il_searches_of_synthetic_windows_are_the_same_bits_with_shared_worlds() {
     assert!(stepped < total, "no world shared: {stepped} of {total}");
 }
 
+/// A one-thread policy called off any rayon pool (a worker's shard runs on a blocking thread)
+/// computes its products on a thread of its own, never on rayon's global pool: candle's CPU
+/// matmul hands every product to the current pool, which there is the global one, sized to the
+/// machine's cores and shared by every caller (two workers' searches queued on it). Every
+/// thread of the global pool is held while the forward pass runs; a watchdog lets them go after
+/// 20 s, and the pass must have ended before it had to.
+#[test]
+fn a_one_thread_policy_leaves_rayons_global_pool_alone() {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{Arc, Condvar, Mutex};
+    use std::time::Duration;
+
+    let ws = pinned_inputs();
+    let p = policy(Preset::UrbanDriver, 7, 1);
+    let gate = Arc::new((Mutex::new(false), Condvar::new()));
+    let held = Arc::new(AtomicUsize::new(0));
+    let watchdog = Arc::new(AtomicBool::new(false));
+    let threads = rayon::current_num_threads();
+    for _ in 0..threads {
+        let (gate, held, watchdog) = (gate.clone(), held.clone(), watchdog.clone());
+        rayon::spawn(move || {
+            held.fetch_add(1, Ordering::SeqCst);
+            let (open, cv) = &*gate;
+            let open = open.lock().expect("gate");
+            let (_open, waited) = cv
+                .wait_timeout_while(open, Duration::from_secs(20), |o| !*o)
+                .expect("gate");
+            if waited.timed_out() {
+                watchdog.store(true, Ordering::SeqCst);
+            }
+            held.fetch_sub(1, Ordering::SeqCst);
+        });
+    }
+    while held.load(Ordering::SeqCst) < threads {
+        std::thread::yield_now();
+    }
+    let out = probe::with_views(&ws, 2, |views| p.predict(views))
+        .expect("views")
+        .expect("forward");
+    {
+        let (open, cv) = &*gate;
+        *open.lock().expect("gate") = true;
+        cv.notify_all();
+    }
+    while held.load(Ordering::SeqCst) > 0 {
+        std::thread::yield_now();
+    }
+    assert!(!out.is_empty());
+    assert!(
+        !watchdog.load(Ordering::SeqCst),
+        "the forward pass waited for rayon's global pool ({threads} threads)"
+    );
+}
+
 /// The inputs of the pinned hashes: every 40th training window of the sample at step 2 (ego
 /// and traffic replaying the log until then).
 fn pinned_inputs() -> Vec<Scenario> {

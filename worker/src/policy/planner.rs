@@ -1,11 +1,15 @@
 //! Frozen batched inference: [`IlPolicy`] plans a whole batch of rollout instances with one
-//! forward pass. With one thread (the default) the pass runs on the caller's thread, so a search
-//! that unrolls shards on several threads runs that many passes at once: the policy holds no
-//! lock while it plans (each caller takes a feature buffer of its own) and its GEMMs stay on
-//! the calling thread ([`crate::policy::folded`]). With more threads it runs on a rayon pool of
-//! its own of that size, for a single caller with big batches. On the CPU the forward pass
-//! avoids candle's large element-wise ops, which would fan out to candle's own global pool
-//! (sized by `CANDLE_NUM_THREADS`, not by this setting).
+//! forward pass. With one thread (the default) each caller's pass runs on one thread, so a
+//! search that unrolls shards on several threads runs that many passes at once: the policy
+//! holds no lock while it plans (each caller takes a feature buffer of its own) and its GEMMs
+//! stay on that thread ([`crate::policy::folded`]). That thread is the caller's own rayon pool
+//! thread when it has one (a search's threads), else a one-thread pool kept for the calling
+//! thread: candle's CPU matmul splits a product over the current rayon pool, and off any pool
+//! that is rayon's global one, sized to the machine and shared by every caller (a hand-off per
+//! forward pass, tens of them per scene, costs nothing measurable). With more threads the pass
+//! runs on a rayon pool of its own of that size, for a single caller with big batches. On the
+//! CPU the forward pass avoids candle's large element-wise ops, which would fan out to candle's
+//! own global pool (sized by `CANDLE_NUM_THREADS`, not by this setting).
 
 use std::path::Path;
 use std::sync::Mutex;
@@ -23,6 +27,20 @@ use crate::policy::folded::FoldedWeights;
 use crate::policy::kernels::{self, Kernels};
 use crate::policy::model::{HeadKind, Mode, ModelConfig, UrbanDriver};
 use crate::policy::spline::{self, NUM_COEFFS};
+
+thread_local! {
+    /// The calling thread's own one-thread rayon pool, where a one-thread policy's forward pass
+    /// runs when its caller is on no pool (a worker's shard, on a blocking thread): candle's
+    /// CPU matmul splits every product over "the current rayon pool", which off any pool is
+    /// rayon's global one, sized to the machine's cores and shared by every caller, so a
+    /// one-thread search's products ran on other threads and several searches' products queued
+    /// together on those (`None` if the pool cannot be built: the caller's thread, as before).
+    static ONE_THREAD: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(|_| "il-policy".to_string())
+        .build()
+        .ok();
+}
 
 /// Turns one instance's network outputs into the next pose in its ego frame: the spline at
 /// u = 0.1 (one step), or the first waypoint.
@@ -180,11 +198,17 @@ impl IlPolicy {
     ) -> Result<R, Error> {
         let taken = self.batches.lock().unwrap_or_else(|e| e.into_inner()).pop();
         let mut batch = taken.unwrap_or_else(|| FeatureBatch::new(self.model.config().features));
-        let out = match (&self.pool, Kernels::current()) {
+        let run_on = |pool: Option<&rayon::ThreadPool>| match (pool, Kernels::current()) {
             // The pool's threads compute with the caller's kernels (see `kernels::with_kernels`).
             (Some(pool), Ok(k)) => pool.install(|| kernels::scoped(k, || f(&mut batch))),
             (Some(pool), Err(_)) => pool.install(|| f(&mut batch)),
             (None, _) => f(&mut batch),
+        };
+        let out = match &self.pool {
+            Some(pool) => run_on(Some(pool)),
+            // On a rayon pool already (a search's threads): its products stay there.
+            None if rayon::current_thread_index().is_some() => run_on(None),
+            None => ONE_THREAD.with(|pool| run_on(pool.as_ref())),
         };
         self.batches
             .lock()
