@@ -119,14 +119,17 @@ pub async fn in_process(
     for t in tasks {
         let policy = cache.get(&t.policy, &mut work).await?;
         let started = Instant::now();
+        // On one thread, as a worker unrolls a shard (its policy's products included).
         let (mut results, profile) = tokio::task::block_in_place(|| {
-            run_shard_profiled(
-                &t.scenario,
-                &t.agents,
-                &t.config,
-                policy.as_ref(),
-                t.range.clone(),
-            )
+            drfsearch_worker::policy::on_one_thread(|| {
+                run_shard_profiled(
+                    &t.scenario,
+                    &t.agents,
+                    &t.config,
+                    policy.as_ref(),
+                    t.range.clone(),
+                )
+            })
         })?;
         elapsed += started.elapsed();
         // Compared with what the store keeps: the series of the batch's most critical only.

@@ -36,6 +36,6 @@ pub mod train;
 
 pub use checkpoint::{AugmentationInfo, CriticalInfo, DatasetFingerprint, Manifest};
 pub use dagger::{CriticalData, DaggerConfig};
-pub use planner::{ConstantSpeed, IlPolicy, InferenceOptions};
+pub use planner::{ConstantSpeed, IlPolicy, InferenceOptions, on_one_thread};
 pub use table::{Table2, TableConfig, TableWindow, evaluate_windows, mcnemar_exact};
 pub use train::{AugmentationMode, AugmentedData, Pick, TrainConfig, Trainer, TrainingData};

@@ -2,11 +2,9 @@
 //! forward pass. With one thread (the default) each caller's pass runs on one thread, so a
 //! search that unrolls shards on several threads runs that many passes at once: the policy
 //! holds no lock while it plans (each caller takes a feature buffer of its own) and its GEMMs
-//! stay on that thread ([`crate::policy::folded`]). That thread is the caller's own rayon pool
-//! thread when it has one (a search's threads), else a one-thread pool kept for the calling
-//! thread: candle's CPU matmul splits a product over the current rayon pool, and off any pool
-//! that is rayon's global one, sized to the machine and shared by every caller (a hand-off per
-//! forward pass, tens of them per scene, costs nothing measurable). With more threads the pass
+//! stay on that thread ([`crate::policy::folded`]): the caller's rayon pool thread, or a
+//! one-thread pool kept for the calling thread ([`on_one_thread`], through which a worker runs
+//! its shards). With more threads the pass
 //! runs on a rayon pool of its own of that size, for a single caller with big batches. On the
 //! CPU the forward pass avoids candle's large element-wise ops, which would fan out to candle's
 //! own global pool (sized by `CANDLE_NUM_THREADS`, not by this setting).
@@ -29,17 +27,40 @@ use crate::policy::model::{HeadKind, Mode, ModelConfig, UrbanDriver};
 use crate::policy::spline::{self, NUM_COEFFS};
 
 thread_local! {
-    /// The calling thread's own one-thread rayon pool, where a one-thread policy's forward pass
-    /// runs when its caller is on no pool (a worker's shard, on a blocking thread): candle's
-    /// CPU matmul splits every product over "the current rayon pool", which off any pool is
-    /// rayon's global one, sized to the machine's cores and shared by every caller, so a
-    /// one-thread search's products ran on other threads and several searches' products queued
-    /// together on those (`None` if the pool cannot be built: the caller's thread, as before).
+    /// The calling thread's own one-thread rayon pool ([`on_one_thread`]); `None` if it cannot
+    /// be built (then the work runs on the caller's thread, its products on the global pool).
     static ONE_THREAD: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
-        .thread_name(|_| "il-policy".to_string())
+        .thread_name(|_| "il-search".to_string())
         .build()
         .ok();
+}
+
+/// Runs `f` so that the products of the one-thread policies it calls stay on one thread: on
+/// the caller's rayon pool if it is on one (a search's threads), else on a one-thread rayon pool
+/// kept for the calling thread, with the caller's kernels. candle's CPU matmul splits every
+/// product over the current rayon pool, and off any pool that is rayon's global one, sized to
+/// the machine and shared by every caller: a worker's shard, run on a blocking thread, sent its
+/// products there, and two workers' searches queued on it. Run a whole unroll through this (a
+/// worker's shard, the in-process reference): one hand-off, and the unroll's data stays in one
+/// core's caches; a forward pass called off any pool goes through it on its own (a hand-off per
+/// pass, a fifth slower than a whole unroll on one thread on a 2-vCPU EPYC).
+pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    ONE_THREAD.with(|pool| match pool {
+        Some(pool) => install(pool, f),
+        None => f(),
+    })
+}
+
+/// `f` on `pool`, whose threads compute with the caller's kernels (see `kernels::with_kernels`).
+fn install<R: Send>(pool: &rayon::ThreadPool, f: impl FnOnce() -> R + Send) -> R {
+    match Kernels::current() {
+        Ok(k) => pool.install(|| kernels::scoped(k, f)),
+        Err(_) => pool.install(f),
+    }
 }
 
 /// Turns one instance's network outputs into the next pose in its ego frame: the spline at
@@ -198,17 +219,9 @@ impl IlPolicy {
     ) -> Result<R, Error> {
         let taken = self.batches.lock().unwrap_or_else(|e| e.into_inner()).pop();
         let mut batch = taken.unwrap_or_else(|| FeatureBatch::new(self.model.config().features));
-        let run_on = |pool: Option<&rayon::ThreadPool>| match (pool, Kernels::current()) {
-            // The pool's threads compute with the caller's kernels (see `kernels::with_kernels`).
-            (Some(pool), Ok(k)) => pool.install(|| kernels::scoped(k, || f(&mut batch))),
-            (Some(pool), Err(_)) => pool.install(|| f(&mut batch)),
-            (None, _) => f(&mut batch),
-        };
         let out = match &self.pool {
-            Some(pool) => run_on(Some(pool)),
-            // On a rayon pool already (a search's threads): its products stay there.
-            None if rayon::current_thread_index().is_some() => run_on(None),
-            None => ONE_THREAD.with(|pool| run_on(pool.as_ref())),
+            Some(pool) => install(pool, || f(&mut batch)),
+            None => on_one_thread(|| f(&mut batch)),
         };
         self.batches
             .lock()

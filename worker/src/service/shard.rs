@@ -110,16 +110,19 @@ async fn execute(
     let span = tracing::Span::current();
     let n = task.range.end.saturating_sub(task.range.start);
     let series = task.series;
+    // The whole unroll on one thread, its policy's products included (`on_one_thread`).
     let (results, profile) = tokio::task::spawn_blocking(move || {
-        let _enter = span.enter();
-        run_shard_watched(
-            &task.scenario,
-            &task.agents,
-            &task.config,
-            policy.as_ref(),
-            task.range.clone(),
-            &progress,
-        )
+        crate::policy::on_one_thread(|| {
+            let _enter = span.enter();
+            run_shard_watched(
+                &task.scenario,
+                &task.agents,
+                &task.config,
+                policy.as_ref(),
+                task.range.clone(),
+                &progress,
+            )
+        })
     })
     .await
     .map_err(|e| ShardError::Crashed(e.to_string()))??;
