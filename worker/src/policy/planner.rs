@@ -44,7 +44,9 @@ thread_local! {
 /// products there, and two workers' searches queued on it. Run a whole unroll through this (a
 /// worker's shard, the in-process reference): one hand-off, and the unroll's data stays in one
 /// core's caches; a forward pass called off any pool goes through it on its own (a hand-off per
-/// pass, a fifth slower than a whole unroll on one thread on a 2-vCPU EPYC).
+/// pass, tens of them per scene). candle still asks gemm for its multi-thread path, which on a
+/// one-thread pool runs its parts in turn: a little slower than gemm's single-thread path
+/// (docs/BENCHMARKS.md), which only `RAYON_NUM_THREADS=1` reaches through candle.
 pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
