@@ -4,10 +4,10 @@
 //! holds no lock while it plans (each caller takes a feature buffer of its own) and its GEMMs
 //! stay on that thread ([`crate::policy::folded`]): the caller's rayon pool thread, or a
 //! one-thread pool kept for the calling thread ([`on_one_thread`], through which a worker runs
-//! its shards). With more threads the pass
-//! runs on a rayon pool of its own of that size, for a single caller with big batches. On the
-//! CPU the forward pass avoids candle's large element-wise ops, which would fan out to candle's
-//! own global pool (sized by `CANDLE_NUM_THREADS`, not by this setting).
+//! its shards). With more threads the pass runs on a rayon pool of its own of that size, for a
+//! single caller with big batches. On the CPU the forward pass avoids candle's large
+//! element-wise ops, which would fan out to candle's own global pool (sized by
+//! `CANDLE_NUM_THREADS`, not by this setting).
 
 use std::path::Path;
 use std::sync::Mutex;
