@@ -71,6 +71,13 @@ const REPLAY_WINDOWS: [f64; 15] = [
     0.073, 0.186,
 ];
 
+/// A profile's measured seconds per scene: a range, or each window's.
+#[derive(Debug, Clone, Copy)]
+enum Measured {
+    Range(f64, f64),
+    Windows(&'static [f64]),
+}
+
 /// Whose measured per-core times the delays are drawn from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Profile {
@@ -113,26 +120,31 @@ impl Profile {
             })
     }
 
-    /// Seconds one core takes for a scene of 256 combinations of 40 steps, drawn: uniformly
-    /// from one window's measured range (`il`: the `il_search` bench's window, `replay`: the
-    /// exhaustive-search row, docs/BENCHMARKS.md), or one of the measured windows.
-    fn draw_seconds_per_256(self, rng: &mut ChaCha8Rng) -> f64 {
+    /// What a scene of 256 combinations of 40 steps takes one core, as measured: one window's
+    /// run-to-run range (`il`: the `il_search` bench's window, `replay`: the exhaustive-search
+    /// row, docs/BENCHMARKS.md), or the sample's windows.
+    fn measured(self) -> Measured {
         match self {
-            Profile::Il => rng.random_range(0.34..0.39),
-            Profile::Replay => rng.random_range(0.04..0.13),
-            Profile::IlWindows => IL_WINDOWS[rng.random_range(0..IL_WINDOWS.len())],
-            Profile::ReplayWindows => REPLAY_WINDOWS[rng.random_range(0..REPLAY_WINDOWS.len())],
+            Profile::Il => Measured::Range(0.34, 0.39),
+            Profile::Replay => Measured::Range(0.04, 0.13),
+            Profile::IlWindows => Measured::Windows(&IL_WINDOWS),
+            Profile::ReplayWindows => Measured::Windows(&REPLAY_WINDOWS),
+        }
+    }
+
+    /// Seconds for a scene of 256 combinations, drawn uniformly from [`Profile::measured`].
+    fn draw_seconds_per_256(self, rng: &mut ChaCha8Rng) -> f64 {
+        match self.measured() {
+            Measured::Range(lo, hi) => rng.random_range(lo..hi),
+            Measured::Windows(w) => w[rng.random_range(0..w.len())],
         }
     }
 
     /// The mean of [`Profile::draw_seconds_per_256`].
     fn mean_seconds_per_256(self) -> f64 {
-        let mean = |w: &[f64]| w.iter().sum::<f64>() / w.len() as f64;
-        match self {
-            Profile::Il => (0.34 + 0.39) / 2.0,
-            Profile::Replay => (0.04 + 0.13) / 2.0,
-            Profile::IlWindows => mean(&IL_WINDOWS),
-            Profile::ReplayWindows => mean(&REPLAY_WINDOWS),
+        match self.measured() {
+            Measured::Range(lo, hi) => (lo + hi) / 2.0,
+            Measured::Windows(w) => w.iter().sum::<f64>() / w.len() as f64,
         }
     }
 
