@@ -70,12 +70,10 @@ impl fmt::Display for Violations {
         let mut i = 0;
         while i < self.0.len() {
             let v = &self.0[i];
+            let kind = indices_blanked(&v.field);
             let same = self.0[i + 1..]
                 .iter()
-                .take_while(|w| {
-                    w.description == v.description
-                        && indices_blanked(&w.field) == indices_blanked(&v.field)
-                })
+                .take_while(|w| w.description == v.description && indices_blanked(&w.field) == kind)
                 .count();
             if i > 0 {
                 f.write_str("; ")?;
