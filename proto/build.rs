@@ -27,6 +27,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_server(true)
         // Malformed requests are the sender's fault: InvalidArgument, not Internal.
         .codec_path("crate::codec::Codec")
+        // A lease's window is sent as the coordinator holds it: a clone of the bytes is a
+        // reference count, not a copy of a few hundred kB.
+        .bytes(".drfsearch.v1.ShardLease.scenario")
+        .bytes(".drfsearch.v1.TrainingJob.scenario")
         .compile_fds(fds)?;
     Ok(())
 }

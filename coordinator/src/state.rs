@@ -72,13 +72,13 @@ impl PayloadCache {
     /// ones while the cache holds more than its bytes (never the one just put).
     fn put(&self, scene: SceneId, t: Arc<LeaseTemplate>) {
         if let Ok(mut m) = self.0.lock() {
-            m.bytes += t.window_bytes;
+            m.bytes += t.scenario.len();
             if let Some(old) = m.lru.put(scene, t) {
-                m.bytes -= old.window_bytes;
+                m.bytes -= old.scenario.len();
             }
             while m.bytes > m.most && m.lru.len() > 1 {
                 match m.lru.pop_lru() {
-                    Some((_, old)) => m.bytes -= old.window_bytes,
+                    Some((_, old)) => m.bytes -= old.scenario.len(),
                     None => break,
                 }
             }
@@ -89,7 +89,7 @@ impl PayloadCache {
         if let Ok(mut m) = self.0.lock()
             && let Some(old) = m.lru.pop(&scene)
         {
-            m.bytes -= old.window_bytes;
+            m.bytes -= old.scenario.len();
         }
     }
 }
@@ -312,8 +312,8 @@ mod tests {
     fn template(batch: &str) -> Arc<LeaseTemplate> {
         Arc::new(LeaseTemplate {
             batch_id: batch.to_owned(),
-            window_bytes: 100,
-            scenario: Default::default(),
+            scenario: vec![0; 100].into(),
+            steps: 1,
             agents: Vec::new(),
             aggressive: Default::default(),
             cautious: Default::default(),

@@ -18,6 +18,7 @@ use drfsearch_proto::v1 as pb;
 use drfsearch_sim::source::{SceneSource, SourceError, WindowError};
 use drfsearch_sim::zarr::ZarrDataset;
 use prost::Message;
+use prost::bytes::Bytes;
 
 use crate::datasets::{self, DatasetRoot, Refusal};
 use crate::error::{Error, Result};
@@ -42,21 +43,19 @@ impl WindowSource {
         }
     }
 
-    /// The window of `p` (the payload of `scene`, whose batch settings are `settings`): its
-    /// stored bytes decoded, or the window its reference names, cut again and checked against
-    /// the stored hash. Blocking: reads the dataset.
+    /// The window of `p` (the payload of `scene`, whose batch settings are `settings`) as a
+    /// lease carries it, an encoded `pb::Scenario`: its stored bytes as they are (stored by
+    /// submit from a checked window; the worker decodes and checks them again), or the window
+    /// its reference names, cut again and checked against the stored hash. Blocking: reads the
+    /// dataset.
     pub fn scenario(
         &self,
-        p: &ScenePayload,
+        p: ScenePayload,
         settings: &pb::SearchSettings,
         scene: SceneId,
-    ) -> Result<pb::Scenario> {
-        let sha256 = match &p.window {
-            StoredWindow::Bytes(bytes) => {
-                return pb::Scenario::decode(bytes.as_slice()).map_err(|e| {
-                    crate::store::corrupt("scene_scenarios", "scenario_pb", scene, e)
-                });
-            }
+    ) -> Result<Bytes> {
+        let sha256 = match p.window {
+            StoredWindow::Bytes(bytes) => return Ok(Bytes::from(bytes)),
             StoredWindow::Dataset { sha256 } => sha256,
         };
         let path = p.dataset_path.as_deref().ok_or_else(|| {
@@ -105,14 +104,14 @@ impl WindowSource {
                 SourceError::Scene(e) => unavailable(format!("whose scene is gone: {e}")),
             })?
         };
-        let msg = pb::Scenario::from(&cut);
-        if sha256_hex(&msg.encode_to_vec()) != *sha256 {
+        let bytes = pb::Scenario::from(&cut).encode_to_vec();
+        if sha256_hex(&bytes) != sha256 {
             return Err(unavailable(
                 "which gives another window than the one submitted (its SHA-256 differs): the \
                  dataset changed since"
                     .into(),
             ));
         }
-        Ok(msg)
+        Ok(Bytes::from(bytes))
     }
 }

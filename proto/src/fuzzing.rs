@@ -233,7 +233,7 @@ pub fn seed_messages() -> Vec<Vec<u8>> {
         attempt: 1,
         batch_id: "6f1c8a52-8b1e-4c39-9a57-3f2e1d0c9b8a".into(),
         scene_id: "1".into(),
-        scenario: Some(scenario.clone()),
+        scenario: Some(scenario.encode_to_vec().into()),
         agent_track_ids: vec![100, 101],
         aggressive: Some(params.clone()),
         cautious: Some(params.clone()),

@@ -98,4 +98,45 @@ mod tests {
         let back = v1::ShardLease::decode(lease.encode_to_vec().as_slice()).expect("decode");
         assert_eq!(back, lease);
     }
+
+    /// `ShardLease.scenario` as it was declared before it became `bytes`: a message field.
+    #[derive(Clone, PartialEq, prost::Message)]
+    struct MessageWindowLease {
+        #[prost(string, tag = "1")]
+        shard_id: String,
+        #[prost(message, optional, tag = "6")]
+        scenario: Option<v1::Scenario>,
+    }
+
+    #[test]
+    fn a_window_sent_as_bytes_is_read_as_the_message_and_the_other_way_round() {
+        let window = v1::Scenario {
+            scene_index: 3,
+            origin: 1,
+            steps: 2,
+            frames: vec![
+                v1::LoggedFrame {
+                    frame_index: 7,
+                    agents: vec![v1::AgentState {
+                        track_id: 9,
+                        x: 1.5,
+                        ..Default::default()
+                    }],
+                    ..Default::default()
+                };
+                4
+            ],
+        };
+        let lease = v1::ShardLease {
+            shard_id: "s".into(),
+            scenario: Some(window.encode_to_vec().into()),
+            ..Default::default()
+        };
+        // A worker that declares the window a message reads the coordinator's bytes as it...
+        let old = MessageWindowLease::decode(lease.encode_to_vec().as_slice()).expect("decode");
+        assert_eq!(old.scenario.as_ref(), Some(&window));
+        // ...and a lease from a coordinator that sends the message is read as its encoding.
+        let new = v1::ShardLease::decode(old.encode_to_vec().as_slice()).expect("decode");
+        assert_eq!(new, lease);
+    }
 }

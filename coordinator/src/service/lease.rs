@@ -1,15 +1,19 @@
 //! Building `ShardLease` messages: the per-scene part (scenario window, agents, palette,
 //! weights, metrics config, policy) is read from the database once and cached. The stored
-//! window and settings are the wire messages themselves (prost-encoded), so building it is a
-//! prost decode, with no domain types in between; a window stored as its dataset reference is
-//! cut from the dataset again ([`crate::windows`]), and a scene whose window cannot be (its
-//! dataset gone or changed) fails with the reason.
+//! window is the encoded wire message itself, and a lease carries it encoded: a lease of an
+//! inline window sends the stored bytes as they are, never decoded here (a window is a few
+//! hundred kB, and decoding, copying and encoding it again for every lease was most of a
+//! lease's cost to the coordinator). A window stored as its dataset reference is cut from the
+//! dataset again and encoded once ([`crate::windows`]), and a scene whose window cannot be
+//! (its dataset gone or changed) fails with the reason. The stored settings are decoded with
+//! prost, with no domain types in between.
 
 use std::ops::Range;
 use std::sync::Arc;
 
 use drfsearch_proto::v1 as pb;
 use prost::Message;
+use prost::bytes::Bytes;
 
 use crate::error::{Error, Result};
 use crate::ids::SceneId;
@@ -22,10 +26,12 @@ use crate::windows::WindowSource;
 #[derive(Debug, Clone, PartialEq)]
 pub struct LeaseTemplate {
     pub batch_id: String,
-    /// The encoded size of `scenario` (bytes): what the payload cache and a poll's response
-    /// budget count.
-    pub window_bytes: usize,
-    pub scenario: pb::Scenario,
+    /// The window: an encoded `pb::Scenario`, as a lease carries it (cloning it is a
+    /// reference count). Its length is what the payload cache and a poll's response budget
+    /// count.
+    pub scenario: Bytes,
+    /// The window's steps (the batch's).
+    pub steps: u32,
     pub agents: Vec<u64>,
     pub aggressive: pb::DrfParams,
     pub cautious: pb::DrfParams,
@@ -74,10 +80,11 @@ pub(crate) fn build_template(
         .map_err(|e| corrupt("scenes", "agent_track_ids", scene, e))?;
     let settings = pb::SearchSettings::decode(p.settings_pb.as_slice())
         .map_err(|e| corrupt("batches", "settings_pb", &p.batch.0, e))?;
-    let scenario = windows.scenario(&p, &settings, scene)?;
+    let batch = p.batch.0.clone();
+    let (policy_version, policy_sha256) = (p.policy_version.clone(), p.weights_sha256.clone());
+    let scenario = windows.scenario(p, &settings, scene)?;
     // Stored settings state every field (`From<&BatchSettings>`): the behaviours' overrides
     // are the complete DRF parameters a lease carries.
-    let batch = p.batch.0;
     let missing =
         |what: &str| corrupt("batches", "settings_pb", &batch, format!("{what} is unset"));
     let palette = settings.palette.ok_or_else(|| missing("palette"))?;
@@ -87,8 +94,8 @@ pub(crate) fn build_template(
     };
     let template = LeaseTemplate {
         batch_id: String::new(),
-        window_bytes: scenario.encoded_len(),
         scenario,
+        steps: settings.steps,
         agents,
         aggressive: behaviour(palette.aggressive, "aggressive")?,
         cautious: behaviour(palette.cautious, "cautious")?,
@@ -96,8 +103,8 @@ pub(crate) fn build_template(
             .cost_weights
             .ok_or_else(|| missing("cost_weights"))?,
         metrics: settings.metrics.ok_or_else(|| missing("metrics"))?,
-        policy_version: p.policy_version,
-        policy_sha256: p.weights_sha256,
+        policy_version,
+        policy_sha256,
         keep_series: settings.keep_series,
     };
     Ok(LeaseTemplate {
@@ -210,24 +217,10 @@ impl ResponseBudget {
 mod tests {
     use super::*;
 
+    /// A lease whose window is about `window` bytes (none: 0).
     fn lease(window: usize) -> pb::ShardLease {
         pb::ShardLease {
-            scenario: (window > 0).then(|| pb::Scenario {
-                frames: vec![
-                    pb::LoggedFrame {
-                        agents: vec![
-                            pb::AgentState {
-                                x: 1.0,
-                                ..Default::default()
-                            };
-                            window / 11
-                        ],
-                        ..Default::default()
-                    };
-                    1
-                ],
-                ..Default::default()
-            }),
+            scenario: (window > 0).then(|| vec![0; window].into()),
             ..Default::default()
         }
     }

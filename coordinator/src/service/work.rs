@@ -426,7 +426,7 @@ pub(crate) struct ResultChecks {
 impl ResultChecks {
     pub(crate) fn of(t: &LeaseTemplate) -> ResultChecks {
         ResultChecks {
-            steps: t.scenario.steps,
+            steps: t.steps,
             // Stored settings state both weights (`From<&BatchSettings>`).
             weights: CostWeights {
                 distance: t

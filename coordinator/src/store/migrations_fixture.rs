@@ -108,13 +108,12 @@ async fn old(pool: &SqlitePool) -> Old {
         let s = &by_batch[&batch];
         let scenario: Scenario =
             serde_json::from_str(r.get("scenario_json")).expect("old scenario parses");
-        let scenario = pb::Scenario::from(&scenario);
         templates.push((
             SceneId(r.get("id")),
             LeaseTemplate {
                 batch_id: batch.clone(),
-                window_bytes: prost::Message::encoded_len(&scenario),
-                scenario,
+                scenario: prost::Message::encode_to_vec(&pb::Scenario::from(&scenario)).into(),
+                steps: s.steps as u32,
                 agents: serde_json::from_str(r.get("agent_track_ids")).expect("agents"),
                 aggressive: pb::DrfParams::from(&s.aggressive),
                 cautious: pb::DrfParams::from(&s.cautious),

@@ -71,8 +71,9 @@ fn seed_messages_convert() {
     };
     Scenario::try_from(inline).expect("the seed submission's scene converts");
     let lease = pb::ShardLease::decode(seeds[7].as_slice()).expect("seed 7 decodes");
-    Scenario::try_from(lease.scenario.as_ref().expect("seed 7 has a window"))
-        .expect("the seed lease's window converts");
+    let window = pb::Scenario::decode(lease.scenario.clone().expect("seed 7 has a window"))
+        .expect("the seed lease's window decodes");
+    Scenario::try_from(&window).expect("the seed lease's window converts");
     for p in [&lease.aggressive, &lease.cautious] {
         DrfParams::try_from(p.as_ref().expect("seed 7 has both behaviours"))
             .expect("the seed lease's behaviours convert");

@@ -16,6 +16,7 @@ use drfsearch_coordinator::config::RoundTrigger;
 use drfsearch_coordinator::reaper::reap_once;
 use drfsearch_coordinator::{Config, RoundId, WorkerId};
 use drfsearch_proto::v1 as pb;
+use prost::Message;
 use sha2::{Digest, Sha256};
 use tonic::Code;
 use tonic_types::StatusExt;
@@ -80,7 +81,11 @@ fn contact(track_id: u64, category: pb::CollisionCategory) -> pb::Contact {
 /// aggressively into the car ahead (an intervention, its fault) in odd combinations and is
 /// clean in log replay. A lease without DRF agents is a log replay.
 fn fake_metrics(lease: &pb::ShardLease, j: u64) -> pb::Metrics {
-    let steps = lease.scenario.as_ref().map_or(0, |s| s.steps);
+    let steps = lease.scenario.clone().map_or(0, |w| {
+        pb::Scenario::decode(w)
+            .expect("the lease's window decodes")
+            .steps
+    });
     let fail = |v: pb::Validator| pb::Failure {
         validator: v as i32,
         frame: 3,
@@ -703,7 +708,7 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
     let dir = tempfile::tempdir().expect("tempdir");
     let mut h = start(&dir.path().join("r.db"), cfg(), None).await;
     let (b, searched_leases) = searched(&mut h, 3).await;
-    let window: HashMap<&str, &Option<pb::Scenario>> = searched_leases
+    let window: HashMap<&str, &Option<prost::bytes::Bytes>> = searched_leases
         .iter()
         .map(|l| (l.scene_id.as_str(), &l.scenario))
         .collect();

@@ -11,7 +11,6 @@ use drfsearch_proto::convert::inline::inline_dataset_refs;
 use drfsearch_proto::v1 as pb;
 use drfsearch_sim::synth::{SynthConfig, generate};
 use drfsearch_sim::zarr::{WriteOptions, write_dataset};
-use prost::Message;
 use tonic::Code;
 
 use super::coordinator_grpc::support::*;
@@ -109,7 +108,7 @@ async fn a_dataset_window_is_stored_as_its_reference_and_leased_as_if_sent_inlin
             .find(|l| l.batch_id == batch)
             .and_then(|l| l.scenario.as_ref())
             .expect("the lease carries its window")
-            .encode_to_vec()
+            .to_vec()
     };
     let (from_reference, sent_inline) = (window(&a), window(&b));
     assert_eq!(from_reference, sent_inline, "the same window, bit for bit");

@@ -98,6 +98,7 @@ impl ScenarioCache {
 mod tests {
     use drfsearch_sim::geometry::Pose2;
     use drfsearch_sim::scene::LoggedFrame;
+    use prost::Message;
 
     use super::*;
 
@@ -105,7 +106,7 @@ mod tests {
         pb::ShardLease {
             batch_id: batch.into(),
             scene_id: scene.into(),
-            scenario: window.map(pb::Scenario::from),
+            scenario: window.map(|w| pb::Scenario::from(w).encode_to_vec().into()),
             ..Default::default()
         }
     }

@@ -16,6 +16,7 @@ use drfsearch_sim::drf::BinaryPalette;
 use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::search::{CombinationResult, CostWeights, SearchConfig, SearchProfile};
+use prost::Message;
 
 use super::error::ShardError;
 use super::ids::{BatchId, PolicyVersion, SceneId, SceneRef, ShardId};
@@ -85,9 +86,11 @@ impl ShardKey {
     }
 }
 
-/// Decodes a lease's scenario window.
-pub fn decode_scenario(wire: &pb::Scenario) -> Result<Scenario, ShardError> {
-    Scenario::try_from(wire).map_err(|e| violations(e.under("scenario")))
+/// Decodes a lease's scenario window: the encoded `Scenario` message the lease carries.
+pub fn decode_scenario(wire: &[u8]) -> Result<Scenario, ShardError> {
+    let message = pb::Scenario::decode(wire)
+        .map_err(|e| lease_err("scenario", format!("not an encoded Scenario: {e}")))?;
+    Scenario::try_from(&message).map_err(|e| violations(e.under("scenario")))
 }
 
 /// Decodes a message over its defaults, adding its violations to `v` under `path` (the

@@ -28,6 +28,7 @@ use drfsearch_sim::metrics::MetricsConfig;
 use drfsearch_sim::scenario::Scenario;
 use drfsearch_sim::scene::Scene;
 use drfsearch_sim::zarr::ZarrDataset;
+use prost::Message;
 use tokio_util::sync::CancellationToken;
 
 use super::{TrainerError, TrainerSettings};
@@ -79,7 +80,9 @@ fn job_parts(
         .scenario
         .as_ref()
         .ok_or_else(|| bad_job(job, "scenario", "required"))?;
-    let scenario = Scenario::try_from(sc).map_err(|e| bad_job(job, "scenario", e))?;
+    let sc = pb::Scenario::decode(sc.as_ref())
+        .map_err(|e| bad_job(job, "scenario", format!("not an encoded Scenario: {e}")))?;
+    let scenario = Scenario::try_from(&sc).map_err(|e| bad_job(job, "scenario", e))?;
     let palette = binary_palette(job.cautious.as_ref(), job.aggressive.as_ref()).map_err(|e| {
         let field = e.0.first().map(|f| f.field.clone()).unwrap_or_default();
         bad_job(job, &field, e)

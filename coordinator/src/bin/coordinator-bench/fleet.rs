@@ -2,7 +2,8 @@
 //! its own connection, against a real coordinator on loopback with a temp-file database.
 //!
 //! `coordinator-bench fleet [workers=256] [scenes=512] [agents=8] [profile=il] [speedup=1]
-//! [slow=0.1] [dying=0.02] [keep_series=0] [seed=7] [lease_ms=6000] [idle_poll_ms=500]`
+//! [slow=0.1] [dying=0.02] [keep_series=0] [seed=7] [lease_ms=6000] [idle_poll_ms=500]
+//! [cars=agents+2]`
 //!
 //! A simulated worker polls for one lease at a time (the coordinator's default sizing: a scene
 //! is one lease), "computes" it by sleeping for a delay drawn from the measured per-core time of
@@ -24,6 +25,9 @@
 //!   and a fresh worker registers in its place after 0.5 s (a restarted pod).
 //! - `idle_poll_ms`: how long the coordinator tells a worker it had no lease for to wait
 //!   before its next poll (the coordinator's `idle_poll_interval`).
+//! - `cars`: vehicles in each of a window's 54 logged frames, so the size of the window every
+//!   lease carries (about 2.9 kB a vehicle): the default, M + 2, makes a 30 kB window at
+//!   M = 8, 70 make 204 kB; a window of the real sample is about 250 kB.
 //!
 //! Reported: results/s persisted, coordinator CPU per result, PollWork p50/p99 (polls that
 //! granted a lease, heartbeats, empty polls) as the workers saw them and as the coordinator
@@ -39,6 +43,7 @@ use std::time::{Duration, Instant};
 
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
+use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tonic::transport::Channel;
@@ -52,8 +57,13 @@ const LEASE_MS: f64 = 6_000.0;
 const RESTART: Duration = Duration::from_millis(500);
 /// The most scenes in one submitted batch (more scenes make several batches).
 const SCENES_PER_BATCH: usize = 512;
+/// The most bytes of windows in one submitted batch: a batch is one message, and the
+/// coordinator's default limit is 64 MiB.
+const BATCH_WINDOW_BYTES: usize = 48 << 20;
 /// Slow workers take this many times as long per lease.
 const SLOW_FACTOR: f64 = 3.0;
+/// Steps of every window.
+const STEPS: u32 = 40;
 /// The run gives up after this long (a bound on a bench that would otherwise wait forever).
 const DEADLINE: Duration = Duration::from_secs(600);
 
@@ -168,6 +178,8 @@ struct Fleet {
     seed: u64,
     lease: Duration,
     idle_poll: Duration,
+    /// Vehicles in each logged frame of a window.
+    cars: usize,
 }
 
 impl Fleet {
@@ -190,9 +202,15 @@ impl Fleet {
             seed: num(8, 7.0)? as u64,
             lease: Duration::from_secs_f64(num(9, LEASE_MS)? / 1e3),
             idle_poll: Duration::from_secs_f64(num(10, 500.0)? / 1e3),
+            cars: 0,
         };
-        if f.workers == 0 || f.scenes == 0 || f.speedup.is_nan() || f.speedup <= 0.0 {
-            return Err("workers, scenes and speedup must be positive".into());
+        let f = Fleet {
+            cars: num(11, f64::from(f.agents) + 2.0)? as usize,
+            ..f
+        };
+        if f.workers == 0 || f.scenes == 0 || f.cars == 0 || f.speedup.is_nan() || f.speedup <= 0.0
+        {
+            return Err("workers, scenes, speedup and cars must be positive".into());
         }
         if !(0.0..=1.0).contains(&f.slow) || !(0.0..1.0).contains(&f.dying) {
             return Err("slow must be in 0..=1 and dying in 0..1".into());
@@ -290,7 +308,7 @@ async fn incarnation(
             polls.leased.push(took);
         }
         let n = lease.combination_end - lease.combination_start;
-        let steps = n * u64::from(lease.scenario.as_ref().map_or(40, |s| s.steps));
+        let steps = n * u64::from(STEPS);
         let delay = fleet.delay(rng, n, slow);
         let dies = rng.random_bool(fleet.dying);
         let until = Instant::now() + if dies { delay / 2 } else { delay };
@@ -400,23 +418,23 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     };
     let server = super::Server::start(cfg)?;
     let addr = server.addr;
-    let steps = 40;
+    let steps = STEPS;
     let (total, wall, cpu, polls) = server.clients.block_on(async move {
         let channel = Channel::from_shared(format!("http://{addr}"))?
             .connect()
             .await?;
         let mut search = SearchServiceClient::new(channel);
-        // Batches of at most SCENES_PER_BATCH scenes (a batch of inline windows is one
-        // message, at most 64 MiB), submitted before the fleet starts.
+        // Batches of at most SCENES_PER_BATCH scenes and BATCH_WINDOW_BYTES of windows (a
+        // batch of inline windows is one message), submitted before the fleet starts.
+        let window = || scene(fleet.cars, steps as usize + 14, steps);
+        let per_batch = (BATCH_WINDOW_BYTES / window().encoded_len()).clamp(1, SCENES_PER_BATCH);
         let mut batches = Vec::new();
         let mut total = 0;
-        for first in (0..fleet.scenes).step_by(SCENES_PER_BATCH) {
-            let n = SCENES_PER_BATCH.min(fleet.scenes - first);
+        for first in (0..fleet.scenes).step_by(per_batch) {
+            let n = per_batch.min(fleet.scenes - first);
             let batch = search
                 .submit_batch(pb::SubmitBatchRequest {
-                    scenes: (0..n)
-                        .map(|_| scene(fleet.agents as usize + 2, steps as usize + 14, steps))
-                        .collect(),
+                    scenes: (0..n).map(|_| window()).collect(),
                     settings: Some(pb::SearchSettings {
                         agents: fleet.agents,
                         steps,
@@ -494,7 +512,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         "fleet: {} workers (one connection each, {:.0} % slow x{SLOW_FACTOR}, {:.1} % of leases \
          die halfway), profile {} ({rate:.0} results/s per worker core), speedup {} (each \
          worker stands for that many cores), {} scenes, M {} ({total} combinations, {leases} \
-         leases), series kept: {}",
+         leases, a {:.0} kB window each), series kept: {}",
         fleet.workers,
         fleet.slow * 100.0,
         fleet.dying * 100.0,
@@ -502,6 +520,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         fleet.speedup,
         fleet.scenes,
         fleet.agents,
+        scene(fleet.cars, steps as usize + 14, steps).encoded_len() as f64 / 1e3,
         if fleet.keep_series == 0 {
             "all".to_string()
         } else {

@@ -10,6 +10,7 @@ use drfsearch_proto::client::{Channel, without_token};
 use drfsearch_proto::v1 as pb;
 use drfsearch_proto::v1::search_service_client::SearchServiceClient;
 use drfsearch_proto::v1::work_service_client::WorkServiceClient;
+use prost::Message;
 use sha2::{Digest, Sha256};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
@@ -267,7 +268,11 @@ pub fn fake_cost(j: u64) -> f64 {
 /// Fake results for a lease: every index of its range.
 pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
     // A lease without its window (the worker holds it) is of a test batch: 10 steps.
-    let steps = lease.scenario.as_ref().map_or(10, |s| s.steps);
+    let steps = lease.scenario.clone().map_or(10, |w| {
+        pb::Scenario::decode(w)
+            .expect("the lease's window decodes")
+            .steps
+    });
     pb::ShardResults {
         results: (lease.combination_start..lease.combination_end)
             .map(|j| pb::CombinationResult {
