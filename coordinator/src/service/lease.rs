@@ -2,8 +2,8 @@
 //! weights, metrics config, policy) is read from the database once and cached. The stored
 //! window is the encoded wire message itself, and a lease carries it encoded: a lease of an
 //! inline window sends the stored bytes as they are, never decoded here (a window is a few
-//! hundred kB, and decoding, copying and encoding it again for every lease was most of a
-//! lease's cost to the coordinator). A window stored as its dataset reference is cut from the
+//! hundred kB: decoding, copying and encoding it for every lease would be most of what a
+//! lease costs the coordinator). A window stored as its dataset reference is cut from the
 //! dataset again and encoded once ([`crate::windows`]), and a scene whose window cannot be
 //! (its dataset gone or changed) fails with the reason. The stored settings are decoded with
 //! prost, with no domain types in between.

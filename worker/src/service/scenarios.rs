@@ -162,6 +162,22 @@ mod tests {
     }
 
     #[test]
+    fn a_window_that_is_not_an_encoded_scenario_is_refused_naming_the_field_and_kept_nowhere() {
+        let mut cache = ScenarioCache::new(2);
+        let mut bad = lease("B", "1", None);
+        // A frame field (tag 4) whose length runs past the end of the bytes.
+        bad.scenario = Some(vec![0x22, 0x40, 1, 2].into());
+        let err = cache.resolve(&mut bad).expect_err("garbage");
+        assert!(
+            matches!(&err, ShardError::Lease { field, .. } if field == "scenario"),
+            "{err}"
+        );
+        assert!(err.to_string().contains("not an encoded Scenario"), "{err}");
+        assert!(!err.retryable(), "the same bytes fail every attempt");
+        assert!(cache.is_empty());
+    }
+
+    #[test]
     fn a_zero_capacity_cache_keeps_nothing() {
         let mut cache = ScenarioCache::new(0);
         cache

@@ -190,10 +190,11 @@ impl Fleet {
                     .map_err(|e| format!("argument {} `{a}`: {e}", i + 1).into())
             })
         };
+        let agents = num(2, 8.0)? as u32;
         let f = Fleet {
             workers: num(0, 256.0)? as usize,
             scenes: num(1, 512.0)? as usize,
-            agents: num(2, 8.0)? as u32,
+            agents,
             profile: Profile::parse(args.get(3).map_or("il", String::as_str))?,
             speedup: num(4, 1.0)?,
             slow: num(5, 0.1)?,
@@ -202,11 +203,7 @@ impl Fleet {
             seed: num(8, 7.0)? as u64,
             lease: Duration::from_secs_f64(num(9, LEASE_MS)? / 1e3),
             idle_poll: Duration::from_secs_f64(num(10, 500.0)? / 1e3),
-            cars: 0,
-        };
-        let f = Fleet {
-            cars: num(11, f64::from(f.agents) + 2.0)? as usize,
-            ..f
+            cars: num(11, f64::from(agents) + 2.0)? as usize,
         };
         if f.workers == 0 || f.scenes == 0 || f.cars == 0 || f.speedup.is_nan() || f.speedup <= 0.0
         {
