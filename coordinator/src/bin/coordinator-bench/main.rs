@@ -183,14 +183,16 @@ struct Seen {
 }
 
 /// A search worker registered as `name` (capacity 1) on its own connection, as a worker
-/// process has: its client, id and secret.
+/// process has: its client, id and secret. The connection is set up as the worker's own
+/// (`drfsearch_worker::service::run`: `tcp_nodelay`, hyper's default HTTP/2 windows, no adaptive
+/// window, which would start every stream at 64 kB and make a first lease of a few hundred kB
+/// wait for window updates the worker never would).
 async fn register(
     addr: std::net::SocketAddr,
     name: String,
 ) -> Result<(WorkServiceClient<Channel>, String, String), BoxError> {
     let channel = Channel::from_shared(format!("http://{addr}"))?
         .tcp_nodelay(true)
-        .http2_adaptive_window(true)
         .connect()
         .await?;
     let mut work = WorkServiceClient::new(channel)
