@@ -416,6 +416,8 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
     let server = super::Server::start(cfg)?;
     let addr = server.addr;
     let steps = STEPS;
+    let window = move || scene(fleet.cars, steps as usize + 14, steps);
+    let window_bytes = window().encoded_len();
     let (total, wall, cpu, polls) = server.clients.block_on(async move {
         let channel = Channel::from_shared(format!("http://{addr}"))?
             .connect()
@@ -423,8 +425,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         let mut search = SearchServiceClient::new(channel);
         // Batches of at most SCENES_PER_BATCH scenes and BATCH_WINDOW_BYTES of windows (a
         // batch of inline windows is one message), submitted before the fleet starts.
-        let window = || scene(fleet.cars, steps as usize + 14, steps);
-        let per_batch = (BATCH_WINDOW_BYTES / window().encoded_len()).clamp(1, SCENES_PER_BATCH);
+        let per_batch = (BATCH_WINDOW_BYTES / window_bytes).clamp(1, SCENES_PER_BATCH);
         let mut batches = Vec::new();
         let mut total = 0;
         for first in (0..fleet.scenes).step_by(per_batch) {
@@ -517,7 +518,7 @@ pub fn run(args: &[String]) -> Result<(), BoxError> {
         fleet.speedup,
         fleet.scenes,
         fleet.agents,
-        scene(fleet.cars, steps as usize + 14, steps).encoded_len() as f64 / 1e3,
+        window_bytes as f64 / 1e3,
         if fleet.keep_series == 0 {
             "all".to_string()
         } else {
