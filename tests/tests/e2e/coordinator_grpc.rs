@@ -10,7 +10,6 @@ use std::time::Duration;
 use drfsearch_coordinator::clock::ManualClock;
 use drfsearch_coordinator::reaper::reap_once;
 use drfsearch_proto::v1 as pb;
-use prost::Message;
 use support::*;
 use tonic::Code;
 use tonic_types::StatusExt;
@@ -783,8 +782,7 @@ async fn dataset_references_are_resolved_on_the_real_lyft_sample() {
     assert_eq!(s.total_combinations, 1 << s.agent_track_ids.len());
     let w = h.register().await;
     let lease = poll(&mut h.work, &w, 1).await.remove(0);
-    let scenario = pb::Scenario::decode(lease.scenario.expect("the window in the lease"))
-        .expect("the lease's window decodes");
+    let scenario = lease_window(&lease).expect("the window in the lease");
     assert_eq!(scenario.steps, 20);
     assert!(scenario.frames.len() > 20);
     // A window past the end of the scene is rejected on its start frame.

@@ -16,7 +16,6 @@ use drfsearch_coordinator::config::RoundTrigger;
 use drfsearch_coordinator::reaper::reap_once;
 use drfsearch_coordinator::{Config, RoundId, WorkerId};
 use drfsearch_proto::v1 as pb;
-use prost::Message;
 use sha2::{Digest, Sha256};
 use tonic::Code;
 use tonic_types::StatusExt;
@@ -81,11 +80,7 @@ fn contact(track_id: u64, category: pb::CollisionCategory) -> pb::Contact {
 /// aggressively into the car ahead (an intervention, its fault) in odd combinations and is
 /// clean in log replay. A lease without DRF agents is a log replay.
 fn fake_metrics(lease: &pb::ShardLease, j: u64) -> pb::Metrics {
-    let steps = lease.scenario.clone().map_or(0, |w| {
-        pb::Scenario::decode(w)
-            .expect("the lease's window decodes")
-            .steps
-    });
+    let steps = lease_window(lease).map_or(0, |w| w.steps);
     let fail = |v: pb::Validator| pb::Failure {
         validator: v as i32,
         frame: 3,

@@ -265,14 +265,18 @@ pub fn fake_cost(j: u64) -> f64 {
     100.0 - (j % 5) as f64
 }
 
+/// The window a lease carries, decoded (`None`: the worker said it holds it).
+pub fn lease_window(lease: &pb::ShardLease) -> Option<pb::Scenario> {
+    lease
+        .scenario
+        .clone()
+        .map(|w| pb::Scenario::decode(w).expect("the lease's window decodes"))
+}
+
 /// Fake results for a lease: every index of its range.
 pub fn fake_results(lease: &pb::ShardLease) -> pb::ShardResults {
     // A lease without its window (the worker holds it) is of a test batch: 10 steps.
-    let steps = lease.scenario.clone().map_or(10, |w| {
-        pb::Scenario::decode(w)
-            .expect("the lease's window decodes")
-            .steps
-    });
+    let steps = lease_window(lease).map_or(10, |w| w.steps);
     pb::ShardResults {
         results: (lease.combination_start..lease.combination_end)
             .map(|j| pb::CombinationResult {
