@@ -148,7 +148,7 @@ fn il_searches_of_synthetic_windows_are_the_same_bits_with_shared_worlds() {
 /// A one-thread policy called off any rayon pool (a worker's shard runs on a blocking thread)
 /// computes its products on a thread of its own, never on rayon's global pool: candle's CPU
 /// matmul hands every product to the current pool, which there is the global one, sized to the
-/// machine's cores and shared by every caller (two workers' searches queued on it). Every
+/// machine's cores and shared by every caller (two workers' searches would queue on it). Every
 /// thread of the global pool is held while the forward pass runs; a watchdog lets them go after
 /// 20 s, and the pass must have ended before it had to.
 #[test]

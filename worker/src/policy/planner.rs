@@ -40,13 +40,14 @@ thread_local! {
 /// the caller's rayon pool if it is on one (a search's threads), else on a one-thread rayon pool
 /// kept for the calling thread, with the caller's kernels. candle's CPU matmul splits every
 /// product over the current rayon pool, and off any pool that is rayon's global one, sized to
-/// the machine and shared by every caller: a worker's shard, run on a blocking thread, sent its
-/// products there, and two workers' searches queued on it. Run a whole unroll through this (a
-/// worker's shard, the in-process reference): one hand-off, and the unroll's data stays in one
-/// core's caches; a forward pass called off any pool goes through it on its own (a hand-off per
-/// pass, tens of them per scene). candle still asks gemm for its multi-thread path, which on a
-/// one-thread pool runs its parts in turn: a little slower than gemm's single-thread path
-/// (docs/BENCHMARKS.md), which only `RAYON_NUM_THREADS=1` reaches through candle.
+/// the machine and shared by every caller: a worker's shard, run on a blocking thread, would
+/// send its products there, and two workers' searches would queue on it. Run a whole unroll
+/// through this (a worker's shard, the in-process reference): one hand-off, and the unroll's
+/// data stays in one core's caches; a forward pass called off any pool goes through it on its
+/// own (a hand-off per pass, tens of them per scene). candle still asks gemm for its
+/// multi-thread path, which on a one-thread pool runs its parts in turn; gemm's single-thread
+/// path, which only `RAYON_NUM_THREADS=1` reaches through candle, was not reliably faster in
+/// the measurements of docs/BENCHMARKS.md.
 pub fn on_one_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
