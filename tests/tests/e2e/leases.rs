@@ -98,10 +98,12 @@ async fn drained_workers_never_use_up_attempts() {
     let mut client = c.client().await;
     let batch = submit(&mut client, request("replay", &[10], 6, "drains")).await;
     // More drains than attempts: each worker leases the oldest pending shards (the ones the
-    // last one handed back) and is stopped at once, its drain handing everything back.
+    // last one handed back) and is stopped at once, its drain handing back all it has not
+    // finished. It may finish the shard it runs first (a few milliseconds of work): with five
+    // more held ready, the shards behind it are leased by every drain all the same.
     for i in 0..max_attempts + 2 {
         let w = start_worker_with(c.addr, &format!("d{i}"), 1, dir.path(), |w| {
-            w.prefetch = 2;
+            w.prefetch = 5;
             w.drain_timeout = Duration::ZERO;
         });
         wait_count(
