@@ -3,7 +3,8 @@
 //! environment variables at all, as an installed binary runs. `cycle` (on a small
 //! configuration; the README's default is the same code on more windows) writes Table 2 and
 //! the before/after GIF, `up --submit` searches and prints its batch, both on the embedded
-//! synthetic default, and a wrong `--data` fails before any work with what was expected there.
+//! synthetic default, as do the in-process commands, and a wrong `--data` fails before any
+//! work with what was expected there.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -129,6 +130,53 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
     );
     assert!(stdout.contains("Complete"), "{stdout}");
     assert!(dir.path().join("drfsearch-synth.zarr/.zgroup").is_file());
+}
+
+/// The commands that read a scenario or a dataset in process (and `bench-up`, whose service
+/// serves it) run on the synthetic default too, say so in their first line, and leave nothing
+/// in the folder but what they were asked to write; `chaos` counts its batch before it writes
+/// anything and refuses one too short, saying what to pass.
+#[test]
+fn the_in_process_commands_run_on_the_synthetic_default_and_leave_nothing_behind() {
+    let (dir, exe) = fresh_folder();
+    let notice =
+        "no Lyft sample found; using 60 synthetic scenes, seed 101; pass --data to use yours\n";
+    for (args, says) in [
+        (
+            &["search", "--agents", "3"][..],
+            "combinations with an accident: ",
+        ),
+        (&["simulate", "--steps", "10"], "max ego risk"),
+        (&["inspect", "--scenes", "2"], "pedestrian"),
+        (&["render", "--out", "frame.png", "--steps", "5"], ""),
+        (
+            &["bench-up", "--agents", "3", "--worker-counts", "1"],
+            "results: every run bit-identical to the in-process search",
+        ),
+    ] {
+        let out = run(&exe, args);
+        let (stdout, stderr) = text(&out);
+        assert!(out.status.success(), "{args:?} failed:\n{stdout}\n{stderr}");
+        assert!(stderr.starts_with(notice), "{args:?}: {stderr}");
+        assert!(stdout.contains(says), "{args:?}: {stdout}");
+    }
+    let png = std::fs::read(dir.path().join("frame.png")).expect("the frame");
+    assert!(png.starts_with(b"\x89PNG"));
+
+    let out = run(&exe, &["chaos"]);
+    let (_, stderr) = text(&out);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("1 window(s) of at most 4 shards are too few")
+            && stderr.contains("pass more windows, e.g. `--start 0-29"),
+        "{stderr}"
+    );
+    let mut left: Vec<String> = std::fs::read_dir(dir.path())
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["drfsearch", "frame.png"], "nothing else written");
 }
 
 /// A path that is not a dataset, and cycle settings that cannot run, fail at once, naming the

@@ -9,9 +9,12 @@
 //! 2. `shared/data/lyft-sample/single_scene.zarr` beside a checkout: in the current directory
 //!    or one of its parents, then beside the executable or one of its parents (so `cargo run`
 //!    and `target/release/drfsearch` in a checkout with `../shared/` find it);
-//! 3. otherwise nothing: the commands that must run anywhere (`cycle`, `up --submit`) then
-//!    write the embedded synthetic default ([`SyntheticDefault`]) and say so in one line; the
-//!    others stop with an error that says how to name a dataset.
+//! 3. otherwise nothing: the commands that read scenes (`cycle`, `up --submit`, `search`,
+//!    `simulate`, `render`, `inspect`, `critical`, `eval`, `bench-up`, `chaos`) then write the
+//!    embedded synthetic default ([`SyntheticDefault`], through [`named_sample_or_synthetic`])
+//!    and say so in one line, so that every command of the README runs for someone who has only
+//!    the binary; the others (a batch submitted to a coordinator elsewhere, a trainer) stop with
+//!    an error that says how to name a dataset or make one.
 //!
 //! Every command resolves its dataset and opens it ([`open`]) before any work starts, so a
 //! wrong path fails at once with what was expected there ("not a Lyft zarr dataset (no
@@ -71,7 +74,8 @@ pub const SAMPLE_BESIDE_CHECKOUT: &str = "shared/data/lyft-sample/single_scene.z
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 #[error(
     "no dataset given: pass --data PATH or set DRFSEARCH_DATA (no Lyft sample in \
-     {SAMPLE_ENV}, nor at {SAMPLE_BESIDE_CHECKOUT} above the current directory or the executable)"
+     {SAMPLE_ENV}, nor at {SAMPLE_BESIDE_CHECKOUT} above the current directory or the \
+     executable; `drfsearch synth --out synth.zarr` writes synthetic scenes to pass instead)"
 )]
 pub struct NoDefaultDataset;
 
@@ -151,6 +155,80 @@ impl SyntheticDefault {
             source: Box::new(source),
         })
     }
+}
+
+/// The dataset a command reads: the one named, the sample, or (with neither) the synthetic
+/// default written for this command. A synthetic dataset written to a temporary folder is
+/// removed when this value is dropped, so a command that only reads leaves nothing behind.
+#[cfg(any(test, feature = "synth"))]
+#[derive(Debug)]
+pub struct Chosen {
+    path: PathBuf,
+    synthetic: Option<SyntheticDefault>,
+    _temp: Option<tempfile::TempDir>,
+}
+
+#[cfg(any(test, feature = "synth"))]
+impl Chosen {
+    /// Where the dataset is, while this value lives.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The line to print when the synthetic default stands in for a dataset; `None` otherwise.
+    pub fn notice(&self) -> Option<String> {
+        self.synthetic.as_ref().map(SyntheticDefault::notice)
+    }
+}
+
+/// `explicit`, else the sample, else [`SyntheticDefault::SHIPPED`] (generated in a second or
+/// two) written to `synthetic_path`, which is kept (a service serves it to other processes),
+/// or, without one, to a temporary folder that the returned value owns.
+#[cfg(any(test, feature = "synth"))]
+pub fn named_sample_or_synthetic(
+    explicit: Option<&Path>,
+    synthetic_path: Option<&Path>,
+) -> Result<Chosen, DatasetError> {
+    choose(resolve(explicit), synthetic_path)
+}
+
+/// The dataset `resolved` names, or the synthetic default written as
+/// [`named_sample_or_synthetic`] says.
+#[cfg(any(test, feature = "synth"))]
+fn choose(resolved: Resolved, synthetic_path: Option<&Path>) -> Result<Chosen, DatasetError> {
+    let path = match resolved {
+        Resolved::Named(path) | Resolved::Sample(path) => path,
+        Resolved::NotFound => {
+            let synthetic = SyntheticDefault::SHIPPED;
+            let (path, temp) = match synthetic_path {
+                Some(p) => (p.to_path_buf(), None),
+                None => {
+                    let temp = tempfile::Builder::new()
+                        .prefix("drfsearch-synth-")
+                        .tempdir()
+                        .map_err(|cause| DatasetError::WriteSynthetic {
+                            path: std::env::temp_dir(),
+                            source: Box::new(ZarrError::Io {
+                                path: std::env::temp_dir(),
+                                cause,
+                            }),
+                        })?;
+                    (temp.path().join("synth.zarr"), Some(temp))
+                }
+            };
+            synthetic.write(&path)?;
+            return Ok(Chosen {
+                path,
+                synthetic: Some(synthetic),
+                _temp: temp,
+            });
+        }
+    };
+    Ok(Chosen {
+        path,
+        synthetic: None,
+        _temp: None,
+    })
 }
 
 /// Opens the dataset `flag` names at `path`, so that a wrong path fails before any work starts
@@ -323,5 +401,31 @@ mod tests {
             find_sample(None, &[nowhere.path().to_path_buf()]),
             Err(NoDefaultDataset)
         );
+        assert!(msg.contains("`drfsearch synth --out synth.zarr`"), "{msg}");
+    }
+
+    /// With nothing named and no sample, a command reads the shipped synthetic default from a
+    /// temporary folder that goes with the value, or from the path the caller keeps; a named
+    /// dataset is passed through as it is, unopened and unannounced.
+    #[test]
+    fn without_a_dataset_the_synthetic_default_stands_in_and_leaves_nothing_behind() {
+        let temp = choose(Resolved::NotFound, None).expect("synthetic");
+        assert_eq!(temp.notice(), Some(SyntheticDefault::SHIPPED.notice()));
+        let ds = open("--data", temp.path()).expect("a Lyft dataset");
+        assert_eq!(ds.num_scenes(), SyntheticDefault::SHIPPED.scenes);
+        let folder = temp.path().parent().expect("its folder").to_path_buf();
+        drop(temp);
+        assert!(!folder.exists(), "{} left behind", folder.display());
+
+        let kept = tempfile::tempdir().expect("tempdir");
+        let at = kept.path().join("synth.zarr");
+        let chosen = choose(Resolved::NotFound, Some(&at)).expect("synthetic");
+        assert_eq!(chosen.path(), at);
+        drop(chosen);
+        assert!(at.join(".zgroup").is_file(), "the caller's path is kept");
+
+        let named = PathBuf::from("/data/full.zarr");
+        let chosen = choose(Resolved::Named(named.clone()), None).expect("named");
+        assert_eq!((chosen.path(), chosen.notice()), (named.as_path(), None));
     }
 }

@@ -4,23 +4,21 @@
 //! settings ([`SearchArgs`] -> [`SearchConfig`]), the replay of critical picks as
 //! demonstrations ([`AugmentArgs`]) and index lists such as `0,2,5-7` ([`parse_list`]).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::augment::{
     AugmentConfig, BehaviourError, BehaviourSet, CriticalPick, NamedBehaviour, PickError,
 };
-use crate::dataset::{DatasetError, NoDefaultDataset};
+use crate::dataset::DatasetError;
 use crate::ids::TrackId;
 use crate::rollout::Sharing;
 use crate::scenario::{Scenario, ScenarioConfig, ScenarioError};
 use crate::search::{SearchConfig, SelectionConfig};
 use crate::zarr::ZarrError;
 
-/// Why [`ScenarioArgs::load`] found no scenario.
+/// Why [`ScenarioArgs::load_from`] found no scenario.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioArgsError {
-    #[error(transparent)]
-    NoDataset(#[from] NoDefaultDataset),
     #[error(transparent)]
     Dataset(#[from] DatasetError),
     #[error("loading scene {scene}")]
@@ -98,7 +96,8 @@ impl Steps {
 /// Which scenario to unroll.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ScenarioArgs {
-    /// Lyft-format zarr dataset (default: the real sample beside the checkout).
+    /// Lyft-format zarr dataset (default: the real sample beside the checkout, else the
+    /// synthetic default).
     #[arg(long, env = "DRFSEARCH_DATA")]
     pub data: Option<PathBuf>,
     /// Scene index in the dataset.
@@ -112,15 +111,10 @@ pub struct ScenarioArgs {
 }
 
 impl ScenarioArgs {
-    /// `--data`, or the sample found at run time ([`crate::dataset`]).
-    pub fn dataset_path(&self) -> Result<PathBuf, NoDefaultDataset> {
-        crate::dataset::dataset_or_default(self.data.as_deref())
-    }
-
-    /// Opens the dataset and cuts the scenario window.
-    pub fn load(&self) -> Result<Scenario, ScenarioArgsError> {
-        let path = self.dataset_path()?;
-        let ds = crate::dataset::open("--data", &path)?;
+    /// Cuts the scenario window from the dataset at `path`: what `--data` resolved to
+    /// (`crate::dataset`: the flag, the sample, or the synthetic default).
+    pub fn load_from(&self, path: &Path) -> Result<Scenario, ScenarioArgsError> {
+        let ds = crate::dataset::open("--data", path)?;
         let scene = ds
             .load_scene(self.scene)
             .map_err(|source| ScenarioArgsError::Scene {

@@ -43,10 +43,12 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    let data = crate::common::dataset(a.batch.data.as_deref(), None)?;
+    let data_path = std::path::absolute(data.path())?;
     let coordinator = CoordinatorConfigArgs {
         shard_size: a.shard_size,
         idle_poll_ms: Some(a.idle_poll_ms),
-        dataset_roots: vec![a.batch.data_path()?],
+        dataset_roots: vec![data_path.clone()],
         register_checkpoint: a.register_checkpoint.clone(),
         // Each run's database is a fresh file the harness names.
         ..CoordinatorConfigArgs::defaults(PathBuf::new())
@@ -60,7 +62,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         setup: drfsearch_harness::serve::setup(&coordinator, LOOPBACK_IDLE_POLL)?,
         side_by_side: a.side_by_side,
     };
-    let request = a.batch.request()?;
+    let request = a.batch.request_on(&data_path);
     let report = runtime()?.block_on(drfsearch_harness::bench_up::run(&cfg, &request, |e| {
         eprintln!("{e}")
     }))?;

@@ -96,8 +96,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         (1..=64).contains(&a.workers),
         "--worker-processes must be 1 to 64"
     );
-    let request = a.batch.request()?;
-    let scenes = request.scenes.len();
+    let scenes = a.batch.scenes.0.len() * a.batch.start.0.len();
     // Each restart and drain needs at least a round of shards across the workers while the
     // batch runs; a batch with fewer ends before them, so it is refused before any process
     // starts (a lower bound: a batch longer than this can still end too soon, and says so).
@@ -127,10 +126,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             (t.path().to_path_buf(), Some(t))
         }
     };
+    // The synthetic default in the run's folder: the coordinator process reads it there.
+    let data = crate::common::dataset(a.batch.data.as_deref(), Some(&dir.join("synth.zarr")))?;
+    let data_path = std::path::absolute(data.path())?;
+    let request = a.batch.request_on(&data_path);
     let cfg = ChaosConfig {
         exe: std::env::current_exe().context("finding this executable")?,
         dir,
-        dataset_root: a.batch.data_path()?,
+        dataset_root: data_path,
         workers: a.workers,
         kill_every: Duration::from_secs_f64(a.kill_every_s),
         restarts: a.restarts,

@@ -9,7 +9,8 @@ use crate::progress::Progress;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Lyft-format zarr dataset (default: the real sample beside the checkout).
+    /// Lyft-format zarr dataset (default: the real sample beside the checkout, else the
+    /// synthetic default).
     #[arg(env = "DRFSEARCH_DATA")]
     pub data: Option<PathBuf>,
     /// How many scenes to list and scan for agent classes (0 = all).
@@ -21,8 +22,9 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let path = drfsearch_sim::dataset::dataset_or_default(args.data.as_deref())?;
-    let ds = drfsearch_sim::dataset::open("dataset", &path)?;
+    let data = crate::common::dataset(args.data.as_deref(), None)?;
+    let path = data.path();
+    let ds = drfsearch_sim::dataset::open("dataset", path)?;
     let n = if args.scenes == 0 {
         ds.num_scenes()
     } else {

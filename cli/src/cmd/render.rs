@@ -30,7 +30,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sc = args.scenario.load()?;
+    let data = crate::common::dataset(args.scenario.data.as_deref(), None)?;
+    let sc = args.scenario.load_from(data.path())?;
     let policy = args.ego.load()?;
     let mut inst = [Instance::log_replay(&sc)];
     let rollout = unroll(&mut inst, policy.as_ref())?.remove(0);

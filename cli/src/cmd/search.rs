@@ -31,7 +31,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sc = args.scenario.load()?;
+    let data = crate::common::dataset(args.scenario.data.as_deref(), None)?;
+    let sc = args.scenario.load_from(data.path())?;
     let policy = args.ego.load()?;
     let report = search_and_report(
         &sc,

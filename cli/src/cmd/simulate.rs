@@ -27,7 +27,8 @@ struct Report<'a> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let sc = args.scenario.load()?;
+    let data = crate::common::dataset(args.scenario.data.as_deref(), None)?;
+    let sc = args.scenario.load_from(data.path())?;
     let policy = args.ego.load()?;
     let mut inst = [Instance::log_replay(&sc)];
     let rollouts = unroll(&mut inst, policy.as_ref())?;

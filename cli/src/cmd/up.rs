@@ -13,7 +13,7 @@ use crate::cmd::submit::{BatchArgs, submit, watch};
 use crate::cmd::worker::WorkerOptions;
 use drfsearch_coordinator::flags::CoordinatorConfigArgs;
 use drfsearch_harness::serve::start_embedded;
-use drfsearch_sim::dataset::{Resolved, SyntheticDefault};
+use drfsearch_sim::dataset::Resolved;
 
 /// `drfsearch up`.
 #[derive(Debug, clap::Args)]
@@ -42,26 +42,21 @@ pub struct Args {
 /// neither) the synthetic default written beside the database. Opened and checked here,
 /// before anything starts.
 fn dataset(a: &Args) -> anyhow::Result<Option<PathBuf>> {
-    let path = match drfsearch_sim::dataset::resolve(a.batch.data.as_deref()) {
-        Resolved::NotFound if a.submit => {
-            let synthetic = SyntheticDefault::SHIPPED;
-            eprintln!("{}", synthetic.notice());
-            let dir = std::path::absolute(&a.config.db)?
-                .parent()
-                .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
-            let path = dir.join("drfsearch-synth.zarr");
-            synthetic.write(&path)?;
-            path
-        }
-        Resolved::NotFound => return Ok(None),
-        r => r.path().context("a resolved dataset")?.to_path_buf(),
-    };
-    if a.submit {
-        a.batch.check_on(&path)?;
-    } else {
-        drfsearch_sim::dataset::open("--data", &path)?;
+    if !a.submit && drfsearch_sim::dataset::resolve(a.batch.data.as_deref()) == Resolved::NotFound {
+        return Ok(None);
     }
-    Ok(Some(std::path::absolute(&path)?))
+    let beside_db = std::path::absolute(&a.config.db)?
+        .parent()
+        .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
+    let synthetic_at = beside_db.join("drfsearch-synth.zarr");
+    let chosen = crate::common::dataset(a.batch.data.as_deref(), Some(&synthetic_at))?;
+    let path = chosen.path();
+    if a.submit {
+        a.batch.check_on(path)?;
+    } else {
+        drfsearch_sim::dataset::open("--data", path)?;
+    }
+    Ok(Some(std::path::absolute(path)?))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
