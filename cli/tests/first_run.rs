@@ -179,6 +179,58 @@ fn the_in_process_commands_run_on_the_synthetic_default_and_leave_nothing_behind
     assert_eq!(left, ["drfsearch", "frame.png"], "nothing else written");
 }
 
+/// The README's data commands chain with their defaults: every window `critical` searches by
+/// default leaves `augment` the history it writes before a demonstration, so each pick becomes
+/// a demonstration or a counted rejection, never an error that stops the run.
+#[test]
+fn critical_picks_become_demonstrations_with_the_defaults_of_both() {
+    let (dir, exe) = fresh_folder();
+    let steps = [
+        &["synth", "--scenes", "2", "--out", "synth.zarr"][..],
+        &[
+            "critical",
+            "--data",
+            "synth.zarr",
+            "--agents",
+            "3",
+            "--allow-fewer",
+            "--out",
+            "picks.json",
+        ],
+        &[
+            "augment",
+            "--data",
+            "synth.zarr",
+            "--picks",
+            "picks.json",
+            "--out",
+            "aug.zarr",
+            "--json",
+        ],
+    ];
+    let mut last = String::new();
+    for args in steps {
+        let out = run(&exe, args);
+        let (stdout, stderr) = text(&out);
+        assert!(out.status.success(), "{args:?} failed:\n{stdout}\n{stderr}");
+        last = stdout;
+    }
+    let picks: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("picks.json")).expect("picks"))
+            .expect("JSON");
+    let picks = picks["picks"].as_array().expect("a list of picks").len();
+    assert!(picks >= 8, "two scenes give several windows each: {picks}");
+    let summary: serde_json::Value = serde_json::from_str(&last).expect("augment's JSON");
+    let (accepted, rejected) = (
+        summary["summary"]["accepted"].as_u64().expect("accepted"),
+        summary["rejected"].as_array().expect("rejected").len() as u64,
+    );
+    assert_eq!(summary["summary"]["picks"].as_u64(), Some(picks as u64));
+    assert_eq!(accepted + rejected, picks as u64, "{summary}");
+    assert!(accepted > 0, "{summary}");
+    assert!(dir.path().join("aug.zarr/.zgroup").is_file());
+}
+
 /// A path that is not a dataset, and cycle settings that cannot run, fail at once, naming the
 /// flag and what was expected, and leave nothing behind.
 #[test]

@@ -242,7 +242,7 @@ pub struct AugmentArgs {
     #[arg(long, env = "DRFSEARCH_BEHAVIOURS")]
     pub behaviours: Option<PathBuf>,
     /// Logged frames written before each window (the start frame needs this many).
-    #[arg(long, default_value_t = 10, env = "DRFSEARCH_HISTORY")]
+    #[arg(long, default_value_t = crate::augment::DEMONSTRATION_HISTORY, env = "DRFSEARCH_HISTORY")]
     pub history: usize,
     /// Agent selection for picks that give M: vehicles within this distance (m).
     #[arg(long, default_value_t = 60.0, env = "DRFSEARCH_RADIUS")]

@@ -43,6 +43,10 @@ use super::pick::{CriticalPick, PickError, ResolvedPick};
 /// The `.zattrs` key holding an augmented dataset's [`Provenance`].
 pub const PROVENANCE_KEY: &str = "drfsearch_augmentation";
 
+/// Logged frames written before each demonstration by default (`augment --history`): a pick's
+/// start frame needs this many, so `critical` starts its windows no earlier by default.
+pub const DEMONSTRATION_HISTORY: usize = 10;
+
 /// How demonstrations are built and checked.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AugmentConfig {
@@ -62,7 +66,7 @@ pub struct AugmentConfig {
 impl Default for AugmentConfig {
     fn default() -> Self {
         Self {
-            history: 10,
+            history: DEMONSTRATION_HISTORY,
             palette: BinaryPalette::default(),
             selection: SelectionConfig::default(),
             metrics: MetricsConfig::default(),

@@ -24,9 +24,10 @@ pub use behaviour::{
 };
 pub use dagger::{CriticalWindow, DaggerError, ExpertQuery, first_collision_step, query_expert};
 pub use demo::{
-    AugmentConfig, AugmentError, AugmentSummary, Demonstration, PROVENANCE_KEY, Provenance,
-    Rejection, SceneProvenance, demonstrate, demonstrate_all, demonstrate_all_with,
-    demonstration_contents, representable_yaw, write_demonstrations, yaw_rotation,
+    AugmentConfig, AugmentError, AugmentSummary, DEMONSTRATION_HISTORY, Demonstration,
+    PROVENANCE_KEY, Provenance, Rejection, SceneProvenance, demonstrate, demonstrate_all,
+    demonstrate_all_with, demonstration_contents, representable_yaw, write_demonstrations,
+    yaw_rotation,
 };
 pub use ego::{DrfEgo, EgoStep, is_followed};
 pub use pick::{CriticalPick, PickError, ResolvedPick};

@@ -476,10 +476,10 @@ pub struct CriticalArgs {
     pub starts: Option<drfsearch_sim::flags::IndexList>,
     #[command(flatten)]
     pub steps: drfsearch_sim::flags::Steps,
-    /// Logged frames the scene must have before a window's start (10 lets `augment --history
-    /// 10` cut demonstrations from the picks). The searched window itself keeps 3, as `search`
-    /// and `eval --critical` do.
-    #[arg(long, default_value_t = 3, env = "DRFSEARCH_HISTORY")]
+    /// Logged frames the scene must have before a window's start (by default what `augment`
+    /// writes before a demonstration, so that every pick can become one). The searched window
+    /// itself keeps 3, as `search` and `eval --critical` do.
+    #[arg(long, default_value_t = drfsearch_sim::augment::DEMONSTRATION_HISTORY, env = "DRFSEARCH_HISTORY")]
     pub history: usize,
     #[command(flatten)]
     pub search: drfsearch_sim::flags::SearchArgs,
