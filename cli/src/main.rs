@@ -21,11 +21,12 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// The whole development cycle in one process on loopback: search critical scenarios of a
-    /// base policy, retrain it on DRF-augmented demonstrations, re-validate, print the seed
-    /// paper's Table 2 and render one scenario before and after side by side.
+    /// base policy, fine-tune it there with the DRF-controlled ego as the expert (and a control
+    /// without critical data), re-validate on held-out windows, print the seed paper's Table 2
+    /// and render one scenario before and after side by side.
     Cycle(cmd::cycle::Args),
-    /// Synthesise a dataset, search one scenario and render the critical unroll: the main job
-    /// on a fresh machine, with nothing to start or download.
+    /// Synthesise a dataset, search one scenario and render the critical unroll: a first look
+    /// in a few seconds, with nothing to start or download.
     Demo(cmd::demo::Args),
     /// Counts, scenes, frames and agent classes of a Lyft-format dataset.
     Inspect(cmd::inspect::Args),
