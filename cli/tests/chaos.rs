@@ -115,12 +115,12 @@ fn work_left(line: &str) -> Option<bool> {
     Some(done.parse::<u64>().ok()? < total.parse::<u64>().ok()?)
 }
 
-/// The batch flags' defaults (one window) are too short a batch for the default restarts and
-/// drains: refused before any process starts, with the light run's flags as the hint.
+/// One window is too short a batch for the default restarts and drains: refused before any
+/// process starts, with the light run's flags as the hint.
 #[test]
 fn a_batch_too_short_for_its_restarts_is_refused_before_it_starts() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let out = chaos(dir.path(), &[]);
+    let out = chaos(dir.path(), &["--start", "10"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(

@@ -132,15 +132,15 @@ fn cycle_and_up_submit_run_in_an_empty_folder_without_environment() {
     assert!(dir.path().join("drfsearch-synth.zarr/.zgroup").is_file());
 }
 
-/// The commands that read a scenario or a dataset in process (and `bench-up`, whose service
-/// serves it) run on the synthetic default too, say so in their first line, and leave nothing
-/// in the folder but what they were asked to write; `chaos` counts its batch before it writes
-/// anything and refuses one too short, saying what to pass.
+/// The commands that read a scenario or a dataset in process (and `bench-up` and `chaos`,
+/// whose services serve it) run on the synthetic default too, say so in their first line, and
+/// leave nothing in the folder but what they were asked to write; `chaos` counts its batch
+/// before it writes anything and refuses one too short, saying what to pass.
 #[test]
 fn the_in_process_commands_run_on_the_synthetic_default_and_leave_nothing_behind() {
     let (dir, exe) = fresh_folder();
     let notice =
-        "no Lyft sample found; using 60 synthetic scenes, seed 101; pass --data to use yours\n";
+        "no Lyft sample found; using 60 synthetic scenes, seed 101; pass --data to use yours";
     for (args, says) in [
         (
             &["search", "--agents", "3"][..],
@@ -153,17 +153,21 @@ fn the_in_process_commands_run_on_the_synthetic_default_and_leave_nothing_behind
             &["bench-up", "--agents", "3", "--worker-counts", "1"],
             "results: every run bit-identical to the in-process search",
         ),
+        (
+            &["chaos", "--worker-processes", "2"],
+            "lost 0, unexpected 0",
+        ),
     ] {
         let out = run(&exe, args);
         let (stdout, stderr) = text(&out);
         assert!(out.status.success(), "{args:?} failed:\n{stdout}\n{stderr}");
-        assert!(stderr.starts_with(notice), "{args:?}: {stderr}");
+        assert_eq!(stderr.lines().next(), Some(notice), "{args:?}: {stderr}");
         assert!(stdout.contains(says), "{args:?}: {stdout}");
     }
     let png = std::fs::read(dir.path().join("frame.png")).expect("the frame");
     assert!(png.starts_with(b"\x89PNG"));
 
-    let out = run(&exe, &["chaos"]);
+    let out = run(&exe, &["chaos", "--start", "10"]);
     let (_, stderr) = text(&out);
     assert!(!out.status.success());
     assert!(

@@ -15,8 +15,9 @@ use crate::cmd::client::runtime;
 use crate::cmd::submit::BatchArgs;
 use crate::cmd::worker::WorkerOptions;
 
-/// `drfsearch chaos`.
+/// `drfsearch chaos`: by default the light run's 30 windows (scene 0 from frames 0 to 29).
 #[derive(Debug, clap::Args)]
+#[command(mut_arg("start", |a| a.default_value("0-29")))]
 pub struct Args {
     /// Search worker processes.
     #[arg(
