@@ -1,9 +1,9 @@
 //! Arguments and helpers shared by several subcommands: choosing a dataset and a scenario,
 //! tables.
 
-pub use drfsearch_harness::report::table;
 use std::path::Path;
 
+pub use drfsearch_harness::report::table;
 pub use drfsearch_sim::dataset::Chosen;
 pub use drfsearch_sim::flags::{ScenarioArgs, Steps};
 

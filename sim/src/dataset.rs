@@ -9,12 +9,13 @@
 //! 2. `shared/data/lyft-sample/single_scene.zarr` beside a checkout: in the current directory
 //!    or one of its parents, then beside the executable or one of its parents (so `cargo run`
 //!    and `target/release/drfsearch` in a checkout with `../shared/` find it);
-//! 3. otherwise nothing: the commands that read scenes (`cycle`, `up --submit`, `search`,
-//!    `simulate`, `render`, `inspect`, `critical`, `eval`, `bench-up`, `chaos`) then write the
-//!    embedded synthetic default ([`SyntheticDefault`], through [`named_sample_or_synthetic`])
-//!    and say so in one line, so that every command of the README runs for someone who has only
-//!    the binary; the others (a batch submitted to a coordinator elsewhere, a trainer) stop with
-//!    an error that says how to name a dataset or make one.
+//! 3. otherwise nothing: the commands that read scenes there and then (`cycle`, `up --submit`,
+//!    `search`, `simulate`, `render`, `inspect`, `bench-up`, `chaos`) write the embedded
+//!    synthetic default ([`SyntheticDefault`], through [`named_sample_or_synthetic`]) and say
+//!    so in one line, so that they run for someone who has only the binary; the others stop
+//!    with an error that says how to name a dataset or make one: their output names its
+//!    dataset for a later command (`critical`'s picks, `augment`, `export`, `eval`, `train`'s
+//!    checkpoint), or another process reads it (`submit`, a trainer's `--train-data`).
 //!
 //! Every command resolves its dataset and opens it ([`open`]) before any work starts, so a
 //! wrong path fails at once with what was expected there ("not a Lyft zarr dataset (no
@@ -196,38 +197,35 @@ pub fn named_sample_or_synthetic(
 /// [`named_sample_or_synthetic`] says.
 #[cfg(any(test, feature = "synth"))]
 fn choose(resolved: Resolved, synthetic_path: Option<&Path>) -> Result<Chosen, DatasetError> {
-    let path = match resolved {
-        Resolved::Named(path) | Resolved::Sample(path) => path,
-        Resolved::NotFound => {
-            let synthetic = SyntheticDefault::SHIPPED;
-            let (path, temp) = match synthetic_path {
-                Some(p) => (p.to_path_buf(), None),
-                None => {
-                    let temp = tempfile::Builder::new()
-                        .prefix("drfsearch-synth-")
-                        .tempdir()
-                        .map_err(|cause| DatasetError::WriteSynthetic {
-                            path: std::env::temp_dir(),
-                            source: Box::new(ZarrError::Io {
-                                path: std::env::temp_dir(),
-                                cause,
-                            }),
-                        })?;
-                    (temp.path().join("synth.zarr"), Some(temp))
-                }
-            };
-            synthetic.write(&path)?;
-            return Ok(Chosen {
-                path,
-                synthetic: Some(synthetic),
-                _temp: temp,
-            });
+    if let Some(path) = resolved.path() {
+        return Ok(Chosen {
+            path: path.to_path_buf(),
+            synthetic: None,
+            _temp: None,
+        });
+    }
+    let (path, temp) = match synthetic_path {
+        Some(p) => (p.to_path_buf(), None),
+        None => {
+            let temp = tempfile::Builder::new()
+                .prefix("drfsearch-synth-")
+                .tempdir()
+                .map_err(|cause| DatasetError::WriteSynthetic {
+                    path: std::env::temp_dir(),
+                    source: Box::new(ZarrError::Io {
+                        path: std::env::temp_dir(),
+                        cause,
+                    }),
+                })?;
+            (temp.path().join("synth.zarr"), Some(temp))
         }
     };
+    let synthetic = SyntheticDefault::SHIPPED;
+    synthetic.write(&path)?;
     Ok(Chosen {
         path,
-        synthetic: None,
-        _temp: None,
+        synthetic: Some(synthetic),
+        _temp: temp,
     })
 }
 
