@@ -40,6 +40,13 @@ pub enum Error {
     InvalidArgument(Violations),
     #[error("{kind} `{id}` not found")]
     NotFound { kind: &'static str, id: String },
+    /// A retrained child was asked for by a version that rounds only retrained: the message
+    /// names its children, the versions the caller most likely meant.
+    #[error(
+        "policy version `{version}` was published by no training round: it is the parent of \
+         {children} (ask for a child's table)"
+    )]
+    NotAChild { version: String, children: String },
     #[error("{kind} `{id}` already exists: {reason}")]
     AlreadyExists {
         kind: &'static str,
@@ -138,7 +145,7 @@ impl Error {
     pub fn code(&self) -> Code {
         match self {
             Error::InvalidArgument(_) => Code::InvalidArgument,
-            Error::NotFound { .. } => Code::NotFound,
+            Error::NotFound { .. } | Error::NotAChild { .. } => Code::NotFound,
             Error::AlreadyExists { .. } => Code::AlreadyExists,
             Error::FailedPrecondition(_) => Code::FailedPrecondition,
             Error::PermissionDenied(_) => Code::PermissionDenied,

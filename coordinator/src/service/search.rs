@@ -17,6 +17,7 @@ use super::views::{
 use crate::error::{Error, Result};
 use crate::ids::{BatchId, ClientKey, PolicyVersion, SceneId};
 use crate::state::Coordinator;
+use crate::store::Store;
 use crate::store::batches::ClientQuota;
 use crate::submit;
 
@@ -86,6 +87,32 @@ fn submitted(b: crate::store::batches::InsertedBatch) -> pb::SubmitBatchResponse
         scene_ids: b.scene_ids.iter().map(|s| s.to_string()).collect(),
         total_combinations: b.total_combinations,
     }
+}
+
+/// Why `version` has no Table 2: no round published it, and if rounds retrained it, which
+/// children they published (the first few, in the order the rounds were made).
+async fn not_a_child(store: &Store, version: PolicyVersion) -> Result<Error> {
+    const NAMED: usize = 5;
+    let children: Vec<String> = store
+        .list_rounds(Some(&version))
+        .await?
+        .into_iter()
+        .filter_map(|r| r.child.map(|c| c.0))
+        .collect();
+    Ok(match children.len() {
+        0 => Error::NotFound {
+            kind: "retrained policy version (no training round published it)",
+            id: version.0,
+        },
+        n => Error::NotAChild {
+            version: version.0,
+            children: if n > NAMED {
+                format!("{} and {} more", children[..NAMED].join(", "), n - NAMED)
+            } else {
+                children.join(", ")
+            },
+        },
+    })
 }
 
 fn batch_id(s: &str) -> Result<BatchId> {
@@ -297,15 +324,9 @@ impl SearchService for SearchApi {
     ) -> Result<Response<pb::GetCycleTableResponse>, Status> {
         let v = PolicyVersion::parse(&request.get_ref().policy_version)
             .map_err(|e| Error::invalid("policy_version", e.to_string()))?;
-        let round = self
-            .c
-            .store
-            .round_of_child(&v)
-            .await?
-            .ok_or_else(|| Error::NotFound {
-                kind: "retrained policy version (no training round published it)",
-                id: v.0.clone(),
-            })?;
+        let Some(round) = self.c.store.round_of_child(&v).await? else {
+            return Err(not_a_child(&self.c.store, v).await?.into());
+        };
         let rows = self.c.store.cycle_table(&round.id).await?;
         let comparisons = self.c.store.cycle_comparisons(&round.id).await?;
         let incomplete = self.c.store.round_validation_pending(&round.id).await? > 0

@@ -872,6 +872,12 @@ async fn a_completed_round_is_revalidated_and_fills_table_2() {
         .await
         .expect_err("the searched version was published by no round");
     assert_eq!(err.code(), Code::NotFound, "{err:?}");
+    assert!(
+        err.message().contains(&format!(
+            "`{POLICY}` was published by no training round: it is the parent of {CHILD}"
+        )),
+        "asking for a parent's table names its children: {err:?}"
+    );
 
     // Re-validate with the fake worker; every window is the searched one, bit for bit.
     let w = register(&mut h, pb::WorkerRole::Search, "validator").await;
