@@ -9,6 +9,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod support;
+use support::entries;
+
 /// The binary, placed in a fresh empty folder (hard-linked where the file system allows: the
 /// process sees only its new path, as a copy would, without writing 150 MB of debug binary).
 fn fresh_folder() -> (tempfile::TempDir, PathBuf) {
@@ -175,12 +178,11 @@ fn the_in_process_commands_run_on_the_synthetic_default_and_leave_nothing_behind
             && stderr.contains("pass more windows, e.g. `--start 0-29"),
         "{stderr}"
     );
-    let mut left: Vec<String> = std::fs::read_dir(dir.path())
-        .expect("ls")
-        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
-        .collect();
-    left.sort();
-    assert_eq!(left, ["drfsearch", "frame.png"], "nothing else written");
+    assert_eq!(
+        entries(dir.path()),
+        ["drfsearch", "frame.png"],
+        "nothing else written"
+    );
 }
 
 /// The README's data commands chain with their defaults: every window `critical` searches by
@@ -286,10 +288,9 @@ fn a_wrong_dataset_fails_before_any_work() {
         stderr.contains("missing.zarr: not a Lyft zarr dataset (no such file or folder)"),
         "{stderr}"
     );
-    let mut left: Vec<String> = std::fs::read_dir(dir.path())
-        .expect("ls")
-        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
-        .collect();
-    left.sort();
-    assert_eq!(left, ["README.md", "drfsearch"], "nothing written");
+    assert_eq!(
+        entries(dir.path()),
+        ["README.md", "drfsearch"],
+        "nothing written"
+    );
 }
