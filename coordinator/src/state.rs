@@ -10,11 +10,13 @@
 //! that wait are bounded: one per worker, [`MAX_WAITING_POLLS`] in all.
 
 use std::collections::{HashMap, HashSet};
+use std::future::Future;
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 
 use lru::LruCache;
-use tokio::sync::watch;
+use tokio::sync::{OnceCell, watch};
 
 use crate::clock::{SharedClock, SystemClock};
 use crate::config::Config;
@@ -94,6 +96,35 @@ impl PayloadCache {
     }
 }
 
+/// The lease templates being built, by scene ([`Coordinator::payload`]), and a count of the
+/// templates built (`drfsearch_lease_templates_built_total`: far more than the scenes leased
+/// says the payload cache is too small for the scenes in flight).
+#[derive(Debug, Default)]
+struct TemplateBuilds {
+    cells: Mutex<HashMap<SceneId, Arc<OnceCell<Arc<LeaseTemplate>>>>>,
+    built: AtomicU64,
+}
+
+impl TemplateBuilds {
+    /// The scene's build: the one under way, else a new one.
+    fn join(&self, scene: SceneId) -> Arc<OnceCell<Arc<LeaseTemplate>>> {
+        self.cells.lock().map_or_else(
+            |_| Arc::default(),
+            |mut m| m.entry(scene).or_default().clone(),
+        )
+    }
+
+    /// Takes a finished (or failed) build off the table: its waiters hold it, and a later
+    /// caller finds the template cached, or builds it again if the cache has let it go.
+    fn finish(&self, scene: SceneId, cell: &Arc<OnceCell<Arc<LeaseTemplate>>>) {
+        if let Ok(mut m) = self.cells.lock()
+            && m.get(&scene).is_some_and(|c| Arc::ptr_eq(c, cell))
+        {
+            m.remove(&scene);
+        }
+    }
+}
+
 /// The workers whose poll waits for work now (at most one each).
 #[derive(Debug, Default)]
 struct WaitingPolls(Mutex<HashSet<WorkerId>>);
@@ -134,6 +165,8 @@ pub struct Coordinator {
     /// WatchBatch's feeds, one per watched batch.
     pub(crate) feeds: BatchFeeds,
     payloads: PayloadCache,
+    /// The lease templates being built, and how many were.
+    builds: TemplateBuilds,
     /// Registration digests of the workers verified lately ([`crate::identity`]).
     pub(crate) worker_keys: WorkerKeys,
     /// Policy weights being streamed, one copy per version however many FetchPolicy streams
@@ -182,6 +215,7 @@ impl Coordinator {
             waiting: WaitingPolls::default(),
             feeds: BatchFeeds::default(),
             payloads: PayloadCache::new(PAYLOAD_CACHE_BYTES),
+            builds: TemplateBuilds::default(),
             worker_keys: WorkerKeys::default(),
             weights: Default::default(),
         }))
@@ -291,17 +325,51 @@ impl Coordinator {
         self.waiting.0.lock().map_or(0, |w| w.len())
     }
 
-    pub(crate) fn cached_payload(&self, scene: SceneId) -> Option<Arc<LeaseTemplate>> {
-        self.payloads.get(scene)
-    }
-
     /// Drops a scene's lease payload (the scene is complete: no lease will need it again).
     pub(crate) fn forget_payload(&self, scene: SceneId) {
         self.payloads.forget(scene);
     }
 
-    pub(crate) fn cache_payload(&self, scene: SceneId, t: Arc<LeaseTemplate>) {
-        self.payloads.put(scene, t);
+    /// A scene's lease template: the cached one, or the one `build` makes, cached. Polls that
+    /// need it while it is built wait for that build instead of each reading the window from
+    /// the database (and cutting a dataset reference) again: a batch's first leases of a
+    /// sharded scene go to many workers at once.
+    pub(crate) async fn payload<F, Fut>(
+        &self,
+        scene: SceneId,
+        build: F,
+    ) -> Result<Arc<LeaseTemplate>>
+    where
+        F: FnOnce() -> Fut,
+        Fut: Future<Output = Result<LeaseTemplate>>,
+    {
+        if let Some(t) = self.payloads.get(scene) {
+            return Ok(t);
+        }
+        let cell = self.builds.join(scene);
+        cell.get_or_try_init(|| async {
+            // Built and cached by another caller since the look above.
+            if let Some(t) = self.payloads.get(scene) {
+                self.builds.finish(scene, &cell);
+                return Ok(t);
+            }
+            let built = build().await.map(Arc::new);
+            if let Ok(t) = &built {
+                self.builds.built.fetch_add(1, Ordering::Relaxed);
+                metrics::counter!("drfsearch_lease_templates_built_total").increment(1);
+                self.payloads.put(scene, t.clone());
+            }
+            // A failed build's waiters each try again (the error path: a scene failed).
+            self.builds.finish(scene, &cell);
+            built
+        })
+        .await
+        .cloned()
+    }
+
+    /// Lease templates built since this coordinator started.
+    pub fn templates_built(&self) -> u64 {
+        self.builds.built.load(Ordering::Relaxed)
     }
 }
 

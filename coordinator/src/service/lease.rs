@@ -43,10 +43,14 @@ pub struct LeaseTemplate {
     pub keep_series: Option<u32>,
 }
 
+/// A scene's lease template, cached by the coordinator ([`Coordinator::payload`]).
 pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<LeaseTemplate>> {
-    if let Some(t) = c.cached_payload(scene) {
-        return Ok(t);
-    }
+    c.payload(scene, || build(c, scene)).await
+}
+
+/// A scene's lease template, read from the database; a scene whose window cannot be cut any
+/// more is failed.
+async fn build(c: &Coordinator, scene: SceneId) -> Result<LeaseTemplate> {
     let p = c.store.scene_payload(scene).await?;
     // Decoding a window (a few hundred kB), or cutting it from its dataset, is CPU and disk
     // work: off the runtime that serves polls.
@@ -54,19 +58,16 @@ pub(crate) async fn template(c: &Coordinator, scene: SceneId) -> Result<Arc<Leas
     let t = tokio::task::spawn_blocking(move || build_template(p, scene, &windows))
         .await
         .map_err(|e| Error::Internal(format!("building a lease template: {e}")))?;
-    let t = match t {
-        Ok(t) => Arc::new(t),
+    match t {
         Err(e @ Error::FailedPrecondition(_)) => {
             // The window's dataset is gone or changed: no lease of this scene can be built.
             tracing::warn!(scene = %scene, error = %e, "failing a scene whose window is unavailable");
             c.store.fail_scene(scene, &e.to_string(), c.now()).await?;
             c.notify();
-            return Err(e);
+            Err(e)
         }
-        Err(e) => return Err(e),
-    };
-    c.cache_payload(scene, t.clone());
-    Ok(t)
+        t => t,
+    }
 }
 
 /// A scene's lease template from its stored payload; a window stored as a dataset reference
@@ -216,6 +217,46 @@ impl ResponseBudget {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
+    use crate::store::corruption_tests::{batch, replay_store, scene};
+
+    /// Many polls that need a scene's template at once build it once and share it; once the
+    /// scene's payload is let go (the scene completed), the next lease builds it again.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn concurrent_polls_of_a_scene_build_its_template_once() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let db = dir.path().join("c.db");
+        let (store, version) = replay_store(&db, 1_000).await;
+        let inserted = store
+            .insert_batch(&batch(&version, "k", vec![scene(2), scene(2)], None), 1_000)
+            .await
+            .expect("batch");
+        store.close().await;
+        let c = Coordinator::open(&db, Config::default())
+            .await
+            .expect("open");
+        let (first, second) = (inserted.scene_ids[0], inserted.scene_ids[1]);
+        let polls: Vec<_> = (0..16)
+            .map(|k| {
+                let c = c.clone();
+                let scene = if k % 4 == 3 { second } else { first };
+                tokio::spawn(async move { (scene, template(&c, scene).await.expect("template")) })
+            })
+            .collect();
+        let mut shared: std::collections::HashMap<SceneId, Arc<LeaseTemplate>> = Default::default();
+        for poll in polls {
+            let (scene, t) = poll.await.expect("poll");
+            let first = shared.entry(scene).or_insert_with(|| t.clone());
+            assert!(Arc::ptr_eq(first, &t), "scene {scene}: one template shared");
+        }
+        assert_eq!(shared.len(), 2);
+        assert_eq!(c.templates_built(), 2, "one build per scene");
+        c.forget_payload(first);
+        template(&c, first).await.expect("template");
+        assert_eq!(c.templates_built(), 3, "a scene let go is built again");
+        template(&c, second).await.expect("template");
+        assert_eq!(c.templates_built(), 3, "the other one is still cached");
+    }
 
     /// A lease whose window is about `window` bytes (none: 0).
     fn lease(window: usize) -> pb::ShardLease {
