@@ -115,6 +115,34 @@ fn work_left(line: &str) -> Option<bool> {
     Some(done.parse::<u64>().ok()? < total.parse::<u64>().ok()?)
 }
 
+/// With no batch flags, `chaos` runs the light check on the sample: 30 windows of scene 0 at
+/// the default 40 steps and M = 6, searched with fewer agents where a window has fewer (a few of
+/// the sample's have five vehicles in range all along), every result checked.
+#[test]
+fn with_no_batch_flags_the_light_check_runs_on_the_sample() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = chaos(
+        dir.path(),
+        &[
+            "--worker-processes",
+            "2",
+            "--restarts",
+            "1",
+            "--rolling-drains",
+            "1",
+        ],
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "chaos failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(stderr.contains("chaos: 30 scenes"), "{stderr}");
+    assert!(stdout.contains("lost 0, unexpected 0"), "{stdout}");
+}
+
 /// One window is too short a batch for the default restarts and drains: refused before any
 /// process starts, with the light run's flags as the hint.
 #[test]

@@ -15,9 +15,11 @@ use crate::cmd::client::runtime;
 use crate::cmd::submit::BatchArgs;
 use crate::cmd::worker::WorkerOptions;
 
-/// `drfsearch chaos`: by default the light run's 30 windows (scene 0 from frames 0 to 29).
+/// `drfsearch chaos`: by default the light run's 30 windows (scene 0 from frames 0 to 29),
+/// searched with fewer agents where a window has fewer (the check compares like with like).
 #[derive(Debug, clap::Args)]
 #[command(mut_arg("start", |a| a.default_value("0-29")))]
+#[command(mut_arg("allow_fewer", |a| a.default_value("true")))]
 pub struct Args {
     /// Search worker processes.
     #[arg(
@@ -81,18 +83,16 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        a.kill_every_s.is_finite() && a.kill_every_s > 0.0,
-        "--kill-every-s must be positive"
-    );
-    anyhow::ensure!(
-        a.lease_s.is_finite() && a.lease_s > 0.0,
-        "--chaos-lease-s must be positive"
-    );
-    anyhow::ensure!(
-        a.timeout_s.is_finite() && a.timeout_s > 0.0,
-        "--timeout-s must be positive"
-    );
+    for (flag, seconds) in [
+        ("--kill-every-s", a.kill_every_s),
+        ("--chaos-lease-s", a.lease_s),
+        ("--timeout-s", a.timeout_s),
+    ] {
+        anyhow::ensure!(
+            seconds.is_finite() && seconds > 0.0,
+            "{flag} must be positive"
+        );
+    }
     anyhow::ensure!(
         (1..=64).contains(&a.workers),
         "--worker-processes must be 1 to 64"
