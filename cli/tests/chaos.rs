@@ -25,6 +25,18 @@ fn chaos(dir: &Path, args: &[&str]) -> Output {
         .expect("running drfsearch chaos")
 }
 
+/// A run's stdout and stderr, once it has passed (else both, in the failure).
+fn passed(out: &Output) -> (String, String) {
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        out.status.success(),
+        "chaos failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    (stdout, stderr)
+}
+
 #[test]
 fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -54,13 +66,7 @@ fn a_batch_survives_killed_frozen_workers_and_coordinator_restarts() {
             "7",
         ],
     );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "chaos failed ({}):\n{stdout}\n{stderr}",
-        out.status
-    );
+    let (stdout, stderr) = passed(&out);
     assert!(stdout.contains("lost 0, unexpected 0"), "{stdout}");
     assert!(
         stdout.contains("rolling drains: 1 (4 workers drained)"),
@@ -132,13 +138,7 @@ fn with_no_batch_flags_the_light_check_runs_on_the_sample() {
             "1",
         ],
     );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "chaos failed ({}):\n{stdout}\n{stderr}",
-        out.status
-    );
+    let (stdout, stderr) = passed(&out);
     assert!(stderr.contains("chaos: 30 scenes"), "{stderr}");
     assert!(stdout.contains("lost 0, unexpected 0"), "{stdout}");
 }
