@@ -347,24 +347,24 @@ impl Coordinator {
             return Ok(t);
         }
         let cell = self.builds.join(scene);
-        cell.get_or_try_init(|| async {
-            // Built and cached by another caller since the look above.
-            if let Some(t) = self.payloads.get(scene) {
-                self.builds.finish(scene, &cell);
-                return Ok(t);
-            }
-            let built = build().await.map(Arc::new);
-            if let Ok(t) = &built {
+        let template = cell
+            .get_or_try_init(|| async {
+                // Built and cached by another caller since the look above.
+                if let Some(t) = self.payloads.get(scene) {
+                    return Ok(t);
+                }
+                let t = Arc::new(build().await?);
                 self.builds.built.fetch_add(1, Ordering::Relaxed);
                 metrics::counter!("drfsearch_lease_templates_built_total").increment(1);
                 self.payloads.put(scene, t.clone());
-            }
-            // A failed build's waiters each try again (the error path: a scene failed).
-            self.builds.finish(scene, &cell);
-            built
-        })
-        .await
-        .cloned()
+                Ok(t)
+            })
+            .await
+            .cloned();
+        // Whoever comes out first takes the build off the table (a failed build's waiters
+        // each try again: the error path, a scene failed).
+        self.builds.finish(scene, &cell);
+        template
     }
 
     /// Lease templates built since this coordinator started.
